@@ -1,0 +1,381 @@
+"""HMM2 inference as pure functions of tensors.
+
+All functions take an ``HMM2Params`` (log-space parameters on a ``PairStructure``), the
+emission log-likelihoods ``log_obs (B, T, N)`` of a padded batch and its ``lengths (B,)``.
+Time indices below are 0-based: frame 0 uses the start probabilities, frame 1 the first-step
+transitions, frames >= 2 the second-order ones.
+
+Two backends compute the same quantities: ``"torch"`` (per-frame torch ops through a
+semiring contraction; any device, differentiable) and ``"numba"`` (fused CPU time loops in
+``hmm2torch.kernels``; results carry no gradient). ``backend="auto"`` takes numba for CPU
+tensors unless a gradient is being recorded through the parameters or ``log_obs``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from . import kernels
+from .semiring import SEMIRINGS, LogSemiring, MaxSemiring, finite_or_zero, logsumexp
+from .structure import PairStructure
+
+NEG_INF = float("-inf")
+
+
+class HMM2Params(NamedTuple):
+    """Log-space parameters. ``log_trans2`` holds the values on ``structure.triples``."""
+
+    log_start: torch.Tensor    # (N,)
+    log_trans1: torch.Tensor   # (N, N)
+    log_trans2: torch.Tensor   # (K,)
+    log_end1: torch.Tensor     # (N,)   end weight after a 1-frame sequence
+    log_end2: torch.Tensor     # (N, N) end weight of the last pair (q_{T-1}, q_T)
+    structure: PairStructure
+
+
+class ForwardResult(NamedTuple):
+    log_lik: torch.Tensor              # (B,)
+    alpha0: torch.Tensor               # (B, N)    log alpha at frame 0
+    alpha: torch.Tensor | None         # (B, T, P) log alpha over pairs at frames >= 1
+
+
+class Posteriors(NamedTuple):
+    log_lik: torch.Tensor              # (B,)
+    state_posteriors: torch.Tensor     # (B, T, N)  gamma_t(i); zero at padding
+    pair_posteriors: torch.Tensor      # (B, T, P)  P(q_{t-1}, q_t | x); zero at t = 0, padding
+    triple_counts: torch.Tensor        # (B, K)     sum_t eta_t(i, j, k) on structure triples
+    start_counts: torch.Tensor         # (B, N)
+    trans1_counts: torch.Tensor        # (B, N, N)
+    end1_counts: torch.Tensor          # (B, N)
+    end2_counts: torch.Tensor          # (B, N, N)
+    structure: PairStructure
+
+    @property
+    def trans2_counts(self) -> torch.Tensor:
+        """(B, N, N, N) expected second-order transition counts."""
+        return self.structure.dense_triples(self.triple_counts)
+
+    def pair_posteriors_dense(self) -> torch.Tensor:
+        """(B, T, N, N) pair posteriors."""
+        return self.structure.dense_pairs(self.pair_posteriors)
+
+
+class ViterbiResult(NamedTuple):
+    states: torch.Tensor               # (B, T) long, -1 at padding (and for impossible sequences)
+    log_prob: torch.Tensor             # (B,)
+
+
+# ----------------------------------------------------------------------------------------
+# backend choice
+
+
+def _needs_grad(params: HMM2Params, log_obs: torch.Tensor) -> bool:
+    if not torch.is_grad_enabled():
+        return False
+    return log_obs.requires_grad or any(
+        t.requires_grad for t in (params.log_start, params.log_trans1, params.log_trans2,
+                                  params.log_end1, params.log_end2))
+
+
+def resolve_backend(backend: str, params: HMM2Params, log_obs: torch.Tensor) -> str:
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"backend: unknown {backend!r} (use 'auto', 'torch' or 'numba')")
+    if backend == "auto":
+        ok = kernels.HAVE_NUMBA and log_obs.device.type == "cpu" and not _needs_grad(params, log_obs)
+        return "numba" if ok else "torch"
+    if backend == "numba":
+        if not kernels.HAVE_NUMBA:
+            raise ValueError("backend: 'numba' requested but numba is not installed")
+        if log_obs.device.type != "cpu":
+            raise ValueError(f"backend: 'numba' runs on CPU tensors, got {log_obs.device}")
+    return backend
+
+
+def _np(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().cpu().numpy().astype(dtype, copy=False))
+
+
+class _NumbaTables(NamedTuple):
+    pair_i: np.ndarray
+    pair_j: np.ndarray
+    t1_pairs: np.ndarray
+    end2_pairs: np.ndarray
+    log_start: np.ndarray
+    log_end1: np.ndarray
+    log_a: np.ndarray
+    a: np.ndarray
+    dst: np.ndarray
+    src_ptr: np.ndarray
+    src_by_dst: np.ndarray
+    a_by_dst: np.ndarray
+    log_a_by_dst: np.ndarray
+    dst_ptr: np.ndarray
+
+
+def _tables(params: HMM2Params) -> _NumbaTables:
+    s = params.structure.to("cpu")
+    pi, pj = s.pairs[:, 0], s.pairs[:, 1]
+    log_trans1 = params.log_trans1.detach().cpu()
+    log_end2 = params.log_end2.detach().cpu()
+    log_a = _np(params.log_trans2)
+    by_dst = s.by_dst.numpy()
+    return _NumbaTables(
+        pair_i=pi.numpy(), pair_j=pj.numpy(),
+        t1_pairs=_np(log_trans1[pi, pj]), end2_pairs=_np(log_end2[pi, pj]),
+        log_start=_np(params.log_start), log_end1=_np(params.log_end1),
+        log_a=log_a, a=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
+        src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
+        a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
+        log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy())
+
+
+# ----------------------------------------------------------------------------------------
+# the torch recursion
+
+
+def _pair_ids(params: HMM2Params, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    pairs = params.structure.pairs.to(device)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _contract(params: HMM2Params, chart: torch.Tensor, semiring) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One time step of the recursion without emissions: chart (B, P) -> (B, P), and for the
+    max semiring the source pair of each destination pair (B, P)."""
+    s = params.structure
+    n = s.n_states
+    B = chart.shape[0]
+    if s.dense:
+        out = semiring.contract_dense(chart.reshape(B, n, n), params.log_trans2.reshape(n, n, n))
+        if semiring is MaxSemiring:
+            vals, arg_i = out                                       # (B, j, k)
+            j = torch.arange(n, device=chart.device)[None, :, None]
+            return vals.reshape(B, n * n), (arg_i * n + j).reshape(B, n * n)
+        return out.reshape(B, n * n), None
+    src, dst = s.src.to(chart.device), s.dst.to(chart.device)
+    out = semiring.contract_sparse(chart, params.log_trans2, src, dst, s.n_pairs)
+    if semiring is MaxSemiring:
+        vals, arg = out
+        return vals, src[arg.clamp(min=0)]
+    return out, None
+
+
+def _contract_backward(params: HMM2Params, v: torch.Tensor) -> torch.Tensor:
+    """out[b, (i, j)] = logsumexp_k log_trans2[i, j, k] + v[b, (j, k)]."""
+    s = params.structure
+    n = s.n_states
+    B = v.shape[0]
+    if s.dense:
+        a = params.log_trans2.reshape(n, n, n).permute(2, 1, 0)
+        out = LogSemiring.contract_dense(v.reshape(B, n, n).transpose(1, 2), a)  # (B, j, i)
+        return out.transpose(1, 2).reshape(B, n * n)
+    src, dst = s.src.to(v.device), s.dst.to(v.device)
+    return LogSemiring.contract_sparse(v, params.log_trans2, dst, src, s.n_pairs)
+
+
+def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+                   semiring, store: bool):
+    B, T, N = log_obs.shape
+    pi, pj = _pair_ids(params, log_obs.device)
+    alpha0 = params.log_start + log_obs[:, 0]
+    end2_pairs = params.log_end2[pi, pj]
+    ll1 = semiring.reduce(alpha0 + params.log_end1, 1)
+    if T == 1:
+        return ll1, alpha0, None, []
+    chart = alpha0[:, pi] + params.log_trans1[pi, pj] + log_obs[:, 1, pj]
+    charts = [chart] if store else None
+    backptrs = []
+    for t in range(2, T):
+        new, bp = _contract(params, chart, semiring)
+        new = new + log_obs[:, t, pj]
+        chart = torch.where((t < lengths)[:, None], new, chart)
+        if store:
+            charts.append(chart)
+        if bp is not None:
+            backptrs.append(bp)
+    ll2 = semiring.reduce(chart + end2_pairs, 1)
+    log_lik = torch.where(lengths == 1, ll1, ll2)
+    alpha = torch.stack([torch.full_like(charts[0], NEG_INF)] + charts, 1) if store else None
+    return log_lik, alpha0, alpha, (backptrs, chart + end2_pairs)
+
+
+# ----------------------------------------------------------------------------------------
+# public functions
+
+
+def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+            store: bool = False, backend: str = "auto") -> ForwardResult:
+    """Log-space forward recursion. Returns ``log_lik (B,)`` and, with ``store``, the pair
+    charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
+    backend = resolve_backend(backend, params, log_obs)
+    if backend == "numba":
+        tb = _tables(params)
+        B, T, _ = log_obs.shape
+        P = tb.pair_i.shape[0]
+        alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
+        ll, a0 = kernels.forward_log(_np(log_obs), _np(lengths, np.int64), tb.log_start,
+                                     tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
+                                     tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr, alpha,
+                                     store)
+        cast = dict(dtype=log_obs.dtype)
+        return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
+                             torch.from_numpy(alpha).to(**cast) if store else None)
+    ll, a0, alpha, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
+    return ForwardResult(ll, a0, alpha)
+
+
+def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+                   method: str = "log", backend: str = "auto") -> torch.Tensor:
+    """(B,) log p(x_b). ``method="log"`` runs the log-space recursion, ``"scaled"`` the
+    scaled-probability one (numba backend only; faster, less robust to extreme emissions)."""
+    if method == "log":
+        return forward(params, log_obs, lengths, backend=backend).log_lik
+    if method != "scaled":
+        raise ValueError(f"method: unknown {method!r} (use 'log' or 'scaled')")
+    if backend == "auto" and log_obs.device.type == "cpu" and kernels.HAVE_NUMBA:
+        backend = "numba"   # the scaled path carries no gradient
+    if resolve_backend(backend, params, log_obs) != "numba":
+        raise ValueError("method: 'scaled' is implemented by the numba (CPU) backend only")
+    tb = _tables(params)
+    shift = log_obs.detach().amax(-1)
+    obs_prob = torch.exp(log_obs.detach() - shift[..., None])
+    ll = kernels.forward_scaled(_np(obs_prob), _np(shift), _np(lengths, np.int64),
+                                np.exp(tb.log_start), np.exp(tb.log_end1), np.exp(tb.t1_pairs),
+                                np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j, tb.src_by_dst,
+                                tb.a_by_dst, tb.dst_ptr)
+    return torch.from_numpy(ll).to(log_obs.dtype)
+
+
+def _derived_counts(params: HMM2Params, lengths: torch.Tensor, log_lik, gamma, pair_post, tri):
+    s = params.structure
+    B = lengths.shape[0]
+    one = (lengths == 1)[:, None]
+    start_counts = gamma[:, 0]
+    end1_counts = torch.where(one, gamma[:, 0], torch.zeros_like(gamma[:, 0]))
+    if pair_post.shape[1] >= 2:
+        trans1_counts = s.dense_pairs(pair_post[:, 1])
+        last = pair_post[torch.arange(B, device=lengths.device), (lengths - 1).clamp(min=0)]
+        end2_counts = s.dense_pairs(last)
+    else:
+        n = s.n_states
+        trans1_counts = gamma.new_zeros(B, n, n)
+        end2_counts = gamma.new_zeros(B, n, n)
+    return Posteriors(log_lik, gamma, pair_post, tri, start_counts, trans1_counts, end1_counts,
+                      end2_counts, s)
+
+
+def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+               backend: str = "auto") -> Posteriors:
+    """Forward-backward: state, pair and expected triple counts, without ever materialising
+    (B, T, N, N, N). Sequences of zero probability get zero posteriors and log_lik -inf."""
+    backend = resolve_backend(backend, params, log_obs)
+    B, T, N = log_obs.shape
+    s = params.structure
+    if backend == "numba":
+        tb = _tables(params)
+        fw = forward(params, log_obs, lengths, store=True, backend="numba")
+        P, K = s.n_pairs, s.n_triples
+        gamma = np.zeros((B, T, N))
+        pair_post = np.zeros((B, T, P))
+        tri = np.zeros((B, K))
+        ll = _np(fw.log_lik)
+        obs = _np(log_obs)
+        lens = _np(lengths, np.int64)
+        kernels.posteriors_log(obs, lens, ll, _np(fw.alpha), tb.end2_pairs, tb.pair_i,
+                               tb.pair_j, tb.dst, tb.log_a, tb.a, tb.src_ptr, gamma, pair_post,
+                               tri)
+        one = lens == 1
+        if one.any():  # 1-frame sequences: gamma_0 from the start and end weights
+            a0 = _np(fw.alpha0)[one] + tb.log_end1[None]
+            lls = ll[one][:, None]
+            ok = np.isfinite(lls)
+            gamma[one, 0] = np.where(ok, np.exp(np.where(ok, a0 - np.where(ok, lls, 0), -np.inf)), 0)
+        cast = dict(dtype=log_obs.dtype)
+        return _derived_counts(params, lengths, fw.log_lik, torch.from_numpy(gamma).to(**cast),
+                               torch.from_numpy(pair_post).to(**cast),
+                               torch.from_numpy(tri).to(**cast))
+    return _torch_posteriors(params, log_obs, lengths)
+
+
+def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
+    B, T, N = log_obs.shape
+    s = params.structure
+    dev = log_obs.device
+    pi, pj = _pair_ids(params, dev)
+    ll, alpha0, alpha, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
+    ok = torch.isfinite(ll)
+    ll_safe = torch.where(ok, ll, torch.zeros_like(ll))[:, None]
+    zero = log_obs.new_zeros(())
+    gamma0_one = torch.where(ok[:, None] & (lengths == 1)[:, None],
+                             torch.exp(alpha0 + params.log_end1 - ll_safe), zero)
+    if T == 1:
+        tri = log_obs.new_zeros(B, s.n_triples)
+        return _derived_counts(params, lengths, ll, gamma0_one[:, None], log_obs.new_zeros(B, 1, s.n_pairs), tri)
+    end2_pairs = params.log_end2[pi, pj].expand(B, -1)
+    src, dst = s.src.to(dev), s.dst.to(dev)
+    beta = end2_pairs
+    pair_post = [None] * T
+    tri = log_obs.new_zeros(B, s.n_triples)
+    for t in range(T - 1, 0, -1):
+        valid = (ok & (t < lengths))[:, None]
+        pair_post[t] = torch.where(valid, torch.exp(alpha[:, t] + beta - ll_safe), zero)
+        if t >= 2:
+            v = log_obs[:, t, pj] + beta                                  # (B, P) over dst pairs
+            eta = alpha[:, t - 1][:, src] + params.log_trans2 + v[:, dst] - ll_safe
+            tri = tri + torch.where(valid, torch.exp(eta), zero)
+            rec = _contract_backward(params, v)
+            beta = torch.where((t - 1 < lengths - 1)[:, None], rec, end2_pairs)
+    pair_post[0] = torch.zeros_like(pair_post[1])
+    pair_post = torch.stack(pair_post, 1)                                 # (B, T, P)
+    gamma = log_obs.new_zeros(B, T, N).index_add(2, pj, pair_post)
+    gamma0 = log_obs.new_zeros(B, N).index_add(1, pi, pair_post[:, 1])
+    gamma[:, 0] = torch.where((lengths == 1)[:, None], gamma0_one, gamma0)
+    return _derived_counts(params, lengths, ll, gamma, pair_post, tri)
+
+
+def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+            backend: str = "auto") -> ViterbiResult:
+    """Most likely state path per sequence: states (B, T) padded with -1, log_prob (B,)."""
+    backend = resolve_backend(backend, params, log_obs)
+    B, T, N = log_obs.shape
+    if backend == "numba":
+        tb = _tables(params)
+        states = np.full((B, T), -1, dtype=np.int64)
+        score = kernels.viterbi(_np(log_obs), _np(lengths, np.int64), tb.log_start, tb.log_end1,
+                                tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
+                                tb.log_a_by_dst, tb.dst_ptr, states)
+        st = torch.from_numpy(states)
+        sc = torch.from_numpy(score).to(log_obs.dtype)
+        st[~torch.isfinite(sc)] = -1
+        return ViterbiResult(st, sc)
+    with torch.no_grad():
+        return _torch_viterbi(params, log_obs, lengths)
+
+
+def _torch_viterbi(params: HMM2Params, log_obs, lengths) -> ViterbiResult:
+    B, T, N = log_obs.shape
+    dev = log_obs.device
+    pi, pj = _pair_ids(params, dev)
+    ll, alpha0, _, extra = _torch_forward(params, log_obs, lengths, MaxSemiring, store=False)
+    states = torch.full((B, T), -1, dtype=torch.long, device=dev)
+    rows = torch.arange(B, device=dev)
+    first = (alpha0 + params.log_end1).argmax(1)
+    states[:, 0] = first
+    if T >= 2:
+        backptrs, final = extra
+        cur = final.argmax(1)                                             # (B,) best last pair
+        last = (lengths - 1).clamp(min=1)
+        multi = lengths >= 2
+        states[rows[multi], last[multi]] = pj[cur][multi]
+        states[rows[multi], last[multi] - 1] = pi[cur][multi]
+        for t in range(T - 1, 1, -1):
+            active = multi & (t <= lengths - 1)
+            prev = backptrs[t - 2].gather(1, cur[:, None]).squeeze(1)
+            cur = torch.where(active, prev, cur)
+            states[:, t - 2] = torch.where(active, pi[cur], states[:, t - 2])
+    pad = torch.arange(T, device=dev)[None, :] >= lengths[:, None]
+    states[pad] = -1
+    states[~torch.isfinite(ll)] = -1
+    return ViterbiResult(states, ll)

@@ -1,0 +1,282 @@
+"""Fused CPU time loops (numba) for the HMM2 recursions over the pair chart.
+
+Each kernel runs the whole time loop for one sequence per thread (``prange`` over the batch),
+in float64, on the structure's CSR tables, so cost grows with the allowed triples K. They
+compute exactly what ``hmm2torch.inference``'s torch recursion computes and are chosen by it
+on CPU tensors when no gradient is needed. Contributions below 1e-300 of the running maximum
+are flushed to zero (no denormals).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a runtime dependency, but keep the torch path usable without it
+    import numba as nb
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover
+    HAVE_NUMBA = False
+
+NEG_INF = -np.inf
+FLUSH = -690.0  # exp(FLUSH) ~ 1e-300
+
+if HAVE_NUMBA:
+    _jit = nb.njit(parallel=True, cache=True, nogil=True)
+    _prange = nb.prange
+    _jit_serial = nb.njit(cache=True, nogil=True)
+else:  # pragma: no cover
+    def _jit(f):
+        return f
+    _jit_serial = _jit
+    _prange = range
+
+
+@_jit_serial
+def _lse(v):
+    m = NEG_INF
+    for x in v:
+        if x > m:
+            m = x
+    if m == NEG_INF:
+        return NEG_INF
+    s = 0.0
+    for x in v:
+        s += math.exp(x - m)
+    return math.log(s) + m
+
+
+@_jit
+def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+                src_by_dst, a_by_dst, dst_ptr, alpha, store):
+    """Log-space forward. log_obs (B,T,N); alpha (B,T,P) written when ``store``.
+    Returns log_lik (B,) and alpha0 (B,N)."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    log_lik = np.empty(B)
+    alpha0 = np.empty((B, N))
+    for b in _prange(B):
+        L = lengths[b]
+        for i in range(N):
+            alpha0[b, i] = log_start[i] + log_obs[b, 0, i]
+        if L == 1:
+            log_lik[b] = _lse(alpha0[b] + log_end1)
+            continue
+        chart = np.empty(P)
+        e = np.empty(P)
+        for p in range(P):
+            chart[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+        if store:
+            alpha[b, 1, :] = chart
+        dead = False
+        for t in range(2, L):
+            m = NEG_INF
+            for p in range(P):
+                if chart[p] > m:
+                    m = chart[p]
+            if m == NEG_INF:
+                dead = True
+                break
+            for p in range(P):
+                d = chart[p] - m
+                e[p] = math.exp(d) if d > FLUSH else 0.0
+            for q in range(P):
+                acc = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    acc += e[src_by_dst[r]] * a_by_dst[r]
+                if acc > 1e-300:
+                    chart[q] = math.log(acc) + m + log_obs[b, t, pair_j[q]]
+                else:
+                    chart[q] = NEG_INF
+            if store:
+                alpha[b, t, :] = chart
+        if dead:
+            log_lik[b] = NEG_INF
+            if store:
+                for t in range(2, L):
+                    alpha[b, t, :] = NEG_INF
+        else:
+            log_lik[b] = _lse(chart + end2_pairs)
+    return log_lik, alpha0
+
+
+@_jit
+def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pairs, pair_i,
+                   pair_j, src_by_dst, a_by_dst, dst_ptr):
+    """Scaled-probability forward. obs_prob (B,T,N) = exp(log_obs - obs_shift[..., None]);
+    the chart is renormalised every frame and the log scales are summed. Returns log_lik (B,)."""
+    B, T, N = obs_prob.shape
+    P = pair_i.shape[0]
+    log_lik = np.empty(B)
+    for b in _prange(B):
+        L = lengths[b]
+        a0 = np.empty(N)
+        s = 0.0
+        for i in range(N):
+            a0[i] = start[i] * obs_prob[b, 0, i]
+            s += a0[i]
+        if s <= 1e-300:
+            log_lik[b] = NEG_INF
+            continue
+        log_scale = math.log(s) + obs_shift[b, 0]
+        inv = 1.0 / s
+        for i in range(N):
+            a0[i] *= inv
+        if L == 1:
+            tot = 0.0
+            for i in range(N):
+                tot += a0[i] * end1[i]
+            log_lik[b] = math.log(tot) + log_scale if tot > 0 else NEG_INF
+            continue
+        chart = np.empty(P)
+        new = np.empty(P)
+        s = 0.0
+        for p in range(P):
+            chart[p] = a0[pair_i[p]] * t1_pairs[p] * obs_prob[b, 1, pair_j[p]]
+            s += chart[p]
+        log_scale += obs_shift[b, 1]
+        dead = False
+        for t in range(2, L):
+            if s <= 1e-300:
+                dead = True
+                break
+            inv = 1.0 / s
+            log_scale += math.log(s) + obs_shift[b, t]
+            s = 0.0
+            for q in range(P):
+                acc = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    acc += chart[src_by_dst[r]] * a_by_dst[r]
+                v = acc * inv * obs_prob[b, t, pair_j[q]]
+                if v < 1e-300:
+                    v = 0.0
+                new[q] = v
+                s += v
+            chart, new = new, chart
+        tot = 0.0
+        for p in range(P):
+            tot += chart[p] * end2_pairs[p]
+        log_lik[b] = math.log(tot) + log_scale if (tot > 0 and not dead) else NEG_INF
+    return log_lik
+
+
+@_jit
+def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
+                   dst, log_a, a, src_ptr, gamma, pair_post, tri):
+    """Backward pass fused with the posteriors, from stored ``alpha (B,T,P)``.
+    Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by the caller)."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    for b in _prange(B):
+        L = lengths[b]
+        ll = log_lik[b]
+        if L == 1 or not math.isfinite(ll):
+            continue
+        beta = end2_pairs.copy()
+        beta_new = np.empty(P)
+        w = np.empty(P)
+        ea = np.empty(P)
+        for t in range(L - 1, 0, -1):
+            for p in range(P):
+                d = alpha[b, t, p] + beta[p] - ll
+                pp = math.exp(d) if d > FLUSH else 0.0
+                pair_post[b, t, p] = pp
+                gamma[b, t, pair_j[p]] += pp
+            if t < 2:
+                break
+            mb = NEG_INF
+            for q in range(P):
+                v = log_obs[b, t, pair_j[q]] + beta[q]
+                w[q] = v
+                if v > mb:
+                    mb = v
+            ma = NEG_INF
+            for p in range(P):
+                if alpha[b, t - 1, p] > ma:
+                    ma = alpha[b, t - 1, p]
+            for q in range(P):
+                d = w[q] - mb
+                w[q] = math.exp(d) if d > FLUSH else 0.0
+            for p in range(P):
+                d = alpha[b, t - 1, p] - ma
+                ea[p] = math.exp(d) if d > FLUSH else 0.0
+            c = ma + mb - ll
+            direct = c > 600.0 or c < -600.0
+            scale = 0.0 if direct else math.exp(c)
+            for p in range(P):
+                acc = 0.0
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    v = a[r] * w[dst[r]]
+                    acc += v
+                    if direct:
+                        q = dst[r]
+                        d = alpha[b, t - 1, p] + log_a[r] + log_obs[b, t, pair_j[q]] + beta[q] - ll
+                        if d > FLUSH:
+                            tri[b, r] += math.exp(d)
+                    else:
+                        tri[b, r] += ea[p] * v * scale
+                beta_new[p] = math.log(acc) + mb if acc > 1e-300 else NEG_INF
+            beta, beta_new = beta_new, beta
+        for p in range(P):
+            gamma[b, 0, pair_i[p]] += pair_post[b, 1, p]
+
+
+@_jit
+def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+            src_by_dst, log_a_by_dst, dst_ptr, states):
+    """Max-product recursion with back-pointers and traceback. Writes states (B,T)
+    (caller fills -1). Returns the best path's log probability (B,)."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    score = np.empty(B)
+    for b in _prange(B):
+        L = lengths[b]
+        a0 = np.empty(N)
+        for i in range(N):
+            a0[i] = log_start[i] + log_obs[b, 0, i]
+        if L == 1:
+            best = NEG_INF
+            arg = -1
+            for i in range(N):
+                v = a0[i] + log_end1[i]
+                if v > best:
+                    best = v
+                    arg = i
+            score[b] = best
+            if arg >= 0:
+                states[b, 0] = arg
+            continue
+        bp = np.empty((L, P), dtype=np.int32)
+        chart = np.empty(P)
+        new = np.empty(P)
+        for p in range(P):
+            chart[p] = a0[pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+        for t in range(2, L):
+            for q in range(P):
+                best = NEG_INF
+                arg = -1
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    v = chart[src_by_dst[r]] + log_a_by_dst[r]
+                    if v > best:
+                        best = v
+                        arg = src_by_dst[r]
+                new[q] = best + log_obs[b, t, pair_j[q]]
+                bp[t, q] = arg
+            chart, new = new, chart
+        best = NEG_INF
+        cur = -1
+        for p in range(P):
+            v = chart[p] + end2_pairs[p]
+            if v > best:
+                best = v
+                cur = p
+        score[b] = best
+        if cur < 0:
+            continue
+        states[b, L - 1] = pair_j[cur]
+        states[b, L - 2] = pair_i[cur]
+        for t in range(L - 1, 1, -1):
+            cur = bp[t, cur]
+            states[b, t - 2] = pair_i[cur]
+    return score

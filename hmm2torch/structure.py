@@ -1,0 +1,125 @@
+"""The pair structure of an HMM2: which state pairs (i, j) the chart holds and which triples
+(i, j, k) connect them. Dense models hold all N^2 pairs and N^3 triples; sparse ones only the
+pairs reachable from the start and the allowed triples between them, so cost grows with the
+number of allowed triples."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class PairStructure:
+    """Index tables of the pair chart (all long tensors, on CPU unless moved with ``to``).
+
+    pairs      (P, 2)  the chart's pairs (i, j), sorted lexicographically
+    pair_index (N, N)  pair number of (i, j), -1 where (i, j) is not a pair
+    triples    (K, 3)  allowed (i, j, k), sorted lexicographically (so by source pair)
+    src, dst   (K,)    pair numbers of (i, j) and (j, k)
+    src_ptr    (P+1,)  triples[src_ptr[p]:src_ptr[p+1]] leave pair p
+    by_dst     (K,)    a permutation of the triples sorted by destination pair
+    dst_ptr    (P+1,)  triples[by_dst[dst_ptr[q]:dst_ptr[q+1]]] enter pair q
+    dense      bool    P == N^2 and K == N^3 in natural order (triples index == i*N*N + j*N + k)
+    """
+
+    n_states: int
+    pairs: torch.Tensor
+    pair_index: torch.Tensor
+    triples: torch.Tensor
+    src: torch.Tensor
+    dst: torch.Tensor
+    src_ptr: torch.Tensor
+    by_dst: torch.Tensor
+    dst_ptr: torch.Tensor
+    dense: bool
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.pairs.shape[0])
+
+    @property
+    def n_triples(self) -> int:
+        return int(self.triples.shape[0])
+
+    def to(self, device: torch.device | str) -> "PairStructure":
+        kw = {f: getattr(self, f).to(device) for f in
+              ("pairs", "pair_index", "triples", "src", "dst", "src_ptr", "by_dst", "dst_ptr")}
+        return PairStructure(self.n_states, dense=self.dense, **kw)
+
+    @staticmethod
+    def build(n_states: int, pairs: torch.Tensor, triples: torch.Tensor,
+              dense: bool = False) -> "PairStructure":
+        n = n_states
+        pairs = pairs.long().reshape(-1, 2)
+        triples = triples.long().reshape(-1, 3)
+        pkey = pairs[:, 0] * n + pairs[:, 1]
+        order = torch.argsort(pkey)
+        pairs, pkey = pairs[order], pkey[order]
+        tkey = (triples[:, 0] * n + triples[:, 1]) * n + triples[:, 2]
+        triples = triples[torch.argsort(tkey)]
+        pair_index = torch.full((n * n,), -1, dtype=torch.long)
+        pair_index[pkey] = torch.arange(pairs.shape[0])
+        src = pair_index[triples[:, 0] * n + triples[:, 1]]
+        dst = pair_index[triples[:, 1] * n + triples[:, 2]]
+        if bool((src < 0).any()) or bool((dst < 0).any()):
+            raise ValueError("triples: every triple's (i, j) and (j, k) must be pairs of the chart")
+        n_pairs = pairs.shape[0]
+        src_ptr = torch.zeros(n_pairs + 1, dtype=torch.long)
+        src_ptr[1:] = torch.cumsum(torch.bincount(src, minlength=n_pairs), 0)
+        by_dst = torch.argsort(dst * (triples.shape[0] + 1) + src)
+        dst_ptr = torch.zeros(n_pairs + 1, dtype=torch.long)
+        dst_ptr[1:] = torch.cumsum(torch.bincount(dst, minlength=n_pairs), 0)
+        return PairStructure(n, pairs, pair_index.reshape(n, n), triples, src, dst, src_ptr,
+                             by_dst, dst_ptr, dense)
+
+    @staticmethod
+    def dense_structure(n_states: int) -> "PairStructure":
+        n = n_states
+        ii, jj = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+        pairs = torch.stack([ii.reshape(-1), jj.reshape(-1)], 1)
+        a, b, c = torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(n), indexing="ij")
+        triples = torch.stack([a.reshape(-1), b.reshape(-1), c.reshape(-1)], 1)
+        return PairStructure.build(n, pairs, triples, dense=True)
+
+    @staticmethod
+    def reachable(start_mask: torch.Tensor, trans1_mask: torch.Tensor,
+                  triples: torch.Tensor, n_states: int) -> "PairStructure":
+        """Sparse structure: the pairs reachable from the start through ``trans1_mask`` and then
+        the allowed ``triples (K, 3)``; triples leaving unreachable pairs are dropped."""
+        n = n_states
+        triples = triples.long().reshape(-1, 3)
+        reach = (start_mask.bool()[:, None] & trans1_mask.bool()).reshape(-1).clone()
+        src_key = triples[:, 0] * n + triples[:, 1]
+        dst_key = triples[:, 1] * n + triples[:, 2]
+        while True:
+            live = reach[src_key]
+            new = reach.clone()
+            new[dst_key[live]] = True
+            if bool((new == reach).all()):
+                break
+            reach = new
+        keys = reach.nonzero().squeeze(1)
+        pairs = torch.stack([keys // n, keys % n], 1)
+        return PairStructure.build(n, pairs, triples[reach[src_key]])
+
+    def dense_pairs(self, values: torch.Tensor) -> torch.Tensor:
+        """Scatter ``values (..., P)`` into ``(..., N, N)`` (zeros where no pair)."""
+        n = self.n_states
+        if self.dense:
+            return values.reshape(*values.shape[:-1], n, n)
+        out = values.new_zeros(*values.shape[:-1], n * n)
+        key = (self.pairs[:, 0] * n + self.pairs[:, 1]).to(values.device)
+        out[..., key] = values
+        return out.reshape(*values.shape[:-1], n, n)
+
+    def dense_triples(self, values: torch.Tensor) -> torch.Tensor:
+        """Scatter ``values (..., K)`` into ``(..., N, N, N)`` (zeros where no triple)."""
+        n = self.n_states
+        if self.dense:
+            return values.reshape(*values.shape[:-1], n, n, n)
+        out = values.new_zeros(*values.shape[:-1], n * n * n)
+        t = self.triples.to(values.device)
+        out[..., (t[:, 0] * n + t[:, 1]) * n + t[:, 2]] = values
+        return out.reshape(*values.shape[:-1], n, n, n)
