@@ -11,9 +11,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
+from . import kernels
 from .validation import as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
@@ -184,11 +186,49 @@ class GaussianMixture(Emission):
         return torch.exp(self.log_var)
 
     # ------------------------------------------------------------------ densities
+    def _use_kernel(self, x: torch.Tensor) -> bool:
+        if not kernels.HAVE_NUMBA or x.device.type != "cpu":
+            return False
+        return not (torch.is_grad_enabled() and (x.requires_grad or any(
+            p.requires_grad for p in self.parameters())))
+
+    @torch.no_grad()
+    def _component_log_prob_kernel(self, flat: torch.Tensor) -> torch.Tensor:
+        """Fused CPU kernel (float64 inside): (F, D) -> (F, N*M)."""
+        N, M, D = self.n_states, self.n_components, self.n_features
+        C = N * M
+        xd = np.ascontiguousarray(flat.double().numpy())
+        out = np.empty((flat.shape[0], C))
+        const = -0.5 * D * math.log(2 * math.pi)
+        log_w = self.log_weights.double().reshape(C)
+        if self.covariance_type == "full":
+            L = self.scale_tril().double().reshape(C, D, D)
+            eye = torch.eye(D, dtype=torch.float64).expand_as(L)
+            U = torch.linalg.solve_triangular(L, eye, upper=False)
+            Umu = (U @ self.means.double().reshape(C, D, 1)).squeeze(-1)
+            logdet = torch.diagonal(self.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
+            kernels.gaussian_full_logprob(xd, U.numpy(), Umu.numpy(),
+                                          (log_w - logdet + const).numpy(), out)
+        else:
+            lv = self.log_var.double()
+            if self.covariance_type == "spherical":
+                logdet = 0.5 * D * lv
+                lv = lv[..., None].expand(N, M, D)
+            else:
+                logdet = 0.5 * lv.sum(-1)
+            kernels.gaussian_diag_logprob(
+                xd, np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
+                np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
+                (log_w - logdet.reshape(C) + const).numpy(), out)
+        return torch.from_numpy(out).to(flat.dtype)
+
     def component_log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N, M): log c_nm + log N(x; mu_nm, Sigma_nm)."""
         N, M, D = self.n_states, self.n_components, self.n_features
         lead = x.shape[:-1]
         flat = x.reshape(-1, D)
+        if self._use_kernel(x):
+            return self._component_log_prob_kernel(flat).reshape(*lead, N, M)
         F = flat.shape[0]
         chunk = max(1, _CHUNK_ELEMENTS // max(1, N * M * D))
         const = -0.5 * D * math.log(2 * math.pi)
@@ -199,10 +239,11 @@ class GaussianMixture(Emission):
             Umu = (U @ self.means[..., None]).squeeze(-1)                    # (N, M, D)
             Wt = U.reshape(N * M * D, D).transpose(0, 1)                     # (D, NMD)
             logdet = torch.diagonal(self.scale_tril_raw, dim1=-2, dim2=-1).sum(-1)  # log|L|
+            ones = torch.ones(D, 1, dtype=flat.dtype, device=flat.device)
             outs = []
             for s in range(0, F, chunk):
-                z = (flat[s:s + chunk] @ Wt).reshape(-1, N, M, D) - Umu
-                outs.append(-0.5 * (z * z).sum(-1))
+                z = (flat[s:s + chunk] @ Wt).reshape(-1, N * M, D) - Umu.reshape(N * M, D)
+                outs.append(-0.5 * ((z * z) @ ones).reshape(-1, N, M))
             quad = torch.cat(outs, 0) if outs else flat.new_zeros(0, N, M)
             comp = quad - logdet + const
         else:

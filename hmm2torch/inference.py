@@ -175,34 +175,64 @@ def _contract_backward(params: HMM2Params, v: torch.Tensor) -> torch.Tensor:
     return LogSemiring.contract_sparse(v, params.log_trans2, dst, src, s.n_pairs)
 
 
+def _normalise(chart: torch.Tensor, offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Subtract each sequence's (detached) max from its chart and add it to the float64
+    offset, so charts stay O(1) in float32 over any number of frames (the gradient is
+    unchanged: the shift is a constant)."""
+    m = finite_or_zero(chart.detach().amax(1))
+    return chart - m[:, None], offset + m.double()
+
+
 def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                    semiring, store: bool):
+    """Returns (log_lik (B,) float64, alpha0 (B, N), charts, offsets, extra): with ``store``,
+    charts (B, T, P) normalised per frame and offsets (B, T) float64 with
+    alpha_t = charts[:, t] + offsets[:, t]; ``extra`` holds the back-pointers and the final
+    scores for the max semiring."""
     B, T, N = log_obs.shape
     pi, pj = _pair_ids(params, log_obs.device)
     alpha0 = params.log_start + log_obs[:, 0]
     end2_pairs = params.log_end2[pi, pj]
-    ll1 = semiring.reduce(alpha0 + params.log_end1, 1)
+    ll1 = semiring.reduce(alpha0 + params.log_end1, 1).double()
     if T == 1:
-        return ll1, alpha0, None, []
-    chart = alpha0[:, pi] + params.log_trans1[pi, pj] + log_obs[:, 1, pj]
-    charts = [chart] if store else None
+        return ll1, alpha0, None, None, ([], None)
+    offset = torch.zeros(B, dtype=torch.float64, device=log_obs.device)
+    chart, offset = _normalise(alpha0[:, pi] + params.log_trans1[pi, pj] + log_obs[:, 1, pj], offset)
+    charts, offsets = ([chart], [offset]) if store else (None, None)
     backptrs = []
     for t in range(2, T):
         new, bp = _contract(params, chart, semiring)
-        new = new + log_obs[:, t, pj]
-        chart = torch.where((t < lengths)[:, None], new, chart)
+        new, new_offset = _normalise(new + log_obs[:, t, pj], offset)
+        active = t < lengths
+        chart = torch.where(active[:, None], new, chart)
+        offset = torch.where(active, new_offset, offset)
         if store:
             charts.append(chart)
+            offsets.append(offset)
         if bp is not None:
             backptrs.append(bp)
-    ll2 = semiring.reduce(chart + end2_pairs, 1)
+    final = chart + end2_pairs
+    ll2 = semiring.reduce(final, 1).double() + offset
     log_lik = torch.where(lengths == 1, ll1, ll2)
-    alpha = torch.stack([torch.full_like(charts[0], NEG_INF)] + charts, 1) if store else None
-    return log_lik, alpha0, alpha, (backptrs, chart + end2_pairs)
+    if store:
+        charts = torch.stack([torch.full_like(charts[0], NEG_INF)] + charts, 1)
+        offsets = torch.stack([torch.zeros_like(offsets[0])] + offsets, 1)
+    return log_lik, alpha0, charts, offsets, (backptrs, final)
 
 
 # ----------------------------------------------------------------------------------------
 # public functions
+
+
+def _numba_forward(tb: _NumbaTables, obs: np.ndarray, lens: np.ndarray, store: bool):
+    """float64 numpy in and out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or dummy)."""
+    B, T, _ = obs.shape
+    P = tb.pair_i.shape[0]
+    alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
+    ll, a0 = kernels.forward_log(obs, lens, tb.log_start, tb.log_end1, tb.t1_pairs,
+                                 tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.a_by_dst,
+                                 tb.dst_ptr, alpha, store)
+    return ll, a0, alpha
 
 
 def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
@@ -211,19 +241,13 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba":
-        tb = _tables(params)
-        B, T, _ = log_obs.shape
-        P = tb.pair_i.shape[0]
-        alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
-        ll, a0 = kernels.forward_log(_np(log_obs), _np(lengths, np.int64), tb.log_start,
-                                     tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
-                                     tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr, alpha,
-                                     store)
+        ll, a0, alpha = _numba_forward(_tables(params), _np(log_obs), _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
         return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
                              torch.from_numpy(alpha).to(**cast) if store else None)
-    ll, a0, alpha, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
-    return ForwardResult(ll, a0, alpha)
+    ll, a0, charts, offsets, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
+    alpha = (charts.double() + offsets[..., None]).to(log_obs.dtype) if store else None
+    return ForwardResult(ll.to(log_obs.dtype), a0, alpha)
 
 
 def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
@@ -275,25 +299,25 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     s = params.structure
     if backend == "numba":
         tb = _tables(params)
-        fw = forward(params, log_obs, lengths, store=True, backend="numba")
+        obs = _np(log_obs)
+        lens = _np(lengths, np.int64)
+        ll, alpha0, alpha = _numba_forward(tb, obs, lens, store=True)
         P, K = s.n_pairs, s.n_triples
         gamma = np.zeros((B, T, N))
         pair_post = np.zeros((B, T, P))
         tri = np.zeros((B, K))
-        ll = _np(fw.log_lik)
-        obs = _np(log_obs)
-        lens = _np(lengths, np.int64)
-        kernels.posteriors_log(obs, lens, ll, _np(fw.alpha), tb.end2_pairs, tb.pair_i,
+        kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i,
                                tb.pair_j, tb.dst, tb.log_a, tb.a, tb.src_ptr, gamma, pair_post,
                                tri)
         one = lens == 1
         if one.any():  # 1-frame sequences: gamma_0 from the start and end weights
-            a0 = _np(fw.alpha0)[one] + tb.log_end1[None]
+            a0 = alpha0[one] + tb.log_end1[None]
             lls = ll[one][:, None]
             ok = np.isfinite(lls)
             gamma[one, 0] = np.where(ok, np.exp(np.where(ok, a0 - np.where(ok, lls, 0), -np.inf)), 0)
         cast = dict(dtype=log_obs.dtype)
-        return _derived_counts(params, lengths, fw.log_lik, torch.from_numpy(gamma).to(**cast),
+        return _derived_counts(params, lengths, torch.from_numpy(ll).to(**cast),
+                               torch.from_numpy(gamma).to(**cast),
                                torch.from_numpy(pair_post).to(**cast),
                                torch.from_numpy(tri).to(**cast))
     return _torch_posteriors(params, log_obs, lengths)
@@ -302,37 +326,44 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
 def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
     B, T, N = log_obs.shape
     s = params.structure
-    dev = log_obs.device
+    dev, dt = log_obs.device, log_obs.dtype
     pi, pj = _pair_ids(params, dev)
-    ll, alpha0, alpha, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
+    ll, alpha0, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
     ok = torch.isfinite(ll)
-    ll_safe = torch.where(ok, ll, torch.zeros_like(ll))[:, None]
+    ll_safe = torch.where(ok, ll, torch.zeros_like(ll))
     zero = log_obs.new_zeros(())
     gamma0_one = torch.where(ok[:, None] & (lengths == 1)[:, None],
-                             torch.exp(alpha0 + params.log_end1 - ll_safe), zero)
+                             torch.exp(alpha0 + params.log_end1 - ll_safe[:, None].to(dt)), zero)
     if T == 1:
         tri = log_obs.new_zeros(B, s.n_triples)
-        return _derived_counts(params, lengths, ll, gamma0_one[:, None], log_obs.new_zeros(B, 1, s.n_pairs), tri)
+        return _derived_counts(params, lengths, ll.to(dt), gamma0_one[:, None],
+                               log_obs.new_zeros(B, 1, s.n_pairs), tri)
     end2_pairs = params.log_end2[pi, pj].expand(B, -1)
     src, dst = s.src.to(dev), s.dst.to(dev)
-    beta = end2_pairs
+    beta = end2_pairs                           # beta_t, shifted to max 0 every frame
+    zero_offset = torch.zeros(B, dtype=torch.float64, device=dev)
     pair_post = [None] * T
     tri = log_obs.new_zeros(B, s.n_triples)
+    # Each frame's pair (and triple) posteriors are normalised by their own sum, which equals
+    # p(x) in exact arithmetic: in float32 this cancels the rounding that the forward and
+    # backward recursions accumulate over long sequences.
     for t in range(T - 1, 0, -1):
         valid = (ok & (t < lengths))[:, None]
-        pair_post[t] = torch.where(valid, torch.exp(alpha[:, t] + beta - ll_safe), zero)
+        joint = charts[:, t] + beta
+        pair_post[t] = torch.where(valid, torch.exp(joint - logsumexp(joint, 1)[:, None]), zero)
         if t >= 2:
             v = log_obs[:, t, pj] + beta                                  # (B, P) over dst pairs
-            eta = alpha[:, t - 1][:, src] + params.log_trans2 + v[:, dst] - ll_safe
+            eta = charts[:, t - 1][:, src] + params.log_trans2 + v[:, dst]
+            eta = eta - logsumexp(eta, 1)[:, None]
             tri = tri + torch.where(valid, torch.exp(eta), zero)
-            rec = _contract_backward(params, v)
-            beta = torch.where((t - 1 < lengths - 1)[:, None], rec, end2_pairs)
+            rec, _ = _normalise(_contract_backward(params, v), zero_offset)
+            beta = torch.where((t - 1 >= lengths - 1)[:, None], end2_pairs, rec)
     pair_post[0] = torch.zeros_like(pair_post[1])
     pair_post = torch.stack(pair_post, 1)                                 # (B, T, P)
     gamma = log_obs.new_zeros(B, T, N).index_add(2, pj, pair_post)
     gamma0 = log_obs.new_zeros(B, N).index_add(1, pi, pair_post[:, 1])
     gamma[:, 0] = torch.where((lengths == 1)[:, None], gamma0_one, gamma0)
-    return _derived_counts(params, lengths, ll, gamma, pair_post, tri)
+    return _derived_counts(params, lengths, ll.to(dt), gamma, pair_post, tri)
 
 
 def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
@@ -358,7 +389,8 @@ def _torch_viterbi(params: HMM2Params, log_obs, lengths) -> ViterbiResult:
     B, T, N = log_obs.shape
     dev = log_obs.device
     pi, pj = _pair_ids(params, dev)
-    ll, alpha0, _, extra = _torch_forward(params, log_obs, lengths, MaxSemiring, store=False)
+    ll, alpha0, _, _, extra = _torch_forward(params, log_obs, lengths, MaxSemiring, store=False)
+    ll = ll.to(log_obs.dtype)
     states = torch.full((B, T), -1, dtype=torch.long, device=dev)
     rows = torch.arange(B, device=dev)
     first = (alpha0 + params.log_end1).argmax(1)

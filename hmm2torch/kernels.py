@@ -50,8 +50,15 @@ def _lse(v):
 @_jit
 def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
                 src_by_dst, a_by_dst, dst_ptr, alpha, store):
-    """Log-space forward. log_obs (B,T,N); alpha (B,T,P) written when ``store``.
-    Returns log_lik (B,) and alpha0 (B,N)."""
+    """Log-semiring forward. log_obs (B,T,N); alpha (B,T,P) (log alpha of the pairs at frames
+    >= 1) written when ``store``. Returns log_lik (B,) and alpha0 (B,N).
+
+    The chart is held as a mantissa (max 1) times exp(log_scale); each frame multiplies in the
+    emissions shifted by the best emission among the pairs still alive (N exps a frame, not
+    2P), and falls back to per-pair log arithmetic whenever that shift leaves the chart below
+    1e-10, so entries dropped to zero are always < 1e-290 of the frame's largest one: the
+    result is the log-space recursion's, without its per-pair exp/log. The last frame and the
+    end weights are combined in log space."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
     log_lik = np.empty(B)
@@ -63,41 +70,82 @@ def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pai
         if L == 1:
             log_lik[b] = _lse(alpha0[b] + log_end1)
             continue
-        chart = np.empty(P)
+        lv = np.empty(P)
         e = np.empty(P)
+        acc = np.empty(P)
+        w = np.empty(N)
         for p in range(P):
-            chart[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+            lv[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
         if store:
-            alpha[b, 1, :] = chart
-        dead = False
-        for t in range(2, L):
-            m = NEG_INF
+            alpha[b, 1, :] = lv
+        log_scale = NEG_INF
+        for p in range(P):
+            if lv[p] > log_scale:
+                log_scale = lv[p]
+        dead = log_scale == NEG_INF
+        if not dead:
             for p in range(P):
-                if chart[p] > m:
-                    m = chart[p]
-            if m == NEG_INF:
+                d = lv[p] - log_scale
+                e[p] = math.exp(d) if d > FLUSH else 0.0
+        for t in range(2, L):
+            if dead:
+                break
+            c = NEG_INF
+            for q in range(P):
+                a = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    a += e[src_by_dst[r]] * a_by_dst[r]
+                acc[q] = a
+                if a > 0.0 and log_obs[b, t, pair_j[q]] > c:
+                    c = log_obs[b, t, pair_j[q]]
+            if c == NEG_INF:
                 dead = True
                 break
-            for p in range(P):
-                d = chart[p] - m
-                e[p] = math.exp(d) if d > FLUSH else 0.0
+            if t == L - 1:   # last frame: exact log values for the end weights
+                for q in range(P):
+                    lv[q] = math.log(acc[q]) + log_obs[b, t, pair_j[q]] + log_scale \
+                        if acc[q] > 0.0 else NEG_INF
+                if store:
+                    alpha[b, t, :] = lv
+                break
+            for k in range(N):
+                d = log_obs[b, t, k] - c
+                w[k] = math.exp(d) if d > FLUSH else 0.0
+            top = 0.0
             for q in range(P):
-                acc = 0.0
-                for r in range(dst_ptr[q], dst_ptr[q + 1]):
-                    acc += e[src_by_dst[r]] * a_by_dst[r]
-                if acc > 1e-300:
-                    chart[q] = math.log(acc) + m + log_obs[b, t, pair_j[q]]
-                else:
-                    chart[q] = NEG_INF
+                v = acc[q] * w[pair_j[q]]
+                e[q] = v
+                if v > top:
+                    top = v
+            if top > 1e-10:
+                inv = 1.0 / top
+                for q in range(P):
+                    v = e[q] * inv
+                    e[q] = v if v > 1e-300 else 0.0
+                log_scale += c + math.log(top)
+            else:            # the shift was poor: redo this frame in log space
+                top_l = NEG_INF
+                for q in range(P):
+                    lv[q] = math.log(acc[q]) + log_obs[b, t, pair_j[q]] if acc[q] > 0.0 else NEG_INF
+                    if lv[q] > top_l:
+                        top_l = lv[q]
+                if top_l == NEG_INF:
+                    dead = True
+                    break
+                for q in range(P):
+                    d = lv[q] - top_l
+                    e[q] = math.exp(d) if d > FLUSH else 0.0
+                log_scale += top_l
             if store:
-                alpha[b, t, :] = chart
+                for q in range(P):
+                    alpha[b, t, q] = math.log(e[q]) + log_scale if e[q] > 0.0 else NEG_INF
         if dead:
             log_lik[b] = NEG_INF
             if store:
                 for t in range(2, L):
                     alpha[b, t, :] = NEG_INF
         else:
-            log_lik[b] = _lse(chart + end2_pairs)
+            log_lik[b] = _lse(lv + end2_pairs)
     return log_lik, alpha0
 
 
@@ -280,3 +328,36 @@ def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
             cur = bp[t, cur]
             states[b, t - 2] = pair_i[cur]
     return score
+
+
+@_jit
+def gaussian_full_logprob(x, inv_chol, inv_chol_mean, offset, out):
+    """out[f, c] = offset[c] - 0.5 * |inv_chol[c] @ x[f] - inv_chol_mean[c]|^2.
+
+    x (F, D); inv_chol (C, D, D) lower triangular L^-1; inv_chol_mean (C, D) = L^-1 mu;
+    offset (C,) = log weight - log|L| - D/2 log(2 pi); out (F, C)."""
+    F, D = x.shape
+    C = offset.shape[0]
+    for f in _prange(F):
+        for c in range(C):
+            s = 0.0
+            for d in range(D):
+                acc = -inv_chol_mean[c, d]
+                for e in range(d + 1):
+                    acc += inv_chol[c, d, e] * x[f, e]
+                s += acc * acc
+            out[f, c] = offset[c] - 0.5 * s
+
+
+@_jit
+def gaussian_diag_logprob(x, means, inv_var, offset, out):
+    """out[f, c] = offset[c] - 0.5 * sum_d (x[f, d] - means[c, d])^2 * inv_var[c, d]."""
+    F, D = x.shape
+    C = offset.shape[0]
+    for f in _prange(F):
+        for c in range(C):
+            s = 0.0
+            for d in range(D):
+                v = x[f, d] - means[c, d]
+                s += v * v * inv_var[c, d]
+            out[f, c] = offset[c] - 0.5 * s

@@ -56,6 +56,7 @@ def random_model(rng: np.random.Generator, n_states: int, n_features: int = 2,
                             final_states=final_states, sparse=sparse)
 
 
+@torch.no_grad()
 def brute_force(model: HMM2, x: torch.Tensor) -> dict:
     """Enumerate every state path of one sequence x (T, D) in float64."""
     T = x.shape[0]
@@ -97,6 +98,7 @@ def brute_force(model: HMM2, x: torch.Tensor) -> dict:
                 best_score=scores[best])
 
 
+@torch.no_grad()
 def pair_expansion(model: HMM2):
     """First-order HMM over states (h, j) = (previous, current) plus first-frame states
     (start, j): start probs, transition matrix and the emitting state of each expanded
