@@ -1,0 +1,296 @@
+"""Feature pipelines: sensor selection, per-side selection, derivatives, normalisation, resampling.
+
+A :class:`FeaturePipeline` is an ``nn.Module``: ``bind(sensors)`` resolves names/angles to column
+indices, ``fit(xs)`` estimates normalisation on training sequences, ``forward(x)`` maps
+``(T, D)`` or ``(B, T, D)`` to features in pure torch ops (so it can be scripted), and
+``state_dict()`` carries both the fitted buffers and the pipeline's configuration (extra
+state), so it can be stored with a model. Resampling to constant travelled distance changes the
+frame clock and the labels, so it acts on whole runs (:meth:`FeaturePipeline.prepare_run`).
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from hmm2torch.corpora.core import CorpusError, Run, Segment, SensorSpec, segments_from_frame_labels
+
+__all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "Normalize", "FeaturePipeline",
+           "side_sensor_indices", "resample_run_by_distance"]
+
+
+class FeatureStep(nn.Module):
+    """Base class: ``bind`` (input names -> output names), ``fit`` (optional), ``forward``."""
+
+    def bind(self, names: list[str], sensors: list[SensorSpec] | None) -> list[str]:
+        return list(names)
+
+    def fit(self, xs: list[Tensor]) -> None:  # noqa: B027 - optional hook
+        pass
+
+    def config(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+
+class _IndexStep(FeatureStep):
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("index", torch.zeros(0, dtype=torch.long))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # resize to the stored shape
+        key = prefix + "index"
+        if key in state_dict:
+            self.index = torch.empty_like(state_dict[key])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x.index_select(-1, self.index)
+
+
+class SelectSensors(_IndexStep):
+    """Keep columns given by name or index, in the given order. (.., T, D) -> (.., T, len(columns))."""
+
+    def __init__(self, columns: Sequence[str | int]) -> None:
+        super().__init__()
+        if len(columns) == 0:
+            raise ValueError("columns: must name at least one sensor")
+        self.columns = list(columns)
+
+    def bind(self, names, sensors):
+        idx = []
+        for c in self.columns:
+            if isinstance(c, (int, np.integer)) and not isinstance(c, bool):
+                if not -len(names) <= c < len(names):
+                    raise ValueError(f"columns: index {c} out of range for {len(names)} inputs")
+                idx.append(int(c) % len(names))
+            elif isinstance(c, str):
+                if c not in names:
+                    raise ValueError(f"columns: no input named {c!r} (inputs {names})")
+                idx.append(names.index(c))
+            else:
+                raise ValueError(f"columns: {c!r} is neither a name nor an index")
+        self.index = torch.tensor(idx, dtype=torch.long)
+        return [names[i] for i in idx]
+
+    def config(self):
+        return {"type": "SelectSensors", "columns": self.columns}
+
+
+def side_sensor_indices(sensors: Sequence[SensorSpec], side: str, neighbours: int = 1) -> list[int]:
+    """Indices of the sensor perpendicular to ``side`` ('left' = +90 deg, 'right' = -90 deg) and its
+    ``neighbours`` closest neighbours on each side, ordered front to back."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side: must be 'left' or 'right', got {side!r}")
+    target = 90.0 if side == "left" else -90.0
+    ring = [(i, (s.angle_deg + 180.0) % 360.0 - 180.0) for i, s in enumerate(sensors) if s.angle_deg is not None]
+    if len(ring) < 2 * neighbours + 1:
+        raise ValueError(f"sensors: need {2 * neighbours + 1} sensors with angle_deg, have {len(ring)}")
+    ring.sort(key=lambda ia: abs(((ia[1] - target) + 180.0) % 360.0 - 180.0))
+    chosen = ring[: 2 * neighbours + 1]
+    chosen.sort(key=lambda ia: abs(ia[1]))
+    return [i for i, _ in chosen]
+
+
+class SideSelect(_IndexStep):
+    """The paper's per-side selection: the sensor perpendicular to a wall and its neighbours
+    (needs ``angle_deg`` on the sensors; must be the first step). Output ordered front to back."""
+
+    def __init__(self, side: str, neighbours: int = 1) -> None:
+        super().__init__()
+        if side not in ("left", "right"):
+            raise ValueError(f"side: must be 'left' or 'right', got {side!r}")
+        self.side, self.neighbours = side, int(neighbours)
+
+    def bind(self, names, sensors):
+        if sensors is None or [s.name for s in sensors] != list(names):
+            raise ValueError("SideSelect: must be the first step and needs the sensor specs (with angle_deg)")
+        idx = side_sensor_indices(sensors, self.side, self.neighbours)
+        self.index = torch.tensor(idx, dtype=torch.long)
+        return [names[i] for i in idx]
+
+    def config(self):
+        return {"type": "SideSelect", "side": self.side, "neighbours": self.neighbours}
+
+
+class Derivative(FeatureStep):
+    """First difference along time: d[t] = x[t] - x[t-1], d[0] = 0 (same length).
+    With ``keep=True`` the output is [x, d] (2 D columns)."""
+
+    def __init__(self, keep: bool = False) -> None:
+        super().__init__()
+        self.keep = bool(keep)
+
+    def bind(self, names, sensors):
+        d = [f"d_{n}" for n in names]
+        return [*names, *d] if self.keep else d
+
+    def forward(self, x: Tensor) -> Tensor:
+        d = torch.zeros_like(x)
+        if x.shape[-2] > 1:
+            d = torch.cat([torch.zeros_like(x[..., :1, :]), x[..., 1:, :] - x[..., :-1, :]], dim=-2)
+        return torch.cat([x, d], dim=-1) if self.keep else d
+
+    def config(self):
+        return {"type": "Derivative", "keep": self.keep}
+
+
+class Normalize(FeatureStep):
+    """(x - mean) / std per column, fitted on training sequences (std floored at ``eps``)."""
+
+    def __init__(self, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = float(eps)
+        self.register_buffer("mean", torch.zeros(0))
+        self.register_buffer("std", torch.ones(0))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for n in ("mean", "std"):
+            if prefix + n in state_dict:
+                setattr(self, n, torch.empty_like(state_dict[prefix + n]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def fit(self, xs: list[Tensor]) -> None:
+        if not xs:
+            raise ValueError("Normalize.fit: no training sequences")
+        cat = torch.cat([x.reshape(-1, x.shape[-1]) for x in xs], dim=0).double()
+        self.mean = cat.mean(0).float()
+        self.std = cat.std(0, unbiased=False).clamp_min(self.eps).float()
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.mean.numel() != x.shape[-1]:
+            raise RuntimeError("Normalize: not fitted for this input width")
+        return (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
+
+    def config(self):
+        return {"type": "Normalize", "eps": self.eps}
+
+
+_STEP_TYPES = {"SelectSensors": SelectSensors, "SideSelect": SideSelect, "Derivative": Derivative,
+               "Normalize": Normalize}
+
+
+def resample_run_by_distance(run: Run, step: float, distance_column: str = "distance") -> Run:
+    """Resample a run onto a constant travelled-distance grid (``step`` in the column's unit).
+
+    Sensors, time and aux columns are interpolated linearly; labels take the label of the
+    nearest original frame. Frames where the distance does not increase are merged.
+    """
+    if not step > 0:
+        raise ValueError(f"step: must be > 0, got {step}")
+    dist = run.column(distance_column)
+    keep = np.concatenate([[True], np.diff(dist) > 0])
+    d = dist[keep]
+    grid = np.arange(d[0], d[-1] + 1e-9, step)
+    def interp(col: np.ndarray) -> np.ndarray:
+        return np.interp(grid, d, col[keep])
+    frames = np.column_stack([interp(run.frames[:, j]) for j in range(run.frames.shape[1])]) \
+        if run.frames.shape[1] else np.zeros((len(grid), 0))
+    right = np.clip(np.searchsorted(d, grid), 1, len(d) - 1) if len(d) > 1 else np.zeros(len(grid), dtype=int)
+    left = np.maximum(right - 1, 0)
+    nearest = np.where(np.abs(d[left] - grid) <= np.abs(d[right] - grid), left, right)
+    src = np.flatnonzero(keep)[nearest]
+    tracks = {name: segments_from_frame_labels(run.frame_labels(name)[src]) for name in run.tracks}
+    return Run(run_id=run.run_id, frames=frames, time=interp(run.time), sensors=list(run.sensors), tracks=tracks,
+               aux={k: interp(v) for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
+               meta={**run.meta, "resampled_step": step})
+
+
+class FeaturePipeline(nn.Module):
+    """A sequence of feature steps (optionally after resampling runs to constant distance).
+
+    steps: FeatureStep modules (or config dicts with a 'type' key); resample_step: frame spacing
+    in the distance column's unit, or None to keep the recorded clock.
+    """
+
+    def __init__(self, steps: Sequence[FeatureStep | dict] = (), resample_step: float | None = None,
+                 distance_column: str = "distance") -> None:
+        super().__init__()
+        built = []
+        for i, s in enumerate(steps):
+            if isinstance(s, dict):
+                s = dict(s)
+                kind = s.pop("type", None)
+                if kind not in _STEP_TYPES:
+                    raise ValueError(f"steps[{i}]: unknown step type {kind!r} (known {sorted(_STEP_TYPES)})")
+                s = _STEP_TYPES[kind](**s)
+            if not isinstance(s, FeatureStep):
+                raise ValueError(f"steps[{i}]: {s!r} is not a FeatureStep")
+            built.append(s)
+        self.steps = nn.ModuleList(built)
+        if resample_step is not None and not resample_step > 0:
+            raise ValueError(f"resample_step: must be > 0 or None, got {resample_step}")
+        self.resample_step = resample_step
+        self.distance_column = distance_column
+        self.input_names: list[str] = []
+        self.output_names: list[str] = []
+
+    def bind(self, sensors: Sequence[SensorSpec] | Sequence[str]) -> list[str]:
+        """Resolve columns against the input sensors; returns the output feature names."""
+        specs = [s for s in sensors if isinstance(s, SensorSpec)]
+        names = [s.name if isinstance(s, SensorSpec) else str(s) for s in sensors]
+        self.input_names = list(names)
+        cur: list[str] = list(names)
+        for i, step in enumerate(self.steps):
+            cur = step.bind(cur, specs if (i == 0 and len(specs) == len(names)) else None)
+        self.output_names = cur
+        return cur
+
+    def prepare_run(self, run: Run) -> Run:
+        """Run-level steps (resampling); identity when ``resample_step`` is None."""
+        if self.resample_step is None:
+            return run
+        return resample_run_by_distance(run, self.resample_step, self.distance_column)
+
+    def fit(self, data: Sequence[Run] | Sequence[Tensor]) -> "FeaturePipeline":
+        """Bind (for runs) and fit every step in order on training sequences (T, D)."""
+        if not data:
+            raise ValueError("fit: no training data")
+        if isinstance(data[0], Run):
+            self.bind(data[0].sensors)
+            xs = [torch.as_tensor(self.prepare_run(r).frames, dtype=torch.float32) for r in data]
+        else:
+            xs = [torch.as_tensor(x, dtype=torch.float32) for x in data]
+        if not self.input_names:
+            self.bind([f"x{i}" for i in range(xs[0].shape[-1])])
+        for step in self.steps:
+            step.fit(xs)
+            xs = [step(x) for x in xs]
+        return self
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(.., T, D_in) -> (.., T, D_out)."""
+        for step in self.steps:
+            x = step(x)
+        return x
+
+    def transform_run(self, run: Run) -> tuple[Tensor, Run]:
+        """Features (T', D_out) float32 of a run, and the (possibly resampled) run they belong to."""
+        if self.input_names and run.sensor_names != self.input_names:
+            raise ValueError(f"run {run.run_id!r}: sensors {run.sensor_names} differ from the bound {self.input_names}")
+        if not self.input_names:
+            self.bind(run.sensors)
+        prepared = self.prepare_run(run)
+        with torch.no_grad():
+            return self(torch.as_tensor(prepared.frames, dtype=torch.float32)), prepared
+
+    def config(self) -> dict[str, Any]:
+        return {"steps": [s.config() for s in self.steps], "resample_step": self.resample_step,
+                "distance_column": self.distance_column, "input_names": self.input_names,
+                "output_names": self.output_names}
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return self.config()
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self.input_names = list(state.get("input_names", []))
+        self.output_names = list(state.get("output_names", []))
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> "FeaturePipeline":
+        """Rebuild a fitted pipeline from ``state_dict()`` alone."""
+        cfg = state["_extra_state"]
+        pipe = cls(steps=cfg["steps"], resample_step=cfg["resample_step"], distance_column=cfg["distance_column"])
+        pipe.load_state_dict(state)
+        return pipe

@@ -1,0 +1,1 @@
+"""Robot simulators that write labelled corpora (indoor corridor sonar, outdoor rover)."""
