@@ -54,7 +54,10 @@ class HMM2(nn.Module):
         self.end = end
         self.emission = emission
         if triples is None:
+            if topo.trans2_mask is None:
+                raise ValueError("topology: trans2_mask is None, so give the allowed triples")
             triples = topo.trans2_mask.nonzero()
+        triples = torch.as_tensor(triples).long().reshape(-1, 3)
         if sparse is None:
             sparse = triples.shape[0] < 0.5 * N ** 3
         if sparse:
@@ -62,15 +65,15 @@ class HMM2(nn.Module):
             trans2_mask = torch.ones(structure.n_triples, dtype=torch.bool)
         else:
             structure = PairStructure.dense_structure(N)
-            trans2_mask = topo.trans2_mask.reshape(-1).clone()
-            if triples.shape[0] != int(topo.trans2_mask.sum()):
-                trans2_mask = torch.zeros(N ** 3, dtype=torch.bool)
-                trans2_mask[(triples[:, 0] * N + triples[:, 1]) * N + triples[:, 2]] = True
+            trans2_mask = torch.zeros(N ** 3, dtype=torch.bool)
+            trans2_mask[(triples[:, 0] * N + triples[:, 1]) * N + triples[:, 2]] = True
         self.structure = structure
         self._structures: dict[str, PairStructure] = {}
         final_mask = topo.final_mask.clone()
         self._check_paths(topo.start_mask, topo.trans1_mask, final_mask, structure, end)
-        dt, dev = emission.dtype, emission.means.device if hasattr(emission, "means") else None
+        first = next(iter(emission.parameters()), None)
+        dt = emission.dtype
+        dev = first.device if first is not None else None
         kw = dict(dtype=dt, device=dev)
         self.register_buffer("start_mask", topo.start_mask.clone().to(dev))
         self.register_buffer("trans1_mask", topo.trans1_mask.clone().to(dev))
@@ -183,9 +186,7 @@ class HMM2(nn.Module):
             raise ValueError(f"trans1: row {j} sums to {float(t1[j].sum()):.6g}"
                              + (f" (+ exit1 {float(e1[j]):.6g})" if end == "exit" else "")
                              + ", expected 1")
-        mask2 = torch.zeros(N, N, N, dtype=torch.bool)
-        mask2[triples[:, 0], triples[:, 1], triples[:, 2]] = values > 0
-        topo = Topology.from_masks(start > 0, t1 > 0, mask2, final)
+        topo = Topology.from_masks(start > 0, t1 > 0, None, final)
         keep = values > 0
         model = cls(N, emission, topology=topo, end=end, sparse=sparse, triples=triples[keep])
         s = model.structure
@@ -228,12 +229,16 @@ class HMM2(nn.Module):
         if trans2 is not None:
             s = self.structure
             if isinstance(trans2, (tuple, list)):
-                tri = as_tensor(trans2[0], "trans2 triples").long().cpu()
+                tri = as_tensor(trans2[0], "trans2 triples").long().cpu().reshape(-1, 3)
                 val = as_tensor(trans2[1], "trans2 values", dtype=torch.float64).cpu()
-                dense = torch.zeros(N ** 3, dtype=torch.float64)
-                dense[(tri[:, 0] * N + tri[:, 1]) * N + tri[:, 2]] = val
+                given = (tri[:, 0] * N + tri[:, 1]) * N + tri[:, 2]
+                order = torch.argsort(given)
+                given, val = given[order], val[order]
                 key = (s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]
-                on_struct = dense[key]
+                pos = torch.searchsorted(given, key).clamp(max=max(0, given.numel() - 1))
+                found = given.numel() > 0 and (given[pos] == key)
+                on_struct = torch.where(found, val[pos], torch.zeros_like(key, dtype=torch.float64)) \
+                    if given.numel() else torch.zeros(key.shape, dtype=torch.float64)
             else:
                 p = as_tensor(trans2, "trans2", dtype=torch.float64).cpu()
                 if tuple(p.shape) != (N, N, N):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -90,16 +91,22 @@ class PairStructure:
         the allowed ``triples (K, 3)``; triples leaving unreachable pairs are dropped."""
         n = n_states
         triples = triples.long().reshape(-1, 3)
-        reach = (start_mask.bool()[:, None] & trans1_mask.bool()).reshape(-1).clone()
-        src_key = triples[:, 0] * n + triples[:, 1]
-        dst_key = triples[:, 1] * n + triples[:, 2]
-        while True:
-            live = reach[src_key]
-            new = reach.clone()
-            new[dst_key[live]] = True
-            if bool((new == reach).all()):
-                break
-            reach = new
+        src_key = (triples[:, 0] * n + triples[:, 1]).numpy()
+        dst_key = (triples[:, 1] * n + triples[:, 2]).numpy()
+        order = np.argsort(src_key, kind="stable")
+        src_sorted, dst_sorted = src_key[order], dst_key[order]
+        reach = np.zeros(n * n, dtype=bool)
+        frontier = np.flatnonzero((start_mask.bool()[:, None] & trans1_mask.bool()).reshape(-1).numpy())
+        reach[frontier] = True
+        while frontier.size:                       # breadth-first over the triples' CSR
+            lo = np.searchsorted(src_sorted, frontier, "left")
+            hi = np.searchsorted(src_sorted, frontier, "right")
+            idx = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)]) if frontier.size else []
+            nxt = np.unique(dst_sorted[np.asarray(idx, dtype=np.int64)])
+            frontier = nxt[~reach[nxt]]
+            reach[frontier] = True
+        reach = torch.from_numpy(reach)
+        src_key = torch.from_numpy(src_key)
         keys = reach.nonzero().squeeze(1)
         pairs = torch.stack([keys // n, keys % n], 1)
         return PairStructure.build(n, pairs, triples[reach[src_key]])

@@ -13,13 +13,14 @@ class Topology:
 
     start_mask  (N,)      may the chain start in state i
     trans1_mask (N, N)    q_1 = j -> q_2 = k allowed
-    trans2_mask (N, N, N) (q_{t-2}, q_{t-1}) = (i, j) -> q_t = k allowed
+    trans2_mask (N, N, N) (q_{t-2}, q_{t-1}) = (i, j) -> q_t = k allowed (None when the
+                          allowed triples are given to ``HMM2`` as a list instead)
     final_mask  (N,)      states a sequence may end in when ``end="final"`` or ``"exit"``
     """
 
     start_mask: torch.Tensor
     trans1_mask: torch.Tensor
-    trans2_mask: torch.Tensor
+    trans2_mask: torch.Tensor | None
     final_mask: torch.Tensor
 
     @property
@@ -59,10 +60,10 @@ class Topology:
         if start.dim() != 1 or n == 0:
             raise ValueError(f"start_mask: expected shape (N,), got {tuple(start.shape)}")
         t1 = torch.as_tensor(trans1_mask).bool()
-        t2 = torch.as_tensor(trans2_mask).bool()
+        t2 = None if trans2_mask is None else torch.as_tensor(trans2_mask).bool()
         if tuple(t1.shape) != (n, n):
             raise ValueError(f"trans1_mask: expected shape {(n, n)}, got {tuple(t1.shape)}")
-        if tuple(t2.shape) != (n, n, n):
+        if t2 is not None and tuple(t2.shape) != (n, n, n):
             raise ValueError(f"trans2_mask: expected shape {(n, n, n)}, got {tuple(t2.shape)}")
         final = torch.ones(n, dtype=torch.bool) if final_mask is None else \
             torch.as_tensor(final_mask).bool()
