@@ -1,0 +1,4 @@
+_target_: hmm2torch.training.build.build_emission
+_partial_: true
+n_components: 2
+covariance_type: full

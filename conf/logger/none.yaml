@@ -1,0 +1,1 @@
+_target_: hmm2torch.training.tb.build_no_logger

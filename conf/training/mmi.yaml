@@ -1,0 +1,3 @@
+defaults:
+  - gradient
+objective: mmi

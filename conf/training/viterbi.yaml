@@ -1,0 +1,4 @@
+# Viterbi (segmental k-means) training.
+defaults:
+  - em
+algorithm: viterbi

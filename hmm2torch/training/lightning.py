@@ -1,0 +1,385 @@
+"""Lightning integration.
+
+* :class:`PaddedSequenceDataModule` - padded batches ``(x (B, T, D), lengths (B,), labels (B,))``
+  of one or several classes; under DDP every process reads its own shard (no sequence is
+  repeated, unlike Lightning's DistributedSampler, so EM statistics stay exact).
+* :class:`EMModule` - EM with manual optimisation: ``training_step`` accumulates sufficient
+  statistics, ``on_train_epoch_end`` all-reduces them across processes and runs the M-step of
+  every class model; one epoch = one EM iteration. Checkpoints hold the parameters after the
+  M-step of their epoch, so a resumed run continues exactly.
+* :class:`GradientModule` - maximum-likelihood or MMI training of the unconstrained parameters
+  with any torch optimizer (automatic optimisation).
+* :func:`build_trainer` - a ``lightning.Trainer`` with a checkpoint callback and a progress bar
+  that shows the EM iteration and log-likelihood.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Sequence
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+from torch import nn
+from torch.utils.data import DataLoader, Sampler, TensorDataset
+
+from .em import EMConfig, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
+from .robust import NonFiniteError
+
+log = logging.getLogger("hmm2torch.training")
+
+
+# ------------------------------------------------------------------------------ data
+
+class ShardSampler(Sampler[int]):
+    """Indices ``rank::world_size`` of ``range(n)`` (optionally shuffled per epoch with a fixed
+    seed). ``pad=True`` repeats a few indices so every shard has the same length (gradient
+    training under DDP needs equal batch counts; EM does not)."""
+
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False,
+                 seed: int = 0, pad: bool = False):
+        self.n, self.rank, self.world, self.shuffle, self.seed, self.pad = \
+            n, rank, world_size, shuffle, seed, pad
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _indices(self) -> list[int]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            idx = torch.randperm(self.n, generator=g).tolist()
+        else:
+            idx = list(range(self.n))
+        if self.pad and self.n % self.world:
+            idx += idx[: self.world - self.n % self.world]
+        return idx[self.rank::self.world]
+
+    def __iter__(self):
+        return iter(self._indices())
+
+    def __len__(self) -> int:
+        return len(self._indices())
+
+
+def collate_padded(items):
+    x = torch.stack([it[0] for it in items])
+    lengths = torch.stack([it[1] for it in items])
+    labels = torch.stack([it[2] for it in items])
+    T = int(lengths.max())
+    return x[:, :T], lengths, labels
+
+
+class PaddedSequenceDataModule(L.LightningDataModule):
+    """Padded sequences ``x (B, T, D)`` with ``lengths (B,)`` and class ``labels (B,)``."""
+
+    def __init__(self, x: torch.Tensor, lengths: torch.Tensor, labels: torch.Tensor | None = None,
+                 batch_size: int = 32, val: tuple | None = None, n_classes: int | None = None,
+                 shuffle: bool = False, seed: int = 0, pad_shards: bool = False):
+        super().__init__()
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
+        lengths = torch.as_tensor(lengths).long()
+        if x.dim() != 3 or lengths.shape != (x.shape[0],):
+            raise ValueError(f"x: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and "
+                             f"{tuple(lengths.shape)}")
+        labels = torch.zeros(len(lengths), dtype=torch.long) if labels is None else \
+            torch.as_tensor(labels).long()
+        self.x, self.lengths, self.labels = x, lengths, labels
+        self.val = val
+        self.n_classes = int(n_classes if n_classes is not None else int(labels.max()) + 1)
+        self.batch_size, self.shuffle, self.seed, self.pad_shards = batch_size, shuffle, seed, \
+            pad_shards
+
+    @property
+    def dim(self) -> int:
+        return int(self.x.shape[-1])
+
+    def train_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.x, self.lengths, self.labels
+
+    def class_data(self, c: int, split: str = "train"):
+        x, ln, lab = self.train_tensors() if split == "train" else self.val
+        sel = lab == c
+        xs, ls = x[sel], ln[sel]
+        if xs.shape[0]:
+            xs = xs[:, : int(ls.max())]
+        return xs, ls
+
+    def _loader(self, x, lengths, labels, shuffle: bool):
+        trainer = getattr(self, "trainer", None)
+        rank = trainer.global_rank if trainer is not None else 0
+        world = trainer.world_size if trainer is not None else 1
+        sampler = ShardSampler(len(lengths), rank, world, shuffle, self.seed, self.pad_shards)
+        return DataLoader(TensorDataset(x, lengths, labels), batch_size=self.batch_size,
+                          sampler=sampler, collate_fn=collate_padded)
+
+    def train_dataloader(self):
+        return self._loader(self.x, self.lengths, self.labels, self.shuffle)
+
+    def val_dataloader(self):
+        if self.val is None:
+            return []
+        return self._loader(*self.val, shuffle=False)
+
+
+# ------------------------------------------------------------------------------ EM
+
+def _model_dtype(model):
+    return next(model.parameters()).dtype
+
+
+class EMModule(L.LightningModule):
+    """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``)."""
+
+    def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
+                 algorithm: str = "baum_welch", normalization: str = "second_order",
+                 tol: float = 1e-4, init: str = "auto", n_init: int = 1, init_iter: int = 3,
+                 variance_floor: float = 0.01, min_variance: float = 1e-6,
+                 min_occupancy: float = 1.0, min_component_occupancy: float = 0.5,
+                 dead_components: str = "reseed", seed: int = 0):
+        super().__init__()
+        self.cfg = EMConfig(algorithm=algorithm, normalization=normalization, n_iter=1, tol=tol,
+                            init=init, n_init=n_init, init_iter=init_iter,
+                            variance_floor=variance_floor, min_variance=min_variance,
+                            min_occupancy=min_occupancy,
+                            min_component_occupancy=min_component_occupancy,
+                            dead_components=dead_components, seed=seed)
+        self.models = nn.ModuleList(models)
+        self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
+        self.automatic_optimization = False
+        self.save_hyperparameters(ignore=["models", "names"])
+        self.history: list[list[dict]] = [[] for _ in self.models]
+        self.floors: list = [None] * len(self.models)
+        self.n_frames = [0] * len(self.models)
+        self._stats = None
+
+    # -- setup: floors and initialisation from the whole training set (same on every rank)
+    def setup(self, stage: str) -> None:
+        if stage != "fit":
+            return
+        dm = self.trainer.datamodule
+        if dm is None or not hasattr(dm, "class_data"):
+            raise ValueError("datamodule: EMModule needs a PaddedSequenceDataModule")
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c)
+            if x.shape[0] == 0:
+                raise ValueError(f"datamodule: no training sequence of class {c}")
+            self.floors[c] = compute_floor(x, ln, self.cfg)
+            self.n_frames[c] = int(ln.sum())
+            gen = torch.Generator().manual_seed(self.cfg.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.cfg,
+                                      self.floors[c], gen)
+
+    def configure_optimizers(self):
+        return None
+
+    def on_train_epoch_start(self) -> None:
+        self._stats = [new_stats(m) for m in self.models]
+
+    def training_step(self, batch, batch_idx):
+        x, lengths, labels = batch
+        for c, model in enumerate(self.models):
+            sel = labels == c
+            if bool(sel.any()):
+                ln = lengths[sel]
+                accumulate(model, self._stats[c], x[sel][:, : int(ln.max())].to(_model_dtype(model)),
+                           ln.cpu(), self.cfg.algorithm)
+        return None
+
+    def on_train_epoch_end(self) -> None:
+        stats = self._stats
+        flat = torch.cat([s.flatten() for s in stats])
+        if self.trainer.world_size > 1:
+            flat = self.trainer.strategy.reduce(flat.to(self.device), reduce_op="sum").cpu()
+        off = 0
+        for s in stats:
+            n = s.flatten().numel()
+            s.load_flat(flat[off:off + n])
+            off += n
+        it = self.current_epoch + 1
+        converged = True
+        metrics = {}
+        for c, model in enumerate(self.models):
+            ll = float(stats[c].log_lik)
+            if not math.isfinite(ll):
+                raise NonFiniteError(f"{self.names[c]}: total log-likelihood is non-finite "
+                                     f"({ll}) at EM iteration {it}; stopping")
+            rep = m_step(model, stats[c], self.cfg, self.floors[c], it, self.names[c])
+            nf = max(float(stats[c].n_frames), 1.0)
+            prev = self.history[c][-1]["log_likelihood"] if self.history[c] else -math.inf
+            rec = {"iteration": it, "log_likelihood": ll, "per_frame": ll / nf, **rep.as_dict()}
+            self.history[c].append(rec)
+            if not (abs(ll - prev) < self.cfg.tol):
+                converged = False
+            name = self.names[c]
+            metrics[f"loglik/{name}"] = ll
+            metrics[f"loglik_per_frame/{name}"] = ll / nf
+            metrics[f"em/floored_variances/{name}"] = float(rep.floored_variances)
+            metrics[f"em/non_updated_states/{name}"] = float(len(rep.skipped_states))
+            metrics[f"em/non_updated_rows/{name}"] = float(rep.skipped_rows)
+            metrics[f"em/reseeded_components/{name}"] = float(rep.reseeded_components)
+        total = sum(float(s.log_lik) for s in stats)
+        frames = sum(float(s.n_frames) for s in stats)
+        metrics["loglik/total"] = total
+        metrics["loglik_per_frame/total"] = total / max(frames, 1.0)
+        for k, v in metrics.items():
+            self.log(k, v, rank_zero_only=True)
+        self.log("iter", float(it), prog_bar=True, rank_zero_only=True)
+        self.log("ll", total / max(frames, 1.0), prog_bar=True, rank_zero_only=True)
+        self._log_validation()
+        self._stats = None
+        if converged and it > 1:
+            log.info("EM converged at iteration %d (tol %.3g)", it, self.cfg.tol)
+            self.trainer.should_stop = True
+
+    @torch.no_grad()
+    def _log_validation(self) -> None:
+        dm = self.trainer.datamodule
+        if getattr(dm, "val", None) is None:
+            return
+        tot, frames = 0.0, 0
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c, "val")
+            if x.shape[0] == 0:
+                continue
+            ll = float(model.log_likelihood(x.to(_model_dtype(model)), ln).double().sum())
+            tot += ll
+            frames += int(ln.sum())
+            self.log(f"val/loglik_per_frame/{self.names[c]}", ll / max(int(ln.sum()), 1),
+                     rank_zero_only=True)
+        if frames:
+            self.log("val/loglik_per_frame/total", tot / frames, rank_zero_only=True)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["em_history"] = self.history
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.history = checkpoint.get("em_history", self.history)
+
+    def final_metrics(self) -> dict[str, float]:
+        out = {}
+        for c, name in enumerate(self.names):
+            if self.history[c]:
+                out[f"final/loglik_per_frame/{name}"] = self.history[c][-1]["per_frame"]
+                out[f"final/loglik/{name}"] = self.history[c][-1]["log_likelihood"]
+        if out:
+            vals = [self.history[c][-1]["log_likelihood"] for c in range(len(self.names))
+                    if self.history[c]]
+            frames = [self.history[c][-1]["log_likelihood"] / self.history[c][-1]["per_frame"]
+                      for c in range(len(self.names))
+                      if self.history[c] and self.history[c][-1]["per_frame"] != 0]
+            out["final/loglik_per_frame/total"] = sum(vals) / max(sum(frames), 1.0) \
+                if frames else float("nan")
+            out["final/iterations"] = float(len(self.history[0]))
+        return out
+
+
+# ------------------------------------------------------------------------------ gradient
+
+class GradientModule(L.LightningModule):
+    """Gradient training (automatic optimisation) of the class models' unconstrained
+    parameters: ``objective="ml"`` maximises each class model's likelihood of its own data,
+    ``"mmi"`` the posterior of the right class (conditional maximum likelihood)."""
+
+    def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
+                 objective: str = "ml", optimizer: str = "adam", lr: float = 0.05,
+                 weight_decay: float = 0.0, mmi_weight: float = 1.0, ml_weight: float | None = None,
+                 init: str = "auto", variance_floor: float = 0.01, min_variance: float = 1e-6,
+                 seed: int = 0):
+        super().__init__()
+        from .gradient import OBJECTIVES, check_optimizer
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {objective!r}")
+        check_optimizer(optimizer)
+        if not (lr > 0):
+            raise ValueError(f"lr: must be > 0, got {lr!r}")
+        self.models = nn.ModuleList(models)
+        self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
+        self.objective, self.optimizer_name, self.lr, self.weight_decay = \
+            objective, optimizer, lr, weight_decay
+        self.mmi_weight = mmi_weight
+        self.ml_weight = (1.0 if objective == "ml" else 0.1) if ml_weight is None else ml_weight
+        self.init_cfg = EMConfig(init=init, variance_floor=variance_floor,
+                                 min_variance=min_variance, seed=seed)
+        self.save_hyperparameters(ignore=["models", "names"])
+        self.history: list[dict] = []
+
+    def setup(self, stage: str) -> None:
+        if stage != "fit" or self.init_cfg.init == "none":
+            return
+        dm = self.trainer.datamodule
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c)
+            floor = compute_floor(x, ln, self.init_cfg)
+            gen = torch.Generator().manual_seed(self.init_cfg.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_cfg,
+                                      floor, gen)
+
+    def configure_optimizers(self):
+        from .gradient import make_optimizer
+        return make_optimizer(self.optimizer_name, self.parameters(), lr=self.lr,
+                              weight_decay=self.weight_decay)
+
+    def training_step(self, batch, batch_idx):
+        from .gradient import objective_terms
+        x, lengths, labels = batch
+        terms = objective_terms(list(self.models), x, lengths, labels,
+                                need_all=self.objective == "mmi")
+        frames = float(lengths.sum())
+        loss = -self.ml_weight * terms["ml"] / frames
+        if self.objective == "mmi":
+            loss = loss - self.mmi_weight * terms["mmi"] / x.shape[0]
+            self.log("train/class_posterior", terms["mmi"] / x.shape[0], prog_bar=True)
+            self.log("train/accuracy", terms["accuracy"], prog_bar=True)
+        self.log("train/loss", loss, prog_bar=True)
+        self.log("ll", terms["ml"] / frames, prog_bar=True)
+        return loss
+
+    def on_train_epoch_end(self) -> None:
+        m = self.trainer.callback_metrics
+        self.history.append({k: float(v) for k, v in m.items()})
+
+    def final_metrics(self) -> dict[str, float]:
+        return {f"final/{k}": v for k, v in (self.history[-1] if self.history else {}).items()}
+
+
+# ------------------------------------------------------------------------------ trainer
+
+class EMProgressBar(TQDMProgressBar):
+    """TQDM bar whose postfix shows the EM iteration and per-frame log-likelihood."""
+
+    def get_metrics(self, trainer, pl_module):
+        items = super().get_metrics(trainer, pl_module)
+        items.pop("v_num", None)
+        if "iter" in items:
+            items["iter"] = int(float(items["iter"]))
+        return items
+
+
+def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto",
+                  strategy: str = "auto", num_nodes: int = 1, default_root_dir: str | None = None,
+                  enable_progress_bar: bool = True, log_every_n_steps: int = 1,
+                  deterministic: bool = False, checkpoint_dir: str | None = None,
+                  every_n_epochs: int = 1, logger=None, callbacks: list | None = None,
+                  enable_checkpointing: bool = True, **kw) -> L.Trainer:
+    """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check)."""
+    if not isinstance(max_epochs, int) or max_epochs < 1:
+        raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
+    cbs = list(callbacks or [])
+    if enable_checkpointing:
+        cbs.append(ModelCheckpoint(dirpath=checkpoint_dir, filename="iter{epoch:03d}",
+                                   save_last=True, save_top_k=-1, every_n_epochs=every_n_epochs,
+                                   save_on_train_epoch_end=True, auto_insert_metric_name=False))
+    if enable_progress_bar:
+        cbs.append(EMProgressBar())
+    if strategy == "ddp" and accelerator == "cpu":
+        from lightning.pytorch.strategies import DDPStrategy
+        strategy = DDPStrategy(process_group_backend="gloo")
+    return L.Trainer(max_epochs=max_epochs, accelerator=accelerator, devices=devices,
+                     strategy=strategy, num_nodes=num_nodes, default_root_dir=default_root_dir,
+                     enable_progress_bar=enable_progress_bar, log_every_n_steps=log_every_n_steps,
+                     deterministic=deterministic, logger=logger if logger is not None else False,
+                     callbacks=cbs, use_distributed_sampler=False, num_sanity_val_steps=0,
+                     enable_checkpointing=enable_checkpointing, enable_model_summary=False, **kw)

@@ -1,0 +1,174 @@
+"""Robustness safeguards for EM: variance floors, occupancy thresholds, dead components,
+mixture splitting (HTK style) and non-finite checks.
+
+All functions work on float64 tensors and never modify their inputs in place.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+log = logging.getLogger("hmm2torch.training")
+
+COVARIANCE_TYPES = ("full", "diag", "spherical")
+
+
+class NonFiniteError(FloatingPointError):
+    """Raised when a log-likelihood or a re-estimated parameter is not finite."""
+
+
+def check_finite(name: str, value: Tensor | float, iteration: int | None = None) -> None:
+    t = torch.as_tensor(value)
+    if not bool(torch.isfinite(t).all()):
+        where = f" at EM iteration {iteration}" if iteration is not None else ""
+        bad = int((~torch.isfinite(t)).sum())
+        raise NonFiniteError(
+            f"{name} became non-finite{where} ({bad} non-finite value(s)); stopping. "
+            "Check the data for NaN/inf, raise variance_floor or min_occupancy."
+        )
+
+
+def global_variance(x: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-dimension mean and variance of all valid frames of a padded batch (float64)."""
+    frames = valid_frames(x, lengths).double()
+    if frames.shape[0] == 0:
+        raise ValueError("lengths: no valid frame in the data")
+    mean = frames.mean(0)
+    var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else torch.zeros_like(mean)
+    return mean, var
+
+
+def valid_frames(x: Tensor, lengths: Tensor) -> Tensor:
+    """(F, D) frames with t < lengths[b], sequence-major order."""
+    B, T = x.shape[:2]
+    mask = torch.arange(T, device=x.device)[None, :] < lengths.to(x.device)[:, None]
+    return x[mask]
+
+
+def variance_floor_vector(
+    global_var: Tensor, variance_floor: float, min_variance: float = 1e-6
+) -> Tensor:
+    """floor_d = max(variance_floor * global_var_d, min_variance) (0 switches both off).
+
+    A constant feature (global variance 0) gets the absolute ``min_variance`` floor and a
+    logged warning, so its covariance stays positive definite.
+    """
+    floor = variance_floor * global_var.double()
+    const = global_var <= 0
+    if bool(const.any()):
+        log.warning(
+            "constant feature(s) %s (zero global variance): absolute variance floor %.3g used",
+            const.nonzero().flatten().tolist(), min_variance,
+        )
+    return torch.clamp(floor, min=min_variance)
+
+
+def floor_covariances(cov: Tensor, floor: Tensor, covariance_type: str) -> tuple[Tensor, int]:
+    """Apply a per-dimension variance floor; return (floored covariances, #floored values).
+
+    full: eigenvalues of the floor-whitened covariance D^-1/2 S D^-1/2 are clamped at 1, the
+    maximiser of the Gaussian auxiliary function under S >= D, so EM stays monotone.
+    diag: elementwise max. spherical: the single variance is floored at the mean floor.
+    """
+    floor = floor.to(cov)
+    if covariance_type == "full":
+        s = floor.clamp_min(1e-300).sqrt()
+        w = cov / (s[:, None] * s[None, :])
+        w = 0.5 * (w + w.transpose(-1, -2))
+        evals, evecs = torch.linalg.eigh(w)
+        evals_raw = evals
+        n = int((evals < 1.0).sum())
+        if n == 0:
+            return cov, 0
+        evals = evals.clamp_min(1.0)
+        w = (evecs * evals[..., None, :]) @ evecs.transpose(-1, -2)
+        out = w * (s[:, None] * s[None, :])
+        # keep un-floored matrices bit-identical
+        need = (evals_raw < 1.0).any(-1)
+        out = torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov)
+        return out, n
+    if covariance_type == "diag":
+        n = int((cov < floor).sum())
+        return torch.maximum(cov, floor.expand_as(cov)), n
+    if covariance_type == "spherical":
+        f = floor.mean()
+        n = int((cov < f).sum())
+        return cov.clamp_min(f), n
+    raise ValueError(f"covariance_type: unknown {covariance_type!r}")
+
+
+def split_components(
+    weights: Tensor, means: Tensor, covs: Tensor, covariance_type: str, n_target: int,
+    perturb: float = 0.2,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """HTK-style mixture growth: repeatedly split the heaviest component of each state,
+    means moved by +-perturb standard deviations, weight halved, covariance copied."""
+    N, M, D = means.shape
+    if n_target < M:
+        raise ValueError(f"n_components: cannot shrink mixture from {M} to {n_target}")
+    w, mu, cv = weights.clone(), means.clone(), covs.clone()
+    while w.shape[1] < n_target:
+        j = w.argmax(1)                                  # (N,)
+        idx = torch.arange(N)
+        sd = std_of(cv[idx, j], covariance_type, D)      # (N, D)
+        m0 = mu[idx, j]
+        mu[idx, j] = m0 - perturb * sd
+        mu = torch.cat([mu, (m0 + perturb * sd)[:, None]], 1)
+        w[idx, j] = w[idx, j] / 2
+        w = torch.cat([w, w[idx, j][:, None]], 1)
+        cv = torch.cat([cv, cv[idx, j][:, None]], 1)
+    return w, mu, cv
+
+
+def std_of(cov: Tensor, covariance_type: str, D: int) -> Tensor:
+    if covariance_type == "full":
+        return torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    if covariance_type == "diag":
+        return cov.clamp_min(0).sqrt()
+    return cov.clamp_min(0).sqrt()[..., None].expand(*cov.shape, D)
+
+
+@dataclass
+class StepReport:
+    """What the safeguards did in one M-step (counted and logged, never silent)."""
+
+    floored_variances: int = 0
+    skipped_states: list[int] = field(default_factory=list)
+    skipped_components: int = 0
+    skipped_rows: int = 0
+    reseeded_components: int = 0
+    removed_components: int = 0
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "floored_variances": self.floored_variances,
+            "non_updated_states": len(self.skipped_states),
+            "non_updated_components": self.skipped_components,
+            "non_updated_transition_rows": self.skipped_rows,
+            "reseeded_components": self.reseeded_components,
+            "removed_components": self.removed_components,
+        }
+
+    def log(self, iteration: int, model_name: str = "model") -> None:
+        if self.skipped_states:
+            log.warning("%s iter %d: %d state(s) %s below min_occupancy kept their emission",
+                        model_name, iteration, len(self.skipped_states), self.skipped_states)
+        if self.skipped_components:
+            log.info("%s iter %d: %d mixture component(s) below min_component_occupancy kept",
+                     model_name, iteration, self.skipped_components)
+        if self.reseeded_components or self.removed_components:
+            log.warning("%s iter %d: dead mixture components re-seeded %d, removed %d",
+                        model_name, iteration, self.reseeded_components, self.removed_components)
+        if self.floored_variances:
+            log.info("%s iter %d: %d variance(s) floored", model_name, iteration,
+                     self.floored_variances)
+
+
+def validate_nonneg(name: str, value: float) -> float:
+    if value is None or not isinstance(value, (int, float)) or math.isnan(value) or value < 0:
+        raise ValueError(f"{name}: must be a non-negative number, got {value!r}")
+    return float(value)
