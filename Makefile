@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: train test bench venv clean
+.PHONY: train test test-all bench venv clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,8 +18,11 @@ venv: $(STAMP)
 train: $(STAMP)
 	$(PY) scripts/demo.py
 
-## The test suite (what CI runs).
+## The test suite (what CI runs); `make test-all` adds the tests marked slow.
 test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
 	$(PY) -m pytest -q
 
 ## Inference benchmark against peers (installs the `bench` extra).

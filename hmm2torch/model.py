@@ -138,6 +138,9 @@ class HMM2(nn.Module):
             t2_dense = as_tensor(trans2, "trans2", dtype=torch.float64)
             if tuple(t2_dense.shape) != (N, N, N):
                 raise ValueError(f"trans2: expected shape {(N, N, N)}, got {tuple(t2_dense.shape)}")
+            check_finite(t2_dense, "trans2")
+            if bool((t2_dense < 0).any()):
+                raise ValueError("trans2: probabilities must be >= 0")
             triples = (t2_dense > 0).nonzero()
             values = t2_dense[triples[:, 0], triples[:, 1], triples[:, 2]]
         if getattr(emission, "n_states", None) != N:
