@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from . import kernels
-from .validation import as_tensor, check_finite, check_probabilities
+from .validation import NonFiniteError, as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
@@ -232,13 +232,15 @@ class GaussianMixture(Emission):
         F = flat.shape[0]
         chunk = max(1, _CHUNK_ELEMENTS // max(1, N * M * D))
         const = -0.5 * D * math.log(2 * math.pi)
+        dt = flat.dtype                              # evaluated in x's dtype (e.g. float64 for EM)
+        means = self.means.to(dt)
         if self.covariance_type == "full":
-            L = self.scale_tril()                                            # (N, M, D, D)
+            L = self.scale_tril().to(dt)                                     # (N, M, D, D)
             eye = torch.eye(D, dtype=L.dtype, device=L.device).expand_as(L)
             U = torch.linalg.solve_triangular(L, eye, upper=False)            # L^{-1}
-            Umu = (U @ self.means[..., None]).squeeze(-1)                    # (N, M, D)
+            Umu = (U @ means[..., None]).squeeze(-1)                         # (N, M, D)
             Wt = U.reshape(N * M * D, D).transpose(0, 1)                     # (D, NMD)
-            logdet = torch.diagonal(self.scale_tril_raw, dim1=-2, dim2=-1).sum(-1)  # log|L|
+            logdet = torch.diagonal(self.scale_tril_raw.to(dt), dim1=-2, dim2=-1).sum(-1)
             ones = torch.ones(D, 1, dtype=flat.dtype, device=flat.device)
             outs = []
             for s in range(0, F, chunk):
@@ -247,20 +249,21 @@ class GaussianMixture(Emission):
             quad = torch.cat(outs, 0) if outs else flat.new_zeros(0, N, M)
             comp = quad - logdet + const
         else:
-            var = torch.exp(self.log_var)
+            log_var = self.log_var.to(dt)
+            var = torch.exp(log_var)
             if self.covariance_type == "spherical":
                 var = var[..., None].expand(N, M, D)
-                logdet = 0.5 * D * self.log_var
+                logdet = 0.5 * D * log_var
             else:
-                logdet = 0.5 * self.log_var.sum(-1)
+                logdet = 0.5 * log_var.sum(-1)
             inv = 1.0 / var
             outs = []
             for s in range(0, F, chunk):
-                d = flat[s:s + chunk, None, None, :] - self.means
+                d = flat[s:s + chunk, None, None, :] - means
                 outs.append(-0.5 * (d * d * inv).sum(-1))
             quad = torch.cat(outs, 0) if outs else flat.new_zeros(0, N, M)
             comp = quad - logdet + const
-        comp = comp + self.log_weights
+        comp = comp + self.log_weights.to(dt)
         return comp.reshape(*lead, N, M)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
@@ -279,77 +282,109 @@ class GaussianMixture(Emission):
                 "sum_xx": torch.zeros(*second, **kw)}
 
     @torch.no_grad()
-    def accumulate(self, stats: dict[str, torch.Tensor], x: torch.Tensor,
-                   weights: torch.Tensor) -> None:
-        """Add the statistics of frames ``x (F, D)`` with state posteriors ``weights (F, N)``."""
+    def accumulate(self, stats: dict[str, torch.Tensor], x: torch.Tensor, weights: torch.Tensor,
+                   component_log_prob: torch.Tensor | None = None) -> None:
+        """Add the statistics of frames ``x (F, D)`` with state posteriors ``weights (F, N)``
+        (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
+        (N, M, D). ``component_log_prob (F, N, M)`` may be passed if already computed."""
         if x.dim() != 2 or x.shape[1] != self.n_features:
             raise ValueError(f"x: expected shape (F, {self.n_features}), got {tuple(x.shape)}")
-        if weights.shape != (x.shape[0], self.n_states):
+        if tuple(weights.shape) != (x.shape[0], self.n_states):
             raise ValueError(f"weights: expected shape ({x.shape[0]}, {self.n_states}), got "
                              f"{tuple(weights.shape)}")
-        if self.n_components == 1:
+        N, M, D = self.n_states, self.n_components, self.n_features
+        xd = x.double()
+        if M == 1:
             resp = weights.double()[:, :, None]
         else:
-            resp = torch.softmax(self.component_log_prob(x).double(), -1) * weights.double()[:, :, None]
-        xd = x.double()
-        stats["occupancy"] += resp.sum(0)
-        stats["sum_x"] += torch.einsum("fnm,fd->nmd", resp, xd)
+            if component_log_prob is None:
+                component_log_prob = self.component_log_prob(xd)
+            resp = torch.softmax(component_log_prob.double(), -1) * weights.double()[:, :, None]
+        wk = resp.reshape(-1, N * M)
+        stats["occupancy"] += wk.sum(0).reshape(N, M)
+        stats["sum_x"] += (wk.T @ xd).reshape(N, M, D)
         if self.covariance_type == "full":
-            stats["sum_xx"] += torch.einsum("fnm,fd,fe->nmde", resp, xd, xd)
+            stats["sum_xx"] += torch.einsum("fk,fd,fe->kde", wk, xd, xd).reshape(N, M, D, D)
         else:
-            stats["sum_xx"] += torch.einsum("fnm,fd->nmd", resp, xd * xd)
+            stats["sum_xx"] += (wk.T @ (xd * xd)).reshape(N, M, D)
 
     @torch.no_grad()
-    def update(self, stats: dict[str, torch.Tensor], variance_floor: float | torch.Tensor = 0.0,
-               min_occupancy: float = 1e-3) -> dict[str, Any]:
-        """M-step from accumulated statistics. Components whose occupancy is below
-        ``min_occupancy`` keep their parameters; variances are floored at ``variance_floor``
-        (a scalar or a (D,) tensor; 0 switches the floor off). Returns counts of what was
-        floored and what was not updated."""
-        occ = stats["occupancy"]
+    def update(self, stats: dict[str, torch.Tensor], variance_floor: float | torch.Tensor | None = None,
+               min_occupancy: float = 0.0, min_component_occupancy: float = 0.0,
+               dead_components: str = "reseed", perturb: float = 0.2) -> dict[str, Any]:
+        """M-step from accumulated statistics (in place).
+
+        * a state with occupancy ``< min_occupancy`` (or zero) keeps all its parameters;
+        * a component with occupancy ``< min_component_occupancy`` (or zero) is dead:
+          ``dead_components="keep"`` keeps its old parameters, ``"remove"`` gives it weight 0,
+          ``"reseed"`` replaces it by a split of the heaviest component of its state;
+        * variances are floored at ``variance_floor`` (a scalar or a (D,) tensor; None or 0
+          switches the floor off), see ``floor_covariances``.
+
+        Returns counts: floored_variances, skipped_states (list), skipped_components,
+        reseeded_components, removed_components. Raises ``NonFiniteError`` if a re-estimated
+        parameter is not finite.
+        """
+        if dead_components not in ("reseed", "remove", "keep"):
+            raise ValueError(f"dead_components: expected 'reseed', 'remove' or 'keep', "
+                             f"got {dead_components!r}")
         N, M, D = self.n_states, self.n_components, self.n_features
-        updated = occ > min_occupancy                                         # (N, M)
-        safe = torch.where(updated, occ, torch.ones_like(occ))
+        ctype = self.covariance_type
+        ow, om, oc = (self.weights.detach().double(), self.means.detach().double(),
+                      self.covariances.detach().double())
+        occ = stats["occupancy"]
+        state_occ = occ.sum(1)
+        state_ok = (state_occ > 0) & (state_occ >= min_occupancy)
+        comp_ok = (occ > 0) & (occ >= min_component_occupancy) & state_ok[:, None]
+        safe = torch.where(comp_ok, occ, torch.ones_like(occ))
         mu = stats["sum_x"] / safe[..., None]
-        floor = torch.as_tensor(variance_floor, dtype=torch.float64, device=occ.device)
-        floor = floor.expand(D) if floor.dim() == 0 else floor
-        old_mu = self.means.double()
-        old_cov = self.covariances.double()
-        if self.covariance_type == "full":
+        if ctype == "full":
             cov = stats["sum_xx"] / safe[..., None, None] - mu[..., :, None] * mu[..., None, :]
             cov = 0.5 * (cov + cov.transpose(-1, -2))
-            diag = torch.diagonal(cov, dim1=-2, dim2=-1)
-            floored = diag < floor
-            cov = cov + torch.diag_embed(torch.clamp(floor - diag, min=0))
-            cov = torch.where(updated[..., None, None], cov, old_cov)
-            # keep the matrices positive definite (a zero floor with degenerate data)
-            eye = torch.eye(D, dtype=cov.dtype, device=cov.device)
-            for _ in range(8):
-                info = torch.linalg.cholesky_ex(cov).info
-                if not bool((info != 0).any()):
-                    break
-                jitter = 1e-6 * torch.diagonal(cov, dim1=-2, dim2=-1).abs().mean(-1).clamp(min=1e-12)
-                cov = cov + ((info != 0).to(cov.dtype) * jitter)[..., None, None] * eye
         else:
-            var = stats["sum_xx"] / safe[..., None] - mu * mu
-            if self.covariance_type == "spherical":
-                var = var.mean(-1)
-                f = floor.mean()
-                floored = (var < f)[..., None]
-                var = torch.clamp(var, min=max(float(f), 1e-12))
-                cov = torch.where(updated, var, old_cov)
+            var = (stats["sum_xx"] / safe[..., None] - mu * mu).clamp_min(0)
+            cov = var if ctype == "diag" else var.mean(-1)
+        mu = torch.where(comp_ok[..., None], mu, om)
+        shape = (N, M) + (1,) * (cov.dim() - 2)
+        cov = torch.where(comp_ok.reshape(shape), cov, oc)
+        report: dict[str, Any] = {"floored_variances": 0, "skipped_components": 0,
+                                  "reseeded_components": 0, "removed_components": 0}
+        if variance_floor is not None:
+            floor = torch.as_tensor(variance_floor, dtype=torch.float64, device=cov.device)
+            if bool((floor > 0).any()):
+                cov, report["floored_variances"] = floor_covariances(cov, floor.expand(D), ctype)
+        st_safe = torch.where(state_ok, state_occ, torch.ones_like(state_occ))
+        w = torch.where(comp_ok, occ, torch.zeros_like(occ)) / st_safe[:, None]
+        w = torch.where(state_ok[:, None], w, ow)
+        report["skipped_states"] = (~state_ok).nonzero().flatten().tolist()
+        dead = state_ok[:, None] & ~comp_ok
+        if M > 1 and bool(dead.any()):
+            if dead_components == "keep":
+                w = torch.where(dead, ow, w)
+                w = w / w.sum(1, keepdim=True)
+                report["skipped_components"] = int(dead.sum())
+            elif dead_components == "remove":
+                report["removed_components"] = int(dead.sum())
             else:
-                floored = var < floor
-                var = torch.maximum(var, floor.clamp(min=1e-12))
-                cov = torch.where(updated[..., None], var, old_cov)
-        mu = torch.where(updated[..., None], mu, old_mu)
-        state_occ = occ.sum(-1, keepdim=True)
-        new_w = torch.where(state_occ > min_occupancy, occ / state_occ.clamp(min=1e-300),
-                            self.weights.double())
-        new_w = new_w / new_w.sum(-1, keepdim=True)
-        self.set_params(new_w, mu, cov)
-        return {"n_floored": int((floored & updated[..., None]).sum()),
-                "n_not_updated": int((~updated).sum())}
+                for n, m in dead.nonzero().tolist():
+                    j = int(torch.where(dead[n], torch.full_like(w[n], -1.0), w[n]).argmax())
+                    if w[n, j] <= 0:
+                        continue
+                    sd = std_of(cov[n, j], ctype, D)
+                    m0 = mu[n, j].clone()
+                    mu[n, j] = m0 - perturb * sd
+                    mu[n, m] = m0 + perturb * sd
+                    cov[n, m] = cov[n, j]
+                    w[n, j] = w[n, j] / 2
+                    w[n, m] = w[n, j]
+                    report["reseeded_components"] += 1
+        for name, v in (("weights", w), ("means", mu), ("covariances", cov)):
+            if not bool(torch.isfinite(v).all()):
+                raise NonFiniteError(f"re-estimated {name} became non-finite "
+                                     f"({int((~torch.isfinite(v)).sum())} value(s)); raise "
+                                     "variance_floor or min_occupancy")
+        self.set_params(w / w.sum(-1, keepdim=True), mu, cov)
+        return report
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
@@ -368,3 +403,43 @@ class GaussianMixture(Emission):
             sd = torch.sqrt(var if self.covariance_type == "diag" else var[..., None])
             out = mu + sd * z
         return out.reshape(*states.shape, self.n_features)
+
+
+def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: str
+                      ) -> tuple[torch.Tensor, int]:
+    """Apply a per-dimension variance floor ``floor (D,)``; return (floored covariances,
+    number of floored values).
+
+    full: eigenvalues of the floor-whitened covariance D^-1/2 S D^-1/2 are clamped at 1, the
+    maximiser of the Gaussian auxiliary function under S >= D, so EM stays monotone.
+    diag: elementwise max. spherical: the single variance is floored at the mean floor.
+    """
+    floor = floor.to(cov)
+    if covariance_type == "full":
+        s = floor.clamp_min(1e-300).sqrt()
+        w = cov / (s[:, None] * s[None, :])
+        w = 0.5 * (w + w.transpose(-1, -2))
+        evals, evecs = torch.linalg.eigh(w)
+        need = (evals < 1.0).any(-1)
+        n = int((evals < 1.0).sum())
+        if n == 0:
+            return cov, 0
+        w = (evecs * evals.clamp_min(1.0)[..., None, :]) @ evecs.transpose(-1, -2)
+        out = w * (s[:, None] * s[None, :])
+        # un-floored matrices stay bit-identical
+        return torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov), n
+    if covariance_type == "diag":
+        return torch.maximum(cov, floor.expand_as(cov)), int((cov < floor).sum())
+    if covariance_type == "spherical":
+        f = floor.mean()
+        return cov.clamp_min(f), int((cov < f).sum())
+    raise ValueError(f"covariance_type: unknown {covariance_type!r}")
+
+
+def std_of(cov: torch.Tensor, covariance_type: str, n_features: int) -> torch.Tensor:
+    """Per-dimension standard deviations (..., D) of covariances of any type."""
+    if covariance_type == "full":
+        return torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    if covariance_type == "diag":
+        return cov.clamp_min(0).sqrt()
+    return cov.clamp_min(0).sqrt()[..., None].expand(*cov.shape, n_features)

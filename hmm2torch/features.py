@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hmm2torch.corpora.core import CorpusError, Run, Segment, SensorSpec, segments_from_frame_labels
+from hmm2torch.corpora.core import Run, SensorSpec, segments_from_frame_labels
 
 __all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "Normalize", "FeaturePipeline",
            "side_sensor_indices", "resample_run_by_distance"]

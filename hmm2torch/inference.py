@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from . import kernels
-from .semiring import SEMIRINGS, LogSemiring, MaxSemiring, finite_or_zero, logsumexp
+from .semiring import LogSemiring, MaxSemiring, finite_or_zero, logsumexp
 from .structure import PairStructure
 
 NEG_INF = float("-inf")

@@ -11,6 +11,10 @@ import torch
 FLOAT_DTYPES = (torch.float32, torch.float64)
 
 
+class NonFiniteError(FloatingPointError):
+    """A log-likelihood or a re-estimated parameter became NaN or inf during training."""
+
+
 def as_tensor(value: Any, name: str, dtype: torch.dtype | None = None,
               device: torch.device | str | None = None) -> torch.Tensor:
     """Convert array-likes to a tensor, refusing non-numeric input with a clear message."""

@@ -7,7 +7,6 @@ from torch import Tensor
 
 from .. import inference
 from ..inference import HMM2Params
-from .stats import component_log_prob
 
 
 def hmm2_class():
@@ -85,12 +84,11 @@ def _params64(model) -> HMM2Params:
 def log_obs64(model, x: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Float64 emission log-densities ``(B, T, N)`` (0 at padding), the valid frames and their
     per-component log-densities ``(F, N, M)``."""
-    em = emission_params(model)
     B, T, D = x.shape
     mask = torch.arange(T)[None, :] < lengths[:, None]
     frames = x[mask.to(x.device)].double().cpu()
-    comp = component_log_prob(frames, em["weights"], em["means"], em["covs"],
-                              em["covariance_type"])
+    with torch.no_grad():
+        comp = model.emission.component_log_prob(frames).double()
     lp = torch.logsumexp(comp, -1) if comp.shape[-1] > 1 else comp[..., 0]
     out = torch.zeros(B, T, lp.shape[-1], dtype=torch.float64)
     out[mask] = lp

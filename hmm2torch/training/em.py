@@ -19,9 +19,9 @@ from torch import Tensor
 
 from . import _core
 from .init import counts_from_paths, gmm_from_frames, uniform_segmentation
-from .robust import (COVARIANCE_TYPES, NonFiniteError, StepReport, check_finite, global_variance,
+from .robust import (NonFiniteError, StepReport, check_finite, global_variance,
                      split_components, validate_nonneg, valid_frames, variance_floor_vector)
-from .stats import (NORMALIZATIONS, HMM2Stats, accumulate_gmm, component_log_prob, mstep_gmm,
+from .stats import (NORMALIZATIONS, HMM2Stats,
                     mstep_transitions)
 
 log = logging.getLogger("hmm2torch.training")
@@ -127,9 +127,7 @@ def _batches(x: Tensor, lengths: Tensor, batch_size: int | None):
 
 
 def new_stats(model) -> HMM2Stats:
-    em = model.emission
-    return HMM2Stats.zeros(model.n_states, em.n_components, em.n_features,
-                           em.covariance_type == "full")
+    return HMM2Stats.zeros(model.n_states, model.emission.init_stats())
 
 
 @torch.no_grad()
@@ -143,7 +141,6 @@ def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
     if x.shape[0] == 0:
         return stats
     x = x[:, : int(lengths.max())]
-    ctype = model.emission.covariance_type
     N = model.n_states
     M = model.emission.n_components
     mask = torch.arange(x.shape[1])[None, :] < lengths[:, None]
@@ -182,7 +179,7 @@ def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
         frame_ok = ok[:, None].expand_as(mask)[mask]
         gamma = gamma * frame_ok[:, None]
     stats.log_lik += ll[ok].sum()
-    accumulate_gmm(stats, frames, gamma, comp, ctype)
+    model.emission.accumulate(stats.emission, frames, gamma, comp)
     stats.n_frames += float(lengths[ok].sum())
     stats.n_seqs += float(ok.sum())
     return stats
@@ -216,16 +213,18 @@ def m_step(model, stats: HMM2Stats, cfg: EMConfig, floor: Tensor | None,
             stats.end1 += a * (tp["exit1"] > 0)
             stats.end2 += a * (tp["exit2"] > 0)
     new_t, skipped_rows = mstep_transitions(stats, tp, cfg.normalization, exits=exits)
-    em = _core.emission_params(model)
-    w, mu, cov, rep = mstep_gmm(stats, em["weights"], em["means"], em["covs"],
-                                em["covariance_type"], floor, cfg.min_occupancy,
-                                cfg.min_component_occupancy, cfg.dead_components,
-                                cfg.split_perturb)
-    rep.skipped_rows = skipped_rows
-    for k, v in {**new_t, "weights": w, "means": mu, "covariances": cov}.items():
+    for k, v in new_t.items():
         check_finite(f"re-estimated {k}", v, iteration)
+    try:
+        em_rep = model.emission.update(stats.emission, variance_floor=floor,
+                                       min_occupancy=cfg.min_occupancy,
+                                       min_component_occupancy=cfg.min_component_occupancy,
+                                       dead_components=cfg.dead_components,
+                                       perturb=cfg.split_perturb)
+    except NonFiniteError as exc:
+        raise NonFiniteError(f"EM iteration {iteration}: {exc}") from exc
     _core.set_transitions(model, **new_t)
-    _core.set_emission(model, w, mu, cov)
+    rep = StepReport(**em_rep, skipped_rows=skipped_rows)
     rep.log(iteration, name)
     return rep
 

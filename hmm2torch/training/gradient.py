@@ -11,7 +11,6 @@ applies. Objectives over a set of class models ``lambda_1..lambda_C``:
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch

@@ -12,13 +12,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from ..emissions import floor_covariances, std_of  # noqa: F401  (re-exported)
+from ..validation import NonFiniteError
+
 log = logging.getLogger("hmm2torch.training")
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
-
-
-class NonFiniteError(FloatingPointError):
-    """Raised when a log-likelihood or a re-estimated parameter is not finite."""
 
 
 def check_finite(name: str, value: Tensor | float, iteration: int | None = None) -> None:
@@ -67,40 +66,6 @@ def variance_floor_vector(
     return torch.clamp(floor, min=min_variance)
 
 
-def floor_covariances(cov: Tensor, floor: Tensor, covariance_type: str) -> tuple[Tensor, int]:
-    """Apply a per-dimension variance floor; return (floored covariances, #floored values).
-
-    full: eigenvalues of the floor-whitened covariance D^-1/2 S D^-1/2 are clamped at 1, the
-    maximiser of the Gaussian auxiliary function under S >= D, so EM stays monotone.
-    diag: elementwise max. spherical: the single variance is floored at the mean floor.
-    """
-    floor = floor.to(cov)
-    if covariance_type == "full":
-        s = floor.clamp_min(1e-300).sqrt()
-        w = cov / (s[:, None] * s[None, :])
-        w = 0.5 * (w + w.transpose(-1, -2))
-        evals, evecs = torch.linalg.eigh(w)
-        evals_raw = evals
-        n = int((evals < 1.0).sum())
-        if n == 0:
-            return cov, 0
-        evals = evals.clamp_min(1.0)
-        w = (evecs * evals[..., None, :]) @ evecs.transpose(-1, -2)
-        out = w * (s[:, None] * s[None, :])
-        # keep un-floored matrices bit-identical
-        need = (evals_raw < 1.0).any(-1)
-        out = torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov)
-        return out, n
-    if covariance_type == "diag":
-        n = int((cov < floor).sum())
-        return torch.maximum(cov, floor.expand_as(cov)), n
-    if covariance_type == "spherical":
-        f = floor.mean()
-        n = int((cov < f).sum())
-        return cov.clamp_min(f), n
-    raise ValueError(f"covariance_type: unknown {covariance_type!r}")
-
-
 def split_components(
     weights: Tensor, means: Tensor, covs: Tensor, covariance_type: str, n_target: int,
     perturb: float = 0.2,
@@ -122,14 +87,6 @@ def split_components(
         w = torch.cat([w, w[idx, j][:, None]], 1)
         cv = torch.cat([cv, cv[idx, j][:, None]], 1)
     return w, mu, cv
-
-
-def std_of(cov: Tensor, covariance_type: str, D: int) -> Tensor:
-    if covariance_type == "full":
-        return torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
-    if covariance_type == "diag":
-        return cov.clamp_min(0).sqrt()
-    return cov.clamp_min(0).sqrt()[..., None].expand(*cov.shape, D)
 
 
 @dataclass

@@ -13,9 +13,9 @@ First-order normalisation: counts summed over ``i`` and the first-step transitio
 them, ``a[j,k] = (sum_i,t eta(i,j,k) + trans1[j,k]) / sum_k (...)``, written back both as
 ``trans1`` and as ``trans2[i,j,k] = a[j,k]`` - an exact first-order HMM expressed as an HMM2.
 
-Emission statistics per state ``n`` and mixture component ``m``: occupancy
-``occ[n,m] = sum_t gamma_t(n) r_t(m|n)``, ``sum_x[n,m] = sum_t gamma r x_t`` and second moments
-``sum_xx[n,m]`` (D x D for full covariances, D for diag/spherical).
+Emission statistics are the emission module's own (``Emission.init_stats / accumulate /
+update``); for ``GaussianMixture`` per state ``n`` and component ``m``: occupancy, weighted sums
+and second moments.
 """
 from __future__ import annotations
 
@@ -34,23 +34,25 @@ class HMM2Stats:
     trans2: Tensor     # (N, N, N)
     end1: Tensor       # (N,)
     end2: Tensor       # (N, N)
-    occ: Tensor        # (N, M)
-    sum_x: Tensor      # (N, M, D)
-    sum_xx: Tensor     # (N, M, D, D) full | (N, M, D) diag/spherical
+    emission: dict     # the emission's own statistics (``Emission.init_stats()``)
     log_lik: Tensor    # () total log-likelihood of the accumulated data
     n_frames: Tensor   # ()
     n_seqs: Tensor     # ()
 
     @staticmethod
-    def zeros(n_states: int, n_components: int, dim: int, full: bool,
+    def zeros(n_states: int, emission_stats: dict[str, Tensor],
               device: torch.device | str = "cpu") -> "HMM2Stats":
-        N, M, D = n_states, n_components, dim
+        N = n_states
         z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=device)  # noqa: E731
-        return HMM2Stats(z(N), z(N, N), z(N, N, N), z(N), z(N, N), z(N, M), z(N, M, D),
-                         z(N, M, D, D) if full else z(N, M, D), z(()), z(()), z(()))
+        return HMM2Stats(z(N), z(N, N), z(N, N, N), z(N), z(N, N),
+                         {k: v.to(device) for k, v in emission_stats.items()}, z(()), z(()), z(()))
 
     def tensors(self) -> list[Tensor]:
-        return [getattr(self, f.name) for f in fields(self)]
+        out = []
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out.extend([v[k] for k in sorted(v)] if isinstance(v, dict) else [v])
+        return out
 
     def __iadd__(self, other: "HMM2Stats") -> "HMM2Stats":
         for a, b in zip(self.tensors(), other.tensors()):
@@ -70,7 +72,9 @@ class HMM2Stats:
         return self
 
     def clone(self) -> "HMM2Stats":
-        return HMM2Stats(*[t.clone() for t in self.tensors()])
+        return HMM2Stats(**{f.name: ({k: t.clone() for k, t in v.items()} if isinstance(v, dict)
+                                     else v.clone())
+                            for f in fields(self) for v in [getattr(self, f.name)]})
 
 
 def _normalise_rows(counts: Tensor, extra: Tensor | None, old: Tensor, old_extra: Tensor | None,
@@ -128,131 +132,3 @@ def mstep_transitions(stats: HMM2Stats, old: dict[str, Tensor], normalization: s
             out.update(exit1=e, exit2=e[None].expand(N, N).clone())
         skipped += k1
     return out, skipped
-
-
-# --------------------------------------------------------------------------- Gaussian mixtures
-
-def component_log_prob(x: Tensor, weights: Tensor, means: Tensor, covs: Tensor,
-                       covariance_type: str) -> Tensor:
-    """log(c_nm N(x_f; mu_nm, Sigma_nm)) for frames ``x (F, D)`` -> ``(F, N, M)`` (float64)."""
-    x = x.double()
-    means, covs, weights = means.double(), covs.double(), weights.double()
-    N, M, D = means.shape
-    LOG2PI = 1.8378770664093453
-    with torch.no_grad():
-        logw = torch.log(weights)
-    if covariance_type == "full":
-        L = torch.linalg.cholesky(covs.reshape(N * M, D, D))              # (K, D, D)
-        eye = torch.eye(D, dtype=x.dtype, device=x.device).expand(N * M, D, D)
-        Linv = torch.linalg.solve_triangular(L, eye, upper=False)        # (K, D, D)
-        y = torch.einsum("fd,ked->kfe", x, Linv) - \
-            torch.einsum("kd,ked->ke", means.reshape(N * M, D), Linv)[:, None, :]
-        maha = (y * y).sum(-1)                                            # (K, F)
-        logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)  # (K,)
-        lp = -0.5 * (maha + logdet[:, None] + D * LOG2PI)
-        return lp.T.reshape(-1, N, M) + logw
-    if covariance_type == "diag":
-        var = covs                                                        # (N, M, D)
-    elif covariance_type == "spherical":
-        var = covs[..., None].expand(N, M, D)
-    else:
-        raise ValueError(f"covariance_type: unknown {covariance_type!r}")
-    prec = 1.0 / var
-    # sum_d (x-mu)^2/var = x^2 . prec - 2 x . (mu prec) + mu^2 . prec
-    maha = (x * x) @ prec.reshape(-1, D).T - 2 * x @ (means * prec).reshape(-1, D).T \
-        + (means * means * prec).sum(-1).reshape(1, -1)
-    logdet = torch.log(var).sum(-1).reshape(1, -1)
-    lp = -0.5 * (maha.clamp_min(0) + logdet + D * LOG2PI)
-    return lp.reshape(-1, N, M) + logw
-
-
-def accumulate_gmm(stats: HMM2Stats, x: Tensor, gamma: Tensor, comp_lp: Tensor | None,
-                   covariance_type: str) -> None:
-    """Add the emission statistics of frames ``x (F, D)`` with state posteriors
-    ``gamma (F, N)`` and component log-densities ``comp_lp (F, N, M)`` (None when M == 1)."""
-    x = x.double()
-    gamma = gamma.double()
-    if comp_lp is None:
-        w = gamma[:, :, None]
-    else:
-        w = gamma[:, :, None] * torch.softmax(comp_lp, -1)
-    F, N, M = w.shape
-    D = x.shape[1]
-    wk = w.reshape(F, N * M)
-    stats.occ += wk.sum(0).reshape(N, M)
-    stats.sum_x += (wk.T @ x).reshape(N, M, D)
-    if covariance_type == "full":
-        stats.sum_xx += torch.einsum("fk,fd,fe->kde", wk, x, x).reshape(N, M, D, D)
-    else:
-        stats.sum_xx += (wk.T @ (x * x)).reshape(N, M, D)
-
-
-def mstep_gmm(stats: HMM2Stats, old_weights: Tensor, old_means: Tensor, old_covs: Tensor,
-              covariance_type: str, floor: Tensor | None, min_occupancy: float = 0.0,
-              min_component_occupancy: float = 0.0, dead_components: str = "reseed",
-              perturb: float = 0.2):
-    """Re-estimate mixture weights, means and covariances.
-
-    * a state with occupancy ``< min_occupancy`` (or zero) keeps all its emission parameters;
-    * a component with occupancy ``< min_component_occupancy`` (or zero) is *dead*:
-      ``dead_components="keep"`` keeps its old parameters, ``"remove"`` sets its weight to 0,
-      ``"reseed"`` replaces it by a split of the heaviest component of its state;
-    * covariances are floored with ``floor (D,)`` (see ``robust.floor_covariances``).
-
-    Returns ``(weights, means, covs, report)``.
-    """
-    from .robust import StepReport, floor_covariances, std_of
-
-    rep = StepReport()
-    N, M, D = stats.sum_x.shape
-    ow, om, oc = old_weights.double(), old_means.double(), old_covs.double()
-    occ = stats.occ
-    state_occ = occ.sum(1)
-    state_ok = (state_occ > 0) & (state_occ >= min_occupancy)
-    comp_ok = (occ > 0) & (occ >= min_component_occupancy) & state_ok[:, None]
-    safe = torch.where(comp_ok, occ, torch.ones_like(occ))
-    mu = stats.sum_x / safe[..., None]
-    if covariance_type == "full":
-        cov = stats.sum_xx / safe[..., None, None] - mu[..., :, None] * mu[..., None, :]
-        cov = 0.5 * (cov + cov.transpose(-1, -2))
-    else:
-        var = (stats.sum_xx / safe[..., None] - mu * mu).clamp_min(0)
-        cov = var if covariance_type == "diag" else var.mean(-1)
-    mu = torch.where(comp_ok[..., None], mu, om)
-    shape = (N, M) + (1,) * (cov.dim() - 2)
-    cov = torch.where(comp_ok.reshape(shape), cov, oc)
-    if floor is not None:
-        cov, rep.floored_variances = floor_covariances(cov, floor, covariance_type)
-    # weights: within each updated state, dead components get 0 weight
-    st_safe = torch.where(state_ok, state_occ, torch.ones_like(state_occ))
-    w = torch.where(comp_ok, occ, torch.zeros_like(occ)) / st_safe[:, None]
-    w = torch.where(state_ok[:, None], w, ow)
-    rep.skipped_states = (~state_ok).nonzero().flatten().tolist()
-    dead = state_ok[:, None] & ~comp_ok
-    if M > 1 and bool(dead.any()):
-        if dead_components == "keep":
-            # dead component keeps its old mean/cov and (renormalised) old weight share
-            w = torch.where(dead, ow * w.new_tensor(1.0), w)
-            w = w / w.sum(1, keepdim=True)
-            rep.skipped_components = int(dead.sum())
-        elif dead_components == "remove":
-            rep.removed_components = int(dead.sum())
-        elif dead_components == "reseed":
-            for n, m in dead.nonzero().tolist():
-                j = int(torch.where(dead[n], torch.full_like(w[n], -1.0), w[n]).argmax())
-                if w[n, j] <= 0:
-                    continue
-                sd = std_of(cov[n, j], covariance_type, D)
-                m0 = mu[n, j].clone()
-                mu[n, j] = m0 - perturb * sd
-                mu[n, m] = m0 + perturb * sd
-                cov[n, m] = cov[n, j]
-                w[n, j] = w[n, j] / 2
-                w[n, m] = w[n, j]
-                rep.reseeded_components += 1
-        else:
-            raise ValueError(f"dead_components: expected 'reseed', 'remove' or 'keep', "
-                             f"got {dead_components!r}")
-    elif M == 1:
-        rep.skipped_components = 0
-    return w, mu, cov, rep

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 
 import lightning as L
-import torch
 
 log = logging.getLogger("hmm2torch.training")
 
