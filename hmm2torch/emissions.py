@@ -391,9 +391,11 @@ class GaussianMixture(Emission):
     def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one frame per entry of ``states (...)`` -> (..., D)."""
         flat = states.reshape(-1)
-        w = self.weights[flat]
-        comp = torch.multinomial(w, 1, generator=generator).squeeze(1) if self.n_components > 1 \
-            else torch.zeros_like(flat)
+        if self.n_components > 1:   # drawn on the CPU, where the generator lives
+            w = self.weights.detach().cpu()[flat.cpu()]
+            comp = torch.multinomial(w, 1, generator=generator).squeeze(1).to(flat.device)
+        else:
+            comp = torch.zeros_like(flat)
         mu = self.means[flat, comp]
         z = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
         if self.covariance_type == "full":

@@ -210,3 +210,5 @@ def test_cuda_matches_cpu():
         post = gm.posteriors(xg, lens)
         torch.testing.assert_close(post.state_posteriors.cpu(), ref_post.state_posteriors, atol=1e-3, rtol=0)
         assert torch.equal(gm.viterbi(xg, lens).states.cpu(), ref_vit.states)
+        xs, states = gm.sample(3, 10, generator=torch.Generator().manual_seed(0))
+        assert xs.is_cuda and states.is_cuda and xs.shape == (3, 10, 2)
