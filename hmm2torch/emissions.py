@@ -197,18 +197,23 @@ class GaussianMixture(Emission):
         """Fused CPU kernel (float64 inside): (F, D) -> (F, N*M)."""
         N, M, D = self.n_states, self.n_components, self.n_features
         C = N * M
-        xd = np.ascontiguousarray(flat.double().numpy())
         out = np.empty((flat.shape[0], C))
         const = -0.5 * D * math.log(2 * math.pi)
         log_w = self.log_weights.double().reshape(C)
         if self.covariance_type == "full":
+            # y = (x - c) L^-T for all components in one BLAS matmul (in x's dtype, centred on
+            # the mean of the means against cancellation), then a fused squared-norm kernel
             L = self.scale_tril().double().reshape(C, D, D)
             eye = torch.eye(D, dtype=torch.float64).expand_as(L)
             U = torch.linalg.solve_triangular(L, eye, upper=False)
-            Umu = (U @ self.means.double().reshape(C, D, 1)).squeeze(-1)
+            mu = self.means.double().reshape(C, D)
+            center = mu.mean(0)
+            Umu = (U @ (mu - center)[..., None]).squeeze(-1)
+            Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
+            y = (flat - center.to(flat.dtype)) @ Wt
             logdet = torch.diagonal(self.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
-            kernels.gaussian_full_logprob(xd, U.numpy(), Umu.numpy(),
-                                          (log_w - logdet + const).numpy(), out)
+            kernels.gaussian_quad(y.numpy(), np.ascontiguousarray(Umu.numpy()),
+                                  (log_w - logdet + const).numpy(), out)
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -217,7 +222,7 @@ class GaussianMixture(Emission):
             else:
                 logdet = 0.5 * lv.sum(-1)
             kernels.gaussian_diag_logprob(
-                xd, np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
+                np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
                 (log_w - logdet.reshape(C) + const).numpy(), out)
         return torch.from_numpy(out).to(flat.dtype)

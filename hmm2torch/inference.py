@@ -224,14 +224,31 @@ def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
 # public functions
 
 
-def _numba_forward(tb: _NumbaTables, obs: np.ndarray, lens: np.ndarray, store: bool):
-    """float64 numpy in and out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or dummy)."""
-    B, T, _ = obs.shape
+def _obs(log_obs: torch.Tensor) -> np.ndarray:
+    """log_obs as a contiguous numpy array of its own dtype (the kernels read float32 or
+    float64 and compute in float64)."""
+    return np.ascontiguousarray(log_obs.detach().cpu().numpy())
+
+
+def _shifted_exp(log_obs: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(exp(log_obs - shift) float64 (B, T, N), shift (B, T)) with shift each frame's best
+    emission (vectorised exps, done once outside the time loop)."""
+    lo = log_obs.detach()
+    shift = lo.amax(-1)
+    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    prob = torch.exp((lo - shift[..., None]).double())
+    return prob.numpy(), shift.double().numpy()
+
+
+def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool):
+    """float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or dummy)."""
+    B, T, _ = log_obs.shape
     P = tb.pair_i.shape[0]
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
-    ll, a0 = kernels.forward_log(obs, lens, tb.log_start, tb.log_end1, tb.t1_pairs,
-                                 tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.a_by_dst,
-                                 tb.dst_ptr, alpha, store)
+    prob, shift = _shifted_exp(log_obs)
+    ll, a0 = kernels.forward_log(_obs(log_obs), prob, shift, lens, tb.log_start, tb.log_end1,
+                                 tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
+                                 tb.a_by_dst, tb.dst_ptr, alpha, store)
     return ll, a0, alpha
 
 
@@ -241,7 +258,7 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba":
-        ll, a0, alpha = _numba_forward(_tables(params), _np(log_obs), _np(lengths, np.int64), store)
+        ll, a0, alpha = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
         return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
                              torch.from_numpy(alpha).to(**cast) if store else None)
@@ -263,9 +280,8 @@ def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
     if resolve_backend(backend, params, log_obs) != "numba":
         raise ValueError("method: 'scaled' is implemented by the numba (CPU) backend only")
     tb = _tables(params)
-    shift = log_obs.detach().amax(-1)
-    obs_prob = torch.exp(log_obs.detach() - shift[..., None])
-    ll = kernels.forward_scaled(_np(obs_prob), _np(shift), _np(lengths, np.int64),
+    obs_prob, shift = _shifted_exp(log_obs)
+    ll = kernels.forward_scaled(obs_prob, shift, _np(lengths, np.int64),
                                 np.exp(tb.log_start), np.exp(tb.log_end1), np.exp(tb.t1_pairs),
                                 np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j, tb.src_by_dst,
                                 tb.a_by_dst, tb.dst_ptr)
@@ -299,9 +315,9 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     s = params.structure
     if backend == "numba":
         tb = _tables(params)
-        obs = _np(log_obs)
+        obs = _obs(log_obs)
         lens = _np(lengths, np.int64)
-        ll, alpha0, alpha = _numba_forward(tb, obs, lens, store=True)
+        ll, alpha0, alpha = _numba_forward(tb, log_obs, lens, store=True)
         P, K = s.n_pairs, s.n_triples
         gamma = np.zeros((B, T, N))
         pair_post = np.zeros((B, T, P))
@@ -374,7 +390,7 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     if backend == "numba":
         tb = _tables(params)
         states = np.full((B, T), -1, dtype=np.int64)
-        score = kernels.viterbi(_np(log_obs), _np(lengths, np.int64), tb.log_start, tb.log_end1,
+        score = kernels.viterbi(_obs(log_obs), _np(lengths, np.int64), tb.log_start, tb.log_end1,
                                 tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
                                 tb.log_a_by_dst, tb.dst_ptr, states)
         st = torch.from_numpy(states)

@@ -48,16 +48,19 @@ def _lse(v):
 
 
 @_jit
-def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
-                src_by_dst, a_by_dst, dst_ptr, alpha, store):
-    """Log-semiring forward. log_obs (B,T,N); alpha (B,T,P) (log alpha of the pairs at frames
-    >= 1) written when ``store``. Returns log_lik (B,) and alpha0 (B,N).
+def forward_log(log_obs, obs_prob, obs_shift, lengths, log_start, log_end1, t1_pairs, end2_pairs,
+                pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, alpha, store):
+    """Log-semiring forward. log_obs (B,T,N) (float32 or float64); obs_prob (B,T,N) float64
+    = exp(log_obs - obs_shift[..., None]) with obs_shift (B,T) each frame's best emission;
+    alpha (B,T,P) (log alpha of the pairs at frames >= 1) written when ``store``.
+    Returns log_lik (B,) and alpha0 (B,N).
 
-    The chart is held as a mantissa (max 1) times exp(log_scale); each frame multiplies in the
-    emissions shifted by the best emission among the pairs still alive (N exps a frame, not
-    2P), and falls back to per-pair log arithmetic whenever that shift leaves the chart below
-    1e-10, so entries dropped to zero are always < 1e-290 of the frame's largest one: the
-    result is the log-space recursion's, without its per-pair exp/log. The last frame and the
+    The chart is held as a float64 mantissa (max 1) times exp(log_scale) and each frame
+    multiplies in the pre-exponentiated emissions, so a frame costs K multiply-adds and no
+    exp or log. Whenever that leaves the chart's largest entry below 1e-10 (the frame's best
+    emission belongs to no live pair: an outlier, a forced path), the frame is redone in
+    per-pair log arithmetic from ``log_obs``; so entries dropped to zero are always below 1e-290
+    of the frame's largest and the result is the log-space recursion's. The last frame and the
     end weights are combined in log space."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
@@ -73,7 +76,6 @@ def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pai
         lv = np.empty(P)
         e = np.empty(P)
         acc = np.empty(P)
-        w = np.empty(N)
         for p in range(P):
             lv[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
         if store:
@@ -90,15 +92,15 @@ def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pai
         for t in range(2, L):
             if dead:
                 break
-            c = NEG_INF
+            any_live = False
             for q in range(P):
                 a = 0.0
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
                     a += e[src_by_dst[r]] * a_by_dst[r]
                 acc[q] = a
-                if a > 0.0 and log_obs[b, t, pair_j[q]] > c:
-                    c = log_obs[b, t, pair_j[q]]
-            if c == NEG_INF:
+                if a > 0.0:
+                    any_live = True
+            if not any_live:
                 dead = True
                 break
             if t == L - 1:   # last frame: exact log values for the end weights
@@ -108,12 +110,9 @@ def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pai
                 if store:
                     alpha[b, t, :] = lv
                 break
-            for k in range(N):
-                d = log_obs[b, t, k] - c
-                w[k] = math.exp(d) if d > FLUSH else 0.0
             top = 0.0
             for q in range(P):
-                v = acc[q] * w[pair_j[q]]
+                v = acc[q] * obs_prob[b, t, pair_j[q]]
                 e[q] = v
                 if v > top:
                     top = v
@@ -122,8 +121,8 @@ def forward_log(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pai
                 for q in range(P):
                     v = e[q] * inv
                     e[q] = v if v > 1e-300 else 0.0
-                log_scale += c + math.log(top)
-            else:            # the shift was poor: redo this frame in log space
+                log_scale += obs_shift[b, t] + math.log(top)
+            else:            # the best emission is on no live pair: this frame in log space
                 top_l = NEG_INF
                 for q in range(P):
                     lv[q] = math.log(acc[q]) + log_obs[b, t, pair_j[q]] if acc[q] > 0.0 else NEG_INF
@@ -331,21 +330,20 @@ def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
 
 
 @_jit
-def gaussian_full_logprob(x, inv_chol, inv_chol_mean, offset, out):
-    """out[f, c] = offset[c] - 0.5 * |inv_chol[c] @ x[f] - inv_chol_mean[c]|^2.
+def gaussian_quad(y, inv_chol_mean, offset, out):
+    """out[f, c] = offset[c] - 0.5 * |y[f, c*D:(c+1)*D] - inv_chol_mean[c]|^2 (float64 sums).
 
-    x (F, D); inv_chol (C, D, D) lower triangular L^-1; inv_chol_mean (C, D) = L^-1 mu;
-    offset (C,) = log weight - log|L| - D/2 log(2 pi); out (F, C)."""
-    F, D = x.shape
-    C = offset.shape[0]
+    y (F, C*D) = x @ L^-T for every component (one BLAS matmul upstream); inv_chol_mean (C, D)
+    = L^-1 mu; offset (C,) = log weight - log|L| - D/2 log(2 pi); out (F, C)."""
+    F = y.shape[0]
+    C, D = inv_chol_mean.shape
     for f in _prange(F):
         for c in range(C):
             s = 0.0
+            base = c * D
             for d in range(D):
-                acc = -inv_chol_mean[c, d]
-                for e in range(d + 1):
-                    acc += inv_chol[c, d, e] * x[f, e]
-                s += acc * acc
+                v = y[f, base + d] - inv_chol_mean[c, d]
+                s += v * v
             out[f, c] = offset[c] - 0.5 * s
 
 

@@ -107,6 +107,8 @@ def check_sequences(x: Any, lengths: Any, n_features: int, dtype: torch.dtype,
         if bool((lengths_t > T).any()):
             raise ValueError(f"lengths: a length exceeds the padded length T={T} "
                              f"(max {int(lengths_t.max())})")
+    if bool(torch.isfinite(x.sum())):     # fast path: one reduction (NaN/inf propagate)
+        return x, lengths_t
     valid = torch.arange(T, device=x.device)[None, :] < lengths_t[:, None]
     finite = torch.isfinite(x).all(-1)
     if not bool(finite[valid].all()):
