@@ -1,0 +1,742 @@
+#!/usr/bin/env python
+"""Inference benchmark: hmm2torch against first-order HMM peers on the pair expansion.
+
+For each case (N states, D dims, T frames, B sequences) x structure (left-right, ergodic)
+it measures (sequences x frames) per second of the forward (log-likelihood), posteriors
+(forward-backward) and Viterbi, all in float32 on the same random HMM2 and data:
+
+* hmm2torch through its public API (``HMM2.from_params`` ... ``log_likelihood``,
+  ``posteriors``, ``viterbi`` under ``torch.no_grad()``), default backend plus the
+  numba / torch backends and the log-space / scaled forward where available;
+* plain per-time-step torch baselines on the HMM2 itself (logsumexp over a (B,N,N,N)
+  tensor per step; the scaled einsum; a max-plus Viterbi);
+* peers on the pair-expanded first-order equivalent restricted to the reachable pairs:
+  hmmlearn GaussianHMM (``log`` and ``scaling``), pomegranate 1.x DenseHMM, dynamax
+  (jit + vmap). All peers evaluate the N Gaussians once per frame and gather them.
+
+Every measurement is the median of ``--repeats`` timed calls after one warm-up call
+(which also absorbs numba / jax compilation). Achieved GFLOP/s count useful work only
+(see ``flops_per_frame``) and are set against a 2048 x 2048 float32 ``torch.mm`` measured
+in the same run. The tables are printed and written as markdown to ``--out``.
+
+    python scripts/bench_inference.py                 # full run (~10 min on 2 cores)
+    python scripts/bench_inference.py --quick         # smoke check
+    python scripts/bench_inference.py --cases N3 --skip-peers --device cuda
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import inspect
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from hmm2torch.bench.models import BenchModel, random_hmm2, sample  # noqa: E402
+from hmm2torch.bench.peers import (PEERS, PairExpansion, _precision_factor,  # noqa: E402
+                                   expand_model, peer_available, reference_log_likelihoods)
+
+SIZES = [  # (N, D, T, B)
+    (5, 8, 200, 256),
+    (10, 16, 500, 64),
+    (3, 2, 1000, 512),
+]
+STRUCTURES = ("left_right", "ergodic")
+OPS = ("forward", "posteriors", "viterbi")
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def _sync(device: str):
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def measure(fn, repeats: int, device: str = "cpu"):
+    """Median wall time of ``fn()`` over ``repeats`` calls after one warm-up call."""
+    out = fn()
+    _sync(device)
+    times = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        out = fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def _loadavg() -> float:
+    try:
+        return os.getloadavg()[0]
+    except OSError:  # pragma: no cover
+        return float("nan")
+
+
+def matmul_gflops(device: str, n: int = 2048, repeats: int = 5) -> float:
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    t, _ = measure(lambda: torch.mm(a, b), repeats, device)
+    return 2.0 * n ** 3 / t / 1e9
+
+
+# ----------------------------------------------------------------------------- flops
+
+
+def flops_per_frame(op: str, n_trans: int, n_states: int, dim: int) -> float:
+    """Useful flops per frame: 2 per allowed transition (multiply/add or add/max) and
+    ``2 D^2 N`` for the full-Gaussian emissions; posteriors count two sweeps."""
+    emission = 2.0 * dim * dim * n_states
+    sweeps = 2 if op == "posteriors" else 1
+    return sweeps * 2.0 * n_trans + emission
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+class TorchBaseline:
+    """Plain per-time-step torch HMM2 recursions on dense (B, N, N, N) tensors."""
+
+    def __init__(self, model: BenchModel, x: np.ndarray, lengths: np.ndarray, device: str):
+        f32 = dict(dtype=torch.float32, device=device)
+        with np.errstate(divide="ignore"):
+            self.ls = torch.tensor(np.log(model.start), **f32)
+            self.l1 = torch.tensor(np.log(model.trans1), **f32)
+            self.l2 = torch.tensor(np.log(model.trans2), **f32)
+        self.p0 = torch.tensor(model.start, **f32)
+        self.p1 = torch.tensor(model.trans1, **f32)
+        self.p2 = torch.tensor(model.trans2, **f32)
+        u, const = _precision_factor(model.means, model.covs)
+        self.u = torch.tensor(u, **f32)
+        self.mu_u = torch.tensor(np.einsum("nd,nde->ne", model.means, u), **f32)
+        self.const = torch.tensor(const, **f32)
+        self.x = torch.tensor(x, **f32)
+        self.lengths = torch.tensor(lengths, dtype=torch.long, device=device)
+        self.equal = bool(np.all(lengths == x.shape[1]))
+        self.device = device
+
+    def emission(self) -> torch.Tensor:
+        y = torch.einsum("btd,nde->btne", self.x, self.u) - self.mu_u
+        return self.const - 0.5 * (y * y).sum(-1)  # (B, T, N)
+
+    def forward_log(self) -> torch.Tensor:
+        lo = self.emission()
+        B, T, N = lo.shape
+        a1 = self.ls + lo[:, 0]
+        ll1 = torch.logsumexp(a1, -1)
+        if T == 1:
+            return ll1
+        alpha = a1[:, :, None] + self.l1 + lo[:, 1, None, :]
+        lens = self.lengths
+        for t in range(2, T):
+            new = torch.logsumexp(alpha.unsqueeze(-1) + self.l2, dim=1) + lo[:, t, None, :]
+            alpha = new if self.equal else torch.where((t < lens)[:, None, None], new, alpha)
+        ll = torch.logsumexp(alpha.flatten(1), -1)
+        return ll if self.equal else torch.where(lens == 1, ll1, ll)
+
+    def forward_scaled(self) -> torch.Tensor:
+        lo = self.emission()
+        B, T, N = lo.shape
+        m = lo.amax(-1, keepdim=True)
+        ob = torch.exp(lo - m)
+        valid = (torch.arange(T, device=lo.device)[None] < self.lengths[:, None])
+        logc = (m[..., 0] * valid).sum(-1)
+        a = self.p0 * ob[:, 0]
+        s = a.sum(-1)
+        logc = logc + torch.log(s)
+        if T == 1:
+            return logc
+        alpha = (a / s[:, None])[:, :, None] * self.p1 * ob[:, 1, None, :]
+        for t in range(2, T + 1):
+            # normalise the chart of frame t-1, then step to frame t
+            s = alpha.sum((1, 2))
+            ok = valid[:, t - 1]
+            logc = logc + torch.where(ok, torch.log(s), torch.zeros_like(s))
+            alpha = alpha / s[:, None, None]
+            if t == T:
+                break
+            new = torch.einsum("bij,ijk->bjk", alpha, self.p2) * ob[:, t, None, :]
+            alpha = new if self.equal else torch.where(valid[:, t, None, None], new, alpha)
+        return logc
+
+    def viterbi(self) -> torch.Tensor:
+        if not self.equal:
+            raise NotImplementedError("baseline Viterbi needs equal lengths")
+        lo = self.emission()
+        B, T, N = lo.shape
+        d1 = self.ls + lo[:, 0]
+        if T == 1:
+            return d1.argmax(-1)[:, None]
+        delta = d1[:, :, None] + self.l1 + lo[:, 1, None, :]
+        backs = []
+        for t in range(2, T):
+            v, arg = (delta.unsqueeze(-1) + self.l2).max(dim=1)  # over i -> (B, j, k)
+            delta = v + lo[:, t, None, :]
+            backs.append(arg)
+        flat = delta.flatten(1).argmax(-1)
+        j, k = flat // N, flat % N
+        states = torch.empty(B, T, dtype=torch.long, device=lo.device)
+        states[:, T - 1], states[:, T - 2] = k, j
+        ar = torch.arange(B, device=lo.device)
+        for t in range(T - 1, 1, -1):
+            i = backs[t - 2][ar, j, k]
+            states[:, t - 2] = i
+            j, k = i, j
+        return states
+
+
+# ----------------------------------------------------------------------------- hmm2torch
+
+
+class Hmm2torchRunner:
+    """hmm2torch through its public model API, with optional backend / method options.
+
+    Options that the API at hand does not take are reported as n/a (with the reason).
+    """
+
+    def __init__(self, model: BenchModel, x: np.ndarray, lengths: np.ndarray, device: str):
+        import hmm2torch
+
+        f32 = dict(dtype=torch.float32)
+        n, d = model.n_states, model.dim
+        em = hmm2torch.GaussianMixture.from_params(
+            torch.ones(n, 1, **f32), torch.tensor(model.means[:, None], **f32),
+            torch.tensor(model.covs[:, None], **f32))
+        hm = hmm2torch.HMM2.from_params(torch.tensor(model.start, **f32),
+                                        torch.tensor(model.trans1, **f32),
+                                        torch.tensor(model.trans2, **f32), em, end="free")
+        self.model = hm.to(device)
+        self.model.eval()
+        self.x = torch.tensor(x, **f32).to(device)
+        self.lengths = torch.tensor(lengths, dtype=torch.long).to(device)
+
+    def _call(self, name: str, **opts):
+        fn = getattr(self.model, name)
+        try:
+            sig = inspect.signature(fn)
+            params = sig.parameters
+            var_kw = any(p.kind is p.VAR_KEYWORD for p in params.values())
+        except (TypeError, ValueError):
+            params, var_kw = {}, True
+        for k in opts:
+            if k not in params and not var_kw:
+                raise NotImplementedError(f"{name}() takes no {k}=")
+        with torch.no_grad():
+            return fn(self.x, self.lengths, **opts)
+
+    def op(self, op: str, **opts):
+        if op == "forward":
+            return lambda: self._call("log_likelihood", **opts)
+        if op == "posteriors":
+            opts = {k: v for k, v in opts.items() if k != "method"}
+            return lambda: self._call("posteriors", **opts)
+        if op == "viterbi":
+            opts = {k: v for k, v in opts.items() if k != "method"}
+            return lambda: self._call("viterbi", **opts)
+        raise ValueError(op)
+
+
+def hmm2torch_variants(device: str):
+    """(label, options per op, ops) of the hmm2torch rows."""
+    if device.startswith("cuda"):
+        return [("hmm2torch [cuda]", {}, OPS)]
+    return [
+        ("hmm2torch (default)", {}, OPS),
+        ("hmm2torch numba log", {"backend": "numba", "method": "log"}, OPS),
+        ("hmm2torch numba scaled", {"backend": "numba", "method": "scaled"}, ("forward",)),
+        ("hmm2torch torch log", {"backend": "torch", "method": "log"}, OPS),
+        ("hmm2torch torch scaled", {"backend": "torch", "method": "scaled"}, ("forward",)),
+    ]
+
+
+def hmm2torch_import_error():
+    try:
+        import hmm2torch
+        hmm2torch.HMM2, hmm2torch.GaussianMixture  # noqa: B018
+    except Exception as e:  # the core may not be there yet
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+# ----------------------------------------------------------------------------- results
+
+
+class Row:
+    def __init__(self, label: str, kind: str, n_trans: int, subset: int | None = None):
+        self.label, self.kind, self.n_trans, self.subset = label, kind, n_trans, subset
+        self.rate = {}  # op -> frames/s or None
+        self.note = {}  # op -> reason for n/a
+        self.check = ""
+
+
+def fmt_rate(r):
+    if r is None:
+        return "n/a"
+    for unit, s in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+        if r >= s:
+            return f"{r / s:.3g}{unit}"
+    return f"{r:.3g}"
+
+
+def fmt_x(r):
+    return "n/a" if r is None or not math.isfinite(r) else f"{r:.2f}x"
+
+
+def _ll_array(out):
+    """Per-sequence log-likelihoods from a forward result (tensor / array / NamedTuple)."""
+    if out is None:
+        return None
+    if hasattr(out, "log_lik"):
+        out = out.log_lik
+    if isinstance(out, torch.Tensor):
+        out = out.detach().cpu().double().numpy()
+    return np.asarray(out, dtype=np.float64).reshape(-1)
+
+
+def _states_array(out):
+    if out is None:
+        return None
+    if hasattr(out, "states"):
+        out = out.states
+    if isinstance(out, torch.Tensor):
+        out = out.detach().cpu().numpy()
+    return np.asarray(out)
+
+
+# ----------------------------------------------------------------------------- one case
+
+
+class Task:
+    """One timed operation: ``fn`` is called once to warm up, then once per round."""
+
+    def __init__(self, row: Row, op: str, fn, frames: int, device: str = "cpu", after=None):
+        self.row, self.op, self.fn, self.frames, self.device = row, op, fn, frames, device
+        self.after = after  # called with the warm-up output (checks)
+        self.times = []
+        self.ok = False
+
+    def warm_up(self):
+        try:
+            t0 = time.perf_counter()
+            out = self.fn()
+            _sync(self.device)
+            self.warm_s = time.perf_counter() - t0
+            self.ok = True
+        except Exception as e:
+            self.row.rate[self.op] = None
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            self.row.note[self.op] = f"{type(e).__name__}: {msg}"[:160]
+            return
+        if self.after is not None:
+            try:
+                self.after(out)
+            except Exception as e:  # a failed check must not hide the timing
+                self.row.check += f" check failed: {type(e).__name__}"
+
+    def time_once(self, budget_s: float = float("inf")):
+        """Time one call, unless this task already used ``budget_s`` (keeps >= 1 call)."""
+        if not self.ok or (self.times and sum(self.times) >= budget_s):
+            return
+        t0 = time.perf_counter()
+        self.fn()
+        _sync(self.device)
+        self.times.append(time.perf_counter() - t0)
+
+    def finish(self, stat: str):
+        if self.ok and self.times:
+            t = min(self.times) if stat == "min" else statistics.median(self.times)
+            self.row.rate[self.op] = self.frames / t
+
+
+def run_case(size, structure, args, log):
+    n, d, t_len, batch = size
+    if args.quick:
+        batch = max(8, batch // 8)
+    repeats = 1 if args.quick else args.repeats
+    model = random_hmm2(n, d, structure, seed=args.seed)
+    x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1,
+                           mixed_lengths=args.mixed_lengths)
+    exp: PairExpansion = expand_model(model)
+    n_tri = model.n_triples()
+    frames = int(lengths.sum())
+    name = f"N{n}_D{d}_T{t_len}_B{batch}_{structure}"
+    info = dict(name=name, n=n, d=d, t=t_len, b=batch, structure=structure,
+                n_triples=n_tri, s=exp.n_states, nnz=exp.nnz, rows=[])
+    log(f"\n=== {name}: triples={n_tri}, expanded states={exp.n_states}, nnz={exp.nnz}")
+    t_case = time.perf_counter()
+    load0 = _loadavg()
+
+    # float64 reference on the first few sequences (checks only)
+    n_ref = min(4, batch)
+    ref = reference_log_likelihoods(model, x[:n_ref], lengths[:n_ref], exp)
+    base = {}  # CPU torch baseline outputs, filled by the first tasks' warm-ups
+
+    def check_ll(row, n_seq):
+        def after(out):
+            ll = _ll_array(out)
+            if ll.size == 1 and n_seq > 1:  # a total over n_seq sequences (hmmlearn)
+                if "ll" in base:
+                    row.check = (f"Δll/seq {abs(ll[0] - base['ll'][:n_seq].sum()) / n_seq:.1e}"
+                                 + row.check)
+                return
+            row.check = f"Δll {np.max(np.abs(ll[:n_ref] - ref)):.1e}" + row.check
+        return after
+
+    def check_vit(row, n_seq, to_hmm2=None):
+        def after(out):
+            st = _states_array(out)
+            if "states" not in base:
+                return
+            st = st.reshape(n_seq, -1) if st.ndim == 1 else st[:n_seq]
+            if to_hmm2 is not None:
+                st = to_hmm2(st)
+            agree = float(np.mean(st[:, :t_len] == base["states"][:n_seq]))
+            row.check += f"; vit {100 * agree:.1f}%"
+        return after
+
+    def keep(key, then=None):
+        def after(out):
+            base[key] = _ll_array(out) if key == "ll" else _states_array(out)
+            if then is not None:
+                then(out)
+        return after
+
+    devices = ["cpu"]
+    if args.device.startswith("cuda"):
+        if torch.cuda.is_available():
+            devices.append(args.device)
+        else:
+            log("  (cuda requested but not available: GPU rows omitted)")
+
+    tasks = []
+    keepalive = []
+
+    # --- torch baselines (HMM2 directly)
+    for dev in devices:
+        tag = "" if dev == "cpu" else f" [{dev}]"
+        bl = TorchBaseline(model, x, lengths, dev)
+        keepalive.append(bl)
+        row = Row(f"torch per-step logsumexp{tag}", "baseline", n_tri)
+        row.rate["posteriors"], row.note["posteriors"] = None, "not implemented (baseline)"
+        info["rows"].append(row)
+        cl, cv = check_ll(row, batch), check_vit(row, batch)
+        tasks.append(Task(row, "forward", bl.forward_log, frames, dev,
+                          keep("ll", cl) if dev == "cpu" else cl))
+        tasks.append(Task(row, "viterbi", bl.viterbi, frames, dev,
+                          keep("states", cv) if dev == "cpu" else cv))
+        row = Row(f"torch per-step einsum scaled{tag}", "baseline", n_tri)
+        row.rate["posteriors"] = row.rate["viterbi"] = None
+        info["rows"].append(row)
+        tasks.append(Task(row, "forward", bl.forward_scaled, frames, dev, check_ll(row, batch)))
+
+    # --- hmm2torch
+    err = hmm2torch_import_error()
+    if err is not None or args.skip_hmm2torch:
+        row = Row("hmm2torch", "hmm2torch", n_tri)
+        for op in OPS:
+            row.rate[op], row.note[op] = None, err or "skipped"
+        info["rows"].append(row)
+        log(f"  hmm2torch n/a: {err or 'skipped'}")
+    else:
+        for dev in devices:
+            try:
+                runner = Hmm2torchRunner(model, x, lengths, dev)
+                keepalive.append(runner)
+            except Exception as e:
+                row = Row("hmm2torch" + ("" if dev == "cpu" else f" [{dev}]"), "hmm2torch", n_tri)
+                for op in OPS:
+                    row.rate[op] = None
+                    row.note[op] = f"from_params failed: {type(e).__name__}: {e}"[:160]
+                info["rows"].append(row)
+                log(f"  hmm2torch setup failed: {e!r}")
+                if args.verbose:
+                    traceback.print_exc()
+                continue
+            for label, opts, ops in hmm2torch_variants(dev):
+                row = Row(label, "hmm2torch", n_tri)
+                info["rows"].append(row)
+                for op in OPS:
+                    if op not in ops:
+                        row.rate[op] = None
+                        continue
+                    after = (check_ll(row, batch) if op == "forward" else
+                             check_vit(row, batch) if op == "viterbi" else None)
+                    tasks.append(Task(row, op, runner.op(op, **opts), frames, dev, after))
+
+    # --- peers (CPU, on the pair expansion)
+    if not args.skip_peers:
+        for key, make in PEERS.items():
+            if args.peers and key not in args.peers:
+                continue
+            why = peer_available(key)
+            peer = make()
+            n_seq = batch
+            if not peer.batched:
+                n_seq = min(batch, args.peer_subset if not args.quick else min(8, batch))
+            row = Row(peer.name, "peer", exp.nnz, subset=n_seq if n_seq < batch else None)
+            info["rows"].append(row)
+            if why is not None:
+                for op in OPS:
+                    row.rate[op], row.note[op] = None, f"not installed ({why})"[:160]
+                log(f"  {peer.name}: n/a ({why})")
+                continue
+            try:
+                peer.prepare(model, exp, x[:n_seq], lengths[:n_seq])
+            except Exception as e:
+                for op in OPS:
+                    row.rate[op], row.note[op] = None, f"{type(e).__name__}: {e}"[:160]
+                log(f"  {peer.name}: prepare failed: {e!r}")
+                continue
+            keepalive.append(peer)
+            pf = int(lengths[:n_seq].sum())
+            tasks.append(Task(row, "forward", peer.forward, pf, after=check_ll(row, n_seq)))
+            tasks.append(Task(row, "posteriors", peer.posteriors, pf))
+            tasks.append(Task(row, "viterbi", peer.viterbi, pf,
+                              after=check_vit(row, n_seq, exp.to_hmm2_states)))
+
+    # warm-up (compilation, caches, checks), then round-robin timing so that machine
+    # noise spreads over all implementations instead of hitting one of them
+    for task in tasks:
+        task.warm_up()
+    log(f"  warm-up done ({time.perf_counter() - t_case:.0f} s); timing {repeats} round(s)")
+    for _ in range(repeats):
+        for task in tasks:
+            task.time_once(args.task_budget)
+    for task in tasks:
+        task.finish(args.stat)
+    for row in info["rows"]:
+        log(f"  {row.label:32s} " + "  ".join(f"{op}={fmt_rate(row.rate.get(op)):>6s}"
+                                              for op in OPS)
+            + (f"  (on {row.subset} of {batch} sequences)" if row.subset else ""))
+    short = [f"{t.row.label} {t.op} {len(t.times)}" for t in tasks
+             if t.ok and len(t.times) < repeats]
+    if short:
+        log("  fewer rounds (task budget): " + ", ".join(short))
+    info["load"] = (load0, _loadavg())
+    info["short"] = short
+    log(f"  case done in {time.perf_counter() - t_case:.0f} s; "
+        f"load average {load0:.1f} -> {info['load'][1]:.1f}")
+    del keepalive
+    return info
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def case_table(info, peak_cpu, peak_gpu=None):
+    n, d = info["n"], info["d"]
+    lines = []
+    lines.append(f"### N={n} D={d} T={info['t']} B={info['b']}, {info['structure']}")
+    lines.append("")
+    lines.append(f"HMM2 allowed triples K={info['n_triples']}; pair expansion: "
+                 f"{info['s']} states, nnz={info['nnz']}. Rates in (sequences x frames)/s. "
+                 f"1-min load average {info['load'][0]:.1f} -> {info['load'][1]:.1f}"
+                 + (f"; fewer timed rounds (task budget): {', '.join(info['short'])}"
+                    if info["short"] else "") + ".")
+    lines.append("")
+    short = {"forward": "fwd", "posteriors": "post", "viterbi": "vit"}
+    hdr = (["implementation"] + list(OPS) + [f"GFLOP/s {short[op]}" for op in OPS]
+           + ["check"])
+    lines.append("| " + " | ".join(hdr) + " |")
+    lines.append("|" + "|".join(["---"] + ["---:"] * (2 * len(OPS)) + ["---"]) + "|")
+    notes = []
+    for row in info["rows"]:
+        cells = [row.label + (f" (subset {row.subset})" if row.subset else "")]
+        for op in OPS:
+            r = row.rate.get(op)
+            c = fmt_rate(r)
+            if r is None and op in row.note:
+                notes.append((row.label, op, row.note[op]))
+                c = "n/a*"
+            cells.append(c)
+        for op in OPS:
+            r = row.rate.get(op)
+            if r is None:
+                cells.append("n/a")
+            else:
+                g = r * flops_per_frame(op, row.n_trans, n, d) / 1e9
+                peak = peak_gpu if "[cuda" in row.label and peak_gpu else peak_cpu
+                cells.append(f"{g:.2f} ({100 * g / peak:.2f}%)")
+        cells.append(row.check)
+        lines.append("| " + " | ".join(cells) + " |")
+
+    def best(kind, op, cuda=False):
+        rs = [r.rate.get(op) for r in info["rows"] if r.kind == kind
+              and (("[cuda" in r.label) == cuda) and r.rate.get(op) is not None]
+        return max(rs) if rs else None
+
+    def get(label, op):
+        for r in info["rows"]:
+            if r.label == label:
+                return r.rate.get(op)
+        return None
+
+    summary = []
+    for label in ("hmm2torch (default)", "hmm2torch [cuda]"):
+        if any(r.label == label for r in info["rows"]):
+            vals = []
+            for op in OPS:
+                h, p = get(label, op), best("peer", op)
+                vals.append(fmt_x(h / p) if h is not None and p else "n/a")
+            summary.append(f"| {label} / best peer | " + " | ".join(vals) + " |")
+    vals = []
+    for op in OPS:
+        h, p = best("hmm2torch", op), best("peer", op)
+        vals.append(fmt_x(h / p) if h is not None and p else "n/a")
+    summary.append("| best hmm2torch (CPU) / best peer | " + " | ".join(vals) + " |")
+    vals = []
+    for op in OPS:
+        h, p = best("hmm2torch", op), best("baseline", op)
+        vals.append(fmt_x(h / p) if h is not None and p else "n/a")
+    summary.append("| best hmm2torch (CPU) / best torch baseline | " + " | ".join(vals) + " |")
+    lines.append("")
+    lines.append("| ratio | " + " | ".join(OPS) + " |")
+    lines.append("|---|" + "---:|" * len(OPS))
+    lines.extend(summary)
+    lines.append("")
+    # log / scaled ratio of the forward (time(log) / time(scaled))
+    ls = []
+    for lg, sc in (("hmm2torch numba log", "hmm2torch numba scaled"),
+                   ("hmm2torch torch log", "hmm2torch torch scaled"),
+                   ("hmmlearn (log)", "hmmlearn (scaling)"),
+                   ("torch per-step logsumexp", "torch per-step einsum scaled")):
+        a, b = get(lg, "forward"), get(sc, "forward")
+        if a and b:
+            ls.append(f"{lg.split(' log')[0].split(' (log')[0]}: {b / a:.2f}")
+    if ls:
+        lines.append("forward log-space / scaled time ratio: " + "; ".join(ls))
+        lines.append("")
+    if notes:
+        grouped = {}
+        for label, op, note in notes:
+            grouped.setdefault((label, note), []).append(op)
+        lines.append("n/a*: " + "; ".join(f"{label} {'/'.join(ops)}: {note}"
+                                          for (label, note), ops in grouped.items()))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:i] (peers stay on CPU)")
+    p.add_argument("--quick", action="store_true", help="B/8, 1 repeat: a smoke check")
+    p.add_argument("--cases", default="",
+                   help="comma list of substrings of case names, e.g. 'N3,ergodic' "
+                        "(names look like N5_D8_T200_B256_left_right)")
+    p.add_argument("--skip-peers", action="store_true")
+    p.add_argument("--skip-hmm2torch", action="store_true")
+    p.add_argument("--peers", default="", help="comma list of " + ",".join(PEERS))
+    p.add_argument("--repeats", type=int, default=5, help="timed rounds per case")
+    p.add_argument("--stat", choices=("median", "min"), default="median",
+                   help="statistic over the timed rounds")
+    p.add_argument("--task-budget", type=float, default=12.0,
+                   help="seconds of timed calls per operation and case; slower operations "
+                        "get fewer rounds (at least one)")
+    p.add_argument("--peer-subset", type=int, default=32,
+                   help="sequences timed for unbatched peers (hmmlearn loops per sequence)")
+    p.add_argument("--mixed-lengths", action="store_true",
+                   help="lengths uniform in [T/2, T] (pomegranate/dynamax then n/a)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch.set_num_threads (0: leave as is)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
+    p.add_argument("--verbose", action="store_true")
+    args = p.parse_args(argv)
+    args.peers = [s for s in args.peers.split(",") if s]
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+
+    def log(msg):
+        print(msg, flush=True)
+
+    filters = [s for s in args.cases.split(",") if s]
+    cases = []
+    for size in SIZES:
+        for st in STRUCTURES:
+            n, d, t, b = size
+            nm = f"N{n}_D{d}_T{t}_B{b}_{st}"
+            if not filters or any(f in nm for f in filters):
+                cases.append((size, st))
+    if not cases:
+        p.error(f"--cases {args.cases!r} matches none")
+
+    t_start = time.perf_counter()
+    peak_cpu = matmul_gflops("cpu")
+    peak_gpu = None
+    if args.device.startswith("cuda") and torch.cuda.is_available():
+        peak_gpu = matmul_gflops(args.device)
+    versions = [f"torch {torch.__version__}", f"numpy {np.__version__}"]
+    for mod in ("numba", "hmmlearn", "pomegranate", "jax", "dynamax"):
+        try:
+            m = __import__(mod)
+            versions.append(f"{mod} {getattr(m, '__version__', '?')}")
+        except Exception:
+            versions.append(f"{mod} n/a")
+    header = [
+        "# hmm2torch inference benchmark",
+        "",
+        f"{datetime.datetime.now().isoformat(timespec='seconds')}, {platform.platform()}, "
+        f"python {platform.python_version()}, {os.cpu_count()} CPUs, "
+        f"torch threads {torch.get_num_threads()}"
+        + (f", OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}"
+           if "OPENBLAS_CORETYPE" in os.environ else ""),
+        "",
+        ", ".join(versions),
+        "",
+        f"float32 matmul 2048x2048 (torch.mm): CPU {peak_cpu:.1f} GFLOP/s"
+        + (f", {args.device} {peak_gpu:.0f} GFLOP/s" if peak_gpu else "")
+        + (f" (--device {args.device} requested, CUDA not available: no GPU rows)"
+           if args.device.startswith("cuda") and not peak_gpu else ""),
+        "",
+        f"{args.stat.capitalize()} of {1 if args.quick else args.repeats} timed calls after "
+        "a warm-up call (compilation excluded; calls of all implementations interleaved "
+        "round-robin within a case), float32 inputs, all lengths = T, end='free'. "
+        "Peers run on the pair-expanded first-order HMM restricted to reachable pairs, "
+        "on CPU, evaluating the N Gaussians once per frame; hmmlearn loops over sequences, "
+        f"so it is timed on the first {args.peer_subset if not args.quick else 8} sequences "
+        "and its rate is scaled to (sequences x frames)/s. pomegranate posteriors run in "
+        "chunks of sequences (its forward_backward builds a (B, T-1, S, S) tensor). "
+        "GFLOP/s count useful work: per frame 2 per allowed transition (HMM2 triples for "
+        "hmm2torch and the baselines, nnz of the expanded matrix for peers; posteriors "
+        "twice) + 2 D^2 N for the emissions; % of the matmul peak in parentheses. "
+        "check: max |Δ log-lik| vs a float64 reference on the first sequences (hmmlearn: "
+        "per-sequence difference of its total vs the torch baseline) and Viterbi frame "
+        "agreement with the torch baseline.",
+        "",
+    ]
+    for line in header:
+        log(line)
+
+    tables = []
+    for size, st in cases:
+        info = run_case(size, st, args, log)
+        tables.append(case_table(info, peak_cpu, peak_gpu))
+        log("")
+        log(tables[-1])
+    total = time.perf_counter() - t_start
+    footer = f"Total benchmark time {total:.0f} s."
+    log(footer)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(header) + "\n" + "\n\n".join(tables) + "\n\n" + footer + "\n")
+    log(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
