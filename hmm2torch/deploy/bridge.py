@@ -1,0 +1,404 @@
+"""The recogniser contract of the deployment code, its checkpoint, and bridges to it.
+
+A recogniser is a fitted ``FeaturePipeline`` + one decoding ``HMM2`` (usually a sparse
+composite of feature models) + ``state_labels`` (the feature label of every network state) +
+``label_names``. :func:`compose` chains left-right feature models (``end="exit"``) into such a
+network through a label grammar; :func:`train_recogniser` is a small stand-in trainer (one
+left-right model per label, bigram grammar) until ``hmm2torch.recognition`` provides the
+experiments' recognisers; :func:`as_recogniser` accepts either.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import torch
+from torch import Tensor
+
+from ..emissions import GaussianMixture
+from ..features import FeaturePipeline
+from ..model import HMM2
+from ..topology import Topology
+
+CHECKPOINT_FORMAT = "hmm2torch-recogniser"
+CHECKPOINT_VERSION = 1
+
+
+def _atomic_save(obj: Any, path: str) -> None:
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=d)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+# ----------------------------------------------------------------------------------------
+# network (de)serialisation that reproduces the parameters bit for bit
+
+
+def network_spec(model: HMM2) -> dict[str, Any]:
+    em = model.emission
+    if not isinstance(em, GaussianMixture):
+        raise ValueError(f"network: only GaussianMixture emissions are supported, got {type(em).__name__}")
+    s = model.structure
+    if s.dense:
+        N = model.n_states
+        idx = model.trans2_mask.nonzero().reshape(-1)
+        triples = torch.stack([idx // (N * N), (idx // N) % N, idx % N], 1)
+    else:
+        triples = s.triples.clone()
+    return {"n_states": model.n_states, "end": model.end, "sparse": not s.dense, "triples": triples.cpu(),
+            "start_mask": model.start_mask.cpu(), "trans1_mask": model.trans1_mask.cpu(),
+            "final_mask": model.final_mask.cpu(),
+            "emission": {"n_components": em.n_components, "n_features": em.n_features,
+                         "covariance_type": em.covariance_type, "dtype": str(em.dtype).replace("torch.", "")},
+            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
+
+
+def network_from_spec(spec: dict[str, Any]) -> HMM2:
+    e = spec["emission"]
+    N = int(spec["n_states"])
+    em = GaussianMixture(N, int(e["n_components"]), int(e["n_features"]), e["covariance_type"],
+                         dtype=getattr(torch, e["dtype"]))
+    topo = Topology.from_masks(spec["start_mask"], spec["trans1_mask"], None, spec["final_mask"])
+    model = HMM2(N, em, topology=topo, end=spec["end"], sparse=bool(spec["sparse"]), triples=spec["triples"])
+    model.load_state_dict(spec["state_dict"])
+    return model
+
+
+# ----------------------------------------------------------------------------------------
+# the recogniser
+
+
+@dataclass
+class Recogniser:
+    """pipeline: fitted FeaturePipeline (bound to the input sensors); network: the decoding
+    HMM2; state_labels (N,): label index of every network state; label_names: the labels;
+    sensors: input sensor specs (``SensorSpec`` or dicts with name/unit); frame_period in s;
+    frame_spacing in m (nominal distance per frame, for latency in metres)."""
+
+    pipeline: FeaturePipeline
+    network: HMM2
+    state_labels: Tensor
+    label_names: list[str]
+    sensors: list[Any] = field(default_factory=list)
+    frame_period: float | None = None
+    frame_spacing: float | None = None
+    track: str | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.network, HMM2):
+            raise ValueError(f"network: expected an HMM2, got {type(self.network).__name__}")
+        if not isinstance(self.pipeline, FeaturePipeline):
+            raise ValueError(f"pipeline: expected a FeaturePipeline, got {type(self.pipeline).__name__}")
+        sl = self.state_labels
+        if isinstance(sl, (list, tuple)) and sl and isinstance(sl[0], str):
+            unknown = sorted(set(sl) - set(self.label_names))
+            if unknown:
+                raise ValueError(f"state_labels: labels {unknown} are not in label_names")
+            sl = [self.label_names.index(s) for s in sl]
+        self.state_labels = torch.as_tensor(sl, dtype=torch.long).reshape(-1)
+        if self.state_labels.numel() != self.network.n_states:
+            raise ValueError(f"state_labels: expected {self.network.n_states} entries, got "
+                             f"{self.state_labels.numel()}")
+        if bool(((self.state_labels < 0) | (self.state_labels >= len(self.label_names))).any()):
+            raise ValueError(f"state_labels: indices must lie in [0, {len(self.label_names)})")
+        self.label_names = [str(n) for n in self.label_names]
+        self.sensors = [s if isinstance(s, dict) else dataclasses.asdict(s) for s in self.sensors]
+        if not self.sensors:
+            self.sensors = [{"name": n, "unit": ""} for n in self.pipeline.input_names]
+        if self.pipeline.input_names and [s["name"] for s in self.sensors] != list(self.pipeline.input_names):
+            raise ValueError("sensors: names differ from the pipeline's bound inputs "
+                             f"{self.pipeline.input_names}")
+        out = len(self.pipeline.output_names) if self.pipeline.output_names else None
+        if out is not None and out != self.network.emission.n_features:
+            raise ValueError(f"network: emission has {self.network.emission.n_features} features, "
+                             f"the pipeline outputs {out}")
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.sensors)
+
+    # -------------------------------------------------------------- eager reference
+    @torch.no_grad()
+    def features(self, frames) -> Tensor:
+        x = torch.as_tensor(frames, dtype=torch.float32)
+        if x.dim() != 2 or x.shape[1] != self.n_inputs:
+            raise ValueError(f"frames: expected shape (T, {self.n_inputs}), got {tuple(x.shape)}")
+        return self.pipeline(x)
+
+    @torch.no_grad()
+    def decode(self, frames) -> tuple[Tensor, Tensor, Tensor]:
+        """Eager offline decode (``HMM2.viterbi``): labels (T,), states (T,), log_prob ()."""
+        vit = self.network.viterbi(self.features(frames)[None].to(self.network.dtype))
+        states = vit.states[0]
+        labels = torch.where(states >= 0, self.state_labels[states.clamp(min=0)], torch.full_like(states, -1))
+        return labels, states, vit.log_prob[0]
+
+    def segments(self, frames) -> list[tuple[str, int, int]]:
+        from .streaming import segments_of
+        labels = self.decode(frames)[0]
+        return [(self.label_names[int(l)] if l >= 0 else "<none>", int(s), int(e))
+                for l, s, e in segments_of(labels).tolist()]
+
+    def decoder(self, max_lag: int = 100):
+        """An eager :class:`StreamingDecoder` of this recogniser."""
+        from .streaming import StreamingDecoder, emission_tables, network_tables
+        return StreamingDecoder(copy.deepcopy(self.pipeline), emission_tables(self.network.emission),
+                                network_tables(self.network, self.state_labels), self.label_names,
+                                self.n_inputs, max_lag=max_lag)
+
+    # -------------------------------------------------------------- checkpoint
+    def state(self) -> dict[str, Any]:
+        return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
+                "pipeline": {"config": self.pipeline.config(), "state_dict": self.pipeline.state_dict()},
+                "network": network_spec(self.network), "state_labels": self.state_labels.tolist(),
+                "label_names": list(self.label_names), "sensors": self.sensors,
+                "frame_period": self.frame_period, "frame_spacing": self.frame_spacing,
+                "track": self.track, "meta": dict(self.meta)}
+
+    def save(self, path: str) -> str:
+        """Write the checkpoint atomically (temp file + os.replace)."""
+        _atomic_save(self.state(), str(path))
+        return str(path)
+
+    @classmethod
+    def from_state(cls, st: dict[str, Any], source: str = "<state>") -> "Recogniser":
+        if not isinstance(st, dict) or st.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{source}: not a {CHECKPOINT_FORMAT} checkpoint")
+        if st.get("format_version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{source}: checkpoint format version {st.get('format_version')!r}, "
+                             f"this code reads version {CHECKPOINT_VERSION}")
+        try:
+            pipe = FeaturePipeline.from_state_dict(st["pipeline"]["state_dict"])
+            net = network_from_spec(st["network"])
+            return cls(pipe, net, st["state_labels"], st["label_names"], st["sensors"],
+                       st.get("frame_period"), st.get("frame_spacing"), st.get("track"), st.get("meta", {}))
+        except (KeyError, RuntimeError, TypeError) as e:
+            raise ValueError(f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})") from e
+
+    @classmethod
+    def load(cls, path: str) -> "Recogniser":
+        path = str(path)
+        if not os.path.isfile(path):
+            raise ValueError(f"checkpoint: no file {path!r}")
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - any unpickling failure is a corrupt file
+            raise ValueError(f"{path}: cannot read the checkpoint ({type(e).__name__}: {e})") from e
+        return cls.from_state(st, path)
+
+
+def as_recogniser(obj: Any) -> Recogniser:
+    """A :class:`Recogniser` from itself, a checkpoint path, or any object that has a pipeline
+    (``pipeline``/``features``), a decoding HMM2 (``network``/``hmm``/``model``),
+    ``state_labels`` and ``label_names``/``labels`` (the recognition package's recogniser)."""
+    if isinstance(obj, Recogniser):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return Recogniser.load(str(obj))
+
+    def pick(*names):
+        for n in names:
+            v = getattr(obj, n, None)
+            if v is not None and not callable(v) or isinstance(v, torch.nn.Module):
+                return v
+        return None
+    pipe = pick("pipeline", "feature_pipeline", "features")
+    net = pick("network", "hmm", "model", "decoding_model")
+    sl = pick("state_labels", "state_label")
+    names = pick("label_names", "labels")
+    if pipe is None or net is None or sl is None or names is None:
+        raise ValueError(f"recogniser: {type(obj).__name__} has no pipeline / network / state_labels / "
+                         "label_names attributes")
+    sensors = pick("sensors") or []
+    return Recogniser(pipe, net, sl, list(names), list(sensors), pick("frame_period"),
+                      pick("frame_spacing"), pick("track"), dict(pick("meta") or {}))
+
+
+# ----------------------------------------------------------------------------------------
+# composite network
+
+
+def _dense(model: HMM2):
+    d = torch.float64
+    return (model.start_probs.to(d), model.trans1.to(d), model.trans2.to(d), model.exit1.to(d),
+            model.exit2.to(d))
+
+
+def compose(models: Sequence[HMM2], transitions, initial=None, dtype: torch.dtype | None = None
+            ) -> tuple[HMM2, Tensor]:
+    """Chain feature models (each ``end="exit"``) into one sparse decoding HMM2 (``end="free"``).
+
+    transitions (L, L): P(next feature b | feature a ended) (rows sum to 1); initial (L,):
+    P(first feature) (default uniform). Leaving model a from pair (i, j) goes to the start of
+    b with exit2_a[i, j] * transitions[a, b] * start_b[k]. Returns (network, state_labels)."""
+    L = len(models)
+    if L == 0:
+        raise ValueError("models: need at least one feature model")
+    for m, mod in enumerate(models):
+        if not isinstance(mod, HMM2) or mod.end != "exit":
+            raise ValueError(f"models[{m}]: expected an HMM2 with end='exit'")
+    G = torch.as_tensor(transitions, dtype=torch.float64)
+    if tuple(G.shape) != (L, L) or bool((G < 0).any()) or bool(((G.sum(1) - 1).abs() > 1e-6).any()):
+        raise ValueError(f"transitions: expected an ({L}, {L}) row-stochastic matrix")
+    init = torch.full((L,), 1.0 / L, dtype=torch.float64) if initial is None else \
+        torch.as_tensor(initial, dtype=torch.float64)
+    if tuple(init.shape) != (L,) or abs(float(init.sum()) - 1) > 1e-6 or bool((init < 0).any()):
+        raise ValueError(f"initial: expected ({L},) probabilities summing to 1")
+    em0 = models[0].emission
+    for m, mod in enumerate(models):
+        e = mod.emission
+        if (e.n_components, e.n_features, e.covariance_type) != (em0.n_components, em0.n_features,
+                                                                 em0.covariance_type):
+            raise ValueError(f"models[{m}]: emission shape differs from models[0]")
+    ps = [_dense(m) for m in models]
+    sizes = [m.n_states for m in models]
+    off = [0]
+    for n in sizes:
+        off.append(off[-1] + n)
+    N = off[-1]
+    start = torch.zeros(N, dtype=torch.float64)
+    trans1 = torch.zeros(N, N, dtype=torch.float64)
+    tri: dict[tuple[int, int, int], float] = {}
+
+    def leave(a: int, w: float, rows_from: int, add) -> None:
+        # probability w of leaving model a, distributed over the next models' starts
+        for b in range(L):
+            if G[a, b] > 0:
+                for k in range(sizes[b]):
+                    v = w * float(G[a, b]) * float(ps[b][0][k])
+                    if v > 0:
+                        add(off[b] + k, v)
+
+    entered = set()
+    for a in range(L):
+        s_a, t1_a, t2_a, e1_a, e2_a = ps[a]
+        n, o = sizes[a], off[a]
+        start[o:o + n] = init[a] * s_a
+        for j in range(n):
+            trans1[o + j, o:o + n] = t1_a[j]
+            if e1_a[j] > 0:
+                def add1(k, v, j=j):
+                    trans1[o + j, k] += v
+                leave(a, float(e1_a[j]), j, add1)
+        for i in range(n):
+            for j in range(n):
+                row = t2_a[i, j]
+                for k in torch.nonzero(row > 0).reshape(-1).tolist():
+                    tri[(o + i, o + j, o + k)] = float(row[k])
+                if e2_a[i, j] > 0:
+                    def add2(k, v, i=i, j=j):
+                        tri[(o + i, o + j, k)] = tri.get((o + i, o + j, k), 0.0) + v
+                    leave(a, float(e2_a[i, j]), j, add2)
+    # pairs (last state of a, first state of b): continue with b's first-step transitions
+    for a in range(L):
+        e1_a, e2_a = ps[a][3], ps[a][4]
+        exits = [j for j in range(sizes[a]) if e1_a[j] > 0 or bool((e2_a[:, j] > 0).any())]
+        for b in range(L):
+            if G[a, b] <= 0:
+                continue
+            s_b, t1_b, _, e1_b, _ = ps[b]
+            for x in exits:
+                for j in torch.nonzero(s_b > 0).reshape(-1).tolist():
+                    key = (off[a] + x, off[b] + j)
+                    if key in entered:
+                        continue
+                    entered.add(key)
+                    for k in torch.nonzero(t1_b[j] > 0).reshape(-1).tolist():
+                        t = (key[0], key[1], off[b] + k)
+                        if t in tri:
+                            raise ValueError(f"transitions: feature {a} -> {b} re-enters pair {key}, which "
+                                             "is also a pair inside a model (use models with distinct "
+                                             "entry and exit states)")
+                        tri[t] = float(t1_b[j, k])
+                    if e1_b[j] > 0:
+                        def add3(k, v, key=key):
+                            t = (key[0], key[1], k)
+                            tri[t] = tri.get(t, 0.0) + v
+                        leave(b, float(e1_b[j]), j, add3)
+    triples = torch.tensor(sorted(tri), dtype=torch.long).reshape(-1, 3)
+    values = torch.tensor([tri[tuple(t)] for t in triples.tolist()], dtype=torch.float64)
+    dt = dtype or em0.dtype
+    em = GaussianMixture.from_params(
+        torch.cat([m.emission.weights.detach().double() for m in models]),
+        torch.cat([m.emission.means.detach().double() for m in models]),
+        torch.cat([m.emission.covariances.detach().double() for m in models]),
+        covariance_type=em0.covariance_type, dtype=dt)
+    net = HMM2.from_params(start, trans1, (triples, values), em, end="free", sparse=True, atol=1e-6)
+    labels = torch.cat([torch.full((n,), m, dtype=torch.long) for m, n in enumerate(sizes)])
+    return net, labels
+
+
+# ----------------------------------------------------------------------------------------
+# stand-in trainer
+
+
+def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: int = 4,
+                     n_components: int = 1, covariance_type: str = "diag", n_iter: int = 8,
+                     split: str = "train", frame_spacing: float | None = None,
+                     seed: int = 0) -> Recogniser:
+    """One left-right ``end="exit"`` HMM2 per label of ``track`` (trained by Baum-Welch on the
+    split's segments), chained by the bigram grammar of the training label sequences."""
+    from ..corpora import SegmentDataset, pad_collate
+    from ..training.build import build_emission, build_model
+
+    runs = corpus.split_runs(split)
+    pipeline.fit(runs)
+    labels = [l for l in corpus.label_sets[track]
+              if any(s.label == l for r in runs for s in r.tracks.get(track, []))]
+    L = len(labels)
+    counts = torch.full((L, L), 0.5, dtype=torch.float64) - 0.5 * torch.eye(L, dtype=torch.float64)
+    first = torch.full((L,), 0.5, dtype=torch.float64)
+    for r in runs:
+        seq = [labels.index(s.label) for s in r.tracks[track] if s.label in labels]
+        if seq:
+            first[seq[0]] += 1
+        for a, b in zip(seq[:-1], seq[1:]):
+            if a != b:
+                counts[a, b] += 1
+    G = counts / counts.sum(1, keepdim=True)
+    models = []
+    for c, lab in enumerate(labels):
+        ds = SegmentDataset(corpus, lab, track, split, pipeline, min_length=n_states)
+        batch = pad_collate([ds[i] for i in range(len(ds))])
+        em = build_emission(n_states, batch.x.shape[-1], n_components, covariance_type, "float64", seed + c)
+        model = build_model(em, n_states, "left_right", end="exit")
+        model.fit(batch.x.double(), batch.lengths, n_iter=n_iter, variance_floor=0.01, seed=seed + c)
+        models.append(model)
+    net, state_labels = compose(models, G, first / first.sum())
+    sensors = [dataclasses.asdict(s) for s in corpus.sensors]
+    return Recogniser(pipeline, net, state_labels, labels, sensors, corpus.frame_period, frame_spacing,
+                      track, {"corpus": corpus.name, "trainer": "hmm2torch.deploy.bridge.train_recogniser",
+                              "n_states": n_states, "n_iter": n_iter})
+
+
+def load_any_checkpoint(path: str) -> Recogniser:
+    """A recogniser from a checkpoint file: this package's format, or any torch-saved object /
+    dict the recognition package writes that :func:`as_recogniser` understands."""
+    path = str(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint: no file {path!r}")
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - maybe a pickled recogniser object
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"{path}: cannot read the checkpoint ({type(e).__name__}: {e})") from e
+    if isinstance(st, dict) and st.get("format") == CHECKPOINT_FORMAT:
+        return Recogniser.from_state(st, path)
+    try:
+        return as_recogniser(st)
+    except ValueError as e:
+        raise ValueError(f"{path}: not a recogniser checkpoint this code can read ({e})") from e

@@ -1,0 +1,443 @@
+"""Streaming Viterbi for a compiled decoding network, in scriptable torch ops.
+
+The decoding HMM2 is compiled into an *augmented pair network*: the P pairs of its
+``PairStructure`` keep their numbers, then come N start pairs ``(S, i)`` and one pre-start pair
+``(S, S)`` (a virtual state S before the first frame). With that, every frame is the same
+max-plus step: frame 0 enters ``(S, i)`` from ``(S, S)`` with ``log_start[i]``, frame 1 enters
+``(i, j)`` from ``(S, i)`` with ``log_trans1[i, j]``, later frames follow the triples; the end
+weight of a pair is ``log_end1[i]`` on ``(S, i)`` (1-frame runs) and ``log_end2[i, j]`` on real
+pairs. Each pair's predecessors are padded into a table ``pred (P', R)`` sorted by source pair,
+so ``max`` (first maximum wins) breaks ties exactly like the core's kernels (smallest source
+pair). Scores are float64 and the emission densities are computed like the core's fused CPU
+kernel (float64, rounded to the model's dtype), so paths equal ``HMM2.viterbi`` exactly.
+
+Online decoding is a *partial traceback*: an ancestor matrix ``anc (P', W)`` holds, for every
+pair alive at the newest frame, the pair its best path went through at each of the ``W``
+undecided frames. The leading frames on which every surviving path agrees are final (no later
+frame can change them) and are committed at once; a feature (a run of equal labels) is
+emitted when its last frame and the first frame after it are committed. If the paths have not
+merged after ``max_lag`` frames, the oldest frame is forced to the current best path and the
+paths that disagree with it are pruned (a fixed-lag decision; the only case where the online
+result can differ from offline decoding).
+"""
+from __future__ import annotations
+
+from typing import List, NamedTuple, Tuple
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+NEG_INF = float("-inf")
+
+
+# ----------------------------------------------------------------------------------------
+# compilation (plain Python, eager)
+
+
+def emission_tables(emission) -> dict:
+    """Per-component constants of a GaussianMixture, computed as the core's numba kernel does."""
+    cov = getattr(emission, "covariance_type", None)
+    if cov not in ("full", "diag", "spherical"):
+        raise ValueError(f"emission: only GaussianMixture emissions can be exported, got "
+                         f"{type(emission).__name__}")
+    N, M, D = emission.n_states, emission.n_components, emission.n_features
+    C = N * M
+    with torch.no_grad():
+        const = -0.5 * D * math.log(2 * math.pi)
+        log_w = emission.log_weights.double().reshape(C)
+        if cov == "full":
+            L = emission.scale_tril().double().reshape(C, D, D)
+            eye = torch.eye(D, dtype=torch.float64).expand_as(L)
+            U = torch.linalg.solve_triangular(L, eye, upper=False)
+            Umu = (U @ emission.means.double().reshape(C, D, 1)).squeeze(-1)
+            logdet = torch.diagonal(emission.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
+            W = U.reshape(C * D, D).transpose(0, 1).contiguous()         # (D, C*D)
+            return dict(full=True, W=W, center=Umu.contiguous(), inv_var=torch.zeros(0, dtype=torch.float64),
+                        offset=(log_w - logdet + const), n_states=N, n_components=M, n_features=D,
+                        round32=emission.dtype == torch.float32)
+        lv = emission.log_var.double()
+        if cov == "spherical":
+            logdet = 0.5 * D * lv
+            lv = lv[..., None].expand(N, M, D)
+        else:
+            logdet = 0.5 * lv.sum(-1)
+        return dict(full=False, W=torch.zeros(0, 0, dtype=torch.float64),
+                    center=emission.means.double().reshape(C, D).contiguous(),
+                    inv_var=torch.exp(-lv).reshape(C, D).contiguous(),
+                    offset=(log_w - logdet.reshape(C) + const), n_states=N, n_components=M,
+                    n_features=D, round32=emission.dtype == torch.float32)
+
+
+def network_tables(model, state_labels: Tensor) -> dict:
+    """The augmented pair network of an HMM2 (see the module docstring)."""
+    with torch.no_grad():
+        p = model.log_params()
+    s = p.structure.to("cpu")
+    N, P = s.n_states, s.n_pairs
+    lt2 = p.log_trans2.detach().double().cpu()
+    lt1 = p.log_trans1.detach().double().cpu()
+    ls = p.log_start.detach().double().cpu()
+    le1 = p.log_end1.detach().double().cpu()
+    le2 = p.log_end2.detach().double().cpu()
+    SS = P + N
+    n_aug = P + N + 1
+    pi, pj = s.pairs[:, 0], s.pairs[:, 1]
+    # (dst, src, value): triples, first steps, starts
+    bd = s.by_dst
+    dst = [s.dst[bd], torch.empty(0, dtype=torch.long), torch.arange(P, P + N)]
+    src = [s.src[bd], torch.empty(0, dtype=torch.long), torch.full((N,), SS, dtype=torch.long)]
+    val = [lt2[bd], torch.empty(0, dtype=torch.float64), ls]
+    t1 = lt1[pi, pj]
+    ok = torch.isfinite(t1)
+    dst[1], src[1], val[1] = torch.arange(P)[ok], (P + pi)[ok], t1[ok]
+    dst, src, val = torch.cat(dst), torch.cat(src), torch.cat(val)
+    order = torch.argsort(dst * (n_aug + 1) + src)
+    dst, src, val = dst[order], src[order], val[order]
+    counts = torch.bincount(dst, minlength=n_aug)
+    R = max(1, int(counts.max()))
+    first = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(dst.numel()) - first[dst]
+    pred = torch.full((n_aug, R), SS, dtype=torch.long)
+    log_a = torch.full((n_aug, R), NEG_INF, dtype=torch.float64)
+    pred[dst, slot] = src
+    log_a[dst, slot] = val
+    pair_state = torch.cat([pj, torch.arange(N), torch.zeros(1, dtype=torch.long)])
+    end = torch.cat([le2[pi, pj], le1, torch.full((1,), NEG_INF, dtype=torch.float64)])
+    init = torch.full((n_aug,), NEG_INF, dtype=torch.float64)
+    init[SS] = 0.0
+    state_labels = torch.as_tensor(state_labels, dtype=torch.long).reshape(-1)
+    if state_labels.numel() != N:
+        raise ValueError(f"state_labels: expected {N} entries (one per network state), got "
+                         f"{state_labels.numel()}")
+    pair_label = state_labels[pair_state].clone()
+    pair_label[SS] = -1
+    return dict(pred=pred, log_a=log_a, pair_state=pair_state, end=end, init=init,
+                pair_label=pair_label, n_pairs=n_aug, n_real_pairs=P, n_states=N, n_triples=s.n_triples)
+
+
+def context_frames(pipeline) -> int:
+    """Raw frames of history the pipeline needs for one output frame (one per Derivative)."""
+    steps = pipeline.config().get("steps", []) if hasattr(pipeline, "config") else []
+    return max(1, sum(1 for st in steps if st.get("type") == "Derivative"))
+
+
+# ----------------------------------------------------------------------------------------
+# the scriptable decoder
+
+
+class StreamingDecoder(nn.Module):
+    """Feature pipeline + emission + compiled network: offline ``forward`` and online ``push``.
+
+    ``forward(frames (T, D_in)) -> (labels (T,), states (T,), score (), segments (S, 3))``
+    with segments ``[label, start, end)``; ``push(frames (F, D_in))`` returns the features
+    completed so far as ``(label, start, end, emitted_at)`` (``emitted_at``: index of the
+    newest frame when it was emitted); ``flush()`` ends the run; ``reset()`` starts a new one.
+    """
+
+    def __init__(self, pipeline: nn.Module, emission: dict, network: dict, label_names: List[str],
+                 n_inputs: int, max_lag: int = 100) -> None:
+        super().__init__()
+        if not isinstance(max_lag, int) or isinstance(max_lag, bool) or max_lag < 1:
+            raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
+        self.pipeline = pipeline
+        self.label_names: List[str] = [str(n) for n in label_names]
+        self.n_inputs: int = int(n_inputs)
+        self.context_rows: int = context_frames(pipeline)
+        self.max_lag: int = int(max_lag)
+        self.full: bool = bool(emission["full"])
+        self.round32: bool = bool(emission["round32"])
+        self.n_states: int = int(emission["n_states"])
+        self.n_components: int = int(emission["n_components"])
+        self.n_features: int = int(emission["n_features"])
+        self.n_pairs: int = int(network["n_pairs"])
+        self.register_buffer("em_W", emission["W"].double().contiguous().detach().clone())
+        self.register_buffer("em_center", (emission["center"].double().contiguous()).detach().clone())
+        self.register_buffer("em_inv_var", (emission["inv_var"].double().contiguous()).detach().clone())
+        self.register_buffer("em_offset", (emission["offset"].double().contiguous()).detach().clone())
+        self.register_buffer("pred", (network["pred"].long().contiguous()).detach().clone())
+        self.register_buffer("pred_flat", (network["pred"].long().reshape(-1).contiguous()).detach().clone())
+        self.register_buffer("log_a", (network["log_a"].double().contiguous()).detach().clone())
+        self.register_buffer("pair_state", (network["pair_state"].long()).detach().clone())
+        self.register_buffer("pair_label", (network["pair_label"].long()).detach().clone())
+        self.register_buffer("end_w", (network["end"].double()).detach().clone())
+        self.register_buffer("init_chart", (network["init"].double()).detach().clone())
+        self.register_buffer("ident", (torch.arange(self.n_pairs, dtype=torch.long)).detach().clone())
+        if max(network["pair_label"].max().item(), 0) >= len(self.label_names):
+            raise ValueError("state_labels: a label index is out of range of label_names")
+        # streaming state
+        self.chart = self.init_chart.clone()
+        self.anc = torch.zeros(self.n_pairs, 0, dtype=torch.long)
+        self.context = torch.zeros(self.context_rows, self.n_inputs)
+        self.t: int = 0
+        self.committed: int = 0
+        self.cur_label: int = -1
+        self.seg_start: int = 0
+        self.n_forced: int = 0
+        self.last_score: float = float("-inf")
+
+    # -------------------------------------------------------------- pieces
+    def check_frames(self, frames: Tensor) -> Tensor:
+        if frames.dim() != 2 or frames.size(1) != self.n_inputs:
+            raise ValueError("frames: expected shape (T, " + str(self.n_inputs) + ") of raw sensor "
+                             "frames, got " + str(list(frames.shape)))
+        return frames.to(torch.float32)
+
+    @torch.jit.export
+    def features(self, frames: Tensor) -> Tensor:
+        """(T, D_in) raw frames -> (T, D) features (float32)."""
+        return self.pipeline(self.check_frames(frames))
+
+    @torch.jit.export
+    def log_obs(self, feats: Tensor) -> Tensor:
+        """(T, D) features -> (T, N) float64 emission log-densities."""
+        F = feats.size(0)
+        C = self.n_states * self.n_components
+        x = feats.to(torch.float64)
+        if self.full:
+            z = (x @ self.em_W).reshape(F, C, self.n_features) - self.em_center
+            quad = (z * z).sum(-1)
+        else:
+            d = x.unsqueeze(1) - self.em_center
+            quad = (d * d * self.em_inv_var).sum(-1)
+        comp = self.em_offset - 0.5 * quad
+        if self.round32:
+            comp = comp.to(torch.float32)
+        comp = comp.reshape(F, self.n_states, self.n_components)
+        if self.n_components == 1:
+            out = comp[:, :, 0]
+        else:
+            out = torch.logsumexp(comp, -1)
+        return out.to(torch.float64)
+
+    def step(self, chart: Tensor, obs: Tensor) -> Tuple[Tensor, Tensor]:
+        """One max-plus frame: chart (P',) -> (new chart (P',), back-pointers (P',))."""
+        cand = chart.index_select(0, self.pred_flat).reshape(self.n_pairs, -1) + self.log_a
+        best, arg = cand.max(1)
+        new = best + obs.index_select(0, self.pair_state)
+        bp = self.pred.gather(1, arg.unsqueeze(1)).squeeze(1)
+        return new, bp
+
+    # -------------------------------------------------------------- offline
+    def forward(self, frames: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        frames = self.check_frames(frames)
+        T = frames.size(0)
+        if T == 0:
+            raise ValueError("frames: empty (0 frames)")
+        obs = self.log_obs(self.pipeline(frames))
+        chart = self.init_chart
+        bps: List[Tensor] = []
+        for t in range(T):
+            chart, bp = self.step(chart, obs[t])
+            bps.append(bp)
+        final = chart + self.end_w
+        score = final.max()
+        cur = int(final.argmax())
+        pairs = torch.empty(T, dtype=torch.long)
+        for t in range(T - 1, -1, -1):
+            pairs[t] = cur
+            cur = int(bps[t][cur])
+        states = self.pair_state.index_select(0, pairs)
+        labels = self.pair_label.index_select(0, pairs)
+        if not bool(torch.isfinite(score)):
+            states = torch.full_like(states, -1)
+            labels = torch.full_like(labels, -1)
+        return labels, states, score, segments_of(labels)
+
+    # -------------------------------------------------------------- online
+    @torch.jit.export
+    def reset(self) -> None:
+        self.chart = self.init_chart.clone()
+        self.anc = torch.zeros(self.n_pairs, 0, dtype=torch.long)
+        self.context = torch.zeros(self.context_rows, self.n_inputs)
+        self.t = 0
+        self.committed = 0
+        self.cur_label = -1
+        self.seg_start = 0
+        self.n_forced = 0
+
+    def _commit(self, pairs: Tensor, now: int, events: List[Tuple[str, int, int, int]]) -> None:
+        labels = self.pair_label.index_select(0, pairs)
+        n = labels.size(0)
+        if n == 0:
+            return
+        if self.cur_label < 0:
+            self.cur_label = int(labels[0])
+            self.seg_start = self.committed
+        change = (labels[1:] != labels[:-1]).nonzero().reshape(-1) + 1
+        first = int(labels[0])
+        if first != self.cur_label:
+            events.append((self._name(self.cur_label), self.seg_start, self.committed, now))
+            self.cur_label = first
+            self.seg_start = self.committed
+        cs: List[int] = change.tolist()
+        for c in cs:
+            events.append((self._name(self.cur_label), self.seg_start, self.committed + c, now))
+            self.cur_label = int(labels[c])
+            self.seg_start = self.committed + c
+        self.committed += n
+
+    def _name(self, label: int) -> str:
+        if label < 0:
+            return "<none>"
+        return self.label_names[label]
+
+    def _advance(self, chart: Tensor, bp: Tensor, events: List[Tuple[str, int, int, int]]) -> None:
+        """Ancestor update, commit of the agreed frames and the fixed-lag fallback."""
+        self.anc = torch.cat([self.anc.index_select(0, bp), self.ident.unsqueeze(1)], 1)
+        now = self.t
+        self.t += 1
+        alive = torch.isfinite(chart)
+        surv = alive.nonzero().reshape(-1)
+        if surv.numel() > 0:
+            rows = self.anc.index_select(0, surv)
+            agree = (rows == rows[0:1]).all(0)
+            n = int(torch.cumprod(agree.to(torch.long), 0).sum())
+            if n > 0:
+                self._commit(rows[0, :n], now, events)
+                self.anc = self.anc[:, n:]
+        if self.anc.size(1) > self.max_lag:
+            best = int(chart.argmax())
+            keep = self.anc[best, 0]
+            self._commit(keep.reshape(1), now, events)
+            chart = torch.where(self.anc[:, 0] == keep, chart, torch.full_like(chart, float("-inf")))
+            self.anc = self.anc[:, 1:]
+            self.n_forced += 1
+        self.chart = chart
+
+    @torch.jit.export
+    def push(self, frames: Tensor) -> List[Tuple[str, int, int, int]]:
+        """Feed raw frames (F, D_in) (or one frame (D_in,)); returns the features completed."""
+        if frames.dim() == 1:
+            frames = frames.unsqueeze(0)
+        frames = self.check_frames(frames)
+        events: List[Tuple[str, int, int, int]] = []
+        F = frames.size(0)
+        if F == 0:
+            return events
+        C = self.context_rows
+        if self.t == 0:
+            self.context = frames[0:1].repeat(C, 1)
+            self.n_forced = 0
+        x = torch.cat([self.context, frames], 0)
+        obs = self.log_obs(self.pipeline(x)[C:])
+        self.context = x[x.size(0) - C:]
+        for f in range(F):
+            chart, bp = self.step(self.chart, obs[f])
+            self._advance(chart, bp, events)
+        return events
+
+    @torch.jit.export
+    def flush(self) -> List[Tuple[str, int, int, int]]:
+        """End the run: decide the remaining frames with the end weights, emit the last feature
+        and reset for a new run."""
+        events: List[Tuple[str, int, int, int]] = []
+        if self.t == 0:
+            return events
+        final = self.chart + self.end_w
+        if not bool(torch.isfinite(final.max())):
+            final = self.chart
+        best = int(final.argmax())
+        self.last_score = float(final[best])
+        self._commit(self.anc[best], self.t - 1, events)
+        if self.committed > self.seg_start:
+            events.append((self._name(self.cur_label), self.seg_start, self.committed, self.t - 1))
+        forced = self.n_forced
+        self.reset()
+        self.n_forced = forced      # kept for inspection until the next push after a reset
+        return events
+
+    @torch.jit.export
+    def n_frames(self) -> int:
+        return self.t
+
+    @torch.jit.export
+    def n_committed(self) -> int:
+        return self.committed
+
+    @torch.jit.export
+    def forced_commits(self) -> int:
+        return self.n_forced
+
+    @torch.jit.export
+    def score(self) -> float:
+        """Log probability of the path decided by the last ``flush`` (with the end weights)."""
+        return self.last_score
+
+
+def segments_of(labels: Tensor) -> Tensor:
+    """(T,) labels -> (S, 3) runs ``[label, start, end)``."""
+    T = labels.size(0)
+    if T == 0:
+        return torch.zeros(0, 3, dtype=torch.long)
+    change = (labels[1:] != labels[:-1]).nonzero().reshape(-1) + 1
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), change])
+    ends = torch.cat([change, torch.full((1,), T, dtype=torch.long)])
+    return torch.stack([labels.index_select(0, starts), starts, ends], 1)
+
+
+# ----------------------------------------------------------------------------------------
+# the Python-facing detector
+
+
+class Feature(NamedTuple):
+    """A detected feature: ``label`` over frames ``[start, end)``, emitted when frame
+    ``emitted_at`` arrived. ``latency`` = frames received after its last frame (>= 1)."""
+    label: str
+    start: int
+    end: int
+    emitted_at: int
+
+    @property
+    def latency(self) -> int:
+        return self.emitted_at - self.end + 1
+
+
+class Detector:
+    """Online feature detector: ``push(frame(s)) -> [Feature]``, ``flush()`` at the end of a run.
+
+    Wraps an eager or scripted :class:`StreamingDecoder` (``Detector(decoder)``) or an ONNX
+    runner (``hmm2torch.deploy.export.OnnxDetector`` has the same calls)."""
+
+    def __init__(self, decoder) -> None:
+        self.decoder = decoder
+
+    @classmethod
+    def from_recogniser(cls, recogniser, max_lag: int = 100) -> "Detector":
+        from .bridge import as_recogniser
+        return cls(as_recogniser(recogniser).decoder(max_lag=max_lag))
+
+    @property
+    def label_names(self) -> list[str]:
+        return list(self.decoder.label_names)
+
+    def push(self, frames) -> list[Feature]:
+        x = torch.as_tensor(frames, dtype=torch.float32)
+        n_in = int(self.decoder.n_inputs)
+        if x.dim() not in (1, 2) or x.shape[-1] != n_in:
+            raise ValueError(f"frames: expected shape (F, {n_in}) or ({n_in},), got {tuple(x.shape)}")
+        with torch.no_grad():
+            return [Feature(*e) for e in self.decoder.push(x)]
+
+    def flush(self) -> list[Feature]:
+        with torch.no_grad():
+            return [Feature(*e) for e in self.decoder.flush()]
+
+    def reset(self) -> None:
+        self.decoder.reset()
+
+    def score(self) -> float:
+        """Log probability of the path decided by the last ``flush``."""
+        return float(self.decoder.score())
+
+    def run(self, frames, chunk: int = 1) -> list[Feature]:
+        """Replay a whole run frame by frame (or ``chunk`` frames at a time) and flush."""
+        x = torch.as_tensor(frames, dtype=torch.float32)
+        if not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+        self.reset()
+        out: list[Feature] = []
+        for s in range(0, x.shape[0], chunk):
+            out += self.push(x[s:s + chunk])
+        return out + self.flush()

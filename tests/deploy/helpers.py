@@ -1,0 +1,83 @@
+"""A hand-built recogniser: three small left-right models chained by hand into one sparse HMM2."""
+from __future__ import annotations
+
+import torch
+
+from hmm2torch.deploy.bridge import Recogniser, compose
+from hmm2torch.emissions import GaussianMixture
+from hmm2torch.features import Derivative, FeaturePipeline, Normalize, SelectSensors
+from hmm2torch.training.build import build_model
+
+RAW = ["s0", "s1", "s2", "s3"]
+
+
+def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: int = 1, stay: float = 0.7):
+    D = means.shape[-1]
+    w = torch.full((n, m), 1.0 / m, dtype=torch.float64)
+    mu = means[None, None, :].expand(n, m, D).double() + 0.3 * torch.randn(n, m, D, generator=gen, dtype=torch.float64)
+    if cov == "full":
+        A = 0.3 * torch.randn(n, m, D, D, generator=gen, dtype=torch.float64)
+        c = A @ A.transpose(-1, -2) + 0.5 * torch.eye(D, dtype=torch.float64)
+    elif cov == "diag":
+        c = 0.4 + torch.rand(n, m, D, generator=gen, dtype=torch.float64)
+    else:
+        c = 0.4 + torch.rand(n, m, generator=gen, dtype=torch.float64)
+    em = GaussianMixture.from_params(w, mu, c, covariance_type=cov, dtype=torch.float64)
+    model = build_model(em, n, "left_right", end="exit")
+    # make states sticky: a[i, j, j] = stay inside, exits from the last state
+    N = n
+    t2 = torch.zeros(N, N, N, dtype=torch.float64)
+    for i in range(N):
+        for j in range(N):
+            if j < N - 1:
+                t2[i, j, j], t2[i, j, j + 1] = stay, 1 - stay
+            else:
+                t2[i, j, j] = stay
+    t1 = torch.zeros(N, N, dtype=torch.float64)
+    for j in range(N):
+        if j < N - 1:
+            t1[j, j], t1[j, j + 1] = stay, 1 - stay
+        else:
+            t1[j, j] = stay
+    e1 = torch.zeros(N, dtype=torch.float64)
+    e1[-1] = 1 - stay
+    e2 = torch.zeros(N, N, dtype=torch.float64)
+    e2[:, -1] = 1 - stay
+    start = torch.zeros(N, dtype=torch.float64)
+    start[0] = 1
+    from hmm2torch.model import HMM2
+    return HMM2.from_params(start, t1, t2, em, end="exit", exit1=e1, exit2=e2)
+
+
+def make_recogniser(cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.float64,
+                    derivative: bool = True) -> Recogniser:
+    gen = torch.Generator().manual_seed(seed)
+    D = 3 * (2 if derivative else 1)
+    centres = [torch.zeros(D), torch.full((D,), 2.0), torch.tensor([-2.0, 2.0, 0.0] * (D // 3))]
+    models = [left_right(n, centres[c], cov, gen, m) for c, n in enumerate((3, 2, 4))]
+    G = torch.tensor([[0.0, 0.6, 0.4], [0.5, 0.0, 0.5], [0.7, 0.3, 0.0]], dtype=torch.float64)
+    net, labels = compose(models, G, torch.tensor([0.5, 0.3, 0.2], dtype=torch.float64), dtype=dtype)
+    steps = [SelectSensors(["s0", "s2", "s3"])]
+    if derivative:
+        steps.append(Derivative(keep=True))
+    steps.append(Normalize())
+    pipe = FeaturePipeline(steps)
+    pipe.bind(RAW)
+    pipe.fit([torch.randn(200, 4, generator=gen) * 2 + 1])
+    sensors = [{"name": n, "unit": "m"} for n in RAW]
+    return Recogniser(pipe, net, labels, ["corridor", "door", "cross"], sensors, frame_period=0.25,
+                      frame_spacing=0.1, track="test")
+
+
+def sample_frames(rec: Recogniser, T: int, seed: int = 1) -> torch.Tensor:
+    """Raw frames whose features follow the network (inverse of the fitted pipeline's normalisation,
+    roughly): sample features, un-normalise, integrate the derivative part away (use the values)."""
+    gen = torch.Generator().manual_seed(seed)
+    x, _ = rec.network.sample(1, T, generator=gen)
+    feats = x[0].float()
+    norm = rec.pipeline.steps[-1]
+    vals = feats * norm.std + norm.mean
+    k = 3
+    raw = torch.randn(T, 4, generator=gen)
+    raw[:, [0, 2, 3]] = vals[:, :k]
+    return raw
