@@ -1,0 +1,16 @@
+# Rover situations on the global track; level ground is the background ("silence") model.
+tracks: [global]
+background: [level_ground]
+grammar:
+  global: "level_ground? ((small_rock_left | small_rock_right | big_rock_left | small_hill | big_hill) level_ground)* (small_rock_left | small_rock_right | big_rock_left | small_hill | big_hill)?"
+estimate_edges: true
+edge_smoothing: 0.5
+entry_penalty: 0.0
+grammar_scale: 1.0
+penalty_sweep: [0.0, -10.0, -20.0, -40.0]
+indoor_channels: false
+scored_labels: [big_rock_left, small_rock_left, small_rock_right, big_hill, small_hill]
+tolerance: 10              # frames
+min_insertion_width: 0.0   # the paper gives no rover threshold: every insertion counts
+width_column: distance
+paper: rover_8

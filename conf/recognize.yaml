@@ -1,0 +1,39 @@
+# Connected recognition experiment:  python scripts/recognize.py experiment=indoor
+# (simulate or load the corpus, train one HMM2 per feature, decode the test runs, score them,
+#  print our tables beside the paper's, log to TensorBoard, save a checkpoint)
+defaults:
+  - corpus: indoor
+  - features: indoor_all
+  - recognition: indoor
+  - _self_
+  - experiment: null
+
+name: recognize
+corpus_path: null          # a corpus directory (read_corpus) instead of simulating cfg.corpus
+seed: 0
+hmm:                       # one left-right HMM2 per feature (end="exit" so the exits are learned)
+  n_states: 5
+  n_components: 1
+  covariance_type: diag
+  topology: left_right
+  skip: false
+em:
+  n_iter: 8                # Baum-Welch iterations on the segmented training corpus
+  normalization: second_order   # or first_order (the HMM1 ablation)
+  variance_floor: 0.01
+  tol: 1.0e-4
+  embedded_iter: 1         # HERest-style embedded re-estimation passes on whole runs (0: off)
+decode:
+  device: cpu              # or cuda
+  beam: null               # log-score beam (null: exact Viterbi)
+  batch_size: 16
+output_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  run:
+    dir: outputs/recognize/${name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/recognize/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

@@ -1,0 +1,146 @@
+"""Embedded training (HTK HERest style): re-estimate all feature models together on
+unsegmented runs from their label sequences only.
+
+For every run the models of its known label sequence are concatenated into one linear
+network (:func:`~hmm2torch.recognition.grammar.sequence_grammar` compiled with the boundary
+rule of :mod:`~hmm2torch.recognition.network`), Baum-Welch posteriors are computed over the
+whole run, and every expected count is routed back to the member parameter it came from
+(``Network.routes``): inside-model triples to ``trans2``, the step after an entry to the
+entered model's ``trans1``, the leaving triples to the left model's ``exit2`` (``end2``
+counts) and the right model's ``start``, one-frame visits to ``exit1``. The member M-steps
+are the training package's (``hmm2torch.training.em.m_step``) on those statistics.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Mapping, NamedTuple, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..model import HMM2
+from ..training.em import EMConfig, compute_floor, m_step, new_stats
+from .grammar import sequence_grammar
+from .network import END1, END2, START, TRANS1, TRANS2, Network, Routes, compile_network
+
+__all__ = ["EmbeddedResult", "embedded_fit", "embedded_statistics", "label_sequence"]
+
+log = logging.getLogger("hmm2torch.recognition")
+
+
+class EmbeddedResult(NamedTuple):
+    """log_likelihoods[k]: total log-likelihood of the runs given their label sequences in
+    iteration k (before its M-step); seconds per iteration; runs used."""
+
+    log_likelihoods: list[float]
+    seconds_per_iter: float
+    n_runs: int
+
+
+def label_sequence(segments: Sequence) -> list[str]:
+    """The consecutive labels of a track (repeated labels of adjacent segments merged)."""
+    out: list[str] = []
+    for s in segments:
+        if not out or out[-1] != s.label:
+            out.append(str(s.label))
+    return out
+
+
+_FIELDS = {START: "start", TRANS1: "trans1", TRANS2: "trans2", END1: "end1", END2: "end2"}
+
+
+def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Network, stats: dict) -> None:
+    """Split the expected count of each composite entry over its contributions (in proportion
+    to their probabilities) and add them to the member statistics."""
+    if routes.comp.size == 0:
+        return
+    tot = {}
+    keys, inv = np.unique(routes.comp, return_inverse=True)
+    total = np.bincount(inv, weights=routes.value, minlength=keys.shape[0])
+    order = np.argsort(comp_keys)
+    pos = np.searchsorted(comp_keys[order], keys)
+    pos = np.clip(pos, 0, max(len(order) - 1, 0))
+    found = (comp_keys[order][pos] == keys) if len(order) else np.zeros(len(keys), bool)
+    key_count = np.where(found, counts[order][pos] if len(order) else 0.0, 0.0)
+    share = key_count[inv] * routes.value / np.where(total[inv] > 0, total[inv], 1.0)
+    for col in range(2):
+        kind, model, idx = routes.kind[:, col], routes.model[:, col], routes.index[:, col]
+        ok = (model >= 0) & (share > 0)
+        for m in np.unique(model[ok]):
+            name = net.labels[m]
+            for k in np.unique(kind[ok & (model == m)]):
+                sel = ok & (model == m) & (kind == k)
+                t = getattr(stats[name], _FIELDS[int(k)]).view(-1)
+                t.index_add_(0, torch.from_numpy(idx[sel]), torch.from_numpy(share[sel]))
+    del tot
+
+
+@torch.no_grad()
+def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict) -> float:
+    """Accumulate one run's statistics into ``stats`` (name -> HMM2Stats); returns its
+    log-likelihood given the label sequence (-inf: the run is too short for it, skipped)."""
+    net = compile_network(sequence_grammar(list(labels)), models)
+    model = net.model
+    T = x.shape[0]
+    xb = x[None].to(dtype=model.dtype, device=model.device)
+    post = model.posteriors(xb, torch.tensor([T]))
+    ll = float(post.log_lik[0])
+    if not np.isfinite(ll):
+        return ll
+    N = model.n_states
+    s = model.structure
+    tk = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
+    _route(net.routes["trans2"], tk, post.triple_counts[0].double().cpu().numpy(), net, stats)
+    _route(net.routes["start"], np.arange(N), post.start_counts[0].double().cpu().numpy(), net, stats)
+    _route(net.routes["trans1"], np.arange(N * N), post.trans1_counts[0].double().cpu().reshape(-1).numpy(), net, stats)
+    _route(net.routes["exit1"], np.arange(N), post.end1_counts[0].double().cpu().numpy(), net, stats)
+    _route(net.routes["exit2"], np.arange(N * N), post.end2_counts[0].double().cpu().reshape(-1).numpy(), net, stats)
+    gamma = post.state_posteriors[0].double().cpu()                       # (T, N)
+    frames = x.double().cpu()
+    for m, name in enumerate(net.labels):
+        cols = torch.nonzero(net.model_of_state == m).flatten()
+        g = torch.zeros(T, net.member_sizes[m], dtype=torch.float64)
+        g.index_add_(1, net.local_state[cols], gamma[:, cols])
+        use = g.sum(1) > 1e-12
+        member = models[name]
+        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype), g[use])
+        st = stats[name]
+        st.log_lik += ll
+        st.n_frames += float(use.sum())
+        st.n_seqs += 1.0
+    return ll
+
+
+def embedded_fit(models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequence[str]]], n_iter: int = 2,
+                 config: EMConfig | None = None, **kw) -> EmbeddedResult:
+    """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on whole runs
+    ``[(x (T, D), label sequence), ...]``. ``config`` / keyword arguments: EMConfig fields
+    (normalization, variance_floor, min_occupancy, ...)."""
+    if not isinstance(n_iter, int) or n_iter < 1:
+        raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
+    if not runs:
+        raise ValueError("runs: no training runs")
+    for k, (x, labels) in enumerate(runs):
+        unknown = set(labels) - set(models)
+        if unknown:
+            raise ValueError(f"runs: run {k} uses labels {sorted(unknown)} without a model")
+    cfg = config or EMConfig(**kw)
+    allx = torch.cat([x for x, _ in runs]).double()
+    floor = compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
+    lls, t0, used = [], time.perf_counter(), 0
+    for it in range(n_iter):
+        stats = {name: new_stats(m) for name, m in models.items()}
+        total, used = 0.0, 0
+        for x, labels in runs:
+            ll = embedded_statistics(models, x, labels, stats)
+            if np.isfinite(ll):
+                total += ll
+                used += 1
+        lls.append(total)
+        log.info("embedded iteration %d: log-likelihood %.3f over %d runs", it + 1, total, used)
+        for name, m in models.items():
+            if float(stats[name].n_seqs) > 0:
+                m_step(m, stats[name], cfg, floor.to(m.dtype) if floor is not None else None, iteration=it, name=name)
+    return EmbeddedResult(lls, (time.perf_counter() - t0) / n_iter, used)

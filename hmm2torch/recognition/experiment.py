@@ -1,0 +1,297 @@
+"""The end-to-end recognition experiment: corpus -> features -> per-label HMM2s -> grammar ->
+(embedded training) -> connected decoding of the test runs -> scoring -> tables, TensorBoard,
+checkpoint. ``run(cfg)`` is what ``scripts/recognize.py`` calls (Hydra config ``recognize``).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..corpora import Corpus, SegmentDataset, pad_collate, read_corpus
+from ..training.build import build_emission, build_model
+from ..training.em import fit_many
+from .decode import recognize
+from .embedded import embedded_fit, label_sequence
+from .grammar import estimate_edges, parse_grammar
+from .network import compile_network
+from .paper import PAPER, format_paper
+from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
+                      format_global, score, side_by_side)
+
+__all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult"]
+
+log = logging.getLogger("hmm2torch.recognition")
+PAIR_IGNORE = "__door_pair__"
+
+
+def _get(cfg, key, default=None):
+    try:
+        v = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
+    except Exception:  # noqa: BLE001
+        return default
+    return default if v is None else v
+
+
+def _plain(cfg) -> Any:
+    try:
+        from omegaconf import OmegaConf
+        if OmegaConf.is_config(cfg):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:
+        pass
+    return cfg
+
+
+def load_corpus(cfg) -> Corpus:
+    path = _get(cfg, "corpus_path")
+    if path:
+        return read_corpus(path)
+    from hydra.utils import instantiate
+    return instantiate(cfg.corpus)
+
+
+def build_pipeline(node, corpus: Corpus):
+    from hydra.utils import instantiate
+    pipe = instantiate(node, _convert_="all")
+    pipe.fit(corpus.split_runs("train"))
+    return pipe
+
+
+def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None):
+    """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
+    training segments. Returns (name -> model, name -> FitResult)."""
+    labels = labels or [lab for lab in corpus.label_sets[track]
+                        if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))]
+    xs, lens, models = [], [], []
+    D = len(pipeline.output_names) if pipeline.output_names else None
+    for i, lab in enumerate(labels):
+        ds = SegmentDataset(corpus, lab, track, "train", pipeline)
+        batch = pad_collate([ds[k] for k in range(len(ds))])
+        D = batch.x.shape[-1]
+        xs.append(batch.x.double())
+        lens.append(batch.lengths)
+        emis = build_emission(int(hmm["n_states"]), D, int(hmm.get("n_components", 1)),
+                              hmm.get("covariance_type", "diag"), seed=i)
+        models.append(build_model(emis, int(hmm["n_states"]), topology=hmm.get("topology", "left_right"),
+                                  skip=bool(hmm.get("skip", False)), end="exit"))
+    kw = {k: v for k, v in em.items() if k in ("n_iter", "normalization", "variance_floor", "tol", "min_occupancy",
+                                                "init", "mixture_schedule", "seed")}
+    res = fit_many(models, xs, lens, names=labels, **kw)
+    return dict(zip(labels, models)), dict(zip(labels, res))
+
+
+def indoor_channels(left_ref, right_ref, left_hyp, right_hyp):
+    """The paper's indoor places from the two per-side tracks: an open door on the left that
+    overlaps an open door on the right is one ``door_door`` place, scored on the left channel
+    (the right channel ignores it). Returns [(channel, ref events, hyp events)]."""
+    def pair(left, right):
+        paired_l, paired_r = set(), set()
+        for i, a in enumerate(left):
+            for j, b in enumerate(right):
+                if a.label.startswith("open_door") and b.label.startswith("open_door") and \
+                        min(a.end, b.end) > max(a.start, b.start):
+                    paired_l.add(i)
+                    paired_r.add(j)
+        return paired_l, paired_r
+    pl, pr = pair(left_ref, right_ref)
+    hl, _ = pair(left_hyp, right_hyp)
+    lref = [Event("door_door", e.start, e.end) if i in pl else e for i, e in enumerate(left_ref)]
+    rref = [Event(PAIR_IGNORE, e.start, e.end) if j in pr else e for j, e in enumerate(right_ref)]
+    lhyp = [Event("door_door", e.start, e.end) if i in hl else e for i, e in enumerate(left_hyp)]
+    return [("left", lref, lhyp), ("right", rref, list(right_hyp))]
+
+
+class ExperimentResult(dict):
+    """Plain dict: tables (name -> ScoreTable), texts, timings, paths."""
+
+
+def _features(pipeline, run, dtype=torch.float64):
+    x, prepared = pipeline.transform_run(run)
+    return x.to(dtype), prepared
+
+
+def run(cfg) -> ExperimentResult:
+    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml)."""
+    t_start = time.perf_counter()
+    out_dir = _get(cfg, "output_dir") or os.getcwd()
+    os.makedirs(out_dir, exist_ok=True)
+    name = str(_get(cfg, "name", "recognize"))
+    rec = cfg.recognition
+    hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
+    torch.manual_seed(int(_get(cfg, "seed", 0)))
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    corpus = load_corpus(cfg)
+    timings["corpus_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
+    tracks = list(_plain(rec.tracks))
+    track_features = _get(rec, "track_features") or {}
+    pipelines, feats_by_track = {}, {}
+    for track in tracks:
+        node = track_features[track] if track in track_features else cfg.features
+        key = json.dumps(_plain(node), sort_keys=True, default=str)
+        if key not in pipelines:
+            pipe = build_pipeline(node, corpus)
+            pipelines[key] = (pipe, {r.run_id: _features(pipe, r) for r in train_runs + test_runs})
+        feats_by_track[track] = pipelines[key]
+    timings["features_s"] = time.perf_counter() - t0
+    background = list(_plain(rec.background))
+    grammars_cfg = _plain(rec.grammar)
+    device = str(_get(cfg.decode, "device", "cpu"))
+    beam = _get(cfg.decode, "beam")
+    penalty = _plain(_get(rec, "entry_penalty", 0.0))
+    scale = float(_get(rec, "grammar_scale", 1.0))
+    all_models, networks, hyps, fits, emb = {}, {}, {}, {}, {}
+    timings["train_s"] = timings["embedded_s"] = timings["decode_s"] = 0.0
+    decode_frames = 0
+    for track in tracks:
+        pipeline, feats = feats_by_track[track]
+        t0 = time.perf_counter()
+        models, res = train_track_models(corpus, track, pipeline, hmm, em)
+        timings["train_s"] += time.perf_counter() - t0
+        fits[track] = {k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
+                       for k, v in res.items()}
+        text = grammars_cfg[track] if isinstance(grammars_cfg, dict) else str(grammars_cfg)
+        g = parse_grammar(text, models=list(models))
+        seqs = [label_sequence(feats[r.run_id][1].tracks[track]) for r in train_runs]
+        if bool(_get(rec, "estimate_edges", True)):
+            g = estimate_edges(g, seqs, smoothing=float(_get(rec, "edge_smoothing", 0.5)))
+        n_emb = int(_get(em, "embedded_iter", 0))
+        if n_emb > 0:
+            t0 = time.perf_counter()
+            runs_xy = [(feats[r.run_id][0], s) for r, s in zip(train_runs, seqs)]
+            emb[track] = embedded_fit(models, runs_xy, n_iter=n_emb, normalization=em.get("normalization", "second_order"),
+                                      variance_floor=float(em.get("variance_floor", 0.01))).log_likelihoods
+            timings["embedded_s"] += time.perf_counter() - t0
+        net = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
+        if device != "cpu":
+            net.to(device)
+        networks[track] = net
+        all_models[track] = models
+        t0 = time.perf_counter()
+        hyps[track] = _decode(net, [feats[r.run_id][0] for r in test_runs], int(_get(cfg.decode, "batch_size", 16)),
+                              beam, device)
+        timings["decode_s"] += time.perf_counter() - t0
+        decode_frames += sum(feats[r.run_id][0].shape[0] for r in test_runs)
+    table = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
+    paper_key = _get(rec, "paper")
+    short = PAPER[paper_key]["short"] if paper_key in PAPER else None
+    ours_c = format_confusion(table, short, title=f"ours {name}")
+    ours_g = format_global(table, title=f"ours {name}")
+    text = ours_c + "\n\n" + ours_g
+    if paper_key in PAPER:
+        pc, pg = format_paper(paper_key)
+        text = ours_c + "\n\n" + pc + "\n\n" + side_by_side(ours_g, pg)
+    print(text)
+    # penalty sweep (decode + score only: training does not depend on the penalty)
+    sweep_rows = []
+    for pen in list(_plain(_get(rec, "penalty_sweep", [])) or []):
+        hs = {}
+        for track in tracks:
+            net = compile_network(networks[track].grammar, all_models[track], entry_penalty=float(pen), grammar_scale=scale)
+            hs[track] = _decode(net, [feats_by_track[track][1][r.run_id][0] for r in test_runs], 16, beam, "cpu")
+        t = _score_all(cfg, corpus, test_runs, feats_by_track, hs, tracks, background)
+        sweep_rows.append({"entry_penalty": float(pen), **t.rates(), **{f"n_{k}": v for k, v in t.totals.items()}})
+    if sweep_rows:
+        print("\nentry-penalty sweep (% of seen):")
+        for r in sweep_rows:
+            print(f"  penalty {r['entry_penalty']:7.1f}: recognised {r['recognized']:5.1f}  substituted "
+                  f"{r['substituted']:5.1f}  deleted {r['deleted']:5.1f}  inserted {r['inserted']:5.1f}")
+    timings["total_s"] = time.perf_counter() - t_start
+    timings["decode_frames_per_s"] = decode_frames / max(timings["decode_s"], 1e-9)
+    # outputs
+    paths = table.save(os.path.join(out_dir, "tables"), name, short)
+    with open(os.path.join(out_dir, "tables", f"{name}.txt"), "w") as f:
+        f.write(text + "\n")
+    summary = {"name": name, "rates_percent": table.rates(), "totals": table.totals, "timings": timings,
+               "fit_log_lik_per_frame": fits, "embedded_log_lik": emb, "penalty_sweep": sweep_rows,
+               "hmm": hmm, "em": em, "entry_penalty": penalty, "grammar_scale": scale,
+               "grammars": {t: networks[t].grammar.text for t in tracks},
+               "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=str)
+    _tensorboard(out_dir, name, table, short, text, summary, sweep_rows)
+    ckpt = os.path.join(out_dir, "checkpoint.pt")
+    torch.save({"models": {t: {k: m for k, m in ms.items()} for t, ms in all_models.items()},
+                "pipelines": {t: feats_by_track[t][0].state_dict() for t in tracks}, "grammars": {t: networks[t].grammar for t in tracks},
+                "config": _plain(cfg), "summary": summary}, ckpt)
+    print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
+          f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
+          f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
+    return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
+                            models=all_models)
+
+
+def _decode(net, xs: list, batch_size: int, beam, device: str) -> list:
+    out = []
+    order = np.argsort([x.shape[0] for x in xs])
+    res = [None] * len(xs)
+    for s in range(0, len(xs), batch_size):
+        idx = order[s:s + batch_size]
+        L = torch.tensor([xs[i].shape[0] for i in idx])
+        X = torch.zeros(len(idx), int(L.max()), xs[0].shape[1], dtype=torch.float64)
+        for b, i in enumerate(idx):
+            X[b, : L[b]] = xs[i]
+        r = recognize(net, X.to(device), L, beam=beam)
+        for b, i in enumerate(idx):
+            res[i] = r.segments[b]
+    out.extend(res)
+    return out
+
+
+def _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background) -> ScoreTable:
+    rec = cfg.recognition
+    tol = int(_get(rec, "tolerance", 0))
+    min_w = float(_get(rec, "min_insertion_width", 0.0))
+    width_col = _get(rec, "width_column")
+    labels = list(_plain(rec.scored_labels))
+    items, widths = [], {}
+    for k, r in enumerate(test_runs):
+        prepared = feats_by_track[tracks[0]][1][r.run_id][1]
+        if width_col and width_col in prepared.aux:
+            wf = distance_width(prepared.aux[width_col])
+        else:
+            wf = None
+        refs = {t: events_from_segments(feats_by_track[t][1][r.run_id][1].tracks[t], background) for t in tracks}
+        hs = {t: events_from_segments(hyps[t][k], background) for t in tracks}
+        if bool(_get(rec, "indoor_channels", False)):
+            chans = indoor_channels(refs["left"], refs["right"], hs["left"], hs["right"])
+        else:
+            chans = [(t, refs[t], hs[t]) for t in tracks]
+        for ch, rf, hp in chans:
+            key = f"{r.run_id}/{ch}"
+            items.append((key, rf, hp))
+            if wf is not None:
+                widths[key] = wf
+    return score(items, labels, tolerance=tol, min_insertion_width=min_w, widths=widths, ignore=[PAIR_IGNORE])
+
+
+def _tensorboard(out_dir, name, table, short, text, summary, sweep_rows) -> None:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # pragma: no cover
+        log.warning("tensorboard is not installed: no TensorBoard logs")
+        return
+    w = SummaryWriter(os.path.join(out_dir, "tb"))
+    w.add_text("tables", "<pre>" + text + "</pre>")
+    fig = confusion_figure(table, short, title=name)
+    w.add_figure("confusion", fig)
+    for k, v in table.rates().items():
+        w.add_scalar(f"rates/{k}", v)
+    for r_i, r in enumerate(sweep_rows):
+        for k in ("recognized", "substituted", "deleted", "inserted"):
+            w.add_scalar(f"penalty_sweep/{k}", r[k], r_i)
+    hp = {"hmm/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["hmm"].items()}
+    hp.update({"em/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["em"].items()})
+    hp["entry_penalty"] = str(summary["entry_penalty"])
+    hp["name"] = name
+    metrics = {f"hparam/{k}": v for k, v in table.rates().items()}
+    w.add_hparams(hp, metrics, run_name="hparams")
+    w.close()

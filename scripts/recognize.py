@@ -1,0 +1,23 @@
+#!/usr/bin/env python
+"""Connected recognition experiments (Hydra):
+
+    python scripts/recognize.py experiment=indoor
+    python scripts/recognize.py experiment=rover_8        # rover_6, rover_2
+    python scripts/recognize.py -m experiment=ablation_order
+"""
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+from hmm2torch.recognition.experiment import run
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="recognize")
+def main(cfg: DictConfig) -> float:
+    res = run(cfg)
+    return float(res["table"].rates()["recognized"])
+
+
+if __name__ == "__main__":
+    main()

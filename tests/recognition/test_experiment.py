@@ -1,0 +1,27 @@
+"""The end-to-end experiment on a tiny simulated indoor corpus (Hydra config composition)."""
+import os
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+CONF = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+
+
+@pytest.mark.parametrize("exp, extra", [("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
+                                        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"])])
+def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
+    from hmm2torch.recognition.experiment import run
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=[f"experiment={exp}", "em.n_iter=2", "em.embedded_iter=1",
+                                               "recognition.penalty_sweep=[0.0,-10.0]"] + extra)
+    from omegaconf import OmegaConf, open_dict
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path)
+    OmegaConf.resolve(cfg)
+    res = run(cfg)
+    out = capsys.readouterr().out
+    assert "rows: recognised, columns: true" in out and "paper" in out and "Inserted" in out
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "tables" / f"{exp}.json").exists()
+    assert any(p.startswith("events") for p in os.listdir(tmp_path / "tb"))
+    t = res["table"].totals
+    assert t["seen"] > 0 and t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
