@@ -20,6 +20,7 @@ from .validation import NonFiniteError, as_tensor, check_finite, check_probabili
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
+_FUSED_MAX_D = 4            # up to this dimension the CPU kernel skips the BLAS matmul
 
 
 class Emission(nn.Module):
@@ -197,7 +198,7 @@ class GaussianMixture(Emission):
         """Fused CPU kernel (float64 inside): (F, D) -> (F, N*M)."""
         N, M, D = self.n_states, self.n_components, self.n_features
         C = N * M
-        out = np.empty((flat.shape[0], C))
+        out = np.empty((flat.shape[0], C), dtype=flat.numpy().dtype)   # written in x's dtype
         const = -0.5 * D * math.log(2 * math.pi)
         log_w = self.log_weights.double().reshape(C)
         if self.covariance_type == "full":
@@ -209,11 +210,16 @@ class GaussianMixture(Emission):
             mu = self.means.double().reshape(C, D)
             center = mu.mean(0)
             Umu = (U @ (mu - center)[..., None]).squeeze(-1)
-            Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
-            y = (flat - center.to(flat.dtype)) @ Wt
             logdet = torch.diagonal(self.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
-            kernels.gaussian_quad(y.numpy(), np.ascontiguousarray(Umu.numpy()),
-                                  (log_w - logdet + const).numpy(), out)
+            offset = (log_w - logdet + const).numpy()
+            xc = (flat - center.to(flat.dtype)).numpy()
+            if D <= _FUSED_MAX_D:    # small D: one fused pass beats a thin matmul
+                kernels.gaussian_full_logprob(np.ascontiguousarray(xc), U.numpy(),
+                                              np.ascontiguousarray(Umu.numpy()), offset, out)
+            else:
+                Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
+                y = torch.from_numpy(xc) @ Wt
+                kernels.gaussian_quad(y.numpy(), np.ascontiguousarray(Umu.numpy()), offset, out)
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -225,7 +231,7 @@ class GaussianMixture(Emission):
                 np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
                 (log_w - logdet.reshape(C) + const).numpy(), out)
-        return torch.from_numpy(out).to(flat.dtype)
+        return torch.from_numpy(out)
 
     def component_log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N, M): log c_nm + log N(x; mu_nm, Sigma_nm)."""

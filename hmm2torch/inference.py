@@ -240,6 +240,37 @@ def _shifted_exp(log_obs: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     return prob.numpy(), shift.double().numpy()
 
 
+def _length_order(lengths: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
+    """Sequences sorted by length (so each lane chunk holds similar lengths) and the sorted
+    lengths padded with zeros to a multiple of ``kernels.LANES``."""
+    lens = lengths.detach().cpu().long()
+    order = torch.argsort(lens, stable=True)
+    B = lens.shape[0]
+    padded = np.zeros(-(-B // kernels.LANES) * kernels.LANES, dtype=np.int64)
+    padded[:B] = lens[order].numpy()
+    return order, padded
+
+
+def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = True):
+    """log_obs (B, T, N) -> numpy (C, T, N, LANES) copies for the lane kernels, sequences in
+    ``order`` and the batch padded to C * LANES: log_obs itself and, with ``with_exp``,
+    exp(log_obs - shift) in float64 and shift (C, T, LANES), shift being each frame's best
+    emission (vectorised torch ops, done once outside the time loop)."""
+    lo = log_obs.detach().cpu()[order]
+    B, T, N = lo.shape
+    W = kernels.LANES
+    C = -(-B // W)
+    if C * W != B:
+        lo = torch.cat([lo, lo.new_zeros(C * W - B, T, N)])
+    lo = lo.reshape(C, W, T, N).permute(0, 2, 3, 1).contiguous()           # (C, T, N, W)
+    if not with_exp:
+        return lo.numpy()
+    shift = lo.amax(2)
+    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    prob = torch.exp((lo - shift[:, :, None, :]).double())
+    return lo.numpy(), prob.numpy(), shift.double().numpy()
+
+
 def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool):
     """float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or dummy)."""
     B, T, _ = log_obs.shape
@@ -257,6 +288,18 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     """Log-space forward recursion. Returns ``log_lik (B,)`` and, with ``store``, the pair
     charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
     backend = resolve_backend(backend, params, log_obs)
+    if backend == "numba" and not store:
+        tb = _tables(params)
+        order, lens = _length_order(lengths)
+        lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
+        ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
+                                              tb.log_end1, tb.t1_pairs, tb.end2_pairs,
+                                              tb.pair_i, tb.pair_j, tb.src_by_dst,
+                                              tb.a_by_dst, tb.dst_ptr)
+        ll = np.empty(order.shape[0])
+        ll[order.numpy()] = ll_sorted[:order.shape[0]]
+        a0 = params.log_start.detach() + log_obs[:, 0].detach()
+        return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
         ll, a0, alpha = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
@@ -389,12 +432,17 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     B, T, N = log_obs.shape
     if backend == "numba":
         tb = _tables(params)
-        states = np.full((B, T), -1, dtype=np.int64)
-        score = kernels.viterbi(_obs(log_obs), _np(lengths, np.int64), tb.log_start, tb.log_end1,
-                                tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                tb.log_a_by_dst, tb.dst_ptr, states)
-        st = torch.from_numpy(states)
-        sc = torch.from_numpy(score).to(log_obs.dtype)
+        order, lens = _length_order(lengths)
+        states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
+        score_sorted = kernels.viterbi_lanes(_chunk_major(log_obs, order, with_exp=False), lens,
+                                             tb.log_start, tb.log_end1, tb.t1_pairs,
+                                             tb.end2_pairs, tb.pair_i, tb.pair_j,
+                                             tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
+                                             states_sorted)
+        st = torch.empty((B, T), dtype=torch.long)
+        st[order] = torch.from_numpy(states_sorted[:B])
+        sc = torch.empty(B, dtype=log_obs.dtype)
+        sc[order] = torch.from_numpy(score_sorted[:B]).to(log_obs.dtype)
         st[~torch.isfinite(sc)] = -1
         return ViterbiResult(st, sc)
     with torch.no_grad():

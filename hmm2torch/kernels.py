@@ -348,6 +348,23 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
 
 
 @_jit
+def gaussian_full_logprob(x, inv_chol, inv_chol_mean, offset, out):
+    """Small-D variant, one fused pass: out[f, c] = offset[c] - 0.5 |inv_chol[c] x[f] -
+    inv_chol_mean[c]|^2 with inv_chol (C, D, D) lower triangular."""
+    F, D = x.shape
+    C = offset.shape[0]
+    for f in _prange(F):
+        for c in range(C):
+            s = 0.0
+            for d in range(D):
+                acc = -inv_chol_mean[c, d]
+                for e in range(d + 1):
+                    acc += inv_chol[c, d, e] * x[f, e]
+                s += acc * acc
+            out[f, c] = offset[c] - 0.5 * s
+
+
+@_jit
 def gaussian_diag_logprob(x, means, inv_var, offset, out):
     """out[f, c] = offset[c] - 0.5 * sum_d (x[f, d] - means[c, d])^2 * inv_var[c, d]."""
     F, D = x.shape
@@ -359,3 +376,252 @@ def gaussian_diag_logprob(x, means, inv_var, offset, out):
                 v = x[f, d] - means[c, d]
                 s += v * v * inv_var[c, d]
             out[f, c] = offset[c] - 0.5 * s
+
+
+# ---------------------------------------------------------------------------------------
+# Lane kernels: the same recursions with the batch as the innermost (SIMD) axis. Sequences
+# are processed LANES at a time (one chunk per thread); every per-triple update is a
+# contiguous loop over the lanes, which LLVM vectorises. Inputs are laid out chunk-major,
+# (n_chunks, T, N, LANES), so each thread streams through contiguous memory; the batch is
+# padded to a multiple of LANES (padding lanes have length 0 and are never read back).
+# Lanes past their own length keep running on padding and are simply ignored.
+
+LANES = 32
+
+
+@_jit
+def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
+                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr):
+    """Log-semiring forward likelihood, lane-vectorised; same arithmetic as ``forward_log``
+    (mantissa chart, pre-exponentiated emissions, per-lane log fallback below 1e-10, exact
+    log-space last frame). log_obs_t, obs_prob_t (C, T, N, LANES); shift_t (C, T, LANES);
+    lengths (C * LANES,) with 0 for padding lanes. Returns (C * LANES,)."""
+    n_chunks, T, N, w = log_obs_t.shape
+    B = n_chunks * w
+    P = pair_i.shape[0]
+    log_lik = np.full(B, NEG_INF)
+    for c in _prange(n_chunks):
+        b0 = c * w
+        lo_c = log_obs_t[c]
+        pr_c = obs_prob_t[c]
+        sh_c = shift_t[c]
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        e = np.zeros((P, w))
+        acc = np.empty((P, w))
+        nv = np.empty((P, w))
+        log_scale = np.zeros(w)
+        prod = np.ones(w)
+        top = np.empty(w)
+        inv = np.empty(w)
+        dead = np.zeros(w, dtype=np.bool_)
+        back = np.zeros(w, dtype=np.bool_)
+        lv = np.empty(P)
+        a0 = np.empty(N)
+        for l in range(w):                       # frames 0 and 1, per lane, in log space
+            b = b0 + l
+            L = lengths[b]
+            if L == 0:                           # padding lane: keep it alive and finite
+                for p in range(P):
+                    e[p, l] = 1.0
+                continue
+            for i in range(N):
+                a0[i] = log_start[i] + lo_c[0, i, l]
+            if L == 1:
+                log_lik[b] = _lse(a0 + log_end1)
+                continue
+            m = NEG_INF
+            for p in range(P):
+                lv[p] = a0[pair_i[p]] + t1_pairs[p] + lo_c[1, pair_j[p], l]
+                if lv[p] > m:
+                    m = lv[p]
+            if L == 2:
+                log_lik[b] = _lse(lv + end2_pairs)
+                continue
+            if m == NEG_INF:
+                dead[l] = True
+                log_lik[b] = NEG_INF
+                continue
+            log_scale[l] = m
+            for p in range(P):
+                d = lv[p] - m
+                e[p, l] = math.exp(d) if d > FLUSH else 0.0
+        l_min = l_max
+        any_dead = False
+        for l in range(w):
+            if 0 < lengths[b0 + l] < l_min:
+                l_min = lengths[b0 + l]
+            any_dead = any_dead or dead[l]
+        for t in range(2, l_max):
+            for q in range(P):
+                for l in range(w):
+                    acc[q, l] = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    s = src_by_dst[r]
+                    a = a_by_dst[r]
+                    for l in range(w):
+                        acc[q, l] += e[s, l] * a
+            for l in range(w):
+                top[l] = 0.0
+            for q in range(P):
+                k = pair_j[q]
+                for l in range(w):
+                    v = acc[q, l] * pr_c[t, k, l]
+                    nv[q, l] = v
+                    if v > top[l]:
+                        top[l] = v
+            min_top = 1.0
+            for l in range(w):
+                if top[l] < min_top:
+                    min_top = top[l]
+            if t < l_min - 1 and not any_dead and min_top > 1e-10:
+                # fast path: every lane is inside its sequence with a well-scaled chart
+                for l in range(w):
+                    inv[l] = 1.0 / top[l]
+                    prod[l] *= top[l]
+                    log_scale[l] += sh_c[t, l]
+                for q in range(P):
+                    for l in range(w):
+                        v = nv[q, l] * inv[l]
+                        e[q, l] = v if v > 1e-300 else 0.0
+                if (t & 15) == 0:                # fold the running products (>= 1e-160)
+                    for l in range(w):
+                        log_scale[l] += math.log(prod[l])
+                        prod[l] = 1.0
+                continue
+            for l in range(w):                   # per-lane bookkeeping
+                b = b0 + l
+                L = lengths[b]
+                inv[l] = 0.0
+                back[l] = False
+                if L == 0:                       # padding lane: renormalise, nothing else
+                    inv[l] = 1.0 / top[l] if top[l] > 0.0 else 0.0
+                    continue
+                if dead[l] or t > L - 1:
+                    continue
+                if t == L - 1:                   # last frame: exact log with the end weights
+                    ls = log_scale[l] + math.log(prod[l])
+                    for q in range(P):
+                        lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
+                            if acc[q, l] > 0.0 else NEG_INF
+                    log_lik[b] = _lse(lv + end2_pairs)
+                    continue
+                if top[l] > 1e-10:
+                    inv[l] = 1.0 / top[l]
+                    prod[l] *= top[l]
+                    log_scale[l] += sh_c[t, l]
+                    if prod[l] < 1e-150:
+                        log_scale[l] += math.log(prod[l])
+                        prod[l] = 1.0
+                else:
+                    back[l] = True
+            for q in range(P):
+                for l in range(w):
+                    v = nv[q, l] * inv[l]
+                    e[q, l] = v if v > 1e-300 else 0.0
+            for l in range(w):                   # lanes whose best emission is on no live pair
+                if not back[l]:
+                    continue
+                b = b0 + l
+                top_l = NEG_INF
+                for q in range(P):
+                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] \
+                        if acc[q, l] > 0.0 else NEG_INF
+                    if lv[q] > top_l:
+                        top_l = lv[q]
+                if top_l == NEG_INF:
+                    dead[l] = True
+                    any_dead = True
+                    log_lik[b] = NEG_INF
+                    continue
+                for q in range(P):
+                    d = lv[q] - top_l
+                    e[q, l] = math.exp(d) if d > FLUSH else 0.0
+                log_scale[l] += math.log(prod[l]) + top_l
+                prod[l] = 1.0
+    return log_lik
+
+
+@_jit
+def viterbi_lanes(log_obs_t, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+                  src_by_dst, log_a_by_dst, dst_ptr, states):
+    """Max-product recursion, lane-vectorised, with back-pointers and traceback.
+    log_obs_t (C, T, N, LANES); lengths (C * LANES,) with 0 for padding lanes; writes states
+    (C * LANES, T) (caller fills -1); returns scores (C * LANES,)."""
+    n_chunks, T, N, w = log_obs_t.shape
+    B = n_chunks * w
+    P = pair_i.shape[0]
+    score = np.full(B, NEG_INF)
+    for c in _prange(n_chunks):
+        b0 = c * w
+        lo_c = log_obs_t[c]
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        chart = np.full((P, w), NEG_INF)
+        new = np.empty((P, w))
+        bp = np.empty((max(l_max, 2), P, w), dtype=np.int32)
+        a0 = np.empty(N)
+        for l in range(w):
+            b = b0 + l
+            L = lengths[b]
+            if L == 0:
+                continue
+            for i in range(N):
+                a0[i] = log_start[i] + lo_c[0, i, l]
+            if L == 1:
+                best = NEG_INF
+                arg = -1
+                for i in range(N):
+                    v = a0[i] + log_end1[i]
+                    if v > best:
+                        best = v
+                        arg = i
+                score[b] = best
+                if arg >= 0:
+                    states[b, 0] = arg
+                continue
+            for p in range(P):
+                chart[p, l] = a0[pair_i[p]] + t1_pairs[p] + lo_c[1, pair_j[p], l]
+        for t in range(1, l_max):
+            if t >= 2:
+                for q in range(P):
+                    for l in range(w):
+                        new[q, l] = NEG_INF
+                        bp[t, q, l] = -1
+                    for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                        s = src_by_dst[r]
+                        la = log_a_by_dst[r]
+                        for l in range(w):
+                            v = chart[s, l] + la
+                            if v > new[q, l]:
+                                new[q, l] = v
+                                bp[t, q, l] = s
+                    k = pair_j[q]
+                    for l in range(w):
+                        new[q, l] += lo_c[t, k, l]
+                chart, new = new, chart
+            for l in range(w):                   # lanes ending at this frame: traceback
+                b = b0 + l
+                L = lengths[b]
+                if t != L - 1:
+                    continue
+                best = NEG_INF
+                cur = -1
+                for p in range(P):
+                    v = chart[p, l] + end2_pairs[p]
+                    if v > best:
+                        best = v
+                        cur = p
+                score[b] = best
+                if cur < 0:
+                    continue
+                states[b, L - 1] = pair_j[cur]
+                states[b, L - 2] = pair_i[cur]
+                for tt in range(L - 1, 1, -1):
+                    cur = bp[tt, cur, l]
+                    states[b, tt - 2] = pair_i[cur]
+    return score

@@ -212,3 +212,24 @@ def test_cuda_matches_cpu():
         assert torch.equal(gm.viterbi(xg, lens).states.cpu(), ref_vit.states)
         xs, states = gm.sample(3, 10, generator=torch.Generator().manual_seed(0))
         assert xs.is_cuda and states.is_cuda and xs.shape == (3, 10, 2)
+
+
+@pytest.mark.parametrize("topo,end", [("ergodic", "free"), ("left_right", "final"), ("ergodic", "exit")])
+def test_lane_kernels_across_chunks_equal_the_torch_recursion(topo, end):
+    """More sequences than one SIMD chunk, mixed lengths (1, 2, ...), an impossible one."""
+    rng = np.random.default_rng(21)
+    model = random_model(rng, 4, topology=topo, end=end)
+    B, T = 70, 23
+    x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))
+    lens = torch.tensor(rng.integers(1, T + 1, B))
+    lens[:3] = torch.tensor([1, 2, T])
+    ll_n = model.log_likelihood(x, lens, backend="numba")
+    ll_t = model.log_likelihood(x, lens, backend="torch").detach()
+    post = model.posteriors(x, lens, backend="numba")
+    finite = torch.isfinite(ll_t)
+    assert torch.equal(finite, torch.isfinite(ll_n))
+    torch.testing.assert_close(ll_n[finite], ll_t[finite], rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(post.log_lik[finite], ll_t[finite], rtol=1e-12, atol=1e-9)
+    v_n, v_t = model.viterbi(x, lens, backend="numba"), model.viterbi(x, lens, backend="torch")
+    assert torch.equal(v_n.states, v_t.states)
+    torch.testing.assert_close(v_n.log_prob[finite], v_t.log_prob[finite], rtol=1e-12, atol=1e-9)
