@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: train test test-all bench venv clean
+.PHONY: run demo train test test-all bench venv clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,9 +14,17 @@ $(STAMP): pyproject.toml constraints.txt
 
 venv: $(STAMP)
 
-## Main job: the built-in default run (no downloads, no services).
-train: $(STAMP)
+## Main job: the paper's indoor experiment end to end (simulate, train, decode, score).
+run: $(STAMP)
+	$(PY) scripts/recognize.py experiment=indoor
+
+## Sample from a left-right HMM2 and decode it.
+demo: $(STAMP)
 	$(PY) scripts/demo.py
+
+## Train HMM2s with Lightning + Hydra on the default data (TensorBoard logs, checkpoint).
+train: $(STAMP)
+	$(PY) scripts/train.py
 
 ## The test suite (what CI runs); `make test-all` adds the tests marked slow.
 test: $(STAMP)
