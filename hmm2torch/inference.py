@@ -271,15 +271,17 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     return lo.numpy(), prob.numpy(), shift.double().numpy()
 
 
-def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool):
-    """float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or dummy)."""
+def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,
+                   todo: np.ndarray | None = None):
+    """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or
+    a dummy), for the sequences in ``todo`` (all by default)."""
     B, T, _ = log_obs.shape
     P = tb.pair_i.shape[0]
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
-    prob, shift = _shifted_exp(log_obs)
-    ll, a0 = kernels.forward_log(_obs(log_obs), prob, shift, lens, tb.log_start, tb.log_end1,
-                                 tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                 tb.a_by_dst, tb.dst_ptr, alpha, store)
+    todo = np.ones(B, dtype=np.bool_) if todo is None else todo
+    ll, a0 = kernels.forward_exact(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1,
+                                   tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j,
+                                   tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, alpha, store)
     return ll, a0, alpha
 
 
@@ -292,12 +294,19 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         tb = _tables(params)
         order, lens = _length_order(lengths)
         lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
+        lossy_sorted = np.zeros(lens.shape[0], dtype=np.bool_)
         ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
                                               tb.log_end1, tb.t1_pairs, tb.end2_pairs,
                                               tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                              tb.a_by_dst, tb.dst_ptr)
-        ll = np.empty(order.shape[0])
-        ll[order.numpy()] = ll_sorted[:order.shape[0]]
+                                              tb.a_by_dst, tb.dst_ptr, lossy_sorted)
+        B = order.shape[0]
+        ll = np.empty(B)
+        ll[order.numpy()] = ll_sorted[:B]
+        lossy = np.zeros(B, dtype=np.bool_)
+        lossy[order.numpy()] = lossy_sorted[:B]
+        if lossy.any():   # a live entry was flushed: redo those sequences exactly
+            exact, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
+            ll[lossy] = exact[lossy]
         a0 = params.log_start.detach() + log_obs[:, 0].detach()
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
@@ -366,8 +375,7 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         pair_post = np.zeros((B, T, P))
         tri = np.zeros((B, K))
         kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i,
-                               tb.pair_j, tb.dst, tb.log_a, tb.a, tb.src_ptr, gamma, pair_post,
-                               tri)
+                               tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, gamma, pair_post, tri)
         one = lens == 1
         if one.any():  # 1-frame sequences: gamma_0 from the start and end weights
             a0 = alpha0[one] + tb.log_end1[None]

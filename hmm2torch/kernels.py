@@ -20,7 +20,7 @@ except Exception:  # pragma: no cover
     HAVE_NUMBA = False
 
 NEG_INF = -np.inf
-FLUSH = -690.0  # exp(FLUSH) ~ 1e-300
+FLUSH = -690.0  # exp(FLUSH) ~ 1e-300: the fast kernels flush below this (and then say so)
 
 if HAVE_NUMBA:
     _jit = nb.njit(parallel=True, cache=True, nogil=True)
@@ -48,25 +48,20 @@ def _lse(v):
 
 
 @_jit
-def forward_log(log_obs, obs_prob, obs_shift, lengths, log_start, log_end1, t1_pairs, end2_pairs,
-                pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, alpha, store):
-    """Log-semiring forward. log_obs (B,T,N) (float32 or float64); obs_prob (B,T,N) float64
-    = exp(log_obs - obs_shift[..., None]) with obs_shift (B,T) each frame's best emission;
-    alpha (B,T,P) (log alpha of the pairs at frames >= 1) written when ``store``.
-    Returns log_lik (B,) and alpha0 (B,N).
-
-    The chart is held as a float64 mantissa (max 1) times exp(log_scale) and each frame
-    multiplies in the pre-exponentiated emissions, so a frame costs K multiply-adds and no
-    exp or log. Whenever that leaves the chart's largest entry below 1e-10 (the frame's best
-    emission belongs to no live pair: an outlier, a forced path), the frame is redone in
-    per-pair log arithmetic from ``log_obs``; so entries dropped to zero are always below 1e-290
-    of the frame's largest and the result is the log-space recursion's. The last frame and the
-    end weights are combined in log space."""
+def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
+                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, store):
+    """Exact log-semiring forward, one sequence per thread: every destination pair is a
+    logsumexp shifted by its own maximum (K exps a frame), so nothing is ever dropped however
+    wide the chart's dynamic range (long forced alignments). Only sequences with ``todo[b]``
+    are computed. alpha (B,T,P) (log alpha of the pairs at frames >= 1) written when
+    ``store``. Returns log_lik (B,) and alpha0 (B,N)."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
-    log_lik = np.empty(B)
-    alpha0 = np.empty((B, N))
+    log_lik = np.full(B, NEG_INF)
+    alpha0 = np.full((B, N), NEG_INF)
     for b in _prange(B):
+        if not todo[b]:
+            continue
         L = lengths[b]
         for i in range(N):
             alpha0[b, i] = log_start[i] + log_obs[b, 0, i]
@@ -74,77 +69,29 @@ def forward_log(log_obs, obs_prob, obs_shift, lengths, log_start, log_end1, t1_p
             log_lik[b] = _lse(alpha0[b] + log_end1)
             continue
         lv = np.empty(P)
-        e = np.empty(P)
-        acc = np.empty(P)
+        new = np.empty(P)
         for p in range(P):
             lv[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
         if store:
             alpha[b, 1, :] = lv
-        log_scale = NEG_INF
-        for p in range(P):
-            if lv[p] > log_scale:
-                log_scale = lv[p]
-        dead = log_scale == NEG_INF
-        if not dead:
-            for p in range(P):
-                d = lv[p] - log_scale
-                e[p] = math.exp(d) if d > FLUSH else 0.0
         for t in range(2, L):
-            if dead:
-                break
-            any_live = False
             for q in range(P):
-                a = 0.0
+                m = NEG_INF
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
-                    a += e[src_by_dst[r]] * a_by_dst[r]
-                acc[q] = a
-                if a > 0.0:
-                    any_live = True
-            if not any_live:
-                dead = True
-                break
-            if t == L - 1:   # last frame: exact log values for the end weights
-                for q in range(P):
-                    lv[q] = math.log(acc[q]) + log_obs[b, t, pair_j[q]] + log_scale \
-                        if acc[q] > 0.0 else NEG_INF
-                if store:
-                    alpha[b, t, :] = lv
-                break
-            top = 0.0
-            for q in range(P):
-                v = acc[q] * obs_prob[b, t, pair_j[q]]
-                e[q] = v
-                if v > top:
-                    top = v
-            if top > 1e-10:
-                inv = 1.0 / top
-                for q in range(P):
-                    v = e[q] * inv
-                    e[q] = v if v > 1e-300 else 0.0
-                log_scale += obs_shift[b, t] + math.log(top)
-            else:            # the best emission is on no live pair: this frame in log space
-                top_l = NEG_INF
-                for q in range(P):
-                    lv[q] = math.log(acc[q]) + log_obs[b, t, pair_j[q]] if acc[q] > 0.0 else NEG_INF
-                    if lv[q] > top_l:
-                        top_l = lv[q]
-                if top_l == NEG_INF:
-                    dead = True
-                    break
-                for q in range(P):
-                    d = lv[q] - top_l
-                    e[q] = math.exp(d) if d > FLUSH else 0.0
-                log_scale += top_l
+                    v = lv[src_by_dst[r]] + log_a_by_dst[r]
+                    if v > m:
+                        m = v
+                if m == NEG_INF:
+                    new[q] = NEG_INF
+                    continue
+                acc = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    acc += math.exp(lv[src_by_dst[r]] + log_a_by_dst[r] - m)
+                new[q] = m + math.log(acc) + log_obs[b, t, pair_j[q]]
+            lv, new = new, lv
             if store:
-                for q in range(P):
-                    alpha[b, t, q] = math.log(e[q]) + log_scale if e[q] > 0.0 else NEG_INF
-        if dead:
-            log_lik[b] = NEG_INF
-            if store:
-                for t in range(2, L):
-                    alpha[b, t, :] = NEG_INF
-        else:
-            log_lik[b] = _lse(lv + end2_pairs)
+                alpha[b, t, :] = lv
+        log_lik[b] = _lse(lv + end2_pairs)
     return log_lik, alpha0
 
 
@@ -210,8 +157,9 @@ def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pai
 
 @_jit
 def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
-                   dst, log_a, a, src_ptr, gamma, pair_post, tri):
-    """Backward pass fused with the posteriors, from stored ``alpha (B,T,P)``.
+                   dst, log_a, src_ptr, gamma, pair_post, tri):
+    """Exact log-space backward pass fused with the posteriors, from stored exact
+    ``alpha (B,T,P)``; each source pair's beta is a logsumexp shifted by its own maximum.
     Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by the caller)."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
@@ -223,110 +171,37 @@ def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
         beta = end2_pairs.copy()
         beta_new = np.empty(P)
         w = np.empty(P)
-        ea = np.empty(P)
         for t in range(L - 1, 0, -1):
             for p in range(P):
                 d = alpha[b, t, p] + beta[p] - ll
-                pp = math.exp(d) if d > FLUSH else 0.0
+                pp = math.exp(d) if d > -745.0 else 0.0
                 pair_post[b, t, p] = pp
                 gamma[b, t, pair_j[p]] += pp
             if t < 2:
                 break
-            mb = NEG_INF
             for q in range(P):
-                v = log_obs[b, t, pair_j[q]] + beta[q]
-                w[q] = v
-                if v > mb:
-                    mb = v
-            ma = NEG_INF
+                w[q] = log_obs[b, t, pair_j[q]] + beta[q]
             for p in range(P):
-                if alpha[b, t - 1, p] > ma:
-                    ma = alpha[b, t - 1, p]
-            for q in range(P):
-                d = w[q] - mb
-                w[q] = math.exp(d) if d > FLUSH else 0.0
-            for p in range(P):
-                d = alpha[b, t - 1, p] - ma
-                ea[p] = math.exp(d) if d > FLUSH else 0.0
-            c = ma + mb - ll
-            direct = c > 600.0 or c < -600.0
-            scale = 0.0 if direct else math.exp(c)
-            for p in range(P):
+                m = NEG_INF
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    v = log_a[r] + w[dst[r]]
+                    if v > m:
+                        m = v
+                if m == NEG_INF:
+                    beta_new[p] = NEG_INF
+                    continue
+                ap = alpha[b, t - 1, p]
+                # triple posterior exp(ap + v - ll) = exp(v - m) * exp(ap + m - ll), <= 1 each
+                c = math.exp(ap + m - ll) if ap > NEG_INF else 0.0
                 acc = 0.0
                 for r in range(src_ptr[p], src_ptr[p + 1]):
-                    v = a[r] * w[dst[r]]
-                    acc += v
-                    if direct:
-                        q = dst[r]
-                        d = alpha[b, t - 1, p] + log_a[r] + log_obs[b, t, pair_j[q]] + beta[q] - ll
-                        if d > FLUSH:
-                            tri[b, r] += math.exp(d)
-                    else:
-                        tri[b, r] += ea[p] * v * scale
-                beta_new[p] = math.log(acc) + mb if acc > 1e-300 else NEG_INF
+                    e = math.exp(log_a[r] + w[dst[r]] - m)
+                    acc += e
+                    tri[b, r] += e * c
+                beta_new[p] = m + math.log(acc)
             beta, beta_new = beta_new, beta
         for p in range(P):
             gamma[b, 0, pair_i[p]] += pair_post[b, 1, p]
-
-
-@_jit
-def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
-            src_by_dst, log_a_by_dst, dst_ptr, states):
-    """Max-product recursion with back-pointers and traceback. Writes states (B,T)
-    (caller fills -1). Returns the best path's log probability (B,)."""
-    B, T, N = log_obs.shape
-    P = pair_i.shape[0]
-    score = np.empty(B)
-    for b in _prange(B):
-        L = lengths[b]
-        a0 = np.empty(N)
-        for i in range(N):
-            a0[i] = log_start[i] + log_obs[b, 0, i]
-        if L == 1:
-            best = NEG_INF
-            arg = -1
-            for i in range(N):
-                v = a0[i] + log_end1[i]
-                if v > best:
-                    best = v
-                    arg = i
-            score[b] = best
-            if arg >= 0:
-                states[b, 0] = arg
-            continue
-        bp = np.empty((L, P), dtype=np.int32)
-        chart = np.empty(P)
-        new = np.empty(P)
-        for p in range(P):
-            chart[p] = a0[pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
-        for t in range(2, L):
-            for q in range(P):
-                best = NEG_INF
-                arg = -1
-                for r in range(dst_ptr[q], dst_ptr[q + 1]):
-                    v = chart[src_by_dst[r]] + log_a_by_dst[r]
-                    if v > best:
-                        best = v
-                        arg = src_by_dst[r]
-                new[q] = best + log_obs[b, t, pair_j[q]]
-                bp[t, q] = arg
-            chart, new = new, chart
-        best = NEG_INF
-        cur = -1
-        for p in range(P):
-            v = chart[p] + end2_pairs[p]
-            if v > best:
-                best = v
-                cur = p
-        score[b] = best
-        if cur < 0:
-            continue
-        states[b, L - 1] = pair_j[cur]
-        states[b, L - 2] = pair_i[cur]
-        for t in range(L - 1, 1, -1):
-            cur = bp[t, cur]
-            states[b, t - 2] = pair_i[cur]
-    return score
 
 
 @_jit
@@ -391,11 +266,14 @@ LANES = 32
 
 @_jit
 def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
-                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr):
+                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, lossy):
     """Log-semiring forward likelihood, lane-vectorised; same arithmetic as ``forward_log``
     (mantissa chart, pre-exponentiated emissions, per-lane log fallback below 1e-10, exact
     log-space last frame). log_obs_t, obs_prob_t (C, T, N, LANES); shift_t (C, T, LANES);
-    lengths (C * LANES,) with 0 for padding lanes. Returns (C * LANES,)."""
+    lengths (C * LANES,) with 0 for padding lanes. Returns (C * LANES,). Sets ``lossy[b]``
+    (caller zero-fills) when a live entry was flushed to zero (below 1e-300 of the frame's
+    largest, or an emission below exp(-745) of the frame's best): the caller then recomputes
+    that sequence with ``forward_exact``, so the result is always the exact one."""
     n_chunks, T, N, w = log_obs_t.shape
     B = n_chunks * w
     P = pair_i.shape[0]
@@ -418,6 +296,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
         inv = np.empty(w)
         dead = np.zeros(w, dtype=np.bool_)
         back = np.zeros(w, dtype=np.bool_)
+        lost = np.zeros(w)
         lv = np.empty(P)
         a0 = np.empty(N)
         for l in range(w):                       # frames 0 and 1, per lane, in log space
@@ -447,7 +326,12 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
             log_scale[l] = m
             for p in range(P):
                 d = lv[p] - m
-                e[p, l] = math.exp(d) if d > FLUSH else 0.0
+                if d > FLUSH:
+                    e[p, l] = math.exp(d)
+                else:
+                    e[p, l] = 0.0
+                    if lv[p] > NEG_INF:
+                        lost[l] = 1.0
         l_min = l_max
         any_dead = False
         for l in range(w):
@@ -472,6 +356,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     nv[q, l] = v
                     if v > top[l]:
                         top[l] = v
+                    lost[l] += 1.0 if (v == 0.0) & (acc[q, l] > 0.0) else 0.0
             min_top = 1.0
             for l in range(w):
                 if top[l] < min_top:
@@ -485,7 +370,9 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 for q in range(P):
                     for l in range(w):
                         v = nv[q, l] * inv[l]
-                        e[q, l] = v if v > 1e-300 else 0.0
+                        small = v <= 1e-300
+                        lost[l] += 1.0 if small & (v > 0.0) else 0.0
+                        e[q, l] = 0.0 if small else v
                 if (t & 15) == 0:                # fold the running products (>= 1e-160)
                     for l in range(w):
                         log_scale[l] += math.log(prod[l])
@@ -520,7 +407,9 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
             for q in range(P):
                 for l in range(w):
                     v = nv[q, l] * inv[l]
-                    e[q, l] = v if v > 1e-300 else 0.0
+                    small = v <= 1e-300
+                    lost[l] += 1.0 if small & (v > 0.0) & (inv[l] > 0.0) else 0.0
+                    e[q, l] = 0.0 if small else v
             for l in range(w):                   # lanes whose best emission is on no live pair
                 if not back[l]:
                     continue
@@ -538,9 +427,17 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     continue
                 for q in range(P):
                     d = lv[q] - top_l
-                    e[q, l] = math.exp(d) if d > FLUSH else 0.0
+                    if d > FLUSH:
+                        e[q, l] = math.exp(d)
+                    else:
+                        e[q, l] = 0.0
+                        if lv[q] > NEG_INF:
+                            lost[l] = 1.0
                 log_scale[l] += math.log(prod[l]) + top_l
                 prod[l] = 1.0
+        for l in range(w):
+            if lost[l] > 0.0 and lengths[b0 + l] > 0:
+                lossy[b0 + l] = True
     return log_lik
 
 

@@ -116,3 +116,37 @@ def test_first_order_special_case_is_exactly_first_order():
             la = np.logaddexp.reduce(la[:, None] + np.log(a1), 0) + obs[b, t]
         np.testing.assert_allclose(float(model.log_likelihood(x[b:b + 1]).detach()),
                                    np.logaddexp.reduce(la), rtol=1e-12)
+
+
+def test_forced_alignment_with_a_chart_wider_than_the_float_range():
+    """A 30-state left-right chain forced to its final state, on data that says 'state 0'
+    for most of the sequence: the pairs that can still finish lie thousands of nats below
+    the best ones. The numba result (fast kernel + exact recompute) equals the torch log-space
+    recursion (per-destination logsumexp), and so do the posteriors."""
+    from hmm2torch import HMM2, GaussianMixture
+    N, T = 30, 36
+    trans2 = np.zeros((N, N, N))
+    trans1 = np.zeros((N, N))
+    for j in range(N):
+        nxt = [j, j + 1] if j + 1 < N else [j]
+        trans1[j, nxt] = 1 / len(nxt)
+        for i in (j - 1, j):
+            if i >= 0:
+                trans2[i, j, nxt] = 1 / len(nxt)
+    start = np.eye(N)[0]
+    means = np.arange(N, dtype=float)[:, None, None] * 3.0 * np.ones((1, 1, 2))
+    em = GaussianMixture.from_params(np.ones((N, 1)), means, np.full((N, 1, 2), 0.1))
+    model = HMM2.from_params(start, trans1, trans2, em, end="final")
+    x = torch.tensor(np.repeat(means[[0]], T, 0).reshape(1, T, 2))
+    x[0, -4:] = torch.tensor(means[-1, 0])
+    exact = model.log_likelihood(x, backend="torch").detach()
+    assert torch.isfinite(exact).all() and float(exact) < -2000
+    fast = model.log_likelihood(x, backend="numba")
+    np.testing.assert_allclose(float(fast), float(exact), rtol=1e-10)
+    p_n, p_t = model.posteriors(x, backend="numba"), model.posteriors(x, backend="torch")
+    np.testing.assert_allclose(p_n.log_lik, p_t.log_lik, rtol=1e-10)
+    np.testing.assert_allclose(p_n.state_posteriors, p_t.state_posteriors, atol=1e-8)
+    np.testing.assert_allclose(p_n.triple_counts, p_t.triple_counts, atol=1e-8)
+    assert torch.allclose(p_n.state_posteriors.sum(-1), torch.ones(1, T, dtype=torch.float64))
+    vit = model.viterbi(x)
+    assert vit.states[0, -1] == N - 1 and torch.isfinite(vit.log_prob).all()
