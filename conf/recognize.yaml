@@ -11,6 +11,9 @@ defaults:
 name: recognize
 corpus_path: null          # a corpus directory (read_corpus) instead of simulating cfg.corpus
 seed: 0
+min_segment_length: 1      # train each model on its segments of at least this many frames
+cache_dir: null            # e.g. outputs/recognize/cache: reuse the corpus and the trained models when
+                           # only decode-time settings (entry_penalty, grammar_scale, decode.*) change
 hmm:                       # one left-right HMM2 per feature (end="exit" so the exits are learned)
   n_states: 5
   n_components: 1

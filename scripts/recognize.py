@@ -3,7 +3,9 @@
 
     python scripts/recognize.py experiment=indoor
     python scripts/recognize.py experiment=rover_8        # rover_6, rover_2
-    python scripts/recognize.py -m experiment=ablation_order
+    python scripts/recognize.py experiment=wall_following   # real sonar log from ../shared/data
+    python scripts/recognize.py -m experiment=ablation_order   # ablation_order_side, _states, _mixtures
+    python scripts/recognize.py -m experiment=sweep_entry_penalty   # trains once (cache_dir), decodes 4x
 """
 from __future__ import annotations
 

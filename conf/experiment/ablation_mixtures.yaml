@@ -10,4 +10,4 @@ recognition:
 hydra:
   sweeper:
     params:
-      hmm.n_components: 1,2
+      hmm.n_components: 1,2,4

@@ -4,10 +4,12 @@ checkpoint. ``run(cfg)`` is what ``scripts/recognize.py`` calls (Hydra config ``
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,7 +26,8 @@ from .paper import PAPER, format_paper
 from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
-__all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult"]
+__all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "resolve_data_path",
+           "split_in_time", "wall_following_corpus", "frame_accuracy"]
 
 log = logging.getLogger("hmm2torch.recognition")
 PAIR_IGNORE = "__door_pair__"
@@ -48,12 +51,113 @@ def _plain(cfg) -> Any:
     return cfg
 
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _original_cwd() -> str | None:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        if HydraConfig.initialized():
+            from hydra.utils import get_original_cwd
+            return get_original_cwd()
+    except Exception:  # noqa: BLE001
+        pass
+    return None
+
+
+def resolve_data_path(path: str | os.PathLike) -> Path:
+    """A data path from a config: absolute paths (and ``~``) as given; a relative path is looked up
+    against the directory the command was started from (Hydra's original cwd), the current
+    directory and the repository root (``../shared/data/...`` = the shared folder beside the
+    clone), first existing wins. Returns the repo-root candidate when none exists (for the error)."""
+    p = Path(os.path.expandvars(os.path.expanduser(str(path))))
+    if p.is_absolute():
+        return p
+    bases = [b for b in (_original_cwd(), os.getcwd(), str(REPO_ROOT)) if b]
+    for b in bases:
+        if (Path(b) / p).exists():
+            return (Path(b) / p).resolve()
+    return (REPO_ROOT / p).resolve()
+
+
+def split_in_time(run, fraction: float, snap: bool = True, suffixes=("train", "test")):
+    """Cut one run into two runs in time at ``fraction`` of its frames (snapped to the nearest
+    segment boundary of the first track when ``snap``). Segments are clipped to their part."""
+    from ..corpora.core import Run, Segment
+    T = run.n_frames
+    cut = int(round(float(fraction) * T))
+    if snap and run.tracks:
+        bounds = sorted({s.start for segs in list(run.tracks.values())[:1] for s in segs} - {0})
+        if bounds:
+            cut = min(bounds, key=lambda b: (abs(b - cut), b))
+    if not 0 < cut < T:
+        raise ValueError(f"train_fraction: {fraction} leaves an empty part of run {run.run_id!r} ({T} frames)")
+    parts = []
+    for (a, b), suffix in zip(((0, cut), (cut, T)), suffixes):
+        tracks = {t: [Segment(max(s.start, a) - a, min(s.end, b) - a, s.label) for s in segs
+                      if min(s.end, b) > max(s.start, a)] for t, segs in run.tracks.items()}
+        parts.append(Run(f"{run.run_id}_{suffix}", run.frames[a:b], run.time[a:b], list(run.sensors), tracks=tracks,
+                         aux={k: v[a:b] for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
+                         meta={**run.meta, "parent": run.run_id, "frames": [a, b]}))
+    return parts
+
+
+def wall_following_corpus(path: str | os.PathLike = "../shared/data/wall-following/sensor_readings_24.csv",
+                          train_fraction: float = 0.6, snap: bool = True) -> Corpus:
+    """The real SCITOS G5 wall-following log (``corpora.loaders.load_wall_following``) as a
+    train/test corpus: the first ``train_fraction`` of the run in time is ``train``, the rest
+    ``test`` (cut at a command boundary). ``path`` as in ``resolve_data_path``."""
+    from ..corpora.loaders import load_wall_following
+    p = resolve_data_path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"wall-following data not found: {p} (from {path!r}; put the shared folder "
+                                f"beside the repository as ../shared, or set corpus.path)")
+    c = load_wall_following(p)
+    train, test = split_in_time(c.runs[0], train_fraction, snap=snap)
+    return Corpus(name=c.name, sensors=c.sensors, label_sets=c.label_sets, runs=[train, test],
+                  splits={"train": [train.run_id], "test": [test.run_id]},
+                  generator={**c.generator, "split": "in time", "train_fraction": float(train_fraction),
+                             "cut_frame": train.n_frames},
+                  seed=c.seed, frame_period=c.frame_period, aux_units=dict(c.aux_units))
+
+
 def load_corpus(cfg) -> Corpus:
     path = _get(cfg, "corpus_path")
     if path:
-        return read_corpus(path)
+        return read_corpus(resolve_data_path(path))
     from hydra.utils import instantiate
     return instantiate(cfg.corpus)
+
+
+# ----------------------------------------------------------------------------- cache
+def _code_fingerprint() -> str:
+    """Hash of the package's Python sources: any code change invalidates the cache."""
+    h = hashlib.sha256()
+    pkg = Path(__file__).resolve().parents[1]
+    for f in sorted(pkg.rglob("*.py")):
+        h.update(str(f.relative_to(pkg)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _key(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def _cache_load(path: Path):
+    if path.exists():
+        try:
+            return torch.load(path, weights_only=False)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("cache %s unreadable (%s): recomputing", path, exc)
+    return None
+
+
+def _cache_save(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
 
 
 def build_pipeline(node, corpus: Corpus):
@@ -63,15 +167,18 @@ def build_pipeline(node, corpus: Corpus):
     return pipe
 
 
-def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None):
+def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None,
+                       min_length: int = 1):
     """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
-    training segments. Returns (name -> model, name -> FitResult)."""
+    training segments (those of at least ``min_length`` frames). Returns (name -> model, name -> FitResult)."""
     labels = labels or [lab for lab in corpus.label_sets[track]
                         if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))]
     xs, lens, models = [], [], []
     D = len(pipeline.output_names) if pipeline.output_names else None
     for i, lab in enumerate(labels):
-        ds = SegmentDataset(corpus, lab, track, "train", pipeline)
+        ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=min_length)
+        if len(ds) == 0:
+            raise ValueError(f"label {lab!r} (track {track!r}) has no training segment of >= {min_length} frames")
         batch = pad_collate([ds[k] for k in range(len(ds))])
         D = batch.x.shape[-1]
         xs.append(batch.x.double())
@@ -126,8 +233,19 @@ def run(cfg) -> ExperimentResult:
     hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
     torch.manual_seed(int(_get(cfg, "seed", 0)))
     timings: dict[str, float] = {}
+    cache_dir = _get(cfg, "cache_dir")
+    cache_dir = resolve_data_path(cache_dir) if cache_dir else None
+    code = _code_fingerprint() if cache_dir else ""
+    corpus_key = _key({"code": code, "corpus_path": _get(cfg, "corpus_path"),
+                       "corpus": None if _get(cfg, "corpus_path") else _plain(_get(cfg, "corpus"))})
+    cache_hits = {}
     t0 = time.perf_counter()
-    corpus = load_corpus(cfg)
+    corpus = _cache_load(cache_dir / f"corpus_{corpus_key}.pt") if cache_dir else None
+    cache_hits["corpus"] = corpus is not None
+    if corpus is None:
+        corpus = load_corpus(cfg)
+        if cache_dir:
+            _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus)
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
@@ -151,25 +269,43 @@ def run(cfg) -> ExperimentResult:
     all_models, networks, hyps, fits, emb = {}, {}, {}, {}, {}
     timings["train_s"] = timings["embedded_s"] = timings["decode_s"] = 0.0
     decode_frames = 0
+    min_len = int(_get(cfg, "min_segment_length", 1))
     for track in tracks:
         pipeline, feats = feats_by_track[track]
-        t0 = time.perf_counter()
-        models, res = train_track_models(corpus, track, pipeline, hmm, em)
-        timings["train_s"] += time.perf_counter() - t0
-        fits[track] = {k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
-                       for k, v in res.items()}
         text = grammars_cfg[track] if isinstance(grammars_cfg, dict) else str(grammars_cfg)
-        g = parse_grammar(text, models=list(models))
-        seqs = [label_sequence(feats[r.run_id][1].tracks[track]) for r in train_runs]
-        if bool(_get(rec, "estimate_edges", True)):
-            g = estimate_edges(g, seqs, smoothing=float(_get(rec, "edge_smoothing", 0.5)))
-        n_emb = int(_get(em, "embedded_iter", 0))
-        if n_emb > 0:
+        # everything up to here depends on training settings only: decode-time settings
+        # (entry_penalty, grammar_scale, beam, decode.*, scoring) are not in the key
+        model_key = _key({"corpus": corpus_key, "track": track, "features": _plain(track_features[track] if track in track_features else cfg.features),
+            "hmm": hmm, "em": em, "grammar": text, "estimate_edges": bool(_get(rec, "estimate_edges", True)),
+            "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)), "seed": int(_get(cfg, "seed", 0)),
+            "min_segment_length": min_len})
+        cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
+        cached = _cache_load(cpath) if cpath else None
+        cache_hits[f"models/{track}"] = cached is not None
+        if cached is not None:
+            models, g, fits[track] = cached["models"], cached["grammar"], cached["fits"]
+            if cached["embedded"] is not None:
+                emb[track] = cached["embedded"]
+        else:
             t0 = time.perf_counter()
-            runs_xy = [(feats[r.run_id][0], s) for r, s in zip(train_runs, seqs)]
-            emb[track] = embedded_fit(models, runs_xy, n_iter=n_emb, normalization=em.get("normalization", "second_order"),
-                                      variance_floor=float(em.get("variance_floor", 0.01))).log_likelihoods
-            timings["embedded_s"] += time.perf_counter() - t0
+            models, res = train_track_models(corpus, track, pipeline, hmm, em, min_length=min_len)
+            timings["train_s"] += time.perf_counter() - t0
+            fits[track] = {k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
+                           for k, v in res.items()}
+            g = parse_grammar(text, models=list(models))
+            seqs = [label_sequence(feats[r.run_id][1].tracks[track]) for r in train_runs]
+            if bool(_get(rec, "estimate_edges", True)):
+                g = estimate_edges(g, seqs, smoothing=float(_get(rec, "edge_smoothing", 0.5)))
+            n_emb = int(_get(em, "embedded_iter", 0))
+            if n_emb > 0:
+                t0 = time.perf_counter()
+                runs_xy = [(feats[r.run_id][0], s) for r, s in zip(train_runs, seqs)]
+                emb[track] = embedded_fit(models, runs_xy, n_iter=n_emb,
+                                          normalization=em.get("normalization", "second_order"),
+                                          variance_floor=float(em.get("variance_floor", 0.01))).log_likelihoods
+                timings["embedded_s"] += time.perf_counter() - t0
+            if cpath:
+                _cache_save(cpath, {"models": models, "grammar": g, "fits": fits[track], "embedded": emb.get(track)})
         net = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
         if device != "cpu":
             net.to(device)
@@ -181,6 +317,8 @@ def run(cfg) -> ExperimentResult:
         timings["decode_s"] += time.perf_counter() - t0
         decode_frames += sum(feats[r.run_id][0].shape[0] for r in test_runs)
     table = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
+    frame_acc = {t: frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
+                 for t in tracks}
     paper_key = _get(rec, "paper")
     short = PAPER[paper_key]["short"] if paper_key in PAPER else None
     ours_c = format_confusion(table, short, title=f"ours {name}")
@@ -190,6 +328,10 @@ def run(cfg) -> ExperimentResult:
         pc, pg = format_paper(paper_key)
         text = ours_c + "\n\n" + pc + "\n\n" + side_by_side(ours_g, pg)
     print(text)
+    print("\nframe accuracy (test frames whose decoded label is the true one): "
+          + ", ".join(f"{t} {100 * a:.1f} %" for t, a in frame_acc.items()))
+    if any(cache_hits.values()):
+        print(f"cache ({cache_dir}): " + ", ".join(f"{k} {'hit' if v else 'miss'}" for k, v in cache_hits.items()))
     # penalty sweep (decode + score only: training does not depend on the penalty)
     sweep_rows = []
     for pen in list(_plain(_get(rec, "penalty_sweep", [])) or []):
@@ -212,6 +354,7 @@ def run(cfg) -> ExperimentResult:
         f.write(text + "\n")
     summary = {"name": name, "rates_percent": table.rates(), "totals": table.totals, "timings": timings,
                "fit_log_lik_per_frame": fits, "embedded_log_lik": emb, "penalty_sweep": sweep_rows,
+               "frame_accuracy": frame_acc, "cache": {"dir": str(cache_dir) if cache_dir else None, **cache_hits},
                "hmm": hmm, "em": em, "entry_penalty": penalty, "grammar_scale": scale,
                "grammars": {t: networks[t].grammar.text for t in tracks},
                "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
@@ -227,6 +370,23 @@ def run(cfg) -> ExperimentResult:
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
     return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
                             models=all_models)
+
+
+def frame_accuracy(refs: list, hyps: list) -> float:
+    """Share of frames whose decoded label equals the reference label (refs: per-run segment
+    lists; hyps: per-run recognised segments with .label/.start/.end)."""
+    good = total = 0
+    for ref, hyp in zip(refs, hyps):
+        T = max([s.end for s in ref] + [h.end for h in hyp] + [0])
+        a = np.full(T, "", dtype=object)
+        b = np.full(T, "\0", dtype=object)
+        for s in ref:
+            a[s.start:s.end] = s.label
+        for h in hyp:
+            b[h.start:h.end] = h.label
+        good += int((a == b).sum())
+        total += int(sum(s.end - s.start for s in ref))
+    return good / max(total, 1)
 
 
 def _decode(net, xs: list, batch_size: int, beam, device: str) -> list:
@@ -290,8 +450,13 @@ def _tensorboard(out_dir, name, table, short, text, summary, sweep_rows) -> None
             w.add_scalar(f"penalty_sweep/{k}", r[k], r_i)
     hp = {"hmm/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["hmm"].items()}
     hp.update({"em/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["em"].items()})
-    hp["entry_penalty"] = str(summary["entry_penalty"])
+    pen = summary["entry_penalty"]
+    hp["entry_penalty"] = float(pen) if isinstance(pen, (int, float)) else str(pen)
+    hp["grammar_scale"] = float(summary["grammar_scale"])
     hp["name"] = name
     metrics = {f"hparam/{k}": v for k, v in table.rates().items()}
+    metrics.update({f"hparam/n_{k}": float(v) for k, v in table.totals.items()})
+    for t, a in summary.get("frame_accuracy", {}).items():
+        metrics[f"hparam/frame_accuracy_{t}"] = 100.0 * float(a)
     w.add_hparams(hp, metrics, run_name="hparams")
     w.close()

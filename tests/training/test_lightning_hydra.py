@@ -22,9 +22,22 @@ def _options(group):
     return sorted(f[:-5] for f in os.listdir(os.path.join(CONF, group)) if f.endswith(".yaml"))
 
 
+def _recognition_experiment(opt: str) -> bool:
+    """conf/experiment/ also holds the recognition experiments (roots of conf/recognize.yaml,
+    run by scripts/recognize.py); they compose there, the rest with conf/train.yaml."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        try:
+            compose("recognize", overrides=[f"experiment={opt}"])
+        except Exception:
+            return False
+    return True
+
+
 @pytest.mark.parametrize("group", GROUPS + ("experiment",))
 def test_every_group_option_composes(group):
     for opt in _options(group):
+        if group == "experiment" and _recognition_experiment(opt):
+            continue
         over = [f"{group}={opt}"] + (["data=simulated"] if opt != "arrays" else ["data.path=x"])
         if group == "data":
             over = [f"data={opt}"] + (["data.path=x.npz"] if opt == "arrays" else [])
