@@ -1,13 +1,15 @@
 # Replay a recorded run (or CSV frames on stdin) through an exported artefact (issue 6):
-#   python scripts/detect.py artefact=outputs/deploy/indoor/detector.pt corpus=/tmp/indoor run=test_000
-#   python scripts/detect.py artefact=outputs/deploy/indoor/detector.json runtime=onnx csv=/path/run.csv
-#   cat frames.csv | python scripts/detect.py artefact=outputs/deploy/indoor/detector.pt
+#   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt corpus_dir=outputs/deploy/corpora/indoor run=test_000
+#   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/path/run.csv
+#   cat frames.csv | python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt
 artefact: ???            # <name>.pt (TorchScript) or <name>.json (metadata; needed for runtime=onnx)
 runtime: torchscript     # torchscript | onnx
-corpus: null             # a corpus directory (scripts/simulate.py) ...
+corpus_dir: null         # a corpus directory (scripts/simulate.py) ...
 run: null                # ... and the run id to replay
 csv: null                # or a CSV file whose columns include the artefact's sensor names; '-' = stdin
 max_lag: null            # override the exported max_lag
+threads: 1               # torch / onnxruntime intra-op threads (null: library default; on the 2-core VM the
+                         # default 2 threads made a TorchScript push ~7.6 ms instead of ~75 us)
 realtime: false          # sleep one frame period between frames (a live replay)
 show_background: true    # also print the background label's segments
 background: null         # e.g. corridor / level_ground

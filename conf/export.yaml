@@ -1,9 +1,14 @@
 # Export a recogniser checkpoint to deployable artefacts (issue 6):
+#   python scripts/export.py checkpoint=outputs/recognize/indoor/<run>/checkpoint.pt out_dir=outputs/deploy/indoor corpus_dir=config
+#     (a scripts/recognize.py checkpoint: one <name>_<track>.* per track, e.g. detector_left.pt / detector_right.pt)
 #   python scripts/export.py checkpoint=outputs/deploy/indoor/recogniser.pt out_dir=outputs/deploy/indoor/export
 #   python scripts/export.py checkpoint=... onnx.window=null          # TorchScript + metadata only
 checkpoint: ???          # a hmm2torch-recogniser checkpoint (Recogniser.save) or a recognition checkpoint
 out_dir: outputs/deploy/export
-name: detector           # writes <name>.pt, <name>.onnx, <name>.json
+name: detector           # writes <name>.pt, <name>.onnx, <name>.json (<name>_<track>.* per track of a multi-track checkpoint)
+track: null              # recognition checkpoint: export only this track (as <name>.*); null = every track
+corpus_dir: null         # sensor units + frame period for the metadata: a corpus directory, or 'config' (rebuild
+                         # the corpus from the recognition checkpoint's config); null = sensor names only
 max_lag: 100             # streaming: frames after which an undecided frame is forced (fixed lag)
 onnx:
   window: 10             # frames per ONNX window step; null = no ONNX file

@@ -2,14 +2,13 @@
 """Replay a recorded run (or CSV frames from stdin) through an exported artefact and print the
 features as they are detected (Hydra).
 
-    python scripts/detect.py artefact=outputs/deploy/indoor/detector.pt corpus=/tmp/indoor run=test_000
-    python scripts/detect.py artefact=outputs/deploy/indoor/detector.json runtime=onnx csv=/tmp/run.csv
-    python -c "..." | python scripts/detect.py artefact=outputs/deploy/indoor/detector.pt   # CSV on stdin
+    python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt corpus_dir=outputs/deploy/corpora/indoor run=test_000
+    python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/tmp/run.csv
+    python -c "..." | python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt   # CSV on stdin
 """
 from __future__ import annotations
 
 import csv
-import io
 import os
 import sys
 import time
@@ -58,17 +57,21 @@ def _rows_from_csv(stream, names: list[str]):
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="detect")
 def main(cfg: DictConfig) -> None:
+    import torch
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))    # per-frame ops are tiny: 2 threads made push 100x slower
     path = to_absolute_path(cfg.artefact)
     meta = read_metadata(path if path.endswith(".json") or cfg.runtime == "torchscript"
                          else os.path.splitext(path)[0] + ".json")
     names = list(meta["sensor_names"])
-    det = load_detector(path, runtime=cfg.runtime, sensors=names, max_lag=cfg.max_lag)
+    det = load_detector(path, runtime=cfg.runtime, sensors=names, max_lag=cfg.max_lag,
+                        threads=cfg.get("threads") or None)
     period = meta.get("frame_period_s") or 0.0
     bg = cfg.background
-    if cfg.corpus:
+    if cfg.corpus_dir:
         if not cfg.run:
-            raise SystemExit("run: give the run id to replay with corpus=...")
-        frames, times, dist = _frames_from_corpus(to_absolute_path(cfg.corpus), cfg.run, names)
+            raise SystemExit("run: give the run id to replay with corpus_dir=...")
+        frames, times, dist = _frames_from_corpus(to_absolute_path(cfg.corpus_dir), cfg.run, names)
         rows = ((float(times[t]), frames[t]) for t in range(frames.shape[0]))
     else:
         dist = None
@@ -88,6 +91,12 @@ def main(cfg: DictConfig) -> None:
             print(f"{ts}frame {e.emitted_at:6d}: {e.label:<20s} frames [{e.start}, {e.end})  "
                   f"latency {e.latency} frames{extra}", flush=True)
 
+    if cfg.runtime == "torchscript":
+        # TorchScript optimises its graphs during the first calls (~1 s): warm up on dummy frames
+        for _ in range(3):
+            det.push(np.zeros(len(names), dtype=np.float32))
+        det.flush()
+        det.reset()
     n = 0
     t_start = time.perf_counter()
     now = None

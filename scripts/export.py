@@ -1,7 +1,12 @@
 #!/usr/bin/env python
 """Export a recogniser checkpoint to TorchScript + ONNX + metadata (Hydra).
 
+    python scripts/export.py checkpoint=outputs/recognize/indoor/<run>/checkpoint.pt out_dir=outputs/deploy/indoor
     python scripts/export.py checkpoint=outputs/deploy/indoor/recogniser.pt out_dir=outputs/deploy/indoor/export
+
+A checkpoint of ``scripts/recognize.py`` holds one network per track (indoor: left, right): every
+track is exported as ``<name>_<track>.{pt,onnx,json}`` (``track=left`` exports only that one, as
+``<name>.*``); a single-track checkpoint gives ``<name>.*``.
 """
 from __future__ import annotations
 
@@ -17,22 +22,49 @@ from omegaconf import DictConfig
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from hmm2torch.deploy import export, load_torchscript  # noqa: E402
-from hmm2torch.deploy.bridge import load_any_checkpoint  # noqa: E402
+from hmm2torch.deploy.bridge import load_any_checkpoint, load_tracks  # noqa: E402
+
+
+def _corpus(cfg: DictConfig, ckpt: str):
+    """Sensor units / frame period for the metadata: ``corpus_dir=<dir>``, or ``corpus_dir=config`` to
+    rebuild the corpus from the recognition checkpoint's config (simulates it)."""
+    c = cfg.get("corpus_dir")
+    if not c:
+        return None
+    if str(c) == "config":
+        from omegaconf import OmegaConf
+        from hmm2torch.recognition.experiment import load_corpus
+        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        return load_corpus(OmegaConf.create(st["config"]))
+    return to_absolute_path(str(c))
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="export")
 def main(cfg: DictConfig) -> None:
     ckpt = to_absolute_path(cfg.checkpoint)
-    rec = load_any_checkpoint(ckpt)
+    corpus = _corpus(cfg, ckpt)
+    if cfg.get("track"):
+        recs = {str(cfg.track): load_any_checkpoint(ckpt, track=str(cfg.track), corpus=corpus)}
+    else:
+        recs = load_tracks(ckpt, corpus=corpus)
     out_dir = to_absolute_path(cfg.out_dir)
     window = cfg.onnx.window if cfg.onnx and cfg.onnx.window else None
-    paths = export(rec, out_dir, cfg.name, max_lag=int(cfg.max_lag), onnx_window=window, source=ckpt)
-    for kind, p in paths.items():
-        print(f"wrote {kind:12s} {p}")
-    if cfg.check.enabled:
+    for track, rec in recs.items():
+        name = cfg.name if len(recs) == 1 else f"{cfg.name}_{track}"
+        paths = export(rec, out_dir, name, max_lag=int(cfg.max_lag), onnx_window=window, source=ckpt)
+        print(f"track {track}: {rec.network.n_states} states, {rec.network.structure.n_triples} triples, "
+              f"labels {rec.label_names}")
+        for kind, p in paths.items():
+            print(f"wrote {kind:12s} {p}")
+        if cfg.check.enabled:
+            check(cfg, rec, paths)
+
+
+def check(cfg: DictConfig, rec, paths: dict) -> None:
+    """Decode random raw frames with the exported artefacts and the eager recogniser: labels
+    identical, scores within 1e-5, ONNX streaming segments (no forced decision) = offline."""
+    if True:
         gen = torch.Generator().manual_seed(int(cfg.check.seed))
-        x, _ = rec.network.sample(1, int(cfg.check.frames), generator=gen)
-        # raw frames: random sensor values with the network's features where the pipeline allows it
         raw = torch.randn(int(cfg.check.frames), rec.n_inputs, generator=gen)
         mod, _ = load_torchscript(paths["torchscript"])
         labels, _, score, _ = mod(raw)
@@ -42,7 +74,7 @@ def main(cfg: DictConfig) -> None:
                "score_torchscript": float(score), "score_eager": float(ref_score)}
         if "onnx" in paths:
             from hmm2torch.deploy import load_detector
-            det = load_detector(paths["metadata"], runtime="onnx")
+            det = load_detector(paths["metadata"], runtime="onnx", max_lag=int(raw.shape[0]) + 1)
             ev = det.run(raw.numpy())
             same = [(e.label, e.start, e.end) for e in ev] == [tuple(s) for s in rec.segments(raw)]
             msg["onnx_segments_identical"] = same

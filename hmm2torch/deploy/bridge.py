@@ -4,8 +4,11 @@ A recogniser is a fitted ``FeaturePipeline`` + one decoding ``HMM2`` (usually a 
 composite of feature models) + ``state_labels`` (the feature label of every network state) +
 ``label_names``. :func:`compose` chains left-right feature models (``end="exit"``) into such a
 network through a label grammar; :func:`train_recogniser` is a small stand-in trainer (one
-left-right model per label, bigram grammar) until ``hmm2torch.recognition`` provides the
-experiments' recognisers; :func:`as_recogniser` accepts either.
+left-right model per label, bigram grammar, used by the tests). The experiments' recognisers come
+from ``hmm2torch.recognition``: :func:`from_network` wraps a compiled recognition ``Network``
+(decoding parameters with the insertion penalty, a segment cut at every node entry), and
+:func:`recognition_tracks` / :func:`load_tracks` / :func:`load_any_checkpoint` read the checkpoint
+``scripts/recognize.py`` writes (one recogniser per track); :func:`as_recogniser` accepts all.
 """
 from __future__ import annotations
 
@@ -21,11 +24,13 @@ from torch import Tensor
 
 from ..emissions import GaussianMixture
 from ..features import FeaturePipeline
+from ..inference import HMM2Params
 from ..model import HMM2
 from ..topology import Topology
 
 CHECKPOINT_FORMAT = "hmm2torch-recogniser"
 CHECKPOINT_VERSION = 1
+_PARAM_KEYS = ("log_start", "log_trans1", "log_trans2", "log_end1", "log_end2")
 
 
 def _atomic_save(obj: Any, path: str) -> None:
@@ -95,6 +100,8 @@ class Recogniser:
     frame_spacing: float | None = None
     track: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    decode_params: Any = None
+    segment_pairs: Tensor | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.network, HMM2):
@@ -124,6 +131,19 @@ class Recogniser:
         if out is not None and out != self.network.emission.n_features:
             raise ValueError(f"network: emission has {self.network.emission.n_features} features, "
                              f"the pipeline outputs {out}")
+        s = self.network.structure
+        if self.decode_params is not None:
+            dp = self.decode_params
+            if not isinstance(dp, HMM2Params) or tuple(dp.log_trans2.shape) != (s.n_triples,) or \
+                    tuple(dp.log_trans1.shape) != (self.network.n_states,) * 2 or \
+                    not torch.equal(dp.structure.triples.cpu(), s.triples.cpu()):
+                raise ValueError("decode_params: expected HMM2Params on the network's structure")
+            self.decode_params = HMM2Params(*[t.detach().cpu() for t in dp[:5]], s)
+        if self.segment_pairs is not None:
+            self.segment_pairs = torch.as_tensor(self.segment_pairs, dtype=torch.bool).reshape(-1).cpu()
+            if self.segment_pairs.numel() != s.n_pairs:
+                raise ValueError(f"segment_pairs: expected {s.n_pairs} entries (one per pair), got "
+                                 f"{self.segment_pairs.numel()}")
 
     @property
     def n_inputs(self) -> int:
@@ -139,23 +159,38 @@ class Recogniser:
 
     @torch.no_grad()
     def decode(self, frames) -> tuple[Tensor, Tensor, Tensor]:
-        """Eager offline decode (``HMM2.viterbi``): labels (T,), states (T,), log_prob ()."""
-        vit = self.network.viterbi(self.features(frames)[None].to(self.network.dtype))
+        """Eager offline decode (the core's Viterbi, with ``decode_params`` when set):
+        labels (T,), states (T,), log_prob ()."""
+        x = self.features(frames)[None].to(self.network.dtype)
+        if self.decode_params is None:
+            vit = self.network.viterbi(x)
+        else:
+            from .. import inference
+            log_obs = self.network.emission.log_prob(x)
+            vit = inference.viterbi(self.decode_params, log_obs, torch.tensor([x.shape[1]]))
         states = vit.states[0]
         labels = torch.where(states >= 0, self.state_labels[states.clamp(min=0)], torch.full_like(states, -1))
         return labels, states, vit.log_prob[0]
 
+    def segment_starts(self, states: Tensor) -> Tensor | None:
+        """(T,) bool: frames that start a new segment of the same label (node entries)."""
+        if self.segment_pairs is None or states.numel() < 2 or bool((states < 0).any()):
+            return None
+        pidx = self.network.structure.pair_index.cpu()[states[:-1], states[1:]]
+        return torch.cat([torch.zeros(1, dtype=torch.bool), self.segment_pairs[pidx.clamp(min=0)] | (pidx < 0)])
+
     def segments(self, frames) -> list[tuple[str, int, int]]:
         from .streaming import segments_of
-        labels = self.decode(frames)[0]
+        labels, states, _ = self.decode(frames)
         return [(self.label_names[int(l)] if l >= 0 else "<none>", int(s), int(e))
-                for l, s, e in segments_of(labels).tolist()]
+                for l, s, e in segments_of(labels, self.segment_starts(states)).tolist()]
 
     def decoder(self, max_lag: int = 100):
         """An eager :class:`StreamingDecoder` of this recogniser."""
         from .streaming import StreamingDecoder, emission_tables, network_tables
         return StreamingDecoder(copy.deepcopy(self.pipeline), emission_tables(self.network.emission),
-                                network_tables(self.network, self.state_labels), self.label_names,
+                                network_tables(self.network, self.state_labels, self.decode_params,
+                                               self.segment_pairs), self.label_names,
                                 self.n_inputs, max_lag=max_lag)
 
     # -------------------------------------------------------------- checkpoint
@@ -165,7 +200,10 @@ class Recogniser:
                 "network": network_spec(self.network), "state_labels": self.state_labels.tolist(),
                 "label_names": list(self.label_names), "sensors": self.sensors,
                 "frame_period": self.frame_period, "frame_spacing": self.frame_spacing,
-                "track": self.track, "meta": dict(self.meta)}
+                "track": self.track, "meta": dict(self.meta),
+                "decode_params": None if self.decode_params is None else
+                {k: getattr(self.decode_params, k).clone() for k in _PARAM_KEYS},
+                "segment_pairs": None if self.segment_pairs is None else self.segment_pairs.clone()}
 
     def save(self, path: str) -> str:
         """Write the checkpoint atomically (temp file + os.replace)."""
@@ -182,8 +220,12 @@ class Recogniser:
         try:
             pipe = FeaturePipeline.from_state_dict(st["pipeline"]["state_dict"])
             net = network_from_spec(st["network"])
+            dp = st.get("decode_params")
+            if dp is not None:
+                dp = HMM2Params(*[dp[k] for k in _PARAM_KEYS], net.structure)
             return cls(pipe, net, st["state_labels"], st["label_names"], st["sensors"],
-                       st.get("frame_period"), st.get("frame_spacing"), st.get("track"), st.get("meta", {}))
+                       st.get("frame_period"), st.get("frame_spacing"), st.get("track"), st.get("meta", {}),
+                       dp, st.get("segment_pairs"))
         except (KeyError, RuntimeError, TypeError) as e:
             raise ValueError(f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})") from e
 
@@ -206,7 +248,13 @@ def as_recogniser(obj: Any) -> Recogniser:
     if isinstance(obj, Recogniser):
         return obj
     if isinstance(obj, (str, os.PathLike)):
-        return Recogniser.load(str(obj))
+        return load_any_checkpoint(str(obj))
+    if is_recognition_checkpoint(obj):
+        tracks = list(obj["models"])
+        if len(tracks) != 1:
+            raise ValueError(f"recogniser: the recognition checkpoint has tracks {tracks}; use "
+                             "recognition_tracks(ckpt, track=...)")
+        return recognition_tracks(obj)[tracks[0]]
 
     def pick(*names):
         for n in names:
@@ -383,21 +431,146 @@ def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: in
                               "n_states": n_states, "n_iter": n_iter})
 
 
-def load_any_checkpoint(path: str) -> Recogniser:
-    """A recogniser from a checkpoint file: this package's format, or any torch-saved object /
-    dict the recognition package writes that :func:`as_recogniser` understands."""
+# ----------------------------------------------------------------------------------------
+# the recognition package's networks and checkpoints (hmm2torch.recognition)
+
+RECOGNITION_KEYS = ("models", "pipelines", "grammars")
+
+
+def flatten_emission(emission) -> GaussianMixture:
+    """One ``GaussianMixture`` equal to a recognition ``ConcatEmission`` (member mixtures
+    concatenated along the state axis): the raw parameters are copied, so every density is
+    bit-identical. A GaussianMixture is returned as it is."""
+    if isinstance(emission, GaussianMixture):
+        return emission
+    members = list(getattr(emission, "members", []))
+    index = getattr(emission, "index", None)
+    if not members or index is None or not all(isinstance(m, GaussianMixture) for m in members):
+        raise ValueError(f"network: emission {type(emission).__name__} is neither a GaussianMixture nor a "
+                         "concatenation of GaussianMixtures")
+    m0 = members[0]
+    for k, m in enumerate(members):
+        if (m.n_components, m.n_features, m.covariance_type, m.dtype) != \
+                (m0.n_components, m0.n_features, m0.covariance_type, m0.dtype):
+            raise ValueError(f"network: member emission {k} differs in components / features / covariance "
+                             "type / dtype from member 0")
+    idx = index.long().cpu()
+    out = GaussianMixture(int(idx.numel()), m0.n_components, m0.n_features, m0.covariance_type, dtype=m0.dtype)
+    with torch.no_grad():
+        for name, par in out.named_parameters():
+            par.copy_(torch.cat([getattr(m, name).detach().cpu() for m in members])[idx])
+    return out
+
+
+def from_network(network, pipeline: FeaturePipeline, track: str | None = None, sensors=None,
+                 frame_period: float | None = None, frame_spacing: float | None = None,
+                 meta: dict | None = None) -> Recogniser:
+    """A :class:`Recogniser` from a compiled recognition ``Network``
+    (``hmm2torch.recognition.compile_network``): its composite HMM2 with the emission flattened,
+    its decoding parameters (insertion penalty, grammar scale), per-state labels = member model
+    names, and a segment boundary at every node entry (as ``recognition.decode`` cuts segments)."""
+    model = network.model
+    em = flatten_emission(model.emission)
+    net = copy.deepcopy(model)
+    net.emission = em
+    return Recogniser(pipeline, net, network.model_of_state.cpu(), list(network.labels), list(sensors or []),
+                      frame_period, frame_spacing, track, dict(meta or {}),
+                      HMM2Params(*network.decode_params[:5], model.structure), network.entry_pair.cpu())
+
+
+def is_recognition_checkpoint(obj: Any) -> bool:
+    return isinstance(obj, dict) and all(k in obj for k in RECOGNITION_KEYS)
+
+
+def _corpus_info(corpus) -> dict[str, Any]:
+    if corpus is None:
+        return {}
+    if isinstance(corpus, (str, os.PathLike)):
+        from ..corpora import read_corpus
+        corpus = read_corpus(str(corpus))
+    return {"sensors": [dataclasses.asdict(s) for s in corpus.sensors], "frame_period": corpus.frame_period}
+
+
+def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None = None,
+                       corpus=None) -> dict[str, Recogniser]:
+    """Recognisers of a ``scripts/recognize.py`` checkpoint (``hmm2torch.recognition.experiment``
+    saves ``models`` {track: {label: HMM2}}, ``pipelines`` {track: FeaturePipeline state_dict},
+    ``grammars`` {track: Grammar}, ``config``, ``summary``): every track's network is recompiled
+    with ``compile_network`` and the config's ``entry_penalty`` / ``grammar_scale``, exactly as the
+    experiment decoded it. ``track``: only that one. ``corpus`` (a Corpus or a corpus directory):
+    sensor units and frame period (the checkpoint has only the sensor names)."""
+    from ..recognition.network import compile_network
+    if not is_recognition_checkpoint(ck):
+        raise ValueError(f"{source}: not a recognition checkpoint (needs keys {list(RECOGNITION_KEYS)})")
+    tracks = list(ck["models"])
+    if track is not None and track not in tracks:
+        raise ValueError(f"{source}: no track {track!r} (tracks: {tracks})")
+    cfg = ck.get("config") or {}
+    rcfg = cfg.get("recognition") or {}
+    penalty = rcfg.get("entry_penalty", 0.0)
+    penalty = 0.0 if penalty is None else penalty
+    scale = float(rcfg.get("grammar_scale", 1.0) or 1.0)
+    info = {"sensors": ck.get("sensors"), "frame_period": ck.get("frame_period")}
+    info.update({k: v for k, v in _corpus_info(corpus).items() if v is not None})
+    spacing = ck.get("frame_spacing")
+    out = {}
+    for t in ([track] if track is not None else tracks):
+        try:
+            pipe = FeaturePipeline.from_state_dict(ck["pipelines"][t])
+            net = compile_network(ck["grammars"][t], ck["models"][t], entry_penalty=penalty, grammar_scale=scale)
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise ValueError(f"{source}: malformed recognition checkpoint, track {t!r} "
+                             f"({type(e).__name__}: {e})") from e
+        sensors = info.get("sensors") or []
+        if sensors and [s["name"] if isinstance(s, dict) else s.name for s in sensors] != list(pipe.input_names):
+            sensors = []        # another sensor set: keep the pipeline's names
+        meta = {"source_format": "hmm2torch.recognition checkpoint", "experiment": cfg.get("name"),
+                "tracks": tracks, "entry_penalty": penalty, "grammar_scale": scale,
+                "grammar": getattr(ck["grammars"][t], "text", None),
+                "background": list(rcfg.get("background") or []),
+                "corpus": (cfg.get("corpus") or {}).get("name") if isinstance(cfg.get("corpus"), dict) else None}
+        out[t] = from_network(net, pipe, t, sensors, info.get("frame_period"), spacing, meta)
+    return out
+
+
+def _read(path: str) -> Any:
     path = str(path)
     if not os.path.isfile(path):
         raise ValueError(f"checkpoint: no file {path!r}")
     try:
-        st = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 - maybe a pickled recogniser object
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - the recognition checkpoint pickles HMM2 / Grammar objects
         try:
-            st = torch.load(path, map_location="cpu", weights_only=False)
+            return torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{path}: cannot read the checkpoint ({type(e).__name__}: {e})") from e
+
+
+def load_tracks(path: str, corpus=None) -> dict[str, Recogniser]:
+    """Every recogniser of a checkpoint file, by track: a recognition checkpoint gives one per
+    track (indoor: left, right); this package's format gives its single track."""
+    st = _read(path)
+    if is_recognition_checkpoint(st):
+        return recognition_tracks(st, str(path), corpus=corpus)
+    rec = load_any_checkpoint(path)
+    return {rec.track or "default": rec}
+
+
+def load_any_checkpoint(path: str, track: str | None = None, corpus=None) -> Recogniser:
+    """A recogniser from a checkpoint file: this package's format, a recognition checkpoint of
+    ``scripts/recognize.py`` (``track`` picks the track; required when it has several), or any
+    torch-saved object / dict that :func:`as_recogniser` understands."""
+    path = str(path)
+    st = _read(path)
     if isinstance(st, dict) and st.get("format") == CHECKPOINT_FORMAT:
         return Recogniser.from_state(st, path)
+    if is_recognition_checkpoint(st):
+        tracks = list(st["models"])
+        if track is None:
+            if len(tracks) != 1:
+                raise ValueError(f"{path}: the checkpoint has tracks {tracks}; pick one with track=")
+            track = tracks[0]
+        return recognition_tracks(st, path, track, corpus)[track]
     try:
         return as_recogniser(st)
     except ValueError as e:

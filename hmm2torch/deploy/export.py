@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import io
 import json
 import math
 import os
@@ -179,6 +178,7 @@ def export_onnx(rec, path: str, window: int = 10, max_lag: int = 100, opset: int
         _atomic_write(str(path), write)
     return {"window": window, "opset": opset, "exporter": "torch.onnx.export(dynamo=False)",
             "start_pair": int(dec.init_chart.argmax()), "pair_label": dec.pair_label.tolist(),
+            "pair_start": dec.pair_start.nonzero().reshape(-1).tolist(),
             "end_weights": [None if not math.isfinite(v) else v for v in dec.end_w.tolist()]}
 
 
@@ -325,6 +325,8 @@ class OnnxDetector:
         self.window = int(o["window"])
         self.label_names = list(meta["label_names"])
         self.pair_label = np.asarray(o["pair_label"], dtype=np.int64)
+        self.pair_start = np.zeros(self.pair_label.shape[0], dtype=bool)
+        self.pair_start[np.asarray(o.get("pair_start", []), dtype=np.int64)] = True
         self.end_w = np.asarray([NEG_INF if v is None else v for v in o["end_weights"]], dtype=np.float64)
         self.n_pairs = self.pair_label.shape[0]
         self.start_pair = int(o["start_pair"])
@@ -357,7 +359,7 @@ class OnnxDetector:
             lab = int(self.pair_label[p])
             if self.cur_label < 0:
                 self.cur_label, self.seg_start = lab, self.committed
-            elif lab != self.cur_label:
+            elif lab != self.cur_label or self.pair_start[p]:
                 events.append(Feature(self._name(self.cur_label), self.seg_start, self.committed, now))
                 self.cur_label, self.seg_start = lab, self.committed
             self.committed += 1
@@ -445,8 +447,9 @@ class OnnxDetector:
 
 
 def load_detector(path: str, runtime: str = "torchscript", sensors: Sequence[str] | None = None,
-                  n_inputs: int | None = None, max_lag: int | None = None):
-    """A detector (``push`` / ``flush``) from an artefact: ``runtime`` torchscript or onnx."""
+                  n_inputs: int | None = None, max_lag: int | None = None, threads: int | None = None):
+    """A detector (``push`` / ``flush``) from an artefact: ``runtime`` torchscript or onnx
+    (``threads``: onnxruntime intra-op threads)."""
     from .streaming import Detector
     if runtime == "torchscript":
         module, meta = load_torchscript(path, sensors, n_inputs)
@@ -458,5 +461,5 @@ def load_detector(path: str, runtime: str = "torchscript", sensors: Sequence[str
     if runtime == "onnx":
         if not str(path).endswith(".json"):
             path = os.path.splitext(str(path))[0] + ".json"
-        return OnnxDetector(path, sensors, n_inputs, max_lag)
+        return OnnxDetector(path, sensors, n_inputs, max_lag, threads)
     raise ValueError(f"runtime: unknown {runtime!r} (use 'torchscript' or 'onnx')")

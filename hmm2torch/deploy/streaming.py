@@ -22,7 +22,7 @@ result can differ from offline decoding).
 """
 from __future__ import annotations
 
-from typing import List, NamedTuple, Tuple
+from typing import List, NamedTuple, Optional, Tuple
 
 import math
 
@@ -70,10 +70,15 @@ def emission_tables(emission) -> dict:
                     n_features=D, round32=emission.dtype == torch.float32)
 
 
-def network_tables(model, state_labels: Tensor) -> dict:
-    """The augmented pair network of an HMM2 (see the module docstring)."""
+def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tensor | None = None) -> dict:
+    """The augmented pair network of an HMM2 (see the module docstring).
+
+    params: decoding parameters (``HMM2Params`` on the model's structure, e.g. the recognition
+    network's ``decode_params`` with insertion penalties; default ``model.log_params()``);
+    segment_pairs (P,) bool: real pairs whose second frame starts a new segment even when the
+    label does not change (the recognition network's node entries); default none."""
     with torch.no_grad():
-        p = model.log_params()
+        p = model.log_params() if params is None else params
     s = p.structure.to("cpu")
     N, P = s.n_states, s.n_pairs
     lt2 = p.log_trans2.detach().double().cpu()
@@ -113,8 +118,14 @@ def network_tables(model, state_labels: Tensor) -> dict:
                          f"{state_labels.numel()}")
     pair_label = state_labels[pair_state].clone()
     pair_label[SS] = -1
+    pair_start = torch.zeros(n_aug, dtype=torch.bool)
+    if segment_pairs is not None:
+        sp = torch.as_tensor(segment_pairs, dtype=torch.bool).reshape(-1).cpu()
+        if sp.numel() != P:
+            raise ValueError(f"segment_pairs: expected {P} entries (one per pair), got {sp.numel()}")
+        pair_start[:P] = sp
     return dict(pred=pred, log_a=log_a, pair_state=pair_state, end=end, init=init,
-                pair_label=pair_label, n_pairs=n_aug, n_real_pairs=P, n_states=N, n_triples=s.n_triples)
+                pair_label=pair_label, pair_start=pair_start, n_pairs=n_aug, n_real_pairs=P, n_states=N, n_triples=s.n_triples)
 
 
 def context_frames(pipeline) -> int:
@@ -161,6 +172,10 @@ class StreamingDecoder(nn.Module):
         self.register_buffer("log_a", (network["log_a"].double().contiguous()).detach().clone())
         self.register_buffer("pair_state", (network["pair_state"].long()).detach().clone())
         self.register_buffer("pair_label", (network["pair_label"].long()).detach().clone())
+        ps = network.get("pair_start")
+        if ps is None:
+            ps = torch.zeros(self.n_pairs, dtype=torch.bool)
+        self.register_buffer("pair_start", ps.to(torch.bool).detach().clone())
         self.register_buffer("end_w", (network["end"].double()).detach().clone())
         self.register_buffer("init_chart", (network["init"].double()).detach().clone())
         self.register_buffer("ident", (torch.arange(self.n_pairs, dtype=torch.long)).detach().clone())
@@ -243,7 +258,7 @@ class StreamingDecoder(nn.Module):
         if not bool(torch.isfinite(score)):
             states = torch.full_like(states, -1)
             labels = torch.full_like(labels, -1)
-        return labels, states, score, segments_of(labels)
+        return labels, states, score, segments_of(labels, self.pair_start.index_select(0, pairs))
 
     # -------------------------------------------------------------- online
     @torch.jit.export
@@ -259,15 +274,17 @@ class StreamingDecoder(nn.Module):
 
     def _commit(self, pairs: Tensor, now: int, events: List[Tuple[str, int, int, int]]) -> None:
         labels = self.pair_label.index_select(0, pairs)
+        brk = self.pair_start.index_select(0, pairs)
         n = labels.size(0)
         if n == 0:
             return
-        if self.cur_label < 0:
+        fresh = self.cur_label < 0
+        if fresh:
             self.cur_label = int(labels[0])
             self.seg_start = self.committed
-        change = (labels[1:] != labels[:-1]).nonzero().reshape(-1) + 1
+        change = ((labels[1:] != labels[:-1]) | brk[1:]).nonzero().reshape(-1) + 1
         first = int(labels[0])
-        if first != self.cur_label:
+        if first != self.cur_label or (bool(brk[0]) and not fresh):
             events.append((self._name(self.cur_label), self.seg_start, self.committed, now))
             self.cur_label = first
             self.seg_start = self.committed
@@ -366,12 +383,16 @@ class StreamingDecoder(nn.Module):
         return self.last_score
 
 
-def segments_of(labels: Tensor) -> Tensor:
-    """(T,) labels -> (S, 3) runs ``[label, start, end)``."""
+def segments_of(labels: Tensor, starts: Optional[Tensor] = None) -> Tensor:
+    """(T,) labels -> (S, 3) runs ``[label, start, end)``; ``starts`` (T,) bool also cuts a
+    segment where it is True (a new feature of the same label)."""
     T = labels.size(0)
     if T == 0:
         return torch.zeros(0, 3, dtype=torch.long)
-    change = (labels[1:] != labels[:-1]).nonzero().reshape(-1) + 1
+    cut = labels[1:] != labels[:-1]
+    if starts is not None:
+        cut = cut | starts[1:]
+    change = cut.nonzero().reshape(-1) + 1
     starts = torch.cat([torch.zeros(1, dtype=torch.long), change])
     ends = torch.cat([change, torch.full((1,), T, dtype=torch.long)])
     return torch.stack([labels.index_select(0, starts), starts, ends], 1)
