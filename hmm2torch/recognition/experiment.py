@@ -4,6 +4,7 @@ checkpoint. ``run(cfg)`` is what ``scripts/recognize.py`` calls (Hydra config ``
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -362,9 +363,14 @@ def run(cfg) -> ExperimentResult:
         json.dump(summary, f, indent=1, default=str)
     _tensorboard(out_dir, name, table, short, text, summary, sweep_rows)
     ckpt = os.path.join(out_dir, "checkpoint.pt")
-    torch.save({"models": {t: {k: m for k, m in ms.items()} for t, ms in all_models.items()},
-                "pipelines": {t: feats_by_track[t][0].state_dict() for t in tracks}, "grammars": {t: networks[t].grammar for t in tracks},
-                "config": _plain(cfg), "summary": summary}, ckpt)
+    _cache_save(Path(ckpt), {  # atomic: a temporary file, then os.replace
+        "format": "hmm2torch.recognition/1",
+        "models": {t: {k: m for k, m in ms.items()} for t, ms in all_models.items()},
+        "pipelines": {t: feats_by_track[t][0].state_dict() for t in tracks},
+        "grammars": {t: networks[t].grammar for t in tracks},
+        "sensors": [dataclasses.asdict(s) for s in corpus.sensors],
+        "frame_period": corpus.frame_period,
+        "config": _plain(cfg), "summary": summary})
     print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
