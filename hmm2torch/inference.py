@@ -113,6 +113,7 @@ class _NumbaTables(NamedTuple):
     a_by_dst: np.ndarray
     log_a_by_dst: np.ndarray
     dst_ptr: np.ndarray
+    growth: float          # max(1, largest row sum of the second-order transitions)
 
 
 def _tables(params: HMM2Params) -> _NumbaTables:
@@ -129,7 +130,9 @@ def _tables(params: HMM2Params) -> _NumbaTables:
         log_a=log_a, a=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
         src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
         a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
-        log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy())
+        log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy(),
+        growth=float(max(1.0, np.bincount(s.src.numpy(), weights=np.exp(log_a),
+                                          minlength=1).max(initial=0.0))) * (1 + 1e-9))
 
 
 # ----------------------------------------------------------------------------------------
@@ -233,11 +236,11 @@ def _obs(log_obs: torch.Tensor) -> np.ndarray:
 def _shifted_exp(log_obs: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     """(exp(log_obs - shift) float64 (B, T, N), shift (B, T)) with shift each frame's best
     emission (vectorised exps, done once outside the time loop)."""
-    lo = log_obs.detach()
+    lo = log_obs.detach().double()
     shift = lo.amax(-1)
     shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-    prob = torch.exp((lo - shift[..., None]).double())
-    return prob.numpy(), shift.double().numpy()
+    prob = torch.exp(lo - shift[..., None])
+    return prob.numpy(), shift.numpy()
 
 
 def _length_order(lengths: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
@@ -265,10 +268,10 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     lo = lo.reshape(C, W, T, N).permute(0, 2, 3, 1).contiguous()           # (C, T, N, W)
     if not with_exp:
         return lo.numpy()
-    shift = lo.amax(2)
+    shift = lo.amax(2).double()
     shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-    prob = torch.exp((lo - shift[:, :, None, :]).double())
-    return lo.numpy(), prob.numpy(), shift.double().numpy()
+    prob = torch.exp(lo.double() - shift[:, :, None, :])     # float64 before the subtraction
+    return lo.numpy(), prob.numpy(), shift.numpy()
 
 
 def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,
@@ -298,7 +301,7 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
                                               tb.log_end1, tb.t1_pairs, tb.end2_pairs,
                                               tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                              tb.a_by_dst, tb.dst_ptr, lossy_sorted)
+                                              tb.a_by_dst, tb.dst_ptr, tb.growth, lossy_sorted)
         B = order.shape[0]
         ll = np.empty(B)
         ll[order.numpy()] = ll_sorted[:B]

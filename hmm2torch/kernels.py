@@ -266,14 +266,22 @@ LANES = 32
 
 @_jit
 def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
-                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, lossy):
-    """Log-semiring forward likelihood, lane-vectorised; same arithmetic as ``forward_log``
-    (mantissa chart, pre-exponentiated emissions, per-lane log fallback below 1e-10, exact
-    log-space last frame). log_obs_t, obs_prob_t (C, T, N, LANES); shift_t (C, T, LANES);
-    lengths (C * LANES,) with 0 for padding lanes. Returns (C * LANES,). Sets ``lossy[b]``
-    (caller zero-fills) when a live entry was flushed to zero (below 1e-300 of the frame's
-    largest, or an emission below exp(-745) of the frame's best): the caller then recomputes
-    that sequence with ``forward_exact``, so the result is always the exact one."""
+                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, lossy):
+    """Log-semiring forward likelihood, lane-vectorised. log_obs_t, obs_prob_t (C, T, N,
+    LANES); shift_t (C, T, LANES); lengths (C * LANES,) with 0 for padding lanes. Returns
+    (C * LANES,) and sets ``lossy[b]`` (caller zero-fills) where the result may differ from the
+    exact one by more than 1e-12 relative; the caller recomputes those with ``forward_exact``.
+
+    The chart is a float64 mantissa (max 1) times exp(log_scale); each frame multiplies in the
+    pre-exponentiated emissions (``obs_prob`` = exp(log_obs - best emission of the frame)), so a
+    frame costs K multiply-adds per lane and no exp or log. A frame whose largest entry falls
+    below 1e-10 is redone in per-pair log arithmetic; the last frame and the end weights are
+    combined in log space. Entries below 1e-300 of the frame's largest are flushed to zero, and
+    their mass is carried as a bound: under the transitions (rows sum to <= ``growth``) and
+    emissions (<= 1 in the shifted scale) the flushed mass's descendants can grow by at most
+    ``growth`` a frame while the kept chart is renormalised by its own largest entry, so
+    ``flushed`` (relative to the kept maximum) is updated as flushed * growth / top; at the end
+    it bounds the error of the returned likelihood."""
     n_chunks, T, N, w = log_obs_t.shape
     B = n_chunks * w
     P = pair_i.shape[0]
@@ -294,9 +302,10 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
         prod = np.ones(w)
         top = np.empty(w)
         inv = np.empty(w)
+        flushed = np.zeros(w)       # bound on the dropped mass, relative to the kept maximum
+        dropped = np.zeros(w)       # this frame's emission underflows, before renormalising
         dead = np.zeros(w, dtype=np.bool_)
         back = np.zeros(w, dtype=np.bool_)
-        lost = np.zeros(w)
         lv = np.empty(P)
         a0 = np.empty(N)
         for l in range(w):                       # frames 0 and 1, per lane, in log space
@@ -321,7 +330,6 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 continue
             if m == NEG_INF:
                 dead[l] = True
-                log_lik[b] = NEG_INF
                 continue
             log_scale[l] = m
             for p in range(P):
@@ -331,7 +339,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 else:
                     e[p, l] = 0.0
                     if lv[p] > NEG_INF:
-                        lost[l] = 1.0
+                        flushed[l] += 1e-300
         l_min = l_max
         any_dead = False
         for l in range(w):
@@ -349,6 +357,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                         acc[q, l] += e[s, l] * a
             for l in range(w):
                 top[l] = 0.0
+                dropped[l] = 0.0
             for q in range(P):
                 k = pair_j[q]
                 for l in range(w):
@@ -356,7 +365,8 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     nv[q, l] = v
                     if v > top[l]:
                         top[l] = v
-                    lost[l] += 1.0 if (v == 0.0) & (acc[q, l] > 0.0) else 0.0
+                    # an emission below exp(-745) of the best: at most acc * 1e-300 is lost
+                    dropped[l] += acc[q, l] * 1e-300 if v == 0.0 else 0.0
             min_top = 1.0
             for l in range(w):
                 if top[l] < min_top:
@@ -367,11 +377,12 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     inv[l] = 1.0 / top[l]
                     prod[l] *= top[l]
                     log_scale[l] += sh_c[t, l]
+                    flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
                 for q in range(P):
                     for l in range(w):
                         v = nv[q, l] * inv[l]
                         small = v <= 1e-300
-                        lost[l] += 1.0 if small & (v > 0.0) else 0.0
+                        flushed[l] += v if small else 0.0
                         e[q, l] = 0.0 if small else v
                 if (t & 15) == 0:                # fold the running products (>= 1e-160)
                     for l in range(w):
@@ -394,11 +405,16 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                         lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
                             if acc[q, l] > 0.0 else NEG_INF
                     log_lik[b] = _lse(lv + end2_pairs)
+                    bound = flushed[l] * growth + dropped[l]
+                    if bound > 0.0 and (log_lik[b] == NEG_INF or
+                                        math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
+                        lossy[b] = True          # the dropped mass may exceed 1e-12 of the result
                     continue
                 if top[l] > 1e-10:
                     inv[l] = 1.0 / top[l]
                     prod[l] *= top[l]
                     log_scale[l] += sh_c[t, l]
+                    flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
                     if prod[l] < 1e-150:
                         log_scale[l] += math.log(prod[l])
                         prod[l] = 1.0
@@ -408,7 +424,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 for l in range(w):
                     v = nv[q, l] * inv[l]
                     small = v <= 1e-300
-                    lost[l] += 1.0 if small & (v > 0.0) & (inv[l] > 0.0) else 0.0
+                    flushed[l] += v if small & (inv[l] > 0.0) else 0.0
                     e[q, l] = 0.0 if small else v
             for l in range(w):                   # lanes whose best emission is on no live pair
                 if not back[l]:
@@ -423,8 +439,13 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 if top_l == NEG_INF:
                     dead[l] = True
                     any_dead = True
-                    log_lik[b] = NEG_INF
+                    if flushed[l] > 0.0:
+                        lossy[b] = True
                     continue
+                carried = flushed[l] * growth + dropped[l]
+                if carried > 0.0:                # descendants gain at most the best emission
+                    d = sh_c[t, l] - top_l
+                    flushed[l] = min(carried * math.exp(min(d, 700.0)), 1.0)
                 for q in range(P):
                     d = lv[q] - top_l
                     if d > FLUSH:
@@ -432,12 +453,12 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     else:
                         e[q, l] = 0.0
                         if lv[q] > NEG_INF:
-                            lost[l] = 1.0
+                            flushed[l] += 1e-300
                 log_scale[l] += math.log(prod[l]) + top_l
                 prod[l] = 1.0
-        for l in range(w):
-            if lost[l] > 0.0 and lengths[b0 + l] > 0:
-                lossy[b0 + l] = True
+            for l in range(w):                   # a bound that reached the kept maximum
+                if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
+                    lossy[b0 + l] = True
     return log_lik
 
 

@@ -150,3 +150,27 @@ def test_forced_alignment_with_a_chart_wider_than_the_float_range():
     assert torch.allclose(p_n.state_posteriors.sum(-1), torch.ones(1, T, dtype=torch.float64))
     vit = model.viterbi(x)
     assert vit.states[0, -1] == N - 1 and torch.isfinite(vit.log_prob).all()
+
+
+def test_fast_forward_flags_only_what_can_matter():
+    """On data sampled from a left-right model (early-state pairs decay far below 1e-300 and
+    are flushed) the lane kernel's error bound stays negligible, so no sequence is sent to the
+    exact kernel, and the fast result equals the exact one; on the forced alignment above the
+    bound trips."""
+    from hmm2torch import inference as inf, kernels
+    rng = np.random.default_rng(31)
+    model = random_model(rng, 4, topology="left_right")
+    x, _ = model.sample(40, 400, generator=torch.Generator().manual_seed(4))
+    lengths = torch.full((40,), 400)
+    with torch.no_grad():
+        p, lo = model.log_params(), model.emission.log_prob(x)
+    tb = inf._tables(p)
+    order, lens = inf._length_order(lengths)
+    lossy = np.zeros(lens.shape[0], dtype=bool)
+    fast = kernels.forward_log_lanes(*inf._chunk_major(lo, order), lens, tb.log_start,
+                                     tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
+                                     tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr,
+                                     tb.growth, lossy)
+    exact, _, _ = inf._numba_forward(tb, lo, lengths.numpy(), False)
+    assert not lossy.any()
+    np.testing.assert_allclose(fast[:40][np.argsort(order.numpy())], exact, rtol=1e-12)
