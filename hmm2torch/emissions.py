@@ -21,6 +21,7 @@ from .validation import NonFiniteError, as_tensor, check_finite, check_probabili
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
 _FUSED_MAX_D = 4            # up to this dimension the CPU kernel skips the BLAS matmul
+_MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
 
 
 class Emission(nn.Module):
@@ -216,10 +217,15 @@ class GaussianMixture(Emission):
             if D <= _FUSED_MAX_D:    # small D: one fused pass beats a thin matmul
                 kernels.gaussian_full_logprob(np.ascontiguousarray(xc), U.numpy(),
                                               np.ascontiguousarray(Umu.numpy()), offset, out)
-            else:
+            else:   # chunks of frames through one reused, cache-resident buffer
                 Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
-                y = torch.from_numpy(xc) @ Wt
-                kernels.gaussian_quad(y.numpy(), np.ascontiguousarray(Umu.numpy()), offset, out)
+                xt, umu = torch.from_numpy(xc), np.ascontiguousarray(Umu.numpy())
+                step = _MATMUL_FRAMES
+                buf = torch.empty(min(step, xt.shape[0]), C * D, dtype=flat.dtype)
+                for s0 in range(0, xt.shape[0], step):
+                    n = min(step, xt.shape[0] - s0)
+                    y = torch.matmul(xt[s0:s0 + n], Wt, out=buf[:n])
+                    kernels.gaussian_quad(y.numpy(), umu, offset, out[s0:s0 + n])
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":

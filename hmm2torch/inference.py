@@ -259,7 +259,9 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     ``order`` and the batch padded to C * LANES: log_obs itself and, with ``with_exp``,
     exp(log_obs - shift) in float64 and shift (C, T, LANES), shift being each frame's best
     emission (vectorised torch ops, done once outside the time loop)."""
-    lo = log_obs.detach().cpu()[order]
+    lo = log_obs.detach().cpu()
+    if not bool((order == torch.arange(order.shape[0])).all()):
+        lo = lo[order]
     B, T, N = lo.shape
     W = kernels.LANES
     C = -(-B // W)
