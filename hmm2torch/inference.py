@@ -270,6 +270,9 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     lo = lo.reshape(C, W, T, N).permute(0, 2, 3, 1).contiguous()           # (C, T, N, W)
     if not with_exp:
         return lo.numpy()
+    # float64 ratios whatever log_obs's dtype: an underflow (below 2e-308) is then rare and
+    # the kernel's bound on what it can drop stays negligible (with float32 ratios, 1e-38,
+    # that bound trips on ordinary data and sends sequences to the exact kernel)
     shift = lo.amax(2).double()
     shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
     prob = torch.exp(lo.double() - shift[:, :, None, :])     # float64 before the subtraction
@@ -303,7 +306,8 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
                                               tb.log_end1, tb.t1_pairs, tb.end2_pairs,
                                               tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                              tb.a_by_dst, tb.dst_ptr, tb.growth, lossy_sorted)
+                                              tb.a_by_dst, tb.dst_ptr, tb.growth,
+                                              float(np.finfo(prob_c.dtype).tiny), lossy_sorted)
         B = order.shape[0]
         ll = np.empty(B)
         ll[order.numpy()] = ll_sorted[:B]

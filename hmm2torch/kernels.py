@@ -266,14 +266,16 @@ LANES = 32
 
 @_jit
 def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
-                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, lossy):
+                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth,
+                      tiny, lossy):
     """Log-semiring forward likelihood, lane-vectorised. log_obs_t, obs_prob_t (C, T, N,
     LANES); shift_t (C, T, LANES); lengths (C * LANES,) with 0 for padding lanes. Returns
     (C * LANES,) and sets ``lossy[b]`` (caller zero-fills) where the result may differ from the
     exact one by more than 1e-12 relative; the caller recomputes those with ``forward_exact``.
 
     The chart is a float64 mantissa (max 1) times exp(log_scale); each frame multiplies in the
-    pre-exponentiated emissions (``obs_prob`` = exp(log_obs - best emission of the frame)), so a
+    pre-exponentiated emissions (``obs_prob`` = exp(log_obs - best emission of the frame), in
+    log_obs's dtype; ratios below its smallest normal number count as lost), so a
     frame costs K multiply-adds per lane and no exp or log. A frame whose largest entry falls
     below 1e-10 is redone in per-pair log arithmetic; the last frame and the end weights are
     combined in log space. Entries below 1e-300 of the frame's largest are flushed to zero, and
@@ -365,8 +367,9 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                     nv[q, l] = v
                     if v > top[l]:
                         top[l] = v
-                    # an emission below exp(-745) of the best: at most acc * 1e-300 is lost
-                    dropped[l] += acc[q, l] * 1e-300 if v == 0.0 else 0.0
+                    # an emission ratio that underflowed (below ``tiny``, the smallest normal
+                    # number of obs_prob's dtype): at most acc * tiny is lost
+                    dropped[l] += acc[q, l] * tiny if v < tiny else 0.0
             min_top = 1.0
             for l in range(w):
                 if top[l] < min_top:
