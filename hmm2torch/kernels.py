@@ -264,6 +264,22 @@ def gaussian_diag_logprob(x, means, inv_var, offset, out):
 LANES = 32
 
 
+@_jit_serial
+def _exp_shifted_column(lv, m, e, l):
+    """e[:, l] = exp(lv - m), entries below exp(FLUSH) set to zero; returns how many finite
+    entries were flushed."""
+    n = 0
+    for p in range(lv.shape[0]):
+        d = lv[p] - m
+        if d > FLUSH:
+            e[p, l] = math.exp(d)
+        else:
+            e[p, l] = 0.0
+            if lv[p] > NEG_INF:
+                n += 1
+    return n
+
+
 @_jit
 def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
                       end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth,
@@ -334,14 +350,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 dead[l] = True
                 continue
             log_scale[l] = m
-            for p in range(P):
-                d = lv[p] - m
-                if d > FLUSH:
-                    e[p, l] = math.exp(d)
-                else:
-                    e[p, l] = 0.0
-                    if lv[p] > NEG_INF:
-                        flushed[l] += 1e-300
+            flushed[l] += 1e-300 * _exp_shifted_column(lv, m, e, l)
         l_min = l_max
         any_dead = False
         for l in range(w):
@@ -449,14 +458,7 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
                 if carried > 0.0:                # descendants gain at most the best emission
                     d = sh_c[t, l] - top_l
                     flushed[l] = min(carried * math.exp(min(d, 700.0)), 1.0)
-                for q in range(P):
-                    d = lv[q] - top_l
-                    if d > FLUSH:
-                        e[q, l] = math.exp(d)
-                    else:
-                        e[q, l] = 0.0
-                        if lv[q] > NEG_INF:
-                            flushed[l] += 1e-300
+                flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
                 log_scale[l] += math.log(prod[l]) + top_l
                 prod[l] = 1.0
             for l in range(w):                   # a bound that reached the kept maximum

@@ -51,11 +51,7 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
     non-numeric cells.
     """
     path = Path(path)
-    try:
-        fh = open(path, newline="")
-    except OSError as exc:
-        raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
+    with open_csv(path) as fh:
         reader = csv.reader(fh)
         try:
             header = next(reader)
@@ -308,13 +304,17 @@ def read_corpus(path: str | os.PathLike) -> Corpus:
                   seed=manifest.get("seed"), frame_period=manifest.get("frame_period"), aux_units=aux_units)
 
 
-def _read_segments(path: Path) -> dict[str, dict[str, list[Segment]]]:
-    out: dict[str, dict[str, list[Segment]]] = {}
+def open_csv(path: Path):
+    """Open a CSV file for reading, a ``CorpusFormatError`` naming the file if it can't be."""
     try:
-        fh = open(path, newline="")
+        return open(path, newline="")
     except OSError as exc:
         raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
+
+
+def _read_segments(path: Path) -> dict[str, dict[str, list[Segment]]]:
+    out: dict[str, dict[str, list[Segment]]] = {}
+    with open_csv(path) as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:

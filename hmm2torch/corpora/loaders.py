@@ -10,18 +10,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, Segment, SensorSpec, segments_from_frame_labels
-from hmm2torch.corpora.io import CorpusFormatError, read_parquet_table
+from hmm2torch.corpora.io import CorpusFormatError, open_csv
 
 DEFAULT_WALL_FOLLOWING = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "wall-following" / \
     "sensor_readings_24.csv"
 
 
 def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
-    try:
-        fh = open(path, newline="")
-    except OSError as exc:
-        raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
-    with fh:
+    with open_csv(path) as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
