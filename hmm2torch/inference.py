@@ -449,6 +449,14 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     B, T, N = log_obs.shape
     if backend == "numba":
         tb = _tables(params)
+        if B < kernels.LANES // 4:    # few sequences: one per thread beats mostly empty lanes
+            states = np.full((B, T), -1, dtype=np.int64)
+            score = kernels.viterbi(_obs(log_obs), _np(lengths, np.int64), tb.log_start,
+                                    tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
+                                    tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, states)
+            st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
+            st[~torch.isfinite(sc)] = -1
+            return ViterbiResult(st, sc)
         order, lens = _length_order(lengths)
         states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
         score_sorted = kernels.viterbi_lanes(_chunk_major(log_obs, order, with_exp=False), lens,

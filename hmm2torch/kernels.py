@@ -205,6 +205,67 @@ def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
 
 
 @_jit
+def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+            src_by_dst, log_a_by_dst, dst_ptr, states):
+    """Max-product recursion with back-pointers and traceback, one sequence per thread (for
+    small batches, where the lane kernel would run mostly empty lanes). Writes states (B,T)
+    (caller fills -1). Returns the best path's log probability (B,)."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    score = np.empty(B)
+    for b in _prange(B):
+        L = lengths[b]
+        a0 = np.empty(N)
+        for i in range(N):
+            a0[i] = log_start[i] + log_obs[b, 0, i]
+        if L == 1:
+            best = NEG_INF
+            arg = -1
+            for i in range(N):
+                v = a0[i] + log_end1[i]
+                if v > best:
+                    best = v
+                    arg = i
+            score[b] = best
+            if arg >= 0:
+                states[b, 0] = arg
+            continue
+        bp = np.empty((L, P), dtype=np.int32)
+        chart = np.empty(P)
+        new = np.empty(P)
+        for p in range(P):
+            chart[p] = a0[pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+        for t in range(2, L):
+            for q in range(P):
+                best = NEG_INF
+                arg = -1
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    v = chart[src_by_dst[r]] + log_a_by_dst[r]
+                    if v > best:
+                        best = v
+                        arg = src_by_dst[r]
+                new[q] = best + log_obs[b, t, pair_j[q]]
+                bp[t, q] = arg
+            chart, new = new, chart
+        best = NEG_INF
+        cur = -1
+        for p in range(P):
+            v = chart[p] + end2_pairs[p]
+            if v > best:
+                best = v
+                cur = p
+        score[b] = best
+        if cur < 0:
+            continue
+        states[b, L - 1] = pair_j[cur]
+        states[b, L - 2] = pair_i[cur]
+        for t in range(L - 1, 1, -1):
+            cur = bp[t, cur]
+            states[b, t - 2] = pair_i[cur]
+    return score
+
+
+@_jit
 def gaussian_quad(y, inv_chol_mean, offset, out):
     """out[f, c] = offset[c] - 0.5 * |y[f, c*D:(c+1)*D] - inv_chol_mean[c]|^2 (float64 sums).
 
