@@ -298,7 +298,7 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     """Log-space forward recursion. Returns ``log_lik (B,)`` and, with ``store``, the pair
     charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
     backend = resolve_backend(backend, params, log_obs)
-    if backend == "numba" and not store:
+    if backend == "numba" and not store and log_obs.shape[0] >= kernels.LANES // 4:
         tb = _tables(params)
         order, lens = _length_order(lengths)
         lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
