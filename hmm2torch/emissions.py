@@ -20,7 +20,8 @@ from .validation import NonFiniteError, as_tensor, check_finite, check_probabili
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
-_FUSED_MAX_D = 4            # up to this dimension the CPU kernel skips the BLAS matmul
+_LANES_MAX_D = 4            # up to this dimension the CPU kernel vectorises over frames (measured:
+                            # above it, chunked BLAS + the norm kernel is faster)
 _MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
 
 
@@ -196,15 +197,17 @@ class GaussianMixture(Emission):
 
     @torch.no_grad()
     def _component_log_prob_kernel(self, flat: torch.Tensor) -> torch.Tensor:
-        """Fused CPU kernel (float64 inside): (F, D) -> (F, N*M)."""
+        """Fused CPU kernels: (F, D) -> (F, N*M) in x's dtype (float64 sums for the diagonal
+        and BLAS paths; full covariances up to _LANES_MAX_D dimensions vectorise over frames,
+        in x's dtype after centring)."""
         N, M, D = self.n_states, self.n_components, self.n_features
         C = N * M
-        out = np.empty((flat.shape[0], C), dtype=flat.numpy().dtype)   # written in x's dtype
+        dt = flat.numpy().dtype
         const = -0.5 * D * math.log(2 * math.pi)
         log_w = self.log_weights.double().reshape(C)
         if self.covariance_type == "full":
-            # y = (x - c) L^-T for all components in one BLAS matmul (in x's dtype, centred on
-            # the mean of the means against cancellation), then a fused squared-norm kernel
+            # z = L^-1 (x - c) - L^-1 (mu - c), centred on the mean of the means against
+            # cancellation in float32
             L = self.scale_tril().double().reshape(C, D, D)
             eye = torch.eye(D, dtype=torch.float64).expand_as(L)
             U = torch.linalg.solve_triangular(L, eye, upper=False)
@@ -213,19 +216,23 @@ class GaussianMixture(Emission):
             Umu = (U @ (mu - center)[..., None]).squeeze(-1)
             logdet = torch.diagonal(self.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
             offset = (log_w - logdet + const).numpy()
-            xc = (flat - center.to(flat.dtype)).numpy()
-            if D <= _FUSED_MAX_D:    # small D: one fused pass beats a thin matmul
-                kernels.gaussian_full_logprob(np.ascontiguousarray(xc), U.numpy(),
-                                              np.ascontiguousarray(Umu.numpy()), offset, out)
-            else:   # chunks of frames through one reused, cache-resident buffer
-                Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
-                xt, umu = torch.from_numpy(xc), np.ascontiguousarray(Umu.numpy())
-                step = _MATMUL_FRAMES
-                buf = torch.empty(min(step, xt.shape[0]), C * D, dtype=flat.dtype)
-                for s0 in range(0, xt.shape[0], step):
-                    n = min(step, xt.shape[0] - s0)
-                    y = torch.matmul(xt[s0:s0 + n], Wt, out=buf[:n])
-                    kernels.gaussian_quad(y.numpy(), umu, offset, out[s0:s0 + n])
+            xc = flat - center.to(flat.dtype)
+            if D <= _LANES_MAX_D:    # frames as the SIMD axis, in x's dtype
+                out_t = np.empty((C, flat.shape[0]), dtype=dt)
+                kernels.gaussian_full_lanes(np.ascontiguousarray(xc.T.numpy()),
+                                            U.numpy().astype(dt), Umu.numpy().astype(dt),
+                                            offset.astype(dt), out_t)
+                return torch.from_numpy(out_t).T
+            # large D: chunks of frames through BLAS and one reused, cache-resident buffer
+            out = np.empty((flat.shape[0], C), dtype=dt)
+            Wt = U.reshape(C * D, D).transpose(0, 1).to(flat.dtype).contiguous()
+            umu = np.ascontiguousarray(Umu.numpy())
+            step = _MATMUL_FRAMES
+            buf = torch.empty(min(step, xc.shape[0]), C * D, dtype=flat.dtype)
+            for s0 in range(0, xc.shape[0], step):
+                n = min(step, xc.shape[0] - s0)
+                y = torch.matmul(xc[s0:s0 + n], Wt, out=buf[:n])
+                kernels.gaussian_quad(y.numpy(), umu, offset, out[s0:s0 + n])
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -233,6 +240,7 @@ class GaussianMixture(Emission):
                 lv = lv[..., None].expand(N, M, D)
             else:
                 logdet = 0.5 * lv.sum(-1)
+            out = np.empty((flat.shape[0], C), dtype=dt)
             kernels.gaussian_diag_logprob(
                 np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),

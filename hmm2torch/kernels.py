@@ -284,20 +284,36 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
 
 
 @_jit
-def gaussian_full_logprob(x, inv_chol, inv_chol_mean, offset, out):
-    """Small-D variant, one fused pass: out[f, c] = offset[c] - 0.5 |inv_chol[c] x[f] -
-    inv_chol_mean[c]|^2 with inv_chol (C, D, D) lower triangular."""
-    F, D = x.shape
+def gaussian_full_lanes(xt, inv_chol, inv_chol_mean, offset, out):
+    """Frames as the SIMD axis: out[c, f] = offset[c] - 0.5 |inv_chol[c] x_f -
+    inv_chol_mean[c]|^2 for xt (D, F) (centred frames, transposed), inv_chol (C, D, D) lower
+    triangular, inv_chol_mean (C, D), offset (C,), out (C, F); arithmetic in xt's dtype.
+    Every inner loop runs over a block of frames, which LLVM vectorises."""
+    D, F = xt.shape
     C = offset.shape[0]
-    for f in _prange(F):
+    BS = 512
+    n_blocks = (F + BS - 1) // BS
+    for blk in _prange(n_blocks):
+        f0 = blk * BS
+        n = min(F, f0 + BS) - f0
+        tmp = np.empty(n, dtype=xt.dtype)
+        acc = np.empty(n, dtype=xt.dtype)
         for c in range(C):
-            s = 0.0
+            for i in range(n):
+                acc[i] = 0.0
             for d in range(D):
-                acc = -inv_chol_mean[c, d]
+                u0 = -inv_chol_mean[c, d]
+                for i in range(n):
+                    tmp[i] = u0
                 for e in range(d + 1):
-                    acc += inv_chol[c, d, e] * x[f, e]
-                s += acc * acc
-            out[f, c] = offset[c] - 0.5 * s
+                    u = inv_chol[c, d, e]
+                    for i in range(n):
+                        tmp[i] += u * xt[e, f0 + i]
+                for i in range(n):
+                    acc[i] += tmp[i] * tmp[i]
+            o = offset[c]
+            for i in range(n):
+                out[c, f0 + i] = o - 0.5 * acc[i]
 
 
 @_jit
