@@ -1,5 +1,7 @@
 """HMM2 inference against brute-force enumeration of every state path."""
 
+import zlib
+
 import numpy as np
 import pytest
 import torch
@@ -22,7 +24,7 @@ def _model(rng, topo, end, sparse, N=3, cov="full", M=1):
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 @pytest.mark.parametrize("topo,end,sparse", CASES)
 def test_brute_force(topo, end, sparse, backend):
-    rng = np.random.default_rng(abs(hash((topo, end, sparse))) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(repr((topo, end, sparse)).encode()))
     model = _model(rng, topo, end, sparse)
     T = 6
     x = torch.tensor(rng.normal(0, 1.5, (4, T, 2)))

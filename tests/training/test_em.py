@@ -1,6 +1,7 @@
 """EM: monotonicity, hmmlearn equality, recovery, degenerate data, batch invariance."""
 import logging
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ CASES = [(ct, M, norm, topo, end)
 
 @pytest.mark.parametrize("ct,M,norm,topo,end", CASES)
 def test_em_monotone_random_models(ct, M, norm, topo, end):
-    seed = hash((ct, M, norm, topo, end)) % 1000
+    seed = zlib.crc32(repr((ct, M, norm, topo, end)).encode()) % 1000  # not hash(): salted per process
     truth = random_model(3, 3, M, ct, topo, end, seed=seed)
     x, ln = sample(truth, n=16, min_len=6, max_len=18, seed=seed + 1)
     start = random_model(3, 3, M, ct, topo, end, seed=seed + 2, spread=1.0)
