@@ -106,7 +106,6 @@ class _NumbaTables(NamedTuple):
     log_start: np.ndarray
     log_end1: np.ndarray
     log_a: np.ndarray
-    a: np.ndarray
     dst: np.ndarray
     src_ptr: np.ndarray
     src_by_dst: np.ndarray
@@ -127,7 +126,7 @@ def _tables(params: HMM2Params) -> _NumbaTables:
         pair_i=pi.numpy(), pair_j=pj.numpy(),
         t1_pairs=_np(log_trans1[pi, pj]), end2_pairs=_np(log_end2[pi, pj]),
         log_start=_np(params.log_start), log_end1=_np(params.log_end1),
-        log_a=log_a, a=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
+        log_a=log_a, dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
         src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
         a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
         log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy(),

@@ -1,10 +1,17 @@
 """Fused CPU time loops (numba) for the HMM2 recursions over the pair chart.
 
-Each kernel runs the whole time loop for one sequence per thread (``prange`` over the batch),
-in float64, on the structure's CSR tables, so cost grows with the allowed triples K. They
-compute exactly what ``hmm2torch.inference``'s torch recursion computes and are chosen by it
-on CPU tensors when no gradient is needed. Contributions below 1e-300 of the running maximum
-are flushed to zero (no denormals).
+Every kernel runs a whole time loop on the structure's CSR tables (cost grows with the allowed
+triples K) in float64 whatever the input dtype, and computes what ``hmm2torch.inference``'s
+torch recursion computes; ``inference`` picks them for CPU tensors when no gradient is needed.
+
+- ``forward_exact`` / ``posteriors_log``: one sequence per thread, every destination (forward)
+  or source (backward) pair a logsumexp shifted by its own maximum: exact on any dynamic range.
+- ``forward_log_lanes`` / ``viterbi_lanes``: the batch as the SIMD axis (``LANES`` sequences
+  per chunk, one chunk per thread). The forward holds a mantissa chart and carries a rigorous
+  bound on anything it flushes; sequences whose bound may matter are recomputed exactly.
+- ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
+  scaled-probability forward, kept for comparison.
+- ``gaussian_*``: Gaussian log-densities (the emissions' CPU path).
 """
 
 from __future__ import annotations
