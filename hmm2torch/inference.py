@@ -257,25 +257,22 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     """log_obs (B, T, N) -> numpy (C, T, N, LANES) copies for the lane kernels, sequences in
     ``order`` and the batch padded to C * LANES: log_obs itself and, with ``with_exp``,
     exp(log_obs - shift) in float64 and shift (C, T, LANES), shift being each frame's best
-    emission (vectorised torch ops, done once outside the time loop)."""
-    lo = log_obs.detach().cpu()
-    if not bool((order == torch.arange(order.shape[0])).all()):
-        lo = lo[order]
+    emission. One numba pass lays everything out; the exp is torch's vectorised one, in place.
+    (float64 ratios whatever log_obs's dtype: an underflow, below 2e-308, is then rare and the
+    kernel's bound on what it can drop stays negligible; with float32 ratios that bound trips
+    on ordinary data.)"""
+    lo = np.ascontiguousarray(log_obs.detach().cpu().numpy())
     B, T, N = lo.shape
     W = kernels.LANES
     C = -(-B // W)
-    if C * W != B:
-        lo = torch.cat([lo, lo.new_zeros(C * W - B, T, N)])
-    lo = lo.reshape(C, W, T, N).permute(0, 2, 3, 1).contiguous()           # (C, T, N, W)
+    lo_c = np.empty((C, T, N, W), dtype=lo.dtype)
+    diff = np.empty((C, T, N, W))
+    shift = np.empty((C, T, W))
+    kernels.chunk_major(lo, order.numpy().astype(np.int64), lo_c, diff, shift)
     if not with_exp:
-        return lo.numpy()
-    # float64 ratios whatever log_obs's dtype: an underflow (below 2e-308) is then rare and
-    # the kernel's bound on what it can drop stays negligible (with float32 ratios, 1e-38,
-    # that bound trips on ordinary data and sends sequences to the exact kernel)
-    shift = lo.amax(2).double()
-    shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-    prob = torch.exp(lo.double() - shift[:, :, None, :])     # float64 before the subtraction
-    return lo.numpy(), prob.numpy(), shift.numpy()
+        return lo_c
+    torch.exp_(torch.from_numpy(diff))
+    return lo_c, diff, shift
 
 
 def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,

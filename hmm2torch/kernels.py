@@ -632,3 +632,35 @@ def viterbi_lanes(log_obs_t, lengths, log_start, log_end1, t1_pairs, end2_pairs,
                     cur = bp[tt, cur, l]
                     states[b, tt - 2] = pair_i[cur]
     return score
+
+
+@_jit
+def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
+    """Lay log_obs (B, T, N) out chunk-major for the lane kernels, sequences in ``order``:
+    lo_c (C, T, N, W) = log_obs, shift_c (C, T, W) = each frame's best emission (0 if none is
+    finite), diff_c (C, T, N, W) float64 = log_obs - shift (exponentiated by the caller, in
+    place, with a vectorised exp). Padding lanes (beyond B) get zeros."""
+    B, T, N = log_obs.shape
+    C, _, _, W = lo_c.shape
+    for c in _prange(C):
+        for t in range(T):
+            for l in range(W):
+                i = c * W + l
+                if i >= B:
+                    shift_c[c, t, l] = 0.0
+                    for k in range(N):
+                        lo_c[c, t, k, l] = 0.0
+                        diff_c[c, t, k, l] = 0.0
+                    continue
+                b = order[i]
+                m = NEG_INF
+                for k in range(N):
+                    v = log_obs[b, t, k]
+                    lo_c[c, t, k, l] = v
+                    if v > m:
+                        m = v
+                if not math.isfinite(m):
+                    m = 0.0
+                shift_c[c, t, l] = m
+                for k in range(N):
+                    diff_c[c, t, k, l] = log_obs[b, t, k] - m
