@@ -54,6 +54,22 @@ def _lse(v):
     return math.log(s) + m
 
 
+@_jit_serial
+def _best_single_frame(a0, log_end1, states, b):
+    """Viterbi of a one-frame sequence: writes the best state into states[b, 0] (if any) and
+    returns its score."""
+    best = NEG_INF
+    arg = -1
+    for i in range(a0.shape[0]):
+        v = a0[i] + log_end1[i]
+        if v > best:
+            best = v
+            arg = i
+    if arg >= 0:
+        states[b, 0] = arg
+    return best
+
+
 @_jit
 def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
                   pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, store):
@@ -226,16 +242,7 @@ def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
         for i in range(N):
             a0[i] = log_start[i] + log_obs[b, 0, i]
         if L == 1:
-            best = NEG_INF
-            arg = -1
-            for i in range(N):
-                v = a0[i] + log_end1[i]
-                if v > best:
-                    best = v
-                    arg = i
-            score[b] = best
-            if arg >= 0:
-                states[b, 0] = arg
+            score[b] = _best_single_frame(a0, log_end1, states, b)
             continue
         bp = np.empty((L, P), dtype=np.int32)
         chart = np.empty(P)
@@ -580,16 +587,7 @@ def viterbi_lanes(log_obs_t, lengths, log_start, log_end1, t1_pairs, end2_pairs,
             for i in range(N):
                 a0[i] = log_start[i] + lo_c[0, i, l]
             if L == 1:
-                best = NEG_INF
-                arg = -1
-                for i in range(N):
-                    v = a0[i] + log_end1[i]
-                    if v > best:
-                        best = v
-                        arg = i
-                score[b] = best
-                if arg >= 0:
-                    states[b, 0] = arg
+                score[b] = _best_single_frame(a0, log_end1, states, b)
                 continue
             for p in range(P):
                 chart[p, l] = a0[pair_i[p]] + t1_pairs[p] + lo_c[1, pair_j[p], l]

@@ -25,6 +25,7 @@ import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec, fill_track
 from hmm2torch.sim.geometry import cast_circles, cast_segments, reflect
+from hmm2torch.sim.common import corpus_config, simulate_splits
 
 INCH = 0.0254
 SIDE_LABELS = {
@@ -449,21 +450,10 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
 def simulate_corpus(n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0,
                     name: str = "indoor", **settings: Any) -> Corpus:
     """The indoor corpus: ``n_train`` + ``n_test`` passes alternating forward / reverse."""
-    if n_train < 0 or n_test < 0:
-        raise ValueError(f"n_train={n_train}, n_test={n_test}: must be >= 0")
-    if not noise_scale >= 0:
-        raise ValueError(f"noise_scale: must be >= 0, got {noise_scale}")
-    unknown = set(settings) - set(IndoorConfig.__dataclass_fields__)
-    if unknown:
-        raise ValueError(f"unknown indoor settings {sorted(unknown)}")
-    cfg = IndoorConfig(noise_scale=float(noise_scale), **settings)
-    runs, splits = [], {"train": [], "test": []}
-    for i in range(n_train + n_test):
-        split = "train" if i < n_train else "test"
-        k = i if i < n_train else i - n_train
-        run_id = f"{split}_{k:03d}"
-        runs.append(simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id))
-        splits[split].append(run_id)
+    cfg = corpus_config(IndoorConfig, "indoor", n_train, n_test, noise_scale, settings)
+    runs, splits = simulate_splits(
+        n_train, n_test,
+        lambda i, k, run_id: simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id))
     return Corpus(name=name, sensors=sonar_sensors(cfg),
                   label_sets={"left": SIDE_LABELS["left"], "right": SIDE_LABELS["right"], "global": global_label_set()},
                   runs=runs, splits=splits,

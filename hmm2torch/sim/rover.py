@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, SensorSpec, fill_track
+from hmm2torch.sim.common import corpus_config, simulate_splits
 
 LABELS = ["level_ground", "small_rock_left", "small_rock_right", "big_rock_left", "small_hill", "big_hill"]
 WHEELS = ["lf", "lm", "lr", "rf", "rm", "rr"]
@@ -221,22 +222,11 @@ def simulate_run(cfg: RoverConfig, seed: int, index: int, run_id: str) -> Run:
 def simulate_corpus(n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0,
                     name: str = "rover", **settings: Any) -> Corpus:
     """The rover corpus: ``n_train`` + ``n_test`` straight runs."""
-    if n_train < 0 or n_test < 0:
-        raise ValueError(f"n_train={n_train}, n_test={n_test}: must be >= 0")
-    if not noise_scale >= 0:
-        raise ValueError(f"noise_scale: must be >= 0, got {noise_scale}")
-    unknown = set(settings) - set(RoverConfig.__dataclass_fields__)
-    if unknown:
-        raise ValueError(f"unknown rover settings {sorted(unknown)}")
-    cfg = RoverConfig(noise_scale=float(noise_scale), **settings)
+    cfg = corpus_config(RoverConfig, "rover", n_train, n_test, noise_scale, settings)
     if cfg.passive_wheel not in WHEELS:
         raise ValueError(f"passive_wheel: {cfg.passive_wheel!r} not in {WHEELS}")
-    runs, splits = [], {"train": [], "test": []}
-    for i in range(n_train + n_test):
-        split = "train" if i < n_train else "test"
-        run_id = f"{split}_{(i if i < n_train else i - n_train):03d}"
-        runs.append(simulate_run(cfg, int(seed), i, run_id))
-        splits[split].append(run_id)
+    runs, splits = simulate_splits(n_train, n_test,
+                                   lambda i, k, run_id: simulate_run(cfg, int(seed), i, run_id))
     return Corpus(name=name, sensors=rover_sensors(), label_sets={"global": list(LABELS)}, runs=runs, splits=splits,
                   generator={"target": "hmm2torch.sim.rover.simulate_corpus", "n_train": n_train, "n_test": n_test,
                              "settings": asdict(cfg)},
