@@ -78,24 +78,18 @@ def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Netwo
 
 
 @torch.no_grad()
-def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict,
-                        post_backend_fallback: bool = True) -> float:
+def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict
+                        ) -> float:
     """Accumulate one run's statistics into ``stats`` (name -> HMM2Stats); returns its
-    log-likelihood given the label sequence (-inf: the run is too short for it, skipped)."""
+    log-likelihood given the label sequence (-inf: the run is too short for it, skipped).
+    The core's posteriors are exact log-space on any dynamic range, so long forced alignments
+    need no fallback."""
     net = compile_network(sequence_grammar(list(labels)), models)
     model = net.model
     T = x.shape[0]
     xb = x[None].to(dtype=model.dtype, device=model.device)
     post = model.posteriors(xb, torch.tensor([T]))
     ll = float(post.log_lik[0])
-    if not np.isfinite(ll) and post_backend_fallback:
-        # the numba forward can underflow on long runs whose only feasible alignments have
-        # extreme emission ratios (seen on the real wall-following log, where Viterbi and the torch
-        # backend are finite); the torch backend works in log space throughout
-        post = model.posteriors(xb, torch.tensor([T]), backend="torch")
-        ll = float(post.log_lik[0])
-        if np.isfinite(ll):
-            log.info("embedded: numba forward gave -inf on a %d-frame run, torch backend %.3f", T, ll)
     if not np.isfinite(ll):
         return ll
     N = model.n_states
