@@ -1,7 +1,7 @@
 """hmm2torch: second-order hidden Markov models (HMM2) in PyTorch."""
 
 from .emissions import Emission, GaussianMixture
-from .inference import HMM2Params, Posteriors, ViterbiResult
+from .inference import ExpectedCounts, HMM2Params, Posteriors, ViterbiResult
 from .model import HMM2
 from .structure import PairStructure
 from .topology import Topology
@@ -9,4 +9,4 @@ from .topology import Topology
 __version__ = "0.1.0"
 
 __all__ = ["HMM2", "GaussianMixture", "Emission", "Topology", "PairStructure", "HMM2Params",
-           "Posteriors", "ViterbiResult"]
+           "Posteriors", "ExpectedCounts", "ViterbiResult"]

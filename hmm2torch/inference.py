@@ -395,34 +395,57 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     return _torch_posteriors(params, log_obs, lengths)
 
 
-def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
+class _Backward(NamedTuple):
+    log_lik: torch.Tensor                  # (B,)
+    state_posteriors: torch.Tensor         # (B, T, N)
+    pair_posteriors: torch.Tensor | None   # (B, T, P) when kept
+    triple_counts: torch.Tensor            # (B, K)
+    first_pairs: torch.Tensor              # (B, P) pair posteriors at frame 1
+    last_pairs: torch.Tensor               # (B, P) pair posteriors at each sequence's last frame
+    one_frame: torch.Tensor                # (B, N) gamma_0 of one-frame sequences (else 0)
+
+
+def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+                    keep_pairs: bool) -> _Backward:
+    """Forward charts, then the backward pass with every frame's pair (and triple) posteriors
+    normalised by their own sum, which equals p(x) in exact arithmetic: this cancels the
+    rounding the recursions accumulate over long sequences and wide dynamic ranges. Runs on
+    log_obs's device without host synchronisation."""
     B, T, N = log_obs.shape
     s = params.structure
-    dev, dt = log_obs.device, log_obs.dtype
+    dev = log_obs.device
     pi, pj = _pair_ids(params, dev)
     ll, alpha0, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
     ok = torch.isfinite(ll)
     ll_safe = torch.where(ok, ll, torch.zeros_like(ll))
     zero = log_obs.new_zeros(())
-    gamma0_one = torch.where(ok[:, None] & (lengths == 1)[:, None],
-                             torch.exp(alpha0 + params.log_end1 - ll_safe[:, None].to(dt)), zero)
+    one_frame = torch.where(ok[:, None] & (lengths == 1)[:, None],
+                            torch.exp(alpha0 + params.log_end1 - ll_safe[:, None].to(log_obs.dtype)),
+                            zero)
+    no_pairs = log_obs.new_zeros(B, s.n_pairs)
     if T == 1:
-        tri = log_obs.new_zeros(B, s.n_triples)
-        return _derived_counts(params, lengths, ll.to(dt), gamma0_one[:, None],
-                               log_obs.new_zeros(B, 1, s.n_pairs), tri)
+        return _Backward(ll, one_frame[:, None], log_obs.new_zeros(B, 1, s.n_pairs)
+                         if keep_pairs else None, log_obs.new_zeros(B, s.n_triples),
+                         no_pairs, no_pairs, one_frame)
     end2_pairs = params.log_end2[pi, pj].expand(B, -1)
     src, dst = s.src.to(dev), s.dst.to(dev)
     beta = end2_pairs                           # beta_t, shifted to max 0 every frame
     zero_offset = torch.zeros(B, dtype=torch.float64, device=dev)
-    pair_post = [None] * T
+    gammas: list[torch.Tensor] = [None] * T    # type: ignore[list-item]
+    pair_post: list[torch.Tensor] = [None] * T  # type: ignore[list-item]
     tri = log_obs.new_zeros(B, s.n_triples)
-    # Each frame's pair (and triple) posteriors are normalised by their own sum, which equals
-    # p(x) in exact arithmetic: in float32 this cancels the rounding that the forward and
-    # backward recursions accumulate over long sequences.
+    last = no_pairs
+    first = no_pairs
     for t in range(T - 1, 0, -1):
         valid = (ok & (t < lengths))[:, None]
         joint = charts[:, t] + beta
-        pair_post[t] = torch.where(valid, torch.exp(joint - logsumexp(joint, 1)[:, None]), zero)
+        pp = torch.where(valid, torch.exp(joint - logsumexp(joint, 1)[:, None]), zero)
+        gammas[t] = log_obs.new_zeros(B, N).index_add(1, pj, pp)
+        last = torch.where((t == lengths - 1)[:, None], pp, last)
+        if keep_pairs:
+            pair_post[t] = pp
+        if t == 1:
+            first = pp
         if t >= 2:
             v = log_obs[:, t, pj] + beta                                  # (B, P) over dst pairs
             eta = charts[:, t - 1][:, src] + params.log_trans2 + v[:, dst]
@@ -430,12 +453,58 @@ def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.
             tri = tri + torch.where(valid, torch.exp(eta), zero)
             rec, _ = _normalise(_contract_backward(params, v), zero_offset)
             beta = torch.where((t - 1 >= lengths - 1)[:, None], end2_pairs, rec)
-    pair_post[0] = torch.zeros_like(pair_post[1])
-    pair_post = torch.stack(pair_post, 1)                                 # (B, T, P)
-    gamma = log_obs.new_zeros(B, T, N).index_add(2, pj, pair_post)
-    gamma0 = log_obs.new_zeros(B, N).index_add(1, pi, pair_post[:, 1])
-    gamma[:, 0] = torch.where((lengths == 1)[:, None], gamma0_one, gamma0)
-    return _derived_counts(params, lengths, ll.to(dt), gamma, pair_post, tri)
+    gamma0 = log_obs.new_zeros(B, N).index_add(1, pi, first)
+    gammas[0] = torch.where((lengths == 1)[:, None], one_frame, gamma0)
+    pairs = None
+    if keep_pairs:
+        pair_post[0] = torch.zeros_like(first)
+        pairs = torch.stack(pair_post, 1)                                 # (B, T, P)
+    return _Backward(ll, torch.stack(gammas, 1), pairs, tri, first, last, one_frame)
+
+
+def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
+    bw = _torch_backward(params, log_obs, lengths, keep_pairs=True)
+    return _derived_counts(params, lengths, bw.log_lik.to(log_obs.dtype), bw.state_posteriors,
+                           bw.pair_posteriors, bw.triple_counts)
+
+
+class ExpectedCounts(NamedTuple):
+    """E-step sufficient statistics of a batch: per-sequence log-likelihoods and state
+    posteriors, and the transition counts summed (float64) over the sequences of finite
+    log-likelihood (impossible sequences contribute nothing). Counts live on the structure:
+    no dense (N, N, N) tensor is formed."""
+
+    log_lik: torch.Tensor              # (B,) -inf for sequences the model cannot generate
+    state_posteriors: torch.Tensor     # (B, T, N) gamma_t(i); zero at padding, impossible seqs
+    start_counts: torch.Tensor         # (N,)  sum_b gamma_0(i)
+    trans1_counts: torch.Tensor        # (P,)  sum_b P(q_0 = i, q_1 = j | x) on structure.pairs
+    triple_counts: torch.Tensor        # (K,)  sum_b sum_t eta_t(i, j, k) on structure.triples
+    end1_counts: torch.Tensor          # (N,)  sum over one-frame sequences of gamma_0(i)
+    end2_counts: torch.Tensor          # (P,)  sum_b P(q_{L-2} = i, q_{L-1} = j | x), L >= 2
+    structure: PairStructure
+
+
+def expected_counts(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+                    backend: str = "auto") -> ExpectedCounts:
+    """Forward-backward reduced to the sufficient statistics of EM, without materialising the
+    (B, T, P) pair posteriors. The torch backend keeps every tensor on log_obs's device."""
+    backend = resolve_backend(backend, params, log_obs)
+    if backend == "numba":
+        post = posteriors(params, log_obs, lengths, backend="numba")
+        B = log_obs.shape[0]
+        pp = post.pair_posteriors.double()
+        last = pp[torch.arange(B), (lengths.long() - 1).clamp(min=0)] * (lengths >= 2)[:, None]
+        first = pp[:, 1] if pp.shape[1] >= 2 else pp.new_zeros(B, params.structure.n_pairs)
+        return ExpectedCounts(post.log_lik, post.state_posteriors,
+                              post.start_counts.double().sum(0), first.sum(0),
+                              post.triple_counts.double().sum(0),
+                              post.end1_counts.double().sum(0), last.sum(0), params.structure)
+    bw = _torch_backward(params, log_obs, lengths, keep_pairs=False)
+    f64 = torch.float64
+    return ExpectedCounts(bw.log_lik.to(log_obs.dtype), bw.state_posteriors,
+                          bw.state_posteriors[:, 0].to(f64).sum(0), bw.first_pairs.to(f64).sum(0),
+                          bw.triple_counts.to(f64).sum(0), bw.one_frame.to(f64).sum(0),
+                          bw.last_pairs.to(f64).sum(0), params.structure)
 
 
 def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
