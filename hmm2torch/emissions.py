@@ -1,9 +1,11 @@
 """Emission models: per-state observation densities behind one interface.
 
-``Emission.log_prob(x (B, T, D)) -> (B, T, N)``, plus the EM hooks used by training:
-``init_stats()`` (zero sufficient statistics), ``accumulate(stats, x (F, D), weights (F, N))``
-(posterior-weighted statistics, summed over any number of calls) and ``update(stats, ...)``
-(the M-step). Statistics are float64 whatever the model's dtype.
+``Emission`` is everything training needs of an observation model: densities
+(``log_prob``), EM statistics in the accumulate-then-update style (``init_stats``,
+``accumulate(stats, frames, state_weights)``, ``update(stats, ...)``), initialisation from
+frames with a state assignment (``initialize``) and optional growth (``split``). Training code
+touches an emission only through these methods, so any family trains through the same EM code.
+Statistics are float64 on the emission's device whatever the model's dtype.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from . import kernels
 from .validation import NonFiniteError, as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
+DEAD_COMPONENTS = ("reseed", "remove", "keep")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
 _LANES_MAX_D = 4            # up to this dimension the CPU kernel vectorises over frames (measured:
                             # above it, chunked BLAS + the norm kernel is faster)
@@ -26,25 +29,51 @@ _MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
 
 
 class Emission(nn.Module):
-    """Interface of a per-state emission density."""
+    """Interface of a per-state emission density (``N`` states, ``D`` features).
+
+    ``update`` returns a report of tensors (counts, masks) so that an M-step on a GPU needs no
+    host synchronisation; keys a family does not use may be left out. Families that EM does not
+    re-estimate (e.g. a network trained by gradient) return ``{}`` from ``init_stats`` and
+    ``update`` and ignore ``accumulate``.
+    """
 
     n_states: int
     n_features: int
 
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor:  # (..., D) -> (..., N)
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., D) -> (..., N) log b_n(x)."""
         raise NotImplementedError
 
     def init_stats(self) -> dict[str, torch.Tensor]:
+        """Zero sufficient statistics (float64, on the emission's device)."""
         raise NotImplementedError
 
-    def accumulate(self, stats: dict[str, torch.Tensor], x: torch.Tensor,
-                   weights: torch.Tensor) -> None:
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
+                   state_weights: torch.Tensor) -> None:
+        """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
+        to ``stats`` in place (any latent structure inside a state is the emission's own)."""
         raise NotImplementedError
 
-    def update(self, stats: dict[str, torch.Tensor], **options: Any) -> dict[str, Any]:
+    def update(self, stats: dict[str, torch.Tensor], *,
+               variance_floor: float | torch.Tensor | None = None, min_occupancy: float = 0.0,
+               min_component_occupancy: float = 0.0, dead_components: str = "reseed",
+               perturb: float = 0.2) -> dict[str, torch.Tensor]:
+        """M-step from accumulated statistics (in place); returns a report of tensors."""
         raise NotImplementedError
+
+    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
+                   variance_floor: torch.Tensor | None = None,
+                   generator: torch.Generator | None = None) -> None:
+        """Set the parameters from ``frames (F, D)`` assigned to ``states (F,)`` (long)."""
+        raise NotImplementedError
+
+    def split(self, n_components: int, perturb: float = 0.2) -> "Emission":
+        """A grown copy with ``n_components`` per state (mixture splitting); families without
+        components raise ``NotImplementedError``."""
+        raise NotImplementedError(f"{type(self).__name__} has no components to split")
 
     def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One frame per entry of ``states (...)`` -> (..., D)."""
         raise NotImplementedError
 
 
@@ -106,6 +135,9 @@ class GaussianMixture(Emission):
             covariance_type = {4: "full", 3: "diag", 2: "spherical"}.get(cov.dim(), "?")
         expected = {"full": (N, M, D, D), "diag": (N, M, D), "spherical": (N, M)}
         if covariance_type not in expected:
+            if covariance_type != "?":
+                raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of "
+                                 f"{COVARIANCE_TYPES})")
             raise ValueError(f"covariances: cannot infer the covariance type from shape "
                              f"{tuple(cov.shape)}")
         if tuple(cov.shape) != expected[covariance_type]:
@@ -307,24 +339,25 @@ class GaussianMixture(Emission):
                 "sum_xx": torch.zeros(*second, **kw)}
 
     @torch.no_grad()
-    def accumulate(self, stats: dict[str, torch.Tensor], x: torch.Tensor, weights: torch.Tensor,
-                   component_log_prob: torch.Tensor | None = None) -> None:
-        """Add the statistics of frames ``x (F, D)`` with state posteriors ``weights (F, N)``
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
+                   state_weights: torch.Tensor) -> None:
+        """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
         (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
-        (N, M, D). ``component_log_prob (F, N, M)`` may be passed if already computed."""
-        if x.dim() != 2 or x.shape[1] != self.n_features:
-            raise ValueError(f"x: expected shape (F, {self.n_features}), got {tuple(x.shape)}")
-        if tuple(weights.shape) != (x.shape[0], self.n_states):
-            raise ValueError(f"weights: expected shape ({x.shape[0]}, {self.n_states}), got "
-                             f"{tuple(weights.shape)}")
+        (N, M, D). Component responsibilities within each state are computed here."""
+        if frames.dim() != 2 or frames.shape[1] != self.n_features:
+            raise ValueError(f"frames: expected shape (F, {self.n_features}), got "
+                             f"{tuple(frames.shape)}")
+        if tuple(state_weights.shape) != (frames.shape[0], self.n_states):
+            raise ValueError(f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}),"
+                             f" got {tuple(state_weights.shape)}")
         N, M, D = self.n_states, self.n_components, self.n_features
-        xd = x.double()
+        xd = frames.double()
+        weights = state_weights.double()
         if M == 1:
-            resp = weights.double()[:, :, None]
+            resp = weights[:, :, None]
         else:
-            if component_log_prob is None:
-                component_log_prob = self.component_log_prob(xd)
-            resp = torch.softmax(component_log_prob.double(), -1) * weights.double()[:, :, None]
+            comp = self.component_log_prob(frames).double()
+            resp = torch.softmax(comp, -1) * weights[:, :, None]
         wk = resp.reshape(-1, N * M)
         stats["occupancy"] += wk.sum(0).reshape(N, M)
         stats["sum_x"] += (wk.T @ xd).reshape(N, M, D)
@@ -334,30 +367,34 @@ class GaussianMixture(Emission):
             stats["sum_xx"] += (wk.T @ (xd * xd)).reshape(N, M, D)
 
     @torch.no_grad()
-    def update(self, stats: dict[str, torch.Tensor], variance_floor: float | torch.Tensor | None = None,
-               min_occupancy: float = 0.0, min_component_occupancy: float = 0.0,
-               dead_components: str = "reseed", perturb: float = 0.2) -> dict[str, Any]:
-        """M-step from accumulated statistics (in place).
+    def update(self, stats: dict[str, torch.Tensor], *,
+               variance_floor: float | torch.Tensor | None = None, min_occupancy: float = 0.0,
+               min_component_occupancy: float = 0.0, dead_components: str = "reseed",
+               perturb: float = 0.2) -> dict[str, torch.Tensor]:
+        """M-step from accumulated statistics (in place, on the emission's device, no host
+        synchronisation).
 
         * a state with occupancy ``< min_occupancy`` (or zero) keeps all its parameters;
         * a component with occupancy ``< min_component_occupancy`` (or zero) is dead:
           ``dead_components="keep"`` keeps its old parameters, ``"remove"`` gives it weight 0,
-          ``"reseed"`` replaces it by a split of the heaviest component of its state;
+          ``"reseed"`` replaces it by a split of the heaviest live component of its state;
         * variances are floored at ``variance_floor`` (a scalar or a (D,) tensor; None or 0
           switches the floor off), see ``floor_covariances``.
 
-        Returns counts: floored_variances, skipped_states (list), skipped_components,
-        reseeded_components, removed_components. Raises ``NonFiniteError`` if a re-estimated
-        parameter is not finite.
+        Returns 0-d tensors floored_variances, skipped_components, reseeded_components,
+        removed_components, non_finite (re-estimated values that are not finite, or covariances
+        that are not positive definite: the parameters are then left unchanged) and the (N,)
+        mask skipped_states.
         """
-        if dead_components not in ("reseed", "remove", "keep"):
-            raise ValueError(f"dead_components: expected 'reseed', 'remove' or 'keep', "
+        if dead_components not in DEAD_COMPONENTS:
+            raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, "
                              f"got {dead_components!r}")
         N, M, D = self.n_states, self.n_components, self.n_features
         ctype = self.covariance_type
         ow, om, oc = (self.weights.detach().double(), self.means.detach().double(),
                       self.covariances.detach().double())
         occ = stats["occupancy"]
+        zero = occ.new_zeros((), dtype=torch.long)
         state_occ = occ.sum(1)
         state_ok = (state_occ > 0) & (state_occ >= min_occupancy)
         comp_ok = (occ > 0) & (occ >= min_component_occupancy) & state_ok[:, None]
@@ -372,44 +409,94 @@ class GaussianMixture(Emission):
         mu = torch.where(comp_ok[..., None], mu, om)
         shape = (N, M) + (1,) * (cov.dim() - 2)
         cov = torch.where(comp_ok.reshape(shape), cov, oc)
-        report: dict[str, Any] = {"floored_variances": 0, "skipped_components": 0,
-                                  "reseeded_components": 0, "removed_components": 0}
-        if variance_floor is not None:
-            floor = torch.as_tensor(variance_floor, dtype=torch.float64, device=cov.device)
-            if bool((floor > 0).any()):
-                cov, report["floored_variances"] = floor_covariances(cov, floor.expand(D), ctype)
+        report: dict[str, torch.Tensor] = {"floored_variances": zero, "skipped_components": zero,
+                                           "reseeded_components": zero, "removed_components": zero}
+        if variance_floor is not None and not (isinstance(variance_floor, (int, float))
+                                               and variance_floor <= 0):
+            floor = torch.as_tensor(variance_floor, dtype=torch.float64).to(cov.device)
+            cov, report["floored_variances"] = floor_covariances(cov, floor.expand(D), ctype)
         st_safe = torch.where(state_ok, state_occ, torch.ones_like(state_occ))
         w = torch.where(comp_ok, occ, torch.zeros_like(occ)) / st_safe[:, None]
         w = torch.where(state_ok[:, None], w, ow)
-        report["skipped_states"] = (~state_ok).nonzero().flatten().tolist()
+        report["skipped_states"] = ~state_ok
         dead = state_ok[:, None] & ~comp_ok
-        if M > 1 and bool(dead.any()):
+        if M > 1:
             if dead_components == "keep":
                 w = torch.where(dead, ow, w)
                 w = w / w.sum(1, keepdim=True)
-                report["skipped_components"] = int(dead.sum())
+                report["skipped_components"] = dead.sum()
             elif dead_components == "remove":
-                report["removed_components"] = int(dead.sum())
+                report["removed_components"] = dead.sum()
             else:
-                for n, m in dead.nonzero().tolist():
-                    j = int(torch.where(dead[n], torch.full_like(w[n], -1.0), w[n]).argmax())
-                    if w[n, j] <= 0:
-                        continue
-                    sd = std_of(cov[n, j], ctype, D)
-                    m0 = mu[n, j].clone()
-                    mu[n, j] = m0 - perturb * sd
-                    mu[n, m] = m0 + perturb * sd
-                    cov[n, m] = cov[n, j]
-                    w[n, j] = w[n, j] / 2
-                    w[n, m] = w[n, j]
-                    report["reseeded_components"] += 1
-        for name, v in (("weights", w), ("means", mu), ("covariances", cov)):
-            if not bool(torch.isfinite(v).all()):
-                raise NonFiniteError(f"re-estimated {name} became non-finite "
-                                     f"({int((~torch.isfinite(v)).sum())} value(s)); raise "
-                                     "variance_floor or min_occupancy")
-        self.set_params(w / w.sum(-1, keepdim=True), mu, cov)
+                w, mu, cov, report["reseeded_components"] = _reseed(w, mu, cov, dead, ctype,
+                                                                     perturb)
+        report["non_finite"] = self._write(w / w.sum(-1, keepdim=True), mu, cov)
         return report
+
+    @torch.no_grad()
+    def _write(self, weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor
+               ) -> torch.Tensor:
+        """Write re-estimated parameters without host synchronisation; returns how many values
+        are invalid (non-finite, or covariances that are not positive definite), in which case
+        nothing is written."""
+        dt = self.means.dtype
+        bad = sum((~torch.isfinite(t)).sum() for t in (weights, means, covariances))
+        if self.covariance_type == "full":
+            chol, info = torch.linalg.cholesky_ex(covariances)
+            bad = bad + (info != 0).sum()
+            diag = torch.diagonal(chol, dim1=-2, dim2=-1)
+            raw = torch.tril(chol, -1) + torch.diag_embed(torch.log(diag.clamp_min(1e-300)))
+            new_cov, old_cov = raw.to(dt), self.scale_tril_raw
+        else:
+            new_cov, old_cov = torch.log(covariances.clamp_min(1e-300)).to(dt), self.log_var
+            bad = bad + (covariances <= 0).sum()
+        ok = bad == 0
+        old_w = self.weight_logits.detach().clone()
+        self.weight_logits.copy_(torch.where(ok, torch.log(weights).clamp(min=-1e30).to(dt), old_w))
+        self.means.copy_(torch.where(ok, means.to(dt), self.means))
+        old_cov.copy_(torch.where(ok, new_cov, old_cov))
+        return bad
+
+    @torch.no_grad()
+    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
+                   variance_floor: torch.Tensor | None = None,
+                   generator: torch.Generator | None = None) -> None:
+        """Per state, k-means over its frames gives the components (weights, means,
+        covariances floored at ``variance_floor (D,)``); a state without frames gets the
+        global mean and variance of ``frames``."""
+        N, M, D = self.n_states, self.n_components, self.n_features
+        if frames.dim() != 2 or frames.shape[1] != D:
+            raise ValueError(f"frames: expected shape (F, {D}), got {tuple(frames.shape)}")
+        if tuple(states.shape) != (frames.shape[0],):
+            raise ValueError(f"states: expected shape ({frames.shape[0]},), got "
+                             f"{tuple(states.shape)}")
+        frames = frames.double()
+        floor = (torch.zeros(D, dtype=torch.float64, device=frames.device)
+                 if variance_floor is None else variance_floor.double().to(frames.device))
+        g_mean = frames.mean(0)
+        g_var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else torch.ones_like(g_mean)
+        ws, mus, cvs = [], [], []
+        for n in range(N):
+            w, mu, cv = gmm_from_frames(frames[states == n], M, self.covariance_type, floor,
+                                        generator, fallback=(g_mean, g_var))
+            ws.append(w)
+            mus.append(mu)
+            cvs.append(cv)
+        w = torch.stack(ws)
+        self.set_params(w / w.sum(-1, keepdim=True), torch.stack(mus), torch.stack(cvs))
+
+    def split(self, n_components: int, perturb: float = 0.2) -> "GaussianMixture":
+        """HTK-style growth to ``n_components``: the heaviest component of each state is split
+        repeatedly, means moved by +-perturb standard deviations, weight halved."""
+        M = self.n_components
+        if not isinstance(n_components, int) or n_components < M:
+            raise ValueError(f"n_components: cannot go from {M} to {n_components} components")
+        w, mu, cv = split_components(self.weights.detach().double(), self.means.detach().double(),
+                                     self.covariances.detach().double(), self.covariance_type,
+                                     n_components, perturb)
+        return GaussianMixture.from_params(w / w.sum(-1, keepdim=True), mu, cv,
+                                           covariance_type=self.covariance_type,
+                                           dtype=self.dtype, device=self.means.device)
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
@@ -433,9 +520,9 @@ class GaussianMixture(Emission):
 
 
 def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: str
-                      ) -> tuple[torch.Tensor, int]:
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply a per-dimension variance floor ``floor (D,)``; return (floored covariances,
-    number of floored values).
+    number of floored values as a 0-d tensor). No host synchronisation.
 
     full: eigenvalues of the floor-whitened covariance D^-1/2 S D^-1/2 are clamped at 1, the
     maximiser of the Gaussian auxiliary function under S >= D, so EM stays monotone.
@@ -448,19 +535,162 @@ def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: s
         w = 0.5 * (w + w.transpose(-1, -2))
         evals, evecs = torch.linalg.eigh(w)
         need = (evals < 1.0).any(-1)
-        n = int((evals < 1.0).sum())
-        if n == 0:
-            return cov, 0
         w = (evecs * evals.clamp_min(1.0)[..., None, :]) @ evecs.transpose(-1, -2)
         out = w * (s[:, None] * s[None, :])
         # un-floored matrices stay bit-identical
-        return torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov), n
+        return (torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov),
+                (evals < 1.0).sum())
     if covariance_type == "diag":
-        return torch.maximum(cov, floor.expand_as(cov)), int((cov < floor).sum())
+        return torch.maximum(cov, floor.expand_as(cov)), (cov < floor).sum()
     if covariance_type == "spherical":
         f = floor.mean()
-        return cov.clamp_min(f), int((cov < f).sum())
+        return cov.clamp_min(f), (cov < f).sum()
     raise ValueError(f"covariance_type: unknown {covariance_type!r}")
+
+
+def _reseed(w: torch.Tensor, mu: torch.Tensor, cov: torch.Tensor, dead: torch.Tensor,
+            covariance_type: str, perturb: float
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Replace each dead component (``dead (N, M)``) by a split of the heaviest live component
+    of its state, component by component (vectorised over states, no host synchronisation).
+    Returns the new weights, means, covariances and the number reseeded."""
+    N, M, D = mu.shape
+    w, mu, cov = w.clone(), mu.clone(), cov.clone()
+    rows = torch.arange(N, device=w.device)
+    count = dead.new_zeros((), dtype=torch.long)
+    for m in range(M):
+        j = torch.where(dead, torch.full_like(w, -1.0), w).argmax(1)           # (N,)
+        do = dead[:, m] & (w[rows, j] > 0)
+        sd = std_of(cov[rows, j], covariance_type, D)                          # (N, D)
+        m0 = mu[rows, j]
+        mu_j, mu_m = m0 - perturb * sd, m0 + perturb * sd
+        half = w[rows, j] / 2
+        mu[rows, j] = torch.where(do[:, None], mu_j, mu[rows, j])
+        mu[:, m] = torch.where(do[:, None], mu_m, mu[:, m])
+        shape = (N,) + (1,) * (cov.dim() - 2)
+        cov[:, m] = torch.where(do.reshape(shape), cov[rows, j], cov[:, m])
+        w[rows, j] = torch.where(do, half, w[rows, j])
+        w[:, m] = torch.where(do, half, w[:, m])
+        count = count + do.sum()
+    return w, mu, cov, count
+
+
+def split_components(weights: torch.Tensor, means: torch.Tensor, covs: torch.Tensor,
+                     covariance_type: str, n_target: int, perturb: float = 0.2
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """HTK-style mixture growth: repeatedly split the heaviest component of each state,
+    means moved by +-perturb standard deviations, weight halved, covariance copied."""
+    N, M, D = means.shape
+    if n_target < M:
+        raise ValueError(f"n_components: cannot shrink mixture from {M} to {n_target}")
+    w, mu, cv = weights.clone(), means.clone(), covs.clone()
+    while w.shape[1] < n_target:
+        j = w.argmax(1)                                  # (N,)
+        idx = torch.arange(N, device=w.device)
+        sd = std_of(cv[idx, j], covariance_type, D)      # (N, D)
+        m0 = mu[idx, j]
+        mu[idx, j] = m0 - perturb * sd
+        mu = torch.cat([mu, (m0 + perturb * sd)[:, None]], 1)
+        w[idx, j] = w[idx, j] / 2
+        w = torch.cat([w, w[idx, j][:, None]], 1)
+        cv = torch.cat([cv, cv[idx, j][:, None]], 1)
+    return w, mu, cv
+
+
+def kmeans(x: torch.Tensor, k: int, n_iter: int = 25, generator: torch.Generator | None = None
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lloyd's k-means with k-means++ seeding (the generator draws on the CPU). Returns
+    (centers (k, D), labels (F,)).
+
+    Works with fewer distinct points than ``k``: surplus centers duplicate existing ones and get
+    no points (the caller treats empty clusters)."""
+    x = x.double()
+    F = x.shape[0]
+    if F == 0:
+        raise ValueError("x: k-means needs at least one frame")
+    idx = int(torch.randint(F, (1,), generator=generator))
+    centers = [x[idx]]
+    d2 = ((x - centers[0]) ** 2).sum(1)
+    for _ in range(1, k):
+        tot = d2.sum()
+        if tot <= 0:
+            idx = int(torch.randint(F, (1,), generator=generator))
+        else:
+            idx = int(torch.multinomial((d2 / tot).cpu(), 1, generator=generator))
+        centers.append(x[idx])
+        d2 = torch.minimum(d2, ((x - x[idx]) ** 2).sum(1))
+    c = torch.stack(centers)
+    labels = torch.zeros(F, dtype=torch.long, device=x.device)
+    for it in range(n_iter):
+        dist = torch.cdist(x, c)
+        new = dist.argmin(1)
+        if it > 0 and bool((new == labels).all()):
+            break
+        labels = new
+        cnt = torch.zeros(k, dtype=torch.float64, device=x.device).index_add_(
+            0, labels, torch.ones(F, dtype=torch.float64, device=x.device))
+        sums = torch.zeros_like(c).index_add_(0, labels, x)
+        c = torch.where(cnt[:, None] > 0, sums / cnt.clamp_min(1)[:, None], c)
+    return c, labels
+
+
+def gmm_from_frames(frames: torch.Tensor, n_components: int, covariance_type: str,
+                    floor: torch.Tensor, generator: torch.Generator | None = None,
+                    fallback: tuple[torch.Tensor, torch.Tensor] | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Weights (M,), means (M, D), covariances of a mixture fitted by k-means to ``frames``.
+
+    ``fallback = (mean, var)`` is used where there are too few frames (state with no data)."""
+    D = floor.shape[0]
+    M = n_components
+    kw = dict(dtype=torch.float64, device=floor.device)
+    g_mean, g_var = fallback if fallback is not None else (None, None)
+    if frames.shape[0] == 0:
+        mean = g_mean if g_mean is not None else torch.zeros(D, **kw)
+        var = g_var if g_var is not None else torch.ones(D, **kw)
+        means = mean.double()[None].expand(M, D).clone()
+        var = torch.maximum(var.double(), floor.double())
+        w = torch.full((M,), 1.0 / M, **kw)
+        return w, means, _cov_from_var(var, M, covariance_type)
+    frames = frames.double()
+    if M == 1:
+        labels = torch.zeros(frames.shape[0], dtype=torch.long, device=frames.device)
+        centers = frames.mean(0, keepdim=True)
+    else:
+        centers, labels = kmeans(frames, M, generator=generator)
+    pooled_var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else \
+        (g_var.double() if g_var is not None else torch.ones(D, **kw))
+    w = torch.stack([(labels == m).sum() for m in range(M)]).double()
+    covs = []
+    for m in range(M):
+        fm = frames[labels == m]
+        if fm.shape[0] >= 2:
+            d = fm - fm.mean(0)
+            if covariance_type == "full":
+                c = d.T @ d / fm.shape[0]
+            else:
+                c = (d * d).mean(0)
+                if covariance_type == "spherical":
+                    c = c.mean()
+        else:
+            c = _cov_from_var(pooled_var, 1, covariance_type)[0]
+        covs.append(c)
+    cov = torch.stack(covs)
+    if covariance_type == "full":
+        # shrink a little towards the diagonal so small clusters stay positive definite
+        cov = 0.9 * cov + 0.1 * torch.diag_embed(torch.diagonal(cov, dim1=-2, dim2=-1))
+    cov, _ = floor_covariances(cov, floor.double(), covariance_type)
+    w = (w + 1e-3) / (w + 1e-3).sum()
+    return w, centers, cov
+
+
+def _cov_from_var(var: torch.Tensor, M: int, covariance_type: str) -> torch.Tensor:
+    D = var.shape[0]
+    if covariance_type == "full":
+        return torch.diag_embed(var)[None].expand(M, D, D).clone()
+    if covariance_type == "diag":
+        return var[None].expand(M, D).clone()
+    return var.mean()[None].expand(M).clone()
 
 
 def std_of(cov: torch.Tensor, covariance_type: str, n_features: int) -> torch.Tensor:

@@ -36,6 +36,17 @@ class HMM2Params(NamedTuple):
     structure: PairStructure
 
 
+class TransitionProbs(NamedTuple):
+    """Transition probabilities on a structure (zeros at structural zeros), as EM re-estimates
+    them."""
+
+    start: torch.Tensor     # (N,)
+    trans1: torch.Tensor    # (N, N)
+    trans2: torch.Tensor    # (K,) on structure.triples
+    exit1: torch.Tensor     # (N,)  zeros without explicit exits
+    exit2: torch.Tensor     # (P,) on structure.pairs, zeros without explicit exits
+
+
 class ForwardResult(NamedTuple):
     log_lik: torch.Tensor              # (B,)
     alpha0: torch.Tensor               # (B, N)    log alpha at frame 0

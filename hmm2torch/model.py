@@ -10,7 +10,7 @@ from torch import nn
 
 from . import inference
 from .emissions import Emission
-from .inference import HMM2Params, Posteriors, ViterbiResult
+from .inference import ExpectedCounts, HMM2Params, Posteriors, TransitionProbs, ViterbiResult
 from .semiring import finite_or_zero
 from .structure import PairStructure
 from .topology import Topology
@@ -23,6 +23,23 @@ _LOGIT_MIN = -1e4   # log(0) of an allowed entry is stored as this (exp underflo
 
 def _log_or_min(p: torch.Tensor) -> torch.Tensor:
     return torch.log(p).clamp(min=_LOGIT_MIN)
+
+
+def _check_log_obs(log_obs: torch.Tensor, x: torch.Tensor, lengths: torch.Tensor) -> None:
+    """Emission log-densities of finite frames must be finite or -inf, and not -inf for every
+    state (that is an overflow of the density, e.g. frames in raw units far from every mean)."""
+    T = log_obs.shape[1]
+    valid = torch.arange(T, device=log_obs.device)[None, :] < lengths[:, None]
+    bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | \
+        (log_obs == float("-inf")).all(-1)
+    bad &= valid
+    if bool(bad.any()):
+        b, t = bad.nonzero()[0].tolist()
+        scale = float(x[b, t].abs().max())
+        raise ValueError(f"x: the emission log-densities overflow at sequence {b}, frame {t} "
+                         f"(largest |x| there {scale:.3g}; every state scores "
+                         f"{log_obs[b, t].tolist()[:4]}...): rescale the features (for example "
+                         "standardise them) or use float64")
 
 
 class HMM2(nn.Module):
@@ -79,6 +96,9 @@ class HMM2(nn.Module):
         self.register_buffer("trans1_mask", topo.trans1_mask.clone().to(dev))
         self.register_buffer("trans2_mask", trans2_mask.to(dev))
         self.register_buffer("final_mask", final_mask.to(dev))
+        if end == "exit":   # exits are allowed out of final states (structural zeros elsewhere)
+            self.register_buffer("exit1_mask", final_mask.clone().to(dev))
+            self.register_buffer("exit2_mask", final_mask[structure.pairs[:, 1]].to(dev))
         self.start_logits = nn.Parameter(torch.zeros(N, **kw))
         self.trans1_logits = nn.Parameter(torch.zeros(N, N, **kw))
         self.trans2_logits = nn.Parameter(torch.zeros(structure.n_triples, **kw))
@@ -207,6 +227,10 @@ class HMM2(nn.Module):
             raise ValueError(f"trans2: row ({i}, {j}) sums to {float(row2[i, j] - e2[i, j]):.6g}"
                              + (f" (+ exit2 {float(e2[i, j]):.6g})" if end == "exit" else "")
                              + ", expected 1")
+        if end == "exit":   # zero exit probabilities are structural zeros
+            pr = model.structure.pairs
+            model.exit1_mask &= (e1 > 0).to(model.exit1_mask.device)
+            model.exit2_mask &= (e2[pr[:, 0], pr[:, 1]] > 0).to(model.exit2_mask.device)
         model.set_params(start_probs=start, trans1=t1,
                          trans2=(triples, values),
                          exit1=e1 if end == "exit" else None, exit2=e2 if end == "exit" else None)
@@ -276,8 +300,7 @@ class HMM2(nn.Module):
         return self.start_logits.device
 
     def _exit_allowed(self) -> tuple[torch.Tensor, torch.Tensor]:
-        s = self.structure_on(self.device)
-        return self.final_mask, self.final_mask[s.pairs[:, 1]]
+        return self.exit1_mask, self.exit2_mask
 
     def log_params(self) -> HMM2Params:
         """The normalised log-space parameters (differentiable w.r.t. the logits)."""
@@ -349,10 +372,68 @@ class HMM2(nn.Module):
         return torch.exp(self.log_params().log_end2).detach() if self.end == "exit" else \
             torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)
 
+    @torch.no_grad()
+    def transition_probs(self) -> TransitionProbs:
+        """Current transition probabilities on the structure, float64, on the model's device."""
+        p = self.log_params()
+        s = self.structure_on(self.device)
+        e = lambda t: torch.exp(t.detach().double())  # noqa: E731
+        N = self.n_states
+        if self.end == "exit":
+            exit1, exit2 = e(p.log_end1), e(p.log_end2)[s.pairs[:, 0], s.pairs[:, 1]]
+        else:
+            exit1 = torch.zeros(N, dtype=torch.float64, device=self.device)
+            exit2 = torch.zeros(s.n_pairs, dtype=torch.float64, device=self.device)
+        return TransitionProbs(e(p.log_start), e(p.log_trans1), e(p.log_trans2), exit1, exit2)
+
+    @torch.no_grad()
+    def write_transitions(self, probs: TransitionProbs) -> None:
+        """Write probabilities on the structure (as returned by ``transition_probs``) into the
+        logits, on the model's device without host synchronisation. Entries at structural zeros
+        are ignored (they stay zero); exits are ignored unless ``end="exit"``."""
+        dt = self.dtype
+        self.start_logits.copy_(_log_or_min(probs.start).to(dt))
+        self.trans1_logits.copy_(_log_or_min(probs.trans1).to(dt))
+        self.trans2_logits.copy_(_log_or_min(probs.trans2).to(dt))
+        if self.end == "exit":
+            self.exit1_logits.copy_(_log_or_min(probs.exit1).to(dt))
+            self.exit2_logits.copy_(_log_or_min(probs.exit2).to(dt))
+
+    @torch.no_grad()
+    def min_length(self) -> int | None:
+        """The fewest frames of any sequence the model can generate (None: none at all)."""
+        p = self.log_params()
+        s = self.structure_on(self.device)
+        if bool(torch.isfinite(p.log_start + p.log_end1).any()):
+            return 1
+        if s.n_pairs == 0:
+            return None
+        pi, pj = s.pairs[:, 0], s.pairs[:, 1]
+        reach = torch.isfinite(p.log_start[pi] + p.log_trans1[pi, pj])
+        ends = torch.isfinite(p.log_end2[pi, pj])
+        live = torch.isfinite(p.log_trans2)
+        src, dst = s.src[live], s.dst[live]
+        seen = reach.clone()
+        for length in range(2, s.n_pairs + 2):
+            if bool((reach & ends).any()):
+                return length
+            nxt = torch.zeros_like(reach)
+            nxt[dst[reach[src]]] = True
+            reach = nxt & ~seen
+            if not bool(reach.any()):
+                return None
+            seen |= reach
+        return None
+
     # ------------------------------------------------------------------ inference
-    def _prepare(self, x, lengths):
-        x, lengths = check_sequences(x, lengths, self.emission.n_features, self.dtype, self.device)
-        return self.log_params(), self.emission.log_prob(x), lengths
+    def _prepare(self, x, lengths, validate: bool = True):
+        if validate:
+            x, lengths = check_sequences(x, lengths, self.emission.n_features, self.dtype,
+                                         self.device)
+        log_obs = self.emission.log_prob(x)
+        if validate:
+            _check_log_obs(log_obs, x, lengths)
+        return self.log_params(), log_obs, lengths
 
     def log_likelihood(self, x: torch.Tensor, lengths=None, method: str = "log",
                        backend: str = "auto") -> torch.Tensor:
@@ -367,6 +448,15 @@ class HMM2(nn.Module):
         with torch.no_grad():
             params, log_obs, lengths = self._prepare(x, lengths)
             return inference.posteriors(params, log_obs, lengths, backend=backend)
+
+    def expected_counts(self, x: torch.Tensor, lengths=None, backend: str = "auto",
+                        validate: bool = True) -> ExpectedCounts:
+        """E-step statistics of a padded batch (see ``inference.ExpectedCounts``).
+        ``validate=False`` skips the input checks (for a caller that checked the data once):
+        with the torch backend nothing then leaves the model's device."""
+        with torch.no_grad():
+            params, log_obs, lengths = self._prepare(x, lengths, validate)
+            return inference.expected_counts(params, log_obs, lengths, backend=backend)
 
     def viterbi(self, x: torch.Tensor, lengths=None, backend: str = "auto") -> ViterbiResult:
         """Most likely state sequences: states (B, T) padded with -1, log_prob (B,)."""

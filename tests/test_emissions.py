@@ -55,6 +55,7 @@ def test_accumulate_update_recovers_a_gaussian():
     stats = em.init_stats()
     em.accumulate(stats, x, torch.ones(20000, 1, dtype=torch.float64))
     report = em.update(stats)
-    assert report["skipped_states"] == []
+    assert not bool(report["skipped_states"].any())
+    assert int(report["non_finite"]) == 0
     torch.testing.assert_close(em.means[0, 0].detach(), torch.tensor([1.0, -2.0], dtype=torch.float64), atol=0.03, rtol=0)
     torch.testing.assert_close(em.covariances[0, 0].detach(), torch.tensor(L @ L.T), atol=0.03, rtol=0)

@@ -51,7 +51,28 @@ def label_sequence(segments: Sequence) -> list[str]:
 _FIELDS = {START: "start", TRANS1: "trans1", TRANS2: "trans2", END1: "end1", END2: "end2"}
 
 
-def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Network, stats: dict) -> None:
+def _member_position(member: HMM2, kind: int, idx: np.ndarray) -> np.ndarray:
+    """Member statistics live on the member's structure: dense triple keys -> triple numbers,
+    dense pair keys -> pair numbers (other kinds are dense already)."""
+    s = member.structure
+    N = member.n_states
+    if kind == TRANS2:
+        t = s.triples
+        tkey = ((t[:, 0] * N + t[:, 1]) * N + t[:, 2]).numpy()
+        pos = np.searchsorted(tkey, idx)
+        if not np.array_equal(tkey[np.clip(pos, 0, max(len(tkey) - 1, 0))], idx):
+            raise ValueError("routes: a composite triple maps to no triple of its member")
+        return pos
+    if kind == END2:
+        pos = s.pair_index.reshape(-1).numpy()[idx]
+        if (pos < 0).any():
+            raise ValueError("routes: a composite exit maps to no pair of its member")
+        return pos
+    return idx
+
+
+def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Network,
+           stats: dict, models: Mapping[str, HMM2]) -> None:
     """Split the expected count of each composite entry over its contributions (in proportion
     to their probabilities) and add them to the member statistics."""
     if routes.comp.size == 0:
@@ -73,7 +94,9 @@ def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Netwo
             for k in np.unique(kind[ok & (model == m)]):
                 sel = ok & (model == m) & (kind == k)
                 t = getattr(stats[name], _FIELDS[int(k)]).view(-1)
-                t.index_add_(0, torch.from_numpy(idx[sel]), torch.from_numpy(share[sel]))
+                pos = _member_position(models[name], int(k), idx[sel])
+                t.index_add_(0, torch.from_numpy(pos).to(t.device),
+                             torch.from_numpy(share[sel]).to(t.device))
     del tot
 
 
@@ -88,19 +111,21 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
     model = net.model
     T = x.shape[0]
     xb = x[None].to(dtype=model.dtype, device=model.device)
-    post = model.posteriors(xb, torch.tensor([T]))
-    ll = float(post.log_lik[0])
+    counts = model.expected_counts(xb, torch.tensor([T]))
+    ll = float(counts.log_lik[0])
     if not np.isfinite(ll):
         return ll
     N = model.n_states
     s = model.structure
     tk = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
-    _route(net.routes["trans2"], tk, post.triple_counts[0].double().cpu().numpy(), net, stats)
-    _route(net.routes["start"], np.arange(N), post.start_counts[0].double().cpu().numpy(), net, stats)
-    _route(net.routes["trans1"], np.arange(N * N), post.trans1_counts[0].double().cpu().reshape(-1).numpy(), net, stats)
-    _route(net.routes["exit1"], np.arange(N), post.end1_counts[0].double().cpu().numpy(), net, stats)
-    _route(net.routes["exit2"], np.arange(N * N), post.end2_counts[0].double().cpu().reshape(-1).numpy(), net, stats)
-    gamma = post.state_posteriors[0].double().cpu()                       # (T, N)
+    pk = (s.pairs[:, 0] * N + s.pairs[:, 1]).numpy()
+    c64 = lambda t: t.double().cpu().numpy()  # noqa: E731
+    _route(net.routes["trans2"], tk, c64(counts.triple_counts), net, stats, models)
+    _route(net.routes["start"], np.arange(N), c64(counts.start_counts), net, stats, models)
+    _route(net.routes["trans1"], pk, c64(counts.trans1_counts), net, stats, models)
+    _route(net.routes["exit1"], np.arange(N), c64(counts.end1_counts), net, stats, models)
+    _route(net.routes["exit2"], pk, c64(counts.end2_counts), net, stats, models)
+    gamma = counts.state_posteriors[0].double().cpu()                     # (T, N)
     frames = x.double().cpu()
     for m, name in enumerate(net.labels):
         cols = torch.nonzero(net.model_of_state == m).flatten()
@@ -108,7 +133,8 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
         g.index_add_(1, net.local_state[cols], gamma[:, cols])
         use = g.sum(1) > 1e-12
         member = models[name]
-        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype), g[use])
+        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype),
+                                   g[use].to(member.device))
         st = stats[name]
         st.log_lik += ll
         st.n_frames += float(use.sum())

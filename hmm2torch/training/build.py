@@ -5,7 +5,7 @@ from typing import Callable
 
 import torch
 
-from ._core import hmm2_class
+from ..model import HMM2
 
 
 def build_emission(n_states: int, dim: int, n_components: int = 1, covariance_type: str = "diag",
@@ -31,7 +31,6 @@ def build_model(emission, n_states: int, topology: str = "left_right", skip: boo
     start = start / start.sum()
     t1 = t1 / t1.sum(-1, keepdim=True).clamp_min(1)
     t2 = t2 / t2.sum(-1, keepdim=True).clamp_min(1)
-    HMM2 = hmm2_class()
     kw = {}
     if end == "exit":
         # half of the final states' mass goes to the exit

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import torch
 
-from ._core import hmm2_class
+from ..model import HMM2
 from .lightning import PaddedSequenceDataModule
 
 
@@ -61,7 +61,7 @@ def known_hmm2(n_states: int = 3, dim: int = 2, n_components: int = 1, topology:
     var = 0.3 + 0.4 * torch.rand(N, M, D, generator=g, dtype=torch.float64)
     cov = {"diag": var, "spherical": var.mean(-1), "full": torch.diag_embed(var)}[covariance_type]
     em = GaussianMixture.from_params(w, means, cov, covariance_type=covariance_type, dtype=dtype)
-    return hmm2_class().from_params(start, t1, t2, em, end="free")
+    return HMM2.from_params(start, t1, t2, em, end="free")
 
 
 def sample_padded(model, n: int, min_length: int, max_length: int, seed: int = 0):

@@ -1,10 +1,17 @@
 """EM training of HMM2s: Baum-Welch (``algorithm="baum_welch"``) with the paper's second- or
 first-order normalisation, and Viterbi / segmental k-means training (``"viterbi"``).
 
-The E-step accumulates :class:`~hmm2torch.training.stats.HMM2Stats` (float64) over any number
-of batches; the M-step re-estimates every parameter from them, with the safeguards of
-:mod:`hmm2torch.training.robust`. ``fit`` runs the loop on one model, ``fit_many`` runs several
-class models in lock-step as one job; the Lightning module reuses ``e_step``/``m_step``.
+The E-step accumulates :class:`~hmm2torch.training.stats.HMM2Stats` (float64, on the model's
+structure and device) over any number of batches; the M-step re-estimates every parameter from
+them, with the safeguards of :mod:`hmm2torch.training.robust`. Both reach the model only
+through its interface (``expected_counts``, ``viterbi``, ``transition_probs``,
+``write_transitions``) and the emission only through ``Emission`` (``init_stats``,
+``accumulate``, ``update``, ``initialize``, ``split``), so any emission family trains here.
+With the torch backend (CUDA tensors) ``e_step`` and ``m_update`` keep every tensor on the
+model's device; ``fit`` reads back one small vector per iteration (log-likelihood and the
+safeguards' counts). ``fit`` runs the loop on one model, ``fit_many`` runs several class models
+in lock-step as one job; the Lightning module reuses ``accumulate``/``m_step``.
+A fit that fails leaves its models exactly as they were.
 """
 from __future__ import annotations
 
@@ -17,12 +24,13 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from . import _core
-from .init import counts_from_paths, gmm_from_frames, uniform_segmentation
-from .robust import (NonFiniteError, StepReport, check_finite, global_variance,
-                     split_components, validate_nonneg, valid_frames, variance_floor_vector)
-from .stats import (NORMALIZATIONS, HMM2Stats,
-                    mstep_transitions)
+from ..emissions import kmeans
+from ..inference import TransitionProbs
+from ..validation import check_sequences
+from .init import counts_from_paths, uniform_segmentation
+from .robust import (NonFiniteError, StepReport, check_finite, global_variance, validate_nonneg,
+                     valid_frames, variance_floor_vector)
+from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -109,196 +117,270 @@ class FitResult:
     normalization: str = "second_order"
     history: list[dict] = field(default_factory=list)
     seconds_per_iter: float = float("nan")
+    n_sequences: int = 0          # sequences given
+    n_sequences_used: int = 0     # sequences the model can generate (the rest are left out)
 
     @property
     def per_frame(self) -> list[float]:
         return [ll / max(self.n_frames, 1) for ll in self.log_likelihoods]
 
 
+# --------------------------------------------------------------------------------- data
+
+@dataclass
+class _Data:
+    """A validated training set: padding zeroed, split into batches once (so no iteration has to
+    read lengths back from the device)."""
+
+    x: Tensor                              # (B, T, D) on the model's device
+    lengths: Tensor                        # (B,) long, on the model's device
+    batches: list[tuple[Tensor, Tensor]]   # (x (b, T_b, D), lengths (b,))
+    n_frames: int
+    n_used: int                            # sequences not shorter than the model's shortest path
+
+
+def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str = "x") -> _Data:
+    x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype, model.device)
+    lens = lengths.cpu()
+    B, T = x.shape[:2]
+    valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
+    x = torch.where(valid[..., None], x, torch.zeros_like(x))
+    min_len = model.min_length()
+    if min_len is None:
+        raise ValueError("model: no sequence of any length can be generated (check its start, "
+                         "transition and end structure)")
+    usable = int((lens >= min_len).sum())
+    if usable == 0:
+        raise ValueError(f"{name}: no usable sequence: all {B} are shorter than the model's "
+                         f"shortest path of {min_len} frames (its topology and end="
+                         f"{model.end!r}; lengths {lens.tolist()[:10]})")
+    if usable < B:
+        log.warning("%d of %d sequences are shorter than the model's shortest path (%d frames) "
+                    "and are left out of the statistics", B - usable, B, min_len)
+    bs = B if batch_size is None else batch_size
+    batches = []
+    for s0 in range(0, B, bs):
+        t_b = int(lens[s0:s0 + bs].max())
+        batches.append((x[s0:s0 + bs, :t_b], lengths[s0:s0 + bs]))
+    return _Data(x, lengths, batches, int(lens.sum()), usable)
+
+
 # --------------------------------------------------------------------------------- E-step
 
-def _batches(x: Tensor, lengths: Tensor, batch_size: int | None):
-    B = x.shape[0]
-    bs = B if batch_size is None else batch_size
-    for s in range(0, B, bs):
-        lb = lengths[s:s + bs]
-        T = int(lb.max())
-        yield x[s:s + bs, :T], lb
-
-
 def new_stats(model) -> HMM2Stats:
-    return HMM2Stats.zeros(model.n_states, model.emission.init_stats())
+    return HMM2Stats.zeros(model.structure, model.emission.init_stats(), device=model.device)
 
 
 @torch.no_grad()
 def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
-               algorithm: str = "baum_welch") -> HMM2Stats:
-    """Add the sufficient statistics of one padded batch to ``stats`` (in place).
+               algorithm: str = "baum_welch", validate: bool = True) -> HMM2Stats:
+    """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
     Sequences the model cannot generate (log-likelihood -inf, e.g. shorter than a left-right
-    model with ``end="final"``) are left out with a logged warning."""
-    lengths = _core.default_lengths(x, lengths)
-    if x.shape[0] == 0:
-        return stats
-    x = x[:, : int(lengths.max())]
+    model with ``end="final"``) contribute nothing (``stats.n_seqs`` counts the others).
+    ``validate=False`` (data checked once by the caller, padding zeroed) runs without any host
+    synchronisation on the torch backend (Baum-Welch)."""
+    if validate:
+        x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype,
+                                     model.device)
+        valid = torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]
+        x = torch.where(valid[..., None], x, torch.zeros_like(x))
+    B, T, D = x.shape
     N = model.n_states
-    M = model.emission.n_components
-    mask = torch.arange(x.shape[1])[None, :] < lengths[:, None]
     if algorithm == "baum_welch":
-        post = _core.posteriors(model, x, lengths)
-        ll = post["log_lik"].double()
-        ok = torch.isfinite(ll)
-        stats.start += post["start"][ok].sum(0)
-        stats.trans1 += post["trans1"][ok].sum(0)
-        stats.trans2 += post["trans2"][ok].sum(0)
-        stats.end1 += post["end1"][ok].sum(0)
-        stats.end2 += post["end2"][ok].sum(0)
-        gamma = post["gamma"][mask].double()
-        frames, comp = post["frames"], (post["comp"] if M > 1 else None)
+        counts = model.expected_counts(x, lengths, validate=False)
+        ll = counts.log_lik.double()
+        stats.start += counts.start_counts
+        stats.trans1 += model.structure_on(model.device).dense_pairs(counts.trans1_counts)
+        stats.trans2 += counts.triple_counts
+        stats.end1 += counts.end1_counts
+        stats.end2 += counts.end2_counts
+        gamma = counts.state_posteriors
+    elif algorithm == "viterbi":
+        vit = model.viterbi(x, lengths)
+        ll = vit.log_prob.double()
+        c = counts_from_paths(vit.states, lengths, model.structure_on(model.device))
+        stats.start += c.start
+        stats.trans1 += c.trans1
+        stats.trans2 += c.trans2
+        stats.end1 += c.exit1
+        stats.end2 += c.exit2
+        q = vit.states
+        gamma = torch.nn.functional.one_hot(q.clamp_min(0), N).double() * (q >= 0)[..., None]
     else:
-        states, ll = _core.viterbi(model, x, lengths)
-        ll = ll.double()
-        ok = torch.isfinite(ll) & (states[:, 0] >= 0)
-        s, t1, t2, e1, e2 = counts_from_paths(states[ok], lengths[ok], N)
-        stats.start += s
-        stats.trans1 += t1
-        stats.trans2 += t2
-        stats.end1 += e1
-        stats.end2 += e2
-        q = states[mask].long()
-        gamma = torch.nn.functional.one_hot(q.clamp_min(0), N).double() * (q >= 0)[:, None]
-        # soft responsibilities of the components within the aligned state: for a fixed
-        # path this is EM on p(x, q), so the best-path score never decreases
-        _, frames, lp = _core.log_obs64(model, x, lengths)
-        comp = lp if M > 1 else None
-    if not bool(ok.all()):
-        bad = (~ok).nonzero().flatten().tolist()
-        log.warning("%d sequence(s) %s cannot be generated by the model (log-likelihood -inf, "
-                    "e.g. shorter than its left-right chain); left out of the statistics",
-                    len(bad), bad[:10])
-        frame_ok = ok[:, None].expand_as(mask)[mask]
-        gamma = gamma * frame_ok[:, None]
-    stats.log_lik += ll[ok].sum()
-    model.emission.accumulate(stats.emission, frames, gamma, comp)
-    stats.n_frames += float(lengths[ok].sum())
-    stats.n_seqs += float(ok.sum())
+        raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
+    ok = torch.isfinite(ll)
+    stats.log_lik += torch.where(ok, ll, torch.zeros_like(ll)).sum()
+    stats.n_frames += torch.where(ok, lengths, torch.zeros_like(lengths)).sum().double()
+    stats.n_seqs += ok.sum().double()
+    model.emission.accumulate(stats.emission, x.reshape(B * T, D),
+                              gamma.reshape(B * T, N).to(torch.float64))
     return stats
 
 
 def e_step(model, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch",
            batch_size: int | None = None) -> HMM2Stats:
     """Sufficient statistics of a whole data set, accumulated batch by batch."""
+    return _e_step(model, _prepare_data(model, x, lengths, batch_size), algorithm)
+
+
+def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
     stats = new_stats(model)
-    for xb, lb in _batches(x, _core.default_lengths(x, lengths), batch_size):
-        accumulate(model, stats, xb, lb, algorithm)
+    for xb, lb in data.batches:
+        accumulate(model, stats, xb, lb, algorithm, validate=False)
     return stats
 
 
 # --------------------------------------------------------------------------------- M-step
 
+def _with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, a: float, exits: bool) -> HMM2Stats:
+    stats = stats.clone()
+    stats.start += a * (old.start > 0)
+    stats.trans1 += a * (old.trans1 > 0)
+    stats.trans2 += a * (old.trans2 > 0)
+    if exits:
+        stats.end1 += a * (old.exit1 > 0)
+        stats.end2 += a * (old.exit2 > 0)
+    return stats
+
+
 @torch.no_grad()
-def m_step(model, stats: HMM2Stats, cfg: EMConfig, floor: Tensor | None,
-           iteration: int = 0, name: str = "model") -> StepReport:
-    """Re-estimate all parameters of ``model`` from ``stats`` (in place)."""
-    check_finite("total log-likelihood", stats.log_lik, iteration)
-    tp = _core.transition_params(model)
-    exits = "exit1" in tp
+def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> dict[str, Tensor]:
+    """Re-estimate every parameter of ``model`` from ``stats`` in place, on the model's device
+    without host synchronisation. Returns the report as tensors (see ``m_step``); re-estimated
+    values that are not finite are not written (``non_finite`` counts them)."""
+    old = model.transition_probs()
+    exits = model.end == "exit"
     if cfg.transition_pseudocount > 0:
-        stats = stats.clone()
-        a = cfg.transition_pseudocount
-        stats.start += a * (tp["start_probs"] > 0)
-        stats.trans1 += a * (tp["trans1"] > 0)
-        stats.trans2 += a * (tp["trans2"] > 0)
-        if exits:
-            stats.end1 += a * (tp["exit1"] > 0)
-            stats.end2 += a * (tp["exit2"] > 0)
-    new_t, skipped_rows = mstep_transitions(stats, tp, cfg.normalization, exits=exits)
-    for k, v in new_t.items():
-        check_finite(f"re-estimated {k}", v, iteration)
-    try:
-        em_rep = model.emission.update(stats.emission, variance_floor=floor,
-                                       min_occupancy=cfg.min_occupancy,
-                                       min_component_occupancy=cfg.min_component_occupancy,
-                                       dead_components=cfg.dead_components,
-                                       perturb=cfg.split_perturb)
-    except NonFiniteError as exc:
-        raise NonFiniteError(f"EM iteration {iteration}: {exc}") from exc
-    _core.set_transitions(model, **new_t)
-    rep = StepReport(**em_rep, skipped_rows=skipped_rows)
-    rep.log(iteration, name)
+        stats = _with_pseudocounts(stats, old, cfg.transition_pseudocount, exits)
+    new, skipped_rows = mstep_transitions(stats, old, model.structure_on(model.device),
+                                          cfg.normalization, exits=exits)
+    bad_t = sum((~torch.isfinite(t)).sum() for t in new)
+    ok_t = bad_t == 0
+    model.write_transitions(TransitionProbs(*[torch.where(ok_t, n, o) for n, o in zip(new, old)]))
+    rep = model.emission.update(stats.emission, variance_floor=floor,
+                                min_occupancy=cfg.min_occupancy,
+                                min_component_occupancy=cfg.min_component_occupancy,
+                                dead_components=cfg.dead_components, perturb=cfg.split_perturb)
+    rep = dict(rep)
+    rep["skipped_rows"] = skipped_rows
+    rep["non_finite"] = rep.get("non_finite", bad_t * 0) + bad_t
     return rep
+
+
+def _read_back(stats: HMM2Stats, report: dict[str, Tensor] | None) -> tuple[dict, StepReport | None]:
+    """One host transfer: the log-likelihood, the counts of ``stats`` and the M-step report."""
+    scalars = [stats.log_lik, stats.n_frames, stats.n_seqs]
+    keys = StepReport.COUNT_KEYS
+    mask = None
+    if report is not None:
+        zero = stats.log_lik.new_zeros(())
+        scalars += [report.get(k, zero).double() for k in keys]
+        mask = report.get("skipped_states")
+    flat = torch.stack([t.double().reshape(()) for t in scalars])
+    if mask is not None:
+        flat = torch.cat([flat, mask.double().reshape(-1)])
+    vals = flat.tolist()
+    head = {"log_lik": vals[0], "n_frames": vals[1], "n_seqs": vals[2]}
+    if report is None:
+        return head, None
+    counts = dict(zip(keys, vals[3:3 + len(keys)]))
+    skipped = [i for i, v in enumerate(vals[3 + len(keys):]) if v > 0]
+    return head, StepReport.from_counts(counts, skipped)
+
+
+def m_step(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None,
+           iteration: int = 0, name: str = "model") -> StepReport:
+    """Re-estimate all parameters of ``model`` from ``stats`` (in place) and return what the
+    safeguards did. Raises ``NonFiniteError`` (the model left unchanged) if the statistics or a
+    re-estimated parameter are not finite."""
+    check_finite("total log-likelihood", stats.log_lik, iteration)
+    rep = m_update(model, stats, cfg, floor)
+    _, report = _read_back(stats, rep)
+    _raise_non_finite(report, iteration, name)
+    report.log(iteration, name)
+    return report
+
+
+def _raise_non_finite(report: StepReport, iteration: int, name: str) -> None:
+    if report.non_finite:
+        raise NonFiniteError(f"{name}: EM iteration {iteration}: {int(report.non_finite)} "
+                             "re-estimated value(s) became non-finite (or a covariance lost "
+                             "positive definiteness); raise variance_floor or min_occupancy")
 
 
 # --------------------------------------------------------------------------------- init
 
 def compute_floor(x: Tensor, lengths: Tensor, cfg: EMConfig) -> Tensor | None:
+    """The per-dimension variance floor of a data set, or None when both switches are off
+    (then a constant feature is refused: its covariance would be singular)."""
     _, var = global_variance(x, lengths)
     if cfg.variance_floor == 0 and cfg.min_variance == 0:
+        const = (var <= 0).nonzero().flatten().tolist()
+        if const:
+            raise ValueError(f"x: feature(s) {const} are constant (zero variance) and "
+                             "variance_floor=0, min_variance=0 switch the variance floor off, so "
+                             "their covariances would be singular; set min_variance > 0 or drop "
+                             "the feature(s)")
         return None
     return variance_floor_vector(var, cfg.variance_floor, cfg.min_variance)
 
 
 def is_left_right(model) -> bool:
-    tp = _core.transition_params(model)
-    t1 = tp["trans1"] > 0
+    t1 = model.trans1_mask
     N = t1.shape[0]
-    upper = bool((torch.tril(t1.double(), -1) == 0).all())
-    return upper and N > 1 and bool((tp["start_probs"][1:] == 0).all())
+    upper = bool((torch.tril(t1, -1) == 0).all())
+    return upper and N > 1 and not bool(model.start_mask[1:].any())
 
 
 @torch.no_grad()
 def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
-               floor: Tensor | None = None, generator: torch.Generator | None = None,
-               covariance_type: str | None = None) -> str:
-    """Initialise ``model`` from data in place; returns the method used."""
+               floor: Tensor | None = None, generator: torch.Generator | None = None) -> str:
+    """Initialise ``model`` from data in place; returns the method used.
+
+    ``left_right``: uniform segmentation of every sequence over the states, the emission
+    initialised from it and the transitions from its counts; ``kmeans``: k-means over all
+    frames assigns the states, transitions start from a random near-uniform draw. One
+    pseudo-count on every allowed entry; structural zeros stay zero."""
     if method == "none":
         return method
     if method == "auto":
         method = "left_right" if is_left_right(model) else "kmeans"
-    lengths = torch.as_tensor(lengths).long()
-    em = _core.emission_params(model)
-    N, M, D = em["means"].shape
-    ctype = covariance_type or em["covariance_type"]
+    if method not in ("left_right", "kmeans"):
+        raise ValueError(f"init: expected one of {INITS}, got {method!r}")
+    lengths = torch.as_tensor(lengths).long().to(x.device)
+    N = model.n_states
     frames = valid_frames(x, lengths).double()
-    g_mean, g_var = global_variance(x, lengths)
-    fl = floor if floor is not None else torch.zeros(D, dtype=torch.float64)
-    tp = _core.transition_params(model)
+    old = model.transition_probs()
+    s = model.structure_on(model.device)
     if method == "left_right":
         seg = uniform_segmentation(lengths, N, x.shape[1])
-        labels = seg[torch.arange(x.shape[1])[None, :] < lengths[:, None]]
-        counts = counts_from_paths(seg, lengths, N)
-    elif method == "kmeans":
-        from .init import kmeans
+        labels = seg[torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]]
+        counts = counts_from_paths(seg, lengths, s)
+    else:
         _, labels = kmeans(frames, N, generator=generator)
         counts = None
-    else:
-        raise ValueError(f"init: expected one of {INITS}, got {method!r}")
-    ws, mus, cvs = [], [], []
-    for n in range(N):
-        w, mu, cv = gmm_from_frames(frames[labels == n], M, ctype, fl, generator,
-                                    fallback=(g_mean, g_var))
-        ws.append(w)
-        mus.append(mu)
-        cvs.append(cv)
-    _core.set_emission(model, torch.stack(ws), torch.stack(mus), torch.stack(cvs))
-    # transitions: data counts (left-right) or a random near-uniform draw (ergodic), plus one
-    # pseudo-count on every allowed entry; structural zeros stay zero.
-    new = {}
-    for key, ckey in (("start_probs", 0), ("trans1", 1), ("trans2", 2)):
-        allowed = (tp[key] > 0).double()
-        if counts is not None:
-            c = counts[ckey] * allowed + allowed
+    model.emission.initialize(frames.to(model.dtype), labels, variance_floor=floor,
+                              generator=generator)
+    new = []
+    for old_p, c in zip(old[:3], counts[:3] if counts is not None else (None,) * 3):
+        allowed = (old_p > 0).double()
+        if c is not None:
+            new.append(c * allowed + allowed)
         else:
-            g = torch.rand(allowed.shape, generator=generator, dtype=torch.float64)
-            c = allowed * (1.0 + 0.5 * g)
-        tot = c.sum(-1, keepdim=True)
-        new[key] = torch.where(tot > 0, c / tot.clamp_min(1e-300), tp[key])
-    if "exit1" in tp:
-        # keep the current exit probability; rescale the transitions to the remaining mass
-        for key, ekey in (("trans1", "exit1"), ("trans2", "exit2")):
-            new[key] = new[key] * (1 - tp[ekey])[..., None]
-            new[ekey] = tp[ekey]
-    _core.set_transitions(model, **new)
+            g = torch.rand(allowed.shape, generator=generator, dtype=torch.float64).to(allowed.device)
+            new.append(allowed * (1.0 + 0.5 * g))
+    start = new[0] / new[0].sum().clamp_min(1e-300)
+    tot1 = new[1].sum(-1, keepdim=True)
+    trans1 = torch.where(tot1 > 0, new[1] / tot1.clamp_min(1e-300), old.trans1)
+    tot2 = torch.zeros(s.n_pairs, dtype=torch.float64, device=s.src.device).index_add(
+        0, s.src, new[2])[s.src]
+    trans2 = torch.where(tot2 > 0, new[2] / tot2.clamp_min(1e-300), old.trans2)
+    if model.end == "exit":
+        # keep the current exit probabilities; rescale the transitions to the remaining mass
+        trans1 = trans1 * (1 - old.exit1)[:, None]
+        trans2 = trans2 * (1 - old.exit2)[s.src]
+    model.write_transitions(TransitionProbs(start, trans1, trans2, old.exit1, old.exit2))
     return method
 
 
@@ -311,38 +393,68 @@ def fit(model, x: Tensor, lengths: Tensor, *, callback: Callable | None = None,
     min_component_occupancy, dead_components, init, n_init, init_iter, mixture_schedule,
     split_every, split_perturb, batch_size, seed``).
 
-    ``callback(iteration, log_lik, report)`` is called after every iteration.
+    ``callback(iteration, log_lik, report)`` is called after every iteration. Raises
+    ``ValueError`` (the model unchanged) when no sequence can be used.
     """
     return fit_many([model], [x], [lengths], callback=callback, names=[name], **kw)[0]
+
+
+def _snapshot(model) -> dict:
+    return {"state": {k: v.detach().clone() for k, v in model.state_dict().items()},
+            "emission": model.emission}
+
+
+def _restore(model, snap: dict) -> None:
+    if snap["emission"] is not model.emission:
+        model.emission = snap["emission"]
+    model.load_state_dict(snap["state"])
 
 
 def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], *,
              callback: Callable | None = None, names: Sequence[str] | None = None,
              **kw) -> list[FitResult]:
     """Train several models (e.g. one per feature class, each on its own data) as one job:
-    every EM iteration runs the E-step and M-step of all models in lock-step."""
+    every EM iteration runs the E-step and M-step of all models in lock-step. Every check runs
+    before any model is changed, and a fit that fails restores every model."""
     cfg = kw.pop("config", None) or EMConfig(**kw)
     if not (len(models) == len(xs) == len(lengths)):
         raise ValueError("models: expected as many models as data sets (xs, lengths)")
     names = list(names) if names is not None else [f"model{c}" for c in range(len(models))]
-    lengths = [_core.default_lengths(x, ln) for x, ln in zip(xs, lengths)]
-    results, floors = [], []
+    data, floors = [], []
     for c, (model, x, ln) in enumerate(zip(models, xs, lengths)):
-        _core.check_data(model, x, ln)
-        floor = compute_floor(x, ln, cfg)
-        floors.append(floor)
+        d = _prepare_data(model, x, ln, cfg.batch_size, name=f"xs[{c}]" if len(models) > 1 else "x")
+        data.append(d)
+        floors.append(compute_floor(d.x, d.lengths, cfg))
+        if cfg.mixture_schedule is not None and cfg.mixture_schedule[0] < getattr(
+                model.emission, "n_components", 1):
+            raise ValueError(f"mixture_schedule: starts below the {names[c]} emission's "
+                             f"{model.emission.n_components} components")
+    snaps = [_snapshot(m) for m in models]
+    try:
+        return _fit_loop(models, data, floors, cfg, names, callback)
+    except BaseException:
+        for m, snap in zip(models, snaps):
+            _restore(m, snap)
+        raise
+
+
+def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback) -> list[FitResult]:
+    results = []
+    for c, (model, d) in enumerate(zip(models, data)):
         gen = torch.Generator().manual_seed(cfg.seed + 7919 * c)
         if cfg.mixture_schedule is not None:
             _resize_mixture(model, cfg.mixture_schedule[0], cfg)
-        _initialise_with_restarts(model, x, ln, cfg, floor, gen)
+        _initialise_with_restarts(model, d.x, d.lengths, cfg, floors[c], gen, data=d)
         results.append(FitResult(algorithm=cfg.algorithm, normalization=cfg.normalization,
-                                 n_frames=int(ln.sum())))
-    stats = [e_step(m, x, ln, cfg.algorithm, cfg.batch_size)
-             for m, x, ln in zip(models, xs, lengths)]
-    active = [True] * len(models)
+                                 n_frames=d.n_frames, n_sequences=d.x.shape[0]))
+    stats = [_e_step(m, d, cfg.algorithm) for m, d in zip(models, data)]
     for c, s in enumerate(stats):
-        check_finite(f"{names[c]} initial log-likelihood", s.log_lik, 0)
-        results[c].initial_log_likelihood = float(s.log_lik)
+        head, _ = _read_back(s, None)
+        _check_usable(head, data[c], names[c])
+        results[c].initial_log_likelihood = head["log_lik"]
+        results[c].n_sequences_used = int(head["n_seqs"])
+        results[c].n_frames = int(head["n_frames"])
+    active = [True] * len(models)
     t0 = time.perf_counter()
     stage = 0
     for it in range(1, cfg.n_iter + 1):
@@ -353,20 +465,26 @@ def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], 
         for c, model in enumerate(models):
             if not active[c]:
                 continue
-            rep = m_step(model, stats[c], cfg, floors[c], it, names[c])
+            rep_t = m_update(model, stats[c], cfg, floors[c])
             event = {}
             if split_now:
                 _resize_mixture(model, cfg.mixture_schedule[stage], cfg)
                 event["split_to"] = cfg.mixture_schedule[stage]
-            stats[c] = e_step(model, xs[c], lengths[c], cfg.algorithm, cfg.batch_size)
-            ll = float(stats[c].log_lik)
-            if not math.isfinite(ll):
+            old_stats = stats[c]
+            stats[c] = _e_step(model, data[c], cfg.algorithm)
+            head, rep = _read_back(stats[c], rep_t)
+            del old_stats
+            _raise_non_finite(rep, it, names[c])
+            rep.log(it, names[c])
+            ll = head["log_lik"]
+            if not math.isfinite(ll) or head["n_seqs"] == 0:
                 raise NonFiniteError(f"{names[c]}: total log-likelihood became non-finite "
                                      f"({ll}) after EM iteration {it}; stopping")
             res = results[c]
             prev = res.log_likelihoods[-1] if res.log_likelihoods else res.initial_log_likelihood
             res.log_likelihoods.append(ll)
             res.n_iter = it
+            res.n_sequences_used = int(head["n_seqs"])
             res.history.append({"iteration": it, "log_likelihood": ll,
                                 "per_frame": ll / max(res.n_frames, 1), **rep.as_dict(), **event})
             if callback is not None:
@@ -383,7 +501,21 @@ def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], 
     return results
 
 
-def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen) -> None:
+def _check_usable(head: dict, data: _Data, name: str) -> None:
+    """After the first E-step: some sequence must have a finite log-likelihood."""
+    B = data.x.shape[0]
+    if head["n_seqs"] == 0:
+        raise ValueError(f"x: no usable sequence for {name}: none of the {B} sequences has a "
+                         "finite log-likelihood under the initialised model (too short for its "
+                         "topology, or emission densities that underflow: rescale the features)")
+    if head["n_seqs"] < data.n_used:
+        log.warning("%s: %d of %d sequences have log-likelihood -inf under the initialised model "
+                    "and are left out of the statistics", name, data.n_used - int(head["n_seqs"]),
+                    B)
+
+
+def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen,
+                              data: _Data | None = None) -> None:
     if cfg.init == "none":
         return
     method = cfg.init
@@ -405,27 +537,26 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen) -> N
     best, best_state = -math.inf, None
     short = EMConfig(**{**cfg.__dict__, "init": "none", "n_iter": max(cfg.init_iter, 1),
                         "n_init": 1, "mixture_schedule": None})
+    d = data if data is not None else _prepare_data(model, x, lengths, cfg.batch_size)
     for r in range(cfg.n_init):
         initialize(model, x, lengths, method, floor, gen)
         if cfg.init_iter > 0:
             res = fit(model, x, lengths, config=short)
             ll = res.log_likelihoods[-1]
         else:
-            ll = float(e_step(model, x, lengths, cfg.algorithm, cfg.batch_size).log_lik)
+            ll = _read_back(_e_step(model, d, cfg.algorithm), None)[0]["log_lik"]
         log.info("init restart %d/%d: log-likelihood %.4f", r + 1, cfg.n_init, ll)
-        if ll > best:
-            best, best_state = ll, _core.snapshot(model)
-    _core.restore(model, best_state)
+        if ll > best or best_state is None:
+            best, best_state = ll, _snapshot(model)
+    _restore(model, best_state)
 
 
 def _resize_mixture(model, n_components: int, cfg: EMConfig) -> None:
-    em = _core.emission_params(model)
-    M = em["means"].shape[1]
+    M = getattr(model.emission, "n_components", None)
     if n_components == M:
         return
-    if n_components < M:
-        raise ValueError(f"mixture_schedule: cannot go from {M} to {n_components} components")
-    w, mu, cv = split_components(em["weights"], em["means"], em["covs"], em["covariance_type"],
-                                 n_components, cfg.split_perturb)
-    _core.replace_emission(model, w, mu, cv)
-    log.info("mixtures split from %d to %d components", M, n_components)
+    try:
+        model.emission = model.emission.split(n_components, cfg.split_perturb)
+    except NotImplementedError as exc:
+        raise ValueError(f"mixture_schedule: {exc}") from exc
+    log.info("mixtures split from %s to %d components", M, n_components)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from ..emissions import floor_covariances, std_of  # noqa: F401  (re-exported)
+from ..emissions import floor_covariances, split_components, std_of  # noqa: F401  (re-exported)
 from ..validation import NonFiniteError
 
 log = logging.getLogger("hmm2torch.training")
@@ -66,29 +66,6 @@ def variance_floor_vector(
     return torch.clamp(floor, min=min_variance)
 
 
-def split_components(
-    weights: Tensor, means: Tensor, covs: Tensor, covariance_type: str, n_target: int,
-    perturb: float = 0.2,
-) -> tuple[Tensor, Tensor, Tensor]:
-    """HTK-style mixture growth: repeatedly split the heaviest component of each state,
-    means moved by +-perturb standard deviations, weight halved, covariance copied."""
-    N, M, D = means.shape
-    if n_target < M:
-        raise ValueError(f"n_components: cannot shrink mixture from {M} to {n_target}")
-    w, mu, cv = weights.clone(), means.clone(), covs.clone()
-    while w.shape[1] < n_target:
-        j = w.argmax(1)                                  # (N,)
-        idx = torch.arange(N)
-        sd = std_of(cv[idx, j], covariance_type, D)      # (N, D)
-        m0 = mu[idx, j]
-        mu[idx, j] = m0 - perturb * sd
-        mu = torch.cat([mu, (m0 + perturb * sd)[:, None]], 1)
-        w[idx, j] = w[idx, j] / 2
-        w = torch.cat([w, w[idx, j][:, None]], 1)
-        cv = torch.cat([cv, cv[idx, j][:, None]], 1)
-    return w, mu, cv
-
-
 @dataclass
 class StepReport:
     """What the safeguards did in one M-step (counted and logged, never silent)."""
@@ -99,6 +76,16 @@ class StepReport:
     skipped_rows: int = 0
     reseeded_components: int = 0
     removed_components: int = 0
+    non_finite: int = 0
+
+    COUNT_KEYS = ("floored_variances", "skipped_components", "skipped_rows",
+                  "reseeded_components", "removed_components", "non_finite")
+
+    @classmethod
+    def from_counts(cls, counts: dict[str, float], skipped_states: list[int]) -> "StepReport":
+        """From counts read back from the device (see ``training.em.m_update``)."""
+        return cls(skipped_states=list(skipped_states),
+                   **{k: int(round(counts.get(k, 0))) for k in cls.COUNT_KEYS})
 
     def as_dict(self) -> dict[str, float]:
         return {

@@ -1,21 +1,23 @@
-"""Sufficient statistics of an HMM2 (float64) and the M-step formulas on count tensors.
+"""Sufficient statistics of an HMM2 (float64, on the model's device) and the M-step formulas
+on count tensors, on the model's pair structure (no dense (N, N, N) tensor).
 
 Transition counts follow the paper (Aycard, Mari & Washington, Baum-Welch section):
 
-* ``start[i]      = sum_seq gamma_1(i)``
-* ``trans1[j, k]  = sum_seq P(q_1 = j, q_2 = k | O)`` (the first step)
-* ``trans2[i,j,k] = sum_seq sum_t eta_t(i, j, k)``
-* ``end1[j]``, ``end2[i, j]`` ending counts (used when the model has explicit exits).
+* ``start[i]     = sum_seq gamma_1(i)``
+* ``trans1[j, k] = sum_seq P(q_1 = j, q_2 = k | O)`` (the first step)
+* ``trans2[r]    = sum_seq sum_t eta_t(i, j, k)`` for the structure's triple r = (i, j, k)
+* ``end1[j]``, ``end2[p]`` ending counts (one-frame sequences; last pair p = (i, j)), used
+  when the model has explicit exits.
 
 Second-order normalisation ``a[i,j,k] = sum_t eta(i,j,k) / sum_t xi(i,j)`` where
-``sum_t xi_t(i,j) = sum_k sum_t eta_t(i,j,k)`` (plus the exit count with ``end="exit"``).
-First-order normalisation: counts summed over ``i`` and the first-step transitions pooled with
-them, ``a[j,k] = (sum_i,t eta(i,j,k) + trans1[j,k]) / sum_k (...)``, written back both as
-``trans1`` and as ``trans2[i,j,k] = a[j,k]`` - an exact first-order HMM expressed as an HMM2.
+``sum_t xi_t(i,j) = sum_k sum_t eta_t(i,j,k)`` (plus the exit count with ``end="exit"``):
+the triples of each source pair are normalised together. First-order normalisation: counts
+summed over ``i`` and the first-step transitions pooled with them,
+``a[j,k] = (sum_i,t eta(i,j,k) + trans1[j,k]) / sum_k (...)``, written back both as ``trans1``
+and as ``trans2[i,j,k] = a[j,k]`` on every triple - an exact first-order HMM as an HMM2.
 
 Emission statistics are the emission module's own (``Emission.init_stats / accumulate /
-update``); for ``GaussianMixture`` per state ``n`` and component ``m``: occupancy, weighted sums
-and second moments.
+update``).
 """
 from __future__ import annotations
 
@@ -24,6 +26,9 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from ..inference import TransitionProbs
+from ..structure import PairStructure
+
 NORMALIZATIONS = ("second_order", "first_order")
 
 
@@ -31,20 +36,20 @@ NORMALIZATIONS = ("second_order", "first_order")
 class HMM2Stats:
     start: Tensor      # (N,)
     trans1: Tensor     # (N, N)
-    trans2: Tensor     # (N, N, N)
+    trans2: Tensor     # (K,) on the structure's triples
     end1: Tensor       # (N,)
-    end2: Tensor       # (N, N)
+    end2: Tensor       # (P,) on the structure's pairs
     emission: dict     # the emission's own statistics (``Emission.init_stats()``)
     log_lik: Tensor    # () total log-likelihood of the accumulated data
-    n_frames: Tensor   # ()
-    n_seqs: Tensor     # ()
+    n_frames: Tensor   # () frames of the sequences used
+    n_seqs: Tensor     # () sequences used (finite log-likelihood)
 
     @staticmethod
-    def zeros(n_states: int, emission_stats: dict[str, Tensor],
+    def zeros(structure: PairStructure, emission_stats: dict[str, Tensor],
               device: torch.device | str = "cpu") -> "HMM2Stats":
-        N = n_states
+        N, P, K = structure.n_states, structure.n_pairs, structure.n_triples
         z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=device)  # noqa: E731
-        return HMM2Stats(z(N), z(N, N), z(N, N, N), z(N), z(N, N),
+        return HMM2Stats(z(N), z(N, N), z(K), z(N), z(P),
                          {k: v.to(device) for k, v in emission_stats.items()}, z(()), z(()), z(()))
 
     def tensors(self) -> list[Tensor]:
@@ -77,58 +82,64 @@ class HMM2Stats:
                             for f in fields(self) for v in [getattr(self, f.name)]})
 
 
-def _normalise_rows(counts: Tensor, extra: Tensor | None, old: Tensor, old_extra: Tensor | None,
-                    min_count: float) -> tuple[Tensor, Tensor | None, int]:
-    """Row-normalise ``counts (..., K)`` (+ an optional extra column such as an exit count).
-
-    Rows whose total is below ``min_count`` (or zero) keep their old values. Returns the new
-    rows, the new extra column and the number of rows kept."""
-    tot = counts.sum(-1)
+def _group_normalise(counts: Tensor, group: Tensor, n_groups: int, extra: Tensor | None,
+                     old: Tensor, old_extra: Tensor | None, min_count: float
+                     ) -> tuple[Tensor, Tensor | None, Tensor]:
+    """Normalise ``counts (K,)`` within groups ``group (K,)`` (plus an optional per-group extra
+    count ``(G,)``, e.g. an exit). Groups whose total is below ``min_count`` (or zero) keep their
+    old values. Returns the new values, the new extra and the number of groups kept (0-d)."""
+    tot = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(0, group, counts)
     if extra is not None:
         tot = tot + extra
     keep = (tot <= 0) | (tot < min_count)
     safe = torch.where(keep, torch.ones_like(tot), tot)
-    new = torch.where(keep[..., None], old.to(counts), counts / safe[..., None])
+    new = torch.where(keep[group], old.to(counts), counts / safe[group])
     new_extra = None
     if extra is not None:
         new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
-    # rows that hold no allowed entry at all (pairs that cannot occur) are not counted
-    live = old.to(counts).sum(-1) > 0
-    return new, new_extra, int((keep & live).sum())
+    # groups that hold no allowed entry at all (pairs that cannot occur) are not counted
+    live = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(
+        0, group, old.to(counts)) > 0
+    return new, new_extra, (keep & live).sum()
 
 
-def mstep_transitions(stats: HMM2Stats, old: dict[str, Tensor], normalization: str = "second_order",
-                      exits: bool = False, min_count: float = 0.0
-                      ) -> tuple[dict[str, Tensor], int]:
-    """Re-estimate ``start_probs, trans1, trans2`` (and ``exit1, exit2`` when ``exits``).
+def mstep_transitions(stats: HMM2Stats, old: TransitionProbs, structure: PairStructure,
+                      normalization: str = "second_order", exits: bool = False,
+                      min_count: float = 0.0) -> tuple[TransitionProbs, Tensor]:
+    """Re-estimate the transition probabilities (and exits when ``exits``) on the structure.
 
     ``old`` holds the current values (float64), used for rows without data. Returns the new
-    parameters and the number of rows that kept their old values.
+    probabilities and the number of rows that kept their old values (0-d tensor); no host
+    synchronisation.
     """
     if normalization not in NORMALIZATIONS:
         raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
-    out: dict[str, Tensor] = {}
-    skipped = 0
-    start, _, k = _normalise_rows(stats.start, None, old["start_probs"], None, 0.0)
-    out["start_probs"] = start
-    skipped += k
+    s = structure
+    dev = stats.trans2.device
+    N, P = s.n_states, s.n_pairs
+    src, pi, pj = s.src.to(dev), s.pairs[:, 0].to(dev), s.pairs[:, 1].to(dev)
+    tri = s.triples.to(dev)
+    zero_group = torch.zeros(N, dtype=torch.long, device=dev)
+    start, _, skipped = _group_normalise(stats.start, zero_group, 1, None, old.start, None, 0.0)
+    rows = torch.arange(N, device=dev)[:, None].expand(N, N).reshape(-1)
     if normalization == "second_order":
-        t2, e2, k2 = _normalise_rows(stats.trans2, stats.end2 if exits else None, old["trans2"],
-                                     old.get("exit2"), min_count)
-        t1, e1, k1 = _normalise_rows(stats.trans1, stats.end1 if exits else None, old["trans1"],
-                                     old.get("exit1"), min_count)
-        out.update(trans1=t1, trans2=t2)
-        if exits:
-            out.update(exit1=e1, exit2=e2)
-        skipped += k1 + k2
+        t2, e2, k2 = _group_normalise(stats.trans2, src, P, stats.end2 if exits else None,
+                                      old.trans2, old.exit2, min_count)
+        t1, e1, k1 = _group_normalise(stats.trans1.reshape(-1), rows, N,
+                                      stats.end1 if exits else None, old.trans1.reshape(-1),
+                                      old.exit1, min_count)
+        t1 = t1.reshape(N, N)
+        skipped = skipped + k1 + k2
     else:
-        pooled = stats.trans2.sum(0) + stats.trans1                      # (N, N)
-        pooled_end = (stats.end2.sum(0) + stats.end1) if exits else None  # (N,)
+        pooled = stats.trans1.reshape(-1).index_add(0, tri[:, 1] * N + tri[:, 2], stats.trans2)
+        pooled_end = stats.end1.index_add(0, pj, stats.end2) if exits else None
         # the old first-order matrix: trans1 (a first-order model has trans2[i] == trans1)
-        a, e, k1 = _normalise_rows(pooled, pooled_end, old["trans1"], old.get("exit1"), min_count)
-        N = a.shape[0]
-        out.update(trans1=a, trans2=a[None].expand(N, N, N).clone())
-        if exits:
-            out.update(exit1=e, exit2=e[None].expand(N, N).clone())
-        skipped += k1
-    return out, skipped
+        a, e1, k1 = _group_normalise(pooled, rows, N, pooled_end, old.trans1.reshape(-1),
+                                     old.exit1, min_count)
+        t1 = a.reshape(N, N)
+        t2 = t1[tri[:, 1], tri[:, 2]]
+        e2 = e1[pj] if exits else None
+        skipped = skipped + k1
+    del pi
+    new = TransitionProbs(start, t1, t2, e1 if exits else old.exit1, e2 if exits else old.exit2)
+    return new, skipped

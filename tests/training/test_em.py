@@ -208,7 +208,11 @@ def test_degenerate_data_finite_with_warning(caplog):
             assert torch.isfinite(m.emission.covariances).all()
             assert any("constant feature" in r.message for r in caplog.records)
             if end == "final":
-                assert any("cannot be generated" in r.message for r in caplog.records)
+                assert any("shorter than the model's shortest path" in r.message
+                           for r in caplog.records)
+                assert (res.n_sequences, res.n_sequences_used) == (6, 2)
+            else:
+                assert res.n_sequences_used == 6
 
 
 def test_state_without_data_keeps_parameters_and_is_logged(caplog):
