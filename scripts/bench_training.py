@@ -1,11 +1,28 @@
-"""Seconds per EM iteration: hmm2torch (10 class models x 5 states x 16-D full-covariance
-mixtures, second-order, trained as one job) vs hmmlearn's GMMHMM fitting the first-order
-equivalent of every model, on the same data (50,000 frames in total), same machine, same run.
+"""Training benchmark, same machine, same run:
 
-    python scripts/bench_training.py [--models 10 --states 5 --dim 16 --mix 2 --frames 50000]
+1. seconds per EM iteration: hmm2torch (10 class models x 5 states x 16-D full-covariance
+   mixtures, second-order, trained as one job) vs hmmlearn's GMMHMM fitting the first-order
+   equivalent of every model on the same data (50,000 frames in total); with ``--device cuda``
+   also the same fit on the GPU;
+2. one EM iteration of hmm2torch vs dynamax's ``GaussianHMM.fit_em`` on the pair expansion (a
+   first-order HMM over the chart's pairs) of one ergodic model, same data;
+3. ``fit`` of a sparse left-right model (B sequences, two sizes of N): seconds per iteration and
+   peak memory above the data, with the number of allowed triples;
+4. one embedded EM iteration on runs through a chain of every model of a 100-model x 8-state
+   set (and of a 50-model set): seconds and peak memory, with the composite sizes.
+
+Peak memory is measured in a fresh process per case (peak RSS minus the RSS before training).
+
+    python scripts/bench_training.py [--device cuda] [--quick]
 """
+from __future__ import annotations
+
 import argparse
+import json
 import os
+import resource
+import statistics
+import subprocess
 import sys
 import time
 import warnings
@@ -13,49 +30,164 @@ import warnings
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--models", type=int, default=10)
-    ap.add_argument("--states", type=int, default=5)
-    ap.add_argument("--dim", type=int, default=16)
-    ap.add_argument("--mix", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=50_000, help="total over all models")
-    ap.add_argument("--seq-len", type=int, default=100)
-    ap.add_argument("--iters", type=int, default=5)
-    args = ap.parse_args()
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
-    from hmm2torch.training import fit_many
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ------------------------------------------------------------------------------ cases
+def case_sparse_fit(n_states: int, n_seq: int, seq_len: int, iters: int) -> dict:
+    from hmm2torch.training import fit
     from hmm2torch.training.build import build_emission, build_model
-    from hmm2torch.training.data import known_hmm2, sample_padded
+    g = torch.Generator().manual_seed(0)
+    # data that walks through the chain: state n emits around n
+    x = (torch.arange(seq_len, dtype=torch.float64)[None, :, None] * n_states / seq_len
+         ).floor().expand(n_seq, seq_len, 2).clone()
+    x += 0.3 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+    ln = torch.full((n_seq,), seq_len)
+    model = build_model(build_emission(n_states, 2, 1, "diag"), n_states, topology="left_right")
+    fit(model, x[:2], ln[:2], n_iter=1, tol=0.0)              # JIT warm-up
+    model = build_model(build_emission(n_states, 2, 1, "diag"), n_states, topology="left_right")
+    base = _rss_mb()
+    t0 = time.perf_counter()
+    res = fit(model, x, ln, n_iter=iters, tol=0.0, init_iter=0)
+    dt = time.perf_counter() - t0
+    return {"seconds_per_iter": res.seconds_per_iter, "seconds_total": dt,
+            "peak_mb": _peak_mb() - base, "triples": model.structure.n_triples,
+            "pairs": model.structure.n_pairs, "frames": int(ln.sum())}
 
-    C, N, D, M = args.models, args.states, args.dim, args.mix
-    n_seq = max(1, args.frames // (C * args.seq_len))
+
+def case_embedded(n_models: int, n_states: int, n_runs: int, seg_len: int) -> dict:
+    from hmm2torch.recognition.embedded import embedded_fit
+    from hmm2torch.recognition.grammar import sequence_grammar
+    from hmm2torch.recognition.network import compile_network
+    from hmm2torch.training.build import build_emission, build_model
+    g = torch.Generator().manual_seed(0)
+    D = 3
+    names = [f"m{i}" for i in range(n_models)]
+    models = {}
+    centres = 4 * torch.randn(n_models, n_states, D, generator=g, dtype=torch.float64)
+    for i, name in enumerate(names):
+        em = build_emission(n_states, D, 1, "diag", seed=i)
+        models[name] = build_model(em, n_states, end="exit")
+        with torch.no_grad():
+            em.means.copy_(centres[i][:, None])
+    runs = []
+    per_state = max(1, seg_len // n_states)
+    for r in range(n_runs):
+        order = torch.randperm(n_models, generator=g).tolist()
+        frames = [centres[i].repeat_interleave(per_state, 0) for i in order]
+        x = torch.cat(frames) + 0.5 * torch.randn(n_models * n_states * per_state, D,
+                                                  generator=g, dtype=torch.float64)
+        runs.append((x, [names[i] for i in order]))
+    net = compile_network(sequence_grammar(runs[0][1]), models)
+    sizes = {"composite_states": net.model.n_states,
+             "composite_triples": net.model.structure.n_triples,
+             "frames_per_run": int(runs[0][0].shape[0])}
+    first = runs[0][1][:2]
+    embedded_fit({k: models[k] for k in first},
+                 [(runs[0][0][: 2 * n_states * per_state], first)], n_iter=1)          # warm-up
+    base = _rss_mb()
+    t0 = time.perf_counter()
+    res = embedded_fit(models, runs, n_iter=1)
+    dt = time.perf_counter() - t0
+    return {"seconds": dt, "peak_mb": _peak_mb() - base, "runs_used": res.n_runs, **sizes}
+
+
+def case_network_estep(n_models: int, n_states: int, n_runs: int, frames: int) -> dict:
+    """The E-step of one EM iteration over the free-grammar network of all models (every model
+    may follow every other): expected counts on the composite, routed to the members."""
+    import numpy as np
+    from hmm2torch.recognition import compile_network, parse_grammar
+    from hmm2torch.recognition.embedded import _route
+    from hmm2torch.training.build import build_emission, build_model
+    from hmm2torch.training.em import new_stats
+    D = 4
+    names = [f"m{i:03d}" for i in range(n_models)]
+    models = {n: build_model(build_emission(n_states, D, 1, "diag", seed=i), n_states, end="exit")
+              for i, n in enumerate(names)}
+    net = compile_network(parse_grammar("(" + " | ".join(names) + ")+0.999"), models)
+    model = net.model
+    g = torch.Generator().manual_seed(0)
+    xs = [torch.randn(1, frames, D, generator=g, dtype=torch.float64) for _ in range(n_runs)]
+    model.expected_counts(xs[0][:, :20])                                  # warm-up
+    s = model.structure
+    N = model.n_states
+    tk = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
+    pk = (s.pairs[:, 0] * N + s.pairs[:, 1]).numpy()
+    base = _rss_mb()
+    t0 = time.perf_counter()
+    stats = {n: new_stats(m) for n, m in models.items()}
+    for x in xs:
+        c = model.expected_counts(x)
+        c64 = lambda t: t.double().numpy()  # noqa: E731
+        _route(net.routes["trans2"], tk, c64(c.triple_counts), net, stats, models)
+        _route(net.routes["trans1"], pk, c64(c.trans1_counts), net, stats, models)
+        _route(net.routes["exit2"], pk, c64(c.end2_counts), net, stats, models)
+    dt = time.perf_counter() - t0
+    return {"seconds": dt, "peak_mb": _peak_mb() - base, "composite_states": N,
+            "composite_triples": s.n_triples, "frames_per_run": frames}
+
+
+def _in_subprocess(name: str, **kw) -> dict:
+    code = (f"import json, sys; sys.path.insert(0, {ROOT!r}); sys.argv = ['x'];"
+            f"import importlib.util as u; s = u.spec_from_file_location('b', {__file__!r});"
+            f"b = u.module_from_spec(s); s.loader.exec_module(b);"
+            f"print('RESULT' + json.dumps(b.{name}(**{kw!r})))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT")]
+    if out.returncode != 0 or not line:
+        raise RuntimeError(f"{name} failed:\n{out.stderr[-3000:]}")
+    return json.loads(line[0][6:])
+
+
+# ------------------------------------------------------------------------------ EM vs peers
+def _class_data(C, N, D, M, frames, seq_len):
+    from hmm2torch.training.data import known_hmm2, sample_padded
+    n_seq = max(1, frames // (C * seq_len))
     data = []
     for c in range(C):
         truth = known_hmm2(N, D, M, "ergodic", seed=c, covariance_type="full")
-        x, ln = sample_padded(truth, n_seq, args.seq_len, args.seq_len, seed=100 + c)
-        data.append((x, ln))
+        data.append(sample_padded(truth, n_seq, seq_len, seq_len, seed=100 + c))
+    return data, n_seq
+
+
+def em_vs_hmmlearn(args) -> list[str]:
+    from hmm2torch.training import fit_many
+    from hmm2torch.training.build import build_emission, build_model
+    C, N, D, M = args.models, args.states, args.dim, args.mix
+    data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
     total = sum(int(ln.sum()) for _, ln in data)
 
-    def models():
-        return [build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic")
-                for c in range(C)]
+    def models(device="cpu"):
+        return [build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic"
+                            ).to(device) for c in range(C)]
 
-    # warm-up (numba JIT compilation) on a small problem
-    fit_many(models()[:1], [data[0][0][:2]], [data[0][1][:2]], n_iter=1, tol=0.0)
-
+    fit_many(models()[:1], [data[0][0][:2]], [data[0][1][:2]], n_iter=1, tol=0.0)  # JIT
+    rows = []
     ms = models()
     fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=1, tol=0.0)   # k-means init
-    t0 = time.perf_counter()
-    res = fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=args.iters, tol=0.0,
-                   init="none")
-    ours = (time.perf_counter() - t0) / args.iters
-    ours_e = ours  # includes the E-step of every iteration (+1 final E-step amortised)
+    init_state = [{k: v.clone() for k, v in m.state_dict().items()} for m in ms]
+    times = []
+    for _ in range(args.repeat):
+        for m, st in zip(ms, init_state):
+            m.load_state_dict(st)
+        t0 = time.perf_counter()
+        res = fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=args.iters,
+                       tol=0.0, init="none")
+        times.append((time.perf_counter() - t0) / args.iters)
+    ours = statistics.median(times)
+    for m, st in zip(ms, init_state):
+        m.load_state_dict(st)
 
-    # hmmlearn: first-order GMMHMM per model, from the same (first-order) start
     from hmmlearn.hmm import GMMHMM
     warnings.filterwarnings("ignore")
     t_hl = 0.0
@@ -73,17 +205,137 @@ def main():
         h.fit(X, ln.numpy())
         t_hl += time.perf_counter() - t0
     theirs = t_hl / args.iters
+    rows.append(f"# EM: {C} models x {N} states x {D}-D full-covariance {M}-component mixtures, "
+                f"{total} frames ({n_seq} x {args.seq_len} per model), {args.iters} iterations, "
+                f"median of {args.repeat}, torch threads {torch.get_num_threads()}")
+    rows.append("| implementation | model | device | s / EM iteration (all models) | speed-up |")
+    rows.append("| --- | --- | --- | ---: | ---: |")
+    rows.append(f"| hmmlearn {__import__('hmmlearn').__version__} GMMHMM | first-order | cpu | "
+                f"{theirs:.3f} | 1.0x |")
+    rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cpu | {ours:.3f} | "
+                f"{theirs / ours:.1f}x |")
+    if args.device == "cuda":
+        if not torch.cuda.is_available():
+            rows.append("| hmm2torch fit_many | second-order (HMM2) | cuda | (no GPU) | |")
+        else:
+            mg = models("cuda")
+            for m, st in zip(mg, init_state):
+                m.load_state_dict(st)
+            xs = [d[0].cuda() for d in data]
+            ls = [d[1].cuda() for d in data]
+            fit_many(mg, xs, ls, n_iter=1, tol=0.0, init="none")        # warm-up
+            for m, st in zip(mg, init_state):
+                m.load_state_dict(st)
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fit_many(mg, xs, ls, n_iter=args.iters, tol=0.0, init="none")
+            torch.cuda.synchronize()
+            gpu = (time.perf_counter() - t0) / args.iters
+            rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | "
+                        f"{theirs / gpu:.1f}x |")
+    rows.append(f"final per-frame log-likelihood (hmm2torch): "
+                f"{sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
+    return rows
 
-    print(f"# {C} models x {N} states x {D}-D full-covariance {M}-component mixtures, "
-          f"{total} frames in total ({n_seq} sequences x {args.seq_len} frames per model), "
-          f"{args.iters} EM iterations, torch threads {torch.get_num_threads()}")
-    print("| implementation | model | s / EM iteration (all models) | speed-up |")
-    print("| --- | --- | ---: | ---: |")
-    print(f"| hmmlearn {__import__('hmmlearn').__version__} GMMHMM | first-order | "
-          f"{theirs:.3f} | 1.0x |")
-    print(f"| hmm2torch fit_many | second-order (HMM2) | {ours_e:.3f} | {theirs / ours_e:.1f}x |")
-    print(f"final per-frame log-likelihood (hmm2torch): "
-          f"{sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
+
+def em_vs_dynamax(args) -> list[str]:
+    try:
+        import jax
+        import jax.numpy as jnp
+        from dynamax.hidden_markov_model import GaussianHMM
+    except Exception as exc:  # noqa: BLE001 - an optional peer: say why the row is missing
+        return [f"# dynamax row skipped: {type(exc).__name__}: {exc}"]
+    from hmm2torch.training import fit
+    from hmm2torch.training.build import build_emission, build_model
+    N, D = 5, 4
+    data, n_seq = _class_data(1, N, D, 1, 20_000, 100)
+    x, ln = data[0]
+    P = N * N
+    m = build_model(build_emission(N, D, 1, "full"), N, topology="ergodic")
+    fit(m, x[:2], ln[:2], n_iter=1, tol=0.0)                           # JIT + init
+    fit(m, x, ln, n_iter=1, tol=0.0)
+    st = {k: v.clone() for k, v in m.state_dict().items()}
+    times = []
+    for _ in range(args.repeat):
+        m.load_state_dict(st)
+        t0 = time.perf_counter()
+        fit(m, x, ln, n_iter=args.iters, tol=0.0, init="none")
+        times.append((time.perf_counter() - t0) / args.iters)
+    ours = statistics.median(times)
+    hmm = GaussianHMM(P, D)
+    key = jax.random.PRNGKey(0)
+    X = jnp.asarray(x.numpy(), dtype=jnp.float32)
+    params, props = hmm.initialize(key, method="kmeans", emissions=X)
+    hmm.fit_em(params, props, X, num_iters=1, verbose=False)          # compile
+    times = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        out, lls = hmm.fit_em(params, props, X, num_iters=args.iters, verbose=False)
+        jax.block_until_ready(lls)
+        times.append((time.perf_counter() - t0) / args.iters)
+    theirs = statistics.median(times)
+    import dynamax
+    return [f"# EM on one ergodic HMM2 (N={N}, D={D}, full covariance), {int(ln.sum())} frames "
+            f"({n_seq} x 100); dynamax fits the pair expansion: a first-order GaussianHMM "
+            f"with {P} states",
+            "| implementation | s / EM iteration | speed-up |", "| --- | ---: | ---: |",
+            f"| dynamax {getattr(dynamax, '__version__', '?')} GaussianHMM.fit_em (jit) | "
+            f"{theirs:.4f} | 1.0x |",
+            f"| hmm2torch fit | {ours:.4f} | {theirs / ours:.1f}x |"]
+
+
+def scaling(args) -> list[str]:
+    rows = ["# fit of a sparse left-right HMM2 (D=2 diagonal), one process per case",
+            "| N | allowed triples | pairs | sequences x frames | s / iteration | "
+            "peak MB above data |", "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+    B = 100 if args.quick else 1000
+    for n in (15, 30):
+        r = _in_subprocess("case_sparse_fit", n_states=n, n_seq=B, seq_len=4 * n, iters=3)
+        rows.append(f"| {n} | {r['triples']} | {r['pairs']} | {B} x {4 * n} | "
+                    f"{r['seconds_per_iter']:.3f} | {r['peak_mb']:.1f} |")
+    rows += ["", "# one embedded EM iteration: every run goes through a chain of all models "
+             "(8 states each)", "| models | composite states | composite triples | runs x "
+             "frames | s / iteration | peak MB above data |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+    runs = 2 if args.quick else 10
+    for n_models in (50, 100):
+        r = _in_subprocess("case_embedded", n_models=n_models, n_states=8, n_runs=runs,
+                           seg_len=16)
+        rows.append(f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
+                    f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
+                    f"{r['peak_mb']:.1f} |")
+    rows += ["", "# E-step of one EM iteration over the free-grammar network (every model may "
+             "follow every other; 8 states each), counts routed to the members",
+             "| models | composite states | composite triples | runs x frames | seconds | "
+             "peak MB above data |", "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for n_models in (50, 100):
+        r = _in_subprocess("case_network_estep", n_models=n_models, n_states=8, n_runs=runs,
+                           frames=500 if args.quick else 2000)
+        rows.append(f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
+                    f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
+                    f"{r['peak_mb']:.1f} |")
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--models", type=int, default=10)
+    ap.add_argument("--states", type=int, default=5)
+    ap.add_argument("--dim", type=int, default=16)
+    ap.add_argument("--mix", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=50_000, help="total over all models")
+    ap.add_argument("--seq-len", type=int, default=100)
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    ap.add_argument("--quick", action="store_true", help="smaller scaling cases")
+    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling"), default=None)
+    args = ap.parse_args()
+    sections = {"hmmlearn": em_vs_hmmlearn, "dynamax": em_vs_dynamax, "scaling": scaling}
+    for name, fn in sections.items():
+        if args.only in (None, name):
+            print("\n".join(fn(args)), flush=True)
+            print()
 
 
 if __name__ == "__main__":
