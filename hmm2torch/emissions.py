@@ -328,7 +328,21 @@ class GaussianMixture(Emission):
         comp = self.component_log_prob(x)
         if self.n_components == 1:
             return comp.squeeze(-1)
+        if not torch.is_grad_enabled() or not comp.requires_grad:
+            # the E-step scores these frames, then accumulates them: keep the components once
+            self._last_components = (self._frames_key(x), comp)
         return torch.logsumexp(comp, -1)
+
+    def _frames_key(self, x: torch.Tensor) -> tuple:
+        """Identifies frames (storage, size, in-place version) under the current parameters."""
+        return (x.data_ptr(), x.numel(), x._version, x.dtype, x.device,
+                tuple(p._version for p in self.parameters()))
+
+    def _cached_components(self, frames: torch.Tensor) -> torch.Tensor | None:
+        cached = self.__dict__.pop("_last_components", None)
+        if cached is not None and cached[0] == self._frames_key(frames):
+            return cached[1].reshape(frames.shape[0], self.n_states, self.n_components)
+        return None
 
     # ------------------------------------------------------------------ EM hooks
     def init_stats(self) -> dict[str, torch.Tensor]:
@@ -356,7 +370,10 @@ class GaussianMixture(Emission):
         if M == 1:
             resp = weights[:, :, None]
         else:
-            comp = self.component_log_prob(frames).double()
+            comp = self._cached_components(frames)
+            if comp is None:
+                comp = self.component_log_prob(frames)
+            comp = comp.double()
             resp = torch.softmax(comp, -1) * weights[:, :, None]
         wk = resp.reshape(-1, N * M)
         stats["occupancy"] += wk.sum(0).reshape(N, M)
