@@ -42,9 +42,18 @@ class SensorSpec:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "SensorSpec":
+        if not isinstance(d, dict):
+            raise CorpusError(f"sensor entry {d!r}: expected a dict, got {type(d).__name__}")
         unknown = set(d) - {f.name for f in dataclasses.fields(SensorSpec)}
         if unknown or "name" not in d or "unit" not in d:
             raise CorpusError(f"sensor entry {d!r}: needs 'name' and 'unit', unknown keys {sorted(unknown)}")
+        for key in ("name", "unit"):
+            if not isinstance(d[key], str):
+                raise CorpusError(f"sensor entry {d!r}: {key!r} must be a string")
+        for key in ("low", "high", "angle_deg", "no_echo"):
+            v = d.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise CorpusError(f"sensor entry {d!r}: {key!r} must be a number or null")
         return SensorSpec(**d)
 
 

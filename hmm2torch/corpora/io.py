@@ -51,7 +51,7 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
     non-numeric cells.
     """
     path = Path(path)
-    with open_csv(path) as fh:
+    with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
         try:
             header = next(reader)
@@ -114,10 +114,13 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
     import pyarrow as pa
 
     path = Path(path)
+    if not path.is_file():
+        raise CorpusFormatError(f"{path}: cannot open (no such file)")
     try:
         table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
-        raise CorpusFormatError(f"{path}: not a readable Parquet file ({exc})") from exc
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid / OSError / others on bad files
+        raise CorpusFormatError(f"{path}: not a readable Parquet file (truncated or corrupt: "
+                                f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from exc
     header = list(table.column_names)
     missing = [c for c in (required or []) if c not in header]
     if missing:
@@ -127,7 +130,10 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
         col = table.column(name)
         if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type)):
             raise CorpusFormatError(f"{path}: column {name!r} has type {col.type}, expected a number")
-        cols.append(col.to_numpy(zero_copy_only=False).astype(np.float64))
+        try:
+            cols.append(col.to_numpy(zero_copy_only=False).astype(np.float64))
+        except Exception as exc:  # noqa: BLE001 - pyarrow errors on corrupt column data
+            raise CorpusFormatError(f"{path}: column {name!r} cannot be read ({exc})") from exc
     data = np.stack(cols, axis=1) if cols else np.zeros((table.num_rows, 0))
     return header, data
 
@@ -193,6 +199,7 @@ def write_corpus(corpus: Corpus, path: str | os.PathLike, fmt: str = "csv", over
     for r in corpus.runs:
         _check_run_id(r.run_id)
     manifest = corpus_manifest(corpus, fmt)
+    _check_json(corpus)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
     try:
@@ -235,7 +242,63 @@ def _json_default(obj: Any) -> Any:
         return obj.item()
     if isinstance(obj, np.ndarray):
         return obj.tolist()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    raise TypeError(f"{type(obj).__module__}.{type(obj).__name__} is not JSON serialisable")
+
+
+def _check_json(corpus: Corpus) -> None:
+    """Every run's metadata and the generator settings can be written as JSON (checked before
+    anything is written); the error names the run and the key."""
+    def check(value: Any, where: str) -> None:
+        try:
+            json.dumps(value, default=_json_default)
+        except (TypeError, ValueError) as exc:
+            raise CorpusError(f"{where} cannot be written as JSON ({exc})") from None
+
+    for r in corpus.runs:
+        if not isinstance(r.meta, dict):
+            raise CorpusError(f"run {r.run_id!r}: meta must be a dict, got {type(r.meta).__name__}")
+        for key, value in r.meta.items():
+            if not isinstance(key, str):
+                raise CorpusError(f"run {r.run_id!r}: meta key {key!r} is not a string (JSON keys are strings)")
+            check(value, f"run {r.run_id!r}: meta[{key!r}]")
+    for key, value in corpus.generator.items():
+        check(value, f"corpus {corpus.name!r}: generator[{key!r}]")
+    check(corpus.label_sets, f"corpus {corpus.name!r}: label_sets")
+    check(corpus.splits, f"corpus {corpus.name!r}: splits")
+
+
+# ----------------------------------------------------------------------------- tensor state
+def corpus_state(corpus: Corpus) -> dict[str, Any]:
+    """A corpus as tensors plus plain data (for a checkpoint read with ``weights_only=True``);
+    metadata goes through JSON as in the manifest. :func:`corpus_from_state` inverts it."""
+    import torch
+
+    _check_json(corpus)
+
+    def plain(v: Any) -> Any:
+        return json.loads(json.dumps(v, default=_json_default))
+    return {"format": "hmm2torch.corpus", "format_version": FORMAT_VERSION, "name": corpus.name,
+            "sensors": [s.to_dict() for s in corpus.sensors], "label_sets": plain(corpus.label_sets),
+            "splits": plain(corpus.splits), "generator": plain(corpus.generator), "seed": corpus.seed,
+            "frame_period": corpus.frame_period, "aux_units": dict(corpus.aux_units),
+            "runs": [{"id": r.run_id, "frames": torch.from_numpy(np.ascontiguousarray(r.frames)),
+                      "time": torch.from_numpy(np.ascontiguousarray(r.time)),
+                      "tracks": {t: [[s.start, s.end, s.label] for s in segs] for t, segs in r.tracks.items()},
+                      "aux": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in r.aux.items()},
+                      "aux_units": dict(r.aux_units), "meta": plain(r.meta)} for r in corpus.runs]}
+
+
+def corpus_from_state(state: dict[str, Any]) -> Corpus:
+    if not isinstance(state, dict) or state.get("format") != "hmm2torch.corpus":
+        raise CorpusError("corpus state: not a hmm2torch.corpus state")
+    sensors = [SensorSpec.from_dict(d) for d in state["sensors"]]
+    runs = [Run(r["id"], r["frames"].numpy(), r["time"].numpy(), list(sensors),
+                tracks={t: [Segment(int(a), int(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()},
+                aux={k: v.numpy() for k, v in r["aux"].items()}, aux_units=dict(r["aux_units"]), meta=r["meta"])
+            for r in state["runs"]]
+    return Corpus(name=state["name"], sensors=sensors, label_sets=state["label_sets"], runs=runs,
+                  splits=state["splits"], generator=state["generator"], seed=state["seed"],
+                  frame_period=state["frame_period"], aux_units=dict(state["aux_units"]))
 
 
 def _segment_times(run: Run, seg: Segment, frame_period: float | None) -> tuple[float, float]:
@@ -248,25 +311,95 @@ def _segment_times(run: Run, seg: Segment, frame_period: float | None) -> tuple[
 
 
 # ----------------------------------------------------------------------------- reading
-def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
-    mpath = Path(path) / MANIFEST
-    try:
-        with open(mpath) as fh:
-            manifest = json.load(fh)
-    except OSError as exc:
-        raise CorpusFormatError(f"{mpath}: cannot open ({exc.strerror})") from exc
-    except json.JSONDecodeError as exc:
-        raise CorpusFormatError(f"{mpath}:{exc.lineno}: invalid JSON ({exc.msg})") from exc
+def _type_name(v: Any) -> str:
+    return "null" if v is None else {dict: "an object", list: "a list", str: "a string", bool: "a boolean",
+                                     int: "a number", float: "a number"}.get(type(v), type(v).__name__)
+
+
+def check_manifest(manifest: Any, mpath: Path) -> dict[str, Any]:
+    """The manifest's shape and types; a ``CorpusFormatError`` naming the file and the key (and
+    the run entry) that is wrong."""
+    def bad(where: str, expected: str, v: Any) -> CorpusFormatError:
+        return CorpusFormatError(f"{mpath}: {where} must be {expected}, got {_type_name(v)}")
+
+    if not isinstance(manifest, dict):
+        raise bad("the top level", "a JSON object", manifest)
     for key in ("format_version", "name", "sensors", "label_sets", "runs"):
         if key not in manifest:
             raise CorpusFormatError(f"{mpath}: missing key {key!r}")
     if manifest["format_version"] != FORMAT_VERSION:
-        raise CorpusFormatError(f"{mpath}: format_version {manifest['format_version']} not supported ({FORMAT_VERSION})")
+        raise CorpusFormatError(f"{mpath}: format_version {manifest['format_version']!r} not supported "
+                                f"({FORMAT_VERSION})")
+    if not isinstance(manifest["name"], str):
+        raise bad("'name'", "a string", manifest["name"])
+    if not isinstance(manifest["sensors"], list):
+        raise bad("'sensors'", "a list", manifest["sensors"])
+    for i, d in enumerate(manifest["sensors"]):
+        if not isinstance(d, dict):
+            raise bad(f"sensors[{i}]", "an object", d)
+    ls = manifest["label_sets"]
+    if not isinstance(ls, dict):
+        raise bad("'label_sets'", "an object (track -> labels)", ls)
+    for t, labels in ls.items():
+        if not isinstance(labels, list) or not all(isinstance(x, str) for x in labels):
+            raise bad(f"label_sets[{t!r}]", "a list of strings", labels)
+    for key, kind, expected in (("aux", list, "a list"), ("splits", dict, "an object"),
+                                ("generator", dict, "an object")):
+        if key in manifest and not isinstance(manifest[key], kind):
+            raise bad(f"{key!r}", expected, manifest[key])
+    for i, a in enumerate(manifest.get("aux", [])):
+        if not isinstance(a, dict) or not isinstance(a.get("name"), str):
+            raise CorpusFormatError(f"{mpath}: aux[{i}] must be an object with a string 'name'")
+    for split, ids in manifest.get("splits", {}).items():
+        if not isinstance(ids, list) or not all(isinstance(x, str) for x in ids):
+            raise bad(f"splits[{split!r}]", "a list of run ids", ids)
+    fp = manifest.get("frame_period")
+    if fp is not None and (isinstance(fp, bool) or not isinstance(fp, (int, float))):
+        raise bad("'frame_period'", "a number or null", fp)
+    seed = manifest.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise bad("'seed'", "an integer or null", seed)
+    if not isinstance(manifest["runs"], list):
+        raise bad("'runs'", "a list", manifest["runs"])
+    for i, entry in enumerate(manifest["runs"]):
+        if not isinstance(entry, dict):
+            raise bad(f"runs[{i}]", "an object", entry)
+        rid = entry.get("id")
+        where = f"runs[{i}]" + (f" (run {rid!r})" if isinstance(rid, str) else "")
+        for key in ("id", "file"):
+            if key not in entry:
+                raise CorpusFormatError(f"{mpath}: {where}: missing key {key!r}")
+            if not isinstance(entry[key], str) or not entry[key]:
+                raise bad(f"{where}: {key!r}", "a non-empty string", entry[key])
+        n = entry.get("n_frames")
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 0):
+            raise bad(f"{where}: 'n_frames'", "a non-negative integer", n)
+        if "meta" in entry and not isinstance(entry["meta"], dict):
+            raise bad(f"{where}: 'meta'", "an object", entry["meta"])
     return manifest
 
 
-def read_corpus(path: str | os.PathLike) -> Corpus:
-    """Read a corpus directory written by :func:`write_corpus`."""
+def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
+    mpath = Path(path) / MANIFEST
+    try:
+        with open(mpath, encoding="utf-8") as fh:
+            manifest = json.load(fh)
+    except OSError as exc:
+        raise CorpusFormatError(f"{mpath}: cannot open ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise not_utf8(mpath, exc) from None
+    except json.JSONDecodeError as exc:
+        raise CorpusFormatError(f"{mpath}:{exc.lineno}: invalid JSON ({exc.msg})") from exc
+    return check_manifest(manifest, mpath)
+
+
+def read_corpus(path: str | os.PathLike, on_error=None) -> Corpus:
+    """Read a corpus directory written by :func:`write_corpus`.
+
+    Every failure is a :class:`CorpusFormatError` naming the file (and line, run or key).
+    ``on_error(run_id, error)``: when given, a run whose file cannot be read is reported to it
+    and left out (with its segments and split entries) instead of failing the whole corpus.
+    """
     root = Path(path)
     manifest = read_manifest(root)
     mpath = root / MANIFEST
@@ -280,41 +413,89 @@ def read_corpus(path: str | os.PathLike) -> Corpus:
     required = ["time", *sensor_names, *aux_names]
     tracks = _read_segments(root / SEGMENTS)
     runs: list[Run] = []
+    skipped: set[str] = set()
     for entry in manifest["runs"]:
-        run_path = root / entry["file"]
-        header, table = read_table(run_path, required)
-        n = table.shape[0]
-        if "n_frames" in entry and entry["n_frames"] != n:
-            raise CorpusFormatError(f"{run_path}: {n} frames but manifest says {entry['n_frames']} (truncated?)")
-        idx = {h: i for i, h in enumerate(header)}
-        runs.append(Run(
-            run_id=entry["id"],
-            frames=table[:, [idx[s] for s in sensor_names]],
-            time=table[:, idx["time"]],
-            sensors=list(sensors),
-            tracks=tracks.pop(entry["id"], {}),
-            aux={a: table[:, idx[a]] for a in aux_names},
-            aux_units=dict(aux_units),
-            meta=entry.get("meta", {}),
-        ))
+        try:
+            runs.append(_read_run(root, entry, required, sensors, sensor_names, aux_names, aux_units,
+                                  tracks.pop(entry["id"], {})))
+        except CorpusFormatError as exc:
+            if on_error is None:
+                raise
+            on_error(entry["id"], exc)
+            skipped.add(entry["id"])
     if tracks:
-        raise CorpusFormatError(f"{root / SEGMENTS}: segments for unknown runs {sorted(tracks)[:5]}")
-    return Corpus(name=manifest["name"], sensors=sensors, label_sets=manifest["label_sets"], runs=runs,
-                  splits=manifest.get("splits", {}), generator=manifest.get("generator", {}),
-                  seed=manifest.get("seed"), frame_period=manifest.get("frame_period"), aux_units=aux_units)
+        unknown = sorted(set(tracks) - skipped)
+        if unknown:
+            raise CorpusFormatError(f"{root / SEGMENTS}: segments for unknown runs {unknown[:5]}")
+    splits = {k: [i for i in v if i not in skipped] for k, v in manifest.get("splits", {}).items()}
+    try:
+        return Corpus(name=manifest["name"], sensors=sensors, label_sets=manifest["label_sets"], runs=runs,
+                      splits=splits, generator=manifest.get("generator", {}),
+                      seed=manifest.get("seed"), frame_period=manifest.get("frame_period"), aux_units=aux_units)
+    except CorpusError as exc:
+        raise CorpusFormatError(f"{mpath}: {exc}") from exc
+
+
+def _read_run(root: Path, entry: dict, required: list[str], sensors: list[SensorSpec], sensor_names: list[str],
+              aux_names: list[str], aux_units: dict[str, str], tracks: dict) -> Run:
+    run_path = root / entry["file"]
+    header, table = read_table(run_path, required)
+    n = table.shape[0]
+    if "n_frames" in entry and entry["n_frames"] != n:
+        raise CorpusFormatError(f"{run_path}: {n} frames but manifest says {entry['n_frames']} (truncated?)")
+    idx = {h: i for i, h in enumerate(header)}
+    try:
+        return Run(run_id=entry["id"], frames=table[:, [idx[s] for s in sensor_names]], time=table[:, idx["time"]],
+                   sensors=list(sensors), tracks=tracks, aux={a: table[:, idx[a]] for a in aux_names},
+                   aux_units=dict(aux_units), meta=entry.get("meta", {}))
+    except CorpusError as exc:
+        raise CorpusFormatError(f"{run_path}: {exc}") from exc
 
 
 def open_csv(path: Path):
-    """Open a CSV file for reading, a ``CorpusFormatError`` naming the file if it can't be."""
+    """Open a UTF-8 CSV file for reading, a ``CorpusFormatError`` naming the file if it can't be
+    (read it inside :func:`utf8_errors` to have bad bytes reported with file and line)."""
+    if Path(path).is_dir():
+        raise CorpusFormatError(f"{path}: is a directory, expected a file")
     try:
-        return open(path, newline="")
+        return open(path, newline="", encoding="utf-8")
     except OSError as exc:
         raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
 
 
+def not_utf8(path: Path, exc: UnicodeDecodeError | None = None) -> CorpusFormatError:
+    """A ``CorpusFormatError`` naming the file, line and byte offset of the first bytes that are
+    not UTF-8."""
+    try:
+        raw = Path(path).read_bytes()
+        raw.decode("utf-8")
+        where, detail = "", str(exc) if exc is not None else "decoding failed"
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        where, detail = f":{line}", f"byte {raw[e.start]:#04x} at offset {e.start} is not UTF-8"
+    except OSError as e:
+        where, detail = "", f"cannot read ({e.strerror})"
+    return CorpusFormatError(f"{path}{where}: not a UTF-8 text file ({detail})")
+
+
+class utf8_errors:
+    """Context manager: a ``UnicodeDecodeError`` inside becomes :func:`not_utf8` of ``path``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if kind is not None and issubclass(kind, UnicodeDecodeError):
+            raise not_utf8(self.path, exc) from None
+        return False
+
+
 def _read_segments(path: Path) -> dict[str, dict[str, list[Segment]]]:
     out: dict[str, dict[str, list[Segment]]] = {}
-    with open_csv(path) as fh:
+    with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
@@ -361,7 +542,13 @@ def read_htk_labels(path: str | os.PathLike, frame_period: float) -> list[Segmen
     """Read an HTK ``.lab`` file back into frame segments (times divided by ``frame_period``)."""
     segs = []
     p = Path(path)
-    for line_no, line in enumerate(p.read_text().splitlines(), start=1):
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CorpusFormatError(f"{p}: cannot open ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise not_utf8(p, exc) from None
+    for line_no, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue

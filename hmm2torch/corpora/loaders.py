@@ -10,14 +10,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, Segment, SensorSpec, segments_from_frame_labels
-from hmm2torch.corpora.io import CorpusFormatError, open_csv
+from hmm2torch.corpora.io import CorpusFormatError, not_utf8, open_csv, utf8_errors
 
 DEFAULT_WALL_FOLLOWING = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "wall-following" / \
     "sensor_readings_24.csv"
 
 
 def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
-    with open_csv(path) as fh:
+    with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
@@ -130,9 +130,11 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
     labels: list[str] = []
     in_data = False
     try:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise CorpusFormatError(f"{p}: cannot open ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise not_utf8(p, exc) from None
     for line_no, raw in enumerate(lines, start=1):
         line = raw.strip()
         if not line or line.startswith("#"):

@@ -98,11 +98,18 @@ def _check_track(run_id: str, track: str, segs, n_frames: int, allowed: set[str]
 
 
 def validate_path(path: str | os.PathLike) -> list[Issue]:
-    """Read the corpus at ``path`` and validate it; a read failure is reported as a 'read_error'."""
+    """Read the corpus at ``path`` and validate it. Files that cannot be read are reported as
+    'read_error' issues (naming the file, and the run for a run file); the readable runs are
+    still validated. A manifest or segment file that cannot be read gives one 'read_error'."""
     from hmm2torch.corpora.io import read_corpus
 
+    unreadable: list[Issue] = []
+
+    def report(run_id: str, exc: Exception) -> None:
+        unreadable.append(Issue("read_error", run_id, None, str(exc)))
     try:
-        corpus = read_corpus(Path(path))
-    except CorpusError as exc:
-        return [Issue("read_error", None, None, str(exc))]
-    return validate_corpus(corpus)
+        corpus = read_corpus(Path(path), on_error=report)
+    except (CorpusError, OSError) as exc:
+        return unreadable + [Issue("read_error", None, None, str(exc) if isinstance(exc, CorpusError) else
+                                   f"{path}: cannot read ({exc})")]
+    return unreadable + validate_corpus(corpus)
