@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from hmm2torch.deploy import Detector, export, load_detector  # noqa: E402
 from hmm2torch.deploy.bridge import recognition_tracks  # noqa: E402
 from hmm2torch.recognition import compile_network, recognize  # noqa: E402
+from hmm2torch.recognition.checkpoint import load_recognition_checkpoint  # noqa: E402
 from hmm2torch.recognition.scoring import Event  # noqa: E402
 
 DEFAULT = {"indoor": "outputs/deploy/recognize/indoor/checkpoint.pt",
@@ -40,7 +41,7 @@ DEFAULT = {"indoor": "outputs/deploy/recognize/indoor/checkpoint.pt",
 def load(ckpt: str, corpus_dir: str | None):
     from omegaconf import OmegaConf
     from hmm2torch.recognition.experiment import load_corpus
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    ck = load_recognition_checkpoint(ckpt)       # weights_only=True, models and grammars rebuilt
     cfg = OmegaConf.create(ck["config"])
     if corpus_dir:
         from hmm2torch.corpora import read_corpus

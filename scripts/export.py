@@ -22,6 +22,7 @@ from omegaconf import DictConfig
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from hmm2torch.deploy import export, load_torchscript  # noqa: E402
+from hmm2torch.checkpoint import load_checkpoint  # noqa: E402
 from hmm2torch.deploy.bridge import load_any_checkpoint, load_tracks  # noqa: E402
 
 
@@ -34,7 +35,9 @@ def _corpus(cfg: DictConfig, ckpt: str):
     if str(c) == "config":
         from omegaconf import OmegaConf
         from hmm2torch.recognition.experiment import load_corpus
-        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        st = load_checkpoint(ckpt, "recognition checkpoint")       # weights_only=True
+        if not isinstance(st, dict) or not isinstance(st.get("config"), dict):
+            raise SystemExit(f"{ckpt}: corpus_dir=config needs a recognition checkpoint with its config")
         return load_corpus(OmegaConf.create(st["config"]))
     return to_absolute_path(str(c))
 

@@ -15,69 +15,35 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import torch
 from torch import Tensor
 
+from ..checkpoint import CheckpointError, load_checkpoint, model_from_spec, model_spec, save_checkpoint
 from ..emissions import GaussianMixture
 from ..features import FeaturePipeline
 from ..inference import HMM2Params
 from ..model import HMM2
-from ..topology import Topology
+from ..recognition.checkpoint import is_recognition_checkpoint, rebuild_recognition_state
 
 CHECKPOINT_FORMAT = "hmm2torch-recogniser"
 CHECKPOINT_VERSION = 1
 _PARAM_KEYS = ("log_start", "log_trans1", "log_trans2", "log_end1", "log_end2")
 
 
-def _atomic_save(obj: Any, path: str) -> None:
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=d)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-# ----------------------------------------------------------------------------------------
-# network (de)serialisation that reproduces the parameters bit for bit
-
-
 def network_spec(model: HMM2) -> dict[str, Any]:
-    em = model.emission
-    if not isinstance(em, GaussianMixture):
-        raise ValueError(f"network: only GaussianMixture emissions are supported, got {type(em).__name__}")
-    s = model.structure
-    if s.dense:
-        N = model.n_states
-        idx = model.trans2_mask.nonzero().reshape(-1)
-        triples = torch.stack([idx // (N * N), (idx // N) % N, idx % N], 1)
-    else:
-        triples = s.triples.clone()
-    return {"n_states": model.n_states, "end": model.end, "sparse": not s.dense, "triples": triples.cpu(),
-            "start_mask": model.start_mask.cpu(), "trans1_mask": model.trans1_mask.cpu(),
-            "final_mask": model.final_mask.cpu(),
-            "emission": {"n_components": em.n_components, "n_features": em.n_features,
-                         "covariance_type": em.covariance_type, "dtype": str(em.dtype).replace("torch.", "")},
-            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
+    """Plain description of the decoding network (:func:`hmm2torch.checkpoint.model_spec`;
+    GaussianMixture emissions only: the exported decoder computes their densities)."""
+    if not isinstance(model.emission, GaussianMixture):
+        raise ValueError(f"network: only GaussianMixture emissions are supported, got "
+                         f"{type(model.emission).__name__}")
+    return model_spec(model)
 
 
-def network_from_spec(spec: dict[str, Any]) -> HMM2:
-    e = spec["emission"]
-    N = int(spec["n_states"])
-    em = GaussianMixture(N, int(e["n_components"]), int(e["n_features"]), e["covariance_type"],
-                         dtype=getattr(torch, e["dtype"]))
-    topo = Topology.from_masks(spec["start_mask"], spec["trans1_mask"], None, spec["final_mask"])
-    model = HMM2(N, em, topology=topo, end=spec["end"], sparse=bool(spec["sparse"]), triples=spec["triples"])
-    model.load_state_dict(spec["state_dict"])
-    return model
+def network_from_spec(spec: dict[str, Any], where: str = "network") -> HMM2:
+    return model_from_spec(spec, where)
 
 
 # ----------------------------------------------------------------------------------------
@@ -206,9 +172,9 @@ class Recogniser:
                 "segment_pairs": None if self.segment_pairs is None else self.segment_pairs.clone()}
 
     def save(self, path: str) -> str:
-        """Write the checkpoint atomically (temp file + os.replace)."""
-        _atomic_save(self.state(), str(path))
-        return str(path)
+        """Write the checkpoint (tensors + plain data, loads with ``torch.load(weights_only=True)``)
+        atomically (temp file + os.replace)."""
+        return save_checkpoint(self.state(), str(path))
 
     @classmethod
     def from_state(cls, st: dict[str, Any], source: str = "<state>") -> "Recogniser":
@@ -219,26 +185,29 @@ class Recogniser:
                              f"this code reads version {CHECKPOINT_VERSION}")
         try:
             pipe = FeaturePipeline.from_state_dict(st["pipeline"]["state_dict"])
-            net = network_from_spec(st["network"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{source}: malformed recogniser checkpoint: pipeline "
+                                  f"({type(e).__name__}: {e})") from e
+        net = network_from_spec(st.get("network"), f"{source}: network")
+        try:
             dp = st.get("decode_params")
             if dp is not None:
                 dp = HMM2Params(*[dp[k] for k in _PARAM_KEYS], net.structure)
             return cls(pipe, net, st["state_labels"], st["label_names"], st["sensors"],
                        st.get("frame_period"), st.get("frame_spacing"), st.get("track"), st.get("meta", {}),
                        dp, st.get("segment_pairs"))
-        except (KeyError, RuntimeError, TypeError) as e:
-            raise ValueError(f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})") from e
+        except KeyError as e:
+            raise CheckpointError(f"{source}: malformed recogniser checkpoint (no {e.args[0]!r})") from None
+        except (RuntimeError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{source}: {e}" if isinstance(e, ValueError) else
+                                  f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})") from e
 
     @classmethod
     def load(cls, path: str) -> "Recogniser":
+        """Read a checkpoint of :meth:`save` (``weights_only=True``); every failure is a
+        ``ValueError`` naming the file."""
         path = str(path)
-        if not os.path.isfile(path):
-            raise ValueError(f"checkpoint: no file {path!r}")
-        try:
-            st = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001 - any unpickling failure is a corrupt file
-            raise ValueError(f"{path}: cannot read the checkpoint ({type(e).__name__}: {e})") from e
-        return cls.from_state(st, path)
+        return cls.from_state(load_checkpoint(path, "recogniser checkpoint"), path)
 
 
 def as_recogniser(obj: Any) -> Recogniser:
@@ -434,7 +403,7 @@ def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: in
 # ----------------------------------------------------------------------------------------
 # the recognition package's networks and checkpoints (hmm2torch.recognition)
 
-RECOGNITION_KEYS = ("models", "pipelines", "grammars")
+RECOGNITION_KEYS = ("models", "pipelines", "grammars")   # hmm2torch.recognition.checkpoint
 
 
 def flatten_emission(emission) -> GaussianMixture:
@@ -478,10 +447,6 @@ def from_network(network, pipeline: FeaturePipeline, track: str | None = None, s
                       HMM2Params(*network.decode_params[:5], model.structure), network.entry_pair.cpu())
 
 
-def is_recognition_checkpoint(obj: Any) -> bool:
-    return isinstance(obj, dict) and all(k in obj for k in RECOGNITION_KEYS)
-
-
 def _corpus_info(corpus) -> dict[str, Any]:
     if corpus is None:
         return {}
@@ -502,6 +467,8 @@ def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None
     from ..recognition.network import compile_network
     if not is_recognition_checkpoint(ck):
         raise ValueError(f"{source}: not a recognition checkpoint (needs keys {list(RECOGNITION_KEYS)})")
+    if not all(isinstance(m, HMM2) for ms in ck["models"].values() for m in ms.values()):
+        ck = rebuild_recognition_state(ck, source)        # the plain file content
     tracks = list(ck["models"])
     if track is not None and track not in tracks:
         raise ValueError(f"{source}: no track {track!r} (tracks: {tracks})")
@@ -534,16 +501,12 @@ def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None
 
 
 def _read(path: str) -> Any:
-    path = str(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"checkpoint: no file {path!r}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 - the recognition checkpoint pickles HMM2 / Grammar objects
-        try:
-            return torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:  # noqa: BLE001
-            raise ValueError(f"{path}: cannot read the checkpoint ({type(e).__name__}: {e})") from e
+    """A checkpoint file's content, read safely (``weights_only=True``); recognition checkpoints
+    with their models and grammars rebuilt."""
+    st = load_checkpoint(str(path), "checkpoint")
+    if is_recognition_checkpoint(st):
+        return rebuild_recognition_state(st, str(path))
+    return st
 
 
 def load_tracks(path: str, corpus=None) -> dict[str, Recogniser]:
@@ -559,7 +522,7 @@ def load_tracks(path: str, corpus=None) -> dict[str, Recogniser]:
 def load_any_checkpoint(path: str, track: str | None = None, corpus=None) -> Recogniser:
     """A recogniser from a checkpoint file: this package's format, a recognition checkpoint of
     ``scripts/recognize.py`` (``track`` picks the track; required when it has several), or any
-    torch-saved object / dict that :func:`as_recogniser` understands."""
+    plain dict that :func:`as_recogniser` understands."""
     path = str(path)
     st = _read(path)
     if isinstance(st, dict) and st.get("format") == CHECKPOINT_FORMAT:

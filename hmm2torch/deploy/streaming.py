@@ -426,8 +426,13 @@ class Detector:
 
     @classmethod
     def from_recogniser(cls, recogniser, max_lag: int = 100) -> "Detector":
-        from .bridge import as_recogniser
-        return cls(as_recogniser(recogniser).decoder(max_lag=max_lag))
+        """A detector on ``recogniser.decoder(max_lag)`` (a ``hmm2torch.deploy.Recogniser``; use
+        ``hmm2torch.deploy.as_recogniser`` first for a checkpoint path or another recogniser)."""
+        make = getattr(recogniser, "decoder", None)
+        if not callable(make):
+            raise ValueError(f"recogniser: {type(recogniser).__name__} has no decoder(max_lag) method "
+                             "(pass hmm2torch.deploy.as_recogniser(...))")
+        return cls(make(max_lag=max_lag))
 
     @property
     def label_names(self) -> list[str]:

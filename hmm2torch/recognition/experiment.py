@@ -16,11 +16,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..checkpoint import load_checkpoint, model_from_spec, model_spec, save_checkpoint
 from ..corpora import Corpus, SegmentDataset, pad_collate, read_corpus
+from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
 from ..training.em import fit_many
 from .decode import recognize
 from .embedded import embedded_fit, label_sequence
+from .checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
@@ -145,20 +148,28 @@ def _key(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
-def _cache_load(path: Path):
+def _cache_load(path: Path, rebuild):
+    """A cached object (``rebuild`` of the safe checkpoint at ``path``), None when absent or unreadable."""
     if path.exists():
         try:
-            return torch.load(path, weights_only=False)
-        except Exception as exc:  # noqa: BLE001
+            return rebuild(load_checkpoint(path, "cache file"))
+        except (ValueError, KeyError, TypeError) as exc:
             log.warning("cache %s unreadable (%s): recomputing", path, exc)
     return None
 
 
 def _cache_save(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    save_checkpoint(obj, path)      # plain tensors + data, atomic
+
+
+def _models_state(models, grammar, fits, embedded) -> dict:
+    return {"models": {k: model_spec(m) for k, m in models.items()}, "grammar": grammar_spec(grammar),
+            "fits": plain_json(fits), "embedded": plain_json(embedded)}
+
+
+def _models_from_state(st: dict) -> dict:
+    return {"models": {k: model_from_spec(s, f"cached model {k!r}") for k, s in st["models"].items()},
+            "grammar": grammar_from_spec(st["grammar"]), "fits": st["fits"], "embedded": st["embedded"]}
 
 
 def build_pipeline(node, corpus: Corpus):
@@ -241,12 +252,12 @@ def run(cfg) -> ExperimentResult:
                        "corpus": None if _get(cfg, "corpus_path") else _plain(_get(cfg, "corpus"))})
     cache_hits = {}
     t0 = time.perf_counter()
-    corpus = _cache_load(cache_dir / f"corpus_{corpus_key}.pt") if cache_dir else None
+    corpus = _cache_load(cache_dir / f"corpus_{corpus_key}.pt", corpus_from_state) if cache_dir else None
     cache_hits["corpus"] = corpus is not None
     if corpus is None:
         corpus = load_corpus(cfg)
         if cache_dir:
-            _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus)
+            _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus_state(corpus))
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
@@ -281,7 +292,7 @@ def run(cfg) -> ExperimentResult:
             "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)), "seed": int(_get(cfg, "seed", 0)),
             "min_segment_length": min_len})
         cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
-        cached = _cache_load(cpath) if cpath else None
+        cached = _cache_load(cpath, _models_from_state) if cpath else None
         cache_hits[f"models/{track}"] = cached is not None
         if cached is not None:
             models, g, fits[track] = cached["models"], cached["grammar"], cached["fits"]
@@ -306,7 +317,7 @@ def run(cfg) -> ExperimentResult:
                                           variance_floor=float(em.get("variance_floor", 0.01))).log_likelihoods
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
-                _cache_save(cpath, {"models": models, "grammar": g, "fits": fits[track], "embedded": emb.get(track)})
+                _cache_save(cpath, _models_state(models, g, fits[track], emb.get(track)))
         net = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
         if device != "cpu":
             net.to(device)
@@ -363,14 +374,10 @@ def run(cfg) -> ExperimentResult:
         json.dump(summary, f, indent=1, default=str)
     _tensorboard(out_dir, name, table, short, text, summary, sweep_rows)
     ckpt = os.path.join(out_dir, "checkpoint.pt")
-    _cache_save(Path(ckpt), {  # atomic: a temporary file, then os.replace
-        "format": "hmm2torch.recognition/1",
-        "models": {t: {k: m for k, m in ms.items()} for t, ms in all_models.items()},
-        "pipelines": {t: feats_by_track[t][0].state_dict() for t in tracks},
-        "grammars": {t: networks[t].grammar for t in tracks},
-        "sensors": [dataclasses.asdict(s) for s in corpus.sensors],
-        "frame_period": corpus.frame_period,
-        "config": _plain(cfg), "summary": summary})
+    save_recognition_checkpoint(  # plain tensors + config (weights_only=True), written atomically
+        ckpt, models=all_models, pipelines={t: feats_by_track[t][0].state_dict() for t in tracks},
+        grammars={t: networks[t].grammar for t in tracks}, sensors=[dataclasses.asdict(s) for s in corpus.sensors],
+        frame_period=corpus.frame_period, config=_plain(cfg), summary=summary)
     print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")

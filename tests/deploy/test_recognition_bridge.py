@@ -15,6 +15,7 @@ from omegaconf import OmegaConf, open_dict
 from hmm2torch.deploy import Detector, export, load_detector, load_torchscript
 from hmm2torch.deploy.bridge import Recogniser, load_any_checkpoint, load_tracks, recognition_tracks
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
+from hmm2torch.recognition.checkpoint import load_recognition_checkpoint
 
 CONF = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
 
@@ -86,7 +87,7 @@ def test_same_label_twice_is_two_segments(indoor):
     """A network entering a second node of the same model: recognition cuts a segment there
     (node entry, same label); so must the artefact (offline and streaming)."""
     ckpt, corpus, _ = indoor
-    ck = torch.load(ckpt, map_location="cpu", weights_only=False)
+    ck = load_recognition_checkpoint(ckpt)
     models = ck["models"]["left"]
     net = compile_network(parse_grammar("corridor corridor", models=list(models)), models)
     ref_rec = recognition_tracks(ck, ckpt, "left")["left"]
