@@ -35,6 +35,7 @@ from .model import HMM2
 from .topology import Topology
 
 __all__ = ["CheckpointError", "LegacyCheckpointError", "EMISSION_KINDS", "check_plain", "check_state_dict",
+           "check_training_checkpoint", "checkpoint_source",
            "emission_from_spec", "emission_spec", "load_checkpoint", "model_from_spec", "model_spec",
            "register_emission", "save_checkpoint", "CONVERT_HINT"]
 
@@ -268,3 +269,26 @@ def model_from_spec(spec: Mapping[str, Any], where: str = "model") -> HMM2:
     check_state_dict(state, model.state_dict(), where)
     model.load_state_dict(state)
     return model
+
+
+# ----------------------------------------------------------------------------------------
+# Lightning training checkpoints
+
+
+def check_training_checkpoint(path: str | os.PathLike, module: torch.nn.Module) -> dict[str, Any]:
+    """Read a Lightning ``.ckpt`` safely (``weights_only=True``) and check that its
+    ``state_dict`` fits ``module`` (same parameter names and shapes); returns the checkpoint.
+    Every failure is a ``ValueError`` naming the file (and the parameter)."""
+    path = str(path)
+    ck = load_checkpoint(path, "training checkpoint")
+    if not isinstance(ck, dict) or not isinstance(ck.get("state_dict"), Mapping):
+        raise CheckpointError(f"{path}: not a Lightning training checkpoint (no 'state_dict')")
+    check_state_dict(ck["state_dict"], module.state_dict(), path)
+    return ck
+
+
+def checkpoint_source(module: Any) -> str:
+    """The checkpoint path a Lightning module is being restored from (for error messages)."""
+    trainer = getattr(module, "_trainer", None)
+    path = getattr(trainer, "ckpt_path", None) if trainer is not None else None
+    return str(path) if path else "training checkpoint"

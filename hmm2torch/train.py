@@ -46,7 +46,11 @@ def train(cfg) -> dict[str, Any]:
     module = instantiate(cfg.training)(models=models, names=names)
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
     trainer = instantiate(cfg.trainer, logger=logger, callbacks=[DurationFigures()])
-    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    ckpt_path = cfg.get("ckpt_path")
+    if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
+        from .checkpoint import check_training_checkpoint
+        check_training_checkpoint(ckpt_path, module)    # a ValueError naming the file, before fitting
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics: dict[str, Any] = {k: float(v) for k, v in trainer.callback_metrics.items()
                                if torch.is_tensor(v) and v.numel() == 1}
     metrics.update(module.final_metrics())

@@ -297,6 +297,10 @@ def parse_grammar(text: str, models: Sequence[str] | None = None) -> Grammar:
     Raises :class:`GrammarError` (a ``ValueError``) with the position and the reason."""
     if not isinstance(text, str):
         raise ValueError(f"text: expected a string, got {type(text).__name__}")
+    if models is not None:
+        if isinstance(models, (str, bytes)) or not all(isinstance(m, str) for m in models):
+            raise ValueError(f"models: expected a list of model names (strings), got {models!r}")
+        models = list(models)
     return _build(_Parser(text).parse(), text, models)
 
 

@@ -24,6 +24,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from torch import nn
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
+from ..checkpoint import check_state_dict, checkpoint_source
 from .em import EMConfig, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
 from .robust import NonFiniteError
 
@@ -256,6 +257,7 @@ class EMModule(L.LightningModule):
         checkpoint["em_history"] = self.history
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
         self.history = checkpoint.get("em_history", self.history)
 
     def final_metrics(self) -> dict[str, float]:
@@ -340,6 +342,9 @@ class GradientModule(L.LightningModule):
     def on_train_epoch_end(self) -> None:
         m = self.trainer.callback_metrics
         self.history.append({k: float(v) for k, v in m.items()})
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
 
     def final_metrics(self) -> dict[str, float]:
         return {f"final/{k}": v for k, v in (self.history[-1] if self.history else {}).items()}
