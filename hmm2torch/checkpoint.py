@@ -177,10 +177,10 @@ def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "")
 
 
-def _dtype(name: Any, where: str) -> torch.dtype:
+def _dtype(name: Any) -> torch.dtype:
     dt = getattr(torch, str(name), None) if isinstance(name, str) else None
     if not isinstance(dt, torch.dtype):
-        raise ValueError(f"{where}: unknown dtype {name!r}")
+        raise ValueError(f"unknown dtype {name!r}")
     return dt
 
 
@@ -191,7 +191,7 @@ def _gm_spec(em: GaussianMixture) -> dict:
 
 def _gm_build(spec: dict) -> GaussianMixture:
     return GaussianMixture(int(spec["n_states"]), int(spec["n_components"]), int(spec["n_features"]),
-                           str(spec["covariance_type"]), dtype=_dtype(spec["dtype"], "emission"))
+                           str(spec["covariance_type"]), dtype=_dtype(spec["dtype"]))
 
 
 EMISSION_KINDS: dict[str, EmissionKind] = {"gaussian_mixture": EmissionKind(GaussianMixture, _gm_spec, _gm_build)}
@@ -224,6 +224,8 @@ def emission_from_spec(spec: Mapping[str, Any], where: str = "emission") -> Emis
         return entry.build(dict(spec))
     except KeyError as e:
         raise ValueError(f"{where}: the {spec['kind']} description lacks {e.args[0]!r}") from None
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 # ----------------------------------------------------------------------------------------

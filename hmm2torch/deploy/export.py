@@ -225,7 +225,32 @@ def _check_meta(meta: Any, source: str) -> dict[str, Any]:
     for key in ("sensor_names", "n_inputs", "label_names"):
         if key not in meta:
             raise ValueError(f"{source}: metadata lacks {key!r}")
+    for key in ("sensor_names", "label_names"):
+        v = meta[key]
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ValueError(f"{source}: metadata {key!r} must be a list of strings")
+    n = meta["n_inputs"]
+    if isinstance(n, bool) or not isinstance(n, int) or n != len(meta["sensor_names"]):
+        raise ValueError(f"{source}: metadata 'n_inputs' must be the number of sensors "
+                         f"({len(meta['sensor_names'])}), got {n!r}")
     return meta
+
+
+def _file_entry(meta: dict, kind: str, source: str) -> dict[str, str] | None:
+    """The ``files[kind]`` entry of the metadata (``{"path": file name beside it, "sha256": hex}``),
+    None when absent; a ``ValueError`` naming ``source`` when it is malformed."""
+    files = meta.get("files", {})
+    if not isinstance(files, dict):
+        raise ValueError(f"{source}: metadata 'files' must be an object, got {type(files).__name__}")
+    f = files.get(kind)
+    if f is None:
+        return None
+    if not isinstance(f, dict) or not isinstance(f.get("path"), str) or not isinstance(f.get("sha256"), str):
+        raise ValueError(f"{source}: metadata files[{kind!r}] must be an object with string 'path' and 'sha256'")
+    name = f["path"]
+    if not name or os.path.isabs(name) or os.path.normpath(name).startswith("..") or "/" in name or "\\" in name:
+        raise ValueError(f"{source}: metadata files[{kind!r}] path {name!r} is not a file name beside the metadata")
+    return f
 
 
 def _check_sensors(meta: dict, source: str, sensors: Sequence[str] | None, n_inputs: int | None) -> None:
@@ -259,12 +284,12 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
     path = str(path)
     if path.endswith(".json"):
         meta = read_metadata(path)
-        f = meta.get("files", {}).get("torchscript")
+        f = _file_entry(meta, "torchscript", path)
         if not f:
             raise ValueError(f"{path}: the metadata names no TorchScript file")
         pt = os.path.join(os.path.dirname(os.path.abspath(path)), f["path"])
         _check_sensors(meta, path, sensors, n_inputs)
-        return load_torchscript(pt, sensors, n_inputs, expect_sha256=f.get("sha256"))
+        return load_torchscript(pt, sensors, n_inputs, expect_sha256=f["sha256"])
     if not os.path.isfile(path):
         raise ValueError(f"artefact: no file {path!r}")
     if expect_sha256 is not None and sha256(path) != expect_sha256:
@@ -304,7 +329,7 @@ class OnnxDetector:
         except ImportError as e:  # pragma: no cover - optional extra
             raise ValueError("runtime: onnxruntime is not installed (pip install hmm2torch[deploy])") from e
         meta = read_metadata(metadata_path)
-        f = meta.get("files", {}).get("onnx")
+        f = _file_entry(meta, "onnx", str(metadata_path))
         if not f or "onnx" not in meta:
             raise ValueError(f"{metadata_path}: the metadata names no ONNX file (export with onnx.window)")
         _check_sensors(meta, metadata_path, sensors, n_inputs)
@@ -320,19 +345,26 @@ class OnnxDetector:
             self.session = ort.InferenceSession(path, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{path}: onnxruntime cannot load it ({type(e).__name__}: {e})") from e
-        o = meta["onnx"]
         self.meta = meta
-        self.window = int(o["window"])
-        self.label_names = list(meta["label_names"])
-        self.pair_label = np.asarray(o["pair_label"], dtype=np.int64)
-        self.pair_start = np.zeros(self.pair_label.shape[0], dtype=bool)
-        self.pair_start[np.asarray(o.get("pair_start", []), dtype=np.int64)] = True
-        self.end_w = np.asarray([NEG_INF if v is None else v for v in o["end_weights"]], dtype=np.float64)
-        self.n_pairs = self.pair_label.shape[0]
-        self.start_pair = int(o["start_pair"])
-        self.context_rows = int(meta["streaming"]["context_rows"])
-        self.n_inputs = int(meta["n_inputs"])
-        self.max_lag = int(max_lag if max_lag is not None else meta["streaming"]["max_lag"])
+        try:
+            o = meta["onnx"]
+            self.window = int(o["window"])
+            self.label_names = list(meta["label_names"])
+            self.pair_label = np.asarray(o["pair_label"], dtype=np.int64).reshape(-1)
+            self.pair_start = np.zeros(self.pair_label.shape[0], dtype=bool)
+            self.pair_start[np.asarray(o.get("pair_start", []), dtype=np.int64)] = True
+            self.end_w = np.asarray([NEG_INF if v is None else v for v in o["end_weights"]], dtype=np.float64)
+            self.n_pairs = self.pair_label.shape[0]
+            self.start_pair = int(o["start_pair"])
+            self.context_rows = int(meta["streaming"]["context_rows"])
+            self.n_inputs = int(meta["n_inputs"])
+            self.max_lag = int(max_lag if max_lag is not None else meta["streaming"]["max_lag"])
+        except KeyError as e:
+            raise ValueError(f"{metadata_path}: metadata lacks {e.args[0]!r} (re-export it)") from None
+        except (TypeError, ValueError, IndexError, AttributeError) as e:
+            raise ValueError(f"{metadata_path}: malformed ONNX tables in the metadata ({e})") from None
+        if self.end_w.shape != (self.n_pairs,) or not 0 <= self.start_pair < self.n_pairs:
+            raise ValueError(f"{metadata_path}: malformed ONNX tables in the metadata (sizes disagree)")
         self.last_score = NEG_INF
         if self.max_lag < 1:
             raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
