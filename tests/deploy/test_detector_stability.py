@@ -1,0 +1,71 @@
+"""Long runs through the TorchScript detector keep bounded buffers (a small version of
+scripts/bench_detector_stability.py: buffer sizes and event bookkeeping, no timing)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from helpers import make_recogniser, sample_frames
+from hmm2torch.deploy import Detector, export, load_detector
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Per-frame pushes are tiny ops: with several intra-op threads on a loaded machine each one
+    waits for the pool (the scripts and the benchmark use one thread too)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def artefact(tmp_path_factory):
+    rec = make_recogniser("diag", m=1, dtype=torch.float32, seed=31)
+    out = tmp_path_factory.mktemp("stab")
+    return rec, export(rec, str(out), "det", max_lag=12, onnx_window=None)
+
+
+def _long_run(det, frames, n):
+    """Push ``n`` frames (cycling over ``frames``) one by one; track the decoder's buffers."""
+    mod = det.decoder
+    widths, events = [], []
+    shapes = {(tuple(mod.chart.shape), tuple(mod.context.shape))}
+    for t in range(n):
+        events += det.push(frames[t % frames.shape[0]])
+        widths.append(int(mod.anc.shape[1]))
+        shapes.add((tuple(mod.chart.shape), tuple(mod.context.shape)))
+        assert mod.n_frames() == t + 1
+        assert mod.n_committed() + mod.anc.shape[1] == t + 1      # every frame committed or undecided
+    return widths, events, shapes
+
+
+@pytest.mark.parametrize("kind", ["replay", "shuffled"])
+def test_twenty_thousand_frames_keep_bounded_buffers(artefact, kind):
+    rec, paths = artefact
+    det = load_detector(paths["torchscript"])
+    mod = det.decoder
+    frames = sample_frames(rec, 997, seed=32)
+    if kind == "shuffled":      # frames in random order: labels change often, paths merge late
+        frames = frames[torch.randperm(997, generator=torch.Generator().manual_seed(33))]
+    n = 20_000
+    widths, events, shapes = _long_run(det, frames, n)
+    assert max(widths) <= mod.max_lag == 12
+    assert len(shapes) == 1                                       # chart and context never grow
+    events += det.flush()
+    assert events[0].start == 0 and events[-1].end == n
+    assert all(a.end == b.start for a, b in zip(events[:-1], events[1:]))   # covering, in order
+    assert all(1 <= e.latency <= mod.max_lag + 1 for e in events[:-1])
+    assert len(events) > 100 and mod.forced_commits() > 0      # the fixed-lag fallback was exercised
+    # after the flush the decoder is empty again
+    assert mod.n_frames() == 0 and mod.anc.shape[1] == 0
+
+
+def test_long_run_equals_eager_decoder(artefact):
+    """The scripted decoder's bookkeeping over a long run equals the eager one's."""
+    rec, paths = artefact
+    frames = sample_frames(rec, 500, seed=34)
+    x = frames.repeat(8, 1)
+    scripted = load_detector(paths["torchscript"]).run(x)
+    eager = Detector(rec.decoder(max_lag=12)).run(x)
+    assert scripted == eager
