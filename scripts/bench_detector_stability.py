@@ -2,7 +2,8 @@
 """Long-run stability of the online detector: push 1,000,000 frames one at a time through the
 TorchScript artefact of a small trained recogniser and report peak RSS at 10^4, 10^5, 10^6
 frames (memory must stay flat), the largest undecided window the decoder held, and the per-frame
-latency of ``push`` (p50 / p99 / max per decade).
+latency of ``push`` (wall-clock p50 / p99 / p99.9 per decade, and the same in this thread's CPU
+time, which leaves out the time the process waited for a core).
 
 The recogniser is trained by ``hmm2torch.deploy.train_recogniser`` (one left-right HMM2 per
 label of the indoor simulator's ``left`` track, bigram grammar) on a few simulated passes, then
@@ -62,8 +63,10 @@ def frames_source(kind: str, corpus, n_inputs: int, seed: int) -> torch.Tensor:
 
 def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: int = 1000) -> dict:
     """Push ``n_frames`` frames (cycling over ``src``); latency of every push, RSS at the marks."""
-    lat = np.empty(n_frames, dtype=np.float64)
+    lat = np.empty(n_frames, dtype=np.float64)         # wall-clock ns per push
+    cpu = np.empty(n_frames, dtype=np.float64)         # this thread's CPU ns per push (no waiting)
     lat.fill(0.0)                                      # pages touched before the first RSS reading
+    cpu.fill(0.0)
     rows = [src[i] for i in range(src.shape[0])]       # views, made once
     n_src = len(rows)
     module = det.decoder
@@ -75,13 +78,15 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
     det.flush()
     det.reset()
     rss0_peak, rss0 = peak_rss_mib(), current_rss_mib()
-    perf = time.perf_counter_ns
+    perf, thread = time.perf_counter_ns, time.thread_time_ns
     k = 0
     start = time.perf_counter()
     for t in range(n_frames):
+        c0 = thread()
         t0 = perf()
         ev = det.push(rows[t % n_src])
         lat[t] = perf() - t0
+        cpu[t] = thread() - c0
         events += len(ev)
         if t % sample_every == 0:
             max_window = max(max_window, int(module.anc.shape[1]))
@@ -91,16 +96,17 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
                            "rss_mib": round(current_rss_mib(), 1), "events": events,
                            "forced_commits": int(module.forced_commits()), "max_undecided_frames": max_window,
                            "undecided_now": int(module.anc.shape[1]),
-                           "latency_us": {"p50": round(float(np.percentile(seg, 50)) / 1e3, 1),
-                                          "p99": round(float(np.percentile(seg, 99)) / 1e3, 1),
-                                          "max": round(float(seg.max()) / 1e3, 1)},
+                           "latency_us": {**_percentiles(seg), "max": round(float(seg.max()) / 1e3, 1)},
+                           "cpu_us": _percentiles(cpu[t_mark:t + 1]),
                            "elapsed_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(report[-1]), flush=True)
             t_mark = t + 1
             k += 1
     tail = det.flush()
     return {"baseline": {"peak_rss_mib": round(rss0_peak, 1), "rss_mib": round(rss0, 1)}, "marks": report,
-            "latency_us_all": _percentiles(lat), "events": events + len(tail),
+            "latency_us_all": _percentiles(lat), "cpu_us_all": _percentiles(cpu),
+            "stalls_over_1ms_per_s": round(float((lat > 1e6).sum() / (lat.sum() / 1e9)), 1),
+            "events": events + len(tail),
             "reference_busy_loop_us": reference_loop(float(np.percentile(lat, 50)), min(n_frames, 100_000))}
 
 
@@ -111,8 +117,10 @@ def _percentiles(ns: np.ndarray) -> dict:
 
 def reference_loop(target_ns: float, n: int) -> dict:
     """Same-run control for the latency tail: a pure-Python busy loop calibrated to the detector's
-    median push time, timed ``n`` times like the pushes. Its p99 is the scheduling noise of the
-    machine (other processes preempting this one), which no detector change can remove."""
+    median push time, timed ``n`` times like the pushes. On a loaded machine this process is
+    preempted once per scheduler time slice wherever it is; the stalls over 1 ms per second of
+    execution then match the detector's (and the detector's CPU-time percentiles, which exclude
+    the waiting, stay close to its median)."""
     perf = time.perf_counter_ns
     reps = 1000
     t0 = perf()
@@ -128,7 +136,8 @@ def reference_loop(target_ns: float, n: int) -> dict:
         for i in range(reps):
             s += i
         out[t] = perf() - t0
-    return {"iterations": n, **_percentiles(out)}
+    return {"iterations": n, **_percentiles(out),
+            "stalls_over_1ms_per_s": round(float((out > 1e6).sum() / (out.sum() / 1e9)), 1)}
 
 
 def main() -> None:
@@ -159,8 +168,8 @@ def main() -> None:
     print(json.dumps(info), flush=True)
     res = run(det, src, args.frames, [int(m) for m in args.marks.split(",")])
     res = {**info, **res, "load_avg_after": os.getloadavg()}
-    print(json.dumps({k: res[k] for k in ("baseline", "latency_us_all", "reference_busy_loop_us", "events")}),
-          flush=True)
+    print(json.dumps({k: res[k] for k in ("baseline", "latency_us_all", "cpu_us_all", "stalls_over_1ms_per_s",
+                                          "reference_busy_loop_us", "events")}), flush=True)
     m = res["marks"]
     if len(m) >= 2:
         growth = m[-1]["peak_rss_mib"] - m[0]["peak_rss_mib"]

@@ -21,9 +21,9 @@ from ..corpora import Corpus, SegmentDataset, pad_collate, read_corpus
 from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
 from ..training.em import fit_many
+from .checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from .decode import recognize
 from .embedded import embedded_fit, label_sequence
-from .checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
