@@ -1,9 +1,14 @@
-# Main training config (lightning-hydra-template layout).
+# Root config of scripts/train.py (Lightning + Hydra). Every key is typed: the schemas in
+# hmm2torch/train.py (register_configs) carry the defaults of each group option, taken from the
+# signature of what it builds; an unknown key fails naming it.
 #   python scripts/train.py                                   # default run
 #   python scripts/train.py model.n_states=4 trainer.max_epochs=30
 #   python scripts/train.py -m model.n_states=3,5 emission.n_components=1,2   # sweep
-#   python scripts/train.py experiment=sweep                  # the same via an experiment
+#   python scripts/train.py train_experiment=sweep            # the same via an experiment
+#   python scripts/train.py ckpt_path=outputs/train/runs/<run>/checkpoints/iter002.ckpt  # resume
+#   python scripts/train.py --help                            # groups and every option
 defaults:
+  - train_schema
   - _self_
   - data: simulated
   - model: left_right
@@ -11,18 +16,8 @@ defaults:
   - training: em
   - trainer: cpu
   - logger: tensorboard
+  - callbacks: default
   - hydra: default
-  # experiment configs override any of the above (set with `experiment=NAME`)
-  - experiment: null
-
-task_name: train
-seed: 0
-# resume from a Lightning checkpoint (path) ; null = fresh run
-ckpt_path: null
-# save the trained models' parameters (torch.save of state dicts) next to the checkpoints
-save_models: true
-
-paths:
-  root_dir: ${oc.env:PROJECT_ROOT,.}
-  log_dir: ${paths.root_dir}/outputs
-  output_dir: ${hydra:runtime.output_dir}
+  # training experiments override any of the above (train_experiment=NAME, conf/train_experiment/)
+  - train_experiment: null
+  - override hydra/help: train

@@ -1,39 +1,228 @@
-"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config in ``conf/``).
+"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config ``conf/train.yaml``).
 
 Builds the data module, one HMM2 per class, the training module (EM or gradient), the
-logger and the Trainer from the config nodes (each a ``_target_`` into ``hmm2torch.*``), fits,
-writes TensorBoard logs, checkpoints and ``models.pt`` under ``paths.output_dir`` and returns the
-final metrics.
+logger, the callbacks and the Trainer from the config nodes (each a ``_target_`` into
+``hmm2torch.*``), fits, writes TensorBoard logs (step = EM iteration), checkpoints and
+``models.pt`` under ``paths.output_dir`` and returns the final metrics.
+
+The config is typed: :func:`register_configs` stores a schema for the root and for every
+config group option in Hydra's ConfigStore, generated from the signature of the callable it
+builds (so each default lives in that signature, or in ``EMConfig`` for EM), and an unknown or
+misplaced key fails at composition, naming the key.
 """
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import logging
 import os
-from typing import Any
-
-import torch
+import types
+import typing
+from typing import Any, Callable, Optional, Sequence
 
 log = logging.getLogger("hmm2torch.train")
+
+# the config groups of the train root (conf/<group>/), in the order --help lists them
+TRAIN_GROUPS = ("data", "model", "emission", "training", "trainer", "logger", "callbacks",
+                "train_experiment", "hydra/launcher")
 
 HPARAM_KEYS = ("model.n_states", "model.topology", "model.end", "emission.n_components",
                "emission.covariance_type", "training.algorithm", "training.normalization",
                "training.variance_floor", "training.objective", "trainer.max_epochs",
                "data.n_train", "seed")
 
+_SIMPLE = (int, float, str, bool)
+
+
+# ------------------------------------------------------------------------------ schemas
+
+def _field_type(hint) -> Any:
+    """The annotation OmegaConf can check (int, float, str, bool, Optional of one), else Any."""
+    if hint in _SIMPLE:
+        return hint
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(hint)) == 2 and args[0] in _SIMPLE:
+            return Optional[args[0]]
+    return Any
+
+
+def target_schema(target: Callable, provided: Sequence[str] = (), partial: bool = False,
+                  defaults: dict[str, Any] | None = None) -> type:
+    """A dataclass for the config node that builds ``target``: ``_target_`` (``_partial_``) and
+    one field per keyword argument of ``target`` with its default (``MISSING`` without one);
+    arguments in ``provided`` are passed by the job, ``defaults`` overrides a few defaults."""
+    from omegaconf import MISSING
+
+    fn = target.__init__ if inspect.isclass(target) else target
+    hints = typing.get_type_hints(fn)
+    fields: list = [("_target_", str,
+                     dataclasses.field(default=f"{target.__module__}.{target.__qualname__}"))]
+    if partial:
+        fields.append(("_partial_", bool, dataclasses.field(default=True)))
+    for p in inspect.signature(target).parameters.values():
+        if p.name in provided or p.name == "self" or \
+                p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        default = (defaults or {}).get(p.name, MISSING if p.default is p.empty else p.default)
+        typ = _field_type(hints.get(p.name, Any))
+        if default is not MISSING and default is not None and not isinstance(default, _SIMPLE):
+            typ, default = Any, str(default)   # e.g. a torch.dtype: its name
+        fields.append((p.name, typ, dataclasses.field(default=default)))
+    return dataclasses.make_dataclass(f"{target.__qualname__}Conf", fields)
+
+
+@dataclasses.dataclass
+class PathsConf:
+    root_dir: str = "${oc.env:PROJECT_ROOT,.}"
+    log_dir: str = "${paths.root_dir}/outputs"
+    output_dir: str = "${hydra:runtime.output_dir}"
+
+
+@dataclasses.dataclass
+class TrainConf:
+    """The root of ``conf/train.yaml``: the job's own keys and one node per config group."""
+
+    task_name: str = "train"
+    seed: int = 0
+    ckpt_path: Optional[str] = None      # resume from this Lightning checkpoint
+    save_models: bool = True             # torch.save the trained models as models.pt
+    paths: PathsConf = dataclasses.field(default_factory=PathsConf)
+    data: Any = None
+    model: Any = None
+    emission: Any = None
+    training: Any = None
+    trainer: Any = None
+    logger: Any = None
+    callbacks: Any = None
+
+
+def _group_schemas() -> dict[str, dict[str, type]]:
+    """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
+    from .training import data, lightning, tb
+    from .training.build import build_emission, build_model
+
+    checkpoint = target_schema(lightning.build_checkpoint)
+    early = target_schema(lightning.build_early_stopping)
+    durations = target_schema(tb.DurationFigures)
+    callbacks = dataclasses.make_dataclass("CallbacksConf", [
+        ("checkpoint", Optional[checkpoint], dataclasses.field(default_factory=checkpoint)),
+        ("early_stopping", Optional[early], dataclasses.field(default=None)),
+        ("durations", Optional[durations], dataclasses.field(default_factory=durations))])
+    return {
+        "data": {"simulated": target_schema(data.SimulatedDataModule),
+                 "arrays": target_schema(data.NpzDataModule)},
+        "model": {"hmm2": target_schema(build_model, provided=("emission",), partial=True)},
+        "emission": {"gmm": target_schema(build_emission, provided=("n_states", "dim", "seed"),
+                                          partial=True)},
+        "training": {"em": target_schema(lightning.EMModule, provided=("models", "names"),
+                                         partial=True),
+                     "gradient": target_schema(lightning.GradientModule,
+                                               provided=("models", "names"), partial=True)},
+        "trainer": {"lightning": target_schema(
+            lightning.build_trainer,
+            provided=("logger", "callbacks", "checkpoint_dir", "every_n_epochs"))},
+        "logger": {"tensorboard": target_schema(tb.build_tensorboard_logger),
+                   "csv": target_schema(tb.build_csv_logger),
+                   "none": target_schema(tb.build_no_logger)},
+        "callbacks": {"callbacks": callbacks},
+    }
+
+
+def register_configs() -> None:
+    """Store the train root's schema (``train_schema``) and the group schemas
+    (``schema/<group>/<name>``) in Hydra's ConfigStore, and the ``train_groups`` resolver of
+    the train root's ``--help``."""
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConf)
+    for group, options in _group_schemas().items():
+        for name, node in options.items():
+            cs.store(group=f"schema/{group}", name=name, node=node)
+    if not OmegaConf.has_resolver("train_groups"):
+        OmegaConf.register_new_resolver("train_groups", _format_train_groups)
+
+
+def _format_train_groups() -> str:
+    """``group: option, option`` lines for the train root's config groups (its --help)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    loader = GlobalHydra.instance().config_loader()
+    return "\n".join(f"{g}: {', '.join(loader.get_group_options(g))}" for g in TRAIN_GROUPS)
+
+
+def _yaml_options(conf_dir: str, group: str) -> list[str]:
+    path = os.path.join(conf_dir, group)
+    return sorted(f[:-5] for f in os.listdir(path) if f.endswith(".yaml")) \
+        if os.path.isdir(path) else []
+
+
+def foreign_override_message(overrides: Sequence[str], conf_dir: str) -> str | None:
+    """A message refusing the first command-line override that selects a config group of
+    another entry point (``experiment=indoor``, ``corpus=rover``, ...), or None."""
+    own = {g.split("/")[0] for g in TRAIN_GROUPS}
+    foreign = {d for d in os.listdir(conf_dir)
+               if os.path.isdir(os.path.join(conf_dir, d)) and d not in own}
+    for arg in overrides:
+        if arg.startswith("-") or "=" not in arg:
+            continue
+        key = arg.split("=", 1)[0].lstrip("+~").split("@")[0]
+        group = key.split("/")[0].split(".")[0]
+        if group not in foreign:
+            continue
+        if group == "experiment":
+            return (f"scripts/train.py: '{arg}' selects a recognition experiment: "
+                    f"conf/experiment/ belongs to scripts/recognize.py. Training experiments "
+                    f"are train_experiment=NAME with NAME one of "
+                    f"{', '.join(_yaml_options(conf_dir, 'train_experiment'))}.")
+        return (f"scripts/train.py: '{arg}' sets '{group}', a config group of another entry "
+                f"point (conf/{group}/), not a training option; the training groups are "
+                f"{', '.join(TRAIN_GROUPS)} (scripts/train.py --help).")
+    return None
+
+
+# ------------------------------------------------------------------------------ the job
 
 def _select(cfg, key: str):
     from omegaconf import OmegaConf
     return OmegaConf.select(cfg, key, default=None)
 
 
+def use_one_log_handler() -> None:
+    """Let Lightning's records reach the console once: the ``lightning`` package adds its own
+    console handler at import although its records also propagate to the root logger's
+    handler (Hydra's job logging); drop its handlers when the root logger has one."""
+    if logging.getLogger().handlers:
+        for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+            lg = logging.getLogger(name)
+            for h in list(lg.handlers):
+                lg.removeHandler(h)
+            lg.propagate = True
+
+
+def check_root_keys(cfg) -> None:
+    """``ValueError`` naming a top-level key the train root does not know (``+key=...`` on the
+    command line, or a config of another entry point, adds keys the schema cannot refuse)."""
+    known = {f.name for f in dataclasses.fields(TrainConf)}
+    unknown = sorted(set(cfg.keys()) - known - {"hydra"})
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not an option of scripts/train.py (its top-level keys: "
+                         f"{', '.join(sorted(known))}; see scripts/train.py --help)")
+
+
 def train(cfg) -> dict[str, Any]:
     """Run one training job described by ``cfg``; returns the final metrics."""
     import lightning as L
+    import torch
     from hydra.utils import instantiate
 
     from .training.build import build_class_models
-    from .training.tb import DurationFigures, log_hparams
+    from .training.tb import log_hparams
 
+    check_root_keys(cfg)
+    use_one_log_handler()
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
     out_dir = str(cfg.paths.output_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -45,13 +234,13 @@ def train(cfg) -> dict[str, Any]:
     names = list(getattr(dm, "class_names", None) or [f"class{c}" for c in range(dm.n_classes)])
     module = instantiate(cfg.training)(models=models, names=names)
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
-    trainer = instantiate(cfg.trainer, logger=logger, callbacks=[DurationFigures()])
+    callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values()
+                 if node is not None]
+    trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
     trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
-    metrics: dict[str, Any] = {k: float(v) for k, v in trainer.callback_metrics.items()
-                               if torch.is_tensor(v) and v.numel() == 1}
-    metrics.update(module.final_metrics())
+    metrics = module.final_metrics()
     hparams = {k: _select(cfg, k) for k in HPARAM_KEYS if _select(cfg, k) is not None}
-    log_hparams(trainer, hparams, {k: v for k, v in metrics.items() if k.startswith("final/")})
+    log_hparams(trainer, hparams, metrics, step=int(trainer.global_step))
     if trainer.global_rank == 0 and cfg.get("save_models", True):
         from omegaconf import OmegaConf
         torch.save({"names": names,
@@ -61,6 +250,8 @@ def train(cfg) -> dict[str, Any]:
                    os.path.join(out_dir, "models.pt"))
     if logger is not None:
         logger.finalize("success")
-    log.info("final metrics: %s", {k: round(v, 4) for k, v in metrics.items()
-                                   if isinstance(v, float)})
+    if trainer.global_rank == 0:
+        log.info("final metrics: %s", {k: round(v, 4) for k, v in metrics.items()})
+        log.info("outputs in %s (checkpoints/, models.pt; tensorboard --logdir %s)",
+                 os.path.abspath(out_dir), os.path.abspath(out_dir))
     return metrics

@@ -1,4 +1,5 @@
-_target_: hmm2torch.training.build.build_emission
-_partial_: true
-n_components: 1
+# Gaussian-mixture emissions per state, spherical covariances.
+defaults:
+  - /schema/emission/gmm@_here_
+  - _self_
 covariance_type: spherical

@@ -1,3 +1,4 @@
-_target_: hmm2torch.training.tb.build_csv_logger
+defaults:
+  - /schema/logger/csv@_here_
+  - _self_
 save_dir: ${paths.output_dir}
-name: csv

@@ -1,1 +1,3 @@
-_target_: hmm2torch.training.tb.build_no_logger
+defaults:
+  - /schema/logger/none@_here_
+  - _self_

@@ -1,4 +1,5 @@
-_target_: hmm2torch.training.tb.build_tensorboard_logger
+# TensorBoard event files under <run>/tensorboard (step = EM iteration).
+defaults:
+  - /schema/logger/tensorboard@_here_
+  - _self_
 save_dir: ${paths.output_dir}
-name: tensorboard
-version: ""

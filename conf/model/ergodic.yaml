@@ -1,6 +1,6 @@
-_target_: hmm2torch.training.build.build_model
-_partial_: true
+# One ergodic HMM2 per class.
+defaults:
+  - /schema/model/hmm2@_here_
+  - _self_
 n_states: 3
 topology: ergodic
-skip: false
-end: free

@@ -1,7 +1,5 @@
 # One HMM2 per class; topology left-right (no skip), free ending.
-_target_: hmm2torch.training.build.build_model
-_partial_: true
+defaults:
+  - /schema/model/hmm2@_here_
+  - _self_
 n_states: 3
-topology: left_right
-skip: false
-end: free

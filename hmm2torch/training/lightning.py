@@ -5,12 +5,20 @@
   repeated, unlike Lightning's DistributedSampler, so EM statistics stay exact).
 * :class:`EMModule` - EM with manual optimisation: ``training_step`` accumulates sufficient
   statistics, ``on_train_epoch_end`` all-reduces them across processes and runs the M-step of
-  every class model; one epoch = one EM iteration. Checkpoints hold the parameters after the
-  M-step of their epoch, so a resumed run continues exactly.
+  every class model; one epoch = one EM iteration. Each M-step advances the trainer's step
+  counter (``trainer.global_step`` = EM iterations done), so ``ModelCheckpoint`` saves after
+  every iteration and the metrics reach the loggers at step = iteration. Checkpoints hold the
+  parameters after the M-step of their epoch, so a resumed run continues exactly.
 * :class:`GradientModule` - maximum-likelihood or MMI training of the unconstrained parameters
   with any torch optimizer (automatic optimisation).
 * :func:`build_trainer` - a ``lightning.Trainer`` with a checkpoint callback and a progress bar
-  that shows the EM iteration and log-likelihood.
+  that shows the EM iteration and log-likelihood; :func:`build_checkpoint` and
+  :func:`build_early_stopping` - the callbacks of the ``callbacks`` config group.
+
+Metric names (TensorBoard tags): ``train/loglik_per_frame``, ``train/loglik`` (totals),
+``train/loglik_per_frame/<class>``, ``train/loglik/<class>``, ``val/loglik_per_frame[/<class>]``,
+``em/<safeguard>/<class>`` (see :data:`EM_COUNTERS`); gradient training logs ``train/loss``,
+``train/loglik_per_frame`` and, for MMI, ``train/class_posterior``, ``train/accuracy``.
 """
 from __future__ import annotations
 
@@ -20,7 +28,7 @@ from typing import Sequence
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, TQDMProgressBar
 from torch import nn
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
@@ -130,15 +138,50 @@ def _model_dtype(model):
     return next(model.parameters()).dtype
 
 
+_EM_DEFAULTS = EMConfig()
+
+# per-class safeguard counters logged as em/<name>/<class> (keys of StepReport.as_dict())
+EM_COUNTERS = {"floored_variances": "floored_variances",
+               "non_updated_states": "non_updated_states",
+               "non_updated_rows": "non_updated_transition_rows",
+               "reseeded_components": "reseeded_components"}
+
+
+def advance_step_counter(trainer) -> None:
+    """Count one optimisation step under manual optimisation (``trainer.global_step`` + 1).
+
+    EM updates the parameters in ``on_train_epoch_end`` without a torch optimizer, so Lightning
+    would never advance its step; ``ModelCheckpoint`` skips every save at an unchanged step."""
+    progress = trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
+    progress.increment_ready()
+    progress.increment_completed()
+
+
+def log_to_loggers(module: L.LightningModule, metrics: dict[str, float], step: int) -> None:
+    """Write ``metrics`` to every logger of the module's trainer at ``step`` (rank zero)."""
+    if module.trainer.global_rank != 0:
+        return
+    for lg in module.loggers:
+        lg.log_metrics(metrics, step=step)
+
+
 class EMModule(L.LightningModule):
-    """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``)."""
+    """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``).
+
+    The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`.
+    """
 
     def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
-                 algorithm: str = "baum_welch", normalization: str = "second_order",
-                 tol: float = 1e-4, init: str = "auto", n_init: int = 1, init_iter: int = 3,
-                 variance_floor: float = 0.01, min_variance: float = 1e-6,
-                 min_occupancy: float = 1.0, min_component_occupancy: float = 0.5,
-                 dead_components: str = "reseed", seed: int = 0):
+                 algorithm: str = _EM_DEFAULTS.algorithm,
+                 normalization: str = _EM_DEFAULTS.normalization,
+                 tol: float = _EM_DEFAULTS.tol, init: str = _EM_DEFAULTS.init,
+                 n_init: int = _EM_DEFAULTS.n_init, init_iter: int = _EM_DEFAULTS.init_iter,
+                 variance_floor: float = _EM_DEFAULTS.variance_floor,
+                 min_variance: float = _EM_DEFAULTS.min_variance,
+                 min_occupancy: float = _EM_DEFAULTS.min_occupancy,
+                 min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
+                 dead_components: str = _EM_DEFAULTS.dead_components,
+                 seed: int = _EM_DEFAULTS.seed):
         super().__init__()
         self.cfg = EMConfig(algorithm=algorithm, normalization=normalization, n_iter=1, tol=tol,
                             init=init, n_init=n_init, init_iter=init_iter,
@@ -149,10 +192,12 @@ class EMModule(L.LightningModule):
         self.models = nn.ModuleList(models)
         self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
         self.automatic_optimization = False
-        self.save_hyperparameters(ignore=["models", "names"])
+        # the job logs its own hparams with the final metrics (one HParams session per run)
+        self.save_hyperparameters(ignore=["models", "names"], logger=False)
         self.history: list[list[dict]] = [[] for _ in self.models]
         self.floors: list = [None] * len(self.models)
         self.n_frames = [0] * len(self.models)
+        self.last_metrics: dict[str, float] = {}
         self._stats = None
 
     # -- setup: floors and initialisation from the whole training set (same on every rank)
@@ -214,32 +259,35 @@ class EMModule(L.LightningModule):
             if not (abs(ll - prev) < self.cfg.tol):
                 converged = False
             name = self.names[c]
-            metrics[f"loglik/{name}"] = ll
-            metrics[f"loglik_per_frame/{name}"] = ll / nf
-            metrics[f"em/floored_variances/{name}"] = float(rep.floored_variances)
-            metrics[f"em/non_updated_states/{name}"] = float(len(rep.skipped_states))
-            metrics[f"em/non_updated_rows/{name}"] = float(rep.skipped_rows)
-            metrics[f"em/reseeded_components/{name}"] = float(rep.reseeded_components)
+            metrics[f"train/loglik/{name}"] = ll
+            metrics[f"train/loglik_per_frame/{name}"] = ll / nf
+            report = rep.as_dict()
+            for tag, key in EM_COUNTERS.items():
+                metrics[f"em/{tag}/{name}"] = float(report[key])
         total = sum(float(s.log_lik) for s in stats)
         frames = sum(float(s.n_frames) for s in stats)
-        metrics["loglik/total"] = total
-        metrics["loglik_per_frame/total"] = total / max(frames, 1.0)
-        for k, v in metrics.items():
-            self.log(k, v, rank_zero_only=True)
-        self.log("iter", float(it), prog_bar=True, rank_zero_only=True)
-        self.log("ll", total / max(frames, 1.0), prog_bar=True, rank_zero_only=True)
-        self._log_validation()
+        metrics["train/loglik"] = total
+        metrics["train/loglik_per_frame"] = total / max(frames, 1.0)
+        metrics.update(self._validation_metrics())
         self._stats = None
+        self.last_metrics = metrics
+        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar) ...
+        for k, v in metrics.items():
+            self.log(k, v, logger=False, rank_zero_only=True)
+        # ... and the loggers at step = EM iteration; then the step counter the checkpoint
+        # callback (which runs after this hook) sees
+        log_to_loggers(self, metrics, it)
+        advance_step_counter(self.trainer)
         if converged and it > 1:
             log.info("EM converged at iteration %d (tol %.3g)", it, self.cfg.tol)
             self.trainer.should_stop = True
 
     @torch.no_grad()
-    def _log_validation(self) -> None:
+    def _validation_metrics(self) -> dict[str, float]:
         dm = self.trainer.datamodule
         if getattr(dm, "val", None) is None:
-            return
-        tot, frames = 0.0, 0
+            return {}
+        out, tot, frames = {}, 0.0, 0
         for c, model in enumerate(self.models):
             x, ln = dm.class_data(c, "val")
             if x.shape[0] == 0:
@@ -247,10 +295,15 @@ class EMModule(L.LightningModule):
             ll = float(model.log_likelihood(x.to(_model_dtype(model)), ln).double().sum())
             tot += ll
             frames += int(ln.sum())
-            self.log(f"val/loglik_per_frame/{self.names[c]}", ll / max(int(ln.sum()), 1),
-                     rank_zero_only=True)
+            out[f"val/loglik_per_frame/{self.names[c]}"] = ll / max(int(ln.sum()), 1)
         if frames:
-            self.log("val/loglik_per_frame/total", tot / frames, rank_zero_only=True)
+            out["val/loglik_per_frame"] = tot / frames
+        return out
+
+    def on_train_end(self) -> None:
+        if self.trainer.global_rank == 0:
+            for name, hist in zip(self.names, self.history):
+                log_safeguard_summary(name, hist)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["em_history"] = self.history
@@ -259,21 +312,29 @@ class EMModule(L.LightningModule):
         self.history = checkpoint.get("em_history", self.history)
 
     def final_metrics(self) -> dict[str, float]:
-        out = {}
-        for c, name in enumerate(self.names):
-            if self.history[c]:
-                out[f"final/loglik_per_frame/{name}"] = self.history[c][-1]["per_frame"]
-                out[f"final/loglik/{name}"] = self.history[c][-1]["log_likelihood"]
-        if out:
-            vals = [self.history[c][-1]["log_likelihood"] for c in range(len(self.names))
-                    if self.history[c]]
-            frames = [self.history[c][-1]["log_likelihood"] / self.history[c][-1]["per_frame"]
-                      for c in range(len(self.names))
-                      if self.history[c] and self.history[c][-1]["per_frame"] != 0]
-            out["final/loglik_per_frame/total"] = sum(vals) / max(sum(frames), 1.0) \
-                if frames else float("nan")
+        """``final/<metric>`` of the last EM iteration, and ``final/iterations``."""
+        out = {f"final/{k}": v for k, v in self.last_metrics.items()
+               if k.startswith(("train/", "val/"))}
+        if self.history and self.history[0]:
             out["final/iterations"] = float(len(self.history[0]))
         return out
+
+
+def log_safeguard_summary(name: str, history: Sequence[dict]) -> None:
+    """One INFO line per model and fit for what the EM safeguards did over its iterations
+    (the per-iteration details are DEBUG messages of ``StepReport.log``)."""
+    parts = []
+    for key, what in (("floored_variances", "variance(s) floored"),
+                      ("non_updated_components", "component(s) below min_component_occupancy"),
+                      ("reseeded_components", "component(s) re-seeded"),
+                      ("removed_components", "component(s) removed")):
+        counts = [int(r.get(key, 0)) for r in history]
+        hit = [c for c in counts if c]
+        if hit:
+            parts.append(f"{what} in {len(hit)} of {len(counts)} iterations (at most "
+                         f"{max(hit)} per iteration)")
+    if parts:
+        log.info("%s: %s", name, "; ".join(parts))
 
 
 # ------------------------------------------------------------------------------ gradient
@@ -286,8 +347,9 @@ class GradientModule(L.LightningModule):
     def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
                  objective: str = "ml", optimizer: str = "adam", lr: float = 0.05,
                  weight_decay: float = 0.0, mmi_weight: float = 1.0, ml_weight: float | None = None,
-                 init: str = "auto", variance_floor: float = 0.01, min_variance: float = 1e-6,
-                 seed: int = 0):
+                 init: str = _EM_DEFAULTS.init,
+                 variance_floor: float = _EM_DEFAULTS.variance_floor,
+                 min_variance: float = _EM_DEFAULTS.min_variance, seed: int = _EM_DEFAULTS.seed):
         super().__init__()
         from .gradient import OBJECTIVES, check_optimizer
         if objective not in OBJECTIVES:
@@ -303,7 +365,7 @@ class GradientModule(L.LightningModule):
         self.ml_weight = (1.0 if objective == "ml" else 0.1) if ml_weight is None else ml_weight
         self.init_cfg = EMConfig(init=init, variance_floor=variance_floor,
                                  min_variance=min_variance, seed=seed)
-        self.save_hyperparameters(ignore=["models", "names"])
+        self.save_hyperparameters(ignore=["models", "names"], logger=False)
         self.history: list[dict] = []
 
     def setup(self, stage: str) -> None:
@@ -334,7 +396,7 @@ class GradientModule(L.LightningModule):
             self.log("train/class_posterior", terms["mmi"] / x.shape[0], prog_bar=True)
             self.log("train/accuracy", terms["accuracy"], prog_bar=True)
         self.log("train/loss", loss, prog_bar=True)
-        self.log("ll", terms["ml"] / frames, prog_bar=True)
+        self.log("train/loglik_per_frame", terms["ml"] / frames, prog_bar=True)
         return loss
 
     def on_train_epoch_end(self) -> None:
@@ -347,15 +409,55 @@ class GradientModule(L.LightningModule):
 
 # ------------------------------------------------------------------------------ trainer
 
+# progress-bar names of the logged metrics (TensorBoard keeps the full names)
+PROGRESS_NAMES = {"train/loglik_per_frame": "ll", "val/loglik_per_frame": "val_ll",
+                  "train/loss": "loss", "train/class_posterior": "post",
+                  "train/accuracy": "acc"}
+
+
 class EMProgressBar(TQDMProgressBar):
     """TQDM bar whose postfix shows the EM iteration and per-frame log-likelihood."""
 
     def get_metrics(self, trainer, pl_module):
         items = super().get_metrics(trainer, pl_module)
         items.pop("v_num", None)
-        if "iter" in items:
-            items["iter"] = int(float(items["iter"]))
-        return items
+        out = {}
+        if isinstance(pl_module, EMModule):
+            out["iter"] = int(trainer.global_step)
+        for long, short in PROGRESS_NAMES.items():
+            if long in trainer.callback_metrics:
+                out[short] = f"{float(trainer.callback_metrics[long]):.4f}"
+        return out
+
+
+def build_checkpoint(dirpath: str | None = None, save_top_k: int = -1, every_n_epochs: int = 1,
+                     save_last: bool = True, monitor: str = "train/loglik_per_frame",
+                     mode: str = "max", filename: str = "iter{step:03d}") -> ModelCheckpoint:
+    """Checkpoints after every ``every_n_epochs``-th EM iteration (``iter001.ckpt``, ... by
+    ``trainer.global_step`` = iterations done) plus ``last.ckpt``; ``save_top_k=-1`` keeps all,
+    ``k > 0`` the k best by ``monitor`` (``mode``), 0 only ``last.ckpt``."""
+    if not isinstance(save_top_k, int) or save_top_k < -1:
+        raise ValueError(f"save_top_k: expected -1 (all), 0 or a positive integer, got "
+                         f"{save_top_k!r}")
+    if not isinstance(every_n_epochs, int) or every_n_epochs < 1:
+        raise ValueError(f"every_n_epochs: expected a positive integer, got {every_n_epochs!r}")
+    return ModelCheckpoint(dirpath=dirpath, filename=filename, monitor=monitor, mode=mode,
+                           save_last=save_last, save_top_k=save_top_k,
+                           every_n_epochs=every_n_epochs, save_on_train_epoch_end=True,
+                           auto_insert_metric_name=False)
+
+
+def build_early_stopping(min_delta: float = 1e-4, patience: int = 1,
+                         monitor: str = "train/loglik_per_frame",
+                         mode: str = "max") -> EarlyStopping:
+    """Stop once ``monitor`` (by default the per-frame training log-likelihood) has gained less
+    than ``min_delta`` over ``patience`` consecutive EM iterations."""
+    if not (isinstance(min_delta, (int, float)) and min_delta >= 0):
+        raise ValueError(f"min_delta: expected a non-negative number, got {min_delta!r}")
+    if not isinstance(patience, int) or patience < 1:
+        raise ValueError(f"patience: expected a positive integer, got {patience!r}")
+    return EarlyStopping(monitor=monitor, min_delta=float(min_delta), patience=patience,
+                         mode=mode, check_on_train_epoch_end=True, strict=True)
 
 
 def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto",
@@ -364,14 +466,15 @@ def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto"
                   deterministic: bool = False, checkpoint_dir: str | None = None,
                   every_n_epochs: int = 1, logger=None, callbacks: list | None = None,
                   enable_checkpointing: bool = True, **kw) -> L.Trainer:
-    """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check)."""
+    """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
+
+    A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
+    (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``)."""
     if not isinstance(max_epochs, int) or max_epochs < 1:
         raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
     cbs = list(callbacks or [])
-    if enable_checkpointing:
-        cbs.append(ModelCheckpoint(dirpath=checkpoint_dir, filename="iter{epoch:03d}",
-                                   save_last=True, save_top_k=-1, every_n_epochs=every_n_epochs,
-                                   save_on_train_epoch_end=True, auto_insert_metric_name=False))
+    if enable_checkpointing and not any(isinstance(cb, ModelCheckpoint) for cb in cbs):
+        cbs.append(build_checkpoint(dirpath=checkpoint_dir, every_n_epochs=every_n_epochs))
     if enable_progress_bar:
         cbs.append(EMProgressBar())
     if strategy == "ddp" and accelerator == "cpu":

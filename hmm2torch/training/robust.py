@@ -98,18 +98,21 @@ class StepReport:
         }
 
     def log(self, iteration: int, model_name: str = "model") -> None:
+        """Warnings for states and components EM could not update; the routine counts
+        (floored variances, components kept below min_component_occupancy) at DEBUG, summed
+        over a fit by the training loop's one summary line per model."""
         if self.skipped_states:
             log.warning("%s iter %d: %d state(s) %s below min_occupancy kept their emission",
                         model_name, iteration, len(self.skipped_states), self.skipped_states)
         if self.skipped_components:
-            log.info("%s iter %d: %d mixture component(s) below min_component_occupancy kept",
-                     model_name, iteration, self.skipped_components)
+            log.debug("%s iter %d: %d mixture component(s) below min_component_occupancy kept",
+                      model_name, iteration, self.skipped_components)
         if self.reseeded_components or self.removed_components:
             log.warning("%s iter %d: dead mixture components re-seeded %d, removed %d",
                         model_name, iteration, self.reseeded_components, self.removed_components)
         if self.floored_variances:
-            log.info("%s iter %d: %d variance(s) floored", model_name, iteration,
-                     self.floored_variances)
+            log.debug("%s iter %d: %d variance(s) floored", model_name, iteration,
+                      self.floored_variances)
 
 
 def validate_nonneg(name: str, value: float) -> float:

@@ -76,8 +76,9 @@ def log_duration_figures(trainer, models, names, step: int) -> int:
     return n
 
 
-def log_hparams(trainer, hparams: dict, metrics: dict) -> None:
-    """Hyperparameters with the run's final metrics (TensorBoard HParams tab)."""
+def log_hparams(trainer, hparams: dict, metrics: dict, step: int | None = None) -> None:
+    """Hyperparameters with the run's final metrics (TensorBoard HParams tab; the metrics are
+    also written as scalars at ``step``, e.g. the last EM iteration)."""
     if trainer.global_rank != 0:
         return
     clean = {}
@@ -85,7 +86,7 @@ def log_hparams(trainer, hparams: dict, metrics: dict) -> None:
         clean[k] = v if isinstance(v, (int, float, str, bool)) else str(v)
     mets = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
     for lg in trainer.loggers:
-        lg.log_hyperparams(clean, metrics=mets) if _accepts_metrics(lg) else \
+        lg.log_hyperparams(clean, metrics=mets, step=step) if _accepts_metrics(lg) else \
             lg.log_hyperparams(clean)
 
 
@@ -95,14 +96,19 @@ def _accepts_metrics(lg) -> bool:
 
 
 class DurationFigures(L.Callback):
-    """Adds the models' duration pmfs to TensorBoard every ``every_n_epochs`` and at the end."""
+    """Adds the models' duration pmfs to TensorBoard (``durations/<class>``) at the start of
+    every ``every_n_epochs``-th epoch (0: never) and at the end, at step = the EM iterations
+    done so far (``trainer.global_step``)."""
 
     def __init__(self, every_n_epochs: int = 0):
+        if not isinstance(every_n_epochs, int) or every_n_epochs < 0:
+            raise ValueError(f"every_n_epochs: expected a non-negative integer, got "
+                             f"{every_n_epochs!r}")
         self.every = every_n_epochs
 
-    def on_train_epoch_end(self, trainer, pl_module):
-        if self.every and (trainer.current_epoch + 1) % self.every == 0:
-            log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.current_epoch)
+    def on_train_epoch_start(self, trainer, pl_module):
+        if self.every and trainer.current_epoch % self.every == 0:
+            log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step)
 
     def on_train_end(self, trainer, pl_module):
-        log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.current_epoch)
+        log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step)
