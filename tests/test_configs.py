@@ -1,6 +1,7 @@
-"""Every experiment config composes with the root config of the script that runs it
-(conf/train.yaml for scripts/train.py, conf/recognize.yaml for scripts/recognize.py), and every
-node with a _target_ points into hmm2torch."""
+"""Each entry point composes its own experiments: conf/experiment/ with conf/recognize.yaml
+(scripts/recognize.py), conf/train_experiment/ with conf/train.yaml (scripts/train.py); the train
+root refuses the recognition experiments by name; every node with a _target_ points into
+hmm2torch."""
 
 import os
 
@@ -8,8 +9,13 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from hmm2torch.train import foreign_override_message, register_configs
+
 CONF = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "conf"))
-EXPERIMENTS = sorted(f[:-5] for f in os.listdir(os.path.join(CONF, "experiment")) if f.endswith(".yaml"))
+
+
+def _options(group):
+    return sorted(f[:-5] for f in os.listdir(os.path.join(CONF, group)) if f.endswith(".yaml"))
 
 
 def _targets(node, path=""):
@@ -24,16 +30,36 @@ def _targets(node, path=""):
             yield from _targets(v, f"{path}[{i}]")
 
 
-@pytest.mark.parametrize("exp", EXPERIMENTS)
-def test_experiment_composes_with_its_root(exp):
-    composed = []
-    for root in ("train", "recognize"):
-        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-            try:
-                cfg = compose(root, overrides=[f"experiment={exp}"])
-            except Exception:
-                continue
-        composed.append(root)
-        for path, target in _targets(OmegaConf.to_container(cfg, resolve=False)):
-            assert str(target).startswith("hmm2torch."), (root, path, target)
-    assert composed, f"experiment={exp} composes with neither conf/train.yaml nor conf/recognize.yaml"
+def _compose(root, overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(root, overrides=overrides)
+
+
+def _assert_targets_in_hmm2torch(cfg, root):
+    targets = list(_targets(OmegaConf.to_container(cfg, resolve=False)))
+    for path, target in targets:
+        assert str(target).startswith("hmm2torch."), (root, path, target)
+    return targets
+
+
+@pytest.mark.parametrize("exp", _options("experiment"))
+def test_recognition_experiment_composes_with_recognize_root(exp):
+    cfg = _compose("recognize", [f"experiment={exp}"])
+    assert isinstance(cfg.name, str) and cfg.name
+    assert _assert_targets_in_hmm2torch(cfg, "recognize")
+
+
+@pytest.mark.parametrize("exp", _options("experiment"))
+def test_train_root_refuses_recognition_experiments_by_name(exp):
+    msg = foreign_override_message([f"experiment={exp}"], CONF)
+    assert msg is not None and f"'experiment={exp}' selects a recognition experiment" in msg
+
+
+@pytest.mark.parametrize("exp", _options("train_experiment"))
+def test_train_experiment_composes_with_train_root(exp):
+    register_configs()
+    cfg = _compose("train", [f"train_experiment={exp}"])
+    assert cfg.task_name == "train"
+    targets = dict(_assert_targets_in_hmm2torch(cfg, "train"))
+    assert targets[".training"].startswith("hmm2torch.training.lightning.")
+    assert foreign_override_message([f"train_experiment={exp}"], CONF) is None

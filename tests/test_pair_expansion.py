@@ -1,7 +1,7 @@
 """The benchmark's pair expansion is an exact first-order equivalent of an HMM2.
 
 Checked against a brute-force enumeration of all HMM2 state paths for tiny
-models; needs only numpy/scipy (plus optional peers, skipped when absent).
+models, and the expansion run through the peers hmmlearn and pomegranate (both in the dev extra).
 """
 
 import itertools
@@ -157,7 +157,6 @@ def _peer_case():
 
 @pytest.mark.parametrize("implementation", ["log", "scaling"])
 def test_hmmlearn_peer_on_expansion(implementation):
-    pytest.importorskip("hmmlearn")
     from hmm2torch.bench.peers import HmmlearnPeer
 
     m, x, lengths, exp, ref = _peer_case()
@@ -172,7 +171,6 @@ def test_hmmlearn_peer_on_expansion(implementation):
 
 
 def test_pomegranate_peer_on_expansion():
-    pytest.importorskip("pomegranate")
     from hmm2torch.bench.peers import PomegranatePeer
 
     m, x, lengths, exp, ref = _peer_case()

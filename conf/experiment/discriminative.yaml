@@ -1,6 +1,0 @@
-# @package _global_
-# EM is the usual start; this trains the class models jointly with the MMI objective.
-defaults:
-  - override /training: mmi
-trainer:
-  max_epochs: 30
