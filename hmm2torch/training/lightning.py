@@ -429,6 +429,13 @@ class EMProgressBar(TQDMProgressBar):
                 out[short] = f"{float(trainer.callback_metrics[long]):.4f}"
         return out
 
+    def on_train_end(self, trainer, pl_module):
+        # the bar last refreshed before the final M-step (callbacks run before the module's
+        # epoch-end hook): show the final iteration count and log-likelihood
+        if not self.is_disabled and self._train_progress_bar is not None:
+            self.train_progress_bar.set_postfix(self.get_metrics(trainer, pl_module))
+        super().on_train_end(trainer, pl_module)
+
 
 def build_checkpoint(dirpath: str | None = None, save_top_k: int = -1, every_n_epochs: int = 1,
                      save_last: bool = True, monitor: str = "train/loglik_per_frame",
