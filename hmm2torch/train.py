@@ -18,7 +18,8 @@ import logging
 import os
 import types
 import typing
-from typing import Any, Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, Optional
 
 log = logging.getLogger("hmm2torch.train")
 

@@ -12,8 +12,12 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from hmm2torch.train import TRAIN_GROUPS, check_root_keys, foreign_override_message, \
-    register_configs
+from hmm2torch.train import (
+    TRAIN_GROUPS,
+    check_root_keys,
+    foreign_override_message,
+    register_configs,
+)
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 CONF = os.path.join(ROOT, "conf")
