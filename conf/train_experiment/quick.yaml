@@ -1,5 +1,5 @@
 # @package _global_
-# A few-second smoke run.
+# A few-second smoke run:  python scripts/train.py train_experiment=quick
 data:
   n_train: 12
   n_val: 4

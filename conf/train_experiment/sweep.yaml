@@ -1,7 +1,7 @@
 # @package _global_
 # Sweep over the number of states and mixture components, in parallel locally:
-#   python scripts/train.py experiment=sweep
-# on a Slurm cluster:  python scripts/train.py experiment=sweep hydra/launcher=slurm
+#   python scripts/train.py train_experiment=sweep
+# on a Slurm cluster:  python scripts/train.py train_experiment=sweep hydra/launcher=slurm
 defaults:
   - override /hydra/launcher: local
 hydra:
