@@ -91,18 +91,22 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
         if t % sample_every == 0:
             max_window = max(max_window, int(module.anc.shape[1]))
         if k < len(marks) and t + 1 == marks[k]:
-            seg = lat[t_mark:t + 1]
+            # only readings here: percentiles copy their input, so they are computed after the run
+            # (a copy made here would show in the next mark's peak RSS)
             report.append({"frames": t + 1, "peak_rss_mib": round(peak_rss_mib(), 1),
                            "rss_mib": round(current_rss_mib(), 1), "events": events,
                            "forced_commits": int(module.forced_commits()), "max_undecided_frames": max_window,
                            "undecided_now": int(module.anc.shape[1]),
-                           "latency_us": {**_percentiles(seg), "max": round(float(seg.max()) / 1e3, 1)},
-                           "cpu_us": _percentiles(cpu[t_mark:t + 1]),
                            "elapsed_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(report[-1]), flush=True)
-            t_mark = t + 1
             k += 1
     tail = det.flush()
+    for r in report:                     # latency over the frames since the previous mark
+        seg = slice(t_mark, r["frames"])
+        r["latency_us"] = {**_percentiles(lat[seg]), "max": round(float(lat[seg].max()) / 1e3, 1)}
+        r["cpu_us"] = _percentiles(cpu[seg])
+        t_mark = r["frames"]
+        print(json.dumps({"frames": r["frames"], "latency_us": r["latency_us"], "cpu_us": r["cpu_us"]}), flush=True)
     return {"baseline": {"peak_rss_mib": round(rss0_peak, 1), "rss_mib": round(rss0, 1)}, "marks": report,
             "latency_us_all": _percentiles(lat), "cpu_us_all": _percentiles(cpu),
             "stalls_over_1ms_per_s": round(float((lat > 1e6).sum() / (lat.sum() / 1e9)), 1),
