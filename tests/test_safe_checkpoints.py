@@ -150,7 +150,7 @@ def test_lightning_checkpoints_and_models_pt_load_with_weights_only(tmp_path):
     from test_lightning_hydra import _compose
     from hmm2torch.train import train
     for name, extra in (("em", []), ("mmi", ["training=mmi"])):
-        cfg = _compose(["experiment=quick", "trainer.enable_progress_bar=false", "logger=none",
+        cfg = _compose(["train_experiment=quick", "trainer.enable_progress_bar=false", "logger=none",
                         "trainer.max_epochs=2", *extra])
         with open_dict(cfg):
             cfg.paths.output_dir = str(tmp_path / name)
