@@ -28,8 +28,8 @@ from ..emissions import kmeans
 from ..inference import TransitionProbs
 from ..validation import check_sequences
 from .init import counts_from_paths, uniform_segmentation
-from .robust import (NonFiniteError, StepReport, check_finite, global_variance, validate_nonneg,
-                     valid_frames, variance_floor_vector)
+from .robust import (NonFiniteError, StepReport, check_finite, global_variance,
+                     log_safeguard_summary, validate_nonneg, valid_frames, variance_floor_vector)
 from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions
 
 log = logging.getLogger("hmm2torch.training")
@@ -387,7 +387,7 @@ def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
 # --------------------------------------------------------------------------------- fit
 
 def fit(model, x: Tensor, lengths: Tensor, *, callback: Callable | None = None,
-        name: str = "model", **kw) -> FitResult:
+        name: str = "model", log_summary: bool = True, **kw) -> FitResult:
     """Train ``model`` in place by EM. Keyword arguments: the fields of :class:`EMConfig`
     (``algorithm, normalization, n_iter, tol, variance_floor, min_variance, min_occupancy,
     min_component_occupancy, dead_components, init, n_init, init_iter, mixture_schedule,
@@ -396,7 +396,8 @@ def fit(model, x: Tensor, lengths: Tensor, *, callback: Callable | None = None,
     ``callback(iteration, log_lik, report)`` is called after every iteration. Raises
     ``ValueError`` (the model unchanged) when no sequence can be used.
     """
-    return fit_many([model], [x], [lengths], callback=callback, names=[name], **kw)[0]
+    return fit_many([model], [x], [lengths], callback=callback, names=[name],
+                    log_summary=log_summary, **kw)[0]
 
 
 def _snapshot(model) -> dict:
@@ -412,10 +413,11 @@ def _restore(model, snap: dict) -> None:
 
 def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], *,
              callback: Callable | None = None, names: Sequence[str] | None = None,
-             **kw) -> list[FitResult]:
+             log_summary: bool = True, **kw) -> list[FitResult]:
     """Train several models (e.g. one per feature class, each on its own data) as one job:
     every EM iteration runs the E-step and M-step of all models in lock-step. Every check runs
-    before any model is changed, and a fit that fails restores every model."""
+    before any model is changed, and a fit that fails restores every model. With
+    ``log_summary`` one INFO line per model says what the safeguards did over the fit."""
     cfg = kw.pop("config", None) or EMConfig(**kw)
     if not (len(models) == len(xs) == len(lengths)):
         raise ValueError("models: expected as many models as data sets (xs, lengths)")
@@ -431,11 +433,15 @@ def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], 
                              f"{model.emission.n_components} components")
     snaps = [_snapshot(m) for m in models]
     try:
-        return _fit_loop(models, data, floors, cfg, names, callback)
+        results = _fit_loop(models, data, floors, cfg, names, callback)
     except BaseException:
         for m, snap in zip(models, snaps):
             _restore(m, snap)
         raise
+    if log_summary:
+        for name, r in zip(names, results):
+            log_safeguard_summary(name, r.history)
+    return results
 
 
 def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback) -> list[FitResult]:
@@ -528,7 +534,7 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen,
             fit(model, x, lengths, config=EMConfig(**{
                 **cfg.__dict__, "algorithm": "viterbi", "init": "none", "tol": 0.0,
                 "n_iter": cfg.init_iter, "n_init": 1, "mixture_schedule": None,
-                "transition_pseudocount": 1.0}))
+                "transition_pseudocount": 1.0}), log_summary=False)
         return
     if cfg.n_init == 1:
         initialize(model, x, lengths, method, floor, gen)
@@ -541,7 +547,7 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen,
     for r in range(cfg.n_init):
         initialize(model, x, lengths, method, floor, gen)
         if cfg.init_iter > 0:
-            res = fit(model, x, lengths, config=short)
+            res = fit(model, x, lengths, config=short, log_summary=False)
             ll = res.log_likelihoods[-1]
         else:
             ll = _read_back(_e_step(model, d, cfg.algorithm), None)[0]["log_lik"]

@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader, Sampler, TensorDataset
 
 from ..checkpoint import check_state_dict, checkpoint_source
 from .em import EMConfig, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
-from .robust import NonFiniteError
+from .robust import NonFiniteError, log_safeguard_summary
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -320,23 +320,6 @@ class EMModule(L.LightningModule):
         if self.history and self.history[0]:
             out["final/iterations"] = float(len(self.history[0]))
         return out
-
-
-def log_safeguard_summary(name: str, history: Sequence[dict]) -> None:
-    """One INFO line per model and fit for what the EM safeguards did over its iterations
-    (the per-iteration details are DEBUG messages of ``StepReport.log``)."""
-    parts = []
-    for key, what in (("floored_variances", "variance(s) floored"),
-                      ("non_updated_components", "component(s) below min_component_occupancy"),
-                      ("reseeded_components", "component(s) re-seeded"),
-                      ("removed_components", "component(s) removed")):
-        counts = [int(r.get(key, 0)) for r in history]
-        hit = [c for c in counts if c]
-        if hit:
-            parts.append(f"{what} in {len(hit)} of {len(counts)} iterations (at most "
-                         f"{max(hit)} per iteration)")
-    if parts:
-        log.info("%s: %s", name, "; ".join(parts))
 
 
 # ------------------------------------------------------------------------------ gradient

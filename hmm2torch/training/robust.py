@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -119,3 +120,20 @@ def validate_nonneg(name: str, value: float) -> float:
     if value is None or not isinstance(value, (int, float)) or math.isnan(value) or value < 0:
         raise ValueError(f"{name}: must be a non-negative number, got {value!r}")
     return float(value)
+
+
+def log_safeguard_summary(name: str, history: Sequence[dict]) -> None:
+    """One INFO line per model and fit for what the EM safeguards did over its iterations
+    (the per-iteration details are DEBUG messages of ``StepReport.log``)."""
+    parts = []
+    for key, what in (("floored_variances", "variance(s) floored"),
+                      ("non_updated_components", "component(s) below min_component_occupancy"),
+                      ("reseeded_components", "component(s) re-seeded"),
+                      ("removed_components", "component(s) removed")):
+        counts = [int(r.get(key, 0)) for r in history]
+        hit = [c for c in counts if c]
+        if hit:
+            parts.append(f"{what} in {len(hit)} of {len(counts)} iterations (at most "
+                         f"{max(hit)} per iteration)")
+    if parts:
+        log.info("%s: %s", name, "; ".join(parts))
