@@ -1,0 +1,15 @@
+# Network emission (hybrid HMM2): a temporal 1-D convolution over a context window of
+# standardised frames, then a linear head; scaled likelihoods log p(q | x) - alpha log p(q).
+_target_: hmm2torch.neural.build_neural_emission
+_partial_: true
+network: conv
+context: [2, 2]        # frames of past / future context (the convolution's window)
+encoding: standard
+n_bins: 16
+alpha: 1.0
+channels: 64
+kernel: 3
+layers: 2
+hidden: 128
+dropout: 0.1
+seed: 0

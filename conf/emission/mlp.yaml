@@ -1,0 +1,14 @@
+# Network emission (hybrid HMM2): an MLP over a context window of standardised frames,
+# scaled likelihoods log p(q | x) - alpha log p(q). Used as `hybrid.emission` by the
+# *_hybrid experiments (n_states and n_features are given by the experiment).
+_target_: hmm2torch.neural.build_neural_emission
+_partial_: true
+network: mlp
+context: [0, 0]        # frames of past / future context
+encoding: standard     # or ple: piecewise-linear encoding on training quantiles (n_bins per feature)
+n_bins: 16
+alpha: 1.0             # prior scale (0: posteriors, 1: scaled likelihoods)
+hidden: 256
+layers: 2
+dropout: 0.1
+seed: 0

@@ -1,0 +1,53 @@
+# @package _global_
+# Hybrid HMM2 / network recognition of the real SCITOS G5 sonar stream (split of
+# experiment=wall_following: first 60 % of the frames in time for training, the rest for test).
+# Prints the hybrid beside the Gaussian recogniser, a per-frame random forest and the frozen
+# forest as HMM2 emissions, all measured in this run.
+#   python scripts/recognize.py experiment=wall_following_hybrid
+defaults:
+  - /emission@hybrid.emission: mlp
+  - override /corpus: null
+  - override /recognition: wall_following
+name: wall_following_hybrid
+corpus:
+  _target_: hmm2torch.recognition.experiment.wall_following_corpus
+  path: ../shared/data/wall-following/sensor_readings_24.csv
+  train_fraction: 0.6
+  snap: true
+features:
+  _target_: hmm2torch.features.FeaturePipeline
+  steps:
+    - _target_: hmm2torch.features.Normalize
+hmm:                       # the Gaussian recogniser of experiment=wall_following
+  n_states: 3
+  skip: false
+min_segment_length: 3
+em:
+  n_iter: 8
+  embedded_iter: 0
+hybrid:
+  n_states: 1              # states per command (a third of the commands last 1-2 frames)
+  initial: uniform         # first targets: segments spread over their states
+  n_rounds: 2              # align / train rounds
+  transition_iter: 3       # EM iterations of the transitions with the network fixed
+  val_fraction: 0.2        # last 20 % of the training part: early stopping, entry penalty, alpha
+  refit: true              # then retrain on the whole training part for the chosen epochs
+  penalty_grid: [0.0, 2.0, 4.0, 6.0]
+  alpha_grid: [0.0, 0.5, 1.0]
+  forest_trees: 300
+  forest_jobs: 1
+  train:
+    max_epochs: 120
+    patience: 20
+    batch_size: 16
+    chunk: 64
+    lr: 0.003
+    weight_decay: 0.0001
+  sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200}
+  emission:
+    encoding: ple
+    n_bins: 16
+    hidden: 256
+    layers: 2
+    dropout: 0.1
+    context: [0, 0]

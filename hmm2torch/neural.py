@@ -1,0 +1,551 @@
+"""Neural and frozen-classifier emissions: hybrid HMM2s with a discriminative observation model.
+
+A hybrid HMM/ANN system replaces the densities ``b_n(x)`` by *scaled likelihoods*
+``log p(q = n | x) - alpha * log p(q = n)``: the network's state posterior divided by the
+state prior (estimated from alignments), ``alpha`` in [0, 1] interpolating between posteriors
+(0) and scaled likelihoods (1). By Bayes, ``p(x | n) / p(x) = p(n | x) / p(n)``, so decoding
+with them is decoding with the likelihoods up to a per-frame constant.
+
+* :class:`NeuralEmission` - any ``nn.Module`` mapping a context window of frames
+  ``(B, T, W, E)`` (W = left + 1 + right frames of E encoded features) to per-state scores
+  ``(B, T, N)``. The input encoding (standardisation, optionally a piecewise-linear encoding
+  on training quantiles) is part of the module, so it travels with the model. The window is
+  built inside :meth:`NeuralEmission.log_prob` along the time axis, replicating each
+  sequence's edge frames; give ``lengths`` (argument or :meth:`NeuralEmission.sequence_lengths`)
+  so a padded sequence's window does not read the padding after its last frame (without
+  lengths, the last ``right`` frames of a shorter sequence see the padding).
+* :class:`MLP`, :class:`TemporalConv` - the built-in networks (``conf/emission/*.yaml``).
+* :class:`FrozenClassifierEmission` - any fitted classifier with ``predict_proba``
+  (scikit-learn style) as an emission; not trainable by gradient, eager only.
+* :class:`EmissionView` / :class:`IndexedEmission` - per-label models and composite
+  networks that share one network over all states (the network runs once per frame).
+
+Neural emissions are not re-estimated by EM: ``init_stats`` is empty and ``update`` does
+nothing, so EM with the network fixed re-estimates transitions and exits only.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Any, Iterator, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .emissions import Emission
+
+__all__ = ["NeuralEmission", "MLP", "TemporalConv", "FrozenClassifierEmission", "EmissionView",
+           "IndexedEmission", "build_neural_emission", "emission_from_config", "context_windows",
+           "ENCODINGS", "NETWORKS"]
+
+ENCODINGS = ("standard", "ple")
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def _dtype_name(dt: torch.dtype) -> str:
+    return {v: k for k, v in _DTYPES.items()}[dt]
+
+
+def _pos_int(name: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+    return int(v)
+
+
+def context_windows(z: Tensor, left: int, right: int, lengths: Optional[Tensor] = None) -> Tensor:
+    """z (B, T, E) -> (B, T, left + 1 + right, E): frame t's window t-left .. t+right, edge
+    frames replicated; with lengths (B,) the window of sequence b is clamped to its frames
+    [0, lengths[b])."""
+    B, T, E = z.shape
+    W = left + 1 + right
+    if W == 1:
+        return z.unsqueeze(2)
+    offs = torch.arange(-left, right + 1, device=z.device)
+    idx = torch.arange(T, device=z.device)[:, None] + offs[None, :]            # (T, W)
+    if lengths is None:
+        idx = idx.clamp(0, T - 1).unsqueeze(0).expand(B, T, W)
+    else:
+        hi = (lengths.to(z.device).long() - 1).clamp(min=0)[:, None, None]
+        idx = torch.minimum(idx.clamp(min=0).unsqueeze(0), hi).clamp(max=T - 1)  # (B, T, W)
+    flat = idx.reshape(B, T * W, 1).expand(B, T * W, E)
+    return torch.gather(z, 1, flat).reshape(B, T, W, E)
+
+
+# ----------------------------------------------------------------------------- networks
+class MLP(nn.Module):
+    """Multi-layer perceptron over the flattened window: (B, T, W, E) -> (B, T, n_outputs)."""
+
+    def __init__(self, in_features: int, n_outputs: int, window: int = 1, hidden: int = 256,
+                 layers: int = 2, dropout: float = 0.1) -> None:
+        super().__init__()
+        _pos_int("hidden", hidden)
+        if isinstance(layers, bool) or not isinstance(layers, int) or layers < 0:
+            raise ValueError(f"layers: expected an integer >= 0, got {layers!r}")
+        if not 0.0 <= float(dropout) < 1.0:
+            raise ValueError(f"dropout: expected a value in [0, 1), got {dropout!r}")
+        mods: list[nn.Module] = []
+        d = int(in_features) * int(window)
+        for _ in range(layers):
+            mods += [nn.Linear(d, hidden), nn.ReLU(), nn.Dropout(float(dropout))]
+            d = hidden
+        mods.append(nn.Linear(d, n_outputs))
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, z: Tensor) -> Tensor:
+        return self.net(z.flatten(-2))
+
+
+class TemporalConv(nn.Module):
+    """1-D convolution over the context window (time axis), then a linear head:
+    (B, T, W, E) -> (B, T, n_outputs)."""
+
+    def __init__(self, in_features: int, n_outputs: int, window: int = 5, channels: int = 64,
+                 kernel: int = 3, layers: int = 2, hidden: int = 128, dropout: float = 0.1) -> None:
+        super().__init__()
+        _pos_int("channels", channels)
+        _pos_int("kernel", kernel)
+        _pos_int("layers", layers)
+        _pos_int("hidden", hidden)
+        if kernel % 2 != 1:
+            raise ValueError(f"kernel: expected an odd size, got {kernel}")
+        convs: list[nn.Module] = []
+        c = int(in_features)
+        for _ in range(layers):
+            convs += [nn.Conv1d(c, channels, kernel, padding=kernel // 2, padding_mode="replicate"), nn.ReLU()]
+            c = channels
+        self.convs = nn.Sequential(*convs)
+        self.head = nn.Sequential(nn.Flatten(1), nn.Dropout(float(dropout)), nn.Linear(channels * window, hidden),
+                                  nn.ReLU(), nn.Dropout(float(dropout)), nn.Linear(hidden, n_outputs))
+
+    def forward(self, z: Tensor) -> Tensor:
+        B, T, W, E = z.shape
+        h = self.convs(z.reshape(B * T, W, E).transpose(1, 2))            # (BT, C, W)
+        return self.head(h).reshape(B, T, -1)
+
+
+NETWORKS = {"mlp": MLP, "conv": TemporalConv}
+
+
+# ----------------------------------------------------------------------------- neural emission
+class NeuralEmission(Emission):
+    """Hybrid emission: ``log_prob(x) = log_softmax(network(window(encode(x)))) - alpha * log_prior``.
+
+    network: maps (B, T, W, E) -> (B, T, n_states), W = context[0] + 1 + context[1], E the
+    encoded width (:attr:`encoded_features`); network_config: plain data rebuilding the
+    network (``{"type": "mlp"|"conv", **kwargs}`` for the built-ins, or ``{"_target_":
+    "module.Class", **kwargs}``), needed by :meth:`to_config`. encoding: ``"standard"``
+    ((x - mean) / std) or ``"ple"`` (standardised frames plus a piecewise-linear encoding on
+    ``n_bins`` training quantiles of each feature). dtype: the dtype of the scores (the
+    network computes in its own parameters' dtype).
+    """
+
+    def __init__(self, network: nn.Module, n_states: int, n_features: int, context: Sequence[int] = (0, 0),
+                 alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
+                 dtype: torch.dtype = torch.float64, network_config: dict | None = None) -> None:
+        super().__init__()
+        self.n_states = _pos_int("n_states", n_states)
+        self.n_features = _pos_int("n_features", n_features)
+        if not isinstance(network, nn.Module):
+            raise ValueError(f"network: expected an nn.Module, got {type(network).__name__}")
+        ctx = list(context) if isinstance(context, (list, tuple)) else [context, context]
+        if len(ctx) != 2 or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 0 for c in ctx):
+            raise ValueError(f"context: expected (left, right) non-negative integers, got {context!r}")
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding: unknown {encoding!r} (use one of {ENCODINGS})")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+        self.left, self.right = int(ctx[0]), int(ctx[1])
+        self.encoding = encoding
+        self.n_bins = _pos_int("n_bins", n_bins)
+        self.alpha = float(alpha)
+        if not math.isfinite(self.alpha):
+            raise ValueError(f"alpha: expected a finite number, got {alpha!r}")
+        self.network = network
+        self.network_config = dict(network_config) if network_config is not None else None
+        self._dtype = dtype
+        self._lengths: Optional[Tensor] = None
+        D, N = self.n_features, self.n_states
+        self.register_buffer("input_mean", torch.zeros(D, dtype=torch.float64))
+        self.register_buffer("input_std", torch.ones(D, dtype=torch.float64))
+        self.register_buffer("bin_edges", torch.linspace(-2.0, 2.0, self.n_bins + 1,
+                                                         dtype=torch.float64).repeat(D, 1))
+        self.register_buffer("log_prior", torch.full((N,), -math.log(N), dtype=torch.float64))
+        self._check_network()
+
+    # ------------------------------------------------------------------ views
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._dtype
+
+    @property
+    def window(self) -> int:
+        return self.left + 1 + self.right
+
+    @property
+    def encoded_features(self) -> int:
+        return self.n_features * (1 + self.n_bins) if self.encoding == "ple" else self.n_features
+
+    def _net_dtype(self) -> torch.dtype:
+        p = next(iter(self.network.parameters()), None)
+        return p.dtype if p is not None else torch.float32
+
+    def _check_network(self) -> None:
+        p = next(iter(self.network.parameters()), None)
+        dev = p.device if p is not None else None
+        z = torch.zeros(1, 2, self.window, self.encoded_features, dtype=self._net_dtype(), device=dev)
+        was = self.network.training
+        self.network.eval()
+        with torch.no_grad():
+            out = self.network(z)
+        self.network.train(was)
+        if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != (1, 2):
+            raise ValueError(f"network: expected an output (B, T, {self.n_states}) for an input (B, T, W, E), "
+                             f"got {tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__}")
+        if out.shape[-1] != self.n_states:
+            raise ValueError(f"network: outputs {out.shape[-1]} scores per frame, the emission has "
+                             f"{self.n_states} states")
+
+    # ------------------------------------------------------------------ normalisation and priors
+    @torch.no_grad()
+    def fit_normalization(self, frames: Tensor) -> None:
+        """Mean / std (and the quantile bin edges of the ``ple`` encoding) from frames (F, D)."""
+        f = self._check_frames(frames, "frames").double().to(self.input_mean.device)
+        if f.shape[0] < 2:
+            raise ValueError(f"frames: need at least 2 frames to normalise, got {f.shape[0]}")
+        self.input_mean.copy_(f.mean(0))
+        self.input_std.copy_(f.std(0).clamp_min(1e-6))
+        z = (f - self.input_mean) / self.input_std
+        q = torch.linspace(0, 1, self.n_bins + 1, dtype=torch.float64, device=z.device)
+        self.bin_edges.copy_(torch.quantile(z, q, dim=0).T.contiguous())
+
+    @torch.no_grad()
+    def set_priors(self, counts: Tensor, smoothing: float = 1.0) -> None:
+        """State priors from (aligned) state counts (N,): log((counts + smoothing) / total)."""
+        c = torch.as_tensor(counts, dtype=torch.float64).reshape(-1).cpu()
+        if c.shape[0] != self.n_states or not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
+            raise ValueError(f"counts: expected {self.n_states} finite non-negative counts, got {tuple(c.shape)}")
+        c = c + float(smoothing)
+        if not float(c.sum()) > 0:
+            raise ValueError("counts: all zero (give smoothing > 0)")
+        self.log_prior.copy_(torch.log(c / c.sum()).to(self.log_prior.device))
+
+    def encode(self, x: Tensor) -> Tensor:
+        """x (..., D) -> (..., E) in the network's dtype."""
+        mean = self.input_mean.to(x.dtype)
+        std = self.input_std.to(x.dtype)
+        z = (x - mean) / std
+        if self.encoding == "ple":
+            edges = self.bin_edges.to(x.dtype)
+            lo, hi = edges[:, :-1], edges[:, 1:]
+            width = (hi - lo).clamp_min(1e-6)
+            e = ((z.unsqueeze(-1) - lo) / width).clamp(0.0, 1.0)                 # (..., D, n_bins)
+            z = torch.cat([z, e.flatten(-2)], -1)
+        return z.to(self._net_dtype())
+
+    # ------------------------------------------------------------------ scores
+    def _check_frames(self, x: Tensor, name: str = "x") -> Tensor:
+        if not isinstance(x, Tensor):
+            raise ValueError(f"{name}: expected a tensor (..., {self.n_features}), got {type(x).__name__}")
+        if x.dim() == 0 or x.shape[-1] != self.n_features:
+            raise ValueError(f"{name}: expected frames of width {self.n_features}, got shape {tuple(x.shape)}")
+        if not x.is_floating_point():
+            x = x.double()
+        return x
+
+    @contextlib.contextmanager
+    def sequence_lengths(self, lengths: Tensor | Sequence[int] | None) -> Iterator[None]:
+        """Within the block, ``log_prob`` of a (B, T, D) batch clamps each window to the
+        sequence's frames (lengths (B,)); used by training and decoding of padded batches."""
+        old = self._lengths
+        self._lengths = None if lengths is None else torch.as_tensor(lengths, dtype=torch.long)
+        try:
+            yield
+        finally:
+            self._lengths = old
+
+    def logits(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """Raw network scores: x (B, T, D) -> (B, T, N) (network dtype)."""
+        z = context_windows(self.encode(x), self.left, self.right, lengths)
+        out = self.network(z)
+        if out.dim() != 3 or out.shape[-1] != self.n_states:
+            raise ValueError(f"network: outputs shape {tuple(out.shape)}, expected (B, T, {self.n_states})")
+        if bool(torch.isnan(out).any()):
+            raise ValueError(f"network: produced NaN scores ({int(torch.isnan(out).sum())} values); check the "
+                             "input frames and the network's parameters")
+        return out
+
+    def _as_batch(self, x: Tensor, lengths) -> tuple[Tensor, Optional[Tensor], tuple]:
+        x = self._check_frames(x)
+        lead = tuple(x.shape[:-1])
+        if x.dim() == 1:
+            xb = x.reshape(1, 1, -1)
+        elif x.dim() == 2:          # one sequence (T, D)
+            xb = x.unsqueeze(0)
+        else:
+            xb = x.reshape(-1, x.shape[-2], x.shape[-1])
+        if lengths is None and self._lengths is not None and self._lengths.shape == (xb.shape[0],):
+            lengths = self._lengths
+        if lengths is not None:
+            lengths = torch.as_tensor(lengths, dtype=torch.long)
+            if lengths.shape != (xb.shape[0],) or bool((lengths < 1).any()) or bool((lengths > xb.shape[1]).any()):
+                raise ValueError(f"lengths: expected ({xb.shape[0]},) values in [1, {xb.shape[1]}], "
+                                 f"got {lengths.tolist()}")
+        return xb, lengths, lead
+
+    def log_posteriors(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """log p(q | x): x (..., D) (a 2-D input is one sequence) -> (..., N)."""
+        xb, lengths, lead = self._as_batch(x, lengths)
+        lp = torch.log_softmax(self.logits(xb, lengths).to(self._dtype), -1)
+        return lp.reshape(*lead, self.n_states)
+
+    def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """Scaled log-likelihoods log p(q | x) - alpha log p(q): x (B, T, D) (or (T, D) one
+        sequence, or (D,) one frame) -> (..., N)."""
+        lp = self.log_posteriors(x, lengths)
+        return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+
+    # ------------------------------------------------------------------ Emission interface
+    def init_stats(self) -> dict[str, Tensor]:
+        return {}
+
+    def accumulate(self, stats: dict[str, Tensor], frames: Tensor, state_weights: Tensor, *args: Any) -> None:
+        """Nothing to accumulate: the network is trained by gradient, not by EM."""
+
+    def update(self, stats: dict[str, Tensor], **options: Any) -> dict[str, Any]:
+        """No M-step for the network (EM with it fixed re-estimates transitions only)."""
+        return {}
+
+    @torch.no_grad()
+    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
+        """Input normalisation from frames (F, D) and state priors from their states (F,)
+        (the network's weights are left as they are)."""
+        f = self._check_frames(frames, "frames")
+        s = torch.as_tensor(states).long().reshape(-1)
+        if s.shape[0] != f.reshape(-1, self.n_features).shape[0]:
+            raise ValueError(f"states: expected {f.shape[0]} states (one per frame), got {s.shape[0]}")
+        if bool(((s < 0) | (s >= self.n_states)).any()):
+            raise ValueError(f"states: expected values in [0, {self.n_states})")
+        self.fit_normalization(f.reshape(-1, self.n_features))
+        self.set_priors(torch.bincount(s.cpu(), minlength=self.n_states).double())
+
+    def split(self, n_components: int, perturb: float = 0.2) -> "Emission":
+        raise NotImplementedError("NeuralEmission has no mixture components to split")
+
+    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        raise NotImplementedError("NeuralEmission is discriminative: it has no density to sample from")
+
+    def to_config(self) -> dict:
+        if self.network_config is None:
+            raise ValueError("network_config: a custom network needs network_config "
+                             "({'_target_': 'module.Class', ...}) to be saved")
+        return {"kind": "neural", "n_states": self.n_states, "n_features": self.n_features,
+                "context": [self.left, self.right], "alpha": self.alpha, "encoding": self.encoding,
+                "n_bins": self.n_bins, "dtype": _dtype_name(self._dtype),
+                "network": dict(self.network_config)}
+
+
+def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: int) -> nn.Module:
+    cfg = dict(cfg)
+    if "type" in cfg:
+        kind = cfg.pop("type")
+        if kind not in NETWORKS:
+            raise ValueError(f"network: unknown type {kind!r} (use one of {sorted(NETWORKS)})")
+        return NETWORKS[kind](in_features, n_outputs, window=window, **cfg)
+    if "_target_" in cfg:
+        import importlib
+        mod, _, name = str(cfg.pop("_target_")).rpartition(".")
+        cls = getattr(importlib.import_module(mod), name)
+        return cls(in_features=in_features, n_outputs=n_outputs, window=window, **cfg)
+    raise ValueError(f"network: expected a 'type' or '_target_' key, got {sorted(cfg)}")
+
+
+def build_neural_emission(n_states: int, n_features: int, network: str | dict = "mlp", context=(0, 0),
+                          alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
+                          dtype: str = "float64", net_dtype: str = "float32", seed: int = 0,
+                          **network_kwargs: Any) -> NeuralEmission:
+    """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
+    keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``.
+    The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
+    if isinstance(context, int):
+        context = (context, context)
+    ctx = [int(c) for c in context]
+    window = ctx[0] + 1 + ctx[1]
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding: unknown {encoding!r} (use one of {ENCODINGS})")
+    E = int(n_features) * (1 + int(n_bins)) if encoding == "ple" else int(n_features)
+    cfg = {"type": network, **network_kwargs} if isinstance(network, str) else dict(network)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype: expected one of {sorted(_DTYPES)}, got {dtype!r}")
+    if net_dtype not in _DTYPES:
+        raise ValueError(f"net_dtype: expected one of {sorted(_DTYPES)}, got {net_dtype!r}")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        net = _network_from_config(cfg, E, int(n_states), window).to(_DTYPES[net_dtype])
+    return NeuralEmission(net, n_states, n_features, context=ctx, alpha=alpha, encoding=encoding, n_bins=n_bins,
+                          dtype=_DTYPES[dtype], network_config={**cfg, "_net_dtype": net_dtype})
+
+
+def emission_from_config(config: dict, state_dict: dict | None = None) -> NeuralEmission:
+    """Rebuild a NeuralEmission from ``to_config()`` (and load ``state_dict`` if given)."""
+    if not isinstance(config, dict) or config.get("kind") != "neural":
+        raise ValueError(f"config: expected a dict with kind 'neural', got "
+                         f"{config.get('kind') if isinstance(config, dict) else type(config).__name__}")
+    net_cfg = dict(config["network"])
+    net_dtype = net_cfg.pop("_net_dtype", "float32")
+    em = build_neural_emission(int(config["n_states"]), int(config["n_features"]), network=net_cfg,
+                               context=tuple(config["context"]), alpha=float(config["alpha"]),
+                               encoding=str(config["encoding"]), n_bins=int(config["n_bins"]),
+                               dtype=str(config["dtype"]), net_dtype=net_dtype)
+    if state_dict is not None:
+        em.load_state_dict(state_dict)
+    return em
+
+
+# ----------------------------------------------------------------------------- shared views
+class EmissionView(Emission):
+    """States ``offset .. offset + n_states - 1`` of a shared emission (one label's model in a
+    hybrid recogniser whose network scores every state of every label)."""
+
+    def __init__(self, shared: Emission, offset: int, n_states: int) -> None:
+        super().__init__()
+        if not isinstance(shared, Emission):
+            raise ValueError(f"shared: expected an Emission, got {type(shared).__name__}")
+        n_states = _pos_int("n_states", n_states)
+        if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 or offset + n_states > shared.n_states:
+            raise ValueError(f"offset: states {offset}..{offset + n_states - 1} do not lie in the shared "
+                             f"emission's {shared.n_states} states")
+        self.shared = shared
+        self.offset, self.n_states, self.n_features = int(offset), n_states, shared.n_features
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.shared.dtype
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        return self.shared.log_prob(x)[..., self.offset:self.offset + self.n_states]
+
+    def init_stats(self) -> dict[str, Tensor]:
+        return {}
+
+    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
+        """Nothing: the shared network is not re-estimated by EM."""
+
+    def update(self, stats, **options: Any) -> dict[str, Any]:
+        return {}
+
+    def to_config(self) -> dict:
+        return {"kind": "view", "offset": self.offset, "n_states": self.n_states}
+
+
+class IndexedEmission(Emission):
+    """A shared emission's states reordered / repeated: ``log_prob(x)[..., index]`` (the
+    composite network of a hybrid recogniser: the network runs once for all nodes)."""
+
+    def __init__(self, shared: Emission, index: Tensor) -> None:
+        super().__init__()
+        index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        if index.numel() == 0 or bool(((index < 0) | (index >= shared.n_states)).any()):
+            raise ValueError(f"index: expected state numbers in [0, {shared.n_states})")
+        self.shared = shared
+        self.n_states, self.n_features = int(index.numel()), shared.n_features
+        self.register_buffer("index", index.clone())
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.shared.dtype
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        lp = self.shared.log_prob(x)
+        return lp.index_select(-1, self.index.to(lp.device))
+
+    def init_stats(self) -> dict[str, Tensor]:
+        return {}
+
+    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
+        """Nothing: the shared network is not re-estimated by EM."""
+
+    def update(self, stats, **options: Any) -> dict[str, Any]:
+        return {}
+
+
+# ----------------------------------------------------------------------------- frozen classifiers
+class FrozenClassifierEmission(Emission):
+    """A fitted classifier with ``predict_proba`` (scikit-learn style) as scaled likelihoods
+    ``log max(p(c_n | x), floor) - alpha log p(c_n)``.
+
+    state_classes: the class (an entry of ``classifier.classes_``) scored by each state, (N,)
+    (several states may share a class); log_prior (N,) or None (class frequencies from
+    :meth:`set_priors`, else uniform). Not trainable by gradient and evaluated eagerly (numpy):
+    it has no TorchScript / ONNX form, and :meth:`to_config` cannot hold the classifier.
+    """
+
+    def __init__(self, classifier: Any, n_features: int, state_classes: Sequence, alpha: float = 1.0,
+                 floor: float = 1e-4, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        if not hasattr(classifier, "predict_proba"):
+            raise ValueError(f"classifier: {type(classifier).__name__} has no predict_proba")
+        classes = list(getattr(classifier, "classes_", []))
+        if not classes:
+            raise ValueError("classifier: not fitted (no classes_)")
+        cols = []
+        for c in state_classes:
+            if c not in classes:
+                raise ValueError(f"state_classes: {c!r} is not a class of the classifier ({classes})")
+            cols.append(classes.index(c))
+        if not 0 < float(floor) < 1:
+            raise ValueError(f"floor: expected a value in (0, 1), got {floor!r}")
+        self.classifier = classifier
+        self.n_states = len(cols)
+        self.n_features = _pos_int("n_features", n_features)
+        self.alpha, self.floor, self._dtype = float(alpha), float(floor), dtype
+        self.state_classes = list(state_classes)
+        self.register_buffer("columns", torch.as_tensor(cols, dtype=torch.long))
+        self.register_buffer("log_prior", torch.full((self.n_states,), 0.0, dtype=torch.float64))
+        self._n_classes = len(classes)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._dtype
+
+    @torch.no_grad()
+    def set_priors(self, counts: Tensor, smoothing: float = 1.0) -> None:
+        """State priors (N,) from state counts, as :meth:`NeuralEmission.set_priors`."""
+        c = torch.as_tensor(counts, dtype=torch.float64).reshape(-1) + float(smoothing)
+        if c.shape[0] != self.n_states or not bool(torch.isfinite(c).all()) or bool((c <= 0).any()):
+            raise ValueError(f"counts: expected {self.n_states} finite non-negative counts")
+        self.log_prior.copy_(torch.log(c / c.sum()))
+
+    def log_posteriors(self, x: Tensor) -> Tensor:
+        if not isinstance(x, Tensor) or x.dim() == 0 or x.shape[-1] != self.n_features:
+            raise ValueError(f"x: expected frames of width {self.n_features}, got "
+                             f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
+        lead = x.shape[:-1]
+        flat = x.detach().reshape(-1, self.n_features).cpu().double().numpy()
+        if not np.isfinite(flat).all():
+            raise ValueError("x: contains NaN or inf frames")
+        p = np.asarray(self.classifier.predict_proba(flat), dtype=np.float64) if flat.shape[0] else \
+            np.zeros((0, self._n_classes))
+        if p.ndim != 2 or p.shape[1] != self._n_classes:
+            raise ValueError(f"classifier: predict_proba returned shape {p.shape}, expected (F, {self._n_classes})")
+        if np.isnan(p).any():
+            raise ValueError("classifier: predict_proba returned NaN scores")
+        lp = np.log(np.maximum(p[:, self.columns.cpu().numpy()], self.floor))
+        return torch.from_numpy(lp).to(device=x.device, dtype=self._dtype).reshape(*lead, self.n_states)
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        lp = self.log_posteriors(x)
+        return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+
+    def init_stats(self) -> dict[str, Tensor]:
+        return {}
+
+    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
+        """Nothing: the classifier is frozen."""
+
+    def update(self, stats, **options: Any) -> dict[str, Any]:
+        return {}
+
+    def to_config(self) -> dict:
+        return {"kind": "frozen_classifier", "n_features": self.n_features, "state_classes": self.state_classes,
+                "alpha": self.alpha, "floor": self.floor, "classifier": type(self.classifier).__name__}

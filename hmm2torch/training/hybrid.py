@@ -1,0 +1,520 @@
+"""Training of hybrid HMM2 / network recognisers (one shared network scores every state of every
+label's HMM2), three ways:
+
+* frame level (:func:`frame_train`): cross-entropy on state targets from a Viterbi forced
+  alignment of the labelled segments with the current HMM2s, alternating align and train;
+  mini-batches of run chunks through a ``DataLoader``, a Lightning module
+  (:class:`FrameModule`) with a validation split, early stopping and TensorBoard curves
+  (``train/loss``, ``train/frame_accuracy``, ``val/loss``, ``val/frame_accuracy``);
+* sequence level, end to end (:func:`sequence_train`): MMI (numerator: the labelled network of
+  each run chunk, denominator: the free grammar network) or maximum likelihood of the labelled
+  network, with gradients through the torch recursion (``backend="torch"``) into the network;
+* transitions and exits by EM with the network fixed (:func:`fit_transitions`).
+
+Runs are ``(x (T, D), segments)`` with segments carrying ``.start``, ``.end`` (half-open) and
+``.label``; frames of labels without a model are not trained on (target -1).
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+
+from .. import inference
+from ..emissions import Emission
+from ..inference import HMM2Params
+from ..neural import EmissionView, IndexedEmission
+from . import _core
+from .build import build_model
+from .stats import HMM2Stats, mstep_transitions
+
+__all__ = ["HybridModels", "Seg", "build_hybrid_models", "align", "uniform_alignment", "fit_transitions",
+           "FrameChunks", "FrameModule", "train_frames", "frame_train", "sequence_train", "SequenceTarget",
+           "chunk_runs", "split_runs",
+           "state_counts", "run_log_obs"]
+
+log = logging.getLogger("hmm2torch.training")
+
+
+class Seg(NamedTuple):
+    start: int
+    end: int
+    label: str
+
+
+@dataclass
+class HybridModels:
+    """labels (in state order), offsets (label -> first shared state), the shared emission
+    (N_total states) and one HMM2 per label (``end="exit"``, emission an :class:`EmissionView`)."""
+
+    labels: list[str]
+    offsets: dict[str, int]
+    shared: Emission
+    models: dict[str, Any]
+    sizes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_states(self) -> int:
+        return self.shared.n_states
+
+    def state_labels(self) -> list[str]:
+        return [lab for lab in self.labels for _ in range(self.sizes[lab])]
+
+    def composite_index(self, network) -> Tensor:
+        """Shared state of every composite state of a compiled network (recognition.network)."""
+        offs = torch.tensor([self.offsets[lab] for lab in network.labels])
+        return offs[network.model_of_state] + network.local_state
+
+    def attach(self, network):
+        """Make a compiled network's composite HMM2 score all its states with one network call."""
+        network.model.emission = IndexedEmission(self.shared, self.composite_index(network))
+        return network
+
+
+def build_hybrid_models(shared: Emission, labels: Sequence[str], n_states: int | Mapping[str, int],
+                        topology: str = "left_right", skip: bool = False, init_from: Mapping | None = None
+                        ) -> HybridModels:
+    """One HMM2 per label over ``shared``'s states (label order = state order). Transitions are
+    uniform on the topology, or copied from ``init_from`` (label -> HMM2 of the same size, e.g.
+    the Gaussian recogniser's models)."""
+    labels = list(labels)
+    sizes = {lab: int(n_states[lab] if isinstance(n_states, Mapping) else n_states) for lab in labels}
+    if sum(sizes.values()) != shared.n_states:
+        raise ValueError(f"shared: has {shared.n_states} states, the labels' models {sum(sizes.values())}")
+    offsets, off, models = {}, 0, {}
+    for lab in labels:
+        offsets[lab] = off
+        m = build_model(EmissionView(shared, off, sizes[lab]), sizes[lab], topology=topology, skip=skip, end="exit")
+        if init_from is not None and lab in init_from and init_from[lab].n_states == sizes[lab]:
+            _core.set_transitions(m, **_core.transition_params(init_from[lab]))
+        models[lab] = m
+        off += sizes[lab]
+    return HybridModels(labels, offsets, shared, models, sizes)
+
+
+# ----------------------------------------------------------------------------- alignment
+@torch.no_grad()
+def run_log_obs(hm: HybridModels, x: Tensor, models: Mapping | None = None) -> Tensor:
+    """(T, N_total) float64 emission scores of one run: the shared emission's, or those of other
+    per-label ``models`` (e.g. Gaussian HMM2s) stacked in the shared state order."""
+    if models is None:
+        return hm.shared.log_prob(x[None])[0].double()
+    return torch.cat([models[lab].emission.log_prob(x.to(models[lab].dtype)).double() for lab in hm.labels], -1)
+
+
+def _params64(model) -> HMM2Params:
+    p = model.log_params()
+    return HMM2Params(*[t.detach().double().cpu() for t in p[:5]], p.structure.to("cpu"))
+
+
+def _label_batches(hm: HybridModels, runs, log_obs: Sequence[Tensor]):
+    """label -> (padded log_obs (S, Lmax, n), lengths (S,), [(run, start, end)])."""
+    out: dict[str, list] = {lab: [] for lab in hm.labels}
+    for r, ((x, segs), lo) in enumerate(zip(runs, log_obs)):
+        for s in segs:
+            if s.label in out and s.end > s.start:
+                o, n = hm.offsets[s.label], hm.sizes[s.label]
+                out[s.label].append((r, s.start, s.end, lo[s.start:s.end, o:o + n]))
+    batches = {}
+    for lab, items in out.items():
+        if not items:
+            continue
+        L = torch.tensor([it[3].shape[0] for it in items])
+        X = torch.zeros(len(items), int(L.max()), hm.sizes[lab], dtype=torch.float64)
+        for b, it in enumerate(items):
+            X[b, :L[b]] = it[3]
+        batches[lab] = (X, L, [it[:3] for it in items])
+    return batches
+
+
+def _uniform(n_frames: int, n_states: int) -> Tensor:
+    return (torch.arange(n_frames) * n_states // max(n_frames, 1)).clamp(max=n_states - 1)
+
+
+def uniform_alignment(hm: HybridModels, runs) -> list[Tensor]:
+    """State targets (T,) per run: each segment spread evenly over its model's states."""
+    out = []
+    for x, segs in runs:
+        y = torch.full((x.shape[0],), -1, dtype=torch.long)
+        for s in segs:
+            if s.label in hm.offsets and s.end > s.start:
+                y[s.start:s.end] = hm.offsets[s.label] + _uniform(s.end - s.start, hm.sizes[s.label])
+        out.append(y)
+    return out
+
+
+@torch.no_grad()
+def align(hm: HybridModels, runs, models: Mapping | None = None) -> list[Tensor]:
+    """Viterbi forced alignment of every labelled segment with its label's HMM2 (transitions of
+    ``hm.models``; emissions scored on the whole run, so context windows see across segment
+    edges; ``models`` other per-label HMM2s whose emissions score instead). Segments the model
+    cannot generate (shorter than its chain) are spread evenly. -> targets (T,) per run."""
+    log_obs = [run_log_obs(hm, x, models) for x, _ in runs]
+    out = [torch.full((x.shape[0],), -1, dtype=torch.long) for x, _ in runs]
+    for lab, (X, L, where) in _label_batches(hm, runs, log_obs).items():
+        vit = inference.viterbi(_params64(hm.models[lab]), X, L)
+        for b, (r, a, e) in enumerate(where):
+            path = vit.states[b, :e - a]
+            if bool((path < 0).any()) or not math.isfinite(float(vit.log_prob[b])):
+                path = _uniform(e - a, hm.sizes[lab])
+            out[r][a:e] = hm.offsets[lab] + path.cpu()
+    return out
+
+
+def state_counts(hm: HybridModels, targets: Sequence[Tensor]) -> Tensor:
+    y = torch.cat([t[t >= 0] for t in targets])
+    return torch.bincount(y, minlength=hm.n_states).double()
+
+
+@torch.no_grad()
+def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str = "second_order",
+                    pseudocount: float = 0.0) -> dict[str, list[float]]:
+    """Baum-Welch on the labelled segments with the emission fixed: start, transitions and exits
+    of every label's HMM2 are re-estimated (the shared network's scores are computed once).
+    Returns label -> total log-likelihood before each M-step."""
+    log_obs = [run_log_obs(hm, x) for x, _ in runs]
+    history: dict[str, list[float]] = {}
+    for lab, (X, L, _) in _label_batches(hm, runs, log_obs).items():
+        model, hist = hm.models[lab], []
+        for _ in range(int(n_iter)):
+            post = inference.posteriors(_params64(model), X, L)
+            ok = torch.isfinite(post.log_lik)
+            if not bool(ok.any()):
+                break
+            st = HMM2Stats.zeros(model.n_states, {})
+            st.start += post.start_counts[ok].sum(0)
+            st.trans1 += post.trans1_counts[ok].sum(0)
+            st.trans2 += post.trans2_counts[ok].sum(0)
+            st.end1 += post.end1_counts[ok].sum(0)
+            st.end2 += post.end2_counts[ok].sum(0)
+            hist.append(float(post.log_lik[ok].sum()))
+            old = _core.transition_params(model)
+            if pseudocount > 0:
+                st.start += pseudocount * (old["start_probs"] > 0)
+                st.trans1 += pseudocount * (old["trans1"] > 0)
+                st.trans2 += pseudocount * (old["trans2"] > 0)
+                st.end1 += pseudocount * (old["exit1"] > 0)
+                st.end2 += pseudocount * (old["exit2"] > 0)
+            new, _ = mstep_transitions(st, old, normalization, exits=True)
+            _core.set_transitions(model, **new)
+        history[lab] = hist
+    return history
+
+
+# ----------------------------------------------------------------------------- frame training
+class FrameChunks(Dataset):
+    """Chunks of ``chunk`` target frames of every run, with ``margin`` extra frames either side
+    (target -1) so context windows see the real neighbours: items (x (L, D), y (L,))."""
+
+    def __init__(self, xs: Sequence[Tensor], targets: Sequence[Tensor], chunk: int = 64, margin: int = 0) -> None:
+        if chunk < 1:
+            raise ValueError(f"chunk: expected a positive integer, got {chunk}")
+        self.items = []
+        for x, y in zip(xs, targets):
+            T = x.shape[0]
+            for s in range(0, T, chunk):
+                e = min(T, s + chunk)
+                a, b = max(0, s - margin), min(T, e + margin)
+                yy = torch.full((b - a,), -1, dtype=torch.long)
+                yy[s - a:e - a] = y[s:e]
+                if bool((yy >= 0).any()):
+                    self.items.append((x[a:b], yy))
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int):
+        return self.items[i]
+
+
+def collate_chunks(items):
+    L = torch.tensor([x.shape[0] for x, _ in items])
+    X = torch.zeros(len(items), int(L.max()), items[0][0].shape[1], dtype=items[0][0].dtype)
+    Y = torch.full((len(items), int(L.max())), -1, dtype=torch.long)
+    for b, (x, y) in enumerate(items):
+        X[b, :L[b]] = x
+        Y[b, :L[b]] = y
+    return X, Y, L
+
+
+def _lightning():
+    import lightning as L
+    return L
+
+
+class FrameModule(_lightning().LightningModule):
+    """Cross-entropy of the network's state scores against aligned targets (-1 ignored)."""
+
+    def __init__(self, emission, lr: float = 3e-3, weight_decay: float = 1e-4, max_epochs: int = 100) -> None:
+        super().__init__()
+        self.emission = emission
+        self.lr, self.weight_decay, self.max_epochs = float(lr), float(weight_decay), int(max_epochs)
+
+    def _step(self, batch, stage: str):
+        x, y, lengths = batch
+        logits = self.emission.logits(x, lengths).float()
+        keep = y >= 0
+        loss = nn.functional.cross_entropy(logits[keep], y[keep])
+        acc = (logits[keep].argmax(-1) == y[keep]).float().mean()
+        n = int(keep.sum())
+        self.log(f"{stage}/loss", loss, on_epoch=True, on_step=False, batch_size=n, prog_bar=stage == "val")
+        self.log(f"{stage}/frame_accuracy", acc, on_epoch=True, on_step=False, batch_size=n)
+        return loss
+
+    def training_step(self, batch, batch_idx):
+        return self._step(batch, "train")
+
+    def validation_step(self, batch, batch_idx):
+        return self._step(batch, "val")
+
+    def configure_optimizers(self):
+        opt = torch.optim.AdamW([p for p in self.emission.parameters() if p.requires_grad], lr=self.lr,
+                                weight_decay=self.weight_decay)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, self.max_epochs))
+        return {"optimizer": opt, "lr_scheduler": sched}
+
+
+class _BestWeights(_lightning().Callback):
+    """Keeps the emission's weights of the epoch with the lowest val/loss."""
+
+    def __init__(self) -> None:
+        self.best, self.state, self.epoch = float("inf"), None, -1
+
+    def on_validation_epoch_end(self, trainer, module) -> None:
+        if trainer.sanity_checking:
+            return
+        v = trainer.callback_metrics.get("val/loss")
+        if v is not None and float(v) < self.best:
+            self.best, self.epoch = float(v), int(trainer.current_epoch)
+            self.state = copy.deepcopy(module.emission.state_dict())
+
+
+def train_frames(emission, train_xs, train_targets, val_xs=None, val_targets=None, *, max_epochs: int = 100,
+                 patience: int = 10, batch_size: int = 16, chunk: int = 64, lr: float = 3e-3,
+                 weight_decay: float = 1e-4, log_dir: str | None = None, name: str = "frames",
+                 seed: int = 0) -> dict[str, Any]:
+    """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
+    when a validation split is given; the best epoch's weights are restored). Returns
+    best_epoch, best_val_loss, epochs_run."""
+    L = _lightning()
+    from lightning.pytorch.callbacks import EarlyStopping
+    margin = max(emission.left, emission.right)
+    ds = FrameChunks(train_xs, train_targets, chunk, margin)
+    if len(ds) == 0:
+        raise ValueError("train_targets: no frame has a target")
+    g = torch.Generator().manual_seed(int(seed))
+    train_dl = DataLoader(ds, batch_size=batch_size, shuffle=True, collate_fn=collate_chunks, generator=g)
+    val_dl = None
+    if val_xs:
+        vds = FrameChunks(val_xs, val_targets, chunk, margin)
+        if len(vds):
+            val_dl = DataLoader(vds, batch_size=batch_size, shuffle=False, collate_fn=collate_chunks)
+    best = _BestWeights()
+    callbacks: list = [best]
+    if val_dl is not None:
+        callbacks.append(EarlyStopping(monitor="val/loss", patience=int(patience), mode="min"))
+    logger: Any = False
+    if log_dir:
+        from lightning.pytorch.loggers import TensorBoardLogger
+        logger = TensorBoardLogger(log_dir, name=name, default_hp_metric=False)
+    module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=max_epochs)
+    torch.manual_seed(int(seed))
+    trainer = L.Trainer(max_epochs=int(max_epochs), accelerator="cpu" if _emission_device(emission) == "cpu" else "auto",
+                        devices=1, logger=logger, callbacks=callbacks, enable_progress_bar=False,
+                        enable_model_summary=False, enable_checkpointing=False, num_sanity_val_steps=0,
+                        log_every_n_steps=1)
+    emission.train()
+    trainer.fit(module, train_dl, val_dl)
+    emission.eval()
+    if best.state is not None:
+        emission.load_state_dict(best.state)
+    return {"best_epoch": best.epoch, "best_val_loss": best.best, "epochs_run": int(trainer.current_epoch)}
+
+
+def _emission_device(emission) -> str:
+    p = next(iter(emission.parameters()), None)
+    return p.device.type if p is not None else "cpu"
+
+
+def frame_train(hm: HybridModels, runs, val_runs=None, *, n_rounds: int = 2, initial: str | Mapping = "uniform",
+                transition_iter: int = 3, normalization: str = "second_order", log_dir: str | None = None,
+                **train_kw: Any) -> list[dict]:
+    """Alternate forced alignment and frame training (hybrid speech-recognition style).
+
+    initial: ``"uniform"`` (segments spread evenly over their model's states) or per-label
+    HMM2s (e.g. Gaussian ones) whose Viterbi alignment gives the first targets. Every round:
+    priors from the targets, input normalisation (first round), network training (early
+    stopping on ``val_runs``), re-alignment with the hybrid models, then ``transition_iter``
+    EM iterations of the transitions with the network fixed. Returns one record per round."""
+    shared = hm.shared
+    if isinstance(initial, str):
+        if initial != "uniform":
+            raise ValueError(f"initial: expected 'uniform' or per-label models, got {initial!r}")
+        targets = uniform_alignment(hm, runs)
+        val_targets = uniform_alignment(hm, val_runs) if val_runs else None
+    else:
+        targets = align(hm, runs, models=initial)
+        val_targets = align(hm, val_runs, models=initial) if val_runs else None
+    frames = torch.cat([x for x, _ in runs])
+    if hasattr(shared, "fit_normalization"):
+        shared.fit_normalization(frames)
+    history = []
+    for r in range(int(n_rounds)):
+        shared.set_priors(state_counts(hm, targets))
+        rep = train_frames(shared, [x for x, _ in runs], targets, [x for x, _ in val_runs] if val_runs else None,
+                           val_targets, log_dir=log_dir, name=f"round{r}", **train_kw)
+        new = align(hm, runs)
+        changed = float(sum(int(((a != b) & (b >= 0)).sum()) for a, b in zip(new, targets))
+                        / max(1, sum(int((b >= 0).sum()) for b in targets)))
+        targets = new
+        if val_runs:
+            val_targets = align(hm, val_runs)
+        shared.set_priors(state_counts(hm, targets))
+        trans = fit_transitions(hm, runs, transition_iter, normalization) if transition_iter > 0 else {}
+        history.append({"round": r, **rep, "alignment_changed": changed,
+                        "transition_log_lik": {k: v[-1] for k, v in trans.items() if v}})
+        log.info("hybrid round %d: %s", r, history[-1])
+    return history
+
+
+def split_runs(runs, fraction: float):
+    """A validation split of training runs: the last ``fraction`` of the runs when there are at
+    least 4, else the last ``fraction`` of every run in time (segments clipped)."""
+    if not 0 < fraction < 1:
+        raise ValueError(f"fraction: expected a value in (0, 1), got {fraction}")
+    if len(runs) >= 4:
+        k = max(1, int(round(fraction * len(runs))))
+        return list(runs[:-k]), list(runs[-k:])
+    tr, va = [], []
+    for x, segs in runs:
+        cut = int(round((1 - fraction) * x.shape[0]))
+        tr.append((x[:cut], [Seg(s.start, min(s.end, cut), s.label) for s in segs if s.start < cut]))
+        va.append((x[cut:], [Seg(max(s.start, cut) - cut, s.end - cut, s.label) for s in segs if s.end > cut]))
+    return tr, va
+
+
+# ----------------------------------------------------------------------------- sequence training
+def _chunks(runs, chunk_frames: int):
+    """Cut runs at segment boundaries into pieces of about ``chunk_frames`` frames: (x, segs)."""
+    out = []
+    for x, segs in runs:
+        segs = sorted(segs, key=lambda s: s.start)
+        cur, a = [], None
+        for s in segs:
+            if a is None:
+                a = s.start
+            cur.append(s)
+            if s.end - a >= chunk_frames:
+                out.append((x[a:s.end], [Seg(t.start - a, t.end - a, t.label) for t in cur]))
+                cur, a = [], None
+        if cur:
+            e = cur[-1].end
+            out.append((x[a:e], [Seg(t.start - a, t.end - a, t.label) for t in cur]))
+    return out
+
+
+def _detached(params: HMM2Params, dtype) -> HMM2Params:
+    return HMM2Params(*[p.detach().to(dtype) for p in params[:5]], params.structure)
+
+
+class SequenceTarget(NamedTuple):
+    """One run chunk for sequence training: frames (T, D), its labelled network's parameters
+    and the shared state of every numerator state (N_num,)."""
+
+    x: Tensor
+    numerator: HMM2Params
+    numerator_index: Tensor
+
+
+def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2Params | None = None,
+                   denominator_index: Tensor | None = None, *, objective: str = "mmi", n_epochs: int = 5,
+                   lr: float = 1e-3, batch_size: int = 8, weight_decay: float = 0.0, seed: int = 0,
+                   log_dir: str | None = None, name: str = "sequence") -> list[dict]:
+    """End-to-end training of the shared emission's network through the torch recursion.
+
+    objective ``"mmi"``: maximise sum_c [log p(x_c | numerator of c) - log p(x_c | denominator)]
+    over the chunks c (numerator: the labelled network of the chunk, denominator: the free
+    grammar network, both compiled by the caller, e.g. ``recognition.hybrid``); ``"ml"``: the
+    numerator term only. Transitions stay fixed (their parameters are detached; re-estimate
+    them with :func:`fit_transitions`). Chunks whose numerator is -inf are left out. Returns
+    per epoch the mean numerator and denominator log-likelihood per frame."""
+    if objective not in ("mmi", "ml"):
+        raise ValueError(f"objective: expected 'mmi' or 'ml', got {objective!r}")
+    if objective == "mmi" and (denominator is None or denominator_index is None):
+        raise ValueError("denominator: MMI needs the free grammar network's parameters and state index")
+    targets = list(targets)
+    if not targets:
+        raise ValueError("targets: no chunk to train on")
+    dt = shared.dtype
+    den = _detached(denominator, dt) if denominator is not None else None
+    nums = [_detached(t.numerator, dt) for t in targets]
+    with torch.no_grad():     # drop chunks the numerator cannot generate
+        keep = []
+        for k, t in enumerate(targets):
+            lo = shared.log_prob(t.x[None])[..., t.numerator_index]
+            ll = inference.log_likelihood(nums[k], lo, torch.tensor([t.x.shape[0]]))
+            if bool(torch.isfinite(ll).all()):
+                keep.append(k)
+    if len(keep) < len(targets):
+        log.warning("sequence training: %d of %d chunks cannot be generated by their labelled network; "
+                    "left out", len(targets) - len(keep), len(targets))
+    writer = None
+    if log_dir:
+        from torch.utils.tensorboard import SummaryWriter
+        import os
+        writer = SummaryWriter(os.path.join(log_dir, name))
+    params = [p for p in shared.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    g = torch.Generator().manual_seed(int(seed))
+    history = []
+    for ep in range(int(n_epochs)):
+        order = [keep[i] for i in torch.randperm(len(keep), generator=g).tolist()]
+        tot_num = tot_den = tot_frames = 0.0
+        shared.train()
+        for s in range(0, len(order), batch_size):
+            idx = order[s:s + batch_size]
+            Ls = torch.tensor([targets[k].x.shape[0] for k in idx])
+            X = torch.zeros(len(idx), int(Ls.max()), targets[idx[0]].x.shape[1], dtype=targets[idx[0]].x.dtype)
+            for b, k in enumerate(idx):
+                X[b, :Ls[b]] = targets[k].x
+            lo = shared.log_prob(X, Ls)                                   # (B, T, N_total), with grad
+            num = torch.stack([inference.log_likelihood(nums[k], lo[b:b + 1, :Ls[b]][..., targets[k].numerator_index],
+                                                        Ls[b:b + 1], backend="torch")[0]
+                               for b, k in enumerate(idx)])
+            obj = num.sum()
+            if objective == "mmi":
+                d = inference.log_likelihood(den, lo[..., denominator_index], Ls, backend="torch")
+                obj = obj - d.sum()
+                tot_den += float(d.detach().sum())
+            n_frames = float(Ls.sum())
+            loss = -obj / n_frames
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot_num += float(num.detach().sum())
+            tot_frames += n_frames
+        shared.eval()
+        rec = {"epoch": ep, "numerator_per_frame": tot_num / tot_frames,
+               "denominator_per_frame": tot_den / tot_frames if objective == "mmi" else float("nan")}
+        rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
+        history.append(rec)
+        if writer is not None:
+            for k2, v in rec.items():
+                if k2 != "epoch" and math.isfinite(v):
+                    writer.add_scalar(f"{objective}/{k2}", v, ep)
+        log.info("sequence training (%s) epoch %d: %s", objective, ep, rec)
+    if writer is not None:
+        writer.close()
+    return history
+
+
+def chunk_runs(runs, chunk_frames: int = 200):
+    """Public alias of the chunking used for sequence training (cut at segment boundaries)."""
+    return _chunks(runs, chunk_frames)
