@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import Any, Iterator, Optional, Sequence
+from typing import Any, Iterator, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -35,8 +35,8 @@ from torch import Tensor, nn
 
 from .emissions import Emission
 
-__all__ = ["NeuralEmission", "MLP", "TemporalConv", "FrozenClassifierEmission", "EmissionView",
-           "IndexedEmission", "build_neural_emission", "emission_from_config", "context_windows",
+__all__ = ["NeuralEmission", "NeuralScorer", "MLP", "TemporalConv", "FrozenClassifierEmission", "EmissionView",
+           "IndexedEmission", "build_neural_emission", "ring_min_pool", "emission_from_config", "context_windows",
            "ENCODINGS", "NETWORKS"]
 
 ENCODINGS = ("standard", "ple")
@@ -51,6 +51,20 @@ def _pos_int(name: str, v: Any) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 1:
         raise ValueError(f"{name}: expected a positive integer, got {v!r}")
     return int(v)
+
+
+def ring_min_pool(x: Tensor, sizes: List[int]) -> Tensor:
+    """Frames of a circular range-sensor array (..., D) -> (..., D * (1 + len(sizes))): the frame,
+    then for every odd size k the minimum over the k neighbouring sensors around each sensor
+    (wrapping around the ring: the nearest obstacle in each sector)."""
+    outs = [x]
+    D = x.shape[-1]
+    for k in sizes:
+        h = k // 2
+        idx = (torch.arange(D, device=x.device)[:, None] + torch.arange(-h, h + 1, device=x.device)[None, :]) % D
+        shape: List[int] = list(x.shape[:-1]) + [D, k]
+        outs.append(x.index_select(-1, idx.reshape(-1)).reshape(shape).amin(-1))
+    return torch.cat(outs, -1)
 
 
 def context_windows(z: Tensor, left: int, right: int, lengths: Optional[Tensor] = None) -> Tensor:
@@ -142,7 +156,8 @@ class NeuralEmission(Emission):
 
     def __init__(self, network: nn.Module, n_states: int, n_features: int, context: Sequence[int] = (0, 0),
                  alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
-                 dtype: torch.dtype = torch.float64, network_config: dict | None = None) -> None:
+                 dtype: torch.dtype = torch.float64, network_config: dict | None = None,
+                 ring_pool: Sequence[int] = ()) -> None:
         super().__init__()
         self.n_states = _pos_int("n_states", n_states)
         self.n_features = _pos_int("n_features", n_features)
@@ -156,6 +171,10 @@ class NeuralEmission(Emission):
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
         self.left, self.right = int(ctx[0]), int(ctx[1])
+        pools = [int(k) for k in ring_pool]
+        if any(k < 1 or k % 2 == 0 for k in pools):
+            raise ValueError(f"ring_pool: expected odd positive sizes, got {list(ring_pool)!r}")
+        self.ring_pool = pools
         self.encoding = encoding
         self.n_bins = _pos_int("n_bins", n_bins)
         self.alpha = float(alpha)
@@ -165,7 +184,7 @@ class NeuralEmission(Emission):
         self.network_config = dict(network_config) if network_config is not None else None
         self._dtype = dtype
         self._lengths: Optional[Tensor] = None
-        D, N = self.n_features, self.n_states
+        D, N = self.n_features * (1 + len(pools)), self.n_states
         self.register_buffer("input_mean", torch.zeros(D, dtype=torch.float64))
         self.register_buffer("input_std", torch.ones(D, dtype=torch.float64))
         self.register_buffer("bin_edges", torch.linspace(-2.0, 2.0, self.n_bins + 1,
@@ -184,7 +203,8 @@ class NeuralEmission(Emission):
 
     @property
     def encoded_features(self) -> int:
-        return self.n_features * (1 + self.n_bins) if self.encoding == "ple" else self.n_features
+        D = self.n_features * (1 + len(self.ring_pool))
+        return D * (1 + self.n_bins) if self.encoding == "ple" else D
 
     def _net_dtype(self) -> torch.dtype:
         p = next(iter(self.network.parameters()), None)
@@ -213,6 +233,7 @@ class NeuralEmission(Emission):
         f = self._check_frames(frames, "frames").double().to(self.input_mean.device)
         if f.shape[0] < 2:
             raise ValueError(f"frames: need at least 2 frames to normalise, got {f.shape[0]}")
+        f = ring_min_pool(f, self.ring_pool) if self.ring_pool else f
         self.input_mean.copy_(f.mean(0))
         self.input_std.copy_(f.std(0).clamp_min(1e-6))
         z = (f - self.input_mean) / self.input_std
@@ -232,6 +253,8 @@ class NeuralEmission(Emission):
 
     def encode(self, x: Tensor) -> Tensor:
         """x (..., D) -> (..., E) in the network's dtype."""
+        if self.ring_pool:
+            x = ring_min_pool(x, self.ring_pool)
         mean = self.input_mean.to(x.dtype)
         std = self.input_std.to(x.dtype)
         z = (x - mean) / std
@@ -335,14 +358,59 @@ class NeuralEmission(Emission):
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
         raise NotImplementedError("NeuralEmission is discriminative: it has no density to sample from")
 
+    def scorer(self) -> NeuralScorer:
+        """An exportable copy of the scoring path (TorchScript / ONNX; equals ``log_prob``)."""
+        return NeuralScorer(self)
+
     def to_config(self) -> dict:
         if self.network_config is None:
             raise ValueError("network_config: a custom network needs network_config "
                              "({'_target_': 'module.Class', ...}) to be saved")
         return {"kind": "neural", "n_states": self.n_states, "n_features": self.n_features,
                 "context": [self.left, self.right], "alpha": self.alpha, "encoding": self.encoding,
-                "n_bins": self.n_bins, "dtype": _dtype_name(self._dtype),
+                "n_bins": self.n_bins, "dtype": _dtype_name(self._dtype), "ring_pool": list(self.ring_pool),
                 "network": dict(self.network_config)}
+
+
+class NeuralScorer(nn.Module):
+    """The scoring path of a :class:`NeuralEmission` as a TorchScript- and ONNX-exportable module:
+    ``forward(x (B, T, D)) -> (B, T, N)`` scaled log-likelihoods in float64 (the same encoding,
+    windows, network, log-softmax and prior as the eager ``log_prob``; windows replicate each
+    run's edge frames, so give whole runs, unpadded)."""
+
+    ring_pool: List[int]
+
+    def __init__(self, emission: "NeuralEmission") -> None:
+        super().__init__()
+        import copy
+        self.network = copy.deepcopy(emission.network).eval()
+        self.left: int = emission.left
+        self.right: int = emission.right
+        self.ple: bool = emission.encoding == "ple"
+        self.ring_pool: List[int] = list(emission.ring_pool)
+        self.alpha: float = emission.alpha
+        self.n_features: int = emission.n_features
+        self.register_buffer("input_mean", emission.input_mean.detach().clone())
+        self.register_buffer("input_std", emission.input_std.detach().clone())
+        self.register_buffer("bin_lo", emission.bin_edges[:, :-1].detach().clone())
+        self.register_buffer("bin_width", (emission.bin_edges[:, 1:] - emission.bin_edges[:, :-1]).clamp_min(1e-6)
+                             .detach().clone())
+        self.register_buffer("log_prior", emission.log_prior.detach().clone())
+        p = next(iter(emission.network.parameters()), None)
+        self.net_float64: bool = p is not None and p.dtype == torch.float64
+
+    def forward(self, x: Tensor) -> Tensor:
+        xd = x.to(torch.float64)
+        if len(self.ring_pool) > 0:
+            xd = ring_min_pool(xd, self.ring_pool)
+        z = (xd - self.input_mean) / self.input_std
+        if self.ple:
+            e = ((z.unsqueeze(-1) - self.bin_lo) / self.bin_width).clamp(0.0, 1.0)
+            z = torch.cat([z, e.flatten(-2)], -1)
+        z = z.to(torch.float64) if self.net_float64 else z.to(torch.float32)
+        w = context_windows(z, self.left, self.right, None)
+        out = self.network(w).to(torch.float64)
+        return torch.log_softmax(out, -1) - self.alpha * self.log_prior
 
 
 def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: int) -> nn.Module:
@@ -363,7 +431,7 @@ def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: in
 def build_neural_emission(n_states: int, n_features: int, network: str | dict = "mlp", context=(0, 0),
                           alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
                           dtype: str = "float64", net_dtype: str = "float32", seed: int = 0,
-                          **network_kwargs: Any) -> NeuralEmission:
+                          ring_pool: Sequence[int] = (), **network_kwargs: Any) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``.
     The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
@@ -373,7 +441,8 @@ def build_neural_emission(n_states: int, n_features: int, network: str | dict = 
     window = ctx[0] + 1 + ctx[1]
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: unknown {encoding!r} (use one of {ENCODINGS})")
-    E = int(n_features) * (1 + int(n_bins)) if encoding == "ple" else int(n_features)
+    D = int(n_features) * (1 + len(list(ring_pool)))
+    E = D * (1 + int(n_bins)) if encoding == "ple" else D
     cfg = {"type": network, **network_kwargs} if isinstance(network, str) else dict(network)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype: expected one of {sorted(_DTYPES)}, got {dtype!r}")
@@ -383,7 +452,8 @@ def build_neural_emission(n_states: int, n_features: int, network: str | dict = 
         torch.manual_seed(int(seed))
         net = _network_from_config(cfg, E, int(n_states), window).to(_DTYPES[net_dtype])
     return NeuralEmission(net, n_states, n_features, context=ctx, alpha=alpha, encoding=encoding, n_bins=n_bins,
-                          dtype=_DTYPES[dtype], network_config={**cfg, "_net_dtype": net_dtype})
+                          dtype=_DTYPES[dtype], network_config={**cfg, "_net_dtype": net_dtype},
+                          ring_pool=ring_pool)
 
 
 def emission_from_config(config: dict, state_dict: dict | None = None) -> NeuralEmission:
@@ -396,7 +466,8 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
     em = build_neural_emission(int(config["n_states"]), int(config["n_features"]), network=net_cfg,
                                context=tuple(config["context"]), alpha=float(config["alpha"]),
                                encoding=str(config["encoding"]), n_bins=int(config["n_bins"]),
-                               dtype=str(config["dtype"]), net_dtype=net_dtype)
+                               dtype=str(config["dtype"]), net_dtype=net_dtype,
+                               ring_pool=list(config.get("ring_pool", [])))
     if state_dict is not None:
         em.load_state_dict(state_dict)
     return em

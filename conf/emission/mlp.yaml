@@ -5,6 +5,7 @@ _target_: hmm2torch.neural.build_neural_emission
 _partial_: true
 network: mlp
 context: [0, 0]        # frames of past / future context
+ring_pool: []           # odd sizes: minima over neighbouring sensors of a circular array
 encoding: standard     # or ple: piecewise-linear encoding on training quantiles (n_bins per feature)
 n_bins: 16
 alpha: 1.0             # prior scale (0: posteriors, 1: scaled likelihoods)

@@ -32,7 +32,7 @@ hybrid:
   transition_iter: 3       # EM iterations of the transitions with the network fixed
   val_fraction: 0.2        # last 20 % of the training part: early stopping, entry penalty, alpha
   refit: true              # then retrain on the whole training part for the chosen epochs
-  penalty_grid: [0.0, 2.0, 4.0, 6.0]
+  penalty_grid: [0.0, 2.0, 4.0, 6.0, 8.0]
   alpha_grid: [0.0, 0.5, 1.0]
   forest_trees: 300
   forest_jobs: 1
@@ -46,6 +46,7 @@ hybrid:
   sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200}
   emission:
     encoding: ple
+    ring_pool: [3, 5, 7]   # minima over 3, 5, 7 neighbouring sonars of the ring (nearest obstacle per sector)
     n_bins: 16
     hidden: 256
     layers: 2
