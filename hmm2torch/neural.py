@@ -378,8 +378,6 @@ class NeuralScorer(nn.Module):
     windows, network, log-softmax and prior as the eager ``log_prob``; windows replicate each
     run's edge frames, so give whole runs, unpadded)."""
 
-    ring_pool: List[int]
-
     def __init__(self, emission: "NeuralEmission") -> None:
         super().__init__()
         import copy
@@ -387,7 +385,7 @@ class NeuralScorer(nn.Module):
         self.left: int = emission.left
         self.right: int = emission.right
         self.ple: bool = emission.encoding == "ple"
-        self.ring_pool: List[int] = list(emission.ring_pool)
+        self.register_buffer("ring_sizes", torch.tensor(list(emission.ring_pool), dtype=torch.long))
         self.alpha: float = emission.alpha
         self.n_features: int = emission.n_features
         self.register_buffer("input_mean", emission.input_mean.detach().clone())
@@ -401,8 +399,9 @@ class NeuralScorer(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         xd = x.to(torch.float64)
-        if len(self.ring_pool) > 0:
-            xd = ring_min_pool(xd, self.ring_pool)
+        if self.ring_sizes.numel() > 0:
+            sizes: List[int] = self.ring_sizes.tolist()
+            xd = ring_min_pool(xd, sizes)
         z = (xd - self.input_mean) / self.input_std
         if self.ple:
             e = ((z.unsqueeze(-1) - self.bin_lo) / self.bin_width).clamp(0.0, 1.0)
