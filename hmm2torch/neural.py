@@ -216,9 +216,13 @@ class NeuralEmission(Emission):
         z = torch.zeros(1, 2, self.window, self.encoded_features, dtype=self._net_dtype(), device=dev)
         was = self.network.training
         self.network.eval()
-        with torch.no_grad():
-            out = self.network(z)
-        self.network.train(was)
+        try:
+            with torch.no_grad():
+                out = self.network(z)
+        except RuntimeError as exc:
+            raise ValueError(f"network: fails on an input (B, T, W, E) = {tuple(z.shape)}: {exc}") from exc
+        finally:
+            self.network.train(was)
         if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != (1, 2):
             raise ValueError(f"network: expected an output (B, T, {self.n_states}) for an input (B, T, W, E), "
                              f"got {tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__}")

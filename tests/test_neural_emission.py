@@ -1,0 +1,200 @@
+"""NeuralEmission / FrozenClassifierEmission: scores against hand computations, context windows,
+padding, bad input, HMM2 integration (gradients through the torch recursion), checkpoints, export."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from hmm2torch import HMM2
+from hmm2torch.neural import (EmissionView, FrozenClassifierEmission, IndexedEmission, NeuralEmission,
+                              build_neural_emission, context_windows, emission_from_config, ring_min_pool)
+from hmm2torch.training.build import build_model
+
+
+def _em(**kw):
+    args = dict(network="mlp", hidden=8, layers=1, dropout=0.0, context=(1, 1), seed=0)
+    args.update(kw)
+    em = build_neural_emission(3, 2, **args)
+    em.eval()
+    return em
+
+
+def test_scaled_likelihood_formula():
+    em = _em(alpha=0.7)
+    em.set_priors(torch.tensor([5.0, 1.0, 2.0]), smoothing=0.0)
+    x = torch.randn(2, 6, 2, dtype=torch.float64)
+    z = context_windows(em.encode(x), 1, 1)
+    want = torch.log_softmax(em.network(z).double(), -1) - 0.7 * torch.log(torch.tensor([5.0, 1.0, 2.0]) / 8.0)
+    assert torch.allclose(em.log_prob(x), want, atol=1e-6)
+    # (T, D) is one sequence, (D,) one frame (its window replicates it)
+    assert torch.allclose(em.log_prob(x[0]), em.log_prob(x[:1])[0])
+    one = em.log_prob(x[0, 3])
+    assert one.shape == (3,) and torch.allclose(one, em.log_prob(x[0, 3:4].expand(3, 2))[1])
+
+
+def test_context_windows_replicate_edges_and_respect_lengths():
+    z = torch.arange(10.0).reshape(1, 5, 2)
+    w = context_windows(z, 2, 1)
+    assert w.shape == (1, 5, 4, 2)
+    assert w[0, 0, :, 0].tolist() == [0.0, 0.0, 0.0, 2.0]          # frames 0, 0, 0, 1
+    assert w[0, 4, :, 0].tolist() == [4.0, 6.0, 8.0, 8.0]          # frames 2, 3, 4, 4
+    w2 = context_windows(z, 2, 1, torch.tensor([3]))
+    assert w2[0, 2, :, 0].tolist() == [0.0, 2.0, 4.0, 4.0]         # frame 3 is padding: not read
+
+
+def test_padded_batch_equals_each_run_alone():
+    em = _em(context=(2, 2))
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(7, 2, generator=g, dtype=torch.float64), torch.randn(4, 2, generator=g, dtype=torch.float64)
+    X = torch.zeros(2, 7, 2, dtype=torch.float64)
+    X[0], X[1, :4] = a, b
+    L = torch.tensor([7, 4])
+    with em.sequence_lengths(L):
+        lp = em.log_prob(X)
+    assert torch.allclose(lp[0], em.log_prob(a), atol=1e-6)
+    assert torch.allclose(lp[1, :4], em.log_prob(b), atol=1e-6)
+    # without lengths the last frames of the shorter run see the zero padding (documented)
+    assert not torch.allclose(em.log_prob(X)[1, 3], em.log_prob(b)[3])
+
+
+def test_ring_min_pool():
+    x = torch.tensor([[5.0, 1.0, 4.0, 3.0, 2.0]])
+    out = ring_min_pool(x, [3])
+    assert out[0, 5:].tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]      # sensor 0 sees 4 (wrap), 0, 1
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="network"):
+        NeuralEmission(nn.Linear(2, 4), 3, 2)                  # 4 outputs for 3 states ((B,T,W,E) -> W*?)
+
+    class Wide(nn.Module):
+        def forward(self, z):
+            return torch.zeros(z.shape[0], z.shape[1], 5)
+    with pytest.raises(ValueError, match="network: outputs 5 scores"):
+        NeuralEmission(Wide(), 3, 2)
+    em = _em()
+    with pytest.raises(ValueError, match="x: expected frames of width 2"):
+        em.log_prob(torch.zeros(1, 4, 3))
+    with pytest.raises(ValueError, match="network: produced NaN"):
+        em.log_prob(torch.full((1, 4, 2), float("nan")))
+    with pytest.raises(ValueError, match="lengths"):
+        em.log_prob(torch.zeros(2, 4, 2), torch.tensor([4, 9]))
+    with pytest.raises(ValueError, match="context"):
+        build_neural_emission(3, 2, context=(-1, 0))
+    with pytest.raises(ValueError, match="counts"):
+        em.set_priors(torch.ones(4))
+    with pytest.raises(NotImplementedError):
+        em.sample(torch.zeros(3, dtype=torch.long))
+
+
+def test_em_hooks_do_nothing():
+    em = _em()
+    before = {k: v.clone() for k, v in em.state_dict().items()}
+    st = em.init_stats()
+    assert st == {}
+    em.accumulate(st, torch.zeros(4, 2), torch.ones(4, 3) / 3)
+    assert em.update(st, variance_floor=0.1, min_occupancy=1.0) == {}
+    assert all(torch.equal(v, em.state_dict()[k]) for k, v in before.items())
+
+
+def test_hmm2_with_network_gradients_through_torch_recursion():
+    em = _em()
+    model = build_model(em, 3, topology="left_right", end="exit")
+    x = torch.randn(2, 8, 2, dtype=torch.float64)
+    ll = model.log_likelihood(x, torch.tensor([8, 6]), backend="torch")
+    ref = model.log_likelihood(x, torch.tensor([8, 6]), backend="numba") if hasattr(torch, "float64") else ll
+    assert torch.allclose(ll.detach(), ref, atol=1e-8)
+    ll.sum().backward()
+    grads = [p.grad for p in em.network.parameters()]
+    assert all(g is not None for g in grads) and any(float(g.abs().sum()) > 0 for g in grads)
+    vit = model.viterbi(x)
+    assert vit.states.shape == (2, 8)
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    em = _em(encoding="ple", n_bins=4, alpha=0.5, ring_pool=[1])
+    em.fit_normalization(torch.randn(50, 2, dtype=torch.float64))
+    em.set_priors(torch.tensor([3.0, 2.0, 1.0]))
+    path = tmp_path / "em.pt"
+    torch.save({"config": em.to_config(), "state": em.state_dict()}, path)
+    st = torch.load(path, weights_only=True)
+    em2 = emission_from_config(st["config"], st["state"]).eval()
+    x = torch.randn(1, 9, 2, dtype=torch.float64)
+    assert torch.equal(em.log_prob(x), em2.log_prob(x))
+    with pytest.raises(ValueError, match="network_config"):
+        NeuralEmission(nn.Sequential(nn.Flatten(-2), nn.Linear(6, 3)), 3, 2, context=(1, 1)).to_config()
+    with pytest.raises(ValueError, match="network: fails"):
+        NeuralEmission(nn.Linear(6, 3), 3, 2, context=(1, 1))
+
+
+def test_torchscript_and_onnx_equal_eager(tmp_path):
+    for kw in (dict(encoding="ple", n_bins=4, context=(2, 0)), dict(network="conv", channels=4, hidden=8, context=(1, 1))):
+        em = _em(**kw)
+        em.fit_normalization(torch.randn(40, 2, dtype=torch.float64))
+        x = torch.randn(1, 12, 2, dtype=torch.float64)
+        scripted = torch.jit.script(em.scorer())
+        assert torch.allclose(scripted(x), em.log_prob(x), atol=1e-12)
+        ort = pytest.importorskip("onnxruntime")
+        pytest.importorskip("onnx")
+        path = str(tmp_path / "s.onnx")
+        torch.onnx.export(em.scorer(), (x,), path, input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {1: "T"}}, dynamo=False)
+        sess = ort.InferenceSession(path)
+        x2 = torch.randn(1, 7, 2, dtype=torch.float64)
+        y2 = sess.run(None, {"x": x2.numpy()})[0]
+        np.testing.assert_allclose(y2, em.log_prob(x2).detach().numpy(), atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU")
+def test_cuda():
+    em = _em().cuda()
+    model = build_model(em, 3, topology="left_right", end="exit").cuda()
+    x = torch.randn(2, 8, 2, dtype=torch.float64, device="cuda")
+    assert model.log_likelihood(x, backend="torch").device.type == "cuda"
+
+
+def test_views_and_indexed_emission():
+    em = build_neural_emission(5, 2, hidden=8, layers=1).eval()
+    v = EmissionView(em, 2, 3)
+    x = torch.randn(1, 4, 2, dtype=torch.float64)
+    assert torch.equal(v.log_prob(x), em.log_prob(x)[..., 2:5])
+    ix = IndexedEmission(em, torch.tensor([4, 0, 0]))
+    assert torch.equal(ix.log_prob(x), em.log_prob(x)[..., [4, 0, 0]])
+    with pytest.raises(ValueError, match="offset"):
+        EmissionView(em, 3, 3)
+    with pytest.raises(ValueError, match="index"):
+        IndexedEmission(em, torch.tensor([5]))
+
+
+def test_frozen_classifier_emission():
+    from sklearn.linear_model import LogisticRegression
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal(-2, 1, (40, 2)), rng.normal(2, 1, (40, 2))])
+    y = np.array(["a"] * 40 + ["b"] * 40)
+    clf = LogisticRegression().fit(X, y)
+    em = FrozenClassifierEmission(clf, 2, ["b", "a", "a"], alpha=0.5, floor=1e-6)
+    em.set_priors(torch.tensor([1.0, 1.0, 2.0]), smoothing=0.0)
+    x = torch.from_numpy(X[:5]).reshape(1, 5, 2)
+    p = clf.predict_proba(X[:5])
+    want = np.log(np.maximum(p[:, [1, 0, 0]], 1e-6)) - 0.5 * np.log(np.array([0.25, 0.25, 0.5]))
+    np.testing.assert_allclose(em.log_prob(x)[0].numpy(), want, atol=1e-12)
+    model = build_model(em, 3, topology="ergodic", end="free")
+    assert torch.isfinite(model.log_likelihood(x)).all()
+    with pytest.raises(ValueError, match="x: expected frames of width 2"):
+        em.log_prob(torch.zeros(1, 3, 4))
+    with pytest.raises(ValueError, match="x: contains NaN"):
+        em.log_prob(torch.full((1, 3, 2), float("nan")))
+    with pytest.raises(ValueError, match="state_classes"):
+        FrozenClassifierEmission(clf, 2, ["c"])
+    with pytest.raises(ValueError, match="classifier"):
+        FrozenClassifierEmission(object(), 2, ["a"])
+
+    class NaNClf:
+        classes_ = np.array(["a", "b"])
+
+        def predict_proba(self, X):
+            return np.full((X.shape[0], 2), np.nan)
+    with pytest.raises(ValueError, match="classifier: predict_proba returned NaN"):
+        FrozenClassifierEmission(NaNClf(), 2, ["a", "b"]).log_prob(torch.zeros(1, 2, 2))

@@ -1,0 +1,146 @@
+"""Hybrid training on tiny synthetic runs: forced alignment, transition EM with the network
+fixed, frame-level Lightning training, MMI / ML through the torch recursion, composite
+networks, batched decoding, checkpoints."""
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from hmm2torch.neural import NeuralEmission, build_neural_emission
+from hmm2torch.training.hybrid import (Seg, SequenceTarget, align, build_hybrid_models, chunk_runs, fit_transitions,
+                                       frame_train, sequence_train, split_runs, state_counts, uniform_alignment)
+
+
+def _runs(n=3, T=120, seed=0, D=2):
+    g = torch.Generator().manual_seed(seed)
+    runs = []
+    for _ in range(n):
+        segs, xs, t, lab = [], [], 0, 0
+        while t < T:
+            L = min(int(torch.randint(3, 12, (1,), generator=g)), T - t)
+            segs.append(Seg(t, t + L, "ab"[lab]))
+            xs.append(torch.randn(L, D, generator=g, dtype=torch.float64) * 0.6 + (1.5 if lab else -1.5))
+            t, lab = t + L, 1 - lab
+        runs.append((torch.cat(xs), segs))
+    return runs
+
+
+def _oracle_emission(n_states):
+    """Input = one-hot of the true state; a fixed linear network reads it off."""
+    lin = nn.Linear(n_states, n_states)
+    with torch.no_grad():
+        lin.weight.copy_(20 * torch.eye(n_states))
+        lin.bias.zero_()
+    return NeuralEmission(nn.Sequential(nn.Flatten(-2), lin), n_states, n_states)
+
+
+def test_align_recovers_the_true_states():
+    em = _oracle_emission(4)
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    truth = torch.tensor([0, 0, 1, 1, 1, 2, 3, 3, 0, 1])
+    x = nn.functional.one_hot(truth, 4).double()
+    segs = [Seg(0, 5, "a"), Seg(5, 8, "b"), Seg(8, 10, "a")]
+    assert torch.equal(align(hm, [(x, segs)])[0], truth)
+    # a segment shorter than its chain is spread evenly
+    short = align(hm, [(x[:1], [Seg(0, 1, "a")])])[0]
+    assert short.tolist() == [0]
+    assert uniform_alignment(hm, [(x, segs)])[0].tolist() == [0, 0, 0, 1, 1, 2, 2, 3, 0, 1]
+    assert state_counts(hm, [truth]).tolist() == [3.0, 4.0, 1.0, 2.0]
+
+
+def test_fit_transitions_is_monotone_and_keeps_the_network():
+    runs = _runs()
+    em = build_neural_emission(4, 2, hidden=8, layers=1, seed=0).eval()
+    em.fit_normalization(torch.cat([x for x, _ in runs]))
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    before = {k: v.clone() for k, v in em.state_dict().items()}
+    hist = fit_transitions(hm, runs, n_iter=4)
+    for lab, h in hist.items():
+        assert len(h) == 4 and all(b >= a - 1e-6 * abs(a) for a, b in zip(h, h[1:])), (lab, h)
+    assert all(torch.equal(v, em.state_dict()[k]) for k, v in before.items())
+    assert float(hm.models["a"].trans2.sum()) > 0
+
+
+def test_frame_train_learns_and_logs(tmp_path):
+    runs = _runs(n=4)
+    tr, va = split_runs(runs, 0.25)
+    assert len(tr) == 3 and len(va) == 1
+    em = build_neural_emission(2, 2, hidden=16, layers=1, seed=0)
+    hm = build_hybrid_models(em, ["a", "b"], 1)
+    hist = frame_train(hm, tr, va, n_rounds=2, max_epochs=4, patience=2, lr=1e-2, chunk=32,
+                       log_dir=str(tmp_path), seed=0)
+    assert len(hist) == 2 and hist[0]["best_epoch"] >= 0
+    x, segs = va[0]
+    y = uniform_alignment(hm, [(x, segs)])[0]
+    acc = float((em.log_prob(x).argmax(-1) == y).double().mean())
+    assert acc > 0.9
+    assert any(p.name.startswith("events") for p in tmp_path.rglob("*"))
+
+
+def test_split_runs_in_time():
+    runs = _runs(n=1, T=50)
+    tr, va = split_runs(runs, 0.2)
+    assert tr[0][0].shape[0] == 40 and va[0][0].shape[0] == 10
+    assert tr[0][1][-1].end == 40 and va[0][1][0].start == 0
+    with pytest.raises(ValueError, match="fraction"):
+        split_runs(runs, 1.5)
+
+
+def _targets(hm, runs):
+    from hmm2torch.recognition.grammar import parse_grammar, sequence_grammar
+    from hmm2torch.recognition.network import compile_network
+    from hmm2torch.recognition.embedded import label_sequence
+    out = []
+    for x, segs in chunk_runs(runs, 40):
+        net = compile_network(sequence_grammar(label_sequence(segs)), hm.models)
+        out.append(SequenceTarget(x, net.model.log_params(), hm.composite_index(net)))
+    den = compile_network(parse_grammar("(a b)+ a?|(b a)+ b?", models=["a", "b"]), hm.models)
+    return out, den
+
+
+@pytest.mark.parametrize("objective", ["mmi", "ml"])
+def test_sequence_training_improves_its_objective(objective):
+    runs = _runs(n=2, T=80)
+    em = build_neural_emission(4, 2, hidden=8, layers=1, dropout=0.0, seed=1)
+    em.fit_normalization(torch.cat([x for x, _ in runs]))
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    targets, den = _targets(hm, runs)
+    assert len(targets) >= 3
+    hist = sequence_train(em, targets, den.model.log_params(), hm.composite_index(den), objective=objective,
+                          n_epochs=6, lr=1e-2, batch_size=4)
+    key = "mmi_per_frame" if objective == "mmi" else "numerator_per_frame"
+    assert hist[-1][key] > hist[0][key]
+    # (the numerator's linear network carries edge weights 1, so the MMI term is log P(labels | x)
+    # up to the grammar's log-probability of the label sequence, a constant of the network)
+    assert all(math.isfinite(h[key]) for h in hist)
+    with pytest.raises(ValueError, match="denominator"):
+        sequence_train(em, targets, objective="mmi")
+
+
+def test_composite_network_batched_decoding_and_checkpoint(tmp_path):
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.recognition.hybrid import decode_runs, load_hybrid, save_hybrid
+    from hmm2torch.recognition.network import compile_network
+    runs = _runs(n=3, T=60)
+    em = build_neural_emission(4, 2, hidden=8, layers=1, context=(1, 2), seed=0)
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    frame_train(hm, runs[:2], None, n_rounds=1, max_epochs=3, lr=1e-2)
+    g = parse_grammar("(a b)+ a?|(b a)+ b?", models=["a", "b"])
+    net = compile_network(g, hm.models, entry_penalty=-1.0)
+    x = runs[2][0][None]
+    concat = net.model.emission.log_prob(x)              # the members' views, concatenated
+    hm.attach(net)
+    assert torch.allclose(net.model.emission.log_prob(x), concat)
+    xs = [runs[2][0], runs[0][0][:37], runs[1][0][:5]]
+    batched = decode_runs(net, xs, em, batch_size=3)
+    alone = [decode_runs(net, [x1], em)[0] for x1 in xs]
+    assert [[tuple(s[:3]) for s in r] for r in batched] == [[tuple(s[:3]) for s in r] for r in alone]
+    path = save_hybrid(tmp_path / "h.pt", hm, g)
+    hm2, g2 = load_hybrid(path)
+    net2 = hm2.attach(compile_network(g2, hm2.models, entry_penalty=-1.0))
+    again = decode_runs(net2, xs, hm2.shared, batch_size=3)
+    assert [[tuple(s[:3]) for s in r] for r in again] == [[tuple(s[:3]) for s in r] for r in batched]
+    with pytest.raises(ValueError, match="path"):
+        torch.save({"format": "other"}, tmp_path / "bad.pt")
+        load_hybrid(tmp_path / "bad.pt")
