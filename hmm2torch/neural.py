@@ -386,6 +386,8 @@ class NeuralScorer(nn.Module):
         super().__init__()
         import copy
         self.network = copy.deepcopy(emission.network).eval()
+        for p in self.network.parameters():     # an export copy: constants when traced
+            p.requires_grad_(False)
         self.left: int = emission.left
         self.right: int = emission.right
         self.ple: bool = emission.encoding == "ple"

@@ -188,7 +188,18 @@ class Recogniser:
     def decoder(self, max_lag: int = 100):
         """An eager :class:`StreamingDecoder` of this recogniser."""
         from .streaming import StreamingDecoder, emission_tables, network_tables
-        return StreamingDecoder(copy.deepcopy(self.pipeline), emission_tables(self.network.emission),
+        em = self.network.emission
+        scorer = getattr(getattr(em, "shared", None), "scorer", None)
+        if scorer is not None:   # a network emission (hmm2torch.neural), indexed per network state
+            N, D = em.n_states, em.n_features
+            tables = dict(full=False, W=torch.zeros(0, 0, dtype=torch.float64), center=torch.zeros(N, D, dtype=torch.float64),
+                          inv_var=torch.zeros(N, D, dtype=torch.float64), offset=torch.zeros(N, dtype=torch.float64),
+                          n_states=N, n_components=1, n_features=D, round32=False)
+            return StreamingDecoder(copy.deepcopy(self.pipeline), tables,
+                                    network_tables(self.network, self.state_labels, self.decode_params,
+                                                   self.segment_pairs), self.label_names, self.n_inputs,
+                                    max_lag=max_lag, scorer=scorer(), scorer_index=em.index)
+        return StreamingDecoder(copy.deepcopy(self.pipeline), emission_tables(em),
                                 network_tables(self.network, self.state_labels, self.decode_params,
                                                self.segment_pairs), self.label_names,
                                 self.n_inputs, max_lag=max_lag)

@@ -148,8 +148,16 @@ class StreamingDecoder(nn.Module):
     """
 
     def __init__(self, pipeline: nn.Module, emission: dict, network: dict, label_names: List[str],
-                 n_inputs: int, max_lag: int = 100) -> None:
+                 n_inputs: int, max_lag: int = 100, scorer: Optional[nn.Module] = None,
+                 scorer_index: Optional[Tensor] = None) -> None:
         super().__init__()
+        # a network emission (hmm2torch.neural.NeuralScorer): scores of its states, picked per
+        # network state by scorer_index; frames are scored per call (context windows see the
+        # frames of that call: online pushes equal offline decoding for context (0, 0))
+        self.has_scorer: bool = scorer is not None
+        self.scorer = scorer if scorer is not None else nn.Identity()
+        self.register_buffer("scorer_index", torch.zeros(0, dtype=torch.long) if scorer_index is None
+                             else torch.as_tensor(scorer_index, dtype=torch.long).clone())
         if not isinstance(max_lag, int) or isinstance(max_lag, bool) or max_lag < 1:
             raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
         self.pipeline = pipeline
@@ -210,6 +218,8 @@ class StreamingDecoder(nn.Module):
         F = feats.size(0)
         C = self.n_states * self.n_components
         x = feats.to(torch.float64)
+        if self.has_scorer:
+            return self.scorer(x.unsqueeze(0))[0].index_select(1, self.scorer_index).to(torch.float64)
         if self.full:
             z = (x @ self.em_W).reshape(F, C, self.n_features) - self.em_center
             quad = (z * z).sum(-1)
