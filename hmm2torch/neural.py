@@ -551,33 +551,41 @@ class FrozenClassifierEmission(Emission):
     ``log max(p(c_n | x), floor) - alpha log p(c_n)``.
 
     state_classes: the class (an entry of ``classifier.classes_``) scored by each state, (N,)
-    (several states may share a class); log_prior (N,) or None (class frequencies from
-    :meth:`set_priors`, else uniform). Not trainable by gradient and evaluated eagerly (numpy):
+    (several states may share a class; ``unknown_classes="floor"`` scores a class the classifier
+    never saw at ``floor``); the priors are uniform until :meth:`set_priors`. Not trainable by gradient and evaluated eagerly (numpy):
     it has no TorchScript / ONNX form, and :meth:`to_config` cannot hold the classifier.
     """
 
     def __init__(self, classifier: Any, n_features: int, state_classes: Sequence, alpha: float = 1.0,
-                 floor: float = 1e-4, dtype: torch.dtype = torch.float64) -> None:
+                 floor: float = 1e-4, dtype: torch.dtype = torch.float64, unknown_classes: str = "error") -> None:
         super().__init__()
+        if unknown_classes not in ("error", "floor"):
+            raise ValueError(f"unknown_classes: expected 'error' or 'floor', got {unknown_classes!r}")
+        if not 0 < float(floor) < 1:
+            raise ValueError(f"floor: expected a value in (0, 1), got {floor!r}")
+        self.unknown_classes = unknown_classes
+        self.state_classes = list(state_classes)
+        self.n_states = len(self.state_classes)
+        self.n_features = _pos_int("n_features", n_features)
+        self.alpha, self.floor, self._dtype = float(alpha), float(floor), dtype
+        self.register_buffer("columns", torch.zeros(self.n_states, dtype=torch.long))
+        self.register_buffer("log_prior", torch.full((self.n_states,), 0.0, dtype=torch.float64))
+        self.set_classifier(classifier)
+
+    def set_classifier(self, classifier: Any) -> None:
+        """Swap in another fitted classifier (the state -> class columns are looked up again)."""
         if not hasattr(classifier, "predict_proba"):
             raise ValueError(f"classifier: {type(classifier).__name__} has no predict_proba")
         classes = list(getattr(classifier, "classes_", []))
         if not classes:
             raise ValueError("classifier: not fitted (no classes_)")
         cols = []
-        for c in state_classes:
-            if c not in classes:
+        for c in self.state_classes:
+            if c not in classes and self.unknown_classes == "error":
                 raise ValueError(f"state_classes: {c!r} is not a class of the classifier ({classes})")
-            cols.append(classes.index(c))
-        if not 0 < float(floor) < 1:
-            raise ValueError(f"floor: expected a value in (0, 1), got {floor!r}")
+            cols.append(classes.index(c) if c in classes else len(classes))   # unknown: the floor
         self.classifier = classifier
-        self.n_states = len(cols)
-        self.n_features = _pos_int("n_features", n_features)
-        self.alpha, self.floor, self._dtype = float(alpha), float(floor), dtype
-        self.state_classes = list(state_classes)
-        self.register_buffer("columns", torch.as_tensor(cols, dtype=torch.long))
-        self.register_buffer("log_prior", torch.full((self.n_states,), 0.0, dtype=torch.float64))
+        self.columns.copy_(torch.as_tensor(cols, dtype=torch.long))
         self._n_classes = len(classes)
 
     @property
@@ -606,6 +614,7 @@ class FrozenClassifierEmission(Emission):
             raise ValueError(f"classifier: predict_proba returned shape {p.shape}, expected (F, {self._n_classes})")
         if np.isnan(p).any():
             raise ValueError("classifier: predict_proba returned NaN scores")
+        p = np.concatenate([p, np.zeros((p.shape[0], 1))], 1)          # column of unknown classes
         lp = np.log(np.maximum(p[:, self.columns.cpu().numpy()], self.floor))
         return torch.from_numpy(lp).to(device=x.device, dtype=self._dtype).reshape(*lead, self.n_states)
 

@@ -317,14 +317,14 @@ def run_hybrid(cfg) -> dict:
                 y[s.start:s.end] = s.label
             return y
         state_classes = [lab for lab in labels for _ in range(sizes[lab])]
-        frozen = FrozenClassifierEmission(forest_on(tr), D, state_classes)
+        frozen = FrozenClassifierEmission(forest_on(tr), D, state_classes, unknown_classes="floor")
         fhm = build_hybrid_models(frozen, labels, sizes, topology=hmm.get("topology", "left_right"),
                                   skip=bool(hmm.get("skip", False)))
         frozen.set_priors(state_counts(fhm, uniform_alignment(fhm, tr)))
         fit_transitions(fhm, tr, int(g_(hy, "transition_iter", 3)), em.get("normalization", "second_order"))
         f_pen, f_alpha, f_rows = _choose(cfg, gh, fhm, va, track, background, pen_grid, alpha_grid, scale)
         if bool(g_(hy, "refit", True)):
-            frozen.classifier = forest_on(tr_all)
+            frozen.set_classifier(forest_on(tr_all))
         frozen.alpha = f_alpha
         fnet = fhm.attach(compile_network(gh, fhm.models, entry_penalty=f_pen, grammar_scale=scale))
         hyps_f = decode_runs(fnet, xs_test, frozen)
