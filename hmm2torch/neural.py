@@ -510,6 +510,9 @@ class EmissionView(Emission):
     def update(self, stats, **options: Any) -> dict[str, Any]:
         return {}
 
+    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
+        """Nothing: the shared network is set up by its own training."""
+
     def to_config(self) -> dict:
         return {"kind": "view", "offset": self.offset, "n_states": self.n_states}
 
@@ -543,6 +546,9 @@ class IndexedEmission(Emission):
 
     def update(self, stats, **options: Any) -> dict[str, Any]:
         return {}
+
+    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
+        """Nothing: the shared network is set up by its own training."""
 
 
 # ----------------------------------------------------------------------------- frozen classifiers
@@ -630,6 +636,9 @@ class FrozenClassifierEmission(Emission):
 
     def update(self, stats, **options: Any) -> dict[str, Any]:
         return {}
+
+    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
+        """Nothing: the classifier is fitted outside."""
 
     def to_config(self) -> dict:
         return {"kind": "frozen_classifier", "n_features": self.n_features, "state_classes": self.state_classes,

@@ -6,6 +6,7 @@
     python scripts/recognize.py experiment=wall_following   # real sonar log from ../shared/data
     python scripts/recognize.py -m experiment=ablation_order   # ablation_order_side, _states, _mixtures
     python scripts/recognize.py -m experiment=sweep_entry_penalty   # trains once (cache_dir), decodes 4x
+    python scripts/recognize.py experiment=wall_following_hybrid    # network emissions (indoor_hybrid, rover_8_hybrid)
 """
 from __future__ import annotations
 
@@ -17,7 +18,11 @@ from hmm2torch.recognition.experiment import run
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="recognize")
 def main(cfg: DictConfig) -> float:
-    res = run(cfg)
+    if cfg.get("hybrid"):   # network emissions: conf/experiment/*_hybrid.yaml
+        from hmm2torch.recognition.hybrid import run_hybrid
+        res = run_hybrid(cfg)
+    else:
+        res = run(cfg)
     return float(res["table"].rates()["recognized"])
 
 

@@ -34,7 +34,7 @@ def _write_wall_following(path, T=240, seed=0):
     ("rover_8_hybrid", ["corpus.n_train=8", "corpus.n_test=3"])])
 def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
     from omegaconf import OmegaConf, open_dict
-    from hmm2torch.recognition.experiment import run
+    from hmm2torch.recognition.hybrid import run_hybrid as run
     over = [f"experiment={exp}"] + TINY + extra
     if exp == "wall_following_hybrid":
         csv = tmp_path / "wf.csv"

@@ -28,19 +28,19 @@ em:
 hybrid:
   n_states: 1              # states per command (a third of the commands last 1-2 frames)
   initial: uniform         # first targets: segments spread over their states
-  n_rounds: 2              # align / train rounds
+  n_rounds: 1              # align / train rounds (one state per command: the alignment is the labels)
   transition_iter: 3       # EM iterations of the transitions with the network fixed
   val_fraction: 0.2        # last 20 % of the training part: early stopping, entry penalty, alpha
   refit: true              # then retrain on the whole training part for the chosen epochs
-  penalty_grid: [0.0, 2.0, 4.0, 6.0, 8.0]
+  penalty_grid: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
   alpha_grid: [0.0, 0.5, 1.0]
   forest_trees: 300
   forest_jobs: 1
   train:
-    max_epochs: 120
-    patience: 20
-    batch_size: 16
-    chunk: 64
+    max_epochs: 150
+    patience: 30
+    batch_size: 8          # chunks of 16 frames: 128 frames per step
+    chunk: 16
     lr: 0.003
     weight_decay: 0.0001
   sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200}
@@ -50,5 +50,5 @@ hybrid:
     n_bins: 16
     hidden: 256
     layers: 2
-    dropout: 0.1
+    dropout: 0.0
     context: [0, 0]

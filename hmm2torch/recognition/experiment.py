@@ -226,9 +226,6 @@ def _features(pipeline, run, dtype=torch.float64):
 
 def run(cfg) -> ExperimentResult:
     """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml)."""
-    if _get(cfg, "hybrid"):   # network emissions: recognition.hybrid (conf/experiment/*_hybrid.yaml)
-        from .hybrid import run_hybrid
-        return ExperimentResult(run_hybrid(cfg))
     t_start = time.perf_counter()
     out_dir = _get(cfg, "output_dir") or os.getcwd()
     os.makedirs(out_dir, exist_ok=True)

@@ -31,14 +31,12 @@ from .. import inference
 from ..emissions import Emission
 from ..inference import HMM2Params
 from ..neural import EmissionView, IndexedEmission
-from . import _core
 from .build import build_model
-from .stats import HMM2Stats, mstep_transitions
 
 __all__ = ["HybridModels", "Seg", "build_hybrid_models", "align", "uniform_alignment", "fit_transitions",
            "FrameChunks", "FrameModule", "train_frames", "frame_train", "sequence_train", "SequenceTarget",
            "chunk_runs", "split_runs",
-           "state_counts", "run_log_obs"]
+           "state_counts", "run_log_obs", "transition_probs"]
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -93,7 +91,7 @@ def build_hybrid_models(shared: Emission, labels: Sequence[str], n_states: int |
         offsets[lab] = off
         m = build_model(EmissionView(shared, off, sizes[lab]), sizes[lab], topology=topology, skip=skip, end="exit")
         if init_from is not None and lab in init_from and init_from[lab].n_states == sizes[lab]:
-            _core.set_transitions(m, **_core.transition_params(init_from[lab]))
+            m.set_params(**transition_probs(init_from[lab]))
         models[lab] = m
         off += sizes[lab]
     return HybridModels(labels, offsets, shared, models, sizes)
@@ -174,11 +172,48 @@ def state_counts(hm: HybridModels, targets: Sequence[Tensor]) -> Tensor:
 
 
 @torch.no_grad()
+def transition_probs(model) -> dict[str, Tensor]:
+    """float64 probabilities of an ``end="exit"`` HMM2: start_probs, trans1, trans2 (dense), exit1, exit2."""
+    e2 = model.exit2.double().cpu()
+    return {"start_probs": model.start_probs.double().cpu(), "trans1": model.trans1.double().cpu(),
+            "trans2": model.trans2.double().cpu(), "exit1": model.exit1.double().cpu(),
+            "exit2": torch.where(torch.isfinite(e2), e2, torch.zeros_like(e2))}
+
+
+def _rows(counts: Tensor, extra: Tensor, old: Tensor, old_extra: Tensor) -> tuple[Tensor, Tensor]:
+    """Row-normalise counts (..., K) with an extra (exit) column; empty rows keep their old values."""
+    tot = counts.sum(-1) + extra
+    keep = tot <= 0
+    safe = torch.where(keep, torch.ones_like(tot), tot)
+    return (torch.where(keep[..., None], old, counts / safe[..., None]),
+            torch.where(keep, old_extra, extra / safe))
+
+
+def _mstep_transitions(model, start, t1, t2, e1, e2, normalization: str, pseudocount: float) -> None:
+    old = transition_probs(model)
+    a = float(pseudocount)
+    start = start + a * (old["start_probs"] > 0)
+    t1, t2 = t1 + a * (old["trans1"] > 0), t2 + a * (old["trans2"] > 0)
+    e1, e2 = e1 + a * (old["exit1"] > 0), e2 + a * (old["exit2"] > 0)
+    new_start = start / start.sum() if float(start.sum()) > 0 else old["start_probs"]
+    if normalization == "second_order":
+        n2, x2 = _rows(t2, e2, old["trans2"], old["exit2"])
+        n1, x1 = _rows(t1, e1, old["trans1"], old["exit1"])
+    elif normalization == "first_order":     # one matrix for both steps (the HMM1 ablation)
+        n1, x1 = _rows(t2.sum(0) + t1, e2.sum(0) + e1, old["trans1"], old["exit1"])
+        N = n1.shape[0]
+        n2, x2 = n1[None].expand(N, N, N).clone(), x1[None].expand(N, N).clone()
+    else:
+        raise ValueError(f"normalization: expected 'second_order' or 'first_order', got {normalization!r}")
+    model.set_params(start_probs=new_start, trans1=n1, trans2=n2, exit1=x1, exit2=x2)
+
+
+@torch.no_grad()
 def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str = "second_order",
                     pseudocount: float = 0.0) -> dict[str, list[float]]:
     """Baum-Welch on the labelled segments with the emission fixed: start, transitions and exits
-    of every label's HMM2 are re-estimated (the shared network's scores are computed once).
-    Returns label -> total log-likelihood before each M-step."""
+    of every label's HMM2 are re-estimated (the shared network's scores are computed once, on
+    whole runs). Returns label -> total log-likelihood before each M-step."""
     log_obs = [run_log_obs(hm, x) for x, _ in runs]
     history: dict[str, list[float]] = {}
     for lab, (X, L, _) in _label_batches(hm, runs, log_obs).items():
@@ -188,22 +223,12 @@ def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str 
             ok = torch.isfinite(post.log_lik)
             if not bool(ok.any()):
                 break
-            st = HMM2Stats.zeros(model.n_states, {})
-            st.start += post.start_counts[ok].sum(0)
-            st.trans1 += post.trans1_counts[ok].sum(0)
-            st.trans2 += post.trans2_counts[ok].sum(0)
-            st.end1 += post.end1_counts[ok].sum(0)
-            st.end2 += post.end2_counts[ok].sum(0)
             hist.append(float(post.log_lik[ok].sum()))
-            old = _core.transition_params(model)
-            if pseudocount > 0:
-                st.start += pseudocount * (old["start_probs"] > 0)
-                st.trans1 += pseudocount * (old["trans1"] > 0)
-                st.trans2 += pseudocount * (old["trans2"] > 0)
-                st.end1 += pseudocount * (old["exit1"] > 0)
-                st.end2 += pseudocount * (old["exit2"] > 0)
-            new, _ = mstep_transitions(st, old, normalization, exits=True)
-            _core.set_transitions(model, **new)
+            _mstep_transitions(model, post.start_counts[ok].sum(0).double().cpu(),
+                               post.trans1_counts[ok].sum(0).double().cpu(),
+                               post.trans2_counts[ok].sum(0).double().cpu(),
+                               post.end1_counts[ok].sum(0).double().cpu(),
+                               post.end2_counts[ok].sum(0).double().cpu(), normalization, pseudocount)
         history[lab] = hist
     return history
 
