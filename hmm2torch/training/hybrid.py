@@ -29,9 +29,10 @@ from torch.utils.data import DataLoader, Dataset
 
 from .. import inference
 from ..emissions import Emission
-from ..inference import HMM2Params
+from ..inference import HMM2Params, TransitionProbs
 from ..neural import EmissionView, IndexedEmission
 from .build import build_model
+from .stats import HMM2Stats, mstep_transitions
 
 __all__ = ["HybridModels", "Seg", "build_hybrid_models", "align", "uniform_alignment", "fit_transitions",
            "FrameChunks", "FrameModule", "train_frames", "frame_train", "sequence_train", "SequenceTarget",
@@ -180,55 +181,40 @@ def transition_probs(model) -> dict[str, Tensor]:
             "exit2": torch.where(torch.isfinite(e2), e2, torch.zeros_like(e2))}
 
 
-def _rows(counts: Tensor, extra: Tensor, old: Tensor, old_extra: Tensor) -> tuple[Tensor, Tensor]:
-    """Row-normalise counts (..., K) with an extra (exit) column; empty rows keep their old values."""
-    tot = counts.sum(-1) + extra
-    keep = tot <= 0
-    safe = torch.where(keep, torch.ones_like(tot), tot)
-    return (torch.where(keep[..., None], old, counts / safe[..., None]),
-            torch.where(keep, old_extra, extra / safe))
-
-
-def _mstep_transitions(model, start, t1, t2, e1, e2, normalization: str, pseudocount: float) -> None:
-    old = transition_probs(model)
-    a = float(pseudocount)
-    start = start + a * (old["start_probs"] > 0)
-    t1, t2 = t1 + a * (old["trans1"] > 0), t2 + a * (old["trans2"] > 0)
-    e1, e2 = e1 + a * (old["exit1"] > 0), e2 + a * (old["exit2"] > 0)
-    new_start = start / start.sum() if float(start.sum()) > 0 else old["start_probs"]
-    if normalization == "second_order":
-        n2, x2 = _rows(t2, e2, old["trans2"], old["exit2"])
-        n1, x1 = _rows(t1, e1, old["trans1"], old["exit1"])
-    elif normalization == "first_order":     # one matrix for both steps (the HMM1 ablation)
-        n1, x1 = _rows(t2.sum(0) + t1, e2.sum(0) + e1, old["trans1"], old["exit1"])
-        N = n1.shape[0]
-        n2, x2 = n1[None].expand(N, N, N).clone(), x1[None].expand(N, N).clone()
-    else:
-        raise ValueError(f"normalization: expected 'second_order' or 'first_order', got {normalization!r}")
-    model.set_params(start_probs=new_start, trans1=n1, trans2=n2, exit1=x1, exit2=x2)
-
-
 @torch.no_grad()
 def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str = "second_order",
                     pseudocount: float = 0.0) -> dict[str, list[float]]:
     """Baum-Welch on the labelled segments with the emission fixed: start, transitions and exits
-    of every label's HMM2 are re-estimated (the shared network's scores are computed once, on
-    whole runs). Returns label -> total log-likelihood before each M-step."""
+    of every label's HMM2 are re-estimated by the EM M-step (``training.stats``) from the
+    expected counts on each model's structure (the shared network's scores are computed once,
+    on whole runs). Returns label -> total log-likelihood before each M-step."""
     log_obs = [run_log_obs(hm, x) for x, _ in runs]
     history: dict[str, list[float]] = {}
     for lab, (X, L, _) in _label_batches(hm, runs, log_obs).items():
         model, hist = hm.models[lab], []
+        s = model.structure
+        exits = model.end == "exit"
         for _ in range(int(n_iter)):
-            post = inference.posteriors(_params64(model), X, L)
-            ok = torch.isfinite(post.log_lik)
+            c = inference.expected_counts(_params64(model), X, L)
+            ok = torch.isfinite(c.log_lik)
             if not bool(ok.any()):
                 break
-            hist.append(float(post.log_lik[ok].sum()))
-            _mstep_transitions(model, post.start_counts[ok].sum(0).double().cpu(),
-                               post.trans1_counts[ok].sum(0).double().cpu(),
-                               post.trans2_counts[ok].sum(0).double().cpu(),
-                               post.end1_counts[ok].sum(0).double().cpu(),
-                               post.end2_counts[ok].sum(0).double().cpu(), normalization, pseudocount)
+            hist.append(float(c.log_lik[ok].sum()))
+            stats = HMM2Stats.zeros(s, {})
+            stats.start += c.start_counts.cpu()
+            stats.trans1 += s.dense_pairs(c.trans1_counts.cpu())
+            stats.trans2 += c.triple_counts.cpu()
+            stats.end1 += c.end1_counts.cpu()
+            stats.end2 += c.end2_counts.cpu()
+            old = model.transition_probs()
+            old = TransitionProbs(*[t.cpu() for t in old])
+            if pseudocount > 0:
+                for field, prob in zip(("start", "trans1", "trans2", "end1", "end2"), old):
+                    if field.startswith("end") and not exits:
+                        continue
+                    getattr(stats, field).add_(float(pseudocount) * (prob > 0))
+            new, _ = mstep_transitions(stats, old, s, normalization, exits=exits)
+            model.write_transitions(TransitionProbs(*[t.to(model.device) for t in new]))
         history[lab] = hist
     return history
 
