@@ -11,14 +11,13 @@ Statistics are float64 on the emission's device whatever the model's dtype.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from . import kernels
-from .validation import NonFiniteError, as_tensor, check_finite, check_probabilities
+from .validation import as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 DEAD_COMPONENTS = ("reseed", "remove", "keep")

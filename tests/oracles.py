@@ -7,7 +7,6 @@ import itertools
 import numpy as np
 import torch
 
-import hmm2torch
 from hmm2torch import HMM2, GaussianMixture, Topology
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmm2torch import HMM2, GaussianMixture
+from hmm2torch import HMM2
 from oracles import pair_expansion, random_model
 
 hmm = pytest.importorskip("hmmlearn.hmm")

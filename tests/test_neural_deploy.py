@@ -1,6 +1,5 @@
 """A hybrid recogniser (network emission in a compiled network) through the deployment path:
 TorchScript and ONNX artefacts equal the eager decoder, online pushes equal offline decoding."""
-import pytest
 import torch
 
 from hmm2torch.deploy import Recogniser, export, load_detector

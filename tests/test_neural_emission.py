@@ -1,13 +1,11 @@
 """NeuralEmission / FrozenClassifierEmission: scores against hand computations, context windows,
 padding, bad input, HMM2 integration (gradients through the torch recursion), checkpoints, export."""
-import math
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
-from hmm2torch import HMM2
 from hmm2torch.neural import (EmissionView, FrozenClassifierEmission, IndexedEmission, NeuralEmission,
                               build_neural_emission, context_windows, emission_from_config, ring_min_pool)
 from hmm2torch.training.build import build_model

@@ -1,6 +1,7 @@
 """Plots of a run: sensor traces with the segments of a label track shaded and labelled."""
 from __future__ import annotations
 
+import logging
 import os
 from typing import Sequence
 
@@ -15,8 +16,8 @@ def _pyplot():
     if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
         try:
             matplotlib.use("Agg")
-        except Exception:  # noqa: BLE001 - keep the current backend
-            pass
+        except (ImportError, ValueError) as exc:  # an interactive backend already in use
+            logging.getLogger("hmm2torch.corpora").debug("keeping the matplotlib backend: %s", exc)
     import matplotlib.pyplot as plt
 
     return plt

@@ -20,13 +20,11 @@ TensorBoard and a checkpoint (configs + state dicts, no pickled objects).
 """
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import os
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -262,7 +260,6 @@ def run_hybrid(cfg) -> dict:
         node = track_features[track] if track in track_features else cfg.features
         pipe = ex.build_pipeline(node, corpus)
         feats = {r.run_id: ex._features(pipe, r) for r in train_runs + test_runs}
-        refs_test = [feats[r.run_id][1].tracks[track] for r in test_runs]
         xs_test = [feats[r.run_id][0] for r in test_runs]
         tr_all = [(feats[r.run_id][0], [Seg(s.start, s.end, s.label) for s in feats[r.run_id][1].tracks[track]])
                   for r in train_runs]

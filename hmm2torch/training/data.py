@@ -92,8 +92,12 @@ class SimulatedDataModule(PaddedSequenceDataModule):
         xs, ls, ys, vx, vl, vy = [], [], [], [], [], []
         for c, m in enumerate(self.truth):
             x, ln = sample_padded(m, n_train + n_val, min_length, max_length, seed + 100 + c)
-            xs.append(x[:n_train]); ls.append(ln[:n_train]); ys.append(torch.full((n_train,), c))
-            vx.append(x[n_train:]); vl.append(ln[n_train:]); vy.append(torch.full((n_val,), c))
+            xs.append(x[:n_train])
+            ls.append(ln[:n_train])
+            ys.append(torch.full((n_train,), c))
+            vx.append(x[n_train:])
+            vl.append(ln[n_train:])
+            vy.append(torch.full((n_val,), c))
         val = (torch.cat(vx), torch.cat(vl), torch.cat(vy)) if n_val > 0 else None
         super().__init__(torch.cat(xs), torch.cat(ls), torch.cat(ys), batch_size=batch_size,
                          val=val, n_classes=n_classes)

@@ -4,10 +4,9 @@ from __future__ import annotations
 import json
 import os
 
-import numpy as np
 import pytest
 
-from hmm2torch.corpora import (Corpus, CorpusError, CorpusFormatError, Run, Segment, SensorSpec, export_htk_labels,
+from hmm2torch.corpora import (CorpusError, CorpusFormatError, export_htk_labels,
                                read_corpus, read_htk_labels, write_corpus)
 from hmm2torch.corpora import io as cio
 

@@ -6,7 +6,6 @@ import torch
 from hmm2torch.deploy.bridge import Recogniser, compose
 from hmm2torch.emissions import GaussianMixture
 from hmm2torch.features import Derivative, FeaturePipeline, Normalize, SelectSensors
-from hmm2torch.training.build import build_model
 
 RAW = ["s0", "s1", "s2", "s3"]
 
@@ -23,7 +22,6 @@ def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: i
     else:
         c = 0.4 + torch.rand(n, m, generator=gen, dtype=torch.float64)
     em = GaussianMixture.from_params(w, mu, c, covariance_type=cov, dtype=torch.float64)
-    model = build_model(em, n, "left_right", end="exit")
     # make states sticky: a[i, j, j] = stay inside, exits from the last state
     N = n
     t2 = torch.zeros(N, N, N, dtype=torch.float64)

@@ -10,7 +10,9 @@ def _data():
     for c in range(2):
         t = known_hmm2(2, 2, 1, "left_right", seed=200 + c, separation=1.0)
         x, ln = sample_padded(t, 8, 8, 12, seed=210 + c)
-        xs.append(x); ls.append(ln); ys.append(torch.full((8,), c))
+        xs.append(x)
+        ls.append(ln)
+        ys.append(torch.full((8,), c))
     return torch.cat(xs), torch.cat(ls), torch.cat(ys)
 
 
