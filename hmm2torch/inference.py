@@ -185,6 +185,13 @@ def _normalise(chart: torch.Tensor, offset: torch.Tensor) -> tuple[torch.Tensor,
     return chart - m[:, None], offset + m.double()
 
 
+def _frame_shift(log_obs_t: torch.Tensor) -> torch.Tensor:
+    """(B,) each frame's best log-density (detached; 0 where none is finite): emissions
+    enter the recursions relative to it, so huge log-densities keep their relative
+    precision (the shift goes into the float64 offsets)."""
+    return finite_or_zero(log_obs_t.detach().amax(-1))
+
+
 def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                    semiring, store: bool):
     """Returns (log_lik (B,) float64, alpha0 (B, N), charts, offsets, extra): with ``store``,
@@ -195,16 +202,21 @@ def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
     pi, pj = _pair_ids(params, log_obs.device)
     alpha0 = params.log_start + log_obs[:, 0]
     end2_pairs = params.log_end2[pi, pj]
-    ll1 = semiring.reduce(alpha0 + params.log_end1, 1).double()
+    m0 = _frame_shift(log_obs[:, 0])
+    a0 = params.log_start + (log_obs[:, 0] - m0[:, None])
+    ll1 = semiring.reduce(a0 + params.log_end1, 1).double() + m0.double()
     if T == 1:
         return ll1, alpha0, None, None, ([], None)
-    offset = torch.zeros(B, dtype=torch.float64, device=log_obs.device)
-    chart, offset = _normalise(alpha0[:, pi] + params.log_trans1[pi, pj] + log_obs[:, 1, pj], offset)
+    m1 = _frame_shift(log_obs[:, 1])
+    offset = (m0 + m1).double()
+    chart, offset = _normalise(a0[:, pi] + params.log_trans1[pi, pj]
+                               + (log_obs[:, 1] - m1[:, None])[:, pj], offset)
     charts, offsets = ([chart], [offset]) if store else (None, None)
     backptrs = []
     for t in range(2, T):
         new, bp = _contract(params, chart, semiring)
-        new, new_offset = _normalise(new + log_obs[:, t, pj], offset)
+        m = _frame_shift(log_obs[:, t])
+        new, new_offset = _normalise(new + (log_obs[:, t] - m[:, None])[:, pj], offset + m.double())
         active = t < lengths
         chart = torch.where(active[:, None], new, chart)
         offset = torch.where(active, new_offset, offset)
@@ -277,16 +289,19 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
 
 def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,
                    todo: np.ndarray | None = None):
-    """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or
-    a dummy), for the sequences in ``todo`` (all by default)."""
+    """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P)
+    and offset (B, T) or dummies), for the sequences in ``todo`` (all by default). The stored
+    chart is shifted per frame: log alpha_t = alpha[:, t] + offset[:, t, None]."""
     B, T, _ = log_obs.shape
     P = tb.pair_i.shape[0]
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
+    offset = np.zeros((B, T)) if store else np.empty((1, 1))
     todo = np.ones(B, dtype=np.bool_) if todo is None else todo
     ll, a0 = kernels.forward_exact(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1,
                                    tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j,
-                                   tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, alpha, store)
-    return ll, a0, alpha
+                                   tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, alpha, offset,
+                                   store)
+    return ll, a0, alpha, offset
 
 
 def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
@@ -310,15 +325,18 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         lossy = np.zeros(B, dtype=np.bool_)
         lossy[order.numpy()] = lossy_sorted[:B]
         if lossy.any():   # a live entry was flushed: redo those sequences exactly
-            exact, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
+            exact, _, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
             ll[lossy] = exact[lossy]
         a0 = params.log_start.detach() + log_obs[:, 0].detach()
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
-        ll, a0, alpha = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
+        ll, a0, alpha, offset = _numba_forward(_tables(params), log_obs,
+                                               _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
+        if store:
+            alpha = torch.from_numpy(alpha + offset[..., None]).to(**cast)
         return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
-                             torch.from_numpy(alpha).to(**cast) if store else None)
+                             alpha if store else None)
     ll, a0, charts, offsets, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
     alpha = (charts.double() + offsets[..., None]).to(log_obs.dtype) if store else None
     return ForwardResult(ll.to(log_obs.dtype), a0, alpha)
@@ -363,6 +381,19 @@ def _derived_counts(params: HMM2Params, lengths: torch.Tensor, log_lik, gamma, p
                       end2_counts, s)
 
 
+def _one_frame_posteriors(log_obs0: np.ndarray, log_start: np.ndarray,
+                          log_end1: np.ndarray) -> np.ndarray:
+    """gamma_0 (B1, N) of one-frame sequences of finite likelihood: the normalised
+    start x emission x end weights, shifted by each frame's best emission first so that
+    huge log-densities keep their relative precision."""
+    lo = log_obs0.astype(np.float64)
+    m = lo.max(1, keepdims=True)
+    v = log_start[None] + (lo - np.where(np.isfinite(m), m, 0.0)) + log_end1[None]
+    v = v - v.max(1, keepdims=True)
+    e = np.exp(v)
+    return e / e.sum(1, keepdims=True)
+
+
 def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                backend: str = "auto") -> Posteriors:
     """Forward-backward: state, pair and expected triple counts, without ever materialising
@@ -374,19 +405,16 @@ def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         tb = _tables(params)
         obs = _obs(log_obs)
         lens = _np(lengths, np.int64)
-        ll, alpha0, alpha = _numba_forward(tb, log_obs, lens, store=True)
+        ll, alpha0, alpha, _ = _numba_forward(tb, log_obs, lens, store=True)
         P, K = s.n_pairs, s.n_triples
         gamma = np.zeros((B, T, N))
         pair_post = np.zeros((B, T, P))
         tri = np.zeros((B, K))
         kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i,
                                tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, gamma, pair_post, tri)
-        one = lens == 1
-        if one.any():  # 1-frame sequences: gamma_0 from the start and end weights
-            a0 = alpha0[one] + tb.log_end1[None]
-            lls = ll[one][:, None]
-            ok = np.isfinite(lls)
-            gamma[one, 0] = np.where(ok, np.exp(np.where(ok, a0 - np.where(ok, lls, 0), -np.inf)), 0)
+        one = (lens == 1) & np.isfinite(ll)
+        if one.any():
+            gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
         cast = dict(dtype=log_obs.dtype)
         return _derived_counts(params, lengths, torch.from_numpy(ll).to(**cast),
                                torch.from_numpy(gamma).to(**cast),
@@ -415,13 +443,12 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     s = params.structure
     dev = log_obs.device
     pi, pj = _pair_ids(params, dev)
-    ll, alpha0, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
+    ll, _, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
     ok = torch.isfinite(ll)
-    ll_safe = torch.where(ok, ll, torch.zeros_like(ll))
     zero = log_obs.new_zeros(())
+    w1 = params.log_start + (log_obs[:, 0] - _frame_shift(log_obs[:, 0])[:, None]) + params.log_end1
     one_frame = torch.where(ok[:, None] & (lengths == 1)[:, None],
-                            torch.exp(alpha0 + params.log_end1 - ll_safe[:, None].to(log_obs.dtype)),
-                            zero)
+                            torch.exp(w1 - logsumexp(w1, 1)[:, None]), zero)
     no_pairs = log_obs.new_zeros(B, s.n_pairs)
     if T == 1:
         return _Backward(ll, one_frame[:, None], log_obs.new_zeros(B, 1, s.n_pairs)
@@ -447,7 +474,8 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
         if t == 1:
             first = pp
         if t >= 2:
-            v = log_obs[:, t, pj] + beta                                  # (B, P) over dst pairs
+            m = _frame_shift(log_obs[:, t])
+            v = (log_obs[:, t] - m[:, None])[:, pj] + beta                # (B, P) over dst pairs
             eta = charts[:, t - 1][:, src] + params.log_trans2 + v[:, dst]
             eta = eta - logsumexp(eta, 1)[:, None]
             tri = tri + torch.where(valid, torch.exp(eta), zero)

@@ -70,14 +70,27 @@ def _best_single_frame(a0, log_end1, states, b):
     return best
 
 
+@_jit_serial
+def _frame_max(v):
+    """Largest entry of v, 0.0 when none is finite (a shift that leaves -inf alone)."""
+    m = NEG_INF
+    for x in v:
+        if x > m:
+            m = x
+    return m if math.isfinite(m) else 0.0
+
+
 @_jit
 def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
-                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, store):
+                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, offset, store):
     """Exact log-semiring forward, one sequence per thread: every destination pair is a
     logsumexp shifted by its own maximum (K exps a frame), so nothing is ever dropped however
-    wide the chart's dynamic range (long forced alignments). Only sequences with ``todo[b]``
-    are computed. alpha (B,T,P) (log alpha of the pairs at frames >= 1) written when
-    ``store``. Returns log_lik (B,) and alpha0 (B,N)."""
+    wide the chart's dynamic range (long forced alignments). Each frame's emissions are taken
+    relative to the frame's best one and the chart is shifted to a maximum of 0, the shifts
+    summed in a float64 offset, so the chart keeps full relative precision whatever the
+    magnitude of the log-likelihood. Only sequences with ``todo[b]`` are computed. With
+    ``store``: alpha (B,T,P) the shifted chart of frames >= 1 and offset (B,T), log alpha_t =
+    alpha[b, t] + offset[b, t]. Returns log_lik (B,) and alpha0 (B,N)."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
     log_lik = np.full(B, NEG_INF)
@@ -93,11 +106,32 @@ def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pa
             continue
         lv = np.empty(P)
         new = np.empty(P)
+        lo = np.empty(N)
+        a0 = np.empty(N)
+        for k in range(N):
+            lo[k] = log_obs[b, 0, k]
+        o = _frame_max(lo)
+        for i in range(N):
+            a0[i] = log_start[i] + (lo[i] - o)
+        m0 = _frame_max(a0)
+        off = o + m0
+        for k in range(N):
+            lo[k] = log_obs[b, 1, k]
+        o = _frame_max(lo)
         for p in range(P):
-            lv[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+            lv[p] = (a0[pair_i[p]] - m0) + t1_pairs[p] + (lo[pair_j[p]] - o)
+        m = _frame_max(lv)
+        for p in range(P):
+            lv[p] -= m
+        off += o + m
         if store:
             alpha[b, 1, :] = lv
+            offset[b, 1] = off
         for t in range(2, L):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            top = NEG_INF
             for q in range(P):
                 m = NEG_INF
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
@@ -110,11 +144,20 @@ def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pa
                 acc = 0.0
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
                     acc += math.exp(lv[src_by_dst[r]] + log_a_by_dst[r] - m)
-                new[q] = m + math.log(acc) + log_obs[b, t, pair_j[q]]
+                v = m + math.log(acc) + (lo[pair_j[q]] - o)
+                new[q] = v
+                if v > top:
+                    top = v
+            if not math.isfinite(top):
+                top = 0.0
+            for q in range(P):
+                new[q] -= top
+            off += o + top
             lv, new = new, lv
             if store:
                 alpha[b, t, :] = lv
-        log_lik[b] = _lse(lv + end2_pairs)
+                offset[b, t] = off
+        log_lik[b] = _lse(lv + end2_pairs) + off
     return log_lik, alpha0
 
 
@@ -181,48 +224,84 @@ def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pai
 @_jit
 def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
                    dst, log_a, src_ptr, gamma, pair_post, tri):
-    """Exact log-space backward pass fused with the posteriors, from stored exact
-    ``alpha (B,T,P)``; each source pair's beta is a logsumexp shifted by its own maximum.
-    Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by the caller)."""
+    """Exact log-space backward pass fused with the posteriors, from the per-frame shifted
+    forward chart ``alpha (B,T,P)`` of ``forward_exact``; each source pair's beta is a
+    logsumexp shifted by its own maximum and the backward chart is shifted to a maximum of 0
+    every frame. Every frame's pair and triple posteriors are normalised by their own sum
+    (p(x) in exact arithmetic), so no offset and no log-likelihood enters them: exact on any
+    dynamic range. Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by
+    the caller); sequences of one frame or of non-finite log_lik are left at zero."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
+    K = dst.shape[0]
     for b in _prange(B):
         L = lengths[b]
         ll = log_lik[b]
         if L == 1 or not math.isfinite(ll):
             continue
         beta = end2_pairs.copy()
+        m = _frame_max(beta)
+        for p in range(P):
+            beta[p] -= m
         beta_new = np.empty(P)
+        joint = np.empty(P)
         w = np.empty(P)
+        lo = np.empty(N)
+        e = np.empty(K)
+        m_src = np.empty(P)
         for t in range(L - 1, 0, -1):
             for p in range(P):
-                d = alpha[b, t, p] + beta[p] - ll
-                pp = math.exp(d) if d > -745.0 else 0.0
+                joint[p] = alpha[b, t, p] + beta[p]
+            m = _frame_max(joint)
+            s = 0.0
+            for p in range(P):
+                joint[p] = math.exp(joint[p] - m)
+                s += joint[p]
+            inv = 1.0 / s if s > 0.0 else 0.0
+            for p in range(P):
+                pp = joint[p] * inv
                 pair_post[b, t, p] = pp
                 gamma[b, t, pair_j[p]] += pp
             if t < 2:
                 break
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
             for q in range(P):
-                w[q] = log_obs[b, t, pair_j[q]] + beta[q]
+                w[q] = (lo[pair_j[q]] - o) + beta[q]
             for p in range(P):
-                m = NEG_INF
+                mp = NEG_INF
                 for r in range(src_ptr[p], src_ptr[p + 1]):
                     v = log_a[r] + w[dst[r]]
-                    if v > m:
-                        m = v
-                if m == NEG_INF:
+                    if v > mp:
+                        mp = v
+                m_src[p] = mp
+                if mp == NEG_INF:
                     beta_new[p] = NEG_INF
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        e[r] = 0.0
                     continue
-                ap = alpha[b, t - 1, p]
-                # triple posterior exp(ap + v - ll) = exp(v - m) * exp(ap + m - ll), <= 1 each
-                c = math.exp(ap + m - ll) if ap > NEG_INF else 0.0
                 acc = 0.0
                 for r in range(src_ptr[p], src_ptr[p + 1]):
-                    e = math.exp(log_a[r] + w[dst[r]] - m)
-                    acc += e
-                    tri[b, r] += e * c
-                beta_new[p] = m + math.log(acc)
-            beta, beta_new = beta_new, beta
+                    x = math.exp(log_a[r] + w[dst[r]] - mp)
+                    e[r] = x
+                    acc += x
+                beta_new[p] = mp + math.log(acc)
+            # the frame's triple posteriors sum to the pair posteriors of frame t - 1
+            for p in range(P):
+                joint[p] = alpha[b, t - 1, p] + beta_new[p]
+            z = _lse(joint)
+            if math.isfinite(z):
+                for p in range(P):
+                    ap = alpha[b, t - 1, p]
+                    if ap == NEG_INF or m_src[p] == NEG_INF:
+                        continue
+                    c = math.exp(ap + m_src[p] - z)
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        tri[b, r] += e[r] * c
+            m = _frame_max(beta_new)
+            for p in range(P):
+                beta[p] = beta_new[p] - m
         for p in range(P):
             gamma[b, 0, pair_i[p]] += pair_post[b, 1, p]
 

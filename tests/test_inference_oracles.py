@@ -173,6 +173,6 @@ def test_fast_forward_flags_only_what_can_matter():
                                      tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
                                      tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr,
                                      tb.growth, float(np.finfo(np.float64).tiny), lossy)
-    exact, _, _ = inf._numba_forward(tb, lo, lengths.numpy(), False)
+    exact, _, _, _ = inf._numba_forward(tb, lo, lengths.numpy(), False)
     assert not lossy.any()
     np.testing.assert_allclose(fast[:40][np.argsort(order.numpy())], exact, rtol=1e-12)
