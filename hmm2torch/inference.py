@@ -106,6 +106,7 @@ class _NumbaTables(NamedTuple):
     log_start: np.ndarray
     log_end1: np.ndarray
     log_a: np.ndarray
+    a_src: np.ndarray      # exp(log_a), triples in source order
     dst: np.ndarray
     src_ptr: np.ndarray
     src_by_dst: np.ndarray
@@ -126,7 +127,7 @@ def _tables(params: HMM2Params) -> _NumbaTables:
         pair_i=pi.numpy(), pair_j=pj.numpy(),
         t1_pairs=_np(log_trans1[pi, pj]), end2_pairs=_np(log_end2[pi, pj]),
         log_start=_np(params.log_start), log_end1=_np(params.log_end1),
-        log_a=log_a, dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
+        log_a=log_a, a_src=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
         src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
         a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
         log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy(),
@@ -394,32 +395,118 @@ def _one_frame_posteriors(log_obs0: np.ndarray, log_start: np.ndarray,
     return e / e.sum(1, keepdims=True)
 
 
+class _NumbaFB(NamedTuple):
+    """Numba forward-backward results (numpy, original sequence order; float64 except the
+    lane kernel's gamma and pairs, in log_obs's dtype)."""
+
+    log_lik: np.ndarray            # (B,)
+    gamma: np.ndarray              # (B, T, N)
+    pairs: np.ndarray | None       # (B, T, P) when asked for
+    tri: np.ndarray                # (B, K) per sequence, or (K,) summed over good sequences
+    first: np.ndarray              # (B, P) pair posteriors of frame 1
+    last: np.ndarray               # (B, P) pair posteriors of each sequence's last frame
+    redone: np.ndarray             # (B,) bool: the lane kernel's bound sent it to the exact one
+
+
+def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _NumbaFB:
+    """The exact per-sequence kernels (one sequence per thread)."""
+    obs = _obs(log_obs)
+    B, T, N = obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    ll, _, alpha, _ = _numba_forward(tb, log_obs, lens, store=True)
+    gamma = np.zeros((B, T, N))
+    pair_post = np.zeros((B, T, P))
+    tri = np.zeros((B, K))
+    kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst,
+                           tb.log_a, tb.src_ptr, gamma, pair_post, tri)
+    one = (lens == 1) & np.isfinite(ll)
+    if one.any():
+        gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
+    rows = np.arange(B)
+    first = pair_post[:, 1] if T >= 2 else np.zeros((B, P))
+    last = pair_post[rows, np.maximum(lens - 1, 0)] * (lens >= 2)[:, None]
+    return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
+
+
+def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
+              keep_pairs: bool) -> _NumbaFB:
+    """Lane forward-backward (``kernels.posteriors_lanes``); sequences it flags are redone by
+    the exact kernels. Without ``keep_pairs`` no (B, T, P) array is formed and the triple
+    counts come back summed over the sequences of finite log-likelihood."""
+    B, T, N = log_obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    W = kernels.LANES
+    order, lens_sorted = _length_order(lengths)
+    lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
+    C = lo_c.shape[0]
+    o = order.numpy().astype(np.int64)
+    out_dt = _obs(log_obs[:1, :1]).dtype
+    ll_s = np.full(C * W, -np.inf)
+    lossy_s = np.zeros(C * W, dtype=np.bool_)
+    gamma = np.zeros((B, T, N), dtype=out_dt)
+    pairs = np.zeros((B, T, P), dtype=out_dt) if keep_pairs else np.zeros((1, 1, 1), out_dt)
+    tri = np.zeros((B, K)) if keep_pairs else np.zeros((C, K))
+    first_c = np.zeros((C, P, W))
+    last_c = np.zeros((C, P, W))
+    kernels.posteriors_lanes(lo_c, prob_c, shift_c, lens_sorted, o, tb.log_start, tb.log_end1,
+                             tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
+                             tb.a_by_dst, tb.dst_ptr, tb.dst, tb.a_src, tb.src_ptr, tb.growth,
+                             float(np.finfo(prob_c.dtype).tiny), keep_pairs, ll_s, lossy_s,
+                             gamma, pairs, tri, first_c, last_c)
+
+    def unsort(a_c):   # (C, ..., W) lanes -> (B, ...) in the original order
+        lanes = np.moveaxis(a_c, -1, 1).reshape(C * W, *a_c.shape[1:-1])[:B]
+        out = np.empty_like(lanes)
+        out[o] = lanes
+        return out
+
+    ll, lossy = np.empty(B), np.zeros(B, dtype=np.bool_)
+    ll[o], lossy[o] = ll_s[:B], lossy_s[:B]
+    first, last = unsort(first_c), unsort(last_c)
+    if not keep_pairs:
+        pairs, tri = None, tri.sum(0)
+    lens = _np(lengths, np.int64)
+    one = (lens == 1) & np.isfinite(ll)
+    if one.any():
+        obs0 = log_obs[torch.from_numpy(one), 0].detach().cpu().numpy()
+        gamma[one, 0] = _one_frame_posteriors(obs0, tb.log_start, tb.log_end1)
+    if lossy.any():    # the bound may matter: these sequences through the exact kernels
+        idx = np.flatnonzero(lossy)
+        ex = _exact_fb(tb, log_obs[torch.from_numpy(idx)], lens[idx])
+        ll[idx], gamma[idx], first[idx], last[idx] = ex.log_lik, ex.gamma, ex.first, ex.last
+        if keep_pairs:
+            pairs[idx], tri[idx] = ex.pairs, ex.tri
+        else:
+            tri = tri + ex.tri[np.isfinite(ex.log_lik)].sum(0)
+    return _NumbaFB(ll, gamma, pairs, tri, first, last, lossy)
+
+
+def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+              keep_pairs: bool) -> _NumbaFB:
+    """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
+    exact per-sequence kernels for fewer (mostly empty lanes would cost more)."""
+    tb = _tables(params)
+    if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
+        return _lanes_fb(tb, log_obs, lengths, keep_pairs)
+    ex = _exact_fb(tb, log_obs, _np(lengths, np.int64))
+    if keep_pairs:
+        return ex
+    tri = ex.tri[np.isfinite(ex.log_lik)].sum(0)
+    return ex._replace(pairs=None, tri=tri)
+
+
 def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                backend: str = "auto") -> Posteriors:
     """Forward-backward: state, pair and expected triple counts, without ever materialising
     (B, T, N, N, N). Sequences of zero probability get zero posteriors and log_lik -inf."""
     backend = resolve_backend(backend, params, log_obs)
-    B, T, N = log_obs.shape
-    s = params.structure
     if backend == "numba":
-        tb = _tables(params)
-        obs = _obs(log_obs)
-        lens = _np(lengths, np.int64)
-        ll, alpha0, alpha, _ = _numba_forward(tb, log_obs, lens, store=True)
-        P, K = s.n_pairs, s.n_triples
-        gamma = np.zeros((B, T, N))
-        pair_post = np.zeros((B, T, P))
-        tri = np.zeros((B, K))
-        kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i,
-                               tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, gamma, pair_post, tri)
-        one = (lens == 1) & np.isfinite(ll)
-        if one.any():
-            gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
+        fb = _numba_fb(params, log_obs, lengths, keep_pairs=True)
         cast = dict(dtype=log_obs.dtype)
-        return _derived_counts(params, lengths, torch.from_numpy(ll).to(**cast),
-                               torch.from_numpy(gamma).to(**cast),
-                               torch.from_numpy(pair_post).to(**cast),
-                               torch.from_numpy(tri).to(**cast))
+        return _derived_counts(params, lengths, torch.from_numpy(fb.log_lik).to(**cast),
+                               torch.from_numpy(fb.gamma).to(**cast),
+                               torch.from_numpy(fb.pairs).to(**cast),
+                               torch.from_numpy(fb.tri).to(**cast))
     return _torch_posteriors(params, log_obs, lengths)
 
 
@@ -518,15 +605,18 @@ def expected_counts(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     (B, T, P) pair posteriors. The torch backend keeps every tensor on log_obs's device."""
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba":
-        post = posteriors(params, log_obs, lengths, backend="numba")
-        B = log_obs.shape[0]
-        pp = post.pair_posteriors.double()
-        last = pp[torch.arange(B), (lengths.long() - 1).clamp(min=0)] * (lengths >= 2)[:, None]
-        first = pp[:, 1] if pp.shape[1] >= 2 else pp.new_zeros(B, params.structure.n_pairs)
-        return ExpectedCounts(post.log_lik, post.state_posteriors,
-                              post.start_counts.double().sum(0), first.sum(0),
-                              post.triple_counts.double().sum(0),
-                              post.end1_counts.double().sum(0), last.sum(0), params.structure)
+        fb = _numba_fb(params, log_obs, lengths, keep_pairs=False)
+        good = np.isfinite(fb.log_lik)
+        lens = _np(lengths, np.int64)
+        g0 = fb.gamma[:, 0][good]
+        f64 = dict(dtype=torch.float64)
+        return ExpectedCounts(torch.from_numpy(fb.log_lik).to(log_obs.dtype),
+                              torch.from_numpy(fb.gamma).to(log_obs.dtype),
+                              torch.from_numpy(g0.sum(0)).to(**f64),
+                              torch.from_numpy(fb.first[good].sum(0)).to(**f64),
+                              torch.from_numpy(fb.tri).to(**f64),
+                              torch.from_numpy(g0[lens[good] == 1].sum(0)).to(**f64),
+                              torch.from_numpy(fb.last[good].sum(0)).to(**f64), params.structure)
     bw = _torch_backward(params, log_obs, lengths, keep_pairs=False)
     f64 = torch.float64
     return ExpectedCounts(bw.log_lik.to(log_obs.dtype), bw.state_posteriors,

@@ -741,3 +741,460 @@ def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
                 shift_c[c, t, l] = m
                 for k in range(N):
                     diff_c[c, t, k, l] = log_obs[b, t, k] - m
+
+
+# ---------------------------------------------------------------------------------------
+# Lane forward-backward: the lane forward above, storing every frame's mantissa chart, then a
+# scaled backward over the same lanes that accumulates the posteriors' sufficient statistics.
+# Every frame's pair and triple posteriors are normalised by their own sum, so neither pass
+# needs a log offset; what either pass flushes is bounded rigorously and a lane whose bound may
+# reach 1e-12 of the posteriors is flagged for the exact kernels.
+
+_FB_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}   # lets LLVM vectorise the lane sums;
+                                                        # no nnan / ninf: -inf stays meaningful
+_LOSSY_BOUND = 1e-12
+
+
+@_jit_serial
+def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_pairs,
+                         end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, tiny,
+                         log_lik, lossy, store, fwd, linv, back_at):
+    """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there). With
+    ``store``: fwd (T, P, W) the mantissa chart of every frame >= 1 (max 1, flushed entries 0),
+    linv (T, W) = log(fwd[t] / chart(t) computed from fwd[t-1]) for t >= 2 and back_at (T, W)
+    the frames redone in log arithmetic; lanes also get their last frame's chart, and a
+    two-frame lane a bound check of its flushes."""
+    T, N, w = lo_c.shape
+    P = pair_i.shape[0]
+    l_max = 0
+    for l in range(w):
+        if lengths[b0 + l] > l_max:
+            l_max = lengths[b0 + l]
+    e = np.zeros((P, w))
+    acc = np.empty((P, w))
+    nv = np.empty((P, w))
+    log_scale = np.zeros(w)
+    prod = np.ones(w)
+    top = np.empty(w)
+    inv = np.empty(w)
+    flushed = np.zeros(w)       # bound on the dropped mass, relative to the kept maximum
+    dropped = np.zeros(w)       # this frame's emission underflows, before renormalising
+    dead = np.zeros(w, dtype=np.bool_)
+    back = np.zeros(w, dtype=np.bool_)
+    lv = np.empty(P)
+    a0 = np.empty(N)
+    for l in range(w):                       # frames 0 and 1, per lane, in log space
+        b = b0 + l
+        L = lengths[b]
+        if L == 0:                           # padding lane: keep it alive and finite
+            for p in range(P):
+                e[p, l] = 1.0
+            continue
+        # emissions relative to each frame's best one (relative precision kept for the
+        # posteriors whatever the magnitude of the log-densities)
+        for i in range(N):
+            a0[i] = log_start[i] + (lo_c[0, i, l] - sh_c[0, l])
+        if L == 1:
+            log_lik[b] = _lse(a0 + log_end1) + sh_c[0, l]
+            continue
+        m = NEG_INF
+        for p in range(P):
+            lv[p] = a0[pair_i[p]] + t1_pairs[p] + (lo_c[1, pair_j[p], l] - sh_c[1, l])
+            if lv[p] > m:
+                m = lv[p]
+        base = sh_c[0, l] + sh_c[1, l]
+        if L == 2:
+            log_lik[b] = _lse(lv + end2_pairs) + base
+            if not store:
+                continue
+        if m == NEG_INF:
+            dead[l] = True
+            continue
+        log_scale[l] = m + base
+        flushed[l] += 1e-300 * _exp_shifted_column(lv, m, e, l)
+        if L == 2 and flushed[l] > 0.0 and \
+                math.log(flushed[l]) + m + base - log_lik[b] > math.log(_LOSSY_BOUND):
+            lossy[b] = True
+    if store and l_max >= 2:
+        fwd[1, :, :] = e
+    l_min = l_max
+    any_dead = False
+    for l in range(w):
+        if 0 < lengths[b0 + l] < l_min:
+            l_min = lengths[b0 + l]
+        any_dead = any_dead or dead[l]
+    for t in range(2, l_max):
+        for q in range(P):
+            for l in range(w):
+                acc[q, l] = 0.0
+            for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                s = src_by_dst[r]
+                a = a_by_dst[r]
+                for l in range(w):
+                    acc[q, l] += e[s, l] * a
+        for l in range(w):
+            top[l] = 0.0
+            dropped[l] = 0.0
+        for q in range(P):
+            k = pair_j[q]
+            for l in range(w):
+                v = acc[q, l] * pr_c[t, k, l]
+                nv[q, l] = v
+                if v > top[l]:
+                    top[l] = v
+                # an emission ratio that underflowed (below ``tiny``): at most acc * tiny is lost
+                dropped[l] += acc[q, l] * tiny if v < tiny else 0.0
+        min_top = 1.0
+        for l in range(w):
+            if top[l] < min_top:
+                min_top = top[l]
+        if t < l_min - 1 and not any_dead and min_top > 1e-10:
+            # fast path: every lane is inside its sequence with a well-scaled chart
+            for l in range(w):
+                inv[l] = 1.0 / top[l]
+                prod[l] *= top[l]
+                log_scale[l] += sh_c[t, l]
+                flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
+            for q in range(P):
+                for l in range(w):
+                    v = nv[q, l] * inv[l]
+                    small = v <= 1e-300
+                    flushed[l] += v if small else 0.0
+                    e[q, l] = 0.0 if small else v
+            if (t & 15) == 0:                # fold the running products (>= 1e-160)
+                for l in range(w):
+                    log_scale[l] += math.log(prod[l])
+                    prod[l] = 1.0
+            if store:
+                for l in range(w):
+                    linv[t, l] = -math.log(top[l])
+                    back_at[t, l] = False
+                fwd[t, :, :] = e
+            continue
+        for l in range(w):                   # per-lane bookkeeping
+            b = b0 + l
+            L = lengths[b]
+            inv[l] = 0.0
+            back[l] = False
+            if L == 0:                       # padding lane: renormalise, nothing else
+                inv[l] = 1.0 / top[l] if top[l] > 0.0 else 0.0
+                continue
+            if dead[l] or t > L - 1:
+                continue
+            if t == L - 1:                   # last frame: exact log with the end weights
+                ls = log_scale[l] + math.log(prod[l])
+                for q in range(P):
+                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
+                        if acc[q, l] > 0.0 else NEG_INF
+                log_lik[b] = _lse(lv + end2_pairs)
+                bound = flushed[l] * growth + dropped[l]
+                if bound > 0.0 and (log_lik[b] == NEG_INF or
+                                    math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
+                    lossy[b] = True          # the dropped mass may exceed 1e-12 of the result
+                if not store:
+                    continue
+            if top[l] > 1e-10:
+                inv[l] = 1.0 / top[l]
+                prod[l] *= top[l]
+                log_scale[l] += sh_c[t, l]
+                flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
+                if prod[l] < 1e-150:
+                    log_scale[l] += math.log(prod[l])
+                    prod[l] = 1.0
+                if store:
+                    linv[t, l] = -math.log(top[l])
+            else:
+                back[l] = True
+        for q in range(P):
+            for l in range(w):
+                v = nv[q, l] * inv[l]
+                small = v <= 1e-300
+                flushed[l] += v if small & (inv[l] > 0.0) else 0.0
+                e[q, l] = 0.0 if small else v
+        for l in range(w):                   # lanes whose best emission is on no live pair
+            if store:
+                back_at[t, l] = back[l]
+            if not back[l]:
+                continue
+            b = b0 + l
+            top_l = NEG_INF                  # relative to the frame's best emission
+            for q in range(P):
+                lv[q] = math.log(acc[q, l]) + (lo_c[t, pair_j[q], l] - sh_c[t, l]) \
+                    if acc[q, l] > 0.0 else NEG_INF
+                if lv[q] > top_l:
+                    top_l = lv[q]
+            if top_l == NEG_INF:
+                dead[l] = True
+                any_dead = True
+                if flushed[l] > 0.0:
+                    lossy[b] = True
+                continue
+            carried = flushed[l] * growth + dropped[l]
+            if carried > 0.0:                # descendants gain at most the best emission
+                flushed[l] = min(carried * math.exp(min(-top_l, 700.0)), 1.0)
+            flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
+            log_scale[l] += math.log(prod[l]) + top_l + sh_c[t, l]
+            prod[l] = 1.0
+            if store:
+                linv[t, l] = -top_l
+        for l in range(w):                   # a bound that reached the kept maximum
+            if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
+                lossy[b0 + l] = True
+        if store:
+            fwd[t, :, :] = e
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FB_FASTMATH) if HAVE_NUMBA else (lambda f: f)
+def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair_i, pair_j, dst,
+                          a_src, src_ptr, tiny, fwd, linv, back_at, live, per_lane, gamma_out,
+                          pair_out, tri_c, first_c, last_c):
+    """Scaled backward over one chunk from the stored forward mantissas ``fwd`` of
+    ``_lanes_forward_chunk``, for the lanes with ``live[l]`` (lane l holds sequence
+    ``order[b0 + l]``). Adds every frame's normalised posteriors: gamma_out (B, T, N) state
+    posteriors (frame 0 included), first_c / last_c (P, W) pair posteriors of frame 1 / of
+    each lane's last frame, and the triple posteriors into tri_c: (K, W) per lane with
+    ``per_lane``, else (K, 1) summed over the live lanes (no per-lane array, for large K);
+    pair_out (B, T, P) unless it is a one-frame dummy. The backward chart is a
+    mantissa renormalised by its maximum every frame; what it flushes (entries below 1e-300,
+    emission ratios below ``tiny``) is bounded relative to the frame's total. Returns a mask
+    of the live lanes whose bound may exceed 1e-12 of the posteriors, or whose frame total
+    left the normal range (the caller recomputes those exactly)."""
+    T, N, w = lo_c.shape
+    P = pair_i.shape[0]
+    l_max = 0
+    for l in range(w):
+        if live[l] and lengths[b0 + l] > l_max:
+            l_max = lengths[b0 + l]
+    bad = np.zeros(w, dtype=np.bool_)
+    if l_max < 2:
+        return bad
+    want_pairs = pair_out.shape[1] == T
+    bet = np.zeros((P, w))
+    bn = np.empty((P, w))
+    wq = np.empty((P, w))
+    pp = np.empty((P, w))
+    act = np.zeros(w)
+    inv_z = np.empty(w)
+    cz = np.empty(w)
+    cp = np.empty(w)
+    bnv = np.empty(w)
+    bmax = np.empty(w)
+    lost = np.zeros(w)          # bound on the dropped posterior mass
+    e2 = np.empty(P)
+    m = _frame_max(end2_pairs)
+    for p in range(P):
+        e2[p] = math.exp(end2_pairs[p] - m)
+    for t in range(l_max - 1, 0, -1):
+        for l in range(w):
+            if live[l] and not bad[l] and t == lengths[b0 + l] - 1:
+                act[l] = 1.0
+                for p in range(P):
+                    bet[p, l] = e2[p]
+        for l in range(w):
+            inv_z[l] = 0.0
+        for p in range(P):
+            for l in range(w):
+                inv_z[l] += fwd[t, p, l] * bet[p, l]
+        for l in range(w):
+            z = inv_z[l]
+            if act[l] > 0.0 and not z > 1e-280:
+                bad[l] = True
+                act[l] = 0.0
+            inv_z[l] = act[l] / z if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                pp[p, l] = fwd[t, p, l] * bet[p, l] * inv_z[l]
+        for l in range(w):
+            if act[l] > 0.0:
+                b = order[b0 + l]
+                for p in range(P):
+                    gamma_out[b, t, pair_j[p]] += pp[p, l]
+                if want_pairs:
+                    for p in range(P):
+                        pair_out[b, t, p] = pp[p, l]
+        for l in range(w):
+            if act[l] > 0.0 and t == lengths[b0 + l] - 1:
+                for p in range(P):
+                    last_c[p, l] += pp[p, l]
+        if t == 1:
+            for p in range(P):
+                for l in range(w):
+                    first_c[p, l] += pp[p, l]
+            for l in range(w):
+                if act[l] > 0.0:
+                    b = order[b0 + l]
+                    for p in range(P):
+                        gamma_out[b, 0, pair_i[p]] += pp[p, l]
+            break
+        # emissions of frame t into the backward (relative to the frame's best one)
+        any_back = False
+        for q in range(P):
+            k = pair_j[q]
+            for l in range(w):
+                x = pr_c[t, k, l]
+                wq[q, l] = x * bet[q, l]
+                lost[l] += pp[q, l] if (x < tiny) & (not back_at[t, l]) else 0.0
+        for l in range(w):
+            if not (back_at[t, l] and act[l] > 0.0):
+                continue
+            any_back = True                  # the forward redid this frame in logs: so do we
+            top_l = NEG_INF
+            for q in range(P):
+                v = (lo_c[t, pair_j[q], l] - sh_c[t, l]) + math.log(bet[q, l]) \
+                    if bet[q, l] > 0.0 else NEG_INF
+                bn[q, l] = v
+                if v > top_l:
+                    top_l = v
+            for q in range(P):
+                d = bn[q, l] - top_l
+                if d > FLUSH:
+                    wq[q, l] = math.exp(d)
+                else:
+                    wq[q, l] = 0.0
+                    lost[l] += pp[q, l]
+        # beta of frame t - 1 and the triple posteriors of frame t
+        if not any_back:
+            # frame t - 1's total is frame t's times the forward's renormalisation
+            for l in range(w):
+                cz[l] = inv_z[l] * math.exp(linv[t, l]) if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                bnv[l] = 0.0
+                cp[l] = fwd[t - 1, p, l] * cz[l]
+            for r in range(src_ptr[p], src_ptr[p + 1]):
+                q = dst[r]
+                a = a_src[r]
+                if any_back:
+                    for l in range(w):
+                        bnv[l] += a * wq[q, l]
+                elif per_lane:
+                    for l in range(w):
+                        x = a * wq[q, l]
+                        bnv[l] += x
+                        tri_c[r, l] += x * cp[l]
+                else:
+                    s = 0.0
+                    for l in range(w):
+                        x = a * wq[q, l]
+                        bnv[l] += x
+                        s += x * cp[l]
+                    tri_c[r, 0] += s
+            for l in range(w):
+                bn[p, l] = bnv[l]
+        if any_back:                         # totals from the new beta, then the triples
+            for l in range(w):
+                cz[l] = 0.0
+            for p in range(P):
+                for l in range(w):
+                    cz[l] += fwd[t - 1, p, l] * bn[p, l]
+            for l in range(w):
+                z = cz[l]
+                if act[l] > 0.0 and not z > 1e-280:
+                    bad[l] = True
+                    act[l] = 0.0
+                cz[l] = act[l] / z if act[l] > 0.0 else 0.0
+            for p in range(P):
+                for l in range(w):
+                    cp[l] = fwd[t - 1, p, l] * cz[l]
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    q = dst[r]
+                    a = a_src[r]
+                    if per_lane:
+                        for l in range(w):
+                            tri_c[r, l] += a * wq[q, l] * cp[l]
+                    else:
+                        s = 0.0
+                        for l in range(w):
+                            s += a * wq[q, l] * cp[l]
+                        tri_c[r, 0] += s
+        for l in range(w):
+            bmax[l] = 0.0
+        for p in range(P):
+            for l in range(w):
+                if bn[p, l] > bmax[l]:
+                    bmax[l] = bn[p, l]
+        for l in range(w):
+            if act[l] > 0.0 and not bmax[l] > 1e-290:
+                bad[l] = True
+                act[l] = 0.0
+            bmax[l] = 1.0 / bmax[l] if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                v = bn[p, l] * bmax[l]
+                small = v <= 1e-300
+                # the flushed beta's paths through (t - 1, p), relative to the frame's total
+                lost[l] += fwd[t - 1, p, l] * bn[p, l] * cz[l] if small else 0.0
+                bet[p, l] = 0.0 if small else v
+    for l in range(w):
+        if live[l] and lost[l] > _LOSSY_BOUND:
+            bad[l] = True
+    return bad
+
+
+@_jit
+def posteriors_lanes(log_obs_t, obs_prob_t, shift_t, lengths, order, log_start, log_end1,
+                     t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, dst,
+                     a_src, src_ptr, growth, tiny, per_lane, log_lik, lossy, gamma_out,
+                     pair_out, tri_out, first_c, last_c):
+    """Lane forward-backward: for each chunk of LANES sequences the lane forward (storing
+    every frame's mantissa chart, one chunk's worth per thread), then the scaled backward
+    accumulating the posteriors. Inputs as ``forward_log_lanes``, lane b holding sequence
+    ``order[b]`` (b < B); ``dst, a_src, src_ptr`` the triples in source order (exp'd
+    transitions). Writes log_lik, lossy (C*W,) per lane (caller zero-fills lossy; flagged
+    lanes get no statistics and are recomputed exactly), gamma_out (B, T, N) and, unless it
+    has one frame, pair_out (B, T, P) per sequence (zero-filled by the caller), tri_out
+    (B, K) per sequence with ``per_lane`` or (C, K) summed over each chunk's lanes, and
+    first_c / last_c (C, P, W) per lane. Sequences of non-finite log_lik get no
+    statistics; one-frame lanes only log_lik."""
+    n_chunks, T, N, w = log_obs_t.shape
+    P = pair_i.shape[0]
+    K = dst.shape[0]
+    B = order.shape[0]
+    for c in _prange(n_chunks):
+        b0 = c * w
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        fwd = np.empty((max(l_max, 2), P, w))
+        linv = np.zeros((max(l_max, 2), w))
+        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        _lanes_forward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, log_start,
+                             log_end1, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst,
+                             a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, True, fwd, linv,
+                             back_at)
+        live = np.zeros(w, dtype=np.bool_)
+        for l in range(w):
+            b = b0 + l
+            live[l] = lengths[b] >= 2 and math.isfinite(log_lik[b]) and not lossy[b]
+        tri_c = np.zeros((K, w if per_lane else 1))
+        for attempt in range(2):         # a lane flagged by the backward: drop it, redo
+            bad = _lanes_backward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, order,
+                                        end2_pairs, pair_i, pair_j, dst, a_src, src_ptr, tiny,
+                                        fwd, linv, back_at, live, per_lane, gamma_out,
+                                        pair_out, tri_c, first_c[c], last_c[c])
+            if not bad.any():
+                break
+            for l in range(w):
+                if bad[l]:
+                    lossy[b0 + l] = True
+                    live[l] = False
+            tri_c[:, :] = 0.0
+            first_c[c, :, :] = 0.0
+            last_c[c, :, :] = 0.0
+            for l in range(w):
+                if b0 + l < B:
+                    gamma_out[order[b0 + l], :, :] = 0.0
+                    if pair_out.shape[1] == T:
+                        pair_out[order[b0 + l], :, :] = 0.0
+        if per_lane:
+            for l in range(w):
+                if live[l]:
+                    b = order[b0 + l]
+                    for r in range(K):
+                        tri_out[b, r] = tri_c[r, l]
+        else:
+            for r in range(K):
+                tri_out[c, r] = tri_c[r, 0]

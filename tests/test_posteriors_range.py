@@ -15,11 +15,12 @@ SCALES = (1.0, 1e3, 1e5, 1e8, 1e30)
 BACKENDS = ("numba", "torch")
 
 
-def _setup(dtype, scale, T=2000):
+def _setup(dtype, scale, T=2000, B=10):
+    """B >= LANES / 4 sequences, so the numba backend runs its lane kernel."""
     rng = np.random.default_rng(zlib.crc32(repr((str(dtype), scale)).encode()))
     model = random_model(rng, 3, n_features=2, dtype=dtype)
-    x = torch.tensor(scale * rng.normal(0, 1, (3, T, 2)), dtype=dtype)
-    lengths = torch.tensor([T, T // 2 + 1, 1])
+    x = torch.tensor(scale * rng.normal(0, 1, (B, T, 2)), dtype=dtype)
+    lengths = torch.tensor([T, T // 2 + 1, 1] + rng.integers(2, T + 1, B - 3).tolist())
     return model, x, lengths
 
 
@@ -54,9 +55,10 @@ def test_state_posteriors_sum_to_one(dtype, scale, backend):
     _check_sums(ec.state_posteriors, lengths, 1e-6)
     L = lengths.double()
     tol = (1e-6 if dtype == torch.float64 else 1e-5) * float(L.sum())  # counts summed in dtype
-    np.testing.assert_allclose(float(ec.start_counts.sum()), 3.0, atol=1e-6)
-    np.testing.assert_allclose(float(ec.trans1_counts.sum()), 2.0, atol=1e-6)
-    np.testing.assert_allclose(float(ec.end2_counts.sum()), 2.0, atol=1e-6)
+    B = lengths.shape[0]
+    np.testing.assert_allclose(float(ec.start_counts.sum()), B, atol=1e-6)
+    np.testing.assert_allclose(float(ec.trans1_counts.sum()), B - 1, atol=1e-6)
+    np.testing.assert_allclose(float(ec.end2_counts.sum()), B - 1, atol=1e-6)
     np.testing.assert_allclose(float(ec.end1_counts.sum()), 1.0, atol=1e-6)
     np.testing.assert_allclose(float(ec.triple_counts.sum()),
                                float((L - 2).clamp(min=0).sum()), atol=tol)
@@ -86,10 +88,10 @@ def test_posteriors_invariant_to_per_frame_shift(backend, topology):
     exact, so the results must agree to rounding of O(1) numbers."""
     rng = np.random.default_rng(zlib.crc32(topology.encode()))
     model = random_model(rng, 4, topology=topology)
-    B, T = 5, 1200
+    B, T = 10, 1200
     lo = _exact_grid(rng, (B, T, 4))
     shift = -(2.0 ** 40) * torch.tensor(rng.integers(1, 4, (B, T, 1)), dtype=torch.float64)
-    lengths = torch.tensor([T, T, 700, 2, 1])
+    lengths = torch.tensor([T, T, 700, 2, 1, 3, 500, 900, T, 40])
     p = model.log_params()
     with torch.no_grad():
         ref = inf.posteriors(p, lo, lengths, backend="torch")
