@@ -219,7 +219,9 @@ class GaussianMixture(Emission):
             xc = flat - center.to(flat.dtype)
             if D <= _LANES_MAX_D:    # frames as the SIMD axis, in x's dtype
                 out_t = np.empty((C, flat.shape[0]), dtype=dt)
-                kernels.gaussian_full_lanes(np.ascontiguousarray(xc.T.numpy()),
+                full = kernels.launch(kernels.gaussian_full_lanes, flat.shape[0] * C * D * D,
+                                      flat.shape[0] // 512)
+                full(np.ascontiguousarray(xc.T.numpy()),
                                             U.numpy().astype(dt), Umu.numpy().astype(dt),
                                             offset.astype(dt), out_t)
                 return torch.from_numpy(out_t).T
@@ -229,10 +231,11 @@ class GaussianMixture(Emission):
             umu = np.ascontiguousarray(Umu.numpy())
             step = _MATMUL_FRAMES
             buf = torch.empty(min(step, xc.shape[0]), C * D, dtype=flat.dtype)
+            quad = kernels.launch(kernels.gaussian_quad, min(step, xc.shape[0]) * C * D, 2)
             for s0 in range(0, xc.shape[0], step):
                 n = min(step, xc.shape[0] - s0)
                 y = torch.matmul(xc[s0:s0 + n], Wt, out=buf[:n])
-                kernels.gaussian_quad(y.numpy(), umu, offset, out[s0:s0 + n])
+                quad(y.numpy(), umu, offset, out[s0:s0 + n])
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -241,7 +244,9 @@ class GaussianMixture(Emission):
             else:
                 logdet = 0.5 * lv.sum(-1)
             out = np.empty((flat.shape[0], C), dtype=dt)
-            kernels.gaussian_diag_logprob(
+            diag = kernels.launch(kernels.gaussian_diag_logprob, flat.shape[0] * C * D,
+                                  flat.shape[0])
+            diag(
                 np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
                 (log_w - logdet.reshape(C) + const).numpy(), out)

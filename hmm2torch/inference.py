@@ -281,10 +281,11 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     lo_c = np.empty((C, T, N, W), dtype=lo.dtype)
     diff = np.empty((C, T, N, W))
     shift = np.empty((C, T, W))
-    kernels.chunk_major(lo, order.numpy().astype(np.int64), lo_c, diff, shift)
+    kernels.launch(kernels.chunk_major, 4 * lo.size, C)(lo, order.numpy().astype(np.int64),
+                                                        lo_c, diff, shift)
     if not with_exp:
         return lo_c
-    torch.exp_(torch.from_numpy(diff))
+    np.exp(diff, out=diff)    # numpy's vectorised exp, on this thread
     return lo_c, diff, shift
 
 
@@ -298,10 +299,11 @@ def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, st
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
     offset = np.zeros((B, T)) if store else np.empty((1, 1))
     todo = np.ones(B, dtype=np.bool_) if todo is None else todo
-    ll, a0 = kernels.forward_exact(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1,
-                                   tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j,
-                                   tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, alpha, offset,
-                                   store)
+    fwd = kernels.launch(kernels.forward_exact, float(lens[todo].sum()) * tb.dst.shape[0],
+                         int(todo.sum()))
+    ll, a0 = fwd(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1, tb.t1_pairs,
+                 tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
+                 tb.dst_ptr, alpha, offset, store)
     return ll, a0, alpha, offset
 
 
@@ -315,7 +317,9 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         order, lens = _length_order(lengths)
         lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
         lossy_sorted = np.zeros(lens.shape[0], dtype=np.bool_)
-        ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
+        fwd_lanes = kernels.launch(kernels.forward_log_lanes,
+                                   float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
+        ll_sorted = fwd_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
                                               tb.log_end1, tb.t1_pairs, tb.end2_pairs,
                                               tb.pair_i, tb.pair_j, tb.src_by_dst,
                                               tb.a_by_dst, tb.dst_ptr, tb.growth,
@@ -357,10 +361,12 @@ def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
         raise ValueError("method: 'scaled' is implemented by the numba (CPU) backend only")
     tb = _tables(params)
     obs_prob, shift = _shifted_exp(log_obs)
-    ll = kernels.forward_scaled(obs_prob, shift, _np(lengths, np.int64),
-                                np.exp(tb.log_start), np.exp(tb.log_end1), np.exp(tb.t1_pairs),
-                                np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                tb.a_by_dst, tb.dst_ptr)
+    lens = _np(lengths, np.int64)
+    scaled = kernels.launch(kernels.forward_scaled, float(lens.sum()) * tb.dst.shape[0],
+                            lens.shape[0])
+    ll = scaled(obs_prob, shift, lens, np.exp(tb.log_start), np.exp(tb.log_end1),
+                np.exp(tb.t1_pairs), np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j,
+                tb.src_by_dst, tb.a_by_dst, tb.dst_ptr)
     return torch.from_numpy(ll).to(log_obs.dtype)
 
 
@@ -417,7 +423,8 @@ def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _Num
     gamma = np.zeros((B, T, N))
     pair_post = np.zeros((B, T, P))
     tri = np.zeros((B, K))
-    kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst,
+    post_log = kernels.launch(kernels.posteriors_log, 2.0 * float(lens.sum()) * K, B)
+    post_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst,
                            tb.log_a, tb.src_ptr, gamma, pair_post, tri)
     one = (lens == 1) & np.isfinite(ll)
     if one.any():
@@ -448,11 +455,11 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
     tri = np.zeros((B, K)) if keep_pairs else np.zeros((C, K))
     first_c = np.zeros((C, P, W))
     last_c = np.zeros((C, P, W))
-    kernels.posteriors_lanes(lo_c, prob_c, shift_c, lens_sorted, o, tb.log_start, tb.log_end1,
-                             tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst,
-                             tb.a_by_dst, tb.dst_ptr, tb.dst, tb.a_src, tb.src_ptr, tb.growth,
-                             float(np.finfo(prob_c.dtype).tiny), keep_pairs, ll_s, lossy_s,
-                             gamma, pairs, tri, first_c, last_c)
+    fb = kernels.launch(kernels.posteriors_lanes, 3.0 * float(lens_sorted.sum()) * K, C)
+    fb(lo_c, prob_c, shift_c, lens_sorted, o, tb.log_start, tb.log_end1, tb.t1_pairs,
+       tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr, tb.dst,
+       tb.a_src, tb.src_ptr, tb.growth, float(np.finfo(prob_c.dtype).tiny), keep_pairs, ll_s,
+       lossy_s, gamma, pairs, tri, first_c, last_c)
 
     def unsort(a_c):   # (C, ..., W) lanes -> (B, ...) in the original order
         lanes = np.moveaxis(a_c, -1, 1).reshape(C * W, *a_c.shape[1:-1])[:B]
@@ -634,19 +641,22 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         tb = _tables(params)
         if B < kernels.LANES // 4:    # few sequences: one per thread beats mostly empty lanes
             states = np.full((B, T), -1, dtype=np.int64)
-            score = kernels.viterbi(_obs(log_obs), _np(lengths, np.int64), tb.log_start,
-                                    tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
-                                    tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, states)
+            lens = _np(lengths, np.int64)
+            vit = kernels.launch(kernels.viterbi, float(lens.sum()) * tb.dst.shape[0], B)
+            score = vit(_obs(log_obs), lens, tb.log_start, tb.log_end1, tb.t1_pairs,
+                        tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
+                        tb.dst_ptr, states)
             st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
             st[~torch.isfinite(sc)] = -1
             return ViterbiResult(st, sc)
         order, lens = _length_order(lengths)
         states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
-        score_sorted = kernels.viterbi_lanes(_chunk_major(log_obs, order, with_exp=False), lens,
-                                             tb.log_start, tb.log_end1, tb.t1_pairs,
-                                             tb.end2_pairs, tb.pair_i, tb.pair_j,
-                                             tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
-                                             states_sorted)
+        lo_c = _chunk_major(log_obs, order, with_exp=False)
+        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0],
+                             lo_c.shape[0])
+        score_sorted = vit(lo_c, lens, tb.log_start, tb.log_end1, tb.t1_pairs, tb.end2_pairs,
+                           tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
+                           states_sorted)
         st = torch.empty((B, T), dtype=torch.long)
         st[order] = torch.from_numpy(states_sorted[:B])
         sc = torch.empty(B, dtype=log_obs.dtype)
