@@ -204,11 +204,19 @@ class GaussianMixture(Emission):
         C = N * M
         dt = flat.numpy().dtype
         const = -0.5 * D * math.log(2 * math.pi)
-        log_w = self.log_weights.double().reshape(C)
+        # the small parameter transforms in numpy: torch's tril / log_softmax enter a parallel
+        # region even for a few values, which costs a scheduler slice on a loaded machine
+        logits = self.weight_logits.detach().double().numpy()
+        log_w = logits - logits.max(-1, keepdims=True)
+        log_w = torch.from_numpy((log_w - np.log(np.exp(log_w).sum(-1, keepdims=True))).reshape(C))
         if self.covariance_type == "full":
             # z = L^-1 (x - c) - L^-1 (mu - c), centred on the mean of the means against
             # cancellation in float32
-            L = self.scale_tril().double().reshape(C, D, D)
+            raw = self.scale_tril_raw.detach().double().numpy().reshape(C, D, D)
+            diag = np.arange(D)
+            L = np.tril(raw, -1)
+            L[:, diag, diag] = np.exp(raw[:, diag, diag])
+            L = torch.from_numpy(L)
             eye = torch.eye(D, dtype=torch.float64).expand_as(L)
             U = torch.linalg.solve_triangular(L, eye, upper=False)
             mu = self.means.double().reshape(C, D)

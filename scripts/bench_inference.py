@@ -629,6 +629,60 @@ def case_table(info, peak_cpu, peak_gpu=None):
     return "\n".join(lines)
 
 
+RATIO_STATES = (5, 10, 20, 40)   # ergodic, B=64, T=200, D=4: posteriors against the forward
+
+
+def ratio_section(args, log) -> str:
+    """Posteriors against the forward on ergodic models of growing N: median times of the
+    public calls (densities included) and of their parts (densities, forward recursion,
+    forward-backward statistics), all interleaved round-robin."""
+    from hmm2torch import inference
+
+    batch, t_len, dim = (8, 50, 4) if args.quick else (64, 200, 4)
+    repeats = 1 if args.quick else args.repeats
+    lines = [f"### Posteriors / forward, ergodic, B={batch} T={t_len} D={dim}", "",
+             "Median ms per call (densities included unless named); ratios are time / "
+             "forward time. E-step = `inference.expected_counts` (the statistics EM uses: "
+             "state posteriors and counts summed on the structure, no (B, T, P) array); "
+             "parts: densities = `emission.log_prob`, the recursions on precomputed "
+             "log-densities.", "",
+             "| N | triples K | forward | posteriors | E-step | densities | forward rec. | "
+             "posteriors rec. | E-step rec. | posteriors / forward | E-step / forward |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for n in RATIO_STATES:
+        model = random_hmm2(n, dim, "ergodic", seed=args.seed)
+        x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1)
+        runner = Hmm2torchRunner(model, x, lengths, "cpu")
+        hm, xt, lt = runner.model, runner.x, runner.lengths
+        with torch.no_grad():
+            params, lo = hm.log_params(), hm.emission.log_prob(xt)
+        fns = {
+            "forward": lambda: hm.log_likelihood(xt, lt),
+            "posteriors": lambda: hm.posteriors(xt, lt),
+            "E-step": lambda: inference.expected_counts(params, hm.emission.log_prob(xt), lt),
+            "densities": lambda: hm.emission.log_prob(xt),
+            "forward rec.": lambda: inference.forward(params, lo, lt),
+            "posteriors rec.": lambda: inference.posteriors(params, lo, lt),
+            "E-step rec.": lambda: inference.expected_counts(params, lo, lt),
+        }
+        times = {k: [] for k in fns}
+        with torch.no_grad():
+            for f in fns.values():
+                f()
+            for _ in range(max(1, repeats)):
+                for k, f in fns.items():
+                    t0 = time.perf_counter()
+                    f()
+                    times[k].append(time.perf_counter() - t0)
+        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        cells = [str(n), str(model.n_triples())] + [f"{med[k]:.2f}" for k in fns]
+        cells += [f"{med['posteriors'] / med['forward']:.2f}x",
+                  f"{med['E-step'] / med['forward']:.2f}x"]
+        lines.append("| " + " | ".join(cells) + " |")
+        log(f"  ratios N{n}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items()))
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -655,6 +709,10 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
     p.add_argument("--verbose", action="store_true")
+    p.add_argument("--skip-ratios", action="store_true",
+                   help="skip the ergodic posteriors / forward section")
+    p.add_argument("--ratios-only", action="store_true",
+                   help="only the ergodic posteriors / forward section")
     args = p.parse_args(argv)
     args.peers = [s for s in args.peers.split(",") if s]
 
@@ -723,6 +781,12 @@ def main(argv=None):
         log(line)
 
     tables = []
+    if not args.skip_ratios:
+        tables.append(ratio_section(args, log))
+        log("")
+        log(tables[-1])
+    if args.ratios_only:
+        cases = []
     for size, st in cases:
         info = run_case(size, st, args, log)
         tables.append(case_table(info, peak_cpu, peak_gpu))
