@@ -683,6 +683,32 @@ def ratio_section(args, log) -> str:
     return "\n".join(lines) + "\n"
 
 
+def density_section(args, peak_cpu: float, log) -> str:
+    """Gaussian log-densities of the benchmark sizes with D >= 8 (the emission's CPU path,
+    ``emission.log_prob``), in useful GFLOP/s (2 D^2 per state and frame, as in the tables)
+    against the same run's matmul peak."""
+    lines = ["### Full-covariance densities", "",
+             "`emission.log_prob` on the case's frames (float32, one component per state), "
+             "median of the timed calls; useful flops 2 D^2 N per frame.", "",
+             "| N | D | frames | ms | GFLOP/s | % of matmul peak |", "|---:|---:|---:|---:|---:|---:|"]
+    for n, d, t_len, batch in SIZES:
+        if d < 8:
+            continue
+        if args.quick:
+            batch = max(8, batch // 8)
+        model = random_hmm2(n, d, "ergodic", seed=args.seed)
+        x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1)
+        runner = Hmm2torchRunner(model, x, lengths, "cpu")
+        em, xt = runner.model.emission, runner.x
+        with torch.no_grad():
+            t, _ = measure(lambda: em.log_prob(xt), 1 if args.quick else args.repeats)
+        frames = batch * t_len
+        g = 2.0 * d * d * n * frames / t / 1e9
+        lines.append(f"| {n} | {d} | {frames} | {1e3 * t:.2f} | {g:.1f} | {100 * g / peak_cpu:.1f}% |")
+        log(f"  densities N{n} D{d}: {1e3 * t:.2f} ms, {g:.1f} GFLOP/s")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -710,9 +736,9 @@ def main(argv=None):
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
     p.add_argument("--verbose", action="store_true")
     p.add_argument("--skip-ratios", action="store_true",
-                   help="skip the ergodic posteriors / forward section")
+                   help="skip the ergodic posteriors / forward and the density sections")
     p.add_argument("--ratios-only", action="store_true",
-                   help="only the ergodic posteriors / forward section")
+                   help="only the ergodic posteriors / forward and the density sections")
     args = p.parse_args(argv)
     args.peers = [s for s in args.peers.split(",") if s]
 
@@ -783,6 +809,10 @@ def main(argv=None):
     tables = []
     if not args.skip_ratios:
         tables.append(ratio_section(args, log))
+        log("")
+        log(tables[-1])
+    if not args.skip_ratios:
+        tables.append(density_section(args, peak_cpu, log))
         log("")
         log(tables[-1])
     if args.ratios_only:
