@@ -20,8 +20,9 @@ from .validation import NonFiniteError, as_tensor, check_finite, check_probabili
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
-_LANES_MAX_D = 4            # up to this dimension the CPU kernel vectorises over frames (measured:
-                            # above it, chunked BLAS + the norm kernel is faster)
+_LANES_MAX_D = 32           # up to this dimension full covariances take the fused kernel (frames
+                            # as the SIMD axis, one parallel region); above it chunked BLAS + the
+                            # norm kernel
 _MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
 
 
@@ -228,7 +229,7 @@ class GaussianMixture(Emission):
             if D <= _LANES_MAX_D:    # frames as the SIMD axis, in x's dtype
                 out_t = np.empty((C, flat.shape[0]), dtype=dt)
                 full = kernels.launch(kernels.gaussian_full_lanes, flat.shape[0] * C * D * D,
-                                      flat.shape[0] // 512)
+                                      flat.shape[0] // 256)
                 full(np.ascontiguousarray(xc.T.numpy()),
                                             U.numpy().astype(dt), Umu.numpy().astype(dt),
                                             offset.astype(dt), out_t)

@@ -41,18 +41,23 @@ if HAVE_NUMBA:
     _prange = nb.prange
     _jit_serial = nb.njit(cache=True, nogil=True)
 
-    def _jit(f):
+    def _jit(f=None, **options):
         """The parallel kernel, with ``.serial``: the same code compiled without threads
-        (``prange`` then runs as ``range``; its own name, so its own cache entry)."""
-        kernel = nb.njit(parallel=True, cache=True, nogil=True)(f)
+        (``prange`` then runs as ``range``; its own name, so its own cache entry).
+        ``options`` go to both (``@_jit(fastmath=...)``)."""
+        if f is None:
+            return lambda g: _jit(g, **options)
+        kernel = nb.njit(parallel=True, cache=True, nogil=True, **options)(f)
         twin = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial",
                                   f.__defaults__, f.__closure__)
         twin.__qualname__ = f.__qualname__ + "_serial"
         twin.__doc__ = f.__doc__
-        kernel.serial = _jit_serial(twin)
+        kernel.serial = nb.njit(cache=True, nogil=True, **options)(twin)
         return kernel
 else:  # pragma: no cover
-    def _jit(f):
+    def _jit(f=None, **options):
+        if f is None:
+            return lambda g: _jit(g, **options)
         f.serial = f
         return f
     _jit_serial = _jit
@@ -404,34 +409,61 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
             out[f, c] = offset[c] - 0.5 * s
 
 
-@_jit
+@_jit(fastmath={"contract"})    # multiply-adds fused (FMA); no other fast-math
 def gaussian_full_lanes(xt, inv_chol, inv_chol_mean, offset, out):
     """Frames as the SIMD axis: out[c, f] = offset[c] - 0.5 |inv_chol[c] x_f -
     inv_chol_mean[c]|^2 for xt (D, F) (centred frames, transposed), inv_chol (C, D, D) lower
     triangular, inv_chol_mean (C, D), offset (C,), out (C, F); arithmetic in xt's dtype.
-    Every inner loop runs over a block of frames, which LLVM vectorises."""
+    Each thread takes blocks of 256 frames, copied once into a block buffer; the whitened
+    residuals are formed two rows at a time (each frame value loaded once for two
+    multiply-adds) and squared on the fly, so nothing of size F x C x D goes through memory.
+    Every inner loop runs over the block's frames, which LLVM vectorises."""
     D, F = xt.shape
     C = offset.shape[0]
-    BS = 512
+    BS = 256
     n_blocks = (F + BS - 1) // BS
     for blk in _prange(n_blocks):
         f0 = blk * BS
         n = min(F, f0 + BS) - f0
-        tmp = np.empty(n, dtype=xt.dtype)
-        acc = np.empty(n, dtype=xt.dtype)
-        for c in range(C):
+        xb = np.zeros((D, BS), dtype=xt.dtype)
+        for e in range(D):
             for i in range(n):
+                xb[e, i] = xt[e, f0 + i]
+        t0 = np.empty(BS, dtype=xt.dtype)
+        t1 = np.empty(BS, dtype=xt.dtype)
+        acc = np.empty(BS, dtype=xt.dtype)
+        for c in range(C):
+            for i in range(BS):
                 acc[i] = 0.0
-            for d in range(D):
+            d = 0
+            while d + 1 < D:
                 u0 = -inv_chol_mean[c, d]
-                for i in range(n):
-                    tmp[i] = u0
+                u1 = -inv_chol_mean[c, d + 1]
+                for i in range(BS):
+                    t0[i] = u0
+                    t1[i] = u1
                 for e in range(d + 1):
-                    u = inv_chol[c, d, e]
-                    for i in range(n):
-                        tmp[i] += u * xt[e, f0 + i]
-                for i in range(n):
-                    acc[i] += tmp[i] * tmp[i]
+                    a0 = inv_chol[c, d, e]
+                    a1 = inv_chol[c, d + 1, e]
+                    for i in range(BS):
+                        x = xb[e, i]
+                        t0[i] += a0 * x
+                        t1[i] += a1 * x
+                a1 = inv_chol[c, d + 1, d + 1]
+                for i in range(BS):
+                    v = t1[i] + a1 * xb[d + 1, i]
+                    acc[i] += t0[i] * t0[i] + v * v
+                d += 2
+            if d < D:
+                u0 = -inv_chol_mean[c, d]
+                for i in range(BS):
+                    t0[i] = u0
+                for e in range(d + 1):
+                    a0 = inv_chol[c, d, e]
+                    for i in range(BS):
+                        t0[i] += a0 * xb[e, i]
+                for i in range(BS):
+                    acc[i] += t0[i] * t0[i]
             o = offset[c]
             for i in range(n):
                 out[c, f0 + i] = o - 0.5 * acc[i]
