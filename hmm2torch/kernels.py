@@ -5,13 +5,18 @@ triples K) in float64 whatever the input dtype, and computes what ``hmm2torch.in
 torch recursion computes; ``inference`` picks them for CPU tensors when no gradient is needed.
 
 - ``forward_exact`` / ``posteriors_log``: one sequence per thread, every destination (forward)
-  or source (backward) pair a logsumexp shifted by its own maximum: exact on any dynamic range.
-- ``forward_log_lanes`` / ``viterbi_lanes``: the batch as the SIMD axis (``LANES`` sequences
-  per chunk, one chunk per thread). The forward holds a mantissa chart and carries a rigorous
-  bound on anything it flushes; sequences whose bound may matter are recomputed exactly.
+  or source (backward) pair a logsumexp shifted by its own maximum, the charts shifted per
+  frame and every frame's posteriors normalised by their own sum: exact on any dynamic range.
+- ``forward_log_lanes`` / ``posteriors_lanes`` / ``viterbi_lanes``: the batch as the SIMD
+  axis (``LANES`` sequences per chunk, one chunk per thread). The forward holds a mantissa
+  chart and carries a rigorous bound on anything it flushes, the forward-backward adds a scaled
+  backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
 - ``gaussian_*``: Gaussian log-densities (the emissions' CPU path).
+
+Every parallel kernel has a serial twin (``kernel.serial``); ``launch`` picks it for small
+work, where waking the other threads costs more than it saves.
 """
 
 from __future__ import annotations
