@@ -22,8 +22,9 @@ from .validation import as_tensor, check_finite, check_probabilities
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 DEAD_COMPONENTS = ("reseed", "remove", "keep")
 _CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
-_LANES_MAX_D = 4            # up to this dimension the CPU kernel vectorises over frames (measured:
-                            # above it, chunked BLAS + the norm kernel is faster)
+_LANES_MAX_D = 32           # up to this dimension full covariances take the fused kernel (frames
+                            # as the SIMD axis, one parallel region); above it chunked BLAS + the
+                            # norm kernel
 _MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
 
 
@@ -235,11 +236,19 @@ class GaussianMixture(Emission):
         C = N * M
         dt = flat.numpy().dtype
         const = -0.5 * D * math.log(2 * math.pi)
-        log_w = self.log_weights.double().reshape(C)
+        # the small parameter transforms in numpy: torch's tril / log_softmax enter a parallel
+        # region even for a few values, which costs a scheduler slice on a loaded machine
+        logits = self.weight_logits.detach().double().numpy()
+        log_w = logits - logits.max(-1, keepdims=True)
+        log_w = torch.from_numpy((log_w - np.log(np.exp(log_w).sum(-1, keepdims=True))).reshape(C))
         if self.covariance_type == "full":
             # z = L^-1 (x - c) - L^-1 (mu - c), centred on the mean of the means against
             # cancellation in float32
-            L = self.scale_tril().double().reshape(C, D, D)
+            raw = self.scale_tril_raw.detach().double().numpy().reshape(C, D, D)
+            diag = np.arange(D)
+            L = np.tril(raw, -1)
+            L[:, diag, diag] = np.exp(raw[:, diag, diag])
+            L = torch.from_numpy(L)
             eye = torch.eye(D, dtype=torch.float64).expand_as(L)
             U = torch.linalg.solve_triangular(L, eye, upper=False)
             mu = self.means.double().reshape(C, D)
@@ -250,7 +259,9 @@ class GaussianMixture(Emission):
             xc = flat - center.to(flat.dtype)
             if D <= _LANES_MAX_D:    # frames as the SIMD axis, in x's dtype
                 out_t = np.empty((C, flat.shape[0]), dtype=dt)
-                kernels.gaussian_full_lanes(np.ascontiguousarray(xc.T.numpy()),
+                full = kernels.launch(kernels.gaussian_full_lanes, flat.shape[0] * C * D * D,
+                                      flat.shape[0] // 256)
+                full(np.ascontiguousarray(xc.T.numpy()),
                                             U.numpy().astype(dt), Umu.numpy().astype(dt),
                                             offset.astype(dt), out_t)
                 return torch.from_numpy(out_t).T
@@ -260,10 +271,11 @@ class GaussianMixture(Emission):
             umu = np.ascontiguousarray(Umu.numpy())
             step = _MATMUL_FRAMES
             buf = torch.empty(min(step, xc.shape[0]), C * D, dtype=flat.dtype)
+            quad = kernels.launch(kernels.gaussian_quad, min(step, xc.shape[0]) * C * D, 2)
             for s0 in range(0, xc.shape[0], step):
                 n = min(step, xc.shape[0] - s0)
                 y = torch.matmul(xc[s0:s0 + n], Wt, out=buf[:n])
-                kernels.gaussian_quad(y.numpy(), umu, offset, out[s0:s0 + n])
+                quad(y.numpy(), umu, offset, out[s0:s0 + n])
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -272,7 +284,9 @@ class GaussianMixture(Emission):
             else:
                 logdet = 0.5 * lv.sum(-1)
             out = np.empty((flat.shape[0], C), dtype=dt)
-            kernels.gaussian_diag_logprob(
+            diag = kernels.launch(kernels.gaussian_diag_logprob, flat.shape[0] * C * D,
+                                  flat.shape[0])
+            diag(
                 np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
                 (log_w - logdet.reshape(C) + const).numpy(), out)

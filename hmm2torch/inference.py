@@ -117,6 +117,7 @@ class _NumbaTables(NamedTuple):
     log_start: np.ndarray
     log_end1: np.ndarray
     log_a: np.ndarray
+    a_src: np.ndarray      # exp(log_a), triples in source order
     dst: np.ndarray
     src_ptr: np.ndarray
     src_by_dst: np.ndarray
@@ -137,7 +138,7 @@ def _tables(params: HMM2Params) -> _NumbaTables:
         pair_i=pi.numpy(), pair_j=pj.numpy(),
         t1_pairs=_np(log_trans1[pi, pj]), end2_pairs=_np(log_end2[pi, pj]),
         log_start=_np(params.log_start), log_end1=_np(params.log_end1),
-        log_a=log_a, dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
+        log_a=log_a, a_src=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
         src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
         a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
         log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy(),
@@ -196,6 +197,13 @@ def _normalise(chart: torch.Tensor, offset: torch.Tensor) -> tuple[torch.Tensor,
     return chart - m[:, None], offset + m.double()
 
 
+def _frame_shift(log_obs_t: torch.Tensor) -> torch.Tensor:
+    """(B,) each frame's best log-density (detached; 0 where none is finite): emissions
+    enter the recursions relative to it, so huge log-densities keep their relative
+    precision (the shift goes into the float64 offsets)."""
+    return finite_or_zero(log_obs_t.detach().amax(-1))
+
+
 def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                    semiring, store: bool):
     """Returns (log_lik (B,) float64, alpha0 (B, N), charts, offsets, extra): with ``store``,
@@ -206,16 +214,21 @@ def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
     pi, pj = _pair_ids(params, log_obs.device)
     alpha0 = params.log_start + log_obs[:, 0]
     end2_pairs = params.log_end2[pi, pj]
-    ll1 = semiring.reduce(alpha0 + params.log_end1, 1).double()
+    m0 = _frame_shift(log_obs[:, 0])
+    a0 = params.log_start + (log_obs[:, 0] - m0[:, None])
+    ll1 = semiring.reduce(a0 + params.log_end1, 1).double() + m0.double()
     if T == 1:
         return ll1, alpha0, None, None, ([], None)
-    offset = torch.zeros(B, dtype=torch.float64, device=log_obs.device)
-    chart, offset = _normalise(alpha0[:, pi] + params.log_trans1[pi, pj] + log_obs[:, 1, pj], offset)
+    m1 = _frame_shift(log_obs[:, 1])
+    offset = (m0 + m1).double()
+    chart, offset = _normalise(a0[:, pi] + params.log_trans1[pi, pj]
+                               + (log_obs[:, 1] - m1[:, None])[:, pj], offset)
     charts, offsets = ([chart], [offset]) if store else (None, None)
     backptrs = []
     for t in range(2, T):
         new, bp = _contract(params, chart, semiring)
-        new, new_offset = _normalise(new + log_obs[:, t, pj], offset)
+        m = _frame_shift(log_obs[:, t])
+        new, new_offset = _normalise(new + (log_obs[:, t] - m[:, None])[:, pj], offset + m.double())
         active = t < lengths
         chart = torch.where(active[:, None], new, chart)
         offset = torch.where(active, new_offset, offset)
@@ -279,25 +292,30 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     lo_c = np.empty((C, T, N, W), dtype=lo.dtype)
     diff = np.empty((C, T, N, W))
     shift = np.empty((C, T, W))
-    kernels.chunk_major(lo, order.numpy().astype(np.int64), lo_c, diff, shift)
+    kernels.launch(kernels.chunk_major, 4 * lo.size, C)(lo, order.numpy().astype(np.int64),
+                                                        lo_c, diff, shift)
     if not with_exp:
         return lo_c
-    torch.exp_(torch.from_numpy(diff))
+    np.exp(diff, out=diff)    # numpy's vectorised exp, on this thread
     return lo_c, diff, shift
 
 
 def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,
                    todo: np.ndarray | None = None):
-    """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P) or
-    a dummy), for the sequences in ``todo`` (all by default)."""
+    """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P)
+    and offset (B, T) or dummies), for the sequences in ``todo`` (all by default). The stored
+    chart is shifted per frame: log alpha_t = alpha[:, t] + offset[:, t, None]."""
     B, T, _ = log_obs.shape
     P = tb.pair_i.shape[0]
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
+    offset = np.zeros((B, T)) if store else np.empty((1, 1))
     todo = np.ones(B, dtype=np.bool_) if todo is None else todo
-    ll, a0 = kernels.forward_exact(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1,
-                                   tb.t1_pairs, tb.end2_pairs, tb.pair_i, tb.pair_j,
-                                   tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, alpha, store)
-    return ll, a0, alpha
+    fwd = kernels.launch(kernels.forward_exact, float(lens[todo].sum()) * tb.dst.shape[0],
+                         int(todo.sum()))
+    ll, a0 = fwd(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1, tb.t1_pairs,
+                 tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
+                 tb.dst_ptr, alpha, offset, store)
+    return ll, a0, alpha, offset
 
 
 def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
@@ -310,7 +328,9 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         order, lens = _length_order(lengths)
         lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
         lossy_sorted = np.zeros(lens.shape[0], dtype=np.bool_)
-        ll_sorted = kernels.forward_log_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
+        fwd_lanes = kernels.launch(kernels.forward_log_lanes,
+                                   float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
+        ll_sorted = fwd_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
                                               tb.log_end1, tb.t1_pairs, tb.end2_pairs,
                                               tb.pair_i, tb.pair_j, tb.src_by_dst,
                                               tb.a_by_dst, tb.dst_ptr, tb.growth,
@@ -321,15 +341,18 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         lossy = np.zeros(B, dtype=np.bool_)
         lossy[order.numpy()] = lossy_sorted[:B]
         if lossy.any():   # a live entry was flushed: redo those sequences exactly
-            exact, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
+            exact, _, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
             ll[lossy] = exact[lossy]
         a0 = params.log_start.detach() + log_obs[:, 0].detach()
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
-        ll, a0, alpha = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
+        ll, a0, alpha, offset = _numba_forward(_tables(params), log_obs,
+                                               _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
+        if store:
+            alpha = torch.from_numpy(alpha + offset[..., None]).to(**cast)
         return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
-                             torch.from_numpy(alpha).to(**cast) if store else None)
+                             alpha if store else None)
     ll, a0, charts, offsets, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
     alpha = (charts.double() + offsets[..., None]).to(log_obs.dtype) if store else None
     return ForwardResult(ll.to(log_obs.dtype), a0, alpha)
@@ -349,10 +372,12 @@ def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
         raise ValueError("method: 'scaled' is implemented by the numba (CPU) backend only")
     tb = _tables(params)
     obs_prob, shift = _shifted_exp(log_obs)
-    ll = kernels.forward_scaled(obs_prob, shift, _np(lengths, np.int64),
-                                np.exp(tb.log_start), np.exp(tb.log_end1), np.exp(tb.t1_pairs),
-                                np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                tb.a_by_dst, tb.dst_ptr)
+    lens = _np(lengths, np.int64)
+    scaled = kernels.launch(kernels.forward_scaled, float(lens.sum()) * tb.dst.shape[0],
+                            lens.shape[0])
+    ll = scaled(obs_prob, shift, lens, np.exp(tb.log_start), np.exp(tb.log_end1),
+                np.exp(tb.t1_pairs), np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j,
+                tb.src_by_dst, tb.a_by_dst, tb.dst_ptr)
     return torch.from_numpy(ll).to(log_obs.dtype)
 
 
@@ -374,35 +399,132 @@ def _derived_counts(params: HMM2Params, lengths: torch.Tensor, log_lik, gamma, p
                       end2_counts, s)
 
 
+def _one_frame_posteriors(log_obs0: np.ndarray, log_start: np.ndarray,
+                          log_end1: np.ndarray) -> np.ndarray:
+    """gamma_0 (B1, N) of one-frame sequences of finite likelihood: the normalised
+    start x emission x end weights, shifted by each frame's best emission first so that
+    huge log-densities keep their relative precision."""
+    lo = log_obs0.astype(np.float64)
+    m = lo.max(1, keepdims=True)
+    v = log_start[None] + (lo - np.where(np.isfinite(m), m, 0.0)) + log_end1[None]
+    v = v - v.max(1, keepdims=True)
+    e = np.exp(v)
+    return e / e.sum(1, keepdims=True)
+
+
+class _NumbaFB(NamedTuple):
+    """Numba forward-backward results (numpy, original sequence order; float64 except the
+    lane kernel's gamma and pairs, in log_obs's dtype)."""
+
+    log_lik: np.ndarray            # (B,)
+    gamma: np.ndarray              # (B, T, N)
+    pairs: np.ndarray | None       # (B, T, P) when asked for
+    tri: np.ndarray                # (B, K) per sequence, or (K,) summed over good sequences
+    first: np.ndarray              # (B, P) pair posteriors of frame 1
+    last: np.ndarray               # (B, P) pair posteriors of each sequence's last frame
+    redone: np.ndarray             # (B,) bool: the lane kernel's bound sent it to the exact one
+
+
+def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _NumbaFB:
+    """The exact per-sequence kernels (one sequence per thread)."""
+    obs = _obs(log_obs)
+    B, T, N = obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    ll, _, alpha, _ = _numba_forward(tb, log_obs, lens, store=True)
+    gamma = np.zeros((B, T, N))
+    pair_post = np.zeros((B, T, P))
+    tri = np.zeros((B, K))
+    post_log = kernels.launch(kernels.posteriors_log, 2.0 * float(lens.sum()) * K, B)
+    post_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst,
+                           tb.log_a, tb.src_ptr, gamma, pair_post, tri)
+    one = (lens == 1) & np.isfinite(ll)
+    if one.any():
+        gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
+    rows = np.arange(B)
+    first = pair_post[:, 1] if T >= 2 else np.zeros((B, P))
+    last = pair_post[rows, np.maximum(lens - 1, 0)] * (lens >= 2)[:, None]
+    return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
+
+
+def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
+              keep_pairs: bool) -> _NumbaFB:
+    """Lane forward-backward (``kernels.posteriors_lanes``); sequences it flags are redone by
+    the exact kernels. Without ``keep_pairs`` no (B, T, P) array is formed and the triple
+    counts come back summed over the sequences of finite log-likelihood."""
+    B, T, N = log_obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    W = kernels.LANES
+    order, lens_sorted = _length_order(lengths)
+    lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
+    C = lo_c.shape[0]
+    o = order.numpy().astype(np.int64)
+    out_dt = _obs(log_obs[:1, :1]).dtype
+    ll_s = np.full(C * W, -np.inf)
+    lossy_s = np.zeros(C * W, dtype=np.bool_)
+    gamma = np.zeros((B, T, N), dtype=out_dt)
+    pairs = np.zeros((B, T, P), dtype=out_dt) if keep_pairs else np.zeros((1, 1, 1), out_dt)
+    tri = np.zeros((B, K)) if keep_pairs else np.zeros((C, K))
+    first_c = np.zeros((C, P, W))
+    last_c = np.zeros((C, P, W))
+    fb = kernels.launch(kernels.posteriors_lanes, 3.0 * float(lens_sorted.sum()) * K, C)
+    fb(lo_c, prob_c, shift_c, lens_sorted, o, tb.log_start, tb.log_end1, tb.t1_pairs,
+       tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr, tb.dst,
+       tb.a_src, tb.src_ptr, tb.growth, float(np.finfo(prob_c.dtype).tiny), keep_pairs, ll_s,
+       lossy_s, gamma, pairs, tri, first_c, last_c)
+
+    def unsort(a_c):   # (C, ..., W) lanes -> (B, ...) in the original order
+        lanes = np.moveaxis(a_c, -1, 1).reshape(C * W, *a_c.shape[1:-1])[:B]
+        out = np.empty_like(lanes)
+        out[o] = lanes
+        return out
+
+    ll, lossy = np.empty(B), np.zeros(B, dtype=np.bool_)
+    ll[o], lossy[o] = ll_s[:B], lossy_s[:B]
+    first, last = unsort(first_c), unsort(last_c)
+    if not keep_pairs:
+        pairs, tri = None, tri.sum(0)
+    lens = _np(lengths, np.int64)
+    one = (lens == 1) & np.isfinite(ll)
+    if one.any():
+        obs0 = log_obs[torch.from_numpy(one), 0].detach().cpu().numpy()
+        gamma[one, 0] = _one_frame_posteriors(obs0, tb.log_start, tb.log_end1)
+    if lossy.any():    # the bound may matter: these sequences through the exact kernels
+        idx = np.flatnonzero(lossy)
+        ex = _exact_fb(tb, log_obs[torch.from_numpy(idx)], lens[idx])
+        ll[idx], gamma[idx], first[idx], last[idx] = ex.log_lik, ex.gamma, ex.first, ex.last
+        if keep_pairs:
+            pairs[idx], tri[idx] = ex.pairs, ex.tri
+        else:
+            tri = tri + ex.tri[np.isfinite(ex.log_lik)].sum(0)
+    return _NumbaFB(ll, gamma, pairs, tri, first, last, lossy)
+
+
+def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
+              keep_pairs: bool) -> _NumbaFB:
+    """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
+    exact per-sequence kernels for fewer (mostly empty lanes would cost more)."""
+    tb = _tables(params)
+    if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
+        return _lanes_fb(tb, log_obs, lengths, keep_pairs)
+    ex = _exact_fb(tb, log_obs, _np(lengths, np.int64))
+    if keep_pairs:
+        return ex
+    tri = ex.tri[np.isfinite(ex.log_lik)].sum(0)
+    return ex._replace(pairs=None, tri=tri)
+
+
 def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
                backend: str = "auto") -> Posteriors:
     """Forward-backward: state, pair and expected triple counts, without ever materialising
     (B, T, N, N, N). Sequences of zero probability get zero posteriors and log_lik -inf."""
     backend = resolve_backend(backend, params, log_obs)
-    B, T, N = log_obs.shape
-    s = params.structure
     if backend == "numba":
-        tb = _tables(params)
-        obs = _obs(log_obs)
-        lens = _np(lengths, np.int64)
-        ll, alpha0, alpha = _numba_forward(tb, log_obs, lens, store=True)
-        P, K = s.n_pairs, s.n_triples
-        gamma = np.zeros((B, T, N))
-        pair_post = np.zeros((B, T, P))
-        tri = np.zeros((B, K))
-        kernels.posteriors_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i,
-                               tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, gamma, pair_post, tri)
-        one = lens == 1
-        if one.any():  # 1-frame sequences: gamma_0 from the start and end weights
-            a0 = alpha0[one] + tb.log_end1[None]
-            lls = ll[one][:, None]
-            ok = np.isfinite(lls)
-            gamma[one, 0] = np.where(ok, np.exp(np.where(ok, a0 - np.where(ok, lls, 0), -np.inf)), 0)
+        fb = _numba_fb(params, log_obs, lengths, keep_pairs=True)
         cast = dict(dtype=log_obs.dtype)
-        return _derived_counts(params, lengths, torch.from_numpy(ll).to(**cast),
-                               torch.from_numpy(gamma).to(**cast),
-                               torch.from_numpy(pair_post).to(**cast),
-                               torch.from_numpy(tri).to(**cast))
+        return _derived_counts(params, lengths, torch.from_numpy(fb.log_lik).to(**cast),
+                               torch.from_numpy(fb.gamma).to(**cast),
+                               torch.from_numpy(fb.pairs).to(**cast),
+                               torch.from_numpy(fb.tri).to(**cast))
     return _torch_posteriors(params, log_obs, lengths)
 
 
@@ -426,13 +548,12 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     s = params.structure
     dev = log_obs.device
     pi, pj = _pair_ids(params, dev)
-    ll, alpha0, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
+    ll, _, charts, _, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store=True)
     ok = torch.isfinite(ll)
-    ll_safe = torch.where(ok, ll, torch.zeros_like(ll))
     zero = log_obs.new_zeros(())
+    w1 = params.log_start + (log_obs[:, 0] - _frame_shift(log_obs[:, 0])[:, None]) + params.log_end1
     one_frame = torch.where(ok[:, None] & (lengths == 1)[:, None],
-                            torch.exp(alpha0 + params.log_end1 - ll_safe[:, None].to(log_obs.dtype)),
-                            zero)
+                            torch.exp(w1 - logsumexp(w1, 1)[:, None]), zero)
     no_pairs = log_obs.new_zeros(B, s.n_pairs)
     if T == 1:
         return _Backward(ll, one_frame[:, None], log_obs.new_zeros(B, 1, s.n_pairs)
@@ -458,7 +579,8 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
         if t == 1:
             first = pp
         if t >= 2:
-            v = log_obs[:, t, pj] + beta                                  # (B, P) over dst pairs
+            m = _frame_shift(log_obs[:, t])
+            v = (log_obs[:, t] - m[:, None])[:, pj] + beta                # (B, P) over dst pairs
             eta = charts[:, t - 1][:, src] + params.log_trans2 + v[:, dst]
             eta = eta - logsumexp(eta, 1)[:, None]
             tri = tri + torch.where(valid, torch.exp(eta), zero)
@@ -501,15 +623,18 @@ def expected_counts(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     (B, T, P) pair posteriors. The torch backend keeps every tensor on log_obs's device."""
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba":
-        post = posteriors(params, log_obs, lengths, backend="numba")
-        B = log_obs.shape[0]
-        pp = post.pair_posteriors.double()
-        last = pp[torch.arange(B), (lengths.long() - 1).clamp(min=0)] * (lengths >= 2)[:, None]
-        first = pp[:, 1] if pp.shape[1] >= 2 else pp.new_zeros(B, params.structure.n_pairs)
-        return ExpectedCounts(post.log_lik, post.state_posteriors,
-                              post.start_counts.double().sum(0), first.sum(0),
-                              post.triple_counts.double().sum(0),
-                              post.end1_counts.double().sum(0), last.sum(0), params.structure)
+        fb = _numba_fb(params, log_obs, lengths, keep_pairs=False)
+        good = np.isfinite(fb.log_lik)
+        lens = _np(lengths, np.int64)
+        g0 = fb.gamma[:, 0][good]
+        f64 = dict(dtype=torch.float64)
+        return ExpectedCounts(torch.from_numpy(fb.log_lik).to(log_obs.dtype),
+                              torch.from_numpy(fb.gamma).to(log_obs.dtype),
+                              torch.from_numpy(g0.sum(0)).to(**f64),
+                              torch.from_numpy(fb.first[good].sum(0)).to(**f64),
+                              torch.from_numpy(fb.tri).to(**f64),
+                              torch.from_numpy(g0[lens[good] == 1].sum(0)).to(**f64),
+                              torch.from_numpy(fb.last[good].sum(0)).to(**f64), params.structure)
     bw = _torch_backward(params, log_obs, lengths, keep_pairs=False)
     f64 = torch.float64
     return ExpectedCounts(bw.log_lik.to(log_obs.dtype), bw.state_posteriors,
@@ -527,19 +652,22 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         tb = _tables(params)
         if B < kernels.LANES // 4:    # few sequences: one per thread beats mostly empty lanes
             states = np.full((B, T), -1, dtype=np.int64)
-            score = kernels.viterbi(_obs(log_obs), _np(lengths, np.int64), tb.log_start,
-                                    tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
-                                    tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr, states)
+            lens = _np(lengths, np.int64)
+            vit = kernels.launch(kernels.viterbi, float(lens.sum()) * tb.dst.shape[0], B)
+            score = vit(_obs(log_obs), lens, tb.log_start, tb.log_end1, tb.t1_pairs,
+                        tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
+                        tb.dst_ptr, states)
             st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
             st[~torch.isfinite(sc)] = -1
             return ViterbiResult(st, sc)
         order, lens = _length_order(lengths)
         states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
-        score_sorted = kernels.viterbi_lanes(_chunk_major(log_obs, order, with_exp=False), lens,
-                                             tb.log_start, tb.log_end1, tb.t1_pairs,
-                                             tb.end2_pairs, tb.pair_i, tb.pair_j,
-                                             tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
-                                             states_sorted)
+        lo_c = _chunk_major(log_obs, order, with_exp=False)
+        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0],
+                             lo_c.shape[0])
+        score_sorted = vit(lo_c, lens, tb.log_start, tb.log_end1, tb.t1_pairs, tb.end2_pairs,
+                           tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
+                           states_sorted)
         st = torch.empty((B, T), dtype=torch.long)
         st[order] = torch.from_numpy(states_sorted[:B])
         sc = torch.empty(B, dtype=log_obs.dtype)

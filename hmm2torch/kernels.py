@@ -5,18 +5,24 @@ triples K) in float64 whatever the input dtype, and computes what ``hmm2torch.in
 torch recursion computes; ``inference`` picks them for CPU tensors when no gradient is needed.
 
 - ``forward_exact`` / ``posteriors_log``: one sequence per thread, every destination (forward)
-  or source (backward) pair a logsumexp shifted by its own maximum: exact on any dynamic range.
-- ``forward_log_lanes`` / ``viterbi_lanes``: the batch as the SIMD axis (``LANES`` sequences
-  per chunk, one chunk per thread). The forward holds a mantissa chart and carries a rigorous
-  bound on anything it flushes; sequences whose bound may matter are recomputed exactly.
+  or source (backward) pair a logsumexp shifted by its own maximum, the charts shifted per
+  frame and every frame's posteriors normalised by their own sum: exact on any dynamic range.
+- ``forward_log_lanes`` / ``posteriors_lanes`` / ``viterbi_lanes``: the batch as the SIMD
+  axis (``LANES`` sequences per chunk, one chunk per thread). The forward holds a mantissa
+  chart and carries a rigorous bound on anything it flushes, the forward-backward adds a scaled
+  backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
 - ``gaussian_*``: Gaussian log-densities (the emissions' CPU path).
+
+Every parallel kernel has a serial twin (``kernel.serial``); ``launch`` picks it for small
+work, where waking the other threads costs more than it saves.
 """
 
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 
@@ -29,15 +35,47 @@ except Exception:  # pragma: no cover
 NEG_INF = -np.inf
 FLUSH = -690.0  # exp(FLUSH) ~ 1e-300: the fast kernels flush below this (and then say so)
 
+# Below this many inner-loop updates a kernel runs on the calling thread only (``launch``):
+# a parallel region must wake the other threads and wait for all of them at its end, and on
+# a machine whose cores are shared that wait costs a scheduler time slice (milliseconds),
+# which dwarfs small calls (many small EM fits ran over 10x slower with two threads than
+# with one on a loaded machine).
+SERIAL_WORK = 2_000_000
+
 if HAVE_NUMBA:
-    _jit = nb.njit(parallel=True, cache=True, nogil=True)
     _prange = nb.prange
     _jit_serial = nb.njit(cache=True, nogil=True)
+
+    def _jit(f=None, **options):
+        """The parallel kernel, with ``.serial``: the same code compiled without threads
+        (``prange`` then runs as ``range``; its own name, so its own cache entry).
+        ``options`` go to both (``@_jit(fastmath=...)``)."""
+        if f is None:
+            return lambda g: _jit(g, **options)
+        kernel = nb.njit(parallel=True, cache=True, nogil=True, **options)(f)
+        twin = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial",
+                                  f.__defaults__, f.__closure__)
+        twin.__qualname__ = f.__qualname__ + "_serial"
+        twin.__doc__ = f.__doc__
+        kernel.serial = nb.njit(cache=True, nogil=True, **options)(twin)
+        return kernel
 else:  # pragma: no cover
-    def _jit(f):
+    def _jit(f=None, **options):
+        if f is None:
+            return lambda g: _jit(g, **options)
+        f.serial = f
         return f
     _jit_serial = _jit
     _prange = range
+
+
+def launch(kernel, work: float, parts: int = 2):
+    """``kernel`` or its serial twin: serial when the call's ``work`` (inner-loop updates)
+    is below ``SERIAL_WORK``, when it splits into fewer than two ``parts`` (chunks or
+    sequences for the threads to share), or when numba runs one thread anyway."""
+    if not HAVE_NUMBA or parts < 2 or work < SERIAL_WORK or nb.get_num_threads() < 2:
+        return kernel.serial
+    return kernel
 
 
 @_jit_serial
@@ -70,14 +108,27 @@ def _best_single_frame(a0, log_end1, states, b):
     return best
 
 
+@_jit_serial
+def _frame_max(v):
+    """Largest entry of v, 0.0 when none is finite (a shift that leaves -inf alone)."""
+    m = NEG_INF
+    for x in v:
+        if x > m:
+            m = x
+    return m if math.isfinite(m) else 0.0
+
+
 @_jit
 def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
-                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, store):
+                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, offset, store):
     """Exact log-semiring forward, one sequence per thread: every destination pair is a
     logsumexp shifted by its own maximum (K exps a frame), so nothing is ever dropped however
-    wide the chart's dynamic range (long forced alignments). Only sequences with ``todo[b]``
-    are computed. alpha (B,T,P) (log alpha of the pairs at frames >= 1) written when
-    ``store``. Returns log_lik (B,) and alpha0 (B,N)."""
+    wide the chart's dynamic range (long forced alignments). Each frame's emissions are taken
+    relative to the frame's best one and the chart is shifted to a maximum of 0, the shifts
+    summed in a float64 offset, so the chart keeps full relative precision whatever the
+    magnitude of the log-likelihood. Only sequences with ``todo[b]`` are computed. With
+    ``store``: alpha (B,T,P) the shifted chart of frames >= 1 and offset (B,T), log alpha_t =
+    alpha[b, t] + offset[b, t]. Returns log_lik (B,) and alpha0 (B,N)."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
     log_lik = np.full(B, NEG_INF)
@@ -93,11 +144,32 @@ def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pa
             continue
         lv = np.empty(P)
         new = np.empty(P)
+        lo = np.empty(N)
+        a0 = np.empty(N)
+        for k in range(N):
+            lo[k] = log_obs[b, 0, k]
+        o = _frame_max(lo)
+        for i in range(N):
+            a0[i] = log_start[i] + (lo[i] - o)
+        m0 = _frame_max(a0)
+        off = o + m0
+        for k in range(N):
+            lo[k] = log_obs[b, 1, k]
+        o = _frame_max(lo)
         for p in range(P):
-            lv[p] = alpha0[b, pair_i[p]] + t1_pairs[p] + log_obs[b, 1, pair_j[p]]
+            lv[p] = (a0[pair_i[p]] - m0) + t1_pairs[p] + (lo[pair_j[p]] - o)
+        m = _frame_max(lv)
+        for p in range(P):
+            lv[p] -= m
+        off += o + m
         if store:
             alpha[b, 1, :] = lv
+            offset[b, 1] = off
         for t in range(2, L):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            top = NEG_INF
             for q in range(P):
                 m = NEG_INF
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
@@ -110,11 +182,20 @@ def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pa
                 acc = 0.0
                 for r in range(dst_ptr[q], dst_ptr[q + 1]):
                     acc += math.exp(lv[src_by_dst[r]] + log_a_by_dst[r] - m)
-                new[q] = m + math.log(acc) + log_obs[b, t, pair_j[q]]
+                v = m + math.log(acc) + (lo[pair_j[q]] - o)
+                new[q] = v
+                if v > top:
+                    top = v
+            if not math.isfinite(top):
+                top = 0.0
+            for q in range(P):
+                new[q] -= top
+            off += o + top
             lv, new = new, lv
             if store:
                 alpha[b, t, :] = lv
-        log_lik[b] = _lse(lv + end2_pairs)
+                offset[b, t] = off
+        log_lik[b] = _lse(lv + end2_pairs) + off
     return log_lik, alpha0
 
 
@@ -181,48 +262,84 @@ def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pai
 @_jit
 def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
                    dst, log_a, src_ptr, gamma, pair_post, tri):
-    """Exact log-space backward pass fused with the posteriors, from stored exact
-    ``alpha (B,T,P)``; each source pair's beta is a logsumexp shifted by its own maximum.
-    Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by the caller)."""
+    """Exact log-space backward pass fused with the posteriors, from the per-frame shifted
+    forward chart ``alpha (B,T,P)`` of ``forward_exact``; each source pair's beta is a
+    logsumexp shifted by its own maximum and the backward chart is shifted to a maximum of 0
+    every frame. Every frame's pair and triple posteriors are normalised by their own sum
+    (p(x) in exact arithmetic), so no offset and no log-likelihood enters them: exact on any
+    dynamic range. Writes gamma (B,T,N), pair_post (B,T,P), tri (B,K) (zero-initialised by
+    the caller); sequences of one frame or of non-finite log_lik are left at zero."""
     B, T, N = log_obs.shape
     P = pair_i.shape[0]
+    K = dst.shape[0]
     for b in _prange(B):
         L = lengths[b]
         ll = log_lik[b]
         if L == 1 or not math.isfinite(ll):
             continue
         beta = end2_pairs.copy()
+        m = _frame_max(beta)
+        for p in range(P):
+            beta[p] -= m
         beta_new = np.empty(P)
+        joint = np.empty(P)
         w = np.empty(P)
+        lo = np.empty(N)
+        e = np.empty(K)
+        m_src = np.empty(P)
         for t in range(L - 1, 0, -1):
             for p in range(P):
-                d = alpha[b, t, p] + beta[p] - ll
-                pp = math.exp(d) if d > -745.0 else 0.0
+                joint[p] = alpha[b, t, p] + beta[p]
+            m = _frame_max(joint)
+            s = 0.0
+            for p in range(P):
+                joint[p] = math.exp(joint[p] - m)
+                s += joint[p]
+            inv = 1.0 / s if s > 0.0 else 0.0
+            for p in range(P):
+                pp = joint[p] * inv
                 pair_post[b, t, p] = pp
                 gamma[b, t, pair_j[p]] += pp
             if t < 2:
                 break
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
             for q in range(P):
-                w[q] = log_obs[b, t, pair_j[q]] + beta[q]
+                w[q] = (lo[pair_j[q]] - o) + beta[q]
             for p in range(P):
-                m = NEG_INF
+                mp = NEG_INF
                 for r in range(src_ptr[p], src_ptr[p + 1]):
                     v = log_a[r] + w[dst[r]]
-                    if v > m:
-                        m = v
-                if m == NEG_INF:
+                    if v > mp:
+                        mp = v
+                m_src[p] = mp
+                if mp == NEG_INF:
                     beta_new[p] = NEG_INF
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        e[r] = 0.0
                     continue
-                ap = alpha[b, t - 1, p]
-                # triple posterior exp(ap + v - ll) = exp(v - m) * exp(ap + m - ll), <= 1 each
-                c = math.exp(ap + m - ll) if ap > NEG_INF else 0.0
                 acc = 0.0
                 for r in range(src_ptr[p], src_ptr[p + 1]):
-                    e = math.exp(log_a[r] + w[dst[r]] - m)
-                    acc += e
-                    tri[b, r] += e * c
-                beta_new[p] = m + math.log(acc)
-            beta, beta_new = beta_new, beta
+                    x = math.exp(log_a[r] + w[dst[r]] - mp)
+                    e[r] = x
+                    acc += x
+                beta_new[p] = mp + math.log(acc)
+            # the frame's triple posteriors sum to the pair posteriors of frame t - 1
+            for p in range(P):
+                joint[p] = alpha[b, t - 1, p] + beta_new[p]
+            z = _lse(joint)
+            if math.isfinite(z):
+                for p in range(P):
+                    ap = alpha[b, t - 1, p]
+                    if ap == NEG_INF or m_src[p] == NEG_INF:
+                        continue
+                    c = math.exp(ap + m_src[p] - z)
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        tri[b, r] += e[r] * c
+            m = _frame_max(beta_new)
+            for p in range(P):
+                beta[p] = beta_new[p] - m
         for p in range(P):
             gamma[b, 0, pair_i[p]] += pair_post[b, 1, p]
 
@@ -297,34 +414,61 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
             out[f, c] = offset[c] - 0.5 * s
 
 
-@_jit
+@_jit(fastmath={"contract"})    # multiply-adds fused (FMA); no other fast-math
 def gaussian_full_lanes(xt, inv_chol, inv_chol_mean, offset, out):
     """Frames as the SIMD axis: out[c, f] = offset[c] - 0.5 |inv_chol[c] x_f -
     inv_chol_mean[c]|^2 for xt (D, F) (centred frames, transposed), inv_chol (C, D, D) lower
     triangular, inv_chol_mean (C, D), offset (C,), out (C, F); arithmetic in xt's dtype.
-    Every inner loop runs over a block of frames, which LLVM vectorises."""
+    Each thread takes blocks of 256 frames, copied once into a block buffer; the whitened
+    residuals are formed two rows at a time (each frame value loaded once for two
+    multiply-adds) and squared on the fly, so nothing of size F x C x D goes through memory.
+    Every inner loop runs over the block's frames, which LLVM vectorises."""
     D, F = xt.shape
     C = offset.shape[0]
-    BS = 512
+    BS = 256
     n_blocks = (F + BS - 1) // BS
     for blk in _prange(n_blocks):
         f0 = blk * BS
         n = min(F, f0 + BS) - f0
-        tmp = np.empty(n, dtype=xt.dtype)
-        acc = np.empty(n, dtype=xt.dtype)
-        for c in range(C):
+        xb = np.zeros((D, BS), dtype=xt.dtype)
+        for e in range(D):
             for i in range(n):
+                xb[e, i] = xt[e, f0 + i]
+        t0 = np.empty(BS, dtype=xt.dtype)
+        t1 = np.empty(BS, dtype=xt.dtype)
+        acc = np.empty(BS, dtype=xt.dtype)
+        for c in range(C):
+            for i in range(BS):
                 acc[i] = 0.0
-            for d in range(D):
+            d = 0
+            while d + 1 < D:
                 u0 = -inv_chol_mean[c, d]
-                for i in range(n):
-                    tmp[i] = u0
+                u1 = -inv_chol_mean[c, d + 1]
+                for i in range(BS):
+                    t0[i] = u0
+                    t1[i] = u1
                 for e in range(d + 1):
-                    u = inv_chol[c, d, e]
-                    for i in range(n):
-                        tmp[i] += u * xt[e, f0 + i]
-                for i in range(n):
-                    acc[i] += tmp[i] * tmp[i]
+                    a0 = inv_chol[c, d, e]
+                    a1 = inv_chol[c, d + 1, e]
+                    for i in range(BS):
+                        x = xb[e, i]
+                        t0[i] += a0 * x
+                        t1[i] += a1 * x
+                a1 = inv_chol[c, d + 1, d + 1]
+                for i in range(BS):
+                    v = t1[i] + a1 * xb[d + 1, i]
+                    acc[i] += t0[i] * t0[i] + v * v
+                d += 2
+            if d < D:
+                u0 = -inv_chol_mean[c, d]
+                for i in range(BS):
+                    t0[i] = u0
+                for e in range(d + 1):
+                    a0 = inv_chol[c, d, e]
+                    for i in range(BS):
+                        t0[i] += a0 * xb[e, i]
+                for i in range(BS):
+                    acc[i] += t0[i] * t0[i]
             o = offset[c]
             for i in range(n):
                 out[c, f0 + i] = o - 0.5 * acc[i]
@@ -393,168 +537,15 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
     it bounds the error of the returned likelihood."""
     n_chunks, T, N, w = log_obs_t.shape
     B = n_chunks * w
-    P = pair_i.shape[0]
     log_lik = np.full(B, NEG_INF)
+    no_chart = np.empty((1, 1, w))
+    no_linv = np.empty((1, w))
+    no_back = np.empty((1, w), dtype=np.bool_)
     for c in _prange(n_chunks):
-        b0 = c * w
-        lo_c = log_obs_t[c]
-        pr_c = obs_prob_t[c]
-        sh_c = shift_t[c]
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
-        e = np.zeros((P, w))
-        acc = np.empty((P, w))
-        nv = np.empty((P, w))
-        log_scale = np.zeros(w)
-        prod = np.ones(w)
-        top = np.empty(w)
-        inv = np.empty(w)
-        flushed = np.zeros(w)       # bound on the dropped mass, relative to the kept maximum
-        dropped = np.zeros(w)       # this frame's emission underflows, before renormalising
-        dead = np.zeros(w, dtype=np.bool_)
-        back = np.zeros(w, dtype=np.bool_)
-        lv = np.empty(P)
-        a0 = np.empty(N)
-        for l in range(w):                       # frames 0 and 1, per lane, in log space
-            b = b0 + l
-            L = lengths[b]
-            if L == 0:                           # padding lane: keep it alive and finite
-                for p in range(P):
-                    e[p, l] = 1.0
-                continue
-            for i in range(N):
-                a0[i] = log_start[i] + lo_c[0, i, l]
-            if L == 1:
-                log_lik[b] = _lse(a0 + log_end1)
-                continue
-            m = NEG_INF
-            for p in range(P):
-                lv[p] = a0[pair_i[p]] + t1_pairs[p] + lo_c[1, pair_j[p], l]
-                if lv[p] > m:
-                    m = lv[p]
-            if L == 2:
-                log_lik[b] = _lse(lv + end2_pairs)
-                continue
-            if m == NEG_INF:
-                dead[l] = True
-                continue
-            log_scale[l] = m
-            flushed[l] += 1e-300 * _exp_shifted_column(lv, m, e, l)
-        l_min = l_max
-        any_dead = False
-        for l in range(w):
-            if 0 < lengths[b0 + l] < l_min:
-                l_min = lengths[b0 + l]
-            any_dead = any_dead or dead[l]
-        for t in range(2, l_max):
-            for q in range(P):
-                for l in range(w):
-                    acc[q, l] = 0.0
-                for r in range(dst_ptr[q], dst_ptr[q + 1]):
-                    s = src_by_dst[r]
-                    a = a_by_dst[r]
-                    for l in range(w):
-                        acc[q, l] += e[s, l] * a
-            for l in range(w):
-                top[l] = 0.0
-                dropped[l] = 0.0
-            for q in range(P):
-                k = pair_j[q]
-                for l in range(w):
-                    v = acc[q, l] * pr_c[t, k, l]
-                    nv[q, l] = v
-                    if v > top[l]:
-                        top[l] = v
-                    # an emission ratio that underflowed (below ``tiny``, the smallest normal
-                    # number of obs_prob's dtype): at most acc * tiny is lost
-                    dropped[l] += acc[q, l] * tiny if v < tiny else 0.0
-            min_top = 1.0
-            for l in range(w):
-                if top[l] < min_top:
-                    min_top = top[l]
-            if t < l_min - 1 and not any_dead and min_top > 1e-10:
-                # fast path: every lane is inside its sequence with a well-scaled chart
-                for l in range(w):
-                    inv[l] = 1.0 / top[l]
-                    prod[l] *= top[l]
-                    log_scale[l] += sh_c[t, l]
-                    flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
-                for q in range(P):
-                    for l in range(w):
-                        v = nv[q, l] * inv[l]
-                        small = v <= 1e-300
-                        flushed[l] += v if small else 0.0
-                        e[q, l] = 0.0 if small else v
-                if (t & 15) == 0:                # fold the running products (>= 1e-160)
-                    for l in range(w):
-                        log_scale[l] += math.log(prod[l])
-                        prod[l] = 1.0
-                continue
-            for l in range(w):                   # per-lane bookkeeping
-                b = b0 + l
-                L = lengths[b]
-                inv[l] = 0.0
-                back[l] = False
-                if L == 0:                       # padding lane: renormalise, nothing else
-                    inv[l] = 1.0 / top[l] if top[l] > 0.0 else 0.0
-                    continue
-                if dead[l] or t > L - 1:
-                    continue
-                if t == L - 1:                   # last frame: exact log with the end weights
-                    ls = log_scale[l] + math.log(prod[l])
-                    for q in range(P):
-                        lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
-                            if acc[q, l] > 0.0 else NEG_INF
-                    log_lik[b] = _lse(lv + end2_pairs)
-                    bound = flushed[l] * growth + dropped[l]
-                    if bound > 0.0 and (log_lik[b] == NEG_INF or
-                                        math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
-                        lossy[b] = True          # the dropped mass may exceed 1e-12 of the result
-                    continue
-                if top[l] > 1e-10:
-                    inv[l] = 1.0 / top[l]
-                    prod[l] *= top[l]
-                    log_scale[l] += sh_c[t, l]
-                    flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
-                    if prod[l] < 1e-150:
-                        log_scale[l] += math.log(prod[l])
-                        prod[l] = 1.0
-                else:
-                    back[l] = True
-            for q in range(P):
-                for l in range(w):
-                    v = nv[q, l] * inv[l]
-                    small = v <= 1e-300
-                    flushed[l] += v if small & (inv[l] > 0.0) else 0.0
-                    e[q, l] = 0.0 if small else v
-            for l in range(w):                   # lanes whose best emission is on no live pair
-                if not back[l]:
-                    continue
-                b = b0 + l
-                top_l = NEG_INF
-                for q in range(P):
-                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] \
-                        if acc[q, l] > 0.0 else NEG_INF
-                    if lv[q] > top_l:
-                        top_l = lv[q]
-                if top_l == NEG_INF:
-                    dead[l] = True
-                    any_dead = True
-                    if flushed[l] > 0.0:
-                        lossy[b] = True
-                    continue
-                carried = flushed[l] * growth + dropped[l]
-                if carried > 0.0:                # descendants gain at most the best emission
-                    d = sh_c[t, l] - top_l
-                    flushed[l] = min(carried * math.exp(min(d, 700.0)), 1.0)
-                flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
-                log_scale[l] += math.log(prod[l]) + top_l
-                prod[l] = 1.0
-            for l in range(w):                   # a bound that reached the kept maximum
-                if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
-                    lossy[b0 + l] = True
+        _lanes_forward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, c * w,
+                             log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+                             src_by_dst, a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, False,
+                             no_chart, no_linv, no_back)
     return log_lik
 
 
@@ -662,3 +653,460 @@ def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
                 shift_c[c, t, l] = m
                 for k in range(N):
                     diff_c[c, t, k, l] = log_obs[b, t, k] - m
+
+
+# ---------------------------------------------------------------------------------------
+# Lane forward-backward: the lane forward above, storing every frame's mantissa chart, then a
+# scaled backward over the same lanes that accumulates the posteriors' sufficient statistics.
+# Every frame's pair and triple posteriors are normalised by their own sum, so neither pass
+# needs a log offset; what either pass flushes is bounded rigorously and a lane whose bound may
+# reach 1e-12 of the posteriors is flagged for the exact kernels.
+
+_FB_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}   # lets LLVM vectorise the lane sums;
+                                                        # no nnan / ninf: -inf stays meaningful
+_LOSSY_BOUND = 1e-12
+
+
+@_jit_serial
+def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_pairs,
+                         end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, tiny,
+                         log_lik, lossy, store, fwd, linv, back_at):
+    """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there). With
+    ``store``: fwd (T, P, W) the mantissa chart of every frame >= 1 (max 1, flushed entries 0),
+    linv (T, W) = log(fwd[t] / chart(t) computed from fwd[t-1]) for t >= 2 and back_at (T, W)
+    the frames redone in log arithmetic; lanes also get their last frame's chart, and a
+    two-frame lane a bound check of its flushes."""
+    T, N, w = lo_c.shape
+    P = pair_i.shape[0]
+    l_max = 0
+    for l in range(w):
+        if lengths[b0 + l] > l_max:
+            l_max = lengths[b0 + l]
+    e = np.zeros((P, w))
+    acc = np.empty((P, w))
+    nv = np.empty((P, w))
+    log_scale = np.zeros(w)
+    prod = np.ones(w)
+    top = np.empty(w)
+    inv = np.empty(w)
+    flushed = np.zeros(w)       # bound on the dropped mass, relative to the kept maximum
+    dropped = np.zeros(w)       # this frame's emission underflows, before renormalising
+    dead = np.zeros(w, dtype=np.bool_)
+    back = np.zeros(w, dtype=np.bool_)
+    lv = np.empty(P)
+    a0 = np.empty(N)
+    for l in range(w):                       # frames 0 and 1, per lane, in log space
+        b = b0 + l
+        L = lengths[b]
+        if L == 0:                           # padding lane: keep it alive and finite
+            for p in range(P):
+                e[p, l] = 1.0
+            continue
+        # emissions relative to each frame's best one (relative precision kept for the
+        # posteriors whatever the magnitude of the log-densities)
+        for i in range(N):
+            a0[i] = log_start[i] + (lo_c[0, i, l] - sh_c[0, l])
+        if L == 1:
+            log_lik[b] = _lse(a0 + log_end1) + sh_c[0, l]
+            continue
+        m = NEG_INF
+        for p in range(P):
+            lv[p] = a0[pair_i[p]] + t1_pairs[p] + (lo_c[1, pair_j[p], l] - sh_c[1, l])
+            if lv[p] > m:
+                m = lv[p]
+        base = sh_c[0, l] + sh_c[1, l]
+        if L == 2:
+            log_lik[b] = _lse(lv + end2_pairs) + base
+            if not store:
+                continue
+        if m == NEG_INF:
+            dead[l] = True
+            continue
+        log_scale[l] = m + base
+        flushed[l] += 1e-300 * _exp_shifted_column(lv, m, e, l)
+        if L == 2 and flushed[l] > 0.0 and \
+                math.log(flushed[l]) + m + base - log_lik[b] > math.log(_LOSSY_BOUND):
+            lossy[b] = True
+    if store and l_max >= 2:
+        fwd[1, :, :] = e
+    l_min = l_max
+    any_dead = False
+    for l in range(w):
+        if 0 < lengths[b0 + l] < l_min:
+            l_min = lengths[b0 + l]
+        any_dead = any_dead or dead[l]
+    for t in range(2, l_max):
+        for q in range(P):
+            for l in range(w):
+                acc[q, l] = 0.0
+            for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                s = src_by_dst[r]
+                a = a_by_dst[r]
+                for l in range(w):
+                    acc[q, l] += e[s, l] * a
+        for l in range(w):
+            top[l] = 0.0
+            dropped[l] = 0.0
+        for q in range(P):
+            k = pair_j[q]
+            for l in range(w):
+                v = acc[q, l] * pr_c[t, k, l]
+                nv[q, l] = v
+                if v > top[l]:
+                    top[l] = v
+                # an emission ratio that underflowed (below ``tiny``): at most acc * tiny is lost
+                dropped[l] += acc[q, l] * tiny if v < tiny else 0.0
+        min_top = 1.0
+        for l in range(w):
+            if top[l] < min_top:
+                min_top = top[l]
+        if t < l_min - 1 and not any_dead and min_top > 1e-10:
+            # fast path: every lane is inside its sequence with a well-scaled chart
+            for l in range(w):
+                inv[l] = 1.0 / top[l]
+                prod[l] *= top[l]
+                log_scale[l] += sh_c[t, l]
+                flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
+            for q in range(P):
+                for l in range(w):
+                    v = nv[q, l] * inv[l]
+                    small = v <= 1e-300
+                    flushed[l] += v if small else 0.0
+                    e[q, l] = 0.0 if small else v
+            if (t & 15) == 0:                # fold the running products (>= 1e-160)
+                for l in range(w):
+                    log_scale[l] += math.log(prod[l])
+                    prod[l] = 1.0
+            if store:
+                for l in range(w):
+                    linv[t, l] = -math.log(top[l])
+                    back_at[t, l] = False
+                fwd[t, :, :] = e
+            continue
+        for l in range(w):                   # per-lane bookkeeping
+            b = b0 + l
+            L = lengths[b]
+            inv[l] = 0.0
+            back[l] = False
+            if L == 0:                       # padding lane: renormalise, nothing else
+                inv[l] = 1.0 / top[l] if top[l] > 0.0 else 0.0
+                continue
+            if dead[l] or t > L - 1:
+                continue
+            if t == L - 1:                   # last frame: exact log with the end weights
+                ls = log_scale[l] + math.log(prod[l])
+                for q in range(P):
+                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
+                        if acc[q, l] > 0.0 else NEG_INF
+                log_lik[b] = _lse(lv + end2_pairs)
+                bound = flushed[l] * growth + dropped[l]
+                if bound > 0.0 and (log_lik[b] == NEG_INF or
+                                    math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
+                    lossy[b] = True          # the dropped mass may exceed 1e-12 of the result
+                if not store:
+                    continue
+            if top[l] > 1e-10:
+                inv[l] = 1.0 / top[l]
+                prod[l] *= top[l]
+                log_scale[l] += sh_c[t, l]
+                flushed[l] = min((flushed[l] * growth + dropped[l]) * inv[l], 1.0)
+                if prod[l] < 1e-150:
+                    log_scale[l] += math.log(prod[l])
+                    prod[l] = 1.0
+                if store:
+                    linv[t, l] = -math.log(top[l])
+            else:
+                back[l] = True
+        for q in range(P):
+            for l in range(w):
+                v = nv[q, l] * inv[l]
+                small = v <= 1e-300
+                flushed[l] += v if small & (inv[l] > 0.0) else 0.0
+                e[q, l] = 0.0 if small else v
+        for l in range(w):                   # lanes whose best emission is on no live pair
+            if store:
+                back_at[t, l] = back[l]
+            if not back[l]:
+                continue
+            b = b0 + l
+            top_l = NEG_INF                  # relative to the frame's best emission
+            for q in range(P):
+                lv[q] = math.log(acc[q, l]) + (lo_c[t, pair_j[q], l] - sh_c[t, l]) \
+                    if acc[q, l] > 0.0 else NEG_INF
+                if lv[q] > top_l:
+                    top_l = lv[q]
+            if top_l == NEG_INF:
+                dead[l] = True
+                any_dead = True
+                if flushed[l] > 0.0:
+                    lossy[b] = True
+                continue
+            carried = flushed[l] * growth + dropped[l]
+            if carried > 0.0:                # descendants gain at most the best emission
+                flushed[l] = min(carried * math.exp(min(-top_l, 700.0)), 1.0)
+            flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
+            log_scale[l] += math.log(prod[l]) + top_l + sh_c[t, l]
+            prod[l] = 1.0
+            if store:
+                linv[t, l] = -top_l
+        for l in range(w):                   # a bound that reached the kept maximum
+            if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
+                lossy[b0 + l] = True
+        if store:
+            fwd[t, :, :] = e
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FB_FASTMATH) if HAVE_NUMBA else (lambda f: f)
+def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair_i, pair_j, dst,
+                          a_src, src_ptr, tiny, fwd, linv, back_at, live, per_lane, gamma_out,
+                          pair_out, tri_c, first_c, last_c):
+    """Scaled backward over one chunk from the stored forward mantissas ``fwd`` of
+    ``_lanes_forward_chunk``, for the lanes with ``live[l]`` (lane l holds sequence
+    ``order[b0 + l]``). Adds every frame's normalised posteriors: gamma_out (B, T, N) state
+    posteriors (frame 0 included), first_c / last_c (P, W) pair posteriors of frame 1 / of
+    each lane's last frame, and the triple posteriors into tri_c: (K, W) per lane with
+    ``per_lane``, else (K, 1) summed over the live lanes (no per-lane array, for large K);
+    pair_out (B, T, P) unless it is a one-frame dummy. The backward chart is a
+    mantissa renormalised by its maximum every frame; what it flushes (entries below 1e-300,
+    emission ratios below ``tiny``) is bounded relative to the frame's total. Returns a mask
+    of the live lanes whose bound may exceed 1e-12 of the posteriors, or whose frame total
+    left the normal range (the caller recomputes those exactly)."""
+    T, N, w = lo_c.shape
+    P = pair_i.shape[0]
+    l_max = 0
+    for l in range(w):
+        if live[l] and lengths[b0 + l] > l_max:
+            l_max = lengths[b0 + l]
+    bad = np.zeros(w, dtype=np.bool_)
+    if l_max < 2:
+        return bad
+    want_pairs = pair_out.shape[1] == T
+    bet = np.zeros((P, w))
+    bn = np.empty((P, w))
+    wq = np.empty((P, w))
+    pp = np.empty((P, w))
+    act = np.zeros(w)
+    inv_z = np.empty(w)
+    cz = np.empty(w)
+    cp = np.empty(w)
+    bnv = np.empty(w)
+    bmax = np.empty(w)
+    lost = np.zeros(w)          # bound on the dropped posterior mass
+    e2 = np.empty(P)
+    m = _frame_max(end2_pairs)
+    for p in range(P):
+        e2[p] = math.exp(end2_pairs[p] - m)
+    for t in range(l_max - 1, 0, -1):
+        for l in range(w):
+            if live[l] and not bad[l] and t == lengths[b0 + l] - 1:
+                act[l] = 1.0
+                for p in range(P):
+                    bet[p, l] = e2[p]
+        for l in range(w):
+            inv_z[l] = 0.0
+        for p in range(P):
+            for l in range(w):
+                inv_z[l] += fwd[t, p, l] * bet[p, l]
+        for l in range(w):
+            z = inv_z[l]
+            if act[l] > 0.0 and not z > 1e-280:
+                bad[l] = True
+                act[l] = 0.0
+            inv_z[l] = act[l] / z if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                pp[p, l] = fwd[t, p, l] * bet[p, l] * inv_z[l]
+        for l in range(w):
+            if act[l] > 0.0:
+                b = order[b0 + l]
+                for p in range(P):
+                    gamma_out[b, t, pair_j[p]] += pp[p, l]
+                if want_pairs:
+                    for p in range(P):
+                        pair_out[b, t, p] = pp[p, l]
+        for l in range(w):
+            if act[l] > 0.0 and t == lengths[b0 + l] - 1:
+                for p in range(P):
+                    last_c[p, l] += pp[p, l]
+        if t == 1:
+            for p in range(P):
+                for l in range(w):
+                    first_c[p, l] += pp[p, l]
+            for l in range(w):
+                if act[l] > 0.0:
+                    b = order[b0 + l]
+                    for p in range(P):
+                        gamma_out[b, 0, pair_i[p]] += pp[p, l]
+            break
+        # emissions of frame t into the backward (relative to the frame's best one)
+        any_back = False
+        for q in range(P):
+            k = pair_j[q]
+            for l in range(w):
+                x = pr_c[t, k, l]
+                wq[q, l] = x * bet[q, l]
+                lost[l] += pp[q, l] if (x < tiny) & (not back_at[t, l]) else 0.0
+        for l in range(w):
+            if not (back_at[t, l] and act[l] > 0.0):
+                continue
+            any_back = True                  # the forward redid this frame in logs: so do we
+            top_l = NEG_INF
+            for q in range(P):
+                v = (lo_c[t, pair_j[q], l] - sh_c[t, l]) + math.log(bet[q, l]) \
+                    if bet[q, l] > 0.0 else NEG_INF
+                bn[q, l] = v
+                if v > top_l:
+                    top_l = v
+            for q in range(P):
+                d = bn[q, l] - top_l
+                if d > FLUSH:
+                    wq[q, l] = math.exp(d)
+                else:
+                    wq[q, l] = 0.0
+                    lost[l] += pp[q, l]
+        # beta of frame t - 1 and the triple posteriors of frame t
+        if not any_back:
+            # frame t - 1's total is frame t's times the forward's renormalisation
+            for l in range(w):
+                cz[l] = inv_z[l] * math.exp(linv[t, l]) if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                bnv[l] = 0.0
+                cp[l] = fwd[t - 1, p, l] * cz[l]
+            for r in range(src_ptr[p], src_ptr[p + 1]):
+                q = dst[r]
+                a = a_src[r]
+                if any_back:
+                    for l in range(w):
+                        bnv[l] += a * wq[q, l]
+                elif per_lane:
+                    for l in range(w):
+                        x = a * wq[q, l]
+                        bnv[l] += x
+                        tri_c[r, l] += x * cp[l]
+                else:
+                    s = 0.0
+                    for l in range(w):
+                        x = a * wq[q, l]
+                        bnv[l] += x
+                        s += x * cp[l]
+                    tri_c[r, 0] += s
+            for l in range(w):
+                bn[p, l] = bnv[l]
+        if any_back:                         # totals from the new beta, then the triples
+            for l in range(w):
+                cz[l] = 0.0
+            for p in range(P):
+                for l in range(w):
+                    cz[l] += fwd[t - 1, p, l] * bn[p, l]
+            for l in range(w):
+                z = cz[l]
+                if act[l] > 0.0 and not z > 1e-280:
+                    bad[l] = True
+                    act[l] = 0.0
+                cz[l] = act[l] / z if act[l] > 0.0 else 0.0
+            for p in range(P):
+                for l in range(w):
+                    cp[l] = fwd[t - 1, p, l] * cz[l]
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    q = dst[r]
+                    a = a_src[r]
+                    if per_lane:
+                        for l in range(w):
+                            tri_c[r, l] += a * wq[q, l] * cp[l]
+                    else:
+                        s = 0.0
+                        for l in range(w):
+                            s += a * wq[q, l] * cp[l]
+                        tri_c[r, 0] += s
+        for l in range(w):
+            bmax[l] = 0.0
+        for p in range(P):
+            for l in range(w):
+                if bn[p, l] > bmax[l]:
+                    bmax[l] = bn[p, l]
+        for l in range(w):
+            if act[l] > 0.0 and not bmax[l] > 1e-290:
+                bad[l] = True
+                act[l] = 0.0
+            bmax[l] = 1.0 / bmax[l] if act[l] > 0.0 else 0.0
+        for p in range(P):
+            for l in range(w):
+                v = bn[p, l] * bmax[l]
+                small = v <= 1e-300
+                # the flushed beta's paths through (t - 1, p), relative to the frame's total
+                lost[l] += fwd[t - 1, p, l] * bn[p, l] * cz[l] if small else 0.0
+                bet[p, l] = 0.0 if small else v
+    for l in range(w):
+        if live[l] and lost[l] > _LOSSY_BOUND:
+            bad[l] = True
+    return bad
+
+
+@_jit
+def posteriors_lanes(log_obs_t, obs_prob_t, shift_t, lengths, order, log_start, log_end1,
+                     t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, dst,
+                     a_src, src_ptr, growth, tiny, per_lane, log_lik, lossy, gamma_out,
+                     pair_out, tri_out, first_c, last_c):
+    """Lane forward-backward: for each chunk of LANES sequences the lane forward (storing
+    every frame's mantissa chart, one chunk's worth per thread), then the scaled backward
+    accumulating the posteriors. Inputs as ``forward_log_lanes``, lane b holding sequence
+    ``order[b]`` (b < B); ``dst, a_src, src_ptr`` the triples in source order (exp'd
+    transitions). Writes log_lik, lossy (C*W,) per lane (caller zero-fills lossy; flagged
+    lanes get no statistics and are recomputed exactly), gamma_out (B, T, N) and, unless it
+    has one frame, pair_out (B, T, P) per sequence (zero-filled by the caller), tri_out
+    (B, K) per sequence with ``per_lane`` or (C, K) summed over each chunk's lanes, and
+    first_c / last_c (C, P, W) per lane. Sequences of non-finite log_lik get no
+    statistics; one-frame lanes only log_lik."""
+    n_chunks, T, N, w = log_obs_t.shape
+    P = pair_i.shape[0]
+    K = dst.shape[0]
+    B = order.shape[0]
+    for c in _prange(n_chunks):
+        b0 = c * w
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        fwd = np.empty((max(l_max, 2), P, w))
+        linv = np.zeros((max(l_max, 2), w))
+        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        _lanes_forward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, log_start,
+                             log_end1, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst,
+                             a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, True, fwd, linv,
+                             back_at)
+        live = np.zeros(w, dtype=np.bool_)
+        for l in range(w):
+            b = b0 + l
+            live[l] = lengths[b] >= 2 and math.isfinite(log_lik[b]) and not lossy[b]
+        tri_c = np.zeros((K, w if per_lane else 1))
+        for attempt in range(2):         # a lane flagged by the backward: drop it, redo
+            bad = _lanes_backward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, order,
+                                        end2_pairs, pair_i, pair_j, dst, a_src, src_ptr, tiny,
+                                        fwd, linv, back_at, live, per_lane, gamma_out,
+                                        pair_out, tri_c, first_c[c], last_c[c])
+            if not bad.any():
+                break
+            for l in range(w):
+                if bad[l]:
+                    lossy[b0 + l] = True
+                    live[l] = False
+            tri_c[:, :] = 0.0
+            first_c[c, :, :] = 0.0
+            last_c[c, :, :] = 0.0
+            for l in range(w):
+                if b0 + l < B:
+                    gamma_out[order[b0 + l], :, :] = 0.0
+                    if pair_out.shape[1] == T:
+                        pair_out[order[b0 + l], :, :] = 0.0
+        if per_lane:
+            for l in range(w):
+                if live[l]:
+                    b = order[b0 + l]
+                    for r in range(K):
+                        tri_out[b, r] = tri_c[r, l]
+        else:
+            for r in range(K):
+                tri_out[c, r] = tri_c[r, 0]
