@@ -64,13 +64,11 @@ def test_state_posteriors_sum_to_one(dtype, scale, backend):
                                float((L - 2).clamp(min=0).sum()), atol=tol)
 
 
-@pytest.mark.xfail(strict=True, reason="the model-layer check of non-finite log-densities "
-                                       "for finite frames lands with the emission interface")
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_overflowing_densities_raise(backend):
     model, x, lengths = _setup(torch.float32, 1e30)
     assert _densities_overflow(model, x)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="x: the emission log-densities overflow"):
         model.posteriors(x, lengths, backend=backend)
 
 
