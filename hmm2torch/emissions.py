@@ -392,7 +392,11 @@ class GaussianMixture(Emission):
         stats["occupancy"] += wk.sum(0).reshape(N, M)
         stats["sum_x"] += (wk.T @ xd).reshape(N, M, D)
         if self.covariance_type == "full":
-            stats["sum_xx"] += torch.einsum("fk,fd,fe->kde", wk, xd, xd).reshape(N, M, D, D)
+            # one batched GEMM per chunk of frames: sum_f w_fk x_f x_f^T = (w_k * X)^T X
+            for s0 in range(0, xd.shape[0], _MATMUL_FRAMES):
+                xs, ws = xd[s0:s0 + _MATMUL_FRAMES], wk[s0:s0 + _MATMUL_FRAMES]
+                weighted = ws.T[:, :, None] * xs[None]                        # (K, F, D)
+                stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), xs).reshape(N, M, D, D)
         else:
             stats["sum_xx"] += (wk.T @ (xd * xd)).reshape(N, M, D)
 

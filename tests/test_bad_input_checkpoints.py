@@ -175,7 +175,7 @@ def _tiny_cfg(tmp_path, *extra):
     from omegaconf import open_dict
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "training"))
     from test_lightning_hydra import _compose
-    cfg = _compose(["experiment=quick", "trainer.enable_progress_bar=false", "logger=none", "trainer.max_epochs=2",
+    cfg = _compose(["train_experiment=quick", "trainer.enable_progress_bar=false", "logger=none", "trainer.max_epochs=2",
                     *extra])
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path)
