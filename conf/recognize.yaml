@@ -11,6 +11,13 @@ defaults:
 name: recognize
 corpus_path: null          # a corpus directory (read_corpus) instead of simulating cfg.corpus
 seed: 0
+seeds: null                # a list: run once per simulator seed (corpus.seed = seed), mean +- std tables
+compare: null              # with seeds: {key: [values]} variants run on every seed's corpus
+validation:
+  n_runs: 10               # training runs held out to choose the operating point (0: none)
+docs:
+  section: null            # write the printed tables into this generated section of docs.path
+  path: docs/recognition.md
 min_segment_length: 1      # train each model on its segments of at least this many frames
 cache_dir: null            # e.g. outputs/recognize/cache: reuse the corpus and the trained models when
                            # only decode-time settings (entry_penalty, grammar_scale, decode.*) change

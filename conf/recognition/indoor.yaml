@@ -1,15 +1,34 @@
 # Indoor places, recognised independently on each side (the paper's "recognition is independently
 # processed on each side"); the corridor is the background ("silence") model.
 tracks: [left, right]
-background: [corridor]
+background: [corridor, opposite_door, opposite_t]
 grammar:
-  left: "corridor? ((start_left | end_left | open_door_left | t_left) corridor)* (start_left | end_left | open_door_left | t_left)?"
-  right: "corridor? ((start_right | end_right | open_door_right | t_right) corridor)* (start_right | end_right | open_door_right | t_right)?"
+  left: "(corridor | opposite_door | opposite_t)* ((start_left | end_left | open_door_left | door_door | t_left) (corridor | opposite_door | opposite_t)+)* (start_left | end_left | open_door_left | door_door | t_left)?"
+  right: "(corridor | opposite_door | opposite_t)* ((start_right | end_right | open_door_right | door_door | t_right) (corridor | opposite_door | opposite_t)+)* (start_right | end_right | open_door_right | door_door | t_right)?"
+# a left and a right open door that overlap are one door_door place with a model of its own on
+# each side (the single-door models then only see a plain opposite wall; places.pair_places)
+pair_places:
+  tracks: [left, right]
+  labels: [open_door_left, open_door_right]
+  paired: door_door
+# plain wall on this side while the other side shows a door or a T: background models of their own
+# (each side's corridor model is then trained on plain corridor only; places.opposite_places)
+opposite_places:
+  tracks: [left, right]
+  background: corridor
+  labels:
+    left: {open_door_right: opposite_door, door_door: opposite_door, t_right: opposite_t}
+    right: {open_door_left: opposite_door, door_door: opposite_door, t_left: opposite_t}
+  min_length: 5
 estimate_edges: true       # edge probabilities from the training runs' label sequences
 edge_smoothing: 0.5
 entry_penalty: 0.0         # log-weight per entry into a model (word insertion penalty); or {model: value, default: v}
 grammar_scale: 1.0
-penalty_sweep: [0.0, -5.0, -10.0, -20.0, -40.0]
+penalty_sweep: []          # extra test-set decodes at these penalties (diagnostics only; the point is chosen on validation)
+operating_point:           # decode-time settings chosen on the validation runs (no retraining)
+  entry_penalty: [0.0, -10.0, -20.0, -30.0, -40.0, -60.0]
+  grammar_scale: [1.0, 3.0]
+  criterion: accuracy      # recognised - inserted (% of seen)
 # scoring: the paper's 9 places; a left and a right open door that overlap are one door_door
 indoor_channels: true
 scored_labels: [start_right, end_right, t_right, open_door_right, start_left, end_left, t_left, open_door_left, door_door]

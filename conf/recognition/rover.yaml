@@ -7,7 +7,11 @@ estimate_edges: true
 edge_smoothing: 0.5
 entry_penalty: 0.0
 grammar_scale: 1.0
-penalty_sweep: [0.0, -10.0, -20.0, -40.0]
+penalty_sweep: []
+operating_point:
+  entry_penalty: [0.0, -10.0, -20.0, -40.0, -60.0, -80.0]
+  grammar_scale: [1.0, 3.0]
+  criterion: accuracy
 indoor_channels: false
 scored_labels: [big_rock_left, small_rock_left, small_rock_right, big_hill, small_hill]
 tolerance: 10              # frames

@@ -24,6 +24,9 @@ from .embedded import embedded_fit, label_sequence
 from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
+from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
+from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, format_validation, run_seeds,
+                       write_docs_section)
 from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
@@ -31,25 +34,6 @@ __all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "
            "split_in_time", "wall_following_corpus", "frame_accuracy"]
 
 log = logging.getLogger("hmm2torch.recognition")
-PAIR_IGNORE = "__door_pair__"
-
-
-def _get(cfg, key, default=None):
-    try:
-        v = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
-    except Exception:  # noqa: BLE001
-        return default
-    return default if v is None else v
-
-
-def _plain(cfg) -> Any:
-    try:
-        from omegaconf import OmegaConf
-        if OmegaConf.is_config(cfg):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:
-        pass
-    return cfg
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -195,24 +179,11 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
 
 
 def indoor_channels(left_ref, right_ref, left_hyp, right_hyp):
-    """The paper's indoor places from the two per-side tracks: an open door on the left that
-    overlaps an open door on the right is one ``door_door`` place, scored on the left channel
-    (the right channel ignores it). Returns [(channel, ref events, hyp events)]."""
-    def pair(left, right):
-        paired_l, paired_r = set(), set()
-        for i, a in enumerate(left):
-            for j, b in enumerate(right):
-                if a.label.startswith("open_door") and b.label.startswith("open_door") and \
-                        min(a.end, b.end) > max(a.start, b.start):
-                    paired_l.add(i)
-                    paired_r.add(j)
-        return paired_l, paired_r
-    pl, pr = pair(left_ref, right_ref)
-    hl, _ = pair(left_hyp, right_hyp)
-    lref = [Event("door_door", e.start, e.end) if i in pl else e for i, e in enumerate(left_ref)]
-    rref = [Event(PAIR_IGNORE, e.start, e.end) if j in pr else e for j, e in enumerate(right_ref)]
-    lhyp = [Event("door_door", e.start, e.end) if i in hl else e for i, e in enumerate(left_hyp)]
-    return [("left", lref, lhyp), ("right", rref, list(right_hyp))]
+    """The paper's indoor places from the two per-side tracks (``places.channel_events``): an
+    open door on the left that overlaps an open door on the right (or a ``door_door`` of either
+    side's network) is one ``door_door`` place, scored on the left channel (the right channel
+    ignores it). Returns [(channel, ref events, hyp events)]."""
+    return channel_events(left_ref, right_ref, left_hyp, right_hyp)
 
 
 class ExperimentResult(dict):
@@ -225,7 +196,10 @@ def _features(pipeline, run, dtype=torch.float64):
 
 
 def run(cfg) -> ExperimentResult:
-    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml)."""
+    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml). With a list
+    ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
+    if _plain(_get(cfg, "seeds")):
+        return run_seeds(cfg, run)
     t_start = time.perf_counter()
     out_dir = _get(cfg, "output_dir") or os.getcwd()
     os.makedirs(out_dir, exist_ok=True)
@@ -249,7 +223,17 @@ def run(cfg) -> ExperimentResult:
             _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus)
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    pairing = _plain(_get(rec, "pair_places"))
+    if pairing:
+        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"])
+    opposite = _plain(_get(rec, "opposite_places"))
+    if opposite:
+        corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
+                                 int(opposite.get("min_length", 5)))
+    n_val = int(_get(_get(cfg, "validation", {}), "n_runs", 0))
+    corpus = validation_split(corpus, n_val)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
+    val_runs = corpus.split_runs("validation") if n_val else []
     tracks = list(_plain(rec.tracks))
     track_features = _get(rec, "track_features") or {}
     pipelines, feats_by_track = {}, {}
@@ -258,7 +242,7 @@ def run(cfg) -> ExperimentResult:
         key = json.dumps(_plain(node), sort_keys=True, default=str)
         if key not in pipelines:
             pipe = build_pipeline(node, corpus)
-            pipelines[key] = (pipe, {r.run_id: _features(pipe, r) for r in train_runs + test_runs})
+            pipelines[key] = (pipe, {r.run_id: _features(pipe, r) for r in train_runs + val_runs + test_runs})
         feats_by_track[track] = pipelines[key]
     timings["features_s"] = time.perf_counter() - t0
     background = list(_plain(rec.background))
@@ -279,7 +263,7 @@ def run(cfg) -> ExperimentResult:
         model_key = _key({"corpus": corpus_key, "track": track, "features": _plain(track_features[track] if track in track_features else cfg.features),
             "hmm": hmm, "em": em, "grammar": text, "estimate_edges": bool(_get(rec, "estimate_edges", True)),
             "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)), "seed": int(_get(cfg, "seed", 0)),
-            "min_segment_length": min_len})
+            "min_segment_length": min_len, "pair_places": pairing, "opposite_places": opposite, "validation_runs": n_val})
         cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
         cached = _cache_load(cpath) if cpath else None
         cache_hits[f"models/{track}"] = cached is not None
@@ -307,16 +291,35 @@ def run(cfg) -> ExperimentResult:
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
                 _cache_save(cpath, {"models": models, "grammar": g, "fits": fits[track], "embedded": emb.get(track)})
-        net = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
-        if device != "cpu":
-            net.to(device)
-        networks[track] = net
+        networks[track] = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
         all_models[track] = models
+    batch_size = int(_get(cfg.decode, "batch_size", 16))
+
+    def decode_at(runs, pen, sc, dev="cpu"):
+        """Decode ``runs`` on every track at one operating point -> (track -> segments, networks)."""
+        hs, nets = {}, {}
+        for track in tracks:
+            net = compile_network(networks[track].grammar, all_models[track], entry_penalty=pen, grammar_scale=sc)
+            if dev != "cpu":
+                net.to(dev)
+            nets[track] = net
+            hs[track] = _decode(net, [feats_by_track[track][1][r.run_id][0] for r in runs], batch_size, beam, dev)
+        return hs, nets
+    # operating point: entry penalty and grammar scale chosen on the validation runs (decode only)
+    validation_rows, op_cfg = [], _plain(_get(rec, "operating_point"))
+    if val_runs and op_cfg:
         t0 = time.perf_counter()
-        hyps[track] = _decode(net, [feats[r.run_id][0] for r in test_runs], int(_get(cfg.decode, "batch_size", 16)),
-                              beam, device)
-        timings["decode_s"] += time.perf_counter() - t0
-        decode_frames += sum(feats[r.run_id][0].shape[0] for r in test_runs)
+        point, validation_rows = choose_operating_point(
+            lambda pen, sc: _score_all(cfg, corpus, val_runs, feats_by_track, decode_at(val_runs, pen, sc)[0], tracks,
+                                       background), op_cfg)
+        penalty, scale = point["entry_penalty"], point["grammar_scale"]
+        timings["validation_s"] = time.perf_counter() - t0
+        print(f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
+              f"entry penalty {penalty:g}, grammar scale {scale:g}")
+    t0 = time.perf_counter()
+    hyps, networks = decode_at(test_runs, penalty, scale, device)
+    timings["decode_s"] = time.perf_counter() - t0
+    decode_frames = sum(feats_by_track[t][1][r.run_id][0].shape[0] for t in tracks for r in test_runs)
     table = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
     frame_acc = {t: frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
                  for t in tracks}
@@ -331,6 +334,8 @@ def run(cfg) -> ExperimentResult:
     print(text)
     print("\nframe accuracy (test frames whose decoded label is the true one): "
           + ", ".join(f"{t} {100 * a:.1f} %" for t, a in frame_acc.items()))
+    if validation_rows:
+        print(format_validation(validation_rows, title=f"validation grid ({len(val_runs)} runs; % of seen)"))
     if any(cache_hits.values()):
         print(f"cache ({cache_dir}): " + ", ".join(f"{k} {'hit' if v else 'miss'}" for k, v in cache_hits.items()))
     # penalty sweep (decode + score only: training does not depend on the penalty)
@@ -357,6 +362,9 @@ def run(cfg) -> ExperimentResult:
                "fit_log_lik_per_frame": fits, "embedded_log_lik": emb, "penalty_sweep": sweep_rows,
                "frame_accuracy": frame_acc, "cache": {"dir": str(cache_dir) if cache_dir else None, **cache_hits},
                "hmm": hmm, "em": em, "entry_penalty": penalty, "grammar_scale": scale,
+               "validation": {"runs": [r.run_id for r in val_runs], "rows": validation_rows},
+               "recognition_percent": table.per_label_recognition(), "confusion": table.to_dict(),
+               "n_test_runs": len(test_runs),
                "grammars": {t: networks[t].grammar.text for t in tracks},
                "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
@@ -371,6 +379,10 @@ def run(cfg) -> ExperimentResult:
         "sensors": [dataclasses.asdict(s) for s in corpus.sensors],
         "frame_period": corpus.frame_period,
         "config": _plain(cfg), "summary": summary})
+    section = _get(_get(cfg, "docs", {}) or {}, "section")
+    if section:
+        body = f"`{_command()}`\n\n```\n{text}\n```" if _command() else f"```\n{text}\n```"
+        print(f"docs section {section!r} written to {write_docs_section(docs_path(cfg), str(section), body)}")
     print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
