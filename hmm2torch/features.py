@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from hmm2torch.corpora.core import Run, SensorSpec, segments_from_frame_labels
 
-__all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "Normalize", "FeaturePipeline",
+__all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "RollingMin", "Normalize", "FeaturePipeline",
            "side_sensor_indices", "resample_run_by_distance"]
 
 
@@ -136,6 +136,33 @@ class Derivative(FeatureStep):
         return {"type": "Derivative", "keep": self.keep}
 
 
+class RollingMin(FeatureStep):
+    """Causal running minimum over ``window`` frames: y[t] = min(x[t - window + 1 .. t]) (the
+    first frames use the frames there are). For range sensors a missed echo reads the maximum
+    range for single frames; the nearest echo of the last few frames removes those dropouts
+    while a real opening, lasting many frames, stays (it starts ``window - 1`` frames later)."""
+
+    def __init__(self, window: int = 3) -> None:
+        super().__init__()
+        if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+            raise ValueError(f"window: expected a positive integer, got {window!r}")
+        self.window = window
+
+    @property
+    def context(self) -> int:
+        return self.window - 1
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = x
+        for k in range(1, min(self.window, x.shape[-2])):
+            shifted = torch.cat([x[..., :1, :].expand(*x.shape[:-2], k, x.shape[-1]), x[..., :-k, :]], dim=-2)
+            y = torch.minimum(y, shifted)
+        return y
+
+    def config(self):
+        return {"type": "RollingMin", "window": self.window}
+
+
 class Normalize(FeatureStep):
     """(x - mean) / std per column, fitted on training sequences (std floored at ``eps``)."""
 
@@ -168,7 +195,7 @@ class Normalize(FeatureStep):
 
 
 _STEP_TYPES = {"SelectSensors": SelectSensors, "SideSelect": SideSelect, "Derivative": Derivative,
-               "Normalize": Normalize}
+               "RollingMin": RollingMin, "Normalize": Normalize}
 
 
 def resample_run_by_distance(run: Run, step: float, distance_column: str = "distance") -> Run:

@@ -387,7 +387,7 @@ def run(cfg) -> ExperimentResult:
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
     return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
-                            models=all_models)
+                            models=all_models, hyps=hyps, corpus=corpus)
 
 
 def frame_accuracy(refs: list, hyps: list) -> float:
