@@ -257,6 +257,8 @@ def run_seeds(cfg, run: Callable) -> dict:
         (ck, cv), = compare.items()
         variants = [(f"{ck}={v}", {ck: v}) for v in cv]
     rows, summaries = [], []
+    durations: dict = {}
+    empirical: dict = {}
     for s in seeds:
         for vname, over in variants:
             sub = os.path.join(out_dir, f"seed_{s}" + (f"_{vname.split('=')[-1]}" if vname else ""))
@@ -265,6 +267,8 @@ def run_seeds(cfg, run: Callable) -> dict:
             print(f"\n===== {name}: seed {s}" + (f", {vname}" if vname else "") + " =====")
             res = run(c)
             rows.append(seed_row(res["summary"], s, vname))
+            if s == seeds[0]:
+                durations.update(_durations(cfg, res, vname, empirical))
             summaries.append({"seed": s, "variant": vname, "summary": res["summary"]})
     rec = cfg.recognition
     labels = list(_plain(rec.scored_labels))
@@ -284,9 +288,20 @@ def run_seeds(cfg, run: Callable) -> dict:
         json.dump({"name": name, "seeds": seeds, "variants": [v for v, _ in variants], "rows": rows,
                    "runs": summaries}, f, indent=1, default=str)
     section = _get(_get(cfg, "docs", {}) or {}, "section")
+    figure = None
+    if durations:
+        figure = plot_durations(durations, empirical, os.path.join(out_dir, "duration_pmf.png"),
+                                title=f"{name}, seed {seeds[0]}: model duration pmfs vs training segment lengths")
+        print(f"duration pmfs plotted: {figure}")
+        text += "\n\n" + _duration_text(durations, empirical)
     if section:
         cmd = _command()
         body = (f"`{cmd}`\n\n" if cmd else "") + "```\n" + text + "\n```"
+        if figure:
+            img = docs_path(cfg).parent / "img" / f"{section}_duration.png"
+            img.parent.mkdir(parents=True, exist_ok=True)
+            img.write_bytes(Path(figure).read_bytes())
+            body += f"\n\n![duration pmfs, {section}](img/{img.name})"
         p = write_docs_section(docs_path(cfg), str(section), body)
         print(f"docs section {section!r} written to {p}")
     return {"rows": rows, "text": text, "summaries": summaries}
@@ -310,4 +325,83 @@ def _study_text(cfg, summaries, variants) -> str:
             m, lo, hi = t_interval(counts)
             cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] ({'/'.join(map(str, counts))})")
         lines.append(f"  {vname or 'default':34s}" + "".join(f" {c:>30s}" for c in cells))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- durations
+def model_duration_pmf(model, max_len: int) -> np.ndarray:
+    """(max_len + 1,) pmf of the number of frames a left-right model without skips spends from
+    its entry to its exit: the convolution of its states' ``duration_pmf`` (state j entered from
+    j - 1, the first from the start). Mass beyond ``max_len`` is dropped."""
+    n = model.n_states
+    total = np.zeros(max_len + 1)
+    total[0] = 1.0
+    for j in range(n):
+        d = model.duration_pmf(j, max_len, prev_state="start" if j == 0 else j - 1).double().cpu().numpy()
+        total = np.convolve(total, d)[: max_len + 1]
+    return total
+
+
+def segment_lengths(runs, track: str, labels: Sequence[str]) -> np.ndarray:
+    """Lengths (frames) of the segments of ``track`` labelled one of ``labels``."""
+    return np.asarray([s.end - s.start for r in runs for s in r.tracks[track] if s.label in set(labels)], int)
+
+
+def plot_durations(curves: Mapping[str, Mapping[str, np.ndarray]], empirical: Mapping[str, np.ndarray], path,
+                   title: str = "") -> str:
+    """One panel per label: the empirical segment-length histogram (training runs) and each
+    variant's model duration pmf. curves: variant -> label -> pmf; empirical: label -> lengths."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    labels = list(empirical)
+    fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 3.2), squeeze=False)
+    for ax, lab in zip(axes[0], labels):
+        lens = empirical[lab]
+        hi = int(max([lens.max() if lens.size else 1] + [len(c[lab]) - 1 for c in curves.values() if lab in c]))
+        if lens.size:
+            ax.hist(lens, bins=np.arange(0.5, hi + 1.5), density=True, color="0.8", label=f"training segments (n={lens.size})")
+        for v, c in curves.items():
+            if lab in c:
+                ax.plot(np.arange(len(c[lab])), c[lab], label=v or "model")
+        ax.set_title(lab, fontsize=9)
+        ax.set_xlabel("frames")
+        ax.set_xlim(0, min(hi, int(np.percentile(lens, 99.5) * 2.2) if lens.size else hi))
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def _durations(cfg, res, variant: str, empirical: dict) -> dict:
+    """Model duration pmfs of ``study.duration_labels`` ({track: [labels]}) of one run, and the
+    empirical lengths of its training segments (filled into ``empirical``)."""
+    study = _plain(_get(cfg, "study")) or {}
+    want = study.get("duration_labels") or {}
+    if not want:
+        return {}
+    out: dict[str, np.ndarray] = {}
+    train = res["corpus"].split_runs("train")
+    for track, labels in want.items():
+        for lab in labels:
+            lens = segment_lengths(train, track, [lab])
+            empirical.setdefault(lab, lens)
+            hi = int(max(lens.max() if lens.size else 10, 10) * 2.5)
+            out[lab] = model_duration_pmf(res["models"][track][lab], hi)
+    return {variant: out}
+
+
+def _duration_text(durations: Mapping, empirical: Mapping) -> str:
+    lines = ["duration (frames): training segments vs model pmf, mean / sd / P(length <= 3)"]
+    for lab, lens in empirical.items():
+        lines.append(f"  {lab:18s} segments: mean {lens.mean():5.1f} sd {lens.std():4.1f} (n={lens.size})")
+        for v, c in durations.items():
+            p = c[lab]
+            n = np.arange(len(p))
+            m = float((n * p).sum() / max(p.sum(), 1e-300))
+            sd = float(np.sqrt(max((n * n * p).sum() / max(p.sum(), 1e-300) - m * m, 0.0)))
+            lines.append(f"  {'':18s} {v or 'model':28s}: mean {m:5.1f} sd {sd:4.1f} P(<=3) {p[:4].sum():.3f}")
     return "\n".join(lines)

@@ -18,7 +18,7 @@ it. Track ``global`` merges overlapping places of both sides (two open doors -> 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -62,6 +62,9 @@ class IndoorConfig:
     doors_north: list[float] = field(default_factory=lambda: [4.0, 9.0, 19.5, 24.0])
     doors_south: list[float] = field(default_factory=lambda: [6.5, 9.1, 18.0, 21.5, 23.9])
     t_north: list[float] = field(default_factory=lambda: [14.0, 16.0])
+    t_depth: float = 6.0          # how far the side corridor of the T-intersection reaches behind the wall
+    door_width_spread: float = 0.0   # per pass and door: width uniform in door_width +- this (0: fixed)
+    t_width_spread: float = 0.0      # per pass: T opening width uniform in its width +- this (0: fixed)
     shelves_north: list[float] = field(default_factory=lambda: [27.0])
     shelves_south: list[float] = field(default_factory=lambda: [12.0, 26.4])
     shelf_depth: float = 0.35
@@ -115,8 +118,9 @@ class World:
     openings: list[tuple[int, float, float, str, int]]
 
 
-def _box_world(cfg: IndoorConfig) -> tuple[list, list, list]:
-    """Static walls (without door leaves) and the door list [(sign, x0)]."""
+def _box_world(cfg: IndoorConfig, door_widths: np.ndarray | None = None) -> tuple[list, list, list]:
+    """Static walls (without door leaves) and the door list [(sign, x0)]; ``door_widths`` (one per
+    door, north then south) default to ``cfg.door_width``."""
     segs: list[tuple[float, float, float, float]] = []
     diffuse: list[bool] = []
 
@@ -124,20 +128,22 @@ def _box_world(cfg: IndoorConfig) -> tuple[list, list, list]:
         segs.append((x0, y0, x1, y1))
         diffuse.append(is_diffuse)
 
-    half, L, w, th = cfg.width / 2, cfg.length, cfg.door_width, 0.1
+    half, L, th = cfg.width / 2, cfg.length, 0.1
     doors = [(+1, x) for x in cfg.doors_north] + [(-1, x) for x in cfg.doors_south]
-    for sign, gaps_doors, t_span, shelves, hall in [
-        (+1, cfg.doors_north, cfg.t_north, cfg.shelves_north, cfg.hall_north),
-        (-1, cfg.doors_south, [], cfg.shelves_south, cfg.hall_south),
+    widths = np.full(len(doors), cfg.door_width) if door_widths is None else np.asarray(door_widths, float)
+    n_north = len(cfg.doors_north)
+    for sign, gaps_doors, dw, t_span, shelves, hall in [
+        (+1, cfg.doors_north, widths[:n_north], cfg.t_north, cfg.shelves_north, cfg.hall_north),
+        (-1, cfg.doors_south, widths[n_north:], [], cfg.shelves_south, cfg.hall_south),
     ]:
         yw = sign * half
-        gaps = sorted([(x, x + w) for x in gaps_doors] + ([tuple(t_span)] if t_span else []))
+        gaps = sorted([(x, x + w) for x, w in zip(gaps_doors, dw)] + ([tuple(t_span)] if t_span else []))
         pos = 0.0
         for g0, g1 in gaps:
             add(pos, yw, g0, yw)
             pos = g1
         add(pos, yw, L, yw)
-        for x in gaps_doors:  # jambs, room, wall back faces
+        for x, w in zip(gaps_doors, dw):  # jambs, room, wall back faces
             y1, yd = yw + sign * th, yw + sign * (th + cfg.room_depth)
             add(x, yw, x, y1, True)
             add(x + w, yw, x + w, y1, True)
@@ -149,7 +155,7 @@ def _box_world(cfg: IndoorConfig) -> tuple[list, list, list]:
             add(r1, yd, r1, y1)
         if t_span:
             t0, t1 = t_span
-            yd = yw + sign * 6.0
+            yd = yw + sign * cfg.t_depth
             add(t0, yw, t0, yd)
             add(t1, yw, t1, yd)
             add(t0, yd, t1, yd)
@@ -180,12 +186,14 @@ def draw_door_angles(cfg: IndoorConfig, rng: np.random.Generator) -> np.ndarray:
     raise ValueError(f"min_open_doors={cfg.min_open_doors}: cannot be met with p_open={cfg.p_open}")
 
 
-def build_world(cfg: IndoorConfig, door_angles_deg: np.ndarray) -> World:
-    """Walls for one pass (door leaves at the given angles) and the labelled openings."""
-    segs, diffuse, doors = _box_world(cfg)
-    half, w, th = cfg.width / 2, cfg.door_width, 0.1
+def build_world(cfg: IndoorConfig, door_angles_deg: np.ndarray, door_widths: np.ndarray | None = None) -> World:
+    """Walls for one pass (door leaves at the given angles, doors ``door_widths`` wide, default
+    ``cfg.door_width``) and the labelled openings."""
+    segs, diffuse, doors = _box_world(cfg, door_widths)
+    half, th = cfg.width / 2, 0.1
+    widths = np.full(len(doors), cfg.door_width) if door_widths is None else np.asarray(door_widths, float)
     openings: list[tuple[int, float, float, str, int]] = []
-    for k, ((sign, x), ang) in enumerate(zip(doors, door_angles_deg)):
+    for k, ((sign, x), ang, w) in enumerate(zip(doors, door_angles_deg, widths)):
         hinge = np.array([x, sign * (half + th)])
         a = math.radians(ang)
         tip = hinge + w * np.array([math.cos(a), sign * math.sin(a)])
@@ -432,7 +440,14 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
     """One pass; its random stream is derived from (seed, index) only."""
     rng = np.random.default_rng([seed, index])
     angles = draw_door_angles(cfg, rng)
-    world = build_world(cfg, angles)
+    widths = None
+    if cfg.door_width_spread > 0:   # drawn only then: the default corpora keep their random streams
+        n_doors = len(cfg.doors_north) + len(cfg.doors_south)
+        widths = cfg.door_width + rng.uniform(-cfg.door_width_spread, cfg.door_width_spread, n_doors)
+    if cfg.t_width_spread > 0 and cfg.t_north:
+        t0, t1 = cfg.t_north
+        cfg = replace(cfg, t_north=[t0, t1 + float(rng.uniform(-cfg.t_width_spread, cfg.t_width_spread))])
+    world = build_world(cfg, angles, widths)
     step = cfg.speed * cfg.frame_period
     n_guess = int(math.floor((cfg.length + 2 * cfg.start_offset) / step)) + 1
     people = _people(cfg, rng, n_guess)
@@ -444,6 +459,8 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
                aux={"x": x, "y": y, "heading": h, "distance": travelled},
                aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"},
                meta={"direction": "forward" if direction > 0 else "reverse",
+                     **({"door_widths": [round(float(w), 4) for w in widths]} if widths is not None else {}),
+                     **({"t_width": round(cfg.t_north[1] - cfg.t_north[0], 4)} if cfg.t_width_spread > 0 else {}),
                      "door_angles_deg": [round(float(a), 3) for a in angles], "n_people": int(people.shape[1])})
 
 

@@ -1,0 +1,201 @@
+"""Paired / opposite-side places, the validation split, the operating point chosen on validation
+data, seed statistics, generated docs sections, duration pmfs, and a tiny multi-seed run."""
+import csv
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
+from hmm2torch.recognition import places as P
+from hmm2torch.recognition import protocol as R
+from hmm2torch.recognition.scoring import Event, ScoreTable
+
+
+def _run(left, right, T=60, run_id="r"):
+    def track(items):
+        segs, pos = [], 0
+        for a, b, lab in items:
+            if a > pos:
+                segs.append(Segment(pos, a, "corridor"))
+            segs.append(Segment(a, b, lab))
+            pos = b
+        if pos < T:
+            segs.append(Segment(pos, T, "corridor"))
+        return segs
+    return Run(run_id, np.zeros((T, 1)), np.arange(T) * 0.1, [SensorSpec("s", "")],
+               tracks={"left": track(left), "right": track(right)})
+
+
+def _corpus(runs):
+    return Corpus("c", [SensorSpec("s", "")], {"left": ["corridor", "open_door_left", "t_left"],
+                                                "right": ["corridor", "open_door_right", "t_right"]},
+                  runs, splits={"train": [r.run_id for r in runs]})
+
+
+def test_pair_places_relabels_overlapping_doors_on_both_sides():
+    run = _run([(10, 20, "open_door_left"), (40, 50, "open_door_left")], [(15, 25, "open_door_right")])
+    c = P.pair_places(_corpus([run]), ["left", "right"], ["open_door_left", "open_door_right"], "door_door")
+    r = c.runs[0]
+    assert [(s.start, s.end, s.label) for s in r.tracks["left"] if s.label != "corridor"] == \
+        [(10, 20, "door_door"), (40, 50, "open_door_left")]
+    assert [(s.start, s.end, s.label) for s in r.tracks["right"] if s.label != "corridor"] == [(15, 25, "door_door")]
+    assert "door_door" in c.label_sets["left"] and "door_door" in c.label_sets["right"]
+    with pytest.raises(ValueError, match="track"):
+        P.pair_places(_corpus([run]), ["left", "nope"], ["open_door_left", "open_door_right"], "door_door")
+
+
+def test_opposite_places_background_of_its_own_and_short_pieces():
+    # a left door over plain right wall -> right 'opposite_door'; a 3-frame overlap edge stays corridor
+    run = _run([(10, 22, "open_door_left"), (40, 52, "open_door_left")], [(49, 58, "open_door_right")])
+    c = P.opposite_places(_corpus([run]), ["left", "right"], "corridor",
+                          {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}},
+                          min_length=5)
+    right = c.runs[0].frame_labels("right")
+    assert (right[10:22] == "opposite_door").all() and right[9] == "corridor" and right[22] == "corridor"
+    assert (right[40:49] == "opposite_door").all()          # 9 frames before the right door starts
+    left = c.runs[0].frame_labels("left")
+    assert (left[52:58] == "opposite_door").all()           # the right door's 6 frames past the left one
+    assert "opposite_door" in c.label_sets["right"]
+    # every frame keeps exactly one label and the places themselves are untouched
+    assert (c.runs[0].frame_labels("left")[10:22] == "open_door_left").all()
+    short = _run([(10, 13, "open_door_left")], [])
+    c2 = P.opposite_places(_corpus([short]), ["left", "right"], "corridor",
+                           {"right": {"open_door_left": "opposite_door"}}, min_length=5)
+    assert (c2.runs[0].frame_labels("right") == "corridor").all()
+
+
+def test_channel_events_rules():
+    E = Event
+    # reference: overlapping single doors pair on the left, the right one is ignored
+    lref, rref = [E("open_door_left", 10, 20)], [E("open_door_right", 12, 22), E("open_door_right", 40, 50)]
+    # hypotheses: the left network says door_door, the right one a door there and a lone door_door later
+    lhyp, rhyp = [E("door_door", 11, 20)], [E("open_door_right", 12, 21), E("door_door", 40, 50)]
+    (_, lr, lh), (_, rr, rh) = P.channel_events(lref, rref, lhyp, rhyp)
+    assert lr == [E("door_door", 10, 20)] and lh == [E("door_door", 11, 20)]
+    assert rr == [E(P.PAIR_IGNORE, 12, 22), E("open_door_right", 40, 50)]
+    assert rh == [E("open_door_right", 40, 50)]              # paired right hyp dropped; lone pair -> right door
+    # a single left door overlapping a right door_door hypothesis is the pair
+    (_, _, lh2), _ = P.channel_events([], [], [E("open_door_left", 5, 9)], [E("door_door", 6, 10)])
+    assert lh2 == [E("door_door", 5, 9)]
+
+
+def test_validation_split_takes_every_kth_run():
+    runs = [_run([], [], run_id=f"train_{i:03d}") for i in range(10)]
+    c = P.validation_split(_corpus(runs), 2)
+    assert c.splits["validation"] == ["train_004", "train_009"]
+    assert len(c.splits["train"]) == 8 and not set(c.splits["train"]) & set(c.splits["validation"])
+    assert P.validation_split(_corpus(runs), 0).splits == {"train": [r.run_id for r in runs]}
+    with pytest.raises(ValueError, match="n_runs"):
+        P.validation_split(_corpus(runs), 10)
+
+
+def _table(rec, ins, seen=10):
+    t = ScoreTable(["a"])
+    t.confusion["a"]["a"] = rec
+    t.deleted["a"] = seen - rec
+    t.inserted["a"] = ins
+    return t
+
+
+def test_choose_operating_point_maximises_accuracy_on_validation():
+    # accuracy (recognised - inserted): pen -10 / scale 1 -> 80 - 10 = 70 is the best
+    results = {(0.0, 1.0): (9, 4), (-10.0, 1.0): (8, 1), (-20.0, 1.0): (6, 0), (0.0, 2.0): (9, 3),
+               (-10.0, 2.0): (7, 1), (-20.0, 2.0): (6, 1)}
+    calls = []
+
+    def evaluate(pen, sc):
+        calls.append((pen, sc))
+        return _table(*results[(pen, sc)])
+    point, rows = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2]})
+    assert point == {"entry_penalty": -10.0, "grammar_scale": 1.0}
+    assert sorted(calls) == sorted(results) and sum(r["chosen"] for r in rows) == 1
+    assert "<- chosen" in R.format_validation(rows)
+    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
+                                                   "criterion": "recognized"})
+    assert point["entry_penalty"] == 0.0 and point["grammar_scale"] == 2.0   # tie 90 %: fewer insertions
+    with pytest.raises(ValueError, match="criterion"):
+        R.choose_operating_point(evaluate, {"criterion": "nope"})
+
+
+def test_mean_std_and_t_interval():
+    m, s = R.mean_std([1.0, 2.0, 3.0, float("nan")])
+    assert (m, s) == (2.0, 1.0)
+    m, lo, hi = R.t_interval([1.0, 2.0, 3.0, 4.0, 5.0])
+    half = 2.7764451 * np.std([1, 2, 3, 4, 5], ddof=1) / math.sqrt(5)
+    assert m == 3.0 and lo == pytest.approx(3 - half, rel=1e-6) and hi == pytest.approx(3 + half, rel=1e-6)
+    assert math.isnan(R.t_interval([2.0])[1])
+
+
+def test_write_docs_section_replaces_only_its_block(tmp_path):
+    p = tmp_path / "doc.md"
+    p.write_text("# Title\n\ntext\n")
+    R.write_docs_section(p, "a", "first")
+    R.write_docs_section(p, "b", "other")
+    R.write_docs_section(p, "a", "second\nline")
+    t = p.read_text()
+    assert t.startswith("# Title\n\ntext\n") and "first" not in t and t.count("<!-- generated:a -->") == 1
+    assert t.index("second\nline") < t.index("other")
+    with pytest.raises(ValueError, match="key"):
+        R.write_docs_section(p, "bad key", "x")
+
+
+def test_model_duration_pmf_is_the_convolution_of_state_durations():
+    from hmm2torch.training.build import build_emission, build_model
+    m = build_model(build_emission(3, 2, 1, "diag", seed=0), 3, topology="left_right", end="exit")
+    pmf = R.model_duration_pmf(m, 400)
+    assert pmf[:3].sum() == pytest.approx(0.0, abs=1e-12)      # three states: at least three frames
+    assert pmf.sum() == pytest.approx(1.0, abs=1e-6)
+    means = []
+    for j in range(3):
+        d = m.duration_pmf(j, 400, prev_state="start" if j == 0 else j - 1).double().numpy()
+        means.append((np.arange(401) * d).sum())
+    assert (np.arange(401) * pmf).sum() == pytest.approx(sum(means), rel=1e-6)
+
+
+def test_rolling_min_matches_a_loop():
+    from hmm2torch.features import FeaturePipeline, RollingMin
+    x = torch.randn(2, 9, 3)
+    y = RollingMin(3)(x)
+    for t in range(9):
+        ref = x[:, max(0, t - 2):t + 1].min(dim=1).values
+        assert torch.equal(y[:, t], ref)
+    pipe = FeaturePipeline([{"type": "RollingMin", "window": 2}])
+    assert pipe.config()["steps"] == [{"type": "RollingMin", "window": 2}]
+    with pytest.raises(ValueError, match="window"):
+        RollingMin(0)
+
+
+def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+    from hmm2torch.recognition.experiment import run
+    conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("recognize", overrides=[
+            "experiment=rover_8_seeds", "corpus.n_train=24", "corpus.n_test=4", "validation.n_runs=4",
+            "em.n_iter=2", "em.embedded_iter=0", "hmm.n_states=3", "seeds=[0,1]",
+            "recognition.operating_point.entry_penalty=[0.0,-20.0]", "recognition.operating_point.grammar_scale=[1.0]",
+            "+compare={em.normalization:[second_order,first_order]}",
+            "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
+            f"docs.path={tmp_path / 'doc.md'}"])
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path / "out")
+    OmegaConf.resolve(cfg)
+    res = run(cfg)
+    out = capsys.readouterr().out
+    assert "mean +- std over 2 seeds" in out and "paper" in out and "confusion counts per seed" in out
+    with open(tmp_path / "out" / "seeds.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["seed"], r["variant"]) for r in rows] == [
+        ("0", "em.normalization=second_order"), ("0", "em.normalization=first_order"),
+        ("1", "em.normalization=second_order"), ("1", "em.normalization=first_order")]
+    for r in rows:   # the per-seed test results are the runs' own summaries
+        assert float(r["recognized"]) + float(r["substituted"]) + float(r["deleted"]) == pytest.approx(100.0)
+    assert (tmp_path / "out" / "duration_pmf.png").exists()
+    doc = (tmp_path / "doc.md").read_text()
+    assert "<!-- generated:rover_8_seeds -->" in doc and "mean +- std" in doc
+    assert (tmp_path / "img" / "rover_8_seeds_duration.png").exists()
+    assert len(res["rows"]) == 4
