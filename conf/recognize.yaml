@@ -14,9 +14,12 @@ seed: 0
 seeds: null                # a list: run once per simulator seed (corpus.seed = seed), mean +- std tables
 compare: null              # with seeds: {key: [values]} variants run on every seed's corpus
 validation:
-  n_runs: 10               # training runs held out to choose the operating point (0: none)
+  fraction: 0.2            # share of the training runs held out to choose the operating point (0: none)
+  n_runs: null             # or a number of runs (overrides fraction)
+  only: false              # true: stop after the validation grid (model-selection multiruns; no test decode)
 docs:
   section: null            # write the printed tables into this generated section of docs.path
+  select_section: null     # validation-only jobs: add their row to this generated table
   path: docs/recognition.md
 min_segment_length: 1      # train each model on its segments of at least this many frames
 cache_dir: null            # e.g. outputs/recognize/cache: reuse the corpus and the trained models when

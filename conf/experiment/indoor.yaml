@@ -4,7 +4,7 @@
 #   python scripts/recognize.py experiment=indoor
 defaults:
   - override /corpus: indoor
-  - override /features: indoor_all
+  - override /features: indoor_min3
   - override /recognition: indoor
 name: indoor
 hmm:

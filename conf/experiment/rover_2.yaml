@@ -10,3 +10,5 @@ hmm:
   n_states: 5
 recognition:
   paper: rover_2
+  operating_point:
+    max_inserted: 15.0

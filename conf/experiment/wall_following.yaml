@@ -21,7 +21,7 @@ hmm:
   n_states: 3
   skip: false
 validation:
-  n_runs: 0               # one run, cut in time: no validation runs (operating point as configured)
+  fraction: 0.0              # one run, cut in time: no validation runs (operating point as configured)
 min_segment_length: 3      # a 3-state left-right model needs >= 3 frames (36 % of the commands last 1-2 frames)
 em:
   n_iter: 8

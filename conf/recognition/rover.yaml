@@ -9,9 +9,10 @@ entry_penalty: 0.0
 grammar_scale: 1.0
 penalty_sweep: []
 operating_point:
-  entry_penalty: [0.0, -10.0, -20.0, -40.0, -60.0, -80.0]
+  entry_penalty: [0.0, -20.0, -40.0, -60.0, -80.0, -100.0, -130.0]
   grammar_scale: [1.0, 3.0]
-  criterion: accuracy
+  criterion: recognized    # the most recognitions among the points inserting at most max_inserted %
+  max_inserted: 22.0       # the insertion budget of the 8-sensor target (rover_6: 30, rover_2: 15)
 indoor_channels: false
 scored_labels: [big_rock_left, small_rock_left, small_rock_right, big_hill, small_hill]
 tolerance: 10              # frames

@@ -25,8 +25,8 @@ from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
 from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
-from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, format_validation, run_seeds,
-                       write_docs_section)
+from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, format_validation, job_key,
+                       run_seeds, upsert_docs_row, write_docs_section)
 from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
@@ -225,12 +225,16 @@ def run(cfg) -> ExperimentResult:
     t0 = time.perf_counter()
     pairing = _plain(_get(rec, "pair_places"))
     if pairing:
-        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"])
+        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
+                             float(pairing.get("min_overlap", 0.0)))
     opposite = _plain(_get(rec, "opposite_places"))
     if opposite:
         corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
                                  int(opposite.get("min_length", 5)))
-    n_val = int(_get(_get(cfg, "validation", {}), "n_runs", 0))
+    vcfg = _get(cfg, "validation", {}) or {}
+    n_val = _get(vcfg, "n_runs")
+    n_val = int(n_val) if n_val is not None else int(round(float(_get(vcfg, "fraction", 0.0)) *
+                                                            len(corpus.splits.get("train", []))))
     corpus = validation_split(corpus, n_val)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
     val_runs = corpus.split_runs("validation") if n_val else []
@@ -316,6 +320,8 @@ def run(cfg) -> ExperimentResult:
         timings["validation_s"] = time.perf_counter() - t0
         print(f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
               f"entry penalty {penalty:g}, grammar scale {scale:g}")
+    if bool(_get(_get(cfg, "validation", {}), "only", False)):
+        return _validation_only(cfg, name, out_dir, validation_rows, penalty, scale, hmm, em, timings, t_start)
     t0 = time.perf_counter()
     hyps, networks = decode_at(test_runs, penalty, scale, device)
     timings["decode_s"] = time.perf_counter() - t0
@@ -390,6 +396,33 @@ def run(cfg) -> ExperimentResult:
                             models=all_models, hyps=hyps, corpus=corpus)
 
 
+def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings, t_start) -> ExperimentResult:
+    """A selection job: the validation grid only (no test decoding), its best row in
+    ``summary.json`` and, with ``docs.select_section``, as a row of that generated docs table."""
+    if not rows:
+        raise ValueError("validation.only: needs validation runs (validation.n_runs > 0) and recognition.operating_point")
+    best = next(r for r in rows if r["chosen"])
+    timings["total_s"] = time.perf_counter() - t_start
+    summary = {"name": name, "validation_best": best, "validation_rows": rows, "hmm": hmm, "em": em,
+               "timings": timings}
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=str)
+    print(f"{name}: validation best {best['score']:.1f} (recognised {best['recognized']:.1f}, inserted "
+          f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}")
+    section = _get(_get(cfg, "docs", {}) or {}, "select_section")
+    if section:
+        p = upsert_docs_row(docs_path(cfg), str(section),
+                            ["job overrides", "val. recognised %", "val. substituted %", "val. deleted %",
+                             "val. inserted %", "val. accuracy (rec - ins)", "best penalty / scale"],
+                            job_key() or name,
+                            [f"{best['recognized']:.1f}", f"{best['substituted']:.1f}", f"{best['deleted']:.1f}",
+                             f"{best['inserted']:.1f}", f"{best['score']:.1f}", f"{penalty:g} / {scale:g}"],
+                            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
+                                     f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded)")
+        print(f"docs row written to {p}")
+    return ExperimentResult(summary=summary, validation_rows=rows)
+
+
 def frame_accuracy(refs: list, hyps: list) -> float:
     """Share of frames whose decoded label equals the reference label (refs: per-run segment
     lists; hyps: per-run recognised segments with .label/.start/.end)."""
@@ -440,7 +473,9 @@ def _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
         refs = {t: events_from_segments(feats_by_track[t][1][r.run_id][1].tracks[t], background) for t in tracks}
         hs = {t: events_from_segments(hyps[t][k], background) for t in tracks}
         if bool(_get(rec, "indoor_channels", False)):
-            chans = indoor_channels(refs["left"], refs["right"], hs["left"], hs["right"])
+            pairing = _plain(_get(rec, "pair_places")) or {}
+            chans = channel_events(refs["left"], refs["right"], hs["left"], hs["right"],
+                                   min_overlap=float(pairing.get("min_overlap", 0.0)))
         else:
             chans = [(t, refs[t], hs[t]) for t in tracks]
         for ch, rf, hp in chans:

@@ -6,15 +6,21 @@ examples are doors facing a left door (the left sonars jump too), so it learns t
 opening belongs to a right door; decoding a pass with a left door and a plain right wall, the
 right network then prefers its door model over its corridor model, inserts a right door and the
 pairing rule turns the left door into a ``door_door``. :func:`pair_places` relabels, on both
-side tracks, every ``a`` segment that overlaps a ``b`` segment of the other track (and vice
+side tracks, every ``a`` segment that faces a ``b`` segment of the other track (and vice
 versa) as the paired label, so each side gets a ``door_door`` model of its own and its single
 door model only ever sees a plain opposite wall. The rule is the scoring rule of the paired
-place (a left and a right open door that overlap), so the reference tables are unchanged.
+place, so relabelling the reference changes no score. "Facing" (:func:`facing`): the two
+overlap by at least ``min_overlap`` of the shorter one. The paper's place is "two open doors
+across from each other"; in the default corridor the doors at 18.0 m (south) and 19.5 m (north)
+overlap by 1-3 of their ~17 frames as the robot passes one after the other (27 of the 86
+overlapping pairs of seed 0 overlap by less than 30 %, the other 59 by more than 80 %), and
+``min_overlap: 0.5`` keeps those as two single doors.
 
 :func:`channel_events` combines the two decoded sides into the paper's places: the left channel
-scores paired places; a left single door overlapping a right door (single or paired) becomes
-the pair too; right events that pair with a left door are left to the left channel; a right
-``door_door`` with no left door is a right door.
+scores paired places. A left door event (single or paired) facing a right door event (single or
+paired) is the pair; right events facing a left door are left to the left channel; a paired
+label that faces no door on the other side is a single door of its own side (both networks
+call staggered doors, passed one after the other, a pair for their short overlap).
 """
 from __future__ import annotations
 
@@ -23,30 +29,38 @@ from typing import Sequence
 
 from ..corpora.core import Corpus, Run, Segment
 
-__all__ = ["pair_places", "pair_run", "opposite_places", "opposite_run", "channel_events", "validation_split",
+__all__ = ["facing", "pair_places", "pair_run", "opposite_places", "opposite_run", "channel_events", "validation_split",
            "PAIR_IGNORE"]
 
 PAIR_IGNORE = "__door_pair__"
 
 
-def _overlaps(s: Segment, others: Sequence[Segment], label: str) -> bool:
-    return any(o.label == label and min(s.end, o.end) > max(s.start, o.start) for o in others)
+def facing(a, b, min_overlap: float) -> bool:
+    """Two intervals (``start``/``end``) face each other: they overlap, by at least
+    ``min_overlap`` of the shorter one."""
+    ov = min(a.end, b.end) - max(a.start, b.start)
+    return ov > 0 and ov >= min_overlap * min(a.end - a.start, b.end - b.start)
 
 
-def pair_run(run: Run, tracks: tuple[str, str], labels: tuple[str, str], paired: str) -> Run:
-    """One run with overlapping ``labels[0]`` (track ``tracks[0]``) / ``labels[1]`` (``tracks[1]``)
-    segments relabelled ``paired`` on both tracks (segment bounds kept)."""
+def _overlaps(s: Segment, others: Sequence[Segment], label: str, min_overlap: float) -> bool:
+    return any(o.label == label and facing(s, o, min_overlap) for o in others)
+
+
+def pair_run(run: Run, tracks: tuple[str, str], labels: tuple[str, str], paired: str, min_overlap: float = 0.0) -> Run:
+    """One run with facing ``labels[0]`` (track ``tracks[0]``) / ``labels[1]`` (``tracks[1]``)
+    segments (:func:`facing`) relabelled ``paired`` on both tracks (segment bounds kept)."""
     (ta, tb), (la, lb) = tracks, labels
     for t in (ta, tb):
         if t not in run.tracks:
             raise ValueError(f"pair_places: run {run.run_id!r} has no track {t!r} (tracks {sorted(run.tracks)})")
     sa, sb = run.tracks[ta], run.tracks[tb]
-    new_a = [Segment(s.start, s.end, paired) if s.label == la and _overlaps(s, sb, lb) else s for s in sa]
-    new_b = [Segment(s.start, s.end, paired) if s.label == lb and _overlaps(s, sa, la) else s for s in sb]
+    new_a = [Segment(s.start, s.end, paired) if s.label == la and _overlaps(s, sb, lb, min_overlap) else s for s in sa]
+    new_b = [Segment(s.start, s.end, paired) if s.label == lb and _overlaps(s, sa, la, min_overlap) else s for s in sb]
     return replace(run, tracks={**run.tracks, ta: new_a, tb: new_b})
 
 
-def pair_places(corpus: Corpus, tracks: Sequence[str], labels: Sequence[str], paired: str) -> Corpus:
+def pair_places(corpus: Corpus, tracks: Sequence[str], labels: Sequence[str], paired: str,
+                min_overlap: float = 0.0) -> Corpus:
     """The corpus with paired places relabelled on both tracks (see the module docstring); the
     paired label is added to both tracks' label sets."""
     if len(tracks) != 2 or len(labels) != 2:
@@ -59,7 +73,9 @@ def pair_places(corpus: Corpus, tracks: Sequence[str], labels: Sequence[str], pa
             raise ValueError(f"pair_places: label {lab!r} not in track {t!r} labels {ls[t]}")
         if paired not in ls[t]:
             ls[t].append(paired)
-    runs = [pair_run(r, tuple(tracks), tuple(labels), paired) for r in corpus.runs]
+    if not 0.0 <= min_overlap <= 1.0:
+        raise ValueError(f"pair_places: min_overlap must be in [0, 1], got {min_overlap}")
+    runs = [pair_run(r, tuple(tracks), tuple(labels), paired, min_overlap) for r in corpus.runs]
     return replace(corpus, runs=runs, label_sets=ls)
 
 
@@ -124,7 +140,7 @@ def opposite_places(corpus: Corpus, tracks: Sequence[str], background: str, mapp
 
 
 def channel_events(left_ref, right_ref, left_hyp, right_hyp, single=("open_door_left", "open_door_right"),
-                   paired: str = "door_door"):
+                   paired: str = "door_door", min_overlap: float = 0.0):
     """The paper's indoor places from the per-side events (see the module docstring). Works for
     tracks with or without the paired label (on the reference, overlapping single doors pair as
     well). Returns [(channel, ref events, hyp events)]."""
@@ -134,13 +150,15 @@ def channel_events(left_ref, right_ref, left_hyp, right_hyp, single=("open_door_
     right_doors = {sr, paired}
 
     def ov(a, b):
-        return min(a.end, b.end) > max(a.start, b.start)
+        return facing(a, b, min_overlap)
 
     def combine(left, right, drop_right: bool):
         lo, ro = [], []
         for a in left:
-            if a.label in left_doors and (a.label == paired or any(b.label in right_doors and ov(a, b) for b in right)):
+            if a.label in left_doors and any(b.label in right_doors and ov(a, b) for b in right):
                 lo.append(Event(paired, a.start, a.end))
+            elif a.label == paired:
+                lo.append(Event(sl, a.start, a.end))
             else:
                 lo.append(a)
         for b in right:

@@ -4,7 +4,8 @@ intervals, and the generated sections of ``docs/recognition.md``.
 
 ``choose_operating_point(evaluate, grid)`` decodes the validation runs at every grid point
 (entry penalty x grammar scale; training does not depend on them) and keeps the best by the
-criterion: ``accuracy`` = recognised - inserted (% of seen, HTK's accuracy), ties broken by fewer
+criterion: ``accuracy`` = recognised - inserted (% of seen, HTK's accuracy) or ``recognized``,
+among the points inserting at most ``max_inserted`` % when that is set; ties broken by fewer
 insertions, then by the smaller penalty magnitude. ``run_seeds(cfg, run)`` runs the experiment
 once per seed (``corpus.seed`` = ``seed`` = each value; optionally once per ``compare`` variant,
 e.g. both normalisations on the same corpus), prints and saves the tables.
@@ -59,8 +60,9 @@ def _criterion(rates: Mapping[str, float], name: str) -> float:
 def choose_operating_point(evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]
                            ) -> tuple[dict[str, float], list[dict]]:
     """evaluate(entry_penalty, grammar_scale) -> ScoreTable on the validation runs; grid:
-    ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``. Returns (chosen point,
-    one row per grid point with the rates, the counts and ``score``)."""
+    ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``, optional ``max_inserted``
+    (% of seen: only points inserting at most that many compete, all of them if none does).
+    Returns (chosen point, one row per grid point with the rates, the counts and ``score``)."""
     pens = [float(p) for p in grid.get("entry_penalty", [0.0])]
     scales = [float(s) for s in grid.get("grammar_scale", [1.0])]
     crit = str(grid.get("criterion", "accuracy"))
@@ -75,7 +77,9 @@ def choose_operating_point(evaluate: Callable[[float, float], Any], grid: Mappin
             r = t.rates()
             rows.append({"entry_penalty": pen, "grammar_scale": sc, **r, **{f"n_{k}": v for k, v in t.totals.items()},
                          "score": _criterion(r, crit)})
-    best = max(rows, key=lambda r: (round(r["score"], 9), -r["inserted"], -abs(r["entry_penalty"]),
+    cap = grid.get("max_inserted")
+    pool = [r for r in rows if cap is None or r["inserted"] <= float(cap)] or rows
+    best = max(pool, key=lambda r: (round(r["score"], 9), -r["inserted"], -abs(r["entry_penalty"]),
                                     -abs(r["grammar_scale"] - 1.0)))
     for r in rows:
         r["chosen"] = r is best
@@ -405,3 +409,33 @@ def _duration_text(durations: Mapping, empirical: Mapping) -> str:
             sd = float(np.sqrt(max((n * n * p).sum() / max(p.sum(), 1e-300) - m * m, 0.0)))
             lines.append(f"  {'':18s} {v or 'model':28s}: mean {m:5.1f} sd {sd:4.1f} P(<=3) {p[:4].sum():.3f}")
     return "\n".join(lines)
+
+
+def upsert_docs_row(path, key: str, header: Sequence[str], row_key: str, cells: Sequence[str],
+                    preamble: str = "") -> Path:
+    """Insert or replace the row ``row_key`` of the markdown table in generated section ``key``
+    (one job of a multirun adds its own row; rows sorted by key)."""
+    p = Path(path)
+    text = p.read_text() if p.exists() else ""
+    begin, end = f"<!-- generated:{key} -->", f"<!-- end generated:{key} -->"
+    rows: dict[str, str] = {}
+    if begin in text and end in text:
+        block = text[text.index(begin) + len(begin):text.index(end)]
+        for line in block.splitlines():
+            if line.startswith("| `"):
+                rows[line.split("`")[1]] = line
+    rows[row_key] = "| `" + row_key + "` | " + " | ".join(cells) + " |"
+    head = "| " + " | ".join(header) + " |\n|" + "---|" * len(header)
+    body = (preamble.rstrip() + "\n\n" if preamble else "") + head + "\n" + "\n".join(rows[k] for k in sorted(rows))
+    return write_docs_section(p, key, body)
+
+
+def job_key() -> str:
+    """The Hydra job's override string (``a=1,b=2``), or '' outside a Hydra job."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        if HydraConfig.initialized():
+            return ",".join(HydraConfig.get().overrides.task)
+    except Exception:  # noqa: BLE001 - no Hydra runtime
+        pass
+    return ""

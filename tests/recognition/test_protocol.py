@@ -43,6 +43,12 @@ def test_pair_places_relabels_overlapping_doors_on_both_sides():
         [(10, 20, "door_door"), (40, 50, "open_door_left")]
     assert [(s.start, s.end, s.label) for s in r.tracks["right"] if s.label != "corridor"] == [(15, 25, "door_door")]
     assert "door_door" in c.label_sets["left"] and "door_door" in c.label_sets["right"]
+    # staggered doors (2 of 10 frames overlap) are two single doors with min_overlap 0.5
+    stag = _run([(10, 20, "open_door_left")], [(18, 28, "open_door_right")])
+    c2 = P.pair_places(_corpus([stag]), ["left", "right"], ["open_door_left", "open_door_right"], "door_door", 0.5)
+    assert "door_door" not in set(c2.runs[0].frame_labels("left")) | set(c2.runs[0].frame_labels("right"))
+    c3 = P.pair_places(_corpus([stag]), ["left", "right"], ["open_door_left", "open_door_right"], "door_door", 0.0)
+    assert (c3.runs[0].frame_labels("left")[10:20] == "door_door").all()
     with pytest.raises(ValueError, match="track"):
         P.pair_places(_corpus([run]), ["left", "nope"], ["open_door_left", "open_door_right"], "door_door")
 
@@ -71,15 +77,19 @@ def test_channel_events_rules():
     E = Event
     # reference: overlapping single doors pair on the left, the right one is ignored
     lref, rref = [E("open_door_left", 10, 20)], [E("open_door_right", 12, 22), E("open_door_right", 40, 50)]
-    # hypotheses: the left network says door_door, the right one a door there and a lone door_door later
-    lhyp, rhyp = [E("door_door", 11, 20)], [E("open_door_right", 12, 21), E("door_door", 40, 50)]
+    # hypotheses: the left network says door_door, the right one a door there and a lone door_door later;
+    # a lone left door_door is a left door
+    lhyp, rhyp = [E("door_door", 11, 20), E("door_door", 60, 70)], [E("open_door_right", 12, 21), E("door_door", 40, 50)]
     (_, lr, lh), (_, rr, rh) = P.channel_events(lref, rref, lhyp, rhyp)
-    assert lr == [E("door_door", 10, 20)] and lh == [E("door_door", 11, 20)]
+    assert lr == [E("door_door", 10, 20)] and lh == [E("door_door", 11, 20), E("open_door_left", 60, 70)]
     assert rr == [E(P.PAIR_IGNORE, 12, 22), E("open_door_right", 40, 50)]
     assert rh == [E("open_door_right", 40, 50)]              # paired right hyp dropped; lone pair -> right door
     # a single left door overlapping a right door_door hypothesis is the pair
     (_, _, lh2), _ = P.channel_events([], [], [E("open_door_left", 5, 9)], [E("door_door", 6, 10)])
     assert lh2 == [E("door_door", 5, 9)]
+    (_, lr3, _), (_, rr3, _) = P.channel_events([E("open_door_left", 10, 20)], [E("open_door_right", 18, 28)], [], [],
+                                                 min_overlap=0.5)
+    assert lr3 == [E("open_door_left", 10, 20)] and rr3 == [E("open_door_right", 18, 28)]
 
 
 def test_validation_split_takes_every_kth_run():
@@ -116,6 +126,12 @@ def test_choose_operating_point_maximises_accuracy_on_validation():
     point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
                                                    "criterion": "recognized"})
     assert point["entry_penalty"] == 0.0 and point["grammar_scale"] == 2.0   # tie 90 %: fewer insertions
+    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
+                                                   "criterion": "recognized", "max_inserted": 30})
+    assert point == {"entry_penalty": 0.0, "grammar_scale": 2.0}                # 90 % at 30 % inserted
+    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
+                                                   "criterion": "recognized", "max_inserted": 10})
+    assert point == {"entry_penalty": -10.0, "grammar_scale": 1.0}              # 80 % within 10 %
     with pytest.raises(ValueError, match="criterion"):
         R.choose_operating_point(evaluate, {"criterion": "nope"})
 
