@@ -12,6 +12,8 @@ defaults:
 name: duration_spread
 cache_dir: outputs/recognize/cache     # the corpus of a seed is simulated once for both variants
 seeds: [0, 1, 2, 3, 4]
+em:
+  embedded_iter: 0          # segment-level Baum-Welch only, for both variants (twenty runs per study)
 compare:
   em.normalization: [second_order, first_order]
 study:

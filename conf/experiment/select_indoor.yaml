@@ -3,7 +3,8 @@
 # seed 0, chooses its decode-time point on the 10 validation runs and reports the best validation
 # accuracy (recognised - inserted) as a row of the generated table in docs/recognition.md; the
 # test set is not decoded. The best job's settings are those of conf/experiment/indoor.yaml.
-#   python scripts/recognize.py -m experiment=select_indoor
+#   python scripts/recognize.py -m experiment=select_indoor                      # states x mixtures (min-filtered sonars)
+#   python scripts/recognize.py -m experiment=select_indoor features=indoor_all  # the raw sonars, one job
 defaults:
   - indoor
   - _self_
@@ -16,6 +17,5 @@ docs:
 hydra:
   sweeper:
     params:
-      features: indoor_all,indoor_min3
       hmm.n_states: 5,7
       hmm.n_components: 1,2

@@ -1,8 +1,8 @@
 # @package _global_
 # Model selection for experiment 2 on validation data (seed 0, 40 training + 10 validation runs;
-# the test set is not decoded): states x mixture components per model for each feature set;
+# the test set is not decoded): states x mixture components per model on the 8-sensor features;
 # each job adds its validation row to the generated table in docs/recognition.md. The best
-# settings per feature set are those of conf/experiment/rover_{8,6,2}.yaml.
+# settings are those of conf/experiment/rover_{8,6,2}.yaml (one choice for all three feature sets).
 #   python scripts/recognize.py -m experiment=select_rover
 defaults:
   - rover_8
@@ -16,6 +16,5 @@ docs:
 hydra:
   sweeper:
     params:
-      features: rover_all,rover_currents,rover_attitude
       hmm.n_states: 5,8
       hmm.n_components: 1,2

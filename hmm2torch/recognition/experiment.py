@@ -413,12 +413,15 @@ def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings,
     if section:
         p = upsert_docs_row(docs_path(cfg), str(section),
                             ["job overrides", "val. recognised %", "val. substituted %", "val. deleted %",
-                             "val. inserted %", "val. accuracy (rec - ins)", "best penalty / scale"],
+                             "val. inserted %", "val. accuracy (rec - ins)", "chosen penalty / scale"],
                             job_key() or name,
                             [f"{best['recognized']:.1f}", f"{best['substituted']:.1f}", f"{best['deleted']:.1f}",
-                             f"{best['inserted']:.1f}", f"{best['score']:.1f}", f"{penalty:g} / {scale:g}"],
+                             f"{best['inserted']:.1f}", f"{best['recognized'] - best['inserted']:.1f}",
+                             f"{penalty:g} / {scale:g}"],
                             preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
-                                     f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded)")
+                                     f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded). Each row: "
+                                     f"the validation rates at the operating point its job chose by "
+                                     f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).")
         print(f"docs row written to {p}")
     return ExperimentResult(summary=summary, validation_rows=rows)
 
