@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import hydra
+import numpy as np
 from omegaconf import DictConfig
 
 from hmm2torch.recognition.experiment import run
@@ -18,7 +19,11 @@ from hmm2torch.recognition.experiment import run
 @hydra.main(version_base="1.3", config_path="../conf", config_name="recognize")
 def main(cfg: DictConfig) -> float:
     res = run(cfg)
-    return float(res["table"].rates()["recognized"])
+    if "table" in res:                                   # one run: its test recognition rate
+        return float(res["table"].rates()["recognized"])
+    if "validation_rows" in res:                         # a validation-only selection job
+        return float(res["summary"]["validation_best"]["score"])
+    return float(np.mean([r["recognized"] for r in res["rows"]]))   # seeds: the mean over the seeds
 
 
 if __name__ == "__main__":

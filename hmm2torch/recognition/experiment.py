@@ -317,6 +317,7 @@ def run(cfg) -> ExperimentResult:
             lambda pen, sc: _score_all(cfg, corpus, val_runs, feats_by_track, decode_at(val_runs, pen, sc)[0], tracks,
                                        background), op_cfg)
         penalty, scale = point["entry_penalty"], point["grammar_scale"]
+        _record_point(cfg, penalty, scale)     # the saved config (checkpoint, export) holds the chosen point
         timings["validation_s"] = time.perf_counter() - t0
         print(f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
               f"entry penalty {penalty:g}, grammar scale {scale:g}")
@@ -394,6 +395,21 @@ def run(cfg) -> ExperimentResult:
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
     return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
                             models=all_models, hyps=hyps, corpus=corpus)
+
+
+def _record_point(cfg, penalty: float, scale: float) -> None:
+    """Write the chosen operating point into ``cfg.recognition`` (in place)."""
+    try:
+        from omegaconf import OmegaConf, open_dict
+        if OmegaConf.is_config(cfg):
+            with open_dict(cfg):
+                cfg.recognition.entry_penalty = float(penalty)
+                cfg.recognition.grammar_scale = float(scale)
+            return
+    except ImportError:
+        pass
+    cfg.recognition["entry_penalty"] = float(penalty)
+    cfg.recognition["grammar_scale"] = float(scale)
 
 
 def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings, t_start) -> ExperimentResult:

@@ -198,8 +198,8 @@ def _command() -> str:
             hc = HydraConfig.get()
             over = " ".join(hc.overrides.task)
             return f"python scripts/recognize.py {over}".strip()
-    except Exception:  # noqa: BLE001 - no Hydra runtime: no command line to report
-        pass
+    except (ImportError, ValueError):   # no Hydra runtime: no command line to report
+        return ""
     return ""
 
 
@@ -324,7 +324,7 @@ def _study_text(cfg, summaries, variants) -> str:
     for vname, _ in variants:
         ss = [s for s in summaries if s["variant"] == vname]
         cells = []
-        for g, (tl, hl) in groups.items():
+        for tl, hl in groups.values():
             counts = [confusion_counts(s["summary"]["confusion"], tl, hl) for s in ss]
             m, lo, hi = t_interval(counts)
             cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] ({'/'.join(map(str, counts))})")
@@ -436,6 +436,6 @@ def job_key() -> str:
         from hydra.core.hydra_config import HydraConfig
         if HydraConfig.initialized():
             return ",".join(HydraConfig.get().overrides.task)
-    except Exception:  # noqa: BLE001 - no Hydra runtime
-        pass
+    except (ImportError, ValueError):   # no Hydra runtime
+        return ""
     return ""

@@ -31,7 +31,7 @@ def indoor(tmp_path_factory):
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=["experiment=indoor", "corpus.n_train=6", "corpus.n_test=2",
                                                "em.n_iter=2", "em.embedded_iter=1", "recognition.penalty_sweep=[]",
-                                               "recognition.entry_penalty=-2.0"])
+                                               "recognition.entry_penalty=-2.0", "validation.fraction=0.0"])
     with open_dict(cfg):
         cfg.output_dir = str(out)
     OmegaConf.resolve(cfg)
@@ -41,11 +41,11 @@ def indoor(tmp_path_factory):
 
 
 def test_tracks_and_errors(indoor):
-    ckpt, corpus, _ = indoor
+    ckpt, corpus, networks = indoor
     recs = load_tracks(ckpt, corpus=corpus)
     assert list(recs) == ["left", "right"]
     rec = recs["left"]
-    assert rec.label_names[0] == "corridor" and rec.network.n_states == 50
+    assert rec.label_names[0] == "corridor" and rec.network.n_states == networks["left"].n_states
     assert [s["name"] for s in rec.sensors] == corpus.sensor_names and rec.sensors[0]["unit"] == "inch"
     assert rec.frame_period == corpus.frame_period and rec.meta["entry_penalty"] == -2.0
     assert load_any_checkpoint(ckpt, track="right").track == "right"
