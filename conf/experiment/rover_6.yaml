@@ -1,13 +1,14 @@
 # @package _global_
-# Experiment 2 (rover situations), first derivatives of 6 sensors, 5-state models.
+# Experiment 2 (rover situations), first derivatives of 6 sensors, 8-state models with 2 Gaussians per state.
 #   python scripts/recognize.py experiment=rover_6
 defaults:
   - override /corpus: rover
   - override /features: rover_currents
   - override /recognition: rover
 name: rover_6
-hmm:
-  n_states: 5
+hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover
+  n_states: 8
+  n_components: 2
 recognition:
   paper: rover_6
   operating_point:
