@@ -148,15 +148,12 @@ class RollingMin(FeatureStep):
             raise ValueError(f"window: expected a positive integer, got {window!r}")
         self.window = window
 
-    @property
-    def context(self) -> int:
-        return self.window - 1
-
     def forward(self, x: Tensor) -> Tensor:
         y = x
-        for k in range(1, min(self.window, x.shape[-2])):
-            shifted = torch.cat([x[..., :1, :].expand(*x.shape[:-2], k, x.shape[-1]), x[..., :-k, :]], dim=-2)
-            y = torch.minimum(y, shifted)
+        n = x.shape[-2]
+        for k in range(1, min(self.window, n)):
+            first = x.narrow(-2, 0, 1).expand_as(x.narrow(-2, 0, k))
+            y = torch.minimum(y, torch.cat([first, x.narrow(-2, 0, n - k)], dim=-2))
         return y
 
     def config(self):

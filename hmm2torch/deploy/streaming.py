@@ -129,9 +129,11 @@ def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tens
 
 
 def context_frames(pipeline) -> int:
-    """Raw frames of history the pipeline needs for one output frame (one per Derivative)."""
+    """Raw frames of history the pipeline needs for one output frame (one per Derivative,
+    ``window - 1`` per RollingMin)."""
     steps = pipeline.config().get("steps", []) if hasattr(pipeline, "config") else []
-    return max(1, sum(1 for st in steps if st.get("type") == "Derivative"))
+    return max(1, sum(1 if st.get("type") == "Derivative" else int(st.get("window", 1)) - 1
+                      if st.get("type") == "RollingMin" else 0 for st in steps))
 
 
 # ----------------------------------------------------------------------------------------
