@@ -215,3 +215,19 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
     assert "<!-- generated:rover_8_seeds -->" in doc and "mean +- std" in doc
     assert (tmp_path / "img" / "rover_8_seeds_duration.png").exists()
     assert len(res["rows"]) == 4
+
+
+def test_duration_variant_settings_and_defaults_unchanged():
+    from hmm2torch.sim.indoor import simulate_corpus
+    base = simulate_corpus(1, 0, seed=5)
+    same = simulate_corpus(1, 0, seed=5, door_width_spread=0.0, t_width_spread=0.0, t_depth=6.0)
+    assert np.array_equal(base.runs[0].frames, same.runs[0].frames)          # the default stream is untouched
+    assert "door_widths" not in base.runs[0].meta
+    var = simulate_corpus(2, 0, seed=5, t_north=[14.0, 15.4], t_depth=3.6, door_width_spread=0.2, t_width_spread=0.3)
+    for r in var.runs:
+        w = np.array(r.meta["door_widths"])
+        assert ((w >= 0.7) & (w <= 1.1)).all() and len(set(w.round(4))) > 1
+        assert 1.1 <= r.meta["t_width"] <= 1.7
+    fwd = var.runs[0]                                   # forward pass: the T is on the left
+    t_len = [s.end - s.start for s in fwd.tracks["left"] if s.label == "t_left"]
+    assert len(t_len) == 1 and 19 <= t_len[0] <= 27     # 1.1-1.7 m opening + the sensors' spread
