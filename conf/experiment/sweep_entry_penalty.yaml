@@ -18,6 +18,8 @@ em:
   embedded_iter: 1
 recognition:
   penalty_sweep: []        # one penalty per job instead of the in-run sweep
+  operating_point: null    # each job decodes the test runs at its own fixed penalty (a test-set diagnostic:
+                           # the experiments choose their point on the validation runs instead)
 hydra:
   sweeper:
     params:
