@@ -21,6 +21,7 @@ docs:
   section: null            # write the printed tables into this generated section of docs.path
   select_section: null     # validation-only jobs: add their row to this generated table
   path: docs/recognition.md
+  force: false             # write even when not run as a command (tests composing a config write nothing)
 min_segment_length: 1      # train each model on its segments of at least this many frames
 cache_dir: null            # e.g. outputs/recognize/cache: reuse the corpus and the trained models when
                            # only decode-time settings (entry_penalty, grammar_scale, decode.*) change

@@ -25,8 +25,8 @@ from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
 from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
-from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, format_validation, job_key,
-                       run_seeds, upsert_docs_row, write_docs_section)
+from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
+                       job_key, run_seeds, upsert_docs_row, write_docs_section)
 from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
@@ -386,7 +386,7 @@ def run(cfg) -> ExperimentResult:
         "sensors": [dataclasses.asdict(s) for s in corpus.sensors],
         "frame_period": corpus.frame_period,
         "config": _plain(cfg), "summary": summary})
-    section = _get(_get(cfg, "docs", {}) or {}, "section")
+    section = docs_section(cfg)
     if section:
         body = f"`{_command()}`\n\n```\n{text}\n```" if _command() else f"```\n{text}\n```"
         print(f"docs section {section!r} written to {write_docs_section(docs_path(cfg), str(section), body)}")
@@ -426,7 +426,7 @@ def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings,
     print(f"{name}: validation best {best['score']:.1f} (recognised {best['recognized']:.1f}, inserted "
           f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}")
     section = _get(_get(cfg, "docs", {}) or {}, "select_section")
-    if section:
+    if section and (_command() or bool(_get(_get(cfg, "docs", {}) or {}, "force", False))):
         p = upsert_docs_row(docs_path(cfg), str(section),
                             ["job overrides", "val. recognised %", "val. substituted %", "val. deleted %",
                              "val. inserted %", "val. accuracy (rec - ins)", "chosen penalty / scale"],

@@ -224,6 +224,16 @@ def write_docs_section(path: str | os.PathLike, key: str, body: str) -> Path:
     return p
 
 
+def docs_section(cfg) -> str | None:
+    """The docs section a run writes: ``docs.section``, only when the run is a command (a Hydra
+    application: tests composing a config write nothing) or ``docs.force`` is set."""
+    d = _get(cfg, "docs", {}) or {}
+    section = _get(d, "section")
+    if section and (_command() or bool(_get(d, "force", False))):
+        return str(section)
+    return None
+
+
 def docs_path(cfg) -> Path:
     d = _get(cfg, "docs", {}) or {}
     path = _get(d, "path", "docs/recognition.md")
@@ -291,7 +301,7 @@ def run_seeds(cfg, run: Callable) -> dict:
     with open(os.path.join(out_dir, "seeds_summary.json"), "w") as f:
         json.dump({"name": name, "seeds": seeds, "variants": [v for v, _ in variants], "rows": rows,
                    "runs": summaries}, f, indent=1, default=str)
-    section = _get(_get(cfg, "docs", {}) or {}, "section")
+    section = docs_section(cfg)
     figure = None
     if durations:
         figure = plot_durations(durations, empirical, os.path.join(out_dir, "duration_pmf.png"),

@@ -196,7 +196,7 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
             "recognition.operating_point.entry_penalty=[0.0,-20.0]", "recognition.operating_point.grammar_scale=[1.0]",
             "+compare={em.normalization:[second_order,first_order]}",
             "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
-            f"docs.path={tmp_path / 'doc.md'}"])
+            f"docs.path={tmp_path / 'doc.md'}", "docs.force=true"])
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path / "out")
     OmegaConf.resolve(cfg)
