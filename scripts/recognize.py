@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import hydra
+import numpy as np
 from omegaconf import DictConfig
 
 from hmm2torch.recognition.experiment import run
@@ -21,9 +22,13 @@ def main(cfg: DictConfig) -> float:
     if cfg.get("hybrid"):   # network emissions: conf/experiment/*_hybrid.yaml
         from hmm2torch.recognition.hybrid import run_hybrid
         res = run_hybrid(cfg)
-    else:
-        res = run(cfg)
-    return float(res["table"].rates()["recognized"])
+        return float(res["table"].rates()["recognized"])
+    res = run(cfg)
+    if "table" in res:                                   # one run: its test recognition rate
+        return float(res["table"].rates()["recognized"])
+    if "validation_rows" in res:                         # a validation-only selection job
+        return float(res["summary"]["validation_best"]["score"])
+    return float(np.mean([r["recognized"] for r in res["rows"]]))   # seeds: the mean over the seeds
 
 
 if __name__ == "__main__":

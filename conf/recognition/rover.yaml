@@ -7,7 +7,12 @@ estimate_edges: true
 edge_smoothing: 0.5
 entry_penalty: 0.0
 grammar_scale: 1.0
-penalty_sweep: [0.0, -10.0, -20.0, -40.0]
+penalty_sweep: []
+operating_point:
+  entry_penalty: [20.0, 10.0, 5.0, 2.0, 0.0, -2.0, -5.0, -10.0, -20.0, -40.0, -80.0]   # > 0: an entry bonus (fewer deletions)
+  grammar_scale: [1.0, 3.0]
+  criterion: recognized    # the most recognitions among the points inserting at most max_inserted %
+  max_inserted: 22.0       # the insertion budget of the 8-sensor target (rover_6: 30, rover_2: 15)
 indoor_channels: false
 scored_labels: [big_rock_left, small_rock_left, small_rock_right, big_hill, small_hill]
 tolerance: 10              # frames

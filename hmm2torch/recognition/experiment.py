@@ -27,6 +27,9 @@ from .embedded import embedded_fit, label_sequence
 from .grammar import estimate_edges, parse_grammar
 from .network import compile_network
 from .paper import PAPER, format_paper
+from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
+from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
+                       job_key, run_seeds, upsert_docs_row, write_docs_section)
 from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
@@ -34,25 +37,6 @@ __all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "
            "split_in_time", "wall_following_corpus", "frame_accuracy"]
 
 log = logging.getLogger("hmm2torch.recognition")
-PAIR_IGNORE = "__door_pair__"
-
-
-def _get(cfg, key, default=None):
-    try:
-        v = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
-    except Exception:  # noqa: BLE001
-        return default
-    return default if v is None else v
-
-
-def _plain(cfg) -> Any:
-    try:
-        from omegaconf import OmegaConf
-        if OmegaConf.is_config(cfg):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:
-        pass
-    return cfg
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -206,24 +190,11 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
 
 
 def indoor_channels(left_ref, right_ref, left_hyp, right_hyp):
-    """The paper's indoor places from the two per-side tracks: an open door on the left that
-    overlaps an open door on the right is one ``door_door`` place, scored on the left channel
-    (the right channel ignores it). Returns [(channel, ref events, hyp events)]."""
-    def pair(left, right):
-        paired_l, paired_r = set(), set()
-        for i, a in enumerate(left):
-            for j, b in enumerate(right):
-                if a.label.startswith("open_door") and b.label.startswith("open_door") and \
-                        min(a.end, b.end) > max(a.start, b.start):
-                    paired_l.add(i)
-                    paired_r.add(j)
-        return paired_l, paired_r
-    pl, pr = pair(left_ref, right_ref)
-    hl, _ = pair(left_hyp, right_hyp)
-    lref = [Event("door_door", e.start, e.end) if i in pl else e for i, e in enumerate(left_ref)]
-    rref = [Event(PAIR_IGNORE, e.start, e.end) if j in pr else e for j, e in enumerate(right_ref)]
-    lhyp = [Event("door_door", e.start, e.end) if i in hl else e for i, e in enumerate(left_hyp)]
-    return [("left", lref, lhyp), ("right", rref, list(right_hyp))]
+    """The paper's indoor places from the two per-side tracks (``places.channel_events``): an
+    open door on the left that overlaps an open door on the right (or a ``door_door`` of either
+    side's network) is one ``door_door`` place, scored on the left channel (the right channel
+    ignores it). Returns [(channel, ref events, hyp events)]."""
+    return channel_events(left_ref, right_ref, left_hyp, right_hyp)
 
 
 class ExperimentResult(dict):
@@ -236,7 +207,10 @@ def _features(pipeline, run, dtype=torch.float64):
 
 
 def run(cfg) -> ExperimentResult:
-    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml)."""
+    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml). With a list
+    ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
+    if _plain(_get(cfg, "seeds")):
+        return run_seeds(cfg, run)
     t_start = time.perf_counter()
     out_dir = _get(cfg, "output_dir") or os.getcwd()
     os.makedirs(out_dir, exist_ok=True)
@@ -260,7 +234,21 @@ def run(cfg) -> ExperimentResult:
             _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus_state(corpus))
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    pairing = _plain(_get(rec, "pair_places"))
+    if pairing:
+        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
+                             float(pairing.get("min_overlap", 0.0)))
+    opposite = _plain(_get(rec, "opposite_places"))
+    if opposite:
+        corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
+                                 int(opposite.get("min_length", 5)))
+    vcfg = _get(cfg, "validation", {}) or {}
+    n_val = _get(vcfg, "n_runs")
+    n_val = int(n_val) if n_val is not None else int(round(float(_get(vcfg, "fraction", 0.0)) *
+                                                            len(corpus.splits.get("train", []))))
+    corpus = validation_split(corpus, n_val)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
+    val_runs = corpus.split_runs("validation") if n_val else []
     tracks = list(_plain(rec.tracks))
     track_features = _get(rec, "track_features") or {}
     pipelines, feats_by_track = {}, {}
@@ -269,7 +257,7 @@ def run(cfg) -> ExperimentResult:
         key = json.dumps(_plain(node), sort_keys=True, default=str)
         if key not in pipelines:
             pipe = build_pipeline(node, corpus)
-            pipelines[key] = (pipe, {r.run_id: _features(pipe, r) for r in train_runs + test_runs})
+            pipelines[key] = (pipe, {r.run_id: _features(pipe, r) for r in train_runs + val_runs + test_runs})
         feats_by_track[track] = pipelines[key]
     timings["features_s"] = time.perf_counter() - t0
     background = list(_plain(rec.background))
@@ -290,7 +278,7 @@ def run(cfg) -> ExperimentResult:
         model_key = _key({"corpus": corpus_key, "track": track, "features": _plain(track_features[track] if track in track_features else cfg.features),
             "hmm": hmm, "em": em, "grammar": text, "estimate_edges": bool(_get(rec, "estimate_edges", True)),
             "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)), "seed": int(_get(cfg, "seed", 0)),
-            "min_segment_length": min_len})
+            "min_segment_length": min_len, "pair_places": pairing, "opposite_places": opposite, "validation_runs": n_val})
         cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
         cached = _cache_load(cpath, _models_from_state) if cpath else None
         cache_hits[f"models/{track}"] = cached is not None
@@ -318,16 +306,38 @@ def run(cfg) -> ExperimentResult:
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
                 _cache_save(cpath, _models_state(models, g, fits[track], emb.get(track)))
-        net = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
-        if device != "cpu":
-            net.to(device)
-        networks[track] = net
+        networks[track] = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
         all_models[track] = models
+    batch_size = int(_get(cfg.decode, "batch_size", 16))
+
+    def decode_at(runs, pen, sc, dev="cpu"):
+        """Decode ``runs`` on every track at one operating point -> (track -> segments, networks)."""
+        hs, nets = {}, {}
+        for track in tracks:
+            net = compile_network(networks[track].grammar, all_models[track], entry_penalty=pen, grammar_scale=sc)
+            if dev != "cpu":
+                net.to(dev)
+            nets[track] = net
+            hs[track] = _decode(net, [feats_by_track[track][1][r.run_id][0] for r in runs], batch_size, beam, dev)
+        return hs, nets
+    # operating point: entry penalty and grammar scale chosen on the validation runs (decode only)
+    validation_rows, op_cfg = [], _plain(_get(rec, "operating_point"))
+    if val_runs and op_cfg:
         t0 = time.perf_counter()
-        hyps[track] = _decode(net, [feats[r.run_id][0] for r in test_runs], int(_get(cfg.decode, "batch_size", 16)),
-                              beam, device)
-        timings["decode_s"] += time.perf_counter() - t0
-        decode_frames += sum(feats[r.run_id][0].shape[0] for r in test_runs)
+        point, validation_rows = choose_operating_point(
+            lambda pen, sc: _score_all(cfg, corpus, val_runs, feats_by_track, decode_at(val_runs, pen, sc)[0], tracks,
+                                       background), op_cfg)
+        penalty, scale = point["entry_penalty"], point["grammar_scale"]
+        _record_point(cfg, penalty, scale)     # the saved config (checkpoint, export) holds the chosen point
+        timings["validation_s"] = time.perf_counter() - t0
+        print(f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
+              f"entry penalty {penalty:g}, grammar scale {scale:g}")
+    if bool(_get(_get(cfg, "validation", {}), "only", False)):
+        return _validation_only(cfg, name, out_dir, validation_rows, penalty, scale, hmm, em, timings, t_start)
+    t0 = time.perf_counter()
+    hyps, networks = decode_at(test_runs, penalty, scale, device)
+    timings["decode_s"] = time.perf_counter() - t0
+    decode_frames = sum(feats_by_track[t][1][r.run_id][0].shape[0] for t in tracks for r in test_runs)
     table = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
     frame_acc = {t: frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
                  for t in tracks}
@@ -342,6 +352,8 @@ def run(cfg) -> ExperimentResult:
     print(text)
     print("\nframe accuracy (test frames whose decoded label is the true one): "
           + ", ".join(f"{t} {100 * a:.1f} %" for t, a in frame_acc.items()))
+    if validation_rows:
+        print(format_validation(validation_rows, title=f"validation grid ({len(val_runs)} runs; % of seen)"))
     if any(cache_hits.values()):
         print(f"cache ({cache_dir}): " + ", ".join(f"{k} {'hit' if v else 'miss'}" for k, v in cache_hits.items()))
     # penalty sweep (decode + score only: training does not depend on the penalty)
@@ -368,6 +380,9 @@ def run(cfg) -> ExperimentResult:
                "fit_log_lik_per_frame": fits, "embedded_log_lik": emb, "penalty_sweep": sweep_rows,
                "frame_accuracy": frame_acc, "cache": {"dir": str(cache_dir) if cache_dir else None, **cache_hits},
                "hmm": hmm, "em": em, "entry_penalty": penalty, "grammar_scale": scale,
+               "validation": {"runs": [r.run_id for r in val_runs], "rows": validation_rows},
+               "recognition_percent": table.per_label_recognition(), "confusion": table.to_dict(),
+               "n_test_runs": len(test_runs),
                "grammars": {t: networks[t].grammar.text for t in tracks},
                "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
@@ -378,11 +393,60 @@ def run(cfg) -> ExperimentResult:
         ckpt, models=all_models, pipelines={t: feats_by_track[t][0].state_dict() for t in tracks},
         grammars={t: networks[t].grammar for t in tracks}, sensors=[dataclasses.asdict(s) for s in corpus.sensors],
         frame_period=corpus.frame_period, config=_plain(cfg), summary=summary)
+    section = docs_section(cfg)
+    if section:
+        body = f"`{_command()}`\n\n```\n{text}\n```" if _command() else f"```\n{text}\n```"
+        print(f"docs section {section!r} written to {write_docs_section(docs_path(cfg), str(section), body)}")
     print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
           f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
     return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
-                            models=all_models)
+                            models=all_models, hyps=hyps, corpus=corpus)
+
+
+def _record_point(cfg, penalty: float, scale: float) -> None:
+    """Write the chosen operating point into ``cfg.recognition`` (in place)."""
+    try:
+        from omegaconf import OmegaConf, open_dict
+        if OmegaConf.is_config(cfg):
+            with open_dict(cfg):
+                cfg.recognition.entry_penalty = float(penalty)
+                cfg.recognition.grammar_scale = float(scale)
+            return
+    except ImportError:
+        pass
+    cfg.recognition["entry_penalty"] = float(penalty)
+    cfg.recognition["grammar_scale"] = float(scale)
+
+
+def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings, t_start) -> ExperimentResult:
+    """A selection job: the validation grid only (no test decoding), its best row in
+    ``summary.json`` and, with ``docs.select_section``, as a row of that generated docs table."""
+    if not rows:
+        raise ValueError("validation.only: needs validation runs (validation.n_runs > 0) and recognition.operating_point")
+    best = next(r for r in rows if r["chosen"])
+    timings["total_s"] = time.perf_counter() - t_start
+    summary = {"name": name, "validation_best": best, "validation_rows": rows, "hmm": hmm, "em": em,
+               "timings": timings}
+    with open(os.path.join(out_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1, default=str)
+    print(f"{name}: validation best {best['score']:.1f} (recognised {best['recognized']:.1f}, inserted "
+          f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}")
+    section = _get(_get(cfg, "docs", {}) or {}, "select_section")
+    if section and (_command() or bool(_get(_get(cfg, "docs", {}) or {}, "force", False))):
+        p = upsert_docs_row(docs_path(cfg), str(section),
+                            ["job overrides", "val. recognised %", "val. substituted %", "val. deleted %",
+                             "val. inserted %", "val. accuracy (rec - ins)", "chosen penalty / scale"],
+                            job_key() or name,
+                            [f"{best['recognized']:.1f}", f"{best['substituted']:.1f}", f"{best['deleted']:.1f}",
+                             f"{best['inserted']:.1f}", f"{best['recognized'] - best['inserted']:.1f}",
+                             f"{penalty:g} / {scale:g}"],
+                            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
+                                     f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded). Each row: "
+                                     f"the validation rates at the operating point its job chose by "
+                                     f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).")
+        print(f"docs row written to {p}")
+    return ExperimentResult(summary=summary, validation_rows=rows)
 
 
 def frame_accuracy(refs: list, hyps: list) -> float:
@@ -435,7 +499,9 @@ def _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
         refs = {t: events_from_segments(feats_by_track[t][1][r.run_id][1].tracks[t], background) for t in tracks}
         hs = {t: events_from_segments(hyps[t][k], background) for t in tracks}
         if bool(_get(rec, "indoor_channels", False)):
-            chans = indoor_channels(refs["left"], refs["right"], hs["left"], hs["right"])
+            pairing = _plain(_get(rec, "pair_places")) or {}
+            chans = channel_events(refs["left"], refs["right"], hs["left"], hs["right"],
+                                   min_overlap=float(pairing.get("min_overlap", 0.0)))
         else:
             chans = [(t, refs[t], hs[t]) for t in tracks]
         for ch, rf, hp in chans:
