@@ -206,6 +206,21 @@ def _features(pipeline, run, dtype=torch.float64):
     return x.to(dtype), prepared
 
 
+def place_models(corpus: Corpus, rec) -> tuple[Corpus, Any, Any]:
+    """The recognition config's place relabelling: door pairs as places of their own
+    (``pair_places``) and a plain wall facing a place on the other side (``opposite_places``).
+    Returns the relabelled corpus and the two (plain) settings."""
+    pairing = _plain(_get(rec, "pair_places"))
+    if pairing:
+        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
+                             float(pairing.get("min_overlap", 0.0)))
+    opposite = _plain(_get(rec, "opposite_places"))
+    if opposite:
+        corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
+                                 int(opposite.get("min_length", 5)))
+    return corpus, pairing, opposite
+
+
 def run(cfg) -> ExperimentResult:
     """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml). With a list
     ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
@@ -234,14 +249,7 @@ def run(cfg) -> ExperimentResult:
             _cache_save(cache_dir / f"corpus_{corpus_key}.pt", corpus_state(corpus))
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pairing = _plain(_get(rec, "pair_places"))
-    if pairing:
-        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
-                             float(pairing.get("min_overlap", 0.0)))
-    opposite = _plain(_get(rec, "opposite_places"))
-    if opposite:
-        corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
-                                 int(opposite.get("min_length", 5)))
+    corpus, pairing, opposite = place_models(corpus, rec)
     vcfg = _get(cfg, "validation", {}) or {}
     n_val = _get(vcfg, "n_runs")
     n_val = int(n_val) if n_val is not None else int(round(float(_get(vcfg, "fraction", 0.0)) *

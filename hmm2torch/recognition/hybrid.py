@@ -244,6 +244,7 @@ def run_hybrid(cfg) -> dict:
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     corpus: Corpus = ex.load_corpus(cfg)
+    corpus, _, _ = ex.place_models(corpus, cfg.recognition)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
     timings["corpus_s"] = time.perf_counter() - t0
     tracks = list(plain(rec.tracks))
