@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run demo train test test-all bench venv clean
+.PHONY: run demo train test test-all lint bench venv clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,9 +26,15 @@ demo: $(STAMP)
 train: $(STAMP)
 	$(PY) scripts/train.py
 
-## The test suite (what CI runs); `make test-all` adds the tests marked slow.
-test: $(STAMP)
+## The test suite (what CI runs): lint, the layers' import contracts, then the tests;
+## `make test-all` adds the tests marked slow.
+test: $(STAMP) lint
 	$(PY) -m pytest -q -m "not slow"
+
+## ruff (pyflakes and likely-bug rules) and import-linter (the layer contracts in pyproject.toml).
+lint: $(STAMP)
+	$(VENV)/bin/ruff check hmm2torch scripts tests
+	$(VENV)/bin/lint-imports
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q

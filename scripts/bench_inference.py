@@ -211,7 +211,7 @@ class Hmm2torchRunner:
         import hmm2torch
 
         f32 = dict(dtype=torch.float32)
-        n, d = model.n_states, model.dim
+        n = model.n_states
         em = hmm2torch.GaussianMixture.from_params(
             torch.ones(n, 1, **f32), torch.tensor(model.means[:, None], **f32),
             torch.tensor(model.covs[:, None], **f32))

@@ -105,7 +105,6 @@ def case_embedded(n_models: int, n_states: int, n_runs: int, seg_len: int) -> di
 def case_network_estep(n_models: int, n_states: int, n_runs: int, frames: int) -> dict:
     """The E-step of one EM iteration over the free-grammar network of all models (every model
     may follow every other): expected counts on the composite, routed to the members."""
-    import numpy as np
     from hmm2torch.recognition import compile_network, parse_grammar
     from hmm2torch.recognition.embedded import _route
     from hmm2torch.training.build import build_emission, build_model

@@ -30,7 +30,7 @@ from .paper import PAPER, format_paper
 from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
 from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
                        job_key, run_seeds, upsert_docs_row, write_docs_section)
-from .scoring import (Event, ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
+from .scoring import (ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
 __all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "resolve_data_path",
@@ -43,13 +43,11 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _original_cwd() -> str | None:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-        if HydraConfig.initialized():
-            from hydra.utils import get_original_cwd
-            return get_original_cwd()
-    except Exception:  # noqa: BLE001
-        pass
+    """The directory the Hydra command was started from (None outside a Hydra job)."""
+    from hydra.core.hydra_config import HydraConfig
+    if HydraConfig.initialized():
+        from hydra.utils import get_original_cwd
+        return get_original_cwd()
     return None
 
 

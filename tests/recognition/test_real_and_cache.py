@@ -2,7 +2,6 @@
 path resolution, frame accuracy and the trained-model cache of decode-time-only sweeps."""
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
