@@ -208,10 +208,10 @@ def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str 
             old = model.transition_probs()
             old = TransitionProbs(*[t.cpu() for t in old])
             if pseudocount > 0:
-                for field, prob in zip(("start", "trans1", "trans2", "end1", "end2"), old):
-                    if field.startswith("end") and not exits:
+                for name, prob in zip(("start", "trans1", "trans2", "end1", "end2"), old):
+                    if name.startswith("end") and not exits:
                         continue
-                    getattr(stats, field).add_(float(pseudocount) * (prob > 0))
+                    getattr(stats, name).add_(float(pseudocount) * (prob > 0))
             new, _ = mstep_transitions(stats, old, s, normalization, exits=exits)
             model.write_transitions(TransitionProbs(*[t.to(model.device) for t in new]))
         history[lab] = hist
