@@ -37,13 +37,17 @@ def _check_sums(gamma, lengths, tol):
         assert float(g[b, L:].abs().sum()) == 0
 
 
+# float32 at 1e30 overflows the densities themselves: test_overflowing_densities_raise
+FINITE_CASES = [(dt, sc) for dt in (torch.float32, torch.float64) for sc in SCALES
+                if not (dt == torch.float32 and sc == 1e30)]
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("scale", SCALES)
-@pytest.mark.parametrize("dtype", (torch.float32, torch.float64), ids=("f32", "f64"))
+@pytest.mark.parametrize("dtype,scale", FINITE_CASES,
+                         ids=[f"{str(d)[-7:]}-{s:g}" for d, s in FINITE_CASES])
 def test_state_posteriors_sum_to_one(dtype, scale, backend):
     model, x, lengths = _setup(dtype, scale)
-    if _densities_overflow(model, x):
-        pytest.skip("log-densities overflow: covered by test_overflowing_densities_raise")
+    assert not _densities_overflow(model, x)
     post = model.posteriors(x, lengths, backend=backend)
     assert bool(torch.isfinite(post.log_lik).all())
     _check_sums(post.state_posteriors, lengths, 1e-6)
