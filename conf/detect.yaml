@@ -1,4 +1,4 @@
-# Replay a recorded run (or CSV frames on stdin) through an exported artefact (issue 6):
+# Replay a recorded run (or CSV frames on stdin) through an exported artefact:
 #   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt corpus_dir=outputs/deploy/corpora/indoor run=test_000
 #   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/path/run.csv
 #   cat frames.csv | python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt

@@ -1,4 +1,4 @@
-# Export a recogniser checkpoint to deployable artefacts (issue 6):
+# Export a recogniser checkpoint to deployable artefacts:
 #   python scripts/export.py checkpoint=outputs/recognize/indoor/<run>/checkpoint.pt out_dir=outputs/deploy/indoor corpus_dir=config
 #     (a scripts/recognize.py checkpoint: one <name>_<track>.* per track, e.g. detector_left.pt / detector_right.pt)
 #   python scripts/export.py checkpoint=outputs/deploy/indoor/recogniser.pt out_dir=outputs/deploy/indoor/export

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Online detector experiment and benchmark (issue 6) on the recognisers of ``scripts/recognize.py``.
+"""Online detector experiment and benchmark on the recognisers of ``scripts/recognize.py``.
 
 For each checkpoint (default: indoor and rover_8, ``outputs/deploy/recognize/<exp>/checkpoint.pt``,
 written by ``python scripts/recognize.py experiment=<exp> hydra.run.dir=outputs/deploy/recognize/<exp>``):
@@ -8,7 +8,7 @@ runs compare online detection (TorchScript artefact, frame by frame) with offlin
 runs by the recognition package (``hmm2torch.recognition.recognize``): latency in frames and metres
 after a feature's end, and recognition / insertion rates from ``hmm2torch.recognition.scoring`` with
 the experiment's own scoring setup (indoor: door_door pairing of the two sides, tolerance, minimum
-insertion width), so they mean what issue 5's tables mean. Then time the per-frame cost of the online
+insertion width), so they mean what the recognition tables mean. Then time the per-frame cost of the online
 detector: eager vs TorchScript vs onnxruntime in one run.
 
     python scripts/bench_detector.py
