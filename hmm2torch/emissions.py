@@ -11,6 +11,7 @@ Statistics are float64 on the emission's device whatever the model's dtype.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -75,6 +76,27 @@ class Emission(nn.Module):
     def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """One frame per entry of ``states (...)`` -> (..., D)."""
         raise NotImplementedError
+
+
+class FixedEmission(Emission):
+    """Base of the families EM does not re-estimate (a network trained by gradient, a frozen
+    classifier, views of a shared one): no statistics, no M-step, nothing to initialise, so EM
+    with such an emission re-estimates the transitions and exits only."""
+
+    def init_stats(self) -> dict[str, torch.Tensor]:
+        return {}
+
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
+                   state_weights: torch.Tensor) -> None:
+        """Nothing to accumulate."""
+
+    def update(self, stats: dict[str, torch.Tensor], **options: Any) -> dict[str, torch.Tensor]:
+        return {}
+
+    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
+                   variance_floor: torch.Tensor | None = None,
+                   generator: torch.Generator | None = None) -> None:
+        """Nothing to initialise (set up by its own training)."""
 
 
 class GaussianMixture(Emission):

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .emissions import Emission
+from .emissions import Emission, FixedEmission
 
 __all__ = ["NeuralEmission", "NeuralScorer", "MLP", "TemporalConv", "FrozenClassifierEmission", "EmissionView",
            "IndexedEmission", "build_neural_emission", "ring_min_pool", "emission_from_config", "context_windows",
@@ -142,7 +142,7 @@ NETWORKS = {"mlp": MLP, "conv": TemporalConv}
 
 
 # ----------------------------------------------------------------------------- neural emission
-class NeuralEmission(Emission):
+class NeuralEmission(FixedEmission):
     """Hybrid emission: ``log_prob(x) = log_softmax(network(window(encode(x)))) - alpha * log_prior``.
 
     network: maps (B, T, W, E) -> (B, T, n_states), W = context[0] + 1 + context[1], E the
@@ -333,16 +333,7 @@ class NeuralEmission(Emission):
         return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
 
     # ------------------------------------------------------------------ Emission interface
-    def init_stats(self) -> dict[str, Tensor]:
-        return {}
-
-    def accumulate(self, stats: dict[str, Tensor], frames: Tensor, state_weights: Tensor, *args: Any) -> None:
-        """Nothing to accumulate: the network is trained by gradient, not by EM."""
-
-    def update(self, stats: dict[str, Tensor], **options: Any) -> dict[str, Any]:
-        """No M-step for the network (EM with it fixed re-estimates transitions only)."""
-        return {}
-
+    # (statistics and M-step: FixedEmission's, the network is trained by gradient, not by EM)
     @torch.no_grad()
     def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
         """Input normalisation from frames (F, D) and state priors from their states (F,)
@@ -479,7 +470,7 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
 
 
 # ----------------------------------------------------------------------------- shared views
-class EmissionView(Emission):
+class EmissionView(FixedEmission):
     """States ``offset .. offset + n_states - 1`` of a shared emission (one label's model in a
     hybrid recogniser whose network scores every state of every label)."""
 
@@ -501,23 +492,11 @@ class EmissionView(Emission):
     def log_prob(self, x: Tensor) -> Tensor:
         return self.shared.log_prob(x)[..., self.offset:self.offset + self.n_states]
 
-    def init_stats(self) -> dict[str, Tensor]:
-        return {}
-
-    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
-        """Nothing: the shared network is not re-estimated by EM."""
-
-    def update(self, stats, **options: Any) -> dict[str, Any]:
-        return {}
-
-    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
-        """Nothing: the shared network is set up by its own training."""
-
     def to_config(self) -> dict:
         return {"kind": "view", "offset": self.offset, "n_states": self.n_states}
 
 
-class IndexedEmission(Emission):
+class IndexedEmission(FixedEmission):
     """A shared emission's states reordered / repeated: ``log_prob(x)[..., index]`` (the
     composite network of a hybrid recogniser: the network runs once for all nodes)."""
 
@@ -538,21 +517,10 @@ class IndexedEmission(Emission):
         lp = self.shared.log_prob(x)
         return lp.index_select(-1, self.index.to(lp.device))
 
-    def init_stats(self) -> dict[str, Tensor]:
-        return {}
-
-    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
-        """Nothing: the shared network is not re-estimated by EM."""
-
-    def update(self, stats, **options: Any) -> dict[str, Any]:
-        return {}
-
-    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
-        """Nothing: the shared network is set up by its own training."""
 
 
 # ----------------------------------------------------------------------------- frozen classifiers
-class FrozenClassifierEmission(Emission):
+class FrozenClassifierEmission(FixedEmission):
     """A fitted classifier with ``predict_proba`` (scikit-learn style) as scaled likelihoods
     ``log max(p(c_n | x), floor) - alpha log p(c_n)``.
 
@@ -627,18 +595,6 @@ class FrozenClassifierEmission(Emission):
     def log_prob(self, x: Tensor) -> Tensor:
         lp = self.log_posteriors(x)
         return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
-
-    def init_stats(self) -> dict[str, Tensor]:
-        return {}
-
-    def accumulate(self, stats, frames, state_weights, *args: Any) -> None:
-        """Nothing: the classifier is frozen."""
-
-    def update(self, stats, **options: Any) -> dict[str, Any]:
-        return {}
-
-    def initialize(self, frames: Tensor, states: Tensor, *, variance_floor=None, generator=None) -> None:
-        """Nothing: the classifier is fitted outside."""
 
     def to_config(self) -> dict:
         return {"kind": "frozen_classifier", "n_features": self.n_features, "state_classes": self.state_classes,
