@@ -18,6 +18,22 @@ def random_probs(rng: np.random.Generator, shape, mask=None) -> np.ndarray:
     return np.divide(p, s, out=np.zeros_like(p), where=s > 0)
 
 
+def random_mixture(rng: np.random.Generator, n_states: int, n_components: int, n_features: int,
+                   covariance_type: str = "full", dtype=torch.float64) -> GaussianMixture:
+    """Random weights, means and (positive definite) covariances of any covariance type."""
+    N, M, D = n_states, n_components, n_features
+    weights = random_probs(rng, (N, M))
+    means = rng.normal(0, 1.5, (N, M, D))
+    if covariance_type == "full":
+        A = rng.normal(0, 0.4, (N, M, D, D))
+        cov = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(D)
+    elif covariance_type == "diag":
+        cov = rng.uniform(0.3, 1.5, (N, M, D))
+    else:
+        cov = rng.uniform(0.3, 1.5, (N, M))
+    return GaussianMixture.from_params(weights, means, cov, dtype=dtype)
+
+
 def random_model(rng: np.random.Generator, n_states: int, n_features: int = 2,
                  n_components: int = 1, covariance_type: str = "full", topology: str = "ergodic",
                  end: str = "free", sparse: bool | None = None, dtype=torch.float64,
@@ -40,16 +56,7 @@ def random_model(rng: np.random.Generator, n_states: int, n_features: int = 2,
     else:
         trans1 = random_probs(rng, (N, N), t1m)
         trans2 = random_probs(rng, (N, N, N), t2m)
-    weights = random_probs(rng, (N, M))
-    means = rng.normal(0, 1.5, (N, M, D))
-    if covariance_type == "full":
-        A = rng.normal(0, 0.4, (N, M, D, D))
-        cov = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(D)
-    elif covariance_type == "diag":
-        cov = rng.uniform(0.3, 1.5, (N, M, D))
-    else:
-        cov = rng.uniform(0.3, 1.5, (N, M))
-    em = GaussianMixture.from_params(weights, means, cov, dtype=dtype)
+    em = random_mixture(rng, N, M, D, covariance_type, dtype)
     final_states = None
     return HMM2.from_params(start, trans1, trans2, em, end=end, exit1=exit1, exit2=exit2,
                             final_states=final_states, sparse=sparse)

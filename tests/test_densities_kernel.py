@@ -7,19 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmm2torch import GaussianMixture, emissions
-
-
-def _mixture(rng, N, M, D, ctype, dtype):
-    if ctype == "full":
-        A = rng.normal(0, 0.5, (N, M, D, D))
-        cov = A @ np.swapaxes(A, -1, -2) + 0.3 * np.eye(D)
-    elif ctype == "diag":
-        cov = rng.uniform(0.2, 2.0, (N, M, D))
-    else:
-        cov = rng.uniform(0.2, 2.0, (N, M))
-    w = rng.dirichlet(np.ones(M), N)
-    return GaussianMixture.from_params(w, rng.normal(0, 2, (N, M, D)), cov, dtype=dtype)
+from hmm2torch import emissions
+from oracles import random_mixture
 
 
 @pytest.mark.parametrize("dtype", (torch.float64, torch.float32), ids=("f64", "f32"))
@@ -28,7 +17,7 @@ def _mixture(rng, N, M, D, ctype, dtype):
                                      ("spherical", 5)])
 def test_kernel_equals_torch(ctype, D, dtype):
     rng = np.random.default_rng(zlib.crc32(repr((ctype, D, str(dtype))).encode()))
-    em = _mixture(rng, 4, 3, D, ctype, dtype)
+    em = random_mixture(rng, 4, 3, D, ctype, dtype)
     # frames off the block size, some far from every mean
     x = torch.tensor(rng.normal(0, 3, (3, 301, D)), dtype=dtype)
     x[0, :5] *= 50

@@ -99,7 +99,8 @@ def test_statistics_live_on_the_structure():
     assert stats.trans2.shape == (s.n_triples,) and stats.end2.shape == (s.n_pairs,)
 
 
-def test_sparse_and_dense_models_train_identically():
+@pytest.mark.parametrize("normalization", ["second_order", "first_order"])
+def test_sparse_and_dense_models_train_identically(normalization):
     from hmm2torch.training.build import build_emission
     truth = known_hmm2(3, 2, 1, "left_right", seed=4)
     x, ln = sample_padded(truth, 12, 15, 25, seed=4)
@@ -107,13 +108,7 @@ def test_sparse_and_dense_models_train_identically():
     for sparse in (True, False):
         em = build_emission(3, 2, 1, "diag")
         m = HMM2.from_params(truth.start_probs, truth.trans1, truth.trans2, em, sparse=sparse)
-        runs.append(fit(m, x, ln, n_iter=5, tol=0.0, normalization="second_order"))
-    assert runs[0].log_likelihoods == pytest.approx(runs[1].log_likelihoods, rel=1e-9)
-    runs = []
-    for sparse in (True, False):
-        em = build_emission(3, 2, 1, "diag")
-        m = HMM2.from_params(truth.start_probs, truth.trans1, truth.trans2, em, sparse=sparse)
-        runs.append(fit(m, x, ln, n_iter=5, tol=0.0, normalization="first_order"))
+        runs.append(fit(m, x, ln, n_iter=5, tol=0.0, normalization=normalization))
     assert runs[0].log_likelihoods == pytest.approx(runs[1].log_likelihoods, rel=1e-9)
 
 
