@@ -30,7 +30,7 @@ from ..validation import check_sequences
 from .init import counts_from_paths, uniform_segmentation
 from .robust import (NonFiniteError, StepReport, check_finite, global_variance,
                      log_safeguard_summary, validate_nonneg, valid_frames, variance_floor_vector)
-from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions
+from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions, with_pseudocounts
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -233,17 +233,6 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
 
 # --------------------------------------------------------------------------------- M-step
 
-def _with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, a: float, exits: bool) -> HMM2Stats:
-    stats = stats.clone()
-    stats.start += a * (old.start > 0)
-    stats.trans1 += a * (old.trans1 > 0)
-    stats.trans2 += a * (old.trans2 > 0)
-    if exits:
-        stats.end1 += a * (old.exit1 > 0)
-        stats.end2 += a * (old.exit2 > 0)
-    return stats
-
-
 @torch.no_grad()
 def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> dict[str, Tensor]:
     """Re-estimate every parameter of ``model`` from ``stats`` in place, on the model's device
@@ -252,7 +241,7 @@ def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> 
     old = model.transition_probs()
     exits = model.end == "exit"
     if cfg.transition_pseudocount > 0:
-        stats = _with_pseudocounts(stats, old, cfg.transition_pseudocount, exits)
+        stats = with_pseudocounts(stats, old, cfg.transition_pseudocount, exits)
     new, skipped_rows = mstep_transitions(stats, old, model.structure_on(model.device),
                                           cfg.normalization, exits=exits)
     bad_t = sum((~torch.isfinite(t)).sum() for t in new)

@@ -31,7 +31,7 @@ from ..emissions import Emission
 from ..inference import HMM2Params, TransitionProbs
 from ..neural import EmissionView, IndexedEmission
 from .build import build_model
-from .stats import HMM2Stats, mstep_transitions
+from .stats import HMM2Stats, mstep_transitions, with_pseudocounts
 
 __all__ = ["HybridModels", "Seg", "build_hybrid_models", "align", "uniform_alignment", "fit_transitions",
            "FrameChunks", "FrameModule", "train_frames", "frame_train", "sequence_train", "SequenceTarget",
@@ -208,10 +208,7 @@ def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str 
             old = model.transition_probs()
             old = TransitionProbs(*[t.cpu() for t in old])
             if pseudocount > 0:
-                for name, prob in zip(("start", "trans1", "trans2", "end1", "end2"), old):
-                    if name.startswith("end") and not exits:
-                        continue
-                    getattr(stats, name).add_(float(pseudocount) * (prob > 0))
+                stats = with_pseudocounts(stats, old, pseudocount, exits)
             new, _ = mstep_transitions(stats, old, s, normalization, exits=exits)
             model.write_transitions(TransitionProbs(*[t.to(model.device) for t in new]))
         history[lab] = hist

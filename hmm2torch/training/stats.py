@@ -82,6 +82,21 @@ class HMM2Stats:
                             for f in fields(self) for v in [getattr(self, f.name)]})
 
 
+def with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, pseudocount: float,
+                      exits: bool) -> HMM2Stats:
+    """A copy of ``stats`` with ``pseudocount`` added on every allowed entry (a Dirichlet
+    prior; structural zeros get nothing), exits included when ``exits``."""
+    stats = stats.clone()
+    a = float(pseudocount)
+    stats.start += a * (old.start > 0)
+    stats.trans1 += a * (old.trans1 > 0)
+    stats.trans2 += a * (old.trans2 > 0)
+    if exits:
+        stats.end1 += a * (old.exit1 > 0)
+        stats.end2 += a * (old.exit2 > 0)
+    return stats
+
+
 def _group_normalise(counts: Tensor, group: Tensor, n_groups: int, extra: Tensor | None,
                      old: Tensor, old_extra: Tensor | None, min_count: float
                      ) -> tuple[Tensor, Tensor | None, Tensor]:
