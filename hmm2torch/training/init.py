@@ -8,7 +8,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..emissions import gmm_from_frames, kmeans  # noqa: F401  (re-exported)
 from ..inference import TransitionProbs
 from ..structure import PairStructure
 

@@ -1,5 +1,6 @@
-"""Robustness safeguards for EM: variance floors, occupancy thresholds, dead components,
-mixture splitting (HTK style) and non-finite checks.
+"""Robustness safeguards for EM: the data's variance floor, non-finite checks and the report of
+what the emission's M-step safeguards did (occupancy thresholds, dead components and
+mixture splitting themselves are ``GaussianMixture.update`` / ``split``).
 
 All functions work on float64 tensors and never modify their inputs in place.
 """
@@ -13,13 +14,9 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from ..emissions import floor_covariances, split_components, std_of  # noqa: F401  (re-exported)
 from ..validation import NonFiniteError
 
 log = logging.getLogger("hmm2torch.training")
-
-COVARIANCE_TYPES = ("full", "diag", "spherical")
-
 
 def check_finite(name: str, value: Tensor | float, iteration: int | None = None) -> None:
     t = torch.as_tensor(value)
