@@ -40,7 +40,7 @@ DEFAULT = {"indoor": "outputs/deploy/recognize/indoor/checkpoint.pt",
 
 def load(ckpt: str, corpus_dir: str | None):
     from omegaconf import OmegaConf
-    from hmm2torch.recognition.experiment import load_corpus
+    from hmm2torch.experiments.recognition import load_corpus
     ck = load_recognition_checkpoint(ckpt)       # weights_only=True, models and grammars rebuilt
     cfg = OmegaConf.create(ck["config"])
     if corpus_dir:
@@ -56,9 +56,9 @@ def load(ckpt: str, corpus_dir: str | None):
 
 
 def score_table(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background):
-    """The experiment's scorer (hmm2torch.recognition.experiment._score_all: same labels, tolerance,
+    """The experiment's scorer (hmm2torch.experiments.recognition._score_all: same labels, tolerance,
     insertion width, indoor channels) -> rates in % of the seen features."""
-    from hmm2torch.recognition.experiment import _score_all
+    from hmm2torch.experiments.recognition import _score_all
     t = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
     return t.rates(), dict(t.totals)
 

@@ -34,7 +34,7 @@ def _corpus(cfg: DictConfig, ckpt: str):
         return None
     if str(c) == "config":
         from omegaconf import OmegaConf
-        from hmm2torch.recognition.experiment import load_corpus
+        from hmm2torch.experiments.recognition import load_corpus
         st = load_checkpoint(ckpt, "recognition checkpoint")       # weights_only=True
         if not isinstance(st, dict) or not isinstance(st.get("config"), dict):
             raise SystemExit(f"{ckpt}: corpus_dir=config needs a recognition checkpoint with its config")

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Connected recognition experiments (Hydra):
+"""Connected recognition experiments (Hydra; the same as the ``hmm2-recognize`` command):
 
     python scripts/recognize.py experiment=indoor
     python scripts/recognize.py experiment=rover_8        # rover_6, rover_2
@@ -8,28 +8,12 @@
     python scripts/recognize.py -m experiment=sweep_entry_penalty   # trains once (cache_dir), decodes 4x
     python scripts/recognize.py experiment=wall_following_hybrid    # network emissions (indoor_hybrid, rover_8_hybrid)
 """
-from __future__ import annotations
+import os
+import sys
 
-import hydra
-import numpy as np
-from omegaconf import DictConfig
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hmm2torch.recognition.experiment import run
-
-
-@hydra.main(version_base="1.3", config_path="../conf", config_name="recognize")
-def main(cfg: DictConfig) -> float:
-    if cfg.get("hybrid"):   # network emissions: conf/experiment/*_hybrid.yaml
-        from hmm2torch.recognition.hybrid import run_hybrid
-        res = run_hybrid(cfg)
-        return float(res["table"].rates()["recognized"])
-    res = run(cfg)
-    if "table" in res:                                   # one run: its test recognition rate
-        return float(res["table"].rates()["recognized"])
-    if "validation_rows" in res:                         # a validation-only selection job
-        return float(res["summary"]["validation_best"]["score"])
-    return float(np.mean([r["recognized"] for r in res["rows"]]))   # seeds: the mean over the seeds
-
+from hmm2torch.experiments.cli import recognize  # noqa: E402
 
 if __name__ == "__main__":
-    main()
+    recognize()

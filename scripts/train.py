@@ -1,30 +1,12 @@
+#!/usr/bin/env python
 """Train HMM2s: ``python scripts/train.py [overrides]`` (``-m`` for sweeps, ``--help`` for the
-options). See conf/train.yaml."""
+options; the same as the ``hmm2-train`` command). See hmm2torch/conf/train.yaml."""
 import os
 import sys
 
-import hydra
-from omegaconf import DictConfig
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
-os.environ.setdefault("PROJECT_ROOT", ROOT)
-
-from hmm2torch.train import foreign_override_message, register_configs  # noqa: E402
-
-register_configs()
-
-
-@hydra.main(version_base="1.3", config_path="../conf", config_name="train")
-def main(cfg: DictConfig) -> float:
-    from hmm2torch.train import train
-
-    metrics = train(cfg)
-    return metrics.get("final/train/loglik_per_frame", float("nan"))
-
+from hmm2torch.experiments.cli import train  # noqa: E402
 
 if __name__ == "__main__":
-    refused = foreign_override_message(sys.argv[1:], os.path.join(ROOT, "conf"))
-    if refused:
-        sys.exit(refused)
-    main()
+    train()

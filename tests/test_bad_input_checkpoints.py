@@ -179,13 +179,13 @@ def _tiny_cfg(tmp_path, *extra):
                     *extra])
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path)
-        cfg.paths.log_dir = str(tmp_path)
+        cfg.paths.output_root = str(tmp_path)
     return cfg
 
 
 @pytest.fixture(scope="module")
 def lightning_ckpt(tmp_path_factory):
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     out = tmp_path_factory.mktemp("lt")
     train(_tiny_cfg(out))
     return str(out / "checkpoints" / "last.ckpt")
@@ -193,7 +193,7 @@ def lightning_ckpt(tmp_path_factory):
 
 def test_truncated_lightning_checkpoint_names_the_file(lightning_ckpt, tmp_path):
     from omegaconf import open_dict
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     data = open(lightning_ckpt, "rb").read()
     cut = tmp_path / "cut.ckpt"
     cut.write_bytes(data[: len(data) // 3])
@@ -209,7 +209,7 @@ def test_truncated_lightning_checkpoint_names_the_file(lightning_ckpt, tmp_path)
 
 def test_lightning_checkpoint_of_another_model_shape(lightning_ckpt, tmp_path):
     from omegaconf import open_dict
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     cfg = _tiny_cfg(tmp_path / "run", "model.n_states=5")
     with open_dict(cfg):
         cfg.ckpt_path = lightning_ckpt

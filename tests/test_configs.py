@@ -1,5 +1,5 @@
-"""Each entry point composes its own experiments: conf/experiment/ with conf/recognize.yaml
-(scripts/recognize.py), conf/train_experiment/ with conf/train.yaml (scripts/train.py); the train
+"""Each entry point composes its own experiments: hmm2torch/conf/experiment/ with hmm2torch/conf/recognize.yaml
+(scripts/recognize.py), hmm2torch/conf/train_experiment/ with hmm2torch/conf/train.yaml (scripts/train.py); the train
 root refuses the recognition experiments by name; every node with a _target_ points into
 hmm2torch."""
 
@@ -9,9 +9,10 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from hmm2torch.train import foreign_override_message, register_configs
+from hmm2torch.experiments.train import foreign_override_message, register_configs
 
-CONF = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "conf"))
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = CONFIG_DIR
 
 
 def _options(group):

@@ -1,4 +1,4 @@
-from hmm2torch.demo import left_right_demo_model, run_demo
+from hmm2torch.experiments.demo import left_right_demo_model, run_demo
 
 
 def test_demo_decodes_its_own_samples():

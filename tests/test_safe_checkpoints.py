@@ -148,13 +148,13 @@ def test_lightning_checkpoints_and_models_pt_load_with_weights_only(tmp_path):
     from omegaconf import open_dict
     sys.path.insert(0, os.path.join(ROOT, "tests", "training"))
     from test_lightning_hydra import _compose
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     for name, extra in (("em", []), ("mmi", ["training=mmi"])):
         cfg = _compose(["train_experiment=quick", "trainer.enable_progress_bar=false", "logger=none",
                         "trainer.max_epochs=2", *extra])
         with open_dict(cfg):
             cfg.paths.output_dir = str(tmp_path / name)
-            cfg.paths.log_dir = str(tmp_path / name)
+            cfg.paths.output_root = str(tmp_path / name)
         train(cfg)
         ckpts = sorted((tmp_path / name / "checkpoints").glob("*.ckpt"))
         assert ckpts

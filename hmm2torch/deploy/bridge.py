@@ -469,7 +469,7 @@ def _corpus_info(corpus) -> dict[str, Any]:
 
 def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None = None,
                        corpus=None) -> dict[str, Recogniser]:
-    """Recognisers of a ``scripts/recognize.py`` checkpoint (``hmm2torch.recognition.experiment``
+    """Recognisers of a ``scripts/recognize.py`` checkpoint (``hmm2torch.experiments.recognition``
     saves ``models`` {track: {label: HMM2}}, ``pipelines`` {track: FeaturePipeline state_dict},
     ``grammars`` {track: Grammar}, ``config``, ``summary``): every track's network is recompiled
     with ``compile_network`` and the config's ``entry_penalty`` / ``grammar_scale``, exactly as the

@@ -45,7 +45,7 @@ log = logging.getLogger("hmm2torch.recognition")
 
 
 def _exp():
-    from . import experiment  # the plain experiment's helpers (corpus, features, Gaussian models, scoring)
+    from ..experiments import recognition as experiment  # the plain experiment's helpers (corpus, features, Gaussian models, scoring)
     return experiment
 
 
@@ -228,7 +228,7 @@ def load_hybrid(path: str | os.PathLike):
 
 # ----------------------------------------------------------------------------- the experiment
 def run_hybrid(cfg) -> dict:
-    """The hybrid experiment of one config (see the module docstring and conf/experiment/*_hybrid.yaml)."""
+    """The hybrid experiment of one config (see the module docstring and hmm2torch/conf/experiment/*_hybrid.yaml)."""
     from hydra.utils import instantiate
     from sklearn.ensemble import RandomForestClassifier
     ex = _exp()

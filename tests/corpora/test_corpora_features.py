@@ -17,7 +17,8 @@ from hmm2torch.sim.indoor import sonar_sensors
 
 from corpora_helpers import small_corpus
 
-CONF = Path(__file__).resolve().parents[2] / "conf"
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = Path(CONFIG_DIR)
 
 
 def test_run_dataset_and_pad_collate():

@@ -1,4 +1,4 @@
-"""The checkpoint of ``scripts/recognize.py`` (hmm2torch.recognition.experiment) -> recognisers ->
+"""The checkpoint of ``scripts/recognize.py`` (hmm2torch.experiments.recognition) -> recognisers ->
 exported artefacts that decode exactly like ``hmm2torch.recognition.decode`` (identical labels,
 states and segments, scores within 1e-5), offline and streaming, TorchScript and ONNX."""
 from __future__ import annotations
@@ -17,7 +17,8 @@ from hmm2torch.deploy.bridge import Recogniser, load_any_checkpoint, load_tracks
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint
 
-CONF = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = CONFIG_DIR
 
 
 def close(a: float, b: float) -> bool:
@@ -27,7 +28,7 @@ def close(a: float, b: float) -> bool:
 @pytest.fixture(scope="module")
 def indoor(tmp_path_factory):
     """A tiny indoor experiment (as tests/recognition/test_experiment.py runs it): checkpoint + corpus."""
-    from hmm2torch.recognition.experiment import load_corpus, run
+    from hmm2torch.experiments.recognition import load_corpus, run
     out = tmp_path_factory.mktemp("recognize")
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=["experiment=indoor", "corpus.n_train=6", "corpus.n_test=2",

@@ -4,13 +4,14 @@ import os
 import pytest
 from hydra import compose, initialize_config_dir
 
-CONF = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = CONFIG_DIR
 
 
 @pytest.mark.parametrize("exp, extra", [("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
                                         ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"])])
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
-    from hmm2torch.recognition.experiment import run
+    from hmm2torch.experiments.recognition import run
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=[f"experiment={exp}", "em.n_iter=2", "em.embedded_iter=1",
                                                "recognition.penalty_sweep=[0.0,-10.0]"] + extra)

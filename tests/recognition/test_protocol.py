@@ -2,7 +2,6 @@
 data, seed statistics, generated docs sections, duration pmfs, and a tiny multi-seed run."""
 import csv
 import math
-import os
 
 import numpy as np
 import pytest
@@ -187,8 +186,8 @@ def test_rolling_min_matches_a_loop():
 def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf, open_dict
-    from hmm2torch.recognition.experiment import run
-    conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments import CONFIG_DIR as conf
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("recognize", overrides=[
             "experiment=rover_8_seeds", "corpus.n_train=24", "corpus.n_test=4", "validation.n_runs=4",

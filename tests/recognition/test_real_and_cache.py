@@ -1,7 +1,6 @@
 """Real wall-following data (skipped when ../shared is not beside the clone), the time split, data
 path resolution, frame accuracy and the trained-model cache of decode-time-only sweeps."""
 import json
-import os
 
 import numpy as np
 import pytest
@@ -9,10 +8,11 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
 from hmm2torch.corpora.core import Run, Segment, SensorSpec
-from hmm2torch.recognition import experiment as E
+from hmm2torch.experiments import recognition as E
 from hmm2torch.recognition.decode import RecognizedSegment
 
-CONF = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = CONFIG_DIR
 WF = E.resolve_data_path("../shared/data/wall-following/sensor_readings_24.csv")
 
 
@@ -52,7 +52,7 @@ def test_split_in_time_partitions_the_run(fraction):
 def test_resolve_data_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert E.resolve_data_path(str(tmp_path / "x.csv")) == tmp_path / "x.csv"       # absolute: as given
-    assert E.resolve_data_path("conf/recognize.yaml") == E.REPO_ROOT / "conf" / "recognize.yaml"  # repo root
+    assert E.resolve_data_path("hmm2torch/conf/recognize.yaml") == E.REPO_ROOT / "hmm2torch" / "conf" / "recognize.yaml"  # repo root
     (tmp_path / "conf").mkdir()
     (tmp_path / "conf" / "recognize.yaml").write_text("")
     assert E.resolve_data_path("conf/recognize.yaml") == tmp_path / "conf" / "recognize.yaml"     # cwd first

@@ -1,4 +1,4 @@
-"""The train root (conf/train.yaml, scripts/train.py): typed Hydra composition, train(cfg),
+"""The train root (hmm2torch/conf/train.yaml, scripts/train.py): typed Hydra composition, train(cfg),
 TensorBoard read back, checkpoints per EM iteration, killed and resumed runs, callbacks, Lightning
 EM equality with fit, DDP, sweeps, --help and the refusal of other entry points' groups."""
 import os
@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from hmm2torch.train import (
+from hmm2torch.experiments.train import (
     TRAIN_GROUPS,
     check_root_keys,
     foreign_override_message,
@@ -20,7 +20,8 @@ from hmm2torch.train import (
 )
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-CONF = os.path.join(ROOT, "conf")
+from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
+CONF = CONFIG_DIR
 GROUPS = ("data", "model", "emission", "training", "trainer", "logger", "callbacks")
 
 register_configs()
@@ -104,7 +105,7 @@ def _tiny(tmp_path, extra=()):
     cfg = _compose(["train_experiment=quick", "trainer.enable_progress_bar=false", *extra])
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path)
-        cfg.paths.log_dir = str(tmp_path)
+        cfg.paths.output_root = str(tmp_path)
     return cfg
 
 
@@ -120,7 +121,7 @@ def _read_tensorboard(run_dir):
 def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     from tensorboard.plugins.hparams import plugin_data_pb2
 
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     metrics = train(_tiny(tmp_path, ["training.tol=0"]))
     assert metrics["final/iterations"] == 3
     assert torch.isfinite(torch.tensor(metrics["final/train/loglik_per_frame"]))
@@ -147,7 +148,7 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
 
 
 def test_train_gradient_mmi_tiny_run(tmp_path):
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     metrics = train(_tiny(tmp_path, ["training=mmi", "trainer.max_epochs=4"]))
     assert "final/train/class_posterior" in metrics
 
@@ -242,7 +243,7 @@ def test_early_stopping_on_the_per_frame_gain(tmp_path):
 
 
 def test_early_stopping_config(tmp_path):
-    from hmm2torch.train import train
+    from hmm2torch.experiments.train import train
     metrics = train(_tiny(tmp_path, ["callbacks=early_stopping", "trainer.max_epochs=8",
                                      "training.tol=0", "callbacks.early_stopping.min_delta=10",
                                      "callbacks.early_stopping.patience=1"]))
@@ -250,7 +251,7 @@ def test_early_stopping_config(tmp_path):
 
 
 def _run_script(args, cwd, timeout=120):
-    env = dict(os.environ, PROJECT_ROOT=str(cwd), PYTHONPATH=ROOT)
+    env = dict(os.environ, HMM2_OUTPUT_ROOT=str(cwd / 'outputs'), PYTHONPATH=ROOT)
     return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "train.py"), *args],
                           cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 

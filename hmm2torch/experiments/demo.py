@@ -8,9 +8,9 @@ from typing import NamedTuple
 
 import torch
 
-from .emissions import GaussianMixture
-from .model import HMM2
-from .topology import Topology
+from ..emissions import GaussianMixture
+from ..model import HMM2
+from ..topology import Topology
 
 
 class DemoResult(NamedTuple):

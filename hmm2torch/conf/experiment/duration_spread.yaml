@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's duration claim, simulator variant "spread" (conf/corpus/indoor_duration_spread.yaml:
+# The paper's duration claim, simulator variant "spread" (hmm2torch/conf/corpus/indoor_duration_spread.yaml:
 # door and T-intersection profiles close, lengths differ): HMM2 (second-order normalisation) vs
 # HMM1 (first-order) on the same corpus of each of five seeds, everything else equal; door <-> T
 # confusion counts with 95 % t-intervals over the seeds, and the models' duration pmfs beside

@@ -14,9 +14,13 @@ realtime: false          # sleep one frame period between frames (a live replay)
 show_background: true    # also print the background label's segments
 background: null         # e.g. corridor / level_ground
 
+paths:
+  output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it
+
 hydra:
   run:
-    dir: outputs/detect/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.output_root}/detect/${now:%Y-%m-%d_%H-%M-%S}
   output_subdir: null
   job:
+    name: detect
     chdir: false

@@ -1,5 +1,5 @@
 # Root config of scripts/train.py (Lightning + Hydra). Every key is typed: the schemas in
-# hmm2torch/train.py (register_configs) carry the defaults of each group option, taken from the
+# hmm2torch/experiments/train.py (register_configs) carry the defaults of each group option, taken from the
 # signature of what it builds; an unknown key fails naming it.
 #   python scripts/train.py                                   # default run
 #   python scripts/train.py model.n_states=4 trainer.max_epochs=30
@@ -18,6 +18,6 @@ defaults:
   - logger: tensorboard
   - callbacks: default
   - hydra: default
-  # training experiments override any of the above (train_experiment=NAME, conf/train_experiment/)
+  # training experiments override any of the above (train_experiment=NAME, hmm2torch/conf/train_experiment/)
   - train_experiment: null
   - override hydra/help: train

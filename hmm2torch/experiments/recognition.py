@@ -21,16 +21,16 @@ from ..corpora import Corpus, SegmentDataset, pad_collate, read_corpus
 from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
 from ..training.em import fit_many
-from .checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
-from .decode import recognize
-from .embedded import embedded_fit, label_sequence
-from .grammar import estimate_edges, parse_grammar
-from .network import compile_network
-from .paper import PAPER, format_paper
-from .places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
-from .protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
+from ..recognition.checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
+from ..recognition.decode import recognize
+from ..recognition.embedded import embedded_fit, label_sequence
+from ..recognition.grammar import estimate_edges, parse_grammar
+from ..recognition.network import compile_network
+from ..recognition.paper import PAPER, format_paper
+from ..recognition.places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
+from ..recognition.protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
                        job_key, run_seeds, upsert_docs_row, write_docs_section)
-from .scoring import (ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
+from ..recognition.scoring import (ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
                       format_global, score, side_by_side)
 
 __all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "resolve_data_path",
@@ -220,7 +220,7 @@ def place_models(corpus: Corpus, rec) -> tuple[Corpus, Any, Any]:
 
 
 def run(cfg) -> ExperimentResult:
-    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml). With a list
+    """Run one experiment from a Hydra/OmegaConf config (see hmm2torch/conf/recognize.yaml). With a list
     ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
     if _plain(_get(cfg, "seeds")):
         return run_seeds(cfg, run)

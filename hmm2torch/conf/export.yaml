@@ -4,7 +4,7 @@
 #   python scripts/export.py checkpoint=outputs/deploy/indoor/recogniser.pt out_dir=outputs/deploy/indoor/export
 #   python scripts/export.py checkpoint=... onnx.window=null          # TorchScript + metadata only
 checkpoint: ???          # a hmm2torch-recogniser checkpoint (Recogniser.save) or a recognition checkpoint
-out_dir: outputs/deploy/export
+out_dir: ${paths.output_root}/deploy/export
 name: detector           # writes <name>.pt, <name>.onnx, <name>.json (<name>_<track>.* per track of a multi-track checkpoint)
 track: null              # recognition checkpoint: export only this track (as <name>.*); null = every track
 corpus_dir: null         # sensor units + frame period for the metadata: a corpus directory, or 'config' (rebuild
@@ -12,6 +12,8 @@ corpus_dir: null         # sensor units + frame period for the metadata: a corpu
 max_lag: 100             # streaming: frames after which an undecided frame is forced (fixed lag)
 onnx:
   window: 10             # frames per ONNX window step; null = no ONNX file
+paths:
+  output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it
 check:
   enabled: true          # decode random frames with the exported module and the eager model, compare
   frames: 300
@@ -19,7 +21,8 @@ check:
 
 hydra:
   run:
-    dir: outputs/export/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.output_root}/export/${now:%Y-%m-%d_%H-%M-%S}
   output_subdir: null
   job:
+    name: export
     chdir: false

@@ -3,14 +3,18 @@ defaults:
   - corpus: indoor
   - _self_
 
-out_dir: corpora/${corpus.name}
+out_dir: ${paths.output_root}/corpora/${corpus.name}
+paths:
+  output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it
+
 format: csv          # csv | parquet (needs the 'corpora' extra)
 overwrite: false
 validate: true
 
 hydra:
   run:
-    dir: outputs/simulate/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.output_root}/simulate/${now:%Y-%m-%d_%H-%M-%S}
   output_subdir: null
   job:
+    name: simulate
     chdir: false

@@ -42,12 +42,15 @@ decode:
   beam: null               # log-score beam (null: exact Viterbi)
   batch_size: 16
 output_dir: ${hydra:runtime.output_dir}
+paths:
+  output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it
 
 hydra:
   run:
-    dir: outputs/recognize/${name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.output_root}/recognize/${name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
-    dir: outputs/recognize/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.output_root}/recognize/multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
+    name: recognize
     chdir: false

@@ -1,4 +1,4 @@
-"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config ``conf/train.yaml``).
+"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config ``hmm2torch/conf/train.yaml``).
 
 Builds the data module, one HMM2 per class, the training module (EM or gradient), the
 logger, the callbacks and the Trainer from the config nodes (each a ``_target_`` into
@@ -21,9 +21,9 @@ import typing
 from collections.abc import Callable, Sequence
 from typing import Any, Optional
 
-log = logging.getLogger("hmm2torch.train")
+log = logging.getLogger("hmm2torch.experiments.train")
 
-# the config groups of the train root (conf/<group>/), in the order --help lists them
+# the config groups of the train root (hmm2torch/conf/<group>/), in the order --help lists them
 TRAIN_GROUPS = ("data", "model", "emission", "training", "trainer", "logger", "callbacks",
                 "train_experiment", "hydra/launcher")
 
@@ -75,14 +75,13 @@ def target_schema(target: Callable, provided: Sequence[str] = (), partial: bool 
 
 @dataclasses.dataclass
 class PathsConf:
-    root_dir: str = "${oc.env:PROJECT_ROOT,.}"
-    log_dir: str = "${paths.root_dir}/outputs"
+    output_root: str = "${oc.env:HMM2_OUTPUT_ROOT,outputs}"   # every command's outputs go below it
     output_dir: str = "${hydra:runtime.output_dir}"
 
 
 @dataclasses.dataclass
 class TrainConf:
-    """The root of ``conf/train.yaml``: the job's own keys and one node per config group."""
+    """The root of ``hmm2torch/conf/train.yaml``: the job's own keys and one node per config group."""
 
     task_name: str = "train"
     seed: int = 0
@@ -99,9 +98,9 @@ class TrainConf:
 
 
 def _group_schemas() -> dict[str, dict[str, type]]:
-    """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
-    from .training import data, lightning, tb
-    from .training.build import build_emission, build_model
+    """``{group: {name: schema}}`` of the options in hmm2torch/conf/<group>/ (stored as schema/<group>/<name>)."""
+    from ..training import data, lightning, tb
+    from ..training.build import build_emission, build_model
 
     checkpoint = target_schema(lightning.build_checkpoint)
     early = target_schema(lightning.build_early_stopping)
@@ -175,11 +174,11 @@ def foreign_override_message(overrides: Sequence[str], conf_dir: str) -> str | N
             continue
         if group == "experiment":
             return (f"scripts/train.py: '{arg}' selects a recognition experiment: "
-                    f"conf/experiment/ belongs to scripts/recognize.py. Training experiments "
+                    f"hmm2torch/conf/experiment/ belongs to scripts/recognize.py. Training experiments "
                     f"are train_experiment=NAME with NAME one of "
                     f"{', '.join(_yaml_options(conf_dir, 'train_experiment'))}.")
         return (f"scripts/train.py: '{arg}' sets '{group}', a config group of another entry "
-                f"point (conf/{group}/), not a training option; the training groups are "
+                f"point (hmm2torch/conf/{group}/), not a training option; the training groups are "
                 f"{', '.join(TRAIN_GROUPS)} (scripts/train.py --help).")
     return None
 
@@ -219,8 +218,8 @@ def train(cfg) -> dict[str, Any]:
     import torch
     from hydra.utils import instantiate
 
-    from .training.build import build_class_models
-    from .training.tb import log_hparams
+    from ..training.build import build_class_models
+    from ..training.tb import log_hparams
 
     check_root_keys(cfg)
     use_one_log_handler()
@@ -240,7 +239,7 @@ def train(cfg) -> dict[str, Any]:
     trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
-        from .checkpoint import check_training_checkpoint
+        from ..checkpoint import check_training_checkpoint
         check_training_checkpoint(ckpt_path, module)    # a ValueError naming the file, before fitting
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics = module.final_metrics()

@@ -1,0 +1,74 @@
+"""The console scripts (``[project.scripts]`` in pyproject.toml): thin ``@hydra.main`` functions
+over each job's ``run(cfg)``, reading the config root shipped in ``hmm2torch/conf``.
+
+    hmm2-recognize experiment=indoor        # = scripts/recognize.py
+    hmm2-train model.n_states=4             # = scripts/train.py
+    hmm2-simulate corpus=rover out_dir=DIR  # = scripts/simulate.py
+    hmm2-export checkpoint=...              # = scripts/export.py
+    hmm2-detect artefact=...                # = scripts/detect.py
+
+Every command writes below ``paths.output_root`` (``outputs/`` under the current directory).
+"""
+from __future__ import annotations
+
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from . import CONFIG_DIR
+
+_CONF = "../conf"   # relative to this module: hmm2torch/conf, also inside an installed wheel
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="recognize")
+def _recognize(cfg: DictConfig) -> float:
+    import numpy as np
+
+    if cfg.get("hybrid"):   # network emissions: experiment=*_hybrid
+        from ..recognition.hybrid import run_hybrid
+        res = run_hybrid(cfg)
+        return float(res["table"].rates()["recognized"])
+    from .recognition import run
+    res = run(cfg)
+    if "table" in res:                                   # one run: its test recognition rate
+        return float(res["table"].rates()["recognized"])
+    if "validation_rows" in res:                         # a validation-only selection job
+        return float(res["summary"]["validation_best"]["score"])
+    return float(np.mean([r["recognized"] for r in res["rows"]]))   # seeds: the mean over the seeds
+
+
+def recognize() -> None:
+    """``hmm2-recognize``: a connected-recognition experiment (config root ``recognize``)."""
+    _recognize()
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="train")
+def _train(cfg: DictConfig) -> float:
+    from .train import train as train_job
+
+    metrics = train_job(cfg)
+    return metrics.get("final/train/loglik_per_frame", float("nan"))
+
+
+def train() -> None:
+    """``hmm2-train``: Baum-Welch / gradient training under Lightning (config root ``train``);
+    a recognition-only override (``experiment=indoor``) is refused by name before Hydra runs."""
+    from .train import foreign_override_message, register_configs
+
+    refused = foreign_override_message(sys.argv[1:], CONFIG_DIR)
+    if refused:
+        sys.exit(refused)
+    register_configs()
+    _train()
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="simulate")
+def _simulate(cfg: DictConfig) -> None:
+    from .simulate import run
+    run(cfg)
+
+
+def simulate() -> None:
+    """``hmm2-simulate``: write a simulated corpus (config root ``simulate``)."""
+    _simulate()

@@ -1,0 +1,73 @@
+"""The wheel is what a user installs: it carries the Hydra config root and the console scripts,
+and a command run from the wheel alone (no repository on sys.path) finds its configs and writes
+below ``outputs/`` of the current directory."""
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMANDS = {"hmm2-train": "train", "hmm2-recognize": "recognize", "hmm2-simulate": "simulate",
+            "hmm2-export": "export", "hmm2-detect": "detect"}
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    build = tmp_path_factory.mktemp("build")     # keep build/ out of the repository
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+                        "-w", str(out), str(ROOT)], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, TMPDIR=str(build)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    (whl,) = out.glob("hmm2torch-*.whl")
+    return whl
+
+
+def test_wheel_ships_every_config_the_console_scripts_and_the_licence(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    repo_configs = {str(p.relative_to(ROOT)) for p in (ROOT / "hmm2torch" / "conf").rglob("*.yaml")}
+    assert repo_configs and repo_configs <= names, sorted(repo_configs - names)[:5]
+    info = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
+    entry_points = zipfile.ZipFile(wheel).read(info).decode()
+    for command, function in COMMANDS.items():
+        assert f"{command} = hmm2torch.experiments.cli:{function}" in entry_points
+    meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert "License-Expression: MIT" in meta
+    assert not any(n.startswith(("scripts/", "tests/", "conf/")) for n in names)
+
+
+def test_a_command_from_the_wheel_alone_writes_below_outputs_of_the_cwd(wheel, tmp_path):
+    site = tmp_path / "site"
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    work = tmp_path / "work"
+    work.mkdir()
+    code = ("import sys, hmm2torch; assert hmm2torch.__file__.startswith(sys.argv[1]), hmm2torch.__file__; "
+            "sys.argv = ['hmm2-simulate', 'corpus.n_train=2', 'corpus.n_test=1']; "
+            "from hmm2torch.experiments.cli import simulate; simulate()")
+    r = subprocess.run([sys.executable, "-c", code, str(site)], cwd=work, capture_output=True, text=True,
+                       timeout=300, env=dict(os.environ, PYTHONPATH=str(site)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    corpus = work / "outputs" / "corpora" / "indoor"
+    written = [p for p in corpus.rglob("*") if p.is_file()]
+    assert written, r.stdout[-2000:]
+    assert {oct(stat.S_IMODE(p.stat().st_mode)) for p in written} == {"0o644"}
+    assert sorted(p.name for p in work.iterdir()) == ["outputs"]
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_console_scripts_are_installed_and_answer_help(command, tmp_path):
+    exe = Path(sys.executable).parent / command
+    if not exe.exists():
+        pytest.fail(f"{exe} missing: reinstall the project (make venv) after changing [project.scripts]")
+    r = subprocess.run([str(exe), "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "== Config ==" in r.stdout
+    assert not (tmp_path / "outputs").exists()
