@@ -9,9 +9,9 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.experiments.train import foreign_override_message, register_configs
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 
 
@@ -64,3 +64,10 @@ def test_train_experiment_composes_with_train_root(exp):
     targets = dict(_assert_targets_in_hmm2torch(cfg, "train"))
     assert targets[".training"].startswith("hmm2torch.training.lightning.")
     assert foreign_override_message([f"train_experiment={exp}"], CONF) is None
+
+
+@pytest.mark.parametrize("exp", _options("train_experiment"))
+def test_recognize_root_refuses_training_experiments_by_name(exp):
+    from hydra.errors import MissingConfigException
+    with pytest.raises(MissingConfigException, match=f"experiment/{exp}"):
+        _compose("recognize", [f"experiment={exp}"])

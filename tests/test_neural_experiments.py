@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
+from hmm2torch.experiments import CONFIG_DIR
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 TINY = ["hybrid.n_rounds=1", "hybrid.train.max_epochs=2", "hybrid.train.patience=1", "hybrid.forest_trees=5",
         "hybrid.penalty_grid=[0.0]", "hybrid.alpha_grid=[1.0]", "hybrid.transition_iter=1", "hybrid.emission.hidden=8",

@@ -11,13 +11,13 @@ from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
 from hmm2torch.corpora import Run, RunDataset, Segment, SegmentDataset, SensorSpec, pad_collate
+from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.features import (Derivative, FeaturePipeline, Normalize, SelectSensors, SideSelect,
                                 resample_run_by_distance, side_sensor_indices)
 from hmm2torch.sim.indoor import sonar_sensors
 
 from corpora_helpers import small_corpus
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = Path(CONFIG_DIR)
 
 

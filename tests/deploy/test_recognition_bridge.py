@@ -14,10 +14,10 @@ from omegaconf import OmegaConf, open_dict
 
 from hmm2torch.deploy import Detector, export, load_detector, load_torchscript
 from hmm2torch.deploy.bridge import Recogniser, load_any_checkpoint, load_tracks, recognition_tracks
+from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 
 

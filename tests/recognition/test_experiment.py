@@ -3,8 +3,8 @@ import os
 
 import pytest
 from hydra import compose, initialize_config_dir
+from hmm2torch.experiments import CONFIG_DIR
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 
 

@@ -8,10 +8,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
 
 from hmm2torch.corpora.core import Run, Segment, SensorSpec
+from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.experiments import recognition as E
 from hmm2torch.recognition.decode import RecognizedSegment
 
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 WF = E.resolve_data_path("../shared/data/wall-following/sensor_readings_24.csv")
 

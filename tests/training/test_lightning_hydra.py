@@ -12,6 +12,7 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.experiments.train import (
     TRAIN_GROUPS,
     check_root_keys,
@@ -20,7 +21,6 @@ from hmm2torch.experiments.train import (
 )
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-from hmm2torch.experiments import CONFIG_DIR  # noqa: E402
 CONF = CONFIG_DIR
 GROUPS = ("data", "model", "emission", "training", "trainer", "logger", "callbacks")
 
