@@ -3,6 +3,7 @@ classification files, ROS bags / MCAP (optional ``rosbags`` package)."""
 from __future__ import annotations
 
 import csv
+import glob
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -222,15 +223,31 @@ def _field(msg: Any, path: str) -> Any:
     return cur
 
 
+def _message_time_ns(msg: Any, receive_ns: int, time: str) -> tuple[int, bool]:
+    """The time of one message in ns and whether it came from ``header.stamp``: with
+    ``time="header"`` the message's ``header.stamp`` when it has one (a zero stamp counts as unset),
+    the bag's receive time otherwise; with ``time="receive"`` always the receive time."""
+    if time == "header":
+        stamp = getattr(getattr(msg, "header", None), "stamp", None)
+        if stamp is not None:
+            ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+            if ns != 0:
+                return ns, True
+    return int(receive_ns), False
+
+
 def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]], frame_period: float,
                 label_topic: tuple[str, str] | None = None, label_set: Sequence[str] | None = None,
                 units: Mapping[str, str] | None = None, start: float | None = None, stop: float | None = None,
-                run_id: str | None = None) -> Corpus:
+                run_id: str | None = None, time: str = "header") -> Corpus:
     """A one-run corpus from a ROS 1 bag, ROS 2 bag (sqlite3 or MCAP) via ``rosbags``.
 
     topics: topic -> {column name: field path in the message (e.g. 'range', 'data[2]')}.
     Values are put on a frame clock of ``frame_period`` s from the first to the last message
     (or start/stop, seconds after the first message) by sample-and-hold of the latest message.
+    time: ``"header"`` (default) takes a message's time from its ``header.stamp`` when it has one
+    (non-zero), the bag's receive time otherwise (e.g. ``std_msgs`` types); ``"receive"`` always
+    takes the receive time. Messages are ordered by that time before the hold.
     label_topic: (topic, field) of a string label stream -> track ``label`` (held likewise).
     """
     try:
@@ -240,6 +257,8 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
         raise CorpusError("ROS bags need the optional 'rosbags' package: pip install 'hmm2torch[corpora]'") from exc
     if not frame_period > 0:
         raise ValueError(f"frame_period: must be > 0, got {frame_period}")
+    if time not in ("header", "receive"):
+        raise ValueError(f"time: must be 'header' or 'receive', got {time!r}")
     p = Path(path)
     if not p.exists():
         raise CorpusFormatError(f"{p}: no such bag")
@@ -248,6 +267,7 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
         raise ValueError("topics: must map at least one column")
     series: dict[str, tuple[list[float], list[float]]] = {col: ([], []) for _, col, _ in columns}
     label_series: tuple[list[float], list[str]] = ([], [])
+    header_topics: set[str] = set()
     try:
         reader = AnyReader([p], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
@@ -262,7 +282,9 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
         conns = [c for c in reader.connections if c.topic in wanted]
         for conn, stamp, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            t = int(stamp)
+            t, from_header = _message_time_ns(msg, stamp, time)
+            if from_header:
+                header_topics.add(conn.topic)
             for topic, col, fld in columns:
                 if topic == conn.topic:
                     try:
@@ -278,12 +300,12 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
     empty = [c for c, (ts, _) in series.items() if not ts]
     if empty:
         raise CorpusFormatError(f"{p}: no messages for columns {empty}")
-    first_ns = min(ts[0] for ts, _ in series.values())
+    first_ns = min(min(ts) for ts, _ in series.values())   # header stamps need not be in bag order
     for col, (ts, vs) in series.items():
         series[col] = ([(t - first_ns) * 1e-9 for t in ts], vs)
     label_series = ([(t - first_ns) * 1e-9 for t in label_series[0]], label_series[1])
     t0 = float(start) if start is not None else 0.0
-    t1 = float(stop) if stop is not None else max(ts[-1] for ts, _ in series.values())
+    t1 = float(stop) if stop is not None else max(max(ts) for ts, _ in series.values())
     clock = t0 + np.arange(int(np.floor((t1 - t0) / frame_period + 1e-9)) + 1) * frame_period
 
     def hold(ts: list[float], vs: list[Any], fill: Any) -> list[Any]:
@@ -301,7 +323,377 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
         tracks["label"] = segments_from_frame_labels(labs)
         label_sets["label"] = list(label_set) if label_set else sorted(set(labs))
     rid = run_id or p.stem
-    run = Run(rid, frames, clock, sensors, tracks=tracks, meta={"source": str(p), "first_stamp_ns": int(first_ns)})
+    run = Run(rid, frames, clock, sensors, tracks=tracks,
+              meta={"source": str(p), "first_stamp_ns": int(first_ns), "time": time,
+                    "header_stamp_topics": sorted(header_topics)})
     return Corpus(name=p.stem, sensors=sensors, label_sets=label_sets, runs=[run], splits={"all": [rid]},
-                  generator={"loader": "load_rosbag", "source": str(p), "topics": {k: dict(v) for k, v in topics.items()}},
+                  generator={"loader": "load_rosbag", "source": str(p), "time": time,
+                             "topics": {k: dict(v) for k, v in topics.items()}},
                   frame_period=frame_period)
+
+
+# ----------------------------------------------------------------------------- own data (conf/corpus)
+SPLIT_NAMES = ("train", "validation", "test")
+
+
+def _start_dir() -> Path:
+    """The directory the command was started from: Hydra's original cwd inside a Hydra job (even
+    with ``hydra.job.chdir=true``), the current directory otherwise."""
+    from hydra.core.hydra_config import HydraConfig
+    if HydraConfig.initialized():
+        from hydra.utils import get_original_cwd
+        return Path(get_original_cwd())
+    return Path.cwd()
+
+
+def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, key: str) -> list[Path]:
+    """Files named by one path, glob (``runs/*.csv``, ``**`` allowed) or a list of them, in order
+    (each glob sorted). ``~`` and ``$VAR`` are expanded; relative paths are taken from the
+    directory the command was started from (``_start_dir``). A plain path must exist and a glob
+    must match: else a ``ValueError`` naming ``key``."""
+    items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths or [])
+    if not items:
+        raise ValueError(f"{key}: no file given")
+    base = _start_dir()
+    out: list[Path] = []
+    for item in items:
+        raw = os.path.expandvars(os.path.expanduser(str(item)))
+        p = Path(raw) if Path(raw).is_absolute() else base / raw
+        if any(ch in raw for ch in "*?["):
+            matches = sorted(Path(m) for m in glob.glob(str(p), recursive=True))
+            if not matches:
+                raise ValueError(f"{key}: {str(item)!r} matches no file ({p})")
+            out.extend(matches)
+        elif not p.exists():
+            raise ValueError(f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from "
+                             f"the directory the command was started in, {base})")
+        else:
+            out.append(p)
+    return out
+
+
+def _check_fractions(train_fraction: Any, validation_fraction: Any) -> tuple[float, float]:
+    for key, v in (("train_fraction", train_fraction), ("validation_fraction", validation_fraction)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{key}: must be a number, got {v!r}")
+    tf, vf = float(train_fraction), float(validation_fraction)
+    if not 0.0 < tf < 1.0:
+        raise ValueError(f"train_fraction: must be in (0, 1), got {tf}")
+    if not 0.0 <= vf < 1.0 or tf + vf >= 1.0:
+        raise ValueError(f"validation_fraction: must be >= 0 with train_fraction + validation_fraction < 1 "
+                         f"(the rest is the test part), got {vf} (train_fraction {tf})")
+    return tf, vf
+
+
+def cut_run_in_time(run: Run, fractions: Sequence[float], names: Sequence[str], track: str | None = None,
+                    snap: bool = True) -> list[Run]:
+    """Cut one run in time into ``len(fractions) + 1`` consecutive runs ``<run_id>_<name>``: cut k at
+    ``round(fractions[k] * T)`` frames (cumulative fractions, increasing), each snapped to the
+    nearest segment start of ``track`` (ties: the earlier one; default the run's first track) when
+    ``snap``. Segments are clipped to their part; meta gets ``parent`` and ``frames [a, b]``.
+    A part left empty is a ``ValueError`` naming the split."""
+    T = run.n_frames
+    cuts = [int(round(float(f) * T)) for f in fractions]
+    segs = run.tracks.get(track) if track else next(iter(run.tracks.values()), None)
+    if snap and segs:
+        bounds = sorted({s.start for s in segs} - {0})
+        if bounds:
+            cuts = [min(bounds, key=lambda b, c=c: (abs(b - c), b)) for c in cuts]
+    edges = [0, *cuts, T]
+    for (a, b), name in zip(zip(edges[:-1], edges[1:]), names):
+        if not a < b:
+            raise ValueError(f"split {name!r}: empty part of run {run.run_id!r} ({T} frames, cut at frames "
+                             f"{cuts}{' after snapping to label boundaries' if snap else ''}); change the fractions")
+    parts = []
+    for (a, b), name in zip(zip(edges[:-1], edges[1:]), names):
+        tracks = {t: [Segment(max(s.start, a) - a, min(s.end, b) - a, s.label) for s in ss
+                      if min(s.end, b) > max(s.start, a)] for t, ss in run.tracks.items()}
+        parts.append(Run(f"{run.run_id}_{name}", run.frames[a:b], run.time[a:b], list(run.sensors), tracks=tracks,
+                         aux={k: v[a:b] for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
+                         meta={**run.meta, "parent": run.run_id, "frames": [a, b]}))
+    return parts
+
+
+def _read_segment_file(path: Path) -> list[tuple[int, str | None, float, float, str]]:
+    """Rows ``(line, file, start, end, label)`` of a segment CSV with columns start, end, label
+    and optionally file."""
+    header, rows = _read_mixed_csv(path)
+    missing = [c for c in ("start", "end", "label") if c not in header]
+    if missing:
+        raise CorpusFormatError(f"{path}:1: segment file needs columns start, end, label (missing {missing}; "
+                                f"header has {header})")
+    idx = {h: i for i, h in enumerate(header)}
+    out = []
+    for line, row in enumerate(rows, start=2):
+        try:
+            a, b = float(row[idx["start"]]), float(row[idx["end"]])
+        except ValueError:
+            raise CorpusFormatError(f"{path}:{line}: start / end must be numbers, got "
+                                    f"{row[idx['start']]!r}, {row[idx['end']]!r}") from None
+        if not a < b:
+            raise CorpusFormatError(f"{path}:{line}: end {b} must be after start {a}")
+        out.append((line, row[idx["file"]].strip() if "file" in idx else None, a, b, row[idx["label"]].strip()))
+    return out
+
+
+def _label_from_segments(runs: list[Run], sources: list[Path], seg_path: Path, track: str, units: str,
+                         fill_label: str | None) -> None:
+    """Set track ``track`` of every run from the segment file (in place): a frame takes the label of
+    the segment with ``start <= x < end``, x its time (``units="time"``, the run's time axis) or
+    its index (``units="frame"``); frames in no segment take ``fill_label`` (else a ValueError)."""
+    if units not in ("time", "frame"):
+        raise ValueError(f"segment_units: must be 'time' or 'frame', got {units!r}")
+    rows = _read_segment_file(seg_path)
+    has_file = any(f is not None for _, f, *_ in rows)
+    if not has_file and len(runs) > 1:
+        raise ValueError(f"segments: {seg_path} has no 'file' column, needed with {len(runs)} data files "
+                         f"(it names each row's data file)")
+    known = {n for s in sources for n in (s.name, s.stem)}
+    for line, f, *_ in rows:
+        if f is not None and f not in known:
+            raise CorpusFormatError(f"{seg_path}:{line}: file {f!r} is not one of the data files "
+                                    f"{sorted(s.name for s in sources)}")
+    for run, src in zip(runs, sources):
+        x = run.time if units == "time" else np.arange(run.n_frames, dtype=np.float64)
+        frame_labels = np.full(run.n_frames, None, dtype=object)
+        for line, f, a, b, label in rows:
+            if f is not None and f not in (src.name, src.stem):
+                continue
+            mask = (x >= a) & (x < b)
+            if any(v is not None for v in frame_labels[mask]):
+                raise CorpusFormatError(f"{seg_path}:{line}: segment [{a}, {b}) overlaps an earlier one of {src.name}")
+            frame_labels[mask] = label
+        empty = np.flatnonzero(frame_labels == None)  # noqa: E711 - elementwise on an object array
+        if len(empty):
+            if fill_label is None:
+                raise ValueError(f"segments: {len(empty)} frames of {src} are in no segment of {seg_path} (first: "
+                                 f"frame {int(empty[0])}, {units} {x[empty[0]]:g}); set fill_label to label them")
+            frame_labels[empty] = str(fill_label)
+        run.tracks = {**run.tracks, track: segments_from_frame_labels(list(frame_labels))}
+
+
+def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | None, segments, segment_units: str,
+                fill_label: str | None, train_fraction: float, validation_fraction: float, snap: bool,
+                name: str | None, generator: dict[str, Any]) -> Corpus:
+    """The part ``table_corpus`` and ``rosbag_corpus`` share: files -> runs (``load_one(path) -> (Run,
+    frame period or None)`` with run id = the file's stem), labels from the loader or a segment file, the label check, the
+    split (in time for ``path``, by file for ``files``)."""
+    if (path is None) == (files is None):
+        raise ValueError("path / files: give exactly one (path: split each file in time; files: {train: [...], "
+                         "test: [...]} split by file)")
+    if path is not None:
+        tf, vf = _check_fractions(train_fraction, validation_fraction)
+        by_split = {"all": expand_paths(path, "path")}
+    else:
+        if not isinstance(files, Mapping):
+            raise ValueError(f"files: must map split names to files, got {type(files).__name__}")
+        unknown = sorted(set(files) - set(SPLIT_NAMES))
+        if unknown:
+            raise ValueError(f"files: unknown splits {unknown} (use {', '.join(SPLIT_NAMES)})")
+        for need in ("train", "test"):
+            if need not in files:
+                raise ValueError(f"files: needs a {need!r} split")
+        by_split = {s: expand_paths(files[s], f"files.{s}") for s in SPLIT_NAMES if s in files}
+    sources = [p for ps in by_split.values() for p in ps]
+    stems: dict[str, Path] = {}
+    for p in sources:
+        if p.stem in stems:
+            raise ValueError(f"{'path' if path is not None else 'files'}: {stems[p.stem]} and {p} give the same run "
+                             f"id {p.stem!r} (file names without suffix must differ)")
+        stems[p.stem] = p
+    loaded = [load_one(p) for p in sources]
+    runs = [r for r, _ in loaded]
+    periods = {fp for _, fp in loaded}
+    if segments is not None:
+        seg_path = expand_paths(segments, "segments")
+        if len(seg_path) != 1:
+            raise ValueError(f"segments: one file, got {len(seg_path)}")
+        _label_from_segments(runs, sources, seg_path[0], track, segment_units, fill_label)
+    found: list[str] = []
+    for run, src in zip(runs, sources):
+        if track not in run.tracks:
+            raise ValueError(f"{src}: no labels for track {track!r} (set label_column or segments)")
+        for seg in run.tracks[track]:
+            if labels is not None and seg.label not in labels:
+                raise ValueError(f"labels: {src} has label {seg.label!r} (frames {seg.start}-{seg.end - 1}), "
+                                 f"not one of {list(labels)}")
+            if seg.label not in found:
+                found.append(seg.label)
+    label_set = [str(lab) for lab in labels] if labels is not None else sorted(found)
+    if path is not None:
+        names = ["train", "validation", "test"] if vf > 0 else ["train", "test"]
+        fractions = [tf, tf + vf] if vf > 0 else [tf]
+        parts = [cut_run_in_time(r, fractions, names, track, snap) for r in runs]
+        out_runs = [p for ps in parts for p in ps]
+        splits = {n: [ps[k].run_id for ps in parts] for k, n in enumerate(names)}
+        generator = {**generator, "split": "in time", "train_fraction": tf, "validation_fraction": vf, "snap": bool(snap),
+                     "cut_frames": {r.run_id: [p.meta["frames"][1] for p in ps[:-1]] for r, ps in zip(runs, parts)}}
+    else:
+        out_runs = runs
+        splits, k = {}, 0
+        for s, ps in by_split.items():
+            splits[s] = [r.run_id for r in runs[k:k + len(ps)]]
+            k += len(ps)
+        generator = {**generator, "split": "by file", "files": {s: [str(p) for p in ps] for s, ps in by_split.items()}}
+    first = runs[0]
+    return Corpus(name=name or (sources[0].stem if len(sources) == 1 else sources[0].parent.name or "own"),
+                  sensors=list(first.sensors), label_sets={track: label_set}, runs=out_runs, splits=splits,
+                  generator={**generator, "sources": [str(p) for p in sources]},
+                  frame_period=periods.pop() if len(periods) == 1 else None)
+
+
+def _per_sensor(value: Any, names: list[str], key: str) -> dict[str, Any]:
+    """One value for every sensor (a scalar) or sensor name -> value (unknown names are an error)."""
+    if value is None:
+        return {}
+    if isinstance(value, Mapping):
+        unknown = sorted(set(value) - set(names))
+        if unknown:
+            raise ValueError(f"{key}: sensors {unknown} are not among the corpus sensors {names}")
+        return dict(value)
+    return {n: value for n in names}
+
+
+def _table_header(path: Path) -> list[str]:
+    if path.suffix == ".parquet":
+        try:
+            import pyarrow.parquet as pq
+        except ImportError as exc:  # pragma: no cover
+            raise CorpusError("Parquet needs the optional 'pyarrow' package") from exc
+        try:
+            return list(pq.read_schema(path).names)
+        except Exception as exc:  # noqa: BLE001 - any pyarrow failure is a format error here
+            raise CorpusFormatError(f"{path}: not a readable Parquet file ({exc})") from exc
+    with open_csv(path) as fh, utf8_errors(path):
+        row = next(csv.reader(fh), None)
+    if row is None:
+        raise CorpusFormatError(f"{path}:1: empty file (no header line)")
+    return [h.strip() for h in row]
+
+
+def table_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
+                 sensors: Sequence[str] | Mapping[str, str] | None = None, sensor_prefix: str | None = None,
+                 time_column: str | None = None, frame_period: float | None = None, rate_hz: float | None = None,
+                 label_column: str | None = None, segments: str | None = None, segment_units: str = "time",
+                 fill_label: str | None = None, track: str = "label", labels: Sequence[str] | None = None,
+                 unit: str | Mapping[str, str] = "", low: Any = None, high: Any = None, no_echo: Any = None,
+                 ring_first_deg: float = 0.0, ring_step_deg: float | None = None,
+                 train_fraction: float = 0.6, validation_fraction: float = 0.0, snap: bool = True,
+                 name: str | None = None) -> Corpus:
+    """A train/test(/validation) corpus from your own CSV or Parquet tables (``conf/corpus/table.yaml``).
+
+    path: one file, a glob or a list (each file one run, cut in time: the first ``train_fraction``
+    of its frames ``train``, then ``validation_fraction`` ``validation``, the rest ``test``, cuts
+    snapped to label boundaries when ``snap``); or files: {train: [...], test: [...],
+    validation: [...]} (globs allowed) to split by file. Relative paths: from the directory the
+    command was started in.
+    sensors: source columns (list) or sensor name -> column; or sensor_prefix: every column whose
+    name starts with it (header order); neither: every column but the time and label columns.
+    time_column: time stamps in s; else frames ``frame_period`` s apart (or ``1 / rate_hz``; 1 s).
+    Labels of track ``track``: a label_column (one label per row), or segments: a CSV with columns
+    start, end, label (and ``file`` with several data files) in ``segment_units`` "time" (the run's
+    time axis, ``start <= t < end``) or "frame" (row indices, half-open); uncovered frames take
+    ``fill_label``. labels: the allowed labels in model order (any other label is an error);
+    default the labels found, sorted.
+    unit / low / high / no_echo: one value for every sensor or sensor name -> value;
+    ring_step_deg: sensors in column order form a ring (angle of sensor i = ring_first_deg +
+    i * ring_step_deg, wrapped to [-180, 180)).
+    """
+    if sensors is not None and sensor_prefix is not None:
+        raise ValueError("sensors / sensor_prefix: give one of them")
+    if (label_column is None) == (segments is None):
+        raise ValueError("label_column / segments: give exactly one (a column of per-row labels, or a "
+                         "start/end/label segment file)")
+    if frame_period is not None and rate_hz is not None:
+        raise ValueError("frame_period / rate_hz: give at most one")
+    for key, v in (("frame_period", frame_period), ("rate_hz", rate_hz)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
+            raise ValueError(f"{key}: must be a number > 0, got {v!r}")
+    period = float(frame_period) if frame_period is not None else 1.0 / float(rate_hz) if rate_hz else 1.0
+    if isinstance(sensors, str):
+        sensors = [sensors]
+    mapping_cache: dict[str, dict[str, str]] = {}
+
+    def columns_of(p: Path) -> dict[str, str]:
+        header = _table_header(p)
+        for key, col in (("time_column", time_column), ("label_column", label_column)):
+            if col is not None and col not in header:
+                raise ValueError(f"{key}: {p} has no column {col!r} (header has {header})")
+        special = {c for c in (time_column, label_column) if c is not None}
+        if isinstance(sensors, Mapping):
+            mapping = {str(k): str(v) for k, v in sensors.items()}
+        elif sensors is not None:
+            mapping = {str(c): str(c) for c in sensors}
+        elif sensor_prefix is not None:
+            mapping = {c: c for c in header if c.startswith(str(sensor_prefix)) and c not in special}
+            if not mapping:
+                raise ValueError(f"sensor_prefix: no column of {p} starts with {sensor_prefix!r} (header has {header})")
+        else:
+            mapping = {c: c for c in header if c not in special}
+        missing = [c for c in mapping.values() if c not in header]
+        if missing:
+            raise ValueError(f"sensors: {p} has no columns {missing} (header has {header})")
+        if not mapping:
+            raise ValueError(f"sensors: no sensor column in {p} (header has {header})")
+        return mapping
+
+    def load_one(p: Path) -> tuple[Run, float | None]:
+        mapping = columns_of(p)
+        if mapping_cache and mapping != mapping_cache["first"]:
+            raise ValueError(f"sensors: {p} gives sensors {list(mapping)}, the first file {list(mapping_cache['first'])}")
+        mapping_cache.setdefault("first", mapping)
+        names = list(mapping)
+        angles = {}
+        if ring_step_deg is not None:
+            angles = {n: float((float(ring_first_deg) + float(ring_step_deg) * i + 180.0) % 360.0 - 180.0)
+                      for i, n in enumerate(names)}
+        lows, highs = _per_sensor(low, names, "low"), _per_sensor(high, names, "high")
+        ranges = {n: (lows.get(n), highs.get(n)) for n in names if n in lows or n in highs}
+        c = load_table(p, mapping, units=_per_sensor(unit, names, "unit"), ranges=ranges, time_column=time_column,
+                       frame_period=period, label_columns={track: label_column} if label_column else None,
+                       angles_deg=angles, no_echo=_per_sensor(no_echo, names, "no_echo"), run_id=p.stem)
+        return c.runs[0], c.frame_period
+
+    gen = {"loader": "table_corpus", "sensors": sensors if sensors is None or isinstance(sensors, Mapping) else list(sensors),
+           "sensor_prefix": sensor_prefix, "time_column": time_column, "frame_period": None if time_column else period,
+           "label_column": label_column, "segments": None if segments is None else str(segments), "track": track}
+    return _own_corpus(load_one, path, files, track=track, labels=labels, segments=segments,
+                       segment_units=segment_units, fill_label=fill_label, train_fraction=train_fraction,
+                       validation_fraction=validation_fraction, snap=snap, name=name, generator=gen)
+
+
+def rosbag_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
+                  topics: Mapping[str, Mapping[str, str]] | None = None, frame_period: float = 0.1,
+                  time: str = "header", label_topic: str | None = None, label_field: str = "data",
+                  segments: str | None = None, segment_units: str = "time", fill_label: str | None = None,
+                  track: str = "label", labels: Sequence[str] | None = None, units: Mapping[str, str] | None = None,
+                  train_fraction: float = 0.6, validation_fraction: float = 0.0, snap: bool = True,
+                  name: str | None = None) -> Corpus:
+    """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``conf/corpus/rosbag.yaml``; needs
+    ``rosbags``). Each bag is one run (``load_rosbag``: topic -> {column: field path}, sample-and-hold
+    on a ``frame_period`` clock from the first message, message times from ``header.stamp`` when
+    the message has one and ``time="header"``, receive times otherwise). Labels of ``track``: a
+    string topic ``label_topic`` (field ``label_field``), or a segment file as in ``table_corpus``
+    (times in s from the bag's first message). path / files, labels and the split as in ``table_corpus``.
+    """
+    if not topics:
+        raise ValueError("topics: must map at least one topic to {column: field}")
+    if (label_topic is None) == (segments is None):
+        raise ValueError("label_topic / segments: give exactly one (a string topic of labels, or a "
+                         "start/end/label segment file)")
+
+    def load_one(p: Path) -> tuple[Run, float | None]:
+        c = load_rosbag(p, topics, float(frame_period),
+                        label_topic=(str(label_topic), str(label_field)) if label_topic else None,
+                        units=units, run_id=p.stem, time=time)
+        run = c.runs[0]
+        if "label" in run.tracks:
+            run.tracks = {track: run.tracks["label"]}
+        return run, c.frame_period
+
+    gen = {"loader": "rosbag_corpus", "topics": {k: dict(v) for k, v in topics.items()}, "time": time,
+           "frame_period": float(frame_period), "label_topic": label_topic, "label_field": label_field,
+           "segments": None if segments is None else str(segments), "track": track}
+    return _own_corpus(load_one, path, files, track=track, labels=labels, segments=segments,
+                       segment_units=segment_units, fill_label=fill_label, train_fraction=train_fraction,
+                       validation_fraction=validation_fraction, snap=snap, name=name, generator=gen)
