@@ -252,7 +252,10 @@ def run(cfg) -> ExperimentResult:
     n_val = _get(vcfg, "n_runs")
     n_val = int(n_val) if n_val is not None else int(round(float(_get(vcfg, "fraction", 0.0)) *
                                                             len(corpus.splits.get("train", []))))
-    corpus = validation_split(corpus, n_val)
+    if "validation" in corpus.splits:      # the corpus brings its own validation runs (corpus=table, rosbag)
+        n_val = len(corpus.splits["validation"])
+    else:
+        corpus = validation_split(corpus, n_val)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
     val_runs = corpus.split_runs("validation") if n_val else []
     tracks = list(_plain(rec.tracks))
