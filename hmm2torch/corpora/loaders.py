@@ -494,6 +494,7 @@ def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | No
             if need not in files:
                 raise ValueError(f"files: needs a {need!r} split")
         by_split = {s: expand_paths(files[s], f"files.{s}") for s in SPLIT_NAMES if s in files}
+    labels = [str(lab) for lab in labels] if labels is not None else None   # Parquet / YAML labels may be numbers
     sources = [p for ps in by_split.values() for p in ps]
     stems: dict[str, Path] = {}
     for p in sources:
@@ -519,7 +520,7 @@ def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | No
                                  f"not one of {list(labels)}")
             if seg.label not in found:
                 found.append(seg.label)
-    label_set = [str(lab) for lab in labels] if labels is not None else sorted(found)
+    label_set = list(labels) if labels is not None else sorted(found)
     if path is not None:
         names = ["train", "validation", "test"] if vf > 0 else ["train", "test"]
         fractions = [tf, tf + vf] if vf > 0 else [tf]

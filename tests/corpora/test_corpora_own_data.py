@@ -280,3 +280,24 @@ def test_corpus_rosbag_takes_header_stamps(tmp_path, storage):
         E.load_corpus(_compose(base + ["corpus.time=bag"]))
     with pytest.raises(InstantiationException, match=r"labels: .*ride(\.bag)? has label 'rock'"):
         E.load_corpus(_compose(base + ["corpus.labels=[flat]"]))
+
+
+def test_relative_paths_are_taken_from_hydras_original_cwd(tmp_path, monkeypatch):
+    from hydra.core.hydra_config import HydraConfig
+
+    (tmp_path / "start").mkdir()
+    (tmp_path / "job").mkdir()
+    _write_table(tmp_path / "start" / "log.csv")
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("recognize", overrides=["corpus=table"], return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.hydra.runtime.cwd = str(tmp_path / "start")          # where the command was started
+    monkeypatch.chdir(tmp_path / "job")                          # hydra.job.chdir=true moved the job here
+    HydraConfig.instance().set_config(cfg)
+    try:
+        c = table_corpus("log.csv", time_column="t", sensor_prefix="sonar_", label_column="lab", labels=["a", "b"])
+        with pytest.raises(ValueError, match=r"relative paths are taken from the directory the command was started"):
+            table_corpus("job.csv", label_column="lab")
+    finally:
+        HydraConfig.instance().cfg = None
+    assert c.generator["sources"] == [str(tmp_path / "start" / "log.csv")]
