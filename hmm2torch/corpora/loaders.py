@@ -1,5 +1,7 @@
 """Loaders for real data: generic CSV/Parquet tables, the wall-following sonar log, aeon ``.ts``
-classification files, ROS bags / MCAP (optional ``rosbags`` package)."""
+classification files, ROS bags / MCAP (optional ``rosbags`` package), and ``table_corpus`` /
+``rosbag_corpus``: train/test corpora of one's own files, the targets of ``conf/corpus/table.yaml``
+and ``conf/corpus/rosbag.yaml``."""
 from __future__ import annotations
 
 import csv
