@@ -370,7 +370,7 @@ def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, 
             raise ValueError(f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from "
                              f"the directory the command was started in, {base})")
         else:
-            out.append(p)
+            out.append(p.resolve())
     return out
 
 
