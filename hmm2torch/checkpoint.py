@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 import pickle
 import re
-import tempfile
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -31,6 +30,7 @@ import torch
 from torch import Tensor
 
 from .emissions import Emission, GaussianMixture
+from .io_utils import atomic_write
 from .model import HMM2
 from .topology import Topology
 
@@ -84,20 +84,10 @@ def check_plain(obj: Any, where: str = "checkpoint") -> None:
 
 def save_checkpoint(obj: Mapping[str, Any], path: str | os.PathLike) -> str:
     """Check that ``obj`` is plain (:func:`check_plain`) and write it with ``torch.save``
-    atomically (a temporary file in the same directory, then ``os.replace``)."""
+    atomically (:func:`hmm2torch.io_utils.atomic_write`, mode 0644)."""
     path = str(path)
     check_plain(obj, os.path.basename(path) or "checkpoint")
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=d)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    return atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 _GLOBAL = re.compile(r"GLOBAL ([\w.]+)")

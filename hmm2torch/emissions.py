@@ -10,7 +10,6 @@ Statistics are float64 on the emission's device whatever the model's dtype.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -18,6 +17,7 @@ import torch
 from torch import nn
 
 from . import kernels
+from .constants import LOG_2PI
 from .validation import as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
@@ -257,7 +257,7 @@ class GaussianMixture(Emission):
         N, M, D = self.n_states, self.n_components, self.n_features
         C = N * M
         dt = flat.numpy().dtype
-        const = -0.5 * D * math.log(2 * math.pi)
+        const = -0.5 * D * LOG_2PI
         # the small parameter transforms in numpy: torch's tril / log_softmax enter a parallel
         # region even for a few values, which costs a scheduler slice on a loaded machine
         logits = self.weight_logits.detach().double().numpy()
@@ -323,7 +323,7 @@ class GaussianMixture(Emission):
             return self._component_log_prob_kernel(flat).reshape(*lead, N, M)
         F = flat.shape[0]
         chunk = max(1, _CHUNK_ELEMENTS // max(1, N * M * D))
-        const = -0.5 * D * math.log(2 * math.pi)
+        const = -0.5 * D * LOG_2PI
         dt = flat.dtype                              # evaluated in x's dtype (e.g. float64 for EM)
         means = self.means.to(dt)
         if self.covariance_type == "full":

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..constants import LOG_2PI
 STRUCTURES = ("left_right", "ergodic")
 
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 @dataclass
@@ -193,7 +193,7 @@ def gaussian_logpdf(x: np.ndarray, means: np.ndarray, covs: np.ndarray) -> np.nd
     diff = x[..., None, :] - means  # (..., N, D)
     y = np.einsum("...nd,ned->...ne", diff, inv_l)
     maha = (y * y).sum(-1)
-    return -0.5 * (maha + log_det + means.shape[1] * _LOG_2PI)
+    return -0.5 * (maha + log_det + means.shape[1] * LOG_2PI)
 
 
 def reachable_pairs(start: np.ndarray, trans1: np.ndarray, trans2: np.ndarray):

@@ -35,9 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..constants import LOG_2PI
 from .models import BenchModel, gaussian_logpdf, reachable_pairs
 
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 # --------------------------------------------------------------------------- expansion
@@ -195,7 +195,7 @@ def _precision_factor(means: np.ndarray, covs: np.ndarray):
     inv_l = np.linalg.solve(chol, np.broadcast_to(np.eye(means.shape[1]), chol.shape))
     u = np.transpose(inv_l, (0, 2, 1))  # L^{-T}
     log_det = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
-    const = -0.5 * (log_det + means.shape[1] * _LOG_2PI)
+    const = -0.5 * (log_det + means.shape[1] * LOG_2PI)
     return u, const
 
 

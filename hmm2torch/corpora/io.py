@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from hmm2torch.io_utils import atomic_write_text
 from hmm2torch.corpora.core import FORMAT_VERSION, Corpus, CorpusError, Run, Segment, SensorSpec
 
 MANIFEST = "manifest.json"
@@ -202,6 +203,7 @@ def write_corpus(corpus: Corpus, path: str | os.PathLike, fmt: str = "csv", over
     _check_json(corpus)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
+    os.chmod(tmp, 0o755)        # mkdtemp makes it 0700
     try:
         (tmp / "runs").mkdir()
         aux_names = [a["name"] for a in manifest["aux"]]
@@ -531,9 +533,7 @@ def export_htk_labels(corpus: Corpus, out_dir: str | os.PathLike, track: str) ->
         dt = corpus.frame_period or (float(np.median(np.diff(r.time))) if r.n_frames > 1 else 1.0)
         lines = [f"{round(s.start * dt * 1e7)} {round(s.end * dt * 1e7)} {s.label}" for s in r.tracks[track]]
         p = out / f"{r.run_id}.lab"
-        tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text("\n".join(lines) + "\n")
-        os.replace(tmp, p)
+        atomic_write_text(p, "\n".join(lines) + "\n")
         written.append(p)
     return written
 

@@ -2,11 +2,9 @@
 
 A recogniser is a fitted ``FeaturePipeline`` + one decoding ``HMM2`` (usually a sparse
 composite of feature models) + ``state_labels`` (the feature label of every network state) +
-``label_names``. :func:`compose` chains left-right feature models (``end="exit"``) into such a
-network through a label grammar; :func:`train_recogniser` is a small stand-in trainer (one
-left-right model per label, bigram grammar, used by the tests). The experiments' recognisers come
-from ``hmm2torch.recognition``: :func:`from_network` wraps a compiled recognition ``Network``
-(decoding parameters with the insertion penalty, a segment cut at every node entry), and
+``label_names``. Networks are compiled by ``hmm2torch.recognition.compile_network`` (a grammar
+over left-right feature models); :func:`from_network` wraps a compiled ``Network`` (decoding
+parameters with the insertion penalty, a segment cut at every node entry), and
 :func:`recognition_tracks` / :func:`load_tracks` / :func:`load_any_checkpoint` read the checkpoint
 ``scripts/recognize.py`` writes (one recogniser per track); :func:`as_recogniser` accepts all.
 """
@@ -16,7 +14,7 @@ import copy
 import dataclasses
 import os
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -27,6 +25,8 @@ from ..features import FeaturePipeline
 from ..inference import HMM2Params
 from ..model import HMM2
 from ..recognition.checkpoint import is_recognition_checkpoint, rebuild_recognition_state
+from ..recognition.network import compile_network
+from .streaming import StreamingDecoder, emission_tables, network_tables, segments_of
 
 CHECKPOINT_FORMAT = "hmm2torch-recogniser"
 CHECKPOINT_VERSION = 1
@@ -40,10 +40,6 @@ def network_spec(model: HMM2) -> dict[str, Any]:
         raise ValueError(f"network: only GaussianMixture emissions are supported, got "
                          f"{type(model.emission).__name__}")
     return model_spec(model)
-
-
-def network_from_spec(spec: dict[str, Any], where: str = "network") -> HMM2:
-    return model_from_spec(spec, where)
 
 
 # ----------------------------------------------------------------------------------------
@@ -146,14 +142,12 @@ class Recogniser:
         return torch.cat([torch.zeros(1, dtype=torch.bool), self.segment_pairs[pidx.clamp(min=0)] | (pidx < 0)])
 
     def segments(self, frames) -> list[tuple[str, int, int]]:
-        from .streaming import segments_of
         labels, states, _ = self.decode(frames)
         return [(self.label_names[int(l)] if l >= 0 else "<none>", int(s), int(e))
                 for l, s, e in segments_of(labels, self.segment_starts(states)).tolist()]
 
     def decoder(self, max_lag: int = 100):
         """An eager :class:`StreamingDecoder` of this recogniser."""
-        from .streaming import StreamingDecoder, emission_tables, network_tables
         em = self.network.emission
         scorer = getattr(getattr(em, "shared", None), "scorer", None)
         if scorer is not None:   # a network emission (hmm2torch.neural), indexed per network state
@@ -199,7 +193,7 @@ class Recogniser:
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
             raise CheckpointError(f"{source}: malformed recogniser checkpoint: pipeline "
                                   f"({type(e).__name__}: {e})") from e
-        net = network_from_spec(st.get("network"), f"{source}: network")
+        net = model_from_spec(st.get("network"), f"{source}: network")
         try:
             dp = st.get("decode_params")
             if dp is not None:
@@ -252,163 +246,6 @@ def as_recogniser(obj: Any) -> Recogniser:
     sensors = pick("sensors") or []
     return Recogniser(pipe, net, sl, list(names), list(sensors), pick("frame_period"),
                       pick("frame_spacing"), pick("track"), dict(pick("meta") or {}))
-
-
-# ----------------------------------------------------------------------------------------
-# composite network
-
-
-def _dense(model: HMM2):
-    d = torch.float64
-    return (model.start_probs.to(d), model.trans1.to(d), model.trans2.to(d), model.exit1.to(d),
-            model.exit2.to(d))
-
-
-def compose(models: Sequence[HMM2], transitions, initial=None, dtype: torch.dtype | None = None
-            ) -> tuple[HMM2, Tensor]:
-    """Chain feature models (each ``end="exit"``) into one sparse decoding HMM2 (``end="free"``).
-
-    transitions (L, L): P(next feature b | feature a ended) (rows sum to 1); initial (L,):
-    P(first feature) (default uniform). Leaving model a from pair (i, j) goes to the start of
-    b with exit2_a[i, j] * transitions[a, b] * start_b[k]. Returns (network, state_labels)."""
-    L = len(models)
-    if L == 0:
-        raise ValueError("models: need at least one feature model")
-    for m, mod in enumerate(models):
-        if not isinstance(mod, HMM2) or mod.end != "exit":
-            raise ValueError(f"models[{m}]: expected an HMM2 with end='exit'")
-    G = torch.as_tensor(transitions, dtype=torch.float64)
-    if tuple(G.shape) != (L, L) or bool((G < 0).any()) or bool(((G.sum(1) - 1).abs() > 1e-6).any()):
-        raise ValueError(f"transitions: expected an ({L}, {L}) row-stochastic matrix")
-    init = torch.full((L,), 1.0 / L, dtype=torch.float64) if initial is None else \
-        torch.as_tensor(initial, dtype=torch.float64)
-    if tuple(init.shape) != (L,) or abs(float(init.sum()) - 1) > 1e-6 or bool((init < 0).any()):
-        raise ValueError(f"initial: expected ({L},) probabilities summing to 1")
-    em0 = models[0].emission
-    for m, mod in enumerate(models):
-        e = mod.emission
-        if (e.n_components, e.n_features, e.covariance_type) != (em0.n_components, em0.n_features,
-                                                                 em0.covariance_type):
-            raise ValueError(f"models[{m}]: emission shape differs from models[0]")
-    ps = [_dense(m) for m in models]
-    sizes = [m.n_states for m in models]
-    off = [0]
-    for n in sizes:
-        off.append(off[-1] + n)
-    N = off[-1]
-    start = torch.zeros(N, dtype=torch.float64)
-    trans1 = torch.zeros(N, N, dtype=torch.float64)
-    tri: dict[tuple[int, int, int], float] = {}
-
-    def leave(a: int, w: float, rows_from: int, add) -> None:
-        # probability w of leaving model a, distributed over the next models' starts
-        for b in range(L):
-            if G[a, b] > 0:
-                for k in range(sizes[b]):
-                    v = w * float(G[a, b]) * float(ps[b][0][k])
-                    if v > 0:
-                        add(off[b] + k, v)
-
-    entered = set()
-    for a in range(L):
-        s_a, t1_a, t2_a, e1_a, e2_a = ps[a]
-        n, o = sizes[a], off[a]
-        start[o:o + n] = init[a] * s_a
-        for j in range(n):
-            trans1[o + j, o:o + n] = t1_a[j]
-            if e1_a[j] > 0:
-                def add1(k, v, j=j):
-                    trans1[o + j, k] += v
-                leave(a, float(e1_a[j]), j, add1)
-        for i in range(n):
-            for j in range(n):
-                row = t2_a[i, j]
-                for k in torch.nonzero(row > 0).reshape(-1).tolist():
-                    tri[(o + i, o + j, o + k)] = float(row[k])
-                if e2_a[i, j] > 0:
-                    def add2(k, v, i=i, j=j):
-                        tri[(o + i, o + j, k)] = tri.get((o + i, o + j, k), 0.0) + v
-                    leave(a, float(e2_a[i, j]), j, add2)
-    # pairs (last state of a, first state of b): continue with b's first-step transitions
-    for a in range(L):
-        e1_a, e2_a = ps[a][3], ps[a][4]
-        exits = [j for j in range(sizes[a]) if e1_a[j] > 0 or bool((e2_a[:, j] > 0).any())]
-        for b in range(L):
-            if G[a, b] <= 0:
-                continue
-            s_b, t1_b, _, e1_b, _ = ps[b]
-            for x in exits:
-                for j in torch.nonzero(s_b > 0).reshape(-1).tolist():
-                    key = (off[a] + x, off[b] + j)
-                    if key in entered:
-                        continue
-                    entered.add(key)
-                    for k in torch.nonzero(t1_b[j] > 0).reshape(-1).tolist():
-                        t = (key[0], key[1], off[b] + k)
-                        if t in tri:
-                            raise ValueError(f"transitions: feature {a} -> {b} re-enters pair {key}, which "
-                                             "is also a pair inside a model (use models with distinct "
-                                             "entry and exit states)")
-                        tri[t] = float(t1_b[j, k])
-                    if e1_b[j] > 0:
-                        def add3(k, v, key=key):
-                            t = (key[0], key[1], k)
-                            tri[t] = tri.get(t, 0.0) + v
-                        leave(b, float(e1_b[j]), j, add3)
-    triples = torch.tensor(sorted(tri), dtype=torch.long).reshape(-1, 3)
-    values = torch.tensor([tri[tuple(t)] for t in triples.tolist()], dtype=torch.float64)
-    dt = dtype or em0.dtype
-    em = GaussianMixture.from_params(
-        torch.cat([m.emission.weights.detach().double() for m in models]),
-        torch.cat([m.emission.means.detach().double() for m in models]),
-        torch.cat([m.emission.covariances.detach().double() for m in models]),
-        covariance_type=em0.covariance_type, dtype=dt)
-    net = HMM2.from_params(start, trans1, (triples, values), em, end="free", sparse=True, atol=1e-6)
-    labels = torch.cat([torch.full((n,), m, dtype=torch.long) for m, n in enumerate(sizes)])
-    return net, labels
-
-
-# ----------------------------------------------------------------------------------------
-# stand-in trainer
-
-
-def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: int = 4,
-                     n_components: int = 1, covariance_type: str = "diag", n_iter: int = 8,
-                     split: str = "train", frame_spacing: float | None = None,
-                     seed: int = 0) -> Recogniser:
-    """One left-right ``end="exit"`` HMM2 per label of ``track`` (trained by Baum-Welch on the
-    split's segments), chained by the bigram grammar of the training label sequences."""
-    from ..corpora import SegmentDataset, pad_collate
-    from ..training.build import build_emission, build_model
-
-    runs = corpus.split_runs(split)
-    pipeline.fit(runs)
-    labels = [l for l in corpus.label_sets[track]
-              if any(s.label == l for r in runs for s in r.tracks.get(track, []))]
-    L = len(labels)
-    counts = torch.full((L, L), 0.5, dtype=torch.float64) - 0.5 * torch.eye(L, dtype=torch.float64)
-    first = torch.full((L,), 0.5, dtype=torch.float64)
-    for r in runs:
-        seq = [labels.index(s.label) for s in r.tracks[track] if s.label in labels]
-        if seq:
-            first[seq[0]] += 1
-        for a, b in zip(seq[:-1], seq[1:]):
-            if a != b:
-                counts[a, b] += 1
-    G = counts / counts.sum(1, keepdim=True)
-    models = []
-    for c, lab in enumerate(labels):
-        ds = SegmentDataset(corpus, lab, track, split, pipeline, min_length=n_states)
-        batch = pad_collate([ds[i] for i in range(len(ds))])
-        em = build_emission(n_states, batch.x.shape[-1], n_components, covariance_type, "float64", seed + c)
-        model = build_model(em, n_states, "left_right", end="exit")
-        model.fit(batch.x.double(), batch.lengths, n_iter=n_iter, variance_floor=0.01, seed=seed + c)
-        models.append(model)
-    net, state_labels = compose(models, G, first / first.sum())
-    sensors = [dataclasses.asdict(s) for s in corpus.sensors]
-    return Recogniser(pipeline, net, state_labels, labels, sensors, corpus.frame_period, frame_spacing,
-                      track, {"corpus": corpus.name, "trainer": "hmm2torch.deploy.bridge.train_recogniser",
-                              "n_states": n_states, "n_iter": n_iter})
 
 
 # ----------------------------------------------------------------------------------------
@@ -475,7 +312,6 @@ def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None
     with ``compile_network`` and the config's ``entry_penalty`` / ``grammar_scale``, exactly as the
     experiment decoded it. ``track``: only that one. ``corpus`` (a Corpus or a corpus directory):
     sensor units and frame period (the checkpoint has only the sensor names)."""
-    from ..recognition.network import compile_network
     if not is_recognition_checkpoint(ck):
         raise ValueError(f"{source}: not a recognition checkpoint (needs keys {list(RECOGNITION_KEYS)})")
     if not all(isinstance(m, HMM2) for ms in ck["models"].values() for m in ms.values()):

@@ -11,23 +11,20 @@ so ``max`` (first maximum wins) breaks ties exactly like the core's kernels (sma
 pair). Scores are float64 and the emission densities are computed like the core's fused CPU
 kernel (float64, rounded to the model's dtype), so paths equal ``HMM2.viterbi`` exactly.
 
-Online decoding is a *partial traceback*: an ancestor matrix ``anc (P', W)`` holds, for every
-pair alive at the newest frame, the pair its best path went through at each of the ``W``
-undecided frames. The leading frames on which every surviving path agrees are final (no later
-frame can change them) and are committed at once; a feature (a run of equal labels) is
-emitted when its last frame and the first frame after it are committed. If the paths have not
-merged after ``max_lag`` frames, the oldest frame is forced to the current best path and the
-paths that disagree with it are pruned (a fixed-lag decision; the only case where the online
-result can differ from offline decoding).
+Online decoding: :meth:`StreamingDecoder.window` steps a block of frames from a given chart and
+returns every frame's chart and back-pointers; the partial traceback (commits, the fixed-lag
+fallback) runs on the host, in numpy, for this module and for the ONNX step alike
+(:mod:`hmm2torch.deploy.host`).
 """
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional, Tuple
-
-import math
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
+
+from ..constants import LOG_2PI
+from .host import ModuleDetector
 
 NEG_INF = float("-inf")
 
@@ -45,7 +42,7 @@ def emission_tables(emission) -> dict:
     N, M, D = emission.n_states, emission.n_components, emission.n_features
     C = N * M
     with torch.no_grad():
-        const = -0.5 * D * math.log(2 * math.pi)
+        const = -0.5 * D * LOG_2PI
         log_w = emission.log_weights.double().reshape(C)
         if cov == "full":
             L = emission.scale_tril().double().reshape(C, D, D)
@@ -144,9 +141,9 @@ class StreamingDecoder(nn.Module):
     """Feature pipeline + emission + compiled network: offline ``forward`` and online ``push``.
 
     ``forward(frames (T, D_in)) -> (labels (T,), states (T,), score (), segments (S, 3))``
-    with segments ``[label, start, end)``; ``push(frames (F, D_in))`` returns the features
-    completed so far as ``(label, start, end, emitted_at)`` (``emitted_at``: index of the
-    newest frame when it was emitted); ``flush()`` ends the run; ``reset()`` starts a new one.
+    with segments ``[label, start, end)``; ``window(frames (F, D_in), context (C, D_in), chart
+    (P',)) -> (charts (F, P'), backptr (F, P'))`` steps a block online (driven by
+    :class:`hmm2torch.deploy.host.ModuleDetector`). ``max_lag``: the online host's default lag.
     """
 
     def __init__(self, pipeline: nn.Module, emission: dict, network: dict, label_names: List[str],
@@ -191,16 +188,6 @@ class StreamingDecoder(nn.Module):
         self.register_buffer("ident", (torch.arange(self.n_pairs, dtype=torch.long)).detach().clone())
         if max(network["pair_label"].max().item(), 0) >= len(self.label_names):
             raise ValueError("state_labels: a label index is out of range of label_names")
-        # streaming state
-        self.chart = self.init_chart.clone()
-        self.anc = torch.zeros(self.n_pairs, 0, dtype=torch.long)
-        self.context = torch.zeros(self.context_rows, self.n_inputs)
-        self.t: int = 0
-        self.committed: int = 0
-        self.cur_label: int = -1
-        self.seg_start: int = 0
-        self.n_forced: int = 0
-        self.last_score: float = float("-inf")
 
     # -------------------------------------------------------------- pieces
     def check_frames(self, frames: Tensor) -> Tensor:
@@ -274,125 +261,24 @@ class StreamingDecoder(nn.Module):
 
     # -------------------------------------------------------------- online
     @torch.jit.export
-    def reset(self) -> None:
-        self.chart = self.init_chart.clone()
-        self.anc = torch.zeros(self.n_pairs, 0, dtype=torch.long)
-        self.context = torch.zeros(self.context_rows, self.n_inputs)
-        self.t = 0
-        self.committed = 0
-        self.cur_label = -1
-        self.seg_start = 0
-        self.n_forced = 0
-
-    def _commit(self, pairs: Tensor, now: int, events: List[Tuple[str, int, int, int]]) -> None:
-        labels = self.pair_label.index_select(0, pairs)
-        brk = self.pair_start.index_select(0, pairs)
-        n = labels.size(0)
-        if n == 0:
-            return
-        fresh = self.cur_label < 0
-        if fresh:
-            self.cur_label = int(labels[0])
-            self.seg_start = self.committed
-        change = ((labels[1:] != labels[:-1]) | brk[1:]).nonzero().reshape(-1) + 1
-        first = int(labels[0])
-        if first != self.cur_label or (bool(brk[0]) and not fresh):
-            events.append((self._name(self.cur_label), self.seg_start, self.committed, now))
-            self.cur_label = first
-            self.seg_start = self.committed
-        cs: List[int] = change.tolist()
-        for c in cs:
-            events.append((self._name(self.cur_label), self.seg_start, self.committed + c, now))
-            self.cur_label = int(labels[c])
-            self.seg_start = self.committed + c
-        self.committed += n
-
-    def _name(self, label: int) -> str:
-        if label < 0:
-            return "<none>"
-        return self.label_names[label]
-
-    def _advance(self, chart: Tensor, bp: Tensor, events: List[Tuple[str, int, int, int]]) -> None:
-        """Ancestor update, commit of the agreed frames and the fixed-lag fallback."""
-        self.anc = torch.cat([self.anc.index_select(0, bp), self.ident.unsqueeze(1)], 1)
-        now = self.t
-        self.t += 1
-        alive = torch.isfinite(chart)
-        surv = alive.nonzero().reshape(-1)
-        if surv.numel() > 0:
-            rows = self.anc.index_select(0, surv)
-            agree = (rows == rows[0:1]).all(0)
-            n = int(torch.cumprod(agree.to(torch.long), 0).sum())
-            if n > 0:
-                self._commit(rows[0, :n], now, events)
-                self.anc = self.anc[:, n:]
-        if self.anc.size(1) > self.max_lag:
-            best = int(chart.argmax())
-            keep = self.anc[best, 0]
-            self._commit(keep.reshape(1), now, events)
-            chart = torch.where(self.anc[:, 0] == keep, chart, torch.full_like(chart, float("-inf")))
-            self.anc = self.anc[:, 1:]
-            self.n_forced += 1
-        self.chart = chart
-
-    @torch.jit.export
-    def push(self, frames: Tensor) -> List[Tuple[str, int, int, int]]:
-        """Feed raw frames (F, D_in) (or one frame (D_in,)); returns the features completed."""
-        if frames.dim() == 1:
-            frames = frames.unsqueeze(0)
+    def window(self, frames: Tensor, context: Tensor, chart: Tensor) -> Tuple[Tensor, Tensor]:
+        """Step F >= 1 raw frames (F, D_in) online: ``context`` (C, D_in) the raw frames before
+        them, ``chart`` (P',) float64 after the previous frame -> (charts (F, P') float64 after
+        every frame, backptr (F, P') int64)."""
         frames = self.check_frames(frames)
-        events: List[Tuple[str, int, int, int]] = []
         F = frames.size(0)
         if F == 0:
-            return events
+            raise ValueError("frames: empty (0 frames)")
         C = self.context_rows
-        if self.t == 0:
-            self.context = frames[0:1].repeat(C, 1)
-            self.n_forced = 0
-        x = torch.cat([self.context, frames], 0)
+        x = torch.cat([context.to(torch.float32), frames], 0)
         obs = self.log_obs(self.pipeline(x)[C:])
-        self.context = x[x.size(0) - C:]
+        charts: List[Tensor] = []
+        bps: List[Tensor] = []
         for f in range(F):
-            chart, bp = self.step(self.chart, obs[f])
-            self._advance(chart, bp, events)
-        return events
-
-    @torch.jit.export
-    def flush(self) -> List[Tuple[str, int, int, int]]:
-        """End the run: decide the remaining frames with the end weights, emit the last feature
-        and reset for a new run."""
-        events: List[Tuple[str, int, int, int]] = []
-        if self.t == 0:
-            return events
-        final = self.chart + self.end_w
-        if not bool(torch.isfinite(final.max())):
-            final = self.chart
-        best = int(final.argmax())
-        self.last_score = float(final[best])
-        self._commit(self.anc[best], self.t - 1, events)
-        if self.committed > self.seg_start:
-            events.append((self._name(self.cur_label), self.seg_start, self.committed, self.t - 1))
-        forced = self.n_forced
-        self.reset()
-        self.n_forced = forced      # kept for inspection until the next push after a reset
-        return events
-
-    @torch.jit.export
-    def n_frames(self) -> int:
-        return self.t
-
-    @torch.jit.export
-    def n_committed(self) -> int:
-        return self.committed
-
-    @torch.jit.export
-    def forced_commits(self) -> int:
-        return self.n_forced
-
-    @torch.jit.export
-    def score(self) -> float:
-        """Log probability of the path decided by the last ``flush`` (with the end weights)."""
-        return self.last_score
+            chart, bp = self.step(chart, obs[f])
+            charts.append(chart)
+            bps.append(bp)
+        return torch.stack(charts), torch.stack(bps)
 
 
 def segments_of(labels: Tensor, starts: Optional[Tensor] = None) -> Tensor:
@@ -411,71 +297,11 @@ def segments_of(labels: Tensor, starts: Optional[Tensor] = None) -> Tensor:
 
 
 # ----------------------------------------------------------------------------------------
-# the Python-facing detector
+# the Python-facing detector: the host's, on this module
 
 
-class Feature(NamedTuple):
-    """A detected feature: ``label`` over frames ``[start, end)``, emitted when frame
-    ``emitted_at`` arrived. ``latency`` = frames received after its last frame (>= 1)."""
-    label: str
-    start: int
-    end: int
-    emitted_at: int
-
-    @property
-    def latency(self) -> int:
-        return self.emitted_at - self.end + 1
-
-
-class Detector:
-    """Online feature detector: ``push(frame(s)) -> [Feature]``, ``flush()`` at the end of a run.
-
-    Wraps an eager or scripted :class:`StreamingDecoder` (``Detector(decoder)``) or an ONNX
-    runner (``hmm2torch.deploy.export.OnnxDetector`` has the same calls)."""
-
-    def __init__(self, decoder) -> None:
-        self.decoder = decoder
-
-    @classmethod
-    def from_recogniser(cls, recogniser, max_lag: int = 100) -> "Detector":
-        """A detector on ``recogniser.decoder(max_lag)`` (a ``hmm2torch.deploy.Recogniser``; use
-        ``hmm2torch.deploy.as_recogniser`` first for a checkpoint path or another recogniser)."""
-        make = getattr(recogniser, "decoder", None)
-        if not callable(make):
-            raise ValueError(f"recogniser: {type(recogniser).__name__} has no decoder(max_lag) method "
-                             "(pass hmm2torch.deploy.as_recogniser(...))")
-        return cls(make(max_lag=max_lag))
-
-    @property
-    def label_names(self) -> list[str]:
-        return list(self.decoder.label_names)
-
-    def push(self, frames) -> list[Feature]:
-        x = torch.as_tensor(frames, dtype=torch.float32)
-        n_in = int(self.decoder.n_inputs)
-        if x.dim() not in (1, 2) or x.shape[-1] != n_in:
-            raise ValueError(f"frames: expected shape (F, {n_in}) or ({n_in},), got {tuple(x.shape)}")
-        with torch.no_grad():
-            return [Feature(*e) for e in self.decoder.push(x)]
-
-    def flush(self) -> list[Feature]:
-        with torch.no_grad():
-            return [Feature(*e) for e in self.decoder.flush()]
-
-    def reset(self) -> None:
-        self.decoder.reset()
-
-    def score(self) -> float:
-        """Log probability of the path decided by the last ``flush``."""
-        return float(self.decoder.score())
-
-    def run(self, frames, chunk: int = 1) -> list[Feature]:
-        """Replay a whole run frame by frame (or ``chunk`` frames at a time) and flush."""
-        x = torch.as_tensor(frames, dtype=torch.float32)
-        if not isinstance(chunk, int) or chunk < 1:
-            raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
-        self.reset()
-        out: list[Feature] = []
-        for s in range(0, x.shape[0], chunk):
-            out += self.push(x[s:s + chunk])
-        return out + self.flush()
+def Detector(decoder: StreamingDecoder, max_lag: Optional[int] = None) -> ModuleDetector:
+    """Online feature detector on an eager or scripted :class:`StreamingDecoder`
+    (:class:`hmm2torch.deploy.host.ModuleDetector`): ``push(frame(s)) -> [Feature]``,
+    ``flush()`` at the end of a run; ``max_lag`` defaults to the decoder's."""
+    return ModuleDetector(decoder, max_lag)

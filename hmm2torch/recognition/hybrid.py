@@ -24,12 +24,12 @@ import json
 import logging
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..corpora import Corpus
+from ..io_utils import atomic_write
 from ..neural import FrozenClassifierEmission, NeuralEmission
 from ..training.hybrid import (HybridModels, Seg, SequenceTarget, build_hybrid_models, chunk_runs, fit_transitions,
                                frame_train, split_runs, state_counts, train_frames, uniform_alignment)
@@ -185,12 +185,7 @@ def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict 
                       "follow": torch.as_tensor(grammar.follow), "final": torch.as_tensor(grammar.final),
                       "positions": list(grammar.positions), "text": grammar.text},
           "extra": json.loads(json.dumps(extra or {}, default=str))}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save(st, tmp)
-    os.replace(tmp, path)
-    return str(path)
+    return atomic_write(path, lambda tmp: torch.save(st, tmp))
 
 
 def load_hybrid(path: str | os.PathLike):

@@ -22,6 +22,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..io_utils import atomic_write_text
+
 __all__ = ["choose_operating_point", "format_validation", "run_seeds", "mean_std", "t_interval",
            "write_docs_section", "seed_row", "format_seed_table", "confusion_counts"]
 
@@ -217,10 +219,7 @@ def write_docs_section(path: str | os.PathLike, key: str, body: str) -> Path:
         text = text[:a] + block + text[b:]
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, p)
+    atomic_write_text(p, text)
     return p
 
 

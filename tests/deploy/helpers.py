@@ -1,16 +1,22 @@
-"""A hand-built recogniser: three small left-right models chained by hand into one sparse HMM2."""
+"""A hand-built recogniser: three small left-right models compiled into one sparse network by a
+hand-made grammar (``hmm2torch.recognition.compile_network``)."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from hmm2torch.deploy.bridge import Recogniser, compose
+from hmm2torch.deploy.bridge import Recogniser, from_network
 from hmm2torch.emissions import GaussianMixture
 from hmm2torch.features import Derivative, FeaturePipeline, Normalize, SelectSensors
+from hmm2torch.recognition.grammar import Grammar
+from hmm2torch.recognition.network import compile_network
 
 RAW = ["s0", "s1", "s2", "s3"]
+FINAL = 0.05        # P(the run ends) after each feature
 
 
-def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: int = 1, stay: float = 0.7):
+def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: int = 1, stay: float = 0.7,
+               dtype=torch.float64):
     D = means.shape[-1]
     w = torch.full((n, m), 1.0 / m, dtype=torch.float64)
     mu = means[None, None, :].expand(n, m, D).double() + 0.3 * torch.randn(n, m, D, generator=gen, dtype=torch.float64)
@@ -21,7 +27,7 @@ def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: i
         c = 0.4 + torch.rand(n, m, D, generator=gen, dtype=torch.float64)
     else:
         c = 0.4 + torch.rand(n, m, generator=gen, dtype=torch.float64)
-    em = GaussianMixture.from_params(w, mu, c, covariance_type=cov, dtype=torch.float64)
+    em = GaussianMixture.from_params(w, mu, c, covariance_type=cov, dtype=dtype)
     # make states sticky: a[i, j, j] = stay inside, exits from the last state
     N = n
     t2 = torch.zeros(N, N, N, dtype=torch.float64)
@@ -52,9 +58,11 @@ def make_recogniser(cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.fl
     gen = torch.Generator().manual_seed(seed)
     D = 3 * (2 if derivative else 1)
     centres = [torch.zeros(D), torch.full((D,), 2.0), torch.tensor([-2.0, 2.0, 0.0] * (D // 3))]
-    models = [left_right(n, centres[c], cov, gen, m) for c, n in enumerate((3, 2, 4))]
-    G = torch.tensor([[0.0, 0.6, 0.4], [0.5, 0.0, 0.5], [0.7, 0.3, 0.0]], dtype=torch.float64)
-    net, labels = compose(models, G, torch.tensor([0.5, 0.3, 0.2], dtype=torch.float64), dtype=dtype)
+    models = [left_right(n, centres[c], cov, gen, m, dtype=dtype) for c, n in enumerate((3, 2, 4))]
+    names = ("corridor", "door", "cross")
+    follow = np.array([[0.0, 0.6, 0.4], [0.5, 0.0, 0.5], [0.7, 0.3, 0.0]]) * (1 - FINAL)
+    grammar = Grammar(names, np.array([0.5, 0.3, 0.2]), follow, np.full(3, FINAL), (0, 1, 2), "hand-made")
+    net = compile_network(grammar, dict(zip(names, models)))
     steps = [SelectSensors(["s0", "s2", "s3"])]
     if derivative:
         steps.append(Derivative(keep=True))
@@ -63,8 +71,7 @@ def make_recogniser(cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.fl
     pipe.bind(RAW)
     pipe.fit([torch.randn(200, 4, generator=gen) * 2 + 1])
     sensors = [{"name": n, "unit": "m"} for n in RAW]
-    return Recogniser(pipe, net, labels, ["corridor", "door", "cross"], sensors, frame_period=0.25,
-                      frame_spacing=0.1, track="test")
+    return from_network(net, pipe, "test", sensors, frame_period=0.25, frame_spacing=0.1)
 
 
 def sample_frames(rec: Recogniser, T: int, seed: int = 1) -> torch.Tensor:

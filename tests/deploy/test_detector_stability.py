@@ -28,15 +28,14 @@ def artefact(tmp_path_factory):
 
 def _long_run(det, frames, n):
     """Push ``n`` frames (cycling over ``frames``) one by one; track the decoder's buffers."""
-    mod = det.decoder
     widths, events = [], []
-    shapes = {(tuple(mod.chart.shape), tuple(mod.context.shape))}
+    shapes = {(det.chart.shape, det.context.shape, det.buffer.shape)}
     for t in range(n):
         events += det.push(frames[t % frames.shape[0]])
-        widths.append(int(mod.anc.shape[1]))
-        shapes.add((tuple(mod.chart.shape), tuple(mod.context.shape)))
-        assert mod.n_frames() == t + 1
-        assert mod.n_committed() + mod.anc.shape[1] == t + 1      # every frame committed or undecided
+        widths.append(int(det.traceback.anc.shape[1]))
+        shapes.add((det.chart.shape, det.context.shape, det.buffer.shape))
+        assert det.n_frames == t + 1
+        assert det.n_committed + det.traceback.anc.shape[1] == t + 1      # every frame committed or undecided
     return widths, events, shapes
 
 
@@ -44,21 +43,20 @@ def _long_run(det, frames, n):
 def test_twenty_thousand_frames_keep_bounded_buffers(artefact, kind):
     rec, paths = artefact
     det = load_detector(paths["torchscript"])
-    mod = det.decoder
     frames = sample_frames(rec, 997, seed=32)
     if kind == "shuffled":      # frames in random order: labels change often, paths merge late
         frames = frames[torch.randperm(997, generator=torch.Generator().manual_seed(33))]
     n = 20_000
     widths, events, shapes = _long_run(det, frames, n)
-    assert max(widths) <= mod.max_lag == 12
-    assert len(shapes) == 1                                       # chart and context never grow
+    assert max(widths) <= det.max_lag == 12
+    assert len(shapes) == 1                                       # chart, context and buffer never grow
     events += det.flush()
     assert events[0].start == 0 and events[-1].end == n
     assert all(a.end == b.start for a, b in zip(events[:-1], events[1:]))   # covering, in order
-    assert all(1 <= e.latency <= mod.max_lag + 1 for e in events[:-1])
-    assert len(events) > 100 and mod.forced_commits() > 0      # the fixed-lag fallback was exercised
+    assert all(1 <= e.latency <= det.max_lag + 1 for e in events[:-1])
+    assert len(events) > 100 and det.n_forced > 0      # the fixed-lag fallback was exercised
     # after the flush the decoder is empty again
-    assert mod.n_frames() == 0 and mod.anc.shape[1] == 0
+    assert det.n_frames == 0 and det.traceback.anc.shape[1] == 0
 
 
 def test_long_run_equals_eager_decoder(artefact):

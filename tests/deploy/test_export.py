@@ -1,5 +1,6 @@
-"""Exported artefacts equal the eager model (labels identical, scores within 1e-5), load in a
-process that never imported hmm2torch, and reject corrupt or mismatched files."""
+"""Exported artefacts equal the eager model (labels identical, scores within 1e-5), run through
+the copied host in a process that never imported hmm2torch (the ONNX one in a process where torch
+cannot be imported), and reject corrupt or mismatched files."""
 from __future__ import annotations
 
 import json
@@ -59,35 +60,102 @@ def test_metadata(exported):
     assert meta["label_names"] == rec.label_names
     assert meta["frame_rate_hz"] == pytest.approx(4.0)
     assert {"torch", "python"} <= set(meta["versions"])
-    assert set(meta["files"]) == {"torchscript", "onnx"}
+    assert set(meta["files"]) == {"torchscript", "onnx", "host"}
+    for path in paths.values():          # written through hmm2torch.io_utils.atomic_write
+        assert os.stat(path).st_mode & 0o777 == 0o644, path
+
+
+def _run_python(script: str, cwd) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                         cwd=str(cwd), timeout=120)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def test_fresh_process_without_hmm2torch(exported, tmp_path):
     rec, paths = exported
     x = sample_frames(rec, 200, seed=9)
     torch.save(x, tmp_path / "x.pt")
-    script = (
+    art = os.path.dirname(paths["torchscript"])
+    out = _run_python(
         "import sys, json, torch\n"
-        f"m = torch.jit.load({paths['torchscript']!r})\n"
+        f"sys.path.insert(0, {art!r})\n"
+        "from detector_host import load_detector\n"
+        f"det = load_detector({paths['torchscript']!r})\n"
         f"x = torch.load({str(tmp_path / 'x.pt')!r})\n"
-        "labels, states, score, segs = m(x)\n"
+        "labels, states, score, segs = det.decoder(x)\n"
         "ev = []\n"
         "for t in range(x.shape[0]):\n"
-        "    ev += m.push(x[t])\n"
-        "ev += m.flush()\n"
-        "assert 'hmm2torch' not in sys.modules, 'hmm2torch was imported'\n"
-        "print(json.dumps({'labels': labels.tolist(), 'score': float(score), 'names': list(m.label_names),"
-        " 'events': [list(e) for e in ev]}))\n")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
-                         cwd=str(tmp_path), timeout=120)
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+        "    ev += det.push(x[t])\n"
+        "ev += det.flush()\n"
+        "assert not [m for m in sys.modules if m.startswith('hmm2torch')], 'hmm2torch was imported'\n"
+        "print(json.dumps({'labels': labels.tolist(), 'score': float(score), 'names': det.label_names,"
+        " 'events': [list(e) for e in ev]}))\n", tmp_path)
     ref_l, _, ref_score, ref_seg = eager(rec, x)
     assert out["labels"] == ref_l.tolist()
     assert close(out["score"], ref_score)
     assert [tuple(e[:3]) for e in out["events"]] == ref_seg
     assert out["names"] == rec.label_names
+
+
+NO_TORCH = """
+import importlib.abc, importlib.util, json, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "hmm2torch"):
+            raise ImportError(f"{name} is blocked in this process")
+        return None
+sys.meta_path.insert(0, Block())
+import numpy as np
+spec = importlib.util.spec_from_file_location("detector_host", sys.argv[1] + "/detector_host.py")
+host = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(host)
+try:
+    import torch  # noqa: F401
+    raise SystemExit("torch could be imported")
+except ImportError:
+    pass
+x = np.load(sys.argv[2])
+out = {}
+for w in ("w1", "w8"):
+    det = host.load_detector(sys.argv[1] + f"/{w}.json", runtime="onnx")
+    ev = []
+    for t in range(x.shape[0]):
+        ev += det.push(x[t])
+    ev += det.flush()
+    out[w] = {"events": [list(e) for e in ev], "forced": det.n_forced, "score": det.score()}
+assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("max_lag", [5, 400])
+def test_onnx_host_without_torch(max_lag, tmp_path):
+    """The copied host runs the ONNX artefact with numpy + onnxruntime alone (torch and hmm2torch
+    blocked): the features equal the torch StreamingDecoder's (window 1: also the frame each was
+    emitted at; window 8: emitted at the end of a window), short lags with forced decisions included."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    import numpy as np
+    rec = make_recogniser("diag", m=2, dtype=torch.float64, seed=21)
+    x = sample_frames(rec, 300, seed=22)
+    for w in (1, 8):
+        export(rec, str(tmp_path), f"w{w}", max_lag=max_lag, onnx_window=w)
+    np.save(tmp_path / "x.npy", x.numpy())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "-c", NO_TORCH, str(tmp_path), str(tmp_path / "x.npy")],
+                         capture_output=True, text=True, env=env, cwd=str(tmp_path), timeout=120)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    det = Detector(rec.decoder(max_lag=max_lag))
+    ref = det.run(x)
+    assert (det.n_forced > 0) == (max_lag == 5)
+    assert [tuple(e) for e in out["w1"]["events"]] == [tuple(e) for e in ref]
+    assert [tuple(e[:3]) for e in out["w8"]["events"]] == [tuple(e[:3]) for e in ref]
+    for w in ("w1", "w8"):
+        assert out[w]["forced"] == det.n_forced
+        assert close(out[w]["score"], det.score())
 
 
 @pytest.mark.parametrize("window", [1, 8])

@@ -115,12 +115,15 @@ def test_artefact_in_fresh_process(indoor, tmp_path):
     torch.save(torch.as_tensor(run.frames, dtype=torch.float32), tmp_path / "x.pt")
     ref = rec.segments(run.frames)
     code = ("import sys, torch\n"
-            f"m = torch.jit.load({paths['torchscript']!r})\n"
+            f"sys.path.insert(0, {str(tmp_path)!r})\n"
+            "from detector_host import load_detector\n"
+            f"det = load_detector({paths['torchscript']!r})\n"
+            "m = det.decoder\n"
             f"x = torch.load({str(tmp_path / 'x.pt')!r})\n"
             "segs = m(x)[3].tolist()\n"
-            "ev = [m.push(x[t]) for t in range(x.shape[0])]\n"
-            "ev = [e for v in ev for e in v] + m.flush()\n"
-            "assert 'hmm2torch' not in sys.modules\n"
+            "ev = [det.push(x[t]) for t in range(x.shape[0])]\n"
+            "ev = [e for v in ev for e in v] + det.flush()\n"
+            "assert not [n for n in sys.modules if n.startswith('hmm2torch')]\n"
             "print([(m.label_names[l], s, e) for l, s, e in segs] == [(e[0], e[1], e[2]) for e in ev])\n"
             "print(repr([(m.label_names[l], s, e) for l, s, e in segs]))\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}

@@ -20,7 +20,7 @@ def test_events_equal_offline(rec, chunk):
     det = Detector(rec.decoder(max_lag=200))
     ev = det.run(x, chunk=chunk)
     assert [(e.label, e.start, e.end) for e in ev] == ref
-    assert det.decoder.forced_commits() == 0
+    assert det.n_forced == 0
     assert all(e.emitted_at >= e.end - 1 for e in ev)        # never before the feature ends
     # emitted in order, and while streaming (not all at the flush)
     assert [e.end for e in ev] == sorted(e.end for e in ev)
@@ -34,6 +34,18 @@ def test_scripted_streaming_equals_eager(rec):
     assert a == b
 
 
+@pytest.mark.parametrize("max_lag", [1, 4])
+def test_forced_decisions_do_not_depend_on_the_block_size(rec, max_lag):
+    """A forced (lag-exhausted) decision prunes the chart at once: the rest of a pushed block is
+    stepped again from the pruned chart, so every chunk size gives the frame-by-frame events."""
+    x = sample_frames(rec, 300, seed=16)
+    det = Detector(rec.decoder(max_lag=max_lag))
+    ref = det.run(x)
+    assert det.n_forced > 0
+    for chunk in (2, 7, 300):
+        assert det.run(x, chunk=chunk) == ref
+
+
 @pytest.mark.parametrize("max_lag", [1, 3, 8])
 def test_latency_bounded_by_lag(rec, max_lag):
     x = sample_frames(rec, 400, seed=14)
@@ -45,7 +57,7 @@ def test_latency_bounded_by_lag(rec, max_lag):
     for e in ev[:-1]:
         assert 1 <= e.latency <= max_lag + 1
     if max_lag == 1:
-        assert det.decoder.forced_commits() > 0
+        assert det.n_forced > 0
 
 
 def test_reset_and_reuse(rec):

@@ -1,0 +1,487 @@
+"""Online detection host of an exported detector: artefact checks and the partial traceback.
+
+This file is self-contained: it imports only the standard library and numpy at import time
+(onnxruntime or torch only inside the runtime that needs them), and it has no imports from
+hmm2torch. ``hmm2torch.deploy.export.export`` copies it beside the artefacts as
+``detector_host.py``, so a machine with numpy + onnxruntime alone runs the ONNX artefact::
+
+    from detector_host import load_detector
+    det = load_detector("detector.json", runtime="onnx")
+    for frame in frames:                 # (D,) raw sensor values, in the metadata's sensor order
+        for feature in det.push(frame):
+            print(feature)
+    det.flush()
+
+Both runtimes (the ONNX window step and the TorchScript ``StreamingDecoder``) compute the
+max-plus charts and back-pointers of a block of frames; the online decision is made here, once
+for both (:class:`OnlineTraceback`): an ancestor matrix ``anc (P', W)`` holds, for every pair
+alive at the newest frame, the pair its best path went through at each of the ``W`` undecided
+frames. The leading frames on which every surviving path agrees are final and committed at
+once; a feature (a run of equal labels, or a new segment where ``pair_start`` says so) is
+emitted when its last frame and the first frame after it are committed. When the paths have not
+merged after ``max_lag`` frames, the oldest frame is forced to the current best path and the
+pairs that disagree with it are pruned (the only case where online results can differ from
+offline decoding); the rest of a block after a forced frame is stepped again from the pruned
+chart, so results do not depend on the block size.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any, Callable, NamedTuple, Sequence
+
+import numpy as np
+
+ARTEFACT_FORMAT = "hmm2torch-detector"
+ARTEFACT_VERSION = 1
+META_NAME = "metadata.json"
+NEG_INF = float("-inf")
+
+__all__ = ["ARTEFACT_FORMAT", "ARTEFACT_VERSION", "Feature", "HostTables", "ModuleDetector", "OnlineDetector",
+           "OnlineTraceback", "OnnxDetector", "check_metadata", "load_detector", "load_torchscript",
+           "read_metadata", "sha256"]
+
+
+class Feature(NamedTuple):
+    """A detected feature: ``label`` over frames ``[start, end)``, emitted when frame
+    ``emitted_at`` arrived. ``latency`` = frames received after its last frame (>= 1)."""
+    label: str
+    start: int
+    end: int
+    emitted_at: int
+
+    @property
+    def latency(self) -> int:
+        return self.emitted_at - self.end + 1
+
+
+# ----------------------------------------------------------------------------------------
+# artefact files and metadata
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_metadata(meta: Any, source: str) -> dict[str, Any]:
+    """``meta`` when it is this format's metadata (format, version, sensors, labels), else a
+    ``ValueError`` naming ``source``."""
+    if not isinstance(meta, dict) or meta.get("format") != ARTEFACT_FORMAT:
+        raise ValueError(f"{source}: not a {ARTEFACT_FORMAT} artefact (no or wrong 'format' in the metadata)")
+    if meta.get("format_version") != ARTEFACT_VERSION:
+        raise ValueError(f"{source}: artefact format version {meta.get('format_version')!r}, this code "
+                         f"reads version {ARTEFACT_VERSION} (re-export it)")
+    for key in ("sensor_names", "n_inputs", "label_names"):
+        if key not in meta:
+            raise ValueError(f"{source}: metadata lacks {key!r}")
+    for key in ("sensor_names", "label_names"):
+        v = meta[key]
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ValueError(f"{source}: metadata {key!r} must be a list of strings")
+    n = meta["n_inputs"]
+    if isinstance(n, bool) or not isinstance(n, int) or n != len(meta["sensor_names"]):
+        raise ValueError(f"{source}: metadata 'n_inputs' must be the number of sensors "
+                         f"({len(meta['sensor_names'])}), got {n!r}")
+    return meta
+
+
+def file_entry(meta: dict, kind: str, source: str) -> dict[str, str] | None:
+    """The ``files[kind]`` entry of the metadata (``{"path": file name beside it, "sha256": hex}``),
+    None when absent; a ``ValueError`` naming ``source`` when it is malformed."""
+    files = meta.get("files", {})
+    if not isinstance(files, dict):
+        raise ValueError(f"{source}: metadata 'files' must be an object, got {type(files).__name__}")
+    f = files.get(kind)
+    if f is None:
+        return None
+    if not isinstance(f, dict) or not isinstance(f.get("path"), str) or not isinstance(f.get("sha256"), str):
+        raise ValueError(f"{source}: metadata files[{kind!r}] must be an object with string 'path' and 'sha256'")
+    name = f["path"]
+    if not name or os.path.isabs(name) or os.path.normpath(name).startswith("..") or "/" in name or "\\" in name:
+        raise ValueError(f"{source}: metadata files[{kind!r}] path {name!r} is not a file name beside the metadata")
+    return f
+
+
+def check_sensors(meta: dict, source: str, sensors: Sequence[str] | None, n_inputs: int | None) -> None:
+    if n_inputs is not None and int(n_inputs) != int(meta["n_inputs"]):
+        raise ValueError(f"{source}: the artefact expects {meta['n_inputs']} sensors "
+                         f"{meta['sensor_names']}, the data has {n_inputs}")
+    if sensors is not None and list(sensors) != list(meta["sensor_names"]):
+        raise ValueError(f"{source}: the artefact expects sensors {meta['sensor_names']} in this order, "
+                         f"the data has {list(sensors)}")
+
+
+def read_metadata(path: str) -> dict[str, Any]:
+    """The metadata of an artefact: a ``.json`` file or the metadata embedded in a ``.pt``
+    (reading a ``.pt`` needs torch)."""
+    path = str(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"artefact: no file {path!r}")
+    if path.endswith(".json"):
+        try:
+            with open(path) as f:
+                meta = json.load(f)
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: corrupt metadata file ({type(e).__name__}: {e})") from e
+        return check_metadata(meta, path)
+    return load_torchscript(path)[1]
+
+
+def _beside(meta_path: str, meta: dict, kind: str) -> str:
+    """The checked path of the ``kind`` file a metadata file names (exists, SHA-256 matches)."""
+    f = file_entry(meta, kind, meta_path)
+    if not f:
+        raise ValueError(f"{meta_path}: the metadata names no {kind} file")
+    path = os.path.join(os.path.dirname(os.path.abspath(meta_path)), f["path"])
+    if not os.path.isfile(path):
+        raise ValueError(f"artefact: no file {path!r}")
+    if sha256(path) != f["sha256"]:
+        raise ValueError(f"{path}: its SHA-256 does not match the metadata (corrupt, or the metadata "
+                         "belongs to another export)")
+    return path
+
+
+def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: int | None = None):
+    """``(module, metadata)`` of a ``.pt`` artefact (or of the ``.pt`` a ``.json`` names; needs
+    torch). Corrupt files, other format versions and mismatched sensors raise ``ValueError``."""
+    import torch
+    path = str(path)
+    if path.endswith(".json"):
+        meta = read_metadata(path)
+        check_sensors(meta, path, sensors, n_inputs)
+        return load_torchscript(_beside(path, meta, "torchscript"), sensors, n_inputs)
+    if not os.path.isfile(path):
+        raise ValueError(f"artefact: no file {path!r}")
+    extra = {META_NAME: ""}
+    try:
+        module = torch.jit.load(path, map_location="cpu", _extra_files=extra)
+    except Exception as e:  # noqa: BLE001 - torch raises RuntimeError/ValueError/zip errors
+        raise ValueError(f"{path}: corrupt or not a TorchScript artefact ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from e
+    try:
+        meta = json.loads(extra[META_NAME] or "null")
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: corrupt embedded metadata ({e})") from e
+    meta = check_metadata(meta, path)
+    if int(module.n_inputs) != int(meta["n_inputs"]) or list(module.label_names) != list(meta["label_names"]):
+        raise ValueError(f"{path}: the module and its embedded metadata disagree (sensors or labels)")
+    check_sensors(meta, path, sensors, n_inputs)
+    return module, meta
+
+
+# ----------------------------------------------------------------------------------------
+# the partial traceback
+
+
+class HostTables(NamedTuple):
+    """What the host needs of a compiled network (P' augmented pairs): pair_label (P',) int64
+    (label index of the pair's second state, -1 for the pre-start pair), pair_start (P',) bool
+    (the pair's second frame starts a new segment), end_w (P',) float64 end log-weights,
+    start_chart (P',) float64 (0 at the pre-start pair, -inf elsewhere), label_names,
+    n_inputs (raw sensors per frame), context_rows (raw frames of history the features need)."""
+    pair_label: np.ndarray
+    pair_start: np.ndarray
+    end_w: np.ndarray
+    start_chart: np.ndarray
+    label_names: list
+    n_inputs: int
+    context_rows: int
+
+
+class OnlineTraceback:
+    """Commit and fixed-lag logic over the charts and back-pointers of consecutive frames
+    (see the module docstring); ``advance`` once per frame, ``finish`` at the end of a run."""
+
+    def __init__(self, pair_label: np.ndarray, pair_start: np.ndarray, label_names: Sequence[str],
+                 max_lag: int) -> None:
+        if not isinstance(max_lag, (int, np.integer)) or isinstance(max_lag, bool) or max_lag < 1:
+            raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
+        self.pair_label = np.asarray(pair_label, dtype=np.int64).reshape(-1)
+        self.pair_start = np.asarray(pair_start, dtype=bool).reshape(-1)
+        if self.pair_start.shape != self.pair_label.shape:
+            raise ValueError("pair_start: expected one entry per pair of pair_label")
+        if self.pair_label.max(initial=-1) >= len(label_names):
+            raise ValueError("pair_label: a label index is out of range of label_names")
+        self.label_names = [str(n) for n in label_names]
+        self.max_lag = int(max_lag)
+        self.ident = np.arange(self.pair_label.shape[0], dtype=np.int64)[:, None]
+        self.reset()
+
+    def reset(self) -> None:
+        self.anc = np.zeros((self.pair_label.shape[0], 0), dtype=np.int64)
+        self.t = self.committed = self.seg_start = self.n_forced = 0
+        self.cur_label = -1
+
+    def _name(self, label: int) -> str:
+        return self.label_names[label] if label >= 0 else "<none>"
+
+    def _commit(self, pairs: np.ndarray, now: int, events: list) -> None:
+        for p in pairs.tolist():
+            lab = int(self.pair_label[p])
+            if self.cur_label < 0:
+                self.cur_label, self.seg_start = lab, self.committed
+            elif lab != self.cur_label or self.pair_start[p]:
+                events.append(Feature(self._name(self.cur_label), self.seg_start, self.committed, now))
+                self.cur_label, self.seg_start = lab, self.committed
+            self.committed += 1
+
+    def advance(self, chart: np.ndarray, backptr: np.ndarray, events: list) -> tuple[np.ndarray, bool]:
+        """One frame: chart (P',) float64 after it, backptr (P',) int64 (best predecessor pair).
+        Appends the completed features to ``events``; returns (the chart, pruned when the lag
+        forced a decision; whether it did)."""
+        self.anc = np.concatenate([self.anc[backptr], self.ident], 1)
+        now = self.t
+        self.t += 1
+        surv = np.flatnonzero(np.isfinite(chart))
+        if surv.size:
+            rows = self.anc[surv]
+            agree = (rows == rows[:1]).all(0)
+            k = int(np.cumprod(agree).sum())
+            if k:
+                self._commit(rows[0, :k], now, events)
+                self.anc = self.anc[:, k:]
+        if self.anc.shape[1] <= self.max_lag:
+            return chart, False
+        best = int(np.argmax(chart))
+        keep = self.anc[best, 0]
+        self._commit(self.anc[best, :1], now, events)
+        chart = np.where(self.anc[:, 0] == keep, chart, NEG_INF)
+        self.anc = self.anc[:, 1:]
+        self.n_forced += 1
+        return chart, True
+
+    def finish(self, chart: np.ndarray, end_w: np.ndarray, events: list) -> float:
+        """End the run: decide the undecided frames with the end weights (without them when no
+        surviving pair may end), emit the last feature; returns the decided path's score."""
+        if self.t == 0:
+            return NEG_INF
+        final = chart + end_w
+        if not np.isfinite(final.max()):
+            final = chart
+        best = int(np.argmax(final))
+        self._commit(self.anc[best], self.t - 1, events)
+        if self.committed > self.seg_start:
+            events.append(Feature(self._name(self.cur_label), self.seg_start, self.committed, self.t - 1))
+        return float(final[best])
+
+
+Step = Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class OnlineDetector:
+    """Online feature detector: ``push(frame(s)) -> [Feature]``, ``flush()`` at the end of a run.
+
+    step(frames (n, D) float32, context (C, D) float32, chart (P',) float64) -> (charts (n, P')
+    float64, backptr (n, P') int64): the runtime's max-plus frames (``context``: the raw frames
+    before the block); window: frames per step call (None: every push in one call, an ONNX
+    step: its fixed window, frames are buffered until a window is full)."""
+
+    def __init__(self, step: Step, tables: HostTables, max_lag: int, window: int | None = None) -> None:
+        if window is not None and (not isinstance(window, int) or isinstance(window, bool) or window < 1):
+            raise ValueError(f"window: expected a positive integer or None, got {window!r}")
+        self.step, self.tables, self.window = step, tables, window
+        self.label_names = list(tables.label_names)
+        self.n_inputs = int(tables.n_inputs)
+        self.context_rows = int(tables.context_rows)
+        self.start_chart = np.asarray(tables.start_chart, dtype=np.float64)
+        self.end_w = np.asarray(tables.end_w, dtype=np.float64)
+        if self.end_w.shape != self.start_chart.shape or self.end_w.shape != np.shape(tables.pair_label):
+            raise ValueError("tables: pair_label, end_w and start_chart differ in size")
+        self.traceback = OnlineTraceback(tables.pair_label, tables.pair_start, self.label_names, max_lag)
+        self.last_score = NEG_INF
+        self.reset()
+
+    @property
+    def max_lag(self) -> int:
+        return self.traceback.max_lag
+
+    @max_lag.setter
+    def max_lag(self, value: int) -> None:
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"max_lag: expected a positive integer, got {value!r}")
+        self.traceback.max_lag = int(value)
+
+    @property
+    def n_forced(self) -> int:
+        """Frames decided by the lag (not by merged paths) in the current or last run."""
+        return self.traceback.n_forced
+
+    @property
+    def n_frames(self) -> int:
+        """Frames stepped in the current run."""
+        return self.traceback.t
+
+    @property
+    def n_committed(self) -> int:
+        return self.traceback.committed
+
+    def reset(self) -> None:
+        self.chart = self.start_chart.copy()
+        self.context = np.zeros((self.context_rows, self.n_inputs), dtype=np.float32)
+        self.buffer = np.zeros((0, self.n_inputs), dtype=np.float32)
+        self.traceback.reset()
+
+    def score(self) -> float:
+        """Log probability of the path decided by the last ``flush`` (with the end weights)."""
+        return self.last_score
+
+    def _block(self, frames: np.ndarray, events: list) -> int:
+        """Step one block; returns the frames used (fewer after a forced decision)."""
+        C = self.context_rows
+        if self.traceback.t == 0:
+            self.context = np.repeat(frames[:1], C, 0)
+        charts, bps = self.step(frames, self.context, self.chart)
+        n = frames.shape[0]
+        used = n
+        for w in range(n):
+            self.chart, forced = self.traceback.advance(np.asarray(charts[w], dtype=np.float64),
+                                                        np.asarray(bps[w], dtype=np.int64), events)
+            if forced and w < n - 1:     # the rest of the block again, from the pruned chart
+                used = w + 1
+                break
+        self.context = np.concatenate([self.context, frames[:used]], 0)[used:used + C]
+        return used
+
+    def _drain(self, events: list, final: bool = False) -> None:
+        while self.buffer.shape[0] and (self.window is None or final or self.buffer.shape[0] >= self.window):
+            block = self.buffer if self.window is None else self.buffer[:self.window]
+            self.buffer = self.buffer[self._block(block, events):]
+
+    def push(self, frames) -> list[Feature]:
+        """Feed raw frames (F, D) (or one frame (D,)); returns the features completed."""
+        x = np.asarray(frames, dtype=np.float32)
+        if x.ndim == 1:
+            x = x[None]
+        if x.ndim != 2 or x.shape[1] != self.n_inputs:
+            raise ValueError(f"frames: expected shape (F, {self.n_inputs}) or ({self.n_inputs},), got {x.shape}")
+        events: list[Feature] = []
+        self.buffer = np.concatenate([self.buffer, x], 0) if self.buffer.shape[0] else x
+        self._drain(events)
+        return events
+
+    def flush(self) -> list[Feature]:
+        """End the run (the buffered frames, the end weights), emit the last feature and reset
+        for a new run (``n_forced`` and ``score()`` keep the run's values)."""
+        events: list[Feature] = []
+        self._drain(events, final=True)
+        if self.traceback.t == 0:
+            return events
+        self.last_score = self.traceback.finish(self.chart, self.end_w, events)
+        forced = self.traceback.n_forced
+        self.reset()
+        self.traceback.n_forced = forced
+        return events
+
+    def run(self, frames, chunk: int = 1) -> list[Feature]:
+        """Replay a whole run ``chunk`` frames per push, and flush."""
+        if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+            raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
+        x = np.asarray(frames, dtype=np.float32)
+        self.reset()
+        out: list[Feature] = []
+        for s in range(0, x.shape[0], chunk):
+            out += self.push(x[s:s + chunk])
+        return out + self.flush()
+
+
+# ----------------------------------------------------------------------------------------
+# the runtimes
+
+
+class OnnxDetector(OnlineDetector):
+    """The detector on an ONNX window step (numpy + onnxruntime), from the metadata file
+    ``<name>.json`` of an export; ``threads``: onnxruntime intra-op threads."""
+
+    def __init__(self, metadata_path: str, sensors: Sequence[str] | None = None, n_inputs: int | None = None,
+                 max_lag: int | None = None, threads: int | None = None) -> None:
+        try:
+            import onnxruntime as ort
+        except ImportError as e:
+            raise ValueError("runtime: onnxruntime is not installed (pip install hmm2torch[deploy])") from e
+        metadata_path = str(metadata_path)
+        meta = read_metadata(metadata_path)
+        if "onnx" not in meta or not file_entry(meta, "onnx", metadata_path):
+            raise ValueError(f"{metadata_path}: the metadata names no ONNX file (export with onnx.window)")
+        check_sensors(meta, metadata_path, sensors, n_inputs)
+        path = _beside(metadata_path, meta, "onnx")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            self.session = ort.InferenceSession(path, sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
+            raise ValueError(f"{path}: onnxruntime cannot load it ({type(e).__name__}: {e})") from e
+        self.meta = meta
+        try:
+            o = meta["onnx"]
+            window = int(o["window"])
+            pair_label = np.asarray(o["pair_label"], dtype=np.int64).reshape(-1)
+            pair_start = np.zeros(pair_label.shape[0], dtype=bool)
+            pair_start[np.asarray(o.get("pair_start", []), dtype=np.int64)] = True
+            end_w = np.asarray([NEG_INF if v is None else v for v in o["end_weights"]], dtype=np.float64)
+            start_chart = np.full(pair_label.shape[0], NEG_INF)
+            start_chart[int(o["start_pair"])] = 0.0
+            tables = HostTables(pair_label, pair_start, end_w, start_chart, list(meta["label_names"]),
+                                int(meta["n_inputs"]), int(meta["streaming"]["context_rows"]))
+            lag = int(max_lag if max_lag is not None else meta["streaming"]["max_lag"])
+        except KeyError as e:
+            raise ValueError(f"{metadata_path}: metadata lacks {e.args[0]!r} (re-export it)") from None
+        except (TypeError, ValueError, IndexError, AttributeError) as e:
+            raise ValueError(f"{metadata_path}: malformed ONNX tables in the metadata ({e})") from None
+        D = tables.n_inputs
+
+        def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
+            n = frames.shape[0]
+            padded = np.zeros((window, D), dtype=np.float32)
+            padded[:n] = frames
+            charts, bps, _ = self.session.run(None, {"frames": padded, "context": context, "chart": chart,
+                                                     "n_valid": np.array([n], dtype=np.int64)})
+            return charts[:n], bps[:n]
+        super().__init__(step, tables, lag, window)
+
+
+def module_tables(module) -> HostTables:
+    """The host tables of a (scripted or eager) ``hmm2torch.deploy.StreamingDecoder``."""
+    return HostTables(module.pair_label.numpy(), module.pair_start.numpy(), module.end_w.numpy(),
+                      module.init_chart.numpy(), list(module.label_names), int(module.n_inputs),
+                      int(module.context_rows))
+
+
+class ModuleDetector(OnlineDetector):
+    """The detector on a ``StreamingDecoder`` (eager, scripted, or loaded from a ``.pt``
+    artefact; needs torch): its ``window`` method steps each push's frames in one call.
+    ``decoder``: the module (its ``forward`` decodes a whole run offline)."""
+
+    def __init__(self, decoder, max_lag: int | None = None) -> None:
+        import torch
+        self.decoder = decoder
+
+        def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
+            with torch.no_grad():
+                charts, bps = decoder.window(torch.from_numpy(np.ascontiguousarray(frames)),
+                                             torch.from_numpy(np.ascontiguousarray(context)),
+                                             torch.from_numpy(np.ascontiguousarray(chart)))
+            return charts.numpy(), bps.numpy()
+        super().__init__(step, module_tables(decoder), int(max_lag if max_lag is not None else decoder.max_lag))
+
+
+def load_detector(path: str, runtime: str = "torchscript", sensors: Sequence[str] | None = None,
+                  n_inputs: int | None = None, max_lag: int | None = None, threads: int | None = None):
+    """A detector (``push`` / ``flush``) from an artefact: ``runtime`` torchscript (the ``.pt``,
+    or the ``.json`` naming it; needs torch) or onnx (the ``.json``; ``threads``: onnxruntime
+    intra-op threads)."""
+    if runtime == "torchscript":
+        module, meta = load_torchscript(path, sensors, n_inputs)
+        det = ModuleDetector(module, max_lag)
+        det.meta = meta
+        return det
+    if runtime == "onnx":
+        if not str(path).endswith(".json"):
+            path = os.path.splitext(str(path))[0] + ".json"
+        return OnnxDetector(path, sensors, n_inputs, max_lag, threads)
+    raise ValueError(f"runtime: unknown {runtime!r} (use 'torchscript' or 'onnx')")
