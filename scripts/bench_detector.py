@@ -91,7 +91,7 @@ def experiment(name, cfg, corpus, recs, nets, background, art_dir, lags) -> dict
                 for i in range(x.shape[0]):
                     ev += det.push(x[i])
                 ev += det.flush()
-                forced += det.decoder.forced_commits()
+                forced += det.n_forced
                 on = [Event(e.label, e.start, e.end) for e in ev]
                 online[t].append(on)
                 off = offline[t][k]

@@ -5,8 +5,9 @@ frames (memory must stay flat), the largest undecided window the decoder held, a
 latency of ``push`` (wall-clock p50 / p99 / p99.9 per decade, and the same in this thread's CPU
 time, which leaves out the time the process waited for a core).
 
-The recogniser is trained by ``hmm2torch.deploy.train_recogniser`` (one left-right HMM2 per
-label of the indoor simulator's ``left`` track, bigram grammar) on a few simulated passes, then
+The recogniser is trained here (:func:`train_recogniser`: one left-right HMM2 per label of the
+indoor simulator's ``left`` track, a ``(a | b | ...)+`` grammar with edges estimated from the
+training label sequences, compiled by ``hmm2torch.recognition.compile_network``) on a few simulated passes, then
 exported with ``hmm2torch.deploy.export`` as ``scripts/export.py`` does. The input replays the
 raw frames of the simulated test passes in a loop (``--input replay``) or draws Gaussian noise
 (``--input noise``: paths merge late, many fixed-lag decisions). One torch thread.
@@ -29,7 +30,11 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hmm2torch.deploy import export, load_detector, train_recogniser  # noqa: E402
+from hmm2torch.corpora import SegmentDataset, pad_collate  # noqa: E402
+from hmm2torch.deploy import Recogniser, export, from_network, load_detector  # noqa: E402
+from hmm2torch.recognition import compile_network  # noqa: E402
+from hmm2torch.recognition.grammar import estimate_edges, parse_grammar  # noqa: E402
+from hmm2torch.training.build import build_emission, build_model  # noqa: E402
 from hmm2torch.features import FeaturePipeline, Normalize, SideSelect  # noqa: E402
 from hmm2torch.sim.indoor import simulate_corpus  # noqa: E402
 
@@ -43,6 +48,30 @@ def current_rss_mib() -> float:
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
     return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+
+
+def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: int = 3, n_iter: int = 4,
+                     seed: int = 0) -> Recogniser:
+    """One left-right ``end="exit"`` HMM2 per label of ``track`` (Baum-Welch on the training
+    segments), compiled into one network by a ``(a | b | ...)+`` grammar whose edges are
+    estimated from the training label sequences."""
+    runs = corpus.split_runs("train")
+    pipeline.fit(runs)
+    labels = [lab for lab in corpus.label_sets[track]
+              if any(s.label == lab for r in runs for s in r.tracks.get(track, []))]
+    models = {}
+    for c, lab in enumerate(labels):
+        ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=n_states)
+        batch = pad_collate([ds[i] for i in range(len(ds))])
+        em = build_emission(n_states, batch.x.shape[-1], 1, "diag", "float64", seed + c)
+        model = build_model(em, n_states, "left_right", end="exit")
+        model.fit(batch.x.double(), batch.lengths, n_iter=n_iter, variance_floor=0.01, seed=seed + c)
+        models[lab] = model
+    grammar = parse_grammar("(" + " | ".join(labels) + ")+", models=labels)
+    grammar = estimate_edges(grammar, [[s.label for s in r.tracks[track] if s.label in models] for r in runs])
+    return from_network(compile_network(grammar, models), pipeline, track, corpus.sensors, corpus.frame_period,
+                        meta={"corpus": corpus.name, "trainer": "scripts/bench_detector_stability.py",
+                              "n_states": n_states, "n_iter": n_iter})
 
 
 def build(n_train: int, seed: int):
@@ -69,7 +98,6 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
     cpu.fill(0.0)
     rows = [src[i] for i in range(src.shape[0])]       # views, made once
     n_src = len(rows)
-    module = det.decoder
     report, events, max_window, t_mark = [], 0, 0, 0
     marks = sorted(m for m in marks if m <= n_frames)
     det.reset()
@@ -89,14 +117,14 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
         cpu[t] = thread() - c0
         events += len(ev)
         if t % sample_every == 0:
-            max_window = max(max_window, int(module.anc.shape[1]))
+            max_window = max(max_window, int(det.traceback.anc.shape[1]))
         if k < len(marks) and t + 1 == marks[k]:
             # only readings here: percentiles copy their input, so they are computed after the run
             # (a copy made here would show in the next mark's peak RSS)
             report.append({"frames": t + 1, "peak_rss_mib": round(peak_rss_mib(), 1),
                            "rss_mib": round(current_rss_mib(), 1), "events": events,
-                           "forced_commits": int(module.forced_commits()), "max_undecided_frames": max_window,
-                           "undecided_now": int(module.anc.shape[1]),
+                           "forced_commits": int(det.n_forced), "max_undecided_frames": max_window,
+                           "undecided_now": int(det.traceback.anc.shape[1]),
                            "elapsed_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(report[-1]), flush=True)
             k += 1

@@ -241,7 +241,7 @@ class OnlineTraceback:
         if surv.size:
             rows = self.anc[surv]
             agree = (rows == rows[:1]).all(0)
-            k = int(np.cumprod(agree).sum())
+            k = agree.shape[0] if agree.all() else int(np.argmin(agree))   # the leading agreed frames
             if k:
                 self._commit(rows[0, :k], now, events)
                 self.anc = self.anc[:, k:]
@@ -339,8 +339,7 @@ class OnlineDetector:
         n = frames.shape[0]
         used = n
         for w in range(n):
-            self.chart, forced = self.traceback.advance(np.asarray(charts[w], dtype=np.float64),
-                                                        np.asarray(bps[w], dtype=np.int64), events)
+            self.chart, forced = self.traceback.advance(charts[w], bps[w], events)
             if forced and w < n - 1:     # the rest of the block again, from the pruned chart
                 used = w + 1
                 break
@@ -463,9 +462,8 @@ class ModuleDetector(OnlineDetector):
 
         def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
             with torch.no_grad():
-                charts, bps = decoder.window(torch.from_numpy(np.ascontiguousarray(frames)),
-                                             torch.from_numpy(np.ascontiguousarray(context)),
-                                             torch.from_numpy(np.ascontiguousarray(chart)))
+                charts, bps = decoder.window(torch.from_numpy(frames), torch.from_numpy(context),
+                                             torch.from_numpy(chart))
             return charts.numpy(), bps.numpy()
         super().__init__(step, module_tables(decoder), int(max_lag if max_lag is not None else decoder.max_lag))
 

@@ -272,6 +272,9 @@ class StreamingDecoder(nn.Module):
         C = self.context_rows
         x = torch.cat([context.to(torch.float32), frames], 0)
         obs = self.log_obs(self.pipeline(x)[C:])
+        if F == 1:
+            chart, bp = self.step(chart, obs[0])
+            return chart.unsqueeze(0), bp.unsqueeze(0)
         charts: List[Tensor] = []
         bps: List[Tensor] = []
         for f in range(F):
