@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hmm2torch.corpora.core import Run, SensorSpec, segments_from_frame_labels
+from hmm2torch.corpora.core import Run, SensorSpec, segments_from_frame_labels, side_sensor_indices
 
 __all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "RollingMin", "Normalize", "FeaturePipeline",
            "side_sensor_indices", "resample_run_by_distance"]
@@ -76,21 +76,6 @@ class SelectSensors(_IndexStep):
 
     def config(self):
         return {"type": "SelectSensors", "columns": self.columns}
-
-
-def side_sensor_indices(sensors: Sequence[SensorSpec], side: str, neighbours: int = 1) -> list[int]:
-    """Indices of the sensor perpendicular to ``side`` ('left' = +90 deg, 'right' = -90 deg) and its
-    ``neighbours`` closest neighbours on each side, ordered front to back."""
-    if side not in ("left", "right"):
-        raise ValueError(f"side: must be 'left' or 'right', got {side!r}")
-    target = 90.0 if side == "left" else -90.0
-    ring = [(i, (s.angle_deg + 180.0) % 360.0 - 180.0) for i, s in enumerate(sensors) if s.angle_deg is not None]
-    if len(ring) < 2 * neighbours + 1:
-        raise ValueError(f"sensors: need {2 * neighbours + 1} sensors with angle_deg, have {len(ring)}")
-    ring.sort(key=lambda ia: abs(((ia[1] - target) + 180.0) % 360.0 - 180.0))
-    chosen = ring[: 2 * neighbours + 1]
-    chosen.sort(key=lambda ia: abs(ia[1]))
-    return [i for i, _ in chosen]
 
 
 class SideSelect(_IndexStep):

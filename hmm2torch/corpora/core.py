@@ -57,6 +57,21 @@ class SensorSpec:
         return SensorSpec(**d)
 
 
+def side_sensor_indices(sensors: Sequence[SensorSpec], side: str, neighbours: int = 1) -> list[int]:
+    """Indices of the sensor perpendicular to ``side`` ('left' = +90 deg, 'right' = -90 deg) and its
+    ``neighbours`` closest neighbours on each side, ordered front to back."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side: must be 'left' or 'right', got {side!r}")
+    target = 90.0 if side == "left" else -90.0
+    ring = [(i, (s.angle_deg + 180.0) % 360.0 - 180.0) for i, s in enumerate(sensors) if s.angle_deg is not None]
+    if len(ring) < 2 * neighbours + 1:
+        raise ValueError(f"sensors: need {2 * neighbours + 1} sensors with angle_deg, have {len(ring)}")
+    ring.sort(key=lambda ia: abs(((ia[1] - target) + 180.0) % 360.0 - 180.0))
+    chosen = ring[: 2 * neighbours + 1]
+    chosen.sort(key=lambda ia: abs(ia[1]))
+    return [i for i, _ in chosen]
+
+
 @dataclass(frozen=True)
 class Segment:
     """A labelled half-open frame interval ``[start, end)``."""

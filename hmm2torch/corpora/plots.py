@@ -81,7 +81,7 @@ def log_run_plot(writer, tag: str, run: Run, panels, step: int = 0, **kwargs) ->
 
 def default_panels(run: Run) -> list[tuple[list[str], str]]:
     """Sensible panels: per-side sonars for indoor runs, attitude and currents for rover runs."""
-    from hmm2torch.features import side_sensor_indices
+    from hmm2torch.corpora.core import side_sensor_indices
 
     if {"left", "right"} <= set(run.tracks) and sum(s.angle_deg is not None for s in run.sensors) >= 3:
         return [([run.sensors[i].name for i in side_sensor_indices(run.sensors, side)], side)

@@ -420,7 +420,7 @@ def human_rule_intervals(side_ranges: np.ndarray, jump: float = 30.0) -> list[tu
 def human_rule_track(run: Run, side: str, reference: str | None = None, jump: float = 30.0) -> list[Segment]:
     """Label track of a side by the coarse rule; places are named by their largest overlap with the
     ``reference`` track (the person labelling knows what he saw) or ``place_<side>``."""
-    from hmm2torch.features import side_sensor_indices
+    from hmm2torch.corpora.core import side_sensor_indices
 
     idx = side_sensor_indices(run.sensors, side)
     intervals = human_rule_intervals(run.frames[:, idx], jump)
