@@ -94,6 +94,3 @@ class MaxSemiring:
         arg = torch.full_like(best, k, dtype=torch.long).scatter_reduce(
             1, idx, cand, "amin", include_self=True)
         return best, torch.where(arg == k, torch.full_like(arg, -1), arg)
-
-
-SEMIRINGS = {"log": LogSemiring, "max": MaxSemiring}

@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from hmm2torch.deploy import export, load_torchscript  # noqa: E402
+from hmm2torch.deploy import export, load_detector, load_torchscript  # noqa: E402
 from hmm2torch.checkpoint import load_checkpoint  # noqa: E402
 from hmm2torch.deploy.bridge import load_any_checkpoint, load_tracks  # noqa: E402
 
@@ -66,25 +66,23 @@ def main(cfg: DictConfig) -> None:
 def check(cfg: DictConfig, rec, paths: dict) -> None:
     """Decode random raw frames with the exported artefacts and the eager recogniser: labels
     identical, scores within 1e-5, ONNX streaming segments (no forced decision) = offline."""
-    if True:
-        gen = torch.Generator().manual_seed(int(cfg.check.seed))
-        raw = torch.randn(int(cfg.check.frames), rec.n_inputs, generator=gen)
-        mod, _ = load_torchscript(paths["torchscript"])
-        labels, _, score, _ = mod(raw)
-        ref_labels, _, ref_score = rec.decode(raw)
-        ok = torch.equal(labels, ref_labels) and abs(float(score) - float(ref_score)) <= 1e-5 * max(1.0, abs(float(ref_score)))
-        msg = {"frames": int(raw.shape[0]), "labels_identical": torch.equal(labels, ref_labels),
-               "score_torchscript": float(score), "score_eager": float(ref_score)}
-        if "onnx" in paths:
-            from hmm2torch.deploy import load_detector
-            det = load_detector(paths["metadata"], runtime="onnx", max_lag=int(raw.shape[0]) + 1)
-            ev = det.run(raw.numpy())
-            same = [(e.label, e.start, e.end) for e in ev] == [tuple(s) for s in rec.segments(raw)]
-            msg["onnx_segments_identical"] = same
-            ok = ok and same
-        print("check:", json.dumps(msg))
-        if not ok:
-            raise SystemExit("export check failed: the exported artefact differs from the eager model")
+    gen = torch.Generator().manual_seed(int(cfg.check.seed))
+    raw = torch.randn(int(cfg.check.frames), rec.n_inputs, generator=gen)
+    mod, _ = load_torchscript(paths["torchscript"])
+    labels, _, score, _ = mod(raw)
+    ref_labels, _, ref_score = rec.decode(raw)
+    ok = torch.equal(labels, ref_labels) and abs(float(score) - float(ref_score)) <= 1e-5 * max(1.0, abs(float(ref_score)))
+    msg = {"frames": int(raw.shape[0]), "labels_identical": torch.equal(labels, ref_labels),
+           "score_torchscript": float(score), "score_eager": float(ref_score)}
+    if "onnx" in paths:
+        det = load_detector(paths["metadata"], runtime="onnx", max_lag=int(raw.shape[0]) + 1)
+        ev = det.run(raw.numpy())
+        same = [(e.label, e.start, e.end) for e in ev] == [tuple(s) for s in rec.segments(raw)]
+        msg["onnx_segments_identical"] = same
+        ok = ok and same
+    print("check:", json.dumps(msg))
+    if not ok:
+        raise SystemExit("export check failed: the exported artefact differs from the eager model")
 
 
 if __name__ == "__main__":
