@@ -9,7 +9,7 @@ import shutil
 import pytest
 import torch
 
-from deploy.helpers import left_right, make_recogniser
+from deploy.deploy_helpers import left_right, make_recogniser
 from hmm2torch.checkpoint import check_training_checkpoint, model_from_spec, model_spec
 from hmm2torch.deploy import Recogniser, export, load_any_checkpoint, load_detector, load_torchscript, read_metadata
 from hmm2torch.recognition import GrammarError, compile_network, parse_grammar

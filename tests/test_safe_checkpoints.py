@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from deploy.helpers import left_right, make_recogniser, sample_frames
+from deploy.deploy_helpers import left_right, make_recogniser, sample_frames
 from hmm2torch import HMM2, GaussianMixture
 from hmm2torch.checkpoint import (EMISSION_KINDS, LegacyCheckpointError, check_plain, check_training_checkpoint,
                                   emission_from_spec, emission_spec, load_checkpoint, model_from_spec, model_spec,

@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from helpers import RAW, make_recogniser, sample_frames
+from deploy_helpers import RAW, make_recogniser, sample_frames
 from hmm2torch.deploy import Detector, Recogniser, export, load_detector, load_torchscript, read_metadata
 
 CASES = [("diag", 1, torch.float64), ("diag", 2, torch.float32), ("full", 2, torch.float64),

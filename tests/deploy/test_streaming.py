@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from helpers import make_recogniser, sample_frames
+from deploy_helpers import make_recogniser, sample_frames
 from hmm2torch.deploy import Detector, StreamingDecoder
 
 
