@@ -59,7 +59,7 @@ def _rows_from_csv(stream, names: list[str]):
 def main(cfg: DictConfig) -> None:
     import torch
     if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))    # per-frame ops are tiny: 2 threads made push 100x slower
+        torch.set_num_threads(int(cfg.threads))    # per-frame ops are tiny: a thread pool only waits
     path = to_absolute_path(cfg.artefact)
     meta = read_metadata(path if path.endswith(".json") or cfg.runtime == "torchscript"
                          else os.path.splitext(path)[0] + ".json")

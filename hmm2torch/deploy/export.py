@@ -1,4 +1,4 @@
-"""Export a recogniser: TorchScript module, ONNX window step, metadata; loading with checks.
+"""Export a recogniser: TorchScript module, ONNX window step, metadata and the online host (loading: :mod:`.host`).
 
 Artefacts of ``export(rec, out_dir, name)``:
 
