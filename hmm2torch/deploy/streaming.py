@@ -300,11 +300,8 @@ def segments_of(labels: Tensor, starts: Optional[Tensor] = None) -> Tensor:
 
 
 # ----------------------------------------------------------------------------------------
-# the Python-facing detector: the host's, on this module
+# the Python-facing detector: the host's, on this module (``push(frame(s)) -> [Feature]``,
+# ``flush()`` at the end of a run; ``Detector(decoder, max_lag=None)``, the lag defaults to the
+# decoder's)
 
-
-def Detector(decoder: StreamingDecoder, max_lag: Optional[int] = None) -> ModuleDetector:
-    """Online feature detector on an eager or scripted :class:`StreamingDecoder`
-    (:class:`hmm2torch.deploy.host.ModuleDetector`): ``push(frame(s)) -> [Feature]``,
-    ``flush()`` at the end of a run; ``max_lag`` defaults to the decoder's."""
-    return ModuleDetector(decoder, max_lag)
+Detector = ModuleDetector
