@@ -72,3 +72,25 @@ def _simulate(cfg: DictConfig) -> None:
 def simulate() -> None:
     """``hmm2-simulate``: write a simulated corpus (config root ``simulate``)."""
     _simulate()
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="export")
+def _export(cfg: DictConfig) -> None:
+    from .export import run
+    run(cfg)
+
+
+def export() -> None:
+    """``hmm2-export``: a recogniser checkpoint -> TorchScript / ONNX / metadata (config root ``export``)."""
+    _export()
+
+
+@hydra.main(version_base="1.3", config_path=_CONF, config_name="detect")
+def _detect(cfg: DictConfig) -> None:
+    from .detect import run
+    run(cfg)
+
+
+def detect() -> None:
+    """``hmm2-detect``: replay frames through an exported detector online (config root ``detect``)."""
+    _detect()

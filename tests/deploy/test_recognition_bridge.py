@@ -133,3 +133,37 @@ def test_artefact_in_fresh_process(indoor, tmp_path):
     assert out.returncode == 0, out.stderr
     first, second = out.stdout.strip().splitlines()
     assert first == "True" and eval(second) == ref
+
+
+def test_export_and_detect_commands_end_to_end(indoor, tmp_path):
+    """scripts/export.py then scripts/detect.py (the hmm2-export / hmm2-detect jobs) on the tiny
+    experiment's checkpoint: one artefact set per track, and the ONNX replay of a test run prints
+    the features that the offline decode of the same frames finds."""
+    import csv
+    ckpt, corpus, _ = indoor
+    root = os.path.join(os.path.dirname(__file__), "..", "..")
+    out = tmp_path / "export"
+    env = dict(os.environ, PYTHONPATH=os.path.abspath(root))
+    r = subprocess.run([sys.executable, os.path.join(root, "scripts", "export.py"), f"checkpoint={ckpt}",
+                        f"out_dir={out}", "check.frames=50", f"paths.output_root={tmp_path / 'outputs'}"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert '"onnx_segments_identical": true' in r.stdout
+    for track in ("left", "right"):
+        assert all((out / f"detector_{track}.{ext}").exists() for ext in ("pt", "onnx", "json"))
+    run = corpus.split_runs("test")[0]
+    frames = run.frames[:200]
+    with open(tmp_path / "run.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(corpus.sensor_names)
+        w.writerows(frames.tolist())
+    r = subprocess.run([sys.executable, os.path.join(root, "scripts", "detect.py"),
+                        f"artefact={out / 'detector_left.json'}", "runtime=onnx", f"csv={tmp_path / 'run.csv'}",
+                        "max_lag=1000", f"paths.output_root={tmp_path / 'outputs'}"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    printed = [line.split(":")[1].split()[0] for line in r.stdout.splitlines()
+               if line.startswith("frame") or line.startswith("t=")]
+    rec = load_any_checkpoint(ckpt, track="left")
+    offline = [label for label, _, _ in rec.segments(torch.as_tensor(frames, dtype=torch.float32))]
+    assert offline and printed == offline, (r.stdout[-2000:], offline)
