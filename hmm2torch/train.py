@@ -191,18 +191,6 @@ def _select(cfg, key: str):
     return OmegaConf.select(cfg, key, default=None)
 
 
-def use_one_log_handler() -> None:
-    """Let Lightning's records reach the console once: the ``lightning`` package adds its own
-    console handler at import although its records also propagate to the root logger's
-    handler (Hydra's job logging); drop its handlers when the root logger has one."""
-    if logging.getLogger().handlers:
-        for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
-            lg = logging.getLogger(name)
-            for h in list(lg.handlers):
-                lg.removeHandler(h)
-            lg.propagate = True
-
-
 def check_root_keys(cfg) -> None:
     """``ValueError`` naming a top-level key the train root does not know (``+key=...`` on the
     command line, or a config of another entry point, adds keys the schema cannot refuse)."""
@@ -220,6 +208,7 @@ def train(cfg) -> dict[str, Any]:
     from hydra.utils import instantiate
 
     from .training.build import build_class_models
+    from .training.lightning import use_one_log_handler
     from .training.tb import log_hparams
 
     check_root_keys(cfg)

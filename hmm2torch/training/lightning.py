@@ -3,6 +3,8 @@
 * :class:`PaddedSequenceDataModule` - padded batches ``(x (B, T, D), lengths (B,), labels (B,))``
   of one or several classes; under DDP every process reads its own shard (no sequence is
   repeated, unlike Lightning's DistributedSampler, so EM statistics stay exact).
+* :class:`ClassBatchDataModule` - one training set per class, each padded to its own longest
+  sequence (classes may differ in length and feature dimension), served one class per batch.
 * :class:`EMModule` - EM with manual optimisation: ``training_step`` accumulates sufficient
   statistics, ``on_train_epoch_end`` all-reduces them across processes and runs the M-step of
   every class model; one epoch = one EM iteration. Each M-step advances the trainer's step
@@ -14,17 +16,24 @@
 * :func:`build_trainer` - a ``lightning.Trainer`` with a checkpoint callback and a progress bar
   that shows the EM iteration and log-likelihood; :func:`build_checkpoint` and
   :func:`build_early_stopping` - the callbacks of the ``callbacks`` config group.
+* :func:`fit_em` - EM of several class models through a Trainer (the recognition job's place
+  models), returning the :class:`~hmm2torch.training.em.FitResult` list ``fit_many`` returns.
 
-Metric names (TensorBoard tags): ``train/loglik_per_frame``, ``train/loglik`` (totals),
-``train/loglik_per_frame/<class>``, ``train/loglik/<class>``, ``val/loglik_per_frame[/<class>]``,
-``em/<safeguard>/<class>`` (see :data:`EM_COUNTERS`); gradient training logs ``train/loss``,
-``train/loglik_per_frame`` and, for MMI, ``train/class_posterior``, ``train/accuracy``.
+Metric names (TensorBoard tags, step = EM iteration): ``train/loglik_per_frame``,
+``train/loglik`` (totals), ``train/loglik_per_frame/<class>``, ``train/loglik/<class>``,
+``val/loglik_per_frame[/<class>]``, ``train/safeguards/<safeguard>/<class>`` (see
+:data:`EM_COUNTERS`); with ``EMModule(scope=...)`` every tag gets the scope after its metric
+name (``train/loglik/<scope>/<class>``, totals ``train/loglik/<scope>``). Gradient training logs
+``train/loss``, ``train/loglik_per_frame`` and, for MMI, ``train/class_posterior``,
+``train/accuracy``.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-from typing import Sequence
+import warnings
+from typing import Mapping, Optional, Sequence
 
 import lightning as L
 import torch
@@ -33,7 +42,8 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
 from ..checkpoint import check_state_dict, checkpoint_source
-from .em import EMConfig, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
+from .em import (EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step,
+                 new_stats)
 from .robust import NonFiniteError, log_safeguard_summary
 
 log = logging.getLogger("hmm2torch.training")
@@ -133,6 +143,71 @@ class PaddedSequenceDataModule(L.LightningDataModule):
         return self._loader(*self.val, shuffle=False)
 
 
+class ClassBatchDataModule(L.LightningDataModule):
+    """One training set per class: ``xs[c] (B_c, T_c, D_c)`` with ``lengths[c] (B_c,)``, each
+    padded to its own longest sequence. Every batch holds sequences of one class only (at most
+    ``batch_size`` of them, all of the class by default), so EM runs one E-step per class and
+    batch without padding to another class's length; classes may differ in feature dimension.
+    ``val``: per class ``(x, lengths)`` or None (the validation log-likelihood of EMModule).
+    Under DDP every process reads its own share of the batches."""
+
+    def __init__(self, xs: Sequence[torch.Tensor], lengths: Sequence[torch.Tensor],
+                 val: Sequence[tuple | None] | None = None, batch_size: int | None = None):
+        super().__init__()
+        if len(xs) == 0 or len(xs) != len(lengths):
+            raise ValueError(f"xs: expected one (B, T, D) tensor per class and as many lengths, got "
+                             f"{len(xs)} and {len(lengths)}")
+        if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size!r}")
+        if val is not None and len(val) != len(xs):
+            raise ValueError(f"val: expected one (x, lengths) or None per class ({len(xs)}), got "
+                             f"{len(val)}")
+        self.xs, self.lengths = [], []
+        for c, (x, ln) in enumerate(zip(xs, lengths)):
+            ln = torch.as_tensor(ln).long()
+            if x.dim() != 3 or ln.shape != (x.shape[0],):
+                raise ValueError(f"xs[{c}]: expected (B, T, D) with lengths (B,), got "
+                                 f"{tuple(x.shape)} and {tuple(ln.shape)}")
+            self.xs.append(x)
+            self.lengths.append(ln)
+        self.val = None if val is None else [None if v is None else
+                                             (v[0], torch.as_tensor(v[1]).long()) for v in val]
+        self.n_classes = len(self.xs)
+        self.batch_size = batch_size
+
+    @property
+    def dim(self) -> int:
+        return int(self.xs[0].shape[-1])
+
+    def class_data(self, c: int, split: str = "train"):
+        if split == "train":
+            return self.xs[c], self.lengths[c]
+        v = self.val[c] if self.val is not None else None
+        if v is None:
+            return self.xs[c][:0], self.lengths[c][:0]
+        return v
+
+    def _chunks(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        out = []
+        for c, (x, ln) in enumerate(zip(self.xs, self.lengths)):
+            bs = len(ln) if self.batch_size is None else self.batch_size
+            for s0 in range(0, len(ln), max(bs, 1)):
+                lb = ln[s0:s0 + bs]
+                out.append((x[s0:s0 + bs, : int(lb.max())], lb,
+                            torch.full((len(lb),), c, dtype=torch.long)))
+        return out
+
+    def train_dataloader(self):
+        chunks = self._chunks()
+        trainer = getattr(self, "trainer", None)
+        rank = trainer.global_rank if trainer is not None else 0
+        world = trainer.world_size if trainer is not None else 1
+        return DataLoader(chunks, batch_size=None, sampler=ShardSampler(len(chunks), rank, world))
+
+    def val_dataloader(self):
+        return []
+
+
 # ------------------------------------------------------------------------------ EM
 
 def _model_dtype(model):
@@ -141,7 +216,8 @@ def _model_dtype(model):
 
 _EM_DEFAULTS = EMConfig()
 
-# per-class safeguard counters logged as em/<name>/<class> (keys of StepReport.as_dict())
+# per-class safeguard counters logged as train/safeguards/<name>/<class> (keys of
+# StepReport.as_dict())
 EM_COUNTERS = {"floored_variances": "floored_variances",
                "non_updated_states": "non_updated_states",
                "non_updated_rows": "non_updated_transition_rows",
@@ -166,10 +242,26 @@ def log_to_loggers(module: L.LightningModule, metrics: dict[str, float], step: i
         lg.log_metrics(metrics, step=step)
 
 
+def _tag(metric: str, scope: str | None, name: str | None) -> str:
+    """``metric[/scope][/name]``: a logged tag."""
+    return "/".join(p for p in (metric, scope, name) if p)
+
+
+@torch.no_grad()
+def data_log_likelihood(model, x: torch.Tensor, lengths: torch.Tensor) -> tuple[float, int, int]:
+    """Total log-likelihood, frames and number of the sequences ``x (B, T, D)`` that ``model``
+    can generate (finite log-likelihood)."""
+    ll = model.log_likelihood(x.to(_model_dtype(model)), lengths).double().cpu()
+    ok = torch.isfinite(ll)
+    return float(ll[ok].sum()), int(torch.as_tensor(lengths).cpu()[ok].sum()), int(ok.sum())
+
+
 class EMModule(L.LightningModule):
     """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``).
 
-    The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`.
+    The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`;
+    ``scope`` (e.g. a track name) goes into every logged tag after the metric name, so several
+    modules can share one logger (``train/loglik/<scope>/<class>``).
     """
 
     def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
@@ -182,8 +274,11 @@ class EMModule(L.LightningModule):
                  min_occupancy: float = _EM_DEFAULTS.min_occupancy,
                  min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
                  dead_components: str = _EM_DEFAULTS.dead_components,
-                 seed: int = _EM_DEFAULTS.seed):
+                 seed: int = _EM_DEFAULTS.seed, scope: Optional[str] = None):
         super().__init__()
+        if scope is not None and (not isinstance(scope, str) or not scope.strip("/")):
+            raise ValueError(f"scope: expected a non-empty tag prefix or None, got {scope!r}")
+        self.scope = scope.strip("/") if scope is not None else None
         self.cfg = EMConfig(algorithm=algorithm, normalization=normalization, n_iter=1, tol=tol,
                             init=init, n_init=n_init, init_iter=init_iter,
                             variance_floor=variance_floor, min_variance=min_variance,
@@ -260,31 +355,34 @@ class EMModule(L.LightningModule):
             if not (abs(ll - prev) < self.cfg.tol):
                 converged = False
             name = self.names[c]
-            metrics[f"train/loglik/{name}"] = ll
-            metrics[f"train/loglik_per_frame/{name}"] = ll / nf
+            metrics[("train/loglik", name)] = ll
+            metrics[("train/loglik_per_frame", name)] = ll / nf
             report = rep.as_dict()
             for tag, key in EM_COUNTERS.items():
-                metrics[f"em/{tag}/{name}"] = float(report[key])
+                metrics[(f"train/safeguards/{tag}", name)] = float(report[key])
         total = sum(float(s.log_lik) for s in stats)
         frames = sum(float(s.n_frames) for s in stats)
-        metrics["train/loglik"] = total
-        metrics["train/loglik_per_frame"] = total / max(frames, 1.0)
+        metrics[("train/loglik", None)] = total
+        metrics[("train/loglik_per_frame", None)] = total / max(frames, 1.0)
         metrics.update(self._validation_metrics())
         self._stats = None
-        self.last_metrics = metrics
-        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar) ...
-        for k, v in metrics.items():
+        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar: the names
+        # without the scope) ...
+        plain = {_tag(m, None, n): v for (m, n), v in metrics.items()}
+        self.last_metrics = plain
+        for k, v in plain.items():
             self.log(k, v, logger=False, rank_zero_only=True)
         # ... and the loggers at step = EM iteration; then the step counter the checkpoint
         # callback (which runs after this hook) sees
-        log_to_loggers(self, metrics, it)
+        log_to_loggers(self, {_tag(m, self.scope, n): v for (m, n), v in metrics.items()}, it)
         advance_step_counter(self.trainer)
         if converged and it > 1:
             log.info("EM converged at iteration %d (tol %.3g)", it, self.cfg.tol)
             self.trainer.should_stop = True
 
-    @torch.no_grad()
-    def _validation_metrics(self) -> dict[str, float]:
+    def _validation_metrics(self) -> dict[tuple[str, str | None], float]:
+        """``val/loglik_per_frame`` per class and in total over the validation sequences the
+        models can generate (the others, e.g. shorter than a left-right model, are left out)."""
         dm = self.trainer.datamodule
         if getattr(dm, "val", None) is None:
             return {}
@@ -293,12 +391,14 @@ class EMModule(L.LightningModule):
             x, ln = dm.class_data(c, "val")
             if x.shape[0] == 0:
                 continue
-            ll = float(model.log_likelihood(x.to(_model_dtype(model)), ln).double().sum())
+            ll, nf, _ = data_log_likelihood(model, x, ln)
+            if nf == 0:
+                continue
             tot += ll
-            frames += int(ln.sum())
-            out[f"val/loglik_per_frame/{self.names[c]}"] = ll / max(int(ln.sum()), 1)
+            frames += nf
+            out[("val/loglik_per_frame", self.names[c])] = ll / nf
         if frames:
-            out["val/loglik_per_frame"] = tot / frames
+            out[("val/loglik_per_frame", None)] = tot / frames
         return out
 
     def on_train_end(self) -> None:
@@ -312,6 +412,27 @@ class EMModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
         self.history = checkpoint.get("em_history", self.history)
+
+    def fit_results(self) -> list[FitResult]:
+        """One :class:`~hmm2torch.training.em.FitResult` per class, as ``fit_many`` returns
+        them: ``log_likelihoods[k]`` under the parameters after EM iteration k + 1 (an epoch
+        records the log-likelihood before its M-step, so the last one is computed here)."""
+        dm = self.trainer.datamodule
+        out = []
+        for c, (model, hist) in enumerate(zip(self.models, self.history)):
+            x, ln = dm.class_data(c)
+            last, nf, n_used = data_log_likelihood(model, x, ln)
+            lls = [h["log_likelihood"] for h in hist[1:]] + ([last] if hist else [])
+            history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)}
+                       for h, ll in zip(hist, lls)]
+            out.append(FitResult(
+                log_likelihoods=lls,
+                initial_log_likelihood=hist[0]["log_likelihood"] if hist else last,
+                n_frames=nf, n_iter=len(hist), algorithm=self.cfg.algorithm,
+                converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.cfg.tol,
+                normalization=self.cfg.normalization, history=history,
+                n_sequences=int(x.shape[0]), n_sequences_used=n_used))
+        return out
 
     def final_metrics(self) -> dict[str, float]:
         """``final/<metric>`` of the last EM iteration, and ``final/iterations``."""
@@ -404,24 +525,60 @@ PROGRESS_NAMES = {"train/loglik_per_frame": "ll", "val/loglik_per_frame": "val_l
 
 
 class EMProgressBar(TQDMProgressBar):
-    """TQDM bar whose postfix shows the EM iteration and per-frame log-likelihood."""
+    """TQDM bar for EM: one tick per EM iteration (``<description> EM 3/8``), its postfix the
+    per-frame log-likelihoods; for gradient training Lightning's bar of batches per epoch."""
+
+    def __init__(self, description: str = "", **kw):
+        super().__init__(**kw)
+        self.description = description
 
     def get_metrics(self, trainer, pl_module):
         items = super().get_metrics(trainer, pl_module)
         items.pop("v_num", None)
         out = {}
-        if isinstance(pl_module, EMModule):
-            out["iter"] = int(trainer.global_step)
         for long, short in PROGRESS_NAMES.items():
             if long in trainer.callback_metrics:
                 out[short] = f"{float(trainer.callback_metrics[long]):.4f}"
         return out
 
+    def _em_bar(self, trainer, pl_module) -> None:
+        # callbacks run before the module's epoch-end hook (the M-step): the bar shows the
+        # iterations done when the next one starts, and at the end
+        bar = self.train_progress_bar
+        bar.total = trainer.max_epochs
+        bar.n = int(trainer.global_step)
+        bar.set_description(f"{self.description} EM".strip())
+        bar.set_postfix(self.get_metrics(trainer, pl_module), refresh=False)
+        bar.refresh()
+
+    def on_train_start(self, trainer, pl_module):
+        super().on_train_start(trainer, pl_module)
+        if isinstance(pl_module, EMModule) and not self.is_disabled:
+            self._em_bar(trainer, pl_module)
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if not isinstance(pl_module, EMModule):
+            super().on_train_epoch_start(trainer, pl_module)
+            if self.description:
+                self.train_progress_bar.set_description(
+                    f"{self.description} epoch {trainer.current_epoch}")
+        elif not self.is_disabled:
+            self._em_bar(trainer, pl_module)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if not isinstance(pl_module, EMModule):
+            super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        if not isinstance(pl_module, EMModule):
+            super().on_train_epoch_end(trainer, pl_module)
+
     def on_train_end(self, trainer, pl_module):
-        # the bar last refreshed before the final M-step (callbacks run before the module's
-        # epoch-end hook): show the final iteration count and log-likelihood
         if not self.is_disabled and self._train_progress_bar is not None:
-            self.train_progress_bar.set_postfix(self.get_metrics(trainer, pl_module))
+            if isinstance(pl_module, EMModule):
+                self._em_bar(trainer, pl_module)
+            else:
+                self.train_progress_bar.set_postfix(self.get_metrics(trainer, pl_module))
         super().on_train_end(trainer, pl_module)
 
 
@@ -460,18 +617,20 @@ def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto"
                   enable_progress_bar: bool = True, log_every_n_steps: int = 1,
                   deterministic: bool = False, checkpoint_dir: str | None = None,
                   every_n_epochs: int = 1, logger=None, callbacks: list | None = None,
-                  enable_checkpointing: bool = True, **kw) -> L.Trainer:
+                  enable_checkpointing: bool = True, progress_description: str = "",
+                  **kw) -> L.Trainer:
     """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
 
     A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
-    (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``)."""
+    (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``);
+    ``progress_description`` names the progress bar."""
     if not isinstance(max_epochs, int) or max_epochs < 1:
         raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
     cbs = list(callbacks or [])
     if enable_checkpointing and not any(isinstance(cb, ModelCheckpoint) for cb in cbs):
         cbs.append(build_checkpoint(dirpath=checkpoint_dir, every_n_epochs=every_n_epochs))
     if enable_progress_bar:
-        cbs.append(EMProgressBar())
+        cbs.append(EMProgressBar(progress_description))
     if strategy == "ddp" and accelerator == "cpu":
         from lightning.pytorch.strategies import DDPStrategy
         strategy = DDPStrategy(process_group_backend="gloo")
@@ -481,3 +640,68 @@ def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto"
                      deterministic=deterministic, logger=logger if logger is not None else False,
                      callbacks=cbs, use_distributed_sampler=False, num_sanity_val_steps=0,
                      enable_checkpointing=enable_checkpointing, enable_model_summary=False, **kw)
+
+
+# ------------------------------------------------------------------------------ jobs
+
+def use_one_log_handler() -> None:
+    """Let Lightning's records reach the console once: the ``lightning`` package adds its own
+    console handler at import although its records also propagate to the root logger's
+    handler (Hydra's job logging); drop its handlers when the root logger has one."""
+    if logging.getLogger().handlers:
+        for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+            lg = logging.getLogger(name)
+            for h in list(lg.handlers):
+                lg.removeHandler(h)
+            lg.propagate = True
+
+
+@contextlib.contextmanager
+def quiet_lightning():
+    """Lightning's per-Trainer INFO lines (accelerators found, why ``fit`` stopped) and its
+    advice on data-loader workers off for the block: jobs that fit many small Trainers."""
+    lg = logging.getLogger("lightning.pytorch")
+    level = lg.level
+    lg.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            yield
+    finally:
+        lg.setLevel(level)
+
+
+def fit_em(models: Sequence[nn.Module], xs: Sequence[torch.Tensor],
+           lengths: Sequence[torch.Tensor], names: Sequence[str] | None = None, *,
+           max_epochs: int, em: Mapping | None = None, val: Sequence[tuple | None] | None = None,
+           scope: str | None = None, callbacks: Sequence[L.Callback] = (), logger=None,
+           ckpt_path: str | None = None, progress_bar: bool = True,
+           default_root_dir: str | None = None, quiet: bool = True,
+           batch_size: int | None = None) -> tuple[EMModule, list[FitResult]]:
+    """Train ``models`` (one per class, each on its own ``xs[c] (B_c, T_c, D_c)``) by EM
+    through a Lightning Trainer: one epoch per EM iteration (at most ``max_epochs``), the
+    ``callbacks`` (a ``ModelCheckpoint`` saves after every iteration; none: no checkpoints)
+    and ``logger`` (step = EM iteration, tags scoped by ``scope``), resumed from ``ckpt_path``
+    when given (checked against the models first: a ``ValueError`` naming the file). ``em``:
+    :class:`EMModule` options (those of ``EMConfig``; a key it does not take is a
+    ``ValueError`` naming it). Returns the module and one ``FitResult`` per model."""
+    import inspect
+    em = dict(em or {})
+    known = set(inspect.signature(EMModule).parameters) - {"models", "names", "scope"}
+    unknown = sorted(set(em) - known)
+    if unknown:
+        raise ValueError(f"em.{unknown[0]}: not an option of EM training through Lightning "
+                         f"(options: {', '.join(sorted(known))})")
+    dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
+    module = EMModule(models, names=names, scope=scope, **em)
+    cbs = list(callbacks)
+    trainer = build_trainer(max_epochs=max_epochs, enable_progress_bar=progress_bar,
+                            default_root_dir=default_root_dir, logger=logger, callbacks=cbs,
+                            enable_checkpointing=any(isinstance(cb, ModelCheckpoint) for cb in cbs),
+                            progress_description=scope or "")
+    if ckpt_path:
+        from ..checkpoint import check_training_checkpoint
+        check_training_checkpoint(ckpt_path, module)
+    with quiet_lightning() if quiet else contextlib.nullcontext():
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+    return module, module.fit_results()

@@ -132,8 +132,8 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     expected = {"train/loglik_per_frame", "train/loglik", "val/loglik_per_frame"} | {
         f"{kind}/{c}" for c in ("class0", "class1")
         for kind in ("train/loglik", "train/loglik_per_frame", "val/loglik_per_frame",
-                     "em/floored_variances", "em/non_updated_states", "em/non_updated_rows",
-                     "em/reseeded_components")}
+                     "train/safeguards/floored_variances", "train/safeguards/non_updated_states",
+                     "train/safeguards/non_updated_rows", "train/safeguards/reseeded_components")}
     assert per_iter == expected, per_iter ^ expected
     for t in per_iter:                                       # step = EM iteration
         assert steps[t] == [1, 2, 3], (t, steps[t])
