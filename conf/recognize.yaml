@@ -1,10 +1,19 @@
 # Connected recognition experiment:  python scripts/recognize.py experiment=indoor
 # (simulate or load the corpus, train one HMM2 per feature, decode the test runs, score them,
 #  print our tables beside the paper's, log to TensorBoard, save a checkpoint)
+# The place models train by EM through Lightning, one Trainer per track: the callbacks group
+# (callbacks=checkpoints: a checkpoint after every EM iteration under <output_dir>/checkpoints/<track>/;
+# callbacks=default adds the duration figures, callbacks=early_stopping, callbacks=none,
+# callbacks.checkpoint.save_top_k=1, ...) and the logger group (logger=tensorboard:
+# <output_dir>/tensorboard, step = EM iteration; logger=csv, logger=none) are those of
+# scripts/train.py; the job writes both under its output folder.
+#   python scripts/recognize.py experiment=indoor ckpt_path=outputs/recognize/indoor/<run>   # resume
 defaults:
   - corpus: indoor
   - features: indoor_all
   - recognition: indoor
+  - callbacks: checkpoints
+  - logger: tensorboard
   - _self_
   - experiment: null
 
@@ -42,6 +51,10 @@ decode:
   beam: null               # log-score beam (null: exact Viterbi)
   batch_size: 16
 output_dir: ${hydra:runtime.output_dir}
+paths:
+  output_dir: ${output_dir}   # what the callbacks / logger groups' paths refer to
+ckpt_path: null            # resume the place models' EM: an earlier run's output (or checkpoints/) folder, each
+                           # track from its <track>/last.ckpt there; or {left: .../iter002.ckpt, ...}
 
 hydra:
   run:

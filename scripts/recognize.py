@@ -15,6 +15,9 @@ import numpy as np
 from omegaconf import DictConfig
 
 from hmm2torch.recognition.experiment import run
+from hmm2torch.train import register_configs
+
+register_configs()      # the schemas of the callbacks and logger groups (shared with scripts/train.py)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="recognize")

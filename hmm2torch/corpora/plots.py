@@ -1,13 +1,15 @@
-"""Plots of a run: sensor traces with the segments of a label track shaded and labelled."""
+"""Plots of a run: sensor traces with the segments of a label track shaded and labelled, and the
+decoded segments beside the true ones (:func:`plot_decoded`)."""
 from __future__ import annotations
 
 import logging
 import os
-from typing import Sequence
+from dataclasses import replace
+from typing import Mapping, Sequence
 
 import numpy as np
 
-from hmm2torch.corpora.core import CorpusError, Run
+from hmm2torch.corpora.core import CorpusError, Run, Segment
 
 
 def _pyplot():
@@ -65,6 +67,28 @@ def plot_run(run: Run, panels: Sequence[tuple[Sequence[str], str]], title: str |
     return fig
 
 
+def plot_decoded(run: Run, decoded: Mapping[str, Sequence], panels=None, title: str | None = None,
+                 **kwargs):
+    """:func:`plot_run` with a panel of the decoded segments (anything with ``start``, ``end``,
+    ``label``, frame indices of ``run``) under each panel of the true ones: ``decoded`` maps a
+    track to its decoded segments; a label has one colour in both panels. ``panels``: as in
+    :func:`plot_run` (default :func:`default_panels`)."""
+    panels = list(panels) if panels is not None else default_panels(run)
+    for track in decoded:
+        if track not in run.tracks:
+            raise CorpusError(f"run {run.run_id!r}: decoded track {track!r} is not one of its tracks "
+                              f"{sorted(run.tracks)}")
+    tracks = dict(run.tracks)
+    shown = []
+    for names, track in panels:
+        shown.append((names, track))
+        if track in decoded:
+            key = f"{track} decoded"
+            tracks[key] = [Segment(int(s.start), int(s.end), str(s.label)) for s in decoded[track]]
+            shown.append((names, key))
+    return plot_run(replace(run, tracks=tracks), shown, title=title or f"{run.run_id}: true / decoded", **kwargs)
+
+
 def save_run_plot(run: Run, path: str | os.PathLike, panels, dpi: int = 90, **kwargs) -> str:
     """Render :func:`plot_run` to a PNG file; returns the path."""
     plt = _pyplot()
@@ -74,9 +98,12 @@ def save_run_plot(run: Run, path: str | os.PathLike, panels, dpi: int = 90, **kw
     return str(path)
 
 
-def log_run_plot(writer, tag: str, run: Run, panels, step: int = 0, **kwargs) -> None:
-    """Log :func:`plot_run` to a TensorBoard ``SummaryWriter`` (``add_figure``)."""
-    writer.add_figure(tag, plot_run(run, panels, **kwargs), global_step=step, close=True)
+def log_run_plot(writer, tag: str, run: Run, panels, step: int = 0, decoded: Mapping[str, Sequence] | None = None,
+                 **kwargs) -> None:
+    """Log :func:`plot_run` (with ``decoded``: :func:`plot_decoded`) to a TensorBoard
+    ``SummaryWriter`` (``add_figure``)."""
+    fig = plot_decoded(run, decoded, panels, **kwargs) if decoded is not None else plot_run(run, panels, **kwargs)
+    writer.add_figure(tag, fig, global_step=step, close=True)
 
 
 def default_panels(run: Run) -> list[tuple[list[str], str]]:

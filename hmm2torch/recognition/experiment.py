@@ -20,7 +20,6 @@ from ..checkpoint import load_checkpoint, model_from_spec, model_spec, save_chec
 from ..corpora import Corpus, SegmentDataset, pad_collate, read_corpus
 from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
-from ..training.em import fit_many
 from .checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from .decode import recognize
 from .embedded import embedded_fit, label_sequence
@@ -162,12 +161,19 @@ def build_pipeline(node, corpus: Corpus):
 
 
 def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None,
-                       min_length: int = 1):
+                       min_length: int = 1, *, callbacks=(), logger=None, ckpt_path: str | None = None,
+                       val_split: str | None = None, progress_bar: bool = True):
     """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
-    training segments (those of at least ``min_length`` frames). Returns (name -> model, name -> FitResult)."""
+    training segments (those of at least ``min_length`` frames) through Lightning
+    (``training.lightning.fit_em``: one epoch per EM iteration, ``em.n_iter`` of them; the
+    other ``em`` keys but ``embedded_iter`` are EM options). ``callbacks`` (e.g. a checkpoint
+    after every iteration) and ``logger`` (tags ``train/loglik/<track>/<label>``, ...) go to its
+    Trainer, which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments
+    give the ``val/loglik_per_frame`` curves. Returns (name -> model, name -> FitResult)."""
+    from ..training.lightning import fit_em
     labels = labels or [lab for lab in corpus.label_sets[track]
                         if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))]
-    xs, lens, models = [], [], []
+    xs, lens, models, val = [], [], [], []
     D = len(pipeline.output_names) if pipeline.output_names else None
     for i, lab in enumerate(labels):
         ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=min_length)
@@ -177,13 +183,18 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
         D = batch.x.shape[-1]
         xs.append(batch.x.double())
         lens.append(batch.lengths)
+        if val_split:
+            vs = SegmentDataset(corpus, lab, track, val_split, pipeline, min_length=min_length)
+            vb = pad_collate([vs[k] for k in range(len(vs))]) if len(vs) else None
+            val.append((vb.x.double(), vb.lengths) if vb is not None else None)
         emis = build_emission(int(hmm["n_states"]), D, int(hmm.get("n_components", 1)),
                               hmm.get("covariance_type", "diag"), seed=i)
         models.append(build_model(emis, int(hmm["n_states"]), topology=hmm.get("topology", "left_right"),
                                   skip=bool(hmm.get("skip", False)), end="exit"))
-    kw = {k: v for k, v in em.items() if k in ("n_iter", "normalization", "variance_floor", "tol", "min_occupancy",
-                                                "init", "mixture_schedule", "seed")}
-    res = fit_many(models, xs, lens, names=labels, **kw)
+    options = {k: v for k, v in em.items() if k not in ("n_iter", "embedded_iter")}
+    _, res = fit_em(models, xs, lens, names=labels, max_epochs=int(em.get("n_iter", 20)), em=options,
+                    val=val if val_split else None, scope=track, callbacks=callbacks, logger=logger,
+                    ckpt_path=ckpt_path, progress_bar=progress_bar)
     return dict(zip(labels, models)), dict(zip(labels, res))
 
 
@@ -229,6 +240,10 @@ def run(cfg) -> ExperimentResult:
     os.makedirs(out_dir, exist_ok=True)
     name = str(_get(cfg, "name", "recognize"))
     rec = cfg.recognition
+    from ..training.lightning import use_one_log_handler
+    use_one_log_handler()
+    resume = {t: resume_checkpoint(cfg, t) for t in _plain(rec.tracks)}    # checked before any work
+    logger = job_logger(cfg, out_dir)
     hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
     torch.manual_seed(int(_get(cfg, "seed", 0)))
     timings: dict[str, float] = {}
@@ -294,7 +309,9 @@ def run(cfg) -> ExperimentResult:
                 emb[track] = cached["embedded"]
         else:
             t0 = time.perf_counter()
-            models, res = train_track_models(corpus, track, pipeline, hmm, em, min_length=min_len)
+            models, res = train_track_models(corpus, track, pipeline, hmm, em, min_length=min_len,
+                                             callbacks=track_callbacks(cfg, out_dir, track), logger=logger,
+                                             ckpt_path=resume[track], val_split="validation" if val_runs else None)
             timings["train_s"] += time.perf_counter() - t0
             fits[track] = {k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
                            for k, v in res.items()}
@@ -393,7 +410,8 @@ def run(cfg) -> ExperimentResult:
                "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
-    _tensorboard(out_dir, name, table, short, text, summary, sweep_rows)
+    _tensorboard(logger, name, table, short, text, summary, sweep_rows, validation_rows, int(em.get("n_iter", 0)),
+                 test_runs[0].run_id if test_runs else None, feats_by_track, hyps, tracks, background)
     ckpt = os.path.join(out_dir, "checkpoint.pt")
     save_recognition_checkpoint(  # plain tensors + config (weights_only=True), written atomically
         ckpt, models=all_models, pipelines={t: feats_by_track[t][0].state_dict() for t in tracks},
@@ -405,7 +423,8 @@ def run(cfg) -> ExperimentResult:
         print(f"docs section {section!r} written to {write_docs_section(docs_path(cfg), str(section), body)}")
     print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
           f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
-          f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}")
+          f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}"
+          + (f" (tensorboard --logdir {logger.log_dir})" if _is_tensorboard(logger) else ""))
     return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
                             models=all_models, hyps=hyps, corpus=corpus)
 
@@ -518,30 +537,114 @@ def _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
     return score(items, labels, tolerance=tol, min_insertion_width=min_w, widths=widths, ignore=[PAIR_IGNORE])
 
 
-def _tensorboard(out_dir, name, table, short, text, summary, sweep_rows) -> None:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # pragma: no cover
-        log.warning("tensorboard is not installed: no TensorBoard logs")
+def job_logger(cfg, out_dir: str):
+    """The job's Lightning logger from ``cfg.logger`` (the ``logger`` group), writing under
+    ``out_dir`` whatever its ``save_dir`` (every output of the job lies in its output folder;
+    ``run_seeds`` gives each seed its own); None for ``logger=none`` or no node."""
+    node = _get(cfg, "logger")
+    if node is None:
+        return None
+    from hydra.utils import instantiate
+    return instantiate(node, **({"save_dir": str(out_dir)} if "save_dir" in node else {}))
+
+
+def track_callbacks(cfg, out_dir: str, track: str) -> list:
+    """Fresh callbacks of ``cfg.callbacks`` (the ``callbacks`` group) for one track's Trainer;
+    a checkpoint callback saves under ``<out_dir>/checkpoints/<track>`` (iter001.ckpt, ...,
+    last.ckpt)."""
+    from hydra.utils import instantiate
+    out = []
+    for node in (_get(cfg, "callbacks") or {}).values():
+        if node is None:
+            continue
+        extra = {"dirpath": os.path.join(str(out_dir), "checkpoints", track)} if "dirpath" in node else {}
+        out.append(instantiate(node, **extra))
+    return out
+
+
+def resume_checkpoint(cfg, track: str) -> str | None:
+    """The Lightning checkpoint a track's EM resumes from, by ``cfg.ckpt_path``: an earlier run's
+    output folder or its ``checkpoints/`` folder (each track from its ``<track>/last.ckpt``
+    there; a track without one trains from the start) or a mapping ``{track: file}`` (any
+    ``iterNNN.ckpt``). Paths as in ``resolve_data_path``; a missing one is a ``ValueError``."""
+    spec = _plain(_get(cfg, "ckpt_path"))
+    if not spec:
+        return None
+    if isinstance(spec, dict):
+        if spec.get(track) is None:
+            return None
+        p = resolve_data_path(spec[track])
+        if not p.is_file():
+            raise ValueError(f"ckpt_path.{track}: no checkpoint file {p}")
+        return str(p)
+    root = resolve_data_path(spec)
+    if not root.is_dir():
+        raise ValueError(f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
+                         f"folder; or {{track: file}} for single checkpoints)")
+    for d in (root / "checkpoints" / track, root / track):
+        if (d / "last.ckpt").is_file():
+            return str(d / "last.ckpt")
+    log.info("ckpt_path: no %s/last.ckpt under %s: track %s trains from the start", track, root, track)
+    return None
+
+
+def _is_tensorboard(logger) -> bool:
+    if logger is None:
+        return False
+    from lightning.pytorch.loggers import TensorBoardLogger
+    return isinstance(logger, TensorBoardLogger)
+
+
+def _tensorboard(logger, name, table, short, text, summary, sweep_rows, validation_rows, n_iter, run_id,
+                 feats_by_track, hyps, tracks, background) -> None:   # run_id: the first test run
+    """The job's results in TensorBoard beside the training curves (step = EM iteration):
+    ``train/embedded/loglik/<track>`` (embedded passes continue the iteration count),
+    ``test/<rate>`` and ``test/n_<count>`` at the last iteration, the tables (text), the
+    confusion matrix and the decoded-vs-true figure of one test run; one HParams session per
+    validation grid point, test sweep penalty and the chosen point (``hparams/...``)."""
+    if logger is None:
         return
-    w = SummaryWriter(os.path.join(out_dir, "tb"))
-    w.add_text("tables", "<pre>" + text + "</pre>")
-    fig = confusion_figure(table, short, title=name)
-    w.add_figure("confusion", fig)
-    for k, v in table.rates().items():
-        w.add_scalar(f"rates/{k}", v)
-    for r_i, r in enumerate(sweep_rows):
-        for k in ("recognized", "substituted", "deleted", "inserted"):
-            w.add_scalar(f"penalty_sweep/{k}", r[k], r_i)
-    hp = {"hmm/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["hmm"].items()}
-    hp.update({"em/" + k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in summary["em"].items()})
+    for track, lls in (summary.get("embedded_log_lik") or {}).items():
+        for k, v in enumerate(lls or []):
+            logger.log_metrics({f"train/embedded/loglik/{track}": float(v)}, step=n_iter + k + 1)
+    rates = {f"test/{k}": float(v) for k, v in table.rates().items()}
+    rates.update({f"test/n_{k}": float(v) for k, v in table.totals.items()})
+    rates.update({f"test/frame_accuracy/{t}": 100.0 * float(a) for t, a in summary.get("frame_accuracy", {}).items()})
+    logger.log_metrics(rates, step=n_iter)
+    if not _is_tensorboard(logger):
+        logger.save()
+        return
+    w = logger.experiment
+    w.add_text("test/tables", "<pre>" + text + "</pre>", global_step=n_iter)
+    w.add_figure("test/confusion", confusion_figure(table, short, title=name), global_step=n_iter, close=True)
+    if run_id is not None:     # the first test run (hyps[track][0])
+        from ..corpora.plots import log_run_plot
+        prepared = feats_by_track[tracks[0]][1][run_id][1]
+        # the tracks decoded on the same frames (features of one pipeline)
+        decoded = {t: hyps[t][0] for t in tracks if feats_by_track[t] is feats_by_track[tracks[0]]}
+        try:
+            log_run_plot(w, f"test/decoded/{run_id}", prepared, None, step=n_iter, decoded=decoded,
+                         background=tuple(background))
+        except (ValueError, KeyError) as exc:   # a run without plottable panels: the figure only
+            log.warning("decoded-vs-true figure of %s: %s", run_id, exc)
+    job = {"hmm/" + k: v for k, v in summary["hmm"].items()}
+    job.update({"em/" + k: v for k, v in summary["em"].items()})
+    job["name"] = name
+    sessions = []
+    for r in validation_rows:
+        sessions.append((f"validation/penalty_{r['entry_penalty']:g}_scale_{r['grammar_scale']:g}",
+                         {**job, "split": "validation", "entry_penalty": float(r["entry_penalty"]),
+                          "grammar_scale": float(r["grammar_scale"])},
+                         {**{f"val/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted", "score")},
+                          "val/chosen": float(bool(r.get("chosen")))}))
+    for r in sweep_rows:
+        sessions.append((f"test_sweep/penalty_{r['entry_penalty']:g}",
+                         {**job, "split": "test_sweep", "entry_penalty": float(r["entry_penalty"]),
+                          "grammar_scale": float(summary["grammar_scale"])},
+                         {f"test/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted")}))
     pen = summary["entry_penalty"]
-    hp["entry_penalty"] = float(pen) if isinstance(pen, (int, float)) else str(pen)
-    hp["grammar_scale"] = float(summary["grammar_scale"])
-    hp["name"] = name
-    metrics = {f"hparam/{k}": v for k, v in table.rates().items()}
-    metrics.update({f"hparam/n_{k}": float(v) for k, v in table.totals.items()})
-    for t, a in summary.get("frame_accuracy", {}).items():
-        metrics[f"hparam/frame_accuracy_{t}"] = 100.0 * float(a)
-    w.add_hparams(hp, metrics, run_name="hparams")
-    w.close()
+    sessions.append(("test", {**job, "split": "test", "entry_penalty": pen if isinstance(pen, (int, float)) else str(pen),
+                              "grammar_scale": float(summary["grammar_scale"])}, rates))
+    from ..training.tb import log_hparam_sessions
+    log_hparam_sessions(w, sessions)
+    w.flush()

@@ -204,9 +204,6 @@ class ClassBatchDataModule(L.LightningDataModule):
         world = trainer.world_size if trainer is not None else 1
         return DataLoader(chunks, batch_size=None, sampler=ShardSampler(len(chunks), rank, world))
 
-    def val_dataloader(self):
-        return []
-
 
 # ------------------------------------------------------------------------------ EM
 
@@ -321,6 +318,12 @@ class EMModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         x, lengths, labels = batch
+        first = int(labels[0]) if len(labels) else 0
+        if bool((labels == first).all()):        # a batch of one class (ClassBatchDataModule)
+            model = self.models[first]
+            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(),
+                       self.cfg.algorithm)
+            return None
         for c, model in enumerate(self.models):
             sel = labels == c
             if bool(sel.any()):
@@ -366,12 +369,13 @@ class EMModule(L.LightningModule):
         metrics[("train/loglik_per_frame", None)] = total / max(frames, 1.0)
         metrics.update(self._validation_metrics())
         self._stats = None
-        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar: the names
-        # without the scope) ...
+        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar: the totals,
+        # names without the scope) ...
         plain = {_tag(m, None, n): v for (m, n), v in metrics.items()}
         self.last_metrics = plain
-        for k, v in plain.items():
-            self.log(k, v, logger=False, rank_zero_only=True)
+        for (m, n), v in metrics.items():
+            if n is None:       # the totals (Lightning's log costs milliseconds a call)
+                self.log(m, v, logger=False, rank_zero_only=True)
         # ... and the loggers at step = EM iteration; then the step counter the checkpoint
         # callback (which runs after this hook) sees
         log_to_loggers(self, {_tag(m, self.scope, n): v for (m, n), v in metrics.items()}, it)
@@ -656,16 +660,22 @@ def use_one_log_handler() -> None:
             lg.propagate = True
 
 
+# Lightning's advice that does not apply to EM (no optimizer, in-memory tensors, no workers)
+_EM_ADVICE = (".*does not have many workers.*", ".*configure_optimizers. returned .None.*",
+              ".*isinstance.treespec, LeafSpec.*")
+
+
 @contextlib.contextmanager
 def quiet_lightning():
     """Lightning's per-Trainer INFO lines (accelerators found, why ``fit`` stopped) and its
-    advice on data-loader workers off for the block: jobs that fit many small Trainers."""
+    advice that does not apply to EM off for the block: jobs that fit several small Trainers."""
     lg = logging.getLogger("lightning.pytorch")
     level = lg.level
     lg.setLevel(logging.WARNING)
     try:
         with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            for pattern in _EM_ADVICE:
+                warnings.filterwarnings("ignore", message=pattern)
             yield
     finally:
         lg.setLevel(level)
@@ -695,13 +705,21 @@ def fit_em(models: Sequence[nn.Module], xs: Sequence[torch.Tensor],
     dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
     module = EMModule(models, names=names, scope=scope, **em)
     cbs = list(callbacks)
-    trainer = build_trainer(max_epochs=max_epochs, enable_progress_bar=progress_bar,
-                            default_root_dir=default_root_dir, logger=logger, callbacks=cbs,
-                            enable_checkpointing=any(isinstance(cb, ModelCheckpoint) for cb in cbs),
-                            progress_description=scope or "")
     if ckpt_path:
         from ..checkpoint import check_training_checkpoint
         check_training_checkpoint(ckpt_path, module)
     with quiet_lightning() if quiet else contextlib.nullcontext():
-        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+        trainer = build_trainer(
+            max_epochs=max_epochs, enable_progress_bar=progress_bar,
+            default_root_dir=default_root_dir, logger=logger, callbacks=cbs,
+            enable_checkpointing=any(isinstance(cb, ModelCheckpoint) for cb in cbs),
+            progress_description=scope or "")
+        try:
+            trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+        except (KeyboardInterrupt, SystemExit):    # Lightning turns Ctrl-C into SystemExit(1)
+            saved = [cb.dirpath for cb in cbs if isinstance(cb, ModelCheckpoint)]
+            log.warning("%sEM interrupted after %d iteration(s)%s", f"{scope}: " if scope else "",
+                        int(trainer.global_step),
+                        f"; checkpoints in {', '.join(map(str, saved))}" if saved else "")
+            raise
     return module, module.fit_results()

@@ -1,5 +1,6 @@
 """TensorBoard: loggers for the configs, learned duration pmfs as figures, hparams with the
-final metrics (for the HParams tab of sweeps)."""
+final metrics (for the HParams tab of sweeps) and :func:`log_hparam_sessions` (one HParams
+session per point of a decode-time sweep, e.g. the entry penalty and grammar scale)."""
 from __future__ import annotations
 
 import logging
@@ -57,7 +58,8 @@ def _tb_experiments(trainer):
     return out
 
 
-def log_duration_figures(trainer, models, names, step: int) -> int:
+def log_duration_figures(trainer, models, names, step: int, scope: str | None = None) -> int:
+    """``durations/[<scope>/]<name>`` figures of ``models`` in every TensorBoard logger."""
     exps = _tb_experiments(trainer)
     if not exps or trainer.global_rank != 0:
         return 0
@@ -69,8 +71,9 @@ def log_duration_figures(trainer, models, names, step: int) -> int:
         except Exception as exc:  # a figure must never break training
             log.warning("duration figure of %s failed: %s", name, exc)
             continue
+        tag = "/".join(p for p in ("durations", scope, name) if p)
         for e in exps:
-            e.add_figure(f"durations/{name}", fig, global_step=step)
+            e.add_figure(tag, fig, global_step=step)
         plt.close(fig)
         n += 1
     return n
@@ -96,9 +99,9 @@ def _accepts_metrics(lg) -> bool:
 
 
 class DurationFigures(L.Callback):
-    """Adds the models' duration pmfs to TensorBoard (``durations/<class>``) at the start of
-    every ``every_n_epochs``-th epoch (0: never) and at the end, at step = the EM iterations
-    done so far (``trainer.global_step``)."""
+    """Adds the models' duration pmfs to TensorBoard (``durations/[<scope>/]<class>``, the
+    module's ``scope``) at the start of every ``every_n_epochs``-th epoch (0: never) and at the
+    end, at step = the EM iterations done so far (``trainer.global_step``)."""
 
     def __init__(self, every_n_epochs: int = 0):
         if not isinstance(every_n_epochs, int) or every_n_epochs < 0:
@@ -108,7 +111,60 @@ class DurationFigures(L.Callback):
 
     def on_train_epoch_start(self, trainer, pl_module):
         if self.every and trainer.current_epoch % self.every == 0:
-            log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step)
+            log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step,
+                                 getattr(pl_module, "scope", None))
 
     def on_train_end(self, trainer, pl_module):
-        log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step)
+        log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step,
+                             getattr(pl_module, "scope", None))
+
+
+def _hparam_value(v):
+    return v if isinstance(v, (int, float, str, bool)) and v is not None else str(v)
+
+
+def log_hparam_sessions(writer, sessions, prefix: str = "hparams") -> list[str]:
+    """HParams sessions beside the run of ``writer`` (a ``SummaryWriter``): one run
+    ``<log_dir>/<prefix>/<name>`` per ``(name, hparams, metrics)`` of ``sessions``, holding its
+    hparams and its metrics (scalars at step 0), and one experiment summary in ``writer``'s own
+    run listing every hparam (a string one with its values) and every metric, so the HParams tab
+    shows all sessions as rows with the same columns. Returns the session run folders."""
+    import os
+
+    from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard.summary import hparams
+
+    sessions = [(str(n), {k: _hparam_value(v) for k, v in hp.items()},
+                 {k: float(v) for k, v in mets.items()}) for n, hp, mets in sessions]
+    if not sessions:
+        return []
+    example: dict = {}
+    discrete: dict[str, set] = {}
+    for _, hp, _ in sessions:
+        for k, v in hp.items():
+            example.setdefault(k, v)
+            if isinstance(v, str):
+                discrete.setdefault(k, set()).add(v)
+    metric_names = {k: 0.0 for _, _, mets in sessions for k in mets}
+    # a key with values of several types is shown as text
+    for k in example:
+        types = {type(hp[k]) for _, hp, _ in sessions if k in hp}
+        if len(types) > 1:
+            example[k] = str(example[k])
+            discrete[k] = {str(hp[k]) for _, hp, _ in sessions if k in hp}
+    exp, _, _ = hparams(example, metric_names,
+                        hparam_domain_discrete={k: sorted(v) for k, v in discrete.items()})
+    writer.file_writer.add_summary(exp)
+    writer.flush()
+    dirs = []
+    for name, hp, mets in sessions:
+        hp = {k: (str(v) if isinstance(example[k], str) else v) for k, v in hp.items()}
+        _, ssi, sei = hparams(hp, mets)
+        d = os.path.join(writer.log_dir, prefix, name)
+        with SummaryWriter(d) as w:
+            w.file_writer.add_summary(ssi)
+            for k, v in mets.items():
+                w.add_scalar(k, v, 0)
+            w.file_writer.add_summary(sei)
+        dirs.append(d)
+    return dirs

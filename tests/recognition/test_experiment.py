@@ -22,6 +22,6 @@ def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
     out = capsys.readouterr().out
     assert "rows: recognised, columns: true" in out and "paper" in out and "Inserted" in out
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "tables" / f"{exp}.json").exists()
-    assert any(p.startswith("events") for p in os.listdir(tmp_path / "tb"))
+    assert any(p.startswith("events") for p in os.listdir(tmp_path / "tensorboard"))
     t = res["table"].totals
     assert t["seen"] > 0 and t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]

@@ -1,0 +1,85 @@
+#!/usr/bin/env python
+"""List what a TensorBoard log folder holds, read back with tensorboard's EventAccumulator:
+
+    python scripts/tb_tags.py outputs/recognize/indoor/<run>/tensorboard
+
+one line per scalar tag (its steps), image (figure) and text tag of every run in the folder (the
+folder itself and each sub-folder with event files), and the HParams sessions (their hparams and
+metrics)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _steps(steps: list[int]) -> str:
+    if len(steps) > 6 and steps == list(range(steps[0], steps[0] + len(steps))):
+        return f"{steps[0]}..{steps[-1]}"
+    return ",".join(map(str, steps))
+
+
+def runs(log_dir: str) -> list[str]:
+    """The folder and its sub-folders holding event files (TensorBoard's runs), sorted."""
+    out = []
+    for d, _, files in os.walk(log_dir):
+        if any(f.startswith("events.out.tfevents") for f in files):
+            out.append(d)
+    return sorted(out)
+
+
+def describe(log_dir: str) -> list[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    lines, sessions = [], []
+    for d in runs(log_dir):
+        acc = EventAccumulator(d, size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+        acc.Reload()
+        rel = os.path.relpath(d, log_dir)
+        tags = acc.Tags()
+        try:
+            content = acc.PluginTagToContent("hparams")
+        except KeyError:        # no hparams in this run
+            content = {}
+        if "_hparams_/session_start_info" in content:
+            start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+            hp = {k: (v.number_value if v.HasField("number_value") else v.string_value
+                      if v.HasField("string_value") else v.bool_value)
+                  for k, v in start.session_start_info.hparams.items()}
+            mets = {t: acc.Scalars(t)[-1].value for t in tags["scalars"]}
+            sessions.append((rel, hp, mets))
+            continue
+        lines.append(f"run {rel}:")
+        for t in sorted(tags["scalars"]):
+            lines.append(f"  scalar {t}  steps {_steps([e.step for e in acc.Scalars(t)])}")
+        for t in sorted(tags["images"]):
+            lines.append(f"  image  {t}  steps {_steps([e.step for e in acc.Images(t)])}")
+        for t in sorted(tags.get("tensors", [])):
+            if not t.startswith("_hparams_"):
+                lines.append(f"  tensor {t}")
+        if "_hparams_/experiment" in content:
+            exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
+            lines.append(f"  hparams experiment: hparams {[h.name for h in exp.hparam_infos]}; "
+                         f"metrics {[m.name.tag for m in exp.metric_infos]}")
+    if sessions:
+        lines.append(f"HParams sessions ({len(sessions)}):")
+        for rel, hp, mets in sessions:
+            short = {k: v for k, v in hp.items() if "/" not in k}
+            lines.append(f"  {rel}: {short} -> " + ", ".join(f"{k}={v:g}" for k, v in sorted(mets.items())))
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("log_dir", help="a TensorBoard log folder (e.g. <run>/tensorboard)")
+    args = ap.parse_args(argv)
+    if not os.path.isdir(args.log_dir):
+        print(f"log_dir: {args.log_dir} is not a folder", file=sys.stderr)
+        return 2
+    print("\n".join(describe(args.log_dir)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
