@@ -32,6 +32,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
+import sys
 import warnings
 from typing import Mapping, Optional, Sequence
 
@@ -556,9 +558,14 @@ class EMProgressBar(TQDMProgressBar):
         bar.refresh()
 
     def on_train_start(self, trainer, pl_module):
-        super().on_train_start(trainer, pl_module)
-        if isinstance(pl_module, EMModule) and not self.is_disabled:
-            self._em_bar(trainer, pl_module)
+        if not isinstance(pl_module, EMModule):
+            return super().on_train_start(trainer, pl_module)
+        from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
+        self.train_progress_bar = Tqdm(
+            desc=f"{self.description} EM".strip(), total=trainer.max_epochs,
+            initial=int(trainer.global_step), position=2 * self.process_position,
+            disable=self.is_disabled, leave=True, dynamic_ncols=True, file=sys.stdout,
+            smoothing=0, bar_format=self.BAR_FORMAT)
 
     def on_train_epoch_start(self, trainer, pl_module):
         if not isinstance(pl_module, EMModule):
@@ -660,9 +667,10 @@ def use_one_log_handler() -> None:
             lg.propagate = True
 
 
-# Lightning's advice that does not apply to EM (no optimizer, in-memory tensors, no workers)
+# Lightning's advice that does not apply to EM (no optimizer, in-memory tensors, no workers; a
+# resumed job writes its checkpoints into its own new folder)
 _EM_ADVICE = (".*does not have many workers.*", ".*configure_optimizers. returned .None.*",
-              ".*isinstance.treespec, LeafSpec.*")
+              ".*isinstance.treespec, LeafSpec.*", ".*The dirpath has changed from.*")
 
 
 @contextlib.contextmanager
@@ -722,4 +730,8 @@ def fit_em(models: Sequence[nn.Module], xs: Sequence[torch.Tensor],
                         int(trainer.global_step),
                         f"; checkpoints in {', '.join(map(str, saved))}" if saved else "")
             raise
+        for cb in cbs:      # a resumed fit with no iteration left still leaves its last.ckpt
+            if isinstance(cb, ModelCheckpoint) and cb.save_last and cb.dirpath and \
+                    not os.path.exists(os.path.join(cb.dirpath, "last.ckpt")):
+                trainer.save_checkpoint(os.path.join(cb.dirpath, "last.ckpt"))
     return module, module.fit_results()

@@ -1,0 +1,169 @@
+"""The recognition job (conf/recognize.yaml) trains its place models through Lightning: TensorBoard
+read back with EventAccumulator (step = EM iteration, train/ val/ test/ tags, the figures, the
+validation grid as HParams sessions), a checkpoint after every EM iteration per track, and a run
+killed in the middle of a track's EM resumed from its checkpoint folder."""
+import os
+
+import lightning as L
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf, open_dict
+
+CONF = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+N_ITER = 3
+PENALTIES = [0.0, -20.0]
+TINY = ["experiment=indoor", "corpus.n_train=5", "corpus.n_test=2", "validation.n_runs=1",
+        f"em.n_iter={N_ITER}", "em.embedded_iter=0", "recognition.penalty_sweep=[]",
+        f"recognition.operating_point.entry_penalty=[{','.join(map(str, PENALTIES))}]",
+        "recognition.operating_point.grammar_scale=[1.0]"]
+
+
+def _cfg(out, extra=()):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("recognize", overrides=TINY + list(extra))
+    with open_dict(cfg):
+        cfg.output_dir = str(out)
+    OmegaConf.resolve(cfg)
+    return cfg
+
+
+def _run(out, extra=()):
+    from hmm2torch.recognition.experiment import run
+    return run(_cfg(out, extra))
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    return out, _run(out)
+
+
+def _ckpts(out, track):
+    return sorted(os.listdir(out / "checkpoints" / track))
+
+
+def _accumulator(path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(path), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    acc.Reload()
+    return acc
+
+
+def test_tensorboard_tags_steps_figures(full):
+    out, res = full
+    acc = _accumulator(out / "tensorboard")
+    steps = {t: [e.step for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+    assert all(t.split("/")[0] in ("train", "val", "test") for t in steps), sorted(steps)
+    every_iter = list(range(1, N_ITER + 1))
+    for track, models in res["models"].items():
+        for metric in ("train/loglik", "train/loglik_per_frame", "val/loglik_per_frame",
+                       "train/safeguards/floored_variances"):
+            if metric != "train/safeguards/floored_variances":
+                assert steps[f"{metric}/{track}"] == every_iter, metric      # the track's total
+            per_model = {t for t in steps if t.startswith(f"{metric}/{track}/")}
+            want = {f"{metric}/{track}/{lab}" for lab in models}
+            if metric.startswith("val/"):   # labels with validation segments
+                assert per_model and per_model <= want, per_model ^ want
+            else:
+                assert per_model == want, per_model ^ want
+            assert all(steps[t] == every_iter for t in per_model), metric
+    assert steps["test/recognized"] == [N_ITER]
+    images = set(acc.Tags()["images"])
+    first_test = res["corpus"].split_runs("test")[0].run_id
+    assert images == {"test/confusion", f"test/decoded/{first_test}"}
+    assert "test/tables/text_summary" in acc.Tags()["tensors"]
+
+
+def test_validation_grid_as_hparams_sessions(full):
+    from tensorboard.plugins.hparams import plugin_data_pb2
+    out, res = full
+    root = _accumulator(out / "tensorboard").PluginTagToContent("hparams")
+    exp = plugin_data_pb2.HParamsPluginData.FromString(root["_hparams_/experiment"]).experiment
+    assert {"entry_penalty", "grammar_scale", "split"} <= {h.name for h in exp.hparam_infos}
+    assert {"val/recognized", "val/inserted", "val/chosen", "test/recognized"} <= \
+        {m.name.tag for m in exp.metric_infos}
+    sessions = {}
+    base = out / "tensorboard" / "hparams" / "validation"
+    for name in os.listdir(base):
+        acc = _accumulator(base / name)
+        start = plugin_data_pb2.HParamsPluginData.FromString(
+            acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+        hp = start.hparams
+        assert hp["split"].string_value == "validation"
+        sessions[hp["entry_penalty"].number_value] = {t: acc.Scalars(t)[-1].value
+                                                      for t in acc.Tags()["scalars"]}
+    assert sorted(sessions) == sorted(PENALTIES)              # the penalty itself, not an index
+    rows = {r["entry_penalty"]: r for r in res["summary"]["validation"]["rows"]}
+    for pen, mets in sessions.items():
+        assert mets["val/recognized"] == pytest.approx(rows[pen]["recognized"], abs=1e-4)
+        assert mets["val/chosen"] == float(rows[pen]["chosen"])
+    chosen = [p for p, m in sessions.items() if m["val/chosen"] == 1.0]
+    assert chosen == [res["summary"]["entry_penalty"]]
+    test = _accumulator(out / "tensorboard" / "hparams" / "test")
+    assert test.Scalars("test/recognized")[-1].value == \
+        pytest.approx(res["table"].rates()["recognized"], abs=1e-4)
+
+
+def test_a_checkpoint_after_every_em_iteration(full):
+    out, res = full
+    for track in res["models"]:
+        assert _ckpts(out, track) == [f"iter{k:03d}.ckpt" for k in range(1, N_ITER + 1)] + ["last.ckpt"]
+        for k in range(1, N_ITER + 1):
+            ck = torch.load(out / "checkpoints" / track / f"iter{k:03d}.ckpt", weights_only=False)
+            assert ck["global_step"] == k and len(ck["em_history"][0]) == k
+
+
+class KillAtEpoch(L.Callback):
+    """Raises at the start of epoch ``epoch`` (0-based): after ``epoch`` EM iterations."""
+
+    def __init__(self, epoch: int):
+        self.epoch = epoch
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError(f"killed before EM iteration {self.epoch + 1}")
+
+
+def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatch):
+    import hmm2torch.recognition.experiment as E
+    ref_out, ref = full
+    tracks = list(ref["models"])
+    killed = tmp_path / "killed"
+    original = E.track_callbacks
+
+    def dying(cfg, out_dir, track):      # the second track dies after 2 of its EM iterations
+        extra = [KillAtEpoch(2)] if track == tracks[1] else []
+        return original(cfg, out_dir, track) + extra
+    monkeypatch.setattr(E, "track_callbacks", dying)
+    with pytest.raises(RuntimeError, match="killed before EM iteration 3"):
+        _run(killed)
+    monkeypatch.setattr(E, "track_callbacks", original)
+    assert _ckpts(killed, tracks[0]) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
+    assert _ckpts(killed, tracks[1]) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
+    assert not (killed / "checkpoint.pt").exists()                  # the job never got there
+
+    resumed_out = tmp_path / "resumed"
+    res = _run(resumed_out, [f"ckpt_path={killed}"])
+    # the first track restored complete (its last.ckpt written again), the second ran iteration 3
+    assert _ckpts(resumed_out, tracks[0]) == ["last.ckpt"]
+    assert _ckpts(resumed_out, tracks[1]) == ["iter003.ckpt", "last.ckpt"]
+    last = torch.load(resumed_out / "checkpoints" / tracks[1] / "last.ckpt", weights_only=False)
+    assert [h["iteration"] for h in last["em_history"][0]] == [1, 2, 3]
+    for track in tracks:
+        for lab, model in res["models"][track].items():
+            ref_state = ref["models"][track][lab].state_dict()
+            for k, v in model.state_dict().items():
+                torch.testing.assert_close(v, ref_state[k], rtol=1e-9, atol=1e-9, msg=f"{track}/{lab}/{k}")
+    assert res["table"].totals == ref["table"].totals
+    steps = {t: [e.step for e in _accumulator(resumed_out / "tensorboard").Scalars(t)]
+             for t in ("train/loglik/" + tracks[1],)}
+    assert steps == {"train/loglik/" + tracks[1]: [3]}             # the resumed iteration only
+
+
+def test_resume_refuses_a_missing_checkpoint_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="ckpt_path: .* is not a folder"):
+        _run(tmp_path / "a", [f"ckpt_path={tmp_path / 'nowhere'}"])
+    with pytest.raises(ValueError, match="ckpt_path.left: no checkpoint file"):
+        _run(tmp_path / "b", [f"ckpt_path={{left: {tmp_path / 'x.ckpt'}}}"])
+    assert not (tmp_path / "a" / "checkpoints").exists()
