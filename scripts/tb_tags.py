@@ -5,7 +5,8 @@
 
 one line per scalar tag (its steps), image (figure) and text tag of every run in the folder (the
 folder itself and each sub-folder with event files), and the HParams sessions (their hparams and
-metrics)."""
+metrics). Tags that differ in their last part only and share their steps are listed on one line
+(``train/loglik/left/{corridor,door_door}``) unless ``--full``."""
 from __future__ import annotations
 
 import argparse
@@ -28,7 +29,23 @@ def runs(log_dir: str) -> list[str]:
     return sorted(out)
 
 
-def describe(log_dir: str) -> list[str]:
+def _grouped(steps_by_tag: dict[str, list[int]], full: bool) -> list[tuple[str, list[int]]]:
+    if full:
+        return sorted(steps_by_tag.items())
+    groups: dict[tuple[str, tuple], list[str]] = {}
+    for tag, steps in steps_by_tag.items():
+        head, _, last = tag.rpartition("/")
+        groups.setdefault((head, tuple(steps)), []).append(last)
+    out = []
+    for (head, steps), lasts in groups.items():
+        if len(lasts) >= 3 and head:
+            out.append((f"{head}/{{{','.join(sorted(lasts))}}}", list(steps)))
+        else:
+            out.extend(((f"{head}/{last}" if head else last), list(steps)) for last in lasts)
+    return sorted(out)
+
+
+def describe(log_dir: str, full: bool = False) -> list[str]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     from tensorboard.plugins.hparams import plugin_data_pb2
 
@@ -51,8 +68,9 @@ def describe(log_dir: str) -> list[str]:
             sessions.append((rel, hp, mets))
             continue
         lines.append(f"run {rel}:")
-        for t in sorted(tags["scalars"]):
-            lines.append(f"  scalar {t}  steps {_steps([e.step for e in acc.Scalars(t)])}")
+        scalars = {t: [e.step for e in acc.Scalars(t)] for t in tags["scalars"]}
+        for t, steps in _grouped(scalars, full):
+            lines.append(f"  scalar {t}  steps {_steps(steps)}")
         for t in sorted(tags["images"]):
             lines.append(f"  image  {t}  steps {_steps([e.step for e in acc.Images(t)])}")
         for t in sorted(tags.get("tensors", [])):
@@ -63,7 +81,7 @@ def describe(log_dir: str) -> list[str]:
             lines.append(f"  hparams experiment: hparams {[h.name for h in exp.hparam_infos]}; "
                          f"metrics {[m.name.tag for m in exp.metric_infos]}")
     if sessions:
-        lines.append(f"HParams sessions ({len(sessions)}):")
+        lines.append(f"HParams sessions ({len(sessions)}; hparams with a '/' not shown):")
         for rel, hp, mets in sessions:
             short = {k: v for k, v in hp.items() if "/" not in k}
             lines.append(f"  {rel}: {short} -> " + ", ".join(f"{k}={v:g}" for k, v in sorted(mets.items())))
@@ -73,11 +91,12 @@ def describe(log_dir: str) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("log_dir", help="a TensorBoard log folder (e.g. <run>/tensorboard)")
+    ap.add_argument("--full", action="store_true", help="one line per tag")
     args = ap.parse_args(argv)
     if not os.path.isdir(args.log_dir):
         print(f"log_dir: {args.log_dir} is not a folder", file=sys.stderr)
         return 2
-    print("\n".join(describe(args.log_dir)))
+    print("\n".join(describe(args.log_dir, args.full)))
     return 0
 
 
