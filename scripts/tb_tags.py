@@ -66,7 +66,8 @@ def describe(log_dir: str, full: bool = False) -> list[str]:
                   for k, v in start.session_start_info.hparams.items()}
             mets = {t: acc.Scalars(t)[-1].value for t in tags["scalars"]}
             sessions.append((rel, hp, mets))
-            continue
+            if rel != ".":      # a session run of its own: listed with the sessions
+                continue
         lines.append(f"run {rel}:")
         scalars = {t: [e.step for e in acc.Scalars(t)] for t in tags["scalars"]}
         for t, steps in _grouped(scalars, full):
