@@ -565,8 +565,9 @@ def track_callbacks(cfg, out_dir: str, track: str) -> list:
 def resume_checkpoint(cfg, track: str) -> str | None:
     """The Lightning checkpoint a track's EM resumes from, by ``cfg.ckpt_path``: an earlier run's
     output folder or its ``checkpoints/`` folder (each track from its ``<track>/last.ckpt``
-    there; a track without one trains from the start) or a mapping ``{track: file}`` (any
-    ``iterNNN.ckpt``). Paths as in ``resolve_data_path``; a missing one is a ``ValueError``."""
+    there, or a later ``iterNNN.ckpt``; a track without one trains from the start) or a mapping
+    ``{track: file}`` (any ``iterNNN.ckpt``). Paths as in ``resolve_data_path``; a missing one is
+    a ``ValueError``."""
     spec = _plain(_get(cfg, "ckpt_path"))
     if not spec:
         return None
@@ -582,10 +583,25 @@ def resume_checkpoint(cfg, track: str) -> str | None:
         raise ValueError(f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
                          f"folder; or {{track: file}} for single checkpoints)")
     for d in (root / "checkpoints" / track, root / track):
-        if (d / "last.ckpt").is_file():
-            return str(d / "last.ckpt")
+        latest = _latest_checkpoint(d)
+        if latest is not None:
+            return latest
     log.info("ckpt_path: no %s/last.ckpt under %s: track %s trains from the start", track, root, track)
     return None
+
+
+def _latest_checkpoint(folder: Path) -> str | None:
+    """``last.ckpt`` of a checkpoint folder, or its ``iterNNN.ckpt`` of a later iteration (a run
+    killed between writing the two)."""
+    import re
+    last = folder / "last.ckpt"
+    if not last.is_file():
+        return None
+    ck = load_checkpoint(last, "training checkpoint")
+    step = int(ck.get("global_step", -1)) if isinstance(ck, dict) else -1
+    later = [(int(m.group(1)), p) for p in folder.glob("iter*.ckpt")
+             if (m := re.fullmatch(r"iter(\d+)\.ckpt", p.name)) and int(m.group(1)) > step]
+    return str(max(later)[1]) if later else str(last)
 
 
 def _is_tensorboard(logger) -> bool:

@@ -3,6 +3,7 @@ read back with EventAccumulator (step = EM iteration, train/ val/ test/ tags, th
 validation grid as HParams sessions), a checkpoint after every EM iteration per track, and a run
 killed in the middle of a track's EM resumed from its checkpoint folder."""
 import os
+import shutil
 
 import lightning as L
 import pytest
@@ -142,6 +143,10 @@ def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatc
     assert _ckpts(killed, tracks[0]) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
     assert _ckpts(killed, tracks[1]) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
     assert not (killed / "checkpoint.pt").exists()                  # the job never got there
+    # a kill between writing iter002.ckpt and last.ckpt leaves an older last.ckpt: the later wins
+    right = killed / "checkpoints" / tracks[1]
+    shutil.copy(right / "iter001.ckpt", right / "last.ckpt")
+    assert E.resume_checkpoint(_cfg(tmp_path, [f"ckpt_path={killed}"]), tracks[1]) == str(right / "iter002.ckpt")
 
     resumed_out = tmp_path / "resumed"
     res = _run(resumed_out, [f"ckpt_path={killed}"])
