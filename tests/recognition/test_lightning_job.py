@@ -172,3 +172,17 @@ def test_resume_refuses_a_missing_checkpoint_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="ckpt_path.left: no checkpoint file"):
         _run(tmp_path / "b", [f"ckpt_path={{left: {tmp_path / 'x.ckpt'}}}"])
     assert not (tmp_path / "a" / "checkpoints").exists()
+
+
+def test_csv_logger_and_early_stopping_from_the_groups(tmp_path):
+    # the callbacks / logger groups of scripts/train.py select the recognition job's too
+    res = _run(tmp_path, ["logger=csv", "callbacks=early_stopping", "callbacks.durations=null",
+                          "callbacks.early_stopping.min_delta=100.0", "callbacks.early_stopping.patience=1"])
+    for track in res["models"]:          # a gain of 100 nats per frame never comes: 2 iterations
+        assert _ckpts(tmp_path, track) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
+    assert not (tmp_path / "tensorboard").exists()
+    import csv
+    with open(next((tmp_path / "csv").rglob("metrics.csv"))) as f:
+        rows = list(csv.DictReader(f))
+    steps = sorted({int(r["step"]) for r in rows if r.get("train/loglik/left")})
+    assert steps == [1, 2]
