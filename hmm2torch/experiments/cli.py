@@ -39,7 +39,11 @@ def _recognize(cfg: DictConfig) -> float:
 
 
 def recognize() -> None:
-    """``hmm2-recognize``: a connected-recognition experiment (config root ``recognize``)."""
+    """``hmm2-recognize``: a connected-recognition experiment (config root ``recognize``; its
+    ``callbacks`` / ``logger`` groups are typed by the training schemas)."""
+    from .train import register_configs
+
+    register_configs()
     _recognize()
 
 
