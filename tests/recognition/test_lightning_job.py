@@ -10,6 +10,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf, open_dict
+
 from hmm2torch.experiments import CONFIG_DIR
 
 CONF = CONFIG_DIR
