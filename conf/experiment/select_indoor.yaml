@@ -17,5 +17,6 @@ docs:
 hydra:
   sweeper:
     params:
+      recognition: indoor,indoor_per_side
       hmm.n_states: 5,7
       hmm.n_components: 1,2

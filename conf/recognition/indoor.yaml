@@ -27,7 +27,7 @@ entry_penalty: 0.0         # log-weight per entry into a model (word insertion p
 grammar_scale: 1.0
 penalty_sweep: []          # extra test-set decodes at these penalties (diagnostics only; the point is chosen on validation)
 operating_point:           # decode-time settings chosen on the validation runs (no retraining)
-  entry_penalty: [0.0, -20.0, -40.0, -60.0, -80.0, -100.0, -130.0]
+  entry_penalty: [20.0, 10.0, 0.0, -20.0, -40.0, -60.0, -80.0, -100.0, -130.0]   # > 0: an entry bonus
   grammar_scale: [1.0, 3.0]
   criterion: recognized    # the most recognitions among the points inserting at most max_inserted % (or accuracy: recognised - inserted)
   max_inserted: 14.0       # the insertion budget (a third of the paper's 42 %)

@@ -209,7 +209,7 @@ def place_models(corpus: Corpus, rec) -> tuple[Corpus, Any, Any]:
     (``pair_places``) and a plain wall facing a place on the other side (``opposite_places``).
     Returns the relabelled corpus and the two (plain) settings."""
     pairing = _plain(_get(rec, "pair_places"))
-    if pairing:
+    if pairing and pairing.get("relabel", True):     # relabel: false = the scoring rule only, no paired model
         corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
                              float(pairing.get("min_overlap", 0.0)))
     opposite = _plain(_get(rec, "opposite_places"))

@@ -8,6 +8,7 @@ CONF = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
 
 
 @pytest.mark.parametrize("exp, extra", [("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
+                                        ("indoor", ["corpus.n_train=6", "corpus.n_test=2", "recognition=indoor_per_side"]),
                                         ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"])])
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
     from hmm2torch.recognition.experiment import run

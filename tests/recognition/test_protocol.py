@@ -231,3 +231,46 @@ def test_duration_variant_settings_and_defaults_unchanged():
     fwd = var.runs[0]                                   # forward pass: the T is on the left
     t_len = [s.end - s.start for s in fwd.tracks["left"] if s.label == "t_left"]
     assert len(t_len) == 1 and 19 <= t_len[0] <= 27     # 1.1-1.7 m opening + the sensors' spread
+
+
+def test_place_models_relabel_false_keeps_single_doors_and_pairs_only_in_scoring():
+    from hmm2torch.recognition.experiment import place_models
+    run = _run([(10, 22, "open_door_left")], [(11, 21, "open_door_right"), (40, 50, "open_door_right")])
+    pairing = {"tracks": ["left", "right"], "labels": ["open_door_left", "open_door_right"], "paired": "door_door",
+               "min_overlap": 0.5}
+    opposite = {"tracks": ["left", "right"], "background": "corridor",
+                "labels": {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}}}
+    paired, _, _ = place_models(_corpus([run]), {"pair_places": pairing, "opposite_places": opposite})
+    assert "door_door" in paired.label_sets["left"] and (paired.runs[0].frame_labels("left")[10:22] == "door_door").all()
+    kept, pr, _ = place_models(_corpus([run]), {"pair_places": {**pairing, "relabel": False},
+                                                "opposite_places": opposite})
+    assert "door_door" not in kept.label_sets["left"] and pr["min_overlap"] == 0.5
+    assert (kept.runs[0].frame_labels("left")[10:22] == "open_door_left").all()
+    assert (kept.runs[0].frame_labels("left")[40:50] == "opposite_door").all()    # opposite places still apply
+    # the scoring rule still pairs the facing single doors
+    (_, lref, _), (_, rref, _) = P.channel_events([Event("open_door_left", 10, 22)],
+                                                  [Event("open_door_right", 11, 21), Event("open_door_right", 40, 50)],
+                                                  [], [], min_overlap=0.5)
+    assert lref == [Event("door_door", 10, 22)] and rref[1] == Event("open_door_right", 40, 50)
+
+
+def test_indoor_per_side_config_sees_only_its_side():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.sim.indoor import sonar_sensors
+    conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("recognize", overrides=["experiment=indoor", "recognition=indoor_per_side"])
+    rec = cfg.recognition
+    assert rec.opposite_places is None and not rec.pair_places.relabel and list(rec.background) == ["corridor"]
+    sensors = sonar_sensors()
+    names = [s.name for s in sensors]
+    for side, want in (("left", [2, 3, 4, 5, 6]), ("right", [10, 11, 12, 13, 14])):
+        pipe = instantiate(rec.track_features[side], _convert_="all")
+        out = pipe.steps[0].bind(names, sensors)
+        assert sorted(names.index(n) for n in out) == want
+        models = [f"{p}_{side}" for p in ("start", "end", "open_door", "t")] + ["corridor"]
+        g = parse_grammar(rec.grammar[side], models=models)       # no door_door, no opposite_* model
+        assert "door_door" not in rec.grammar[side] and g is not None
