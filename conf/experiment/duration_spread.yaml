@@ -8,6 +8,7 @@
 defaults:
   - indoor
   - override /corpus: indoor_duration_spread
+  - override /recognition: indoor   # the 16-sonar place models the study was run with
   - _self_
 name: duration_spread
 cache_dir: outputs/recognize/cache     # the corpus of a seed is simulated once for both variants

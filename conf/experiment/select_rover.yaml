@@ -1,8 +1,12 @@
 # @package _global_
-# Model selection for experiment 2 on validation data (seed 0, 40 training + 10 validation runs;
-# the test set is not decoded): states x mixture components per model on the 8-sensor features;
-# each job adds its validation row to the generated table in docs/recognition.md. The best
-# settings are those of conf/experiment/rover_{8,6,2}.yaml (one choice for all three feature sets).
+# Model selection for experiment 2 (8 sensors) on validation data (seed 0, 40 training + 10
+# validation runs; the test set is not decoded): states x mixture components per model x frames
+# in time or resampled to constant travelled distance (features.resample_step, 0.028 m = the mean
+# distance per frame, so segment lengths and the scoring tolerance keep their mean size in
+# frames); every job chooses its decode-time point on the validation runs with the grid of
+# conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
+# generated table in docs/recognition.md. The best job's settings are those of
+# conf/experiment/rover_8.yaml (rover_6 and rover_2 have their own selections).
 #   python scripts/recognize.py -m experiment=select_rover
 defaults:
   - rover_8
@@ -16,5 +20,6 @@ docs:
 hydra:
   sweeper:
     params:
+      features.resample_step: null,0.028
       hmm.n_states: 5,8
       hmm.n_components: 1,2

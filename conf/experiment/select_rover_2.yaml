@@ -1,0 +1,25 @@
+# @package _global_
+# Model selection for experiment 2 (2 sensors) on validation data (seed 0, 40 training + 10
+# validation runs; the test set is not decoded): states x mixture components per model x frames
+# in time or resampled to constant travelled distance (features.resample_step, 0.028 m = the mean
+# distance per frame, so segment lengths and the scoring tolerance keep their mean size in
+# frames); every job chooses its decode-time point on the validation runs with the grid of
+# conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
+# generated table in docs/recognition.md. The best job's settings are those of
+# conf/experiment/rover_2.yaml.
+#   python scripts/recognize.py -m experiment=select_rover_2
+defaults:
+  - rover_2
+  - _self_
+name: select_rover_2
+cache_dir: outputs/recognize/cache
+validation:
+  only: true
+docs:
+  select_section: select_rover_2
+hydra:
+  sweeper:
+    params:
+      features.resample_step: null,0.028
+      hmm.n_states: 5,8
+      hmm.n_components: 1,2
