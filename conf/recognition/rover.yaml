@@ -9,7 +9,8 @@ entry_penalty: 0.0
 grammar_scale: 1.0
 penalty_sweep: []
 operating_point:
-  entry_penalty: [20.0, 10.0, 5.0, 2.0, 0.0, -2.0, -5.0, -10.0, -20.0, -40.0, -80.0]   # > 0: an entry bonus (fewer deletions)
+  # fixed before the select_rover* validation multiruns: 0 and +-{2, 5, 10, 20, 40} (> 0: an entry bonus, fewer deletions), -80
+  entry_penalty: [40.0, 20.0, 10.0, 5.0, 2.0, 0.0, -2.0, -5.0, -10.0, -20.0, -40.0, -80.0]
   grammar_scale: [1.0, 3.0]
   criterion: recognized    # the most recognitions among the points inserting at most max_inserted %
   max_inserted: 22.0       # the insertion budget of the 8-sensor target (rover_6: 30, rover_2: 15)
