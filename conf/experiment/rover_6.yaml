@@ -6,7 +6,7 @@ defaults:
   - override /features: rover_currents
   - override /recognition: rover
 name: rover_6
-hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover
+hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover_6
   n_states: 8
   n_components: 2
 recognition:
