@@ -160,6 +160,9 @@ def build_pipeline(node, corpus: Corpus):
     return pipe
 
 
+HMM_KEYS = ("n_states", "n_components", "covariance_type", "topology", "skip")   # the recognize root's hmm node
+
+
 def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None,
                        min_length: int = 1, *, callbacks=(), logger=None, ckpt_path: str | None = None,
                        val_split: str | None = None, progress_bar: bool = True):
@@ -171,6 +174,9 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
     Trainer, which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments
     give the ``val/loglik_per_frame`` curves. Returns (name -> model, name -> FitResult)."""
     from ..training.lightning import fit_em
+    unknown = sorted(set(hmm) - set(HMM_KEYS))
+    if unknown:
+        raise ValueError(f"hmm: unknown key(s) {unknown} (the place models take {list(HMM_KEYS)})")
     labels = labels or [lab for lab in corpus.label_sets[track]
                         if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))]
     xs, lens, models, val = [], [], [], []

@@ -27,3 +27,19 @@ def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
     assert any(p.startswith("events") for p in os.listdir(tmp_path / "tensorboard"))
     t = res["table"].totals
     assert t["seen"] > 0 and t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
+
+
+@pytest.mark.parametrize("node, key", [("hmm", "n_state"), ("em", "n_iters")])
+def test_a_misspelt_model_or_em_key_is_refused_by_name(tmp_path, node, key):
+    from omegaconf import OmegaConf, open_dict
+
+    from hmm2torch.experiments.recognition import run
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=["experiment=indoor", "corpus.n_train=4", "corpus.n_test=1",
+                                               "validation.fraction=0", f"+{node}.{key}=3"])
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path)
+    OmegaConf.resolve(cfg)
+    with pytest.raises(ValueError, match=key):
+        run(cfg)
+    assert not (tmp_path / "checkpoint.pt").exists()
