@@ -14,7 +14,8 @@ with them is decoding with the likelihoods up to a per-frame constant.
   sequence's edge frames; give ``lengths`` (argument or :meth:`NeuralEmission.sequence_lengths`)
   so a padded sequence's window does not read the padding after its last frame (without
   lengths, the last ``right`` frames of a shorter sequence see the padding).
-* :class:`MLP`, :class:`TemporalConv` - the built-in networks (``conf/emission/*.yaml``).
+* :class:`MLP`, :class:`TemporalConv` - the built-in networks (``conf/emission/*.yaml``);
+  :class:`Ensemble` - several of them averaged in the posterior domain.
 * :class:`FrozenClassifierEmission` - any fitted classifier with ``predict_proba``
   (scikit-learn style) as an emission; not trainable by gradient, eager only.
 * :class:`EmissionView` / :class:`IndexedEmission` - per-label models and composite
@@ -35,7 +36,7 @@ from torch import Tensor, nn
 
 from .emissions import Emission, FixedEmission
 
-__all__ = ["NeuralEmission", "NeuralScorer", "MLP", "TemporalConv", "FrozenClassifierEmission", "EmissionView",
+__all__ = ["NeuralEmission", "NeuralScorer", "MLP", "TemporalConv", "Ensemble", "FrozenClassifierEmission", "EmissionView",
            "IndexedEmission", "build_neural_emission", "ring_min_pool", "emission_from_config", "context_windows",
            "ENCODINGS", "NETWORKS"]
 
@@ -138,7 +139,36 @@ class TemporalConv(nn.Module):
         return self.head(h).reshape(B, T, -1)
 
 
-NETWORKS = {"mlp": MLP, "conv": TemporalConv}
+class Ensemble(nn.Module):
+    """``members`` networks of one built-in type (``member``, its keyword arguments in
+    ``member_kwargs``), each initialised from its own draw: (B, T, W, E) -> (B, T, n_outputs)
+    log of the members' mean posterior, ``log mean_m softmax(net_m(z))`` (already normalised,
+    so the emission's log-softmax leaves it as it is). :meth:`member_scores` gives every
+    member's own scores, which frame training fits one cross-entropy each."""
+
+    def __init__(self, in_features: int, n_outputs: int, window: int = 1, members: int = 3, member: str = "mlp",
+                 **member_kwargs: Any) -> None:
+        super().__init__()
+        _pos_int("members", members)
+        if member not in _MEMBER_NETWORKS:
+            raise ValueError(f"member: unknown network {member!r} (use one of {sorted(_MEMBER_NETWORKS)})")
+        self.members = nn.ModuleList([_MEMBER_NETWORKS[member](in_features, n_outputs, window=window, **member_kwargs)
+                                      for _ in range(int(members))])
+
+    def member_scores(self, z: Tensor) -> Tensor:
+        """(B, T, W, E) -> (M, B, T, n_outputs) raw scores of every member."""
+        outs: List[Tensor] = []
+        for m in self.members:
+            outs.append(m(z))
+        return torch.stack(outs)
+
+    def forward(self, z: Tensor) -> Tensor:
+        lp = torch.log_softmax(self.member_scores(z), -1)
+        return torch.logsumexp(lp, 0) - math.log(len(self.members))
+
+
+_MEMBER_NETWORKS = {"mlp": MLP, "conv": TemporalConv}
+NETWORKS = {"mlp": MLP, "conv": TemporalConv, "ensemble": Ensemble}
 
 
 # ----------------------------------------------------------------------------- neural emission
@@ -300,6 +330,20 @@ class NeuralEmission(FixedEmission):
         if bool(torch.isnan(out).any()):
             raise ValueError(f"network: produced NaN scores ({int(torch.isnan(out).sum())} values); check the "
                              "input frames and the network's parameters")
+        return out
+
+    def member_logits(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """Scores that frame training fits, one cross-entropy per leading entry: x (B, T, D) ->
+        (M, B, T, N); M is the number of members of an :class:`Ensemble` network, else 1 (the
+        network's scores)."""
+        if not hasattr(self.network, "member_scores"):
+            return self.logits(x, lengths).unsqueeze(0)
+        z = context_windows(self.encode(x), self.left, self.right, lengths)
+        out = self.network.member_scores(z)
+        if out.dim() != 4 or out.shape[-1] != self.n_states:
+            raise ValueError(f"network: member scores of shape {tuple(out.shape)}, expected (M, B, T, {self.n_states})")
+        if bool(torch.isnan(out).any()):
+            raise ValueError(f"network: produced NaN scores ({int(torch.isnan(out).sum())} values)")
         return out
 
     def _as_batch(self, x: Tensor, lengths) -> tuple[Tensor, Optional[Tensor], tuple]:

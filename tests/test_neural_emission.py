@@ -196,3 +196,28 @@ def test_frozen_classifier_emission():
             return np.full((X.shape[0], 2), np.nan)
     with pytest.raises(ValueError, match="classifier: predict_proba returned NaN"):
         FrozenClassifierEmission(NaNClf(), 2, ["a", "b"]).log_prob(torch.zeros(1, 2, 2))
+
+
+def test_ensemble_is_the_members_mean_posterior_and_exports():
+    from hmm2torch.neural import Ensemble
+    em = _em(network="ensemble", members=3, member="mlp", encoding="ple", n_bins=4)
+    em.fit_normalization(torch.randn(40, 2, dtype=torch.float64))
+    assert isinstance(em.network, Ensemble) and len(em.network.members) == 3
+    x = torch.randn(2, 7, 2, dtype=torch.float64)
+    z = context_windows(em.encode(x), 1, 1)
+    probs = torch.stack([torch.softmax(m(z).double(), -1) for m in em.network.members]).mean(0)
+    assert torch.allclose(em.log_posteriors(x), probs.log(), atol=1e-5)
+    # members start from different draws; member_logits stacks their raw scores
+    w = [m.net[0].weight for m in em.network.members]
+    assert not torch.equal(w[0], w[1])
+    ml = em.member_logits(x)
+    assert ml.shape == (3, 2, 7, 3) and torch.allclose(ml[1], em.network.members[1](z))
+    assert _em().member_logits(x).shape == (1, 2, 7, 3)
+    scripted = torch.jit.script(em.scorer())
+    assert torch.allclose(scripted(x), em.log_prob(x), atol=1e-12)
+    em2 = emission_from_config(em.to_config(), em.state_dict()).eval()
+    assert torch.equal(em2.log_prob(x), em.log_prob(x))
+    with pytest.raises(ValueError, match="member"):
+        _em(network="ensemble", members=2, member="ensemble")
+    with pytest.raises(ValueError, match="members"):
+        _em(network="ensemble", members=0)

@@ -58,3 +58,35 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
     for p in summ["checkpoints"].values():
         assert os.path.exists(p)
     assert (tmp_path / "tb").exists()
+
+
+def test_validation_corpus_holds_out_the_end_of_the_training_part(tmp_path):
+    from hmm2torch.recognition.experiment import wall_following_corpus
+    from hmm2torch.recognition.hybrid import validation_corpus
+    csv = tmp_path / "wf.csv"
+    _write_wall_following(csv, T=400)
+    full = wall_following_corpus(str(csv), train_fraction=0.6)
+    train = full.split_runs("train")[0]
+    val = validation_corpus(path=str(csv), train_fraction=0.6, validation_fraction=0.25)
+    fit, held = val.split_runs("train")[0], val.split_runs("test")[0]
+    # the two parts tile the source's training part; its test part is not in the corpus
+    assert fit.n_frames + held.n_frames == train.n_frames
+    assert abs(held.n_frames - 0.25 * train.n_frames) <= 12      # snapped to a command boundary
+    assert np.array_equal(np.concatenate([fit.frames, held.frames]), train.frames)
+    assert held.tracks["command"][0].start == 0 and held.tracks["command"][-1].end == held.n_frames
+    test_frames = {tuple(r) for r in full.split_runs("test")[0].frames}
+    assert not any(tuple(r) in test_frames for r in np.concatenate([fit.frames, held.frames]))
+    with pytest.raises(ValueError, match="validation_fraction"):
+        validation_corpus(path=str(csv), validation_fraction=1.0)
+    with pytest.raises(ValueError, match="source"):
+        validation_corpus(source="hmm2torch.nowhere.corpus", path=str(csv))
+
+
+def test_select_experiment_composes_on_the_validation_corpus():
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=["experiment=wall_following_hybrid_select"])
+        final = compose("recognize", overrides=["experiment=wall_following_hybrid"])
+    assert cfg.corpus._target_ == "hmm2torch.recognition.hybrid.validation_corpus"
+    assert cfg.corpus.source == final.corpus._target_
+    assert cfg.corpus.train_fraction == final.corpus.train_fraction == 0.6
+    assert cfg.hybrid == final.hybrid and cfg.features == final.features     # the same system, selected

@@ -144,3 +144,17 @@ def test_composite_network_batched_decoding_and_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="path"):
         torch.save({"format": "other"}, tmp_path / "bad.pt")
         load_hybrid(tmp_path / "bad.pt")
+
+
+def test_frame_train_fits_every_ensemble_member():
+    runs = _runs(n=4)
+    tr, va = split_runs(runs, 0.25)
+    em = build_neural_emission(2, 2, network="ensemble", members=2, member="mlp", hidden=16, layers=1, seed=0)
+    hm = build_hybrid_models(em, ["a", "b"], 1)
+    frame_train(hm, tr, va, n_rounds=1, max_epochs=15, patience=15, lr=1e-2, chunk=16, batch_size=4, seed=0)
+    x, segs = va[0]
+    y = uniform_alignment(hm, [(x, segs)])[0]
+    with torch.no_grad():
+        members = em.member_logits(x[None])[:, 0]
+    for m in members:                       # each member is trained by its own cross-entropy
+        assert float((m.argmax(-1) == y).double().mean()) > 0.9

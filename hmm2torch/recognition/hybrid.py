@@ -39,7 +39,7 @@ from .grammar import estimate_edges, parse_grammar, sequence_grammar
 from .network import compile_network
 from .scoring import ScoreTable, events_from_segments, format_confusion, format_global, score
 
-__all__ = ["run_hybrid", "decode_runs", "frame_segments", "save_hybrid", "load_hybrid"]
+__all__ = ["run_hybrid", "decode_runs", "frame_segments", "save_hybrid", "load_hybrid", "validation_corpus"]
 
 log = logging.getLogger("hmm2torch.recognition")
 
@@ -47,6 +47,41 @@ log = logging.getLogger("hmm2torch.recognition")
 def _exp():
     from . import experiment  # the plain experiment's helpers (corpus, features, Gaussian models, scoring)
     return experiment
+
+
+def validation_corpus(source: str = "hmm2torch.recognition.experiment.wall_following_corpus",
+                      validation_fraction: float = 0.25, snap: bool = True, **source_kwargs) -> Corpus:
+    """The corpus of a model-selection run: ``source(**source_kwargs)``'s training part only,
+    its last ``validation_fraction`` held out as ``test`` (the last runs when there are at least
+    4 training runs, else the end of every training run in time, cut at a segment boundary when
+    ``snap``, which is also given to a source that takes it); the source's test part is dropped, so nothing chosen on this corpus has seen it."""
+    import importlib
+    if not 0 < float(validation_fraction) < 1:
+        raise ValueError(f"validation_fraction: expected a value in (0, 1), got {validation_fraction!r}")
+    mod, _, fn = str(source).rpartition(".")
+    try:
+        factory = getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"source: cannot import {source!r}: {exc}") from exc
+    import inspect
+    if "snap" in inspect.signature(factory).parameters:
+        source_kwargs["snap"] = snap
+    c: Corpus = factory(**source_kwargs)
+    train = c.split_runs("train")
+    if not train:
+        raise ValueError(f"source: corpus {c.name!r} has no training runs")
+    if len(train) >= 4:
+        k = max(1, int(round(float(validation_fraction) * len(train))))
+        fit, held = train[:-k], train[-k:]
+    else:
+        parts = [_exp().split_in_time(r, 1.0 - float(validation_fraction), snap=snap, suffixes=("fit", "val"))
+                 for r in train]
+        fit, held = [p[0] for p in parts], [p[1] for p in parts]
+    return Corpus(name=f"{c.name}_validation", sensors=c.sensors, label_sets=c.label_sets, runs=fit + held,
+                  splits={"train": [r.run_id for r in fit], "test": [r.run_id for r in held]},
+                  generator={**c.generator, "validation_of": str(source),
+                             "validation_fraction": float(validation_fraction)},
+                  seed=c.seed, frame_period=c.frame_period, aux_units=dict(c.aux_units))
 
 
 def frame_segments(labels) -> list[Seg]:

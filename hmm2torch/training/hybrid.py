@@ -257,7 +257,9 @@ def _lightning():
 
 
 class FrameModule(_lightning().LightningModule):
-    """Cross-entropy of the network's state scores against aligned targets (-1 ignored)."""
+    """Cross-entropy of the network's state scores against aligned targets (-1 ignored); an
+    ensemble network fits one cross-entropy per member (their mean is the loss), its frame
+    accuracy is that of the members' mean posterior."""
 
     def __init__(self, emission, lr: float = 3e-3, weight_decay: float = 1e-4, max_epochs: int = 100) -> None:
         super().__init__()
@@ -266,10 +268,13 @@ class FrameModule(_lightning().LightningModule):
 
     def _step(self, batch, stage: str):
         x, y, lengths = batch
-        logits = self.emission.logits(x, lengths).float()
+        members = self.emission.member_logits(x, lengths).float() if hasattr(self.emission, "member_logits") \
+            else self.emission.logits(x, lengths).float().unsqueeze(0)
         keep = y >= 0
-        loss = nn.functional.cross_entropy(logits[keep], y[keep])
-        acc = (logits[keep].argmax(-1) == y[keep]).float().mean()
+        target = y[keep]
+        loss = torch.stack([nn.functional.cross_entropy(m[keep], target) for m in members]).mean()
+        post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)        # the members' mean posterior
+        acc = (post.argmax(-1) == target).float().mean()
         n = int(keep.sum())
         self.log(f"{stage}/loss", loss, on_epoch=True, on_step=False, batch_size=n, prog_bar=stage == "val")
         self.log(f"{stage}/frame_accuracy", acc, on_epoch=True, on_step=False, batch_size=n)
