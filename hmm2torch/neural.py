@@ -471,10 +471,19 @@ def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: in
 def build_neural_emission(n_states: int, n_features: int, network: str | dict = "mlp", context=(0, 0),
                           alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
                           dtype: str = "float64", net_dtype: str = "float32", seed: int = 0,
-                          ring_pool: Sequence[int] = (), **network_kwargs: Any) -> NeuralEmission:
+                          ring_pool: Sequence[int] = (), members: int = 1, **network_kwargs: Any) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
-    keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``.
+    keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
+    ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
     The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
+    members = _pos_int("members", members)
+    if network == "ensemble":                      # named directly: members (and member) are its arguments
+        network_kwargs = {**network_kwargs, "members": members}
+    elif members > 1:
+        if not isinstance(network, str):
+            raise ValueError(f"members: an ensemble is built from a built-in network name, got network={network!r}")
+        network_kwargs = {**network_kwargs, "members": members, "member": network}
+        network = "ensemble"
     if isinstance(context, int):
         context = (context, context)
     ctx = [int(c) for c in context]

@@ -2,11 +2,11 @@
 """Decoding speed of a hybrid HMM2 / network recogniser against the Gaussian one of the same
 network shape, measured in the same run (median of repeats).
 
-    python scripts/bench_hybrid_decoding.py [--frames 20000] [--threads 2] [--checkpoint hybrid_command.pt]
+    python scripts/bench_hybrid_decoding.py [--frames 20000] [--threads 2] [--members 1] [--checkpoint hybrid_command.pt]
 
 Default: the wall-following hybrid's shape (4 commands x 1 state, MLP 2 x 256 on the piecewise-linear
-encoding of 24 sonars + ring minima), weights random (the cost does not depend on them), or a
-checkpoint written by experiment=wall_following_hybrid. Prints frames/s, the real-time factor at
+encoding of 24 sonars + ring minima; ``--members`` > 1: an ensemble of such MLPs), weights random
+(the cost does not depend on them), or a checkpoint written by experiment=wall_following_hybrid. Prints frames/s, the real-time factor at
 10 Hz and the split between network scoring and Viterbi.
 """
 from __future__ import annotations
@@ -43,14 +43,16 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--members", type=int, default=1, help="MLPs of an ensemble network (1: one MLP)")
     ap.add_argument("--checkpoint", default=None)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     if a.checkpoint:
         hm, g = load_hybrid(a.checkpoint)
     else:
-        em = build_neural_emission(len(LABELS), 24, network="mlp", encoding="ple", n_bins=16, ring_pool=[3, 5, 7],
-                                   hidden=256, layers=2)
+        net = dict(network="mlp") if a.members == 1 else dict(network="ensemble", members=a.members, member="mlp")
+        em = build_neural_emission(len(LABELS), 24, encoding="ple", n_bins=16, ring_pool=[3, 5, 7],
+                                   hidden=256, layers=2, **net)
         em.fit_normalization(torch.rand(500, 24, dtype=torch.float64) * 5)
         hm = build_hybrid_models(em, LABELS, 1)
         g = drop_self_edges(parse_grammar("(" + " | ".join(LABELS) + ")+", models=LABELS))

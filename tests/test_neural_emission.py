@@ -217,6 +217,9 @@ def test_ensemble_is_the_members_mean_posterior_and_exports():
     assert torch.allclose(scripted(x), em.log_prob(x), atol=1e-12)
     em2 = emission_from_config(em.to_config(), em.state_dict()).eval()
     assert torch.equal(em2.log_prob(x), em.log_prob(x))
+    same = _em(members=3, encoding="ple", n_bins=4)           # members > 1 wraps the named network
+    assert isinstance(same.network, Ensemble) and same.to_config()["network"]["member"] == "mlp"
+    assert torch.equal(same.network.members[2].net[0].weight, em.network.members[2].net[0].weight)
     with pytest.raises(ValueError, match="member"):
         _em(network="ensemble", members=2, member="ensemble")
     with pytest.raises(ValueError, match="members"):

@@ -13,3 +13,4 @@ layers: 2
 hidden: 128
 dropout: 0.1
 seed: 0
+members: 1             # > 1: an ensemble of that many networks (mean posterior)

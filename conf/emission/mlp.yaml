@@ -13,3 +13,4 @@ hidden: 256
 layers: 2
 dropout: 0.1
 seed: 0
+members: 1             # > 1: an ensemble of that many networks (mean posterior)
