@@ -90,3 +90,31 @@ def test_select_experiment_composes_on_the_validation_corpus():
     assert cfg.corpus.source == final.corpus._target_
     assert cfg.corpus.train_fraction == final.corpus.train_fraction == 0.6
     assert cfg.hybrid == final.hybrid and cfg.features == final.features     # the same system, selected
+
+
+def test_selection_table_ranks_jobs_by_frame_accuracy_then_rec_minus_ins(tmp_path, capsys):
+    import importlib.util
+    import sys
+    spec = importlib.util.spec_from_file_location(
+        "hybrid_selection_table", os.path.join(os.path.dirname(__file__), "..", "scripts", "hybrid_selection_table.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    jobs = {"0_a": (95.0, 90.0, 1.0), "1_b": (96.0, 80.0, 9.0), "2_c": (96.0, 85.0, 2.0)}
+    for name, (fa, rec, ins) in jobs.items():
+        d = tmp_path / name
+        (d / ".hydra").mkdir(parents=True)
+        (d / ".hydra" / "overrides.yaml").write_text(f"- experiment=x\n- hybrid.tag={name}\n")
+        rows = [{"system": "gaussian", "frame_accuracy": 60.0, "recognized": 30.0, "substituted": 0.0,
+                 "deleted": 70.0, "inserted": 3.0},
+                {"system": "hybrid", "frame_accuracy": fa, "recognized": rec, "substituted": 0.0,
+                 "deleted": 100.0 - rec, "inserted": ins}]
+        (d / "summary.json").write_text(json.dumps({"rows": rows}))
+    ranked = mod.ranked(mod.job_rows(tmp_path))
+    assert [r["job"] for r in ranked] == ["2_c", "1_b", "0_a"]
+    assert ranked[0]["overrides"] == "hybrid.tag=2_c" and ranked[0]["references"] == {"gaussian": 60.0}
+    sys.argv = ["hybrid_selection_table.py", str(tmp_path)]
+    mod.main()
+    out = capsys.readouterr().out
+    assert out.index("hybrid.tag=2_c") < out.index("hybrid.tag=0_a") and "gaussian 60.00" in out
+    with pytest.raises(ValueError, match="no 'forest' row"):
+        mod.job_rows(tmp_path, "forest")
