@@ -3,7 +3,7 @@
 ranked by the selection rule: hybrid frame accuracy, then recognised - inserted %.
 
     python scripts/recognize.py -m experiment=wall_following_hybrid_select \\
-        hybrid.train.lr=0.003,0.001 hybrid.emission.members=1,5 hydra.sweep.dir=outputs/select
+        hybrid.train.lr=0.003,0.001 hydra.sweep.dir=outputs/select
     python scripts/hybrid_selection_table.py outputs/select
 
 The jobs of experiment=wall_following_hybrid_select are scored on a validation part carved from
