@@ -35,7 +35,7 @@ def _write_wall_following(path, T=240, seed=0):
     ("rover_8_hybrid", ["corpus.n_train=8", "corpus.n_test=3"])])
 def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
     from omegaconf import OmegaConf, open_dict
-    from hmm2torch.recognition.hybrid import run_hybrid as run
+    from hmm2torch.experiments.hybrid import run_hybrid as run
     over = [f"experiment={exp}"] + TINY + extra
     if exp == "wall_following_hybrid":
         csv = tmp_path / "wf.csv"
@@ -63,7 +63,7 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
 
 def test_validation_corpus_holds_out_the_end_of_the_training_part(tmp_path):
     from hmm2torch.experiments.recognition import wall_following_corpus
-    from hmm2torch.recognition.hybrid import validation_corpus
+    from hmm2torch.experiments.hybrid import validation_corpus
     csv = tmp_path / "wf.csv"
     _write_wall_following(csv, T=400)
     full = wall_following_corpus(str(csv), train_fraction=0.6)
@@ -87,7 +87,7 @@ def test_select_experiment_composes_on_the_validation_corpus():
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=["experiment=wall_following_hybrid_select"])
         final = compose("recognize", overrides=["experiment=wall_following_hybrid"])
-    assert cfg.corpus._target_ == "hmm2torch.recognition.hybrid.validation_corpus"
+    assert cfg.corpus._target_ == "hmm2torch.experiments.hybrid.validation_corpus"
     assert cfg.corpus.source == final.corpus._target_
     assert cfg.corpus.train_fraction == final.corpus.train_fraction == 0.6
     assert cfg.hybrid == final.hybrid and cfg.features == final.features     # the same system, selected

@@ -26,7 +26,7 @@ def _recognize(cfg: DictConfig) -> float:
     import numpy as np
 
     if cfg.get("hybrid"):   # network emissions: experiment=*_hybrid
-        from ..recognition.hybrid import run_hybrid
+        from .hybrid import run_hybrid
         res = run_hybrid(cfg)
         return float(res["table"].rates()["recognized"])
     from .recognition import run

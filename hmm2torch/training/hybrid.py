@@ -453,7 +453,7 @@ def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2P
 
     objective ``"mmi"``: maximise sum_c [log p(x_c | numerator of c) - log p(x_c | denominator)]
     over the chunks c (numerator: the labelled network of the chunk, denominator: the free
-    grammar network, both compiled by the caller, e.g. ``recognition.hybrid``); ``"ml"``: the
+    grammar network, both compiled by the caller, e.g. ``experiments.hybrid``); ``"ml"``: the
     numerator term only. Transitions stay fixed (their parameters are detached; re-estimate
     them with :func:`fit_transitions`). Chunks whose numerator is -inf are left out. Returns
     per epoch the mean numerator and denominator log-likelihood per frame."""

@@ -8,6 +8,6 @@ defaults:
   - wall_following_hybrid
 name: wall_following_hybrid_select
 corpus:
-  _target_: hmm2torch.recognition.hybrid.validation_corpus
+  _target_: hmm2torch.experiments.hybrid.validation_corpus
   source: hmm2torch.experiments.recognition.wall_following_corpus
   validation_fraction: 0.25
