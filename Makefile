@@ -31,9 +31,10 @@ train: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest -q -m "not slow"
 
-## ruff (pyflakes and likely-bug rules) and import-linter (the layer contracts in pyproject.toml).
+## ruff (pyflakes and likely-bug rules, and the formatting), import-linter (the layer contracts in pyproject.toml).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hmm2torch scripts tests
+	$(VENV)/bin/ruff format --check hmm2torch scripts tests
 	$(VENV)/bin/lint-imports
 
 test-all: $(STAMP)

@@ -8,5 +8,15 @@ from .topology import Topology
 
 __version__ = "0.1.0"
 
-__all__ = ["HMM2", "GaussianMixture", "Emission", "FixedEmission", "Topology", "PairStructure", "HMM2Params",
-           "Posteriors", "ExpectedCounts", "ViterbiResult"]
+__all__ = [
+    "HMM2",
+    "GaussianMixture",
+    "Emission",
+    "FixedEmission",
+    "Topology",
+    "PairStructure",
+    "HMM2Params",
+    "Posteriors",
+    "ExpectedCounts",
+    "ViterbiResult",
+]

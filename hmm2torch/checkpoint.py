@@ -18,6 +18,7 @@ writes atomically; :func:`load_checkpoint` reads with ``weights_only=True`` and 
 failure into a ``ValueError`` naming the file: a missing, truncated or foreign file, or an old
 checkpoint that pickles Python objects (refused, with the way to convert it).
 """
+
 from __future__ import annotations
 
 import os
@@ -34,10 +35,23 @@ from .io_utils import atomic_write
 from .model import HMM2
 from .topology import Topology
 
-__all__ = ["CheckpointError", "LegacyCheckpointError", "EMISSION_KINDS", "check_plain", "check_state_dict",
-           "check_training_checkpoint", "checkpoint_source",
-           "emission_from_spec", "emission_spec", "load_checkpoint", "model_from_spec", "model_spec",
-           "register_emission", "save_checkpoint", "CONVERT_HINT"]
+__all__ = [
+    "CheckpointError",
+    "LegacyCheckpointError",
+    "EMISSION_KINDS",
+    "check_plain",
+    "check_state_dict",
+    "check_training_checkpoint",
+    "checkpoint_source",
+    "emission_from_spec",
+    "emission_spec",
+    "load_checkpoint",
+    "model_from_spec",
+    "model_spec",
+    "register_emission",
+    "save_checkpoint",
+    "CONVERT_HINT",
+]
 
 PLAIN_SCALARS = (str, int, float, bool, type(None))
 CONVERT_HINT = "python scripts/convert_checkpoint.py"
@@ -65,8 +79,10 @@ def check_plain(obj: Any, where: str = "checkpoint") -> None:
         return
     if isinstance(obj, PLAIN_SCALARS):
         if type(obj) not in PLAIN_SCALARS:
-            raise ValueError(f"{where}: {type(obj).__name__} (a subclass of {type(obj).__mro__[1].__name__}) is not "
-                             "plain checkpoint data")
+            raise ValueError(
+                f"{where}: {type(obj).__name__} (a subclass of {type(obj).__mro__[1].__name__}) is not "
+                "plain checkpoint data"
+            )
         return
     if isinstance(obj, dict):
         for k, v in obj.items():
@@ -78,8 +94,10 @@ def check_plain(obj: Any, where: str = "checkpoint") -> None:
         for i, v in enumerate(obj):
             check_plain(v, f"{where}[{i}]")
         return
-    raise ValueError(f"{where}: {type(obj).__module__}.{type(obj).__name__} is not plain checkpoint data "
-                     "(tensors, dict, list, tuple, str, int, float, bool, None)")
+    raise ValueError(
+        f"{where}: {type(obj).__module__}.{type(obj).__name__} is not plain checkpoint data "
+        "(tensors, dict, list, tuple, str, int, float, bool, None)"
+    )
 
 
 def save_checkpoint(obj: Mapping[str, Any], path: str | os.PathLike) -> str:
@@ -109,13 +127,18 @@ def load_checkpoint(path: str | os.PathLike, what: str = "checkpoint") -> Any:
             raise LegacyCheckpointError(
                 f"{path}: refused: the {what} pickles Python objects ({obj}), and unpickling them could run code "
                 f"from the file. If you trust the file, convert it once to the safe format with "
-                f"`{CONVERT_HINT} {path}` (hmm2torch.recognition.convert_checkpoint)") from None
+                f"`{CONVERT_HINT} {path}` (hmm2torch.recognition.convert_checkpoint)"
+            ) from None
         detail = re.search(r"WeightsUnpickler error:\s*(.+?)\n", str(e))
-        raise CheckpointError(f"{path}: cannot read the {what} (corrupt or not a torch file: "
-                              f"{detail.group(1) if detail else _first_line(e)})") from None
+        raise CheckpointError(
+            f"{path}: cannot read the {what} (corrupt or not a torch file: "
+            f"{detail.group(1) if detail else _first_line(e)})"
+        ) from None
     except Exception as e:  # noqa: BLE001 - torch raises RuntimeError / EOFError / zip errors for bad files
-        raise CheckpointError(f"{path}: cannot read the {what} (truncated, corrupt or not a torch file: "
-                              f"{type(e).__name__}: {_first_sentence(e)})") from e
+        raise CheckpointError(
+            f"{path}: cannot read the {what} (truncated, corrupt or not a torch file: "
+            f"{type(e).__name__}: {_first_sentence(e)})"
+        ) from e
 
 
 def _first_sentence(e: BaseException) -> str:
@@ -128,8 +151,9 @@ def _first_line(e: BaseException) -> str:
     return text.splitlines()[0] if text else type(e).__name__
 
 
-def check_state_dict(state: Mapping[str, Any], expected: Mapping[str, Tensor], source: str,
-                     strict: bool = True) -> None:
+def check_state_dict(
+    state: Mapping[str, Any], expected: Mapping[str, Tensor], source: str, strict: bool = True
+) -> None:
     """Compare a loaded state dict with the one a model expects; ``ValueError`` naming ``source``
     and the first missing / unexpected / mismatching entry (instead of torch's RuntimeError)."""
     if not isinstance(state, Mapping):
@@ -137,16 +161,21 @@ def check_state_dict(state: Mapping[str, Any], expected: Mapping[str, Tensor], s
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
     if strict and missing:
-        raise CheckpointError(f"{source}: parameter {missing[0]!r} is missing "
-                              f"({len(missing)} missing; a checkpoint of another model?)")
+        raise CheckpointError(
+            f"{source}: parameter {missing[0]!r} is missing ({len(missing)} missing; a checkpoint of another model?)"
+        )
     if strict and unexpected:
-        raise CheckpointError(f"{source}: unexpected parameter {unexpected[0]!r} "
-                              f"({len(unexpected)} unexpected; a checkpoint of another model?)")
+        raise CheckpointError(
+            f"{source}: unexpected parameter {unexpected[0]!r} "
+            f"({len(unexpected)} unexpected; a checkpoint of another model?)"
+        )
     for k, ref in expected.items():
         v = state.get(k)
         if isinstance(ref, Tensor) and isinstance(v, Tensor) and tuple(v.shape) != tuple(ref.shape):
-            raise CheckpointError(f"{source}: size mismatch for {k}: the checkpoint has shape {tuple(v.shape)}, "
-                                  f"the model {tuple(ref.shape)} (a checkpoint of another model shape)")
+            raise CheckpointError(
+                f"{source}: size mismatch for {k}: the checkpoint has shape {tuple(v.shape)}, "
+                f"the model {tuple(ref.shape)} (a checkpoint of another model shape)"
+            )
 
 
 # ----------------------------------------------------------------------------------------
@@ -175,13 +204,23 @@ def _dtype(name: Any) -> torch.dtype:
 
 
 def _gm_spec(em: GaussianMixture) -> dict:
-    return {"n_states": em.n_states, "n_components": em.n_components, "n_features": em.n_features,
-            "covariance_type": em.covariance_type, "dtype": _dtype_name(em.dtype)}
+    return {
+        "n_states": em.n_states,
+        "n_components": em.n_components,
+        "n_features": em.n_features,
+        "covariance_type": em.covariance_type,
+        "dtype": _dtype_name(em.dtype),
+    }
 
 
 def _gm_build(spec: dict) -> GaussianMixture:
-    return GaussianMixture(int(spec["n_states"]), int(spec["n_components"]), int(spec["n_features"]),
-                           str(spec["covariance_type"]), dtype=_dtype(spec["dtype"]))
+    return GaussianMixture(
+        int(spec["n_states"]),
+        int(spec["n_components"]),
+        int(spec["n_features"]),
+        str(spec["covariance_type"]),
+        dtype=_dtype(spec["dtype"]),
+    )
 
 
 EMISSION_KINDS: dict[str, EmissionKind] = {"gaussian_mixture": EmissionKind(GaussianMixture, _gm_spec, _gm_build)}
@@ -199,8 +238,10 @@ def emission_spec(emission: Emission) -> dict[str, Any]:
     for kind, entry in EMISSION_KINDS.items():
         if type(emission) is entry.cls:
             return {"kind": kind, **entry.spec(emission)}
-    raise ValueError(f"emission: {type(emission).__name__} has no checkpoint description (known kinds: "
-                     f"{sorted(EMISSION_KINDS)}; add one with hmm2torch.checkpoint.register_emission)")
+    raise ValueError(
+        f"emission: {type(emission).__name__} has no checkpoint description (known kinds: "
+        f"{sorted(EMISSION_KINDS)}; add one with hmm2torch.checkpoint.register_emission)"
+    )
 
 
 def emission_from_spec(spec: Mapping[str, Any], where: str = "emission") -> Emission:
@@ -234,10 +275,18 @@ def model_spec(model: HMM2) -> dict[str, Any]:
         triples = torch.stack([idx // (N * N), (idx // N) % N, idx % N], 1)
     else:
         triples = s.triples.clone()
-    return {"kind": "hmm2", "n_states": int(model.n_states), "end": model.end, "sparse": not s.dense,
-            "triples": triples.cpu(), "start_mask": model.start_mask.cpu(), "trans1_mask": model.trans1_mask.cpu(),
-            "final_mask": model.final_mask.cpu(), "emission": emission_spec(model.emission),
-            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
+    return {
+        "kind": "hmm2",
+        "n_states": int(model.n_states),
+        "end": model.end,
+        "sparse": not s.dense,
+        "triples": triples.cpu(),
+        "start_mask": model.start_mask.cpu(),
+        "trans1_mask": model.trans1_mask.cpu(),
+        "final_mask": model.final_mask.cpu(),
+        "emission": emission_spec(model.emission),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
 
 
 def model_from_spec(spec: Mapping[str, Any], where: str = "model") -> HMM2:
@@ -248,7 +297,7 @@ def model_from_spec(spec: Mapping[str, Any], where: str = "model") -> HMM2:
     try:
         N = int(spec["n_states"])
         em_spec = dict(spec["emission"])
-        em_spec.setdefault("kind", "gaussian_mixture")        # the recogniser format of version 1
+        em_spec.setdefault("kind", "gaussian_mixture")  # the recogniser format of version 1
         em_spec.setdefault("n_states", N)
         em = emission_from_spec(em_spec, f"{where}: emission")
         topo = Topology.from_masks(spec["start_mask"], spec["trans1_mask"], None, spec["final_mask"])

@@ -22,11 +22,11 @@ from .validation import as_tensor, check_finite, check_probabilities
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
 DEAD_COMPONENTS = ("reseed", "remove", "keep")
-_CHUNK_ELEMENTS = 1 << 24   # frames are processed in chunks of at most this many F*N*M*D values
-_LANES_MAX_D = 32           # up to this dimension full covariances take the fused kernel (frames
-                            # as the SIMD axis, one parallel region); above it chunked BLAS + the
-                            # norm kernel
-_MATMUL_FRAMES = 2048       # frames per BLAS chunk on the CPU kernel path
+_CHUNK_ELEMENTS = 1 << 24  # frames are processed in chunks of at most this many F*N*M*D values
+_LANES_MAX_D = 32  # up to this dimension full covariances take the fused kernel (frames
+# as the SIMD axis, one parallel region); above it chunked BLAS + the
+# norm kernel
+_MATMUL_FRAMES = 2048  # frames per BLAS chunk on the CPU kernel path
 
 
 class Emission(nn.Module):
@@ -49,22 +49,32 @@ class Emission(nn.Module):
         """Zero sufficient statistics (float64, on the emission's device)."""
         raise NotImplementedError
 
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
-                   state_weights: torch.Tensor) -> None:
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
         """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
         to ``stats`` in place (any latent structure inside a state is the emission's own)."""
         raise NotImplementedError
 
-    def update(self, stats: dict[str, torch.Tensor], *,
-               variance_floor: float | torch.Tensor | None = None, min_occupancy: float = 0.0,
-               min_component_occupancy: float = 0.0, dead_components: str = "reseed",
-               perturb: float = 0.2) -> dict[str, torch.Tensor]:
+    def update(
+        self,
+        stats: dict[str, torch.Tensor],
+        *,
+        variance_floor: float | torch.Tensor | None = None,
+        min_occupancy: float = 0.0,
+        min_component_occupancy: float = 0.0,
+        dead_components: str = "reseed",
+        perturb: float = 0.2,
+    ) -> dict[str, torch.Tensor]:
         """M-step from accumulated statistics (in place); returns a report of tensors."""
         raise NotImplementedError
 
-    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
-                   variance_floor: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None) -> None:
+    def initialize(
+        self,
+        frames: torch.Tensor,
+        states: torch.Tensor,
+        *,
+        variance_floor: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         """Set the parameters from ``frames (F, D)`` assigned to ``states (F,)`` (long)."""
         raise NotImplementedError
 
@@ -86,16 +96,20 @@ class FixedEmission(Emission):
     def init_stats(self) -> dict[str, torch.Tensor]:
         return {}
 
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
-                   state_weights: torch.Tensor) -> None:
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
         """Nothing to accumulate."""
 
     def update(self, stats: dict[str, torch.Tensor], **options: Any) -> dict[str, torch.Tensor]:
         return {}
 
-    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
-                   variance_floor: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None) -> None:
+    def initialize(
+        self,
+        frames: torch.Tensor,
+        states: torch.Tensor,
+        *,
+        variance_floor: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         """Nothing to initialise (set up by its own training)."""
 
 
@@ -109,18 +123,22 @@ class GaussianMixture(Emission):
       ``log_var (N, M)``.
     """
 
-    def __init__(self, n_states: int, n_components: int, n_features: int,
-                 covariance_type: str = "full", dtype: torch.dtype = torch.float32,
-                 device: torch.device | str | None = None,
-                 generator: torch.Generator | None = None) -> None:
+    def __init__(
+        self,
+        n_states: int,
+        n_components: int,
+        n_features: int,
+        covariance_type: str = "full",
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         super().__init__()
-        for name, v in (("n_states", n_states), ("n_components", n_components),
-                        ("n_features", n_features)):
+        for name, v in (("n_states", n_states), ("n_components", n_components), ("n_features", n_features)):
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
         if covariance_type not in COVARIANCE_TYPES:
-            raise ValueError(f"covariance_type: unknown {covariance_type!r} "
-                             f"(use one of {COVARIANCE_TYPES})")
+            raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of {COVARIANCE_TYPES})")
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
         self.n_states, self.n_components, self.n_features = n_states, n_components, n_features
@@ -138,8 +156,15 @@ class GaussianMixture(Emission):
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_params(cls, weights, means, covariances, covariance_type: str | None = None,
-                    dtype: torch.dtype | None = None, device=None) -> "GaussianMixture":
+    def from_params(
+        cls,
+        weights,
+        means,
+        covariances,
+        covariance_type: str | None = None,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ) -> "GaussianMixture":
         """weights (N, M); means (N, M, D); covariances (N, M, D, D) full, (N, M, D) diagonal
         or (N, M) spherical (inferred from the shape unless ``covariance_type`` is given)."""
         w = as_tensor(weights, "weights")
@@ -158,13 +183,13 @@ class GaussianMixture(Emission):
         expected = {"full": (N, M, D, D), "diag": (N, M, D), "spherical": (N, M)}
         if covariance_type not in expected:
             if covariance_type != "?":
-                raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of "
-                                 f"{COVARIANCE_TYPES})")
-            raise ValueError(f"covariances: cannot infer the covariance type from shape "
-                             f"{tuple(cov.shape)}")
+                raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of {COVARIANCE_TYPES})")
+            raise ValueError(f"covariances: cannot infer the covariance type from shape {tuple(cov.shape)}")
         if tuple(cov.shape) != expected[covariance_type]:
-            raise ValueError(f"covariances: expected shape {expected[covariance_type]} for "
-                             f"'{covariance_type}', got {tuple(cov.shape)}")
+            raise ValueError(
+                f"covariances: expected shape {expected[covariance_type]} for "
+                f"'{covariance_type}', got {tuple(cov.shape)}"
+            )
         check_probabilities(w.double(), "weights")
         check_finite(mu, "means")
         check_finite(cov, "covariances")
@@ -194,23 +219,19 @@ class GaussianMixture(Emission):
                 check_finite(cov, "covariances")
                 if self.covariance_type == "full":
                     if tuple(cov.shape) != (N, M, D, D):
-                        raise ValueError(f"covariances: expected shape {(N, M, D, D)}, got "
-                                         f"{tuple(cov.shape)}")
+                        raise ValueError(f"covariances: expected shape {(N, M, D, D)}, got {tuple(cov.shape)}")
                     if not torch.allclose(cov, cov.transpose(-1, -2), atol=1e-6, rtol=1e-5):
                         raise ValueError("covariances: matrices must be symmetric")
                     chol, info = torch.linalg.cholesky_ex(cov)
                     if bool((info != 0).any()):
                         bad = (info != 0).nonzero()[0].tolist()
-                        raise ValueError(f"covariances: matrix {tuple(bad)} is not positive "
-                                         f"definite")
-                    raw = torch.tril(chol, -1) + torch.diag_embed(
-                        torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)))
+                        raise ValueError(f"covariances: matrix {tuple(bad)} is not positive definite")
+                    raw = torch.tril(chol, -1) + torch.diag_embed(torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)))
                     self.scale_tril_raw.copy_(raw.to(dt))
                 else:
                     shape = (N, M, D) if self.covariance_type == "diag" else (N, M)
                     if tuple(cov.shape) != shape:
-                        raise ValueError(f"covariances: expected shape {shape}, got "
-                                         f"{tuple(cov.shape)}")
+                        raise ValueError(f"covariances: expected shape {shape}, got {tuple(cov.shape)}")
                     if bool((cov <= 0).any()):
                         raise ValueError("covariances: variances must be > 0")
                     self.log_var.copy_(torch.log(cov).to(dt))
@@ -246,8 +267,7 @@ class GaussianMixture(Emission):
     def _use_kernel(self, x: torch.Tensor) -> bool:
         if not kernels.HAVE_NUMBA or x.device.type != "cpu":
             return False
-        return not (torch.is_grad_enabled() and (x.requires_grad or any(
-            p.requires_grad for p in self.parameters())))
+        return not (torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters())))
 
     @torch.no_grad()
     def _component_log_prob_kernel(self, flat: torch.Tensor) -> torch.Tensor:
@@ -279,13 +299,16 @@ class GaussianMixture(Emission):
             logdet = torch.diagonal(self.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
             offset = (log_w - logdet + const).numpy()
             xc = flat - center.to(flat.dtype)
-            if D <= _LANES_MAX_D:    # frames as the SIMD axis, in x's dtype
+            if D <= _LANES_MAX_D:  # frames as the SIMD axis, in x's dtype
                 out_t = np.empty((C, flat.shape[0]), dtype=dt)
-                full = kernels.launch(kernels.gaussian_full_lanes, flat.shape[0] * C * D * D,
-                                      flat.shape[0] // 256)
-                full(np.ascontiguousarray(xc.T.numpy()),
-                                            U.numpy().astype(dt), Umu.numpy().astype(dt),
-                                            offset.astype(dt), out_t)
+                full = kernels.launch(kernels.gaussian_full_lanes, flat.shape[0] * C * D * D, flat.shape[0] // 256)
+                full(
+                    np.ascontiguousarray(xc.T.numpy()),
+                    U.numpy().astype(dt),
+                    Umu.numpy().astype(dt),
+                    offset.astype(dt),
+                    out_t,
+                )
                 return torch.from_numpy(out_t).T
             # large D: chunks of frames through BLAS and one reused, cache-resident buffer
             out = np.empty((flat.shape[0], C), dtype=dt)
@@ -296,8 +319,8 @@ class GaussianMixture(Emission):
             quad = kernels.launch(kernels.gaussian_quad, min(step, xc.shape[0]) * C * D, 2)
             for s0 in range(0, xc.shape[0], step):
                 n = min(step, xc.shape[0] - s0)
-                y = torch.matmul(xc[s0:s0 + n], Wt, out=buf[:n])
-                quad(y.numpy(), umu, offset, out[s0:s0 + n])
+                y = torch.matmul(xc[s0 : s0 + n], Wt, out=buf[:n])
+                quad(y.numpy(), umu, offset, out[s0 : s0 + n])
         else:
             lv = self.log_var.double()
             if self.covariance_type == "spherical":
@@ -306,12 +329,14 @@ class GaussianMixture(Emission):
             else:
                 logdet = 0.5 * lv.sum(-1)
             out = np.empty((flat.shape[0], C), dtype=dt)
-            diag = kernels.launch(kernels.gaussian_diag_logprob, flat.shape[0] * C * D,
-                                  flat.shape[0])
+            diag = kernels.launch(kernels.gaussian_diag_logprob, flat.shape[0] * C * D, flat.shape[0])
             diag(
-                np.ascontiguousarray(flat.numpy()), np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
+                np.ascontiguousarray(flat.numpy()),
+                np.ascontiguousarray(self.means.double().reshape(C, D).numpy()),
                 np.ascontiguousarray(torch.exp(-lv).reshape(C, D).numpy()),
-                (log_w - logdet.reshape(C) + const).numpy(), out)
+                (log_w - logdet.reshape(C) + const).numpy(),
+                out,
+            )
         return torch.from_numpy(out)
 
     def component_log_prob(self, x: torch.Tensor) -> torch.Tensor:
@@ -324,19 +349,19 @@ class GaussianMixture(Emission):
         F = flat.shape[0]
         chunk = max(1, _CHUNK_ELEMENTS // max(1, N * M * D))
         const = -0.5 * D * LOG_2PI
-        dt = flat.dtype                              # evaluated in x's dtype (e.g. float64 for EM)
+        dt = flat.dtype  # evaluated in x's dtype (e.g. float64 for EM)
         means = self.means.to(dt)
         if self.covariance_type == "full":
-            L = self.scale_tril().to(dt)                                     # (N, M, D, D)
+            L = self.scale_tril().to(dt)  # (N, M, D, D)
             eye = torch.eye(D, dtype=L.dtype, device=L.device).expand_as(L)
-            U = torch.linalg.solve_triangular(L, eye, upper=False)            # L^{-1}
-            Umu = (U @ means[..., None]).squeeze(-1)                         # (N, M, D)
-            Wt = U.reshape(N * M * D, D).transpose(0, 1)                     # (D, NMD)
+            U = torch.linalg.solve_triangular(L, eye, upper=False)  # L^{-1}
+            Umu = (U @ means[..., None]).squeeze(-1)  # (N, M, D)
+            Wt = U.reshape(N * M * D, D).transpose(0, 1)  # (D, NMD)
             logdet = torch.diagonal(self.scale_tril_raw.to(dt), dim1=-2, dim2=-1).sum(-1)
             ones = torch.ones(D, 1, dtype=flat.dtype, device=flat.device)
             outs = []
             for s in range(0, F, chunk):
-                z = (flat[s:s + chunk] @ Wt).reshape(-1, N * M, D) - Umu.reshape(N * M, D)
+                z = (flat[s : s + chunk] @ Wt).reshape(-1, N * M, D) - Umu.reshape(N * M, D)
                 outs.append(-0.5 * ((z * z) @ ones).reshape(-1, N, M))
             quad = torch.cat(outs, 0) if outs else flat.new_zeros(0, N, M)
             comp = quad - logdet + const
@@ -351,7 +376,7 @@ class GaussianMixture(Emission):
             inv = 1.0 / var
             outs = []
             for s in range(0, F, chunk):
-                d = flat[s:s + chunk, None, None, :] - means
+                d = flat[s : s + chunk, None, None, :] - means
                 outs.append(-0.5 * (d * d * inv).sum(-1))
             quad = torch.cat(outs, 0) if outs else flat.new_zeros(0, N, M)
             comp = quad - logdet + const
@@ -370,8 +395,7 @@ class GaussianMixture(Emission):
 
     def _frames_key(self, x: torch.Tensor) -> tuple:
         """Identifies frames (storage, size, in-place version) under the current parameters."""
-        return (x.data_ptr(), x.numel(), x._version, x.dtype, x.device,
-                tuple(p._version for p in self.parameters()))
+        return (x.data_ptr(), x.numel(), x._version, x.dtype, x.device, tuple(p._version for p in self.parameters()))
 
     def _cached_components(self, frames: torch.Tensor) -> torch.Tensor | None:
         cached = self.__dict__.pop("_last_components", None)
@@ -384,21 +408,23 @@ class GaussianMixture(Emission):
         N, M, D = self.n_states, self.n_components, self.n_features
         kw = dict(dtype=torch.float64, device=self.means.device)
         second = (N, M, D, D) if self.covariance_type == "full" else (N, M, D)
-        return {"occupancy": torch.zeros(N, M, **kw), "sum_x": torch.zeros(N, M, D, **kw),
-                "sum_xx": torch.zeros(*second, **kw)}
+        return {
+            "occupancy": torch.zeros(N, M, **kw),
+            "sum_x": torch.zeros(N, M, D, **kw),
+            "sum_xx": torch.zeros(*second, **kw),
+        }
 
     @torch.no_grad()
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor,
-                   state_weights: torch.Tensor) -> None:
+    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
         """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
         (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
         (N, M, D). Component responsibilities within each state are computed here."""
         if frames.dim() != 2 or frames.shape[1] != self.n_features:
-            raise ValueError(f"frames: expected shape (F, {self.n_features}), got "
-                             f"{tuple(frames.shape)}")
+            raise ValueError(f"frames: expected shape (F, {self.n_features}), got {tuple(frames.shape)}")
         if tuple(state_weights.shape) != (frames.shape[0], self.n_states):
-            raise ValueError(f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}),"
-                             f" got {tuple(state_weights.shape)}")
+            raise ValueError(
+                f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}), got {tuple(state_weights.shape)}"
+            )
         N, M, D = self.n_states, self.n_components, self.n_features
         xd = frames.double()
         weights = state_weights.double()
@@ -416,17 +442,23 @@ class GaussianMixture(Emission):
         if self.covariance_type == "full":
             # one batched GEMM per chunk of frames: sum_f w_fk x_f x_f^T = (w_k * X)^T X
             for s0 in range(0, xd.shape[0], _MATMUL_FRAMES):
-                xs, ws = xd[s0:s0 + _MATMUL_FRAMES], wk[s0:s0 + _MATMUL_FRAMES]
-                weighted = ws.T[:, :, None] * xs[None]                        # (K, F, D)
+                xs, ws = xd[s0 : s0 + _MATMUL_FRAMES], wk[s0 : s0 + _MATMUL_FRAMES]
+                weighted = ws.T[:, :, None] * xs[None]  # (K, F, D)
                 stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), xs).reshape(N, M, D, D)
         else:
             stats["sum_xx"] += (wk.T @ (xd * xd)).reshape(N, M, D)
 
     @torch.no_grad()
-    def update(self, stats: dict[str, torch.Tensor], *,
-               variance_floor: float | torch.Tensor | None = None, min_occupancy: float = 0.0,
-               min_component_occupancy: float = 0.0, dead_components: str = "reseed",
-               perturb: float = 0.2) -> dict[str, torch.Tensor]:
+    def update(
+        self,
+        stats: dict[str, torch.Tensor],
+        *,
+        variance_floor: float | torch.Tensor | None = None,
+        min_occupancy: float = 0.0,
+        min_component_occupancy: float = 0.0,
+        dead_components: str = "reseed",
+        perturb: float = 0.2,
+    ) -> dict[str, torch.Tensor]:
         """M-step from accumulated statistics (in place, on the emission's device, no host
         synchronisation).
 
@@ -443,12 +475,10 @@ class GaussianMixture(Emission):
         mask skipped_states.
         """
         if dead_components not in DEAD_COMPONENTS:
-            raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, "
-                             f"got {dead_components!r}")
+            raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, got {dead_components!r}")
         N, M, D = self.n_states, self.n_components, self.n_features
         ctype = self.covariance_type
-        ow, om, oc = (self.weights.detach().double(), self.means.detach().double(),
-                      self.covariances.detach().double())
+        ow, om, oc = (self.weights.detach().double(), self.means.detach().double(), self.covariances.detach().double())
         occ = stats["occupancy"]
         zero = occ.new_zeros((), dtype=torch.long)
         state_occ = occ.sum(1)
@@ -465,10 +495,13 @@ class GaussianMixture(Emission):
         mu = torch.where(comp_ok[..., None], mu, om)
         shape = (N, M) + (1,) * (cov.dim() - 2)
         cov = torch.where(comp_ok.reshape(shape), cov, oc)
-        report: dict[str, torch.Tensor] = {"floored_variances": zero, "skipped_components": zero,
-                                           "reseeded_components": zero, "removed_components": zero}
-        if variance_floor is not None and not (isinstance(variance_floor, (int, float))
-                                               and variance_floor <= 0):
+        report: dict[str, torch.Tensor] = {
+            "floored_variances": zero,
+            "skipped_components": zero,
+            "reseeded_components": zero,
+            "removed_components": zero,
+        }
+        if variance_floor is not None and not (isinstance(variance_floor, (int, float)) and variance_floor <= 0):
             floor = torch.as_tensor(variance_floor, dtype=torch.float64).to(cov.device)
             cov, report["floored_variances"] = floor_covariances(cov, floor.expand(D), ctype)
         st_safe = torch.where(state_ok, state_occ, torch.ones_like(state_occ))
@@ -484,14 +517,12 @@ class GaussianMixture(Emission):
             elif dead_components == "remove":
                 report["removed_components"] = dead.sum()
             else:
-                w, mu, cov, report["reseeded_components"] = _reseed(w, mu, cov, dead, ctype,
-                                                                     perturb)
+                w, mu, cov, report["reseeded_components"] = _reseed(w, mu, cov, dead, ctype, perturb)
         report["non_finite"] = self._write(w / w.sum(-1, keepdim=True), mu, cov)
         return report
 
     @torch.no_grad()
-    def _write(self, weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor
-               ) -> torch.Tensor:
+    def _write(self, weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor) -> torch.Tensor:
         """Write re-estimated parameters without host synchronisation; returns how many values
         are invalid (non-finite, or covariances that are not positive definite), in which case
         nothing is written."""
@@ -514,9 +545,14 @@ class GaussianMixture(Emission):
         return bad
 
     @torch.no_grad()
-    def initialize(self, frames: torch.Tensor, states: torch.Tensor, *,
-                   variance_floor: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None) -> None:
+    def initialize(
+        self,
+        frames: torch.Tensor,
+        states: torch.Tensor,
+        *,
+        variance_floor: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
         """Per state, k-means over its frames gives the components (weights, means,
         covariances floored at ``variance_floor (D,)``); a state without frames gets the
         global mean and variance of ``frames``."""
@@ -524,17 +560,20 @@ class GaussianMixture(Emission):
         if frames.dim() != 2 or frames.shape[1] != D:
             raise ValueError(f"frames: expected shape (F, {D}), got {tuple(frames.shape)}")
         if tuple(states.shape) != (frames.shape[0],):
-            raise ValueError(f"states: expected shape ({frames.shape[0]},), got "
-                             f"{tuple(states.shape)}")
+            raise ValueError(f"states: expected shape ({frames.shape[0]},), got {tuple(states.shape)}")
         frames = frames.double()
-        floor = (torch.zeros(D, dtype=torch.float64, device=frames.device)
-                 if variance_floor is None else variance_floor.double().to(frames.device))
+        floor = (
+            torch.zeros(D, dtype=torch.float64, device=frames.device)
+            if variance_floor is None
+            else variance_floor.double().to(frames.device)
+        )
         g_mean = frames.mean(0)
         g_var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else torch.ones_like(g_mean)
         ws, mus, cvs = [], [], []
         for n in range(N):
-            w, mu, cv = gmm_from_frames(frames[states == n], M, self.covariance_type, floor,
-                                        generator, fallback=(g_mean, g_var))
+            w, mu, cv = gmm_from_frames(
+                frames[states == n], M, self.covariance_type, floor, generator, fallback=(g_mean, g_var)
+            )
             ws.append(w)
             mus.append(mu)
             cvs.append(cv)
@@ -547,19 +586,29 @@ class GaussianMixture(Emission):
         M = self.n_components
         if not isinstance(n_components, int) or n_components < M:
             raise ValueError(f"n_components: cannot go from {M} to {n_components} components")
-        w, mu, cv = split_components(self.weights.detach().double(), self.means.detach().double(),
-                                     self.covariances.detach().double(), self.covariance_type,
-                                     n_components, perturb)
-        return GaussianMixture.from_params(w / w.sum(-1, keepdim=True), mu, cv,
-                                           covariance_type=self.covariance_type,
-                                           dtype=self.dtype, device=self.means.device)
+        w, mu, cv = split_components(
+            self.weights.detach().double(),
+            self.means.detach().double(),
+            self.covariances.detach().double(),
+            self.covariance_type,
+            n_components,
+            perturb,
+        )
+        return GaussianMixture.from_params(
+            w / w.sum(-1, keepdim=True),
+            mu,
+            cv,
+            covariance_type=self.covariance_type,
+            dtype=self.dtype,
+            device=self.means.device,
+        )
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
     def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one frame per entry of ``states (...)`` -> (..., D)."""
         flat = states.reshape(-1)
-        if self.n_components > 1:   # drawn on the CPU, where the generator lives
+        if self.n_components > 1:  # drawn on the CPU, where the generator lives
             w = self.weights.detach().cpu()[flat.cpu()]
             comp = torch.multinomial(w, 1, generator=generator).squeeze(1).to(flat.device)
         else:
@@ -575,8 +624,9 @@ class GaussianMixture(Emission):
         return out.reshape(*states.shape, self.n_features)
 
 
-def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: str
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+def floor_covariances(
+    cov: torch.Tensor, floor: torch.Tensor, covariance_type: str
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply a per-dimension variance floor ``floor (D,)``; return (floored covariances,
     number of floored values as a 0-d tensor). No host synchronisation.
 
@@ -594,8 +644,7 @@ def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: s
         w = (evecs * evals.clamp_min(1.0)[..., None, :]) @ evecs.transpose(-1, -2)
         out = w * (s[:, None] * s[None, :])
         # un-floored matrices stay bit-identical
-        return (torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov),
-                (evals < 1.0).sum())
+        return (torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov), (evals < 1.0).sum())
     if covariance_type == "diag":
         return torch.maximum(cov, floor.expand_as(cov)), (cov < floor).sum()
     if covariance_type == "spherical":
@@ -604,9 +653,9 @@ def floor_covariances(cov: torch.Tensor, floor: torch.Tensor, covariance_type: s
     raise ValueError(f"covariance_type: unknown {covariance_type!r}")
 
 
-def _reseed(w: torch.Tensor, mu: torch.Tensor, cov: torch.Tensor, dead: torch.Tensor,
-            covariance_type: str, perturb: float
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def _reseed(
+    w: torch.Tensor, mu: torch.Tensor, cov: torch.Tensor, dead: torch.Tensor, covariance_type: str, perturb: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Replace each dead component (``dead (N, M)``) by a split of the heaviest live component
     of its state, component by component (vectorised over states, no host synchronisation).
     Returns the new weights, means, covariances and the number reseeded."""
@@ -615,9 +664,9 @@ def _reseed(w: torch.Tensor, mu: torch.Tensor, cov: torch.Tensor, dead: torch.Te
     rows = torch.arange(N, device=w.device)
     count = dead.new_zeros((), dtype=torch.long)
     for m in range(M):
-        j = torch.where(dead, torch.full_like(w, -1.0), w).argmax(1)           # (N,)
+        j = torch.where(dead, torch.full_like(w, -1.0), w).argmax(1)  # (N,)
         do = dead[:, m] & (w[rows, j] > 0)
-        sd = std_of(cov[rows, j], covariance_type, D)                          # (N, D)
+        sd = std_of(cov[rows, j], covariance_type, D)  # (N, D)
         m0 = mu[rows, j]
         mu_j, mu_m = m0 - perturb * sd, m0 + perturb * sd
         half = w[rows, j] / 2
@@ -631,9 +680,14 @@ def _reseed(w: torch.Tensor, mu: torch.Tensor, cov: torch.Tensor, dead: torch.Te
     return w, mu, cov, count
 
 
-def split_components(weights: torch.Tensor, means: torch.Tensor, covs: torch.Tensor,
-                     covariance_type: str, n_target: int, perturb: float = 0.2
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def split_components(
+    weights: torch.Tensor,
+    means: torch.Tensor,
+    covs: torch.Tensor,
+    covariance_type: str,
+    n_target: int,
+    perturb: float = 0.2,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """HTK-style mixture growth: repeatedly split the heaviest component of each state,
     means moved by +-perturb standard deviations, weight halved, covariance copied."""
     N, M, D = means.shape
@@ -641,9 +695,9 @@ def split_components(weights: torch.Tensor, means: torch.Tensor, covs: torch.Ten
         raise ValueError(f"n_components: cannot shrink mixture from {M} to {n_target}")
     w, mu, cv = weights.clone(), means.clone(), covs.clone()
     while w.shape[1] < n_target:
-        j = w.argmax(1)                                  # (N,)
+        j = w.argmax(1)  # (N,)
         idx = torch.arange(N, device=w.device)
-        sd = std_of(cv[idx, j], covariance_type, D)      # (N, D)
+        sd = std_of(cv[idx, j], covariance_type, D)  # (N, D)
         m0 = mu[idx, j]
         mu[idx, j] = m0 - perturb * sd
         mu = torch.cat([mu, (m0 + perturb * sd)[:, None]], 1)
@@ -653,8 +707,9 @@ def split_components(weights: torch.Tensor, means: torch.Tensor, covs: torch.Ten
     return w, mu, cv
 
 
-def kmeans(x: torch.Tensor, k: int, n_iter: int = 25, generator: torch.Generator | None = None
-           ) -> tuple[torch.Tensor, torch.Tensor]:
+def kmeans(
+    x: torch.Tensor, k: int, n_iter: int = 25, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Lloyd's k-means with k-means++ seeding (the generator draws on the CPU). Returns
     (centers (k, D), labels (F,)).
 
@@ -684,16 +739,21 @@ def kmeans(x: torch.Tensor, k: int, n_iter: int = 25, generator: torch.Generator
             break
         labels = new
         cnt = torch.zeros(k, dtype=torch.float64, device=x.device).index_add_(
-            0, labels, torch.ones(F, dtype=torch.float64, device=x.device))
+            0, labels, torch.ones(F, dtype=torch.float64, device=x.device)
+        )
         sums = torch.zeros_like(c).index_add_(0, labels, x)
         c = torch.where(cnt[:, None] > 0, sums / cnt.clamp_min(1)[:, None], c)
     return c, labels
 
 
-def gmm_from_frames(frames: torch.Tensor, n_components: int, covariance_type: str,
-                    floor: torch.Tensor, generator: torch.Generator | None = None,
-                    fallback: tuple[torch.Tensor, torch.Tensor] | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def gmm_from_frames(
+    frames: torch.Tensor,
+    n_components: int,
+    covariance_type: str,
+    floor: torch.Tensor,
+    generator: torch.Generator | None = None,
+    fallback: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Weights (M,), means (M, D), covariances of a mixture fitted by k-means to ``frames``.
 
     ``fallback = (mean, var)`` is used where there are too few frames (state with no data)."""
@@ -714,8 +774,11 @@ def gmm_from_frames(frames: torch.Tensor, n_components: int, covariance_type: st
         centers = frames.mean(0, keepdim=True)
     else:
         centers, labels = kmeans(frames, M, generator=generator)
-    pooled_var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else \
-        (g_var.double() if g_var is not None else torch.ones(D, **kw))
+    pooled_var = (
+        frames.var(0, unbiased=False)
+        if frames.shape[0] > 1
+        else (g_var.double() if g_var is not None else torch.ones(D, **kw))
+    )
     w = torch.stack([(labels == m).sum() for m in range(M)]).double()
     covs = []
     for m in range(M):

@@ -7,6 +7,7 @@ indices, ``fit(xs)`` estimates normalisation on training sequences, ``forward(x)
 state), so it can be stored with a model. Resampling to constant travelled distance changes the
 frame clock and the labels, so it acts on whole runs (:meth:`FeaturePipeline.prepare_run`).
 """
+
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -17,8 +18,17 @@ from torch import Tensor, nn
 
 from hmm2torch.corpora.core import Run, SensorSpec, segments_from_frame_labels, side_sensor_indices
 
-__all__ = ["FeatureStep", "SelectSensors", "SideSelect", "Derivative", "RollingMin", "Normalize", "FeaturePipeline",
-           "side_sensor_indices", "resample_run_by_distance"]
+__all__ = [
+    "FeatureStep",
+    "SelectSensors",
+    "SideSelect",
+    "Derivative",
+    "RollingMin",
+    "Normalize",
+    "FeaturePipeline",
+    "side_sensor_indices",
+    "resample_run_by_distance",
+]
 
 
 class FeatureStep(nn.Module):
@@ -176,8 +186,13 @@ class Normalize(FeatureStep):
         return {"type": "Normalize", "eps": self.eps}
 
 
-_STEP_TYPES = {"SelectSensors": SelectSensors, "SideSelect": SideSelect, "Derivative": Derivative,
-               "RollingMin": RollingMin, "Normalize": Normalize}
+_STEP_TYPES = {
+    "SelectSensors": SelectSensors,
+    "SideSelect": SideSelect,
+    "Derivative": Derivative,
+    "RollingMin": RollingMin,
+    "Normalize": Normalize,
+}
 
 
 def resample_run_by_distance(run: Run, step: float, distance_column: str = "distance") -> Run:
@@ -192,18 +207,30 @@ def resample_run_by_distance(run: Run, step: float, distance_column: str = "dist
     keep = np.concatenate([[True], np.diff(dist) > 0])
     d = dist[keep]
     grid = np.arange(d[0], d[-1] + 1e-9, step)
+
     def interp(col: np.ndarray) -> np.ndarray:
         return np.interp(grid, d, col[keep])
-    frames = np.column_stack([interp(run.frames[:, j]) for j in range(run.frames.shape[1])]) \
-        if run.frames.shape[1] else np.zeros((len(grid), 0))
+
+    frames = (
+        np.column_stack([interp(run.frames[:, j]) for j in range(run.frames.shape[1])])
+        if run.frames.shape[1]
+        else np.zeros((len(grid), 0))
+    )
     right = np.clip(np.searchsorted(d, grid), 1, len(d) - 1) if len(d) > 1 else np.zeros(len(grid), dtype=int)
     left = np.maximum(right - 1, 0)
     nearest = np.where(np.abs(d[left] - grid) <= np.abs(d[right] - grid), left, right)
     src = np.flatnonzero(keep)[nearest]
     tracks = {name: segments_from_frame_labels(run.frame_labels(name)[src]) for name in run.tracks}
-    return Run(run_id=run.run_id, frames=frames, time=interp(run.time), sensors=list(run.sensors), tracks=tracks,
-               aux={k: interp(v) for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
-               meta={**run.meta, "resampled_step": step})
+    return Run(
+        run_id=run.run_id,
+        frames=frames,
+        time=interp(run.time),
+        sensors=list(run.sensors),
+        tracks=tracks,
+        aux={k: interp(v) for k, v in run.aux.items()},
+        aux_units=dict(run.aux_units),
+        meta={**run.meta, "resampled_step": step},
+    )
 
 
 class FeaturePipeline(nn.Module):
@@ -213,8 +240,12 @@ class FeaturePipeline(nn.Module):
     in the distance column's unit, or None to keep the recorded clock.
     """
 
-    def __init__(self, steps: Sequence[FeatureStep | dict] = (), resample_step: float | None = None,
-                 distance_column: str = "distance") -> None:
+    def __init__(
+        self,
+        steps: Sequence[FeatureStep | dict] = (),
+        resample_step: float | None = None,
+        distance_column: str = "distance",
+    ) -> None:
         super().__init__()
         built = []
         for i, s in enumerate(steps):
@@ -285,9 +316,13 @@ class FeaturePipeline(nn.Module):
             return self(torch.as_tensor(prepared.frames, dtype=torch.float32)), prepared
 
     def config(self) -> dict[str, Any]:
-        return {"steps": [s.config() for s in self.steps], "resample_step": self.resample_step,
-                "distance_column": self.distance_column, "input_names": self.input_names,
-                "output_names": self.output_names}
+        return {
+            "steps": [s.config() for s in self.steps],
+            "resample_step": self.resample_step,
+            "distance_column": self.distance_column,
+            "input_names": self.input_names,
+            "output_names": self.output_names,
+        }
 
     def get_extra_state(self) -> dict[str, Any]:
         return self.config()

@@ -28,11 +28,11 @@ NEG_INF = float("-inf")
 class HMM2Params(NamedTuple):
     """Log-space parameters. ``log_trans2`` holds the values on ``structure.triples``."""
 
-    log_start: torch.Tensor    # (N,)
-    log_trans1: torch.Tensor   # (N, N)
-    log_trans2: torch.Tensor   # (K,)
-    log_end1: torch.Tensor     # (N,)   end weight after a 1-frame sequence
-    log_end2: torch.Tensor     # (N, N) end weight of the last pair (q_{T-1}, q_T)
+    log_start: torch.Tensor  # (N,)
+    log_trans1: torch.Tensor  # (N, N)
+    log_trans2: torch.Tensor  # (K,)
+    log_end1: torch.Tensor  # (N,)   end weight after a 1-frame sequence
+    log_end2: torch.Tensor  # (N, N) end weight of the last pair (q_{T-1}, q_T)
     structure: PairStructure
 
 
@@ -40,28 +40,28 @@ class TransitionProbs(NamedTuple):
     """Transition probabilities on a structure (zeros at structural zeros), as EM re-estimates
     them."""
 
-    start: torch.Tensor     # (N,)
-    trans1: torch.Tensor    # (N, N)
-    trans2: torch.Tensor    # (K,) on structure.triples
-    exit1: torch.Tensor     # (N,)  zeros without explicit exits
-    exit2: torch.Tensor     # (P,) on structure.pairs, zeros without explicit exits
+    start: torch.Tensor  # (N,)
+    trans1: torch.Tensor  # (N, N)
+    trans2: torch.Tensor  # (K,) on structure.triples
+    exit1: torch.Tensor  # (N,)  zeros without explicit exits
+    exit2: torch.Tensor  # (P,) on structure.pairs, zeros without explicit exits
 
 
 class ForwardResult(NamedTuple):
-    log_lik: torch.Tensor              # (B,)
-    alpha0: torch.Tensor               # (B, N)    log alpha at frame 0
-    alpha: torch.Tensor | None         # (B, T, P) log alpha over pairs at frames >= 1
+    log_lik: torch.Tensor  # (B,)
+    alpha0: torch.Tensor  # (B, N)    log alpha at frame 0
+    alpha: torch.Tensor | None  # (B, T, P) log alpha over pairs at frames >= 1
 
 
 class Posteriors(NamedTuple):
-    log_lik: torch.Tensor              # (B,)
-    state_posteriors: torch.Tensor     # (B, T, N)  gamma_t(i); zero at padding
-    pair_posteriors: torch.Tensor      # (B, T, P)  P(q_{t-1}, q_t | x); zero at t = 0, padding
-    triple_counts: torch.Tensor        # (B, K)     sum_t eta_t(i, j, k) on structure triples
-    start_counts: torch.Tensor         # (B, N)
-    trans1_counts: torch.Tensor        # (B, N, N)
-    end1_counts: torch.Tensor          # (B, N)
-    end2_counts: torch.Tensor          # (B, N, N)
+    log_lik: torch.Tensor  # (B,)
+    state_posteriors: torch.Tensor  # (B, T, N)  gamma_t(i); zero at padding
+    pair_posteriors: torch.Tensor  # (B, T, P)  P(q_{t-1}, q_t | x); zero at t = 0, padding
+    triple_counts: torch.Tensor  # (B, K)     sum_t eta_t(i, j, k) on structure triples
+    start_counts: torch.Tensor  # (B, N)
+    trans1_counts: torch.Tensor  # (B, N, N)
+    end1_counts: torch.Tensor  # (B, N)
+    end2_counts: torch.Tensor  # (B, N, N)
     structure: PairStructure
 
     @property
@@ -75,8 +75,8 @@ class Posteriors(NamedTuple):
 
 
 class ViterbiResult(NamedTuple):
-    states: torch.Tensor               # (B, T) long, -1 at padding (and for impossible sequences)
-    log_prob: torch.Tensor             # (B,)
+    states: torch.Tensor  # (B, T) long, -1 at padding (and for impossible sequences)
+    log_prob: torch.Tensor  # (B,)
 
 
 # ----------------------------------------------------------------------------------------
@@ -87,8 +87,9 @@ def _needs_grad(params: HMM2Params, log_obs: torch.Tensor) -> bool:
     if not torch.is_grad_enabled():
         return False
     return log_obs.requires_grad or any(
-        t.requires_grad for t in (params.log_start, params.log_trans1, params.log_trans2,
-                                  params.log_end1, params.log_end2))
+        t.requires_grad
+        for t in (params.log_start, params.log_trans1, params.log_trans2, params.log_end1, params.log_end2)
+    )
 
 
 def resolve_backend(backend: str, params: HMM2Params, log_obs: torch.Tensor) -> str:
@@ -117,14 +118,14 @@ class _NumbaTables(NamedTuple):
     log_start: np.ndarray
     log_end1: np.ndarray
     log_a: np.ndarray
-    a_src: np.ndarray      # exp(log_a), triples in source order
+    a_src: np.ndarray  # exp(log_a), triples in source order
     dst: np.ndarray
     src_ptr: np.ndarray
     src_by_dst: np.ndarray
     a_by_dst: np.ndarray
     log_a_by_dst: np.ndarray
     dst_ptr: np.ndarray
-    growth: float          # max(1, largest row sum of the second-order transitions)
+    growth: float  # max(1, largest row sum of the second-order transitions)
 
 
 def _tables(params: HMM2Params) -> _NumbaTables:
@@ -135,15 +136,23 @@ def _tables(params: HMM2Params) -> _NumbaTables:
     log_a = _np(params.log_trans2)
     by_dst = s.by_dst.numpy()
     return _NumbaTables(
-        pair_i=pi.numpy(), pair_j=pj.numpy(),
-        t1_pairs=_np(log_trans1[pi, pj]), end2_pairs=_np(log_end2[pi, pj]),
-        log_start=_np(params.log_start), log_end1=_np(params.log_end1),
-        log_a=log_a, a_src=np.exp(log_a), dst=s.dst.numpy(), src_ptr=s.src_ptr.numpy(),
+        pair_i=pi.numpy(),
+        pair_j=pj.numpy(),
+        t1_pairs=_np(log_trans1[pi, pj]),
+        end2_pairs=_np(log_end2[pi, pj]),
+        log_start=_np(params.log_start),
+        log_end1=_np(params.log_end1),
+        log_a=log_a,
+        a_src=np.exp(log_a),
+        dst=s.dst.numpy(),
+        src_ptr=s.src_ptr.numpy(),
         src_by_dst=np.ascontiguousarray(s.src.numpy()[by_dst]),
         a_by_dst=np.ascontiguousarray(np.exp(log_a)[by_dst]),
-        log_a_by_dst=np.ascontiguousarray(log_a[by_dst]), dst_ptr=s.dst_ptr.numpy(),
-        growth=float(max(1.0, np.bincount(s.src.numpy(), weights=np.exp(log_a),
-                                          minlength=1).max(initial=0.0))) * (1 + 1e-9))
+        log_a_by_dst=np.ascontiguousarray(log_a[by_dst]),
+        dst_ptr=s.dst_ptr.numpy(),
+        growth=float(max(1.0, np.bincount(s.src.numpy(), weights=np.exp(log_a), minlength=1).max(initial=0.0)))
+        * (1 + 1e-9),
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -164,7 +173,7 @@ def _contract(params: HMM2Params, chart: torch.Tensor, semiring) -> tuple[torch.
     if s.dense:
         out = semiring.contract_dense(chart.reshape(B, n, n), params.log_trans2.reshape(n, n, n))
         if semiring is MaxSemiring:
-            vals, arg_i = out                                       # (B, j, k)
+            vals, arg_i = out  # (B, j, k)
             j = torch.arange(n, device=chart.device)[None, :, None]
             return vals.reshape(B, n * n), (arg_i * n + j).reshape(B, n * n)
         return out.reshape(B, n * n), None
@@ -204,8 +213,7 @@ def _frame_shift(log_obs_t: torch.Tensor) -> torch.Tensor:
     return finite_or_zero(log_obs_t.detach().amax(-1))
 
 
-def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-                   semiring, store: bool):
+def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, semiring, store: bool):
     """Returns (log_lik (B,) float64, alpha0 (B, N), charts, offsets, extra): with ``store``,
     charts (B, T, P) normalised per frame and offsets (B, T) float64 with
     alpha_t = charts[:, t] + offsets[:, t]; ``extra`` holds the back-pointers and the final
@@ -221,8 +229,7 @@ def _torch_forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
         return ll1, alpha0, None, None, ([], None)
     m1 = _frame_shift(log_obs[:, 1])
     offset = (m0 + m1).double()
-    chart, offset = _normalise(a0[:, pi] + params.log_trans1[pi, pj]
-                               + (log_obs[:, 1] - m1[:, None])[:, pj], offset)
+    chart, offset = _normalise(a0[:, pi] + params.log_trans1[pi, pj] + (log_obs[:, 1] - m1[:, None])[:, pj], offset)
     charts, offsets = ([chart], [offset]) if store else (None, None)
     backptrs = []
     for t in range(2, T):
@@ -292,16 +299,16 @@ def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = Tr
     lo_c = np.empty((C, T, N, W), dtype=lo.dtype)
     diff = np.empty((C, T, N, W))
     shift = np.empty((C, T, W))
-    kernels.launch(kernels.chunk_major, 4 * lo.size, C)(lo, order.numpy().astype(np.int64),
-                                                        lo_c, diff, shift)
+    kernels.launch(kernels.chunk_major, 4 * lo.size, C)(lo, order.numpy().astype(np.int64), lo_c, diff, shift)
     if not with_exp:
         return lo_c
-    np.exp(diff, out=diff)    # numpy's vectorised exp, on this thread
+    np.exp(diff, out=diff)  # numpy's vectorised exp, on this thread
     return lo_c, diff, shift
 
 
-def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool,
-                   todo: np.ndarray | None = None):
+def _numba_forward(
+    tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool, todo: np.ndarray | None = None
+):
     """The exact kernel; float64 numpy out: (log_lik (B,), alpha0 (B, N), alpha (B, T, P)
     and offset (B, T) or dummies), for the sequences in ``todo`` (all by default). The stored
     chart is shifted per frame: log alpha_t = alpha[:, t] + offset[:, t, None]."""
@@ -310,16 +317,30 @@ def _numba_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, st
     alpha = np.full((B, T, P), -np.inf) if store else np.empty((1, 1, 1))
     offset = np.zeros((B, T)) if store else np.empty((1, 1))
     todo = np.ones(B, dtype=np.bool_) if todo is None else todo
-    fwd = kernels.launch(kernels.forward_exact, float(lens[todo].sum()) * tb.dst.shape[0],
-                         int(todo.sum()))
-    ll, a0 = fwd(_obs(log_obs), lens, todo, tb.log_start, tb.log_end1, tb.t1_pairs,
-                 tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
-                 tb.dst_ptr, alpha, offset, store)
+    fwd = kernels.launch(kernels.forward_exact, float(lens[todo].sum()) * tb.dst.shape[0], int(todo.sum()))
+    ll, a0 = fwd(
+        _obs(log_obs),
+        lens,
+        todo,
+        tb.log_start,
+        tb.log_end1,
+        tb.t1_pairs,
+        tb.end2_pairs,
+        tb.pair_i,
+        tb.pair_j,
+        tb.src_by_dst,
+        tb.log_a_by_dst,
+        tb.dst_ptr,
+        alpha,
+        offset,
+        store,
+    )
     return ll, a0, alpha, offset
 
 
-def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-            store: bool = False, backend: str = "auto") -> ForwardResult:
+def forward(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, store: bool = False, backend: str = "auto"
+) -> ForwardResult:
     """Log-space forward recursion. Returns ``log_lik (B,)`` and, with ``store``, the pair
     charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
     backend = resolve_backend(backend, params, log_obs)
@@ -328,38 +349,49 @@ def forward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
         order, lens = _length_order(lengths)
         lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
         lossy_sorted = np.zeros(lens.shape[0], dtype=np.bool_)
-        fwd_lanes = kernels.launch(kernels.forward_log_lanes,
-                                   float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
-        ll_sorted = fwd_lanes(lo_c, prob_c, shift_c, lens, tb.log_start,
-                                              tb.log_end1, tb.t1_pairs, tb.end2_pairs,
-                                              tb.pair_i, tb.pair_j, tb.src_by_dst,
-                                              tb.a_by_dst, tb.dst_ptr, tb.growth,
-                                              float(np.finfo(prob_c.dtype).tiny), lossy_sorted)
+        fwd_lanes = kernels.launch(kernels.forward_log_lanes, float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
+        ll_sorted = fwd_lanes(
+            lo_c,
+            prob_c,
+            shift_c,
+            lens,
+            tb.log_start,
+            tb.log_end1,
+            tb.t1_pairs,
+            tb.end2_pairs,
+            tb.pair_i,
+            tb.pair_j,
+            tb.src_by_dst,
+            tb.a_by_dst,
+            tb.dst_ptr,
+            tb.growth,
+            float(np.finfo(prob_c.dtype).tiny),
+            lossy_sorted,
+        )
         B = order.shape[0]
         ll = np.empty(B)
         ll[order.numpy()] = ll_sorted[:B]
         lossy = np.zeros(B, dtype=np.bool_)
         lossy[order.numpy()] = lossy_sorted[:B]
-        if lossy.any():   # a live entry was flushed: redo those sequences exactly
+        if lossy.any():  # a live entry was flushed: redo those sequences exactly
             exact, _, _, _ = _numba_forward(tb, log_obs, _np(lengths, np.int64), False, lossy)
             ll[lossy] = exact[lossy]
         a0 = params.log_start.detach() + log_obs[:, 0].detach()
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
-        ll, a0, alpha, offset = _numba_forward(_tables(params), log_obs,
-                                               _np(lengths, np.int64), store)
+        ll, a0, alpha, offset = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)
         if store:
             alpha = torch.from_numpy(alpha + offset[..., None]).to(**cast)
-        return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast),
-                             alpha if store else None)
+        return ForwardResult(torch.from_numpy(ll).to(**cast), torch.from_numpy(a0).to(**cast), alpha if store else None)
     ll, a0, charts, offsets, _ = _torch_forward(params, log_obs, lengths, LogSemiring, store)
     alpha = (charts.double() + offsets[..., None]).to(log_obs.dtype) if store else None
     return ForwardResult(ll.to(log_obs.dtype), a0, alpha)
 
 
-def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-                   method: str = "log", backend: str = "auto") -> torch.Tensor:
+def log_likelihood(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, method: str = "log", backend: str = "auto"
+) -> torch.Tensor:
     """(B,) log p(x_b). ``method="log"`` runs the log-space recursion, ``"scaled"`` the
     scaled-probability one (numba backend only; faster, less robust to extreme emissions)."""
     if method == "log":
@@ -367,17 +399,27 @@ def log_likelihood(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Ten
     if method != "scaled":
         raise ValueError(f"method: unknown {method!r} (use 'log' or 'scaled')")
     if backend == "auto" and log_obs.device.type == "cpu" and kernels.HAVE_NUMBA:
-        backend = "numba"   # the scaled path carries no gradient
+        backend = "numba"  # the scaled path carries no gradient
     if resolve_backend(backend, params, log_obs) != "numba":
         raise ValueError("method: 'scaled' is implemented by the numba (CPU) backend only")
     tb = _tables(params)
     obs_prob, shift = _shifted_exp(log_obs)
     lens = _np(lengths, np.int64)
-    scaled = kernels.launch(kernels.forward_scaled, float(lens.sum()) * tb.dst.shape[0],
-                            lens.shape[0])
-    ll = scaled(obs_prob, shift, lens, np.exp(tb.log_start), np.exp(tb.log_end1),
-                np.exp(tb.t1_pairs), np.exp(tb.end2_pairs), tb.pair_i, tb.pair_j,
-                tb.src_by_dst, tb.a_by_dst, tb.dst_ptr)
+    scaled = kernels.launch(kernels.forward_scaled, float(lens.sum()) * tb.dst.shape[0], lens.shape[0])
+    ll = scaled(
+        obs_prob,
+        shift,
+        lens,
+        np.exp(tb.log_start),
+        np.exp(tb.log_end1),
+        np.exp(tb.t1_pairs),
+        np.exp(tb.end2_pairs),
+        tb.pair_i,
+        tb.pair_j,
+        tb.src_by_dst,
+        tb.a_by_dst,
+        tb.dst_ptr,
+    )
     return torch.from_numpy(ll).to(log_obs.dtype)
 
 
@@ -395,12 +437,10 @@ def _derived_counts(params: HMM2Params, lengths: torch.Tensor, log_lik, gamma, p
         n = s.n_states
         trans1_counts = gamma.new_zeros(B, n, n)
         end2_counts = gamma.new_zeros(B, n, n)
-    return Posteriors(log_lik, gamma, pair_post, tri, start_counts, trans1_counts, end1_counts,
-                      end2_counts, s)
+    return Posteriors(log_lik, gamma, pair_post, tri, start_counts, trans1_counts, end1_counts, end2_counts, s)
 
 
-def _one_frame_posteriors(log_obs0: np.ndarray, log_start: np.ndarray,
-                          log_end1: np.ndarray) -> np.ndarray:
+def _one_frame_posteriors(log_obs0: np.ndarray, log_start: np.ndarray, log_end1: np.ndarray) -> np.ndarray:
     """gamma_0 (B1, N) of one-frame sequences of finite likelihood: the normalised
     start x emission x end weights, shifted by each frame's best emission first so that
     huge log-densities keep their relative precision."""
@@ -416,13 +456,13 @@ class _NumbaFB(NamedTuple):
     """Numba forward-backward results (numpy, original sequence order; float64 except the
     lane kernel's gamma and pairs, in log_obs's dtype)."""
 
-    log_lik: np.ndarray            # (B,)
-    gamma: np.ndarray              # (B, T, N)
-    pairs: np.ndarray | None       # (B, T, P) when asked for
-    tri: np.ndarray                # (B, K) per sequence, or (K,) summed over good sequences
-    first: np.ndarray              # (B, P) pair posteriors of frame 1
-    last: np.ndarray               # (B, P) pair posteriors of each sequence's last frame
-    redone: np.ndarray             # (B,) bool: the lane kernel's bound sent it to the exact one
+    log_lik: np.ndarray  # (B,)
+    gamma: np.ndarray  # (B, T, N)
+    pairs: np.ndarray | None  # (B, T, P) when asked for
+    tri: np.ndarray  # (B, K) per sequence, or (K,) summed over good sequences
+    first: np.ndarray  # (B, P) pair posteriors of frame 1
+    last: np.ndarray  # (B, P) pair posteriors of each sequence's last frame
+    redone: np.ndarray  # (B,) bool: the lane kernel's bound sent it to the exact one
 
 
 def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _NumbaFB:
@@ -435,8 +475,9 @@ def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _Num
     pair_post = np.zeros((B, T, P))
     tri = np.zeros((B, K))
     post_log = kernels.launch(kernels.posteriors_log, 2.0 * float(lens.sum()) * K, B)
-    post_log(obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst,
-                           tb.log_a, tb.src_ptr, gamma, pair_post, tri)
+    post_log(
+        obs, lens, ll, alpha, tb.end2_pairs, tb.pair_i, tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, gamma, pair_post, tri
+    )
     one = (lens == 1) & np.isfinite(ll)
     if one.any():
         gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
@@ -446,8 +487,7 @@ def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _Num
     return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
 
 
-def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
-              keep_pairs: bool) -> _NumbaFB:
+def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool) -> _NumbaFB:
     """Lane forward-backward (``kernels.posteriors_lanes``); sequences it flags are redone by
     the exact kernels. Without ``keep_pairs`` no (B, T, P) array is formed and the triple
     counts come back summed over the sequences of finite log-likelihood."""
@@ -467,12 +507,37 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
     first_c = np.zeros((C, P, W))
     last_c = np.zeros((C, P, W))
     fb = kernels.launch(kernels.posteriors_lanes, 3.0 * float(lens_sorted.sum()) * K, C)
-    fb(lo_c, prob_c, shift_c, lens_sorted, o, tb.log_start, tb.log_end1, tb.t1_pairs,
-       tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr, tb.dst,
-       tb.a_src, tb.src_ptr, tb.growth, float(np.finfo(prob_c.dtype).tiny), keep_pairs, ll_s,
-       lossy_s, gamma, pairs, tri, first_c, last_c)
+    fb(
+        lo_c,
+        prob_c,
+        shift_c,
+        lens_sorted,
+        o,
+        tb.log_start,
+        tb.log_end1,
+        tb.t1_pairs,
+        tb.end2_pairs,
+        tb.pair_i,
+        tb.pair_j,
+        tb.src_by_dst,
+        tb.a_by_dst,
+        tb.dst_ptr,
+        tb.dst,
+        tb.a_src,
+        tb.src_ptr,
+        tb.growth,
+        float(np.finfo(prob_c.dtype).tiny),
+        keep_pairs,
+        ll_s,
+        lossy_s,
+        gamma,
+        pairs,
+        tri,
+        first_c,
+        last_c,
+    )
 
-    def unsort(a_c):   # (C, ..., W) lanes -> (B, ...) in the original order
+    def unsort(a_c):  # (C, ..., W) lanes -> (B, ...) in the original order
         lanes = np.moveaxis(a_c, -1, 1).reshape(C * W, *a_c.shape[1:-1])[:B]
         out = np.empty_like(lanes)
         out[o] = lanes
@@ -488,7 +553,7 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
     if one.any():
         obs0 = log_obs[torch.from_numpy(one), 0].detach().cpu().numpy()
         gamma[one, 0] = _one_frame_posteriors(obs0, tb.log_start, tb.log_end1)
-    if lossy.any():    # the bound may matter: these sequences through the exact kernels
+    if lossy.any():  # the bound may matter: these sequences through the exact kernels
         idx = np.flatnonzero(lossy)
         ex = _exact_fb(tb, log_obs[torch.from_numpy(idx)], lens[idx])
         ll[idx], gamma[idx], first[idx], last[idx] = ex.log_lik, ex.gamma, ex.first, ex.last
@@ -499,8 +564,7 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor,
     return _NumbaFB(ll, gamma, pairs, tri, first, last, lossy)
 
 
-def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-              keep_pairs: bool) -> _NumbaFB:
+def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool) -> _NumbaFB:
     """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
     exact per-sequence kernels for fewer (mostly empty lanes would cost more)."""
     tb = _tables(params)
@@ -513,33 +577,35 @@ def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
     return ex._replace(pairs=None, tri=tri)
 
 
-def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-               backend: str = "auto") -> Posteriors:
+def posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, backend: str = "auto") -> Posteriors:
     """Forward-backward: state, pair and expected triple counts, without ever materialising
     (B, T, N, N, N). Sequences of zero probability get zero posteriors and log_lik -inf."""
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba":
         fb = _numba_fb(params, log_obs, lengths, keep_pairs=True)
         cast = dict(dtype=log_obs.dtype)
-        return _derived_counts(params, lengths, torch.from_numpy(fb.log_lik).to(**cast),
-                               torch.from_numpy(fb.gamma).to(**cast),
-                               torch.from_numpy(fb.pairs).to(**cast),
-                               torch.from_numpy(fb.tri).to(**cast))
+        return _derived_counts(
+            params,
+            lengths,
+            torch.from_numpy(fb.log_lik).to(**cast),
+            torch.from_numpy(fb.gamma).to(**cast),
+            torch.from_numpy(fb.pairs).to(**cast),
+            torch.from_numpy(fb.tri).to(**cast),
+        )
     return _torch_posteriors(params, log_obs, lengths)
 
 
 class _Backward(NamedTuple):
-    log_lik: torch.Tensor                  # (B,)
-    state_posteriors: torch.Tensor         # (B, T, N)
-    pair_posteriors: torch.Tensor | None   # (B, T, P) when kept
-    triple_counts: torch.Tensor            # (B, K)
-    first_pairs: torch.Tensor              # (B, P) pair posteriors at frame 1
-    last_pairs: torch.Tensor               # (B, P) pair posteriors at each sequence's last frame
-    one_frame: torch.Tensor                # (B, N) gamma_0 of one-frame sequences (else 0)
+    log_lik: torch.Tensor  # (B,)
+    state_posteriors: torch.Tensor  # (B, T, N)
+    pair_posteriors: torch.Tensor | None  # (B, T, P) when kept
+    triple_counts: torch.Tensor  # (B, K)
+    first_pairs: torch.Tensor  # (B, P) pair posteriors at frame 1
+    last_pairs: torch.Tensor  # (B, P) pair posteriors at each sequence's last frame
+    one_frame: torch.Tensor  # (B, N) gamma_0 of one-frame sequences (else 0)
 
 
-def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-                    keep_pairs: bool) -> _Backward:
+def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool) -> _Backward:
     """Forward charts, then the backward pass with every frame's pair (and triple) posteriors
     normalised by their own sum, which equals p(x) in exact arithmetic: this cancels the
     rounding the recursions accumulate over long sequences and wide dynamic ranges. Runs on
@@ -552,18 +618,23 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     ok = torch.isfinite(ll)
     zero = log_obs.new_zeros(())
     w1 = params.log_start + (log_obs[:, 0] - _frame_shift(log_obs[:, 0])[:, None]) + params.log_end1
-    one_frame = torch.where(ok[:, None] & (lengths == 1)[:, None],
-                            torch.exp(w1 - logsumexp(w1, 1)[:, None]), zero)
+    one_frame = torch.where(ok[:, None] & (lengths == 1)[:, None], torch.exp(w1 - logsumexp(w1, 1)[:, None]), zero)
     no_pairs = log_obs.new_zeros(B, s.n_pairs)
     if T == 1:
-        return _Backward(ll, one_frame[:, None], log_obs.new_zeros(B, 1, s.n_pairs)
-                         if keep_pairs else None, log_obs.new_zeros(B, s.n_triples),
-                         no_pairs, no_pairs, one_frame)
+        return _Backward(
+            ll,
+            one_frame[:, None],
+            log_obs.new_zeros(B, 1, s.n_pairs) if keep_pairs else None,
+            log_obs.new_zeros(B, s.n_triples),
+            no_pairs,
+            no_pairs,
+            one_frame,
+        )
     end2_pairs = params.log_end2[pi, pj].expand(B, -1)
     src, dst = s.src.to(dev), s.dst.to(dev)
-    beta = end2_pairs                           # beta_t, shifted to max 0 every frame
+    beta = end2_pairs  # beta_t, shifted to max 0 every frame
     zero_offset = torch.zeros(B, dtype=torch.float64, device=dev)
-    gammas: list[torch.Tensor] = [None] * T    # type: ignore[list-item]
+    gammas: list[torch.Tensor] = [None] * T  # type: ignore[list-item]
     pair_post: list[torch.Tensor] = [None] * T  # type: ignore[list-item]
     tri = log_obs.new_zeros(B, s.n_triples)
     last = no_pairs
@@ -580,7 +651,7 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
             first = pp
         if t >= 2:
             m = _frame_shift(log_obs[:, t])
-            v = (log_obs[:, t] - m[:, None])[:, pj] + beta                # (B, P) over dst pairs
+            v = (log_obs[:, t] - m[:, None])[:, pj] + beta  # (B, P) over dst pairs
             eta = charts[:, t - 1][:, src] + params.log_trans2 + v[:, dst]
             eta = eta - logsumexp(eta, 1)[:, None]
             tri = tri + torch.where(valid, torch.exp(eta), zero)
@@ -591,14 +662,15 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
     pairs = None
     if keep_pairs:
         pair_post[0] = torch.zeros_like(first)
-        pairs = torch.stack(pair_post, 1)                                 # (B, T, P)
+        pairs = torch.stack(pair_post, 1)  # (B, T, P)
     return _Backward(ll, torch.stack(gammas, 1), pairs, tri, first, last, one_frame)
 
 
 def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
     bw = _torch_backward(params, log_obs, lengths, keep_pairs=True)
-    return _derived_counts(params, lengths, bw.log_lik.to(log_obs.dtype), bw.state_posteriors,
-                           bw.pair_posteriors, bw.triple_counts)
+    return _derived_counts(
+        params, lengths, bw.log_lik.to(log_obs.dtype), bw.state_posteriors, bw.pair_posteriors, bw.triple_counts
+    )
 
 
 class ExpectedCounts(NamedTuple):
@@ -607,18 +679,19 @@ class ExpectedCounts(NamedTuple):
     log-likelihood (impossible sequences contribute nothing). Counts live on the structure:
     no dense (N, N, N) tensor is formed."""
 
-    log_lik: torch.Tensor              # (B,) -inf for sequences the model cannot generate
-    state_posteriors: torch.Tensor     # (B, T, N) gamma_t(i); zero at padding, impossible seqs
-    start_counts: torch.Tensor         # (N,)  sum_b gamma_0(i)
-    trans1_counts: torch.Tensor        # (P,)  sum_b P(q_0 = i, q_1 = j | x) on structure.pairs
-    triple_counts: torch.Tensor        # (K,)  sum_b sum_t eta_t(i, j, k) on structure.triples
-    end1_counts: torch.Tensor          # (N,)  sum over one-frame sequences of gamma_0(i)
-    end2_counts: torch.Tensor          # (P,)  sum_b P(q_{L-2} = i, q_{L-1} = j | x), L >= 2
+    log_lik: torch.Tensor  # (B,) -inf for sequences the model cannot generate
+    state_posteriors: torch.Tensor  # (B, T, N) gamma_t(i); zero at padding, impossible seqs
+    start_counts: torch.Tensor  # (N,)  sum_b gamma_0(i)
+    trans1_counts: torch.Tensor  # (P,)  sum_b P(q_0 = i, q_1 = j | x) on structure.pairs
+    triple_counts: torch.Tensor  # (K,)  sum_b sum_t eta_t(i, j, k) on structure.triples
+    end1_counts: torch.Tensor  # (N,)  sum over one-frame sequences of gamma_0(i)
+    end2_counts: torch.Tensor  # (P,)  sum_b P(q_{L-2} = i, q_{L-1} = j | x), L >= 2
     structure: PairStructure
 
 
-def expected_counts(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-                    backend: str = "auto") -> ExpectedCounts:
+def expected_counts(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, backend: str = "auto"
+) -> ExpectedCounts:
     """Forward-backward reduced to the sufficient statistics of EM, without materialising the
     (B, T, P) pair posteriors. The torch backend keeps every tensor on log_obs's device."""
     backend = resolve_backend(backend, params, log_obs)
@@ -628,46 +701,75 @@ def expected_counts(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
         lens = _np(lengths, np.int64)
         g0 = fb.gamma[:, 0][good]
         f64 = dict(dtype=torch.float64)
-        return ExpectedCounts(torch.from_numpy(fb.log_lik).to(log_obs.dtype),
-                              torch.from_numpy(fb.gamma).to(log_obs.dtype),
-                              torch.from_numpy(g0.sum(0)).to(**f64),
-                              torch.from_numpy(fb.first[good].sum(0)).to(**f64),
-                              torch.from_numpy(fb.tri).to(**f64),
-                              torch.from_numpy(g0[lens[good] == 1].sum(0)).to(**f64),
-                              torch.from_numpy(fb.last[good].sum(0)).to(**f64), params.structure)
+        return ExpectedCounts(
+            torch.from_numpy(fb.log_lik).to(log_obs.dtype),
+            torch.from_numpy(fb.gamma).to(log_obs.dtype),
+            torch.from_numpy(g0.sum(0)).to(**f64),
+            torch.from_numpy(fb.first[good].sum(0)).to(**f64),
+            torch.from_numpy(fb.tri).to(**f64),
+            torch.from_numpy(g0[lens[good] == 1].sum(0)).to(**f64),
+            torch.from_numpy(fb.last[good].sum(0)).to(**f64),
+            params.structure,
+        )
     bw = _torch_backward(params, log_obs, lengths, keep_pairs=False)
     f64 = torch.float64
-    return ExpectedCounts(bw.log_lik.to(log_obs.dtype), bw.state_posteriors,
-                          bw.state_posteriors[:, 0].to(f64).sum(0), bw.first_pairs.to(f64).sum(0),
-                          bw.triple_counts.to(f64).sum(0), bw.one_frame.to(f64).sum(0),
-                          bw.last_pairs.to(f64).sum(0), params.structure)
+    return ExpectedCounts(
+        bw.log_lik.to(log_obs.dtype),
+        bw.state_posteriors,
+        bw.state_posteriors[:, 0].to(f64).sum(0),
+        bw.first_pairs.to(f64).sum(0),
+        bw.triple_counts.to(f64).sum(0),
+        bw.one_frame.to(f64).sum(0),
+        bw.last_pairs.to(f64).sum(0),
+        params.structure,
+    )
 
 
-def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor,
-            backend: str = "auto") -> ViterbiResult:
+def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, backend: str = "auto") -> ViterbiResult:
     """Most likely state path per sequence: states (B, T) padded with -1, log_prob (B,)."""
     backend = resolve_backend(backend, params, log_obs)
     B, T, N = log_obs.shape
     if backend == "numba":
         tb = _tables(params)
-        if B < kernels.LANES // 4:    # few sequences: one per thread beats mostly empty lanes
+        if B < kernels.LANES // 4:  # few sequences: one per thread beats mostly empty lanes
             states = np.full((B, T), -1, dtype=np.int64)
             lens = _np(lengths, np.int64)
             vit = kernels.launch(kernels.viterbi, float(lens.sum()) * tb.dst.shape[0], B)
-            score = vit(_obs(log_obs), lens, tb.log_start, tb.log_end1, tb.t1_pairs,
-                        tb.end2_pairs, tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst,
-                        tb.dst_ptr, states)
+            score = vit(
+                _obs(log_obs),
+                lens,
+                tb.log_start,
+                tb.log_end1,
+                tb.t1_pairs,
+                tb.end2_pairs,
+                tb.pair_i,
+                tb.pair_j,
+                tb.src_by_dst,
+                tb.log_a_by_dst,
+                tb.dst_ptr,
+                states,
+            )
             st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
             st[~torch.isfinite(sc)] = -1
             return ViterbiResult(st, sc)
         order, lens = _length_order(lengths)
         states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
         lo_c = _chunk_major(log_obs, order, with_exp=False)
-        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0],
-                             lo_c.shape[0])
-        score_sorted = vit(lo_c, lens, tb.log_start, tb.log_end1, tb.t1_pairs, tb.end2_pairs,
-                           tb.pair_i, tb.pair_j, tb.src_by_dst, tb.log_a_by_dst, tb.dst_ptr,
-                           states_sorted)
+        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
+        score_sorted = vit(
+            lo_c,
+            lens,
+            tb.log_start,
+            tb.log_end1,
+            tb.t1_pairs,
+            tb.end2_pairs,
+            tb.pair_i,
+            tb.pair_j,
+            tb.src_by_dst,
+            tb.log_a_by_dst,
+            tb.dst_ptr,
+            states_sorted,
+        )
         st = torch.empty((B, T), dtype=torch.long)
         st[order] = torch.from_numpy(states_sorted[:B])
         sc = torch.empty(B, dtype=log_obs.dtype)
@@ -690,7 +792,7 @@ def _torch_viterbi(params: HMM2Params, log_obs, lengths) -> ViterbiResult:
     states[:, 0] = first
     if T >= 2:
         backptrs, final = extra
-        cur = final.argmax(1)                                             # (B,) best last pair
+        cur = final.argmax(1)  # (B,) best last pair
         last = (lengths - 1).clamp(min=1)
         multi = lengths >= 2
         states[rows[multi], last[multi]] = pj[cur][multi]

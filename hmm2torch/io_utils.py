@@ -1,5 +1,6 @@
 """Atomic file writes: a temporary file in the destination's directory, then ``os.replace``, so a
 crash never leaves a half-written file under the destination name. Files get mode 0644."""
+
 from __future__ import annotations
 
 import os

@@ -28,6 +28,7 @@ import numpy as np
 
 try:  # numba is a runtime dependency, but keep the torch path usable without it
     import numba as nb
+
     HAVE_NUMBA = True
 except Exception:  # pragma: no cover
     HAVE_NUMBA = False
@@ -53,18 +54,19 @@ if HAVE_NUMBA:
         if f is None:
             return lambda g: _jit(g, **options)
         kernel = nb.njit(parallel=True, cache=True, nogil=True, **options)(f)
-        twin = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial",
-                                  f.__defaults__, f.__closure__)
+        twin = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial", f.__defaults__, f.__closure__)
         twin.__qualname__ = f.__qualname__ + "_serial"
         twin.__doc__ = f.__doc__
         kernel.serial = nb.njit(cache=True, nogil=True, **options)(twin)
         return kernel
 else:  # pragma: no cover
+
     def _jit(f=None, **options):
         if f is None:
             return lambda g: _jit(g, **options)
         f.serial = f
         return f
+
     _jit_serial = _jit
     _prange = range
 
@@ -119,8 +121,23 @@ def _frame_max(v):
 
 
 @_jit
-def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pairs, pair_i,
-                  pair_j, src_by_dst, log_a_by_dst, dst_ptr, alpha, offset, store):
+def forward_exact(
+    log_obs,
+    lengths,
+    todo,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    dst_ptr,
+    alpha,
+    offset,
+    store,
+):
     """Exact log-semiring forward, one sequence per thread: every destination pair is a
     logsumexp shifted by its own maximum (K exps a frame), so nothing is ever dropped however
     wide the chart's dynamic range (long forced alignments). Each frame's emissions are taken
@@ -200,8 +217,9 @@ def forward_exact(log_obs, lengths, todo, log_start, log_end1, t1_pairs, end2_pa
 
 
 @_jit
-def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pairs, pair_i,
-                   pair_j, src_by_dst, a_by_dst, dst_ptr):
+def forward_scaled(
+    obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr
+):
     """Scaled-probability forward. obs_prob (B,T,N) = exp(log_obs - obs_shift[..., None]);
     the chart is renormalised every frame and the log scales are summed. Returns log_lik (B,)."""
     B, T, N = obs_prob.shape
@@ -260,8 +278,9 @@ def forward_scaled(obs_prob, obs_shift, lengths, start, end1, t1_pairs, end2_pai
 
 
 @_jit
-def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
-                   dst, log_a, src_ptr, gamma, pair_post, tri):
+def posteriors_log(
+    log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j, dst, log_a, src_ptr, gamma, pair_post, tri
+):
     """Exact log-space backward pass fused with the posteriors, from the per-frame shifted
     forward chart ``alpha (B,T,P)`` of ``forward_exact``; each source pair's beta is a
     logsumexp shifted by its own maximum and the backward chart is shifted to a maximum of 0
@@ -345,8 +364,20 @@ def posteriors_log(log_obs, lengths, log_lik, alpha, end2_pairs, pair_i, pair_j,
 
 
 @_jit
-def viterbi(log_obs, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
-            src_by_dst, log_a_by_dst, dst_ptr, states):
+def viterbi(
+    log_obs,
+    lengths,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    dst_ptr,
+    states,
+):
     """Max-product recursion with back-pointers and traceback, one sequence per thread (for
     small batches, where the lane kernel would run mostly empty lanes). Writes states (B,T)
     (caller fills -1). Returns the best path's log probability (B,)."""
@@ -414,7 +445,7 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
             out[f, c] = offset[c] - 0.5 * s
 
 
-@_jit(fastmath={"contract"})    # multiply-adds fused (FMA); no other fast-math
+@_jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
 def gaussian_full_lanes(xt, inv_chol, inv_chol_mean, offset, out):
     """Frames as the SIMD axis: out[c, f] = offset[c] - 0.5 |inv_chol[c] x_f -
     inv_chol_mean[c]|^2 for xt (D, F) (centred frames, transposed), inv_chol (C, D, D) lower
@@ -516,9 +547,24 @@ def _exp_shifted_column(lv, m, e, l):
 
 
 @_jit
-def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_end1, t1_pairs,
-                      end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth,
-                      tiny, lossy):
+def forward_log_lanes(
+    log_obs_t,
+    obs_prob_t,
+    shift_t,
+    lengths,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+    lossy,
+):
     """Log-semiring forward likelihood, lane-vectorised. log_obs_t, obs_prob_t (C, T, N,
     LANES); shift_t (C, T, LANES); lengths (C * LANES,) with 0 for padding lanes. Returns
     (C * LANES,) and sets ``lossy[b]`` (caller zero-fills) where the result may differ from the
@@ -542,16 +588,48 @@ def forward_log_lanes(log_obs_t, obs_prob_t, shift_t, lengths, log_start, log_en
     no_linv = np.empty((1, w))
     no_back = np.empty((1, w), dtype=np.bool_)
     for c in _prange(n_chunks):
-        _lanes_forward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, c * w,
-                             log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
-                             src_by_dst, a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, False,
-                             no_chart, no_linv, no_back)
+        _lanes_forward_chunk(
+            log_obs_t[c],
+            obs_prob_t[c],
+            shift_t[c],
+            lengths,
+            c * w,
+            log_start,
+            log_end1,
+            t1_pairs,
+            end2_pairs,
+            pair_i,
+            pair_j,
+            src_by_dst,
+            a_by_dst,
+            dst_ptr,
+            growth,
+            tiny,
+            log_lik,
+            lossy,
+            False,
+            no_chart,
+            no_linv,
+            no_back,
+        )
     return log_lik
 
 
 @_jit
-def viterbi_lanes(log_obs_t, lengths, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
-                  src_by_dst, log_a_by_dst, dst_ptr, states):
+def viterbi_lanes(
+    log_obs_t,
+    lengths,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    dst_ptr,
+    states,
+):
     """Max-product recursion, lane-vectorised, with back-pointers and traceback.
     log_obs_t (C, T, N, LANES); lengths (C * LANES,) with 0 for padding lanes; writes states
     (C * LANES, T) (caller fills -1); returns scores (C * LANES,)."""
@@ -600,7 +678,7 @@ def viterbi_lanes(log_obs_t, lengths, log_start, log_end1, t1_pairs, end2_pairs,
                     for l in range(w):
                         new[q, l] += lo_c[t, k, l]
                 chart, new = new, chart
-            for l in range(w):                   # lanes ending at this frame: traceback
+            for l in range(w):  # lanes ending at this frame: traceback
                 b = b0 + l
                 L = lengths[b]
                 if t != L - 1:
@@ -662,15 +740,36 @@ def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
 # needs a log offset; what either pass flushes is bounded rigorously and a lane whose bound may
 # reach 1e-12 of the posteriors is flagged for the exact kernels.
 
-_FB_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}   # lets LLVM vectorise the lane sums;
-                                                        # no nnan / ninf: -inf stays meaningful
+_FB_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}  # lets LLVM vectorise the lane sums;
+# no nnan / ninf: -inf stays meaningful
 _LOSSY_BOUND = 1e-12
 
 
 @_jit_serial
-def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_pairs,
-                         end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, tiny,
-                         log_lik, lossy, store, fwd, linv, back_at):
+def _lanes_forward_chunk(
+    lo_c,
+    pr_c,
+    sh_c,
+    lengths,
+    b0,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+    log_lik,
+    lossy,
+    store,
+    fwd,
+    linv,
+    back_at,
+):
     """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there). With
     ``store``: fwd (T, P, W) the mantissa chart of every frame >= 1 (max 1, flushed entries 0),
     linv (T, W) = log(fwd[t] / chart(t) computed from fwd[t-1]) for t >= 2 and back_at (T, W)
@@ -689,16 +788,16 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
     prod = np.ones(w)
     top = np.empty(w)
     inv = np.empty(w)
-    flushed = np.zeros(w)       # bound on the dropped mass, relative to the kept maximum
-    dropped = np.zeros(w)       # this frame's emission underflows, before renormalising
+    flushed = np.zeros(w)  # bound on the dropped mass, relative to the kept maximum
+    dropped = np.zeros(w)  # this frame's emission underflows, before renormalising
     dead = np.zeros(w, dtype=np.bool_)
     back = np.zeros(w, dtype=np.bool_)
     lv = np.empty(P)
     a0 = np.empty(N)
-    for l in range(w):                       # frames 0 and 1, per lane, in log space
+    for l in range(w):  # frames 0 and 1, per lane, in log space
         b = b0 + l
         L = lengths[b]
-        if L == 0:                           # padding lane: keep it alive and finite
+        if L == 0:  # padding lane: keep it alive and finite
             for p in range(P):
                 e[p, l] = 1.0
             continue
@@ -724,8 +823,7 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
             continue
         log_scale[l] = m + base
         flushed[l] += 1e-300 * _exp_shifted_column(lv, m, e, l)
-        if L == 2 and flushed[l] > 0.0 and \
-                math.log(flushed[l]) + m + base - log_lik[b] > math.log(_LOSSY_BOUND):
+        if L == 2 and flushed[l] > 0.0 and math.log(flushed[l]) + m + base - log_lik[b] > math.log(_LOSSY_BOUND):
             lossy[b] = True
     if store and l_max >= 2:
         fwd[1, :, :] = e
@@ -773,7 +871,7 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
                     small = v <= 1e-300
                     flushed[l] += v if small else 0.0
                     e[q, l] = 0.0 if small else v
-            if (t & 15) == 0:                # fold the running products (>= 1e-160)
+            if (t & 15) == 0:  # fold the running products (>= 1e-160)
                 for l in range(w):
                     log_scale[l] += math.log(prod[l])
                     prod[l] = 1.0
@@ -783,26 +881,24 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
                     back_at[t, l] = False
                 fwd[t, :, :] = e
             continue
-        for l in range(w):                   # per-lane bookkeeping
+        for l in range(w):  # per-lane bookkeeping
             b = b0 + l
             L = lengths[b]
             inv[l] = 0.0
             back[l] = False
-            if L == 0:                       # padding lane: renormalise, nothing else
+            if L == 0:  # padding lane: renormalise, nothing else
                 inv[l] = 1.0 / top[l] if top[l] > 0.0 else 0.0
                 continue
             if dead[l] or t > L - 1:
                 continue
-            if t == L - 1:                   # last frame: exact log with the end weights
+            if t == L - 1:  # last frame: exact log with the end weights
                 ls = log_scale[l] + math.log(prod[l])
                 for q in range(P):
-                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls \
-                        if acc[q, l] > 0.0 else NEG_INF
+                    lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls if acc[q, l] > 0.0 else NEG_INF
                 log_lik[b] = _lse(lv + end2_pairs)
                 bound = flushed[l] * growth + dropped[l]
-                if bound > 0.0 and (log_lik[b] == NEG_INF or
-                                    math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
-                    lossy[b] = True          # the dropped mass may exceed 1e-12 of the result
+                if bound > 0.0 and (log_lik[b] == NEG_INF or math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
+                    lossy[b] = True  # the dropped mass may exceed 1e-12 of the result
                 if not store:
                     continue
             if top[l] > 1e-10:
@@ -823,16 +919,15 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
                 small = v <= 1e-300
                 flushed[l] += v if small & (inv[l] > 0.0) else 0.0
                 e[q, l] = 0.0 if small else v
-        for l in range(w):                   # lanes whose best emission is on no live pair
+        for l in range(w):  # lanes whose best emission is on no live pair
             if store:
                 back_at[t, l] = back[l]
             if not back[l]:
                 continue
             b = b0 + l
-            top_l = NEG_INF                  # relative to the frame's best emission
+            top_l = NEG_INF  # relative to the frame's best emission
             for q in range(P):
-                lv[q] = math.log(acc[q, l]) + (lo_c[t, pair_j[q], l] - sh_c[t, l]) \
-                    if acc[q, l] > 0.0 else NEG_INF
+                lv[q] = math.log(acc[q, l]) + (lo_c[t, pair_j[q], l] - sh_c[t, l]) if acc[q, l] > 0.0 else NEG_INF
                 if lv[q] > top_l:
                     top_l = lv[q]
             if top_l == NEG_INF:
@@ -842,14 +937,14 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
                     lossy[b] = True
                 continue
             carried = flushed[l] * growth + dropped[l]
-            if carried > 0.0:                # descendants gain at most the best emission
+            if carried > 0.0:  # descendants gain at most the best emission
                 flushed[l] = min(carried * math.exp(min(-top_l, 700.0)), 1.0)
             flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
             log_scale[l] += math.log(prod[l]) + top_l + sh_c[t, l]
             prod[l] = 1.0
             if store:
                 linv[t, l] = -top_l
-        for l in range(w):                   # a bound that reached the kept maximum
+        for l in range(w):  # a bound that reached the kept maximum
             if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
                 lossy[b0 + l] = True
         if store:
@@ -857,9 +952,31 @@ def _lanes_forward_chunk(lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FB_FASTMATH) if HAVE_NUMBA else (lambda f: f)
-def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair_i, pair_j, dst,
-                          a_src, src_ptr, tiny, fwd, linv, back_at, live, per_lane, gamma_out,
-                          pair_out, tri_c, first_c, last_c):
+def _lanes_backward_chunk(
+    lo_c,
+    pr_c,
+    sh_c,
+    lengths,
+    b0,
+    order,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    dst,
+    a_src,
+    src_ptr,
+    tiny,
+    fwd,
+    linv,
+    back_at,
+    live,
+    per_lane,
+    gamma_out,
+    pair_out,
+    tri_c,
+    first_c,
+    last_c,
+):
     """Scaled backward over one chunk from the stored forward mantissas ``fwd`` of
     ``_lanes_forward_chunk``, for the lanes with ``live[l]`` (lane l holds sequence
     ``order[b0 + l]``). Adds every frame's normalised posteriors: gamma_out (B, T, N) state
@@ -891,7 +1008,7 @@ def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair
     cp = np.empty(w)
     bnv = np.empty(w)
     bmax = np.empty(w)
-    lost = np.zeros(w)          # bound on the dropped posterior mass
+    lost = np.zeros(w)  # bound on the dropped posterior mass
     e2 = np.empty(P)
     m = _frame_max(end2_pairs)
     for p in range(P):
@@ -949,11 +1066,10 @@ def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair
         for l in range(w):
             if not (back_at[t, l] and act[l] > 0.0):
                 continue
-            any_back = True                  # the forward redid this frame in logs: so do we
+            any_back = True  # the forward redid this frame in logs: so do we
             top_l = NEG_INF
             for q in range(P):
-                v = (lo_c[t, pair_j[q], l] - sh_c[t, l]) + math.log(bet[q, l]) \
-                    if bet[q, l] > 0.0 else NEG_INF
+                v = (lo_c[t, pair_j[q], l] - sh_c[t, l]) + math.log(bet[q, l]) if bet[q, l] > 0.0 else NEG_INF
                 bn[q, l] = v
                 if v > top_l:
                     top_l = v
@@ -993,7 +1109,7 @@ def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair
                     tri_c[r, 0] += s
             for l in range(w):
                 bn[p, l] = bnv[l]
-        if any_back:                         # totals from the new beta, then the triples
+        if any_back:  # totals from the new beta, then the triples
             for l in range(w):
                 cz[l] = 0.0
             for p in range(P):
@@ -1044,10 +1160,35 @@ def _lanes_backward_chunk(lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair
 
 
 @_jit
-def posteriors_lanes(log_obs_t, obs_prob_t, shift_t, lengths, order, log_start, log_end1,
-                     t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, dst,
-                     a_src, src_ptr, growth, tiny, per_lane, log_lik, lossy, gamma_out,
-                     pair_out, tri_out, first_c, last_c):
+def posteriors_lanes(
+    log_obs_t,
+    obs_prob_t,
+    shift_t,
+    lengths,
+    order,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    dst,
+    a_src,
+    src_ptr,
+    growth,
+    tiny,
+    per_lane,
+    log_lik,
+    lossy,
+    gamma_out,
+    pair_out,
+    tri_out,
+    first_c,
+    last_c,
+):
     """Lane forward-backward: for each chunk of LANES sequences the lane forward (storing
     every frame's mantissa chart, one chunk's worth per thread), then the scaled backward
     accumulating the posteriors. Inputs as ``forward_log_lanes``, lane b holding sequence
@@ -1073,20 +1214,61 @@ def posteriors_lanes(log_obs_t, obs_prob_t, shift_t, lengths, order, log_start, 
         fwd = np.empty((max(l_max, 2), P, w))
         linv = np.zeros((max(l_max, 2), w))
         back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
-        _lanes_forward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, log_start,
-                             log_end1, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst,
-                             a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, True, fwd, linv,
-                             back_at)
+        _lanes_forward_chunk(
+            log_obs_t[c],
+            obs_prob_t[c],
+            shift_t[c],
+            lengths,
+            b0,
+            log_start,
+            log_end1,
+            t1_pairs,
+            end2_pairs,
+            pair_i,
+            pair_j,
+            src_by_dst,
+            a_by_dst,
+            dst_ptr,
+            growth,
+            tiny,
+            log_lik,
+            lossy,
+            True,
+            fwd,
+            linv,
+            back_at,
+        )
         live = np.zeros(w, dtype=np.bool_)
         for l in range(w):
             b = b0 + l
             live[l] = lengths[b] >= 2 and math.isfinite(log_lik[b]) and not lossy[b]
         tri_c = np.zeros((K, w if per_lane else 1))
-        for attempt in range(2):         # a lane flagged by the backward: drop it, redo
-            bad = _lanes_backward_chunk(log_obs_t[c], obs_prob_t[c], shift_t[c], lengths, b0, order,
-                                        end2_pairs, pair_i, pair_j, dst, a_src, src_ptr, tiny,
-                                        fwd, linv, back_at, live, per_lane, gamma_out,
-                                        pair_out, tri_c, first_c[c], last_c[c])
+        for attempt in range(2):  # a lane flagged by the backward: drop it, redo
+            bad = _lanes_backward_chunk(
+                log_obs_t[c],
+                obs_prob_t[c],
+                shift_t[c],
+                lengths,
+                b0,
+                order,
+                end2_pairs,
+                pair_i,
+                pair_j,
+                dst,
+                a_src,
+                src_ptr,
+                tiny,
+                fwd,
+                linv,
+                back_at,
+                live,
+                per_lane,
+                gamma_out,
+                pair_out,
+                tri_c,
+                first_c[c],
+                last_c[c],
+            )
             if not bad.any():
                 break
             for l in range(w):

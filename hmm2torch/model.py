@@ -18,7 +18,7 @@ from .validation import as_tensor, check_finite, check_sequences
 
 END_MODES = ("free", "final", "exit")
 NEG_INF = float("-inf")
-_LOGIT_MIN = -1e4   # log(0) of an allowed entry is stored as this (exp underflows to 0)
+_LOGIT_MIN = -1e4  # log(0) of an allowed entry is stored as this (exp underflows to 0)
 
 
 def _log_or_min(p: torch.Tensor) -> torch.Tensor:
@@ -30,16 +30,17 @@ def _check_log_obs(log_obs: torch.Tensor, x: torch.Tensor, lengths: torch.Tensor
     state (that is an overflow of the density, e.g. frames in raw units far from every mean)."""
     T = log_obs.shape[1]
     valid = torch.arange(T, device=log_obs.device)[None, :] < lengths[:, None]
-    bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | \
-        (log_obs == float("-inf")).all(-1)
+    bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | (log_obs == float("-inf")).all(-1)
     bad &= valid
     if bool(bad.any()):
         b, t = bad.nonzero()[0].tolist()
         scale = float(x[b, t].abs().max())
-        raise ValueError(f"x: the emission log-densities overflow at sequence {b}, frame {t} "
-                         f"(largest |x| there {scale:.3g}; every state scores "
-                         f"{log_obs[b, t].tolist()[:4]}...): rescale the features (for example "
-                         "standardise them) or use float64")
+        raise ValueError(
+            f"x: the emission log-densities overflow at sequence {b}, frame {t} "
+            f"(largest |x| there {scale:.3g}; every state scores "
+            f"{log_obs[b, t].tolist()[:4]}...): rescale the features (for example "
+            "standardise them) or use float64"
+        )
 
 
 class HMM2(nn.Module):
@@ -55,9 +56,16 @@ class HMM2(nn.Module):
     (default: when fewer than half of the N^3 triples are allowed).
     """
 
-    def __init__(self, n_states: int, emission: Emission, topology: str | Topology = "ergodic",
-                 skip: bool = False, end: str = "free", sparse: bool | None = None,
-                 triples: torch.Tensor | None = None) -> None:
+    def __init__(
+        self,
+        n_states: int,
+        emission: Emission,
+        topology: str | Topology = "ergodic",
+        skip: bool = False,
+        end: str = "free",
+        sparse: bool | None = None,
+        triples: torch.Tensor | None = None,
+    ) -> None:
         super().__init__()
         if not isinstance(emission, Emission):
             raise ValueError(f"emission: expected an hmm2torch Emission, got {type(emission).__name__}")
@@ -76,13 +84,13 @@ class HMM2(nn.Module):
             triples = topo.trans2_mask.nonzero()
         triples = torch.as_tensor(triples).long().reshape(-1, 3)
         if sparse is None:
-            sparse = triples.shape[0] < 0.5 * N ** 3
+            sparse = triples.shape[0] < 0.5 * N**3
         if sparse:
             structure = PairStructure.reachable(topo.start_mask, topo.trans1_mask, triples, N)
             trans2_mask = torch.ones(structure.n_triples, dtype=torch.bool)
         else:
             structure = PairStructure.dense_structure(N)
-            trans2_mask = torch.zeros(N ** 3, dtype=torch.bool)
+            trans2_mask = torch.zeros(N**3, dtype=torch.bool)
             trans2_mask[(triples[:, 0] * N + triples[:, 1]) * N + triples[:, 2]] = True
         self.structure = structure
         self._structures: dict[str, PairStructure] = {}
@@ -96,7 +104,7 @@ class HMM2(nn.Module):
         self.register_buffer("trans1_mask", topo.trans1_mask.clone().to(dev))
         self.register_buffer("trans2_mask", trans2_mask.to(dev))
         self.register_buffer("final_mask", final_mask.to(dev))
-        if end == "exit":   # exits are allowed out of final states (structural zeros elsewhere)
+        if end == "exit":  # exits are allowed out of final states (structural zeros elsewhere)
             self.register_buffer("exit1_mask", final_mask.clone().to(dev))
             self.register_buffer("exit2_mask", final_mask[structure.pairs[:, 1]].to(dev))
         self.start_logits = nn.Parameter(torch.zeros(N, **kw))
@@ -114,19 +122,29 @@ class HMM2(nn.Module):
         if end == "free":
             return
         if not bool(final_mask.any()):
-            raise ValueError("topology: no final state, so every path is forbidden "
-                             f"with end='{end}'")
+            raise ValueError(f"topology: no final state, so every path is forbidden with end='{end}'")
         one_frame = bool((start_mask & final_mask).any())
         longer = structure.n_pairs > 0 and bool(final_mask[structure.pairs[:, 1]].any())
         if not (one_frame or longer):
-            raise ValueError("topology: no final state can be reached from the start, so every "
-                             f"path is forbidden with end='{end}'")
+            raise ValueError(
+                f"topology: no final state can be reached from the start, so every path is forbidden with end='{end}'"
+            )
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_params(cls, start_probs, trans1, trans2, emission: Emission, end: str = "free",
-                    exit1=None, exit2=None, final_states: Sequence[int] | None = None,
-                    sparse: bool | None = None, atol: float = 1e-4) -> "HMM2":
+    def from_params(
+        cls,
+        start_probs,
+        trans1,
+        trans2,
+        emission: Emission,
+        end: str = "free",
+        exit1=None,
+        exit2=None,
+        final_states: Sequence[int] | None = None,
+        sparse: bool | None = None,
+        atol: float = 1e-4,
+    ) -> "HMM2":
         """Build a model from probability arrays (validated).
 
         start_probs (N,); trans1 (N, N); trans2 (N, N, N), or a pair ``(triples (K, 3),
@@ -149,8 +167,10 @@ class HMM2(nn.Module):
             triples = as_tensor(trans2[0], "trans2 triples").long()
             values = as_tensor(trans2[1], "trans2 values", dtype=torch.float64)
             if triples.dim() != 2 or triples.shape[1] != 3 or values.shape != (triples.shape[0],):
-                raise ValueError("trans2: a sparse trans2 is (triples (K, 3), values (K,)), got "
-                                 f"{tuple(triples.shape)} and {tuple(values.shape)}")
+                raise ValueError(
+                    "trans2: a sparse trans2 is (triples (K, 3), values (K,)), got "
+                    f"{tuple(triples.shape)} and {tuple(values.shape)}"
+                )
             if bool(((triples < 0) | (triples >= N)).any()):
                 raise ValueError(f"trans2: triple indices must lie in [0, {N})")
             t2_dense = None
@@ -164,8 +184,7 @@ class HMM2(nn.Module):
             triples = (t2_dense > 0).nonzero()
             values = t2_dense[triples[:, 0], triples[:, 1], triples[:, 2]]
         if getattr(emission, "n_states", None) != N:
-            raise ValueError(f"emission: has {getattr(emission, 'n_states', None)} states, "
-                             f"start_probs {N}")
+            raise ValueError(f"emission: has {getattr(emission, 'n_states', None)} states, start_probs {N}")
         for name, t in (("start_probs", start), ("trans1", t1), ("trans2", values)):
             check_finite(t, name)
             if bool((t < 0).any()):
@@ -195,8 +214,7 @@ class HMM2(nn.Module):
             else:
                 idx = torch.as_tensor(list(final_states), dtype=torch.long)
                 if idx.numel() == 0 or bool(((idx < 0) | (idx >= N)).any()):
-                    raise ValueError(f"final_states: expected state numbers in [0, {N}), got "
-                                     f"{list(final_states)}")
+                    raise ValueError(f"final_states: expected state numbers in [0, {N}), got {list(final_states)}")
                 final[idx] = True
             if end == "free":
                 final[:] = True
@@ -206,16 +224,17 @@ class HMM2(nn.Module):
         row1 = t1.sum(1) + e1
         if bool(((row1 - 1).abs() > atol).any()):
             j = int(((row1 - 1).abs() > atol).nonzero()[0])
-            raise ValueError(f"trans1: row {j} sums to {float(t1[j].sum()):.6g}"
-                             + (f" (+ exit1 {float(e1[j]):.6g})" if end == "exit" else "")
-                             + ", expected 1")
+            raise ValueError(
+                f"trans1: row {j} sums to {float(t1[j].sum()):.6g}"
+                + (f" (+ exit1 {float(e1[j]):.6g})" if end == "exit" else "")
+                + ", expected 1"
+            )
         topo = Topology.from_masks(start > 0, t1 > 0, None, final)
         keep = values > 0
         model = cls(N, emission, topology=topo, end=end, sparse=sparse, triples=triples[keep])
         s = model.structure
         # check trans2 rows on the pairs that can occur
-        row2 = torch.zeros(N * N, dtype=torch.float64).index_add(
-            0, triples[:, 0] * N + triples[:, 1], values)
+        row2 = torch.zeros(N * N, dtype=torch.float64).index_add(0, triples[:, 0] * N + triples[:, 1], values)
         row2 = row2.reshape(N, N) + e2
         occurring = torch.zeros(N, N, dtype=torch.bool)
         reach = s if not s.dense else PairStructure.reachable(start > 0, t1 > 0, triples[keep], N)
@@ -224,21 +243,26 @@ class HMM2(nn.Module):
         bad = occurring & ((row2 - 1).abs() > atol)
         if bool(bad.any()):
             i, j = bad.nonzero()[0].tolist()
-            raise ValueError(f"trans2: row ({i}, {j}) sums to {float(row2[i, j] - e2[i, j]):.6g}"
-                             + (f" (+ exit2 {float(e2[i, j]):.6g})" if end == "exit" else "")
-                             + ", expected 1")
-        if end == "exit":   # zero exit probabilities are structural zeros
+            raise ValueError(
+                f"trans2: row ({i}, {j}) sums to {float(row2[i, j] - e2[i, j]):.6g}"
+                + (f" (+ exit2 {float(e2[i, j]):.6g})" if end == "exit" else "")
+                + ", expected 1"
+            )
+        if end == "exit":  # zero exit probabilities are structural zeros
             pr = model.structure.pairs
             model.exit1_mask &= (e1 > 0).to(model.exit1_mask.device)
             model.exit2_mask &= (e2[pr[:, 0], pr[:, 1]] > 0).to(model.exit2_mask.device)
-        model.set_params(start_probs=start, trans1=t1,
-                         trans2=(triples, values),
-                         exit1=e1 if end == "exit" else None, exit2=e2 if end == "exit" else None)
+        model.set_params(
+            start_probs=start,
+            trans1=t1,
+            trans2=(triples, values),
+            exit1=e1 if end == "exit" else None,
+            exit2=e2 if end == "exit" else None,
+        )
         return model
 
     @torch.no_grad()
-    def set_params(self, start_probs=None, trans1=None, trans2=None, exit1=None,
-                   exit2=None) -> None:
+    def set_params(self, start_probs=None, trans1=None, trans2=None, exit1=None, exit2=None) -> None:
         """Write probabilities into the logits; entries outside the topology are ignored (they
         stay structural zeros). ``trans2`` is (N, N, N) or (triples (K, 3), values (K,))."""
         N = self.n_states
@@ -264,8 +288,11 @@ class HMM2(nn.Module):
                 key = (s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]
                 pos = torch.searchsorted(given, key).clamp(max=max(0, given.numel() - 1))
                 found = given.numel() > 0 and (given[pos] == key)
-                on_struct = torch.where(found, val[pos], torch.zeros_like(key, dtype=torch.float64)) \
-                    if given.numel() else torch.zeros(key.shape, dtype=torch.float64)
+                on_struct = (
+                    torch.where(found, val[pos], torch.zeros_like(key, dtype=torch.float64))
+                    if given.numel()
+                    else torch.zeros(key.shape, dtype=torch.float64)
+                )
             else:
                 p = as_tensor(trans2, "trans2", dtype=torch.float64).cpu()
                 if tuple(p.shape) != (N, N, N):
@@ -326,12 +353,10 @@ class HMM2(nn.Module):
         if self.end == "exit":
             m = torch.maximum(m, e2.detach())
         m = finite_or_zero(m)
-        tot = torch.zeros(P, dtype=self.dtype, device=self.device).index_add(
-            0, s.src, torch.exp(t2 - m[s.src]))
+        tot = torch.zeros(P, dtype=self.dtype, device=self.device).index_add(0, s.src, torch.exp(t2 - m[s.src]))
         if self.end == "exit":
             tot = tot + torch.exp(e2 - m)
-        z2 = torch.where(tot > 0, torch.log(torch.where(tot > 0, tot, torch.ones_like(tot))) + m,
-                         torch.zeros_like(tot))
+        z2 = torch.where(tot > 0, torch.log(torch.where(tot > 0, tot, torch.ones_like(tot))) + m, torch.zeros_like(tot))
         log_trans2 = t2 - z2[s.src]
         N = self.n_states
         if self.end == "free":
@@ -364,13 +389,19 @@ class HMM2(nn.Module):
 
     @property
     def exit1(self) -> torch.Tensor:
-        return torch.exp(self.log_params().log_end1).detach() if self.end == "exit" else \
-            torch.zeros(self.n_states, dtype=self.dtype, device=self.device)
+        return (
+            torch.exp(self.log_params().log_end1).detach()
+            if self.end == "exit"
+            else torch.zeros(self.n_states, dtype=self.dtype, device=self.device)
+        )
 
     @property
     def exit2(self) -> torch.Tensor:
-        return torch.exp(self.log_params().log_end2).detach() if self.end == "exit" else \
-            torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)
+        return (
+            torch.exp(self.log_params().log_end2).detach()
+            if self.end == "exit"
+            else torch.zeros(self.n_states, self.n_states, dtype=self.dtype, device=self.device)
+        )
 
     @torch.no_grad()
     def transition_probs(self) -> TransitionProbs:
@@ -428,15 +459,13 @@ class HMM2(nn.Module):
     # ------------------------------------------------------------------ inference
     def _prepare(self, x, lengths, validate: bool = True):
         if validate:
-            x, lengths = check_sequences(x, lengths, self.emission.n_features, self.dtype,
-                                         self.device)
+            x, lengths = check_sequences(x, lengths, self.emission.n_features, self.dtype, self.device)
         log_obs = self.emission.log_prob(x)
         if validate:
             _check_log_obs(log_obs, x, lengths)
         return self.log_params(), log_obs, lengths
 
-    def log_likelihood(self, x: torch.Tensor, lengths=None, method: str = "log",
-                       backend: str = "auto") -> torch.Tensor:
+    def log_likelihood(self, x: torch.Tensor, lengths=None, method: str = "log", backend: str = "auto") -> torch.Tensor:
         """x (B, T, D), lengths (B,) -> (B,) log p(x_b | model)."""
         if method not in ("log", "scaled"):
             raise ValueError(f"method: unknown {method!r} (use 'log' or 'scaled')")
@@ -449,8 +478,9 @@ class HMM2(nn.Module):
             params, log_obs, lengths = self._prepare(x, lengths)
             return inference.posteriors(params, log_obs, lengths, backend=backend)
 
-    def expected_counts(self, x: torch.Tensor, lengths=None, backend: str = "auto",
-                        validate: bool = True) -> ExpectedCounts:
+    def expected_counts(
+        self, x: torch.Tensor, lengths=None, backend: str = "auto", validate: bool = True
+    ) -> ExpectedCounts:
         """E-step statistics of a padded batch (see ``inference.ExpectedCounts``).
         ``validate=False`` skips the input checks (for a caller that checked the data once):
         with the torch backend nothing then leaves the model's device."""
@@ -470,12 +500,12 @@ class HMM2(nn.Module):
     def fit(self, x: torch.Tensor, lengths=None, **kwargs: Any):
         """Train in place (Baum-Welch or Viterbi training); see ``hmm2torch.training.em.fit``."""
         from .training.em import fit
+
         return fit(self, x, lengths, **kwargs)
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
-    def sample_states(self, n: int, length: int,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample_states(self, n: int, length: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """(n, length) state paths drawn from the chain (the end condition is not imposed;
         in 'exit' mode the chain is conditioned on not exiting before ``length``)."""
         for name, v in (("n", n), ("length", length)):
@@ -501,24 +531,25 @@ class HMM2(nn.Module):
             for t in range(2, length):
                 probs = table_p[cur]
                 if bool((probs.sum(1) <= 0).any()):
-                    raise ValueError(f"length: the chain cannot continue past frame {t} "
-                                     "(a pair with no allowed successor)")
+                    raise ValueError(
+                        f"length: the chain cannot continue past frame {t} (a pair with no allowed successor)"
+                    )
                 slot_t = torch.multinomial(probs, 1, generator=generator).squeeze(1)
                 cur = table_q[cur, slot_t]
                 states[:, t] = s.pairs[cur, 1]
         return states.to(self.device)
 
     @torch.no_grad()
-    def sample(self, n: int, length: int, generator: torch.Generator | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(
+        self, n: int, length: int, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Draw ``n`` sequences of ``length`` frames: (x (n, length, D), states (n, length))."""
         states = self.sample_states(n, length, generator)
         return self.emission.sample(states, generator=generator), states
 
     # ------------------------------------------------------------------ durations
     @torch.no_grad()
-    def duration_pmf(self, state: int, max_len: int, prev_state: int | str | None = None
-                     ) -> torch.Tensor:
+    def duration_pmf(self, state: int, max_len: int, prev_state: int | str | None = None) -> torch.Tensor:
         """The paper's state-duration distribution d_j(n), n = 0..max_len -> (max_len + 1,).
 
         Entering state j from ``prev_state`` i != j (or ``"start"``: at the first frame), it

@@ -24,6 +24,7 @@ with them is decoding with the likelihoods up to a per-frame constant.
 Neural emissions are not re-estimated by EM: ``init_stats`` is empty and ``update`` does
 nothing, so EM with the network fixed re-estimates transitions and exits only.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -36,9 +37,22 @@ from torch import Tensor, nn
 
 from .emissions import Emission, FixedEmission
 
-__all__ = ["NeuralEmission", "NeuralScorer", "MLP", "TemporalConv", "Ensemble", "FrozenClassifierEmission", "EmissionView",
-           "IndexedEmission", "build_neural_emission", "ring_min_pool", "emission_from_config", "context_windows",
-           "ENCODINGS", "NETWORKS"]
+__all__ = [
+    "NeuralEmission",
+    "NeuralScorer",
+    "MLP",
+    "TemporalConv",
+    "Ensemble",
+    "FrozenClassifierEmission",
+    "EmissionView",
+    "IndexedEmission",
+    "build_neural_emission",
+    "ring_min_pool",
+    "emission_from_config",
+    "context_windows",
+    "ENCODINGS",
+    "NETWORKS",
+]
 
 ENCODINGS = ("standard", "ple")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -77,7 +91,7 @@ def context_windows(z: Tensor, left: int, right: int, lengths: Optional[Tensor] 
     if W == 1:
         return z.unsqueeze(2)
     offs = torch.arange(-left, right + 1, device=z.device)
-    idx = torch.arange(T, device=z.device)[:, None] + offs[None, :]            # (T, W)
+    idx = torch.arange(T, device=z.device)[:, None] + offs[None, :]  # (T, W)
     if lengths is None:
         idx = idx.clamp(0, T - 1).unsqueeze(0).expand(B, T, W)
     else:
@@ -91,8 +105,15 @@ def context_windows(z: Tensor, left: int, right: int, lengths: Optional[Tensor] 
 class MLP(nn.Module):
     """Multi-layer perceptron over the flattened window: (B, T, W, E) -> (B, T, n_outputs)."""
 
-    def __init__(self, in_features: int, n_outputs: int, window: int = 1, hidden: int = 256,
-                 layers: int = 2, dropout: float = 0.1) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        n_outputs: int,
+        window: int = 1,
+        hidden: int = 256,
+        layers: int = 2,
+        dropout: float = 0.1,
+    ) -> None:
         super().__init__()
         _pos_int("hidden", hidden)
         if isinstance(layers, bool) or not isinstance(layers, int) or layers < 0:
@@ -115,8 +136,17 @@ class TemporalConv(nn.Module):
     """1-D convolution over the context window (time axis), then a linear head:
     (B, T, W, E) -> (B, T, n_outputs)."""
 
-    def __init__(self, in_features: int, n_outputs: int, window: int = 5, channels: int = 64,
-                 kernel: int = 3, layers: int = 2, hidden: int = 128, dropout: float = 0.1) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        n_outputs: int,
+        window: int = 5,
+        channels: int = 64,
+        kernel: int = 3,
+        layers: int = 2,
+        hidden: int = 128,
+        dropout: float = 0.1,
+    ) -> None:
         super().__init__()
         _pos_int("channels", channels)
         _pos_int("kernel", kernel)
@@ -130,12 +160,18 @@ class TemporalConv(nn.Module):
             convs += [nn.Conv1d(c, channels, kernel, padding=kernel // 2, padding_mode="replicate"), nn.ReLU()]
             c = channels
         self.convs = nn.Sequential(*convs)
-        self.head = nn.Sequential(nn.Flatten(1), nn.Dropout(float(dropout)), nn.Linear(channels * window, hidden),
-                                  nn.ReLU(), nn.Dropout(float(dropout)), nn.Linear(hidden, n_outputs))
+        self.head = nn.Sequential(
+            nn.Flatten(1),
+            nn.Dropout(float(dropout)),
+            nn.Linear(channels * window, hidden),
+            nn.ReLU(),
+            nn.Dropout(float(dropout)),
+            nn.Linear(hidden, n_outputs),
+        )
 
     def forward(self, z: Tensor) -> Tensor:
         B, T, W, E = z.shape
-        h = self.convs(z.reshape(B * T, W, E).transpose(1, 2))            # (BT, C, W)
+        h = self.convs(z.reshape(B * T, W, E).transpose(1, 2))  # (BT, C, W)
         return self.head(h).reshape(B, T, -1)
 
 
@@ -146,14 +182,25 @@ class Ensemble(nn.Module):
     so the emission's log-softmax leaves it as it is). :meth:`member_scores` gives every
     member's own scores, which frame training fits one cross-entropy each."""
 
-    def __init__(self, in_features: int, n_outputs: int, window: int = 1, members: int = 3, member: str = "mlp",
-                 **member_kwargs: Any) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        n_outputs: int,
+        window: int = 1,
+        members: int = 3,
+        member: str = "mlp",
+        **member_kwargs: Any,
+    ) -> None:
         super().__init__()
         _pos_int("members", members)
         if member not in _MEMBER_NETWORKS:
             raise ValueError(f"member: unknown network {member!r} (use one of {sorted(_MEMBER_NETWORKS)})")
-        self.members = nn.ModuleList([_MEMBER_NETWORKS[member](in_features, n_outputs, window=window, **member_kwargs)
-                                      for _ in range(int(members))])
+        self.members = nn.ModuleList(
+            [
+                _MEMBER_NETWORKS[member](in_features, n_outputs, window=window, **member_kwargs)
+                for _ in range(int(members))
+            ]
+        )
 
     def member_scores(self, z: Tensor) -> Tensor:
         """(B, T, W, E) -> (M, B, T, n_outputs) raw scores of every member."""
@@ -184,10 +231,19 @@ class NeuralEmission(FixedEmission):
     network computes in its own parameters' dtype).
     """
 
-    def __init__(self, network: nn.Module, n_states: int, n_features: int, context: Sequence[int] = (0, 0),
-                 alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
-                 dtype: torch.dtype = torch.float64, network_config: dict | None = None,
-                 ring_pool: Sequence[int] = ()) -> None:
+    def __init__(
+        self,
+        network: nn.Module,
+        n_states: int,
+        n_features: int,
+        context: Sequence[int] = (0, 0),
+        alpha: float = 1.0,
+        encoding: str = "standard",
+        n_bins: int = 16,
+        dtype: torch.dtype = torch.float64,
+        network_config: dict | None = None,
+        ring_pool: Sequence[int] = (),
+    ) -> None:
         super().__init__()
         self.n_states = _pos_int("n_states", n_states)
         self.n_features = _pos_int("n_features", n_features)
@@ -217,8 +273,7 @@ class NeuralEmission(FixedEmission):
         D, N = self.n_features * (1 + len(pools)), self.n_states
         self.register_buffer("input_mean", torch.zeros(D, dtype=torch.float64))
         self.register_buffer("input_std", torch.ones(D, dtype=torch.float64))
-        self.register_buffer("bin_edges", torch.linspace(-2.0, 2.0, self.n_bins + 1,
-                                                         dtype=torch.float64).repeat(D, 1))
+        self.register_buffer("bin_edges", torch.linspace(-2.0, 2.0, self.n_bins + 1, dtype=torch.float64).repeat(D, 1))
         self.register_buffer("log_prior", torch.full((N,), -math.log(N), dtype=torch.float64))
         self._check_network()
 
@@ -254,11 +309,14 @@ class NeuralEmission(FixedEmission):
         finally:
             self.network.train(was)
         if not isinstance(out, Tensor) or out.dim() != 3 or tuple(out.shape[:2]) != (1, 2):
-            raise ValueError(f"network: expected an output (B, T, {self.n_states}) for an input (B, T, W, E), "
-                             f"got {tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__}")
+            raise ValueError(
+                f"network: expected an output (B, T, {self.n_states}) for an input (B, T, W, E), "
+                f"got {tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__}"
+            )
         if out.shape[-1] != self.n_states:
-            raise ValueError(f"network: outputs {out.shape[-1]} scores per frame, the emission has "
-                             f"{self.n_states} states")
+            raise ValueError(
+                f"network: outputs {out.shape[-1]} scores per frame, the emission has {self.n_states} states"
+            )
 
     # ------------------------------------------------------------------ normalisation and priors
     @torch.no_grad()
@@ -296,7 +354,7 @@ class NeuralEmission(FixedEmission):
             edges = self.bin_edges.to(x.dtype)
             lo, hi = edges[:, :-1], edges[:, 1:]
             width = (hi - lo).clamp_min(1e-6)
-            e = ((z.unsqueeze(-1) - lo) / width).clamp(0.0, 1.0)                 # (..., D, n_bins)
+            e = ((z.unsqueeze(-1) - lo) / width).clamp(0.0, 1.0)  # (..., D, n_bins)
             z = torch.cat([z, e.flatten(-2)], -1)
         return z.to(self._net_dtype())
 
@@ -328,8 +386,10 @@ class NeuralEmission(FixedEmission):
         if out.dim() != 3 or out.shape[-1] != self.n_states:
             raise ValueError(f"network: outputs shape {tuple(out.shape)}, expected (B, T, {self.n_states})")
         if bool(torch.isnan(out).any()):
-            raise ValueError(f"network: produced NaN scores ({int(torch.isnan(out).sum())} values); check the "
-                             "input frames and the network's parameters")
+            raise ValueError(
+                f"network: produced NaN scores ({int(torch.isnan(out).sum())} values); check the "
+                "input frames and the network's parameters"
+            )
         return out
 
     def member_logits(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
@@ -351,7 +411,7 @@ class NeuralEmission(FixedEmission):
         lead = tuple(x.shape[:-1])
         if x.dim() == 1:
             xb = x.reshape(1, 1, -1)
-        elif x.dim() == 2:          # one sequence (T, D)
+        elif x.dim() == 2:  # one sequence (T, D)
             xb = x.unsqueeze(0)
         else:
             xb = x.reshape(-1, x.shape[-2], x.shape[-1])
@@ -360,8 +420,9 @@ class NeuralEmission(FixedEmission):
         if lengths is not None:
             lengths = torch.as_tensor(lengths, dtype=torch.long)
             if lengths.shape != (xb.shape[0],) or bool((lengths < 1).any()) or bool((lengths > xb.shape[1]).any()):
-                raise ValueError(f"lengths: expected ({xb.shape[0]},) values in [1, {xb.shape[1]}], "
-                                 f"got {lengths.tolist()}")
+                raise ValueError(
+                    f"lengths: expected ({xb.shape[0]},) values in [1, {xb.shape[1]}], got {lengths.tolist()}"
+                )
         return xb, lengths, lead
 
     def log_posteriors(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
@@ -403,12 +464,21 @@ class NeuralEmission(FixedEmission):
 
     def to_config(self) -> dict:
         if self.network_config is None:
-            raise ValueError("network_config: a custom network needs network_config "
-                             "({'_target_': 'module.Class', ...}) to be saved")
-        return {"kind": "neural", "n_states": self.n_states, "n_features": self.n_features,
-                "context": [self.left, self.right], "alpha": self.alpha, "encoding": self.encoding,
-                "n_bins": self.n_bins, "dtype": _dtype_name(self._dtype), "ring_pool": list(self.ring_pool),
-                "network": dict(self.network_config)}
+            raise ValueError(
+                "network_config: a custom network needs network_config ({'_target_': 'module.Class', ...}) to be saved"
+            )
+        return {
+            "kind": "neural",
+            "n_states": self.n_states,
+            "n_features": self.n_features,
+            "context": [self.left, self.right],
+            "alpha": self.alpha,
+            "encoding": self.encoding,
+            "n_bins": self.n_bins,
+            "dtype": _dtype_name(self._dtype),
+            "ring_pool": list(self.ring_pool),
+            "network": dict(self.network_config),
+        }
 
 
 class NeuralScorer(nn.Module):
@@ -420,8 +490,9 @@ class NeuralScorer(nn.Module):
     def __init__(self, emission: "NeuralEmission") -> None:
         super().__init__()
         import copy
+
         self.network = copy.deepcopy(emission.network).eval()
-        for p in self.network.parameters():     # an export copy: constants when traced
+        for p in self.network.parameters():  # an export copy: constants when traced
             p.requires_grad_(False)
         self.left: int = emission.left
         self.right: int = emission.right
@@ -432,8 +503,9 @@ class NeuralScorer(nn.Module):
         self.register_buffer("input_mean", emission.input_mean.detach().clone())
         self.register_buffer("input_std", emission.input_std.detach().clone())
         self.register_buffer("bin_lo", emission.bin_edges[:, :-1].detach().clone())
-        self.register_buffer("bin_width", (emission.bin_edges[:, 1:] - emission.bin_edges[:, :-1]).clamp_min(1e-6)
-                             .detach().clone())
+        self.register_buffer(
+            "bin_width", (emission.bin_edges[:, 1:] - emission.bin_edges[:, :-1]).clamp_min(1e-6).detach().clone()
+        )
         self.register_buffer("log_prior", emission.log_prior.detach().clone())
         p = next(iter(emission.network.parameters()), None)
         self.net_float64: bool = p is not None and p.dtype == torch.float64
@@ -462,22 +534,34 @@ def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: in
         return NETWORKS[kind](in_features, n_outputs, window=window, **cfg)
     if "_target_" in cfg:
         import importlib
+
         mod, _, name = str(cfg.pop("_target_")).rpartition(".")
         cls = getattr(importlib.import_module(mod), name)
         return cls(in_features=in_features, n_outputs=n_outputs, window=window, **cfg)
     raise ValueError(f"network: expected a 'type' or '_target_' key, got {sorted(cfg)}")
 
 
-def build_neural_emission(n_states: int, n_features: int, network: str | dict = "mlp", context=(0, 0),
-                          alpha: float = 1.0, encoding: str = "standard", n_bins: int = 16,
-                          dtype: str = "float64", net_dtype: str = "float32", seed: int = 0,
-                          ring_pool: Sequence[int] = (), members: int = 1, **network_kwargs: Any) -> NeuralEmission:
+def build_neural_emission(
+    n_states: int,
+    n_features: int,
+    network: str | dict = "mlp",
+    context=(0, 0),
+    alpha: float = 1.0,
+    encoding: str = "standard",
+    n_bins: int = 16,
+    dtype: str = "float64",
+    net_dtype: str = "float32",
+    seed: int = 0,
+    ring_pool: Sequence[int] = (),
+    members: int = 1,
+    **network_kwargs: Any,
+) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
     ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
     The Hydra factory of ``hmm2torch/conf/emission/mlp.yaml`` and ``conv.yaml``."""
     members = _pos_int("members", members)
-    if network == "ensemble":                      # named directly: members (and member) are its arguments
+    if network == "ensemble":  # named directly: members (and member) are its arguments
         network_kwargs = {**network_kwargs, "members": members}
     elif members > 1:
         if not isinstance(network, str):
@@ -500,23 +584,41 @@ def build_neural_emission(n_states: int, n_features: int, network: str | dict = 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         net = _network_from_config(cfg, E, int(n_states), window).to(_DTYPES[net_dtype])
-    return NeuralEmission(net, n_states, n_features, context=ctx, alpha=alpha, encoding=encoding, n_bins=n_bins,
-                          dtype=_DTYPES[dtype], network_config={**cfg, "_net_dtype": net_dtype},
-                          ring_pool=ring_pool)
+    return NeuralEmission(
+        net,
+        n_states,
+        n_features,
+        context=ctx,
+        alpha=alpha,
+        encoding=encoding,
+        n_bins=n_bins,
+        dtype=_DTYPES[dtype],
+        network_config={**cfg, "_net_dtype": net_dtype},
+        ring_pool=ring_pool,
+    )
 
 
 def emission_from_config(config: dict, state_dict: dict | None = None) -> NeuralEmission:
     """Rebuild a NeuralEmission from ``to_config()`` (and load ``state_dict`` if given)."""
     if not isinstance(config, dict) or config.get("kind") != "neural":
-        raise ValueError(f"config: expected a dict with kind 'neural', got "
-                         f"{config.get('kind') if isinstance(config, dict) else type(config).__name__}")
+        raise ValueError(
+            f"config: expected a dict with kind 'neural', got "
+            f"{config.get('kind') if isinstance(config, dict) else type(config).__name__}"
+        )
     net_cfg = dict(config["network"])
     net_dtype = net_cfg.pop("_net_dtype", "float32")
-    em = build_neural_emission(int(config["n_states"]), int(config["n_features"]), network=net_cfg,
-                               context=tuple(config["context"]), alpha=float(config["alpha"]),
-                               encoding=str(config["encoding"]), n_bins=int(config["n_bins"]),
-                               dtype=str(config["dtype"]), net_dtype=net_dtype,
-                               ring_pool=list(config.get("ring_pool", [])))
+    em = build_neural_emission(
+        int(config["n_states"]),
+        int(config["n_features"]),
+        network=net_cfg,
+        context=tuple(config["context"]),
+        alpha=float(config["alpha"]),
+        encoding=str(config["encoding"]),
+        n_bins=int(config["n_bins"]),
+        dtype=str(config["dtype"]),
+        net_dtype=net_dtype,
+        ring_pool=list(config.get("ring_pool", [])),
+    )
     if state_dict is not None:
         em.load_state_dict(state_dict)
     return em
@@ -533,8 +635,10 @@ class EmissionView(FixedEmission):
             raise ValueError(f"shared: expected an Emission, got {type(shared).__name__}")
         n_states = _pos_int("n_states", n_states)
         if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 or offset + n_states > shared.n_states:
-            raise ValueError(f"offset: states {offset}..{offset + n_states - 1} do not lie in the shared "
-                             f"emission's {shared.n_states} states")
+            raise ValueError(
+                f"offset: states {offset}..{offset + n_states - 1} do not lie in the shared "
+                f"emission's {shared.n_states} states"
+            )
         self.shared = shared
         self.offset, self.n_states, self.n_features = int(offset), n_states, shared.n_features
 
@@ -543,7 +647,7 @@ class EmissionView(FixedEmission):
         return self.shared.dtype
 
     def log_prob(self, x: Tensor) -> Tensor:
-        return self.shared.log_prob(x)[..., self.offset:self.offset + self.n_states]
+        return self.shared.log_prob(x)[..., self.offset : self.offset + self.n_states]
 
     def to_config(self) -> dict:
         return {"kind": "view", "offset": self.offset, "n_states": self.n_states}
@@ -571,7 +675,6 @@ class IndexedEmission(FixedEmission):
         return lp.index_select(-1, self.index.to(lp.device))
 
 
-
 # ----------------------------------------------------------------------------- frozen classifiers
 class FrozenClassifierEmission(FixedEmission):
     """A fitted classifier with ``predict_proba`` (scikit-learn style) as scaled likelihoods
@@ -583,8 +686,16 @@ class FrozenClassifierEmission(FixedEmission):
     it has no TorchScript / ONNX form, and :meth:`to_config` cannot hold the classifier.
     """
 
-    def __init__(self, classifier: Any, n_features: int, state_classes: Sequence, alpha: float = 1.0,
-                 floor: float = 1e-4, dtype: torch.dtype = torch.float64, unknown_classes: str = "error") -> None:
+    def __init__(
+        self,
+        classifier: Any,
+        n_features: int,
+        state_classes: Sequence,
+        alpha: float = 1.0,
+        floor: float = 1e-4,
+        dtype: torch.dtype = torch.float64,
+        unknown_classes: str = "error",
+    ) -> None:
         super().__init__()
         if unknown_classes not in ("error", "floor"):
             raise ValueError(f"unknown_classes: expected 'error' or 'floor', got {unknown_classes!r}")
@@ -610,7 +721,7 @@ class FrozenClassifierEmission(FixedEmission):
         for c in self.state_classes:
             if c not in classes and self.unknown_classes == "error":
                 raise ValueError(f"state_classes: {c!r} is not a class of the classifier ({classes})")
-            cols.append(classes.index(c) if c in classes else len(classes))   # unknown: the floor
+            cols.append(classes.index(c) if c in classes else len(classes))  # unknown: the floor
         self.classifier = classifier
         self.columns.copy_(torch.as_tensor(cols, dtype=torch.long))
         self._n_classes = len(classes)
@@ -629,19 +740,24 @@ class FrozenClassifierEmission(FixedEmission):
 
     def log_posteriors(self, x: Tensor) -> Tensor:
         if not isinstance(x, Tensor) or x.dim() == 0 or x.shape[-1] != self.n_features:
-            raise ValueError(f"x: expected frames of width {self.n_features}, got "
-                             f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
+            raise ValueError(
+                f"x: expected frames of width {self.n_features}, got "
+                f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}"
+            )
         lead = x.shape[:-1]
         flat = x.detach().reshape(-1, self.n_features).cpu().double().numpy()
         if not np.isfinite(flat).all():
             raise ValueError("x: contains NaN or inf frames")
-        p = np.asarray(self.classifier.predict_proba(flat), dtype=np.float64) if flat.shape[0] else \
-            np.zeros((0, self._n_classes))
+        p = (
+            np.asarray(self.classifier.predict_proba(flat), dtype=np.float64)
+            if flat.shape[0]
+            else np.zeros((0, self._n_classes))
+        )
         if p.ndim != 2 or p.shape[1] != self._n_classes:
             raise ValueError(f"classifier: predict_proba returned shape {p.shape}, expected (F, {self._n_classes})")
         if np.isnan(p).any():
             raise ValueError("classifier: predict_proba returned NaN scores")
-        p = np.concatenate([p, np.zeros((p.shape[0], 1))], 1)          # column of unknown classes
+        p = np.concatenate([p, np.zeros((p.shape[0], 1))], 1)  # column of unknown classes
         lp = np.log(np.maximum(p[:, self.columns.cpu().numpy()], self.floor))
         return torch.from_numpy(lp).to(device=x.device, dtype=self._dtype).reshape(*lead, self.n_states)
 
@@ -650,5 +766,11 @@ class FrozenClassifierEmission(FixedEmission):
         return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
 
     def to_config(self) -> dict:
-        return {"kind": "frozen_classifier", "n_features": self.n_features, "state_classes": self.state_classes,
-                "alpha": self.alpha, "floor": self.floor, "classifier": type(self.classifier).__name__}
+        return {
+            "kind": "frozen_classifier",
+            "n_features": self.n_features,
+            "state_classes": self.state_classes,
+            "alpha": self.alpha,
+            "floor": self.floor,
+            "classifier": type(self.classifier).__name__,
+        }

@@ -21,8 +21,7 @@ NEG_INF = float("-inf")
 def safe_log(x: torch.Tensor) -> torch.Tensor:
     """log(x) with log(0) = -inf and a zero (not NaN) gradient there."""
     pos = x > 0
-    return torch.where(pos, torch.log(torch.where(pos, x, torch.ones_like(x))),
-                       torch.full_like(x, NEG_INF))
+    return torch.where(pos, torch.log(torch.where(pos, x, torch.ones_like(x))), torch.full_like(x, NEG_INF))
 
 
 def finite_or_zero(m: torch.Tensor) -> torch.Tensor:
@@ -47,16 +46,17 @@ class LogSemiring:
         """chart (B, N, N)[b, i, j], log_trans2 (N, N, N) -> (B, N, N)[b, j, k].
 
         Max-shifted exp-matmul: one batched matmul over j of (B, i) @ (i, k)."""
-        m = finite_or_zero(chart.detach().amax(1, keepdim=True))          # (B, 1, j)
-        p = torch.exp(chart - m).permute(2, 0, 1)                          # (j, B, i)
-        s = torch.bmm(p, torch.exp(log_trans2).permute(1, 0, 2))           # (j, B, k)
+        m = finite_or_zero(chart.detach().amax(1, keepdim=True))  # (B, 1, j)
+        p = torch.exp(chart - m).permute(2, 0, 1)  # (j, B, i)
+        s = torch.bmm(p, torch.exp(log_trans2).permute(1, 0, 2))  # (j, B, k)
         return safe_log(s.permute(1, 0, 2)) + m.permute(0, 2, 1)
 
     @staticmethod
-    def contract_sparse(chart: torch.Tensor, log_vals: torch.Tensor, gather: torch.Tensor,
-                        scatter: torch.Tensor, n_out: int) -> torch.Tensor:
+    def contract_sparse(
+        chart: torch.Tensor, log_vals: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, n_out: int
+    ) -> torch.Tensor:
         """chart (B, P_in), log_vals (K,), gather/scatter (K,) -> (B, n_out)."""
-        vals = chart[:, gather] + log_vals                                 # (B, K)
+        vals = chart[:, gather] + log_vals  # (B, K)
         idx = scatter.expand(vals.shape[0], -1)
         m = torch.full((vals.shape[0], n_out), NEG_INF, dtype=vals.dtype, device=vals.device)
         m = finite_or_zero(m.scatter_reduce(1, idx, vals.detach(), "amax", include_self=True))
@@ -73,16 +73,15 @@ class MaxSemiring:
         return x.amax(dim)
 
     @staticmethod
-    def contract_dense(chart: torch.Tensor, log_trans2: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    def contract_dense(chart: torch.Tensor, log_trans2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (values (B, N, N)[b, j, k], argmax i (B, N, N))."""
-        cand = chart[:, :, :, None] + log_trans2[None]                     # (B, i, j, k)
+        cand = chart[:, :, :, None] + log_trans2[None]  # (B, i, j, k)
         return cand.max(1)
 
     @staticmethod
-    def contract_sparse(chart: torch.Tensor, log_vals: torch.Tensor, gather: torch.Tensor,
-                        scatter: torch.Tensor, n_out: int
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    def contract_sparse(
+        chart: torch.Tensor, log_vals: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, n_out: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (values (B, n_out), arg-max triple index (B, n_out), -1 where none)."""
         vals = chart[:, gather] + log_vals
         idx = scatter.expand(vals.shape[0], -1)
@@ -91,6 +90,5 @@ class MaxSemiring:
         k = vals.shape[1]
         tri = torch.arange(k, device=vals.device).expand_as(vals)
         cand = torch.where(vals == best.gather(1, idx), tri, torch.full_like(tri, k))
-        arg = torch.full_like(best, k, dtype=torch.long).scatter_reduce(
-            1, idx, cand, "amin", include_self=True)
+        arg = torch.full_like(best, k, dtype=torch.long).scatter_reduce(1, idx, cand, "amin", include_self=True)
         return best, torch.where(arg == k, torch.full_like(arg, -1), arg)

@@ -45,13 +45,14 @@ class PairStructure:
         return int(self.triples.shape[0])
 
     def to(self, device: torch.device | str) -> "PairStructure":
-        kw = {f: getattr(self, f).to(device) for f in
-              ("pairs", "pair_index", "triples", "src", "dst", "src_ptr", "by_dst", "dst_ptr")}
+        kw = {
+            f: getattr(self, f).to(device)
+            for f in ("pairs", "pair_index", "triples", "src", "dst", "src_ptr", "by_dst", "dst_ptr")
+        }
         return PairStructure(self.n_states, dense=self.dense, **kw)
 
     @staticmethod
-    def build(n_states: int, pairs: torch.Tensor, triples: torch.Tensor,
-              dense: bool = False) -> "PairStructure":
+    def build(n_states: int, pairs: torch.Tensor, triples: torch.Tensor, dense: bool = False) -> "PairStructure":
         n = n_states
         pairs = pairs.long().reshape(-1, 2)
         triples = triples.long().reshape(-1, 3)
@@ -72,8 +73,7 @@ class PairStructure:
         by_dst = torch.argsort(dst * (triples.shape[0] + 1) + src)
         dst_ptr = torch.zeros(n_pairs + 1, dtype=torch.long)
         dst_ptr[1:] = torch.cumsum(torch.bincount(dst, minlength=n_pairs), 0)
-        return PairStructure(n, pairs, pair_index.reshape(n, n), triples, src, dst, src_ptr,
-                             by_dst, dst_ptr, dense)
+        return PairStructure(n, pairs, pair_index.reshape(n, n), triples, src, dst, src_ptr, by_dst, dst_ptr, dense)
 
     @staticmethod
     def dense_structure(n_states: int) -> "PairStructure":
@@ -85,8 +85,9 @@ class PairStructure:
         return PairStructure.build(n, pairs, triples, dense=True)
 
     @staticmethod
-    def reachable(start_mask: torch.Tensor, trans1_mask: torch.Tensor,
-                  triples: torch.Tensor, n_states: int) -> "PairStructure":
+    def reachable(
+        start_mask: torch.Tensor, trans1_mask: torch.Tensor, triples: torch.Tensor, n_states: int
+    ) -> "PairStructure":
         """Sparse structure: the pairs reachable from the start through ``trans1_mask`` and then
         the allowed ``triples (K, 3)``; triples leaving unreachable pairs are dropped."""
         n = n_states
@@ -98,7 +99,7 @@ class PairStructure:
         reach = np.zeros(n * n, dtype=bool)
         frontier = np.flatnonzero((start_mask.bool()[:, None] & trans1_mask.bool()).reshape(-1).numpy())
         reach[frontier] = True
-        while frontier.size:                       # breadth-first over the triples' CSR
+        while frontier.size:  # breadth-first over the triples' CSR
             lo = np.searchsorted(src_sorted, frontier, "left")
             hi = np.searchsorted(src_sorted, frontier, "right")
             idx = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)]) if frontier.size else []

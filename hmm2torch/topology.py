@@ -31,8 +31,12 @@ class Topology:
     def ergodic(n_states: int) -> "Topology":
         _check_n(n_states)
         n = n_states
-        return Topology(torch.ones(n, dtype=torch.bool), torch.ones(n, n, dtype=torch.bool),
-                        torch.ones(n, n, n, dtype=torch.bool), torch.ones(n, dtype=torch.bool))
+        return Topology(
+            torch.ones(n, dtype=torch.bool),
+            torch.ones(n, n, dtype=torch.bool),
+            torch.ones(n, n, n, dtype=torch.bool),
+            torch.ones(n, dtype=torch.bool),
+        )
 
     @staticmethod
     def left_right(n_states: int, skip: bool = False) -> "Topology":
@@ -65,8 +69,7 @@ class Topology:
             raise ValueError(f"trans1_mask: expected shape {(n, n)}, got {tuple(t1.shape)}")
         if t2 is not None and tuple(t2.shape) != (n, n, n):
             raise ValueError(f"trans2_mask: expected shape {(n, n, n)}, got {tuple(t2.shape)}")
-        final = torch.ones(n, dtype=torch.bool) if final_mask is None else \
-            torch.as_tensor(final_mask).bool()
+        final = torch.ones(n, dtype=torch.bool) if final_mask is None else torch.as_tensor(final_mask).bool()
         if tuple(final.shape) != (n,):
             raise ValueError(f"final_mask: expected shape {(n,)}, got {tuple(final.shape)}")
         return Topology(start, t1, t2, final)

@@ -15,8 +15,9 @@ class NonFiniteError(FloatingPointError):
     """A log-likelihood or a re-estimated parameter became NaN or inf during training."""
 
 
-def as_tensor(value: Any, name: str, dtype: torch.dtype | None = None,
-              device: torch.device | str | None = None) -> torch.Tensor:
+def as_tensor(
+    value: Any, name: str, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+) -> torch.Tensor:
     """Convert array-likes to a tensor, refusing non-numeric input with a clear message."""
     if isinstance(value, torch.Tensor):
         t = value
@@ -31,8 +32,7 @@ def as_tensor(value: Any, name: str, dtype: torch.dtype | None = None,
     if t.is_complex():
         raise ValueError(f"{name}: complex values are not supported")
     if dtype is not None or device is not None:
-        t = t.to(dtype=dtype if dtype is not None else t.dtype,
-                 device=device if device is not None else t.device)
+        t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device if device is not None else t.device)
     return t
 
 
@@ -42,8 +42,7 @@ def check_finite(t: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(bad)})")
 
 
-def check_probabilities(t: torch.Tensor, name: str, atol: float = 1e-4,
-                        row_sums: torch.Tensor | None = None) -> None:
+def check_probabilities(t: torch.Tensor, name: str, atol: float = 1e-4, row_sums: torch.Tensor | None = None) -> None:
     """Non-negative, finite, and each row (last axis) sums to 1 (or to ``row_sums``)."""
     check_finite(t, name)
     if bool((t < 0).any()):
@@ -54,11 +53,14 @@ def check_probabilities(t: torch.Tensor, name: str, atol: float = 1e-4,
         idx = ((sums - target).abs() > atol).nonzero()[0].tolist()
         raise ValueError(
             f"{name}: rows must sum to 1 (row {tuple(idx)} sums to {float(sums[tuple(idx)]):.6g}"
-            + ("" if row_sums is None else f", expected {float(target[tuple(idx)]):.6g}") + ")")
+            + ("" if row_sums is None else f", expected {float(target[tuple(idx)]):.6g}")
+            + ")"
+        )
 
 
-def check_sequences(x: Any, lengths: Any, n_features: int, dtype: torch.dtype,
-                    device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def check_sequences(
+    x: Any, lengths: Any, n_features: int, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Validate a padded batch ``x (B, T, D)`` and its ``lengths (B,)``.
 
     Returns ``x`` and ``lengths`` as a long tensor on ``x``'s device.
@@ -76,8 +78,9 @@ def check_sequences(x: Any, lengths: Any, n_features: int, dtype: torch.dtype,
     if x.dtype not in FLOAT_DTYPES:
         raise ValueError(f"x: expected float32 or float64, got {x.dtype}")
     if x.dtype != dtype:
-        raise ValueError(f"x: dtype {x.dtype} does not match the model's {dtype} "
-                         f"(convert with model.to({x.dtype}) or x.to({dtype}))")
+        raise ValueError(
+            f"x: dtype {x.dtype} does not match the model's {dtype} (convert with model.to({x.dtype}) or x.to({dtype}))"
+        )
     if x.device != device:
         raise ValueError(f"x: on device {x.device}, the model is on {device}")
     if lengths is None:
@@ -100,9 +103,8 @@ def check_sequences(x: Any, lengths: Any, n_features: int, dtype: torch.dtype,
         if bool((lengths_t <= 0).any()):
             raise ValueError(f"lengths: every length must be >= 1, got min {int(lengths_t.min())}")
         if bool((lengths_t > T).any()):
-            raise ValueError(f"lengths: a length exceeds the padded length T={T} "
-                             f"(max {int(lengths_t.max())})")
-    if bool(torch.isfinite(x.sum())):     # fast path: one reduction (NaN/inf propagate)
+            raise ValueError(f"lengths: a length exceeds the padded length T={T} (max {int(lengths_t.max())})")
+    if bool(torch.isfinite(x.sum())):  # fast path: one reduction (NaN/inf propagate)
         return x, lengths_t
     valid = torch.arange(T, device=x.device)[None, :] < lengths_t[:, None]
     finite = torch.isfinite(x).all(-1)

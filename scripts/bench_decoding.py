@@ -7,6 +7,7 @@ hmmlearn (states = the chart's pairs, built sparse here, dense in hmmlearn) for 
 
     python scripts/bench_decoding.py [--frames 3000] [--repeat 3]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,7 +53,7 @@ def pair_expanded(net):
     pi, pj = s.pairs[:, 0].numpy(), s.pairs[:, 1].numpy()
     A[pi, N + np.arange(P)] = t1[pi, pj]
     A[N + s.src.numpy(), N + s.dst.numpy()] = torch.exp(p.log_trans2).numpy()
-    A = A / np.maximum(A.sum(1, keepdims=True), 1e-300)      # hmmlearn wants stochastic rows
+    A = A / np.maximum(A.sum(1, keepdims=True), 1e-300)  # hmmlearn wants stochastic rows
     start = np.zeros(S)
     start[:N] = torch.exp(p.log_start).numpy()
     emit_state = np.concatenate([np.arange(N), pj])
@@ -81,8 +82,16 @@ def main() -> None:
                 continue
             t = timed(lambda: recognize(net, x, backend=backend, beam=beam), args.repeat)
             fps = args.frames / t
-            rows.append((label, net.n_states, net.n_triples, f"hmm2torch {backend}" + (f" beam {beam:g}" if beam else ""),
-                         fps, fps / 10.0))
+            rows.append(
+                (
+                    label,
+                    net.n_states,
+                    net.n_triples,
+                    f"hmm2torch {backend}" + (f" beam {beam:g}" if beam else ""),
+                    fps,
+                    fps / 10.0,
+                )
+            )
     try:
         from hmmlearn import base
 
@@ -104,9 +113,18 @@ def main() -> None:
 
         def run():
             hm.decode(lo[:, emit], algorithm="viterbi")
+
         t = timed(run, args.repeat)
-        rows.append(("indoor (5x5, 16-dim)", len(start), int((A > 0).sum()), "hmmlearn pair-expanded HMM1",
-                     args.frames / t, args.frames / t / 10.0))
+        rows.append(
+            (
+                "indoor (5x5, 16-dim)",
+                len(start),
+                int((A > 0).sum()),
+                "hmmlearn pair-expanded HMM1",
+                args.frames / t,
+                args.frames / t / 10.0,
+            )
+        )
     except Exception as exc:  # noqa: BLE001
         print(f"hmmlearn comparison skipped: {exc}")
     print(f"large network compiled in {t_build:.2f} s; {args.frames} frames, median of {args.repeat}")

@@ -14,6 +14,7 @@ detector: eager vs TorchScript vs onnxruntime in one run.
     python scripts/bench_detector.py
     python scripts/bench_detector.py --checkpoint indoor=outputs/recognize/indoor/<run>/checkpoint.pt --lags 100
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,24 +35,35 @@ from hmm2torch.recognition import compile_network, recognize  # noqa: E402
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint  # noqa: E402
 from hmm2torch.recognition.scoring import Event  # noqa: E402
 
-DEFAULT = {"indoor": "outputs/deploy/recognize/indoor/checkpoint.pt",
-           "rover_8": "outputs/deploy/recognize/rover_8/checkpoint.pt"}
+DEFAULT = {
+    "indoor": "outputs/deploy/recognize/indoor/checkpoint.pt",
+    "rover_8": "outputs/deploy/recognize/rover_8/checkpoint.pt",
+}
 
 
 def load(ckpt: str, corpus_dir: str | None):
     from omegaconf import OmegaConf
     from hmm2torch.experiments.recognition import load_corpus
-    ck = load_recognition_checkpoint(ckpt)       # weights_only=True, models and grammars rebuilt
+
+    ck = load_recognition_checkpoint(ckpt)  # weights_only=True, models and grammars rebuilt
     cfg = OmegaConf.create(ck["config"])
     if corpus_dir:
         from hmm2torch.corpora import read_corpus
+
         corpus = read_corpus(corpus_dir)
     else:
         corpus = load_corpus(cfg)
     recs = recognition_tracks(ck, ckpt, corpus=corpus)
     r = cfg.recognition
-    nets = {t: compile_network(ck["grammars"][t], ck["models"][t], entry_penalty=recs[t].meta["entry_penalty"],
-                               grammar_scale=recs[t].meta["grammar_scale"]) for t in recs}
+    nets = {
+        t: compile_network(
+            ck["grammars"][t],
+            ck["models"][t],
+            entry_penalty=recs[t].meta["entry_penalty"],
+            grammar_scale=recs[t].meta["grammar_scale"],
+        )
+        for t in recs
+    }
     return ck, cfg, corpus, recs, nets, list(r.background)
 
 
@@ -59,6 +71,7 @@ def score_table(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background
     """The experiment's scorer (hmm2torch.experiments.recognition._score_all: same labels, tolerance,
     insertion width, indoor channels) -> rates in % of the seen features."""
     from hmm2torch.experiments.recognition import _score_all
+
     t = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
     return t.rates(), dict(t.totals)
 
@@ -67,8 +80,13 @@ def experiment(name, cfg, corpus, recs, nets, background, art_dir, lags) -> dict
     runs = corpus.split_runs("test")
     tracks = list(recs)
     feats = {t: (recs[t].pipeline, {r.run_id: recs[t].pipeline.transform_run(r) for r in runs}) for t in tracks}
-    offline = {t: [[Event(s.label, s.start, s.end) for s in recognize(nets[t], feats[t][1][r.run_id][0].double()).segments[0]]
-                   for r in runs] for t in tracks}
+    offline = {
+        t: [
+            [Event(s.label, s.start, s.end) for s in recognize(nets[t], feats[t][1][r.run_id][0].double()).segments[0]]
+            for r in runs
+        ]
+        for t in tracks
+    }
     off_rates, off_tot = score_table(cfg, corpus, runs, feats, offline, tracks, background)
     # the exported module's offline decode equals the recognition package's
     exact = 0
@@ -99,9 +117,9 @@ def experiment(name, cfg, corpus, recs, nets, background, art_dir, lags) -> dict
                 lab_on = np.empty(x.shape[0], dtype=object)
                 lab_off = np.empty(x.shape[0], dtype=object)
                 for e in on:
-                    lab_on[e.start:e.end] = e.label
+                    lab_on[e.start : e.end] = e.label
                 for e in off:
-                    lab_off[e.start:e.end] = e.label
+                    lab_off[e.start : e.end] = e.label
                 same_frames += int((lab_on == lab_off).sum())
                 frames += x.shape[0]
                 dist = run.aux.get("distance")
@@ -113,14 +131,25 @@ def experiment(name, cfg, corpus, recs, nets, background, art_dir, lags) -> dict
                         lat_m.append(float(dist[e.emitted_at] - dist[e.end - 1]))
         on_rates, on_tot = score_table(cfg, corpus, runs, feats, online, tracks, background)
         q = lambda v, p: float(np.percentile(v, p)) if v else float("nan")  # noqa: E731
-        out.append({"corpus": name, "tracks": tracks, "runs": len(runs), "decodes": len(runs) * len(tracks),
-                    "frames": frames, "features": len(lat_f), "same_runs": same_runs,
-                    "frame_agreement": same_frames / frames, "forced": forced, "max_lag": lag,
-                    "exported_offline_equal": exact,
-                    "lat_frames": (q(lat_f, 50), q(lat_f, 95), max(lat_f) if lat_f else 0),
-                    "lat_m": (q(lat_m, 50), q(lat_m, 95), max(lat_m) if lat_m else 0),
-                    "rates": {"online": on_rates, "offline": off_rates},
-                    "totals": {"online": on_tot, "offline": off_tot}})
+        out.append(
+            {
+                "corpus": name,
+                "tracks": tracks,
+                "runs": len(runs),
+                "decodes": len(runs) * len(tracks),
+                "frames": frames,
+                "features": len(lat_f),
+                "same_runs": same_runs,
+                "frame_agreement": same_frames / frames,
+                "forced": forced,
+                "max_lag": lag,
+                "exported_offline_equal": exact,
+                "lat_frames": (q(lat_f, 50), q(lat_f, 95), max(lat_f) if lat_f else 0),
+                "lat_m": (q(lat_m, 50), q(lat_m, 95), max(lat_m) if lat_m else 0),
+                "rates": {"online": on_rates, "offline": off_rates},
+                "totals": {"online": on_tot, "offline": off_tot},
+            }
+        )
     return out
 
 
@@ -143,15 +172,24 @@ def time_per_frame(det, x, repeats: int, warmup: int = 50) -> float:
     return statistics.median(vals)
 
 
-def bench(rec, net, corpus, art_dir: str, track: str, n_frames: int, repeats: int, max_lag: int,
-          threads: int = 1) -> dict:
-    torch.set_num_threads(threads)      # again: the first numba Viterbi call resets it to the core count
+def bench(
+    rec, net, corpus, art_dir: str, track: str, n_frames: int, repeats: int, max_lag: int, threads: int = 1
+) -> dict:
+    torch.set_num_threads(threads)  # again: the first numba Viterbi call resets it to the core count
     run = max(corpus.split_runs("test"), key=lambda r: r.n_frames)
     x = torch.as_tensor(run.frames[:n_frames], dtype=torch.float32)
-    out = {"frames": int(x.shape[0]), "run": run.run_id, "track": track,
-           "network": {"states": rec.network.n_states, "pairs": rec.network.structure.n_pairs,
-                       "triples": rec.network.structure.n_triples},
-           "load_avg_before": os.getloadavg(), "torch_threads": torch.get_num_threads()}
+    out = {
+        "frames": int(x.shape[0]),
+        "run": run.run_id,
+        "track": track,
+        "network": {
+            "states": rec.network.n_states,
+            "pairs": rec.network.structure.n_pairs,
+            "triples": rec.network.structure.n_triples,
+        },
+        "load_avg_before": os.getloadavg(),
+        "torch_threads": torch.get_num_threads(),
+    }
     out["eager"] = time_per_frame(Detector(rec.decoder(max_lag=max_lag)), x, repeats)
     out["torchscript"] = time_per_frame(load_detector(os.path.join(art_dir, f"detector_{track}.pt")), x, repeats)
     try:
@@ -187,10 +225,18 @@ def bench(rec, net, corpus, art_dir: str, track: str, n_frames: int, repeats: in
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", nargs="+", default=[f"{k}={v}" for k, v in DEFAULT.items()],
-                    help="NAME=PATH of scripts/recognize.py checkpoints")
-    ap.add_argument("--corpus-dir", nargs="*", default=[], help="NAME=DIR: read that corpus from disk instead of "
-                    "rebuilding it from the checkpoint's config")
+    ap.add_argument(
+        "--checkpoint",
+        nargs="+",
+        default=[f"{k}={v}" for k, v in DEFAULT.items()],
+        help="NAME=PATH of scripts/recognize.py checkpoints",
+    )
+    ap.add_argument(
+        "--corpus-dir",
+        nargs="*",
+        default=[],
+        help="NAME=DIR: read that corpus from disk instead of rebuilding it from the checkpoint's config",
+    )
     ap.add_argument("--out", default="outputs/deploy")
     ap.add_argument("--max-lag", type=int, default=100, help="exported max_lag (and the benchmark's)")
     ap.add_argument("--lags", type=int, nargs="+", default=[10, 25, 100], help="max_lag values evaluated")
@@ -211,29 +257,47 @@ def main() -> None:
         t1 = time.perf_counter()
         res = {"checkpoint": ckpt, "lags": experiment(name, cfg, corpus, recs, nets, background, out_dir, args.lags)}
         first = list(recs)[0]
-        res["bench"] = bench(recs[first], nets[first], corpus, out_dir, first, args.bench_frames, args.repeats,
-                             args.max_lag, args.threads)
+        res["bench"] = bench(
+            recs[first],
+            nets[first],
+            corpus,
+            out_dir,
+            first,
+            args.bench_frames,
+            args.repeats,
+            args.max_lag,
+            args.threads,
+        )
         res["seconds"] = {"prepare": t1 - t0, "evaluate": time.perf_counter() - t1}
         results[name] = res
         print(json.dumps(res, indent=1), flush=True)
-    lines = ["| corpus (tracks) | max_lag | test runs | features | latency frames median / p95 / max | latency m median / p95 / max | online = offline (decodes) | frame agreement | forced | recognised % online / offline | inserted % online / offline |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines = [
+        "| corpus (tracks) | max_lag | test runs | features | latency frames median / p95 / max | latency m median / p95 / max | online = offline (decodes) | frame agreement | forced | recognised % online / offline | inserted % online / offline |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
     for r in (x for v in results.values() for x in v["lags"]):
         lf, lm, on, off = r["lat_frames"], r["lat_m"], r["rates"]["online"], r["rates"]["offline"]
-        lines.append(f"| {r['corpus']} ({', '.join(r['tracks'])}) | {r['max_lag']} | {r['runs']} | {r['features']} | "
-                     f"{lf[0]:.0f} / {lf[1]:.0f} / {lf[2]:.0f} | {lm[0]:.2f} / {lm[1]:.2f} / {lm[2]:.2f} | "
-                     f"{r['same_runs']}/{r['decodes']} | {r['frame_agreement']:.4f} | {r['forced']} | "
-                     f"{on['recognized']:.1f} / {off['recognized']:.1f} | {on['inserted']:.1f} / {off['inserted']:.1f} |")
-    lines += ["", "| corpus (track) | network (states / pairs / triples) | eager | TorchScript | onnxruntime W=1 | onnxruntime W=10 | TorchScript offline | recognition offline (numba) | load avg before / after |",
-              "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+        lines.append(
+            f"| {r['corpus']} ({', '.join(r['tracks'])}) | {r['max_lag']} | {r['runs']} | {r['features']} | "
+            f"{lf[0]:.0f} / {lf[1]:.0f} / {lf[2]:.0f} | {lm[0]:.2f} / {lm[1]:.2f} / {lm[2]:.2f} | "
+            f"{r['same_runs']}/{r['decodes']} | {r['frame_agreement']:.4f} | {r['forced']} | "
+            f"{on['recognized']:.1f} / {off['recognized']:.1f} | {on['inserted']:.1f} / {off['inserted']:.1f} |"
+        )
+    lines += [
+        "",
+        "| corpus (track) | network (states / pairs / triples) | eager | TorchScript | onnxruntime W=1 | onnxruntime W=10 | TorchScript offline | recognition offline (numba) | load avg before / after |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
     for name, r in results.items():
         b = r["bench"]
         us = lambda k: f"{1e6 * b[k]:.0f} us" if k in b else "-"  # noqa: E731
         n = b["network"]
-        lines.append(f"| {name} ({b['track']}) | {n['states']} / {n['pairs']} / {n['triples']} | {us('eager')} | "
-                     f"{us('torchscript')} | {us('onnxruntime_w1')} | {us('onnxruntime_w10')} | "
-                     f"{us('torchscript_offline')} | {us('recognition_offline')} | "
-                     f"{b['load_avg_before'][0]:.1f} / {b['load_avg_after'][0]:.1f} |")
+        lines.append(
+            f"| {name} ({b['track']}) | {n['states']} / {n['pairs']} / {n['triples']} | {us('eager')} | "
+            f"{us('torchscript')} | {us('onnxruntime_w1')} | {us('onnxruntime_w10')} | "
+            f"{us('torchscript_offline')} | {us('recognition_offline')} | "
+            f"{b['load_avg_before'][0]:.1f} / {b['load_avg_after'][0]:.1f} |"
+        )
     table = "\n".join(lines)
     print(table)
     os.makedirs(args.out, exist_ok=True)

@@ -15,6 +15,7 @@ raw frames of the simulated test passes in a loop (``--input replay``) or draws 
     python scripts/bench_detector_stability.py                       # 1e6 frames, replay
     python scripts/bench_detector_stability.py --frames 100000 --input noise --json out.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,18 +48,20 @@ def peak_rss_mib() -> float:
 def current_rss_mib() -> float:
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
-    return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: int = 3, n_iter: int = 4,
-                     seed: int = 0) -> Recogniser:
+def train_recogniser(
+    corpus, track: str, pipeline: FeaturePipeline, n_states: int = 3, n_iter: int = 4, seed: int = 0
+) -> Recogniser:
     """One left-right ``end="exit"`` HMM2 per label of ``track`` (Baum-Welch on the training
     segments), compiled into one network by a ``(a | b | ...)+`` grammar whose edges are
     estimated from the training label sequences."""
     runs = corpus.split_runs("train")
     pipeline.fit(runs)
-    labels = [lab for lab in corpus.label_sets[track]
-              if any(s.label == lab for r in runs for s in r.tracks.get(track, []))]
+    labels = [
+        lab for lab in corpus.label_sets[track] if any(s.label == lab for r in runs for s in r.tracks.get(track, []))
+    ]
     models = {}
     for c, lab in enumerate(labels):
         ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=n_states)
@@ -69,9 +72,19 @@ def train_recogniser(corpus, track: str, pipeline: FeaturePipeline, n_states: in
         models[lab] = model
     grammar = parse_grammar("(" + " | ".join(labels) + ")+", models=labels)
     grammar = estimate_edges(grammar, [[s.label for s in r.tracks[track] if s.label in models] for r in runs])
-    return from_network(compile_network(grammar, models), pipeline, track, corpus.sensors, corpus.frame_period,
-                        meta={"corpus": corpus.name, "trainer": "scripts/bench_detector_stability.py",
-                              "n_states": n_states, "n_iter": n_iter})
+    return from_network(
+        compile_network(grammar, models),
+        pipeline,
+        track,
+        corpus.sensors,
+        corpus.frame_period,
+        meta={
+            "corpus": corpus.name,
+            "trainer": "scripts/bench_detector_stability.py",
+            "n_states": n_states,
+            "n_iter": n_iter,
+        },
+    )
 
 
 def build(n_train: int, seed: int):
@@ -92,16 +105,16 @@ def frames_source(kind: str, corpus, n_inputs: int, seed: int) -> torch.Tensor:
 
 def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: int = 1000) -> dict:
     """Push ``n_frames`` frames (cycling over ``src``); latency of every push, RSS at the marks."""
-    lat = np.empty(n_frames, dtype=np.float64)         # wall-clock ns per push
-    cpu = np.empty(n_frames, dtype=np.float64)         # this thread's CPU ns per push (no waiting)
-    lat.fill(0.0)                                      # pages touched before the first RSS reading
+    lat = np.empty(n_frames, dtype=np.float64)  # wall-clock ns per push
+    cpu = np.empty(n_frames, dtype=np.float64)  # this thread's CPU ns per push (no waiting)
+    lat.fill(0.0)  # pages touched before the first RSS reading
     cpu.fill(0.0)
-    rows = [src[i] for i in range(src.shape[0])]       # views, made once
+    rows = [src[i] for i in range(src.shape[0])]  # views, made once
     n_src = len(rows)
     report, events, max_window, t_mark = [], 0, 0, 0
     marks = sorted(m for m in marks if m <= n_frames)
     det.reset()
-    for t in range(200):                               # warm-up: TorchScript optimises its graph
+    for t in range(200):  # warm-up: TorchScript optimises its graph
         det.push(rows[t % n_src])
     det.flush()
     det.reset()
@@ -121,30 +134,44 @@ def run(det, src: torch.Tensor, n_frames: int, marks: list[int], sample_every: i
         if k < len(marks) and t + 1 == marks[k]:
             # only readings here: percentiles copy their input, so they are computed after the run
             # (a copy made here would show in the next mark's peak RSS)
-            report.append({"frames": t + 1, "peak_rss_mib": round(peak_rss_mib(), 1),
-                           "rss_mib": round(current_rss_mib(), 1), "events": events,
-                           "forced_commits": int(det.n_forced), "max_undecided_frames": max_window,
-                           "undecided_now": int(det.traceback.anc.shape[1]),
-                           "elapsed_s": round(time.perf_counter() - start, 1)})
+            report.append(
+                {
+                    "frames": t + 1,
+                    "peak_rss_mib": round(peak_rss_mib(), 1),
+                    "rss_mib": round(current_rss_mib(), 1),
+                    "events": events,
+                    "forced_commits": int(det.n_forced),
+                    "max_undecided_frames": max_window,
+                    "undecided_now": int(det.traceback.anc.shape[1]),
+                    "elapsed_s": round(time.perf_counter() - start, 1),
+                }
+            )
             print(json.dumps(report[-1]), flush=True)
             k += 1
     tail = det.flush()
-    for r in report:                     # latency over the frames since the previous mark
+    for r in report:  # latency over the frames since the previous mark
         seg = slice(t_mark, r["frames"])
         r["latency_us"] = {**_percentiles(lat[seg]), "max": round(float(lat[seg].max()) / 1e3, 1)}
         r["cpu_us"] = _percentiles(cpu[seg])
         t_mark = r["frames"]
         print(json.dumps({"frames": r["frames"], "latency_us": r["latency_us"], "cpu_us": r["cpu_us"]}), flush=True)
-    return {"baseline": {"peak_rss_mib": round(rss0_peak, 1), "rss_mib": round(rss0, 1)}, "marks": report,
-            "latency_us_all": _percentiles(lat), "cpu_us_all": _percentiles(cpu),
-            "stalls_over_1ms_per_s": round(float((lat > 1e6).sum() / (lat.sum() / 1e9)), 1),
-            "events": events + len(tail),
-            "reference_busy_loop_us": reference_loop(float(np.percentile(lat, 50)), min(n_frames, 100_000))}
+    return {
+        "baseline": {"peak_rss_mib": round(rss0_peak, 1), "rss_mib": round(rss0, 1)},
+        "marks": report,
+        "latency_us_all": _percentiles(lat),
+        "cpu_us_all": _percentiles(cpu),
+        "stalls_over_1ms_per_s": round(float((lat > 1e6).sum() / (lat.sum() / 1e9)), 1),
+        "events": events + len(tail),
+        "reference_busy_loop_us": reference_loop(float(np.percentile(lat, 50)), min(n_frames, 100_000)),
+    }
 
 
 def _percentiles(ns: np.ndarray) -> dict:
-    return {"p50": round(float(np.percentile(ns, 50)) / 1e3, 1), "p99": round(float(np.percentile(ns, 99)) / 1e3, 1),
-            "p999": round(float(np.percentile(ns, 99.9)) / 1e3, 1)}
+    return {
+        "p50": round(float(np.percentile(ns, 50)) / 1e3, 1),
+        "p99": round(float(np.percentile(ns, 99)) / 1e3, 1),
+        "p999": round(float(np.percentile(ns, 99.9)) / 1e3, 1),
+    }
 
 
 def reference_loop(target_ns: float, n: int) -> dict:
@@ -168,8 +195,11 @@ def reference_loop(target_ns: float, n: int) -> dict:
         for i in range(reps):
             s += i
         out[t] = perf() - t0
-    return {"iterations": n, **_percentiles(out),
-            "stalls_over_1ms_per_s": round(float((out > 1e6).sum() / (out.sum() / 1e9)), 1)}
+    return {
+        "iterations": n,
+        **_percentiles(out),
+        "stalls_over_1ms_per_s": round(float((out > 1e6).sum() / (out.sum() / 1e9)), 1),
+    }
 
 
 def main() -> None:
@@ -185,28 +215,55 @@ def main() -> None:
     args = ap.parse_args()
     t0 = time.perf_counter()
     corpus, rec = build(args.n_train, args.seed)
-    torch.set_num_threads(1)          # after training: the numba kernels may reset the thread count
+    torch.set_num_threads(1)  # after training: the numba kernels may reset the thread count
     out_dir = args.out_dir or tempfile.mkdtemp(prefix="detector-stability-")
     paths = export(rec, out_dir, "detector", max_lag=args.max_lag, onnx_window=None)
     det = load_detector(paths["torchscript"])
     src = frames_source(args.input, corpus, rec.n_inputs, args.seed)
-    info = {"frames": args.frames, "input": args.input, "max_lag": args.max_lag, "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__, "network": {"states": rec.network.n_states,
-                                                    "pairs": rec.network.structure.n_pairs,
-                                                    "triples": rec.network.structure.n_triples,
-                                                    "augmented_pairs": int(det.decoder.n_pairs)},
-            "labels": rec.label_names, "source_frames": int(src.shape[0]), "artefact": paths["torchscript"],
-            "prepare_s": round(time.perf_counter() - t0, 1), "load_avg_before": os.getloadavg()}
+    info = {
+        "frames": args.frames,
+        "input": args.input,
+        "max_lag": args.max_lag,
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "network": {
+            "states": rec.network.n_states,
+            "pairs": rec.network.structure.n_pairs,
+            "triples": rec.network.structure.n_triples,
+            "augmented_pairs": int(det.decoder.n_pairs),
+        },
+        "labels": rec.label_names,
+        "source_frames": int(src.shape[0]),
+        "artefact": paths["torchscript"],
+        "prepare_s": round(time.perf_counter() - t0, 1),
+        "load_avg_before": os.getloadavg(),
+    }
     print(json.dumps(info), flush=True)
     res = run(det, src, args.frames, [int(m) for m in args.marks.split(",")])
     res = {**info, **res, "load_avg_after": os.getloadavg()}
-    print(json.dumps({k: res[k] for k in ("baseline", "latency_us_all", "cpu_us_all", "stalls_over_1ms_per_s",
-                                          "reference_busy_loop_us", "events")}), flush=True)
+    print(
+        json.dumps(
+            {
+                k: res[k]
+                for k in (
+                    "baseline",
+                    "latency_us_all",
+                    "cpu_us_all",
+                    "stalls_over_1ms_per_s",
+                    "reference_busy_loop_us",
+                    "events",
+                )
+            }
+        ),
+        flush=True,
+    )
     m = res["marks"]
     if len(m) >= 2:
         growth = m[-1]["peak_rss_mib"] - m[0]["peak_rss_mib"]
-        print(f"peak RSS growth from {m[0]['frames']} to {m[-1]['frames']} frames: {growth:+.1f} MiB; largest "
-              f"undecided window {max(r['max_undecided_frames'] for r in m)} frames (max_lag {args.max_lag})")
+        print(
+            f"peak RSS growth from {m[0]['frames']} to {m[-1]['frames']} frames: {growth:+.1f} MiB; largest "
+            f"undecided window {max(r['max_undecided_frames'] for r in m)} frames (max_lag {args.max_lag})"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=1)

@@ -9,6 +9,7 @@ encoding of 24 sonars + ring minima; ``--members`` > 1: an ensemble of such MLPs
 (the cost does not depend on them), or a checkpoint written by experiment=wall_following_hybrid. Prints frames/s, the real-time factor at
 10 Hz and the split between network scoring and Viterbi.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,9 @@ def main() -> None:
         hm, g = load_hybrid(a.checkpoint)
     else:
         net = dict(network="mlp") if a.members == 1 else dict(network="ensemble", members=a.members, member="mlp")
-        em = build_neural_emission(len(LABELS), 24, encoding="ple", n_bins=16, ring_pool=[3, 5, 7],
-                                   hidden=256, layers=2, **net)
+        em = build_neural_emission(
+            len(LABELS), 24, encoding="ple", n_bins=16, ring_pool=[3, 5, 7], hidden=256, layers=2, **net
+        )
         em.fit_normalization(torch.rand(500, 24, dtype=torch.float64) * 5)
         hm = build_hybrid_models(em, LABELS, 1)
         g = drop_self_edges(parse_grammar("(" + " | ".join(LABELS) + ")+", models=LABELS))

@@ -46,8 +46,14 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from hmm2torch.bench.models import BenchModel, random_hmm2, sample  # noqa: E402
-from hmm2torch.bench.peers import (PEERS, PairExpansion, _precision_factor,  # noqa: E402
-                                   expand_model, peer_available, reference_log_likelihoods)
+from hmm2torch.bench.peers import (
+    PEERS,
+    PairExpansion,
+    _precision_factor,  # noqa: E402
+    expand_model,
+    peer_available,
+    reference_log_likelihoods,
+)
 
 SIZES = [  # (N, D, T, B)
     (5, 8, 200, 256),
@@ -90,7 +96,7 @@ def matmul_gflops(device: str, n: int = 2048, repeats: int = 5) -> float:
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
     t, _ = measure(lambda: torch.mm(a, b), repeats, device)
-    return 2.0 * n ** 3 / t / 1e9
+    return 2.0 * n**3 / t / 1e9
 
 
 # ----------------------------------------------------------------------------- flops
@@ -152,7 +158,7 @@ class TorchBaseline:
         B, T, N = lo.shape
         m = lo.amax(-1, keepdim=True)
         ob = torch.exp(lo - m)
-        valid = (torch.arange(T, device=lo.device)[None] < self.lengths[:, None])
+        valid = torch.arange(T, device=lo.device)[None] < self.lengths[:, None]
         logc = (m[..., 0] * valid).sum(-1)
         a = self.p0 * ob[:, 0]
         s = a.sum(-1)
@@ -213,11 +219,15 @@ class Hmm2torchRunner:
         f32 = dict(dtype=torch.float32)
         n = model.n_states
         em = hmm2torch.GaussianMixture.from_params(
-            torch.ones(n, 1, **f32), torch.tensor(model.means[:, None], **f32),
-            torch.tensor(model.covs[:, None], **f32))
-        hm = hmm2torch.HMM2.from_params(torch.tensor(model.start, **f32),
-                                        torch.tensor(model.trans1, **f32),
-                                        torch.tensor(model.trans2, **f32), em, end="free")
+            torch.ones(n, 1, **f32), torch.tensor(model.means[:, None], **f32), torch.tensor(model.covs[:, None], **f32)
+        )
+        hm = hmm2torch.HMM2.from_params(
+            torch.tensor(model.start, **f32),
+            torch.tensor(model.trans1, **f32),
+            torch.tensor(model.trans2, **f32),
+            em,
+            end="free",
+        )
         self.model = hm.to(device)
         self.model.eval()
         self.x = torch.tensor(x, **f32).to(device)
@@ -265,6 +275,7 @@ def hmm2torch_variants(device: str):
 def hmm2torch_import_error():
     try:
         import hmm2torch
+
         hmm2torch.HMM2, hmm2torch.GaussianMixture  # noqa: B018
     except Exception as e:  # the core may not be there yet
         return f"{type(e).__name__}: {e}"
@@ -367,14 +378,23 @@ def run_case(size, structure, args, log):
         batch = max(8, batch // 8)
     repeats = 1 if args.quick else args.repeats
     model = random_hmm2(n, d, structure, seed=args.seed)
-    x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1,
-                           mixed_lengths=args.mixed_lengths)
+    x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1, mixed_lengths=args.mixed_lengths)
     exp: PairExpansion = expand_model(model)
     n_tri = model.n_triples()
     frames = int(lengths.sum())
     name = f"N{n}_D{d}_T{t_len}_B{batch}_{structure}"
-    info = dict(name=name, n=n, d=d, t=t_len, b=batch, structure=structure,
-                n_triples=n_tri, s=exp.n_states, nnz=exp.nnz, rows=[])
+    info = dict(
+        name=name,
+        n=n,
+        d=d,
+        t=t_len,
+        b=batch,
+        structure=structure,
+        n_triples=n_tri,
+        s=exp.n_states,
+        nnz=exp.nnz,
+        rows=[],
+    )
     log(f"\n=== {name}: triples={n_tri}, expanded states={exp.n_states}, nnz={exp.nnz}")
     t_case = time.perf_counter()
     load0 = _loadavg()
@@ -389,10 +409,10 @@ def run_case(size, structure, args, log):
             ll = _ll_array(out)
             if ll.size == 1 and n_seq > 1:  # a total over n_seq sequences (hmmlearn)
                 if "ll" in base:
-                    row.check = (f"Δll/seq {abs(ll[0] - base['ll'][:n_seq].sum()) / n_seq:.1e}"
-                                 + row.check)
+                    row.check = f"Δll/seq {abs(ll[0] - base['ll'][:n_seq].sum()) / n_seq:.1e}" + row.check
                 return
             row.check = f"Δll {np.max(np.abs(ll[:n_ref] - ref)):.1e}" + row.check
+
         return after
 
     def check_vit(row, n_seq, to_hmm2=None):
@@ -405,6 +425,7 @@ def run_case(size, structure, args, log):
                 st = to_hmm2(st)
             agree = float(np.mean(st[:, :t_len] == base["states"][:n_seq]))
             row.check += f"; vit {100 * agree:.1f}%"
+
         return after
 
     def keep(key, then=None):
@@ -412,6 +433,7 @@ def run_case(size, structure, args, log):
             base[key] = _ll_array(out) if key == "ll" else _states_array(out)
             if then is not None:
                 then(out)
+
         return after
 
     devices = ["cpu"]
@@ -433,10 +455,8 @@ def run_case(size, structure, args, log):
         row.rate["posteriors"], row.note["posteriors"] = None, "not implemented (baseline)"
         info["rows"].append(row)
         cl, cv = check_ll(row, batch), check_vit(row, batch)
-        tasks.append(Task(row, "forward", bl.forward_log, frames, dev,
-                          keep("ll", cl) if dev == "cpu" else cl))
-        tasks.append(Task(row, "viterbi", bl.viterbi, frames, dev,
-                          keep("states", cv) if dev == "cpu" else cv))
+        tasks.append(Task(row, "forward", bl.forward_log, frames, dev, keep("ll", cl) if dev == "cpu" else cl))
+        tasks.append(Task(row, "viterbi", bl.viterbi, frames, dev, keep("states", cv) if dev == "cpu" else cv))
         row = Row(f"torch per-step einsum scaled{tag}", "baseline", n_tri)
         row.rate["posteriors"] = row.rate["viterbi"] = None
         info["rows"].append(row)
@@ -472,8 +492,9 @@ def run_case(size, structure, args, log):
                     if op not in ops:
                         row.rate[op] = None
                         continue
-                    after = (check_ll(row, batch) if op == "forward" else
-                             check_vit(row, batch) if op == "viterbi" else None)
+                    after = (
+                        check_ll(row, batch) if op == "forward" else check_vit(row, batch) if op == "viterbi" else None
+                    )
                     tasks.append(Task(row, op, runner.op(op, **opts), frames, dev, after))
 
     # --- peers (CPU, on the pair expansion)
@@ -504,8 +525,7 @@ def run_case(size, structure, args, log):
             pf = int(lengths[:n_seq].sum())
             tasks.append(Task(row, "forward", peer.forward, pf, after=check_ll(row, n_seq)))
             tasks.append(Task(row, "posteriors", peer.posteriors, pf))
-            tasks.append(Task(row, "viterbi", peer.viterbi, pf,
-                              after=check_vit(row, n_seq, exp.to_hmm2_states)))
+            tasks.append(Task(row, "viterbi", peer.viterbi, pf, after=check_vit(row, n_seq, exp.to_hmm2_states)))
 
     # warm-up (compilation, caches, checks), then round-robin timing so that machine
     # noise spreads over all implementations instead of hitting one of them
@@ -518,17 +538,17 @@ def run_case(size, structure, args, log):
     for task in tasks:
         task.finish(args.stat)
     for row in info["rows"]:
-        log(f"  {row.label:32s} " + "  ".join(f"{op}={fmt_rate(row.rate.get(op)):>6s}"
-                                              for op in OPS)
-            + (f"  (on {row.subset} of {batch} sequences)" if row.subset else ""))
-    short = [f"{t.row.label} {t.op} {len(t.times)}" for t in tasks
-             if t.ok and len(t.times) < repeats]
+        log(
+            f"  {row.label:32s} "
+            + "  ".join(f"{op}={fmt_rate(row.rate.get(op)):>6s}" for op in OPS)
+            + (f"  (on {row.subset} of {batch} sequences)" if row.subset else "")
+        )
+    short = [f"{t.row.label} {t.op} {len(t.times)}" for t in tasks if t.ok and len(t.times) < repeats]
     if short:
         log("  fewer rounds (task budget): " + ", ".join(short))
     info["load"] = (load0, _loadavg())
     info["short"] = short
-    log(f"  case done in {time.perf_counter() - t_case:.0f} s; "
-        f"load average {load0:.1f} -> {info['load'][1]:.1f}")
+    log(f"  case done in {time.perf_counter() - t_case:.0f} s; load average {load0:.1f} -> {info['load'][1]:.1f}")
     del keepalive
     return info
 
@@ -541,15 +561,16 @@ def case_table(info, peak_cpu, peak_gpu=None):
     lines = []
     lines.append(f"### N={n} D={d} T={info['t']} B={info['b']}, {info['structure']}")
     lines.append("")
-    lines.append(f"HMM2 allowed triples K={info['n_triples']}; pair expansion: "
-                 f"{info['s']} states, nnz={info['nnz']}. Rates in (sequences x frames)/s. "
-                 f"1-min load average {info['load'][0]:.1f} -> {info['load'][1]:.1f}"
-                 + (f"; fewer timed rounds (task budget): {', '.join(info['short'])}"
-                    if info["short"] else "") + ".")
+    lines.append(
+        f"HMM2 allowed triples K={info['n_triples']}; pair expansion: "
+        f"{info['s']} states, nnz={info['nnz']}. Rates in (sequences x frames)/s. "
+        f"1-min load average {info['load'][0]:.1f} -> {info['load'][1]:.1f}"
+        + (f"; fewer timed rounds (task budget): {', '.join(info['short'])}" if info["short"] else "")
+        + "."
+    )
     lines.append("")
     short = {"forward": "fwd", "posteriors": "post", "viterbi": "vit"}
-    hdr = (["implementation"] + list(OPS) + [f"GFLOP/s {short[op]}" for op in OPS]
-           + ["check"])
+    hdr = ["implementation"] + list(OPS) + [f"GFLOP/s {short[op]}" for op in OPS] + ["check"]
     lines.append("| " + " | ".join(hdr) + " |")
     lines.append("|" + "|".join(["---"] + ["---:"] * (2 * len(OPS)) + ["---"]) + "|")
     notes = []
@@ -574,8 +595,11 @@ def case_table(info, peak_cpu, peak_gpu=None):
         lines.append("| " + " | ".join(cells) + " |")
 
     def best(kind, op, cuda=False):
-        rs = [r.rate.get(op) for r in info["rows"] if r.kind == kind
-              and (("[cuda" in r.label) == cuda) and r.rate.get(op) is not None]
+        rs = [
+            r.rate.get(op)
+            for r in info["rows"]
+            if r.kind == kind and (("[cuda" in r.label) == cuda) and r.rate.get(op) is not None
+        ]
         return max(rs) if rs else None
 
     def get(label, op):
@@ -609,10 +633,12 @@ def case_table(info, peak_cpu, peak_gpu=None):
     lines.append("")
     # log / scaled ratio of the forward (time(log) / time(scaled))
     ls = []
-    for lg, sc in (("hmm2torch numba log", "hmm2torch numba scaled"),
-                   ("hmm2torch torch log", "hmm2torch torch scaled"),
-                   ("hmmlearn (log)", "hmmlearn (scaling)"),
-                   ("torch per-step logsumexp", "torch per-step einsum scaled")):
+    for lg, sc in (
+        ("hmm2torch numba log", "hmm2torch numba scaled"),
+        ("hmm2torch torch log", "hmm2torch torch scaled"),
+        ("hmmlearn (log)", "hmmlearn (scaling)"),
+        ("torch per-step logsumexp", "torch per-step einsum scaled"),
+    ):
         a, b = get(lg, "forward"), get(sc, "forward")
         if a and b:
             ls.append(f"{lg.split(' log')[0].split(' (log')[0]}: {b / a:.2f}")
@@ -623,13 +649,12 @@ def case_table(info, peak_cpu, peak_gpu=None):
         grouped = {}
         for label, op, note in notes:
             grouped.setdefault((label, note), []).append(op)
-        lines.append("n/a*: " + "; ".join(f"{label} {'/'.join(ops)}: {note}"
-                                          for (label, note), ops in grouped.items()))
+        lines.append("n/a*: " + "; ".join(f"{label} {'/'.join(ops)}: {note}" for (label, note), ops in grouped.items()))
         lines.append("")
     return "\n".join(lines)
 
 
-RATIO_STATES = (5, 10, 20, 40)   # ergodic, B=64, T=200, D=4: posteriors against the forward
+RATIO_STATES = (5, 10, 20, 40)  # ergodic, B=64, T=200, D=4: posteriors against the forward
 
 
 def ratio_section(args, log) -> str:
@@ -640,15 +665,19 @@ def ratio_section(args, log) -> str:
 
     batch, t_len, dim = (8, 50, 4) if args.quick else (64, 200, 4)
     repeats = 1 if args.quick else args.repeats
-    lines = [f"### Posteriors / forward, ergodic, B={batch} T={t_len} D={dim}", "",
-             "Median ms per call (densities included unless named); ratios are time / "
-             "forward time. E-step = `inference.expected_counts` (the statistics EM uses: "
-             "state posteriors and counts summed on the structure, no (B, T, P) array); "
-             "parts: densities = `emission.log_prob`, the recursions on precomputed "
-             "log-densities.", "",
-             "| N | triples K | forward | posteriors | E-step | densities | forward rec. | "
-             "posteriors rec. | E-step rec. | posteriors / forward | E-step / forward |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"### Posteriors / forward, ergodic, B={batch} T={t_len} D={dim}",
+        "",
+        "Median ms per call (densities included unless named); ratios are time / "
+        "forward time. E-step = `inference.expected_counts` (the statistics EM uses: "
+        "state posteriors and counts summed on the structure, no (B, T, P) array); "
+        "parts: densities = `emission.log_prob`, the recursions on precomputed "
+        "log-densities.",
+        "",
+        "| N | triples K | forward | posteriors | E-step | densities | forward rec. | "
+        "posteriors rec. | E-step rec. | posteriors / forward | E-step / forward |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for n in RATIO_STATES:
         model = random_hmm2(n, dim, "ergodic", seed=args.seed)
         x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1)
@@ -676,8 +705,7 @@ def ratio_section(args, log) -> str:
                     times[k].append(time.perf_counter() - t0)
         med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
         cells = [str(n), str(model.n_triples())] + [f"{med[k]:.2f}" for k in fns]
-        cells += [f"{med['posteriors'] / med['forward']:.2f}x",
-                  f"{med['E-step'] / med['forward']:.2f}x"]
+        cells += [f"{med['posteriors'] / med['forward']:.2f}x", f"{med['E-step'] / med['forward']:.2f}x"]
         lines.append("| " + " | ".join(cells) + " |")
         log(f"  ratios N{n}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items()))
     return "\n".join(lines) + "\n"
@@ -687,10 +715,15 @@ def density_section(args, peak_cpu: float, log) -> str:
     """Gaussian log-densities of the benchmark sizes with D >= 8 (the emission's CPU path,
     ``emission.log_prob``), in useful GFLOP/s (2 D^2 per state and frame, as in the tables)
     against the same run's matmul peak."""
-    lines = ["### Full-covariance densities", "",
-             "`emission.log_prob` on the case's frames (float32, one component per state), "
-             "median of the timed calls; useful flops 2 D^2 N per frame.", "",
-             "| N | D | frames | ms | GFLOP/s | % of matmul peak |", "|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "### Full-covariance densities",
+        "",
+        "`emission.log_prob` on the case's frames (float32, one component per state), "
+        "median of the timed calls; useful flops 2 D^2 N per frame.",
+        "",
+        "| N | D | frames | ms | GFLOP/s | % of matmul peak |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
     for n, d, t_len, batch in SIZES:
         if d < 8:
             continue
@@ -710,35 +743,43 @@ def density_section(args, peak_cpu: float, log) -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda[:i] (peers stay on CPU)")
     p.add_argument("--quick", action="store_true", help="B/8, 1 repeat: a smoke check")
-    p.add_argument("--cases", default="",
-                   help="comma list of substrings of case names, e.g. 'N3,ergodic' "
-                        "(names look like N5_D8_T200_B256_left_right)")
+    p.add_argument(
+        "--cases",
+        default="",
+        help="comma list of substrings of case names, e.g. 'N3,ergodic' (names look like N5_D8_T200_B256_left_right)",
+    )
     p.add_argument("--skip-peers", action="store_true")
     p.add_argument("--skip-hmm2torch", action="store_true")
     p.add_argument("--peers", default="", help="comma list of " + ",".join(PEERS))
     p.add_argument("--repeats", type=int, default=5, help="timed rounds per case")
-    p.add_argument("--stat", choices=("median", "min"), default="median",
-                   help="statistic over the timed rounds")
-    p.add_argument("--task-budget", type=float, default=12.0,
-                   help="seconds of timed calls per operation and case; slower operations "
-                        "get fewer rounds (at least one)")
-    p.add_argument("--peer-subset", type=int, default=32,
-                   help="sequences timed for unbatched peers (hmmlearn loops per sequence)")
-    p.add_argument("--mixed-lengths", action="store_true",
-                   help="lengths uniform in [T/2, T] (pomegranate/dynamax then n/a)")
-    p.add_argument("--threads", type=int, default=0,
-                   help="torch.set_num_threads (0: leave as is)")
+    p.add_argument("--stat", choices=("median", "min"), default="median", help="statistic over the timed rounds")
+    p.add_argument(
+        "--task-budget",
+        type=float,
+        default=12.0,
+        help="seconds of timed calls per operation and case; slower operations get fewer rounds (at least one)",
+    )
+    p.add_argument(
+        "--peer-subset", type=int, default=32, help="sequences timed for unbatched peers (hmmlearn loops per sequence)"
+    )
+    p.add_argument(
+        "--mixed-lengths", action="store_true", help="lengths uniform in [T/2, T] (pomegranate/dynamax then n/a)"
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: leave as is)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
     p.add_argument("--verbose", action="store_true")
-    p.add_argument("--skip-ratios", action="store_true",
-                   help="skip the ergodic posteriors / forward and the density sections")
-    p.add_argument("--ratios-only", action="store_true",
-                   help="only the ergodic posteriors / forward and the density sections")
+    p.add_argument(
+        "--skip-ratios", action="store_true", help="skip the ergodic posteriors / forward and the density sections"
+    )
+    p.add_argument(
+        "--ratios-only", action="store_true", help="only the ergodic posteriors / forward and the density sections"
+    )
     args = p.parse_args(argv)
     args.peers = [s for s in args.peers.split(",") if s]
 
@@ -777,15 +818,17 @@ def main(argv=None):
         f"{datetime.datetime.now().isoformat(timespec='seconds')}, {platform.platform()}, "
         f"python {platform.python_version()}, {os.cpu_count()} CPUs, "
         f"torch threads {torch.get_num_threads()}"
-        + (f", OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}"
-           if "OPENBLAS_CORETYPE" in os.environ else ""),
+        + (f", OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']}" if "OPENBLAS_CORETYPE" in os.environ else ""),
         "",
         ", ".join(versions),
         "",
         f"float32 matmul 2048x2048 (torch.mm): CPU {peak_cpu:.1f} GFLOP/s"
         + (f", {args.device} {peak_gpu:.0f} GFLOP/s" if peak_gpu else "")
-        + (f" (--device {args.device} requested, CUDA not available: no GPU rows)"
-           if args.device.startswith("cuda") and not peak_gpu else ""),
+        + (
+            f" (--device {args.device} requested, CUDA not available: no GPU rows)"
+            if args.device.startswith("cuda") and not peak_gpu
+            else ""
+        ),
         "",
         f"{args.stat.capitalize()} of {1 if args.quick else args.repeats} timed calls after "
         "a warm-up call (compilation excluded; calls of all implementations interleaved "

@@ -15,6 +15,7 @@ Peak memory is measured in a fresh process per case (peak RSS minus the RSS befo
 
     python scripts/bench_training.py [--device cuda] [--quick]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,22 +48,32 @@ def _peak_mb() -> float:
 def case_sparse_fit(n_states: int, n_seq: int, seq_len: int, iters: int) -> dict:
     from hmm2torch.training import fit
     from hmm2torch.training.build import build_emission, build_model
+
     g = torch.Generator().manual_seed(0)
     # data that walks through the chain: state n emits around n
-    x = (torch.arange(seq_len, dtype=torch.float64)[None, :, None] * n_states / seq_len
-         ).floor().expand(n_seq, seq_len, 2).clone()
+    x = (
+        (torch.arange(seq_len, dtype=torch.float64)[None, :, None] * n_states / seq_len)
+        .floor()
+        .expand(n_seq, seq_len, 2)
+        .clone()
+    )
     x += 0.3 * torch.randn(x.shape, generator=g, dtype=torch.float64)
     ln = torch.full((n_seq,), seq_len)
     model = build_model(build_emission(n_states, 2, 1, "diag"), n_states, topology="left_right")
-    fit(model, x[:2], ln[:2], n_iter=1, tol=0.0)              # JIT warm-up
+    fit(model, x[:2], ln[:2], n_iter=1, tol=0.0)  # JIT warm-up
     model = build_model(build_emission(n_states, 2, 1, "diag"), n_states, topology="left_right")
     base = _rss_mb()
     t0 = time.perf_counter()
     res = fit(model, x, ln, n_iter=iters, tol=0.0, init_iter=0)
     dt = time.perf_counter() - t0
-    return {"seconds_per_iter": res.seconds_per_iter, "seconds_total": dt,
-            "peak_mb": _peak_mb() - base, "triples": model.structure.n_triples,
-            "pairs": model.structure.n_pairs, "frames": int(ln.sum())}
+    return {
+        "seconds_per_iter": res.seconds_per_iter,
+        "seconds_total": dt,
+        "peak_mb": _peak_mb() - base,
+        "triples": model.structure.n_triples,
+        "pairs": model.structure.n_pairs,
+        "frames": int(ln.sum()),
+    }
 
 
 def case_embedded(n_models: int, n_states: int, n_runs: int, seg_len: int) -> dict:
@@ -70,6 +81,7 @@ def case_embedded(n_models: int, n_states: int, n_runs: int, seg_len: int) -> di
     from hmm2torch.recognition.grammar import sequence_grammar
     from hmm2torch.recognition.network import compile_network
     from hmm2torch.training.build import build_emission, build_model
+
     g = torch.Generator().manual_seed(0)
     D = 3
     names = [f"m{i}" for i in range(n_models)]
@@ -85,16 +97,16 @@ def case_embedded(n_models: int, n_states: int, n_runs: int, seg_len: int) -> di
     for r in range(n_runs):
         order = torch.randperm(n_models, generator=g).tolist()
         frames = [centres[i].repeat_interleave(per_state, 0) for i in order]
-        x = torch.cat(frames) + 0.5 * torch.randn(n_models * n_states * per_state, D,
-                                                  generator=g, dtype=torch.float64)
+        x = torch.cat(frames) + 0.5 * torch.randn(n_models * n_states * per_state, D, generator=g, dtype=torch.float64)
         runs.append((x, [names[i] for i in order]))
     net = compile_network(sequence_grammar(runs[0][1]), models)
-    sizes = {"composite_states": net.model.n_states,
-             "composite_triples": net.model.structure.n_triples,
-             "frames_per_run": int(runs[0][0].shape[0])}
+    sizes = {
+        "composite_states": net.model.n_states,
+        "composite_triples": net.model.structure.n_triples,
+        "frames_per_run": int(runs[0][0].shape[0]),
+    }
     first = runs[0][1][:2]
-    embedded_fit({k: models[k] for k in first},
-                 [(runs[0][0][: 2 * n_states * per_state], first)], n_iter=1)          # warm-up
+    embedded_fit({k: models[k] for k in first}, [(runs[0][0][: 2 * n_states * per_state], first)], n_iter=1)  # warm-up
     base = _rss_mb()
     t0 = time.perf_counter()
     res = embedded_fit(models, runs, n_iter=1)
@@ -109,15 +121,18 @@ def case_network_estep(n_models: int, n_states: int, n_runs: int, frames: int) -
     from hmm2torch.recognition.embedded import _route
     from hmm2torch.training.build import build_emission, build_model
     from hmm2torch.training.em import new_stats
+
     D = 4
     names = [f"m{i:03d}" for i in range(n_models)]
-    models = {n: build_model(build_emission(n_states, D, 1, "diag", seed=i), n_states, end="exit")
-              for i, n in enumerate(names)}
+    models = {
+        n: build_model(build_emission(n_states, D, 1, "diag", seed=i), n_states, end="exit")
+        for i, n in enumerate(names)
+    }
     net = compile_network(parse_grammar("(" + " | ".join(names) + ")+0.999"), models)
     model = net.model
     g = torch.Generator().manual_seed(0)
     xs = [torch.randn(1, frames, D, generator=g, dtype=torch.float64) for _ in range(n_runs)]
-    model.expected_counts(xs[0][:, :20])                                  # warm-up
+    model.expected_counts(xs[0][:, :20])  # warm-up
     s = model.structure
     N = model.n_states
     tk = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
@@ -132,15 +147,22 @@ def case_network_estep(n_models: int, n_states: int, n_runs: int, frames: int) -
         _route(net.routes["trans1"], pk, c64(c.trans1_counts), net, stats, models)
         _route(net.routes["exit2"], pk, c64(c.end2_counts), net, stats, models)
     dt = time.perf_counter() - t0
-    return {"seconds": dt, "peak_mb": _peak_mb() - base, "composite_states": N,
-            "composite_triples": s.n_triples, "frames_per_run": frames}
+    return {
+        "seconds": dt,
+        "peak_mb": _peak_mb() - base,
+        "composite_states": N,
+        "composite_triples": s.n_triples,
+        "frames_per_run": frames,
+    }
 
 
 def _in_subprocess(name: str, **kw) -> dict:
-    code = (f"import json, sys; sys.path.insert(0, {ROOT!r}); sys.argv = ['x'];"
-            f"import importlib.util as u; s = u.spec_from_file_location('b', {__file__!r});"
-            f"b = u.module_from_spec(s); s.loader.exec_module(b);"
-            f"print('RESULT' + json.dumps(b.{name}(**{kw!r})))")
+    code = (
+        f"import json, sys; sys.path.insert(0, {ROOT!r}); sys.argv = ['x'];"
+        f"import importlib.util as u; s = u.spec_from_file_location('b', {__file__!r});"
+        f"b = u.module_from_spec(s); s.loader.exec_module(b);"
+        f"print('RESULT' + json.dumps(b.{name}(**{kw!r})))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT")]
     if out.returncode != 0 or not line:
@@ -151,6 +173,7 @@ def _in_subprocess(name: str, **kw) -> dict:
 # ------------------------------------------------------------------------------ EM vs peers
 def _class_data(C, N, D, M, frames, seq_len):
     from hmm2torch.training.data import known_hmm2, sample_padded
+
     n_seq = max(1, frames // (C * seq_len))
     data = []
     for c in range(C):
@@ -162,39 +185,50 @@ def _class_data(C, N, D, M, frames, seq_len):
 def em_vs_hmmlearn(args) -> list[str]:
     from hmm2torch.training import fit_many
     from hmm2torch.training.build import build_emission, build_model
+
     C, N, D, M = args.models, args.states, args.dim, args.mix
     data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
     total = sum(int(ln.sum()) for _, ln in data)
 
     def models(device="cpu"):
-        return [build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic"
-                            ).to(device) for c in range(C)]
+        return [
+            build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic").to(device) for c in range(C)
+        ]
 
     fit_many(models()[:1], [data[0][0][:2]], [data[0][1][:2]], n_iter=1, tol=0.0)  # JIT
     rows = []
     ms = models()
-    fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=1, tol=0.0)   # k-means init
+    fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=1, tol=0.0)  # k-means init
     init_state = [{k: v.clone() for k, v in m.state_dict().items()} for m in ms]
     times = []
     for _ in range(args.repeat):
         for m, st in zip(ms, init_state):
             m.load_state_dict(st)
         t0 = time.perf_counter()
-        res = fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=args.iters,
-                       tol=0.0, init="none")
+        res = fit_many(ms, [d[0] for d in data], [d[1] for d in data], n_iter=args.iters, tol=0.0, init="none")
         times.append((time.perf_counter() - t0) / args.iters)
     ours = statistics.median(times)
     for m, st in zip(ms, init_state):
         m.load_state_dict(st)
 
     from hmmlearn.hmm import GMMHMM
+
     warnings.filterwarnings("ignore")
     t_hl = 0.0
     for c, m in enumerate(ms):
         x, ln = data[c]
         X = np.concatenate([x[b, : int(ln[b])].numpy() for b in range(len(ln))])
-        h = GMMHMM(N, n_mix=M, covariance_type="full", n_iter=args.iters, tol=-np.inf,
-                   init_params="", params="stmcw", min_covar=1e-6, implementation="log")
+        h = GMMHMM(
+            N,
+            n_mix=M,
+            covariance_type="full",
+            n_iter=args.iters,
+            tol=-np.inf,
+            init_params="",
+            params="stmcw",
+            min_covar=1e-6,
+            implementation="log",
+        )
         h.startprob_ = m.start_probs.double().numpy()
         h.transmat_ = m.trans1.double().numpy()
         h.weights_ = m.emission.weights.detach().double().numpy()
@@ -204,15 +238,15 @@ def em_vs_hmmlearn(args) -> list[str]:
         h.fit(X, ln.numpy())
         t_hl += time.perf_counter() - t0
     theirs = t_hl / args.iters
-    rows.append(f"# EM: {C} models x {N} states x {D}-D full-covariance {M}-component mixtures, "
-                f"{total} frames ({n_seq} x {args.seq_len} per model), {args.iters} iterations, "
-                f"median of {args.repeat}, torch threads {torch.get_num_threads()}")
+    rows.append(
+        f"# EM: {C} models x {N} states x {D}-D full-covariance {M}-component mixtures, "
+        f"{total} frames ({n_seq} x {args.seq_len} per model), {args.iters} iterations, "
+        f"median of {args.repeat}, torch threads {torch.get_num_threads()}"
+    )
     rows.append("| implementation | model | device | s / EM iteration (all models) | speed-up |")
     rows.append("| --- | --- | --- | ---: | ---: |")
-    rows.append(f"| hmmlearn {__import__('hmmlearn').__version__} GMMHMM | first-order | cpu | "
-                f"{theirs:.3f} | 1.0x |")
-    rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cpu | {ours:.3f} | "
-                f"{theirs / ours:.1f}x |")
+    rows.append(f"| hmmlearn {__import__('hmmlearn').__version__} GMMHMM | first-order | cpu | {theirs:.3f} | 1.0x |")
+    rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cpu | {ours:.3f} | {theirs / ours:.1f}x |")
     if args.device == "cuda":
         if not torch.cuda.is_available():
             rows.append("| hmm2torch fit_many | second-order (HMM2) | cuda | (no GPU) | |")
@@ -222,7 +256,7 @@ def em_vs_hmmlearn(args) -> list[str]:
                 m.load_state_dict(st)
             xs = [d[0].cuda() for d in data]
             ls = [d[1].cuda() for d in data]
-            fit_many(mg, xs, ls, n_iter=1, tol=0.0, init="none")        # warm-up
+            fit_many(mg, xs, ls, n_iter=1, tol=0.0, init="none")  # warm-up
             for m, st in zip(mg, init_state):
                 m.load_state_dict(st)
             torch.cuda.synchronize()
@@ -230,10 +264,8 @@ def em_vs_hmmlearn(args) -> list[str]:
             fit_many(mg, xs, ls, n_iter=args.iters, tol=0.0, init="none")
             torch.cuda.synchronize()
             gpu = (time.perf_counter() - t0) / args.iters
-            rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | "
-                        f"{theirs / gpu:.1f}x |")
-    rows.append(f"final per-frame log-likelihood (hmm2torch): "
-                f"{sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
+            rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | {theirs / gpu:.1f}x |")
+    rows.append(f"final per-frame log-likelihood (hmm2torch): {sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
     return rows
 
 
@@ -246,12 +278,13 @@ def em_vs_dynamax(args) -> list[str]:
         return [f"# dynamax row skipped: {type(exc).__name__}: {exc}"]
     from hmm2torch.training import fit
     from hmm2torch.training.build import build_emission, build_model
+
     N, D = 5, 4
     data, n_seq = _class_data(1, N, D, 1, 20_000, 100)
     x, ln = data[0]
     P = N * N
     m = build_model(build_emission(N, D, 1, "full"), N, topology="ergodic")
-    fit(m, x[:2], ln[:2], n_iter=1, tol=0.0)                           # JIT + init
+    fit(m, x[:2], ln[:2], n_iter=1, tol=0.0)  # JIT + init
     fit(m, x, ln, n_iter=1, tol=0.0)
     st = {k: v.clone() for k, v in m.state_dict().items()}
     times = []
@@ -265,7 +298,7 @@ def em_vs_dynamax(args) -> list[str]:
     key = jax.random.PRNGKey(0)
     X = jnp.asarray(x.numpy(), dtype=jnp.float32)
     params, props = hmm.initialize(key, method="kmeans", emissions=X)
-    hmm.fit_em(params, props, X, num_iters=1, verbose=False)          # compile
+    hmm.fit_em(params, props, X, num_iters=1, verbose=False)  # compile
     times = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
@@ -274,45 +307,61 @@ def em_vs_dynamax(args) -> list[str]:
         times.append((time.perf_counter() - t0) / args.iters)
     theirs = statistics.median(times)
     import dynamax
-    return [f"# EM on one ergodic HMM2 (N={N}, D={D}, full covariance), {int(ln.sum())} frames "
-            f"({n_seq} x 100); dynamax fits the pair expansion: a first-order GaussianHMM "
-            f"with {P} states",
-            "| implementation | s / EM iteration | speed-up |", "| --- | ---: | ---: |",
-            f"| dynamax {getattr(dynamax, '__version__', '?')} GaussianHMM.fit_em (jit) | "
-            f"{theirs:.4f} | 1.0x |",
-            f"| hmm2torch fit | {ours:.4f} | {theirs / ours:.1f}x |"]
+
+    return [
+        f"# EM on one ergodic HMM2 (N={N}, D={D}, full covariance), {int(ln.sum())} frames "
+        f"({n_seq} x 100); dynamax fits the pair expansion: a first-order GaussianHMM "
+        f"with {P} states",
+        "| implementation | s / EM iteration | speed-up |",
+        "| --- | ---: | ---: |",
+        f"| dynamax {getattr(dynamax, '__version__', '?')} GaussianHMM.fit_em (jit) | {theirs:.4f} | 1.0x |",
+        f"| hmm2torch fit | {ours:.4f} | {theirs / ours:.1f}x |",
+    ]
 
 
 def scaling(args) -> list[str]:
-    rows = ["# fit of a sparse left-right HMM2 (D=2 diagonal), one process per case",
-            "| N | allowed triples | pairs | sequences x frames | s / iteration | "
-            "peak MB above data |", "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = [
+        "# fit of a sparse left-right HMM2 (D=2 diagonal), one process per case",
+        "| N | allowed triples | pairs | sequences x frames | s / iteration | peak MB above data |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
     B = 100 if args.quick else 1000
     for n in (15, 30):
         r = _in_subprocess("case_sparse_fit", n_states=n, n_seq=B, seq_len=4 * n, iters=3)
-        rows.append(f"| {n} | {r['triples']} | {r['pairs']} | {B} x {4 * n} | "
-                    f"{r['seconds_per_iter']:.3f} | {r['peak_mb']:.1f} |")
-    rows += ["", "# one embedded EM iteration: every run goes through a chain of all models "
-             "(8 states each)", "| models | composite states | composite triples | runs x "
-             "frames | s / iteration | peak MB above data |",
-             "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+        rows.append(
+            f"| {n} | {r['triples']} | {r['pairs']} | {B} x {4 * n} | "
+            f"{r['seconds_per_iter']:.3f} | {r['peak_mb']:.1f} |"
+        )
+    rows += [
+        "",
+        "# one embedded EM iteration: every run goes through a chain of all models (8 states each)",
+        "| models | composite states | composite triples | runs x frames | s / iteration | peak MB above data |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
     runs = 2 if args.quick else 10
     for n_models in (50, 100):
-        r = _in_subprocess("case_embedded", n_models=n_models, n_states=8, n_runs=runs,
-                           seg_len=16)
-        rows.append(f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
-                    f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
-                    f"{r['peak_mb']:.1f} |")
-    rows += ["", "# E-step of one EM iteration over the free-grammar network (every model may "
-             "follow every other; 8 states each), counts routed to the members",
-             "| models | composite states | composite triples | runs x frames | seconds | "
-             "peak MB above data |", "| ---: | ---: | ---: | ---: | ---: | ---: |"]
+        r = _in_subprocess("case_embedded", n_models=n_models, n_states=8, n_runs=runs, seg_len=16)
+        rows.append(
+            f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
+            f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
+            f"{r['peak_mb']:.1f} |"
+        )
+    rows += [
+        "",
+        "# E-step of one EM iteration over the free-grammar network (every model may "
+        "follow every other; 8 states each), counts routed to the members",
+        "| models | composite states | composite triples | runs x frames | seconds | peak MB above data |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
     for n_models in (50, 100):
-        r = _in_subprocess("case_network_estep", n_models=n_models, n_states=8, n_runs=runs,
-                           frames=500 if args.quick else 2000)
-        rows.append(f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
-                    f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
-                    f"{r['peak_mb']:.1f} |")
+        r = _in_subprocess(
+            "case_network_estep", n_models=n_models, n_states=8, n_runs=runs, frames=500 if args.quick else 2000
+        )
+        rows.append(
+            f"| {n_models} | {r['composite_states']} | {r['composite_triples']} | "
+            f"{runs} x {r['frames_per_run']} | {r['seconds']:.2f} | "
+            f"{r['peak_mb']:.1f} |"
+        )
     return rows
 
 

@@ -8,6 +8,7 @@ data, loads with ``torch.load(weights_only=True)``).
 Reading the old file UNPICKLES it (``weights_only=False``), which can run code stored in it:
 convert only files you trust (your own runs).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         out = convert_checkpoint(args.checkpoint, args.out)
-        load_checkpoint(out)                      # the result reads with weights_only=True
+        load_checkpoint(out)  # the result reads with weights_only=True
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

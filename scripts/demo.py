@@ -1,4 +1,5 @@
 """Sample from a left-right HMM2, decode the samples, print the agreement."""
+
 import os
 import sys
 

@@ -4,6 +4,7 @@ as the ``hmm2-detect`` command; see hmm2torch/experiments/detect.py).
 
     python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/tmp/run.csv
 """
+
 import os
 import sys
 

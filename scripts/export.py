@@ -4,6 +4,7 @@
 
     python scripts/export.py checkpoint=outputs/recognize/indoor/<run>/checkpoint.pt out_dir=outputs/deploy/indoor
 """
+
 import os
 import sys
 

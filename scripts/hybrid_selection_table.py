@@ -9,6 +9,7 @@ ranked by the selection rule: hybrid frame accuracy, then recognised - inserted 
 The jobs of experiment=wall_following_hybrid_select are scored on a validation part carved from
 the training part (its test part is never read), so the ranking can choose the final config.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,9 +30,14 @@ def job_rows(sweep_dir: Path, system: str = "hybrid") -> list[dict]:
         found = [r for r in s["rows"] if r["system"] == system]
         if not found:
             raise ValueError(f"sweep_dir: {summ} has no {system!r} row")
-        rows.append({"job": job.name, "overrides": " ".join(o for o in over if not o.startswith("experiment=")),
-                     **{k: found[0][k] for k in ("frame_accuracy", "recognized", "substituted", "deleted", "inserted")},
-                     "references": {r["system"]: r["frame_accuracy"] for r in s["rows"] if r["system"] != system}})
+        rows.append(
+            {
+                "job": job.name,
+                "overrides": " ".join(o for o in over if not o.startswith("experiment=")),
+                **{k: found[0][k] for k in ("frame_accuracy", "recognized", "substituted", "deleted", "inserted")},
+                "references": {r["system"]: r["frame_accuracy"] for r in s["rows"] if r["system"] != system},
+            }
+        )
     return rows
 
 
@@ -52,8 +58,10 @@ def main() -> None:
         raise SystemExit(f"sweep_dir: no */summary.json under {a.sweep_dir}")
     print(f"{'rank':<5}{'frame acc %':>12}{'rec %':>8}{'sub %':>8}{'del %':>8}{'ins %':>8}  overrides")
     for i, r in enumerate(rows, 1):
-        print(f"{i:<5}{r['frame_accuracy']:>12.2f}{r['recognized']:>8.1f}{r['substituted']:>8.1f}{r['deleted']:>8.1f}"
-              f"{r['inserted']:>8.1f}  {r['overrides'] or '(defaults)'}")
+        print(
+            f"{i:<5}{r['frame_accuracy']:>12.2f}{r['recognized']:>8.1f}{r['substituted']:>8.1f}{r['deleted']:>8.1f}"
+            f"{r['inserted']:>8.1f}  {r['overrides'] or '(defaults)'}"
+        )
     ref = rows[0]["references"]
     print("same-run references (frame acc %): " + ", ".join(f"{k} {v:.2f}" for k, v in ref.items()))
 

@@ -1,10 +1,11 @@
 #!/usr/bin/env python
 """Validate a corpus directory, print its summary, optionally plot a run or export HTK labels.
 
-    python scripts/inspect_corpus.py /tmp/indoor
-    python scripts/inspect_corpus.py /tmp/indoor --plot train_000 --out run.png
-    python scripts/inspect_corpus.py /tmp/indoor --lab global --lab-dir labs/
+python scripts/inspect_corpus.py /tmp/indoor
+python scripts/inspect_corpus.py /tmp/indoor --plot train_000 --out run.png
+python scripts/inspect_corpus.py /tmp/indoor --lab global --lab-dir labs/
 """
+
 from __future__ import annotations
 
 import argparse

@@ -1,9 +1,10 @@
 #!/usr/bin/env python
 """Simulate a corpus and write it to disk (Hydra; the same as the ``hmm2-simulate`` command).
 
-    python scripts/simulate.py corpus=indoor out_dir=/tmp/indoor
-    python scripts/simulate.py corpus=rover corpus.noise_scale=0 out_dir=/tmp/rover0 format=parquet
+python scripts/simulate.py corpus=indoor out_dir=/tmp/indoor
+python scripts/simulate.py corpus=rover corpus.noise_scale=0 out_dir=/tmp/rover0 format=parquet
 """
+
 import os
 import sys
 

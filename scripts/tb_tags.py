@@ -7,6 +7,7 @@ one line per scalar tag (its steps), image (figure) and text tag of every run in
 folder itself and each sub-folder with event files), and the HParams sessions (their hparams and
 metrics). Tags that differ in their last part only and share their steps are listed on one line
 (``train/loglik/left/{corridor,door_door}``) unless ``--full``."""
+
 from __future__ import annotations
 
 import argparse
@@ -57,16 +58,23 @@ def describe(log_dir: str, full: bool = False) -> list[str]:
         tags = acc.Tags()
         try:
             content = acc.PluginTagToContent("hparams")
-        except KeyError:        # no hparams in this run
+        except KeyError:  # no hparams in this run
             content = {}
         if "_hparams_/session_start_info" in content:
             start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
-            hp = {k: (v.number_value if v.HasField("number_value") else v.string_value
-                      if v.HasField("string_value") else v.bool_value)
-                  for k, v in start.session_start_info.hparams.items()}
+            hp = {
+                k: (
+                    v.number_value
+                    if v.HasField("number_value")
+                    else v.string_value
+                    if v.HasField("string_value")
+                    else v.bool_value
+                )
+                for k, v in start.session_start_info.hparams.items()
+            }
             mets = {t: acc.Scalars(t)[-1].value for t in tags["scalars"]}
             sessions.append((rel, hp, mets))
-            if rel != ".":      # a session run of its own: listed with the sessions
+            if rel != ".":  # a session run of its own: listed with the sessions
                 continue
         lines.append(f"run {rel}:")
         scalars = {t: [e.step for e in acc.Scalars(t)] for t in tags["scalars"]}
@@ -79,8 +87,10 @@ def describe(log_dir: str, full: bool = False) -> list[str]:
                 lines.append(f"  tensor {t}")
         if "_hparams_/experiment" in content:
             exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
-            lines.append(f"  hparams experiment: hparams {[h.name for h in exp.hparam_infos]}; "
-                         f"metrics {[m.name.tag for m in exp.metric_infos]}")
+            lines.append(
+                f"  hparams experiment: hparams {[h.name for h in exp.hparam_infos]}; "
+                f"metrics {[m.name.tag for m in exp.metric_infos]}"
+            )
     if sessions:
         lines.append(f"HParams sessions ({len(sessions)}; hparams with a '/' not shown):")
         for rel, hp, mets in sessions:

@@ -18,8 +18,14 @@ def random_probs(rng: np.random.Generator, shape, mask=None) -> np.ndarray:
     return np.divide(p, s, out=np.zeros_like(p), where=s > 0)
 
 
-def random_mixture(rng: np.random.Generator, n_states: int, n_components: int, n_features: int,
-                   covariance_type: str = "full", dtype=torch.float64) -> GaussianMixture:
+def random_mixture(
+    rng: np.random.Generator,
+    n_states: int,
+    n_components: int,
+    n_features: int,
+    covariance_type: str = "full",
+    dtype=torch.float64,
+) -> GaussianMixture:
     """Random weights, means and (positive definite) covariances of any covariance type."""
     N, M, D = n_states, n_components, n_features
     weights = random_probs(rng, (N, M))
@@ -34,10 +40,18 @@ def random_mixture(rng: np.random.Generator, n_states: int, n_components: int, n
     return GaussianMixture.from_params(weights, means, cov, dtype=dtype)
 
 
-def random_model(rng: np.random.Generator, n_states: int, n_features: int = 2,
-                 n_components: int = 1, covariance_type: str = "full", topology: str = "ergodic",
-                 end: str = "free", sparse: bool | None = None, dtype=torch.float64,
-                 skip: bool = False) -> HMM2:
+def random_model(
+    rng: np.random.Generator,
+    n_states: int,
+    n_features: int = 2,
+    n_components: int = 1,
+    covariance_type: str = "full",
+    topology: str = "ergodic",
+    end: str = "free",
+    sparse: bool | None = None,
+    dtype=torch.float64,
+    skip: bool = False,
+) -> HMM2:
     N, D, M = n_states, n_features, n_components
     topo = Topology.resolve(topology, N, skip=skip)
     start = random_probs(rng, (N,), topo.start_mask.numpy())
@@ -58,8 +72,9 @@ def random_model(rng: np.random.Generator, n_states: int, n_features: int = 2,
         trans2 = random_probs(rng, (N, N, N), t2m)
     em = random_mixture(rng, N, M, D, covariance_type, dtype)
     final_states = None
-    return HMM2.from_params(start, trans1, trans2, em, end=end, exit1=exit1, exit2=exit2,
-                            final_states=final_states, sparse=sparse)
+    return HMM2.from_params(
+        start, trans1, trans2, em, end=end, exit1=exit1, exit2=exit2, final_states=final_states, sparse=sparse
+    )
 
 
 @torch.no_grad()
@@ -100,8 +115,7 @@ def brute_force(model: HMM2, x: torch.Tensor) -> dict:
             if t >= 2:
                 tri[path[t - 2], path[t - 1], path[t]] += wi
     best = int(np.argmax(scores))
-    return dict(log_lik=ll, gamma=gamma, pair=pair, tri=tri, best_path=list(paths[best]),
-                best_score=scores[best])
+    return dict(log_lik=ll, gamma=gamma, pair=pair, tri=tri, best_path=list(paths[best]), best_score=scores[best])
 
 
 @torch.no_grad()

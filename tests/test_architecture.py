@@ -1,5 +1,6 @@
 """The package's layers: no import circle between its modules (module- and function-level
 imports both count; edges into a package's ``__init__`` are re-exports and do not)."""
+
 from __future__ import annotations
 
 import ast
@@ -31,8 +32,7 @@ def _edges(mods: dict[str, Path]) -> dict[str, set[str]]:
                             break
             elif isinstance(node, ast.Import):
                 edges[m].update(a.name for a in node.names if a.name in mods)
-    return {m: {t for t in ts if t != m and mods[t].name != "__init__.py"}
-            for m, ts in edges.items()}
+    return {m: {t for t in ts if t != m and mods[t].name != "__init__.py"} for m, ts in edges.items()}
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:

@@ -17,10 +17,12 @@ def model():
 def params():
     rng = np.random.default_rng(1)
     N = 3
-    return dict(start_probs=np.full(N, 1 / N), trans1=np.full((N, N), 1 / N),
-                trans2=np.full((N, N, N), 1 / N),
-                emission=GaussianMixture.from_params(np.ones((N, 1)), rng.normal(size=(N, 1, 2)),
-                                                     np.ones((N, 1, 2))))
+    return dict(
+        start_probs=np.full(N, 1 / N),
+        trans1=np.full((N, N), 1 / N),
+        trans2=np.full((N, N, N), 1 / N),
+        emission=GaussianMixture.from_params(np.ones((N, 1)), rng.normal(size=(N, 1, 2)), np.ones((N, 1, 2))),
+    )
 
 
 def _raises(match, fn, *a, **k):
@@ -83,15 +85,12 @@ def test_probability_errors(params):
     t2 = p["trans2"].copy()
     t2[0, 0, 0] = float("nan")
     _raises(r"^trans2: contains NaN", HMM2.from_params, **dict(p, trans2=t2))
-    _raises(r"^trans2: expected shape \(3, 3, 3\)", HMM2.from_params,
-            **dict(p, trans2=np.full((3, 3), 1 / 3)))
-    _raises(r"^trans1: expected shape \(3, 3\)", HMM2.from_params,
-            **dict(p, trans1=np.full((3, 2), 0.5)))
+    _raises(r"^trans2: expected shape \(3, 3, 3\)", HMM2.from_params, **dict(p, trans2=np.full((3, 3), 1 / 3)))
+    _raises(r"^trans1: expected shape \(3, 3\)", HMM2.from_params, **dict(p, trans1=np.full((3, 2), 0.5)))
     _raises(r"^start_probs: expected numbers", HMM2.from_params, **dict(p, start_probs=["a", "b", "c"]))
     _raises(r"^end: unknown", HMM2.from_params, **dict(p, end="stop"))
     _raises(r"^exit1: end='exit' needs", HMM2.from_params, **dict(p, end="exit"))
-    _raises(r"^final_states: expected state numbers", HMM2.from_params,
-            **dict(p, end="final", final_states=[5]))
+    _raises(r"^final_states: expected state numbers", HMM2.from_params, **dict(p, end="final", final_states=[5]))
 
 
 def test_exit_rows_must_sum_with_exit(params):
@@ -102,24 +101,41 @@ def test_exit_rows_must_sum_with_exit(params):
 def test_emission_errors():
     rng = np.random.default_rng(2)
     mu = rng.normal(size=(2, 1, 2))
-    _raises(r"^weights: rows must sum to 1", GaussianMixture.from_params,
-            np.array([[0.5], [1.0]]), mu, np.ones((2, 1, 2)))
-    _raises(r"^weights: probabilities must be >= 0", GaussianMixture.from_params,
-            np.array([[-1.0, 2.0], [0.5, 0.5]]), np.zeros((2, 2, 2)), np.ones((2, 2, 2)))
+    _raises(
+        r"^weights: rows must sum to 1", GaussianMixture.from_params, np.array([[0.5], [1.0]]), mu, np.ones((2, 1, 2))
+    )
+    _raises(
+        r"^weights: probabilities must be >= 0",
+        GaussianMixture.from_params,
+        np.array([[-1.0, 2.0], [0.5, 0.5]]),
+        np.zeros((2, 2, 2)),
+        np.ones((2, 2, 2)),
+    )
     cov = np.tile(np.eye(2), (2, 1, 1, 1))
     cov[1, 0] = [[1.0, 2.0], [2.0, 1.0]]
-    _raises(r"^covariances: matrix \(1, 0\) is not positive definite", GaussianMixture.from_params,
-            np.ones((2, 1)), mu, cov)
+    _raises(
+        r"^covariances: matrix \(1, 0\) is not positive definite", GaussianMixture.from_params, np.ones((2, 1)), mu, cov
+    )
     cov = np.tile(np.eye(2), (2, 1, 1, 1))
     cov[0, 0, 0, 1] = 0.5
-    _raises(r"^covariances: matrices must be symmetric", GaussianMixture.from_params,
-            np.ones((2, 1)), mu, cov)
-    _raises(r"^covariances: variances must be > 0", GaussianMixture.from_params,
-            np.ones((2, 1)), mu, np.zeros((2, 1, 2)))
-    _raises(r"^means: expected shape \(2, 1, D\)", GaussianMixture.from_params,
-            np.ones((2, 1)), np.zeros((3, 1, 2)), np.ones((2, 1, 2)))
-    _raises(r"^means: contains NaN", GaussianMixture.from_params,
-            np.ones((2, 1)), np.full((2, 1, 2), np.nan), np.ones((2, 1, 2)))
+    _raises(r"^covariances: matrices must be symmetric", GaussianMixture.from_params, np.ones((2, 1)), mu, cov)
+    _raises(
+        r"^covariances: variances must be > 0", GaussianMixture.from_params, np.ones((2, 1)), mu, np.zeros((2, 1, 2))
+    )
+    _raises(
+        r"^means: expected shape \(2, 1, D\)",
+        GaussianMixture.from_params,
+        np.ones((2, 1)),
+        np.zeros((3, 1, 2)),
+        np.ones((2, 1, 2)),
+    )
+    _raises(
+        r"^means: contains NaN",
+        GaussianMixture.from_params,
+        np.ones((2, 1)),
+        np.full((2, 1, 2), np.nan),
+        np.ones((2, 1, 2)),
+    )
     _raises(r"^covariance_type: unknown", GaussianMixture, 2, 1, 2, "banded")
     _raises(r"^n_components: expected a positive integer", GaussianMixture, 2, 0, 2)
 
@@ -127,12 +143,15 @@ def test_emission_errors():
 def test_masks_that_forbid_every_path(params):
     em = params["emission"]
     n = 3
-    no_start = Topology.from_masks(torch.zeros(n, dtype=torch.bool), torch.ones(n, n),
-                                   torch.ones(n, n, n))
+    no_start = Topology.from_masks(torch.zeros(n, dtype=torch.bool), torch.ones(n, n), torch.ones(n, n, n))
     _raises(r"^topology: the start mask forbids every state", HMM2, n, em, topology=no_start)
     # final state 2 unreachable: the chain can never leave state 0
-    stuck = Topology.from_masks(torch.tensor([1, 0, 0]), torch.eye(n), torch.eye(n)[None].expand(n, n, n)
-                                * torch.eye(n)[:, :, None], final_mask=torch.tensor([0, 0, 1]))
+    stuck = Topology.from_masks(
+        torch.tensor([1, 0, 0]),
+        torch.eye(n),
+        torch.eye(n)[None].expand(n, n, n) * torch.eye(n)[:, :, None],
+        final_mask=torch.tensor([0, 0, 1]),
+    )
     _raises(r"^topology: no final state can be reached", HMM2, n, em, topology=stuck, end="final")
     _raises(r"^topology: unknown 'ring'", HMM2, n, em, topology="ring")
     _raises(r"^emission: has 3 states, the model 4", HMM2, 4, em)

@@ -1,5 +1,6 @@
 """Bad input to the model and to training: one test per case; every failure is a ValueError
 naming the argument, and a fit that fails leaves the model exactly as it was."""
+
 from __future__ import annotations
 
 import pytest
@@ -24,8 +25,9 @@ def _assert_unchanged(model, snap):
 
 def _exit_model():
     """3-state left-right model with explicit exits, exit only out of the last state."""
-    em = GaussianMixture.from_params(torch.ones(3, 1), torch.arange(3.0).reshape(3, 1, 1) * 3,
-                                     torch.ones(3, 1, 1), dtype=torch.float64)
+    em = GaussianMixture.from_params(
+        torch.ones(3, 1), torch.arange(3.0).reshape(3, 1, 1) * 3, torch.ones(3, 1, 1), dtype=torch.float64
+    )
     t1 = torch.tensor([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 0.5]])
     t2 = torch.zeros(3, 3, 3)
     for i in range(3):
@@ -35,15 +37,13 @@ def _exit_model():
     exit1 = torch.tensor([0.0, 0.0, 0.5])
     exit2 = torch.zeros(3, 3)
     exit2[:, 2] = 0.5
-    return HMM2.from_params(torch.tensor([1.0, 0, 0]), t1, t2, em, end="exit",
-                            exit1=exit1, exit2=exit2)
+    return HMM2.from_params(torch.tensor([1.0, 0, 0]), t1, t2, em, end="exit", exit1=exit1, exit2=exit2)
 
 
 def _exit_data(n=6, seed=0):
     g = torch.Generator().manual_seed(seed)
     T = 9
-    x = torch.cat([torch.full((n, 3, 1), 0.0), torch.full((n, 3, 1), 3.0),
-                   torch.full((n, 3, 1), 6.0)], 1).double()
+    x = torch.cat([torch.full((n, 3, 1), 0.0), torch.full((n, 3, 1), 3.0), torch.full((n, 3, 1), 6.0)], 1).double()
     return x + 0.3 * torch.randn(x.shape, generator=g, dtype=torch.float64), torch.full((n,), T)
 
 
@@ -82,8 +82,11 @@ def test_fit_without_usable_sequence_raises_and_leaves_the_model():
     m = build_model(build_emission(5, 2, 1, "diag"), 5, topology="left_right", end="final")
     snap = _snapshot(m)
     x = torch.randn(3, 4, 2, dtype=torch.float64)
-    with pytest.raises(ValueError, match=r"x: no usable sequence.*shorter than the model's "
-                                         r"shortest path of 5 frames"):
+    with pytest.raises(
+        ValueError,
+        match=r"x: no usable sequence.*shorter than the model's "
+        r"shortest path of 5 frames",
+    ):
         m.fit(x, torch.tensor([4, 3, 2]), n_iter=2)
     _assert_unchanged(m, snap)
 
@@ -123,16 +126,15 @@ def test_a_fit_that_fails_midway_restores_the_model():
 
 def test_unknown_covariance_type_is_named():
     with pytest.raises(ValueError, match="covariance_type: unknown 'banana'"):
-        GaussianMixture.from_params(torch.ones(2, 1), torch.zeros(2, 1, 3), torch.ones(2, 1, 3),
-                                    covariance_type="banana")
+        GaussianMixture.from_params(
+            torch.ones(2, 1), torch.zeros(2, 1, 3), torch.ones(2, 1, 3), covariance_type="banana"
+        )
 
 
 @pytest.mark.parametrize("method", ["log_likelihood", "posteriors", "viterbi"])
 def test_overflowing_densities_raise_instead_of_a_silent_minus_inf(method):
-    em = GaussianMixture.from_params(torch.ones(3, 1), torch.zeros(3, 1, 2), torch.ones(3, 1, 2),
-                                     dtype=torch.float32)
-    m = HMM2.from_params(torch.full((3,), 1 / 3), torch.full((3, 3), 1 / 3),
-                         torch.full((3, 3, 3), 1 / 3), em)
+    em = GaussianMixture.from_params(torch.ones(3, 1), torch.zeros(3, 1, 2), torch.ones(3, 1, 2), dtype=torch.float32)
+    m = HMM2.from_params(torch.full((3,), 1 / 3), torch.full((3, 3), 1 / 3), torch.full((3, 3, 3), 1 / 3), em)
     x = torch.full((1, 20, 2), 1e30, dtype=torch.float32)
     with pytest.raises(ValueError, match="x: the emission log-densities overflow at sequence 0"):
         getattr(m, method)(x)

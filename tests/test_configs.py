@@ -69,5 +69,6 @@ def test_train_experiment_composes_with_train_root(exp):
 @pytest.mark.parametrize("exp", _options("train_experiment"))
 def test_recognize_root_refuses_training_experiments_by_name(exp):
     from hydra.errors import MissingConfigException
+
     with pytest.raises(MissingConfigException, match=f"experiment/{exp}"):
         _compose("recognize", [f"experiment={exp}"])

@@ -10,5 +10,5 @@ def test_demo_decodes_its_own_samples():
 def test_demo_model_durations_are_the_papers_two_parameter_shape():
     m = left_right_demo_model()
     pmf = m.duration_pmf(1, 10).double()
-    assert abs(float(pmf[1]) - 0.4) < 1e-6                 # 1 - a_ijj
-    assert abs(float(pmf[3] / pmf[2]) - 0.85) < 1e-6       # geometric decay a_jjj
+    assert abs(float(pmf[1]) - 0.4) < 1e-6  # 1 - a_ijj
+    assert abs(float(pmf[3] / pmf[2]) - 0.85) < 1e-6  # geometric decay a_jjj

@@ -12,9 +12,10 @@ from oracles import random_mixture
 
 
 @pytest.mark.parametrize("dtype", (torch.float64, torch.float32), ids=("f64", "f32"))
-@pytest.mark.parametrize("ctype,D", [("full", 1), ("full", 3), ("full", 8), ("full", 16),
-                                     ("full", 17), ("full", 40), ("diag", 8),
-                                     ("spherical", 5)])
+@pytest.mark.parametrize(
+    "ctype,D",
+    [("full", 1), ("full", 3), ("full", 8), ("full", 16), ("full", 17), ("full", 40), ("diag", 8), ("spherical", 5)],
+)
 def test_kernel_equals_torch(ctype, D, dtype):
     rng = np.random.default_rng(zlib.crc32(repr((ctype, D, str(dtype))).encode()))
     em = random_mixture(rng, 4, 3, D, ctype, dtype)
@@ -24,7 +25,7 @@ def test_kernel_equals_torch(ctype, D, dtype):
     with torch.no_grad():
         assert em._use_kernel(x)
         fast = em.component_log_prob(x)
-    ref = em.component_log_prob(x.requires_grad_()).detach()   # grad: the torch path
+    ref = em.component_log_prob(x.requires_grad_()).detach()  # grad: the torch path
     assert fast.dtype == dtype
     scale = ref.abs().clamp(min=1.0)
     tol = 1e-10 if dtype == torch.float64 else 1e-4

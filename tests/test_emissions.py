@@ -11,12 +11,10 @@ from oracles import random_model
 
 @pytest.mark.parametrize("cov", ["full", "diag", "spherical"])
 def test_log_prob_matches_scipy(cov):
-    model = random_model(np.random.default_rng(0), 3, n_features=3, n_components=2,
-                         covariance_type=cov)
+    model = random_model(np.random.default_rng(0), 3, n_features=3, n_components=2, covariance_type=cov)
     em = model.emission
     x = torch.tensor(np.random.default_rng(1).normal(0, 2, (50, 3)))
-    w, mu, c = (em.weights.detach().numpy(), em.means.detach().numpy(),
-                em.covariances.detach().numpy())
+    w, mu, c = (em.weights.detach().numpy(), em.means.detach().numpy(), em.covariances.detach().numpy())
     ref = np.zeros((50, 3))
     for n in range(3):
         dens = 0
@@ -25,7 +23,7 @@ def test_log_prob_matches_scipy(cov):
             dens = dens + w[n, m] * multivariate_normal(mu[n, m], cv).pdf(x.numpy())
         ref[:, n] = np.log(dens)
     with torch.no_grad():
-        np.testing.assert_allclose(em.log_prob(x).numpy(), ref, rtol=1e-10)        # kernel
+        np.testing.assert_allclose(em.log_prob(x).numpy(), ref, rtol=1e-10)  # kernel
     np.testing.assert_allclose(em.log_prob(x).detach().numpy(), ref, rtol=1e-10)  # torch path
 
 
@@ -33,10 +31,13 @@ def test_log_prob_matches_scipy(cov):
 def test_float32_kernel_is_accurate_far_from_the_origin(cov):
     rng = np.random.default_rng(2)
     D = 4
-    means = 200.0 + rng.normal(0, 1, (2, 1, D))     # sonar-like ranges, unit spread
+    means = 200.0 + rng.normal(0, 1, (2, 1, D))  # sonar-like ranges, unit spread
     shape = {"full": (2, 1, D, D), "diag": (2, 1, D), "spherical": (2, 1)}[cov]
-    covs = {"full": np.tile(np.eye(D) * 0.5, (2, 1, 1, 1)), "diag": np.full(shape, 0.5),
-            "spherical": np.full(shape, 0.5)}[cov]
+    covs = {
+        "full": np.tile(np.eye(D) * 0.5, (2, 1, 1, 1)),
+        "diag": np.full(shape, 0.5),
+        "spherical": np.full(shape, 0.5),
+    }[cov]
     em64 = GaussianMixture.from_params(np.ones((2, 1)), means, covs)
     em32 = GaussianMixture.from_params(np.ones((2, 1)), means, covs, dtype=torch.float32)
     x = torch.tensor(200.0 + rng.normal(0, 2, (100, D)))
@@ -57,5 +58,7 @@ def test_accumulate_update_recovers_a_gaussian():
     report = em.update(stats)
     assert not bool(report["skipped_states"].any())
     assert int(report["non_finite"]) == 0
-    torch.testing.assert_close(em.means[0, 0].detach(), torch.tensor([1.0, -2.0], dtype=torch.float64), atol=0.03, rtol=0)
+    torch.testing.assert_close(
+        em.means[0, 0].detach(), torch.tensor([1.0, -2.0], dtype=torch.float64), atol=0.03, rtol=0
+    )
     torch.testing.assert_close(em.covariances[0, 0].detach(), torch.tensor(L @ L.T), atol=0.03, rtol=0)

@@ -12,8 +12,7 @@ hmm = pytest.importorskip("hmmlearn.hmm")
 
 
 def _gaussian_hmm(startprob, transmat, means, covars):
-    m = hmm.GaussianHMM(n_components=len(startprob), covariance_type="full", init_params="",
-                        implementation="log")
+    m = hmm.GaussianHMM(n_components=len(startprob), covariance_type="full", init_params="", implementation="log")
     m.startprob_, m.transmat_, m.means_, m.covars_ = startprob, transmat, means, covars
     return m
 
@@ -77,7 +76,5 @@ def test_first_order_case_matches_gmmhmm(cov_type):
     ref.means_ = em.means.detach().double().numpy()
     ref.covars_ = em.covariances.detach().double().numpy()
     x = torch.tensor(rng.normal(0, 1.5, (1, 30, D)))
-    np.testing.assert_allclose(float(model.log_likelihood(x).detach()), ref.score(x[0].numpy()),
-                               rtol=1e-10)
-    np.testing.assert_allclose(model.posteriors(x).state_posteriors[0],
-                               ref.predict_proba(x[0].numpy()), atol=1e-8)
+    np.testing.assert_allclose(float(model.log_likelihood(x).detach()), ref.score(x[0].numpy()), rtol=1e-10)
+    np.testing.assert_allclose(model.posteriors(x).state_posteriors[0], ref.predict_proba(x[0].numpy()), atol=1e-8)

@@ -8,17 +8,27 @@ import torch
 
 from oracles import brute_force, random_model
 
-CASES = [(topo, end, sparse)
-         for topo in ("ergodic", "left_right", "left_right_skip")
-         for end in ("free", "final", "exit")
-         for sparse in (False, True)]
+CASES = [
+    (topo, end, sparse)
+    for topo in ("ergodic", "left_right", "left_right_skip")
+    for end in ("free", "final", "exit")
+    for sparse in (False, True)
+]
 
 
 def _model(rng, topo, end, sparse, N=3, cov="full", M=1):
     skip = topo == "left_right_skip"
-    return random_model(rng, N, n_features=2, n_components=M, covariance_type=cov,
-                        topology="left_right" if skip else topo, skip=skip, end=end,
-                        sparse=sparse)
+    return random_model(
+        rng,
+        N,
+        n_features=2,
+        n_components=M,
+        covariance_type=cov,
+        topology="left_right" if skip else topo,
+        skip=skip,
+        end=end,
+        sparse=sparse,
+    )
 
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
@@ -65,8 +75,7 @@ def test_brute_force_mixtures(cov):
     x = torch.tensor(rng.normal(0, 1.5, (1, 5, 2)))
     bf = brute_force(model, x[0])
     for backend in ("torch", "numba"):
-        np.testing.assert_allclose(float(model.log_likelihood(x, backend=backend)), bf["log_lik"],
-                                   atol=1e-9)
+        np.testing.assert_allclose(float(model.log_likelihood(x, backend=backend)), bf["log_lik"], atol=1e-9)
         post = model.posteriors(x, backend=backend)
         np.testing.assert_allclose(post.trans2_counts[0], bf["tri"], atol=1e-9)
 
@@ -89,12 +98,11 @@ def test_log_path_survives_extreme_emissions_where_the_scaled_one_underflows():
     model = _model(rng, "left_right", "final", True, N=3)
     mu = model.emission.means.detach()
     x = torch.tensor(rng.normal(0, 0.3, (1, 5, 2))) + mu[0, 0]
-    x[0, 1] = mu[2, 0] + 60.0 * (mu[2, 0] - mu[0, 0])   # far from all states, nearest state 2
+    x[0, 1] = mu[2, 0] + 60.0 * (mu[2, 0] - mu[0, 0])  # far from all states, nearest state 2
     bf = brute_force(model, x[0])
     assert np.isfinite(bf["log_lik"]) and bf["log_lik"] < -800
     for backend in ("torch", "numba"):
-        np.testing.assert_allclose(float(model.log_likelihood(x, backend=backend).detach()),
-                                   bf["log_lik"], rtol=1e-10)
+        np.testing.assert_allclose(float(model.log_likelihood(x, backend=backend).detach()), bf["log_lik"], rtol=1e-10)
         post = model.posteriors(x, backend=backend)
         np.testing.assert_allclose(post.state_posteriors[0], bf["gamma"], atol=1e-9)
     scaled = float(model.log_likelihood(x, method="scaled"))
@@ -109,6 +117,7 @@ def test_first_order_special_case_is_exactly_first_order():
     a1 = rng.dirichlet(np.ones(N), size=N)
     start = rng.dirichlet(np.ones(N))
     from hmm2torch import HMM2
+
     model = HMM2.from_params(start, a1, np.broadcast_to(a1, (N, N, N)).copy(), base.emission)
     x = torch.tensor(rng.normal(0, 1.5, (2, 30, 2)))
     obs = model.emission.log_prob(x).detach().numpy()
@@ -116,8 +125,9 @@ def test_first_order_special_case_is_exactly_first_order():
         la = np.log(start) + obs[b, 0]
         for t in range(1, 30):
             la = np.logaddexp.reduce(la[:, None] + np.log(a1), 0) + obs[b, t]
-        np.testing.assert_allclose(float(model.log_likelihood(x[b:b + 1]).detach()),
-                                   np.logaddexp.reduce(la), rtol=1e-12)
+        np.testing.assert_allclose(
+            float(model.log_likelihood(x[b : b + 1]).detach()), np.logaddexp.reduce(la), rtol=1e-12
+        )
 
 
 def test_forced_alignment_with_a_chart_wider_than_the_float_range():
@@ -126,6 +136,7 @@ def test_forced_alignment_with_a_chart_wider_than_the_float_range():
     the best ones. The numba result (fast kernel + exact recompute) equals the torch log-space
     recursion (per-destination logsumexp), and so do the posteriors."""
     from hmm2torch import HMM2, GaussianMixture
+
     N, T = 30, 36
     trans2 = np.zeros((N, N, N))
     trans1 = np.zeros((N, N))
@@ -160,6 +171,7 @@ def test_fast_forward_flags_only_what_can_matter():
     exact kernel, and the fast result equals the exact one; on the forced alignment above the
     bound trips."""
     from hmm2torch import inference as inf, kernels
+
     rng = np.random.default_rng(31)
     model = random_model(rng, 4, topology="left_right")
     x, _ = model.sample(40, 400, generator=torch.Generator().manual_seed(4))
@@ -169,10 +181,22 @@ def test_fast_forward_flags_only_what_can_matter():
     tb = inf._tables(p)
     order, lens = inf._length_order(lengths)
     lossy = np.zeros(lens.shape[0], dtype=bool)
-    fast = kernels.forward_log_lanes(*inf._chunk_major(lo, order), lens, tb.log_start,
-                                     tb.log_end1, tb.t1_pairs, tb.end2_pairs, tb.pair_i,
-                                     tb.pair_j, tb.src_by_dst, tb.a_by_dst, tb.dst_ptr,
-                                     tb.growth, float(np.finfo(np.float64).tiny), lossy)
+    fast = kernels.forward_log_lanes(
+        *inf._chunk_major(lo, order),
+        lens,
+        tb.log_start,
+        tb.log_end1,
+        tb.t1_pairs,
+        tb.end2_pairs,
+        tb.pair_i,
+        tb.pair_j,
+        tb.src_by_dst,
+        tb.a_by_dst,
+        tb.dst_ptr,
+        tb.growth,
+        float(np.finfo(np.float64).tiny),
+        lossy,
+    )
     exact, _, _, _ = inf._numba_forward(tb, lo, lengths.numpy(), False)
     assert not lossy.any()
     np.testing.assert_allclose(fast[:40][np.argsort(order.numpy())], exact, rtol=1e-12)

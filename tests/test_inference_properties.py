@@ -16,9 +16,12 @@ BACKENDS = ["torch", "numba"]
 
 
 @settings(max_examples=15, deadline=None)
-@given(lengths=st.lists(st.integers(1, 12), min_size=1, max_size=5),
-       end=st.sampled_from(["free", "final", "exit"]),
-       topo=st.sampled_from(["ergodic", "left_right"]), seed=st.integers(0, 10_000))
+@given(
+    lengths=st.lists(st.integers(1, 12), min_size=1, max_size=5),
+    end=st.sampled_from(["free", "final", "exit"]),
+    topo=st.sampled_from(["ergodic", "left_right"]),
+    seed=st.integers(0, 10_000),
+)
 def test_batched_equals_one_by_one(lengths, end, topo, seed):
     rng = np.random.default_rng(seed)
     model = random_model(rng, 3, topology=topo, end=end)
@@ -30,9 +33,10 @@ def test_batched_equals_one_by_one(lengths, end, topo, seed):
         post = model.posteriors(x, lens, backend=backend)
         vit = model.viterbi(x, lens, backend=backend)
         for b, L in enumerate(lengths):
-            xb = x[b:b + 1, :L]
-            assert torch.allclose(ll[b], model.log_likelihood(xb, backend=backend).detach(),
-                                  atol=1e-10, equal_nan=False) or (ll[b] == float("-inf"))
+            xb = x[b : b + 1, :L]
+            assert torch.allclose(
+                ll[b], model.log_likelihood(xb, backend=backend).detach(), atol=1e-10, equal_nan=False
+            ) or (ll[b] == float("-inf"))
             pb = model.posteriors(xb, backend=backend)
             assert torch.allclose(post.state_posteriors[b, :L], pb.state_posteriors[0], atol=1e-10)
             assert torch.allclose(post.triple_counts[b], pb.triple_counts[0], atol=1e-10)
@@ -43,8 +47,7 @@ def test_batched_equals_one_by_one(lengths, end, topo, seed):
 def test_sparse_equals_dense(topo):
     rng = np.random.default_rng(4)
     dense = random_model(rng, 6, topology=topo, sparse=False)
-    sparse = HMM2.from_params(dense.start_probs, dense.trans1, dense.trans2, dense.emission,
-                              sparse=True)
+    sparse = HMM2.from_params(dense.start_probs, dense.trans1, dense.trans2, dense.emission, sparse=True)
     assert sparse.structure.n_triples < dense.structure.n_triples or topo == "ergodic"
     x = torch.tensor(rng.normal(0, 1.5, (3, 30, 2)))
     lens = torch.tensor([30, 7, 2])
@@ -54,14 +57,15 @@ def test_sparse_equals_dense(topo):
         torch.testing.assert_close(a.state_posteriors, b.state_posteriors, rtol=0, atol=1e-10)
         torch.testing.assert_close(a.trans2_counts, b.trans2_counts, rtol=0, atol=1e-10)
         torch.testing.assert_close(a.pair_posteriors_dense(), b.pair_posteriors_dense(), rtol=0, atol=1e-10)
-        assert torch.equal(dense.viterbi(x, lens, backend=backend).states,
-                           sparse.viterbi(x, lens, backend=backend).states)
+        assert torch.equal(
+            dense.viterbi(x, lens, backend=backend).states, sparse.viterbi(x, lens, backend=backend).states
+        )
 
 
 def test_left_right_sparse_cost_is_the_allowed_triples():
     model = random_model(np.random.default_rng(0), 8, topology="left_right")
     assert not model.structure.dense
-    assert model.structure.n_triples <= 8 * 4      # two moves from each of <= 2N pairs
+    assert model.structure.n_triples <= 8 * 4  # two moves from each of <= 2N pairs
     assert model.structure.n_pairs <= 2 * 8
 
 
@@ -78,14 +82,14 @@ def test_float32_close_to_float64(backend):
     torch.testing.assert_close(ll32.double(), ll64, rtol=1e-5, atol=1e-3)
     p64, p32 = m64.posteriors(x, lens, backend=backend), m32.posteriors(x.float(), lens, backend=backend)
     torch.testing.assert_close(p32.state_posteriors.double(), p64.state_posteriors, rtol=0, atol=2e-3)
-    assert torch.equal(m32.viterbi(x.float(), lens, backend=backend).states,
-                       m64.viterbi(x, lens, backend=backend).states)
+    assert torch.equal(
+        m32.viterbi(x.float(), lens, backend=backend).states, m64.viterbi(x, lens, backend=backend).states
+    )
 
 
 def _long_sequence_check(backend, T):
     rng = np.random.default_rng(8)
-    model = random_model(rng, 3, topology="left_right", skip=True, end="free",
-                         dtype=torch.float32)
+    model = random_model(rng, 3, topology="left_right", skip=True, end="free", dtype=torch.float32)
     x = torch.tensor(rng.normal(0, 2.0, (1, T, 2)), dtype=torch.float32)
     ll = model.log_likelihood(x, backend=backend).detach()
     assert torch.isfinite(ll).all() and ll.item() < -T
@@ -118,8 +122,10 @@ def test_fisher_identity_gradient_equals_expected_counts(end, topo):
     with torch.no_grad():
         p = model.log_params()
         log_obs = model.emission.log_prob(x)
-    leaves = {k: getattr(p, k).detach().clone().requires_grad_() for k in
-              ("log_start", "log_trans1", "log_trans2", "log_end1", "log_end2")}
+    leaves = {
+        k: getattr(p, k).detach().clone().requires_grad_()
+        for k in ("log_start", "log_trans1", "log_trans2", "log_end1", "log_end2")
+    }
     obs = log_obs.clone().requires_grad_()
     ll = forward(p._replace(**leaves), obs, lens, backend="torch").log_lik.sum()
     ll.backward()
@@ -152,7 +158,7 @@ def test_duration_pmf_matches_sampled_durations():
         for path in states:
             idx = np.flatnonzero(path == j)
             if idx.size == 0 or idx[-1] == len(path) - 1:
-                continue                           # visit not finished inside the sequence
+                continue  # visit not finished inside the sequence
             counts[idx.size] += 1
         emp = counts / counts.sum()
         n_max = 15  # compare where the visit is short enough not to be cut by the length

@@ -1,5 +1,6 @@
 """Atomic writes (hmm2torch.io_utils): mode 0644, replace in one step, nothing left on failure;
 the checkpoint writer goes through it."""
+
 import os
 
 import pytest
@@ -31,6 +32,7 @@ def test_failure_leaves_the_old_file_and_no_temporary(tmp_path):
         with open(tmp, "wb") as f:
             f.write(b"half")
         raise RuntimeError("disk full")
+
     with pytest.raises(RuntimeError, match="disk full"):
         atomic_write(p, broken)
     assert p.read_bytes() == b"old"

@@ -1,5 +1,6 @@
 """A hybrid recogniser (network emission in a compiled network) through the deployment path:
 TorchScript and ONNX artefacts equal the eager decoder, online pushes equal offline decoding."""
+
 import torch
 
 from hmm2torch.deploy import Recogniser, export, load_detector
@@ -30,8 +31,16 @@ def _hybrid(seed=0):
     frame_train(hm, [(feats, segs)], None, n_rounds=1, max_epochs=3, lr=1e-2)
     gr = parse_grammar("(a | b | c)+", models=["a", "b", "c"])
     net = hm.attach(compile_network(gr, hm.models, entry_penalty=-0.5))
-    rec = Recogniser(pipe, net.model, net.model_of_state, list(net.labels), [{"name": n, "unit": "m"} for n in RAW],
-                     frame_period=0.1, decode_params=net.decode_params, segment_pairs=net.entry_pair)
+    rec = Recogniser(
+        pipe,
+        net.model,
+        net.model_of_state,
+        list(net.labels),
+        [{"name": n, "unit": "m"} for n in RAW],
+        frame_period=0.1,
+        decode_params=net.decode_params,
+        segment_pairs=net.entry_pair,
+    )
     return rec, raw
 
 
@@ -46,7 +55,7 @@ def test_torchscript_and_onnx_artefacts_equal_eager(tmp_path):
     assert torch.equal(l2, labels) and torch.equal(s2, states)
     assert abs(float(sc2) - float(score)) <= 1e-6 * max(1.0, abs(float(score)))
     det = load_detector(paths["metadata"], runtime="torchscript")
-    ev = det.run(x.numpy(), chunk=7)                         # online pushes of 7 frames
+    ev = det.run(x.numpy(), chunk=7)  # online pushes of 7 frames
     assert [(e.label, e.start, e.end) for e in ev] == ref
     if _have_onnx():
         det = load_detector(paths["metadata"], runtime="onnx")
@@ -58,6 +67,7 @@ def _have_onnx() -> bool:
     try:
         import onnx  # noqa: F401
         import onnxruntime  # noqa: F401
+
         return True
     except ImportError:
         return False

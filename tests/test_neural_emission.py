@@ -6,8 +6,16 @@ import pytest
 import torch
 from torch import nn
 
-from hmm2torch.neural import (EmissionView, FrozenClassifierEmission, IndexedEmission, NeuralEmission,
-                              build_neural_emission, context_windows, emission_from_config, ring_min_pool)
+from hmm2torch.neural import (
+    EmissionView,
+    FrozenClassifierEmission,
+    IndexedEmission,
+    NeuralEmission,
+    build_neural_emission,
+    context_windows,
+    emission_from_config,
+    ring_min_pool,
+)
 from hmm2torch.training.build import build_model
 
 
@@ -36,10 +44,10 @@ def test_context_windows_replicate_edges_and_respect_lengths():
     z = torch.arange(10.0).reshape(1, 5, 2)
     w = context_windows(z, 2, 1)
     assert w.shape == (1, 5, 4, 2)
-    assert w[0, 0, :, 0].tolist() == [0.0, 0.0, 0.0, 2.0]          # frames 0, 0, 0, 1
-    assert w[0, 4, :, 0].tolist() == [4.0, 6.0, 8.0, 8.0]          # frames 2, 3, 4, 4
+    assert w[0, 0, :, 0].tolist() == [0.0, 0.0, 0.0, 2.0]  # frames 0, 0, 0, 1
+    assert w[0, 4, :, 0].tolist() == [4.0, 6.0, 8.0, 8.0]  # frames 2, 3, 4, 4
     w2 = context_windows(z, 2, 1, torch.tensor([3]))
-    assert w2[0, 2, :, 0].tolist() == [0.0, 2.0, 4.0, 4.0]         # frame 3 is padding: not read
+    assert w2[0, 2, :, 0].tolist() == [0.0, 2.0, 4.0, 4.0]  # frame 3 is padding: not read
 
 
 def test_padded_batch_equals_each_run_alone():
@@ -60,16 +68,17 @@ def test_padded_batch_equals_each_run_alone():
 def test_ring_min_pool():
     x = torch.tensor([[5.0, 1.0, 4.0, 3.0, 2.0]])
     out = ring_min_pool(x, [3])
-    assert out[0, 5:].tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]      # sensor 0 sees 4 (wrap), 0, 1
+    assert out[0, 5:].tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]  # sensor 0 sees 4 (wrap), 0, 1
 
 
 def test_bad_input():
     with pytest.raises(ValueError, match="network"):
-        NeuralEmission(nn.Linear(2, 4), 3, 2)                  # 4 outputs for 3 states ((B,T,W,E) -> W*?)
+        NeuralEmission(nn.Linear(2, 4), 3, 2)  # 4 outputs for 3 states ((B,T,W,E) -> W*?)
 
     class Wide(nn.Module):
         def forward(self, z):
             return torch.zeros(z.shape[0], z.shape[1], 5)
+
     with pytest.raises(ValueError, match="network: outputs 5 scores"):
         NeuralEmission(Wide(), 3, 2)
     em = _em()
@@ -128,7 +137,10 @@ def test_checkpoint_roundtrip(tmp_path):
 
 
 def test_torchscript_and_onnx_equal_eager(tmp_path):
-    for kw in (dict(encoding="ple", n_bins=4, context=(2, 0)), dict(network="conv", channels=4, hidden=8, context=(1, 1))):
+    for kw in (
+        dict(encoding="ple", n_bins=4, context=(2, 0)),
+        dict(network="conv", channels=4, hidden=8, context=(1, 1)),
+    ):
         em = _em(**kw)
         em.fit_normalization(torch.randn(40, 2, dtype=torch.float64))
         x = torch.randn(1, 12, 2, dtype=torch.float64)
@@ -137,8 +149,9 @@ def test_torchscript_and_onnx_equal_eager(tmp_path):
         ort = pytest.importorskip("onnxruntime")
         pytest.importorskip("onnx")
         path = str(tmp_path / "s.onnx")
-        torch.onnx.export(em.scorer(), (x,), path, input_names=["x"], output_names=["y"],
-                          dynamic_axes={"x": {1: "T"}}, dynamo=False)
+        torch.onnx.export(
+            em.scorer(), (x,), path, input_names=["x"], output_names=["y"], dynamic_axes={"x": {1: "T"}}, dynamo=False
+        )
         sess = ort.InferenceSession(path)
         x2 = torch.randn(1, 7, 2, dtype=torch.float64)
         y2 = sess.run(None, {"x": x2.numpy()})[0]
@@ -168,6 +181,7 @@ def test_views_and_indexed_emission():
 
 def test_frozen_classifier_emission():
     from sklearn.linear_model import LogisticRegression
+
     rng = np.random.default_rng(0)
     X = np.concatenate([rng.normal(-2, 1, (40, 2)), rng.normal(2, 1, (40, 2))])
     y = np.array(["a"] * 40 + ["b"] * 40)
@@ -194,12 +208,14 @@ def test_frozen_classifier_emission():
 
         def predict_proba(self, X):
             return np.full((X.shape[0], 2), np.nan)
+
     with pytest.raises(ValueError, match="classifier: predict_proba returned NaN"):
         FrozenClassifierEmission(NaNClf(), 2, ["a", "b"]).log_prob(torch.zeros(1, 2, 2))
 
 
 def test_ensemble_is_the_members_mean_posterior_and_exports():
     from hmm2torch.neural import Ensemble
+
     em = _em(network="ensemble", members=3, member="mlp", encoding="ple", n_bins=4)
     em.fit_normalization(torch.randn(40, 2, dtype=torch.float64))
     assert isinstance(em.network, Ensemble) and len(em.network.members) == 3
@@ -217,7 +233,7 @@ def test_ensemble_is_the_members_mean_posterior_and_exports():
     assert torch.allclose(scripted(x), em.log_prob(x), atol=1e-12)
     em2 = emission_from_config(em.to_config(), em.state_dict()).eval()
     assert torch.equal(em2.log_prob(x), em.log_prob(x))
-    same = _em(members=3, encoding="ple", n_bins=4)           # members > 1 wraps the named network
+    same = _em(members=3, encoding="ple", n_bins=4)  # members > 1 wraps the named network
     assert isinstance(same.network, Ensemble) and same.to_config()["network"]["member"] == "mlp"
     assert torch.equal(same.network.members[2].net[0].weight, em.network.members[2].net[0].weight)
     with pytest.raises(ValueError, match="member"):

@@ -1,4 +1,5 @@
 """One tiny-config smoke run of each hybrid experiment (writing into tmp_path)."""
+
 import json
 import os
 
@@ -8,9 +9,17 @@ from hydra import compose, initialize_config_dir
 from hmm2torch.experiments import CONFIG_DIR
 
 CONF = CONFIG_DIR
-TINY = ["hybrid.n_rounds=1", "hybrid.train.max_epochs=2", "hybrid.train.patience=1", "hybrid.forest_trees=5",
-        "hybrid.penalty_grid=[0.0]", "hybrid.alpha_grid=[1.0]", "hybrid.transition_iter=1", "hybrid.emission.hidden=8",
-        "em.n_iter=1"]
+TINY = [
+    "hybrid.n_rounds=1",
+    "hybrid.train.max_epochs=2",
+    "hybrid.train.patience=1",
+    "hybrid.forest_trees=5",
+    "hybrid.penalty_grid=[0.0]",
+    "hybrid.alpha_grid=[1.0]",
+    "hybrid.transition_iter=1",
+    "hybrid.emission.hidden=8",
+    "em.n_iter=1",
+]
 
 
 def _write_wall_following(path, T=240, seed=0):
@@ -28,14 +37,21 @@ def _write_wall_following(path, T=240, seed=0):
             f.write(",".join(r) + "\n")
 
 
-@pytest.mark.parametrize("exp, extra", [
-    ("wall_following_hybrid", ["hybrid.emission.n_bins=2",
-                               "hybrid.sequence={objective: mmi, n_epochs: 1, lr: 1.0e-4, chunk_frames: 60}"]),
-    ("indoor_hybrid", ["corpus.n_train=5", "corpus.n_test=2"]),
-    ("rover_8_hybrid", ["corpus.n_train=8", "corpus.n_test=3"])])
+@pytest.mark.parametrize(
+    "exp, extra",
+    [
+        (
+            "wall_following_hybrid",
+            ["hybrid.emission.n_bins=2", "hybrid.sequence={objective: mmi, n_epochs: 1, lr: 1.0e-4, chunk_frames: 60}"],
+        ),
+        ("indoor_hybrid", ["corpus.n_train=5", "corpus.n_test=2"]),
+        ("rover_8_hybrid", ["corpus.n_train=8", "corpus.n_test=3"]),
+    ],
+)
 def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
     from omegaconf import OmegaConf, open_dict
     from hmm2torch.experiments.hybrid import run_hybrid as run
+
     over = [f"experiment={exp}"] + TINY + extra
     if exp == "wall_following_hybrid":
         csv = tmp_path / "wf.csv"
@@ -64,6 +80,7 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
 def test_validation_corpus_holds_out_the_end_of_the_training_part(tmp_path):
     from hmm2torch.experiments.recognition import wall_following_corpus
     from hmm2torch.experiments.hybrid import validation_corpus
+
     csv = tmp_path / "wf.csv"
     _write_wall_following(csv, T=400)
     full = wall_following_corpus(str(csv), train_fraction=0.6)
@@ -72,7 +89,7 @@ def test_validation_corpus_holds_out_the_end_of_the_training_part(tmp_path):
     fit, held = val.split_runs("train")[0], val.split_runs("test")[0]
     # the two parts tile the source's training part; its test part is not in the corpus
     assert fit.n_frames + held.n_frames == train.n_frames
-    assert abs(held.n_frames - 0.25 * train.n_frames) <= 12      # snapped to a command boundary
+    assert abs(held.n_frames - 0.25 * train.n_frames) <= 12  # snapped to a command boundary
     assert np.array_equal(np.concatenate([fit.frames, held.frames]), train.frames)
     assert held.tracks["command"][0].start == 0 and held.tracks["command"][-1].end == held.n_frames
     test_frames = {tuple(r) for r in full.split_runs("test")[0].frames}
@@ -90,14 +107,16 @@ def test_select_experiment_composes_on_the_validation_corpus():
     assert cfg.corpus._target_ == "hmm2torch.experiments.hybrid.validation_corpus"
     assert cfg.corpus.source == final.corpus._target_
     assert cfg.corpus.train_fraction == final.corpus.train_fraction == 0.6
-    assert cfg.hybrid == final.hybrid and cfg.features == final.features     # the same system, selected
+    assert cfg.hybrid == final.hybrid and cfg.features == final.features  # the same system, selected
 
 
 def test_selection_table_ranks_jobs_by_frame_accuracy_then_rec_minus_ins(tmp_path, capsys):
     import importlib.util
     import sys
+
     spec = importlib.util.spec_from_file_location(
-        "hybrid_selection_table", os.path.join(os.path.dirname(__file__), "..", "scripts", "hybrid_selection_table.py"))
+        "hybrid_selection_table", os.path.join(os.path.dirname(__file__), "..", "scripts", "hybrid_selection_table.py")
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     jobs = {"0_a": (95.0, 90.0, 1.0), "1_b": (96.0, 80.0, 9.0), "2_c": (96.0, 85.0, 2.0)}
@@ -105,10 +124,24 @@ def test_selection_table_ranks_jobs_by_frame_accuracy_then_rec_minus_ins(tmp_pat
         d = tmp_path / name
         (d / ".hydra").mkdir(parents=True)
         (d / ".hydra" / "overrides.yaml").write_text(f"- experiment=x\n- hybrid.tag={name}\n")
-        rows = [{"system": "gaussian", "frame_accuracy": 60.0, "recognized": 30.0, "substituted": 0.0,
-                 "deleted": 70.0, "inserted": 3.0},
-                {"system": "hybrid", "frame_accuracy": fa, "recognized": rec, "substituted": 0.0,
-                 "deleted": 100.0 - rec, "inserted": ins}]
+        rows = [
+            {
+                "system": "gaussian",
+                "frame_accuracy": 60.0,
+                "recognized": 30.0,
+                "substituted": 0.0,
+                "deleted": 70.0,
+                "inserted": 3.0,
+            },
+            {
+                "system": "hybrid",
+                "frame_accuracy": fa,
+                "recognized": rec,
+                "substituted": 0.0,
+                "deleted": 100.0 - rec,
+                "inserted": ins,
+            },
+        ]
         (d / "summary.json").write_text(json.dumps({"rows": rows}))
     ranked = mod.ranked(mod.job_rows(tmp_path))
     assert [r["job"] for r in ranked] == ["2_c", "1_b", "0_a"]

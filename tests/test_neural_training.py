@@ -1,6 +1,7 @@
 """Hybrid training on tiny synthetic runs: forced alignment, transition EM with the network
 fixed, frame-level Lightning training, MMI / ML through the torch recursion, composite
 networks, batched decoding, checkpoints."""
+
 import math
 
 import pytest
@@ -8,8 +9,19 @@ import torch
 from torch import nn
 
 from hmm2torch.neural import NeuralEmission, build_neural_emission
-from hmm2torch.training.hybrid import (Seg, SequenceTarget, align, build_hybrid_models, chunk_runs, fit_transitions,
-                                       frame_train, sequence_train, split_runs, state_counts, uniform_alignment)
+from hmm2torch.training.hybrid import (
+    Seg,
+    SequenceTarget,
+    align,
+    build_hybrid_models,
+    chunk_runs,
+    fit_transitions,
+    frame_train,
+    sequence_train,
+    split_runs,
+    state_counts,
+    uniform_alignment,
+)
 
 
 def _runs(n=3, T=120, seed=0, D=2):
@@ -68,8 +80,9 @@ def test_frame_train_learns_and_logs(tmp_path):
     assert len(tr) == 3 and len(va) == 1
     em = build_neural_emission(2, 2, hidden=16, layers=1, seed=0)
     hm = build_hybrid_models(em, ["a", "b"], 1)
-    hist = frame_train(hm, tr, va, n_rounds=2, max_epochs=4, patience=2, lr=1e-2, chunk=32,
-                       log_dir=str(tmp_path), seed=0)
+    hist = frame_train(
+        hm, tr, va, n_rounds=2, max_epochs=4, patience=2, lr=1e-2, chunk=32, log_dir=str(tmp_path), seed=0
+    )
     assert len(hist) == 2 and hist[0]["best_epoch"] >= 0
     x, segs = va[0]
     y = uniform_alignment(hm, [(x, segs)])[0]
@@ -91,6 +104,7 @@ def _targets(hm, runs):
     from hmm2torch.recognition.grammar import parse_grammar, sequence_grammar
     from hmm2torch.recognition.network import compile_network
     from hmm2torch.recognition.embedded import label_sequence
+
     out = []
     for x, segs in chunk_runs(runs, 40):
         net = compile_network(sequence_grammar(label_sequence(segs)), hm.models)
@@ -107,8 +121,16 @@ def test_sequence_training_improves_its_objective(objective):
     hm = build_hybrid_models(em, ["a", "b"], 2)
     targets, den = _targets(hm, runs)
     assert len(targets) >= 3
-    hist = sequence_train(em, targets, den.model.log_params(), hm.composite_index(den), objective=objective,
-                          n_epochs=6, lr=1e-2, batch_size=4)
+    hist = sequence_train(
+        em,
+        targets,
+        den.model.log_params(),
+        hm.composite_index(den),
+        objective=objective,
+        n_epochs=6,
+        lr=1e-2,
+        batch_size=4,
+    )
     key = "mmi_per_frame" if objective == "mmi" else "numerator_per_frame"
     assert hist[-1][key] > hist[0][key]
     # (the numerator's linear network carries edge weights 1, so the MMI term is log P(labels | x)
@@ -122,6 +144,7 @@ def test_composite_network_batched_decoding_and_checkpoint(tmp_path):
     from hmm2torch.recognition.grammar import parse_grammar
     from hmm2torch.recognition.hybrid import decode_runs, load_hybrid, save_hybrid
     from hmm2torch.recognition.network import compile_network
+
     runs = _runs(n=3, T=60)
     em = build_neural_emission(4, 2, hidden=8, layers=1, context=(1, 2), seed=0)
     hm = build_hybrid_models(em, ["a", "b"], 2)
@@ -129,7 +152,7 @@ def test_composite_network_batched_decoding_and_checkpoint(tmp_path):
     g = parse_grammar("(a b)+ a?|(b a)+ b?", models=["a", "b"])
     net = compile_network(g, hm.models, entry_penalty=-1.0)
     x = runs[2][0][None]
-    concat = net.model.emission.log_prob(x)              # the members' views, concatenated
+    concat = net.model.emission.log_prob(x)  # the members' views, concatenated
     hm.attach(net)
     assert torch.allclose(net.model.emission.log_prob(x), concat)
     xs = [runs[2][0], runs[0][0][:37], runs[1][0][:5]]
@@ -156,5 +179,5 @@ def test_frame_train_fits_every_ensemble_member():
     y = uniform_alignment(hm, [(x, segs)])[0]
     with torch.no_grad():
         members = em.member_logits(x[None])[:, 0]
-    for m in members:                       # each member is trained by its own cross-entropy
+    for m in members:  # each member is trained by its own cross-entropy
         assert float((m.argmax(-1) == y).double().mean()) > 0.9

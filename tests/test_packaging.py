@@ -1,6 +1,7 @@
 """The wheel is what a user installs: it carries the Hydra config root and the console scripts,
 and a command run from the wheel alone (no repository on sys.path) finds its configs and writes
 below ``outputs/`` of the current directory."""
+
 from __future__ import annotations
 
 import os
@@ -13,17 +14,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = {"hmm2-train": "train", "hmm2-recognize": "recognize", "hmm2-simulate": "simulate",
-            "hmm2-export": "export", "hmm2-detect": "detect"}
+COMMANDS = {
+    "hmm2-train": "train",
+    "hmm2-recognize": "recognize",
+    "hmm2-simulate": "simulate",
+    "hmm2-export": "export",
+    "hmm2-detect": "detect",
+}
 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    build = tmp_path_factory.mktemp("build")     # keep build/ out of the repository
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                        "-w", str(out), str(ROOT)], capture_output=True, text=True, timeout=300,
-                       env=dict(os.environ, TMPDIR=str(build)))
+    build = tmp_path_factory.mktemp("build")  # keep build/ out of the repository
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out), str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, TMPDIR=str(build)),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     (whl,) = out.glob("hmm2torch-*.whl")
     return whl
@@ -44,16 +54,28 @@ def test_wheel_ships_every_config_the_console_scripts_and_the_licence(wheel):
 
 def test_a_command_from_the_wheel_alone_writes_below_outputs_of_the_cwd(wheel, tmp_path):
     site = tmp_path / "site"
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     work = tmp_path / "work"
     work.mkdir()
-    code = ("import sys, hmm2torch; assert hmm2torch.__file__.startswith(sys.argv[1]), hmm2torch.__file__; "
-            "sys.argv = ['hmm2-simulate', 'corpus.n_train=2', 'corpus.n_test=1']; "
-            "from hmm2torch.experiments.cli import simulate; simulate()")
-    r = subprocess.run([sys.executable, "-c", code, str(site)], cwd=work, capture_output=True, text=True,
-                       timeout=300, env=dict(os.environ, PYTHONPATH=str(site)))
+    code = (
+        "import sys, hmm2torch; assert hmm2torch.__file__.startswith(sys.argv[1]), hmm2torch.__file__; "
+        "sys.argv = ['hmm2-simulate', 'corpus.n_train=2', 'corpus.n_test=1']; "
+        "from hmm2torch.experiments.cli import simulate; simulate()"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(site)],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PYTHONPATH=str(site)),
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     corpus = work / "outputs" / "corpora" / "indoor"
     written = [p for p in corpus.rglob("*") if p.is_file()]

@@ -10,10 +10,14 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from hmm2torch.bench.models import (gaussian_logpdf, random_hmm2, reachable_pairs, sample,
-                                    topology_masks)
-from hmm2torch.bench.peers import (expand_model, expand_pairs, expanded_log_likelihood,
-                                   expanded_viterbi, reference_log_likelihoods)
+from hmm2torch.bench.models import gaussian_logpdf, random_hmm2, reachable_pairs, sample, topology_masks
+from hmm2torch.bench.peers import (
+    expand_model,
+    expand_pairs,
+    expanded_log_likelihood,
+    expanded_viterbi,
+    reference_log_likelihoods,
+)
 
 
 def brute_force(start, trans1, trans2, log_obs):
@@ -35,8 +39,7 @@ def brute_force(start, trans1, trans2, log_obs):
     return float(logsumexp(scores)), float(scores[best]), np.array(paths[best])
 
 
-CASES = [(n, t, st, seed) for n in (2, 3) for t in (1, 2, 3, 5)
-         for st in ("left_right", "ergodic") for seed in (0, 1)]
+CASES = [(n, t, st, seed) for n in (2, 3) for t in (1, 2, 3, 5) for st in ("left_right", "ergodic") for seed in (0, 1)]
 
 
 @pytest.mark.parametrize("n,t_len,structure,seed", CASES)
@@ -64,7 +67,8 @@ def test_expansion_random_dense_parameters():
     exp = expand_pairs(start, trans1, trans2)
     assert exp.n_states == n + n * n
     assert expanded_log_likelihood(exp, log_obs) == pytest.approx(
-        brute_force(start, trans1, trans2, log_obs)[0], abs=1e-9)
+        brute_force(start, trans1, trans2, log_obs)[0], abs=1e-9
+    )
 
 
 def test_expansion_sparse_zero_start_and_triples():
@@ -102,7 +106,7 @@ def test_expansion_is_stochastic_and_sized(structure, n):
         assert exp.nnz == 4 * n - 2  # 4n - 4 triples (n > 1) + 2 first steps
     else:
         assert exp.n_states == n + n * n
-        assert exp.nnz == n * n + n ** 3
+        assert exp.nnz == n * n + n**3
     assert exp.nnz - m.n_triples() == int((m.trans1[m.start > 0] > 0).sum())
 
 
@@ -138,9 +142,9 @@ def test_gaussian_logpdf_matches_scipy():
     x = np.random.default_rng(0).normal(size=(7, 4))
     got = gaussian_logpdf(x, m.means, m.covs)
     for i in range(3):
-        np.testing.assert_allclose(got[:, i],
-                                   multivariate_normal(m.means[i], m.covs[i]).logpdf(x),
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            got[:, i], multivariate_normal(m.means[i], m.covs[i]).logpdf(x), rtol=1e-10, atol=1e-10
+        )
 
 
 def _peer_case():
@@ -150,8 +154,7 @@ def _peer_case():
     ref = reference_log_likelihoods(m, x, lengths, exp)
     # reference == brute force on the first sequence (3^12 paths is too many: T=6)
     lo = gaussian_logpdf(x[0, :6], m.means, m.covs)
-    assert expanded_log_likelihood(exp, lo) == pytest.approx(
-        brute_force(m.start, m.trans1, m.trans2, lo)[0], abs=1e-9)
+    assert expanded_log_likelihood(exp, lo) == pytest.approx(brute_force(m.start, m.trans1, m.trans2, lo)[0], abs=1e-9)
     return m, x, lengths, exp, ref
 
 

@@ -12,16 +12,19 @@ from hmm2torch import inference as inf
 
 from oracles import brute_force, random_model
 
-CASES = [(topo, end, sparse)
-         for topo in ("ergodic", "left_right", "left_right_skip")
-         for end in ("free", "final", "exit")
-         for sparse in (False, True)]
+CASES = [
+    (topo, end, sparse)
+    for topo in ("ergodic", "left_right", "left_right_skip")
+    for end in ("free", "final", "exit")
+    for sparse in (False, True)
+]
 
 
 def _model(rng, topo, end, sparse, N=3, dtype=torch.float64):
     skip = topo == "left_right_skip"
-    return random_model(rng, N, n_features=2, topology="left_right" if skip else topo,
-                        skip=skip, end=end, sparse=sparse, dtype=dtype)
+    return random_model(
+        rng, N, n_features=2, topology="left_right" if skip else topo, skip=skip, end=end, sparse=sparse, dtype=dtype
+    )
 
 
 @pytest.mark.parametrize("topo,end,sparse", CASES)
@@ -69,18 +72,25 @@ def test_lanes_brute_force(topo, end, sparse):
 
 def _compare(a, b, fields, atol):
     for name in fields:
-        np.testing.assert_allclose(getattr(a, name).double().numpy(),
-                                   getattr(b, name).double().numpy(), atol=atol, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(a, name).double().numpy(), getattr(b, name).double().numpy(), atol=atol, err_msg=name
+        )
 
 
-POST_FIELDS = ("log_lik", "state_posteriors", "pair_posteriors", "triple_counts",
-               "start_counts", "trans1_counts", "end1_counts", "end2_counts")
-EC_FIELDS = ("state_posteriors", "start_counts", "trans1_counts", "triple_counts",
-             "end1_counts", "end2_counts")
+POST_FIELDS = (
+    "log_lik",
+    "state_posteriors",
+    "pair_posteriors",
+    "triple_counts",
+    "start_counts",
+    "trans1_counts",
+    "end1_counts",
+    "end2_counts",
+)
+EC_FIELDS = ("state_posteriors", "start_counts", "trans1_counts", "triple_counts", "end1_counts", "end2_counts")
 
 
-@pytest.mark.parametrize("topology,N,sparse", [("ergodic", 5, False), ("left_right", 6, True),
-                                               ("ergodic", 7, True)])
+@pytest.mark.parametrize("topology,N,sparse", [("ergodic", 5, False), ("left_right", 6, True), ("ergodic", 7, True)])
 def test_lanes_equal_torch_on_sampled_data(topology, N, sparse):
     """Long sampled sequences of mixed lengths (several chunks, unequal lanes): lane kernel
     = torch recursion; nothing is sent to the exact kernel."""
@@ -93,8 +103,12 @@ def test_lanes_equal_torch_on_sampled_data(topology, N, sparse):
         p, lo = model.log_params(), model.emission.log_prob(x)
         fb = inf._lanes_fb(inf._tables(p), lo, lengths, keep_pairs=False)
         assert not fb.redone.any()
-        _compare(inf.posteriors(p, lo, lengths, backend="numba"),
-                 inf.posteriors(p, lo, lengths, backend="torch"), POST_FIELDS, 1e-9)
+        _compare(
+            inf.posteriors(p, lo, lengths, backend="numba"),
+            inf.posteriors(p, lo, lengths, backend="torch"),
+            POST_FIELDS,
+            1e-9,
+        )
         ec_t = inf.expected_counts(p, lo, lengths, backend="torch")
         ec_n = inf.expected_counts(p, lo, lengths, backend="numba")
     _compare(ec_n, ec_t, EC_FIELDS, 1e-8)
@@ -117,11 +131,14 @@ def test_lanes_fall_back_where_the_bound_trips():
     assert fb.redone.any()
     ex = inf._exact_fb(tb, lo, lengths.numpy())
     for name in ("log_lik", "gamma", "pairs", "tri", "first", "last"):
-        np.testing.assert_allclose(getattr(fb, name), getattr(ex, name), atol=1e-9, rtol=1e-12,
-                                   err_msg=name)
+        np.testing.assert_allclose(getattr(fb, name), getattr(ex, name), atol=1e-9, rtol=1e-12, err_msg=name)
     with torch.no_grad():
-        _compare(inf.expected_counts(p, lo, lengths, backend="numba"),
-                 inf.expected_counts(p, lo, lengths, backend="torch"), EC_FIELDS, 1e-8)
+        _compare(
+            inf.expected_counts(p, lo, lengths, backend="numba"),
+            inf.expected_counts(p, lo, lengths, backend="torch"),
+            EC_FIELDS,
+            1e-8,
+        )
 
 
 def test_lanes_float32_log_obs():
@@ -133,9 +150,9 @@ def test_lanes_float32_log_obs():
     with torch.no_grad():
         p, lo = model.log_params(), model.emission.log_prob(x)
         ec = inf.expected_counts(p, lo, lengths, backend="numba")
-        ref = inf.expected_counts(p.__class__(*[t.double() if torch.is_tensor(t) else t
-                                                for t in p]), lo.double(), lengths,
-                                  backend="numba")
+        ref = inf.expected_counts(
+            p.__class__(*[t.double() if torch.is_tensor(t) else t for t in p]), lo.double(), lengths, backend="numba"
+        )
     assert ec.state_posteriors.dtype == torch.float32
     assert ec.triple_counts.dtype == torch.float64
     _compare(ec, ref, EC_FIELDS, 1e-5)

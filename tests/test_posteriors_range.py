@@ -38,21 +38,20 @@ def _check_sums(gamma, lengths, tol):
 
 
 # float32 at 1e30 overflows the densities themselves: test_overflowing_densities_raise
-FINITE_CASES = [(dt, sc) for dt in (torch.float32, torch.float64) for sc in SCALES
-                if not (dt == torch.float32 and sc == 1e30)]
+FINITE_CASES = [
+    (dt, sc) for dt in (torch.float32, torch.float64) for sc in SCALES if not (dt == torch.float32 and sc == 1e30)
+]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("dtype,scale", FINITE_CASES,
-                         ids=[f"{str(d)[-7:]}-{s:g}" for d, s in FINITE_CASES])
+@pytest.mark.parametrize("dtype,scale", FINITE_CASES, ids=[f"{str(d)[-7:]}-{s:g}" for d, s in FINITE_CASES])
 def test_state_posteriors_sum_to_one(dtype, scale, backend):
     model, x, lengths = _setup(dtype, scale)
     assert not _densities_overflow(model, x)
     post = model.posteriors(x, lengths, backend=backend)
     assert bool(torch.isfinite(post.log_lik).all())
     _check_sums(post.state_posteriors, lengths, 1e-6)
-    np.testing.assert_allclose(post.pair_posteriors.double().sum(-1)[0, 1:].numpy(), 1.0,
-                               atol=1e-6)
+    np.testing.assert_allclose(post.pair_posteriors.double().sum(-1)[0, 1:].numpy(), 1.0, atol=1e-6)
     with torch.no_grad():
         params, lo = model.log_params(), model.emission.log_prob(x)
     ec = inf.expected_counts(params, lo, lengths, backend=backend)
@@ -64,8 +63,7 @@ def test_state_posteriors_sum_to_one(dtype, scale, backend):
     np.testing.assert_allclose(float(ec.trans1_counts.sum()), B - 1, atol=1e-6)
     np.testing.assert_allclose(float(ec.end2_counts.sum()), B - 1, atol=1e-6)
     np.testing.assert_allclose(float(ec.end1_counts.sum()), 1.0, atol=1e-6)
-    np.testing.assert_allclose(float(ec.triple_counts.sum()),
-                               float((L - 2).clamp(min=0).sum()), atol=tol)
+    np.testing.assert_allclose(float(ec.triple_counts.sum()), float((L - 2).clamp(min=0).sum()), atol=tol)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -92,7 +90,7 @@ def test_posteriors_invariant_to_per_frame_shift(backend, topology):
     model = random_model(rng, 4, topology=topology)
     B, T = 10, 1200
     lo = _exact_grid(rng, (B, T, 4))
-    shift = -(2.0 ** 40) * torch.tensor(rng.integers(1, 4, (B, T, 1)), dtype=torch.float64)
+    shift = -(2.0**40) * torch.tensor(rng.integers(1, 4, (B, T, 1)), dtype=torch.float64)
     lengths = torch.tensor([T, T, 700, 2, 1, 3, 500, 900, T, 40])
     p = model.log_params()
     with torch.no_grad():
@@ -104,13 +102,11 @@ def test_posteriors_invariant_to_per_frame_shift(backend, topology):
     assert bool(finite.any())
     assert bool((torch.isfinite(post.log_lik) == finite).all())
     for name in ("state_posteriors", "pair_posteriors", "triple_counts"):
-        np.testing.assert_allclose(getattr(post, name).numpy(), getattr(ref, name).numpy(),
-                                   atol=1e-9, err_msg=name)
-    for name in ("state_posteriors", "start_counts", "trans1_counts", "triple_counts",
-                 "end1_counts", "end2_counts"):
-        np.testing.assert_allclose(getattr(ec, name).numpy(), getattr(ec_ref, name).numpy(),
-                                   atol=1e-8, err_msg=name)
-    np.testing.assert_allclose(post.log_lik[finite].numpy(),
-                               (ref.log_lik + shift[..., 0].mul(
-                                   torch.arange(T)[None] < lengths[:, None]).sum(1))[finite].numpy(),
-                               rtol=1e-14)
+        np.testing.assert_allclose(getattr(post, name).numpy(), getattr(ref, name).numpy(), atol=1e-9, err_msg=name)
+    for name in ("state_posteriors", "start_counts", "trans1_counts", "triple_counts", "end1_counts", "end2_counts"):
+        np.testing.assert_allclose(getattr(ec, name).numpy(), getattr(ec_ref, name).numpy(), atol=1e-8, err_msg=name)
+    np.testing.assert_allclose(
+        post.log_lik[finite].numpy(),
+        (ref.log_lik + shift[..., 0].mul(torch.arange(T)[None] < lengths[:, None]).sum(1))[finite].numpy(),
+        rtol=1e-14,
+    )

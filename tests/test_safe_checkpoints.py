@@ -1,6 +1,7 @@
 """Every checkpoint the project writes loads with ``torch.load(weights_only=True)`` (tensors plus
 plain data, objects rebuilt from it); old pickled checkpoints are refused with how to convert
 them, and a checkpoint carrying a malicious pickle is refused without running it."""
+
 from __future__ import annotations
 
 import os
@@ -13,13 +14,29 @@ import torch
 
 from deploy.deploy_helpers import left_right, make_recogniser, sample_frames
 from hmm2torch import HMM2, GaussianMixture
-from hmm2torch.checkpoint import (EMISSION_KINDS, LegacyCheckpointError, check_plain, check_training_checkpoint,
-                                  emission_from_spec, emission_spec, load_checkpoint, model_from_spec, model_spec,
-                                  register_emission, save_checkpoint)
+from hmm2torch.checkpoint import (
+    EMISSION_KINDS,
+    LegacyCheckpointError,
+    check_plain,
+    check_training_checkpoint,
+    emission_from_spec,
+    emission_spec,
+    load_checkpoint,
+    model_from_spec,
+    model_spec,
+    register_emission,
+    save_checkpoint,
+)
 from hmm2torch.deploy import Recogniser, load_any_checkpoint, load_tracks
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
-from hmm2torch.recognition.checkpoint import (FORMAT, FORMAT_VERSION, convert_checkpoint, grammar_spec,
-                                              load_recognition_checkpoint, save_recognition_checkpoint)
+from hmm2torch.recognition.checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    convert_checkpoint,
+    grammar_spec,
+    load_recognition_checkpoint,
+    save_recognition_checkpoint,
+)
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 
@@ -39,10 +56,15 @@ def parts():
     D = rec.network.emission.n_features
     models = {"corridor": left_right(3, torch.zeros(D), "diag", gen), "door": left_right(2, torch.ones(D), "diag", gen)}
     g = parse_grammar("corridor (door corridor)*0.6", models=list(models))
-    return {"models": {"left": models}, "pipelines": {"left": rec.pipeline.state_dict()}, "grammars": {"left": g},
-            "sensors": rec.sensors, "frame_period": 0.25,
-            "config": {"name": "tiny", "recognition": {"entry_penalty": -1.0, "grammar_scale": 1.0}},
-            "summary": {"rates": {"recognized": np.float64(90.0)}}}, rec
+    return {
+        "models": {"left": models},
+        "pipelines": {"left": rec.pipeline.state_dict()},
+        "grammars": {"left": g},
+        "sensors": rec.sensors,
+        "frame_period": 0.25,
+        "config": {"name": "tiny", "recognition": {"entry_penalty": -1.0, "grammar_scale": 1.0}},
+        "summary": {"rates": {"recognized": np.float64(90.0)}},
+    }, rec
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +78,19 @@ def recognition_ckpt(parts, tmp_path_factory):
 def _old_pickled_checkpoint(parts, path):
     """A checkpoint as the old code wrote it: HMM2 and Grammar objects pickled."""
     p, _ = parts
-    torch.save({"format": "hmm2torch.recognition/1", "models": p["models"], "pipelines": p["pipelines"],
-                "grammars": p["grammars"], "sensors": p["sensors"], "frame_period": 0.25, "config": p["config"],
-                "summary": {"rates": {"recognized": 90.0}}}, path)
+    torch.save(
+        {
+            "format": "hmm2torch.recognition/1",
+            "models": p["models"],
+            "pipelines": p["pipelines"],
+            "grammars": p["grammars"],
+            "sensors": p["sensors"],
+            "frame_period": 0.25,
+            "config": p["config"],
+            "summary": {"rates": {"recognized": 90.0}},
+        },
+        path,
+    )
     return str(path)
 
 
@@ -71,9 +103,14 @@ def test_recognition_checkpoint_is_plain_and_rebuilds_exactly(parts, recognition
     raw = strict_load(recognition_ckpt)
     check_plain(raw)
     assert raw["format"] == FORMAT and raw["format_version"] == FORMAT_VERSION
-    assert raw["models"]["left"]["door"]["emission"] == {"kind": "gaussian_mixture", "n_states": 2,
-                                                         "n_components": 1, "n_features": 6,
-                                                         "covariance_type": "diag", "dtype": "float64"}
+    assert raw["models"]["left"]["door"]["emission"] == {
+        "kind": "gaussian_mixture",
+        "n_states": 2,
+        "n_components": 1,
+        "n_features": 6,
+        "covariance_type": "diag",
+        "dtype": "float64",
+    }
     ck = load_recognition_checkpoint(recognition_ckpt)
     for name, m in p["models"]["left"].items():
         back = ck["models"]["left"][name]
@@ -108,8 +145,11 @@ def test_recogniser_checkpoint_loads_with_weights_only(tmp_path):
 def test_model_spec_round_trip_dense_sparse_and_exit():
     gen = torch.Generator().manual_seed(1)
     em = GaussianMixture(3, 2, 2, "spherical", dtype=torch.float32, generator=gen)
-    for model in (HMM2(3, em, topology="ergodic"), HMM2(3, em, topology="left_right", end="final"),
-                  left_right(4, torch.zeros(2), "diag", gen)):
+    for model in (
+        HMM2(3, em, topology="ergodic"),
+        HMM2(3, em, topology="left_right", end="final"),
+        left_right(4, torch.zeros(2), "diag", gen),
+    ):
         spec = model_spec(model)
         check_plain(spec)
         back = model_from_spec(spec)
@@ -127,6 +167,7 @@ def test_emission_factory_takes_one_entry_per_family():
 
     def build(s):
         return Scaled(s["n_states"], s["n_components"], s["n_features"], "diag", dtype=torch.float64)
+
     assert "scaled_test" not in EMISSION_KINDS
     register_emission("scaled_test", Scaled, spec, build)
     try:
@@ -146,12 +187,21 @@ def test_emission_factory_takes_one_entry_per_family():
 
 def test_lightning_checkpoints_and_models_pt_load_with_weights_only(tmp_path):
     from omegaconf import open_dict
+
     sys.path.insert(0, os.path.join(ROOT, "tests", "training"))
     from test_lightning_hydra import _compose
     from hmm2torch.experiments.train import train
+
     for name, extra in (("em", []), ("mmi", ["training=mmi"])):
-        cfg = _compose(["train_experiment=quick", "trainer.enable_progress_bar=false", "logger=none",
-                        "trainer.max_epochs=2", *extra])
+        cfg = _compose(
+            [
+                "train_experiment=quick",
+                "trainer.enable_progress_bar=false",
+                "logger=none",
+                "trainer.max_epochs=2",
+                *extra,
+            ]
+        )
         with open_dict(cfg):
             cfg.paths.output_dir = str(tmp_path / name)
             cfg.paths.output_root = str(tmp_path / name)
@@ -190,31 +240,69 @@ class _Marker:
 def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
-    torch.save({"format": "hmm2torch-recogniser", "format_version": 1, "payload": _Marker(str(marker)),
-                "models": {}, "pipelines": {}, "grammars": {}}, evil)
-    loaders = [Recogniser.load, load_any_checkpoint, load_tracks, load_recognition_checkpoint, load_checkpoint,
-               lambda p: check_training_checkpoint(p, torch.nn.Linear(1, 1))]
+    torch.save(
+        {
+            "format": "hmm2torch-recogniser",
+            "format_version": 1,
+            "payload": _Marker(str(marker)),
+            "models": {},
+            "pipelines": {},
+            "grammars": {},
+        },
+        evil,
+    )
+    loaders = [
+        Recogniser.load,
+        load_any_checkpoint,
+        load_tracks,
+        load_recognition_checkpoint,
+        load_checkpoint,
+        lambda p: check_training_checkpoint(p, torch.nn.Linear(1, 1)),
+    ]
     for load in loaders:
-        with pytest.raises(LegacyCheckpointError, match=r"evil\.pt: refused: .*pickles Python objects \((builtins|io)\.open\)"
-                                                        r".*convert_checkpoint\.py"):
+        with pytest.raises(
+            LegacyCheckpointError,
+            match=r"evil\.pt: refused: .*pickles Python objects \((builtins|io)\.open\)"
+            r".*convert_checkpoint\.py",
+        ):
             load(str(evil))
         assert not marker.exists()
     # the same through a script entry point
     env = dict(os.environ, PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, "-c", "import sys; from hmm2torch.deploy import load_tracks\n"
-                        "try:\n    load_tracks(sys.argv[1])\nexcept ValueError as e:\n    print(e)",
-                        str(evil)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from hmm2torch.deploy import load_tracks\n"
+            "try:\n    load_tracks(sys.argv[1])\nexcept ValueError as e:\n    print(e)",
+            str(evil),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert "refused" in r.stdout and not marker.exists(), r.stderr[-2000:]
 
 
 def test_old_pickled_checkpoint_is_refused_then_converted(parts, tmp_path):
     old = _old_pickled_checkpoint(parts, tmp_path / "checkpoint.pt")
-    with pytest.raises(LegacyCheckpointError, match=r"checkpoint\.pt: refused: .*hmm2torch\..*convert it once .*"
-                                                    r"scripts/convert_checkpoint\.py .*checkpoint\.pt"):
+    with pytest.raises(
+        LegacyCheckpointError,
+        match=r"checkpoint\.pt: refused: .*hmm2torch\..*convert it once .*"
+        r"scripts/convert_checkpoint\.py .*checkpoint\.pt",
+    ):
         load_tracks(old)
     env = dict(os.environ, PYTHONPATH=ROOT)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "convert_checkpoint.py"), old],
-                       capture_output=True, text=True, env=env, cwd=str(tmp_path), timeout=120)
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "scripts", "convert_checkpoint.py"), old],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     new = str(tmp_path / "checkpoint.safe.pt")
     assert r.stdout.strip() == f"wrote {new}"

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..constants import LOG_2PI
-STRUCTURES = ("left_right", "ergodic")
 
+STRUCTURES = ("left_right", "ergodic")
 
 
 @dataclass
@@ -90,8 +90,7 @@ def topology_masks(n_states: int, structure: str):
     raise ValueError(f"structure must be one of {STRUCTURES}, got {structure!r}")
 
 
-def random_gaussians(rng: np.random.Generator, n_states: int, dim: int,
-                     separation: float = 1.5):
+def random_gaussians(rng: np.random.Generator, n_states: int, dim: int, separation: float = 1.5):
     """Means ``(N, D)`` and well-conditioned full covariances ``(N, D, D)``.
 
     Covariances are ``Q diag(s) Q^T`` with a random rotation ``Q`` and
@@ -108,8 +107,9 @@ def random_gaussians(rng: np.random.Generator, n_states: int, dim: int,
     return means, covs
 
 
-def random_hmm2(n_states: int, dim: int, structure: str = "ergodic", seed: int = 0,
-                self_loop: float = 4.0) -> BenchModel:
+def random_hmm2(
+    n_states: int, dim: int, structure: str = "ergodic", seed: int = 0, self_loop: float = 4.0
+) -> BenchModel:
     """A random HMM2 with ``N`` states, ``D``-dimensional full Gaussians.
 
     ``self_loop`` (left-right only) biases ``trans1`` and ``trans2`` towards
@@ -130,8 +130,7 @@ def random_hmm2(n_states: int, dim: int, structure: str = "ergodic", seed: int =
         trans2 = trans2 + self_loop * stay2 * m2
         trans2 /= trans2.sum(axis=-1, keepdims=True)
     means, covs = random_gaussians(rng, n_states, dim)
-    return BenchModel(structure=structure, start=start, trans1=trans1, trans2=trans2,
-                      means=means, covs=covs)
+    return BenchModel(structure=structure, start=start, trans1=trans1, trans2=trans2, means=means, covs=covs)
 
 
 def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:
@@ -141,8 +140,7 @@ def _draw(rng: np.random.Generator, probs: np.ndarray) -> np.ndarray:
     return np.minimum((c < u[:, None]).sum(axis=-1), probs.shape[-1] - 1)
 
 
-def sample_states(model: BenchModel, batch: int, length: int,
-                  rng: np.random.Generator) -> np.ndarray:
+def sample_states(model: BenchModel, batch: int, length: int, rng: np.random.Generator) -> np.ndarray:
     """State sequences ``(B, T)`` (int64) drawn from the HMM2 chain."""
     b, t_len = int(batch), int(length)
     q = np.zeros((b, t_len), dtype=np.int64)
@@ -156,8 +154,14 @@ def sample_states(model: BenchModel, batch: int, length: int,
     return q
 
 
-def sample(model: BenchModel, batch: int, length: int, seed: int = 0,
-           mixed_lengths: bool = False, min_length: int | None = None):
+def sample(
+    model: BenchModel,
+    batch: int,
+    length: int,
+    seed: int = 0,
+    mixed_lengths: bool = False,
+    min_length: int | None = None,
+):
     """Sample a padded batch from ``model``.
 
     Returns ``x (B, T, D) float32``, ``lengths (B,) int64`` and

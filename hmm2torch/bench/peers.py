@@ -39,7 +39,6 @@ from ..constants import LOG_2PI
 from .models import BenchModel, gaussian_logpdf, reachable_pairs
 
 
-
 # --------------------------------------------------------------------------- expansion
 
 
@@ -85,8 +84,7 @@ class PairExpansion:
         return out
 
 
-def expand_pairs(start: np.ndarray, trans1: np.ndarray, trans2: np.ndarray,
-                 restrict: bool = True) -> PairExpansion:
+def expand_pairs(start: np.ndarray, trans1: np.ndarray, trans2: np.ndarray, restrict: bool = True) -> PairExpansion:
     """Exact first-order pair expansion of an HMM2 (free end).
 
     With ``restrict`` only the first-frame states with ``start[i] > 0`` and the
@@ -97,9 +95,7 @@ def expand_pairs(start: np.ndarray, trans1: np.ndarray, trans2: np.ndarray,
     trans2 = np.asarray(trans2, dtype=np.float64)
     n = start.shape[0]
     if trans1.shape != (n, n) or trans2.shape != (n, n, n):
-        raise ValueError(
-            f"expected trans1 ({n},{n}) and trans2 ({n},{n},{n}), got "
-            f"{trans1.shape} and {trans2.shape}")
+        raise ValueError(f"expected trans1 ({n},{n}) and trans2 ({n},{n},{n}), got {trans1.shape} and {trans2.shape}")
     if restrict:
         firsts = [int(i) for i in np.flatnonzero(start > 0)]
         pairs = reachable_pairs(start, trans1, trans2)
@@ -126,8 +122,7 @@ def expand_pairs(start: np.ndarray, trans1: np.ndarray, trans2: np.ndarray,
     # trans2 rows are (they never carry mass); make them valid distributions
     dead = transmat.sum(axis=1) <= 0
     transmat[dead, np.flatnonzero(dead)] = 1.0
-    return PairExpansion(prev=prev, emit=emit, startprob=startprob,
-                         transmat=transmat, n_hmm2_states=n)
+    return PairExpansion(prev=prev, emit=emit, startprob=startprob, transmat=transmat, n_hmm2_states=n)
 
 
 def expand_model(model: BenchModel, restrict: bool = True) -> PairExpansion:
@@ -145,8 +140,7 @@ def _logsumexp(a: np.ndarray, axis: int) -> np.ndarray:
     return np.squeeze(out, axis=axis)
 
 
-def first_order_log_likelihood(startprob: np.ndarray, transmat: np.ndarray,
-                               log_obs: np.ndarray) -> float:
+def first_order_log_likelihood(startprob: np.ndarray, transmat: np.ndarray, log_obs: np.ndarray) -> float:
     """Log-space forward of a first-order HMM, free end; ``log_obs (T, S)``."""
     with np.errstate(divide="ignore"):
         ls, lt = np.log(startprob), np.log(transmat)
@@ -156,8 +150,7 @@ def first_order_log_likelihood(startprob: np.ndarray, transmat: np.ndarray,
     return float(_logsumexp(alpha, axis=0))
 
 
-def first_order_viterbi(startprob: np.ndarray, transmat: np.ndarray,
-                        log_obs: np.ndarray):
+def first_order_viterbi(startprob: np.ndarray, transmat: np.ndarray, log_obs: np.ndarray):
     """Viterbi of a first-order HMM, free end: ``(log_prob, path (T,))``."""
     with np.errstate(divide="ignore"):
         ls, lt = np.log(startprob), np.log(transmat)
@@ -215,8 +208,7 @@ class Peer:
         """``None`` if usable, else a short reason (import error)."""
         return None
 
-    def prepare(self, model: BenchModel, exp: PairExpansion, x: np.ndarray,
-                lengths: np.ndarray):
+    def prepare(self, model: BenchModel, exp: PairExpansion, x: np.ndarray, lengths: np.ndarray):
         raise NotImplementedError
 
     def forward(self):
@@ -272,8 +264,9 @@ class HmmlearnPeer(Peer):
                 return log_multivariate_normal_density(X, means_n, covs_n, "full")[:, emit]
 
         s = exp.n_states
-        m = PairGaussianHMM(n_components=s, covariance_type="full",
-                            implementation=self.implementation, init_params="", params="")
+        m = PairGaussianHMM(
+            n_components=s, covariance_type="full", implementation=self.implementation, init_params="", params=""
+        )
         m.startprob_ = exp.startprob.copy()
         m.transmat_ = exp.transmat.copy()
         m.means_ = model.means[emit].copy()
@@ -338,30 +331,36 @@ class PomegranatePeer(Peer):
             raise ValueError("pomegranate runner needs equal lengths")
         f32 = torch.float32
         self.dists = [
-            Normal(means=torch.tensor(model.means[i], dtype=f32),
-                   covs=torch.tensor(model.covs[i], dtype=f32),
-                   covariance_type="full")
+            Normal(
+                means=torch.tensor(model.means[i], dtype=f32),
+                covs=torch.tensor(model.covs[i], dtype=f32),
+                covariance_type="full",
+            )
             for i in range(model.n_states)
         ]
         nodes = [self.dists[int(e)] for e in exp.emit]
         # distinct objects for DenseHMM bookkeeping (index()-based lookups);
         # emissions are supplied explicitly, so these are never evaluated
-        nodes = [Normal(means=d.means.detach().clone(), covs=d.covs.detach().clone(),
-                        covariance_type="full") for d in nodes]
-        self.hmm = DenseHMM(distributions=nodes,
-                            edges=torch.tensor(exp.transmat, dtype=f32),
-                            starts=torch.tensor(exp.startprob / exp.startprob.sum(), dtype=f32),
-                            ends=torch.ones(exp.n_states, dtype=f32))
+        nodes = [
+            Normal(means=d.means.detach().clone(), covs=d.covs.detach().clone(), covariance_type="full") for d in nodes
+        ]
+        self.hmm = DenseHMM(
+            distributions=nodes,
+            edges=torch.tensor(exp.transmat, dtype=f32),
+            starts=torch.tensor(exp.startprob / exp.startprob.sum(), dtype=f32),
+            ends=torch.ones(exp.n_states, dtype=f32),
+        )
         self.emit = torch.as_tensor(exp.emit)
         self.X = torch.as_tensor(np.ascontiguousarray(x, dtype=np.float32))
         self.model, self.exp = model, exp
         b, t = x.shape[:2]
-        per_seq = max(1, t - 1) * exp.n_states ** 2 * 4
+        per_seq = max(1, t - 1) * exp.n_states**2 * 4
         self.chunk = int(max(1, min(b, self.chunk_bytes // per_seq)))
         return self
 
     def _emissions(self, X):
         import torch
+
         b, t, d = X.shape
         flat = X.reshape(-1, d)
         e = torch.stack([dist.log_probability(flat) for dist in self.dists], dim=-1)
@@ -369,6 +368,7 @@ class PomegranatePeer(Peer):
 
     def forward(self):
         import torch
+
         with torch.no_grad():
             e = self._emissions(self.X)
             f = self.hmm.forward(emissions=e)
@@ -376,16 +376,18 @@ class PomegranatePeer(Peer):
 
     def posteriors(self):
         import torch
+
         out = []
         with torch.no_grad():
             for s in range(0, self.X.shape[0], self.chunk):
-                e = self._emissions(self.X[s: s + self.chunk])
+                e = self._emissions(self.X[s : s + self.chunk])
                 _, r, _, _, _ = self.hmm.forward_backward(emissions=e)
                 out.append(torch.exp(r))
         return torch.cat(out).numpy()
 
     def viterbi(self):
         import torch
+
         with torch.no_grad():
             e = self._emissions(self.X)
             return self.hmm.viterbi(emissions=e).numpy()
@@ -416,8 +418,7 @@ class DynamaxPeer(Peer):
     def prepare(self, model, exp, x, lengths):
         import jax
         import jax.numpy as jnp
-        from dynamax.hidden_markov_model.inference import (hmm_filter, hmm_posterior_mode,
-                                                           hmm_smoother)
+        from dynamax.hidden_markov_model.inference import hmm_filter, hmm_posterior_mode, hmm_smoother
 
         lengths = np.asarray(lengths)
         if not np.all(lengths == x.shape[1]):
@@ -474,15 +475,19 @@ PEERS = {
 
 
 def peer_available(key: str):
-    cls = {"hmmlearn-log": HmmlearnPeer, "hmmlearn-scaling": HmmlearnPeer,
-           "pomegranate": PomegranatePeer, "dynamax": DynamaxPeer}[key]
+    cls = {
+        "hmmlearn-log": HmmlearnPeer,
+        "hmmlearn-scaling": HmmlearnPeer,
+        "pomegranate": PomegranatePeer,
+        "dynamax": DynamaxPeer,
+    }[key]
     return cls.available()
 
 
-def reference_log_likelihoods(model: BenchModel, x: np.ndarray, lengths: np.ndarray,
-                              exp: PairExpansion | None = None) -> np.ndarray:
+def reference_log_likelihoods(
+    model: BenchModel, x: np.ndarray, lengths: np.ndarray, exp: PairExpansion | None = None
+) -> np.ndarray:
     """Float64 per-sequence log-likelihoods through the expansion (slow; checks only)."""
     exp = expand_model(model) if exp is None else exp
     lo = gaussian_logpdf(x, model.means, model.covs)
-    return np.array([expanded_log_likelihood(exp, lo[b, : lengths[b]])
-                     for b in range(x.shape[0])])
+    return np.array([expanded_log_likelihood(exp, lo[b, : lengths[b]]) for b in range(x.shape[0])])

@@ -6,6 +6,7 @@ label tracks. A track is a list of non-overlapping :class:`Segment` objects (hal
 intervals ``[start, end)``) that should cover the run. A :class:`Corpus` groups runs with their
 sensor list, label sets per track, splits and the generator settings that made it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -143,7 +144,7 @@ class Run:
             raise CorpusError(f"run {self.run_id!r}: no label track {track!r} (has {sorted(self.tracks)})")
         out = np.full(self.n_frames, fill, dtype=object)
         for seg in self.tracks[track]:
-            out[seg.start:seg.end] = seg.label
+            out[seg.start : seg.end] = seg.label
         return out
 
 
@@ -172,7 +173,9 @@ class Corpus:
             raise CorpusError(f"corpus {self.name!r}: duplicate run ids {dup}")
         for r in self.runs:
             if r.sensor_names != self.sensor_names:
-                raise CorpusError(f"corpus {self.name!r}: run {r.run_id!r} sensors {r.sensor_names} differ from corpus sensors")
+                raise CorpusError(
+                    f"corpus {self.name!r}: run {r.run_id!r} sensors {r.sensor_names} differ from corpus sensors"
+                )
         for split, members in self.splits.items():
             missing = sorted(set(members) - set(ids))
             if missing:

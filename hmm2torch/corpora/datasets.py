@@ -1,4 +1,5 @@
 """Torch datasets over corpora: whole runs and labelled segments of one label, with padding collate."""
+
 from __future__ import annotations
 
 from typing import Any, NamedTuple, Sequence
@@ -51,8 +52,10 @@ class RunDataset(Dataset):
             try:
                 labels = torch.tensor([index[lab] for lab in run.frame_labels(self.track)], dtype=torch.long)
             except KeyError as exc:
-                raise CorpusError(f"run {run.run_id!r}: label {exc.args[0]!r} (or a gap) in track {self.track!r} "
-                                  f"is not in the label set") from None
+                raise CorpusError(
+                    f"run {run.run_id!r}: label {exc.args[0]!r} (or a gap) in track {self.track!r} "
+                    f"is not in the label set"
+                ) from None
         return {"x": x, "labels": labels, "id": run.run_id}
 
 
@@ -63,8 +66,9 @@ class SegmentDataset(Dataset):
     Items: dict(x=(L, D) float32, labels=None, id='<run>:<start>-<end>').
     """
 
-    def __init__(self, corpus: Corpus, label: str, track: str, split: str | None = None, pipeline=None,
-                 min_length: int = 1) -> None:
+    def __init__(
+        self, corpus: Corpus, label: str, track: str, split: str | None = None, pipeline=None, min_length: int = 1
+    ) -> None:
         if track not in corpus.label_sets:
             raise CorpusError(f"track: {track!r} not in the corpus label sets {sorted(corpus.label_sets)}")
         if label not in corpus.label_sets[track]:
@@ -74,7 +78,7 @@ class SegmentDataset(Dataset):
             x, prepared = _features(run, pipeline)
             for seg in prepared.tracks.get(track, []):
                 if seg.label == label and seg.length >= min_length:
-                    self.items.append((x[seg.start:seg.end], f"{run.run_id}:{seg.start}-{seg.end}"))
+                    self.items.append((x[seg.start : seg.end], f"{run.run_id}:{seg.start}-{seg.end}"))
 
     def __len__(self) -> int:
         return len(self.items)

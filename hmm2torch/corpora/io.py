@@ -10,6 +10,7 @@ Writing goes to a temporary directory next to the destination which is then rena
 (``os.replace``), so a crash never leaves a half-written corpus under the destination name.
 Reading errors raise :class:`CorpusFormatError` naming the file and (for CSV) the line.
 """
+
 from __future__ import annotations
 
 import csv
@@ -70,13 +71,15 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
                 continue
             if len(row) != len(header):
                 raise CorpusFormatError(
-                    f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} (truncated or malformed row)")
+                    f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} (truncated or malformed row)"
+                )
             try:
                 rows.append([float(v) if v.strip() else float("nan") for v in row])
             except ValueError:
                 bad = next(i for i, v in enumerate(row) if not _is_float(v))
                 raise CorpusFormatError(
-                    f"{path}:{line_no}: column {header[bad]!r}: {row[bad]!r} is not a number") from None
+                    f"{path}:{line_no}: column {header[bad]!r}: {row[bad]!r} is not a number"
+                ) from None
     table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
     return header, table
 
@@ -120,8 +123,10 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
     try:
         table = pq.read_table(path)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid / OSError / others on bad files
-        raise CorpusFormatError(f"{path}: not a readable Parquet file (truncated or corrupt: "
-                                f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from exc
+        raise CorpusFormatError(
+            f"{path}: not a readable Parquet file (truncated or corrupt: "
+            f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        ) from exc
     header = list(table.column_names)
     missing = [c for c in (required or []) if c not in header]
     if missing:
@@ -161,8 +166,10 @@ def corpus_manifest(corpus: Corpus, fmt: str) -> dict[str, Any]:
         "seed": corpus.seed,
         "frame_period": corpus.frame_period,
         "run_format": fmt,
-        "runs": [{"id": r.run_id, "file": f"runs/{r.run_id}.{fmt}", "n_frames": r.n_frames, "meta": r.meta}
-                 for r in corpus.runs],
+        "runs": [
+            {"id": r.run_id, "file": f"runs/{r.run_id}.{fmt}", "n_frames": r.n_frames, "meta": r.meta}
+            for r in corpus.runs
+        ],
     }
 
 
@@ -203,15 +210,18 @@ def write_corpus(corpus: Corpus, path: str | os.PathLike, fmt: str = "csv", over
     _check_json(corpus)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-    os.chmod(tmp, 0o755)        # mkdtemp makes it 0700
+    os.chmod(tmp, 0o755)  # mkdtemp makes it 0700
     try:
         (tmp / "runs").mkdir()
         aux_names = [a["name"] for a in manifest["aux"]]
         header = ["time", *corpus.sensor_names, *aux_names]
         writer = write_csv_table if fmt == "csv" else write_parquet_table
         for r in corpus.runs:
-            table = np.column_stack([r.time, r.frames, *[r.aux[n] for n in aux_names]]) if r.n_frames else \
-                np.zeros((0, len(header)))
+            table = (
+                np.column_stack([r.time, r.frames, *[r.aux[n] for n in aux_names]])
+                if r.n_frames
+                else np.zeros((0, len(header)))
+            )
             writer(tmp / "runs" / f"{r.run_id}.{fmt}", header, table)
         with open(tmp / SEGMENTS, "w", newline="") as fh:
             w = csv.writer(fh)
@@ -250,6 +260,7 @@ def _json_default(obj: Any) -> Any:
 def _check_json(corpus: Corpus) -> None:
     """Every run's metadata and the generator settings can be written as JSON (checked before
     anything is written); the error names the run and the key."""
+
     def check(value: Any, where: str) -> None:
         try:
             json.dumps(value, default=_json_default)
@@ -279,28 +290,61 @@ def corpus_state(corpus: Corpus) -> dict[str, Any]:
 
     def plain(v: Any) -> Any:
         return json.loads(json.dumps(v, default=_json_default))
-    return {"format": "hmm2torch.corpus", "format_version": FORMAT_VERSION, "name": corpus.name,
-            "sensors": [s.to_dict() for s in corpus.sensors], "label_sets": plain(corpus.label_sets),
-            "splits": plain(corpus.splits), "generator": plain(corpus.generator), "seed": corpus.seed,
-            "frame_period": corpus.frame_period, "aux_units": dict(corpus.aux_units),
-            "runs": [{"id": r.run_id, "frames": torch.from_numpy(np.ascontiguousarray(r.frames)),
-                      "time": torch.from_numpy(np.ascontiguousarray(r.time)),
-                      "tracks": {t: [[s.start, s.end, s.label] for s in segs] for t, segs in r.tracks.items()},
-                      "aux": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in r.aux.items()},
-                      "aux_units": dict(r.aux_units), "meta": plain(r.meta)} for r in corpus.runs]}
+
+    return {
+        "format": "hmm2torch.corpus",
+        "format_version": FORMAT_VERSION,
+        "name": corpus.name,
+        "sensors": [s.to_dict() for s in corpus.sensors],
+        "label_sets": plain(corpus.label_sets),
+        "splits": plain(corpus.splits),
+        "generator": plain(corpus.generator),
+        "seed": corpus.seed,
+        "frame_period": corpus.frame_period,
+        "aux_units": dict(corpus.aux_units),
+        "runs": [
+            {
+                "id": r.run_id,
+                "frames": torch.from_numpy(np.ascontiguousarray(r.frames)),
+                "time": torch.from_numpy(np.ascontiguousarray(r.time)),
+                "tracks": {t: [[s.start, s.end, s.label] for s in segs] for t, segs in r.tracks.items()},
+                "aux": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in r.aux.items()},
+                "aux_units": dict(r.aux_units),
+                "meta": plain(r.meta),
+            }
+            for r in corpus.runs
+        ],
+    }
 
 
 def corpus_from_state(state: dict[str, Any]) -> Corpus:
     if not isinstance(state, dict) or state.get("format") != "hmm2torch.corpus":
         raise CorpusError("corpus state: not a hmm2torch.corpus state")
     sensors = [SensorSpec.from_dict(d) for d in state["sensors"]]
-    runs = [Run(r["id"], r["frames"].numpy(), r["time"].numpy(), list(sensors),
-                tracks={t: [Segment(int(a), int(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()},
-                aux={k: v.numpy() for k, v in r["aux"].items()}, aux_units=dict(r["aux_units"]), meta=r["meta"])
-            for r in state["runs"]]
-    return Corpus(name=state["name"], sensors=sensors, label_sets=state["label_sets"], runs=runs,
-                  splits=state["splits"], generator=state["generator"], seed=state["seed"],
-                  frame_period=state["frame_period"], aux_units=dict(state["aux_units"]))
+    runs = [
+        Run(
+            r["id"],
+            r["frames"].numpy(),
+            r["time"].numpy(),
+            list(sensors),
+            tracks={t: [Segment(int(a), int(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()},
+            aux={k: v.numpy() for k, v in r["aux"].items()},
+            aux_units=dict(r["aux_units"]),
+            meta=r["meta"],
+        )
+        for r in state["runs"]
+    ]
+    return Corpus(
+        name=state["name"],
+        sensors=sensors,
+        label_sets=state["label_sets"],
+        runs=runs,
+        splits=state["splits"],
+        generator=state["generator"],
+        seed=state["seed"],
+        frame_period=state["frame_period"],
+        aux_units=dict(state["aux_units"]),
+    )
 
 
 def _segment_times(run: Run, seg: Segment, frame_period: float | None) -> tuple[float, float]:
@@ -314,13 +358,24 @@ def _segment_times(run: Run, seg: Segment, frame_period: float | None) -> tuple[
 
 # ----------------------------------------------------------------------------- reading
 def _type_name(v: Any) -> str:
-    return "null" if v is None else {dict: "an object", list: "a list", str: "a string", bool: "a boolean",
-                                     int: "a number", float: "a number"}.get(type(v), type(v).__name__)
+    return (
+        "null"
+        if v is None
+        else {
+            dict: "an object",
+            list: "a list",
+            str: "a string",
+            bool: "a boolean",
+            int: "a number",
+            float: "a number",
+        }.get(type(v), type(v).__name__)
+    )
 
 
 def check_manifest(manifest: Any, mpath: Path) -> dict[str, Any]:
     """The manifest's shape and types; a ``CorpusFormatError`` naming the file and the key (and
     the run entry) that is wrong."""
+
     def bad(where: str, expected: str, v: Any) -> CorpusFormatError:
         return CorpusFormatError(f"{mpath}: {where} must be {expected}, got {_type_name(v)}")
 
@@ -330,8 +385,9 @@ def check_manifest(manifest: Any, mpath: Path) -> dict[str, Any]:
         if key not in manifest:
             raise CorpusFormatError(f"{mpath}: missing key {key!r}")
     if manifest["format_version"] != FORMAT_VERSION:
-        raise CorpusFormatError(f"{mpath}: format_version {manifest['format_version']!r} not supported "
-                                f"({FORMAT_VERSION})")
+        raise CorpusFormatError(
+            f"{mpath}: format_version {manifest['format_version']!r} not supported ({FORMAT_VERSION})"
+        )
     if not isinstance(manifest["name"], str):
         raise bad("'name'", "a string", manifest["name"])
     if not isinstance(manifest["sensors"], list):
@@ -345,8 +401,11 @@ def check_manifest(manifest: Any, mpath: Path) -> dict[str, Any]:
     for t, labels in ls.items():
         if not isinstance(labels, list) or not all(isinstance(x, str) for x in labels):
             raise bad(f"label_sets[{t!r}]", "a list of strings", labels)
-    for key, kind, expected in (("aux", list, "a list"), ("splits", dict, "an object"),
-                                ("generator", dict, "an object")):
+    for key, kind, expected in (
+        ("aux", list, "a list"),
+        ("splits", dict, "an object"),
+        ("generator", dict, "an object"),
+    ):
         if key in manifest and not isinstance(manifest[key], kind):
             raise bad(f"{key!r}", expected, manifest[key])
     for i, a in enumerate(manifest.get("aux", [])):
@@ -418,8 +477,11 @@ def read_corpus(path: str | os.PathLike, on_error=None) -> Corpus:
     skipped: set[str] = set()
     for entry in manifest["runs"]:
         try:
-            runs.append(_read_run(root, entry, required, sensors, sensor_names, aux_names, aux_units,
-                                  tracks.pop(entry["id"], {})))
+            runs.append(
+                _read_run(
+                    root, entry, required, sensors, sensor_names, aux_names, aux_units, tracks.pop(entry["id"], {})
+                )
+            )
         except CorpusFormatError as exc:
             if on_error is None:
                 raise
@@ -431,15 +493,31 @@ def read_corpus(path: str | os.PathLike, on_error=None) -> Corpus:
             raise CorpusFormatError(f"{root / SEGMENTS}: segments for unknown runs {unknown[:5]}")
     splits = {k: [i for i in v if i not in skipped] for k, v in manifest.get("splits", {}).items()}
     try:
-        return Corpus(name=manifest["name"], sensors=sensors, label_sets=manifest["label_sets"], runs=runs,
-                      splits=splits, generator=manifest.get("generator", {}),
-                      seed=manifest.get("seed"), frame_period=manifest.get("frame_period"), aux_units=aux_units)
+        return Corpus(
+            name=manifest["name"],
+            sensors=sensors,
+            label_sets=manifest["label_sets"],
+            runs=runs,
+            splits=splits,
+            generator=manifest.get("generator", {}),
+            seed=manifest.get("seed"),
+            frame_period=manifest.get("frame_period"),
+            aux_units=aux_units,
+        )
     except CorpusError as exc:
         raise CorpusFormatError(f"{mpath}: {exc}") from exc
 
 
-def _read_run(root: Path, entry: dict, required: list[str], sensors: list[SensorSpec], sensor_names: list[str],
-              aux_names: list[str], aux_units: dict[str, str], tracks: dict) -> Run:
+def _read_run(
+    root: Path,
+    entry: dict,
+    required: list[str],
+    sensors: list[SensorSpec],
+    sensor_names: list[str],
+    aux_names: list[str],
+    aux_units: dict[str, str],
+    tracks: dict,
+) -> Run:
     run_path = root / entry["file"]
     header, table = read_table(run_path, required)
     n = table.shape[0]
@@ -447,9 +525,16 @@ def _read_run(root: Path, entry: dict, required: list[str], sensors: list[Sensor
         raise CorpusFormatError(f"{run_path}: {n} frames but manifest says {entry['n_frames']} (truncated?)")
     idx = {h: i for i, h in enumerate(header)}
     try:
-        return Run(run_id=entry["id"], frames=table[:, [idx[s] for s in sensor_names]], time=table[:, idx["time"]],
-                   sensors=list(sensors), tracks=tracks, aux={a: table[:, idx[a]] for a in aux_names},
-                   aux_units=dict(aux_units), meta=entry.get("meta", {}))
+        return Run(
+            run_id=entry["id"],
+            frames=table[:, [idx[s] for s in sensor_names]],
+            time=table[:, idx["time"]],
+            sensors=list(sensors),
+            tracks=tracks,
+            aux={a: table[:, idx[a]] for a in aux_names},
+            aux_units=dict(aux_units),
+            meta=entry.get("meta", {}),
+        )
     except CorpusError as exc:
         raise CorpusFormatError(f"{run_path}: {exc}") from exc
 
@@ -514,10 +599,12 @@ def _read_segments(path: Path) -> dict[str, dict[str, list[Segment]]]:
             try:
                 start, end = int(row[idx["start"]]), int(row[idx["end"]])
             except ValueError:
-                raise CorpusFormatError(f"{path}:{line_no}: start/end must be integers, got "
-                                        f"{row[idx['start']]!r}, {row[idx['end']]!r}") from None
+                raise CorpusFormatError(
+                    f"{path}:{line_no}: start/end must be integers, got {row[idx['start']]!r}, {row[idx['end']]!r}"
+                ) from None
             out.setdefault(row[idx["run_id"]], {}).setdefault(row[idx["track"]], []).append(
-                Segment(start, end, row[idx["label"]]))
+                Segment(start, end, row[idx["label"]])
+            )
     return out
 
 

@@ -2,6 +2,7 @@
 classification files, ROS bags / MCAP (optional ``rosbags`` package), and ``table_corpus`` /
 ``rosbag_corpus``: train/test corpora of one's own files, the targets of ``hmm2torch/conf/corpus/table.yaml``
 and ``hmm2torch/conf/corpus/rosbag.yaml``."""
+
 from __future__ import annotations
 
 import csv
@@ -15,8 +16,9 @@ import numpy as np
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, Segment, SensorSpec, segments_from_frame_labels
 from hmm2torch.corpora.io import CorpusFormatError, not_utf8, open_csv, utf8_errors
 
-DEFAULT_WALL_FOLLOWING = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "wall-following" / \
-    "sensor_readings_24.csv"
+DEFAULT_WALL_FOLLOWING = (
+    Path(__file__).resolve().parents[2].parent / "shared" / "data" / "wall-following" / "sensor_readings_24.csv"
+)
 
 
 def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
@@ -30,19 +32,28 @@ def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
             if not row:
                 continue
             if len(row) != len(header):
-                raise CorpusFormatError(f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} "
-                                        f"(truncated or malformed row)")
+                raise CorpusFormatError(
+                    f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} (truncated or malformed row)"
+                )
             rows.append(row)
     return [h.strip() for h in header], rows
 
 
-def load_table(path: str | os.PathLike, columns: Mapping[str, str] | Sequence[str], *,
-               units: Mapping[str, str] | None = None, ranges: Mapping[str, Sequence[float]] | None = None,
-               time_column: str | None = None, frame_period: float = 1.0,
-               label_columns: Mapping[str, str] | None = None, label_set: Mapping[str, Sequence[str]] | None = None,
-               angles_deg: Mapping[str, float] | None = None, no_echo: Mapping[str, float] | None = None,
-               run_id: str | None = None,
-               name: str | None = None) -> Corpus:
+def load_table(
+    path: str | os.PathLike,
+    columns: Mapping[str, str] | Sequence[str],
+    *,
+    units: Mapping[str, str] | None = None,
+    ranges: Mapping[str, Sequence[float]] | None = None,
+    time_column: str | None = None,
+    frame_period: float = 1.0,
+    label_columns: Mapping[str, str] | None = None,
+    label_set: Mapping[str, Sequence[str]] | None = None,
+    angles_deg: Mapping[str, float] | None = None,
+    no_echo: Mapping[str, float] | None = None,
+    run_id: str | None = None,
+    name: str | None = None,
+) -> Corpus:
     """A one-run corpus from a CSV or Parquet table.
 
     columns: sensor name -> source column (or a list of source columns kept under their names);
@@ -76,18 +87,30 @@ def load_table(path: str | os.PathLike, columns: Mapping[str, str] | Sequence[st
                 where = f"{path}:{r + 2}" if path.suffix != ".parquet" else f"{path}: row {r}"
                 raise CorpusFormatError(f"{where}: column {col!r}: {cell!r} is not a number") from None
         values[col] = out
-    sensors = [SensorSpec(n, units.get(n, ""), *(list(ranges[n]) if n in ranges else [None, None]),
-                          angles.get(n), no_echo.get(n)) for n in mapping]
+    sensors = [
+        SensorSpec(
+            n, units.get(n, ""), *(list(ranges[n]) if n in ranges else [None, None]), angles.get(n), no_echo.get(n)
+        )
+        for n in mapping
+    ]
     frames = np.column_stack([values[c] for c in mapping.values()]) if table else np.zeros((0, len(mapping)))
     time = values[time_column] if time_column else np.arange(len(table)) * frame_period
     tracks = {t: segments_from_frame_labels([str(row[idx[c]]) for row in table]) for t, c in label_columns.items()}
-    label_sets = {t: list(label_set[t]) if label_set and t in label_set else sorted({s.label for s in segs})
-                  for t, segs in tracks.items()}
+    label_sets = {
+        t: list(label_set[t]) if label_set and t in label_set else sorted({s.label for s in segs})
+        for t, segs in tracks.items()
+    }
     rid = run_id or path.stem
     run = Run(rid, frames, time, sensors, tracks=tracks, meta={"source": str(path)})
-    return Corpus(name=name or path.stem, sensors=sensors, label_sets=label_sets, runs=[run],
-                  splits={"all": [rid]}, generator={"loader": "load_table", "source": str(path)},
-                  frame_period=None if time_column else frame_period)
+    return Corpus(
+        name=name or path.stem,
+        sensors=sensors,
+        label_sets=label_sets,
+        runs=[run],
+        splits={"all": [rid]},
+        generator={"loader": "load_table", "source": str(path)},
+        frame_period=None if time_column else frame_period,
+    )
 
 
 def _parquet_mixed(path: Path, needed: list[str], label_cols: set[str]) -> tuple[list[str], list[list[Any]]]:
@@ -111,13 +134,19 @@ def load_wall_following(path: str | os.PathLike | None = None) -> Corpus:
     reach 5.09 m, so the valid range is [0, 5.1]."""
     p = Path(path) if path is not None else DEFAULT_WALL_FOLLOWING
     names = [f"S{i}" for i in range(1, 25)]
-    return load_table(p, {n: n for n in names}, units={n: "m" for n in names},
-                      ranges={n: (0.0, 5.1) for n in names}, no_echo={n: 5.0 for n in names},
-                      angles_deg={n: float((-15.0 * i + 180.0) % 360.0 - 180.0) for i, n in enumerate(names)},
-                      frame_period=1.0 / 9.0, label_columns={"command": "OUTPUT"},
-                      label_set={"command": ["Move-Forward", "Sharp-Right-Turn", "Slight-Right-Turn",
-                                             "Slight-Left-Turn"]},
-                      run_id="wall_following", name="wall_following")
+    return load_table(
+        p,
+        {n: n for n in names},
+        units={n: "m" for n in names},
+        ranges={n: (0.0, 5.1) for n in names},
+        no_echo={n: 5.0 for n in names},
+        angles_deg={n: float((-15.0 * i + 180.0) % 360.0 - 180.0) for i, n in enumerate(names)},
+        frame_period=1.0 / 9.0,
+        label_columns={"command": "OUTPUT"},
+        label_set={"command": ["Move-Forward", "Sharp-Right-Turn", "Slight-Right-Turn", "Slight-Left-Turn"]},
+        run_id="wall_following",
+        name="wall_following",
+    )
 
 
 # ----------------------------------------------------------------------------- aeon .ts
@@ -150,7 +179,9 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
             if key == "data":
                 in_data = True
                 if "classlabel" not in header or header["classlabel"] is False:
-                    raise CorpusFormatError(f"{p}:{line_no}: @classLabel true ... is required for a classification file")
+                    raise CorpusFormatError(
+                        f"{p}:{line_no}: @classLabel true ... is required for a classification file"
+                    )
                 continue
             if key == "classlabel":
                 parts = rest.split()
@@ -163,7 +194,9 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
         if not dims:
             raise CorpusFormatError(f"{p}:{line_no}: no series before the class label")
         if label not in header["classlabel"]:
-            raise CorpusFormatError(f"{p}:{line_no}: class {label!r} not declared in @classLabel {header['classlabel']}")
+            raise CorpusFormatError(
+                f"{p}:{line_no}: class {label!r} not declared in @classLabel {header['classlabel']}"
+            )
         series = []
         for k, dim in enumerate(dims):
             try:
@@ -183,8 +216,9 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
     return header, cases, labels
 
 
-def load_ts(paths: Mapping[str, str | os.PathLike] | str | os.PathLike, name: str | None = None,
-            frame_period: float = 1.0) -> Corpus:
+def load_ts(
+    paths: Mapping[str, str | os.PathLike] | str | os.PathLike, name: str | None = None, frame_period: float = 1.0
+) -> Corpus:
     """A per-class segment corpus from ``.ts`` files: one run per case, covered by one segment of its
     class in track ``class``. paths: a file, or split name -> file (e.g. train/test)."""
     files = {"all": paths} if isinstance(paths, (str, os.PathLike)) else dict(paths)
@@ -202,14 +236,20 @@ def load_ts(paths: Mapping[str, str | os.PathLike] | str | os.PathLike, name: st
                 raise CorpusFormatError(f"{f}: case {i} has {x.shape[1]} dimensions, other files {dim}")
             rid = f"{split}_{i:05d}"
             sensors = [SensorSpec(f"dim_{k}", "") for k in range(dim)]
-            runs.append(Run(rid, x, np.arange(len(x)) * frame_period, sensors,
-                            tracks={"class": [Segment(0, len(x), lab)]}))
+            runs.append(
+                Run(rid, x, np.arange(len(x)) * frame_period, sensors, tracks={"class": [Segment(0, len(x), lab)]})
+            )
             splits[split].append(rid)
     sensors = [SensorSpec(f"dim_{k}", "") for k in range(dim or 0)]
-    return Corpus(name=name or Path(next(iter(files.values()))).stem, sensors=sensors,
-                  label_sets={"class": classes}, runs=runs, splits=splits,
-                  generator={"loader": "load_ts", "sources": {k: str(v) for k, v in files.items()}},
-                  frame_period=frame_period)
+    return Corpus(
+        name=name or Path(next(iter(files.values()))).stem,
+        sensors=sensors,
+        label_sets={"class": classes},
+        runs=runs,
+        splits=splits,
+        generator={"loader": "load_ts", "sources": {k: str(v) for k, v in files.items()}},
+        frame_period=frame_period,
+    )
 
 
 # ----------------------------------------------------------------------------- ROS bags
@@ -238,10 +278,18 @@ def _message_time_ns(msg: Any, receive_ns: int, time: str) -> tuple[int, bool]:
     return int(receive_ns), False
 
 
-def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]], frame_period: float,
-                label_topic: tuple[str, str] | None = None, label_set: Sequence[str] | None = None,
-                units: Mapping[str, str] | None = None, start: float | None = None, stop: float | None = None,
-                run_id: str | None = None, time: str = "header") -> Corpus:
+def load_rosbag(
+    path: str | os.PathLike,
+    topics: Mapping[str, Mapping[str, str]],
+    frame_period: float,
+    label_topic: tuple[str, str] | None = None,
+    label_set: Sequence[str] | None = None,
+    units: Mapping[str, str] | None = None,
+    start: float | None = None,
+    stop: float | None = None,
+    run_id: str | None = None,
+    time: str = "header",
+) -> Corpus:
     """A one-run corpus from a ROS 1 bag, ROS 2 bag (sqlite3 or MCAP) via ``rosbags``.
 
     topics: topic -> {column name: field path in the message (e.g. 'range', 'data[2]')}.
@@ -302,7 +350,7 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
     empty = [c for c, (ts, _) in series.items() if not ts]
     if empty:
         raise CorpusFormatError(f"{p}: no messages for columns {empty}")
-    first_ns = min(min(ts) for ts, _ in series.values())   # header stamps need not be in bag order
+    first_ns = min(min(ts) for ts, _ in series.values())  # header stamps need not be in bag order
     for col, (ts, vs) in series.items():
         series[col] = ([(t - first_ns) * 1e-9 for t in ts], vs)
     label_series = ([(t - first_ns) * 1e-9 for t in label_series[0]], label_series[1])
@@ -325,13 +373,33 @@ def load_rosbag(path: str | os.PathLike, topics: Mapping[str, Mapping[str, str]]
         tracks["label"] = segments_from_frame_labels(labs)
         label_sets["label"] = list(label_set) if label_set else sorted(set(labs))
     rid = run_id or p.stem
-    run = Run(rid, frames, clock, sensors, tracks=tracks,
-              meta={"source": str(p), "first_stamp_ns": int(first_ns), "time": time,
-                    "header_stamp_topics": sorted(header_topics)})
-    return Corpus(name=p.stem, sensors=sensors, label_sets=label_sets, runs=[run], splits={"all": [rid]},
-                  generator={"loader": "load_rosbag", "source": str(p), "time": time,
-                             "topics": {k: dict(v) for k, v in topics.items()}},
-                  frame_period=frame_period)
+    run = Run(
+        rid,
+        frames,
+        clock,
+        sensors,
+        tracks=tracks,
+        meta={
+            "source": str(p),
+            "first_stamp_ns": int(first_ns),
+            "time": time,
+            "header_stamp_topics": sorted(header_topics),
+        },
+    )
+    return Corpus(
+        name=p.stem,
+        sensors=sensors,
+        label_sets=label_sets,
+        runs=[run],
+        splits={"all": [rid]},
+        generator={
+            "loader": "load_rosbag",
+            "source": str(p),
+            "time": time,
+            "topics": {k: dict(v) for k, v in topics.items()},
+        },
+        frame_period=frame_period,
+    )
 
 
 # ----------------------------------------------------------------------------- own data (hmm2torch/conf/corpus)
@@ -342,8 +410,10 @@ def _start_dir() -> Path:
     """The directory the command was started from: Hydra's original cwd inside a Hydra job (even
     with ``hydra.job.chdir=true``), the current directory otherwise."""
     from hydra.core.hydra_config import HydraConfig
+
     if HydraConfig.initialized():
         from hydra.utils import get_original_cwd
+
         return Path(get_original_cwd())
     return Path.cwd()
 
@@ -367,8 +437,10 @@ def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, 
                 raise ValueError(f"{key}: {str(item)!r} matches no file ({p})")
             out.extend(matches)
         elif not p.exists():
-            raise ValueError(f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from "
-                             f"the directory the command was started in, {base})")
+            raise ValueError(
+                f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from "
+                f"the directory the command was started in, {base})"
+            )
         else:
             out.append(p.resolve())
     return out
@@ -382,13 +454,16 @@ def _check_fractions(train_fraction: Any, validation_fraction: Any) -> tuple[flo
     if not 0.0 < tf < 1.0:
         raise ValueError(f"train_fraction: must be in (0, 1), got {tf}")
     if not 0.0 <= vf < 1.0 or tf + vf >= 1.0:
-        raise ValueError(f"validation_fraction: must be >= 0 with train_fraction + validation_fraction < 1 "
-                         f"(the rest is the test part), got {vf} (train_fraction {tf})")
+        raise ValueError(
+            f"validation_fraction: must be >= 0 with train_fraction + validation_fraction < 1 "
+            f"(the rest is the test part), got {vf} (train_fraction {tf})"
+        )
     return tf, vf
 
 
-def cut_run_in_time(run: Run, fractions: Sequence[float], names: Sequence[str], track: str | None = None,
-                    snap: bool = True) -> list[Run]:
+def cut_run_in_time(
+    run: Run, fractions: Sequence[float], names: Sequence[str], track: str | None = None, snap: bool = True
+) -> list[Run]:
     """Cut one run in time into ``len(fractions) + 1`` consecutive runs ``<run_id>_<name>``: cut k at
     ``round(fractions[k] * T)`` frames (cumulative fractions, increasing), each snapped to the
     nearest segment start of ``track`` (ties: the earlier one; default the run's first track) when
@@ -404,15 +479,28 @@ def cut_run_in_time(run: Run, fractions: Sequence[float], names: Sequence[str], 
     edges = [0, *cuts, T]
     for (a, b), name in zip(zip(edges[:-1], edges[1:]), names):
         if not a < b:
-            raise ValueError(f"split {name!r}: empty part of run {run.run_id!r} ({T} frames, cut at frames "
-                             f"{cuts}{' after snapping to label boundaries' if snap else ''}); change the fractions")
+            raise ValueError(
+                f"split {name!r}: empty part of run {run.run_id!r} ({T} frames, cut at frames "
+                f"{cuts}{' after snapping to label boundaries' if snap else ''}); change the fractions"
+            )
     parts = []
     for (a, b), name in zip(zip(edges[:-1], edges[1:]), names):
-        tracks = {t: [Segment(max(s.start, a) - a, min(s.end, b) - a, s.label) for s in ss
-                      if min(s.end, b) > max(s.start, a)] for t, ss in run.tracks.items()}
-        parts.append(Run(f"{run.run_id}_{name}", run.frames[a:b], run.time[a:b], list(run.sensors), tracks=tracks,
-                         aux={k: v[a:b] for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
-                         meta={**run.meta, "parent": run.run_id, "frames": [a, b]}))
+        tracks = {
+            t: [Segment(max(s.start, a) - a, min(s.end, b) - a, s.label) for s in ss if min(s.end, b) > max(s.start, a)]
+            for t, ss in run.tracks.items()
+        }
+        parts.append(
+            Run(
+                f"{run.run_id}_{name}",
+                run.frames[a:b],
+                run.time[a:b],
+                list(run.sensors),
+                tracks=tracks,
+                aux={k: v[a:b] for k, v in run.aux.items()},
+                aux_units=dict(run.aux_units),
+                meta={**run.meta, "parent": run.run_id, "frames": [a, b]},
+            )
+        )
     return parts
 
 
@@ -422,24 +510,27 @@ def _read_segment_file(path: Path) -> list[tuple[int, str | None, float, float, 
     header, rows = _read_mixed_csv(path)
     missing = [c for c in ("start", "end", "label") if c not in header]
     if missing:
-        raise CorpusFormatError(f"{path}:1: segment file needs columns start, end, label (missing {missing}; "
-                                f"header has {header})")
+        raise CorpusFormatError(
+            f"{path}:1: segment file needs columns start, end, label (missing {missing}; header has {header})"
+        )
     idx = {h: i for i, h in enumerate(header)}
     out = []
     for line, row in enumerate(rows, start=2):
         try:
             a, b = float(row[idx["start"]]), float(row[idx["end"]])
         except ValueError:
-            raise CorpusFormatError(f"{path}:{line}: start / end must be numbers, got "
-                                    f"{row[idx['start']]!r}, {row[idx['end']]!r}") from None
+            raise CorpusFormatError(
+                f"{path}:{line}: start / end must be numbers, got {row[idx['start']]!r}, {row[idx['end']]!r}"
+            ) from None
         if not a < b:
             raise CorpusFormatError(f"{path}:{line}: end {b} must be after start {a}")
         out.append((line, row[idx["file"]].strip() if "file" in idx else None, a, b, row[idx["label"]].strip()))
     return out
 
 
-def _label_from_segments(runs: list[Run], sources: list[Path], seg_path: Path, track: str, units: str,
-                         fill_label: str | None) -> None:
+def _label_from_segments(
+    runs: list[Run], sources: list[Path], seg_path: Path, track: str, units: str, fill_label: str | None
+) -> None:
     """Set track ``track`` of every run from the segment file (in place): a frame takes the label of
     the segment with ``start <= x < end``, x its time (``units="time"``, the run's time axis) or
     its index (``units="frame"``); frames in no segment take ``fill_label`` (else a ValueError)."""
@@ -448,13 +539,16 @@ def _label_from_segments(runs: list[Run], sources: list[Path], seg_path: Path, t
     rows = _read_segment_file(seg_path)
     has_file = any(f is not None for _, f, *_ in rows)
     if not has_file and len(runs) > 1:
-        raise ValueError(f"segments: {seg_path} has no 'file' column, needed with {len(runs)} data files "
-                         f"(it names each row's data file)")
+        raise ValueError(
+            f"segments: {seg_path} has no 'file' column, needed with {len(runs)} data files "
+            f"(it names each row's data file)"
+        )
     known = {n for s in sources for n in (s.name, s.stem)}
     for line, f, *_ in rows:
         if f is not None and f not in known:
-            raise CorpusFormatError(f"{seg_path}:{line}: file {f!r} is not one of the data files "
-                                    f"{sorted(s.name for s in sources)}")
+            raise CorpusFormatError(
+                f"{seg_path}:{line}: file {f!r} is not one of the data files {sorted(s.name for s in sources)}"
+            )
     for run, src in zip(runs, sources):
         x = run.time if units == "time" else np.arange(run.n_frames, dtype=np.float64)
         frame_labels = np.full(run.n_frames, None, dtype=object)
@@ -468,21 +562,38 @@ def _label_from_segments(runs: list[Run], sources: list[Path], seg_path: Path, t
         empty = np.flatnonzero(frame_labels == None)  # noqa: E711 - elementwise on an object array
         if len(empty):
             if fill_label is None:
-                raise ValueError(f"segments: {len(empty)} frames of {src} are in no segment of {seg_path} (first: "
-                                 f"frame {int(empty[0])}, {units} {x[empty[0]]:g}); set fill_label to label them")
+                raise ValueError(
+                    f"segments: {len(empty)} frames of {src} are in no segment of {seg_path} (first: "
+                    f"frame {int(empty[0])}, {units} {x[empty[0]]:g}); set fill_label to label them"
+                )
             frame_labels[empty] = str(fill_label)
         run.tracks = {**run.tracks, track: segments_from_frame_labels(list(frame_labels))}
 
 
-def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | None, segments, segment_units: str,
-                fill_label: str | None, train_fraction: float, validation_fraction: float, snap: bool,
-                name: str | None, generator: dict[str, Any]) -> Corpus:
+def _own_corpus(
+    load_one,
+    path,
+    files,
+    *,
+    track: str,
+    labels: Sequence[str] | None,
+    segments,
+    segment_units: str,
+    fill_label: str | None,
+    train_fraction: float,
+    validation_fraction: float,
+    snap: bool,
+    name: str | None,
+    generator: dict[str, Any],
+) -> Corpus:
     """The part ``table_corpus`` and ``rosbag_corpus`` share: files -> runs (``load_one(path) -> (Run,
     frame period or None)`` with run id = the file's stem), labels from the loader or a segment file, the label check, the
     split (in time for ``path``, by file for ``files``)."""
     if (path is None) == (files is None):
-        raise ValueError("path / files: give exactly one (path: split each file in time; files: {train: [...], "
-                         "test: [...]} split by file)")
+        raise ValueError(
+            "path / files: give exactly one (path: split each file in time; files: {train: [...], "
+            "test: [...]} split by file)"
+        )
     if path is not None:
         tf, vf = _check_fractions(train_fraction, validation_fraction)
         by_split = {"all": expand_paths(path, "path")}
@@ -496,13 +607,15 @@ def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | No
             if need not in files:
                 raise ValueError(f"files: needs a {need!r} split")
         by_split = {s: expand_paths(files[s], f"files.{s}") for s in SPLIT_NAMES if s in files}
-    labels = [str(lab) for lab in labels] if labels is not None else None   # Parquet / YAML labels may be numbers
+    labels = [str(lab) for lab in labels] if labels is not None else None  # Parquet / YAML labels may be numbers
     sources = [p for ps in by_split.values() for p in ps]
     stems: dict[str, Path] = {}
     for p in sources:
         if p.stem in stems:
-            raise ValueError(f"{'path' if path is not None else 'files'}: {stems[p.stem]} and {p} give the same run "
-                             f"id {p.stem!r} (file names without suffix must differ)")
+            raise ValueError(
+                f"{'path' if path is not None else 'files'}: {stems[p.stem]} and {p} give the same run "
+                f"id {p.stem!r} (file names without suffix must differ)"
+            )
         stems[p.stem] = p
     loaded = [load_one(p) for p in sources]
     runs = [r for r, _ in loaded]
@@ -518,8 +631,10 @@ def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | No
             raise ValueError(f"{src}: no labels for track {track!r} (set label_column or segments)")
         for seg in run.tracks[track]:
             if labels is not None and seg.label not in labels:
-                raise ValueError(f"labels: {src} has label {seg.label!r} (frames {seg.start}-{seg.end - 1}), "
-                                 f"not one of {list(labels)}")
+                raise ValueError(
+                    f"labels: {src} has label {seg.label!r} (frames {seg.start}-{seg.end - 1}), "
+                    f"not one of {list(labels)}"
+                )
             if seg.label not in found:
                 found.append(seg.label)
     label_set = list(labels) if labels is not None else sorted(found)
@@ -529,20 +644,31 @@ def _own_corpus(load_one, path, files, *, track: str, labels: Sequence[str] | No
         parts = [cut_run_in_time(r, fractions, names, track, snap) for r in runs]
         out_runs = [p for ps in parts for p in ps]
         splits = {n: [ps[k].run_id for ps in parts] for k, n in enumerate(names)}
-        generator = {**generator, "split": "in time", "train_fraction": tf, "validation_fraction": vf, "snap": bool(snap),
-                     "cut_frames": {r.run_id: [p.meta["frames"][1] for p in ps[:-1]] for r, ps in zip(runs, parts)}}
+        generator = {
+            **generator,
+            "split": "in time",
+            "train_fraction": tf,
+            "validation_fraction": vf,
+            "snap": bool(snap),
+            "cut_frames": {r.run_id: [p.meta["frames"][1] for p in ps[:-1]] for r, ps in zip(runs, parts)},
+        }
     else:
         out_runs = runs
         splits, k = {}, 0
         for s, ps in by_split.items():
-            splits[s] = [r.run_id for r in runs[k:k + len(ps)]]
+            splits[s] = [r.run_id for r in runs[k : k + len(ps)]]
             k += len(ps)
         generator = {**generator, "split": "by file", "files": {s: [str(p) for p in ps] for s, ps in by_split.items()}}
     first = runs[0]
-    return Corpus(name=name or (sources[0].stem if len(sources) == 1 else sources[0].parent.name or "own"),
-                  sensors=list(first.sensors), label_sets={track: label_set}, runs=out_runs, splits=splits,
-                  generator={**generator, "sources": [str(p) for p in sources]},
-                  frame_period=periods.pop() if len(periods) == 1 else None)
+    return Corpus(
+        name=name or (sources[0].stem if len(sources) == 1 else sources[0].parent.name or "own"),
+        sensors=list(first.sensors),
+        label_sets={track: label_set},
+        runs=out_runs,
+        splits=splits,
+        generator={**generator, "sources": [str(p) for p in sources]},
+        frame_period=periods.pop() if len(periods) == 1 else None,
+    )
 
 
 def _per_sensor(value: Any, names: list[str], key: str) -> dict[str, Any]:
@@ -574,15 +700,32 @@ def _table_header(path: Path) -> list[str]:
     return [h.strip() for h in row]
 
 
-def table_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
-                 sensors: Sequence[str] | Mapping[str, str] | None = None, sensor_prefix: str | None = None,
-                 time_column: str | None = None, frame_period: float | None = None, rate_hz: float | None = None,
-                 label_column: str | None = None, segments: str | None = None, segment_units: str = "time",
-                 fill_label: str | None = None, track: str = "label", labels: Sequence[str] | None = None,
-                 unit: str | Mapping[str, str] = "", low: Any = None, high: Any = None, no_echo: Any = None,
-                 ring_first_deg: float = 0.0, ring_step_deg: float | None = None,
-                 train_fraction: float = 0.6, validation_fraction: float = 0.0, snap: bool = True,
-                 name: str | None = None) -> Corpus:
+def table_corpus(
+    path: Any = None,
+    files: Mapping[str, Any] | None = None,
+    *,
+    sensors: Sequence[str] | Mapping[str, str] | None = None,
+    sensor_prefix: str | None = None,
+    time_column: str | None = None,
+    frame_period: float | None = None,
+    rate_hz: float | None = None,
+    label_column: str | None = None,
+    segments: str | None = None,
+    segment_units: str = "time",
+    fill_label: str | None = None,
+    track: str = "label",
+    labels: Sequence[str] | None = None,
+    unit: str | Mapping[str, str] = "",
+    low: Any = None,
+    high: Any = None,
+    no_echo: Any = None,
+    ring_first_deg: float = 0.0,
+    ring_step_deg: float | None = None,
+    train_fraction: float = 0.6,
+    validation_fraction: float = 0.0,
+    snap: bool = True,
+    name: str | None = None,
+) -> Corpus:
     """A train/test(/validation) corpus from your own CSV or Parquet tables (``hmm2torch/conf/corpus/table.yaml``).
 
     path: one file, a glob or a list (each file one run, cut in time: the first ``train_fraction``
@@ -605,8 +748,9 @@ def table_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
     if sensors is not None and sensor_prefix is not None:
         raise ValueError("sensors / sensor_prefix: give one of them")
     if (label_column is None) == (segments is None):
-        raise ValueError("label_column / segments: give exactly one (a column of per-row labels, or a "
-                         "start/end/label segment file)")
+        raise ValueError(
+            "label_column / segments: give exactly one (a column of per-row labels, or a start/end/label segment file)"
+        )
     if frame_period is not None and rate_hz is not None:
         raise ValueError("frame_period / rate_hz: give at most one")
     for key, v in (("frame_period", frame_period), ("rate_hz", rate_hz)):
@@ -643,35 +787,80 @@ def table_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
     def load_one(p: Path) -> tuple[Run, float | None]:
         mapping = columns_of(p)
         if mapping_cache and mapping != mapping_cache["first"]:
-            raise ValueError(f"sensors: {p} gives sensors {list(mapping)}, the first file {list(mapping_cache['first'])}")
+            raise ValueError(
+                f"sensors: {p} gives sensors {list(mapping)}, the first file {list(mapping_cache['first'])}"
+            )
         mapping_cache.setdefault("first", mapping)
         names = list(mapping)
         angles = {}
         if ring_step_deg is not None:
-            angles = {n: float((float(ring_first_deg) + float(ring_step_deg) * i + 180.0) % 360.0 - 180.0)
-                      for i, n in enumerate(names)}
+            angles = {
+                n: float((float(ring_first_deg) + float(ring_step_deg) * i + 180.0) % 360.0 - 180.0)
+                for i, n in enumerate(names)
+            }
         lows, highs = _per_sensor(low, names, "low"), _per_sensor(high, names, "high")
         ranges = {n: (lows.get(n), highs.get(n)) for n in names if n in lows or n in highs}
-        c = load_table(p, mapping, units=_per_sensor(unit, names, "unit"), ranges=ranges, time_column=time_column,
-                       frame_period=period, label_columns={track: label_column} if label_column else None,
-                       angles_deg=angles, no_echo=_per_sensor(no_echo, names, "no_echo"), run_id=p.stem)
+        c = load_table(
+            p,
+            mapping,
+            units=_per_sensor(unit, names, "unit"),
+            ranges=ranges,
+            time_column=time_column,
+            frame_period=period,
+            label_columns={track: label_column} if label_column else None,
+            angles_deg=angles,
+            no_echo=_per_sensor(no_echo, names, "no_echo"),
+            run_id=p.stem,
+        )
         return c.runs[0], c.frame_period
 
-    gen = {"loader": "table_corpus", "sensors": sensors if sensors is None or isinstance(sensors, Mapping) else list(sensors),
-           "sensor_prefix": sensor_prefix, "time_column": time_column, "frame_period": None if time_column else period,
-           "label_column": label_column, "segments": None if segments is None else str(segments), "track": track}
-    return _own_corpus(load_one, path, files, track=track, labels=labels, segments=segments,
-                       segment_units=segment_units, fill_label=fill_label, train_fraction=train_fraction,
-                       validation_fraction=validation_fraction, snap=snap, name=name, generator=gen)
+    gen = {
+        "loader": "table_corpus",
+        "sensors": sensors if sensors is None or isinstance(sensors, Mapping) else list(sensors),
+        "sensor_prefix": sensor_prefix,
+        "time_column": time_column,
+        "frame_period": None if time_column else period,
+        "label_column": label_column,
+        "segments": None if segments is None else str(segments),
+        "track": track,
+    }
+    return _own_corpus(
+        load_one,
+        path,
+        files,
+        track=track,
+        labels=labels,
+        segments=segments,
+        segment_units=segment_units,
+        fill_label=fill_label,
+        train_fraction=train_fraction,
+        validation_fraction=validation_fraction,
+        snap=snap,
+        name=name,
+        generator=gen,
+    )
 
 
-def rosbag_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
-                  topics: Mapping[str, Mapping[str, str]] | None = None, frame_period: float = 0.1,
-                  time: str = "header", label_topic: str | None = None, label_field: str = "data",
-                  segments: str | None = None, segment_units: str = "time", fill_label: str | None = None,
-                  track: str = "label", labels: Sequence[str] | None = None, units: Mapping[str, str] | None = None,
-                  train_fraction: float = 0.6, validation_fraction: float = 0.0, snap: bool = True,
-                  name: str | None = None) -> Corpus:
+def rosbag_corpus(
+    path: Any = None,
+    files: Mapping[str, Any] | None = None,
+    *,
+    topics: Mapping[str, Mapping[str, str]] | None = None,
+    frame_period: float = 0.1,
+    time: str = "header",
+    label_topic: str | None = None,
+    label_field: str = "data",
+    segments: str | None = None,
+    segment_units: str = "time",
+    fill_label: str | None = None,
+    track: str = "label",
+    labels: Sequence[str] | None = None,
+    units: Mapping[str, str] | None = None,
+    train_fraction: float = 0.6,
+    validation_fraction: float = 0.0,
+    snap: bool = True,
+    name: str | None = None,
+) -> Corpus:
     """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``hmm2torch/conf/corpus/rosbag.yaml``; needs
     ``rosbags``). Each bag is one run (``load_rosbag``: topic -> {column: field path}, sample-and-hold
     on a ``frame_period`` clock from the first message, message times from ``header.stamp`` when
@@ -682,21 +871,47 @@ def rosbag_corpus(path: Any = None, files: Mapping[str, Any] | None = None, *,
     if not topics:
         raise ValueError("topics: must map at least one topic to {column: field}")
     if (label_topic is None) == (segments is None):
-        raise ValueError("label_topic / segments: give exactly one (a string topic of labels, or a "
-                         "start/end/label segment file)")
+        raise ValueError(
+            "label_topic / segments: give exactly one (a string topic of labels, or a start/end/label segment file)"
+        )
 
     def load_one(p: Path) -> tuple[Run, float | None]:
-        c = load_rosbag(p, topics, float(frame_period),
-                        label_topic=(str(label_topic), str(label_field)) if label_topic else None,
-                        units=units, run_id=p.stem, time=time)
+        c = load_rosbag(
+            p,
+            topics,
+            float(frame_period),
+            label_topic=(str(label_topic), str(label_field)) if label_topic else None,
+            units=units,
+            run_id=p.stem,
+            time=time,
+        )
         run = c.runs[0]
         if "label" in run.tracks:
             run.tracks = {track: run.tracks["label"]}
         return run, c.frame_period
 
-    gen = {"loader": "rosbag_corpus", "topics": {k: dict(v) for k, v in topics.items()}, "time": time,
-           "frame_period": float(frame_period), "label_topic": label_topic, "label_field": label_field,
-           "segments": None if segments is None else str(segments), "track": track}
-    return _own_corpus(load_one, path, files, track=track, labels=labels, segments=segments,
-                       segment_units=segment_units, fill_label=fill_label, train_fraction=train_fraction,
-                       validation_fraction=validation_fraction, snap=snap, name=name, generator=gen)
+    gen = {
+        "loader": "rosbag_corpus",
+        "topics": {k: dict(v) for k, v in topics.items()},
+        "time": time,
+        "frame_period": float(frame_period),
+        "label_topic": label_topic,
+        "label_field": label_field,
+        "segments": None if segments is None else str(segments),
+        "track": track,
+    }
+    return _own_corpus(
+        load_one,
+        path,
+        files,
+        track=track,
+        labels=labels,
+        segments=segments,
+        segment_units=segment_units,
+        fill_label=fill_label,
+        train_fraction=train_fraction,
+        validation_fraction=validation_fraction,
+        snap=snap,
+        name=name,
+        generator=gen,
+    )

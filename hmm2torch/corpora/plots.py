@@ -1,5 +1,6 @@
 """Plots of a run: sensor traces with the segments of a label track shaded and labelled, and the
 decoded segments beside the true ones (:func:`plot_decoded`)."""
+
 from __future__ import annotations
 
 import logging
@@ -25,8 +26,14 @@ def _pyplot():
     return plt
 
 
-def plot_run(run: Run, panels: Sequence[tuple[Sequence[str], str]], title: str | None = None,
-             x_axis: str = "frame", background: Sequence[str] = ("corridor", "level_ground"), figsize=None):
+def plot_run(
+    run: Run,
+    panels: Sequence[tuple[Sequence[str], str]],
+    title: str | None = None,
+    x_axis: str = "frame",
+    background: Sequence[str] = ("corridor", "level_ground"),
+    figsize=None,
+):
     """Figure with one panel per (sensor names, track): traces plus shaded labelled segments.
 
     x_axis: 'frame', 'time' or an aux column (e.g. 'distance'). Background labels are not shaded.
@@ -41,8 +48,9 @@ def plot_run(run: Run, panels: Sequence[tuple[Sequence[str], str]], title: str |
     else:
         xs = run.column(x_axis)
     edges = np.concatenate([xs, [xs[-1] + (xs[-1] - xs[-2] if len(xs) > 1 else 1.0)]]) if len(xs) else xs
-    fig, axes = plt.subplots(len(panels), 1, sharex=True, squeeze=False,
-                             figsize=figsize or (10, 2.4 * len(panels) + 0.4))
+    fig, axes = plt.subplots(
+        len(panels), 1, sharex=True, squeeze=False, figsize=figsize or (10, 2.4 * len(panels) + 0.4)
+    )
     cmap = plt.get_cmap("tab10")
     palette: dict[str, tuple] = {}
     for ax, (names, track) in zip(axes[:, 0], panels):
@@ -56,8 +64,16 @@ def plot_run(run: Run, panels: Sequence[tuple[Sequence[str], str]], title: str |
                 continue
             color = palette.setdefault(seg.label, cmap(len(palette) % 10))
             ax.axvspan(edges[seg.start], edges[seg.end], color=color, alpha=0.25, lw=0)
-            ax.text(0.5 * (edges[seg.start] + edges[seg.end]), top, seg.label, ha="center", va="bottom",
-                    fontsize=7, rotation=20, color="k")
+            ax.text(
+                0.5 * (edges[seg.start] + edges[seg.end]),
+                top,
+                seg.label,
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                rotation=20,
+                color="k",
+            )
         unit = next((s.unit for s in run.sensors if s.name in names), "")
         ax.set_ylabel(f"{track} [{unit}]" if unit else track)
         ax.legend(loc="upper right", fontsize=6, ncol=min(len(names), 4), framealpha=0.6)
@@ -67,8 +83,7 @@ def plot_run(run: Run, panels: Sequence[tuple[Sequence[str], str]], title: str |
     return fig
 
 
-def plot_decoded(run: Run, decoded: Mapping[str, Sequence], panels=None, title: str | None = None,
-                 **kwargs):
+def plot_decoded(run: Run, decoded: Mapping[str, Sequence], panels=None, title: str | None = None, **kwargs):
     """:func:`plot_run` with a panel of the decoded segments (anything with ``start``, ``end``,
     ``label``, frame indices of ``run``) under each panel of the true ones: ``decoded`` maps a
     track to its decoded segments; a label has one colour in both panels. ``panels``: as in
@@ -76,8 +91,9 @@ def plot_decoded(run: Run, decoded: Mapping[str, Sequence], panels=None, title: 
     panels = list(panels) if panels is not None else default_panels(run)
     for track in decoded:
         if track not in run.tracks:
-            raise CorpusError(f"run {run.run_id!r}: decoded track {track!r} is not one of its tracks "
-                              f"{sorted(run.tracks)}")
+            raise CorpusError(
+                f"run {run.run_id!r}: decoded track {track!r} is not one of its tracks {sorted(run.tracks)}"
+            )
     tracks = dict(run.tracks)
     shown = []
     for names, track in panels:
@@ -98,8 +114,9 @@ def save_run_plot(run: Run, path: str | os.PathLike, panels, dpi: int = 90, **kw
     return str(path)
 
 
-def log_run_plot(writer, tag: str, run: Run, panels, step: int = 0, decoded: Mapping[str, Sequence] | None = None,
-                 **kwargs) -> None:
+def log_run_plot(
+    writer, tag: str, run: Run, panels, step: int = 0, decoded: Mapping[str, Sequence] | None = None, **kwargs
+) -> None:
     """Log :func:`plot_run` (with ``decoded``: :func:`plot_decoded`) to a TensorBoard
     ``SummaryWriter`` (``add_figure``)."""
     fig = plot_decoded(run, decoded, panels, **kwargs) if decoded is not None else plot_run(run, panels, **kwargs)
@@ -111,8 +128,9 @@ def default_panels(run: Run) -> list[tuple[list[str], str]]:
     from hmm2torch.corpora.core import side_sensor_indices
 
     if {"left", "right"} <= set(run.tracks) and sum(s.angle_deg is not None for s in run.sensors) >= 3:
-        return [([run.sensors[i].name for i in side_sensor_indices(run.sensors, side)], side)
-                for side in ("left", "right")]
+        return [
+            ([run.sensors[i].name for i in side_sensor_indices(run.sensors, side)], side) for side in ("left", "right")
+        ]
     track = next(iter(run.tracks)) if run.tracks else None
     if track is None:
         raise CorpusError(f"run {run.run_id!r}: no label track to plot")

@@ -1,4 +1,5 @@
 """Corpus validator: gaps, overlaps, unknown labels, NaN and out-of-range values."""
+
 from __future__ import annotations
 
 import os
@@ -9,8 +10,18 @@ import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError
 
-ISSUE_KINDS = ("gap", "overlap", "bad_segment", "unknown_label", "unknown_track", "missing_track",
-               "nan", "out_of_range", "time_order", "read_error")
+ISSUE_KINDS = (
+    "gap",
+    "overlap",
+    "bad_segment",
+    "unknown_label",
+    "unknown_track",
+    "missing_track",
+    "nan",
+    "out_of_range",
+    "time_order",
+    "read_error",
+)
 
 
 @dataclass(frozen=True)
@@ -25,10 +36,16 @@ class Issue:
     column: str | None = None
 
     def __str__(self) -> str:
-        where = ", ".join(x for x in [f"run {self.run}" if self.run else "",
-                                      f"track {self.track}" if self.track else "",
-                                      f"frame {self.frame}" if self.frame is not None else "",
-                                      f"column {self.column}" if self.column else ""] if x)
+        where = ", ".join(
+            x
+            for x in [
+                f"run {self.run}" if self.run else "",
+                f"track {self.track}" if self.track else "",
+                f"frame {self.frame}" if self.frame is not None else "",
+                f"column {self.column}" if self.column else "",
+            ]
+            if x
+        )
         return f"[{self.kind}] {where}: {self.message}"
 
 
@@ -46,8 +63,9 @@ def validate_corpus(corpus: Corpus, max_per_kind: int = 20) -> list[Issue]:
                 issues.append(Issue("missing_track", run.run_id, None, "label track missing", track=track))
         for track, segs in run.tracks.items():
             if track not in corpus.label_sets:
-                issues.append(Issue("unknown_track", run.run_id, None, "track not in the manifest's label sets",
-                                    track=track))
+                issues.append(
+                    Issue("unknown_track", run.run_id, None, "track not in the manifest's label sets", track=track)
+                )
                 continue
             issues.extend(_check_track(run.run_id, track, segs, run.n_frames, set(corpus.label_sets[track])))
     return issues
@@ -65,8 +83,15 @@ def _check_values(corpus: Corpus, run, max_per_kind: int) -> list[Issue]:
             high = col > spec.high if spec.high is not None else np.zeros_like(col, dtype=bool)
             inf = np.isinf(col) & ~(low | high)
         for f in np.flatnonzero(low | high | inf)[:max_per_kind]:
-            out.append(Issue("out_of_range", run.run_id, int(f),
-                             f"value {float(col[f])!r} outside [{spec.low}, {spec.high}] {spec.unit}", column=spec.name))
+            out.append(
+                Issue(
+                    "out_of_range",
+                    run.run_id,
+                    int(f),
+                    f"value {float(col[f])!r} outside [{spec.low}, {spec.high}] {spec.unit}",
+                    column=spec.name,
+                )
+            )
     for name, col in run.aux.items():
         for f in np.flatnonzero(np.isnan(col))[:max_per_kind]:
             out.append(Issue("nan", run.run_id, int(f), "aux value is NaN", column=name))
@@ -78,19 +103,32 @@ def _check_track(run_id: str, track: str, segs, n_frames: int, allowed: set[str]
     pos = 0
     for seg in sorted(segs, key=lambda s: (s.start, s.end)):
         if seg.end <= seg.start or seg.start < 0 or seg.end > n_frames:
-            out.append(Issue("bad_segment", run_id, seg.start,
-                             f"segment [{seg.start}, {seg.end}) {seg.label!r} is empty or outside [0, {n_frames})",
-                             track=track))
+            out.append(
+                Issue(
+                    "bad_segment",
+                    run_id,
+                    seg.start,
+                    f"segment [{seg.start}, {seg.end}) {seg.label!r} is empty or outside [0, {n_frames})",
+                    track=track,
+                )
+            )
             continue
         if seg.label not in allowed:
-            out.append(Issue("unknown_label", run_id, seg.start, f"label {seg.label!r} not in the label set",
-                             track=track))
+            out.append(
+                Issue("unknown_label", run_id, seg.start, f"label {seg.label!r} not in the label set", track=track)
+            )
         if seg.start > pos:
             out.append(Issue("gap", run_id, pos, f"frames [{pos}, {seg.start}) have no label", track=track))
         elif seg.start < pos:
-            out.append(Issue("overlap", run_id, seg.start,
-                             f"segment [{seg.start}, {seg.end}) {seg.label!r} overlaps the previous one (ends {pos})",
-                             track=track))
+            out.append(
+                Issue(
+                    "overlap",
+                    run_id,
+                    seg.start,
+                    f"segment [{seg.start}, {seg.end}) {seg.label!r} overlaps the previous one (ends {pos})",
+                    track=track,
+                )
+            )
         pos = max(pos, seg.end)
     if pos < n_frames:
         out.append(Issue("gap", run_id, pos, f"frames [{pos}, {n_frames}) have no label", track=track))
@@ -107,9 +145,13 @@ def validate_path(path: str | os.PathLike) -> list[Issue]:
 
     def report(run_id: str, exc: Exception) -> None:
         unreadable.append(Issue("read_error", run_id, None, str(exc)))
+
     try:
         corpus = read_corpus(Path(path), on_error=report)
     except (CorpusError, OSError) as exc:
-        return unreadable + [Issue("read_error", None, None, str(exc) if isinstance(exc, CorpusError) else
-                                   f"{path}: cannot read ({exc})")]
+        return unreadable + [
+            Issue(
+                "read_error", None, None, str(exc) if isinstance(exc, CorpusError) else f"{path}: cannot read ({exc})"
+            )
+        ]
     return unreadable + validate_corpus(corpus)

@@ -8,6 +8,7 @@ parameters with the insertion penalty, a segment cut at every node entry), and
 :func:`recognition_tracks` / :func:`load_tracks` / :func:`load_any_checkpoint` read the checkpoint
 ``scripts/recognize.py`` writes (one recogniser per track); :func:`as_recogniser` accepts all.
 """
+
 from __future__ import annotations
 
 import copy
@@ -37,8 +38,7 @@ def network_spec(model: HMM2) -> dict[str, Any]:
     """Plain description of the decoding network (:func:`hmm2torch.checkpoint.model_spec`;
     GaussianMixture emissions only: the exported decoder computes their densities)."""
     if not isinstance(model.emission, GaussianMixture):
-        raise ValueError(f"network: only GaussianMixture emissions are supported, got "
-                         f"{type(model.emission).__name__}")
+        raise ValueError(f"network: only GaussianMixture emissions are supported, got {type(model.emission).__name__}")
     return model_spec(model)
 
 
@@ -78,8 +78,7 @@ class Recogniser:
             sl = [self.label_names.index(s) for s in sl]
         self.state_labels = torch.as_tensor(sl, dtype=torch.long).reshape(-1)
         if self.state_labels.numel() != self.network.n_states:
-            raise ValueError(f"state_labels: expected {self.network.n_states} entries, got "
-                             f"{self.state_labels.numel()}")
+            raise ValueError(f"state_labels: expected {self.network.n_states} entries, got {self.state_labels.numel()}")
         if bool(((self.state_labels < 0) | (self.state_labels >= len(self.label_names))).any()):
             raise ValueError(f"state_labels: indices must lie in [0, {len(self.label_names)})")
         self.label_names = [str(n) for n in self.label_names]
@@ -87,25 +86,29 @@ class Recogniser:
         if not self.sensors:
             self.sensors = [{"name": n, "unit": ""} for n in self.pipeline.input_names]
         if self.pipeline.input_names and [s["name"] for s in self.sensors] != list(self.pipeline.input_names):
-            raise ValueError("sensors: names differ from the pipeline's bound inputs "
-                             f"{self.pipeline.input_names}")
+            raise ValueError(f"sensors: names differ from the pipeline's bound inputs {self.pipeline.input_names}")
         out = len(self.pipeline.output_names) if self.pipeline.output_names else None
         if out is not None and out != self.network.emission.n_features:
-            raise ValueError(f"network: emission has {self.network.emission.n_features} features, "
-                             f"the pipeline outputs {out}")
+            raise ValueError(
+                f"network: emission has {self.network.emission.n_features} features, the pipeline outputs {out}"
+            )
         s = self.network.structure
         if self.decode_params is not None:
             dp = self.decode_params
-            if not isinstance(dp, HMM2Params) or tuple(dp.log_trans2.shape) != (s.n_triples,) or \
-                    tuple(dp.log_trans1.shape) != (self.network.n_states,) * 2 or \
-                    not torch.equal(dp.structure.triples.cpu(), s.triples.cpu()):
+            if (
+                not isinstance(dp, HMM2Params)
+                or tuple(dp.log_trans2.shape) != (s.n_triples,)
+                or tuple(dp.log_trans1.shape) != (self.network.n_states,) * 2
+                or not torch.equal(dp.structure.triples.cpu(), s.triples.cpu())
+            ):
                 raise ValueError("decode_params: expected HMM2Params on the network's structure")
             self.decode_params = HMM2Params(*[t.detach().cpu() for t in dp[:5]], s)
         if self.segment_pairs is not None:
             self.segment_pairs = torch.as_tensor(self.segment_pairs, dtype=torch.bool).reshape(-1).cpu()
             if self.segment_pairs.numel() != s.n_pairs:
-                raise ValueError(f"segment_pairs: expected {s.n_pairs} entries (one per pair), got "
-                                 f"{self.segment_pairs.numel()}")
+                raise ValueError(
+                    f"segment_pairs: expected {s.n_pairs} entries (one per pair), got {self.segment_pairs.numel()}"
+                )
 
     @property
     def n_inputs(self) -> int:
@@ -128,6 +131,7 @@ class Recogniser:
             vit = self.network.viterbi(x)
         else:
             from .. import inference
+
             log_obs = self.network.emission.log_prob(x)
             vit = inference.viterbi(self.decode_params, log_obs, torch.tensor([x.shape[1]]))
         states = vit.states[0]
@@ -143,38 +147,66 @@ class Recogniser:
 
     def segments(self, frames) -> list[tuple[str, int, int]]:
         labels, states, _ = self.decode(frames)
-        return [(self.label_names[int(l)] if l >= 0 else "<none>", int(s), int(e))
-                for l, s, e in segments_of(labels, self.segment_starts(states)).tolist()]
+        return [
+            (self.label_names[int(l)] if l >= 0 else "<none>", int(s), int(e))
+            for l, s, e in segments_of(labels, self.segment_starts(states)).tolist()
+        ]
 
     def decoder(self, max_lag: int = 100):
         """An eager :class:`StreamingDecoder` of this recogniser."""
         em = self.network.emission
         scorer = getattr(getattr(em, "shared", None), "scorer", None)
-        if scorer is not None:   # a network emission (hmm2torch.neural), indexed per network state
+        if scorer is not None:  # a network emission (hmm2torch.neural), indexed per network state
             N, D = em.n_states, em.n_features
-            tables = dict(full=False, W=torch.zeros(0, 0, dtype=torch.float64), center=torch.zeros(N, D, dtype=torch.float64),
-                          inv_var=torch.zeros(N, D, dtype=torch.float64), offset=torch.zeros(N, dtype=torch.float64),
-                          n_states=N, n_components=1, n_features=D, round32=False)
-            return StreamingDecoder(copy.deepcopy(self.pipeline), tables,
-                                    network_tables(self.network, self.state_labels, self.decode_params,
-                                                   self.segment_pairs), self.label_names, self.n_inputs,
-                                    max_lag=max_lag, scorer=scorer(), scorer_index=em.index)
-        return StreamingDecoder(copy.deepcopy(self.pipeline), emission_tables(em),
-                                network_tables(self.network, self.state_labels, self.decode_params,
-                                               self.segment_pairs), self.label_names,
-                                self.n_inputs, max_lag=max_lag)
+            tables = dict(
+                full=False,
+                W=torch.zeros(0, 0, dtype=torch.float64),
+                center=torch.zeros(N, D, dtype=torch.float64),
+                inv_var=torch.zeros(N, D, dtype=torch.float64),
+                offset=torch.zeros(N, dtype=torch.float64),
+                n_states=N,
+                n_components=1,
+                n_features=D,
+                round32=False,
+            )
+            return StreamingDecoder(
+                copy.deepcopy(self.pipeline),
+                tables,
+                network_tables(self.network, self.state_labels, self.decode_params, self.segment_pairs),
+                self.label_names,
+                self.n_inputs,
+                max_lag=max_lag,
+                scorer=scorer(),
+                scorer_index=em.index,
+            )
+        return StreamingDecoder(
+            copy.deepcopy(self.pipeline),
+            emission_tables(em),
+            network_tables(self.network, self.state_labels, self.decode_params, self.segment_pairs),
+            self.label_names,
+            self.n_inputs,
+            max_lag=max_lag,
+        )
 
     # -------------------------------------------------------------- checkpoint
     def state(self) -> dict[str, Any]:
-        return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION,
-                "pipeline": {"config": self.pipeline.config(), "state_dict": self.pipeline.state_dict()},
-                "network": network_spec(self.network), "state_labels": self.state_labels.tolist(),
-                "label_names": list(self.label_names), "sensors": self.sensors,
-                "frame_period": self.frame_period, "frame_spacing": self.frame_spacing,
-                "track": self.track, "meta": dict(self.meta),
-                "decode_params": None if self.decode_params is None else
-                {k: getattr(self.decode_params, k).clone() for k in _PARAM_KEYS},
-                "segment_pairs": None if self.segment_pairs is None else self.segment_pairs.clone()}
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "pipeline": {"config": self.pipeline.config(), "state_dict": self.pipeline.state_dict()},
+            "network": network_spec(self.network),
+            "state_labels": self.state_labels.tolist(),
+            "label_names": list(self.label_names),
+            "sensors": self.sensors,
+            "frame_period": self.frame_period,
+            "frame_spacing": self.frame_spacing,
+            "track": self.track,
+            "meta": dict(self.meta),
+            "decode_params": None
+            if self.decode_params is None
+            else {k: getattr(self.decode_params, k).clone() for k in _PARAM_KEYS},
+            "segment_pairs": None if self.segment_pairs is None else self.segment_pairs.clone(),
+        }
 
     def save(self, path: str) -> str:
         """Write the checkpoint (tensors + plain data, loads with ``torch.load(weights_only=True)``)
@@ -186,26 +218,42 @@ class Recogniser:
         if not isinstance(st, dict) or st.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{source}: not a {CHECKPOINT_FORMAT} checkpoint")
         if st.get("format_version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{source}: checkpoint format version {st.get('format_version')!r}, "
-                             f"this code reads version {CHECKPOINT_VERSION}")
+            raise ValueError(
+                f"{source}: checkpoint format version {st.get('format_version')!r}, "
+                f"this code reads version {CHECKPOINT_VERSION}"
+            )
         try:
             pipe = FeaturePipeline.from_state_dict(st["pipeline"]["state_dict"])
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{source}: malformed recogniser checkpoint: pipeline "
-                                  f"({type(e).__name__}: {e})") from e
+            raise CheckpointError(
+                f"{source}: malformed recogniser checkpoint: pipeline ({type(e).__name__}: {e})"
+            ) from e
         net = model_from_spec(st.get("network"), f"{source}: network")
         try:
             dp = st.get("decode_params")
             if dp is not None:
                 dp = HMM2Params(*[dp[k] for k in _PARAM_KEYS], net.structure)
-            return cls(pipe, net, st["state_labels"], st["label_names"], st["sensors"],
-                       st.get("frame_period"), st.get("frame_spacing"), st.get("track"), st.get("meta", {}),
-                       dp, st.get("segment_pairs"))
+            return cls(
+                pipe,
+                net,
+                st["state_labels"],
+                st["label_names"],
+                st["sensors"],
+                st.get("frame_period"),
+                st.get("frame_spacing"),
+                st.get("track"),
+                st.get("meta", {}),
+                dp,
+                st.get("segment_pairs"),
+            )
         except KeyError as e:
             raise CheckpointError(f"{source}: malformed recogniser checkpoint (no {e.args[0]!r})") from None
         except (RuntimeError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{source}: {e}" if isinstance(e, ValueError) else
-                                  f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})") from e
+            raise CheckpointError(
+                f"{source}: {e}"
+                if isinstance(e, ValueError)
+                else f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})"
+            ) from e
 
     @classmethod
     def load(cls, path: str) -> "Recogniser":
@@ -226,8 +274,9 @@ def as_recogniser(obj: Any) -> Recogniser:
     if is_recognition_checkpoint(obj):
         tracks = list(obj["models"])
         if len(tracks) != 1:
-            raise ValueError(f"recogniser: the recognition checkpoint has tracks {tracks}; use "
-                             "recognition_tracks(ckpt, track=...)")
+            raise ValueError(
+                f"recogniser: the recognition checkpoint has tracks {tracks}; use recognition_tracks(ckpt, track=...)"
+            )
         return recognition_tracks(obj)[tracks[0]]
 
     def pick(*names):
@@ -236,22 +285,33 @@ def as_recogniser(obj: Any) -> Recogniser:
             if v is not None and not callable(v) or isinstance(v, torch.nn.Module):
                 return v
         return None
+
     pipe = pick("pipeline", "feature_pipeline", "features")
     net = pick("network", "hmm", "model", "decoding_model")
     sl = pick("state_labels", "state_label")
     names = pick("label_names", "labels")
     if pipe is None or net is None or sl is None or names is None:
-        raise ValueError(f"recogniser: {type(obj).__name__} has no pipeline / network / state_labels / "
-                         "label_names attributes")
+        raise ValueError(
+            f"recogniser: {type(obj).__name__} has no pipeline / network / state_labels / label_names attributes"
+        )
     sensors = pick("sensors") or []
-    return Recogniser(pipe, net, sl, list(names), list(sensors), pick("frame_period"),
-                      pick("frame_spacing"), pick("track"), dict(pick("meta") or {}))
+    return Recogniser(
+        pipe,
+        net,
+        sl,
+        list(names),
+        list(sensors),
+        pick("frame_period"),
+        pick("frame_spacing"),
+        pick("track"),
+        dict(pick("meta") or {}),
+    )
 
 
 # ----------------------------------------------------------------------------------------
 # the recognition package's networks and checkpoints (hmm2torch.recognition)
 
-RECOGNITION_KEYS = ("models", "pipelines", "grammars")   # hmm2torch.recognition.checkpoint
+RECOGNITION_KEYS = ("models", "pipelines", "grammars")  # hmm2torch.recognition.checkpoint
 
 
 def flatten_emission(emission) -> GaussianMixture:
@@ -263,14 +323,21 @@ def flatten_emission(emission) -> GaussianMixture:
     members = list(getattr(emission, "members", []))
     index = getattr(emission, "index", None)
     if not members or index is None or not all(isinstance(m, GaussianMixture) for m in members):
-        raise ValueError(f"network: emission {type(emission).__name__} is neither a GaussianMixture nor a "
-                         "concatenation of GaussianMixtures")
+        raise ValueError(
+            f"network: emission {type(emission).__name__} is neither a GaussianMixture nor a "
+            "concatenation of GaussianMixtures"
+        )
     m0 = members[0]
     for k, m in enumerate(members):
-        if (m.n_components, m.n_features, m.covariance_type, m.dtype) != \
-                (m0.n_components, m0.n_features, m0.covariance_type, m0.dtype):
-            raise ValueError(f"network: member emission {k} differs in components / features / covariance "
-                             "type / dtype from member 0")
+        if (m.n_components, m.n_features, m.covariance_type, m.dtype) != (
+            m0.n_components,
+            m0.n_features,
+            m0.covariance_type,
+            m0.dtype,
+        ):
+            raise ValueError(
+                f"network: member emission {k} differs in components / features / covariance type / dtype from member 0"
+            )
     idx = index.long().cpu()
     out = GaussianMixture(int(idx.numel()), m0.n_components, m0.n_features, m0.covariance_type, dtype=m0.dtype)
     with torch.no_grad():
@@ -279,9 +346,15 @@ def flatten_emission(emission) -> GaussianMixture:
     return out
 
 
-def from_network(network, pipeline: FeaturePipeline, track: str | None = None, sensors=None,
-                 frame_period: float | None = None, frame_spacing: float | None = None,
-                 meta: dict | None = None) -> Recogniser:
+def from_network(
+    network,
+    pipeline: FeaturePipeline,
+    track: str | None = None,
+    sensors=None,
+    frame_period: float | None = None,
+    frame_spacing: float | None = None,
+    meta: dict | None = None,
+) -> Recogniser:
     """A :class:`Recogniser` from a compiled recognition ``Network``
     (``hmm2torch.recognition.compile_network``): its composite HMM2 with the emission flattened,
     its decoding parameters (insertion penalty, grammar scale), per-state labels = member model
@@ -290,9 +363,19 @@ def from_network(network, pipeline: FeaturePipeline, track: str | None = None, s
     em = flatten_emission(model.emission)
     net = copy.deepcopy(model)
     net.emission = em
-    return Recogniser(pipeline, net, network.model_of_state.cpu(), list(network.labels), list(sensors or []),
-                      frame_period, frame_spacing, track, dict(meta or {}),
-                      HMM2Params(*network.decode_params[:5], model.structure), network.entry_pair.cpu())
+    return Recogniser(
+        pipeline,
+        net,
+        network.model_of_state.cpu(),
+        list(network.labels),
+        list(sensors or []),
+        frame_period,
+        frame_spacing,
+        track,
+        dict(meta or {}),
+        HMM2Params(*network.decode_params[:5], model.structure),
+        network.entry_pair.cpu(),
+    )
 
 
 def _corpus_info(corpus) -> dict[str, Any]:
@@ -300,12 +383,14 @@ def _corpus_info(corpus) -> dict[str, Any]:
         return {}
     if isinstance(corpus, (str, os.PathLike)):
         from ..corpora import read_corpus
+
         corpus = read_corpus(str(corpus))
     return {"sensors": [dataclasses.asdict(s) for s in corpus.sensors], "frame_period": corpus.frame_period}
 
 
-def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None = None,
-                       corpus=None) -> dict[str, Recogniser]:
+def recognition_tracks(
+    ck: dict, source: str = "<checkpoint>", track: str | None = None, corpus=None
+) -> dict[str, Recogniser]:
     """Recognisers of a ``scripts/recognize.py`` checkpoint (``hmm2torch.experiments.recognition``
     saves ``models`` {track: {label: HMM2}}, ``pipelines`` {track: FeaturePipeline state_dict},
     ``grammars`` {track: Grammar}, ``config``, ``summary``): every track's network is recompiled
@@ -315,7 +400,7 @@ def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None
     if not is_recognition_checkpoint(ck):
         raise ValueError(f"{source}: not a recognition checkpoint (needs keys {list(RECOGNITION_KEYS)})")
     if not all(isinstance(m, HMM2) for ms in ck["models"].values() for m in ms.values()):
-        ck = rebuild_recognition_state(ck, source)        # the plain file content
+        ck = rebuild_recognition_state(ck, source)  # the plain file content
     tracks = list(ck["models"])
     if track is not None and track not in tracks:
         raise ValueError(f"{source}: no track {track!r} (tracks: {tracks})")
@@ -328,21 +413,27 @@ def recognition_tracks(ck: dict, source: str = "<checkpoint>", track: str | None
     info.update({k: v for k, v in _corpus_info(corpus).items() if v is not None})
     spacing = ck.get("frame_spacing")
     out = {}
-    for t in ([track] if track is not None else tracks):
+    for t in [track] if track is not None else tracks:
         try:
             pipe = FeaturePipeline.from_state_dict(ck["pipelines"][t])
             net = compile_network(ck["grammars"][t], ck["models"][t], entry_penalty=penalty, grammar_scale=scale)
         except (KeyError, RuntimeError, TypeError, ValueError) as e:
-            raise ValueError(f"{source}: malformed recognition checkpoint, track {t!r} "
-                             f"({type(e).__name__}: {e})") from e
+            raise ValueError(
+                f"{source}: malformed recognition checkpoint, track {t!r} ({type(e).__name__}: {e})"
+            ) from e
         sensors = info.get("sensors") or []
         if sensors and [s["name"] if isinstance(s, dict) else s.name for s in sensors] != list(pipe.input_names):
-            sensors = []        # another sensor set: keep the pipeline's names
-        meta = {"source_format": "hmm2torch.recognition checkpoint", "experiment": cfg.get("name"),
-                "tracks": tracks, "entry_penalty": penalty, "grammar_scale": scale,
-                "grammar": getattr(ck["grammars"][t], "text", None),
-                "background": list(rcfg.get("background") or []),
-                "corpus": (cfg.get("corpus") or {}).get("name") if isinstance(cfg.get("corpus"), dict) else None}
+            sensors = []  # another sensor set: keep the pipeline's names
+        meta = {
+            "source_format": "hmm2torch.recognition checkpoint",
+            "experiment": cfg.get("name"),
+            "tracks": tracks,
+            "entry_penalty": penalty,
+            "grammar_scale": scale,
+            "grammar": getattr(ck["grammars"][t], "text", None),
+            "background": list(rcfg.get("background") or []),
+            "corpus": (cfg.get("corpus") or {}).get("name") if isinstance(cfg.get("corpus"), dict) else None,
+        }
         out[t] = from_network(net, pipe, t, sensors, info.get("frame_period"), spacing, meta)
     return out
 

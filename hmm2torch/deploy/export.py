@@ -17,6 +17,7 @@ Artefacts of ``export(rec, out_dir, name)``:
 * ``<name>.json``: metadata (sensors and order, units, labels, frame rate, versions, network
   sizes, the host tables of the ONNX step, and the SHA-256 of each file).
 """
+
 from __future__ import annotations
 
 import copy
@@ -33,13 +34,32 @@ from torch import Tensor, nn
 from ..io_utils import atomic_write
 from . import host
 from .bridge import Recogniser, as_recogniser
-from .host import (ARTEFACT_FORMAT, ARTEFACT_VERSION, META_NAME, OnnxDetector, load_detector, load_torchscript,
-                   read_metadata, sha256)
+from .host import (
+    ARTEFACT_FORMAT,
+    ARTEFACT_VERSION,
+    META_NAME,
+    OnnxDetector,
+    load_detector,
+    load_torchscript,
+    read_metadata,
+    sha256,
+)
 from .streaming import StreamingDecoder
 
 HOST_NAME = "detector_host.py"
-__all__ = ["ARTEFACT_FORMAT", "ARTEFACT_VERSION", "HOST_NAME", "OnnxDetector", "export", "export_onnx",
-           "export_torchscript", "load_detector", "load_torchscript", "metadata", "read_metadata"]
+__all__ = [
+    "ARTEFACT_FORMAT",
+    "ARTEFACT_VERSION",
+    "HOST_NAME",
+    "OnnxDetector",
+    "export",
+    "export_onnx",
+    "export_torchscript",
+    "load_detector",
+    "load_torchscript",
+    "metadata",
+    "read_metadata",
+]
 
 
 # ----------------------------------------------------------------------------------------
@@ -48,6 +68,7 @@ __all__ = ["ARTEFACT_FORMAT", "ARTEFACT_VERSION", "HOST_NAME", "OnnxDetector", "
 
 def _versions() -> dict[str, str]:
     from importlib import metadata as md
+
     out = {"python": platform.python_version(), "torch": torch.__version__}
     for pkg in ("hmm2torch", "onnx", "onnxruntime"):
         try:
@@ -60,20 +81,30 @@ def _versions() -> dict[str, str]:
 def metadata(rec: Recogniser, dec: StreamingDecoder, source: str | None = None) -> dict[str, Any]:
     fp = rec.frame_period
     return {
-        "format": ARTEFACT_FORMAT, "format_version": ARTEFACT_VERSION,
+        "format": ARTEFACT_FORMAT,
+        "format_version": ARTEFACT_VERSION,
         "sensors": [{"name": s["name"], "unit": s.get("unit", "")} for s in rec.sensors],
         "sensor_names": [s["name"] for s in rec.sensors],
         "units": [s.get("unit", "") for s in rec.sensors],
         "n_inputs": rec.n_inputs,
         "label_names": list(rec.label_names),
-        "frame_period_s": fp, "frame_rate_hz": (1.0 / fp) if fp else None,
-        "frame_spacing_m": rec.frame_spacing, "track": rec.track,
+        "frame_period_s": fp,
+        "frame_rate_hz": (1.0 / fp) if fp else None,
+        "frame_spacing_m": rec.frame_spacing,
+        "track": rec.track,
         "features": rec.pipeline.config(),
-        "network": {"n_states": rec.network.n_states, "n_pairs": rec.network.structure.n_pairs,
-                    "n_triples": rec.network.structure.n_triples, "n_aug_pairs": dec.n_pairs,
-                    "max_in_degree": int(dec.pred.shape[1]), "end": rec.network.end},
+        "network": {
+            "n_states": rec.network.n_states,
+            "n_pairs": rec.network.structure.n_pairs,
+            "n_triples": rec.network.structure.n_triples,
+            "n_aug_pairs": dec.n_pairs,
+            "max_in_degree": int(dec.pred.shape[1]),
+            "end": rec.network.end,
+        },
         "streaming": {"max_lag": dec.max_lag, "context_rows": dec.context_rows},
-        "versions": _versions(), "source": source, "meta": rec.meta,
+        "versions": _versions(),
+        "source": source,
+        "meta": rec.meta,
     }
 
 
@@ -116,7 +147,7 @@ class OnnxWindowStep(nn.Module):
 
     def __init__(self, dec: StreamingDecoder, window: int) -> None:
         super().__init__()
-        object.__setattr__(self, "dec", dec)   # not a submodule: its tensors trace as constants
+        object.__setattr__(self, "dec", dec)  # not a submodule: its tensors trace as constants
         self.pipe = _Steps(dec.pipeline)
         self.window = int(window)
 
@@ -143,30 +174,49 @@ def export_onnx(rec, path: str, window: int = 10, max_lag: int = 100, opset: int
     dec = rec.decoder(max_lag=max_lag).eval()
     step = OnnxWindowStep(dec, window).eval()
     C, D = dec.context_rows, dec.n_inputs
-    args = (torch.zeros(window, D), torch.zeros(C, D), dec.init_chart.clone(),
-            torch.tensor([window], dtype=torch.long))
+    args = (torch.zeros(window, D), torch.zeros(C, D), dec.init_chart.clone(), torch.tensor([window], dtype=torch.long))
 
     def write(tmp: str) -> None:
         import warnings
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            torch.onnx.export(step, args, tmp, input_names=["frames", "context", "chart", "n_valid"],
-                              output_names=["charts", "backptr", "context_out"], opset_version=opset,
-                              dynamo=False, do_constant_folding=True)
+            torch.onnx.export(
+                step,
+                args,
+                tmp,
+                input_names=["frames", "context", "chart", "n_valid"],
+                output_names=["charts", "backptr", "context_out"],
+                opset_version=opset,
+                dynamo=False,
+                do_constant_folding=True,
+            )
+
     with torch.no_grad():
         atomic_write(str(path), write)
-    return {"window": window, "opset": opset, "exporter": "torch.onnx.export(dynamo=False)",
-            "start_pair": int(dec.init_chart.argmax()), "pair_label": dec.pair_label.tolist(),
-            "pair_start": dec.pair_start.nonzero().reshape(-1).tolist(),
-            "end_weights": [None if not math.isfinite(v) else v for v in dec.end_w.tolist()]}
+    return {
+        "window": window,
+        "opset": opset,
+        "exporter": "torch.onnx.export(dynamo=False)",
+        "start_pair": int(dec.init_chart.argmax()),
+        "pair_label": dec.pair_label.tolist(),
+        "pair_start": dec.pair_start.nonzero().reshape(-1).tolist(),
+        "end_weights": [None if not math.isfinite(v) else v for v in dec.end_w.tolist()],
+    }
 
 
 # ----------------------------------------------------------------------------------------
 # all artefacts
 
 
-def export(rec, out_dir: str, name: str = "detector", max_lag: int = 100, onnx_window: int | None = 10,
-           source: str | None = None) -> dict[str, str]:
+def export(
+    rec,
+    out_dir: str,
+    name: str = "detector",
+    max_lag: int = 100,
+    onnx_window: int | None = 10,
+    source: str | None = None,
+) -> dict[str, str]:
     """Write ``<name>.pt``, ``<name>.onnx`` (when ``onnx_window``), ``detector_host.py`` and
     ``<name>.json`` (files mode 0644); returns their paths by kind."""
     rec = as_recogniser(rec)
@@ -191,5 +241,6 @@ def export(rec, out_dir: str, name: str = "detector", max_lag: int = 100, onnx_w
     def write(tmp: str) -> None:
         with open(tmp, "w") as f:
             json.dump(meta, f, indent=1)
+
     atomic_write(paths["metadata"], write)
     return paths

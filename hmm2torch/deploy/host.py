@@ -24,6 +24,7 @@ pairs that disagree with it are pruned (the only case where online results can d
 offline decoding); the rest of a block after a forced frame is stepped again from the pruned
 chart, so results do not depend on the block size.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -38,14 +39,27 @@ ARTEFACT_VERSION = 1
 META_NAME = "metadata.json"
 NEG_INF = float("-inf")
 
-__all__ = ["ARTEFACT_FORMAT", "ARTEFACT_VERSION", "Feature", "HostTables", "ModuleDetector", "OnlineDetector",
-           "OnlineTraceback", "OnnxDetector", "check_metadata", "load_detector", "load_torchscript",
-           "read_metadata", "sha256"]
+__all__ = [
+    "ARTEFACT_FORMAT",
+    "ARTEFACT_VERSION",
+    "Feature",
+    "HostTables",
+    "ModuleDetector",
+    "OnlineDetector",
+    "OnlineTraceback",
+    "OnnxDetector",
+    "check_metadata",
+    "load_detector",
+    "load_torchscript",
+    "read_metadata",
+    "sha256",
+]
 
 
 class Feature(NamedTuple):
     """A detected feature: ``label`` over frames ``[start, end)``, emitted when frame
     ``emitted_at`` arrived. ``latency`` = frames received after its last frame (>= 1)."""
+
     label: str
     start: int
     end: int
@@ -74,8 +88,10 @@ def check_metadata(meta: Any, source: str) -> dict[str, Any]:
     if not isinstance(meta, dict) or meta.get("format") != ARTEFACT_FORMAT:
         raise ValueError(f"{source}: not a {ARTEFACT_FORMAT} artefact (no or wrong 'format' in the metadata)")
     if meta.get("format_version") != ARTEFACT_VERSION:
-        raise ValueError(f"{source}: artefact format version {meta.get('format_version')!r}, this code "
-                         f"reads version {ARTEFACT_VERSION} (re-export it)")
+        raise ValueError(
+            f"{source}: artefact format version {meta.get('format_version')!r}, this code "
+            f"reads version {ARTEFACT_VERSION} (re-export it)"
+        )
     for key in ("sensor_names", "n_inputs", "label_names"):
         if key not in meta:
             raise ValueError(f"{source}: metadata lacks {key!r}")
@@ -85,8 +101,9 @@ def check_metadata(meta: Any, source: str) -> dict[str, Any]:
             raise ValueError(f"{source}: metadata {key!r} must be a list of strings")
     n = meta["n_inputs"]
     if isinstance(n, bool) or not isinstance(n, int) or n != len(meta["sensor_names"]):
-        raise ValueError(f"{source}: metadata 'n_inputs' must be the number of sensors "
-                         f"({len(meta['sensor_names'])}), got {n!r}")
+        raise ValueError(
+            f"{source}: metadata 'n_inputs' must be the number of sensors ({len(meta['sensor_names'])}), got {n!r}"
+        )
     return meta
 
 
@@ -109,11 +126,13 @@ def file_entry(meta: dict, kind: str, source: str) -> dict[str, str] | None:
 
 def check_sensors(meta: dict, source: str, sensors: Sequence[str] | None, n_inputs: int | None) -> None:
     if n_inputs is not None and int(n_inputs) != int(meta["n_inputs"]):
-        raise ValueError(f"{source}: the artefact expects {meta['n_inputs']} sensors "
-                         f"{meta['sensor_names']}, the data has {n_inputs}")
+        raise ValueError(
+            f"{source}: the artefact expects {meta['n_inputs']} sensors {meta['sensor_names']}, the data has {n_inputs}"
+        )
     if sensors is not None and list(sensors) != list(meta["sensor_names"]):
-        raise ValueError(f"{source}: the artefact expects sensors {meta['sensor_names']} in this order, "
-                         f"the data has {list(sensors)}")
+        raise ValueError(
+            f"{source}: the artefact expects sensors {meta['sensor_names']} in this order, the data has {list(sensors)}"
+        )
 
 
 def read_metadata(path: str) -> dict[str, Any]:
@@ -141,8 +160,9 @@ def _beside(meta_path: str, meta: dict, kind: str) -> str:
     if not os.path.isfile(path):
         raise ValueError(f"artefact: no file {path!r}")
     if sha256(path) != f["sha256"]:
-        raise ValueError(f"{path}: its SHA-256 does not match the metadata (corrupt, or the metadata "
-                         "belongs to another export)")
+        raise ValueError(
+            f"{path}: its SHA-256 does not match the metadata (corrupt, or the metadata belongs to another export)"
+        )
     return path
 
 
@@ -150,6 +170,7 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
     """``(module, metadata)`` of a ``.pt`` artefact (or of the ``.pt`` a ``.json`` names; needs
     torch). Corrupt files, other format versions and mismatched sensors raise ``ValueError``."""
     import torch
+
     path = str(path)
     if path.endswith(".json"):
         meta = read_metadata(path)
@@ -161,8 +182,10 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
     try:
         module = torch.jit.load(path, map_location="cpu", _extra_files=extra)
     except Exception as e:  # noqa: BLE001 - torch raises RuntimeError/ValueError/zip errors
-        raise ValueError(f"{path}: corrupt or not a TorchScript artefact ({type(e).__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''})") from e
+        raise ValueError(
+            f"{path}: corrupt or not a TorchScript artefact ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''})"
+        ) from e
     try:
         meta = json.loads(extra[META_NAME] or "null")
     except json.JSONDecodeError as e:
@@ -184,6 +207,7 @@ class HostTables(NamedTuple):
     (the pair's second frame starts a new segment), end_w (P',) float64 end log-weights,
     start_chart (P',) float64 (0 at the pre-start pair, -inf elsewhere), label_names,
     n_inputs (raw sensors per frame), context_rows (raw frames of history the features need)."""
+
     pair_label: np.ndarray
     pair_start: np.ndarray
     end_w: np.ndarray
@@ -197,8 +221,9 @@ class OnlineTraceback:
     """Commit and fixed-lag logic over the charts and back-pointers of consecutive frames
     (see the module docstring); ``advance`` once per frame, ``finish`` at the end of a run."""
 
-    def __init__(self, pair_label: np.ndarray, pair_start: np.ndarray, label_names: Sequence[str],
-                 max_lag: int) -> None:
+    def __init__(
+        self, pair_label: np.ndarray, pair_start: np.ndarray, label_names: Sequence[str], max_lag: int
+    ) -> None:
         if not isinstance(max_lag, (int, np.integer)) or isinstance(max_lag, bool) or max_lag < 1:
             raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
         self.pair_label = np.asarray(pair_label, dtype=np.int64).reshape(-1)
@@ -241,7 +266,7 @@ class OnlineTraceback:
         if surv.size:
             rows = self.anc[surv]
             agree = (rows == rows[:1]).all(0)
-            k = agree.shape[0] if agree.all() else int(np.argmin(agree))   # the leading agreed frames
+            k = agree.shape[0] if agree.all() else int(np.argmin(agree))  # the leading agreed frames
             if k:
                 self._commit(rows[0, :k], now, events)
                 self.anc = self.anc[:, k:]
@@ -340,16 +365,16 @@ class OnlineDetector:
         used = n
         for w in range(n):
             self.chart, forced = self.traceback.advance(charts[w], bps[w], events)
-            if forced and w < n - 1:     # the rest of the block again, from the pruned chart
+            if forced and w < n - 1:  # the rest of the block again, from the pruned chart
                 used = w + 1
                 break
-        self.context = np.concatenate([self.context, frames[:used]], 0)[used:used + C]
+        self.context = np.concatenate([self.context, frames[:used]], 0)[used : used + C]
         return used
 
     def _drain(self, events: list, final: bool = False) -> None:
         while self.buffer.shape[0] and (self.window is None or final or self.buffer.shape[0] >= self.window):
-            block = self.buffer if self.window is None else self.buffer[:self.window]
-            self.buffer = self.buffer[self._block(block, events):]
+            block = self.buffer if self.window is None else self.buffer[: self.window]
+            self.buffer = self.buffer[self._block(block, events) :]
 
     def push(self, frames) -> list[Feature]:
         """Feed raw frames (F, D) (or one frame (D,)); returns the features completed."""
@@ -384,7 +409,7 @@ class OnlineDetector:
         self.reset()
         out: list[Feature] = []
         for s in range(0, x.shape[0], chunk):
-            out += self.push(x[s:s + chunk])
+            out += self.push(x[s : s + chunk])
         return out + self.flush()
 
 
@@ -396,8 +421,14 @@ class OnnxDetector(OnlineDetector):
     """The detector on an ONNX window step (numpy + onnxruntime), from the metadata file
     ``<name>.json`` of an export; ``threads``: onnxruntime intra-op threads."""
 
-    def __init__(self, metadata_path: str, sensors: Sequence[str] | None = None, n_inputs: int | None = None,
-                 max_lag: int | None = None, threads: int | None = None) -> None:
+    def __init__(
+        self,
+        metadata_path: str,
+        sensors: Sequence[str] | None = None,
+        n_inputs: int | None = None,
+        max_lag: int | None = None,
+        threads: int | None = None,
+    ) -> None:
         try:
             import onnxruntime as ort
         except ImportError as e:
@@ -425,8 +456,15 @@ class OnnxDetector(OnlineDetector):
             end_w = np.asarray([NEG_INF if v is None else v for v in o["end_weights"]], dtype=np.float64)
             start_chart = np.full(pair_label.shape[0], NEG_INF)
             start_chart[int(o["start_pair"])] = 0.0
-            tables = HostTables(pair_label, pair_start, end_w, start_chart, list(meta["label_names"]),
-                                int(meta["n_inputs"]), int(meta["streaming"]["context_rows"]))
+            tables = HostTables(
+                pair_label,
+                pair_start,
+                end_w,
+                start_chart,
+                list(meta["label_names"]),
+                int(meta["n_inputs"]),
+                int(meta["streaming"]["context_rows"]),
+            )
             lag = int(max_lag if max_lag is not None else meta["streaming"]["max_lag"])
         except KeyError as e:
             raise ValueError(f"{metadata_path}: metadata lacks {e.args[0]!r} (re-export it)") from None
@@ -438,17 +476,25 @@ class OnnxDetector(OnlineDetector):
             n = frames.shape[0]
             padded = np.zeros((window, D), dtype=np.float32)
             padded[:n] = frames
-            charts, bps, _ = self.session.run(None, {"frames": padded, "context": context, "chart": chart,
-                                                     "n_valid": np.array([n], dtype=np.int64)})
+            charts, bps, _ = self.session.run(
+                None, {"frames": padded, "context": context, "chart": chart, "n_valid": np.array([n], dtype=np.int64)}
+            )
             return charts[:n], bps[:n]
+
         super().__init__(step, tables, lag, window)
 
 
 def module_tables(module) -> HostTables:
     """The host tables of a (scripted or eager) ``hmm2torch.deploy.StreamingDecoder``."""
-    return HostTables(module.pair_label.numpy(), module.pair_start.numpy(), module.end_w.numpy(),
-                      module.init_chart.numpy(), list(module.label_names), int(module.n_inputs),
-                      int(module.context_rows))
+    return HostTables(
+        module.pair_label.numpy(),
+        module.pair_start.numpy(),
+        module.end_w.numpy(),
+        module.init_chart.numpy(),
+        list(module.label_names),
+        int(module.n_inputs),
+        int(module.context_rows),
+    )
 
 
 class ModuleDetector(OnlineDetector):
@@ -458,18 +504,27 @@ class ModuleDetector(OnlineDetector):
 
     def __init__(self, decoder, max_lag: int | None = None) -> None:
         import torch
+
         self.decoder = decoder
 
         def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
             with torch.no_grad():
-                charts, bps = decoder.window(torch.from_numpy(frames), torch.from_numpy(context),
-                                             torch.from_numpy(chart))
+                charts, bps = decoder.window(
+                    torch.from_numpy(frames), torch.from_numpy(context), torch.from_numpy(chart)
+                )
             return charts.numpy(), bps.numpy()
+
         super().__init__(step, module_tables(decoder), int(max_lag if max_lag is not None else decoder.max_lag))
 
 
-def load_detector(path: str, runtime: str = "torchscript", sensors: Sequence[str] | None = None,
-                  n_inputs: int | None = None, max_lag: int | None = None, threads: int | None = None):
+def load_detector(
+    path: str,
+    runtime: str = "torchscript",
+    sensors: Sequence[str] | None = None,
+    n_inputs: int | None = None,
+    max_lag: int | None = None,
+    threads: int | None = None,
+):
     """A detector (``push`` / ``flush``) from an artefact: ``runtime`` torchscript (the ``.pt``,
     or the ``.json`` naming it; needs torch) or onnx (the ``.json``; ``threads``: onnxruntime
     intra-op threads)."""

@@ -16,6 +16,7 @@ returns every frame's chart and back-pointers; the partial traceback (commits, t
 fallback) runs on the host, in numpy, for this module and for the ONNX step alike
 (:mod:`hmm2torch.deploy.host`).
 """
+
 from __future__ import annotations
 
 from typing import List, Optional, Tuple
@@ -37,8 +38,7 @@ def emission_tables(emission) -> dict:
     """Per-component constants of a GaussianMixture, computed as the core's numba kernel does."""
     cov = getattr(emission, "covariance_type", None)
     if cov not in ("full", "diag", "spherical"):
-        raise ValueError(f"emission: only GaussianMixture emissions can be exported, got "
-                         f"{type(emission).__name__}")
+        raise ValueError(f"emission: only GaussianMixture emissions can be exported, got {type(emission).__name__}")
     N, M, D = emission.n_states, emission.n_components, emission.n_features
     C = N * M
     with torch.no_grad():
@@ -50,21 +50,35 @@ def emission_tables(emission) -> dict:
             U = torch.linalg.solve_triangular(L, eye, upper=False)
             Umu = (U @ emission.means.double().reshape(C, D, 1)).squeeze(-1)
             logdet = torch.diagonal(emission.scale_tril_raw.double(), dim1=-2, dim2=-1).sum(-1).reshape(C)
-            W = U.reshape(C * D, D).transpose(0, 1).contiguous()         # (D, C*D)
-            return dict(full=True, W=W, center=Umu.contiguous(), inv_var=torch.zeros(0, dtype=torch.float64),
-                        offset=(log_w - logdet + const), n_states=N, n_components=M, n_features=D,
-                        round32=emission.dtype == torch.float32)
+            W = U.reshape(C * D, D).transpose(0, 1).contiguous()  # (D, C*D)
+            return dict(
+                full=True,
+                W=W,
+                center=Umu.contiguous(),
+                inv_var=torch.zeros(0, dtype=torch.float64),
+                offset=(log_w - logdet + const),
+                n_states=N,
+                n_components=M,
+                n_features=D,
+                round32=emission.dtype == torch.float32,
+            )
         lv = emission.log_var.double()
         if cov == "spherical":
             logdet = 0.5 * D * lv
             lv = lv[..., None].expand(N, M, D)
         else:
             logdet = 0.5 * lv.sum(-1)
-        return dict(full=False, W=torch.zeros(0, 0, dtype=torch.float64),
-                    center=emission.means.double().reshape(C, D).contiguous(),
-                    inv_var=torch.exp(-lv).reshape(C, D).contiguous(),
-                    offset=(log_w - logdet.reshape(C) + const), n_states=N, n_components=M,
-                    n_features=D, round32=emission.dtype == torch.float32)
+        return dict(
+            full=False,
+            W=torch.zeros(0, 0, dtype=torch.float64),
+            center=emission.means.double().reshape(C, D).contiguous(),
+            inv_var=torch.exp(-lv).reshape(C, D).contiguous(),
+            offset=(log_w - logdet.reshape(C) + const),
+            n_states=N,
+            n_components=M,
+            n_features=D,
+            round32=emission.dtype == torch.float32,
+        )
 
 
 def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tensor | None = None) -> dict:
@@ -111,8 +125,7 @@ def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tens
     init[SS] = 0.0
     state_labels = torch.as_tensor(state_labels, dtype=torch.long).reshape(-1)
     if state_labels.numel() != N:
-        raise ValueError(f"state_labels: expected {N} entries (one per network state), got "
-                         f"{state_labels.numel()}")
+        raise ValueError(f"state_labels: expected {N} entries (one per network state), got {state_labels.numel()}")
     pair_label = state_labels[pair_state].clone()
     pair_label[SS] = -1
     pair_start = torch.zeros(n_aug, dtype=torch.bool)
@@ -121,16 +134,36 @@ def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tens
         if sp.numel() != P:
             raise ValueError(f"segment_pairs: expected {P} entries (one per pair), got {sp.numel()}")
         pair_start[:P] = sp
-    return dict(pred=pred, log_a=log_a, pair_state=pair_state, end=end, init=init,
-                pair_label=pair_label, pair_start=pair_start, n_pairs=n_aug, n_real_pairs=P, n_states=N, n_triples=s.n_triples)
+    return dict(
+        pred=pred,
+        log_a=log_a,
+        pair_state=pair_state,
+        end=end,
+        init=init,
+        pair_label=pair_label,
+        pair_start=pair_start,
+        n_pairs=n_aug,
+        n_real_pairs=P,
+        n_states=N,
+        n_triples=s.n_triples,
+    )
 
 
 def context_frames(pipeline) -> int:
     """Raw frames of history the pipeline needs for one output frame (one per Derivative,
     ``window - 1`` per RollingMin)."""
     steps = pipeline.config().get("steps", []) if hasattr(pipeline, "config") else []
-    return max(1, sum(1 if st.get("type") == "Derivative" else int(st.get("window", 1)) - 1
-                      if st.get("type") == "RollingMin" else 0 for st in steps))
+    return max(
+        1,
+        sum(
+            1
+            if st.get("type") == "Derivative"
+            else int(st.get("window", 1)) - 1
+            if st.get("type") == "RollingMin"
+            else 0
+            for st in steps
+        ),
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -146,17 +179,29 @@ class StreamingDecoder(nn.Module):
     :class:`hmm2torch.deploy.host.ModuleDetector`). ``max_lag``: the online host's default lag.
     """
 
-    def __init__(self, pipeline: nn.Module, emission: dict, network: dict, label_names: List[str],
-                 n_inputs: int, max_lag: int = 100, scorer: Optional[nn.Module] = None,
-                 scorer_index: Optional[Tensor] = None) -> None:
+    def __init__(
+        self,
+        pipeline: nn.Module,
+        emission: dict,
+        network: dict,
+        label_names: List[str],
+        n_inputs: int,
+        max_lag: int = 100,
+        scorer: Optional[nn.Module] = None,
+        scorer_index: Optional[Tensor] = None,
+    ) -> None:
         super().__init__()
         # a network emission (hmm2torch.neural.NeuralScorer): scores of its states, picked per
         # network state by scorer_index; frames are scored per call (context windows see the
         # frames of that call: online pushes equal offline decoding for context (0, 0))
         self.has_scorer: bool = scorer is not None
         self.scorer = scorer if scorer is not None else nn.Identity()
-        self.register_buffer("scorer_index", torch.zeros(0, dtype=torch.long) if scorer_index is None
-                             else torch.as_tensor(scorer_index, dtype=torch.long).clone())
+        self.register_buffer(
+            "scorer_index",
+            torch.zeros(0, dtype=torch.long)
+            if scorer_index is None
+            else torch.as_tensor(scorer_index, dtype=torch.long).clone(),
+        )
         if not isinstance(max_lag, int) or isinstance(max_lag, bool) or max_lag < 1:
             raise ValueError(f"max_lag: expected a positive integer, got {max_lag!r}")
         self.pipeline = pipeline
@@ -192,8 +237,10 @@ class StreamingDecoder(nn.Module):
     # -------------------------------------------------------------- pieces
     def check_frames(self, frames: Tensor) -> Tensor:
         if frames.dim() != 2 or frames.size(1) != self.n_inputs:
-            raise ValueError("frames: expected shape (T, " + str(self.n_inputs) + ") of raw sensor "
-                             "frames, got " + str(list(frames.shape)))
+            raise ValueError(
+                "frames: expected shape (T, " + str(self.n_inputs) + ") of raw sensor "
+                "frames, got " + str(list(frames.shape))
+            )
         return frames.to(torch.float32)
 
     @torch.jit.export

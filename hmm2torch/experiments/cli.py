@@ -9,6 +9,7 @@ over each job's ``run(cfg)``, reading the config root shipped in ``hmm2torch/con
 
 Every command writes below ``paths.output_root`` (``outputs/`` under the current directory).
 """
+
 from __future__ import annotations
 
 import sys
@@ -18,24 +19,26 @@ from omegaconf import DictConfig
 
 from . import CONFIG_DIR
 
-_CONF = "../conf"   # relative to this module: hmm2torch/conf, also inside an installed wheel
+_CONF = "../conf"  # relative to this module: hmm2torch/conf, also inside an installed wheel
 
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="recognize")
 def _recognize(cfg: DictConfig) -> float:
     import numpy as np
 
-    if cfg.get("hybrid"):   # network emissions: experiment=*_hybrid
+    if cfg.get("hybrid"):  # network emissions: experiment=*_hybrid
         from .hybrid import run_hybrid
+
         res = run_hybrid(cfg)
         return float(res["table"].rates()["recognized"])
     from .recognition import run
+
     res = run(cfg)
-    if "table" in res:                                   # one run: its test recognition rate
+    if "table" in res:  # one run: its test recognition rate
         return float(res["table"].rates()["recognized"])
-    if "validation_rows" in res:                         # a validation-only selection job
+    if "validation_rows" in res:  # a validation-only selection job
         return float(res["summary"]["validation_best"]["score"])
-    return float(np.mean([r["recognized"] for r in res["rows"]]))   # seeds: the mean over the seeds
+    return float(np.mean([r["recognized"] for r in res["rows"]]))  # seeds: the mean over the seeds
 
 
 def recognize() -> None:
@@ -70,6 +73,7 @@ def train() -> None:
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="simulate")
 def _simulate(cfg: DictConfig) -> None:
     from .simulate import run
+
     run(cfg)
 
 
@@ -81,6 +85,7 @@ def simulate() -> None:
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="export")
 def _export(cfg: DictConfig) -> None:
     from .export import run
+
     run(cfg)
 
 
@@ -92,6 +97,7 @@ def export() -> None:
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="detect")
 def _detect(cfg: DictConfig) -> None:
     from .detect import run
+
     run(cfg)
 
 

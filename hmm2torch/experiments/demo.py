@@ -14,15 +14,20 @@ from ..topology import Topology
 
 
 class DemoResult(NamedTuple):
-    agreement: float            # share of frames whose decoded state is the true one
+    agreement: float  # share of frames whose decoded state is the true one
     log_lik_per_frame: float
     frames: int
     seconds: float
 
 
-def left_right_demo_model(n_states: int = 5, n_features: int = 3, enter_stay: float = 0.6,
-                          stay: float = 0.85, separation: float = 2.5,
-                          dtype: torch.dtype = torch.float32) -> HMM2:
+def left_right_demo_model(
+    n_states: int = 5,
+    n_features: int = 3,
+    enter_stay: float = 0.6,
+    stay: float = 0.85,
+    separation: float = 2.5,
+    dtype: torch.dtype = torch.float32,
+) -> HMM2:
     """A left-right HMM2 whose states have the paper's two-parameter durations: staying a
     second frame with ``enter_stay`` (a_ijj) and each further one with ``stay`` (a_jjj)."""
     N, D = n_states, n_features
@@ -46,8 +51,7 @@ def left_right_demo_model(n_states: int = 5, n_features: int = 3, enter_stay: fl
     start = topo.start_mask.double()
     g = torch.Generator().manual_seed(0)
     means = torch.randn(N, 1, D, generator=g, dtype=torch.float64) * separation
-    emission = GaussianMixture.from_params(torch.ones(N, 1), means, torch.ones(N, 1, D),
-                                           dtype=dtype)
+    emission = GaussianMixture.from_params(torch.ones(N, 1), means, torch.ones(N, 1, D), dtype=dtype)
     return HMM2.from_params(start, trans1, trans2, emission, end="free")
 
 

@@ -6,6 +6,7 @@ print the features as they are detected (config root ``detect``; the ``hmm2-dete
     python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/tmp/run.csv
     python -c "..." | python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt   # CSV on stdin
 """
+
 from __future__ import annotations
 
 import csv
@@ -22,6 +23,7 @@ from ..deploy.host import load_detector, read_metadata
 
 def _frames_from_corpus(path: str, run_id: str, names: list[str]):
     from ..corpora import read_corpus
+
     corpus = read_corpus(path)
     run = corpus.run(run_id)
     if run.sensor_names != names:
@@ -56,13 +58,16 @@ def run(cfg: DictConfig) -> None:
     """Load ``cfg.artefact`` with ``cfg.runtime``, stream the frames through it, print each feature."""
     if cfg.get("threads") and cfg.runtime == "torchscript":
         import torch
-        torch.set_num_threads(int(cfg.threads))    # the command's own process: per-frame ops are tiny
+
+        torch.set_num_threads(int(cfg.threads))  # the command's own process: per-frame ops are tiny
     path = to_absolute_path(cfg.artefact)
-    meta = read_metadata(path if path.endswith(".json") or cfg.runtime == "torchscript"
-                         else os.path.splitext(path)[0] + ".json")
+    meta = read_metadata(
+        path if path.endswith(".json") or cfg.runtime == "torchscript" else os.path.splitext(path)[0] + ".json"
+    )
     names = list(meta["sensor_names"])
-    det = load_detector(path, runtime=cfg.runtime, sensors=names, max_lag=cfg.max_lag,
-                        threads=cfg.get("threads") or None)
+    det = load_detector(
+        path, runtime=cfg.runtime, sensors=names, max_lag=cfg.max_lag, threads=cfg.get("threads") or None
+    )
     period = meta.get("frame_period_s") or 0.0
     bg = cfg.background
     if cfg.corpus_dir:
@@ -74,8 +79,11 @@ def run(cfg: DictConfig) -> None:
         dist = None
         stream = sys.stdin if cfg.csv in (None, "-") else open(to_absolute_path(cfg.csv), newline="")
         rows = _rows_from_csv(stream, names)
-    print(f"# {path} ({cfg.runtime}): labels {meta['label_names']}, sensors {len(names)}, "
-          f"{meta.get('frame_rate_hz') or '?'} Hz", flush=True)
+    print(
+        f"# {path} ({cfg.runtime}): labels {meta['label_names']}, sensors {len(names)}, "
+        f"{meta.get('frame_rate_hz') or '?'} Hz",
+        flush=True,
+    )
 
     def show(ev, now_time):
         for e in ev:
@@ -85,8 +93,11 @@ def run(cfg: DictConfig) -> None:
             if dist is not None:
                 extra = f", {float(dist[e.emitted_at] - dist[e.end - 1]):.2f} m"
             ts = f"t={now_time:8.2f}s " if now_time is not None else ""
-            print(f"{ts}frame {e.emitted_at:6d}: {e.label:<20s} frames [{e.start}, {e.end})  "
-                  f"latency {e.latency} frames{extra}", flush=True)
+            print(
+                f"{ts}frame {e.emitted_at:6d}: {e.label:<20s} frames [{e.start}, {e.end})  "
+                f"latency {e.latency} frames{extra}",
+                flush=True,
+            )
 
     if cfg.runtime == "torchscript":
         # TorchScript optimises its graphs during the first calls (~1 s): warm up on dummy frames
@@ -105,4 +116,3 @@ def run(cfg: DictConfig) -> None:
     show(det.flush(), now)
     el = time.perf_counter() - t_start
     print(f"# {n} frames in {el:.2f} s ({1e6 * el / max(1, n):.0f} us per frame)", flush=True)
-

@@ -8,6 +8,7 @@ A checkpoint of ``scripts/recognize.py`` holds one network per track (indoor: le
 track is exported as ``<name>_<track>.{pt,onnx,json}`` (``track=left`` exports only that one, as
 ``<name>.*``); a single-track checkpoint gives ``<name>.*``.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,7 +31,8 @@ def _corpus(cfg: DictConfig, ckpt: str):
     if str(c) == "config":
         from omegaconf import OmegaConf
         from .recognition import load_corpus
-        st = load_checkpoint(ckpt, "recognition checkpoint")       # weights_only=True
+
+        st = load_checkpoint(ckpt, "recognition checkpoint")  # weights_only=True
         if not isinstance(st, dict) or not isinstance(st.get("config"), dict):
             raise SystemExit(f"{ckpt}: corpus_dir=config needs a recognition checkpoint with its config")
         return load_corpus(OmegaConf.create(st["config"]))
@@ -50,8 +52,10 @@ def run(cfg: DictConfig) -> None:
     for track, rec in recs.items():
         name = cfg.name if len(recs) == 1 else f"{cfg.name}_{track}"
         paths = export(rec, out_dir, name, max_lag=int(cfg.max_lag), onnx_window=window, source=ckpt)
-        print(f"track {track}: {rec.network.n_states} states, {rec.network.structure.n_triples} triples, "
-              f"labels {rec.label_names}")
+        print(
+            f"track {track}: {rec.network.n_states} states, {rec.network.structure.n_triples} triples, "
+            f"labels {rec.label_names}"
+        )
         for kind, p in paths.items():
             print(f"wrote {kind:12s} {p}")
         if cfg.check.enabled:
@@ -66,9 +70,15 @@ def check(cfg: DictConfig, rec, paths: dict) -> None:
     mod, _ = load_torchscript(paths["torchscript"])
     labels, _, score, _ = mod(raw)
     ref_labels, _, ref_score = rec.decode(raw)
-    ok = torch.equal(labels, ref_labels) and abs(float(score) - float(ref_score)) <= 1e-5 * max(1.0, abs(float(ref_score)))
-    msg = {"frames": int(raw.shape[0]), "labels_identical": torch.equal(labels, ref_labels),
-           "score_torchscript": float(score), "score_eager": float(ref_score)}
+    ok = torch.equal(labels, ref_labels) and abs(float(score) - float(ref_score)) <= 1e-5 * max(
+        1.0, abs(float(ref_score))
+    )
+    msg = {
+        "frames": int(raw.shape[0]),
+        "labels_identical": torch.equal(labels, ref_labels),
+        "score_torchscript": float(score),
+        "score_eager": float(ref_score),
+    }
     if "onnx" in paths:
         det = load_detector(paths["metadata"], runtime="onnx", max_lag=int(raw.shape[0]) + 1)
         ev = det.run(raw.numpy())
@@ -78,4 +88,3 @@ def check(cfg: DictConfig, rec, paths: dict) -> None:
     print("check:", json.dumps(msg))
     if not ok:
         raise SystemExit("export check failed: the exported artefact differs from the eager model")
-

@@ -19,6 +19,7 @@ the forest are then retrained on the whole training part (the network for the ch
 of epochs). Frame accuracy and segment scores of every system go to a table, summary.json,
 TensorBoard and a checkpoint (configs + state dicts, no pickled objects).
 """
+
 from __future__ import annotations
 
 import json
@@ -31,8 +32,19 @@ import torch
 
 from ..corpora import Corpus
 from ..neural import FrozenClassifierEmission, NeuralEmission
-from ..training.hybrid import (HybridModels, Seg, SequenceTarget, build_hybrid_models, chunk_runs, fit_transitions,
-                               frame_train, split_runs, state_counts, train_frames, uniform_alignment)
+from ..training.hybrid import (
+    HybridModels,
+    Seg,
+    SequenceTarget,
+    build_hybrid_models,
+    chunk_runs,
+    fit_transitions,
+    frame_train,
+    split_runs,
+    state_counts,
+    train_frames,
+    uniform_alignment,
+)
 from ..recognition.embedded import label_sequence
 from ..recognition.grammar import estimate_edges, parse_grammar, sequence_grammar
 from ..recognition.hybrid import decode_runs, drop_self_edges, frame_segments, save_hybrid
@@ -45,17 +57,25 @@ log = logging.getLogger("hmm2torch.recognition")
 
 
 def _exp():
-    from . import recognition as experiment  # the plain experiment's helpers (corpus, features, Gaussian models, scoring)
+    from . import (
+        recognition as experiment,
+    )  # the plain experiment's helpers (corpus, features, Gaussian models, scoring)
+
     return experiment
 
 
-def validation_corpus(source: str = "hmm2torch.experiments.recognition.wall_following_corpus",
-                      validation_fraction: float = 0.25, snap: bool = True, **source_kwargs) -> Corpus:
+def validation_corpus(
+    source: str = "hmm2torch.experiments.recognition.wall_following_corpus",
+    validation_fraction: float = 0.25,
+    snap: bool = True,
+    **source_kwargs,
+) -> Corpus:
     """The corpus of a model-selection run: ``source(**source_kwargs)``'s training part only,
     its last ``validation_fraction`` held out as ``test`` (the last runs when there are at least
     4 training runs, else the end of every training run in time, cut at a segment boundary when
     ``snap``, which is also given to a source that takes it); the source's test part is dropped, so nothing chosen on this corpus has seen it."""
     import importlib
+
     if not 0 < float(validation_fraction) < 1:
         raise ValueError(f"validation_fraction: expected a value in (0, 1), got {validation_fraction!r}")
     mod, _, fn = str(source).rpartition(".")
@@ -64,6 +84,7 @@ def validation_corpus(source: str = "hmm2torch.experiments.recognition.wall_foll
     except (ImportError, AttributeError, ValueError) as exc:
         raise ValueError(f"source: cannot import {source!r}: {exc}") from exc
     import inspect
+
     if "snap" in inspect.signature(factory).parameters:
         source_kwargs["snap"] = snap
     c: Corpus = factory(**source_kwargs)
@@ -74,14 +95,21 @@ def validation_corpus(source: str = "hmm2torch.experiments.recognition.wall_foll
         k = max(1, int(round(float(validation_fraction) * len(train))))
         fit, held = train[:-k], train[-k:]
     else:
-        parts = [_exp().split_in_time(r, 1.0 - float(validation_fraction), snap=snap, suffixes=("fit", "val"))
-                 for r in train]
+        parts = [
+            _exp().split_in_time(r, 1.0 - float(validation_fraction), snap=snap, suffixes=("fit", "val")) for r in train
+        ]
         fit, held = [p[0] for p in parts], [p[1] for p in parts]
-    return Corpus(name=f"{c.name}_validation", sensors=c.sensors, label_sets=c.label_sets, runs=fit + held,
-                  splits={"train": [r.run_id for r in fit], "test": [r.run_id for r in held]},
-                  generator={**c.generator, "validation_of": str(source),
-                             "validation_fraction": float(validation_fraction)},
-                  seed=c.seed, frame_period=c.frame_period, aux_units=dict(c.aux_units))
+    return Corpus(
+        name=f"{c.name}_validation",
+        sensors=c.sensors,
+        label_sets=c.label_sets,
+        runs=fit + held,
+        splits={"train": [r.run_id for r in fit], "test": [r.run_id for r in held]},
+        generator={**c.generator, "validation_of": str(source), "validation_fraction": float(validation_fraction)},
+        seed=c.seed,
+        frame_period=c.frame_period,
+        aux_units=dict(c.aux_units),
+    )
 
 
 def _frame_acc(refs: list, hyps: list) -> float:
@@ -91,11 +119,17 @@ def _frame_acc(refs: list, hyps: list) -> float:
 def _score(cfg, refs_by_run: list, hyps_by_run: list, track: str, background) -> ScoreTable:
     rec = cfg.recognition
     g = _exp()._get
-    items = [(f"{k}/{track}", events_from_segments(r, background), events_from_segments(h, background))
-             for k, (r, h) in enumerate(zip(refs_by_run, hyps_by_run))]
-    return score(items, list(_exp()._plain(rec.scored_labels)), tolerance=int(g(rec, "tolerance", 0)),
-                 min_insertion_width=float(g(rec, "min_insertion_width", 0.0)),
-                 ignore=[_exp().PAIR_IGNORE])
+    items = [
+        (f"{k}/{track}", events_from_segments(r, background), events_from_segments(h, background))
+        for k, (r, h) in enumerate(zip(refs_by_run, hyps_by_run))
+    ]
+    return score(
+        items,
+        list(_exp()._plain(rec.scored_labels)),
+        tolerance=int(g(rec, "tolerance", 0)),
+        min_insertion_width=float(g(rec, "min_insertion_width", 0.0)),
+        ignore=[_exp().PAIR_IGNORE],
+    )
 
 
 def _choose(cfg, grammar, hm: HybridModels, val_runs, track, background, penalties, alphas, scale):
@@ -128,8 +162,9 @@ def _grammar(cfg, track, labels, train_runs_segs):
     text = grammars_cfg[track] if isinstance(grammars_cfg, dict) else str(grammars_cfg)
     g = parse_grammar(text, models=list(labels))
     if bool(g_(rec, "estimate_edges", True)):
-        g = estimate_edges(g, [label_sequence(s) for s in train_runs_segs],
-                           smoothing=float(g_(rec, "edge_smoothing", 0.5)))
+        g = estimate_edges(
+            g, [label_sequence(s) for s in train_runs_segs], smoothing=float(g_(rec, "edge_smoothing", 0.5))
+        )
     return g, text
 
 
@@ -147,17 +182,26 @@ def _sequence_targets(hm: HybridModels, runs, chunk_frames: int):
 
 def _table_row(name, track, table: ScoreTable, fa: float) -> dict:
     r = table.rates()
-    return {"system": name, "track": track, "frame_accuracy": 100.0 * fa, **r,
-            **{f"n_{k}": v for k, v in table.totals.items()}}
+    return {
+        "system": name,
+        "track": track,
+        "frame_accuracy": 100.0 * fa,
+        **r,
+        **{f"n_{k}": v for k, v in table.totals.items()},
+    }
 
 
 def format_comparison(rows: list[dict], title: str) -> str:
-    head = f"{'system':<16}{'track':<10}{'frame acc %':>12}{'recognised %':>14}{'substituted %':>15}" \
-           f"{'deleted %':>11}{'inserted %':>12}"
+    head = (
+        f"{'system':<16}{'track':<10}{'frame acc %':>12}{'recognised %':>14}{'substituted %':>15}"
+        f"{'deleted %':>11}{'inserted %':>12}"
+    )
     lines = [title, head, "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['system']:<16}{r['track']:<10}{r['frame_accuracy']:>12.2f}{r['recognized']:>14.1f}"
-                     f"{r['substituted']:>15.1f}{r['deleted']:>11.1f}{r['inserted']:>12.1f}")
+        lines.append(
+            f"{r['system']:<16}{r['track']:<10}{r['frame_accuracy']:>12.2f}{r['recognized']:>14.1f}"
+            f"{r['substituted']:>15.1f}{r['deleted']:>11.1f}{r['inserted']:>12.1f}"
+        )
     return "\n".join(lines)
 
 
@@ -166,6 +210,7 @@ def run_hybrid(cfg) -> dict:
     """The hybrid experiment of one config (see the module docstring and hmm2torch/conf/experiment/*_hybrid.yaml)."""
     from hydra.utils import instantiate
     from sklearn.ensemble import RandomForestClassifier
+
     ex = _exp()
     g_, plain = ex._get, ex._plain
     t_start = time.perf_counter()
@@ -197,8 +242,10 @@ def run_hybrid(cfg) -> dict:
         pipe = ex.build_pipeline(node, corpus)
         feats = {r.run_id: ex._features(pipe, r) for r in train_runs + test_runs}
         xs_test = [feats[r.run_id][0] for r in test_runs]
-        tr_all = [(feats[r.run_id][0], [Seg(s.start, s.end, s.label) for s in feats[r.run_id][1].tracks[track]])
-                  for r in train_runs]
+        tr_all = [
+            (feats[r.run_id][0], [Seg(s.start, s.end, s.label) for s in feats[r.run_id][1].tracks[track]])
+            for r in train_runs
+        ]
         # ---- Gaussian recogniser (as the plain experiment)
         t0 = time.perf_counter()
         gmodels, _ = ex.train_track_models(corpus, track, pipe, hmm, em, min_length=min_len)
@@ -227,8 +274,9 @@ def run_hybrid(cfg) -> dict:
         def frame_labels(run, n=None):
             y = np.full(run.n_frames if n is None else n, "", dtype=object)
             for s in run.tracks[track]:
-                y[s.start:s.end] = s.label
+                y[s.start : s.end] = s.label
             return y
+
         raw_tr = np.concatenate([np.asarray(r.frames, dtype=np.float64) for r in train_runs])
         y_tr = np.concatenate([frame_labels(r) for r in train_runs])
         keep = y_tr != ""
@@ -236,6 +284,7 @@ def run_hybrid(cfg) -> dict:
         rf.fit(raw_tr[keep], y_tr[keep].astype(str))
         hyps_rf = [frame_segments(rf.predict(np.asarray(r.frames, dtype=np.float64))) for r in test_runs]
         hyps_sys.setdefault("random_forest", {})[track] = hyps_rf
+
         # ---- the frozen forest (on the features) as HMM2 emissions
         def forest_on(runs_xy):
             X = torch.cat([x for x, _ in runs_xy]).numpy()
@@ -247,12 +296,14 @@ def run_hybrid(cfg) -> dict:
         def frame_labels_xy(x, segs):
             y = np.full(x.shape[0], "", dtype=object)
             for s in segs:
-                y[s.start:s.end] = s.label
+                y[s.start : s.end] = s.label
             return y
+
         state_classes = [lab for lab in labels for _ in range(sizes[lab])]
         frozen = FrozenClassifierEmission(forest_on(tr), D, state_classes, unknown_classes="floor")
-        fhm = build_hybrid_models(frozen, labels, sizes, topology=hmm.get("topology", "left_right"),
-                                  skip=bool(hmm.get("skip", False)))
+        fhm = build_hybrid_models(
+            frozen, labels, sizes, topology=hmm.get("topology", "left_right"), skip=bool(hmm.get("skip", False))
+        )
         frozen.set_priors(state_counts(fhm, uniform_alignment(fhm, tr)))
         fit_transitions(fhm, tr, int(g_(hy, "transition_iter", 3)), em.get("normalization", "second_order"))
         f_pen, f_alpha, f_rows = _choose(cfg, gh, fhm, va, track, background, pen_grid, alpha_grid, scale)
@@ -266,20 +317,36 @@ def run_hybrid(cfg) -> dict:
         # ---- the network hybrid
         t0 = time.perf_counter()
         shared = instantiate(hy.emission, _convert_="all")
-        if not isinstance(shared, NeuralEmission) and callable(shared):     # a _partial_ factory
+        if not isinstance(shared, NeuralEmission) and callable(shared):  # a _partial_ factory
             shared = shared(n_states=N, n_features=D)
         if not isinstance(shared, NeuralEmission):
             raise ValueError(f"hybrid.emission: expected a NeuralEmission factory, got {type(shared).__name__}")
-        hm = build_hybrid_models(shared, labels, sizes, topology=hmm.get("topology", "left_right"),
-                                 skip=bool(hmm.get("skip", False)),
-                                 init_from=gmodels if n_st == int(hmm["n_states"]) else None)
-        initial = gmodels if (n_st == int(hmm["n_states"]) and str(g_(hy, "initial", "gaussian")) == "gaussian") \
+        hm = build_hybrid_models(
+            shared,
+            labels,
+            sizes,
+            topology=hmm.get("topology", "left_right"),
+            skip=bool(hmm.get("skip", False)),
+            init_from=gmodels if n_st == int(hmm["n_states"]) else None,
+        )
+        initial = (
+            gmodels
+            if (n_st == int(hmm["n_states"]) and str(g_(hy, "initial", "gaussian")) == "gaussian")
             else "uniform"
+        )
         train_kw = dict(plain(g_(hy, "train", {})))
-        hist = frame_train(hm, tr, va, n_rounds=int(g_(hy, "n_rounds", 2)), initial=initial,
-                           transition_iter=int(g_(hy, "transition_iter", 3)),
-                           normalization=em.get("normalization", "second_order"),
-                           log_dir=os.path.join(tb_dir, track), seed=seed, **train_kw)
+        hist = frame_train(
+            hm,
+            tr,
+            va,
+            n_rounds=int(g_(hy, "n_rounds", 2)),
+            initial=initial,
+            transition_iter=int(g_(hy, "transition_iter", 3)),
+            normalization=em.get("normalization", "second_order"),
+            log_dir=os.path.join(tb_dir, track),
+            seed=seed,
+            **train_kw,
+        )
         seq_cfg = plain(g_(hy, "sequence", None))
         seq_hist = []
         if seq_cfg and seq_cfg.get("objective"):
@@ -293,12 +360,22 @@ def run_hybrid(cfg) -> dict:
             targets_all = _realign(hm, tr_all)
             shared.set_priors(state_counts(hm, targets_all))
             kw = {k: v for k, v in train_kw.items() if k not in ("max_epochs", "patience")}
-            train_frames(shared, [x for x, _ in tr_all], targets_all, max_epochs=epochs, log_dir=os.path.join(tb_dir, track),
-                         name="refit", seed=seed, **kw)
+            train_frames(
+                shared,
+                [x for x, _ in tr_all],
+                targets_all,
+                max_epochs=epochs,
+                log_dir=os.path.join(tb_dir, track),
+                name="refit",
+                seed=seed,
+                **kw,
+            )
             if seq_cfg and seq_cfg.get("objective"):
                 sq = dict(seq_cfg)
                 targets = _sequence_targets(hm, tr_all, int(sq.pop("chunk_frames", 200)))
-                _sequence(hm, targets, compile_network(gh, hm.models), sq, os.path.join(tb_dir, track), name="refit_seq")
+                _sequence(
+                    hm, targets, compile_network(gh, hm.models), sq, os.path.join(tb_dir, track), name="refit_seq"
+                )
             fit_transitions(hm, tr_all, int(g_(hy, "transition_iter", 3)), em.get("normalization", "second_order"))
         timings["hybrid_train_s"] += time.perf_counter() - t0
         shared.alpha = h_alpha
@@ -308,40 +385,74 @@ def run_hybrid(cfg) -> dict:
         timings["hybrid_decode_s"] += time.perf_counter() - t0
         decode_frames += sum(x.shape[0] for x in xs_test)
         hyps_sys.setdefault("hybrid", {})[track] = hyps_h
-        sweeps[track] = {"hybrid": h_rows, "forest_hmm2": f_rows,
-                         "chosen": {"hybrid": {"entry_penalty": h_pen, "alpha": h_alpha},
-                                    "forest_hmm2": {"entry_penalty": f_pen, "alpha": f_alpha}}}
+        sweeps[track] = {
+            "hybrid": h_rows,
+            "forest_hmm2": f_rows,
+            "chosen": {
+                "hybrid": {"entry_penalty": h_pen, "alpha": h_alpha},
+                "forest_hmm2": {"entry_penalty": f_pen, "alpha": f_alpha},
+            },
+        }
         histories[track] = {"frame_rounds": hist, "sequence": seq_hist}
-        ckpts[track] = save_hybrid(os.path.join(out_dir, f"hybrid_{track}.pt"), hm, gh,
-                                   extra={"entry_penalty": h_pen, "alpha": h_alpha, "pipeline": pipe.state_dict()
-                                          if hasattr(pipe, "state_dict") else None})
+        ckpts[track] = save_hybrid(
+            os.path.join(out_dir, f"hybrid_{track}.pt"),
+            hm,
+            gh,
+            extra={
+                "entry_penalty": h_pen,
+                "alpha": h_alpha,
+                "pipeline": pipe.state_dict() if hasattr(pipe, "state_dict") else None,
+            },
+        )
     tables = {}
     for system, hyps in hyps_sys.items():
         tables[system] = ex._score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
-        fa = {t: ex.frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
-              for t in tracks}
-        nf = {t: sum(s.end - s.start for r in test_runs for s in feats_by_track[t][1][r.run_id][1].tracks[t])
-              for t in tracks}
+        fa = {
+            t: ex.frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
+            for t in tracks
+        }
+        nf = {
+            t: sum(s.end - s.start for r in test_runs for s in feats_by_track[t][1][r.run_id][1].tracks[t])
+            for t in tracks
+        }
         acc = sum(fa[t] * nf[t] for t in tracks) / max(1, sum(nf.values()))
-        rows.append({**_table_row(system, "+".join(tracks), tables[system], acc),
-                     "frame_accuracy_per_track": {t: 100.0 * a for t, a in fa.items()}})
+        rows.append(
+            {
+                **_table_row(system, "+".join(tracks), tables[system], acc),
+                "frame_accuracy_per_track": {t: 100.0 * a for t, a in fa.items()},
+            }
+        )
     timings["total_s"] = time.perf_counter() - t_start
     timings["hybrid_decode_frames_per_s"] = decode_frames / max(timings["hybrid_decode_s"], 1e-9)
     text = format_comparison(rows, f"{name}: test part, every system measured in this run")
     for system in ("hybrid", "gaussian"):
-        text += "\n\n" + format_confusion(tables[system], None, title=f"{system} {name}") + "\n\n" + \
-            format_global(tables[system], title=f"{system} {name}")
+        text += (
+            "\n\n"
+            + format_confusion(tables[system], None, title=f"{system} {name}")
+            + "\n\n"
+            + format_global(tables[system], title=f"{system} {name}")
+        )
     text += "\n\nchosen on the validation split: " + json.dumps({t: s["chosen"] for t, s in sweeps.items()})
     print(text)
     os.makedirs(os.path.join(out_dir, "tables"), exist_ok=True)
     with open(os.path.join(out_dir, "tables", f"{name}.txt"), "w") as f:
         f.write(text + "\n")
-    summary = {"name": name, "rows": rows, "validation_sweeps": sweeps, "training": histories, "timings": timings,
-               "hybrid": plain(hy), "hmm": hmm, "em": em, "checkpoints": ckpts}
+    summary = {
+        "name": name,
+        "rows": rows,
+        "validation_sweeps": sweeps,
+        "training": histories,
+        "timings": timings,
+        "hybrid": plain(hy),
+        "hmm": hmm,
+        "em": em,
+        "checkpoints": ckpts,
+    }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
     try:
         from torch.utils.tensorboard import SummaryWriter
+
         w = SummaryWriter(os.path.join(tb_dir, "tables"))
         w.add_text("tables", "<pre>" + text + "</pre>")
         for r in rows:
@@ -350,21 +461,39 @@ def run_hybrid(cfg) -> dict:
         w.close()
     except ImportError:  # pragma: no cover
         log.warning("tensorboard is not installed: no TensorBoard tables")
-    print(f"\n{name}: {timings['total_s']:.1f} s (gaussian {timings['gaussian_s']:.1f}, forest {timings['forest_s']:.1f}, "
-          f"hybrid training {timings['hybrid_train_s']:.1f}, hybrid decoding {timings['hybrid_decode_s']:.2f} s); "
-          f"outputs in {out_dir}")
-    return {"rows": rows, "text": text, "summary": summary, "checkpoints": ckpts, "table": tables["hybrid"],
-            "tables": tables}
+    print(
+        f"\n{name}: {timings['total_s']:.1f} s (gaussian {timings['gaussian_s']:.1f}, forest {timings['forest_s']:.1f}, "
+        f"hybrid training {timings['hybrid_train_s']:.1f}, hybrid decoding {timings['hybrid_decode_s']:.2f} s); "
+        f"outputs in {out_dir}"
+    )
+    return {
+        "rows": rows,
+        "text": text,
+        "summary": summary,
+        "checkpoints": ckpts,
+        "table": tables["hybrid"],
+        "tables": tables,
+    }
 
 
 def _realign(hm, runs):
     from ..training.hybrid import align
+
     return align(hm, runs)
 
 
 def _sequence(hm, targets, den_net, sq: dict, log_dir: str, name: str = "sequence"):
     from ..training.hybrid import sequence_train
+
     sq = dict(sq)
     objective = str(sq.pop("objective"))
-    return sequence_train(hm.shared, targets, den_net.model.log_params(), hm.composite_index(den_net),
-                          objective=objective, log_dir=log_dir, name=name, **sq)
+    return sequence_train(
+        hm.shared,
+        targets,
+        den_net.model.log_params(),
+        hm.composite_index(den_net),
+        objective=objective,
+        log_dir=log_dir,
+        name=name,
+        **sq,
+    )

@@ -2,6 +2,7 @@
 (embedded training) -> connected decoding of the test runs -> scoring -> tables, TensorBoard,
 checkpoint. ``run(cfg)`` is what ``scripts/recognize.py`` calls (Hydra config ``recognize``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,13 +28,40 @@ from ..recognition.grammar import estimate_edges, parse_grammar
 from ..recognition.network import compile_network
 from ..recognition.paper import PAPER, format_paper
 from ..recognition.places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
-from ..recognition.protocol import (_command, _get, _plain, choose_operating_point, docs_path, docs_section, format_validation,
-                       job_key, run_seeds, upsert_docs_row, write_docs_section)
-from ..recognition.scoring import (ScoreTable, confusion_figure, distance_width, events_from_segments, format_confusion,
-                      format_global, score, side_by_side)
+from ..recognition.protocol import (
+    _command,
+    _get,
+    _plain,
+    choose_operating_point,
+    docs_path,
+    docs_section,
+    format_validation,
+    job_key,
+    run_seeds,
+    upsert_docs_row,
+    write_docs_section,
+)
+from ..recognition.scoring import (
+    ScoreTable,
+    confusion_figure,
+    distance_width,
+    events_from_segments,
+    format_confusion,
+    format_global,
+    score,
+    side_by_side,
+)
 
-__all__ = ["run", "train_track_models", "indoor_channels", "ExperimentResult", "resolve_data_path",
-           "split_in_time", "wall_following_corpus", "frame_accuracy"]
+__all__ = [
+    "run",
+    "train_track_models",
+    "indoor_channels",
+    "ExperimentResult",
+    "resolve_data_path",
+    "split_in_time",
+    "wall_following_corpus",
+    "frame_accuracy",
+]
 
 log = logging.getLogger("hmm2torch.recognition")
 
@@ -44,8 +72,10 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 def _original_cwd() -> str | None:
     """The directory the Hydra command was started from (None outside a Hydra job)."""
     from hydra.core.hydra_config import HydraConfig
+
     if HydraConfig.initialized():
         from hydra.utils import get_original_cwd
+
         return get_original_cwd()
     return None
 
@@ -69,6 +99,7 @@ def split_in_time(run, fraction: float, snap: bool = True, suffixes=("train", "t
     """Cut one run into two runs in time at ``fraction`` of its frames (snapped to the nearest
     segment boundary of the first track when ``snap``). Segments are clipped to their part."""
     from ..corpora.core import Run, Segment
+
     T = run.n_frames
     cut = int(round(float(fraction) * T))
     if snap and run.tracks:
@@ -79,31 +110,63 @@ def split_in_time(run, fraction: float, snap: bool = True, suffixes=("train", "t
         raise ValueError(f"train_fraction: {fraction} leaves an empty part of run {run.run_id!r} ({T} frames)")
     parts = []
     for (a, b), suffix in zip(((0, cut), (cut, T)), suffixes):
-        tracks = {t: [Segment(max(s.start, a) - a, min(s.end, b) - a, s.label) for s in segs
-                      if min(s.end, b) > max(s.start, a)] for t, segs in run.tracks.items()}
-        parts.append(Run(f"{run.run_id}_{suffix}", run.frames[a:b], run.time[a:b], list(run.sensors), tracks=tracks,
-                         aux={k: v[a:b] for k, v in run.aux.items()}, aux_units=dict(run.aux_units),
-                         meta={**run.meta, "parent": run.run_id, "frames": [a, b]}))
+        tracks = {
+            t: [
+                Segment(max(s.start, a) - a, min(s.end, b) - a, s.label)
+                for s in segs
+                if min(s.end, b) > max(s.start, a)
+            ]
+            for t, segs in run.tracks.items()
+        }
+        parts.append(
+            Run(
+                f"{run.run_id}_{suffix}",
+                run.frames[a:b],
+                run.time[a:b],
+                list(run.sensors),
+                tracks=tracks,
+                aux={k: v[a:b] for k, v in run.aux.items()},
+                aux_units=dict(run.aux_units),
+                meta={**run.meta, "parent": run.run_id, "frames": [a, b]},
+            )
+        )
     return parts
 
 
-def wall_following_corpus(path: str | os.PathLike = "../shared/data/wall-following/sensor_readings_24.csv",
-                          train_fraction: float = 0.6, snap: bool = True) -> Corpus:
+def wall_following_corpus(
+    path: str | os.PathLike = "../shared/data/wall-following/sensor_readings_24.csv",
+    train_fraction: float = 0.6,
+    snap: bool = True,
+) -> Corpus:
     """The real SCITOS G5 wall-following log (``corpora.loaders.load_wall_following``) as a
     train/test corpus: the first ``train_fraction`` of the run in time is ``train``, the rest
     ``test`` (cut at a command boundary). ``path`` as in ``resolve_data_path``."""
     from ..corpora.loaders import load_wall_following
+
     p = resolve_data_path(path)
     if not p.exists():
-        raise FileNotFoundError(f"wall-following data not found: {p} (from {path!r}; put the shared folder "
-                                f"beside the repository as ../shared, or set corpus.path)")
+        raise FileNotFoundError(
+            f"wall-following data not found: {p} (from {path!r}; put the shared folder "
+            f"beside the repository as ../shared, or set corpus.path)"
+        )
     c = load_wall_following(p)
     train, test = split_in_time(c.runs[0], train_fraction, snap=snap)
-    return Corpus(name=c.name, sensors=c.sensors, label_sets=c.label_sets, runs=[train, test],
-                  splits={"train": [train.run_id], "test": [test.run_id]},
-                  generator={**c.generator, "split": "in time", "train_fraction": float(train_fraction),
-                             "cut_frame": train.n_frames},
-                  seed=c.seed, frame_period=c.frame_period, aux_units=dict(c.aux_units))
+    return Corpus(
+        name=c.name,
+        sensors=c.sensors,
+        label_sets=c.label_sets,
+        runs=[train, test],
+        splits={"train": [train.run_id], "test": [test.run_id]},
+        generator={
+            **c.generator,
+            "split": "in time",
+            "train_fraction": float(train_fraction),
+            "cut_frame": train.n_frames,
+        },
+        seed=c.seed,
+        frame_period=c.frame_period,
+        aux_units=dict(c.aux_units),
+    )
 
 
 def load_corpus(cfg) -> Corpus:
@@ -111,6 +174,7 @@ def load_corpus(cfg) -> Corpus:
     if path:
         return read_corpus(resolve_data_path(path))
     from hydra.utils import instantiate
+
     return instantiate(cfg.corpus)
 
 
@@ -140,32 +204,53 @@ def _cache_load(path: Path, rebuild):
 
 
 def _cache_save(path: Path, obj) -> None:
-    save_checkpoint(obj, path)      # plain tensors + data, atomic
+    save_checkpoint(obj, path)  # plain tensors + data, atomic
 
 
 def _models_state(models, grammar, fits, embedded) -> dict:
-    return {"models": {k: model_spec(m) for k, m in models.items()}, "grammar": grammar_spec(grammar),
-            "fits": plain_json(fits), "embedded": plain_json(embedded)}
+    return {
+        "models": {k: model_spec(m) for k, m in models.items()},
+        "grammar": grammar_spec(grammar),
+        "fits": plain_json(fits),
+        "embedded": plain_json(embedded),
+    }
 
 
 def _models_from_state(st: dict) -> dict:
-    return {"models": {k: model_from_spec(s, f"cached model {k!r}") for k, s in st["models"].items()},
-            "grammar": grammar_from_spec(st["grammar"]), "fits": st["fits"], "embedded": st["embedded"]}
+    return {
+        "models": {k: model_from_spec(s, f"cached model {k!r}") for k, s in st["models"].items()},
+        "grammar": grammar_from_spec(st["grammar"]),
+        "fits": st["fits"],
+        "embedded": st["embedded"],
+    }
 
 
 def build_pipeline(node, corpus: Corpus):
     from hydra.utils import instantiate
+
     pipe = instantiate(node, _convert_="all")
     pipe.fit(corpus.split_runs("train"))
     return pipe
 
 
-HMM_KEYS = ("n_states", "n_components", "covariance_type", "topology", "skip")   # the recognize root's hmm node
+HMM_KEYS = ("n_states", "n_components", "covariance_type", "topology", "skip")  # the recognize root's hmm node
 
 
-def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict, labels: list[str] | None = None,
-                       min_length: int = 1, *, callbacks=(), logger=None, ckpt_path: str | None = None,
-                       val_split: str | None = None, progress_bar: bool = True):
+def train_track_models(
+    corpus: Corpus,
+    track: str,
+    pipeline,
+    hmm: dict,
+    em: dict,
+    labels: list[str] | None = None,
+    min_length: int = 1,
+    *,
+    callbacks=(),
+    logger=None,
+    ckpt_path: str | None = None,
+    val_split: str | None = None,
+    progress_bar: bool = True,
+):
     """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
     training segments (those of at least ``min_length`` frames) through Lightning
     (``training.lightning.fit_em``: one epoch per EM iteration, ``em.n_iter`` of them; the
@@ -174,11 +259,15 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
     Trainer, which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments
     give the ``val/loglik_per_frame`` curves. Returns (name -> model, name -> FitResult)."""
     from ..training.lightning import fit_em
+
     unknown = sorted(set(hmm) - set(HMM_KEYS))
     if unknown:
         raise ValueError(f"hmm: unknown key(s) {unknown} (the place models take {list(HMM_KEYS)})")
-    labels = labels or [lab for lab in corpus.label_sets[track]
-                        if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))]
+    labels = labels or [
+        lab
+        for lab in corpus.label_sets[track]
+        if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))
+    ]
     xs, lens, models, val = [], [], [], []
     D = len(pipeline.output_names) if pipeline.output_names else None
     for i, lab in enumerate(labels):
@@ -193,14 +282,33 @@ def train_track_models(corpus: Corpus, track: str, pipeline, hmm: dict, em: dict
             vs = SegmentDataset(corpus, lab, track, val_split, pipeline, min_length=min_length)
             vb = pad_collate([vs[k] for k in range(len(vs))]) if len(vs) else None
             val.append((vb.x.double(), vb.lengths) if vb is not None else None)
-        emis = build_emission(int(hmm["n_states"]), D, int(hmm.get("n_components", 1)),
-                              hmm.get("covariance_type", "diag"), seed=i)
-        models.append(build_model(emis, int(hmm["n_states"]), topology=hmm.get("topology", "left_right"),
-                                  skip=bool(hmm.get("skip", False)), end="exit"))
+        emis = build_emission(
+            int(hmm["n_states"]), D, int(hmm.get("n_components", 1)), hmm.get("covariance_type", "diag"), seed=i
+        )
+        models.append(
+            build_model(
+                emis,
+                int(hmm["n_states"]),
+                topology=hmm.get("topology", "left_right"),
+                skip=bool(hmm.get("skip", False)),
+                end="exit",
+            )
+        )
     options = {k: v for k, v in em.items() if k not in ("n_iter", "embedded_iter")}
-    _, res = fit_em(models, xs, lens, names=labels, max_epochs=int(em.get("n_iter", 20)), em=options,
-                    val=val if val_split else None, scope=track, callbacks=callbacks, logger=logger,
-                    ckpt_path=ckpt_path, progress_bar=progress_bar)
+    _, res = fit_em(
+        models,
+        xs,
+        lens,
+        names=labels,
+        max_epochs=int(em.get("n_iter", 20)),
+        em=options,
+        val=val if val_split else None,
+        scope=track,
+        callbacks=callbacks,
+        logger=logger,
+        ckpt_path=ckpt_path,
+        progress_bar=progress_bar,
+    )
     return dict(zip(labels, models)), dict(zip(labels, res))
 
 
@@ -226,13 +334,15 @@ def place_models(corpus: Corpus, rec) -> tuple[Corpus, Any, Any]:
     (``pair_places``) and a plain wall facing a place on the other side (``opposite_places``).
     Returns the relabelled corpus and the two (plain) settings."""
     pairing = _plain(_get(rec, "pair_places"))
-    if pairing and pairing.get("relabel", True):     # relabel: false = the scoring rule only, no paired model
-        corpus = pair_places(corpus, pairing["tracks"], pairing["labels"], pairing["paired"],
-                             float(pairing.get("min_overlap", 0.0)))
+    if pairing and pairing.get("relabel", True):  # relabel: false = the scoring rule only, no paired model
+        corpus = pair_places(
+            corpus, pairing["tracks"], pairing["labels"], pairing["paired"], float(pairing.get("min_overlap", 0.0))
+        )
     opposite = _plain(_get(rec, "opposite_places"))
     if opposite:
-        corpus = opposite_places(corpus, opposite["tracks"], opposite["background"], opposite["labels"],
-                                 int(opposite.get("min_length", 5)))
+        corpus = opposite_places(
+            corpus, opposite["tracks"], opposite["background"], opposite["labels"], int(opposite.get("min_length", 5))
+        )
     return corpus, pairing, opposite
 
 
@@ -247,8 +357,9 @@ def run(cfg) -> ExperimentResult:
     name = str(_get(cfg, "name", "recognize"))
     rec = cfg.recognition
     from ..training.lightning import use_one_log_handler
+
     use_one_log_handler()
-    resume = {t: resume_checkpoint(cfg, t) for t in _plain(rec.tracks)}    # checked before any work
+    resume = {t: resume_checkpoint(cfg, t) for t in _plain(rec.tracks)}  # checked before any work
     logger = job_logger(cfg, out_dir)
     hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
     torch.manual_seed(int(_get(cfg, "seed", 0)))
@@ -256,8 +367,13 @@ def run(cfg) -> ExperimentResult:
     cache_dir = _get(cfg, "cache_dir")
     cache_dir = resolve_data_path(cache_dir) if cache_dir else None
     code = _code_fingerprint() if cache_dir else ""
-    corpus_key = _key({"code": code, "corpus_path": _get(cfg, "corpus_path"),
-                       "corpus": None if _get(cfg, "corpus_path") else _plain(_get(cfg, "corpus"))})
+    corpus_key = _key(
+        {
+            "code": code,
+            "corpus_path": _get(cfg, "corpus_path"),
+            "corpus": None if _get(cfg, "corpus_path") else _plain(_get(cfg, "corpus")),
+        }
+    )
     cache_hits = {}
     t0 = time.perf_counter()
     corpus = _cache_load(cache_dir / f"corpus_{corpus_key}.pt", corpus_from_state) if cache_dir else None
@@ -271,9 +387,12 @@ def run(cfg) -> ExperimentResult:
     corpus, pairing, opposite = place_models(corpus, rec)
     vcfg = _get(cfg, "validation", {}) or {}
     n_val = _get(vcfg, "n_runs")
-    n_val = int(n_val) if n_val is not None else int(round(float(_get(vcfg, "fraction", 0.0)) *
-                                                            len(corpus.splits.get("train", []))))
-    if "validation" in corpus.splits:      # the corpus brings its own validation runs (corpus=table, rosbag)
+    n_val = (
+        int(n_val)
+        if n_val is not None
+        else int(round(float(_get(vcfg, "fraction", 0.0)) * len(corpus.splits.get("train", []))))
+    )
+    if "validation" in corpus.splits:  # the corpus brings its own validation runs (corpus=table, rosbag)
         n_val = len(corpus.splits["validation"])
     else:
         corpus = validation_split(corpus, n_val)
@@ -305,10 +424,23 @@ def run(cfg) -> ExperimentResult:
         text = grammars_cfg[track] if isinstance(grammars_cfg, dict) else str(grammars_cfg)
         # everything up to here depends on training settings only: decode-time settings
         # (entry_penalty, grammar_scale, beam, decode.*, scoring) are not in the key
-        model_key = _key({"corpus": corpus_key, "track": track, "features": _plain(track_features[track] if track in track_features else cfg.features),
-            "hmm": hmm, "em": em, "grammar": text, "estimate_edges": bool(_get(rec, "estimate_edges", True)),
-            "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)), "seed": int(_get(cfg, "seed", 0)),
-            "min_segment_length": min_len, "pair_places": pairing, "opposite_places": opposite, "validation_runs": n_val})
+        model_key = _key(
+            {
+                "corpus": corpus_key,
+                "track": track,
+                "features": _plain(track_features[track] if track in track_features else cfg.features),
+                "hmm": hmm,
+                "em": em,
+                "grammar": text,
+                "estimate_edges": bool(_get(rec, "estimate_edges", True)),
+                "edge_smoothing": float(_get(rec, "edge_smoothing", 0.5)),
+                "seed": int(_get(cfg, "seed", 0)),
+                "min_segment_length": min_len,
+                "pair_places": pairing,
+                "opposite_places": opposite,
+                "validation_runs": n_val,
+            }
+        )
         cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
         cached = _cache_load(cpath, _models_from_state) if cpath else None
         cache_hits[f"models/{track}"] = cached is not None
@@ -318,12 +450,23 @@ def run(cfg) -> ExperimentResult:
                 emb[track] = cached["embedded"]
         else:
             t0 = time.perf_counter()
-            models, res = train_track_models(corpus, track, pipeline, hmm, em, min_length=min_len,
-                                             callbacks=track_callbacks(cfg, out_dir, track), logger=logger,
-                                             ckpt_path=resume[track], val_split="validation" if val_runs else None)
+            models, res = train_track_models(
+                corpus,
+                track,
+                pipeline,
+                hmm,
+                em,
+                min_length=min_len,
+                callbacks=track_callbacks(cfg, out_dir, track),
+                logger=logger,
+                ckpt_path=resume[track],
+                val_split="validation" if val_runs else None,
+            )
             timings["train_s"] += time.perf_counter() - t0
-            fits[track] = {k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
-                           for k, v in res.items()}
+            fits[track] = {
+                k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan"))
+                for k, v in res.items()
+            }
             g = parse_grammar(text, models=list(models))
             seqs = [label_sequence(feats[r.run_id][1].tracks[track]) for r in train_runs]
             if bool(_get(rec, "estimate_edges", True)):
@@ -332,9 +475,13 @@ def run(cfg) -> ExperimentResult:
             if n_emb > 0:
                 t0 = time.perf_counter()
                 runs_xy = [(feats[r.run_id][0], s) for r, s in zip(train_runs, seqs)]
-                emb[track] = embedded_fit(models, runs_xy, n_iter=n_emb,
-                                          normalization=em.get("normalization", "second_order"),
-                                          variance_floor=float(em.get("variance_floor", 0.01))).log_likelihoods
+                emb[track] = embedded_fit(
+                    models,
+                    runs_xy,
+                    n_iter=n_emb,
+                    normalization=em.get("normalization", "second_order"),
+                    variance_floor=float(em.get("variance_floor", 0.01)),
+                ).log_likelihoods
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
                 _cache_save(cpath, _models_state(models, g, fits[track], emb.get(track)))
@@ -352,18 +499,24 @@ def run(cfg) -> ExperimentResult:
             nets[track] = net
             hs[track] = _decode(net, [feats_by_track[track][1][r.run_id][0] for r in runs], batch_size, beam, dev)
         return hs, nets
+
     # operating point: entry penalty and grammar scale chosen on the validation runs (decode only)
     validation_rows, op_cfg = [], _plain(_get(rec, "operating_point"))
     if val_runs and op_cfg:
         t0 = time.perf_counter()
         point, validation_rows = choose_operating_point(
-            lambda pen, sc: _score_all(cfg, corpus, val_runs, feats_by_track, decode_at(val_runs, pen, sc)[0], tracks,
-                                       background), op_cfg)
+            lambda pen, sc: _score_all(
+                cfg, corpus, val_runs, feats_by_track, decode_at(val_runs, pen, sc)[0], tracks, background
+            ),
+            op_cfg,
+        )
         penalty, scale = point["entry_penalty"], point["grammar_scale"]
-        _record_point(cfg, penalty, scale)     # the saved config (checkpoint, export) holds the chosen point
+        _record_point(cfg, penalty, scale)  # the saved config (checkpoint, export) holds the chosen point
         timings["validation_s"] = time.perf_counter() - t0
-        print(f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
-              f"entry penalty {penalty:g}, grammar scale {scale:g}")
+        print(
+            f"operating point chosen on {len(val_runs)} validation runs ({op_cfg.get('criterion', 'accuracy')}): "
+            f"entry penalty {penalty:g}, grammar scale {scale:g}"
+        )
     if bool(_get(_get(cfg, "validation", {}), "only", False)):
         return _validation_only(cfg, name, out_dir, validation_rows, penalty, scale, hmm, em, timings, t_start)
     t0 = time.perf_counter()
@@ -371,8 +524,9 @@ def run(cfg) -> ExperimentResult:
     timings["decode_s"] = time.perf_counter() - t0
     decode_frames = sum(feats_by_track[t][1][r.run_id][0].shape[0] for t in tracks for r in test_runs)
     table = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
-    frame_acc = {t: frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t])
-                 for t in tracks}
+    frame_acc = {
+        t: frame_accuracy([feats_by_track[t][1][r.run_id][1].tracks[t] for r in test_runs], hyps[t]) for t in tracks
+    }
     paper_key = _get(rec, "paper")
     short = PAPER[paper_key]["short"] if paper_key in PAPER else None
     ours_c = format_confusion(table, short, title=f"ours {name}")
@@ -382,8 +536,10 @@ def run(cfg) -> ExperimentResult:
         pc, pg = format_paper(paper_key)
         text = ours_c + "\n\n" + pc + "\n\n" + side_by_side(ours_g, pg)
     print(text)
-    print("\nframe accuracy (test frames whose decoded label is the true one): "
-          + ", ".join(f"{t} {100 * a:.1f} %" for t, a in frame_acc.items()))
+    print(
+        "\nframe accuracy (test frames whose decoded label is the true one): "
+        + ", ".join(f"{t} {100 * a:.1f} %" for t, a in frame_acc.items())
+    )
     if validation_rows:
         print(format_validation(validation_rows, title=f"validation grid ({len(val_runs)} runs; % of seen)"))
     if any(cache_hits.values()):
@@ -393,55 +549,102 @@ def run(cfg) -> ExperimentResult:
     for pen in list(_plain(_get(rec, "penalty_sweep", [])) or []):
         hs = {}
         for track in tracks:
-            net = compile_network(networks[track].grammar, all_models[track], entry_penalty=float(pen), grammar_scale=scale)
+            net = compile_network(
+                networks[track].grammar, all_models[track], entry_penalty=float(pen), grammar_scale=scale
+            )
             hs[track] = _decode(net, [feats_by_track[track][1][r.run_id][0] for r in test_runs], 16, beam, "cpu")
         t = _score_all(cfg, corpus, test_runs, feats_by_track, hs, tracks, background)
         sweep_rows.append({"entry_penalty": float(pen), **t.rates(), **{f"n_{k}": v for k, v in t.totals.items()}})
     if sweep_rows:
         print("\nentry-penalty sweep (% of seen):")
         for r in sweep_rows:
-            print(f"  penalty {r['entry_penalty']:7.1f}: recognised {r['recognized']:5.1f}  substituted "
-                  f"{r['substituted']:5.1f}  deleted {r['deleted']:5.1f}  inserted {r['inserted']:5.1f}")
+            print(
+                f"  penalty {r['entry_penalty']:7.1f}: recognised {r['recognized']:5.1f}  substituted "
+                f"{r['substituted']:5.1f}  deleted {r['deleted']:5.1f}  inserted {r['inserted']:5.1f}"
+            )
     timings["total_s"] = time.perf_counter() - t_start
     timings["decode_frames_per_s"] = decode_frames / max(timings["decode_s"], 1e-9)
     # outputs
     paths = table.save(os.path.join(out_dir, "tables"), name, short)
     with open(os.path.join(out_dir, "tables", f"{name}.txt"), "w") as f:
         f.write(text + "\n")
-    summary = {"name": name, "rates_percent": table.rates(), "totals": table.totals, "timings": timings,
-               "fit_log_lik_per_frame": fits, "embedded_log_lik": emb, "penalty_sweep": sweep_rows,
-               "frame_accuracy": frame_acc, "cache": {"dir": str(cache_dir) if cache_dir else None, **cache_hits},
-               "hmm": hmm, "em": em, "entry_penalty": penalty, "grammar_scale": scale,
-               "validation": {"runs": [r.run_id for r in val_runs], "rows": validation_rows},
-               "recognition_percent": table.per_label_recognition(), "confusion": table.to_dict(),
-               "n_test_runs": len(test_runs),
-               "grammars": {t: networks[t].grammar.text for t in tracks},
-               "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks}}
+    summary = {
+        "name": name,
+        "rates_percent": table.rates(),
+        "totals": table.totals,
+        "timings": timings,
+        "fit_log_lik_per_frame": fits,
+        "embedded_log_lik": emb,
+        "penalty_sweep": sweep_rows,
+        "frame_accuracy": frame_acc,
+        "cache": {"dir": str(cache_dir) if cache_dir else None, **cache_hits},
+        "hmm": hmm,
+        "em": em,
+        "entry_penalty": penalty,
+        "grammar_scale": scale,
+        "validation": {"runs": [r.run_id for r in val_runs], "rows": validation_rows},
+        "recognition_percent": table.per_label_recognition(),
+        "confusion": table.to_dict(),
+        "n_test_runs": len(test_runs),
+        "grammars": {t: networks[t].grammar.text for t in tracks},
+        "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks},
+    }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
-    _tensorboard(logger, name, table, short, text, summary, sweep_rows, validation_rows, int(em.get("n_iter", 0)),
-                 test_runs[0].run_id if test_runs else None, feats_by_track, hyps, tracks, background)
+    _tensorboard(
+        logger,
+        name,
+        table,
+        short,
+        text,
+        summary,
+        sweep_rows,
+        validation_rows,
+        int(em.get("n_iter", 0)),
+        test_runs[0].run_id if test_runs else None,
+        feats_by_track,
+        hyps,
+        tracks,
+        background,
+    )
     ckpt = os.path.join(out_dir, "checkpoint.pt")
     save_recognition_checkpoint(  # plain tensors + config (weights_only=True), written atomically
-        ckpt, models=all_models, pipelines={t: feats_by_track[t][0].state_dict() for t in tracks},
-        grammars={t: networks[t].grammar for t in tracks}, sensors=[dataclasses.asdict(s) for s in corpus.sensors],
-        frame_period=corpus.frame_period, config=_plain(cfg), summary=summary)
+        ckpt,
+        models=all_models,
+        pipelines={t: feats_by_track[t][0].state_dict() for t in tracks},
+        grammars={t: networks[t].grammar for t in tracks},
+        sensors=[dataclasses.asdict(s) for s in corpus.sensors],
+        frame_period=corpus.frame_period,
+        config=_plain(cfg),
+        summary=summary,
+    )
     section = docs_section(cfg)
     if section:
         body = f"`{_command()}`\n\n```\n{text}\n```" if _command() else f"```\n{text}\n```"
         print(f"docs section {section!r} written to {write_docs_section(docs_path(cfg), str(section), body)}")
-    print(f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
-          f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
-          f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}"
-          + (f" (tensorboard --logdir {logger.log_dir})" if _is_tensorboard(logger) else ""))
-    return ExperimentResult(table=table, text=text, summary=summary, paths=paths + [ckpt], networks=networks,
-                            models=all_models, hyps=hyps, corpus=corpus)
+    print(
+        f"\n{name}: {timings['total_s']:.1f} s (corpus {timings['corpus_s']:.1f}, train {timings['train_s']:.1f}, "
+        f"embedded {timings['embedded_s']:.1f}, decode {timings['decode_s']:.2f} s = "
+        f"{timings['decode_frames_per_s']:.0f} frames/s); outputs in {out_dir}"
+        + (f" (tensorboard --logdir {logger.log_dir})" if _is_tensorboard(logger) else "")
+    )
+    return ExperimentResult(
+        table=table,
+        text=text,
+        summary=summary,
+        paths=paths + [ckpt],
+        networks=networks,
+        models=all_models,
+        hyps=hyps,
+        corpus=corpus,
+    )
 
 
 def _record_point(cfg, penalty: float, scale: float) -> None:
     """Write the chosen operating point into ``cfg.recognition`` (in place)."""
     try:
         from omegaconf import OmegaConf, open_dict
+
         if OmegaConf.is_config(cfg):
             with open_dict(cfg):
                 cfg.recognition.entry_penalty = float(penalty)
@@ -457,28 +660,46 @@ def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings,
     """A selection job: the validation grid only (no test decoding), its best row in
     ``summary.json`` and, with ``docs.select_section``, as a row of that generated docs table."""
     if not rows:
-        raise ValueError("validation.only: needs validation runs (validation.n_runs > 0) and recognition.operating_point")
+        raise ValueError(
+            "validation.only: needs validation runs (validation.n_runs > 0) and recognition.operating_point"
+        )
     best = next(r for r in rows if r["chosen"])
     timings["total_s"] = time.perf_counter() - t_start
-    summary = {"name": name, "validation_best": best, "validation_rows": rows, "hmm": hmm, "em": em,
-               "timings": timings}
+    summary = {"name": name, "validation_best": best, "validation_rows": rows, "hmm": hmm, "em": em, "timings": timings}
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
-    print(f"{name}: validation best {best['score']:.1f} (recognised {best['recognized']:.1f}, inserted "
-          f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}")
+    print(
+        f"{name}: validation best {best['score']:.1f} (recognised {best['recognized']:.1f}, inserted "
+        f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}"
+    )
     section = _get(_get(cfg, "docs", {}) or {}, "select_section")
     if section and (_command() or bool(_get(_get(cfg, "docs", {}) or {}, "force", False))):
-        p = upsert_docs_row(docs_path(cfg), str(section),
-                            ["job overrides", "val. recognised %", "val. substituted %", "val. deleted %",
-                             "val. inserted %", "val. accuracy (rec - ins)", "chosen penalty / scale"],
-                            job_key() or name,
-                            [f"{best['recognized']:.1f}", f"{best['substituted']:.1f}", f"{best['deleted']:.1f}",
-                             f"{best['inserted']:.1f}", f"{best['recognized'] - best['inserted']:.1f}",
-                             f"{penalty:g} / {scale:g}"],
-                            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
-                                     f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded). Each row: "
-                                     f"the validation rates at the operating point its job chose by "
-                                     f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).")
+        p = upsert_docs_row(
+            docs_path(cfg),
+            str(section),
+            [
+                "job overrides",
+                "val. recognised %",
+                "val. substituted %",
+                "val. deleted %",
+                "val. inserted %",
+                "val. accuracy (rec - ins)",
+                "chosen penalty / scale",
+            ],
+            job_key() or name,
+            [
+                f"{best['recognized']:.1f}",
+                f"{best['substituted']:.1f}",
+                f"{best['deleted']:.1f}",
+                f"{best['inserted']:.1f}",
+                f"{best['recognized'] - best['inserted']:.1f}",
+                f"{penalty:g} / {scale:g}",
+            ],
+            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
+            f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded). Each row: "
+            f"the validation rates at the operating point its job chose by "
+            f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).",
+        )
         print(f"docs row written to {p}")
     return ExperimentResult(summary=summary, validation_rows=rows)
 
@@ -492,9 +713,9 @@ def frame_accuracy(refs: list, hyps: list) -> float:
         a = np.full(T, "", dtype=object)
         b = np.full(T, "\0", dtype=object)
         for s in ref:
-            a[s.start:s.end] = s.label
+            a[s.start : s.end] = s.label
         for h in hyp:
-            b[h.start:h.end] = h.label
+            b[h.start : h.end] = h.label
         good += int((a == b).sum())
         total += int(sum(s.end - s.start for s in ref))
     return good / max(total, 1)
@@ -505,7 +726,7 @@ def _decode(net, xs: list, batch_size: int, beam, device: str) -> list:
     order = np.argsort([x.shape[0] for x in xs])
     res = [None] * len(xs)
     for s in range(0, len(xs), batch_size):
-        idx = order[s:s + batch_size]
+        idx = order[s : s + batch_size]
         L = torch.tensor([xs[i].shape[0] for i in idx])
         X = torch.zeros(len(idx), int(L.max()), xs[0].shape[1], dtype=torch.float64)
         for b, i in enumerate(idx):
@@ -534,8 +755,9 @@ def _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
         hs = {t: events_from_segments(hyps[t][k], background) for t in tracks}
         if bool(_get(rec, "indoor_channels", False)):
             pairing = _plain(_get(rec, "pair_places")) or {}
-            chans = channel_events(refs["left"], refs["right"], hs["left"], hs["right"],
-                                   min_overlap=float(pairing.get("min_overlap", 0.0)))
+            chans = channel_events(
+                refs["left"], refs["right"], hs["left"], hs["right"], min_overlap=float(pairing.get("min_overlap", 0.0))
+            )
         else:
             chans = [(t, refs[t], hs[t]) for t in tracks]
         for ch, rf, hp in chans:
@@ -554,6 +776,7 @@ def job_logger(cfg, out_dir: str):
     if node is None:
         return None
     from hydra.utils import instantiate
+
     return instantiate(node, **({"save_dir": str(out_dir)} if "save_dir" in node else {}))
 
 
@@ -562,6 +785,7 @@ def track_callbacks(cfg, out_dir: str, track: str) -> list:
     a checkpoint callback saves under ``<out_dir>/checkpoints/<track>`` (iter001.ckpt, ...,
     last.ckpt)."""
     from hydra.utils import instantiate
+
     out = []
     for node in (_get(cfg, "callbacks") or {}).values():
         if node is None:
@@ -589,8 +813,10 @@ def resume_checkpoint(cfg, track: str) -> str | None:
         return str(p)
     root = resolve_data_path(spec)
     if not root.is_dir():
-        raise ValueError(f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
-                         f"folder; or {{track: file}} for single checkpoints)")
+        raise ValueError(
+            f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
+            f"folder; or {{track: file}} for single checkpoints)"
+        )
     for d in (root / "checkpoints" / track, root / track):
         latest = _latest_checkpoint(d)
         if latest is not None:
@@ -603,13 +829,17 @@ def _latest_checkpoint(folder: Path) -> str | None:
     """``last.ckpt`` of a checkpoint folder, or its ``iterNNN.ckpt`` of a later iteration (a run
     killed between writing the two)."""
     import re
+
     last = folder / "last.ckpt"
     if not last.is_file():
         return None
     ck = load_checkpoint(last, "training checkpoint")
     step = int(ck.get("global_step", -1)) if isinstance(ck, dict) else -1
-    later = [(int(m.group(1)), p) for p in folder.glob("iter*.ckpt")
-             if (m := re.fullmatch(r"iter(\d+)\.ckpt", p.name)) and int(m.group(1)) > step]
+    later = [
+        (int(m.group(1)), p)
+        for p in folder.glob("iter*.ckpt")
+        if (m := re.fullmatch(r"iter(\d+)\.ckpt", p.name)) and int(m.group(1)) > step
+    ]
     return str(max(later)[1]) if later else str(last)
 
 
@@ -617,11 +847,26 @@ def _is_tensorboard(logger) -> bool:
     if logger is None:
         return False
     from lightning.pytorch.loggers import TensorBoardLogger
+
     return isinstance(logger, TensorBoardLogger)
 
 
-def _tensorboard(logger, name, table, short, text, summary, sweep_rows, validation_rows, n_iter, run_id,
-                 feats_by_track, hyps, tracks, background) -> None:   # run_id: the first test run
+def _tensorboard(
+    logger,
+    name,
+    table,
+    short,
+    text,
+    summary,
+    sweep_rows,
+    validation_rows,
+    n_iter,
+    run_id,
+    feats_by_track,
+    hyps,
+    tracks,
+    background,
+) -> None:  # run_id: the first test run
     """The job's results in TensorBoard beside the training curves (step = EM iteration):
     ``train/embedded/loglik/<track>`` (embedded passes continue the iteration count),
     ``test/<rate>`` and ``test/n_<count>`` at the last iteration, the tables (text), the
@@ -642,34 +887,65 @@ def _tensorboard(logger, name, table, short, text, summary, sweep_rows, validati
     w = logger.experiment
     w.add_text("test/tables", "<pre>" + text + "</pre>", global_step=n_iter)
     w.add_figure("test/confusion", confusion_figure(table, short, title=name), global_step=n_iter, close=True)
-    if run_id is not None:     # the first test run (hyps[track][0])
+    if run_id is not None:  # the first test run (hyps[track][0])
         from ..corpora.plots import log_run_plot
+
         prepared = feats_by_track[tracks[0]][1][run_id][1]
         # the tracks decoded on the same frames (features of one pipeline)
         decoded = {t: hyps[t][0] for t in tracks if feats_by_track[t] is feats_by_track[tracks[0]]}
         try:
-            log_run_plot(w, f"test/decoded/{run_id}", prepared, None, step=n_iter, decoded=decoded,
-                         background=tuple(background))
-        except (ValueError, KeyError) as exc:   # a run without plottable panels: the figure only
+            log_run_plot(
+                w, f"test/decoded/{run_id}", prepared, None, step=n_iter, decoded=decoded, background=tuple(background)
+            )
+        except (ValueError, KeyError) as exc:  # a run without plottable panels: the figure only
             log.warning("decoded-vs-true figure of %s: %s", run_id, exc)
     job = {"hmm/" + k: v for k, v in summary["hmm"].items()}
     job.update({"em/" + k: v for k, v in summary["em"].items()})
     job["name"] = name
     sessions = []
     for r in validation_rows:
-        sessions.append((f"validation/penalty_{r['entry_penalty']:g}_scale_{r['grammar_scale']:g}",
-                         {**job, "split": "validation", "entry_penalty": float(r["entry_penalty"]),
-                          "grammar_scale": float(r["grammar_scale"])},
-                         {**{f"val/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted", "score")},
-                          "val/chosen": float(bool(r.get("chosen")))}))
+        sessions.append(
+            (
+                f"validation/penalty_{r['entry_penalty']:g}_scale_{r['grammar_scale']:g}",
+                {
+                    **job,
+                    "split": "validation",
+                    "entry_penalty": float(r["entry_penalty"]),
+                    "grammar_scale": float(r["grammar_scale"]),
+                },
+                {
+                    **{f"val/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted", "score")},
+                    "val/chosen": float(bool(r.get("chosen"))),
+                },
+            )
+        )
     for r in sweep_rows:
-        sessions.append((f"test_sweep/penalty_{r['entry_penalty']:g}",
-                         {**job, "split": "test_sweep", "entry_penalty": float(r["entry_penalty"]),
-                          "grammar_scale": float(summary["grammar_scale"])},
-                         {f"test/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted")}))
+        sessions.append(
+            (
+                f"test_sweep/penalty_{r['entry_penalty']:g}",
+                {
+                    **job,
+                    "split": "test_sweep",
+                    "entry_penalty": float(r["entry_penalty"]),
+                    "grammar_scale": float(summary["grammar_scale"]),
+                },
+                {f"test/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted")},
+            )
+        )
     pen = summary["entry_penalty"]
-    sessions.append(("test", {**job, "split": "test", "entry_penalty": pen if isinstance(pen, (int, float)) else str(pen),
-                              "grammar_scale": float(summary["grammar_scale"])}, rates))
+    sessions.append(
+        (
+            "test",
+            {
+                **job,
+                "split": "test",
+                "entry_penalty": pen if isinstance(pen, (int, float)) else str(pen),
+                "grammar_scale": float(summary["grammar_scale"]),
+            },
+            rates,
+        )
+    )
     from ..training.tb import log_hparam_sessions
+
     log_hparam_sessions(w, sessions)
     w.flush()

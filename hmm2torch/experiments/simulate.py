@@ -1,5 +1,6 @@
 """``run(cfg)``: simulate a corpus from the ``corpus`` config group and write it to disk
 (config root ``simulate``; the ``hmm2-simulate`` command)."""
+
 from __future__ import annotations
 
 import time

@@ -10,6 +10,7 @@ config group option in Hydra's ConfigStore, generated from the signature of the 
 builds (so each default lives in that signature, or in ``EMConfig`` for EM), and an unknown or
 misplaced key fails at composition, naming the key.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,18 +25,38 @@ from typing import Any, Optional
 log = logging.getLogger("hmm2torch.experiments.train")
 
 # the config groups of the train root (hmm2torch/conf/<group>/), in the order --help lists them
-TRAIN_GROUPS = ("data", "model", "emission", "training", "trainer", "logger", "callbacks",
-                "train_experiment", "hydra/launcher")
+TRAIN_GROUPS = (
+    "data",
+    "model",
+    "emission",
+    "training",
+    "trainer",
+    "logger",
+    "callbacks",
+    "train_experiment",
+    "hydra/launcher",
+)
 
-HPARAM_KEYS = ("model.n_states", "model.topology", "model.end", "emission.n_components",
-               "emission.covariance_type", "training.algorithm", "training.normalization",
-               "training.variance_floor", "training.objective", "trainer.max_epochs",
-               "data.n_train", "seed")
+HPARAM_KEYS = (
+    "model.n_states",
+    "model.topology",
+    "model.end",
+    "emission.n_components",
+    "emission.covariance_type",
+    "training.algorithm",
+    "training.normalization",
+    "training.variance_floor",
+    "training.objective",
+    "trainer.max_epochs",
+    "data.n_train",
+    "seed",
+)
 
 _SIMPLE = (int, float, str, bool)
 
 
 # ------------------------------------------------------------------------------ schemas
+
 
 def _field_type(hint) -> Any:
     """The annotation OmegaConf can check (int, float, str, bool, Optional of one), else Any."""
@@ -48,8 +69,9 @@ def _field_type(hint) -> Any:
     return Any
 
 
-def target_schema(target: Callable, provided: Sequence[str] = (), partial: bool = False,
-                  defaults: dict[str, Any] | None = None) -> type:
+def target_schema(
+    target: Callable, provided: Sequence[str] = (), partial: bool = False, defaults: dict[str, Any] | None = None
+) -> type:
     """A dataclass for the config node that builds ``target``: ``_target_`` (``_partial_``) and
     one field per keyword argument of ``target`` with its default (``MISSING`` without one);
     arguments in ``provided`` are passed by the job, ``defaults`` overrides a few defaults."""
@@ -57,25 +79,23 @@ def target_schema(target: Callable, provided: Sequence[str] = (), partial: bool 
 
     fn = target.__init__ if inspect.isclass(target) else target
     hints = typing.get_type_hints(fn)
-    fields: list = [("_target_", str,
-                     dataclasses.field(default=f"{target.__module__}.{target.__qualname__}"))]
+    fields: list = [("_target_", str, dataclasses.field(default=f"{target.__module__}.{target.__qualname__}"))]
     if partial:
         fields.append(("_partial_", bool, dataclasses.field(default=True)))
     for p in inspect.signature(target).parameters.values():
-        if p.name in provided or p.name == "self" or \
-                p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+        if p.name in provided or p.name == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
             continue
         default = (defaults or {}).get(p.name, MISSING if p.default is p.empty else p.default)
         typ = _field_type(hints.get(p.name, Any))
         if default is not MISSING and default is not None and not isinstance(default, _SIMPLE):
-            typ, default = Any, str(default)   # e.g. a torch.dtype: its name
+            typ, default = Any, str(default)  # e.g. a torch.dtype: its name
         fields.append((p.name, typ, dataclasses.field(default=default)))
     return dataclasses.make_dataclass(f"{target.__qualname__}Conf", fields)
 
 
 @dataclasses.dataclass
 class PathsConf:
-    output_root: str = "${oc.env:HMM2_OUTPUT_ROOT,outputs}"   # every command's outputs go below it
+    output_root: str = "${oc.env:HMM2_OUTPUT_ROOT,outputs}"  # every command's outputs go below it
     output_dir: str = "${hydra:runtime.output_dir}"
 
 
@@ -85,8 +105,8 @@ class TrainConf:
 
     task_name: str = "train"
     seed: int = 0
-    ckpt_path: Optional[str] = None      # resume from this Lightning checkpoint
-    save_models: bool = True             # torch.save the trained models as models.pt
+    ckpt_path: Optional[str] = None  # resume from this Lightning checkpoint
+    save_models: bool = True  # torch.save the trained models as models.pt
     paths: PathsConf = dataclasses.field(default_factory=PathsConf)
     data: Any = None
     model: Any = None
@@ -105,26 +125,32 @@ def _group_schemas() -> dict[str, dict[str, type]]:
     checkpoint = target_schema(lightning.build_checkpoint)
     early = target_schema(lightning.build_early_stopping)
     durations = target_schema(tb.DurationFigures)
-    callbacks = dataclasses.make_dataclass("CallbacksConf", [
-        ("checkpoint", Optional[checkpoint], dataclasses.field(default_factory=checkpoint)),
-        ("early_stopping", Optional[early], dataclasses.field(default=None)),
-        ("durations", Optional[durations], dataclasses.field(default_factory=durations))])
+    callbacks = dataclasses.make_dataclass(
+        "CallbacksConf",
+        [
+            ("checkpoint", Optional[checkpoint], dataclasses.field(default_factory=checkpoint)),
+            ("early_stopping", Optional[early], dataclasses.field(default=None)),
+            ("durations", Optional[durations], dataclasses.field(default_factory=durations)),
+        ],
+    )
     return {
-        "data": {"simulated": target_schema(data.SimulatedDataModule),
-                 "arrays": target_schema(data.NpzDataModule)},
+        "data": {"simulated": target_schema(data.SimulatedDataModule), "arrays": target_schema(data.NpzDataModule)},
         "model": {"hmm2": target_schema(build_model, provided=("emission",), partial=True)},
-        "emission": {"gmm": target_schema(build_emission, provided=("n_states", "dim", "seed"),
-                                          partial=True)},
-        "training": {"em": target_schema(lightning.EMModule, provided=("models", "names"),
-                                         partial=True),
-                     "gradient": target_schema(lightning.GradientModule,
-                                               provided=("models", "names"), partial=True)},
-        "trainer": {"lightning": target_schema(
-            lightning.build_trainer,
-            provided=("logger", "callbacks", "checkpoint_dir", "every_n_epochs"))},
-        "logger": {"tensorboard": target_schema(tb.build_tensorboard_logger),
-                   "csv": target_schema(tb.build_csv_logger),
-                   "none": target_schema(tb.build_no_logger)},
+        "emission": {"gmm": target_schema(build_emission, provided=("n_states", "dim", "seed"), partial=True)},
+        "training": {
+            "em": target_schema(lightning.EMModule, provided=("models", "names"), partial=True),
+            "gradient": target_schema(lightning.GradientModule, provided=("models", "names"), partial=True),
+        },
+        "trainer": {
+            "lightning": target_schema(
+                lightning.build_trainer, provided=("logger", "callbacks", "checkpoint_dir", "every_n_epochs")
+            )
+        },
+        "logger": {
+            "tensorboard": target_schema(tb.build_tensorboard_logger),
+            "csv": target_schema(tb.build_csv_logger),
+            "none": target_schema(tb.build_no_logger),
+        },
         "callbacks": {"callbacks": callbacks},
     }
 
@@ -155,16 +181,14 @@ def _format_train_groups() -> str:
 
 def _yaml_options(conf_dir: str, group: str) -> list[str]:
     path = os.path.join(conf_dir, group)
-    return sorted(f[:-5] for f in os.listdir(path) if f.endswith(".yaml")) \
-        if os.path.isdir(path) else []
+    return sorted(f[:-5] for f in os.listdir(path) if f.endswith(".yaml")) if os.path.isdir(path) else []
 
 
 def foreign_override_message(overrides: Sequence[str], conf_dir: str) -> str | None:
     """A message refusing the first command-line override that selects a config group of
     another entry point (``experiment=indoor``, ``corpus=rover``, ...), or None."""
     own = {g.split("/")[0] for g in TRAIN_GROUPS}
-    foreign = {d for d in os.listdir(conf_dir)
-               if os.path.isdir(os.path.join(conf_dir, d)) and d not in own}
+    foreign = {d for d in os.listdir(conf_dir) if os.path.isdir(os.path.join(conf_dir, d)) and d not in own}
     for arg in overrides:
         if arg.startswith("-") or "=" not in arg:
             continue
@@ -173,20 +197,26 @@ def foreign_override_message(overrides: Sequence[str], conf_dir: str) -> str | N
         if group not in foreign:
             continue
         if group == "experiment":
-            return (f"scripts/train.py: '{arg}' selects a recognition experiment: "
-                    f"hmm2torch/conf/experiment/ belongs to scripts/recognize.py. Training experiments "
-                    f"are train_experiment=NAME with NAME one of "
-                    f"{', '.join(_yaml_options(conf_dir, 'train_experiment'))}.")
-        return (f"scripts/train.py: '{arg}' sets '{group}', a config group of another entry "
-                f"point (hmm2torch/conf/{group}/), not a training option; the training groups are "
-                f"{', '.join(TRAIN_GROUPS)} (scripts/train.py --help).")
+            return (
+                f"scripts/train.py: '{arg}' selects a recognition experiment: "
+                f"hmm2torch/conf/experiment/ belongs to scripts/recognize.py. Training experiments "
+                f"are train_experiment=NAME with NAME one of "
+                f"{', '.join(_yaml_options(conf_dir, 'train_experiment'))}."
+            )
+        return (
+            f"scripts/train.py: '{arg}' sets '{group}', a config group of another entry "
+            f"point (hmm2torch/conf/{group}/), not a training option; the training groups are "
+            f"{', '.join(TRAIN_GROUPS)} (scripts/train.py --help)."
+        )
     return None
 
 
 # ------------------------------------------------------------------------------ the job
 
+
 def _select(cfg, key: str):
     from omegaconf import OmegaConf
+
     return OmegaConf.select(cfg, key, default=None)
 
 
@@ -196,8 +226,10 @@ def check_root_keys(cfg) -> None:
     known = {f.name for f in dataclasses.fields(TrainConf)}
     unknown = sorted(set(cfg.keys()) - known - {"hydra"})
     if unknown:
-        raise ValueError(f"{unknown[0]}: not an option of scripts/train.py (its top-level keys: "
-                         f"{', '.join(sorted(known))}; see scripts/train.py --help)")
+        raise ValueError(
+            f"{unknown[0]}: not an option of scripts/train.py (its top-level keys: "
+            f"{', '.join(sorted(known))}; see scripts/train.py --help)"
+        )
 
 
 def train(cfg) -> dict[str, Any]:
@@ -218,33 +250,40 @@ def train(cfg) -> dict[str, Any]:
     dm = instantiate(cfg.data)
     model_fn = instantiate(cfg.model)
     emission_fn = instantiate(cfg.emission)
-    models = build_class_models(model_fn, emission_fn, dm.n_classes, dm.dim,
-                                n_states=int(cfg.model.n_states))
+    models = build_class_models(model_fn, emission_fn, dm.n_classes, dm.dim, n_states=int(cfg.model.n_states))
     names = list(getattr(dm, "class_names", None) or [f"class{c}" for c in range(dm.n_classes)])
     module = instantiate(cfg.training)(models=models, names=names)
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
-    callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values()
-                 if node is not None]
+    callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values() if node is not None]
     trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
         from ..checkpoint import check_training_checkpoint
-        check_training_checkpoint(ckpt_path, module)    # a ValueError naming the file, before fitting
+
+        check_training_checkpoint(ckpt_path, module)  # a ValueError naming the file, before fitting
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics = module.final_metrics()
     hparams = {k: _select(cfg, k) for k in HPARAM_KEYS if _select(cfg, k) is not None}
     log_hparams(trainer, hparams, metrics, step=int(trainer.global_step))
     if trainer.global_rank == 0 and cfg.get("save_models", True):
         from omegaconf import OmegaConf
-        torch.save({"names": names,
-                    "state_dicts": [m.state_dict() for m in module.models],
-                    "history": getattr(module, "history", None),
-                    "config": OmegaConf.to_container(cfg, resolve=True)},
-                   os.path.join(out_dir, "models.pt"))
+
+        torch.save(
+            {
+                "names": names,
+                "state_dicts": [m.state_dict() for m in module.models],
+                "history": getattr(module, "history", None),
+                "config": OmegaConf.to_container(cfg, resolve=True),
+            },
+            os.path.join(out_dir, "models.pt"),
+        )
     if logger is not None:
         logger.finalize("success")
     if trainer.global_rank == 0:
         log.info("final metrics: %s", {k: round(v, 4) for k, v in metrics.items()})
-        log.info("outputs in %s (checkpoints/, models.pt; tensorboard --logdir %s)",
-                 os.path.abspath(out_dir), os.path.abspath(out_dir))
+        log.info(
+            "outputs in %s (checkpoints/, models.pt; tensorboard --logdir %s)",
+            os.path.abspath(out_dir),
+            os.path.abspath(out_dir),
+        )
     return metrics

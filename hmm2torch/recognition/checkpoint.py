@@ -15,6 +15,7 @@ File layout (format ``"hmm2torch.recognition"``, ``format_version`` 2)::
 they are refused, and :func:`convert_checkpoint` (``scripts/convert_checkpoint.py``) rewrites
 a trusted one in this format.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,14 +25,23 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from ..checkpoint import (CheckpointError, check_plain, load_checkpoint, model_from_spec, model_spec,
-                          save_checkpoint)
+from ..checkpoint import CheckpointError, check_plain, load_checkpoint, model_from_spec, model_spec, save_checkpoint
 from ..model import HMM2
 from .grammar import Grammar
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "convert_checkpoint", "grammar_from_spec", "grammar_spec",
-           "is_recognition_checkpoint", "load_recognition_checkpoint", "plain_json", "recognition_state",
-           "rebuild_recognition_state", "save_recognition_checkpoint"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "convert_checkpoint",
+    "grammar_from_spec",
+    "grammar_spec",
+    "is_recognition_checkpoint",
+    "load_recognition_checkpoint",
+    "plain_json",
+    "recognition_state",
+    "rebuild_recognition_state",
+    "save_recognition_checkpoint",
+]
 
 FORMAT = "hmm2torch.recognition"
 FORMAT_VERSION = 2
@@ -41,6 +51,7 @@ KEYS = ("models", "pipelines", "grammars")
 def plain_json(obj: Any) -> Any:
     """``obj`` as plain JSON data (numpy scalars / arrays and other values through ``str`` as
     ``json.dump(default=str)`` writes them): configs and summaries for a checkpoint."""
+
     def default(v):
         if isinstance(v, np.generic):
             return v.item()
@@ -49,6 +60,7 @@ def plain_json(obj: Any) -> Any:
         if isinstance(v, torch.Tensor):
             return v.tolist()
         return str(v)
+
     return json.loads(json.dumps(obj, default=default))
 
 
@@ -61,10 +73,14 @@ def grammar_spec(g: Grammar) -> dict[str, Any]:
     positions, and the automaton's float64 ``initial`` (P,), ``follow`` (P, P), ``final`` (P,)."""
     if not isinstance(g, Grammar):
         raise ValueError(f"grammar: expected a Grammar, got {type(g).__name__}")
-    return {"text": g.text, "names": list(g.names), "positions": [int(p) for p in g.positions],
-            "initial": torch.as_tensor(np.asarray(g.initial, dtype=np.float64)),
-            "follow": torch.as_tensor(np.asarray(g.follow, dtype=np.float64)),
-            "final": torch.as_tensor(np.asarray(g.final, dtype=np.float64))}
+    return {
+        "text": g.text,
+        "names": list(g.names),
+        "positions": [int(p) for p in g.positions],
+        "initial": torch.as_tensor(np.asarray(g.initial, dtype=np.float64)),
+        "follow": torch.as_tensor(np.asarray(g.follow, dtype=np.float64)),
+        "final": torch.as_tensor(np.asarray(g.final, dtype=np.float64)),
+    }
 
 
 def grammar_from_spec(spec: Mapping[str, Any], where: str = "grammar") -> Grammar:
@@ -73,8 +89,9 @@ def grammar_from_spec(spec: Mapping[str, Any], where: str = "grammar") -> Gramma
     try:
         names = [str(n) for n in spec["names"]]
         P = len(names)
-        arrays = {k: np.asarray(torch.as_tensor(spec[k], dtype=torch.float64).numpy()) for k in
-                  ("initial", "follow", "final")}
+        arrays = {
+            k: np.asarray(torch.as_tensor(spec[k], dtype=torch.float64).numpy()) for k in ("initial", "follow", "final")
+        }
         positions = tuple(int(p) for p in spec["positions"])
         text = spec["text"]
     except KeyError as e:
@@ -97,16 +114,27 @@ def is_recognition_checkpoint(obj: Any) -> bool:
     return isinstance(obj, dict) and all(k in obj for k in KEYS)
 
 
-def recognition_state(models: Mapping[str, Mapping[str, HMM2]], pipelines: Mapping[str, Mapping[str, Any]],
-                      grammars: Mapping[str, Grammar], sensors=None, frame_period: float | None = None,
-                      config: Any = None, summary: Any = None) -> dict[str, Any]:
+def recognition_state(
+    models: Mapping[str, Mapping[str, HMM2]],
+    pipelines: Mapping[str, Mapping[str, Any]],
+    grammars: Mapping[str, Grammar],
+    sensors=None,
+    frame_period: float | None = None,
+    config: Any = None,
+    summary: Any = None,
+) -> dict[str, Any]:
     """The plain checkpoint dict (see the module docstring)."""
-    return {"format": FORMAT, "format_version": FORMAT_VERSION,
-            "models": {str(t): {str(k): model_spec(m) for k, m in ms.items()} for t, ms in models.items()},
-            "pipelines": {str(t): dict(sd) for t, sd in pipelines.items()},
-            "grammars": {str(t): grammar_spec(g) for t, g in grammars.items()},
-            "sensors": plain_json(list(sensors or [])), "frame_period": frame_period,
-            "config": plain_json(config), "summary": plain_json(summary)}
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "models": {str(t): {str(k): model_spec(m) for k, m in ms.items()} for t, ms in models.items()},
+        "pipelines": {str(t): dict(sd) for t, sd in pipelines.items()},
+        "grammars": {str(t): grammar_spec(g) for t, g in grammars.items()},
+        "sensors": plain_json(list(sensors or [])),
+        "frame_period": frame_period,
+        "config": plain_json(config),
+        "summary": plain_json(summary),
+    }
 
 
 def save_recognition_checkpoint(path: str | os.PathLike, **parts) -> str:
@@ -119,12 +147,16 @@ def rebuild_recognition_state(st: Any, source: str = "<checkpoint>") -> dict[str
     if not is_recognition_checkpoint(st):
         raise CheckpointError(f"{source}: not a recognition checkpoint (needs keys {list(KEYS)})")
     if st.get("format") != FORMAT or st.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{source}: recognition checkpoint format {st.get('format')!r} version "
-                              f"{st.get('format_version')!r}, this code reads {FORMAT!r} version {FORMAT_VERSION}")
+        raise CheckpointError(
+            f"{source}: recognition checkpoint format {st.get('format')!r} version "
+            f"{st.get('format_version')!r}, this code reads {FORMAT!r} version {FORMAT_VERSION}"
+        )
     out = dict(st)
     try:
-        out["models"] = {t: {k: model_from_spec(s, f"{source}: models[{t!r}][{k!r}]") for k, s in ms.items()}
-                         for t, ms in st["models"].items()}
+        out["models"] = {
+            t: {k: model_from_spec(s, f"{source}: models[{t!r}][{k!r}]") for k, s in ms.items()}
+            for t, ms in st["models"].items()
+        }
         out["grammars"] = {t: grammar_from_spec(g, f"{source}: grammars[{t!r}]") for t, g in st["grammars"].items()}
     except AttributeError as e:
         raise CheckpointError(f"{source}: malformed recognition checkpoint ({e})") from None
@@ -172,7 +204,7 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike | None = N
         stem, ext = os.path.splitext(src)
         dst = f"{stem}.safe{ext or '.pt'}"
     try:
-        old = torch.load(src, map_location="cpu", weights_only=False)   # explicit: the caller trusts src
+        old = torch.load(src, map_location="cpu", weights_only=False)  # explicit: the caller trusts src
     except Exception as e:  # noqa: BLE001 - any failure to unpickle
         raise CheckpointError(f"{src}: cannot read the old checkpoint ({type(e).__name__}: {e})") from e
     new = _to_plain(old)
@@ -186,5 +218,5 @@ def convert_checkpoint(src: str | os.PathLike, dst: str | os.PathLike | None = N
     except ValueError as e:
         raise CheckpointError(f"cannot convert: {e}") from None
     if is_recognition_checkpoint(new):
-        rebuild_recognition_state(new, src)       # the result must load
+        rebuild_recognition_state(new, src)  # the result must load
     return save_checkpoint(new, dst)

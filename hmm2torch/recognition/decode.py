@@ -1,4 +1,5 @@
 """Connected recognition: Viterbi through a compiled network, states -> labelled segments."""
+
 from __future__ import annotations
 
 from typing import NamedTuple, Sequence
@@ -10,8 +11,15 @@ from .. import inference
 from ..inference import HMM2Params
 from .network import Network
 
-__all__ = ["RecognizedSegment", "Recognition", "recognize", "recognize_run", "beam_viterbi", "path_increments",
-           "states_to_segments"]
+__all__ = [
+    "RecognizedSegment",
+    "Recognition",
+    "recognize",
+    "recognize_run",
+    "beam_viterbi",
+    "path_increments",
+    "states_to_segments",
+]
 
 NEG_INF = float("-inf")
 
@@ -35,7 +43,9 @@ class Recognition(NamedTuple):
     log_prob: Tensor
 
 
-def beam_viterbi(params: HMM2Params, log_obs: Tensor, lengths: Tensor, beam: float | None = None) -> inference.ViterbiResult:
+def beam_viterbi(
+    params: HMM2Params, log_obs: Tensor, lengths: Tensor, beam: float | None = None
+) -> inference.ViterbiResult:
     """Viterbi over the sparse pair chart in torch ops (CPU or GPU), with optional beam pruning:
     at every frame, pairs scoring below ``best - beam`` are dropped. log_obs (B, T, N),
     lengths (B,) -> states (B, T) (-1 padding), log_prob (B,). ``beam=None`` is exact."""
@@ -70,12 +80,13 @@ def beam_viterbi(params: HMM2Params, log_obs: Tensor, lengths: Tensor, beam: flo
         vals = torch.full((B, P), NEG_INF, dtype=chart.dtype, device=dev).scatter_reduce(1, dst_b, cand, "amax")
         hit = (cand == vals[:, dst]) & torch.isfinite(cand)
         bp = torch.full((B, P), K, dtype=torch.long, device=dev).scatter_reduce(
-            1, dst_b, torch.where(hit, kidx.expand(B, K), torch.full_like(dst_b, K)), "amin")
+            1, dst_b, torch.where(hit, kidx.expand(B, K), torch.full_like(dst_b, K)), "amin"
+        )
         bps.append(bp)
         chart = vals + log_obs[:, t, pj]
         final = torch.where((lengths == t + 1)[:, None], chart + end2, final)
     best = final.max(1)
-    cur = best.indices                                                     # (B,) pair at the last frame
+    cur = best.indices  # (B,) pair at the last frame
     last = (lengths - 1).clamp(min=1)
     states[rows, last] = pj[cur]
     states[rows, last - 1] = pi[cur]
@@ -138,14 +149,27 @@ def states_to_segments(network: Network, path: Tensor, increments: Tensor | None
     out = []
     for a, e in zip(b, ends):
         q = int(path[a])
-        out.append(RecognizedSegment(network.labels[int(network.model_of_state[q])], a, e,
-                                     float(csum[e] - csum[a]), int(network.node_of_state[q])))
+        out.append(
+            RecognizedSegment(
+                network.labels[int(network.model_of_state[q])],
+                a,
+                e,
+                float(csum[e] - csum[a]),
+                int(network.node_of_state[q]),
+            )
+        )
     return out
 
 
 @torch.no_grad()
-def recognize(network: Network, x: Tensor, lengths: Tensor | Sequence[int] | None = None, beam: float | None = None,
-              backend: str = "auto", penalties: bool = True) -> Recognition:
+def recognize(
+    network: Network,
+    x: Tensor,
+    lengths: Tensor | Sequence[int] | None = None,
+    beam: float | None = None,
+    backend: str = "auto",
+    penalties: bool = True,
+) -> Recognition:
     """Recognise whole runs: x (B, T, D) in the network's dtype/device (a (T, D) run is one
     batch of 1), lengths (B,). backend 'auto' uses the core's Viterbi (numba on CPU) when no beam
     is given, else :func:`beam_viterbi` (torch, any device); 'torch' forces the latter.
@@ -173,7 +197,9 @@ def recognize(network: Network, x: Tensor, lengths: Tensor | Sequence[int] | Non
     if backend == "torch" or beam is not None or x.device.type != "cpu":
         vit = beam_viterbi(params, log_obs, lengths, beam)
     else:
-        vit = inference.viterbi(params, log_obs, lengths.to(x.device), backend="numba" if backend == "numba" else "auto")
+        vit = inference.viterbi(
+            params, log_obs, lengths.to(x.device), backend="numba" if backend == "numba" else "auto"
+        )
     segs = []
     for b in range(B):
         L = int(lengths[b])
@@ -181,8 +207,9 @@ def recognize(network: Network, x: Tensor, lengths: Tensor | Sequence[int] | Non
         if bool((path < 0).any()):
             segs.append([])
             continue
-        inc = path_increments(HMM2Params(*[p.cpu() for p in params[:5]], params.structure.to("cpu")),
-                              log_obs[b, :L].cpu(), path.cpu())
+        inc = path_increments(
+            HMM2Params(*[p.cpu() for p in params[:5]], params.structure.to("cpu")), log_obs[b, :L].cpu(), path.cpu()
+        )
         segs.append(states_to_segments(network, path, inc))
     return Recognition(segs, vit.states, vit.log_prob)
 

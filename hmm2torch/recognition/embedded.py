@@ -10,6 +10,7 @@ entered model's ``trans1``, the leaving triples to the left model's ``exit2`` (`
 counts) and the right model's ``start``, one-frame visits to ``exit1``. The member M-steps
 are the training package's (``hmm2torch.training.em.m_step``) on those statistics.
 """
+
 from __future__ import annotations
 
 import logging
@@ -71,8 +72,9 @@ def _member_position(member: HMM2, kind: int, idx: np.ndarray) -> np.ndarray:
     return idx
 
 
-def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Network,
-           stats: dict, models: Mapping[str, HMM2]) -> None:
+def _route(
+    routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Network, stats: dict, models: Mapping[str, HMM2]
+) -> None:
     """Split the expected count of each composite entry over its contributions (in proportion
     to their probabilities) and add them to the member statistics."""
     if routes.comp.size == 0:
@@ -95,14 +97,12 @@ def _route(routes: Routes, comp_keys: np.ndarray, counts: np.ndarray, net: Netwo
                 sel = ok & (model == m) & (kind == k)
                 t = getattr(stats[name], _FIELDS[int(k)]).view(-1)
                 pos = _member_position(models[name], int(k), idx[sel])
-                t.index_add_(0, torch.from_numpy(pos).to(t.device),
-                             torch.from_numpy(share[sel]).to(t.device))
+                t.index_add_(0, torch.from_numpy(pos).to(t.device), torch.from_numpy(share[sel]).to(t.device))
     del tot
 
 
 @torch.no_grad()
-def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict
-                        ) -> float:
+def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict) -> float:
     """Accumulate one run's statistics into ``stats`` (name -> HMM2Stats); returns its
     log-likelihood given the label sequence (-inf: the run is too short for it, skipped).
     The core's posteriors are exact log-space on any dynamic range, so long forced alignments
@@ -125,7 +125,7 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
     _route(net.routes["trans1"], pk, c64(counts.trans1_counts), net, stats, models)
     _route(net.routes["exit1"], np.arange(N), c64(counts.end1_counts), net, stats, models)
     _route(net.routes["exit2"], pk, c64(counts.end2_counts), net, stats, models)
-    gamma = counts.state_posteriors[0].double().cpu()                     # (T, N)
+    gamma = counts.state_posteriors[0].double().cpu()  # (T, N)
     frames = x.double().cpu()
     for m, name in enumerate(net.labels):
         cols = torch.nonzero(net.model_of_state == m).flatten()
@@ -133,8 +133,7 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
         g.index_add_(1, net.local_state[cols], gamma[:, cols])
         use = g.sum(1) > 1e-12
         member = models[name]
-        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype),
-                                   g[use].to(member.device))
+        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype), g[use].to(member.device))
         st = stats[name]
         st.log_lik += ll
         st.n_frames += float(use.sum())
@@ -142,8 +141,13 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
     return ll
 
 
-def embedded_fit(models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequence[str]]], n_iter: int = 2,
-                 config: EMConfig | None = None, **kw) -> EmbeddedResult:
+def embedded_fit(
+    models: Mapping[str, HMM2],
+    runs: Sequence[tuple[Tensor, Sequence[str]]],
+    n_iter: int = 2,
+    config: EMConfig | None = None,
+    **kw,
+) -> EmbeddedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on whole runs
     ``[(x (T, D), label sequence), ...]``. ``config`` / keyword arguments: EMConfig fields
     (normalization, variance_floor, min_occupancy, ...)."""

@@ -18,6 +18,7 @@ weighted Glushkov construction: every *occurrence* of a name is one node, and th
 and ``final (P,)`` (probability of ending after p), with ``follow[p].sum() + final[p] == 1``.
 Edge probabilities can instead be estimated from label sequences (:func:`estimate_edges`).
 """
+
 from __future__ import annotations
 
 import re
@@ -26,11 +27,12 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["GrammarError", "Grammar", "parse_grammar", "sequence_grammar", "estimate_edges",
-           "node_paths"]
+__all__ = ["GrammarError", "Grammar", "parse_grammar", "sequence_grammar", "estimate_edges", "node_paths"]
 
-_TOKEN = re.compile(r"\s*(?:(?P<num>\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+)|(?P<name>[A-Za-z_][A-Za-z0-9_]*(?:[-+.][A-Za-z_][A-Za-z0-9_]*)*)"
-                    r"|(?P<op>[()|*+?]))")
+_TOKEN = re.compile(
+    r"\s*(?:(?P<num>\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+)|(?P<name>[A-Za-z_][A-Za-z0-9_]*(?:[-+.][A-Za-z_][A-Za-z0-9_]*)*)"
+    r"|(?P<op>[()|*+?]))"
+)
 
 
 class GrammarError(ValueError):
@@ -78,7 +80,7 @@ class Grammar(NamedTuple):
 # ----------------------------------------------------------------------------------- parsing
 @dataclass
 class _Tok:
-    kind: str   # 'num' | 'name' | op char | 'end'
+    kind: str  # 'num' | 'name' | op char | 'end'
     text: str
     pos: int
 
@@ -161,10 +163,15 @@ class _Parser:
             items.append(self.factor())
         if not items:
             bad = self.peek()
-            reason = {"|": "empty alternative", ")": "empty alternative or group", "end": "expected a model name or '('",
-                      "num": "a probability must come first in a branch or right after '*', '+', '?'",
-                      "*": "'*' with nothing before it", "+": "'+' with nothing before it",
-                      "?": "'?' with nothing before it"}
+            reason = {
+                "|": "empty alternative",
+                ")": "empty alternative or group",
+                "end": "expected a model name or '('",
+                "num": "a probability must come first in a branch or right after '*', '+', '?'",
+                "*": "'*' with nothing before it",
+                "+": "'+' with nothing before it",
+                "?": "'?' with nothing before it",
+            }
             raise self.error(bad, reason.get(bad.kind, f"unexpected {bad.text!r}"))
         return weight, items[0] if len(items) == 1 else ("seq", items), t.pos
 
@@ -287,7 +294,7 @@ def _build(ast, text: str, known: Sequence[str] | None) -> Grammar:
         fol[p, q] = w
     if init.sum() <= 0:
         raise GrammarError(text, 0, "the grammar only accepts the empty sequence")
-    init = init / init.sum()      # the empty sequence (weight n) is not a run
+    init = init / init.sum()  # the empty sequence (weight n) is not a run
     return Grammar(tuple(names), init, fol, fin, tuple(positions), text)
 
 
@@ -323,7 +330,7 @@ def _forward_backward(g: Grammar, labels: Sequence[str]) -> tuple[float, np.ndar
     """Expected initial (P,), follow (P, P), final (P,) counts of one label sequence under the
     current edge weights (posterior over the node paths that spell it), or None if impossible."""
     names = np.asarray(g.names)
-    emit = np.stack([(names == lab).astype(float) for lab in labels])            # (n, P)
+    emit = np.stack([(names == lab).astype(float) for lab in labels])  # (n, P)
     n = len(labels)
     alpha = np.zeros((n, g.n_nodes))
     alpha[0] = g.initial * emit[0]
@@ -358,8 +365,9 @@ def node_paths(g: Grammar, labels: Sequence[str]) -> bool:
     return len(labels) > 0 and _forward_backward(g, labels) is not None
 
 
-def estimate_edges(g: Grammar, sequences: Sequence[Sequence[str]], smoothing: float = 0.5,
-                   n_iter: int = 3, strict: bool = False) -> Grammar:
+def estimate_edges(
+    g: Grammar, sequences: Sequence[Sequence[str]], smoothing: float = 0.5, n_iter: int = 3, strict: bool = False
+) -> Grammar:
     """Re-estimate the edge probabilities from label sequences (expected edge counts, EM over
     ambiguous node paths), plus ``smoothing`` pseudo-counts on every edge the grammar allows.
 
@@ -371,8 +379,11 @@ def estimate_edges(g: Grammar, sequences: Sequence[Sequence[str]], smoothing: fl
     allowed_i, allowed_f, allowed_e = g.initial > 0, g.follow > 0, g.final > 0
     cur = g
     for _ in range(max(1, n_iter)):
-        ci, cf, ce = (smoothing * allowed_i.astype(float), smoothing * allowed_f.astype(float),
-                      smoothing * allowed_e.astype(float))
+        ci, cf, ce = (
+            smoothing * allowed_i.astype(float),
+            smoothing * allowed_f.astype(float),
+            smoothing * allowed_e.astype(float),
+        )
         used = 0
         for k, seq in enumerate(sequences):
             r = _forward_backward(cur, list(seq)) if len(seq) else None

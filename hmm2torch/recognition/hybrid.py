@@ -2,6 +2,7 @@
 a network (each run sees its true length), the grammar without self-edges that one-state models
 need, and the recogniser as plain data (``save_hybrid`` / ``load_hybrid``). The hybrid
 experiments that train and score them are :mod:`hmm2torch.experiments.hybrid`."""
+
 from __future__ import annotations
 
 import json
@@ -36,11 +37,11 @@ def decode_runs(net, xs: list, shared=None, batch_size: int = 16) -> list:
     res: list = [None] * len(xs)
     dt = net.model.dtype
     for s in range(0, len(xs), batch_size):
-        idx = order[s:s + batch_size]
+        idx = order[s : s + batch_size]
         L = torch.tensor([xs[i].shape[0] for i in idx])
         X = torch.zeros(len(idx), int(L.max()), xs[0].shape[1], dtype=dt)
         for b, i in enumerate(idx):
-            X[b, :L[b]] = xs[i]
+            X[b, : L[b]] = xs[i]
         if isinstance(shared, NeuralEmission):
             with shared.sequence_lengths(L):
                 r = recognize(net, X, L)
@@ -58,24 +59,37 @@ def drop_self_edges(g):
     np.fill_diagonal(fol, 0.0)
     tot = fol.sum(1) + g.final
     safe = np.where(tot > 0, tot, 1.0)
-    return g._replace(follow=np.where(tot[:, None] > 0, fol / safe[:, None], fol),
-                      final=np.where(tot > 0, g.final / safe, g.final))
+    return g._replace(
+        follow=np.where(tot[:, None] > 0, fol / safe[:, None], fol), final=np.where(tot > 0, g.final / safe, g.final)
+    )
 
 
 def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict | None = None) -> str:
     """A hybrid recogniser as plain data (loadable with ``torch.load(weights_only=True)``): the
     shared emission's ``to_config()`` and state dict, every label's transition logits, the grammar."""
-    st = {"format": "hmm2torch.hybrid/1", "emission": {"config": hm.shared.to_config(),
-                                                        "state_dict": hm.shared.state_dict()},
-          "labels": list(hm.labels), "sizes": dict(hm.sizes),
-          "topology": {lab: {"start_mask": m.start_mask, "trans1_mask": m.trans1_mask,
-                             "triples": m.structure.triples} for lab, m in hm.models.items()},
-          "transitions": {lab: {k: v for k, v in m.state_dict().items() if not k.startswith("emission.")}
-                          for lab, m in hm.models.items()},
-          "grammar": {"names": list(grammar.names), "initial": torch.as_tensor(grammar.initial),
-                      "follow": torch.as_tensor(grammar.follow), "final": torch.as_tensor(grammar.final),
-                      "positions": list(grammar.positions), "text": grammar.text},
-          "extra": json.loads(json.dumps(extra or {}, default=str))}
+    st = {
+        "format": "hmm2torch.hybrid/1",
+        "emission": {"config": hm.shared.to_config(), "state_dict": hm.shared.state_dict()},
+        "labels": list(hm.labels),
+        "sizes": dict(hm.sizes),
+        "topology": {
+            lab: {"start_mask": m.start_mask, "trans1_mask": m.trans1_mask, "triples": m.structure.triples}
+            for lab, m in hm.models.items()
+        },
+        "transitions": {
+            lab: {k: v for k, v in m.state_dict().items() if not k.startswith("emission.")}
+            for lab, m in hm.models.items()
+        },
+        "grammar": {
+            "names": list(grammar.names),
+            "initial": torch.as_tensor(grammar.initial),
+            "follow": torch.as_tensor(grammar.follow),
+            "final": torch.as_tensor(grammar.final),
+            "positions": list(grammar.positions),
+            "text": grammar.text,
+        },
+        "extra": json.loads(json.dumps(extra or {}, default=str)),
+    }
     return atomic_write(path, lambda tmp: torch.save(st, tmp))
 
 
@@ -85,6 +99,7 @@ def load_hybrid(path: str | os.PathLike):
     from ..neural import EmissionView, emission_from_config
     from ..topology import Topology
     from .grammar import Grammar
+
     st = torch.load(path, weights_only=True)
     if not isinstance(st, dict) or st.get("format") != "hmm2torch.hybrid/1":
         raise ValueError(f"path: {path} is not a hybrid recogniser checkpoint")
@@ -107,6 +122,12 @@ def load_hybrid(path: str | os.PathLike):
         models[lab] = m
         off += n
     g = st["grammar"]
-    grammar = Grammar(tuple(g["names"]), g["initial"].numpy(), g["follow"].numpy(), g["final"].numpy(),
-                      tuple(g["positions"]), g["text"])
+    grammar = Grammar(
+        tuple(g["names"]),
+        g["initial"].numpy(),
+        g["follow"].numpy(),
+        g["final"].numpy(),
+        tuple(g["positions"]),
+        g["text"],
+    )
     return HybridModels(labels, offsets, shared, models, sizes), grammar

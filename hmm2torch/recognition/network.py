@@ -26,6 +26,7 @@ unnormalised on purpose and only used by :mod:`~hmm2torch.recognition.decode` (t
 keeps the probabilities). Every composite entry remembers which member parameters it came
 from (``routes``), so embedded training can hand the expected counts back to the members.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -84,11 +85,11 @@ class Routes:
     ``comp[c]`` and its expected count goes to up to two member statistics
     ``(kind, model, flat index)`` (model -1: none)."""
 
-    comp: np.ndarray      # (C,) composite flat index (triple key / pair key / state)
-    value: np.ndarray     # (C,)
-    kind: np.ndarray      # (C, 2)
-    model: np.ndarray     # (C, 2)
-    index: np.ndarray     # (C, 2)
+    comp: np.ndarray  # (C,) composite flat index (triple key / pair key / state)
+    value: np.ndarray  # (C,)
+    kind: np.ndarray  # (C, 2)
+    model: np.ndarray  # (C, 2)
+    index: np.ndarray  # (C, 2)
 
 
 @dataclass
@@ -124,14 +125,22 @@ class Network:
 
     def state_names(self) -> list[str]:
         """'<model>#<node>.<state>' for every composite state."""
-        return [f"{self.labels[m]}#{n}.{s}" for m, n, s in
-                zip(self.model_of_state.tolist(), self.node_of_state.tolist(), self.local_state.tolist())]
+        return [
+            f"{self.labels[m]}#{n}.{s}"
+            for m, n, s in zip(self.model_of_state.tolist(), self.node_of_state.tolist(), self.local_state.tolist())
+        ]
 
     def to(self, device) -> "Network":
         self.model.to(device)
         p = self.decode_params
-        self.decode_params = HMM2Params(p.log_start.to(device), p.log_trans1.to(device), p.log_trans2.to(device),
-                                        p.log_end1.to(device), p.log_end2.to(device), p.structure.to(device))
+        self.decode_params = HMM2Params(
+            p.log_start.to(device),
+            p.log_trans1.to(device),
+            p.log_trans2.to(device),
+            p.log_end1.to(device),
+            p.log_end2.to(device),
+            p.structure.to(device),
+        )
         self.entry_pair = self.entry_pair.to(device)
         return self
 
@@ -143,9 +152,12 @@ def member_params(model: HMM2) -> dict[str, np.ndarray]:
         p = model.log_params()
         v2 = torch.exp(p.log_trans2).double().cpu().numpy()
         keep = v2 > 0
-        out = {"start": torch.exp(p.log_start).double().cpu().numpy(),
-               "trans1": torch.exp(p.log_trans1).double().cpu().numpy(),
-               "triples": p.structure.triples.cpu().numpy()[keep], "trans2": v2[keep]}
+        out = {
+            "start": torch.exp(p.log_start).double().cpu().numpy(),
+            "trans1": torch.exp(p.log_trans1).double().cpu().numpy(),
+            "triples": p.structure.triples.cpu().numpy()[keep],
+            "trans2": v2[keep],
+        }
         n = model.n_states
         if model.end == "exit":
             out["exit1"] = torch.exp(p.log_end1).double().cpu().numpy()
@@ -172,19 +184,38 @@ class _Acc:
 
         def target(t):
             kind, model, idx = t
-            idx = np.zeros(comp.shape, np.int64) if idx is None else np.broadcast_to(np.asarray(idx, np.int64), comp.shape)
+            idx = (
+                np.zeros(comp.shape, np.int64)
+                if idx is None
+                else np.broadcast_to(np.asarray(idx, np.int64), comp.shape)
+            )
             return np.full(C, kind), np.full(C, model), idx[keep]
+
         k1, m1, i1 = target(t1)
         k2, m2, i2 = target(t2)
-        self.parts.append((comp[keep], value[keep], np.broadcast_to(np.asarray(bonus, np.float64), comp.shape)[keep],
-                           np.stack([k1, k2], 1), np.stack([m1, m2], 1), np.stack([i1, i2], 1)))
+        self.parts.append(
+            (
+                comp[keep],
+                value[keep],
+                np.broadcast_to(np.asarray(bonus, np.float64), comp.shape)[keep],
+                np.stack([k1, k2], 1),
+                np.stack([m1, m2], 1),
+                np.stack([i1, i2], 1),
+            )
+        )
 
     def finish(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, Routes]:
         """(unique composite keys, summed values, summed decoding values, routes)."""
         if not self.parts:
             e = np.zeros(0, np.int64)
-            return e, np.zeros(0), np.zeros(0), Routes(e, np.zeros(0), np.zeros((0, 2), np.int64),
-                                                       np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64))
+            return (
+                e,
+                np.zeros(0),
+                np.zeros(0),
+                Routes(
+                    e, np.zeros(0), np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64)
+                ),
+            )
         comp, val, bonus, kind, model, idx = (np.concatenate(x) for x in zip(*self.parts))
         keys, inv = np.unique(comp, return_inverse=True)
         tot = np.bincount(inv, weights=val, minlength=keys.shape[0])
@@ -206,8 +237,12 @@ def _penalty_vector(labels: Sequence[str], entry_penalty: float | Mapping[str, f
     return np.array([float(entry_penalty.get(lab, base)) for lab in labels])
 
 
-def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty: float | Mapping[str, float] | None = 0.0,
-                    grammar_scale: float = 1.0) -> Network:
+def compile_network(
+    grammar: Grammar,
+    models: Mapping[str, HMM2],
+    entry_penalty: float | Mapping[str, float] | None = 0.0,
+    grammar_scale: float = 1.0,
+) -> Network:
     """Compile ``grammar`` over trained ``models`` (name -> HMM2 with ``end="exit"``).
 
     entry_penalty: log-weight added at every entry into a model (a number, or name -> number
@@ -240,8 +275,8 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
         return pen[node_model[q]] + (grammar_scale - 1.0) * (np.log(w) if w > 0 else 0.0)
 
     # per-model derived sets
-    S = [np.flatnonzero(p["start"] > 0) for p in mp]                       # entry states
-    EX = [np.argwhere(p["exit2"] > 0) for p in mp]                          # exit pairs (i, j)
+    S = [np.flatnonzero(p["start"] > 0) for p in mp]  # entry states
+    EX = [np.argwhere(p["exit2"] > 0) for p in mp]  # exit pairs (i, j)
     J = [np.union1d(np.flatnonzero((p["exit2"] > 0).any(0)), np.flatnonzero(p["exit1"] > 0)) for p in mp]
     succ = [np.flatnonzero(grammar.follow[p] > 0) for p in range(P)]
     for p in range(P):
@@ -250,12 +285,14 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
             moves = (A["trans1"] > 0).copy()
             moves[A["triples"][:, 1], A["triples"][:, 2]] = True
             if moves[np.ix_(J[node_model[p]], S[node_model[p]])].any():
-                raise ValueError(f"grammar: node {p} ({grammar.names[p]!r}) follows itself, and its model can move "
-                                 "from a last state to a first state internally, so a re-entry cannot be told from "
-                                 "staying; give that model more states or avoid the self-loop in the grammar")
+                raise ValueError(
+                    f"grammar: node {p} ({grammar.names[p]!r}) follows itself, and its model can move "
+                    "from a last state to a first state internally, so a re-entry cannot be told from "
+                    "staying; give that model more states or avoid the self-loop in the grammar"
+                )
     pred = [np.flatnonzero(grammar.follow[:, q] > 0) for q in range(P)]
 
-    tri, pair2, st1, t1, start = _Acc(), _Acc(), _Acc(), _Acc(), _Acc()   # trans2, exit2, exit1, trans1, start
+    tri, pair2, st1, t1, start = _Acc(), _Acc(), _Acc(), _Acc(), _Acc()  # trans2, exit2, exit1, trans1, start
     key3 = lambda a, b, c: (np.asarray(a) * N + np.asarray(b)) * N + np.asarray(c)  # noqa: E731
     key2 = lambda a, b: np.asarray(a) * N + np.asarray(b)  # noqa: E731
     for p in range(P):
@@ -264,16 +301,24 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
         fin = grammar.final[p]
         # inside the node
         tr = A["triples"]
-        tri.add(key3(o + tr[:, 0], o + tr[:, 1], o + tr[:, 2]), A["trans2"], 0.0,
-                (TRANS2, m, (tr[:, 0] * n + tr[:, 1]) * n + tr[:, 2]))
+        tri.add(
+            key3(o + tr[:, 0], o + tr[:, 1], o + tr[:, 2]),
+            A["trans2"],
+            0.0,
+            (TRANS2, m, (tr[:, 0] * n + tr[:, 1]) * n + tr[:, 2]),
+        )
         jj, kk = np.nonzero(A["trans1"] > 0)
         t1.add(key2(o + jj, o + kk), A["trans1"][jj, kk], 0.0, (TRANS1, m, jj * n + kk))
         s = S[m]
         start.add(o + s, grammar.initial[p] * A["start"][s], pen[m], (START, m, s))
         ex = EX[m]
         if fin > 0:
-            pair2.add(key2(o + ex[:, 0], o + ex[:, 1]), A["exit2"][ex[:, 0], ex[:, 1]] * fin, 0.0,
-                      (END2, m, ex[:, 0] * n + ex[:, 1]))
+            pair2.add(
+                key2(o + ex[:, 0], o + ex[:, 1]),
+                A["exit2"][ex[:, 0], ex[:, 1]] * fin,
+                0.0,
+                (END2, m, ex[:, 0] * n + ex[:, 1]),
+            )
             jall = np.arange(n)
             st1.add(o + jall, A["exit1"] * fin, 0.0, (END1, m, jall))
         # leaving p into q
@@ -286,10 +331,15 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
                 ii = np.repeat(ex[:, 0], len(sb))
                 jj2 = np.repeat(ex[:, 1], len(sb))
                 ss = np.tile(sb, ex.shape[0])
-                tri.add(key3(o + ii, o + jj2, ob + ss), A["exit2"][ii, jj2] * w * B["start"][ss], b,
-                        (END2, m, ii * n + jj2), (START, mb, ss))
+                tri.add(
+                    key3(o + ii, o + jj2, ob + ss),
+                    A["exit2"][ii, jj2] * w * B["start"][ss],
+                    b,
+                    (END2, m, ii * n + jj2),
+                    (START, mb, ss),
+                )
             j1 = np.flatnonzero(A["exit1"] > 0)
-            if j1.size:   # the first frame of the run is a one-frame visit of p
+            if j1.size:  # the first frame of the run is a one-frame visit of p
                 jr, sr = np.repeat(j1, len(sb)), np.tile(sb, len(j1))
                 t1.add(key2(o + jr, ob + sr), A["exit1"][jr] * w * B["start"][sr], b, (END1, m, jr), (START, mb, sr))
         # the pairs entering p: (x, o + s), x a last state of a predecessor
@@ -311,8 +361,13 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
                 if not (e1 > 0).any():
                     continue
                 X2, S2, SB = np.repeat(X, len(sb)), np.repeat(Sx, len(sb)), np.tile(sb, len(X))
-                tri.add(key3(X2, o + S2, ob + SB), A["exit1"][S2] * w * B["start"][SB], bonus(q, w),
-                        (END1, m, S2), (START, mb, SB))
+                tri.add(
+                    key3(X2, o + S2, ob + SB),
+                    A["exit1"][S2] * w * B["start"][SB],
+                    bonus(q, w),
+                    (END1, m, S2),
+                    (START, mb, SB),
+                )
             if fin > 0:
                 pair2.add(key2(X, o + Sx), A["exit1"][Sx] * fin, 0.0, (END1, m, Sx))
 
@@ -342,10 +397,16 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
     state_node = np.repeat(np.arange(P), node_size)
     em_index = torch.as_tensor(member_off[state_model] + state_local, dtype=torch.long)
     emission = ConcatEmission([models[n].emission for n in labels], em_index)
-    model = HMM2.from_params(torch.from_numpy(start_p), torch.from_numpy(trans1.reshape(N, N)),
-                             (torch.from_numpy(triples), torch.from_numpy(v3)), emission, end="exit",
-                             exit1=torch.from_numpy(exit1), exit2=torch.from_numpy(exit2.reshape(N, N)),
-                             sparse=True)
+    model = HMM2.from_params(
+        torch.from_numpy(start_p),
+        torch.from_numpy(trans1.reshape(N, N)),
+        (torch.from_numpy(triples), torch.from_numpy(v3)),
+        emission,
+        end="exit",
+        exit1=torch.from_numpy(exit1),
+        exit2=torch.from_numpy(exit2.reshape(N, N)),
+        sparse=True,
+    )
     s = model.structure
     dt = model.dtype
     # decoding parameters on the model's triples (it may have dropped unreachable ones)
@@ -354,8 +415,14 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
     with np.errstate(divide="ignore"):
         log_t2 = np.log(d3[pos])
         base = model.log_params()
-        dec = HMM2Params(torch.from_numpy(np.log(start_d)).to(dt), torch.from_numpy(np.log(trans1_d.reshape(N, N))).to(dt),
-                         torch.from_numpy(log_t2).to(dt), base.log_end1.detach(), base.log_end2.detach(), s)
+        dec = HMM2Params(
+            torch.from_numpy(np.log(start_d)).to(dt),
+            torch.from_numpy(np.log(trans1_d.reshape(N, N))).to(dt),
+            torch.from_numpy(log_t2).to(dt),
+            base.log_end1.detach(),
+            base.log_end2.detach(),
+            s,
+        )
     pn = torch.as_tensor(state_node)[s.pairs]
     entry = pn[:, 0] != pn[:, 1]
     # a self-edge p -> p re-enters the node: the pair (last, first) is no internal move
@@ -374,8 +441,16 @@ def compile_network(grammar: Grammar, models: Mapping[str, HMM2], entry_penalty:
             ok[sel] = moves[li[sel], lj[sel]]
         internal[same] = torch.from_numpy(ok)
     entry = ~internal
-    return Network(model=model, grammar=grammar, labels=labels, node_of_state=torch.as_tensor(state_node),
-                   model_of_state=torch.as_tensor(state_model), local_state=torch.as_tensor(state_local),
-                   node_start=torch.as_tensor(off), decode_params=dec, entry_pair=entry,
-                   routes={"trans2": r3, "exit2": r2, "exit1": r1, "trans1": rt, "start": rs},
-                   member_sizes=tuple(sizes))
+    return Network(
+        model=model,
+        grammar=grammar,
+        labels=labels,
+        node_of_state=torch.as_tensor(state_node),
+        model_of_state=torch.as_tensor(state_model),
+        local_state=torch.as_tensor(state_local),
+        node_start=torch.as_tensor(off),
+        decode_params=dec,
+        entry_pair=entry,
+        routes={"trans2": r3, "exit2": r2, "exit1": r1, "trans1": rt, "start": rs},
+        member_sizes=tuple(sizes),
+    )

@@ -22,6 +22,7 @@ paired) is the pair; right events facing a left door are left to the left channe
 label that faces no door on the other side is a single door of its own side (both networks
 call staggered doors, passed one after the other, a pair for their short overlap).
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -29,8 +30,16 @@ from typing import Sequence
 
 from ..corpora.core import Corpus, Run, Segment
 
-__all__ = ["facing", "pair_places", "pair_run", "opposite_places", "opposite_run", "channel_events", "validation_split",
-           "PAIR_IGNORE"]
+__all__ = [
+    "facing",
+    "pair_places",
+    "pair_run",
+    "opposite_places",
+    "opposite_run",
+    "channel_events",
+    "validation_split",
+    "PAIR_IGNORE",
+]
 
 PAIR_IGNORE = "__door_pair__"
 
@@ -59,8 +68,9 @@ def pair_run(run: Run, tracks: tuple[str, str], labels: tuple[str, str], paired:
     return replace(run, tracks={**run.tracks, ta: new_a, tb: new_b})
 
 
-def pair_places(corpus: Corpus, tracks: Sequence[str], labels: Sequence[str], paired: str,
-                min_overlap: float = 0.0) -> Corpus:
+def pair_places(
+    corpus: Corpus, tracks: Sequence[str], labels: Sequence[str], paired: str, min_overlap: float = 0.0
+) -> Corpus:
     """The corpus with paired places relabelled on both tracks (see the module docstring); the
     paired label is added to both tracks' label sets."""
     if len(tracks) != 2 or len(labels) != 2:
@@ -89,8 +99,7 @@ def _runs_of(labels) -> list[list]:
     return out
 
 
-def opposite_run(run: Run, track: str, other: str, background: str, mapping: dict[str, str],
-                 min_length: int) -> Run:
+def opposite_run(run: Run, track: str, other: str, background: str, mapping: dict[str, str], min_length: int) -> Run:
     """Track ``track`` of one run with its ``background`` frames relabelled ``mapping[label]``
     where track ``other`` shows one of the mapped places. Pieces shorter than ``min_length``
     frames (the edges of a place seen on both sides) go back to the label before relabelling
@@ -109,15 +118,21 @@ def opposite_run(run: Run, track: str, other: str, background: str, mapping: dic
     pieces = _runs_of(new)
     for i in range(1, len(pieces) - 1):
         a, b, lab = pieces[i]
-        if lab == background and b - a < min_length and pieces[i - 1][2] in changed and \
-                pieces[i + 1][2] == pieces[i - 1][2] and (own[a:b] == background).all():
+        if (
+            lab == background
+            and b - a < min_length
+            and pieces[i - 1][2] in changed
+            and pieces[i + 1][2] == pieces[i - 1][2]
+            and (own[a:b] == background).all()
+        ):
             new[a:b] = pieces[i - 1][2]
     segs = [Segment(a, b, str(lab)) for a, b, lab in _runs_of(new)]
     return replace(run, tracks={**run.tracks, track: segs})
 
 
-def opposite_places(corpus: Corpus, tracks: Sequence[str], background: str, mapping: dict[str, dict[str, str]],
-                    min_length: int = 5) -> Corpus:
+def opposite_places(
+    corpus: Corpus, tracks: Sequence[str], background: str, mapping: dict[str, dict[str, str]], min_length: int = 5
+) -> Corpus:
     """Background frames of each side track where the other side shows a place get a background
     label of their own (``mapping``: track -> {other side's label: new label}), so each side's
     network has a model of "plain wall here, a place on the opposite side" instead of asking its
@@ -139,12 +154,20 @@ def opposite_places(corpus: Corpus, tracks: Sequence[str], background: str, mapp
     return replace(corpus, runs=runs, label_sets=ls)
 
 
-def channel_events(left_ref, right_ref, left_hyp, right_hyp, single=("open_door_left", "open_door_right"),
-                   paired: str = "door_door", min_overlap: float = 0.0):
+def channel_events(
+    left_ref,
+    right_ref,
+    left_hyp,
+    right_hyp,
+    single=("open_door_left", "open_door_right"),
+    paired: str = "door_door",
+    min_overlap: float = 0.0,
+):
     """The paper's indoor places from the per-side events (see the module docstring). Works for
     tracks with or without the paired label (on the reference, overlapping single doors pair as
     well). Returns [(channel, ref events, hyp events)]."""
     from .scoring import Event
+
     sl, sr = single
     left_doors = {sl, paired}
     right_doors = {sr, paired}
@@ -171,6 +194,7 @@ def channel_events(left_ref, right_ref, left_hyp, right_hyp, single=("open_door_
             else:
                 ro.append(b)
         return lo, ro
+
     lref, rref = combine(left_ref, right_ref, drop_right=False)
     lhyp, rhyp = combine(left_hyp, right_hyp, drop_right=True)
     return [("left", lref, lhyp), ("right", rref, rhyp)]
@@ -184,8 +208,9 @@ def validation_split(corpus: Corpus, n_runs: int, source: str = "train", name: s
         return corpus
     ids = list(corpus.splits.get(source, []))
     if not 0 < n_runs < len(ids):
-        raise ValueError(f"validation: n_runs={n_runs} must be in [0, {len(ids) - 1}] (split {source!r} has "
-                         f"{len(ids)} runs)")
+        raise ValueError(
+            f"validation: n_runs={n_runs} must be in [0, {len(ids) - 1}] (split {source!r} has {len(ids)} runs)"
+        )
     k = len(ids) // n_runs
     val = [ids[(i + 1) * k - 1] for i in range(n_runs)]
     splits = {**corpus.splits, source: [i for i in ids if i not in set(val)], name: val}

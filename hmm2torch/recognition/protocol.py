@@ -10,6 +10,7 @@ insertions, then by the smaller penalty magnitude. ``run_seeds(cfg, run)`` runs 
 once per seed (``corpus.seed`` = ``seed`` = each value; optionally once per ``compare`` variant,
 e.g. both normalisations on the same corpus), prints and saves the tables.
 """
+
 from __future__ import annotations
 
 import csv
@@ -24,8 +25,17 @@ import numpy as np
 
 from ..io_utils import atomic_write_text
 
-__all__ = ["choose_operating_point", "format_validation", "run_seeds", "mean_std", "t_interval",
-           "write_docs_section", "seed_row", "format_seed_table", "confusion_counts"]
+__all__ = [
+    "choose_operating_point",
+    "format_validation",
+    "run_seeds",
+    "mean_std",
+    "t_interval",
+    "write_docs_section",
+    "seed_row",
+    "format_seed_table",
+    "confusion_counts",
+]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -43,11 +53,14 @@ def _plain(cfg) -> Any:
     """An OmegaConf node as plain Python containers (anything else unchanged)."""
     try:
         from omegaconf import OmegaConf
+
         if OmegaConf.is_config(cfg):
             return OmegaConf.to_container(cfg, resolve=True)
     except ImportError:
         pass
     return cfg
+
+
 CRITERIA = ("accuracy", "recognized")
 
 
@@ -59,8 +72,9 @@ def _criterion(rates: Mapping[str, float], name: str) -> float:
     raise ValueError(f"operating_point.criterion: unknown {name!r} (known {CRITERIA})")
 
 
-def choose_operating_point(evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]
-                           ) -> tuple[dict[str, float], list[dict]]:
+def choose_operating_point(
+    evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]
+) -> tuple[dict[str, float], list[dict]]:
     """evaluate(entry_penalty, grammar_scale) -> ScoreTable on the validation runs; grid:
     ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``, optional ``max_inserted``
     (% of seen: only points inserting at most that many compete, all of them if none does).
@@ -77,12 +91,21 @@ def choose_operating_point(evaluate: Callable[[float, float], Any], grid: Mappin
         for pen in pens:
             t = evaluate(pen, sc)
             r = t.rates()
-            rows.append({"entry_penalty": pen, "grammar_scale": sc, **r, **{f"n_{k}": v for k, v in t.totals.items()},
-                         "score": _criterion(r, crit)})
+            rows.append(
+                {
+                    "entry_penalty": pen,
+                    "grammar_scale": sc,
+                    **r,
+                    **{f"n_{k}": v for k, v in t.totals.items()},
+                    "score": _criterion(r, crit),
+                }
+            )
     cap = grid.get("max_inserted")
     pool = [r for r in rows if cap is None or r["inserted"] <= float(cap)] or rows
-    best = max(pool, key=lambda r: (round(r["score"], 9), -r["inserted"], -abs(r["entry_penalty"]),
-                                    -abs(r["grammar_scale"] - 1.0)))
+    best = max(
+        pool,
+        key=lambda r: (round(r["score"], 9), -r["inserted"], -abs(r["entry_penalty"]), -abs(r["grammar_scale"] - 1.0)),
+    )
     for r in rows:
         r["chosen"] = r is best
     return {"entry_penalty": best["entry_penalty"], "grammar_scale": best["grammar_scale"]}, rows
@@ -92,9 +115,11 @@ def format_validation(rows: Sequence[Mapping], title: str = "") -> str:
     lines = [title] if title else []
     lines.append("  scale  penalty   recognised  substituted  deleted  inserted   score")
     for r in rows:
-        lines.append(f"  {r['grammar_scale']:5.2f}  {r['entry_penalty']:7.1f}   {r['recognized']:10.1f}  "
-                     f"{r['substituted']:11.1f}  {r['deleted']:7.1f}  {r['inserted']:8.1f}  {r['score']:6.1f}"
-                     + ("   <- chosen" if r.get("chosen") else ""))
+        lines.append(
+            f"  {r['grammar_scale']:5.2f}  {r['entry_penalty']:7.1f}   {r['recognized']:10.1f}  "
+            f"{r['substituted']:11.1f}  {r['deleted']:7.1f}  {r['inserted']:8.1f}  {r['score']:6.1f}"
+            + ("   <- chosen" if r.get("chosen") else "")
+        )
     return "\n".join(lines)
 
 
@@ -107,8 +132,22 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
 
 
-_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-         12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+_T975 = {
+    1: 12.706,
+    2: 4.303,
+    3: 3.182,
+    4: 2.776,
+    5: 2.571,
+    6: 2.447,
+    7: 2.365,
+    8: 2.306,
+    9: 2.262,
+    10: 2.228,
+    12: 2.179,
+    15: 2.131,
+    20: 2.086,
+    30: 2.042,
+}
 
 
 def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
@@ -120,6 +159,7 @@ def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, flo
         return m, float("nan"), float("nan")
     try:
         from scipy.stats import t as student_t
+
         q = float(student_t.ppf(0.5 + level / 2, n - 1))
     except ImportError:  # pragma: no cover - scipy ships with the dev extra
         if level != 0.95:
@@ -156,37 +196,50 @@ def _pm(values, digits=1) -> str:
     return "-" if math.isnan(m) else f"{m:.{digits}f} +- {s:.{digits}f}"
 
 
-def format_seed_table(rows: Sequence[Mapping], labels: Sequence[str], short: Mapping[str, str] | None = None,
-                      paper: Mapping | None = None, variant: str = "") -> str:
+def format_seed_table(
+    rows: Sequence[Mapping],
+    labels: Sequence[str],
+    short: Mapping[str, str] | None = None,
+    paper: Mapping | None = None,
+    variant: str = "",
+) -> str:
     """The mean +- std table over seeds: global rates and per-class recognition (%), with the
     paper's numbers beside them when given (``paper``: PAPER entry)."""
     sh = short or {}
     rs = [r for r in rows if r.get("variant", "") == variant]
-    out = [f"mean +- std over {len(rs)} seeds (seeds {', '.join(str(r['seed']) for r in rs)})"
-           + (f", variant {variant}" if variant else "")]
+    out = [
+        f"mean +- std over {len(rs)} seeds (seeds {', '.join(str(r['seed']) for r in rs)})"
+        + (f", variant {variant}" if variant else "")
+    ]
     pg = None
     if paper is not None:
         t = paper["global"]
         pg = {k: 100.0 * t[k] / t["seen"] for k in ("recognized", "substituted", "deleted", "inserted")}
     out.append(f"  {'':22s} {'ours':>16s}" + (f"  {'paper':>6s}" if pg else ""))
-    out.append(f"  {'seen (per seed)':22s} {_pm([r['n_seen'] for r in rs], 0):>16s}"
-               + (f"  {paper['global']['seen']:6d}" if pg else ""))
+    out.append(
+        f"  {'seen (per seed)':22s} {_pm([r['n_seen'] for r in rs], 0):>16s}"
+        + (f"  {paper['global']['seen']:6d}" if pg else "")
+    )
     for k in ("recognized", "substituted", "deleted", "inserted"):
         out.append(f"  {k + ' %':22s} {_pm([r[k] for r in rs]):>16s}" + (f"  {pg[k]:6.1f}" if pg else ""))
     prec = _paper_recognition(paper) if paper is not None else {}
     for lab in labels:
         vals = [r.get(f"reco_{lab}") for r in rs]
-        out.append(f"  {'reco ' + sh.get(lab, lab):22s} {_pm(vals):>16s}"
-                   + (f"  {prec[lab]:6.0f}" if lab in prec else ""))
+        out.append(
+            f"  {'reco ' + sh.get(lab, lab):22s} {_pm(vals):>16s}" + (f"  {prec[lab]:6.0f}" if lab in prec else "")
+        )
     pens = sorted({str(r["entry_penalty"]) for r in rs})
     scs = sorted({r["grammar_scale"] for r in rs})
-    out.append(f"  chosen on validation: entry penalty {{{', '.join(pens)}}}, grammar scale "
-               f"{{{', '.join(f'{s:g}' for s in scs)}}}")
+    out.append(
+        f"  chosen on validation: entry penalty {{{', '.join(pens)}}}, grammar scale "
+        f"{{{', '.join(f'{s:g}' for s in scs)}}}"
+    )
     return "\n".join(out)
 
 
 def _paper_recognition(paper: Mapping) -> dict[str, float]:
     from .paper import paper_table
+
     key = paper.get("key")
     if key is None:
         return {}
@@ -196,11 +249,12 @@ def _paper_recognition(paper: Mapping) -> dict[str, float]:
 def _command() -> str:
     try:
         from hydra.core.hydra_config import HydraConfig
+
         if HydraConfig.initialized():
             hc = HydraConfig.get()
             over = " ".join(hc.overrides.task)
             return f"python scripts/recognize.py {over}".strip()
-    except (ImportError, ValueError):   # no Hydra runtime: no command line to report
+    except (ImportError, ValueError):  # no Hydra runtime: no command line to report
         return ""
     return ""
 
@@ -242,8 +296,12 @@ def docs_path(cfg) -> Path:
 
 def _override(cfg, **values):
     from omegaconf import OmegaConf, open_dict
-    c = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True)) if OmegaConf.is_config(cfg) \
+
+    c = (
+        OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        if OmegaConf.is_config(cfg)
         else OmegaConf.create(cfg)
+    )
     with open_dict(c):
         for k, v in values.items():
             OmegaConf.update(c, k, v, merge=False, force_add=True)
@@ -256,6 +314,7 @@ def run_seeds(cfg, run: Callable) -> dict:
     ``seeds.csv`` (one row per seed and variant) and ``seeds_summary.json`` in the output folder,
     print the mean +- std tables beside the paper's, and write the docs section ``docs.section``."""
     from .paper import PAPER
+
     seeds = [int(s) for s in _plain(cfg.seeds)]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds: repeated values in {seeds}")
@@ -267,7 +326,7 @@ def run_seeds(cfg, run: Callable) -> dict:
         raise ValueError(f"compare: one key at a time, got {sorted(compare)}")
     variants: list[tuple[str, dict]] = [("", {})]
     if compare:
-        (ck, cv), = compare.items()
+        ((ck, cv),) = compare.items()
         variants = [(f"{ck}={v}", {ck: v}) for v in cv]
     rows, summaries = [], []
     durations: dict = {}
@@ -275,8 +334,16 @@ def run_seeds(cfg, run: Callable) -> dict:
     for s in seeds:
         for vname, over in variants:
             sub = os.path.join(out_dir, f"seed_{s}" + (f"_{vname.split('=')[-1]}" if vname else ""))
-            c = _override(cfg, seed=s, seeds=None, compare=None, output_dir=sub, **{"docs.section": None},
-                          **({"corpus.seed": s} if _get(cfg, "corpus") is not None else {}), **over)
+            c = _override(
+                cfg,
+                seed=s,
+                seeds=None,
+                compare=None,
+                output_dir=sub,
+                **{"docs.section": None},
+                **({"corpus.seed": s} if _get(cfg, "corpus") is not None else {}),
+                **over,
+            )
             print(f"\n===== {name}: seed {s}" + (f", {vname}" if vname else "") + " =====")
             res = run(c)
             rows.append(seed_row(res["summary"], s, vname))
@@ -298,13 +365,21 @@ def run_seeds(cfg, run: Callable) -> dict:
     text = "\n\n".join(texts + ([extra] if extra else []))
     print(f"\n===== {name}: {len(seeds)} seeds =====\n" + text)
     with open(os.path.join(out_dir, "seeds_summary.json"), "w") as f:
-        json.dump({"name": name, "seeds": seeds, "variants": [v for v, _ in variants], "rows": rows,
-                   "runs": summaries}, f, indent=1, default=str)
+        json.dump(
+            {"name": name, "seeds": seeds, "variants": [v for v, _ in variants], "rows": rows, "runs": summaries},
+            f,
+            indent=1,
+            default=str,
+        )
     section = docs_section(cfg)
     figure = None
     if durations:
-        figure = plot_durations(durations, empirical, os.path.join(out_dir, "duration_pmf.png"),
-                                title=f"{name}, seed {seeds[0]}: model duration pmfs vs training segment lengths")
+        figure = plot_durations(
+            durations,
+            empirical,
+            os.path.join(out_dir, "duration_pmf.png"),
+            title=f"{name}, seed {seeds[0]}: model duration pmfs vs training segment lengths",
+        )
         print(f"duration pmfs plotted: {figure}")
         text += "\n\n" + _duration_text(durations, empirical)
     if section:
@@ -360,20 +435,29 @@ def segment_lengths(runs, track: str, labels: Sequence[str]) -> np.ndarray:
     return np.asarray([s.end - s.start for r in runs for s in r.tracks[track] if s.label in set(labels)], int)
 
 
-def plot_durations(curves: Mapping[str, Mapping[str, np.ndarray]], empirical: Mapping[str, np.ndarray], path,
-                   title: str = "") -> str:
+def plot_durations(
+    curves: Mapping[str, Mapping[str, np.ndarray]], empirical: Mapping[str, np.ndarray], path, title: str = ""
+) -> str:
     """One panel per label: the empirical segment-length histogram (training runs) and each
     variant's model duration pmf. curves: variant -> label -> pmf; empirical: label -> lengths."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     labels = list(empirical)
     fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 3.2), squeeze=False)
     for ax, lab in zip(axes[0], labels):
         lens = empirical[lab]
         hi = int(max([lens.max() if lens.size else 1] + [len(c[lab]) - 1 for c in curves.values() if lab in c]))
         if lens.size:
-            ax.hist(lens, bins=np.arange(0.5, hi + 1.5), density=True, color="0.8", label=f"training segments (n={lens.size})")
+            ax.hist(
+                lens,
+                bins=np.arange(0.5, hi + 1.5),
+                density=True,
+                color="0.8",
+                label=f"training segments (n={lens.size})",
+            )
         for v, c in curves.items():
             if lab in c:
                 ax.plot(np.arange(len(c[lab])), c[lab], label=v or "model")
@@ -420,8 +504,9 @@ def _duration_text(durations: Mapping, empirical: Mapping) -> str:
     return "\n".join(lines)
 
 
-def upsert_docs_row(path, key: str, header: Sequence[str], row_key: str, cells: Sequence[str],
-                    preamble: str = "") -> Path:
+def upsert_docs_row(
+    path, key: str, header: Sequence[str], row_key: str, cells: Sequence[str], preamble: str = ""
+) -> Path:
     """Insert or replace the row ``row_key`` of the markdown table in generated section ``key``
     (one job of a multirun adds its own row; rows sorted by key)."""
     p = Path(path)
@@ -429,7 +514,7 @@ def upsert_docs_row(path, key: str, header: Sequence[str], row_key: str, cells: 
     begin, end = f"<!-- generated:{key} -->", f"<!-- end generated:{key} -->"
     rows: dict[str, str] = {}
     if begin in text and end in text:
-        block = text[text.index(begin) + len(begin):text.index(end)]
+        block = text[text.index(begin) + len(begin) : text.index(end)]
         for line in block.splitlines():
             if line.startswith("| `"):
                 rows[line.split("`")[1]] = line
@@ -443,8 +528,9 @@ def job_key() -> str:
     """The Hydra job's override string (``a=1,b=2``), or '' outside a Hydra job."""
     try:
         from hydra.core.hydra_config import HydraConfig
+
         if HydraConfig.initialized():
             return ",".join(HydraConfig.get().overrides.task)
-    except (ImportError, ValueError):   # no Hydra runtime
+    except (ImportError, ValueError):  # no Hydra runtime
         return ""
     return ""

@@ -16,6 +16,7 @@ measured as the true travelled distance when a width function is given), otherwi
 ignored (counted in ``ignored_insertions``). Reference events whose label is in ``ignore``
 are not scored, and recognised events lying mostly inside them are dropped.
 """
+
 from __future__ import annotations
 
 import csv
@@ -26,8 +27,19 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["Event", "AlignedPair", "align", "events_from_segments", "ScoreTable", "score", "format_confusion",
-           "format_global", "side_by_side", "confusion_figure", "distance_width"]
+__all__ = [
+    "Event",
+    "AlignedPair",
+    "align",
+    "events_from_segments",
+    "ScoreTable",
+    "score",
+    "format_confusion",
+    "format_global",
+    "side_by_side",
+    "confusion_figure",
+    "distance_width",
+]
 
 
 class Event(NamedTuple):
@@ -62,8 +74,13 @@ def _overlap(a: Event, b: Event, tol: int) -> int:
     return min(a.end + tol, b.end) - max(a.start - tol, b.start)
 
 
-def align(ref: Sequence[Event], hyp: Sequence[Event], tolerance: int = 0,
-          width: Callable[[Event], float] | None = None, min_insertion_width: float = 0.0) -> list[AlignedPair]:
+def align(
+    ref: Sequence[Event],
+    hyp: Sequence[Event],
+    tolerance: int = 0,
+    width: Callable[[Event], float] | None = None,
+    min_insertion_width: float = 0.0,
+) -> list[AlignedPair]:
     """Align two time-ordered event lists (see the module docstring); returns the pairs in time
     order. width(event) -> its width (default: frames)."""
     if tolerance < 0:
@@ -74,7 +91,7 @@ def align(ref: Sequence[Event], hyp: Sequence[Event], tolerance: int = 0,
     ins_cost = [1.0 if w else 0.01 for w in wide]
     INF = float("inf")
     D = np.full((n + 1, m + 1), INF)
-    back = np.zeros((n + 1, m + 1), dtype=np.int8)     # 1 del, 2 ins, 3 pair
+    back = np.zeros((n + 1, m + 1), dtype=np.int8)  # 1 del, 2 ins, 3 pair
     D[0, 0] = 0.0
     for i in range(n + 1):
         for j in range(m + 1):
@@ -121,6 +138,7 @@ def distance_width(distance: np.ndarray) -> Callable[[Event], float]:
         end = min(e.end, T - 1)
         step = (d[-1] - d[0]) / max(T - 1, 1)
         return float(d[end] - d[e.start]) + (step if e.end >= T else 0.0)
+
     return w
 
 
@@ -167,8 +185,13 @@ class ScoreTable:
         seen = sum(self.seen(t) for t in self.labels)
         rec = sum(self.confusion[t][t] for t in self.labels)
         sub = sum(self.confusion[t][r] for t in self.labels for r in self.labels if r != t)
-        return {"seen": seen, "recognized": rec, "substituted": sub, "deleted": sum(self.deleted.values()),
-                "inserted": sum(self.inserted.values())}
+        return {
+            "seen": seen,
+            "recognized": rec,
+            "substituted": sub,
+            "deleted": sum(self.deleted.values()),
+            "inserted": sum(self.inserted.values()),
+        }
 
     def rates(self) -> dict[str, float]:
         t = self.totals
@@ -179,16 +202,27 @@ class ScoreTable:
         return {t: (100.0 * self.confusion[t][t] / self.seen(t) if self.seen(t) else float("nan")) for t in self.labels}
 
     def to_dict(self) -> dict:
-        return {"labels": self.labels, "orientation": "confusion[true][recognised]", "confusion": self.confusion,
-                "inserted": self.inserted, "deleted": self.deleted, "seen": {t: self.seen(t) for t in self.labels},
-                "ignored_insertions": self.ignored_insertions, "totals": self.totals, "rates_percent": self.rates(),
-                "recognition_percent": self.per_label_recognition()}
+        return {
+            "labels": self.labels,
+            "orientation": "confusion[true][recognised]",
+            "confusion": self.confusion,
+            "inserted": self.inserted,
+            "deleted": self.deleted,
+            "seen": {t: self.seen(t) for t in self.labels},
+            "ignored_insertions": self.ignored_insertions,
+            "totals": self.totals,
+            "rates_percent": self.rates(),
+            "recognition_percent": self.per_label_recognition(),
+        }
 
     def save(self, out_dir: str | os.PathLike, name: str = "scores", short: dict[str, str] | None = None) -> list[str]:
         """Write ``<name>.json``, ``<name>_confusion.csv`` (paper layout) and ``<name>_global.csv``."""
         os.makedirs(out_dir, exist_ok=True)
-        paths = [os.path.join(out_dir, f"{name}.json"), os.path.join(out_dir, f"{name}_confusion.csv"),
-                 os.path.join(out_dir, f"{name}_global.csv")]
+        paths = [
+            os.path.join(out_dir, f"{name}.json"),
+            os.path.join(out_dir, f"{name}_confusion.csv"),
+            os.path.join(out_dir, f"{name}_global.csv"),
+        ]
         with open(paths[0], "w") as f:
             json.dump(self.to_dict(), f, indent=1)
         rows = confusion_rows(self, short)
@@ -202,9 +236,14 @@ class ScoreTable:
         return paths
 
 
-def score(runs: Iterable[tuple[str, Sequence[Event], Sequence[Event]]], labels: Sequence[str], tolerance: int = 0,
-          min_insertion_width: float = 0.0, widths: dict[str, Callable[[Event], float]] | None = None,
-          ignore: Sequence[str] = ()) -> ScoreTable:
+def score(
+    runs: Iterable[tuple[str, Sequence[Event], Sequence[Event]]],
+    labels: Sequence[str],
+    tolerance: int = 0,
+    min_insertion_width: float = 0.0,
+    widths: dict[str, Callable[[Event], float]] | None = None,
+    ignore: Sequence[str] = (),
+) -> ScoreTable:
     """Score ``(run_id, reference events, recognised events)`` triples; see the module docstring.
     widths: run_id -> width function (default frames)."""
     table = ScoreTable(list(labels))
@@ -213,13 +252,14 @@ def score(runs: Iterable[tuple[str, Sequence[Event], Sequence[Event]]], labels: 
         ignored = [r for r in ref if r.label in ig]
         ref = [r for r in ref if r.label not in ig]
         if ignored:
+
             def inside(h):
                 return any(2 * max(0, min(h.end, r.end) - max(h.start, r.start)) >= (h.end - h.start) for r in ignored)
+
             hyp = [h for h in hyp if not inside(h)]
         w = (widths or {}).get(run_id)
         key = lambda e: (e.start, e.end)  # noqa: E731
-        table.add(run_id, align(sorted(ref, key=key), sorted(hyp, key=key), tolerance, w,
-                                min_insertion_width))
+        table.add(run_id, align(sorted(ref, key=key), sorted(hyp, key=key), tolerance, w, min_insertion_width))
     return table
 
 
@@ -280,8 +320,10 @@ def side_by_side(left: str, right: str, gap: int = 4) -> str:
 def confusion_figure(t: ScoreTable, short: dict[str, str] | None = None, title: str = ""):
     """A matplotlib figure of the confusion matrix (paper layout) for TensorBoard."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     rows = confusion_rows(t, short)
     labels = rows[0][1:-1]
     n = len(t.labels)

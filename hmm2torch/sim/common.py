@@ -1,4 +1,5 @@
 """What the two simulators share: checking the corpus settings and laying runs out in splits."""
+
 from __future__ import annotations
 
 from typing import Any, Callable
@@ -6,8 +7,7 @@ from typing import Any, Callable
 from hmm2torch.corpora.core import Run
 
 
-def corpus_config(config_cls: type, kind: str, n_train: int, n_test: int, noise_scale: float,
-                  settings: dict[str, Any]):
+def corpus_config(config_cls: type, kind: str, n_train: int, n_test: int, noise_scale: float, settings: dict[str, Any]):
     """Validate the corpus arguments and build the simulator's config dataclass."""
     if n_train < 0 or n_test < 0:
         raise ValueError(f"n_train={n_train}, n_test={n_test}: must be >= 0")
@@ -19,8 +19,9 @@ def corpus_config(config_cls: type, kind: str, n_train: int, n_test: int, noise_
     return config_cls(noise_scale=float(noise_scale), **settings)
 
 
-def simulate_splits(n_train: int, n_test: int, simulate_one: Callable[[int, int, str], Run]
-                    ) -> tuple[list[Run], dict[str, list[str]]]:
+def simulate_splits(
+    n_train: int, n_test: int, simulate_one: Callable[[int, int, str], Run]
+) -> tuple[list[Run], dict[str, list[str]]]:
     """Runs ``train_000..`` then ``test_000..``; ``simulate_one(index, index_in_split, run_id)``
     makes one (its RNG derives from the overall index, so runs don't depend on ordering)."""
     runs, splits = [], {"train": [], "test": []}

@@ -1,4 +1,5 @@
 """Vectorised 2-D ray casting against line segments and circles (numpy)."""
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -28,12 +29,17 @@ def cast_segments(origins: np.ndarray, dirs: np.ndarray, segs: np.ndarray, chunk
     seg_idx = np.full(n, -1, dtype=np.int64)
     u_out = np.zeros(n)
     if len(segs) == 0 or n == 0:
-        return Hits(dist.reshape(shape), seg_idx.reshape(shape), u_out.reshape(shape), u_out.reshape(shape),
-                    u_out.reshape(shape))
+        return Hits(
+            dist.reshape(shape),
+            seg_idx.reshape(shape),
+            u_out.reshape(shape),
+            u_out.reshape(shape),
+            u_out.reshape(shape),
+        )
     a = segs[:, :2]
     r = segs[:, 2:] - a  # (S, 2)
     for lo in range(0, n, chunk):
-        oo, dd = o[lo:lo + chunk, None, :], d[lo:lo + chunk, None, :]
+        oo, dd = o[lo : lo + chunk, None, :], d[lo : lo + chunk, None, :]
         denom = dd[..., 0] * r[:, 1] - dd[..., 1] * r[:, 0]  # cross(d, r)
         ao = a[None] - oo
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -43,15 +49,20 @@ def cast_segments(origins: np.ndarray, dirs: np.ndarray, segs: np.ndarray, chunk
         t = np.where(ok, t, np.inf)
         best = np.argmin(t, axis=1)
         rows = np.arange(len(best))
-        dist[lo:lo + chunk] = t[rows, best]
-        seg_idx[lo:lo + chunk] = np.where(np.isfinite(t[rows, best]), best, -1)
-        u_out[lo:lo + chunk] = np.where(np.isfinite(t[rows, best]), u[rows, best], 0.0)
+        dist[lo : lo + chunk] = t[rows, best]
+        seg_idx[lo : lo + chunk] = np.where(np.isfinite(t[rows, best]), best, -1)
+        u_out[lo : lo + chunk] = np.where(np.isfinite(t[rows, best]), u[rows, best], 0.0)
     seg_len = np.linalg.norm(r, axis=1)
     safe = np.maximum(seg_idx, 0)
     normal = np.stack([-r[:, 1], r[:, 0]], axis=1) / np.maximum(seg_len, 1e-12)[:, None]
     cos_inc = np.abs(np.einsum("ij,ij->i", d, normal[safe]))
-    return Hits(dist.reshape(shape), seg_idx.reshape(shape), u_out.reshape(shape),
-                np.where(seg_idx >= 0, cos_inc, 0.0).reshape(shape), seg_len[safe].reshape(shape))
+    return Hits(
+        dist.reshape(shape),
+        seg_idx.reshape(shape),
+        u_out.reshape(shape),
+        np.where(seg_idx >= 0, cos_inc, 0.0).reshape(shape),
+        seg_len[safe].reshape(shape),
+    )
 
 
 def cast_circles(origins: np.ndarray, dirs: np.ndarray, circles: np.ndarray) -> np.ndarray:
@@ -61,7 +72,7 @@ def cast_circles(origins: np.ndarray, dirs: np.ndarray, circles: np.ndarray) -> 
         return np.full(origins.shape[:-1], np.inf)
     c = circles[:, None, :, :2] - origins[:, :, None, :]  # (T, R, P, 2)
     proj = np.einsum("trpk,trk->trp", c, dirs)
-    perp2 = np.einsum("trpk,trpk->trp", c, c) - proj ** 2
+    perp2 = np.einsum("trpk,trpk->trp", c, c) - proj**2
     rad2 = circles[:, None, :, 2] ** 2
     with np.errstate(invalid="ignore"):
         t = proj - np.sqrt(rad2 - perp2)

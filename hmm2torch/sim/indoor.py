@@ -15,6 +15,7 @@ Labels per side (tracks ``left``, ``right``): a place starts when the forward-mo
 axis meets the opening in the wall line and ends when the rear-most side sensor's axis leaves
 it. Track ``global`` merges overlapping places of both sides (two open doors -> ``door_door``).
 """
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,18 @@ SIDE_LABELS = {
     "left": ["corridor", "t_left", "open_door_left", "start_left", "end_left"],
     "right": ["corridor", "t_right", "open_door_right", "start_right", "end_right"],
 }
-PLACES = ["corridor", "t_left", "t_right", "open_door_left", "open_door_right", "start_left", "start_right",
-          "end_left", "end_right", "door_door"]
+PLACES = [
+    "corridor",
+    "t_left",
+    "t_right",
+    "open_door_left",
+    "open_door_right",
+    "start_left",
+    "start_right",
+    "end_left",
+    "end_right",
+    "door_door",
+]
 _KIND_NAME = {"door": "open_door", "t": "t", "start": "start", "end": "end"}
 _BOTH_NAME = {"door": "door_door", "t": "t_both", "start": "start_both", "end": "end_both"}
 
@@ -62,9 +73,9 @@ class IndoorConfig:
     doors_north: list[float] = field(default_factory=lambda: [4.0, 9.0, 19.5, 24.0])
     doors_south: list[float] = field(default_factory=lambda: [6.5, 9.1, 18.0, 21.5, 23.9])
     t_north: list[float] = field(default_factory=lambda: [14.0, 16.0])
-    t_depth: float = 6.0          # how far the side corridor of the T-intersection reaches behind the wall
-    door_width_spread: float = 0.0   # per pass and door: width uniform in door_width +- this (0: fixed)
-    t_width_spread: float = 0.0      # per pass: T opening width uniform in its width +- this (0: fixed)
+    t_depth: float = 6.0  # how far the side corridor of the T-intersection reaches behind the wall
+    door_width_spread: float = 0.0  # per pass and door: width uniform in door_width +- this (0: fixed)
+    t_width_spread: float = 0.0  # per pass: T opening width uniform in its width +- this (0: fixed)
     shelves_north: list[float] = field(default_factory=lambda: [27.0])
     shelves_south: list[float] = field(default_factory=lambda: [12.0, 26.4])
     shelf_depth: float = 0.35
@@ -104,8 +115,17 @@ SONAR_ANGLES_DEG = np.arange(16) * 22.5
 
 def sonar_sensors(cfg: IndoorConfig | None = None) -> list[SensorSpec]:
     cfg = cfg or IndoorConfig()
-    return [SensorSpec(f"sonar_{i:02d}", "inch", cfg.min_range_in, cfg.max_range_in,
-                       float((a + 180.0) % 360.0 - 180.0), cfg.max_range_in) for i, a in enumerate(SONAR_ANGLES_DEG)]
+    return [
+        SensorSpec(
+            f"sonar_{i:02d}",
+            "inch",
+            cfg.min_range_in,
+            cfg.max_range_in,
+            float((a + 180.0) % 360.0 - 180.0),
+            cfg.max_range_in,
+        )
+        for i, a in enumerate(SONAR_ANGLES_DEG)
+    ]
 
 
 # ----------------------------------------------------------------------------- world
@@ -210,8 +230,15 @@ def build_world(cfg: IndoorConfig, door_angles_deg: np.ndarray, door_widths: np.
 
 
 # ----------------------------------------------------------------------------- sonar
-def sonar_ranges(cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarray,
-                 rng: np.random.Generator, people: np.ndarray | None = None) -> np.ndarray:
+def sonar_ranges(
+    cfg: IndoorConfig,
+    world: World,
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray,
+    rng: np.random.Generator,
+    people: np.ndarray | None = None,
+) -> np.ndarray:
     """(T, 16) sonar ranges in inches for poses x, y, heading (T,) (m, m, rad).
 
     people: (T, P, 3) circles (x, y, radius), radius 0 where absent.
@@ -221,8 +248,10 @@ def sonar_ranges(cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, 
     sensor_angle = heading[:, None] + np.radians(SONAR_ANGLES_DEG)[None, :]  # (T, 16)
     offsets = np.radians(np.linspace(-cfg.beam_deg / 2, cfg.beam_deg / 2, cfg.n_rays))
     ray_angle = sensor_angle[:, :, None] + offsets[None, None, :]  # (T, 16, J)
-    origin = np.stack([x[:, None] + cfg.robot_radius * np.cos(sensor_angle),
-                       y[:, None] + cfg.robot_radius * np.sin(sensor_angle)], axis=-1)  # (T, 16, 2)
+    origin = np.stack(
+        [x[:, None] + cfg.robot_radius * np.cos(sensor_angle), y[:, None] + cfg.robot_radius * np.sin(sensor_angle)],
+        axis=-1,
+    )  # (T, 16, 2)
     origins = np.broadcast_to(origin[:, :, None, :], ray_angle.shape + (2,))
     dirs = np.stack([np.cos(ray_angle), np.sin(ray_angle)], axis=-1)
     hits = cast_segments(origins, dirs, world.segs)
@@ -231,8 +260,9 @@ def sonar_ranges(cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, 
     strong = (world.diffuse[np.maximum(hits.seg, 0)] & (hits.seg >= 0)) | near_end
     if people is not None and people.shape[1] > 0:
         n_rays = 16 * cfg.n_rays
-        pdist = cast_circles(origins.reshape(n_frames, n_rays, 2), dirs.reshape(n_frames, n_rays, 2),
-                             people).reshape(dist.shape)
+        pdist = cast_circles(origins.reshape(n_frames, n_rays, 2), dirs.reshape(n_frames, n_rays, 2), people).reshape(
+            dist.shape
+        )
         person = pdist < dist
         dist = np.where(person, pdist, dist)
         strong = strong | person
@@ -240,7 +270,7 @@ def sonar_ranges(cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, 
     p_echo = 1.0 / (1.0 + (inc / cfg.specular_deg) ** cfg.specular_power)
     sensitivity = np.exp(-0.5 * (offsets / (np.radians(cfg.beam_deg / 2) / max(cfg.edge_sensitivity, 1e-6))) ** 2)
     p_echo = np.where(strong, 1.0, p_echo * sensitivity[None, None, :])
-    p_echo = p_echo ** s if s > 0 else np.ones_like(p_echo)
+    p_echo = p_echo**s if s > 0 else np.ones_like(p_echo)
     p_echo = np.where(np.isfinite(dist), p_echo, 0.0)
     u_beam = rng.random((n_frames, 16, 1))
     echo = u_beam < p_echo
@@ -286,8 +316,9 @@ def _people(cfg: IndoorConfig, rng: np.random.Generator, n_frames: int) -> np.nd
     return out
 
 
-def drive(cfg: IndoorConfig, rng: np.random.Generator, direction: int, people: np.ndarray,
-          world: World | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def drive(
+    cfg: IndoorConfig, rng: np.random.Generator, direction: int, people: np.ndarray, world: World | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robot poses x, y, heading (T,) for one pass: mid-corridor heading control, heading noise and
     sideways avoidance of people ahead."""
     s = cfg.noise_scale
@@ -317,8 +348,9 @@ def drive(cfg: IndoorConfig, rng: np.random.Generator, direction: int, people: n
 
 
 # ----------------------------------------------------------------------------- labels
-def side_axis_hits(cfg: IndoorConfig, x: np.ndarray, y: np.ndarray, heading: np.ndarray, side: str
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def side_axis_hits(
+    cfg: IndoorConfig, x: np.ndarray, y: np.ndarray, heading: np.ndarray, side: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Where the axes of a side's three sensors (front, perpendicular, rear) meet the wall lines:
     x_hit (T, 3) and wall sign (T, 3) (+1 north wall, -1 south wall)."""
     sgn = 1.0 if side == "left" else -1.0
@@ -331,8 +363,9 @@ def side_axis_hits(cfg: IndoorConfig, x: np.ndarray, y: np.ndarray, heading: np.
     return px + t * np.cos(ang), wall
 
 
-def geometric_tracks(cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarray,
-                     direction: int) -> dict[str, list[Segment]]:
+def geometric_tracks(
+    cfg: IndoorConfig, world: World, x: np.ndarray, y: np.ndarray, heading: np.ndarray, direction: int
+) -> dict[str, list[Segment]]:
     """Label tracks ``left``, ``right`` and ``global`` from the geometry (see module docstring)."""
     n_frames = len(x)
     intervals: dict[str, list[tuple[int, int, str]]] = {}
@@ -441,7 +474,7 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
     rng = np.random.default_rng([seed, index])
     angles = draw_door_angles(cfg, rng)
     widths = None
-    if cfg.door_width_spread > 0:   # drawn only then: the default corpora keep their random streams
+    if cfg.door_width_spread > 0:  # drawn only then: the default corpora keep their random streams
         n_doors = len(cfg.doors_north) + len(cfg.doors_south)
         widths = cfg.door_width + rng.uniform(-cfg.door_width_spread, cfg.door_width_spread, n_doors)
     if cfg.t_width_spread > 0 and cfg.t_north:
@@ -454,27 +487,45 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
     x, y, h = drive(cfg, rng, direction, people, world)
     frames = sonar_ranges(cfg, world, x, y, h, rng, people[: len(x)])
     travelled = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
-    return Run(run_id=run_id, frames=frames, time=np.arange(len(x)) * cfg.frame_period, sensors=sonar_sensors(cfg),
-               tracks=geometric_tracks(cfg, world, x, y, h, direction),
-               aux={"x": x, "y": y, "heading": h, "distance": travelled},
-               aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"},
-               meta={"direction": "forward" if direction > 0 else "reverse",
-                     **({"door_widths": [round(float(w), 4) for w in widths]} if widths is not None else {}),
-                     **({"t_width": round(cfg.t_north[1] - cfg.t_north[0], 4)} if cfg.t_width_spread > 0 else {}),
-                     "door_angles_deg": [round(float(a), 3) for a in angles], "n_people": int(people.shape[1])})
+    return Run(
+        run_id=run_id,
+        frames=frames,
+        time=np.arange(len(x)) * cfg.frame_period,
+        sensors=sonar_sensors(cfg),
+        tracks=geometric_tracks(cfg, world, x, y, h, direction),
+        aux={"x": x, "y": y, "heading": h, "distance": travelled},
+        aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"},
+        meta={
+            "direction": "forward" if direction > 0 else "reverse",
+            **({"door_widths": [round(float(w), 4) for w in widths]} if widths is not None else {}),
+            **({"t_width": round(cfg.t_north[1] - cfg.t_north[0], 4)} if cfg.t_width_spread > 0 else {}),
+            "door_angles_deg": [round(float(a), 3) for a in angles],
+            "n_people": int(people.shape[1]),
+        },
+    )
 
 
-def simulate_corpus(n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0,
-                    name: str = "indoor", **settings: Any) -> Corpus:
+def simulate_corpus(
+    n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0, name: str = "indoor", **settings: Any
+) -> Corpus:
     """The indoor corpus: ``n_train`` + ``n_test`` passes alternating forward / reverse."""
     cfg = corpus_config(IndoorConfig, "indoor", n_train, n_test, noise_scale, settings)
     runs, splits = simulate_splits(
-        n_train, n_test,
-        lambda i, k, run_id: simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id))
-    return Corpus(name=name, sensors=sonar_sensors(cfg),
-                  label_sets={"left": SIDE_LABELS["left"], "right": SIDE_LABELS["right"], "global": global_label_set()},
-                  runs=runs, splits=splits,
-                  generator={"target": "hmm2torch.sim.indoor.simulate_corpus", "n_train": n_train, "n_test": n_test,
-                             "settings": asdict(cfg)},
-                  seed=int(seed), frame_period=cfg.frame_period,
-                  aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"})
+        n_train, n_test, lambda i, k, run_id: simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id)
+    )
+    return Corpus(
+        name=name,
+        sensors=sonar_sensors(cfg),
+        label_sets={"left": SIDE_LABELS["left"], "right": SIDE_LABELS["right"], "global": global_label_set()},
+        runs=runs,
+        splits=splits,
+        generator={
+            "target": "hmm2torch.sim.indoor.simulate_corpus",
+            "n_train": n_train,
+            "n_test": n_test,
+            "settings": asdict(cfg),
+        },
+        seed=int(seed),
+        frame_period=cfg.frame_period,
+        aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"},
+    )

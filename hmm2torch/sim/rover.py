@@ -13,6 +13,7 @@ Labels (track ``global``): ``small_rock_left``, ``small_rock_right``, ``big_rock
 wheel contact to the last wheel leaving the rock; ``small_hill`` / ``big_hill`` while an axle is on
 the hill above 15 % of its height; ``level_ground`` elsewhere.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,14 @@ class RoverConfig:
     """Sandbox, rover and noise settings (m, s, A, deg)."""
 
     box: float = 20.0
-    hills: list[list[float]] = field(default_factory=lambda: [  # x, y, height, sigma
-        [12.5, 12.0, 1.0, 1.8], [5.0, 14.5, 0.4, 1.0], [14.5, 4.5, 0.35, 0.9], [5.0, 5.0, 0.5, 1.1]])
+    hills: list[list[float]] = field(
+        default_factory=lambda: [  # x, y, height, sigma
+            [12.5, 12.0, 1.0, 1.8],
+            [5.0, 14.5, 0.4, 1.0],
+            [14.5, 4.5, 0.35, 0.9],
+            [5.0, 5.0, 0.5, 1.1],
+        ]
+    )
     big_hill_min: float = 0.7
     hill_label_frac: float = 0.15
     p_hill_run: float = 0.5
@@ -67,8 +74,9 @@ class RoverConfig:
 
 
 def rover_sensors() -> list[SensorSpec]:
-    return [SensorSpec("roll", "deg", -45.0, 45.0), SensorSpec("pitch", "deg", -45.0, 45.0)] + \
-        [SensorSpec(f"current_{w}", "A", 0.0, 20.0) for w in WHEELS]
+    return [SensorSpec("roll", "deg", -45.0, 45.0), SensorSpec("pitch", "deg", -45.0, 45.0)] + [
+        SensorSpec(f"current_{w}", "A", 0.0, 20.0) for w in WHEELS
+    ]
 
 
 def _bump(q: np.ndarray) -> np.ndarray:
@@ -101,8 +109,12 @@ def _draw_path(cfg: RoverConfig, rng: np.random.Generator):
             length = rng.uniform(cfg.min_length, cfg.max_length)
             sx, sy = rng.uniform(margin, cfg.box - margin, size=2)
         ex, ey = sx + length * math.cos(head), sy + length * math.sin(head)
-        if not (margin <= min(sx, ex) and max(sx, ex) <= cfg.box - margin and
-                margin <= min(sy, ey) and max(sy, ey) <= cfg.box - margin):
+        if not (
+            margin <= min(sx, ex)
+            and max(sx, ex) <= cfg.box - margin
+            and margin <= min(sy, ey)
+            and max(sy, ey) <= cfg.box - margin
+        ):
             continue
         s = np.linspace(0, length, 200)
         hills = _hill_height(cfg, sx + s * math.cos(head), sy + s * math.sin(head)).max(axis=1)
@@ -148,7 +160,7 @@ def simulate_run(cfg: RoverConfig, seed: int, index: int, run_id: str) -> Run:
     level = np.ones(n, dtype=bool)  # rocks keep 1 m clear of the labelled hill
     if intervals:
         a, b, _ = intervals[0]
-        level[max(0, a - int(1.0 / step)):b + int(1.0 / step)] = False
+        level[max(0, a - int(1.0 / step)) : b + int(1.0 / step)] = False
     rocks = []
     target = int(rng.integers(1, cfg.max_rocks + 1)) if hill_k < 0 else int(rng.integers(0, cfg.max_rocks))
     for _ in range(20):
@@ -157,7 +169,7 @@ def simulate_run(cfg: RoverConfig, seed: int, index: int, run_id: str) -> Run:
         kind = ["small_rock_left", "small_rock_right", "big_rock_left"][int(rng.integers(3))]
         pos = rng.uniform(1.3, max(1.3, length - 1.3))
         i = min(int(pos / step), n - 1)
-        if length < 2.6 or not level[max(0, i - int(1.3 / step)):i + int(1.3 / step) + 1].all():
+        if length < 2.6 or not level[max(0, i - int(1.3 / step)) : i + int(1.3 / step) + 1].all():
             continue
         if any(abs(pos - p) < cfg.rock_spacing for p, *_ in rocks):
             continue
@@ -193,8 +205,11 @@ def simulate_run(cfg: RoverConfig, seed: int, index: int, run_id: str) -> Run:
     slope = np.gradient(z, step, axis=0) if n > 1 else np.zeros_like(z)
     fr = np.array([1.0, 0.0, -1.0] * 2)  # +1 front, -1 rear
     lr = np.array([1.0] * 3 + [-1.0] * 3)  # +1 left
-    load = 1.0 - cfg.load_pitch * np.sin(np.radians(pitch))[:, None] * fr \
+    load = (
+        1.0
+        - cfg.load_pitch * np.sin(np.radians(pitch))[:, None] * fr
         - cfg.load_roll * np.sin(np.radians(roll))[:, None] * lr
+    )
     load = np.clip(load, 0.2, None)
     passive = WHEELS.index(cfg.passive_wheel)
     current = load * (cfg.rolling_current + cfg.slope_current * slope) * (6.0 / 5.0)
@@ -205,30 +220,50 @@ def simulate_run(cfg: RoverConfig, seed: int, index: int, run_id: str) -> Run:
         current += rng.standard_normal((n, 6)) * cfg.current_white_noise * ns
         spikes = rng.random((n, 6)) < cfg.spike_rate * ns
         for t, w in zip(*np.nonzero(spikes)):
-            current[t:t + int(rng.integers(1, 4)), w] += rng.uniform(*cfg.spike_amp)
+            current[t : t + int(rng.integers(1, 4)), w] += rng.uniform(*cfg.spike_amp)
         current[:, passive] = 0.05 + np.abs(rng.standard_normal(n)) * 0.02 * ns
         roll = roll + rng.standard_normal(n) * cfg.attitude_noise_deg * ns
         pitch = pitch + rng.standard_normal(n) * cfg.attitude_noise_deg * ns
     current = np.clip(current, 0.0, 20.0)
     frames = np.column_stack([roll, pitch, current])
-    return Run(run_id=run_id, frames=frames, time=np.arange(n) * cfg.frame_period, sensors=rover_sensors(),
-               tracks={"global": fill_track(sorted(intervals), n, "level_ground")},
-               aux={"x": cx, "y": cy, "heading": np.full(n, head), "z": z.mean(axis=1), "distance": s},
-               aux_units={"x": "m", "y": "m", "heading": "rad", "z": "m", "distance": "m"},
-               meta={"speed": round(float(speed), 6), "length": round(float(length), 6), "hill": int(hill_k),
-                     "rocks": [[round(float(v), 4) for v in r[:4]] + [r[4]] for r in rocks if r[4] is not None]})
+    return Run(
+        run_id=run_id,
+        frames=frames,
+        time=np.arange(n) * cfg.frame_period,
+        sensors=rover_sensors(),
+        tracks={"global": fill_track(sorted(intervals), n, "level_ground")},
+        aux={"x": cx, "y": cy, "heading": np.full(n, head), "z": z.mean(axis=1), "distance": s},
+        aux_units={"x": "m", "y": "m", "heading": "rad", "z": "m", "distance": "m"},
+        meta={
+            "speed": round(float(speed), 6),
+            "length": round(float(length), 6),
+            "hill": int(hill_k),
+            "rocks": [[round(float(v), 4) for v in r[:4]] + [r[4]] for r in rocks if r[4] is not None],
+        },
+    )
 
 
-def simulate_corpus(n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0,
-                    name: str = "rover", **settings: Any) -> Corpus:
+def simulate_corpus(
+    n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0, name: str = "rover", **settings: Any
+) -> Corpus:
     """The rover corpus: ``n_train`` + ``n_test`` straight runs."""
     cfg = corpus_config(RoverConfig, "rover", n_train, n_test, noise_scale, settings)
     if cfg.passive_wheel not in WHEELS:
         raise ValueError(f"passive_wheel: {cfg.passive_wheel!r} not in {WHEELS}")
-    runs, splits = simulate_splits(n_train, n_test,
-                                   lambda i, k, run_id: simulate_run(cfg, int(seed), i, run_id))
-    return Corpus(name=name, sensors=rover_sensors(), label_sets={"global": list(LABELS)}, runs=runs, splits=splits,
-                  generator={"target": "hmm2torch.sim.rover.simulate_corpus", "n_train": n_train, "n_test": n_test,
-                             "settings": asdict(cfg)},
-                  seed=int(seed), frame_period=cfg.frame_period,
-                  aux_units={"x": "m", "y": "m", "heading": "rad", "z": "m", "distance": "m"})
+    runs, splits = simulate_splits(n_train, n_test, lambda i, k, run_id: simulate_run(cfg, int(seed), i, run_id))
+    return Corpus(
+        name=name,
+        sensors=rover_sensors(),
+        label_sets={"global": list(LABELS)},
+        runs=runs,
+        splits=splits,
+        generator={
+            "target": "hmm2torch.sim.rover.simulate_corpus",
+            "n_train": n_train,
+            "n_test": n_test,
+            "settings": asdict(cfg),
+        },
+        seed=int(seed),
+        frame_period=cfg.frame_period,
+        aux_units={"x": "m", "y": "m", "heading": "rad", "z": "m", "distance": "m"},
+    )

@@ -4,9 +4,9 @@
 :mod:`hmm2torch.training.em`; the Lightning modules in :mod:`hmm2torch.training.lightning`
 (imported lazily so that plain EM does not import Lightning).
 """
+
 from .em import EMConfig, FitResult, e_step, fit, fit_many, initialize, m_step
 from .robust import NonFiniteError
 from .stats import HMM2Stats
 
-__all__ = ["EMConfig", "FitResult", "HMM2Stats", "NonFiniteError", "e_step", "fit", "fit_many",
-           "initialize", "m_step"]
+__all__ = ["EMConfig", "FitResult", "HMM2Stats", "NonFiniteError", "e_step", "fit", "fit_many", "initialize", "m_step"]

@@ -1,4 +1,5 @@
 """Factories the Hydra configs point at (``_target_: hmm2torch.training.build.*``)."""
+
 from __future__ import annotations
 
 from typing import Callable
@@ -8,18 +9,24 @@ import torch
 from ..model import HMM2
 
 
-def build_emission(n_states: int, dim: int, n_components: int = 1, covariance_type: str = "diag",
-                   dtype: str | torch.dtype = "float64", seed: int = 0):
+def build_emission(
+    n_states: int,
+    dim: int,
+    n_components: int = 1,
+    covariance_type: str = "diag",
+    dtype: str | torch.dtype = "float64",
+    seed: int = 0,
+):
     """A Gaussian-mixture emission (parameters are set by the initialisation later)."""
     from ..emissions import GaussianMixture
 
     dt = getattr(torch, dtype) if isinstance(dtype, str) else dtype
-    return GaussianMixture(n_states, n_components, dim, covariance_type, dtype=dt,
-                           generator=torch.Generator().manual_seed(seed))
+    return GaussianMixture(
+        n_states, n_components, dim, covariance_type, dtype=dt, generator=torch.Generator().manual_seed(seed)
+    )
 
 
-def build_model(emission, n_states: int, topology: str = "left_right", skip: bool = False,
-                end: str = "free"):
+def build_model(emission, n_states: int, topology: str = "left_right", skip: bool = False, end: str = "free"):
     """An HMM2 with uniform allowed transitions on ``topology`` and ``emission``."""
     from ..topology import Topology
 
@@ -42,8 +49,9 @@ def build_model(emission, n_states: int, topology: str = "left_right", skip: boo
     return HMM2.from_params(start, t1, t2, emission, end=end, **kw)
 
 
-def build_class_models(model_fn: Callable, emission_fn: Callable, n_classes: int, dim: int,
-                       n_states: int | None = None) -> list:
+def build_class_models(
+    model_fn: Callable, emission_fn: Callable, n_classes: int, dim: int, n_states: int | None = None
+) -> list:
     """One model per class from the partial ``model``/``emission`` config nodes."""
     models = []
     for c in range(n_classes):

@@ -3,6 +3,7 @@
 ``SimulatedDataModule`` samples every class from a known HMM2 (the default data until the corpora
 land); ``NpzDataModule`` reads ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` from a file.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,9 +15,18 @@ from ..model import HMM2
 from .lightning import PaddedSequenceDataModule
 
 
-def known_hmm2(n_states: int = 3, dim: int = 2, n_components: int = 1, topology: str = "left_right",
-               separation: float = 3.0, seed: int = 0, covariance_type: str = "diag",
-               dtype: torch.dtype = torch.float64, stay_enter: float = 0.7, stay: float = 0.9):
+def known_hmm2(
+    n_states: int = 3,
+    dim: int = 2,
+    n_components: int = 1,
+    topology: str = "left_right",
+    separation: float = 3.0,
+    seed: int = 0,
+    covariance_type: str = "diag",
+    dtype: torch.dtype = torch.float64,
+    stay_enter: float = 0.7,
+    stay: float = 0.9,
+):
     """A reproducible HMM2 with genuinely second-order durations: after entering a state the
     chain stays with probability ``stay_enter``, after staying with probability ``stay``
     (so a state lasts 1 + stay_enter / (1 - stay) frames on average)."""
@@ -55,8 +65,7 @@ def known_hmm2(n_states: int = 3, dim: int = 2, n_components: int = 1, topology:
     start = start / start.sum()
     dirs = torch.randn(N, D, generator=g, dtype=torch.float64)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    means = separation * dirs[:, None, :] + 0.5 * torch.randn(N, M, D, generator=g,
-                                                               dtype=torch.float64)
+    means = separation * dirs[:, None, :] + 0.5 * torch.randn(N, M, D, generator=g, dtype=torch.float64)
     w = torch.full((N, M), 1.0 / M, dtype=torch.float64)
     var = 0.3 + 0.4 * torch.rand(N, M, D, generator=g, dtype=torch.float64)
     cov = {"diag": var, "spherical": var.mean(-1), "full": torch.diag_embed(var)}[covariance_type]
@@ -77,18 +86,32 @@ def sample_padded(model, n: int, min_length: int, max_length: int, seed: int = 0
 class SimulatedDataModule(PaddedSequenceDataModule):
     """Sequences of ``n_classes`` classes, class c sampled from ``known_hmm2(seed=seed + c)``."""
 
-    def __init__(self, n_classes: int = 2, n_states: int = 3, dim: int = 2, n_components: int = 1,
-                 topology: str = "left_right", n_train: int = 40, n_val: int = 10,
-                 min_length: int = 20, max_length: int = 40, separation: float = 3.0,
-                 batch_size: int = 16, seed: int = 1234):
-        for name, v in (("n_classes", n_classes), ("n_train", n_train), ("min_length", min_length),
-                        ("batch_size", batch_size)):
+    def __init__(
+        self,
+        n_classes: int = 2,
+        n_states: int = 3,
+        dim: int = 2,
+        n_components: int = 1,
+        topology: str = "left_right",
+        n_train: int = 40,
+        n_val: int = 10,
+        min_length: int = 20,
+        max_length: int = 40,
+        separation: float = 3.0,
+        batch_size: int = 16,
+        seed: int = 1234,
+    ):
+        for name, v in (
+            ("n_classes", n_classes),
+            ("n_train", n_train),
+            ("min_length", min_length),
+            ("batch_size", batch_size),
+        ):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
         if max_length < min_length:
             raise ValueError(f"max_length: must be >= min_length ({min_length}), got {max_length}")
-        self.truth = [known_hmm2(n_states, dim, n_components, topology, separation, seed + c)
-                      for c in range(n_classes)]
+        self.truth = [known_hmm2(n_states, dim, n_components, topology, separation, seed + c) for c in range(n_classes)]
         xs, ls, ys, vx, vl, vy = [], [], [], [], [], []
         for c, m in enumerate(self.truth):
             x, ln = sample_padded(m, n_train + n_val, min_length, max_length, seed + 100 + c)
@@ -99,8 +122,9 @@ class SimulatedDataModule(PaddedSequenceDataModule):
             vl.append(ln[n_train:])
             vy.append(torch.full((n_val,), c))
         val = (torch.cat(vx), torch.cat(vl), torch.cat(vy)) if n_val > 0 else None
-        super().__init__(torch.cat(xs), torch.cat(ls), torch.cat(ys), batch_size=batch_size,
-                         val=val, n_classes=n_classes)
+        super().__init__(
+            torch.cat(xs), torch.cat(ls), torch.cat(ys), batch_size=batch_size, val=val, n_classes=n_classes
+        )
 
 
 class NpzDataModule(PaddedSequenceDataModule):
@@ -108,8 +132,9 @@ class NpzDataModule(PaddedSequenceDataModule):
         with np.load(path) as f:
             x = torch.as_tensor(f["x"])
             lengths = torch.as_tensor(f["lengths"]).long()
-            labels = torch.as_tensor(f["labels"]).long() if "labels" in f else \
-                torch.zeros(len(lengths), dtype=torch.long)
+            labels = (
+                torch.as_tensor(f["labels"]).long() if "labels" in f else torch.zeros(len(lengths), dtype=torch.long)
+            )
         if x.dtype not in (torch.float32, torch.float64):
             x = x.double()
         val = None

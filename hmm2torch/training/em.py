@@ -13,6 +13,7 @@ safeguards' counts). ``fit`` runs the loop on one model, ``fit_many`` runs sever
 in lock-step as one job; the Lightning module reuses ``accumulate``/``m_step``.
 A fit that fails leaves its models exactly as they were.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,8 +29,16 @@ from ..emissions import kmeans
 from ..inference import TransitionProbs
 from ..validation import check_sequences
 from .init import counts_from_paths, uniform_segmentation
-from .robust import (NonFiniteError, StepReport, check_finite, global_variance,
-                     log_safeguard_summary, validate_nonneg, valid_frames, variance_floor_vector)
+from .robust import (
+    NonFiniteError,
+    StepReport,
+    check_finite,
+    global_variance,
+    log_safeguard_summary,
+    validate_nonneg,
+    valid_frames,
+    variance_floor_vector,
+)
 from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions, with_pseudocounts
 
 log = logging.getLogger("hmm2torch.training")
@@ -66,19 +75,23 @@ class EMConfig:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {self.algorithm!r}")
         if self.normalization not in NORMALIZATIONS:
-            raise ValueError(
-                f"normalization: expected one of {NORMALIZATIONS}, got {self.normalization!r}")
+            raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {self.normalization!r}")
         _pos_int("n_iter", self.n_iter)
         _pos_int("n_init", self.n_init)
         _pos_int("split_every", self.split_every)
         if not isinstance(self.init_iter, int) or self.init_iter < 0:
             raise ValueError(f"init_iter: expected a non-negative integer, got {self.init_iter!r}")
-        for name in ("tol", "variance_floor", "min_variance", "min_occupancy",
-                     "min_component_occupancy", "split_perturb"):
+        for name in (
+            "tol",
+            "variance_floor",
+            "min_variance",
+            "min_occupancy",
+            "min_component_occupancy",
+            "split_perturb",
+        ):
             setattr(self, name, validate_nonneg(name, getattr(self, name)))
         if self.dead_components not in DEAD:
-            raise ValueError(
-                f"dead_components: expected one of {DEAD}, got {self.dead_components!r}")
+            raise ValueError(f"dead_components: expected one of {DEAD}, got {self.dead_components!r}")
         if self.init not in INITS:
             raise ValueError(f"init: expected one of {INITS}, got {self.init!r}")
         if self.batch_size is not None:
@@ -87,13 +100,13 @@ class EMConfig:
             # hard (Viterbi) counts leave allowed transitions at exactly 0, and a zero never
             # comes back: keep them alive with a small Dirichlet pseudo-count
             self.transition_pseudocount = 0.0 if self.algorithm == "baum_welch" else 0.1
-        self.transition_pseudocount = validate_nonneg("transition_pseudocount",
-                                                      self.transition_pseudocount)
+        self.transition_pseudocount = validate_nonneg("transition_pseudocount", self.transition_pseudocount)
         if self.mixture_schedule is not None:
             s = list(self.mixture_schedule)
             if not s or any(not isinstance(m, int) or m < 1 for m in s) or s != sorted(s):
-                raise ValueError(f"mixture_schedule: expected increasing positive integers, "
-                                 f"got {self.mixture_schedule!r}")
+                raise ValueError(
+                    f"mixture_schedule: expected increasing positive integers, got {self.mixture_schedule!r}"
+                )
             self.mixture_schedule = s
 
 
@@ -117,8 +130,8 @@ class FitResult:
     normalization: str = "second_order"
     history: list[dict] = field(default_factory=list)
     seconds_per_iter: float = float("nan")
-    n_sequences: int = 0          # sequences given
-    n_sequences_used: int = 0     # sequences the model can generate (the rest are left out)
+    n_sequences: int = 0  # sequences given
+    n_sequences_used: int = 0  # sequences the model can generate (the rest are left out)
 
     @property
     def per_frame(self) -> list[float]:
@@ -127,16 +140,17 @@ class FitResult:
 
 # --------------------------------------------------------------------------------- data
 
+
 @dataclass
 class _Data:
     """A validated training set: padding zeroed, split into batches once (so no iteration has to
     read lengths back from the device)."""
 
-    x: Tensor                              # (B, T, D) on the model's device
-    lengths: Tensor                        # (B,) long, on the model's device
-    batches: list[tuple[Tensor, Tensor]]   # (x (b, T_b, D), lengths (b,))
+    x: Tensor  # (B, T, D) on the model's device
+    lengths: Tensor  # (B,) long, on the model's device
+    batches: list[tuple[Tensor, Tensor]]  # (x (b, T_b, D), lengths (b,))
     n_frames: int
-    n_used: int                            # sequences not shorter than the model's shortest path
+    n_used: int  # sequences not shorter than the model's shortest path
 
 
 def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str = "x") -> _Data:
@@ -147,33 +161,43 @@ def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str =
     x = torch.where(valid[..., None], x, torch.zeros_like(x))
     min_len = model.min_length()
     if min_len is None:
-        raise ValueError("model: no sequence of any length can be generated (check its start, "
-                         "transition and end structure)")
+        raise ValueError(
+            "model: no sequence of any length can be generated (check its start, transition and end structure)"
+        )
     usable = int((lens >= min_len).sum())
     if usable == 0:
-        raise ValueError(f"{name}: no usable sequence: all {B} are shorter than the model's "
-                         f"shortest path of {min_len} frames (its topology and end="
-                         f"{model.end!r}; lengths {lens.tolist()[:10]})")
+        raise ValueError(
+            f"{name}: no usable sequence: all {B} are shorter than the model's "
+            f"shortest path of {min_len} frames (its topology and end="
+            f"{model.end!r}; lengths {lens.tolist()[:10]})"
+        )
     if usable < B:
-        log.warning("%d of %d sequences are shorter than the model's shortest path (%d frames) "
-                    "and are left out of the statistics", B - usable, B, min_len)
+        log.warning(
+            "%d of %d sequences are shorter than the model's shortest path (%d frames) "
+            "and are left out of the statistics",
+            B - usable,
+            B,
+            min_len,
+        )
     bs = B if batch_size is None else batch_size
     batches = []
     for s0 in range(0, B, bs):
-        t_b = int(lens[s0:s0 + bs].max())
-        batches.append((x[s0:s0 + bs, :t_b], lengths[s0:s0 + bs]))
+        t_b = int(lens[s0 : s0 + bs].max())
+        batches.append((x[s0 : s0 + bs, :t_b], lengths[s0 : s0 + bs]))
     return _Data(x, lengths, batches, int(lens.sum()), usable)
 
 
 # --------------------------------------------------------------------------------- E-step
+
 
 def new_stats(model) -> HMM2Stats:
     return HMM2Stats.zeros(model.structure, model.emission.init_stats(), device=model.device)
 
 
 @torch.no_grad()
-def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
-               algorithm: str = "baum_welch", validate: bool = True) -> HMM2Stats:
+def accumulate(
+    model, stats: HMM2Stats, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch", validate: bool = True
+) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
     Sequences the model cannot generate (log-likelihood -inf, e.g. shorter than a left-right
@@ -181,8 +205,7 @@ def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
     ``validate=False`` (data checked once by the caller, padding zeroed) runs without any host
     synchronisation on the torch backend (Baum-Welch)."""
     if validate:
-        x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype,
-                                     model.device)
+        x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype, model.device)
         valid = torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]
         x = torch.where(valid[..., None], x, torch.zeros_like(x))
     B, T, D = x.shape
@@ -213,13 +236,13 @@ def accumulate(model, stats: HMM2Stats, x: Tensor, lengths: Tensor,
     stats.log_lik += torch.where(ok, ll, torch.zeros_like(ll)).sum()
     stats.n_frames += torch.where(ok, lengths, torch.zeros_like(lengths)).sum().double()
     stats.n_seqs += ok.sum().double()
-    model.emission.accumulate(stats.emission, x.reshape(B * T, D),
-                              gamma.reshape(B * T, N).to(torch.float64))
+    model.emission.accumulate(stats.emission, x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64))
     return stats
 
 
-def e_step(model, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch",
-           batch_size: int | None = None) -> HMM2Stats:
+def e_step(
+    model, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch", batch_size: int | None = None
+) -> HMM2Stats:
     """Sufficient statistics of a whole data set, accumulated batch by batch."""
     return _e_step(model, _prepare_data(model, x, lengths, batch_size), algorithm)
 
@@ -233,6 +256,7 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
 
 # --------------------------------------------------------------------------------- M-step
 
+
 @torch.no_grad()
 def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> dict[str, Tensor]:
     """Re-estimate every parameter of ``model`` from ``stats`` in place, on the model's device
@@ -242,15 +266,18 @@ def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> 
     exits = model.end == "exit"
     if cfg.transition_pseudocount > 0:
         stats = with_pseudocounts(stats, old, cfg.transition_pseudocount, exits)
-    new, skipped_rows = mstep_transitions(stats, old, model.structure_on(model.device),
-                                          cfg.normalization, exits=exits)
+    new, skipped_rows = mstep_transitions(stats, old, model.structure_on(model.device), cfg.normalization, exits=exits)
     bad_t = sum((~torch.isfinite(t)).sum() for t in new)
     ok_t = bad_t == 0
     model.write_transitions(TransitionProbs(*[torch.where(ok_t, n, o) for n, o in zip(new, old)]))
-    rep = model.emission.update(stats.emission, variance_floor=floor,
-                                min_occupancy=cfg.min_occupancy,
-                                min_component_occupancy=cfg.min_component_occupancy,
-                                dead_components=cfg.dead_components, perturb=cfg.split_perturb)
+    rep = model.emission.update(
+        stats.emission,
+        variance_floor=floor,
+        min_occupancy=cfg.min_occupancy,
+        min_component_occupancy=cfg.min_component_occupancy,
+        dead_components=cfg.dead_components,
+        perturb=cfg.split_perturb,
+    )
     rep = dict(rep)
     rep["skipped_rows"] = skipped_rows
     rep["non_finite"] = rep.get("non_finite", bad_t * 0) + bad_t
@@ -273,13 +300,14 @@ def _read_back(stats: HMM2Stats, report: dict[str, Tensor] | None) -> tuple[dict
     head = {"log_lik": vals[0], "n_frames": vals[1], "n_seqs": vals[2]}
     if report is None:
         return head, None
-    counts = dict(zip(keys, vals[3:3 + len(keys)]))
-    skipped = [i for i, v in enumerate(vals[3 + len(keys):]) if v > 0]
+    counts = dict(zip(keys, vals[3 : 3 + len(keys)]))
+    skipped = [i for i, v in enumerate(vals[3 + len(keys) :]) if v > 0]
     return head, StepReport.from_counts(counts, skipped)
 
 
-def m_step(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None,
-           iteration: int = 0, name: str = "model") -> StepReport:
+def m_step(
+    model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None, iteration: int = 0, name: str = "model"
+) -> StepReport:
     """Re-estimate all parameters of ``model`` from ``stats`` (in place) and return what the
     safeguards did. Raises ``NonFiniteError`` (the model left unchanged) if the statistics or a
     re-estimated parameter are not finite."""
@@ -293,12 +321,15 @@ def m_step(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None,
 
 def _raise_non_finite(report: StepReport, iteration: int, name: str) -> None:
     if report.non_finite:
-        raise NonFiniteError(f"{name}: EM iteration {iteration}: {int(report.non_finite)} "
-                             "re-estimated value(s) became non-finite (or a covariance lost "
-                             "positive definiteness); raise variance_floor or min_occupancy")
+        raise NonFiniteError(
+            f"{name}: EM iteration {iteration}: {int(report.non_finite)} "
+            "re-estimated value(s) became non-finite (or a covariance lost "
+            "positive definiteness); raise variance_floor or min_occupancy"
+        )
 
 
 # --------------------------------------------------------------------------------- init
+
 
 def compute_floor(x: Tensor, lengths: Tensor, cfg: EMConfig) -> Tensor | None:
     """The per-dimension variance floor of a data set, or None when both switches are off
@@ -307,10 +338,12 @@ def compute_floor(x: Tensor, lengths: Tensor, cfg: EMConfig) -> Tensor | None:
     if cfg.variance_floor == 0 and cfg.min_variance == 0:
         const = (var <= 0).nonzero().flatten().tolist()
         if const:
-            raise ValueError(f"x: feature(s) {const} are constant (zero variance) and "
-                             "variance_floor=0, min_variance=0 switch the variance floor off, so "
-                             "their covariances would be singular; set min_variance > 0 or drop "
-                             "the feature(s)")
+            raise ValueError(
+                f"x: feature(s) {const} are constant (zero variance) and "
+                "variance_floor=0, min_variance=0 switch the variance floor off, so "
+                "their covariances would be singular; set min_variance > 0 or drop "
+                "the feature(s)"
+            )
         return None
     return variance_floor_vector(var, cfg.variance_floor, cfg.min_variance)
 
@@ -323,8 +356,14 @@ def is_left_right(model) -> bool:
 
 
 @torch.no_grad()
-def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
-               floor: Tensor | None = None, generator: torch.Generator | None = None) -> str:
+def initialize(
+    model,
+    x: Tensor,
+    lengths: Tensor,
+    method: str = "auto",
+    floor: Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> str:
     """Initialise ``model`` from data in place; returns the method used.
 
     ``left_right``: uniform segmentation of every sequence over the states, the emission
@@ -349,8 +388,7 @@ def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
     else:
         _, labels = kmeans(frames, N, generator=generator)
         counts = None
-    model.emission.initialize(frames.to(model.dtype), labels, variance_floor=floor,
-                              generator=generator)
+    model.emission.initialize(frames.to(model.dtype), labels, variance_floor=floor, generator=generator)
     new = []
     for old_p, c in zip(old[:3], counts[:3] if counts is not None else (None,) * 3):
         allowed = (old_p > 0).double()
@@ -362,8 +400,7 @@ def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
     start = new[0] / new[0].sum().clamp_min(1e-300)
     tot1 = new[1].sum(-1, keepdim=True)
     trans1 = torch.where(tot1 > 0, new[1] / tot1.clamp_min(1e-300), old.trans1)
-    tot2 = torch.zeros(s.n_pairs, dtype=torch.float64, device=s.src.device).index_add(
-        0, s.src, new[2])[s.src]
+    tot2 = torch.zeros(s.n_pairs, dtype=torch.float64, device=s.src.device).index_add(0, s.src, new[2])[s.src]
     trans2 = torch.where(tot2 > 0, new[2] / tot2.clamp_min(1e-300), old.trans2)
     if model.end == "exit":
         # keep the current exit probabilities; rescale the transitions to the remaining mass
@@ -375,8 +412,17 @@ def initialize(model, x: Tensor, lengths: Tensor, method: str = "auto",
 
 # --------------------------------------------------------------------------------- fit
 
-def fit(model, x: Tensor, lengths: Tensor, *, callback: Callable | None = None,
-        name: str = "model", log_summary: bool = True, **kw) -> FitResult:
+
+def fit(
+    model,
+    x: Tensor,
+    lengths: Tensor,
+    *,
+    callback: Callable | None = None,
+    name: str = "model",
+    log_summary: bool = True,
+    **kw,
+) -> FitResult:
     """Train ``model`` in place by EM. Keyword arguments: the fields of :class:`EMConfig`
     (``algorithm, normalization, n_iter, tol, variance_floor, min_variance, min_occupancy,
     min_component_occupancy, dead_components, init, n_init, init_iter, mixture_schedule,
@@ -385,13 +431,11 @@ def fit(model, x: Tensor, lengths: Tensor, *, callback: Callable | None = None,
     ``callback(iteration, log_lik, report)`` is called after every iteration. Raises
     ``ValueError`` (the model unchanged) when no sequence can be used.
     """
-    return fit_many([model], [x], [lengths], callback=callback, names=[name],
-                    log_summary=log_summary, **kw)[0]
+    return fit_many([model], [x], [lengths], callback=callback, names=[name], log_summary=log_summary, **kw)[0]
 
 
 def _snapshot(model) -> dict:
-    return {"state": {k: v.detach().clone() for k, v in model.state_dict().items()},
-            "emission": model.emission}
+    return {"state": {k: v.detach().clone() for k, v in model.state_dict().items()}, "emission": model.emission}
 
 
 def _restore(model, snap: dict) -> None:
@@ -400,9 +444,16 @@ def _restore(model, snap: dict) -> None:
     model.load_state_dict(snap["state"])
 
 
-def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], *,
-             callback: Callable | None = None, names: Sequence[str] | None = None,
-             log_summary: bool = True, **kw) -> list[FitResult]:
+def fit_many(
+    models: Sequence,
+    xs: Sequence[Tensor],
+    lengths: Sequence[Tensor],
+    *,
+    callback: Callable | None = None,
+    names: Sequence[str] | None = None,
+    log_summary: bool = True,
+    **kw,
+) -> list[FitResult]:
     """Train several models (e.g. one per feature class, each on its own data) as one job:
     every EM iteration runs the E-step and M-step of all models in lock-step. Every check runs
     before any model is changed, and a fit that fails restores every model. With
@@ -416,10 +467,10 @@ def fit_many(models: Sequence, xs: Sequence[Tensor], lengths: Sequence[Tensor], 
         d = _prepare_data(model, x, ln, cfg.batch_size, name=f"xs[{c}]" if len(models) > 1 else "x")
         data.append(d)
         floors.append(compute_floor(d.x, d.lengths, cfg))
-        if cfg.mixture_schedule is not None and cfg.mixture_schedule[0] < getattr(
-                model.emission, "n_components", 1):
-            raise ValueError(f"mixture_schedule: starts below the {names[c]} emission's "
-                             f"{model.emission.n_components} components")
+        if cfg.mixture_schedule is not None and cfg.mixture_schedule[0] < getattr(model.emission, "n_components", 1):
+            raise ValueError(
+                f"mixture_schedule: starts below the {names[c]} emission's {model.emission.n_components} components"
+            )
     snaps = [_snapshot(m) for m in models]
     try:
         results = _fit_loop(models, data, floors, cfg, names, callback)
@@ -440,8 +491,11 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
         if cfg.mixture_schedule is not None:
             _resize_mixture(model, cfg.mixture_schedule[0], cfg)
         _initialise_with_restarts(model, d.x, d.lengths, cfg, floors[c], gen, data=d)
-        results.append(FitResult(algorithm=cfg.algorithm, normalization=cfg.normalization,
-                                 n_frames=d.n_frames, n_sequences=d.x.shape[0]))
+        results.append(
+            FitResult(
+                algorithm=cfg.algorithm, normalization=cfg.normalization, n_frames=d.n_frames, n_sequences=d.x.shape[0]
+            )
+        )
     stats = [_e_step(m, d, cfg.algorithm) for m, d in zip(models, data)]
     for c, s in enumerate(stats):
         head, _ = _read_back(s, None)
@@ -453,8 +507,12 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
     t0 = time.perf_counter()
     stage = 0
     for it in range(1, cfg.n_iter + 1):
-        split_now = (cfg.mixture_schedule is not None and stage + 1 < len(cfg.mixture_schedule)
-                     and it > 1 and (it - 1) % cfg.split_every == 0)
+        split_now = (
+            cfg.mixture_schedule is not None
+            and stage + 1 < len(cfg.mixture_schedule)
+            and it > 1
+            and (it - 1) % cfg.split_every == 0
+        )
         if split_now:
             stage += 1
         for c, model in enumerate(models):
@@ -473,15 +531,23 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
             rep.log(it, names[c])
             ll = head["log_lik"]
             if not math.isfinite(ll) or head["n_seqs"] == 0:
-                raise NonFiniteError(f"{names[c]}: total log-likelihood became non-finite "
-                                     f"({ll}) after EM iteration {it}; stopping")
+                raise NonFiniteError(
+                    f"{names[c]}: total log-likelihood became non-finite ({ll}) after EM iteration {it}; stopping"
+                )
             res = results[c]
             prev = res.log_likelihoods[-1] if res.log_likelihoods else res.initial_log_likelihood
             res.log_likelihoods.append(ll)
             res.n_iter = it
             res.n_sequences_used = int(head["n_seqs"])
-            res.history.append({"iteration": it, "log_likelihood": ll,
-                                "per_frame": ll / max(res.n_frames, 1), **rep.as_dict(), **event})
+            res.history.append(
+                {
+                    "iteration": it,
+                    "log_likelihood": ll,
+                    "per_frame": ll / max(res.n_frames, 1),
+                    **rep.as_dict(),
+                    **event,
+                }
+            )
             if callback is not None:
                 callback(it, ll, rep) if len(models) == 1 else callback(c, it, ll, rep)
             more_stages = cfg.mixture_schedule is not None and stage + 1 < len(cfg.mixture_schedule)
@@ -500,17 +566,22 @@ def _check_usable(head: dict, data: _Data, name: str) -> None:
     """After the first E-step: some sequence must have a finite log-likelihood."""
     B = data.x.shape[0]
     if head["n_seqs"] == 0:
-        raise ValueError(f"x: no usable sequence for {name}: none of the {B} sequences has a "
-                         "finite log-likelihood under the initialised model (too short for its "
-                         "topology, or emission densities that underflow: rescale the features)")
+        raise ValueError(
+            f"x: no usable sequence for {name}: none of the {B} sequences has a "
+            "finite log-likelihood under the initialised model (too short for its "
+            "topology, or emission densities that underflow: rescale the features)"
+        )
     if head["n_seqs"] < data.n_used:
-        log.warning("%s: %d of %d sequences have log-likelihood -inf under the initialised model "
-                    "and are left out of the statistics", name, data.n_used - int(head["n_seqs"]),
-                    B)
+        log.warning(
+            "%s: %d of %d sequences have log-likelihood -inf under the initialised model "
+            "and are left out of the statistics",
+            name,
+            data.n_used - int(head["n_seqs"]),
+            B,
+        )
 
 
-def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen,
-                              data: _Data | None = None) -> None:
+def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen, data: _Data | None = None) -> None:
     if cfg.init == "none":
         return
     method = cfg.init
@@ -520,18 +591,33 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen,
         # HInit style: uniform segmentation, then a few Viterbi (segmental k-means) passes
         initialize(model, x, lengths, method, floor, gen)
         if cfg.init_iter > 0:
-            fit(model, x, lengths, config=EMConfig(**{
-                **cfg.__dict__, "algorithm": "viterbi", "init": "none", "tol": 0.0,
-                "n_iter": cfg.init_iter, "n_init": 1, "mixture_schedule": None,
-                "transition_pseudocount": 1.0}), log_summary=False)
+            fit(
+                model,
+                x,
+                lengths,
+                config=EMConfig(
+                    **{
+                        **cfg.__dict__,
+                        "algorithm": "viterbi",
+                        "init": "none",
+                        "tol": 0.0,
+                        "n_iter": cfg.init_iter,
+                        "n_init": 1,
+                        "mixture_schedule": None,
+                        "transition_pseudocount": 1.0,
+                    }
+                ),
+                log_summary=False,
+            )
         return
     if cfg.n_init == 1:
         initialize(model, x, lengths, method, floor, gen)
         return
     # random restarts: k-means init + a few EM iterations each, keep the best likelihood
     best, best_state = -math.inf, None
-    short = EMConfig(**{**cfg.__dict__, "init": "none", "n_iter": max(cfg.init_iter, 1),
-                        "n_init": 1, "mixture_schedule": None})
+    short = EMConfig(
+        **{**cfg.__dict__, "init": "none", "n_iter": max(cfg.init_iter, 1), "n_init": 1, "mixture_schedule": None}
+    )
     d = data if data is not None else _prepare_data(model, x, lengths, cfg.batch_size)
     for r in range(cfg.n_init):
         initialize(model, x, lengths, method, floor, gen)

@@ -9,6 +9,7 @@ applies. Objectives over a set of class models ``lambda_1..lambda_C``:
   ``P(c | x) = p(x | lambda_c) pi_c / sum_c' p(x | lambda_c') pi_c'``, which (unlike
   Baum-Welch) pushes the models apart.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -31,8 +32,7 @@ def _optimizer_class(name: str):
         return None
     for k in dir(torch.optim):
         obj = getattr(torch.optim, k)
-        if k.lower() == name.lower() and isinstance(obj, type) and \
-                issubclass(obj, torch.optim.Optimizer):
+        if k.lower() == name.lower() and isinstance(obj, type) and issubclass(obj, torch.optim.Optimizer):
             return obj
     return None
 
@@ -47,13 +47,19 @@ def class_log_likelihoods(models: Sequence, x: Tensor, lengths: Tensor) -> Tenso
     return torch.stack([m.log_likelihood(x.to(m.dtype), lengths) for m in models])
 
 
-def objective_terms(models: Sequence, x: Tensor, lengths: Tensor, labels: Tensor,
-                    need_all: bool = True, log_priors: Tensor | None = None) -> dict:
+def objective_terms(
+    models: Sequence,
+    x: Tensor,
+    lengths: Tensor,
+    labels: Tensor,
+    need_all: bool = True,
+    log_priors: Tensor | None = None,
+) -> dict:
     """``ml``: summed log-likelihood of each sequence under its own class model; ``mmi``:
     summed log-posterior of the right class; ``accuracy`` of the MAP class."""
     labels = labels.long()
     if need_all:
-        ll = class_log_likelihoods(models, x, lengths)                       # (C, B)
+        ll = class_log_likelihoods(models, x, lengths)  # (C, B)
         own = ll.gather(0, labels[None]).squeeze(0)
         lp = ll if log_priors is None else ll + log_priors.to(ll)[:, None]
         post = lp.gather(0, labels[None]).squeeze(0) - torch.logsumexp(lp, 0)
@@ -68,9 +74,19 @@ def objective_terms(models: Sequence, x: Tensor, lengths: Tensor, labels: Tensor
     return {"ml": total}
 
 
-def fit_gradient(models: Sequence, x: Tensor, lengths: Tensor, labels: Tensor | None = None, *,
-                 objective: str = "ml", optimizer: str = "adam", lr: float = 0.05,
-                 n_steps: int = 100, ml_weight: float | None = None, tol: float = 0.0) -> list:
+def fit_gradient(
+    models: Sequence,
+    x: Tensor,
+    lengths: Tensor,
+    labels: Tensor | None = None,
+    *,
+    objective: str = "ml",
+    optimizer: str = "adam",
+    lr: float = 0.05,
+    n_steps: int = 100,
+    ml_weight: float | None = None,
+    tol: float = 0.0,
+) -> list:
     """Full-batch gradient training; returns the objective (per frame / per sequence) per step."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: expected one of {OBJECTIVES}, got {objective!r}")
@@ -91,6 +107,7 @@ def fit_gradient(models: Sequence, x: Tensor, lengths: Tensor, labels: Tensor | 
             loss = loss - terms["mmi"] / x.shape[0]
         if not torch.isfinite(loss):
             from .robust import NonFiniteError
+
             raise NonFiniteError("gradient training: objective became non-finite")
         loss.backward()
         opt.step()

@@ -14,6 +14,7 @@ label's HMM2), three ways:
 Runs are ``(x (T, D), segments)`` with segments carrying ``.start``, ``.end`` (half-open) and
 ``.label``; frames of labels without a model are not trained on (target -1).
 """
+
 from __future__ import annotations
 
 import copy
@@ -33,10 +34,25 @@ from ..neural import EmissionView, IndexedEmission
 from .build import build_model
 from .stats import HMM2Stats, mstep_transitions, with_pseudocounts
 
-__all__ = ["HybridModels", "Seg", "build_hybrid_models", "align", "uniform_alignment", "fit_transitions",
-           "FrameChunks", "FrameModule", "train_frames", "frame_train", "sequence_train", "SequenceTarget",
-           "chunk_runs", "split_runs",
-           "state_counts", "run_log_obs", "transition_probs"]
+__all__ = [
+    "HybridModels",
+    "Seg",
+    "build_hybrid_models",
+    "align",
+    "uniform_alignment",
+    "fit_transitions",
+    "FrameChunks",
+    "FrameModule",
+    "train_frames",
+    "frame_train",
+    "sequence_train",
+    "SequenceTarget",
+    "chunk_runs",
+    "split_runs",
+    "state_counts",
+    "run_log_obs",
+    "transition_probs",
+]
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -76,9 +92,14 @@ class HybridModels:
         return network
 
 
-def build_hybrid_models(shared: Emission, labels: Sequence[str], n_states: int | Mapping[str, int],
-                        topology: str = "left_right", skip: bool = False, init_from: Mapping | None = None
-                        ) -> HybridModels:
+def build_hybrid_models(
+    shared: Emission,
+    labels: Sequence[str],
+    n_states: int | Mapping[str, int],
+    topology: str = "left_right",
+    skip: bool = False,
+    init_from: Mapping | None = None,
+) -> HybridModels:
     """One HMM2 per label over ``shared``'s states (label order = state order). Transitions are
     uniform on the topology, or copied from ``init_from`` (label -> HMM2 of the same size, e.g.
     the Gaussian recogniser's models)."""
@@ -119,7 +140,7 @@ def _label_batches(hm: HybridModels, runs, log_obs: Sequence[Tensor]):
         for s in segs:
             if s.label in out and s.end > s.start:
                 o, n = hm.offsets[s.label], hm.sizes[s.label]
-                out[s.label].append((r, s.start, s.end, lo[s.start:s.end, o:o + n]))
+                out[s.label].append((r, s.start, s.end, lo[s.start : s.end, o : o + n]))
     batches = {}
     for lab, items in out.items():
         if not items:
@@ -127,7 +148,7 @@ def _label_batches(hm: HybridModels, runs, log_obs: Sequence[Tensor]):
         L = torch.tensor([it[3].shape[0] for it in items])
         X = torch.zeros(len(items), int(L.max()), hm.sizes[lab], dtype=torch.float64)
         for b, it in enumerate(items):
-            X[b, :L[b]] = it[3]
+            X[b, : L[b]] = it[3]
         batches[lab] = (X, L, [it[:3] for it in items])
     return batches
 
@@ -143,7 +164,7 @@ def uniform_alignment(hm: HybridModels, runs) -> list[Tensor]:
         y = torch.full((x.shape[0],), -1, dtype=torch.long)
         for s in segs:
             if s.label in hm.offsets and s.end > s.start:
-                y[s.start:s.end] = hm.offsets[s.label] + _uniform(s.end - s.start, hm.sizes[s.label])
+                y[s.start : s.end] = hm.offsets[s.label] + _uniform(s.end - s.start, hm.sizes[s.label])
         out.append(y)
     return out
 
@@ -159,7 +180,7 @@ def align(hm: HybridModels, runs, models: Mapping | None = None) -> list[Tensor]
     for lab, (X, L, where) in _label_batches(hm, runs, log_obs).items():
         vit = inference.viterbi(_params64(hm.models[lab]), X, L)
         for b, (r, a, e) in enumerate(where):
-            path = vit.states[b, :e - a]
+            path = vit.states[b, : e - a]
             if bool((path < 0).any()) or not math.isfinite(float(vit.log_prob[b])):
                 path = _uniform(e - a, hm.sizes[lab])
             out[r][a:e] = hm.offsets[lab] + path.cpu()
@@ -175,14 +196,19 @@ def state_counts(hm: HybridModels, targets: Sequence[Tensor]) -> Tensor:
 def transition_probs(model) -> dict[str, Tensor]:
     """float64 probabilities of an ``end="exit"`` HMM2: start_probs, trans1, trans2 (dense), exit1, exit2."""
     e2 = model.exit2.double().cpu()
-    return {"start_probs": model.start_probs.double().cpu(), "trans1": model.trans1.double().cpu(),
-            "trans2": model.trans2.double().cpu(), "exit1": model.exit1.double().cpu(),
-            "exit2": torch.where(torch.isfinite(e2), e2, torch.zeros_like(e2))}
+    return {
+        "start_probs": model.start_probs.double().cpu(),
+        "trans1": model.trans1.double().cpu(),
+        "trans2": model.trans2.double().cpu(),
+        "exit1": model.exit1.double().cpu(),
+        "exit2": torch.where(torch.isfinite(e2), e2, torch.zeros_like(e2)),
+    }
 
 
 @torch.no_grad()
-def fit_transitions(hm: HybridModels, runs, n_iter: int = 5, normalization: str = "second_order",
-                    pseudocount: float = 0.0) -> dict[str, list[float]]:
+def fit_transitions(
+    hm: HybridModels, runs, n_iter: int = 5, normalization: str = "second_order", pseudocount: float = 0.0
+) -> dict[str, list[float]]:
     """Baum-Welch on the labelled segments with the emission fixed: start, transitions and exits
     of every label's HMM2 are re-estimated by the EM M-step (``training.stats``) from the
     expected counts on each model's structure (the shared network's scores are computed once,
@@ -230,7 +256,7 @@ class FrameChunks(Dataset):
                 e = min(T, s + chunk)
                 a, b = max(0, s - margin), min(T, e + margin)
                 yy = torch.full((b - a,), -1, dtype=torch.long)
-                yy[s - a:e - a] = y[s:e]
+                yy[s - a : e - a] = y[s:e]
                 if bool((yy >= 0).any()):
                     self.items.append((x[a:b], yy))
 
@@ -246,13 +272,14 @@ def collate_chunks(items):
     X = torch.zeros(len(items), int(L.max()), items[0][0].shape[1], dtype=items[0][0].dtype)
     Y = torch.full((len(items), int(L.max())), -1, dtype=torch.long)
     for b, (x, y) in enumerate(items):
-        X[b, :L[b]] = x
-        Y[b, :L[b]] = y
+        X[b, : L[b]] = x
+        Y[b, : L[b]] = y
     return X, Y, L
 
 
 def _lightning():
     import lightning as L
+
     return L
 
 
@@ -268,12 +295,15 @@ class FrameModule(_lightning().LightningModule):
 
     def _step(self, batch, stage: str):
         x, y, lengths = batch
-        members = self.emission.member_logits(x, lengths).float() if hasattr(self.emission, "member_logits") \
+        members = (
+            self.emission.member_logits(x, lengths).float()
+            if hasattr(self.emission, "member_logits")
             else self.emission.logits(x, lengths).float().unsqueeze(0)
+        )
         keep = y >= 0
         target = y[keep]
         loss = torch.stack([nn.functional.cross_entropy(m[keep], target) for m in members]).mean()
-        post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)        # the members' mean posterior
+        post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)  # the members' mean posterior
         acc = (post.argmax(-1) == target).float().mean()
         n = int(keep.sum())
         self.log(f"{stage}/loss", loss, on_epoch=True, on_step=False, batch_size=n, prog_bar=stage == "val")
@@ -287,8 +317,9 @@ class FrameModule(_lightning().LightningModule):
         return self._step(batch, "val")
 
     def configure_optimizers(self):
-        opt = torch.optim.AdamW([p for p in self.emission.parameters() if p.requires_grad], lr=self.lr,
-                                weight_decay=self.weight_decay)
+        opt = torch.optim.AdamW(
+            [p for p in self.emission.parameters() if p.requires_grad], lr=self.lr, weight_decay=self.weight_decay
+        )
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, self.max_epochs))
         return {"optimizer": opt, "lr_scheduler": sched}
 
@@ -308,15 +339,29 @@ class _BestWeights(_lightning().Callback):
             self.state = copy.deepcopy(module.emission.state_dict())
 
 
-def train_frames(emission, train_xs, train_targets, val_xs=None, val_targets=None, *, max_epochs: int = 100,
-                 patience: int = 10, batch_size: int = 16, chunk: int = 64, lr: float = 3e-3,
-                 weight_decay: float = 1e-4, log_dir: str | None = None, name: str = "frames",
-                 seed: int = 0) -> dict[str, Any]:
+def train_frames(
+    emission,
+    train_xs,
+    train_targets,
+    val_xs=None,
+    val_targets=None,
+    *,
+    max_epochs: int = 100,
+    patience: int = 10,
+    batch_size: int = 16,
+    chunk: int = 64,
+    lr: float = 3e-3,
+    weight_decay: float = 1e-4,
+    log_dir: str | None = None,
+    name: str = "frames",
+    seed: int = 0,
+) -> dict[str, Any]:
     """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
     when a validation split is given; the best epoch's weights are restored). Returns
     best_epoch, best_val_loss, epochs_run."""
     L = _lightning()
     from lightning.pytorch.callbacks import EarlyStopping
+
     margin = max(emission.left, emission.right)
     ds = FrameChunks(train_xs, train_targets, chunk, margin)
     if len(ds) == 0:
@@ -335,13 +380,22 @@ def train_frames(emission, train_xs, train_targets, val_xs=None, val_targets=Non
     logger: Any = False
     if log_dir:
         from lightning.pytorch.loggers import TensorBoardLogger
+
         logger = TensorBoardLogger(log_dir, name=name, default_hp_metric=False)
     module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=max_epochs)
     torch.manual_seed(int(seed))
-    trainer = L.Trainer(max_epochs=int(max_epochs), accelerator="cpu" if _emission_device(emission) == "cpu" else "auto",
-                        devices=1, logger=logger, callbacks=callbacks, enable_progress_bar=False,
-                        enable_model_summary=False, enable_checkpointing=False, num_sanity_val_steps=0,
-                        log_every_n_steps=1)
+    trainer = L.Trainer(
+        max_epochs=int(max_epochs),
+        accelerator="cpu" if _emission_device(emission) == "cpu" else "auto",
+        devices=1,
+        logger=logger,
+        callbacks=callbacks,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        enable_checkpointing=False,
+        num_sanity_val_steps=0,
+        log_every_n_steps=1,
+    )
     emission.train()
     trainer.fit(module, train_dl, val_dl)
     emission.eval()
@@ -355,9 +409,18 @@ def _emission_device(emission) -> str:
     return p.device.type if p is not None else "cpu"
 
 
-def frame_train(hm: HybridModels, runs, val_runs=None, *, n_rounds: int = 2, initial: str | Mapping = "uniform",
-                transition_iter: int = 3, normalization: str = "second_order", log_dir: str | None = None,
-                **train_kw: Any) -> list[dict]:
+def frame_train(
+    hm: HybridModels,
+    runs,
+    val_runs=None,
+    *,
+    n_rounds: int = 2,
+    initial: str | Mapping = "uniform",
+    transition_iter: int = 3,
+    normalization: str = "second_order",
+    log_dir: str | None = None,
+    **train_kw: Any,
+) -> list[dict]:
     """Alternate forced alignment and frame training (hybrid speech-recognition style).
 
     initial: ``"uniform"`` (segments spread evenly over their model's states) or per-label
@@ -380,18 +443,34 @@ def frame_train(hm: HybridModels, runs, val_runs=None, *, n_rounds: int = 2, ini
     history = []
     for r in range(int(n_rounds)):
         shared.set_priors(state_counts(hm, targets))
-        rep = train_frames(shared, [x for x, _ in runs], targets, [x for x, _ in val_runs] if val_runs else None,
-                           val_targets, log_dir=log_dir, name=f"round{r}", **train_kw)
+        rep = train_frames(
+            shared,
+            [x for x, _ in runs],
+            targets,
+            [x for x, _ in val_runs] if val_runs else None,
+            val_targets,
+            log_dir=log_dir,
+            name=f"round{r}",
+            **train_kw,
+        )
         new = align(hm, runs)
-        changed = float(sum(int(((a != b) & (b >= 0)).sum()) for a, b in zip(new, targets))
-                        / max(1, sum(int((b >= 0).sum()) for b in targets)))
+        changed = float(
+            sum(int(((a != b) & (b >= 0)).sum()) for a, b in zip(new, targets))
+            / max(1, sum(int((b >= 0).sum()) for b in targets))
+        )
         targets = new
         if val_runs:
             val_targets = align(hm, val_runs)
         shared.set_priors(state_counts(hm, targets))
         trans = fit_transitions(hm, runs, transition_iter, normalization) if transition_iter > 0 else {}
-        history.append({"round": r, **rep, "alignment_changed": changed,
-                        "transition_log_lik": {k: v[-1] for k, v in trans.items() if v}})
+        history.append(
+            {
+                "round": r,
+                **rep,
+                "alignment_changed": changed,
+                "transition_log_lik": {k: v[-1] for k, v in trans.items() if v},
+            }
+        )
         log.info("hybrid round %d: %s", r, history[-1])
     return history
 
@@ -424,7 +503,7 @@ def _chunks(runs, chunk_frames: int):
                 a = s.start
             cur.append(s)
             if s.end - a >= chunk_frames:
-                out.append((x[a:s.end], [Seg(t.start - a, t.end - a, t.label) for t in cur]))
+                out.append((x[a : s.end], [Seg(t.start - a, t.end - a, t.label) for t in cur]))
                 cur, a = [], None
         if cur:
             e = cur[-1].end
@@ -445,10 +524,21 @@ class SequenceTarget(NamedTuple):
     numerator_index: Tensor
 
 
-def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2Params | None = None,
-                   denominator_index: Tensor | None = None, *, objective: str = "mmi", n_epochs: int = 5,
-                   lr: float = 1e-3, batch_size: int = 8, weight_decay: float = 0.0, seed: int = 0,
-                   log_dir: str | None = None, name: str = "sequence") -> list[dict]:
+def sequence_train(
+    shared,
+    targets: Sequence[SequenceTarget],
+    denominator: HMM2Params | None = None,
+    denominator_index: Tensor | None = None,
+    *,
+    objective: str = "mmi",
+    n_epochs: int = 5,
+    lr: float = 1e-3,
+    batch_size: int = 8,
+    weight_decay: float = 0.0,
+    seed: int = 0,
+    log_dir: str | None = None,
+    name: str = "sequence",
+) -> list[dict]:
     """End-to-end training of the shared emission's network through the torch recursion.
 
     objective ``"mmi"``: maximise sum_c [log p(x_c | numerator of c) - log p(x_c | denominator)]
@@ -467,7 +557,7 @@ def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2P
     dt = shared.dtype
     den = _detached(denominator, dt) if denominator is not None else None
     nums = [_detached(t.numerator, dt) for t in targets]
-    with torch.no_grad():     # drop chunks the numerator cannot generate
+    with torch.no_grad():  # drop chunks the numerator cannot generate
         keep = []
         for k, t in enumerate(targets):
             lo = shared.log_prob(t.x[None])[..., t.numerator_index]
@@ -475,12 +565,16 @@ def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2P
             if bool(torch.isfinite(ll).all()):
                 keep.append(k)
     if len(keep) < len(targets):
-        log.warning("sequence training: %d of %d chunks cannot be generated by their labelled network; "
-                    "left out", len(targets) - len(keep), len(targets))
+        log.warning(
+            "sequence training: %d of %d chunks cannot be generated by their labelled network; left out",
+            len(targets) - len(keep),
+            len(targets),
+        )
     writer = None
     if log_dir:
         from torch.utils.tensorboard import SummaryWriter
         import os
+
         writer = SummaryWriter(os.path.join(log_dir, name))
     params = [p for p in shared.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
@@ -491,15 +585,20 @@ def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2P
         tot_num = tot_den = tot_frames = 0.0
         shared.train()
         for s in range(0, len(order), batch_size):
-            idx = order[s:s + batch_size]
+            idx = order[s : s + batch_size]
             Ls = torch.tensor([targets[k].x.shape[0] for k in idx])
             X = torch.zeros(len(idx), int(Ls.max()), targets[idx[0]].x.shape[1], dtype=targets[idx[0]].x.dtype)
             for b, k in enumerate(idx):
-                X[b, :Ls[b]] = targets[k].x
-            lo = shared.log_prob(X, Ls)                                   # (B, T, N_total), with grad
-            num = torch.stack([inference.log_likelihood(nums[k], lo[b:b + 1, :Ls[b]][..., targets[k].numerator_index],
-                                                        Ls[b:b + 1], backend="torch")[0]
-                               for b, k in enumerate(idx)])
+                X[b, : Ls[b]] = targets[k].x
+            lo = shared.log_prob(X, Ls)  # (B, T, N_total), with grad
+            num = torch.stack(
+                [
+                    inference.log_likelihood(
+                        nums[k], lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index], Ls[b : b + 1], backend="torch"
+                    )[0]
+                    for b, k in enumerate(idx)
+                ]
+            )
             obj = num.sum()
             if objective == "mmi":
                 d = inference.log_likelihood(den, lo[..., denominator_index], Ls, backend="torch")
@@ -513,8 +612,11 @@ def sequence_train(shared, targets: Sequence[SequenceTarget], denominator: HMM2P
             tot_num += float(num.detach().sum())
             tot_frames += n_frames
         shared.eval()
-        rec = {"epoch": ep, "numerator_per_frame": tot_num / tot_frames,
-               "denominator_per_frame": tot_den / tot_frames if objective == "mmi" else float("nan")}
+        rec = {
+            "epoch": ep,
+            "numerator_per_frame": tot_num / tot_frames,
+            "denominator_per_frame": tot_den / tot_frames if objective == "mmi" else float("nan"),
+        }
         rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
         history.append(rec)
         if writer is not None:

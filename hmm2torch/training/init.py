@@ -3,6 +3,7 @@ left-right model and the transition counts of given paths, on the model's struct
 (Emission initialisation is the emission's own: ``Emission.initialize``; k-means lives in
 :mod:`hmm2torch.emissions`.)
 """
+
 from __future__ import annotations
 
 import torch
@@ -49,7 +50,7 @@ def counts_from_paths(states: Tensor, lengths: Tensor, structure: PairStructure)
         exit2.index_add_(0, p_last.clamp_min(0), (multi & (p_last >= 0)).double())
     if T >= 3 and K > 0:
         tri = s.triples.to(dev)
-        tkey = (tri[:, 0] * N + tri[:, 1]) * N + tri[:, 2]               # sorted
+        tkey = (tri[:, 0] * N + tri[:, 1]) * N + tri[:, 2]  # sorted
         key = ((q[:, :-2] * N + q[:, 1:-1]) * N + q[:, 2:]).reshape(-1)
         pos = torch.searchsorted(tkey, key).clamp(max=K - 1)
         step_ok = (torch.arange(2, T, device=dev)[None, :] < lengths[:, None]) & has_path[:, None]

@@ -27,6 +27,7 @@ name (``train/loglik/<scope>/<class>``, totals ``train/loglik/<scope>``). Gradie
 ``train/loss``, ``train/loglik_per_frame`` and, for MMI, ``train/class_posterior``,
 ``train/accuracy``.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -44,8 +45,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler, TensorDataset
 
 from ..checkpoint import check_state_dict, checkpoint_source
-from .em import (EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step,
-                 new_stats)
+from .em import EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
 from .robust import NonFiniteError, log_safeguard_summary
 
 log = logging.getLogger("hmm2torch.training")
@@ -53,15 +53,16 @@ log = logging.getLogger("hmm2torch.training")
 
 # ------------------------------------------------------------------------------ data
 
+
 class ShardSampler(Sampler[int]):
     """Indices ``rank::world_size`` of ``range(n)`` (optionally shuffled per epoch with a fixed
     seed). ``pad=True`` repeats a few indices so every shard has the same length (gradient
     training under DDP needs equal batch counts; EM does not)."""
 
-    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False,
-                 seed: int = 0, pad: bool = False):
-        self.n, self.rank, self.world, self.shuffle, self.seed, self.pad = \
-            n, rank, world_size, shuffle, seed, pad
+    def __init__(
+        self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0, pad: bool = False
+    ):
+        self.n, self.rank, self.world, self.shuffle, self.seed, self.pad = n, rank, world_size, shuffle, seed, pad
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -75,7 +76,7 @@ class ShardSampler(Sampler[int]):
             idx = list(range(self.n))
         if self.pad and self.n % self.world:
             idx += idx[: self.world - self.n % self.world]
-        return idx[self.rank::self.world]
+        return idx[self.rank :: self.world]
 
     def __iter__(self):
         return iter(self._indices())
@@ -95,23 +96,31 @@ def collate_padded(items):
 class PaddedSequenceDataModule(L.LightningDataModule):
     """Padded sequences ``x (B, T, D)`` with ``lengths (B,)`` and class ``labels (B,)``."""
 
-    def __init__(self, x: torch.Tensor, lengths: torch.Tensor, labels: torch.Tensor | None = None,
-                 batch_size: int = 32, val: tuple | None = None, n_classes: int | None = None,
-                 shuffle: bool = False, seed: int = 0, pad_shards: bool = False):
+    def __init__(
+        self,
+        x: torch.Tensor,
+        lengths: torch.Tensor,
+        labels: torch.Tensor | None = None,
+        batch_size: int = 32,
+        val: tuple | None = None,
+        n_classes: int | None = None,
+        shuffle: bool = False,
+        seed: int = 0,
+        pad_shards: bool = False,
+    ):
         super().__init__()
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
         lengths = torch.as_tensor(lengths).long()
         if x.dim() != 3 or lengths.shape != (x.shape[0],):
-            raise ValueError(f"x: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and "
-                             f"{tuple(lengths.shape)}")
-        labels = torch.zeros(len(lengths), dtype=torch.long) if labels is None else \
-            torch.as_tensor(labels).long()
+            raise ValueError(
+                f"x: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and {tuple(lengths.shape)}"
+            )
+        labels = torch.zeros(len(lengths), dtype=torch.long) if labels is None else torch.as_tensor(labels).long()
         self.x, self.lengths, self.labels = x, lengths, labels
         self.val = val
         self.n_classes = int(n_classes if n_classes is not None else int(labels.max()) + 1)
-        self.batch_size, self.shuffle, self.seed, self.pad_shards = batch_size, shuffle, seed, \
-            pad_shards
+        self.batch_size, self.shuffle, self.seed, self.pad_shards = batch_size, shuffle, seed, pad_shards
 
     @property
     def dim(self) -> int:
@@ -133,8 +142,9 @@ class PaddedSequenceDataModule(L.LightningDataModule):
         rank = trainer.global_rank if trainer is not None else 0
         world = trainer.world_size if trainer is not None else 1
         sampler = ShardSampler(len(lengths), rank, world, shuffle, self.seed, self.pad_shards)
-        return DataLoader(TensorDataset(x, lengths, labels), batch_size=self.batch_size,
-                          sampler=sampler, collate_fn=collate_padded)
+        return DataLoader(
+            TensorDataset(x, lengths, labels), batch_size=self.batch_size, sampler=sampler, collate_fn=collate_padded
+        )
 
     def train_dataloader(self):
         return self._loader(self.x, self.lengths, self.labels, self.shuffle)
@@ -153,27 +163,32 @@ class ClassBatchDataModule(L.LightningDataModule):
     ``val``: per class ``(x, lengths)`` or None (the validation log-likelihood of EMModule).
     Under DDP every process reads its own share of the batches."""
 
-    def __init__(self, xs: Sequence[torch.Tensor], lengths: Sequence[torch.Tensor],
-                 val: Sequence[tuple | None] | None = None, batch_size: int | None = None):
+    def __init__(
+        self,
+        xs: Sequence[torch.Tensor],
+        lengths: Sequence[torch.Tensor],
+        val: Sequence[tuple | None] | None = None,
+        batch_size: int | None = None,
+    ):
         super().__init__()
         if len(xs) == 0 or len(xs) != len(lengths):
-            raise ValueError(f"xs: expected one (B, T, D) tensor per class and as many lengths, got "
-                             f"{len(xs)} and {len(lengths)}")
+            raise ValueError(
+                f"xs: expected one (B, T, D) tensor per class and as many lengths, got {len(xs)} and {len(lengths)}"
+            )
         if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
             raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size!r}")
         if val is not None and len(val) != len(xs):
-            raise ValueError(f"val: expected one (x, lengths) or None per class ({len(xs)}), got "
-                             f"{len(val)}")
+            raise ValueError(f"val: expected one (x, lengths) or None per class ({len(xs)}), got {len(val)}")
         self.xs, self.lengths = [], []
         for c, (x, ln) in enumerate(zip(xs, lengths)):
             ln = torch.as_tensor(ln).long()
             if x.dim() != 3 or ln.shape != (x.shape[0],):
-                raise ValueError(f"xs[{c}]: expected (B, T, D) with lengths (B,), got "
-                                 f"{tuple(x.shape)} and {tuple(ln.shape)}")
+                raise ValueError(
+                    f"xs[{c}]: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and {tuple(ln.shape)}"
+                )
             self.xs.append(x)
             self.lengths.append(ln)
-        self.val = None if val is None else [None if v is None else
-                                             (v[0], torch.as_tensor(v[1]).long()) for v in val]
+        self.val = None if val is None else [None if v is None else (v[0], torch.as_tensor(v[1]).long()) for v in val]
         self.n_classes = len(self.xs)
         self.batch_size = batch_size
 
@@ -194,9 +209,8 @@ class ClassBatchDataModule(L.LightningDataModule):
         for c, (x, ln) in enumerate(zip(self.xs, self.lengths)):
             bs = len(ln) if self.batch_size is None else self.batch_size
             for s0 in range(0, len(ln), max(bs, 1)):
-                lb = ln[s0:s0 + bs]
-                out.append((x[s0:s0 + bs, : int(lb.max())], lb,
-                            torch.full((len(lb),), c, dtype=torch.long)))
+                lb = ln[s0 : s0 + bs]
+                out.append((x[s0 : s0 + bs, : int(lb.max())], lb, torch.full((len(lb),), c, dtype=torch.long)))
         return out
 
     def train_dataloader(self):
@@ -209,6 +223,7 @@ class ClassBatchDataModule(L.LightningDataModule):
 
 # ------------------------------------------------------------------------------ EM
 
+
 def _model_dtype(model):
     return next(model.parameters()).dtype
 
@@ -217,10 +232,12 @@ _EM_DEFAULTS = EMConfig()
 
 # per-class safeguard counters logged as train/safeguards/<name>/<class> (keys of
 # StepReport.as_dict())
-EM_COUNTERS = {"floored_variances": "floored_variances",
-               "non_updated_states": "non_updated_states",
-               "non_updated_rows": "non_updated_transition_rows",
-               "reseeded_components": "reseeded_components"}
+EM_COUNTERS = {
+    "floored_variances": "floored_variances",
+    "non_updated_states": "non_updated_states",
+    "non_updated_rows": "non_updated_transition_rows",
+    "reseeded_components": "reseeded_components",
+}
 
 
 def advance_step_counter(trainer) -> None:
@@ -263,27 +280,43 @@ class EMModule(L.LightningModule):
     modules can share one logger (``train/loglik/<scope>/<class>``).
     """
 
-    def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
-                 algorithm: str = _EM_DEFAULTS.algorithm,
-                 normalization: str = _EM_DEFAULTS.normalization,
-                 tol: float = _EM_DEFAULTS.tol, init: str = _EM_DEFAULTS.init,
-                 n_init: int = _EM_DEFAULTS.n_init, init_iter: int = _EM_DEFAULTS.init_iter,
-                 variance_floor: float = _EM_DEFAULTS.variance_floor,
-                 min_variance: float = _EM_DEFAULTS.min_variance,
-                 min_occupancy: float = _EM_DEFAULTS.min_occupancy,
-                 min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
-                 dead_components: str = _EM_DEFAULTS.dead_components,
-                 seed: int = _EM_DEFAULTS.seed, scope: Optional[str] = None):
+    def __init__(
+        self,
+        models: Sequence[nn.Module],
+        names: Sequence[str] | None = None,
+        algorithm: str = _EM_DEFAULTS.algorithm,
+        normalization: str = _EM_DEFAULTS.normalization,
+        tol: float = _EM_DEFAULTS.tol,
+        init: str = _EM_DEFAULTS.init,
+        n_init: int = _EM_DEFAULTS.n_init,
+        init_iter: int = _EM_DEFAULTS.init_iter,
+        variance_floor: float = _EM_DEFAULTS.variance_floor,
+        min_variance: float = _EM_DEFAULTS.min_variance,
+        min_occupancy: float = _EM_DEFAULTS.min_occupancy,
+        min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
+        dead_components: str = _EM_DEFAULTS.dead_components,
+        seed: int = _EM_DEFAULTS.seed,
+        scope: Optional[str] = None,
+    ):
         super().__init__()
         if scope is not None and (not isinstance(scope, str) or not scope.strip("/")):
             raise ValueError(f"scope: expected a non-empty tag prefix or None, got {scope!r}")
         self.scope = scope.strip("/") if scope is not None else None
-        self.cfg = EMConfig(algorithm=algorithm, normalization=normalization, n_iter=1, tol=tol,
-                            init=init, n_init=n_init, init_iter=init_iter,
-                            variance_floor=variance_floor, min_variance=min_variance,
-                            min_occupancy=min_occupancy,
-                            min_component_occupancy=min_component_occupancy,
-                            dead_components=dead_components, seed=seed)
+        self.cfg = EMConfig(
+            algorithm=algorithm,
+            normalization=normalization,
+            n_iter=1,
+            tol=tol,
+            init=init,
+            n_init=n_init,
+            init_iter=init_iter,
+            variance_floor=variance_floor,
+            min_variance=min_variance,
+            min_occupancy=min_occupancy,
+            min_component_occupancy=min_component_occupancy,
+            dead_components=dead_components,
+            seed=seed,
+        )
         self.models = nn.ModuleList(models)
         self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
         self.automatic_optimization = False
@@ -309,8 +342,7 @@ class EMModule(L.LightningModule):
             self.floors[c] = compute_floor(x, ln, self.cfg)
             self.n_frames[c] = int(ln.sum())
             gen = torch.Generator().manual_seed(self.cfg.seed + 7919 * c)
-            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.cfg,
-                                      self.floors[c], gen)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.cfg, self.floors[c], gen)
 
     def configure_optimizers(self):
         return None
@@ -321,17 +353,21 @@ class EMModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         x, lengths, labels = batch
         first = int(labels[0]) if len(labels) else 0
-        if bool((labels == first).all()):        # a batch of one class (ClassBatchDataModule)
+        if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
             model = self.models[first]
-            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(),
-                       self.cfg.algorithm)
+            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.cfg.algorithm)
             return None
         for c, model in enumerate(self.models):
             sel = labels == c
             if bool(sel.any()):
                 ln = lengths[sel]
-                accumulate(model, self._stats[c], x[sel][:, : int(ln.max())].to(_model_dtype(model)),
-                           ln.cpu(), self.cfg.algorithm)
+                accumulate(
+                    model,
+                    self._stats[c],
+                    x[sel][:, : int(ln.max())].to(_model_dtype(model)),
+                    ln.cpu(),
+                    self.cfg.algorithm,
+                )
         return None
 
     def on_train_epoch_end(self) -> None:
@@ -342,7 +378,7 @@ class EMModule(L.LightningModule):
         off = 0
         for s in stats:
             n = s.flatten().numel()
-            s.load_flat(flat[off:off + n])
+            s.load_flat(flat[off : off + n])
             off += n
         it = self.current_epoch + 1
         converged = True
@@ -350,8 +386,9 @@ class EMModule(L.LightningModule):
         for c, model in enumerate(self.models):
             ll = float(stats[c].log_lik)
             if not math.isfinite(ll):
-                raise NonFiniteError(f"{self.names[c]}: total log-likelihood is non-finite "
-                                     f"({ll}) at EM iteration {it}; stopping")
+                raise NonFiniteError(
+                    f"{self.names[c]}: total log-likelihood is non-finite ({ll}) at EM iteration {it}; stopping"
+                )
             rep = m_step(model, stats[c], self.cfg, self.floors[c], it, self.names[c])
             nf = max(float(stats[c].n_frames), 1.0)
             prev = self.history[c][-1]["log_likelihood"] if self.history[c] else -math.inf
@@ -376,7 +413,7 @@ class EMModule(L.LightningModule):
         plain = {_tag(m, None, n): v for (m, n), v in metrics.items()}
         self.last_metrics = plain
         for (m, n), v in metrics.items():
-            if n is None:       # the totals (Lightning's log costs milliseconds a call)
+            if n is None:  # the totals (Lightning's log costs milliseconds a call)
                 self.log(m, v, logger=False, rank_zero_only=True)
         # ... and the loggers at step = EM iteration; then the step counter the checkpoint
         # callback (which runs after this hook) sees
@@ -429,21 +466,26 @@ class EMModule(L.LightningModule):
             x, ln = dm.class_data(c)
             last, nf, n_used = data_log_likelihood(model, x, ln)
             lls = [h["log_likelihood"] for h in hist[1:]] + ([last] if hist else [])
-            history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)}
-                       for h, ll in zip(hist, lls)]
-            out.append(FitResult(
-                log_likelihoods=lls,
-                initial_log_likelihood=hist[0]["log_likelihood"] if hist else last,
-                n_frames=nf, n_iter=len(hist), algorithm=self.cfg.algorithm,
-                converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.cfg.tol,
-                normalization=self.cfg.normalization, history=history,
-                n_sequences=int(x.shape[0]), n_sequences_used=n_used))
+            history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)} for h, ll in zip(hist, lls)]
+            out.append(
+                FitResult(
+                    log_likelihoods=lls,
+                    initial_log_likelihood=hist[0]["log_likelihood"] if hist else last,
+                    n_frames=nf,
+                    n_iter=len(hist),
+                    algorithm=self.cfg.algorithm,
+                    converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.cfg.tol,
+                    normalization=self.cfg.normalization,
+                    history=history,
+                    n_sequences=int(x.shape[0]),
+                    n_sequences_used=n_used,
+                )
+            )
         return out
 
     def final_metrics(self) -> dict[str, float]:
         """``final/<metric>`` of the last EM iteration, and ``final/iterations``."""
-        out = {f"final/{k}": v for k, v in self.last_metrics.items()
-               if k.startswith(("train/", "val/"))}
+        out = {f"final/{k}": v for k, v in self.last_metrics.items() if k.startswith(("train/", "val/"))}
         if self.history and self.history[0]:
             out["final/iterations"] = float(len(self.history[0]))
         return out
@@ -451,19 +493,30 @@ class EMModule(L.LightningModule):
 
 # ------------------------------------------------------------------------------ gradient
 
+
 class GradientModule(L.LightningModule):
     """Gradient training (automatic optimisation) of the class models' unconstrained
     parameters: ``objective="ml"`` maximises each class model's likelihood of its own data,
     ``"mmi"`` the posterior of the right class (conditional maximum likelihood)."""
 
-    def __init__(self, models: Sequence[nn.Module], names: Sequence[str] | None = None,
-                 objective: str = "ml", optimizer: str = "adam", lr: float = 0.05,
-                 weight_decay: float = 0.0, mmi_weight: float = 1.0, ml_weight: float | None = None,
-                 init: str = _EM_DEFAULTS.init,
-                 variance_floor: float = _EM_DEFAULTS.variance_floor,
-                 min_variance: float = _EM_DEFAULTS.min_variance, seed: int = _EM_DEFAULTS.seed):
+    def __init__(
+        self,
+        models: Sequence[nn.Module],
+        names: Sequence[str] | None = None,
+        objective: str = "ml",
+        optimizer: str = "adam",
+        lr: float = 0.05,
+        weight_decay: float = 0.0,
+        mmi_weight: float = 1.0,
+        ml_weight: float | None = None,
+        init: str = _EM_DEFAULTS.init,
+        variance_floor: float = _EM_DEFAULTS.variance_floor,
+        min_variance: float = _EM_DEFAULTS.min_variance,
+        seed: int = _EM_DEFAULTS.seed,
+    ):
         super().__init__()
         from .gradient import OBJECTIVES, check_optimizer
+
         if objective not in OBJECTIVES:
             raise ValueError(f"objective: expected one of {OBJECTIVES}, got {objective!r}")
         check_optimizer(optimizer)
@@ -471,12 +524,10 @@ class GradientModule(L.LightningModule):
             raise ValueError(f"lr: must be > 0, got {lr!r}")
         self.models = nn.ModuleList(models)
         self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
-        self.objective, self.optimizer_name, self.lr, self.weight_decay = \
-            objective, optimizer, lr, weight_decay
+        self.objective, self.optimizer_name, self.lr, self.weight_decay = objective, optimizer, lr, weight_decay
         self.mmi_weight = mmi_weight
         self.ml_weight = (1.0 if objective == "ml" else 0.1) if ml_weight is None else ml_weight
-        self.init_cfg = EMConfig(init=init, variance_floor=variance_floor,
-                                 min_variance=min_variance, seed=seed)
+        self.init_cfg = EMConfig(init=init, variance_floor=variance_floor, min_variance=min_variance, seed=seed)
         self.save_hyperparameters(ignore=["models", "names"], logger=False)
         self.history: list[dict] = []
 
@@ -488,19 +539,18 @@ class GradientModule(L.LightningModule):
             x, ln = dm.class_data(c)
             floor = compute_floor(x, ln, self.init_cfg)
             gen = torch.Generator().manual_seed(self.init_cfg.seed + 7919 * c)
-            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_cfg,
-                                      floor, gen)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_cfg, floor, gen)
 
     def configure_optimizers(self):
         from .gradient import make_optimizer
-        return make_optimizer(self.optimizer_name, self.parameters(), lr=self.lr,
-                              weight_decay=self.weight_decay)
+
+        return make_optimizer(self.optimizer_name, self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
 
     def training_step(self, batch, batch_idx):
         from .gradient import objective_terms
+
         x, lengths, labels = batch
-        terms = objective_terms(list(self.models), x, lengths, labels,
-                                need_all=self.objective == "mmi")
+        terms = objective_terms(list(self.models), x, lengths, labels, need_all=self.objective == "mmi")
         frames = float(lengths.sum())
         loss = -self.ml_weight * terms["ml"] / frames
         if self.objective == "mmi":
@@ -525,9 +575,13 @@ class GradientModule(L.LightningModule):
 # ------------------------------------------------------------------------------ trainer
 
 # progress-bar names of the logged metrics (TensorBoard keeps the full names)
-PROGRESS_NAMES = {"train/loglik_per_frame": "ll", "val/loglik_per_frame": "val_ll",
-                  "train/loss": "loss", "train/class_posterior": "post",
-                  "train/accuracy": "acc"}
+PROGRESS_NAMES = {
+    "train/loglik_per_frame": "ll",
+    "val/loglik_per_frame": "val_ll",
+    "train/loss": "loss",
+    "train/class_posterior": "post",
+    "train/accuracy": "acc",
+}
 
 
 class EMProgressBar(TQDMProgressBar):
@@ -561,18 +615,25 @@ class EMProgressBar(TQDMProgressBar):
         if not isinstance(pl_module, EMModule):
             return super().on_train_start(trainer, pl_module)
         from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
+
         self.train_progress_bar = Tqdm(
-            desc=f"{self.description} EM".strip(), total=trainer.max_epochs,
-            initial=int(trainer.global_step), position=2 * self.process_position,
-            disable=self.is_disabled, leave=True, dynamic_ncols=True, file=sys.stdout,
-            smoothing=0, bar_format=self.BAR_FORMAT)
+            desc=f"{self.description} EM".strip(),
+            total=trainer.max_epochs,
+            initial=int(trainer.global_step),
+            position=2 * self.process_position,
+            disable=self.is_disabled,
+            leave=True,
+            dynamic_ncols=True,
+            file=sys.stdout,
+            smoothing=0,
+            bar_format=self.BAR_FORMAT,
+        )
 
     def on_train_epoch_start(self, trainer, pl_module):
         if not isinstance(pl_module, EMModule):
             super().on_train_epoch_start(trainer, pl_module)
             if self.description:
-                self.train_progress_bar.set_description(
-                    f"{self.description} epoch {trainer.current_epoch}")
+                self.train_progress_bar.set_description(f"{self.description} epoch {trainer.current_epoch}")
         elif not self.is_disabled:
             self._em_bar(trainer, pl_module)
 
@@ -593,43 +654,72 @@ class EMProgressBar(TQDMProgressBar):
         super().on_train_end(trainer, pl_module)
 
 
-def build_checkpoint(dirpath: str | None = None, save_top_k: int = -1, every_n_epochs: int = 1,
-                     save_last: bool = True, monitor: str = "train/loglik_per_frame",
-                     mode: str = "max", filename: str = "iter{step:03d}") -> ModelCheckpoint:
+def build_checkpoint(
+    dirpath: str | None = None,
+    save_top_k: int = -1,
+    every_n_epochs: int = 1,
+    save_last: bool = True,
+    monitor: str = "train/loglik_per_frame",
+    mode: str = "max",
+    filename: str = "iter{step:03d}",
+) -> ModelCheckpoint:
     """Checkpoints after every ``every_n_epochs``-th EM iteration (``iter001.ckpt``, ... by
     ``trainer.global_step`` = iterations done) plus ``last.ckpt``; ``save_top_k=-1`` keeps all,
     ``k > 0`` the k best by ``monitor`` (``mode``), 0 only ``last.ckpt``."""
     if not isinstance(save_top_k, int) or save_top_k < -1:
-        raise ValueError(f"save_top_k: expected -1 (all), 0 or a positive integer, got "
-                         f"{save_top_k!r}")
+        raise ValueError(f"save_top_k: expected -1 (all), 0 or a positive integer, got {save_top_k!r}")
     if not isinstance(every_n_epochs, int) or every_n_epochs < 1:
         raise ValueError(f"every_n_epochs: expected a positive integer, got {every_n_epochs!r}")
-    return ModelCheckpoint(dirpath=dirpath, filename=filename, monitor=monitor, mode=mode,
-                           save_last=save_last, save_top_k=save_top_k,
-                           every_n_epochs=every_n_epochs, save_on_train_epoch_end=True,
-                           auto_insert_metric_name=False)
+    return ModelCheckpoint(
+        dirpath=dirpath,
+        filename=filename,
+        monitor=monitor,
+        mode=mode,
+        save_last=save_last,
+        save_top_k=save_top_k,
+        every_n_epochs=every_n_epochs,
+        save_on_train_epoch_end=True,
+        auto_insert_metric_name=False,
+    )
 
 
-def build_early_stopping(min_delta: float = 1e-4, patience: int = 1,
-                         monitor: str = "train/loglik_per_frame",
-                         mode: str = "max") -> EarlyStopping:
+def build_early_stopping(
+    min_delta: float = 1e-4, patience: int = 1, monitor: str = "train/loglik_per_frame", mode: str = "max"
+) -> EarlyStopping:
     """Stop once ``monitor`` (by default the per-frame training log-likelihood) has gained less
     than ``min_delta`` over ``patience`` consecutive EM iterations."""
     if not (isinstance(min_delta, (int, float)) and min_delta >= 0):
         raise ValueError(f"min_delta: expected a non-negative number, got {min_delta!r}")
     if not isinstance(patience, int) or patience < 1:
         raise ValueError(f"patience: expected a positive integer, got {patience!r}")
-    return EarlyStopping(monitor=monitor, min_delta=float(min_delta), patience=patience,
-                         mode=mode, check_on_train_epoch_end=True, strict=True)
+    return EarlyStopping(
+        monitor=monitor,
+        min_delta=float(min_delta),
+        patience=patience,
+        mode=mode,
+        check_on_train_epoch_end=True,
+        strict=True,
+    )
 
 
-def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto",
-                  strategy: str = "auto", num_nodes: int = 1, default_root_dir: str | None = None,
-                  enable_progress_bar: bool = True, log_every_n_steps: int = 1,
-                  deterministic: bool = False, checkpoint_dir: str | None = None,
-                  every_n_epochs: int = 1, logger=None, callbacks: list | None = None,
-                  enable_checkpointing: bool = True, progress_description: str = "",
-                  **kw) -> L.Trainer:
+def build_trainer(
+    max_epochs: int = 20,
+    accelerator: str = "cpu",
+    devices="auto",
+    strategy: str = "auto",
+    num_nodes: int = 1,
+    default_root_dir: str | None = None,
+    enable_progress_bar: bool = True,
+    log_every_n_steps: int = 1,
+    deterministic: bool = False,
+    checkpoint_dir: str | None = None,
+    every_n_epochs: int = 1,
+    logger=None,
+    callbacks: list | None = None,
+    enable_checkpointing: bool = True,
+    progress_description: str = "",
+    **kw,
+) -> L.Trainer:
     """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
 
     A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
@@ -644,16 +734,30 @@ def build_trainer(max_epochs: int = 20, accelerator: str = "cpu", devices="auto"
         cbs.append(EMProgressBar(progress_description))
     if strategy == "ddp" and accelerator == "cpu":
         from lightning.pytorch.strategies import DDPStrategy
+
         strategy = DDPStrategy(process_group_backend="gloo")
-    return L.Trainer(max_epochs=max_epochs, accelerator=accelerator, devices=devices,
-                     strategy=strategy, num_nodes=num_nodes, default_root_dir=default_root_dir,
-                     enable_progress_bar=enable_progress_bar, log_every_n_steps=log_every_n_steps,
-                     deterministic=deterministic, logger=logger if logger is not None else False,
-                     callbacks=cbs, use_distributed_sampler=False, num_sanity_val_steps=0,
-                     enable_checkpointing=enable_checkpointing, enable_model_summary=False, **kw)
+    return L.Trainer(
+        max_epochs=max_epochs,
+        accelerator=accelerator,
+        devices=devices,
+        strategy=strategy,
+        num_nodes=num_nodes,
+        default_root_dir=default_root_dir,
+        enable_progress_bar=enable_progress_bar,
+        log_every_n_steps=log_every_n_steps,
+        deterministic=deterministic,
+        logger=logger if logger is not None else False,
+        callbacks=cbs,
+        use_distributed_sampler=False,
+        num_sanity_val_steps=0,
+        enable_checkpointing=enable_checkpointing,
+        enable_model_summary=False,
+        **kw,
+    )
 
 
 # ------------------------------------------------------------------------------ jobs
+
 
 def use_one_log_handler() -> None:
     """Let Lightning's records reach the console once: the ``lightning`` package adds its own
@@ -669,8 +773,12 @@ def use_one_log_handler() -> None:
 
 # Lightning's advice that does not apply to EM (no optimizer, in-memory tensors, no workers; a
 # resumed job writes its checkpoints into its own new folder)
-_EM_ADVICE = (".*does not have many workers.*", ".*configure_optimizers. returned .None.*",
-              ".*isinstance.treespec, LeafSpec.*", ".*The dirpath has changed from.*")
+_EM_ADVICE = (
+    ".*does not have many workers.*",
+    ".*configure_optimizers. returned .None.*",
+    ".*isinstance.treespec, LeafSpec.*",
+    ".*The dirpath has changed from.*",
+)
 
 
 @contextlib.contextmanager
@@ -689,13 +797,24 @@ def quiet_lightning():
         lg.setLevel(level)
 
 
-def fit_em(models: Sequence[nn.Module], xs: Sequence[torch.Tensor],
-           lengths: Sequence[torch.Tensor], names: Sequence[str] | None = None, *,
-           max_epochs: int, em: Mapping | None = None, val: Sequence[tuple | None] | None = None,
-           scope: str | None = None, callbacks: Sequence[L.Callback] = (), logger=None,
-           ckpt_path: str | None = None, progress_bar: bool = True,
-           default_root_dir: str | None = None, quiet: bool = True,
-           batch_size: int | None = None) -> tuple[EMModule, list[FitResult]]:
+def fit_em(
+    models: Sequence[nn.Module],
+    xs: Sequence[torch.Tensor],
+    lengths: Sequence[torch.Tensor],
+    names: Sequence[str] | None = None,
+    *,
+    max_epochs: int,
+    em: Mapping | None = None,
+    val: Sequence[tuple | None] | None = None,
+    scope: str | None = None,
+    callbacks: Sequence[L.Callback] = (),
+    logger=None,
+    ckpt_path: str | None = None,
+    progress_bar: bool = True,
+    default_root_dir: str | None = None,
+    quiet: bool = True,
+    batch_size: int | None = None,
+) -> tuple[EMModule, list[FitResult]]:
     """Train ``models`` (one per class, each on its own ``xs[c] (B_c, T_c, D_c)``) by EM
     through a Lightning Trainer: one epoch per EM iteration (at most ``max_epochs``), the
     ``callbacks`` (a ``ModelCheckpoint`` saves after every iteration; none: no checkpoints)
@@ -704,34 +823,48 @@ def fit_em(models: Sequence[nn.Module], xs: Sequence[torch.Tensor],
     :class:`EMModule` options (those of ``EMConfig``; a key it does not take is a
     ``ValueError`` naming it). Returns the module and one ``FitResult`` per model."""
     import inspect
+
     em = dict(em or {})
     known = set(inspect.signature(EMModule).parameters) - {"models", "names", "scope"}
     unknown = sorted(set(em) - known)
     if unknown:
-        raise ValueError(f"em.{unknown[0]}: not an option of EM training through Lightning "
-                         f"(options: {', '.join(sorted(known))})")
+        raise ValueError(
+            f"em.{unknown[0]}: not an option of EM training through Lightning (options: {', '.join(sorted(known))})"
+        )
     dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
     module = EMModule(models, names=names, scope=scope, **em)
     cbs = list(callbacks)
     if ckpt_path:
         from ..checkpoint import check_training_checkpoint
+
         check_training_checkpoint(ckpt_path, module)
     with quiet_lightning() if quiet else contextlib.nullcontext():
         trainer = build_trainer(
-            max_epochs=max_epochs, enable_progress_bar=progress_bar,
-            default_root_dir=default_root_dir, logger=logger, callbacks=cbs,
+            max_epochs=max_epochs,
+            enable_progress_bar=progress_bar,
+            default_root_dir=default_root_dir,
+            logger=logger,
+            callbacks=cbs,
             enable_checkpointing=any(isinstance(cb, ModelCheckpoint) for cb in cbs),
-            progress_description=scope or "")
+            progress_description=scope or "",
+        )
         try:
             trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
-        except (KeyboardInterrupt, SystemExit):    # Lightning turns Ctrl-C into SystemExit(1)
+        except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into SystemExit(1)
             saved = [cb.dirpath for cb in cbs if isinstance(cb, ModelCheckpoint)]
-            log.warning("%sEM interrupted after %d iteration(s)%s", f"{scope}: " if scope else "",
-                        int(trainer.global_step),
-                        f"; checkpoints in {', '.join(map(str, saved))}" if saved else "")
+            log.warning(
+                "%sEM interrupted after %d iteration(s)%s",
+                f"{scope}: " if scope else "",
+                int(trainer.global_step),
+                f"; checkpoints in {', '.join(map(str, saved))}" if saved else "",
+            )
             raise
-        for cb in cbs:      # a resumed fit with no iteration left still leaves its last.ckpt
-            if isinstance(cb, ModelCheckpoint) and cb.save_last and cb.dirpath and \
-                    not os.path.exists(os.path.join(cb.dirpath, "last.ckpt")):
+        for cb in cbs:  # a resumed fit with no iteration left still leaves its last.ckpt
+            if (
+                isinstance(cb, ModelCheckpoint)
+                and cb.save_last
+                and cb.dirpath
+                and not os.path.exists(os.path.join(cb.dirpath, "last.ckpt"))
+            ):
                 trainer.save_checkpoint(os.path.join(cb.dirpath, "last.ckpt"))
     return module, module.fit_results()

@@ -4,6 +4,7 @@ mixture splitting themselves are ``GaussianMixture.update`` / ``split``).
 
 All functions work on float64 tensors and never modify their inputs in place.
 """
+
 from __future__ import annotations
 
 import logging
@@ -17,6 +18,7 @@ from torch import Tensor
 from ..validation import NonFiniteError
 
 log = logging.getLogger("hmm2torch.training")
+
 
 def check_finite(name: str, value: Tensor | float, iteration: int | None = None) -> None:
     t = torch.as_tensor(value)
@@ -46,9 +48,7 @@ def valid_frames(x: Tensor, lengths: Tensor) -> Tensor:
     return x[mask]
 
 
-def variance_floor_vector(
-    global_var: Tensor, variance_floor: float, min_variance: float = 1e-6
-) -> Tensor:
+def variance_floor_vector(global_var: Tensor, variance_floor: float, min_variance: float = 1e-6) -> Tensor:
     """floor_d = max(variance_floor * global_var_d, min_variance) (0 switches both off).
 
     A constant feature (global variance 0) gets the absolute ``min_variance`` floor and a
@@ -59,7 +59,8 @@ def variance_floor_vector(
     if bool(const.any()):
         log.warning(
             "constant feature(s) %s (zero global variance): absolute variance floor %.3g used",
-            const.nonzero().flatten().tolist(), min_variance,
+            const.nonzero().flatten().tolist(),
+            min_variance,
         )
     return torch.clamp(floor, min=min_variance)
 
@@ -76,14 +77,19 @@ class StepReport:
     removed_components: int = 0
     non_finite: int = 0
 
-    COUNT_KEYS = ("floored_variances", "skipped_components", "skipped_rows",
-                  "reseeded_components", "removed_components", "non_finite")
+    COUNT_KEYS = (
+        "floored_variances",
+        "skipped_components",
+        "skipped_rows",
+        "reseeded_components",
+        "removed_components",
+        "non_finite",
+    )
 
     @classmethod
     def from_counts(cls, counts: dict[str, float], skipped_states: list[int]) -> "StepReport":
         """From counts read back from the device (see ``training.em.m_update``)."""
-        return cls(skipped_states=list(skipped_states),
-                   **{k: int(round(counts.get(k, 0))) for k in cls.COUNT_KEYS})
+        return cls(skipped_states=list(skipped_states), **{k: int(round(counts.get(k, 0))) for k in cls.COUNT_KEYS})
 
     def as_dict(self) -> dict[str, float]:
         return {
@@ -100,17 +106,30 @@ class StepReport:
         (floored variances, components kept below min_component_occupancy) at DEBUG, summed
         over a fit by the training loop's one summary line per model."""
         if self.skipped_states:
-            log.warning("%s iter %d: %d state(s) %s below min_occupancy kept their emission",
-                        model_name, iteration, len(self.skipped_states), self.skipped_states)
+            log.warning(
+                "%s iter %d: %d state(s) %s below min_occupancy kept their emission",
+                model_name,
+                iteration,
+                len(self.skipped_states),
+                self.skipped_states,
+            )
         if self.skipped_components:
-            log.debug("%s iter %d: %d mixture component(s) below min_component_occupancy kept",
-                      model_name, iteration, self.skipped_components)
+            log.debug(
+                "%s iter %d: %d mixture component(s) below min_component_occupancy kept",
+                model_name,
+                iteration,
+                self.skipped_components,
+            )
         if self.reseeded_components or self.removed_components:
-            log.warning("%s iter %d: dead mixture components re-seeded %d, removed %d",
-                        model_name, iteration, self.reseeded_components, self.removed_components)
+            log.warning(
+                "%s iter %d: dead mixture components re-seeded %d, removed %d",
+                model_name,
+                iteration,
+                self.reseeded_components,
+                self.removed_components,
+            )
         if self.floored_variances:
-            log.debug("%s iter %d: %d variance(s) floored", model_name, iteration,
-                      self.floored_variances)
+            log.debug("%s iter %d: %d variance(s) floored", model_name, iteration, self.floored_variances)
 
 
 def validate_nonneg(name: str, value: float) -> float:
@@ -123,14 +142,15 @@ def log_safeguard_summary(name: str, history: Sequence[dict]) -> None:
     """One INFO line per model and fit for what the EM safeguards did over its iterations
     (the per-iteration details are DEBUG messages of ``StepReport.log``)."""
     parts = []
-    for key, what in (("floored_variances", "variance(s) floored"),
-                      ("non_updated_components", "component(s) below min_component_occupancy"),
-                      ("reseeded_components", "component(s) re-seeded"),
-                      ("removed_components", "component(s) removed")):
+    for key, what in (
+        ("floored_variances", "variance(s) floored"),
+        ("non_updated_components", "component(s) below min_component_occupancy"),
+        ("reseeded_components", "component(s) re-seeded"),
+        ("removed_components", "component(s) removed"),
+    ):
         counts = [int(r.get(key, 0)) for r in history]
         hit = [c for c in counts if c]
         if hit:
-            parts.append(f"{what} in {len(hit)} of {len(counts)} iterations (at most "
-                         f"{max(hit)} per iteration)")
+            parts.append(f"{what} in {len(hit)} of {len(counts)} iterations (at most {max(hit)} per iteration)")
     if parts:
         log.info("%s: %s", name, "; ".join(parts))

@@ -19,6 +19,7 @@ and as ``trans2[i,j,k] = a[j,k]`` on every triple - an exact first-order HMM as 
 Emission statistics are the emission module's own (``Emission.init_stats / accumulate /
 update``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -34,23 +35,25 @@ NORMALIZATIONS = ("second_order", "first_order")
 
 @dataclass
 class HMM2Stats:
-    start: Tensor      # (N,)
-    trans1: Tensor     # (N, N)
-    trans2: Tensor     # (K,) on the structure's triples
-    end1: Tensor       # (N,)
-    end2: Tensor       # (P,) on the structure's pairs
-    emission: dict     # the emission's own statistics (``Emission.init_stats()``)
-    log_lik: Tensor    # () total log-likelihood of the accumulated data
-    n_frames: Tensor   # () frames of the sequences used
-    n_seqs: Tensor     # () sequences used (finite log-likelihood)
+    start: Tensor  # (N,)
+    trans1: Tensor  # (N, N)
+    trans2: Tensor  # (K,) on the structure's triples
+    end1: Tensor  # (N,)
+    end2: Tensor  # (P,) on the structure's pairs
+    emission: dict  # the emission's own statistics (``Emission.init_stats()``)
+    log_lik: Tensor  # () total log-likelihood of the accumulated data
+    n_frames: Tensor  # () frames of the sequences used
+    n_seqs: Tensor  # () sequences used (finite log-likelihood)
 
     @staticmethod
-    def zeros(structure: PairStructure, emission_stats: dict[str, Tensor],
-              device: torch.device | str = "cpu") -> "HMM2Stats":
+    def zeros(
+        structure: PairStructure, emission_stats: dict[str, Tensor], device: torch.device | str = "cpu"
+    ) -> "HMM2Stats":
         N, P, K = structure.n_states, structure.n_pairs, structure.n_triples
         z = lambda *s: torch.zeros(*s, dtype=torch.float64, device=device)  # noqa: E731
-        return HMM2Stats(z(N), z(N, N), z(K), z(N), z(P),
-                         {k: v.to(device) for k, v in emission_stats.items()}, z(()), z(()), z(()))
+        return HMM2Stats(
+            z(N), z(N, N), z(K), z(N), z(P), {k: v.to(device) for k, v in emission_stats.items()}, z(()), z(()), z(())
+        )
 
     def tensors(self) -> list[Tensor]:
         out = []
@@ -72,18 +75,21 @@ class HMM2Stats:
         off = 0
         for t in self.tensors():
             n = t.numel()
-            t.copy_(flat[off:off + n].reshape(t.shape))
+            t.copy_(flat[off : off + n].reshape(t.shape))
             off += n
         return self
 
     def clone(self) -> "HMM2Stats":
-        return HMM2Stats(**{f.name: ({k: t.clone() for k, t in v.items()} if isinstance(v, dict)
-                                     else v.clone())
-                            for f in fields(self) for v in [getattr(self, f.name)]})
+        return HMM2Stats(
+            **{
+                f.name: ({k: t.clone() for k, t in v.items()} if isinstance(v, dict) else v.clone())
+                for f in fields(self)
+                for v in [getattr(self, f.name)]
+            }
+        )
 
 
-def with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, pseudocount: float,
-                      exits: bool) -> HMM2Stats:
+def with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, pseudocount: float, exits: bool) -> HMM2Stats:
     """A copy of ``stats`` with ``pseudocount`` added on every allowed entry (a Dirichlet
     prior; structural zeros get nothing), exits included when ``exits``."""
     stats = stats.clone()
@@ -97,9 +103,15 @@ def with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, pseudocount: float
     return stats
 
 
-def _group_normalise(counts: Tensor, group: Tensor, n_groups: int, extra: Tensor | None,
-                     old: Tensor, old_extra: Tensor | None, min_count: float
-                     ) -> tuple[Tensor, Tensor | None, Tensor]:
+def _group_normalise(
+    counts: Tensor,
+    group: Tensor,
+    n_groups: int,
+    extra: Tensor | None,
+    old: Tensor,
+    old_extra: Tensor | None,
+    min_count: float,
+) -> tuple[Tensor, Tensor | None, Tensor]:
     """Normalise ``counts (K,)`` within groups ``group (K,)`` (plus an optional per-group extra
     count ``(G,)``, e.g. an exit). Groups whose total is below ``min_count`` (or zero) keep their
     old values. Returns the new values, the new extra and the number of groups kept (0-d)."""
@@ -113,14 +125,18 @@ def _group_normalise(counts: Tensor, group: Tensor, n_groups: int, extra: Tensor
     if extra is not None:
         new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
     # groups that hold no allowed entry at all (pairs that cannot occur) are not counted
-    live = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(
-        0, group, old.to(counts)) > 0
+    live = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(0, group, old.to(counts)) > 0
     return new, new_extra, (keep & live).sum()
 
 
-def mstep_transitions(stats: HMM2Stats, old: TransitionProbs, structure: PairStructure,
-                      normalization: str = "second_order", exits: bool = False,
-                      min_count: float = 0.0) -> tuple[TransitionProbs, Tensor]:
+def mstep_transitions(
+    stats: HMM2Stats,
+    old: TransitionProbs,
+    structure: PairStructure,
+    normalization: str = "second_order",
+    exits: bool = False,
+    min_count: float = 0.0,
+) -> tuple[TransitionProbs, Tensor]:
     """Re-estimate the transition probabilities (and exits when ``exits``) on the structure.
 
     ``old`` holds the current values (float64), used for rows without data. Returns the new
@@ -138,19 +154,25 @@ def mstep_transitions(stats: HMM2Stats, old: TransitionProbs, structure: PairStr
     start, _, skipped = _group_normalise(stats.start, zero_group, 1, None, old.start, None, 0.0)
     rows = torch.arange(N, device=dev)[:, None].expand(N, N).reshape(-1)
     if normalization == "second_order":
-        t2, e2, k2 = _group_normalise(stats.trans2, src, P, stats.end2 if exits else None,
-                                      old.trans2, old.exit2, min_count)
-        t1, e1, k1 = _group_normalise(stats.trans1.reshape(-1), rows, N,
-                                      stats.end1 if exits else None, old.trans1.reshape(-1),
-                                      old.exit1, min_count)
+        t2, e2, k2 = _group_normalise(
+            stats.trans2, src, P, stats.end2 if exits else None, old.trans2, old.exit2, min_count
+        )
+        t1, e1, k1 = _group_normalise(
+            stats.trans1.reshape(-1),
+            rows,
+            N,
+            stats.end1 if exits else None,
+            old.trans1.reshape(-1),
+            old.exit1,
+            min_count,
+        )
         t1 = t1.reshape(N, N)
         skipped = skipped + k1 + k2
     else:
         pooled = stats.trans1.reshape(-1).index_add(0, tri[:, 1] * N + tri[:, 2], stats.trans2)
         pooled_end = stats.end1.index_add(0, pj, stats.end2) if exits else None
         # the old first-order matrix: trans1 (a first-order model has trans2[i] == trans1)
-        a, e1, k1 = _group_normalise(pooled, rows, N, pooled_end, old.trans1.reshape(-1),
-                                     old.exit1, min_count)
+        a, e1, k1 = _group_normalise(pooled, rows, N, pooled_end, old.trans1.reshape(-1), old.exit1, min_count)
         t1 = a.reshape(N, N)
         t2 = t1[tri[:, 1], tri[:, 2]]
         e2 = e1[pj] if exits else None

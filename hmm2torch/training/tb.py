@@ -1,6 +1,7 @@
 """TensorBoard: loggers for the configs, learned duration pmfs as figures, hparams with the
 final metrics (for the HParams tab of sweeps) and :func:`log_hparam_sessions` (one HParams
 session per point of a decode-time sweep, e.g. the entry penalty and grammar scale)."""
+
 from __future__ import annotations
 
 import logging
@@ -12,12 +13,13 @@ log = logging.getLogger("hmm2torch.training")
 
 def build_tensorboard_logger(save_dir: str, name: str = "tensorboard", version: str | int = ""):
     from lightning.pytorch.loggers import TensorBoardLogger
-    return TensorBoardLogger(save_dir=save_dir, name=name, version=version,
-                             default_hp_metric=False)
+
+    return TensorBoardLogger(save_dir=save_dir, name=name, version=version, default_hp_metric=False)
 
 
 def build_csv_logger(save_dir: str, name: str = "csv"):
     from lightning.pytorch.loggers import CSVLogger
+
     return CSVLogger(save_dir=save_dir, name=name)
 
 
@@ -28,6 +30,7 @@ def build_no_logger():
 def duration_figure(model, name: str = "model", max_len: int = 30):
     """One panel per state: its duration pmf d_j(n) for every way of entering it."""
     import matplotlib
+
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
@@ -36,8 +39,9 @@ def duration_figure(model, name: str = "model", max_len: int = 30):
     t1, t2, start = model.trans1.double(), model.trans2.double(), model.start_probs.double()
     for j in range(N):
         ax = axes[0, j]
-        ways = (["start"] if start[j] > 0 else []) + \
-            [i for i in range(N) if i != j and bool((t2[:, i, j] > 0).any() or t1[i, j] > 0)]
+        ways = (["start"] if start[j] > 0 else []) + [
+            i for i in range(N) if i != j and bool((t2[:, i, j] > 0).any() or t1[i, j] > 0)
+        ]
         for w in ways:
             pmf = model.duration_pmf(j, max_len, prev_state=w).double().cpu().numpy()
             ax.plot(range(max_len + 1), pmf, marker=".", label=f"from {w}")
@@ -51,6 +55,7 @@ def duration_figure(model, name: str = "model", max_len: int = 30):
 
 def _tb_experiments(trainer):
     from lightning.pytorch.loggers import TensorBoardLogger
+
     out = []
     for lg in trainer.loggers:
         if isinstance(lg, TensorBoardLogger):
@@ -64,6 +69,7 @@ def log_duration_figures(trainer, models, names, step: int, scope: str | None = 
     if not exps or trainer.global_rank != 0:
         return 0
     import matplotlib.pyplot as plt
+
     n = 0
     for model, name in zip(models, names):
         try:
@@ -89,12 +95,12 @@ def log_hparams(trainer, hparams: dict, metrics: dict, step: int | None = None) 
         clean[k] = v if isinstance(v, (int, float, str, bool)) else str(v)
     mets = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
     for lg in trainer.loggers:
-        lg.log_hyperparams(clean, metrics=mets, step=step) if _accepts_metrics(lg) else \
-            lg.log_hyperparams(clean)
+        lg.log_hyperparams(clean, metrics=mets, step=step) if _accepts_metrics(lg) else lg.log_hyperparams(clean)
 
 
 def _accepts_metrics(lg) -> bool:
     from lightning.pytorch.loggers import TensorBoardLogger
+
     return isinstance(lg, TensorBoardLogger)
 
 
@@ -105,18 +111,19 @@ class DurationFigures(L.Callback):
 
     def __init__(self, every_n_epochs: int = 0):
         if not isinstance(every_n_epochs, int) or every_n_epochs < 0:
-            raise ValueError(f"every_n_epochs: expected a non-negative integer, got "
-                             f"{every_n_epochs!r}")
+            raise ValueError(f"every_n_epochs: expected a non-negative integer, got {every_n_epochs!r}")
         self.every = every_n_epochs
 
     def on_train_epoch_start(self, trainer, pl_module):
         if self.every and trainer.current_epoch % self.every == 0:
-            log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step,
-                                 getattr(pl_module, "scope", None))
+            log_duration_figures(
+                trainer, pl_module.models, pl_module.names, trainer.global_step, getattr(pl_module, "scope", None)
+            )
 
     def on_train_end(self, trainer, pl_module):
-        log_duration_figures(trainer, pl_module.models, pl_module.names, trainer.global_step,
-                             getattr(pl_module, "scope", None))
+        log_duration_figures(
+            trainer, pl_module.models, pl_module.names, trainer.global_step, getattr(pl_module, "scope", None)
+        )
 
 
 def _hparam_value(v):
@@ -134,8 +141,10 @@ def log_hparam_sessions(writer, sessions, prefix: str = "hparams") -> list[str]:
     from torch.utils.tensorboard import SummaryWriter
     from torch.utils.tensorboard.summary import hparams
 
-    sessions = [(str(n), {k: _hparam_value(v) for k, v in hp.items()},
-                 {k: float(v) for k, v in mets.items()}) for n, hp, mets in sessions]
+    sessions = [
+        (str(n), {k: _hparam_value(v) for k, v in hp.items()}, {k: float(v) for k, v in mets.items()})
+        for n, hp, mets in sessions
+    ]
     if not sessions:
         return []
     example: dict = {}
@@ -152,8 +161,7 @@ def log_hparam_sessions(writer, sessions, prefix: str = "hparams") -> list[str]:
         if len(types) > 1:
             example[k] = str(example[k])
             discrete[k] = {str(hp[k]) for _, hp, _ in sessions if k in hp}
-    exp, _, _ = hparams(example, metric_names,
-                        hparam_domain_discrete={k: sorted(v) for k, v in discrete.items()})
+    exp, _, _ = hparams(example, metric_names, hparam_domain_discrete={k: sorted(v) for k, v in discrete.items()})
     writer.file_writer.add_summary(exp)
     writer.flush()
     dirs = []

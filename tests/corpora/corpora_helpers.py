@@ -1,4 +1,5 @@
 """Shared helpers for the corpora tests."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,15 +14,29 @@ def small_corpus(n_runs: int = 3, seed: int = 0) -> Corpus:
     for i in range(n_runs):
         n = 20 + 5 * i
         cut = int(rng.integers(3, n - 3))
-        runs.append(Run(f"r{i}", rng.uniform(0, 10, (n, 2)), np.arange(n) * 0.25, sensors,
-                        tracks={"side": [Segment(0, cut, "x"), Segment(cut, n, "y")],
-                                "other": [Segment(0, n, "x")]},
-                        aux={"distance": np.cumsum(rng.uniform(0.05, 0.15, n))}, aux_units={"distance": "m"},
-                        meta={"k": i}))
-    return Corpus("toy", sensors, {"side": ["x", "y"], "other": ["x"]}, runs,
-                  splits={"train": ["r0", "r1"], "test": [f"r{i}" for i in range(2, n_runs)]},
-                  generator={"target": "toy", "n": n_runs}, seed=seed, frame_period=0.25,
-                  aux_units={"distance": "m"})
+        runs.append(
+            Run(
+                f"r{i}",
+                rng.uniform(0, 10, (n, 2)),
+                np.arange(n) * 0.25,
+                sensors,
+                tracks={"side": [Segment(0, cut, "x"), Segment(cut, n, "y")], "other": [Segment(0, n, "x")]},
+                aux={"distance": np.cumsum(rng.uniform(0.05, 0.15, n))},
+                aux_units={"distance": "m"},
+                meta={"k": i},
+            )
+        )
+    return Corpus(
+        "toy",
+        sensors,
+        {"side": ["x", "y"], "other": ["x"]},
+        runs,
+        splits={"train": ["r0", "r1"], "test": [f"r{i}" for i in range(2, n_runs)]},
+        generator={"target": "toy", "n": n_runs},
+        seed=seed,
+        frame_period=0.25,
+        aux_units={"distance": "m"},
+    )
 
 
 def assert_same(a: Corpus, b: Corpus) -> None:

@@ -1,6 +1,7 @@
 """Bad corpus files get a ValueError (CorpusFormatError) naming the file, and the run, key or
 line where it applies; the validator reports them instead of crashing; writing fails before
 anything is written."""
+
 from __future__ import annotations
 
 import json
@@ -37,44 +38,68 @@ def _set_manifest(root, m):
     (root / "manifest.json").write_text(m if isinstance(m, str) else json.dumps(m))
 
 
-@pytest.mark.parametrize("doc,match", [
-    ("null", r"manifest\.json: the top level must be a JSON object, got null"),
-    ("[1, 2]", r"manifest\.json: the top level must be a JSON object, got a list"),
-    ('"text"', r"manifest\.json: the top level must be a JSON object, got a string"),
-])
+@pytest.mark.parametrize(
+    "doc,match",
+    [
+        ("null", r"manifest\.json: the top level must be a JSON object, got null"),
+        ("[1, 2]", r"manifest\.json: the top level must be a JSON object, got a list"),
+        ('"text"', r"manifest\.json: the top level must be a JSON object, got a string"),
+    ],
+)
 def test_manifest_of_the_wrong_shape(written, doc, match):
     _set_manifest(written, doc)
     _raises(match, read_corpus, written)
 
 
-@pytest.mark.parametrize("edit,match", [
-    (lambda m: m["runs"][1].pop("file"), r"manifest\.json: runs\[1\] \(run 'r1'\): missing key 'file'"),
-    (lambda m: m["runs"][0].pop("id"), r"manifest\.json: runs\[0\]: missing key 'id'"),
-    (lambda m: m["runs"][2].__setitem__("file", 3), r"runs\[2\] \(run 'r2'\): 'file' must be a non-empty string, "
-                                                    r"got a number"),
-    (lambda m: m["runs"][0].__setitem__("n_frames", "20"), r"runs\[0\] \(run 'r0'\): 'n_frames' must be a "
-                                                            r"non-negative integer"),
-    (lambda m: m["runs"][0].__setitem__("meta", [1]), r"runs\[0\] \(run 'r0'\): 'meta' must be an object"),
-    (lambda m: m.__setitem__("runs", None), r"manifest\.json: 'runs' must be a list, got null"),
-    (lambda m: m["runs"].__setitem__(1, "r1"), r"manifest\.json: runs\[1\] must be an object, got a string"),
-    (lambda m: m.__setitem__("sensors", {"a": 1}), r"manifest\.json: 'sensors' must be a list, got an object"),
-    (lambda m: m["sensors"].__setitem__(0, None), r"manifest\.json: sensors\[0\] must be an object, got null"),
-    (lambda m: m["sensors"][0].__setitem__("name", 7), r"manifest\.json: bad 'sensors' entry: .*'name' must be a "
-                                                       r"string"),
-    (lambda m: m["sensors"][0].__setitem__("low", "zero"), r"manifest\.json: bad 'sensors' entry: .*'low' must be"),
-    (lambda m: m.__setitem__("label_sets", ["x"]), r"manifest\.json: 'label_sets' must be an object"),
-    (lambda m: m["label_sets"].__setitem__("side", "xy"), r"manifest\.json: label_sets\['side'\] must be a list of "
-                                                          r"strings"),
-    (lambda m: m.__setitem__("splits", []), r"manifest\.json: 'splits' must be an object"),
-    (lambda m: m["splits"].__setitem__("train", "r0"), r"manifest\.json: splits\['train'\] must be a list of run ids"),
-    (lambda m: m["splits"].__setitem__("train", ["r9"]), r"manifest\.json: .*split 'train' names unknown runs"),
-    (lambda m: m.__setitem__("aux", [{"unit": "m"}]), r"manifest\.json: aux\[0\] must be an object with a string "
-                                                      r"'name'"),
-    (lambda m: m.__setitem__("frame_period", "fast"), r"manifest\.json: 'frame_period' must be a number or null"),
-    (lambda m: m.__setitem__("name", None), r"manifest\.json: 'name' must be a string, got null"),
-    (lambda m: m.pop("label_sets"), r"manifest\.json: missing key 'label_sets'"),
-    (lambda m: m.__setitem__("format_version", 7), r"manifest\.json: format_version 7 not supported"),
-])
+@pytest.mark.parametrize(
+    "edit,match",
+    [
+        (lambda m: m["runs"][1].pop("file"), r"manifest\.json: runs\[1\] \(run 'r1'\): missing key 'file'"),
+        (lambda m: m["runs"][0].pop("id"), r"manifest\.json: runs\[0\]: missing key 'id'"),
+        (
+            lambda m: m["runs"][2].__setitem__("file", 3),
+            r"runs\[2\] \(run 'r2'\): 'file' must be a non-empty string, "
+            r"got a number",
+        ),
+        (
+            lambda m: m["runs"][0].__setitem__("n_frames", "20"),
+            r"runs\[0\] \(run 'r0'\): 'n_frames' must be a "
+            r"non-negative integer",
+        ),
+        (lambda m: m["runs"][0].__setitem__("meta", [1]), r"runs\[0\] \(run 'r0'\): 'meta' must be an object"),
+        (lambda m: m.__setitem__("runs", None), r"manifest\.json: 'runs' must be a list, got null"),
+        (lambda m: m["runs"].__setitem__(1, "r1"), r"manifest\.json: runs\[1\] must be an object, got a string"),
+        (lambda m: m.__setitem__("sensors", {"a": 1}), r"manifest\.json: 'sensors' must be a list, got an object"),
+        (lambda m: m["sensors"].__setitem__(0, None), r"manifest\.json: sensors\[0\] must be an object, got null"),
+        (
+            lambda m: m["sensors"][0].__setitem__("name", 7),
+            r"manifest\.json: bad 'sensors' entry: .*'name' must be a "
+            r"string",
+        ),
+        (lambda m: m["sensors"][0].__setitem__("low", "zero"), r"manifest\.json: bad 'sensors' entry: .*'low' must be"),
+        (lambda m: m.__setitem__("label_sets", ["x"]), r"manifest\.json: 'label_sets' must be an object"),
+        (
+            lambda m: m["label_sets"].__setitem__("side", "xy"),
+            r"manifest\.json: label_sets\['side'\] must be a list of "
+            r"strings",
+        ),
+        (lambda m: m.__setitem__("splits", []), r"manifest\.json: 'splits' must be an object"),
+        (
+            lambda m: m["splits"].__setitem__("train", "r0"),
+            r"manifest\.json: splits\['train'\] must be a list of run ids",
+        ),
+        (lambda m: m["splits"].__setitem__("train", ["r9"]), r"manifest\.json: .*split 'train' names unknown runs"),
+        (
+            lambda m: m.__setitem__("aux", [{"unit": "m"}]),
+            r"manifest\.json: aux\[0\] must be an object with a string "
+            r"'name'",
+        ),
+        (lambda m: m.__setitem__("frame_period", "fast"), r"manifest\.json: 'frame_period' must be a number or null"),
+        (lambda m: m.__setitem__("name", None), r"manifest\.json: 'name' must be a string, got null"),
+        (lambda m: m.pop("label_sets"), r"manifest\.json: missing key 'label_sets'"),
+        (lambda m: m.__setitem__("format_version", 7), r"manifest\.json: format_version 7 not supported"),
+    ],
+)
 def test_manifest_entries_of_the_wrong_type(written, edit, match):
     m = _manifest(written)
     edit(m)
@@ -86,7 +111,7 @@ def test_non_utf8_manifest_names_file_and_line(written):
     text = (written / "manifest.json").read_bytes()
     bad = text.replace(b'"toy"', b'"t\xffy"', 1)
     (written / "manifest.json").write_bytes(bad)
-    line = bad[:bad.index(b"\xff")].count(b"\n") + 1
+    line = bad[: bad.index(b"\xff")].count(b"\n") + 1
     _raises(rf"manifest\.json:{line}: not a UTF-8 text file \(byte 0xff at offset \d+", read_corpus, written)
 
 
@@ -112,7 +137,7 @@ def test_missing_files_name_the_file_and_run(written, tmp_path):
     _raises(r"nowhere/manifest\.json: cannot open", read_corpus, tmp_path / "nowhere")
     write_corpus(small_corpus(), written, overwrite=True)
     m = _manifest(written)
-    m["runs"][0]["file"] = "runs"          # a directory
+    m["runs"][0]["file"] = "runs"  # a directory
     _set_manifest(written, m)
     _raises(r"c/runs: is a directory, expected a file \(run 'r0'\)|c/runs: is a directory", read_corpus, written)
 
@@ -124,8 +149,9 @@ def test_truncated_or_corrupt_parquet(tmp_path, damage):
     write_corpus(small_corpus(), root, fmt="parquet")
     f = root / "runs" / "r1.parquet"
     data = f.read_bytes()
-    f.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"PAR1" + b"\x00" * 64 + b"PAR1",
-                   "empty": b""}[damage])
+    f.write_bytes(
+        {"truncate": data[: len(data) // 2], "garbage": b"PAR1" + b"\x00" * 64 + b"PAR1", "empty": b""}[damage]
+    )
     _raises(r"runs/r1\.parquet: not a readable Parquet file", read_corpus, root)
     issues = validate_path(root)
     assert [(i.kind, i.run) for i in issues if i.kind == "read_error"] == [("read_error", "r1")]
@@ -160,10 +186,13 @@ def test_validate_path_reports_unreadable_files(written):
 def test_meta_that_cannot_be_json_names_run_and_key(tmp_path):
     c = small_corpus()
     c.runs[1].meta["calibration"] = object()
-    with pytest.raises(CorpusError, match=r"run 'r1': meta\['calibration'\] cannot be written as JSON "
-                                          r"\(builtins.object is not JSON serialisable\)"):
+    with pytest.raises(
+        CorpusError,
+        match=r"run 'r1': meta\['calibration'\] cannot be written as JSON "
+        r"\(builtins.object is not JSON serialisable\)",
+    ):
         write_corpus(c, tmp_path / "c")
-    assert not os.listdir(tmp_path)                      # nothing written
+    assert not os.listdir(tmp_path)  # nothing written
     c = small_corpus()
     c.runs[0].meta[(1, 2)] = "pair"
     with pytest.raises(CorpusError, match=r"run 'r0': meta key \(1, 2\) is not a string"):

@@ -1,4 +1,5 @@
 """Datasets, padding collate and feature pipelines (selection, derivatives, normalisation, resampling)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,8 +13,15 @@ from torch.utils.data import DataLoader
 
 from hmm2torch.corpora import Run, RunDataset, Segment, SegmentDataset, SensorSpec, pad_collate
 from hmm2torch.experiments import CONFIG_DIR
-from hmm2torch.features import (Derivative, FeaturePipeline, Normalize, SelectSensors, SideSelect,
-                                resample_run_by_distance, side_sensor_indices)
+from hmm2torch.features import (
+    Derivative,
+    FeaturePipeline,
+    Normalize,
+    SelectSensors,
+    SideSelect,
+    resample_run_by_distance,
+    side_sensor_indices,
+)
 from hmm2torch.sim.indoor import sonar_sensors
 
 from corpora_helpers import small_corpus
@@ -43,7 +51,7 @@ def test_segment_dataset_slices_features_of_the_whole_run():
     ds = SegmentDataset(c, label="y", track="side", pipeline=pipe)
     assert len(ds) == sum(1 for r in c.runs for s in r.tracks["side"] if s.label == "y")
     for item, (r, seg) in zip(ds, [(r, s) for r in c.runs for s in r.tracks["side"] if s.label == "y"]):
-        expected = np.diff(r.frames, axis=0)[seg.start - 1:seg.end - 1]  # uses the frame before the segment
+        expected = np.diff(r.frames, axis=0)[seg.start - 1 : seg.end - 1]  # uses the frame before the segment
         np.testing.assert_allclose(item["x"].numpy(), expected, rtol=1e-5, atol=1e-4)
     batch = pad_collate([ds[0], ds[1]])
     assert batch.labels is None and batch.x.shape[0] == 2
@@ -54,7 +62,8 @@ def test_segment_dataset_slices_features_of_the_whole_run():
 def test_derivative_and_normalize_and_state_dict_round_trip():
     c = small_corpus()
     pipe = FeaturePipeline([SelectSensors(["b", 0]), Derivative(keep=True), Normalize()]).fit(
-        [r for r in c.split_runs("train")])
+        [r for r in c.split_runs("train")]
+    )
     assert pipe.output_names == ["b", "a", "d_b", "d_a"]
     train = torch.cat([pipe.transform_run(r)[0] for r in c.split_runs("train")])
     np.testing.assert_allclose(train.mean(0).numpy(), 0, atol=1e-4)
@@ -93,8 +102,14 @@ def test_resample_to_constant_distance_keeps_labels_in_place():
     speed = np.where(np.arange(n) < 30, 0.05, 0.15)
     dist = np.concatenate([[0.0], np.cumsum(speed[:-1])])
     frames = np.column_stack([dist * 10, np.sin(dist)])
-    run = Run("r", frames, np.arange(n) * 0.2, [SensorSpec("a", ""), SensorSpec("b", "")],
-              tracks={"t": [Segment(0, 40, "slow"), Segment(40, n, "fast")]}, aux={"distance": dist})
+    run = Run(
+        "r",
+        frames,
+        np.arange(n) * 0.2,
+        [SensorSpec("a", ""), SensorSpec("b", "")],
+        tracks={"t": [Segment(0, 40, "slow"), Segment(40, n, "fast")]},
+        aux={"distance": dist},
+    )
     out = resample_run_by_distance(run, 0.1)
     np.testing.assert_allclose(np.diff(out.aux["distance"]), 0.1, atol=1e-9)
     np.testing.assert_allclose(out.frames[:, 0], out.aux["distance"] * 10, atol=1e-9)  # linear in distance
@@ -108,8 +123,9 @@ def test_resample_to_constant_distance_keeps_labels_in_place():
     np.testing.assert_allclose(x[1:, 0].numpy(), 1.0, atol=1e-4)  # d(10 * distance) per 0.1 m
 
 
-@pytest.mark.parametrize("name", ["indoor_left", "indoor_right", "indoor_all", "rover_all", "rover_currents",
-                                  "rover_attitude"])
+@pytest.mark.parametrize(
+    "name", ["indoor_left", "indoor_right", "indoor_all", "rover_all", "rover_currents", "rover_attitude"]
+)
 def test_hydra_feature_configs_instantiate_and_fit(name):
     from hmm2torch.sim.indoor import simulate_corpus as indoor
     from hmm2torch.sim.rover import simulate_corpus as rover
@@ -119,8 +135,14 @@ def test_hydra_feature_configs_instantiate_and_fit(name):
     corpus = indoor(1, 0, seed=0) if name.startswith("indoor") else rover(2, 0, seed=0)
     pipe.fit(corpus.runs)
     x, _ = pipe.transform_run(corpus.runs[0])
-    expected = {"indoor_left": 3, "indoor_right": 3, "indoor_all": 16, "rover_all": 8, "rover_currents": 6,
-                "rover_attitude": 2}[name]
+    expected = {
+        "indoor_left": 3,
+        "indoor_right": 3,
+        "indoor_all": 16,
+        "rover_all": 8,
+        "rover_currents": 6,
+        "rover_attitude": 2,
+    }[name]
     assert x.shape == (corpus.runs[0].n_frames, expected) and torch.isfinite(x).all()
 
 

@@ -1,4 +1,5 @@
 """Indoor simulator: determinism, sonar geometry, labels vs. world, the coarse human rule."""
+
 from __future__ import annotations
 
 import math
@@ -9,8 +10,17 @@ import pytest
 
 from hmm2torch.corpora import validate_corpus
 from hmm2torch.sim import indoor
-from hmm2torch.sim.indoor import (INCH, IndoorConfig, World, build_world, human_rule_track, side_axis_hits,
-                                  simulate_corpus, simulate_pass, sonar_ranges)
+from hmm2torch.sim.indoor import (
+    INCH,
+    IndoorConfig,
+    World,
+    build_world,
+    human_rule_track,
+    side_axis_hits,
+    simulate_corpus,
+    simulate_pass,
+    sonar_ranges,
+)
 
 
 def test_same_seed_same_corpus_and_runs_independent_of_order():
@@ -35,8 +45,7 @@ def test_wall_at_known_distance_reads_that_distance(sensor, dist):
     cfg = IndoorConfig(noise_scale=0.0)
     heading = math.radians(90.0 - 22.5 * sensor)  # turn so that this sensor faces +y
     wall_y = cfg.robot_radius + dist
-    r = sonar_ranges(cfg, _wall_world(wall_y), np.zeros(1), np.zeros(1), np.array([heading]),
-                     np.random.default_rng(0))
+    r = sonar_ranges(cfg, _wall_world(wall_y), np.zeros(1), np.zeros(1), np.array([heading]), np.random.default_rng(0))
     assert r[0, sensor] == pytest.approx(dist / INCH, abs=1e-6)
     assert np.all(r[0] >= r[0, sensor] - 1e-6)  # every other sensor sees the wall farther or not at all
 
@@ -44,10 +53,12 @@ def test_wall_at_known_distance_reads_that_distance(sensor, dist):
 def test_ranges_clip_to_17_and_255_inches():
     cfg = IndoorConfig(noise_scale=0.0)
     head = np.array([math.pi / 2])
-    near = sonar_ranges(cfg, _wall_world(cfg.robot_radius + 0.1), np.zeros(1), np.zeros(1), head,
-                        np.random.default_rng(0))
-    far = sonar_ranges(cfg, _wall_world(cfg.robot_radius + 9.0), np.zeros(1), np.zeros(1), head,
-                       np.random.default_rng(0))
+    near = sonar_ranges(
+        cfg, _wall_world(cfg.robot_radius + 0.1), np.zeros(1), np.zeros(1), head, np.random.default_rng(0)
+    )
+    far = sonar_ranges(
+        cfg, _wall_world(cfg.robot_radius + 9.0), np.zeros(1), np.zeros(1), head, np.random.default_rng(0)
+    )
     assert near[0, 0] == 17.0 and far[0, 0] == 255.0
     assert near.min() >= 17.0 and far.max() <= 255.0
 
@@ -89,8 +100,12 @@ def test_labels_match_the_world(small):
             xh, wall = side_axis_hits(cfg, x, y, h, side)
             labels = r.frame_labels(side)
             for t in range(r.n_frames):
-                inside = {(kind, sign) for sign, x0, x1, kind, _ in world.openings
-                          for k in range(3) if wall[t, k] == sign and x0 < xh[t, k] < x1}
+                inside = {
+                    (kind, sign)
+                    for sign, x0, x1, kind, _ in world.openings
+                    for k in range(3)
+                    if wall[t, k] == sign and x0 < xh[t, k] < x1
+                }
                 lab = labels[t]
                 if lab == "corridor":
                     assert not inside, (r.run_id, side, t)

@@ -1,4 +1,5 @@
 """Format round-trip, atomic writing, HTK export and clear errors on bad files."""
+
 from __future__ import annotations
 
 import json
@@ -6,8 +7,14 @@ import os
 
 import pytest
 
-from hmm2torch.corpora import (CorpusError, CorpusFormatError, export_htk_labels,
-                               read_corpus, read_htk_labels, write_corpus)
+from hmm2torch.corpora import (
+    CorpusError,
+    CorpusFormatError,
+    export_htk_labels,
+    read_corpus,
+    read_htk_labels,
+    write_corpus,
+)
 from hmm2torch.corpora import io as cio
 
 from corpora_helpers import assert_same, small_corpus
@@ -118,7 +125,9 @@ def test_bad_manifest_and_segments(tmp_path):
     root, _ = _written(tmp_path)
     seg = root / "segments.csv"
     lines = seg.read_text().splitlines()
-    lines[2] = lines[2].replace(",0,", ",zero,", 1) if ",0," in lines[2] else lines[2].split(",", 3)[0] + ",side,zero,1,x,0,0"
+    lines[2] = (
+        lines[2].replace(",0,", ",zero,", 1) if ",0," in lines[2] else lines[2].split(",", 3)[0] + ",side,zero,1,x,0,0"
+    )
     seg.write_text("\n".join(lines) + "\n")
     with pytest.raises(CorpusFormatError, match=r"segments\.csv:3: start/end must be integers"):
         read_corpus(root)

@@ -1,4 +1,5 @@
 """Loaders: generic tables, the real wall-following log, aeon .ts files, ROS bags (rosbags)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,8 +17,13 @@ def _write_csv(path, rows):
 def test_load_table_csv_with_mapping(tmp_path):
     rows = [["t", "raw1", "raw2", "lab"]] + [[0.5 * i, i, 2 * i, "a" if i < 3 else "b"] for i in range(6)]
     _write_csv(tmp_path / "x.csv", rows)
-    c = load_table(tmp_path / "x.csv", {"left": "raw2", "front": "raw1"}, units={"left": "inch"},
-                   time_column="t", label_columns={"place": "lab"})
+    c = load_table(
+        tmp_path / "x.csv",
+        {"left": "raw2", "front": "raw1"},
+        units={"left": "inch"},
+        time_column="t",
+        label_columns={"place": "lab"},
+    )
     r = c.runs[0]
     assert r.sensor_names == ["left", "front"] and r.sensors[0].unit == "inch"
     np.testing.assert_array_equal(r.frames, np.column_stack([2 * np.arange(6), np.arange(6)]))
@@ -57,8 +63,7 @@ def test_wall_following_log():
     assert r.n_frames == 5456 and len(r.sensors) == 24 and r.sensors[0].unit == "m"
     assert len(r.tracks["command"]) == 396
     counts = {lab: int((r.frame_labels("command") == lab).sum()) for lab in c.label_sets["command"]}
-    assert counts == {"Move-Forward": 2205, "Sharp-Right-Turn": 2097, "Slight-Right-Turn": 826,
-                      "Slight-Left-Turn": 328}
+    assert counts == {"Move-Forward": 2205, "Sharp-Right-Turn": 2097, "Slight-Right-Turn": 826, "Slight-Left-Turn": 328}
     assert 0.12 < corpus_summary(c)["max_range_share"] < 0.16
     assert validate_corpus(c) == []
 
@@ -88,12 +93,15 @@ def test_ts_files_become_per_class_segment_corpora(tmp_path):
     assert validate_corpus(c) == []
 
 
-@pytest.mark.parametrize("line, message", [
-    ("1,2:3,4:sideways", r"bad\.ts:10: class 'sideways' not declared"),
-    ("1,2:3:up", r"bad\.ts:10: dimensions have different lengths"),
-    ("1,x:3,4:up", r"bad\.ts:10: dimension 0: non-numeric"),
-    ("1,2:up", r"bad\.ts:10: 1 dimensions, header says 2"),
-])
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("1,2:3,4:sideways", r"bad\.ts:10: class 'sideways' not declared"),
+        ("1,2:3:up", r"bad\.ts:10: dimensions have different lengths"),
+        ("1,x:3,4:up", r"bad\.ts:10: dimension 0: non-numeric"),
+        ("1,2:up", r"bad\.ts:10: 1 dimensions, header says 2"),
+    ],
+)
 def test_bad_ts_lines_are_named(tmp_path, line, message):
     (tmp_path / "bad.ts").write_text(TS.split("@data")[0] + "@data\n" + line + "\n")
     with pytest.raises(CorpusFormatError, match=message):
@@ -107,8 +115,9 @@ def test_rosbag_topics_resampled_onto_frame_clock(tmp_path, storage):
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    Vector3, Float64, String = (ts.types[n] for n in ("geometry_msgs/msg/Vector3", "std_msgs/msg/Float64",
-                                                       "std_msgs/msg/String"))
+    Vector3, Float64, String = (
+        ts.types[n] for n in ("geometry_msgs/msg/Vector3", "std_msgs/msg/Float64", "std_msgs/msg/String")
+    )
     bag = tmp_path / "bag"
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     t0 = 1_700_000_000 * 10**9
@@ -117,14 +126,22 @@ def test_rosbag_topics_resampled_onto_frame_clock(tmp_path, storage):
         c_cur = w.add_connection("/current", Float64.__msgtype__, typestore=ts)
         c_lab = w.add_connection("/label", String.__msgtype__, typestore=ts)
         for k in range(20):  # 10 Hz attitude
-            w.write(c_vec, t0 + k * 100_000_000, ts.serialize_cdr(Vector3(x=float(k), y=-float(k), z=0.0),
-                                                                   Vector3.__msgtype__))
+            w.write(
+                c_vec,
+                t0 + k * 100_000_000,
+                ts.serialize_cdr(Vector3(x=float(k), y=-float(k), z=0.0), Vector3.__msgtype__),
+            )
         for k in range(8):  # 4 Hz current
             w.write(c_cur, t0 + k * 250_000_000, ts.serialize_cdr(Float64(data=10.0 + k), Float64.__msgtype__))
         for k, lab in [(0, "flat"), (10, "rock")]:
             w.write(c_lab, t0 + k * 100_000_000, ts.serialize_cdr(String(data=lab), String.__msgtype__))
-    c = load_rosbag(bag, {"/imu": {"roll": "x", "pitch": "y"}, "/current": {"i": "data"}}, frame_period=0.2,
-                    label_topic=("/label", "data"), units={"roll": "deg", "i": "A"})
+    c = load_rosbag(
+        bag,
+        {"/imu": {"roll": "x", "pitch": "y"}, "/current": {"i": "data"}},
+        frame_period=0.2,
+        label_topic=("/label", "data"),
+        units={"roll": "deg", "i": "A"},
+    )
     r = c.runs[0]
     assert r.sensor_names == ["roll", "pitch", "i"] and r.sensors[0].unit == "deg"
     np.testing.assert_allclose(r.time, 0.2 * np.arange(10), atol=1e-9)

@@ -1,4 +1,5 @@
 """Rover simulator: determinism, labels vs. terrain, the passive wheel, learnability without noise."""
+
 from __future__ import annotations
 
 import time
@@ -44,9 +45,11 @@ def test_rocks_hit_front_then_middle_then_rear_wheel_on_their_side(clean):
                 continue
             seen.add(seg.label)
             side = "l" if seg.label.endswith("left") else "r"
-            x = r.frames[seg.start:seg.end]
+            x = r.frames[seg.start : seg.end]
             roll = x[:, names.index("roll")]
-            assert (roll.max() - roll[0] > 0.5) if side == "l" else (roll.min() - roll[0] < -0.5)  # relative to the slope
+            assert (
+                (roll.max() - roll[0] > 0.5) if side == "l" else (roll.min() - roll[0] < -0.5)
+            )  # relative to the slope
             peaks = [np.argmax(x[:, names.index(f"current_{side}{w}")]) for w in "fm"]
             if side == "l":
                 peaks.append(np.argmax(x[:, names.index("current_lr")]))
@@ -63,7 +66,7 @@ def test_right_rear_wheel_is_passive_and_hills_pitch(clean):
     for r in clean.runs:
         for seg in r.tracks["global"]:
             if seg.label in pitch:
-                pitch[seg.label].append(np.abs(r.frames[seg.start:seg.end, names.index("pitch")]).max())
+                pitch[seg.label].append(np.abs(r.frames[seg.start : seg.end, names.index("pitch")]).max())
     assert min(pitch["big_hill"]) > 10 and np.mean(pitch["small_hill"]) > 5
     assert np.mean(pitch["big_hill"]) > np.mean(pitch["small_hill"])
 

@@ -1,4 +1,5 @@
 """The validator reports each kind of defect with run, frame and column."""
+
 from __future__ import annotations
 
 import numpy as np

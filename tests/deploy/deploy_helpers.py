@@ -1,5 +1,6 @@
 """A hand-built recogniser: three small left-right models compiled into one sparse network by a
 hand-made grammar (``hmm2torch.recognition.compile_network``)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,11 +13,12 @@ from hmm2torch.recognition.grammar import Grammar
 from hmm2torch.recognition.network import compile_network
 
 RAW = ["s0", "s1", "s2", "s3"]
-FINAL = 0.05        # P(the run ends) after each feature
+FINAL = 0.05  # P(the run ends) after each feature
 
 
-def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: int = 1, stay: float = 0.7,
-               dtype=torch.float64):
+def left_right(
+    n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: int = 1, stay: float = 0.7, dtype=torch.float64
+):
     D = means.shape[-1]
     w = torch.full((n, m), 1.0 / m, dtype=torch.float64)
     mu = means[None, None, :].expand(n, m, D).double() + 0.3 * torch.randn(n, m, D, generator=gen, dtype=torch.float64)
@@ -50,11 +52,13 @@ def left_right(n: int, means: torch.Tensor, cov: str, gen: torch.Generator, m: i
     start = torch.zeros(N, dtype=torch.float64)
     start[0] = 1
     from hmm2torch.model import HMM2
+
     return HMM2.from_params(start, t1, t2, em, end="exit", exit1=e1, exit2=e2)
 
 
-def make_recogniser(cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.float64,
-                    derivative: bool = True) -> Recogniser:
+def make_recogniser(
+    cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.float64, derivative: bool = True
+) -> Recogniser:
     gen = torch.Generator().manual_seed(seed)
     D = 3 * (2 if derivative else 1)
     centres = [torch.zeros(D), torch.full((D,), 2.0), torch.tensor([-2.0, 2.0, 0.0] * (D // 3))]

@@ -1,5 +1,6 @@
 """Long runs through the TorchScript detector keep bounded buffers (a small version of
 scripts/bench_detector_stability.py: buffer sizes and event bookkeeping, no timing)."""
+
 from __future__ import annotations
 
 import pytest
@@ -35,7 +36,7 @@ def _long_run(det, frames, n):
         widths.append(int(det.traceback.anc.shape[1]))
         shapes.add((det.chart.shape, det.context.shape, det.buffer.shape))
         assert det.n_frames == t + 1
-        assert det.n_committed + det.traceback.anc.shape[1] == t + 1      # every frame committed or undecided
+        assert det.n_committed + det.traceback.anc.shape[1] == t + 1  # every frame committed or undecided
     return widths, events, shapes
 
 
@@ -44,17 +45,17 @@ def test_twenty_thousand_frames_keep_bounded_buffers(artefact, kind):
     rec, paths = artefact
     det = load_detector(paths["torchscript"])
     frames = sample_frames(rec, 997, seed=32)
-    if kind == "shuffled":      # frames in random order: labels change often, paths merge late
+    if kind == "shuffled":  # frames in random order: labels change often, paths merge late
         frames = frames[torch.randperm(997, generator=torch.Generator().manual_seed(33))]
     n = 20_000
     widths, events, shapes = _long_run(det, frames, n)
     assert max(widths) <= det.max_lag == 12
-    assert len(shapes) == 1                                       # chart, context and buffer never grow
+    assert len(shapes) == 1  # chart, context and buffer never grow
     events += det.flush()
     assert events[0].start == 0 and events[-1].end == n
-    assert all(a.end == b.start for a, b in zip(events[:-1], events[1:]))   # covering, in order
+    assert all(a.end == b.start for a, b in zip(events[:-1], events[1:]))  # covering, in order
     assert all(1 <= e.latency <= det.max_lag + 1 for e in events[:-1])
-    assert len(events) > 100 and det.n_forced > 0      # the fixed-lag fallback was exercised
+    assert len(events) > 100 and det.n_forced > 0  # the fixed-lag fallback was exercised
     # after the flush the decoder is empty again
     assert det.n_frames == 0 and det.traceback.anc.shape[1] == 0
 

@@ -1,6 +1,7 @@
 """Exported artefacts equal the eager model (labels identical, scores within 1e-5), run through
 the copied host in a process that never imported hmm2torch (the ONNX one in a process where torch
 cannot be imported), and reject corrupt or mismatched files."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,13 @@ import torch
 from deploy_helpers import RAW, make_recogniser, sample_frames
 from hmm2torch.deploy import Detector, Recogniser, export, load_detector, load_torchscript, read_metadata
 
-CASES = [("diag", 1, torch.float64), ("diag", 2, torch.float32), ("full", 2, torch.float64),
-         ("full", 1, torch.float32), ("spherical", 2, torch.float32)]
+CASES = [
+    ("diag", 1, torch.float64),
+    ("diag", 2, torch.float32),
+    ("full", 2, torch.float64),
+    ("full", 1, torch.float32),
+    ("spherical", 2, torch.float32),
+]
 
 
 def close(a: float, b: float) -> bool:
@@ -43,7 +49,7 @@ def test_torchscript_equals_eager(cov, m, dtype, tmp_path):
     mod, meta = load_torchscript(paths["torchscript"])
     labels, states, score, segs = mod(x)
     assert torch.equal(labels, ref_l) and torch.equal(states, ref_s)
-    assert close(float(score), ref_score)      # (diag/spherical float64: bit-identical)
+    assert close(float(score), ref_score)  # (diag/spherical float64: bit-identical)
     names = meta["label_names"]
     assert [(names[l], s, e) for l, s, e in segs.tolist()] == ref_seg
     # the streaming call of the artefact gives the same features and score
@@ -61,14 +67,15 @@ def test_metadata(exported):
     assert meta["frame_rate_hz"] == pytest.approx(4.0)
     assert {"torch", "python"} <= set(meta["versions"])
     assert set(meta["files"]) == {"torchscript", "onnx", "host"}
-    for path in paths.values():          # written through hmm2torch.io_utils.atomic_write
+    for path in paths.values():  # written through hmm2torch.io_utils.atomic_write
         assert os.stat(path).st_mode & 0o777 == 0o644, path
 
 
 def _run_python(script: str, cwd) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
-                         cwd=str(cwd), timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=str(cwd), timeout=120
+    )
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -91,7 +98,9 @@ def test_fresh_process_without_hmm2torch(exported, tmp_path):
         "ev += det.flush()\n"
         "assert not [m for m in sys.modules if m.startswith('hmm2torch')], 'hmm2torch was imported'\n"
         "print(json.dumps({'labels': labels.tolist(), 'score': float(score), 'names': det.label_names,"
-        " 'events': [list(e) for e in ev]}))\n", tmp_path)
+        " 'events': [list(e) for e in ev]}))\n",
+        tmp_path,
+    )
     ref_l, _, ref_score, ref_seg = eager(rec, x)
     assert out["labels"] == ref_l.tolist()
     assert close(out["score"], ref_score)
@@ -138,14 +147,21 @@ def test_onnx_host_without_torch(max_lag, tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     import numpy as np
+
     rec = make_recogniser("diag", m=2, dtype=torch.float64, seed=21)
     x = sample_frames(rec, 300, seed=22)
     for w in (1, 8):
         export(rec, str(tmp_path), f"w{w}", max_lag=max_lag, onnx_window=w)
     np.save(tmp_path / "x.npy", x.numpy())
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run([sys.executable, "-c", NO_TORCH, str(tmp_path), str(tmp_path / "x.npy")],
-                         capture_output=True, text=True, env=env, cwd=str(tmp_path), timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-c", NO_TORCH, str(tmp_path), str(tmp_path / "x.npy")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.strip().splitlines()[-1])
     det = Detector(rec.decoder(max_lag=max_lag))
@@ -163,7 +179,7 @@ def test_onnx_equals_eager(window, tmp_path):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     rec = make_recogniser("diag", m=2, dtype=torch.float32, seed=5)
-    x = sample_frames(rec, 230, seed=6)      # not a multiple of the window: a short last window
+    x = sample_frames(rec, 230, seed=6)  # not a multiple of the window: a short last window
     _, _, ref_score, ref_seg = eager(rec, x)
     paths = export(rec, str(tmp_path), "det", max_lag=60, onnx_window=window)
     det = load_detector(paths["metadata"], runtime="onnx")
@@ -240,6 +256,7 @@ def test_corrupt_onnx(exported, tmp_path):
     pytest.importorskip("onnxruntime")
     rec, paths = exported
     import shutil
+
     d = tmp_path / "copy"
     shutil.copytree(os.path.dirname(paths["metadata"]), d)
     onnx_path = d / "det.onnx"

@@ -1,6 +1,7 @@
 """The checkpoint of ``scripts/recognize.py`` (hmm2torch.experiments.recognition) -> recognisers ->
 exported artefacts that decode exactly like ``hmm2torch.recognition.decode`` (identical labels,
 states and segments, scores within 1e-5), offline and streaming, TorchScript and ONNX."""
+
 from __future__ import annotations
 
 import os
@@ -29,11 +30,22 @@ def close(a: float, b: float) -> bool:
 def indoor(tmp_path_factory):
     """A tiny indoor experiment (as tests/recognition/test_experiment.py runs it): checkpoint + corpus."""
     from hmm2torch.experiments.recognition import load_corpus, run
+
     out = tmp_path_factory.mktemp("recognize")
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose("recognize", overrides=["experiment=indoor", "corpus.n_train=6", "corpus.n_test=2",
-                                               "em.n_iter=2", "em.embedded_iter=1", "recognition.penalty_sweep=[]",
-                                               "recognition.entry_penalty=-2.0", "validation.fraction=0.0"])
+        cfg = compose(
+            "recognize",
+            overrides=[
+                "experiment=indoor",
+                "corpus.n_train=6",
+                "corpus.n_test=2",
+                "em.n_iter=2",
+                "em.embedded_iter=1",
+                "recognition.penalty_sweep=[]",
+                "recognition.entry_penalty=-2.0",
+                "validation.fraction=0.0",
+            ],
+        )
     with open_dict(cfg):
         cfg.output_dir = str(out)
     OmegaConf.resolve(cfg)
@@ -61,7 +73,7 @@ def test_export_equals_recognition_decode(indoor, tmp_path):
     ckpt, corpus, networks = indoor
     recs = load_tracks(ckpt, corpus=corpus)
     for track, rec in recs.items():
-        net = networks[track]          # the experiment's own network (penalty -2 applied)
+        net = networks[track]  # the experiment's own network (penalty -2 applied)
         paths = export(rec, str(tmp_path / track), "det", max_lag=100, onnx_window=10, source=ckpt)
         mod, meta = load_torchscript(paths["torchscript"], sensors=corpus.sensor_names)
         assert meta["track"] == track and meta["label_names"] == list(net.labels)
@@ -93,12 +105,13 @@ def test_same_label_twice_is_two_segments(indoor):
     net = compile_network(parse_grammar("corridor corridor", models=list(models)), models)
     ref_rec = recognition_tracks(ck, ckpt, "left")["left"]
     from hmm2torch.deploy.bridge import from_network
+
     rec = from_network(net, ref_rec.pipeline, "left")
     run = corpus.split_runs("test")[0]
     x, _ = rec.pipeline.transform_run(run)
     ref = [(s.label, s.start, s.end) for s in recognize(net, x.double()).segments[0]]
     assert len(ref) == 2 and ref[0][0] == ref[1][0] == "corridor"
-    mod = torch.jit.script(rec.decoder(max_lag=100000))   # no forced decision: online = offline
+    mod = torch.jit.script(rec.decoder(max_lag=100000))  # no forced decision: online = offline
     segs = mod(torch.as_tensor(run.frames, dtype=torch.float32))[3]
     assert [(rec.label_names[l], s, e) for l, s, e in segs.tolist()] == ref
     ev = Detector(mod).run(run.frames)
@@ -115,21 +128,24 @@ def test_artefact_in_fresh_process(indoor, tmp_path):
     run = corpus.split_runs("test")[0]
     torch.save(torch.as_tensor(run.frames, dtype=torch.float32), tmp_path / "x.pt")
     ref = rec.segments(run.frames)
-    code = ("import sys, torch\n"
-            f"sys.path.insert(0, {str(tmp_path)!r})\n"
-            "from detector_host import load_detector\n"
-            f"det = load_detector({paths['torchscript']!r})\n"
-            "m = det.decoder\n"
-            f"x = torch.load({str(tmp_path / 'x.pt')!r})\n"
-            "segs = m(x)[3].tolist()\n"
-            "ev = [det.push(x[t]) for t in range(x.shape[0])]\n"
-            "ev = [e for v in ev for e in v] + det.flush()\n"
-            "assert not [n for n in sys.modules if n.startswith('hmm2torch')]\n"
-            "print([(m.label_names[l], s, e) for l, s, e in segs] == [(e[0], e[1], e[2]) for e in ev])\n"
-            "print(repr([(m.label_names[l], s, e) for l, s, e in segs]))\n")
+    code = (
+        "import sys, torch\n"
+        f"sys.path.insert(0, {str(tmp_path)!r})\n"
+        "from detector_host import load_detector\n"
+        f"det = load_detector({paths['torchscript']!r})\n"
+        "m = det.decoder\n"
+        f"x = torch.load({str(tmp_path / 'x.pt')!r})\n"
+        "segs = m(x)[3].tolist()\n"
+        "ev = [det.push(x[t]) for t in range(x.shape[0])]\n"
+        "ev = [e for v in ev for e in v] + det.flush()\n"
+        "assert not [n for n in sys.modules if n.startswith('hmm2torch')]\n"
+        "print([(m.label_names[l], s, e) for l, s, e in segs] == [(e[0], e[1], e[2]) for e in ev])\n"
+        "print(repr([(m.label_names[l], s, e) for l, s, e in segs]))\n"
+    )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(tmp_path),
-                         env=env, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=str(tmp_path), env=env, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     first, second = out.stdout.strip().splitlines()
     assert first == "True" and eval(second) == ref
@@ -140,13 +156,26 @@ def test_export_and_detect_commands_end_to_end(indoor, tmp_path):
     experiment's checkpoint: one artefact set per track, and the ONNX replay of a test run prints
     the features that the offline decode of the same frames finds."""
     import csv
+
     ckpt, corpus, _ = indoor
     root = os.path.join(os.path.dirname(__file__), "..", "..")
     out = tmp_path / "export"
     env = dict(os.environ, PYTHONPATH=os.path.abspath(root))
-    r = subprocess.run([sys.executable, os.path.join(root, "scripts", "export.py"), f"checkpoint={ckpt}",
-                        f"out_dir={out}", "check.frames=50", f"paths.output_root={tmp_path / 'outputs'}"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(root, "scripts", "export.py"),
+            f"checkpoint={ckpt}",
+            f"out_dir={out}",
+            "check.frames=50",
+            f"paths.output_root={tmp_path / 'outputs'}",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert '"onnx_segments_identical": true' in r.stdout
     for track in ("left", "right"):
@@ -157,13 +186,28 @@ def test_export_and_detect_commands_end_to_end(indoor, tmp_path):
         w = csv.writer(f)
         w.writerow(corpus.sensor_names)
         w.writerows(frames.tolist())
-    r = subprocess.run([sys.executable, os.path.join(root, "scripts", "detect.py"),
-                        f"artefact={out / 'detector_left.json'}", "runtime=onnx", f"csv={tmp_path / 'run.csv'}",
-                        "max_lag=1000", f"paths.output_root={tmp_path / 'outputs'}"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(root, "scripts", "detect.py"),
+            f"artefact={out / 'detector_left.json'}",
+            "runtime=onnx",
+            f"csv={tmp_path / 'run.csv'}",
+            "max_lag=1000",
+            f"paths.output_root={tmp_path / 'outputs'}",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    printed = [line.split(":")[1].split()[0] for line in r.stdout.splitlines()
-               if line.startswith("frame") or line.startswith("t=")]
+    printed = [
+        line.split(":")[1].split()[0]
+        for line in r.stdout.splitlines()
+        if line.startswith("frame") or line.startswith("t=")
+    ]
     rec = load_any_checkpoint(ckpt, track="left")
     offline = [label for label, _, _ in rec.segments(torch.as_tensor(frames, dtype=torch.float32))]
     assert offline and printed == offline, (r.stdout[-2000:], offline)

@@ -1,4 +1,5 @@
 """Online detection: events equal the offline segments when the lag suffices; latency bounded."""
+
 from __future__ import annotations
 
 import pytest
@@ -21,7 +22,7 @@ def test_events_equal_offline(rec, chunk):
     ev = det.run(x, chunk=chunk)
     assert [(e.label, e.start, e.end) for e in ev] == ref
     assert det.n_forced == 0
-    assert all(e.emitted_at >= e.end - 1 for e in ev)        # never before the feature ends
+    assert all(e.emitted_at >= e.end - 1 for e in ev)  # never before the feature ends
     # emitted in order, and while streaming (not all at the flush)
     assert [e.end for e in ev] == sorted(e.end for e in ev)
     assert sum(e.emitted_at < x.shape[0] - 1 for e in ev) >= len(ev) - 2
@@ -53,7 +54,7 @@ def test_latency_bounded_by_lag(rec, max_lag):
     ev = det.run(x)
     T = x.shape[0]
     assert ev[0].start == 0 and ev[-1].end == T
-    assert all(a.end == b.start for a, b in zip(ev[:-1], ev[1:]))      # a covering segmentation
+    assert all(a.end == b.start for a, b in zip(ev[:-1], ev[1:]))  # a covering segmentation
     for e in ev[:-1]:
         assert 1 <= e.latency <= max_lag + 1
     if max_lag == 1:

@@ -1,4 +1,5 @@
 """The end-to-end experiment on a tiny simulated indoor corpus (Hydra config composition)."""
+
 import os
 
 import pytest
@@ -8,15 +9,30 @@ from hmm2torch.experiments import CONFIG_DIR
 CONF = CONFIG_DIR
 
 
-@pytest.mark.parametrize("exp, extra", [("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
-                                        ("indoor", ["corpus.n_train=6", "corpus.n_test=2", "recognition=indoor_per_side"]),
-                                        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"])])
+@pytest.mark.parametrize(
+    "exp, extra",
+    [
+        ("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
+        ("indoor", ["corpus.n_train=6", "corpus.n_test=2", "recognition=indoor_per_side"]),
+        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"]),
+    ],
+)
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
     from hmm2torch.experiments.recognition import run
+
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose("recognize", overrides=[f"experiment={exp}", "em.n_iter=2", "em.embedded_iter=1",
-                                               "recognition.penalty_sweep=[0.0,-10.0]"] + extra)
+        cfg = compose(
+            "recognize",
+            overrides=[
+                f"experiment={exp}",
+                "em.n_iter=2",
+                "em.embedded_iter=1",
+                "recognition.penalty_sweep=[0.0,-10.0]",
+            ]
+            + extra,
+        )
     from omegaconf import OmegaConf, open_dict
+
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path)
     OmegaConf.resolve(cfg)
@@ -34,9 +50,18 @@ def test_a_misspelt_model_or_em_key_is_refused_by_name(tmp_path, node, key):
     from omegaconf import OmegaConf, open_dict
 
     from hmm2torch.experiments.recognition import run
+
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose("recognize", overrides=["experiment=indoor", "corpus.n_train=4", "corpus.n_test=1",
-                                               "validation.fraction=0", f"+{node}.{key}=3"])
+        cfg = compose(
+            "recognize",
+            overrides=[
+                "experiment=indoor",
+                "corpus.n_train=4",
+                "corpus.n_test=1",
+                "validation.fraction=0",
+                f"+{node}.{key}=3",
+            ],
+        )
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path)
     OmegaConf.resolve(cfg)

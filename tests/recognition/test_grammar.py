@@ -1,4 +1,5 @@
 """Grammar parsing, weighted Glushkov compilation, errors with positions, edge estimation."""
+
 import itertools
 
 import numpy as np
@@ -35,25 +36,28 @@ def test_weights_given():
     assert _prob(g, ["a", "b"]) == pytest.approx(0.7 * 0.6)
     assert _prob(g, ["a", "c", "d"]) == pytest.approx(0.3 * 0.4)
     g2 = parse_grammar("a+0.25")
-    assert _prob(g2, ["a"] * 3) == pytest.approx(0.25 ** 2 * 0.75)
+    assert _prob(g2, ["a"] * 3) == pytest.approx(0.25**2 * 0.75)
     # total probability of all sequences up to length 6 of a small grammar
     g3 = parse_grammar("(a | b c)*0.3 c")
     tot = sum(_prob(g3, list(s)) for n in range(1, 9) for s in itertools.product("abc", repeat=n))
     assert tot == pytest.approx(1.0, abs=0.01)
 
 
-@pytest.mark.parametrize("text, pos, reason", [
-    ("a (b | c", 2, "unbalanced '('"),
-    ("a b)", 3, "unbalanced ')'"),
-    ("a | | b", 4, "empty alternative"),
-    ("a ()", 3, "empty group"),
-    ("* a", 0, "nothing before"),
-    ("a $ b", 2, "unexpected character"),
-    ("a*1.5", 2, "not a probability"),
-    ("(a?)*", 0, "can be empty"),
-    ("", 0, "empty grammar"),
-    ("(0.8 a | 0.5 b)", 1, "sum to"),
-])
+@pytest.mark.parametrize(
+    "text, pos, reason",
+    [
+        ("a (b | c", 2, "unbalanced '('"),
+        ("a b)", 3, "unbalanced ')'"),
+        ("a | | b", 4, "empty alternative"),
+        ("a ()", 3, "empty group"),
+        ("* a", 0, "nothing before"),
+        ("a $ b", 2, "unexpected character"),
+        ("a*1.5", 2, "not a probability"),
+        ("(a?)*", 0, "can be empty"),
+        ("", 0, "empty grammar"),
+        ("(0.8 a | 0.5 b)", 1, "sum to"),
+    ],
+)
 def test_syntax_errors_have_positions(text, pos, reason):
     with pytest.raises(GrammarError) as e:
         parse_grammar(text)

@@ -2,6 +2,7 @@
 read back with EventAccumulator (step = EM iteration, train/ val/ test/ tags, the figures, the
 validation grid as HParams sessions), a checkpoint after every EM iteration per track, and a run
 killed in the middle of a track's EM resumed from its checkpoint folder."""
+
 import os
 import shutil
 
@@ -16,10 +17,17 @@ from hmm2torch.experiments import CONFIG_DIR
 CONF = CONFIG_DIR
 N_ITER = 3
 PENALTIES = [0.0, -20.0]
-TINY = ["experiment=indoor", "corpus.n_train=5", "corpus.n_test=2", "validation.n_runs=1",
-        f"em.n_iter={N_ITER}", "em.embedded_iter=0", "recognition.penalty_sweep=[]",
-        f"recognition.operating_point.entry_penalty=[{','.join(map(str, PENALTIES))}]",
-        "recognition.operating_point.grammar_scale=[1.0]"]
+TINY = [
+    "experiment=indoor",
+    "corpus.n_train=5",
+    "corpus.n_test=2",
+    "validation.n_runs=1",
+    f"em.n_iter={N_ITER}",
+    "em.embedded_iter=0",
+    "recognition.penalty_sweep=[]",
+    f"recognition.operating_point.entry_penalty=[{','.join(map(str, PENALTIES))}]",
+    "recognition.operating_point.grammar_scale=[1.0]",
+]
 
 
 def _cfg(out, extra=()):
@@ -33,6 +41,7 @@ def _cfg(out, extra=()):
 
 def _run(out, extra=()):
     from hmm2torch.experiments.recognition import run
+
     return run(_cfg(out, extra))
 
 
@@ -48,6 +57,7 @@ def _ckpts(out, track):
 
 def _accumulator(path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     acc = EventAccumulator(str(path), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
     acc.Reload()
     return acc
@@ -60,13 +70,17 @@ def test_tensorboard_tags_steps_figures(full):
     assert all(t.split("/")[0] in ("train", "val", "test") for t in steps), sorted(steps)
     every_iter = list(range(1, N_ITER + 1))
     for track, models in res["models"].items():
-        for metric in ("train/loglik", "train/loglik_per_frame", "val/loglik_per_frame",
-                       "train/safeguards/floored_variances"):
+        for metric in (
+            "train/loglik",
+            "train/loglik_per_frame",
+            "val/loglik_per_frame",
+            "train/safeguards/floored_variances",
+        ):
             if metric != "train/safeguards/floored_variances":
-                assert steps[f"{metric}/{track}"] == every_iter, metric      # the track's total
+                assert steps[f"{metric}/{track}"] == every_iter, metric  # the track's total
             per_model = {t for t in steps if t.startswith(f"{metric}/{track}/")}
             want = {f"{metric}/{track}/{lab}" for lab in models}
-            if metric.startswith("val/"):   # labels with validation segments
+            if metric.startswith("val/"):  # labels with validation segments
                 assert per_model and per_model <= want, per_model ^ want
             else:
                 assert per_model == want, per_model ^ want
@@ -80,23 +94,23 @@ def test_tensorboard_tags_steps_figures(full):
 
 def test_validation_grid_as_hparams_sessions(full):
     from tensorboard.plugins.hparams import plugin_data_pb2
+
     out, res = full
     root = _accumulator(out / "tensorboard").PluginTagToContent("hparams")
     exp = plugin_data_pb2.HParamsPluginData.FromString(root["_hparams_/experiment"]).experiment
     assert {"entry_penalty", "grammar_scale", "split"} <= {h.name for h in exp.hparam_infos}
-    assert {"val/recognized", "val/inserted", "val/chosen", "test/recognized"} <= \
-        {m.name.tag for m in exp.metric_infos}
+    assert {"val/recognized", "val/inserted", "val/chosen", "test/recognized"} <= {m.name.tag for m in exp.metric_infos}
     sessions = {}
     base = out / "tensorboard" / "hparams" / "validation"
     for name in os.listdir(base):
         acc = _accumulator(base / name)
         start = plugin_data_pb2.HParamsPluginData.FromString(
-            acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]).session_start_info
+            acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]
+        ).session_start_info
         hp = start.hparams
         assert hp["split"].string_value == "validation"
-        sessions[hp["entry_penalty"].number_value] = {t: acc.Scalars(t)[-1].value
-                                                      for t in acc.Tags()["scalars"]}
-    assert sorted(sessions) == sorted(PENALTIES)              # the penalty itself, not an index
+        sessions[hp["entry_penalty"].number_value] = {t: acc.Scalars(t)[-1].value for t in acc.Tags()["scalars"]}
+    assert sorted(sessions) == sorted(PENALTIES)  # the penalty itself, not an index
     rows = {r["entry_penalty"]: r for r in res["summary"]["validation"]["rows"]}
     for pen, mets in sessions.items():
         assert mets["val/recognized"] == pytest.approx(rows[pen]["recognized"], abs=1e-4)
@@ -104,8 +118,7 @@ def test_validation_grid_as_hparams_sessions(full):
     chosen = [p for p, m in sessions.items() if m["val/chosen"] == 1.0]
     assert chosen == [res["summary"]["entry_penalty"]]
     test = _accumulator(out / "tensorboard" / "hparams" / "test")
-    assert test.Scalars("test/recognized")[-1].value == \
-        pytest.approx(res["table"].rates()["recognized"], abs=1e-4)
+    assert test.Scalars("test/recognized")[-1].value == pytest.approx(res["table"].rates()["recognized"], abs=1e-4)
 
 
 def test_a_checkpoint_after_every_em_iteration(full):
@@ -130,21 +143,23 @@ class KillAtEpoch(L.Callback):
 
 def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatch):
     import hmm2torch.experiments.recognition as E
+
     ref_out, ref = full
     tracks = list(ref["models"])
     killed = tmp_path / "killed"
     original = E.track_callbacks
 
-    def dying(cfg, out_dir, track):      # the second track dies after 2 of its EM iterations
+    def dying(cfg, out_dir, track):  # the second track dies after 2 of its EM iterations
         extra = [KillAtEpoch(2)] if track == tracks[1] else []
         return original(cfg, out_dir, track) + extra
+
     monkeypatch.setattr(E, "track_callbacks", dying)
     with pytest.raises(RuntimeError, match="killed before EM iteration 3"):
         _run(killed)
     monkeypatch.setattr(E, "track_callbacks", original)
     assert _ckpts(killed, tracks[0]) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
     assert _ckpts(killed, tracks[1]) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
-    assert not (killed / "checkpoint.pt").exists()                  # the job never got there
+    assert not (killed / "checkpoint.pt").exists()  # the job never got there
     # a kill between writing iter002.ckpt and last.ckpt leaves an older last.ckpt: the later wins
     right = killed / "checkpoints" / tracks[1]
     shutil.copy(right / "iter001.ckpt", right / "last.ckpt")
@@ -163,9 +178,11 @@ def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatc
             for k, v in model.state_dict().items():
                 torch.testing.assert_close(v, ref_state[k], rtol=1e-9, atol=1e-9, msg=f"{track}/{lab}/{k}")
     assert res["table"].totals == ref["table"].totals
-    steps = {t: [e.step for e in _accumulator(resumed_out / "tensorboard").Scalars(t)]
-             for t in ("train/loglik/" + tracks[1],)}
-    assert steps == {"train/loglik/" + tracks[1]: [3]}             # the resumed iteration only
+    steps = {
+        t: [e.step for e in _accumulator(resumed_out / "tensorboard").Scalars(t)]
+        for t in ("train/loglik/" + tracks[1],)
+    }
+    assert steps == {"train/loglik/" + tracks[1]: [3]}  # the resumed iteration only
 
 
 def test_resume_refuses_a_missing_checkpoint_before_any_work(tmp_path):
@@ -178,12 +195,21 @@ def test_resume_refuses_a_missing_checkpoint_before_any_work(tmp_path):
 
 def test_csv_logger_and_early_stopping_from_the_groups(tmp_path):
     # the callbacks / logger groups of scripts/train.py select the recognition job's too
-    res = _run(tmp_path, ["logger=csv", "callbacks=early_stopping", "callbacks.durations=null",
-                          "callbacks.early_stopping.min_delta=100.0", "callbacks.early_stopping.patience=1"])
-    for track in res["models"]:          # a gain of 100 nats per frame never comes: 2 iterations
+    res = _run(
+        tmp_path,
+        [
+            "logger=csv",
+            "callbacks=early_stopping",
+            "callbacks.durations=null",
+            "callbacks.early_stopping.min_delta=100.0",
+            "callbacks.early_stopping.patience=1",
+        ],
+    )
+    for track in res["models"]:  # a gain of 100 nats per frame never comes: 2 iterations
         assert _ckpts(tmp_path, track) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
     assert not (tmp_path / "tensorboard").exists()
     import csv
+
     with open(next((tmp_path / "csv").rglob("metrics.csv"))) as f:
         rows = list(csv.DictReader(f))
     steps = sorted({int(r["step"]) for r in rows if r.get("train/loglik/left")})

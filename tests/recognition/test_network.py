@@ -1,11 +1,12 @@
 """Composite networks against brute force, decoding of concatenated samples, beam, embedded
 training (monotone, statistics routed to the right members)."""
+
 import math
 
 import pytest
 import torch
 
-from hmm2torch.recognition import (compile_network, embedded_fit, parse_grammar, recognize, sequence_grammar)
+from hmm2torch.recognition import compile_network, embedded_fit, parse_grammar, recognize, sequence_grammar
 from hmm2torch.recognition.decode import beam_viterbi
 from hmm2torch.training.build import build_emission, build_model
 
@@ -50,8 +51,10 @@ def _brute(members, x, grammar_paths):
             for e in range(pos + 1, T - (n - 1 - k) + 1):
                 for rest in splits(e, k + 1):
                     yield [(pos, e)] + rest
+
         for cut in splits(0, 0):
             terms.append(math.log(weight) + sum(_ll(members[lab], x[a:b]) for lab, (a, b) in zip(labels, cut)))
+
     for labels, w in grammar_paths:
         if len(labels) <= T:
             rec(labels, w)
@@ -63,7 +66,7 @@ def test_sequence_network_equals_brute_force(members, T):
     x = torch.randn(T, 1, generator=torch.Generator().manual_seed(T), dtype=torch.float64)
     net = compile_network(sequence_grammar(["a", "b"]), members)
     assert _ll(net.model, x) == pytest.approx(_brute(members, x, [(["a", "b"], 1.0)]), abs=1e-9)
-    net = compile_network(sequence_grammar(["c"]), members)      # one state, one-frame visits
+    net = compile_network(sequence_grammar(["c"]), members)  # one state, one-frame visits
     assert _ll(net.model, x) == pytest.approx(_brute(members, x, [(["c"], 1.0)]), abs=1e-9)
 
 
@@ -71,13 +74,17 @@ def test_grammar_network_equals_brute_force(members):
     T = 5
     x = torch.randn(T, 1, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     g = parse_grammar("a (0.6 c | 0.4 b) (a c)?0.3")
-    paths = [(["a", "c"], 0.6 * 0.7), (["a", "b"], 0.4 * 0.7), (["a", "c", "a", "c"], 0.6 * 0.3),
-             (["a", "b", "a", "c"], 0.4 * 0.3)]
+    paths = [
+        (["a", "c"], 0.6 * 0.7),
+        (["a", "b"], 0.4 * 0.7),
+        (["a", "c", "a", "c"], 0.6 * 0.3),
+        (["a", "b", "a", "c"], 0.4 * 0.3),
+    ]
     net = compile_network(g, members)
     assert _ll(net.model, x) == pytest.approx(_brute(members, x, paths), abs=1e-9)
     # loops through a one-state model (one-frame visits of c inside the run)
     g2 = parse_grammar("a (c a)*0.5")
-    paths2 = [(["a"] + ["c", "a"] * k, 0.5 ** k * 0.5) for k in range(3)]
+    paths2 = [(["a"] + ["c", "a"] * k, 0.5**k * 0.5) for k in range(3)]
     x2 = x[:5]
     assert _ll(compile_network(g2, members).model, x2) == pytest.approx(_brute(members, x2, paths2), abs=1e-9)
 
@@ -88,7 +95,7 @@ def test_state_map_and_sparsity(members):
     assert net.n_states == 2 + 3 + 1 + 2
     assert net.labels == ("a", "b", "c")
     assert net.state_names()[0] == "a#0.0" and net.state_names()[-1] == "a#3.1"
-    assert net.model.structure.n_triples < net.n_states ** 3 / 4
+    assert net.model.structure.n_triples < net.n_states**3 / 4
     with pytest.raises(ValueError, match="models"):
         compile_network(g, {"a": members["a"]})
     free = build_model(build_emission(2, 1), 2, end="free")
@@ -183,6 +190,7 @@ def test_embedded_counts_sum(members):
     """The routed counts of one run add up: every frame's occupancy ends in a member."""
     from hmm2torch.recognition.embedded import embedded_statistics
     from hmm2torch.training.em import new_stats
+
     x = torch.randn(9, 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     stats = {k: new_stats(m) for k, m in members.items()}
     ll = embedded_statistics(members, x, ["a", "c", "b"], stats)

@@ -1,5 +1,6 @@
 """Paired / opposite-side places, the validation split, the operating point chosen on validation
 data, seed statistics, generated docs sections, duration pmfs, and a tiny multi-seed run."""
+
 import csv
 import math
 
@@ -24,22 +25,34 @@ def _run(left, right, T=60, run_id="r"):
         if pos < T:
             segs.append(Segment(pos, T, "corridor"))
         return segs
-    return Run(run_id, np.zeros((T, 1)), np.arange(T) * 0.1, [SensorSpec("s", "")],
-               tracks={"left": track(left), "right": track(right)})
+
+    return Run(
+        run_id,
+        np.zeros((T, 1)),
+        np.arange(T) * 0.1,
+        [SensorSpec("s", "")],
+        tracks={"left": track(left), "right": track(right)},
+    )
 
 
 def _corpus(runs):
-    return Corpus("c", [SensorSpec("s", "")], {"left": ["corridor", "open_door_left", "t_left"],
-                                                "right": ["corridor", "open_door_right", "t_right"]},
-                  runs, splits={"train": [r.run_id for r in runs]})
+    return Corpus(
+        "c",
+        [SensorSpec("s", "")],
+        {"left": ["corridor", "open_door_left", "t_left"], "right": ["corridor", "open_door_right", "t_right"]},
+        runs,
+        splits={"train": [r.run_id for r in runs]},
+    )
 
 
 def test_pair_places_relabels_overlapping_doors_on_both_sides():
     run = _run([(10, 20, "open_door_left"), (40, 50, "open_door_left")], [(15, 25, "open_door_right")])
     c = P.pair_places(_corpus([run]), ["left", "right"], ["open_door_left", "open_door_right"], "door_door")
     r = c.runs[0]
-    assert [(s.start, s.end, s.label) for s in r.tracks["left"] if s.label != "corridor"] == \
-        [(10, 20, "door_door"), (40, 50, "open_door_left")]
+    assert [(s.start, s.end, s.label) for s in r.tracks["left"] if s.label != "corridor"] == [
+        (10, 20, "door_door"),
+        (40, 50, "open_door_left"),
+    ]
     assert [(s.start, s.end, s.label) for s in r.tracks["right"] if s.label != "corridor"] == [(15, 25, "door_door")]
     assert "door_door" in c.label_sets["left"] and "door_door" in c.label_sets["right"]
     # staggered doors (2 of 10 frames overlap) are two single doors with min_overlap 0.5
@@ -55,20 +68,25 @@ def test_pair_places_relabels_overlapping_doors_on_both_sides():
 def test_opposite_places_background_of_its_own_and_short_pieces():
     # a left door over plain right wall -> right 'opposite_door'; a 3-frame overlap edge stays corridor
     run = _run([(10, 22, "open_door_left"), (40, 52, "open_door_left")], [(49, 58, "open_door_right")])
-    c = P.opposite_places(_corpus([run]), ["left", "right"], "corridor",
-                          {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}},
-                          min_length=5)
+    c = P.opposite_places(
+        _corpus([run]),
+        ["left", "right"],
+        "corridor",
+        {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}},
+        min_length=5,
+    )
     right = c.runs[0].frame_labels("right")
     assert (right[10:22] == "opposite_door").all() and right[9] == "corridor" and right[22] == "corridor"
-    assert (right[40:49] == "opposite_door").all()          # 9 frames before the right door starts
+    assert (right[40:49] == "opposite_door").all()  # 9 frames before the right door starts
     left = c.runs[0].frame_labels("left")
-    assert (left[52:58] == "opposite_door").all()           # the right door's 6 frames past the left one
+    assert (left[52:58] == "opposite_door").all()  # the right door's 6 frames past the left one
     assert "opposite_door" in c.label_sets["right"]
     # every frame keeps exactly one label and the places themselves are untouched
     assert (c.runs[0].frame_labels("left")[10:22] == "open_door_left").all()
     short = _run([(10, 13, "open_door_left")], [])
-    c2 = P.opposite_places(_corpus([short]), ["left", "right"], "corridor",
-                           {"right": {"open_door_left": "opposite_door"}}, min_length=5)
+    c2 = P.opposite_places(
+        _corpus([short]), ["left", "right"], "corridor", {"right": {"open_door_left": "opposite_door"}}, min_length=5
+    )
     assert (c2.runs[0].frame_labels("right") == "corridor").all()
 
 
@@ -78,16 +96,20 @@ def test_channel_events_rules():
     lref, rref = [E("open_door_left", 10, 20)], [E("open_door_right", 12, 22), E("open_door_right", 40, 50)]
     # hypotheses: the left network says door_door, the right one a door there and a lone door_door later;
     # a lone left door_door is a left door
-    lhyp, rhyp = [E("door_door", 11, 20), E("door_door", 60, 70)], [E("open_door_right", 12, 21), E("door_door", 40, 50)]
+    lhyp, rhyp = (
+        [E("door_door", 11, 20), E("door_door", 60, 70)],
+        [E("open_door_right", 12, 21), E("door_door", 40, 50)],
+    )
     (_, lr, lh), (_, rr, rh) = P.channel_events(lref, rref, lhyp, rhyp)
     assert lr == [E("door_door", 10, 20)] and lh == [E("door_door", 11, 20), E("open_door_left", 60, 70)]
     assert rr == [E(P.PAIR_IGNORE, 12, 22), E("open_door_right", 40, 50)]
-    assert rh == [E("open_door_right", 40, 50)]              # paired right hyp dropped; lone pair -> right door
+    assert rh == [E("open_door_right", 40, 50)]  # paired right hyp dropped; lone pair -> right door
     # a single left door overlapping a right door_door hypothesis is the pair
     (_, _, lh2), _ = P.channel_events([], [], [E("open_door_left", 5, 9)], [E("door_door", 6, 10)])
     assert lh2 == [E("door_door", 5, 9)]
-    (_, lr3, _), (_, rr3, _) = P.channel_events([E("open_door_left", 10, 20)], [E("open_door_right", 18, 28)], [], [],
-                                                 min_overlap=0.5)
+    (_, lr3, _), (_, rr3, _) = P.channel_events(
+        [E("open_door_left", 10, 20)], [E("open_door_right", 18, 28)], [], [], min_overlap=0.5
+    )
     assert lr3 == [E("open_door_left", 10, 20)] and rr3 == [E("open_door_right", 18, 28)]
 
 
@@ -111,26 +133,38 @@ def _table(rec, ins, seen=10):
 
 def test_choose_operating_point_maximises_accuracy_on_validation():
     # accuracy (recognised - inserted): pen -10 / scale 1 -> 80 - 10 = 70 is the best
-    results = {(0.0, 1.0): (9, 4), (-10.0, 1.0): (8, 1), (-20.0, 1.0): (6, 0), (0.0, 2.0): (9, 3),
-               (-10.0, 2.0): (7, 1), (-20.0, 2.0): (6, 1)}
+    results = {
+        (0.0, 1.0): (9, 4),
+        (-10.0, 1.0): (8, 1),
+        (-20.0, 1.0): (6, 0),
+        (0.0, 2.0): (9, 3),
+        (-10.0, 2.0): (7, 1),
+        (-20.0, 2.0): (6, 1),
+    }
     calls = []
 
     def evaluate(pen, sc):
         calls.append((pen, sc))
         return _table(*results[(pen, sc)])
+
     point, rows = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2]})
     assert point == {"entry_penalty": -10.0, "grammar_scale": 1.0}
     assert sorted(calls) == sorted(results) and sum(r["chosen"] for r in rows) == 1
     assert "<- chosen" in R.format_validation(rows)
-    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
-                                                   "criterion": "recognized"})
-    assert point["entry_penalty"] == 0.0 and point["grammar_scale"] == 2.0   # tie 90 %: fewer insertions
-    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
-                                                   "criterion": "recognized", "max_inserted": 30})
-    assert point == {"entry_penalty": 0.0, "grammar_scale": 2.0}                # 90 % at 30 % inserted
-    point, _ = R.choose_operating_point(evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2],
-                                                   "criterion": "recognized", "max_inserted": 10})
-    assert point == {"entry_penalty": -10.0, "grammar_scale": 1.0}              # 80 % within 10 %
+    point, _ = R.choose_operating_point(
+        evaluate, {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2], "criterion": "recognized"}
+    )
+    assert point["entry_penalty"] == 0.0 and point["grammar_scale"] == 2.0  # tie 90 %: fewer insertions
+    point, _ = R.choose_operating_point(
+        evaluate,
+        {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2], "criterion": "recognized", "max_inserted": 30},
+    )
+    assert point == {"entry_penalty": 0.0, "grammar_scale": 2.0}  # 90 % at 30 % inserted
+    point, _ = R.choose_operating_point(
+        evaluate,
+        {"entry_penalty": [0, -10, -20], "grammar_scale": [1, 2], "criterion": "recognized", "max_inserted": 10},
+    )
+    assert point == {"entry_penalty": -10.0, "grammar_scale": 1.0}  # 80 % within 10 %
     with pytest.raises(ValueError, match="criterion"):
         R.choose_operating_point(evaluate, {"criterion": "nope"})
 
@@ -159,9 +193,10 @@ def test_write_docs_section_replaces_only_its_block(tmp_path):
 
 def test_model_duration_pmf_is_the_convolution_of_state_durations():
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(3, 2, 1, "diag", seed=0), 3, topology="left_right", end="exit")
     pmf = R.model_duration_pmf(m, 400)
-    assert pmf[:3].sum() == pytest.approx(0.0, abs=1e-12)      # three states: at least three frames
+    assert pmf[:3].sum() == pytest.approx(0.0, abs=1e-12)  # three states: at least three frames
     assert pmf.sum() == pytest.approx(1.0, abs=1e-6)
     means = []
     for j in range(3):
@@ -172,10 +207,11 @@ def test_model_duration_pmf_is_the_convolution_of_state_durations():
 
 def test_rolling_min_matches_a_loop():
     from hmm2torch.features import FeaturePipeline, RollingMin
+
     x = torch.randn(2, 9, 3)
     y = RollingMin(3)(x)
     for t in range(9):
-        ref = x[:, max(0, t - 2):t + 1].min(dim=1).values
+        ref = x[:, max(0, t - 2) : t + 1].min(dim=1).values
         assert torch.equal(y[:, t], ref)
     pipe = FeaturePipeline([{"type": "RollingMin", "window": 2}])
     assert pipe.config()["steps"] == [{"type": "RollingMin", "window": 2}]
@@ -188,14 +224,27 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
     from omegaconf import OmegaConf, open_dict
     from hmm2torch.experiments.recognition import run
     from hmm2torch.experiments import CONFIG_DIR as conf
+
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
-        cfg = compose("recognize", overrides=[
-            "experiment=rover_8_seeds", "corpus.n_train=24", "corpus.n_test=4", "validation.n_runs=4",
-            "em.n_iter=2", "em.embedded_iter=0", "hmm.n_states=3", "seeds=[0,1]",
-            "recognition.operating_point.entry_penalty=[0.0,-20.0]", "recognition.operating_point.grammar_scale=[1.0]",
-            "+compare={em.normalization:[second_order,first_order]}",
-            "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
-            f"docs.path={tmp_path / 'doc.md'}", "docs.force=true"])
+        cfg = compose(
+            "recognize",
+            overrides=[
+                "experiment=rover_8_seeds",
+                "corpus.n_train=24",
+                "corpus.n_test=4",
+                "validation.n_runs=4",
+                "em.n_iter=2",
+                "em.embedded_iter=0",
+                "hmm.n_states=3",
+                "seeds=[0,1]",
+                "recognition.operating_point.entry_penalty=[0.0,-20.0]",
+                "recognition.operating_point.grammar_scale=[1.0]",
+                "+compare={em.normalization:[second_order,first_order]}",
+                "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
+                f"docs.path={tmp_path / 'doc.md'}",
+                "docs.force=true",
+            ],
+        )
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path / "out")
     OmegaConf.resolve(cfg)
@@ -205,9 +254,12 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
     with open(tmp_path / "out" / "seeds.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["seed"], r["variant"]) for r in rows] == [
-        ("0", "em.normalization=second_order"), ("0", "em.normalization=first_order"),
-        ("1", "em.normalization=second_order"), ("1", "em.normalization=first_order")]
-    for r in rows:   # the per-seed test results are the runs' own summaries
+        ("0", "em.normalization=second_order"),
+        ("0", "em.normalization=first_order"),
+        ("1", "em.normalization=second_order"),
+        ("1", "em.normalization=first_order"),
+    ]
+    for r in rows:  # the per-seed test results are the runs' own summaries
         assert float(r["recognized"]) + float(r["substituted"]) + float(r["deleted"]) == pytest.approx(100.0)
     assert (tmp_path / "out" / "duration_pmf.png").exists()
     doc = (tmp_path / "doc.md").read_text()
@@ -218,38 +270,54 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
 
 def test_duration_variant_settings_and_defaults_unchanged():
     from hmm2torch.sim.indoor import simulate_corpus
+
     base = simulate_corpus(1, 0, seed=5)
     same = simulate_corpus(1, 0, seed=5, door_width_spread=0.0, t_width_spread=0.0, t_depth=6.0)
-    assert np.array_equal(base.runs[0].frames, same.runs[0].frames)          # the default stream is untouched
+    assert np.array_equal(base.runs[0].frames, same.runs[0].frames)  # the default stream is untouched
     assert "door_widths" not in base.runs[0].meta
     var = simulate_corpus(2, 0, seed=5, t_north=[14.0, 15.4], t_depth=3.6, door_width_spread=0.2, t_width_spread=0.3)
     for r in var.runs:
         w = np.array(r.meta["door_widths"])
         assert ((w >= 0.7) & (w <= 1.1)).all() and len(set(w.round(4))) > 1
         assert 1.1 <= r.meta["t_width"] <= 1.7
-    fwd = var.runs[0]                                   # forward pass: the T is on the left
+    fwd = var.runs[0]  # forward pass: the T is on the left
     t_len = [s.end - s.start for s in fwd.tracks["left"] if s.label == "t_left"]
-    assert len(t_len) == 1 and 19 <= t_len[0] <= 27     # 1.1-1.7 m opening + the sensors' spread
+    assert len(t_len) == 1 and 19 <= t_len[0] <= 27  # 1.1-1.7 m opening + the sensors' spread
 
 
 def test_place_models_relabel_false_keeps_single_doors_and_pairs_only_in_scoring():
     from hmm2torch.experiments.recognition import place_models
+
     run = _run([(10, 22, "open_door_left")], [(11, 21, "open_door_right"), (40, 50, "open_door_right")])
-    pairing = {"tracks": ["left", "right"], "labels": ["open_door_left", "open_door_right"], "paired": "door_door",
-               "min_overlap": 0.5}
-    opposite = {"tracks": ["left", "right"], "background": "corridor",
-                "labels": {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}}}
+    pairing = {
+        "tracks": ["left", "right"],
+        "labels": ["open_door_left", "open_door_right"],
+        "paired": "door_door",
+        "min_overlap": 0.5,
+    }
+    opposite = {
+        "tracks": ["left", "right"],
+        "background": "corridor",
+        "labels": {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}},
+    }
     paired, _, _ = place_models(_corpus([run]), {"pair_places": pairing, "opposite_places": opposite})
-    assert "door_door" in paired.label_sets["left"] and (paired.runs[0].frame_labels("left")[10:22] == "door_door").all()
-    kept, pr, _ = place_models(_corpus([run]), {"pair_places": {**pairing, "relabel": False},
-                                                "opposite_places": opposite})
+    assert (
+        "door_door" in paired.label_sets["left"] and (paired.runs[0].frame_labels("left")[10:22] == "door_door").all()
+    )
+    kept, pr, _ = place_models(
+        _corpus([run]), {"pair_places": {**pairing, "relabel": False}, "opposite_places": opposite}
+    )
     assert "door_door" not in kept.label_sets["left"] and pr["min_overlap"] == 0.5
     assert (kept.runs[0].frame_labels("left")[10:22] == "open_door_left").all()
-    assert (kept.runs[0].frame_labels("left")[40:50] == "opposite_door").all()    # opposite places still apply
+    assert (kept.runs[0].frame_labels("left")[40:50] == "opposite_door").all()  # opposite places still apply
     # the scoring rule still pairs the facing single doors
-    (_, lref, _), (_, rref, _) = P.channel_events([Event("open_door_left", 10, 22)],
-                                                  [Event("open_door_right", 11, 21), Event("open_door_right", 40, 50)],
-                                                  [], [], min_overlap=0.5)
+    (_, lref, _), (_, rref, _) = P.channel_events(
+        [Event("open_door_left", 10, 22)],
+        [Event("open_door_right", 11, 21), Event("open_door_right", 40, 50)],
+        [],
+        [],
+        min_overlap=0.5,
+    )
     assert lref == [Event("door_door", 10, 22)] and rref[1] == Event("open_door_right", 40, 50)
 
 
@@ -260,6 +328,7 @@ def test_indoor_per_side_config_sees_only_its_side():
     from hmm2torch.recognition.grammar import parse_grammar
     from hmm2torch.sim.indoor import sonar_sensors
     from hmm2torch.experiments import CONFIG_DIR as conf
+
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("recognize", overrides=["experiment=indoor", "recognition=indoor_per_side"])
     rec = cfg.recognition
@@ -271,5 +340,5 @@ def test_indoor_per_side_config_sees_only_its_side():
         out = pipe.steps[0].bind(names, sensors)
         assert sorted(names.index(n) for n in out) == want
         models = [f"{p}_{side}" for p in ("start", "end", "open_door", "t")] + ["corridor"]
-        g = parse_grammar(rec.grammar[side], models=models)       # no door_door, no opposite_* model
+        g = parse_grammar(rec.grammar[side], models=models)  # no door_door, no opposite_* model
         assert "door_door" not in rec.grammar[side] and g is not None

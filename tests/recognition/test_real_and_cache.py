@@ -1,5 +1,6 @@
 """Real wall-following data (skipped when ../shared is not beside the clone), the time split, data
 path resolution, frame accuracy and the trained-model cache of decode-time-only sweeps."""
+
 import json
 
 import numpy as np
@@ -29,8 +30,14 @@ def _run_with_segments(rng, T=200):
     cuts = np.sort(rng.choice(np.arange(1, T), size=15, replace=False))
     bounds = [0, *cuts.tolist(), T]
     segs = [Segment(a, b, "ab"[k % 2]) for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
-    return Run("r", rng.normal(size=(T, 2)), np.arange(T) * 0.1, [SensorSpec("a", ""), SensorSpec("b", "")],
-               tracks={"t": segs}, aux={"d": np.arange(T, dtype=float)})
+    return Run(
+        "r",
+        rng.normal(size=(T, 2)),
+        np.arange(T) * 0.1,
+        [SensorSpec("a", ""), SensorSpec("b", "")],
+        tracks={"t": segs},
+        aux={"d": np.arange(T, dtype=float)},
+    )
 
 
 @pytest.mark.parametrize("fraction", [0.3, 0.6, 0.9])
@@ -41,7 +48,7 @@ def test_split_in_time_partitions_the_run(fraction):
     assert np.array_equal(np.concatenate([a.aux["d"], b.aux["d"]]), run.aux["d"])
     assert list(a.frame_labels("t")) + list(b.frame_labels("t")) == list(run.frame_labels("t"))
     starts = [s.start for s in run.tracks["t"]]
-    assert a.n_frames in starts                                    # snapped to a boundary: no segment cut
+    assert a.n_frames in starts  # snapped to a boundary: no segment cut
     assert len(a.tracks["t"]) + len(b.tracks["t"]) == len(run.tracks["t"])
     nearest = min(abs(s - fraction * run.n_frames) for s in starts[1:])
     assert abs(a.n_frames - fraction * run.n_frames) == pytest.approx(nearest, abs=0.5)
@@ -51,11 +58,13 @@ def test_split_in_time_partitions_the_run(fraction):
 
 def test_resolve_data_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert E.resolve_data_path(str(tmp_path / "x.csv")) == tmp_path / "x.csv"       # absolute: as given
-    assert E.resolve_data_path("hmm2torch/conf/recognize.yaml") == E.REPO_ROOT / "hmm2torch" / "conf" / "recognize.yaml"  # repo root
+    assert E.resolve_data_path(str(tmp_path / "x.csv")) == tmp_path / "x.csv"  # absolute: as given
+    assert (
+        E.resolve_data_path("hmm2torch/conf/recognize.yaml") == E.REPO_ROOT / "hmm2torch" / "conf" / "recognize.yaml"
+    )  # repo root
     (tmp_path / "conf").mkdir()
     (tmp_path / "conf" / "recognize.yaml").write_text("")
-    assert E.resolve_data_path("conf/recognize.yaml") == tmp_path / "conf" / "recognize.yaml"     # cwd first
+    assert E.resolve_data_path("conf/recognize.yaml") == tmp_path / "conf" / "recognize.yaml"  # cwd first
     monkeypatch.setenv("H2T_TEST_DIR", str(tmp_path))
     assert E.resolve_data_path("$H2T_TEST_DIR/y") == tmp_path / "y"
     with pytest.raises(FileNotFoundError, match="corpus.path"):
@@ -88,17 +97,23 @@ def test_wall_following_experiment(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "rows: recognised, columns: true" in out and "Inserted" in out
     t = res["table"].totals
-    assert t["seen"] == len(test.tracks["command"])               # every test command segment is scored
+    assert t["seen"] == len(test.tracks["command"])  # every test command segment is scored
     assert t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
-    assert t["recognized"] > 0.15 * t["seen"]                     # well above nothing, on real data
+    assert t["recognized"] > 0.15 * t["seen"]  # well above nothing, on real data
     s = json.loads((tmp_path / "summary.json").read_text())
     assert 0.4 < s["frame_accuracy"]["command"] <= 1.0
     assert (tmp_path / "checkpoint.pt").exists()
 
 
 def test_cache_reuses_training_for_decode_time_settings(tmp_path, capsys):
-    base = ["experiment=indoor", "corpus.n_train=4", "corpus.n_test=2", "em.n_iter=2", "em.embedded_iter=1",
-            "recognition.penalty_sweep=[]"]
+    base = [
+        "experiment=indoor",
+        "corpus.n_train=4",
+        "corpus.n_test=2",
+        "em.n_iter=2",
+        "em.embedded_iter=1",
+        "recognition.penalty_sweep=[]",
+    ]
     cache = f"cache_dir={tmp_path / 'cache'}"
     first = E.run(_cfg(tmp_path / "a", base + [cache, "recognition.entry_penalty=0.0"]))
     second = E.run(_cfg(tmp_path / "b", base + [cache, "recognition.entry_penalty=-10.0"]))
@@ -110,4 +125,4 @@ def test_cache_reuses_training_for_decode_time_settings(tmp_path, capsys):
     assert second["table"].confusion == fresh["table"].confusion and second["table"].totals == fresh["table"].totals
     assert second["summary"]["timings"]["train_s"] == 0.0
     files = sorted(p.name for p in (tmp_path / "cache").iterdir())
-    assert len(files) == 3 and sum(f.startswith("models_") for f in files) == 2   # one corpus, one per track
+    assert len(files) == 3 and sum(f.startswith("models_") for f in files) == 2  # one corpus, one per track

@@ -1,10 +1,18 @@
 """Scorer on hand-built cases: every kind of error, tolerance, the insertion width rule."""
+
 import numpy as np
 import pytest
 
 from hmm2torch.recognition.paper import paper_table
-from hmm2torch.recognition.scoring import (Event, align, confusion_rows, distance_width, format_confusion,
-                                           format_global, score)
+from hmm2torch.recognition.scoring import (
+    Event,
+    align,
+    confusion_rows,
+    distance_width,
+    format_confusion,
+    format_global,
+    score,
+)
 
 L = ["door", "tee"]
 
@@ -30,11 +38,11 @@ def test_tolerance_and_no_overlap():
 
 
 def test_insertion_width_rule_with_distance():
-    dist = np.arange(100) * 0.1          # 10 cm per frame
+    dist = np.arange(100) * 0.1  # 10 cm per frame
     w = distance_width(dist)
     ref = [Event("door", 10, 20)]
-    narrow = Event("tee", 50, 55)          # 50 cm
-    wide = Event("tee", 60, 70)            # 100 cm
+    narrow = Event("tee", 50, 55)  # 50 cm
+    wide = Event("tee", 60, 70)  # 100 cm
     pairs = align(ref, [Event("door", 10, 20), narrow, wide], width=w, min_insertion_width=0.8)
     assert kinds(pairs) == ["correct", "ignored", "insertion"]
     t = score([("r", ref, [Event("door", 10, 20), narrow, wide])], L, min_insertion_width=0.8, widths={"r": w})
@@ -55,7 +63,7 @@ def test_ignored_reference():
 
 
 def test_order_does_not_matter_and_unknown_label():
-    ref = [Event("tee", 40, 60), Event("door", 10, 20)]      # unsorted on purpose
+    ref = [Event("tee", 40, 60), Event("door", 10, 20)]  # unsorted on purpose
     hyp = [Event("tee", 41, 60), Event("door", 10, 20)]
     assert score([("r", ref, hyp)], L).totals["recognized"] == 2
     with pytest.raises(ValueError, match="label"):

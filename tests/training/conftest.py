@@ -9,8 +9,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
-def random_model(N=3, D=2, M=1, covariance_type="diag", topology="ergodic", end="free",
-                 seed=0, spread=2.0):
+def random_model(N=3, D=2, M=1, covariance_type="diag", topology="ergodic", end="free", seed=0, spread=2.0):
     """An HMM2 with random (Dirichlet) transitions on its topology and random mixtures."""
     from hmm2torch import GaussianMixture
     from hmm2torch.training.build import build_model
@@ -26,8 +25,7 @@ def random_model(N=3, D=2, M=1, covariance_type="diag", topology="ergodic", end=
     else:
         cov = var.mean(-1)
     w = torch.distributions.Dirichlet(torch.full((M,), 3.0, dtype=torch.float64)).sample((N,))
-    em = GaussianMixture.from_params(w, means, cov, covariance_type=covariance_type,
-                                     dtype=torch.float64)
+    em = GaussianMixture.from_params(w, means, cov, covariance_type=covariance_type, dtype=torch.float64)
     model = build_model(em, N, topology=topology, end=end)
     tp = {"start_probs": model.start_probs, "trans1": model.trans1, "trans2": model.trans2}
     new = {}
@@ -46,6 +44,7 @@ def random_model(N=3, D=2, M=1, covariance_type="diag", topology="ergodic", end=
 
 def sample(model, n=20, min_len=8, max_len=20, seed=0):
     from hmm2torch.training.data import sample_padded
+
     return sample_padded(model, n, min_len, max_len, seed=seed)
 
 
@@ -55,5 +54,4 @@ def rm():
 
 
 def params_of(model):
-    return {k: v.detach().double().clone() for k, v in model.state_dict().items()
-            if v.is_floating_point()}
+    return {k: v.detach().double().clone() for k, v in model.state_dict().items() if v.is_floating_point()}

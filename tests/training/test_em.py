@@ -1,4 +1,5 @@
 """EM: monotonicity, hmmlearn equality, recovery, degenerate data, batch invariance."""
+
 import logging
 import math
 import zlib
@@ -19,12 +20,16 @@ def _increments(res):
     return [b - a for a, b in zip(lls[:-1], lls[1:])], lls
 
 
-CASES = [(ct, M, norm, topo, end)
-         for ct in ("full", "diag", "spherical")
-         for M in (1, 2)
-         for norm, topo, end in (("second_order", "ergodic", "free"),
-                                 ("first_order", "ergodic", "exit"),
-                                 ("second_order", "left_right", "final"))]
+CASES = [
+    (ct, M, norm, topo, end)
+    for ct in ("full", "diag", "spherical")
+    for M in (1, 2)
+    for norm, topo, end in (
+        ("second_order", "ergodic", "free"),
+        ("first_order", "ergodic", "exit"),
+        ("second_order", "left_right", "final"),
+    )
+]
 
 
 @pytest.mark.parametrize("ct,M,norm,topo,end", CASES)
@@ -34,9 +39,19 @@ def test_em_monotone_random_models(ct, M, norm, topo, end):
     x, ln = sample(truth, n=16, min_len=6, max_len=18, seed=seed + 1)
     start = random_model(3, 3, M, ct, topo, end, seed=seed + 2, spread=1.0)
     # a large floor so that it is active
-    res = fit(start, x, ln, init="none", n_iter=8, tol=0.0, normalization=norm,
-              variance_floor=0.5, min_occupancy=0.5, min_component_occupancy=0.5,
-              dead_components="keep")
+    res = fit(
+        start,
+        x,
+        ln,
+        init="none",
+        n_iter=8,
+        tol=0.0,
+        normalization=norm,
+        variance_floor=0.5,
+        min_occupancy=0.5,
+        min_component_occupancy=0.5,
+        dead_components="keep",
+    )
     inc, lls = _increments(res)
     assert all(math.isfinite(v) for v in lls)
     for d, ll in zip(inc, lls[1:]):
@@ -50,6 +65,7 @@ def test_em_monotone_with_default_init(ct):
     truth = known_hmm2(3, 2, 2, "left_right", seed=3, covariance_type="diag")
     x, ln = sample_padded(truth, 20, 10, 25, seed=4)
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(3, 2, 2, ct), 3, topology="left_right")
     res = m.fit(x, ln, n_iter=10, tol=0.0, dead_components="keep")
     inc, lls = _increments(res)
@@ -60,9 +76,9 @@ def test_viterbi_training_monotone_path_score():
     truth = known_hmm2(3, 2, 2, "left_right", seed=5)
     x, ln = sample_padded(truth, 20, 10, 25, seed=6)
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(3, 2, 2, "diag"), 3, topology="left_right")
-    res = fit(m, x, ln, algorithm="viterbi", n_iter=8, tol=0.0, dead_components="keep",
-              transition_pseudocount=0.0)
+    res = fit(m, x, ln, algorithm="viterbi", n_iter=8, tol=0.0, dead_components="keep", transition_pseudocount=0.0)
     inc, lls = _increments(res)
     assert min(inc) >= -1e-8 * abs(lls[-1])
     # the path score is a lower bound of the likelihood
@@ -80,13 +96,26 @@ def _first_order_model(ct, seed, D=2, N=3):
 @pytest.mark.parametrize("ct", ["diag", "full", "spherical"])
 def test_first_order_step_equals_hmmlearn(ct):
     from hmmlearn.hmm import GaussianHMM
+
     m = _first_order_model(ct, seed=11)
     truth = random_model(3, 2, 1, ct, "ergodic", "free", seed=12)
     x, ln = sample(truth, n=12, min_len=5, max_len=15, seed=13)
     N = 3
-    h = GaussianHMM(N, covariance_type=ct, n_iter=1, init_params="", params="stmc",
-                    min_covar=0.0, covars_prior=0.0, covars_weight=0.0, means_weight=0.0,
-                    startprob_prior=1.0, transmat_prior=1.0, tol=-np.inf, implementation="log")
+    h = GaussianHMM(
+        N,
+        covariance_type=ct,
+        n_iter=1,
+        init_params="",
+        params="stmc",
+        min_covar=0.0,
+        covars_prior=0.0,
+        covars_weight=0.0,
+        means_weight=0.0,
+        startprob_prior=1.0,
+        transmat_prior=1.0,
+        tol=-np.inf,
+        implementation="log",
+    )
     h.startprob_ = m.start_probs.double().numpy()
     h.transmat_ = m.trans1.double().numpy()
     h.means_ = m.emission.means.detach().double()[:, 0].numpy()
@@ -94,27 +123,36 @@ def test_first_order_step_equals_hmmlearn(ct):
     h.covars_ = cov
     X = np.concatenate([x[b, : int(ln[b])].numpy() for b in range(len(ln))])
     # same log-likelihood before the step
-    assert float(m.log_likelihood(x, ln).sum()) == pytest.approx(h.score(X, ln.numpy()),
-                                                                  rel=1e-9)
+    assert float(m.log_likelihood(x, ln).sum()) == pytest.approx(h.score(X, ln.numpy()), rel=1e-9)
     h.fit(X, ln.numpy())
-    fit(m, x, ln, init="none", n_iter=1, tol=0.0, normalization="first_order",
-        variance_floor=0.0, min_variance=0.0, min_occupancy=0.0, min_component_occupancy=0.0)
+    fit(
+        m,
+        x,
+        ln,
+        init="none",
+        n_iter=1,
+        tol=0.0,
+        normalization="first_order",
+        variance_floor=0.0,
+        min_variance=0.0,
+        min_occupancy=0.0,
+        min_component_occupancy=0.0,
+    )
     np.testing.assert_allclose(m.start_probs.double().numpy(), h.startprob_, atol=1e-9)
     np.testing.assert_allclose(m.trans1.double().numpy(), h.transmat_, atol=1e-9)
     for i in range(N):  # an exact first-order model: trans2[i] == trans1 for every i
         np.testing.assert_allclose(m.trans2.double()[i].numpy(), h.transmat_, atol=1e-9)
-    np.testing.assert_allclose(m.emission.means.detach().double()[:, 0].numpy(), h.means_,
-                               atol=1e-8)
+    np.testing.assert_allclose(m.emission.means.detach().double()[:, 0].numpy(), h.means_, atol=1e-8)
     raw = np.asarray(h._covars_)
     hc = {"spherical": raw.reshape(N, -1)[:, 0], "diag": raw, "full": raw}[ct]
-    np.testing.assert_allclose(m.emission.covariances.detach().double()[:, 0].numpy(), hc,
-                               atol=1e-8)
+    np.testing.assert_allclose(m.emission.covariances.detach().double()[:, 0].numpy(), hc, atol=1e-8)
 
 
 def _recovery_error(n_seq, seed):
     truth = known_hmm2(3, 2, 1, "left_right", separation=3.0, seed=seed)
     x, ln = sample_padded(truth, n_seq, 15, 30, seed=seed + 1)
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(3, 2, 1, "diag"), 3, topology="left_right")
     m.fit(x, ln, n_iter=30, tol=1e-6)
     mask = truth.trans2 > 0
@@ -152,6 +190,7 @@ def test_fit_many_equals_separate_fits():
         t = known_hmm2(3, 2, 1, "left_right", seed=40 + c)
         data.append(sample_padded(t, 10, 10, 20, seed=50 + c))
     from hmm2torch.training.build import build_emission, build_model
+
     mk = lambda c: build_model(build_emission(3, 2, 1, "diag", seed=c), 3)  # noqa: E731
     many = [mk(c) for c in range(3)]
     res = fit_many(many, [d[0] for d in data], [d[1] for d in data], n_iter=5, tol=0.0)
@@ -166,6 +205,7 @@ def test_mixture_growth_by_splitting():
     truth = known_hmm2(2, 2, 4, "left_right", seed=60, separation=4.0)
     x, ln = sample_padded(truth, 20, 20, 40, seed=61)
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(2, 2, 1, "diag"), 2)
     res = fit(m, x, ln, mixture_schedule=[1, 2, 4], split_every=4, n_iter=14, tol=0.0)
     assert m.emission.n_components == 4
@@ -179,10 +219,13 @@ def test_dead_component_is_reseeded_and_counted():
     x, ln = sample_padded(truth, 10, 20, 30, seed=71)
     from hmm2torch import GaussianMixture
     from hmm2torch.training.build import build_model
+
     mu = truth.emission.means.detach().double()
-    em = GaussianMixture.from_params(torch.tensor([[0.5, 0.5]], dtype=torch.float64),
-                                     torch.cat([mu, mu + 1e3], 1),
-                                     torch.ones(1, 2, 2, dtype=torch.float64) * 0.5)
+    em = GaussianMixture.from_params(
+        torch.tensor([[0.5, 0.5]], dtype=torch.float64),
+        torch.cat([mu, mu + 1e3], 1),
+        torch.ones(1, 2, 2, dtype=torch.float64) * 0.5,
+    )
     m = build_model(em, 1, topology="ergodic")
     res = fit(m, x, ln, init="none", n_iter=3, tol=0.0, min_component_occupancy=1.0)
     assert res.history[0]["reseeded_components"] == 1
@@ -191,10 +234,11 @@ def test_dead_component_is_reseeded_and_counted():
 
 def test_degenerate_data_finite_with_warning(caplog):
     from hmm2torch.training.build import build_emission, build_model
+
     g = torch.Generator().manual_seed(0)
     x = torch.randn(6, 12, 3, generator=g, dtype=torch.float64)
-    x[..., 1] = 2.5                                   # a constant feature
-    ln = torch.tensor([12, 1, 2, 3, 12, 1])           # single-frame and short sequences
+    x[..., 1] = 2.5  # a constant feature
+    ln = torch.tensor([12, 1, 2, 3, 12, 1])  # single-frame and short sequences
     for ct in ("full", "diag", "spherical"):
         for end in ("free", "final"):
             # 6-state left-right: sequences shorter than the chain; late states get little data
@@ -208,8 +252,7 @@ def test_degenerate_data_finite_with_warning(caplog):
             assert torch.isfinite(m.emission.covariances).all()
             assert any("constant feature" in r.message for r in caplog.records)
             if end == "final":
-                assert any("shorter than the model's shortest path" in r.message
-                           for r in caplog.records)
+                assert any("shorter than the model's shortest path" in r.message for r in caplog.records)
                 assert (res.n_sequences, res.n_sequences_used) == (6, 2)
             else:
                 assert res.n_sequences_used == 6
@@ -220,10 +263,12 @@ def test_state_without_data_keeps_parameters_and_is_logged(caplog):
     x, ln = sample_padded(truth, 10, 10, 20, seed=81)
     from hmm2torch import GaussianMixture
     from hmm2torch.training.build import build_model
+
     mu = truth.emission.means.detach().double().clone()
-    mu = torch.cat([mu, mu[:1] + 1e3], 0)             # third state far from every frame
-    em = GaussianMixture.from_params(torch.ones(3, 1, dtype=torch.float64), mu,
-                                     torch.full((3, 1, 2), 0.5, dtype=torch.float64))
+    mu = torch.cat([mu, mu[:1] + 1e3], 0)  # third state far from every frame
+    em = GaussianMixture.from_params(
+        torch.ones(3, 1, dtype=torch.float64), mu, torch.full((3, 1, 2), 0.5, dtype=torch.float64)
+    )
     m = build_model(em, 3, topology="ergodic")
     with caplog.at_level(logging.WARNING, logger="hmm2torch.training"):
         res = fit(m, x, ln, init="none", n_iter=2, tol=0.0)
@@ -241,13 +286,22 @@ def test_non_finite_stops_with_clear_error():
         m_step(m, st, EMConfig(), None, iteration=3)
 
 
-@pytest.mark.parametrize("kw,name", [
-    ({"n_iter": 0}, "n_iter"), ({"algorithm": "foo"}, "algorithm"),
-    ({"normalization": "third"}, "normalization"), ({"variance_floor": -1.0}, "variance_floor"),
-    ({"min_occupancy": -1}, "min_occupancy"), ({"tol": float("nan")}, "tol"),
-    ({"dead_components": "x"}, "dead_components"), ({"init": "x"}, "init"),
-    ({"n_init": 0}, "n_init"), ({"mixture_schedule": [2, 1]}, "mixture_schedule"),
-    ({"batch_size": 0}, "batch_size")])
+@pytest.mark.parametrize(
+    "kw,name",
+    [
+        ({"n_iter": 0}, "n_iter"),
+        ({"algorithm": "foo"}, "algorithm"),
+        ({"normalization": "third"}, "normalization"),
+        ({"variance_floor": -1.0}, "variance_floor"),
+        ({"min_occupancy": -1}, "min_occupancy"),
+        ({"tol": float("nan")}, "tol"),
+        ({"dead_components": "x"}, "dead_components"),
+        ({"init": "x"}, "init"),
+        ({"n_init": 0}, "n_init"),
+        ({"mixture_schedule": [2, 1]}, "mixture_schedule"),
+        ({"batch_size": 0}, "batch_size"),
+    ],
+)
 def test_bad_arguments_raise_value_error(kw, name):
     m = random_model(2, 2, 1, "diag", seed=95)
     x, ln = sample(m, n=3, seed=96)
@@ -259,11 +313,11 @@ def test_restarts_keep_best(caplog):
     truth = known_hmm2(3, 2, 1, "ergodic", seed=100)
     x, ln = sample_padded(truth, 10, 10, 20, seed=101)
     from hmm2torch.training.build import build_emission, build_model
+
     m = build_model(build_emission(3, 2, 1, "diag"), 3, topology="ergodic")
     with caplog.at_level(logging.INFO, logger="hmm2torch.training"):
         res = fit(m, x, ln, n_init=3, init_iter=2, n_iter=1, tol=0.0)
-    lls = [float(r.message.rsplit(" ", 1)[1]) for r in caplog.records
-           if r.message.startswith("init restart")]
+    lls = [float(r.message.rsplit(" ", 1)[1]) for r in caplog.records if r.message.startswith("init restart")]
     assert len(lls) == 3
     assert res.initial_log_likelihood == pytest.approx(max(lls), abs=1e-3)
     assert max(lls) - min(lls) > 0 or len(set(lls)) == 1

@@ -1,5 +1,6 @@
 """EM reaches emissions only through the Emission interface, keeps its statistics on the
 structure, and runs on the model's device without host round trips."""
+
 from __future__ import annotations
 
 import math
@@ -33,8 +34,7 @@ class UnitGaussian(Emission):
 
     def init_stats(self):
         z = dict(dtype=torch.float64, device=self.centres.device)
-        return {"occ": torch.zeros(self.n_states, **z),
-                "sum": torch.zeros(self.n_states, self.n_features, **z)}
+        return {"occ": torch.zeros(self.n_states, **z), "sum": torch.zeros(self.n_states, self.n_features, **z)}
 
     def accumulate(self, stats, frames, state_weights):
         stats["occ"] += state_weights.double().sum(0)
@@ -63,16 +63,14 @@ def _two_state_data(n=40, T=30, seed=0):
 def test_a_second_emission_family_trains_through_the_same_em():
     x, ln = _two_state_data()
     em = UnitGaussian(2, 2)
-    model = HMM2.from_params(torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5),
-                             torch.full((2, 2, 2), 0.5), em)
+    model = HMM2.from_params(torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5), torch.full((2, 2, 2), 0.5), em)
     res = fit(model, x, ln, n_iter=15, init="kmeans", tol=0.0)
     lls = [res.initial_log_likelihood] + res.log_likelihoods
     assert all(b >= a - 1e-6 * abs(a) for a, b in zip(lls, lls[1:])), lls
     assert lls[-1] > lls[0]
     # the centres moved to the two clusters of the data
     gmm = GaussianMixture(2, 1, 2, "diag", dtype=torch.float64)
-    ref = HMM2.from_params(torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5),
-                           torch.full((2, 2, 2), 0.5), gmm)
+    ref = HMM2.from_params(torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5), torch.full((2, 2, 2), 0.5), gmm)
     fit(ref, x, ln, n_iter=15, init="kmeans", tol=0.0)
     got = em.centres.detach().sort(0).values
     want = gmm.means.detach()[:, 0].sort(0).values
@@ -81,8 +79,9 @@ def test_a_second_emission_family_trains_through_the_same_em():
 
 def test_mixture_schedule_refused_for_a_family_without_components():
     x, ln = _two_state_data(8, 10)
-    model = HMM2.from_params(torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5),
-                             torch.full((2, 2, 2), 0.5), UnitGaussian(2, 2))
+    model = HMM2.from_params(
+        torch.tensor([0.5, 0.5]), torch.full((2, 2), 0.5), torch.full((2, 2, 2), 0.5), UnitGaussian(2, 2)
+    )
     before = {k: v.clone() for k, v in model.state_dict().items()}
     with pytest.raises(ValueError, match="mixture_schedule"):
         fit(model, x, ln, n_iter=3, mixture_schedule=[1, 2], init="kmeans")
@@ -92,6 +91,7 @@ def test_mixture_schedule_refused_for_a_family_without_components():
 
 def test_statistics_live_on_the_structure():
     from hmm2torch.training.build import build_emission, build_model
+
     model = build_model(build_emission(30, 2, 1, "diag"), 30, topology="left_right")
     s = model.structure
     assert not s.dense and s.n_triples < 4 * 30
@@ -102,6 +102,7 @@ def test_statistics_live_on_the_structure():
 @pytest.mark.parametrize("normalization", ["second_order", "first_order"])
 def test_sparse_and_dense_models_train_identically(normalization):
     from hmm2torch.training.build import build_emission
+
     truth = known_hmm2(3, 2, 1, "left_right", seed=4)
     x, ln = sample_padded(truth, 12, 15, 25, seed=4)
     runs = []
@@ -117,6 +118,7 @@ def test_sparse_and_dense_models_train_identically(normalization):
 def test_e_step_and_m_step_stay_on_the_meta_device(covariance_type, end):
     """Shape-only run: any host copy or .item() on a meta tensor raises."""
     from hmm2torch.training.build import build_emission, build_model
+
     model = build_model(build_emission(4, 3, 2, covariance_type), 4, topology="ergodic", end=end)
     model = model.to("meta")
     x = torch.empty(5, 7, 3, dtype=torch.float64, device="meta")
@@ -134,6 +136,7 @@ def test_e_step_and_m_step_stay_on_the_meta_device(covariance_type, end):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_em_on_cuda_matches_cpu():
     from hmm2torch.training.build import build_emission, build_model
+
     truth = known_hmm2(3, 2, 2, "ergodic", seed=9)
     x, ln = sample_padded(truth, 20, 20, 30, seed=9)
     results = []

@@ -31,7 +31,7 @@ def test_ml_gradient_training_increases_likelihood():
     assert hist[-1] > hist[0]
     for m, z in zip(ms, zeros):
         assert all(torch.isfinite(p).all() for p in m.parameters())
-        assert z.any() and (m.trans2[z] == 0).all()   # structural zeros stay zero
+        assert z.any() and (m.trans2[z] == 0).all()  # structural zeros stay zero
 
 
 def test_mmi_increases_class_posterior():

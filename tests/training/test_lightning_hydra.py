@@ -1,6 +1,7 @@
 """The train root (hmm2torch/conf/train.yaml, scripts/train.py): typed Hydra composition, train(cfg),
 TensorBoard read back, checkpoints per EM iteration, killed and resumed runs, callbacks, Lightning
 EM equality with fit, DDP, sweeps, --help and the refusal of other entry points' groups."""
+
 import os
 import subprocess
 import sys
@@ -60,6 +61,7 @@ def test_every_group_option_composes(group):
 
 def test_defaults_come_from_the_signatures():
     from hmm2torch.training.em import EMConfig
+
     cfg = _compose()
     em = EMConfig()
     for key in ("tol", "variance_floor", "min_occupancy", "dead_components", "init_iter"):
@@ -73,10 +75,10 @@ def test_unknown_or_misplaced_keys_fail_naming_the_key():
     with pytest.raises(ConfigCompositionException, match="n_train"):
         _compose(["data=arrays", "data.path=x.npz", "data.n_train=3"])
     with pytest.raises(ConfigCompositionException, match="seed"):
-        _compose(["training.seed=abc"])                     # typed: an int
-    cfg = _compose(["+em.n_iter=3"])                         # '+' opens the struct ...
+        _compose(["training.seed=abc"])  # typed: an int
+    cfg = _compose(["+em.n_iter=3"])  # '+' opens the struct ...
     with pytest.raises(ValueError, match="^em: not an option of scripts/train.py"):
-        check_root_keys(cfg)                                 # ... the job refuses the key
+        check_root_keys(cfg)  # ... the job refuses the key
 
 
 def test_other_entry_points_groups_are_refused_by_name():
@@ -85,8 +87,7 @@ def test_other_entry_points_groups_are_refused_by_name():
     assert "train_experiment=NAME" in msg and "quick" in msg
     msg = foreign_override_message(["+corpus=rover"], CONF)
     assert "'+corpus=rover' sets 'corpus', a config group of another entry point" in msg
-    assert foreign_override_message(["train_experiment=quick", "-m", "model.n_states=2,3"],
-                                    CONF) is None
+    assert foreign_override_message(["train_experiment=quick", "-m", "model.n_states=2,3"], CONF) is None
 
 
 @pytest.mark.parametrize("launcher", ["local", "slurm"])
@@ -111,6 +112,7 @@ def _tiny(tmp_path, extra=()):
 
 def _read_tensorboard(run_dir):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     acc = EventAccumulator(str(run_dir / "tensorboard"), size_guidance={"scalars": 0, "images": 0})
     acc.Reload()
     steps = {t: [e.step for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
@@ -122,21 +124,29 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     from tensorboard.plugins.hparams import plugin_data_pb2
 
     from hmm2torch.experiments.train import train
+
     metrics = train(_tiny(tmp_path, ["training.tol=0"]))
     assert metrics["final/iterations"] == 3
     assert torch.isfinite(torch.tensor(metrics["final/train/loglik_per_frame"]))
-    assert sorted(os.listdir(tmp_path / "checkpoints")) == \
-        ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
     assert (tmp_path / "models.pt").exists()
     acc, steps, images = _read_tensorboard(tmp_path)
     per_iter = {t for t in steps if not t.startswith("final/")}
     expected = {"train/loglik_per_frame", "train/loglik", "val/loglik_per_frame"} | {
-        f"{kind}/{c}" for c in ("class0", "class1")
-        for kind in ("train/loglik", "train/loglik_per_frame", "val/loglik_per_frame",
-                     "train/safeguards/floored_variances", "train/safeguards/non_updated_states",
-                     "train/safeguards/non_updated_rows", "train/safeguards/reseeded_components")}
+        f"{kind}/{c}"
+        for c in ("class0", "class1")
+        for kind in (
+            "train/loglik",
+            "train/loglik_per_frame",
+            "val/loglik_per_frame",
+            "train/safeguards/floored_variances",
+            "train/safeguards/non_updated_states",
+            "train/safeguards/non_updated_rows",
+            "train/safeguards/reseeded_components",
+        )
+    }
     assert per_iter == expected, per_iter ^ expected
-    for t in per_iter:                                       # step = EM iteration
+    for t in per_iter:  # step = EM iteration
         assert steps[t] == [1, 2, 3], (t, steps[t])
     assert all(steps[t] == [3] for t in steps if t.startswith("final/"))
     assert images == {"durations/class0": [3], "durations/class1": [3]}
@@ -149,6 +159,7 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
 
 def test_train_gradient_mmi_tiny_run(tmp_path):
     from hmm2torch.experiments.train import train
+
     metrics = train(_tiny(tmp_path, ["training=mmi", "trainer.max_epochs=4"]))
     assert "final/train/class_posterior" in metrics
 
@@ -168,12 +179,28 @@ def _lightning_em(tmp_path, epochs, ckpt=None, tol=0.0, callbacks=()):
     from hmm2torch.training.build import build_emission, build_model
     from hmm2torch.training.data import SimulatedDataModule
     from hmm2torch.training.lightning import EMModule, build_trainer
-    dm = SimulatedDataModule(n_classes=2, n_states=3, dim=2, n_components=2, n_train=10,
-                             n_val=0, min_length=10, max_length=20, batch_size=4, seed=5)
+
+    dm = SimulatedDataModule(
+        n_classes=2,
+        n_states=3,
+        dim=2,
+        n_components=2,
+        n_train=10,
+        n_val=0,
+        min_length=10,
+        max_length=20,
+        batch_size=4,
+        seed=5,
+    )
     models = [build_model(build_emission(3, 2, 2, "full", seed=c), 3) for c in range(2)]
     mod = EMModule(models, tol=tol, seed=0)
-    tr = build_trainer(max_epochs=epochs, enable_progress_bar=False, default_root_dir=str(tmp_path),
-                       checkpoint_dir=str(tmp_path / "ckpt"), callbacks=list(callbacks))
+    tr = build_trainer(
+        max_epochs=epochs,
+        enable_progress_bar=False,
+        default_root_dir=str(tmp_path),
+        checkpoint_dir=str(tmp_path / "ckpt"),
+        callbacks=list(callbacks),
+    )
     tr.fit(mod, datamodule=dm, ckpt_path=ckpt)
     return dm, mod
 
@@ -187,8 +214,9 @@ def _assert_same_models(a, b, tol=1e-12):
 def test_lightning_em_equals_fit(tmp_path):
     from hmm2torch.training import fit_many
     from hmm2torch.training.build import build_emission, build_model
+
     dm, mod = _lightning_em(tmp_path, 4)
-    assert mod.trainer.global_step == 4                      # one step per EM iteration
+    assert mod.trainer.global_step == 4  # one step per EM iteration
     models = [build_model(build_emission(3, 2, 2, "full", seed=c), 3) for c in range(2)]
     xs, ls = zip(*[dm.class_data(c) for c in range(2)])
     fit_many(models, list(xs), list(ls), n_iter=4, tol=0.0, seed=0)
@@ -218,25 +246,29 @@ def test_killed_run_keeps_one_checkpoint_per_iteration_and_resumes_from_any(tmp_
         _assert_same_models(full, resumed)
 
 
-@pytest.mark.parametrize("kw, files", [
-    ({"save_top_k": 1}, ["iter004.ckpt", "last.ckpt"]),
-    ({"every_n_epochs": 2}, ["iter002.ckpt", "iter004.ckpt", "last.ckpt"]),
-    ({"save_top_k": 0}, ["last.ckpt"]),
-])
+@pytest.mark.parametrize(
+    "kw, files",
+    [
+        ({"save_top_k": 1}, ["iter004.ckpt", "last.ckpt"]),
+        ({"every_n_epochs": 2}, ["iter002.ckpt", "iter004.ckpt", "last.ckpt"]),
+        ({"save_top_k": 0}, ["last.ckpt"]),
+    ],
+)
 def test_checkpoint_callback_options(tmp_path, kw, files):
     from hmm2torch.training.lightning import build_checkpoint
+
     _lightning_em(tmp_path, 4, callbacks=[build_checkpoint(str(tmp_path / "top"), **kw)])
     assert sorted(os.listdir(tmp_path / "top")) == files
-    assert not (tmp_path / "ckpt").exists()                  # it replaced the default one
+    assert not (tmp_path / "ckpt").exists()  # it replaced the default one
 
 
 def test_early_stopping_on_the_per_frame_gain(tmp_path):
     from hmm2torch.training.lightning import build_early_stopping
+
     # a gain of 10 nats per frame is never reached: the second iteration stops the run
     _, mod = _lightning_em(tmp_path, 6, callbacks=[build_early_stopping(min_delta=10.0)])
     assert len(mod.history[0]) == 2
-    _, mod = _lightning_em(tmp_path / "b", 6, callbacks=[build_early_stopping(min_delta=0.0,
-                                                                              patience=3)])
+    _, mod = _lightning_em(tmp_path / "b", 6, callbacks=[build_early_stopping(min_delta=0.0, patience=3)])
     assert len(mod.history[0]) == 6
     with pytest.raises(ValueError, match="patience"):
         build_early_stopping(patience=0)
@@ -244,20 +276,42 @@ def test_early_stopping_on_the_per_frame_gain(tmp_path):
 
 def test_early_stopping_config(tmp_path):
     from hmm2torch.experiments.train import train
-    metrics = train(_tiny(tmp_path, ["callbacks=early_stopping", "trainer.max_epochs=8",
-                                     "training.tol=0", "callbacks.early_stopping.min_delta=10",
-                                     "callbacks.early_stopping.patience=1"]))
+
+    metrics = train(
+        _tiny(
+            tmp_path,
+            [
+                "callbacks=early_stopping",
+                "trainer.max_epochs=8",
+                "training.tol=0",
+                "callbacks.early_stopping.min_delta=10",
+                "callbacks.early_stopping.patience=1",
+            ],
+        )
+    )
     assert metrics["final/iterations"] == 2
 
 
 def _run_script(args, cwd, timeout=120):
-    env = dict(os.environ, HMM2_OUTPUT_ROOT=str(cwd / 'outputs'), PYTHONPATH=ROOT)
-    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "train.py"), *args],
-                          cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    env = dict(os.environ, HMM2_OUTPUT_ROOT=str(cwd / "outputs"), PYTHONPATH=ROOT)
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, "scripts", "train.py"), *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
-TINY = ["train_experiment=quick", "trainer.enable_progress_bar=false", "logger=none",
-        "trainer.max_epochs=3", "training.tol=0", "data.batch_size=3"]
+TINY = [
+    "train_experiment=quick",
+    "trainer.enable_progress_bar=false",
+    "logger=none",
+    "trainer.max_epochs=3",
+    "training.tol=0",
+    "data.batch_size=3",
+]
 
 
 def test_script_help_lists_only_training_groups(tmp_path):
@@ -285,8 +339,7 @@ def test_script_logs_each_line_once(tmp_path):
     floored = [line for line in out.splitlines() if "variance(s) floored" in line]
     assert len(floored) == 2 and all(" in 3 of 3 iterations" in line for line in floored), floored
     assert f"outputs in {run_dir}" in out
-    assert sorted(os.listdir(run_dir / "checkpoints")) == \
-        ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
+    assert sorted(os.listdir(run_dir / "checkpoints")) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
 
 
 def test_ddp_two_processes_equal_one_process(tmp_path):
@@ -303,9 +356,19 @@ def test_ddp_two_processes_equal_one_process(tmp_path):
 
 def test_multirun_sweep_with_joblib_launcher(tmp_path):
     sweep = tmp_path / "sweep"
-    r = _run_script(["-m", *TINY, "trainer.max_epochs=2", "model.n_states=2,3",
-                     "emission.n_components=1,2", "hydra/launcher=local",
-                     f"hydra.sweep.dir={sweep}"], tmp_path, timeout=240)
+    r = _run_script(
+        [
+            "-m",
+            *TINY,
+            "trainer.max_epochs=2",
+            "model.n_states=2,3",
+            "emission.n_components=1,2",
+            "hydra/launcher=local",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        tmp_path,
+        timeout=240,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     done = sorted(p.parent.name for p in sweep.glob("*/models.pt"))
     assert done == ["0", "1", "2", "3"]
