@@ -97,40 +97,13 @@ def resolve_data_path(path: str | os.PathLike) -> Path:
 
 def split_in_time(run, fraction: float, snap: bool = True, suffixes=("train", "test")):
     """Cut one run into two runs in time at ``fraction`` of its frames (snapped to the nearest
-    segment boundary of the first track when ``snap``). Segments are clipped to their part."""
-    from ..corpora.core import Run, Segment
+    segment boundary of the first track when ``snap``; ``corpora.loaders.cut_run_in_time`` with
+    one cut). Segments are clipped to their part."""
+    from ..corpora.loaders import cut_run_in_time
 
-    T = run.n_frames
-    cut = int(round(float(fraction) * T))
-    if snap and run.tracks:
-        bounds = sorted({s.start for segs in list(run.tracks.values())[:1] for s in segs} - {0})
-        if bounds:
-            cut = min(bounds, key=lambda b: (abs(b - cut), b))
-    if not 0 < cut < T:
-        raise ValueError(f"train_fraction: {fraction} leaves an empty part of run {run.run_id!r} ({T} frames)")
-    parts = []
-    for (a, b), suffix in zip(((0, cut), (cut, T)), suffixes):
-        tracks = {
-            t: [
-                Segment(max(s.start, a) - a, min(s.end, b) - a, s.label)
-                for s in segs
-                if min(s.end, b) > max(s.start, a)
-            ]
-            for t, segs in run.tracks.items()
-        }
-        parts.append(
-            Run(
-                f"{run.run_id}_{suffix}",
-                run.frames[a:b],
-                run.time[a:b],
-                list(run.sensors),
-                tracks=tracks,
-                aux={k: v[a:b] for k, v in run.aux.items()},
-                aux_units=dict(run.aux_units),
-                meta={**run.meta, "parent": run.run_id, "frames": [a, b]},
-            )
-        )
-    return parts
+    if not 0 < float(fraction) < 1:
+        raise ValueError(f"train_fraction: expected a value in (0, 1), got {fraction!r}")
+    return cut_run_in_time(run, [float(fraction)], list(suffixes), snap=snap)
 
 
 def wall_following_corpus(
