@@ -23,7 +23,7 @@ from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
 from ..recognition.checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from ..recognition.decode import recognize
-from ..recognition.embedded import embedded_fit, label_sequence
+from ..recognition.embedded import embedded_fit_lightning, label_sequence
 from ..recognition.grammar import estimate_edges, parse_grammar
 from ..recognition.network import compile_network
 from ..recognition.paper import PAPER, format_paper
@@ -446,14 +446,25 @@ def run(cfg) -> ExperimentResult:
                 g = estimate_edges(g, seqs, smoothing=float(_get(rec, "edge_smoothing", 0.5)))
             n_emb = int(_get(em, "embedded_iter", 0))
             if n_emb > 0:
+                from lightning.pytorch.callbacks import ModelCheckpoint
+
                 t0 = time.perf_counter()
                 runs_xy = [(feats[r.run_id][0], s) for r, s in zip(train_runs, seqs)]
-                emb[track] = embedded_fit(
+                emb[track] = embedded_fit_lightning(
                     models,
                     runs_xy,
-                    n_iter=n_emb,
+                    n_emb,
                     normalization=em.get("normalization", "second_order"),
                     variance_floor=float(em.get("variance_floor", 0.01)),
+                    scope=track,
+                    step_offset=max((len(v.log_likelihoods) for v in res.values()), default=0),
+                    callbacks=[  # checkpoints only: the EM monitors (early stopping, ...) see no pass
+                        cb
+                        for cb in track_callbacks(cfg, out_dir, f"{track}/embedded")
+                        if isinstance(cb, ModelCheckpoint)
+                    ],
+                    logger=logger,
+                    ckpt_path=resume_checkpoint(cfg, f"{track}/embedded") if resume[track] else None,
                 ).log_likelihoods
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
@@ -840,16 +851,13 @@ def _tensorboard(
     tracks,
     background,
 ) -> None:  # run_id: the first test run
-    """The job's results in TensorBoard beside the training curves (step = EM iteration):
-    ``train/embedded/loglik/<track>`` (embedded passes continue the iteration count),
+    """The job's results in TensorBoard beside the training curves (step = EM iteration; the
+    embedded passes log ``train/embedded/loglik/<track>`` themselves, continuing the count):
     ``test/<rate>`` and ``test/n_<count>`` at the last iteration, the tables (text), the
     confusion matrix and the decoded-vs-true figure of one test run; one HParams session per
     validation grid point, test sweep penalty and the chosen point (``hparams/...``)."""
     if logger is None:
         return
-    for track, lls in (summary.get("embedded_log_lik") or {}).items():
-        for k, v in enumerate(lls or []):
-            logger.log_metrics({f"train/embedded/loglik/{track}": float(v)}, step=n_iter + k + 1)
     rates = {f"test/{k}": float(v) for k, v in table.rates().items()}
     rates.update({f"test/n_{k}": float(v) for k, v in table.totals.items()})
     rates.update({f"test/frame_accuracy/{t}": 100.0 * float(a) for t, a in summary.get("frame_accuracy", {}).items()})

@@ -17,6 +17,7 @@ import logging
 import time
 from typing import Mapping, NamedTuple, Sequence
 
+import lightning as L
 import numpy as np
 import torch
 from torch import Tensor
@@ -26,7 +27,15 @@ from ..training.em import EMConfig, compute_floor, m_step, new_stats
 from .grammar import sequence_grammar
 from .network import END1, END2, START, TRANS1, TRANS2, Network, Routes, compile_network
 
-__all__ = ["EmbeddedResult", "embedded_fit", "embedded_statistics", "label_sequence"]
+__all__ = [
+    "EmbeddedModule",
+    "EmbeddedResult",
+    "embedded_fit",
+    "embedded_fit_lightning",
+    "embedded_iteration",
+    "embedded_statistics",
+    "label_sequence",
+]
 
 log = logging.getLogger("hmm2torch.recognition")
 
@@ -141,6 +150,43 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
     return ll
 
 
+def _check_runs(models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequence[str]]], n_iter: int) -> None:
+    if not isinstance(n_iter, int) or n_iter < 1:
+        raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
+    if not runs:
+        raise ValueError("runs: no training runs")
+    for k, (x, labels) in enumerate(runs):
+        unknown = set(labels) - set(models)
+        if unknown:
+            raise ValueError(f"runs: run {k} uses labels {sorted(unknown)} without a model")
+
+
+def _variance_floor(runs: Sequence[tuple[Tensor, Sequence[str]]], cfg: EMConfig):
+    allx = torch.cat([x for x, _ in runs]).double()
+    return compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
+
+
+def embedded_iteration(
+    models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequence[str]]], cfg: EMConfig, floor, iteration: int
+) -> tuple[float, int]:
+    """One embedded re-estimation pass: statistics of every run routed to the members, then
+    each member's M-step. Returns (total log-likelihood before the M-step, runs used)."""
+    stats = {name: new_stats(m) for name, m in models.items()}
+    total, used = 0.0, 0
+    for x, labels in runs:
+        ll = embedded_statistics(models, x, labels, stats)
+        if np.isfinite(ll):
+            total += ll
+            used += 1
+    log.info("embedded iteration %d: log-likelihood %.3f over %d runs", iteration + 1, total, used)
+    for name, m in models.items():
+        if float(stats[name].n_seqs) > 0:
+            m_step(
+                m, stats[name], cfg, floor.to(m.dtype) if floor is not None else None, iteration=iteration, name=name
+            )
+    return total, used
+
+
 def embedded_fit(
     models: Mapping[str, HMM2],
     runs: Sequence[tuple[Tensor, Sequence[str]]],
@@ -151,29 +197,105 @@ def embedded_fit(
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on whole runs
     ``[(x (T, D), label sequence), ...]``. ``config`` / keyword arguments: EMConfig fields
     (normalization, variance_floor, min_occupancy, ...)."""
-    if not isinstance(n_iter, int) or n_iter < 1:
-        raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
-    if not runs:
-        raise ValueError("runs: no training runs")
-    for k, (x, labels) in enumerate(runs):
-        unknown = set(labels) - set(models)
-        if unknown:
-            raise ValueError(f"runs: run {k} uses labels {sorted(unknown)} without a model")
+    _check_runs(models, runs, n_iter)
     cfg = config or EMConfig(**kw)
-    allx = torch.cat([x for x, _ in runs]).double()
-    floor = compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
+    floor = _variance_floor(runs, cfg)
     lls, t0, used = [], time.perf_counter(), 0
     for it in range(n_iter):
-        stats = {name: new_stats(m) for name, m in models.items()}
-        total, used = 0.0, 0
-        for x, labels in runs:
-            ll = embedded_statistics(models, x, labels, stats)
-            if np.isfinite(ll):
-                total += ll
-                used += 1
+        total, used = embedded_iteration(models, runs, cfg, floor, it)
         lls.append(total)
-        log.info("embedded iteration %d: log-likelihood %.3f over %d runs", it + 1, total, used)
-        for name, m in models.items():
-            if float(stats[name].n_seqs) > 0:
-                m_step(m, stats[name], cfg, floor.to(m.dtype) if floor is not None else None, iteration=it, name=name)
     return EmbeddedResult(lls, (time.perf_counter() - t0) / n_iter, used)
+
+
+class EmbeddedModule(L.LightningModule):
+    """Embedded re-estimation under Lightning: one epoch is one :func:`embedded_iteration` over
+    the whole runs, so a ``ModelCheckpoint`` saves after every iteration and a fit resumes from
+    any of them. The members live in ``self.members`` (in ``names`` order); the total
+    log-likelihood goes to the loggers as ``train/embedded/loglik[/<scope>]`` at step
+    ``step_offset`` + iteration (after the members' own EM iterations)."""
+
+    def __init__(
+        self,
+        models: Mapping[str, HMM2],
+        runs: Sequence[tuple[Tensor, Sequence[str]]],
+        config: EMConfig,
+        scope: str | None = None,
+        step_offset: int = 0,
+    ):
+        super().__init__()
+        _check_runs(models, runs, 1)
+        self.em_style = True
+        self.automatic_optimization = False
+        self.names = list(models)
+        self.members = torch.nn.ModuleList([models[n] for n in self.names])
+        self.runs, self.cfg, self.scope, self.step_offset = list(runs), config, scope, int(step_offset)
+        self.floor = _variance_floor(self.runs, config)
+        self.log_likelihoods: list[float] = []
+        self.n_runs = 0
+        self.n_frames = sum(int(x.shape[0]) for x, _ in self.runs)
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader([0], batch_size=1)  # one step per epoch: the pass itself
+
+    def configure_optimizers(self):
+        return None
+
+    def training_step(self, batch, batch_idx):
+        return None
+
+    def on_train_epoch_end(self) -> None:
+        from ..training.lightning import advance_step_counter, log_to_loggers
+
+        it = self.current_epoch
+        total, self.n_runs = embedded_iteration(
+            dict(zip(self.names, self.members)), self.runs, self.cfg, self.floor, it
+        )
+        self.log_likelihoods.append(total)
+        self.log("train/embedded/loglik", total, logger=False)
+        # the checkpoint callbacks of the EM iterations monitor the per-frame log-likelihood
+        self.log("train/loglik_per_frame", total / max(self.n_frames, 1), logger=False)
+        tag = "/".join(p for p in ("train/embedded/loglik", self.scope) if p)
+        log_to_loggers(self, {tag: total}, self.step_offset + it + 1)
+        advance_step_counter(self.trainer)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["embedded_log_likelihoods"] = list(self.log_likelihoods)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.log_likelihoods = list(checkpoint.get("embedded_log_likelihoods", []))
+
+
+def embedded_fit_lightning(
+    models: Mapping[str, HMM2],
+    runs: Sequence[tuple[Tensor, Sequence[str]]],
+    n_iter: int,
+    config: EMConfig | None = None,
+    *,
+    scope: str | None = None,
+    step_offset: int = 0,
+    callbacks=(),
+    logger=None,
+    ckpt_path: str | None = None,
+    progress_bar: bool = True,
+    **kw,
+) -> EmbeddedResult:
+    """:func:`embedded_fit` through a Lightning Trainer (:class:`EmbeddedModule`): one epoch
+    per embedded iteration, ``callbacks`` (a checkpoint after each), ``logger``, resume from
+    ``ckpt_path``. Returns the same :class:`EmbeddedResult`."""
+    from ..training.lightning import fit_module
+
+    _check_runs(models, runs, n_iter)
+    module = EmbeddedModule(models, runs, config or EMConfig(**kw), scope=scope, step_offset=step_offset)
+    t0 = time.perf_counter()
+    trainer = fit_module(
+        module,
+        max_epochs=n_iter,
+        scope=scope,
+        callbacks=callbacks,
+        logger=logger,
+        ckpt_path=ckpt_path,
+        progress_bar=progress_bar,
+        what="embedded",
+    )
+    done = max(int(trainer.current_epoch), 1)
+    return EmbeddedResult(list(module.log_likelihoods), (time.perf_counter() - t0) / done, module.n_runs)

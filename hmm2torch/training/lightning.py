@@ -274,6 +274,7 @@ def data_log_likelihood(model, x: torch.Tensor, lengths: torch.Tensor) -> tuple[
 
 class EMModule(L.LightningModule):
     """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``).
+    ``em_style``: one epoch is one EM iteration (the progress bar counts iterations).
 
     The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`;
     ``scope`` (e.g. a track name) goes into every logged tag after the metric name, so several
@@ -299,6 +300,7 @@ class EMModule(L.LightningModule):
         scope: Optional[str] = None,
     ):
         super().__init__()
+        self.em_style = True
         if scope is not None and (not isinstance(scope, str) or not scope.strip("/")):
             raise ValueError(f"scope: expected a non-empty tag prefix or None, got {scope!r}")
         self.scope = scope.strip("/") if scope is not None else None
@@ -612,7 +614,7 @@ class EMProgressBar(TQDMProgressBar):
         bar.refresh()
 
     def on_train_start(self, trainer, pl_module):
-        if not isinstance(pl_module, EMModule):
+        if not getattr(pl_module, "em_style", False):
             return super().on_train_start(trainer, pl_module)
         from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 
@@ -630,7 +632,7 @@ class EMProgressBar(TQDMProgressBar):
         )
 
     def on_train_epoch_start(self, trainer, pl_module):
-        if not isinstance(pl_module, EMModule):
+        if not getattr(pl_module, "em_style", False):
             super().on_train_epoch_start(trainer, pl_module)
             if self.description:
                 self.train_progress_bar.set_description(f"{self.description} epoch {trainer.current_epoch}")
@@ -638,16 +640,16 @@ class EMProgressBar(TQDMProgressBar):
             self._em_bar(trainer, pl_module)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-        if not isinstance(pl_module, EMModule):
+        if not getattr(pl_module, "em_style", False):
             super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
 
     def on_train_epoch_end(self, trainer, pl_module):
-        if not isinstance(pl_module, EMModule):
+        if not getattr(pl_module, "em_style", False):
             super().on_train_epoch_end(trainer, pl_module)
 
     def on_train_end(self, trainer, pl_module):
         if not self.is_disabled and self._train_progress_bar is not None:
-            if isinstance(pl_module, EMModule):
+            if getattr(pl_module, "em_style", False):
                 self._em_bar(trainer, pl_module)
             else:
                 self.train_progress_bar.set_postfix(self.get_metrics(trainer, pl_module))
@@ -833,6 +835,39 @@ def fit_em(
         )
     dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
     module = EMModule(models, names=names, scope=scope, **em)
+    fit_module(
+        module,
+        max_epochs=max_epochs,
+        datamodule=dm,
+        scope=scope,
+        callbacks=callbacks,
+        logger=logger,
+        ckpt_path=ckpt_path,
+        progress_bar=progress_bar,
+        default_root_dir=default_root_dir,
+        quiet=quiet,
+    )
+    return module, module.fit_results()
+
+
+def fit_module(
+    module: L.LightningModule,
+    *,
+    max_epochs: int,
+    datamodule=None,
+    scope: str | None = None,
+    callbacks: Sequence[L.Callback] = (),
+    logger=None,
+    ckpt_path: str | None = None,
+    progress_bar: bool = True,
+    default_root_dir: str | None = None,
+    quiet: bool = True,
+    what: str = "EM",
+) -> L.Trainer:
+    """Fit an EM-style module (parameters updated in its epoch-end hook, one epoch per
+    iteration) through a Trainer: ``callbacks`` (a ``ModelCheckpoint`` saves after every
+    iteration), ``logger``, resume from ``ckpt_path`` (checked against the module first). A
+    Ctrl-C says how far ``what`` got and where its checkpoints are, then propagates."""
     cbs = list(callbacks)
     if ckpt_path:
         from ..checkpoint import check_training_checkpoint
@@ -846,15 +881,16 @@ def fit_em(
             logger=logger,
             callbacks=cbs,
             enable_checkpointing=any(isinstance(cb, ModelCheckpoint) for cb in cbs),
-            progress_description=scope or "",
+            progress_description=" ".join(p for p in (scope, "" if what == "EM" else what) if p),
         )
         try:
-            trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+            trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
         except (KeyboardInterrupt, SystemExit):  # Lightning turns Ctrl-C into SystemExit(1)
             saved = [cb.dirpath for cb in cbs if isinstance(cb, ModelCheckpoint)]
             log.warning(
-                "%sEM interrupted after %d iteration(s)%s",
+                "%s%s interrupted after %d iteration(s)%s",
                 f"{scope}: " if scope else "",
+                what,
                 int(trainer.global_step),
                 f"; checkpoints in {', '.join(map(str, saved))}" if saved else "",
             )
@@ -867,4 +903,4 @@ def fit_em(
                 and not os.path.exists(os.path.join(cb.dirpath, "last.ckpt"))
             ):
                 trainer.save_checkpoint(os.path.join(cb.dirpath, "last.ckpt"))
-    return module, module.fit_results()
+    return trainer

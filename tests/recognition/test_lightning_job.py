@@ -214,3 +214,14 @@ def test_csv_logger_and_early_stopping_from_the_groups(tmp_path):
         rows = list(csv.DictReader(f))
     steps = sorted({int(r["step"]) for r in rows if r.get("train/loglik/left")})
     assert steps == [1, 2]
+
+
+def test_embedded_passes_train_under_lightning_with_their_own_checkpoints(tmp_path):
+    res = _run(tmp_path, ["em.embedded_iter=2", "callbacks=early_stopping", "callbacks.durations=null"])
+    acc = _accumulator(tmp_path / "tensorboard")
+    for track in res["models"]:
+        assert _ckpts(tmp_path, f"{track}/embedded") == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
+        # the passes come after the track's EM iterations on the same step axis
+        assert [e.step for e in acc.Scalars(f"train/embedded/loglik/{track}")] == [N_ITER + 1, N_ITER + 2]
+        ck = torch.load(tmp_path / "checkpoints" / track / "embedded" / "last.ckpt", weights_only=False)
+        assert len(ck["embedded_log_likelihoods"]) == 2

@@ -202,3 +202,67 @@ def test_embedded_counts_sum(members):
         assert float(stats[k].start.sum()) == pytest.approx(1.0, abs=1e-8)
     # transitions out of every member: trans counts + exits = visits
     assert float(stats["a"].end1.sum() + stats["a"].end2.sum()) == pytest.approx(1.0, abs=1e-8)
+
+
+def _embedded_case():
+    ms = {"a": _model(3, 0.0, 1), "b": _model(3, 4.0, 2)}
+    runs = []
+    for k in range(4):
+        labels = ["a", "b", "a"] if k % 2 else ["a", "b", "a", "b"]
+        lens = [10 + k, 8, 9, 7][: len(labels)]
+        runs.append((_concat_sample(ms, labels, lens, 20 + k) + 0.3, labels))
+    return ms, runs
+
+
+class _DieAtEpoch:
+    """A callback that kills the fit when epoch ``epoch`` starts (a crash between passes)."""
+
+    def __new__(cls, epoch):
+        import lightning as L
+
+        class Die(L.Callback):
+            def on_train_epoch_start(self, trainer, pl_module):
+                if trainer.current_epoch == epoch:
+                    raise RuntimeError(f"killed before pass {epoch + 1}")
+
+        return Die()
+
+
+def test_embedded_training_through_lightning_equals_the_plain_loop_and_resumes(tmp_path):
+    import copy
+
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from hmm2torch.recognition.embedded import embedded_fit_lightning
+
+    ms, runs = _embedded_case()
+    plain, lit = copy.deepcopy(ms), copy.deepcopy(ms)
+    ref = embedded_fit(plain, runs, n_iter=3)
+
+    def ckpt(d):
+        return ModelCheckpoint(dirpath=str(d), filename="iter{step:03d}", save_top_k=-1, save_last=True)
+
+    got = embedded_fit_lightning(lit, runs, 3, callbacks=[ckpt(tmp_path / "full")], progress_bar=False)
+    assert got.log_likelihoods == pytest.approx(ref.log_likelihoods, rel=1e-12)
+    for name in ms:
+        for k, v in lit[name].state_dict().items():
+            torch.testing.assert_close(v, plain[name].state_dict()[k], rtol=1e-12, atol=1e-12)
+    files = sorted(p.name for p in (tmp_path / "full").iterdir())
+    assert len(files) == 4 and "last.ckpt" in files  # one checkpoint per pass, and last
+    # killed before the third pass, then resumed from what it left: the same models
+    dead = copy.deepcopy(ms)
+    with pytest.raises(RuntimeError, match="killed before pass 3"):
+        embedded_fit_lightning(dead, runs, 3, callbacks=[ckpt(tmp_path / "k"), _DieAtEpoch(2)], progress_bar=False)
+    again = copy.deepcopy(ms)
+    res = embedded_fit_lightning(
+        again,
+        runs,
+        3,
+        callbacks=[ckpt(tmp_path / "r")],
+        ckpt_path=str(tmp_path / "k" / "last.ckpt"),
+        progress_bar=False,
+    )
+    assert res.log_likelihoods == pytest.approx(ref.log_likelihoods, rel=1e-12)
+    for name in ms:
+        for k, v in again[name].state_dict().items():
+            torch.testing.assert_close(v, plain[name].state_dict()[k], rtol=1e-12, atol=1e-12)
