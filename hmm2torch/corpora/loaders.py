@@ -406,7 +406,7 @@ def load_rosbag(
 SPLIT_NAMES = ("train", "validation", "test")
 
 
-def _start_dir() -> Path:
+def start_dir() -> Path:
     """The directory the command was started from: Hydra's original cwd inside a Hydra job (even
     with ``hydra.job.chdir=true``), the current directory otherwise."""
     from hydra.core.hydra_config import HydraConfig
@@ -421,12 +421,12 @@ def _start_dir() -> Path:
 def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, key: str) -> list[Path]:
     """Files named by one path, glob (``runs/*.csv``, ``**`` allowed) or a list of them, in order
     (each glob sorted). ``~`` and ``$VAR`` are expanded; relative paths are taken from the
-    directory the command was started from (``_start_dir``). A plain path must exist and a glob
+    directory the command was started from (``start_dir``). A plain path must exist and a glob
     must match: else a ``ValueError`` naming ``key``."""
     items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths or [])
     if not items:
         raise ValueError(f"{key}: no file given")
-    base = _start_dir()
+    base = start_dir()
     out: list[Path] = []
     for item in items:
         raw = os.path.expandvars(os.path.expanduser(str(item)))

@@ -69,17 +69,6 @@ log = logging.getLogger("hmm2torch.recognition")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-def _original_cwd() -> str | None:
-    """The directory the Hydra command was started from (None outside a Hydra job)."""
-    from hydra.core.hydra_config import HydraConfig
-
-    if HydraConfig.initialized():
-        from hydra.utils import get_original_cwd
-
-        return get_original_cwd()
-    return None
-
-
 def resolve_data_path(path: str | os.PathLike) -> Path:
     """A data path from a config: absolute paths (and ``~``) as given; a relative path is looked up
     against the directory the command was started from (Hydra's original cwd), the current
@@ -88,7 +77,9 @@ def resolve_data_path(path: str | os.PathLike) -> Path:
     p = Path(os.path.expandvars(os.path.expanduser(str(path))))
     if p.is_absolute():
         return p
-    bases = [b for b in (_original_cwd(), os.getcwd(), str(REPO_ROOT)) if b]
+    from ..corpora.loaders import start_dir
+
+    bases = [str(start_dir()), os.getcwd(), str(REPO_ROOT)]
     for b in bases:
         if (Path(b) / p).exists():
             return (Path(b) / p).resolve()
