@@ -284,7 +284,8 @@ def embedded_fit_lightning(
     ``ckpt_path``. Returns the same :class:`EmbeddedResult`."""
     from ..training.lightning import fit_module
 
-    _check_runs(models, runs, n_iter)
+    if not isinstance(n_iter, int) or n_iter < 1:
+        raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
     module = EmbeddedModule(models, runs, config or EMConfig(**kw), scope=scope, step_offset=step_offset)
     t0 = time.perf_counter()
     trainer = fit_module(
