@@ -3,6 +3,7 @@ training (monotone, statistics routed to the right members)."""
 
 import math
 
+import lightning
 import pytest
 import torch
 
@@ -214,18 +215,15 @@ def _embedded_case():
     return ms, runs
 
 
-class _DieAtEpoch:
-    """A callback that kills the fit when epoch ``epoch`` starts (a crash between passes)."""
+class _DieAtEpoch(lightning.Callback):
+    """Kills the fit when epoch ``epoch`` starts (a crash between passes)."""
 
-    def __new__(cls, epoch):
-        import lightning as L
+    def __init__(self, epoch: int):
+        self.epoch = epoch
 
-        class Die(L.Callback):
-            def on_train_epoch_start(self, trainer, pl_module):
-                if trainer.current_epoch == epoch:
-                    raise RuntimeError(f"killed before pass {epoch + 1}")
-
-        return Die()
+    def on_train_epoch_start(self, trainer, pl_module):
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError(f"killed before pass {self.epoch + 1}")
 
 
 def test_embedded_training_through_lightning_equals_the_plain_loop_and_resumes(tmp_path):
