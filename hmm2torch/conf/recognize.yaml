@@ -25,6 +25,9 @@ compare: null              # with seeds: {key: [values]} variants run on every s
 validation:
   fraction: 0.2            # share of the training runs held out to choose the operating point (0: none)
   n_runs: null             # or a number of runs (overrides fraction)
+  folds: null              # k >= 2: k-fold cross-validation over the training runs instead (each fold held
+                           # out once, the grids pooled), then one final training on all training runs
+  fold: null               # set by the cross-validation on each fold's job (not by hand)
   only: false              # true: stop after the validation grid (model-selection multiruns; no test decode)
 docs:
   section: null            # write the printed tables into this generated section of docs.path

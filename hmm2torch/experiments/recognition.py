@@ -27,16 +27,25 @@ from ..recognition.embedded import embedded_fit_lightning, label_sequence
 from ..recognition.grammar import estimate_edges, parse_grammar
 from ..recognition.network import compile_network
 from ..recognition.paper import PAPER, format_paper
-from ..recognition.places import PAIR_IGNORE, channel_events, opposite_places, pair_places, validation_split
+from ..recognition.places import (
+    PAIR_IGNORE,
+    channel_events,
+    opposite_places,
+    pair_places,
+    validation_fold,
+    validation_split,
+)
 from ..recognition.protocol import (
     _command,
     _get,
+    _override,
     _plain,
     choose_operating_point,
     docs_path,
     docs_section,
     format_validation,
     job_key,
+    pool_fold_rows,
     run_seeds,
     upsert_docs_row,
     write_docs_section,
@@ -315,6 +324,9 @@ def run(cfg) -> ExperimentResult:
     ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
     if _plain(_get(cfg, "seeds")):
         return run_seeds(cfg, run)
+    vcfg = _get(cfg, "validation", {}) or {}
+    if _get(vcfg, "folds") is not None and _get(vcfg, "fold") is None:
+        return run_folds(cfg)
     t_start = time.perf_counter()
     out_dir = _get(cfg, "output_dir") or os.getcwd()
     os.makedirs(out_dir, exist_ok=True)
@@ -349,14 +361,29 @@ def run(cfg) -> ExperimentResult:
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     corpus, pairing, opposite = place_models(corpus, rec)
-    vcfg = _get(cfg, "validation", {}) or {}
     n_val = _get(vcfg, "n_runs")
     n_val = (
         int(n_val)
         if n_val is not None
         else int(round(float(_get(vcfg, "fraction", 0.0)) * len(corpus.splits.get("train", []))))
     )
-    if "validation" in corpus.splits:  # the corpus brings its own validation runs (corpus=table, rosbag)
+    fold = _get(vcfg, "fold")
+    if fold is not None:  # one fold of run_folds' cross-validation
+        if "validation" in corpus.splits:
+            raise ValueError(
+                "validation.folds: the corpus brings its own validation runs; folds split the training runs"
+            )
+        corpus = validation_fold(corpus, int(fold), int(_get(vcfg, "folds", 0)))
+        n_val = len(corpus.splits["validation"])
+        for track in _plain(rec.tracks):
+            seen = {s.label for r in corpus.split_runs("train") for s in r.tracks[track]}
+            held = {s.label for r in corpus.split_runs("validation") for s in r.tracks[track]}
+            if held - seen:
+                raise ValueError(
+                    f"validation.folds: the training runs of fold {fold} have no {sorted(held - seen)} on track "
+                    f"{track!r} (only its held-out runs do); use fewer folds or more training runs"
+                )
+    elif "validation" in corpus.splits:  # the corpus brings its own validation runs (corpus=table, rosbag)
         n_val = len(corpus.splits["validation"])
     else:
         corpus = validation_split(corpus, n_val)
@@ -403,6 +430,7 @@ def run(cfg) -> ExperimentResult:
                 "pair_places": pairing,
                 "opposite_places": opposite,
                 "validation_runs": n_val,
+                "validation_fold": None if fold is None else [int(fold), int(_get(vcfg, "folds", 0))],
             }
         )
         cpath = cache_dir / f"models_{model_key}.pt" if cache_dir else None
@@ -493,7 +521,9 @@ def run(cfg) -> ExperimentResult:
             f"entry penalty {penalty:g}, grammar scale {scale:g}"
         )
     if bool(_get(_get(cfg, "validation", {}), "only", False)):
-        return _validation_only(cfg, name, out_dir, validation_rows, penalty, scale, hmm, em, timings, t_start)
+        return _validation_only(
+            cfg, name, out_dir, validation_rows, penalty, scale, hmm, em, timings, t_start, [r.run_id for r in val_runs]
+        )
     t0 = time.perf_counter()
     hyps, networks = decode_at(test_runs, penalty, scale, device)
     timings["decode_s"] = time.perf_counter() - t0
@@ -560,6 +590,7 @@ def run(cfg) -> ExperimentResult:
         "validation": {"runs": [r.run_id for r in val_runs], "rows": validation_rows},
         "recognition_percent": table.per_label_recognition(),
         "confusion": table.to_dict(),
+        "n_train_runs": len(train_runs),
         "n_test_runs": len(test_runs),
         "grammars": {t: networks[t].grammar.text for t in tracks},
         "network_sizes": {t: {"states": networks[t].n_states, "triples": networks[t].n_triples} for t in tracks},
@@ -615,6 +646,83 @@ def run(cfg) -> ExperimentResult:
     )
 
 
+def run_folds(cfg) -> ExperimentResult:
+    """k-fold cross-validation of the operating point (``validation.folds`` = k): the training
+    runs are cut into k interleaved folds (``validation_fold``); for each, the models are trained
+    on the other folds and the held-out fold is decoded on the whole ``recognition.operating_point``
+    grid (a ``validation.only`` job in ``<output>/folds/fold_<i>``, no logger or callbacks); the
+    grids are pooled (counts summed: every training run is validated once) and the best point is
+    chosen by the grid's rule. A selection job (``validation.only``) stops there; otherwise the
+    models are trained once more on all training runs and the test runs decoded at that point."""
+    t_start = time.perf_counter()
+    folds = _get(cfg.validation, "folds")
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise ValueError(f"validation.folds: must be an integer >= 2 (or null), got {folds!r}")
+    op_cfg = _plain(_get(cfg.recognition, "operating_point"))
+    if not op_cfg:
+        raise ValueError("validation.folds: needs recognition.operating_point (the grid the folds are decoded on)")
+    if _get(cfg, "ckpt_path") is not None:
+        raise ValueError("ckpt_path: resuming is not supported with validation.folds (each fold trains anew)")
+    out_dir = _get(cfg, "output_dir") or os.getcwd()
+    os.makedirs(out_dir, exist_ok=True)
+    name = str(_get(cfg, "name", "recognize"))
+    rows_by_fold, held = [], []
+    for f in range(folds):
+        c = _override(
+            cfg,
+            **{
+                "validation.fold": f,
+                "validation.only": True,
+                "docs.section": None,
+                "docs.select_section": None,
+                "output_dir": os.path.join(str(out_dir), "folds", f"fold_{f}"),
+                "logger": None,
+                "callbacks": None,
+            },
+        )
+        print(f"\n===== {name}: fold {f + 1} of {folds} =====")
+        res = run(c)
+        rows_by_fold.append(res["validation_rows"])
+        held += res["summary"]["validation_runs"]
+    point, rows = pool_fold_rows(rows_by_fold, op_cfg)
+    n_held = len(held)
+    penalty, scale = point["entry_penalty"], point["grammar_scale"]
+    _record_point(cfg, penalty, scale)
+    grid_text = format_validation(
+        rows, title=f"validation grid, {folds}-fold cross-validation over {n_held} training runs (% of seen)"
+    )
+    print(
+        f"\n{grid_text}\noperating point chosen by {folds}-fold cross-validation "
+        f"({op_cfg.get('criterion', 'accuracy')}): entry penalty {penalty:g}, grammar scale {scale:g}"
+    )
+    with open(os.path.join(str(out_dir), "validation.json"), "w") as fh:
+        json.dump({"folds": folds, "held_out_runs": n_held, "rows": rows, "rows_by_fold": rows_by_fold}, fh, indent=1)
+    if bool(_get(cfg.validation, "only", False)):
+        hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
+        return _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, {"folds": folds}, t_start, held)
+    final = _override(
+        cfg,
+        **{
+            "validation.folds": None,
+            "validation.fold": None,
+            "validation.n_runs": 0,
+            "recognition.operating_point": None,
+            "recognition.entry_penalty": float(penalty),
+            "recognition.grammar_scale": float(scale),
+        },
+    )
+    print(f"\n===== {name}: all training runs, entry penalty {penalty:g}, grammar scale {scale:g} =====")
+    res = run(final)
+    res["summary"]["validation"] = {"folds": folds, "held_out_runs": n_held, "rows": rows}
+    res["summary"]["timings"]["cross_validation_s"] = (
+        time.perf_counter() - t_start - res["summary"]["timings"]["total_s"]
+    )
+    with open(os.path.join(str(out_dir), "summary.json"), "w") as fh:
+        json.dump(res["summary"], fh, indent=1, default=str)
+    print(grid_text)
+    return res
+
+
 def _record_point(cfg, penalty: float, scale: float) -> None:
     """Write the chosen operating point into ``cfg.recognition`` (in place)."""
     try:
@@ -631,7 +739,9 @@ def _record_point(cfg, penalty: float, scale: float) -> None:
     cfg.recognition["grammar_scale"] = float(scale)
 
 
-def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings, t_start) -> ExperimentResult:
+def _validation_only(
+    cfg, name, out_dir, rows, penalty, scale, hmm, em, timings, t_start, runs: list[str] | None = None
+) -> ExperimentResult:
     """A selection job: the validation grid only (no test decoding), its best row in
     ``summary.json`` and, with ``docs.select_section``, as a row of that generated docs table."""
     if not rows:
@@ -640,7 +750,15 @@ def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings,
         )
     best = next(r for r in rows if r["chosen"])
     timings["total_s"] = time.perf_counter() - t_start
-    summary = {"name": name, "validation_best": best, "validation_rows": rows, "hmm": hmm, "em": em, "timings": timings}
+    summary = {
+        "name": name,
+        "validation_best": best,
+        "validation_rows": rows,
+        "validation_runs": list(runs or []),
+        "hmm": hmm,
+        "em": em,
+        "timings": timings,
+    }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, default=str)
     print(
@@ -671,7 +789,13 @@ def _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, timings,
                 f"{penalty:g} / {scale:g}",
             ],
             preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
-            f"seed {int(_get(cfg, 'seed', 0))}; the test set is not decoded). Each row: "
+            f"seed {int(_get(cfg, 'seed', 0))}"
+            + (
+                f", {folds}-fold cross-validation over the training runs"
+                if (folds := _get(_get(cfg, "validation", {}) or {}, "folds")) is not None
+                else ""
+            )
+            + "; the test set is not decoded). Each row: "
             f"the validation rates at the operating point its job chose by "
             f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).",
         )

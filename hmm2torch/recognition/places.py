@@ -38,6 +38,7 @@ __all__ = [
     "opposite_run",
     "channel_events",
     "validation_split",
+    "validation_fold",
     "PAIR_IGNORE",
 ]
 
@@ -214,4 +215,20 @@ def validation_split(corpus: Corpus, n_runs: int, source: str = "train", name: s
     k = len(ids) // n_runs
     val = [ids[(i + 1) * k - 1] for i in range(n_runs)]
     splits = {**corpus.splits, source: [i for i in ids if i not in set(val)], name: val}
+    return replace(corpus, splits=splits)
+
+
+def validation_fold(corpus: Corpus, fold: int, folds: int, source: str = "train", name: str = "validation") -> Corpus:
+    """Fold ``fold`` of ``folds`` (k-fold cross-validation): runs ``fold``, ``fold + folds``,
+    ``fold + 2 folds``, ... of split ``source`` move into a new split ``name`` (interleaved, so with
+    alternating forward / reverse passes every fold validates both directions). The folds of
+    ``0 .. folds - 1`` are disjoint and together hold every run of ``source`` once."""
+    ids = list(corpus.splits.get(source, []))
+    if isinstance(folds, bool) or not isinstance(folds, int) or not 2 <= folds <= len(ids):
+        raise ValueError(f"validation.folds: must be an integer in [2, {len(ids)}] (split {source!r}), got {folds!r}")
+    if isinstance(fold, bool) or not isinstance(fold, int) or not 0 <= fold < folds:
+        raise ValueError(f"validation.fold: must be an integer in [0, {folds - 1}], got {fold!r}")
+    val = ids[fold::folds]
+    held = set(val)
+    splits = {**corpus.splits, source: [i for i in ids if i not in held], name: val}
     return replace(corpus, splits=splits)

@@ -27,6 +27,8 @@ from ..io_utils import atomic_write_text
 
 __all__ = [
     "choose_operating_point",
+    "pick_operating_point",
+    "pool_fold_rows",
     "format_validation",
     "run_seeds",
     "mean_std",
@@ -72,13 +74,7 @@ def _criterion(rates: Mapping[str, float], name: str) -> float:
     raise ValueError(f"operating_point.criterion: unknown {name!r} (known {CRITERIA})")
 
 
-def choose_operating_point(
-    evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]
-) -> tuple[dict[str, float], list[dict]]:
-    """evaluate(entry_penalty, grammar_scale) -> ScoreTable on the validation runs; grid:
-    ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``, optional ``max_inserted``
-    (% of seen: only points inserting at most that many compete, all of them if none does).
-    Returns (chosen point, one row per grid point with the rates, the counts and ``score``)."""
+def _grid(grid: Mapping[str, Any]) -> tuple[list[float], list[float], str]:
     pens = [float(p) for p in grid.get("entry_penalty", [0.0])]
     scales = [float(s) for s in grid.get("grammar_scale", [1.0])]
     crit = str(grid.get("criterion", "accuracy"))
@@ -86,20 +82,25 @@ def choose_operating_point(
         raise ValueError(f"operating_point.criterion: unknown {crit!r} (known {CRITERIA})")
     if not pens or not scales:
         raise ValueError("operating_point: entry_penalty and grammar_scale need at least one value each")
-    rows = []
-    for sc in scales:
-        for pen in pens:
-            t = evaluate(pen, sc)
-            r = t.rates()
-            rows.append(
-                {
-                    "entry_penalty": pen,
-                    "grammar_scale": sc,
-                    **r,
-                    **{f"n_{k}": v for k, v in t.totals.items()},
-                    "score": _criterion(r, crit),
-                }
-            )
+    return pens, scales, crit
+
+
+def _grid_row(pen: float, sc: float, totals: Mapping[str, int], crit: str) -> dict:
+    seen = max(int(totals["seen"]), 1)
+    rates = {k: 100.0 * v / seen for k, v in totals.items()}
+    return {
+        "entry_penalty": pen,
+        "grammar_scale": sc,
+        **rates,
+        **{f"n_{k}": int(v) for k, v in totals.items()},
+        "score": _criterion(rates, crit),
+    }
+
+
+def pick_operating_point(rows: list[dict], grid: Mapping[str, Any]) -> dict[str, float]:
+    """The best of the grid rows (marks it ``chosen``): the highest score among the points
+    inserting at most ``grid["max_inserted"]`` % (all of them if none does); ties broken by fewer
+    insertions, then the smaller penalty magnitude, then the grammar scale nearer 1."""
     cap = grid.get("max_inserted")
     pool = [r for r in rows if cap is None or r["inserted"] <= float(cap)] or rows
     best = max(
@@ -108,7 +109,41 @@ def choose_operating_point(
     )
     for r in rows:
         r["chosen"] = r is best
-    return {"entry_penalty": best["entry_penalty"], "grammar_scale": best["grammar_scale"]}, rows
+    return {"entry_penalty": best["entry_penalty"], "grammar_scale": best["grammar_scale"]}
+
+
+def choose_operating_point(
+    evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]
+) -> tuple[dict[str, float], list[dict]]:
+    """evaluate(entry_penalty, grammar_scale) -> ScoreTable on the validation runs; grid:
+    ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``, optional ``max_inserted``
+    (% of seen: only points inserting at most that many compete, all of them if none does).
+    Returns (chosen point, one row per grid point with the rates, the counts and ``score``)."""
+    pens, scales, crit = _grid(grid)
+    rows = [_grid_row(pen, sc, evaluate(pen, sc).totals, crit) for sc in scales for pen in pens]
+    return pick_operating_point(rows, grid), rows
+
+
+def pool_fold_rows(rows_by_fold: Sequence[Sequence[Mapping]], grid: Mapping[str, Any]) -> tuple[dict, list[dict]]:
+    """k-fold cross-validation: the validation grids of the folds (each from
+    ``choose_operating_point`` on its held-out runs, the same grid) pooled into one grid whose
+    counts are the sums over the folds (so the rates are those of all held-out runs together);
+    returns (chosen point, pooled rows)."""
+    if not rows_by_fold:
+        raise ValueError("rows_by_fold: no folds")
+    pens, scales, crit = _grid(grid)
+    keys = [(sc, pen) for sc in scales for pen in pens]
+    counts = ("seen", "recognized", "substituted", "deleted", "inserted")
+    pooled = {k: dict.fromkeys(counts, 0) for k in keys}
+    for f, rows in enumerate(rows_by_fold):
+        got = {(float(r["grammar_scale"]), float(r["entry_penalty"])): r for r in rows}
+        if sorted(got) != sorted(keys):
+            raise ValueError(f"rows_by_fold: fold {f} was not decoded on the grid {keys}")
+        for k in keys:
+            for c in counts:
+                pooled[k][c] += int(got[k][f"n_{c}"])
+    rows = [_grid_row(pen, sc, pooled[(sc, pen)], crit) for sc, pen in keys]
+    return pick_operating_point(rows, grid), rows
 
 
 def format_validation(rows: Sequence[Mapping], title: str = "") -> str:

@@ -14,7 +14,7 @@ CONF = CONFIG_DIR
     [
         ("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
         ("indoor", ["corpus.n_train=6", "corpus.n_test=2", "recognition=indoor_per_side"]),
-        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4"]),
+        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4", "validation.folds=null"]),
     ],
 )
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):

@@ -233,6 +233,7 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
                 "corpus.n_train=24",
                 "corpus.n_test=4",
                 "validation.n_runs=4",
+                "validation.folds=null",  # 24 runs are too few for five folds; folds have their own tests
                 "em.n_iter=2",
                 "em.embedded_iter=0",
                 "hmm.n_states=3",
@@ -342,3 +343,109 @@ def test_indoor_per_side_config_sees_only_its_side():
         models = [f"{p}_{side}" for p in ("start", "end", "open_door", "t")] + ["corridor"]
         g = parse_grammar(rec.grammar[side], models=models)  # no door_door, no opposite_* model
         assert "door_door" not in rec.grammar[side] and g is not None
+
+
+def test_validation_fold_partitions_the_training_runs_interleaved():
+    runs = [_run([], [], run_id=f"train_{i:03d}") for i in range(10)]
+    corpus = _corpus(runs)
+    held = []
+    for f in range(3):
+        c = P.validation_fold(corpus, f, 3)
+        assert c.splits["validation"] == [f"train_{i:03d}" for i in range(f, 10, 3)]
+        assert sorted(c.splits["train"] + c.splits["validation"]) == corpus.splits["train"]
+        held += c.splits["validation"]
+    assert sorted(held) == corpus.splits["train"]  # every run held out exactly once
+    for fold, folds in ((3, 3), (-1, 3), (0, 1), (0, 11), (0, True)):
+        with pytest.raises(ValueError, match="validation.fold"):
+            P.validation_fold(corpus, fold, folds)
+
+
+def test_pool_fold_rows_sums_the_folds_counts_then_chooses():
+    grid = {"entry_penalty": [0, -10], "grammar_scale": [1], "criterion": "accuracy"}
+    fold_results = [{0.0: (9, 4), -10.0: (8, 1)}, {0.0: (10, 0), -10.0: (7, 0)}]  # (recognised, inserted) of 10
+    rows_by_fold = []
+    for res in fold_results:
+        point, rows = R.choose_operating_point(lambda pen, sc, res=res: _table(*res[pen]), grid)
+        rows_by_fold.append(rows)
+    assert [next(r["entry_penalty"] for r in rows if r["chosen"]) for rows in rows_by_fold] == [-10.0, 0.0]
+    point, pooled = R.pool_fold_rows(rows_by_fold, grid)
+    by_pen = {r["entry_penalty"]: r for r in pooled}
+    assert by_pen[0.0]["n_seen"] == 20 and by_pen[0.0]["n_recognized"] == 19 and by_pen[0.0]["n_inserted"] == 4
+    assert by_pen[0.0]["recognized"] == pytest.approx(95.0) and by_pen[0.0]["score"] == pytest.approx(75.0)
+    assert by_pen[-10.0]["score"] == pytest.approx(100.0 * (15 - 1) / 20)
+    assert point == {"entry_penalty": 0.0, "grammar_scale": 1.0} and sum(r["chosen"] for r in pooled) == 1
+    with pytest.raises(ValueError, match="fold 1"):
+        R.pool_fold_rows([rows_by_fold[0], rows_by_fold[1][:1]], grid)
+    with pytest.raises(ValueError, match="no folds"):
+        R.pool_fold_rows([], grid)
+
+
+def _tiny_rover_cfg(tmp_path, *extra):
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    from hmm2torch.experiments import CONFIG_DIR as conf
+
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose(
+            "recognize",
+            overrides=[
+                "experiment=rover_8",
+                "corpus.n_train=30",
+                "corpus.n_test=3",
+                "validation.folds=5",
+                "em.n_iter=2",
+                "em.embedded_iter=0",
+                "hmm.n_states=3",
+                "hmm.n_components=1",
+                "logger=none",
+                "recognition.operating_point.entry_penalty=[0.0,-20.0]",
+                "recognition.operating_point.grammar_scale=[1.0]",
+                *extra,
+            ],
+        )
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path / "out")
+    OmegaConf.resolve(cfg)
+    return cfg
+
+
+def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, capsys):
+    import json
+
+    from hmm2torch.experiments.recognition import run
+
+    res = run(_tiny_rover_cfg(tmp_path))
+    out = capsys.readouterr().out
+    assert "5-fold cross-validation over 30 training runs" in out and "fold 5 of 5" in out
+    folds = [json.loads((tmp_path / "out" / "folds" / f"fold_{f}" / "summary.json").read_text()) for f in range(5)]
+    held = [r for s in folds for r in s["validation_runs"]]
+    assert sorted(held) == sorted(f"train_{i:03d}" for i in range(30))  # each training run held out once
+    summary = res["summary"]
+    pooled = summary["validation"]["rows"]
+    for k, row in enumerate(pooled):  # the pooled grid is the sum of the folds' grids
+        assert row["n_seen"] == sum(s["validation_rows"][k]["n_seen"] for s in folds)
+        assert row["n_inserted"] == sum(s["validation_rows"][k]["n_inserted"] for s in folds)
+    chosen = next(r for r in pooled if r["chosen"])
+    assert summary["entry_penalty"] == chosen["entry_penalty"]  # the test run decodes at the chosen point
+    assert summary["n_train_runs"] == 30 and summary["n_test_runs"] == 3  # the final models saw every run
+    on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert on_disk["validation"]["folds"] == 5 and on_disk["rates_percent"] == summary["rates_percent"]
+
+
+def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
+    import json
+
+    from hmm2torch.experiments.recognition import run
+
+    res = run(_tiny_rover_cfg(tmp_path, "validation.only=true"))
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert "rates_percent" not in summary and len(summary["validation_runs"]) == 30
+    assert res["validation_rows"] == summary["validation_rows"]
+    with pytest.raises(ValueError, match="validation.folds"):
+        run(_tiny_rover_cfg(tmp_path, "validation.folds=1"))
+    with pytest.raises(ValueError, match="operating_point"):
+        run(_tiny_rover_cfg(tmp_path, "recognition.operating_point=null"))
+    # seed 0's five big left rocks (runs 1, 4, 13, 19, 28) all fall in fold 1 of 3: named, not a grammar error
+    with pytest.raises(ValueError, match=r"fold 1 have no \['big_rock_left'\]"):
+        run(_tiny_rover_cfg(tmp_path, "validation.folds=3"))
