@@ -139,9 +139,9 @@ def test_hydra_feature_configs_instantiate_and_fit(name):
         "indoor_left": 3,
         "indoor_right": 3,
         "indoor_all": 16,
-        "rover_all": 8,
-        "rover_currents": 6,
-        "rover_attitude": 2,
+        "rover_all": 16,  # values and derivatives
+        "rover_currents": 12,
+        "rover_attitude": 4,
     }[name]
     assert x.shape == (corpus.runs[0].n_frames, expected) and torch.isfinite(x).all()
 

@@ -1,5 +1,6 @@
 # @package _global_
-# Experiment 2 (rover situations), first derivatives of 2 sensors, 5-state models with 1 Gaussian per state.
+# Experiment 2 (rover situations), values and first derivatives of 2 sensors resampled to constant travelled distance, 8-state
+# models with 2 Gaussians per state.
 #   python scripts/recognize.py experiment=rover_2
 defaults:
   - override /corpus: rover
@@ -7,9 +8,17 @@ defaults:
   - override /recognition: rover
 name: rover_2
 hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover_2
-  n_states: 5              # (six jobs tie at 80 % recognised, 0 inserted: the fewest parameters, frames in time)
-  n_components: 1
+  n_states: 8              # (two jobs tie at 83.3 recognised - inserted: 8 x 2 resampled inserts fewer than
+  n_components: 2          # 8 x 1 in time, 4.5 vs 6.1 %)
+features:
+  resample_step: 0.028     # m: the mean distance per frame
+validation:                # the operating point by 5-fold cross-validation over the 50 training runs
+  folds: 5                 # (10 held-out runs, ~15 features, were too few to choose on)
 recognition:
   paper: rover_2
   operating_point:
     max_inserted: 15.0
+    # recognised - inserted: with 2 sensors the insertion target (15 %) binds. Decided on development
+    # seeds 90-92 (not among the reported seeds 0-4): the most recognitions within 15 % inserted on
+    # the held-out folds inserted 16.4 % on their test runs, recognised - inserted 11.2 %
+    criterion: accuracy

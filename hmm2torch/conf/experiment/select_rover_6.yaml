@@ -1,9 +1,10 @@
 # @package _global_
-# Model selection for experiment 2 (6 sensors) on validation data (seed 0, 40 training + 10
-# validation runs; the test set is not decoded): states x mixture components per model x frames
+# Model selection for experiment 2 (6 sensors) on validation data (seed 0, 5-fold cross-validation
+# over the 50 training runs; the test set is not decoded): the sensor values beside their
+# derivatives or not (features.steps.1.keep) x states x mixture components per model x frames
 # in time or resampled to constant travelled distance (features.resample_step, 0.028 m = the mean
 # distance per frame, so segment lengths and the scoring tolerance keep their mean size in
-# frames); every job chooses its decode-time point on the validation runs with the grid of
+# frames); every job chooses its decode-time point on the pooled held-out folds with the grid of
 # hmm2torch/conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
 # generated table in docs/recognition.md. The best job's settings are those of
 # hmm2torch/conf/experiment/rover_6.yaml.
@@ -20,6 +21,7 @@ docs:
 hydra:
   sweeper:
     params:
+      features.steps.1.keep: false,true
       features.resample_step: null,0.028
       hmm.n_states: 5,8
       hmm.n_components: 1,2

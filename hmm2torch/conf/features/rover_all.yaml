@@ -1,8 +1,11 @@
-# The rover experiment's features: first derivatives of roll, pitch and the six wheel currents.
+# The values and first derivatives of roll, pitch and the six wheel currents: the paper used the derivatives only;
+# the values beside them (Derivative keep: true) were chosen on validation data by the rover selection
+# multiruns (experiment=select_rover, select_rover_6, select_rover_2: features.steps.1.keep=false,true).
 _target_: hmm2torch.features.FeaturePipeline
 resample_step: null      # e.g. 0.03 (m) to resample to constant travelled distance
 steps:
   - _target_: hmm2torch.features.SelectSensors
     columns: [roll, pitch, current_lf, current_lm, current_lr, current_rf, current_rm, current_rr]
   - _target_: hmm2torch.features.Derivative
+    keep: true             # [x, dx/dt]; false: dx/dt only (the paper's features)
   - _target_: hmm2torch.features.Normalize

@@ -1,8 +1,11 @@
-# First derivatives of roll and pitch only.
+# The values and first derivatives of roll and pitch: the paper used the derivatives only;
+# the values beside them (Derivative keep: true) were chosen on validation data by the rover selection
+# multiruns (experiment=select_rover, select_rover_6, select_rover_2: features.steps.1.keep=false,true).
 _target_: hmm2torch.features.FeaturePipeline
 resample_step: null
 steps:
   - _target_: hmm2torch.features.SelectSensors
     columns: [roll, pitch]
   - _target_: hmm2torch.features.Derivative
+    keep: true             # [x, dx/dt]; false: dx/dt only (the paper's features)
   - _target_: hmm2torch.features.Normalize
