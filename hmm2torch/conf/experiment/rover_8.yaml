@@ -1,5 +1,5 @@
 # @package _global_
-# Experiment 2 (rover situations), values and first derivatives of 8 sensors, 8-state models with 1 Gaussian per state.
+# Experiment 2 (rover situations), values and first derivatives of 8 sensors, 10-state models with 1 Gaussian per state.
 #   python scripts/recognize.py experiment=rover_8
 defaults:
   - override /corpus: rover
@@ -7,7 +7,7 @@ defaults:
   - override /recognition: rover
 name: rover_8
 hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover
-  n_states: 8              # (8 x 1 and 8 x 2 tie at 93.9 % recognised: 8 x 1 inserts fewer, 7.6 vs 9.1 %)
+  n_states: 10             # (95.5 % recognised, 6.1 % inserted on the pooled folds)
   n_components: 1
 validation:                # the operating point by 5-fold cross-validation over the 50 training runs
   folds: 5                 # (10 held-out runs, ~15 features, were too few to choose on)

@@ -23,5 +23,5 @@ hydra:
     params:
       features.steps.1.keep: false,true
       features.resample_step: null,0.028
-      hmm.n_states: 5,8
+      hmm.n_states: 5,8,10     # 10 added after probes on development seeds 90-92 (not among the reported 0-4)
       hmm.n_components: 1,2
