@@ -28,6 +28,8 @@ validation:
   folds: null              # k >= 2: k-fold cross-validation over the training runs instead (each fold held
                            # out once, the grids pooled), then one final training on all training runs
   fold: null               # set by the cross-validation on each fold's job (not by hand)
+  seeds: null              # selection jobs (only: true) with folds: pool the folds of these seeds' training
+                           # runs (each seed's test runs stay unseen)
   only: false              # true: stop after the validation grid (model-selection multiruns; no test decode)
 docs:
   section: null            # write the printed tables into this generated section of docs.path

@@ -663,41 +663,61 @@ def run_folds(cfg) -> ExperimentResult:
         raise ValueError("validation.folds: needs recognition.operating_point (the grid the folds are decoded on)")
     if _get(cfg, "ckpt_path") is not None:
         raise ValueError("ckpt_path: resuming is not supported with validation.folds (each fold trains anew)")
+    only = bool(_get(cfg.validation, "only", False))
+    sel_seeds = _plain(_get(cfg.validation, "seeds"))
+    if sel_seeds is not None:
+        if not only:
+            raise ValueError(
+                "validation.seeds: pools the folds of several seeds' training runs for selection jobs only "
+                "(validation.only: true); an experiment's operating point comes from its own seed's folds"
+            )
+        if (
+            not isinstance(sel_seeds, list)
+            or not sel_seeds
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in sel_seeds)
+            or len(set(sel_seeds)) != len(sel_seeds)
+        ):
+            raise ValueError(f"validation.seeds: expected a list of distinct integer seeds, got {sel_seeds!r}")
     out_dir = _get(cfg, "output_dir") or os.getcwd()
     os.makedirs(out_dir, exist_ok=True)
     name = str(_get(cfg, "name", "recognize"))
     rows_by_fold, held = [], []
-    for f in range(folds):
-        c = _override(
-            cfg,
-            **{
-                "validation.fold": f,
-                "validation.only": True,
-                "docs.section": None,
-                "docs.select_section": None,
-                "output_dir": os.path.join(str(out_dir), "folds", f"fold_{f}"),
-                "logger": None,
-                "callbacks": None,
-            },
-        )
-        print(f"\n===== {name}: fold {f + 1} of {folds} =====")
-        res = run(c)
-        rows_by_fold.append(res["validation_rows"])
-        held += res["summary"]["validation_runs"]
+    for s in sel_seeds or [None]:
+        for f in range(folds):
+            seeded = {} if s is None else {"seed": s, **({"corpus.seed": s} if _get(cfg, "corpus") is not None else {})}
+            c = _override(
+                cfg,
+                **{
+                    "validation.fold": f,
+                    "validation.only": True,
+                    "validation.seeds": None,
+                    "docs.section": None,
+                    "docs.select_section": None,
+                    "output_dir": os.path.join(
+                        str(out_dir), "folds", *([] if s is None else [f"seed_{s}"]), f"fold_{f}"
+                    ),
+                    "logger": None,
+                    "callbacks": None,
+                    **seeded,
+                },
+            )
+            print(f"\n===== {name}: " + ("" if s is None else f"seed {s}, ") + f"fold {f + 1} of {folds} =====")
+            res = run(c)
+            rows_by_fold.append(res["validation_rows"])
+            held += [r if s is None else f"seed_{s}/{r}" for r in res["summary"]["validation_runs"]]
     point, rows = pool_fold_rows(rows_by_fold, op_cfg)
     n_held = len(held)
     penalty, scale = point["entry_penalty"], point["grammar_scale"]
     _record_point(cfg, penalty, scale)
-    grid_text = format_validation(
-        rows, title=f"validation grid, {folds}-fold cross-validation over {n_held} training runs (% of seen)"
-    )
+    over = f"{n_held} training runs" + ("" if sel_seeds is None else f" of seeds {', '.join(map(str, sel_seeds))}")
+    grid_text = format_validation(rows, title=f"validation grid, {folds}-fold cross-validation over {over} (% of seen)")
     print(
         f"\n{grid_text}\noperating point chosen by {folds}-fold cross-validation "
         f"({op_cfg.get('criterion', 'accuracy')}): entry penalty {penalty:g}, grammar scale {scale:g}"
     )
     with open(os.path.join(str(out_dir), "validation.json"), "w") as fh:
         json.dump({"folds": folds, "held_out_runs": n_held, "rows": rows, "rows_by_fold": rows_by_fold}, fh, indent=1)
-    if bool(_get(cfg.validation, "only", False)):
+    if only:
         hmm, em = dict(_plain(cfg.hmm)), dict(_plain(cfg.em))
         return _validation_only(cfg, name, out_dir, rows, penalty, scale, hmm, em, {"folds": folds}, t_start, held)
     final = _override(
@@ -789,7 +809,11 @@ def _validation_only(
                 f"{penalty:g} / {scale:g}",
             ],
             preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
-            f"seed {int(_get(cfg, 'seed', 0))}"
+            + (
+                f"seeds {', '.join(map(str, sel))}"
+                if (sel := _plain(_get(_get(cfg, "validation", {}) or {}, "seeds")))
+                else f"seed {int(_get(cfg, 'seed', 0))}"
+            )
             + (
                 f", {folds}-fold cross-validation over the training runs"
                 if (folds := _get(_get(cfg, "validation", {}) or {}, "folds")) is not None

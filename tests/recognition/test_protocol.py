@@ -449,3 +449,27 @@ def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
     # seed 0's five big left rocks (runs 1, 4, 13, 19, 28) all fall in fold 1 of 3: named, not a grammar error
     with pytest.raises(ValueError, match=r"fold 1 have no \['big_rock_left'\]"):
         run(_tiny_rover_cfg(tmp_path, "validation.folds=3"))
+
+
+def test_selection_pools_the_folds_of_several_seeds(tmp_path):
+    import json
+
+    from hmm2torch.experiments.recognition import run
+
+    res = run(_tiny_rover_cfg(tmp_path, "validation.only=true", "validation.seeds=[0,1]"))
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    held = summary["validation_runs"]
+    assert len(held) == 60 and sorted(held) == sorted(f"seed_{s}/train_{i:03d}" for s in (0, 1) for i in range(30))
+    folds = [
+        json.loads((tmp_path / "out" / "folds" / f"seed_{s}" / f"fold_{f}" / "summary.json").read_text())
+        for s in (0, 1)
+        for f in range(5)
+    ]
+    for k, row in enumerate(res["validation_rows"]):  # ten fold jobs, summed
+        assert row["n_seen"] == sum(s["validation_rows"][k]["n_seen"] for s in folds)
+    one = run(_tiny_rover_cfg(tmp_path / "one", "validation.only=true"))
+    assert all(a["n_seen"] < b["n_seen"] for a, b in zip(one["validation_rows"], res["validation_rows"]))
+    with pytest.raises(ValueError, match="selection jobs only"):
+        run(_tiny_rover_cfg(tmp_path, "validation.seeds=[0,1]"))
+    with pytest.raises(ValueError, match="distinct integer"):
+        run(_tiny_rover_cfg(tmp_path, "validation.only=true", "validation.seeds=[0,0]"))
