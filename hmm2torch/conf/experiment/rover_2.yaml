@@ -8,8 +8,8 @@ defaults:
   - override /recognition: rover
 name: rover_2
 hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover_2
-  n_states: 8              # (two jobs tie at 83.3 recognised - inserted: 8 x 2 resampled inserts fewer than
-  n_components: 2          # 8 x 1 in time, 4.5 vs 6.1 %)
+  n_states: 8              # (seed 0: two jobs tie at 83.3 recognised - inserted, 8 x 2 resampled inserts fewer
+  n_components: 2          # than 8 x 1 in time); -m experiment=select_rover_2_seeds (seeds 0-4) keeps 8 x 2
 features:
   resample_step: 0.028     # m: the mean distance per frame
 validation:                # the operating point by 5-fold cross-validation over the 50 training runs

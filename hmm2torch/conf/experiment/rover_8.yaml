@@ -1,14 +1,14 @@
 # @package _global_
-# Experiment 2 (rover situations), values and first derivatives of 8 sensors, 10-state models with 1 Gaussian per state.
+# Experiment 2 (rover situations), values and first derivatives of 8 sensors, 8-state models with 2 Gaussians per state.
 #   python scripts/recognize.py experiment=rover_8
 defaults:
   - override /corpus: rover
   - override /features: rover_all
   - override /recognition: rover
 name: rover_8
-hmm:                       # chosen on validation: python scripts/recognize.py -m experiment=select_rover
-  n_states: 10             # (95.5 % recognised, 6.1 % inserted on the pooled folds)
-  n_components: 1
+hmm:                       # chosen on validation: the features by python scripts/recognize.py -m experiment=select_rover
+  n_states: 8              # (seed 0), states x mixtures by -m experiment=select_rover_seeds (the folds of seeds
+  n_components: 2          # 0-4 pooled: 92.1 % recognised, 6.1 % inserted; 8 x 1 and 10 x 1/2 91.8 %)
 validation:                # the operating point by 5-fold cross-validation over the 50 training runs
   folds: 5                 # (10 held-out runs, ~15 features, were too few to choose on)
 recognition:
