@@ -47,6 +47,7 @@ from ..recognition.protocol import (
     job_key,
     pool_fold_rows,
     run_seeds,
+    seed_overrides,
     upsert_docs_row,
     write_docs_section,
 )
@@ -684,7 +685,6 @@ def run_folds(cfg) -> ExperimentResult:
     rows_by_fold, held = [], []
     for s in sel_seeds or [None]:
         for f in range(folds):
-            seeded = {} if s is None else {"seed": s, **({"corpus.seed": s} if _get(cfg, "corpus") is not None else {})}
             c = _override(
                 cfg,
                 **{
@@ -698,7 +698,7 @@ def run_folds(cfg) -> ExperimentResult:
                     ),
                     "logger": None,
                     "callbacks": None,
-                    **seeded,
+                    **({} if s is None else seed_overrides(cfg, s)),
                 },
             )
             print(f"\n===== {name}: " + ("" if s is None else f"seed {s}, ") + f"fold {f + 1} of {folds} =====")
@@ -786,6 +786,11 @@ def _validation_only(
         f"{best['inserted']:.1f} %) at entry penalty {penalty:g}, grammar scale {scale:g}"
     )
     section = _get(_get(cfg, "docs", {}) or {}, "select_section")
+    vcfg = _get(cfg, "validation", {}) or {}
+    seeds, folds = _plain(_get(vcfg, "seeds")), _get(vcfg, "folds")
+    data = f"seeds {', '.join(map(str, seeds))}" if seeds else f"seed {int(_get(cfg, 'seed', 0))}"
+    if folds is not None:
+        data += f", {folds}-fold cross-validation over the training runs"
     if section and (_command() or bool(_get(_get(cfg, "docs", {}) or {}, "force", False))):
         p = upsert_docs_row(
             docs_path(cfg),
@@ -808,19 +813,8 @@ def _validation_only(
                 f"{best['recognized'] - best['inserted']:.1f}",
                 f"{penalty:g} / {scale:g}",
             ],
-            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, "
-            + (
-                f"seeds {', '.join(map(str, sel))}"
-                if (sel := _plain(_get(_get(cfg, "validation", {}) or {}, "seeds")))
-                else f"seed {int(_get(cfg, 'seed', 0))}"
-            )
-            + (
-                f", {folds}-fold cross-validation over the training runs"
-                if (folds := _get(_get(cfg, "validation", {}) or {}, "folds")) is not None
-                else ""
-            )
-            + "; the test set is not decoded). Each row: "
-            f"the validation rates at the operating point its job chose by "
+            preamble=f"`python scripts/recognize.py -m experiment={name}` (validation runs only, {data}; "
+            f"the test set is not decoded). Each row: the validation rates at the operating point its job chose by "
             f"`recognition.operating_point` ({_plain(_get(cfg.recognition, 'operating_point'))}).",
         )
         print(f"docs row written to {p}")

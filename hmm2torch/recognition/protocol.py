@@ -31,6 +31,7 @@ __all__ = [
     "pool_fold_rows",
     "format_validation",
     "run_seeds",
+    "seed_overrides",
     "mean_std",
     "t_interval",
     "write_docs_section",
@@ -343,6 +344,12 @@ def _override(cfg, **values):
     return c
 
 
+def seed_overrides(cfg, seed: int) -> dict:
+    """The overrides that run an experiment on simulator seed ``seed``: ``seed`` and, when the
+    config simulates its corpus, ``corpus.seed``."""
+    return {"seed": seed, **({"corpus.seed": seed} if _get(cfg, "corpus") is not None else {})}
+
+
 def run_seeds(cfg, run: Callable) -> dict:
     """Run the experiment once per seed in ``cfg.seeds`` (and per ``cfg.compare`` variant: a
     mapping ``key: [values]`` of config overrides tried on the same corpus), write
@@ -371,12 +378,11 @@ def run_seeds(cfg, run: Callable) -> dict:
             sub = os.path.join(out_dir, f"seed_{s}" + (f"_{vname.split('=')[-1]}" if vname else ""))
             c = _override(
                 cfg,
-                seed=s,
                 seeds=None,
                 compare=None,
                 output_dir=sub,
                 **{"docs.section": None},
-                **({"corpus.seed": s} if _get(cfg, "corpus") is not None else {}),
+                **seed_overrides(cfg, s),
                 **over,
             )
             print(f"\n===== {name}: seed {s}" + (f", {vname}" if vname else "") + " =====")
