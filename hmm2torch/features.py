@@ -110,25 +110,44 @@ class SideSelect(_IndexStep):
 
 
 class Derivative(FeatureStep):
-    """First difference along time: d[t] = x[t] - x[t-1], d[0] = 0 (same length).
-    With ``keep=True`` the output is [x, d] (2 D columns)."""
+    """Causal rate of change per frame: the least-squares slope of x over the last ``window``
+    frames, d[t] = sum_k w_k x[t - window + 1 + k] (the first frame stands in for frames before
+    the start). ``window=2`` is the first difference d[t] = x[t] - x[t-1], d[0] = 0; a longer
+    window averages the frame noise out of the slope (HTK-style regression deltas, delayed to stay
+    causal: the slope of frame t is centred ``(window - 1) / 2`` frames back). With ``keep=True``
+    the output is [x, d] (2 D columns). (.., T, D) -> (.., T, D or 2 D)."""
 
-    def __init__(self, keep: bool = False) -> None:
+    def __init__(self, keep: bool = False, window: int = 2) -> None:
         super().__init__()
+        if not isinstance(window, int) or isinstance(window, bool) or window < 2:
+            raise ValueError(f"window: expected an integer >= 2, got {window!r}")
         self.keep = bool(keep)
+        self.window = window
+        centre = (window - 1) / 2
+        spread = sum((k - centre) ** 2 for k in range(window))
+        self.lag_weights = [(window - 1 - lag - centre) / spread for lag in range(window)]
 
     def bind(self, names, sensors):
         d = [f"d_{n}" for n in names]
         return [*names, *d] if self.keep else d
 
     def forward(self, x: Tensor) -> Tensor:
+        n = x.shape[-2]
         d = torch.zeros_like(x)
-        if x.shape[-2] > 1:
-            d = torch.cat([torch.zeros_like(x[..., :1, :]), x[..., 1:, :] - x[..., :-1, :]], dim=-2)
+        if n > 1:
+            first = x.narrow(-2, 0, 1)
+            for lag in range(self.window):
+                if lag == 0:
+                    shifted = x
+                elif lag < n:
+                    shifted = torch.cat([first.expand_as(x.narrow(-2, 0, lag)), x.narrow(-2, 0, n - lag)], dim=-2)
+                else:
+                    shifted = first.expand_as(x)
+                d = d + self.lag_weights[lag] * shifted
         return torch.cat([x, d], dim=-1) if self.keep else d
 
     def config(self):
-        return {"type": "Derivative", "keep": self.keep}
+        return {"type": "Derivative", "keep": self.keep, "window": self.window}
 
 
 class RollingMin(FeatureStep):

@@ -150,13 +150,13 @@ def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tens
 
 
 def context_frames(pipeline) -> int:
-    """Raw frames of history the pipeline needs for one output frame (one per Derivative,
-    ``window - 1`` per RollingMin)."""
+    """Raw frames of history the pipeline needs for one output frame (``window - 1`` per
+    Derivative and per RollingMin)."""
     steps = pipeline.config().get("steps", []) if hasattr(pipeline, "config") else []
     return max(
         1,
         sum(
-            1
+            int(st.get("window", 2)) - 1
             if st.get("type") == "Derivative"
             else int(st.get("window", 1)) - 1
             if st.get("type") == "RollingMin"

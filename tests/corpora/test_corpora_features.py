@@ -80,6 +80,44 @@ def test_derivative_and_normalize_and_state_dict_round_trip():
     assert torch.allclose(scripted(x), pipe(x))
 
 
+@pytest.mark.parametrize("window", [2, 3, 5, 8])
+def test_derivative_window_is_the_causal_least_squares_slope(window):
+    """Each frame's slope equals numpy's degree-1 fit over the last ``window`` frames (the first
+    frame repeated before the start); a ramp gives its slope once the window is inside it; the
+    future never changes the past; the window travels through the state dict and scripting."""
+    gen = torch.Generator().manual_seed(window)
+    x = torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    d = Derivative(window=window)(x)
+    padded = torch.cat([x[:1].expand(window - 1, 3), x]).numpy()
+    for t in range(40):
+        ref = np.polyfit(np.arange(window), padded[t : t + window], 1)[0]
+        np.testing.assert_allclose(d[t].numpy(), ref, rtol=1e-9, atol=1e-12)
+    ramp = 0.7 * torch.arange(30, dtype=torch.float64)[:, None]
+    torch.testing.assert_close(
+        Derivative(window=window)(ramp)[window - 1 :], torch.full((31 - window, 1), 0.7, dtype=torch.float64)
+    )
+    changed = x.clone()
+    changed[25:] += 3.0
+    torch.testing.assert_close(Derivative(window=window)(changed)[:25], d[:25])
+    pipe = FeaturePipeline([Derivative(keep=True, window=window), Normalize()]).fit([x])
+    again = FeaturePipeline.from_state_dict(pipe.state_dict())
+    assert again.steps[0].window == window
+    torch.testing.assert_close(again(x), pipe(x))
+    torch.testing.assert_close(torch.jit.script(pipe)(x), pipe(x))
+    assert torch.equal(Derivative(window=window)(x[:1]), torch.zeros(1, 3, dtype=torch.float64))
+
+
+def test_derivative_window_two_is_the_first_difference_and_bad_windows_are_refused():
+    x = torch.randn(2, 17, 4, generator=torch.Generator().manual_seed(3))
+    first_difference = torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1)
+    assert torch.equal(Derivative()(x), first_difference)
+    for bad in (1, 0, 2.5, True, "3"):
+        with pytest.raises(ValueError, match="window"):
+            Derivative(window=bad)
+    with pytest.raises(ValueError, match="window"):
+        FeaturePipeline([{"type": "Derivative", "window": 1}])
+
+
 def test_selection_errors_name_the_argument():
     with pytest.raises(ValueError, match="columns: no input named 'zz'"):
         FeaturePipeline([SelectSensors(["zz"])]).bind([SensorSpec("a", "")])

@@ -57,7 +57,12 @@ def left_right(
 
 
 def make_recogniser(
-    cov: str = "diag", m: int = 1, seed: int = 0, dtype=torch.float64, derivative: bool = True
+    cov: str = "diag",
+    m: int = 1,
+    seed: int = 0,
+    dtype=torch.float64,
+    derivative: bool = True,
+    derivative_window: int = 2,
 ) -> Recogniser:
     gen = torch.Generator().manual_seed(seed)
     D = 3 * (2 if derivative else 1)
@@ -69,7 +74,7 @@ def make_recogniser(
     net = compile_network(grammar, dict(zip(names, models)))
     steps = [SelectSensors(["s0", "s2", "s3"])]
     if derivative:
-        steps.append(Derivative(keep=True))
+        steps.append(Derivative(keep=True, window=derivative_window))
     steps.append(Normalize())
     pipe = FeaturePipeline(steps)
     pipe.bind(RAW)

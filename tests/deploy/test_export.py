@@ -190,6 +190,26 @@ def test_onnx_equals_eager(window, tmp_path):
         assert det.n_forced == 0
 
 
+def test_regression_slope_features_stream_and_export_like_eager(tmp_path):
+    """A Derivative over 6 frames needs 5 frames of history: the streaming decoder, the TorchScript
+    artefact and the ONNX window (with its context rows) give the offline segments and score."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    rec = make_recogniser("diag", m=2, dtype=torch.float32, seed=8, derivative_window=6)
+    x = sample_frames(rec, 230, seed=9)
+    _, _, ref_score, ref_seg = eager(rec, x)
+    assert rec.decoder(max_lag=60).context_rows == 5
+    assert [(e.label, e.start, e.end) for e in Detector(rec.decoder(max_lag=60)).run(x, chunk=7)] == ref_seg
+    paths = export(rec, str(tmp_path), "det", max_lag=60, onnx_window=8)
+    mod, _ = load_torchscript(paths["torchscript"])
+    assert [(e.label, e.start, e.end) for e in Detector(mod).run(x, chunk=5)] == ref_seg
+    det = load_detector(paths["metadata"], runtime="onnx")
+    for chunk in (1, 13):
+        ev = det.run(x.numpy(), chunk=chunk)
+        assert [(e.label, e.start, e.end) for e in ev] == ref_seg
+        assert close(det.score(), ref_score)
+
+
 # ----------------------------------------------------------------------------------------
 # bad artefacts
 

@@ -8,4 +8,5 @@ steps:
     columns: [roll, pitch]
   - _target_: hmm2torch.features.Derivative
     keep: true             # [x, dx/dt]; false: dx/dt only (the paper's features)
+    window: 2              # frames in the least-squares slope (2: the first difference x[t] - x[t-1])
   - _target_: hmm2torch.features.Normalize
