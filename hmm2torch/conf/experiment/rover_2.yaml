@@ -1,6 +1,6 @@
 # @package _global_
-# Experiment 2 (rover situations), values and first derivatives of 2 sensors resampled to constant travelled distance, 8-state
-# models with 2 Gaussians per state.
+# Experiment 2 (rover situations), values and rates of change (the least-squares slope over the last 12 frames) of 2
+# sensors resampled to constant travelled distance, 8-state models with 2 Gaussians per state.
 #   python scripts/recognize.py experiment=rover_2
 defaults:
   - override /corpus: rover
@@ -12,6 +12,13 @@ hmm:                       # chosen on validation: python scripts/recognize.py -
   n_components: 2          # than 8 x 1 in time); -m experiment=select_rover_2_seeds (seeds 0-4) keeps 8 x 2
 features:
   resample_step: 0.028     # m: the mean distance per frame
+  steps:                   # the derivative window by -m experiment=select_rover_2_window (the pooled folds of seeds 0-4:
+    - _target_: hmm2torch.features.SelectSensors   # 12 frames 87.8 recognised - inserted; 2 frames 79.3)
+      columns: [roll, pitch]
+    - _target_: hmm2torch.features.Derivative
+      keep: true
+      window: 12
+    - _target_: hmm2torch.features.Normalize
 validation:                # the operating point by 5-fold cross-validation over the 50 training runs
   folds: 5                 # (10 held-out runs, ~15 features, were too few to choose on)
 recognition:

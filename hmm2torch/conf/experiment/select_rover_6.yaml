@@ -14,6 +14,14 @@ defaults:
   - _self_
 name: select_rover_6
 cache_dir: outputs/recognize/cache
+features:                  # the first difference (window 2): the window was chosen after this selection, by
+  steps:                   # experiment=select_rover_6_window
+    - _target_: hmm2torch.features.SelectSensors
+      columns: [current_lf, current_lm, current_lr, current_rf, current_rm, current_rr]
+    - _target_: hmm2torch.features.Derivative
+      keep: true
+      window: 2
+    - _target_: hmm2torch.features.Normalize
 validation:
   only: true
 docs:
