@@ -12,7 +12,7 @@ name: rover_8_hybrid
 hmm:
   n_states: 5
 features:                  # the paper's features, first derivatives only (the table in docs/hybrid.md was
-  steps:                   # measured with them; experiment=rover_8 adds the values, chosen on validation)
+  steps:                   # measured with them; experiment=rover_8 adds the values and takes 12-frame slopes, chosen on validation)
     - _target_: hmm2torch.features.SelectSensors
       columns: [roll, pitch, current_lf, current_lm, current_lr, current_rf, current_rm, current_rr]
     - _target_: hmm2torch.features.Derivative
