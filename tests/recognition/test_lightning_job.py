@@ -9,12 +9,9 @@ import shutil
 import lightning as L
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf, open_dict
 
-from hmm2torch.experiments import CONFIG_DIR
+from recognition_helpers import recognize_cfg
 
-CONF = CONFIG_DIR
 N_ITER = 3
 PENALTIES = [0.0, -20.0]
 TINY = [
@@ -31,12 +28,7 @@ TINY = [
 
 
 def _cfg(out, extra=()):
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose("recognize", overrides=TINY + list(extra))
-    with open_dict(cfg):
-        cfg.output_dir = str(out)
-    OmegaConf.resolve(cfg)
-    return cfg
+    return recognize_cfg(out, TINY + list(extra))
 
 
 def _run(out, extra=()):

@@ -170,12 +170,7 @@ def test_beam_viterbi_matches_core_on_random_network(members):
 
 
 def test_embedded_training_monotone_and_routes():
-    ms = {"a": _model(3, 0.0, 1), "b": _model(3, 4.0, 2)}
-    runs = []
-    for k in range(6):
-        labels = ["a", "b", "a"] if k % 2 else ["a", "b", "a", "b"]
-        lens = [10 + k, 8, 9, 7][: len(labels)]
-        runs.append((_concat_sample(ms, labels, lens, 10 + k) + 0.3, labels))
+    ms, runs = _embedded_case(n_runs=6, seed=10)
     before_b = ms["b"].emission.means.detach().clone()
     res = embedded_fit(ms, runs, n_iter=4)
     ll = res.log_likelihoods
@@ -205,13 +200,14 @@ def test_embedded_counts_sum(members):
     assert float(stats["a"].end1.sum() + stats["a"].end2.sum()) == pytest.approx(1.0, abs=1e-8)
 
 
-def _embedded_case():
+def _embedded_case(n_runs: int = 4, seed: int = 20):
+    """Two 3-state members a, b and ``n_runs`` runs sampled from them (a b a [b]), shifted by 0.3."""
     ms = {"a": _model(3, 0.0, 1), "b": _model(3, 4.0, 2)}
     runs = []
-    for k in range(4):
+    for k in range(n_runs):
         labels = ["a", "b", "a"] if k % 2 else ["a", "b", "a", "b"]
         lens = [10 + k, 8, 9, 7][: len(labels)]
-        runs.append((_concat_sample(ms, labels, lens, 20 + k) + 0.3, labels))
+        runs.append((_concat_sample(ms, labels, lens, seed + k) + 0.3, labels))
     return ms, runs
 
 

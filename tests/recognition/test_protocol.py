@@ -13,6 +13,8 @@ from hmm2torch.recognition import places as P
 from hmm2torch.recognition import protocol as R
 from hmm2torch.recognition.scoring import Event, ScoreTable
 
+from recognition_helpers import recognize_cfg
+
 
 def _run(left, right, T=60, run_id="r"):
     def track(items):
@@ -220,35 +222,28 @@ def test_rolling_min_matches_a_loop():
 
 
 def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf, open_dict
     from hmm2torch.experiments.recognition import run
-    from hmm2torch.experiments import CONFIG_DIR as conf
 
-    with initialize_config_dir(config_dir=conf, version_base="1.3"):
-        cfg = compose(
-            "recognize",
-            overrides=[
-                "experiment=rover_8_seeds",
-                "corpus.n_train=24",
-                "corpus.n_test=4",
-                "validation.n_runs=4",
-                "validation.folds=null",  # 24 runs are too few for five folds; folds have their own tests
-                "em.n_iter=2",
-                "em.embedded_iter=0",
-                "hmm.n_states=3",
-                "seeds=[0,1]",
-                "recognition.operating_point.entry_penalty=[0.0,-20.0]",
-                "recognition.operating_point.grammar_scale=[1.0]",
-                "+compare={em.normalization:[second_order,first_order]}",
-                "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
-                f"docs.path={tmp_path / 'doc.md'}",
-                "docs.force=true",
-            ],
-        )
-    with open_dict(cfg):
-        cfg.output_dir = str(tmp_path / "out")
-    OmegaConf.resolve(cfg)
+    cfg = recognize_cfg(
+        tmp_path / "out",
+        [
+            "experiment=rover_8_seeds",
+            "corpus.n_train=24",
+            "corpus.n_test=4",
+            "validation.n_runs=4",
+            "validation.folds=null",  # 24 runs are too few for five folds; folds have their own tests
+            "em.n_iter=2",
+            "em.embedded_iter=0",
+            "hmm.n_states=3",
+            "seeds=[0,1]",
+            "recognition.operating_point.entry_penalty=[0.0,-20.0]",
+            "recognition.operating_point.grammar_scale=[1.0]",
+            "+compare={em.normalization:[second_order,first_order]}",
+            "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
+            f"docs.path={tmp_path / 'doc.md'}",
+            "docs.force=true",
+        ],
+    )
     res = run(cfg)
     out = capsys.readouterr().out
     assert "mean +- std over 2 seeds" in out and "paper" in out and "confusion counts per seed" in out
@@ -381,33 +376,23 @@ def test_pool_fold_rows_sums_the_folds_counts_then_chooses():
 
 
 def _tiny_rover_cfg(tmp_path, *extra):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf, open_dict
-
-    from hmm2torch.experiments import CONFIG_DIR as conf
-
-    with initialize_config_dir(config_dir=conf, version_base="1.3"):
-        cfg = compose(
-            "recognize",
-            overrides=[
-                "experiment=rover_8",
-                "corpus.n_train=30",
-                "corpus.n_test=3",
-                "validation.folds=5",
-                "em.n_iter=2",
-                "em.embedded_iter=0",
-                "hmm.n_states=3",
-                "hmm.n_components=1",
-                "logger=none",
-                "recognition.operating_point.entry_penalty=[0.0,-20.0]",
-                "recognition.operating_point.grammar_scale=[1.0]",
-                *extra,
-            ],
-        )
-    with open_dict(cfg):
-        cfg.output_dir = str(tmp_path / "out")
-    OmegaConf.resolve(cfg)
-    return cfg
+    return recognize_cfg(
+        tmp_path / "out",
+        [
+            "experiment=rover_8",
+            "corpus.n_train=30",
+            "corpus.n_test=3",
+            "validation.folds=5",
+            "em.n_iter=2",
+            "em.embedded_iter=0",
+            "hmm.n_states=3",
+            "hmm.n_components=1",
+            "logger=none",
+            "recognition.operating_point.entry_penalty=[0.0,-20.0]",
+            "recognition.operating_point.grammar_scale=[1.0]",
+            *extra,
+        ],
+    )
 
 
 def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, capsys):

@@ -5,25 +5,13 @@ import json
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf, open_dict
 
+from recognition_helpers import recognize_cfg
 from hmm2torch.corpora.core import Run, Segment, SensorSpec
-from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.experiments import recognition as E
 from hmm2torch.recognition.decode import RecognizedSegment
 
-CONF = CONFIG_DIR
 WF = E.resolve_data_path("../shared/data/wall-following/sensor_readings_24.csv")
-
-
-def _cfg(tmp_path, overrides):
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose("recognize", overrides=overrides)
-    with open_dict(cfg):
-        cfg.output_dir = str(tmp_path)
-    OmegaConf.resolve(cfg)
-    return cfg
 
 
 def _run_with_segments(rng, T=200):
@@ -88,7 +76,7 @@ def test_frame_accuracy_matches_per_frame_count():
 
 @pytest.mark.skipif(not WF.exists(), reason="shared wall-following data not beside the repository")
 def test_wall_following_experiment(tmp_path, capsys):
-    cfg = _cfg(tmp_path, ["experiment=wall_following", "em.n_iter=1", "recognition.penalty_sweep=[]"])
+    cfg = recognize_cfg(tmp_path, ["experiment=wall_following", "em.n_iter=1", "recognition.penalty_sweep=[]"])
     corpus = E.wall_following_corpus(cfg.corpus.path, cfg.corpus.train_fraction)
     train, test = corpus.split_runs("train")[0], corpus.split_runs("test")[0]
     assert train.n_frames + test.n_frames == 5456
@@ -115,9 +103,9 @@ def test_cache_reuses_training_for_decode_time_settings(tmp_path, capsys):
         "recognition.penalty_sweep=[]",
     ]
     cache = f"cache_dir={tmp_path / 'cache'}"
-    first = E.run(_cfg(tmp_path / "a", base + [cache, "recognition.entry_penalty=0.0"]))
-    second = E.run(_cfg(tmp_path / "b", base + [cache, "recognition.entry_penalty=-10.0"]))
-    fresh = E.run(_cfg(tmp_path / "c", base + ["recognition.entry_penalty=-10.0"]))
+    first = E.run(recognize_cfg(tmp_path / "a", base + [cache, "recognition.entry_penalty=0.0"]))
+    second = E.run(recognize_cfg(tmp_path / "b", base + [cache, "recognition.entry_penalty=-10.0"]))
+    fresh = E.run(recognize_cfg(tmp_path / "c", base + ["recognition.entry_penalty=-10.0"]))
     capsys.readouterr()
     assert not first["summary"]["cache"]["corpus"] and not first["summary"]["cache"]["models/left"]
     assert second["summary"]["cache"]["corpus"] and second["summary"]["cache"]["models/left"]
