@@ -14,7 +14,7 @@ with them is decoding with the likelihoods up to a per-frame constant.
   sequence's edge frames; give ``lengths`` (argument or :meth:`NeuralEmission.sequence_lengths`)
   so a padded sequence's window does not read the padding after its last frame (without
   lengths, the last ``right`` frames of a shorter sequence see the padding).
-* :class:`MLP`, :class:`TemporalConv` - the built-in networks (``hmm2torch/conf/emission/*.yaml``);
+* :class:`MLP`, :class:`TemporalConv` - the built-in networks (``conf/emission/*.yaml``);
   :class:`Ensemble` - several of them averaged in the posterior domain.
 * :class:`FrozenClassifierEmission` - any fitted classifier with ``predict_proba``
   (scikit-learn style) as an emission; not trainable by gradient, eager only.
@@ -559,7 +559,7 @@ def build_neural_emission(
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
     ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
-    The Hydra factory of ``hmm2torch/conf/emission/mlp.yaml`` and ``conv.yaml``."""
+    The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
     members = _pos_int("members", members)
     if network == "ensemble":  # named directly: members (and member) are its arguments
         network_kwargs = {**network_kwargs, "members": members}

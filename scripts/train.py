@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Train HMM2s: ``python scripts/train.py [overrides]`` (``-m`` for sweeps, ``--help`` for the
-options; the same as the ``hmm2-train`` command). See hmm2torch/conf/train.yaml."""
+options; the same as the ``hmm2-train`` command). See conf/train.yaml."""
 
 import os
 import sys

@@ -1,5 +1,5 @@
-"""Each entry point composes its own experiments: hmm2torch/conf/experiment/ with hmm2torch/conf/recognize.yaml
-(scripts/recognize.py), hmm2torch/conf/train_experiment/ with hmm2torch/conf/train.yaml (scripts/train.py); the train
+"""Each entry point composes its own experiments: conf/experiment/ with conf/recognize.yaml
+(scripts/recognize.py), conf/train_experiment/ with conf/train.yaml (scripts/train.py); the train
 root refuses the recognition experiments by name; every node with a _target_ points into
 hmm2torch."""
 

@@ -41,7 +41,7 @@ def wheel(tmp_path_factory) -> Path:
 
 def test_wheel_ships_every_config_the_console_scripts_and_the_licence(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    repo_configs = {str(p.relative_to(ROOT)) for p in (ROOT / "hmm2torch" / "conf").rglob("*.yaml")}
+    repo_configs = {f"hmm2torch/conf/{p.relative_to(ROOT / 'conf')}" for p in (ROOT / "conf").rglob("*.yaml")}
     assert repo_configs and repo_configs <= names, sorted(repo_configs - names)[:5]
     info = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     entry_points = zipfile.ZipFile(wheel).read(info).decode()

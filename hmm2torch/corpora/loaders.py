@@ -1,7 +1,7 @@
 """Loaders for real data: generic CSV/Parquet tables, the wall-following sonar log, aeon ``.ts``
 classification files, ROS bags / MCAP (optional ``rosbags`` package), and ``table_corpus`` /
-``rosbag_corpus``: train/test corpora of one's own files, the targets of ``hmm2torch/conf/corpus/table.yaml``
-and ``hmm2torch/conf/corpus/rosbag.yaml``."""
+``rosbag_corpus``: train/test corpora of one's own files, the targets of ``conf/corpus/table.yaml``
+and ``conf/corpus/rosbag.yaml``."""
 
 from __future__ import annotations
 
@@ -402,7 +402,7 @@ def load_rosbag(
     )
 
 
-# ----------------------------------------------------------------------------- own data (hmm2torch/conf/corpus)
+# ----------------------------------------------------------------------------- own data (conf/corpus)
 SPLIT_NAMES = ("train", "validation", "test")
 
 
@@ -726,7 +726,7 @@ def table_corpus(
     snap: bool = True,
     name: str | None = None,
 ) -> Corpus:
-    """A train/test(/validation) corpus from your own CSV or Parquet tables (``hmm2torch/conf/corpus/table.yaml``).
+    """A train/test(/validation) corpus from your own CSV or Parquet tables (``conf/corpus/table.yaml``).
 
     path: one file, a glob or a list (each file one run, cut in time: the first ``train_fraction``
     of its frames ``train``, then ``validation_fraction`` ``validation``, the rest ``test``, cuts
@@ -861,7 +861,7 @@ def rosbag_corpus(
     snap: bool = True,
     name: str | None = None,
 ) -> Corpus:
-    """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``hmm2torch/conf/corpus/rosbag.yaml``; needs
+    """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``conf/corpus/rosbag.yaml``; needs
     ``rosbags``). Each bag is one run (``load_rosbag``: topic -> {column: field path}, sample-and-hold
     on a ``frame_period`` clock from the first message, message times from ``header.stamp`` when
     the message has one and ``time="header"``, receive times otherwise). Labels of ``track``: a

@@ -1,5 +1,5 @@
 """The console scripts (``[project.scripts]`` in pyproject.toml): thin ``@hydra.main`` functions
-over each job's ``run(cfg)``, reading the config root shipped in ``hmm2torch/conf``.
+over each job's ``run(cfg)``, reading the one config root (``CONFIG_DIR``: the top-level ``conf/``, shipped in the wheel).
 
     hmm2-recognize experiment=indoor        # = scripts/recognize.py
     hmm2-train model.n_states=4             # = scripts/train.py
@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 
 from . import CONFIG_DIR
 
-_CONF = "../conf"  # relative to this module: hmm2torch/conf, also inside an installed wheel
+_CONF = CONFIG_DIR  # absolute: the source tree's conf/ or the wheel's hmm2torch/conf
 
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="recognize")

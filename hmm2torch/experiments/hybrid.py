@@ -207,7 +207,7 @@ def format_comparison(rows: list[dict], title: str) -> str:
 
 # ----------------------------------------------------------------------------- the experiment
 def run_hybrid(cfg) -> dict:
-    """The hybrid experiment of one config (see the module docstring and hmm2torch/conf/experiment/*_hybrid.yaml)."""
+    """The hybrid experiment of one config (see the module docstring and conf/experiment/*_hybrid.yaml)."""
     from hydra.utils import instantiate
     from sklearn.ensemble import RandomForestClassifier
 

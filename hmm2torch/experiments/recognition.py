@@ -321,7 +321,7 @@ def place_models(corpus: Corpus, rec) -> tuple[Corpus, Any, Any]:
 
 
 def run(cfg) -> ExperimentResult:
-    """Run one experiment from a Hydra/OmegaConf config (see hmm2torch/conf/recognize.yaml). With a list
+    """Run one experiment from a Hydra/OmegaConf config (see conf/recognize.yaml). With a list
     ``seeds`` the experiment runs once per simulator seed (``protocol.run_seeds``)."""
     if _plain(_get(cfg, "seeds")):
         return run_seeds(cfg, run)

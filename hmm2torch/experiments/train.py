@@ -1,4 +1,4 @@
-"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config ``hmm2torch/conf/train.yaml``).
+"""``train(cfg)``: the whole training job behind ``scripts/train.py`` (Hydra config ``conf/train.yaml``).
 
 Builds the data module, one HMM2 per class, the training module (EM or gradient), the
 logger, the callbacks and the Trainer from the config nodes (each a ``_target_`` into
@@ -24,7 +24,7 @@ from typing import Any, Optional
 
 log = logging.getLogger("hmm2torch.experiments.train")
 
-# the config groups of the train root (hmm2torch/conf/<group>/), in the order --help lists them
+# the config groups of the train root (conf/<group>/), in the order --help lists them
 TRAIN_GROUPS = (
     "data",
     "model",
@@ -101,7 +101,7 @@ class PathsConf:
 
 @dataclasses.dataclass
 class TrainConf:
-    """The root of ``hmm2torch/conf/train.yaml``: the job's own keys and one node per config group."""
+    """The root of ``conf/train.yaml``: the job's own keys and one node per config group."""
 
     task_name: str = "train"
     seed: int = 0
@@ -118,7 +118,7 @@ class TrainConf:
 
 
 def _group_schemas() -> dict[str, dict[str, type]]:
-    """``{group: {name: schema}}`` of the options in hmm2torch/conf/<group>/ (stored as schema/<group>/<name>)."""
+    """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
     from ..training import data, lightning, tb
     from ..training.build import build_emission, build_model
 
@@ -199,13 +199,13 @@ def foreign_override_message(overrides: Sequence[str], conf_dir: str) -> str | N
         if group == "experiment":
             return (
                 f"scripts/train.py: '{arg}' selects a recognition experiment: "
-                f"hmm2torch/conf/experiment/ belongs to scripts/recognize.py. Training experiments "
+                f"conf/experiment/ belongs to scripts/recognize.py. Training experiments "
                 f"are train_experiment=NAME with NAME one of "
                 f"{', '.join(_yaml_options(conf_dir, 'train_experiment'))}."
             )
         return (
             f"scripts/train.py: '{arg}' sets '{group}', a config group of another entry "
-            f"point (hmm2torch/conf/{group}/), not a training option; the training groups are "
+            f"point (conf/{group}/), not a training option; the training groups are "
             f"{', '.join(TRAIN_GROUPS)} (scripts/train.py --help)."
         )
     return None

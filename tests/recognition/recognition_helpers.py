@@ -12,7 +12,7 @@ from hmm2torch.experiments import CONFIG_DIR
 
 
 def recognize_cfg(output_dir: str | os.PathLike, overrides: Sequence[str]) -> DictConfig:
-    """hmm2torch/conf/recognize.yaml composed with ``overrides``, writing into ``output_dir``
+    """conf/recognize.yaml composed with ``overrides``, writing into ``output_dir``
     (resolved: no Hydra runtime is needed to run it)."""
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose("recognize", overrides=list(overrides))

@@ -1,4 +1,4 @@
-"""The recognition job (hmm2torch/conf/recognize.yaml) trains its place models through Lightning: TensorBoard
+"""The recognition job (conf/recognize.yaml) trains its place models through Lightning: TensorBoard
 read back with EventAccumulator (step = EM iteration, train/ val/ test/ tags, the figures, the
 validation grid as HParams sessions), a checkpoint after every EM iteration per track, and a run
 killed in the middle of a track's EM resumed from its checkpoint folder."""

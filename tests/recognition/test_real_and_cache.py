@@ -47,9 +47,7 @@ def test_split_in_time_partitions_the_run(fraction):
 def test_resolve_data_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert E.resolve_data_path(str(tmp_path / "x.csv")) == tmp_path / "x.csv"  # absolute: as given
-    assert (
-        E.resolve_data_path("hmm2torch/conf/recognize.yaml") == E.REPO_ROOT / "hmm2torch" / "conf" / "recognize.yaml"
-    )  # repo root
+    assert E.resolve_data_path("conf/recognize.yaml") == E.REPO_ROOT / "conf" / "recognize.yaml"  # repo root
     (tmp_path / "conf").mkdir()
     (tmp_path / "conf" / "recognize.yaml").write_text("")
     assert E.resolve_data_path("conf/recognize.yaml") == tmp_path / "conf" / "recognize.yaml"  # cwd first

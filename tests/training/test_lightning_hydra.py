@@ -1,4 +1,4 @@
-"""The train root (hmm2torch/conf/train.yaml, scripts/train.py): typed Hydra composition, train(cfg),
+"""The train root (conf/train.yaml, scripts/train.py): typed Hydra composition, train(cfg),
 TensorBoard read back, checkpoints per EM iteration, killed and resumed runs, callbacks, Lightning
 EM equality with fit, DDP, sweeps, --help and the refusal of other entry points' groups."""
 

@@ -1,16 +1,16 @@
 # @package _global_
-# The paper's duration claim, simulator variant "spread" (hmm2torch/conf/corpus/indoor_duration_spread.yaml:
+# The paper's duration claim, simulator variant "narrow" (conf/corpus/indoor_duration_narrow.yaml:
 # door and T-intersection profiles close, lengths differ): HMM2 (second-order normalisation) vs
 # HMM1 (first-order) on the same corpus of each of five seeds, everything else equal; door <-> T
 # confusion counts with 95 % t-intervals over the seeds, and the models' duration pmfs beside
 # the training segment lengths (<output>/duration_pmf.png, docs/img/).
-#   python scripts/recognize.py experiment=duration_spread
+#   python scripts/recognize.py experiment=duration_narrow
 defaults:
   - indoor
-  - override /corpus: indoor_duration_spread
+  - override /corpus: indoor_duration_narrow
   - override /recognition: indoor   # the 16-sonar place models the study was run with
   - _self_
-name: duration_spread
+name: duration_narrow
 cache_dir: outputs/recognize/cache     # the corpus of a seed is simulated once for both variants
 seeds: [0, 1, 2, 3, 4]
 em:
@@ -25,4 +25,4 @@ study:
   duration_labels:
     left: [open_door_left, t_left]
 docs:
-  section: duration_spread
+  section: duration_narrow

@@ -2,7 +2,7 @@
 # `track`), one HMM2 per label, no background, scored on every label of `corpus.labels`.
 # The grammar must be given, e.g. any sequence of the labels:
 #   'recognition.grammar="(walk | turn | stop)+"'
-# Copy to hmm2torch/conf/recognition/<mine>.yaml to keep it (a dict {track: grammar} also works).
+# Copy to conf/recognition/<mine>.yaml to keep it (a dict {track: grammar} also works).
 tracks: ["${corpus.track}"]
 background: []             # labels not scored as events (e.g. a plain corridor)
 grammar: ???               # over the label names; whitespace separates tokens

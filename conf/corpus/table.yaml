@@ -2,7 +2,7 @@
 #   python scripts/recognize.py corpus=table features=table recognition=table \
 #     corpus.path=logs/run1.csv corpus.label_column=label 'corpus.labels=[walk,turn]' \
 #     'recognition.grammar="(walk | turn)+"'
-# Copy this file to hmm2torch/conf/corpus/<mine>.yaml to keep your settings. Unknown columns, labels outside
+# Copy this file to conf/corpus/<mine>.yaml to keep your settings. Unknown columns, labels outside
 # `labels`, bad fractions and empty splits are refused naming the key and the file.
 _target_: hmm2torch.corpora.loaders.table_corpus
 _convert_: all

@@ -4,7 +4,7 @@
 #     corpus.path=bags/run1 'corpus.topics={/sonar_front:{front:range},/imu:{roll:orientation.x}}' \
 #     corpus.frame_period=0.1 corpus.label_topic=/label 'corpus.labels=[corridor,door]' \
 #     'recognition.grammar="(corridor | door)+"'
-# Copy this file to hmm2torch/conf/corpus/<mine>.yaml to keep your settings.
+# Copy this file to conf/corpus/<mine>.yaml to keep your settings.
 _target_: hmm2torch.corpora.loaders.rosbag_corpus
 _convert_: all
 name: null

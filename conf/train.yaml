@@ -18,6 +18,6 @@ defaults:
   - logger: tensorboard
   - callbacks: default
   - hydra: default
-  # training experiments override any of the above (train_experiment=NAME, hmm2torch/conf/train_experiment/)
+  # training experiments override any of the above (train_experiment=NAME, conf/train_experiment/)
   - train_experiment: null
   - override hydra/help: train

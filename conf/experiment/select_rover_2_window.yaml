@@ -5,7 +5,7 @@
 # the paper's first difference; frames resampled every 0.028 m), with the structure chosen by
 # experiment=select_rover_2_seeds (8 x 2) and its criterion (recognised - inserted). Writes its
 # rows into its own generated table in docs/recognition.md and decodes no test run; the best
-# job's window is that of hmm2torch/conf/experiment/rover_2.yaml.
+# job's window is that of conf/experiment/rover_2.yaml.
 #   python scripts/recognize.py -m experiment=select_rover_2_window
 defaults:
   - select_rover_2_seeds

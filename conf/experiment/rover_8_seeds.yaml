@@ -1,5 +1,5 @@
 # @package _global_
-# Experiment 2 (rover, features of hmm2torch/conf/experiment/rover_8.yaml) over five simulator seeds, each
+# Experiment 2 (rover, features of conf/experiment/rover_8.yaml) over five simulator seeds, each
 # with 110 test runs (~140 features seen, the paper saw 135) and its own validation runs choosing
 # the operating point; mean +- std tables, per-seed rows in <output>/seeds.csv, docs section.
 #   python scripts/recognize.py experiment=rover_8_seeds

@@ -5,9 +5,9 @@
 # in time or resampled to constant travelled distance (features.resample_step, 0.028 m = the mean
 # distance per frame, so segment lengths and the scoring tolerance keep their mean size in
 # frames); every job chooses its decode-time point on the pooled held-out folds with the grid of
-# hmm2torch/conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
+# conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
 # generated table in docs/recognition.md. The best job's settings are those of
-# hmm2torch/conf/experiment/rover_8.yaml (rover_6 and rover_2 have their own selections).
+# conf/experiment/rover_8.yaml (rover_6 and rover_2 have their own selections).
 #   python scripts/recognize.py -m experiment=select_rover
 defaults:
   - rover_8

@@ -5,7 +5,7 @@
 # first difference), with the states x mixtures chosen there (8 x 2). The grid was set after
 # probes on development seeds 90-92 (not among the reported 0-4). Writes its rows into its own
 # generated table in docs/recognition.md and decodes no test run; the best job's window is that
-# of hmm2torch/conf/experiment/rover_8.yaml.
+# of conf/experiment/rover_8.yaml.
 #   python scripts/recognize.py -m experiment=select_rover_window
 defaults:
   - select_rover_seeds

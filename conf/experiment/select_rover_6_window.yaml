@@ -4,7 +4,7 @@
 # current as the least-squares slope over the last `window` frames (features.steps.1.window; 2 is
 # the paper's first difference), with the structure chosen by experiment=select_rover_6 (8 x 2, in
 # time). Writes its rows into its own generated table in docs/recognition.md and decodes no test
-# run; the best job's window is that of hmm2torch/conf/experiment/rover_6.yaml.
+# run; the best job's window is that of conf/experiment/rover_6.yaml.
 #   python scripts/recognize.py -m experiment=select_rover_6_window
 defaults:
   - select_rover_6

@@ -5,7 +5,7 @@
 # resampling were chosen by experiment=select_rover_2 on seed 0, where the 5-state jobs trailed; this
 # multirun chooses states (8, 10) x mixtures (1, 2) by the same rule, writes its rows into its own
 # generated table in docs/recognition.md and decodes no test run. The best job's settings are
-# those of hmm2torch/conf/experiment/rover_2.yaml.
+# those of conf/experiment/rover_2.yaml.
 #   python scripts/recognize.py -m experiment=select_rover_2_seeds
 defaults:
   - select_rover_2

@@ -1,4 +1,4 @@
-# --help of scripts/train.py: only the train root's config groups (hmm2torch/conf/ also holds the groups
+# --help of scripts/train.py: only the train root's config groups (conf/ also holds the groups
 # of the other entry points).
 app_name: scripts/train.py
 header: |-

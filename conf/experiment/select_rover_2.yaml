@@ -1,23 +1,23 @@
 # @package _global_
-# Model selection for experiment 2 (6 sensors) on validation data (seed 0, 5-fold cross-validation
+# Model selection for experiment 2 (2 sensors) on validation data (seed 0, 5-fold cross-validation
 # over the 50 training runs; the test set is not decoded): the sensor values beside their
 # derivatives or not (features.steps.1.keep) x states x mixture components per model x frames
 # in time or resampled to constant travelled distance (features.resample_step, 0.028 m = the mean
 # distance per frame, so segment lengths and the scoring tolerance keep their mean size in
 # frames); every job chooses its decode-time point on the pooled held-out folds with the grid of
-# hmm2torch/conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
+# conf/recognition/rover.yaml (fixed before this selection) and adds its validation row to the
 # generated table in docs/recognition.md. The best job's settings are those of
-# hmm2torch/conf/experiment/rover_6.yaml.
-#   python scripts/recognize.py -m experiment=select_rover_6
+# conf/experiment/rover_2.yaml.
+#   python scripts/recognize.py -m experiment=select_rover_2
 defaults:
-  - rover_6
+  - rover_2
   - _self_
-name: select_rover_6
+name: select_rover_2
 cache_dir: outputs/recognize/cache
 features:                  # the first difference (window 2): the window was chosen after this selection, by
-  steps:                   # experiment=select_rover_6_window
+  steps:                   # experiment=select_rover_2_window
     - _target_: hmm2torch.features.SelectSensors
-      columns: [current_lf, current_lm, current_lr, current_rf, current_rm, current_rr]
+      columns: [roll, pitch]
     - _target_: hmm2torch.features.Derivative
       keep: true
       window: 2
@@ -25,7 +25,7 @@ features:                  # the first difference (window 2): the window was cho
 validation:
   only: true
 docs:
-  select_section: select_rover_6
+  select_section: select_rover_2
 hydra:
   sweeper:
     params:
