@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Callable
 
 from hmm2torch.corpora.core import Run
@@ -16,7 +17,22 @@ def corpus_config(config_cls: type, kind: str, n_train: int, n_test: int, noise_
     unknown = set(settings) - set(config_cls.__dataclass_fields__)
     if unknown:
         raise ValueError(f"unknown {kind} settings {sorted(unknown)}")
-    return config_cls(noise_scale=float(noise_scale), **settings)
+    return config_cls(noise_scale=float(noise_scale), **{k: _plain(v) for k, v in settings.items()})
+
+
+def _plain(value: Any) -> Any:
+    """Lists from a YAML node (e.g. OmegaConf's ``ListConfig``) -> plain lists, so the settings
+    can be written as JSON; other values unchanged."""
+    if isinstance(value, Sequence) and not isinstance(value, (str, list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def split_ids(n_train: int, n_test: int) -> dict[str, list[str]]:
+    """The run ids :func:`simulate_splits` gives: ``train_000..`` and ``test_000..``."""
+    return {"train": [f"train_{k:03d}" for k in range(n_train)], "test": [f"test_{k:03d}" for k in range(n_test)]}
 
 
 def simulate_splits(
@@ -28,7 +44,7 @@ def simulate_splits(
     for i in range(n_train + n_test):
         split = "train" if i < n_train else "test"
         k = i if i < n_train else i - n_train
-        run_id = f"{split}_{k:03d}"
+        run_id = f"{split}_{k:03d}"  # as split_ids
         runs.append(simulate_one(i, k, run_id))
         splits[split].append(run_id)
     return runs, splits

@@ -20,13 +20,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec, fill_track
 from hmm2torch.sim.geometry import cast_circles, cast_segments, reflect
-from hmm2torch.sim.common import corpus_config, simulate_splits
+from hmm2torch.sim.common import corpus_config, simulate_splits, split_ids
+from hmm2torch.sim.faults import (
+    FaultConfig,
+    apply_sensor_faults,
+    check_targets,
+    draw_faults,
+    fault_rng,
+    faults_record,
+    select_faulty_runs,
+)
 
 INCH = 0.0254
 SIDE_LABELS = {
@@ -469,8 +479,19 @@ def human_rule_track(run: Run, side: str, reference: str | None = None, jump: fl
 
 
 # ----------------------------------------------------------------------------- corpus
-def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_id: str) -> Run:
-    """One pass; its random stream is derived from (seed, index) only."""
+def simulate_pass(
+    cfg: IndoorConfig,
+    seed: int,
+    index: int,
+    direction: int,
+    run_id: str,
+    faults: FaultConfig | None = None,
+    faulty: bool = False,
+) -> Run:
+    """One pass; its random stream is derived from (seed, index) only. With ``faulty`` (and
+    ``faults`` enabled) sensor faults drawn from the pass's own fault stream are injected and
+    recorded in ``meta["faults"]``; a pass of a corpus with faults enabled but not ``faulty``
+    records none."""
     rng = np.random.default_rng([seed, index])
     angles = draw_door_angles(cfg, rng)
     widths = None
@@ -487,10 +508,16 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
     x, y, h = drive(cfg, rng, direction, people, world)
     frames = sonar_ranges(cfg, world, x, y, h, rng, people[: len(x)])
     travelled = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    time = np.arange(len(x)) * cfg.frame_period
+    records = None
+    if faults is not None and faults.enabled:
+        sensors = sonar_sensors(cfg)
+        drawn = draw_faults(faults, fault_rng(seed, index, faults), len(x), cfg.frame_period, sensors) if faulty else []
+        frames, records = apply_sensor_faults(frames, time, cfg.frame_period, sensors, drawn)
     return Run(
         run_id=run_id,
         frames=frames,
-        time=np.arange(len(x)) * cfg.frame_period,
+        time=time,
         sensors=sonar_sensors(cfg),
         tracks=geometric_tracks(cfg, world, x, y, h, direction),
         aux={"x": x, "y": y, "heading": h, "distance": travelled},
@@ -501,30 +528,46 @@ def simulate_pass(cfg: IndoorConfig, seed: int, index: int, direction: int, run_
             **({"t_width": round(cfg.t_north[1] - cfg.t_north[0], 4)} if cfg.t_width_spread > 0 else {}),
             "door_angles_deg": [round(float(a), 3) for a in angles],
             "n_people": int(people.shape[1]),
+            **({"faults": records} if records is not None else {}),
         },
     )
 
 
 def simulate_corpus(
-    n_train: int = 50, n_test: int = 40, seed: int = 0, noise_scale: float = 1.0, name: str = "indoor", **settings: Any
+    n_train: int = 50,
+    n_test: int = 40,
+    seed: int = 0,
+    noise_scale: float = 1.0,
+    name: str = "indoor",
+    faults: FaultConfig | Mapping[str, Any] | None = None,
+    **settings: Any,
 ) -> Corpus:
-    """The indoor corpus: ``n_train`` + ``n_test`` passes alternating forward / reverse."""
+    """The indoor corpus: ``n_train`` + ``n_test`` passes alternating forward / reverse; ``faults``
+    (off by default, see :mod:`hmm2torch.sim.faults`) injects sensor faults into some of them."""
     cfg = corpus_config(IndoorConfig, "indoor", n_train, n_test, noise_scale, settings)
+    fcfg = FaultConfig.from_value(faults)
+    check_targets(fcfg, [s.name for s in sonar_sensors(cfg)])
+    faulty = select_faulty_runs(fcfg, int(seed), split_ids(n_train, n_test))
     runs, splits = simulate_splits(
-        n_train, n_test, lambda i, k, run_id: simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id)
+        n_train,
+        n_test,
+        lambda i, k, run_id: simulate_pass(cfg, int(seed), i, +1 if k % 2 == 0 else -1, run_id, fcfg, run_id in faulty),
     )
+    generator: dict[str, Any] = {
+        "target": "hmm2torch.sim.indoor.simulate_corpus",
+        "n_train": n_train,
+        "n_test": n_test,
+        "settings": asdict(cfg),
+    }
+    if fcfg.enabled:
+        generator["faults"] = faults_record(fcfg)
     return Corpus(
         name=name,
         sensors=sonar_sensors(cfg),
         label_sets={"left": SIDE_LABELS["left"], "right": SIDE_LABELS["right"], "global": global_label_set()},
         runs=runs,
         splits=splits,
-        generator={
-            "target": "hmm2torch.sim.indoor.simulate_corpus",
-            "n_train": n_train,
-            "n_test": n_test,
-            "settings": asdict(cfg),
-        },
+        generator=generator,
         seed=int(seed),
         frame_period=cfg.frame_period,
         aux_units={"x": "m", "y": "m", "heading": "rad", "distance": "m"},
