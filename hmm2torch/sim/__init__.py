@@ -1,1 +1,2 @@
-"""Robot simulators that write labelled corpora (indoor corridor sonar, outdoor rover)."""
+"""Robot simulators that write labelled corpora (indoor corridor sonar, outdoor rover), with
+optional sensor and wheel faults (:mod:`hmm2torch.sim.faults`)."""

@@ -257,7 +257,7 @@ def test_fault_draws_are_reproducible_and_apart_from_the_clean_draws(tmp_path):
     other = rover.simulate_corpus(4, 2, seed=1, faults=dict(settings, seed=1))
     clean = rover.simulate_corpus(4, 2, seed=1)
     faulty = {r.run_id for r in a.runs if r.meta["faults"]}
-    assert len([i for i in faulty if i.startswith("train")]) == 2 and len(faulty - {"train"}) >= 1
+    assert sum(i.startswith("train") for i in faulty) == 2 and sum(i.startswith("test") for i in faulty) == 1
     for ra, rb in zip(a.runs, b.runs):
         assert ra.meta == rb.meta
         assert ra.frames.tobytes() == rb.frames.tobytes()
