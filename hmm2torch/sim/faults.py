@@ -7,8 +7,8 @@ kinds:
   expected fraction of its readings missing; burst lengths uniform in ``dropout_burst_frames``,
   ``[1, 1]`` = every reading missing independently). Every maximal run of missing readings is one
   fault.
-- ``spike``: for ``spike_frames`` frames the reading jumps a fraction ``spike_amplitude`` of the
-  way to the bound of the sensor's range farther from it (so at least half that fraction of the
+- ``spike``: for ``spike_frames`` frames each reading jumps a fraction ``spike_amplitude`` of the
+  way to the bound of the sensor's range farther from it (so by at least half that fraction of the
   range, and never out of range), at ``spike_rate`` (the expected fraction of readings spiked). Spikes never fall on a missing reading or on a
   stuck / dead interval of the same sensor.
 - ``stuck``: the sensor repeats its reading at ``start`` for ``stuck_duration_s``.
@@ -35,7 +35,7 @@ and runs without faults keep their readings exactly.
 The truth: every fault as a record ``{kind, sensor, start, end, start_time, end_time, ...}`` in the
 run's ``meta["faults"]`` (frames half-open, times in s with ``end_time`` = the time of the last
 frame plus one frame period, as the label segments); kind-specific values: ``value`` (stuck, dead),
-``amplitude`` and ``towards`` (spike: ``high`` / ``low``), ``rate_per_s`` (drift, sensor units per
+``amplitude`` (spike), ``rate_per_s`` (drift, sensor units per
 s), ``reading`` (dead),
 ``wheel``, ``turn_deg_per_m``, ``speed_factor`` (wheels; ``sensor`` is the wheel's current sensor).
 """
@@ -348,7 +348,7 @@ def apply_sensor_faults(
     frames: np.ndarray, time: np.ndarray, frame_period: float, sensors: list[SensorSpec], faults: list[Fault]
 ) -> tuple[np.ndarray, list[dict[str, Any]]]:
     """Frames (T, D) with the sensor faults applied (a copy) and the truth records of every fault
-    (wheel faults included, in drawing order: events, then per sensor dropouts and spikes)."""
+    (wheel faults included; events first, then dropouts and spikes by sensor and start)."""
     out = np.array(frames, dtype=np.float64, copy=True)
     names = [s.name for s in sensors]
     records: list[dict[str, Any]] = []
@@ -382,6 +382,8 @@ def apply_sensor_faults(
                 "hold": float(out[f.start, j]),
                 "missing": float("nan"),
             }[reading]
+            if value is None:
+                raise ValueError(f"faults.dead_reading: {reading!r} needs a {reading} bound on sensor {f.sensor!r}")
             out[f.start :, j] = value
             extra["reading"] = reading
             if reading != "missing":
@@ -392,16 +394,14 @@ def apply_sensor_faults(
             clip(j, f.start, f.end)
             extra["rate_per_s"] = round(rate_per_s, 6)
         elif f.kind == "spike":
-            spec, reading = sensors[j], float(out[f.start, j])
-            if spec.low is not None and spec.high is not None:
-                towards = "high" if reading < 0.5 * (spec.low + spec.high) else "low"
-                bound = spec.high if towards == "high" else spec.low
+            spec, now = sensors[j], out[f.start : f.end, j]
+            if spec.low is not None and spec.high is not None:  # per frame, the farther bound
+                bound = np.where(now < 0.5 * (spec.low + spec.high), spec.high, spec.low)
             else:  # unbounded: one span of the run's readings up (down) from a low (high) reading
-                towards = "high" if reading < float(np.nanmedian(out[:, j])) else "low"
-                bound = reading + (span(j) if towards == "high" else -span(j))
-            out[f.start : f.end, j] += f.params["amplitude"] * (bound - out[f.start : f.end, j])
+                up = now[0] < float(np.nanmedian(out[:, j]))
+                bound = now[0] + (span(j) if up else -span(j))
+            out[f.start : f.end, j] = now + f.params["amplitude"] * (bound - now)
             extra["amplitude"] = round(f.params["amplitude"], 6)
-            extra["towards"] = towards
         elif f.kind == "dropout":
             out[f.start : f.end, j] = np.nan
         else:  # wheel faults act on the motion; recorded here

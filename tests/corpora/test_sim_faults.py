@@ -122,9 +122,11 @@ def test_spikes_are_outliers_exactly_at_their_frames():
         j = r.sensor_names.index(f["sensor"])
         spec = r.sensors[j]
         expected[f["start"] : f["end"], j] = True
-        jump = r.frames[f["start"] : f["end"], j] - c.frames[f["start"] : f["end"], j]
-        assert np.all(np.abs(jump) >= 0.3 * 0.5 * (spec.high - spec.low) - 1e-9), f
-        assert np.all(np.sign(jump) == (1 if f["towards"] == "high" else -1))
+        before = c.frames[f["start"] : f["end"], j]
+        jump = r.frames[f["start"] : f["end"], j] - before
+        assert np.all(np.abs(jump) >= f["amplitude"] * 0.5 * (spec.high - spec.low) - 1e-9), f
+        assert np.all(np.sign(jump) == np.where(before < 0.5 * (spec.low + spec.high), 1, -1))
+        assert 0.3 <= f["amplitude"] <= 0.8
         assert np.all((r.frames[:, j] >= spec.low) & (r.frames[:, j] <= spec.high))
     np.testing.assert_array_equal(r.frames != c.frames, expected)
     rate = expected[:, :1].mean()
@@ -300,26 +302,32 @@ def test_missing_readings_and_the_truth_survive_the_corpus_files(fmt, tmp_path):
 
 
 def test_indoor_sonar_faults():
-    settings = dict(enabled=True, fraction=1.0, kinds=["stuck", "dead", "dropout"], events_per_run=[2, 2])
+    settings = dict(enabled=True, fraction=1.0, kinds=["stuck", "dead", "dropout", "spike"], events_per_run=[2, 2])
     clean = indoor.simulate_corpus(1, 0, seed=4)
-    faulty = indoor.simulate_corpus(1, 0, seed=4, faults=dict(settings, dead_reading="high", dropout_rate=0.02))
+    faulty = indoor.simulate_corpus(
+        1, 0, seed=4, faults=dict(settings, dead_reading="high", dropout_rate=0.02, spike_frames=[1, 3])
+    )
     c, r = clean.runs[0], faulty.runs[0]
-    events = [f for f in r.meta["faults"] if f["kind"] != "dropout"]
-    assert sorted(f["kind"] for f in events) in (["dead", "stuck"], ["dead", "dead"], ["stuck", "stuck"])
-    assert len({f["sensor"] for f in events}) == 2
+    events = [f for f in r.meta["faults"] if f["kind"] in ("stuck", "dead")]
+    assert len(events) == 2 and len({f["sensor"] for f in events}) == 2
     missing = np.zeros(r.frames.shape, dtype=bool)
+    changed = np.zeros(r.frames.shape, dtype=bool)
     for f in r.meta["faults"]:
-        j = r.sensor_names.index(f["sensor"])
+        j, a, b = r.sensor_names.index(f["sensor"]), f["start"], f["end"]
+        changed[a:b, j] = True
         if f["kind"] == "dropout":
-            missing[f["start"] : f["end"], j] = True
+            missing[a:b, j] = True
+        elif f["kind"] == "spike":
+            jump = np.abs(r.frames[a:b, j] - c.frames[a:b, j])
+            assert np.all(jump >= f["amplitude"] * 0.5 * (255.0 - 17.0) - 1e-9), f
         elif f["kind"] == "dead":
-            assert f["end"] == r.n_frames
-            seen = r.frames[f["start"] :, j]
-            assert np.all((seen == 255.0) | np.isnan(seen))
+            assert b == r.n_frames
+            assert np.all((r.frames[a:, j] == 255.0) | np.isnan(r.frames[a:, j]))
         else:
-            seen = r.frames[f["start"] : f["end"], j]
-            assert np.all((seen == c.frames[f["start"], j]) | np.isnan(seen))
+            assert np.all((r.frames[a:b, j] == c.frames[a, j]) | np.isnan(r.frames[a:b, j]))
+    assert sum(f["kind"] == "spike" for f in r.meta["faults"]) > 10
     np.testing.assert_array_equal(np.isnan(r.frames), missing)
+    np.testing.assert_array_equal(r.frames[~changed], c.frames[~changed])
     assert r.tracks == c.tracks and r.meta["door_angles_deg"] == c.meta["door_angles_deg"]
 
 
