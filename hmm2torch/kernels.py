@@ -13,7 +13,8 @@ torch recursion computes; ``inference`` picks them for CPU tensors when no gradi
   backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
-- ``gaussian_*``: Gaussian log-densities (the emissions' CPU path).
+- ``gaussian_*``: Gaussian log-densities (the emissions' CPU path), defined in
+  ``density_kernels`` and re-exported here.
 
 Every parallel kernel has a serial twin (``kernel.serial``); ``launch`` picks it for small
 work, where waking the other threads costs more than it saves.
@@ -25,6 +26,8 @@ import math
 import types
 
 import numpy as np
+
+from .density_kernels import gaussian_diag_logprob, gaussian_full_lanes, gaussian_quad  # noqa: F401
 
 try:  # numba is a runtime dependency, but keep the torch path usable without it
     import numba as nb
@@ -425,98 +428,6 @@ def viterbi(
             cur = bp[t, cur]
             states[b, t - 2] = pair_i[cur]
     return score
-
-
-@_jit
-def gaussian_quad(y, inv_chol_mean, offset, out):
-    """out[f, c] = offset[c] - 0.5 * |y[f, c*D:(c+1)*D] - inv_chol_mean[c]|^2 (float64 sums).
-
-    y (F, C*D) = x @ L^-T for every component (one BLAS matmul upstream); inv_chol_mean (C, D)
-    = L^-1 mu; offset (C,) = log weight - log|L| - D/2 log(2 pi); out (F, C)."""
-    F = y.shape[0]
-    C, D = inv_chol_mean.shape
-    for f in _prange(F):
-        for c in range(C):
-            s = 0.0
-            base = c * D
-            for d in range(D):
-                v = y[f, base + d] - inv_chol_mean[c, d]
-                s += v * v
-            out[f, c] = offset[c] - 0.5 * s
-
-
-@_jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
-def gaussian_full_lanes(xt, inv_chol, inv_chol_mean, offset, out):
-    """Frames as the SIMD axis: out[c, f] = offset[c] - 0.5 |inv_chol[c] x_f -
-    inv_chol_mean[c]|^2 for xt (D, F) (centred frames, transposed), inv_chol (C, D, D) lower
-    triangular, inv_chol_mean (C, D), offset (C,), out (C, F); arithmetic in xt's dtype.
-    Each thread takes blocks of 256 frames, copied once into a block buffer; the whitened
-    residuals are formed two rows at a time (each frame value loaded once for two
-    multiply-adds) and squared on the fly, so nothing of size F x C x D goes through memory.
-    Every inner loop runs over the block's frames, which LLVM vectorises."""
-    D, F = xt.shape
-    C = offset.shape[0]
-    BS = 256
-    n_blocks = (F + BS - 1) // BS
-    for blk in _prange(n_blocks):
-        f0 = blk * BS
-        n = min(F, f0 + BS) - f0
-        xb = np.zeros((D, BS), dtype=xt.dtype)
-        for e in range(D):
-            for i in range(n):
-                xb[e, i] = xt[e, f0 + i]
-        t0 = np.empty(BS, dtype=xt.dtype)
-        t1 = np.empty(BS, dtype=xt.dtype)
-        acc = np.empty(BS, dtype=xt.dtype)
-        for c in range(C):
-            for i in range(BS):
-                acc[i] = 0.0
-            d = 0
-            while d + 1 < D:
-                u0 = -inv_chol_mean[c, d]
-                u1 = -inv_chol_mean[c, d + 1]
-                for i in range(BS):
-                    t0[i] = u0
-                    t1[i] = u1
-                for e in range(d + 1):
-                    a0 = inv_chol[c, d, e]
-                    a1 = inv_chol[c, d + 1, e]
-                    for i in range(BS):
-                        x = xb[e, i]
-                        t0[i] += a0 * x
-                        t1[i] += a1 * x
-                a1 = inv_chol[c, d + 1, d + 1]
-                for i in range(BS):
-                    v = t1[i] + a1 * xb[d + 1, i]
-                    acc[i] += t0[i] * t0[i] + v * v
-                d += 2
-            if d < D:
-                u0 = -inv_chol_mean[c, d]
-                for i in range(BS):
-                    t0[i] = u0
-                for e in range(d + 1):
-                    a0 = inv_chol[c, d, e]
-                    for i in range(BS):
-                        t0[i] += a0 * xb[e, i]
-                for i in range(BS):
-                    acc[i] += t0[i] * t0[i]
-            o = offset[c]
-            for i in range(n):
-                out[c, f0 + i] = o - 0.5 * acc[i]
-
-
-@_jit
-def gaussian_diag_logprob(x, means, inv_var, offset, out):
-    """out[f, c] = offset[c] - 0.5 * sum_d (x[f, d] - means[c, d])^2 * inv_var[c, d]."""
-    F, D = x.shape
-    C = offset.shape[0]
-    for f in _prange(F):
-        for c in range(C):
-            s = 0.0
-            for d in range(D):
-                v = x[f, d] - means[c, d]
-                s += v * v * inv_var[c, d]
-            out[f, c] = offset[c] - 0.5 * s
 
 
 # ---------------------------------------------------------------------------------------
