@@ -1,0 +1,63 @@
+"""Lightning integration (one module each: ``data``, ``modules``, ``callbacks``, ``trainer``).
+
+* :class:`PaddedSequenceDataModule` - padded batches ``(x (B, T, D), lengths (B,), labels (B,))``
+  of one or several classes; under DDP every process reads its own shard (no sequence is
+  repeated, unlike Lightning's DistributedSampler, so EM statistics stay exact).
+* :class:`ClassBatchDataModule` - one training set per class, each padded to its own longest
+  sequence (classes may differ in length and feature dimension), served one class per batch.
+* :class:`EMModule` - EM with manual optimisation: ``training_step`` accumulates sufficient
+  statistics, ``on_train_epoch_end`` all-reduces them across processes and runs the M-step of
+  every class model; one epoch = one EM iteration. Each M-step advances the trainer's step
+  counter (``trainer.global_step`` = EM iterations done), so ``ModelCheckpoint`` saves after
+  every iteration and the metrics reach the loggers at step = iteration. Checkpoints hold the
+  parameters after the M-step of their epoch, so a resumed run continues exactly.
+* :class:`GradientModule` - maximum-likelihood or MMI training of the unconstrained parameters
+  with any torch optimizer (automatic optimisation).
+* :func:`build_trainer` - a ``lightning.Trainer`` with a checkpoint callback and a progress bar
+  that shows the EM iteration and log-likelihood; :func:`build_checkpoint` and
+  :func:`build_early_stopping` - the callbacks of the ``callbacks`` config group.
+* :func:`fit_em` - EM of several class models through a Trainer (the recognition job's place
+  models), returning the :class:`~hmm2torch.training.em.FitResult` list ``fit_many`` returns.
+
+Metric names (TensorBoard tags, step = EM iteration): ``train/loglik_per_frame``,
+``train/loglik`` (totals), ``train/loglik_per_frame/<class>``, ``train/loglik/<class>``,
+``val/loglik_per_frame[/<class>]``, ``train/safeguards/<safeguard>/<class>`` (see
+:data:`EM_COUNTERS`); with ``EMModule(scope=...)`` every tag gets the scope after its metric
+name (``train/loglik/<scope>/<class>``, totals ``train/loglik/<scope>``). Gradient training logs
+``train/loss``, ``train/loglik_per_frame`` and, for MMI, ``train/class_posterior``,
+``train/accuracy``.
+"""
+
+from .callbacks import PROGRESS_NAMES, EMProgressBar, build_checkpoint, build_early_stopping
+from .data import ClassBatchDataModule, PaddedSequenceDataModule, ShardSampler, collate_padded
+from .modules import (
+    EM_COUNTERS,
+    EMModule,
+    GradientModule,
+    advance_step_counter,
+    data_log_likelihood,
+    log_to_loggers,
+)
+from .trainer import build_trainer, fit_em, fit_module, quiet_lightning, use_one_log_handler
+
+__all__ = [
+    "EM_COUNTERS",
+    "PROGRESS_NAMES",
+    "ClassBatchDataModule",
+    "EMModule",
+    "EMProgressBar",
+    "GradientModule",
+    "PaddedSequenceDataModule",
+    "ShardSampler",
+    "advance_step_counter",
+    "build_checkpoint",
+    "build_early_stopping",
+    "build_trainer",
+    "collate_padded",
+    "data_log_likelihood",
+    "fit_em",
+    "fit_module",
+    "log_to_loggers",
+    "quiet_lightning",
+    "use_one_log_handler",
+]

@@ -1,0 +1,178 @@
+"""Lightning data modules of padded sequence batches: one or several classes per batch
+(:class:`PaddedSequenceDataModule`, its shard sampler under DDP) or one class per batch
+(:class:`ClassBatchDataModule`)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Sampler, TensorDataset
+
+
+class ShardSampler(Sampler[int]):
+    """Indices ``rank::world_size`` of ``range(n)`` (optionally shuffled per epoch with a fixed
+    seed). ``pad=True`` repeats a few indices so every shard has the same length (gradient
+    training under DDP needs equal batch counts; EM does not)."""
+
+    def __init__(
+        self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0, pad: bool = False
+    ):
+        self.n, self.rank, self.world, self.shuffle, self.seed, self.pad = n, rank, world_size, shuffle, seed, pad
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _indices(self) -> list[int]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            idx = torch.randperm(self.n, generator=g).tolist()
+        else:
+            idx = list(range(self.n))
+        if self.pad and self.n % self.world:
+            idx += idx[: self.world - self.n % self.world]
+        return idx[self.rank :: self.world]
+
+    def __iter__(self):
+        return iter(self._indices())
+
+    def __len__(self) -> int:
+        return len(self._indices())
+
+
+def collate_padded(items):
+    x = torch.stack([it[0] for it in items])
+    lengths = torch.stack([it[1] for it in items])
+    labels = torch.stack([it[2] for it in items])
+    T = int(lengths.max())
+    return x[:, :T], lengths, labels
+
+
+class PaddedSequenceDataModule(L.LightningDataModule):
+    """Padded sequences ``x (B, T, D)`` with ``lengths (B,)`` and class ``labels (B,)``."""
+
+    def __init__(
+        self,
+        x: torch.Tensor,
+        lengths: torch.Tensor,
+        labels: torch.Tensor | None = None,
+        batch_size: int = 32,
+        val: tuple | None = None,
+        n_classes: int | None = None,
+        shuffle: bool = False,
+        seed: int = 0,
+        pad_shards: bool = False,
+    ):
+        super().__init__()
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
+        lengths = torch.as_tensor(lengths).long()
+        if x.dim() != 3 or lengths.shape != (x.shape[0],):
+            raise ValueError(
+                f"x: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and {tuple(lengths.shape)}"
+            )
+        labels = torch.zeros(len(lengths), dtype=torch.long) if labels is None else torch.as_tensor(labels).long()
+        self.x, self.lengths, self.labels = x, lengths, labels
+        self.val = val
+        self.n_classes = int(n_classes if n_classes is not None else int(labels.max()) + 1)
+        self.batch_size, self.shuffle, self.seed, self.pad_shards = batch_size, shuffle, seed, pad_shards
+
+    @property
+    def dim(self) -> int:
+        return int(self.x.shape[-1])
+
+    def train_tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.x, self.lengths, self.labels
+
+    def class_data(self, c: int, split: str = "train"):
+        x, ln, lab = self.train_tensors() if split == "train" else self.val
+        sel = lab == c
+        xs, ls = x[sel], ln[sel]
+        if xs.shape[0]:
+            xs = xs[:, : int(ls.max())]
+        return xs, ls
+
+    def _loader(self, x, lengths, labels, shuffle: bool):
+        trainer = getattr(self, "trainer", None)
+        rank = trainer.global_rank if trainer is not None else 0
+        world = trainer.world_size if trainer is not None else 1
+        sampler = ShardSampler(len(lengths), rank, world, shuffle, self.seed, self.pad_shards)
+        return DataLoader(
+            TensorDataset(x, lengths, labels), batch_size=self.batch_size, sampler=sampler, collate_fn=collate_padded
+        )
+
+    def train_dataloader(self):
+        return self._loader(self.x, self.lengths, self.labels, self.shuffle)
+
+    def val_dataloader(self):
+        if self.val is None:
+            return []
+        return self._loader(*self.val, shuffle=False)
+
+
+class ClassBatchDataModule(L.LightningDataModule):
+    """One training set per class: ``xs[c] (B_c, T_c, D_c)`` with ``lengths[c] (B_c,)``, each
+    padded to its own longest sequence. Every batch holds sequences of one class only (at most
+    ``batch_size`` of them, all of the class by default), so EM runs one E-step per class and
+    batch without padding to another class's length; classes may differ in feature dimension.
+    ``val``: per class ``(x, lengths)`` or None (the validation log-likelihood of EMModule).
+    Under DDP every process reads its own share of the batches."""
+
+    def __init__(
+        self,
+        xs: Sequence[torch.Tensor],
+        lengths: Sequence[torch.Tensor],
+        val: Sequence[tuple | None] | None = None,
+        batch_size: int | None = None,
+    ):
+        super().__init__()
+        if len(xs) == 0 or len(xs) != len(lengths):
+            raise ValueError(
+                f"xs: expected one (B, T, D) tensor per class and as many lengths, got {len(xs)} and {len(lengths)}"
+            )
+        if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+            raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size!r}")
+        if val is not None and len(val) != len(xs):
+            raise ValueError(f"val: expected one (x, lengths) or None per class ({len(xs)}), got {len(val)}")
+        self.xs, self.lengths = [], []
+        for c, (x, ln) in enumerate(zip(xs, lengths)):
+            ln = torch.as_tensor(ln).long()
+            if x.dim() != 3 or ln.shape != (x.shape[0],):
+                raise ValueError(
+                    f"xs[{c}]: expected (B, T, D) with lengths (B,), got {tuple(x.shape)} and {tuple(ln.shape)}"
+                )
+            self.xs.append(x)
+            self.lengths.append(ln)
+        self.val = None if val is None else [None if v is None else (v[0], torch.as_tensor(v[1]).long()) for v in val]
+        self.n_classes = len(self.xs)
+        self.batch_size = batch_size
+
+    @property
+    def dim(self) -> int:
+        return int(self.xs[0].shape[-1])
+
+    def class_data(self, c: int, split: str = "train"):
+        if split == "train":
+            return self.xs[c], self.lengths[c]
+        v = self.val[c] if self.val is not None else None
+        if v is None:
+            return self.xs[c][:0], self.lengths[c][:0]
+        return v
+
+    def _chunks(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        out = []
+        for c, (x, ln) in enumerate(zip(self.xs, self.lengths)):
+            bs = len(ln) if self.batch_size is None else self.batch_size
+            for s0 in range(0, len(ln), max(bs, 1)):
+                lb = ln[s0 : s0 + bs]
+                out.append((x[s0 : s0 + bs, : int(lb.max())], lb, torch.full((len(lb),), c, dtype=torch.long)))
+        return out
+
+    def train_dataloader(self):
+        chunks = self._chunks()
+        trainer = getattr(self, "trainer", None)
+        rank = trainer.global_rank if trainer is not None else 0
+        world = trainer.world_size if trainer is not None else 1
+        return DataLoader(chunks, batch_size=None, sampler=ShardSampler(len(chunks), rank, world))

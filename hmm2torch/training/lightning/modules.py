@@ -1,0 +1,369 @@
+"""Lightning modules: EM with manual optimisation (:class:`EMModule`, one epoch = one EM
+iteration) and gradient training (:class:`GradientModule`), with the helpers that log their
+metrics at step = EM iteration."""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Optional, Sequence
+
+import lightning as L
+import torch
+from torch import nn
+
+from ...checkpoint import check_state_dict, checkpoint_source
+from ..em import EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
+from ..robust import NonFiniteError, log_safeguard_summary
+
+log = logging.getLogger("hmm2torch.training")
+
+
+def _model_dtype(model):
+    return next(model.parameters()).dtype
+
+
+_EM_DEFAULTS = EMConfig()
+
+# per-class safeguard counters logged as train/safeguards/<name>/<class> (keys of
+# StepReport.as_dict())
+EM_COUNTERS = {
+    "floored_variances": "floored_variances",
+    "non_updated_states": "non_updated_states",
+    "non_updated_rows": "non_updated_transition_rows",
+    "reseeded_components": "reseeded_components",
+}
+
+
+def advance_step_counter(trainer) -> None:
+    """Count one optimisation step under manual optimisation (``trainer.global_step`` + 1).
+
+    EM updates the parameters in ``on_train_epoch_end`` without a torch optimizer, so Lightning
+    would never advance its step; ``ModelCheckpoint`` skips every save at an unchanged step."""
+    progress = trainer.fit_loop.epoch_loop.manual_optimization.optim_step_progress
+    progress.increment_ready()
+    progress.increment_completed()
+
+
+def log_to_loggers(module: L.LightningModule, metrics: dict[str, float], step: int) -> None:
+    """Write ``metrics`` to every logger of the module's trainer at ``step`` (rank zero)."""
+    if module.trainer.global_rank != 0:
+        return
+    for lg in module.loggers:
+        lg.log_metrics(metrics, step=step)
+
+
+def _tag(metric: str, scope: str | None, name: str | None) -> str:
+    """``metric[/scope][/name]``: a logged tag."""
+    return "/".join(p for p in (metric, scope, name) if p)
+
+
+@torch.no_grad()
+def data_log_likelihood(model, x: torch.Tensor, lengths: torch.Tensor) -> tuple[float, int, int]:
+    """Total log-likelihood, frames and number of the sequences ``x (B, T, D)`` that ``model``
+    can generate (finite log-likelihood)."""
+    ll = model.log_likelihood(x.to(_model_dtype(model)), lengths).double().cpu()
+    ok = torch.isfinite(ll)
+    return float(ll[ok].sum()), int(torch.as_tensor(lengths).cpu()[ok].sum()), int(ok.sum())
+
+
+class EMModule(L.LightningModule):
+    """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``).
+    ``em_style``: one epoch is one EM iteration (the progress bar counts iterations).
+
+    The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`;
+    ``scope`` (e.g. a track name) goes into every logged tag after the metric name, so several
+    modules can share one logger (``train/loglik/<scope>/<class>``).
+    """
+
+    def __init__(
+        self,
+        models: Sequence[nn.Module],
+        names: Sequence[str] | None = None,
+        algorithm: str = _EM_DEFAULTS.algorithm,
+        normalization: str = _EM_DEFAULTS.normalization,
+        tol: float = _EM_DEFAULTS.tol,
+        init: str = _EM_DEFAULTS.init,
+        n_init: int = _EM_DEFAULTS.n_init,
+        init_iter: int = _EM_DEFAULTS.init_iter,
+        variance_floor: float = _EM_DEFAULTS.variance_floor,
+        min_variance: float = _EM_DEFAULTS.min_variance,
+        min_occupancy: float = _EM_DEFAULTS.min_occupancy,
+        min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
+        dead_components: str = _EM_DEFAULTS.dead_components,
+        seed: int = _EM_DEFAULTS.seed,
+        scope: Optional[str] = None,
+    ):
+        super().__init__()
+        self.em_style = True
+        if scope is not None and (not isinstance(scope, str) or not scope.strip("/")):
+            raise ValueError(f"scope: expected a non-empty tag prefix or None, got {scope!r}")
+        self.scope = scope.strip("/") if scope is not None else None
+        self.cfg = EMConfig(
+            algorithm=algorithm,
+            normalization=normalization,
+            n_iter=1,
+            tol=tol,
+            init=init,
+            n_init=n_init,
+            init_iter=init_iter,
+            variance_floor=variance_floor,
+            min_variance=min_variance,
+            min_occupancy=min_occupancy,
+            min_component_occupancy=min_component_occupancy,
+            dead_components=dead_components,
+            seed=seed,
+        )
+        self.models = nn.ModuleList(models)
+        self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
+        self.automatic_optimization = False
+        # the job logs its own hparams with the final metrics (one HParams session per run)
+        self.save_hyperparameters(ignore=["models", "names"], logger=False)
+        self.history: list[list[dict]] = [[] for _ in self.models]
+        self.floors: list = [None] * len(self.models)
+        self.n_frames = [0] * len(self.models)
+        self.last_metrics: dict[str, float] = {}
+        self._stats = None
+
+    # -- setup: floors and initialisation from the whole training set (same on every rank)
+    def setup(self, stage: str) -> None:
+        if stage != "fit":
+            return
+        dm = self.trainer.datamodule
+        if dm is None or not hasattr(dm, "class_data"):
+            raise ValueError("datamodule: EMModule needs a PaddedSequenceDataModule")
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c)
+            if x.shape[0] == 0:
+                raise ValueError(f"datamodule: no training sequence of class {c}")
+            self.floors[c] = compute_floor(x, ln, self.cfg)
+            self.n_frames[c] = int(ln.sum())
+            gen = torch.Generator().manual_seed(self.cfg.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.cfg, self.floors[c], gen)
+
+    def configure_optimizers(self):
+        return None
+
+    def on_train_epoch_start(self) -> None:
+        self._stats = [new_stats(m) for m in self.models]
+
+    def training_step(self, batch, batch_idx):
+        x, lengths, labels = batch
+        first = int(labels[0]) if len(labels) else 0
+        if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
+            model = self.models[first]
+            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.cfg.algorithm)
+            return None
+        for c, model in enumerate(self.models):
+            sel = labels == c
+            if bool(sel.any()):
+                ln = lengths[sel]
+                accumulate(
+                    model,
+                    self._stats[c],
+                    x[sel][:, : int(ln.max())].to(_model_dtype(model)),
+                    ln.cpu(),
+                    self.cfg.algorithm,
+                )
+        return None
+
+    def on_train_epoch_end(self) -> None:
+        stats = self._stats
+        flat = torch.cat([s.flatten() for s in stats])
+        if self.trainer.world_size > 1:
+            flat = self.trainer.strategy.reduce(flat.to(self.device), reduce_op="sum").cpu()
+        off = 0
+        for s in stats:
+            n = s.flatten().numel()
+            s.load_flat(flat[off : off + n])
+            off += n
+        it = self.current_epoch + 1
+        converged = True
+        metrics = {}
+        for c, model in enumerate(self.models):
+            ll = float(stats[c].log_lik)
+            if not math.isfinite(ll):
+                raise NonFiniteError(
+                    f"{self.names[c]}: total log-likelihood is non-finite ({ll}) at EM iteration {it}; stopping"
+                )
+            rep = m_step(model, stats[c], self.cfg, self.floors[c], it, self.names[c])
+            nf = max(float(stats[c].n_frames), 1.0)
+            prev = self.history[c][-1]["log_likelihood"] if self.history[c] else -math.inf
+            rec = {"iteration": it, "log_likelihood": ll, "per_frame": ll / nf, **rep.as_dict()}
+            self.history[c].append(rec)
+            if not (abs(ll - prev) < self.cfg.tol):
+                converged = False
+            name = self.names[c]
+            metrics[("train/loglik", name)] = ll
+            metrics[("train/loglik_per_frame", name)] = ll / nf
+            report = rep.as_dict()
+            for tag, key in EM_COUNTERS.items():
+                metrics[(f"train/safeguards/{tag}", name)] = float(report[key])
+        total = sum(float(s.log_lik) for s in stats)
+        frames = sum(float(s.n_frames) for s in stats)
+        metrics[("train/loglik", None)] = total
+        metrics[("train/loglik_per_frame", None)] = total / max(frames, 1.0)
+        metrics.update(self._validation_metrics())
+        self._stats = None
+        # callback_metrics (ModelCheckpoint / EarlyStopping monitors, progress bar: the totals,
+        # names without the scope) ...
+        plain = {_tag(m, None, n): v for (m, n), v in metrics.items()}
+        self.last_metrics = plain
+        for (m, n), v in metrics.items():
+            if n is None:  # the totals (Lightning's log costs milliseconds a call)
+                self.log(m, v, logger=False, rank_zero_only=True)
+        # ... and the loggers at step = EM iteration; then the step counter the checkpoint
+        # callback (which runs after this hook) sees
+        log_to_loggers(self, {_tag(m, self.scope, n): v for (m, n), v in metrics.items()}, it)
+        advance_step_counter(self.trainer)
+        if converged and it > 1:
+            log.info("EM converged at iteration %d (tol %.3g)", it, self.cfg.tol)
+            self.trainer.should_stop = True
+
+    def _validation_metrics(self) -> dict[tuple[str, str | None], float]:
+        """``val/loglik_per_frame`` per class and in total over the validation sequences the
+        models can generate (the others, e.g. shorter than a left-right model, are left out)."""
+        dm = self.trainer.datamodule
+        if getattr(dm, "val", None) is None:
+            return {}
+        out, tot, frames = {}, 0.0, 0
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c, "val")
+            if x.shape[0] == 0:
+                continue
+            ll, nf, _ = data_log_likelihood(model, x, ln)
+            if nf == 0:
+                continue
+            tot += ll
+            frames += nf
+            out[("val/loglik_per_frame", self.names[c])] = ll / nf
+        if frames:
+            out[("val/loglik_per_frame", None)] = tot / frames
+        return out
+
+    def on_train_end(self) -> None:
+        if self.trainer.global_rank == 0:
+            for name, hist in zip(self.names, self.history):
+                log_safeguard_summary(name, hist)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["em_history"] = self.history
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
+        self.history = checkpoint.get("em_history", self.history)
+
+    def fit_results(self) -> list[FitResult]:
+        """One :class:`~hmm2torch.training.em.FitResult` per class, as ``fit_many`` returns
+        them: ``log_likelihoods[k]`` under the parameters after EM iteration k + 1 (an epoch
+        records the log-likelihood before its M-step, so the last one is computed here)."""
+        dm = self.trainer.datamodule
+        out = []
+        for c, (model, hist) in enumerate(zip(self.models, self.history)):
+            x, ln = dm.class_data(c)
+            last, nf, n_used = data_log_likelihood(model, x, ln)
+            lls = [h["log_likelihood"] for h in hist[1:]] + ([last] if hist else [])
+            history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)} for h, ll in zip(hist, lls)]
+            out.append(
+                FitResult(
+                    log_likelihoods=lls,
+                    initial_log_likelihood=hist[0]["log_likelihood"] if hist else last,
+                    n_frames=nf,
+                    n_iter=len(hist),
+                    algorithm=self.cfg.algorithm,
+                    converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.cfg.tol,
+                    normalization=self.cfg.normalization,
+                    history=history,
+                    n_sequences=int(x.shape[0]),
+                    n_sequences_used=n_used,
+                )
+            )
+        return out
+
+    def final_metrics(self) -> dict[str, float]:
+        """``final/<metric>`` of the last EM iteration, and ``final/iterations``."""
+        out = {f"final/{k}": v for k, v in self.last_metrics.items() if k.startswith(("train/", "val/"))}
+        if self.history and self.history[0]:
+            out["final/iterations"] = float(len(self.history[0]))
+        return out
+
+
+# ------------------------------------------------------------------------------ gradient
+
+
+class GradientModule(L.LightningModule):
+    """Gradient training (automatic optimisation) of the class models' unconstrained
+    parameters: ``objective="ml"`` maximises each class model's likelihood of its own data,
+    ``"mmi"`` the posterior of the right class (conditional maximum likelihood)."""
+
+    def __init__(
+        self,
+        models: Sequence[nn.Module],
+        names: Sequence[str] | None = None,
+        objective: str = "ml",
+        optimizer: str = "adam",
+        lr: float = 0.05,
+        weight_decay: float = 0.0,
+        mmi_weight: float = 1.0,
+        ml_weight: float | None = None,
+        init: str = _EM_DEFAULTS.init,
+        variance_floor: float = _EM_DEFAULTS.variance_floor,
+        min_variance: float = _EM_DEFAULTS.min_variance,
+        seed: int = _EM_DEFAULTS.seed,
+    ):
+        super().__init__()
+        from ..gradient import OBJECTIVES, check_optimizer
+
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {objective!r}")
+        check_optimizer(optimizer)
+        if not (lr > 0):
+            raise ValueError(f"lr: must be > 0, got {lr!r}")
+        self.models = nn.ModuleList(models)
+        self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
+        self.objective, self.optimizer_name, self.lr, self.weight_decay = objective, optimizer, lr, weight_decay
+        self.mmi_weight = mmi_weight
+        self.ml_weight = (1.0 if objective == "ml" else 0.1) if ml_weight is None else ml_weight
+        self.init_cfg = EMConfig(init=init, variance_floor=variance_floor, min_variance=min_variance, seed=seed)
+        self.save_hyperparameters(ignore=["models", "names"], logger=False)
+        self.history: list[dict] = []
+
+    def setup(self, stage: str) -> None:
+        if stage != "fit" or self.init_cfg.init == "none":
+            return
+        dm = self.trainer.datamodule
+        for c, model in enumerate(self.models):
+            x, ln = dm.class_data(c)
+            floor = compute_floor(x, ln, self.init_cfg)
+            gen = torch.Generator().manual_seed(self.init_cfg.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_cfg, floor, gen)
+
+    def configure_optimizers(self):
+        from ..gradient import make_optimizer
+
+        return make_optimizer(self.optimizer_name, self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+
+    def training_step(self, batch, batch_idx):
+        from ..gradient import objective_terms
+
+        x, lengths, labels = batch
+        terms = objective_terms(list(self.models), x, lengths, labels, need_all=self.objective == "mmi")
+        frames = float(lengths.sum())
+        loss = -self.ml_weight * terms["ml"] / frames
+        if self.objective == "mmi":
+            loss = loss - self.mmi_weight * terms["mmi"] / x.shape[0]
+            self.log("train/class_posterior", terms["mmi"] / x.shape[0], prog_bar=True)
+            self.log("train/accuracy", terms["accuracy"], prog_bar=True)
+        self.log("train/loss", loss, prog_bar=True)
+        self.log("train/loglik_per_frame", terms["ml"] / frames, prog_bar=True)
+        return loss
+
+    def on_train_epoch_end(self) -> None:
+        m = self.trainer.callback_metrics
+        self.history.append({k: float(v) for k, v in m.items()})
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
+
+    def final_metrics(self) -> dict[str, float]:
+        return {f"final/{k}": v for k, v in (self.history[-1] if self.history else {}).items()}
