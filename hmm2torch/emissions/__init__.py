@@ -1,0 +1,31 @@
+"""Emission models: per-state observation densities behind one interface.
+
+``base`` holds the interface (:class:`Emission`, :class:`FixedEmission`); ``gaussian`` the
+Gaussian mixture; ``gaussian_ops`` its parameter operations on plain tensors; ``kmeans`` the
+clustering its initialisation (and the state assignment of EM's k-means init) uses.
+"""
+
+from .base import Emission, FixedEmission
+from .gaussian import GaussianMixture
+from .gaussian_ops import (
+    COVARIANCE_TYPES,
+    DEAD_COMPONENTS,
+    floor_covariances,
+    gmm_from_frames,
+    split_components,
+    std_of,
+)
+from .kmeans import kmeans
+
+__all__ = [
+    "COVARIANCE_TYPES",
+    "DEAD_COMPONENTS",
+    "Emission",
+    "FixedEmission",
+    "GaussianMixture",
+    "floor_covariances",
+    "gmm_from_frames",
+    "kmeans",
+    "split_components",
+    "std_of",
+]
