@@ -395,22 +395,54 @@ def test_corpus_rosbag_takes_header_stamps(tmp_path, storage):
         E.load_corpus(_compose(base + ["corpus.labels=[flat]"]))
 
 
-def test_relative_paths_are_taken_from_hydras_original_cwd(tmp_path, monkeypatch):
+def test_relative_paths_are_taken_from_base_dir_not_the_current_directory(tmp_path, monkeypatch):
+    (tmp_path / "base").mkdir()
+    (tmp_path / "cwd").mkdir()
+    _write_table(tmp_path / "base" / "log.csv")
+    _write_table(tmp_path / "cwd" / "log.csv", T=40)  # another table under the same name
+    monkeypatch.chdir(tmp_path / "cwd")
+    kw = dict(time_column="t", sensor_prefix="sonar_", label_column="lab", labels=["a", "b"], snap=False)
+    from_base = table_corpus("log.csv", base_dir=tmp_path / "base", **kw)
+    absolute = table_corpus(str(tmp_path / "base" / "log.csv"), **kw)
+    from_cwd = table_corpus("log.csv", **kw)  # no base_dir: the current directory
+    assert from_base.generator["sources"] == [str(tmp_path / "base" / "log.csv")]
+    assert from_cwd.generator["sources"] == [str(tmp_path / "cwd" / "log.csv")]
+    for a, b in zip(from_base.runs, absolute.runs):
+        np.testing.assert_array_equal(a.frames, b.frames)
+    assert sum(r.n_frames for r in from_cwd.runs) == 40 != sum(r.n_frames for r in from_base.runs)
+    with pytest.raises(ValueError, match=r"path: .*missing\.csv does not exist .*taken from .*base"):
+        table_corpus("missing.csv", base_dir=tmp_path / "base", label_column="lab")
+
+
+def test_the_job_passes_hydras_original_cwd_as_base_dir(tmp_path, monkeypatch):
     from hydra.core.hydra_config import HydraConfig
 
     (tmp_path / "start").mkdir()
     (tmp_path / "job").mkdir()
     _write_table(tmp_path / "start" / "log.csv")
+    overrides = ["corpus=table", "corpus.path=log.csv", "corpus.time_column=t", "corpus.sensor_prefix=sonar_"]
+    overrides += ["corpus.label_column=lab", "corpus.labels=[a,b]"]
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose("recognize", overrides=["corpus=table"], return_hydra_config=True)
+        cfg = compose("recognize", overrides=overrides, return_hydra_config=True)
     with open_dict(cfg):
         cfg.hydra.runtime.cwd = str(tmp_path / "start")  # where the command was started
     monkeypatch.chdir(tmp_path / "job")  # hydra.job.chdir=true moved the job here
     HydraConfig.instance().set_config(cfg)
     try:
-        c = table_corpus("log.csv", time_column="t", sensor_prefix="sonar_", label_column="lab", labels=["a", "b"])
-        with pytest.raises(ValueError, match=r"relative paths are taken from the directory the command was started"):
-            table_corpus("job.csv", label_column="lab")
+        c = E.load_corpus(cfg)
     finally:
         HydraConfig.instance().cfg = None
     assert c.generator["sources"] == [str(tmp_path / "start" / "log.csv")]
+
+
+def test_corpora_import_neither_hydra_nor_omegaconf():
+    import ast
+    from pathlib import Path
+
+    import hmm2torch.corpora
+
+    for path in sorted(Path(hmm2torch.corpora.__file__).parent.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not [n for n in names if n.split(".")[0] in ("hydra", "omegaconf")], path

@@ -6,7 +6,7 @@ and ``conf/corpus/rosbag.yaml``.
 One module per format: ``table`` (CSV / Parquet), ``wall_following``, ``ts`` (aeon), ``rosbag``;
 ``own_corpus`` holds what the corpora of one's own files share (paths, segment files, splits)."""
 
-from hmm2torch.corpora.loaders.own_corpus import SPLIT_NAMES, cut_run_in_time, expand_paths, start_dir
+from hmm2torch.corpora.loaders.own_corpus import SPLIT_NAMES, cut_run_in_time, expand_paths
 from hmm2torch.corpora.loaders.rosbag import load_rosbag, rosbag_corpus
 from hmm2torch.corpora.loaders.table import load_table, table_corpus
 from hmm2torch.corpora.loaders.ts import load_ts, read_ts
@@ -23,6 +23,5 @@ __all__ = [
     "load_wall_following",
     "read_ts",
     "rosbag_corpus",
-    "start_dir",
     "table_corpus",
 ]

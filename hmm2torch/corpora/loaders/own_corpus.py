@@ -36,27 +36,19 @@ def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
 SPLIT_NAMES = ("train", "validation", "test")
 
 
-def start_dir() -> Path:
-    """The directory the command was started from: Hydra's original cwd inside a Hydra job (even
-    with ``hydra.job.chdir=true``), the current directory otherwise."""
-    from hydra.core.hydra_config import HydraConfig
-
-    if HydraConfig.initialized():
-        from hydra.utils import get_original_cwd
-
-        return Path(get_original_cwd())
-    return Path.cwd()
-
-
-def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, key: str) -> list[Path]:
+def expand_paths(
+    paths: str | os.PathLike | Sequence[str | os.PathLike] | None,
+    key: str,
+    base_dir: str | os.PathLike | None = None,
+) -> list[Path]:
     """Files named by one path, glob (``runs/*.csv``, ``**`` allowed) or a list of them, in order
-    (each glob sorted). ``~`` and ``$VAR`` are expanded; relative paths are taken from the
-    directory the command was started from (``start_dir``). A plain path must exist and a glob
-    must match: else a ``ValueError`` naming ``key``."""
+    (each glob sorted). ``~`` and ``$VAR`` are expanded; relative paths are taken from
+    ``base_dir`` (default the current directory). A plain path must exist and a glob must match:
+    else a ``ValueError`` naming ``key``."""
     items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths or [])
     if not items:
         raise ValueError(f"{key}: no file given")
-    base = start_dir()
+    base = Path(base_dir) if base_dir is not None else Path.cwd()
     out: list[Path] = []
     for item in items:
         raw = os.path.expandvars(os.path.expanduser(str(item)))
@@ -67,10 +59,7 @@ def expand_paths(paths: str | os.PathLike | Sequence[str | os.PathLike] | None, 
                 raise ValueError(f"{key}: {str(item)!r} matches no file ({p})")
             out.extend(matches)
         elif not p.exists():
-            raise ValueError(
-                f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from "
-                f"the directory the command was started in, {base})"
-            )
+            raise ValueError(f"{key}: {p} does not exist (from {str(item)!r}; relative paths are taken from {base})")
         else:
             out.append(p.resolve())
     return out
@@ -215,10 +204,12 @@ def _own_corpus(
     snap: bool,
     name: str | None,
     generator: dict[str, Any],
+    base_dir: str | os.PathLike | None = None,
 ) -> Corpus:
     """The part ``table_corpus`` and ``rosbag_corpus`` share: files -> runs (``load_one(path) -> (Run,
     frame period or None)`` with run id = the file's stem), labels from the loader or a segment file, the label check, the
-    split (in time for ``path``, by file for ``files``)."""
+    split (in time for ``path``, by file for ``files``); relative paths from ``base_dir`` (default
+    the current directory)."""
     if (path is None) == (files is None):
         raise ValueError(
             "path / files: give exactly one (path: split each file in time; files: {train: [...], "
@@ -226,7 +217,7 @@ def _own_corpus(
         )
     if path is not None:
         tf, vf = _check_fractions(train_fraction, validation_fraction)
-        by_split = {"all": expand_paths(path, "path")}
+        by_split = {"all": expand_paths(path, "path", base_dir)}
     else:
         if not isinstance(files, Mapping):
             raise ValueError(f"files: must map split names to files, got {type(files).__name__}")
@@ -236,7 +227,7 @@ def _own_corpus(
         for need in ("train", "test"):
             if need not in files:
                 raise ValueError(f"files: needs a {need!r} split")
-        by_split = {s: expand_paths(files[s], f"files.{s}") for s in SPLIT_NAMES if s in files}
+        by_split = {s: expand_paths(files[s], f"files.{s}", base_dir) for s in SPLIT_NAMES if s in files}
     labels = [str(lab) for lab in labels] if labels is not None else None  # Parquet / YAML labels may be numbers
     sources = [p for ps in by_split.values() for p in ps]
     stems: dict[str, Path] = {}
@@ -251,7 +242,7 @@ def _own_corpus(
     runs = [r for r, _ in loaded]
     periods = {fp for _, fp in loaded}
     if segments is not None:
-        seg_path = expand_paths(segments, "segments")
+        seg_path = expand_paths(segments, "segments", base_dir)
         if len(seg_path) != 1:
             raise ValueError(f"segments: one file, got {len(seg_path)}")
         _label_from_segments(runs, sources, seg_path[0], track, segment_units, fill_label)

@@ -183,13 +183,14 @@ def rosbag_corpus(
     validation_fraction: float = 0.0,
     snap: bool = True,
     name: str | None = None,
+    base_dir: str | os.PathLike | None = None,
 ) -> Corpus:
     """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``conf/corpus/rosbag.yaml``; needs
     ``rosbags``). Each bag is one run (``load_rosbag``: topic -> {column: field path}, sample-and-hold
     on a ``frame_period`` clock from the first message, message times from ``header.stamp`` when
     the message has one and ``time="header"``, receive times otherwise). Labels of ``track``: a
     string topic ``label_topic`` (field ``label_field``), or a segment file as in ``table_corpus``
-    (times in s from the bag's first message). path / files, labels and the split as in ``table_corpus``.
+    (times in s from the bag's first message). path / files, labels, the split and ``base_dir`` as in ``table_corpus``.
     """
     if not topics:
         raise ValueError("topics: must map at least one topic to {column: field}")
@@ -237,4 +238,5 @@ def rosbag_corpus(
         snap=snap,
         name=name,
         generator=gen,
+        base_dir=base_dir,
     )

@@ -157,14 +157,15 @@ def table_corpus(
     validation_fraction: float = 0.0,
     snap: bool = True,
     name: str | None = None,
+    base_dir: str | os.PathLike | None = None,
 ) -> Corpus:
     """A train/test(/validation) corpus from your own CSV or Parquet tables (``conf/corpus/table.yaml``).
 
     path: one file, a glob or a list (each file one run, cut in time: the first ``train_fraction``
     of its frames ``train``, then ``validation_fraction`` ``validation``, the rest ``test``, cuts
     snapped to label boundaries when ``snap``); or files: {train: [...], test: [...],
-    validation: [...]} (globs allowed) to split by file. Relative paths: from the directory the
-    command was started in.
+    validation: [...]} (globs allowed) to split by file. Relative paths (data and segment files):
+    from ``base_dir`` (default the current directory; a job passes the directory it was started in).
     sensors: source columns (list) or sensor name -> column; or sensor_prefix: every column whose
     name starts with it (header order); neither: every column but the time and label columns.
     time_column: time stamps in s; else frames ``frame_period`` s apart (or ``1 / rate_hz``; 1 s).
@@ -270,4 +271,5 @@ def table_corpus(
         snap=snap,
         name=name,
         generator=gen,
+        base_dir=base_dir,
     )
