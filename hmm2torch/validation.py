@@ -112,3 +112,22 @@ def check_sequences(
         b, t = (valid & ~finite).nonzero()[0].tolist()
         raise ValueError(f"x: contains NaN or inf in sequence {b} at frame {t}")
     return x, lengths_t
+
+
+def check_log_densities(log_obs: torch.Tensor, x: torch.Tensor, lengths: torch.Tensor) -> None:
+    """Emission log-densities ``log_obs (B, T, N)`` of the valid frames of ``x (B, T, D)`` must be
+    finite or -inf, and not -inf for every state (that is an overflow of the density, e.g.
+    frames in raw units far from every mean)."""
+    T = log_obs.shape[1]
+    valid = torch.arange(T, device=log_obs.device)[None, :] < lengths[:, None]
+    bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | (log_obs == float("-inf")).all(-1)
+    bad &= valid
+    if bool(bad.any()):
+        b, t = bad.nonzero()[0].tolist()
+        scale = float(x[b, t].abs().max())
+        raise ValueError(
+            f"x: the emission log-densities overflow at sequence {b}, frame {t} "
+            f"(largest |x| there {scale:.3g}; every state scores "
+            f"{log_obs[b, t].tolist()[:4]}...): rescale the features (for example "
+            "standardise them) or use float64"
+        )

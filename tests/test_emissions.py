@@ -62,3 +62,26 @@ def test_accumulate_update_recovers_a_gaussian():
         em.means[0, 0].detach(), torch.tensor([1.0, -2.0], dtype=torch.float64), atol=0.03, rtol=0
     )
     torch.testing.assert_close(em.covariances[0, 0].detach(), torch.tensor(L @ L.T), atol=0.03, rtol=0)
+
+
+@pytest.mark.parametrize("cov", ["full", "diag"])
+def test_accumulate_uses_exactly_the_scores_it_is_given_and_the_emission_keeps_no_state(cov):
+    model = random_model(np.random.default_rng(3), 3, n_features=3, n_components=3, covariance_type=cov)
+    em = model.emission
+    gen = torch.Generator().manual_seed(0)
+    x, other = torch.randn(2, 40, 3, generator=gen, dtype=torch.float64).unbind(0)
+    weights = torch.softmax(torch.randn(40, 3, generator=gen, dtype=torch.float64), -1)
+    attributes = set(vars(em))
+    with torch.no_grad():
+        scores = em.score(x)
+        torch.testing.assert_close(scores.log_prob, em.log_prob(x), rtol=0, atol=0)
+    assert set(vars(em)) == attributes  # scoring leaves nothing behind for accumulate
+    given, computed, foreign = em.init_stats(), em.init_stats(), em.init_stats()
+    em.accumulate(given, x, weights, scores)
+    em.accumulate(computed, x, weights)
+    em.accumulate(foreign, x, weights, em.score(other))  # responsibilities of other frames
+    for key in given:
+        assert torch.equal(given[key], computed[key]), key
+    assert not torch.equal(foreign["occupancy"], computed["occupancy"])
+    with pytest.raises(ValueError, match="scores: expected the component log-densities of 40 frames"):
+        em.accumulate(em.init_stats(), x, weights, em.score(x[:20]))

@@ -1,18 +1,40 @@
-"""Emission models: per-state observation densities behind one interface.
+"""The emission interface: per-state observation densities and their EM statistics contract.
 
-``Emission`` is everything training needs of an observation model: densities
-(``log_prob``), EM statistics in the accumulate-then-update style (``init_stats``,
-``accumulate(stats, frames, state_weights)``, ``update(stats, ...)``), initialisation from
-frames with a state assignment (``initialize``) and optional growth (``split``). Training code
-touches an emission only through these methods, so any family trains through the same EM code.
-Statistics are float64 on the emission's device whatever the model's dtype."""
+``Emission`` is everything training needs of an observation model:
+
+* densities: ``log_prob(x (..., D)) -> (..., N)``; ``score(x)`` gives the same log-densities
+  with the family's per-state detail (:class:`EmissionScores`) that its ``accumulate`` reuses,
+  so the E-step evaluates the densities once;
+* EM statistics, accumulate-then-update: ``stats = init_stats()``, then
+  ``accumulate(stats, frames, state_weights, scores)`` per batch (in place), then
+  ``update(stats, **options)``. What ``update`` receives is exactly the dict ``init_stats``
+  made and ``accumulate`` added to (summed across processes by the caller); nothing else
+  passes from the E-step to the M-step, and the emission keeps no state between them;
+* initialisation from frames with a state assignment (``initialize``) and optional growth
+  (``split``).
+
+Training code touches an emission only through these methods, so any family trains through the
+same EM code. Statistics are float64 on the emission's device whatever the model's dtype. A
+family's M-step and initialisation options (variance floors, occupancy thresholds, ...) are
+keyword arguments of its own ``update`` / ``initialize``, which the training loop passes by name
+(``training.em.m_update``); families without such options take and ignore them (``**options``).
+"""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
+
+
+class EmissionScores(NamedTuple):
+    """One scoring of frames ``x (..., D)``: ``log_prob (..., N)`` the state log-densities and
+    ``within_state`` the family's per-state detail that its ``accumulate`` reuses for the same
+    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None."""
+
+    log_prob: torch.Tensor
+    within_state: torch.Tensor | None = None
 
 
 class Emission(nn.Module):
@@ -31,26 +53,31 @@ class Emission(nn.Module):
         """x (..., D) -> (..., N) log b_n(x)."""
         raise NotImplementedError
 
+    def score(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) -> the log-densities (..., N) and the detail ``accumulate`` reuses (none
+        by default)."""
+        return EmissionScores(self.log_prob(x))
+
     def init_stats(self) -> dict[str, torch.Tensor]:
         """Zero sufficient statistics (float64, on the emission's device)."""
         raise NotImplementedError
 
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
-        """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
-        to ``stats`` in place (any latent structure inside a state is the emission's own)."""
-        raise NotImplementedError
-
-    def update(
+    def accumulate(
         self,
         stats: dict[str, torch.Tensor],
-        *,
-        variance_floor: float | torch.Tensor | None = None,
-        min_occupancy: float = 0.0,
-        min_component_occupancy: float = 0.0,
-        dead_components: str = "reseed",
-        perturb: float = 0.2,
-    ) -> dict[str, torch.Tensor]:
-        """M-step from accumulated statistics (in place); returns a report of tensors."""
+        frames: torch.Tensor,
+        state_weights: torch.Tensor,
+        scores: EmissionScores | None = None,
+    ) -> None:
+        """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
+        to ``stats`` in place (any latent structure inside a state is the emission's own).
+        ``scores``: what ``score`` gave for these frames (any leading shape of ``F`` frames),
+        None: computed here when needed."""
+        raise NotImplementedError
+
+    def update(self, stats: dict[str, torch.Tensor], **options: Any) -> dict[str, torch.Tensor]:
+        """M-step from the statistics ``accumulate`` added up (in place); ``options``: the
+        family's own M-step options (see its ``update``). Returns a report of tensors."""
         raise NotImplementedError
 
     def initialize(
@@ -58,10 +85,11 @@ class Emission(nn.Module):
         frames: torch.Tensor,
         states: torch.Tensor,
         *,
-        variance_floor: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        **options: Any,
     ) -> None:
-        """Set the parameters from ``frames (F, D)`` assigned to ``states (F,)`` (long)."""
+        """Set the parameters from ``frames (F, D)`` assigned to ``states (F,)`` (long);
+        ``options``: the family's own (see its ``initialize``)."""
         raise NotImplementedError
 
     def split(self, n_components: int, perturb: float = 0.2) -> "Emission":
@@ -82,7 +110,13 @@ class FixedEmission(Emission):
     def init_stats(self) -> dict[str, torch.Tensor]:
         return {}
 
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
+    def accumulate(
+        self,
+        stats: dict[str, torch.Tensor],
+        frames: torch.Tensor,
+        state_weights: torch.Tensor,
+        scores: EmissionScores | None = None,
+    ) -> None:
         """Nothing to accumulate."""
 
     def update(self, stats: dict[str, torch.Tensor], **options: Any) -> dict[str, torch.Tensor]:
@@ -93,7 +127,7 @@ class FixedEmission(Emission):
         frames: torch.Tensor,
         states: torch.Tensor,
         *,
-        variance_floor: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        **options: Any,
     ) -> None:
         """Nothing to initialise (set up by its own training)."""

@@ -11,7 +11,7 @@ from torch import nn
 from .. import kernels
 from ..constants import LOG_2PI
 from ..validation import as_tensor, check_finite, check_probabilities
-from .base import Emission
+from .base import Emission, EmissionScores
 from .gaussian_ops import (
     COVARIANCE_TYPES,
     DEAD_COMPONENTS,
@@ -298,25 +298,17 @@ class GaussianMixture(Emission):
         comp = comp + self.log_weights.to(dt)
         return comp.reshape(*lead, N, M)
 
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., D) -> (..., N) log b_n(x)."""
+    def score(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) -> log b_n(x) (..., N) and, with several components, the component
+        log-densities (..., N, M) that ``accumulate`` turns into responsibilities."""
         comp = self.component_log_prob(x)
         if self.n_components == 1:
-            return comp.squeeze(-1)
-        if not torch.is_grad_enabled() or not comp.requires_grad:
-            # the E-step scores these frames, then accumulates them: keep the components once
-            self._last_components = (self._frames_key(x), comp)
-        return torch.logsumexp(comp, -1)
+            return EmissionScores(comp.squeeze(-1))
+        return EmissionScores(torch.logsumexp(comp, -1), comp)
 
-    def _frames_key(self, x: torch.Tensor) -> tuple:
-        """Identifies frames (storage, size, in-place version) under the current parameters."""
-        return (x.data_ptr(), x.numel(), x._version, x.dtype, x.device, tuple(p._version for p in self.parameters()))
-
-    def _cached_components(self, frames: torch.Tensor) -> torch.Tensor | None:
-        cached = self.__dict__.pop("_last_components", None)
-        if cached is not None and cached[0] == self._frames_key(frames):
-            return cached[1].reshape(frames.shape[0], self.n_states, self.n_components)
-        return None
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., D) -> (..., N) log b_n(x)."""
+        return self.score(x).log_prob
 
     # ------------------------------------------------------------------ EM hooks
     def init_stats(self) -> dict[str, torch.Tensor]:
@@ -330,10 +322,17 @@ class GaussianMixture(Emission):
         }
 
     @torch.no_grad()
-    def accumulate(self, stats: dict[str, torch.Tensor], frames: torch.Tensor, state_weights: torch.Tensor) -> None:
+    def accumulate(
+        self,
+        stats: dict[str, torch.Tensor],
+        frames: torch.Tensor,
+        state_weights: torch.Tensor,
+        scores: EmissionScores | None = None,
+    ) -> None:
         """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
         (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
-        (N, M, D). Component responsibilities within each state are computed here."""
+        (N, M, D). Component responsibilities within each state come from
+        ``scores.within_state`` (what ``score`` gave for these frames), else are computed here."""
         if frames.dim() != 2 or frames.shape[1] != self.n_features:
             raise ValueError(f"frames: expected shape (F, {self.n_features}), got {tuple(frames.shape)}")
         if tuple(state_weights.shape) != (frames.shape[0], self.n_states):
@@ -341,27 +340,37 @@ class GaussianMixture(Emission):
                 f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}), got {tuple(state_weights.shape)}"
             )
         N, M, D = self.n_states, self.n_components, self.n_features
-        xd = frames.double()
-        weights = state_weights.double()
+        frames64 = frames.double()
+        state_weights64 = state_weights.double()
         if M == 1:
-            resp = weights[:, :, None]
+            responsibilities = state_weights64[:, :, None]
         else:
-            comp = self._cached_components(frames)
-            if comp is None:
-                comp = self.component_log_prob(frames)
-            comp = comp.double()
-            resp = torch.softmax(comp, -1) * weights[:, :, None]
-        wk = resp.reshape(-1, N * M)
-        stats["occupancy"] += wk.sum(0).reshape(N, M)
-        stats["sum_x"] += (wk.T @ xd).reshape(N, M, D)
+            if scores is not None and scores.within_state is not None:
+                component_scores = scores.within_state
+                if component_scores.numel() != frames.shape[0] * N * M:
+                    raise ValueError(
+                        f"scores: expected the component log-densities of {frames.shape[0]} frames "
+                        f"({N} states x {M} components), got shape {tuple(component_scores.shape)}"
+                    )
+                component_scores = component_scores.reshape(frames.shape[0], N, M)
+            else:
+                component_scores = self.component_log_prob(frames)
+            component_scores = component_scores.double()
+            responsibilities = torch.softmax(component_scores, -1) * state_weights64[:, :, None]
+        component_weights = responsibilities.reshape(-1, N * M)
+        stats["occupancy"] += component_weights.sum(0).reshape(N, M)
+        stats["sum_x"] += (component_weights.T @ frames64).reshape(N, M, D)
         if self.covariance_type == "full":
             # one batched GEMM per chunk of frames: sum_f w_fk x_f x_f^T = (w_k * X)^T X
-            for s0 in range(0, xd.shape[0], _MATMUL_FRAMES):
-                xs, ws = xd[s0 : s0 + _MATMUL_FRAMES], wk[s0 : s0 + _MATMUL_FRAMES]
-                weighted = ws.T[:, :, None] * xs[None]  # (K, F, D)
-                stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), xs).reshape(N, M, D, D)
+            for first in range(0, frames64.shape[0], _MATMUL_FRAMES):
+                frame_chunk, weight_chunk = (
+                    frames64[first : first + _MATMUL_FRAMES],
+                    component_weights[first : first + _MATMUL_FRAMES],
+                )
+                weighted = weight_chunk.T[:, :, None] * frame_chunk[None]  # (K, F, D)
+                stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), frame_chunk).reshape(N, M, D, D)
         else:
-            stats["sum_xx"] += (wk.T @ (xd * xd)).reshape(N, M, D)
+            stats["sum_xx"] += (component_weights.T @ (frames64 * frames64)).reshape(N, M, D)
 
     @torch.no_grad()
     def update(
@@ -392,24 +401,32 @@ class GaussianMixture(Emission):
         if dead_components not in DEAD_COMPONENTS:
             raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, got {dead_components!r}")
         N, M, D = self.n_states, self.n_components, self.n_features
-        ctype = self.covariance_type
-        ow, om, oc = (self.weights.detach().double(), self.means.detach().double(), self.covariances.detach().double())
-        occ = stats["occupancy"]
-        zero = occ.new_zeros((), dtype=torch.long)
-        state_occ = occ.sum(1)
-        state_ok = (state_occ > 0) & (state_occ >= min_occupancy)
-        comp_ok = (occ > 0) & (occ >= min_component_occupancy) & state_ok[:, None]
-        safe = torch.where(comp_ok, occ, torch.ones_like(occ))
-        mu = stats["sum_x"] / safe[..., None]
-        if ctype == "full":
-            cov = stats["sum_xx"] / safe[..., None, None] - mu[..., :, None] * mu[..., None, :]
-            cov = 0.5 * (cov + cov.transpose(-1, -2))
+        covariance_type = self.covariance_type
+        old_weights, old_means, old_covariances = (
+            self.weights.detach().double(),
+            self.means.detach().double(),
+            self.covariances.detach().double(),
+        )
+        component_occupancy = stats["occupancy"]
+        zero = component_occupancy.new_zeros((), dtype=torch.long)
+        state_occupancy = component_occupancy.sum(1)
+        state_updated = (state_occupancy > 0) & (state_occupancy >= min_occupancy)
+        component_alive = (
+            (component_occupancy > 0) & (component_occupancy >= min_component_occupancy) & state_updated[:, None]
+        )
+        component_divisor = torch.where(component_alive, component_occupancy, torch.ones_like(component_occupancy))
+        means = stats["sum_x"] / component_divisor[..., None]
+        if covariance_type == "full":
+            covariances = (
+                stats["sum_xx"] / component_divisor[..., None, None] - means[..., :, None] * means[..., None, :]
+            )
+            covariances = 0.5 * (covariances + covariances.transpose(-1, -2))
         else:
-            var = (stats["sum_xx"] / safe[..., None] - mu * mu).clamp_min(0)
-            cov = var if ctype == "diag" else var.mean(-1)
-        mu = torch.where(comp_ok[..., None], mu, om)
-        shape = (N, M) + (1,) * (cov.dim() - 2)
-        cov = torch.where(comp_ok.reshape(shape), cov, oc)
+            variances = (stats["sum_xx"] / component_divisor[..., None] - means * means).clamp_min(0)
+            covariances = variances if covariance_type == "diag" else variances.mean(-1)
+        means = torch.where(component_alive[..., None], means, old_means)
+        shape = (N, M) + (1,) * (covariances.dim() - 2)
+        covariances = torch.where(component_alive.reshape(shape), covariances, old_covariances)
         report: dict[str, torch.Tensor] = {
             "floored_variances": zero,
             "skipped_components": zero,
@@ -417,23 +434,30 @@ class GaussianMixture(Emission):
             "removed_components": zero,
         }
         if variance_floor is not None and not (isinstance(variance_floor, (int, float)) and variance_floor <= 0):
-            floor = torch.as_tensor(variance_floor, dtype=torch.float64).to(cov.device)
-            cov, report["floored_variances"] = floor_covariances(cov, floor.expand(D), ctype)
-        st_safe = torch.where(state_ok, state_occ, torch.ones_like(state_occ))
-        w = torch.where(comp_ok, occ, torch.zeros_like(occ)) / st_safe[:, None]
-        w = torch.where(state_ok[:, None], w, ow)
-        report["skipped_states"] = ~state_ok
-        dead = state_ok[:, None] & ~comp_ok
+            floor_vector = torch.as_tensor(variance_floor, dtype=torch.float64).to(covariances.device)
+            covariances, report["floored_variances"] = floor_covariances(
+                covariances, floor_vector.expand(D), covariance_type
+            )
+        state_divisor = torch.where(state_updated, state_occupancy, torch.ones_like(state_occupancy))
+        weights = (
+            torch.where(component_alive, component_occupancy, torch.zeros_like(component_occupancy))
+            / state_divisor[:, None]
+        )
+        weights = torch.where(state_updated[:, None], weights, old_weights)
+        report["skipped_states"] = ~state_updated
+        dead_mask = state_updated[:, None] & ~component_alive
         if M > 1:
             if dead_components == "keep":
-                w = torch.where(dead, ow, w)
-                w = w / w.sum(1, keepdim=True)
-                report["skipped_components"] = dead.sum()
+                weights = torch.where(dead_mask, old_weights, weights)
+                weights = weights / weights.sum(1, keepdim=True)
+                report["skipped_components"] = dead_mask.sum()
             elif dead_components == "remove":
-                report["removed_components"] = dead.sum()
+                report["removed_components"] = dead_mask.sum()
             else:
-                w, mu, cov, report["reseeded_components"] = _reseed(w, mu, cov, dead, ctype, perturb)
-        report["non_finite"] = self._write(w / w.sum(-1, keepdim=True), mu, cov)
+                weights, means, covariances, report["reseeded_components"] = _reseed(
+                    weights, means, covariances, dead_mask, covariance_type, perturb
+                )
+        report["non_finite"] = self._write(weights / weights.sum(-1, keepdim=True), means, covariances)
         return report
 
     @torch.no_grad()

@@ -4,9 +4,11 @@ first-order normalisation, and Viterbi / segmental k-means training (``"viterbi"
 The E-step accumulates :class:`~hmm2torch.training.stats.HMM2Stats` (float64, on the model's
 structure and device) over any number of batches; the M-step re-estimates every parameter from
 them, with the safeguards of :mod:`hmm2torch.training.robust`. Both reach the model only
-through its interface (``expected_counts``, ``viterbi``, ``transition_probs``,
-``write_transitions``) and the emission only through ``Emission`` (``init_stats``,
-``accumulate``, ``update``, ``initialize``, ``split``), so any emission family trains here.
+through its interface (``log_params``, ``transition_probs``, ``write_transitions``) and the
+emission only through ``Emission`` (``score``, ``init_stats``, ``accumulate``, ``update``,
+``initialize``, ``split``), so any emission family trains here. The E-step scores each batch
+once (``Emission.score``), runs the recursion of :mod:`hmm2torch.inference` on those
+log-densities and hands the same scores to ``accumulate``.
 With the torch backend (CUDA tensors) ``e_step`` and ``m_update`` keep every tensor on the
 model's device; ``fit`` reads back one small vector per iteration (log-likelihood and the
 safeguards' counts). ``fit`` runs the loop on one model, ``fit_many`` runs several class models
@@ -26,8 +28,9 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
+from .. import inference
 from ..inference import TransitionProbs
-from ..validation import check_sequences
+from ..validation import check_log_densities, check_sequences
 from .init import counts_from_paths, uniform_segmentation
 from .robust import (
     NonFiniteError,
@@ -210,33 +213,37 @@ def accumulate(
         x = torch.where(valid[..., None], x, torch.zeros_like(x))
     B, T, D = x.shape
     N = model.n_states
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
+    # the densities once: the recursion runs on them, the emission's statistics reuse them
+    scores = model.emission.score(x)
+    params = model.log_params()
     if algorithm == "baum_welch":
-        counts = model.expected_counts(x, lengths, validate=False)
-        ll = counts.log_lik.double()
+        counts = inference.expected_counts(params, scores.log_prob, lengths)
+        log_lik = counts.log_lik.double()
         stats.start += counts.start_counts
         stats.trans1 += model.structure_on(model.device).dense_pairs(counts.trans1_counts)
         stats.trans2 += counts.triple_counts
         stats.end1 += counts.end1_counts
         stats.end2 += counts.end2_counts
         gamma = counts.state_posteriors
-    elif algorithm == "viterbi":
-        vit = model.viterbi(x, lengths)
-        ll = vit.log_prob.double()
-        c = counts_from_paths(vit.states, lengths, model.structure_on(model.device))
-        stats.start += c.start
-        stats.trans1 += c.trans1
-        stats.trans2 += c.trans2
-        stats.end1 += c.exit1
-        stats.end2 += c.exit2
-        q = vit.states
-        gamma = torch.nn.functional.one_hot(q.clamp_min(0), N).double() * (q >= 0)[..., None]
     else:
-        raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
-    ok = torch.isfinite(ll)
-    stats.log_lik += torch.where(ok, ll, torch.zeros_like(ll)).sum()
-    stats.n_frames += torch.where(ok, lengths, torch.zeros_like(lengths)).sum().double()
-    stats.n_seqs += ok.sum().double()
-    model.emission.accumulate(stats.emission, x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64))
+        check_log_densities(scores.log_prob, x, lengths)
+        best_paths = inference.viterbi(params, scores.log_prob, lengths)
+        log_lik = best_paths.log_prob.double()
+        path_counts = counts_from_paths(best_paths.states, lengths, model.structure_on(model.device))
+        stats.start += path_counts.start
+        stats.trans1 += path_counts.trans1
+        stats.trans2 += path_counts.trans2
+        stats.end1 += path_counts.exit1
+        stats.end2 += path_counts.exit2
+        paths = best_paths.states
+        gamma = torch.nn.functional.one_hot(paths.clamp_min(0), N).double() * (paths >= 0)[..., None]
+    usable = torch.isfinite(log_lik)
+    stats.log_lik += torch.where(usable, log_lik, torch.zeros_like(log_lik)).sum()
+    stats.n_frames += torch.where(usable, lengths, torch.zeros_like(lengths)).sum().double()
+    stats.n_seqs += usable.sum().double()
+    model.emission.accumulate(stats.emission, x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64), scores)
     return stats
 
 

@@ -36,7 +36,7 @@ class UnitGaussian(Emission):
         z = dict(dtype=torch.float64, device=self.centres.device)
         return {"occ": torch.zeros(self.n_states, **z), "sum": torch.zeros(self.n_states, self.n_features, **z)}
 
-    def accumulate(self, stats, frames, state_weights):
+    def accumulate(self, stats, frames, state_weights, scores=None):
         stats["occ"] += state_weights.double().sum(0)
         stats["sum"] += state_weights.double().T @ frames.double()
 
@@ -146,3 +146,20 @@ def test_em_on_cuda_matches_cpu():
         assert model.trans2_logits.device.type == dev
         results.append(res.log_likelihoods)
     assert results[0] == pytest.approx(results[1], rel=1e-6)
+
+
+@pytest.mark.parametrize("algorithm", ["baum_welch", "viterbi"])
+def test_the_e_step_scores_each_batch_once(algorithm, monkeypatch):
+    truth = known_hmm2(3, 2, 2, "left_right", seed=0)
+    x, ln = sample_padded(truth, 6, 10, 14, seed=1)
+    passes = []
+    original = GaussianMixture.component_log_prob
+
+    def counted(self, frames):
+        passes.append(tuple(frames.shape))
+        return original(self, frames)
+
+    monkeypatch.setattr(GaussianMixture, "component_log_prob", counted)
+    stats = accumulate(truth, new_stats(truth), x.to(truth.dtype), ln, algorithm)
+    assert passes == [tuple(x.shape)]  # one density pass: the recursion and the statistics share it
+    assert float(stats.n_seqs) == 6
