@@ -18,8 +18,9 @@ with them is decoding with the likelihoods up to a per-frame constant.
   :class:`Ensemble` - several of them averaged in the posterior domain.
 * :class:`FrozenClassifierEmission` - any fitted classifier with ``predict_proba``
   (scikit-learn style) as an emission; not trainable by gradient, eager only.
-* :class:`EmissionView` / :class:`IndexedEmission` - per-label models and composite
-  networks that share one network over all states (the network runs once per frame).
+* :class:`EmissionView` / :class:`IndexedEmission` (from :mod:`hmm2torch.emissions.views`) -
+  per-label models and composite networks that share one network over all states (the network
+  runs once per frame).
 
 Neural emissions are not re-estimated by EM: ``init_stats`` is empty and ``update`` does
 nothing, so EM with the network fixed re-estimates transitions and exits only.
@@ -36,6 +37,7 @@ import torch
 from torch import Tensor, nn
 
 from .emissions import Emission, FixedEmission
+from .emissions.views import EmissionView, IndexedEmission
 
 __all__ = [
     "NeuralEmission",
@@ -622,57 +624,6 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
     if state_dict is not None:
         em.load_state_dict(state_dict)
     return em
-
-
-# ----------------------------------------------------------------------------- shared views
-class EmissionView(FixedEmission):
-    """States ``offset .. offset + n_states - 1`` of a shared emission (one label's model in a
-    hybrid recogniser whose network scores every state of every label)."""
-
-    def __init__(self, shared: Emission, offset: int, n_states: int) -> None:
-        super().__init__()
-        if not isinstance(shared, Emission):
-            raise ValueError(f"shared: expected an Emission, got {type(shared).__name__}")
-        n_states = _pos_int("n_states", n_states)
-        if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 or offset + n_states > shared.n_states:
-            raise ValueError(
-                f"offset: states {offset}..{offset + n_states - 1} do not lie in the shared "
-                f"emission's {shared.n_states} states"
-            )
-        self.shared = shared
-        self.offset, self.n_states, self.n_features = int(offset), n_states, shared.n_features
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.shared.dtype
-
-    def log_prob(self, x: Tensor) -> Tensor:
-        return self.shared.log_prob(x)[..., self.offset : self.offset + self.n_states]
-
-    def to_config(self) -> dict:
-        return {"kind": "view", "offset": self.offset, "n_states": self.n_states}
-
-
-class IndexedEmission(FixedEmission):
-    """A shared emission's states reordered / repeated: ``log_prob(x)[..., index]`` (the
-    composite network of a hybrid recogniser: the network runs once for all nodes)."""
-
-    def __init__(self, shared: Emission, index: Tensor) -> None:
-        super().__init__()
-        index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
-        if index.numel() == 0 or bool(((index < 0) | (index >= shared.n_states)).any()):
-            raise ValueError(f"index: expected state numbers in [0, {shared.n_states})")
-        self.shared = shared
-        self.n_states, self.n_features = int(index.numel()), shared.n_features
-        self.register_buffer("index", index.clone())
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.shared.dtype
-
-    def log_prob(self, x: Tensor) -> Tensor:
-        lp = self.shared.log_prob(x)
-        return lp.index_select(-1, self.index.to(lp.device))
 
 
 # ----------------------------------------------------------------------------- frozen classifiers

@@ -1,11 +1,13 @@
 """Emission models: per-state observation densities behind one interface.
 
-``base`` holds the interface (:class:`Emission`, :class:`FixedEmission`); ``gaussian`` the
-Gaussian mixture; ``gaussian_ops`` its parameter operations on plain tensors; ``kmeans`` the
-clustering its initialisation (and the state assignment of EM's k-means init) uses.
+``base`` holds the interface and its statistics contract (:class:`Emission`,
+:class:`EmissionScores`, :class:`FixedEmission`); ``gaussian`` the Gaussian mixture;
+``gaussian_ops`` its parameter operations on plain tensors; ``kmeans`` the clustering its
+initialisation (and the state assignment of EM's k-means init) uses; ``views`` the views of a
+shared emission (:class:`IndexedEmission`, :class:`EmissionView`).
 """
 
-from .base import Emission, FixedEmission
+from .base import Emission, EmissionScores, FixedEmission
 from .gaussian import GaussianMixture
 from .gaussian_ops import (
     COVARIANCE_TYPES,
@@ -16,13 +18,17 @@ from .gaussian_ops import (
     std_of,
 )
 from .kmeans import kmeans
+from .views import EmissionView, IndexedEmission
 
 __all__ = [
     "COVARIANCE_TYPES",
     "DEAD_COMPONENTS",
     "Emission",
+    "EmissionScores",
+    "EmissionView",
     "FixedEmission",
     "GaussianMixture",
+    "IndexedEmission",
     "floor_covariances",
     "gmm_from_frames",
     "kmeans",

@@ -29,8 +29,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from .. import inference
 from ..emissions import Emission
+from ..emissions.views import EmissionView, IndexedEmission
 from ..inference import HMM2Params, TransitionProbs
-from ..neural import EmissionView, IndexedEmission
 from .build import build_model
 from .stats import HMM2Stats, mstep_transitions, with_pseudocounts
 
