@@ -32,6 +32,7 @@ from .callbacks import PROGRESS_NAMES, EMProgressBar, build_checkpoint, build_ea
 from .data import ClassBatchDataModule, PaddedSequenceDataModule, ShardSampler, collate_padded
 from .modules import (
     EM_COUNTERS,
+    LIGHTNING_EM_OPTIONS,
     EMModule,
     GradientModule,
     advance_step_counter,
@@ -42,6 +43,7 @@ from .trainer import build_trainer, fit_em, fit_module, quiet_lightning, use_one
 
 __all__ = [
     "EM_COUNTERS",
+    "LIGHTNING_EM_OPTIONS",
     "PROGRESS_NAMES",
     "ClassBatchDataModule",
     "EMModule",

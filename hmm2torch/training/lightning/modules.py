@@ -4,9 +4,10 @@ metrics at step = EM iteration."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import lightning as L
 import torch
@@ -22,8 +23,6 @@ log = logging.getLogger("hmm2torch.training")
 def _model_dtype(model):
     return next(model.parameters()).dtype
 
-
-_EM_DEFAULTS = EMConfig()
 
 # per-class safeguard counters logged as train/safeguards/<name>/<class> (keys of
 # StepReport.as_dict())
@@ -67,58 +66,58 @@ def data_log_likelihood(model, x: torch.Tensor, lengths: torch.Tensor) -> tuple[
     return float(ll[ok].sum()), int(torch.as_tensor(lengths).cpu()[ok].sum()), int(ok.sum())
 
 
+# the EMConfig fields EM through Lightning runs: the trainer's max_epochs counts the iterations,
+# the data module makes the batches, and the module grows no mixture
+LIGHTNING_EM_OPTIONS = tuple(
+    f.name
+    for f in dataclasses.fields(EMConfig)
+    if f.name not in ("n_iter", "batch_size", "mixture_schedule", "split_every")
+)
+
+
 class EMModule(L.LightningModule):
     """EM on one model per class; the models live in ``self.models`` (an ``nn.ModuleList``).
     ``em_style``: one epoch is one EM iteration (the progress bar counts iterations).
 
-    The EM options and their defaults are those of :class:`~hmm2torch.training.em.EMConfig`;
-    ``scope`` (e.g. a track name) goes into every logged tag after the metric name, so several
-    modules can share one logger (``train/loglik/<scope>/<class>``).
+    ``config``: the EM options, an :class:`~hmm2torch.training.em.EMConfig` (default its
+    defaults) of which the module runs the :data:`LIGHTNING_EM_OPTIONS`; or ``options``: those
+    fields by name (the flat ``training`` config node), any other name a ``ValueError`` naming
+    it. ``scope`` (e.g. a track name) goes into every logged tag after the
+    metric name, so several modules can share one logger (``train/loglik/<scope>/<class>``).
     """
 
     def __init__(
         self,
         models: Sequence[nn.Module],
         names: Sequence[str] | None = None,
-        algorithm: str = _EM_DEFAULTS.algorithm,
-        normalization: str = _EM_DEFAULTS.normalization,
-        tol: float = _EM_DEFAULTS.tol,
-        init: str = _EM_DEFAULTS.init,
-        n_init: int = _EM_DEFAULTS.n_init,
-        init_iter: int = _EM_DEFAULTS.init_iter,
-        variance_floor: float = _EM_DEFAULTS.variance_floor,
-        min_variance: float = _EM_DEFAULTS.min_variance,
-        min_occupancy: float = _EM_DEFAULTS.min_occupancy,
-        min_component_occupancy: float = _EM_DEFAULTS.min_component_occupancy,
-        dead_components: str = _EM_DEFAULTS.dead_components,
-        seed: int = _EM_DEFAULTS.seed,
+        config: EMConfig | None = None,
         scope: Optional[str] = None,
+        **options: Any,
     ):
         super().__init__()
         self.em_style = True
         if scope is not None and (not isinstance(scope, str) or not scope.strip("/")):
             raise ValueError(f"scope: expected a non-empty tag prefix or None, got {scope!r}")
         self.scope = scope.strip("/") if scope is not None else None
-        self.cfg = EMConfig(
-            algorithm=algorithm,
-            normalization=normalization,
-            n_iter=1,
-            tol=tol,
-            init=init,
-            n_init=n_init,
-            init_iter=init_iter,
-            variance_floor=variance_floor,
-            min_variance=min_variance,
-            min_occupancy=min_occupancy,
-            min_component_occupancy=min_component_occupancy,
-            dead_components=dead_components,
-            seed=seed,
-        )
+        if config is not None and not isinstance(config, EMConfig):
+            raise ValueError(f"config: expected an EMConfig or None, got {type(config).__name__}")
+        unknown = sorted(set(options) - set(LIGHTNING_EM_OPTIONS))
+        if unknown:
+            raise ValueError(
+                f"{unknown[0]}: not an option of EM training through Lightning "
+                f"(options: {', '.join(sorted(LIGHTNING_EM_OPTIONS))})"
+            )
+        if config is not None and options:
+            raise ValueError(f"config: give the EM options either as config or by name, not both ({sorted(options)})")
+        if config is not None and config.mixture_schedule is not None:
+            raise ValueError("config: mixture_schedule is not run by EM through Lightning (use training.em.fit)")
+        self.config = config if config is not None else EMConfig(**options)
         self.models = nn.ModuleList(models)
         self.names = list(names) if names is not None else [f"class{c}" for c in range(len(models))]
         self.automatic_optimization = False
         # the job logs its own hparams with the final metrics (one HParams session per run)
-        self.save_hyperparameters(ignore=["models", "names"], logger=False)
+        run = {name: getattr(self.config, name) for name in LIGHTNING_EM_OPTIONS}
+        self.save_hyperparameters({**run, "scope": self.scope}, logger=False)
         self.history: list[list[dict]] = [[] for _ in self.models]
         self.floors: list = [None] * len(self.models)
         self.n_frames = [0] * len(self.models)
@@ -136,10 +135,10 @@ class EMModule(L.LightningModule):
             x, ln = dm.class_data(c)
             if x.shape[0] == 0:
                 raise ValueError(f"datamodule: no training sequence of class {c}")
-            self.floors[c] = compute_floor(x, ln, self.cfg)
+            self.floors[c] = compute_floor(x, ln, self.config)
             self.n_frames[c] = int(ln.sum())
-            gen = torch.Generator().manual_seed(self.cfg.seed + 7919 * c)
-            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.cfg, self.floors[c], gen)
+            gen = torch.Generator().manual_seed(self.config.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.config, self.floors[c], gen)
 
     def configure_optimizers(self):
         return None
@@ -152,7 +151,7 @@ class EMModule(L.LightningModule):
         first = int(labels[0]) if len(labels) else 0
         if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
             model = self.models[first]
-            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.cfg.algorithm)
+            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.config.algorithm)
             return None
         for c, model in enumerate(self.models):
             sel = labels == c
@@ -163,7 +162,7 @@ class EMModule(L.LightningModule):
                     self._stats[c],
                     x[sel][:, : int(ln.max())].to(_model_dtype(model)),
                     ln.cpu(),
-                    self.cfg.algorithm,
+                    self.config.algorithm,
                 )
         return None
 
@@ -186,12 +185,12 @@ class EMModule(L.LightningModule):
                 raise NonFiniteError(
                     f"{self.names[c]}: total log-likelihood is non-finite ({ll}) at EM iteration {it}; stopping"
                 )
-            rep = m_step(model, stats[c], self.cfg, self.floors[c], it, self.names[c])
+            rep = m_step(model, stats[c], self.config, self.floors[c], it, self.names[c])
             nf = max(float(stats[c].n_frames), 1.0)
             prev = self.history[c][-1]["log_likelihood"] if self.history[c] else -math.inf
             rec = {"iteration": it, "log_likelihood": ll, "per_frame": ll / nf, **rep.as_dict()}
             self.history[c].append(rec)
-            if not (abs(ll - prev) < self.cfg.tol):
+            if not (abs(ll - prev) < self.config.tol):
                 converged = False
             name = self.names[c]
             metrics[("train/loglik", name)] = ll
@@ -217,7 +216,7 @@ class EMModule(L.LightningModule):
         log_to_loggers(self, {_tag(m, self.scope, n): v for (m, n), v in metrics.items()}, it)
         advance_step_counter(self.trainer)
         if converged and it > 1:
-            log.info("EM converged at iteration %d (tol %.3g)", it, self.cfg.tol)
+            log.info("EM converged at iteration %d (tol %.3g)", it, self.config.tol)
             self.trainer.should_stop = True
 
     def _validation_metrics(self) -> dict[tuple[str, str | None], float]:
@@ -270,9 +269,9 @@ class EMModule(L.LightningModule):
                     initial_log_likelihood=hist[0]["log_likelihood"] if hist else last,
                     n_frames=nf,
                     n_iter=len(hist),
-                    algorithm=self.cfg.algorithm,
-                    converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.cfg.tol,
-                    normalization=self.cfg.normalization,
+                    algorithm=self.config.algorithm,
+                    converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.config.tol,
+                    normalization=self.config.normalization,
                     history=history,
                     n_sequences=int(x.shape[0]),
                     n_sequences_used=n_used,
@@ -289,6 +288,8 @@ class EMModule(L.LightningModule):
 
 
 # ------------------------------------------------------------------------------ gradient
+
+_EM_DEFAULTS = EMConfig()
 
 
 class GradientModule(L.LightningModule):
@@ -324,19 +325,19 @@ class GradientModule(L.LightningModule):
         self.objective, self.optimizer_name, self.lr, self.weight_decay = objective, optimizer, lr, weight_decay
         self.mmi_weight = mmi_weight
         self.ml_weight = (1.0 if objective == "ml" else 0.1) if ml_weight is None else ml_weight
-        self.init_cfg = EMConfig(init=init, variance_floor=variance_floor, min_variance=min_variance, seed=seed)
+        self.init_config = EMConfig(init=init, variance_floor=variance_floor, min_variance=min_variance, seed=seed)
         self.save_hyperparameters(ignore=["models", "names"], logger=False)
         self.history: list[dict] = []
 
     def setup(self, stage: str) -> None:
-        if stage != "fit" or self.init_cfg.init == "none":
+        if stage != "fit" or self.init_config.init == "none":
             return
         dm = self.trainer.datamodule
         for c, model in enumerate(self.models):
             x, ln = dm.class_data(c)
-            floor = compute_floor(x, ln, self.init_cfg)
-            gen = torch.Generator().manual_seed(self.init_cfg.seed + 7919 * c)
-            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_cfg, floor, gen)
+            floor = compute_floor(x, ln, self.init_config)
+            gen = torch.Generator().manual_seed(self.init_config.seed + 7919 * c)
+            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.init_config, floor, gen)
 
     def configure_optimizers(self):
         from ..gradient import make_optimizer

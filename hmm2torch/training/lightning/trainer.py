@@ -14,10 +14,10 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch import nn
 
-from ..em import FitResult
+from ..em import EMConfig, FitResult
 from .callbacks import EMProgressBar, build_checkpoint
 from .data import ClassBatchDataModule
-from .modules import EMModule
+from .modules import LIGHTNING_EM_OPTIONS, EMModule
 
 log = logging.getLogger("hmm2torch.training")
 
@@ -142,17 +142,15 @@ def fit_em(
     when given (checked against the models first: a ``ValueError`` naming the file). ``em``:
     :class:`EMModule` options (those of ``EMConfig``; a key it does not take is a
     ``ValueError`` naming it). Returns the module and one ``FitResult`` per model."""
-    import inspect
-
     em = dict(em or {})
-    known = set(inspect.signature(EMModule).parameters) - {"models", "names", "scope"}
-    unknown = sorted(set(em) - known)
+    unknown = sorted(set(em) - set(LIGHTNING_EM_OPTIONS))
     if unknown:
         raise ValueError(
-            f"em.{unknown[0]}: not an option of EM training through Lightning (options: {', '.join(sorted(known))})"
+            f"em.{unknown[0]}: not an option of EM training through Lightning "
+            f"(options: {', '.join(sorted(LIGHTNING_EM_OPTIONS))})"
         )
     dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
-    module = EMModule(models, names=names, scope=scope, **em)
+    module = EMModule(models, names=names, config=EMConfig(**em), scope=scope)
     fit_module(
         module,
         max_epochs=max_epochs,
