@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmm2torch.emissions import gaussian
+from hmm2torch.emissions import gaussian_densities
 from oracles import random_mixture
 
 
@@ -35,4 +35,4 @@ def test_kernel_equals_torch(ctype, D, dtype):
 def test_kernel_dimension_limit_both_paths():
     """Both full-covariance kernel paths are exercised: the fused one up to _LANES_MAX_D,
     BLAS + norm kernel above."""
-    assert 16 <= gaussian._LANES_MAX_D < 40
+    assert 16 <= gaussian_densities._LANES_MAX_D < 40

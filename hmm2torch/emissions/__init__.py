@@ -2,9 +2,10 @@
 
 ``base`` holds the interface and its statistics contract (:class:`Emission`,
 :class:`EmissionScores`, :class:`FixedEmission`); ``gaussian`` the Gaussian mixture;
-``gaussian_ops`` its parameter operations on plain tensors; ``kmeans`` the clustering its
-initialisation (and the state assignment of EM's k-means init) uses; ``views`` the views of a
-shared emission (:class:`IndexedEmission`, :class:`EmissionView`).
+``gaussian_densities`` its component log-densities (fused CPU kernels, torch); ``gaussian_ops``
+its parameter operations on plain tensors; ``kmeans`` the clustering its initialisation (and
+the state assignment of EM's k-means init) uses; ``views`` the views of a shared emission
+(:class:`IndexedEmission`, :class:`EmissionView`).
 """
 
 from .base import Emission, EmissionScores, FixedEmission
