@@ -1,0 +1,452 @@
+"""Gaussian-mixture emissions: M components per state, full / diagonal / spherical covariances;
+densities on the fused CPU kernels (numba) or in torch, EM statistics, initialisation by k-means,
+mixture growth and sampling."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .. import kernels
+from ..validation import as_tensor, check_finite, check_probabilities
+from .base import Emission, EmissionScores
+from .gaussian_densities import _MATMUL_FRAMES, component_log_prob_kernel, component_log_prob_torch
+from .gaussian_ops import (
+    COVARIANCE_TYPES,
+    DEAD_COMPONENTS,
+    _reseed,
+    floor_covariances,
+    gmm_from_frames,
+    split_components,
+)
+
+
+class GaussianMixture(Emission):
+    """M-component Gaussian mixture per state, full / diagonal / spherical covariance.
+
+    Parameters (unconstrained, usable by gradient training):
+      weight_logits (N, M); means (N, M, D);
+      full: ``scale_tril_raw (N, M, D, D)`` lower triangle of the covariance Cholesky factor with
+      the log of its diagonal on the diagonal; diag: ``log_var (N, M, D)``; spherical:
+      ``log_var (N, M)``.
+    """
+
+    def __init__(
+        self,
+        n_states: int,
+        n_components: int,
+        n_features: int,
+        covariance_type: str = "full",
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        for name, v in (("n_states", n_states), ("n_components", n_components), ("n_features", n_features)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of {COVARIANCE_TYPES})")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+        self.n_states, self.n_components, self.n_features = n_states, n_components, n_features
+        self.covariance_type = covariance_type
+        N, M, D = n_states, n_components, n_features
+        kw = dict(dtype=dtype, device=device)
+        self.weight_logits = nn.Parameter(torch.zeros(N, M, **kw))
+        self.means = nn.Parameter(torch.randn(N, M, D, generator=generator, dtype=dtype).to(device))
+        if covariance_type == "full":
+            self.scale_tril_raw = nn.Parameter(torch.zeros(N, M, D, D, **kw))
+        elif covariance_type == "diag":
+            self.log_var = nn.Parameter(torch.zeros(N, M, D, **kw))
+        else:
+            self.log_var = nn.Parameter(torch.zeros(N, M, **kw))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_params(
+        cls,
+        weights,
+        means,
+        covariances,
+        covariance_type: str | None = None,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ) -> "GaussianMixture":
+        """weights (N, M); means (N, M, D); covariances (N, M, D, D) full, (N, M, D) diagonal
+        or (N, M) spherical (inferred from the shape unless ``covariance_type`` is given)."""
+        w = as_tensor(weights, "weights")
+        mu = as_tensor(means, "means")
+        cov = as_tensor(covariances, "covariances")
+        if dtype is None:
+            dtype = mu.dtype if mu.dtype in (torch.float32, torch.float64) else torch.float32
+        if w.dim() != 2:
+            raise ValueError(f"weights: expected shape (N, M), got {tuple(w.shape)}")
+        N, M = w.shape
+        if mu.dim() != 3 or tuple(mu.shape[:2]) != (N, M):
+            raise ValueError(f"means: expected shape ({N}, {M}, D), got {tuple(mu.shape)}")
+        D = mu.shape[2]
+        if covariance_type is None:
+            covariance_type = {4: "full", 3: "diag", 2: "spherical"}.get(cov.dim(), "?")
+        expected = {"full": (N, M, D, D), "diag": (N, M, D), "spherical": (N, M)}
+        if covariance_type not in expected:
+            if covariance_type != "?":
+                raise ValueError(f"covariance_type: unknown {covariance_type!r} (use one of {COVARIANCE_TYPES})")
+            raise ValueError(f"covariances: cannot infer the covariance type from shape {tuple(cov.shape)}")
+        if tuple(cov.shape) != expected[covariance_type]:
+            raise ValueError(
+                f"covariances: expected shape {expected[covariance_type]} for "
+                f"'{covariance_type}', got {tuple(cov.shape)}"
+            )
+        check_probabilities(w.double(), "weights")
+        check_finite(mu, "means")
+        check_finite(cov, "covariances")
+        model = cls(N, M, D, covariance_type, dtype=dtype, device=device)
+        model.set_params(w, mu, cov)
+        return model
+
+    def set_params(self, weights=None, means=None, covariances=None) -> None:
+        """Write probability-space parameters (validated shapes; covariances must be PD)."""
+        N, M, D = self.n_states, self.n_components, self.n_features
+        dev, dt = self.means.device, self.means.dtype
+        with torch.no_grad():
+            if weights is not None:
+                w = as_tensor(weights, "weights").to(device=dev, dtype=torch.float64)
+                if tuple(w.shape) != (N, M):
+                    raise ValueError(f"weights: expected shape {(N, M)}, got {tuple(w.shape)}")
+                check_probabilities(w, "weights")
+                self.weight_logits.copy_(torch.log(w).clamp(min=-1e30).to(dt))
+            if means is not None:
+                mu = as_tensor(means, "means").to(device=dev, dtype=dt)
+                if tuple(mu.shape) != (N, M, D):
+                    raise ValueError(f"means: expected shape {(N, M, D)}, got {tuple(mu.shape)}")
+                check_finite(mu, "means")
+                self.means.copy_(mu)
+            if covariances is not None:
+                cov = as_tensor(covariances, "covariances").to(device=dev, dtype=torch.float64)
+                check_finite(cov, "covariances")
+                if self.covariance_type == "full":
+                    if tuple(cov.shape) != (N, M, D, D):
+                        raise ValueError(f"covariances: expected shape {(N, M, D, D)}, got {tuple(cov.shape)}")
+                    if not torch.allclose(cov, cov.transpose(-1, -2), atol=1e-6, rtol=1e-5):
+                        raise ValueError("covariances: matrices must be symmetric")
+                    chol, info = torch.linalg.cholesky_ex(cov)
+                    if bool((info != 0).any()):
+                        bad = (info != 0).nonzero()[0].tolist()
+                        raise ValueError(f"covariances: matrix {tuple(bad)} is not positive definite")
+                    raw = torch.tril(chol, -1) + torch.diag_embed(torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)))
+                    self.scale_tril_raw.copy_(raw.to(dt))
+                else:
+                    shape = (N, M, D) if self.covariance_type == "diag" else (N, M)
+                    if tuple(cov.shape) != shape:
+                        raise ValueError(f"covariances: expected shape {shape}, got {tuple(cov.shape)}")
+                    if bool((cov <= 0).any()):
+                        raise ValueError("covariances: variances must be > 0")
+                    self.log_var.copy_(torch.log(cov).to(dt))
+
+    # ------------------------------------------------------------------ views
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """(N, M) mixture weights."""
+        return torch.softmax(self.weight_logits, -1)
+
+    @property
+    def log_weights(self) -> torch.Tensor:
+        return torch.log_softmax(self.weight_logits, -1)
+
+    def scale_tril(self) -> torch.Tensor:
+        """(N, M, D, D) Cholesky factor of each covariance (full covariance only)."""
+        raw = self.scale_tril_raw
+        return torch.tril(raw, -1) + torch.diag_embed(torch.exp(torch.diagonal(raw, dim1=-2, dim2=-1)))
+
+    @property
+    def covariances(self) -> torch.Tensor:
+        """(N, M, D, D) full, (N, M, D) diagonal or (N, M) spherical covariances."""
+        if self.covariance_type == "full":
+            L = self.scale_tril()
+            return L @ L.transpose(-1, -2)
+        return torch.exp(self.log_var)
+
+    # ------------------------------------------------------------------ densities
+    def _use_kernel(self, x: torch.Tensor) -> bool:
+        if not kernels.HAVE_NUMBA or x.device.type != "cpu":
+            return False
+        return not (torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters())))
+
+    def component_log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., D) -> (..., N, M): log c_nm + log N(x; mu_nm, Sigma_nm), on the fused CPU
+        kernels when no gradient is recorded, else in torch (``gaussian_densities``)."""
+        N, M, D = self.n_states, self.n_components, self.n_features
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, D)
+        if self._use_kernel(x):
+            return component_log_prob_kernel(self, flat).reshape(*lead, N, M)
+        return component_log_prob_torch(self, flat).reshape(*lead, N, M)
+
+    def score(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) -> log b_n(x) (..., N) and, with several components, the component
+        log-densities (..., N, M) that ``accumulate`` turns into responsibilities."""
+        comp = self.component_log_prob(x)
+        if self.n_components == 1:
+            return EmissionScores(comp.squeeze(-1))
+        return EmissionScores(torch.logsumexp(comp, -1), comp)
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """x (..., D) -> (..., N) log b_n(x)."""
+        return self.score(x).log_prob
+
+    # ------------------------------------------------------------------ EM hooks
+    def init_stats(self) -> dict[str, torch.Tensor]:
+        N, M, D = self.n_states, self.n_components, self.n_features
+        kw = dict(dtype=torch.float64, device=self.means.device)
+        second = (N, M, D, D) if self.covariance_type == "full" else (N, M, D)
+        return {
+            "occupancy": torch.zeros(N, M, **kw),
+            "sum_x": torch.zeros(N, M, D, **kw),
+            "sum_xx": torch.zeros(*second, **kw),
+        }
+
+    @torch.no_grad()
+    def accumulate(
+        self,
+        stats: dict[str, torch.Tensor],
+        frames: torch.Tensor,
+        state_weights: torch.Tensor,
+        scores: EmissionScores | None = None,
+    ) -> None:
+        """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
+        (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
+        (N, M, D). Component responsibilities within each state come from
+        ``scores.within_state`` (what ``score`` gave for these frames), else are computed here."""
+        if frames.dim() != 2 or frames.shape[1] != self.n_features:
+            raise ValueError(f"frames: expected shape (F, {self.n_features}), got {tuple(frames.shape)}")
+        if tuple(state_weights.shape) != (frames.shape[0], self.n_states):
+            raise ValueError(
+                f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}), got {tuple(state_weights.shape)}"
+            )
+        N, M, D = self.n_states, self.n_components, self.n_features
+        frames64 = frames.double()
+        state_weights64 = state_weights.double()
+        if M == 1:
+            responsibilities = state_weights64[:, :, None]
+        else:
+            if scores is not None and scores.within_state is not None:
+                component_scores = scores.within_state
+                if component_scores.numel() != frames.shape[0] * N * M:
+                    raise ValueError(
+                        f"scores: expected the component log-densities of {frames.shape[0]} frames "
+                        f"({N} states x {M} components), got shape {tuple(component_scores.shape)}"
+                    )
+                component_scores = component_scores.reshape(frames.shape[0], N, M)
+            else:
+                component_scores = self.component_log_prob(frames)
+            component_scores = component_scores.double()
+            responsibilities = torch.softmax(component_scores, -1) * state_weights64[:, :, None]
+        component_weights = responsibilities.reshape(-1, N * M)
+        stats["occupancy"] += component_weights.sum(0).reshape(N, M)
+        stats["sum_x"] += (component_weights.T @ frames64).reshape(N, M, D)
+        if self.covariance_type == "full":
+            # one batched GEMM per chunk of frames: sum_f w_fk x_f x_f^T = (w_k * X)^T X
+            for first in range(0, frames64.shape[0], _MATMUL_FRAMES):
+                frame_chunk, weight_chunk = (
+                    frames64[first : first + _MATMUL_FRAMES],
+                    component_weights[first : first + _MATMUL_FRAMES],
+                )
+                weighted = weight_chunk.T[:, :, None] * frame_chunk[None]  # (K, F, D)
+                stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), frame_chunk).reshape(N, M, D, D)
+        else:
+            stats["sum_xx"] += (component_weights.T @ (frames64 * frames64)).reshape(N, M, D)
+
+    @torch.no_grad()
+    def update(
+        self,
+        stats: dict[str, torch.Tensor],
+        *,
+        variance_floor: float | torch.Tensor | None = None,
+        min_occupancy: float = 0.0,
+        min_component_occupancy: float = 0.0,
+        dead_components: str = "reseed",
+        perturb: float = 0.2,
+    ) -> dict[str, torch.Tensor]:
+        """M-step from accumulated statistics (in place, on the emission's device, no host
+        synchronisation).
+
+        * a state with occupancy ``< min_occupancy`` (or zero) keeps all its parameters;
+        * a component with occupancy ``< min_component_occupancy`` (or zero) is dead:
+          ``dead_components="keep"`` keeps its old parameters, ``"remove"`` gives it weight 0,
+          ``"reseed"`` replaces it by a split of the heaviest live component of its state;
+        * variances are floored at ``variance_floor`` (a scalar or a (D,) tensor; None or 0
+          switches the floor off), see ``floor_covariances``.
+
+        Returns 0-d tensors floored_variances, skipped_components, reseeded_components,
+        removed_components, non_finite (re-estimated values that are not finite, or covariances
+        that are not positive definite: the parameters are then left unchanged) and the (N,)
+        mask skipped_states.
+        """
+        if dead_components not in DEAD_COMPONENTS:
+            raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, got {dead_components!r}")
+        N, M, D = self.n_states, self.n_components, self.n_features
+        covariance_type = self.covariance_type
+        old_weights, old_means, old_covariances = (
+            self.weights.detach().double(),
+            self.means.detach().double(),
+            self.covariances.detach().double(),
+        )
+        component_occupancy = stats["occupancy"]
+        zero = component_occupancy.new_zeros((), dtype=torch.long)
+        state_occupancy = component_occupancy.sum(1)
+        state_updated = (state_occupancy > 0) & (state_occupancy >= min_occupancy)
+        component_alive = (
+            (component_occupancy > 0) & (component_occupancy >= min_component_occupancy) & state_updated[:, None]
+        )
+        component_divisor = torch.where(component_alive, component_occupancy, torch.ones_like(component_occupancy))
+        means = stats["sum_x"] / component_divisor[..., None]
+        if covariance_type == "full":
+            covariances = (
+                stats["sum_xx"] / component_divisor[..., None, None] - means[..., :, None] * means[..., None, :]
+            )
+            covariances = 0.5 * (covariances + covariances.transpose(-1, -2))
+        else:
+            variances = (stats["sum_xx"] / component_divisor[..., None] - means * means).clamp_min(0)
+            covariances = variances if covariance_type == "diag" else variances.mean(-1)
+        means = torch.where(component_alive[..., None], means, old_means)
+        shape = (N, M) + (1,) * (covariances.dim() - 2)
+        covariances = torch.where(component_alive.reshape(shape), covariances, old_covariances)
+        report: dict[str, torch.Tensor] = {
+            "floored_variances": zero,
+            "skipped_components": zero,
+            "reseeded_components": zero,
+            "removed_components": zero,
+        }
+        if variance_floor is not None and not (isinstance(variance_floor, (int, float)) and variance_floor <= 0):
+            floor_vector = torch.as_tensor(variance_floor, dtype=torch.float64).to(covariances.device)
+            covariances, report["floored_variances"] = floor_covariances(
+                covariances, floor_vector.expand(D), covariance_type
+            )
+        state_divisor = torch.where(state_updated, state_occupancy, torch.ones_like(state_occupancy))
+        weights = (
+            torch.where(component_alive, component_occupancy, torch.zeros_like(component_occupancy))
+            / state_divisor[:, None]
+        )
+        weights = torch.where(state_updated[:, None], weights, old_weights)
+        report["skipped_states"] = ~state_updated
+        dead_mask = state_updated[:, None] & ~component_alive
+        if M > 1:
+            if dead_components == "keep":
+                weights = torch.where(dead_mask, old_weights, weights)
+                weights = weights / weights.sum(1, keepdim=True)
+                report["skipped_components"] = dead_mask.sum()
+            elif dead_components == "remove":
+                report["removed_components"] = dead_mask.sum()
+            else:
+                weights, means, covariances, report["reseeded_components"] = _reseed(
+                    weights, means, covariances, dead_mask, covariance_type, perturb
+                )
+        report["non_finite"] = self._write(weights / weights.sum(-1, keepdim=True), means, covariances)
+        return report
+
+    @torch.no_grad()
+    def _write(self, weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor) -> torch.Tensor:
+        """Write re-estimated parameters without host synchronisation; returns how many values
+        are invalid (non-finite, or covariances that are not positive definite), in which case
+        nothing is written."""
+        dt = self.means.dtype
+        bad = sum((~torch.isfinite(t)).sum() for t in (weights, means, covariances))
+        if self.covariance_type == "full":
+            chol, info = torch.linalg.cholesky_ex(covariances)
+            bad = bad + (info != 0).sum()
+            diag = torch.diagonal(chol, dim1=-2, dim2=-1)
+            raw = torch.tril(chol, -1) + torch.diag_embed(torch.log(diag.clamp_min(1e-300)))
+            new_cov, old_cov = raw.to(dt), self.scale_tril_raw
+        else:
+            new_cov, old_cov = torch.log(covariances.clamp_min(1e-300)).to(dt), self.log_var
+            bad = bad + (covariances <= 0).sum()
+        ok = bad == 0
+        old_w = self.weight_logits.detach().clone()
+        self.weight_logits.copy_(torch.where(ok, torch.log(weights).clamp(min=-1e30).to(dt), old_w))
+        self.means.copy_(torch.where(ok, means.to(dt), self.means))
+        old_cov.copy_(torch.where(ok, new_cov, old_cov))
+        return bad
+
+    @torch.no_grad()
+    def initialize(
+        self,
+        frames: torch.Tensor,
+        states: torch.Tensor,
+        *,
+        variance_floor: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """Per state, k-means over its frames gives the components (weights, means,
+        covariances floored at ``variance_floor (D,)``); a state without frames gets the
+        global mean and variance of ``frames``."""
+        N, M, D = self.n_states, self.n_components, self.n_features
+        if frames.dim() != 2 or frames.shape[1] != D:
+            raise ValueError(f"frames: expected shape (F, {D}), got {tuple(frames.shape)}")
+        if tuple(states.shape) != (frames.shape[0],):
+            raise ValueError(f"states: expected shape ({frames.shape[0]},), got {tuple(states.shape)}")
+        frames = frames.double()
+        floor = (
+            torch.zeros(D, dtype=torch.float64, device=frames.device)
+            if variance_floor is None
+            else variance_floor.double().to(frames.device)
+        )
+        g_mean = frames.mean(0)
+        g_var = frames.var(0, unbiased=False) if frames.shape[0] > 1 else torch.ones_like(g_mean)
+        ws, mus, cvs = [], [], []
+        for n in range(N):
+            w, mu, cv = gmm_from_frames(
+                frames[states == n], M, self.covariance_type, floor, generator, fallback=(g_mean, g_var)
+            )
+            ws.append(w)
+            mus.append(mu)
+            cvs.append(cv)
+        w = torch.stack(ws)
+        self.set_params(w / w.sum(-1, keepdim=True), torch.stack(mus), torch.stack(cvs))
+
+    def split(self, n_components: int, perturb: float = 0.2) -> "GaussianMixture":
+        """HTK-style growth to ``n_components``: the heaviest component of each state is split
+        repeatedly, means moved by +-perturb standard deviations, weight halved."""
+        M = self.n_components
+        if not isinstance(n_components, int) or n_components < M:
+            raise ValueError(f"n_components: cannot go from {M} to {n_components} components")
+        w, mu, cv = split_components(
+            self.weights.detach().double(),
+            self.means.detach().double(),
+            self.covariances.detach().double(),
+            self.covariance_type,
+            n_components,
+            perturb,
+        )
+        return GaussianMixture.from_params(
+            w / w.sum(-1, keepdim=True),
+            mu,
+            cv,
+            covariance_type=self.covariance_type,
+            dtype=self.dtype,
+            device=self.means.device,
+        )
+
+    # ------------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw one frame per entry of ``states (...)`` -> (..., D)."""
+        flat = states.reshape(-1)
+        if self.n_components > 1:  # drawn on the CPU, where the generator lives
+            w = self.weights.detach().cpu()[flat.cpu()]
+            comp = torch.multinomial(w, 1, generator=generator).squeeze(1).to(flat.device)
+        else:
+            comp = torch.zeros_like(flat)
+        mu = self.means[flat, comp]
+        z = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
+        if self.covariance_type == "full":
+            out = mu + (self.scale_tril()[flat, comp] @ z[..., None]).squeeze(-1)
+        else:
+            var = self.covariances[flat, comp]
+            sd = torch.sqrt(var if self.covariance_type == "diag" else var[..., None])
+            out = mu + sd * z
+        return out.reshape(*states.shape, self.n_features)
