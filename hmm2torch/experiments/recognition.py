@@ -79,6 +79,18 @@ log = logging.getLogger("hmm2torch.recognition")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def start_dir() -> Path:
+    """The directory the command was started from: Hydra's original cwd inside a Hydra job (even
+    with ``hydra.job.chdir=true``), the current directory otherwise."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        from hydra.utils import get_original_cwd
+
+        return Path(get_original_cwd())
+    return Path.cwd()
+
+
 def resolve_data_path(path: str | os.PathLike) -> Path:
     """A data path from a config: absolute paths (and ``~``) as given; a relative path is looked up
     against the directory the command was started from (Hydra's original cwd), the current
@@ -87,8 +99,6 @@ def resolve_data_path(path: str | os.PathLike) -> Path:
     p = Path(os.path.expandvars(os.path.expanduser(str(path))))
     if p.is_absolute():
         return p
-    from ..corpora.loaders import start_dir
-
     bases = [str(start_dir()), os.getcwd(), str(REPO_ROOT)]
     for b in bases:
         if (Path(b) / p).exists():
@@ -149,7 +159,9 @@ def load_corpus(cfg) -> Corpus:
         return read_corpus(resolve_data_path(path))
     from hydra.utils import instantiate
 
-    return instantiate(cfg.corpus)
+    # the loaders of one's own files take relative paths from the directory the job started in
+    own_files = str(cfg.corpus.get("_target_", "")).endswith((".table_corpus", ".rosbag_corpus"))
+    return instantiate(cfg.corpus, **({"base_dir": str(start_dir())} if own_files else {}))
 
 
 # ----------------------------------------------------------------------------- cache

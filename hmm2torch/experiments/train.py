@@ -117,6 +117,22 @@ class TrainConf:
     callbacks: Any = None
 
 
+def _em_module_schema() -> type:
+    """The schema of ``training=em``: EMModule's own arguments and, flat, the EMConfig fields it
+    runs (``LIGHTNING_EM_OPTIONS``, with EMConfig's defaults)."""
+    from ..training import lightning
+    from ..training.em import EMConfig
+
+    module = target_schema(lightning.EMModule, provided=("models", "names", "config"), partial=True)
+    hints = typing.get_type_hints(EMConfig)
+    options = [
+        (f.name, _field_type(hints[f.name]), dataclasses.field(default=f.default))
+        for f in dataclasses.fields(EMConfig)
+        if f.name in lightning.LIGHTNING_EM_OPTIONS
+    ]
+    return dataclasses.make_dataclass("EMModuleConf", options, bases=(module,))
+
+
 def _group_schemas() -> dict[str, dict[str, type]]:
     """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
     from ..training import data, lightning, tb
@@ -138,7 +154,7 @@ def _group_schemas() -> dict[str, dict[str, type]]:
         "model": {"hmm2": target_schema(build_model, provided=("emission",), partial=True)},
         "emission": {"gmm": target_schema(build_emission, provided=("n_states", "dim", "seed"), partial=True)},
         "training": {
-            "em": target_schema(lightning.EMModule, provided=("models", "names"), partial=True),
+            "em": _em_module_schema(),
             "gradient": target_schema(lightning.GradientModule, provided=("models", "names"), partial=True),
         },
         "trainer": {
