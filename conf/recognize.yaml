@@ -51,6 +51,21 @@ em:
   variance_floor: 0.01
   tol: 1.0e-4
   embedded_iter: 1         # HERest-style embedded re-estimation passes on whole runs (0: off)
+recognition:
+  discriminative:          # lattice-free MMI fine-tuning of the EM-trained place models on whole runs
+    enabled: false         # (recognition.discriminative_lightning.DiscriminativeConfig; off: EM models as trained)
+    objective: mmi         # mmi, or bmmi: denominator frames whose label differs from the reference raised by boost
+    boost: 0.0
+    ml_weight: 0.0         # + ml_weight * log p(x | reference)
+    params: all            # all, transitions (start / transition / exit logits), emissions
+    lr: 0.01
+    optimizer: adam
+    weight_decay: 0.0
+    epochs: 5              # at most; the best epoch on the validation runs' objective is kept (0 = EM)
+    batch_runs: 8          # runs per optimizer step
+    patience: 2            # early stopping on the validation objective (0: off)
+    variance_floor: 0.01   # share of the training frames' global variance
+    seed: 0
 decode:
   device: cpu              # or cuda
   beam: null               # log-score beam (null: exact Viterbi)

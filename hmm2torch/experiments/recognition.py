@@ -23,6 +23,7 @@ from ..corpora.io import corpus_from_state, corpus_state
 from ..training.build import build_emission, build_model
 from ..recognition.checkpoint import grammar_from_spec, grammar_spec, plain_json, save_recognition_checkpoint
 from ..recognition.decode import recognize
+from ..recognition.discriminative_lightning import fine_tune_place_models
 from ..recognition.embedded import embedded_fit_lightning, label_sequence
 from ..recognition.grammar import estimate_edges, parse_grammar
 from ..recognition.network import compile_network
@@ -489,6 +490,16 @@ def run(cfg) -> ExperimentResult:
                 timings["embedded_s"] += time.perf_counter() - t0
             if cpath:
                 _cache_save(cpath, _models_state(models, g, fits[track], emb.get(track)))
+        fine_tune_place_models(  # recognition.discriminative (off by default): MMI / bMMI fine-tuning
+            models,
+            g,
+            [(feats[r.run_id][0], feats[r.run_id][1].tracks[track]) for r in train_runs],
+            [(feats[r.run_id][0], feats[r.run_id][1].tracks[track]) for r in val_runs],
+            _plain(_get(rec, "discriminative")),
+            out_dir=out_dir,
+            scope=track,
+            logger=logger,
+        )
         networks[track] = compile_network(g, models, entry_penalty=penalty, grammar_scale=scale)
         all_models[track] = models
     batch_size = int(_get(cfg.decode, "batch_size", 16))

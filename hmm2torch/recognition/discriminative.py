@@ -1,0 +1,324 @@
+"""Discriminative training of recognition networks: lattice-free MMI for HMM2 networks.
+
+A compiled network's parameters are products of member parameters and constant grammar
+weights (:mod:`~hmm2torch.recognition.network`, ``Network.routes``). Here that construction is
+a differentiable function: every composite log-parameter is the log-sum over its route entries
+of ``log member_1 + log member_2 + log constant``, gathered from the members' ``log_params()``,
+and the composite emission log-densities are the members' columns, so autograd carries the
+gradient of any network log-likelihood to the members' logits and emission parameters.
+
+Objective of one run ``x`` with reference label sequence ``y`` (frame labels ``r_t``):
+
+* numerator ``log p(x | y)``: the network of the label sequence (``sequence_grammar``);
+* denominator ``log p(x | G)``: the free grammar network ``G`` (its edge probabilities, no
+  decoding penalties). In boosted MMI (Povey's bMMI with frame accuracy) the denominator's
+  log-densities are raised by ``boost`` at every frame whose state's label differs from
+  ``r_t``: ``sum_paths p(x, q) exp(boost * #frames where label(q_t) != r_t)``;
+* per-run term ``mmi = num - den`` (<= 0), mixed with ``ml_weight * num``.
+
+Every log-likelihood goes through :func:`hmm2torch.inference.log_likelihood`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, NamedTuple, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..inference import HMM2Params, log_likelihood
+from ..model import HMM2
+from ..structure import PairStructure
+from .embedded import _member_position
+from .grammar import Grammar, sequence_grammar
+from .network import END1, END2, START, TRANS1, TRANS2, Network, compile_network
+
+__all__ = [
+    "CompositeMap",
+    "DiscriminativeRun",
+    "MemberLayout",
+    "NetworkObjective",
+    "ObjectiveTerms",
+    "composite_log_obs",
+    "composite_log_params",
+    "composite_map",
+    "frame_reference",
+    "member_flat_log_params",
+    "member_log_obs",
+]
+
+NEG_INF = float("-inf")
+OBJECTIVES = ("mmi", "bmmi")
+_TABLES = ("start", "trans1", "trans2", "exit1", "exit2")
+
+
+@dataclass(frozen=True)
+class MemberLayout:
+    """Where each member's log-parameters lie in the flat vector of
+    :func:`member_flat_log_params`: per model ``base`` offset, ``n`` states and ``k`` triples
+    (blocks start (n), trans1 (n*n), trans2 (k), end1 (n), end2 (n*n)); the last entry of the
+    vector is a constant 0 (a route without a second member). ``state_base``: first column of
+    each model in :func:`member_log_obs`."""
+
+    names: tuple[str, ...]
+    base: tuple[int, ...]
+    n: tuple[int, ...]
+    k: tuple[int, ...]
+    state_base: tuple[int, ...]
+    size: int
+
+    @staticmethod
+    def of(models: Mapping[str, HMM2]) -> "MemberLayout":
+        names = tuple(models)
+        base, n, k, sb = [], [], [], []
+        off = soff = 0
+        for name in names:
+            m = models[name]
+            if not isinstance(m, HMM2) or m.end != "exit":
+                raise ValueError(f"models: {name!r} must be an HMM2 with end='exit'")
+            ni, ki = m.n_states, m.structure.n_triples
+            base.append(off)
+            n.append(ni)
+            k.append(ki)
+            sb.append(soff)
+            off += 2 * ni + 2 * ni * ni + ki
+            soff += ni
+        return MemberLayout(names, tuple(base), tuple(n), tuple(k), tuple(sb), off + 1)
+
+    @property
+    def zero(self) -> int:
+        return self.size - 1
+
+    def position(self, kind: int, model: int, idx: np.ndarray, member: HMM2) -> np.ndarray:
+        """Flat positions of the member statistics ``(kind, model, idx)`` (route targets)."""
+        b, n, k = self.base[model], self.n[model], self.k[model]
+        idx = np.asarray(idx, np.int64)
+        pos = _member_position(member, kind, idx) if kind == TRANS2 else idx  # end2: dense (n, n) keys
+        start = {START: 0, TRANS1: n, TRANS2: n + n * n, END1: n + n * n + k, END2: 2 * n + n * n + k}[kind]
+        return b + start + pos
+
+
+def member_flat_log_params(models: Mapping[str, HMM2], layout: MemberLayout) -> Tensor:
+    """(layout.size,) the members' log-parameters in ``layout`` order, differentiable
+    w.r.t. their logits, followed by a constant 0."""
+    parts = []
+    for name in layout.names:
+        p = models[name].log_params()
+        parts += [p.log_start, p.log_trans1.reshape(-1), p.log_trans2, p.log_end1, p.log_end2.reshape(-1)]
+    parts.append(torch.zeros(1, dtype=parts[0].dtype, device=parts[0].device))
+    return torch.cat(parts)
+
+
+def member_log_obs(models: Mapping[str, HMM2], layout: MemberLayout, x: Tensor) -> Tensor:
+    """x (..., D) -> (..., S) every member's emission log-densities side by side
+    (S = total member states, columns from ``layout.state_base``)."""
+    return torch.cat([models[name].emission.log_prob(x) for name in layout.names], -1)
+
+
+class _Gather(NamedTuple):
+    target: Tensor  # (C,) long: entry of the composite table
+    src: Tensor  # (C, 2) long: flat member positions
+    log_const: Tensor  # (C,) float64: log of the grammar weight
+    size: int
+
+
+@dataclass
+class CompositeMap:
+    """A compiled network as a function of its members: ``tables`` (start, trans1, trans2,
+    exit1, exit2) gather plans, ``structure`` (the network's), ``state_column (N,)`` the member
+    column of each composite state and ``state_model (N,)`` its model number in the layout."""
+
+    structure: PairStructure
+    n_states: int
+    state_column: Tensor
+    state_model: Tensor
+    tables: dict[str, _Gather]
+
+    @property
+    def n_triples(self) -> int:
+        return self.structure.n_triples
+
+
+def composite_map(net: Network, models: Mapping[str, HMM2], layout: MemberLayout) -> CompositeMap:
+    """The gather plan of ``net`` (compiled from ``models``) over the flat member vector."""
+    gidx = {name: i for i, name in enumerate(layout.names)}
+    missing = [lab for lab in net.labels if lab not in gidx]
+    if missing:
+        raise ValueError(f"models: the network uses {missing}, which the layout lacks")
+    to_global = np.array([gidx[lab] for lab in net.labels], np.int64)
+    with torch.no_grad():
+        flat = member_flat_log_params(models, layout).double().cpu().numpy()
+    N = net.n_states
+    s = net.model.structure
+    tkey = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
+    tables = {}
+    for name in _TABLES:
+        r = net.routes[name]
+        comp = r.comp.astype(np.int64)
+        if name == "trans2":
+            pos = np.clip(np.searchsorted(tkey, comp), 0, max(len(tkey) - 1, 0))
+            keep = (tkey[pos] == comp) if len(tkey) else np.zeros(len(comp), bool)
+            target, size = pos, len(tkey)
+        else:
+            keep = np.ones(len(comp), bool)
+            target, size = comp, (N * N if name in ("trans1", "exit2") else N)
+        src = np.full((len(comp), 2), layout.zero, np.int64)
+        for col in range(2):
+            for m_local in np.unique(r.model[:, col]):
+                if m_local < 0:
+                    continue
+                g = int(to_global[m_local])
+                for kind in np.unique(r.kind[r.model[:, col] == m_local, col]):
+                    sel = (r.model[:, col] == m_local) & (r.kind[:, col] == kind)
+                    src[sel, col] = layout.position(int(kind), g, r.index[sel, col], models[layout.names[g]])
+        log_const = np.log(r.value) - flat[src[:, 0]] - flat[src[:, 1]]
+        tables[name] = _Gather(
+            torch.from_numpy(target[keep]),
+            torch.from_numpy(src[keep]),
+            torch.from_numpy(log_const[keep]),
+            int(size),
+        )
+    state_model = torch.from_numpy(to_global[net.model_of_state.numpy()])
+    base = torch.as_tensor(layout.state_base, dtype=torch.long)
+    return CompositeMap(s, N, base[state_model] + net.local_state, state_model, tables)
+
+
+def _group_logsumexp(values: Tensor, target: Tensor, size: int) -> Tensor:
+    """(size,) log sum of exp(values) per target (-inf where no value lands)."""
+    neg = torch.full((size,), NEG_INF, dtype=values.dtype, device=values.device)
+    top = neg.scatter_reduce(0, target, values.detach(), "amax", include_self=True)
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    tot = torch.zeros(size, dtype=values.dtype, device=values.device).index_add(
+        0, target, torch.exp(values - top[target])
+    )
+    pos = tot > 0
+    return torch.where(pos, torch.log(torch.where(pos, tot, torch.ones_like(tot))) + top, neg)
+
+
+def composite_log_params(cmap: CompositeMap, flat: Tensor) -> HMM2Params:
+    """The network's log-parameters from the flat member vector ``flat (layout.size,)``
+    (differentiable; structural zeros stay -inf)."""
+    dev, dt = flat.device, flat.dtype
+    out = {}
+    for name in _TABLES:
+        g = cmap.tables[name]
+        src = g.src.to(dev)
+        vals = flat[src[:, 0]] + flat[src[:, 1]] + g.log_const.to(device=dev, dtype=dt)
+        out[name] = _group_logsumexp(vals, g.target.to(dev), g.size)
+    N = cmap.n_states
+    return HMM2Params(
+        out["start"],
+        out["trans1"].reshape(N, N),
+        out["trans2"],
+        out["exit1"],
+        out["exit2"].reshape(N, N),
+        cmap.structure.to(dev) if dev.type != "cpu" else cmap.structure,
+    )
+
+
+def composite_log_obs(cmap: CompositeMap, member_obs: Tensor) -> Tensor:
+    """(..., S) member log-densities -> (..., N) the network's."""
+    return member_obs.index_select(-1, cmap.state_column.to(member_obs.device))
+
+
+def frame_reference(segments: Sequence, n_frames: int, names: Sequence[str]) -> Tensor:
+    """(n_frames,) long: the model number (in ``names``) of each frame's reference label; -1
+    where no segment covers the frame or its label has no model."""
+    index = {n: i for i, n in enumerate(names)}
+    ref = torch.full((n_frames,), -1, dtype=torch.long)
+    for s in segments:
+        ref[max(int(s.start), 0) : min(int(s.end), n_frames)] = index.get(str(s.label), -1)
+    return ref
+
+
+class DiscriminativeRun(NamedTuple):
+    """One training run: x (T, D); labels its reference label sequence; frame_ref (T,) long
+    model numbers of the reference frame labels (-1: none), used by the boost."""
+
+    x: Tensor
+    labels: tuple[str, ...]
+    frame_ref: Tensor
+
+
+class ObjectiveTerms(NamedTuple):
+    """Per-run terms (B,): numerator log p(x | reference), denominator log p(x | grammar)
+    (boosted when boost > 0); n_frames (B,)."""
+
+    numerator: Tensor
+    denominator: Tensor
+    n_frames: Tensor
+
+    @property
+    def mmi(self) -> Tensor:
+        return self.numerator - self.denominator
+
+
+class NetworkObjective:
+    """The numerator and denominator networks of a set of runs over fixed members.
+
+    models: name -> HMM2 (``end="exit"``), the members (their parameters are what the objective
+    differentiates); grammar: the free grammar over them; runs: the runs whose numerator
+    networks are compiled once here (structures are fixed: a zero stays a zero).
+    """
+
+    def __init__(self, models: Mapping[str, HMM2], grammar: Grammar, runs: Sequence[DiscriminativeRun]) -> None:
+        unknown = set(grammar.models) - set(models)
+        if unknown:
+            raise ValueError(f"grammar: uses {sorted(unknown)} without a model")
+        self.layout = MemberLayout.of(models)
+        den_net = compile_network(grammar, models)
+        self.denominator = composite_map(den_net, models, self.layout)
+        self._numerators: dict[tuple[str, ...], CompositeMap] = {}
+        for run in runs:
+            self.numerator_map(models, run.labels)
+
+    def numerator_map(self, models: Mapping[str, HMM2], labels: Sequence[str]) -> CompositeMap:
+        key = tuple(labels)
+        if not key:
+            raise ValueError("runs: a run has an empty label sequence")
+        if key not in self._numerators:
+            unknown = set(key) - set(self.layout.names)
+            if unknown:
+                raise ValueError(f"runs: labels {sorted(unknown)} have no model")
+            net = compile_network(sequence_grammar(list(key)), models)
+            self._numerators[key] = composite_map(net, models, self.layout)
+        return self._numerators[key]
+
+    def terms(
+        self, models: Mapping[str, HMM2], runs: Sequence[DiscriminativeRun], boost: float = 0.0
+    ) -> ObjectiveTerms:
+        """The terms of ``runs``: the denominator batched over the runs, one numerator per run."""
+        if not runs:
+            raise ValueError("runs: no runs")
+        if boost < 0:
+            raise ValueError(f"boost: must be >= 0, got {boost}")
+        flat = member_flat_log_params(models, self.layout)
+        dev = flat.device
+        lengths = torch.tensor([int(r.x.shape[0]) for r in runs], device=dev)
+        T = int(lengths.max())
+        D = int(runs[0].x.shape[-1])
+        x = torch.zeros(len(runs), T, D, dtype=flat.dtype, device=dev)
+        for b, r in enumerate(runs):
+            x[b, : r.x.shape[0]] = r.x.to(device=dev, dtype=flat.dtype)
+        obs = member_log_obs(models, self.layout, x)  # (B, T, S)
+        nums = []
+        for b, r in enumerate(runs):
+            cm = self.numerator_map(models, r.labels)
+            L = int(lengths[b])
+            nums.append(
+                log_likelihood(
+                    composite_log_params(cm, flat), composite_log_obs(cm, obs[b : b + 1, :L]), lengths[b : b + 1]
+                )
+            )
+        dm = self.denominator
+        den_obs = composite_log_obs(dm, obs)
+        if boost > 0:
+            ref = torch.full((len(runs), T), -1, dtype=torch.long, device=dev)
+            for b, r in enumerate(runs):
+                ref[b, : r.x.shape[0]] = r.frame_ref.to(dev)
+            wrong = (dm.state_model.to(dev)[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
+            den_obs = den_obs + boost * wrong.to(den_obs.dtype)
+        den = log_likelihood(composite_log_params(dm, flat), den_obs, lengths)
+        return ObjectiveTerms(torch.cat(nums), den, lengths.to(flat.dtype))
