@@ -9,12 +9,13 @@ gradient of any network log-likelihood to the members' logits and emission param
 
 Objective of one run ``x`` with reference label sequence ``y`` (frame labels ``r_t``):
 
-* numerator ``log p(x | y)``: the network of the label sequence (``sequence_grammar``);
+* numerator ``log p(x, y) = log p(x | y) + log P(y | G)``: the network of the label sequence
+  (``sequence_grammar``) plus the grammar's (constant) weight of the sequence;
 * denominator ``log p(x | G)``: the free grammar network ``G`` (its edge probabilities, no
   decoding penalties). In boosted MMI (Povey's bMMI with frame accuracy) the denominator's
   log-densities are raised by ``boost`` at every frame whose state's label differs from
   ``r_t``: ``sum_paths p(x, q) exp(boost * #frames where label(q_t) != r_t)``;
-* per-run term ``mmi = num - den`` (<= 0), mixed with ``ml_weight * num``.
+* per-run term ``mmi = num - den = log P(y | x)`` (<= 0), mixed with ``ml_weight * num``.
 
 Every log-likelihood goes through :func:`hmm2torch.inference.log_likelihood`.
 """
@@ -32,7 +33,7 @@ from ..inference import HMM2Params, log_likelihood
 from ..model import HMM2
 from ..structure import PairStructure
 from .embedded import _member_position
-from .grammar import Grammar, sequence_grammar
+from .grammar import Grammar, sequence_grammar, sequence_log_prob
 from .network import END1, END2, START, TRANS1, TRANS2, Network, compile_network
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "DiscriminativeRun",
     "MemberLayout",
     "NetworkObjective",
+    "block_log_likelihood",
     "ObjectiveTerms",
     "composite_log_obs",
     "composite_log_params",
@@ -223,6 +225,51 @@ def composite_log_obs(cmap: CompositeMap, member_obs: Tensor) -> Tensor:
     return member_obs.index_select(-1, cmap.state_column.to(member_obs.device))
 
 
+def _block_dense(blocks: Sequence[Tensor], offsets: Sequence[int], total: int) -> Tensor:
+    """(total, total) with the square ``blocks`` on the diagonal at ``offsets``, -inf elsewhere."""
+    keys, vals = [], []
+    for blk, o in zip(blocks, offsets):
+        n = blk.shape[0]
+        ar = torch.arange(n, device=blk.device)
+        keys.append(((o + ar)[:, None] * total + (o + ar)[None, :]).reshape(-1))
+        vals.append(blk.reshape(-1))
+    out = torch.full((total * total,), NEG_INF, dtype=blocks[0].dtype, device=blocks[0].device)
+    return out.index_put((torch.cat(keys),), torch.cat(vals)).reshape(total, total)
+
+
+def block_log_likelihood(maps: Sequence[CompositeMap], flat: Tensor, member_obs: Tensor, lengths: Tensor) -> Tensor:
+    """(B,) log p(x_b | network b) of B different networks in one call: their block-diagonal
+    union with sequence b's log-densities -inf outside block b (so only block b's paths
+    count). member_obs (B, T, S) from :func:`member_log_obs`."""
+    B = len(maps)
+    if member_obs.shape[0] != B:
+        raise ValueError(f"member_obs: {member_obs.shape[0]} sequences for {B} networks")
+    dev = flat.device
+    sizes = [cm.n_states for cm in maps]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).tolist()
+    total = int(offsets[-1])
+    parts = [composite_log_params(cm, flat) for cm in maps]
+    pairs = torch.cat([cm.structure.pairs + o for cm, o in zip(maps, offsets)])
+    triples = torch.cat([cm.structure.triples + o for cm, o in zip(maps, offsets)])
+    structure = PairStructure.build(total, pairs, triples)  # block order is sorted order
+    if dev.type != "cpu":
+        structure = structure.to(dev)
+    params = HMM2Params(
+        torch.cat([p.log_start for p in parts]),
+        _block_dense([p.log_trans1 for p in parts], offsets, total),
+        torch.cat([p.log_trans2 for p in parts]),
+        torch.cat([p.log_end1 for p in parts]),
+        _block_dense([p.log_end2 for p in parts], offsets, total),
+        structure,
+    )
+    columns = torch.cat([cm.state_column for cm in maps]).to(dev)
+    block = torch.repeat_interleave(torch.arange(B), torch.tensor(sizes)).to(dev)
+    own = block[None, :] == torch.arange(B, device=dev)[:, None]  # (B, total)
+    obs = member_obs.index_select(-1, columns)
+    obs = torch.where(own[:, None, :], obs, torch.full_like(obs, NEG_INF))
+    return log_likelihood(params, obs, lengths)
+
+
 def frame_reference(segments: Sequence, n_frames: int, names: Sequence[str]) -> Tensor:
     """(n_frames,) long: the model number (in ``names``) of each frame's reference label; -1
     where no segment covers the frame or its label has no model."""
@@ -243,8 +290,9 @@ class DiscriminativeRun(NamedTuple):
 
 
 class ObjectiveTerms(NamedTuple):
-    """Per-run terms (B,): numerator log p(x | reference), denominator log p(x | grammar)
-    (boosted when boost > 0); n_frames (B,)."""
+    """Per-run terms (B,): numerator log p(x, reference) (the reference network plus the
+    grammar's log-weight of the reference sequence), denominator log p(x | grammar) (boosted
+    when boost > 0); n_frames (B,)."""
 
     numerator: Tensor
     denominator: Tensor
@@ -260,17 +308,29 @@ class NetworkObjective:
 
     models: name -> HMM2 (``end="exit"``), the members (their parameters are what the objective
     differentiates); grammar: the free grammar over them; runs: the runs whose numerator
-    networks are compiled once here (structures are fixed: a zero stays a zero).
+    networks are compiled once here (structures are fixed: a zero stays a zero);
+    batch_numerators: the numerators of a batch of runs in one call over their block-diagonal
+    union (:func:`block_log_likelihood`: fewer calls, B times the work of each) instead of one
+    call per run.
     """
 
-    def __init__(self, models: Mapping[str, HMM2], grammar: Grammar, runs: Sequence[DiscriminativeRun]) -> None:
+    def __init__(
+        self,
+        models: Mapping[str, HMM2],
+        grammar: Grammar,
+        runs: Sequence[DiscriminativeRun],
+        batch_numerators: bool = False,
+    ) -> None:
         unknown = set(grammar.models) - set(models)
         if unknown:
             raise ValueError(f"grammar: uses {sorted(unknown)} without a model")
         self.layout = MemberLayout.of(models)
         den_net = compile_network(grammar, models)
         self.denominator = composite_map(den_net, models, self.layout)
+        self.grammar = grammar
+        self.batch_numerators = bool(batch_numerators)
         self._numerators: dict[tuple[str, ...], CompositeMap] = {}
+        self._priors: dict[tuple[str, ...], float] = {}
         for run in runs:
             self.numerator_map(models, run.labels)
 
@@ -282,9 +342,17 @@ class NetworkObjective:
             unknown = set(key) - set(self.layout.names)
             if unknown:
                 raise ValueError(f"runs: labels {sorted(unknown)} have no model")
+            prior = sequence_log_prob(self.grammar, key)
+            if not np.isfinite(prior):
+                raise ValueError(f"runs: the grammar cannot spell the label sequence {list(key)[:8]}...")
             net = compile_network(sequence_grammar(list(key)), models)
             self._numerators[key] = composite_map(net, models, self.layout)
+            self._priors[key] = prior
         return self._numerators[key]
+
+    def log_prior(self, labels: Sequence[str]) -> float:
+        """log P(labels | grammar) of a compiled numerator."""
+        return self._priors[tuple(labels)]
 
     def terms(
         self, models: Mapping[str, HMM2], runs: Sequence[DiscriminativeRun], boost: float = 0.0
@@ -303,15 +371,21 @@ class NetworkObjective:
         for b, r in enumerate(runs):
             x[b, : r.x.shape[0]] = r.x.to(device=dev, dtype=flat.dtype)
         obs = member_log_obs(models, self.layout, x)  # (B, T, S)
-        nums = []
-        for b, r in enumerate(runs):
-            cm = self.numerator_map(models, r.labels)
-            L = int(lengths[b])
-            nums.append(
-                log_likelihood(
-                    composite_log_params(cm, flat), composite_log_obs(cm, obs[b : b + 1, :L]), lengths[b : b + 1]
-                )
+        maps = [self.numerator_map(models, r.labels) for r in runs]
+        if self.batch_numerators:
+            num = block_log_likelihood(maps, flat, obs, lengths)
+        else:
+            num = torch.cat(
+                [
+                    log_likelihood(
+                        composite_log_params(cm, flat),
+                        composite_log_obs(cm, obs[b : b + 1, : int(lengths[b])]),
+                        lengths[b : b + 1],
+                    )
+                    for b, cm in enumerate(maps)
+                ]
             )
+        prior = torch.tensor([self.log_prior(r.labels) for r in runs], dtype=num.dtype, device=dev)
         dm = self.denominator
         den_obs = composite_log_obs(dm, obs)
         if boost > 0:
@@ -321,4 +395,4 @@ class NetworkObjective:
             wrong = (dm.state_model.to(dev)[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
             den_obs = den_obs + boost * wrong.to(den_obs.dtype)
         den = log_likelihood(composite_log_params(dm, flat), den_obs, lengths)
-        return ObjectiveTerms(torch.cat(nums), den, lengths.to(flat.dtype))
+        return ObjectiveTerms(num + prior, den, lengths.to(flat.dtype))

@@ -355,18 +355,21 @@ def discriminative_fit(
         )
     if config.patience > 0:
         callbacks.append(EarlyStopping(monitor="val/mmi/objective", mode="max", patience=config.patience))
-    trainer = L.Trainer(
-        max_epochs=config.epochs,
-        accelerator="cpu",
-        logger=logger if logger is not None else False,
-        callbacks=callbacks,
-        enable_checkpointing=bool(checkpoint_dir),
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        log_every_n_steps=1,
-    )
-    trainer.fit(module, ckpt_path=ckpt_path)
+    from ..training.lightning import quiet_lightning
+
+    with quiet_lightning():
+        trainer = L.Trainer(
+            max_epochs=config.epochs,
+            accelerator="cpu",
+            logger=logger if logger is not None else False,
+            callbacks=callbacks,
+            enable_checkpointing=bool(checkpoint_dir),
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            num_sanity_val_steps=0,
+            log_every_n_steps=1,
+        )
+        trainer.fit(module, ckpt_path=ckpt_path)
     module.restore_best()
     h = module.history
     secs = module.train_seconds

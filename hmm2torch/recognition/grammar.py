@@ -27,7 +27,15 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["GrammarError", "Grammar", "parse_grammar", "sequence_grammar", "estimate_edges", "node_paths"]
+__all__ = [
+    "GrammarError",
+    "Grammar",
+    "parse_grammar",
+    "sequence_grammar",
+    "estimate_edges",
+    "node_paths",
+    "sequence_log_prob",
+]
 
 _TOKEN = re.compile(
     r"\s*(?:(?P<num>\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+)|(?P<name>[A-Za-z_][A-Za-z0-9_]*(?:[-+.][A-Za-z_][A-Za-z0-9_]*)*)"
@@ -358,6 +366,13 @@ def _forward_backward(g: Grammar, labels: Sequence[str]) -> tuple[float, np.ndar
     for t in range(n - 1):
         c_fol += alpha[t][:, None] * g.follow * (emit[t + 1] * beta[t + 1])[None, :] / scale[t + 1]
     return float(np.log(scale).sum() + np.log(z)), c_init, c_fol, c_fin
+
+
+def sequence_log_prob(g: Grammar, labels: Sequence[str]) -> float:
+    """log P(labels | grammar): the summed weight of the node paths that spell the label
+    sequence (-inf when none does)."""
+    r = _forward_backward(g, list(labels)) if len(labels) else None
+    return float("-inf") if r is None else r[0]
 
 
 def node_paths(g: Grammar, labels: Sequence[str]) -> bool:
