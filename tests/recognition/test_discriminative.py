@@ -278,3 +278,42 @@ def test_batched_numerators_equal_one_call_per_run():
     for a, b in zip(grads[0][0], grads[1][0]):
         assert not bool(torch.isnan(a).any())
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_recognition_job_fine_tunes_with_the_option(tmp_path):
+    import json
+
+    from recognition_helpers import recognize_cfg
+
+    from hmm2torch.experiments.recognition import run
+
+    cfg = recognize_cfg(
+        tmp_path,
+        [
+            "experiment=indoor",
+            "corpus.n_train=4",
+            "corpus.n_test=1",
+            "validation.n_runs=1",
+            "em.n_iter=2",
+            "em.embedded_iter=0",
+            "recognition.discriminative.enabled=true",
+            "recognition.discriminative.objective=bmmi",
+            "recognition.discriminative.boost=0.5",
+            "recognition.discriminative.epochs=1",
+            "recognition.discriminative.batch_runs=3",
+        ],
+    )
+    res = run(cfg)
+    for track in ("left", "right"):
+        hist = json.loads((tmp_path / f"discriminative_{track}.json").read_text())
+        assert len(hist["val_objective"]) == 2 and hist["best_epoch"] in (0, 1)
+        assert all(v <= 0 for v in hist["val_objective"])
+        assert (tmp_path / "checkpoints" / track / "mmi" / "last.ckpt").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ev = EventAccumulator(str(next((tmp_path / "tensorboard").rglob("events*")).parent))
+    ev.Reload()
+    tags = set(ev.Tags()["scalars"])
+    assert {"train/mmi/numerator/left", "train/mmi/denominator/left", "val/mmi/objective/right"} <= tags
+    assert res["table"].totals["seen"] > 0
