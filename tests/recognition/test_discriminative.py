@@ -317,3 +317,15 @@ def test_the_recognition_job_fine_tunes_with_the_option(tmp_path):
     tags = set(ev.Tags()["scalars"])
     assert {"train/mmi/numerator/left", "train/mmi/denominator/left", "val/mmi/objective/right"} <= tags
     assert res["table"].totals["seen"] > 0
+
+
+@pytest.mark.parametrize("which", ["transitions", "emissions"])
+def test_a_parameter_subset_trains_only_that_subset(which):
+    ms = _members()
+    runs = make_runs(_runs(ms, n_runs=2), list(ms))
+    before = {(n, k): v.clone() for n, m in ms.items() for k, v in m.named_parameters()}
+    cfg = DiscriminativeConfig(enabled=True, params=which, epochs=1, batch_runs=2, lr=0.05, patience=0)
+    discriminative_fit(ms, parse_grammar(GRAMMAR), runs, runs, cfg)
+    changed = {key for key, v in before.items() if not torch.equal(v, dict(ms[key[0]].named_parameters())[key[1]])}
+    assert changed, "nothing trained"
+    assert all(k.startswith("emission.") == (which == "emissions") for _, k in changed)
