@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: run demo train test test-all lint bench venv clean
+.PHONY: run demo train docs test test-all lint bench venv clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,12 @@ venv: $(STAMP)
 ## Main job: the paper's indoor experiment end to end (simulate, train, decode, score).
 run: $(STAMP)
 	$(PY) scripts/recognize.py experiment=indoor
+
+## The generated docs sections (docs/*.md) from the newest run folder of each under outputs/
+## (or from given ones: make docs RUNS="outputs/recognize/indoor/<run> ...").
+RUNS ?=
+docs: $(STAMP)
+	$(PY) scripts/report.py $(if $(RUNS),$(RUNS),--latest outputs)
 
 ## Sample from a left-right HMM2 and decode it.
 demo: $(STAMP)

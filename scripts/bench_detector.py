@@ -43,7 +43,7 @@ DEFAULT = {
 
 def load(ckpt: str, corpus_dir: str | None):
     from omegaconf import OmegaConf
-    from hmm2torch.experiments.recognition import load_corpus
+    from hmm2torch.experiments.recognize import load_corpus
 
     ck = load_recognition_checkpoint(ckpt)  # weights_only=True, models and grammars rebuilt
     cfg = OmegaConf.create(ck["config"])
@@ -68,11 +68,21 @@ def load(ckpt: str, corpus_dir: str | None):
 
 
 def score_table(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background):
-    """The experiment's scorer (hmm2torch.experiments.recognition._score_all: same labels, tolerance,
-    insertion width, indoor channels) -> rates in % of the seen features."""
-    from hmm2torch.experiments.recognition import _score_all
+    """The experiment's scorer (hmm2torch.experiments.recognize.score_runs: same labels, tolerance,
+    insertion width, paired places) -> rates in % of the seen features."""
+    from hmm2torch.experiments.config import to_recognize_config
+    from hmm2torch.experiments.recognize import TrackFeatures, score_runs
 
-    t = _score_all(cfg, corpus, test_runs, feats_by_track, hyps, tracks, background)
+    features = {
+        t: TrackFeatures(
+            feats_by_track[t][0],
+            {r: x for r, (x, _) in feats_by_track[t][1].items()},
+            {r: prepared for r, (_, prepared) in feats_by_track[t][1].items()},
+            None,
+        )
+        for t in tracks
+    }
+    t = score_runs(to_recognize_config(cfg).recognition, features, test_runs, hyps)
     return t.rates(), dict(t.totals)
 
 

@@ -64,11 +64,11 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
     OmegaConf.resolve(cfg)
     res = run(cfg)
     out = capsys.readouterr().out
-    systems = [r["system"] for r in res["rows"]]
+    systems = [r["system"] for r in res.rows]
     assert systems == ["gaussian", "random_forest", "forest_hmm2", "hybrid"]
     for s in systems:
         assert s in out
-    for r in res["rows"]:
+    for r in res.rows:
         assert 0.0 <= r["frame_accuracy"] <= 100.0 and r["n_seen"] > 0
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["rows"][3]["system"] == "hybrid" and summ["checkpoints"]
@@ -78,7 +78,7 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
 
 
 def test_validation_corpus_holds_out_the_end_of_the_training_part(tmp_path):
-    from hmm2torch.experiments.recognition import wall_following_corpus
+    from hmm2torch.experiments.recognize import wall_following_corpus
     from hmm2torch.experiments.hybrid import validation_corpus
 
     csv = tmp_path / "wf.csv"

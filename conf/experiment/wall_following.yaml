@@ -9,7 +9,7 @@ defaults:
   - override /recognition: wall_following
 name: wall_following
 corpus:
-  _target_: hmm2torch.experiments.recognition.wall_following_corpus
+  _target_: hmm2torch.experiments.recognize.wall_following_corpus
   path: ../shared/data/wall-following/sensor_readings_24.csv   # relative: to the cwd or the repo root
   train_fraction: 0.6
   snap: true

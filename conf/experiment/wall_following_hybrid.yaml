@@ -10,7 +10,7 @@ defaults:
   - override /recognition: wall_following
 name: wall_following_hybrid
 corpus:
-  _target_: hmm2torch.experiments.recognition.wall_following_corpus
+  _target_: hmm2torch.experiments.recognize.wall_following_corpus
   path: ../shared/data/wall-following/sensor_readings_24.csv
   train_fraction: 0.6
   snap: true

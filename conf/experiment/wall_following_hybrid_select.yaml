@@ -9,5 +9,5 @@ defaults:
 name: wall_following_hybrid_select
 corpus:
   _target_: hmm2torch.experiments.hybrid.validation_corpus
-  source: hmm2torch.experiments.recognition.wall_following_corpus
+  source: hmm2torch.experiments.recognize.wall_following_corpus
   validation_fraction: 0.25

@@ -32,7 +32,6 @@ operating_point:           # decode-time settings chosen on the validation runs 
   criterion: recognized    # the most recognitions among the points inserting at most max_inserted % (or accuracy: recognised - inserted)
   max_inserted: 14.0       # the insertion budget (a third of the paper's 42 %)
 # scoring: the paper's 9 places; a left and a right open door that overlap are one door_door
-indoor_channels: true
 scored_labels: [start_right, end_right, t_right, open_door_right, start_left, end_left, t_left, open_door_left, door_door]
 tolerance: 5               # frames (10 cm each): a place must overlap its true position +- 50 cm
 min_insertion_width: 0.8   # m: the paper counts an insertion only if wider than 80 cm

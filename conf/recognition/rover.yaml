@@ -14,7 +14,6 @@ operating_point:
   grammar_scale: [1.0, 3.0]
   criterion: recognized    # the most recognitions among the points inserting at most max_inserted %
   max_inserted: 22.0       # the insertion budget of the 8-sensor target (rover_6: 30, rover_2: 15)
-indoor_channels: false
 scored_labels: [big_rock_left, small_rock_left, small_rock_right, big_hill, small_hill]
 tolerance: 10              # frames
 min_insertion_width: 0.0   # the paper gives no rover threshold: every insertion counts

@@ -13,7 +13,6 @@ grammar_scale: 1.0
 penalty_sweep: []          # e.g. [10.0, 0.0, -10.0]: decode the test runs again at each entry penalty
 operating_point: null      # with validation runs (corpus.validation_fraction > 0 or files.validation), e.g.
                            # {entry_penalty: [0.0, -10.0, -20.0], grammar_scale: [1.0], criterion: accuracy}
-indoor_channels: false
 scored_labels: ${corpus.labels}
 tolerance: 5               # frames an event boundary may be off
 min_insertion_width: 0.0

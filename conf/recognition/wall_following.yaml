@@ -9,7 +9,6 @@ edge_smoothing: 0.5
 entry_penalty: 0.0
 grammar_scale: 1.0
 penalty_sweep: [10.0, 5.0, 0.0, -5.0, -10.0]
-indoor_channels: false
 scored_labels: [Move-Forward, Sharp-Right-Turn, Slight-Right-Turn, Slight-Left-Turn]
 tolerance: 5               # frames (~0.55 s at 9 Hz)
 min_insertion_width: 0.0   # every insertion counts

@@ -6,6 +6,7 @@ over each job's ``run(cfg)``, reading the one config root (``CONFIG_DIR``: the t
     hmm2-simulate corpus=rover out_dir=DIR  # = scripts/simulate.py
     hmm2-export checkpoint=...              # = scripts/export.py
     hmm2-detect artefact=...                # = scripts/detect.py
+    hmm2-report RUN...                      # = scripts/report.py (docs tables from run folders)
 
 Every command writes below ``paths.output_root`` (``outputs/`` under the current directory).
 """
@@ -24,26 +25,24 @@ _CONF = CONFIG_DIR  # absolute: the source tree's conf/ or the wheel's hmm2torch
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="recognize")
 def _recognize(cfg: DictConfig) -> float:
+    """The job's objective for Hydra sweepers: the test recognition rate of a run (the hybrid's
+    for the hybrid job), the validation score of a selection job, the mean over seeds."""
     import numpy as np
 
-    if cfg.get("hybrid"):  # network emissions: experiment=*_hybrid
-        from .hybrid import run_hybrid
-
-        res = run_hybrid(cfg)
-        return float(res["table"].rates()["recognized"])
-    from .recognition import run
+    from .hybrid import HybridResult
+    from .recognize import RunResult, SelectionResult, run
 
     res = run(cfg)
-    if "table" in res:  # one run: its test recognition rate
-        return float(res["table"].rates()["recognized"])
-    if "validation_rows" in res:  # a validation-only selection job
-        return float(res["summary"]["validation_best"]["score"])
-    return float(np.mean([r["recognized"] for r in res["rows"]]))  # seeds: the mean over the seeds
+    if isinstance(res, (RunResult, HybridResult)):
+        return float(res.table.rates()["recognized"])
+    if isinstance(res, SelectionResult):
+        return float(res.summary["validation_best"]["score"])
+    return float(np.mean([r["recognized"] for r in res.rows]))
 
 
 def recognize() -> None:
-    """``hmm2-recognize``: a connected-recognition experiment (config root ``recognize``; its
-    ``callbacks`` / ``logger`` groups are typed by the training schemas)."""
+    """``hmm2-recognize``: a connected-recognition experiment (config root ``recognize``, typed by
+    ``config.RecognizeConfig``; its ``callbacks`` / ``logger`` groups by the training schemas)."""
     from .train import register_configs
 
     register_configs()
@@ -104,3 +103,10 @@ def _detect(cfg: DictConfig) -> None:
 def detect() -> None:
     """``hmm2-detect``: replay frames through an exported detector online (config root ``detect``)."""
     _detect()
+
+
+def report() -> None:
+    """``hmm2-report RUN...``: the generated docs sections of run folders (``report.json``)."""
+    from .report import main
+
+    sys.exit(main(sys.argv[1:]))

@@ -156,14 +156,17 @@ def _group_schemas() -> dict[str, dict[str, type]]:
 
 
 def register_configs() -> None:
-    """Store the train root's schema (``train_schema``) and the group schemas
-    (``schema/<group>/<name>``) in Hydra's ConfigStore, and the ``train_groups`` resolver of
+    """Store the train root's schema (``train_schema``), the recognize root's
+    (``recognize_schema``) and the group schemas (``schema/<group>/<name>``) in Hydra's ConfigStore, and the ``train_groups`` resolver of
     the train root's ``--help``."""
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
+    from .config import register_recognize_schema
+
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConf)
+    register_recognize_schema()
     for group, options in _group_schemas().items():
         for name, node in options.items():
             cs.store(group=f"schema/{group}", name=name, node=node)

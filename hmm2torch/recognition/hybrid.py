@@ -1,6 +1,7 @@
 """Hybrid HMM2 / network recognisers: decoding runs through a compiled network whose emission is
 a network (each run sees its true length), the grammar without self-edges that one-state models
-need, and the recogniser as plain data (``save_hybrid`` / ``load_hybrid``). The hybrid
+need, and the recogniser as plain data (``save_hybrid`` / ``load_hybrid``: the safe checkpoint of
+:mod:`hmm2torch.checkpoint`, plain tensors and data, written atomically). The hybrid
 experiments that train and score them are :mod:`hmm2torch.experiments.hybrid`."""
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import os
 import numpy as np
 import torch
 
-from ..io_utils import atomic_write
+from ..checkpoint import load_checkpoint, save_checkpoint
 from ..neural import NeuralEmission
 from ..training.hybrid import HybridModels, Seg
 from .decode import recognize
@@ -65,8 +66,8 @@ def drop_self_edges(g):
 
 
 def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict | None = None) -> str:
-    """A hybrid recogniser as plain data (loadable with ``torch.load(weights_only=True)``): the
-    shared emission's ``to_config()`` and state dict, every label's transition logits, the grammar."""
+    """A hybrid recogniser as a safe checkpoint (plain data, ``weights_only=True``): the shared
+    emission's ``to_config()`` and state dict, every label's transition logits, the grammar."""
     st = {
         "format": "hmm2torch.hybrid/1",
         "emission": {"config": hm.shared.to_config(), "state_dict": hm.shared.state_dict()},
@@ -90,17 +91,17 @@ def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict 
         },
         "extra": json.loads(json.dumps(extra or {}, default=str)),
     }
-    return atomic_write(path, lambda tmp: torch.save(st, tmp))
+    return save_checkpoint(st, path)
 
 
 def load_hybrid(path: str | os.PathLike):
-    """(HybridModels, Grammar) from :func:`save_hybrid` (no pickled objects: weights_only)."""
+    """(HybridModels, Grammar) from :func:`save_hybrid` (``checkpoint.load_checkpoint``: no pickled objects)."""
     from ..model import HMM2
     from ..neural import EmissionView, emission_from_config
     from ..topology import Topology
     from .grammar import Grammar
 
-    st = torch.load(path, weights_only=True)
+    st = load_checkpoint(path, "hybrid recogniser")
     if not isinstance(st, dict) or st.get("format") != "hmm2torch.hybrid/1":
         raise ValueError(f"path: {path} is not a hybrid recogniser checkpoint")
     shared = emission_from_config(st["emission"]["config"], st["emission"]["state_dict"])

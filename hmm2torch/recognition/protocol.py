@@ -1,78 +1,83 @@
-"""The experimental protocol around one recognition run: the operating point chosen on
-validation data, repeated runs over simulator seeds (mean +- std, per-seed rows), confidence
-intervals, and the generated sections of ``docs/recognition.md``.
+"""The experimental protocol around one recognition run, as pure functions: the operating point
+chosen on validation rows, cross-validation folds pooled, statistics over seeds (mean +- std,
+Student-t intervals), the per-seed rows and tables, confusion counts between label groups and the
+models' duration pmfs. The jobs that run them (seeds, folds, docs) are
+:mod:`hmm2torch.experiments.recognize`.
 
 ``choose_operating_point(evaluate, grid)`` decodes the validation runs at every grid point
 (entry penalty x grammar scale; training does not depend on them) and keeps the best by the
 criterion: ``accuracy`` = recognised - inserted (% of seen, HTK's accuracy) or ``recognized``,
 among the points inserting at most ``max_inserted`` % when that is set; ties broken by fewer
-insertions, then by the smaller penalty magnitude. ``run_seeds(cfg, run)`` runs the experiment
-once per seed (``corpus.seed`` = ``seed`` = each value; optionally once per ``compare`` variant,
-e.g. both normalisations on the same corpus), prints and saves the tables.
+insertions, then by the smaller penalty magnitude (``best_row``: the one rule, its tie-breaks
+named).
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import os
-import re
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..io_utils import atomic_write_text
-
 __all__ = [
+    "CRITERIA",
+    "criterion_value",
+    "best_row",
+    "grid_rows",
     "choose_operating_point",
     "pick_operating_point",
     "pool_fold_rows",
     "format_validation",
-    "run_seeds",
-    "seed_overrides",
     "mean_std",
     "t_interval",
-    "write_docs_section",
     "seed_row",
     "format_seed_table",
     "confusion_counts",
+    "model_duration_pmf",
+    "segment_lengths",
+    "duration_text",
 ]
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def _get(cfg, key, default=None):
-    """cfg[key] for dicts, OmegaConf nodes and objects; ``default`` when missing or None."""
-    try:
-        v = cfg.get(key, default) if hasattr(cfg, "get") else getattr(cfg, key, default)
-    except Exception:  # noqa: BLE001 - OmegaConf raises its own errors for missing keys in struct mode
-        return default
-    return default if v is None else v
-
-
-def _plain(cfg) -> Any:
-    """An OmegaConf node as plain Python containers (anything else unchanged)."""
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(cfg):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:
-        pass
-    return cfg
-
 
 CRITERIA = ("accuracy", "recognized")
 
+# tie-breaks of best_row, each a larger-is-better key of a grid row
+TIE_BREAKS: dict[str, Callable[[Mapping[str, Any]], float]] = {
+    "fewer_insertions": lambda r: -r["inserted"],
+    "smaller_penalty": lambda r: -abs(r["entry_penalty"]),
+    "scale_nearer_1": lambda r: -abs(r["grammar_scale"] - 1.0),
+    "frame_accuracy": lambda r: r["frame_accuracy"],
+}
+GRID_TIES = ("fewer_insertions", "smaller_penalty", "scale_nearer_1")
 
-def _criterion(rates: Mapping[str, float], name: str) -> float:
+
+def criterion_value(rates: Mapping[str, float], name: str) -> float:
+    """``accuracy``: recognised - inserted (% of seen); ``recognized``: recognised %."""
     if name == "accuracy":
         return rates["recognized"] - rates["inserted"]
     if name == "recognized":
         return rates["recognized"]
     raise ValueError(f"operating_point.criterion: unknown {name!r} (known {CRITERIA})")
+
+
+def best_row(
+    rows: Sequence[Mapping[str, Any]],
+    criterion: str = "accuracy",
+    max_inserted: float | None = None,
+    ties: Sequence[str] = GRID_TIES,
+    digits: int | None = 9,
+) -> Mapping[str, Any]:
+    """The operating point rule: the row with the highest ``criterion`` among those inserting at
+    most ``max_inserted`` % (all of them if none does), the criterion rounded to ``digits``
+    (None: exact), ties broken by ``ties`` (names of ``TIE_BREAKS``) in order, then the first row."""
+    if not rows:
+        raise ValueError("rows: no operating points")
+    pool = [r for r in rows if max_inserted is None or r["inserted"] <= float(max_inserted)] or list(rows)
+
+    def key(r):
+        v = criterion_value(r, criterion)
+        return (v if digits is None else round(v, digits), *(TIE_BREAKS[t](r) for t in ties))
+
+    return max(pool, key=key)
 
 
 def _grid(grid: Mapping[str, Any]) -> tuple[list[float], list[float], str]:
@@ -94,20 +99,22 @@ def _grid_row(pen: float, sc: float, totals: Mapping[str, int], crit: str) -> di
         "grammar_scale": sc,
         **rates,
         **{f"n_{k}": int(v) for k, v in totals.items()},
-        "score": _criterion(rates, crit),
+        "score": criterion_value(rates, crit),
     }
 
 
+def grid_rows(evaluate: Callable[[float, float], Any], grid: Mapping[str, Any]) -> list[dict]:
+    """One row per grid point (scale-major): the rates and counts of ``evaluate(entry_penalty,
+    grammar_scale)`` (a ScoreTable) and ``score``, the criterion's value."""
+    pens, scales, crit = _grid(grid)
+    return [_grid_row(pen, sc, evaluate(pen, sc).totals, crit) for sc in scales for pen in pens]
+
+
 def pick_operating_point(rows: list[dict], grid: Mapping[str, Any]) -> dict[str, float]:
-    """The best of the grid rows (marks it ``chosen``): the highest score among the points
-    inserting at most ``grid["max_inserted"]`` % (all of them if none does); ties broken by fewer
-    insertions, then the smaller penalty magnitude, then the grammar scale nearer 1."""
-    cap = grid.get("max_inserted")
-    pool = [r for r in rows if cap is None or r["inserted"] <= float(cap)] or rows
-    best = max(
-        pool,
-        key=lambda r: (round(r["score"], 9), -r["inserted"], -abs(r["entry_penalty"]), -abs(r["grammar_scale"] - 1.0)),
-    )
+    """The best of the grid rows by :func:`best_row` (criterion, ``max_inserted``, then fewer
+    insertions, the smaller penalty magnitude, the grammar scale nearer 1); marks it ``chosen``."""
+    _grid(grid)
+    best = best_row(rows, str(grid.get("criterion", "accuracy")), grid.get("max_inserted"))
     for r in rows:
         r["chosen"] = r is best
     return {"entry_penalty": best["entry_penalty"], "grammar_scale": best["grammar_scale"]}
@@ -120,8 +127,7 @@ def choose_operating_point(
     ``entry_penalty`` (list), ``grammar_scale`` (list), ``criterion``, optional ``max_inserted``
     (% of seen: only points inserting at most that many compete, all of them if none does).
     Returns (chosen point, one row per grid point with the rates, the counts and ``score``)."""
-    pens, scales, crit = _grid(grid)
-    rows = [_grid_row(pen, sc, evaluate(pen, sc).totals, crit) for sc in scales for pen in pens]
+    rows = grid_rows(evaluate, grid)
     return pick_operating_point(rows, grid), rows
 
 
@@ -282,181 +288,6 @@ def _paper_recognition(paper: Mapping) -> dict[str, float]:
     return paper_table(key).per_label_recognition()
 
 
-def _command() -> str:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        if HydraConfig.initialized():
-            hc = HydraConfig.get()
-            over = " ".join(hc.overrides.task)
-            return f"python scripts/recognize.py {over}".strip()
-    except (ImportError, ValueError):  # no Hydra runtime: no command line to report
-        return ""
-    return ""
-
-
-def write_docs_section(path: str | os.PathLike, key: str, body: str) -> Path:
-    """Replace (or append) the generated section ``key`` of a markdown file: the text between
-    ``<!-- generated:key -->`` and ``<!-- end generated:key -->``. Returns the path."""
-    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", key):
-        raise ValueError(f"docs section key: letters, digits, '_-.' only, got {key!r}")
-    p = Path(path)
-    text = p.read_text() if p.exists() else ""
-    begin, end = f"<!-- generated:{key} -->", f"<!-- end generated:{key} -->"
-    block = f"{begin}\n{body.rstrip()}\n{end}"
-    if begin in text and end in text:
-        a, b = text.index(begin), text.index(end) + len(end)
-        text = text[:a] + block + text[b:]
-    else:
-        text = text.rstrip() + "\n\n" + block + "\n"
-    atomic_write_text(p, text)
-    return p
-
-
-def docs_section(cfg) -> str | None:
-    """The docs section a run writes: ``docs.section``, only when the run is a command (a Hydra
-    application: tests composing a config write nothing) or ``docs.force`` is set."""
-    d = _get(cfg, "docs", {}) or {}
-    section = _get(d, "section")
-    if section and (_command() or bool(_get(d, "force", False))):
-        return str(section)
-    return None
-
-
-def docs_path(cfg) -> Path:
-    d = _get(cfg, "docs", {}) or {}
-    path = _get(d, "path", "docs/recognition.md")
-    p = Path(str(path))
-    return p if p.is_absolute() else (REPO_ROOT / p)
-
-
-def _override(cfg, **values):
-    from omegaconf import OmegaConf, open_dict
-
-    c = (
-        OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-        if OmegaConf.is_config(cfg)
-        else OmegaConf.create(cfg)
-    )
-    with open_dict(c):
-        for k, v in values.items():
-            OmegaConf.update(c, k, v, merge=False, force_add=True)
-    return c
-
-
-def seed_overrides(cfg, seed: int) -> dict:
-    """The overrides that run an experiment on simulator seed ``seed``: ``seed`` and, when the
-    config simulates its corpus, ``corpus.seed``."""
-    return {"seed": seed, **({"corpus.seed": seed} if _get(cfg, "corpus") is not None else {})}
-
-
-def run_seeds(cfg, run: Callable) -> dict:
-    """Run the experiment once per seed in ``cfg.seeds`` (and per ``cfg.compare`` variant: a
-    mapping ``key: [values]`` of config overrides tried on the same corpus), write
-    ``seeds.csv`` (one row per seed and variant) and ``seeds_summary.json`` in the output folder,
-    print the mean +- std tables beside the paper's, and write the docs section ``docs.section``."""
-    from .paper import PAPER
-
-    seeds = [int(s) for s in _plain(cfg.seeds)]
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds: repeated values in {seeds}")
-    out_dir = _get(cfg, "output_dir") or os.getcwd()
-    os.makedirs(out_dir, exist_ok=True)
-    name = str(_get(cfg, "name", "recognize"))
-    compare = _plain(_get(cfg, "compare")) or {}
-    if len(compare) > 1:
-        raise ValueError(f"compare: one key at a time, got {sorted(compare)}")
-    variants: list[tuple[str, dict]] = [("", {})]
-    if compare:
-        ((ck, cv),) = compare.items()
-        variants = [(f"{ck}={v}", {ck: v}) for v in cv]
-    rows, summaries = [], []
-    durations: dict = {}
-    empirical: dict = {}
-    for s in seeds:
-        for vname, over in variants:
-            sub = os.path.join(out_dir, f"seed_{s}" + (f"_{vname.split('=')[-1]}" if vname else ""))
-            c = _override(
-                cfg,
-                seeds=None,
-                compare=None,
-                output_dir=sub,
-                **{"docs.section": None},
-                **seed_overrides(cfg, s),
-                **over,
-            )
-            print(f"\n===== {name}: seed {s}" + (f", {vname}" if vname else "") + " =====")
-            res = run(c)
-            rows.append(seed_row(res["summary"], s, vname))
-            if s == seeds[0]:
-                durations.update(_durations(cfg, res, vname, empirical))
-            summaries.append({"seed": s, "variant": vname, "summary": res["summary"]})
-    rec = cfg.recognition
-    labels = list(_plain(rec.scored_labels))
-    paper_key = _get(rec, "paper")
-    paper = dict(PAPER[paper_key], key=paper_key) if paper_key in PAPER else None
-    short = paper["short"] if paper else None
-    keys = sorted({k for r in rows for k in r}, key=lambda k: (k not in rows[0], k))
-    with open(os.path.join(out_dir, "seeds.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    texts = [format_seed_table(rows, labels, short, paper, v) for v, _ in variants]
-    extra = _study_text(cfg, summaries, variants)
-    text = "\n\n".join(texts + ([extra] if extra else []))
-    print(f"\n===== {name}: {len(seeds)} seeds =====\n" + text)
-    with open(os.path.join(out_dir, "seeds_summary.json"), "w") as f:
-        json.dump(
-            {"name": name, "seeds": seeds, "variants": [v for v, _ in variants], "rows": rows, "runs": summaries},
-            f,
-            indent=1,
-            default=str,
-        )
-    section = docs_section(cfg)
-    figure = None
-    if durations:
-        figure = plot_durations(
-            durations,
-            empirical,
-            os.path.join(out_dir, "duration_pmf.png"),
-            title=f"{name}, seed {seeds[0]}: model duration pmfs vs training segment lengths",
-        )
-        print(f"duration pmfs plotted: {figure}")
-        text += "\n\n" + _duration_text(durations, empirical)
-    if section:
-        cmd = _command()
-        body = (f"`{cmd}`\n\n" if cmd else "") + "```\n" + text + "\n```"
-        if figure:
-            img = docs_path(cfg).parent / "img" / f"{section}_duration.png"
-            img.parent.mkdir(parents=True, exist_ok=True)
-            img.write_bytes(Path(figure).read_bytes())
-            body += f"\n\n![duration pmfs, {section}](img/{img.name})"
-        p = write_docs_section(docs_path(cfg), str(section), body)
-        print(f"docs section {section!r} written to {p}")
-    return {"rows": rows, "text": text, "summaries": summaries}
-
-
-def _study_text(cfg, summaries, variants) -> str:
-    """Confusion counts between label groups per variant (``study.groups``: name -> [true
-    labels, recognised labels]), with the 95 % t-interval of the per-seed counts."""
-    study = _plain(_get(cfg, "study")) or {}
-    groups = study.get("groups") or {}
-    if not groups:
-        return ""
-    lines = ["confusion counts per seed (true -> recognised), mean [95 % t-interval] over seeds:"]
-    head = f"  {'variant':34s}" + "".join(f" {g:>30s}" for g in groups)
-    lines.append(head)
-    for vname, _ in variants:
-        ss = [s for s in summaries if s["variant"] == vname]
-        cells = []
-        for tl, hl in groups.values():
-            counts = [confusion_counts(s["summary"]["confusion"], tl, hl) for s in ss]
-            m, lo, hi = t_interval(counts)
-            cells.append(f"{m:.1f} [{lo:.1f}, {hi:.1f}] ({'/'.join(map(str, counts))})")
-        lines.append(f"  {vname or 'default':34s}" + "".join(f" {c:>30s}" for c in cells))
-    return "\n".join(lines)
-
-
 # ----------------------------------------------------------------------------- durations
 def model_duration_pmf(model, max_len: int) -> np.ndarray:
     """(max_len + 1,) pmf of the number of frames a left-right model without skips spends from
@@ -476,63 +307,7 @@ def segment_lengths(runs, track: str, labels: Sequence[str]) -> np.ndarray:
     return np.asarray([s.end - s.start for r in runs for s in r.tracks[track] if s.label in set(labels)], int)
 
 
-def plot_durations(
-    curves: Mapping[str, Mapping[str, np.ndarray]], empirical: Mapping[str, np.ndarray], path, title: str = ""
-) -> str:
-    """One panel per label: the empirical segment-length histogram (training runs) and each
-    variant's model duration pmf. curves: variant -> label -> pmf; empirical: label -> lengths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = list(empirical)
-    fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 3.2), squeeze=False)
-    for ax, lab in zip(axes[0], labels):
-        lens = empirical[lab]
-        hi = int(max([lens.max() if lens.size else 1] + [len(c[lab]) - 1 for c in curves.values() if lab in c]))
-        if lens.size:
-            ax.hist(
-                lens,
-                bins=np.arange(0.5, hi + 1.5),
-                density=True,
-                color="0.8",
-                label=f"training segments (n={lens.size})",
-            )
-        for v, c in curves.items():
-            if lab in c:
-                ax.plot(np.arange(len(c[lab])), c[lab], label=v or "model")
-        ax.set_title(lab, fontsize=9)
-        ax.set_xlabel("frames")
-        ax.set_xlim(0, min(hi, int(np.percentile(lens, 99.5) * 2.2) if lens.size else hi))
-        ax.legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
-
-
-def _durations(cfg, res, variant: str, empirical: dict) -> dict:
-    """Model duration pmfs of ``study.duration_labels`` ({track: [labels]}) of one run, and the
-    empirical lengths of its training segments (filled into ``empirical``)."""
-    study = _plain(_get(cfg, "study")) or {}
-    want = study.get("duration_labels") or {}
-    if not want:
-        return {}
-    out: dict[str, np.ndarray] = {}
-    train = res["corpus"].split_runs("train")
-    for track, labels in want.items():
-        for lab in labels:
-            lens = segment_lengths(train, track, [lab])
-            empirical.setdefault(lab, lens)
-            hi = int(max(lens.max() if lens.size else 10, 10) * 2.5)
-            out[lab] = model_duration_pmf(res["models"][track][lab], hi)
-    return {variant: out}
-
-
-def _duration_text(durations: Mapping, empirical: Mapping) -> str:
+def duration_text(durations: Mapping, empirical: Mapping) -> str:
     lines = ["duration (frames): training segments vs model pmf, mean / sd / P(length <= 3)"]
     for lab, lens in empirical.items():
         lines.append(f"  {lab:18s} segments: mean {lens.mean():5.1f} sd {lens.std():4.1f} (n={lens.size})")
@@ -543,35 +318,3 @@ def _duration_text(durations: Mapping, empirical: Mapping) -> str:
             sd = float(np.sqrt(max((n * n * p).sum() / max(p.sum(), 1e-300) - m * m, 0.0)))
             lines.append(f"  {'':18s} {v or 'model':28s}: mean {m:5.1f} sd {sd:4.1f} P(<=3) {p[:4].sum():.3f}")
     return "\n".join(lines)
-
-
-def upsert_docs_row(
-    path, key: str, header: Sequence[str], row_key: str, cells: Sequence[str], preamble: str = ""
-) -> Path:
-    """Insert or replace the row ``row_key`` of the markdown table in generated section ``key``
-    (one job of a multirun adds its own row; rows sorted by key)."""
-    p = Path(path)
-    text = p.read_text() if p.exists() else ""
-    begin, end = f"<!-- generated:{key} -->", f"<!-- end generated:{key} -->"
-    rows: dict[str, str] = {}
-    if begin in text and end in text:
-        block = text[text.index(begin) + len(begin) : text.index(end)]
-        for line in block.splitlines():
-            if line.startswith("| `"):
-                rows[line.split("`")[1]] = line
-    rows[row_key] = "| `" + row_key + "` | " + " | ".join(cells) + " |"
-    head = "| " + " | ".join(header) + " |\n|" + "---|" * len(header)
-    body = (preamble.rstrip() + "\n\n" if preamble else "") + head + "\n" + "\n".join(rows[k] for k in sorted(rows))
-    return write_docs_section(p, key, body)
-
-
-def job_key() -> str:
-    """The Hydra job's override string (``a=1,b=2``), or '' outside a Hydra job."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        if HydraConfig.initialized():
-            return ",".join(HydraConfig.get().overrides.task)
-    except (ImportError, ValueError):  # no Hydra runtime
-        return ""
-    return ""

@@ -15,7 +15,7 @@ from omegaconf.errors import MissingMandatoryValue
 from hmm2torch.corpora import CorpusFormatError, Run, Segment, SensorSpec, validate_corpus
 from hmm2torch.corpora.loaders import cut_run_in_time, table_corpus
 from hmm2torch.experiments import CONFIG_DIR
-from hmm2torch.experiments import recognition as E
+from hmm2torch.experiments import recognize as E
 
 CONF = CONFIG_DIR
 WF = E.resolve_data_path("../shared/data/wall-following/sensor_readings_24.csv")
@@ -121,9 +121,9 @@ def test_tiny_table_job_runs_into_tmp_path(tmp_path, capsys):
     res = E.run(cfg)
     out = capsys.readouterr().out
     assert "operating point chosen on 1 validation runs" in out
-    corpus = res["corpus"]
+    corpus = res.corpus
     assert corpus.sensor_names == ["sonar_1", "sonar_2"] and sorted(corpus.splits) == ["test", "train", "validation"]
-    t = res["table"].totals
+    t = res.table.totals
     assert t["seen"] == len(corpus.split_runs("test")[0].tracks["label"])
     assert t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
     assert t["recognized"] >= 0.5 * t["seen"]  # two well separated levels

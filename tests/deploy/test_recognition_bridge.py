@@ -1,4 +1,4 @@
-"""The checkpoint of ``scripts/recognize.py`` (hmm2torch.experiments.recognition) -> recognisers ->
+"""The checkpoint of ``scripts/recognize.py`` (hmm2torch.experiments.recognize) -> recognisers ->
 exported artefacts that decode exactly like ``hmm2torch.recognition.decode`` (identical labels,
 states and segments, scores within 1e-5), offline and streaming, TorchScript and ONNX."""
 
@@ -29,7 +29,7 @@ def close(a: float, b: float) -> bool:
 @pytest.fixture(scope="module")
 def indoor(tmp_path_factory):
     """A tiny indoor experiment (as tests/recognition/test_experiment.py runs it): checkpoint + corpus."""
-    from hmm2torch.experiments.recognition import load_corpus, run
+    from hmm2torch.experiments.recognize import load_corpus, run
 
     out = tmp_path_factory.mktemp("recognize")
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
@@ -51,7 +51,7 @@ def indoor(tmp_path_factory):
     OmegaConf.resolve(cfg)
     res = run(cfg)
     ckpt = str(out / "checkpoint.pt")
-    return ckpt, load_corpus(cfg), res["networks"]
+    return ckpt, load_corpus(cfg), res.networks
 
 
 def test_tracks_and_errors(indoor):

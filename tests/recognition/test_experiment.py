@@ -1,6 +1,7 @@
 """The end-to-end experiment on a tiny simulated indoor corpus (Hydra config composition)."""
 
 import os
+import re
 
 import pytest
 from hydra import compose, initialize_config_dir
@@ -18,7 +19,7 @@ CONF = CONFIG_DIR
     ],
 )
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose(
@@ -41,30 +42,49 @@ def test_experiment_end_to_end(tmp_path, capsys, exp, extra):
     assert "rows: recognised, columns: true" in out and "paper" in out and "Inserted" in out
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "tables" / f"{exp}.json").exists()
     assert any(p.startswith("events") for p in os.listdir(tmp_path / "tensorboard"))
-    t = res["table"].totals
+    t = res.table.totals
     assert t["seen"] > 0 and t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
 
 
-@pytest.mark.parametrize("node, key", [("hmm", "n_state"), ("em", "n_iters")])
+@pytest.mark.parametrize("node, key", [("hmm", "n_state"), ("em", "n_iters"), ("recognition", "tolerence")])
 def test_a_misspelt_model_or_em_key_is_refused_by_name(tmp_path, node, key):
+    from hydra.errors import ConfigCompositionException
     from omegaconf import OmegaConf, open_dict
 
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose(
-            "recognize",
-            overrides=[
-                "experiment=indoor",
-                "corpus.n_train=4",
-                "corpus.n_test=1",
-                "validation.fraction=0",
-                f"+{node}.{key}=3",
-            ],
-        )
+        with pytest.raises(ConfigCompositionException, match=key):  # by Hydra, at composition
+            compose("recognize", overrides=["experiment=indoor", f"{node}.{key}=3"])
+        cfg = compose("recognize", overrides=["experiment=indoor", f"+{node}.{key}=3"])  # forced in: by the job
     with open_dict(cfg):
         cfg.output_dir = str(tmp_path)
     OmegaConf.resolve(cfg)
     with pytest.raises(ValueError, match=key):
         run(cfg)
-    assert not (tmp_path / "checkpoint.pt").exists()
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "override, key", [("em.n_iter=many", "em.n_iter"), ("validation.only=perhaps", "validation.only")]
+)
+def test_a_value_of_the_wrong_type_is_refused_by_name(override, key):
+    from hydra.errors import ConfigCompositionException
+
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match=re.escape(key)):
+            compose("recognize", overrides=["experiment=indoor", override])
+
+
+def test_every_default_lives_in_the_schema_once():
+    """recognize.yaml holds no value of its own: the composed defaults are the dataclasses'."""
+    from omegaconf import OmegaConf
+
+    from hmm2torch.experiments.config import RecognizeConfig
+
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=["experiment=indoor"])
+    schema = OmegaConf.structured(RecognizeConfig)
+    for key in ("hmm", "em", "decode", "validation", "study"):
+        assert OmegaConf.to_container(cfg[key]) == OmegaConf.to_container(schema[key]), key
+    assert cfg.em.n_iter == RecognizeConfig().em.n_iter

@@ -32,7 +32,7 @@ def _cfg(out, extra=()):
 
 
 def _run(out, extra=()):
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     return run(_cfg(out, extra))
 
@@ -61,7 +61,7 @@ def test_tensorboard_tags_steps_figures(full):
     steps = {t: [e.step for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
     assert all(t.split("/")[0] in ("train", "val", "test") for t in steps), sorted(steps)
     every_iter = list(range(1, N_ITER + 1))
-    for track, models in res["models"].items():
+    for track, models in res.models.items():
         for metric in (
             "train/loglik",
             "train/loglik_per_frame",
@@ -79,7 +79,7 @@ def test_tensorboard_tags_steps_figures(full):
             assert all(steps[t] == every_iter for t in per_model), metric
     assert steps["test/recognized"] == [N_ITER]
     images = set(acc.Tags()["images"])
-    first_test = res["corpus"].split_runs("test")[0].run_id
+    first_test = res.corpus.split_runs("test")[0].run_id
     assert images == {"test/confusion", f"test/decoded/{first_test}"}
     assert "test/tables/text_summary" in acc.Tags()["tensors"]
 
@@ -103,19 +103,19 @@ def test_validation_grid_as_hparams_sessions(full):
         assert hp["split"].string_value == "validation"
         sessions[hp["entry_penalty"].number_value] = {t: acc.Scalars(t)[-1].value for t in acc.Tags()["scalars"]}
     assert sorted(sessions) == sorted(PENALTIES)  # the penalty itself, not an index
-    rows = {r["entry_penalty"]: r for r in res["summary"]["validation"]["rows"]}
+    rows = {r["entry_penalty"]: r for r in res.summary["validation"]["rows"]}
     for pen, mets in sessions.items():
         assert mets["val/recognized"] == pytest.approx(rows[pen]["recognized"], abs=1e-4)
         assert mets["val/chosen"] == float(rows[pen]["chosen"])
     chosen = [p for p, m in sessions.items() if m["val/chosen"] == 1.0]
-    assert chosen == [res["summary"]["entry_penalty"]]
+    assert chosen == [res.summary["entry_penalty"]]
     test = _accumulator(out / "tensorboard" / "hparams" / "test")
-    assert test.Scalars("test/recognized")[-1].value == pytest.approx(res["table"].rates()["recognized"], abs=1e-4)
+    assert test.Scalars("test/recognized")[-1].value == pytest.approx(res.table.rates()["recognized"], abs=1e-4)
 
 
 def test_a_checkpoint_after_every_em_iteration(full):
     out, res = full
-    for track in res["models"]:
+    for track in res.models:
         assert _ckpts(out, track) == [f"iter{k:03d}.ckpt" for k in range(1, N_ITER + 1)] + ["last.ckpt"]
         for k in range(1, N_ITER + 1):
             ck = torch.load(out / "checkpoints" / track / f"iter{k:03d}.ckpt", weights_only=False)
@@ -134,16 +134,16 @@ class KillAtEpoch(L.Callback):
 
 
 def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatch):
-    import hmm2torch.experiments.recognition as E
+    import hmm2torch.experiments.recognize.train as E
 
     ref_out, ref = full
-    tracks = list(ref["models"])
+    tracks = list(ref.models)
     killed = tmp_path / "killed"
     original = E.track_callbacks
 
-    def dying(cfg, out_dir, track):  # the second track dies after 2 of its EM iterations
+    def dying(node, out_dir, track):  # the second track dies after 2 of its EM iterations
         extra = [KillAtEpoch(2)] if track == tracks[1] else []
-        return original(cfg, out_dir, track) + extra
+        return original(node, out_dir, track) + extra
 
     monkeypatch.setattr(E, "track_callbacks", dying)
     with pytest.raises(RuntimeError, match="killed before EM iteration 3"):
@@ -155,7 +155,9 @@ def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatc
     # a kill between writing iter002.ckpt and last.ckpt leaves an older last.ckpt: the later wins
     right = killed / "checkpoints" / tracks[1]
     shutil.copy(right / "iter001.ckpt", right / "last.ckpt")
-    assert E.resume_checkpoint(_cfg(tmp_path, [f"ckpt_path={killed}"]), tracks[1]) == str(right / "iter002.ckpt")
+    assert E.resume_checkpoint(_cfg(tmp_path, [f"ckpt_path={killed}"]).ckpt_path, tracks[1]) == str(
+        right / "iter002.ckpt"
+    )
 
     resumed_out = tmp_path / "resumed"
     res = _run(resumed_out, [f"ckpt_path={killed}"])
@@ -165,11 +167,11 @@ def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatc
     last = torch.load(resumed_out / "checkpoints" / tracks[1] / "last.ckpt", weights_only=False)
     assert [h["iteration"] for h in last["em_history"][0]] == [1, 2, 3]
     for track in tracks:
-        for lab, model in res["models"][track].items():
-            ref_state = ref["models"][track][lab].state_dict()
+        for lab, model in res.models[track].items():
+            ref_state = ref.models[track][lab].state_dict()
             for k, v in model.state_dict().items():
                 torch.testing.assert_close(v, ref_state[k], rtol=1e-9, atol=1e-9, msg=f"{track}/{lab}/{k}")
-    assert res["table"].totals == ref["table"].totals
+    assert res.table.totals == ref.table.totals
     steps = {
         t: [e.step for e in _accumulator(resumed_out / "tensorboard").Scalars(t)]
         for t in ("train/loglik/" + tracks[1],)
@@ -197,7 +199,7 @@ def test_csv_logger_and_early_stopping_from_the_groups(tmp_path):
             "callbacks.early_stopping.patience=1",
         ],
     )
-    for track in res["models"]:  # a gain of 100 nats per frame never comes: 2 iterations
+    for track in res.models:  # a gain of 100 nats per frame never comes: 2 iterations
         assert _ckpts(tmp_path, track) == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
     assert not (tmp_path / "tensorboard").exists()
     import csv
@@ -211,7 +213,7 @@ def test_csv_logger_and_early_stopping_from_the_groups(tmp_path):
 def test_embedded_passes_train_under_lightning_with_their_own_checkpoints(tmp_path):
     res = _run(tmp_path, ["em.embedded_iter=2", "callbacks=early_stopping", "callbacks.durations=null"])
     acc = _accumulator(tmp_path / "tensorboard")
-    for track in res["models"]:
+    for track in res.models:
         assert _ckpts(tmp_path, f"{track}/embedded") == ["iter001.ckpt", "iter002.ckpt", "last.ckpt"]
         # the passes come after the track's EM iterations on the same step axis
         assert [e.step for e in acc.Scalars(f"train/embedded/loglik/{track}")] == [N_ITER + 1, N_ITER + 2]

@@ -10,6 +10,7 @@ import torch
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
 from hmm2torch.recognition import places as P
+from hmm2torch.experiments.report import write_docs_section
 from hmm2torch.recognition import protocol as R
 from hmm2torch.recognition.scoring import Event, ScoreTable
 
@@ -183,14 +184,14 @@ def test_mean_std_and_t_interval():
 def test_write_docs_section_replaces_only_its_block(tmp_path):
     p = tmp_path / "doc.md"
     p.write_text("# Title\n\ntext\n")
-    R.write_docs_section(p, "a", "first")
-    R.write_docs_section(p, "b", "other")
-    R.write_docs_section(p, "a", "second\nline")
+    write_docs_section(p, "a", "first")
+    write_docs_section(p, "b", "other")
+    write_docs_section(p, "a", "second\nline")
     t = p.read_text()
     assert t.startswith("# Title\n\ntext\n") and "first" not in t and t.count("<!-- generated:a -->") == 1
     assert t.index("second\nline") < t.index("other")
     with pytest.raises(ValueError, match="key"):
-        R.write_docs_section(p, "bad key", "x")
+        write_docs_section(p, "bad key", "x")
 
 
 def test_model_duration_pmf_is_the_convolution_of_state_durations():
@@ -222,7 +223,7 @@ def test_rolling_min_matches_a_loop():
 
 
 def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     cfg = recognize_cfg(
         tmp_path / "out",
@@ -238,13 +239,16 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
             "seeds=[0,1]",
             "recognition.operating_point.entry_penalty=[0.0,-20.0]",
             "recognition.operating_point.grammar_scale=[1.0]",
-            "+compare={em.normalization:[second_order,first_order]}",
-            "+study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
+            "compare={em.normalization:[second_order,first_order]}",
+            "study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
             f"docs.path={tmp_path / 'doc.md'}",
-            "docs.force=true",
         ],
     )
     res = run(cfg)
+    assert not (tmp_path / "doc.md").exists()  # the job writes only its run folder
+    from hmm2torch.experiments.report import apply_reports, find_reports
+
+    apply_reports(find_reports([tmp_path / "out"]), tmp_path)
     out = capsys.readouterr().out
     assert "mean +- std over 2 seeds" in out and "paper" in out and "confusion counts per seed" in out
     with open(tmp_path / "out" / "seeds.csv") as f:
@@ -261,7 +265,7 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
     doc = (tmp_path / "doc.md").read_text()
     assert "<!-- generated:rover_8_seeds -->" in doc and "mean +- std" in doc
     assert (tmp_path / "img" / "rover_8_seeds_duration.png").exists()
-    assert len(res["rows"]) == 4
+    assert len(res.rows) == 4
 
 
 def test_duration_variant_settings_and_defaults_unchanged():
@@ -281,8 +285,20 @@ def test_duration_variant_settings_and_defaults_unchanged():
     assert len(t_len) == 1 and 19 <= t_len[0] <= 27  # 1.1-1.7 m opening + the sensors' spread
 
 
+def _rec(pairing, opposite):
+    from hmm2torch.experiments.config import OppositePlacesConfig, PairPlacesConfig, RecognitionConfig
+
+    return RecognitionConfig(
+        tracks=["left", "right"],
+        grammar="x",
+        scored_labels=[],
+        pair_places=PairPlacesConfig(**pairing),
+        opposite_places=OppositePlacesConfig(**opposite),
+    )
+
+
 def test_place_models_relabel_false_keeps_single_doors_and_pairs_only_in_scoring():
-    from hmm2torch.experiments.recognition import place_models
+    from hmm2torch.experiments.recognize import place_models
 
     run = _run([(10, 22, "open_door_left")], [(11, 21, "open_door_right"), (40, 50, "open_door_right")])
     pairing = {
@@ -296,14 +312,12 @@ def test_place_models_relabel_false_keeps_single_doors_and_pairs_only_in_scoring
         "background": "corridor",
         "labels": {"left": {"open_door_right": "opposite_door"}, "right": {"open_door_left": "opposite_door"}},
     }
-    paired, _, _ = place_models(_corpus([run]), {"pair_places": pairing, "opposite_places": opposite})
+    paired, _, _ = place_models(_corpus([run]), _rec(pairing, opposite))
     assert (
         "door_door" in paired.label_sets["left"] and (paired.runs[0].frame_labels("left")[10:22] == "door_door").all()
     )
-    kept, pr, _ = place_models(
-        _corpus([run]), {"pair_places": {**pairing, "relabel": False}, "opposite_places": opposite}
-    )
-    assert "door_door" not in kept.label_sets["left"] and pr["min_overlap"] == 0.5
+    kept, pr, _ = place_models(_corpus([run]), _rec({**pairing, "relabel": False}, opposite))
+    assert "door_door" not in kept.label_sets["left"] and pr.min_overlap == 0.5
     assert (kept.runs[0].frame_labels("left")[10:22] == "open_door_left").all()
     assert (kept.runs[0].frame_labels("left")[40:50] == "opposite_door").all()  # opposite places still apply
     # the scoring rule still pairs the facing single doors
@@ -398,7 +412,7 @@ def _tiny_rover_cfg(tmp_path, *extra):
 def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, capsys):
     import json
 
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     res = run(_tiny_rover_cfg(tmp_path))
     out = capsys.readouterr().out
@@ -406,7 +420,7 @@ def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, caps
     folds = [json.loads((tmp_path / "out" / "folds" / f"fold_{f}" / "summary.json").read_text()) for f in range(5)]
     held = [r for s in folds for r in s["validation_runs"]]
     assert sorted(held) == sorted(f"train_{i:03d}" for i in range(30))  # each training run held out once
-    summary = res["summary"]
+    summary = res.summary
     pooled = summary["validation"]["rows"]
     for k, row in enumerate(pooled):  # the pooled grid is the sum of the folds' grids
         assert row["n_seen"] == sum(s["validation_rows"][k]["n_seen"] for s in folds)
@@ -421,12 +435,12 @@ def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, caps
 def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
     import json
 
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     res = run(_tiny_rover_cfg(tmp_path, "validation.only=true"))
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert "rates_percent" not in summary and len(summary["validation_runs"]) == 30
-    assert res["validation_rows"] == summary["validation_rows"]
+    assert res.validation_rows == summary["validation_rows"]
     with pytest.raises(ValueError, match="validation.folds"):
         run(_tiny_rover_cfg(tmp_path, "validation.folds=1"))
     with pytest.raises(ValueError, match="operating_point"):
@@ -439,7 +453,7 @@ def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
 def test_selection_pools_the_folds_of_several_seeds(tmp_path):
     import json
 
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     res = run(_tiny_rover_cfg(tmp_path, "validation.only=true", "validation.seeds=[0,1]"))
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
@@ -450,10 +464,10 @@ def test_selection_pools_the_folds_of_several_seeds(tmp_path):
         for s in (0, 1)
         for f in range(5)
     ]
-    for k, row in enumerate(res["validation_rows"]):  # ten fold jobs, summed
+    for k, row in enumerate(res.validation_rows):  # ten fold jobs, summed
         assert row["n_seen"] == sum(s["validation_rows"][k]["n_seen"] for s in folds)
     one = run(_tiny_rover_cfg(tmp_path / "one", "validation.only=true"))
-    assert all(a["n_seen"] < b["n_seen"] for a, b in zip(one["validation_rows"], res["validation_rows"]))
+    assert all(a["n_seen"] < b["n_seen"] for a, b in zip(one.validation_rows, res.validation_rows))
     with pytest.raises(ValueError, match="selection jobs only"):
         run(_tiny_rover_cfg(tmp_path, "validation.seeds=[0,1]"))
     with pytest.raises(ValueError, match="distinct integer"):

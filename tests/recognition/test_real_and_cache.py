@@ -8,7 +8,7 @@ import pytest
 
 from recognition_helpers import recognize_cfg
 from hmm2torch.corpora.core import Run, Segment, SensorSpec
-from hmm2torch.experiments import recognition as E
+from hmm2torch.experiments import recognize as E
 from hmm2torch.recognition.decode import RecognizedSegment
 
 WF = E.resolve_data_path("../shared/data/wall-following/sensor_readings_24.csv")
@@ -82,7 +82,7 @@ def test_wall_following_experiment(tmp_path, capsys):
     res = E.run(cfg)
     out = capsys.readouterr().out
     assert "rows: recognised, columns: true" in out and "Inserted" in out
-    t = res["table"].totals
+    t = res.table.totals
     assert t["seen"] == len(test.tracks["command"])  # every test command segment is scored
     assert t["recognized"] + t["substituted"] + t["deleted"] == t["seen"]
     assert t["recognized"] > 0.15 * t["seen"]  # well above nothing, on real data
@@ -105,10 +105,10 @@ def test_cache_reuses_training_for_decode_time_settings(tmp_path, capsys):
     second = E.run(recognize_cfg(tmp_path / "b", base + [cache, "recognition.entry_penalty=-10.0"]))
     fresh = E.run(recognize_cfg(tmp_path / "c", base + ["recognition.entry_penalty=-10.0"]))
     capsys.readouterr()
-    assert not first["summary"]["cache"]["corpus"] and not first["summary"]["cache"]["models/left"]
-    assert second["summary"]["cache"]["corpus"] and second["summary"]["cache"]["models/left"]
-    assert second["summary"]["cache"]["models/right"]
-    assert second["table"].confusion == fresh["table"].confusion and second["table"].totals == fresh["table"].totals
-    assert second["summary"]["timings"]["train_s"] == 0.0
+    assert not first.summary["cache"]["corpus"] and not first.summary["cache"]["models/left"]
+    assert second.summary["cache"]["corpus"] and second.summary["cache"]["models/left"]
+    assert second.summary["cache"]["models/right"]
+    assert second.table.confusion == fresh.table.confusion and second.table.totals == fresh.table.totals
+    assert second.summary["timings"]["train_s"] == 0.0
     files = sorted(p.name for p in (tmp_path / "cache").iterdir())
     assert len(files) == 3 and sum(f.startswith("models_") for f in files) == 2  # one corpus, one per track

@@ -1,0 +1,360 @@
+"""The train stage: per track, the place models by Baum-Welch on their training segments (through
+Lightning: callbacks, logger, resume), the grammar with its edges estimated from the training
+runs, then the embedded passes on whole runs; cached by the hash of what it depends on.
+``train_place_models(cfg, data, ...) -> PlaceModels``.
+
+Each track goes through :func:`train_track`: ``segment_em`` -> ``track_grammar`` ->
+``embedded_passes``, one call each; a further training step of the place models takes a typed
+sub-config of :class:`~hmm2torch.experiments.config.RecognizeConfig` and is one more call there
+(and one more entry of the cache key, :func:`model_key`)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from ...checkpoint import load_checkpoint, model_from_spec, model_spec
+from ...corpora import Corpus, SegmentDataset, pad_collate
+from ...model import HMM2
+from ...recognition.checkpoint import grammar_from_spec, grammar_spec, plain_json
+from ...recognition.embedded import embedded_fit_lightning, label_sequence
+from ...recognition.grammar import Grammar, estimate_edges, parse_grammar
+from ...training.build import build_emission, build_model
+from ..config import HMMConfig, PlaceEMConfig, RecognitionConfig, RecognizeConfig, plain
+from .cache import Cache
+from .data import JobData, TrackFeatures, resolve_data_path
+
+__all__ = [
+    "TrackModels",
+    "PlaceModels",
+    "TrainContext",
+    "train_track_models",
+    "segment_em",
+    "track_grammar",
+    "embedded_passes",
+    "train_track",
+    "model_key",
+    "train_place_models",
+    "job_logger",
+    "track_callbacks",
+    "resume_checkpoint",
+]
+
+log = logging.getLogger("hmm2torch.recognition")
+
+
+@dataclass
+class TrackModels:
+    """One track's trained recogniser parts: label -> HMM2, the grammar over them, the last EM
+    log-likelihood per frame of each model, the embedded passes' log-likelihoods (or None)."""
+
+    models: dict[str, HMM2]
+    grammar: Grammar
+    fit_log_lik_per_frame: dict[str, float]
+    embedded_log_lik: list[float] | None
+    cached: bool = False
+
+
+@dataclass
+class PlaceModels:
+    tracks: dict[str, TrackModels]
+    timings: dict[str, float] = field(default_factory=dict)  # train_s, embedded_s
+
+    @property
+    def models(self) -> dict[str, dict[str, HMM2]]:
+        return {t: tm.models for t, tm in self.tracks.items()}
+
+    @property
+    def grammars(self) -> dict[str, Grammar]:
+        return {t: tm.grammar for t, tm in self.tracks.items()}
+
+
+@dataclass
+class TrainContext:
+    """Where training writes: the run folder, the job's logger, the callbacks node (None: no
+    callbacks, as in the cross-validation folds), the Lightning checkpoint of each track to resume."""
+
+    out_dir: str
+    logger: Any = None
+    callbacks: Any = None
+    resume: dict[str, str | None] = field(default_factory=dict)
+    ckpt_path: Any = None
+    progress_bar: bool = True
+
+
+def train_track_models(
+    corpus: Corpus,
+    track: str,
+    pipeline,
+    hmm: HMMConfig,
+    em: PlaceEMConfig,
+    labels: list[str] | None = None,
+    min_length: int = 1,
+    *,
+    callbacks: Sequence = (),
+    logger=None,
+    ckpt_path: str | None = None,
+    val_split: str | None = None,
+    progress_bar: bool = True,
+) -> tuple[dict[str, HMM2], dict]:
+    """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
+    training segments (those of at least ``min_length`` frames) through Lightning
+    (``training.lightning.fit_em``: one epoch per EM iteration, ``em.n_iter`` of them).
+    ``callbacks`` and ``logger`` (tags ``train/loglik/<track>/<label>``, ...) go to its Trainer,
+    which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments give the
+    ``val/loglik_per_frame`` curves. Returns (label -> model, label -> FitResult)."""
+    from ...training.lightning import fit_em
+
+    labels = labels or [
+        lab
+        for lab in corpus.label_sets[track]
+        if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))
+    ]
+    xs, lens, models, val = [], [], [], []
+    n_features = len(pipeline.output_names) if pipeline.output_names else None
+    for i, lab in enumerate(labels):
+        ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=min_length)
+        if len(ds) == 0:
+            raise ValueError(f"label {lab!r} (track {track!r}) has no training segment of >= {min_length} frames")
+        batch = pad_collate([ds[k] for k in range(len(ds))])
+        n_features = batch.x.shape[-1]
+        xs.append(batch.x.double())
+        lens.append(batch.lengths)
+        if val_split:
+            vs = SegmentDataset(corpus, lab, track, val_split, pipeline, min_length=min_length)
+            vb = pad_collate([vs[k] for k in range(len(vs))]) if len(vs) else None
+            val.append((vb.x.double(), vb.lengths) if vb is not None else None)
+        emission = build_emission(hmm.n_states, n_features, hmm.n_components, hmm.covariance_type, seed=i)
+        models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
+    _, res = fit_em(
+        models,
+        xs,
+        lens,
+        names=labels,
+        max_epochs=em.n_iter,
+        em=em.options(),
+        val=val if val_split else None,
+        scope=track,
+        callbacks=callbacks,
+        logger=logger,
+        ckpt_path=ckpt_path,
+        progress_bar=progress_bar,
+    )
+    return dict(zip(labels, models)), dict(zip(labels, res))
+
+
+def grammar_text(rec: RecognitionConfig, track: str) -> str:
+    return rec.grammar[track] if isinstance(rec.grammar, dict) else str(rec.grammar)
+
+
+def segment_em(
+    cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainContext
+) -> tuple[dict[str, HMM2], dict[str, float], int]:
+    """The place models of ``track`` by EM on their segments. Returns (models, last log-likelihood
+    per frame of each, the number of EM iterations run)."""
+    models, res = train_track_models(
+        data.corpus,
+        track,
+        data.features[track].pipeline,
+        cfg.hmm,
+        cfg.em,
+        min_length=cfg.min_segment_length,
+        callbacks=track_callbacks(ctx.callbacks, ctx.out_dir, track),
+        logger=ctx.logger,
+        ckpt_path=ctx.resume.get(track),
+        val_split="validation" if data.val_runs else None,
+        progress_bar=ctx.progress_bar,
+    )
+    fits = {
+        k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan")) for k, v in res.items()
+    }
+    return models, fits, max((len(v.log_likelihoods) for v in res.values()), default=0)
+
+
+def track_grammar(rec: RecognitionConfig, track: str, labels: list[str], label_sequences: list[list[str]]) -> Grammar:
+    """The track's grammar over ``labels``, its edges estimated from the training runs' label
+    sequences when ``rec.estimate_edges``."""
+    g = parse_grammar(grammar_text(rec, track), models=list(labels))
+    if rec.estimate_edges:
+        g = estimate_edges(g, label_sequences, smoothing=float(rec.edge_smoothing))
+    return g
+
+
+def embedded_passes(
+    cfg: RecognizeConfig,
+    models: dict[str, HMM2],
+    runs_xy: list,
+    track: str,
+    ctx: TrainContext,
+    step_offset: int,
+) -> list[float] | None:
+    """``em.embedded_iter`` embedded re-estimation passes of the models on whole training runs
+    (``runs_xy``: (frames, label sequence) per run), in place; their log-likelihoods (None: off)."""
+    if cfg.em.embedded_iter <= 0:
+        return None
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    return embedded_fit_lightning(
+        models,
+        runs_xy,
+        cfg.em.embedded_iter,
+        normalization=cfg.em.normalization,
+        variance_floor=float(cfg.em.variance_floor),
+        scope=track,
+        step_offset=step_offset,
+        callbacks=[  # checkpoints only: the EM monitors (early stopping, ...) see no pass
+            cb
+            for cb in track_callbacks(ctx.callbacks, ctx.out_dir, f"{track}/embedded")
+            if isinstance(cb, ModelCheckpoint)
+        ],
+        logger=ctx.logger,
+        ckpt_path=resume_checkpoint(ctx.ckpt_path, f"{track}/embedded") if ctx.resume.get(track) else None,
+    ).log_likelihoods
+
+
+def train_track(cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainContext, timings: dict) -> TrackModels:
+    """Segment EM -> grammar -> embedded passes for one track."""
+    feats: TrackFeatures = data.features[track]
+    t0 = time.perf_counter()
+    models, fits, n_done = segment_em(cfg, data, track, ctx)
+    timings["train_s"] += time.perf_counter() - t0
+    seqs = [label_sequence(feats.prepared[r.run_id].tracks[track]) for r in data.train_runs]
+    grammar = track_grammar(cfg.recognition, track, list(models), seqs)
+    t0 = time.perf_counter()
+    runs_xy = [(feats.frames[r.run_id], s) for r, s in zip(data.train_runs, seqs)]
+    embedded = embedded_passes(cfg, models, runs_xy, track, ctx, n_done)
+    if embedded is not None:
+        timings["embedded_s"] += time.perf_counter() - t0
+    return TrackModels(models, grammar, fits, embedded)
+
+
+def model_key(cfg: RecognizeConfig, data: JobData, track: str, cache: Cache) -> str:
+    """What a track's trained models depend on (decode-time settings are not in it)."""
+    rec = cfg.recognition
+    return cache.key(
+        {
+            "corpus": data.corpus_key,
+            "track": track,
+            "features": data.features[track].node,
+            "hmm": plain(cfg.hmm),
+            "em": plain(cfg.em),
+            "grammar": grammar_text(rec, track),
+            "estimate_edges": bool(rec.estimate_edges),
+            "edge_smoothing": float(rec.edge_smoothing),
+            "seed": int(cfg.seed),
+            "min_segment_length": int(cfg.min_segment_length),
+            "pair_places": plain(data.pairing),
+            "opposite_places": plain(data.opposite),
+            "validation_runs": data.n_val,
+            "validation_fold": None if data.fold is None else [int(data.fold[0]), int(data.fold[1])],
+        }
+    )
+
+
+def _state(tm: TrackModels) -> dict:
+    return {
+        "models": {k: model_spec(m) for k, m in tm.models.items()},
+        "grammar": grammar_spec(tm.grammar),
+        "fits": plain_json(tm.fit_log_lik_per_frame),
+        "embedded": plain_json(tm.embedded_log_lik),
+    }
+
+
+def _from_state(st: dict) -> TrackModels:
+    return TrackModels(
+        {k: model_from_spec(s, f"cached model {k!r}") for k, s in st["models"].items()},
+        grammar_from_spec(st["grammar"]),
+        st["fits"],
+        st["embedded"],
+        cached=True,
+    )
+
+
+def train_place_models(cfg: RecognizeConfig, data: JobData, cache: Cache, ctx: TrainContext) -> PlaceModels:
+    """Every track's models, from the cache when it holds them (``cache_dir``)."""
+    timings = {"train_s": 0.0, "embedded_s": 0.0}
+    tracks: dict[str, TrackModels] = {}
+    for track in data.tracks:
+        name = f"models_{model_key(cfg, data, track, cache)}.pt"
+        tm = cache.load(name, _from_state)
+        if tm is None:
+            tm = train_track(cfg, data, track, ctx, timings)
+            cache.save(name, _state(tm))
+        tracks[track] = tm
+    return PlaceModels(tracks, timings)
+
+
+# ----------------------------------------------------------------------------- Lightning parts
+def job_logger(node: Any, out_dir: str):
+    """The job's Lightning logger from the ``logger`` group's node, writing under ``out_dir``
+    whatever its ``save_dir`` (every output of the job lies in its run folder); None for
+    ``logger=none`` or no node."""
+    if node is None:
+        return None
+    from hydra.utils import instantiate
+
+    return instantiate(node, **({"save_dir": str(out_dir)} if "save_dir" in node else {}))
+
+
+def track_callbacks(node: Any, out_dir: str, track: str) -> list:
+    """Fresh callbacks of the ``callbacks`` group's node for one track's Trainer; a checkpoint
+    callback saves under ``<out_dir>/checkpoints/<track>`` (iter001.ckpt, ..., last.ckpt)."""
+    from hydra.utils import instantiate
+
+    out = []
+    for sub in (node or {}).values():
+        if sub is None:
+            continue
+        extra = {"dirpath": os.path.join(str(out_dir), "checkpoints", track)} if "dirpath" in sub else {}
+        out.append(instantiate(sub, **extra))
+    return out
+
+
+def resume_checkpoint(spec: Any, track: str) -> str | None:
+    """The Lightning checkpoint a track's EM resumes from, by ``ckpt_path`` (``spec``): an
+    earlier run's output folder or its ``checkpoints/`` folder (each track from its
+    ``<track>/last.ckpt`` there, or a later ``iterNNN.ckpt``; a track without one trains from the
+    start) or a mapping ``{track: file}``. Paths as in ``resolve_data_path``; a missing one is a
+    ``ValueError``."""
+    if not spec:
+        return None
+    if isinstance(spec, dict):
+        if spec.get(track) is None:
+            return None
+        p = resolve_data_path(spec[track])
+        if not p.is_file():
+            raise ValueError(f"ckpt_path.{track}: no checkpoint file {p}")
+        return str(p)
+    root = resolve_data_path(spec)
+    if not root.is_dir():
+        raise ValueError(
+            f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
+            f"folder; or {{track: file}} for single checkpoints)"
+        )
+    for d in (root / "checkpoints" / track, root / track):
+        latest = _latest_checkpoint(d)
+        if latest is not None:
+            return latest
+    log.info("ckpt_path: no %s/last.ckpt under %s: track %s trains from the start", track, root, track)
+    return None
+
+
+def _latest_checkpoint(folder: Path) -> str | None:
+    """``last.ckpt`` of a checkpoint folder, or its ``iterNNN.ckpt`` of a later iteration (a run
+    killed between writing the two)."""
+    last = folder / "last.ckpt"
+    if not last.is_file():
+        return None
+    ck = load_checkpoint(last, "training checkpoint")
+    step = int(ck.get("global_step", -1)) if isinstance(ck, dict) else -1
+    later = [
+        (int(m.group(1)), p)
+        for p in folder.glob("iter*.ckpt")
+        if (m := re.fullmatch(r"iter(\d+)\.ckpt", p.name)) and int(m.group(1)) > step
+    ]
+    return str(max(later)[1]) if later else str(last)
