@@ -45,7 +45,7 @@ def test_wheel_ships_every_config_the_console_scripts_and_the_licence(wheel):
     assert repo_configs and repo_configs <= names, sorted(repo_configs - names)[:5]
     info = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     entry_points = zipfile.ZipFile(wheel).read(info).decode()
-    for command, function in COMMANDS.items():
+    for command, function in {**COMMANDS, "hmm2-report": "report"}.items():
         assert f"{command} = hmm2torch.experiments.cli:{function}" in entry_points
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "License-Expression: MIT" in meta
@@ -82,6 +82,72 @@ def test_a_command_from_the_wheel_alone_writes_below_outputs_of_the_cwd(wheel, t
     assert written, r.stdout[-2000:]
     assert {oct(stat.S_IMODE(p.stat().st_mode)) for p in written} == {"0o644"}
     assert sorted(p.name for p in work.iterdir()) == ["outputs"]
+
+
+def _tree_state(root: Path) -> dict[str, tuple[int, int, int]]:
+    """(size, mtime_ns, mode) of every file and folder below ``root``."""
+    return {
+        str(p.relative_to(root)): (p.stat().st_size if p.is_file() else 0, p.stat().st_mtime_ns, p.stat().st_mode)
+        for p in [root, *root.rglob("*")]
+    }
+
+
+def _git_status() -> str:
+    r = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=ROOT, capture_output=True, text=True)
+    return r.stdout if r.returncode == 0 else ""
+
+
+@pytest.mark.slow  # the install's numba kernels compile from cold (minutes on a loaded machine)
+def test_a_job_from_a_read_only_install_writes_only_its_run_folder(wheel, tmp_path):
+    """The recognition job run from a wheel installed read-only (pip --target, chmod -R a-w):
+    it writes below outputs/ of the current directory only, the install and the source tree
+    (docs/ included) are unchanged; hmm2-report then writes the docs section from the run folder."""
+    site = tmp_path / "site"
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    work = tmp_path / "work"
+    work.mkdir()
+    subprocess.run(["chmod", "-R", "a-w", str(site)], check=True)
+    before_site, before_src = _tree_state(site), _git_status()
+    docs = (ROOT / "docs" / "recognition.md").read_bytes()
+    env = dict(os.environ, PYTHONPATH=str(site), PYTHONDONTWRITEBYTECODE="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    code = (
+        "import sys, hmm2torch; assert hmm2torch.__file__.startswith(sys.argv[1]), hmm2torch.__file__; "
+        "sys.argv = ['hmm2-recognize', 'experiment=indoor', 'corpus.n_train=4', 'corpus.n_test=1', "
+        "'validation.n_runs=1', 'em.n_iter=1', 'em.embedded_iter=0', 'hmm.n_states=3', "
+        "'recognition.operating_point.entry_penalty=[0.0]', 'recognition.operating_point.grammar_scale=[1.0]', "
+        "'hydra.run.dir=outputs/run']; "
+        "from hmm2torch.experiments.cli import recognize; recognize()"
+    )
+    try:
+        r = subprocess.run(
+            [sys.executable, "-c", code, str(site)], cwd=work, capture_output=True, text=True, timeout=2400, env=env
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert _tree_state(site) == before_site  # the install is unchanged
+        assert _git_status() == before_src and (ROOT / "docs" / "recognition.md").read_bytes() == docs
+        assert sorted(p.name for p in work.iterdir()) == ["outputs"]
+        run_dir = work / "outputs" / "run"
+        assert (run_dir / "summary.json").is_file() and (run_dir / "report.json").is_file()
+        code = "import sys; from hmm2torch.experiments.report import main; sys.exit(main(sys.argv[1:]))"
+        r = subprocess.run(
+            [sys.executable, "-c", code, str(run_dir), "--root", str(work)],
+            cwd=work,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        written = (work / "docs" / "recognition.md").read_text()
+        assert "<!-- generated:indoor -->" in written and "ours indoor" in written
+    finally:
+        subprocess.run(["chmod", "-R", "u+w", str(site)], check=True)
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))

@@ -155,14 +155,14 @@ def choose_hybrid_point(
     """Every (alpha, entry penalty) of the grid decoded on the validation runs; the best row by
     ``protocol.best_row`` (recognised - inserted, then frame accuracy). ``hm.shared.alpha`` is
     left as it was."""
-    hy = cfg.hybrid
+    hybrid_cfg = cfg.hybrid
     scale = float(cfg.recognition.grammar_scale)
     rows = []
     old_alpha = hm.shared.alpha
     refs = [segs for _, segs in val_runs]
-    for a in hy.alpha_grid:
+    for a in hybrid_cfg.alpha_grid:
         hm.shared.alpha = float(a)
-        for pen in hy.penalty_grid:
+        for pen in hybrid_cfg.penalty_grid:
             net = hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
             hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared)
             rates = score_track(cfg, refs, hyps, track).rates()
@@ -213,16 +213,16 @@ def _frame_labels(n_frames: int, segs) -> np.ndarray:
     return y
 
 
-def _forest(hy: HybridConfig, seed: int):
+def _forest(hybrid_cfg: HybridConfig, seed: int):
     from sklearn.ensemble import RandomForestClassifier
 
-    return RandomForestClassifier(hy.forest_trees, random_state=seed, n_jobs=hy.forest_jobs)
+    return RandomForestClassifier(hybrid_cfg.forest_trees, random_state=seed, n_jobs=hybrid_cfg.forest_jobs)
 
 
-def _build_network_emission(hy: HybridConfig, n_states: int, n_features: int) -> NeuralEmission:
+def _build_network_emission(hybrid_cfg: HybridConfig, n_states: int, n_features: int) -> NeuralEmission:
     from hydra.utils import instantiate
 
-    shared = instantiate(hy.emission, _convert_="all")
+    shared = instantiate(hybrid_cfg.emission, _convert_="all")
     if not isinstance(shared, NeuralEmission) and callable(shared):  # a _partial_ factory
         shared = shared(n_states=n_states, n_features=n_features)
     if not isinstance(shared, NeuralEmission):
@@ -244,7 +244,7 @@ class HybridTrack:
 
 def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir: str) -> HybridTrack:
     """The four systems of one track, trained and decoded on the test runs."""
-    hy, hmm, em, seed = cfg.hybrid, cfg.hmm, cfg.em, cfg.seed
+    hybrid_cfg, hmm, em, seed = cfg.hybrid, cfg.hmm, cfg.em, cfg.seed
     tb_dir = os.path.join(out_dir, "tb", track)
     feats = data.features[track]
     timings = {"gaussian_s": 0.0, "forest_s": 0.0, "hybrid_train_s": 0.0, "hybrid_decode_s": 0.0}
@@ -259,22 +259,22 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     gaussian, _, _ = segment_em(cfg, data, track, TrainContext(out_dir))
     grammar = track_grammar(cfg.recognition, track, list(gaussian), [label_sequence(s) for _, s in train_all])
     # one-state hybrid models: their grammar has no node self-edges
-    hybrid_grammar = drop_self_edges(grammar) if hy.n_states == 1 else grammar
+    hybrid_grammar = drop_self_edges(grammar) if hybrid_cfg.n_states == 1 else grammar
     scale = float(cfg.recognition.grammar_scale)
     net = compile_network(grammar, gaussian, entry_penalty=plain(cfg.recognition.entry_penalty), grammar_scale=scale)
     hyps["gaussian"] = decode_runs(net, xs_test)
     timings["gaussian_s"] += time.perf_counter() - t0
     labels = list(gaussian)
     # ---- validation split of the training part
-    fit_runs, val_runs = split_runs(train_all, float(hy.val_fraction))
-    sizes = {lab: hy.n_states for lab in labels}
+    fit_runs, val_runs = split_runs(train_all, float(hybrid_cfg.val_fraction))
+    sizes = {lab: hybrid_cfg.n_states for lab in labels}
     n_features = xs_test[0].shape[1]
     # ---- per-frame random forest on the raw frames (all of the training part)
     t0 = time.perf_counter()
     raw_train = np.concatenate([np.asarray(r.frames, dtype=np.float64) for r in data.train_runs])
     y_train = np.concatenate([_frame_labels(r.n_frames, r.tracks[track]) for r in data.train_runs])
     keep = y_train != ""
-    raw_forest = _forest(hy, seed).fit(raw_train[keep], y_train[keep].astype(str))
+    raw_forest = _forest(hybrid_cfg, seed).fit(raw_train[keep], y_train[keep].astype(str))
     hyps["random_forest"] = [
         frame_segments(raw_forest.predict(np.asarray(r.frames, dtype=np.float64))) for r in data.test_runs
     ]
@@ -284,15 +284,15 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         x = torch.cat([x for x, _ in runs_xy]).numpy()
         y = np.concatenate([_frame_labels(x.shape[0], s) for x, s in runs_xy])
         k = np.isin(y, labels)
-        return _forest(hy, seed).fit(x[k], y[k].astype(str))
+        return _forest(hybrid_cfg, seed).fit(x[k], y[k].astype(str))
 
     state_classes = [lab for lab in labels for _ in range(sizes[lab])]
     frozen = FrozenClassifierEmission(forest_on(fit_runs), n_features, state_classes, unknown_classes="floor")
     forest_models = build_hybrid_models(frozen, labels, sizes, topology=hmm.topology, skip=hmm.skip)
     frozen.set_priors(state_counts(forest_models, uniform_alignment(forest_models, fit_runs)))
-    fit_transitions(forest_models, fit_runs, hy.transition_iter, em.normalization)
+    fit_transitions(forest_models, fit_runs, hybrid_cfg.transition_iter, em.normalization)
     forest_point = choose_hybrid_point(cfg, hybrid_grammar, forest_models, val_runs, track)
-    if hy.refit:
+    if hybrid_cfg.refit:
         frozen.set_classifier(forest_on(train_all))
     frozen.alpha = forest_point.alpha
     net = forest_models.attach(
@@ -304,30 +304,30 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     timings["forest_s"] += time.perf_counter() - t0
     # ---- the network hybrid
     t0 = time.perf_counter()
-    shared = _build_network_emission(hy, sum(sizes.values()), n_features)
-    from_gaussian = hy.n_states == hmm.n_states
+    shared = _build_network_emission(hybrid_cfg, sum(sizes.values()), n_features)
+    from_gaussian = hybrid_cfg.n_states == hmm.n_states
     hm = build_hybrid_models(
         shared, labels, sizes, topology=hmm.topology, skip=hmm.skip, init_from=gaussian if from_gaussian else None
     )
-    initial = gaussian if (from_gaussian and hy.initial == "gaussian") else "uniform"
-    train_kw = plain(hy.train)
+    initial = gaussian if (from_gaussian and hybrid_cfg.initial == "gaussian") else "uniform"
+    train_kw = plain(hybrid_cfg.train)
     rounds = frame_train(
         hm,
         fit_runs,
         val_runs,
-        n_rounds=hy.n_rounds,
+        n_rounds=hybrid_cfg.n_rounds,
         initial=initial,
-        transition_iter=hy.transition_iter,
+        transition_iter=hybrid_cfg.transition_iter,
         normalization=em.normalization,
         log_dir=tb_dir,
         seed=seed,
         **train_kw,
     )
     seq_history = []
-    if hy.sequence is not None and hy.sequence.objective:
-        seq_history = _sequence(hm, fit_runs, hybrid_grammar, hy.sequence, tb_dir, "sequence")
+    if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
+        seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence")
     point = choose_hybrid_point(cfg, hybrid_grammar, hm, val_runs, track)
-    if hy.refit:
+    if hybrid_cfg.refit:
         epochs = max(1, max(h["best_epoch"] for h in rounds) + 1)
         targets_all = align(hm, train_all)
         shared.set_priors(state_counts(hm, targets_all))
@@ -342,9 +342,9 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             seed=seed,
             **kw,
         )
-        if hy.sequence is not None and hy.sequence.objective:
-            _sequence(hm, train_all, hybrid_grammar, hy.sequence, tb_dir, "refit_seq")
-        fit_transitions(hm, train_all, hy.transition_iter, em.normalization)
+        if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
+            _sequence(hm, train_all, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "refit_seq")
+        fit_transitions(hm, train_all, hybrid_cfg.transition_iter, em.normalization)
     timings["hybrid_train_s"] += time.perf_counter() - t0
     shared.alpha = point.alpha
     net = hm.attach(compile_network(hybrid_grammar, hm.models, entry_penalty=point.entry_penalty, grammar_scale=scale))
