@@ -37,11 +37,13 @@ def test_reports_write_sections_rows_and_the_figure(tmp_path):
     (root / "docs").mkdir(parents=True)
     (root / "docs" / "r.md").write_text("# title\n\nhand-written text\n")
     runs = tmp_path / "outputs"
+    for d in ("a", "b", "c", "multi/0_x=1", "multi/1_x=2"):
+        (runs / d).mkdir(parents=True)
     write_report(runs / "a", [_section("first", image="fig.png")])
     (runs / "a" / "fig.png").write_bytes(b"png")
     write_report(runs / "multi" / "0_x=1", [_row("x=1", "10.0")])
     write_report(runs / "multi" / "1_x=2", [_row("x=2", "20.0")])
-    assert write_report(runs / "b", []) is None and not (runs / "b").exists()
+    assert write_report(runs / "b", []) is None and not (runs / "b" / REPORT_FILE).exists()
     done = apply_reports(find_reports([runs / "a", runs / "multi"]), root)
     assert [s for s, _ in done] == ["exp", "sel", "sel"]
     text = (root / "docs" / "r.md").read_text()
