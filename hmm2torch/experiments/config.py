@@ -209,7 +209,9 @@ class RecognizeConfig:
     corpus_path: Optional[str] = None  # a corpus directory (read_corpus) instead of building ``corpus``
     seed: int = 0
     seeds: Optional[List[int]] = None  # run once per simulator seed; mean +- std tables
-    compare: Optional[Dict[str, List[Any]]] = None  # with seeds: {key: [values]} variants on every seed
+    # with seeds: {key: [values]} variants on every seed (untyped so that ``compare={...}`` can
+    # replace its null on the command line; run_seeds checks it)
+    compare: Any = None
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     docs: DocsConfig = field(default_factory=DocsConfig)
     min_segment_length: int = 1  # train each model on its segments of at least this many frames

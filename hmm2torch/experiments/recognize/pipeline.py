@@ -369,6 +369,8 @@ def run_seeds(cfg: RecognizeConfig) -> SeedsResult:
         raise ValueError(f"seeds: repeated values in {seeds}")
     out_dir = _out_dir(cfg)
     compare = cfg.compare or {}
+    if not isinstance(compare, dict) or not all(isinstance(v, list) for v in compare.values()):
+        raise ValueError(f"compare: expected {{key: [values]}}, got {compare!r}")
     if len(compare) > 1:
         raise ValueError(f"compare: one key at a time, got {sorted(compare)}")
     variants: list[tuple[str, dict]] = [("", {})]
