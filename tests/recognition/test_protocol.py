@@ -240,7 +240,8 @@ def test_seeds_run_writes_rows_tables_and_docs(tmp_path, capsys):
             "recognition.operating_point.entry_penalty=[0.0,-20.0]",
             "recognition.operating_point.grammar_scale=[1.0]",
             "compare={em.normalization:[second_order,first_order]}",
-            "study={groups:{hill:[[big_hill],[small_hill]]},duration_labels:{global:[small_hill]}}",
+            "++study.groups.hill=[[big_hill],[small_hill]]",  # new keys of the study's mappings
+            "++study.duration_labels.global=[small_hill]",
             f"docs.path={tmp_path / 'doc.md'}",
         ],
     )
