@@ -137,7 +137,9 @@ class RecognitionConfig:
     entry_penalty: Any = 0.0  # a log-weight per model entry, or {model: value, default: v}
     grammar_scale: float = 1.0
     penalty_sweep: List[float] = field(default_factory=list)  # extra test decodes (diagnostics)
-    operating_point: Optional[OperatingPointConfig] = None
+    # None, or the keys of OperatingPointConfig (untyped here so that ``operating_point={...}`` can
+    # replace a null on the command line; to_recognize_config types it)
+    operating_point: Any = None
     tolerance: int = 0  # frames an event boundary may be off
     min_insertion_width: float = 0.0
     width_column: Optional[str] = None
@@ -250,22 +252,27 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
         node = OmegaConf.merge(OmegaConf.structured(RecognizeConfig), node)
         typed = _untyped_as_plain(OmegaConf.to_object(node), OmegaConf.to_container(node, resolve=True))
         if typed.hybrid is not None and typed.hybrid.sequence is not None:
-            typed.hybrid.sequence = _typed_sequence(typed.hybrid.sequence)
+            typed.hybrid.sequence = _typed_node(HybridSequenceConfig, typed.hybrid.sequence, "hybrid.sequence")
+        if typed.recognition.operating_point is not None:
+            typed.recognition.operating_point = _typed_node(
+                OperatingPointConfig, typed.recognition.operating_point, "recognition.operating_point"
+            )
         return typed
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
         raise ValueError(f"{key or 'config'}: {exc}") from None
 
 
-def _typed_sequence(node: Any) -> HybridSequenceConfig:
-    if isinstance(node, HybridSequenceConfig):
+def _typed_node(cls: type, node: Any, key: str) -> Any:
+    """An untyped node of the schema (a mapping) as its dataclass ``cls``, checked by name."""
+    if isinstance(node, cls):
         return node
     if not isinstance(node, dict):
-        raise ValueError(f"hybrid.sequence: expected null or a mapping, got {node!r}")
-    unknown = sorted(set(node) - {f.name for f in dataclasses.fields(HybridSequenceConfig)})
+        raise ValueError(f"{key}: expected null or a mapping, got {node!r}")
+    unknown = sorted(set(node) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
-        raise ValueError(f"hybrid.sequence.{unknown[0]}: not a key of HybridSequenceConfig")
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(HybridSequenceConfig), node))
+        raise ValueError(f"{key}.{unknown[0]}: not a key of {cls.__name__}")
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), node))
 
 
 def _untyped_as_plain(obj: Any, data: Any, path: str = "") -> Any:
