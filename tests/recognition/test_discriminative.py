@@ -286,7 +286,7 @@ def test_the_recognition_job_fine_tunes_with_the_option(tmp_path):
 
     from recognition_helpers import recognize_cfg
 
-    from hmm2torch.experiments.recognition import run
+    from hmm2torch.experiments.recognize import run
 
     cfg = recognize_cfg(
         tmp_path,
@@ -316,7 +316,7 @@ def test_the_recognition_job_fine_tunes_with_the_option(tmp_path):
     ev.Reload()
     tags = set(ev.Tags()["scalars"])
     assert {"train/mmi/numerator/left", "train/mmi/denominator/left", "val/mmi/objective/right"} <= tags
-    assert res["table"].totals["seen"] > 0
+    assert res.table.totals["seen"] > 0
 
 
 @pytest.mark.parametrize("which", ["transitions", "emissions"])
