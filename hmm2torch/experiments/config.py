@@ -254,17 +254,23 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
     try:
         node = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(cfg)
         node = OmegaConf.merge(OmegaConf.structured(RecognizeConfig), node)
-        typed = _untyped_as_plain(OmegaConf.to_object(node), OmegaConf.to_container(node, resolve=True))
-        if typed.hybrid is not None and typed.hybrid.sequence is not None:
-            typed.hybrid.sequence = _typed_node(HybridSequenceConfig, typed.hybrid.sequence, "hybrid.sequence")
-        if typed.recognition.operating_point is not None:
-            typed.recognition.operating_point = _typed_node(
-                OperatingPointConfig, typed.recognition.operating_point, "recognition.operating_point"
-            )
-        return typed
+        return _typed_tree(node)
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
         raise ValueError(f"{key or 'config'}: {exc}") from None
+
+
+def _typed_tree(node: DictConfig) -> RecognizeConfig:
+    """A structured recognize node as the typed tree: the untyped fields as plain containers,
+    then the two untyped nodes that have a schema of their own typed by it."""
+    typed = _untyped_as_plain(OmegaConf.to_object(node), OmegaConf.to_container(node, resolve=True))
+    if typed.hybrid is not None and typed.hybrid.sequence is not None:
+        typed.hybrid.sequence = _typed_node(HybridSequenceConfig, typed.hybrid.sequence, "hybrid.sequence")
+    if typed.recognition.operating_point is not None:
+        typed.recognition.operating_point = _typed_node(
+            OperatingPointConfig, typed.recognition.operating_point, "recognition.operating_point"
+        )
+    return typed
 
 
 def _typed_node(cls: type, node: Any, key: str) -> Any:
@@ -307,7 +313,7 @@ def override(cfg: RecognizeConfig, updates: dict[str, Any]) -> RecognizeConfig:
     try:
         for key, value in updates.items():
             OmegaConf.update(node, key, value, merge=False)
-        return _untyped_as_plain(OmegaConf.to_object(node), OmegaConf.to_container(node, resolve=True))
+        return _typed_tree(node)
     except OmegaConfBaseException as exc:
         raise ValueError(f"{getattr(exc, 'full_key', None) or 'config'}: {exc}") from None
 

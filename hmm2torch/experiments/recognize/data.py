@@ -119,7 +119,10 @@ def load_corpus(cfg: Any) -> Corpus:
         raise ValueError("corpus: no corpus node and no corpus_path")
     from hydra.utils import instantiate
 
-    return instantiate(cfg.corpus)
+    # the loaders of one's own files take relative paths from the directory the job started in
+    target = str(cfg.corpus.get("_target_", ""))
+    own_files = target.endswith((".table_corpus", ".rosbag_corpus"))
+    return instantiate(cfg.corpus, **({"base_dir": str(start_dir())} if own_files else {}))
 
 
 def place_models(corpus: Corpus, rec: RecognitionConfig) -> tuple[Corpus, PairPlacesConfig | None, Any]:
