@@ -54,8 +54,10 @@ class PairStructure:
     @staticmethod
     def build(n_states: int, pairs: torch.Tensor, triples: torch.Tensor, dense: bool = False) -> "PairStructure":
         n = n_states
-        pairs = pairs.long().reshape(-1, 2)
-        triples = triples.long().reshape(-1, 3)
+        if dense:  # built by dense_structure: every pair and triple, once
+            pairs, triples = pairs.long().reshape(-1, 2), triples.long().reshape(-1, 3)
+        else:
+            pairs, triples = _states(pairs, n, 2, "pairs"), _states(triples, n, 3, "triples")
         pkey = pairs[:, 0] * n + pairs[:, 1]
         order = torch.argsort(pkey)
         pairs, pkey = pairs[order], pkey[order]
@@ -91,7 +93,11 @@ class PairStructure:
         """Sparse structure: the pairs reachable from the start through ``trans1_mask`` and then
         the allowed ``triples (K, 3)``; triples leaving unreachable pairs are dropped."""
         n = n_states
-        triples = triples.long().reshape(-1, 3)
+        triples = _states(triples, n, 3, "triples")
+        for name, mask, shape in (("start_mask", start_mask, (n,)), ("trans1_mask", trans1_mask, (n, n))):
+            if not isinstance(mask, torch.Tensor) or tuple(mask.shape) != shape:
+                got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+                raise ValueError(f"{name}: expected a tensor of shape {shape}, got {got}")
         src_key = (triples[:, 0] * n + triples[:, 1]).numpy()
         dst_key = (triples[:, 1] * n + triples[:, 2]).numpy()
         order = np.argsort(src_key, kind="stable")
@@ -131,3 +137,29 @@ class PairStructure:
         t = self.triples.to(values.device)
         out[..., (t[:, 0] * n + t[:, 1]) * n + t[:, 2]] = values
         return out.reshape(*values.shape[:-1], n, n, n)
+
+
+def _states(rows: torch.Tensor, n_states: int, width: int, name: str) -> torch.Tensor:
+    """``rows`` as a (K, width) long tensor of distinct rows of state numbers in ``[0, n_states)``;
+    a ``ValueError`` naming ``name`` and the first bad row otherwise."""
+    if isinstance(n_states, bool) or not isinstance(n_states, int) or n_states < 1:
+        raise ValueError(f"n_states: expected a positive integer, got {n_states!r}")
+    rows = torch.as_tensor(rows)
+    if rows.is_floating_point() or rows.is_complex() or rows.dtype == torch.bool:
+        raise ValueError(f"{name}: expected integer state numbers, got dtype {rows.dtype}")
+    if rows.numel() % width:
+        raise ValueError(f"{name}: expected shape (K, {width}), got {tuple(rows.shape)}")
+    rows = rows.long().reshape(-1, width).cpu()
+    bad = ((rows < 0) | (rows >= n_states)).any(1)
+    if bool(bad.any()):
+        r = int(bad.nonzero()[0])
+        raise ValueError(f"{name}: row {r} {rows[r].tolist()} has a state outside [0, {n_states})")
+    key = torch.zeros(rows.shape[0], dtype=torch.long)
+    for c in range(width):
+        key = key * n_states + rows[:, c]
+    uniq, counts = torch.unique(key, return_counts=True)
+    if bool((counts > 1).any()):
+        k = int(uniq[counts > 1][0])
+        row = [(k // n_states ** (width - 1 - c)) % n_states for c in range(width)]
+        raise ValueError(f"{name}: {row} is given {int(counts[counts > 1][0])} times (each must appear once)")
+    return rows

@@ -8,13 +8,19 @@ Layout of one corpus directory::
 
 Writing goes to a temporary directory next to the destination which is then renamed into place
 (``os.replace``), so a crash never leaves a half-written corpus under the destination name.
-Reading errors raise :class:`CorpusFormatError` naming the file and (for CSV) the line.
+Reading errors raise :class:`CorpusFormatError` naming the file and (for CSV) the line. Readers
+open regular files only (a FIFO or device in place of a file is refused, never waited on), parse
+JSON of bounded nesting (:data:`hmm2torch.io_utils.MAX_JSON_DEPTH`) and CSV fields of at most
+``csv.field_size_limit()`` characters, and refuse every reading that is not a finite number
+(NaN, inf, an empty or non-numeric cell) with the file, line / row and column
+(:func:`check_cells`, the one place of that policy).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -24,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from hmm2torch.io_utils import atomic_write_text
+from hmm2torch.io_utils import atomic_write_text, check_regular_file, parse_json
 from hmm2torch.corpora.core import FORMAT_VERSION, Corpus, CorpusError, Run, Segment, SensorSpec
 
 MANIFEST = "manifest.json"
@@ -47,46 +53,88 @@ def write_csv_table(path: Path, header: list[str], columns: np.ndarray) -> None:
 
 
 def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[str], np.ndarray]:
-    """Read a numeric CSV table -> (header, (T, C) float64). Empty fields / 'nan' -> NaN.
+    """Read a numeric CSV table -> (header, (T, C) float64).
 
-    Raises CorpusFormatError naming file and line for missing columns, short/long rows and
-    non-numeric cells.
+    Raises CorpusFormatError naming file and line for missing columns, short/long rows, fields
+    over the CSV field limit and every cell that is not a finite number (empty, non-numeric,
+    NaN, inf; :func:`check_cells`).
     """
     path = Path(path)
     with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise CorpusFormatError(f"{path}:1: empty file (no header line)") from None
-        header = [h.strip() for h in header]
-        if len(set(header)) != len(header):
-            raise CorpusFormatError(f"{path}:1: duplicate column names in header {header}")
-        missing = [c for c in (required or []) if c not in header]
-        if missing:
-            raise CorpusFormatError(f"{path}:1: missing columns {missing} (header has {header})")
-        rows: list[list[float]] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(header):
-                raise CorpusFormatError(
-                    f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} (truncated or malformed row)"
-                )
+        with csv_errors(path, reader):
             try:
-                rows.append([float(v) if v.strip() else float("nan") for v in row])
-            except ValueError:
-                bad = next(i for i, v in enumerate(row) if not _is_float(v))
-                raise CorpusFormatError(
-                    f"{path}:{line_no}: column {header[bad]!r}: {row[bad]!r} is not a number"
-                ) from None
+                header = next(reader)
+            except StopIteration:
+                raise CorpusFormatError(f"{path}:1: empty file (no header line)") from None
+            header = [h.strip() for h in header]
+            if len(set(header)) != len(header):
+                raise CorpusFormatError(f"{path}:1: duplicate column names in header {header}")
+            missing = [c for c in (required or []) if c not in header]
+            if missing:
+                raise CorpusFormatError(f"{path}:1: missing columns {missing} (header has {header})")
+            rows: list[list[float]] = []
+            for row in reader:
+                if not row:
+                    continue
+                line_no = reader.line_num
+                if len(row) != len(header):
+                    raise CorpusFormatError(
+                        f"{path}:{line_no}: expected {len(header)} fields, got {len(row)} (truncated or malformed row)"
+                    )
+                try:
+                    values = [float(v) for v in row]
+                except ValueError:
+                    bad = next(i for i, v in enumerate(row) if not _is_float(v))
+                    raise CorpusFormatError(
+                        f"{path}:{line_no}: column {header[bad]!r}: "
+                        + (
+                            "empty cell (a missing reading)"
+                            if not row[bad].strip()
+                            else f"{_short(row[bad])} is not a number"
+                        )
+                    ) from None
+                if not all(math.isfinite(v) for v in values):
+                    bad = next(i for i, v in enumerate(values) if not math.isfinite(v))
+                    raise CorpusFormatError(f"{path}:{line_no}: column {header[bad]!r}: {_bad_value(values[bad])}")
+                rows.append(values)
     table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
     return header, table
 
 
+def _bad_value(v: float) -> str:
+    return "NaN (a missing reading)" if math.isnan(v) else f"{v!r} is not a finite number"
+
+
+def check_cells(
+    path: str | os.PathLike, columns: dict[str, np.ndarray] | tuple[list[str], np.ndarray], first_line: int | None = 2
+) -> None:
+    """Refuse a table with a reading that is not a finite number: a ``CorpusFormatError``
+    naming the file, the line (``first_line``: the file line of row 0, 2 for a CSV with a
+    header; None: rows counted from 0, as in Parquet) and the column of the first bad cell (NaN,
+    from an empty or missing cell, or inf), in file order.
+
+    columns: name -> (T,) values, or (header, (T, C) table)."""
+    if isinstance(columns, tuple):
+        header, table = columns
+        cols = {h: np.asarray(table[:, i], dtype=np.float64) for i, h in enumerate(header)}
+    else:
+        cols = {k: np.asarray(v, dtype=np.float64).reshape(-1) for k, v in columns.items()}
+    first = None
+    for name, col in cols.items():
+        bad = np.flatnonzero(~np.isfinite(col))
+        if bad.size and (first is None or bad[0] < first[0]):
+            first = (int(bad[0]), name, float(col[bad[0]]))
+    if first is None:
+        return
+    row, name, value = first
+    where = f"{path}:{row + first_line}" if first_line is not None else f"{path}: row {row}"
+    raise CorpusFormatError(f"{where}: column {name!r}: {_bad_value(value)}")
+
+
 def _is_float(text: str) -> bool:
     if not text.strip():
-        return True
+        return False
     try:
         float(text)
         return True
@@ -118,8 +166,9 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
     import pyarrow as pa
 
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CorpusFormatError(f"{path}: cannot open (no such file)")
+    regular(path)
     try:
         table = pq.read_table(path)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid / OSError / others on bad files
@@ -141,6 +190,7 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
         except Exception as exc:  # noqa: BLE001 - pyarrow errors on corrupt column data
             raise CorpusFormatError(f"{path}: column {name!r} cannot be read ({exc})") from exc
     data = np.stack(cols, axis=1) if cols else np.zeros((table.num_rows, 0))
+    check_cells(path, (header, data), first_line=None)
     return header, data
 
 
@@ -317,34 +367,69 @@ def corpus_state(corpus: Corpus) -> dict[str, Any]:
     }
 
 
-def corpus_from_state(state: dict[str, Any]) -> Corpus:
+def corpus_from_state(state: dict[str, Any], source: str = "corpus state") -> Corpus:
+    """The corpus of :func:`corpus_state`; a ``CorpusError`` naming ``source`` when an entry is
+    missing, of the wrong type, or holds a reading that is not a finite number."""
     if not isinstance(state, dict) or state.get("format") != "hmm2torch.corpus":
-        raise CorpusError("corpus state: not a hmm2torch.corpus state")
-    sensors = [SensorSpec.from_dict(d) for d in state["sensors"]]
-    runs = [
-        Run(
-            r["id"],
-            r["frames"].numpy(),
-            r["time"].numpy(),
-            list(sensors),
-            tracks={t: [Segment(int(a), int(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()},
-            aux={k: v.numpy() for k, v in r["aux"].items()},
-            aux_units=dict(r["aux_units"]),
-            meta=r["meta"],
+        raise CorpusError(f"{source}: not a hmm2torch.corpus state")
+
+    def array(v: Any, where: str) -> np.ndarray:
+        import torch
+
+        if not isinstance(v, torch.Tensor) or not (v.dtype.is_floating_point and not v.is_complex()):
+            raise CorpusError(f"{source}: {where} must be a float tensor, got {type(v).__name__}")
+        return v.detach().cpu().numpy()
+
+    try:
+        sensors = [SensorSpec.from_dict(d) for d in state["sensors"]]
+        runs = []
+        for i, r in enumerate(state["runs"]):
+            rid = r["id"]
+            if not isinstance(rid, str):
+                raise CorpusError(f"{source}: runs[{i}]: 'id' must be a string")
+            frames, time = array(r["frames"], f"run {rid!r} frames"), array(r["time"], f"run {rid!r} time")
+            aux = {str(k): array(v, f"run {rid!r} aux {k!r}") for k, v in r["aux"].items()}
+            check_cells(f"{source}: run {rid!r}", {"time": time, **aux}, None)
+            if frames.ndim == 2:
+                check_cells(f"{source}: run {rid!r}", ([s.name for s in sensors], frames), None)
+            tracks = {
+                str(t): [Segment(_index(a), _index(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()
+            }
+            runs.append(
+                Run(
+                    rid,
+                    frames,
+                    time,
+                    list(sensors),
+                    tracks=tracks,
+                    aux=aux,
+                    aux_units=dict(r["aux_units"]),
+                    meta=dict(r["meta"]),
+                )
+            )
+        return Corpus(
+            name=str(state["name"]),
+            sensors=sensors,
+            label_sets=dict(state["label_sets"]),
+            runs=runs,
+            splits=dict(state["splits"]),
+            generator=dict(state["generator"]),
+            seed=state["seed"],
+            frame_period=state["frame_period"],
+            aux_units=dict(state["aux_units"]),
         )
-        for r in state["runs"]
-    ]
-    return Corpus(
-        name=state["name"],
-        sensors=sensors,
-        label_sets=state["label_sets"],
-        runs=runs,
-        splits=state["splits"],
-        generator=state["generator"],
-        seed=state["seed"],
-        frame_period=state["frame_period"],
-        aux_units=dict(state["aux_units"]),
-    )
+    except KeyError as exc:
+        raise CorpusError(f"{source}: the corpus state lacks {exc.args[0]!r}") from None
+    except CorpusError as exc:
+        raise CorpusError(str(exc) if str(exc).startswith(source) else f"{source}: {exc}") from None
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise CorpusError(f"{source}: malformed corpus state ({type(exc).__name__}: {exc})") from None
+
+
+def _index(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise CorpusError(f"segment bound {v!r} is not an integer")
+    return int(v)
 
 
 def _segment_times(run: Run, seg: Segment, frame_period: float | None) -> tuple[float, float]:
@@ -442,15 +527,19 @@ def check_manifest(manifest: Any, mpath: Path) -> dict[str, Any]:
 
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
     mpath = Path(path) / MANIFEST
+    if mpath.exists():
+        regular(mpath)
     try:
         with open(mpath, encoding="utf-8") as fh:
-            manifest = json.load(fh)
+            text = fh.read()
     except OSError as exc:
         raise CorpusFormatError(f"{mpath}: cannot open ({exc.strerror})") from exc
     except UnicodeDecodeError as exc:
         raise not_utf8(mpath, exc) from None
-    except json.JSONDecodeError as exc:
-        raise CorpusFormatError(f"{mpath}:{exc.lineno}: invalid JSON ({exc.msg})") from exc
+    try:
+        manifest = parse_json(text, str(mpath))
+    except ValueError as exc:
+        raise CorpusFormatError(str(exc)) from None
     return check_manifest(manifest, mpath)
 
 
@@ -544,10 +633,22 @@ def open_csv(path: Path):
     (read it inside :func:`utf8_errors` to have bad bytes reported with file and line)."""
     if Path(path).is_dir():
         raise CorpusFormatError(f"{path}: is a directory, expected a file")
+    if Path(path).exists():
+        regular(path)
     try:
         return open(path, newline="", encoding="utf-8")
     except OSError as exc:
         raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+
+
+def regular(path: str | os.PathLike) -> Path:
+    """``path`` when it is a regular file; a ``CorpusFormatError`` naming it when it is a FIFO,
+    socket or device (reading one could block forever) or cannot be examined."""
+    try:
+        check_regular_file(path)
+    except ValueError as exc:
+        raise CorpusFormatError(str(exc)) from None
+    return Path(path)
 
 
 def not_utf8(path: Path, exc: UnicodeDecodeError | None = None) -> CorpusFormatError:
@@ -566,7 +667,9 @@ def not_utf8(path: Path, exc: UnicodeDecodeError | None = None) -> CorpusFormatE
 
 
 class utf8_errors:
-    """Context manager: a ``UnicodeDecodeError`` inside becomes :func:`not_utf8` of ``path``."""
+    """Context manager: a ``UnicodeDecodeError`` inside becomes :func:`not_utf8` of ``path``, and
+    a ``csv.Error`` (a field over ``csv.field_size_limit()``, a NUL byte) a ``CorpusFormatError``
+    naming the file (use :class:`csv_errors` around the reader to have the line too)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -577,6 +680,25 @@ class utf8_errors:
     def __exit__(self, kind, exc, tb) -> bool:
         if kind is not None and issubclass(kind, UnicodeDecodeError):
             raise not_utf8(self.path, exc) from None
+        if kind is not None and issubclass(kind, csv.Error):
+            raise CorpusFormatError(f"{self.path}: malformed CSV ({exc})") from None
+        return False
+
+
+class csv_errors:
+    """Context manager around a ``csv.reader``: a ``csv.Error`` inside becomes a
+    ``CorpusFormatError`` naming the file and the reader's line."""
+
+    def __init__(self, path: Path, reader: Any) -> None:
+        self.path, self.reader = path, reader
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind, exc, tb) -> bool:
+        if kind is not None and issubclass(kind, csv.Error):
+            line = max(1, int(getattr(self.reader, "line_num", 0)))
+            raise CorpusFormatError(f"{self.path}:{line}: malformed CSV ({exc})") from None
         return False
 
 
@@ -584,28 +706,41 @@ def _read_segments(path: Path) -> dict[str, dict[str, list[Segment]]]:
     out: dict[str, dict[str, list[Segment]]] = {}
     with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise CorpusFormatError(f"{path}:1: empty file (no header line)")
-        missing = [c for c in SEGMENT_COLUMNS[:5] if c not in header]
-        if missing:
-            raise CorpusFormatError(f"{path}:1: missing columns {missing}")
-        idx = {h: i for i, h in enumerate(header)}
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(header):
-                raise CorpusFormatError(f"{path}:{line_no}: expected {len(header)} fields, got {len(row)}")
-            try:
-                start, end = int(row[idx["start"]]), int(row[idx["end"]])
-            except ValueError:
-                raise CorpusFormatError(
-                    f"{path}:{line_no}: start/end must be integers, got {row[idx['start']]!r}, {row[idx['end']]!r}"
-                ) from None
-            out.setdefault(row[idx["run_id"]], {}).setdefault(row[idx["track"]], []).append(
-                Segment(start, end, row[idx["label"]])
-            )
+        with csv_errors(path, reader):
+            return _segment_rows(path, reader, out)
+
+
+def _segment_rows(path: Path, reader: Any, out: dict[str, dict[str, list[Segment]]]):
+    header = next(reader, None)
+    if header is None:
+        raise CorpusFormatError(f"{path}:1: empty file (no header line)")
+    missing = [c for c in SEGMENT_COLUMNS[:5] if c not in header]
+    if missing:
+        raise CorpusFormatError(f"{path}:1: missing columns {missing}")
+    idx = {h: i for i, h in enumerate(header)}
+    for row in reader:
+        if not row:
+            continue
+        line_no = reader.line_num
+        if len(row) != len(header):
+            raise CorpusFormatError(f"{path}:{line_no}: expected {len(header)} fields, got {len(row)}")
+        try:
+            start, end = int(row[idx["start"]]), int(row[idx["end"]])
+        except ValueError:
+            raise CorpusFormatError(
+                f"{path}:{line_no}: start/end must be integers, got "
+                f"{_short(row[idx['start']])}, {_short(row[idx['end']])}"
+            ) from None
+        out.setdefault(row[idx["run_id"]], {}).setdefault(row[idx["track"]], []).append(
+            Segment(start, end, row[idx["label"]])
+        )
     return out
+
+
+def _short(text: str, n: int = 40) -> str:
+    """``repr(text)``, cut to about ``n`` characters (error messages stay short)."""
+    r = repr(text)
+    return r if len(r) <= n else r[: n - 5] + "...'" + f" ({len(text)} characters)"
 
 
 # ----------------------------------------------------------------------------- HTK labels
@@ -626,9 +761,18 @@ def export_htk_labels(corpus: Corpus, out_dir: str | os.PathLike, track: str) ->
 
 
 def read_htk_labels(path: str | os.PathLike, frame_period: float) -> list[Segment]:
-    """Read an HTK ``.lab`` file back into frame segments (times divided by ``frame_period``)."""
+    """Read an HTK ``.lab`` file back into frame segments (times divided by ``frame_period``, in
+    seconds, a finite number > 0)."""
+    if (
+        isinstance(frame_period, bool)
+        or not isinstance(frame_period, (int, float))
+        or not (math.isfinite(frame_period) and frame_period > 0)
+    ):
+        raise ValueError(f"frame_period: expected a finite number of seconds > 0, got {frame_period!r}")
     segs = []
     p = Path(path)
+    if p.exists():
+        regular(p)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
@@ -640,7 +784,7 @@ def read_htk_labels(path: str | os.PathLike, frame_period: float) -> list[Segmen
         if not parts:
             continue
         if len(parts) < 3:
-            raise CorpusFormatError(f"{p}:{line_no}: expected 'start end label', got {line!r}")
+            raise CorpusFormatError(f"{p}:{line_no}: expected 'start end label', got {_short(line)}")
         try:
             t0, t1 = int(parts[0]), int(parts[1])
         except ValueError:

@@ -95,6 +95,14 @@ def _check_values(corpus: Corpus, run, max_per_kind: int) -> list[Issue]:
     for name, col in run.aux.items():
         for f in np.flatnonzero(np.isnan(col))[:max_per_kind]:
             out.append(Issue("nan", run.run_id, int(f), "aux value is NaN", column=name))
+        for f in np.flatnonzero(np.isinf(col))[:max_per_kind]:
+            out.append(
+                Issue("out_of_range", run.run_id, int(f), f"aux value {float(col[f])!r} is not finite", column=name)
+            )
+    for f in np.flatnonzero(~np.isfinite(run.time))[:max_per_kind]:
+        out.append(
+            Issue("out_of_range", run.run_id, int(f), f"time stamp {float(run.time[f])!r} is not finite", column="time")
+        )
     return out
 
 

@@ -10,6 +10,9 @@ Syntax (whitespace separates tokens)::
 
 (so ``a+b`` is one name: write ``a+ b`` or ``(a)+ b`` for the operator)
 
+Groups and operators nest at most :data:`MAX_NESTING` deep (a deeper text is a
+:class:`GrammarError` at the group or operator that goes too deep, never a ``RecursionError``).
+
 ``E*p`` continues the loop with probability ``p`` after each pass (and enters it with ``p``),
 ``E+p`` repeats with ``p``, ``E?p`` takes ``E`` with ``p`` (default 0.5 for all three); branches
 without a probability share what the given ones leave. The expression is compiled by the
@@ -27,7 +30,18 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["GrammarError", "Grammar", "parse_grammar", "sequence_grammar", "estimate_edges", "node_paths"]
+__all__ = [
+    "GrammarError",
+    "Grammar",
+    "MAX_NESTING",
+    "parse_grammar",
+    "sequence_grammar",
+    "estimate_edges",
+    "node_paths",
+]
+
+MAX_NESTING = 100
+"""Deepest nesting of groups ``( )`` plus operators ``* + ?`` applied to one another."""
 
 _TOKEN = re.compile(
     r"\s*(?:(?P<num>\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\.\d+)|(?P<name>[A-Za-z_][A-Za-z0-9_]*(?:[-+.][A-Za-z_][A-Za-z0-9_]*)*)"
@@ -110,6 +124,7 @@ class _Parser:
         self.text = text
         self.toks = _tokenize(text)
         self.i = 0
+        self.depth = 0  # open groups and stacked operators around the current position
 
     def peek(self) -> _Tok:
         return self.toks[self.i]
@@ -175,11 +190,18 @@ class _Parser:
             raise self.error(bad, reason.get(bad.kind, f"unexpected {bad.text!r}"))
         return weight, items[0] if len(items) == 1 else ("seq", items), t.pos
 
+    def deeper(self, tok: _Tok) -> None:
+        self.depth += 1
+        if self.depth > MAX_NESTING:
+            raise self.error(tok, f"groups and operators nested deeper than {MAX_NESTING}")
+
     def factor(self):
         start = self.peek()
         item = self.atom()
+        entered = self.depth
         while self.peek().kind in ("*", "+", "?"):
             op = self.take()
+            self.deeper(op)
             p = 0.5
             if self.peek().kind == "num":
                 p = self.prob(self.take(), f"probability of '{op.kind}'")
@@ -188,6 +210,7 @@ class _Parser:
             if op.kind in ("*", "+") and _nullable(item):
                 raise self.error(start, f"the body of '{op.kind}' can be empty")
             item = ({"*": "star", "+": "plus", "?": "opt"}[op.kind], item, p, op.pos)
+        self.depth = entered
         return item
 
     def atom(self):
@@ -197,7 +220,9 @@ class _Parser:
         if t.kind == "(":
             if self.peek().kind == ")":
                 raise self.error(self.peek(), "empty group '()'")
+            self.deeper(t)
             e = self.expr()
+            self.depth -= 1
             close = self.take()
             if close.kind != ")":
                 raise GrammarError(self.text, t.pos, "unbalanced '(' (no matching ')')")
