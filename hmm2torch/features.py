@@ -174,6 +174,23 @@ class RollingMin(FeatureStep):
         return {"type": "RollingMin", "window": self.window}
 
 
+def check_normalize_buffers(mean: Any, std: Any, prefix: str = "") -> None:
+    """Stored ``mean`` and ``std`` of a :class:`Normalize`: float tensors (F,) of equal length,
+    finite, ``std > 0``; a ``ValueError`` naming the buffer otherwise."""
+    for name, t in (("mean", mean), ("std", std)):
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            got = f"a {t.dtype} tensor" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"{prefix}{name}: expected a float tensor (F,), got {got}")
+        if t.dim() != 1:
+            raise ValueError(f"{prefix}{name}: expected shape (F,), got {tuple(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{prefix}{name}: holds a value that is not finite")
+    if mean.shape != std.shape:
+        raise ValueError(f"{prefix}mean / std: lengths {mean.shape[0]} and {std.shape[0]} differ")
+    if bool((std <= 0).any()):
+        raise ValueError(f"{prefix}std: must be > 0")
+
+
 class Normalize(FeatureStep):
     """(x - mean) / std per column, fitted on training sequences (std floored at ``eps``)."""
 
@@ -184,9 +201,10 @@ class Normalize(FeatureStep):
         self.register_buffer("std", torch.ones(0))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        for n in ("mean", "std"):
-            if prefix + n in state_dict:
-                setattr(self, n, torch.empty_like(state_dict[prefix + n]))
+        mean, std = state_dict.get(prefix + "mean"), state_dict.get(prefix + "std")
+        if mean is not None or std is not None:
+            check_normalize_buffers(mean, std, prefix)
+            self.mean, self.std = torch.empty_like(mean), torch.empty_like(std)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def fit(self, xs: list[Tensor]) -> None:

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from deploy.deploy_helpers import left_right, make_recogniser
-from hmm2torch.checkpoint import check_training_checkpoint, model_from_spec, model_spec
+from hmm2torch.checkpoint import check_training_checkpoint, model_from_spec, model_spec, with_checksum
+from hmm2torch.deploy.host import stamp_metadata
 from hmm2torch.deploy import Recogniser, export, load_any_checkpoint, load_detector, load_torchscript, read_metadata
 from hmm2torch.recognition import GrammarError, compile_network, parse_grammar
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint, recognition_state, save_recognition_checkpoint
@@ -34,9 +35,11 @@ def saved(rec, tmp_path):
 
 
 def _edit_and_save(path, edit):
+    """Edit a saved checkpoint and stamp it again (so the loaders' checks behind the checksum
+    are what the test reaches)."""
     st = torch.load(path, weights_only=True)
     edit(st)
-    torch.save(st, path)
+    torch.save(with_checksum(st), path)
     return path
 
 
@@ -368,12 +371,14 @@ def artefact(rec, tmp_path_factory):
     return export(rec, str(out), "det", max_lag=20, onnx_window=None)
 
 
-def _meta_copy(artefact, tmp_path, edit):
+def _meta_copy(artefact, tmp_path, edit, stamp=True):
+    """A copy of the export with its metadata edited (and stamped again unless ``stamp`` is
+    false, so the field checks behind the checksum are what the test reaches)."""
     d = tmp_path / "copy"
     shutil.copytree(os.path.dirname(artefact["metadata"]), d)
     meta = json.loads((d / "det.json").read_text())
     edit(meta)
-    (d / "det.json").write_text(json.dumps(meta))
+    (d / "det.json").write_text(json.dumps(stamp_metadata(meta) if stamp else meta))
     return str(d / "det.json")
 
 

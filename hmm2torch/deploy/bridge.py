@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,11 +28,25 @@ from ..inference import HMM2Params
 from ..model import HMM2
 from ..recognition.checkpoint import is_recognition_checkpoint, rebuild_recognition_state
 from ..recognition.network import compile_network
+from .host import check_frames
 from .streaming import StreamingDecoder, emission_tables, network_tables, segments_of
 
 CHECKPOINT_FORMAT = "hmm2torch-recogniser"
 CHECKPOINT_VERSION = 1
 _PARAM_KEYS = ("log_start", "log_trans1", "log_trans2", "log_end1", "log_end2")
+
+
+def check_log_weights(t: Any, name: str, shape: tuple[int, ...]) -> None:
+    """A float tensor of ``shape`` holding log-weights (finite or ``-inf``; NaN and ``+inf``
+    refused); a ``ValueError`` naming ``name`` otherwise."""
+    if not isinstance(t, Tensor) or not t.is_floating_point():
+        got = f"a {t.dtype} tensor" if isinstance(t, Tensor) else type(t).__name__
+        raise ValueError(f"{name}: expected a float tensor, got {got}")
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name}: has shape {tuple(t.shape)}, expected {shape}")
+    bad = torch.isnan(t) | (t == float("inf"))
+    if bool(bad.any()):
+        raise ValueError(f"{name}: holds NaN or +inf (first at flat index {int(bad.reshape(-1).nonzero()[0])})")
 
 
 def network_spec(model: HMM2) -> dict[str, Any]:
@@ -70,7 +85,31 @@ class Recogniser:
             raise ValueError(f"network: expected an HMM2, got {type(self.network).__name__}")
         if not isinstance(self.pipeline, FeaturePipeline):
             raise ValueError(f"pipeline: expected a FeaturePipeline, got {type(self.pipeline).__name__}")
+        if not isinstance(self.label_names, (list, tuple)) or not all(isinstance(n, str) for n in self.label_names):
+            raise ValueError(f"label_names: expected a list of strings, got {type(self.label_names).__name__}")
+        if not self.label_names:
+            raise ValueError("label_names: empty")
+        if not isinstance(self.sensors, (list, tuple)) or not all(
+            isinstance(x, dict) and isinstance(x.get("name"), str) or dataclasses.is_dataclass(x) for x in self.sensors
+        ):
+            raise ValueError("sensors: expected a list of sensor specs (dicts with a string 'name')")
+        for key in ("frame_period", "frame_spacing"):
+            v = getattr(self, key)
+            if v is not None and (
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)
+            ):
+                raise ValueError(f"{key}: expected a finite number > 0 or None, got {v!r}")
+        if self.track is not None and not isinstance(self.track, str):
+            raise ValueError(f"track: expected a string or None, got {type(self.track).__name__}")
+        if not isinstance(self.meta, dict):
+            raise ValueError(f"meta: expected a dict, got {type(self.meta).__name__}")
         sl = self.state_labels
+        if isinstance(sl, Tensor) and (sl.is_floating_point() or sl.is_complex() or sl.dtype == torch.bool):
+            raise ValueError(f"state_labels: expected integer label indices, got dtype {sl.dtype}")
+        if isinstance(sl, (list, tuple)) and not all(
+            isinstance(x, str) or isinstance(x, int) and not isinstance(x, bool) for x in sl
+        ):
+            raise ValueError("state_labels: expected label names or integer label indices")
         if isinstance(sl, (list, tuple)) and sl and isinstance(sl[0], str):
             unknown = sorted(set(sl) - set(self.label_names))
             if unknown:
@@ -92,19 +131,22 @@ class Recogniser:
             raise ValueError(
                 f"network: emission has {self.network.emission.n_features} features, the pipeline outputs {out}"
             )
+        self._check_features()
         s = self.network.structure
         if self.decode_params is not None:
             dp = self.decode_params
-            if (
-                not isinstance(dp, HMM2Params)
-                or tuple(dp.log_trans2.shape) != (s.n_triples,)
-                or tuple(dp.log_trans1.shape) != (self.network.n_states,) * 2
-                or not torch.equal(dp.structure.triples.cpu(), s.triples.cpu())
-            ):
+            if not isinstance(dp, HMM2Params) or not torch.equal(dp.structure.triples.cpu(), s.triples.cpu()):
                 raise ValueError("decode_params: expected HMM2Params on the network's structure")
+            N = self.network.n_states
+            for key, shape in zip(_PARAM_KEYS, ((N,), (N, N), (s.n_triples,), (N,), (N, N))):
+                check_log_weights(getattr(dp, key), f"decode_params: {key}", shape)
             self.decode_params = HMM2Params(*[t.detach().cpu() for t in dp[:5]], s)
         if self.segment_pairs is not None:
-            self.segment_pairs = torch.as_tensor(self.segment_pairs, dtype=torch.bool).reshape(-1).cpu()
+            sp = self.segment_pairs
+            if not isinstance(sp, Tensor) or sp.dtype != torch.bool:
+                got = f"a {sp.dtype} tensor" if isinstance(sp, Tensor) else type(sp).__name__
+                raise ValueError(f"segment_pairs: expected a bool tensor, got {got}")
+            self.segment_pairs = sp.reshape(-1).cpu()
             if self.segment_pairs.numel() != s.n_pairs:
                 raise ValueError(
                     f"segment_pairs: expected {s.n_pairs} entries (one per pair), got {self.segment_pairs.numel()}"
@@ -114,13 +156,28 @@ class Recogniser:
     def n_inputs(self) -> int:
         return len(self.sensors)
 
+    @torch.no_grad()
+    def _check_features(self) -> None:
+        """The pipeline computes ``emission.n_features`` features from ``n_inputs`` sensors
+        (a probe of a few zero frames: a fitted step of another width fails here, not on the
+        first real frames)."""
+        D = self.network.emission.n_features
+        try:
+            y = self.pipeline(torch.zeros(4, self.n_inputs))
+        except (RuntimeError, ValueError, IndexError) as e:
+            raise ValueError(
+                f"pipeline: cannot compute features of {self.n_inputs} sensors ({type(e).__name__}: {e})"
+            ) from None
+        if y.dim() != 2 or y.shape[1] != D:
+            raise ValueError(f"pipeline: outputs {tuple(y.shape[1:])} features per frame, the network's emission {D}")
+
     # -------------------------------------------------------------- eager reference
     @torch.no_grad()
     def features(self, frames) -> Tensor:
-        x = torch.as_tensor(frames, dtype=torch.float32)
-        if x.dim() != 2 or x.shape[1] != self.n_inputs:
-            raise ValueError(f"frames: expected shape (T, {self.n_inputs}), got {tuple(x.shape)}")
-        return self.pipeline(x)
+        """(T, F) features of raw frames (T, n_inputs): finite real numbers, else a
+        ``ValueError`` naming the first bad frame and sensor."""
+        x = check_frames(frames, self.n_inputs, [s["name"] for s in self.sensors], allow_single=False)
+        return self.pipeline(torch.from_numpy(x))
 
     @torch.no_grad()
     def decode(self, frames) -> tuple[Tensor, Tensor, Tensor]:
@@ -224,7 +281,7 @@ class Recogniser:
             )
         try:
             pipe = FeaturePipeline.from_state_dict(st["pipeline"]["state_dict"])
-        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        except (KeyError, RuntimeError, TypeError, ValueError, AttributeError, IndexError) as e:
             raise CheckpointError(
                 f"{source}: malformed recogniser checkpoint: pipeline ({type(e).__name__}: {e})"
             ) from e
@@ -232,6 +289,8 @@ class Recogniser:
         try:
             dp = st.get("decode_params")
             if dp is not None:
+                if not isinstance(dp, dict):
+                    raise ValueError(f"decode_params: expected a dict of tensors or null, got {type(dp).__name__}")
                 dp = HMM2Params(*[dp[k] for k in _PARAM_KEYS], net.structure)
             return cls(
                 pipe,
@@ -248,12 +307,12 @@ class Recogniser:
             )
         except KeyError as e:
             raise CheckpointError(f"{source}: malformed recogniser checkpoint (no {e.args[0]!r})") from None
-        except (RuntimeError, TypeError, ValueError) as e:
+        except (RuntimeError, TypeError, ValueError, AttributeError, IndexError) as e:
             raise CheckpointError(
                 f"{source}: {e}"
                 if isinstance(e, ValueError)
                 else f"{source}: malformed recogniser checkpoint ({type(e).__name__}: {e})"
-            ) from e
+            ) from None
 
     @classmethod
     def load(cls, path: str) -> "Recogniser":
@@ -405,11 +464,28 @@ def recognition_tracks(
     if track is not None and track not in tracks:
         raise ValueError(f"{source}: no track {track!r} (tracks: {tracks})")
     cfg = ck.get("config") or {}
-    rcfg = cfg.get("recognition") or {}
+    rcfg = cfg.get("recognition") or {} if isinstance(cfg, dict) else None
+    if not isinstance(rcfg, dict):
+        raise ValueError(f"{source}: config.recognition must be a dict")
     penalty = rcfg.get("entry_penalty", 0.0)
     penalty = 0.0 if penalty is None else penalty
-    scale = float(rcfg.get("grammar_scale", 1.0) or 1.0)
-    info = {"sensors": ck.get("sensors"), "frame_period": ck.get("frame_period")}
+    entries = penalty.items() if isinstance(penalty, dict) else [("", penalty)]
+    for name, v in entries:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            where = f"[{name!r}]" if name else ""
+            raise ValueError(f"{source}: config.recognition.entry_penalty{where}: expected a finite number, got {v!r}")
+    scale = rcfg.get("grammar_scale", 1.0)
+    scale = 1.0 if scale is None else scale
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"{source}: config.recognition.grammar_scale: expected a finite number > 0, got {scale!r}")
+    scale = float(scale)
+    sensors = ck.get("sensors")
+    if sensors is not None and (
+        not isinstance(sensors, list)
+        or not all(isinstance(x, dict) and isinstance(x.get("name"), str) for x in sensors)
+    ):
+        raise ValueError(f"{source}: 'sensors' must be a list of sensor specs (dicts with a string 'name')")
+    info = {"sensors": sensors, "frame_period": ck.get("frame_period")}
     info.update({k: v for k, v in _corpus_info(corpus).items() if v is not None})
     spacing = ck.get("frame_spacing")
     out = {}
@@ -417,10 +493,10 @@ def recognition_tracks(
         try:
             pipe = FeaturePipeline.from_state_dict(ck["pipelines"][t])
             net = compile_network(ck["grammars"][t], ck["models"][t], entry_penalty=penalty, grammar_scale=scale)
-        except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        except (KeyError, RuntimeError, TypeError, ValueError, AttributeError, IndexError) as e:
             raise ValueError(
                 f"{source}: malformed recognition checkpoint, track {t!r} ({type(e).__name__}: {e})"
-            ) from e
+            ) from None
         sensors = info.get("sensors") or []
         if sensors and [s["name"] if isinstance(s, dict) else s.name for s in sensors] != list(pipe.input_names):
             sensors = []  # another sensor set: keep the pipeline's names
@@ -434,7 +510,10 @@ def recognition_tracks(
             "background": list(rcfg.get("background") or []),
             "corpus": (cfg.get("corpus") or {}).get("name") if isinstance(cfg.get("corpus"), dict) else None,
         }
-        out[t] = from_network(net, pipe, t, sensors, info.get("frame_period"), spacing, meta)
+        try:
+            out[t] = from_network(net, pipe, t, sensors, info.get("frame_period"), spacing, meta)
+        except ValueError as e:
+            raise ValueError(f"{source}: track {t!r}: {e}") from None
     return out
 
 

@@ -16,6 +16,9 @@ Artefacts of ``export(rec, out_dir, name)``:
   ``.pt``; no hmm2torch).
 * ``<name>.json``: metadata (sensors and order, units, labels, frame rate, versions, network
   sizes, the host tables of the ONNX step, and the SHA-256 of each file).
+
+Both metadata copies carry a ``checksum`` (SHA-256 of their canonical JSON) and the embedded one
+``module_sha256`` (of the module's tensors), so a ``.pt`` loaded on its own is verified too.
 """
 
 from __future__ import annotations
@@ -41,8 +44,10 @@ from .host import (
     OnnxDetector,
     load_detector,
     load_torchscript,
+    module_digest,
     read_metadata,
     sha256,
+    stamp_metadata,
 )
 from .streaming import StreamingDecoder
 
@@ -117,8 +122,8 @@ def export_torchscript(rec, path: str, max_lag: int = 100, meta: dict | None = N
     rec = as_recogniser(rec)
     dec = rec.decoder(max_lag=max_lag).eval()
     sm = torch.jit.script(dec)
-    meta = meta or metadata(rec, dec)
-    extra = {META_NAME: json.dumps(meta, indent=1)}
+    meta = stamp_metadata({**(meta or metadata(rec, dec)), "module_sha256": module_digest(sm)})
+    extra = {META_NAME: json.dumps(meta, indent=1, allow_nan=False)}
     atomic_write(str(path), lambda tmp: sm.save(tmp, _extra_files=extra))
     return str(path)
 
@@ -238,9 +243,11 @@ def export(
     meta["files"] = files
     paths["metadata"] = os.path.join(out_dir, f"{name}.json")
 
+    stamped = stamp_metadata(meta)
+
     def write(tmp: str) -> None:
         with open(tmp, "w") as f:
-            json.dump(meta, f, indent=1)
+            json.dump(stamped, f, indent=1, allow_nan=False)
 
     atomic_write(paths["metadata"], write)
     return paths

@@ -48,6 +48,7 @@ __all__ = [
     "OnlineDetector",
     "OnlineTraceback",
     "OnnxDetector",
+    "check_frames",
     "check_metadata",
     "load_detector",
     "load_torchscript",
@@ -71,7 +72,123 @@ class Feature(NamedTuple):
 
 
 # ----------------------------------------------------------------------------------------
+# input frames
+
+
+def check_frames(
+    frames: Any,
+    n_inputs: int,
+    sensor_names: Sequence[str] | None = None,
+    first: int = 0,
+    allow_single: bool = True,
+) -> np.ndarray:
+    """Raw frames as a C-contiguous float32 array (F, n_inputs) (a single frame (n_inputs,) when
+    ``allow_single``); a ``ValueError`` naming the frame (``first`` + its row: frames counted in
+    the run) and the sensor of the first reading that is not a finite real number (NaN, a
+    missing reading; inf; beyond float32), and for complex, non-numeric or misshapen input."""
+    if np.iscomplexobj(frames) or (
+        hasattr(frames, "is_complex") and callable(frames.is_complex) and frames.is_complex()
+    ):
+        raise ValueError("frames: complex values (expected real sensor readings)")
+    try:
+        x64 = np.asarray(frames, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"frames: not an array of numbers ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    if x64.ndim == 1 and allow_single:
+        x64 = x64[None]
+    if x64.ndim != 2 or x64.shape[1] != n_inputs:
+        single = f" or ({n_inputs},)" if allow_single else ""
+        raise ValueError(f"frames: expected shape (F, {n_inputs}){single}, got {np.shape(frames)}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = np.ascontiguousarray(x64, dtype=np.float32)
+    ok = np.isfinite(x)
+    if not ok.all():
+        r, c = (int(v[0]) for v in np.nonzero(~ok))
+        name = sensor_names[c] if sensor_names is not None and c < len(sensor_names) else f"column {c}"
+        v = float(x64[r, c])
+        what = (
+            "NaN (a missing reading)"
+            if np.isnan(v)
+            else f"{v!r} is not finite"
+            if not np.isfinite(v)
+            else f"{v!r} is beyond the float32 range"
+        )
+        raise ValueError(f"frames: frame {first + r}, sensor {name!r}: {what}")
+    return x
+
+
+# ----------------------------------------------------------------------------------------
 # artefact files and metadata
+
+
+MAX_JSON_DEPTH = 64  # deepest nesting accepted in metadata (an export nests at most 5 deep)
+CHECKSUM_KEY = "checksum"
+
+
+def _json_depth(text: str) -> int:
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def parse_metadata(text: str, source: str) -> Any:
+    """The JSON metadata text; a ``ValueError`` naming ``source`` for invalid JSON, nesting
+    deeper than ``MAX_JSON_DEPTH``, NaN / Infinity literals or integers too long to convert."""
+    depth = _json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise ValueError(f"{source}: metadata JSON nested {depth} levels deep (at most {MAX_JSON_DEPTH})")
+
+    def no_constant(name: str) -> Any:
+        raise ValueError(f"{name} is not a JSON number")
+
+    try:
+        return json.loads(text, parse_constant=no_constant)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{source}: corrupt metadata ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+
+
+def metadata_digest(meta: dict) -> str:
+    """SHA-256 of the metadata without its ``checksum`` entry (canonical JSON: sorted keys)."""
+    body = {k: v for k, v in meta.items() if k != CHECKSUM_KEY}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def stamp_metadata(meta: dict) -> dict:
+    """``meta`` with its ``checksum`` entry ({"algorithm": "sha256", "digest": hex}) set."""
+    out = {k: v for k, v in meta.items() if k != CHECKSUM_KEY}
+    out[CHECKSUM_KEY] = {"algorithm": "sha256", "digest": metadata_digest(out)}
+    return out
+
+
+def module_digest(module) -> str:
+    """SHA-256 of a module's tensors (state dict: names, dtypes, shapes and bytes, sorted by
+    name); needs torch."""
+    import torch
+
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        t = t.detach().cpu().contiguous().reshape(-1)
+        if t.dtype == torch.bool:
+            t = t.to(torch.uint8)
+        h.update(f"{name}|{t.dtype}|{tuple(module.state_dict()[name].shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def sha256(path: str) -> str:
@@ -104,6 +221,28 @@ def check_metadata(meta: Any, source: str) -> dict[str, Any]:
         raise ValueError(
             f"{source}: metadata 'n_inputs' must be the number of sensors ({len(meta['sensor_names'])}), got {n!r}"
         )
+    if not meta["label_names"]:
+        raise ValueError(f"{source}: metadata 'label_names' is empty")
+    if CHECKSUM_KEY in meta:  # exports before checksums have none: checked field by field only
+        c = meta[CHECKSUM_KEY]
+        if not isinstance(c, dict) or c.get("algorithm") != "sha256" or not isinstance(c.get("digest"), str):
+            raise ValueError(f"{source}: malformed metadata {CHECKSUM_KEY!r} entry")
+        try:
+            digest = metadata_digest(meta)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: metadata cannot be checked ({e})") from None
+        if digest != c["digest"]:
+            raise ValueError(f"{source}: the metadata does not match its SHA-256 checksum (corrupt or edited)")
+    st = meta.get("streaming")
+    if st is not None:
+        if not isinstance(st, dict):
+            raise ValueError(f"{source}: metadata 'streaming' must be an object")
+        for key in ("max_lag", "context_rows"):
+            v = st.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "max_lag" else 0):
+                raise ValueError(
+                    f"{source}: metadata streaming.{key} must be a {'positive' if key == 'max_lag' else 'non-negative'} integer, got {v!r}"
+                )
     return meta
 
 
@@ -143,11 +282,11 @@ def read_metadata(path: str) -> dict[str, Any]:
         raise ValueError(f"artefact: no file {path!r}")
     if path.endswith(".json"):
         try:
-            with open(path) as f:
-                meta = json.load(f)
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path}: corrupt metadata file ({type(e).__name__}: {e})") from e
-        return check_metadata(meta, path)
+            with open(path, encoding="utf-8") as f:
+                text = f.read()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: corrupt metadata file ({type(e).__name__}: {e})") from None
+        return check_metadata(parse_metadata(text, path), path)
     return load_torchscript(path)[1]
 
 
@@ -186,13 +325,26 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
             f"{path}: corrupt or not a TorchScript artefact ({type(e).__name__}: "
             f"{str(e).splitlines()[0] if str(e) else ''})"
         ) from e
+    raw = extra[META_NAME]
+    if isinstance(raw, bytes):
+        try:
+            raw = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{path}: corrupt embedded metadata (not UTF-8: {e})") from None
+    meta = check_metadata(parse_metadata(raw or "null", f"{path} (embedded metadata)"), path)
     try:
-        meta = json.loads(extra[META_NAME] or "null")
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: corrupt embedded metadata ({e})") from e
-    meta = check_metadata(meta, path)
-    if int(module.n_inputs) != int(meta["n_inputs"]) or list(module.label_names) != list(meta["label_names"]):
-        raise ValueError(f"{path}: the module and its embedded metadata disagree (sensors or labels)")
+        fits = (
+            int(module.n_inputs) == int(meta["n_inputs"])
+            and list(module.label_names) == list(meta["label_names"])
+            and all(int(getattr(module, k)) == int(v) for k, v in (meta.get("streaming") or {}).items())
+        )
+        digest = module_digest(module) if "module_sha256" in meta else None
+    except (AttributeError, RuntimeError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a detector module ({type(e).__name__}: {e})") from None
+    if not fits:
+        raise ValueError(f"{path}: the module and its embedded metadata disagree (sensors, labels or streaming)")
+    if digest is not None and digest != meta["module_sha256"]:
+        raise ValueError(f"{path}: the module's tensors do not match their SHA-256 checksum (corrupt or edited)")
     check_sensors(meta, path, sensors, n_inputs)
     return module, meta
 
@@ -311,6 +463,7 @@ class OnlineDetector:
             raise ValueError(f"window: expected a positive integer or None, got {window!r}")
         self.step, self.tables, self.window = step, tables, window
         self.label_names = list(tables.label_names)
+        self.sensor_names: list[str] | None = None  # for error messages (set by the runtimes)
         self.n_inputs = int(tables.n_inputs)
         self.context_rows = int(tables.context_rows)
         self.start_chart = np.asarray(tables.start_chart, dtype=np.float64)
@@ -378,11 +531,7 @@ class OnlineDetector:
 
     def push(self, frames) -> list[Feature]:
         """Feed raw frames (F, D) (or one frame (D,)); returns the features completed."""
-        x = np.asarray(frames, dtype=np.float32)
-        if x.ndim == 1:
-            x = x[None]
-        if x.ndim != 2 or x.shape[1] != self.n_inputs:
-            raise ValueError(f"frames: expected shape (F, {self.n_inputs}) or ({self.n_inputs},), got {x.shape}")
+        x = check_frames(frames, self.n_inputs, self.sensor_names, first=self.traceback.t + self.buffer.shape[0])
         events: list[Feature] = []
         self.buffer = np.concatenate([self.buffer, x], 0) if self.buffer.shape[0] else x
         self._drain(events)
@@ -405,7 +554,7 @@ class OnlineDetector:
         """Replay a whole run ``chunk`` frames per push, and flush."""
         if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
             raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
-        x = np.asarray(frames, dtype=np.float32)
+        x = check_frames(frames, self.n_inputs, self.sensor_names)
         self.reset()
         out: list[Feature] = []
         for s in range(0, x.shape[0], chunk):
@@ -466,22 +615,83 @@ class OnnxDetector(OnlineDetector):
                 int(meta["streaming"]["context_rows"]),
             )
             lag = int(max_lag if max_lag is not None else meta["streaming"]["max_lag"])
+            _check_onnx_tables(o, tables, window, metadata_path)
+            _check_session(self.session, window, tables, path)
         except KeyError as e:
             raise ValueError(f"{metadata_path}: metadata lacks {e.args[0]!r} (re-export it)") from None
-        except (TypeError, ValueError, IndexError, AttributeError) as e:
-            raise ValueError(f"{metadata_path}: malformed ONNX tables in the metadata ({e})") from None
+        except (TypeError, ValueError, IndexError, AttributeError, OverflowError) as e:
+            msg = str(e)
+            raise ValueError(
+                msg
+                if msg.startswith((metadata_path, path))
+                else f"{metadata_path}: malformed ONNX tables in the metadata ({e})"
+            ) from None
         D = tables.n_inputs
 
         def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
             n = frames.shape[0]
             padded = np.zeros((window, D), dtype=np.float32)
             padded[:n] = frames
-            charts, bps, _ = self.session.run(
-                None, {"frames": padded, "context": context, "chart": chart, "n_valid": np.array([n], dtype=np.int64)}
-            )
+            try:
+                charts, bps, _ = self.session.run(
+                    None,
+                    {"frames": padded, "context": context, "chart": chart, "n_valid": np.array([n], dtype=np.int64)},
+                )
+            except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
+                raise ValueError(
+                    f"{path}: onnxruntime failed on a window ({type(e).__name__}: {_last_line(e)})"
+                ) from None
             return charts[:n], bps[:n]
 
         super().__init__(step, tables, lag, window)
+        self.sensor_names = list(meta["sensor_names"])
+
+
+def _last_line(e: BaseException) -> str:
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(e).__name__
+
+
+def _check_onnx_tables(o: dict, tables: HostTables, window: int, source: str) -> None:
+    """The ONNX host tables of the metadata fit together (sizes, index ranges, end weights)."""
+    n_pairs = tables.pair_label.shape[0]
+    if not 1 <= window <= 1_000_000:
+        raise ValueError(f"{source}: onnx.window must be a positive integer, got {window}")
+    if n_pairs == 0:
+        raise ValueError(f"{source}: onnx.pair_label is empty")
+    low, high = int(tables.pair_label.min()), int(tables.pair_label.max())
+    if low < -1 or high >= len(tables.label_names):
+        raise ValueError(f"{source}: onnx.pair_label holds label indices outside [-1, {len(tables.label_names)})")
+    starts = np.asarray(o.get("pair_start", []), dtype=np.int64).reshape(-1)
+    if starts.size and (starts.min() < 0 or starts.max() >= n_pairs):
+        raise ValueError(f"{source}: onnx.pair_start holds pair numbers outside [0, {n_pairs})")
+    sp = o["start_pair"]
+    if isinstance(sp, bool) or not isinstance(sp, int) or not 0 <= sp < n_pairs:
+        raise ValueError(f"{source}: onnx.start_pair must be a pair number in [0, {n_pairs}), got {sp!r}")
+    if tables.end_w.shape != (n_pairs,):
+        raise ValueError(f"{source}: onnx.end_weights has {tables.end_w.shape[0]} entries, onnx.pair_label {n_pairs}")
+    if np.isnan(tables.end_w).any() or (tables.end_w == np.inf).any():
+        raise ValueError(f"{source}: onnx.end_weights holds NaN or +inf")
+
+
+def _check_session(session, window: int, tables: HostTables, path: str) -> None:
+    """The ONNX model's input shapes agree with the metadata (window, sensors, context, pairs)."""
+    shapes = {i.name: list(i.shape) for i in session.get_inputs()}
+    expected = {
+        "frames": [window, tables.n_inputs],
+        "context": [tables.context_rows, tables.n_inputs],
+        "chart": [tables.pair_label.shape[0]],
+        "n_valid": [1],
+    }
+    for name, shape in expected.items():
+        if name not in shapes:
+            raise ValueError(f"{path}: the ONNX model has no input {name!r} (inputs: {sorted(shapes)})")
+        got = shapes[name]
+        if len(got) != len(shape) or any(isinstance(g, int) and g != e for g, e in zip(got, shape)):
+            raise ValueError(
+                f"{path}: the ONNX input {name!r} has shape {got}, the metadata implies {shape} "
+                "(onnx.window, sensors or pairs disagree with the model)"
+            )
 
 
 def module_tables(module) -> HostTables:
@@ -508,13 +718,21 @@ class ModuleDetector(OnlineDetector):
         self.decoder = decoder
 
         def step(frames: np.ndarray, context: np.ndarray, chart: np.ndarray):
-            with torch.no_grad():
-                charts, bps = decoder.window(
-                    torch.from_numpy(frames), torch.from_numpy(context), torch.from_numpy(chart)
-                )
+            try:
+                with torch.no_grad():
+                    charts, bps = decoder.window(
+                        torch.from_numpy(frames), torch.from_numpy(context), torch.from_numpy(chart)
+                    )
+            except (RuntimeError, ValueError, IndexError) as e:  # torch.jit.Error is a RuntimeError
+                raise ValueError(f"decoder: the module failed on a window ({_last_line(e)})") from None
             return charts.numpy(), bps.numpy()
 
-        super().__init__(step, module_tables(decoder), int(max_lag if max_lag is not None else decoder.max_lag))
+        try:
+            tables = module_tables(decoder)
+            lag = int(max_lag if max_lag is not None else decoder.max_lag)
+        except (AttributeError, RuntimeError, TypeError) as e:
+            raise ValueError(f"decoder: not a StreamingDecoder ({type(e).__name__}: {e})") from None
+        super().__init__(step, tables, lag)
 
 
 def load_detector(
@@ -532,6 +750,7 @@ def load_detector(
         module, meta = load_torchscript(path, sensors, n_inputs)
         det = ModuleDetector(module, max_lag)
         det.meta = meta
+        det.sensor_names = list(meta["sensor_names"])
         return det
     if runtime == "onnx":
         if not str(path).endswith(".json"):

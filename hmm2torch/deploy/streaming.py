@@ -236,12 +236,29 @@ class StreamingDecoder(nn.Module):
 
     # -------------------------------------------------------------- pieces
     def check_frames(self, frames: Tensor) -> Tensor:
+        """(T, n_inputs) real frames as float32; a ValueError naming the first frame and sensor
+        whose reading is not finite (NaN: a missing reading; inf; beyond float32)."""
         if frames.dim() != 2 or frames.size(1) != self.n_inputs:
             raise ValueError(
                 "frames: expected shape (T, " + str(self.n_inputs) + ") of raw sensor "
                 "frames, got " + str(list(frames.shape))
             )
-        return frames.to(torch.float32)
+        if frames.is_complex():
+            raise ValueError("frames: complex values (expected real sensor readings)")
+        x = frames.to(torch.float32)
+        bad = ~torch.isfinite(x)
+        if bool(bad.any()):
+            where = bad.nonzero()[0]
+            raise ValueError(
+                "frames: frame "
+                + str(int(where[0]))
+                + ", sensor "
+                + str(int(where[1]))
+                + ": the reading "
+                + str(float(frames[int(where[0]), int(where[1])].to(torch.float64)))
+                + " is not a finite float32 number"
+            )
+        return x
 
     @torch.jit.export
     def features(self, frames: Tensor) -> Tensor:

@@ -84,26 +84,48 @@ def grammar_spec(g: Grammar) -> dict[str, Any]:
 
 
 def grammar_from_spec(spec: Mapping[str, Any], where: str = "grammar") -> Grammar:
+    """The grammar of :func:`grammar_spec`; a ``ValueError`` naming ``where`` and the entry when
+    it is missing or malformed: node names (strings) and positions (integers) one per node,
+    ``initial`` / ``follow`` / ``final`` float tensors of the right shapes holding probabilities
+    (finite, in [0, 1]; ``initial`` sums to 1, each node's ``follow`` row plus ``final`` to at
+    most 1)."""
     if not isinstance(spec, Mapping):
         raise ValueError(f"{where}: expected a grammar description (dict), got {type(spec).__name__}")
     try:
-        names = [str(n) for n in spec["names"]]
-        P = len(names)
-        arrays = {
-            k: np.asarray(torch.as_tensor(spec[k], dtype=torch.float64).numpy()) for k in ("initial", "follow", "final")
-        }
-        positions = tuple(int(p) for p in spec["positions"])
-        text = spec["text"]
+        raw_names, raw_positions, text = spec["names"], spec["positions"], spec["text"]
+        raw = {k: spec[k] for k in ("initial", "follow", "final")}
     except KeyError as e:
         raise ValueError(f"{where}: the grammar description lacks {e.args[0]!r}") from None
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{where}: malformed grammar description ({e})") from None
+    if not isinstance(raw_names, (list, tuple)) or not all(isinstance(n, str) for n in raw_names):
+        raise ValueError(f"{where}: names must be a list of strings")
+    if not isinstance(raw_positions, (list, tuple)) or not all(
+        isinstance(p, int) and not isinstance(p, bool) and p >= 0 for p in raw_positions
+    ):
+        raise ValueError(f"{where}: positions must be a list of non-negative integers")
+    if not isinstance(text, str):
+        raise ValueError(f"{where}: text must be a string, got {type(text).__name__}")
+    names, P = list(raw_names), len(raw_names)
+    if P == 0 or len(raw_positions) != P:
+        raise ValueError(f"{where}: positions / names do not match ({len(raw_positions)} positions, {P} names)")
+    arrays = {}
     for k, shape in (("initial", (P,)), ("follow", (P, P)), ("final", (P,))):
-        if arrays[k].shape != shape:
-            raise ValueError(f"{where}: {k} has shape {arrays[k].shape}, expected {shape} for {P} nodes")
-    if len(positions) != P or not isinstance(text, str):
-        raise ValueError(f"{where}: positions / text do not match the {P} nodes")
-    return Grammar(tuple(names), arrays["initial"], arrays["follow"], arrays["final"], positions, text)
+        v = raw[k]
+        if not isinstance(v, torch.Tensor) or not v.is_floating_point():
+            got = f"a {v.dtype} tensor" if isinstance(v, torch.Tensor) else type(v).__name__
+            raise ValueError(f"{where}: {k} must be a float tensor, got {got}")
+        if tuple(v.shape) != shape:
+            raise ValueError(f"{where}: {k} has shape {tuple(v.shape)}, expected {shape} for {P} nodes")
+        a = v.detach().cpu().double().numpy().copy()
+        if not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
+            raise ValueError(f"{where}: {k} must hold probabilities in [0, 1] (finite, not negative)")
+        arrays[k] = a
+    if abs(arrays["initial"].sum() - 1.0) > 1e-6:
+        raise ValueError(f"{where}: initial sums to {arrays['initial'].sum():.6g}, expected 1")
+    out = arrays["follow"].sum(1) + arrays["final"]
+    if (out > 1 + 1e-6).any():
+        p = int(np.flatnonzero(out > 1 + 1e-6)[0])
+        raise ValueError(f"{where}: node {p} ({names[p]}): follow row plus final sum to {out[p]:.6g} > 1")
+    return Grammar(tuple(names), arrays["initial"], arrays["follow"], arrays["final"], tuple(raw_positions), text)
 
 
 # ----------------------------------------------------------------------------------------
@@ -152,14 +174,23 @@ def rebuild_recognition_state(st: Any, source: str = "<checkpoint>") -> dict[str
             f"{st.get('format_version')!r}, this code reads {FORMAT!r} version {FORMAT_VERSION}"
         )
     out = dict(st)
+    for key in ("models", "pipelines", "grammars"):
+        if not isinstance(st[key], Mapping):
+            raise CheckpointError(f"{source}: {key!r} must be a dict by track, got {type(st[key]).__name__}")
+    for t, ms in st["models"].items():
+        if not isinstance(ms, Mapping):
+            raise CheckpointError(f"{source}: models[{t!r}] must be a dict by label, got {type(ms).__name__}")
+    for key in ("config", "summary"):
+        if st.get(key) is not None and not isinstance(st[key], Mapping):
+            raise CheckpointError(f"{source}: {key!r} must be a dict or null, got {type(st[key]).__name__}")
+    out["models"] = {
+        t: {k: model_from_spec(s, f"{source}: models[{t!r}][{k!r}]") for k, s in ms.items()}
+        for t, ms in st["models"].items()
+    }
     try:
-        out["models"] = {
-            t: {k: model_from_spec(s, f"{source}: models[{t!r}][{k!r}]") for k, s in ms.items()}
-            for t, ms in st["models"].items()
-        }
         out["grammars"] = {t: grammar_from_spec(g, f"{source}: grammars[{t!r}]") for t, g in st["grammars"].items()}
-    except AttributeError as e:
-        raise CheckpointError(f"{source}: malformed recognition checkpoint ({e})") from None
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
     return out
 
 

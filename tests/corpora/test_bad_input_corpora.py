@@ -218,3 +218,205 @@ def test_loaders_name_the_file(tmp_path):
     ts.write_bytes(b"@problemName x\n@classLabel true a b\n@data\n1,2:\xff\n")
     _raises(r"x\.ts:4: not a UTF-8 text file", read_ts, ts)
     _raises(r"missing\.csv: cannot open", load_table, tmp_path / "missing.csv", ["a"])
+
+
+# ----------------------------------------------------------------------------------------
+# floors: nesting, field sizes, non-regular files, non-finite readings
+
+
+def _no_hang(seconds=20):
+    """Fail (instead of blocking the suite) when the body waits on a file for ``seconds``."""
+    import signal
+
+    def boom(*_):
+        raise AssertionError("the reader blocked on a non-regular file")
+
+    signal.signal(signal.SIGALRM, boom)
+    signal.alarm(seconds)
+
+
+def _cancel_alarm():
+    import signal
+
+    signal.alarm(0)
+
+
+def test_deeply_nested_manifest_is_refused_without_recursion(written):
+    m = _manifest(written)
+    m["runs"][0]["meta"] = {"deep": json.loads("[" * 50 + "]" * 50)}  # within the bound: loads
+    _set_manifest(written, m)
+    assert read_corpus(written).runs[0].meta == m["runs"][0]["meta"]
+    text = (written / "manifest.json").read_text()
+    _set_manifest(written, text.replace('"meta": ', '"meta": ' + "[" * 5000 + "]" * 5000 + ', "x": ', 1))
+    e = _raises(r"manifest\.json: JSON nested \d+ levels deep \(at most 64 accepted\)", read_corpus, written)
+    assert not isinstance(e, RecursionError)
+
+
+def test_integers_over_the_digit_limit_name_the_file(written):
+    text = (written / "manifest.json").read_text()
+    _set_manifest(written, text.replace('"seed": ', '"seed": ' + "7" * 5000 + ', "x": ', 1))
+    _raises(r"manifest\.json: invalid JSON \(ValueError: Exceeds the limit", read_corpus, written)
+    _set_manifest(written, text)
+    seg = (written / "segments.csv").read_text().splitlines()
+    parts = seg[1].split(",")
+    parts[2] = "9" * 5000
+    (written / "segments.csv").write_text("\n".join([seg[0], ",".join(parts), *seg[2:]]) + "\n")
+    e = _raises(r"segments\.csv:2: start/end must be integers, got '9999", read_corpus, written)
+    assert len(str(e)) < 400
+
+
+def test_nan_literal_in_json_is_refused(written):
+    text = (written / "manifest.json").read_text()
+    _set_manifest(written, text.replace('"seed": ', '"seed": NaN, "x": ', 1))
+    _raises(r"manifest\.json: invalid JSON \(ValueError: NaN is not a JSON number\)", read_corpus, written)
+
+
+@pytest.mark.parametrize("target", ["segments.csv", "run"])
+def test_csv_field_over_the_size_limit_names_file_and_line(written, target):
+    import csv
+
+    limit = csv.field_size_limit()
+    path = written / "segments.csv" if target == "segments.csv" else sorted((written / "runs").iterdir())[0]
+    lines = path.read_text().splitlines()
+    lines[1] = "x" * (limit + 10) + lines[1][1:]
+    path.write_text("\n".join(lines) + "\n")
+    e = _raises(rf"{path.name}:2: malformed CSV \(field larger than field limit \({limit}\)\)", read_corpus, written)
+    assert len(str(e)) < 400
+    issues = validate_path(written)
+    assert [i.kind for i in issues] == ["read_error"] and path.name in issues[0].message
+
+
+def test_csv_field_over_the_limit_in_the_loaders_names_the_file(tmp_path):
+    import csv
+
+    p = tmp_path / "t.csv"
+    p.write_text("a,b\n1," + "2" * (csv.field_size_limit() + 1) + "\n")
+    _raises(r"t\.csv: malformed CSV \(field larger than field limit", load_table, p, ["a", "b"])
+
+
+@pytest.mark.parametrize("name", ["segments.csv", "manifest.json", "run"])
+def test_fifo_in_place_of_a_file_is_refused_not_waited_on(written, name):
+    path = written / name if name != "run" else sorted((written / "runs").iterdir())[0]
+    path.unlink()
+    os.mkfifo(path)
+    _no_hang()
+    try:
+        e = _raises(rf"{path.name}: not a regular file \(a FIFO, socket or device\)", read_corpus, written)
+        assert [i.kind for i in validate_path(written)] == ["read_error"]
+    finally:
+        _cancel_alarm()
+    assert str(path) in str(e)
+
+
+def test_fifo_as_htk_labels_or_parquet_is_refused(tmp_path):
+    from hmm2torch.corpora.io import read_htk_labels, read_parquet_table
+
+    for name in ("a.lab", "b.parquet"):
+        os.mkfifo(tmp_path / name)
+    _no_hang()
+    try:
+        _raises(r"a\.lab: not a regular file", read_htk_labels, tmp_path / "a.lab", 0.1)
+        _raises(r"b\.parquet: not a regular file", read_parquet_table, tmp_path / "b.parquet")
+    finally:
+        _cancel_alarm()
+
+
+@pytest.mark.parametrize("frame_period", [0, -1.0, float("nan"), float("inf"), "0.1", None, True])
+def test_htk_frame_period_must_be_a_positive_finite_number(tmp_path, frame_period):
+    from hmm2torch.corpora.io import read_htk_labels
+
+    (tmp_path / "a.lab").write_text("0 10000000 door\n")
+    with pytest.raises(ValueError, match=r"^frame_period: expected a finite number of seconds > 0"):
+        read_htk_labels(tmp_path / "a.lab", frame_period)
+    assert read_htk_labels(tmp_path / "a.lab", 0.5)[0].end == 2
+
+
+@pytest.mark.parametrize(
+    "cell,what",
+    [
+        ("", r"empty cell \(a missing reading\)"),
+        ("nan", r"NaN \(a missing reading\)"),
+        ("NaN", r"NaN \(a missing reading\)"),
+        ("inf", r"inf is not a finite number"),
+        ("-Infinity", r"-inf is not a finite number"),
+        ("abc", r"'abc' is not a number"),
+        ("1e999", r"inf is not a finite number"),
+    ],
+)
+def test_non_finite_cell_in_a_run_names_file_line_and_column(written, cell, what):
+    run = sorted((written / "runs").iterdir())[0]
+    lines = run.read_text().splitlines()
+    header = lines[0].split(",")
+    col = 2  # a sensor column
+    row = lines[3].split(",")
+    row[col] = cell
+    lines[3] = ",".join(row)
+    run.write_text("\n".join(lines) + "\n")
+    _raises(rf"{run.name}:4: column '{header[col]}': {what}", read_corpus, written)
+
+
+def test_non_finite_cells_in_time_and_aux_columns_are_refused_too(written):
+    run = sorted((written / "runs").iterdir())[0]
+    lines = run.read_text().splitlines()
+    row = lines[2].split(",")
+    row[0] = "nan"
+    row[-1] = "inf"
+    lines[2] = ",".join(row)
+    run.write_text("\n".join(lines) + "\n")
+    _raises(rf"{run.name}:3: column 'time': NaN", read_corpus, written)
+
+
+def test_non_finite_cell_in_parquet_names_file_row_and_column(tmp_path):
+    pytest.importorskip("pyarrow")
+    c = small_corpus()
+    c.runs[1].frames[4, 1] = np.inf
+    root = tmp_path / "p"
+    write_corpus(c, root, fmt="parquet")
+    _raises(
+        rf"{c.runs[1].run_id}\.parquet: row 4: column '{c.sensors[1].name}': inf is not a finite", read_corpus, root
+    )
+
+
+def test_check_cells_reports_the_first_bad_cell_in_file_order():
+    from hmm2torch.corpora.io import check_cells
+
+    cols = {"a": np.array([0.0, 1.0, np.nan]), "b": np.array([0.0, np.inf, 2.0])}
+    with pytest.raises(CorpusFormatError, match=r"^f\.csv:3: column 'b': inf"):
+        check_cells("f.csv", cols)
+    with pytest.raises(CorpusFormatError, match=r"^f\.parquet: row 2: column 'a': NaN"):
+        check_cells("f.parquet", {"a": cols["a"]}, first_line=None)
+    check_cells("f.csv", {"a": np.zeros(3)})
+
+
+def test_validate_corpus_reports_inf_in_aux_columns_and_time():
+    from hmm2torch.corpora import validate_corpus
+
+    c = small_corpus()
+    run = c.runs[0]
+    name = next(iter(run.aux))
+    run.aux[name][3] = np.inf
+    run.time[5] = -np.inf
+    issues = validate_corpus(c)
+    found = {(i.kind, i.column, i.frame) for i in issues}
+    assert ("out_of_range", name, 3) in found
+    assert ("out_of_range", "time", 5) in found
+
+
+def test_corpus_state_of_the_wrong_types_names_the_source():
+    import torch
+
+    from hmm2torch.corpora.io import corpus_from_state, corpus_state
+
+    st = corpus_state(small_corpus())
+    assert_same(corpus_from_state(st, "cache.pt"), small_corpus())
+    bad = dict(st, runs=[dict(st["runs"][0], frames=[[1.0]])] + st["runs"][1:])
+    with pytest.raises(CorpusError, match=r"^cache\.pt: run '.*' frames must be a float tensor"):
+        corpus_from_state(bad, "cache.pt")
+    frames = st["runs"][0]["frames"].clone()
+    frames[2, 0] = float("nan")
+    bad = dict(st, runs=[dict(st["runs"][0], frames=frames)] + st["runs"][1:])
+    with pytest.raises(CorpusError, match=r"^cache\.pt: run '.*': row 2: column '.*': NaN"):
+        corpus_from_state(bad, "cache.pt")
+    with pytest.raises(CorpusError, match=r"^cache\.pt: the corpus state lacks 'runs'"):
+        corpus_from_state({k: v for k, v in st.items() if k != "runs"}, "cache.pt")
+    assert torch.is_tensor(st["runs"][0]["frames"])
