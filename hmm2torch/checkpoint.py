@@ -380,7 +380,9 @@ def spec_count(spec: Mapping[str, Any], key: str, low: int = 1) -> int:
     if isinstance(v, float) and not (math.isfinite(v) and v.is_integer()):
         raise ValueError(f"{key}: expected an integer, got {v!r}")
     if not low <= v <= MAX_COUNT:
-        raise ValueError(f"{key}: expected an integer in [{low}, {MAX_COUNT}], got {int(v)}")
+        n = int(v)
+        got = str(n) if abs(n) < 10**30 else f"an integer of about {int(abs(n).bit_length() * 0.30103)} digits"
+        raise ValueError(f"{key}: expected an integer in [{low}, {MAX_COUNT}], got {got}")
     return int(v)
 
 

@@ -723,7 +723,7 @@ class ModuleDetector(OnlineDetector):
                     charts, bps = decoder.window(
                         torch.from_numpy(frames), torch.from_numpy(context), torch.from_numpy(chart)
                     )
-            except (RuntimeError, ValueError, IndexError) as e:  # torch.jit.Error is a RuntimeError
+            except (RuntimeError, ValueError, IndexError, torch.jit.Error) as e:
                 raise ValueError(f"decoder: the module failed on a window ({_last_line(e)})") from None
             return charts.numpy(), bps.numpy()
 
