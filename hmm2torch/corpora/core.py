@@ -38,6 +38,19 @@ class SensorSpec:
     angle_deg: float | None = None
     no_echo: float | None = None
 
+    def __post_init__(self) -> None:
+        for key in ("name", "unit"):
+            if not isinstance(getattr(self, key), str):
+                raise CorpusError(f"sensor {self.name!r}: {key!r} must be a string, got {getattr(self, key)!r}")
+        for key in ("low", "high", "angle_deg", "no_echo"):
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer))):
+                raise CorpusError(f"sensor {self.name!r}: {key!r} must be a number or None, got {v!r}")
+            if v is not None and np.isnan(v):
+                raise CorpusError(f"sensor {self.name!r}: {key!r} is NaN")
+        if self.low is not None and self.high is not None and self.low > self.high:
+            raise CorpusError(f"sensor {self.name!r}: low {self.low!r} > high {self.high!r}")
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

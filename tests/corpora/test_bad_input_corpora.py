@@ -420,3 +420,29 @@ def test_corpus_state_of_the_wrong_types_names_the_source():
     with pytest.raises(CorpusError, match=r"^cache\.pt: the corpus state lacks 'runs'"):
         corpus_from_state({k: v for k, v in st.items() if k != "runs"}, "cache.pt")
     assert torch.is_tensor(st["runs"][0]["frames"])
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"low": "x"}, r"sensor 'a': 'low' must be a number or None, got 'x'"),
+        ({"high": float("nan")}, r"sensor 'a': 'high' is NaN"),
+        ({"low": 2.0, "high": 1.0}, r"sensor 'a': low 2\.0 > high 1\.0"),
+        ({"unit": None}, r"sensor 'a': 'unit' must be a string"),
+        ({"no_echo": True}, r"sensor 'a': 'no_echo' must be a number or None"),
+    ],
+)
+def test_sensor_specs_of_the_wrong_type_are_refused(kw, match):
+    from hmm2torch.corpora.core import SensorSpec
+
+    args = {"name": "a", "unit": "m", **kw}
+    with pytest.raises(CorpusError, match=match):
+        SensorSpec(**args)
+
+
+def test_table_corpus_low_of_the_wrong_type_is_refused(tmp_path):
+    from hmm2torch.corpora.loaders import table_corpus
+
+    (tmp_path / "t.csv").write_text("a,label\n" + "".join(f"{i},x\n" for i in range(10)))
+    with pytest.raises(ValueError, match=r"sensor 'a': 'low' must be a number or None, got 'x'"):
+        table_corpus(str(tmp_path / "t.csv"), label_column="label", low="x")
