@@ -86,10 +86,17 @@ def check_frames(
     ``allow_single``); a ``ValueError`` naming the frame (``first`` + its row: frames counted in
     the run) and the sensor of the first reading that is not a finite real number (NaN, a
     missing reading; inf; beyond float32), and for complex, non-numeric or misshapen input."""
-    if np.iscomplexobj(frames) or (
-        hasattr(frames, "is_complex") and callable(frames.is_complex) and frames.is_complex()
-    ):
-        raise ValueError("frames: complex values (expected real sensor readings)")
+    if hasattr(frames, "detach") and hasattr(frames, "is_complex"):  # a torch tensor, on any device
+        if frames.is_complex():
+            raise ValueError("frames: complex values (expected real sensor readings)")
+        frames = frames.detach().cpu()
+        if not frames.is_floating_point() or frames.element_size() < 4:  # bool / ints / half: via float32
+            frames = frames.float()
+    try:
+        if np.iscomplexobj(frames):
+            raise ValueError("frames: complex values (expected real sensor readings)")
+    except (TypeError, RuntimeError) as e:
+        raise ValueError(f"frames: not an array of numbers ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     try:
         x64 = np.asarray(frames, dtype=np.float64)
     except (TypeError, ValueError) as e:
