@@ -48,6 +48,9 @@ def fuzz_slow(**extra):
 # mutations
 
 
+CELLS = st.sampled_from([b"", b"nan", b"NaN", b"inf", b"-inf", b"1e999", b"?", b"x", b" ", b"9" * 5000, b"1,2"])
+
+
 def byte_mutations():
     """A list of edits to a byte string: flip a bit, truncate, delete or duplicate a range, insert
     bytes (positions as fractions of the length)."""
@@ -61,6 +64,8 @@ def byte_mutations():
         st.tuples(
             st.just("text"), frac, st.sampled_from([b"nan", b"inf", b"", b",", b"\n", b"-", b"1e999", b"\x00", b'"'])
         ),
+        st.tuples(st.just("cell"), frac, CELLS),
+        st.tuples(st.just("cell"), frac, CELLS),
     )
     return st.lists(op, min_size=1, max_size=3)
 
@@ -79,6 +84,13 @@ def mutate_bytes(data: bytes, ops) -> bytes:
             b[at:at] = b[at : at + op[2]]
         elif op[0] in ("insert", "text"):
             b[at:at] = op[2]
+        elif op[0] == "cell":  # replace one comma / line separated field (of a CSV or JSON text)
+            starts = [0] + [i + 1 for i, c in enumerate(b) if c in b",\n"]
+            start = starts[min(int(op[1] * len(starts)), len(starts) - 1)]
+            end = start
+            while end < len(b) and b[end] not in b",\n":
+                end += 1
+            b[start:end] = op[2]
     return bytes(b)
 
 
@@ -216,9 +228,19 @@ def _corpus_case(corpus_dirs, fmt: str, target: str, ops):
         return check_contract(root, [path.name, "manifest.json"], lambda: read_corpus(root), use_corpus)
 
 
-@fuzz()
+@fuzz(max_examples=30)
 @given(target=st.sampled_from(["manifest.json", "segments.csv", "run"]), ops=byte_mutations())
 def test_fuzz_corpus_csv_bytes(corpus_dirs, target, ops):
+    _corpus_case(corpus_dirs, "csv", target, ops)
+
+
+@fuzz()
+@given(
+    target=st.sampled_from(["segments.csv", "run"]),
+    ops=st.lists(st.tuples(st.just("cell"), st.floats(0.0, 1.0, exclude_max=True), CELLS), min_size=1, max_size=2),
+)
+def test_fuzz_corpus_csv_cells(corpus_dirs, target, ops):
+    """Cells of the CSV files replaced by empty, NaN, inf, non-numeric, huge or split values."""
     _corpus_case(corpus_dirs, "csv", target, ops)
 
 
@@ -268,9 +290,11 @@ def ckpt_bytes(rec, tmp_path_factory):
 
 def use_recogniser(frames):
     def use(r):
-        labels, states, _ = r.decode(frames)
+        labels, states, log_prob = r.decode(frames)
         assert labels.shape == (frames.shape[0],)
-        assert bool(((labels >= -1) & (labels < len(r.label_names))).all())
+        # frames sampled from the network: a sound recogniser finds a path with a finite score
+        assert bool(torch.isfinite(log_prob)), "accepted, but decodes to a NaN / -inf score"
+        assert bool(((labels >= 0) & (labels < len(r.label_names))).all())
         r.segments(frames)
 
     return use
