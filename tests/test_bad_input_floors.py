@@ -494,3 +494,38 @@ def test_onnx_tables_that_disagree_with_the_model_are_refused_on_load(artefact, 
     edit(meta["onnx"])
     (d / "det.json").write_text(json.dumps(stamp_metadata(meta)))
     _raises(match, load_detector, str(d / "det.json"), runtime="onnx")
+
+
+def test_hybrid_checkpoint_is_stamped_and_validated(tmp_path):
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.recognition.hybrid import load_hybrid, save_hybrid
+    from hmm2torch.neural import build_neural_emission
+    from hmm2torch.training.hybrid import build_hybrid_models
+
+    em = build_neural_emission(4, 2, hidden=4, layers=1, context=(0, 0), seed=0)
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    g = parse_grammar("(a b)+", models=["a", "b"])
+    path = save_hybrid(tmp_path / "h.pt", hm, g)
+    hm2, g2 = load_hybrid(path)
+    assert g2.names == g.names and list(hm2.labels) == ["a", "b"]
+    for edit, match in (
+        (
+            lambda s: s["topology"]["a"].__setitem__("triples", s["topology"]["a"]["triples"] + 9),
+            r"topology\['a'\]: triple 0",
+        ),
+        (
+            lambda s: s["grammar"].__setitem__("final", -s["grammar"]["final"]),
+            r"grammar: final must hold probabilities",
+        ),
+        (
+            lambda s: s["transitions"]["b"]["trans1_logits"].fill_(float("nan")),
+            r"transitions\['b'\]: parameter 'trans1_logits' holds",
+        ),
+        (lambda s: s["sizes"].__setitem__("a", float("inf")), r"a: expected an integer, got inf"),
+        (lambda s: s.pop("grammar"), r"the hybrid checkpoint lacks 'grammar'"),
+    ):
+        _edit(path, edit)
+        _raises(r"h\.pt: " + match, load_hybrid, path)
+        save_hybrid(path, hm, g)
+    _flip_a_bit_inside(path, torch.load(path, weights_only=True)["transitions"]["a"]["trans2_logits"])
+    _raises(r"h\.pt: the content does not match its SHA-256 checksum", load_hybrid, path)

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import torch
 
-from ..io_utils import atomic_write
+from ..checkpoint import CheckpointError, check_state_dict, check_triples, load_checkpoint, save_checkpoint, spec_count
 from ..neural import NeuralEmission
 from ..training.hybrid import HybridModels, Seg
 from .decode import recognize
@@ -90,44 +90,54 @@ def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict 
         },
         "extra": json.loads(json.dumps(extra or {}, default=str)),
     }
-    return atomic_write(path, lambda tmp: torch.save(st, tmp))
+    return save_checkpoint(st, path)  # plain data checked, stamped with its checksum, atomic
 
 
 def load_hybrid(path: str | os.PathLike):
-    """(HybridModels, Grammar) from :func:`save_hybrid` (no pickled objects: weights_only)."""
+    """(HybridModels, Grammar) from :func:`save_hybrid` (no pickled objects: weights_only; the
+    checksum verified; every entry checked, a ``ValueError`` naming the file otherwise)."""
     from ..model import HMM2
     from ..neural import EmissionView, emission_from_config
     from ..topology import Topology
-    from .grammar import Grammar
+    from .checkpoint import grammar_from_spec
 
-    st = torch.load(path, weights_only=True)
+    path = str(path)
+    st = load_checkpoint(path, "hybrid recogniser checkpoint")
     if not isinstance(st, dict) or st.get("format") != "hmm2torch.hybrid/1":
-        raise ValueError(f"path: {path} is not a hybrid recogniser checkpoint")
-    shared = emission_from_config(st["emission"]["config"], st["emission"]["state_dict"])
-    shared.eval()
-    labels, sizes = list(st["labels"]), dict(st["sizes"])
-    offsets, off, models = {}, 0, {}
-    for lab in labels:
-        offsets[lab] = off
-        t = st["topology"][lab]
-        n = sizes[lab]
-        topo = Topology.from_masks(t["start_mask"], t["trans1_mask"], None, torch.ones(n, dtype=torch.bool))
-        m = HMM2(n, EmissionView(shared, off, n), topology=topo, end="exit", sparse=True, triples=t["triples"])
-        sd = st["transitions"][lab]
-        own = m.state_dict()
-        missing = [k for k in own if not k.startswith("emission.") and k not in sd]
-        if missing:
-            raise ValueError(f"path: transitions of {lab!r} lack {missing}")
-        m.load_state_dict({**{k: v for k, v in own.items() if k.startswith("emission.")}, **sd})
-        models[lab] = m
-        off += n
-    g = st["grammar"]
-    grammar = Grammar(
-        tuple(g["names"]),
-        g["initial"].numpy(),
-        g["follow"].numpy(),
-        g["final"].numpy(),
-        tuple(g["positions"]),
-        g["text"],
-    )
+        raise CheckpointError(f"path: {path} is not a hybrid recogniser checkpoint")
+    try:
+        shared = emission_from_config(st["emission"]["config"], st["emission"]["state_dict"])
+        check_state_dict(st["emission"]["state_dict"], shared.state_dict(), f"{path}: emission", strict=False)
+        shared.eval()
+        labels, sizes = list(st["labels"]), dict(st["sizes"])
+        offsets, off, models = {}, 0, {}
+        for lab in labels:
+            offsets[lab] = off
+            t = st["topology"][lab]
+            n = spec_count(sizes, lab)
+            where = f"{path}: topology[{lab!r}]"
+            topo = Topology.from_masks(t["start_mask"], t["trans1_mask"], None, torch.ones(n, dtype=torch.bool))
+            m = HMM2(
+                n,
+                EmissionView(shared, off, n),
+                topology=topo,
+                end="exit",
+                sparse=True,
+                triples=check_triples(t["triples"], n, where),
+            )
+            sd = st["transitions"][lab]
+            own = m.state_dict()
+            check_state_dict(
+                sd, {k: v for k, v in own.items() if not k.startswith("emission.")}, f"{path}: transitions[{lab!r}]"
+            )
+            m.load_state_dict({**{k: v for k, v in own.items() if k.startswith("emission.")}, **sd})
+            models[lab] = m
+            off += n
+        grammar = grammar_from_spec(st["grammar"], f"{path}: grammar")
+    except KeyError as e:
+        raise CheckpointError(f"{path}: the hybrid checkpoint lacks {e.args[0]!r}") from None
+    except (TypeError, RuntimeError, AttributeError, IndexError, OverflowError) as e:
+        raise CheckpointError(f"{path}: malformed hybrid checkpoint ({type(e).__name__}: {e})") from None
+    except ValueError as e:
+        raise CheckpointError(str(e) if str(e).startswith(path) else f"{path}: {e}") from None
     return HybridModels(labels, offsets, shared, models, sizes), grammar
