@@ -322,6 +322,37 @@ def test_lightning_restore_hook_checks_shapes(lightning_ckpt, tmp_path):
     )
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=RuntimeError,
+    reason="Trainer.fit reads ckpt_path itself (torch.load) before any hook: build_trainer's Trainer needs a "
+    "fit that calls check_training_checkpoint first (hmm2torch/training/lightning.py)",
+)
+def test_truncated_lightning_checkpoint_through_build_trainer_fit(lightning_ckpt, tmp_path):
+    from hmm2torch.training.build import build_emission, build_model
+    from hmm2torch.training.data import SimulatedDataModule
+    from hmm2torch.training.lightning import EMModule, build_trainer
+
+    data = open(lightning_ckpt, "rb").read()
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(data[: len(data) // 3])
+    ck = torch.load(lightning_ckpt, weights_only=True)
+    n_classes = sum(1 for k in ck["state_dict"] if k.endswith(".start_logits"))
+    dim = int(ck["state_dict"]["models.0.emission.means"].shape[-1])
+    n = int(ck["state_dict"]["models.0.start_logits"].shape[0])
+    dm = SimulatedDataModule(
+        n_classes=n_classes, n_states=n, dim=dim, n_components=1, n_train=4, n_val=0,
+        min_length=8, max_length=10, batch_size=4, seed=1,
+    )  # fmt: skip
+    models = [build_model(build_emission(n, dim, 1, "diag", seed=c), n) for c in range(n_classes)]
+    tr = build_trainer(
+        max_epochs=1, enable_progress_bar=False, default_root_dir=str(tmp_path), checkpoint_dir=str(tmp_path / "ck")
+    )
+    _raises(
+        r"cut\.ckpt: cannot read the training checkpoint", tr.fit, EMModule(models), datamodule=dm, ckpt_path=str(cut)
+    )
+
+
 # ----------------------------------------------------------------------------------------
 # grammars
 

@@ -529,3 +529,19 @@ def test_hybrid_checkpoint_is_stamped_and_validated(tmp_path):
         save_hybrid(path, hm, g)
     _flip_a_bit_inside(path, torch.load(path, weights_only=True)["transitions"]["a"]["trans2_logits"])
     _raises(r"h\.pt: the content does not match its SHA-256 checksum", load_hybrid, path)
+
+
+def test_onnxruntime_errors_reach_the_caller_as_value_errors(artefact, rec):
+    ort = pytest.importorskip("onnxruntime")
+    det = load_detector(artefact["metadata"], runtime="onnx")
+    real = det.session
+
+    class WrongInput:
+        """The real session, fed a chart of the wrong length (as a mismatched artefact would)."""
+
+        def run(self, outputs, feeds):
+            return real.run(outputs, dict(feeds, chart=feeds["chart"][:-1]))
+
+    det.session = WrongInput()
+    e = _raises(r"det\.onnx: onnxruntime failed on a window \(", det.push, sample_frames(rec, 8).numpy())
+    assert "Traceback" not in str(e) and ort is not None
