@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from deploy.deploy_helpers import left_right, make_recogniser
-from hmm2torch.checkpoint import check_training_checkpoint, model_from_spec, model_spec
+from hmm2torch.checkpoint import check_training_checkpoint, model_from_spec, model_spec, with_checksum
+from hmm2torch.deploy.host import stamp_metadata
 from hmm2torch.deploy import Recogniser, export, load_any_checkpoint, load_detector, load_torchscript, read_metadata
 from hmm2torch.recognition import GrammarError, compile_network, parse_grammar
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint, recognition_state, save_recognition_checkpoint
@@ -34,9 +35,11 @@ def saved(rec, tmp_path):
 
 
 def _edit_and_save(path, edit):
+    """Edit a saved checkpoint and stamp it again (so the loaders' checks behind the checksum
+    are what the test reaches)."""
     st = torch.load(path, weights_only=True)
     edit(st)
-    torch.save(st, path)
+    torch.save(with_checksum(st), path)
     return path
 
 
@@ -319,6 +322,37 @@ def test_lightning_restore_hook_checks_shapes(lightning_ckpt, tmp_path):
     )
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=RuntimeError,
+    reason="Trainer.fit reads ckpt_path itself (torch.load) before any hook: build_trainer's Trainer needs a "
+    "fit that calls check_training_checkpoint first (hmm2torch/training/lightning.py)",
+)
+def test_truncated_lightning_checkpoint_through_build_trainer_fit(lightning_ckpt, tmp_path):
+    from hmm2torch.training.build import build_emission, build_model
+    from hmm2torch.training.data import SimulatedDataModule
+    from hmm2torch.training.lightning import EMModule, build_trainer
+
+    data = open(lightning_ckpt, "rb").read()
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(data[: len(data) // 3])
+    ck = torch.load(lightning_ckpt, weights_only=True)
+    n_classes = sum(1 for k in ck["state_dict"] if k.endswith(".start_logits"))
+    dim = int(ck["state_dict"]["models.0.emission.means"].shape[-1])
+    n = int(ck["state_dict"]["models.0.start_logits"].shape[0])
+    dm = SimulatedDataModule(
+        n_classes=n_classes, n_states=n, dim=dim, n_components=1, n_train=4, n_val=0,
+        min_length=8, max_length=10, batch_size=4, seed=1,
+    )  # fmt: skip
+    models = [build_model(build_emission(n, dim, 1, "diag", seed=c), n) for c in range(n_classes)]
+    tr = build_trainer(
+        max_epochs=1, enable_progress_bar=False, default_root_dir=str(tmp_path), checkpoint_dir=str(tmp_path / "ck")
+    )
+    _raises(
+        r"cut\.ckpt: cannot read the training checkpoint", tr.fit, EMModule(models), datamodule=dm, ckpt_path=str(cut)
+    )
+
+
 # ----------------------------------------------------------------------------------------
 # grammars
 
@@ -368,12 +402,14 @@ def artefact(rec, tmp_path_factory):
     return export(rec, str(out), "det", max_lag=20, onnx_window=None)
 
 
-def _meta_copy(artefact, tmp_path, edit):
+def _meta_copy(artefact, tmp_path, edit, stamp=True):
+    """A copy of the export with its metadata edited (and stamped again unless ``stamp`` is
+    false, so the field checks behind the checksum are what the test reaches)."""
     d = tmp_path / "copy"
     shutil.copytree(os.path.dirname(artefact["metadata"]), d)
     meta = json.loads((d / "det.json").read_text())
     edit(meta)
-    (d / "det.json").write_text(json.dumps(meta))
+    (d / "det.json").write_text(json.dumps(stamp_metadata(meta) if stamp else meta))
     return str(d / "det.json")
 
 
