@@ -6,9 +6,13 @@ Time indices below are 0-based: frame 0 uses the start probabilities, frame 1 th
 transitions, frames >= 2 the second-order ones.
 
 Two backends compute the same quantities: ``"torch"`` (per-frame torch ops through a
-semiring contraction; any device, differentiable) and ``"numba"`` (fused CPU time loops in
-``hmm2torch.kernels``; results carry no gradient). ``backend="auto"`` takes numba for CPU
-tensors unless a gradient is being recorded through the parameters or ``log_obs``.
+semiring contraction; any device, differentiable by autograd through every frame) and
+``"numba"`` (fused CPU time loops in ``hmm2torch.kernels``; results carry no gradient).
+``backend="auto"`` takes numba for CPU tensors unless a gradient is being recorded through
+the parameters or ``log_obs``. The log-likelihood (``forward`` / ``log_likelihood``) is
+differentiable on every backend but ``"torch"`` through ``FusedLogLikelihood``: one fused
+forward-backward without gradient (numba lanes on the CPU, the torch recursion elsewhere),
+whose posteriors are the gradient.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import torch
 from . import kernels
 from .semiring import LogSemiring, MaxSemiring, finite_or_zero, logsumexp
 from .structure import PairStructure
+from .validation import NonFiniteError
 
 NEG_INF = float("-inf")
 
@@ -342,7 +347,15 @@ def forward(
     params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, store: bool = False, backend: str = "auto"
 ) -> ForwardResult:
     """Log-space forward recursion. Returns ``log_lik (B,)`` and, with ``store``, the pair
-    charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``)."""
+    charts ``alpha (B, T, P)`` (frame 0 lies in ``alpha0 (B, N)``). When a gradient is being
+    recorded (and no charts are stored), ``"auto"`` and ``"numba"`` compute ``log_lik``
+    through ``FusedLogLikelihood`` (one fused forward-backward, the gradient from its
+    posteriors); ``"torch"`` records autograd through the recursion."""
+    if not store and backend in ("auto", "numba") and _needs_grad(params, log_obs):
+        if backend == "numba":
+            resolve_backend(backend, params, log_obs)
+        ll = _differentiable_log_likelihood(params, log_obs, lengths, kernel=backend)
+        return ForwardResult(ll, params.log_start + log_obs[:, 0], None)
     backend = resolve_backend(backend, params, log_obs)
     if backend == "numba" and not store and log_obs.shape[0] >= kernels.LANES // 4:
         tb = _tables(params)
@@ -487,10 +500,15 @@ def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _Num
     return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
 
 
-def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool) -> _NumbaFB:
+def _lanes_fb(
+    tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool, per_sequence: bool = False
+) -> _NumbaFB:
     """Lane forward-backward (``kernels.posteriors_lanes``); sequences it flags are redone by
     the exact kernels. Without ``keep_pairs`` no (B, T, P) array is formed and the triple
-    counts come back summed over the sequences of finite log-likelihood."""
+    counts come back summed over the sequences of finite log-likelihood, unless
+    ``per_sequence`` asks for them per sequence (B, K) (per-lane accumulators, still no
+    (B, T, P) array)."""
+    per_sequence = per_sequence or keep_pairs
     B, T, N = log_obs.shape
     P, K = tb.pair_i.shape[0], tb.dst.shape[0]
     W = kernels.LANES
@@ -503,7 +521,7 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, ke
     lossy_s = np.zeros(C * W, dtype=np.bool_)
     gamma = np.zeros((B, T, N), dtype=out_dt)
     pairs = np.zeros((B, T, P), dtype=out_dt) if keep_pairs else np.zeros((1, 1, 1), out_dt)
-    tri = np.zeros((B, K)) if keep_pairs else np.zeros((C, K))
+    tri = np.zeros((B, K)) if per_sequence else np.zeros((C, K))
     first_c = np.zeros((C, P, W))
     last_c = np.zeros((C, P, W))
     fb = kernels.launch(kernels.posteriors_lanes, 3.0 * float(lens_sorted.sum()) * K, C)
@@ -527,7 +545,7 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, ke
         tb.src_ptr,
         tb.growth,
         float(np.finfo(prob_c.dtype).tiny),
-        keep_pairs,
+        per_sequence,
         ll_s,
         lossy_s,
         gamma,
@@ -547,7 +565,9 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, ke
     ll[o], lossy[o] = ll_s[:B], lossy_s[:B]
     first, last = unsort(first_c), unsort(last_c)
     if not keep_pairs:
-        pairs, tri = None, tri.sum(0)
+        pairs = None
+    if not per_sequence:
+        tri = tri.sum(0)
     lens = _np(lengths, np.int64)
     one = (lens == 1) & np.isfinite(ll)
     if one.any():
@@ -558,21 +578,28 @@ def _lanes_fb(tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, ke
         ex = _exact_fb(tb, log_obs[torch.from_numpy(idx)], lens[idx])
         ll[idx], gamma[idx], first[idx], last[idx] = ex.log_lik, ex.gamma, ex.first, ex.last
         if keep_pairs:
-            pairs[idx], tri[idx] = ex.pairs, ex.tri
+            pairs[idx] = ex.pairs
+        if per_sequence:
+            tri[idx] = ex.tri
         else:
             tri = tri + ex.tri[np.isfinite(ex.log_lik)].sum(0)
     return _NumbaFB(ll, gamma, pairs, tri, first, last, lossy)
 
 
-def _numba_fb(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool) -> _NumbaFB:
+def _numba_fb(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool, per_sequence: bool = False
+) -> _NumbaFB:
     """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
-    exact per-sequence kernels for fewer (mostly empty lanes would cost more)."""
+    exact per-sequence kernels for fewer (mostly empty lanes would cost more). Triple counts
+    per sequence (B, K) with ``keep_pairs`` or ``per_sequence``, else summed (K,)."""
     tb = _tables(params)
     if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
-        return _lanes_fb(tb, log_obs, lengths, keep_pairs)
+        return _lanes_fb(tb, log_obs, lengths, keep_pairs, per_sequence)
     ex = _exact_fb(tb, log_obs, _np(lengths, np.int64))
     if keep_pairs:
         return ex
+    if per_sequence:
+        return ex._replace(pairs=None)
     tri = ex.tri[np.isfinite(ex.log_lik)].sum(0)
     return ex._replace(pairs=None, tri=tri)
 
@@ -664,6 +691,168 @@ def _torch_backward(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Te
         pair_post[0] = torch.zeros_like(first)
         pairs = torch.stack(pair_post, 1)  # (B, T, P)
     return _Backward(ll, torch.stack(gammas, 1), pairs, tri, first, last, one_frame)
+
+
+# ----------------------------------------------------------------------------------------
+# the differentiable log-likelihood: one fused forward-backward, gradients from its posteriors
+
+
+class SequenceCounts(NamedTuple):
+    """Per-sequence posteriors that make up the gradient of log p(x_b) (on log_obs's device):
+    d log p / d log_obs[b, t, j] = state_posteriors[b, t, j], d / d log_start = gamma_0,
+    d / d log_trans1 = first_pairs, d / d log_trans2 = triple_counts, d / d log_end1 = gamma_0
+    of one-frame sequences, d / d log_end2 = last_pairs. Zero for sequences of log-likelihood
+    -inf and at padding."""
+
+    log_lik: torch.Tensor  # (B,) float64
+    state_posteriors: torch.Tensor  # (B, T, N) gamma_t(j)
+    first_pairs: torch.Tensor  # (B, P) P(q_0 = i, q_1 = j | x) on structure.pairs (0 if L = 1)
+    triple_counts: torch.Tensor  # (B, K) sum_t eta_t(i, j, k) on structure.triples
+    last_pairs: torch.Tensor  # (B, P) P(q_{L-2} = i, q_{L-1} = j | x) (0 if L = 1)
+
+
+def sequence_counts(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, kernel: str = "auto"
+) -> SequenceCounts:
+    """One forward-backward pass without gradient, reduced to per-sequence counts: O(B T N +
+    B K) memory out, never the (B, T, P) pair posteriors. ``kernel``: ``"numba"`` (the lane
+    kernels, CPU), ``"torch"`` (the torch recursion, any device, nothing leaves it) or
+    ``"auto"`` (numba for CPU tensors when it is installed)."""
+    if kernel not in ("auto", "numba", "torch"):
+        raise ValueError(f"kernel: unknown {kernel!r} (use 'auto', 'numba' or 'torch')")
+    if kernel == "auto":
+        kernel = "numba" if kernels.HAVE_NUMBA and log_obs.device.type == "cpu" else "torch"
+    elif kernel == "numba":
+        resolve_backend("numba", params, log_obs)  # the same errors as the backend
+    with torch.no_grad():
+        if kernel == "numba":
+            fb = _numba_fb(params, log_obs, lengths, keep_pairs=False, per_sequence=True)
+            dt = log_obs.dtype
+
+            def cast(a: np.ndarray) -> torch.Tensor:
+                return torch.from_numpy(np.ascontiguousarray(a)).to(dt)
+
+            return SequenceCounts(
+                torch.from_numpy(fb.log_lik), cast(fb.gamma), cast(fb.first), cast(fb.tri), cast(fb.last)
+            )
+        bw = _torch_backward(params, log_obs, lengths, keep_pairs=False)
+        return SequenceCounts(bw.log_lik, bw.state_posteriors, bw.first_pairs, bw.triple_counts, bw.last_pairs)
+
+
+_DOUBLE_BACKWARD = (
+    "log_likelihood: double backward (a gradient of the gradient, create_graph=True) through the "
+    "fused forward-backward is not supported; use backend='torch' (autograd through the "
+    "recursion) for higher-order derivatives"
+)
+
+
+def _first_order_only(backward):
+    """Run ``backward`` without recording; raise ``_DOUBLE_BACKWARD`` when a graph of the
+    backward is requested (create_graph=True: grad mode is on inside the backward), since the
+    saved posteriors carry no dependence on the inputs and a second derivative through them
+    would be silently wrong."""
+
+    def wrapper(ctx, *grads):
+        if torch.is_grad_enabled():
+            raise RuntimeError(_DOUBLE_BACKWARD)
+        with torch.no_grad():
+            return backward(ctx, *grads)
+
+    wrapper.__doc__ = backward.__doc__
+    return wrapper
+
+
+class FusedLogLikelihood(torch.autograd.Function):
+    """log p(x_b) (B,) of an HMM2 as one autograd node.
+
+    ``FusedLogLikelihood.apply(log_obs (B, T, N), log_start (N,), log_trans1 (N, N),
+    log_trans2 (K,), log_end1 (N,), log_end2 (N, N), lengths (B,), structure, kernel)``.
+    The forward runs one fused forward-backward without gradient (``sequence_counts``: the
+    numba lane kernels on the CPU, the torch recursion on any other device) and saves only
+    the state posteriors (B, T, N) and the per-sequence pair and triple counts (B, P), (B, K);
+    the backward scales them by each sequence's incoming gradient and scatters them onto the
+    parameter shapes (the gradient of a log-likelihood is a posterior). Sequences of
+    log-likelihood -inf get zero gradient when their incoming gradient is zero and raise
+    ``NonFiniteError`` otherwise. Gradients of the gradient are not available (a clear error
+    when asked for)."""
+
+    @staticmethod
+    def forward(ctx, log_obs, log_start, log_trans1, log_trans2, log_end1, log_end2, lengths, structure, kernel):
+        params = HMM2Params(log_start, log_trans1, log_trans2, log_end1, log_end2, structure)
+        counts = sequence_counts(params, log_obs, lengths, kernel)
+        ctx.structure = structure
+        ctx.dtypes = [t.dtype for t in (log_obs, log_start, log_trans1, log_trans2, log_end1, log_end2)]
+        ctx.shapes = [t.shape for t in (log_start, log_trans1, log_trans2, log_end1, log_end2)]
+        ctx.save_for_backward(
+            counts.log_lik.to(log_obs.device),
+            counts.state_posteriors.to(log_obs.device),
+            counts.first_pairs.to(log_obs.device),
+            counts.triple_counts.to(log_obs.device),
+            counts.last_pairs.to(log_obs.device),
+            lengths,
+        )
+        return counts.log_lik.to(device=log_obs.device, dtype=log_obs.dtype)
+
+    @staticmethod
+    @_first_order_only
+    def backward(ctx, grad_ll):
+        log_lik, gamma, first, tri, last, lengths = ctx.saved_tensors
+        s = ctx.structure
+        need = ctx.needs_input_grad
+        dev = gamma.device
+        finite = torch.isfinite(log_lik)
+        if dev.type != "meta":  # a shape-only run has no values to check
+            bad = ~finite & (grad_ll != 0)
+            if bool(bad.any()):
+                idx = bad.nonzero()[:, 0].tolist()
+                raise NonFiniteError(
+                    "gradient training: objective became non-finite: log-likelihood -inf (the model "
+                    f"cannot generate the sequence) at sequence(s) {idx[:10]}{' ...' if len(idx) > 10 else ''} "
+                    "with a nonzero gradient weight; leave such sequences out"
+                )
+        g = torch.where(finite, grad_ll, torch.zeros_like(grad_ll)).to(gamma.dtype)
+        dt_obs, dt_start, dt_t1, dt_t2, dt_e1, dt_e2 = ctx.dtypes
+        N = s.n_states
+        grads: list[torch.Tensor | None] = [None] * 9
+        if need[0]:
+            grads[0] = (gamma * g[:, None, None]).to(dt_obs)
+        gamma0 = gamma[:, 0]
+        if need[1]:
+            grads[1] = (g @ gamma0).to(dt_start)
+        if need[4]:
+            grads[4] = (torch.where(lengths == 1, g, torch.zeros_like(g)) @ gamma0).to(dt_e1)
+        if need[3]:
+            grads[3] = (g @ tri.to(g.dtype)).to(dt_t2)
+        if need[2] or need[5]:
+            key = (s.pairs[:, 0] * N + s.pairs[:, 1]).to(dev)
+
+            def on_pairs(per_pair: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+                out = per_pair.new_zeros(N * N).index_add(0, key, per_pair)
+                return out.reshape(N, N).to(dtype)
+
+            if need[2]:
+                grads[2] = on_pairs(g @ first.to(g.dtype), dt_t1)
+            if need[5]:
+                grads[5] = on_pairs(g @ last.to(g.dtype), dt_e2)
+        return tuple(grads)
+
+
+def _differentiable_log_likelihood(
+    params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, kernel: str = "auto"
+) -> torch.Tensor:
+    """(B,) log p(x_b) through ``FusedLogLikelihood`` (differentiable in log_obs and the five
+    log-parameter tensors)."""
+    return FusedLogLikelihood.apply(
+        log_obs,
+        params.log_start,
+        params.log_trans1,
+        params.log_trans2,
+        params.log_end1,
+        params.log_end2,
+        lengths,
+        params.structure,
+        kernel,
+    )
 
 
 def _torch_posteriors(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor) -> Posteriors:
