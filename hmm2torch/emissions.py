@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import kernels
+from . import emission_grad, kernels
 from .constants import LOG_2PI
 from .validation import as_tensor, check_finite, check_probabilities
 
@@ -384,7 +384,11 @@ class GaussianMixture(Emission):
         return comp.reshape(*lead, N, M)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., D) -> (..., N) log b_n(x)."""
+        """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,
+        numba) comes from weighted statistics (``emission_grad``) instead of autograd of
+        the per-frame ops."""
+        if emission_grad.applies(self, x):
+            return emission_grad.mixture_log_prob(self, x)
         comp = self.component_log_prob(x)
         if self.n_components == 1:
             return comp.squeeze(-1)

@@ -13,7 +13,8 @@ torch recursion computes; ``inference`` picks them for CPU tensors when no gradi
   backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
-- ``gaussian_*``: Gaussian log-densities (the emissions' CPU path).
+- ``gaussian_*``: Gaussian log-densities (the emissions' CPU path); ``weighted_moments``:
+  the weighted frame statistics their gradient is made of.
 
 Every parallel kernel has a serial twin (``kernel.serial``); ``launch`` picks it for small
 work, where waking the other threads costs more than it saves.
@@ -443,6 +444,74 @@ def gaussian_quad(y, inv_chol_mean, offset, out):
                 v = y[f, base + d] - inv_chol_mean[c, d]
                 s += v * v
             out[f, c] = offset[c] - 0.5 * s
+
+
+@_jit(fastmath={"reassoc", "contract"})  # vectorised sums over each block's frames
+def weighted_moments(xt, wt, n_parts, full, s0, s1, s2):
+    """Weighted sufficient statistics of frames ``xt (D, F)`` (transposed) under weights
+    ``wt (K, F)`` (any sign; both of one dtype, the sums within a block in it, across blocks
+    in float64): adds s0 (K,) = sum_f w_kf, s1 (K, D) =
+    sum_f w_kf x_f and s2 = sum_f w_kf x_f x_f^T, (K, D, D) with ``full`` else its diagonal
+    as (K, D, 1). Frames go in blocks of 256 (the SIMD axis: every inner loop is a sum over a
+    block's frames), the blocks dealt round-robin to ``n_parts`` accumulators (summed at the
+    end); a block where a component's weights are all zero (padding, unreachable states)
+    is skipped for it."""
+    D, F = xt.shape
+    K = wt.shape[0]
+    BS = 256
+    n_blocks = (F + BS - 1) // BS
+    E = D if full else 1
+    a0 = np.zeros((n_parts, K))
+    a1 = np.zeros((n_parts, K, D))
+    a2 = np.zeros((n_parts, K, D, E))
+    zero = np.zeros(1, dtype=xt.dtype)[0]
+    for p in _prange(n_parts):
+        v = np.empty(BS, dtype=xt.dtype)
+        for blk in range(p, n_blocks, n_parts):
+            f0 = blk * BS
+            n = min(BS, F - f0)
+            for k in range(K):
+                live = False
+                for f in range(n):
+                    if wt[k, f0 + f] != 0.0:
+                        live = True
+                        break
+                if not live:
+                    continue
+                acc = zero
+                for f in range(n):
+                    acc += wt[k, f0 + f]
+                a0[p, k] += acc
+                for d in range(D):
+                    acc = zero
+                    for f in range(n):
+                        x = wt[k, f0 + f] * xt[d, f0 + f]
+                        v[f] = x
+                        acc += x
+                    a1[p, k, d] += acc
+                    if full:
+                        for e in range(d + 1):
+                            acc = zero
+                            for f in range(n):
+                                acc += v[f] * xt[e, f0 + f]
+                            a2[p, k, d, e] += acc
+                    else:
+                        acc = zero
+                        for f in range(n):
+                            acc += v[f] * xt[d, f0 + f]
+                        a2[p, k, d, 0] += acc
+    for p in range(n_parts):
+        for k in range(K):
+            s0[k] += a0[p, k]
+            for d in range(D):
+                s1[k, d] += a1[p, k, d]
+                if full:
+                    for e in range(d + 1):
+                        s2[k, d, e] += a2[p, k, d, e]
+                        if e < d:
+                            s2[k, e, d] += a2[p, k, d, e]
+                else:
+                    s2[k, d, 0] += a2[p, k, d, 0]
 
 
 @_jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
