@@ -10,7 +10,9 @@ with the frames entering only through the weighted statistics ``S0 = sum_f W_fnm
 ``S1 = sum_f W_fnm x_f`` and ``S2 = sum_f W_fnm x_f x_f^T`` (diagonal for diagonal and
 spherical covariances), ``W_fnm = G_fn r_fnm`` and ``r`` the component responsibilities
 within each state: one pass over the frames (``kernels.weighted_moments``, as an E-step's
-accumulation), then autograd through a graph of the parameters' size. The forward is the fused CPU density kernel. Used by
+accumulation), then the closed-form derivatives of that expression (numpy, the parameters'
+size): d/dmu = Sigma^-1 (S1 - S0 mu), d/dL = tril(Sigma^-1 M2 L^-T) - S0 diag(L)^-1 (through the
+log-diagonal), d/dlog_var = (inv_var M2_dd - S0) / 2, d/dlogits = S0 - w sum_m S0. The forward is the fused CPU density kernel. Used by
 ``GaussianMixture.log_prob`` when a gradient is recorded through the parameters only (not
 through ``x``) on the CPU with numba; everything else takes plain autograd.
 """
@@ -21,7 +23,6 @@ import numpy as np
 import torch
 
 from . import kernels
-from .constants import LOG_2PI
 
 _DOUBLE_BACKWARD = (
     "GaussianMixture.log_prob: double backward (create_graph=True) through the fused density "
@@ -61,52 +62,62 @@ class _MixtureLogProb(torch.autograd.Function):
         em = ctx.emission
         N, M, D = em.n_states, em.n_components, em.n_features
         K = N * M
-        G = grad_out.reshape(-1, N).double()
+        # numpy throughout: the parameter-sized algebra is a few dozen tiny operations, each
+        # of which would cost a parallel-region wake-up as a torch op
+        x = flat.numpy()
+        np_dt = x.dtype
+        G = grad_out.reshape(-1, N).numpy()
         if M == 1:
             W = G
         else:
-            W = (G[:, :, None] * torch.softmax(comp.reshape(-1, N, M).double(), -1)).reshape(-1, K)
-        mu = means.detach().double().reshape(K, D)
+            c = comp.numpy().reshape(-1, N, M)
+            r = np.exp(c - c.max(-1, keepdims=True))
+            r /= r.sum(-1, keepdims=True)
+            W = (G[:, :, None] * r).reshape(-1, K)
+        mu = means.detach().double().numpy().reshape(K, D)
         center = mu.mean(0)  # statistics about the mean of the means, against cancellation
-        xc = flat.double() - center
         full = em.covariance_type == "full"
-        S0 = xc.new_zeros(K)
-        S1 = xc.new_zeros(K, D)
-        S2 = xc.new_zeros(K, D, D if full else 1)
-        F = xc.shape[0]
-        work = float(F) * K * D * (D if full else 1)
+        S0, S1, S2 = np.zeros(K), np.zeros((K, D)), np.zeros((K, D, D if full else 1))
+        F = x.shape[0]
         n_parts = max(1, min(16, F // 2048))
-        moments = kernels.launch(kernels.weighted_moments, work, n_parts)
-        # the frames and weights in x's dtype (float32 doubles the SIMD width), sums in float64
-        np_dt = flat.numpy().dtype
-        xt = np.ascontiguousarray(xc.numpy().T, dtype=np_dt)
-        wt = np.ascontiguousarray(W.numpy().T, dtype=np_dt)
-        moments(xt, wt, n_parts, full, S0.numpy(), S1.numpy(), S2.numpy())
-        if not full:
+        moments = kernels.launch(kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts)
+        # frames and weights in x's dtype (float32 doubles the SIMD width), sums in float64
+        xt = np.ascontiguousarray((x - center.astype(np_dt)).T)
+        moments(xt, np.ascontiguousarray(W.T, dtype=np_dt), n_parts, full, S0, S1, S2)
+        logits = weight_logits.detach().double().numpy().reshape(K // M, M)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        w /= w.sum(-1, keepdims=True)
+        s0 = S0.reshape(N, M)
+        g_w = s0 - w * s0.sum(-1, keepdims=True)
+        m = mu - center
+        raw = cov_param.detach().double().numpy()
+        if full:
+            raw = raw.reshape(K, D, D)
+            diag = np.arange(D)
+            L = np.tril(raw, -1)
+            L[:, diag, diag] = np.exp(raw[:, diag, diag])
+            U = np.linalg.inv(L)  # L^-1, lower triangular
+            A = np.swapaxes(U, 1, 2) @ U  # Sigma^-1
+            cross = m[:, :, None] * S1[:, None, :]
+            M2 = S2 - cross - np.swapaxes(cross, 1, 2) + S0[:, None, None] * (m[:, :, None] * m[:, None, :])
+            g_mu = np.einsum("kde,ke->kd", A, S1 - S0[:, None] * m)
+            g_L = np.tril(A @ M2 @ np.swapaxes(U, 1, 2))  # d/dL of -1/2 tr(Sigma^-1 M2)
+            g_cov = g_L
+            g_cov[:, diag, diag] = g_L[:, diag, diag] * L[:, diag, diag] - S0[:, None]  # through exp, -S0 log|L|
+        else:
             S2 = S2[..., 0]
-        leaves = [t.detach().double().requires_grad_(True) for t in (weight_logits, means, cov_param)]
-        with torch.enable_grad():
-            logits, mean_p, cov_p = leaves
-            log_w = torch.log_softmax(logits, -1).reshape(K)
-            m = mean_p.reshape(K, D) - center
-            if full:
-                raw = cov_p.reshape(K, D, D)
-                L = torch.tril(raw, -1) + torch.diag_embed(torch.exp(torch.diagonal(raw, dim1=-2, dim2=-1)))
-                eye = torch.eye(D, dtype=L.dtype).expand_as(L)
-                U = torch.linalg.solve_triangular(L, eye, upper=False)  # L^-1
-                cross = m[:, :, None] * S1[:, None, :]
-                M2 = S2 - cross - cross.transpose(1, 2) + S0[:, None, None] * (m[:, :, None] * m[:, None, :])
-                quad = ((U @ M2) * U).sum((1, 2))  # tr(U M2 U^T)
-                logdet = torch.diagonal(raw, dim1=-2, dim2=-1).sum(-1)
+            lv = raw.reshape(K, -1)  # (K, D) diagonal or (K, 1) spherical
+            inv = np.exp(-lv)
+            second = S2 - 2.0 * m * S1 + S0[:, None] * m * m  # (K, D)
+            g_mu = inv * (S1 - S0[:, None] * m)
+            if lv.shape[1] == D:
+                g_cov = 0.5 * (inv * second - S0[:, None])
             else:
-                lv = cov_p.reshape(K, -1)  # (K, D) diagonal or (K, 1) spherical
-                second = S2 - 2.0 * m * S1 + S0[:, None] * m * m  # (K, D)
-                quad = (torch.exp(-lv) * second).sum(-1)
-                logdet = 0.5 * (lv.sum(-1) if lv.shape[1] == D else D * lv[:, 0])
-            value = (S0 * (log_w - logdet - 0.5 * D * LOG_2PI)).sum() - 0.5 * quad.sum()
-            grads = torch.autograd.grad(value, leaves)
-        g_w, g_mu, g_cov = (g.to(t.dtype) for g, t in zip(grads, (weight_logits, means, cov_param)))
-        return None, g_w, g_mu, g_cov, None
+                g_cov = 0.5 * (inv[:, 0] * second.sum(-1) - D * S0)
+        out = []
+        for g, t in zip((g_w, g_mu, g_cov), (weight_logits, means, cov_param)):
+            out.append(torch.from_numpy(np.ascontiguousarray(g)).reshape(t.shape).to(t.dtype))
+        return None, out[0], out[1], out[2], None
 
 
 def mixture_log_prob(emission, x: torch.Tensor) -> torch.Tensor:

@@ -9,11 +9,17 @@
 3. ``fit`` of a sparse left-right model (B sequences, two sizes of N): seconds per iteration and
    peak memory above the data, with the number of allowed triples;
 4. one embedded EM iteration on runs through a chain of every model of a 100-model x 8-state
-   set (and of a 50-model set): seconds and peak memory, with the composite sizes.
+   set (and of a 50-model set): seconds and peak memory, with the composite sizes;
+5. ``--only gradient``: a gradient step (forward + backward of the summed log-likelihood,
+   float32, full Gaussians, every parameter) on the cases of ``bench_inference.py``, against
+   the no-grad forward, the E-step (``expected_counts``), autograd through the torch
+   recursion and dynamax's ``jax.value_and_grad`` of ``hmm_filter`` on the pair expansion
+   (densities inside the jitted function; skipped without jax / dynamax), with a per-part
+   breakdown; then the step's memory at T = 2,500 / 5,000 / 10,000 (B = 16, N = 10).
 
 Peak memory is measured in a fresh process per case (peak RSS minus the RSS before training).
 
-    python scripts/bench_training.py [--device cuda] [--quick]
+    python scripts/bench_training.py [--device cuda] [--quick] [--only gradient]
 """
 
 from __future__ import annotations
@@ -365,6 +371,221 @@ def scaling(args) -> list[str]:
     return rows
 
 
+# ------------------------------------------------------------------------------ gradient step
+GRADIENT_SIZES = [(5, 8, 200, 256), (10, 16, 500, 64), (3, 2, 1000, 512)]  # as bench_inference.py
+GRADIENT_STRUCTURES = ("left_right", "ergodic")
+
+
+def _bench_case(n: int, d: int, structure: str, t_len: int, batch: int, seed: int = 0):
+    """bench_inference's random HMM2 (one full Gaussian per state) and data, as a float32
+    hmm2torch model whose every parameter requires a gradient."""
+    import hmm2torch
+    from hmm2torch.bench.models import random_hmm2, sample
+
+    bm = random_hmm2(n, d, structure, seed=seed)
+    x, lengths, _ = sample(bm, batch, t_len, seed=seed + 1)
+    f32 = dict(dtype=torch.float32)
+    em = hmm2torch.GaussianMixture.from_params(
+        torch.ones(n, 1, **f32), torch.tensor(bm.means[:, None], **f32), torch.tensor(bm.covs[:, None], **f32)
+    )
+    hm = hmm2torch.HMM2.from_params(
+        torch.tensor(bm.start, **f32), torch.tensor(bm.trans1, **f32), torch.tensor(bm.trans2, **f32), em, end="free"
+    )
+    assert all(p.requires_grad for p in hm.parameters())
+    return bm, hm, torch.tensor(x), torch.tensor(lengths)
+
+
+def _dynamax_value_and_grad(bm, x: np.ndarray):
+    """jax.jit(jax.value_and_grad) of the summed hmm_filter marginal log-likelihood on the pair
+    expansion, densities (N full Gaussians gathered to the expanded states) inside the jitted
+    function, gradients in the initial and transition probabilities, means and precision
+    factors; None (with the reason) without jax / dynamax."""
+    try:
+        import jax
+        import jax.numpy as jnp
+        from dynamax.hidden_markov_model.inference import hmm_filter
+    except Exception as exc:  # noqa: BLE001 - an optional peer: say why the column is empty
+        return None, f"{type(exc).__name__}: {exc}"
+    from hmm2torch.bench.peers import _precision_factor, expand_model
+    from hmm2torch.constants import LOG_2PI
+
+    exp = expand_model(bm)
+    u, _ = _precision_factor(bm.means, bm.covs)
+    f32 = jnp.float32
+    theta = {
+        "init": jnp.asarray(exp.startprob, dtype=f32),
+        "trans": jnp.asarray(exp.transmat, dtype=f32),
+        "means": jnp.asarray(bm.means, dtype=f32),
+        "u": jnp.asarray(u, dtype=f32),
+    }
+    emit = jnp.asarray(exp.emit)
+    D = bm.dim
+
+    def loss(theta, X):
+        mu, uu = theta["means"], theta["u"]
+        const = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(uu, axis1=-2, axis2=-1))), -1) - 0.5 * D * LOG_2PI
+
+        def one(xs):  # (T, D) -> marginal log-likelihood
+            y = jnp.einsum("td,nde->tne", xs, uu) - jnp.einsum("nd,nde->ne", mu, uu)
+            ll = const - 0.5 * jnp.sum(y * y, axis=-1)
+            return hmm_filter(theta["init"], theta["trans"], ll[:, emit]).marginal_loglik
+
+        return jnp.sum(jax.vmap(one)(X))
+
+    step = jax.jit(jax.value_and_grad(loss))
+    X = jax.device_put(jnp.asarray(x, dtype=f32))
+
+    def run():
+        value, grads = step(theta, X)
+        jax.block_until_ready(grads)
+        return float(value)
+
+    return run, None
+
+
+def _interleaved_medians(fns: dict, repeats: dict) -> dict:
+    """One warm-up call each, then round-robin timed calls; median seconds per name."""
+    for fn in fns.values():
+        fn()
+    times = {k: [] for k in fns}
+    for r in range(max(repeats.values())):
+        for k, fn in fns.items():
+            if r < repeats[k]:
+                t0 = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def gradient_case(n, d, structure, t_len, batch, repeats: int, old_repeats: int) -> dict:
+    from hmm2torch import inference
+
+    bm, hm, x, lengths = _bench_case(n, d, structure, t_len, batch)
+
+    def forward():
+        with torch.no_grad():
+            return hm.log_likelihood(x, lengths)
+
+    def e_step():
+        with torch.no_grad():
+            return hm.expected_counts(x, lengths)
+
+    def step(backend="auto"):
+        hm.zero_grad(set_to_none=True)
+        hm.log_likelihood(x, lengths, backend=backend).sum().backward()
+
+    with torch.no_grad():
+        log_obs = hm.emission.log_prob(x)
+        params = hm.log_params()
+    g_obs = torch.ones_like(log_obs)
+
+    def densities_fwd():
+        with torch.no_grad():
+            return hm.emission.log_prob(x)
+
+    def densities_fwd_bwd():
+        hm.zero_grad(set_to_none=True)
+        hm.emission.log_prob(x).backward(g_obs)
+
+    def kernel():
+        return inference.sequence_counts(params, log_obs, lengths)
+
+    fns = {
+        "forward": forward,
+        "e_step": e_step,
+        "step": step,
+        "old_step": lambda: step("torch"),
+        "densities_fwd": densities_fwd,
+        "densities_fwd_bwd": densities_fwd_bwd,
+        "kernel": kernel,
+    }
+    rep = {k: repeats for k in fns}
+    rep["old_step"] = old_repeats
+    dyn, why = _dynamax_value_and_grad(bm, x.numpy())
+    if dyn is not None:
+        fns["dynamax"] = dyn
+        rep["dynamax"] = repeats
+    med = _interleaved_medians(fns, rep)
+    med["dynamax_note"] = why
+    med["frames"] = int(lengths.sum())
+    return med
+
+
+def gradient_memory_case(t_len: int, batch: int = 16, n: int = 10, d: int = 4) -> dict:
+    """One gradient step (forward + backward of the summed log-likelihood, every parameter) on
+    an ergodic N-state model: seconds, peak RSS above the data, and the bytes autograd saved
+    for the backward (all nodes, and the HMM2 node alone)."""
+    _, hm, x, lengths = _bench_case(n, d, "ergodic", t_len, batch)
+    _, hw, xw, lw = _bench_case(n, d, "ergodic", 50, batch)
+    hw.log_likelihood(xw, lw).sum().backward()  # JIT warm-up
+    saved = {}
+
+    def pack(t):
+        saved[(t.data_ptr(), t.dtype, tuple(t.shape))] = t.numel() * t.element_size()
+        return t
+
+    base = _rss_mb()
+    t0 = time.perf_counter()
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        ll = hm.log_likelihood(x, lengths)
+    node_saved = sum(t.numel() * t.element_size() for t in ll.grad_fn.saved_tensors)
+    ll.sum().backward()
+    dt = time.perf_counter() - t0
+    return {
+        "seconds": dt,
+        "peak_mb": _peak_mb() - base,
+        "saved_mb": sum(saved.values()) / 2**20,
+        "node_saved_mb": node_saved / 2**20,
+        "frames": int(lengths.sum()),
+    }
+
+
+def gradient(args) -> list[str]:
+    rows = [
+        f"# gradient step (forward + backward of the summed log-likelihood, float32, full Gaussians, "
+        f"every parameter requiring a gradient), medians of {args.repeat * 2} interleaved calls "
+        f"({min(args.repeat, 3)} for the autograd-through-recursion step), torch threads "
+        f"{torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}",
+        "| case | forward ms | E-step ms | step ms | step / forward | step / (forward + E-step) "
+        "| autograd-recursion step ms (x step) | dynamax value_and_grad ms | step rate vs dynamax "
+        "| densities fwd / fwd+bwd ms | fused forward-backward ms |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    notes = set()
+    cases = [(size, st) for size in GRADIENT_SIZES for st in GRADIENT_STRUCTURES]
+    if args.quick:
+        cases = [((n, d, t, max(8, b // 8)), st) for (n, d, t, b), st in cases]
+    for (n, d, t_len, batch), st in cases:
+        r = gradient_case(n, d, st, t_len, batch, repeats=args.repeat * 2, old_repeats=min(args.repeat, 3))
+        ms = {k: 1e3 * v for k, v in r.items() if isinstance(v, float)}
+        dyn = ms.get("dynamax")
+        if r["dynamax_note"]:
+            notes.add(r["dynamax_note"])
+        rows.append(
+            f"| N{n} D{d} T{t_len} B{batch} {st} | {ms['forward']:.1f} | {ms['e_step']:.1f} | {ms['step']:.1f} | "
+            f"{ms['step'] / ms['forward']:.2f}x | {ms['step'] / (ms['forward'] + ms['e_step']):.2f}x | "
+            f"{ms['old_step']:.0f} ({ms['old_step'] / ms['step']:.1f}x) | "
+            + (f"{dyn:.1f} | {dyn / ms['step']:.2f}x" if dyn else "n/a | n/a")
+            + f" | {ms['densities_fwd']:.1f} / {ms['densities_fwd_bwd']:.1f} | {ms['kernel']:.1f} |"
+        )
+        print(rows[-1], flush=True)
+    rows += [f"dynamax column skipped: {why}" for why in sorted(notes)]
+    rows += [
+        "",
+        f"# memory of one gradient step, ergodic N=10, D=4, B=16, one process per case, load {os.getloadavg()[0]:.1f}",
+        "| T | frames | s / step | peak MB above data | saved for backward MB (all nodes) | of which the HMM2 node MB |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for t_len in (2_500, 5_000, 10_000):
+        m = _in_subprocess("gradient_memory_case", t_len=t_len)
+        rows.append(
+            f"| {t_len} | {m['frames']} | {m['seconds']:.2f} | {m['peak_mb']:.1f} | {m['saved_mb']:.2f} | "
+            f"{m['node_saved_mb']:.2f} |"
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", type=int, default=10)
@@ -377,9 +598,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     ap.add_argument("--quick", action="store_true", help="smaller scaling cases")
-    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling"), default=None)
+    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling", "gradient"), default=None)
     args = ap.parse_args()
-    sections = {"hmmlearn": em_vs_hmmlearn, "dynamax": em_vs_dynamax, "scaling": scaling}
+    sections = {"hmmlearn": em_vs_hmmlearn, "dynamax": em_vs_dynamax, "scaling": scaling, "gradient": gradient}
     for name, fn in sections.items():
         if args.only in (None, name):
             print("\n".join(fn(args)), flush=True)

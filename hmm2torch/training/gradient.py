@@ -43,7 +43,8 @@ def make_optimizer(name: str, params, lr: float = 0.05, weight_decay: float = 0.
 
 
 def class_log_likelihoods(models: Sequence, x: Tensor, lengths: Tensor) -> Tensor:
-    """(C, B) log p(x_b | lambda_c), differentiable (torch backend)."""
+    """(C, B) log p(x_b | lambda_c), differentiable (``HMM2.log_likelihood``: one fused
+    forward-backward per model, the gradient from its posteriors)."""
     return torch.stack([m.log_likelihood(x.to(m.dtype), lengths) for m in models])
 
 

@@ -8,7 +8,8 @@ label's HMM2), three ways:
   (``train/loss``, ``train/frame_accuracy``, ``val/loss``, ``val/frame_accuracy``);
 * sequence level, end to end (:func:`sequence_train`): MMI (numerator: the labelled network of
   each run chunk, denominator: the free grammar network) or maximum likelihood of the labelled
-  network, with gradients through the torch recursion (``backend="torch"``) into the network;
+  network, with gradients from the fused forward-backward (``inference.FusedLogLikelihood``:
+  the state posteriors) into the network;
 * transitions and exits by EM with the network fixed (:func:`fit_transitions`).
 
 Runs are ``(x (T, D), segments)`` with segments carrying ``.start``, ``.end`` (half-open) and
@@ -539,7 +540,9 @@ def sequence_train(
     log_dir: str | None = None,
     name: str = "sequence",
 ) -> list[dict]:
-    """End-to-end training of the shared emission's network through the torch recursion.
+    """End-to-end training of the shared emission's network: the gradient of each
+    log-likelihood with respect to the emission log-densities is its state posteriors
+    (``inference.FusedLogLikelihood``), back-propagated into the network.
 
     objective ``"mmi"``: maximise sum_c [log p(x_c | numerator of c) - log p(x_c | denominator)]
     over the chunks c (numerator: the labelled network of the chunk, denominator: the free
@@ -594,14 +597,14 @@ def sequence_train(
             num = torch.stack(
                 [
                     inference.log_likelihood(
-                        nums[k], lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index], Ls[b : b + 1], backend="torch"
+                        nums[k], lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index], Ls[b : b + 1]
                     )[0]
                     for b, k in enumerate(idx)
                 ]
             )
             obj = num.sum()
             if objective == "mmi":
-                d = inference.log_likelihood(den, lo[..., denominator_index], Ls, backend="torch")
+                d = inference.log_likelihood(den, lo[..., denominator_index], Ls)
                 obj = obj - d.sum()
                 tot_den += float(d.detach().sum())
             n_frames = float(Ls.sum())
