@@ -82,6 +82,26 @@ def launch(kernel, work: float, parts: int = 2):
 
 
 @_jit_serial
+def first_bad_frame(log_obs, lengths):
+    """(b, t) of the first frame within its sequence's length whose emission log-densities
+    hold a NaN or +inf, or are -inf for every state; (-1, -1) if none. One pass, no
+    temporaries (log_obs (B, T, N), lengths (B,))."""
+    B, T, N = log_obs.shape
+    for b in range(B):
+        for t in range(min(lengths[b], T)):
+            all_neg_inf = True
+            for j in range(N):
+                v = log_obs[b, t, j]
+                if v != v or v == np.inf:
+                    return b, t
+                if v != NEG_INF:
+                    all_neg_inf = False
+            if all_neg_inf:
+                return b, t
+    return -1, -1
+
+
+@_jit_serial
 def _lse(v):
     m = NEG_INF
     for x in v:

@@ -8,7 +8,7 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
-from . import inference
+from . import inference, kernels
 from .emissions import Emission
 from .inference import ExpectedCounts, HMM2Params, Posteriors, TransitionProbs, ViterbiResult
 from .semiring import finite_or_zero
@@ -28,12 +28,19 @@ def _log_or_min(p: torch.Tensor) -> torch.Tensor:
 def _check_log_obs(log_obs: torch.Tensor, x: torch.Tensor, lengths: torch.Tensor) -> None:
     """Emission log-densities of finite frames must be finite or -inf, and not -inf for every
     state (that is an overflow of the density, e.g. frames in raw units far from every mean)."""
-    T = log_obs.shape[1]
-    valid = torch.arange(T, device=log_obs.device)[None, :] < lengths[:, None]
-    bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | (log_obs == float("-inf")).all(-1)
-    bad &= valid
-    if bool(bad.any()):
-        b, t = bad.nonzero()[0].tolist()
+    if kernels.HAVE_NUMBA and log_obs.device.type == "cpu":  # one pass, no temporaries
+        lo = log_obs.detach()
+        b, t = kernels.first_bad_frame(lo.numpy() if lo.is_contiguous() else lo.contiguous().numpy(), lengths.numpy())
+        found = b >= 0
+    else:
+        T = log_obs.shape[1]
+        valid = torch.arange(T, device=log_obs.device)[None, :] < lengths[:, None]
+        bad = (torch.isnan(log_obs) | (log_obs == float("inf"))).any(-1) | (log_obs == float("-inf")).all(-1)
+        bad &= valid
+        found = bool(bad.any())
+        if found:
+            b, t = bad.nonzero()[0].tolist()
+    if found:
         scale = float(x[b, t].abs().max())
         raise ValueError(
             f"x: the emission log-densities overflow at sequence {b}, frame {t} "
