@@ -50,6 +50,28 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _reset_peak() -> bool:
+    """Reset the kernel's peak-RSS mark (Linux /proc/self/clear_refs); False where unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _hwm_mb() > 0
+    except OSError:
+        return False
+
+
+def _hwm_mb() -> float:
+    """Peak RSS since the last ``_reset_peak`` (VmHWM), MB; 0 where unavailable."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
 # ------------------------------------------------------------------------------ cases
 def case_sparse_fit(n_states: int, n_seq: int, seq_len: int, iters: int) -> dict:
     from hmm2torch.training import fit
@@ -525,6 +547,7 @@ def gradient_memory_case(t_len: int, batch: int = 16, n: int = 10, d: int = 4) -
         return t
 
     base = _rss_mb()
+    reset = _reset_peak()  # the warm-up's peak (JIT compilation) must not count
     t0 = time.perf_counter()
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
         ll = hm.log_likelihood(x, lengths)
@@ -533,7 +556,7 @@ def gradient_memory_case(t_len: int, batch: int = 16, n: int = 10, d: int = 4) -
     dt = time.perf_counter() - t0
     return {
         "seconds": dt,
-        "peak_mb": _peak_mb() - base,
+        "peak_mb": (_hwm_mb() if reset else _peak_mb()) - base,
         "saved_mb": sum(saved.values()) / 2**20,
         "node_saved_mb": node_saved / 2**20,
         "frames": int(lengths.sum()),
