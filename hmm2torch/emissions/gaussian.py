@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .. import kernels
+from . import gaussian_grad
 from ..validation import as_tensor, check_finite, check_probabilities
 from .base import Emission, EmissionScores
 from .gaussian_densities import _MATMUL_FRAMES, component_log_prob_kernel, component_log_prob_torch
@@ -196,7 +197,11 @@ class GaussianMixture(Emission):
         return EmissionScores(torch.logsumexp(comp, -1), comp)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., D) -> (..., N) log b_n(x)."""
+        """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,
+        numba) comes from weighted statistics (``gaussian_grad``) instead of autograd of
+        the per-frame ops."""
+        if gaussian_grad.applies(self, x):
+            return gaussian_grad.mixture_log_prob(self, x)
         return self.score(x).log_prob
 
     # ------------------------------------------------------------------ EM hooks
