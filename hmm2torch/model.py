@@ -3,8 +3,11 @@ a batch of sequences to the pure inference functions."""
 
 from __future__ import annotations
 
+import math
+
 from typing import Any, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -163,6 +166,10 @@ class HMM2(nn.Module):
         """
         if end not in END_MODES:
             raise ValueError(f"end: unknown {end!r} (use one of {END_MODES})")
+        if isinstance(atol, bool) or not isinstance(atol, (int, float)) or not (math.isfinite(atol) and atol >= 0):
+            raise ValueError(f"atol: expected a finite number >= 0, got {atol!r}")
+        if final_states is not None and not isinstance(final_states, (list, tuple, range, torch.Tensor, np.ndarray)):
+            raise ValueError(f"final_states: expected a list of state numbers, got {final_states!r}")
         start = as_tensor(start_probs, "start_probs", dtype=torch.float64)
         if start.dim() != 1 or start.shape[0] == 0:
             raise ValueError(f"start_probs: expected shape (N,), got {tuple(start.shape)}")
@@ -180,6 +187,8 @@ class HMM2(nn.Module):
                 )
             if bool(((triples < 0) | (triples >= N)).any()):
                 raise ValueError(f"trans2: triple indices must lie in [0, {N})")
+            if torch.unique(triples, dim=0).shape[0] != triples.shape[0]:
+                raise ValueError("trans2: a triple (i, j, k) is given more than once")
             t2_dense = None
         else:
             t2_dense = as_tensor(trans2, "trans2", dtype=torch.float64)

@@ -162,3 +162,39 @@ def test_reachable_row_summing_to_zero_is_refused(params):
     t2 = params["trans2"].copy()
     t2[0, 1] = 0.0
     _raises(r"^trans2: row \(0, 1\) sums to 0", HMM2.from_params, **dict(params, trans2=t2))
+
+
+def test_argument_types_are_refused_by_name():
+    """compile_network's grammar_scale / entry_penalty, from_params's atol / final_states / a
+    repeated sparse triple, EM's seed: a ValueError naming the argument, never a TypeError."""
+    import torch
+
+    from hmm2torch import HMM2, GaussianMixture
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.recognition.network import compile_network
+    from hmm2torch.training.em import EMConfig
+
+    em = GaussianMixture.from_params(torch.ones(2, 1), torch.zeros(2, 1, 1), torch.ones(2, 1, 1, 1))
+    start, t1 = torch.tensor([1.0, 0.0]), torch.tensor([[0.5, 0.5], [0.0, 1.0]])
+    t2 = t1.expand(2, 2, 2).clone()
+    for kw, name in ((dict(atol="x"), "atol"), (dict(atol=float("nan")), "atol"), (dict(final_states=2), "final")):
+        with pytest.raises(ValueError, match=name):
+            HMM2.from_params(start, t1, t2, em, end="final", **kw)
+    triples = torch.tensor([[0, 0, 0], [0, 0, 1], [0, 0, 1], [0, 1, 1], [1, 1, 1]])
+    with pytest.raises(ValueError, match="more than once"):
+        HMM2.from_params(start, t1, (triples, torch.tensor([0.5, 0.25, 0.25, 1.0, 1.0])), em)
+    with pytest.raises(ValueError, match="seed"):
+        EMConfig(seed=None)
+    from hmm2torch.training.build import build_emission, build_model
+
+    model = build_model(build_emission(2, 1, 1, "diag", seed=0), 2, end="exit")
+    grammar = parse_grammar("a+", models=["a"])
+    for kw, name in (
+        (dict(grammar_scale="2"), "grammar_scale"),
+        (dict(grammar_scale=float("inf")), "grammar_scale"),
+        (dict(entry_penalty=float("nan")), "entry_penalty"),
+        (dict(entry_penalty={"a": float("nan")}), "entry_penalty"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            compile_network(grammar, {"a": model}, **kw)
+    compile_network(grammar, {"a": model}, grammar_scale=2, entry_penalty=-1.0)  # sound values still pass

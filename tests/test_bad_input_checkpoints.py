@@ -322,12 +322,6 @@ def test_lightning_restore_hook_checks_shapes(lightning_ckpt, tmp_path):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RuntimeError,
-    reason="Trainer.fit reads ckpt_path itself (torch.load) before any hook: build_trainer's Trainer needs a "
-    "fit that calls check_training_checkpoint first (hmm2torch/training/lightning.py)",
-)
 def test_truncated_lightning_checkpoint_through_build_trainer_fit(lightning_ckpt, tmp_path):
     from hmm2torch.training.build import build_emission, build_model
     from hmm2torch.training.data import SimulatedDataModule

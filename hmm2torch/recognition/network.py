@@ -29,6 +29,7 @@ from (``routes``), so embedded training can hand the expected counts back to the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -226,7 +227,9 @@ class _Acc:
 def _penalty_vector(labels: Sequence[str], entry_penalty: float | Mapping[str, float] | None) -> np.ndarray:
     if entry_penalty is None:
         return np.zeros(len(labels))
-    if isinstance(entry_penalty, (int, float)):
+    if isinstance(entry_penalty, (int, float)) and not isinstance(entry_penalty, bool):
+        if not math.isfinite(entry_penalty):
+            raise ValueError(f"entry_penalty: expected a finite number, got {entry_penalty!r}")
         return np.full(len(labels), float(entry_penalty))
     if not isinstance(entry_penalty, Mapping):
         raise ValueError(f"entry_penalty: expected a number or a mapping model -> number, got {entry_penalty!r}")
@@ -234,7 +237,10 @@ def _penalty_vector(labels: Sequence[str], entry_penalty: float | Mapping[str, f
     if unknown:
         raise ValueError(f"entry_penalty: unknown models {sorted(unknown)} (models: {list(labels)})")
     base = float(entry_penalty.get("default", 0.0))
-    return np.array([float(entry_penalty.get(lab, base)) for lab in labels])
+    out = np.array([float(entry_penalty.get(lab, base)) for lab in labels])
+    if not np.isfinite(out).all():
+        raise ValueError(f"entry_penalty: expected finite numbers, got {entry_penalty!r}")
+    return out
 
 
 def compile_network(
@@ -258,8 +264,12 @@ def compile_network(
             raise ValueError(f"models: {name!r} is not an HMM2")
         if m.end != "exit":
             raise ValueError(f"models: {name!r} has end={m.end!r}; composite networks need end='exit' models")
-    if not grammar_scale > 0:
-        raise ValueError(f"grammar_scale: must be > 0, got {grammar_scale}")
+    if (
+        isinstance(grammar_scale, bool)
+        or not isinstance(grammar_scale, (int, float))
+        or not (math.isfinite(grammar_scale) and grammar_scale > 0)
+    ):
+        raise ValueError(f"grammar_scale: must be > 0 and finite (a number), got {grammar_scale!r}")
     labels = tuple(grammar.models)
     lab_index = {n: i for i, n in enumerate(labels)}
     pen = _penalty_vector(labels, entry_penalty)

@@ -80,6 +80,8 @@ class EMConfig:
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {self.normalization!r}")
         _pos_int("n_iter", self.n_iter)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed: expected an integer, got {self.seed!r}")
         _pos_int("n_init", self.n_init)
         _pos_int("split_every", self.split_every)
         if not isinstance(self.init_iter, int) or self.init_iter < 0:

@@ -22,6 +22,18 @@ from .modules import LIGHTNING_EM_OPTIONS, EMModule
 log = logging.getLogger("hmm2torch.training")
 
 
+class CheckedTrainer(L.Trainer):
+    """A Lightning Trainer whose ``fit`` checks a given checkpoint file before Lightning reads it
+    (a truncated or foreign file: a ``ValueError`` naming it, not a raw ``RuntimeError``)."""
+
+    def fit(self, model, *args, ckpt_path=None, **kwargs):
+        if ckpt_path is not None and str(ckpt_path) not in ("last", "best", "hpc", "registry"):
+            from ...checkpoint import check_training_checkpoint
+
+            check_training_checkpoint(ckpt_path, model)
+        return super().fit(model, *args, ckpt_path=ckpt_path, **kwargs)
+
+
 def build_trainer(
     max_epochs: int = 20,
     accelerator: str = "cpu",
@@ -56,7 +68,7 @@ def build_trainer(
         from lightning.pytorch.strategies import DDPStrategy
 
         strategy = DDPStrategy(process_group_backend="gloo")
-    return L.Trainer(
+    return CheckedTrainer(
         max_epochs=max_epochs,
         accelerator=accelerator,
         devices=devices,
