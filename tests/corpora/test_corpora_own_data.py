@@ -446,3 +446,18 @@ def test_corpora_import_neither_hydra_nor_omegaconf():
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
             names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             assert not [n for n in names if n.split(".")[0] in ("hydra", "omegaconf")], path
+
+
+@pytest.mark.parametrize("cell", ["", "nan", "inf", "?"])
+def test_a_bad_cell_in_a_table_is_refused_with_file_line_and_column(tmp_path, cell):
+    from hmm2torch.corpora.loaders import load_table
+
+    path = tmp_path / "log.csv"
+    _write_table(path, T=60)
+    lines = path.read_text().splitlines()
+    fields = lines[7].split(",")
+    fields[2] = cell  # sonar_2 of file line 8
+    lines[7] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"log\.csv.*8.*sonar_2"):
+        load_table(path, ["sonar_1", "sonar_2"], time_column="t", label_columns={"place": "lab"})

@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, SensorSpec, segments_from_frame_labels
-from hmm2torch.corpora.io import CorpusFormatError, open_csv, utf8_errors
+from hmm2torch.corpora.io import CorpusFormatError, check_cells, open_csv, utf8_errors
 from hmm2torch.corpora.loaders.own_corpus import _own_corpus, _read_mixed_csv
 
 
@@ -63,6 +63,7 @@ def load_table(
                 where = f"{path}:{r + 2}" if path.suffix != ".parquet" else f"{path}: row {r}"
                 raise CorpusFormatError(f"{where}: column {col!r}: {cell!r} is not a number") from None
         values[col] = out
+    check_cells(path, values, first_line=None if path.suffix == ".parquet" else 2)  # NaN, empty, inf: refused
     sensors = [
         SensorSpec(
             n, units.get(n, ""), *(list(ranges[n]) if n in ranges else [None, None]), angles.get(n), no_echo.get(n)
