@@ -5,6 +5,8 @@ apart from the clean streams; NaN readings survive the corpus files."""
 
 from __future__ import annotations
 
+import re
+
 import dataclasses
 import hashlib
 from pathlib import Path
@@ -287,18 +289,25 @@ def test_selection_takes_a_share_of_each_chosen_split():
 
 
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])
-def test_missing_readings_and_the_truth_survive_the_corpus_files(fmt, tmp_path):
+def test_fault_truth_survives_the_corpus_files_and_missing_readings_are_refused_by_name(fmt, tmp_path):
+    """Faults that keep every reading finite round-trip exactly, truth included; dropouts are
+    written as NaN, which the reader's default policy refuses with the file, row and column."""
     if fmt == "parquet":
         pytest.importorskip("pyarrow")
-    _, faulty = _rover_pair(["dropout", "stuck", "spike"], dropout_rate=0.1)
+    _, faulty = _rover_pair(["stuck", "spike"])
     write_corpus(faulty, tmp_path / "c", fmt=fmt)
     back = read_corpus(tmp_path / "c")
-    assert np.isnan(faulty.runs[0].frames).any()
     for r, rb in zip(faulty.runs, back.runs):
-        np.testing.assert_array_equal(np.isnan(rb.frames), np.isnan(r.frames))
-        np.testing.assert_array_equal(rb.frames, r.frames)  # NaN compare equal here
+        np.testing.assert_array_equal(rb.frames, r.frames)
         assert rb.meta["faults"] == r.meta["faults"]
-    assert back.generator["faults"]["kinds"] == ["dropout", "stuck", "spike"]
+    assert back.generator["faults"]["kinds"] == ["stuck", "spike"]
+    _, dropped = _rover_pair(["dropout"], dropout_rate=0.1)
+    run = next(r for r in dropped.runs if np.isnan(r.frames).any())
+    write_corpus(dropped, tmp_path / "d", fmt=fmt)
+    row, col = np.argwhere(np.isnan(run.frames))[0]  # the first missing reading in file order
+    with pytest.raises(ValueError, match=re.escape(run.sensor_names[col])) as info:
+        read_corpus(tmp_path / "d")
+    assert run.run_id in str(info.value)
 
 
 def test_indoor_sonar_faults():
