@@ -132,6 +132,26 @@ class _NumbaTables(NamedTuple):
     dst_ptr: np.ndarray
     growth: float  # max(1, largest row sum of the second-order transitions)
 
+    def log_space(self) -> tuple:
+        """The tables every log-space recursion kernel takes after its inputs, in order: start and
+        one-frame end weights, first-step and last-pair weights, the pairs' states, the incoming
+        triples of each destination pair (sources, log weights) and their offsets."""
+        return (
+            self.log_start,
+            self.log_end1,
+            self.t1_pairs,
+            self.end2_pairs,
+            self.pair_i,
+            self.pair_j,
+            self.src_by_dst,
+            self.log_a_by_dst,
+            self.dst_ptr,
+        )
+
+    def lane_space(self) -> tuple:
+        """``log_space`` with the triples' weights as probabilities (the lane kernels)."""
+        return (*self.log_space()[:7], self.a_by_dst, self.dst_ptr)
+
 
 def _tables(params: HMM2Params) -> _NumbaTables:
     s = params.structure.to("cpu")
@@ -327,15 +347,7 @@ def _numba_forward(
         _obs(log_obs),
         lens,
         todo,
-        tb.log_start,
-        tb.log_end1,
-        tb.t1_pairs,
-        tb.end2_pairs,
-        tb.pair_i,
-        tb.pair_j,
-        tb.src_by_dst,
-        tb.log_a_by_dst,
-        tb.dst_ptr,
+        *tb.log_space(),
         alpha,
         offset,
         store,
@@ -368,15 +380,7 @@ def forward(
             prob_c,
             shift_c,
             lens,
-            tb.log_start,
-            tb.log_end1,
-            tb.t1_pairs,
-            tb.end2_pairs,
-            tb.pair_i,
-            tb.pair_j,
-            tb.src_by_dst,
-            tb.a_by_dst,
-            tb.dst_ptr,
+            *tb.lane_space(),
             tb.growth,
             float(np.finfo(prob_c.dtype).tiny),
             lossy_sorted,
@@ -531,15 +535,7 @@ def _lanes_fb(
         shift_c,
         lens_sorted,
         o,
-        tb.log_start,
-        tb.log_end1,
-        tb.t1_pairs,
-        tb.end2_pairs,
-        tb.pair_i,
-        tb.pair_j,
-        tb.src_by_dst,
-        tb.a_by_dst,
-        tb.dst_ptr,
+        *tb.lane_space(),
         tb.dst,
         tb.a_src,
         tb.src_ptr,
@@ -927,15 +923,7 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, ba
             score = vit(
                 _obs(log_obs),
                 lens,
-                tb.log_start,
-                tb.log_end1,
-                tb.t1_pairs,
-                tb.end2_pairs,
-                tb.pair_i,
-                tb.pair_j,
-                tb.src_by_dst,
-                tb.log_a_by_dst,
-                tb.dst_ptr,
+                *tb.log_space(),
                 states,
             )
             st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
@@ -948,15 +936,7 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, ba
         score_sorted = vit(
             lo_c,
             lens,
-            tb.log_start,
-            tb.log_end1,
-            tb.t1_pairs,
-            tb.end2_pairs,
-            tb.pair_i,
-            tb.pair_j,
-            tb.src_by_dst,
-            tb.log_a_by_dst,
-            tb.dst_ptr,
+            *tb.log_space(),
             states_sorted,
         )
         st = torch.empty((B, T), dtype=torch.long)
