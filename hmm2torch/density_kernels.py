@@ -733,3 +733,80 @@ def mixture_log_densities(
         run(x, rows, center, first, second, offset, M, out, resp)
     log_densities = torch.from_numpy(out).reshape(*lead, N)
     return log_densities, (torch.from_numpy(resp).reshape(*lead, N, M) if responsibilities else None)
+
+
+@jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
+def weighted_moments(xt, wt, n_parts, full, s0, s1, s2):
+    """Weighted sufficient statistics of frames ``xt (D, F)`` (transposed) under weights
+    ``wt (K, F)`` (any sign, both of one dtype): adds s0 (K,) = sum_f w_kf, s1 (K, D) =
+    sum_f w_kf x_f and s2 = sum_f w_kf x_f x_f^T, (K, D, D) with ``full`` else its diagonal
+    as (K, D, 1). Frames go in blocks of 256, copied into zero-padded block buffers and summed
+    into 8 partial sums per entry (in the inputs' dtype; the 8-wide inner loops vectorise
+    without reassociation), the partial sums added in float64 per block; blocks are dealt
+    round-robin to ``n_parts`` accumulators. A block where a component's weights are all zero
+    (padding, unreachable states) is skipped for it."""
+    D, F = xt.shape
+    K = wt.shape[0]
+    BS = 256
+    V = 8
+    n_blocks = (F + BS - 1) // BS
+    E = D if full else 1
+    a0 = np.zeros((n_parts, K))
+    a1 = np.zeros((n_parts, K, D))
+    a2 = np.zeros((n_parts, K, D, E))
+    for p in prange(n_parts):
+        xb = np.zeros((D, BS), dtype=xt.dtype)
+        wb = np.zeros(BS, dtype=xt.dtype)
+        v = np.zeros(BS, dtype=xt.dtype)
+        acc = np.zeros(V, dtype=xt.dtype)
+        for blk in range(p, n_blocks, n_parts):
+            f0 = blk * BS
+            n = min(BS, F - f0)
+            for d in range(D):
+                for f in range(n):
+                    xb[d, f] = xt[d, f0 + f]
+                for f in range(n, BS):
+                    xb[d, f] = 0.0
+            for k in range(K):
+                live = False
+                for f in range(n):
+                    wb[f] = wt[k, f0 + f]
+                    if wb[f] != 0.0:
+                        live = True
+                if not live:
+                    continue
+                for f in range(n, BS):
+                    wb[f] = 0.0
+                tot = 0.0
+                for f in range(n):
+                    tot += wb[f]
+                a0[p, k] += tot
+                for d in range(D):
+                    for l in range(V):
+                        acc[l] = 0.0
+                    for f0v in range(0, BS, V):
+                        for l in range(V):
+                            x = wb[f0v + l] * xb[d, f0v + l]
+                            v[f0v + l] = x
+                            acc[l] += x
+                    a1[p, k, d] += acc.sum()
+                    for e in range(d + 1 if full else 1):
+                        ee = e if full else d
+                        for l in range(V):
+                            acc[l] = 0.0
+                        for f0v in range(0, BS, V):
+                            for l in range(V):
+                                acc[l] += v[f0v + l] * xb[ee, f0v + l]
+                        a2[p, k, d, e] += acc.sum()
+    for p in range(n_parts):
+        for k in range(K):
+            s0[k] += a0[p, k]
+            for d in range(D):
+                s1[k, d] += a1[p, k, d]
+                if full:
+                    for e in range(d + 1):
+                        s2[k, d, e] += a2[p, k, d, e]
+                        if e < d:
+                            s2[k, e, d] += a2[p, k, d, e]
+                else:
+                    s2[k, d, 0] += a2[p, k, d, 0]

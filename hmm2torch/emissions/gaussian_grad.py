@@ -9,7 +9,7 @@ gradient ``G (F, N)``, the gradient with respect to the mixture's parameters is 
 with the frames entering only through the weighted statistics ``S0 = sum_f W_fnm``,
 ``S1 = sum_f W_fnm x_f`` and ``S2 = sum_f W_fnm x_f x_f^T`` (diagonal for diagonal and
 spherical covariances), ``W_fnm = G_fn r_fnm`` and ``r`` the component responsibilities
-within each state: one pass over the frames (``kernels.weighted_moments``, as an E-step's
+within each state: one pass over the frames (``density_kernels.weighted_moments``, as an E-step's
 accumulation), then the closed-form derivatives of that expression (numpy, the parameters'
 size): d/dmu = Sigma^-1 (S1 - S0 mu), d/dL = tril(Sigma^-1 M2 L^-T) - S0 diag(L)^-1 (through the
 log-diagonal), d/dlog_var = (inv_var M2_dd - S0) / 2, d/dlogits = S0 - w sum_m S0. The forward is the fused CPU density kernel. Used by
@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .. import kernels
+from .. import density_kernels
 from .gaussian_densities import component_log_prob_kernel
 
 _DOUBLE_BACKWARD = (
@@ -34,7 +34,7 @@ _DOUBLE_BACKWARD = (
 def applies(emission, x: torch.Tensor) -> bool:
     """Whether ``mixture_log_prob`` serves ``emission.log_prob(x)``: numba, CPU tensors, a
     gradient recorded through the parameters but not through ``x``."""
-    if not kernels.HAVE_NUMBA or x.device.type != "cpu" or not torch.is_grad_enabled() or x.requires_grad:
+    if not density_kernels.HAVE_NUMBA or x.device.type != "cpu" or not torch.is_grad_enabled() or x.requires_grad:
         return False
     return any(p.requires_grad for p in emission.parameters())
 
@@ -81,7 +81,9 @@ class _MixtureLogProb(torch.autograd.Function):
         S0, S1, S2 = np.zeros(K), np.zeros((K, D)), np.zeros((K, D, D if full else 1))
         F = x.shape[0]
         n_parts = max(1, min(16, F // 2048))
-        moments = kernels.launch(kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts)
+        moments = density_kernels.launch(
+            density_kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts
+        )
         # frames and weights in x's dtype (float32 doubles the SIMD width), sums in float64
         xt = np.ascontiguousarray((x - center.astype(np_dt)).T)
         moments(xt, np.ascontiguousarray(W.T, dtype=np_dt), n_parts, full, S0, S1, S2)
