@@ -23,64 +23,18 @@ work, where waking the other threads costs more than it saves.
 from __future__ import annotations
 
 import math
-import types
 
 import numpy as np
 
 from .density_kernels import gaussian_diag_logprob, gaussian_full_lanes, gaussian_quad  # noqa: F401
 
-try:  # numba is a runtime dependency, but keep the torch path usable without it
-    import numba as nb
-
-    HAVE_NUMBA = True
-except Exception:  # pragma: no cover
-    HAVE_NUMBA = False
+from .numba_jit import HAVE_NUMBA, SERIAL_WORK, launch  # noqa: F401  (re-exported: callers use kernels.launch)
+from .numba_jit import jit as _jit
+from .numba_jit import jit_serial as _jit_serial
+from .numba_jit import prange as _prange
 
 NEG_INF = -np.inf
 FLUSH = -690.0  # exp(FLUSH) ~ 1e-300: the fast kernels flush below this (and then say so)
-
-# Below this many inner-loop updates a kernel runs on the calling thread only (``launch``):
-# a parallel region must wake the other threads and wait for all of them at its end, and on
-# a machine whose cores are shared that wait costs a scheduler time slice (milliseconds),
-# which dwarfs small calls (many small EM fits ran over 10x slower with two threads than
-# with one on a loaded machine).
-SERIAL_WORK = 2_000_000
-
-if HAVE_NUMBA:
-    _prange = nb.prange
-    _jit_serial = nb.njit(cache=True, nogil=True)
-
-    def _jit(f=None, **options):
-        """The parallel kernel, with ``.serial``: the same code compiled without threads
-        (``prange`` then runs as ``range``; its own name, so its own cache entry).
-        ``options`` go to both (``@_jit(fastmath=...)``)."""
-        if f is None:
-            return lambda g: _jit(g, **options)
-        kernel = nb.njit(parallel=True, cache=True, nogil=True, **options)(f)
-        twin = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial", f.__defaults__, f.__closure__)
-        twin.__qualname__ = f.__qualname__ + "_serial"
-        twin.__doc__ = f.__doc__
-        kernel.serial = nb.njit(cache=True, nogil=True, **options)(twin)
-        return kernel
-else:  # pragma: no cover
-
-    def _jit(f=None, **options):
-        if f is None:
-            return lambda g: _jit(g, **options)
-        f.serial = f
-        return f
-
-    _jit_serial = _jit
-    _prange = range
-
-
-def launch(kernel, work: float, parts: int = 2):
-    """``kernel`` or its serial twin: serial when the call's ``work`` (inner-loop updates)
-    is below ``SERIAL_WORK``, when it splits into fewer than two ``parts`` (chunks or
-    sequences for the threads to share), or when numba runs one thread anyway."""
-    if not HAVE_NUMBA or parts < 2 or work < SERIAL_WORK or nb.get_num_threads() < 2:
-        return kernel.serial
-    return kernel
 
 
 @_jit_serial
@@ -882,7 +836,7 @@ def _lanes_forward_chunk(
             fwd[t, :, :] = e
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FB_FASTMATH) if HAVE_NUMBA else (lambda f: f)
+@_jit_serial(fastmath=_FB_FASTMATH)
 def _lanes_backward_chunk(
     lo_c,
     pr_c,
