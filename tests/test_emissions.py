@@ -83,5 +83,5 @@ def test_accumulate_uses_exactly_the_scores_it_is_given_and_the_emission_keeps_n
     for key in given:
         assert torch.equal(given[key], computed[key]), key
     assert not torch.equal(foreign["occupancy"], computed["occupancy"])
-    with pytest.raises(ValueError, match="scores: expected the component log-densities of 40 frames"):
+    with pytest.raises(ValueError, match="scores: expected the component responsibilities of 40 frames"):
         em.accumulate(em.init_stats(), x, weights, em.score(x[:20]))

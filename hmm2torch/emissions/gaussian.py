@@ -4,10 +4,11 @@ mixture growth and sampling."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
-from .. import kernels
+from .. import density_kernels, kernels
 from . import gaussian_grad
 from ..validation import as_tensor, check_finite, check_probabilities
 from .base import Emission, EmissionScores
@@ -178,8 +179,29 @@ class GaussianMixture(Emission):
             return False
         return not (torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters())))
 
+    def _use_fused(self, x: torch.Tensor) -> bool:
+        """Whether ``density_kernels.mixture_log_densities`` serves x: what ``_use_kernel``
+        asks, float32 / float64 frames and finite parameters (the torch path propagates
+        non-finite values instead of refusing them)."""
+        if x.dtype not in (torch.float32, torch.float64) or not self._use_kernel(x):
+            return False
+        # numpy: a torch reduction would enter a parallel region for these few values
+        return all(np.isfinite(p.detach().numpy()).all() for p in (self.means, self._covariance_parameter()))
+
+    def _covariance_parameter(self) -> torch.Tensor:
+        return self.scale_tril_raw if self.covariance_type == "full" else self.log_var
+
+    def _fused(self, x: torch.Tensor, responsibilities: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """x (..., D) -> (log b_n(x) (..., N) in x's dtype, component responsibilities
+        (..., N, M) float64 or None), one pass of the fused CPU kernel."""
+        cov = self._covariance_parameter()
+        cov_kw = {"cholesky_log_diag": cov} if self.covariance_type == "full" else {"log_variances": cov}
+        return density_kernels.mixture_log_densities(
+            x, self.weight_logits, self.means, responsibilities=responsibilities, **cov_kw
+        )
+
     def component_log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., D) -> (..., N, M): log c_nm + log N(x; mu_nm, Sigma_nm), on the fused CPU
+        """x (..., D) -> (..., N, M): log c_nm + log N(x; mu_nm, Sigma_nm), on the CPU
         kernels when no gradient is recorded, else in torch (``gaussian_densities``)."""
         N, M, D = self.n_states, self.n_components, self.n_features
         lead = x.shape[:-1]
@@ -190,19 +212,28 @@ class GaussianMixture(Emission):
 
     def score(self, x: torch.Tensor) -> EmissionScores:
         """x (..., D) -> log b_n(x) (..., N) and, with several components, the component
-        log-densities (..., N, M) that ``accumulate`` turns into responsibilities."""
+        responsibilities within each state (..., N, M) (float64, the softmax over m of the
+        component log-densities) that ``accumulate`` uses. On the CPU without a gradient both
+        come from one pass of the fused kernel (``density_kernels``), else from torch."""
+        M = self.n_components
+        if self._use_fused(x):
+            log_prob, responsibilities = self._fused(x, responsibilities=M > 1)
+            return EmissionScores(log_prob, responsibilities)
         comp = self.component_log_prob(x)
-        if self.n_components == 1:
+        if M == 1:
             return EmissionScores(comp.squeeze(-1))
-        return EmissionScores(torch.logsumexp(comp, -1), comp)
+        return EmissionScores(torch.logsumexp(comp, -1), torch.softmax(comp.double(), -1))
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,
-        numba) comes from weighted statistics (``gaussian_grad``) instead of autograd of
-        the per-frame ops."""
+        """x (..., D) -> (..., N) log b_n(x): the fused CPU kernel without a gradient; a
+        gradient through the parameters only (CPU, numba) comes from weighted statistics
+        (``gaussian_grad``) instead of autograd of the per-frame ops; else torch."""
         if gaussian_grad.applies(self, x):
             return gaussian_grad.mixture_log_prob(self, x)
-        return self.score(x).log_prob
+        if self._use_fused(x):
+            return self._fused(x, responsibilities=False)[0]
+        comp = self.component_log_prob(x)
+        return comp.squeeze(-1) if self.n_components == 1 else torch.logsumexp(comp, -1)
 
     # ------------------------------------------------------------------ EM hooks
     def init_stats(self) -> dict[str, torch.Tensor]:
@@ -226,7 +257,7 @@ class GaussianMixture(Emission):
         """Add the statistics of ``frames (F, D)`` with state posteriors ``state_weights (F, N)``
         (in place, float64): occupancy (N, M), sum_x (N, M, D), sum_xx (N, M, D, D) full or
         (N, M, D). Component responsibilities within each state come from
-        ``scores.within_state`` (what ``score`` gave for these frames), else are computed here."""
+        ``scores.within_state`` (what ``score`` gave for these frames), else from ``score``."""
         if frames.dim() != 2 or frames.shape[1] != self.n_features:
             raise ValueError(f"frames: expected shape (F, {self.n_features}), got {tuple(frames.shape)}")
         if tuple(state_weights.shape) != (frames.shape[0], self.n_states):
@@ -240,18 +271,20 @@ class GaussianMixture(Emission):
             responsibilities = state_weights64[:, :, None]
         else:
             if scores is not None and scores.within_state is not None:
-                component_scores = scores.within_state
-                if component_scores.numel() != frames.shape[0] * N * M:
+                within = scores.within_state
+                if within.numel() != frames.shape[0] * N * M:
                     raise ValueError(
-                        f"scores: expected the component log-densities of {frames.shape[0]} frames "
-                        f"({N} states x {M} components), got shape {tuple(component_scores.shape)}"
+                        f"scores: expected the component responsibilities of {frames.shape[0]} frames "
+                        f"({N} states x {M} components), got shape {tuple(within.shape)}"
                     )
-                component_scores = component_scores.reshape(frames.shape[0], N, M)
+                within = within.reshape(frames.shape[0], N, M).double()
             else:
-                component_scores = self.component_log_prob(frames)
-            component_scores = component_scores.double()
-            responsibilities = torch.softmax(component_scores, -1) * state_weights64[:, :, None]
+                within = self.score(frames).within_state
+            responsibilities = within * state_weights64[:, :, None]
         component_weights = responsibilities.reshape(-1, N * M)
+        if self._use_kernel(frames) and frames.shape[0] > 0:
+            self._accumulate_kernel(stats, frames64, component_weights)
+            return
         stats["occupancy"] += component_weights.sum(0).reshape(N, M)
         stats["sum_x"] += (component_weights.T @ frames64).reshape(N, M, D)
         if self.covariance_type == "full":
@@ -265,6 +298,25 @@ class GaussianMixture(Emission):
                 stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), frame_chunk).reshape(N, M, D, D)
         else:
             stats["sum_xx"] += (component_weights.T @ (frames64 * frames64)).reshape(N, M, D)
+
+    def _accumulate_kernel(self, stats: dict[str, torch.Tensor], frames64: torch.Tensor, weights: torch.Tensor) -> None:
+        """The same statistics in one pass of ``density_kernels.weighted_moments`` (CPU,
+        float64): frames64 (F, D), weights (F, N*M)."""
+        K, D = weights.shape[1], self.n_features
+        full = self.covariance_type == "full"
+        F = frames64.shape[0]
+        s0 = np.zeros(K)
+        s1 = np.zeros((K, D))
+        s2 = np.zeros((K, D, D if full else 1))
+        n_parts = max(1, min(16, F // 2048))
+        moments = density_kernels.launch(
+            density_kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts
+        )
+        xt = np.ascontiguousarray(frames64.numpy().T)
+        moments(xt, np.ascontiguousarray(weights.numpy().T), n_parts, full, s0, s1, s2)
+        stats["occupancy"] += torch.from_numpy(s0).reshape(stats["occupancy"].shape)
+        stats["sum_x"] += torch.from_numpy(s1).reshape(stats["sum_x"].shape)
+        stats["sum_xx"] += torch.from_numpy(s2).reshape(stats["sum_xx"].shape)
 
     @torch.no_grad()
     def update(

@@ -153,13 +153,14 @@ def test_the_e_step_scores_each_batch_once(algorithm, monkeypatch):
     truth = known_hmm2(3, 2, 2, "left_right", seed=0)
     x, ln = sample_padded(truth, 6, 10, 14, seed=1)
     passes = []
-    original = GaussianMixture.component_log_prob
+    for method in ("component_log_prob", "_fused"):  # the torch / kernel path, the fused kernel
+        original = getattr(GaussianMixture, method)
 
-    def counted(self, frames):
-        passes.append(tuple(frames.shape))
-        return original(self, frames)
+        def counted(self, frames, *args, _original=original, **kw):
+            passes.append(tuple(frames.shape))
+            return _original(self, frames, *args, **kw)
 
-    monkeypatch.setattr(GaussianMixture, "component_log_prob", counted)
+        monkeypatch.setattr(GaussianMixture, method, counted)
     stats = accumulate(truth, new_stats(truth), x.to(truth.dtype), ln, algorithm)
     assert passes == [tuple(x.shape)]  # one density pass: the recursion and the statistics share it
     assert float(stats.n_seqs) == 6
