@@ -342,92 +342,31 @@ class GaussianMixture(Emission):
         Returns 0-d tensors floored_variances, skipped_components, reseeded_components,
         removed_components, non_finite (re-estimated values that are not finite, or covariances
         that are not positive definite: the parameters are then left unchanged) and the (N,)
-        mask skipped_states.
+        mask skipped_states. ``update_many`` does the same for several mixtures at once.
         """
-        if dead_components not in DEAD_COMPONENTS:
-            raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, got {dead_components!r}")
-        N, M, D = self.n_states, self.n_components, self.n_features
-        covariance_type = self.covariance_type
-        old_weights, old_means, old_covariances = (
-            self.weights.detach().double(),
-            self.means.detach().double(),
-            self.covariances.detach().double(),
-        )
-        component_occupancy = stats["occupancy"]
-        zero = component_occupancy.new_zeros((), dtype=torch.long)
-        state_occupancy = component_occupancy.sum(1)
-        state_updated = (state_occupancy > 0) & (state_occupancy >= min_occupancy)
-        component_alive = (
-            (component_occupancy > 0) & (component_occupancy >= min_component_occupancy) & state_updated[:, None]
-        )
-        component_divisor = torch.where(component_alive, component_occupancy, torch.ones_like(component_occupancy))
-        means = stats["sum_x"] / component_divisor[..., None]
-        if covariance_type == "full":
-            covariances = (
-                stats["sum_xx"] / component_divisor[..., None, None] - means[..., :, None] * means[..., None, :]
-            )
-            covariances = 0.5 * (covariances + covariances.transpose(-1, -2))
-        else:
-            variances = (stats["sum_xx"] / component_divisor[..., None] - means * means).clamp_min(0)
-            covariances = variances if covariance_type == "diag" else variances.mean(-1)
-        means = torch.where(component_alive[..., None], means, old_means)
-        shape = (N, M) + (1,) * (covariances.dim() - 2)
-        covariances = torch.where(component_alive.reshape(shape), covariances, old_covariances)
-        report: dict[str, torch.Tensor] = {
-            "floored_variances": zero,
-            "skipped_components": zero,
-            "reseeded_components": zero,
-            "removed_components": zero,
-        }
-        if variance_floor is not None and not (isinstance(variance_floor, (int, float)) and variance_floor <= 0):
-            floor_vector = torch.as_tensor(variance_floor, dtype=torch.float64).to(covariances.device)
-            covariances, report["floored_variances"] = floor_covariances(
-                covariances, floor_vector.expand(D), covariance_type
-            )
-        state_divisor = torch.where(state_updated, state_occupancy, torch.ones_like(state_occupancy))
-        weights = (
-            torch.where(component_alive, component_occupancy, torch.zeros_like(component_occupancy))
-            / state_divisor[:, None]
-        )
-        weights = torch.where(state_updated[:, None], weights, old_weights)
-        report["skipped_states"] = ~state_updated
-        dead_mask = state_updated[:, None] & ~component_alive
-        if M > 1:
-            if dead_components == "keep":
-                weights = torch.where(dead_mask, old_weights, weights)
-                weights = weights / weights.sum(1, keepdim=True)
-                report["skipped_components"] = dead_mask.sum()
-            elif dead_components == "remove":
-                report["removed_components"] = dead_mask.sum()
-            else:
-                weights, means, covariances, report["reseeded_components"] = _reseed(
-                    weights, means, covariances, dead_mask, covariance_type, perturb
-                )
-        report["non_finite"] = self._write(weights / weights.sum(-1, keepdim=True), means, covariances)
-        return report
+        return update_many(
+            [self],
+            [stats],
+            [variance_floor],
+            min_occupancy=min_occupancy,
+            min_component_occupancy=min_component_occupancy,
+            dead_components=dead_components,
+            perturb=perturb,
+        )[0]
+
+    def _old_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.weights.detach().double(), self.means.detach().double(), self.covariances.detach().double()
 
     @torch.no_grad()
-    def _write(self, weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor) -> torch.Tensor:
-        """Write re-estimated parameters without host synchronisation; returns how many values
-        are invalid (non-finite, or covariances that are not positive definite), in which case
-        nothing is written."""
+    def _commit(self, ok: torch.Tensor, logits: torch.Tensor, means: torch.Tensor, cov_param: torch.Tensor) -> None:
+        """Write encoded parameters (``_encode``) where ``ok`` (0-d bool), without host
+        synchronisation."""
         dt = self.means.dtype
-        bad = sum((~torch.isfinite(t)).sum() for t in (weights, means, covariances))
-        if self.covariance_type == "full":
-            chol, info = torch.linalg.cholesky_ex(covariances)
-            bad = bad + (info != 0).sum()
-            diag = torch.diagonal(chol, dim1=-2, dim2=-1)
-            raw = torch.tril(chol, -1) + torch.diag_embed(torch.log(diag.clamp_min(1e-300)))
-            new_cov, old_cov = raw.to(dt), self.scale_tril_raw
-        else:
-            new_cov, old_cov = torch.log(covariances.clamp_min(1e-300)).to(dt), self.log_var
-            bad = bad + (covariances <= 0).sum()
-        ok = bad == 0
         old_w = self.weight_logits.detach().clone()
-        self.weight_logits.copy_(torch.where(ok, torch.log(weights).clamp(min=-1e30).to(dt), old_w))
+        self.weight_logits.copy_(torch.where(ok, logits.to(dt), old_w))
         self.means.copy_(torch.where(ok, means.to(dt), self.means))
-        old_cov.copy_(torch.where(ok, new_cov, old_cov))
-        return bad
+        old_cov = self._covariance_parameter()
+        old_cov.copy_(torch.where(ok, cov_param.to(dt), old_cov))
 
     @torch.no_grad()
     def initialize(
@@ -507,3 +446,172 @@ class GaussianMixture(Emission):
             sd = torch.sqrt(var if self.covariance_type == "diag" else var[..., None])
             out = mu + sd * z
         return out.reshape(*states.shape, self.n_features)
+
+
+# ---------------------------------------------------------------------- M-step over mixtures
+
+
+def _signature(mixture: GaussianMixture, floor) -> tuple:
+    return (
+        mixture.n_components,
+        mixture.n_features,
+        mixture.covariance_type,
+        mixture.means.dtype,
+        mixture.means.device,
+        _floor_off(floor),
+    )
+
+
+def _floor_off(floor) -> bool:
+    return floor is None or (isinstance(floor, (int, float)) and floor <= 0)
+
+
+def _reestimate(
+    old_weights: torch.Tensor,
+    old_means: torch.Tensor,
+    old_covariances: torch.Tensor,
+    stats: dict[str, torch.Tensor],
+    covariance_type: str,
+    floor: torch.Tensor | None,
+    min_occupancy: float,
+    min_component_occupancy: float,
+    dead_components: str,
+    perturb: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """The M-step of ``GaussianMixture.update`` on plain tensors of N states (float64):
+    old weights (N, M), means (N, M, D), covariances; statistics as ``init_stats``; floor
+    None or (N, D). Returns the new (weights, means, covariances) and per-state (N,)
+    counts floored_variances, skipped_components, reseeded_components, removed_components
+    and the mask skipped_states. Every state is independent of the others."""
+    N, M, D = old_means.shape
+    component_occupancy = stats["occupancy"]
+    zero = component_occupancy.new_zeros(N, dtype=torch.long)
+    state_occupancy = component_occupancy.sum(1)
+    state_updated = (state_occupancy > 0) & (state_occupancy >= min_occupancy)
+    component_alive = (
+        (component_occupancy > 0) & (component_occupancy >= min_component_occupancy) & state_updated[:, None]
+    )
+    component_divisor = torch.where(component_alive, component_occupancy, torch.ones_like(component_occupancy))
+    means = stats["sum_x"] / component_divisor[..., None]
+    if covariance_type == "full":
+        covariances = stats["sum_xx"] / component_divisor[..., None, None] - means[..., :, None] * means[..., None, :]
+        covariances = 0.5 * (covariances + covariances.transpose(-1, -2))
+    else:
+        variances = (stats["sum_xx"] / component_divisor[..., None] - means * means).clamp_min(0)
+        covariances = variances if covariance_type == "diag" else variances.mean(-1)
+    means = torch.where(component_alive[..., None], means, old_means)
+    shape = (N, M) + (1,) * (covariances.dim() - 2)
+    covariances = torch.where(component_alive.reshape(shape), covariances, old_covariances)
+    report = {
+        "floored_variances": zero,
+        "skipped_components": zero,
+        "reseeded_components": zero,
+        "removed_components": zero,
+    }
+    if floor is not None:
+        covariances, report["floored_variances"] = floor_covariances(
+            covariances, floor, covariance_type, per_state=True
+        )
+    state_divisor = torch.where(state_updated, state_occupancy, torch.ones_like(state_occupancy))
+    weights = (
+        torch.where(component_alive, component_occupancy, torch.zeros_like(component_occupancy))
+        / state_divisor[:, None]
+    )
+    weights = torch.where(state_updated[:, None], weights, old_weights)
+    report["skipped_states"] = ~state_updated
+    dead_mask = state_updated[:, None] & ~component_alive
+    if M > 1:
+        if dead_components == "keep":
+            weights = torch.where(dead_mask, old_weights, weights)
+            weights = weights / weights.sum(1, keepdim=True)
+            report["skipped_components"] = dead_mask.sum(1)
+        elif dead_components == "remove":
+            report["removed_components"] = dead_mask.sum(1)
+        else:
+            weights, means, covariances, report["reseeded_components"] = _reseed(
+                weights, means, covariances, dead_mask, covariance_type, perturb
+            )
+    return weights / weights.sum(-1, keepdim=True), means, covariances, report
+
+
+def _encode(
+    weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor, covariance_type: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Probability-space parameters of N states -> (weight logits, means, covariance
+    parameter (Cholesky factor with its log-diagonal, or log-variances), invalid values per
+    state (N,): non-finite, or covariances that are not positive definite)."""
+    N = weights.shape[0]
+    bad = sum((~torch.isfinite(t)).reshape(N, -1).sum(1) for t in (weights, means, covariances))
+    if covariance_type == "full":
+        chol, info = torch.linalg.cholesky_ex(covariances)
+        bad = bad + (info != 0).reshape(N, -1).sum(1)
+        diag = torch.diagonal(chol, dim1=-2, dim2=-1)
+        cov_param = torch.tril(chol, -1) + torch.diag_embed(torch.log(diag.clamp_min(1e-300)))
+    else:
+        cov_param = torch.log(covariances.clamp_min(1e-300))
+        bad = bad + (covariances <= 0).reshape(N, -1).sum(1)
+    return torch.log(weights).clamp(min=-1e30), means, cov_param, bad
+
+
+@torch.no_grad()
+def update_many(
+    mixtures: list[GaussianMixture],
+    stats: list[dict[str, torch.Tensor]],
+    variance_floors: list[float | torch.Tensor | None],
+    *,
+    min_occupancy: float = 0.0,
+    min_component_occupancy: float = 0.0,
+    dead_components: str = "reseed",
+    perturb: float = 0.2,
+) -> list[dict[str, torch.Tensor]]:
+    """``GaussianMixture.update`` of several mixtures (each with its statistics and variance
+    floor) as batched tensor ops over all their states: mixtures of one shape (components,
+    features, covariance type, dtype, device) are stacked along the state axis and re-estimated,
+    floored (eigenvalues), reseeded and factorised (Cholesky) together; each mixture keeps its
+    own report and its own all-or-nothing write. Returns one report per mixture, as ``update``."""
+    if dead_components not in DEAD_COMPONENTS:
+        raise ValueError(f"dead_components: expected one of {DEAD_COMPONENTS}, got {dead_components!r}")
+    if not (len(mixtures) == len(stats) == len(variance_floors)):
+        raise ValueError("mixtures: expected as many mixtures as statistics and variance floors")
+    groups: dict[tuple, list[int]] = {}
+    for i, (mixture, floor) in enumerate(zip(mixtures, variance_floors)):
+        if not isinstance(mixture, GaussianMixture):
+            raise ValueError(f"mixtures[{i}]: expected a GaussianMixture, got {type(mixture).__name__}")
+        groups.setdefault(_signature(mixture, floor), []).append(i)
+    reports: list[dict[str, torch.Tensor]] = [{} for _ in mixtures]
+    for (M, D, covariance_type, _, device, floor_off), members in groups.items():
+        sizes = [mixtures[i].n_states for i in members]
+        old = [mixtures[i]._old_params() for i in members]
+        old_w, old_mu, old_cov = (torch.cat([o[k] for o in old]) for k in range(3))
+        stacked = {key: torch.cat([stats[i][key] for i in members]) for key in stats[members[0]]}
+        floor = None
+        if not floor_off:
+            floor = torch.cat(
+                [
+                    torch.as_tensor(variance_floors[i], dtype=torch.float64).to(device).expand(n, D)
+                    for i, n in zip(members, sizes)
+                ]
+            )
+        weights, means, covariances, per_state = _reestimate(
+            old_w,
+            old_mu,
+            old_cov,
+            stacked,
+            covariance_type,
+            floor,
+            min_occupancy,
+            min_component_occupancy,
+            dead_components,
+            perturb,
+        )
+        logits, means, cov_param, bad = _encode(weights, means, covariances, covariance_type)
+        first = 0
+        for i, n in zip(members, sizes):
+            part = slice(first, first + n)
+            first += n
+            report = {k: v[part].sum() for k, v in per_state.items() if k != "skipped_states"}
+            report["skipped_states"] = per_state["skipped_states"][part]
+            report["non_finite"] = bad[part].sum()
+            mixtures[i]._commit(report["non_finite"] == 0, logits[part], means[part], cov_param[part])
+            reports[i] = report
+    return reports

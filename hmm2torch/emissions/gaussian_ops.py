@@ -12,31 +12,41 @@ DEAD_COMPONENTS = ("reseed", "remove", "keep")
 
 
 def floor_covariances(
-    cov: torch.Tensor, floor: torch.Tensor, covariance_type: str
+    cov: torch.Tensor, floor: torch.Tensor, covariance_type: str, per_state: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Apply a per-dimension variance floor ``floor (D,)``; return (floored covariances,
-    number of floored values as a 0-d tensor). No host synchronisation.
+    """Apply a per-dimension variance floor ``floor``, (D,) for every state or (N, D) one per
+    state, to covariances (N, M, ...); return (floored covariances, number of floored values:
+    a 0-d tensor, or (N,) per state with ``per_state``). No host synchronisation.
 
     full: eigenvalues of the floor-whitened covariance D^-1/2 S D^-1/2 are clamped at 1, the
     maximiser of the Gaussian auxiliary function under S >= D, so EM stays monotone.
     diag: elementwise max. spherical: the single variance is floored at the mean floor.
     """
     floor = floor.to(cov)
+    per_state_floor = floor.dim() == 2
+
+    def count(mask: torch.Tensor) -> torch.Tensor:
+        return mask.reshape(mask.shape[0], -1).sum(1) if per_state else mask.sum()
+
     if covariance_type == "full":
         s = floor.clamp_min(1e-300).sqrt()
-        w = cov / (s[:, None] * s[None, :])
+        s = s[:, None, :] if per_state_floor else s  # (N, 1, D) or (D,)
+        scale = s[..., :, None] * s[..., None, :]
+        w = cov / scale
         w = 0.5 * (w + w.transpose(-1, -2))
         evals, evecs = torch.linalg.eigh(w)
         need = (evals < 1.0).any(-1)
         w = (evecs * evals.clamp_min(1.0)[..., None, :]) @ evecs.transpose(-1, -2)
-        out = w * (s[:, None] * s[None, :])
+        out = w * scale
         # un-floored matrices stay bit-identical
-        return (torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov), (evals < 1.0).sum())
+        return (torch.where(need[..., None, None], 0.5 * (out + out.transpose(-1, -2)), cov), count(evals < 1.0))
     if covariance_type == "diag":
-        return torch.maximum(cov, floor.expand_as(cov)), (cov < floor).sum()
+        f = floor[:, None, :] if per_state_floor else floor
+        return torch.maximum(cov, f.expand_as(cov)), count(cov < f)
     if covariance_type == "spherical":
-        f = floor.mean()
-        return cov.clamp_min(f), (cov < f).sum()
+        f = floor.mean(-1)
+        f = f[:, None] if per_state_floor else f
+        return torch.maximum(cov, f.expand_as(cov)), count(cov < f)
     raise ValueError(f"covariance_type: unknown {covariance_type!r}")
 
 
@@ -45,11 +55,11 @@ def _reseed(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Replace each dead component (``dead (N, M)``) by a split of the heaviest live component
     of its state, component by component (vectorised over states, no host synchronisation).
-    Returns the new weights, means, covariances and the number reseeded."""
+    Returns the new weights, means, covariances and the number reseeded per state (N,)."""
     N, M, D = mu.shape
     w, mu, cov = w.clone(), mu.clone(), cov.clone()
     rows = torch.arange(N, device=w.device)
-    count = dead.new_zeros((), dtype=torch.long)
+    count = dead.new_zeros(N, dtype=torch.long)
     for m in range(M):
         j = torch.where(dead, torch.full_like(w, -1.0), w).argmax(1)  # (N,)
         do = dead[:, m] & (w[rows, j] > 0)
@@ -63,7 +73,7 @@ def _reseed(
         cov[:, m] = torch.where(do.reshape(shape), cov[rows, j], cov[:, m])
         w[rows, j] = torch.where(do, half, w[rows, j])
         w[:, m] = torch.where(do, half, w[:, m])
-        count = count + do.sum()
+        count = count + do.long()
     return w, mu, cov, count
 
 

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
+from ..emissions.gaussian import GaussianMixture, update_many
 from .. import inference
 from ..inference import TransitionProbs
 from ..validation import check_log_densities, check_sequences
@@ -293,6 +294,53 @@ def m_update(model, stats: HMM2Stats, cfg: "EMConfig", floor: Tensor | None) -> 
     return rep
 
 
+@torch.no_grad()
+def m_update_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: "EMConfig", floors: Sequence) -> list[dict]:
+    """``m_update`` of several models at once: the Gaussian-mixture emissions of one shape are
+    re-estimated as batched tensor ops over all their states (``gaussian.update_many``: one
+    eigenvalue floor, one reseeding, one Cholesky for all models); transitions and other
+    emission families model by model. Returns one report per model, as ``m_update``."""
+    mixtures = [c for c, m in enumerate(models) if type(m.emission) is GaussianMixture]
+    if len(mixtures) < 2:
+        return [m_update(m, s, cfg, f) for m, s, f in zip(models, stats, floors)]
+    batched = set(mixtures)
+    emission_reports = update_many(
+        [models[c].emission for c in mixtures],
+        [stats[c].emission for c in mixtures],
+        [floors[c] for c in mixtures],
+        min_occupancy=cfg.min_occupancy,
+        min_component_occupancy=cfg.min_component_occupancy,
+        dead_components=cfg.dead_components,
+        perturb=cfg.split_perturb,
+    )
+    by_model = dict(zip(mixtures, emission_reports))
+    reports = []
+    for c, (model, s, floor) in enumerate(zip(models, stats, floors)):
+        if c not in batched:
+            reports.append(m_update(model, s, cfg, floor))
+            continue
+        skipped_rows, bad_t = _update_transitions(model, s, cfg)
+        rep = dict(by_model[c])
+        rep["skipped_rows"] = skipped_rows
+        rep["non_finite"] = rep["non_finite"] + bad_t
+        reports.append(rep)
+    return reports
+
+
+def _update_transitions(model, stats: HMM2Stats, cfg: "EMConfig") -> tuple[Tensor, Tensor]:
+    """The transition part of ``m_update`` (in place): returns (skipped rows, non-finite
+    values, which are then not written)."""
+    old = model.transition_probs()
+    exits = model.end == "exit"
+    if cfg.transition_pseudocount > 0:
+        stats = with_pseudocounts(stats, old, cfg.transition_pseudocount, exits)
+    new, skipped_rows = mstep_transitions(stats, old, model.structure_on(model.device), cfg.normalization, exits=exits)
+    bad_t = sum((~torch.isfinite(t)).sum() for t in new)
+    ok_t = bad_t == 0
+    model.write_transitions(TransitionProbs(*[torch.where(ok_t, n, o) for n, o in zip(new, old)]))
+    return skipped_rows, bad_t
+
+
 def _read_back(stats: HMM2Stats, report: dict[str, Tensor] | None) -> tuple[dict, StepReport | None]:
     """One host transfer: the log-likelihood, the counts of ``stats`` and the M-step report."""
     scalars = [stats.log_lik, stats.n_frames, stats.n_seqs]
@@ -524,10 +572,16 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
         )
         if split_now:
             stage += 1
+        live = [c for c in range(len(models)) if active[c]]
+        reports = dict(
+            zip(
+                live, m_update_many([models[c] for c in live], [stats[c] for c in live], cfg, [floors[c] for c in live])
+            )
+        )
         for c, model in enumerate(models):
             if not active[c]:
                 continue
-            rep_t = m_update(model, stats[c], cfg, floors[c])
+            rep_t = reports[c]
             event = {}
             if split_now:
                 _resize_mixture(model, cfg.mixture_schedule[stage], cfg)
