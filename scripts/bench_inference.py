@@ -742,6 +742,87 @@ def density_section(args, peak_cpu: float, log) -> str:
     return "\n".join(lines) + "\n"
 
 
+LONG_RUNS = (10_000, 100_000)  # T of the single-sequence runs (B = 1), N10 left-right
+LONG_BATCH = (512, 1_000)  # (B, T) of the batched reference
+
+
+def long_run_section(args, log) -> str:
+    """B = 1 long runs against a batch: ns per frame of the forward and posteriors
+    recursions (``inference.forward`` / ``inference.posteriors`` on precomputed float32
+    log-densities, N = 10 left-right, D = 4) at B = 1 and T in LONG_RUNS against B = 512,
+    T = 1,000, interleaved round-robin."""
+    from hmm2torch import inference
+
+    n, dim = 10, 4
+    runs = [(1, t) for t in LONG_RUNS] + [LONG_BATCH]
+    if args.quick:
+        runs = [(1, 2_000), (32, 500)]
+    repeats = 1 if args.quick else args.repeats
+    model = random_hmm2(n, dim, "left_right", seed=args.seed)
+    inputs = {}
+    for b, t_len in runs:
+        x, lengths, _ = sample(model, b, t_len, seed=args.seed + 1)
+        runner = Hmm2torchRunner(model, x, lengths, "cpu")
+        with torch.no_grad():
+            inputs[(b, t_len)] = (runner.model.log_params(), runner.model.emission.log_prob(runner.x), runner.lengths)
+    fns = {}
+    for key, (params, lo, lt) in inputs.items():
+        fns[(key, "forward")] = lambda p=params, o=lo, ln=lt: inference.forward(p, o, ln)
+        fns[(key, "posteriors")] = lambda p=params, o=lo, ln=lt: inference.posteriors(p, o, ln)
+    times = {k: [] for k in fns}
+    with torch.no_grad():
+        for f in fns.values():
+            f()
+        for _ in range(max(1, repeats)):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
+    per_frame = {k: 1e9 * statistics.median(v) / (k[0][0] * k[0][1]) for k, v in times.items()}
+    ref = runs[-1]
+    lines = [
+        f"### Long single runs: N={n} left-right, D={dim}, ns per frame of the recursions",
+        "",
+        "Median of the timed calls on precomputed log-densities (float32), interleaved "
+        f"round-robin; ratio = ns per frame / ns per frame at B={ref[0]} T={ref[1]} (target <= 2x). "
+        f"1-min load average {_loadavg():.1f}.",
+        "",
+        "| B | T | forward ns/frame | posteriors ns/frame | forward / batched | posteriors / batched |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key in runs:
+        fw, po = per_frame[(key, "forward")], per_frame[(key, "posteriors")]
+        rf, rp = fw / per_frame[(ref, "forward")], po / per_frame[(ref, "posteriors")]
+        lines.append(f"| {key[0]} | {key[1]} | {fw:.0f} | {po:.0f} | {rf:.2f}x | {rp:.2f}x |")
+        log(f"  long run B{key[0]} T{key[1]}: forward {fw:.0f} ns/frame, posteriors {po:.0f} ns/frame")
+    return "\n".join(lines) + "\n"
+
+
+TARGETS = {"forward": 4.0, "posteriors": 3.0, "viterbi": 2.4}  # hmm2torch (default) / best peer
+
+
+def targets_section(infos: list) -> str:
+    """hmm2torch (default) against the best peer per case and operation, with the target."""
+    lines = [
+        "### Targets: hmm2torch (default) / best peer, same run",
+        "",
+        "| case | " + " | ".join(f"{op} (>= {TARGETS[op]}x)" for op in OPS) + " |",
+        "|---|" + "---:|" * len(OPS),
+    ]
+    for info in infos:
+        cells = []
+        for op in OPS:
+            ours = [r.rate.get(op) for r in info["rows"] if r.label == "hmm2torch (default)"]
+            peers = [r.rate.get(op) for r in info["rows"] if r.kind == "peer" and r.rate.get(op) is not None]
+            if not ours or ours[0] is None or not peers:
+                cells.append("n/a")
+                continue
+            ratio = ours[0] / max(peers)
+            cells.append(f"{ratio:.2f}x {'met' if ratio >= TARGETS[op] else 'missed'}")
+        lines.append(f"| {info['name']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -775,10 +856,14 @@ def main(argv=None):
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
     p.add_argument("--verbose", action="store_true")
     p.add_argument(
-        "--skip-ratios", action="store_true", help="skip the ergodic posteriors / forward and the density sections"
+        "--skip-ratios",
+        action="store_true",
+        help="skip the ergodic posteriors / forward, the density and the long-run sections",
     )
     p.add_argument(
-        "--ratios-only", action="store_true", help="only the ergodic posteriors / forward and the density sections"
+        "--ratios-only",
+        action="store_true",
+        help="only the ergodic posteriors / forward, the density and the long-run sections",
     )
     args = p.parse_args(argv)
     args.peers = [s for s in args.peers.split(",") if s]
@@ -858,11 +943,21 @@ def main(argv=None):
         tables.append(density_section(args, peak_cpu, log))
         log("")
         log(tables[-1])
+    if not args.skip_ratios:
+        tables.append(long_run_section(args, log))
+        log("")
+        log(tables[-1])
     if args.ratios_only:
         cases = []
+    infos = []
     for size, st in cases:
         info = run_case(size, st, args, log)
+        infos.append(info)
         tables.append(case_table(info, peak_cpu, peak_gpu))
+        log("")
+        log(tables[-1])
+    if infos and not args.skip_peers:
+        tables.append(targets_section(infos))
         log("")
         log(tables[-1])
     total = time.perf_counter() - t_start

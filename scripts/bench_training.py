@@ -10,7 +10,9 @@
    peak memory above the data, with the number of allowed triples;
 4. one embedded EM iteration on runs through a chain of every model of a 100-model x 8-state
    set (and of a 50-model set): seconds and peak memory, with the composite sizes;
-5. ``--only gradient``: a gradient step (forward + backward of the summed log-likelihood,
+5. ``--only em``: the parts of one EM iteration of case 1 (E-step and forward of all models,
+   the M-step batched over models against the per-model loop);
+6. ``--only gradient``: a gradient step (forward + backward of the summed log-likelihood,
    float32, full Gaussians, every parameter) on the cases of ``bench_inference.py``, against
    the no-grad forward, the E-step (``expected_counts``), autograd through the torch
    recursion and dynamax's ``jax.value_and_grad`` of ``hmm_filter`` on the pair expansion
@@ -19,7 +21,7 @@
 
 Peak memory is measured in a fresh process per case (peak RSS minus the RSS before training).
 
-    python scripts/bench_training.py [--device cuda] [--quick] [--only gradient]
+    python scripts/bench_training.py [--device cuda] [--quick] [--only em|gradient|...]
 """
 
 from __future__ import annotations
@@ -295,6 +297,65 @@ def em_vs_hmmlearn(args) -> list[str]:
             rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | {theirs / gpu:.1f}x |")
     rows.append(f"final per-frame log-likelihood (hmm2torch): {sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
     return rows
+
+
+def em_breakdown(args) -> list[str]:
+    """One EM iteration of the hmmlearn case split into its parts, interleaved round-robin:
+    the E-step of every model (``e_step``), the forward of the same data (``log_likelihood``),
+    and the M-step of all models batched (``m_update_many``) against the per-model loop
+    (``m_update`` per model)."""
+    import copy
+
+    from hmm2torch.training import e_step, fit_many
+    from hmm2torch.training.build import build_emission, build_model
+    from hmm2torch.training.em import EMConfig, compute_floor, m_update, m_update_many
+
+    C, N, D, M = args.models, args.states, args.dim, args.mix
+    data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
+    total = sum(int(ln.sum()) for _, ln in data)
+    models = [build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic") for c in range(C)]
+    fit_many(models, [d[0] for d in data], [d[1] for d in data], n_iter=1, tol=0.0)  # init + JIT
+    cfg = EMConfig()
+    floors = [compute_floor(x, ln, cfg) for x, ln in data]
+    stats = [e_step(m, x, ln) for m, (x, ln) in zip(models, data)]
+    state = [copy.deepcopy(m.state_dict()) for m in models]
+
+    def restore():
+        for m, st in zip(models, state):
+            m.load_state_dict(st)
+
+    def forward():
+        with torch.no_grad():
+            for m, (x, ln) in zip(models, data):
+                m.log_likelihood(x, ln)
+
+    def estep():
+        for m, (x, ln) in zip(models, data):
+            e_step(m, x, ln)
+
+    def mstep_batched():
+        restore()
+        m_update_many(models, stats, cfg, floors)
+
+    def mstep_loop():
+        restore()
+        for m, s, f in zip(models, stats, floors):
+            m_update(m, s, cfg, f)
+
+    fns = {"forward": forward, "E-step": estep, "M-step batched": mstep_batched, "M-step per model": mstep_loop}
+    med = _interleaved_medians(fns, {k: args.repeat for k in fns})
+    restore()
+    load = os.getloadavg()[0]
+    return [
+        f"# EM parts: {C} models x {N} states x {D}-D full-covariance {M}-component mixtures, "
+        f"{total} frames ({n_seq} x {args.seq_len} per model), median of {args.repeat}, "
+        f"torch threads {torch.get_num_threads()}, 1-min load {load:.1f}",
+        "| part (all models) | ms | / forward |",
+        "| --- | ---: | ---: |",
+        *[f"| {k} | {1e3 * v:.1f} | {v / med['forward']:.2f}x |" for k, v in med.items()],
+        f"E-step / forward {med['E-step'] / med['forward']:.2f}x (target <= 1.5x); "
+        f"M-step per-model loop / batched {med['M-step per model'] / med['M-step batched']:.2f}x",
+    ]
 
 
 def em_vs_dynamax(args) -> list[str]:
@@ -621,9 +682,15 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     ap.add_argument("--quick", action="store_true", help="smaller scaling cases")
-    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling", "gradient"), default=None)
+    ap.add_argument("--only", choices=("hmmlearn", "em", "dynamax", "scaling", "gradient"), default=None)
     args = ap.parse_args()
-    sections = {"hmmlearn": em_vs_hmmlearn, "dynamax": em_vs_dynamax, "scaling": scaling, "gradient": gradient}
+    sections = {
+        "hmmlearn": em_vs_hmmlearn,
+        "em": em_breakdown,
+        "dynamax": em_vs_dynamax,
+        "scaling": scaling,
+        "gradient": gradient,
+    }
     for name, fn in sections.items():
         if args.only in (None, name):
             print("\n".join(fn(args)), flush=True)
