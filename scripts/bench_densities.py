@@ -6,8 +6,11 @@ covariance mixture and frames:
 
 * ``fused``: ``density_kernels.mixture_log_densities`` (log-densities, and for M > 1 the
   responsibilities too), the torch entry with its parameter preparation included;
-* ``current``: ``GaussianMixture.log_prob`` under ``torch.no_grad()`` (and for M > 1 the
-  softmax over ``component_log_prob`` that the E-step adds);
+* ``current``: the per-component CPU kernels (``GaussianMixture.component_log_prob`` under
+  ``torch.no_grad()``) and torch's logsumexp (and for M > 1 softmax) over the components, the
+  emission's path without the fused kernel;
+* ``emission``: ``GaussianMixture.score``, what the E-step calls (the fused kernel through the
+  emission's wiring);
 * the same run's matmul peak: a 2048 x 2048 ``torch.mm`` in the case's dtype, and a GEMM of
   the densities' own shape (F x D times D x N M D, what a BLAS whitening would run).
 
@@ -74,14 +77,15 @@ def contenders(em: GaussianMixture, x: torch.Tensor, a: torch.Tensor, b: torch.T
         )
 
     def current():
-        if m == 1:
-            return em.log_prob(x)
         comp = em.component_log_prob(x)
+        if m == 1:
+            return comp.squeeze(-1)
         return torch.logsumexp(comp, -1), torch.softmax(comp.double(), -1)
 
     return {
         "fused": fused,
         "current": current,
+        "emission": lambda: em.score(x),
         "peak": lambda: torch.mm(a, b),
         "gemm": lambda: torch.mm(xs, ws),
     }
@@ -118,6 +122,7 @@ def run_case(name: str, dtype: torch.dtype, repeats: int, seed: int, clock=time.
     gflops = {
         "fused": useful / med["fused"] / 1e9,
         "current": useful / med["current"] / 1e9,
+        "emission": useful / med["emission"] / 1e9,
         "peak": 2.0 * 2048**3 / med["peak"] / 1e9,
         "gemm": 2.0 * frames * d * n * m * d / med["gemm"] / 1e9,
     }
@@ -129,8 +134,9 @@ def table(rows: list[dict], dtype_name: str) -> str:
         f"#### {dtype_name}",
         "",
         "| case | N | D | M | frames | fused ms | fused GFLOP/s | fused % peak | current ms | current GFLOP/s "
-        "| current % peak | speed-up | matmul peak GFLOP/s | density-shaped GEMM GFLOP/s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| current % peak | speed-up | emission ms | emission % peak | matmul peak GFLOP/s "
+        "| density-shaped GEMM GFLOP/s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         g, ms = r["gflops"], r["ms"]
@@ -138,6 +144,7 @@ def table(rows: list[dict], dtype_name: str) -> str:
             f"| {r['name']} | {r['n']} | {r['d']} | {r['m']} | {r['frames']} | {1e3 * ms['fused']:.2f} | "
             f"{g['fused']:.1f} | {100 * g['fused'] / g['peak']:.0f}% | {1e3 * ms['current']:.2f} | "
             f"{g['current']:.1f} | {100 * g['current'] / g['peak']:.0f}% | {ms['current'] / ms['fused']:.1f}x | "
+            f"{1e3 * ms['emission']:.2f} | {100 * g['emission'] / g['peak']:.0f}% | "
             f"{g['peak']:.1f} | {g['gemm']:.1f} |"
         )
     return "\n".join(lines) + "\n"
