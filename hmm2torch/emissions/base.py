@@ -31,7 +31,7 @@ from torch import nn
 class EmissionScores(NamedTuple):
     """One scoring of frames ``x (..., D)``: ``log_prob (..., N)`` the state log-densities and
     ``within_state`` the family's per-state detail that its ``accumulate`` reuses for the same
-    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None."""
+    frames (a Gaussian mixture: the component responsibilities (..., N, M)), or None."""
 
     log_prob: torch.Tensor
     within_state: torch.Tensor | None = None
