@@ -22,7 +22,9 @@ Levels:
   factors, means, log-normalisers (arrays in, arrays written).
 - ``full_mixture_factors`` / ``diag_mixture_factors``: those factors from log weights, means
   and covariance factors (float64 numpy).
-- ``mixture_log_densities``: the torch-level entry (tensors in, tensors out, no gradient).
+- ``mixture_log_densities``: the torch-level entry (tensors in, tensors out, no gradient);
+  ``mixture_log_densities_many``: several mixtures, each on its own frames, in one kernel call
+  (``gaussian_full_mixture_groups`` / ``gaussian_diag_mixture_groups``).
 
 The single-Gaussian kernels ``gaussian_quad``, ``gaussian_full_lanes`` and
 ``gaussian_diag_logprob`` (per component, no mixture reduction) are kept for their callers.
@@ -424,6 +426,101 @@ def gaussian_diag_mixture(x, rows, center, means, precisions, offset, n_componen
                 _store_block(ob, rb, rows, f0, n, out, resp, want_resp)
 
 
+@jit(fastmath={"contract"})
+def gaussian_full_mixture_groups(
+    x, center, inv_chol, inv_chol_mean, offset, frame_start, comp_start, items, n_components, out, resp
+):
+    """``gaussian_full_mixture`` of G mixtures on G sets of frames in one call: group g's
+    frames are rows frame_start[g]:frame_start[g+1] of x (F, D), its components
+    comp_start[g]:comp_start[g+1] of inv_chol (C, D, D), inv_chol_mean (C, D) and offset
+    (C,), its center center[g] (G, D); items (I, 3) int64 = (group, first block, end block)
+    are the parallel work items. Writes out[f, :N_g] (F, N_max) and, unless resp has no rows,
+    resp[f, :N_g] (F, N_max, M)."""
+    D = x.shape[1]
+    M = n_components
+    C_max = 0
+    for g in range(comp_start.shape[0] - 1):
+        C_max = max(C_max, comp_start[g + 1] - comp_start[g])
+    want_resp = resp.shape[0] > 0
+    direct = M == 1 and not want_resp
+    no_rows = np.empty(0, dtype=np.int64)
+    for it in prange(items.shape[0]):
+        g = items[it, 0]
+        c0 = comp_start[g]
+        C = comp_start[g + 1] - c0
+        N = C // M
+        xb = np.empty((D, BLOCK), dtype=inv_chol.dtype)
+        t0 = np.empty(BLOCK, dtype=inv_chol.dtype)
+        t1 = np.empty(BLOCK, dtype=inv_chol.dtype)
+        t2 = np.empty(BLOCK, dtype=inv_chol.dtype)
+        t3 = np.empty(BLOCK, dtype=inv_chol.dtype)
+        acc = np.empty(BLOCK, dtype=inv_chol.dtype)
+        lp = np.empty((max(C_max, 1), BLOCK), dtype=np.float64)
+        ob = np.empty((N, BLOCK), dtype=np.float64)
+        rb = np.empty((C, BLOCK), dtype=np.float64)
+        tot = np.empty(BLOCK, dtype=np.float64)
+        end = frame_start[g + 1]
+        for blk in range(items[it, 1], items[it, 2]):
+            f0 = frame_start[g] + blk * BLOCK
+            n = min(end, f0 + BLOCK) - f0
+            _load_block(x, no_rows, center[g], f0, n, xb)
+            for c in range(C):
+                _full_quad_block(xb, inv_chol[c0 + c], inv_chol_mean[c0 + c], t0, t1, t2, t3, acc)
+                if direct:
+                    _store_single(acc, offset[c0 + c], c, no_rows, f0, n, out)
+                else:
+                    o = offset[c0 + c]
+                    for i in range(BLOCK):
+                        lp[c, i] = o - 0.5 * acc[i]
+            if not direct:
+                _mixture_block(lp[:C], M, ob, rb, tot, want_resp)
+                _store_block(ob, rb, no_rows, f0, n, out, resp, want_resp)
+
+
+@jit(fastmath={"contract"})
+def gaussian_diag_mixture_groups(
+    x, center, means, precisions, offset, frame_start, comp_start, items, n_components, out, resp
+):
+    """``gaussian_diag_mixture`` of G mixtures on G sets of frames in one call, laid out as
+    ``gaussian_full_mixture_groups`` (means (C, D) = mu - the group's center, precisions
+    (C, D))."""
+    D = x.shape[1]
+    M = n_components
+    C_max = 0
+    for g in range(comp_start.shape[0] - 1):
+        C_max = max(C_max, comp_start[g + 1] - comp_start[g])
+    want_resp = resp.shape[0] > 0
+    direct = M == 1 and not want_resp
+    no_rows = np.empty(0, dtype=np.int64)
+    for it in prange(items.shape[0]):
+        g = items[it, 0]
+        c0 = comp_start[g]
+        C = comp_start[g + 1] - c0
+        N = C // M
+        xb = np.empty((D, BLOCK), dtype=precisions.dtype)
+        acc = np.empty(BLOCK, dtype=precisions.dtype)
+        lp = np.empty((max(C_max, 1), BLOCK), dtype=np.float64)
+        ob = np.empty((N, BLOCK), dtype=np.float64)
+        rb = np.empty((C, BLOCK), dtype=np.float64)
+        tot = np.empty(BLOCK, dtype=np.float64)
+        end = frame_start[g + 1]
+        for blk in range(items[it, 1], items[it, 2]):
+            f0 = frame_start[g] + blk * BLOCK
+            n = min(end, f0 + BLOCK) - f0
+            _load_block(x, no_rows, center[g], f0, n, xb)
+            for c in range(C):
+                _diag_quad_block(xb, means[c0 + c], precisions[c0 + c], acc)
+                if direct:
+                    _store_single(acc, offset[c0 + c], c, no_rows, f0, n, out)
+                else:
+                    o = offset[c0 + c]
+                    for i in range(BLOCK):
+                        lp[c, i] = o - 0.5 * acc[i]
+            if not direct:
+                _mixture_block(lp[:C], M, ob, rb, tot, want_resp)
+                _store_block(ob, rb, no_rows, f0, n, out, resp, want_resp)
+
+
 @jit_serial
 def _invert_lower(L):
     """Inverses (C, D, D) of lower-triangular matrices L (C, D, D) by forward substitution
@@ -733,6 +830,108 @@ def mixture_log_densities(
         run(x, rows, center, first, second, offset, M, out, resp)
     log_densities = torch.from_numpy(out).reshape(*lead, N)
     return log_densities, (torch.from_numpy(resp).reshape(*lead, N, M) if responsibilities else None)
+
+
+def _group_factors(
+    log_weights: torch.Tensor, means: torch.Tensor, cov: torch.Tensor, full: bool, D: int, dt
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(center, first, second, offset) of one mixture for the grouped kernels from its weight
+    logits (N, M), means (N, M, D) and Cholesky factors with log-diagonal (N, M, D, D) or
+    log-variances (N, M, D) / (N, M)."""
+    N, M = log_weights.shape
+    C = N * M
+    lw = normalized_log_weights(_as_float64(log_weights, "log_weights", (N, M))).reshape(C)
+    mu = _as_float64(means, "means", (N, M, D)).reshape(C, D)
+    if full:
+        L = np.tril(_as_float64(cov, "cholesky_log_diag", (N, M, D, D)).reshape(C, D, D))
+        diag = np.arange(D)
+        log_det = L[:, diag, diag].sum(-1)
+        L[:, diag, diag] = np.exp(L[:, diag, diag])
+        return full_mixture_factors(lw, mu, L, dt, log_det)
+    spherical = cov.dim() == 2
+    lv = _as_float64(cov, "log_variances", (N, M) if spherical else (N, M, D))
+    return diag_mixture_factors(lw, mu, lv.reshape(C) if spherical else lv.reshape(C, D), dt)
+
+
+@torch.no_grad()
+def mixture_log_densities_many(
+    frames: list[torch.Tensor],
+    log_weights: list[torch.Tensor],
+    means: list[torch.Tensor],
+    *,
+    cholesky_log_diag: list[torch.Tensor] | None = None,
+    log_variances: list[torch.Tensor] | None = None,
+    responsibilities: bool = False,
+) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+    """``mixture_log_densities`` of G mixtures, each on its own frames, in one kernel call:
+    frames[g] (..., D) (one dtype for all), log_weights[g] (N_g, M), means[g] (N_g, M, D) and
+    one covariance list (``cholesky_log_diag[g] (N_g, M, D, D)`` or ``log_variances[g]``
+    (N_g, M, D) or (N_g, M)); every mixture has the same M and D. Returns per mixture
+    (log-densities (..., N_g), responsibilities (..., N_g, M) float64 or None), as
+    ``mixture_log_densities`` (parameters assumed finite, Cholesky factors with a finite
+    log-diagonal)."""
+    G = len(frames)
+    if not (G == len(log_weights) == len(means)) or G == 0:
+        raise ValueError("frames, log_weights, means: expected lists of one nonzero length")
+    if (cholesky_log_diag is None) == (log_variances is None):
+        raise ValueError("cholesky_log_diag, log_variances: give exactly one")
+    covs = cholesky_log_diag if cholesky_log_diag is not None else log_variances
+    if len(covs) != G:
+        raise ValueError(f"covariances: expected {G} tensors, got {len(covs)}")
+    full = cholesky_log_diag is not None
+    D = frames[0].shape[-1]
+    M = log_weights[0].shape[1]
+    dtype = frames[0].dtype
+    for g in range(G):
+        if frames[g].dtype != dtype or frames[g].shape[-1] != D or frames[g].device.type != "cpu":
+            raise ValueError(f"frames[{g}]: expected a CPU tensor (..., {D}) of {dtype}")
+        if log_weights[g].dim() != 2 or log_weights[g].shape[1] != M:
+            raise ValueError(f"log_weights[{g}]: expected shape (N, {M})")
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"frames: expected float32 or float64, got {dtype}")
+    dt = np.float32 if dtype == torch.float32 else np.float64
+    parts = [_group_factors(log_weights[g], means[g], covs[g], full, D, dt) for g in range(G)]
+    center = np.ascontiguousarray(np.stack([p[0] for p in parts]))
+    first = np.ascontiguousarray(np.concatenate([p[1] for p in parts]))
+    second = np.ascontiguousarray(np.concatenate([p[2] for p in parts]))
+    offset = np.ascontiguousarray(np.concatenate([p[3] for p in parts]))
+    sizes = [int(np.prod(f.shape[:-1])) for f in frames]
+    n_states = [int(w.shape[0]) for w in log_weights]
+    frame_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    comp_start = np.concatenate([[0], np.cumsum([n * M for n in n_states])]).astype(np.int64)
+    items = []
+    for g, F in enumerate(sizes):
+        n_blocks = -(-F // BLOCK)
+        items += [(g, b, min(n_blocks, b + GROUP)) for b in range(0, n_blocks, GROUP)]
+    F_total, N_max = int(frame_start[-1]), max(n_states)
+    x = np.concatenate([np.asarray(f.detach().reshape(-1, D).numpy()) for f in frames]) if F_total else None
+    out = np.empty((F_total, N_max), dtype=dt)
+    resp = np.empty((F_total if responsibilities else 0, N_max, M), dtype=np.float64)
+    if items:
+        kernel = gaussian_full_mixture_groups if full else gaussian_diag_mixture_groups
+        work = sum(F * n * M for F, n in zip(sizes, n_states)) * (0.5 * D * (D + 1) if full else D)
+        run = launch(kernel, work, len(items))
+        run(
+            np.ascontiguousarray(x),
+            center,
+            first,
+            second,
+            offset,
+            frame_start,
+            comp_start,
+            np.asarray(items, dtype=np.int64),
+            M,
+            out,
+            resp,
+        )
+    results = []
+    for g in range(G):
+        rows = slice(int(frame_start[g]), int(frame_start[g + 1]))
+        lead = frames[g].shape[:-1]
+        lp = torch.from_numpy(out[rows, : n_states[g]]).reshape(*lead, n_states[g])
+        r = torch.from_numpy(resp[rows, : n_states[g]]).reshape(*lead, n_states[g], M) if responsibilities else None
+        results.append((lp, r))
+    return results
 
 
 @jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math

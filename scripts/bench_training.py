@@ -10,8 +10,9 @@
    peak memory above the data, with the number of allowed triples;
 4. one embedded EM iteration on runs through a chain of every model of a 100-model x 8-state
    set (and of a 50-model set): seconds and peak memory, with the composite sizes;
-5. ``--only em``: the parts of one EM iteration of case 1 (E-step and forward of all models,
-   the M-step batched over models against the per-model loop);
+5. ``--only em``: the parts of one EM iteration of case 1 (forward and E-step of all models,
+   the E-step and the M-step batched over models against the per-model loop; the M-step
+   timings include restoring the models' parameters);
 6. ``--only gradient``: a gradient step (forward + backward of the summed log-likelihood,
    float32, full Gaussians, every parameter) on the cases of ``bench_inference.py``, against
    the no-grad forward, the E-step (``expected_counts``), autograd through the torch
@@ -301,14 +302,22 @@ def em_vs_hmmlearn(args) -> list[str]:
 
 def em_breakdown(args) -> list[str]:
     """One EM iteration of the hmmlearn case split into its parts, interleaved round-robin:
-    the E-step of every model (``e_step``), the forward of the same data (``log_likelihood``),
-    and the M-step of all models batched (``m_update_many``) against the per-model loop
+    the E-step of every model as ``fit_many`` runs it (all models' densities in one kernel call
+    per batch) and model by model (``e_step``), the forward of the same data
+    (``log_likelihood``), and the M-step of all models batched (``m_update_many``) against the per-model loop
     (``m_update`` per model)."""
     import copy
 
     from hmm2torch.training import e_step, fit_many
     from hmm2torch.training.build import build_emission, build_model
-    from hmm2torch.training.em import EMConfig, compute_floor, m_update, m_update_many
+    from hmm2torch.training.em import (
+        EMConfig,
+        _e_step_many,
+        _prepare_data,
+        compute_floor,
+        m_update,
+        m_update_many,
+    )
 
     C, N, D, M = args.models, args.states, args.dim, args.mix
     data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
@@ -329,7 +338,12 @@ def em_breakdown(args) -> list[str]:
             for m, (x, ln) in zip(models, data):
                 m.log_likelihood(x, ln)
 
-    def estep():
+    prepared = [_prepare_data(m, x, ln, None) for m, (x, ln) in zip(models, data)]
+
+    def estep():  # what fit_many runs: every model's densities in one kernel call
+        _e_step_many(models, prepared, "baum_welch")
+
+    def estep_each():
         for m, (x, ln) in zip(models, data):
             e_step(m, x, ln)
 
@@ -342,7 +356,13 @@ def em_breakdown(args) -> list[str]:
         for m, s, f in zip(models, stats, floors):
             m_update(m, s, cfg, f)
 
-    fns = {"forward": forward, "E-step": estep, "M-step batched": mstep_batched, "M-step per model": mstep_loop}
+    fns = {
+        "forward": forward,
+        "E-step": estep,
+        "E-step per model": estep_each,
+        "M-step batched": mstep_batched,
+        "M-step per model": mstep_loop,
+    }
     med = _interleaved_medians(fns, {k: args.repeat for k in fns})
     restore()
     load = os.getloadavg()[0]
@@ -354,6 +374,7 @@ def em_breakdown(args) -> list[str]:
         "| --- | ---: | ---: |",
         *[f"| {k} | {1e3 * v:.1f} | {v / med['forward']:.2f}x |" for k, v in med.items()],
         f"E-step / forward {med['E-step'] / med['forward']:.2f}x (target <= 1.5x); "
+        f"E-step per model / batched {med['E-step per model'] / med['E-step']:.2f}x; "
         f"M-step per-model loop / batched {med['M-step per model'] / med['M-step batched']:.2f}x",
     ]
 

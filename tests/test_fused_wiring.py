@@ -143,3 +143,25 @@ def test_float32_frames_and_the_fallbacks(fused_calls):
         em.means[0, 0, 0] = float("nan")
         out = em.log_prob(x)
     assert len(fused_calls) == 2 and torch.isnan(out[:, 0]).all()
+
+
+@pytest.mark.parametrize("dtype", (torch.float64, torch.float32), ids=("f64", "f32"))
+@pytest.mark.parametrize("ctype,M", CASES)
+def test_many_mixtures_in_one_call_equal_one_by_one(ctype, M, dtype):
+    """mixture_log_densities_many (G mixtures of different N, each on its own frames, one of
+    them without frames) gives bit for bit what mixture_log_densities gives per mixture."""
+    rng = rng_for("many", ctype, M, str(dtype))
+    ems = [random_model(rng, n, 5, M, ctype, dtype=dtype).emission for n in (2, 4, 3)]
+    xs = [torch.tensor(rng.normal(0, 2, shape), dtype=dtype) for shape in ((3, 37, 5), (700, 5), (0, 5))]
+    key = "cholesky_log_diag" if ctype == "full" else "log_variances"
+    covs = [em._covariance_parameter() for em in ems]
+    with torch.no_grad():
+        together = density_kernels.mixture_log_densities_many(
+            xs, [em.weight_logits for em in ems], [em.means for em in ems], responsibilities=True, **{key: covs}
+        )
+        for em, x, cov, (lp, resp) in zip(ems, xs, covs, together):
+            ref_lp, ref_resp = density_kernels.mixture_log_densities(
+                x, em.weight_logits, em.means, responsibilities=True, **{key: cov}
+            )
+            assert lp.shape == ref_lp.shape and resp.shape == ref_resp.shape
+            assert torch.equal(lp, ref_lp) and torch.equal(resp, ref_resp)

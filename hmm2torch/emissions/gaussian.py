@@ -448,6 +448,39 @@ class GaussianMixture(Emission):
         return out.reshape(*states.shape, self.n_features)
 
 
+# ---------------------------------------------------------------------- scoring over mixtures
+
+
+@torch.no_grad()
+def score_many(mixtures: list[GaussianMixture], xs: list[torch.Tensor]) -> list[EmissionScores]:
+    """``GaussianMixture.score`` of several mixtures, each on its own frames ``xs[g] (..., D)``:
+    the mixtures the fused kernel serves, of one shape (components, features, covariance
+    type, frames' dtype), in one kernel call (``density_kernels.mixture_log_densities_many``);
+    the others one by one. Equal to scoring each mixture on its own."""
+    if len(mixtures) != len(xs):
+        raise ValueError("mixtures: expected as many mixtures as frame tensors (xs)")
+    scores: list[EmissionScores | None] = [None] * len(mixtures)
+    groups: dict[tuple, list[int]] = {}
+    for g, (mixture, x) in enumerate(zip(mixtures, xs)):
+        if type(mixture) is GaussianMixture and mixture._use_fused(x):
+            key = (mixture.n_components, mixture.n_features, mixture.covariance_type, x.dtype)
+            groups.setdefault(key, []).append(g)
+        else:
+            scores[g] = mixture.score(x)
+    for (M, _, covariance_type, _), members in groups.items():
+        cov_key = "cholesky_log_diag" if covariance_type == "full" else "log_variances"
+        results = density_kernels.mixture_log_densities_many(
+            [xs[g] for g in members],
+            [mixtures[g].weight_logits for g in members],
+            [mixtures[g].means for g in members],
+            responsibilities=M > 1,
+            **{cov_key: [mixtures[g]._covariance_parameter() for g in members]},
+        )
+        for g, (log_prob, responsibilities) in zip(members, results):
+            scores[g] = EmissionScores(log_prob, responsibilities)
+    return scores
+
+
 # ---------------------------------------------------------------------- M-step over mixtures
 
 

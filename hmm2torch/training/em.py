@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
-from ..emissions.gaussian import GaussianMixture, update_many
+from ..emissions.gaussian import GaussianMixture, score_many, update_many
 from .. import inference
 from ..inference import TransitionProbs
 from ..validation import check_log_densities, check_sequences
@@ -202,14 +202,21 @@ def new_stats(model) -> HMM2Stats:
 
 @torch.no_grad()
 def accumulate(
-    model, stats: HMM2Stats, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch", validate: bool = True
+    model,
+    stats: HMM2Stats,
+    x: Tensor,
+    lengths: Tensor,
+    algorithm: str = "baum_welch",
+    validate: bool = True,
+    scores=None,
 ) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
     Sequences the model cannot generate (log-likelihood -inf, e.g. shorter than a left-right
     model with ``end="final"``) contribute nothing (``stats.n_seqs`` counts the others).
     ``validate=False`` (data checked once by the caller, padding zeroed) runs without any host
-    synchronisation on the torch backend (Baum-Welch)."""
+    synchronisation on the torch backend (Baum-Welch). ``scores``: ``model.emission.score(x)``
+    when the caller has it already (``_e_step_many``)."""
     if validate:
         x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype, model.device)
         valid = torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]
@@ -219,7 +226,8 @@ def accumulate(
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
     # the densities once: the recursion runs on them, the emission's statistics reuse them
-    scores = model.emission.score(x)
+    if scores is None:
+        scores = model.emission.score(x)
     params = model.log_params()
     if algorithm == "baum_welch":
         counts = inference.expected_counts(params, scores.log_prob, lengths)
@@ -261,6 +269,24 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
     stats = new_stats(model)
     for xb, lb in data.batches:
         accumulate(model, stats, xb, lb, algorithm, validate=False)
+    return stats
+
+
+def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> list[HMM2Stats]:
+    """``_e_step`` of several models, batch index by batch index: the densities of every
+    model's batch in one kernel call (``gaussian.score_many``), then each model's recursion
+    and statistics on them."""
+    stats = [new_stats(m) for m in models]
+    for j in range(max(len(d.batches) for d in data)):
+        members = [c for c, d in enumerate(data) if j < len(d.batches)]
+        emissions = [models[c].emission for c in members]
+        if len(members) > 1 and all(type(e) is GaussianMixture for e in emissions):
+            scores = score_many(emissions, [data[c].batches[j][0] for c in members])
+        else:
+            scores = [None] * len(members)
+        for c, sc in zip(members, scores):
+            xb, lb = data[c].batches[j]
+            accumulate(models[c], stats[c], xb, lb, algorithm, validate=False, scores=sc)
     return stats
 
 
@@ -553,7 +579,7 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
                 algorithm=cfg.algorithm, normalization=cfg.normalization, n_frames=d.n_frames, n_sequences=d.x.shape[0]
             )
         )
-    stats = [_e_step(m, d, cfg.algorithm) for m, d in zip(models, data)]
+    stats = _e_step_many(models, data, cfg.algorithm)
     for c, s in enumerate(stats):
         head, _ = _read_back(s, None)
         _check_usable(head, data[c], names[c])
@@ -578,18 +604,20 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
                 live, m_update_many([models[c] for c in live], [stats[c] for c in live], cfg, [floors[c] for c in live])
             )
         )
+        event = {}
+        if split_now:
+            for c in live:
+                _resize_mixture(models[c], cfg.mixture_schedule[stage], cfg)
+            event["split_to"] = cfg.mixture_schedule[stage]
+        for c in live:
+            stats[c] = None  # the old statistics are not needed any more
+        for c, fresh in zip(live, _e_step_many([models[c] for c in live], [data[c] for c in live], cfg.algorithm)):
+            stats[c] = fresh
         for c, model in enumerate(models):
             if not active[c]:
                 continue
             rep_t = reports[c]
-            event = {}
-            if split_now:
-                _resize_mixture(model, cfg.mixture_schedule[stage], cfg)
-                event["split_to"] = cfg.mixture_schedule[stage]
-            old_stats = stats[c]
-            stats[c] = _e_step(model, data[c], cfg.algorithm)
             head, rep = _read_back(stats[c], rep_t)
-            del old_stats
             _raise_non_finite(rep, it, names[c])
             rep.log(it, names[c])
             ll = head["log_lik"]

@@ -1,4 +1,5 @@
-"""fit_many's M-step over several models (``m_update_many`` / ``gaussian.update_many``: the
+"""fit_many over several models (the E-step's densities of all models in one kernel call per
+batch, ``gaussian.score_many``; the M-step as ``m_update_many`` / ``gaussian.update_many``, the
 mixtures of one shape stacked along the state axis) gives exactly what fitting each model on
 its own gives: parameters, log-likelihoods and safeguard reports, with floors, reseeding and
 skipped states active."""
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmm2torch.emissions.gaussian import update_many
+from hmm2torch import density_kernels
+from hmm2torch.emissions.gaussian import score_many, update_many
 from hmm2torch.training import fit, fit_many
 
 from conftest import random_model, sample
@@ -70,3 +72,36 @@ def test_update_many_keeps_each_mixture_write_its_own():
     assert not torch.equal(models[0].emission.means, before[0]["means"])
     with pytest.raises(ValueError, match="mixtures: expected as many"):
         update_many([models[0].emission], stats, [None])
+
+
+def test_score_many_equals_scoring_each_mixture():
+    """One grouped kernel call per shape gives exactly each mixture's own score (log-densities
+    and responsibilities); a mixture the fused kernel does not serve is scored on its own."""
+    torch.manual_seed(1)
+    models = _models()
+    gen = torch.Generator().manual_seed(5)
+    xs = [torch.randn(2, 70 + 11 * c, 3, generator=gen, dtype=torch.float64) for c in range(len(models))]
+    xs[2] = xs[2][:, :0]  # no frames at all
+    with torch.no_grad():
+        models[1].emission.means[0, 0, 0] = float("inf")  # not finite: the torch path
+        together = score_many([m.emission for m in models], xs)
+        for c, (m, x) in enumerate(zip(models, xs)):
+            alone = m.emission.score(x)
+            for a, b in zip(together[c], alone):
+                torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True, msg=f"mixture {c}")
+
+
+def test_fit_many_scores_every_batch_of_all_models_in_one_call(monkeypatch):
+    calls = []
+    real = density_kernels.mixture_log_densities_many
+
+    def spy(frames, *args, **kw):
+        calls.append(len(frames))
+        return real(frames, *args, **kw)
+
+    monkeypatch.setattr(density_kernels, "mixture_log_densities_many", spy)
+    torch.manual_seed(2)
+    models = _models()[:3]  # three full-covariance mixtures of one shape
+    data = [sample(m, n=8, min_len=10, max_len=20, seed=60 + c) for c, m in enumerate(models)]
+    fit_many(models, [x for x, _ in data], [ln for _, ln in data], **{**OPTIONS, "n_iter": 2, "batch_size": 4})
+    assert calls == [3] * 6  # (the first E-step + 2 iterations) x 2 batches, all models each
