@@ -13,11 +13,12 @@ from torch import nn
 
 from . import inference, kernels
 from .emissions import Emission
+from .emissions.missing import check_sequences_missing
 from .inference import ExpectedCounts, HMM2Params, Posteriors, TransitionProbs, ViterbiResult
 from .semiring import finite_or_zero
 from .structure import PairStructure
 from .topology import Topology
-from .validation import as_tensor, check_finite, check_sequences
+from .validation import as_tensor, check_finite
 
 END_MODES = ("free", "final", "exit")
 NEG_INF = float("-inf")
@@ -473,48 +474,64 @@ class HMM2(nn.Module):
         return None
 
     # ------------------------------------------------------------------ inference
-    def _prepare(self, x, lengths, validate: bool = True):
-        if validate:
-            x, lengths = check_sequences(x, lengths, self.emission.n_features, self.dtype, self.device)
-        log_obs = self.emission.log_prob(x)
+    def _prepare(self, x, lengths, validate: bool = True, missing: str = "error"):
+        """Log-parameters, emission log-densities (B, T, N) and lengths of a batch. ``missing``:
+        ``"error"`` refuses a NaN reading, ``"marginalise"`` integrates NaN readings out of the
+        densities (``Emission.score_missing``); a fully observed batch takes the same path
+        under either."""
+        if validate or missing != "error":
+            x, lengths, has_missing = check_sequences_missing(
+                x, lengths, self.emission.n_features, self.dtype, self.device, missing
+            )
+        else:
+            has_missing = False
+        log_obs = self.emission.score_missing(x).log_prob if has_missing else self.emission.log_prob(x)
         if validate:
             _check_log_obs(log_obs, x, lengths)
         return self.log_params(), log_obs, lengths
 
-    def log_likelihood(self, x: torch.Tensor, lengths=None, method: str = "log", backend: str = "auto") -> torch.Tensor:
-        """x (B, T, D), lengths (B,) -> (B,) log p(x_b | model)."""
+    def log_likelihood(
+        self, x: torch.Tensor, lengths=None, method: str = "log", backend: str = "auto", missing: str = "error"
+    ) -> torch.Tensor:
+        """x (B, T, D), lengths (B,) -> (B,) log p(x_b | model). ``missing="marginalise"``: NaN
+        readings are integrated out (the log-likelihood of the readings present)."""
         if method not in ("log", "scaled"):
             raise ValueError(f"method: unknown {method!r} (use 'log' or 'scaled')")
-        params, log_obs, lengths = self._prepare(x, lengths)
+        params, log_obs, lengths = self._prepare(x, lengths, missing=missing)
         return inference.log_likelihood(params, log_obs, lengths, method=method, backend=backend)
 
-    def posteriors(self, x: torch.Tensor, lengths=None, backend: str = "auto") -> Posteriors:
-        """State / pair posteriors and expected counts (see ``inference.Posteriors``)."""
+    def posteriors(self, x: torch.Tensor, lengths=None, backend: str = "auto", missing: str = "error") -> Posteriors:
+        """State / pair posteriors and expected counts (see ``inference.Posteriors``), given the
+        readings present under ``missing="marginalise"``."""
         with torch.no_grad():
-            params, log_obs, lengths = self._prepare(x, lengths)
+            params, log_obs, lengths = self._prepare(x, lengths, missing=missing)
             return inference.posteriors(params, log_obs, lengths, backend=backend)
 
     def expected_counts(
-        self, x: torch.Tensor, lengths=None, backend: str = "auto", validate: bool = True
+        self, x: torch.Tensor, lengths=None, backend: str = "auto", validate: bool = True, missing: str = "error"
     ) -> ExpectedCounts:
         """E-step statistics of a padded batch (see ``inference.ExpectedCounts``).
         ``validate=False`` skips the input checks (for a caller that checked the data once):
-        with the torch backend nothing then leaves the model's device."""
+        with the torch backend nothing then leaves the model's device. ``missing``: as in
+        ``log_likelihood`` (``"marginalise"`` checks the input for NaN even without validation)."""
         with torch.no_grad():
-            params, log_obs, lengths = self._prepare(x, lengths, validate)
+            params, log_obs, lengths = self._prepare(x, lengths, validate, missing)
             return inference.expected_counts(params, log_obs, lengths, backend=backend)
 
-    def viterbi(self, x: torch.Tensor, lengths=None, backend: str = "auto") -> ViterbiResult:
-        """Most likely state sequences: states (B, T) padded with -1, log_prob (B,)."""
+    def viterbi(self, x: torch.Tensor, lengths=None, backend: str = "auto", missing: str = "error") -> ViterbiResult:
+        """Most likely state sequences: states (B, T) padded with -1, log_prob (B,);
+        ``missing="marginalise"``: decoded from the readings present."""
         with torch.no_grad():
-            params, log_obs, lengths = self._prepare(x, lengths)
+            params, log_obs, lengths = self._prepare(x, lengths, missing=missing)
             return inference.viterbi(params, log_obs, lengths, backend=backend)
 
     def forward(self, x: torch.Tensor, lengths=None) -> torch.Tensor:
         return self.log_likelihood(x, lengths)
 
     def fit(self, x: torch.Tensor, lengths=None, **kwargs: Any):
-        """Train in place (Baum-Welch or Viterbi training); see ``hmm2torch.training.em.fit``."""
+        """Train in place (Baum-Welch or Viterbi training); see ``hmm2torch.training.em.fit``
+        (``missing="marginalise"``: EM on the readings present, with the exact expected
+        statistics of the missing ones)."""
         from .training.em import fit
 
         return fit(self, x, lengths, **kwargs)

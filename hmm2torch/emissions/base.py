@@ -4,7 +4,9 @@
 
 * densities: ``log_prob(x (..., D)) -> (..., N)``; ``score(x)`` gives the same log-densities
   with the family's per-state detail (:class:`EmissionScores`) that its ``accumulate`` reuses,
-  so the E-step evaluates the densities once;
+  so the E-step evaluates the densities once; ``score_missing(x)`` scores frames whose NaN
+  entries are missing readings, marginalised out (families that can; the scores carry the
+  mask, so ``accumulate`` adds the expected statistics of the missing part);
 * EM statistics, accumulate-then-update: ``stats = init_stats()``, then
   ``accumulate(stats, frames, state_weights, scores)`` per batch (in place), then
   ``update(stats, **options)``. What ``update`` receives is exactly the dict ``init_stats``
@@ -31,10 +33,13 @@ from torch import nn
 class EmissionScores(NamedTuple):
     """One scoring of frames ``x (..., D)``: ``log_prob (..., N)`` the state log-densities and
     ``within_state`` the family's per-state detail that its ``accumulate`` reuses for the same
-    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None."""
+    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None;
+    ``observed (..., D)`` bool, where the frames' readings are present, when they were scored
+    with missing readings marginalised (``score_missing``), else None."""
 
     log_prob: torch.Tensor
     within_state: torch.Tensor | None = None
+    observed: torch.Tensor | None = None
 
 
 class Emission(nn.Module):
@@ -57,6 +62,16 @@ class Emission(nn.Module):
         """x (..., D) -> the log-densities (..., N) and the detail ``accumulate`` reuses (none
         by default)."""
         return EmissionScores(self.log_prob(x))
+
+    def score_missing(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) with NaN at the missing readings -> the log-densities (..., N) with those
+        readings marginalised out (a frame with none present scores 0), the detail
+        ``accumulate`` reuses and the ``observed`` mask, which ``accumulate`` then honours.
+        Families that cannot marginalise raise a ``ValueError``."""
+        raise ValueError(
+            f"missing: {type(self).__name__} cannot marginalise missing readings (NaN); "
+            "use missing='error' and complete the data"
+        )
 
     def init_stats(self) -> dict[str, torch.Tensor]:
         """Zero sufficient statistics (float64, on the emission's device)."""

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .. import kernels
-from . import gaussian_grad
+from . import gaussian_grad, missing
 from ..validation import as_tensor, check_finite, check_probabilities
 from .base import Emission, EmissionScores
 from .gaussian_densities import _MATMUL_FRAMES, component_log_prob_kernel, component_log_prob_torch
@@ -196,6 +196,18 @@ class GaussianMixture(Emission):
             return EmissionScores(comp.squeeze(-1))
         return EmissionScores(torch.logsumexp(comp, -1), comp)
 
+    def score_missing(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) with NaN at the missing readings -> log-densities (..., N) of the observed
+        readings (the missing ones integrated out, see ``emissions.missing``), the component
+        log-densities (..., N, M) and the ``observed`` mask; a fully observed ``x`` is ``score``'s."""
+        observed = missing.observed_mask(x)
+        if bool(observed.all()):
+            return self.score(x)
+        lead = x.shape[:-1]
+        comp = missing.component_log_prob(self, x.reshape(-1, self.n_features), observed.reshape(-1, self.n_features))
+        comp = comp.reshape(*lead, self.n_states, self.n_components)
+        return EmissionScores(torch.logsumexp(comp, -1), comp, observed)
+
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,
         numba) comes from weighted statistics (``gaussian_grad``) instead of autograd of
@@ -233,6 +245,10 @@ class GaussianMixture(Emission):
             raise ValueError(
                 f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}), got {tuple(state_weights.shape)}"
             )
+        if scores is not None and scores.observed is not None:  # missing readings: expected statistics
+            observed = scores.observed.reshape(frames.shape)
+            missing.accumulate(self, stats, frames, observed, state_weights, scores.within_state)
+            return
         N, M, D = self.n_states, self.n_components, self.n_features
         frames64 = frames.double()
         state_weights64 = state_weights.double()

@@ -28,9 +28,10 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
+from ..emissions import missing as missing_readings
 from .. import inference
 from ..inference import TransitionProbs
-from ..validation import check_log_densities, check_sequences
+from ..validation import check_log_densities
 from .init import counts_from_paths, uniform_segmentation
 from .robust import (
     NonFiniteError,
@@ -73,6 +74,7 @@ class EMConfig:
     batch_size: int | None = None
     transition_pseudocount: float | None = None
     seed: int = 0
+    missing: str = "error"  # or "marginalise": NaN readings integrated out, exact expected statistics
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -95,6 +97,7 @@ class EMConfig:
             "split_perturb",
         ):
             setattr(self, name, validate_nonneg(name, getattr(self, name)))
+        missing_readings.check_policy(self.missing)
         if self.dead_components not in DEAD:
             raise ValueError(f"dead_components: expected one of {DEAD}, got {self.dead_components!r}")
         if self.init not in INITS:
@@ -156,10 +159,13 @@ class _Data:
     batches: list[tuple[Tensor, Tensor]]  # (x (b, T_b, D), lengths (b,))
     n_frames: int
     n_used: int  # sequences not shorter than the model's shortest path
+    has_missing: bool = False  # a NaN reading in a valid frame (only under missing="marginalise")
 
 
-def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str = "x") -> _Data:
-    x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype, model.device)
+def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str = "x", missing: str = "error") -> _Data:
+    x, lengths, has_missing = missing_readings.check_sequences_missing(
+        x, lengths, model.emission.n_features, model.dtype, model.device, missing
+    )
     lens = lengths.cpu()
     B, T = x.shape[:2]
     valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
@@ -189,7 +195,7 @@ def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str =
     for s0 in range(0, B, bs):
         t_b = int(lens[s0 : s0 + bs].max())
         batches.append((x[s0 : s0 + bs, :t_b], lengths[s0 : s0 + bs]))
-    return _Data(x, lengths, batches, int(lens.sum()), usable)
+    return _Data(x, lengths, batches, int(lens.sum()), usable, has_missing)
 
 
 # --------------------------------------------------------------------------------- E-step
@@ -201,16 +207,27 @@ def new_stats(model) -> HMM2Stats:
 
 @torch.no_grad()
 def accumulate(
-    model, stats: HMM2Stats, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch", validate: bool = True
+    model,
+    stats: HMM2Stats,
+    x: Tensor,
+    lengths: Tensor,
+    algorithm: str = "baum_welch",
+    validate: bool = True,
+    missing: str = "error",
 ) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
     Sequences the model cannot generate (log-likelihood -inf, e.g. shorter than a left-right
     model with ``end="final"``) contribute nothing (``stats.n_seqs`` counts the others).
     ``validate=False`` (data checked once by the caller, padding zeroed) runs without any host
-    synchronisation on the torch backend (Baum-Welch)."""
+    synchronisation on the torch backend (Baum-Welch). ``missing="marginalise"``: NaN readings
+    are integrated out of the densities and the emission adds their expected statistics
+    (``Emission.score_missing``)."""
     if validate:
-        x, lengths = check_sequences(x, lengths, model.emission.n_features, model.dtype, model.device)
+        x, lengths, has_missing = missing_readings.check_sequences_missing(
+            x, lengths, model.emission.n_features, model.dtype, model.device, missing
+        )
+        missing = "marginalise" if has_missing else "error"
         valid = torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]
         x = torch.where(valid[..., None], x, torch.zeros_like(x))
     B, T, D = x.shape
@@ -218,7 +235,7 @@ def accumulate(
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
     # the densities once: the recursion runs on them, the emission's statistics reuse them
-    scores = model.emission.score(x)
+    scores = model.emission.score_missing(x) if missing == "marginalise" else model.emission.score(x)
     params = model.log_params()
     if algorithm == "baum_welch":
         counts = inference.expected_counts(params, scores.log_prob, lengths)
@@ -250,16 +267,22 @@ def accumulate(
 
 
 def e_step(
-    model, x: Tensor, lengths: Tensor, algorithm: str = "baum_welch", batch_size: int | None = None
+    model,
+    x: Tensor,
+    lengths: Tensor,
+    algorithm: str = "baum_welch",
+    batch_size: int | None = None,
+    missing: str = "error",
 ) -> HMM2Stats:
     """Sufficient statistics of a whole data set, accumulated batch by batch."""
-    return _e_step(model, _prepare_data(model, x, lengths, batch_size), algorithm)
+    return _e_step(model, _prepare_data(model, x, lengths, batch_size, missing=missing), algorithm)
 
 
 def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
     stats = new_stats(model)
+    missing = "marginalise" if data.has_missing else "error"
     for xb, lb in data.batches:
-        accumulate(model, stats, xb, lb, algorithm, validate=False)
+        accumulate(model, stats, xb, lb, algorithm, validate=False, missing=missing)
     return stats
 
 
@@ -343,7 +366,10 @@ def _raise_non_finite(report: StepReport, iteration: int, name: str) -> None:
 def compute_floor(x: Tensor, lengths: Tensor, cfg: EMConfig) -> Tensor | None:
     """The per-dimension variance floor of a data set, or None when both switches are off
     (then a constant feature is refused: its covariance would be singular)."""
-    _, var = global_variance(x, lengths)
+    if cfg.missing == "marginalise" and bool(torch.isnan(x).any()):
+        _, var = missing_readings.observed_mean_var(x, lengths)
+    else:
+        _, var = global_variance(x, lengths)
     if cfg.variance_floor == 0 and cfg.min_variance == 0:
         const = (var <= 0).nonzero().flatten().tolist()
         if const:
@@ -388,6 +414,14 @@ def initialize(
     lengths = torch.as_tensor(lengths).long().to(x.device)
     N = model.n_states
     frames = valid_frames(x, lengths).double()
+    # missing readings (NaN, only under missing="marginalise") are filled with the mean of
+    # the readings present for the state assignment and the emission's starting point; the EM
+    # statistics that follow are exact
+    incomplete = bool(torch.isnan(frames).any())
+    if incomplete:
+        frames_for_labels = missing_readings.fill_missing(frames)
+    else:
+        frames_for_labels = frames
     old = model.transition_probs()
     s = model.structure_on(model.device)
     if method == "left_right":
@@ -395,8 +429,10 @@ def initialize(
         labels = seg[torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None]]
         counts = counts_from_paths(seg, lengths, s)
     else:
-        _, labels = kmeans(frames, N, generator=generator)
+        _, labels = kmeans(frames_for_labels, N, generator=generator)
         counts = None
+    if incomplete:
+        frames = missing_readings.fill_missing(frames, labels)
     model.emission.initialize(frames.to(model.dtype), labels, variance_floor=floor, generator=generator)
     new = []
     for old_p, c in zip(old[:3], counts[:3] if counts is not None else (None,) * 3):
@@ -435,7 +471,9 @@ def fit(
     """Train ``model`` in place by EM. Keyword arguments: the fields of :class:`EMConfig`
     (``algorithm, normalization, n_iter, tol, variance_floor, min_variance, min_occupancy,
     min_component_occupancy, dead_components, init, n_init, init_iter, mixture_schedule,
-    split_every, split_perturb, batch_size, seed``).
+    split_every, split_perturb, batch_size, seed, missing``). ``missing="marginalise"``: NaN
+    readings are integrated out of the densities and EM uses their exact expected statistics
+    (default ``"error"``: a NaN is refused; inf always is).
 
     ``callback(iteration, log_lik, report)`` is called after every iteration. Raises
     ``ValueError`` (the model unchanged) when no sequence can be used.
@@ -473,7 +511,9 @@ def fit_many(
     names = list(names) if names is not None else [f"model{c}" for c in range(len(models))]
     data, floors = [], []
     for c, (model, x, ln) in enumerate(zip(models, xs, lengths)):
-        d = _prepare_data(model, x, ln, cfg.batch_size, name=f"xs[{c}]" if len(models) > 1 else "x")
+        d = _prepare_data(
+            model, x, ln, cfg.batch_size, name=f"xs[{c}]" if len(models) > 1 else "x", missing=cfg.missing
+        )
         data.append(d)
         floors.append(compute_floor(d.x, d.lengths, cfg))
         if cfg.mixture_schedule is not None and cfg.mixture_schedule[0] < getattr(model.emission, "n_components", 1):
@@ -627,7 +667,7 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen, data
     short = EMConfig(
         **{**cfg.__dict__, "init": "none", "n_iter": max(cfg.init_iter, 1), "n_init": 1, "mixture_schedule": None}
     )
-    d = data if data is not None else _prepare_data(model, x, lengths, cfg.batch_size)
+    d = data if data is not None else _prepare_data(model, x, lengths, cfg.batch_size, missing=cfg.missing)
     for r in range(cfg.n_init):
         initialize(model, x, lengths, method, floor, gen)
         if cfg.init_iter > 0:

@@ -58,10 +58,12 @@ def _tag(metric: str, scope: str | None, name: str | None) -> str:
 
 
 @torch.no_grad()
-def data_log_likelihood(model, x: torch.Tensor, lengths: torch.Tensor) -> tuple[float, int, int]:
+def data_log_likelihood(
+    model, x: torch.Tensor, lengths: torch.Tensor, missing: str = "error"
+) -> tuple[float, int, int]:
     """Total log-likelihood, frames and number of the sequences ``x (B, T, D)`` that ``model``
-    can generate (finite log-likelihood)."""
-    ll = model.log_likelihood(x.to(_model_dtype(model)), lengths).double().cpu()
+    can generate (finite log-likelihood); ``missing``: the missing-reading policy."""
+    ll = model.log_likelihood(x.to(_model_dtype(model)), lengths, missing=missing).double().cpu()
     ok = torch.isfinite(ll)
     return float(ll[ok].sum()), int(torch.as_tensor(lengths).cpu()[ok].sum()), int(ok.sum())
 
@@ -151,7 +153,14 @@ class EMModule(L.LightningModule):
         first = int(labels[0]) if len(labels) else 0
         if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
             model = self.models[first]
-            accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.config.algorithm)
+            accumulate(
+                model,
+                self._stats[first],
+                x.to(_model_dtype(model)),
+                lengths.cpu(),
+                self.config.algorithm,
+                missing=self.config.missing,
+            )
             return None
         for c, model in enumerate(self.models):
             sel = labels == c
@@ -163,6 +172,7 @@ class EMModule(L.LightningModule):
                     x[sel][:, : int(ln.max())].to(_model_dtype(model)),
                     ln.cpu(),
                     self.config.algorithm,
+                    missing=self.config.missing,
                 )
         return None
 
@@ -230,7 +240,7 @@ class EMModule(L.LightningModule):
             x, ln = dm.class_data(c, "val")
             if x.shape[0] == 0:
                 continue
-            ll, nf, _ = data_log_likelihood(model, x, ln)
+            ll, nf, _ = data_log_likelihood(model, x, ln, self.config.missing)
             if nf == 0:
                 continue
             tot += ll
@@ -260,7 +270,7 @@ class EMModule(L.LightningModule):
         out = []
         for c, (model, hist) in enumerate(zip(self.models, self.history)):
             x, ln = dm.class_data(c)
-            last, nf, n_used = data_log_likelihood(model, x, ln)
+            last, nf, n_used = data_log_likelihood(model, x, ln, self.config.missing)
             lls = [h["log_likelihood"] for h in hist[1:]] + ([last] if hist else [])
             history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)} for h, ll in zip(hist, lls)]
             out.append(
