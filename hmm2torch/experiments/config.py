@@ -62,10 +62,16 @@ class PlaceEMConfig:
     variance_floor: float = 0.01
     tol: float = 1.0e-4
     embedded_iter: int = 1  # HERest-style embedded re-estimation passes on whole runs (0: off)
+    missing: str = "error"  # error: a NaN reading stops training | marginalise: integrated out
 
     def options(self) -> dict[str, Any]:
         """The ``EMModule`` options (everything but the iteration counts)."""
-        return {"normalization": self.normalization, "variance_floor": self.variance_floor, "tol": self.tol}
+        return {
+            "normalization": self.normalization,
+            "variance_floor": self.variance_floor,
+            "tol": self.tol,
+            "missing": self.missing,
+        }
 
 
 @dataclass
