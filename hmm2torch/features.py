@@ -6,6 +6,11 @@ indices, ``fit(xs)`` estimates normalisation on training sequences, ``forward(x)
 ``state_dict()`` carries both the fitted buffers and the pipeline's configuration (extra
 state), so it can be stored with a model. Resampling to constant travelled distance changes the
 frame clock and the labels, so it acts on whole runs (:meth:`FeaturePipeline.prepare_run`).
+
+Missing readings (NaN) propagate and do not spread: a derived value is missing exactly when an
+input it uses is missing (a derivative's frames with nonzero weight, a running minimum's
+window), and normalisation statistics are taken over the readings present. inf is never a
+missing reading: ``fit`` and ``transform_run`` refuse it naming the sequence, frame and column.
 """
 
 from __future__ import annotations
@@ -115,7 +120,8 @@ class Derivative(FeatureStep):
     the start). ``window=2`` is the first difference d[t] = x[t] - x[t-1], d[0] = 0; a longer
     window averages the frame noise out of the slope (HTK-style regression deltas, delayed to stay
     causal: the slope of frame t is centred ``(window - 1) / 2`` frames back). With ``keep=True``
-    the output is [x, d] (2 D columns). (.., T, D) -> (.., T, D or 2 D)."""
+    the output is [x, d] (2 D columns). (.., T, D) -> (.., T, D or 2 D). A slope is missing (NaN)
+    when a frame it weighs is (the centre frame of an odd window has weight 0 and is not used)."""
 
     def __init__(self, keep: bool = False, window: int = 2) -> None:
         super().__init__()
@@ -137,6 +143,8 @@ class Derivative(FeatureStep):
         if n > 1:
             first = x.narrow(-2, 0, 1)
             for lag in range(self.window):
+                if self.lag_weights[lag] == 0:  # unused: a missing reading there stays out
+                    continue
                 if lag == 0:
                     shifted = x
                 elif lag < n:
@@ -154,7 +162,8 @@ class RollingMin(FeatureStep):
     """Causal running minimum over ``window`` frames: y[t] = min(x[t - window + 1 .. t]) (the
     first frames use the frames there are). For range sensors a missed echo reads the maximum
     range for single frames; the nearest echo of the last few frames removes those dropouts
-    while a real opening, lasting many frames, stays (it starts ``window - 1`` frames later)."""
+    while a real opening, lasting many frames, stays (it starts ``window - 1`` frames later).
+    A minimum is missing (NaN) when a reading of its window is."""
 
     def __init__(self, window: int = 3) -> None:
         super().__init__()
@@ -208,11 +217,23 @@ class Normalize(FeatureStep):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def fit(self, xs: list[Tensor]) -> None:
+        """Mean and std per column over the readings present (NaN: missing) of ``xs``."""
         if not xs:
             raise ValueError("Normalize.fit: no training sequences")
         cat = torch.cat([x.reshape(-1, x.shape[-1]) for x in xs], dim=0).double()
-        self.mean = cat.mean(0).float()
-        self.std = cat.std(0, unbiased=False).clamp_min(self.eps).float()
+        present = ~torch.isnan(cat)
+        if bool(present.all()):
+            self.mean = cat.mean(0).float()
+            self.std = cat.std(0, unbiased=False).clamp_min(self.eps).float()
+            return
+        count = present.sum(0)
+        if bool((count == 0).any()):
+            raise ValueError(f"Normalize.fit: column {int((count == 0).nonzero()[0])} has no reading (all missing)")
+        zero = torch.zeros_like(cat)
+        mean = torch.where(present, cat, zero).sum(0) / count
+        dev = torch.where(present, cat - mean, zero)
+        self.mean = mean.float()
+        self.std = ((dev * dev).sum(0) / count).sqrt().clamp_min(self.eps).float()
 
     def forward(self, x: Tensor) -> Tensor:
         if self.mean.numel() != x.shape[-1]:
@@ -268,6 +289,13 @@ def resample_run_by_distance(run: Run, step: float, distance_column: str = "dist
         aux_units=dict(run.aux_units),
         meta={**run.meta, "resampled_step": step},
     )
+
+
+def _refuse_inf(x: Tensor, where: str) -> None:
+    """inf is never a missing reading: a ``ValueError`` naming the frame and column of the first."""
+    if x.is_floating_point() and bool(torch.isinf(x).any()):
+        frame, column = torch.isinf(x.reshape(-1, x.shape[-1])).nonzero()[0].tolist()
+        raise ValueError(f"{where}: inf at frame {frame}, column {column} (only NaN marks a missing reading)")
 
 
 class FeaturePipeline(nn.Module):
@@ -331,6 +359,8 @@ class FeaturePipeline(nn.Module):
             xs = [torch.as_tensor(x, dtype=torch.float32) for x in data]
         if not self.input_names:
             self.bind([f"x{i}" for i in range(xs[0].shape[-1])])
+        for i, x in enumerate(xs):
+            _refuse_inf(x, f"data[{i}]")
         for step in self.steps:
             step.fit(xs)
             xs = [step(x) for x in xs]
@@ -349,6 +379,7 @@ class FeaturePipeline(nn.Module):
         if not self.input_names:
             self.bind(run.sensors)
         prepared = self.prepare_run(run)
+        _refuse_inf(torch.as_tensor(prepared.frames), f"run {run.run_id!r}")
         with torch.no_grad():
             return self(torch.as_tensor(prepared.frames, dtype=torch.float32)), prepared
 
