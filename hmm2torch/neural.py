@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .emissions import Emission, FixedEmission
+from .emissions import Emission, EmissionScores, FixedEmission
 from .emissions.views import EmissionView, IndexedEmission
 
 __all__ = [
@@ -230,7 +230,12 @@ class NeuralEmission(FixedEmission):
     "module.Class", **kwargs}``), needed by :meth:`to_config`. encoding: ``"standard"``
     ((x - mean) / std) or ``"ple"`` (standardised frames plus a piecewise-linear encoding on
     ``n_bins`` training quantiles of each feature). dtype: the dtype of the scores (the
-    network computes in its own parameters' dtype).
+    network computes in its own parameters' dtype). ``missing_indicators``: missing readings
+    (NaN) are given to the network as its input: a missing standardised value reads 0 (the
+    training mean) and one indicator channel per (pooled) feature, 1 where it is missing, is
+    appended to the encoding. An approximation (the network sees a fill-in and the mask; nothing
+    is integrated out), unlike the Gaussian emissions' exact marginalisation; trained on data with
+    gaps, the network learns what a gap means.
     """
 
     def __init__(
@@ -245,8 +250,12 @@ class NeuralEmission(FixedEmission):
         dtype: torch.dtype = torch.float64,
         network_config: dict | None = None,
         ring_pool: Sequence[int] = (),
+        missing_indicators: bool = False,
     ) -> None:
         super().__init__()
+        if not isinstance(missing_indicators, bool):
+            raise ValueError(f"missing_indicators: expected True or False, got {missing_indicators!r}")
+        self.missing_indicators = missing_indicators
         self.n_states = _pos_int("n_states", n_states)
         self.n_features = _pos_int("n_features", n_features)
         if not isinstance(network, nn.Module):
@@ -291,7 +300,7 @@ class NeuralEmission(FixedEmission):
     @property
     def encoded_features(self) -> int:
         D = self.n_features * (1 + len(self.ring_pool))
-        return D * (1 + self.n_bins) if self.encoding == "ple" else D
+        return (D * (1 + self.n_bins) if self.encoding == "ple" else D) + (D if self.missing_indicators else 0)
 
     def _net_dtype(self) -> torch.dtype:
         p = next(iter(self.network.parameters()), None)
@@ -328,6 +337,20 @@ class NeuralEmission(FixedEmission):
         if f.shape[0] < 2:
             raise ValueError(f"frames: need at least 2 frames to normalise, got {f.shape[0]}")
         f = ring_min_pool(f, self.ring_pool) if self.ring_pool else f
+        present = ~torch.isnan(f)
+        if self.missing_indicators and not bool(present.all()):  # statistics of the readings present
+            count = present.sum(0)
+            if bool((count < 2).any()):
+                raise ValueError(f"frames: feature {int((count < 2).nonzero()[0])} has fewer than 2 readings present")
+            zero = torch.zeros_like(f)
+            mean = torch.where(present, f, zero).sum(0) / count
+            dev = torch.where(present, f - mean, zero)
+            self.input_mean.copy_(mean)
+            self.input_std.copy_(((dev * dev).sum(0) / (count - 1)).sqrt().clamp_min(1e-6))
+            z = (f - self.input_mean) / self.input_std
+            q = torch.linspace(0, 1, self.n_bins + 1, dtype=torch.float64, device=z.device)
+            self.bin_edges.copy_(torch.nanquantile(z, q, dim=0).T.contiguous())
+            return
         self.input_mean.copy_(f.mean(0))
         self.input_std.copy_(f.std(0).clamp_min(1e-6))
         z = (f - self.input_mean) / self.input_std
@@ -352,12 +375,17 @@ class NeuralEmission(FixedEmission):
         mean = self.input_mean.to(x.dtype)
         std = self.input_std.to(x.dtype)
         z = (x - mean) / std
+        if self.missing_indicators:
+            absent = torch.isnan(z)
+            z = torch.where(absent, torch.zeros_like(z), z)
         if self.encoding == "ple":
             edges = self.bin_edges.to(x.dtype)
             lo, hi = edges[:, :-1], edges[:, 1:]
             width = (hi - lo).clamp_min(1e-6)
             e = ((z.unsqueeze(-1) - lo) / width).clamp(0.0, 1.0)  # (..., D, n_bins)
             z = torch.cat([z, e.flatten(-2)], -1)
+        if self.missing_indicators:
+            z = torch.cat([z, absent.to(z.dtype)], -1)
         return z.to(self._net_dtype())
 
     # ------------------------------------------------------------------ scores
@@ -439,6 +467,13 @@ class NeuralEmission(FixedEmission):
         lp = self.log_posteriors(x, lengths)
         return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
 
+    def score_missing(self, x: Tensor) -> EmissionScores:
+        """With ``missing_indicators``: the scores of frames with NaN readings, the mask given to
+        the network (an approximation, see the class); otherwise a ``ValueError``."""
+        if not self.missing_indicators:
+            return super().score_missing(x)
+        return EmissionScores(self.log_prob(x))
+
     # ------------------------------------------------------------------ Emission interface
     # (statistics and M-step: FixedEmission's, the network is trained by gradient, not by EM)
     @torch.no_grad()
@@ -479,6 +514,7 @@ class NeuralEmission(FixedEmission):
             "n_bins": self.n_bins,
             "dtype": _dtype_name(self._dtype),
             "ring_pool": list(self.ring_pool),
+            "missing_indicators": self.missing_indicators,
             "network": dict(self.network_config),
         }
 
@@ -502,6 +538,7 @@ class NeuralScorer(nn.Module):
         self.register_buffer("ring_sizes", torch.tensor(list(emission.ring_pool), dtype=torch.long))
         self.alpha: float = emission.alpha
         self.n_features: int = emission.n_features
+        self.indicators: bool = emission.missing_indicators
         self.register_buffer("input_mean", emission.input_mean.detach().clone())
         self.register_buffer("input_std", emission.input_std.detach().clone())
         self.register_buffer("bin_lo", emission.bin_edges[:, :-1].detach().clone())
@@ -518,9 +555,14 @@ class NeuralScorer(nn.Module):
             sizes: List[int] = self.ring_sizes.tolist()
             xd = ring_min_pool(xd, sizes)
         z = (xd - self.input_mean) / self.input_std
+        absent = torch.isnan(z)
+        if self.indicators:
+            z = torch.where(absent, torch.zeros_like(z), z)
         if self.ple:
             e = ((z.unsqueeze(-1) - self.bin_lo) / self.bin_width).clamp(0.0, 1.0)
             z = torch.cat([z, e.flatten(-2)], -1)
+        if self.indicators:
+            z = torch.cat([z, absent.to(z.dtype)], -1)
         z = z.to(torch.float64) if self.net_float64 else z.to(torch.float32)
         w = context_windows(z, self.left, self.right, None)
         out = self.network(w).to(torch.float64)
@@ -556,12 +598,14 @@ def build_neural_emission(
     seed: int = 0,
     ring_pool: Sequence[int] = (),
     members: int = 1,
+    missing_indicators: bool = False,
     **network_kwargs: Any,
 ) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
     ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
-    The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
+    ``missing_indicators``: missing readings given to the network as indicator channels (see
+    :class:`NeuralEmission`). The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
     members = _pos_int("members", members)
     if network == "ensemble":  # named directly: members (and member) are its arguments
         network_kwargs = {**network_kwargs, "members": members}
@@ -577,7 +621,7 @@ def build_neural_emission(
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: unknown {encoding!r} (use one of {ENCODINGS})")
     D = int(n_features) * (1 + len(list(ring_pool)))
-    E = D * (1 + int(n_bins)) if encoding == "ple" else D
+    E = (D * (1 + int(n_bins)) if encoding == "ple" else D) + (D if missing_indicators else 0)
     cfg = {"type": network, **network_kwargs} if isinstance(network, str) else dict(network)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype: expected one of {sorted(_DTYPES)}, got {dtype!r}")
@@ -597,6 +641,7 @@ def build_neural_emission(
         dtype=_DTYPES[dtype],
         network_config={**cfg, "_net_dtype": net_dtype},
         ring_pool=ring_pool,
+        missing_indicators=missing_indicators,
     )
 
 
@@ -620,6 +665,7 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
         dtype=str(config["dtype"]),
         net_dtype=net_dtype,
         ring_pool=list(config.get("ring_pool", [])),
+        missing_indicators=bool(config.get("missing_indicators", False)),
     )
     if state_dict is not None:
         em.load_state_dict(state_dict)

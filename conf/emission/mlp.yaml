@@ -14,3 +14,4 @@ layers: 2
 dropout: 0.1
 seed: 0
 members: 1             # > 1: an ensemble of that many networks (mean posterior)
+missing_indicators: false  # true: NaN readings given to the network as indicator channels (an approximation)
