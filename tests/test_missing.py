@@ -358,3 +358,25 @@ def test_observed_mean_var_and_fill_missing():
         missing_readings.observed_mean_var(x, torch.tensor([1]))
     filled = missing_readings.fill_missing(x[0], torch.tensor([0, 0, 1]))
     assert torch.equal(filled, torch.tensor([[1.0, 2.0], [3.0, 2.0], [2.0, 4.0]], dtype=torch.float64))
+
+
+def test_lightning_em_with_missing_equals_fit():
+    from hmm2torch.training.lightning import fit_em
+
+    rng = np.random.default_rng(9)
+    truth = random_model(rng, 3, n_features=3, covariance_type="diag", topology="left_right", end="exit")
+    x, _ = truth.sample(4, 15, generator=torch.Generator().manual_seed(0))
+    x = x.clone()
+    x[torch.rand(x.shape, generator=torch.Generator().manual_seed(1)) < 0.2] = NAN
+    lengths = torch.tensor([15, 12, 10, 14])
+    a = random_model(
+        np.random.default_rng(10), 3, n_features=3, covariance_type="diag", topology="left_right", end="exit"
+    )
+    b = copy.deepcopy(a)
+    _, res = fit_em(
+        [a], [x], [lengths], max_epochs=3, em={"missing": "marginalise", "tol": 0.0}, progress_bar=False, logger=False
+    )
+    ref = b.fit(x, lengths, n_iter=3, tol=0.0, missing="marginalise")
+    np.testing.assert_allclose(res[0].log_likelihoods, ref.log_likelihoods, rtol=1e-12)
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.allclose(pa, pb, rtol=1e-12, atol=1e-12), name

@@ -206,7 +206,10 @@ class GaussianMixture(Emission):
         lead = x.shape[:-1]
         comp = missing.component_log_prob(self, x.reshape(-1, self.n_features), observed.reshape(-1, self.n_features))
         comp = comp.reshape(*lead, self.n_states, self.n_components)
-        return EmissionScores(torch.logsumexp(comp, -1), comp, observed)
+        log_prob = torch.logsumexp(comp, -1)
+        # a frame with nothing observed: the integral of the whole density, exactly 0
+        log_prob = torch.where(observed.any(-1, keepdim=True), log_prob, torch.zeros_like(log_prob))
+        return EmissionScores(log_prob, comp, observed)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,

@@ -6,8 +6,9 @@ is). Policies (the ``missing`` keyword of the model's inference and training met
 
 * diagonal and spherical covariances: the missing dimensions drop out of the sum;
 * full covariances: the Gaussian of the observed sub-vector, ``N(x_o; mu_o, Sigma_oo)``, with
-  frames grouped by missing pattern so that each pattern is one batched Cholesky of the observed
-  block over every component;
+  frames grouped by missing pattern: the observed blocks of every pattern and component are
+  factorised in one batched Cholesky, the frames then whitened in chunks by their pattern's
+  factor (no loop over patterns);
 * mixtures: per component, then the log-sum over components;
 * a frame with nothing observed contributes log-density 0 (the integral of the whole density).
 
@@ -34,7 +35,7 @@ from ..validation import check_sequences
 
 MISSING_POLICIES = ("error", "marginalise")
 
-_CHUNK_ELEMENTS = 1 << 22  # frames per pattern are processed in chunks of at most this many values
+_CHUNK_ELEMENTS = 1 << 21  # frames are processed in chunks of at most this many temporary values
 
 
 def check_policy(missing: Any, name: str = "missing") -> str:
@@ -82,17 +83,11 @@ def observed_mask(x: torch.Tensor) -> torch.Tensor:
     return ~torch.isnan(x)
 
 
-def group_patterns(observed: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Frames grouped by missing pattern: ``observed (F, D)`` -> a list of ``(pattern (D,) bool,
-    frame indices (F_p,) long)``, one entry per distinct pattern."""
+def group_patterns(observed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames grouped by missing pattern: ``observed (F, D)`` -> ``(patterns (P, D) bool,
+    pattern_of_frame (F,) long)``, one row per distinct pattern."""
     patterns, inverse = torch.unique(observed, dim=0, return_inverse=True)
-    order = torch.argsort(inverse, stable=True)
-    counts = torch.bincount(inverse, minlength=patterns.shape[0]).tolist()
-    groups, start = [], 0
-    for p, n in enumerate(counts):
-        groups.append((patterns[p], order[start : start + n]))
-        start += n
-    return groups
+    return patterns, inverse
 
 
 def _chunks(n_frames: int, per_frame: int):
@@ -109,56 +104,68 @@ def _diag_variances(mixture: nn.Module, dt: torch.dtype) -> torch.Tensor:
     return var
 
 
+def _masked_cholesky(cov: torch.Tensor, patterns: torch.Tensor) -> torch.Tensor:
+    """Cholesky factors (P, K, D, D) of every component's covariance ``cov (K, D, D)`` restricted
+    to each pattern's observed block, the missing rows and columns replaced by the identity:
+    its determinant is that of Sigma_oo and, on residuals that are 0 at the missing entries,
+    its inverse acts as Sigma_oo^-1. One batched factorisation for all patterns."""
+    present = patterns.to(cov.dtype)  # (P, D)
+    keep = present[:, :, None] * present[:, None, :]  # (P, D, D)
+    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    masked = cov[None] * keep[:, None] + (eye * (1.0 - present)[:, None, :])[:, None]
+    return torch.linalg.cholesky(masked)
+
+
 def component_log_prob(mixture: nn.Module, x: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     """Marginal component log-densities ``log c_nm + log N(x_o; mu_nm,o, Sigma_nm,oo)`` of frames
     ``x (F, D)`` with readings present where ``observed (F, D)`` -> (F, N, M), in x's dtype
-    (differentiable w.r.t. the mixture's parameters and the observed readings)."""
+    (differentiable w.r.t. the mixture's parameters and the observed readings).
+
+    Diagonal / spherical: three GEMMs over the frames (float64, centred on the mean of the
+    means). Full: fully observed frames take the family's own densities (the fused kernels),
+    the others one batched Cholesky of the observed blocks of every pattern and component
+    (``_masked_cholesky``), then their whitened residuals in chunks."""
     N, M, D = mixture.n_states, mixture.n_components, mixture.n_features
+    K = N * M
     dt = x.dtype
     log_w = mixture.log_weights.to(dt)
-    x0 = torch.where(observed, x, torch.zeros_like(x))
+    present = observed.to(torch.float64)
+    x0 = torch.where(observed, x, torch.zeros_like(x)).double()
+    const = -0.5 * LOG_2PI * present.sum(-1)  # (F,)
     if mixture.covariance_type != "full":
-        obs = observed.to(dt)
-        means = mixture.means.to(dt)
-        log_var = torch.log(_diag_variances(mixture, dt))
+        means = mixture.means.double().reshape(K, D)
+        log_var = torch.log(_diag_variances(mixture, torch.float64)).reshape(K, D)
         inv = torch.exp(-log_var)
-        outs = []
-        for s, e in _chunks(x.shape[0], N * M * D):
-            d = x0[s:e, None, None, :] - means
-            outs.append(-0.5 * (d * d * inv * obs[s:e, None, None, :]).sum(-1))
-        quad = torch.cat(outs, 0) if outs else x.new_zeros(0, N, M)
-        logdet = 0.5 * (obs @ log_var.reshape(N * M, D).T).reshape(-1, N, M)
-        const = -0.5 * LOG_2PI * obs.sum(-1)
-        return quad - logdet + const[:, None, None] + log_w
-    pieces, rows = [], []
-    cov = mixture.covariances.to(dt)
-    means = mixture.means.to(dt)
-    for pattern, idx in group_patterns(observed):
-        o = pattern.nonzero().squeeze(1)
-        k = int(o.numel())
-        rows.append(idx)
-        xp = x0.index_select(0, idx)
-        if k == 0:
-            pieces.append(log_w.expand(idx.numel(), N, M))
-        elif k == D:
-            pieces.append(mixture.component_log_prob(xp))
-        else:
-            s_oo = cov.index_select(-2, o).index_select(-1, o)  # (N, M, k, k)
-            chol = torch.linalg.cholesky(s_oo)
-            mu_o = means.index_select(-1, o)  # (N, M, k)
-            logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (N, M)
-            xo = xp.index_select(-1, o)  # (F_p, k)
-            outs = []
-            for s, e in _chunks(xo.shape[0], N * M * k):
-                diff = (xo[s:e].T[None, None] - mu_o[..., None]).to(dt)  # (N, M, k, f)
-                z = torch.linalg.solve_triangular(chol, diff, upper=False)
-                outs.append((-0.5 * (z * z).sum(-2)).permute(2, 0, 1))  # (f, N, M)
-            quad = torch.cat(outs, 0)
-            pieces.append(quad - logdet + (-0.5 * k * LOG_2PI) + log_w)
-    order = torch.cat(rows)
-    inverse = torch.empty_like(order)
-    inverse[order] = torch.arange(order.numel(), device=order.device)
-    return torch.cat(pieces, 0).index_select(0, inverse)
+        centre = means.detach().mean(0)
+        xc = (x0 - centre) * present
+        mc = means - centre
+        quad = (xc * xc) @ inv.T - 2.0 * (xc @ (mc * inv).T) + present @ (mc * mc * inv).T  # (F, K)
+        logdet = 0.5 * (present @ log_var.T)
+        comp = -0.5 * quad - logdet + const[:, None]
+        return comp.to(dt).reshape(-1, N, M) + log_w
+    complete = observed.all(-1)
+    incomplete = (~complete).nonzero().squeeze(1)
+    out = x.new_zeros(x.shape[0], N, M)
+    if bool(complete.any()):  # fully observed frames: the family's own densities (fused kernels)
+        rows = complete.nonzero().squeeze(1)
+        out = out.index_put((rows,), mixture.component_log_prob(x.index_select(0, rows)))
+    if incomplete.numel() == 0:
+        return out
+    x0, present, const = x0.index_select(0, incomplete), present.index_select(0, incomplete), const[incomplete]
+    patterns, pattern_of = group_patterns(observed.index_select(0, incomplete))
+    cov = mixture.covariances.double().reshape(K, D, D)
+    means = mixture.means.double().reshape(K, D)
+    chol = _masked_cholesky(cov, patterns)  # (P, K, D, D)
+    eye = torch.eye(D, dtype=torch.float64, device=x.device).expand_as(chol)
+    whiten = torch.linalg.solve_triangular(chol, eye, upper=False)  # (P, K, D, D)
+    logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (P, K)
+    outs = []
+    for s, e in _chunks(x0.shape[0], K * D * D):
+        resid = (x0[s:e, None, :] - means) * present[s:e, None, :]  # (f, K, D), 0 where missing
+        z = (whiten.index_select(0, pattern_of[s:e]) @ resid[..., None]).squeeze(-1)
+        outs.append(-0.5 * (z * z).sum(-1) - logdet.index_select(0, pattern_of[s:e]))
+    comp = torch.cat(outs, 0) + const[:, None]
+    return out.index_put((incomplete,), comp.to(dt).reshape(-1, N, M) + log_w)
 
 
 def accumulate(
@@ -172,10 +179,17 @@ def accumulate(
     """Add the exact expected statistics of ``frames (F, D)`` (readings present where
     ``observed (F, D)``) with state posteriors ``state_weights (F, N)`` to a Gaussian mixture's
     ``stats`` (occupancy, sum_x, sum_xx; in place, float64). ``component_scores (F, N, M)``: the
-    marginal component log-densities of these frames (computed when None)."""
+    marginal component log-densities of these frames (computed when None).
+
+    Full covariances: per pattern and component, with ``Q`` the inverse of the observed block
+    embedded in D x D (zeros elsewhere), the completed frame is ``mu + Sigma Q (x - mu)_o`` (the
+    readings present, and the conditional mean of the missing ones) and the second moments add
+    ``Sigma - Sigma Q Sigma``, whose only nonzero block is the conditional covariance of the
+    missing readings."""
     N, M, D = mixture.n_states, mixture.n_components, mixture.n_features
     K = N * M
     x0 = torch.where(observed, frames, torch.zeros_like(frames)).double()
+    present = observed.double()
     w64 = state_weights.double()
     if M == 1:
         resp = w64[:, :, None]
@@ -187,48 +201,40 @@ def accumulate(
     stats["occupancy"] += r.sum(0).reshape(N, M)
     means = mixture.means.detach().double().reshape(K, D)
     if mixture.covariance_type != "full":
-        obs = observed.double()
         var = _diag_variances(mixture, torch.float64).detach().reshape(K, D)
-        miss_weight = r.T @ (1.0 - obs)  # (K, D): expected count of missing readings
+        miss_weight = r.T @ (1.0 - present)  # (K, D): expected count of missing readings
         stats["sum_x"] += (r.T @ x0 + miss_weight * means).reshape(N, M, D)
         stats["sum_xx"] += (r.T @ (x0 * x0) + miss_weight * (means * means + var)).reshape(N, M, D)
         return
+    complete = observed.all(-1)
+    rows = complete.nonzero().squeeze(1)
+    if rows.numel():  # fully observed frames: the usual statistics
+        rc, xc = r.index_select(0, rows), x0.index_select(0, rows)
+        stats["sum_x"] += (rc.T @ xc).reshape(N, M, D)
+        for s, e in _chunks(xc.shape[0], K * D):
+            weighted = rc[s:e].T[:, :, None] * xc[s:e][None]  # (K, f, D)
+            stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), xc[s:e]).reshape(N, M, D, D)
+    rows = (~complete).nonzero().squeeze(1)
+    if rows.numel() == 0:
+        return
+    r, x0, present, observed = (t.index_select(0, rows) for t in (r, x0, present, observed))
     cov = mixture.covariances.detach().double().reshape(K, D, D)
-    for pattern, idx in group_patterns(observed):
-        o = pattern.nonzero().squeeze(1)
-        m = (~pattern).nonzero().squeeze(1)
-        rp = r.index_select(0, idx)  # (F_p, K)
-        xp = x0.index_select(0, idx)  # (F_p, D)
-        if m.numel() == 0:  # fully observed: the usual statistics
-            stats["sum_x"] += (rp.T @ xp).reshape(N, M, D)
-            for s, e in _chunks(xp.shape[0], K * D):
-                weighted = rp[s:e].T[:, :, None] * xp[s:e][None]  # (K, f, D)
-                stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), xp[s:e]).reshape(N, M, D, D)
-            continue
-        occ = rp.sum(0)  # (K,)
-        correction = torch.zeros(K, D, D, dtype=torch.float64, device=frames.device)
-        if o.numel() == 0:  # nothing observed: the completed frame is the mean, covariance all of Sigma
-            stats["sum_x"] += (occ[:, None] * means).reshape(N, M, D)
-            second = means[:, :, None] * means[:, None, :] + cov
-            stats["sum_xx"] += (occ[:, None, None] * second).reshape(N, M, D, D)
-            continue
-        s_oo = cov.index_select(1, o).index_select(2, o)  # (K, k, k)
-        s_om = cov.index_select(1, o).index_select(2, m)  # (K, k, m)
-        chol = torch.linalg.cholesky(s_oo)
-        gain = torch.cholesky_solve(s_om, chol).transpose(1, 2)  # (K, m, k) = Sigma_mo Sigma_oo^-1
-        cond_cov = cov.index_select(1, m).index_select(2, m) - gain @ s_om  # (K, m, m)
-        correction[:, m[:, None], m[None, :]] = cond_cov
-        mu_o, mu_m = means.index_select(1, o), means.index_select(1, m)
-        stats["sum_xx"] += (occ[:, None, None] * correction).reshape(N, M, D, D)
-        xo = xp.index_select(1, o)
-        for s, e in _chunks(xp.shape[0], K * D):
-            diff = xo[s:e][None] - mu_o[:, None, :]  # (K, f, k)
-            completed = xp[s:e][None].expand(K, -1, -1).clone()  # (K, f, D)
-            completed[:, :, m] = mu_m[:, None, :] + diff @ gain.transpose(1, 2)
-            weights = rp[s:e].T  # (K, f)
-            weighted = weights[:, :, None] * completed
-            stats["sum_x"] += weighted.sum(1).reshape(N, M, D)
-            stats["sum_xx"] += torch.matmul(weighted.transpose(1, 2), completed).reshape(N, M, D, D)
+    patterns, pattern_of = group_patterns(observed)
+    pres = patterns.double()  # (P, D)
+    keep = pres[:, :, None] * pres[:, None, :]
+    inverse_oo = torch.cholesky_inverse(_masked_cholesky(cov, patterns)) * keep[:, None]  # (P, K, D, D)
+    gain = cov[None] @ inverse_oo  # (P, K, D, D): Sigma Q
+    absent = 1.0 - pres
+    correction = (cov[None] - gain @ cov[None]) * (absent[:, :, None] * absent[:, None, :])[:, None]
+    pattern_weight = torch.zeros(patterns.shape[0], K, dtype=torch.float64, device=r.device).index_add(0, pattern_of, r)
+    stats["sum_xx"] += torch.einsum("pk,pkij->kij", pattern_weight, correction).reshape(N, M, D, D)
+    for s, e in _chunks(x0.shape[0], K * D * D):
+        resid = (x0[s:e, None, :] - means) * present[s:e, None, :]  # (f, K, D)
+        filled = means + (gain.index_select(0, pattern_of[s:e]) @ resid[..., None]).squeeze(-1)
+        completed = torch.where(observed[s:e, None, :], x0[s:e, None, :], filled)  # (f, K, D)
+        weighted = r[s:e, :, None] * completed
+        stats["sum_x"] += weighted.sum(0).reshape(N, M, D)
+        stats["sum_xx"] += torch.matmul(weighted.permute(1, 2, 0), completed.permute(1, 0, 2)).reshape(N, M, D, D)
 
 
 def observed_mean_var(x: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
