@@ -221,13 +221,19 @@ def test_nan_refused_by_default_and_inf_always():
         model.fit(x, lengths, missing="drop")
 
 
-def test_neural_or_fixed_emission_refuses_marginalisation_clearly():
+def test_views_and_composites_marginalise_through_their_members():
     from hmm2torch.emissions import IndexedEmission
+    from hmm2torch.recognition.network import ConcatEmission
 
-    model, x, lengths = _fully_observed_case("diag")
-    view = IndexedEmission(model.emission, torch.arange(3))
-    with pytest.raises(ValueError, match="missing: IndexedEmission cannot marginalise"):
-        view.score_missing(x)
+    rng = np.random.default_rng(11)
+    first, second = random_mixture(rng, 3, 2, 3, "full"), random_mixture(rng, 2, 1, 3, "diag")
+    x = torch.from_numpy(_frames_with_gaps(rng, 12, 3))
+    with torch.no_grad():
+        view = IndexedEmission(first, torch.tensor([2, 0]))
+        assert torch.equal(view.score_missing(x).log_prob, first.score_missing(x).log_prob[:, [2, 0]])
+        concat = ConcatEmission([first, second], torch.tensor([4, 0, 3, 1]))
+        both = torch.cat([first.score_missing(x).log_prob, second.score_missing(x).log_prob], -1)
+        assert torch.equal(concat.score_missing(x).log_prob, both[:, [4, 0, 3, 1]])
 
 
 @pytest.mark.parametrize("covariance_type", ["full", "diag", "spherical"])

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .base import Emission, FixedEmission
+from .base import Emission, EmissionScores, FixedEmission
 
 
 class IndexedEmission(FixedEmission):
@@ -34,6 +34,11 @@ class IndexedEmission(FixedEmission):
     def log_prob(self, x: Tensor) -> Tensor:
         lp = self.shared.log_prob(x)
         return lp.index_select(-1, self.index.to(lp.device))
+
+    def score_missing(self, x: Tensor) -> EmissionScores:
+        """The shared emission's densities with missing readings (NaN) marginalised, these states."""
+        lp = self.shared.score_missing(x).log_prob
+        return EmissionScores(lp.index_select(-1, self.index.to(lp.device)))
 
 
 class EmissionView(IndexedEmission):

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..emissions import Emission
+from ..emissions import Emission, EmissionScores
 from ..inference import HMM2Params
 from ..model import HMM2
 from .grammar import Grammar
@@ -78,6 +78,11 @@ class ConcatEmission(Emission):
     def log_prob(self, x: Tensor) -> Tensor:
         lp = torch.cat([m.log_prob(x) for m in self.members], -1)
         return lp.index_select(-1, self.index.to(lp.device))
+
+    def score_missing(self, x: Tensor) -> EmissionScores:
+        """Every member's densities with missing readings (NaN) marginalised (``score_missing``)."""
+        lp = torch.cat([m.score_missing(x).log_prob for m in self.members], -1)
+        return EmissionScores(lp.index_select(-1, self.index.to(lp.device)))
 
 
 @dataclass
