@@ -206,7 +206,7 @@ class GaussianMixture(Emission):
         lead = x.shape[:-1]
         comp = missing.component_log_prob(self, x.reshape(-1, self.n_features), observed.reshape(-1, self.n_features))
         comp = comp.reshape(*lead, self.n_states, self.n_components)
-        log_prob = torch.logsumexp(comp, -1)
+        log_prob = comp.squeeze(-1) if self.n_components == 1 else torch.logsumexp(comp, -1)
         # a frame with nothing observed: the integral of the whole density, exactly 0
         log_prob = torch.where(observed.any(-1, keepdim=True), log_prob, torch.zeros_like(log_prob))
         return EmissionScores(log_prob, comp, observed)
