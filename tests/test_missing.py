@@ -386,3 +386,20 @@ def test_lightning_em_with_missing_equals_fit():
     np.testing.assert_allclose(res[0].log_likelihoods, ref.log_likelihoods, rtol=1e-12)
     for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.allclose(pa, pb, rtol=1e-12, atol=1e-12), name
+
+
+def test_gradient_training_with_missing_climbs_the_marginal_likelihood():
+    from hmm2torch.training.gradient import fit_gradient
+
+    rng = np.random.default_rng(12)
+    model = random_model(rng, 2, n_features=2, covariance_type="full")
+    x = torch.from_numpy(rng.normal(0, 1.5, (3, 8, 2)))
+    x[0, 2, 0] = x[1, 5] = x[2, 0, 1] = NAN
+    lengths = torch.tensor([8, 7, 6])
+    with pytest.raises(ValueError, match="x: contains NaN"):
+        fit_gradient([model], x, lengths, n_steps=1)
+    before = float(model.log_likelihood(x, lengths, missing="marginalise").detach().sum())
+    history = fit_gradient([model], x, lengths, n_steps=5, lr=0.02, missing="marginalise")
+    after = float(model.log_likelihood(x, lengths, missing="marginalise").detach().sum())
+    assert abs(history[0] - before / 21) < 1e-9  # the first step's objective: the marginal log-likelihood per frame
+    assert after > before

@@ -42,10 +42,10 @@ def make_optimizer(name: str, params, lr: float = 0.05, weight_decay: float = 0.
     return cls([p for p in params if p.requires_grad], lr=lr, weight_decay=weight_decay, **kw)
 
 
-def class_log_likelihoods(models: Sequence, x: Tensor, lengths: Tensor) -> Tensor:
+def class_log_likelihoods(models: Sequence, x: Tensor, lengths: Tensor, missing: str = "error") -> Tensor:
     """(C, B) log p(x_b | lambda_c), differentiable (``HMM2.log_likelihood``: one fused
-    forward-backward per model, the gradient from its posteriors)."""
-    return torch.stack([m.log_likelihood(x.to(m.dtype), lengths) for m in models])
+    forward-backward per model, the gradient from its posteriors); ``missing``: its policy."""
+    return torch.stack([m.log_likelihood(x.to(m.dtype), lengths, missing=missing) for m in models])
 
 
 def objective_terms(
@@ -55,12 +55,13 @@ def objective_terms(
     labels: Tensor,
     need_all: bool = True,
     log_priors: Tensor | None = None,
+    missing: str = "error",
 ) -> dict:
     """``ml``: summed log-likelihood of each sequence under its own class model; ``mmi``:
     summed log-posterior of the right class; ``accuracy`` of the MAP class."""
     labels = labels.long()
     if need_all:
-        ll = class_log_likelihoods(models, x, lengths)  # (C, B)
+        ll = class_log_likelihoods(models, x, lengths, missing)  # (C, B)
         own = ll.gather(0, labels[None]).squeeze(0)
         lp = ll if log_priors is None else ll + log_priors.to(ll)[:, None]
         post = lp.gather(0, labels[None]).squeeze(0) - torch.logsumexp(lp, 0)
@@ -71,7 +72,7 @@ def objective_terms(
         sel = labels == c
         if bool(sel.any()):
             ln = lengths[sel]
-            total = total + m.log_likelihood(x[sel][:, : int(ln.max())].to(m.dtype), ln).sum()
+            total = total + m.log_likelihood(x[sel][:, : int(ln.max())].to(m.dtype), ln, missing=missing).sum()
     return {"ml": total}
 
 
@@ -87,8 +88,10 @@ def fit_gradient(
     n_steps: int = 100,
     ml_weight: float | None = None,
     tol: float = 0.0,
+    missing: str = "error",
 ) -> list:
-    """Full-batch gradient training; returns the objective (per frame / per sequence) per step."""
+    """Full-batch gradient training; returns the objective (per frame / per sequence) per step.
+    ``missing="marginalise"``: NaN readings integrated out of the log-likelihoods."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective: expected one of {OBJECTIVES}, got {objective!r}")
     if not isinstance(n_steps, int) or n_steps <= 0:
@@ -102,7 +105,7 @@ def fit_gradient(
     history = []
     for _ in range(n_steps):
         opt.zero_grad()
-        terms = objective_terms(models, x, lengths, labels, need_all=objective == "mmi")
+        terms = objective_terms(models, x, lengths, labels, need_all=objective == "mmi", missing=missing)
         loss = -w_ml * terms["ml"] / frames
         if objective == "mmi":
             loss = loss - terms["mmi"] / x.shape[0]
