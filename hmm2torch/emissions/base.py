@@ -33,12 +33,12 @@ from torch import nn
 class EmissionScores(NamedTuple):
     """One scoring of frames ``x (..., D)``: ``log_prob (..., N)`` the state log-densities and
     ``within_state`` the family's per-state detail that its ``accumulate`` reuses for the same
-    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None;
-    ``observed (..., D)`` bool, where the frames' readings are present, when they were scored
-    with missing readings marginalised (``score_missing``), else None."""
+    frames (a Gaussian mixture: the component log-densities (..., N, M)), or None."""
 
     log_prob: torch.Tensor
     within_state: torch.Tensor | None = None
+    # (..., D) bool, True where a reading is present, for frames scored with their missing
+    # readings marginalised (``Emission.score_missing``); None otherwise
     observed: torch.Tensor | None = None
 
 

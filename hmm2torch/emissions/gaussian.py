@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .. import kernels
-from . import gaussian_grad, missing
+from . import gaussian_grad
 from ..validation import as_tensor, check_finite, check_probabilities
 from .base import Emission, EmissionScores
 from .gaussian_densities import _MATMUL_FRAMES, component_log_prob_kernel, component_log_prob_torch
@@ -20,6 +20,7 @@ from .gaussian_ops import (
     gmm_from_frames,
     split_components,
 )
+from . import missing
 
 
 class GaussianMixture(Emission):
@@ -199,7 +200,8 @@ class GaussianMixture(Emission):
     def score_missing(self, x: torch.Tensor) -> EmissionScores:
         """x (..., D) with NaN at the missing readings -> log-densities (..., N) of the observed
         readings (the missing ones integrated out, see ``emissions.missing``), the component
-        log-densities (..., N, M) and the ``observed`` mask; a fully observed ``x`` is ``score``'s."""
+        responsibilities within each state (..., N, M) (float64; None with one component) and
+        the ``observed`` mask; a fully observed ``x`` is ``score``'s."""
         observed = missing.observed_mask(x)
         if bool(observed.all()):
             return self.score(x)
@@ -209,7 +211,8 @@ class GaussianMixture(Emission):
         log_prob = comp.squeeze(-1) if self.n_components == 1 else torch.logsumexp(comp, -1)
         # a frame with nothing observed: the integral of the whole density, exactly 0
         log_prob = torch.where(observed.any(-1, keepdim=True), log_prob, torch.zeros_like(log_prob))
-        return EmissionScores(log_prob, comp, observed)
+        within = torch.softmax(comp.double(), -1) if self.n_components > 1 else None
+        return EmissionScores(log_prob, within, observed)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N) log b_n(x). A gradient through the parameters only (CPU,

@@ -174,12 +174,13 @@ def accumulate(
     frames: torch.Tensor,
     observed: torch.Tensor,
     state_weights: torch.Tensor,
-    component_scores: torch.Tensor | None = None,
+    responsibilities: torch.Tensor | None = None,
 ) -> None:
     """Add the exact expected statistics of ``frames (F, D)`` (readings present where
     ``observed (F, D)``) with state posteriors ``state_weights (F, N)`` to a Gaussian mixture's
-    ``stats`` (occupancy, sum_x, sum_xx; in place, float64). ``component_scores (F, N, M)``: the
-    marginal component log-densities of these frames (computed when None).
+    ``stats`` (occupancy, sum_x, sum_xx; in place, float64). ``responsibilities (F, N, M)``: the
+    components' posteriors within each state given the readings present (computed from the
+    marginal densities when None; unused with one component).
 
     Full covariances: per pattern and component, with ``Q`` the inverse of the observed block
     embedded in D x D (zeros elsewhere), the completed frame is ``mu + Sigma Q (x - mu)_o`` (the
@@ -194,9 +195,9 @@ def accumulate(
     if M == 1:
         resp = w64[:, :, None]
     else:
-        if component_scores is None:
-            component_scores = component_log_prob(mixture, frames, observed)
-        resp = torch.softmax(component_scores.reshape(-1, N, M).double(), -1) * w64[:, :, None]
+        if responsibilities is None:
+            responsibilities = torch.softmax(component_log_prob(mixture, frames, observed).double(), -1)
+        resp = responsibilities.reshape(-1, N, M).double() * w64[:, :, None]
     r = resp.reshape(-1, K)  # (F, K)
     stats["occupancy"] += r.sum(0).reshape(N, M)
     means = mixture.means.detach().double().reshape(K, D)

@@ -28,7 +28,6 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
-from ..emissions import missing as missing_readings
 from .. import inference
 from ..inference import TransitionProbs
 from ..validation import check_log_densities
@@ -44,6 +43,7 @@ from .robust import (
     variance_floor_vector,
 )
 from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions, with_pseudocounts
+from ..emissions import missing as missing_readings
 
 log = logging.getLogger("hmm2torch.training")
 
