@@ -5,8 +5,7 @@
 ``gaussian_densities`` its component log-densities (fused CPU kernels, torch); ``gaussian_ops``
 its parameter operations on plain tensors; ``kmeans`` the clustering its initialisation (and
 the state assignment of EM's k-means init) uses; ``views`` the views of a shared emission
-(:class:`IndexedEmission`, :class:`EmissionView`); ``missing`` the marginalisation of missing
-readings (NaN) out of Gaussian mixtures and their exact expected EM statistics.
+(:class:`IndexedEmission`, :class:`EmissionView`).
 """
 
 from .base import Emission, EmissionScores, FixedEmission
