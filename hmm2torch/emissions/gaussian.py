@@ -21,6 +21,7 @@ from .gaussian_ops import (
     gmm_from_frames,
     split_components,
 )
+from . import missing
 
 
 class GaussianMixture(Emission):
@@ -224,6 +225,23 @@ class GaussianMixture(Emission):
             return EmissionScores(comp.squeeze(-1))
         return EmissionScores(torch.logsumexp(comp, -1), torch.softmax(comp.double(), -1))
 
+    def score_missing(self, x: torch.Tensor) -> EmissionScores:
+        """x (..., D) with NaN at the missing readings -> log-densities (..., N) of the observed
+        readings (the missing ones integrated out, see ``emissions.missing``), the component
+        responsibilities within each state (..., N, M) (float64; None with one component) and
+        the ``observed`` mask; a fully observed ``x`` is ``score``'s."""
+        observed = missing.observed_mask(x)
+        if bool(observed.all()):
+            return self.score(x)
+        lead = x.shape[:-1]
+        comp = missing.component_log_prob(self, x.reshape(-1, self.n_features), observed.reshape(-1, self.n_features))
+        comp = comp.reshape(*lead, self.n_states, self.n_components)
+        log_prob = comp.squeeze(-1) if self.n_components == 1 else torch.logsumexp(comp, -1)
+        # a frame with nothing observed: the integral of the whole density, exactly 0
+        log_prob = torch.where(observed.any(-1, keepdim=True), log_prob, torch.zeros_like(log_prob))
+        within = torch.softmax(comp.double(), -1) if self.n_components > 1 else None
+        return EmissionScores(log_prob, within, observed)
+
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """x (..., D) -> (..., N) log b_n(x): the fused CPU kernel without a gradient; a
         gradient through the parameters only (CPU, numba) comes from weighted statistics
@@ -264,6 +282,10 @@ class GaussianMixture(Emission):
             raise ValueError(
                 f"state_weights: expected shape ({frames.shape[0]}, {self.n_states}), got {tuple(state_weights.shape)}"
             )
+        if scores is not None and scores.observed is not None:  # missing readings: expected statistics
+            observed = scores.observed.reshape(frames.shape)
+            missing.accumulate(self, stats, frames, observed, state_weights, scores.within_state)
+            return
         N, M, D = self.n_states, self.n_components, self.n_features
         frames64 = frames.double()
         state_weights64 = state_weights.double()
