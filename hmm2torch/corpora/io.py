@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from hmm2torch.io_utils import atomic_write_text, check_regular_file, parse_json
+from hmm2torch.corpora.columnar import read_csv_body
 from hmm2torch.corpora.core import FORMAT_VERSION, Corpus, CorpusError, Run, Segment, SensorSpec
 
 MANIFEST = "manifest.json"
@@ -73,6 +74,9 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
             missing = [c for c in (required or []) if c not in header]
             if missing:
                 raise CorpusFormatError(f"{path}:1: missing columns {missing} (header has {header})")
+            body = read_csv_body(path, len(header))  # low memory; None: the checks below name the cause
+            if body is not None:
+                return header, body
             rows: list[list[float]] = []
             for row in reader:
                 if not row:

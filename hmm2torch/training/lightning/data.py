@@ -1,14 +1,21 @@
 """Lightning data modules of padded sequence batches: one or several classes per batch
-(:class:`PaddedSequenceDataModule`, its shard sampler under DDP) or one class per batch
-(:class:`ClassBatchDataModule`)."""
+(:class:`PaddedSequenceDataModule`, its shard sampler under DDP), one class per batch
+(:class:`ClassBatchDataModule`), or read lazily from disk, each rank its own shard
+(:class:`ShardedSequenceDataModule`)."""
 
 from __future__ import annotations
 
-from typing import Sequence
+import math
+from typing import Iterator, Sequence
 
 import lightning as L
+import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler, TensorDataset
+from torch.utils.data import DataLoader, Dataset, Sampler, TensorDataset
+
+from ...corpora.sharded import SequenceShards
+
+UNEVEN = ("pad", "drop")
 
 
 class ShardSampler(Sampler[int]):
@@ -176,3 +183,142 @@ class ClassBatchDataModule(L.LightningDataModule):
         rank = trainer.global_rank if trainer is not None else 0
         world = trainer.world_size if trainer is not None else 1
         return DataLoader(chunks, batch_size=None, sampler=ShardSampler(len(chunks), rank, world))
+
+
+def _rank_world(module: L.LightningDataModule) -> tuple[int, int]:
+    trainer = getattr(module, "trainer", None)
+    return (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
+
+
+class _ShardBatches(Dataset):
+    """Batch ``b`` of a rank: the sequences ``batches[b]`` read from disk and padded to the
+    batch's longest (an empty index array gives the empty batch ``(0, 1, D)``)."""
+
+    def __init__(self, data: SequenceShards, batches: list[np.ndarray], dtype: torch.dtype | None):
+        self.data, self.batches, self.dtype = data, batches, dtype
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return read_batch(self.data, self.batches[b], self.dtype)
+
+
+def read_batch(
+    data: SequenceShards, indices: np.ndarray, dtype: torch.dtype | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``x (B, T, D)`` zero-padded to the longest of the sequences ``indices`` (in the stored
+    dtype, or ``dtype``), ``lengths (B,)``, ``labels (B,)``; B = 0 gives ``x (0, 1, D)``."""
+    idx = np.asarray(indices, dtype=np.int64)
+    lengths = torch.as_tensor(data.lengths[idx])
+    labels = torch.as_tensor(data.labels[idx])
+    T = int(lengths.max()) if len(idx) else 1
+    np_dtype = data.dtype if dtype is None else torch.empty((), dtype=dtype).numpy().dtype
+    x = np.zeros((len(idx), T, data.dim), dtype=np_dtype)
+    for k, i in enumerate(idx):
+        x[k, : lengths[k]] = data.read(int(i))
+    return torch.from_numpy(x), lengths, labels
+
+
+class ShardedSequenceDataModule(L.LightningDataModule):
+    """Sequences read from disk batch by batch, each rank only its shard.
+
+    ``train`` / ``val``: :class:`~hmm2torch.corpora.sharded.SequenceShards` or a path that
+    :meth:`SequenceShards.open` reads (a sequence directory, an ``.npz`` file, a corpus
+    directory). Rank r of w reads the sequences r, r + w, ... (in that order, the shard of
+    :class:`ShardSampler`) in batches of ``batch_size`` consecutive ones, each padded to its own
+    longest sequence, in the stored dtype (``dtype``: cast each batch). No rank holds more than
+    one batch (``num_workers`` > 0: that many more, read ahead).
+
+    Every rank gets the same number of batches, so nothing waits on a rank that has finished:
+    ``uneven="pad"`` (default) ends the shorter shards with empty batches ``x (0, 1, D)`` (EM
+    skips them, so its statistics stay those of the whole corpus); ``uneven="drop"`` cuts every
+    shard to the shortest one's batch count (the sequences of the cut batches are not used).
+
+    ``reduced_setup``: :class:`EMModule` computes the variance floors, the initialisation and the
+    validation log-likelihood from statistics of each rank's shard summed over the ranks
+    (:mod:`hmm2torch.training.reduced`), never from the whole set on one rank. ``class_data``
+    (for the modules that need it) reads every sequence of a class into memory."""
+
+    reduced_setup = True
+
+    def __init__(
+        self,
+        train: SequenceShards | str,
+        val: SequenceShards | str | None = None,
+        batch_size: int = 32,
+        n_classes: int | None = None,
+        dtype: torch.dtype | None = None,
+        uneven: str = "pad",
+        num_workers: int = 0,
+    ):
+        super().__init__()
+        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+            raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
+        if uneven not in UNEVEN:
+            raise ValueError(f"uneven: expected one of {UNEVEN}, got {uneven!r}")
+        if not isinstance(num_workers, int) or num_workers < 0:
+            raise ValueError(f"num_workers: expected a non-negative integer, got {num_workers!r}")
+        self.train = train if isinstance(train, SequenceShards) else SequenceShards.open(train)
+        if isinstance(val, str):
+            val = SequenceShards.open(val, split="validation")
+        self.val = val
+        if len(self.train) == 0:
+            raise ValueError("train: no sequence")
+        if val is not None and val.dim != self.train.dim:
+            raise ValueError(f"val: dimension {val.dim}, the training sequences have {self.train.dim}")
+        self.n_classes = int(n_classes if n_classes is not None else int(self.train.labels.max()) + 1)
+        self.batch_size, self.dtype, self.uneven, self.num_workers = batch_size, dtype, uneven, num_workers
+
+    @property
+    def dim(self) -> int:
+        return self.train.dim
+
+    def _data(self, split: str) -> SequenceShards | None:
+        if split not in ("train", "val"):
+            raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
+        return self.train if split == "train" else self.val
+
+    def shard_batches(self, split: str = "train", rank: int | None = None, world_size: int | None = None):
+        """This rank's batches as index arrays into the split's sequences, as many on every
+        rank (see ``uneven``)."""
+        data = self._data(split)
+        if rank is None or world_size is None:
+            rank, world_size = _rank_world(self)
+        if data is None:
+            return []
+        own = data.shard(rank, world_size)
+        bs = self.batch_size
+        batches = [own[s : s + bs] for s in range(0, len(own), bs)]
+        n = len(data)
+        most = math.ceil(math.ceil(n / world_size) / bs)  # rank 0 holds the largest shard
+        fewest = math.ceil((n // world_size) / bs)
+        if self.uneven == "drop":
+            return batches[:fewest]
+        return batches + [own[:0]] * (most - len(batches))
+
+    def iter_batches(self, split: str = "train") -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """This rank's batches ``(x, lengths, labels)``, read one at a time (empty ones skipped)."""
+        data = self._data(split)
+        for idx in self.shard_batches(split):
+            if len(idx):
+                yield read_batch(data, idx, self.dtype)
+
+    def _loader(self, split: str):
+        data = self._data(split)
+        ds = _ShardBatches(data, self.shard_batches(split), self.dtype)
+        return DataLoader(ds, batch_size=None, shuffle=False, num_workers=self.num_workers)
+
+    def train_dataloader(self):
+        return self._loader("train")
+
+    def val_dataloader(self):
+        return [] if self.val is None else self._loader("val")
+
+    def class_data(self, c: int, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
+        """Every sequence of class ``c`` (all ranks' shards) read into one padded batch."""
+        data = self._data(split)
+        if data is None:
+            return torch.zeros(0, 1, self.dim), torch.zeros(0, dtype=torch.long)
+        x, ln, _ = read_batch(data, np.flatnonzero(data.labels == c), self.dtype)
+        return x, ln

@@ -15,6 +15,7 @@ from torch import nn
 
 from ...checkpoint import check_state_dict, checkpoint_source
 from ..em import EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
+from ..reduced import initialise_from_shards, shard_validation
 from ..robust import NonFiniteError, log_safeguard_summary
 
 log = logging.getLogger("hmm2torch.training")
@@ -131,6 +132,9 @@ class EMModule(L.LightningModule):
         dm = self.trainer.datamodule
         if dm is None or not hasattr(dm, "class_data"):
             raise ValueError("datamodule: EMModule needs a PaddedSequenceDataModule")
+        if getattr(dm, "reduced_setup", False):  # sharded data: statistics of every rank's shard, summed
+            self.floors, self.n_frames = initialise_from_shards(self.models, dm, self.config, self._sum, self.names)
+            return
         for c, model in enumerate(self.models):
             x, ln = dm.class_data(c)
             if x.shape[0] == 0:
@@ -143,11 +147,19 @@ class EMModule(L.LightningModule):
     def configure_optimizers(self):
         return None
 
+    def _sum(self, t: torch.Tensor) -> torch.Tensor:
+        """``t`` summed over the ranks (the identity on one process)."""
+        if self.trainer.world_size == 1:
+            return t
+        return self.trainer.strategy.reduce(t.to(self.device), reduce_op="sum").cpu()
+
     def on_train_epoch_start(self) -> None:
         self._stats = [new_stats(m) for m in self.models]
 
     def training_step(self, batch, batch_idx):
         x, lengths, labels = batch
+        if len(lengths) == 0:  # an empty batch that evens out the shards' batch counts
+            return None
         first = int(labels[0]) if len(labels) else 0
         if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
             model = self.models[first]
@@ -225,6 +237,8 @@ class EMModule(L.LightningModule):
         dm = self.trainer.datamodule
         if getattr(dm, "val", None) is None:
             return {}
+        if getattr(dm, "reduced_setup", False):
+            return shard_validation(self.models, dm, self.names, self._sum)
         out, tot, frames = {}, 0.0, 0
         for c, model in enumerate(self.models):
             x, ln = dm.class_data(c, "val")
