@@ -242,7 +242,8 @@ def npz_member(path: Path, name: str, mmap_required: bool = False) -> np.ndarray
         n_name, n_extra = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
         fh.seek(info.header_offset + 30 + n_name + n_extra)
         version = np.lib.format.read_magic(fh)
-        shape, fortran, dtype = np.lib.format._read_array_header(fh, version)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(fh)
         offset = fh.tell()
     if dtype.hasobject:
         raise ValueError(f"{path}: {name} holds Python objects")

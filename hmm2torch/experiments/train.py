@@ -150,7 +150,11 @@ def _group_schemas() -> dict[str, dict[str, type]]:
         ],
     )
     return {
-        "data": {"simulated": target_schema(data.SimulatedDataModule), "arrays": target_schema(data.NpzDataModule)},
+        "data": {
+            "simulated": target_schema(data.SimulatedDataModule),
+            "arrays": target_schema(data.NpzDataModule),
+            "shards": target_schema(lightning.ShardedSequenceDataModule),
+        },
         "model": {"hmm2": target_schema(build_model, provided=("emission",), partial=True)},
         "emission": {"gmm": target_schema(build_emission, provided=("n_states", "dim", "seed"), partial=True)},
         "training": {

@@ -1,12 +1,18 @@
 """Data for training: padded batches of sequences with class labels.
 
 ``SimulatedDataModule`` samples every class from a known HMM2 (the default data until the corpora
-land); ``NpzDataModule`` reads ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` from a file.
+land); ``NpzDataModule`` reads ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` from a file
+(memory-mapped). Data larger than memory: :class:`~hmm2torch.training.lightning.ShardedSequenceDataModule`.
+
+``pad_shards`` (both): under DDP every rank gets as many sequences, the shorter shards repeating
+a few (the equal batch counts gradient training needs; EM counts the repeats twice).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -100,6 +106,7 @@ class SimulatedDataModule(PaddedSequenceDataModule):
         separation: float = 3.0,
         batch_size: int = 16,
         seed: int = 1234,
+        pad_shards: bool = False,
     ):
         for name, v in (
             ("n_classes", n_classes),
@@ -123,20 +130,43 @@ class SimulatedDataModule(PaddedSequenceDataModule):
             vy.append(torch.full((n_val,), c))
         val = (torch.cat(vx), torch.cat(vl), torch.cat(vy)) if n_val > 0 else None
         super().__init__(
-            torch.cat(xs), torch.cat(ls), torch.cat(ys), batch_size=batch_size, val=val, n_classes=n_classes
+            torch.cat(xs),
+            torch.cat(ls),
+            torch.cat(ys),
+            batch_size=batch_size,
+            val=val,
+            n_classes=n_classes,
+            pad_shards=pad_shards,
         )
 
 
 class NpzDataModule(PaddedSequenceDataModule):
-    def __init__(self, path: str, batch_size: int = 32, val_fraction: float = 0.0, seed: int = 0):
-        with np.load(path) as f:
-            x = torch.as_tensor(f["x"])
-            lengths = torch.as_tensor(f["lengths"]).long()
-            labels = (
-                torch.as_tensor(f["labels"]).long() if "labels" in f else torch.zeros(len(lengths), dtype=torch.long)
-            )
-        if x.dtype not in (torch.float32, torch.float64):
-            x = x.double()
+    """``x (B, T, D)``, ``lengths (B,)`` and optional ``labels (B,)`` of an ``.npz`` file.
+
+    ``x`` stored without compression (``numpy.savez``) is memory-mapped read-only: batches read
+    their rows from disk, and only the validation split (``val_fraction`` > 0: both splits) is
+    copied into memory. Integer ``x`` is cast to float64 (a copy). EM's floors and
+    initialisation still see each class whole; for the statistics summed over ranks and reading
+    per shard, see :class:`~hmm2torch.training.lightning.ShardedSequenceDataModule`."""
+
+    def __init__(
+        self, path: str, batch_size: int = 32, val_fraction: float = 0.0, seed: int = 0, pad_shards: bool = False
+    ):
+        from ..corpora.sharded import npz_member
+
+        p = Path(path)
+        x_np = npz_member(p, "x")
+        lengths = torch.as_tensor(np.array(npz_member(p, "lengths"))).long()
+        try:
+            labels = torch.as_tensor(np.array(npz_member(p, "labels"))).long()
+        except KeyError:
+            labels = torch.zeros(len(lengths), dtype=torch.long)
+        if x_np.dtype in (np.float32, np.float64):
+            with warnings.catch_warnings():  # read-only memory map: the module never writes to x
+                warnings.simplefilter("ignore", UserWarning)
+                x = torch.as_tensor(x_np)
+        else:
+            x = torch.as_tensor(np.asarray(x_np, dtype=np.float64))
         val = None
         if val_fraction > 0:
             g = torch.Generator().manual_seed(seed)
@@ -145,4 +175,4 @@ class NpzDataModule(PaddedSequenceDataModule):
             vi, ti = perm[:nv].sort().values, perm[nv:].sort().values
             val = (x[vi], lengths[vi], labels[vi])
             x, lengths, labels = x[ti], lengths[ti], labels[ti]
-        super().__init__(x, lengths, labels, batch_size=batch_size, val=val)
+        super().__init__(x, lengths, labels, batch_size=batch_size, val=val, pad_shards=pad_shards)

@@ -3,6 +3,9 @@
 * :class:`PaddedSequenceDataModule` - padded batches ``(x (B, T, D), lengths (B,), labels (B,))``
   of one or several classes; under DDP every process reads its own shard (no sequence is
   repeated, unlike Lightning's DistributedSampler, so EM statistics stay exact).
+* :class:`ShardedSequenceDataModule` - sequences read from disk batch by batch, each rank only
+  its shard, as many batches on every rank; EM's floors, initialisation and validation from
+  statistics summed over the ranks.
 * :class:`ClassBatchDataModule` - one training set per class, each padded to its own longest
   sequence (classes may differ in length and feature dimension), served one class per batch.
 * :class:`EMModule` - EM with manual optimisation: ``training_step`` accumulates sufficient
@@ -29,7 +32,13 @@ name (``train/loglik/<scope>/<class>``, totals ``train/loglik/<scope>``). Gradie
 """
 
 from .callbacks import PROGRESS_NAMES, EMProgressBar, build_checkpoint, build_early_stopping
-from .data import ClassBatchDataModule, PaddedSequenceDataModule, ShardSampler, collate_padded
+from .data import (
+    ClassBatchDataModule,
+    PaddedSequenceDataModule,
+    ShardedSequenceDataModule,
+    ShardSampler,
+    collate_padded,
+)
 from .modules import (
     EM_COUNTERS,
     LIGHTNING_EM_OPTIONS,
@@ -51,6 +60,7 @@ __all__ = [
     "GradientModule",
     "PaddedSequenceDataModule",
     "ShardSampler",
+    "ShardedSequenceDataModule",
     "advance_step_counter",
     "build_checkpoint",
     "build_early_stopping",

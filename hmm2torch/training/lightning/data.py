@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Iterator, Sequence
 
 import lightning as L
@@ -248,7 +249,7 @@ class ShardedSequenceDataModule(L.LightningDataModule):
         val: SequenceShards | str | None = None,
         batch_size: int = 32,
         n_classes: int | None = None,
-        dtype: torch.dtype | None = None,
+        dtype: torch.dtype | str | None = None,
         uneven: str = "pad",
         num_workers: int = 0,
     ):
@@ -259,8 +260,11 @@ class ShardedSequenceDataModule(L.LightningDataModule):
             raise ValueError(f"uneven: expected one of {UNEVEN}, got {uneven!r}")
         if not isinstance(num_workers, int) or num_workers < 0:
             raise ValueError(f"num_workers: expected a non-negative integer, got {num_workers!r}")
+        for name, v in (("train", train), ("val", val)):
+            if not (isinstance(v, (SequenceShards, str, os.PathLike)) or (name == "val" and v is None)):
+                raise ValueError(f"{name}: expected SequenceShards or a path, got {type(v).__name__}")
         self.train = train if isinstance(train, SequenceShards) else SequenceShards.open(train)
-        if isinstance(val, str):
+        if isinstance(val, (str, os.PathLike)):
             val = SequenceShards.open(val, split="validation")
         self.val = val
         if len(self.train) == 0:
@@ -268,6 +272,10 @@ class ShardedSequenceDataModule(L.LightningDataModule):
         if val is not None and val.dim != self.train.dim:
             raise ValueError(f"val: dimension {val.dim}, the training sequences have {self.train.dim}")
         self.n_classes = int(n_classes if n_classes is not None else int(self.train.labels.max()) + 1)
+        if isinstance(dtype, str):
+            if not isinstance(getattr(torch, dtype, None), torch.dtype) or not getattr(torch, dtype).is_floating_point:
+                raise ValueError(f"dtype: expected a torch floating dtype name (float32, float64), got {dtype!r}")
+            dtype = getattr(torch, dtype)
         self.batch_size, self.dtype, self.uneven, self.num_workers = batch_size, dtype, uneven, num_workers
 
     @property
