@@ -238,3 +238,28 @@ def test_two_gloo_processes_over_unequal_lazy_shards_equal_one(tmp_path):
             torch.testing.assert_close(a[k], b[k], rtol=1e-10, atol=1e-12, msg=k)
     for ha, hb in zip(outs["one"]["history"], outs["ddp"]["history"]):
         assert [h["log_likelihood"] for h in ha] == pytest.approx([h["log_likelihood"] for h in hb], rel=1e-12)
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_corpus_runs_are_read_one_file_per_sequence_of_the_shard(tmp_path, fmt, monkeypatch):
+    if fmt == "parquet":
+        pytest.importorskip("pyarrow")
+    sys.path.insert(0, os.path.join(ROOT, "tests", "corpora"))
+    from corpora_helpers import small_corpus
+
+    corpus = small_corpus(n_runs=5)
+    corpus.splits["train"] = ["r0", "r1", "r2", "r4"]
+    io.write_corpus(corpus, tmp_path / "c", fmt=fmt)
+    data = SequenceShards.open(tmp_path / "c", split="train")
+    assert list(data.lengths) == [corpus.runs[i].n_frames for i in (0, 1, 2, 4)] and data.dim == 2
+    opened = []
+    real_read_table = io.read_table
+    monkeypatch.setattr(io, "read_table", lambda p, req=None: opened.append(p.name) or real_read_table(p, req))
+    dm = ShardedSequenceDataModule(data, batch_size=1)
+    for rank, names in ((0, ["r0.", "r2."]), (1, ["r1.", "r4."])):
+        opened.clear()
+        for idx in dm.shard_batches("train", rank, 2):
+            x, ln, _ = read_batch(data, idx)
+            run = corpus.runs[int(data.sources[int(idx[0])][0].stem[1:])]
+            assert np.array_equal(x[0, : ln[0]].numpy(), run.frames)
+        assert [n.split(".")[0] + "." for n in opened] == names
