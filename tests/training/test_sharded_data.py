@@ -263,3 +263,21 @@ def test_corpus_runs_are_read_one_file_per_sequence_of_the_shard(tmp_path, fmt, 
             run = corpus.runs[int(data.sources[int(idx[0])][0].stem[1:])]
             assert np.array_equal(x[0, : ln[0]].numpy(), run.frames)
         assert [n.split(".")[0] + "." for n in opened] == names
+
+
+def test_pad_shards_and_the_shards_module_are_reachable_from_the_config(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from hmm2torch.experiments.train import register_configs
+
+    register_configs()
+    x, lengths, labels = _ragged(n=5)
+    train = _write_dir(tmp_path / "tr", x, lengths, labels)
+    with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base="1.3"):
+        sim = compose("train", overrides=["data.pad_shards=true", "data.n_train=3"])
+        shards = compose("train", overrides=["data=shards", f"data.train={train}", "data.uneven=drop"])
+    dm = instantiate(sim.data)
+    assert dm.pad_shards is True and dm.train_dataloader().sampler.pad is True
+    dm = instantiate(shards.data)
+    assert isinstance(dm, ShardedSequenceDataModule) and dm.uneven == "drop" and len(dm.train) == 5
