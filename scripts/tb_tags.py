@@ -1,115 +1,12 @@
 #!/usr/bin/env python
-"""List what a TensorBoard log folder holds, read back with tensorboard's EventAccumulator:
+"""``python scripts/tb_tags.py ...``: the same as the ``hmm2-tb-tags`` command (hmm2torch/experiments/tb_tags.py)."""
 
-    python scripts/tb_tags.py outputs/recognize/indoor/<run>/tensorboard
-
-one line per scalar tag (its steps), image (figure) and text tag of every run in the folder (the
-folder itself and each sub-folder with event files), and the HParams sessions (their hparams and
-metrics). Tags that differ in their last part only and share their steps are listed on one line
-(``train/loglik/left/{corridor,door_door}``) unless ``--full``."""
-
-from __future__ import annotations
-
-import argparse
 import os
 import sys
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-def _steps(steps: list[int]) -> str:
-    if len(steps) > 6 and steps == list(range(steps[0], steps[0] + len(steps))):
-        return f"{steps[0]}..{steps[-1]}"
-    return ",".join(map(str, steps))
-
-
-def runs(log_dir: str) -> list[str]:
-    """The folder and its sub-folders holding event files (TensorBoard's runs), sorted."""
-    out = []
-    for d, _, files in os.walk(log_dir):
-        if any(f.startswith("events.out.tfevents") for f in files):
-            out.append(d)
-    return sorted(out)
-
-
-def _grouped(steps_by_tag: dict[str, list[int]], full: bool) -> list[tuple[str, list[int]]]:
-    if full:
-        return sorted(steps_by_tag.items())
-    groups: dict[tuple[str, tuple], list[str]] = {}
-    for tag, steps in steps_by_tag.items():
-        head, _, last = tag.rpartition("/")
-        groups.setdefault((head, tuple(steps)), []).append(last)
-    out = []
-    for (head, steps), lasts in groups.items():
-        if len(lasts) >= 3 and head:
-            out.append((f"{head}/{{{','.join(sorted(lasts))}}}", list(steps)))
-        else:
-            out.extend(((f"{head}/{last}" if head else last), list(steps)) for last in lasts)
-    return sorted(out)
-
-
-def describe(log_dir: str, full: bool = False) -> list[str]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    from tensorboard.plugins.hparams import plugin_data_pb2
-
-    lines, sessions = [], []
-    for d in runs(log_dir):
-        acc = EventAccumulator(d, size_guidance={"scalars": 0, "images": 0, "tensors": 0})
-        acc.Reload()
-        rel = os.path.relpath(d, log_dir)
-        tags = acc.Tags()
-        try:
-            content = acc.PluginTagToContent("hparams")
-        except KeyError:  # no hparams in this run
-            content = {}
-        if "_hparams_/session_start_info" in content:
-            start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
-            hp = {
-                k: (
-                    v.number_value
-                    if v.HasField("number_value")
-                    else v.string_value
-                    if v.HasField("string_value")
-                    else v.bool_value
-                )
-                for k, v in start.session_start_info.hparams.items()
-            }
-            mets = {t: acc.Scalars(t)[-1].value for t in tags["scalars"]}
-            sessions.append((rel, hp, mets))
-            if rel != ".":  # a session run of its own: listed with the sessions
-                continue
-        lines.append(f"run {rel}:")
-        scalars = {t: [e.step for e in acc.Scalars(t)] for t in tags["scalars"]}
-        for t, steps in _grouped(scalars, full):
-            lines.append(f"  scalar {t}  steps {_steps(steps)}")
-        for t in sorted(tags["images"]):
-            lines.append(f"  image  {t}  steps {_steps([e.step for e in acc.Images(t)])}")
-        for t in sorted(tags.get("tensors", [])):
-            if not t.startswith("_hparams_"):
-                lines.append(f"  tensor {t}")
-        if "_hparams_/experiment" in content:
-            exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
-            lines.append(
-                f"  hparams experiment: hparams {[h.name for h in exp.hparam_infos]}; "
-                f"metrics {[m.name.tag for m in exp.metric_infos]}"
-            )
-    if sessions:
-        lines.append(f"HParams sessions ({len(sessions)}; hparams with a '/' not shown):")
-        for rel, hp, mets in sessions:
-            short = {k: v for k, v in hp.items() if "/" not in k}
-            lines.append(f"  {rel}: {short} -> " + ", ".join(f"{k}={v:g}" for k, v in sorted(mets.items())))
-    return lines
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("log_dir", help="a TensorBoard log folder (e.g. <run>/tensorboard)")
-    ap.add_argument("--full", action="store_true", help="one line per tag")
-    args = ap.parse_args(argv)
-    if not os.path.isdir(args.log_dir):
-        print(f"log_dir: {args.log_dir} is not a folder", file=sys.stderr)
-        return 2
-    print("\n".join(describe(args.log_dir, args.full)))
-    return 0
-
+from hmm2torch.experiments.tb_tags import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

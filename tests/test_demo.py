@@ -12,3 +12,17 @@ def test_demo_model_durations_are_the_papers_two_parameter_shape():
     pmf = m.duration_pmf(1, 10).double()
     assert abs(float(pmf[1]) - 0.4) < 1e-6  # 1 - a_ijj
     assert abs(float(pmf[3] / pmf[2]) - 0.85) < 1e-6  # geometric decay a_jjj
+
+
+def test_demo_clock_starts_after_a_warm_up_call(monkeypatch):
+    """The printed decode time excludes kernel compilation: the model runs once before the clock starts."""
+    from hmm2torch.experiments import demo
+    from hmm2torch.model import HMM2
+
+    events: list[str] = []
+    real_ll, real_clock = HMM2.log_likelihood, demo.time.perf_counter
+    monkeypatch.setattr(HMM2, "log_likelihood", lambda self, *a, **k: (events.append("ll"), real_ll(self, *a, **k))[1])
+    monkeypatch.setattr(demo.time, "perf_counter", lambda: (events.append("clock"), real_clock())[1])
+    r = run_demo(n_sequences=4, length=20)
+    assert events.count("ll") == 2 and events.index("ll") < events.index("clock")
+    assert r.seconds > 0

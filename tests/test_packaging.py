@@ -4,6 +4,7 @@ below ``outputs/`` of the current directory."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import stat
 import subprocess
@@ -20,6 +21,13 @@ COMMANDS = {
     "hmm2-simulate": "simulate",
     "hmm2-export": "export",
     "hmm2-detect": "detect",
+}
+
+TOOLS = {
+    "hmm2-demo": "demo:main",
+    "hmm2-inspect": "inspect:console",
+    "hmm2-plot": "inspect:plot_console",
+    "hmm2-tb-tags": "tb_tags:console",
 }
 
 
@@ -47,6 +55,10 @@ def test_wheel_ships_every_config_the_console_scripts_and_the_licence(wheel):
     entry_points = zipfile.ZipFile(wheel).read(info).decode()
     for command, function in {**COMMANDS, "hmm2-report": "report"}.items():
         assert f"{command} = hmm2torch.experiments.cli:{function}" in entry_points
+    for command, target in TOOLS.items():  # the tools are commands too, not only scripts/
+        assert f"{command} = hmm2torch.experiments.{target}" in entry_points
+        module = importlib.import_module(f"hmm2torch.experiments.{target.split(':')[0]}")
+        assert callable(getattr(module, target.split(":")[1]))
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "License-Expression: MIT" in meta
     assert not any(n.startswith(("scripts/", "tests/", "conf/")) for n in names)

@@ -1,10 +1,14 @@
 # Runs write below paths.output_root (outputs/ under the current directory; HMM2_OUTPUT_ROOT or
-# paths.output_root=DIR to move it).
+# paths.output_root=DIR to move it). Sweeps go to <task>/multirun/<date>/<job number>_<its overrides>,
+# the same folder name as every other command's sweeps (the overrides name its TensorBoard session).
 run:
   dir: ${paths.output_root}/${task_name}/runs/${now:%Y-%m-%d}_${now:%H-%M-%S}
 sweep:
-  dir: ${paths.output_root}/${task_name}/multiruns/${now:%Y-%m-%d}_${now:%H-%M-%S}
-  subdir: ${hydra.job.num}
+  dir: ${paths.output_root}/${task_name}/multirun/${now:%Y-%m-%d}_${now:%H-%M-%S}
+  subdir: ${hydra.job.num}_${hydra.job.override_dirname}
 job:
   chdir: false
   name: train
+  config:
+    override_dirname:
+      exclude_keys: [ckpt_path, paths.output_root, hydra/launcher]

@@ -17,7 +17,7 @@ class DemoResult(NamedTuple):
     agreement: float  # share of frames whose decoded state is the true one
     log_lik_per_frame: float
     frames: int
-    seconds: float
+    seconds: float  # forward + Viterbi of the batch, after a warm-up call (kernel compilation not counted)
 
 
 def left_right_demo_model(
@@ -60,11 +60,13 @@ def run_demo(n_sequences: int = 64, length: int = 80, seed: int = 0) -> DemoResu
     gen = torch.Generator().manual_seed(seed)
     x, states = model.sample(n_sequences, length, generator=gen)
     lengths = torch.randint(length // 2, length + 1, (n_sequences,), generator=gen)
-    t0 = time.perf_counter()
     with torch.no_grad():
+        model.log_likelihood(x[:1], lengths[:1])  # warm-up: the kernels compile (or load from the cache) here
+        model.viterbi(x[:1], lengths[:1])
+        t0 = time.perf_counter()
         ll = model.log_likelihood(x, lengths)
         decoded = model.viterbi(x, lengths).states
-    seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
     valid = torch.arange(length)[None, :] < lengths[:, None]
     agreement = float((decoded == states)[valid].double().mean())
     frames = int(lengths.sum())
@@ -77,7 +79,7 @@ def main() -> None:
     print(f"  sampled {r.frames} frames in 64 sequences of mixed length")
     print(f"  log-likelihood per frame: {r.log_lik_per_frame:.3f}")
     print(f"  Viterbi agreement with the true states: {100 * r.agreement:.1f}%")
-    print(f"  forward + Viterbi took {r.seconds * 1e3:.1f} ms")
+    print(f"  forward + Viterbi took {r.seconds * 1e3:.1f} ms (after a one-sequence warm-up that compiles the kernels)")
 
 
 if __name__ == "__main__":
