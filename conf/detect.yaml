@@ -2,6 +2,10 @@
 #   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt corpus_dir=outputs/deploy/corpora/indoor run=test_000
 #   python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.json runtime=onnx csv=/path/run.csv
 #   cat frames.csv | python scripts/detect.py artefact=outputs/deploy/indoor/detector_left.pt
+defaults:
+  - _self_
+  - override hydra/help: detect   # --help: this command's groups and main keys
+
 artefact: ???            # <name>.pt (TorchScript) or <name>.json (metadata; needed for runtime=onnx)
 runtime: torchscript     # torchscript | onnx
 corpus_dir: null         # a corpus directory (scripts/simulate.py) ...

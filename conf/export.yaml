@@ -3,6 +3,10 @@
 #     (a scripts/recognize.py checkpoint: one <name>_<track>.* per track, e.g. detector_left.pt / detector_right.pt)
 #   python scripts/export.py checkpoint=outputs/deploy/indoor/recogniser.pt out_dir=outputs/deploy/indoor/export
 #   python scripts/export.py checkpoint=... onnx.window=null          # TorchScript + metadata only
+defaults:
+  - _self_
+  - override hydra/help: export   # --help: this command's groups and main keys
+
 checkpoint: ???          # a hmm2torch-recogniser checkpoint (Recogniser.save) or a recognition checkpoint
 out_dir: ${paths.output_root}/deploy/export
 name: detector           # writes <name>.pt, <name>.onnx, <name>.json (<name>_<track>.* per track of a multi-track checkpoint)
@@ -11,7 +15,9 @@ corpus_dir: null         # sensor units + frame period for the metadata: a corpu
                          # the corpus from the recognition checkpoint's config); null = sensor names only
 max_lag: 100             # streaming: frames after which an undecided frame is forced (fixed lag)
 onnx:
-  window: 10             # frames per ONNX window step; null = no ONNX file
+  window: 10             # frames per ONNX window step (the ONNX model's fixed input length W; the host pads the
+                         # last block, so W sets runtime calls and latency, not labels); null = no ONNX file
+                         # (TorchScript only: needs neither onnx nor onnxruntime)
 paths:
   output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it
 check:

@@ -21,6 +21,7 @@ defaults:
   - logger: tensorboard
   - _self_
   - experiment: null
+  - override hydra/help: recognize   # --help: this command's groups and main keys
 
 hydra:
   run:

@@ -2,6 +2,7 @@
 defaults:
   - corpus: indoor
   - _self_
+  - override hydra/help: simulate   # --help: this command's groups and main keys
 
 out_dir: ${paths.output_root}/corpora/${corpus.name}
 paths:

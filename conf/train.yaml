@@ -20,4 +20,4 @@ defaults:
   - hydra: default
   # training experiments override any of the above (train_experiment=NAME, conf/train_experiment/)
   - train_experiment: null
-  - override hydra/help: train
+  - override hydra/help: train   # --help: this command's groups and main keys

@@ -29,6 +29,7 @@ import math
 import os
 import platform
 import shutil
+import tempfile
 from typing import Any
 
 import torch
@@ -63,6 +64,7 @@ __all__ = [
     "load_detector",
     "load_torchscript",
     "metadata",
+    "missing_packages",
     "read_metadata",
 ]
 
@@ -214,6 +216,24 @@ def export_onnx(rec, path: str, window: int = 10, max_lag: int = 100, opset: int
 # all artefacts
 
 
+ONNX_PACKAGES = ("onnx",)  # what writing the ONNX step needs (the ``deploy`` extra); onnxruntime runs it
+
+
+def missing_packages(names) -> list[str]:
+    """The packages of ``names`` that cannot be imported here (looked up, not imported)."""
+    import importlib.util
+
+    out = []
+    for n in names:
+        try:
+            found = importlib.util.find_spec(n) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            out.append(n)
+    return out
+
+
 def export(
     rec,
     out_dir: str,
@@ -223,11 +243,42 @@ def export(
     source: str | None = None,
 ) -> dict[str, str]:
     """Write ``<name>.pt``, ``<name>.onnx`` (when ``onnx_window``), ``detector_host.py`` and
-    ``<name>.json`` (files mode 0644); returns their paths by kind."""
+    ``<name>.json`` (files mode 0644) into ``out_dir``; returns their paths by kind.
+
+    The optional packages are checked first (``onnx_window`` without ``onnx``: a ``ValueError``
+    before any work). Every file is written into a temporary folder beside ``out_dir`` and moved
+    in only when all are complete: a new ``out_dir`` appears whole by one rename, an existing one
+    gets each file replaced by a rename; a failure leaves ``out_dir`` as it was."""
     rec = as_recogniser(rec)
-    if not isinstance(name, str) or not name or os.sep in name:
+    if not isinstance(name, str) or not name or os.sep in name or name.startswith("."):
         raise ValueError(f"name: expected a plain file stem, got {name!r}")
-    os.makedirs(out_dir, exist_ok=True)
+    if onnx_window:
+        missing = missing_packages(ONNX_PACKAGES)
+        if missing:
+            raise ValueError(
+                f"onnx_window: writing the ONNX window step needs {', '.join(missing)} (pip install "
+                f"'hmm2torch[deploy]'); onnx_window=None writes the TorchScript artefact only"
+            )
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f".tmp-{os.path.basename(out_dir)}-", dir=parent)
+    try:
+        names = _write_artefacts(rec, tmp, name, max_lag, onnx_window, source)
+        if not os.path.exists(out_dir):
+            os.chmod(tmp, 0o755)
+            os.rename(tmp, out_dir)
+        else:
+            for kind in names:
+                os.replace(os.path.join(tmp, names[kind]), os.path.join(out_dir, names[kind]))
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+    return {kind: os.path.join(out_dir, f) for kind, f in names.items()}
+
+
+def _write_artefacts(rec, out_dir: str, name: str, max_lag: int, onnx_window, source) -> dict[str, str]:
+    """Every artefact file in ``out_dir`` (a fresh folder); returns their file names by kind."""
     dec = rec.decoder(max_lag=max_lag)
     meta = metadata(rec, dec, source)
     paths = {"torchscript": os.path.join(out_dir, f"{name}.pt")}
@@ -250,4 +301,4 @@ def export(
             json.dump(stamped, f, indent=1, allow_nan=False)
 
     atomic_write(paths["metadata"], write)
-    return paths
+    return {kind: os.path.basename(p) for kind, p in paths.items()}

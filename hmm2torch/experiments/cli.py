@@ -13,6 +13,8 @@ Every command writes below ``paths.output_root`` (``outputs/`` under the current
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 
 import hydra
@@ -21,6 +23,168 @@ from omegaconf import DictConfig
 from . import CONFIG_DIR
 
 _CONF = CONFIG_DIR  # absolute: the source tree's conf/ or the wheel's hmm2torch/conf
+_INFO_FLAGS = ("--help", "-h", "--hydra-help", "--cfg", "-c", "--info", "--resolve", "--shell-completion", "-sc")
+
+
+@contextlib.contextmanager
+def failure_marked():
+    """Inside a Hydra job: an exception (Ctrl-C included) leaves ``FAILED`` in the run folder with
+    its message and traceback, then propagates (Hydra prints it)."""
+    try:
+        yield
+    except BaseException as exc:
+        if not (isinstance(exc, SystemExit) and exc.code in (None, 0)):
+            from hydra.core.hydra_config import HydraConfig
+
+            from .preflight import mark_failed
+
+            if HydraConfig.initialized():
+                mark_failed(HydraConfig.get().runtime.output_dir, exc)
+        raise
+
+
+# the config groups each command composes (conf/<group>/), in the order its --help lists them
+JOB_GROUPS = {
+    "recognize": ("experiment", "corpus", "features", "recognition", "callbacks", "logger"),
+    "simulate": ("corpus",),
+    "export": (),
+    "detect": (),
+}
+
+
+def _job_groups(job: str) -> str:
+    """``group: option, option`` lines of a command's config groups (its --help)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from .train import TRAIN_GROUPS
+
+    groups = TRAIN_GROUPS if job == "train" else JOB_GROUPS.get(job, ())
+    if not groups:
+        return "(no config groups: every key is below)"
+    loader = GlobalHydra.instance().config_loader()
+    return "\n".join(f"{g}: {', '.join(loader.get_group_options(g))}" for g in groups)
+
+
+def _job_keys(job: str) -> str:
+    """The main keys of a command with their defaults (its --help): the typed roots' fields, or the
+    root file's top-level keys."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    if job == "train":
+        from .train import HPARAM_KEYS
+
+        return "\n".join(("seed, ckpt_path, save_models, paths.output_root", *HPARAM_KEYS))
+    if job == "recognize":
+        from .config import RecognizeConfig
+
+        root = RecognizeConfig()
+        lines = []
+        for f in dataclasses.fields(root):
+            value = getattr(root, f.name)
+            if f.name in ("hmm", "em", "validation", "decode"):
+                lines += [f"{f.name}.{g.name}: {getattr(value, g.name)}" for g in dataclasses.fields(value)]
+            elif f.name == "recognition":
+                lines += [f"recognition.{k}" for k in ("grammar", "entry_penalty", "grammar_scale", "operating_point")]
+            elif isinstance(value, (int, float, str, bool, type(None))) and f.name not in ("output_dir",):
+                lines.append(f"{f.name}: {value}")
+        return "\n".join(lines)
+    node = OmegaConf.to_container(OmegaConf.load(os.path.join(CONFIG_DIR, f"{job}.yaml")), resolve=False)
+    lines = [f"{k}: {v}" for k, v in node.items() if k not in ("defaults", "hydra", "paths")]
+    return "\n".join(lines).replace("$", "$$")  # the help page is a string.Template
+
+
+def register_help() -> None:
+    """The resolvers of the commands' --help pages (conf/hydra/help/<command>.yaml)."""
+    from omegaconf import OmegaConf
+
+    for name, fn in (("job_groups", _job_groups), ("job_keys", _job_keys), ("hmm2_config_dir", lambda: CONFIG_DIR)):
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
+
+
+def _groups() -> set[str]:
+    return {d for d in os.listdir(CONFIG_DIR) if os.path.isdir(os.path.join(CONFIG_DIR, d))}
+
+
+def check_command_line(config_name: str, argv: list[str], command: str) -> None:
+    """``SystemExit`` for an override whose key the composed config does not have, naming the
+    nearest valid key (composed with the command line's group choices, the first of a sweep)."""
+    if any(a in _INFO_FLAGS or a.startswith("--config") for a in argv):
+        return
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from .preflight import check_override_keys, config_keys
+
+    groups = _groups()
+    choices = []
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if sep and not arg.startswith("-") and key.lstrip("+~") in groups | {g for g in groups if "/" in g}:
+            choices.append(f"{key}={value.split(',')[0]}")
+    try:
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            cfg = compose(config_name, overrides=choices)
+    except (HydraException, OmegaConfBaseException):
+        return  # a bad group choice: Hydra's own run reports it with the options
+    try:
+        check_override_keys(argv, config_keys(cfg), groups, command)
+    except ValueError as exc:
+        sys.exit(str(exc))
+
+
+def _key(arg: str) -> str:
+    return arg.split("=", 1)[0].lstrip("+~")
+
+
+def _run_folder(path: str) -> str | None:
+    """The run folder (holding ``.hydra/overrides.yaml``) of a run folder or of a file inside one."""
+    p = os.path.abspath(path)
+    for _ in range(4):  # <run>/checkpoints/<track>/[embedded/]file at most
+        if os.path.isfile(os.path.join(p, ".hydra", "overrides.yaml")):
+            return p
+        p = os.path.dirname(p)
+    return None
+
+
+def resume_command_line(argv: list[str], command: str) -> list[str]:
+    """With ``ckpt_path=<run folder or a checkpoint in one>``: the resumed run's own overrides
+    (its ``.hydra/overrides.yaml``) first, then the command line's, which win key by key; a
+    training run folder as its ``checkpoints/last.ckpt``. Unchanged without ``ckpt_path``, or when
+    the file has no run folder (the command line alone then)."""
+    given = [a for a in argv if "=" in a and not a.startswith("-") and _key(a) == "ckpt_path"]
+    if not given:
+        return list(argv)
+    value = given[-1].split("=", 1)[1]
+    if not value or value in ("null", "last", "best", "hpc", "registry") or value.startswith("{"):
+        return list(argv)
+    path = os.path.abspath(value)
+    run = _run_folder(path)
+    out = list(argv)
+    if command == "hmm2-train" and os.path.isdir(path):
+        last = os.path.join(path, "checkpoints", "last.ckpt")
+        if not os.path.isfile(last):
+            sys.exit(f"{command}: ckpt_path={value}: a run folder without checkpoints/last.ckpt")
+        out = [f"ckpt_path={last}" if a is given[-1] else a for a in out]
+    if run is None:
+        return out
+    import yaml
+
+    with open(os.path.join(run, ".hydra", "overrides.yaml"), encoding="utf-8") as f:
+        saved = yaml.safe_load(f) or []
+    if not isinstance(saved, list):
+        sys.exit(f"{command}: {run}/.hydra/overrides.yaml: expected a list of overrides")
+    new = {_key(a) for a in argv if "=" in a and not a.startswith("-")}
+    kept = [
+        str(o)
+        for o in saved
+        if _key(str(o)) not in new and _key(str(o)) != "ckpt_path" and not _key(str(o)).startswith("hydra")
+    ]
+    print(f"{command}: resuming {run} with its own overrides {kept} (the command line's on top)")
+    return kept + out
 
 
 @hydra.main(version_base="1.3", config_path=_CONF, config_name="recognize")
@@ -30,9 +194,12 @@ def _recognize(cfg: DictConfig) -> float:
     import numpy as np
 
     from .hybrid import HybridResult
+    from .preflight import check_recognize_config
     from .recognize import RunResult, SelectionResult, run
 
-    res = run(cfg)
+    with failure_marked():
+        check_recognize_config(cfg)
+        res = run(cfg)
     if isinstance(res, (RunResult, HybridResult)):
         return float(res.table.rates()["recognized"])
     if isinstance(res, SelectionResult):
@@ -46,6 +213,9 @@ def recognize() -> None:
     from .train import register_configs
 
     register_configs()
+    sys.argv[1:] = resume_command_line(sys.argv[1:], "hmm2-recognize")
+    register_help()
+    check_command_line("recognize", sys.argv[1:], "hmm2-recognize")
     _recognize()
 
 
@@ -53,7 +223,8 @@ def recognize() -> None:
 def _train(cfg: DictConfig) -> float:
     from .train import train as train_job
 
-    metrics = train_job(cfg)
+    with failure_marked():
+        metrics = train_job(cfg)
     return metrics.get("final/train/loglik_per_frame", float("nan"))
 
 
@@ -66,6 +237,9 @@ def train() -> None:
     if refused:
         sys.exit(refused)
     register_configs()
+    sys.argv[1:] = resume_command_line(sys.argv[1:], "hmm2-train")
+    register_help()
+    check_command_line("train", sys.argv[1:], "hmm2-train")
     _train()
 
 
@@ -73,11 +247,14 @@ def train() -> None:
 def _simulate(cfg: DictConfig) -> None:
     from .simulate import run
 
-    run(cfg)
+    with failure_marked():
+        run(cfg)
 
 
 def simulate() -> None:
     """``hmm2-simulate``: write a simulated corpus (config root ``simulate``)."""
+    register_help()
+    check_command_line("simulate", sys.argv[1:], "hmm2-simulate")
     _simulate()
 
 
@@ -85,11 +262,14 @@ def simulate() -> None:
 def _export(cfg: DictConfig) -> None:
     from .export import run
 
-    run(cfg)
+    with failure_marked():
+        run(cfg)
 
 
 def export() -> None:
     """``hmm2-export``: a recogniser checkpoint -> TorchScript / ONNX / metadata (config root ``export``)."""
+    register_help()
+    check_command_line("export", sys.argv[1:], "hmm2-export")
     _export()
 
 
@@ -97,11 +277,14 @@ def export() -> None:
 def _detect(cfg: DictConfig) -> None:
     from .detect import run
 
-    run(cfg)
+    with failure_marked():
+        run(cfg)
 
 
 def detect() -> None:
     """``hmm2-detect``: replay frames through an exported detector online (config root ``detect``)."""
+    register_help()
+    check_command_line("detect", sys.argv[1:], "hmm2-detect")
     _detect()
 
 

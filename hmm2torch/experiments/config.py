@@ -38,6 +38,7 @@ __all__ = [
     "register_recognize_schema",
     "to_recognize_config",
     "override",
+    "nearest_key",
     "plain",
 ]
 
@@ -90,7 +91,7 @@ class DocsConfig:
 
 @dataclass
 class DecodeConfig:
-    device: str = "cpu"  # or cuda
+    device: str = "auto"  # auto: cuda when a CUDA device is visible, else cpu; or cpu, cuda, cuda:N
     beam: Optional[float] = None  # log-score beam (None: exact Viterbi)
     batch_size: int = 16
 
@@ -248,8 +249,15 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
     """A composed config (``DictConfig``, plain mapping or ``RecognizeConfig``) as the typed tree,
     interpolations resolved; validated against the schema (a ``ValueError`` naming the key)."""
     if isinstance(cfg, RecognizeConfig):
-        return cfg
-    from omegaconf.errors import OmegaConfBaseException
+        from .preflight import resolve_device
+
+        device = resolve_device(cfg.decode.device, "decode.device")
+        return (
+            cfg
+            if device == cfg.decode.device
+            else dataclasses.replace(cfg, decode=dataclasses.replace(cfg.decode, device=device))
+        )
+    from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
 
     try:
         node = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(cfg)
@@ -257,13 +265,22 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
         return _typed_tree(node)
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
-        raise ValueError(f"{key or 'config'}: {exc}") from None
+        hint = ""
+        if key and isinstance(exc, ConfigKeyError):
+            from .preflight import config_keys
+
+            near = nearest_key(str(key), config_keys(OmegaConf.structured(RecognizeConfig)))
+            hint = f" (did you mean {near}?)" if near else ""
+        raise ValueError(f"{key or 'config'}: {exc}{hint}") from None
 
 
 def _typed_tree(node: DictConfig) -> RecognizeConfig:
     """A structured recognize node as the typed tree: the untyped fields as plain containers,
     then the two untyped nodes that have a schema of their own typed by it."""
+    from .preflight import resolve_device
+
     typed = _untyped_as_plain(OmegaConf.to_object(node), OmegaConf.to_container(node, resolve=True))
+    typed.decode.device = resolve_device(typed.decode.device, "decode.device")
     if typed.hybrid is not None and typed.hybrid.sequence is not None:
         typed.hybrid.sequence = _typed_node(HybridSequenceConfig, typed.hybrid.sequence, "hybrid.sequence")
     if typed.recognition.operating_point is not None:
@@ -279,9 +296,13 @@ def _typed_node(cls: type, node: Any, key: str) -> Any:
         return node
     if not isinstance(node, dict):
         raise ValueError(f"{key}: expected null or a mapping, got {node!r}")
-    unknown = sorted(set(node) - {f.name for f in dataclasses.fields(cls)})
+    names = sorted(f.name for f in dataclasses.fields(cls))
+    unknown = sorted(set(node) - set(names))
     if unknown:
-        raise ValueError(f"{key}.{unknown[0]}: not a key of {cls.__name__}")
+        near = nearest_key(unknown[0], names)
+        raise ValueError(
+            f"{key}.{unknown[0]}: not a key of {cls.__name__}" + (f"; did you mean {key}.{near}?" if near else "")
+        )
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), node))
 
 
@@ -292,8 +313,10 @@ def _untyped_as_plain(obj: Any, data: Any, path: str = "") -> Any:
     names = {f.name for f in dataclasses.fields(obj)}
     unknown = sorted(set(data) - names)
     if unknown:
+        near = nearest_key(unknown[0], sorted(names))
         raise ValueError(
-            f"{path}{unknown[0]}: not a key of {type(obj).__name__} (its keys: {', '.join(sorted(names))})"
+            f"{path}{unknown[0]}: not a key of {type(obj).__name__} ({f'did you mean {path}{near}? ' if near else ''}"
+            f"its keys: {', '.join(sorted(names))})"
         )
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
@@ -316,6 +339,14 @@ def override(cfg: RecognizeConfig, updates: dict[str, Any]) -> RecognizeConfig:
         return _typed_tree(node)
     except OmegaConfBaseException as exc:
         raise ValueError(f"{getattr(exc, 'full_key', None) or 'config'}: {exc}") from None
+
+
+def nearest_key(key: str, keys: List[str]) -> Optional[str]:
+    """The key of ``keys`` closest to the unknown ``key`` (difflib over dotted keys, one under the
+    same parent first), or None: for "did you mean" (:func:`.preflight.nearest_key`)."""
+    from .preflight import nearest_key as nearest
+
+    return nearest(key, keys)
 
 
 def plain(obj: Any) -> Any:

@@ -12,6 +12,9 @@ track is exported as ``<name>_<track>.{pt,onnx,json}`` (``track=left`` exports o
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import tempfile
 
 import torch
 from hydra.utils import to_absolute_path
@@ -20,6 +23,22 @@ from omegaconf import DictConfig
 from ..checkpoint import load_checkpoint
 from ..deploy import export, load_detector, load_torchscript
 from ..deploy.bridge import load_any_checkpoint, load_tracks
+from ..deploy.export import ONNX_PACKAGES, missing_packages
+
+
+def check_packages(cfg: DictConfig) -> None:
+    """``SystemExit`` naming the optional packages the config needs and this install lacks (the
+    ONNX step needs ``onnx``, its check ``onnxruntime``), before any work."""
+    window = cfg.onnx.window if cfg.get("onnx") else None
+    if not window:
+        return
+    need = list(ONNX_PACKAGES) + (["onnxruntime"] if cfg.check.enabled else [])
+    missing = missing_packages(need)
+    if missing:
+        raise SystemExit(
+            f"onnx.window={window}: the ONNX artefact needs {', '.join(missing)}, not installed here "
+            f"(pip install 'hmm2torch[deploy]'); onnx.window=null exports TorchScript only"
+        )
 
 
 def _corpus(cfg: DictConfig, ckpt: str):
@@ -40,26 +59,47 @@ def _corpus(cfg: DictConfig, ckpt: str):
 
 
 def run(cfg: DictConfig) -> None:
-    """Export every track of ``cfg.checkpoint`` (or ``cfg.track``) into ``cfg.out_dir``, then check it."""
+    """Export every track of ``cfg.checkpoint`` (or ``cfg.track``) into ``cfg.out_dir``, then check it.
+
+    The optional packages are checked first; every track is written and checked in a temporary
+    folder beside ``cfg.out_dir`` and moved in only when all passed (a failure leaves the folder as
+    it was)."""
+    check_packages(cfg)
     ckpt = to_absolute_path(cfg.checkpoint)
     corpus = _corpus(cfg, ckpt)
     if cfg.get("track"):
         recs = {str(cfg.track): load_any_checkpoint(ckpt, track=str(cfg.track), corpus=corpus)}
     else:
         recs = load_tracks(ckpt, corpus=corpus)
-    out_dir = to_absolute_path(cfg.out_dir)
+    out_dir = os.path.abspath(to_absolute_path(cfg.out_dir))
     window = cfg.onnx.window if cfg.onnx and cfg.onnx.window else None
-    for track, rec in recs.items():
-        name = cfg.name if len(recs) == 1 else f"{cfg.name}_{track}"
-        paths = export(rec, out_dir, name, max_lag=int(cfg.max_lag), onnx_window=window, source=ckpt)
-        print(
-            f"track {track}: {rec.network.n_states} states, {rec.network.structure.n_triples} triples, "
-            f"labels {rec.label_names}"
-        )
+    os.makedirs(os.path.dirname(out_dir), exist_ok=True)
+    stage = tempfile.mkdtemp(prefix=f".tmp-{os.path.basename(out_dir)}-", dir=os.path.dirname(out_dir))
+    try:
+        written: list[tuple[str, dict]] = []
+        for track, rec in recs.items():
+            name = cfg.name if len(recs) == 1 else f"{cfg.name}_{track}"
+            paths = export(rec, stage, name, max_lag=int(cfg.max_lag), onnx_window=window, source=ckpt)
+            print(
+                f"track {track}: {rec.network.n_states} states, {rec.network.structure.n_triples} triples, "
+                f"labels {rec.label_names}"
+            )
+            if cfg.check.enabled:
+                check(cfg, rec, paths)
+            written.append((track, paths))
+        if not os.path.exists(out_dir):
+            os.chmod(stage, 0o755)
+            os.rename(stage, out_dir)
+        else:
+            for _, paths in written:
+                for p in paths.values():
+                    os.replace(p, os.path.join(out_dir, os.path.basename(p)))
+    finally:
+        if os.path.exists(stage):
+            shutil.rmtree(stage, ignore_errors=True)
+    for track, paths in written:
         for kind, p in paths.items():
-            print(f"wrote {kind:12s} {p}")
-        if cfg.check.enabled:
-            check(cfg, rec, paths)
+            print(f"wrote {kind:12s} {os.path.join(out_dir, os.path.basename(p))}")
 
 
 def check(cfg: DictConfig, rec, paths: dict) -> None:

@@ -46,6 +46,30 @@ def _grouped(steps_by_tag: dict[str, list[int]], full: bool) -> list[tuple[str, 
     return sorted(out)
 
 
+def hparams_experiment(log_dir: str):
+    """The HParams column summary TensorBoard's hparams plugin builds for ``log_dir`` (its
+    ``api_pb2.Experiment``: ``hparam_infos`` with ``differs``, varying first, then
+    ``metric_infos``), through TensorBoard's own loaders and backend, as its HParams tab shows
+    it; and the session runs (the runs holding a session start)."""
+    from tensorboard import context
+    from tensorboard.backend.event_processing import data_provider, plugin_event_multiplexer
+    from tensorboard.plugins import base_plugin
+    from tensorboard.plugins.hparams import backend_context, metadata
+
+    multiplexer = plugin_event_multiplexer.EventMultiplexer()
+    multiplexer.AddRunsFromDirectory(log_dir)
+    multiplexer.Reload()
+    provider = data_provider.MultiplexerDataProvider(multiplexer, log_dir)
+    backend = backend_context.Context(base_plugin.TBContext(data_provider=provider, multiplexer=multiplexer))
+    ctx = context.RequestContext()
+    content = backend.hparams_metadata(ctx, "")
+    experiment = backend.experiment_from_metadata(
+        ctx, "", True, content, backend.hparams_from_data_provider(ctx, "", limit=None)
+    )
+    sessions = sorted(run for run, tags in content.items() if metadata.SESSION_START_INFO_TAG in tags)
+    return experiment, sessions
+
+
 def _value(v) -> str:
     return f"{v:g}" if isinstance(v, float) else repr(v)
 
@@ -96,6 +120,12 @@ def describe(log_dir: str, full: bool = False) -> list[str]:
                 f"metrics {[m.name.tag for m in exp.metric_infos]}"
             )
     if sessions:
+        exp, _ = hparams_experiment(log_dir)
+        varying = [h.name for h in exp.hparam_infos if h.differs]
+        lines.append(
+            f"HParams columns (as TensorBoard builds them): varying {varying}; "
+            f"{len(exp.hparam_infos)} hparams; metrics {[m.name.tag for m in exp.metric_infos][:5]}..."
+        )
         lines.append(f"HParams sessions ({len(sessions)}):")
         for rel, hp, mets in sessions:
             shown = ", ".join(f"{k}={_value(v)}" for k, v in sorted(hp.items()))

@@ -19,6 +19,7 @@ import logging
 import os
 import types
 import typing
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, Optional
 
@@ -51,6 +52,8 @@ HPARAM_KEYS = (
     "data.n_train",
     "seed",
 )
+
+PRIMARY_METRIC = "final/train/loglik_per_frame"  # the job's objective for Hydra sweepers; hp_metric in TensorBoard
 
 _SIMPLE = (int, float, str, bool)
 
@@ -239,16 +242,92 @@ def _select(cfg, key: str):
     return OmegaConf.select(cfg, key, default=None)
 
 
+_NOT_HPARAMS = ("hydra", "ckpt_path", "paths.", "output_dir", "cache_dir", "corpus_path", "docs.")
+
+
+def job_hparams(cfg, keys: Sequence[str] = ()) -> tuple[dict[str, Any], str]:
+    """The run's hparams and its session name. Hparams: ``keys`` (the job's main ones) and every
+    key that Hydra's overrides or its sweeper set (so every key a sweep varies), with the values of
+    the composed config; a config-group override (``model=ergodic``) as its chosen option. The
+    session name: the overrides (``model.n_states=3,emission.n_components=2``), '' without any or
+    outside Hydra. Paths, resume files and Hydra's own keys are not hparams."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.is_config(cfg):
+        cfg = OmegaConf.create(cfg)
+    out = {k: _select(cfg, k) for k in keys if _select(cfg, k) is not None}
+
+    if not HydraConfig.initialized():
+        return out, ""
+    hc = HydraConfig.get()
+    overrides = [str(o) for o in hc.overrides.task]
+    swept = [f"{k}=" for k in (OmegaConf.select(hc, "sweeper.params", default=None) or {})]
+    choices = dict(hc.runtime.choices)
+    shown = []
+    for o in overrides + swept:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key.startswith(_NOT_HPARAMS) or "/" in key:
+            continue
+        if o in overrides:
+            shown.append(o)
+        value = _select(cfg, key)
+        if OmegaConf.is_config(value) or value is None:
+            value = choices.get(key) or ("null" if value is None else str(OmegaConf.to_container(value, resolve=True)))
+        out[key] = value
+    return out, ",".join(shown)
+
+
 def check_root_keys(cfg) -> None:
     """``ValueError`` naming a top-level key the train root does not know (``+key=...`` on the
     command line, or a config of another entry point, adds keys the schema cannot refuse)."""
+    from .preflight import nearest_key
+
     known = {f.name for f in dataclasses.fields(TrainConf)}
     unknown = sorted(set(cfg.keys()) - known - {"hydra"})
     if unknown:
+        near = nearest_key(unknown[0], sorted(known))
         raise ValueError(
-            f"{unknown[0]}: not an option of scripts/train.py (its top-level keys: "
-            f"{', '.join(sorted(known))}; see scripts/train.py --help)"
+            f"{unknown[0]}: not an option of scripts/train.py ({f'did you mean {near}? ' if near else ''}its "
+            f"top-level keys: {', '.join(sorted(known))}; see scripts/train.py --help)"
         )
+
+
+def warm_up_kernels(module, dm) -> float:
+    """Compile (or load from numba's cache) the kernels of training before the first epoch, as a
+    step of its own, so that the progress bar times EM iterations only: one EM iteration of a copy
+    of the first class model on its training data, with the module's EM options (initialisation,
+    E-step, M-step), and the log-likelihood of the data. Returns the seconds it took."""
+    import copy
+    import time
+
+    import torch
+
+    models = getattr(module, "models", None)
+    if not models or not hasattr(dm, "class_data"):
+        return 0.0
+    t0 = time.perf_counter()
+    log.info("preparing the numba kernels (compiled on the first run of an install, then read from numba's cache)")
+    dm.setup("fit")
+    x, ln = dm.class_data(0)
+    model = copy.deepcopy(models[0])
+    dtype = next((p.dtype for p in model.parameters() if p.is_floating_point()), torch.float32)
+    x = x.to(dtype)
+    config = getattr(module, "config", None)
+    if dataclasses.is_dataclass(config) and hasattr(config, "algorithm"):
+        from ..training.em import fit
+
+        options = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+        fit(model, x, ln.cpu(), log_summary=False, **{**options, "n_iter": 1})
+    with torch.no_grad():
+        model.log_likelihood(x, ln.cpu())
+        if getattr(dm, "val", None) is not None:  # the validation pass, on its own batch sizes
+            xv, lv = dm.class_data(0, "val")
+            if xv.shape[0]:
+                model.log_likelihood(xv.to(dtype), lv.cpu())
+    seconds = time.perf_counter() - t0
+    log.info("kernels ready (%.1f s)", seconds)
+    return seconds
 
 
 def train(cfg) -> dict[str, Any]:
@@ -259,9 +338,12 @@ def train(cfg) -> dict[str, Any]:
 
     from ..training.build import build_class_models
     from ..training.tb import log_hparams
-    from ..training.lightning import use_one_log_handler
+    from ..training.lightning import quiet_lightning, use_one_log_handler
+
+    from .preflight import check_train_config
 
     check_root_keys(cfg)
+    check_train_config(cfg)  # device, output folder, data file: before any work
     use_one_log_handler()
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
     out_dir = str(cfg.paths.output_dir)
@@ -274,16 +356,20 @@ def train(cfg) -> dict[str, Any]:
     module = instantiate(cfg.training)(models=models, names=names)
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
     callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values() if node is not None]
-    trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
         from ..checkpoint import check_training_checkpoint
 
         check_training_checkpoint(ckpt_path, module)  # a ValueError naming the file, before fitting
-    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+    warm_up_kernels(module, dm)  # its own step, so that the progress bar times EM iterations only
+    with quiet_lightning(), warnings.catch_warnings():
+        # EM validates in its epoch hook, not in a validation_step: Lightning's advice does not apply
+        warnings.filterwarnings("ignore", message=".*Skipping val loop.*")
+        trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics = module.final_metrics()
-    hparams = {k: _select(cfg, k) for k in HPARAM_KEYS if _select(cfg, k) is not None}
-    log_hparams(trainer, hparams, metrics, step=int(trainer.global_step))
+    hparams, session = job_hparams(cfg, HPARAM_KEYS)
+    log_hparams(trainer, hparams, metrics, step=int(trainer.global_step), primary=PRIMARY_METRIC, group_name=session)
     if trainer.global_rank == 0 and cfg.get("save_models", True):
         from omegaconf import OmegaConf
 

@@ -1,6 +1,11 @@
-"""TensorBoard: loggers for the configs, learned duration pmfs as figures, hparams with the
-final metrics (for the HParams tab of sweeps) and :func:`log_hparam_sessions` (one HParams
-session per point of a decode-time sweep, e.g. the entry penalty and grammar scale)."""
+"""TensorBoard: loggers for the configs, learned duration pmfs as figures, and the run's one
+HParams session (:func:`log_session`: its hparams and its primary metric ``hp_metric`` beside the
+scalars of the run; :func:`log_hparams` for a Trainer's loggers). No experiment summary is
+written: TensorBoard builds the column summary from every session of the log folder, marks a key
+whose value differs between sessions as varying and shows it first, so the sessions of a sweep
+compare out of the box and two jobs' logs in one folder keep each other's columns.
+:func:`log_hparam_sessions` (one session per point of a grid, each a run of its own) stays for
+callers that want runs per point."""
 
 from __future__ import annotations
 
@@ -85,23 +90,82 @@ def log_duration_figures(trainer, models, names, step: int, scope: str | None = 
     return n
 
 
-def log_hparams(trainer, hparams: dict, metrics: dict, step: int | None = None) -> None:
-    """Hyperparameters with the run's final metrics (TensorBoard HParams tab; the metrics are
-    also written as scalars at ``step``, e.g. the last EM iteration)."""
+PRIMARY_METRIC = "hp_metric"  # the session's primary metric: its scalar tag sorts before the run's other tags
+
+
+def session_hparams(hparams: dict) -> dict:
+    """``hparams`` as values a session holds (bool, int, float, str; anything else as its text;
+    None as ``"null"``)."""
+    out = {}
+    for k, v in hparams.items():
+        out[str(k)] = v if isinstance(v, (bool, int, float, str)) else ("null" if v is None else str(v))
+    return out
+
+
+def log_session(writer, hparams: dict, primary: float, step: int = 0, group_name: str = "", metrics=None) -> None:
+    """The run's HParams session in ``writer`` (a ``SummaryWriter``): its ``hparams``, the primary
+    metric written as the scalar ``hp_metric`` at ``step`` (the session's first metric column:
+    TensorBoard lists a session's metrics by tag, and the run's tags sort after it), ``metrics``
+    ({tag: value}) as further scalars at ``step`` when the run does not hold them already, and the
+    session's end. ``group_name`` names the session in the HParams table (e.g. its overrides)."""
+    import math
+
+    writer.add_scalar(PRIMARY_METRIC, float(primary) if math.isfinite(float(primary)) else float("nan"), step)
+    writer.file_writer.add_summary(_session_summary("start", session_hparams(hparams), group_name))  # open now
+    for k, v in (metrics or {}).items():
+        writer.add_scalar(k, float(v), step)
+    writer.file_writer.add_summary(_session_summary("end"))
+    writer.flush()
+
+
+def _session_summary(kind: str, hparams: dict | None = None, group_name: str = ""):
+    """The hparams plugin's ``session_start_info`` (``kind="start"``: ``hparams``, ``group_name``)
+    or ``session_end_info`` (success) as a ``Summary`` proto (built from the plugin's protos,
+    which need no TensorFlow)."""
+    import time
+
+    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
+    from tensorboard.plugins.hparams import api_pb2, plugin_data_pb2
+
+    if kind == "start":
+        info = plugin_data_pb2.SessionStartInfo(group_name=group_name, start_time_secs=time.time())
+        for k, v in (hparams or {}).items():
+            if isinstance(v, bool):
+                info.hparams[k].bool_value = v
+            elif isinstance(v, (int, float)):
+                info.hparams[k].number_value = float(v)
+            else:
+                info.hparams[k].string_value = str(v)
+        data = plugin_data_pb2.HParamsPluginData(session_start_info=info, version=0)
+    else:
+        end = plugin_data_pb2.SessionEndInfo(status=api_pb2.STATUS_SUCCESS, end_time_secs=time.time())
+        data = plugin_data_pb2.HParamsPluginData(session_end_info=end, version=0)
+    meta = SummaryMetadata(
+        plugin_data=SummaryMetadata.PluginData(plugin_name="hparams", content=data.SerializeToString())
+    )
+    return Summary(value=[Summary.Value(tag=f"_hparams_/session_{kind}_info", metadata=meta)])
+
+
+def log_hparams(
+    trainer, hparams: dict, metrics: dict, step: int | None = None, primary: str | None = None, group_name: str = ""
+) -> None:
+    """The run's hparams in every logger of ``trainer``: one HParams session (:func:`log_session`)
+    in each TensorBoard logger, with ``metrics[primary]`` as ``hp_metric`` (the run's other
+    scalars hold the rest); other loggers get the hparams and the final ``metrics``."""
     if trainer.global_rank != 0:
         return
-    clean = {}
-    for k, v in hparams.items():
-        clean[k] = v if isinstance(v, (int, float, str, bool)) else str(v)
-    mets = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
-    for lg in trainer.loggers:
-        lg.log_hyperparams(clean, metrics=mets, step=step) if _accepts_metrics(lg) else lg.log_hyperparams(clean)
-
-
-def _accepts_metrics(lg) -> bool:
     from lightning.pytorch.loggers import TensorBoardLogger
 
-    return isinstance(lg, TensorBoardLogger)
+    clean = session_hparams(hparams)
+    mets = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
+    value = mets.get(primary, float("nan")) if primary else next(iter(mets.values()), float("nan"))
+    for lg in trainer.loggers:
+        if isinstance(lg, TensorBoardLogger):
+            lg.log_hyperparams(clean)  # hparams.yaml only (no metrics: Lightning writes no session)
+            log_session(lg.experiment, clean, value, step=int(step or 0), group_name=group_name)
+        else:
+            lg.log_hyperparams(clean)
+            lg.log_metrics(mets, step=step)
 
 
 class DurationFigures(L.Callback):

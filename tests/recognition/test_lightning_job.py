@@ -1,6 +1,6 @@
 """The recognition job (conf/recognize.yaml) trains its place models through Lightning: TensorBoard
 read back with EventAccumulator (step = EM iteration, train/ val/ test/ tags, the figures, the
-validation grid as HParams sessions), a checkpoint after every EM iteration per track, and a run
+validation grid as curves against the grid index, one HParams session), a checkpoint after every EM iteration per track, and a run
 killed in the middle of a track's EM resumed from its checkpoint folder."""
 
 import os
@@ -59,7 +59,9 @@ def test_tensorboard_tags_steps_figures(full):
     out, res = full
     acc = _accumulator(out / "tensorboard")
     steps = {t: [e.step for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
-    assert all(t.split("/")[0] in ("train", "val", "test") for t in steps), sorted(steps)
+    assert all(t.split("/")[0] in ("train", "val", "test", "validation_grid", "hp_metric") for t in steps), sorted(
+        steps
+    )
     every_iter = list(range(1, N_ITER + 1))
     for track, models in res.models.items():
         for metric in (
@@ -84,33 +86,34 @@ def test_tensorboard_tags_steps_figures(full):
     assert "test/tables/text_summary" in acc.Tags()["tensors"]
 
 
-def test_validation_grid_as_hparams_sessions(full):
+def test_validation_grid_as_curves_and_one_session(full):
     from tensorboard.plugins.hparams import plugin_data_pb2
 
     out, res = full
-    root = _accumulator(out / "tensorboard").PluginTagToContent("hparams")
-    exp = plugin_data_pb2.HParamsPluginData.FromString(root["_hparams_/experiment"]).experiment
-    assert {"entry_penalty", "grammar_scale", "split"} <= {h.name for h in exp.hparam_infos}
-    assert {"val/recognized", "val/inserted", "val/chosen", "test/recognized"} <= {m.name.tag for m in exp.metric_infos}
-    sessions = {}
-    base = out / "tensorboard" / "hparams" / "validation"
-    for name in os.listdir(base):
-        acc = _accumulator(base / name)
-        start = plugin_data_pb2.HParamsPluginData.FromString(
-            acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]
-        ).session_start_info
-        hp = start.hparams
-        assert hp["split"].string_value == "validation"
-        sessions[hp["entry_penalty"].number_value] = {t: acc.Scalars(t)[-1].value for t in acc.Tags()["scalars"]}
-    assert sorted(sessions) == sorted(PENALTIES)  # the penalty itself, not an index
-    rows = {r["entry_penalty"]: r for r in res.summary["validation"]["rows"]}
-    for pen, mets in sessions.items():
-        assert mets["val/recognized"] == pytest.approx(rows[pen]["recognized"], abs=1e-4)
-        assert mets["val/chosen"] == float(rows[pen]["chosen"])
-    chosen = [p for p, m in sessions.items() if m["val/chosen"] == 1.0]
-    assert chosen == [res.summary["entry_penalty"]]
-    test = _accumulator(out / "tensorboard" / "hparams" / "test")
-    assert test.Scalars("test/recognized")[-1].value == pytest.approx(res.table.rates()["recognized"], abs=1e-4)
+    assert sorted(p.name for p in (out / "tensorboard").iterdir() if p.is_dir()) == []  # no run per grid point
+    acc = _accumulator(out / "tensorboard")
+    rows = res.summary["validation"]["rows"]
+    grid = {
+        t: [(e.step, e.value) for e in acc.Scalars(t)]
+        for t in acc.Tags()["scalars"]
+        if t.startswith("validation_grid/")
+    }
+    assert [v for _, v in grid["validation_grid/entry_penalty"]] == [r["entry_penalty"] for r in rows]
+    for rate in ("recognized", "inserted", "score"):
+        assert [s for s, _ in grid[f"validation_grid/{rate}"]] == list(range(len(rows)))  # step = grid index
+        assert [v for _, v in grid[f"validation_grid/{rate}"]] == pytest.approx([r[rate] for r in rows], abs=1e-4)
+    chosen = [i for i, v in grid["validation_grid/chosen"] if v == 1.0]
+    assert [rows[i]["entry_penalty"] for i in chosen] == [res.summary["entry_penalty"]]
+    assert "validation_grid/points/text_summary" in acc.Tags()["tensors"]
+    assert [e.step for e in acc.Scalars("test/recognized")] == [N_ITER]  # test/* once
+    content = acc.PluginTagToContent("hparams")
+    assert set(content) == {"_hparams_/session_start_info", "_hparams_/session_end_info"}  # one session
+    hp = plugin_data_pb2.HParamsPluginData.FromString(
+        content["_hparams_/session_start_info"]
+    ).session_start_info.hparams
+    assert hp["recognition.entry_penalty"].number_value == res.summary["entry_penalty"]
+    assert hp["em.n_iter"].number_value == N_ITER and hp["hmm.n_states"].number_value == 5
+    assert acc.Scalars("hp_metric")[-1].value == pytest.approx(res.table.rates()["recognized"], abs=1e-4)
 
 
 def test_a_checkpoint_after_every_em_iteration(full):

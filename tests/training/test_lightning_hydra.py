@@ -131,7 +131,7 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     assert sorted(os.listdir(tmp_path / "checkpoints")) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
     assert (tmp_path / "models.pt").exists()
     acc, steps, images = _read_tensorboard(tmp_path)
-    per_iter = {t for t in steps if not t.startswith("final/")}
+    per_iter = {t for t in steps if t != "hp_metric"}
     expected = {"train/loglik_per_frame", "train/loglik", "val/loglik_per_frame"} | {
         f"{kind}/{c}"
         for c in ("class0", "class1")
@@ -148,11 +148,10 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     assert per_iter == expected, per_iter ^ expected
     for t in per_iter:  # step = EM iteration
         assert steps[t] == [1, 2, 3], (t, steps[t])
-    assert all(steps[t] == [3] for t in steps if t.startswith("final/"))
+    assert steps["hp_metric"] == [3]
     assert images == {"durations/class0": [3], "durations/class1": [3]}
     content = acc.PluginTagToContent("hparams")
-    exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"])
-    assert "final/train/loglik_per_frame" in {m.name.tag for m in exp.experiment.metric_infos}
+    assert "_hparams_/experiment" not in content  # TensorBoard builds the columns from the sessions
     start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
     assert start.session_start_info.hparams["model.n_states"].number_value == 3
 

@@ -129,14 +129,75 @@ def is_tensorboard(logger) -> bool:
     return isinstance(logger, TensorBoardLogger)
 
 
+# the recognition job's main hparams (dotted config keys, like its overrides)
+RECOGNIZE_HPARAM_KEYS = (
+    "name",
+    "hmm.n_states",
+    "hmm.n_components",
+    "hmm.covariance_type",
+    "hmm.topology",
+    "hmm.skip",
+    "em.n_iter",
+    "em.normalization",
+    "em.variance_floor",
+    "em.embedded_iter",
+    "seed",
+)
+_GRID_RATES = ("recognized", "substituted", "deleted", "inserted")
+
+
+def _grid_table(rows: Sequence[Mapping], columns: Sequence[str]) -> str:
+    """A markdown table of grid rows: the step (grid index) and ``columns``."""
+    head = "| step | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
+    body = "".join(
+        f"| {i} | "
+        + " | ".join(f"{r[c]:g}" if isinstance(r.get(c), (int, float)) else str(r.get(c)) for c in columns)
+        + " |\n"
+        for i, r in enumerate(rows)
+    )
+    return head + body
+
+
+def _decoded_figures(writer, cfg: RecognizeConfig, data: JobData, test: TestResult, step: int) -> None:
+    """The true / decoded figure of the first test run, a decoded panel under every track's true
+    one: one figure when the tracks share their frames, else one per feature pipeline."""
+    from ...corpora.plots import default_panels, log_run_plot
+
+    run_id = data.test_runs[0].run_id
+    groups: dict[int, list[str]] = {}
+    for t in data.tracks:
+        groups.setdefault(id(data.features[t]), []).append(t)
+    lengths = {len(data.features[t].frames[run_id]) for t in data.tracks}
+    if len(lengths) == 1:  # every track on the same frames: one figure with all of them
+        groups = {0: list(data.tracks)}
+    for tracks in groups.values():
+        features = data.features[tracks[0]]
+        prepared = features.prepared[run_id]
+        decoded = {t: test.hyps[t][0] for t in tracks}
+        tag = f"test/decoded/{run_id}" if len(groups) == 1 else f"test/decoded/{run_id}/{'+'.join(tracks)}"
+        try:
+            panels = [p for p in default_panels(prepared) if p[1] in decoded] or None
+            log_run_plot(
+                writer, tag, prepared, panels, step=step, decoded=decoded, background=tuple(cfg.recognition.background)
+            )
+        except (ValueError, KeyError) as exc:  # a run without plottable panels: the figure only
+            log.warning("decoded-vs-true figure of %s: %s", run_id, exc)
+
+
 def log_tensorboard(
     logger, cfg: RecognizeConfig, data: JobData, test: TestResult, text: str, summary: Mapping, point: OperatingPoint
 ) -> None:
-    """The run's results beside the training curves (step = the last EM iteration; the embedded
-    passes log ``train/embedded/loglik/<track>`` themselves, continuing the count): ``test/<rate>``
-    and ``test/n_<count>``, the tables (text), the confusion matrix and the decoded-vs-true figure
-    of the first test run; one HParams session per validation grid point, test sweep penalty and
-    the chosen point (``hparams/...``)."""
+    """The run's results beside the training curves, all in the run's one TensorBoard folder
+    (step = the last EM iteration; the embedded passes log ``train/embedded/loglik/<track>``
+    themselves, continuing the count): ``test/<rate>``, ``test/n_<count>`` and
+    ``test/frame_accuracy/<track>`` once; the tables (text); the confusion matrix; the true /
+    decoded figure of the first test run (every track). The validation grid as curves against
+    the grid index: ``validation_grid/<rate>``, ``validation_grid/score``, ``validation_grid/chosen``,
+    ``validation_grid/entry_penalty`` and ``validation_grid/grammar_scale`` at step = grid index,
+    with the text table ``validation_grid/points`` (index -> values); the test penalty sweep the
+    same way under ``test_sweep/``. One HParams session: the main keys, every key the overrides
+    set, the chosen operating point, ``hp_metric`` = the test recognition rate, named by the
+    overrides."""
     if logger is None:
         return
     step = cfg.em.n_iter
@@ -154,74 +215,27 @@ def log_tensorboard(
         "test/confusion", confusion_figure(table, paper_short(cfg), title=cfg.name), global_step=step, close=True
     )
     if data.test_runs:
-        from ...corpora.plots import log_run_plot
+        _decoded_figures(writer, cfg, data, test, step)
+    for prefix, rows, columns in (
+        ("validation_grid", point.rows, ("entry_penalty", "grammar_scale", *_GRID_RATES, "score", "chosen")),
+        ("test_sweep", test.sweep_rows, ("entry_penalty", *_GRID_RATES)),
+    ):
+        if not rows:
+            continue
+        for i, r in enumerate(rows):
+            for c in columns:
+                value = float(bool(r.get(c))) if c == "chosen" else r.get(c)
+                if isinstance(value, (int, float)):
+                    writer.add_scalar(f"{prefix}/{c}", float(value), i)
+        writer.add_text(f"{prefix}/points", _grid_table(rows, columns), global_step=0)
+    from ...training.tb import log_session
+    from ..train import job_hparams
 
-        run_id = data.test_runs[0].run_id
-        first = data.features[data.tracks[0]]
-        prepared = first.prepared[run_id]
-        # the tracks decoded on the same frames (features of one pipeline)
-        decoded = {t: test.hyps[t][0] for t in data.tracks if data.features[t] is first}
-        try:
-            log_run_plot(
-                writer,
-                f"test/decoded/{run_id}",
-                prepared,
-                None,
-                step=step,
-                decoded=decoded,
-                background=tuple(cfg.recognition.background),
-            )
-        except (ValueError, KeyError) as exc:  # a run without plottable panels: the figure only
-            log.warning("decoded-vs-true figure of %s: %s", run_id, exc)
-    job = {"hmm/" + k: v for k, v in summary["hmm"].items()}
-    job.update({"em/" + k: v for k, v in summary["em"].items()})
-    job["name"] = cfg.name
-    sessions = []
-    for r in point.rows:
-        sessions.append(
-            (
-                f"validation/penalty_{r['entry_penalty']:g}_scale_{r['grammar_scale']:g}",
-                {
-                    **job,
-                    "split": "validation",
-                    "entry_penalty": float(r["entry_penalty"]),
-                    "grammar_scale": float(r["grammar_scale"]),
-                },
-                {
-                    **{f"val/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted", "score")},
-                    "val/chosen": float(bool(r.get("chosen"))),
-                },
-            )
-        )
-    for r in test.sweep_rows:
-        sessions.append(
-            (
-                f"test_sweep/penalty_{r['entry_penalty']:g}",
-                {
-                    **job,
-                    "split": "test_sweep",
-                    "entry_penalty": float(r["entry_penalty"]),
-                    "grammar_scale": float(point.grammar_scale),
-                },
-                {f"test/{k}": r[k] for k in ("recognized", "substituted", "deleted", "inserted")},
-            )
-        )
+    hparams, session = job_hparams(plain(cfg), RECOGNIZE_HPARAM_KEYS)
     pen = point.entry_penalty
-    sessions.append(
-        (
-            "test",
-            {
-                **job,
-                "split": "test",
-                "entry_penalty": pen if isinstance(pen, (int, float)) else str(pen),
-                "grammar_scale": float(point.grammar_scale),
-            },
-            rates,
-        )
-    )
-    from ...training.tb import log_hparam_sessions
-
-    log_hparam_sessions(writer, sessions)
+    hparams["recognition.entry_penalty"] = pen if isinstance(pen, (int, float)) else str(pen)
+    hparams["recognition.grammar_scale"] = float(point.grammar_scale)
+    log_session(writer, hparams, rates["test/recognized"], step=step, group_name=session)
     writer.flush()
 
 

@@ -1,0 +1,130 @@
+"""Every job config is checked before any work: typos answered with the nearest valid key, the
+device (``auto`` picks the GPU when one is visible), the output folder, the grammars and the
+optional packages; a failed run leaves ``FAILED`` with its error in its run folder."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from hmm2torch.experiments import CONFIG_DIR
+from hmm2torch.experiments.cli import check_command_line
+from hmm2torch.experiments.config import RecognizeConfig, to_recognize_config
+from hmm2torch.experiments.preflight import (
+    check_packages,
+    check_recognize_config,
+    check_writable,
+    corpus_packages,
+    resolve_accelerator,
+    resolve_device,
+)
+from hmm2torch.experiments.train import register_configs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compose(name, *overrides):
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose(name, overrides=list(overrides))
+
+
+@pytest.mark.parametrize("cuda", [True, False])
+def test_device_auto_picks_the_gpu_when_there_is_one(monkeypatch, cuda):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    want = "cuda" if cuda else "cpu"
+    assert resolve_device("auto") == want
+    assert resolve_accelerator("auto") == ("gpu" if cuda else "cpu")
+    assert RecognizeConfig().decode.device == "auto"  # the default
+    assert to_recognize_config(RecognizeConfig()).decode.device == want
+
+
+def test_a_cuda_device_where_there_is_none_is_refused_by_key(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match=r"decode.device=cuda: no CUDA device"):
+        resolve_device("cuda", "decode.device")
+    with pytest.raises(ValueError, match=r"trainer.accelerator=gpu: no CUDA device"):
+        resolve_accelerator("gpu")
+    with pytest.raises(ValueError, match=r"device=tpu: expected auto, cpu"):
+        resolve_device("tpu")
+
+
+@pytest.mark.parametrize(
+    "root,arg,near",
+    [
+        ("train", "model.n_stats=4", "model.n_states"),
+        ("train", "trainer.max_epoch=3", "trainer.max_epochs"),
+        ("train", "sed=3", "seed"),
+        ("recognize", "hmm.n_stats=3", "hmm.n_states"),
+        ("recognize", "em.n_itr=3", "em.n_iter"),
+        ("recognize", "recognition.entry_penalti=3", "recognition.entry_penalty"),
+    ],
+)
+def test_a_typo_gets_the_nearest_valid_key(root, arg, near):
+    register_configs()
+    with pytest.raises(SystemExit) as exc:
+        check_command_line(root, [arg], f"hmm2-{root}")
+    assert f"did you mean {near}?" in str(exc.value.code)
+    check_command_line(root, [f"{near}={arg.split('=')[1]}"], f"hmm2-{root}")  # the right key passes
+
+
+def test_a_typo_under_a_chosen_group_and_in_a_sweep(tmp_path):
+    register_configs()
+    with pytest.raises(SystemExit, match=r"did you mean corpus.n_train\?"):
+        check_command_line("recognize", ["experiment=rover_8", "corpus.n_trian=3,4"], "hmm2-recognize")
+    check_command_line("recognize", ["experiment=rover_8", "corpus.n_train=3,4", "+extra=1"], "hmm2-recognize")
+
+
+def test_the_typed_config_names_the_nearest_key_too():
+    with pytest.raises(ValueError, match=r"did you mean em.n_iter"):
+        to_recognize_config({"em": {"n_itr": 3}})
+
+
+def test_a_bad_grammar_is_refused_before_training(tmp_path):
+    cfg = _compose("recognize", f"output_dir={tmp_path}", 'recognition.grammar.left="(corridor | door"')
+    with pytest.raises(ValueError, match=r"^recognition.grammar.left: "):
+        check_recognize_config(cfg)
+    check_recognize_config(_compose("recognize", f"output_dir={tmp_path}"))  # the shipped one parses
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(ValueError, match=r"output_dir=.*file/run: the output folder cannot be written"):
+        check_writable(blocker / "run", "output_dir")
+    check_writable(tmp_path / "new" / "run", "output_dir")
+    assert (tmp_path / "new" / "run").is_dir()
+
+
+def test_optional_packages_of_the_corpus_are_checked(monkeypatch):
+    assert corpus_packages({"_target_": "hmm2torch.corpora.loaders.table_corpus", "path": "logs/a.parquet"}) == {
+        "pyarrow": "corpus.path"
+    }
+    assert corpus_packages({"_target_": "hmm2torch.corpora.loaders.table_corpus", "path": "logs/a.csv"}) == {}
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    with pytest.raises(ValueError, match=r"corpus.path: needs the package pyarrow.*hmm2torch\[corpora\]"):
+        check_packages({"pyarrow": "corpus.path"})
+
+
+def test_a_failed_run_leaves_failed_with_its_error(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), HMM2_OUTPUT_ROOT=str(tmp_path / "out"))
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), "data=arrays", "data.path=missing.npz"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert r.returncode != 0
+    (failed,) = (tmp_path / "out").rglob("FAILED")
+    text = failed.read_text()
+    assert text.startswith("ValueError: data.path=missing.npz: no such file")
+    assert "Traceback" in text
+    assert not list((tmp_path / "out").rglob("*.ckpt"))
