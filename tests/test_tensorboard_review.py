@@ -94,3 +94,15 @@ def test_two_jobs_in_one_logdir_keep_each_others_columns(tmp_path):
     assert set(info) == {"model.n_states", "training.algorithm", "hmm.n_states", "recognition.entry_penalty", "name"}
     assert info["model.n_states"].differs and not info["training.algorithm"].differs
     assert [m.name.tag for m in exp.metric_infos][0] == PRIMARY_METRIC
+
+
+def test_tb_tags_shows_every_hparam_names_with_a_slash_included(tmp_path):
+    from hmm2torch.experiments.tb_tags import describe
+
+    with SummaryWriter(str(tmp_path / "run")) as w:
+        w.add_scalar("test/recognized", 90.0, 2)
+        log_session(w, {"hmm/n_states": 5, "em.n_iter": 3, "split": "test"}, 90.0, step=2)
+    lines = describe(str(tmp_path))
+    (session,) = [line for line in lines if line.startswith("  run: {")]
+    assert "hmm/n_states=5" in session and "em.n_iter=3" in session and "split='test'" in session
+    assert "hp_metric=90" in session

@@ -369,8 +369,9 @@ def test_multirun_sweep_with_joblib_launcher(tmp_path):
         timeout=240,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    done = sorted(p.parent.name for p in sweep.glob("*/models.pt"))
+    done = sorted(p.parent.name.split("_")[0] for p in sweep.glob("*/models.pt"))  # <job>_<overrides>
     assert done == ["0", "1", "2", "3"]
+    assert all("model.n_states=" in p.parent.name for p in sweep.glob("*/models.pt"))
     shapes = set()
     for p in sweep.glob("*/models.pt"):
         sd = torch.load(p, weights_only=False)["state_dicts"][0]
