@@ -334,7 +334,8 @@ def test_script_logs_each_line_once(tmp_path):
     r = _run_script([*TINY, "training.variance_floor=0.9", f"hydra.run.dir={run_dir}"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout + r.stderr
-    assert out.count("`Trainer.fit` stopped") == 1, out[-3000:]
+    assert out.count("`Trainer.fit` stopped") == 0, out[-3000:]  # Lightning's INFO lines are off in the job
+    assert out.count("kernels ready") == 1 and out.count("final metrics") == 1, out[-3000:]  # each line once
     floored = [line for line in out.splitlines() if "variance(s) floored" in line]
     assert len(floored) == 2 and all(" in 3 of 3 iterations" in line for line in floored), floored
     assert f"outputs in {run_dir}" in out
