@@ -131,7 +131,7 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     assert sorted(os.listdir(tmp_path / "checkpoints")) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
     assert (tmp_path / "models.pt").exists()
     acc, steps, images = _read_tensorboard(tmp_path)
-    per_iter = {t for t in steps if not t.startswith("final/")}
+    per_iter = {t for t in steps if t != "hp_metric"}
     expected = {"train/loglik_per_frame", "train/loglik", "val/loglik_per_frame"} | {
         f"{kind}/{c}"
         for c in ("class0", "class1")
@@ -148,11 +148,10 @@ def test_train_cfg_tiny_run_tensorboard_and_checkpoints(tmp_path):
     assert per_iter == expected, per_iter ^ expected
     for t in per_iter:  # step = EM iteration
         assert steps[t] == [1, 2, 3], (t, steps[t])
-    assert all(steps[t] == [3] for t in steps if t.startswith("final/"))
+    assert steps["hp_metric"] == [3]
     assert images == {"durations/class0": [3], "durations/class1": [3]}
     content = acc.PluginTagToContent("hparams")
-    exp = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"])
-    assert "final/train/loglik_per_frame" in {m.name.tag for m in exp.experiment.metric_infos}
+    assert "_hparams_/experiment" not in content  # TensorBoard builds the columns from the sessions
     start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
     assert start.session_start_info.hparams["model.n_states"].number_value == 3
 
@@ -335,7 +334,8 @@ def test_script_logs_each_line_once(tmp_path):
     r = _run_script([*TINY, "training.variance_floor=0.9", f"hydra.run.dir={run_dir}"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     out = r.stdout + r.stderr
-    assert out.count("`Trainer.fit` stopped") == 1, out[-3000:]
+    assert out.count("`Trainer.fit` stopped") == 0, out[-3000:]  # Lightning's INFO lines are off in the job
+    assert out.count("kernels ready") == 1 and out.count("final metrics") == 1, out[-3000:]  # each line once
     floored = [line for line in out.splitlines() if "variance(s) floored" in line]
     assert len(floored) == 2 and all(" in 3 of 3 iterations" in line for line in floored), floored
     assert f"outputs in {run_dir}" in out
@@ -370,8 +370,9 @@ def test_multirun_sweep_with_joblib_launcher(tmp_path):
         timeout=240,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    done = sorted(p.parent.name for p in sweep.glob("*/models.pt"))
+    done = sorted(p.parent.name.split("_")[0] for p in sweep.glob("*/models.pt"))  # <job>_<overrides>
     assert done == ["0", "1", "2", "3"]
+    assert all("model.n_states=" in p.parent.name for p in sweep.glob("*/models.pt"))
     shapes = set()
     for p in sweep.glob("*/models.pt"):
         sd = torch.load(p, weights_only=False)["state_dicts"][0]
