@@ -105,3 +105,24 @@ def test_fit_many_scores_every_batch_of_all_models_in_one_call(monkeypatch):
     data = [sample(m, n=8, min_len=10, max_len=20, seed=60 + c) for c, m in enumerate(models)]
     fit_many(models, [x for x, _ in data], [ln for _, ln in data], **{**OPTIONS, "n_iter": 2, "batch_size": 4})
     assert calls == [3] * 6  # (the first E-step + 2 iterations) x 2 batches, all models each
+
+
+def test_fit_many_with_missing_readings_equals_the_per_model_loop():
+    """Models whose data hold missing readings (NaN, ``missing="marginalise"``) leave the grouped
+    scoring and take their own marginal densities; the others stay grouped."""
+    torch.manual_seed(0)
+    together = _models()[:3]
+    alone = copy.deepcopy(together)
+    data = [sample(m, n=8, min_len=10, max_len=16, seed=60 + c) for c, m in enumerate(together)]
+    rng = np.random.default_rng(3)
+    x0 = data[0][0].clone()
+    gaps = torch.from_numpy(rng.random(x0.shape) < 0.15)
+    data[0] = (torch.where(gaps, torch.full_like(x0, float("nan")), x0), data[0][1])
+    options = {**OPTIONS, "missing": "marginalise", "n_iter": 2}
+    results = fit_many(together, [x for x, _ in data], [ln for _, ln in data], **options)
+    for c, (model, (x, ln)) in enumerate(zip(alone, data)):
+        ref = fit(model, x, ln, **options)
+        assert np.isfinite(ref.log_likelihoods).all()
+        np.testing.assert_allclose(results[c].log_likelihoods, ref.log_likelihoods, rtol=1e-10)
+        for key, value in model.state_dict().items():
+            torch.testing.assert_close(together[c].state_dict()[key], value, rtol=1e-10, atol=1e-10, msg=key)
