@@ -17,6 +17,7 @@ defaults:
   - trainer: cpu
   - logger: tensorboard
   - callbacks: default
+  - cluster: default
   - hydra: default
   # training experiments override any of the above (train_experiment=NAME, conf/train_experiment/)
   - train_experiment: null

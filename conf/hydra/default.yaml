@@ -8,3 +8,8 @@ sweep:
 job:
   chdir: false
   name: train
+# a sweep whose jobs run several Trainer processes is refused before it launches one, unless the
+# launcher can start them (hydra/launcher=slurm with trainer=slurm; docs/distributed.md)
+callbacks:
+  launcher_check:
+    _target_: hmm2torch.experiments.distributed.LauncherCheck

@@ -33,6 +33,7 @@ TRAIN_GROUPS = (
     "trainer",
     "logger",
     "callbacks",
+    "cluster",
     "train_experiment",
     "hydra/launcher",
 )
@@ -115,6 +116,7 @@ class TrainConf:
     trainer: Any = None
     logger: Any = None
     callbacks: Any = None
+    cluster: Any = None  # conf/cluster/: Slurm nodes and tasks, read by trainer=slurm and hydra/launcher=slurm
 
 
 def _em_module_schema() -> type:
@@ -137,6 +139,7 @@ def _group_schemas() -> dict[str, dict[str, type]]:
     """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
     from ..training import data, lightning, tb
     from ..training.build import build_emission, build_model
+    from .distributed import ClusterConf
 
     checkpoint = target_schema(lightning.build_checkpoint)
     early = target_schema(lightning.build_early_stopping)
@@ -168,6 +171,7 @@ def _group_schemas() -> dict[str, dict[str, type]]:
             "none": target_schema(tb.build_no_logger),
         },
         "callbacks": {"callbacks": callbacks},
+        "cluster": {"cluster": ClusterConf},
     }
 
 
@@ -261,7 +265,10 @@ def train(cfg) -> dict[str, Any]:
     from ..training.tb import log_hparams
     from ..training.lightning import use_one_log_handler
 
+    from .distributed import check_launcher
+
     check_root_keys(cfg)
+    check_launcher(cfg)  # a multi-process Trainer under a launcher that cannot start it: refused now
     use_one_log_handler()
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
     out_dir = str(cfg.paths.output_dir)
@@ -275,6 +282,8 @@ def train(cfg) -> dict[str, Any]:
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
     callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values() if node is not None]
     trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
+    if getattr(trainer, "pad_shards", None) is not None and hasattr(dm, "pad_shards"):
+        dm.pad_shards = bool(trainer.pad_shards)  # equal batch counts on every process
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
         from ..checkpoint import check_training_checkpoint

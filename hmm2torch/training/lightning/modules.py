@@ -52,6 +52,28 @@ def log_to_loggers(module: L.LightningModule, metrics: dict[str, float], step: i
         lg.log_metrics(metrics, step=step)
 
 
+def drop_padding(
+    x: torch.Tensor, lengths: torch.Tensor, labels: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The sequences of a batch ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` that carry
+    weight: a sequence of length 0 pads a shard (every rank gets as many batches under DDP) and
+    adds nothing to any statistic or objective."""
+    keep = torch.as_tensor(lengths) > 0
+    if bool(keep.all()):
+        return x, lengths, labels
+    x, lengths, labels = x[keep], lengths[keep], labels[keep]
+    return x[:, : int(lengths.max()) if len(lengths) else 0], lengths, labels
+
+
+def world_sum(module: L.LightningModule, values: torch.Tensor) -> torch.Tensor:
+    """``values`` (float64, on the host) summed over the processes of the module's trainer
+    (itself on one process)."""
+    trainer = module._trainer
+    if trainer is None or trainer.world_size <= 1:
+        return values
+    return trainer.strategy.reduce(values.to(module.device), reduce_op="sum").to("cpu", torch.float64)
+
+
 def _tag(metric: str, scope: str | None, name: str | None) -> str:
     """``metric[/scope][/name]``: a logged tag."""
     return "/".join(p for p in (metric, scope, name) if p)
@@ -147,8 +169,10 @@ class EMModule(L.LightningModule):
         self._stats = [new_stats(m) for m in self.models]
 
     def training_step(self, batch, batch_idx):
-        x, lengths, labels = batch
-        first = int(labels[0]) if len(labels) else 0
+        x, lengths, labels = drop_padding(*batch)
+        if len(lengths) == 0:  # a batch of shard padding only
+            return None
+        first = int(labels[0])
         if bool((labels == first).all()):  # a batch of one class (ClassBatchDataModule)
             model = self.models[first]
             accumulate(model, self._stats[first], x.to(_model_dtype(model)), lengths.cpu(), self.config.algorithm)
@@ -209,8 +233,9 @@ class EMModule(L.LightningModule):
         plain = {_tag(m, None, n): v for (m, n), v in metrics.items()}
         self.last_metrics = plain
         for (m, n), v in metrics.items():
-            if n is None:  # the totals (Lightning's log costs milliseconds a call)
-                self.log(m, v, logger=False, rank_zero_only=True)
+            if n is None:  # the totals (Lightning's log costs milliseconds a call); equal on
+                # every rank (reduced statistics), so every rank's callbacks monitor them
+                self.log(m, v, logger=False)
         # ... and the loggers at step = EM iteration; then the step counter the checkpoint
         # callback (which runs after this hook) sees
         log_to_loggers(self, {_tag(m, self.scope, n): v for (m, n), v in metrics.items()}, it)
@@ -345,19 +370,46 @@ class GradientModule(L.LightningModule):
         return make_optimizer(self.optimizer_name, self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
 
     def training_step(self, batch, batch_idx):
+        """The objective of the global batch (this step's batches of every process) normalised
+        by its frames (ML term) and sequences (MMI term); this process's share of it, times the
+        number of processes, is what it differentiates: DDP averages the gradients over the
+        processes, so they add up to the gradient of the global objective. Every parameter of
+        every class model is in each process's loss (a zero term for a model without sequences
+        here), so DDP never waits for a gradient that one process does not produce."""
         from ..gradient import objective_terms
+        from ..robust import NonFiniteError
 
-        x, lengths, labels = batch
-        terms = objective_terms(list(self.models), x, lengths, labels, need_all=self.objective == "mmi")
-        frames = float(lengths.sum())
-        loss = -self.ml_weight * terms["ml"] / frames
-        if self.objective == "mmi":
-            loss = loss - self.mmi_weight * terms["mmi"] / x.shape[0]
-            self.log("train/class_posterior", terms["mmi"] / x.shape[0], prog_bar=True)
-            self.log("train/accuracy", terms["accuracy"], prog_bar=True)
-        self.log("train/loss", loss, prog_bar=True)
-        self.log("train/loglik_per_frame", terms["ml"] / frames, prog_bar=True)
-        return loss
+        x, lengths, labels = drop_padding(*batch)
+        zero = sum(p.sum() for p in self.parameters() if p.requires_grad) * 0.0
+        mmi = self.objective == "mmi"
+        if len(lengths):
+            terms = objective_terms(list(self.models), x, lengths, labels, need_all=mmi)
+            ml = terms["ml"].double()
+            post = terms["mmi"].double() if mmi else ml.new_zeros(())
+            correct = float(terms["accuracy"]) * len(lengths) if mmi else 0.0
+        else:
+            ml = post = zero.double()
+            correct = 0.0
+        local = torch.tensor(
+            [float(lengths.sum()), float(len(lengths)), float(ml.detach()), float(post.detach()), correct],
+            dtype=torch.float64,
+        )
+        frames, n_seqs, ml_sum, mmi_sum, n_correct = world_sum(self, local).tolist()
+        if n_seqs == 0:
+            raise ValueError("datamodule: a training step without any sequence on any process")
+        world = self.trainer.world_size if self._trainer is not None else 1
+        loss = -self.ml_weight * ml / frames
+        total = -self.ml_weight * ml_sum / frames
+        if mmi:
+            loss = loss - self.mmi_weight * post / n_seqs
+            total -= self.mmi_weight * mmi_sum / n_seqs
+            self.log("train/class_posterior", mmi_sum / n_seqs, prog_bar=True)
+            self.log("train/accuracy", n_correct / n_seqs, prog_bar=True)
+        if not math.isfinite(total):
+            raise NonFiniteError(f"gradient training: objective became non-finite at step {int(self.global_step)}")
+        self.log("train/loss", total, prog_bar=True)
+        self.log("train/loglik_per_frame", ml_sum / frames, prog_bar=True)
+        return loss * world + zero
 
     def on_train_epoch_end(self) -> None:
         m = self.trainer.callback_metrics

@@ -7,7 +7,7 @@ import contextlib
 import logging
 import os
 import warnings
-from typing import Mapping, Sequence
+from typing import Mapping, Optional, Sequence
 
 import lightning as L
 import torch
@@ -50,25 +50,42 @@ def build_trainer(
     callbacks: list | None = None,
     enable_checkpointing: bool = True,
     progress_description: str = "",
+    pad_shards: Optional[bool] = None,
     **kw,
 ) -> L.Trainer:
     """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
 
     A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
     (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``);
-    ``progress_description`` names the progress bar."""
+    ``progress_description`` names the progress bar. ``pad_shards`` (kept as
+    ``trainer.pad_shards`` for the job to hand to its data module; None: the data module's own
+    setting): pad every process's shard with zero-length sequences to the same number of
+    batches, which every module needs under DDP (Lightning broadcasts once per batch, a
+    gradient step all-reduces): a process with fewer batches would wait for ever.
+    ``strategy="ddp"`` on the CPU communicates through gloo. Inside :func:`trainer_defaults`
+    the ``accelerator``, ``devices``, ``strategy`` and ``num_nodes`` left at their defaults
+    come from there."""
     if not isinstance(max_epochs, int) or max_epochs < 1:
         raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
+    if pad_shards is not None and not isinstance(pad_shards, bool):
+        raise ValueError(f"pad_shards: expected true, false or null, got {pad_shards!r}")
+    given = {"accelerator": accelerator, "devices": devices, "strategy": strategy, "num_nodes": num_nodes}
+    for key, value in _JOB_TRAINER.items():
+        if given[key] == _PLACEMENT_DEFAULTS[key]:
+            given[key] = value
+    accelerator, devices, strategy, num_nodes = (given[k] for k in ("accelerator", "devices", "strategy", "num_nodes"))
     cbs = list(callbacks or [])
     if enable_checkpointing and not any(isinstance(cb, ModelCheckpoint) for cb in cbs):
         cbs.append(build_checkpoint(dirpath=checkpoint_dir, every_n_epochs=every_n_epochs))
     if enable_progress_bar:
         cbs.append(EMProgressBar(progress_description))
-    if strategy == "ddp" and accelerator == "cpu":
+    if strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
 
-        strategy = DDPStrategy(process_group_backend="gloo")
-    return CheckedTrainer(
+        # no buffer broadcast before each forward: the models' buffers (masks, structure) are
+        # constants that every process builds alike
+        strategy = DDPStrategy(process_group_backend="gloo" if accelerator == "cpu" else None, broadcast_buffers=False)
+    trainer = CheckedTrainer(
         max_epochs=max_epochs,
         accelerator=accelerator,
         devices=devices,
@@ -86,6 +103,30 @@ def build_trainer(
         enable_model_summary=False,
         **kw,
     )
+    trainer.pad_shards = pad_shards
+    return trainer
+
+
+# where the Trainers of a job run (accelerator, devices, strategy, num_nodes), see trainer_defaults
+_PLACEMENT_DEFAULTS = {"accelerator": "cpu", "devices": "auto", "strategy": "auto", "num_nodes": 1}
+_JOB_TRAINER: dict = {}
+
+
+@contextlib.contextmanager
+def trainer_defaults(**placement):
+    """Every :func:`build_trainer` inside the block (a job that fits many Trainers, e.g. one per
+    track and stage) runs where ``placement`` says: ``accelerator``, ``devices``, ``strategy``,
+    ``num_nodes`` (others: a ``ValueError`` naming them). A Trainer's own non-default value wins."""
+    unknown = sorted(set(placement) - set(_PLACEMENT_DEFAULTS))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not a placement option of a Trainer ({', '.join(_PLACEMENT_DEFAULTS)})")
+    saved = dict(_JOB_TRAINER)
+    _JOB_TRAINER.update({k: v for k, v in placement.items() if v is not None})
+    try:
+        yield
+    finally:
+        _JOB_TRAINER.clear()
+        _JOB_TRAINER.update(saved)
 
 
 # ------------------------------------------------------------------------------ jobs
