@@ -12,6 +12,7 @@ which combination cannot run, :class:`LauncherCheck` refuses it before a sweep l
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
@@ -134,12 +135,14 @@ def check_launcher(cfg: Any) -> None:
 
 
 class LauncherCheck(Callback):
-    """Hydra callback (``hydra.callbacks``): refuses a sweep whose jobs the launcher cannot run
-    (:func:`launcher_refusal`) before it launches the first job."""
+    """Hydra callback (``hydra.callbacks``): stops a sweep whose jobs the launcher cannot run
+    (:func:`launcher_refusal`) with that message before it launches the first job (exit status
+    1: Hydra turns a callback's exception into a warning). A job of a sweep that chooses the
+    trainer per job is refused by :func:`check_launcher` in the job itself."""
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         msg = launcher_refusal(
             _get(config, "trainer"), _get(config, "hydra.launcher"), _get(config, "cluster"), multirun=True
         )
         if msg:
-            raise ValueError(msg)
+            sys.exit(f"{_get(config, 'hydra.job.name', 'job')}: {msg}")
