@@ -19,8 +19,11 @@ defaults:
   - recognition: indoor
   - callbacks: checkpoints
   - logger: tensorboard
+  - cluster: default
   - _self_
   - experiment: null
+  # where the Trainers run: trainer=ddp (processes on this machine), trainer=slurm (docs/distributed.md)
+  - trainer: null
 
 hydra:
   run:
@@ -31,3 +34,6 @@ hydra:
   job:
     name: recognize
     chdir: false
+  callbacks:
+    launcher_check:  # a sweep of multi-process jobs under a launcher that cannot start them: refused
+      _target_: hmm2torch.experiments.distributed.LauncherCheck

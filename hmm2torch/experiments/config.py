@@ -233,6 +233,9 @@ class RecognizeConfig:
     recognition: RecognitionConfig = field(default_factory=RecognitionConfig)
     callbacks: Any = None
     logger: Any = None
+    # where the job's Trainers run (conf/trainer/: trainer=ddp, trainer=slurm); null: one process
+    trainer: Any = None
+    cluster: Any = None  # conf/cluster/: Slurm nodes and tasks, read by trainer=slurm and hydra/launcher=slurm
     study: StudyConfig = field(default_factory=StudyConfig)
     hybrid: Optional[HybridConfig] = None  # set: the hybrid job (network emissions)
 

@@ -12,6 +12,7 @@ which combination cannot run, :class:`LauncherCheck` refuses it before a sweep l
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
@@ -24,6 +25,7 @@ __all__ = [
     "LauncherCheck",
     "check_launcher",
     "launcher_refusal",
+    "process_rank",
     "processes_per_job",
     "trainer_placement",
 ]
@@ -111,6 +113,19 @@ def launcher_refusal(trainer: Any, launcher: Any, cluster: Any = None, multirun:
             f"Slurm tasks), or sweep one-process jobs (trainer=cpu) with hydra/launcher=local"
         )
     return None
+
+
+def process_rank() -> int:
+    """Which process of a multi-process job this is, from the environment its launcher set:
+    ``RANK``, else Slurm's ``SLURM_PROCID`` when Slurm counts more than one task, else from the
+    ``NODE_RANK`` / ``LOCAL_RANK`` Lightning gives the processes it starts (their global rank on
+    the first node). 0 only for the first process (and for a job of one process)."""
+    if os.environ.get("RANK", "").isdigit():
+        return int(os.environ["RANK"])
+    if int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1 and os.environ.get("SLURM_PROCID", "").isdigit():
+        return int(os.environ["SLURM_PROCID"])
+    local, node = os.environ.get("LOCAL_RANK", "0"), os.environ.get("NODE_RANK", "0")
+    return int(node) * 1000 + int(local) if local.isdigit() and node.isdigit() else 0
 
 
 def _hydra_node():

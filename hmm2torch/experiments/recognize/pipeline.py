@@ -86,15 +86,26 @@ JobResult = Union[RunResult, SelectionResult, SeedsResult]
 
 def run(cfg: Any) -> JobResult:
     """Run the job of a config (``DictConfig`` from Hydra, or ``RecognizeConfig``): the hybrid job
-    when ``hybrid`` is set, a seed study with ``seeds``, else one experiment."""
-    cfg = to_recognize_config(cfg)
-    if cfg.hybrid is not None:
-        from ..hybrid import run_hybrid
+    when ``hybrid`` is set, a seed study with ``seeds``, else one experiment. Every Trainer of
+    the job runs where ``trainer`` says (``trainer=ddp``: each EM fit on several processes, their
+    statistics all-reduced); every process runs the whole job (the same models, decodes and
+    rates), rank 0 writes the run folder, the others ``<run folder>/.rank<k>/``."""
+    from ...training.lightning import trainer_defaults
+    from ..distributed import check_launcher, process_rank, trainer_placement
 
-        return run_hybrid(cfg)
-    if cfg.seeds:
-        return run_seeds(cfg)
-    return run_experiment(cfg)
+    cfg = to_recognize_config(cfg)
+    check_launcher(cfg)
+    rank = process_rank()
+    if rank > 0:  # the other processes of trainer=ddp / slurm: the same job, its outputs apart
+        cfg = replace(cfg, output_dir=os.path.join(_out_dir(cfg), f".rank{rank}"), logger=None)
+    with trainer_defaults(**trainer_placement(cfg.trainer)):
+        if cfg.hybrid is not None:
+            from ..hybrid import run_hybrid
+
+            return run_hybrid(cfg)
+        if cfg.seeds:
+            return run_seeds(cfg)
+        return run_experiment(cfg)
 
 
 def run_experiment(cfg: RecognizeConfig) -> RunResult | SelectionResult:

@@ -16,6 +16,8 @@
 * :func:`build_trainer` - a ``lightning.Trainer`` with a checkpoint callback and a progress bar
   that shows the EM iteration and log-likelihood; :func:`build_checkpoint` and
   :func:`build_early_stopping` - the callbacks of the ``callbacks`` config group.
+* :func:`trainer_defaults` - where every Trainer of a job runs (``trainer=ddp`` in the
+  recognition job, which fits one Trainer per track and stage).
 * :func:`fit_em` - EM of several class models through a Trainer (the recognition job's place
   models), returning the :class:`~hmm2torch.training.em.FitResult` list ``fit_many`` returns.
 
@@ -39,7 +41,7 @@ from .modules import (
     data_log_likelihood,
     log_to_loggers,
 )
-from .trainer import build_trainer, fit_em, fit_module, quiet_lightning, use_one_log_handler
+from .trainer import build_trainer, fit_em, fit_module, quiet_lightning, trainer_defaults, use_one_log_handler
 
 __all__ = [
     "EM_COUNTERS",
@@ -61,5 +63,6 @@ __all__ = [
     "fit_module",
     "log_to_loggers",
     "quiet_lightning",
+    "trainer_defaults",
     "use_one_log_handler",
 ]

@@ -16,7 +16,7 @@ from torch import nn
 
 from ..em import EMConfig, FitResult
 from .callbacks import EMProgressBar, build_checkpoint
-from .data import ClassBatchDataModule
+from .data import ClassBatchDataModule, ShardSampler
 from .modules import LIGHTNING_EM_OPTIONS, EMModule
 
 log = logging.getLogger("hmm2torch.training")
@@ -170,6 +170,23 @@ def quiet_lightning():
         lg.setLevel(level)
 
 
+class _EqualShardClassBatches(ClassBatchDataModule):
+    """:class:`ClassBatchDataModule` whose processes get as many batches each: the list of
+    one-class batches padded with batches of one zero-length sequence (weight 0)."""
+
+    def train_dataloader(self):
+        trainer = getattr(self, "trainer", None)
+        world = trainer.world_size if trainer is not None else 1
+        if world <= 1:
+            return super().train_dataloader()
+        chunks = self._chunks()
+        x, _, label = chunks[0]
+        empty = (x[:1, :1] * 0, torch.zeros(1, dtype=torch.long), label[:1])
+        chunks += [empty] * (-len(chunks) % world)
+        sampler = ShardSampler(len(chunks), trainer.global_rank, world)
+        return torch.utils.data.DataLoader(chunks, batch_size=None, sampler=sampler)
+
+
 def fit_em(
     models: Sequence[nn.Module],
     xs: Sequence[torch.Tensor],
@@ -202,7 +219,7 @@ def fit_em(
             f"em.{unknown[0]}: not an option of EM training through Lightning "
             f"(options: {', '.join(sorted(LIGHTNING_EM_OPTIONS))})"
         )
-    dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
+    dm = _EqualShardClassBatches(xs, lengths, val=val, batch_size=batch_size)
     module = EMModule(models, names=names, config=EMConfig(**em), scope=scope)
     fit_module(
         module,

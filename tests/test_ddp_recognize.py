@@ -1,0 +1,58 @@
+"""The recognition job under trainer=ddp (2 CPU processes, gloo; every place-model EM fit on both,
+its statistics all-reduced, the one-class batches padded to equal counts) writes the summary.json
+of one process: the same rates, fits and embedded log-likelihoods; the second process writes apart."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
+TINY = [
+    "experiment=indoor",
+    "corpus.n_train=5",
+    "corpus.n_test=2",
+    "validation.n_runs=1",
+    "em.n_iter=2",
+    "em.embedded_iter=1",
+    "recognition.penalty_sweep=[]",
+    "recognition.operating_point.entry_penalty=[0.0,-20.0]",
+    "recognition.operating_point.grammar_scale=[1.0]",
+    "logger=none",
+    "callbacks=none",
+]
+
+
+def _run(tmp_path, name, extra=()):
+    run_dir = tmp_path / name
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK"))}
+    env.update(HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    r = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "scripts", "recognize.py"), *TINY, *extra, f"hydra.run.dir={run_dir}"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert r.returncode == 0, r.stderr[-4000:]
+    return run_dir
+
+
+@pytest.mark.slow
+def test_recognize_job_under_ddp_gives_the_rates_of_one_process(tmp_path):
+    one = json.loads((_run(tmp_path, "one") / "summary.json").read_text())
+    ddp_dir = _run(tmp_path, "ddp", ["trainer=ddp"])
+    ddp = json.loads((ddp_dir / "summary.json").read_text())
+    assert (ddp_dir / ".rank1" / "summary.json").exists()
+    for key in ("rates_percent", "totals", "recognition_percent", "confusion", "frame_accuracy"):
+        assert ddp[key] == one[key], key
+    assert ddp["fit_log_lik_per_frame"].keys() == one["fit_log_lik_per_frame"].keys()
+    for track, fits in one["fit_log_lik_per_frame"].items():
+        assert ddp["fit_log_lik_per_frame"][track].keys() == fits.keys()
+        for label, v in fits.items():
+            assert abs(ddp["fit_log_lik_per_frame"][track][label] - v) <= 1e-10 * abs(v), (track, label)
+        for a, b in zip(one["embedded_log_lik"][track], ddp["embedded_log_lik"][track], strict=True):
+            assert abs(a - b) <= 1e-10 * abs(a), track
