@@ -82,3 +82,83 @@ def test_script_refuses_a_ddp_sweep_before_any_job(tmp_path):
     assert "hydra/launcher=slurm trainer=slurm" in r.stderr, r.stderr[-3000:]
     assert not list((tmp_path / "sweep").glob("*/models.pt"))
     assert not list((tmp_path / "sweep").glob("0"))  # no job was started
+
+
+TINY = [
+    "train_experiment=quick",
+    "trainer.enable_progress_bar=false",
+    "logger=none",
+    "trainer.max_epochs=3",
+    "training.tol=0",
+    "data.batch_size=3",
+]
+
+
+def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_path):
+    """scripts/train.py trainer=slurm cluster.tasks_per_node=2, started twice with the variables
+    srun sets for 2 tasks on one node, writes the models of one process."""
+    import socket
+
+    import torch
+
+    def env(**extra):
+        out = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE"))}
+        out.update(HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT, OMP_NUM_THREADS="1", **extra)
+        return out
+
+    script = os.path.join(ROOT, "scripts", "train.py")
+    one = subprocess.run(
+        [sys.executable, script, *TINY, f"hydra.run.dir={tmp_path / 'one'}"],
+        cwd=tmp_path,
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert one.returncode == 0, one.stderr[-3000:]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    slurm = dict(
+        SLURM_JOB_ID="4243",
+        SLURM_JOB_NAME="hmm2-train",
+        SLURM_NTASKS="2",
+        SLURM_NTASKS_PER_NODE="2",
+        SLURM_NNODES="1",
+        SLURM_NODELIST="localhost",
+        SLURM_NODEID="0",
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=port,
+    )
+    cmd = [
+        sys.executable,
+        script,
+        *TINY,
+        "trainer=slurm",
+        "cluster.tasks_per_node=2",
+        f"hydra.run.dir={tmp_path / 'srun'}",
+    ]
+    procs = [
+        subprocess.Popen(
+            cmd,
+            cwd=tmp_path,
+            env=env(**slurm, SLURM_PROCID=str(r), SLURM_LOCALID=str(r)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for r in range(2)
+    ]
+    try:
+        errs = [p.communicate(timeout=300)[1] for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n".join(e[-3000:] for e in errs)
+    a = torch.load(tmp_path / "one" / "models.pt", weights_only=False)["state_dicts"]
+    b = torch.load(tmp_path / "srun" / "models.pt", weights_only=False)
+    assert b["config"]["trainer"]["devices"] == 2 and b["config"]["trainer"]["num_nodes"] == 1
+    for sa, sb in zip(a, b["state_dicts"]):
+        for k in sa:
+            torch.testing.assert_close(sb[k], sa[k], rtol=1e-10, atol=1e-10, msg=k)
