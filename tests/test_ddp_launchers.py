@@ -162,3 +162,40 @@ def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_
     for sa, sb in zip(a, b["state_dicts"]):
         for k in sa:
             torch.testing.assert_close(sb[k], sa[k], rtol=1e-10, atol=1e-10, msg=k)
+
+
+@pytest.mark.parametrize("training", ["em", "gradient"])
+def test_train_job_with_unequal_shards_and_batch_counts_equals_one_process(tmp_path, training):
+    """15 sequences on 2 processes: shards of 8 and 7, 2 and 1 batches of 7 (the second process
+    ends with an empty batch); one process with batches of 14 sees the same global batches.
+    Gradient training by SGD: Adam's first steps from the EM-initialised (stationary) point
+    divide gradients of round-off size by their own magnitude, which turns a 1e-16 difference in
+    summation order into a 1e-3 one in the parameters."""
+    import torch
+
+    env = dict(os.environ, HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    tiny = [o for o in TINY if training == "em" or not o.startswith("training.")]
+    base = [*tiny, "data.n_classes=3", "data.n_train=5", "data.n_val=0", f"training={training}", "trainer.max_epochs=2"]
+    base += ["training.optimizer=sgd"] if training == "gradient" else []
+    models = {}
+    for name, extra in (("one", ["data.batch_size=14"]), ("ddp", ["trainer=ddp", "data.batch_size=7"])):
+        r = subprocess.run(
+            [
+                sys.executable,
+                os.path.join(ROOT, "scripts", "train.py"),
+                *base,
+                *extra,
+                f"hydra.run.dir={tmp_path / name}",
+            ],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=400,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+        models[name] = torch.load(tmp_path / name / "models.pt", weights_only=False)["state_dicts"]
+    tol = 1e-10 if training == "em" else 1e-6
+    for a, b in zip(models["one"], models["ddp"]):
+        for k in a:
+            torch.testing.assert_close(b[k], a[k], rtol=tol, atol=tol, msg=k)

@@ -7,4 +7,4 @@ accelerator: auto
 strategy: ddp
 devices: ${cluster.tasks_per_node}
 num_nodes: ${cluster.nodes}
-pad_shards: true
+equal_batches: true

@@ -282,8 +282,10 @@ def train(cfg) -> dict[str, Any]:
     logger = instantiate(cfg.logger) if cfg.get("logger") is not None else None
     callbacks = [instantiate(node) for node in (cfg.get("callbacks") or {}).values() if node is not None]
     trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
-    if getattr(trainer, "pad_shards", None) is not None and hasattr(dm, "pad_shards"):
-        dm.pad_shards = bool(trainer.pad_shards)  # equal batch counts on every process
+    if getattr(trainer, "equal_batches", False):
+        from ..training.lightning import equalise_batches
+
+        equalise_batches(dm)  # as many batches on every process (empty ones end the shorter shards)
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path and ckpt_path not in ("last", "best", "hpc", "registry"):
         from ..checkpoint import check_training_checkpoint

@@ -41,7 +41,16 @@ from .modules import (
     data_log_likelihood,
     log_to_loggers,
 )
-from .trainer import build_trainer, fit_em, fit_module, quiet_lightning, trainer_defaults, use_one_log_handler
+from .trainer import (
+    EqualBatchCounts,
+    build_trainer,
+    equalise_batches,
+    fit_em,
+    fit_module,
+    quiet_lightning,
+    trainer_defaults,
+    use_one_log_handler,
+)
 
 __all__ = [
     "EM_COUNTERS",
@@ -50,6 +59,7 @@ __all__ = [
     "ClassBatchDataModule",
     "EMModule",
     "EMProgressBar",
+    "EqualBatchCounts",
     "GradientModule",
     "PaddedSequenceDataModule",
     "ShardSampler",
@@ -59,6 +69,7 @@ __all__ = [
     "build_trainer",
     "collate_padded",
     "data_log_likelihood",
+    "equalise_batches",
     "fit_em",
     "fit_module",
     "log_to_loggers",

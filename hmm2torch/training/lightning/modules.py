@@ -56,8 +56,8 @@ def drop_padding(
     x: torch.Tensor, lengths: torch.Tensor, labels: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The sequences of a batch ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` that carry
-    weight: a sequence of length 0 pads a shard (every rank gets as many batches under DDP) and
-    adds nothing to any statistic or objective."""
+    weight: a sequence of length 0 (or a batch of none, B = 0) pads a shard (every rank gets as
+    many batches under DDP) and adds nothing to any statistic or objective."""
     keep = torch.as_tensor(lengths) > 0
     if bool(keep.all()):
         return x, lengths, labels

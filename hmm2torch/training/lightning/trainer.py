@@ -7,7 +7,7 @@ import contextlib
 import logging
 import os
 import warnings
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Sequence
 
 import lightning as L
 import torch
@@ -50,25 +50,25 @@ def build_trainer(
     callbacks: list | None = None,
     enable_checkpointing: bool = True,
     progress_description: str = "",
-    pad_shards: Optional[bool] = None,
+    equal_batches: bool = False,
     **kw,
 ) -> L.Trainer:
     """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
 
     A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
     (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``);
-    ``progress_description`` names the progress bar. ``pad_shards`` (kept as
-    ``trainer.pad_shards`` for the job to hand to its data module; None: the data module's own
-    setting): pad every process's shard with zero-length sequences to the same number of
-    batches, which every module needs under DDP (Lightning broadcasts once per batch, a
-    gradient step all-reduces): a process with fewer batches would wait for ever.
+    ``progress_description`` names the progress bar. ``equal_batches`` (kept as
+    ``trainer.equal_batches`` for the job, which applies :func:`equalise_batches` to its data
+    module): every process gets as many batches, the shorter shards ending with empty batches
+    (weight 0), which every module needs under DDP (Lightning synchronises the processes once
+    per batch, a gradient step all-reduces): a process with fewer batches would wait for ever.
     ``strategy="ddp"`` on the CPU communicates through gloo. Inside :func:`trainer_defaults`
     the ``accelerator``, ``devices``, ``strategy`` and ``num_nodes`` left at their defaults
     come from there."""
     if not isinstance(max_epochs, int) or max_epochs < 1:
         raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
-    if pad_shards is not None and not isinstance(pad_shards, bool):
-        raise ValueError(f"pad_shards: expected true, false or null, got {pad_shards!r}")
+    if not isinstance(equal_batches, bool):
+        raise ValueError(f"equal_batches: expected true or false, got {equal_batches!r}")
     given = {"accelerator": accelerator, "devices": devices, "strategy": strategy, "num_nodes": num_nodes}
     for key, value in _JOB_TRAINER.items():
         if given[key] == _PLACEMENT_DEFAULTS[key]:
@@ -103,8 +103,50 @@ def build_trainer(
         enable_model_summary=False,
         **kw,
     )
-    trainer.pad_shards = pad_shards
+    trainer.equal_batches = equal_batches
     return trainer
+
+
+class EqualBatchCounts:
+    """A training loader that yields ``n_batches`` batches: its own, then empty ones (every
+    tensor of its last batch cut to 0 rows: no sequence, weight 0)."""
+
+    def __init__(self, loader, n_batches: int):
+        self.loader, self.n_batches = loader, int(n_batches)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+    def __iter__(self):
+        last, done = None, 0
+        for batch in self.loader:
+            last, done = batch, done + 1
+            yield batch
+        if last is None and done < self.n_batches:
+            raise ValueError("datamodule: a process has no training batch (fewer sequences than processes)")
+        while done < self.n_batches:
+            done += 1
+            yield type(last)(t[:0] for t in last) if isinstance(last, (tuple, list)) else last[:0]
+
+
+def equalise_batches(datamodule) -> None:
+    """Under DDP give every process of a fit as many training batches: the datamodule's
+    ``train_dataloader`` is wrapped so that a shorter shard ends with empty batches
+    (:class:`EqualBatchCounts`, the count the most any process has, all-reduced when the loader
+    is made). The modules skip empty batches, so EM statistics and gradient objectives stay
+    those of the real sequences."""
+    make = datamodule.train_dataloader
+
+    def train_dataloader():
+        loader = make()
+        trainer = getattr(datamodule, "trainer", None)
+        if trainer is None or trainer.world_size <= 1:
+            return loader
+        count = torch.tensor([float(len(loader))], dtype=torch.float64, device=trainer.strategy.root_device)
+        most = int(trainer.strategy.reduce(count, reduce_op="max").item())
+        return EqualBatchCounts(loader, most)
+
+    datamodule.train_dataloader = train_dataloader
 
 
 # where the Trainers of a job run (accelerator, devices, strategy, num_nodes), see trainer_defaults
