@@ -12,3 +12,8 @@ job:
   config:
     override_dirname:
       exclude_keys: [ckpt_path, paths.output_root, hydra/launcher]
+# a sweep whose jobs run several Trainer processes is refused before it launches one, unless the
+# launcher can start them (hydra/launcher=slurm with trainer=slurm; docs/distributed.md)
+callbacks:
+  launcher_check:
+    _target_: hmm2torch.experiments.distributed.LauncherCheck

@@ -34,6 +34,7 @@ TRAIN_GROUPS = (
     "trainer",
     "logger",
     "callbacks",
+    "cluster",
     "train_experiment",
     "hydra/launcher",
 )
@@ -118,6 +119,7 @@ class TrainConf:
     trainer: Any = None
     logger: Any = None
     callbacks: Any = None
+    cluster: Any = None  # conf/cluster/: Slurm nodes and tasks, read by trainer=slurm and hydra/launcher=slurm
 
 
 def _em_module_schema() -> type:
@@ -140,6 +142,7 @@ def _group_schemas() -> dict[str, dict[str, type]]:
     """``{group: {name: schema}}`` of the options in conf/<group>/ (stored as schema/<group>/<name>)."""
     from ..training import data, lightning, tb
     from ..training.build import build_emission, build_model
+    from .distributed import ClusterConf
 
     checkpoint = target_schema(lightning.build_checkpoint)
     early = target_schema(lightning.build_early_stopping)
@@ -175,6 +178,7 @@ def _group_schemas() -> dict[str, dict[str, type]]:
             "none": target_schema(tb.build_no_logger),
         },
         "callbacks": {"callbacks": callbacks},
+        "cluster": {"cluster": ClusterConf},
     }
 
 
@@ -346,8 +350,11 @@ def train(cfg) -> dict[str, Any]:
 
     from .preflight import check_train_config
 
+    from .distributed import check_launcher
+
     check_root_keys(cfg)
     check_train_config(cfg)  # device, output folder, data file: before any work
+    check_launcher(cfg)  # a multi-process Trainer under a launcher that cannot start it: refused now
     use_one_log_handler()
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
     out_dir = str(cfg.paths.output_dir)
@@ -370,6 +377,10 @@ def train(cfg) -> dict[str, Any]:
         # EM validates in its epoch hook, not in a validation_step: Lightning's advice does not apply
         warnings.filterwarnings("ignore", message=".*Skipping val loop.*")
         trainer = instantiate(cfg.trainer, logger=logger, callbacks=callbacks)
+        if getattr(trainer, "equal_batches", False):
+            from ..training.lightning import equalise_batches
+
+            equalise_batches(dm)  # as many batches on every process (empty ones end the shorter shards)
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics = module.final_metrics()
     hparams, session = job_hparams(cfg, HPARAM_KEYS)

@@ -16,7 +16,7 @@ from torch import nn
 
 from ..em import EMConfig, FitResult
 from .callbacks import EMProgressBar, build_checkpoint
-from .data import ClassBatchDataModule
+from .data import ClassBatchDataModule, ShardSampler
 from .modules import LIGHTNING_EM_OPTIONS, EMModule
 
 log = logging.getLogger("hmm2torch.training")
@@ -50,25 +50,42 @@ def build_trainer(
     callbacks: list | None = None,
     enable_checkpointing: bool = True,
     progress_description: str = "",
+    equal_batches: bool = False,
     **kw,
 ) -> L.Trainer:
     """A Trainer for hmm2torch modules (its own shard sampler, no Lightning sanity check).
 
     A ``ModelCheckpoint`` among ``callbacks`` replaces the default one
     (``build_checkpoint(checkpoint_dir, every_n_epochs=every_n_epochs)``);
-    ``progress_description`` names the progress bar."""
+    ``progress_description`` names the progress bar. ``equal_batches`` (kept as
+    ``trainer.equal_batches`` for the job, which applies :func:`equalise_batches` to its data
+    module): every process gets as many batches, the shorter shards ending with empty batches
+    (weight 0), which every module needs under DDP (Lightning synchronises the processes once
+    per batch, a gradient step all-reduces): a process with fewer batches would wait for ever.
+    ``strategy="ddp"`` on the CPU communicates through gloo. Inside :func:`trainer_defaults`
+    the ``accelerator``, ``devices``, ``strategy`` and ``num_nodes`` left at their defaults
+    come from there."""
     if not isinstance(max_epochs, int) or max_epochs < 1:
         raise ValueError(f"max_epochs: expected a positive integer, got {max_epochs!r}")
+    if not isinstance(equal_batches, bool):
+        raise ValueError(f"equal_batches: expected true or false, got {equal_batches!r}")
+    given = {"accelerator": accelerator, "devices": devices, "strategy": strategy, "num_nodes": num_nodes}
+    for key, value in _JOB_TRAINER.items():
+        if given[key] == _PLACEMENT_DEFAULTS[key]:
+            given[key] = value
+    accelerator, devices, strategy, num_nodes = (given[k] for k in ("accelerator", "devices", "strategy", "num_nodes"))
     cbs = list(callbacks or [])
     if enable_checkpointing and not any(isinstance(cb, ModelCheckpoint) for cb in cbs):
         cbs.append(build_checkpoint(dirpath=checkpoint_dir, every_n_epochs=every_n_epochs))
     if enable_progress_bar:
         cbs.append(EMProgressBar(progress_description))
-    if strategy == "ddp" and accelerator == "cpu":
+    if strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
 
-        strategy = DDPStrategy(process_group_backend="gloo")
-    return CheckedTrainer(
+        # no buffer broadcast before each forward: the models' buffers (masks, structure) are
+        # constants that every process builds alike
+        strategy = DDPStrategy(process_group_backend="gloo" if accelerator == "cpu" else None, broadcast_buffers=False)
+    trainer = CheckedTrainer(
         max_epochs=max_epochs,
         accelerator=accelerator,
         devices=devices,
@@ -86,6 +103,72 @@ def build_trainer(
         enable_model_summary=False,
         **kw,
     )
+    trainer.equal_batches = equal_batches
+    return trainer
+
+
+class EqualBatchCounts:
+    """A training loader that yields ``n_batches`` batches: its own, then empty ones (every
+    tensor of its last batch cut to 0 rows: no sequence, weight 0)."""
+
+    def __init__(self, loader, n_batches: int):
+        self.loader, self.n_batches = loader, int(n_batches)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+    def __iter__(self):
+        last, done = None, 0
+        for batch in self.loader:
+            last, done = batch, done + 1
+            yield batch
+        if last is None and done < self.n_batches:
+            raise ValueError("datamodule: a process has no training batch (fewer sequences than processes)")
+        while done < self.n_batches:
+            done += 1
+            yield type(last)(t[:0] for t in last) if isinstance(last, (tuple, list)) else last[:0]
+
+
+def equalise_batches(datamodule) -> None:
+    """Under DDP give every process of a fit as many training batches: the datamodule's
+    ``train_dataloader`` is wrapped so that a shorter shard ends with empty batches
+    (:class:`EqualBatchCounts`, the count the most any process has, all-reduced when the loader
+    is made). The modules skip empty batches, so EM statistics and gradient objectives stay
+    those of the real sequences."""
+    make = datamodule.train_dataloader
+
+    def train_dataloader():
+        loader = make()
+        trainer = getattr(datamodule, "trainer", None)
+        if trainer is None or trainer.world_size <= 1:
+            return loader
+        count = torch.tensor([float(len(loader))], dtype=torch.float64, device=trainer.strategy.root_device)
+        most = int(trainer.strategy.reduce(count, reduce_op="max").item())
+        return EqualBatchCounts(loader, most)
+
+    datamodule.train_dataloader = train_dataloader
+
+
+# where the Trainers of a job run (accelerator, devices, strategy, num_nodes), see trainer_defaults
+_PLACEMENT_DEFAULTS = {"accelerator": "cpu", "devices": "auto", "strategy": "auto", "num_nodes": 1}
+_JOB_TRAINER: dict = {}
+
+
+@contextlib.contextmanager
+def trainer_defaults(**placement):
+    """Every :func:`build_trainer` inside the block (a job that fits many Trainers, e.g. one per
+    track and stage) runs where ``placement`` says: ``accelerator``, ``devices``, ``strategy``,
+    ``num_nodes`` (others: a ``ValueError`` naming them). A Trainer's own non-default value wins."""
+    unknown = sorted(set(placement) - set(_PLACEMENT_DEFAULTS))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not a placement option of a Trainer ({', '.join(_PLACEMENT_DEFAULTS)})")
+    saved = dict(_JOB_TRAINER)
+    _JOB_TRAINER.update({k: v for k, v in placement.items() if v is not None})
+    try:
+        yield
+    finally:
+        _JOB_TRAINER.clear()
+        _JOB_TRAINER.update(saved)
 
 
 # ------------------------------------------------------------------------------ jobs
@@ -129,6 +212,23 @@ def quiet_lightning():
         lg.setLevel(level)
 
 
+class _EqualShardClassBatches(ClassBatchDataModule):
+    """:class:`ClassBatchDataModule` whose processes get as many batches each: the list of
+    one-class batches padded with batches of one zero-length sequence (weight 0)."""
+
+    def train_dataloader(self):
+        trainer = getattr(self, "trainer", None)
+        world = trainer.world_size if trainer is not None else 1
+        if world <= 1:
+            return super().train_dataloader()
+        chunks = self._chunks()
+        x, _, label = chunks[0]
+        empty = (x[:1, :1] * 0, torch.zeros(1, dtype=torch.long), label[:1])
+        chunks += [empty] * (-len(chunks) % world)
+        sampler = ShardSampler(len(chunks), trainer.global_rank, world)
+        return torch.utils.data.DataLoader(chunks, batch_size=None, sampler=sampler)
+
+
 def fit_em(
     models: Sequence[nn.Module],
     xs: Sequence[torch.Tensor],
@@ -161,7 +261,7 @@ def fit_em(
             f"em.{unknown[0]}: not an option of EM training through Lightning "
             f"(options: {', '.join(sorted(LIGHTNING_EM_OPTIONS))})"
         )
-    dm = ClassBatchDataModule(xs, lengths, val=val, batch_size=batch_size)
+    dm = _EqualShardClassBatches(xs, lengths, val=val, batch_size=batch_size)
     module = EMModule(models, names=names, config=EMConfig(**em), scope=scope)
     fit_module(
         module,
