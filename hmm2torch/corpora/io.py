@@ -14,6 +14,12 @@ JSON of bounded nesting (:data:`hmm2torch.io_utils.MAX_JSON_DEPTH`) and CSV fiel
 ``csv.field_size_limit()`` characters, and refuse every reading that is not a finite number
 (NaN, inf, an empty or non-numeric cell) with the file, line / row and column
 (:func:`check_cells`, the one place of that policy).
+
+The missing-reading policy ``missing``: ``"error"`` (the default) refuses a missing reading (an
+empty cell, ``?``, ``NaN``, ``NA``) like any other bad cell; ``"marginalise"`` keeps a missing
+*sensor* reading as NaN in ``Run.frames`` (the models marginalise it out of the emission
+density) and :func:`missing_counts` says how many each run holds. ``inf`` is never a missing
+reading, and a missing time stamp or auxiliary value is always an error.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import shutil
 import tempfile
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Collection
 
 import numpy as np
 
@@ -37,6 +43,16 @@ MANIFEST = "manifest.json"
 SEGMENTS = "segments.csv"
 SEGMENT_COLUMNS = ["run_id", "track", "start", "end", "label", "start_time", "end_time"]
 FORMATS = ("csv", "parquet")
+MISSING_POLICIES = ("error", "marginalise")
+MISSING_MARKERS = frozenset({"", "?", "nan", "na", "n/a", "null"})  # lower-cased, stripped
+
+
+def check_missing_policy(missing: Any, key: str = "missing") -> str:
+    """``missing`` when it is one of :data:`MISSING_POLICIES`; a ``ValueError`` naming ``key``
+    otherwise."""
+    if not isinstance(missing, str) or missing not in MISSING_POLICIES:
+        raise ValueError(f"{key}: expected one of {list(MISSING_POLICIES)}, got {missing!r}")
+    return missing
 
 
 class CorpusFormatError(CorpusError):
@@ -52,14 +68,22 @@ def write_csv_table(path: Path, header: list[str], columns: np.ndarray) -> None:
             np.savetxt(fh, columns, delimiter=",", fmt="%.17g")
 
 
-def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[str], np.ndarray]:
+def read_csv_table(
+    path: Path,
+    required: list[str] | None = None,
+    missing: str = "error",
+    may_miss: Collection[str] | None = None,
+) -> tuple[list[str], np.ndarray]:
     """Read a numeric CSV table -> (header, (T, C) float64).
 
     Raises CorpusFormatError naming file and line for missing columns, short/long rows, fields
     over the CSV field limit and every cell that is not a finite number (empty, non-numeric,
-    NaN, inf; :func:`check_cells`).
+    NaN, inf; :func:`check_cells`). With ``missing="marginalise"`` a missing reading (a cell in
+    :data:`MISSING_MARKERS` or NaN) of a column in ``may_miss`` (None: every column) is kept as
+    NaN instead.
     """
     path = Path(path)
+    check_missing_policy(missing)
     with open_csv(path) as fh, utf8_errors(path):
         reader = csv.reader(fh)
         with csv_errors(path, reader):
@@ -70,9 +94,10 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
             header = [h.strip() for h in header]
             if len(set(header)) != len(header):
                 raise CorpusFormatError(f"{path}:1: duplicate column names in header {header}")
-            missing = [c for c in (required or []) if c not in header]
-            if missing:
-                raise CorpusFormatError(f"{path}:1: missing columns {missing} (header has {header})")
+            absent = [c for c in (required or []) if c not in header]
+            if absent:
+                raise CorpusFormatError(f"{path}:1: missing columns {absent} (header has {header})")
+            allowed = _allowed_missing(header, missing, may_miss)
             rows: list[list[float]] = []
             for row in reader:
                 if not row:
@@ -85,21 +110,37 @@ def read_csv_table(path: Path, required: list[str] | None = None) -> tuple[list[
                 try:
                     values = [float(v) for v in row]
                 except ValueError:
-                    bad = next(i for i, v in enumerate(row) if not _is_float(v))
-                    raise CorpusFormatError(
-                        f"{path}:{line_no}: column {header[bad]!r}: "
-                        + (
-                            "empty cell (a missing reading)"
-                            if not row[bad].strip()
-                            else f"{_short(row[bad])} is not a number"
-                        )
-                    ) from None
+                    values = [_cell(path, line_no, header[i], v, allowed[i]) for i, v in enumerate(row)]
                 if not all(math.isfinite(v) for v in values):
-                    bad = next(i for i, v in enumerate(values) if not math.isfinite(v))
-                    raise CorpusFormatError(f"{path}:{line_no}: column {header[bad]!r}: {_bad_value(values[bad])}")
+                    for i, v in enumerate(values):
+                        if not math.isfinite(v) and not (allowed[i] and math.isnan(v)):
+                            raise CorpusFormatError(f"{path}:{line_no}: column {header[i]!r}: {_bad_value(v)}")
                 rows.append(values)
     table = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(header))
     return header, table
+
+
+def _allowed_missing(header: list[str], missing: str, may_miss: Collection[str] | None) -> list[bool]:
+    """Per column: may a reading be missing (NaN) under the policy ``missing``."""
+    if missing != "marginalise":
+        return [False] * len(header)
+    return [may_miss is None or h in may_miss for h in header]
+
+
+def _cell(path: Path, line_no: int, column: str, text: str, may_miss: bool) -> float:
+    """One CSV cell as a float (NaN for a missing reading when ``may_miss``); a
+    ``CorpusFormatError`` naming file, line and column when it is not a number."""
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    if text.strip().lower() in MISSING_MARKERS:
+        if may_miss:
+            return math.nan
+        what = "empty cell (a missing reading)" if not text.strip() else f"{_short(text)} (a missing reading)"
+    else:
+        what = f"{_short(text)} is not a number"
+    raise CorpusFormatError(f"{path}:{line_no}: column {column!r}: {what}")
 
 
 def _bad_value(v: float) -> str:
@@ -107,39 +148,63 @@ def _bad_value(v: float) -> str:
 
 
 def check_cells(
-    path: str | os.PathLike, columns: dict[str, np.ndarray] | tuple[list[str], np.ndarray], first_line: int | None = 2
-) -> None:
+    path: str | os.PathLike,
+    columns: dict[str, np.ndarray] | tuple[list[str], np.ndarray],
+    first_line: int | None = 2,
+    missing: str = "error",
+    may_miss: Collection[str] | None = None,
+    row_name: str = "row",
+) -> int:
     """Refuse a table with a reading that is not a finite number: a ``CorpusFormatError``
     naming the file, the line (``first_line``: the file line of row 0, 2 for a CSV with a
     header; None: rows counted from 0, as in Parquet) and the column of the first bad cell (NaN,
-    from an empty or missing cell, or inf), in file order.
+    from an empty or missing cell, or inf), in file order. With ``missing="marginalise"`` NaN in
+    a column of ``may_miss`` (None: every column) is a missing reading and allowed; inf never is.
+    Returns the number of missing readings allowed.
 
-    columns: name -> (T,) values, or (header, (T, C) table)."""
+    columns: name -> (T,) values, or (header, (T, C) table); row_name: the word before a row
+    number without ``first_line`` ("row", or "frame" for a run in memory)."""
+    check_missing_policy(missing)
     if isinstance(columns, tuple):
         header, table = columns
         cols = {h: np.asarray(table[:, i], dtype=np.float64) for i, h in enumerate(header)}
     else:
         cols = {k: np.asarray(v, dtype=np.float64).reshape(-1) for k, v in columns.items()}
     first = None
+    n_missing = 0
     for name, col in cols.items():
-        bad = np.flatnonzero(~np.isfinite(col))
+        ok = np.isfinite(col)
+        if missing == "marginalise" and (may_miss is None or name in may_miss):
+            nan = np.isnan(col)
+            n_missing += int(nan.sum())
+            ok |= nan
+        bad = np.flatnonzero(~ok)
         if bad.size and (first is None or bad[0] < first[0]):
             first = (int(bad[0]), name, float(col[bad[0]]))
     if first is None:
-        return
+        return n_missing
     row, name, value = first
-    where = f"{path}:{row + first_line}" if first_line is not None else f"{path}: row {row}"
+    where = f"{path}:{row + first_line}" if first_line is not None else f"{path}: {row_name} {row}"
     raise CorpusFormatError(f"{where}: column {name!r}: {_bad_value(value)}")
 
 
-def _is_float(text: str) -> bool:
-    if not text.strip():
-        return False
-    try:
-        float(text)
-        return True
-    except ValueError:
-        return False
+def missing_counts(corpus: Corpus) -> dict[str, int]:
+    """run id -> the number of missing readings (NaN sensor readings) in its frames."""
+    return {r.run_id: int(np.isnan(r.frames).sum()) for r in corpus.runs}
+
+
+def check_corpus_readings(corpus: Corpus, missing: str = "error", source: str | None = None) -> dict[str, int]:
+    """Every reading of an in-memory corpus (a simulated one, or one read elsewhere) under the
+    policy ``missing``: a ``CorpusFormatError`` naming ``source`` (default the corpus), the run,
+    the frame and the column of the first bad reading (NaN under ``"error"``; inf, NaN time
+    stamps and aux values always); returns :func:`missing_counts` when it passes."""
+    check_missing_policy(missing)
+    where = source if source is not None else f"corpus {corpus.name!r}"
+    for r in corpus.runs:
+        run_where = f"{where}: run {r.run_id!r}"
+        check_cells(run_where, {"time": r.time, **r.aux}, first_line=None, row_name="frame")
+        check_cells(run_where, (r.sensor_names, r.frames), first_line=None, missing=missing, row_name="frame")
+    return missing_counts(corpus)
 
 
 # ----------------------------------------------------------------------------- Parquet tables
@@ -160,8 +225,16 @@ def write_parquet_table(path: Path, header: list[str], columns: np.ndarray) -> N
     pq.write_table(table, path)
 
 
-def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[list[str], np.ndarray]:
-    """Read a numeric Parquet table -> (header, (T, C) float64); errors name file and column."""
+def read_parquet_table(
+    path: Path,
+    required: list[str] | None = None,
+    missing: str = "error",
+    may_miss: Collection[str] | None = None,
+) -> tuple[list[str], np.ndarray]:
+    """Read a numeric Parquet table -> (header, (T, C) float64); errors name file, row and
+    column. A null or NaN cell of a column in ``may_miss`` (None: every column) is a missing
+    reading, kept as NaN with ``missing="marginalise"``, refused with ``"error"``."""
+    check_missing_policy(missing)
     pq = _pyarrow()
     import pyarrow as pa
 
@@ -177,9 +250,9 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
             f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
         ) from exc
     header = list(table.column_names)
-    missing = [c for c in (required or []) if c not in header]
-    if missing:
-        raise CorpusFormatError(f"{path}: missing columns {missing} (has {header})")
+    absent = [c for c in (required or []) if c not in header]
+    if absent:
+        raise CorpusFormatError(f"{path}: missing columns {absent} (has {header})")
     cols = []
     for name in header:
         col = table.column(name)
@@ -190,16 +263,19 @@ def read_parquet_table(path: Path, required: list[str] | None = None) -> tuple[l
         except Exception as exc:  # noqa: BLE001 - pyarrow errors on corrupt column data
             raise CorpusFormatError(f"{path}: column {name!r} cannot be read ({exc})") from exc
     data = np.stack(cols, axis=1) if cols else np.zeros((table.num_rows, 0))
-    check_cells(path, (header, data), first_line=None)
+    check_cells(path, (header, data), first_line=None, missing=missing, may_miss=may_miss)
     return header, data
 
 
-def read_table(path: Path, required: list[str] | None = None) -> tuple[list[str], np.ndarray]:
-    """Read a CSV or Parquet table by extension."""
+def read_table(
+    path: Path, required: list[str] | None = None, missing: str = "error", may_miss: Collection[str] | None = None
+) -> tuple[list[str], np.ndarray]:
+    """Read a CSV or Parquet table by extension (``missing`` / ``may_miss`` as in
+    :func:`read_csv_table`)."""
     path = Path(path)
     if path.suffix == ".parquet":
-        return read_parquet_table(path, required)
-    return read_csv_table(path, required)
+        return read_parquet_table(path, required, missing, may_miss)
+    return read_csv_table(path, required, missing, may_miss)
 
 
 # ----------------------------------------------------------------------------- manifest
@@ -367,9 +443,11 @@ def corpus_state(corpus: Corpus) -> dict[str, Any]:
     }
 
 
-def corpus_from_state(state: dict[str, Any], source: str = "corpus state") -> Corpus:
+def corpus_from_state(state: dict[str, Any], source: str = "corpus state", missing: str = "error") -> Corpus:
     """The corpus of :func:`corpus_state`; a ``CorpusError`` naming ``source`` when an entry is
-    missing, of the wrong type, or holds a reading that is not a finite number."""
+    missing, of the wrong type, or holds a reading that is not a finite number (a NaN sensor
+    reading is allowed with ``missing="marginalise"``)."""
+    check_missing_policy(missing)
     if not isinstance(state, dict) or state.get("format") != "hmm2torch.corpus":
         raise CorpusError(f"{source}: not a hmm2torch.corpus state")
 
@@ -391,7 +469,7 @@ def corpus_from_state(state: dict[str, Any], source: str = "corpus state") -> Co
             aux = {str(k): array(v, f"run {rid!r} aux {k!r}") for k, v in r["aux"].items()}
             check_cells(f"{source}: run {rid!r}", {"time": time, **aux}, None)
             if frames.ndim == 2:
-                check_cells(f"{source}: run {rid!r}", ([s.name for s in sensors], frames), None)
+                check_cells(f"{source}: run {rid!r}", ([s.name for s in sensors], frames), None, missing=missing)
             tracks = {
                 str(t): [Segment(_index(a), _index(b), str(c)) for a, b, c in segs] for t, segs in r["tracks"].items()
             }
@@ -543,13 +621,17 @@ def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
     return check_manifest(manifest, mpath)
 
 
-def read_corpus(path: str | os.PathLike, on_error=None) -> Corpus:
+def read_corpus(path: str | os.PathLike, on_error=None, missing: str = "error") -> Corpus:
     """Read a corpus directory written by :func:`write_corpus`.
 
     Every failure is a :class:`CorpusFormatError` naming the file (and line, run or key).
+    missing: ``"error"`` refuses a missing sensor reading (empty, ``?``, NaN) with file, line and
+    column; ``"marginalise"`` keeps it as NaN (:func:`missing_counts`). A missing time stamp or
+    aux value and inf are refused under both.
     ``on_error(run_id, error)``: when given, a run whose file cannot be read is reported to it
     and left out (with its segments and split entries) instead of failing the whole corpus.
     """
+    check_missing_policy(missing)
     root = Path(path)
     manifest = read_manifest(root)
     mpath = root / MANIFEST
@@ -568,7 +650,15 @@ def read_corpus(path: str | os.PathLike, on_error=None) -> Corpus:
         try:
             runs.append(
                 _read_run(
-                    root, entry, required, sensors, sensor_names, aux_names, aux_units, tracks.pop(entry["id"], {})
+                    root,
+                    entry,
+                    required,
+                    sensors,
+                    sensor_names,
+                    aux_names,
+                    aux_units,
+                    tracks.pop(entry["id"], {}),
+                    missing,
                 )
             )
         except CorpusFormatError as exc:
@@ -606,9 +696,10 @@ def _read_run(
     aux_names: list[str],
     aux_units: dict[str, str],
     tracks: dict,
+    missing: str = "error",
 ) -> Run:
     run_path = root / entry["file"]
-    header, table = read_table(run_path, required)
+    header, table = read_table(run_path, required, missing, may_miss=set(sensor_names))
     n = table.shape[0]
     if "n_frames" in entry and entry["n_frames"] != n:
         raise CorpusFormatError(f"{run_path}: {n} frames but manifest says {entry['n_frames']} (truncated?)")

@@ -11,7 +11,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, SensorSpec, segments_from_frame_labels
-from hmm2torch.corpora.io import CorpusFormatError
+from hmm2torch.corpora.io import CorpusFormatError, check_missing_policy
 from hmm2torch.corpora.loaders.own_corpus import _own_corpus
 
 
@@ -40,6 +40,31 @@ def _message_time_ns(msg: Any, receive_ns: int, time: str) -> tuple[int, bool]:
     return int(receive_ns), False
 
 
+def _check_held(
+    path: Path, frames: np.ndarray, clock: np.ndarray, names: list[str], first_s: list[float], missing: str
+) -> None:
+    """The held frames (T, D) of a bag under the policy ``missing``: a ``CorpusFormatError``
+    naming the bag, the first bad frame (index and clock time) and its column. first_s: each
+    column's first message time (s)."""
+    ok = np.isfinite(frames)
+    if missing == "marginalise":
+        ok |= np.isnan(frames)
+    if ok.all():
+        return
+    t, c = (int(v[0]) for v in np.nonzero(~ok))
+    v = float(frames[t, c])
+    if not np.isnan(v):
+        what = f"{v!r} is not a finite number"
+    elif first_s[c] > clock[t] + 1e-9:
+        what = f"no message yet (its first is at t={first_s[c]:.6g} s): a missing reading"
+    else:
+        what = "NaN in the message (a missing reading)"
+    raise CorpusFormatError(
+        f"{path}: frame {t} (t={clock[t]:.6g} s): column {names[c]!r}: {what}"
+        + ("" if not np.isnan(v) else " (missing='marginalise' keeps it as NaN)")
+    )
+
+
 def load_rosbag(
     path: str | os.PathLike,
     topics: Mapping[str, Mapping[str, str]],
@@ -51,6 +76,7 @@ def load_rosbag(
     stop: float | None = None,
     run_id: str | None = None,
     time: str = "header",
+    missing: str = "error",
 ) -> Corpus:
     """A one-run corpus from a ROS 1 bag, ROS 2 bag (sqlite3 or MCAP) via ``rosbags``.
 
@@ -61,7 +87,11 @@ def load_rosbag(
     (non-zero), the bag's receive time otherwise (e.g. ``std_msgs`` types); ``"receive"`` always
     takes the receive time. Messages are ordered by that time before the hold.
     label_topic: (topic, field) of a string label stream -> track ``label`` (held likewise).
+    missing: a frame before a column's first message, or a NaN value in a message, is a missing
+    reading: ``"error"`` refuses it naming the bag, the frame (and its time) and the column;
+    ``"marginalise"`` keeps it as NaN. An infinite value is refused under both.
     """
+    check_missing_policy(missing)
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
@@ -88,9 +118,9 @@ def load_rosbag(
     try:
         present = {c.topic for c in reader.connections}
         wanted = set(topics) | ({label_topic[0]} if label_topic else set())
-        missing = sorted(wanted - present)
-        if missing:
-            raise CorpusFormatError(f"{p}: topics {missing} not in the bag (has {sorted(present)})")
+        absent = sorted(wanted - present)
+        if absent:
+            raise CorpusFormatError(f"{p}: topics {absent} not in the bag (has {sorted(present)})")
         conns = [c for c in reader.connections if c.topic in wanted]
         for conn, stamp, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
@@ -127,6 +157,8 @@ def load_rosbag(
         return [vs[order[i]] if i >= 0 else fill for i in idx]
 
     frames = np.column_stack([np.asarray(hold(*series[col], np.nan), dtype=np.float64) for _, col, _ in columns])
+    names = [col for _, col, _ in columns]
+    _check_held(p, frames, clock, names, [min(series[col][0]) for col in names], missing)
     units = dict(units or {})
     sensors = [SensorSpec(col, units.get(col, "")) for _, col, _ in columns]
     tracks, label_sets = {}, {}
@@ -184,6 +216,7 @@ def rosbag_corpus(
     snap: bool = True,
     name: str | None = None,
     base_dir: str | os.PathLike | None = None,
+    missing: str = "error",
 ) -> Corpus:
     """A train/test(/validation) corpus from ROS 1 / ROS 2 bags (``conf/corpus/rosbag.yaml``; needs
     ``rosbags``). Each bag is one run (``load_rosbag``: topic -> {column: field path}, sample-and-hold
@@ -191,7 +224,9 @@ def rosbag_corpus(
     the message has one and ``time="header"``, receive times otherwise). Labels of ``track``: a
     string topic ``label_topic`` (field ``label_field``), or a segment file as in ``table_corpus``
     (times in s from the bag's first message). path / files, labels, the split and ``base_dir`` as in ``table_corpus``.
+    missing: the missing-reading policy of ``load_rosbag``.
     """
+    check_missing_policy(missing)
     if not topics:
         raise ValueError("topics: must map at least one topic to {column: field}")
     if (label_topic is None) == (segments is None):
@@ -208,6 +243,7 @@ def rosbag_corpus(
             units=units,
             run_id=p.stem,
             time=time,
+            missing=missing,
         )
         run = c.runs[0]
         if "label" in run.tracks:

@@ -11,7 +11,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run, SensorSpec, segments_from_frame_labels
-from hmm2torch.corpora.io import CorpusFormatError, check_cells, open_csv, utf8_errors
+from hmm2torch.corpora.io import (
+    MISSING_MARKERS,
+    CorpusFormatError,
+    check_cells,
+    check_missing_policy,
+    open_csv,
+    utf8_errors,
+)
 from hmm2torch.corpora.loaders.own_corpus import _own_corpus, _read_mixed_csv
 
 
@@ -29,13 +36,18 @@ def load_table(
     no_echo: Mapping[str, float] | None = None,
     run_id: str | None = None,
     name: str | None = None,
+    missing: str = "error",
 ) -> Corpus:
     """A one-run corpus from a CSV or Parquet table.
 
     columns: sensor name -> source column (or a list of source columns kept under their names);
     time_column: source column of time stamps (else ``frame_period`` spacing); label_columns:
     track -> source column of per-frame labels (CSV only: strings; Parquet: any type).
+    missing: ``"error"`` refuses a missing sensor reading (an empty cell, ``?``, NaN, NA, a
+    Parquet null) with file, line / row and column; ``"marginalise"`` keeps it as NaN. inf and a
+    missing time stamp are refused under both.
     """
+    check_missing_policy(missing)
     path = Path(path)
     mapping = dict(columns) if isinstance(columns, Mapping) else {c: c for c in columns}
     if not mapping:
@@ -47,9 +59,9 @@ def load_table(
         header, table = _parquet_mixed(path, needed, set(label_columns.values()))
     else:
         header, table = _read_mixed_csv(path)
-    missing = [c for c in needed if c not in header]
-    if missing:
-        raise CorpusFormatError(f"{path}:1: missing columns {missing} (header has {header})")
+    absent = [c for c in needed if c not in header]
+    if absent:
+        raise CorpusFormatError(f"{path}:1: missing columns {absent} (header has {header})")
     idx = {h: i for i, h in enumerate(header)}
     numeric = [*mapping.values(), *([time_column] if time_column else [])]
     values: dict[str, np.ndarray] = {}
@@ -58,12 +70,19 @@ def load_table(
         for r, row in enumerate(table):
             cell = row[idx[col]]
             try:
-                out[r] = float(cell) if str(cell).strip() not in ("", "?") else np.nan
+                out[r] = np.nan if cell is None or str(cell).strip().lower() in MISSING_MARKERS else float(cell)
             except (TypeError, ValueError):
                 where = f"{path}:{r + 2}" if path.suffix != ".parquet" else f"{path}: row {r}"
                 raise CorpusFormatError(f"{where}: column {col!r}: {cell!r} is not a number") from None
         values[col] = out
-    check_cells(path, values, first_line=None if path.suffix == ".parquet" else 2)  # NaN, empty, inf: refused
+    # NaN / empty / missing: refused under "error", kept in the sensor columns under "marginalise"; inf: refused
+    check_cells(
+        path,
+        values,
+        first_line=None if path.suffix == ".parquet" else 2,
+        missing=missing,
+        may_miss=set(mapping.values()) - {time_column},
+    )
     sensors = [
         SensorSpec(
             n, units.get(n, ""), *(list(ranges[n]) if n in ranges else [None, None]), angles.get(n), no_echo.get(n)
@@ -159,6 +178,7 @@ def table_corpus(
     snap: bool = True,
     name: str | None = None,
     base_dir: str | os.PathLike | None = None,
+    missing: str = "error",
 ) -> Corpus:
     """A train/test(/validation) corpus from your own CSV or Parquet tables (``conf/corpus/table.yaml``).
 
@@ -178,7 +198,9 @@ def table_corpus(
     unit / low / high / no_echo: one value for every sensor or sensor name -> value;
     ring_step_deg: sensors in column order form a ring (angle of sensor i = ring_first_deg +
     i * ring_step_deg, wrapped to [-180, 180)).
+    missing: the missing-reading policy of ``load_table`` (``"error"`` or ``"marginalise"``).
     """
+    check_missing_policy(missing)
     if sensors is not None and sensor_prefix is not None:
         raise ValueError("sensors / sensor_prefix: give one of them")
     if (label_column is None) == (segments is None):
@@ -211,9 +233,9 @@ def table_corpus(
                 raise ValueError(f"sensor_prefix: no column of {p} starts with {sensor_prefix!r} (header has {header})")
         else:
             mapping = {c: c for c in header if c not in special}
-        missing = [c for c in mapping.values() if c not in header]
-        if missing:
-            raise ValueError(f"sensors: {p} has no columns {missing} (header has {header})")
+        absent = [c for c in mapping.values() if c not in header]
+        if absent:
+            raise ValueError(f"sensors: {p} has no columns {absent} (header has {header})")
         if not mapping:
             raise ValueError(f"sensors: no sensor column in {p} (header has {header})")
         return mapping
@@ -245,6 +267,7 @@ def table_corpus(
             angles_deg=angles,
             no_echo=_per_sensor(no_echo, names, "no_echo"),
             run_id=p.stem,
+            missing=missing,
         )
         return c.runs[0], c.frame_period
 

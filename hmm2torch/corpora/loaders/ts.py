@@ -9,15 +9,18 @@ from typing import Any, Mapping
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
-from hmm2torch.corpora.io import CorpusFormatError, not_utf8
+from hmm2torch.corpora.io import CorpusFormatError, check_missing_policy, not_utf8
 
 
-def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], list[str]]:
+def read_ts(path: str | os.PathLike, missing: str = "error") -> tuple[dict[str, Any], list[np.ndarray], list[str]]:
     """Parse an aeon/sktime ``.ts`` multivariate classification file.
 
     Returns (header dict, cases as (T_i, D) arrays, class labels). Variable lengths are allowed
-    between cases; all dimensions of one case must have the same length. '?' is NaN.
+    between cases; all dimensions of one case must have the same length. A missing value ('?',
+    NaN) is refused with file, line, dimension and position under ``missing="error"`` and kept
+    as NaN under ``"marginalise"``; inf is refused under both.
     """
+    check_missing_policy(missing)
     p = Path(path)
     header: dict[str, Any] = {}
     cases: list[np.ndarray] = []
@@ -71,7 +74,14 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
             raise CorpusFormatError(f"{p}:{line_no}: {len(series)} dimensions, header says {header['dimensions']}")
         if cases and cases[0].shape[1] != len(series):
             raise CorpusFormatError(f"{p}:{line_no}: {len(series)} dimensions, earlier cases have {cases[0].shape[1]}")
-        cases.append(np.asarray(series, dtype=np.float64).T)
+        case = np.asarray(series, dtype=np.float64).T
+        bad = ~np.isfinite(case) if missing == "error" else np.isinf(case)
+        if bad.any():
+            k, t = (int(v[0]) for v in np.nonzero(bad.T))
+            v = float(case[t, k])
+            what = "a missing value ('?' or NaN)" if np.isnan(v) else f"{v!r} is not a finite number"
+            raise CorpusFormatError(f"{p}:{line_no}: dimension {k}, value {t}: {what}")
+        cases.append(case)
         labels.append(label)
     if not in_data:
         raise CorpusFormatError(f"{p}: no @data section")
@@ -79,14 +89,18 @@ def read_ts(path: str | os.PathLike) -> tuple[dict[str, Any], list[np.ndarray], 
 
 
 def load_ts(
-    paths: Mapping[str, str | os.PathLike] | str | os.PathLike, name: str | None = None, frame_period: float = 1.0
+    paths: Mapping[str, str | os.PathLike] | str | os.PathLike,
+    name: str | None = None,
+    frame_period: float = 1.0,
+    missing: str = "error",
 ) -> Corpus:
     """A per-class segment corpus from ``.ts`` files: one run per case, covered by one segment of its
-    class in track ``class``. paths: a file, or split name -> file (e.g. train/test)."""
+    class in track ``class``. paths: a file, or split name -> file (e.g. train/test); missing: the
+    policy of :func:`read_ts`."""
     files = {"all": paths} if isinstance(paths, (str, os.PathLike)) else dict(paths)
     runs, splits, classes, dim = [], {}, [], None
     for split, f in files.items():
-        header, cases, labels = read_ts(f)
+        header, cases, labels = read_ts(f, missing)
         for c in header["classlabel"]:
             if c not in classes:
                 classes.append(c)
