@@ -13,6 +13,8 @@ threads: 1               # torch / onnxruntime intra-op threads (null: library d
 realtime: false          # sleep one frame period between frames (a live replay)
 show_background: true    # also print the background label's segments
 background: null         # e.g. corridor / level_ground
+missing: error           # a missing reading (empty, ?, NaN): error (refused with line and column) | marginalise
+                         # (dropped from the density; needs an artefact exported from a recogniser with missing: marginalise)
 
 paths:
   output_root: ${oc.env:HMM2_OUTPUT_ROOT,outputs}   # every output of this command goes below it

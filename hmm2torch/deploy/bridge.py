@@ -28,7 +28,7 @@ from ..inference import HMM2Params
 from ..model import HMM2
 from ..recognition.checkpoint import is_recognition_checkpoint, rebuild_recognition_state
 from ..recognition.network import compile_network
-from .host import check_frames
+from .host import check_frames, check_missing
 from .streaming import StreamingDecoder, emission_tables, network_tables, segments_of
 
 CHECKPOINT_FORMAT = "hmm2torch-recogniser"
@@ -66,7 +66,10 @@ class Recogniser:
     """pipeline: fitted FeaturePipeline (bound to the input sensors); network: the decoding
     HMM2; state_labels (N,): label index of every network state; label_names: the labels;
     sensors: input sensor specs (``SensorSpec`` or dicts with name/unit); frame_period in s;
-    frame_spacing in m (nominal distance per frame, for latency in metres)."""
+    frame_spacing in m (nominal distance per frame, for latency in metres). missing: ``"error"``
+    (a NaN reading in the frames is refused naming its frame and sensor) or ``"marginalise"``
+    (NaN readings are passed to the network's marginalising path, and to the streaming decoder
+    it builds); inf is refused under both."""
 
     pipeline: FeaturePipeline
     network: HMM2
@@ -79,8 +82,10 @@ class Recogniser:
     meta: dict[str, Any] = field(default_factory=dict)
     decode_params: Any = None
     segment_pairs: Tensor | None = None
+    missing: str = "error"
 
     def __post_init__(self) -> None:
+        check_missing(self.missing)
         if not isinstance(self.network, HMM2):
             raise ValueError(f"network: expected an HMM2, got {type(self.network).__name__}")
         if not isinstance(self.pipeline, FeaturePipeline):
@@ -174,9 +179,11 @@ class Recogniser:
     # -------------------------------------------------------------- eager reference
     @torch.no_grad()
     def features(self, frames) -> Tensor:
-        """(T, F) features of raw frames (T, n_inputs): finite real numbers, else a
-        ``ValueError`` naming the first bad frame and sensor."""
-        x = check_frames(frames, self.n_inputs, [s["name"] for s in self.sensors], allow_single=False)
+        """(T, F) features of raw frames (T, n_inputs): finite real numbers (NaN too under
+        ``missing="marginalise"``), else a ``ValueError`` naming the first bad frame and sensor."""
+        x = check_frames(
+            frames, self.n_inputs, [s["name"] for s in self.sensors], allow_single=False, missing=self.missing
+        )
         return self.pipeline(torch.from_numpy(x))
 
     @torch.no_grad()
@@ -184,12 +191,14 @@ class Recogniser:
         """Eager offline decode (the core's Viterbi, with ``decode_params`` when set):
         labels (T,), states (T,), log_prob ()."""
         x = self.features(frames)[None].to(self.network.dtype)
+        # the models' marginalising path only when asked: "error" calls exactly what it always did
+        kw = {"missing": "marginalise"} if self.missing == "marginalise" else {}
         if self.decode_params is None:
-            vit = self.network.viterbi(x)
+            vit = self.network.viterbi(x, **kw)
         else:
             from .. import inference
 
-            log_obs = self.network.emission.log_prob(x)
+            log_obs = self.network.emission.log_prob(x, **kw)
             vit = inference.viterbi(self.decode_params, log_obs, torch.tensor([x.shape[1]]))
         states = vit.states[0]
         labels = torch.where(states >= 0, self.state_labels[states.clamp(min=0)], torch.full_like(states, -1))
@@ -235,6 +244,7 @@ class Recogniser:
                 max_lag=max_lag,
                 scorer=scorer(),
                 scorer_index=em.index,
+                missing=self.missing,
             )
         return StreamingDecoder(
             copy.deepcopy(self.pipeline),
@@ -243,6 +253,7 @@ class Recogniser:
             self.label_names,
             self.n_inputs,
             max_lag=max_lag,
+            missing=self.missing,
         )
 
     # -------------------------------------------------------------- checkpoint
@@ -263,6 +274,7 @@ class Recogniser:
             if self.decode_params is None
             else {k: getattr(self.decode_params, k).clone() for k in _PARAM_KEYS},
             "segment_pairs": None if self.segment_pairs is None else self.segment_pairs.clone(),
+            "missing": self.missing,
         }
 
     def save(self, path: str) -> str:
@@ -304,6 +316,7 @@ class Recogniser:
                 st.get("meta", {}),
                 dp,
                 st.get("segment_pairs"),
+                st.get("missing", "error"),
             )
         except KeyError as e:
             raise CheckpointError(f"{source}: malformed recogniser checkpoint (no {e.args[0]!r})") from None
@@ -413,11 +426,13 @@ def from_network(
     frame_period: float | None = None,
     frame_spacing: float | None = None,
     meta: dict | None = None,
+    missing: str = "error",
 ) -> Recogniser:
     """A :class:`Recogniser` from a compiled recognition ``Network``
     (``hmm2torch.recognition.compile_network``): its composite HMM2 with the emission flattened,
     its decoding parameters (insertion penalty, grammar scale), per-state labels = member model
-    names, and a segment boundary at every node entry (as ``recognition.decode`` cuts segments)."""
+    names, and a segment boundary at every node entry (as ``recognition.decode`` cuts segments);
+    ``missing``: the recogniser's missing-reading policy."""
     model = network.model
     em = flatten_emission(model.emission)
     net = copy.deepcopy(model)
@@ -434,6 +449,7 @@ def from_network(
         dict(meta or {}),
         HMM2Params(*network.decode_params[:5], model.structure),
         network.entry_pair.cpu(),
+        missing,
     )
 
 

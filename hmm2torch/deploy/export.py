@@ -107,6 +107,7 @@ def metadata(rec: Recogniser, dec: StreamingDecoder, source: str | None = None) 
             "end": rec.network.end,
         },
         "streaming": {"max_lag": dec.max_lag, "context_rows": dec.context_rows},
+        "missing": dec.missing,  # "marginalise": the steps drop NaN readings from the density
         "versions": _versions(),
         "source": source,
         "meta": rec.meta,

@@ -38,10 +38,12 @@ ARTEFACT_FORMAT = "hmm2torch-detector"
 ARTEFACT_VERSION = 1
 META_NAME = "metadata.json"
 NEG_INF = float("-inf")
+MISSING_POLICIES = ("error", "marginalise")
 
 __all__ = [
     "ARTEFACT_FORMAT",
     "ARTEFACT_VERSION",
+    "MISSING_POLICIES",
     "Feature",
     "HostTables",
     "ModuleDetector",
@@ -50,6 +52,7 @@ __all__ = [
     "OnnxDetector",
     "check_frames",
     "check_metadata",
+    "check_missing",
     "load_detector",
     "load_torchscript",
     "read_metadata",
@@ -75,17 +78,27 @@ class Feature(NamedTuple):
 # input frames
 
 
+def check_missing(missing: Any, key: str = "missing") -> str:
+    """``missing`` when it is one of :data:`MISSING_POLICIES`, else a ``ValueError`` naming ``key``."""
+    if not isinstance(missing, str) or missing not in MISSING_POLICIES:
+        raise ValueError(f"{key}: expected one of {list(MISSING_POLICIES)}, got {missing!r}")
+    return missing
+
+
 def check_frames(
     frames: Any,
     n_inputs: int,
     sensor_names: Sequence[str] | None = None,
     first: int = 0,
     allow_single: bool = True,
+    missing: str = "error",
 ) -> np.ndarray:
     """Raw frames as a C-contiguous float32 array (F, n_inputs) (a single frame (n_inputs,) when
     ``allow_single``); a ``ValueError`` naming the frame (``first`` + its row: frames counted in
     the run) and the sensor of the first reading that is not a finite real number (NaN, a
-    missing reading; inf; beyond float32), and for complex, non-numeric or misshapen input."""
+    missing reading, unless ``missing="marginalise"``; inf; beyond float32, under both
+    policies), and for complex, non-numeric or misshapen input."""
+    check_missing(missing)
     if hasattr(frames, "detach") and hasattr(frames, "is_complex"):  # a torch tensor, on any device
         if frames.is_complex():
             raise ValueError("frames: complex values (expected real sensor readings)")
@@ -109,6 +122,8 @@ def check_frames(
     with np.errstate(over="ignore", invalid="ignore"):
         x = np.ascontiguousarray(x64, dtype=np.float32)
     ok = np.isfinite(x)
+    if missing == "marginalise":
+        ok |= np.isnan(x64)
     if not ok.all():
         r, c = (int(v[0]) for v in np.nonzero(~ok))
         name = sensor_names[c] if sensor_names is not None and c < len(sensor_names) else f"column {c}"
@@ -463,9 +478,16 @@ class OnlineDetector:
     step(frames (n, D) float32, context (C, D) float32, chart (P',) float64) -> (charts (n, P')
     float64, backptr (n, P') int64): the runtime's max-plus frames (``context``: the raw frames
     before the block); window: frames per step call (None: every push in one call, an ONNX
-    step: its fixed window, frames are buffered until a window is full)."""
+    step: its fixed window, frames are buffered until a window is full). missing: ``"error"``
+    refuses a NaN reading naming its frame and sensor; ``"marginalise"`` passes it to the
+    runtime, which drops it from the emission density (the runtime must have been built so).
+    ``n_missing``: the missing readings pushed in the current (or last) run."""
 
-    def __init__(self, step: Step, tables: HostTables, max_lag: int, window: int | None = None) -> None:
+    def __init__(
+        self, step: Step, tables: HostTables, max_lag: int, window: int | None = None, missing: str = "error"
+    ) -> None:
+        self.missing = check_missing(missing)
+        self.n_missing = 0
         if window is not None and (not isinstance(window, int) or isinstance(window, bool) or window < 1):
             raise ValueError(f"window: expected a positive integer or None, got {window!r}")
         self.step, self.tables, self.window = step, tables, window
@@ -510,6 +532,7 @@ class OnlineDetector:
         self.context = np.zeros((self.context_rows, self.n_inputs), dtype=np.float32)
         self.buffer = np.zeros((0, self.n_inputs), dtype=np.float32)
         self.traceback.reset()
+        self.n_missing = 0
 
     def score(self) -> float:
         """Log probability of the path decided by the last ``flush`` (with the end weights)."""
@@ -538,7 +561,15 @@ class OnlineDetector:
 
     def push(self, frames) -> list[Feature]:
         """Feed raw frames (F, D) (or one frame (D,)); returns the features completed."""
-        x = check_frames(frames, self.n_inputs, self.sensor_names, first=self.traceback.t + self.buffer.shape[0])
+        x = check_frames(
+            frames,
+            self.n_inputs,
+            self.sensor_names,
+            first=self.traceback.t + self.buffer.shape[0],
+            missing=self.missing,
+        )
+        if self.missing == "marginalise":
+            self.n_missing += int(np.isnan(x).sum())
         events: list[Feature] = []
         self.buffer = np.concatenate([self.buffer, x], 0) if self.buffer.shape[0] else x
         self._drain(events)
@@ -552,16 +583,16 @@ class OnlineDetector:
         if self.traceback.t == 0:
             return events
         self.last_score = self.traceback.finish(self.chart, self.end_w, events)
-        forced = self.traceback.n_forced
+        forced, n_missing = self.traceback.n_forced, self.n_missing
         self.reset()
-        self.traceback.n_forced = forced
+        self.traceback.n_forced, self.n_missing = forced, n_missing
         return events
 
     def run(self, frames, chunk: int = 1) -> list[Feature]:
         """Replay a whole run ``chunk`` frames per push, and flush."""
         if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
             raise ValueError(f"chunk: expected a positive integer, got {chunk!r}")
-        x = check_frames(frames, self.n_inputs, self.sensor_names)
+        x = check_frames(frames, self.n_inputs, self.sensor_names, missing=self.missing)
         self.reset()
         out: list[Feature] = []
         for s in range(0, x.shape[0], chunk):
@@ -575,7 +606,9 @@ class OnlineDetector:
 
 class OnnxDetector(OnlineDetector):
     """The detector on an ONNX window step (numpy + onnxruntime), from the metadata file
-    ``<name>.json`` of an export; ``threads``: onnxruntime intra-op threads."""
+    ``<name>.json`` of an export; ``threads``: onnxruntime intra-op threads; ``missing``: see
+    :class:`OnlineDetector` (``"marginalise"`` needs a step exported to marginalise: metadata
+    ``missing: marginalise``)."""
 
     def __init__(
         self,
@@ -584,7 +617,9 @@ class OnnxDetector(OnlineDetector):
         n_inputs: int | None = None,
         max_lag: int | None = None,
         threads: int | None = None,
+        missing: str = "error",
     ) -> None:
+        check_missing(missing)
         try:
             import onnxruntime as ort
         except ImportError as e:
@@ -594,6 +629,7 @@ class OnnxDetector(OnlineDetector):
         if "onnx" not in meta or not file_entry(meta, "onnx", metadata_path):
             raise ValueError(f"{metadata_path}: the metadata names no ONNX file (export with onnx.window)")
         check_sensors(meta, metadata_path, sensors, n_inputs)
+        check_exported_missing(meta, metadata_path, missing)
         path = _beside(metadata_path, meta, "onnx")
         opts = ort.SessionOptions()
         if threads:
@@ -650,8 +686,22 @@ class OnnxDetector(OnlineDetector):
                 ) from None
             return charts[:n], bps[:n]
 
-        super().__init__(step, tables, lag, window)
+        super().__init__(step, tables, lag, window, missing)
         self.sensor_names = list(meta["sensor_names"])
+
+
+def check_exported_missing(meta: dict, source: str, missing: str) -> None:
+    """A detector asked to marginalise runs only on an artefact exported to marginalise (metadata
+    ``missing: marginalise``); a ``ValueError`` naming ``source`` otherwise."""
+    exported = meta.get("missing", "error")
+    if exported not in MISSING_POLICIES:
+        raise ValueError(f"{source}: metadata 'missing' must be one of {list(MISSING_POLICIES)}, got {exported!r}")
+    if missing == "marginalise" and exported != "marginalise":
+        raise ValueError(
+            f"{source}: missing='marginalise': this artefact was exported with missing='error' and its step cannot "
+            "marginalise a missing reading (export a Recogniser built with missing='marginalise', or run with "
+            "missing='error')"
+        )
 
 
 def _last_line(e: BaseException) -> str:
@@ -717,10 +767,19 @@ def module_tables(module) -> HostTables:
 class ModuleDetector(OnlineDetector):
     """The detector on a ``StreamingDecoder`` (eager, scripted, or loaded from a ``.pt``
     artefact; needs torch): its ``window`` method steps each push's frames in one call.
-    ``decoder``: the module (its ``forward`` decodes a whole run offline)."""
+    ``decoder``: the module (its ``forward`` decodes a whole run offline); ``missing``: see
+    :class:`OnlineDetector` (``"marginalise"`` needs a decoder built with ``missing="marginalise"``)."""
 
-    def __init__(self, decoder, max_lag: int | None = None) -> None:
+    def __init__(self, decoder, max_lag: int | None = None, missing: str = "error") -> None:
         import torch
+
+        check_missing(missing)
+        built = str(getattr(decoder, "missing", "error"))
+        if missing == "marginalise" and built != "marginalise":
+            raise ValueError(
+                "decoder: missing='marginalise': this StreamingDecoder was built with missing='error' and cannot "
+                "marginalise a missing reading (build it from a Recogniser with missing='marginalise')"
+            )
 
         self.decoder = decoder
 
@@ -739,7 +798,7 @@ class ModuleDetector(OnlineDetector):
             lag = int(max_lag if max_lag is not None else decoder.max_lag)
         except (AttributeError, RuntimeError, TypeError) as e:
             raise ValueError(f"decoder: not a StreamingDecoder ({type(e).__name__}: {e})") from None
-        super().__init__(step, tables, lag)
+        super().__init__(step, tables, lag, missing=missing)
 
 
 def load_detector(
@@ -749,18 +808,22 @@ def load_detector(
     n_inputs: int | None = None,
     max_lag: int | None = None,
     threads: int | None = None,
+    missing: str = "error",
 ):
     """A detector (``push`` / ``flush``) from an artefact: ``runtime`` torchscript (the ``.pt``,
     or the ``.json`` naming it; needs torch) or onnx (the ``.json``; ``threads``: onnxruntime
-    intra-op threads)."""
+    intra-op threads). missing: ``"error"`` (a NaN reading is refused by frame and sensor) or
+    ``"marginalise"`` (needs an artefact exported to marginalise)."""
+    check_missing(missing)
     if runtime == "torchscript":
         module, meta = load_torchscript(path, sensors, n_inputs)
-        det = ModuleDetector(module, max_lag)
+        check_exported_missing(meta, str(path), missing)
+        det = ModuleDetector(module, max_lag, missing)
         det.meta = meta
         det.sensor_names = list(meta["sensor_names"])
         return det
     if runtime == "onnx":
         if not str(path).endswith(".json"):
             path = os.path.splitext(str(path))[0] + ".json"
-        return OnnxDetector(path, sensors, n_inputs, max_lag, threads)
+        return OnnxDetector(path, sensors, n_inputs, max_lag, threads, missing)
     raise ValueError(f"runtime: unknown {runtime!r} (use 'torchscript' or 'onnx')")

@@ -11,6 +11,13 @@ so ``max`` (first maximum wins) breaks ties exactly like the core's kernels (sma
 pair). Scores are float64 and the emission densities are computed like the core's fused CPU
 kernel (float64, rounded to the model's dtype), so paths equal ``HMM2.viterbi`` exactly.
 
+Missing readings: a decoder built with ``missing="marginalise"`` takes NaN readings (a missing
+reading; the feature pipeline carries NaN to every feature computed from it) and drops a NaN
+feature from the density of every diagonal or spherical Gaussian component: the marginal of
+the observed features, exactly (a frame with nothing observed scores 0); a frame without NaN
+scores exactly as under ``"error"``. Full-covariance and network emissions cannot be built so
+(a ``ValueError`` says so).
+
 Online decoding: :meth:`StreamingDecoder.window` steps a block of frames from a given chart and
 returns every frame's chart and back-pointers; the partial traceback (commits, the fixed-lag
 fallback) runs on the host, in numpy, for this module and for the ONNX step alike
@@ -25,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from ..constants import LOG_2PI
-from .host import ModuleDetector
+from .host import ModuleDetector, check_missing
 
 NEG_INF = float("-inf")
 
@@ -177,6 +184,8 @@ class StreamingDecoder(nn.Module):
     with segments ``[label, start, end)``; ``window(frames (F, D_in), context (C, D_in), chart
     (P',)) -> (charts (F, P'), backptr (F, P'))`` steps a block online (driven by
     :class:`hmm2torch.deploy.host.ModuleDetector`). ``max_lag``: the online host's default lag.
+    ``missing``: ``"error"`` (a NaN reading is refused by frame and sensor) or ``"marginalise"``
+    (see the module docstring).
     """
 
     def __init__(
@@ -189,8 +198,18 @@ class StreamingDecoder(nn.Module):
         max_lag: int = 100,
         scorer: Optional[nn.Module] = None,
         scorer_index: Optional[Tensor] = None,
+        missing: str = "error",
     ) -> None:
         super().__init__()
+        check_missing(missing)
+        if missing == "marginalise" and (scorer is not None or bool(emission["full"])):
+            kind = "a network emission" if scorer is not None else "a full-covariance Gaussian emission"
+            raise ValueError(
+                f"missing: 'marginalise' is not available for {kind} in the streaming decoder (it marginalises "
+                "diagonal and spherical Gaussians only); use missing='error'"
+            )
+        self.missing: str = missing
+        self.marginalise: bool = missing == "marginalise"
         # a network emission (hmm2torch.neural.NeuralScorer): scores of its states, picked per
         # network state by scorer_index; frames are scored per call (context windows see the
         # frames of that call: online pushes equal offline decoding for context (0, 0))
@@ -219,6 +238,15 @@ class StreamingDecoder(nn.Module):
         self.register_buffer("em_center", (emission["center"].double().contiguous()).detach().clone())
         self.register_buffer("em_inv_var", (emission["inv_var"].double().contiguous()).detach().clone())
         self.register_buffer("em_offset", (emission["offset"].double().contiguous()).detach().clone())
+        # per component and feature: what a missing feature takes off the log-density's constant
+        # terms, 0.5 * (log 2 pi + log var) (diagonal / spherical components only)
+        inv_var = emission["inv_var"].double()
+        self.register_buffer(
+            "em_missing_half",
+            (0.5 * (LOG_2PI - torch.log(inv_var))).contiguous().detach().clone()
+            if self.marginalise
+            else torch.zeros(0, 0, dtype=torch.float64),
+        )
         self.register_buffer("pred", (network["pred"].long().contiguous()).detach().clone())
         self.register_buffer("pred_flat", (network["pred"].long().reshape(-1).contiguous()).detach().clone())
         self.register_buffer("log_a", (network["log_a"].double().contiguous()).detach().clone())
@@ -237,7 +265,8 @@ class StreamingDecoder(nn.Module):
     # -------------------------------------------------------------- pieces
     def check_frames(self, frames: Tensor) -> Tensor:
         """(T, n_inputs) real frames as float32; a ValueError naming the first frame and sensor
-        whose reading is not finite (NaN: a missing reading; inf; beyond float32)."""
+        whose reading is not finite (NaN: a missing reading, allowed when built with
+        ``missing="marginalise"``; inf; beyond float32)."""
         if frames.dim() != 2 or frames.size(1) != self.n_inputs:
             raise ValueError(
                 "frames: expected shape (T, " + str(self.n_inputs) + ") of raw sensor "
@@ -247,6 +276,8 @@ class StreamingDecoder(nn.Module):
             raise ValueError("frames: complex values (expected real sensor readings)")
         x = frames.to(torch.float32)
         bad = ~torch.isfinite(x)
+        if self.marginalise:
+            bad = bad & ~torch.isnan(frames.to(torch.float64))
         if bool(bad.any()):
             where = bad.nonzero()[0]
             raise ValueError(
@@ -276,10 +307,17 @@ class StreamingDecoder(nn.Module):
         if self.full:
             z = (x @ self.em_W).reshape(F, C, self.n_features) - self.em_center
             quad = (z * z).sum(-1)
+            comp = self.em_offset - 0.5 * quad
+        elif self.marginalise:
+            miss = torch.isnan(x)  # (F, D): a missing feature leaves the density
+            d = torch.where(miss.unsqueeze(1), torch.zeros_like(x).unsqueeze(1), x.unsqueeze(1) - self.em_center)
+            quad = (d * d * self.em_inv_var).sum(-1)
+            # no data-dependent branch: the ONNX trace keeps the correction (0 on complete frames)
+            comp = self.em_offset - 0.5 * quad + miss.to(torch.float64) @ self.em_missing_half.t()
         else:
             d = x.unsqueeze(1) - self.em_center
             quad = (d * d * self.em_inv_var).sum(-1)
-        comp = self.em_offset - 0.5 * quad
+            comp = self.em_offset - 0.5 * quad
         if self.round32:
             comp = comp.to(torch.float32)
         comp = comp.reshape(F, self.n_states, self.n_components)

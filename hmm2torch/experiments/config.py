@@ -213,6 +213,9 @@ class RecognizeConfig:
 
     name: str = "recognize"
     corpus_path: Optional[str] = None  # a corpus directory (read_corpus) instead of building ``corpus``
+    # a missing sensor reading (empty, ?, NaN): error (refused naming file / run, row and column, before
+    # any training) or marginalise (kept as NaN, counted per run in the log and summary.json)
+    missing: str = "error"
     seed: int = 0
     seeds: Optional[List[int]] = None  # run once per simulator seed; mean +- std tables
     # with seeds: {key: [values]} variants on every seed (untyped so that ``compare={...}`` can

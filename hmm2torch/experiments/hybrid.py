@@ -63,7 +63,7 @@ from ..training.hybrid import (
 from .config import HybridConfig, HybridSequenceConfig, RecognizeConfig, plain, to_recognize_config
 from .recognize import report
 from .recognize.cache import Cache
-from .recognize.data import JobData, prepare_data, split_in_time
+from .recognize.data import JobData, missing_summary, prepare_data, split_in_time
 from .recognize.evaluate import frame_accuracy, score_runs
 from .recognize.train import TrainContext, job_logger, segment_em, track_grammar
 
@@ -469,6 +469,7 @@ def run_hybrid(cfg: Any) -> HybridResult:
         "hmm": plain(cfg.hmm),
         "em": plain(cfg.em),
         "checkpoints": checkpoints,
+        "missing": missing_summary(cfg.missing, data.missing_readings),
     }
     report.write_json(os.path.join(out_dir, "summary.json"), summary)
     _log_tables(job_logger(cfg.logger, out_dir), text, rows)

@@ -107,6 +107,9 @@ class TrainConf:
     seed: int = 0
     ckpt_path: Optional[str] = None  # resume from this Lightning checkpoint
     save_models: bool = True  # torch.save the trained models as models.pt
+    # a missing reading (NaN) in the data: error (refused naming the source, sequence, frame and feature,
+    # before any training) or marginalise (counted and logged)
+    missing: str = "error"
     paths: PathsConf = dataclasses.field(default_factory=PathsConf)
     data: Any = None
     model: Any = None
@@ -251,6 +254,44 @@ def check_root_keys(cfg) -> None:
         )
 
 
+def check_training_readings(dm: Any, source: str, missing: str) -> int:
+    """Every reading of a padded data module (``x (B, T, D)``, ``lengths (B,)``, optional ``val``)
+    under the policy ``missing``: a ``ValueError`` naming ``source``, the sequence, the frame and
+    the feature of the first NaN (under ``"error"``) or inf (always), before any training; the
+    number of missing readings otherwise. Under ``"marginalise"`` missing readings are refused
+    too, by count: the training modules do not pass the policy to the models yet."""
+    import torch
+
+    from ..corpora.io import check_missing_policy
+
+    check_missing_policy(missing)
+    n_missing = 0
+    parts = [("", getattr(dm, "x", None), getattr(dm, "lengths", None))]
+    if getattr(dm, "val", None) is not None:
+        parts.append(("validation ", dm.val[0], dm.val[1]))
+    for part, x, lengths in parts:
+        if x is None or lengths is None:
+            continue
+        x = torch.as_tensor(x)
+        valid = torch.arange(x.shape[1])[None, :] < torch.as_tensor(lengths)[:, None]
+        bad = ~torch.isfinite(x) & valid[..., None]
+        nan = torch.isnan(x) & valid[..., None]
+        if missing == "marginalise":
+            n_missing += int(nan.sum())
+            bad &= ~nan
+        if bool(bad.any()):
+            b, t, d = (int(v) for v in bad.nonzero()[0])
+            v = float(x[b, t, d])
+            what = "NaN (a missing reading)" if v != v else f"{v!r} is not a finite number"
+            raise ValueError(f"{source}: {part}sequence {b}, frame {t}, feature {d}: {what}")
+    if n_missing:
+        raise ValueError(
+            f"missing: 'marginalise': {source} holds {n_missing} missing readings, but the training modules do "
+            "not marginalise yet (they would see NaN); use complete data"
+        )
+    return n_missing
+
+
 def train(cfg) -> dict[str, Any]:
     """Run one training job described by ``cfg``; returns the final metrics."""
     import lightning as L
@@ -267,6 +308,7 @@ def train(cfg) -> dict[str, Any]:
     out_dir = str(cfg.paths.output_dir)
     os.makedirs(out_dir, exist_ok=True)
     dm = instantiate(cfg.data)
+    check_training_readings(dm, str(_select(cfg, "data.path") or "data"), str(cfg.get("missing", "error")))
     model_fn = instantiate(cfg.model)
     emission_fn = instantiate(cfg.emission)
     models = build_class_models(model_fn, emission_fn, dm.n_classes, dm.dim, n_states=int(cfg.model.n_states))

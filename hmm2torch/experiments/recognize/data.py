@@ -14,7 +14,7 @@ import torch
 
 from ...corpora import Corpus, read_corpus
 from ...corpora.core import Run
-from ...corpora.io import corpus_from_state, corpus_state
+from ...corpora.io import check_corpus_readings, check_missing_policy, corpus_from_state, corpus_state
 from ...recognition.places import opposite_places, pair_places, validation_fold, validation_split
 from ..config import PairPlacesConfig, RecognitionConfig, RecognizeConfig, plain
 from .cache import Cache
@@ -28,6 +28,8 @@ __all__ = [
     "split_in_time",
     "wall_following_corpus",
     "load_corpus",
+    "check_marginalisable",
+    "missing_summary",
     "place_models",
     "build_pipeline",
     "prepare_data",
@@ -112,9 +114,11 @@ def wall_following_corpus(
 
 def load_corpus(cfg: Any) -> Corpus:
     """The corpus of a config (typed, or any node with ``corpus_path`` and ``corpus``): the
-    directory ``corpus_path`` (``read_corpus``) or the ``corpus`` node instantiated."""
+    directory ``corpus_path`` (``read_corpus``) or the ``corpus`` node instantiated; the readers
+    of files follow the config's ``missing`` policy (default ``"error"``)."""
+    missing = check_missing_policy(getattr(cfg, "missing", "error"))
     if cfg.corpus_path:
-        return read_corpus(resolve_data_path(cfg.corpus_path))
+        return read_corpus(resolve_data_path(cfg.corpus_path), missing=missing)
     if cfg.corpus is None:
         raise ValueError("corpus: no corpus node and no corpus_path")
     from hydra.utils import instantiate
@@ -122,7 +126,7 @@ def load_corpus(cfg: Any) -> Corpus:
     # the loaders of one's own files take relative paths from the directory the job started in
     target = str(cfg.corpus.get("_target_", ""))
     own_files = target.endswith((".table_corpus", ".rosbag_corpus"))
-    return instantiate(cfg.corpus, **({"base_dir": str(start_dir())} if own_files else {}))
+    return instantiate(cfg.corpus, **({"base_dir": str(start_dir()), "missing": missing} if own_files else {}))
 
 
 def place_models(corpus: Corpus, rec: RecognitionConfig) -> tuple[Corpus, PairPlacesConfig | None, Any]:
@@ -177,6 +181,37 @@ class JobData:
     n_val: int
     fold: tuple[int, int] | None  # (fold, folds) of a cross-validation fold
     timings: dict[str, float] = field(default_factory=dict)
+    missing_readings: dict[str, int] = field(default_factory=dict)  # run id -> missing readings (all runs)
+
+
+def check_marginalisable(missing_readings: dict[str, int]) -> None:
+    """Print the missing readings of ``missing="marginalise"`` per run; a ``ValueError`` (before
+    any training) when there are some: the place-model training, the embedded passes and the
+    network decoding of this job do not pass the policy to the models yet, so they would see NaN."""
+    total = sum(missing_readings.values())
+    if not total:
+        return
+    runs = [r for r, n in missing_readings.items() if n]
+    print(
+        f"missing readings (missing=marginalise): {total} in {len(runs)} runs ("
+        + ", ".join(f"{r} {missing_readings[r]}" for r in runs[:10])
+        + (", ..." if len(runs) > 10 else "")
+        + ")"
+    )
+    raise ValueError(
+        f"missing: 'marginalise': {total} readings are missing ({len(runs)} runs, the first {runs[0]!r}), but this "
+        "job's training and decoding stages do not marginalise yet (they would see NaN); run with missing=error on "
+        "complete runs, or decode them with a Recogniser / detector built with missing='marginalise'"
+    )
+
+
+def missing_summary(policy: str, missing_readings: dict[str, int]) -> dict[str, Any]:
+    """The ``missing`` entry of summary.json: the policy, the total and the runs with missing readings."""
+    return {
+        "policy": policy,
+        "readings": int(sum(missing_readings.values())),
+        "per_run": {r: int(n) for r, n in missing_readings.items() if n},
+    }
 
 
 def with_seed(cfg: RecognizeConfig, seed: int) -> RecognizeConfig:
@@ -205,11 +240,17 @@ def prepare_data(
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     key = _corpus_key(cfg, cache)
-    corpus = cache.load(f"corpus_{key}.pt", corpus_from_state)
+    missing = check_missing_policy(cfg.missing)
+    corpus = cache.load(f"corpus_{key}.pt", lambda st: corpus_from_state(st, "cache file", missing=missing))
     cached = corpus is not None
     if corpus is None:
         corpus = load_corpus(cfg)
+    # every reading under the policy, before any training: a simulated corpus with dropouts is
+    # refused here under "error" (run, frame, column); the counts go to the log and summary.json
+    missing_readings = check_corpus_readings(corpus, missing, source=f"corpus {corpus.name!r}")
+    if not cached:
         cache.save(f"corpus_{key}.pt", corpus_state(corpus))
+    check_marginalisable(missing_readings)
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rec = cfg.recognition
@@ -269,4 +310,5 @@ def prepare_data(
         n_val=n_val,
         fold=fold,
         timings=timings,
+        missing_readings=missing_readings,
     )

@@ -17,7 +17,7 @@ from ...recognition.paper import PAPER, format_paper
 from ...recognition.protocol import format_validation
 from ...recognition.scoring import ScoreTable, confusion_figure, format_confusion, format_global, side_by_side
 from ..config import RecognizeConfig, plain
-from .data import JobData
+from .data import JobData, missing_summary
 from .evaluate import TestResult
 from .select import OperatingPoint
 from .train import PlaceModels
@@ -109,6 +109,7 @@ def run_summary(
         "confusion": table.to_dict(),
         "n_train_runs": len(data.train_runs),
         "n_test_runs": len(data.test_runs),
+        "missing": missing_summary(cfg.missing, data.missing_readings),
         "grammars": {t: test.networks[t].grammar.text for t in data.tracks},
         "network_sizes": {
             t: {"states": test.networks[t].n_states, "triples": test.networks[t].n_triples} for t in data.tracks
