@@ -1,0 +1,179 @@
+"""Fault-aware places: relabelling from the simulators' fault truth, the pair grammar, models of
+a place under a fault trained from the faulty segments, the pair decoded online and the
+streaming fault alarm (class, sensor, onset)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
+from hmm2torch.deploy import Detector
+from hmm2torch.deploy.bridge import from_network
+from hmm2torch.features import FeaturePipeline, SelectSensors
+from hmm2torch.recognition.faults import (
+    FaultAlarm,
+    fault_classes,
+    fault_grammar,
+    fault_label,
+    fault_states,
+    split_fault_label,
+    with_fault_places,
+)
+from hmm2torch.recognition.grammar import parse_grammar
+from hmm2torch.recognition.network import compile_network
+
+
+def _corpus():
+    sensors = [SensorSpec("s0", "m"), SensorSpec("s1", "m")]
+    runs = []
+    for i, faults in enumerate(
+        [
+            [
+                {"kind": "stuck", "sensor": "s0", "start": 15, "end": 35},
+                {"kind": "dropout", "sensor": "s1", "start": 2, "end": 3},
+            ],
+            [],
+            [
+                {"kind": "dead", "sensor": "s1", "start": 50, "end": 60},
+                {"kind": "stuck", "sensor": "s0", "start": 3, "end": 4},
+            ],
+        ]
+    ):
+        runs.append(
+            Run(
+                f"r{i}",
+                np.zeros((60, 2)),
+                np.arange(60) * 0.1,
+                sensors,
+                tracks={"place": [Segment(0, 20, "a"), Segment(20, 40, "b"), Segment(40, 60, "a")]},
+                meta={"faults": faults},
+            )
+        )
+    return Corpus("toy", sensors, {"place": ["a", "b"]}, runs, splits={"train": ["r0", "r1"], "test": ["r2"]})
+
+
+def test_labels_round_trip_and_are_grammar_names():
+    lab = fault_label("R.door", "wheel_stuck", "current_fl")
+    assert lab == "R.door.fault.wheel_stuck.current_fl"
+    assert split_fault_label(lab) == ("R.door", "wheel_stuck", "current_fl")
+    assert split_fault_label("R.door") == ("R.door", None, None)
+    assert list(parse_grammar(f"(R.door | {lab})+").models) == ["R.door", lab]
+    with pytest.raises(ValueError, match=r"^sensor: '3x'"):
+        fault_label("a", "stuck", "3x")
+
+
+def test_relabelled_track_follows_the_truth():
+    c = with_fault_places(_corpus(), "place", min_frames=2)
+    states = fault_states(c.run("r0"))
+    assert states[14] is None and states[15] == ("stuck", "s0") and states[35] is None  # dropouts are no state
+    assert [(s.start, s.end, s.label) for s in c.run("r0").tracks["place"]] == [
+        (0, 15, "a"),
+        (15, 20, "a.fault.stuck.s0"),
+        (20, 35, "b.fault.stuck.s0"),
+        (35, 40, "b"),
+        (40, 60, "a"),
+    ]
+    # a one-frame fault is shorter than min_frames: the place's label
+    assert [s.label for s in c.run("r2").tracks["place"]] == ["a", "b", "a", "a.fault.dead.s1"]
+    assert c.label_sets["place"] == ["a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0", "a.fault.dead.s1"]
+    assert fault_classes(c, "place") == {"a": [("stuck", "s0")], "b": [("stuck", "s0")]}
+    g = fault_grammar("(a | b)+", fault_classes(c, "place"))
+    assert g == "((a | a.fault.stuck.s0) | (b | b.fault.stuck.s0))+"
+    assert set(parse_grammar(g).models) == {"a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0"}
+    clean = _corpus()
+    for r in c.runs:  # the frames are untouched
+        np.testing.assert_array_equal(r.frames, clean.run(r.run_id).frames)
+
+
+def test_alarm_from_segments_latches_and_rearms():
+    alarm = FaultAlarm(min_frames=3, frame_period=0.5)
+    segs = [
+        ("a", 0, 10),
+        ("a.fault.stuck.s0", 10, 12),  # a blip: no alarm
+        ("a", 12, 20),
+        ("b.fault.stuck.s0", 20, 30),
+        ("a.fault.stuck.s0", 30, 40),  # the same fault in the next place: latched
+        ("a", 40, 50),
+        ("a.fault.dead.s1", 50, 60),
+    ]
+    got = alarm.segments(segs)
+    assert [(a.kind, a.sensor, a.onset, a.onset_time, a.raised_at) for a in got] == [
+        ("stuck", "s0", 20, 10.0, 22),
+        ("dead", "s1", 50, 25.0, 52),
+    ]
+    assert FaultAlarm(min_frames=3).segments([("a", 0, 100)]) == []
+    with pytest.raises(ValueError, match="^min_frames"):
+        FaultAlarm(min_frames=0)
+
+
+def _fit_models(corpus, track, pipe):
+    """One 2-state left-right HMM2 per label, trained by the recognition job's EM on its segments."""
+    from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
+    from hmm2torch.experiments.recognize.train import train_track_models
+
+    models, _ = train_track_models(
+        corpus,
+        track,
+        pipe,
+        HMMConfig(n_states=2),
+        PlaceEMConfig(n_iter=4, embedded_iter=0),
+        min_length=3,
+        progress_bar=False,
+    )
+    return models
+
+
+def _simulate(n_runs, stuck_runs, seed):
+    """Runs of places a (level 0) / b (level 3) on two sensors; in ``stuck_runs`` sensor s0 is
+    stuck at 8 from a random frame on for 40 frames (the truth in meta)."""
+    rng = np.random.default_rng(seed)
+    sensors = [SensorSpec("s0", "m"), SensorSpec("s1", "m")]
+    runs = []
+    for i in range(n_runs):
+        segs, t, lab = [], 0, "a"
+        while t < 200:
+            n = int(rng.integers(25, 45))
+            segs.append(Segment(t, min(200, t + n), lab))
+            t, lab = t + n, "b" if lab == "a" else "a"
+        level = np.concatenate([np.full(s.length, 0.0 if s.label == "a" else 3.0) for s in segs])
+        x = level[:, None] + rng.normal(scale=0.4, size=(200, 2))
+        faults = []
+        if i in stuck_runs:
+            start = int(rng.integers(40, 120))
+            x[start : start + 40, 0] = 8.0 + rng.normal(scale=0.05, size=40)
+            faults.append({"kind": "stuck", "sensor": "s0", "start": start, "end": start + 40})
+        runs.append(Run(f"r{i}", x, np.arange(200) * 0.1, sensors, tracks={"place": segs}, meta={"faults": faults}))
+    ids = [r.run_id for r in runs]
+    return Corpus("sim", sensors, {"place": ["a", "b"]}, runs, splits={"train": ids[:-2], "test": ids[-2:]})
+
+
+def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm():
+    corpus = with_fault_places(_simulate(9, stuck_runs={1, 3, 4, 6, 8}, seed=5), "place", min_frames=5)
+    classes = fault_classes(corpus, "place")
+    assert classes == {"a": [("stuck", "s0")], "b": [("stuck", "s0")]}
+    pipe = FeaturePipeline([SelectSensors(["s0", "s1"])])
+    pipe.bind(["s0", "s1"])
+    pipe.fit([torch.zeros(4, 2)])
+    models = _fit_models(corpus, "place", pipe)
+    assert set(models) == {"a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0"}
+    grammar = parse_grammar(fault_grammar("(a | b)+", classes))
+    net = compile_network(grammar, models)
+    rec = from_network(net, pipe, "place", [{"name": "s0"}, {"name": "s1"}], frame_period=0.1)
+    for run in corpus.split_runs("test"):
+        truth = [f for f in run.meta["faults"] if f["kind"] == "stuck"]
+        det = Detector(rec.decoder(max_lag=30))
+        alarm = FaultAlarm(min_frames=5, frame_period=0.1)
+        x = torch.as_tensor(run.frames, dtype=torch.float32)
+        raised = []
+        for t in range(x.shape[0]):
+            raised += alarm.watch(det, det.push(x[t]))
+        raised += alarm.watch(det, det.flush())
+        places = [split_fault_label(lab)[0] for lab, _, _ in rec.segments(x)]
+        assert set(places) <= {"a", "b"}
+        assert len(raised) == len(truth)  # one alarm per injected fault, none on a clean run
+        for a, f in zip(raised, truth):
+            assert (a.kind, a.sensor) == ("stuck", "s0")
+            assert abs(a.onset - f["start"]) <= 2
+            assert a.raised_at - f["start"] <= 20  # within 2 s at 10 Hz
