@@ -49,11 +49,17 @@ class Issue:
         return f"[{self.kind}] {where}: {self.message}"
 
 
-def validate_corpus(corpus: Corpus, max_per_kind: int = 20) -> list[Issue]:
-    """All issues found in ``corpus`` (at most ``max_per_kind`` per run, kind and column/track)."""
+def validate_corpus(corpus: Corpus, max_per_kind: int = 20, missing: str = "error") -> list[Issue]:
+    """All issues found in ``corpus`` (at most ``max_per_kind`` per run, kind and column/track).
+    missing: ``"error"`` reports every NaN sensor reading as a 'nan' issue; under
+    ``"marginalise"`` a NaN sensor reading is a missing reading, not an issue (NaN time stamps and
+    aux values still are)."""
+    from hmm2torch.corpora.io import check_missing_policy
+
+    check_missing_policy(missing)
     issues: list[Issue] = []
     for run in corpus.runs:
-        issues.extend(_check_values(corpus, run, max_per_kind))
+        issues.extend(_check_values(corpus, run, max_per_kind, missing))
         if run.n_frames > 1:
             bad = np.flatnonzero(~(np.diff(run.time) > 0))
             for f in bad[:max_per_kind]:
@@ -71,11 +77,11 @@ def validate_corpus(corpus: Corpus, max_per_kind: int = 20) -> list[Issue]:
     return issues
 
 
-def _check_values(corpus: Corpus, run, max_per_kind: int) -> list[Issue]:
+def _check_values(corpus: Corpus, run, max_per_kind: int, missing: str = "error") -> list[Issue]:
     out: list[Issue] = []
     for j, spec in enumerate(corpus.sensors):
         col = run.frames[:, j]
-        nan = np.flatnonzero(np.isnan(col))
+        nan = np.flatnonzero(np.isnan(col)) if missing == "error" else np.zeros(0, dtype=np.int64)
         for f in nan[:max_per_kind]:
             out.append(Issue("nan", run.run_id, int(f), "value is NaN", column=spec.name))
         with np.errstate(invalid="ignore"):
@@ -143,10 +149,11 @@ def _check_track(run_id: str, track: str, segs, n_frames: int, allowed: set[str]
     return out
 
 
-def validate_path(path: str | os.PathLike) -> list[Issue]:
+def validate_path(path: str | os.PathLike, missing: str = "error") -> list[Issue]:
     """Read the corpus at ``path`` and validate it. Files that cannot be read are reported as
     'read_error' issues (naming the file, and the run for a run file); the readable runs are
-    still validated. A manifest or segment file that cannot be read gives one 'read_error'."""
+    still validated. A manifest or segment file that cannot be read gives one 'read_error'.
+    missing: the reader's and the validator's missing-reading policy."""
     from hmm2torch.corpora.io import read_corpus
 
     unreadable: list[Issue] = []
@@ -155,11 +162,11 @@ def validate_path(path: str | os.PathLike) -> list[Issue]:
         unreadable.append(Issue("read_error", run_id, None, str(exc)))
 
     try:
-        corpus = read_corpus(Path(path), on_error=report)
+        corpus = read_corpus(Path(path), on_error=report, missing=missing)
     except (CorpusError, OSError) as exc:
         return unreadable + [
             Issue(
                 "read_error", None, None, str(exc) if isinstance(exc, CorpusError) else f"{path}: cannot read ({exc})"
             )
         ]
-    return unreadable + validate_corpus(corpus)
+    return unreadable + validate_corpus(corpus, missing=missing)

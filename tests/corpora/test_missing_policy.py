@@ -225,3 +225,22 @@ def test_rosbag_columns_that_start_late_follow_the_policy(tmp_path, storage):
     assert missing_counts(c) == {"bag": 4}
     with pytest.raises(CorpusFormatError, match=r"frame 2 \(t=0\.6 s\): column 'b': NaN in the message"):
         load_rosbag(bag, topics, frame_period=0.1, start=0.4)
+
+
+def test_validation_follows_the_policy(written):
+    from hmm2torch.corpora import validate_path
+
+    run = written / "runs" / "r2.csv"
+    header = run.read_text().splitlines()[0].split(",")
+    _edit_cell(run, 6, header.index("a"), "")
+    issues = validate_path(written)
+    assert [(i.kind, i.run) for i in issues if i.kind == "read_error"] == [("read_error", "r2")]
+    assert "r2.csv:6: column 'a'" in issues[0].message
+    issues = validate_path(written, missing="marginalise")
+    assert not [i for i in issues if i.kind in ("read_error", "nan")]
+    c = read_corpus(written, missing="marginalise")
+    from hmm2torch.corpora import validate_corpus
+
+    assert [(i.kind, i.run, i.frame, i.column) for i in validate_corpus(c) if i.kind == "nan"] == [
+        ("nan", "r2", 4, "a")
+    ]
