@@ -12,6 +12,8 @@
 # scripts/train.py; the job writes both under its output folder.
 #   python scripts/recognize.py experiment=indoor ckpt_path=outputs/recognize/indoor/<run>   # resume
 #   hmm2-report outputs/recognize/indoor/<run>     # its tables into the docs section docs.section
+# missing=error (default) | marginalise: a missing sensor reading is refused naming file / run, row and
+# column before any training, or kept as NaN and counted (summary.json "missing"); inf is always refused.
 defaults:
   - recognize_schema
   - corpus: indoor

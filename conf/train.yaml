@@ -7,6 +7,7 @@
 #   python scripts/train.py train_experiment=sweep            # the same via an experiment
 #   python scripts/train.py ckpt_path=outputs/train/runs/<run>/checkpoints/iter002.ckpt  # resume
 #   python scripts/train.py --help                            # groups and every option
+#   python scripts/train.py data=arrays data.path=d.npz missing=error   # a NaN reading: refused by sequence, frame, feature
 defaults:
   - train_schema
   - _self_
