@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+
+import numpy as np
 from typing import Any, Iterable, NamedTuple, Sequence
 
 from ..corpora.core import Corpus, Run, Segment
@@ -166,13 +168,14 @@ def fault_classes(corpus: Corpus, track: str, split: str | None = "train") -> di
 
 
 def fault_grammar(text: str, classes: dict[str, Sequence[tuple[str, str]]]) -> str:
-    """The grammar ``text`` with every place name of ``classes`` replaced by the alternatives of
-    that place in each of its sensor states, ``(place | place.fault.k.s | ...)``; places without
-    fault states stay as they are."""
+    """The grammar ``text`` with every place name of ``classes`` replaced by that place in each
+    of its sensor states, a fault starting or ending inside it included: ``(place | F | place F |
+    F place | ...)`` for each fault label F of the place; places without fault states stay."""
     for place, states in classes.items():
         if not states:
             continue
-        alts = " | ".join([place, *(fault_label(place, k, s) for k, s in states)])
+        faulty = [fault_label(place, k, s) for k, s in states]
+        alts = " | ".join([place, *(alt for f in faulty for alt in (f, f"{place} {f}", f"{f} {place}"))])
         text = re.sub(rf"(?<![A-Za-z0-9_.+\-]){re.escape(place)}(?![A-Za-z0-9_.+\-])", f"({alts})", text)
     return text
 
@@ -215,21 +218,33 @@ class FaultAlarm:
     def reset(self) -> None:
         """Forget the run: no alarm active."""
         self.active: dict[tuple[str, str], int] = {}  # (kind, sensor) -> onset frame
+        self.covered: dict[tuple[str, str], int] = {}  # (kind, sensor) -> last frame of its alarmed run
         self.alarms: list[Alarm] = []
 
     def _run(self, label: str, start: int, end: int, now: int) -> list[Alarm]:
         """Decided frames ``[start, end)`` of one label (``end`` - ``start`` grows while open)."""
         _, kind, sensor = split_fault_label(label)
+        return self._state(None if kind is None else (kind, str(sensor)), start, end - start, now)
+
+    def _state(self, state: tuple[str, str] | None, start: int, length: int, now: int) -> list[Alarm]:
+        """``length`` frames from ``start`` in one sensor state (None: working)."""
         raised: list[Alarm] = []
-        if kind is None:
-            if end - start >= self.min_frames:
+        if state is None:
+            if length >= self.min_frames:
                 self.active.clear()
             return raised
-        key = (kind, str(sensor))
-        if key not in self.active and end - start >= self.min_frames:
-            self.active[key] = start
+        end = start + length - 1
+        if state in self.active or start <= self.covered.get(state, -2) + 1:
+            # the fault already alarmed (seen again as decided segments, or after a passing
+            # hypothesis of a working sensor): no second alarm
+            self.active.setdefault(state, start)
+            self.covered[state] = max(self.covered.get(state, end), end)
+            return raised
+        if length >= self.min_frames:
+            self.active[state] = start
+            self.covered[state] = end
             t = None if self.frame_period is None else start * float(self.frame_period)
-            raised.append(Alarm(kind, str(sensor), start, t, now))
+            raised.append(Alarm(state[0], state[1], start, t, now))
         self.alarms += raised
         return raised
 
@@ -243,12 +258,28 @@ class FaultAlarm:
 
     def watch(self, detector: Any, events: Sequence[Any] = ()) -> list[Alarm]:
         """Alarms after a push of ``detector`` (an ``OnlineDetector``): ``events``, the features
-        that push returned (closed segments), then its open segment's committed frames."""
+        that push returned (closed segments), then the run's current best hypothesis: its open
+        committed segment followed by the best path over the frames not decided yet (the alarm
+        need not wait for the paths to merge; ``min_frames`` guards against a passing blip)."""
         out: list[Alarm] = []
         tb = detector.traceback
-        now = max(0, int(tb.t) - 1)
+        now = int(tb.t) - 1
         for e in events:
-            out += self._run(str(e.label), int(e.start), int(e.end), now)
-        if tb.cur_label >= 0 and tb.committed > tb.seg_start:
-            out += self._run(tb.label_names[int(tb.cur_label)], int(tb.seg_start), int(tb.committed), now)
-        return out
+            out += self._run(str(e.label), int(e.start), int(e.end), max(now, int(e.end) - 1))
+        if now < 0:
+            return out
+        labels: list[int] = []
+        if tb.cur_label >= 0:
+            labels += [int(tb.cur_label)] * int(tb.committed - tb.seg_start)
+        chart = np.asarray(detector.chart)
+        if tb.anc.shape[1] and np.isfinite(chart).any():
+            labels += tb.pair_label[tb.anc[int(np.argmax(chart))]].tolist()
+        if not labels:
+            return out
+        states = [None if lab < 0 else split_fault_label(tb.label_names[lab])[1:] for lab in labels]
+        last = states[-1]
+        n = 1
+        while n < len(states) and states[-1 - n] == last:
+            n += 1
+        state = None if last is None or last[0] is None else (str(last[0]), str(last[1]))
+        return out + self._state(state, int(tb.t) - n, n, now)

@@ -80,7 +80,10 @@ def test_relabelled_track_follows_the_truth():
     assert c.label_sets["place"] == ["a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0", "a.fault.dead.s1"]
     assert fault_classes(c, "place") == {"a": [("stuck", "s0")], "b": [("stuck", "s0")]}
     g = fault_grammar("(a | b)+", fault_classes(c, "place"))
-    assert g == "((a | a.fault.stuck.s0) | (b | b.fault.stuck.s0))+"
+    assert g == (
+        "((a | a.fault.stuck.s0 | a a.fault.stuck.s0 | a.fault.stuck.s0 a) | "
+        "(b | b.fault.stuck.s0 | b b.fault.stuck.s0 | b.fault.stuck.s0 b))+"
+    )
     assert set(parse_grammar(g).models) == {"a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0"}
     clean = _corpus()
     for r in c.runs:  # the frames are untouched
