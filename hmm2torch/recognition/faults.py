@@ -11,8 +11,8 @@ lets the grammar take every place in any sensor state seen in training. Event fa
 and spikes single outliers (robust emissions), not sensor states.
 
 :class:`FaultAlarm` watches an online detector (``hmm2torch.deploy.host.OnlineDetector``: its
-committed frames) or a stream of decoded segments and raises an :class:`Alarm` (fault class,
-sensor, onset frame and time) once a fault state has been committed for ``min_frames`` frames.
+current best hypothesis) or a stream of decoded segments and raises an :class:`Alarm` (fault
+class, sensor, onset frame and time) once a fault state has lasted ``min_frames`` frames.
 """
 
 from __future__ import annotations
@@ -202,10 +202,11 @@ class FaultAlarm:
 
     ``min_frames``: an alarm is raised once a fault state has been decided for that many
     consecutive frames (fewer: a blip, no alarm); it is latched per (kind, sensor) until the
-    sensor is decided working again for ``min_frames`` frames. ``frame_period`` (s) gives the
-    onset times. Feed it with :meth:`watch` (an online detector, after each push: its committed
-    frames, so the alarm does not wait for the faulty segment to end) or :meth:`segments`
-    (decoded segments ``(label, start, end)``, offline)."""
+    sensor is decided working again for ``min_frames`` frames, and a run of a fault already
+    alarmed never alarms again. ``frame_period`` (s) gives the onset times. Feed it with
+    :meth:`watch` (an online detector, after each push: its current best hypothesis, so the
+    alarm waits neither for the faulty segment to end nor for the paths to merge) or
+    :meth:`segments` (decoded segments ``(label, start, end)``, offline)."""
 
     min_frames: int = 5
     frame_period: float | None = None
