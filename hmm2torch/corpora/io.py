@@ -93,10 +93,12 @@ def read_csv_table(
                 raise CorpusFormatError(f"{path}:1: empty file (no header line)") from None
             header = [h.strip() for h in header]
             if len(set(header)) != len(header):
-                raise CorpusFormatError(f"{path}:1: duplicate column names in header {header}")
+                raise CorpusFormatError(f"{path}:1: duplicate column names in header {short_names(header)}")
             absent = [c for c in (required or []) if c not in header]
             if absent:
-                raise CorpusFormatError(f"{path}:1: missing columns {absent} (header has {header})")
+                raise CorpusFormatError(
+                    f"{path}:1: missing columns {short_names(absent)} (header has {short_names(header)})"
+                )
             allowed = _allowed_missing(header, missing, may_miss)
             rows: list[list[float]] = []
             for row in reader:
@@ -252,7 +254,7 @@ def read_parquet_table(
     header = list(table.column_names)
     absent = [c for c in (required or []) if c not in header]
     if absent:
-        raise CorpusFormatError(f"{path}: missing columns {absent} (has {header})")
+        raise CorpusFormatError(f"{path}: missing columns {short_names(absent)} (has {short_names(header)})")
     cols = []
     for name in header:
         col = table.column(name)
@@ -669,7 +671,7 @@ def read_corpus(path: str | os.PathLike, on_error=None, missing: str = "error") 
     if tracks:
         unknown = sorted(set(tracks) - skipped)
         if unknown:
-            raise CorpusFormatError(f"{root / SEGMENTS}: segments for unknown runs {unknown[:5]}")
+            raise CorpusFormatError(f"{root / SEGMENTS}: segments for unknown runs {short_names(unknown, 5)}")
     splits = {k: [i for i in v if i not in skipped] for k, v in manifest.get("splits", {}).items()}
     try:
         return Corpus(
@@ -826,6 +828,12 @@ def _segment_rows(path: Path, reader: Any, out: dict[str, dict[str, list[Segment
             Segment(start, end, row[idx["label"]])
         )
     return out
+
+
+def short_names(names: list[str], n: int = 20) -> str:
+    """A list of column names for a message: each cut to about 40 characters, at most ``n`` of them."""
+    shown = [_short(str(x)) for x in names[:n]]
+    return "[" + ", ".join(shown) + (f", ... ({len(names)} columns)" if len(names) > n else "") + "]"
 
 
 def _short(text: str, n: int = 40) -> str:

@@ -17,6 +17,7 @@ from hmm2torch.corpora.io import (
     check_cells,
     check_missing_policy,
     open_csv,
+    short_names,
     utf8_errors,
 )
 from hmm2torch.corpora.loaders.own_corpus import _own_corpus, _read_mixed_csv
@@ -61,7 +62,7 @@ def load_table(
         header, table = _read_mixed_csv(path)
     absent = [c for c in needed if c not in header]
     if absent:
-        raise CorpusFormatError(f"{path}:1: missing columns {absent} (header has {header})")
+        raise CorpusFormatError(f"{path}:1: missing columns {short_names(absent)} (header has {short_names(header)})")
     idx = {h: i for i, h in enumerate(header)}
     numeric = [*mapping.values(), *([time_column] if time_column else [])]
     values: dict[str, np.ndarray] = {}
