@@ -198,7 +198,8 @@ class Recogniser:
         else:
             from .. import inference
 
-            log_obs = self.network.emission.log_prob(x, **kw)
+            emission = self.network.emission
+            log_obs = emission.score_missing(x).log_prob if kw else emission.log_prob(x)
             vit = inference.viterbi(self.decode_params, log_obs, torch.tensor([x.shape[1]]))
         states = vit.states[0]
         labels = torch.where(states >= 0, self.state_labels[states.clamp(min=0)], torch.full_like(states, -1))
