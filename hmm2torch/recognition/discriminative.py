@@ -45,6 +45,7 @@ __all__ = [
     "ObjectiveTerms",
     "composite_log_obs",
     "composite_log_params",
+    "composite_log_params_many",
     "composite_map",
     "frame_reference",
     "member_flat_log_params",
@@ -137,10 +138,28 @@ class CompositeMap:
     state_column: Tensor
     state_model: Tensor
     tables: dict[str, _Gather]
+    packed: _Gather | None = None
 
     @property
     def n_triples(self) -> int:
         return self.structure.n_triples
+
+    def packed_plan(self) -> _Gather:
+        """The five tables as one gather plan over the packed vector ``[start (N) | trans1
+        (N*N) | trans2 (K) | exit1 (N) | exit2 (N*N)]`` (built once)."""
+        if self.packed is None:
+            parts, off = [], 0
+            for name in _TABLES:
+                g = self.tables[name]
+                parts.append((g.target + off, g.src, g.log_const))
+                off += g.size
+            self.packed = _Gather(
+                torch.cat([t for t, _, _ in parts]),
+                torch.cat([s for _, s, _ in parts]),
+                torch.cat([c for _, _, c in parts]),
+                off,
+            )
+        return self.packed
 
 
 def composite_map(net: Network, models: Mapping[str, HMM2], layout: MemberLayout) -> CompositeMap:
@@ -218,6 +237,37 @@ def composite_log_params(cmap: CompositeMap, flat: Tensor) -> HMM2Params:
         out["exit2"].reshape(N, N),
         cmap.structure.to(dev) if dev.type != "cpu" else cmap.structure,
     )
+
+
+def composite_log_params_many(maps: Sequence[CompositeMap], flat: Tensor) -> list[HMM2Params]:
+    """:func:`composite_log_params` of several networks in one gather and one grouped
+    log-sum-exp over their packed plans (:meth:`CompositeMap.packed_plan`): a handful of
+    torch ops whatever the number of networks and tables."""
+    if not maps:
+        return []
+    dev, dt = flat.device, flat.dtype
+    plans = [cm.packed_plan() for cm in maps]
+    offsets = np.concatenate([[0], np.cumsum([g.size for g in plans])]).tolist()
+    target = torch.cat([g.target + o for g, o in zip(plans, offsets)]).to(dev)
+    src = torch.cat([g.src for g in plans]).to(dev)
+    log_const = torch.cat([g.log_const for g in plans]).to(device=dev, dtype=dt)
+    vals = flat.index_select(0, src.reshape(-1)).reshape(-1, 2).sum(1) + log_const
+    packed = _group_logsumexp(vals, target, int(offsets[-1]))
+    out = []
+    for cm, block in zip(maps, torch.split(packed, [g.size for g in plans])):
+        N, K = cm.n_states, cm.n_triples
+        start, t1, t2, e1, e2 = torch.split(block, [N, N * N, K, N, N * N])
+        out.append(
+            HMM2Params(
+                start,
+                t1.reshape(N, N),
+                t2,
+                e1,
+                e2.reshape(N, N),
+                cm.structure.to(dev) if dev.type != "cpu" else cm.structure,
+            )
+        )
+    return out
 
 
 def composite_log_obs(cmap: CompositeMap, member_obs: Tensor) -> Tensor:
@@ -372,21 +422,23 @@ class NetworkObjective:
             x[b, : r.x.shape[0]] = r.x.to(device=dev, dtype=flat.dtype)
         obs = member_log_obs(models, self.layout, x)  # (B, T, S)
         maps = [self.numerator_map(models, r.labels) for r in runs]
+        dm = self.denominator
         if self.batch_numerators:
             num = block_log_likelihood(maps, flat, obs, lengths)
+            den_params = composite_log_params(dm, flat)
         else:
+            den_params, *num_params = composite_log_params_many([dm, *maps], flat)
             num = torch.cat(
                 [
                     log_likelihood(
-                        composite_log_params(cm, flat),
+                        p,
                         composite_log_obs(cm, obs[b : b + 1, : int(lengths[b])]),
                         lengths[b : b + 1],
                     )
-                    for b, cm in enumerate(maps)
+                    for b, (cm, p) in enumerate(zip(maps, num_params))
                 ]
             )
         prior = torch.tensor([self.log_prior(r.labels) for r in runs], dtype=num.dtype, device=dev)
-        dm = self.denominator
         den_obs = composite_log_obs(dm, obs)
         if boost > 0:
             ref = torch.full((len(runs), T), -1, dtype=torch.long, device=dev)
@@ -394,5 +446,5 @@ class NetworkObjective:
                 ref[b, : r.x.shape[0]] = r.frame_ref.to(dev)
             wrong = (dm.state_model.to(dev)[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
             den_obs = den_obs + boost * wrong.to(den_obs.dtype)
-        den = log_likelihood(composite_log_params(dm, flat), den_obs, lengths)
+        den = log_likelihood(den_params, den_obs, lengths)
         return ObjectiveTerms(num + prior, den, lengths.to(flat.dtype))

@@ -18,6 +18,7 @@ from hmm2torch.recognition.discriminative import (
     NetworkObjective,
     composite_log_obs,
     composite_log_params,
+    composite_log_params_many,
     composite_map,
     frame_reference,
     member_flat_log_params,
@@ -82,6 +83,37 @@ def test_composite_parameters_equal_the_compiled_network(text):
         a, b = a.detach(), b.detach()
         assert torch.equal(torch.isfinite(a), torch.isfinite(b)), name
         torch.testing.assert_close(a[torch.isfinite(a)], b[torch.isfinite(b)], rtol=0, atol=1e-12, msg=name)
+
+
+def test_packed_composite_parameters_equal_one_network_at_a_time():
+    """One gather over several networks' packed plans: the same tables as each network alone,
+    and the same gradient reaching the member vector."""
+    ms = _members()
+    layout = MemberLayout.of(ms)
+    nets = [compile_network(parse_grammar(GRAMMAR), ms)] + [
+        compile_network(sequence_grammar(seq), ms) for seq in (["a", "b", "a"], ["a"], ["b", "a", "b"])
+    ]
+    maps = [composite_map(net, ms, layout) for net in nets]
+    flat = member_flat_log_params(ms, layout).detach()
+    grads = []
+    for together in (True, False):
+        w = torch.Generator().manual_seed(3)
+        f = flat.clone().requires_grad_(True)
+        got = composite_log_params_many(maps, f) if together else [composite_log_params(cm, f) for cm in maps]
+        tot = 0.0
+        for p in got:
+            for t in p[:5]:
+                fin = torch.isfinite(t)
+                tot = tot + (torch.where(fin, t, 0.0) * torch.rand(t.shape, generator=w, dtype=t.dtype)).sum()
+        tot.backward()
+        grads.append((got, f.grad))
+    (many, g_many), (one, g_one) = grads
+    for a_p, b_p in zip(many, one):
+        for name, a, b in zip(a_p._fields[:5], a_p[:5], b_p[:5]):
+            assert a.shape == b.shape, name
+            assert torch.equal(torch.isfinite(a), torch.isfinite(b)), name
+            torch.testing.assert_close(a.detach(), b.detach(), rtol=1e-12, atol=1e-12, msg=name)
+    torch.testing.assert_close(g_many, g_one, rtol=1e-12, atol=1e-12)
 
 
 def test_member_gradients_are_the_routed_expected_counts():
