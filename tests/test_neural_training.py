@@ -181,3 +181,87 @@ def test_frame_train_fits_every_ensemble_member():
         members = em.member_logits(x[None])[:, 0]
     for m in members:  # each member is trained by its own cross-entropy
         assert float((m.argmax(-1) == y).double().mean()) > 0.9
+
+
+def _labelled_targets(hm, runs):
+    from hmm2torch.recognition.embedded import label_sequence
+    from hmm2torch.recognition.grammar import parse_grammar, sequence_grammar
+    from hmm2torch.recognition.network import compile_network
+
+    out = []
+    for x, segs in chunk_runs(runs, 40):
+        net = compile_network(sequence_grammar(label_sequence(segs)), hm.models)
+        lab = torch.full((x.shape[0],), -1, dtype=torch.long)
+        for s in segs[1:]:  # the first segment stays unlabelled: -1 frames are neither boosted nor scored
+            lab[s.start : s.end] = hm.labels.index(s.label)
+        out.append(SequenceTarget(x, net.model.log_params(), hm.composite_index(net), lab))
+    den = compile_network(parse_grammar("(a b)+ a?|(b a)+ b?", models=["a", "b"]), hm.models)
+    return out, den
+
+
+def test_boosted_denominator_and_frame_term_equal_their_direct_values():
+    """lr 0, one batch: the history's denominator is log p(x | free grammar) with the densities
+    of the frames' wrong-label states raised by the boost, and the frame term is the mean
+    label log-posterior of the labelled frames (the label's states' posteriors summed), both
+    recomputed here from the emission alone."""
+    from hmm2torch.inference import log_likelihood
+
+    runs = _runs(n=2, T=80)
+    em = build_neural_emission(4, 2, hidden=8, layers=1, dropout=0.0, seed=1)
+    em.fit_normalization(torch.cat([x for x, _ in runs]))
+    with torch.no_grad():
+        em.log_prior.copy_(torch.log(torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64)))
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    targets, den = _labelled_targets(hm, runs)
+    state_labels = torch.tensor([0, 0, 1, 1])
+    den_p, den_idx = den.model.log_params(), hm.composite_index(den)
+    kw = dict(objective="mmi", n_epochs=1, lr=0.0, batch_size=len(targets), state_labels=state_labels)
+    hist = sequence_train(em, targets, den_p, den_idx, boost=0.7, frame_weight=0.5, **kw)[0]
+    plain = sequence_train(em, targets, den_p, den_idx, **kw)[0]
+    frames = sum(t.x.shape[0] for t in targets)
+    den_sum = lab_sum = 0.0
+    with torch.no_grad():
+        for t in targets:
+            lo = em.log_prob(t.x[None])
+            wrong = (state_labels[den_idx][None, :] != t.frame_labels[:, None]) & (t.frame_labels[:, None] >= 0)
+            p = _detached_params(den_p)
+            den_sum += float(
+                log_likelihood(p, lo[..., den_idx] + 0.7 * wrong.double()[None], torch.tensor([t.x.shape[0]]))
+            )
+            post = em.log_posteriors(t.x[None])[0]  # (T, 4)
+            on = t.frame_labels >= 0
+            lab_post = torch.stack([torch.logsumexp(post[:, :2], -1), torch.logsumexp(post[:, 2:], -1)], -1)
+            lab_sum += float(lab_post[on].gather(-1, t.frame_labels[on][:, None]).sum())
+    assert math.isclose(hist["denominator_per_frame"], den_sum / frames, rel_tol=1e-9)
+    assert hist["denominator_per_frame"] > plain["denominator_per_frame"]  # the boost raises wrong paths
+    assert math.isclose(hist["numerator_per_frame"], plain["numerator_per_frame"], rel_tol=1e-12)
+    assert math.isclose(hist["frame_log_posterior"], lab_sum / frames, rel_tol=1e-9)
+    assert "frame_log_posterior" not in plain
+
+
+def _detached_params(p):
+    from hmm2torch.inference import HMM2Params
+
+    return HMM2Params(*[t.detach() for t in p[:5]], p.structure)
+
+
+def test_boosted_sequence_training_with_a_frame_term_improves_and_checks_its_inputs():
+    runs = _runs(n=2, T=80)
+    em = build_neural_emission(4, 2, hidden=8, layers=1, dropout=0.0, seed=1)
+    em.fit_normalization(torch.cat([x for x, _ in runs]))
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    targets, den = _labelled_targets(hm, runs)
+    den_p, den_idx = den.model.log_params(), hm.composite_index(den)
+    labels = torch.tensor([0, 0, 1, 1])
+    hist = sequence_train(
+        em, targets, den_p, den_idx, n_epochs=6, lr=1e-2, batch_size=4, boost=0.5, frame_weight=1.0, state_labels=labels
+    )
+    assert hist[-1]["mmi_per_frame"] > hist[0]["mmi_per_frame"]
+    assert hist[-1]["frame_log_posterior"] > hist[0]["frame_log_posterior"]
+    with pytest.raises(ValueError, match="state_labels"):
+        sequence_train(em, targets, den_p, den_idx, boost=0.5)
+    with pytest.raises(ValueError, match="boost"):
+        sequence_train(em, targets, objective="ml", boost=0.5, state_labels=labels)
+    with pytest.raises(ValueError, match="frame_labels"):
+        bare = [SequenceTarget(t.x, t.numerator, t.numerator_index) for t in targets]
+        sequence_train(em, bare, den_p, den_idx, frame_weight=1.0, state_labels=labels)

@@ -180,6 +180,8 @@ class HybridSequenceConfig:
     batch_size: int = 8
     weight_decay: float = 0.0
     chunk_frames: int = 200
+    boost: float = 0.0  # boosted MMI: denominator frames of another label raised by this
+    frame_weight: float = 0.0  # weight of the frames' label log-posterior (cross-entropy) term
 
 
 @dataclass

@@ -176,12 +176,16 @@ def choose_hybrid_point(
 
 def _sequence_targets(hm: HybridModels, runs, chunk_frames: int) -> list[SequenceTarget]:
     out = []
+    number = {lab: k for k, lab in enumerate(hm.labels)}
     for x, segs in chunk_runs(runs, chunk_frames):
         segs = [s for s in segs if s.label in hm.offsets]
         if not segs:
             continue
         net = compile_network(sequence_grammar(label_sequence(segs)), hm.models)
-        out.append(SequenceTarget(x, net.model.log_params(), hm.composite_index(net)))
+        frame_labels = torch.full((x.shape[0],), -1, dtype=torch.long)
+        for s in segs:
+            frame_labels[max(int(s.start), 0) : min(int(s.end), x.shape[0])] = number[s.label]
+        out.append(SequenceTarget(x, net.model.log_params(), hm.composite_index(net), frame_labels))
     return out
 
 
@@ -203,6 +207,9 @@ def _sequence(
         weight_decay=sq.weight_decay,
         log_dir=log_dir,
         name=name,
+        boost=float(sq.boost),
+        frame_weight=float(sq.frame_weight),
+        state_labels=torch.tensor([hm.labels.index(lab) for lab in hm.state_labels()]),
     )
 
 

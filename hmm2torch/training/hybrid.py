@@ -49,6 +49,7 @@ __all__ = [
     "sequence_train",
     "SequenceTarget",
     "chunk_runs",
+    "label_log_posteriors",
     "split_runs",
     "state_counts",
     "run_log_obs",
@@ -517,12 +518,24 @@ def _detached(params: HMM2Params, dtype) -> HMM2Params:
 
 
 class SequenceTarget(NamedTuple):
-    """One run chunk for sequence training: frames (T, D), its labelled network's parameters
-    and the shared state of every numerator state (N_num,)."""
+    """One run chunk for sequence training: frames (T, D), its labelled network's parameters,
+    the shared state of every numerator state (N_num,) and, for the boost and the frame term,
+    the label number of every frame (T,) long (-1: no label; None: not given)."""
 
     x: Tensor
     numerator: HMM2Params
     numerator_index: Tensor
+    frame_labels: Tensor | None = None
+
+
+def label_log_posteriors(log_post: Tensor, state_labels: Tensor, n_labels: int) -> Tensor:
+    """(..., N) state log-posteriors -> (..., n_labels) label log-posteriors (log of the summed
+    posteriors of each label's states; ``state_labels (N,)`` long)."""
+    top = log_post.detach().amax(-1, keepdim=True)
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    p = torch.exp(log_post - top)
+    tot = p.new_zeros(*p.shape[:-1], n_labels).index_add(-1, state_labels.to(p.device), p)
+    return torch.log(tot) + top
 
 
 def sequence_train(
@@ -539,6 +552,9 @@ def sequence_train(
     seed: int = 0,
     log_dir: str | None = None,
     name: str = "sequence",
+    boost: float = 0.0,
+    frame_weight: float = 0.0,
+    state_labels: Tensor | None = None,
 ) -> list[dict]:
     """End-to-end training of the shared emission's network: the gradient of each
     log-likelihood with respect to the emission log-densities is its state posteriors
@@ -548,15 +564,42 @@ def sequence_train(
     over the chunks c (numerator: the labelled network of the chunk, denominator: the free
     grammar network, both compiled by the caller, e.g. ``experiments.hybrid``); ``"ml"``: the
     numerator term only. Transitions stay fixed (their parameters are detached; re-estimate
-    them with :func:`fit_transitions`). Chunks whose numerator is -inf are left out. Returns
-    per epoch the mean numerator and denominator log-likelihood per frame."""
+    them with :func:`fit_transitions`). Chunks whose numerator is -inf are left out.
+
+    ``boost`` > 0 (boosted MMI): the denominator's log-densities are raised by ``boost`` at every
+    frame whose state's label (``state_labels (N_total,)``, label numbers) differs from the
+    frame's reference label (``SequenceTarget.frame_labels``). ``frame_weight`` > 0 adds
+    ``frame_weight`` times the frames' label log-posterior (the per-frame cross-entropy on the
+    reference labels, the network's log-posteriors ``log_prob + alpha * log_prior``) to the
+    objective. Returns per epoch the mean numerator and denominator log-likelihood per frame
+    (and the frame term's mean log-posterior when used)."""
     if objective not in ("mmi", "ml"):
         raise ValueError(f"objective: expected 'mmi' or 'ml', got {objective!r}")
     if objective == "mmi" and (denominator is None or denominator_index is None):
         raise ValueError("denominator: MMI needs the free grammar network's parameters and state index")
+    if not (boost >= 0 and math.isfinite(boost)):
+        raise ValueError(f"boost: expected a finite number >= 0, got {boost!r}")
+    if not (frame_weight >= 0 and math.isfinite(frame_weight)):
+        raise ValueError(f"frame_weight: expected a finite number >= 0, got {frame_weight!r}")
+    if boost > 0 and objective != "mmi":
+        raise ValueError("boost: only the mmi objective has a denominator to boost")
     targets = list(targets)
     if not targets:
         raise ValueError("targets: no chunk to train on")
+    if boost > 0 or frame_weight > 0:
+        if state_labels is None:
+            raise ValueError("state_labels: the boost and the frame term need the label of every shared state")
+        state_labels = torch.as_tensor(state_labels, dtype=torch.long)
+        if state_labels.shape != (shared.n_states,):
+            raise ValueError(f"state_labels: expected ({shared.n_states},), got {tuple(state_labels.shape)}")
+        missing = [
+            k for k, t in enumerate(targets) if t.frame_labels is None or t.frame_labels.shape[0] != t.x.shape[0]
+        ]
+        if missing:
+            raise ValueError(f"targets: chunk(s) {missing[:5]} lack frame_labels of their length")
+        if frame_weight > 0 and not hasattr(shared, "log_prior"):
+            raise ValueError("frame_weight: the emission has no state priors (log_prob + alpha * log_prior)")
+    n_labels = int(state_labels.max()) + 1 if state_labels is not None else 0
     dt = shared.dtype
     den = _detached(denominator, dt) if denominator is not None else None
     nums = [_detached(t.numerator, dt) for t in targets]
@@ -585,7 +628,7 @@ def sequence_train(
     history = []
     for ep in range(int(n_epochs)):
         order = [keep[i] for i in torch.randperm(len(keep), generator=g).tolist()]
-        tot_num = tot_den = tot_frames = 0.0
+        tot_num = tot_den = tot_frames = tot_frame_term = 0.0
         shared.train()
         for s in range(0, len(order), batch_size):
             idx = order[s : s + batch_size]
@@ -603,10 +646,29 @@ def sequence_train(
                 ]
             )
             obj = num.sum()
+            ref = None
+            if boost > 0 or frame_weight > 0:
+                ref = torch.full((len(idx), X.shape[1]), -1, dtype=torch.long)
+                for b, k in enumerate(idx):
+                    ref[b, : Ls[b]] = targets[k].frame_labels
+                ref = ref.to(lo.device)
             if objective == "mmi":
-                d = inference.log_likelihood(den, lo[..., denominator_index], Ls)
+                den_obs = lo[..., denominator_index]
+                if boost > 0:
+                    den_lab = state_labels.to(lo.device)[denominator_index.to(lo.device)]
+                    wrong = (den_lab[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
+                    den_obs = den_obs + boost * wrong.to(den_obs.dtype)
+                d = inference.log_likelihood(den, den_obs, Ls)
                 obj = obj - d.sum()
                 tot_den += float(d.detach().sum())
+            if frame_weight > 0:
+                prior = shared.log_prior.to(device=lo.device, dtype=lo.dtype)
+                lab_lp = label_log_posteriors(lo + shared.alpha * prior, state_labels, n_labels)
+                on = ref >= 0
+                picked = lab_lp.gather(-1, ref.clamp_min(0)[..., None])[..., 0]
+                frame_term = torch.where(on, picked, torch.zeros_like(picked)).sum()
+                obj = obj + frame_weight * frame_term
+                tot_frame_term += float(frame_term.detach())
             n_frames = float(Ls.sum())
             loss = -obj / n_frames
             opt.zero_grad()
@@ -621,6 +683,8 @@ def sequence_train(
             "denominator_per_frame": tot_den / tot_frames if objective == "mmi" else float("nan"),
         }
         rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
+        if frame_weight > 0:
+            rec["frame_log_posterior"] = tot_frame_term / tot_frames
         history.append(rec)
         if writer is not None:
             for k2, v in rec.items():
