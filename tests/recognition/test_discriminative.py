@@ -361,3 +361,32 @@ def test_a_parameter_subset_trains_only_that_subset(which):
     changed = {key for key, v in before.items() if not torch.equal(v, dict(ms[key[0]].named_parameters())[key[1]])}
     assert changed, "nothing trained"
     assert all(k.startswith("emission.") == (which == "emissions") for _, k in changed)
+
+
+def test_fit_resumes_from_a_checkpoint_as_if_never_stopped(tmp_path):
+    """3 epochs in one go against 1 epoch, then ``ckpt_path`` = that epoch's checkpoint with
+    fresh copies of the starting members: the same members, history and best epoch."""
+    import copy
+
+    start = _members()
+    items = _runs(start, n_runs=6)
+    names = list(start)
+    train, val = make_runs(items[:4], names), make_runs(items[4:], names)
+    g = parse_grammar(GRAMMAR)
+    cfg = DiscriminativeConfig(enabled=True, objective="bmmi", boost=0.5, epochs=3, batch_runs=2, lr=0.05, patience=0)
+    whole = copy.deepcopy(start)
+    res_whole = discriminative_fit(whole, g, train, val, cfg, checkpoint_dir=str(tmp_path / "a"))
+    first = copy.deepcopy(start)
+    one = DiscriminativeConfig(**{**cfg.__dict__, "epochs": 1})
+    discriminative_fit(first, g, train, val, one, checkpoint_dir=str(tmp_path / "b"))
+    resumed = copy.deepcopy(start)
+    res = discriminative_fit(
+        resumed, g, train, val, cfg, checkpoint_dir=str(tmp_path / "c"), ckpt_path=str(tmp_path / "b" / "epoch000.ckpt")
+    )
+    assert res.best_epoch == res_whole.best_epoch
+    assert res.val_objective == pytest.approx(res_whole.val_objective, rel=1e-10)
+    assert res.train_mmi[1:] == pytest.approx(res_whole.train_mmi[1:], rel=1e-10)
+    for n in names:
+        for (k, a), b in zip(resumed[n].state_dict().items(), whole[n].state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=f"{n}.{k}")
+    assert (tmp_path / "c" / "epoch002.ckpt").is_file() and not (tmp_path / "c" / "epoch000.ckpt").exists()
