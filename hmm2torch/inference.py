@@ -975,3 +975,147 @@ def _torch_viterbi(params: HMM2Params, log_obs, lengths) -> ViterbiResult:
     states[pad] = -1
     states[~torch.isfinite(ll)] = -1
     return ViterbiResult(states, ll)
+
+
+# ----------------------------------------------------------------------------------------
+# normalised log-parameters as one autograd node (the gradient path of HMM2.log_params)
+
+
+def _np64(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().astype(np.float64, copy=False)
+
+
+def _group_lse(vals: np.ndarray, group: np.ndarray, n_groups: int, extra: np.ndarray | None) -> np.ndarray:
+    """(n_groups,) log sum exp of ``vals`` per ``group`` (and of ``extra (n_groups,)``), 0 where a
+    group holds no finite value."""
+    top = np.full(n_groups, NEG_INF)
+    np.maximum.at(top, group, vals)
+    if extra is not None:
+        top = np.maximum(top, extra)
+    top = np.where(np.isfinite(top), top, 0.0)
+    tot = np.zeros(n_groups)
+    np.add.at(tot, group, np.exp(vals - top[group]))
+    if extra is not None:
+        tot += np.exp(extra - top)
+    with np.errstate(divide="ignore"):
+        return np.where(tot > 0, np.log(np.where(tot > 0, tot, 1.0)) + top, 0.0)
+
+
+class _LogParamsPlan(NamedTuple):
+    n: int
+    src: np.ndarray  # (K,) source pair of each triple
+    key: np.ndarray  # (P,) i * N + j of each pair
+    end: str
+    masks: tuple  # start (N,), trans1 (N, N), trans2 (K,), exit1 (N,) | None, exit2 (P,) | None: bool arrays
+    final: np.ndarray | None  # (N,) bool for end="final"
+
+
+class NormalisedLogParams(torch.autograd.Function):
+    """The normalised log-parameters of an HMM2 from its logits as one autograd node (CPU):
+    ``apply(start (N,), trans1 (N, N), trans2 (K,), exit1 (N,), exit2 (P,), plan)`` ->
+    ``(log_start, log_trans1, log_trans2, log_end1, log_end2 (N, N))``; each allowed logit
+    group (the start, a row of trans1 with its exit1, the triples of a source pair with its
+    exit2) is log-softmax normalised, disallowed entries are -inf. The backward is the
+    log-softmax's, group by group: g_i - p_i * (sum of the group's incoming gradients),
+    zero on disallowed entries and on empty groups. ``end`` other than ``"exit"``: exit logits
+    are ignored and the ends are constants."""
+
+    @staticmethod
+    def forward(ctx, start, trans1, trans2, exit1, exit2, plan: _LogParamsPlan):
+        N, src, key = plan.n, plan.src, plan.key
+        m_s, m_t1, m_t2, m_e1, m_e2 = plan.masks
+        s = np.where(m_s, _np64(start), NEG_INF)
+        t1 = np.where(m_t1, _np64(trans1), NEG_INF)
+        t2 = np.where(m_t2, _np64(trans2), NEG_INF)
+        P = key.shape[0]
+        exit_ = plan.end == "exit"
+        e1 = np.where(m_e1, _np64(exit1), NEG_INF) if exit_ else None
+        e2 = np.where(m_e2, _np64(exit2), NEG_INF) if exit_ else None
+        zs = _group_lse(s, np.zeros(N, np.int64), 1, None)[0] if np.isfinite(s).any() else NEG_INF
+        rows = np.repeat(np.arange(N), N)
+        z1 = _group_lse(t1.reshape(-1), rows, N, e1)
+        z2 = _group_lse(t2, src, P, e2)
+        with np.errstate(invalid="ignore"):
+            log_start = s - zs
+        log_t1 = t1 - z1[:, None]
+        log_t2 = t2 - z2[src]
+        if exit_:
+            log_e1 = e1 - z1
+            log_e2 = np.full(N * N, NEG_INF)
+            log_e2[key] = e2 - z2
+            log_e2 = log_e2.reshape(N, N)
+        elif plan.end == "final":
+            log_e1 = np.where(plan.final, 0.0, NEG_INF)
+            log_e2 = np.broadcast_to(log_e1[None, :], (N, N)).copy()
+        else:
+            log_e1, log_e2 = np.zeros(N), np.zeros((N, N))
+        ctx.plan = plan
+        ctx.dtypes = [None if t is None else t.dtype for t in (start, trans1, trans2, exit1, exit2)]
+        ctx.device = start.device
+        ctx.probs = (np.exp(log_start), np.exp(log_t1), np.exp(log_t2))
+        ctx.exit_probs = (np.exp(log_e1), np.exp(e2 - z2)) if exit_ else None
+        dt, dev = start.dtype, start.device
+        out = [
+            torch.from_numpy(np.ascontiguousarray(a)).to(device=dev, dtype=dt)
+            for a in (log_start, log_t1, log_t2, log_e1, log_e2)
+        ]
+        if not exit_:
+            for t in out[3:]:
+                ctx.mark_non_differentiable(t)
+        return tuple(out)
+
+    @staticmethod
+    def backward(ctx, g_s, g_t1, g_t2, g_e1, g_e2):
+        if torch.is_grad_enabled():
+            raise RuntimeError("log_params: double backward through NormalisedLogParams is not supported")
+        plan = ctx.plan
+        N, src, key = plan.n, plan.src, plan.key
+        m_s, m_t1, m_t2, m_e1, m_e2 = plan.masks
+        p_s, p_t1, p_t2 = ctx.probs
+
+        def arr(g, shape):
+            return np.zeros(shape) if g is None else _np64(g).reshape(shape)
+
+        gs, gt1, gt2 = arr(g_s, (N,)), arr(g_t1, (N, N)), arr(g_t2, (src.shape[0],))
+        P = key.shape[0]
+        grad_s = np.where(m_s, gs - p_s * gs.sum(), 0.0)
+        G1 = gt1.sum(1)
+        G2 = np.zeros(P)
+        np.add.at(G2, src, gt2)
+        grads_e = [None, None]
+        if plan.end == "exit":
+            ge1 = arr(g_e1, (N,))
+            ge2 = arr(g_e2, (N * N,))[key]
+            G1 = G1 + ge1
+            G2 = G2 + ge2
+            p_e1, p_e2 = ctx.exit_probs
+            grads_e = [np.where(m_e1, ge1 - p_e1 * G1, 0.0), np.where(m_e2, ge2 - p_e2 * G2, 0.0)]
+        grad_t1 = np.where(m_t1, gt1 - p_t1 * G1[:, None], 0.0)
+        grad_t2 = np.where(m_t2, gt2 - p_t2 * G2[src], 0.0)
+        dev = ctx.device
+
+        def back(a, dtype):
+            return None if a is None else torch.from_numpy(np.ascontiguousarray(a)).to(device=dev, dtype=dtype)
+
+        d = ctx.dtypes
+        return (
+            back(grad_s, d[0]),
+            back(grad_t1, d[1]),
+            back(grad_t2, d[2]),
+            back(grads_e[0], d[3]),
+            back(grads_e[1], d[4]),
+            None,
+        )
+
+
+def log_params_plan(
+    structure: PairStructure, end: str, masks: tuple, final_mask: torch.Tensor | None
+) -> _LogParamsPlan:
+    """The constant part of :class:`NormalisedLogParams` for a structure, an ending and the
+    allowed-entry masks (start, trans1, trans2, exit1, exit2; the exit masks None unless
+    ``end="exit"``)."""
+    N = structure.n_states
+    key = (structure.pairs[:, 0] * N + structure.pairs[:, 1]).cpu().numpy()
+    m = tuple(None if t is None else t.detach().cpu().numpy().astype(bool) for t in masks)
+    fin = None if final_mask is None else final_mask.detach().cpu().numpy().astype(bool)
+    return _LogParamsPlan(N, structure.src.cpu().numpy().astype(np.int64), key.astype(np.int64), end, m, fin)

@@ -346,8 +346,19 @@ class HMM2(nn.Module):
         return self.exit1_mask, self.exit2_mask
 
     def log_params(self) -> HMM2Params:
-        """The normalised log-space parameters (differentiable w.r.t. the logits)."""
+        """The normalised log-space parameters (differentiable w.r.t. the logits; on the CPU a
+        recorded gradient goes through one node, ``inference.NormalisedLogParams``)."""
         s = self.structure_on(self.device)
+        if (
+            self.device.type == "cpu"
+            and torch.is_grad_enabled()
+            and any(p.requires_grad for p in self.parameters(recurse=False))
+        ):
+            return self._fused_log_params(s)
+        return self._torch_log_params(s)
+
+    def _torch_log_params(self, s: PairStructure) -> HMM2Params:
+        """log_params by torch ops (any device; autograd records every op)."""
         neg = torch.tensor(NEG_INF, dtype=self.dtype, device=self.device)
         start = torch.where(self.start_mask, self.start_logits, neg)
         log_start = start - torch.logsumexp(start, 0)
@@ -387,6 +398,20 @@ class HMM2(nn.Module):
             key = s.pairs[:, 0] * N + s.pairs[:, 1]
             log_end2 = log_end2.index_put((key,), e2 - z2).reshape(N, N)
         return HMM2Params(log_start, log_trans1, log_trans2, log_end1, log_end2, s)
+
+    def _fused_log_params(self, s: PairStructure) -> HMM2Params:
+        ex = self.end == "exit"
+        masks = (self.start_mask, self.trans1_mask, self.trans2_mask, *(self._exit_allowed() if ex else (None, None)))
+        plan = inference.log_params_plan(s, self.end, masks, self.final_mask if self.end == "final" else None)
+        out = inference.NormalisedLogParams.apply(
+            self.start_logits,
+            self.trans1_logits,
+            self.trans2_logits,
+            self.exit1_logits if ex else None,
+            self.exit2_logits if ex else None,
+            plan,
+        )
+        return HMM2Params(*out, s)
 
     # ------------------------------------------------------------------ probability views
     @property
