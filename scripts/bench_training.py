@@ -15,11 +15,16 @@
    the no-grad forward, the E-step (``expected_counts``), autograd through the torch
    recursion and dynamax's ``jax.value_and_grad`` of ``hmm_filter`` on the pair expansion
    (densities inside the jitted function; skipped without jax / dynamax), with a per-part
-   breakdown; then the step's memory at T = 2,500 / 5,000 / 10,000 (B = 16, N = 10).
+   breakdown; then the step's memory at T = 2,500 / 5,000 / 10,000 (B = 16, N = 10);
+6. ``--only mmi``: one MMI epoch (boosted MMI, every parameter, Adam, the mini-batches of
+   ``recognition.discriminative``) over the indoor experiment's training runs against one embedded
+   EM pass over the same runs from the same models, per track, interleaved, with a per-part
+   breakdown of one mini-batch (EM-trained models from ``--cache-dir``, trained on first use and
+   reused whatever the code).
 
 Peak memory is measured in a fresh process per case (peak RSS minus the RSS before training).
 
-    python scripts/bench_training.py [--device cuda] [--quick] [--only gradient]
+    python scripts/bench_training.py [--device cuda] [--quick] [--only gradient|mmi]
 """
 
 from __future__ import annotations
@@ -609,6 +614,179 @@ def gradient(args) -> list[str]:
     return rows
 
 
+# ------------------------------------------------------------------------------ MMI epoch
+def _indoor_tracks(cache_dir: str, overrides: list[str]):
+    """The indoor experiment's data and EM-trained place models (cached in ``cache_dir``)."""
+    import tempfile
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    from hmm2torch.experiments import CONFIG_DIR
+    from hmm2torch.experiments.recognize.cache import Cache
+    from hmm2torch.experiments.recognize.data import prepare_data
+    from hmm2torch.experiments.config import to_recognize_config
+    from hmm2torch.experiments.recognize.train import TrainContext, train_place_models
+    from hmm2torch.experiments.train import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        node = compose(
+            "recognize",
+            overrides=["experiment=indoor", "logger=none", "callbacks=none", f"cache_dir={cache_dir}", *overrides],
+        )
+    out = tempfile.mkdtemp(prefix="bench_mmi_")
+    with open_dict(node):
+        node.output_dir = out
+    OmegaConf.resolve(node)
+    cfg = to_recognize_config(node)
+    torch.manual_seed(cfg.seed)
+    cache = Cache(Path(cache_dir).resolve())
+    cache.code = "bench_mmi"  # timing only: the cached models serve whatever the code (delete the folder to retrain)
+    data = prepare_data(cfg, cache)
+    models = train_place_models(cfg, data, cache, TrainContext(out, progress_bar=False))
+    return cfg, data, models
+
+
+def mmi_case(cfg, data, tm, track: str, repeats: int) -> dict:
+    """Seconds of one embedded EM pass and of one MMI epoch on ``track`` (medians of
+    interleaved calls, each from a fresh copy of the EM-trained models), and a breakdown of one
+    mini-batch of the epoch."""
+    import copy
+
+    from hmm2torch.recognition.discriminative import (
+        composite_log_obs,
+        composite_log_params,
+        member_flat_log_params,
+        member_log_obs,
+    )
+    from hmm2torch.recognition.discriminative_lightning import DiscriminativeConfig, DiscriminativeModule, make_runs
+    from hmm2torch.recognition.embedded import _variance_floor, embedded_iteration, label_sequence
+    from hmm2torch.training.em import EMConfig
+
+    feats = data.features[track]
+    items = [(feats.frames[r.run_id], feats.prepared[r.run_id].tracks[track]) for r in data.train_runs]
+    runs_xy = [(x, label_sequence(segs)) for x, segs in items]
+    em_cfg = EMConfig(normalization=cfg.em.normalization, variance_floor=float(cfg.em.variance_floor))
+    floor = _variance_floor(runs_xy, em_cfg)
+    dcfg = DiscriminativeConfig(**{**vars(cfg.recognition.discriminative), "enabled": True})
+    if dcfg.objective == "mmi" and dcfg.boost == 0:
+        dcfg.objective, dcfg.boost = "bmmi", 0.5
+    names = list(tm.models)
+    runs = make_runs([(x, label_sequence(segs), segs) for x, segs in items], names)
+
+    def em_pass():
+        models = copy.deepcopy(tm.models)
+        embedded_iteration(models, runs_xy, em_cfg, floor, 0)
+
+    def module():
+        return DiscriminativeModule(copy.deepcopy(tm.models), tm.grammar, runs, [], dcfg)
+
+    def mmi_epoch(mod=None):
+        mod = mod or module()
+        opt = mod.configure_optimizers()
+        for start in range(0, len(runs), dcfg.batch_runs):
+            terms = mod.objective.terms(mod.models_by_name(), runs[start : start + dcfg.batch_runs], mod.boost)
+            loss = -mod._objective(terms) / terms.n_frames.sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            mod._project()
+
+    t0 = time.perf_counter()
+    mod = module()
+    setup = time.perf_counter() - t0
+    # warm-up (JIT compilation) on two runs, then interleaved full passes
+    small = runs_xy[:2]
+    embedded_iteration(copy.deepcopy(tm.models), small, em_cfg, floor, 0)
+    warm = DiscriminativeModule(copy.deepcopy(tm.models), tm.grammar, runs[:2], [], dcfg)
+    terms = warm.objective.terms(warm.models_by_name(), runs[:2], warm.boost)
+    (-warm._objective(terms)).backward()
+    times = {"em": [], "mmi": []}
+    for _ in range(repeats):
+        for name, fn in (("em", em_pass), ("mmi", lambda: mmi_epoch(mod))):
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    med["setup"] = setup
+    # one mini-batch, part by part
+    models = mod.models_by_name()
+    obj = mod.objective
+    batch = runs[: dcfg.batch_runs]
+
+    def parts():
+        out = {}
+        t = time.perf_counter()
+        flat = member_flat_log_params(models, obj.layout)
+        dm = obj.denominator
+        den_p = composite_log_params(dm, flat)
+        out["log-params"] = time.perf_counter() - t
+        lengths = torch.tensor([int(r.x.shape[0]) for r in batch])
+        x = torch.zeros(len(batch), int(lengths.max()), batch[0].x.shape[-1])
+        for b, r in enumerate(batch):
+            x[b, : r.x.shape[0]] = r.x
+        t = time.perf_counter()
+        obs = member_log_obs(models, obj.layout, x)
+        out["densities"] = time.perf_counter() - t
+        from hmm2torch.inference import log_likelihood
+
+        t = time.perf_counter()
+        den = log_likelihood(den_p, composite_log_obs(dm, obs), lengths)
+        out["denominator"] = time.perf_counter() - t
+        t = time.perf_counter()
+        nums = []
+        for b, r in enumerate(batch):
+            cm = obj.numerator_map(models, r.labels)
+            nums.append(
+                log_likelihood(
+                    composite_log_params(cm, flat),
+                    composite_log_obs(cm, obs[b : b + 1, : r.x.shape[0]]),
+                    lengths[b : b + 1],
+                )
+            )
+        out["numerators"] = time.perf_counter() - t
+        t = time.perf_counter()
+        (torch.cat(nums).sum() - den.sum()).backward()
+        out["backward"] = time.perf_counter() - t
+        for p in mod.parameters():
+            p.grad = None
+        return out
+
+    tot = {}
+    for _ in range(3):
+        for k, v in parts().items():
+            tot.setdefault(k, []).append(v)
+    med["parts"] = {k: statistics.median(v) for k, v in tot.items()}
+    med["runs"] = len(runs)
+    med["frames"] = int(sum(r.x.shape[0] for r in runs))
+    med["batch_runs"] = dcfg.batch_runs
+    med["den_states"] = obj.denominator.n_states
+    return med
+
+
+def mmi(args) -> list[str]:
+    cfg, data, models = _indoor_tracks(args.cache_dir, list(args.override))
+    rows = [
+        f"# one MMI epoch (bMMI, every parameter, Adam) vs one embedded EM pass over the indoor training runs, "
+        f"medians of {args.repeat} interleaved calls, overrides {list(args.override)}, torch threads {torch.get_num_threads()}, "
+        f"load {os.getloadavg()[0]:.1f}",
+        "| track | runs | frames | denominator states | EM pass s | MMI epoch s | MMI / EM | one mini-batch: "
+        "log-params / densities / denominator / numerators / backward ms |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for track, tm in models.tracks.items():
+        r = mmi_case(cfg, data, tm, track, args.repeat)
+        p = " / ".join(f"{1e3 * v:.0f}" for v in r["parts"].values())
+        rows.append(
+            f"| {track} | {r['runs']} | {r['frames']} | {r['den_states']} | {r['em']:.2f} | {r['mmi']:.2f} | "
+            f"{r['mmi'] / r['em']:.2f}x | {p} (batch of {r['batch_runs']}) |"
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", type=int, default=10)
@@ -621,11 +799,16 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     ap.add_argument("--quick", action="store_true", help="smaller scaling cases")
-    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling", "gradient"), default=None)
+    ap.add_argument("--only", choices=("hmmlearn", "dynamax", "scaling", "gradient", "mmi"), default=None)
+    ap.add_argument("--cache-dir", default="outputs/bench_mmi_cache", help="--only mmi: the EM-trained models")
+    ap.add_argument(
+        "--override", action="append", default=[], help="--only mmi: a recognition config override (e.g. em.n_iter=2)"
+    )
     args = ap.parse_args()
     sections = {"hmmlearn": em_vs_hmmlearn, "dynamax": em_vs_dynamax, "scaling": scaling, "gradient": gradient}
+    sections["mmi"] = mmi
     for name, fn in sections.items():
-        if args.only in (None, name):
+        if args.only == name or (args.only is None and name != "mmi"):
             print("\n".join(fn(args)), flush=True)
             print()
 
