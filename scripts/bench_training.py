@@ -772,16 +772,16 @@ def mmi(args) -> list[str]:
         f"# one MMI epoch (bMMI, every parameter, Adam) vs one embedded EM pass over the indoor training runs, "
         f"medians of {args.repeat} interleaved calls, overrides {list(args.override)}, torch threads {torch.get_num_threads()}, "
         f"load {os.getloadavg()[0]:.1f}",
-        "| track | runs | frames | denominator states | EM pass s | MMI epoch s | MMI / EM | one mini-batch: "
-        "log-params / densities / denominator / numerators / backward ms |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| track | runs | frames | denominator states | EM pass s | MMI epoch s | MMI / EM | MMI setup s (networks, "
+        "once per fit) | one mini-batch: log-params / densities / denominator / numerators / backward ms |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for track, tm in models.tracks.items():
         r = mmi_case(cfg, data, tm, track, args.repeat)
         p = " / ".join(f"{1e3 * v:.0f}" for v in r["parts"].values())
         rows.append(
             f"| {track} | {r['runs']} | {r['frames']} | {r['den_states']} | {r['em']:.2f} | {r['mmi']:.2f} | "
-            f"{r['mmi'] / r['em']:.2f}x | {p} (batch of {r['batch_runs']}) |"
+            f"{r['mmi'] / r['em']:.2f}x | {r['setup']:.2f} | {p} (batch of {r['batch_runs']}) |"
         )
         print(rows[-1], flush=True)
     return rows
