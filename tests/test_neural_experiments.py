@@ -42,7 +42,10 @@ def _write_wall_following(path, T=240, seed=0):
     [
         (
             "wall_following_hybrid",
-            ["hybrid.emission.n_bins=2", "hybrid.sequence={objective: mmi, n_epochs: 1, lr: 1.0e-4, chunk_frames: 60}"],
+            [
+                "hybrid.emission.n_bins=2",
+                "hybrid.sequence={objective: mmi, n_epochs: 1, lr: 1.0e-4, chunk_frames: 60, boost: 0.5, frame_weight: 1.0}",
+            ],
         ),
         ("indoor_hybrid", ["corpus.n_train=5", "corpus.n_test=2"]),
         ("rover_8_hybrid", ["corpus.n_train=8", "corpus.n_test=3"]),

@@ -43,7 +43,7 @@ hybrid:
     chunk: 16
     lr: 0.003
     weight_decay: 0.0001
-  sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200}
+  sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200, boost: 0.5, frame_weight: 1.0}
   emission:
     encoding: ple
     ring_pool: [3, 5, 7]   # minima over 3, 5, 7 neighbouring sonars of the ring (nearest obstacle per sector)
