@@ -18,6 +18,7 @@ from hmm2torch.recognition.discriminative import (
     NetworkObjective,
     composite_log_obs,
     composite_log_params,
+    composite_log_params_many,
     composite_map,
     frame_reference,
     member_flat_log_params,
@@ -82,6 +83,37 @@ def test_composite_parameters_equal_the_compiled_network(text):
         a, b = a.detach(), b.detach()
         assert torch.equal(torch.isfinite(a), torch.isfinite(b)), name
         torch.testing.assert_close(a[torch.isfinite(a)], b[torch.isfinite(b)], rtol=0, atol=1e-12, msg=name)
+
+
+def test_packed_composite_parameters_equal_one_network_at_a_time():
+    """One gather over several networks' packed plans: the same tables as each network alone,
+    and the same gradient reaching the member vector."""
+    ms = _members()
+    layout = MemberLayout.of(ms)
+    nets = [compile_network(parse_grammar(GRAMMAR), ms)] + [
+        compile_network(sequence_grammar(seq), ms) for seq in (["a", "b", "a"], ["a"], ["b", "a", "b"])
+    ]
+    maps = [composite_map(net, ms, layout) for net in nets]
+    flat = member_flat_log_params(ms, layout).detach()
+    grads = []
+    for together in (True, False):
+        w = torch.Generator().manual_seed(3)
+        f = flat.clone().requires_grad_(True)
+        got = composite_log_params_many(maps, f) if together else [composite_log_params(cm, f) for cm in maps]
+        tot = 0.0
+        for p in got:
+            for t in p[:5]:
+                fin = torch.isfinite(t)
+                tot = tot + (torch.where(fin, t, 0.0) * torch.rand(t.shape, generator=w, dtype=t.dtype)).sum()
+        tot.backward()
+        grads.append((got, f.grad))
+    (many, g_many), (one, g_one) = grads
+    for a_p, b_p in zip(many, one):
+        for name, a, b in zip(a_p._fields[:5], a_p[:5], b_p[:5]):
+            assert a.shape == b.shape, name
+            assert torch.equal(torch.isfinite(a), torch.isfinite(b)), name
+            torch.testing.assert_close(a.detach(), b.detach(), rtol=1e-12, atol=1e-12, msg=name)
+    torch.testing.assert_close(g_many, g_one, rtol=1e-12, atol=1e-12)
 
 
 def test_member_gradients_are_the_routed_expected_counts():
@@ -329,3 +361,32 @@ def test_a_parameter_subset_trains_only_that_subset(which):
     changed = {key for key, v in before.items() if not torch.equal(v, dict(ms[key[0]].named_parameters())[key[1]])}
     assert changed, "nothing trained"
     assert all(k.startswith("emission.") == (which == "emissions") for _, k in changed)
+
+
+def test_fit_resumes_from_a_checkpoint_as_if_never_stopped(tmp_path):
+    """3 epochs in one go against 1 epoch, then ``ckpt_path`` = that epoch's checkpoint with
+    fresh copies of the starting members: the same members, history and best epoch."""
+    import copy
+
+    start = _members()
+    items = _runs(start, n_runs=6)
+    names = list(start)
+    train, val = make_runs(items[:4], names), make_runs(items[4:], names)
+    g = parse_grammar(GRAMMAR)
+    cfg = DiscriminativeConfig(enabled=True, objective="bmmi", boost=0.5, epochs=3, batch_runs=2, lr=0.05, patience=0)
+    whole = copy.deepcopy(start)
+    res_whole = discriminative_fit(whole, g, train, val, cfg, checkpoint_dir=str(tmp_path / "a"))
+    first = copy.deepcopy(start)
+    one = DiscriminativeConfig(**{**cfg.__dict__, "epochs": 1})
+    discriminative_fit(first, g, train, val, one, checkpoint_dir=str(tmp_path / "b"))
+    resumed = copy.deepcopy(start)
+    res = discriminative_fit(
+        resumed, g, train, val, cfg, checkpoint_dir=str(tmp_path / "c"), ckpt_path=str(tmp_path / "b" / "epoch000.ckpt")
+    )
+    assert res.best_epoch == res_whole.best_epoch
+    assert res.val_objective == pytest.approx(res_whole.val_objective, rel=1e-10)
+    assert res.train_mmi[1:] == pytest.approx(res_whole.train_mmi[1:], rel=1e-10)
+    for n in names:
+        for (k, a), b in zip(resumed[n].state_dict().items(), whole[n].state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=f"{n}.{k}")
+    assert (tmp_path / "c" / "epoch002.ckpt").is_file() and not (tmp_path / "c" / "epoch000.ckpt").exists()
