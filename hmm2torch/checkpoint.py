@@ -44,7 +44,7 @@ from typing import Any, Callable, Mapping
 import torch
 from torch import Tensor
 
-from .emissions import Emission, GaussianMixture
+from .emissions import Emission, GaussianMixture, StudentTMixture
 from .io_utils import atomic_write, check_regular_file
 from .model import HMM2
 from .topology import Topology
@@ -399,7 +399,23 @@ def _gm_build(spec: dict) -> GaussianMixture:
     )
 
 
-EMISSION_KINDS: dict[str, EmissionKind] = {"gaussian_mixture": EmissionKind(GaussianMixture, _gm_spec, _gm_build)}
+def _st_spec(em: StudentTMixture) -> dict:
+    return {**_gm_spec(em), "learn_dof": bool(em.learn_dof)}
+
+
+def _st_build(spec: dict) -> StudentTMixture:
+    gm = _gm_build(spec)  # the same checked counts, covariance type and dtype
+    if not isinstance(spec.get("learn_dof"), bool):
+        raise ValueError(f"learn_dof: expected a bool, got {spec.get('learn_dof')!r}")
+    return StudentTMixture(
+        gm.n_states, gm.n_components, gm.n_features, gm.covariance_type, learn_dof=spec["learn_dof"], dtype=gm.dtype
+    )
+
+
+EMISSION_KINDS: dict[str, EmissionKind] = {
+    "gaussian_mixture": EmissionKind(GaussianMixture, _gm_spec, _gm_build),
+    "student_t_mixture": EmissionKind(StudentTMixture, _st_spec, _st_build),
+}
 
 
 def register_emission(kind: str, cls: type, spec: Callable[[Any], dict], build: Callable[[dict], Emission]) -> None:

@@ -4,7 +4,8 @@
 :class:`EmissionScores`, :class:`FixedEmission`); ``gaussian`` the Gaussian mixture;
 ``gaussian_densities`` its component log-densities (fused CPU kernels, torch); ``gaussian_ops``
 its parameter operations on plain tensors; ``kmeans`` the clustering its initialisation (and
-the state assignment of EM's k-means init) uses; ``views`` the views of a shared emission
+the state assignment of EM's k-means init) uses; ``robust`` the heavy-tailed Student-t
+mixture (:class:`StudentTMixture`); ``views`` the views of a shared emission
 (:class:`IndexedEmission`, :class:`EmissionView`).
 """
 
@@ -19,6 +20,7 @@ from .gaussian_ops import (
     std_of,
 )
 from .kmeans import kmeans
+from .robust import StudentTMixture
 from .views import EmissionView, IndexedEmission
 
 __all__ = [
@@ -30,6 +32,7 @@ __all__ = [
     "FixedEmission",
     "GaussianMixture",
     "IndexedEmission",
+    "StudentTMixture",
     "floor_covariances",
     "gmm_from_frames",
     "kmeans",
