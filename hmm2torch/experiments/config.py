@@ -18,6 +18,7 @@ from typing import Any, Dict, List, Optional
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from ..recognition.discriminative_lightning import DiscriminativeConfig
+from ..training.semi_supervised import SemiSupervisedConfig
 
 __all__ = [
     "HMMConfig",
@@ -51,6 +52,10 @@ class HMMConfig:
     covariance_type: str = "diag"
     topology: str = "left_right"
     skip: bool = False
+    # None: Gaussian mixtures; or a partial emission factory node (conf/emission/robust.yaml:
+    # ``+emission@hmm.emission=robust``) called with n_states, dim, n_components,
+    # covariance_type and seed
+    emission: Any = None
 
 
 @dataclass
@@ -148,6 +153,8 @@ class RecognitionConfig:
     paper: Optional[str] = None
     # lattice-free MMI / boosted MMI fine-tuning of the EM-trained place models (off by default)
     discriminative: DiscriminativeConfig = field(default_factory=DiscriminativeConfig)
+    # semi-supervised EM from a share of the training runs' labels (labelled_fraction 1: off)
+    semi_supervised: SemiSupervisedConfig = field(default_factory=SemiSupervisedConfig)
 
 
 @dataclass

@@ -132,7 +132,7 @@ def train_track_models(
             vs = SegmentDataset(corpus, lab, track, val_split, pipeline, min_length=min_length)
             vb = pad_collate([vs[k] for k in range(len(vs))]) if len(vs) else None
             val.append((vb.x.double(), vb.lengths) if vb is not None else None)
-        emission = build_emission(hmm.n_states, n_features, hmm.n_components, hmm.covariance_type, seed=i)
+        emission = place_emission(hmm, n_features, seed=i)
         models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
     _, res = fit_em(
         models,
@@ -149,6 +149,20 @@ def train_track_models(
         progress_bar=progress_bar,
     )
     return dict(zip(labels, models)), dict(zip(labels, res))
+
+
+def place_emission(hmm: HMMConfig, n_features: int, seed: int):
+    """A place model's emission: a Gaussian mixture, or ``hmm.emission``'s factory (a partial
+    node such as conf/emission/robust.yaml) with the ``hmm`` sizes."""
+    kw = dict(n_components=hmm.n_components, covariance_type=hmm.covariance_type, seed=seed)
+    if hmm.emission is None:
+        return build_emission(hmm.n_states, n_features, **kw)
+    from hydra.utils import instantiate
+
+    factory = instantiate(hmm.emission)
+    if not callable(factory):
+        raise ValueError(f"hmm.emission: expected a partial emission factory (_partial_: true), got {factory!r}")
+    return factory(n_states=hmm.n_states, dim=n_features, **kw)
 
 
 def grammar_text(rec: RecognitionConfig, track: str) -> str:
@@ -221,7 +235,21 @@ def embedded_passes(
 
 
 def train_track(cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainContext, timings: dict) -> TrackModels:
-    """Segment EM -> grammar -> embedded passes for one track."""
+    """Segment EM -> grammar -> embedded passes for one track; with
+    ``recognition.semi_supervised`` (a labelled fraction below 1) on the labelled training runs
+    only, then semi-supervised EM passes over all of them (:mod:`.semi`)."""
+    if not cfg.recognition.semi_supervised.active:
+        return _supervised_track(cfg, data, track, ctx, timings)
+    from .semi import labelled_data, semi_supervised_passes
+
+    tm = _supervised_track(cfg, labelled_data(cfg, data), track, ctx, timings)
+    t0 = time.perf_counter()
+    passes = semi_supervised_passes(cfg, data, track, tm.models, tm.grammar)
+    timings["embedded_s"] += time.perf_counter() - t0
+    return dataclasses.replace(tm, embedded_log_lik=(tm.embedded_log_lik or []) + passes)
+
+
+def _supervised_track(cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainContext, timings: dict) -> TrackModels:
     feats: TrackFeatures = data.features[track]
     t0 = time.perf_counter()
     models, fits, n_done = segment_em(cfg, data, track, ctx)
@@ -265,7 +293,7 @@ def model_key(cfg: RecognizeConfig, data: JobData, track: str, cache: Cache) -> 
             "corpus": data.corpus_key,
             "track": track,
             "features": data.features[track].node,
-            "hmm": plain(cfg.hmm),
+            "hmm": {k: v for k, v in plain(cfg.hmm).items() if k != "emission" or v is not None},
             "em": plain(cfg.em),
             "grammar": grammar_text(rec, track),
             "estimate_edges": bool(rec.estimate_edges),
@@ -276,6 +304,7 @@ def model_key(cfg: RecognizeConfig, data: JobData, track: str, cache: Cache) -> 
             "opposite_places": plain(data.opposite),
             "validation_runs": data.n_val,
             "validation_fold": None if data.fold is None else [int(data.fold[0]), int(data.fold[1])],
+            **({"semi_supervised": plain(rec.semi_supervised)} if rec.semi_supervised.active else {}),
         }
     )
 

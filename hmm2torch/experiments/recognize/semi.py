@@ -1,0 +1,83 @@
+"""The train stage's part under ``recognition.semi_supervised`` (a labelled fraction below 1):
+the place models of a track from a share of the training runs' labels.
+
+The stage trains as usual (segment EM, the grammar's edges, the embedded passes) on
+:func:`labelled_data` (the labelled training runs only), then :func:`semi_supervised_passes`
+runs ``semi_supervised.n_iter`` passes of semi-supervised EM over every training run: the
+labelled runs on their label sequence with every frame clamped to its place model, the
+unlabelled runs on the free grammar's network of all place models."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+from ...model import HMM2
+from ...recognition.embedded import label_sequence
+from ...recognition.grammar import Grammar
+from ...recognition.semi_supervised import LabelledRun, frame_labels, semi_supervised_fit
+from ...training.semi_supervised import labelled_runs
+from ..config import RecognizeConfig
+from .data import JobData, TrackFeatures
+
+__all__ = ["labelled_run_ids", "labelled_data", "semi_supervised_passes"]
+
+log = logging.getLogger("hmm2torch.recognition")
+
+
+def labelled_run_ids(cfg: RecognizeConfig, data: JobData) -> list[str]:
+    """The training runs whose labels are used: drawn by ``semi_supervised.seed`` and the job's
+    seed, then completed so that every place of every track has a labelled example
+    (``training.semi_supervised.labelled_runs``)."""
+    ss = cfg.recognition.semi_supervised
+    held = [
+        {(t, s.label) for t in data.tracks for s in data.features[t].prepared[r.run_id].tracks[t]}
+        for r in data.train_runs
+    ]
+    ids = [r.run_id for r in data.train_runs]
+    return labelled_runs(ids, ss.labelled_fraction, int(ss.seed) + int(cfg.seed), held)
+
+
+def labelled_data(cfg: RecognizeConfig, data: JobData) -> JobData:
+    """``data`` with its training split (corpus and runs) cut to the labelled runs."""
+    keep = set(labelled_run_ids(cfg, data))
+    runs = [r for r in data.train_runs if r.run_id in keep]
+    corpus = dataclasses.replace(data.corpus, splits={**data.corpus.splits, "train": [r.run_id for r in runs]})
+    return dataclasses.replace(data, corpus=corpus, train_runs=runs)
+
+
+def semi_supervised_passes(
+    cfg: RecognizeConfig, data: JobData, track: str, models: dict[str, HMM2], grammar: Grammar
+) -> list[float]:
+    """``semi_supervised.n_iter`` semi-supervised EM passes of ``models`` (in place) over all
+    training runs of ``data``; their log-likelihoods."""
+    ss = cfg.recognition.semi_supervised
+    if ss.n_iter <= 0:
+        return []
+    feats: TrackFeatures = data.features[track]
+    keep = set(labelled_run_ids(cfg, data))
+    labels = list(models)
+    runs = []
+    for r in data.train_runs:
+        x = feats.frames[r.run_id]
+        if r.run_id in keep:
+            segs = feats.prepared[r.run_id].tracks[track]
+            runs.append(LabelledRun(x, frame_labels(segs, x.shape[0], labels), label_sequence(segs)))
+        else:
+            runs.append(LabelledRun(x))
+    res = semi_supervised_fit(
+        models,
+        grammar,
+        runs,
+        int(ss.n_iter),
+        normalization=cfg.em.normalization,
+        variance_floor=float(cfg.em.variance_floor),
+    )
+    log.info(
+        "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
+        track,
+        len(keep),
+        len(runs),
+        [round(v, 1) for v in res.log_likelihoods],
+    )
+    return res.log_likelihoods

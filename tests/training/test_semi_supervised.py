@@ -1,0 +1,214 @@
+"""Semi-supervised EM: clamped frames (knownStates). Clamping every frame equals supervised
+training exactly (one HMM2: the complete-data counts; a recognition network: segment EM on
+the run's segments); partial labels are respected (no posterior mass off the allowed states)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hmm2torch import inference
+from hmm2torch.corpora import Segment
+from hmm2torch.emissions import GaussianMixture
+from hmm2torch.recognition.grammar import parse_grammar
+from hmm2torch.recognition.network import compile_network
+from hmm2torch.recognition.semi_supervised import (
+    LabelledRun,
+    frame_labels,
+    network_statistics,
+    semi_supervised_fit,
+)
+from hmm2torch.training.build import build_model
+from hmm2torch.training.em import EMConfig, accumulate, compute_floor, m_step, new_stats
+from hmm2torch.training.init import counts_from_paths
+from hmm2torch.training.semi_supervised import (
+    SemiSupervisedConfig,
+    allowed_states,
+    clamp_log_obs,
+    clamped_accumulate,
+    fit_semi_supervised,
+    labelled_runs,
+)
+
+
+def _model(n_states: int, dim: int, seed: int, topology: str = "left_right", end: str = "exit"):
+    g = torch.Generator().manual_seed(seed)
+    em = GaussianMixture.from_params(
+        torch.ones(n_states, 1),
+        torch.randn(n_states, 1, dim, generator=g, dtype=torch.float64) * 2,
+        torch.rand(n_states, 1, dim, generator=g, dtype=torch.float64) + 0.5,
+    )
+    model = build_model(em, n_states, topology=topology, end=end)
+    # non-uniform transitions so that a wrong count would show
+    p = model.transition_probs()
+    t1 = p.trans1 * (1 + torch.rand(p.trans1.shape, generator=g, dtype=torch.float64)) * (p.trans1 > 0)
+    keep = (1 - p.exit1) if end == "exit" else torch.ones(n_states, dtype=torch.float64)
+    t1 = t1 / t1.sum(-1, keepdim=True) * keep[:, None]
+    model.set_params(trans1=t1)
+    return model
+
+
+def _stats_equal(a, b, rtol=1e-10, atol=1e-10):
+    for name in ("start", "trans1", "trans2", "end1", "end2", "n_frames"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=rtol, atol=atol, msg=name)
+    for k in a.emission:
+        torch.testing.assert_close(a.emission[k], b.emission[k], rtol=rtol, atol=atol, msg=k)
+
+
+def test_every_frame_clamped_equals_the_complete_data_counts():
+    """One ergodic HMM2, every frame labelled by its state: the statistics are the counts of the
+    known paths, the emission's with one-hot weights, and one M-step is supervised ML."""
+    model = _model(3, 2, seed=0, topology="ergodic", end="free")
+    g = torch.Generator().manual_seed(1)
+    lengths = torch.tensor([9, 6, 1])
+    paths = torch.randint(0, 3, (3, 9), generator=g)
+    paths[torch.arange(9)[None] >= lengths[:, None]] = -1
+    x = torch.randn(3, 9, 2, generator=g, dtype=torch.float64)
+    stats = new_stats(model)
+    clamped_accumulate(model, stats, x, lengths, allowed_states(paths, torch.arange(3)))
+    want = new_stats(model)
+    c = counts_from_paths(paths, lengths, model.structure)
+    onehot = torch.nn.functional.one_hot(paths.clamp_min(0), 3).double() * (paths >= 0)[..., None]
+    model.emission.accumulate(want.emission, x.reshape(-1, 2), onehot.reshape(-1, 3))
+    for name, field in (("start", "start"), ("trans1", "trans1"), ("trans2", "trans2")):
+        torch.testing.assert_close(getattr(stats, field), getattr(c, name).double(), rtol=1e-10, atol=1e-10)
+    for k in want.emission:
+        torch.testing.assert_close(stats.emission[k], want.emission[k], rtol=1e-10, atol=1e-10)
+    before = model.transition_probs().trans2.clone()
+    res = fit_semi_supervised(
+        model,
+        x,
+        lengths,
+        paths,
+        n_iter=1,
+        transition_pseudocount=0.0,
+        variance_floor=0.0,
+        min_variance=1e-9,
+        min_occupancy=0.0,
+    )
+    assert res.n_sequences_used == 3 and not torch.equal(model.transition_probs().trans2, before)
+
+
+def test_unlabelled_frames_are_ordinary_baum_welch():
+    model = _model(3, 2, seed=2, topology="ergodic", end="free")
+    x = torch.randn(2, 7, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    lengths = torch.tensor([7, 5])
+    a, b = new_stats(model), new_stats(model)
+    clamped_accumulate(model, a, x, lengths, allowed_states(torch.full((2, 7), -1), torch.arange(3)))
+    accumulate(model, b, x, lengths)
+    _stats_equal(a, b)
+    torch.testing.assert_close(a.log_lik, b.log_lik)
+
+
+def _three_segment_run(models, seed: int):
+    """Frames drawn from a (5 frames), b (4), a (6); their segments."""
+    g = torch.Generator().manual_seed(seed)
+    parts, segs, t = [], [], 0
+    for name, n in (("a", 5), ("b", 4), ("a", 6)):
+        states = torch.sort(torch.randint(0, models[name].n_states, (n,), generator=g)).values
+        parts.append(models[name].emission.sample(states, generator=g))
+        segs.append(Segment(t, t + n, name))
+        t += n
+    return torch.cat(parts), segs
+
+
+@pytest.mark.parametrize("network", ["sequence", "free"])
+def test_clamping_every_frame_of_a_run_equals_segment_training(network):
+    """A fully labelled run on the recognition network (its label sequence's, or the free grammar
+    ``a (b a)*``, which never repeats a model): each member's statistics equal those of EM on the
+    run's segments of that member, and one pass's M-step gives the same parameters."""
+    models = {"a": _model(3, 2, seed=4), "b": _model(2, 2, seed=5)}
+    x, segs = _three_segment_run(models, seed=6)
+    labels = frame_labels(segs, x.shape[0], ["a", "b"])
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    seq = ["a", "b", "a"] if network == "sequence" else None
+    stats = {n: new_stats(m) for n, m in models.items()}
+    net = compile_network(grammar, models) if seq is None else None
+    from hmm2torch.recognition.grammar import sequence_grammar
+
+    net = net or compile_network(sequence_grammar(seq), models)
+    ll = network_statistics(net, models, x, labels, stats)
+    assert np.isfinite(ll)
+    want = {}
+    for name, m in models.items():
+        mine = [s for s in segs if s.label == name]
+        T = max(s.length for s in mine)
+        xb = torch.zeros(len(mine), T, 2, dtype=torch.float64)
+        for i, s in enumerate(mine):
+            xb[i, : s.length] = x[s.start : s.end]
+        want[name] = accumulate(m, new_stats(m), xb, torch.tensor([s.length for s in mine]))
+        _stats_equal(stats[name], want[name])
+    # one semi-supervised pass = one M-step on the segment statistics
+    cfg = EMConfig(transition_pseudocount=0.0)
+    floor = compute_floor(x[None], torch.tensor([x.shape[0]]), cfg)
+    oracle = {n: _model(m.n_states, 2, seed=4 if n == "a" else 5) for n, m in models.items()}
+    for n in oracle:
+        m_step(oracle[n], want[n], cfg, floor)
+    semi_supervised_fit(models, grammar, [LabelledRun(x, labels, seq)], n_iter=1, config=cfg)
+    for n in models:
+        for got, exp in zip(models[n].state_dict().values(), oracle[n].state_dict().values()):
+            torch.testing.assert_close(got, exp, rtol=1e-9, atol=1e-12)
+
+
+def test_partial_labels_are_respected():
+    """Labels on some frames of a run on the free grammar: zero posterior mass off the allowed
+    model's states at those frames, every model possible elsewhere; the clamped likelihood is at
+    most the unclamped one."""
+    models = {"a": _model(3, 2, seed=7), "b": _model(2, 2, seed=8)}
+    x, segs = _three_segment_run(models, seed=9)
+    T = x.shape[0]
+    labels = torch.full((T,), -1, dtype=torch.long)
+    labels[1:3] = 0  # a
+    labels[6] = 1  # b
+    labels[12:14] = 0
+    net = compile_network(parse_grammar("(a | b)+", models=["a", "b"]), models)
+    log_obs = net.model.emission.log_prob(x[None])
+    allowed = allowed_states(labels[None], net.model_of_state)
+    params = net.model.log_params()
+    post = inference.posteriors(params, clamp_log_obs(log_obs, allowed), torch.tensor([T]))
+    free = inference.posteriors(params, log_obs, torch.tensor([T]))
+    gamma = post.state_posteriors[0].detach()
+    off = ~allowed[0]
+    assert bool(off[labels >= 0].any(-1).all())
+    assert float(gamma[off].abs().max()) == 0.0
+    torch.testing.assert_close(gamma.sum(-1), torch.ones(T, dtype=gamma.dtype))
+    unlabelled = labels < 0
+    mass_b = gamma[:, net.model_of_state == 1].sum(-1)
+    assert bool(((mass_b[unlabelled] > 0) & (mass_b[unlabelled] < 1)).any())
+    assert float(post.log_lik[0]) <= float(free.log_lik[0]) + 1e-9
+    stats = {n: new_stats(m) for n, m in models.items()}
+    network_statistics(net, models, x, labels, stats)
+    occ_b = float(stats["b"].emission["occupancy"].sum())
+    assert 0 < occ_b <= float(unlabelled.sum()) + 1 + 1e-9  # b explains at most its own and unlabelled frames
+
+
+def test_unlabelled_runs_train_on_the_free_grammar():
+    """Labelled and unlabelled runs together: the total log-likelihood does not decrease over
+    passes (EM), and the unlabelled runs contribute."""
+    models = {"a": _model(3, 2, seed=10), "b": _model(2, 2, seed=11)}
+    runs = []
+    for k in range(4):
+        x, segs = _three_segment_run(models, seed=20 + k)
+        if k == 0:
+            runs.append(LabelledRun(x, frame_labels(segs, x.shape[0], ["a", "b"]), ["a", "b", "a"]))
+        else:
+            runs.append(LabelledRun(x))
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    res = semi_supervised_fit(models, grammar, runs, n_iter=4, transition_pseudocount=0.0)
+    assert res.n_runs == 4
+    ll = res.log_likelihoods
+    assert all(b >= a - 1e-8 * abs(a) for a, b in zip(ll, ll[1:])), ll
+
+
+def test_labelled_runs_and_config():
+    ids = [f"r{i}" for i in range(20)]
+    pick = labelled_runs(ids, 0.1, seed=0)
+    assert len(pick) == 2 and pick == [r for r in ids if r in pick]
+    assert pick == labelled_runs(ids, 0.1, seed=0) and labelled_runs(ids, 0.01, 0) != []
+    assert labelled_runs(ids, 1.0, 3) == ids
+    assert not SemiSupervisedConfig().active and SemiSupervisedConfig(labelled_fraction=0.3).active
+    with pytest.raises(ValueError, match="labelled_fraction"):
+        SemiSupervisedConfig(labelled_fraction=0.0)
+    with pytest.raises(ValueError, match="frame_labels"):
+        allowed_states(torch.tensor([0, 5]), torch.arange(3))
