@@ -1,0 +1,64 @@
+"""The recognition job with the Student-t emission (``+emission@hmm.emission=robust``) and with
+semi-supervised training (``recognition.semi_supervised.labelled_fraction``)."""
+
+from __future__ import annotations
+
+import pytest
+from recognition_helpers import recognize_cfg
+
+from hmm2torch.emissions import StudentTMixture
+from hmm2torch.experiments.config import to_recognize_config
+from hmm2torch.experiments.recognize import run
+from hmm2torch.experiments.recognize.cache import Cache
+from hmm2torch.experiments.recognize.data import prepare_data
+from hmm2torch.experiments.recognize.semi import labelled_data, labelled_run_ids
+from hmm2torch.experiments.recognize.train import model_key
+
+BASE = [
+    "experiment=indoor",
+    "corpus.n_train=8",
+    "corpus.n_test=1",
+    "validation.n_runs=1",
+    "em.n_iter=1",
+    "recognition.penalty_sweep=[]",
+]
+
+
+@pytest.mark.slow
+def test_robust_emission_and_few_labels_in_the_job(tmp_path):
+    cfg = recognize_cfg(
+        tmp_path,
+        BASE
+        + [
+            "+emission@hmm.emission=robust",
+            "recognition.semi_supervised.labelled_fraction=0.3",
+            "recognition.semi_supervised.n_iter=1",
+        ],
+    )
+    res = run(cfg)
+    assert res.table.totals["seen"] > 0
+    s = res.summary
+    assert s["hmm"]["emission"]["_target_"].endswith("build_student_t")
+    assert all(isinstance(m.emission, StudentTMixture) for ms in res.models.values() for m in ms.values())
+    from hmm2torch.checkpoint import load_checkpoint
+
+    assert load_checkpoint(tmp_path / "checkpoint.pt") is not None  # the Student-t models are saved
+    for track in ("left", "right"):
+        # one embedded pass on the labelled runs, then one semi-supervised pass on all of them
+        assert len(s["embedded_log_lik"][track]) == 2
+
+
+def test_labelled_runs_cover_every_place_and_change_the_cache_key(tmp_path):
+    typed = to_recognize_config(recognize_cfg(tmp_path, BASE + ["recognition.semi_supervised.labelled_fraction=0.1"]))
+    data = prepare_data(typed, Cache(None))
+    ids = labelled_run_ids(typed, data)
+    assert 1 <= len(ids) < len(data.train_runs)
+    sub = labelled_data(typed, data)
+    assert [r.run_id for r in sub.train_runs] == ids and sub.corpus.splits["train"] == ids
+    for t in data.tracks:
+        every = {s.label for r in data.train_runs for s in data.features[t].prepared[r.run_id].tracks[t]}
+        held = {s.label for r in sub.train_runs for s in data.features[t].prepared[r.run_id].tracks[t]}
+        assert held == every
+    full = to_recognize_config(recognize_cfg(tmp_path, BASE))
+    cache = Cache(None)
+    assert model_key(typed, data, "left", cache) != model_key(full, data, "left", cache)
