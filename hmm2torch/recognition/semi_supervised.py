@@ -72,12 +72,18 @@ def frame_labels(segments: Sequence, n_frames: int, labels: Sequence[str]) -> Te
 
 @torch.no_grad()
 def network_statistics(
-    net: Network, models: Mapping[str, HMM2], x: Tensor, labels_of_frames: Tensor | None, stats: dict
+    net: Network,
+    models: Mapping[str, HMM2],
+    x: Tensor,
+    labels_of_frames: Tensor | None,
+    stats: dict,
+    weight: float = 1.0,
 ) -> float:
     """Accumulate one run's statistics on the compiled network ``net`` into ``stats`` (name ->
     HMM2Stats of each member), its frames clamped by ``labels_of_frames (T,)`` (indices into
     ``net.labels``, -1: unlabelled; None: no clamp). Returns the run's (clamped)
-    log-likelihood; -inf: impossible under the clamp, nothing accumulated."""
+    log-likelihood; -inf: impossible under the clamp, nothing accumulated. ``weight``: the
+    factor on the run's expected counts (1: plain EM; below 1 an unlabelled run counts less)."""
     model = net.model
     T = x.shape[0]
     xb = x[None].to(dtype=model.dtype, device=model.device)
@@ -95,13 +101,13 @@ def network_statistics(
     s = model.structure
     tk = ((s.triples[:, 0] * N + s.triples[:, 1]) * N + s.triples[:, 2]).numpy()
     pk = (s.pairs[:, 0] * N + s.pairs[:, 1]).numpy()
-    c64 = lambda t: t.double().cpu().numpy()  # noqa: E731
+    c64 = lambda t: weight * t.double().cpu().numpy()  # noqa: E731
     _route(net.routes["trans2"], tk, c64(counts.triple_counts), net, stats, models)
     _route(net.routes["start"], np.arange(N), c64(counts.start_counts), net, stats, models)
     _route(net.routes["trans1"], pk, c64(counts.trans1_counts), net, stats, models)
     _route(net.routes["exit1"], np.arange(N), c64(counts.end1_counts), net, stats, models)
     _route(net.routes["exit2"], pk, c64(counts.end2_counts), net, stats, models)
-    gamma = counts.state_posteriors[0].double().cpu()  # (T, N)
+    gamma = weight * counts.state_posteriors[0].double().cpu()  # (T, N)
     frames = x.double().cpu()
     for m, name in enumerate(net.labels):
         cols = torch.nonzero(net.model_of_state == m).flatten()
@@ -135,6 +141,7 @@ def semi_supervised_iteration(
     cfg: EMConfig,
     floor,
     iteration: int,
+    unlabelled_weight: float = 1.0,
 ) -> tuple[float, int]:
     """One pass: every run's statistics (label-sequence network or the free grammar's, frames
     clamped), then each member's M-step. Returns (total log-likelihood, runs used)."""
@@ -150,7 +157,8 @@ def semi_supervised_iteration(
         idx = _remap(run.frame_labels, labels, net.labels)
         if idx is not None and bool((idx < -1).any()):
             continue  # a labelled frame of a model this network does not hold
-        ll = network_statistics(net, models, run.x, idx, stats)
+        weight = 1.0 if run.label_sequence is not None or run.frame_labels is not None else unlabelled_weight
+        ll = network_statistics(net, models, run.x, idx, stats, weight)
         if np.isfinite(ll):
             total += ll
             used += 1
@@ -169,12 +177,17 @@ def semi_supervised_fit(
     runs: Sequence[LabelledRun],
     n_iter: int = 2,
     config: EMConfig | None = None,
+    unlabelled_weight: float = 1.0,
     **kw,
 ) -> SemiSupervisedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on ``runs``; unlabelled
     runs and runs without a label sequence are decoded by ``grammar``'s network of all the
-    models. ``config`` / keyword arguments: EMConfig fields (normalization, variance_floor,
-    ...)."""
+    models. ``unlabelled_weight`` in (0, 1]: the factor on the expected counts of runs without
+    any label (1: plain EM). ``config`` / keyword arguments: EMConfig fields (normalization,
+    variance_floor, ...)."""
+    w = unlabelled_weight
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 < float(w) <= 1.0:
+        raise ValueError(f"unlabelled_weight: expected a number in (0, 1], got {w!r}")
     if isinstance(n_iter, bool) or not isinstance(n_iter, int) or n_iter < 1:
         raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
     if not runs:
@@ -193,6 +206,6 @@ def semi_supervised_fit(
     floor = compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
     lls, t0, used = [], time.perf_counter(), 0
     for it in range(n_iter):
-        total, used = semi_supervised_iteration(models, grammar, runs, cfg, floor, it)
+        total, used = semi_supervised_iteration(models, grammar, runs, cfg, floor, it, float(w))
         lls.append(total)
     return SemiSupervisedResult(lls, used, (time.perf_counter() - t0) / n_iter)

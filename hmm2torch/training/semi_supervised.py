@@ -47,16 +47,21 @@ class SemiSupervisedConfig:
     run; 1.0: every run, the ordinary supervised training, which then runs unchanged); the
     other runs are decoded by the network of all place models. ``n_iter``: semi-supervised EM
     passes over all training runs after the place models are trained on the labelled runs'
-    segments. ``seed``: which runs are labelled."""
+    segments. ``unlabelled_weight``: the factor on the unlabelled runs' expected counts (1:
+    plain EM). ``seed``: which runs are labelled."""
 
     labelled_fraction: float = 1.0
     n_iter: int = 2
+    unlabelled_weight: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         f = self.labelled_fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 < float(f) <= 1.0:
             raise ValueError(f"labelled_fraction: expected a number in (0, 1], got {f!r}")
+        w = self.unlabelled_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 < float(w) <= 1.0:
+            raise ValueError(f"unlabelled_weight: expected a number in (0, 1], got {w!r}")
         if isinstance(self.n_iter, bool) or not isinstance(self.n_iter, int) or self.n_iter < 0:
             raise ValueError(f"n_iter: expected a non-negative integer, got {self.n_iter!r}")
 

@@ -212,3 +212,20 @@ def test_labelled_runs_and_config():
         SemiSupervisedConfig(labelled_fraction=0.0)
     with pytest.raises(ValueError, match="frame_labels"):
         allowed_states(torch.tensor([0, 5]), torch.arange(3))
+
+
+def test_unlabelled_weight_scales_the_counts_of_unlabelled_runs():
+    models = {"a": _model(3, 2, seed=12), "b": _model(2, 2, seed=13)}
+    x, _ = _three_segment_run(models, seed=14)
+    net = compile_network(parse_grammar("(a | b)+", models=["a", "b"]), models)
+    full = {n: new_stats(m) for n, m in models.items()}
+    half = {n: new_stats(m) for n, m in models.items()}
+    network_statistics(net, models, x, None, full)
+    network_statistics(net, models, x, None, half, weight=0.5)
+    for n in models:
+        for name in ("start", "trans1", "trans2", "end1", "end2"):
+            torch.testing.assert_close(getattr(half[n], name), 0.5 * getattr(full[n], name), rtol=1e-12, atol=1e-14)
+        for k in full[n].emission:
+            torch.testing.assert_close(half[n].emission[k], 0.5 * full[n].emission[k], rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match="unlabelled_weight"):
+        semi_supervised_fit(models, parse_grammar("(a | b)+", models=["a", "b"]), [LabelledRun(x)], unlabelled_weight=0)

@@ -72,6 +72,7 @@ def semi_supervised_passes(
         int(ss.n_iter),
         normalization=cfg.em.normalization,
         variance_floor=float(cfg.em.variance_floor),
+        unlabelled_weight=float(ss.unlabelled_weight),
     )
     log.info(
         "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
