@@ -1,0 +1,18 @@
+# @package _global_
+# Experiment 1 (conf/experiment/indoor.yaml) with few labels: only a share of the training runs
+# keep their labels (recognition.semi_supervised, docs/robust_and_semisupervised.md); the place
+# models train on those, then semi-supervised EM passes run over every training run (the
+# unlabelled ones decoded by the free grammar's network of all place models).
+#   python scripts/recognize.py experiment=indoor_few_labels
+#   python scripts/recognize.py experiment=indoor_few_labels recognition.semi_supervised.labelled_fraction=0.3
+defaults:
+  - indoor
+  - _self_
+name: indoor_few_labels
+recognition:
+  semi_supervised:
+    labelled_fraction: 0.1
+    n_iter: 2
+    unlabelled_weight: 0.2  # the unlabelled runs count a fifth (1.0: plain EM)
+docs:
+  section: null
