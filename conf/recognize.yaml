@@ -13,7 +13,8 @@
 #   python scripts/recognize.py experiment=indoor ckpt_path=outputs/recognize/indoor/<run>   # resume
 #   hmm2-report outputs/recognize/indoor/<run>     # its tables into the docs section docs.section
 # missing=error (default) | marginalise: a missing sensor reading is refused naming file / run, row and
-# column before any training, or kept as NaN and counted (summary.json "missing"); inf is always refused.
+# column before any training, or kept as NaN and counted (summary.json "missing") and integrated out by
+# the place-model EM, the embedded passes and the decoding; inf is always refused.
 defaults:
   - recognize_schema
   - corpus: indoor
@@ -27,6 +28,9 @@ defaults:
   # where the Trainers run: trainer=ddp (processes on this machine), trainer=slurm (docs/distributed.md)
   - trainer: null
   - override hydra/help: recognize   # --help: this command's groups and main keys
+
+em:
+  missing: ${missing}  # follows the top-level missing (set that one; a disagreement is refused)
 
 hydra:
   run:

@@ -6,4 +6,4 @@ defaults:
   - /schema/training/em@_here_
   - _self_
 seed: ${seed}
-missing: error   # error: a NaN reading stops training | marginalise: NaN readings integrated out
+missing: ${missing}   # the job's top-level missing (error | marginalise); set that one, not this

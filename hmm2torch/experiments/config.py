@@ -63,7 +63,9 @@ class PlaceEMConfig:
     variance_floor: float = 0.01
     tol: float = 1.0e-4
     embedded_iter: int = 1  # HERest-style embedded re-estimation passes on whole runs (0: off)
-    missing: str = "error"  # error: a NaN reading stops training | marginalise: integrated out
+    # error: a NaN reading stops training | marginalise: integrated out; in the recognize job it
+    # follows the top-level ``missing`` (a disagreement is refused)
+    missing: str = "error"
 
     def options(self) -> dict[str, Any]:
         """The ``EMModule`` options (everything but the iteration counts)."""
@@ -264,6 +266,9 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
         from .preflight import resolve_device
 
         device = resolve_device(cfg.decode.device, "decode.device")
+        if cfg.em.missing == "error" and cfg.missing != "error":  # the default follows the top-level key
+            cfg = dataclasses.replace(cfg, em=dataclasses.replace(cfg.em, missing=cfg.missing))
+        cfg = _with_one_missing(cfg)
         return (
             cfg
             if device == cfg.decode.device
@@ -273,8 +278,10 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
 
     try:
         node = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(cfg)
-        node = OmegaConf.merge(OmegaConf.structured(RecognizeConfig), node)
-        return _typed_tree(node)
+        schema = OmegaConf.structured(RecognizeConfig)
+        schema.em.missing = "${missing}"  # em.missing follows the top-level key unless the node sets it
+        node = OmegaConf.merge(schema, node)
+        return _with_one_missing(_typed_tree(node))
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
         hint = ""
@@ -284,6 +291,17 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
             near = nearest_key(str(key), config_keys(OmegaConf.structured(RecognizeConfig)))
             hint = f" (did you mean {near}?)" if near else ""
         raise ValueError(f"{key or 'config'}: {exc}{hint}") from None
+
+
+def _with_one_missing(cfg: RecognizeConfig) -> RecognizeConfig:
+    """``cfg`` when ``em.missing`` (which follows ``missing``) agrees with the top-level
+    ``missing``; a ``ValueError`` naming both otherwise (the job has one missing-reading policy)."""
+    if cfg.em.missing != cfg.missing:
+        raise ValueError(
+            f"em.missing: {cfg.em.missing!r} disagrees with the job's missing: {cfg.missing!r}; set the "
+            "top-level missing only (em.missing follows it)"
+        )
+    return cfg
 
 
 def _typed_tree(node: DictConfig) -> RecognizeConfig:

@@ -330,23 +330,25 @@ def warm_up_kernels(module, dm) -> float:
 
         options = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
         fit(model, x, ln.cpu(), log_summary=False, **{**options, "n_iter": 1})
+    missing = str(getattr(config, "missing", "error"))
     with torch.no_grad():
-        model.log_likelihood(x, ln.cpu())
+        model.log_likelihood(x, ln.cpu(), missing=missing)
         if getattr(dm, "val", None) is not None:  # the validation pass, on its own batch sizes
             xv, lv = dm.class_data(0, "val")
             if xv.shape[0]:
-                model.log_likelihood(xv.to(dtype), lv.cpu())
+                model.log_likelihood(xv.to(dtype), lv.cpu(), missing=missing)
     seconds = time.perf_counter() - t0
     log.info("kernels ready (%.1f s)", seconds)
     return seconds
 
 
-def check_training_readings(dm: Any, source: str, missing: str) -> int:
+def check_training_readings(dm: Any, source: str, missing: str, module: str = "em") -> int:
     """Every reading of a padded data module (``x (B, T, D)``, ``lengths (B,)``, optional ``val``)
     under the policy ``missing``: a ``ValueError`` naming ``source``, the sequence, the frame and
     the feature of the first NaN (under ``"error"``) or inf (always), before any training; the
-    number of missing readings otherwise. Under ``"marginalise"`` missing readings are refused
-    too, by count: the training modules do not pass the policy to the models yet."""
+    number of missing readings otherwise. ``module``: the ``training`` group's name of the module
+    (``"em"``, ``"gradient"``, ...); only EM marginalises, so under ``"marginalise"`` missing
+    readings are refused by count for a gradient module."""
     import torch
 
     from ..corpora.io import check_missing_policy
@@ -371,12 +373,29 @@ def check_training_readings(dm: Any, source: str, missing: str) -> int:
             v = float(x[b, t, d])
             what = "NaN (a missing reading)" if v != v else f"{v!r} is not a finite number"
             raise ValueError(f"{source}: {part}sequence {b}, frame {t}, feature {d}: {what}")
-    if n_missing:
+    if n_missing and module != "em":
         raise ValueError(
-            f"missing: 'marginalise': {source} holds {n_missing} missing readings, but the training modules do "
-            "not marginalise yet (they would see NaN); use complete data"
+            f"missing: 'marginalise': {source} holds {n_missing} missing readings, but the {module!r} training "
+            "module (gradient training) does not marginalise them; use training=em or complete data"
         )
     return n_missing
+
+
+def training_missing(cfg: Any) -> tuple[str, str]:
+    """The job's ``missing`` policy and its training module's kind (``"em"`` for EMModule, the
+    ``_target_``'s class name otherwise). ``training.missing`` follows the top-level key
+    (``${missing}`` in conf/training/em.yaml); a ``ValueError`` when the two disagree."""
+    missing = str(cfg.get("missing", "error"))
+    training = cfg.get("training") or {}
+    target = str(training.get("_target_", ""))
+    module = "em" if target.endswith("EMModule") else (target.rsplit(".", 1)[-1] or "unknown")
+    inner = training.get("missing") if module == "em" else None
+    if inner is not None and str(inner) != missing:
+        raise ValueError(
+            f"training.missing: {str(inner)!r} disagrees with the job's missing: {missing!r}; set the top-level "
+            "missing only (training.missing follows it)"
+        )
+    return missing, module
 
 
 def train(cfg) -> dict[str, Any]:
@@ -401,7 +420,8 @@ def train(cfg) -> dict[str, Any]:
     out_dir = str(cfg.paths.output_dir)
     os.makedirs(out_dir, exist_ok=True)
     dm = instantiate(cfg.data)
-    check_training_readings(dm, str(_select(cfg, "data.path") or "data"), str(cfg.get("missing", "error")))
+    missing, module_kind = training_missing(cfg)
+    check_training_readings(dm, str(_select(cfg, "data.path") or "data"), missing, module_kind)
     model_fn = instantiate(cfg.model)
     emission_fn = instantiate(cfg.emission)
     models = build_class_models(model_fn, emission_fn, dm.n_classes, dm.dim, n_states=int(cfg.model.n_states))

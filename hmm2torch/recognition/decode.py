@@ -169,13 +169,18 @@ def recognize(
     beam: float | None = None,
     backend: str = "auto",
     penalties: bool = True,
+    missing: str = "error",
 ) -> Recognition:
     """Recognise whole runs: x (B, T, D) in the network's dtype/device (a (T, D) run is one
     batch of 1), lengths (B,). backend 'auto' uses the core's Viterbi (numba on CPU) when no beam
     is given, else :func:`beam_viterbi` (torch, any device); 'torch' forces the latter.
-    penalties=False decodes with the plain probabilities (no insertion control)."""
+    penalties=False decodes with the plain probabilities (no insertion control).
+    ``missing="marginalise"``: NaN readings in the valid frames are integrated out of the
+    densities (``score_missing``); ``"error"``: a NaN reading is refused."""
     if backend not in ("auto", "torch", "numba"):
         raise ValueError(f"backend: unknown {backend!r} (use 'auto', 'torch' or 'numba')")
+    if missing not in ("error", "marginalise"):
+        raise ValueError(f"missing: expected one of ['error', 'marginalise'], got {missing!r}")
     model = network.model
     if not isinstance(x, Tensor):
         raise ValueError(f"x: expected a tensor (B, T, D), got {type(x).__name__}")
@@ -193,7 +198,16 @@ def recognize(
     params = network.decode_params if penalties else model.log_params()
     params = HMM2Params(*[p.detach() for p in params[:5]], params.structure)
     valid = torch.arange(T, device=x.device)[None, :] < lengths.to(x.device)[:, None]
-    log_obs = model.emission.log_prob(torch.where(valid[..., None], x, torch.zeros_like(x)))
+    x = torch.where(valid[..., None], x, torch.zeros_like(x))
+    inf = torch.isinf(x) | (torch.isnan(x) if missing == "error" else torch.zeros_like(x, dtype=torch.bool))
+    if bool(inf.any()):
+        b, t, d = (int(v) for v in inf.nonzero()[0])
+        what = "NaN (a missing reading; decode with missing='marginalise')" if x[b, t, d] != x[b, t, d] else "inf"
+        raise ValueError(f"x: sequence {b}, frame {t}, feature {d}: {what}")
+    if missing == "marginalise" and bool(torch.isnan(x).any()):
+        log_obs = model.emission.score_missing(x).log_prob
+    else:
+        log_obs = model.emission.log_prob(x)
     if backend == "torch" or beam is not None or x.device.type != "cpu":
         vit = beam_viterbi(params, log_obs, lengths, beam)
     else:

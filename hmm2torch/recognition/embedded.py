@@ -111,16 +111,19 @@ def _route(
 
 
 @torch.no_grad()
-def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict) -> float:
+def embedded_statistics(
+    models: Mapping[str, HMM2], x: Tensor, labels: Sequence[str], stats: dict, missing: str = "error"
+) -> float:
     """Accumulate one run's statistics into ``stats`` (name -> HMM2Stats); returns its
     log-likelihood given the label sequence (-inf: the run is too short for it, skipped).
     The core's posteriors are exact log-space on any dynamic range, so long forced alignments
-    need no fallback."""
+    need no fallback. ``missing="marginalise"``: NaN readings of ``x (T, D)`` are integrated out
+    of the alignment and each member adds their expected statistics (``score_missing``)."""
     net = compile_network(sequence_grammar(list(labels)), models)
     model = net.model
     T = x.shape[0]
     xb = x[None].to(dtype=model.dtype, device=model.device)
-    counts = model.expected_counts(xb, torch.tensor([T]))
+    counts = model.expected_counts(xb, torch.tensor([T]), missing=missing)
     ll = float(counts.log_lik[0])
     if not np.isfinite(ll):
         return ll
@@ -142,7 +145,9 @@ def embedded_statistics(models: Mapping[str, HMM2], x: Tensor, labels: Sequence[
         g.index_add_(1, net.local_state[cols], gamma[:, cols])
         use = g.sum(1) > 1e-12
         member = models[name]
-        member.emission.accumulate(stats[name].emission, frames[use].to(member.dtype), g[use].to(member.device))
+        used = frames[use].to(dtype=member.dtype, device=member.device)
+        scores = member.emission.score_missing(used) if bool(torch.isnan(used).any()) else None
+        member.emission.accumulate(stats[name].emission, used, g[use].to(member.device), scores)
         st = stats[name]
         st.log_lik += ll
         st.n_frames += float(use.sum())
@@ -174,7 +179,7 @@ def embedded_iteration(
     stats = {name: new_stats(m) for name, m in models.items()}
     total, used = 0.0, 0
     for x, labels in runs:
-        ll = embedded_statistics(models, x, labels, stats)
+        ll = embedded_statistics(models, x, labels, stats, cfg.missing)
         if np.isfinite(ll):
             total += ll
             used += 1

@@ -184,10 +184,11 @@ class JobData:
     missing_readings: dict[str, int] = field(default_factory=dict)  # run id -> missing readings (all runs)
 
 
-def check_marginalisable(missing_readings: dict[str, int]) -> None:
-    """Print the missing readings of ``missing="marginalise"`` per run; a ``ValueError`` (before
-    any training) when there are some: the place-model training, the embedded passes and the
-    network decoding of this job do not pass the policy to the models yet, so they would see NaN."""
+def check_marginalisable(missing_readings: dict[str, int], cfg: RecognizeConfig | None = None) -> None:
+    """Print the missing readings of ``missing="marginalise"`` per run. The place-model EM, the
+    embedded passes and the decoding marginalise them; the stages that cannot are refused by
+    count, before any training: the hybrid job (``hybrid``: network emissions trained by gradient)
+    and the discriminative step (``recognition.discriminative.enabled``, checked on its runs)."""
     total = sum(missing_readings.values())
     if not total:
         return
@@ -198,11 +199,12 @@ def check_marginalisable(missing_readings: dict[str, int]) -> None:
         + (", ..." if len(runs) > 10 else "")
         + ")"
     )
-    raise ValueError(
-        f"missing: 'marginalise': {total} readings are missing ({len(runs)} runs, the first {runs[0]!r}), but this "
-        "job's training and decoding stages do not marginalise yet (they would see NaN); run with missing=error on "
-        "complete runs, or decode them with a Recogniser / detector built with missing='marginalise'"
-    )
+    if cfg is not None and cfg.hybrid is not None:
+        raise ValueError(
+            f"missing: 'marginalise': {total} readings are missing ({len(runs)} runs, the first {runs[0]!r}), but "
+            "the hybrid job's network training (hybrid) does not marginalise them; run the HMM2 job, or use "
+            "missing=error on complete runs"
+        )
 
 
 def missing_summary(policy: str, missing_readings: dict[str, int]) -> dict[str, Any]:
@@ -250,7 +252,7 @@ def prepare_data(
     missing_readings = check_corpus_readings(corpus, missing, source=f"corpus {corpus.name!r}")
     if not cached:
         cache.save(f"corpus_{key}.pt", corpus_state(corpus))
-    check_marginalisable(missing_readings)
+    check_marginalisable(missing_readings, cfg)
     timings["corpus_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     rec = cfg.recognition

@@ -82,7 +82,10 @@ def validation_grid(cfg: RecognizeConfig, data: JobData, models: PlaceModels, gr
     def evaluate(pen: float, sc: float):
         nets = compile_networks(models, pen, sc)
         return score_runs(
-            cfg.recognition, data.features, data.val_runs, decode_runs(nets, data, data.val_runs, cfg.decode)
+            cfg.recognition,
+            data.features,
+            data.val_runs,
+            decode_runs(nets, data, data.val_runs, cfg.decode, cfg.missing),
         )
 
     return grid_rows(evaluate, plain(grid))
@@ -130,7 +133,7 @@ def evaluate_test(cfg: RecognizeConfig, data: JobData, models: PlaceModels, poin
     (decode and score only, at the chosen grammar scale)."""
     t0 = time.perf_counter()
     networks = compile_networks(models, point.entry_penalty, point.grammar_scale, cfg.decode.device)
-    hyps = decode_runs(networks, data, data.test_runs, cfg.decode)
+    hyps = decode_runs(networks, data, data.test_runs, cfg.decode, cfg.missing)
     decode_s = time.perf_counter() - t0
     n_frames = sum(data.features[t].frames[r.run_id].shape[0] for t in data.tracks for r in data.test_runs)
     table = score_runs(cfg.recognition, data.features, data.test_runs, hyps)
@@ -138,7 +141,10 @@ def evaluate_test(cfg: RecognizeConfig, data: JobData, models: PlaceModels, poin
     for pen in cfg.recognition.penalty_sweep:
         nets = compile_networks(models, float(pen), point.grammar_scale, cfg.decode.device)
         t = score_runs(
-            cfg.recognition, data.features, data.test_runs, decode_runs(nets, data, data.test_runs, cfg.decode)
+            cfg.recognition,
+            data.features,
+            data.test_runs,
+            decode_runs(nets, data, data.test_runs, cfg.decode, cfg.missing),
         )
         sweep.append({"entry_penalty": float(pen), **t.rates(), **{f"n_{k}": v for k, v in t.totals.items()}})
     return TestResult(

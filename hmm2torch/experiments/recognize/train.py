@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+import torch
+
 from ...checkpoint import load_checkpoint, model_from_spec, model_spec
 from ...corpora import Corpus, SegmentDataset, pad_collate
 from ...model import HMM2
@@ -208,6 +210,7 @@ def embedded_passes(
         cfg.em.embedded_iter,
         normalization=cfg.em.normalization,
         variance_floor=float(cfg.em.variance_floor),
+        missing=cfg.em.missing,
         scope=track,
         step_offset=step_offset,
         callbacks=[  # checkpoints only: the EM monitors (early stopping, ...) see no pass
@@ -241,6 +244,15 @@ def discriminative_step(cfg: RecognizeConfig, data: JobData, track: str, tm: Tra
     EM-trained place models in place, on whole training runs against the free grammar, the best
     epoch chosen on the validation runs' objective."""
     feats: TrackFeatures = data.features[track]
+    node = cfg.recognition.discriminative
+    if getattr(node, "enabled", False) and cfg.missing == "marginalise":
+        n = sum(int(torch.isnan(feats.frames[r.run_id]).sum()) for r in [*data.train_runs, *data.val_runs])
+        if n:
+            raise ValueError(
+                f"missing: 'marginalise': the discriminative step (recognition.discriminative, track {track!r}) "
+                f"does not marginalise missing readings, and its runs hold {n}; set "
+                "recognition.discriminative.enabled=false or use complete data"
+            )
 
     def runs(split: list) -> list:
         return [(feats.frames[r.run_id], feats.prepared[r.run_id].tracks[track]) for r in split]
