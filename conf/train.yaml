@@ -8,6 +8,7 @@
 #   python scripts/train.py ckpt_path=outputs/train/runs/<run>/checkpoints/iter002.ckpt  # resume
 #   python scripts/train.py --help                            # groups and every option
 #   python scripts/train.py data=arrays data.path=d.npz missing=error   # a NaN reading: refused by sequence, frame, feature
+#   python scripts/train.py data=arrays data.path=d.npz missing=marginalise   # EM integrates NaN readings out
 defaults:
   - train_schema
   - _self_

@@ -245,3 +245,16 @@ def test_train_job_marginalises_missing_readings_with_em(tmp_path):
         train(_train_cfg(tmp_path, ["missing=marginalise", "training.missing=error"])[0])
     with pytest.raises(ValueError, match=rf"holds {n_missing} missing readings, but the 'GradientModule' training"):
         train(_train_cfg(tmp_path, ["missing=marginalise", "training=mmi"])[0])
+
+
+def test_stages_that_cannot_marginalise_are_refused_by_name():
+    from hmm2torch.experiments.recognize.train import discriminative_step
+
+    small = ["corpus.n_train=2", "corpus.n_test=1", "missing=marginalise", *DROPOUTS]
+    with pytest.raises(ValueError, match=r"^missing: 'marginalise': \d+ readings are missing .*hybrid job"):
+        prepare_data(to_recognize_config(_compose(["experiment=indoor_hybrid", *small])), Cache(None))
+    cfg = to_recognize_config(_compose([*small, "recognition.discriminative.enabled=true"]))
+    data = prepare_data(cfg, Cache(None))
+    track = data.tracks[0]
+    with pytest.raises(ValueError, match=rf"^missing: 'marginalise': the discriminative step .*track '{track}'"):
+        discriminative_step(cfg, data, track, None, None)  # refused before it reads the models

@@ -112,7 +112,8 @@ class TrainConf:
     ckpt_path: Optional[str] = None  # resume from this Lightning checkpoint
     save_models: bool = True  # torch.save the trained models as models.pt
     # a missing reading (NaN) in the data: error (refused naming the source, sequence, frame and feature,
-    # before any training) or marginalise (counted and logged)
+    # before any training) or marginalise (integrated out by EM: training=em follows this key;
+    # gradient training refuses data with missing readings)
     missing: str = "error"
     paths: PathsConf = dataclasses.field(default_factory=PathsConf)
     data: Any = None
