@@ -29,9 +29,6 @@ defaults:
   - trainer: null
   - override hydra/help: recognize   # --help: this command's groups and main keys
 
-em:
-  missing: ${missing}  # follows the top-level missing (set that one; a disagreement is refused)
-
 hydra:
   run:
     dir: ${paths.output_root}/recognize/${name}/${now:%Y-%m-%d_%H-%M-%S}

@@ -89,7 +89,7 @@ def _job_keys(job: str) -> str:
                 lines += [f"recognition.{k}" for k in ("grammar", "entry_penalty", "grammar_scale", "operating_point")]
             elif isinstance(value, (int, float, str, bool, type(None))) and f.name not in ("output_dir",):
                 lines.append(f"{f.name}: {value}")
-        return "\n".join(lines)
+        return "\n".join(lines).replace("$", "$$")  # the help page is a string.Template
     node = OmegaConf.to_container(OmegaConf.load(os.path.join(CONFIG_DIR, f"{job}.yaml")), resolve=False)
     lines = [f"{k}: {v}" for k, v in node.items() if k not in ("defaults", "hydra", "paths")]
     return "\n".join(lines).replace("$", "$$")  # the help page is a string.Template

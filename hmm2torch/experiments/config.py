@@ -235,7 +235,8 @@ class RecognizeConfig:
     min_segment_length: int = 1  # train each model on its segments of at least this many frames
     cache_dir: Optional[str] = None  # reuse the corpus and the trained models across decode-time settings
     hmm: HMMConfig = field(default_factory=HMMConfig)
-    em: PlaceEMConfig = field(default_factory=PlaceEMConfig)
+    # em.missing follows the top-level missing (a disagreement is refused by to_recognize_config)
+    em: PlaceEMConfig = field(default_factory=lambda: PlaceEMConfig(missing="${missing}"))
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     output_dir: str = "${hydra:runtime.output_dir}"
     paths: RecognizePaths = field(default_factory=RecognizePaths)
@@ -266,7 +267,7 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
         from .preflight import resolve_device
 
         device = resolve_device(cfg.decode.device, "decode.device")
-        if cfg.em.missing == "error" and cfg.missing != "error":  # the default follows the top-level key
+        if cfg.em.missing in ("${missing}", "error"):  # the default follows the top-level key
             cfg = dataclasses.replace(cfg, em=dataclasses.replace(cfg.em, missing=cfg.missing))
         cfg = _with_one_missing(cfg)
         return (
@@ -278,9 +279,7 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
 
     try:
         node = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(cfg)
-        schema = OmegaConf.structured(RecognizeConfig)
-        schema.em.missing = "${missing}"  # em.missing follows the top-level key unless the node sets it
-        node = OmegaConf.merge(schema, node)
+        node = OmegaConf.merge(OmegaConf.structured(RecognizeConfig), node)
         return _with_one_missing(_typed_tree(node))
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
