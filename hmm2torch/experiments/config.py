@@ -68,7 +68,9 @@ class PlaceEMConfig:
     variance_floor: float = 0.01
     tol: float = 1.0e-4
     embedded_iter: int = 1  # HERest-style embedded re-estimation passes on whole runs (0: off)
-    missing: str = "error"  # error: a NaN reading stops training | marginalise: integrated out
+    # error: a NaN reading stops training | marginalise: integrated out; in the recognize job it
+    # follows the top-level ``missing`` (a disagreement is refused)
+    missing: str = "error"
 
     def options(self) -> dict[str, Any]:
         """The ``EMModule`` options (everything but the iteration counts)."""
@@ -242,7 +244,8 @@ class RecognizeConfig:
     min_segment_length: int = 1  # train each model on its segments of at least this many frames
     cache_dir: Optional[str] = None  # reuse the corpus and the trained models across decode-time settings
     hmm: HMMConfig = field(default_factory=HMMConfig)
-    em: PlaceEMConfig = field(default_factory=PlaceEMConfig)
+    # em.missing follows the top-level missing (a disagreement is refused by to_recognize_config)
+    em: PlaceEMConfig = field(default_factory=lambda: PlaceEMConfig(missing="${missing}"))
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     output_dir: str = "${hydra:runtime.output_dir}"
     paths: RecognizePaths = field(default_factory=RecognizePaths)
@@ -273,6 +276,9 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
         from .preflight import resolve_device
 
         device = resolve_device(cfg.decode.device, "decode.device")
+        if cfg.em.missing in ("${missing}", "error"):  # the default follows the top-level key
+            cfg = dataclasses.replace(cfg, em=dataclasses.replace(cfg.em, missing=cfg.missing))
+        cfg = _with_one_missing(cfg)
         return (
             cfg
             if device == cfg.decode.device
@@ -283,7 +289,7 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
     try:
         node = cfg if isinstance(cfg, DictConfig) else OmegaConf.create(cfg)
         node = OmegaConf.merge(OmegaConf.structured(RecognizeConfig), node)
-        return _typed_tree(node)
+        return _with_one_missing(_typed_tree(node))
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None)
         hint = ""
@@ -293,6 +299,17 @@ def to_recognize_config(cfg: Any) -> RecognizeConfig:
             near = nearest_key(str(key), config_keys(OmegaConf.structured(RecognizeConfig)))
             hint = f" (did you mean {near}?)" if near else ""
         raise ValueError(f"{key or 'config'}: {exc}{hint}") from None
+
+
+def _with_one_missing(cfg: RecognizeConfig) -> RecognizeConfig:
+    """``cfg`` when ``em.missing`` (which follows ``missing``) agrees with the top-level
+    ``missing``; a ``ValueError`` naming both otherwise (the job has one missing-reading policy)."""
+    if cfg.em.missing != cfg.missing:
+        raise ValueError(
+            f"em.missing: {cfg.em.missing!r} disagrees with the job's missing: {cfg.missing!r}; set the "
+            "top-level missing only (em.missing follows it)"
+        )
+    return cfg
 
 
 def _typed_tree(node: DictConfig) -> RecognizeConfig:
