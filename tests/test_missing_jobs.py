@@ -39,15 +39,6 @@ TABLE = [
 ]
 
 
-@pytest.fixture(autouse=True)
-def _outside_a_hydra_job():
-    """An in-process Hydra job of an earlier test leaves its HydraConfig set, which would make
-    the data paths relative to that job's start folder."""
-    from hydra.core.hydra_config import HydraConfig
-
-    HydraConfig.instance().cfg = None
-
-
 def _compose(overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose("recognize", overrides=list(overrides))

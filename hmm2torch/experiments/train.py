@@ -357,8 +357,9 @@ def check_training_readings(dm: Any, source: str, missing: str, module: str = "e
     check_missing_policy(missing)
     n_missing = 0
     parts = [("", getattr(dm, "x", None), getattr(dm, "lengths", None))]
-    if getattr(dm, "val", None) is not None:
-        parts.append(("validation ", dm.val[0], dm.val[1]))
+    val = getattr(dm, "val", None)
+    if isinstance(val, (tuple, list)):  # padded arrays; a lazy reader checks its frames as it reads them
+        parts.append(("validation ", val[0], val[1]))
     for part, x, lengths in parts:
         if x is None or lengths is None:
             continue
