@@ -14,7 +14,14 @@ from hmm2torch.emissions import GaussianMixture, StudentTMixture
 from hmm2torch.emissions.robust import DOF_RANGE, build_student_t, solve_dof
 from hmm2torch.training.build import build_model
 
-torch.set_default_dtype(torch.float64)
+
+@pytest.fixture(autouse=True)
+def _float64_by_default():
+    """These tests build their tensors in float64; the default dtype is restored after each."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def _random_t(covariance_type: str, N: int = 2, M: int = 2, D: int = 3, seed: int = 0) -> StudentTMixture:
