@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 FILE_MODE = 0o644
 
@@ -121,3 +121,18 @@ def read_json(path: str | os.PathLike, what: str = "JSON file", max_depth: int =
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the {what} ({exc.strerror})") from None
     return parse_json(text, path, max_depth)
+
+
+def missing_packages(names: Iterable[str]) -> list[str]:
+    """The packages of ``names`` that this install cannot import (looked up, not imported)."""
+    import importlib.util
+
+    out = []
+    for n in names:
+        try:
+            found = importlib.util.find_spec(n) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            out.append(n)
+    return out

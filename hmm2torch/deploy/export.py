@@ -35,7 +35,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..io_utils import atomic_write
+from ..io_utils import atomic_write, missing_packages
 from . import host
 from .bridge import Recogniser, as_recogniser
 from .host import (
@@ -218,21 +218,6 @@ def export_onnx(rec, path: str, window: int = 10, max_lag: int = 100, opset: int
 
 
 ONNX_PACKAGES = ("onnx",)  # what writing the ONNX step needs (the ``deploy`` extra); onnxruntime runs it
-
-
-def missing_packages(names) -> list[str]:
-    """The packages of ``names`` that cannot be imported here (looked up, not imported)."""
-    import importlib.util
-
-    out = []
-    for n in names:
-        try:
-            found = importlib.util.find_spec(n) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            out.append(n)
-    return out
 
 
 def export(

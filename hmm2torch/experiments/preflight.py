@@ -18,6 +18,8 @@ import traceback
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from ..io_utils import missing_packages
+
 FAILED_FILE = "FAILED"  # written into the run folder of a job that raised
 
 # optional packages by what needs them (import name: the extra that installs it)
@@ -65,21 +67,6 @@ def check_writable(folder: str | os.PathLike, key: str) -> None:
             pass
     except OSError as exc:
         raise ValueError(f"{key}={folder}: the output folder cannot be written ({exc.strerror or exc})") from None
-
-
-def missing_packages(names: Iterable[str]) -> list[str]:
-    """The packages of ``names`` that this install cannot import (looked up, not imported)."""
-    import importlib.util
-
-    out = []
-    for n in names:
-        try:
-            found = importlib.util.find_spec(n) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            out.append(n)
-    return out
 
 
 def check_packages(needed: Mapping[str, str]) -> None:
