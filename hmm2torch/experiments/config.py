@@ -249,7 +249,7 @@ class RecognizeConfig:
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     output_dir: str = "${hydra:runtime.output_dir}"
     paths: RecognizePaths = field(default_factory=RecognizePaths)
-    ckpt_path: Any = None  # resume the place models' EM: a run folder, or {track: file}
+    ckpt_path: Any = None  # resume the place models' EM: a run folder, a checkpoint file in one, or {track: file}
     corpus: Any = None
     features: Any = None
     recognition: RecognitionConfig = field(default_factory=RecognitionConfig)

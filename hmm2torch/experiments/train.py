@@ -306,41 +306,18 @@ def check_root_keys(cfg) -> None:
 
 
 def warm_up_kernels(module, dm) -> float:
-    """Compile (or load from numba's cache) the kernels of training before the first epoch, as a
-    step of its own, so that the progress bar times EM iterations only: one EM iteration of a copy
-    of the first class model on its training data, with the module's EM options (initialisation,
-    E-step, M-step), and the log-likelihood of the data. Returns the seconds it took."""
-    import copy
-    import time
+    """The train job's kernels (:func:`.warmup.prepare_kernels`) before the first epoch: its
+    class models with the module's EM options (no EM step for a gradient module) and the data's
+    missing-reading policy. Returns the seconds it took."""
+    from .warmup import prepare_kernels
 
-    import torch
-
-    models = getattr(module, "models", None)
+    models = list(getattr(module, "models", None) or [])
     if not models or not hasattr(dm, "class_data"):
         return 0.0
-    t0 = time.perf_counter()
-    log.info("preparing the numba kernels (compiled on the first run of an install, then read from numba's cache)")
-    dm.setup("fit")
-    x, ln = dm.class_data(0)
-    model = copy.deepcopy(models[0])
-    dtype = next((p.dtype for p in model.parameters() if p.is_floating_point()), torch.float32)
-    x = x.to(dtype)
     config = getattr(module, "config", None)
-    if dataclasses.is_dataclass(config) and hasattr(config, "algorithm"):
-        from ..training.em import fit
-
-        options = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-        fit(model, x, ln.cpu(), log_summary=False, **{**options, "n_iter": 1})
+    em = config if dataclasses.is_dataclass(config) and hasattr(config, "algorithm") else None
     missing = str(getattr(config, "missing", "error"))
-    with torch.no_grad():
-        model.log_likelihood(x, ln.cpu(), missing=missing)
-        if getattr(dm, "val", None) is not None:  # the validation pass, on its own batch sizes
-            xv, lv = dm.class_data(0, "val")
-            if xv.shape[0]:
-                model.log_likelihood(xv.to(dtype), lv.cpu(), missing=missing)
-    seconds = time.perf_counter() - t0
-    log.info("kernels ready (%.1f s)", seconds)
-    return seconds
+    return prepare_kernels(models, names=getattr(module, "names", None), em=em, missing=missing)
 
 
 def check_training_readings(dm: Any, source: str, missing: str, module: str = "em") -> int:

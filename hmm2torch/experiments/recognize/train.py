@@ -29,6 +29,7 @@ from ...recognition.discriminative_lightning import fine_tune_place_models
 from ...recognition.embedded import embedded_fit_lightning, label_sequence
 from ...recognition.grammar import Grammar, estimate_edges, parse_grammar
 from ...training.build import build_emission, build_model
+from ..warmup import DecodeWarmUp, prepare_kernels
 from ..config import HMMConfig, PlaceEMConfig, RecognitionConfig, RecognizeConfig, plain
 from .cache import Cache
 from .data import JobData, TrackFeatures, resolve_data_path
@@ -106,13 +107,17 @@ def train_track_models(
     ckpt_path: str | None = None,
     val_split: str | None = None,
     progress_bar: bool = True,
+    decode: DecodeWarmUp | None = None,
 ) -> tuple[dict[str, HMM2], dict]:
     """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
     training segments (those of at least ``min_length`` frames) through Lightning
     (``training.lightning.fit_em``: one epoch per EM iteration, ``em.n_iter`` of them).
     ``callbacks`` and ``logger`` (tags ``train/loglik/<track>/<label>``, ...) go to its Trainer,
     which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments give the
-    ``val/loglik_per_frame`` curves. Returns (label -> model, label -> FitResult)."""
+    ``val/loglik_per_frame`` curves. Before the first progress bar the kernels of these
+    models' EM, validation and (with ``decode``) embedded passes and decoding are prepared, as
+    a step of its own (:func:`..warmup.prepare_kernels`). Returns (label -> model, label ->
+    FitResult)."""
     from ...training.lightning import fit_em
 
     labels = labels or [
@@ -136,6 +141,7 @@ def train_track_models(
             val.append((vb.x.double(), vb.lengths) if vb is not None else None)
         emission = place_emission(hmm, n_features, seed=i)
         models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
+    prepare_kernels(models, names=labels, em=em.options(), missing=em.missing, decode=decode)
     _, res = fit_em(
         models,
         xs,
@@ -188,11 +194,20 @@ def segment_em(
         ckpt_path=ctx.resume.get(track),
         val_split="validation" if data.val_runs else None,
         progress_bar=ctx.progress_bar,
+        decode=decode_warm_up(cfg, track),
     )
     fits = {
         k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan")) for k, v in res.items()
     }
     return models, fits, max((len(v.log_likelihoods) for v in res.values()), default=0)
+
+
+def decode_warm_up(cfg: RecognizeConfig, track: str) -> DecodeWarmUp | None:
+    """What the job decodes ``track`` with, for the kernels' warm-up: its grammar, the beam and
+    whether embedded passes run (None when decoding runs off the CPU: no numba kernel)."""
+    if str(cfg.decode.device) != "cpu":
+        return None
+    return DecodeWarmUp(grammar_text(cfg.recognition, track), cfg.decode.beam, cfg.em.embedded_iter > 0)
 
 
 def track_grammar(rec: RecognitionConfig, track: str, labels: list[str], label_sequences: list[list[str]]) -> Grammar:
@@ -233,8 +248,18 @@ def embedded_passes(
             if isinstance(cb, ModelCheckpoint)
         ],
         logger=ctx.logger,
-        ckpt_path=resume_checkpoint(ctx.ckpt_path, f"{track}/embedded") if ctx.resume.get(track) else None,
+        ckpt_path=_embedded_resume(ctx, track, step_offset),
     ).log_likelihoods
+
+
+def _embedded_resume(ctx: TrainContext, track: str, n_em: int) -> str | None:
+    """The embedded passes' checkpoint to resume from: only when the track's EM resumed at
+    ``n_em`` iterations and trained none since (the passes then start from the models they
+    started from in the earlier run); after further EM iterations they run anew."""
+    em_ckpt = ctx.resume.get(track)
+    if not em_ckpt or checkpoint_step(em_ckpt) != n_em:
+        return None
+    return resume_checkpoint(ctx.ckpt_path, f"{track}/embedded")
 
 
 def train_track(cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainContext, timings: dict) -> TrackModels:
@@ -385,7 +410,8 @@ def resume_checkpoint(spec: Any, track: str) -> str | None:
     """The Lightning checkpoint a track's EM resumes from, by ``ckpt_path`` (``spec``): an
     earlier run's output folder or its ``checkpoints/`` folder (each track from its
     ``<track>/last.ckpt`` there, or a later ``iterNNN.ckpt``; a track without one trains from the
-    start) or a mapping ``{track: file}``. Paths as in ``resolve_data_path``; a missing one is a
+    start), a checkpoint file in such a folder (its track from it, the others as from the
+    folder) or a mapping ``{track: file}``. Paths as in ``resolve_data_path``; a missing one is a
     ``ValueError``."""
     if not spec:
         return None
@@ -397,10 +423,13 @@ def resume_checkpoint(spec: Any, track: str) -> str | None:
             raise ValueError(f"ckpt_path.{track}: no checkpoint file {p}")
         return str(p)
     root = resolve_data_path(spec)
+    if root.is_file():
+        return _checkpoint_file(root, track)
     if not root.is_dir():
         raise ValueError(
-            f"ckpt_path: {root} is not a folder (an earlier run's output folder or its checkpoints/ "
-            f"folder; or {{track: file}} for single checkpoints)"
+            f"ckpt_path: {root} is neither a folder (an earlier run's output folder or its checkpoints/ "
+            f"folder) nor a checkpoint file in one (<run>/checkpoints/<track>/iterNNN.ckpt); or give "
+            f"{{track: file}}"
         )
     for d in (root / "checkpoints" / track, root / track):
         latest = _latest_checkpoint(d)
@@ -410,14 +439,33 @@ def resume_checkpoint(spec: Any, track: str) -> str | None:
     return None
 
 
+def _checkpoint_file(path: Path, track: str) -> str | None:
+    """A checkpoint file of an earlier run (``<run>/checkpoints/<track>/<file>``): ``track``'s
+    own resumes from it, every other track from the run's checkpoints as for a run folder."""
+    folder = next((p for p in path.parents if p.name == "checkpoints"), None)
+    if folder is None:
+        raise ValueError(
+            f"ckpt_path: {path} is not in a run's checkpoints/<track>/ folder, so its track is unknown; "
+            f"give {{track: file}}"
+        )
+    if path.parent.relative_to(folder).as_posix() == track:
+        return str(path)
+    return resume_checkpoint(str(folder), track)
+
+
+def checkpoint_step(path: str) -> int:
+    """The global step (EM iterations done) a Lightning checkpoint was saved at (-1: none)."""
+    ck = load_checkpoint(path, "training checkpoint")
+    return int(ck.get("global_step", -1)) if isinstance(ck, dict) else -1
+
+
 def _latest_checkpoint(folder: Path) -> str | None:
     """``last.ckpt`` of a checkpoint folder, or its ``iterNNN.ckpt`` of a later iteration (a run
     killed between writing the two)."""
     last = folder / "last.ckpt"
     if not last.is_file():
         return None
-    ck = load_checkpoint(last, "training checkpoint")
-    step = int(ck.get("global_step", -1)) if isinstance(ck, dict) else -1
+    step = checkpoint_step(str(last))
     later = [
         (int(m.group(1)), p)
         for p in folder.glob("iter*.ckpt")

@@ -1,0 +1,219 @@
+"""The numba kernels of a job, compiled (or read from numba's cache) as a step of its own before
+the first progress bar, so that the bar's rate and ETA time EM iterations only.
+
+``prepare_kernels(models, em=..., decode=...)`` runs, on copies of the job's models and on
+synthetic frames of their size and dtype, every operation the job's first EM iteration,
+validation, embedded passes and decoding call: the E-step (``accumulate``, as the Lightning
+module runs it, and ``fit_many`` over two models, as the grouped density kernels serve it),
+the M-step, the log-likelihood, the embedded statistics and the network's Viterbi. Each runs
+on one sequence and on ``2 * LANES`` sequences (the exact per-sequence kernels and the lane
+kernels), once with every kernel on its serial twin and once with every kernel parallel
+(``numba_jit.SERIAL_WORK`` set to 0 and back), so that whichever the job's sizes pick is ready.
+Both jobs (``hmm2-train``, ``hmm2-recognize``) call it; it logs "preparing the numba kernels"
+then "kernels ready (N s)". A kind of model (emission type, covariance type, mixture or not,
+dtype, missing-reading policy, decoding) already prepared in this process is not prepared
+again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import logging
+import math
+import time
+import warnings
+from typing import Iterator, Sequence
+
+import torch
+
+from ..model import HMM2
+
+__all__ = ["DecodeWarmUp", "prepare_kernels", "kernel_kind"]
+
+log = logging.getLogger("hmm2torch.experiments")
+
+_PREPARED: set[tuple] = set()  # the kinds whose kernels this process has prepared
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeWarmUp:
+    """What decoding needs to be prepared: the grammar text over the models' names (a network
+    is compiled from it, as the compile stage does), the beam (``None``: the numba Viterbi;
+    a number: the torch beam search, no kernel) and whether the embedded passes run."""
+
+    grammar: str
+    beam: float | None = None
+    embedded: bool = False
+
+
+def kernel_kind(model: HMM2, missing: str, em: bool, decode: DecodeWarmUp | None) -> tuple:
+    """What decides which kernel variants a model's operations compile: its emission's type,
+    covariance type and component count (one component or a mixture), its dtype, the
+    missing-reading policy, EM or not, decoding (and its beam) or not."""
+    emission = model.emission
+    n_components = int(getattr(emission, "n_components", 1))
+    return (
+        type(emission).__qualname__,
+        str(getattr(emission, "covariance_type", "")),
+        min(n_components, 2),
+        str(model.dtype),
+        missing,
+        em,
+        None if decode is None else (decode.beam is None, decode.embedded),
+    )
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """No log record below ERROR and no warning from the synthetic runs (their safeguards, a
+    state without occupancy, ... say nothing about the job's data)."""
+    previous = logging.root.manager.disable
+    logging.disable(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logging.disable(previous)
+
+
+@contextlib.contextmanager
+def _serial_work(work: float) -> Iterator[None]:
+    """Every ``launch`` of this block picks its serial twin below ``work`` inner-loop updates."""
+    from .. import numba_jit
+
+    old = numba_jit.SERIAL_WORK
+    numba_jit.SERIAL_WORK = work
+    try:
+        yield
+    finally:
+        numba_jit.SERIAL_WORK = old
+
+
+def _frames(model: HMM2, n_seqs: int, length: int, missing: str, gen: torch.Generator) -> torch.Tensor:
+    """Synthetic frames (n_seqs, length, D) in the model's dtype; under ``marginalise`` one
+    reading of the first sequence is NaN (the marginal densities' path)."""
+    x = torch.randn(n_seqs, length, model.emission.n_features, generator=gen, dtype=torch.float64)
+    if missing == "marginalise":
+        x[0, 1, 0] = float("nan")
+    return x.to(model.dtype)
+
+
+def _em_options(em, missing: str) -> dict:
+    if dataclasses.is_dataclass(em):
+        options = {f.name: getattr(em, f.name) for f in dataclasses.fields(em)}
+    else:
+        options = dict(em)
+    options.pop("mixture_schedule", None)
+    options.pop("split_every", None)
+    return {**options, "n_iter": 1, "tol": 0.0, "missing": missing}
+
+
+def _run_once(
+    models: Sequence[HMM2], names: Sequence[str], em, missing: str, decode: DecodeWarmUp | None, length: int
+) -> None:
+    """Every operation of the job, on one sequence and on ``2 * LANES`` sequences."""
+    from .. import kernels
+    from ..training.em import accumulate, fit_many, new_stats
+
+    gen = torch.Generator().manual_seed(0)
+    lead = models[0]
+    options = _em_options(em, missing) if em is not None else None
+    for n_seqs in (1, 2 * kernels.LANES):
+        x = _frames(lead, n_seqs, length, missing, gen)
+        lengths = torch.full((n_seqs,), length, dtype=torch.long)
+        if n_seqs > 1:
+            lengths[-1] = length - 1  # padding, as in any batch of unequal sequences
+        pair = [copy.deepcopy(m) for m in models[:2]]
+        if options is not None:
+            fit_many(pair, [x] * len(pair), [lengths] * len(pair), log_summary=False, **options)
+            stats = new_stats(pair[0])
+            accumulate(pair[0], stats, x, lengths, options.get("algorithm", "baum_welch"), missing=missing)
+        with torch.no_grad():
+            pair[0].log_likelihood(x, lengths, missing=missing)
+    if decode is not None:
+        _decode_once(models, names, em, missing, decode, length, gen)
+
+
+def _decode_once(
+    models: Sequence[HMM2],
+    names: Sequence[str],
+    em,
+    missing: str,
+    decode: DecodeWarmUp,
+    length: int,
+    gen: torch.Generator,
+) -> None:
+    """The network's Viterbi (as the validation grid and the test decode run it) and, with
+    ``decode.embedded``, one embedded pass, on copies of the models."""
+    from .. import kernels
+    from ..recognition.decode import recognize
+    from ..recognition.embedded import embedded_fit
+    from ..recognition.grammar import parse_grammar
+    from ..recognition.network import compile_network
+
+    copies = {name: copy.deepcopy(m) for name, m in zip(names, models)}
+    if em is not None:  # trained-looking parameters: one EM iteration on synthetic frames
+        from ..training.em import fit_many
+
+        xs = [_frames(m, 4, length, missing, gen) for m in copies.values()]
+        fit_many(
+            list(copies.values()),
+            xs,
+            [torch.full((4,), length)] * len(xs),
+            log_summary=False,
+            **_em_options(em, missing),
+        )
+    grammar = parse_grammar(decode.grammar, models=list(copies))
+    lead = next(iter(copies.values()))
+    if decode.embedded and em is not None:
+        order = list(copies)
+        runs = [(_frames(lead, 1, length * len(order), missing, gen)[0], order) for _ in range(2)]
+        options = {k: v for k, v in _em_options(em, missing).items() if k not in ("n_iter", "tol")}
+        embedded_fit(copies, runs, n_iter=1, **options)
+    network = compile_network(grammar, copies, entry_penalty=-1.0)
+    with torch.no_grad():
+        for n_seqs in (1, 2 * kernels.LANES):
+            x = _frames(lead, n_seqs, 3 * length, missing, gen).to(torch.float64)
+            recognize(network, x, torch.full((n_seqs,), 3 * length), beam=decode.beam, missing=missing)
+
+
+def prepare_kernels(
+    models: Sequence[HMM2],
+    *,
+    names: Sequence[str] | None = None,
+    em=None,
+    missing: str = "error",
+    decode: DecodeWarmUp | None = None,
+) -> float:
+    """Compile (or read from numba's cache) the kernels that ``models``' training and decoding
+    use, before the first epoch. ``models``: the job's models (not changed: copies are used),
+    of one kind (their first is the kind's); ``names``: theirs (default ``m0``, ``m1``, ...);
+    ``em``: the EM options (an ``EMConfig`` or a mapping of its fields; None: no EM step, the
+    log-likelihood only, as for gradient training); ``missing``: the job's missing-reading
+    policy; ``decode``: the grammar (and beam) when the job decodes. Logs the step and returns
+    its seconds (0.0 when this kind was prepared already in this process, or there is no model)."""
+    from ..numba_jit import HAVE_NUMBA
+
+    models = [m for m in models if isinstance(m, HMM2)]
+    if not models or not HAVE_NUMBA:
+        return 0.0
+    names = list(names) if names is not None else [f"m{i}" for i in range(len(models))]
+    if len(names) != len(models):
+        raise ValueError(f"names: expected {len(models)} names (one per model), got {len(names)}")
+    kind = kernel_kind(models[0], missing, em is not None, decode)
+    if kind in _PREPARED:
+        return 0.0
+    log.info("preparing the numba kernels (compiled on the first run of an install, then read from numba's cache)")
+    t0 = time.perf_counter()
+    length = max(64, 3 * max(int(m.n_states) for m in models))
+    with _quiet():
+        for work in (math.inf, 0.0):  # every kernel serial, then every kernel parallel
+            with _serial_work(work):
+                _run_once(models, names, em, missing, decode, length)
+    seconds = time.perf_counter() - t0
+    _PREPARED.add(kind)
+    log.info("kernels ready (%.1f s)", seconds)
+    return seconds
