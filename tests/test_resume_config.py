@@ -207,3 +207,17 @@ def test_recognize_resumed_from_an_interrupted_run_alone_equals_the_uninterrupte
         assert _rates(resumed) == _rates(whole)
         assert not (resumed / "checkpoints" / "right" / "iter001.ckpt").exists()  # restored, not retrained
         assert (resumed / "checkpoints" / "right" / "iter002.ckpt").is_file()
+
+
+def test_the_embedded_passes_resume_only_when_the_track_trained_no_further(tmp_path):
+    from hmm2torch.experiments.recognize.train import TrainContext, _embedded_resume
+
+    run = _recognize_run_folder(tmp_path, ["experiment=indoor"])
+    (run / "checkpoints" / "left" / "embedded").mkdir()
+    torch.save({"global_step": 4}, run / "checkpoints" / "left" / "embedded" / "last.ckpt")
+    ctx = TrainContext(str(tmp_path / "new"), resume={"left": str(run / "checkpoints" / "left" / "last.ckpt")})
+    ctx.ckpt_path = str(run)
+    assert _embedded_resume(ctx, "left", 2) == str(run / "checkpoints" / "left" / "embedded" / "last.ckpt")
+    # EM went on past the checkpoint (em.n_iter raised): the earlier passes began from other models
+    assert _embedded_resume(ctx, "left", 3) is None
+    assert _embedded_resume(ctx, "right", 3) is None  # the track did not resume
