@@ -3,12 +3,12 @@ the first progress bar, so that the bar's rate and ETA time EM iterations only.
 
 ``prepare_kernels(models, em=..., decode=...)`` runs, on copies of the job's models and on
 synthetic frames of their size and dtype, every operation the job's first EM iteration,
-validation, embedded passes and decoding call: the E-step (``accumulate``, as the Lightning
-module runs it, and ``fit_many`` over two models, as the grouped density kernels serve it),
-the M-step, the log-likelihood, the embedded statistics and the network's Viterbi. Each runs
-on one sequence and on ``2 * LANES`` sequences (the exact per-sequence kernels and the lane
-kernels), once with every kernel on its serial twin and once with every kernel parallel
-(``numba_jit.SERIAL_WORK`` set to 0 and back), so that whichever the job's sizes pick is ready.
+validation, embedded passes and decoding call: the initialisation and one iteration
+(``fit``), the E-step as the Lightning EM module runs it (``accumulate``), the log-likelihood, the embedded statistics and the network's
+Viterbi. Each runs on one sequence and on ``2 * LANES`` sequences (the exact per-sequence
+kernels and the lane kernels), once with every kernel on its serial twin and, when numba runs
+several threads, once with every kernel parallel (``numba_jit.SERIAL_WORK`` set to 0 and
+back), so that whichever the job's sizes pick is ready.
 Both jobs (``hmm2-train``, ``hmm2-recognize``) call it; it logs "preparing the numba kernels"
 then "kernels ready (N s)". A kind of model (emission type, covariance type, mixture or not,
 dtype, missing-reading policy, decoding) already prepared in this process is not prepared
@@ -111,12 +111,21 @@ def _em_options(em, missing: str) -> dict:
     return {**options, "n_iter": 1, "tol": 0.0, "missing": missing}
 
 
+def _em_iteration(model: HMM2, x: torch.Tensor, lengths: torch.Tensor, options: dict) -> None:
+    """The job's initialisation and one EM iteration of ``model`` (``fit``: the configured
+    initialisation, e.g. a left-right model's Viterbi passes, then one iteration), and the E-step
+    as the Lightning EM module runs it (``accumulate``)."""
+    from ..training.em import accumulate, fit, new_stats
+
+    fit(model, x, lengths, log_summary=False, **options)
+    accumulate(model, new_stats(model), x, lengths, options.get("algorithm", "baum_welch"), missing=options["missing"])
+
+
 def _run_once(
     models: Sequence[HMM2], names: Sequence[str], em, missing: str, decode: DecodeWarmUp | None, length: int
 ) -> None:
     """Every operation of the job, on one sequence and on ``2 * LANES`` sequences."""
     from .. import kernels
-    from ..training.em import accumulate, fit_many, new_stats
 
     gen = torch.Generator().manual_seed(0)
     lead = models[0]
@@ -126,13 +135,11 @@ def _run_once(
         lengths = torch.full((n_seqs,), length, dtype=torch.long)
         if n_seqs > 1:
             lengths[-1] = length - 1  # padding, as in any batch of unequal sequences
-        pair = [copy.deepcopy(m) for m in models[:2]]
+        model = copy.deepcopy(lead)
         if options is not None:
-            fit_many(pair, [x] * len(pair), [lengths] * len(pair), log_summary=False, **options)
-            stats = new_stats(pair[0])
-            accumulate(pair[0], stats, x, lengths, options.get("algorithm", "baum_welch"), missing=missing)
+            _em_iteration(model, x, lengths, options)
         with torch.no_grad():
-            pair[0].log_likelihood(x, lengths, missing=missing)
+            model.log_likelihood(x, lengths, missing=missing)
     if decode is not None:
         _decode_once(models, names, em, missing, decode, length, gen)
 
@@ -156,16 +163,8 @@ def _decode_once(
 
     copies = {name: copy.deepcopy(m) for name, m in zip(names, models)}
     if em is not None:  # trained-looking parameters: one EM iteration on synthetic frames
-        from ..training.em import fit_many
-
-        xs = [_frames(m, 4, length, missing, gen) for m in copies.values()]
-        fit_many(
-            list(copies.values()),
-            xs,
-            [torch.full((4,), length)] * len(xs),
-            log_summary=False,
-            **_em_options(em, missing),
-        )
+        for m in copies.values():
+            _em_iteration(m, _frames(m, 4, length, missing, gen), torch.full((4,), length), _em_options(em, missing))
     grammar = parse_grammar(decode.grammar, models=list(copies))
     lead = next(iter(copies.values()))
     if decode.embedded and em is not None:
@@ -195,7 +194,7 @@ def prepare_kernels(
     log-likelihood only, as for gradient training); ``missing``: the job's missing-reading
     policy; ``decode``: the grammar (and beam) when the job decodes. Logs the step and returns
     its seconds (0.0 when this kind was prepared already in this process, or there is no model)."""
-    from ..numba_jit import HAVE_NUMBA
+    from ..numba_jit import HAVE_NUMBA, num_threads
 
     models = [m for m in models if isinstance(m, HMM2)]
     if not models or not HAVE_NUMBA:
@@ -209,10 +208,14 @@ def prepare_kernels(
     log.info("preparing the numba kernels (compiled on the first run of an install, then read from numba's cache)")
     t0 = time.perf_counter()
     length = max(64, 3 * max(int(m.n_states) for m in models))
-    with _quiet():
-        for work in (math.inf, 0.0):  # every kernel serial, then every kernel parallel
-            with _serial_work(work):
-                _run_once(models, names, em, missing, decode, length)
+    # every kernel on its serial twin, then (when numba runs several threads) every kernel parallel
+    passes = [("serial", math.inf)] + ([("parallel", 0.0)] if num_threads() > 1 else [])
+    for k, (what, work) in enumerate(passes):
+        t_pass = time.perf_counter()
+        with _quiet(), _serial_work(work):
+            _run_once(models, names, em, missing, decode, length)
+        if len(passes) > 1:
+            log.info("  %s variants done (%d of %d, %.1f s)", what, k + 1, len(passes), time.perf_counter() - t_pass)
     seconds = time.perf_counter() - t0
     _PREPARED.add(kind)
     log.info("kernels ready (%.1f s)", seconds)
