@@ -26,3 +26,18 @@ def test_demo_clock_starts_after_a_warm_up_call(monkeypatch):
     r = run_demo(n_sequences=4, length=20)
     assert events.count("ll") == 2 and events.index("ll") < events.index("clock")
     assert r.seconds > 0
+
+
+def test_demo_warm_up_runs_the_timed_batch_itself(monkeypatch):
+    """The warm-up call takes the same batch as the timed one, so the kernel variants that batch's
+    size picks (lanes rather than one sequence per thread) are compiled before the clock starts."""
+    from hmm2torch.experiments import demo
+    from hmm2torch.model import HMM2
+
+    shapes: list[tuple] = []
+    real_vit = HMM2.viterbi
+    monkeypatch.setattr(
+        HMM2, "viterbi", lambda self, x, *a, **k: (shapes.append(tuple(x.shape)), real_vit(self, x, *a, **k))[1]
+    )
+    demo.run_demo(n_sequences=40, length=20)
+    assert len(shapes) == 2 and shapes[0] == shapes[1] == (40, 20, 3)

@@ -17,7 +17,7 @@ class DemoResult(NamedTuple):
     agreement: float  # share of frames whose decoded state is the true one
     log_lik_per_frame: float
     frames: int
-    seconds: float  # forward + Viterbi of the batch, after a warm-up call (kernel compilation not counted)
+    seconds: float  # forward + Viterbi of the batch, after a warm-up call on it (kernel compilation not counted)
 
 
 def left_right_demo_model(
@@ -61,8 +61,10 @@ def run_demo(n_sequences: int = 64, length: int = 80, seed: int = 0) -> DemoResu
     x, states = model.sample(n_sequences, length, generator=gen)
     lengths = torch.randint(length // 2, length + 1, (n_sequences,), generator=gen)
     with torch.no_grad():
-        model.log_likelihood(x[:1], lengths[:1])  # warm-up: the kernels compile (or load from the cache) here
-        model.viterbi(x[:1], lengths[:1])
+        # warm-up on the same batch: the kernel variants its size picks (the lane kernels, serial or
+        # parallel) compile (or load from numba's cache) here, not on the clock
+        model.log_likelihood(x, lengths)
+        model.viterbi(x, lengths)
         t0 = time.perf_counter()
         ll = model.log_likelihood(x, lengths)
         decoded = model.viterbi(x, lengths).states
@@ -79,7 +81,9 @@ def main() -> None:
     print(f"  sampled {r.frames} frames in 64 sequences of mixed length")
     print(f"  log-likelihood per frame: {r.log_lik_per_frame:.3f}")
     print(f"  Viterbi agreement with the true states: {100 * r.agreement:.1f}%")
-    print(f"  forward + Viterbi took {r.seconds * 1e3:.1f} ms (after a one-sequence warm-up that compiles the kernels)")
+    print(
+        f"  forward + Viterbi took {r.seconds * 1e3:.1f} ms (after an untimed warm-up call on the same batch, which compiles the kernels)"
+    )
 
 
 if __name__ == "__main__":
