@@ -137,3 +137,20 @@ def test_prepare_kernels_leaves_the_models_alone_and_runs_once_per_kind(caplog):
     with pytest.raises(ValueError, match="names: expected 2 names"):
         warmup._PREPARED.discard(kind)
         warmup.prepare_kernels(models, names=["a"])
+
+
+def test_the_parallel_variants_are_prepared_only_where_the_jobs_sizes_reach_them(monkeypatch):
+    from hmm2torch import numba_jit
+    from hmm2torch.experiments import warmup
+    from hmm2torch.training.build import build_emission, build_model
+
+    model = build_model(build_emission(3, 4, n_components=1, covariance_type="full", seed=0), 3, end="exit")
+    per_frame = 3 * model.structure.n_triples + model.n_states * 4 * 4
+    monkeypatch.setattr(numba_jit, "num_threads", lambda: 2)
+    frames_at_threshold = -(-numba_jit.SERIAL_WORK // per_frame)  # ceil
+    assert warmup._reaches_parallel([model], frames_at_threshold)
+    assert not warmup._reaches_parallel([model], frames_at_threshold - 1)
+    assert warmup._reaches_parallel([model, model], frames_at_threshold // 2 + 1)  # a network holds both
+    assert warmup._reaches_parallel([model], None)  # sizes unknown: prepared
+    monkeypatch.setattr(numba_jit, "num_threads", lambda: 1)
+    assert not warmup._reaches_parallel([model], None)  # one thread: never parallel

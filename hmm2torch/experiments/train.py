@@ -317,7 +317,22 @@ def warm_up_kernels(module, dm) -> float:
     config = getattr(module, "config", None)
     em = config if dataclasses.is_dataclass(config) and hasattr(config, "algorithm") else None
     missing = str(getattr(config, "missing", "error"))
-    return prepare_kernels(models, names=getattr(module, "names", None), em=em, missing=missing)
+    return prepare_kernels(
+        models, names=getattr(module, "names", None), em=em, missing=missing, largest_frames=_train_frames(dm)
+    )
+
+
+def _train_frames(dm: Any) -> int | None:
+    """The training frames of an in-memory data module (``lengths``: one tensor, or one per
+    class), the most one E-step call can hold; None for a lazy reader (sizes not known here)."""
+    import torch
+
+    lengths = getattr(dm, "lengths", None)
+    if isinstance(lengths, torch.Tensor):
+        return int(lengths.sum())
+    if isinstance(lengths, (list, tuple)) and all(isinstance(ln, torch.Tensor) for ln in lengths):
+        return int(sum(int(ln.sum()) for ln in lengths))
+    return None
 
 
 def check_training_readings(dm: Any, source: str, missing: str, module: str = "em") -> int:

@@ -7,8 +7,9 @@ validation, embedded passes and decoding call: the initialisation and one iterat
 (``fit``), the E-step as the Lightning EM module runs it (``accumulate``), the log-likelihood, the embedded statistics and the network's
 Viterbi. Each runs on one sequence and on ``2 * LANES`` sequences (the exact per-sequence
 kernels and the lane kernels), once with every kernel on its serial twin and, when numba runs
-several threads, once with every kernel parallel (``numba_jit.SERIAL_WORK`` set to 0 and
-back), so that whichever the job's sizes pick is ready.
+several threads and the job's largest call can reach the parallel kernels' threshold
+(``numba_jit.SERIAL_WORK``, estimated from the job's frame count), once with every kernel
+parallel (``SERIAL_WORK`` set to 0 and back), so that whichever the job's sizes pick is ready.
 Both jobs (``hmm2-train``, ``hmm2-recognize``) call it; it logs "preparing the numba kernels"
 then "kernels ready (N s)". A kind of model (emission type, covariance type, mixture or not,
 dtype, missing-reading policy, decoding) already prepared in this process is not prepared
@@ -179,6 +180,26 @@ def _decode_once(
             recognize(network, x, torch.full((n_seqs,), 3 * length), beam=decode.beam, missing=missing)
 
 
+def _reaches_parallel(models: Sequence[HMM2], largest_frames: int | None) -> bool:
+    """Whether a call of the job can take a parallel kernel: numba runs several threads and
+    ``largest_frames`` frames times the models' work per frame (every triple three times, as
+    the posteriors count it, plus the densities' ``N D^2`` per component, summed over the models:
+    a network holds them all) reach ``SERIAL_WORK``. Unknown sizes count as reaching it."""
+    from .. import numba_jit
+
+    if numba_jit.num_threads() < 2:
+        return False
+    if largest_frames is None:
+        return True
+    per_frame = 0.0
+    for m in models:
+        d = int(m.emission.n_features)
+        per_frame += 3.0 * int(m.structure.n_triples) + int(m.n_states) * d * d * int(
+            getattr(m.emission, "n_components", 1)
+        )
+    return float(largest_frames) * per_frame >= numba_jit.SERIAL_WORK
+
+
 def prepare_kernels(
     models: Sequence[HMM2],
     *,
@@ -186,15 +207,18 @@ def prepare_kernels(
     em=None,
     missing: str = "error",
     decode: DecodeWarmUp | None = None,
+    largest_frames: int | None = None,
 ) -> float:
     """Compile (or read from numba's cache) the kernels that ``models``' training and decoding
     use, before the first epoch. ``models``: the job's models (not changed: copies are used),
     of one kind (their first is the kind's); ``names``: theirs (default ``m0``, ``m1``, ...);
     ``em``: the EM options (an ``EMConfig`` or a mapping of its fields; None: no EM step, the
     log-likelihood only, as for gradient training); ``missing``: the job's missing-reading
-    policy; ``decode``: the grammar (and beam) when the job decodes. Logs the step and returns
+    policy; ``decode``: the grammar (and beam) when the job decodes; ``largest_frames``: the
+    frames of the job's largest call (None: unknown, the parallel variants are prepared too
+    whenever numba runs several threads). Logs the step and returns
     its seconds (0.0 when this kind was prepared already in this process, or there is no model)."""
-    from ..numba_jit import HAVE_NUMBA, num_threads
+    from ..numba_jit import HAVE_NUMBA
 
     models = [m for m in models if isinstance(m, HMM2)]
     if not models or not HAVE_NUMBA:
@@ -209,7 +233,7 @@ def prepare_kernels(
     t0 = time.perf_counter()
     length = max(64, 3 * max(int(m.n_states) for m in models))
     # every kernel on its serial twin, then (when numba runs several threads) every kernel parallel
-    passes = [("serial", math.inf)] + ([("parallel", 0.0)] if num_threads() > 1 else [])
+    passes = [("serial", math.inf)] + ([("parallel", 0.0)] if _reaches_parallel(models, largest_frames) else [])
     for k, (what, work) in enumerate(passes):
         t_pass = time.perf_counter()
         with _quiet(), _serial_work(work):

@@ -141,7 +141,8 @@ def train_track_models(
             val.append((vb.x.double(), vb.lengths) if vb is not None else None)
         emission = place_emission(hmm, n_features, seed=i)
         models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
-    prepare_kernels(models, names=labels, em=em.options(), missing=em.missing, decode=decode)
+    largest = max([int(ln.sum()) for ln in lens] + [int(v[1].sum()) for v in val if v is not None])
+    prepare_kernels(models, names=labels, em=em.options(), missing=em.missing, decode=decode, largest_frames=largest)
     _, res = fit_em(
         models,
         xs,
