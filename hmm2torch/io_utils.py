@@ -4,6 +4,7 @@ and safe reading (regular files only, JSON of bounded nesting)."""
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -121,6 +122,33 @@ def read_json(path: str | os.PathLike, what: str = "JSON file", max_depth: int =
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the {what} ({exc.strerror})") from None
     return parse_json(text, path, max_depth)
+
+
+def finite_real(value: Any) -> bool:
+    """Whether ``value`` is a real number (not a bool) that is finite as a float (an integer
+    beyond the float range is not)."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or type(value).__name__ == "bool_":
+        return False
+    try:
+        return math.isfinite(value)
+    except (OverflowError, TypeError, ValueError):
+        return False
+
+
+def short_repr(value: Any, n: int = 60) -> str:
+    """``repr(value)`` cut to ``n`` characters, safe for any value (an integer too long for
+    ``repr``, an object whose ``repr`` fails), for error messages."""
+    try:
+        text = repr(value)
+    except ValueError:  # int beyond sys.get_int_max_str_digits()
+        if isinstance(value, int):
+            return f"an integer of {int(value.bit_length() * 0.30103) + 1} digits"
+        text = f"<{type(value).__name__}>"
+    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real error
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= n else text[: n - 3] + "..."
 
 
 def missing_packages(names: Iterable[str]) -> list[str]:

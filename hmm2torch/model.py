@@ -3,7 +3,6 @@ a batch of sequences to the pure inference functions."""
 
 from __future__ import annotations
 
-import math
 
 from typing import Any, Sequence
 
@@ -15,6 +14,7 @@ from . import inference, kernels
 from .emissions import Emission
 from .emissions.missing import check_sequences_missing
 from .inference import ExpectedCounts, HMM2Params, Posteriors, TransitionProbs, ViterbiResult
+from .io_utils import finite_real, short_repr
 from .semiring import finite_or_zero
 from .structure import PairStructure
 from .topology import Topology
@@ -167,8 +167,8 @@ class HMM2(nn.Module):
         """
         if end not in END_MODES:
             raise ValueError(f"end: unknown {end!r} (use one of {END_MODES})")
-        if isinstance(atol, bool) or not isinstance(atol, (int, float)) or not (math.isfinite(atol) and atol >= 0):
-            raise ValueError(f"atol: expected a finite number >= 0, got {atol!r}")
+        if not (finite_real(atol) and atol >= 0):
+            raise ValueError(f"atol: expected a finite number >= 0, got {short_repr(atol)}")
         if final_states is not None and not isinstance(final_states, (list, tuple, range, torch.Tensor, np.ndarray)):
             raise ValueError(f"final_states: expected a list of state numbers, got {final_states!r}")
         start = as_tensor(start_probs, "start_probs", dtype=torch.float64)

@@ -28,7 +28,10 @@ def as_tensor(
             raise ValueError(f"{name}: cannot be converted to an array ({exc})") from exc
         if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
             raise ValueError(f"{name}: expected numbers, got dtype {arr.dtype}")
-        t = torch.as_tensor(arr)
+        try:
+            t = torch.as_tensor(arr)
+        except (TypeError, RuntimeError):  # e.g. numpy.ulonglong, which torch cannot hold
+            raise ValueError(f"{name}: numbers of dtype {arr.dtype} are not supported") from None
     if t.is_complex():
         raise ValueError(f"{name}: complex values are not supported")
     if dtype is not None or device is not None:
@@ -89,9 +92,12 @@ def check_sequences(
         if isinstance(lengths, torch.Tensor):
             lengths_t = lengths
         else:
-            arr = np.asarray(lengths)
-            if not (np.issubdtype(arr.dtype, np.integer)):
-                raise ValueError(f"lengths: expected integers, got dtype {arr.dtype}")
+            try:
+                arr = np.asarray(lengths)
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise ValueError(f"lengths: expected integers ({type(exc).__name__})") from None
+            if not (np.issubdtype(arr.dtype, np.integer)) or arr.dtype == np.uint64:
+                raise ValueError(f"lengths: expected integers of at most 63 bits, got dtype {arr.dtype}")
             lengths_t = torch.as_tensor(arr)
         if lengths_t.is_floating_point() or lengths_t.dtype == torch.bool or lengths_t.is_complex():
             raise ValueError(f"lengths: expected an integer tensor, got {lengths_t.dtype}")

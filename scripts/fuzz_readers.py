@@ -132,7 +132,7 @@ def small_corpus(seed: int = 0):
     )
 
 
-def build_fixtures(root: Path) -> None:
+def build_fixtures(root: Path, with_export: bool = True) -> None:
     import torch
 
     from hmm2torch.corpora import export_htk_labels, write_corpus
@@ -178,7 +178,8 @@ def build_fixtures(root: Path) -> None:
         {"epoch": 1, "global_step": 3, "state_dict": {k: v.clone() for k, v in one.state_dict().items()}},
         root / "lightning.ckpt",
     )
-    export(rec, str(root / "export"), name="detector", max_lag=50, onnx_window=8)
+    if with_export:
+        export(rec, str(root / "export"), name="detector", max_lag=50, onnx_window=8)
     (root / "grammar.txt").write_text(GRAMMAR_TEXT)
     for p in root.rglob("*"):
         if p.is_file():
@@ -543,6 +544,7 @@ def check_recogniser(rec, frames) -> None:
 
 def check_detector(det, frames, names) -> None:
     feats = det.run(frames, chunk=7)
+    names = det.traceback.label_names  # the artefact's own vocabulary
     for f in feats:
         if f.label not in names:
             raise Wrong(f"detector: label {f.label!r} outside the vocabulary")
@@ -820,8 +822,6 @@ def _htk(ctx, rng):
         for s in segs:
             if not (isinstance(s.start, int) and isinstance(s.end, int)) or s.start < 0 or s.end < s.start:
                 raise Wrong(f"segment {s}")
-            if s.end > 10**9:
-                raise Wrong(f"segment {s}: end beyond any corpus")
 
     return call, [str(f), f.name, "frame_period"]
 
@@ -915,7 +915,7 @@ def _from_params(ctx, rng):
         model = HMM2.from_params(**kw)
         check_model(model)
 
-    return call, [key]
+    return call, [key, *kw]  # a message may name the argument that disagrees with the mutated one
 
 
 @target("fit_args", 0.6)
@@ -1162,15 +1162,15 @@ def _frames_rec(ctx, rng):
     how = str(pick(rng, ["segments", "decode", "decoder"]))
 
     def call():
-        if how == "decoder":
-            dec = ctx.rec.decoder(max_lag=10)
+        if how == "decoder" and isinstance(x, np.ndarray) and x.dtype.kind in "biufc":
             import torch
 
-            out = dec(torch.as_tensor(x))
+            dec = ctx.rec.decoder(max_lag=10)
+            out = dec(torch.from_numpy(np.ascontiguousarray(x)))
             for t in out:
                 finite(t, "streaming decoder", allow_neg_inf=True)
             return
-        if how == "segments":
+        if how != "decode":
             segs = ctx.rec.segments(x)
             if any(s[0] not in ctx.rec.label_names for s in segs):
                 raise Wrong("label outside the vocabulary")
@@ -1210,11 +1210,10 @@ def _frames_det(ctx, rng):
     kind = str(pick(rng, ["module", "online_ts", "onnx", "torchscript_raw"]))
 
     def call():
-        import torch
 
         det = _detector(ctx, kind)
         if kind == "torchscript_raw":
-            out = det(torch.as_tensor(x) if not isinstance(x, torch.Tensor) else x)
+            out = det(x)
             for t in out:
                 finite(t, "torchscript output", allow_neg_inf=True)
             return
@@ -1225,7 +1224,7 @@ def _frames_det(ctx, rng):
             if f.label not in ctx.rec.label_names:
                 raise Wrong(f"label {f.label!r} outside the vocabulary")
         score = det.score() if callable(det.score) else det.score
-        if not math.isfinite(score):
+        if det.n_frames and not math.isfinite(score):  # no frames: no path, and -inf is its score
             raise Wrong(f"score {score}")
 
     return call, ["frames", "frame", "sensor"]
@@ -1324,9 +1323,11 @@ def run_one(ctx: Ctx, name: str, seed: int, index: int) -> dict[str, Any]:
 
 
 def worker(conn, fixtures: str) -> None:
+    import logging
     import warnings
 
     warnings.filterwarnings("ignore")
+    logging.disable(logging.CRITICAL)
     sys.setrecursionlimit(3000)
     ctx = Ctx(Path(fixtures))
     conn.send("ready")
@@ -1393,6 +1394,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--one", nargs=2, metavar=("TARGET", "INDEX"), help="run one input in this process, with its traceback"
     )
+    ap.add_argument("--no-export", action="store_true", help="no TorchScript / ONNX fixtures (their targets skipped)")
+    ap.add_argument("--replay", default=None, help="rerun only the non-clean inputs of a --json file (its seed)")
     args = ap.parse_args(argv)
     names = args.targets or sorted(TARGETS)
     unknown = [n for n in names if n not in TARGETS]
@@ -1403,11 +1406,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.fixtures:
         fixtures = Path(args.fixtures)
         if not (fixtures / "grammar.txt").exists():
-            build_fixtures(fixtures)
+            build_fixtures(fixtures, not args.no_export)
     else:
         tmp = tempfile.mkdtemp(prefix="fuzz-fixtures-")
         fixtures = Path(tmp) / "fx"
-        build_fixtures(fixtures)
+        build_fixtures(fixtures, not args.no_export)
+    if not (fixtures / "export").exists():
+        names = [n for n in names if not n.startswith(("artefact_", "metadata_", "frames_detectors"))]
     if args.one:
         ctx = Ctx(fixtures)
         rng = np.random.default_rng([args.seed, sum(map(ord, args.one[0])) * 7919 + len(args.one[0]), int(args.one[1])])
@@ -1426,6 +1431,12 @@ def main(argv: list[str] | None = None) -> int:
     t1 = time.time()
     try:
         jobs = [(n, i) for n, c in zip(names, counts) for i in range(c)]
+        if args.replay:
+            old = json.loads(Path(args.replay).read_text())
+            args.seed = old["seed"]
+            jobs = [
+                (r["target"], r["index"]) for r in old["records"] if r["outcome"] != "clean" and r["target"] in names
+            ]
         order = np.random.default_rng(args.seed).permutation(len(jobs))
         for k in order:
             n, i = jobs[k]

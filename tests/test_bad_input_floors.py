@@ -411,8 +411,11 @@ def test_module_detector_and_scripted_module_translate_torchscript_errors(artefa
     module, _ = load_torchscript(artefact["torchscript"])
     x = sample_frames(rec, 10)
     x[4, 0] = float("nan")
-    with pytest.raises(torch.jit.Error, match=r"frames: frame 4, sensor 0"):
-        module(x)  # the scripted module itself refuses (raised inside TorchScript)
+    # the scripted module refuses inside TorchScript; the loaded module says so as a ValueError
+    e = _raises(r"det\.pt: frames: frame 4, sensor 0", module, x)
+    assert "Traceback" not in str(e) and not isinstance(e, torch.jit.Error)
+    _raises(r"det\.pt: frames: expected shape \(T, 4\)", module, x[:, :2])
+    _raises(r"^frames: not an array of real numbers", module, "not frames")
     det = ModuleDetector(module)
     C = module.context_rows
     e = _raises(

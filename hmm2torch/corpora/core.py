@@ -10,6 +10,7 @@ sensor list, label sets per track, splits and the generator settings that made i
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -46,8 +47,11 @@ class SensorSpec:
             v = getattr(self, key)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer))):
                 raise CorpusError(f"sensor {self.name!r}: {key!r} must be a number or None, got {v!r}")
-            if v is not None and np.isnan(v):
-                raise CorpusError(f"sensor {self.name!r}: {key!r} is NaN")
+            try:
+                if v is not None and math.isnan(float(v)):
+                    raise CorpusError(f"sensor {self.name!r}: {key!r} is NaN")
+            except OverflowError:
+                raise CorpusError(f"sensor {self.name!r}: {key!r} is beyond the float range") from None
         if self.low is not None and self.high is not None and self.low > self.high:
             raise CorpusError(f"sensor {self.name!r}: low {self.low!r} > high {self.high!r}")
 

@@ -36,7 +36,7 @@ from typing import Any, Collection
 
 import numpy as np
 
-from hmm2torch.io_utils import atomic_write_text, check_regular_file, parse_json
+from hmm2torch.io_utils import atomic_write_text, check_regular_file, finite_real, parse_json, short_repr
 from hmm2torch.corpora.columnar import read_csv_body
 from hmm2torch.corpora.core import FORMAT_VERSION, Corpus, CorpusError, Run, Segment, SensorSpec
 
@@ -245,7 +245,11 @@ def read_parquet_table(
     import pyarrow as pa
 
     path = Path(path)
-    if not path.exists():
+    try:
+        exists = path.exists()
+    except OSError as exc:  # a name too long, a loop of links
+        raise CorpusFormatError(f"{path}: cannot open ({exc.strerror or type(exc).__name__})") from None
+    if not exists:
         raise CorpusFormatError(f"{path}: cannot open (no such file)")
     regular(path)
     try:
@@ -667,6 +671,7 @@ def read_corpus(path: str | os.PathLike, on_error=None, missing: str = "error") 
                     missing,
                 )
             )
+            _check_run_segments(root / SEGMENTS, runs[-1], manifest["label_sets"])
         except CorpusFormatError as exc:
             if on_error is None:
                 raise
@@ -725,17 +730,40 @@ def _read_run(
         raise CorpusFormatError(f"{run_path}: {exc}") from exc
 
 
+def _check_run_segments(path: Path, run: Run, label_sets: dict[str, list[str]]) -> None:
+    """The segments read for ``run`` lie inside its frames, on tracks of ``label_sets`` and with
+    labels of their track (a ``CorpusFormatError`` naming ``path`` and the run otherwise)."""
+    for track, segs in run.tracks.items():
+        if track not in label_sets:
+            raise CorpusFormatError(
+                f"{path}: run {run.run_id!r}: track {_short(track)} is not in the manifest's label_sets "
+                f"{short_names(list(label_sets), 5)}"
+            )
+        allowed = set(label_sets[track])
+        for seg in segs:
+            if not 0 <= seg.start < seg.end <= run.n_frames:
+                raise CorpusFormatError(
+                    f"{path}: run {run.run_id!r}, track {track!r}: segment [{seg.start}, {seg.end}) is not inside "
+                    f"the run's {run.n_frames} frames"
+                )
+            if seg.label not in allowed:
+                raise CorpusFormatError(
+                    f"{path}: run {run.run_id!r}, track {track!r}: label {_short(seg.label)} is not in the "
+                    f"track's label set {short_names(sorted(allowed), 10)}"
+                )
+
+
 def open_csv(path: Path):
     """Open a UTF-8 CSV file for reading, a ``CorpusFormatError`` naming the file if it can't be
     (read it inside :func:`utf8_errors` to have bad bytes reported with file and line)."""
-    if Path(path).is_dir():
-        raise CorpusFormatError(f"{path}: is a directory, expected a file")
-    if Path(path).exists():
-        regular(path)
     try:
+        if Path(path).is_dir():
+            raise CorpusFormatError(f"{path}: is a directory, expected a file")
+        if Path(path).exists():
+            regular(path)
         return open(path, newline="", encoding="utf-8")
     except OSError as exc:
-        raise CorpusFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+        raise CorpusFormatError(f"{path}: cannot open ({exc.strerror or type(exc).__name__})") from exc
 
 
 def regular(path: str | os.PathLike) -> Path:
@@ -866,17 +894,13 @@ def export_htk_labels(corpus: Corpus, out_dir: str | os.PathLike, track: str) ->
 def read_htk_labels(path: str | os.PathLike, frame_period: float) -> list[Segment]:
     """Read an HTK ``.lab`` file back into frame segments (times divided by ``frame_period``, in
     seconds, a finite number > 0)."""
-    if (
-        isinstance(frame_period, bool)
-        or not isinstance(frame_period, (int, float))
-        or not (math.isfinite(frame_period) and frame_period > 0)
-    ):
-        raise ValueError(f"frame_period: expected a finite number of seconds > 0, got {frame_period!r}")
+    if not (finite_real(frame_period) and frame_period > 0 and math.isfinite(frame_period * 1e7)):
+        raise ValueError(f"frame_period: expected a finite number of seconds > 0, got {short_repr(frame_period)}")
     segs = []
     p = Path(path)
-    if p.exists():
-        regular(p)
     try:
+        if p.exists():
+            regular(p)
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise CorpusFormatError(f"{p}: cannot open ({exc.strerror})") from exc
@@ -892,5 +916,11 @@ def read_htk_labels(path: str | os.PathLike, frame_period: float) -> list[Segmen
             t0, t1 = int(parts[0]), int(parts[1])
         except ValueError:
             raise CorpusFormatError(f"{p}:{line_no}: start/end must be integers") from None
-        segs.append(Segment(round(t0 / (frame_period * 1e7)), round(t1 / (frame_period * 1e7)), parts[2]))
+        if not 0 <= t0 <= t1:
+            raise CorpusFormatError(f"{p}:{line_no}: expected 0 <= start <= end, got start {t0}, end {t1}")
+        try:
+            f0, f1 = round(t0 / (frame_period * 1e7)), round(t1 / (frame_period * 1e7))
+        except OverflowError:
+            raise CorpusFormatError(f"{p}:{line_no}: start/end beyond any frame index") from None
+        segs.append(Segment(f0, f1, parts[2]))
     return segs

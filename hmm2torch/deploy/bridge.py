@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,6 +24,7 @@ from ..checkpoint import CheckpointError, load_checkpoint, model_from_spec, mode
 from ..emissions import GaussianMixture
 from ..features import FeaturePipeline
 from ..inference import HMM2Params
+from ..io_utils import finite_real, short_repr
 from ..model import HMM2
 from ..recognition.checkpoint import is_recognition_checkpoint, rebuild_recognition_state
 from ..recognition.network import compile_network
@@ -100,10 +100,8 @@ class Recogniser:
             raise ValueError("sensors: expected a list of sensor specs (dicts with a string 'name')")
         for key in ("frame_period", "frame_spacing"):
             v = getattr(self, key)
-            if v is not None and (
-                isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)
-            ):
-                raise ValueError(f"{key}: expected a finite number > 0 or None, got {v!r}")
+            if v is not None and not (finite_real(v) and v > 0):
+                raise ValueError(f"{key}: expected a finite number > 0 or None, got {short_repr(v)}")
         if self.track is not None and not isinstance(self.track, str):
             raise ValueError(f"track: expected a string or None, got {type(self.track).__name__}")
         if not isinstance(self.meta, dict):
@@ -191,6 +189,8 @@ class Recogniser:
         """Eager offline decode (the core's Viterbi, with ``decode_params`` when set):
         labels (T,), states (T,), log_prob ()."""
         x = self.features(frames)[None].to(self.network.dtype)
+        if x.shape[1] == 0:
+            raise ValueError("frames: no frames to decode (expected shape (T, n_inputs) with T >= 1)")
         # the models' marginalising path only when asked: "error" calls exactly what it always did
         kw = {"missing": "marginalise"} if self.missing == "marginalise" else {}
         if self.decode_params is None:
@@ -488,13 +488,17 @@ def recognition_tracks(
     penalty = 0.0 if penalty is None else penalty
     entries = penalty.items() if isinstance(penalty, dict) else [("", penalty)]
     for name, v in entries:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not finite_real(v):
             where = f"[{name!r}]" if name else ""
-            raise ValueError(f"{source}: config.recognition.entry_penalty{where}: expected a finite number, got {v!r}")
+            raise ValueError(
+                f"{source}: config.recognition.entry_penalty{where}: expected a finite number, got {short_repr(v)}"
+            )
     scale = rcfg.get("grammar_scale", 1.0)
     scale = 1.0 if scale is None else scale
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"{source}: config.recognition.grammar_scale: expected a finite number > 0, got {scale!r}")
+    if not (finite_real(scale) and scale > 0):
+        raise ValueError(
+            f"{source}: config.recognition.grammar_scale: expected a finite number > 0, got {short_repr(scale)}"
+        )
     scale = float(scale)
     sensors = ck.get("sensors")
     if sensors is not None and (

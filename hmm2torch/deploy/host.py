@@ -112,7 +112,7 @@ def check_frames(
         raise ValueError(f"frames: not an array of numbers ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     try:
         x64 = np.asarray(frames, dtype=np.float64)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise ValueError(f"frames: not an array of numbers ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     if x64.ndim == 1 and allow_single:
         x64 = x64[None]
@@ -368,7 +368,55 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
     if digest is not None and digest != meta["module_sha256"]:
         raise ValueError(f"{path}: the module's tensors do not match their SHA-256 checksum (corrupt or edited)")
     check_sensors(meta, path, sensors, n_inputs)
-    return module, meta
+    return ScriptedDecoder(module, path), meta
+
+
+class ScriptedDecoder:
+    """A loaded TorchScript detector module (:func:`load_torchscript`). Calling it (``forward``)
+    or its exported methods runs the scripted code; an error raised inside TorchScript (the
+    module's own frame checks, an input it cannot take) comes back as a ``ValueError`` naming the
+    artefact with the module's message, and inputs that are not tensors are converted first (a
+    ``ValueError`` for what is not an array of real numbers). Attributes and buffers are the
+    module's (``module``: the scripted module itself)."""
+
+    CALLS = ("forward", "window", "features", "log_obs", "step", "check_frames")
+
+    def __init__(self, module: Any, source: str) -> None:
+        self.module = module
+        self.source = source
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("module", "source"):  # not set yet (copy / unpickle)
+            raise AttributeError(name)
+        attr = getattr(self.module, name)
+        if name in self.CALLS:
+            return lambda *args: self._call(attr, args)
+        return attr
+
+    def __call__(self, *args: Any) -> Any:
+        return self._call(self.module, args)
+
+    def _call(self, fn: Any, args: tuple) -> Any:
+        import torch
+
+        tensors = []
+        for a in args:
+            if not isinstance(a, torch.Tensor):
+                try:
+                    a = np.asarray(a)
+                    if a.dtype.kind not in "biufc":
+                        raise TypeError(f"dtype {a.dtype}")
+                    a = torch.from_numpy(np.ascontiguousarray(a))
+                except (TypeError, ValueError, RuntimeError) as e:
+                    raise ValueError(
+                        f"frames: not an array of real numbers ({type(e).__name__}: {str(e).splitlines()[0]})"
+                    ) from None
+            tensors.append(a)
+        try:
+            with torch.no_grad():
+                return fn(*tensors)
+        except (torch.jit.Error, RuntimeError, ValueError, IndexError, TypeError) as e:
+            raise ValueError(f"{self.source}: {_last_line(e).removeprefix('builtins.ValueError: ')}") from None
 
 
 # ----------------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from ..constants import LOG_2PI
+from ..io_utils import short_repr
 from ..validation import check_sequences
 
 MISSING_POLICIES = ("error", "marginalise")
@@ -41,7 +42,7 @@ _CHUNK_ELEMENTS = 1 << 21  # frames are processed in chunks of at most this many
 def check_policy(missing: Any, name: str = "missing") -> str:
     """The validated policy name (``"error"`` or ``"marginalise"``)."""
     if not isinstance(missing, str) or missing not in MISSING_POLICIES:
-        raise ValueError(f"{name}: expected one of {MISSING_POLICIES}, got {missing!r}")
+        raise ValueError(f"{name}: expected one of {MISSING_POLICIES}, got {short_repr(missing)}")
     return missing
 
 

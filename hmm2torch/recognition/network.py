@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from ..emissions import Emission, EmissionScores
 from ..inference import HMM2Params
+from ..io_utils import short_repr
 from ..model import HMM2
 from .grammar import Grammar
 
@@ -225,27 +226,45 @@ class _Acc:
         comp, val, bonus, kind, model, idx = (np.concatenate(x) for x in zip(*self.parts))
         keys, inv = np.unique(comp, return_inverse=True)
         tot = np.bincount(inv, weights=val, minlength=keys.shape[0])
-        dec = np.bincount(inv, weights=val * np.exp(bonus), minlength=keys.shape[0])
+        with np.errstate(over="ignore", invalid="ignore"):
+            dec = np.bincount(inv, weights=val * np.exp(bonus), minlength=keys.shape[0])
+        if not np.isfinite(dec).all():
+            raise ValueError("entry_penalty, grammar_scale: the decoding weights overflow (use smaller log-weights)")
         return keys, tot, dec, Routes(comp, val, kind, model, idx)
+
+
+MAX_GRAMMAR_SCALE = 1e6
+"""Largest grammar scale accepted (a factor on log edge probabilities)."""
+
+MAX_LOG_WEIGHT = 700.0
+"""Largest entry penalty (a log-weight: ``exp`` of a larger one overflows); any finite negative
+one is accepted (a very negative one all but forbids entering the model)."""
+
+
+def _log_weight(v: Any, key: str) -> float:
+    """``v`` as a float when it is a finite real number <= :data:`MAX_LOG_WEIGHT`, else a
+    ``ValueError`` naming ``key``."""
+    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+    try:
+        f = float(v) if ok else math.nan
+    except OverflowError:
+        f = math.inf
+    if not (math.isfinite(f) and f <= MAX_LOG_WEIGHT):
+        raise ValueError(f"{key}: expected a finite number <= {MAX_LOG_WEIGHT:g}, got {short_repr(v)}")
+    return f
 
 
 def _penalty_vector(labels: Sequence[str], entry_penalty: float | Mapping[str, float] | None) -> np.ndarray:
     if entry_penalty is None:
         return np.zeros(len(labels))
-    if isinstance(entry_penalty, (int, float)) and not isinstance(entry_penalty, bool):
-        if not math.isfinite(entry_penalty):
-            raise ValueError(f"entry_penalty: expected a finite number, got {entry_penalty!r}")
-        return np.full(len(labels), float(entry_penalty))
     if not isinstance(entry_penalty, Mapping):
-        raise ValueError(f"entry_penalty: expected a number or a mapping model -> number, got {entry_penalty!r}")
+        return np.full(len(labels), _log_weight(entry_penalty, "entry_penalty"))
     unknown = set(entry_penalty) - set(labels) - {"default"}
     if unknown:
-        raise ValueError(f"entry_penalty: unknown models {sorted(unknown)} (models: {list(labels)})")
-    base = float(entry_penalty.get("default", 0.0))
-    out = np.array([float(entry_penalty.get(lab, base)) for lab in labels])
-    if not np.isfinite(out).all():
-        raise ValueError(f"entry_penalty: expected finite numbers, got {entry_penalty!r}")
-    return out
+        raise ValueError(f"entry_penalty: unknown models {sorted(map(str, unknown))} (models: {list(labels)})")
+    out = {k: _log_weight(v, f"entry_penalty[{k!r}]") for k, v in entry_penalty.items()}
+    base = out.get("default", 0.0)
+    return np.array([out.get(lab, base) for lab in labels])
 
 
 def compile_network(
@@ -269,12 +288,15 @@ def compile_network(
             raise ValueError(f"models: {name!r} is not an HMM2")
         if m.end != "exit":
             raise ValueError(f"models: {name!r} has end={m.end!r}; composite networks need end='exit' models")
-    if (
-        isinstance(grammar_scale, bool)
-        or not isinstance(grammar_scale, (int, float))
-        or not (math.isfinite(grammar_scale) and grammar_scale > 0)
-    ):
-        raise ValueError(f"grammar_scale: must be > 0 and finite (a number), got {grammar_scale!r}")
+    scale_ok = isinstance(grammar_scale, (int, float)) and not isinstance(grammar_scale, bool)
+    try:
+        scale_ok = scale_ok and math.isfinite(grammar_scale) and 0 < grammar_scale <= MAX_GRAMMAR_SCALE
+    except OverflowError:  # an int beyond float
+        scale_ok = False
+    if not scale_ok:
+        raise ValueError(
+            f"grammar_scale: must be a number in (0, {MAX_GRAMMAR_SCALE:g}], got {short_repr(grammar_scale)}"
+        )
     labels = tuple(grammar.models)
     lab_index = {n: i for i, n in enumerate(labels)}
     pen = _penalty_vector(labels, entry_penalty)
@@ -314,11 +336,16 @@ def compile_network(
         m, o, A = node_model[p], off[p], mp[node_model[p]]
         n = sizes[m]
         fin = grammar.final[p]
-        # inside the node
+        # inside the node: the triples whose first pair is a move of the model (the others, on
+        # pairs the model never visits, would collide with a self-loop's re-entry pairs)
         tr = A["triples"]
+        moves = A["trans1"] > 0
+        moves[tr[:, 1], tr[:, 2]] |= A["trans2"] > 0
+        kept = moves[tr[:, 0], tr[:, 1]]
+        tr = tr[kept]
         tri.add(
             key3(o + tr[:, 0], o + tr[:, 1], o + tr[:, 2]),
-            A["trans2"],
+            A["trans2"][kept],
             0.0,
             (TRANS2, m, (tr[:, 0] * n + tr[:, 1]) * n + tr[:, 2]),
         )

@@ -31,6 +31,7 @@ from ..emissions import kmeans
 from ..emissions.gaussian import GaussianMixture, score_many, update_many
 from .. import inference
 from ..inference import TransitionProbs
+from ..io_utils import short_repr
 from ..validation import check_log_densities
 from .init import counts_from_paths, uniform_segmentation
 from .robust import (
@@ -79,16 +80,20 @@ class EMConfig:
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
-            raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {self.algorithm!r}")
+            raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {short_repr(self.algorithm)}")
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {self.normalization!r}")
         _pos_int("n_iter", self.n_iter)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed: expected an integer, got {self.seed!r}")
-        _pos_int("n_init", self.n_init)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**62:
+            raise ValueError(f"seed: expected an integer in [0, 2**62), got {short_repr(self.seed)}")
+        _pos_int("n_init", self.n_init, MAX_RESTARTS)
         _pos_int("split_every", self.split_every)
-        if not isinstance(self.init_iter, int) or self.init_iter < 0:
-            raise ValueError(f"init_iter: expected a non-negative integer, got {self.init_iter!r}")
+        if (
+            isinstance(self.init_iter, bool)
+            or not isinstance(self.init_iter, int)
+            or not 0 <= self.init_iter <= MAX_COUNT
+        ):
+            raise ValueError(f"init_iter: expected an integer in [0, {MAX_COUNT}], got {short_repr(self.init_iter)}")
         for name in (
             "tol",
             "variance_floor",
@@ -119,9 +124,15 @@ class EMConfig:
             self.mixture_schedule = s
 
 
-def _pos_int(name: str, v) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+MAX_COUNT = 10**6
+"""Largest iteration count, batch size or split interval accepted."""
+MAX_RESTARTS = 10**4
+"""Largest number of restarts (``n_init``) accepted."""
+
+
+def _pos_int(name: str, v, high: int = MAX_COUNT) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= high:
+        raise ValueError(f"{name}: expected an integer in [1, {high}], got {short_repr(v)}")
 
 
 @dataclass

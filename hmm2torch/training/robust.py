@@ -8,13 +8,13 @@ All functions work on float64 tensors and never modify their inputs in place.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
 from torch import Tensor
 
+from ..io_utils import finite_real, short_repr
 from ..validation import NonFiniteError
 
 log = logging.getLogger("hmm2torch.training")
@@ -133,8 +133,8 @@ class StepReport:
 
 
 def validate_nonneg(name: str, value: float) -> float:
-    if value is None or not isinstance(value, (int, float)) or math.isnan(value) or value < 0:
-        raise ValueError(f"{name}: must be a non-negative number, got {value!r}")
+    if not finite_real(value) or value < 0:
+        raise ValueError(f"{name}: must be a finite non-negative number, got {short_repr(value)}")
     return float(value)
 
 

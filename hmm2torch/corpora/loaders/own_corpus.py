@@ -13,6 +13,7 @@ import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, segments_from_frame_labels
 from hmm2torch.corpora.io import CorpusFormatError, open_csv, utf8_errors
+from hmm2torch.io_utils import finite_real, short_repr
 
 
 def _read_mixed_csv(path: Path) -> tuple[list[str], list[list[str]]]:
@@ -67,8 +68,8 @@ def expand_paths(
 
 def _check_fractions(train_fraction: Any, validation_fraction: Any) -> tuple[float, float]:
     for key, v in (("train_fraction", train_fraction), ("validation_fraction", validation_fraction)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValueError(f"{key}: must be a number, got {v!r}")
+        if not finite_real(v):
+            raise ValueError(f"{key}: must be a finite number, got {short_repr(v)}")
     tf, vf = float(train_fraction), float(validation_fraction)
     if not 0.0 < tf < 1.0:
         raise ValueError(f"train_fraction: must be in (0, 1), got {tf}")

@@ -4,6 +4,7 @@ one's own tables, the target of ``conf/corpus/table.yaml``)."""
 from __future__ import annotations
 
 import csv
+import math
 import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -20,6 +21,7 @@ from hmm2torch.corpora.io import (
     short_names,
     utf8_errors,
 )
+from hmm2torch.io_utils import finite_real, short_repr
 from hmm2torch.corpora.loaders.own_corpus import _own_corpus, _read_mixed_csv
 
 
@@ -124,6 +126,48 @@ def _parquet_mixed(path: Path, needed: list[str], label_cols: set[str]) -> tuple
     return header, [list(r) for r in zip(*cols)] if cols else []
 
 
+def _check_table_args(kw: Mapping[str, Any]) -> None:
+    """The types of :func:`table_corpus`'s arguments (a ``ValueError`` naming the first bad one)."""
+
+    def fail(key: str, expected: str) -> None:
+        raise ValueError(f"{key}: expected {expected}, got {short_repr(kw[key])}")
+
+    def strings(v: Any) -> bool:
+        return isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v)
+
+    for key in ("sensor_prefix", "time_column", "label_column", "fill_label", "name"):
+        if kw[key] is not None and not isinstance(kw[key], str):
+            fail(key, "a string or None")
+    if kw["segments"] is not None and not isinstance(kw["segments"], (str, os.PathLike)):
+        fail("segments", "a file path or None")
+    if not isinstance(kw["track"], str) or not kw["track"]:
+        fail("track", "a non-empty string")
+    if not isinstance(kw["snap"], bool):
+        fail("snap", "true or false")
+    s = kw["sensors"]
+    if not (
+        s is None
+        or isinstance(s, str)
+        or strings(s)
+        or isinstance(s, Mapping)
+        and all(isinstance(k, str) and isinstance(v, str) for k, v in s.items())
+    ):
+        fail("sensors", "column names (a list of strings or sensor name -> column)")
+    if kw["labels"] is not None and not strings(kw["labels"]):
+        fail("labels", "a list of label strings or None")
+    u = kw["unit"]
+    if not (isinstance(u, str) or isinstance(u, Mapping) and all(isinstance(x, str) for x in u.values())):
+        fail("unit", "a string or sensor name -> string")
+    for key in ("low", "high", "no_echo"):
+        v = kw[key]
+        values = list(v.values()) if isinstance(v, Mapping) else [v]
+        if not all(x is None or finite_real(x) for x in values):
+            fail(key, "a finite number, None, or sensor name -> finite number")
+    for key in ("ring_first_deg", "ring_step_deg"):
+        if not (kw[key] is None and key == "ring_step_deg" or finite_real(kw[key])):
+            fail(key, "a finite number of degrees")
+
+
 def _per_sensor(value: Any, names: list[str], key: str) -> dict[str, Any]:
     """One value for every sensor (a scalar) or sensor name -> value (unknown names are an error)."""
     if value is None:
@@ -202,6 +246,7 @@ def table_corpus(
     missing: the missing-reading policy of ``load_table`` (``"error"`` or ``"marginalise"``).
     """
     check_missing_policy(missing)
+    _check_table_args(locals())
     if sensors is not None and sensor_prefix is not None:
         raise ValueError("sensors / sensor_prefix: give one of them")
     if (label_column is None) == (segments is None):
@@ -211,8 +256,8 @@ def table_corpus(
     if frame_period is not None and rate_hz is not None:
         raise ValueError("frame_period / rate_hz: give at most one")
     for key, v in (("frame_period", frame_period), ("rate_hz", rate_hz)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0):
-            raise ValueError(f"{key}: must be a number > 0, got {v!r}")
+        if v is not None and not (finite_real(v) and v > 0 and math.isfinite(1.0 / float(v))):
+            raise ValueError(f"{key}: must be a finite number > 0, got {short_repr(v)}")
     period = float(frame_period) if frame_period is not None else 1.0 / float(rate_hz) if rate_hz else 1.0
     if isinstance(sensors, str):
         sensors = [sensors]
