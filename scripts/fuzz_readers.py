@@ -826,6 +826,39 @@ def _htk(ctx, rng):
     return call, [str(f), f.name, "frame_period"]
 
 
+TS_TEXT = """# a comment
+@problemName toy
+@timeStamps false
+@missing false
+@univariate false
+@dimensions 2
+@equalLength false
+@classLabel true up down
+@data
+1,2,3:4,5,6:up
+7,8:9,10:down
+1.5,2,3,4:5,6,7,8:up
+"""
+
+
+@target("ts_files", 0.8)
+def _ts(ctx, rng):
+    from hmm2torch.corpora.loaders import load_ts
+
+    f = ctx.scratch / "a_TRAIN.ts"
+    if rng.random() < 0.08:
+        special_file(f, rng)
+    else:
+        f.write_text(mutate_text(TS_TEXT, rng, "csv"), errors="surrogatepass")
+    fp: Any = 0.5 if rng.random() < 0.85 else _edge_value(rng)
+
+    def call():
+        c = load_ts({"train": f}, frame_period=fp)
+        check_corpus(c)
+
+    return call, [str(f), f.name, "frame_period"]
+
+
 @target("grammar_text", 1.5)
 def _grammar_text(ctx, rng):
     from hmm2torch.recognition import compile_network, parse_grammar

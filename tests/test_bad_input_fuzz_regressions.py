@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import os
 import re
 import shutil
 from pathlib import Path
@@ -18,7 +19,7 @@ from corpora.corpora_helpers import small_corpus
 from deploy.deploy_helpers import left_right, make_recogniser, sample_frames
 from hmm2torch import HMM2
 from hmm2torch.corpora import read_corpus, read_htk_labels, write_corpus
-from hmm2torch.corpora.loaders import table_corpus
+from hmm2torch.corpora.loaders import load_ts, table_corpus
 from hmm2torch.deploy import export, load_torchscript
 from hmm2torch.deploy.host import check_frames
 from hmm2torch.recognition import compile_network, parse_grammar
@@ -313,3 +314,21 @@ def test_the_fuzzer_runs_and_classifies_a_few_inputs(tmp_path, capsys, monkeypat
     # fixtures are read-only and unchanged by the run
     assert all(p.stat().st_mode & 0o222 == 0 for p in fixtures.rglob("*") if p.is_file())
     shutil.rmtree(fixtures, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------
+# .ts files
+
+TS = "@problemName toy\n@dimensions 2\n@classLabel true up down\n@data\n1,2,3:4,5,6:up\n7,8:9,10:down\n"
+
+
+@pytest.mark.parametrize("fp", [10**400, float("inf"), 1e300, [], "1", 0, None], ids=_id)
+def test_load_ts_refuses_a_frame_period_that_is_not_a_finite_positive_number(tmp_path, fp):
+    (tmp_path / "a.ts").write_text(TS)
+    assert load_ts(str(tmp_path / "a.ts"), frame_period=0.5).runs[1].time.tolist() == [0.0, 0.5]
+    _raises(r"^frame_period: expected a finite number of seconds > 0", load_ts, str(tmp_path / "a.ts"), frame_period=fp)
+
+
+def test_a_fifo_in_place_of_a_ts_file_is_refused_not_read(tmp_path):
+    os.mkfifo(tmp_path / "a.ts")  # reading it would block forever
+    _raises(r"a\.ts: not a regular file \(a FIFO", load_ts, str(tmp_path / "a.ts"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any, Mapping
@@ -9,7 +10,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
-from hmm2torch.corpora.io import CorpusFormatError, check_missing_policy, not_utf8
+from hmm2torch.corpora.io import CorpusFormatError, check_missing_policy, not_utf8, regular
+from hmm2torch.io_utils import finite_real, short_repr
 
 
 def read_ts(path: str | os.PathLike, missing: str = "error") -> tuple[dict[str, Any], list[np.ndarray], list[str]]:
@@ -27,6 +29,8 @@ def read_ts(path: str | os.PathLike, missing: str = "error") -> tuple[dict[str, 
     labels: list[str] = []
     in_data = False
     try:
+        if p.exists():
+            regular(p)  # a FIFO or device would block the read
         lines = p.read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise CorpusFormatError(f"{p}: cannot open ({exc.strerror})") from exc
@@ -97,6 +101,9 @@ def load_ts(
     """A per-class segment corpus from ``.ts`` files: one run per case, covered by one segment of its
     class in track ``class``. paths: a file, or split name -> file (e.g. train/test); missing: the
     policy of :func:`read_ts`."""
+    if not (finite_real(frame_period) and frame_period > 0 and math.isfinite(frame_period * 1e12)):
+        raise ValueError(f"frame_period: expected a finite number of seconds > 0, got {short_repr(frame_period)}")
+    frame_period = float(frame_period)
     files = {"all": paths} if isinstance(paths, (str, os.PathLike)) else dict(paths)
     runs, splits, classes, dim = [], {}, [], None
     for split, f in files.items():
