@@ -83,7 +83,7 @@ class HMM2(nn.Module):
         if emission.n_states != n_states:
             raise ValueError(f"emission: has {emission.n_states} states, the model {n_states}")
         if end not in END_MODES:
-            raise ValueError(f"end: unknown {end!r} (use one of {END_MODES})")
+            raise ValueError(f"end: unknown {short_repr(end)} (use one of {END_MODES})")
         topo = Topology.resolve(topology, n_states, skip=skip)
         N = n_states
         self.n_states = N
@@ -166,11 +166,11 @@ class HMM2(nn.Module):
         all zero.
         """
         if end not in END_MODES:
-            raise ValueError(f"end: unknown {end!r} (use one of {END_MODES})")
+            raise ValueError(f"end: unknown {short_repr(end)} (use one of {END_MODES})")
         if not (finite_real(atol) and atol >= 0):
             raise ValueError(f"atol: expected a finite number >= 0, got {short_repr(atol)}")
         if final_states is not None and not isinstance(final_states, (list, tuple, range, torch.Tensor, np.ndarray)):
-            raise ValueError(f"final_states: expected a list of state numbers, got {final_states!r}")
+            raise ValueError(f"final_states: expected a list of state numbers, got {short_repr(final_states)}")
         start = as_tensor(start_probs, "start_probs", dtype=torch.float64)
         if start.dim() != 1 or start.shape[0] == 0:
             raise ValueError(f"start_probs: expected shape (N,), got {tuple(start.shape)}")

@@ -251,6 +251,11 @@ def test_fit_and_from_params_refuse_uint64_arrays_naming_the_argument(model):
     kw = dict(trans1=model.trans1.detach(), trans2=model.trans2.detach(), emission=copy.deepcopy(model.emission))
     _raises(r"^start_probs: numbers of dtype uint64 are not supported", HMM2.from_params, 2**63, **kw)
     _raises(r"^atol: expected a finite number >= 0", HMM2.from_params, model.start_probs.detach(), atol=10**400, **kw)
+    _raises(
+        r"^end: unknown an integer of 5001 digits", HMM2.from_params, model.start_probs.detach(), end=10**5000, **kw
+    )
+    _raises(r"^final_states: expected a list of state numbers", HMM2.from_params, model.start_probs.detach(),
+            end="final", final_states=10**5000, **kw)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------
