@@ -64,7 +64,7 @@ def members():
         ({"entry_penalty": {"b": ""}}, r"^entry_penalty\['b'\]: expected a finite number"),
         ({"entry_penalty": {"default": 10**30}}, r"^entry_penalty\['default'\]"),
         ({"entry_penalty": -(10**400)}, r"^entry_penalty: expected a finite number"),
-        ({"grammar_scale": 10**400}, r"^grammar_scale: must be a number in \(0, 1e\+06\]"),
+        ({"grammar_scale": 10**400}, r"^grammar_scale: must be > 0 and finite \(a number <= 1e\+06\)"),
         ({"grammar_scale": 1e300}, r"^grammar_scale: "),
     ],
     ids=_id,

@@ -295,7 +295,7 @@ def compile_network(
         scale_ok = False
     if not scale_ok:
         raise ValueError(
-            f"grammar_scale: must be a number in (0, {MAX_GRAMMAR_SCALE:g}], got {short_repr(grammar_scale)}"
+            f"grammar_scale: must be > 0 and finite (a number <= {MAX_GRAMMAR_SCALE:g}), got {short_repr(grammar_scale)}"
         )
     labels = tuple(grammar.models)
     lab_index = {n: i for i, n in enumerate(labels)}

@@ -444,5 +444,5 @@ def test_table_corpus_low_of_the_wrong_type_is_refused(tmp_path):
     from hmm2torch.corpora.loaders import table_corpus
 
     (tmp_path / "t.csv").write_text("a,label\n" + "".join(f"{i},x\n" for i in range(10)))
-    with pytest.raises(ValueError, match=r"sensor 'a': 'low' must be a number or None, got 'x'"):
+    with pytest.raises(ValueError, match=r"^low: expected a number or None .*, got 'x'"):
         table_corpus(str(tmp_path / "t.csv"), label_column="label", low="x")

@@ -69,7 +69,7 @@ def expand_paths(
 def _check_fractions(train_fraction: Any, validation_fraction: Any) -> tuple[float, float]:
     for key, v in (("train_fraction", train_fraction), ("validation_fraction", validation_fraction)):
         if not finite_real(v):
-            raise ValueError(f"{key}: must be a finite number, got {short_repr(v)}")
+            raise ValueError(f"{key}: must be a number (finite), got {short_repr(v)}")
     tf, vf = float(train_fraction), float(validation_fraction)
     if not 0.0 < tf < 1.0:
         raise ValueError(f"train_fraction: must be in (0, 1), got {tf}")

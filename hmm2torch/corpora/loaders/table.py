@@ -162,7 +162,7 @@ def _check_table_args(kw: Mapping[str, Any]) -> None:
         v = kw[key]
         values = list(v.values()) if isinstance(v, Mapping) else [v]
         if not all(x is None or finite_real(x) for x in values):
-            fail(key, "a finite number, None, or sensor name -> finite number")
+            fail(key, "a number or None (finite; one for every sensor or sensor name -> number)")
     for key in ("ring_first_deg", "ring_step_deg"):
         if not (kw[key] is None and key == "ring_step_deg" or finite_real(kw[key])):
             fail(key, "a finite number of degrees")
@@ -257,7 +257,7 @@ def table_corpus(
         raise ValueError("frame_period / rate_hz: give at most one")
     for key, v in (("frame_period", frame_period), ("rate_hz", rate_hz)):
         if v is not None and not (finite_real(v) and v > 0 and math.isfinite(1.0 / float(v))):
-            raise ValueError(f"{key}: must be a finite number > 0, got {short_repr(v)}")
+            raise ValueError(f"{key}: must be a number > 0 (finite), got {short_repr(v)}")
     period = float(frame_period) if frame_period is not None else 1.0 / float(rate_hz) if rate_hz else 1.0
     if isinstance(sensors, str):
         sensors = [sensors]
