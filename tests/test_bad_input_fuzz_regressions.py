@@ -337,3 +337,26 @@ def test_load_ts_refuses_a_frame_period_that_is_not_a_finite_positive_number(tmp
 def test_a_fifo_in_place_of_a_ts_file_is_refused_not_read(tmp_path):
     os.mkfifo(tmp_path / "a.ts")  # reading it would block forever
     _raises(r"a\.ts: not a regular file \(a FIFO", load_ts, str(tmp_path / "a.ts"))
+
+
+def test_a_torchscript_archive_with_a_changed_byte_is_refused_before_torch_reads_it(scripted, tmp_path):
+    """Some corrupt archives abort the process inside ``torch.jit.load``'s error reporting; every
+    member's CRC-32 is checked first."""
+    import zipfile
+
+    bad = tmp_path / "det.pt"
+    shutil.copyfile(scripted, bad)
+    with zipfile.ZipFile(bad) as zf:
+        info = next(i for i in zf.infolist() if i.filename.endswith(".py") and i.compress_size > 100)
+    raw = bytearray(bad.read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)  # the member's data
+    raw[start + info.compress_size // 2] ^= 0x20
+    bad.write_bytes(bytes(raw))
+    _raises(r"det\.pt: corrupt TorchScript artefact \(member .* fails its CRC-32 check\)", load_torchscript, str(bad))
+    bad.write_bytes(b"PK\x03\x04" + b"\x00" * 40)
+    _raises(r"det\.pt: corrupt or not a TorchScript artefact \(not a readable zip archive", load_torchscript, str(bad))
+
+
+def test_an_empty_split_part_names_the_fractions(tables):
+    _raises(r"split 'validation': empty part .*\(train_fraction, validation_fraction\)", table_corpus, tables,
+            sensors=["s0", "s1"], label_column="label", train_fraction=0.5, validation_fraction=0.01)  # fmt: skip

@@ -327,6 +327,21 @@ def _beside(meta_path: str, meta: dict, kind: str) -> str:
     return path
 
 
+def check_archive(path: str) -> None:
+    """A ``ValueError`` naming ``path`` unless it is a zip archive whose every member passes its
+    CRC-32 check. Run before ``torch.jit.load``: some corrupt archives abort the process inside
+    torch's own error reporting, which no ``except`` can catch."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except Exception as e:  # noqa: BLE001 - zipfile raises BadZipFile / OSError / EOFError / zlib errors
+        raise ValueError(f"{path}: corrupt or not a TorchScript artefact (not a readable zip archive: {e})") from None
+    if bad is not None:
+        raise ValueError(f"{path}: corrupt TorchScript artefact (member {bad!r} fails its CRC-32 check)")
+
+
 def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: int | None = None):
     """``(module, metadata)`` of a ``.pt`` artefact (or of the ``.pt`` a ``.json`` names; needs
     torch). Corrupt files, other format versions and mismatched sensors raise ``ValueError``."""
@@ -339,6 +354,7 @@ def load_torchscript(path: str, sensors: Sequence[str] | None = None, n_inputs: 
         return load_torchscript(_beside(path, meta, "torchscript"), sensors, n_inputs)
     if not os.path.isfile(path):
         raise ValueError(f"artefact: no file {path!r}")
+    check_archive(path)
     extra = {META_NAME: ""}
     try:
         module = torch.jit.load(path, map_location="cpu", _extra_files=extra)

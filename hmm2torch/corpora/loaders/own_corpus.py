@@ -101,7 +101,8 @@ def cut_run_in_time(
         if not a < b:
             raise ValueError(
                 f"split {name!r}: empty part of run {run.run_id!r} ({T} frames, cut at frames "
-                f"{cuts}{' after snapping to label boundaries' if snap else ''}); change the fractions"
+                f"{cuts}{' after snapping to label boundaries' if snap else ''}); change the fractions "
+                "(train_fraction, validation_fraction)"
             )
     parts = []
     for (a, b), name in zip(zip(edges[:-1], edges[1:]), names):
