@@ -14,7 +14,8 @@ each row's running sum passes through an L1-resident block buffer once per four 
 Squares are summed on the fly. The mixture's logsumexp and softmax use an exponential and a
 logarithm written out in arithmetic (``_exp_nonpos``, ``_log_sum``) that LLVM vectorises like
 the rest. Parallel kernels take groups of blocks per thread and have serial twins
-(``numba_jit.launch`` picks one by the amount of work).
+(``launch_robust`` picks one by the amount of work and, when the machine's cores are all
+busy, takes the serial one).
 
 Levels:
 
@@ -22,6 +23,9 @@ Levels:
   factors, means, log-normalisers (arrays in, arrays written).
 - ``full_mixture_factors`` / ``diag_mixture_factors``: those factors from log weights, means
   and covariance factors (float64 numpy).
+- ``mixture_moments`` / ``mixture_statistics``: the weighted sufficient statistics of frames
+  under state weights and component responsibilities (E-step accumulation, the densities'
+  gradient), in one pass over the frames as stored.
 - ``mixture_log_densities``: the torch-level entry (tensors in, tensors out, no gradient);
   ``mixture_log_densities_many``: several mixtures, each on its own frames, in one kernel call
   (``gaussian_full_mixture_groups`` / ``gaussian_diag_mixture_groups``).
@@ -33,6 +37,7 @@ The single-Gaussian kernels ``gaussian_quad``, ``gaussian_full_lanes`` and
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import torch
@@ -41,6 +46,9 @@ from .constants import LOG_2PI
 from .numba_jit import HAVE_NUMBA, jit, jit_serial, launch, prange
 
 COVARIANCE_TYPES = ("full", "diag", "spherical")
+# The statistics kernel goes parallel from this many multiply-adds (a parallel region's
+# wake-up and end barrier cost far more than the threads gain on smaller calls).
+MOMENTS_PARALLEL_WORK = 20_000_000
 BLOCK = 64  # frames per block: the SIMD axis of every inner loop
 GROUP = 8  # blocks per parallel work item (buffers are allocated once per group)
 EXP_FLUSH = -708.0  # _exp_nonpos returns 0 below this (exp(-708) ~ 3e-308, the normal range)
@@ -691,6 +699,66 @@ def gaussian_diag_logprob(x, means, inv_var, offset, out):
 
 
 # ---------------------------------------------------------------------------------------
+# thread policy
+
+
+def cores_busy() -> bool:
+    """Whether the machine's 1-minute load average leaves no core idle for a second thread
+    (load + extra threads > cores + 1/2). A parallel region then waits at its end for a thread
+    the scheduler has put aside, which costs more than the threads gain: the serial twin is
+    faster. False where the load average is not available."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - not on every platform
+        return False
+    from .numba_jit import num_threads
+
+    return load + (num_threads() - 1) > (os.cpu_count() or 1) + 0.5
+
+
+def launch_robust(kernel, work: float, parts: int, parallel_work: float | None = None):
+    """``numba_jit.launch``, with the serial twin also when the cores are busy
+    (``cores_busy``) or the call's ``work`` is below ``parallel_work`` (when given)."""
+    if parallel_work is not None and work < parallel_work:
+        return kernel.serial
+    run = launch(kernel, work, parts)
+    if run is not kernel.serial and cores_busy():
+        return kernel.serial
+    return run
+
+
+def mixture_statistics(
+    x: np.ndarray, state_weights: np.ndarray, resp: np.ndarray | None, full: bool, center: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s0 (K,), s1 (K, D), s2 (K, D, D) full or (K, D, 1)) float64 of ``mixture_moments``:
+    frames x (F, D), state weights (F, N), component responsibilities (F, N, M) or None (K =
+    N), frames centred on ``center (D,)`` in its dtype (the arithmetic's)."""
+    F, D = x.shape
+    N = state_weights.shape[1]
+    if resp is None:
+        resp = np.zeros((0, N, 1), dtype=np.float64)
+    K = N * resp.shape[2]
+    s0, s1, s2 = np.zeros(K), np.zeros((K, D)), np.zeros((K, D, D if full else 1))
+    if F == 0:
+        return s0, s1, s2
+    n_parts = max(1, min(16, F // 2048))
+    work = float(F) * K * D * ((D + 1) / 2 if full else 1)
+    run = launch_robust(mixture_moments, work, n_parts, MOMENTS_PARALLEL_WORK)
+    run(
+        np.ascontiguousarray(x),
+        center,
+        np.ascontiguousarray(state_weights),
+        np.ascontiguousarray(resp),
+        n_parts,
+        full,
+        s0,
+        s1,
+        s2,
+    )
+    return s0, s1, s2
+
+
+# ---------------------------------------------------------------------------------------
 # torch entry
 
 
@@ -826,7 +894,7 @@ def mixture_log_densities(
         resp = np.empty((0, N, M), dtype=np.float64)
     if n_eval > 0:
         n_groups = -(-n_eval // (BLOCK * GROUP))
-        run = launch(kernel, n_eval * work, n_groups)
+        run = launch_robust(kernel, n_eval * work, n_groups)
         run(x, rows, center, first, second, offset, M, out, resp)
     log_densities = torch.from_numpy(out).reshape(*lead, N)
     return log_densities, (torch.from_numpy(resp).reshape(*lead, N, M) if responsibilities else None)
@@ -910,7 +978,7 @@ def mixture_log_densities_many(
     if items:
         kernel = gaussian_full_mixture_groups if full else gaussian_diag_mixture_groups
         work = sum(F * n * M for F, n in zip(sizes, n_states)) * (0.5 * D * (D + 1) if full else D)
-        run = launch(kernel, work, len(items))
+        run = launch_robust(kernel, work, len(items))
         run(
             np.ascontiguousarray(x),
             center,
@@ -988,6 +1056,100 @@ def weighted_moments(xt, wt, n_parts, full, s0, s1, s2):
                             x = wb[f0v + l] * xb[d, f0v + l]
                             v[f0v + l] = x
                             acc[l] += x
+                    a1[p, k, d] += acc.sum()
+                    for e in range(d + 1 if full else 1):
+                        ee = e if full else d
+                        for l in range(V):
+                            acc[l] = 0.0
+                        for f0v in range(0, BS, V):
+                            for l in range(V):
+                                acc[l] += v[f0v + l] * xb[ee, f0v + l]
+                        a2[p, k, d, e] += acc.sum()
+    for p in range(n_parts):
+        for k in range(K):
+            s0[k] += a0[p, k]
+            for d in range(D):
+                s1[k, d] += a1[p, k, d]
+                if full:
+                    for e in range(d + 1):
+                        s2[k, d, e] += a2[p, k, d, e]
+                        if e < d:
+                            s2[k, e, d] += a2[p, k, d, e]
+                else:
+                    s2[k, d, 0] += a2[p, k, d, 0]
+
+
+@jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
+def mixture_moments(x, center, state_weights, resp, n_parts, full, s0, s1, s2):
+    """Weighted sufficient statistics of the frames ``x (F, D)`` (row-major, as stored) under
+    component weights ``state_weights[f, n] * resp[f, n, m]``, in one pass: no transposed,
+    centred or weighted copy of the frames goes through memory.
+
+    center (D,) is subtracted from every frame, in its dtype (the arithmetic's: float32 doubles
+    the SIMD width; zeros give raw moments); state_weights (F, N) any sign; resp (F, N, M) the
+    component responsibilities within each state, or no rows for weights of the states
+    themselves (K = N, else K = N * M, state-major). Adds s0 (K,) = sum_f w_kf, s1 (K, D) =
+    sum_f w_kf y_f and s2 = sum_f w_kf y_f y_f^T ((K, D, D) with ``full``, else the diagonal
+    as (K, D, 1)), y_f = x_f - center. The summation is ``weighted_moments``': blocks of 256
+    frames in zero-padded buffers, 8 partial sums per entry in the arithmetic's dtype, added in
+    float64 per block, blocks dealt round-robin to ``n_parts`` accumulators; a block where a
+    component's weights are all zero (padding, unreachable states) is skipped for it."""
+    F, D = x.shape
+    N = state_weights.shape[1]
+    has_resp = resp.shape[0] > 0
+    M = resp.shape[2] if has_resp else 1
+    K = N * M
+    BS = 256
+    V = 8
+    n_blocks = (F + BS - 1) // BS
+    E = D if full else 1
+    a0 = np.zeros((n_parts, K))
+    a1 = np.zeros((n_parts, K, D))
+    a2 = np.zeros((n_parts, K, D, E))
+    for p in prange(n_parts):
+        xb = np.zeros((D, BS), dtype=center.dtype)
+        wb = np.zeros(BS, dtype=center.dtype)
+        v = np.zeros(BS, dtype=center.dtype)
+        acc = np.zeros(V, dtype=center.dtype)
+        for blk in range(p, n_blocks, n_parts):
+            f0 = blk * BS
+            n = min(BS, F - f0)
+            for f in range(n):
+                for d in range(D):
+                    xb[d, f] = x[f0 + f, d] - center[d]
+            for d in range(D):
+                for f in range(n, BS):
+                    xb[d, f] = 0.0
+            for k in range(K):
+                st = k // M
+                m = k - st * M
+                live = False
+                if has_resp:
+                    for f in range(n):
+                        wb[f] = state_weights[f0 + f, st] * resp[f0 + f, st, m]
+                        if wb[f] != 0.0:
+                            live = True
+                else:
+                    for f in range(n):
+                        wb[f] = state_weights[f0 + f, st]
+                        if wb[f] != 0.0:
+                            live = True
+                if not live:
+                    continue
+                for f in range(n, BS):
+                    wb[f] = 0.0
+                tot = 0.0
+                for f in range(n):
+                    tot += wb[f]
+                a0[p, k] += tot
+                for d in range(D):
+                    for l in range(V):
+                        acc[l] = 0.0
+                    for f0v in range(0, BS, V):
+                        for l in range(V):
+                            y = wb[f0v + l] * xb[d, f0v + l]
+                            v[f0v + l] = y
+                            acc[l] += y
                     a1[p, k, d] += acc.sum()
                     for e in range(d + 1 if full else 1):
                         ee = e if full else d

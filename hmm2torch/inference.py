@@ -811,7 +811,7 @@ class FusedLogLikelihood(torch.autograd.Function):
         N = s.n_states
         grads: list[torch.Tensor | None] = [None] * 9
         if need[0]:
-            grads[0] = (gamma * g[:, None, None]).to(dt_obs)
+            grads[0] = _scaled_posteriors(gamma, g).to(dt_obs)
         gamma0 = gamma[:, 0]
         if need[1]:
             grads[1] = (g @ gamma0).to(dt_start)
@@ -831,6 +831,19 @@ class FusedLogLikelihood(torch.autograd.Function):
             if need[5]:
                 grads[5] = on_pairs(g @ last.to(g.dtype), dt_e2)
         return tuple(grads)
+
+
+def _scaled_posteriors(gamma: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """gamma (B, T, N) scaled by each sequence's incoming gradient g (B,): gamma itself when
+    every g is 1 (a summed log-likelihood: exact, no copy), on the CPU a numpy product (one
+    thread: a torch elementwise op enters a parallel region, which a loaded machine makes
+    cost milliseconds), else torch's."""
+    if gamma.device.type == "cpu":
+        g_np = g.numpy()
+        if bool((g_np == 1).all()):
+            return gamma
+        return torch.from_numpy(gamma.numpy() * g_np.astype(gamma.numpy().dtype)[:, None, None])
+    return gamma * g[:, None, None]
 
 
 def _differentiable_log_likelihood(

@@ -104,7 +104,10 @@ def check_sequences(
             raise ValueError(f"lengths: every length must be >= 1, got min {int(lengths_t.min())}")
         if bool((lengths_t > T).any()):
             raise ValueError(f"lengths: a length exceeds the padded length T={T} (max {int(lengths_t.max())})")
-    if bool(torch.isfinite(x.sum())):  # fast path: one reduction (NaN/inf propagate)
+    # fast path: one reduction (NaN/inf propagate); numpy's on the CPU (one thread: torch's
+    # enters a parallel region, which a loaded machine makes cost milliseconds)
+    total = x.detach().numpy().sum() if x.device.type == "cpu" else x.sum()
+    if bool(np.isfinite(total) if x.device.type == "cpu" else torch.isfinite(total)):
         return x, lengths_t
     valid = torch.arange(T, device=x.device)[None, :] < lengths_t[:, None]
     finite = torch.isfinite(x).all(-1)

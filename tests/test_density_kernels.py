@@ -173,6 +173,7 @@ def test_parallel_kernel_equals_serial_twin(ctype, monkeypatch):
     with torch.no_grad():
         serial = fused(em, x)
         monkeypatch.setattr(numba_jit, "SERIAL_WORK", 0)
+        monkeypatch.setattr(density_kernels, "cores_busy", lambda: False)
         parallel = fused(em, x)
     ref_lp, ref_resp = torch_reference(em, x)
     assert_close(parallel[0], parallel[1], ref_lp, ref_resp, 1e-10, 1e-10)

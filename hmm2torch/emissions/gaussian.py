@@ -287,11 +287,8 @@ class GaussianMixture(Emission):
             missing.accumulate(self, stats, frames, observed, state_weights, scores.within_state)
             return
         N, M, D = self.n_states, self.n_components, self.n_features
-        frames64 = frames.double()
-        state_weights64 = state_weights.double()
-        if M == 1:
-            responsibilities = state_weights64[:, :, None]
-        else:
+        within = None
+        if M > 1:
             if scores is not None and scores.within_state is not None:
                 within = scores.within_state
                 if within.numel() != frames.shape[0] * N * M:
@@ -299,14 +296,19 @@ class GaussianMixture(Emission):
                         f"scores: expected the component responsibilities of {frames.shape[0]} frames "
                         f"({N} states x {M} components), got shape {tuple(within.shape)}"
                     )
-                within = within.reshape(frames.shape[0], N, M).double()
+                within = within.reshape(frames.shape[0], N, M)
             else:
                 within = self.score(frames).within_state
-            responsibilities = within * state_weights64[:, :, None]
-        component_weights = responsibilities.reshape(-1, N * M)
         if self._use_kernel(frames) and frames.shape[0] > 0:
-            self._accumulate_kernel(stats, frames64, component_weights)
+            self._accumulate_kernel(stats, frames, state_weights, within)
             return
+        frames64 = frames.double()
+        state_weights64 = state_weights.double()
+        if M == 1:
+            responsibilities = state_weights64[:, :, None]
+        else:
+            responsibilities = within.double() * state_weights64[:, :, None]
+        component_weights = responsibilities.reshape(-1, N * M)
         stats["occupancy"] += component_weights.sum(0).reshape(N, M)
         stats["sum_x"] += (component_weights.T @ frames64).reshape(N, M, D)
         if self.covariance_type == "full":
@@ -321,21 +323,25 @@ class GaussianMixture(Emission):
         else:
             stats["sum_xx"] += (component_weights.T @ (frames64 * frames64)).reshape(N, M, D)
 
-    def _accumulate_kernel(self, stats: dict[str, torch.Tensor], frames64: torch.Tensor, weights: torch.Tensor) -> None:
-        """The same statistics in one pass of ``density_kernels.weighted_moments`` (CPU,
-        float64): frames64 (F, D), weights (F, N*M)."""
-        K, D = weights.shape[1], self.n_features
+    def _accumulate_kernel(
+        self,
+        stats: dict[str, torch.Tensor],
+        frames: torch.Tensor,
+        state_weights: torch.Tensor,
+        within: torch.Tensor | None,
+    ) -> None:
+        """The same statistics in one pass of ``density_kernels.mixture_moments`` (CPU, float64
+        arithmetic): frames (F, D), state_weights (F, N) and the component responsibilities
+        within (F, N, M) or None, read as they are (no weighted or transposed copies)."""
         full = self.covariance_type == "full"
-        F = frames64.shape[0]
-        s0 = np.zeros(K)
-        s1 = np.zeros((K, D))
-        s2 = np.zeros((K, D, D if full else 1))
-        n_parts = max(1, min(16, F // 2048))
-        moments = density_kernels.launch(
-            density_kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts
+        resp = None if within is None else np.asarray(within.detach().numpy(), dtype=np.float64)
+        s0, s1, s2 = density_kernels.mixture_statistics(
+            frames.detach().numpy(),
+            state_weights.detach().numpy(),
+            resp,
+            full,
+            np.zeros(self.n_features),
         )
-        xt = np.ascontiguousarray(frames64.numpy().T)
-        moments(xt, np.ascontiguousarray(weights.numpy().T), n_parts, full, s0, s1, s2)
         stats["occupancy"] += torch.from_numpy(s0).reshape(stats["occupancy"].shape)
         stats["sum_x"] += torch.from_numpy(s1).reshape(stats["sum_x"].shape)
         stats["sum_xx"] += torch.from_numpy(s2).reshape(stats["sum_xx"].shape)

@@ -9,10 +9,12 @@ gradient ``G (F, N)``, the gradient with respect to the mixture's parameters is 
 with the frames entering only through the weighted statistics ``S0 = sum_f W_fnm``,
 ``S1 = sum_f W_fnm x_f`` and ``S2 = sum_f W_fnm x_f x_f^T`` (diagonal for diagonal and
 spherical covariances), ``W_fnm = G_fn r_fnm`` and ``r`` the component responsibilities
-within each state: one pass over the frames (``density_kernels.weighted_moments``, as an E-step's
-accumulation), then the closed-form derivatives of that expression (numpy, the parameters'
+within each state: one pass over the frames (``density_kernels.mixture_moments``, reading the
+frames, the incoming gradient and the responsibilities as they are), then the closed-form derivatives of that expression (numpy, the parameters'
 size): d/dmu = Sigma^-1 (S1 - S0 mu), d/dL = tril(Sigma^-1 M2 L^-T) - S0 diag(L)^-1 (through the
-log-diagonal), d/dlog_var = (inv_var M2_dd - S0) / 2, d/dlogits = S0 - w sum_m S0. The forward is the fused CPU density kernel. Used by
+log-diagonal), d/dlog_var = (inv_var M2_dd - S0) / 2, d/dlogits = S0 - w sum_m S0. The forward is the fused CPU density kernel
+(``density_kernels.mixture_log_densities``), which gives the responsibilities in the same
+pass. Used by
 ``GaussianMixture.log_prob`` when a gradient is recorded through the parameters only (not
 through ``x``) on the CPU with numba; everything else takes plain autograd.
 """
@@ -23,7 +25,6 @@ import numpy as np
 import torch
 
 from .. import density_kernels
-from .gaussian_densities import component_log_prob_kernel
 
 _DOUBLE_BACKWARD = (
     "GaussianMixture.log_prob: double backward (create_graph=True) through the fused density "
@@ -32,11 +33,15 @@ _DOUBLE_BACKWARD = (
 
 
 def applies(emission, x: torch.Tensor) -> bool:
-    """Whether ``mixture_log_prob`` serves ``emission.log_prob(x)``: numba, CPU tensors, a
-    gradient recorded through the parameters but not through ``x``."""
+    """Whether ``mixture_log_prob`` serves ``emission.log_prob(x)``: numba, CPU tensors of
+    float32 / float64, finite means and covariance parameters, a gradient recorded through the
+    parameters but not through ``x``."""
     if not density_kernels.HAVE_NUMBA or x.device.type != "cpu" or not torch.is_grad_enabled() or x.requires_grad:
         return False
-    return any(p.requires_grad for p in emission.parameters())
+    if x.dtype not in (torch.float32, torch.float64) or not any(p.requires_grad for p in emission.parameters()):
+        return False
+    # numpy: a torch reduction would enter a parallel region for these few values
+    return all(np.isfinite(p.detach().numpy()).all() for p in (emission.means, _covariance_parameter(emission)))
 
 
 def _covariance_parameter(emission) -> torch.Tensor:
@@ -46,20 +51,24 @@ def _covariance_parameter(emission) -> torch.Tensor:
 class _MixtureLogProb(torch.autograd.Function):
     @staticmethod
     def forward(ctx, flat, weight_logits, means, cov_param, emission):
-        N, M = emission.n_states, emission.n_components
-        comp = component_log_prob_kernel(emission, flat)  # (F, N*M), no graph
+        M = emission.n_components
+        cov_kw = (
+            {"cholesky_log_diag": cov_param} if emission.covariance_type == "full" else {"log_variances": cov_param}
+        )
+        # the fused kernel: log-densities (F, N) and, with several components, their
+        # responsibilities (F, N, M) float64 from the same pass
+        log_prob, resp = density_kernels.mixture_log_densities(
+            flat, weight_logits, means, responsibilities=M > 1, **cov_kw
+        )
         ctx.emission = emission
-        if M == 1:
-            ctx.save_for_backward(flat, flat.new_zeros(0), weight_logits, means, cov_param)
-            return comp.to(flat.dtype)
-        ctx.save_for_backward(flat, comp, weight_logits, means, cov_param)
-        return torch.logsumexp(comp.reshape(-1, N, M), -1).to(flat.dtype)
+        ctx.save_for_backward(flat, flat.new_zeros(0) if resp is None else resp, weight_logits, means, cov_param)
+        return log_prob
 
     @staticmethod
     def backward(ctx, grad_out):
         if torch.is_grad_enabled():
             raise RuntimeError(_DOUBLE_BACKWARD)
-        flat, comp, weight_logits, means, cov_param = ctx.saved_tensors
+        flat, resp, weight_logits, means, cov_param = ctx.saved_tensors
         em = ctx.emission
         N, M, D = em.n_states, em.n_components, em.n_features
         K = N * M
@@ -68,25 +77,13 @@ class _MixtureLogProb(torch.autograd.Function):
         x = flat.numpy()
         np_dt = x.dtype
         G = grad_out.reshape(-1, N).numpy()
-        if M == 1:
-            W = G
-        else:
-            c = comp.numpy().reshape(-1, N, M)
-            r = np.exp(c - c.max(-1, keepdims=True))
-            r /= r.sum(-1, keepdims=True)
-            W = (G[:, :, None] * r).reshape(-1, K)
         mu = means.detach().double().numpy().reshape(K, D)
-        center = mu.mean(0)  # statistics about the mean of the means, against cancellation
+        # statistics about the mean of the means (against cancellation), in x's dtype
+        # (float32 doubles the SIMD width); the same rounded center enters the algebra below
+        center_dt = mu.mean(0).astype(np_dt)
+        center = center_dt.astype(np.float64)
         full = em.covariance_type == "full"
-        S0, S1, S2 = np.zeros(K), np.zeros((K, D)), np.zeros((K, D, D if full else 1))
-        F = x.shape[0]
-        n_parts = max(1, min(16, F // 2048))
-        moments = density_kernels.launch(
-            density_kernels.weighted_moments, float(F) * K * D * (D if full else 1), n_parts
-        )
-        # frames and weights in x's dtype (float32 doubles the SIMD width), sums in float64
-        xt = np.ascontiguousarray((x - center.astype(np_dt)).T)
-        moments(xt, np.ascontiguousarray(W.T, dtype=np_dt), n_parts, full, S0, S1, S2)
+        S0, S1, S2 = density_kernels.mixture_statistics(x, G, resp.numpy() if M > 1 else None, full, center_dt)
         logits = weight_logits.detach().double().numpy().reshape(K // M, M)
         w = np.exp(logits - logits.max(-1, keepdims=True))
         w /= w.sum(-1, keepdims=True)
