@@ -49,6 +49,7 @@ COVARIANCE_TYPES = ("full", "diag", "spherical")
 # The statistics kernel goes parallel from this many multiply-adds (a parallel region's
 # wake-up and end barrier cost far more than the threads gain on smaller calls).
 MOMENTS_PARALLEL_WORK = 20_000_000
+_CPU_COUNT = os.cpu_count() or 1  # read once (the call reads /sys: a fraction of a millisecond)
 BLOCK = 64  # frames per block: the SIMD axis of every inner loop
 GROUP = 8  # blocks per parallel work item (buffers are allocated once per group)
 EXP_FLUSH = -708.0  # _exp_nonpos returns 0 below this (exp(-708) ~ 3e-308, the normal range)
@@ -713,7 +714,7 @@ def cores_busy() -> bool:
         return False
     from .numba_jit import num_threads
 
-    return load + (num_threads() - 1) > (os.cpu_count() or 1) + 0.5
+    return load + (num_threads() - 1) > _CPU_COUNT + 0.5
 
 
 def launch_robust(kernel, work: float, parts: int, parallel_work: float | None = None):
@@ -1079,7 +1080,8 @@ def weighted_moments(xt, wt, n_parts, full, s0, s1, s2):
                     s2[k, d, 0] += a2[p, k, d, 0]
 
 
-@jit(fastmath={"contract"})  # multiply-adds fused (FMA); no other fast-math
+# reassociation lets LLVM vectorise the per-block sums over frames (partial sums in SIMD lanes)
+@jit(fastmath={"contract", "reassoc"})
 def mixture_moments(x, center, state_weights, resp, n_parts, full, s0, s1, s2):
     """Weighted sufficient statistics of the frames ``x (F, D)`` (row-major, as stored) under
     component weights ``state_weights[f, n] * resp[f, n, m]``, in one pass: no transposed,
@@ -1090,27 +1092,31 @@ def mixture_moments(x, center, state_weights, resp, n_parts, full, s0, s1, s2):
     component responsibilities within each state, or no rows for weights of the states
     themselves (K = N, else K = N * M, state-major). Adds s0 (K,) = sum_f w_kf, s1 (K, D) =
     sum_f w_kf y_f and s2 = sum_f w_kf y_f y_f^T ((K, D, D) with ``full``, else the diagonal
-    as (K, D, 1)), y_f = x_f - center. The summation is ``weighted_moments``': blocks of 256
-    frames in zero-padded buffers, 8 partial sums per entry in the arithmetic's dtype, added in
-    float64 per block, blocks dealt round-robin to ``n_parts`` accumulators; a block where a
-    component's weights are all zero (padding, unreachable states) is skipped for it."""
+    as (K, D, 1)), y_f = x_f - center.
+
+    Frames go in blocks of ``BLOCK``, centred and transposed into a zero-padded buffer; per
+    component the weighted rows v_d = w y_d are formed once, and s2 is summed in tiles of one
+    row by four columns (four sums in registers, each loaded v value feeding four multiply-adds),
+    over the block's frames in the arithmetic's dtype, the block sums added in float64. Blocks
+    are dealt round-robin to ``n_parts`` accumulators, added in order at the end (the parallel
+    kernel and its serial twin agree to rounding: the compiler may vectorise their block sums
+    differently). A block where a component's weights are all
+    zero (padding, unreachable states) is skipped for it."""
     F, D = x.shape
     N = state_weights.shape[1]
     has_resp = resp.shape[0] > 0
     M = resp.shape[2] if has_resp else 1
     K = N * M
-    BS = 256
-    V = 8
+    BS = BLOCK
     n_blocks = (F + BS - 1) // BS
     E = D if full else 1
     a0 = np.zeros((n_parts, K))
     a1 = np.zeros((n_parts, K, D))
     a2 = np.zeros((n_parts, K, D, E))
     for p in prange(n_parts):
-        xb = np.zeros((D, BS), dtype=center.dtype)
+        xb = np.zeros((D + 3, BS), dtype=center.dtype)  # 3 zero rows: a tile may run past D
+        vb = np.zeros((D, BS), dtype=center.dtype)
         wb = np.zeros(BS, dtype=center.dtype)
-        v = np.zeros(BS, dtype=center.dtype)
-        acc = np.zeros(V, dtype=center.dtype)
         for blk in range(p, n_blocks, n_parts):
             f0 = blk * BS
             n = min(BS, F - f0)
@@ -1127,13 +1133,11 @@ def mixture_moments(x, center, state_weights, resp, n_parts, full, s0, s1, s2):
                 if has_resp:
                     for f in range(n):
                         wb[f] = state_weights[f0 + f, st] * resp[f0 + f, st, m]
-                        if wb[f] != 0.0:
-                            live = True
+                        live = live or wb[f] != 0.0
                 else:
                     for f in range(n):
                         wb[f] = state_weights[f0 + f, st]
-                        if wb[f] != 0.0:
-                            live = True
+                        live = live or wb[f] != 0.0
                 if not live:
                     continue
                 for f in range(n, BS):
@@ -1143,22 +1147,38 @@ def mixture_moments(x, center, state_weights, resp, n_parts, full, s0, s1, s2):
                     tot += wb[f]
                 a0[p, k] += tot
                 for d in range(D):
-                    for l in range(V):
-                        acc[l] = 0.0
-                    for f0v in range(0, BS, V):
-                        for l in range(V):
-                            y = wb[f0v + l] * xb[d, f0v + l]
-                            v[f0v + l] = y
-                            acc[l] += y
-                    a1[p, k, d] += acc.sum()
-                    for e in range(d + 1 if full else 1):
-                        ee = e if full else d
-                        for l in range(V):
-                            acc[l] = 0.0
-                        for f0v in range(0, BS, V):
-                            for l in range(V):
-                                acc[l] += v[f0v + l] * xb[ee, f0v + l]
-                        a2[p, k, d, e] += acc.sum()
+                    sd = wb[0] * 0.0
+                    for f in range(BS):
+                        y = wb[f] * xb[d, f]
+                        vb[d, f] = y
+                        sd += y
+                    a1[p, k, d] += sd
+                if not full:
+                    for d in range(D):
+                        sd = wb[0] * 0.0
+                        for f in range(BS):
+                            sd += vb[d, f] * xb[d, f]
+                        a2[p, k, d, 0] += sd
+                    continue
+                for d in range(D):
+                    for e0 in range(0, d + 1, 4):
+                        t0 = wb[0] * 0.0
+                        t1 = t0
+                        t2 = t0
+                        t3 = t0
+                        for f in range(BS):
+                            vd = vb[d, f]
+                            t0 += vd * xb[e0, f]
+                            t1 += vd * xb[e0 + 1, f]
+                            t2 += vd * xb[e0 + 2, f]
+                            t3 += vd * xb[e0 + 3, f]
+                        a2[p, k, d, e0] += t0
+                        if e0 + 1 <= d:
+                            a2[p, k, d, e0 + 1] += t1
+                        if e0 + 2 <= d:
+                            a2[p, k, d, e0 + 2] += t2
+                        if e0 + 3 <= d:
+                            a2[p, k, d, e0 + 3] += t3
     for p in range(n_parts):
         for k in range(K):
             s0[k] += a0[p, k]

@@ -1,6 +1,5 @@
 """The one-pass statistics kernel (``density_kernels.mixture_moments``) against explicit float64
-sums, against ``weighted_moments`` on the weights it forms, and the thread policy that picks
-its serial twin."""
+sums, its parallel kernel against its serial twin, and the thread policy that picks one."""
 
 import numpy as np
 import pytest
@@ -35,7 +34,7 @@ def test_statistics_equal_explicit_sums(full, M, parallel):
     """float64, relative 1e-10: centred frames, weights of both signs, zero rows (padding) and a
     state without weight, frames not a multiple of the block, several parts."""
     rng = np.random.default_rng(7 + M + 2 * full)
-    F, N, D = 1500, 4, 5
+    F, N, D = 1500, 4, 6
     x = rng.normal(2.0, 1.5, (F, D))
     g = rng.normal(0, 1, (F, N))
     g[1200:] = 0.0
@@ -49,23 +48,19 @@ def test_statistics_equal_explicit_sums(full, M, parallel):
     assert np.all(got[0].reshape(N, M)[2] == 0.0)
 
 
-def test_serial_and_parallel_are_bit_equal_and_equal_weighted_moments():
-    """The same blocks and parts: the parallel kernel, its serial twin and ``weighted_moments`` on
-    the explicitly formed weights (what the E-step summed before) give identical bits."""
+def test_serial_and_parallel_agree_to_rounding():
+    """The same blocks and parts: the parallel kernel and its serial twin agree to rounding (the
+    compiler may split the block sums over SIMD lanes differently in the two)."""
     rng = np.random.default_rng(11)
-    F, N, M, D = 2100, 3, 2, 4
+    F, N, M, D = 2100, 3, 2, 7
     x = rng.normal(0, 1, (F, D))
     g = rng.random((F, N))
     resp = rng.dirichlet(np.ones(M), (F, N))
     zero = np.zeros(D)
     a = run(density_kernels.mixture_moments, x, g, resp, zero, True, 3)
     b = run(density_kernels.mixture_moments.serial, x, g, resp, zero, True, 3)
-    K = N * M
-    c = (np.zeros(K), np.zeros((K, D)), np.zeros((K, D, D)))
-    w = (g[:, :, None] * resp).reshape(F, K)
-    density_kernels.weighted_moments.serial(np.ascontiguousarray(x.T), np.ascontiguousarray(w.T), 3, True, *c)
-    for u, v, t in zip(a, b, c):
-        assert np.array_equal(u, v) and np.array_equal(u, t)
+    for u, v in zip(a, b):
+        np.testing.assert_allclose(u, v, rtol=1e-13, atol=1e-13 * np.abs(v).max())
 
 
 def test_float32_frames_sum_in_float64():
@@ -91,7 +86,7 @@ def test_thread_policy_takes_the_serial_twin_when_cores_are_busy(monkeypatch):
 
 
 def test_cores_busy_reads_the_load_average(monkeypatch):
-    monkeypatch.setattr(density_kernels.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(density_kernels, "_CPU_COUNT", 2)
     monkeypatch.setattr(numba_jit, "num_threads", lambda: 2)
     monkeypatch.setattr(density_kernels.os, "getloadavg", lambda: (1.0, 0.0, 0.0))
     assert not density_kernels.cores_busy()
