@@ -3,7 +3,8 @@
 1. seconds per EM iteration: hmm2torch (10 class models x 5 states x 16-D full-covariance
    mixtures, second-order, trained as one job) vs hmmlearn's GMMHMM fitting the first-order
    equivalent of every model on the same data (50,000 frames in total); with ``--device cuda``
-   also the same fit on the GPU;
+   also the same fit on the GPU; below 40x, followed by the iteration split by kernel on both
+   sides (``--only hmmlearn-parts`` prints that split alone);
 2. one EM iteration of hmm2torch vs dynamax's ``GaussianHMM.fit_em`` on the pair expansion (a
    first-order HMM over the chart's pairs) of one ergodic model, same data;
 3. ``fit`` of a sparse left-right model (B sequences, two sizes of N): seconds per iteration and
@@ -19,7 +20,7 @@
    recursion and dynamax's ``jax.value_and_grad`` of ``hmm_filter`` on the pair expansion
    (densities inside the jitted function; skipped without jax / dynamax), with a per-part
    breakdown; then the step's memory at T = 2,500 / 5,000 / 10,000 (B = 16, N = 10);
-6. ``--only mmi``: one MMI epoch (boosted MMI, every parameter, Adam, the mini-batches of
+7. ``--only mmi``: one MMI epoch (boosted MMI, every parameter, Adam, the mini-batches of
    ``recognition.discriminative``) over the indoor experiment's training runs against one embedded
    EM pass over the same runs from the same models, per track, interleaved, with a per-part
    breakdown of one mini-batch (EM-trained models from ``--cache-dir``, trained on first use and
@@ -27,7 +28,8 @@
 
 Peak memory is measured in a fresh process per case (peak RSS minus the RSS before training).
 
-    python scripts/bench_training.py [--device cuda] [--quick] [--only hmmlearn|em|dynamax|scaling|gradient|mmi]
+    python scripts/bench_training.py [--device cuda] [--quick]
+        [--only hmmlearn|hmmlearn-parts|em|dynamax|scaling|gradient|mmi]
 """
 
 from __future__ import annotations
@@ -302,6 +304,126 @@ def em_vs_hmmlearn(args) -> list[str]:
             gpu = (time.perf_counter() - t0) / args.iters
             rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | {theirs / gpu:.1f}x |")
     rows.append(f"final per-frame log-likelihood (hmm2torch): {sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
+    if theirs / ours < 40:  # short of 40x: where each side's time goes
+        rows += [""] + em_kernel_breakdown(args)
+    return rows
+
+
+def em_kernel_breakdown(args) -> list[str]:
+    """One EM iteration of the hmmlearn case split by kernel, ours and hmmlearn's, each part
+    timed around its own calls (medians over ``--repeat`` iterations, ms for all models).
+    Ours: densities and component responsibilities (one fused pass for every model,
+    ``score_many``), the forward-backward recursion (``expected_counts``, per model), the
+    weighted moments (``accumulate``, per model) and the batched M-step. hmmlearn GMMHMM
+    (log implementation): the state log-densities (``_compute_log_likelihood``), the
+    forward-backward recursion and posteriors (the rest of ``_fit_log``), the responsibilities,
+    moments and transition counts (``_accumulate_sufficient_statistics``) and the M-step."""
+    import copy
+
+    from hmmlearn.hmm import GMMHMM
+
+    from hmm2torch import inference
+    from hmm2torch.emissions.gaussian import score_many
+    from hmm2torch.training import fit_many
+    from hmm2torch.training.build import build_emission, build_model
+    from hmm2torch.training.em import EMConfig, _prepare_data, compute_floor, m_update_many, new_stats
+
+    C, N, D, M = args.models, args.states, args.dim, args.mix
+    data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
+    models = [build_model(build_emission(N, D, M, "full", seed=c), N, topology="ergodic") for c in range(C)]
+    fit_many(models, [d[0] for d in data], [d[1] for d in data], n_iter=1, tol=0.0)  # init + JIT
+    cfg = EMConfig()
+    floors = [compute_floor(x, ln, cfg) for x, ln in data]
+    prepared = [_prepare_data(m, x, ln, None) for m, (x, ln) in zip(models, data)]
+    state = [copy.deepcopy(m.state_dict()) for m in models]
+    ours = {k: [] for k in ("densities + responsibilities", "recursion", "moments", "M-step")}
+    with torch.no_grad():
+        for _ in range(args.repeat + 1):
+            for m, st in zip(models, state):
+                m.load_state_dict(st)
+            part = dict.fromkeys(ours, 0.0)
+            stats = [new_stats(m) for m in models]
+            for j in range(max(len(d.batches) for d in prepared)):
+                t0 = time.perf_counter()
+                scores = score_many([m.emission for m in models], [d.batches[j][0] for d in prepared])
+                part["densities + responsibilities"] += time.perf_counter() - t0
+                for m, d, sc, st_ in zip(models, prepared, scores, stats):
+                    xb, lb = d.batches[j]
+                    t0 = time.perf_counter()
+                    counts = inference.expected_counts(m.log_params(), sc.log_prob, lb)
+                    part["recursion"] += time.perf_counter() - t0
+                    B, T, _ = xb.shape
+                    t0 = time.perf_counter()
+                    gamma = counts.state_posteriors.reshape(B * T, N).to(torch.float64)
+                    m.emission.accumulate(st_.emission, xb.reshape(B * T, D), gamma, sc)
+                    part["moments"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            m_update_many(models, stats, cfg, floors)
+            part["M-step"] += time.perf_counter() - t0
+            for k, v in part.items():
+                ours[k].append(v)
+    for m, st in zip(models, state):
+        m.load_state_dict(st)
+    ours_med = {k: 1e3 * statistics.median(v[1:]) for k, v in ours.items()}
+
+    warnings.filterwarnings("ignore")
+    theirs = {k: [] for k in ("densities", "recursion + posteriors", "responsibilities + moments + xi", "M-step")}
+    for _ in range(args.repeat):
+        part = dict.fromkeys(theirs, 0.0)
+        for c, m in enumerate(models):
+            x, ln = data[c]
+            X = np.concatenate([x[b, : int(ln[b])].numpy() for b in range(len(ln))]).astype(np.float64)
+            h = GMMHMM(
+                N,
+                n_mix=M,
+                covariance_type="full",
+                n_iter=1,
+                tol=-np.inf,
+                init_params="",
+                params="stmcw",
+                min_covar=1e-6,
+                implementation="log",
+            )
+            h.startprob_ = m.start_probs.double().numpy()
+            h.transmat_ = m.trans1.double().numpy()
+            h.weights_ = m.emission.weights.detach().double().numpy()
+            h.means_ = m.emission.means.detach().double().numpy()
+            h.covars_ = m.emission.covariances.detach().double().numpy()
+            h._check()
+
+            def timed(fn, key, part=part):
+                def wrapper(*a, **kw):
+                    t0 = time.perf_counter()
+                    out = fn(*a, **kw)
+                    part[key] += time.perf_counter() - t0
+                    return out
+
+                return wrapper
+
+            h._compute_log_likelihood = timed(h._compute_log_likelihood, "densities")
+            fit_log = timed(h._fit_log, "recursion + posteriors")
+            h._fit_log = fit_log
+            h._accumulate_sufficient_statistics = timed(
+                h._accumulate_sufficient_statistics, "responsibilities + moments + xi"
+            )
+            h._do_mstep = timed(h._do_mstep, "M-step")
+            stats, _ = h._do_estep(X, ln.numpy())
+            h._do_mstep(stats)
+        part["recursion + posteriors"] -= part["densities"]  # _fit_log includes the densities
+        for k, v in part.items():
+            theirs[k].append(v)
+    theirs_med = {k: 1e3 * statistics.median(v) for k, v in theirs.items()}
+    load = os.getloadavg()[0]
+    rows = [
+        f"# EM iteration by kernel: {C} models x {N} states x {D}-D full {M}-component mixtures, "
+        f"{sum(int(ln.sum()) for _, ln in data)} frames, medians of {args.repeat}, 1-min load {load:.1f}",
+        "| hmm2torch part | ms | hmmlearn part | ms | hmmlearn / ours |",
+        "| --- | ---: | --- | ---: | ---: |",
+    ]
+    for (ko, vo), (kt, vt) in zip(ours_med.items(), theirs_med.items()):
+        rows.append(f"| {ko} | {vo:.1f} | {kt} | {vt:.1f} | {vt / vo:.1f}x |")
+    to, tt = sum(ours_med.values()), sum(theirs_med.values())
+    rows.append(f"| total | {to:.1f} | total | {tt:.1f} | {tt / to:.1f}x |")
     return rows
 
 
@@ -881,7 +1003,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     ap.add_argument("--quick", action="store_true", help="smaller scaling cases")
-    ap.add_argument("--only", choices=("hmmlearn", "em", "dynamax", "scaling", "gradient", "mmi"), default=None)
+    ap.add_argument(
+        "--only", choices=("hmmlearn", "hmmlearn-parts", "em", "dynamax", "scaling", "gradient", "mmi"), default=None
+    )
     ap.add_argument("--cache-dir", default="outputs/bench_mmi_cache", help="--only mmi: the EM-trained models")
     ap.add_argument(
         "--override", action="append", default=[], help="--only mmi: a recognition config override (e.g. em.n_iter=2)"
@@ -889,6 +1013,7 @@ def main():
     args = ap.parse_args()
     sections = {
         "hmmlearn": em_vs_hmmlearn,
+        "hmmlearn-parts": em_kernel_breakdown,
         "em": em_breakdown,
         "dynamax": em_vs_dynamax,
         "scaling": scaling,
@@ -896,7 +1021,7 @@ def main():
         "mmi": mmi,
     }
     for name, fn in sections.items():
-        if args.only == name or (args.only is None and name != "mmi"):
+        if args.only == name or (args.only is None and name not in ("mmi", "hmmlearn-parts")):
             print("\n".join(fn(args)), flush=True)
             print()
 
