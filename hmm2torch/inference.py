@@ -355,6 +355,25 @@ def _numba_forward(
     return ll, a0, alpha, offset
 
 
+def _single_ok(tb: _NumbaTables) -> bool:
+    """The single-sequence kernels take every finite log transition >= ``kernels.MIN_LOG_A``."""
+    la = tb.log_a[np.isfinite(tb.log_a)]
+    return la.size == 0 or float(la.min()) >= kernels.MIN_LOG_A
+
+
+def _single_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> np.ndarray:
+    """log_lik (B,) float64 of few sequences through ``kernels.forward_single`` (one sequence
+    per thread); the sequences it flags are redone by the exact kernel."""
+    B = lens.shape[0]
+    lossy = np.zeros(B, dtype=np.bool_)
+    fwd = kernels.launch(kernels.forward_single, float(lens.sum()) * tb.dst.shape[0], B)
+    ll = fwd(_obs(log_obs), lens, *tb.log_space()[:8], tb.a_by_dst, tb.dst_ptr, lossy)
+    if lossy.any():
+        exact, _, _, _ = _numba_forward(tb, log_obs, lens, False, lossy)
+        ll[lossy] = exact[lossy]
+    return ll
+
+
 def forward(
     params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, store: bool = False, backend: str = "auto"
 ) -> ForwardResult:
@@ -395,6 +414,12 @@ def forward(
             ll[lossy] = exact[lossy]
         a0 = params.log_start.detach() + log_obs[:, 0].detach()
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
+    if backend == "numba" and not store:
+        tb = _tables(params)
+        if _single_ok(tb):  # few sequences: SIMD over states, one sequence per thread
+            ll = _single_forward(tb, log_obs, _np(lengths, np.int64))
+            a0 = params.log_start.detach() + log_obs[:, 0].detach()
+            return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":
         ll, a0, alpha, offset = _numba_forward(_tables(params), log_obs, _np(lengths, np.int64), store)
         cast = dict(dtype=log_obs.dtype)

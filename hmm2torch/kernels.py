@@ -1177,3 +1177,219 @@ def posteriors_lanes(
         else:
             for r in range(K):
                 tri_out[c, r] = tri_c[r, 0]
+
+
+# ---------------------------------------------------------------------------------------
+# Single-sequence forward for one sequence or a few (one sequence per thread): the lane
+# kernels' mantissa arithmetic without lanes, and without their global bound. Pairs whose
+# value falls below exp(FLUSH) of the frame's largest become "deep": they leave the mantissa
+# chart and keep a per-pair upper bound in log space (max-plus over their deep sources plus
+# the log of their count, or an exact log-sum-exp of the sources' bounds near the relevance
+# line), so long left-right runs, where most pairs decay for good, keep their exact result
+# without a fallback. A sequence is flagged (and recomputed by ``forward_exact``) only where a
+# bound reaches ``exp(_RELEVANT)`` of the frame's largest live value, or the end.
+
+_LIVE = -640.0  # log of the smallest live mantissa: smaller values move into the deep set
+_LIVE_MIN = math.exp(_LIVE)
+MIN_LOG_A = -40.0  # smallest finite log transition the kernel takes (live products stay normal)
+_RELEVANT = -60.0  # a deep bound above this (log, relative to the frame's largest) may matter
+_NEGLIGIBLE = 45.0  # a bound this many nats below an exact value is dropped (exp(-45) ~ 3e-20)
+_NEAR = 150.0  # deep bounds within this of _RELEVANT use an exact log-sum-exp (no count inflation)
+
+
+@_jit_serial
+def _log_add(x, y):
+    """log(exp(x) + exp(y)) for x, y > -inf or one of them -inf."""
+    if x == NEG_INF:
+        return y
+    if y == NEG_INF:
+        return x
+    return max(x, y) + math.log1p(math.exp(-abs(x - y)))
+
+
+@_jit(fastmath=_FB_FASTMATH)
+def forward_single(
+    log_obs,
+    lengths,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    a_by_dst,
+    dst_ptr,
+    lossy,
+):
+    """Exact forward likelihood, one sequence per thread, for few sequences. log_obs (B, T, N)
+    in its dtype; the triples' weights both as logs and as probabilities, every finite log
+    weight >= ``MIN_LOG_A`` (the caller checks). Emissions enter relative to each frame's best
+    one, exponentiated only for the states that some live pair reaches. Returns
+    log_lik (B,) and sets ``lossy[b]`` (caller zero-fills) where a deep pair's bound may
+    matter; the caller recomputes those with ``forward_exact``.
+
+    Frames 0 and 1 are done in log space as in ``forward_exact``. From frame 2 the live pairs
+    are a float64 mantissa chart (max 1, entries >= exp(_LIVE)) times exp(log_scale), updated
+    with K multiply-adds and no exp or log (every product stays a normal float). A pair whose
+    mantissa falls below exp(_LIVE) moves, with its exact log value, into the deep set, whose
+    members keep an upper bound in log space: the max-plus recursion over their deep sources
+    plus the log of their count, or an exact log-sum-exp of the sources' bounds near the
+    relevance line. A live destination's deep part is dropped where its bound lies
+    ``_NEGLIGIBLE`` nats below the exact live part, and kept as a bound (the pair then deep)
+    otherwise; an exact value that regains the live range is promoted back. The sequence is
+    flagged where a bound reaches ``_RELEVANT`` nats below the frame's largest value, where no
+    live pair is left while a bound is finite, or where the final sum's deep bound is not
+    negligible."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    log_lik = np.full(B, NEG_INF)
+    for b in _prange(B):
+        L = lengths[b]
+        if L <= 0:
+            continue
+        a0 = np.empty(N)
+        for i in range(N):
+            a0[i] = log_start[i] + log_obs[b, 0, i]
+        if L == 1:
+            log_lik[b] = _lse(a0 + log_end1)
+            continue
+        # frames 0 and 1 in log space, relative to each frame's best emission
+        lo = np.empty(N)
+        for i in range(N):
+            lo[i] = log_obs[b, 0, i]
+        o0 = _frame_max(lo)
+        for i in range(N):
+            a0[i] = log_start[i] + (log_obs[b, 0, i] - o0)
+        m0 = _frame_max(a0)
+        for i in range(N):
+            lo[i] = log_obs[b, 1, i]
+        o1 = _frame_max(lo)
+        lv = np.empty(P)
+        for p in range(P):
+            lv[p] = (a0[pair_i[p]] - m0) + t1_pairs[p] + (log_obs[b, 1, pair_j[p]] - o1)
+        m = _frame_max(lv)
+        off = o0 + m0 + o1 + m
+        if L == 2:
+            for p in range(P):
+                lv[p] += end2_pairs[p] - m
+            log_lik[b] = _lse(lv) + off
+            continue
+        e = np.zeros(P)  # live mantissas (0 for deep and impossible pairs)
+        ub = np.full(P, NEG_INF)  # deep pairs' bounds, absolute logs (-inf for the others)
+        n_deep = 0
+        for p in range(P):
+            d = lv[p] - m
+            if d > _LIVE:
+                e[p] = math.exp(d)
+            elif d > NEG_INF:
+                ub[p] = d + off
+                n_deep += 1
+        log_scale = off
+        e_new = np.empty(P)
+        ub_new = np.empty(P)
+        exact_new = np.zeros(P, dtype=np.bool_)
+        log_count = np.empty(N + 1)  # log(number of deep sources), a destination has <= N
+        for i in range(N + 1):
+            log_count[i] = math.log(i) if i > 0 else NEG_INF
+        bad = False
+        pr = np.empty(N)  # the frame's emission ratios, computed on first use
+        pr_at = np.full(N, -1)
+        for t in range(2, L):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            top = 0.0
+            any_deep_src = n_deep > 0
+            n_deep = 0
+            for q in range(P):
+                acc = 0.0
+                u = NEG_INF
+                nd = 0
+                if any_deep_src:
+                    for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                        s = src_by_dst[r]
+                        acc += e[s] * a_by_dst[r]
+                        x = ub[s] + log_a_by_dst[r]
+                        nd += 1 if x > NEG_INF else 0
+                        u = max(u, x)
+                else:
+                    for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                        acc += e[src_by_dst[r]] * a_by_dst[r]
+                k = pair_j[q]
+                lo_q = lo[k]
+                v = 0.0
+                if acc > 0.0:
+                    if pr_at[k] != t:
+                        pr[k] = math.exp(lo_q - o)
+                        pr_at[k] = t
+                    v = acc * pr[k]
+                ub_new[q] = NEG_INF
+                exact_new[q] = False
+                if nd > 0:
+                    if nd > 1 and u - log_scale > _RELEVANT - _NEAR:
+                        tot = 0.0
+                        for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                            tot += math.exp(ub[src_by_dst[r]] + log_a_by_dst[r] - u)
+                        u += math.log(tot)
+                    else:
+                        u += log_count[nd]
+                    u += lo_q
+                if v < 1e-300:  # the live part, if any, as an exact log value
+                    x = math.log(acc) + lo_q + log_scale if acc > 0.0 else NEG_INF
+                    exact_new[q] = u == NEG_INF
+                    ub_new[q] = _log_add(x, u)
+                    v = 0.0
+                elif u > NEG_INF:
+                    x = math.log(v) + log_scale + o
+                    if u > x - _NEGLIGIBLE:  # the deep part may count: keep the pair as a bound
+                        ub_new[q] = _log_add(x, u)
+                        v = 0.0
+                e_new[q] = v
+                if v > top:
+                    top = v
+            if top == 0.0:  # no live pair left
+                for q in range(P):
+                    if ub_new[q] > NEG_INF:
+                        bad = True
+                log_scale = NEG_INF
+                break
+            inv = 1.0 / top
+            base = log_scale + o  # log of the unnormalised mantissas' unit
+            log_scale = base + math.log(top)
+            for q in range(P):
+                v = e_new[q] * inv
+                x = ub_new[q]
+                if v > 0.0 and v < _LIVE_MIN:  # demote, with its exact log value
+                    x = math.log(e_new[q]) + base
+                    v = 0.0
+                elif exact_new[q] and x - log_scale > _LIVE:  # promote an exact value
+                    v = math.exp(x - log_scale)
+                    x = NEG_INF
+                e[q] = v
+                ub[q] = x
+                if x > NEG_INF:
+                    n_deep += 1
+                    if x - log_scale > _RELEVANT:
+                        bad = True
+            if bad:
+                break
+        if bad:
+            lossy[b] = True
+            continue
+        if log_scale == NEG_INF:
+            continue
+        tot = 0.0
+        u = NEG_INF
+        for p in range(P):
+            tot += e[p] * math.exp(end2_pairs[p])
+            x = ub[p] + end2_pairs[p]
+            if x > u:
+                u = x
+        ll = math.log(tot) + log_scale if tot > 0.0 else NEG_INF
+        if u > NEG_INF and (ll == NEG_INF or u + math.log(P) > ll - _NEGLIGIBLE):
+            lossy[b] = True
+            continue
+        log_lik[b] = ll
+    return log_lik
