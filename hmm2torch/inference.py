@@ -529,6 +529,54 @@ def _exact_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _Num
     return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
 
 
+def _split_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -> _NumbaFB:
+    """The exact forward and backward of few sequences as two concurrent tasks
+    (``kernels.forward_backward_tasks``), then their posteriors in time blocks over the
+    threads (``kernels.combine_blocks``): the same results as ``_exact_fb``."""
+    obs = _obs(log_obs)
+    B, T, N = obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    todo = np.ones(B, dtype=np.bool_)
+    alpha = np.full((B, T, P), -np.inf)
+    offset = np.zeros((B, T))
+    beta = np.full((B, T, P), -np.inf)
+    bshift = np.zeros((B, T))
+    ll = np.full(B, -np.inf)
+    kernels.forward_backward_tasks(
+        obs, lens, todo, *tb.log_space(), tb.dst, tb.log_a, tb.src_ptr, alpha, offset, beta, bshift, ll
+    )
+    n_blocks = 4
+    block = max(1, -(-max(T - 1, 1) // n_blocks))
+    gamma = np.zeros((B, T, N))
+    pair_post = np.zeros((B, T, P))
+    tri_b = np.zeros((B * n_blocks, K))
+    kernels.combine_blocks(
+        obs,
+        lens,
+        ll,
+        alpha,
+        beta,
+        bshift,
+        tb.pair_i,
+        tb.pair_j,
+        tb.dst,
+        tb.log_a,
+        tb.src_ptr,
+        block,
+        gamma,
+        pair_post,
+        tri_b,
+    )
+    tri = tri_b.reshape(B, n_blocks, K).sum(1)
+    one = (lens == 1) & np.isfinite(ll)
+    if one.any():
+        gamma[one, 0] = _one_frame_posteriors(obs[one, 0], tb.log_start, tb.log_end1)
+    rows = np.arange(B)
+    first = pair_post[:, 1] if T >= 2 else np.zeros((B, P))
+    last = pair_post[rows, np.maximum(lens - 1, 0)] * (lens >= 2)[:, None]
+    return _NumbaFB(ll, gamma, pair_post, tri, first, last, np.zeros(B, dtype=np.bool_))
+
+
 def _lanes_fb(
     tb: _NumbaTables, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool, per_sequence: bool = False
 ) -> _NumbaFB:
@@ -616,7 +664,12 @@ def _numba_fb(
     tb = _tables(params)
     if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
         return _lanes_fb(tb, log_obs, lengths, keep_pairs, per_sequence)
-    ex = _exact_fb(tb, log_obs, _np(lengths, np.int64))
+    lens = _np(lengths, np.int64)
+    work = 2.0 * float(lens.sum()) * tb.dst.shape[0]
+    if kernels.launch(kernels.forward_backward_tasks, work, 2) is kernels.forward_backward_tasks:
+        ex = _split_fb(tb, log_obs, lens)  # the forward and the backward on two cores
+    else:
+        ex = _exact_fb(tb, log_obs, lens)
     if keep_pairs:
         return ex
     if per_sequence:

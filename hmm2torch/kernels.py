@@ -1393,3 +1393,190 @@ def forward_single(
             continue
         log_lik[b] = ll
     return log_lik
+
+
+# ---------------------------------------------------------------------------------------
+# Forward-backward for few sequences on two cores: the exact forward and an exact backward
+# of the same sequences as two concurrent tasks, then the posteriors from both stored charts
+# in time blocks shared out over the threads.
+
+
+@_jit_serial
+def backward_exact(log_obs, lengths, todo, end2_pairs, pair_j, dst, log_a, src_ptr, beta, bshift):
+    """Exact log-space backward of the sequences with ``todo[b]``: beta (B, T, P) the chart
+    of frames 1 .. L - 1 shifted to a maximum of 0 every frame, bshift (B, T) the shifts
+    (log beta_t = beta[b, t] + bshift[b, t] up to the emissions' per-frame shifts, which are
+    common to every pair of a frame). Each source pair is a logsumexp shifted by its own
+    maximum, as in ``posteriors_log``."""
+    B, T, N = log_obs.shape
+    P = pair_j.shape[0]
+    w = np.empty(P)
+    lo = np.empty(N)
+    for b in range(B):
+        L = lengths[b]
+        if not todo[b] or L < 2:
+            continue
+        m = _frame_max(end2_pairs)
+        for p in range(P):
+            beta[b, L - 1, p] = end2_pairs[p] - m
+        bshift[b, L - 1] = m
+        for t in range(L - 1, 1, -1):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            for q in range(P):
+                w[q] = (lo[pair_j[q]] - o) + beta[b, t, q]
+            top = NEG_INF
+            for p in range(P):
+                mp = NEG_INF
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    v = log_a[r] + w[dst[r]]
+                    if v > mp:
+                        mp = v
+                if mp == NEG_INF:
+                    beta[b, t - 1, p] = NEG_INF
+                    continue
+                acc = 0.0
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    acc += math.exp(log_a[r] + w[dst[r]] - mp)
+                v = mp + math.log(acc)
+                beta[b, t - 1, p] = v
+                if v > top:
+                    top = v
+            if not math.isfinite(top):
+                top = 0.0
+            for p in range(P):
+                beta[b, t - 1, p] -= top
+            bshift[b, t - 1] = top
+
+
+_forward_exact_serial = forward_exact.serial
+
+
+@_jit
+def forward_backward_tasks(
+    log_obs,
+    lengths,
+    todo,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    dst_ptr,
+    dst,
+    log_a,
+    src_ptr,
+    alpha,
+    offset,
+    beta,
+    bshift,
+    log_lik,
+):
+    """The exact forward (``forward_exact``, storing alpha and offset) and the exact backward
+    (``backward_exact``, storing beta and bshift) of the same sequences as two parallel tasks.
+    Writes log_lik (B,)."""
+    for task in _prange(2):
+        if task == 0:
+            ll, _ = _forward_exact_serial(
+                log_obs,
+                lengths,
+                todo,
+                log_start,
+                log_end1,
+                t1_pairs,
+                end2_pairs,
+                pair_i,
+                pair_j,
+                src_by_dst,
+                log_a_by_dst,
+                dst_ptr,
+                alpha,
+                offset,
+                True,
+            )
+            log_lik[:] = ll
+        else:
+            backward_exact(log_obs, lengths, todo, end2_pairs, pair_j, dst, log_a, src_ptr, beta, bshift)
+
+
+@_jit_serial
+def _frame_joint(alpha, beta, b, t, e):
+    """e = exp(alpha[b, t] + beta[b, t] - max), returns (sum, max) (sum 0 when none is
+    finite)."""
+    P = e.shape[0]
+    m = NEG_INF
+    for p in range(P):
+        v = alpha[b, t, p] + beta[b, t, p]
+        e[p] = v
+        if v > m:
+            m = v
+    if m == NEG_INF:
+        for p in range(P):
+            e[p] = 0.0
+        return 0.0, 0.0
+    s = 0.0
+    for p in range(P):
+        x = math.exp(e[p] - m)
+        e[p] = x
+        s += x
+    return s, m
+
+
+@_jit
+def combine_blocks(
+    log_obs, lengths, log_lik, alpha, beta, bshift, pair_i, pair_j, dst, log_a, src_ptr, block, gamma, pair_post, tri_b
+):
+    """Posteriors from the stored charts of ``forward_backward_tasks``, in blocks of ``block``
+    frames (frames 1 .. L - 1 of sequence b in blocks; work item i = b * n_blocks + block
+    index, one per thread at a time). Every frame's pair posteriors are normalised by their
+    own sum, and its triple posteriors by the previous frame's pair total (the same sum in
+    exact arithmetic), as in ``posteriors_log``. Writes gamma (B, T, N), pair_post (B, T, P)
+    (zero-initialised by the caller) and tri_b (B * n_blocks, K) per block; sequences of one
+    frame or of non-finite log_lik are left at zero."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    n_blocks = tri_b.shape[0] // B
+    for item in _prange(B * n_blocks):
+        b = item // n_blocks
+        c = item % n_blocks
+        L = lengths[b]
+        if L < 2 or not math.isfinite(log_lik[b]):
+            continue
+        t0 = 1 + c * block
+        t1 = min(t0 + block, L)
+        if t0 >= t1:
+            continue
+        e = np.empty(P)
+        lo = np.empty(N)
+        z_prev = NEG_INF  # log total of frame t - 1 (stored alpha + stored beta + bshift)
+        if t0 >= 2:
+            s, m = _frame_joint(alpha, beta, b, t0 - 1, e)
+            z_prev = math.log(s) + m + bshift[b, t0 - 1] if s > 0.0 else NEG_INF
+        for t in range(t0, t1):
+            s, m = _frame_joint(alpha, beta, b, t, e)
+            inv = 1.0 / s if s > 0.0 else 0.0
+            for p in range(P):
+                pp = e[p] * inv
+                pair_post[b, t, p] = pp
+                gamma[b, t, pair_j[p]] += pp
+                if t == 1:
+                    gamma[b, 0, pair_i[p]] += pp
+            if t >= 2 and z_prev > NEG_INF:
+                for k in range(N):
+                    lo[k] = log_obs[b, t, k]
+                o = _frame_max(lo)
+                for p in range(P):
+                    ap = alpha[b, t - 1, p]
+                    if ap == NEG_INF:
+                        continue
+                    base = ap - z_prev
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        q = dst[r]
+                        v = base + log_a[r] + (lo[pair_j[q]] - o) + beta[b, t, q]
+                        if v > NEG_INF:
+                            tri_b[item, r] += math.exp(v)
+            z_prev = math.log(s) + m + bshift[b, t] if s > 0.0 else NEG_INF

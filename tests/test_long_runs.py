@@ -176,3 +176,78 @@ def test_single_forward_serial_twin_and_small_transitions():
         inf.forward(p_small, lo, lengths, backend="torch").log_lik.numpy(),
         rtol=1e-12,
     )
+
+
+FB_FIELDS = ("log_lik", "gamma", "pairs", "tri", "first", "last")
+
+
+@pytest.mark.parametrize("topo,end,sparse", CASES)
+def test_split_forward_backward_brute_force(topo, end, sparse):
+    """The two-task forward-backward (forward and backward concurrently, posteriors in time
+    blocks) of ragged batches of 1, 2, 3 and 7 sequences equals brute-force enumeration and
+    the fused exact kernels, impossible sequences included."""
+    rng = np.random.default_rng(zlib.crc32(repr(("split", topo, end, sparse)).encode()))
+    model = _model(rng, topo, end, sparse)
+    T = 6
+    for B in (1, 2, 3, 7):
+        x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))
+        lengths = torch.tensor(rng.integers(1, T + 1, B))
+        lengths[: min(B, 3)] = torch.tensor([T, 2, 1])[: min(B, 3)]
+        with torch.no_grad():
+            p, lo = model.log_params(), model.emission.log_prob(x).clone()
+        if B == 7:
+            lo[6, 3, :] = float("-inf")
+        tb = inf._tables(p)
+        lens = lengths.numpy().astype(np.int64)
+        sp, ex = inf._split_fb(tb, lo, lens), inf._exact_fb(tb, lo, lens)
+        for name in FB_FIELDS:
+            np.testing.assert_allclose(getattr(sp, name), getattr(ex, name), atol=1e-12, err_msg=name)
+        for b in range(B):
+            L = int(lengths[b])
+            if B == 7 and b == 6 and L > 3:  # the blocked frame: impossible, no statistics
+                assert sp.log_lik[b] == float("-inf") and not sp.gamma[b].any() and not sp.tri[b].any()
+                continue
+            bf = brute_force(model, x[b, :L])
+            np.testing.assert_allclose(sp.log_lik[b], bf["log_lik"], atol=1e-9)
+            if np.isfinite(bf["log_lik"]):
+                np.testing.assert_allclose(sp.gamma[b, :L], bf["gamma"], atol=1e-9)
+                np.testing.assert_allclose(
+                    model.structure.dense_triples(torch.from_numpy(sp.tri[b])), bf["tri"], atol=1e-9
+                )
+
+
+def test_posteriors_of_a_long_run_take_the_two_task_path():
+    """A run long enough for the threads: ``posteriors`` (numba) takes the two-task path when
+    numba runs two threads, and equals the fused exact kernels and, on a shorter run, the
+    torch recursion."""
+    rng = np.random.default_rng(6)
+    model = random_model(rng, 10, topology="left_right", sparse=True)
+    x, _ = model.sample(1, 30_000, generator=torch.Generator().manual_seed(0))
+    lengths = torch.tensor([30_000])
+    with torch.no_grad():
+        p, lo = model.log_params(), model.emission.log_prob(x)
+    tb = inf._tables(p)
+    lens = lengths.numpy().astype(np.int64)
+    work = 2.0 * float(lens.sum()) * tb.dst.shape[0]
+    if kernels.HAVE_NUMBA and kernels.launch(kernels.forward_backward_tasks, work, 2) is kernels.forward_backward_tasks:
+        calls = []
+        real = inf._split_fb
+        try:
+            inf._split_fb = lambda *a: calls.append(1) or real(*a)
+            post = inf.posteriors(p, lo, lengths, backend="numba")
+        finally:
+            inf._split_fb = real
+        assert calls
+    else:
+        post = inf.posteriors(p, lo, lengths, backend="numba")
+    ex = inf._exact_fb(tb, lo, lens)
+    np.testing.assert_allclose(post.log_lik.numpy(), ex.log_lik, rtol=1e-13)
+    np.testing.assert_allclose(post.state_posteriors.numpy(), ex.gamma, atol=1e-12)
+    np.testing.assert_allclose(post.triple_counts.numpy(), ex.tri, rtol=1e-10, atol=1e-9)
+    short = torch.tensor([2_000])
+    with torch.no_grad():
+        sp = inf._split_fb(tb, lo[:, :2_000], short.numpy().astype(np.int64))
+        ref = inf.posteriors(p, lo[:, :2_000], short, backend="torch")
+    np.testing.assert_allclose(sp.log_lik, ref.log_lik.numpy(), rtol=1e-12)
+    np.testing.assert_allclose(sp.gamma, ref.state_posteriors.numpy(), atol=1e-10)
+    np.testing.assert_allclose(sp.tri, ref.triple_counts.numpy(), rtol=1e-10, atol=1e-8)
