@@ -795,7 +795,90 @@ def long_run_section(args, log) -> str:
         rf, rp = fw / per_frame[(ref, "forward")], po / per_frame[(ref, "posteriors")]
         lines.append(f"| {key[0]} | {key[1]} | {fw:.0f} | {po:.0f} | {rf:.2f}x | {rp:.2f}x |")
         log(f"  long run B{key[0]} T{key[1]}: forward {fw:.0f} ns/frame, posteriors {po:.0f} ns/frame")
+    if not args.quick:
+        lines += ["", *_long_run_breakdown(model, inputs, [k for k in runs if k[0] == 1], repeats, log)]
     return "\n".join(lines) + "\n"
+
+
+def _long_run_breakdown(model, inputs, keys, repeats, log) -> list[str]:
+    """ns per frame of each kernel of the B = 1 runs, interleaved round-robin: the densities,
+    the forward (single-sequence kernel), and the posteriors' parts: exact forward storing its
+    chart, exact backward, the posteriors from both charts (serial and in parallel blocks),
+    the two passes as concurrent tasks, and the fused one-thread exact path."""
+    from hmm2torch import inference, kernels
+
+    fns = {}
+    for key in keys:
+        params, lo, lt = inputs[key]
+        tb = inference._tables(params)
+        obs = inference._obs(lo)
+        lens = lt.numpy().astype(np.int64)
+        B, T, N = obs.shape
+        P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+        todo = np.ones(B, dtype=np.bool_)
+        alpha, beta = np.full((B, T, P), -np.inf), np.full((B, T, P), -np.inf)
+        offset, bshift, ll = np.zeros((B, T)), np.zeros((B, T)), np.zeros(B)
+        x = torch.as_tensor(sample(model, B, T, seed=1)[0])
+
+        def combine(kernel, obs=obs, lens=lens, ll=ll, alpha=alpha, beta=beta, bshift=bshift, tb=tb, T=T):
+            out = (np.zeros((1, T, N)), np.zeros((1, T, P)), np.zeros((4, K)))
+            kernel(
+                obs,
+                lens,
+                ll,
+                alpha,
+                beta,
+                bshift,
+                tb.pair_i,
+                tb.pair_j,
+                tb.dst,
+                tb.log_a,
+                tb.src_ptr,
+                -(-(T - 1) // 4),
+                *out,
+            )
+
+        runner = Hmm2torchRunner(model, x.numpy(), lens, "cpu")
+        parts = {
+            "densities": lambda r=runner: r.model.emission.log_prob(r.x),
+            "forward": lambda p=params, o=lo, ln=lt: inference.forward(p, o, ln),
+            "exact forward (store)": lambda tb=tb, o=obs, ln=lens, a=alpha, f=offset, td=todo: (
+                kernels.forward_exact.serial(o, ln, td, *tb.log_space(), a, f, True)
+            ),
+            "exact backward": lambda tb=tb, o=obs, ln=lens, b=beta, s=bshift, td=todo: kernels.backward_exact(
+                o, ln, td, tb.end2_pairs, tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, b, s
+            ),
+            "combination (1 thread)": lambda c=combine: c(kernels.combine_blocks.serial),
+            "combination (blocks)": lambda c=combine: c(kernels.combine_blocks),
+            "two-task posteriors": lambda tb=tb, o=lo, ln=lens: inference._split_fb(tb, o, ln),
+            "fused exact posteriors (1 thread)": lambda tb=tb, o=lo, ln=lens: inference._exact_fb(tb, o, ln),
+        }
+        for name, f in parts.items():
+            fns[(key, name)] = f
+        kernels.forward_backward_tasks(
+            obs, lens, todo, *tb.log_space(), tb.dst, tb.log_a, tb.src_ptr, alpha, offset, beta, bshift, ll
+        )
+    times = {k: [] for k in fns}
+    with torch.no_grad():
+        for f in fns.values():
+            f()
+        for _ in range(max(1, repeats)):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
+    names = list(dict.fromkeys(k[1] for k in fns))
+    lines = [
+        f"Per kernel at B=1, ns per frame (median, interleaved; 1-min load average {_loadavg():.1f}):",
+        "",
+        "| T | " + " | ".join(names) + " |",
+        "|---:|" + "---:|" * len(names),
+    ]
+    for key in keys:
+        cells = [f"{1e9 * statistics.median(times[(key, n)]) / key[1]:.0f}" for n in names]
+        lines.append(f"| {key[1]} | " + " | ".join(cells) + " |")
+        log(f"  breakdown T{key[1]}: " + ", ".join(f"{n} {c}" for n, c in zip(names, cells)))
+    return lines
 
 
 TARGETS = {"forward": 4.0, "posteriors": 3.0, "viterbi": 2.4}  # hmm2torch (default) / best peer
