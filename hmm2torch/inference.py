@@ -416,7 +416,7 @@ def forward(
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba" and not store:
         tb = _tables(params)
-        if _single_ok(tb):  # few sequences: SIMD over states, one sequence per thread
+        if _single_ok(tb):  # few sequences: a mantissa chart over the live pairs, one per thread
             ll = _single_forward(tb, log_obs, _np(lengths, np.int64))
             a0 = params.log_start.detach() + log_obs[:, 0].detach()
             return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
@@ -659,8 +659,10 @@ def _numba_fb(
     params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool, per_sequence: bool = False
 ) -> _NumbaFB:
     """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
-    exact per-sequence kernels for fewer (mostly empty lanes would cost more). Triple counts
-    per sequence (B, K) with ``keep_pairs`` or ``per_sequence``, else summed (K,)."""
+    exact per-sequence kernels for fewer (mostly empty lanes would cost more): the forward and
+    the backward as two concurrent tasks when the work is large enough for the threads, else
+    the fused one-thread kernels. Triple counts per sequence (B, K) with ``keep_pairs`` or
+    ``per_sequence``, else summed (K,)."""
     tb = _tables(params)
     if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
         return _lanes_fb(tb, log_obs, lengths, keep_pairs, per_sequence)

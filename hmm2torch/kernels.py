@@ -13,6 +13,12 @@ torch recursion computes; ``inference`` picks them for CPU tensors when no gradi
   backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
+- ``forward_single``: the likelihood of few sequences (one per thread) as a mantissa chart
+  over the pairs that carry mass, the decayed pairs kept as per-pair log bounds; a sequence
+  whose bound may matter is flagged and recomputed by ``forward_exact``.
+- ``forward_backward_tasks`` / ``backward_exact`` / ``combine_blocks``: the forward-backward
+  of few sequences on two cores: the exact forward and the exact backward as two concurrent
+  tasks, then the posteriors from both charts in time blocks.
 - ``gaussian_*``: Gaussian log-densities (the emissions' CPU path), defined in
   ``density_kernels`` and re-exported here.
 
