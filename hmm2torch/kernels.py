@@ -13,6 +13,12 @@ torch recursion computes; ``inference`` picks them for CPU tensors when no gradi
   backward with its own bound; sequences whose bound may matter are recomputed exactly.
 - ``viterbi``: one sequence per thread, for small batches. ``forward_scaled``: the classic
   scaled-probability forward, kept for comparison.
+- ``forward_single``: the likelihood of few sequences (one per thread) as a mantissa chart
+  over the pairs that carry mass, the decayed pairs kept as per-pair log bounds; a sequence
+  whose bound may matter is flagged and recomputed by ``forward_exact``.
+- ``forward_backward_tasks`` / ``backward_exact`` / ``combine_blocks``: the forward-backward
+  of few sequences on two cores: the exact forward and the exact backward as two concurrent
+  tasks, then the posteriors from both charts in time blocks.
 - ``gaussian_*``: Gaussian log-densities (the emissions' CPU path), defined in
   ``density_kernels`` and re-exported here.
 
@@ -1177,3 +1183,406 @@ def posteriors_lanes(
         else:
             for r in range(K):
                 tri_out[c, r] = tri_c[r, 0]
+
+
+# ---------------------------------------------------------------------------------------
+# Single-sequence forward for one sequence or a few (one sequence per thread): the lane
+# kernels' mantissa arithmetic without lanes, and without their global bound. Pairs whose
+# value falls below exp(FLUSH) of the frame's largest become "deep": they leave the mantissa
+# chart and keep a per-pair upper bound in log space (max-plus over their deep sources plus
+# the log of their count, or an exact log-sum-exp of the sources' bounds near the relevance
+# line), so long left-right runs, where most pairs decay for good, keep their exact result
+# without a fallback. A sequence is flagged (and recomputed by ``forward_exact``) only where a
+# bound reaches ``exp(_RELEVANT)`` of the frame's largest live value, or the end.
+
+_LIVE = -640.0  # log of the smallest live mantissa: smaller values move into the deep set
+_LIVE_MIN = math.exp(_LIVE)
+MIN_LOG_A = -40.0  # smallest finite log transition the kernel takes (live products stay normal)
+_RELEVANT = -60.0  # a deep bound above this (log, relative to the frame's largest) may matter
+_NEGLIGIBLE = 45.0  # a bound this many nats below an exact value is dropped (exp(-45) ~ 3e-20)
+_NEAR = 150.0  # deep bounds within this of _RELEVANT use an exact log-sum-exp (no count inflation)
+
+
+@_jit_serial
+def _log_add(x, y):
+    """log(exp(x) + exp(y)) for x, y > -inf or one of them -inf."""
+    if x == NEG_INF:
+        return y
+    if y == NEG_INF:
+        return x
+    return max(x, y) + math.log1p(math.exp(-abs(x - y)))
+
+
+@_jit(fastmath=_FB_FASTMATH)
+def forward_single(
+    log_obs,
+    lengths,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    a_by_dst,
+    dst_ptr,
+    lossy,
+):
+    """Exact forward likelihood, one sequence per thread, for few sequences. log_obs (B, T, N)
+    in its dtype; the triples' weights both as logs and as probabilities, every finite log
+    weight >= ``MIN_LOG_A`` (the caller checks). Emissions enter relative to each frame's best
+    one, exponentiated only for the states that some live pair reaches. Returns
+    log_lik (B,) and sets ``lossy[b]`` (caller zero-fills) where a deep pair's bound may
+    matter; the caller recomputes those with ``forward_exact``.
+
+    Frames 0 and 1 are done in log space as in ``forward_exact``. From frame 2 the live pairs
+    are a float64 mantissa chart (max 1, entries >= exp(_LIVE)) times exp(log_scale), updated
+    with K multiply-adds and no exp or log (every product stays a normal float). A pair whose
+    mantissa falls below exp(_LIVE) moves, with its exact log value, into the deep set, whose
+    members keep an upper bound in log space: the max-plus recursion over their deep sources
+    plus the log of their count, or an exact log-sum-exp of the sources' bounds near the
+    relevance line. A live destination's deep part is dropped where its bound lies
+    ``_NEGLIGIBLE`` nats below the exact live part, and kept as a bound (the pair then deep)
+    otherwise; an exact value that regains the live range is promoted back. The sequence is
+    flagged where a bound reaches ``_RELEVANT`` nats below the frame's largest value, where no
+    live pair is left while a bound is finite, or where the final sum's deep bound is not
+    negligible."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    log_lik = np.full(B, NEG_INF)
+    for b in _prange(B):
+        L = lengths[b]
+        if L <= 0:
+            continue
+        a0 = np.empty(N)
+        for i in range(N):
+            a0[i] = log_start[i] + log_obs[b, 0, i]
+        if L == 1:
+            log_lik[b] = _lse(a0 + log_end1)
+            continue
+        # frames 0 and 1 in log space, relative to each frame's best emission
+        lo = np.empty(N)
+        for i in range(N):
+            lo[i] = log_obs[b, 0, i]
+        o0 = _frame_max(lo)
+        for i in range(N):
+            a0[i] = log_start[i] + (log_obs[b, 0, i] - o0)
+        m0 = _frame_max(a0)
+        for i in range(N):
+            lo[i] = log_obs[b, 1, i]
+        o1 = _frame_max(lo)
+        lv = np.empty(P)
+        for p in range(P):
+            lv[p] = (a0[pair_i[p]] - m0) + t1_pairs[p] + (log_obs[b, 1, pair_j[p]] - o1)
+        m = _frame_max(lv)
+        off = o0 + m0 + o1 + m
+        if L == 2:
+            for p in range(P):
+                lv[p] += end2_pairs[p] - m
+            log_lik[b] = _lse(lv) + off
+            continue
+        e = np.zeros(P)  # live mantissas (0 for deep and impossible pairs)
+        ub = np.full(P, NEG_INF)  # deep pairs' bounds, absolute logs (-inf for the others)
+        n_deep = 0
+        for p in range(P):
+            d = lv[p] - m
+            if d > _LIVE:
+                e[p] = math.exp(d)
+            elif d > NEG_INF:
+                ub[p] = d + off
+                n_deep += 1
+        log_scale = off
+        e_new = np.empty(P)
+        ub_new = np.empty(P)
+        exact_new = np.zeros(P, dtype=np.bool_)
+        log_count = np.empty(N + 1)  # log(number of deep sources), a destination has <= N
+        for i in range(N + 1):
+            log_count[i] = math.log(i) if i > 0 else NEG_INF
+        bad = False
+        pr = np.empty(N)  # the frame's emission ratios, computed on first use
+        pr_at = np.full(N, -1)
+        for t in range(2, L):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            top = 0.0
+            any_deep_src = n_deep > 0
+            n_deep = 0
+            for q in range(P):
+                acc = 0.0
+                u = NEG_INF
+                nd = 0
+                if any_deep_src:
+                    for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                        s = src_by_dst[r]
+                        acc += e[s] * a_by_dst[r]
+                        x = ub[s] + log_a_by_dst[r]
+                        nd += 1 if x > NEG_INF else 0
+                        u = max(u, x)
+                else:
+                    for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                        acc += e[src_by_dst[r]] * a_by_dst[r]
+                k = pair_j[q]
+                lo_q = lo[k]
+                v = 0.0
+                if acc > 0.0:
+                    if pr_at[k] != t:
+                        pr[k] = math.exp(lo_q - o)
+                        pr_at[k] = t
+                    v = acc * pr[k]
+                ub_new[q] = NEG_INF
+                exact_new[q] = False
+                if nd > 0:
+                    if nd > 1 and u - log_scale > _RELEVANT - _NEAR:
+                        tot = 0.0
+                        for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                            tot += math.exp(ub[src_by_dst[r]] + log_a_by_dst[r] - u)
+                        u += math.log(tot)
+                    else:
+                        u += log_count[nd]
+                    u += lo_q
+                if v < 1e-300:  # the live part, if any, as an exact log value
+                    x = math.log(acc) + lo_q + log_scale if acc > 0.0 else NEG_INF
+                    exact_new[q] = u == NEG_INF
+                    ub_new[q] = _log_add(x, u)
+                    v = 0.0
+                elif u > NEG_INF:
+                    x = math.log(v) + log_scale + o
+                    if u > x - _NEGLIGIBLE:  # the deep part may count: keep the pair as a bound
+                        ub_new[q] = _log_add(x, u)
+                        v = 0.0
+                e_new[q] = v
+                if v > top:
+                    top = v
+            if top == 0.0:  # no live pair left
+                for q in range(P):
+                    if ub_new[q] > NEG_INF:
+                        bad = True
+                log_scale = NEG_INF
+                break
+            inv = 1.0 / top
+            base = log_scale + o  # log of the unnormalised mantissas' unit
+            log_scale = base + math.log(top)
+            for q in range(P):
+                v = e_new[q] * inv
+                x = ub_new[q]
+                if v > 0.0 and v < _LIVE_MIN:  # demote, with its exact log value
+                    x = math.log(e_new[q]) + base
+                    v = 0.0
+                elif exact_new[q] and x - log_scale > _LIVE:  # promote an exact value
+                    v = math.exp(x - log_scale)
+                    x = NEG_INF
+                e[q] = v
+                ub[q] = x
+                if x > NEG_INF:
+                    n_deep += 1
+                    if x - log_scale > _RELEVANT:
+                        bad = True
+            if bad:
+                break
+        if bad:
+            lossy[b] = True
+            continue
+        if log_scale == NEG_INF:
+            continue
+        tot = 0.0
+        u = NEG_INF
+        for p in range(P):
+            tot += e[p] * math.exp(end2_pairs[p])
+            x = ub[p] + end2_pairs[p]
+            if x > u:
+                u = x
+        ll = math.log(tot) + log_scale if tot > 0.0 else NEG_INF
+        if u > NEG_INF and (ll == NEG_INF or u + math.log(P) > ll - _NEGLIGIBLE):
+            lossy[b] = True
+            continue
+        log_lik[b] = ll
+    return log_lik
+
+
+# ---------------------------------------------------------------------------------------
+# Forward-backward for few sequences on two cores: the exact forward and an exact backward
+# of the same sequences as two concurrent tasks, then the posteriors from both stored charts
+# in time blocks shared out over the threads.
+
+
+@_jit_serial
+def backward_exact(log_obs, lengths, todo, end2_pairs, pair_j, dst, log_a, src_ptr, beta, bshift):
+    """Exact log-space backward of the sequences with ``todo[b]``: beta (B, T, P) the chart
+    of frames 1 .. L - 1 shifted to a maximum of 0 every frame, bshift (B, T) the shifts
+    (log beta_t = beta[b, t] + bshift[b, t] up to the emissions' per-frame shifts, which are
+    common to every pair of a frame). Each source pair is a logsumexp shifted by its own
+    maximum, as in ``posteriors_log``."""
+    B, T, N = log_obs.shape
+    P = pair_j.shape[0]
+    w = np.empty(P)
+    lo = np.empty(N)
+    for b in range(B):
+        L = lengths[b]
+        if not todo[b] or L < 2:
+            continue
+        m = _frame_max(end2_pairs)
+        for p in range(P):
+            beta[b, L - 1, p] = end2_pairs[p] - m
+        bshift[b, L - 1] = m
+        for t in range(L - 1, 1, -1):
+            for k in range(N):
+                lo[k] = log_obs[b, t, k]
+            o = _frame_max(lo)
+            for q in range(P):
+                w[q] = (lo[pair_j[q]] - o) + beta[b, t, q]
+            top = NEG_INF
+            for p in range(P):
+                mp = NEG_INF
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    v = log_a[r] + w[dst[r]]
+                    if v > mp:
+                        mp = v
+                if mp == NEG_INF:
+                    beta[b, t - 1, p] = NEG_INF
+                    continue
+                acc = 0.0
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    acc += math.exp(log_a[r] + w[dst[r]] - mp)
+                v = mp + math.log(acc)
+                beta[b, t - 1, p] = v
+                if v > top:
+                    top = v
+            if not math.isfinite(top):
+                top = 0.0
+            for p in range(P):
+                beta[b, t - 1, p] -= top
+            bshift[b, t - 1] = top
+
+
+_forward_exact_serial = forward_exact.serial
+
+
+@_jit
+def forward_backward_tasks(
+    log_obs,
+    lengths,
+    todo,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    log_a_by_dst,
+    dst_ptr,
+    dst,
+    log_a,
+    src_ptr,
+    alpha,
+    offset,
+    beta,
+    bshift,
+    log_lik,
+):
+    """The exact forward (``forward_exact``, storing alpha and offset) and the exact backward
+    (``backward_exact``, storing beta and bshift) of the same sequences as two parallel tasks.
+    Writes log_lik (B,)."""
+    for task in _prange(2):
+        if task == 0:
+            ll, _ = _forward_exact_serial(
+                log_obs,
+                lengths,
+                todo,
+                log_start,
+                log_end1,
+                t1_pairs,
+                end2_pairs,
+                pair_i,
+                pair_j,
+                src_by_dst,
+                log_a_by_dst,
+                dst_ptr,
+                alpha,
+                offset,
+                True,
+            )
+            log_lik[:] = ll
+        else:
+            backward_exact(log_obs, lengths, todo, end2_pairs, pair_j, dst, log_a, src_ptr, beta, bshift)
+
+
+@_jit_serial
+def _frame_joint(alpha, beta, b, t, e):
+    """e = exp(alpha[b, t] + beta[b, t] - max), returns (sum, max) (sum 0 when none is
+    finite)."""
+    P = e.shape[0]
+    m = NEG_INF
+    for p in range(P):
+        v = alpha[b, t, p] + beta[b, t, p]
+        e[p] = v
+        if v > m:
+            m = v
+    if m == NEG_INF:
+        for p in range(P):
+            e[p] = 0.0
+        return 0.0, 0.0
+    s = 0.0
+    for p in range(P):
+        x = math.exp(e[p] - m)
+        e[p] = x
+        s += x
+    return s, m
+
+
+@_jit
+def combine_blocks(
+    log_obs, lengths, log_lik, alpha, beta, bshift, pair_i, pair_j, dst, log_a, src_ptr, block, gamma, pair_post, tri_b
+):
+    """Posteriors from the stored charts of ``forward_backward_tasks``, in blocks of ``block``
+    frames (frames 1 .. L - 1 of sequence b in blocks; work item i = b * n_blocks + block
+    index, one per thread at a time). Every frame's pair posteriors are normalised by their
+    own sum, and its triple posteriors by the previous frame's pair total (the same sum in
+    exact arithmetic), as in ``posteriors_log``. Writes gamma (B, T, N), pair_post (B, T, P)
+    (zero-initialised by the caller) and tri_b (B * n_blocks, K) per block; sequences of one
+    frame or of non-finite log_lik are left at zero."""
+    B, T, N = log_obs.shape
+    P = pair_i.shape[0]
+    n_blocks = tri_b.shape[0] // B
+    for item in _prange(B * n_blocks):
+        b = item // n_blocks
+        c = item % n_blocks
+        L = lengths[b]
+        if L < 2 or not math.isfinite(log_lik[b]):
+            continue
+        t0 = 1 + c * block
+        t1 = min(t0 + block, L)
+        if t0 >= t1:
+            continue
+        e = np.empty(P)
+        lo = np.empty(N)
+        z_prev = NEG_INF  # log total of frame t - 1 (stored alpha + stored beta + bshift)
+        if t0 >= 2:
+            s, m = _frame_joint(alpha, beta, b, t0 - 1, e)
+            z_prev = math.log(s) + m + bshift[b, t0 - 1] if s > 0.0 else NEG_INF
+        for t in range(t0, t1):
+            s, m = _frame_joint(alpha, beta, b, t, e)
+            inv = 1.0 / s if s > 0.0 else 0.0
+            for p in range(P):
+                pp = e[p] * inv
+                pair_post[b, t, p] = pp
+                gamma[b, t, pair_j[p]] += pp
+                if t == 1:
+                    gamma[b, 0, pair_i[p]] += pp
+            if t >= 2 and z_prev > NEG_INF:
+                for k in range(N):
+                    lo[k] = log_obs[b, t, k]
+                o = _frame_max(lo)
+                for p in range(P):
+                    ap = alpha[b, t - 1, p]
+                    if ap == NEG_INF:
+                        continue
+                    base = ap - z_prev
+                    for r in range(src_ptr[p], src_ptr[p + 1]):
+                        q = dst[r]
+                        v = base + log_a[r] + (lo[pair_j[q]] - o) + beta[b, t, q]
+                        if v > NEG_INF:
+                            tri_b[item, r] += math.exp(v)
+            z_prev = math.log(s) + m + bshift[b, t] if s > 0.0 else NEG_INF
