@@ -15,6 +15,8 @@
 # missing=error (default) | marginalise: a missing sensor reading is refused naming file / run, row and
 # column before any training, or kept as NaN and counted (summary.json "missing") and integrated out by
 # the place-model EM, the embedded passes and the decoding; inf is always refused.
+# Experiment baselines only (docs/robust_and_semisupervised.md): missing=drop_frames (every frame with a
+# missing reading of a sensor the track reads dropped) | impute_mean (the training runs' sensor means).
 defaults:
   - recognize_schema
   - corpus: indoor

@@ -74,11 +74,14 @@ class PlaceEMConfig:
 
     def options(self) -> dict[str, Any]:
         """The ``EMModule`` options (everything but the iteration counts)."""
+        from ..corpora.baselines import MISSING_BASELINES
+
         return {
             "normalization": self.normalization,
             "variance_floor": self.variance_floor,
             "tol": self.tol,
-            "missing": self.missing,
+            # the experiment baselines (drop_frames, impute_mean) leave no missing reading to EM
+            "missing": "error" if self.missing in MISSING_BASELINES else self.missing,
         }
 
 
@@ -232,7 +235,8 @@ class RecognizeConfig:
     name: str = "recognize"
     corpus_path: Optional[str] = None  # a corpus directory (read_corpus) instead of building ``corpus``
     # a missing sensor reading (empty, ?, NaN): error (refused naming file / run, row and column, before
-    # any training) or marginalise (kept as NaN, counted per run in the log and summary.json)
+    # any training) or marginalise (kept as NaN, counted per run in the log and summary.json); the
+    # experiment baselines drop_frames | impute_mean (hmm2torch.corpora.baselines) for comparisons only
     missing: str = "error"
     seed: int = 0
     seeds: Optional[List[int]] = None  # run once per simulator seed; mean +- std tables
@@ -370,6 +374,8 @@ def override(cfg: RecognizeConfig, updates: dict[str, Any]) -> RecognizeConfig:
     against the schema like a command-line override (a ``ValueError`` naming the key)."""
     from omegaconf.errors import OmegaConfBaseException
 
+    if "missing" in updates and "em.missing" not in updates:  # em.missing follows the top-level key
+        updates = {**updates, "em.missing": updates["missing"]}
     node = OmegaConf.structured(cfg)
     try:
         for key, value in updates.items():

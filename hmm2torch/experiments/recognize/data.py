@@ -12,9 +12,17 @@ from typing import Any
 
 import torch
 
+import numpy as np
+
 from ...corpora import Corpus, read_corpus
+from ...corpora.baselines import MISSING_BASELINES, complete_frames, impute_means, keep_frames, training_means
 from ...corpora.core import Run
-from ...corpora.io import check_corpus_readings, check_missing_policy, corpus_from_state, corpus_state
+from ...corpora.io import (
+    MISSING_POLICIES,
+    check_corpus_readings,
+    corpus_from_state,
+    corpus_state,
+)
 from ...recognition.places import opposite_places, pair_places, validation_fold, validation_split
 from ..config import PairPlacesConfig, RecognitionConfig, RecognizeConfig, plain
 from .cache import Cache
@@ -29,6 +37,9 @@ __all__ = [
     "wall_following_corpus",
     "load_corpus",
     "check_marginalisable",
+    "check_job_missing",
+    "reading_policy",
+    "model_policy",
     "missing_summary",
     "place_models",
     "build_pipeline",
@@ -115,8 +126,9 @@ def wall_following_corpus(
 def load_corpus(cfg: Any) -> Corpus:
     """The corpus of a config (typed, or any node with ``corpus_path`` and ``corpus``): the
     directory ``corpus_path`` (``read_corpus``) or the ``corpus`` node instantiated; the readers
-    of files follow the config's ``missing`` policy (default ``"error"``)."""
-    missing = check_missing_policy(getattr(cfg, "missing", "error"))
+    of files follow the config's ``missing`` policy (default ``"error"``; the experiment baselines
+    read missing readings as NaN, see :func:`reading_policy`)."""
+    missing = reading_policy(getattr(cfg, "missing", "error"))
     if cfg.corpus_path:
         return read_corpus(resolve_data_path(cfg.corpus_path), missing=missing)
     if cfg.corpus is None:
@@ -161,6 +173,12 @@ class TrackFeatures:
     frames: dict[str, torch.Tensor]
     prepared: dict[str, Run]
     node: Any  # the config node (plain), a part of the trained models' cache key
+    # missing=drop_frames: run id -> the frames of ``prepared[run_id]`` that ``frames[run_id]``
+    # holds, for the runs decoded on their complete frames only (validation and test)
+    kept: dict[str, np.ndarray] = field(default_factory=dict)
+    # missing=drop_frames: the corpus of this track's complete frames (every run cut to them),
+    # which the segment EM reads; None: the job's corpus
+    corpus: Corpus | None = None
 
 
 @dataclass
@@ -184,6 +202,106 @@ class JobData:
     missing_readings: dict[str, int] = field(default_factory=dict)  # run id -> missing readings (all runs)
 
 
+def check_job_missing(missing: Any) -> str:
+    """The recognition job's ``missing``: a policy of the readers (``error`` | ``marginalise``) or
+    one of the experiment baselines (``drop_frames`` | ``impute_mean``,
+    :mod:`hmm2torch.corpora.baselines`); a ``ValueError`` naming ``missing`` otherwise."""
+    if isinstance(missing, str) and missing in MISSING_BASELINES:
+        return missing
+    if not isinstance(missing, str) or missing not in MISSING_POLICIES:
+        raise ValueError(
+            f"missing: expected one of {list(MISSING_POLICIES)}, got {missing!r} (the recognition job also "
+            f"takes the experiment baselines {list(MISSING_BASELINES)})"
+        )
+    return missing
+
+
+def reading_policy(missing: Any) -> str:
+    """How the corpus is read and checked under the job's ``missing``: an experiment baseline
+    reads missing readings as NaN (``"marginalise"``) and removes them in :func:`prepare_data`."""
+    missing = check_job_missing(missing)
+    return "marginalise" if missing in MISSING_BASELINES else missing
+
+
+def model_policy(missing: Any) -> str:
+    """The policy the models train and decode under: ``"error"`` after an experiment baseline
+    (no missing reading is left), the job's ``missing`` otherwise."""
+    missing = check_job_missing(missing)
+    return "error" if missing in MISSING_BASELINES else missing
+
+
+def _impute_training_means(corpus: Corpus, train_runs: list[Run]) -> Corpus:
+    """The ``impute_mean`` baseline: every missing reading of every run (training, validation,
+    test) replaced by its sensor's mean over the readings present in ``train_runs``."""
+    means = training_means(train_runs)
+    print(
+        "missing=impute_mean: missing readings set to the training runs' sensor means "
+        + np.array2string(means, precision=3)
+    )
+    return replace(corpus, runs=[impute_means(r, means) for r in corpus.runs])
+
+
+def _columns_read(pipe: Any, run: Run, n_frames: int = 50) -> list[int]:
+    """The sensor columns a fitted feature pipeline reads: those whose missing readings make its
+    features missing (the pipelines propagate NaN), probed on the first ``n_frames`` frames of
+    ``run`` with their missing readings filled by the column means."""
+    head = keep_frames(run, np.arange(run.n_frames) < n_frames)
+    fill = np.nan_to_num(np.nanmean(np.where(np.isnan(head.frames).all(axis=0), 0.0, head.frames), axis=0))
+    base = np.where(np.isnan(head.frames), fill[None, :], head.frames)
+    used = []
+    for j in range(base.shape[1]):
+        probe = base.copy()
+        probe[:, j] = np.nan
+        x, _ = pipe.transform_run(replace(head, frames=probe))
+        if bool(torch.isnan(x).any()):
+            used.append(j)
+    return used
+
+
+def _features_on_complete_frames(
+    node: Any, corpus: Corpus, train_runs: list[Run], held_runs: list[Run]
+) -> tuple[TrackFeatures, str]:
+    """The ``drop_frames`` baseline for one feature pipeline: every frame with a missing reading
+    in a sensor the pipeline reads is dropped before the features are computed (and the pipeline
+    fitted). Training runs keep their kept frames' segments; validation and test runs keep their
+    full reference (``prepared``), their features cover the kept frames (``kept``), and the
+    decode stage maps hypotheses back onto every frame. Returns the features and a log line."""
+    columns = _columns_read(build_pipeline(node, corpus), train_runs[0])
+    keeps = {r.run_id: complete_frames(r, columns) for r in train_runs + held_runs}
+    empty = [r.run_id for r in train_runs if not keeps[r.run_id].any()]
+    if empty:
+        raise ValueError(
+            f"missing: 'drop_frames': training runs {empty[:5]} have no frame with every reading present "
+            f"(sensors {[corpus.sensor_names[j] for j in columns]})"
+        )
+    reduced = {r.run_id: keep_frames(r, keeps[r.run_id]) for r in train_runs + held_runs}
+    cut = replace(corpus, runs=[reduced.get(r.run_id, r) for r in corpus.runs])
+    pipe = build_pipeline(node, cut)  # fitted on the training runs' complete frames
+    frames, prepared, kept = {}, {}, {}
+    for r in train_runs:
+        x, prepared[r.run_id] = pipe.transform_run(reduced[r.run_id])
+        frames[r.run_id] = x.to(torch.float64)
+    width = frames[train_runs[0].run_id].shape[1]
+    for r in held_runs:
+        prep = pipe.prepare_run(r)
+        if prep.n_frames != r.n_frames:
+            raise ValueError(
+                "missing: 'drop_frames': the feature pipeline resamples the runs; use it without resampling"
+            )
+        prepared[r.run_id], kept[r.run_id] = prep, np.flatnonzero(keeps[r.run_id])
+        if kept[r.run_id].size:
+            frames[r.run_id] = pipe.transform_run(reduced[r.run_id])[0].to(torch.float64)
+        else:
+            frames[r.run_id] = torch.zeros(0, width, dtype=torch.float64)
+    n_all = sum(r.n_frames for r in train_runs + held_runs)
+    n_kept = sum(int(k.sum()) for k in keeps.values())
+    line = (
+        f"missing=drop_frames: {n_kept} of {n_all} frames kept ({100 * n_kept / max(n_all, 1):.1f} %) "
+        f"with every reading of sensors {[corpus.sensor_names[j] for j in columns]} present"
+    )
+    return TrackFeatures(pipe, frames, prepared, plain(node), kept, cut), line
+
+
 def check_marginalisable(missing_readings: dict[str, int], cfg: RecognizeConfig | None = None) -> None:
     """Print the missing readings of ``missing="marginalise"`` per run. The place-model EM, the
     embedded passes and the decoding marginalise them; the stages that cannot are refused by
@@ -194,7 +312,7 @@ def check_marginalisable(missing_readings: dict[str, int], cfg: RecognizeConfig 
         return
     runs = [r for r, n in missing_readings.items() if n]
     print(
-        f"missing readings (missing=marginalise): {total} in {len(runs)} runs ("
+        f"missing readings (missing={cfg.missing if cfg is not None else 'marginalise'}): {total} in {len(runs)} runs ("
         + ", ".join(f"{r} {missing_readings[r]}" for r in runs[:10])
         + (", ..." if len(runs) > 10 else "")
         + ")"
@@ -242,7 +360,7 @@ def prepare_data(
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     key = _corpus_key(cfg, cache)
-    missing = check_missing_policy(cfg.missing)
+    missing = reading_policy(cfg.missing)
     corpus = cache.load(f"corpus_{key}.pt", lambda st: corpus_from_state(st, "cache file", missing=missing))
     cached = corpus is not None
     if corpus is None:
@@ -282,6 +400,10 @@ def prepare_data(
         corpus = validation_split(corpus, n_val)
     train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
     val_runs = corpus.split_runs("validation") if n_val else []
+    if cfg.missing == "impute_mean":
+        corpus = _impute_training_means(corpus, train_runs)
+        train_runs, test_runs = corpus.split_runs("train"), corpus.split_runs("test")
+        val_runs = corpus.split_runs("validation") if n_val else []
     by_node: dict[str, TrackFeatures] = {}
     features: dict[str, TrackFeatures] = {}
     import json
@@ -289,7 +411,10 @@ def prepare_data(
     for track in tracks:
         node = rec.track_features[track] if track in rec.track_features else cfg.features
         node_key = json.dumps(plain(node), sort_keys=True, default=str)
-        if node_key not in by_node:
+        if node_key not in by_node and cfg.missing == "drop_frames":
+            by_node[node_key], line = _features_on_complete_frames(node, corpus, train_runs, val_runs + test_runs)
+            print(f"track {track!r}: {line}")
+        elif node_key not in by_node:
             pipe = build_pipeline(node, corpus)
             frames, prepared = {}, {}
             for r in train_runs + val_runs + test_runs:

@@ -10,9 +10,9 @@ from ...corpora.core import Run
 from ...recognition.decode import RecognizedSegment, recognize
 from ...recognition.network import Network
 from ..config import DecodeConfig
-from .data import JobData
+from .data import JobData, model_policy
 
-__all__ = ["Hypotheses", "decode_frames", "decode_runs"]
+__all__ = ["Hypotheses", "decode_frames", "decode_runs", "on_all_frames"]
 
 Hypotheses = dict[str, list[list[RecognizedSegment]]]  # track -> one segment list per run
 
@@ -41,19 +41,34 @@ def decode_frames(
     return res
 
 
+def on_all_frames(segments: list[RecognizedSegment], kept: np.ndarray, n_frames: int) -> list[RecognizedSegment]:
+    """Segments decoded on the kept frames ``kept`` (indices into ``n_frames`` frames, increasing)
+    mapped back onto every frame: each segment starts at its first kept frame (the first at 0)
+    and lasts until the next one starts (the last until ``n_frames``), so a dropped frame belongs
+    to the segment of the kept frame before it."""
+    starts = [0] + [int(kept[s.start]) for s in segments[1:]]
+    ends = starts[1:] + [int(n_frames)]
+    return [s._replace(start=a, end=b) for s, a, b in zip(segments, starts, ends)]
+
+
 def decode_runs(
     networks: dict[str, Network], data: JobData, runs: list[Run], decode: DecodeConfig, missing: str = "error"
 ) -> Hypotheses:
     """Every track's hypotheses for ``runs`` (the track's features of each run); ``missing``:
-    the job's missing-reading policy."""
-    return {
-        track: decode_frames(
-            net,
-            [data.features[track].frames[r.run_id] for r in runs],
-            decode.batch_size,
-            decode.beam,
-            decode.device,
-            missing,
+    the job's missing-reading policy. With ``missing=drop_frames`` a run's features hold its
+    complete frames only (``TrackFeatures.kept``), and its hypotheses are mapped back onto every
+    frame of its reference (a run with no complete frame gets no segment)."""
+    out: Hypotheses = {}
+    for track, net in networks.items():
+        feats = data.features[track]
+        xs = [feats.frames[r.run_id] for r in runs]
+        todo = [i for i, x in enumerate(xs) if x.shape[0] > 0]
+        segs = decode_frames(
+            net, [xs[i] for i in todo], decode.batch_size, decode.beam, decode.device, model_policy(missing)
         )
-        for track, net in networks.items()
-    }
+        hyps: list[list[RecognizedSegment]] = [[] for _ in runs]
+        for i, h in zip(todo, segs):
+            rid = runs[i].run_id
+            hyps[i] = on_all_frames(h, feats.kept[rid], feats.prepared[rid].n_frames) if rid in feats.kept else h
+        out[track] = hyps
+    return out

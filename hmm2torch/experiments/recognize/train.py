@@ -31,7 +31,7 @@ from ...recognition.grammar import Grammar, estimate_edges, parse_grammar
 from ...training.build import build_emission, build_model
 from ..config import HMMConfig, PlaceEMConfig, RecognitionConfig, RecognizeConfig, plain
 from .cache import Cache
-from .data import JobData, TrackFeatures, resolve_data_path
+from .data import JobData, TrackFeatures, model_policy, resolve_data_path
 
 __all__ = [
     "TrackModels",
@@ -177,7 +177,7 @@ def segment_em(
     """The place models of ``track`` by EM on their segments. Returns (models, last log-likelihood
     per frame of each, the number of EM iterations run)."""
     models, res = train_track_models(
-        data.corpus,
+        data.features[track].corpus or data.corpus,  # drop_frames: the track's complete frames
         track,
         data.features[track].pipeline,
         cfg.hmm,
@@ -224,7 +224,7 @@ def embedded_passes(
         cfg.em.embedded_iter,
         normalization=cfg.em.normalization,
         variance_floor=float(cfg.em.variance_floor),
-        missing=cfg.em.missing,
+        missing=model_policy(cfg.em.missing),
         scope=track,
         step_offset=step_offset,
         callbacks=[  # checkpoints only: the EM monitors (early stopping, ...) see no pass
