@@ -142,7 +142,9 @@ def train_track_models(
         emission = place_emission(hmm, n_features, seed=i)
         models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
     largest = max([int(ln.sum()) for ln in lens] + [int(v[1].sum()) for v in val if v is not None])
-    prepare_kernels(models, names=labels, em=em.options(), missing=em.missing, decode=decode, largest_frames=largest)
+    prepare_kernels(
+        models, names=labels, em=em.options(), missing=model_policy(em.missing), decode=decode, largest_frames=largest
+    )
     _, res = fit_em(
         models,
         xs,
