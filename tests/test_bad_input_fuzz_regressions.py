@@ -352,7 +352,13 @@ def test_a_torchscript_archive_with_a_changed_byte_is_refused_before_torch_reads
     start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)  # the member's data
     raw[start + info.compress_size // 2] ^= 0x20
     bad.write_bytes(bytes(raw))
-    _raises(r"det\.pt: corrupt TorchScript artefact \(member .* fails its CRC-32 check\)", load_torchscript, str(bad))
+    # a flipped byte in a deflated member fails either its CRC-32 or the decompression itself
+    _raises(
+        r"det\.pt: corrupt (TorchScript artefact \(member .* fails its CRC-32 check\)|or not a TorchScript "
+        r"artefact \(not a readable zip archive)",
+        load_torchscript,
+        str(bad),
+    )
     bad.write_bytes(b"PK\x03\x04" + b"\x00" * 40)
     _raises(r"det\.pt: corrupt or not a TorchScript artefact \(not a readable zip archive", load_torchscript, str(bad))
 

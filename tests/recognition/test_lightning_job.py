@@ -183,7 +183,7 @@ def test_killed_run_keeps_its_checkpoints_and_resumes(full, tmp_path, monkeypatc
 
 
 def test_resume_refuses_a_missing_checkpoint_before_any_work(tmp_path):
-    with pytest.raises(ValueError, match="ckpt_path: .* is not a folder"):
+    with pytest.raises(ValueError, match="ckpt_path: .* is neither a folder"):
         _run(tmp_path / "a", [f"ckpt_path={tmp_path / 'nowhere'}"])
     with pytest.raises(ValueError, match="ckpt_path.left: no checkpoint file"):
         _run(tmp_path / "b", [f"ckpt_path={{left: {tmp_path / 'x.ckpt'}}}"])
