@@ -92,7 +92,11 @@ def worker(args) -> None:
 
     procs = args.procs[0]
     cores = os.cpu_count() or 1
-    torch.set_num_threads(max(1, cores // procs))
+    threads = args.threads or max(1, cores // procs)
+    torch.set_num_threads(threads)  # a benchmark script: each rank its share of the cores
+    import numba
+
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     from hmm2torch.training.data import known_hmm2
     from hmm2torch.training.lightning import EMModule, build_trainer
     from hmm2torch.training.lightning.data import ShardedSequenceDataModule
@@ -167,6 +171,12 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=1)
     ap.add_argument("--procs", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="threads per process (torch and numba); 0: the CPUs divided by the process count",
+    )
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per process count")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
@@ -191,7 +201,8 @@ def main() -> None:
     )
     padded = len(data) * int(data.lengths.max()) * data.dim * 8
     print(f"an eager padded float64 copy (B x T_max x D) would hold {padded / 2**30:.2f} GiB in every process")
-    print(f"load before: {os.getloadavg()}")
+    threads = args.threads or "CPUs / processes"
+    print(f"load before: {os.getloadavg()}; threads per process: {threads}")
     rows, models = [], {}
     for k in args.procs:
         out = args.dir.parent / f"{args.dir.name}_runs" / f"procs{k}"
@@ -199,8 +210,10 @@ def main() -> None:
             f.unlink()
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--out", str(out)]
         cmd += [f"--dir={args.dir}", f"--procs={k}", f"--epochs={args.epochs}", f"--batch-size={args.batch_size}"]
-        cmd += [f"--n-states={args.n_states}", f"--seed={args.seed}"]
+        cmd += [f"--n-states={args.n_states}", f"--seed={args.seed}", f"--threads={args.threads}"]
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        if args.threads:
+            env["NUMBA_NUM_THREADS"] = str(args.threads)
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
         if r.returncode != 0:
             raise SystemExit(f"{k} processes failed:\n{r.stderr[-3000:]}")
