@@ -103,7 +103,7 @@ def worker(args) -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    dm = ShardedSequenceDataModule(str(args.dir), batch_size=args.batch_size)
+    dm = ShardedSequenceDataModule(str(args.dir), batch_size=args.batch_size, in_memory=args.in_memory)
     model = known_hmm2(args.n_states, dm.dim, seed=args.seed)
     module = EMModule([model], init="left_right", init_iter=0, tol=0.0)
     # compile the numba kernels outside the timed epochs (their cache may be cold)
@@ -177,6 +177,11 @@ def main() -> None:
         default=0,
         help="threads per process (torch and numba); 0: the CPUs divided by the process count",
     )
+    ap.add_argument(
+        "--in-memory",
+        action="store_true",
+        help="each rank reads its shard once into memory (ShardedSequenceDataModule(in_memory=True))",
+    )
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per process count")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help=argparse.SUPPRESS)
@@ -202,7 +207,8 @@ def main() -> None:
     padded = len(data) * int(data.lengths.max()) * data.dim * 8
     print(f"an eager padded float64 copy (B x T_max x D) would hold {padded / 2**30:.2f} GiB in every process")
     threads = args.threads or "CPUs / processes"
-    print(f"load before: {os.getloadavg()}; threads per process: {threads}")
+    held = "in memory (each rank its shard)" if args.in_memory else "lazily, batch by batch"
+    print(f"load before: {os.getloadavg()}; threads per process: {threads}; sequences read {held}")
     rows, models = [], {}
     for k in args.procs:
         out = args.dir.parent / f"{args.dir.name}_runs" / f"procs{k}"
@@ -211,6 +217,7 @@ def main() -> None:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--out", str(out)]
         cmd += [f"--dir={args.dir}", f"--procs={k}", f"--epochs={args.epochs}", f"--batch-size={args.batch_size}"]
         cmd += [f"--n-states={args.n_states}", f"--seed={args.seed}", f"--threads={args.threads}"]
+        cmd += ["--in-memory"] if args.in_memory else []
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         if args.threads:
             env["NUMBA_NUM_THREADS"] = str(args.threads)

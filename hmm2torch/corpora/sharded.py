@@ -45,7 +45,8 @@ class SequenceShards:
 
     lengths (S,) int64, labels (S,) int64, dim D; ``sources[i]`` is where sequence i lives: a
     file path (``.npy`` / ``.csv`` / ``.parquet``), or ``(array, row)`` for row ``row`` of a
-    padded ``(B, T, D)`` array (memory-mapped), or ``(path, columns)`` for a corpus run file.
+    padded ``(B, T, D)`` array (memory-mapped), ``(path, columns)`` for a corpus run file, or
+    the frames ``(T_i, D)`` themselves (:meth:`in_memory`).
     ``dtype``: the frames' dtype as stored (float32 or float64)."""
 
     lengths: np.ndarray
@@ -97,7 +98,9 @@ class SequenceShards:
         finite."""
         src = self.sources[i]
         T = int(self.lengths[i])
-        if isinstance(src, tuple) and isinstance(src[0], np.ndarray):
+        if isinstance(src, np.ndarray):  # frames held in memory (see in_memory)
+            frames, where = src, f"{self.origin or 'sequences'}: sequence {i}"
+        elif isinstance(src, tuple) and isinstance(src[0], np.ndarray):
             arr, row = src
             frames, where = arr[row, :T], f"{self.origin}: sequence {row}"
         elif isinstance(src, tuple):
@@ -126,6 +129,24 @@ class SequenceShards:
             t, d = np.argwhere(~np.isfinite(frames))[0]
             raise ValueError(f"{where}: frame {int(t)}, feature {int(d)}: {frames[t, d]} is not a finite number")
         return frames
+
+    def in_memory(self, indices: Iterable[int]) -> "SequenceShards":
+        """The same sequences, those of ``indices`` read once into one contiguous array in the
+        stored dtype (their frames ``(T_i, D)`` views of it), the others still on disk: a rank
+        holds its shard in memory and nothing else. ``ValueError`` as :meth:`read`."""
+        idx = np.unique(np.asarray(list(indices), dtype=np.int64))
+        if len(idx) and (idx[0] < 0 or idx[-1] >= len(self)):
+            raise ValueError(
+                f"indices: expected sequence indices in [0, {len(self)}), got {int(idx[0])}..{int(idx[-1])}"
+            )
+        offsets = np.concatenate([[0], np.cumsum(self.lengths[idx])])
+        buffer = np.empty((int(offsets[-1]), self.dim), dtype=self.dtype)
+        sources = list(self.sources)
+        for k, i in enumerate(idx):
+            view = buffer[offsets[k] : offsets[k + 1]]
+            view[...] = self.read(int(i))
+            sources[i] = view
+        return SequenceShards(self.lengths, self.labels, self.dim, sources, self.dtype, self.origin)
 
     # ------------------------------------------------------------------ openers
     @classmethod

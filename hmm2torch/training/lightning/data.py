@@ -239,7 +239,12 @@ class ShardedSequenceDataModule(L.LightningDataModule):
     ``reduced_setup``: :class:`EMModule` computes the variance floors, the initialisation and the
     validation log-likelihood from statistics of each rank's shard summed over the ranks
     (:mod:`hmm2torch.training.reduced`), never from the whole set on one rank. ``class_data``
-    (for the modules that need it) reads every sequence of a class into memory."""
+    (for the modules that need it) reads every sequence of a class into memory.
+
+    ``in_memory=True``: each rank reads its own shard once, into one array in the stored dtype
+    (:meth:`SequenceShards.in_memory`), and serves every epoch from it: a rank holds its shard,
+    not the corpus, and reads the disk once rather than every epoch (for EM over many epochs
+    when the shards fit the ranks' memory but the corpus does not fit one process)."""
 
     reduced_setup = True
 
@@ -252,6 +257,7 @@ class ShardedSequenceDataModule(L.LightningDataModule):
         dtype: torch.dtype | str | None = None,
         uneven: str = "pad",
         num_workers: int = 0,
+        in_memory: bool = False,
     ):
         super().__init__()
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
@@ -276,21 +282,35 @@ class ShardedSequenceDataModule(L.LightningDataModule):
             if not isinstance(getattr(torch, dtype, None), torch.dtype) or not getattr(torch, dtype).is_floating_point:
                 raise ValueError(f"dtype: expected a torch floating dtype name (float32, float64), got {dtype!r}")
             dtype = getattr(torch, dtype)
+        if not isinstance(in_memory, bool):
+            raise ValueError(f"in_memory: expected true or false, got {in_memory!r}")
         self.batch_size, self.dtype, self.uneven, self.num_workers = batch_size, dtype, uneven, num_workers
+        self.in_memory = in_memory
+        self._loaded: dict[tuple[str, int, int], SequenceShards] = {}
 
     @property
     def dim(self) -> int:
         return self.train.dim
 
-    def _data(self, split: str) -> SequenceShards | None:
+    def _split(self, split: str) -> SequenceShards | None:
         if split not in ("train", "val"):
             raise ValueError(f"split: expected 'train' or 'val', got {split!r}")
         return self.train if split == "train" else self.val
 
+    def _data(self, split: str) -> SequenceShards | None:
+        data = self._split(split)
+        if not self.in_memory or data is None:
+            return data
+        rank, world_size = _rank_world(self)
+        key = (split, rank, world_size)
+        if key not in self._loaded:  # this rank's shard, read once
+            self._loaded[key] = data.in_memory(data.shard(rank, world_size))
+        return self._loaded[key]
+
     def shard_batches(self, split: str = "train", rank: int | None = None, world_size: int | None = None):
         """This rank's batches as index arrays into the split's sequences, as many on every
         rank (see ``uneven``)."""
-        data = self._data(split)
+        data = self._split(split)
         if rank is None or world_size is None:
             rank, world_size = _rank_world(self)
         if data is None:
