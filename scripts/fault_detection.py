@@ -19,12 +19,11 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    from hmm2torch.deploy import Detector
+    from hmm2torch.deploy import Detector, FaultAlarm
     from hmm2torch.deploy.bridge import from_network
     from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
     from hmm2torch.experiments.recognize.train import train_track_models
     from hmm2torch.recognition.faults import (
-        FaultAlarm,
         fault_classes,
         fault_grammar,
         split_fault_label,

@@ -5,11 +5,23 @@ export as ``detector_host.py``."""
 
 from .bridge import Recogniser, as_recogniser, from_network, load_any_checkpoint, load_tracks, recognition_tracks
 from .export import export, export_onnx, export_torchscript
-from .host import Feature, ModuleDetector, OnlineDetector, OnnxDetector, load_detector, load_torchscript, read_metadata
+from .host import (
+    Alarm,
+    FaultAlarm,
+    Feature,
+    ModuleDetector,
+    OnlineDetector,
+    OnnxDetector,
+    load_detector,
+    load_torchscript,
+    read_metadata,
+)
 from .streaming import Detector, StreamingDecoder, segments_of
 
 __all__ = [
+    "Alarm",
     "Detector",
+    "FaultAlarm",
     "Feature",
     "ModuleDetector",
     "OnlineDetector",

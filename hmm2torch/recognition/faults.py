@@ -10,26 +10,21 @@ lets the grammar take every place in any sensor state seen in training. Event fa
 (``stuck``, ``drift``, ``dead``, the wheel faults): dropouts are missing readings (marginalised)
 and spikes single outliers (robust emissions), not sensor states.
 
-:class:`FaultAlarm` watches an online detector (``hmm2torch.deploy.host.OnlineDetector``: its
-current best hypothesis) or a stream of decoded segments and raises an :class:`Alarm` (fault
-class, sensor, onset frame and time) once a fault state has lasted ``min_frames`` frames.
+The streaming fault alarm over these labels is ``hmm2torch.deploy.host.FaultAlarm``: it lives in
+the online host, so that the exported detector's ``detector_host.py`` raises it too.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 
-import numpy as np
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import Sequence
 
 from ..corpora.core import Corpus, Run, Segment
 
 __all__ = [
     "EVENT_FAULTS",
     "FAULT_SEP",
-    "Alarm",
-    "FaultAlarm",
     "fault_classes",
     "fault_grammar",
     "fault_label",
@@ -178,109 +173,3 @@ def fault_grammar(text: str, classes: dict[str, Sequence[tuple[str, str]]]) -> s
         alts = " | ".join([place, *(alt for f in faulty for alt in (f, f"{place} {f}", f"{f} {place}"))])
         text = re.sub(rf"(?<![A-Za-z0-9_.+\-]){re.escape(place)}(?![A-Za-z0-9_.+\-])", f"({alts})", text)
     return text
-
-
-class Alarm(NamedTuple):
-    """A sensor fault raised online: fault ``kind`` of ``sensor`` since frame ``onset`` (its
-    time ``onset_time`` in s, None without a frame period), raised when frame ``raised_at`` came."""
-
-    kind: str
-    sensor: str
-    onset: int
-    onset_time: float | None
-    raised_at: int
-
-    @property
-    def delay(self) -> int:
-        """Frames from the onset to the alarm (>= ``min_frames - 1``)."""
-        return self.raised_at - self.onset
-
-
-@dataclass
-class FaultAlarm:
-    """A streaming fault alarm over decoded (place, sensor state) labels.
-
-    ``min_frames``: an alarm is raised once a fault state has been decided for that many
-    consecutive frames (fewer: a blip, no alarm); it is latched per (kind, sensor) until the
-    sensor is decided working again for ``min_frames`` frames, and a run of a fault already
-    alarmed never alarms again. ``frame_period`` (s) gives the onset times. Feed it with
-    :meth:`watch` (an online detector, after each push: its current best hypothesis, so the
-    alarm waits neither for the faulty segment to end nor for the paths to merge) or
-    :meth:`segments` (decoded segments ``(label, start, end)``, offline)."""
-
-    min_frames: int = 5
-    frame_period: float | None = None
-
-    def __post_init__(self) -> None:
-        if isinstance(self.min_frames, bool) or not isinstance(self.min_frames, int) or self.min_frames < 1:
-            raise ValueError(f"min_frames: expected a positive integer, got {self.min_frames!r}")
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the run: no alarm active."""
-        self.active: dict[tuple[str, str], int] = {}  # (kind, sensor) -> onset frame
-        self.covered: dict[tuple[str, str], int] = {}  # (kind, sensor) -> last frame of its alarmed run
-        self.alarms: list[Alarm] = []
-
-    def _run(self, label: str, start: int, end: int, now: int) -> list[Alarm]:
-        """Decided frames ``[start, end)`` of one label (``end`` - ``start`` grows while open)."""
-        _, kind, sensor = split_fault_label(label)
-        return self._state(None if kind is None else (kind, str(sensor)), start, end - start, now)
-
-    def _state(self, state: tuple[str, str] | None, start: int, length: int, now: int) -> list[Alarm]:
-        """``length`` frames from ``start`` in one sensor state (None: working)."""
-        raised: list[Alarm] = []
-        if state is None:
-            if length >= self.min_frames:
-                self.active.clear()
-            return raised
-        end = start + length - 1
-        if state in self.active or start <= self.covered.get(state, -2) + 1:
-            # the fault already alarmed (seen again as decided segments, or after a passing
-            # hypothesis of a working sensor): no second alarm
-            self.active.setdefault(state, start)
-            self.covered[state] = max(self.covered.get(state, end), end)
-            return raised
-        if length >= self.min_frames:
-            self.active[state] = start
-            self.covered[state] = end
-            t = None if self.frame_period is None else start * float(self.frame_period)
-            raised.append(Alarm(state[0], state[1], start, t, now))
-        self.alarms += raised
-        return raised
-
-    def segments(self, segments: Iterable[tuple[str, int, int]]) -> list[Alarm]:
-        """Alarms of decoded segments (label, start, end) in order (raised at frame
-        ``start + min_frames - 1``, when the state has lasted ``min_frames`` frames)."""
-        out: list[Alarm] = []
-        for label, start, end in segments:
-            out += self._run(str(label), int(start), int(end), int(start) + self.min_frames - 1)
-        return out
-
-    def watch(self, detector: Any, events: Sequence[Any] = ()) -> list[Alarm]:
-        """Alarms after a push of ``detector`` (an ``OnlineDetector``): ``events``, the features
-        that push returned (closed segments), then the run's current best hypothesis: its open
-        committed segment followed by the best path over the frames not decided yet (the alarm
-        need not wait for the paths to merge; ``min_frames`` guards against a passing blip)."""
-        out: list[Alarm] = []
-        tb = detector.traceback
-        now = int(tb.t) - 1
-        for e in events:
-            out += self._run(str(e.label), int(e.start), int(e.end), max(now, int(e.end) - 1))
-        if now < 0:
-            return out
-        labels: list[int] = []
-        if tb.cur_label >= 0:
-            labels += [int(tb.cur_label)] * int(tb.committed - tb.seg_start)
-        chart = np.asarray(detector.chart)
-        if tb.anc.shape[1] and np.isfinite(chart).any():
-            labels += tb.pair_label[tb.anc[int(np.argmax(chart))]].tolist()
-        if not labels:
-            return out
-        states = [None if lab < 0 else split_fault_label(tb.label_names[lab])[1:] for lab in labels]
-        last = states[-1]
-        n = 1
-        while n < len(states) and states[-1 - n] == last:
-            n += 1
-        state = None if last is None or last[0] is None else (str(last[0]), str(last[1]))
-        return out + self._state(state, int(tb.t) - n, n, now)

@@ -4,16 +4,20 @@ streaming fault alarm (class, sensor, onset)."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
-from hmm2torch.deploy import Detector
+from hmm2torch.deploy import Detector, FaultAlarm
 from hmm2torch.deploy.bridge import from_network
 from hmm2torch.features import FeaturePipeline, SelectSensors
 from hmm2torch.recognition.faults import (
-    FaultAlarm,
     fault_classes,
     fault_grammar,
     fault_label,
@@ -109,6 +113,19 @@ def test_alarm_from_segments_latches_and_rearms():
     assert FaultAlarm(min_frames=3).segments([("a", 0, 100)]) == []
     with pytest.raises(ValueError, match="^min_frames"):
         FaultAlarm(min_frames=0)
+    with pytest.raises(ValueError, match="^frame_period"):
+        FaultAlarm(frame_period=0.0)
+
+
+def test_the_hosts_label_parsing_is_the_recognition_jobs():
+    from hmm2torch.deploy.host import FAULT_SEP as HOST_SEP
+    from hmm2torch.deploy.host import fault_state
+    from hmm2torch.recognition.faults import FAULT_SEP
+
+    assert HOST_SEP == FAULT_SEP
+    for label in ("door", fault_label("door", "stuck", "sonar_3"), fault_label("big_hill", "wheel_broken", "left")):
+        _, kind, sensor = split_fault_label(label)
+        assert fault_state(label) == (None if kind is None else (kind, sensor))
 
 
 def _fit_models(corpus, track, pipe):
@@ -152,7 +169,35 @@ def _simulate(n_runs, stuck_runs, seed):
     return Corpus("sim", sensors, {"place": ["a", "b"]}, runs, splits={"train": ids[:-2], "test": ids[-2:]})
 
 
-def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm():
+HOST_ALARM = """
+import importlib.abc, importlib.util, json, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "hmm2torch"):
+            raise ImportError(f"{name} is blocked in this process")
+        return None
+sys.meta_path.insert(0, Block())
+import numpy as np
+spec = importlib.util.spec_from_file_location("detector_host", sys.argv[1] + "/detector_host.py")
+host = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(host)
+det = host.load_detector(sys.argv[1] + "/det.json", runtime="onnx")
+out = []
+for path in sys.argv[2:]:
+    x = np.load(path)
+    det.reset()
+    alarm = host.FaultAlarm(min_frames=5, frame_period=det.meta["frame_period_s"])
+    raised = []
+    for t in range(x.shape[0]):
+        raised += alarm.watch(det, det.push(x[t]))
+    raised += alarm.watch(det, det.flush())
+    out.append([list(a) for a in raised])
+assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
+print(json.dumps(out))
+"""
+
+
+def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm(tmp_path):
     corpus = with_fault_places(_simulate(9, stuck_runs={1, 3, 4, 6, 8}, seed=5), "place", min_frames=5)
     classes = fault_classes(corpus, "place")
     assert classes == {"a": [("stuck", "s0")], "b": [("stuck", "s0")]}
@@ -164,6 +209,7 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
     grammar = parse_grammar(fault_grammar("(a | b)+", classes))
     net = compile_network(grammar, models)
     rec = from_network(net, pipe, "place", [{"name": "s0"}, {"name": "s1"}], frame_period=0.1)
+    seen = []
     for run in corpus.split_runs("test"):
         truth = [f for f in run.meta["faults"] if f["kind"] == "stuck"]
         det = Detector(rec.decoder(max_lag=30))
@@ -180,3 +226,24 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
             assert (a.kind, a.sensor) == ("stuck", "s0")
             assert abs(a.onset - f["start"]) <= 2
             assert a.raised_at - f["start"] <= 20  # within 2 s at 10 Hz
+        seen.append([list(a) for a in raised])
+        np.save(tmp_path / f"{run.run_id}.npy", x.numpy())
+    # the exported detector's own host raises the same alarms with numpy and onnxruntime alone
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from hmm2torch.deploy import export
+
+    export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
+    runs = [str(tmp_path / f"{r.run_id}.npy") for r in corpus.split_runs("test")]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(
+        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), *runs],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == seen
+    assert any(seen)  # the comparison covers raised alarms
