@@ -19,9 +19,12 @@ validation split of the training part (the last ``hybrid.val_fraction`` of the t
 or of the training run in time), never on the test part, by the protocol's operating-point rule
 (``protocol.best_row``: recognised - inserted, ties by frame accuracy); with ``hybrid.refit`` the
 network and the forest are then retrained on the whole training part (the network for the chosen
-number of epochs). Frame accuracy and segment scores of every system go to a table,
-summary.json, the job's TensorBoard logger and one safe checkpoint per track
-(``recognition.hybrid.save_hybrid``).
+number of epochs). Frame accuracy and segment scores of every system go to a table, summary.json,
+the job's TensorBoard logger and one safe checkpoint per track (``recognition.hybrid.save_hybrid``).
+
+Under ``trainer=ddp`` / ``slurm`` the network's frame and sequence training are shared out over
+the processes (each computes its share of every global batch: the network of one process); the
+alignments, transition EM, forests and decodes run whole on every process.
 """
 
 from __future__ import annotations

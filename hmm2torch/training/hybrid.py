@@ -12,6 +12,14 @@ label's HMM2), three ways:
   the state posteriors) into the network;
 * transitions and exits by EM with the network fixed (:func:`fit_transitions`).
 
+Both network trainings run through :func:`~hmm2torch.training.lightning.build_trainer`, so they
+run where the job places its Trainers (``trainer=ddp``: several processes). A batch is a global
+batch of ``batch_size`` items (run chunks), each process computing its share ``rank::world_size``
+of it (:class:`GlobalBatchShards`: every process runs as many batches, a share may be empty);
+losses are normalised by the global batch's frames and the logged metrics are those of the
+global batch, so P processes train the network one process trains (to round-off, without
+dropout: each process draws its own dropout masks).
+
 Runs are ``(x (T, D), segments)`` with segments carrying ``.start``, ``.end`` (half-open) and
 ``.label``; frames of labels without a model are not trained on (target -1).
 """
@@ -21,18 +29,21 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple, Sequence
 
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .. import inference
 from ..emissions import Emission
 from ..emissions.views import EmissionView, IndexedEmission
 from ..inference import HMM2Params, TransitionProbs
 from .build import build_model
+from .lightning import build_trainer, quiet_lightning
+from .lightning.modules import world_sum
 from .stats import HMM2Stats, mstep_transitions, with_pseudocounts
 
 __all__ = [
@@ -44,6 +55,8 @@ __all__ = [
     "fit_transitions",
     "FrameChunks",
     "FrameModule",
+    "GlobalBatchShards",
+    "SequenceModule",
     "train_frames",
     "frame_train",
     "sequence_train",
@@ -268,8 +281,22 @@ class FrameChunks(Dataset):
     def __getitem__(self, i: int):
         return self.items[i]
 
+    def collate(self, items):
+        """A batch of items (:func:`collate_chunks`); no item (an empty share of a global
+        batch): ``x (0, 0, D)``, ``y (0, 0)``, ``lengths (0,)``."""
+        if not items:
+            x0 = self.items[0][0] if self.items else torch.zeros(0, 0)
+            return (
+                x0.new_zeros(0, 0, x0.shape[-1]),
+                torch.zeros(0, 0, dtype=torch.long),
+                torch.zeros(0, dtype=torch.long),
+            )
+        return collate_chunks(items)
+
 
 def collate_chunks(items):
+    """Items ``(x (L_b, D), y (L_b,))`` -> ``X (B, L, D)`` zero-padded, ``Y (B, L)`` padded with
+    -1, ``lengths (B,)``."""
     L = torch.tensor([x.shape[0] for x, _ in items])
     X = torch.zeros(len(items), int(L.max()), items[0][0].shape[1], dtype=items[0][0].dtype)
     Y = torch.full((len(items), int(L.max())), -1, dtype=torch.long)
@@ -277,6 +304,56 @@ def collate_chunks(items):
         X[b, : L[b]] = x
         Y[b, : L[b]] = y
     return X, Y, L
+
+
+class GlobalBatchShards(Sampler):
+    """Batches of item indices: global batches of ``batch_size`` items (in order, or a new
+    permutation from ``generator`` every epoch, the same on every process given the same seed),
+    of which this process takes its share ``batch[rank::world_size]``. Every process yields as
+    many batches (``ceil(n_items / batch_size)``; a share may be empty), and the shares of the
+    k-th batch over the processes make up the k-th batch of one process."""
+
+    def __init__(
+        self,
+        n_items: int,
+        batch_size: int,
+        rank: int = 0,
+        world_size: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
+        if not 0 <= int(rank) < int(world_size):
+            raise ValueError(f"rank: expected 0 <= rank < world_size ({world_size}), got {rank!r}")
+        self.n_items, self.batch_size = int(n_items), int(batch_size)
+        self.rank, self.world_size, self.generator = int(rank), int(world_size), generator
+
+    def __len__(self) -> int:
+        return -(-self.n_items // self.batch_size)
+
+    def __iter__(self):
+        if self.generator is not None:
+            order = torch.randperm(self.n_items, generator=self.generator).tolist()
+        else:
+            order = list(range(self.n_items))
+        for s in range(0, self.n_items, self.batch_size):
+            yield order[s : s + self.batch_size][self.rank :: self.world_size]
+
+
+def _sharded_loader(dataset, trainer, batch_size: int, generator=None, collate=None) -> DataLoader:
+    """This process's loader of global batches (:class:`GlobalBatchShards`) under ``trainer``."""
+    sampler = GlobalBatchShards(len(dataset), batch_size, trainer.global_rank, trainer.world_size, generator)
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=collate or dataset.collate)
+
+
+def _zero_touching(module: nn.Module) -> Tensor:
+    """0 times every trainable parameter: a term that puts each of them in the loss (DDP waits
+    for a gradient of every parameter, also on a process whose share of the batch is empty)."""
+    return sum((p.sum() for p in module.parameters() if p.requires_grad), torch.zeros(())) * 0.0
+
+
+def _world(module) -> int:
+    return module.trainer.world_size if module._trainer is not None else 1
 
 
 def _lightning():
@@ -296,21 +373,34 @@ class FrameModule(_lightning().LightningModule):
         self.lr, self.weight_decay, self.max_epochs = float(lr), float(weight_decay), int(max_epochs)
 
     def _step(self, batch, stage: str):
+        """The loss of this process's share of a global batch: its frames' cross-entropy over
+        the global batch's frame count, times the number of processes (DDP averages the
+        gradients). The logged loss and frame accuracy are those of the global batch."""
         x, y, lengths = batch
-        members = (
-            self.emission.member_logits(x, lengths).float()
-            if hasattr(self.emission, "member_logits")
-            else self.emission.logits(x, lengths).float().unsqueeze(0)
+        zero = _zero_touching(self.emission)
+        if len(lengths):
+            members = (
+                self.emission.member_logits(x, lengths).float()
+                if hasattr(self.emission, "member_logits")
+                else self.emission.logits(x, lengths).float().unsqueeze(0)
+            )
+            keep = y >= 0
+            target = y[keep]
+            ce = torch.stack([nn.functional.cross_entropy(m[keep], target, reduction="sum") for m in members]).mean()
+            post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)  # the members' mean posterior
+            correct, n = float((post.argmax(-1) == target).sum()), float(keep.sum())
+        else:  # an empty share of the global batch
+            ce, correct, n = zero, 0.0, 0.0
+        local = torch.tensor([n, float(ce.detach()), correct], dtype=torch.float64)
+        n_all, ce_all, correct_all = world_sum(self, local).tolist()
+        if n_all == 0:
+            raise ValueError("train_targets: a batch without any target frame on any process")
+        size = int(n_all)
+        self.log(
+            f"{stage}/loss", ce_all / n_all, on_epoch=True, on_step=False, batch_size=size, prog_bar=stage == "val"
         )
-        keep = y >= 0
-        target = y[keep]
-        loss = torch.stack([nn.functional.cross_entropy(m[keep], target) for m in members]).mean()
-        post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)  # the members' mean posterior
-        acc = (post.argmax(-1) == target).float().mean()
-        n = int(keep.sum())
-        self.log(f"{stage}/loss", loss, on_epoch=True, on_step=False, batch_size=n, prog_bar=stage == "val")
-        self.log(f"{stage}/frame_accuracy", acc, on_epoch=True, on_step=False, batch_size=n)
-        return loss
+        self.log(f"{stage}/frame_accuracy", correct_all / n_all, on_epoch=True, on_step=False, batch_size=size)
+        return ce / n_all * _world(self) + zero
 
     def training_step(self, batch, batch_idx):
         return self._step(batch, "train")
@@ -359,25 +449,22 @@ def train_frames(
     seed: int = 0,
 ) -> dict[str, Any]:
     """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
-    when a validation split is given; the best epoch's weights are restored). Returns
-    best_epoch, best_val_loss, epochs_run."""
-    L = _lightning()
+    when a validation split is given; the best epoch's weights are restored), where the job
+    places its Trainers: ``batch_size`` chunks per step over all processes, each process its
+    share (:class:`GlobalBatchShards`), so the result does not depend on the number of
+    processes. Returns best_epoch, best_val_loss, epochs_run."""
     from lightning.pytorch.callbacks import EarlyStopping
 
     margin = max(emission.left, emission.right)
     ds = FrameChunks(train_xs, train_targets, chunk, margin)
     if len(ds) == 0:
         raise ValueError("train_targets: no frame has a target")
-    g = torch.Generator().manual_seed(int(seed))
-    train_dl = DataLoader(ds, batch_size=batch_size, shuffle=True, collate_fn=collate_chunks, generator=g)
-    val_dl = None
-    if val_xs:
-        vds = FrameChunks(val_xs, val_targets, chunk, margin)
-        if len(vds):
-            val_dl = DataLoader(vds, batch_size=batch_size, shuffle=False, collate_fn=collate_chunks)
+    vds = FrameChunks(val_xs, val_targets, chunk, margin) if val_xs else None
+    if vds is not None and not len(vds):
+        vds = None
     best = _BestWeights()
     callbacks: list = [best]
-    if val_dl is not None:
+    if vds is not None:
         callbacks.append(EarlyStopping(monitor="val/loss", patience=int(patience), mode="min"))
     logger: Any = False
     if log_dir:
@@ -386,24 +473,34 @@ def train_frames(
         logger = TensorBoardLogger(log_dir, name=name, default_hp_metric=False)
     module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=max_epochs)
     torch.manual_seed(int(seed))
-    trainer = L.Trainer(
-        max_epochs=int(max_epochs),
-        accelerator="cpu" if _emission_device(emission) == "cpu" else "auto",
-        devices=1,
-        logger=logger,
-        callbacks=callbacks,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        enable_checkpointing=False,
-        num_sanity_val_steps=0,
-        log_every_n_steps=1,
-    )
-    emission.train()
-    trainer.fit(module, train_dl, val_dl)
+    with quiet_lightning():
+        # the logged values are already those of every process's frames; no validation split: no val loop
+        warnings.filterwarnings("ignore", message=".*sync_dist=True.*")
+        warnings.filterwarnings("ignore", message=".*have no `val_dataloader`.*")
+        trainer = build_trainer(
+            max_epochs=int(max_epochs),
+            **_placement(emission),
+            logger=logger,
+            callbacks=callbacks,
+            enable_progress_bar=False,
+            enable_checkpointing=False,
+            log_every_n_steps=1,
+        )
+        g = torch.Generator().manual_seed(int(seed))
+        train_dl = _sharded_loader(ds, trainer, batch_size, generator=g)
+        val_dl = _sharded_loader(vds, trainer, batch_size) if vds is not None else None
+        emission.train()
+        trainer.fit(module, train_dl, val_dl)
     emission.eval()
     if best.state is not None:
         emission.load_state_dict(best.state)
     return {"best_epoch": best.epoch, "best_val_loss": best.best, "epochs_run": int(trainer.current_epoch)}
+
+
+def _placement(emission) -> dict[str, str]:
+    """A Trainer's accelerator for ``emission``: on the CPU, where the job places its Trainers
+    (``trainer_defaults``), else that of the emission's device."""
+    return {} if _emission_device(emission) == "cpu" else {"accelerator": "auto"}
 
 
 def _emission_device(emission) -> str:
@@ -538,6 +635,159 @@ def label_log_posteriors(log_post: Tensor, state_labels: Tensor, n_labels: int) 
     return torch.log(tot) + top
 
 
+def _params_to(params: HMM2Params, device) -> HMM2Params:
+    return HMM2Params(*[p.to(device) for p in params[:5]], params.structure.to(device))
+
+
+class SequenceModule(_lightning().LightningModule):
+    """Sequence training of a shared network emission (:func:`sequence_train`, whose arguments
+    it takes): every step this process's share of a global batch of chunks (kept chunks only,
+    a new order every epoch from ``seed``), the objective over the global batch's frames times
+    the number of processes (DDP averages the gradients); ``history`` per epoch from sums over
+    the processes."""
+
+    def __init__(
+        self,
+        shared,
+        targets: Sequence[SequenceTarget],
+        numerators: Sequence[HMM2Params],
+        denominator: HMM2Params | None,
+        denominator_index: Tensor | None,
+        *,
+        objective: str,
+        lr: float,
+        batch_size: int,
+        weight_decay: float,
+        seed: int,
+        boost: float,
+        frame_weight: float,
+        state_labels: Tensor | None,
+        writer=None,
+    ) -> None:
+        super().__init__()
+        self.shared = shared
+        self.targets, self.numerators = list(targets), list(numerators)
+        self.denominator, self.denominator_index = denominator, denominator_index
+        self.objective, self.lr, self.weight_decay = objective, float(lr), float(weight_decay)
+        self.batch_size, self.seed = int(batch_size), int(seed)
+        self.boost, self.frame_weight, self.state_labels = float(boost), float(frame_weight), state_labels
+        self.n_labels = int(state_labels.max()) + 1 if state_labels is not None else 0
+        self.writer = writer
+        self.history: list[dict] = []
+        self._totals = torch.zeros(4, dtype=torch.float64)  # frames, numerator, denominator, frame term
+
+    def _kept(self) -> list[int]:
+        """The chunks their labelled network can generate (each process scores its share
+        ``rank::world_size``; the verdicts summed over the processes)."""
+        rank, world = (self.trainer.global_rank, self.trainer.world_size) if self._trainer is not None else (0, 1)
+        ok = torch.zeros(len(self.targets), dtype=torch.float64)
+        was = self.shared.training
+        self.shared.eval()
+        with torch.no_grad():
+            for k in range(rank, len(self.targets), world):
+                t = self.targets[k]
+                lo = self.shared.log_prob(t.x[None].to(self.device))[..., t.numerator_index.to(self.device)]
+                ll = inference.log_likelihood(self.numerators[k], lo, torch.tensor([t.x.shape[0]]))
+                ok[k] = float(bool(torch.isfinite(ll).all()))
+        self.shared.train(was)
+        ok = world_sum(self, ok)
+        keep = [k for k in range(len(self.targets)) if ok[k] > 0]
+        if len(keep) < len(self.targets):
+            log.warning(
+                "sequence training: %d of %d chunks cannot be generated by their labelled network; left out",
+                len(self.targets) - len(keep),
+                len(self.targets),
+            )
+        if not keep:
+            raise ValueError("targets: no chunk can be generated by its labelled network")
+        return keep
+
+    def train_dataloader(self) -> DataLoader:
+        dev = self.device
+        self.numerators = [_params_to(p, dev) for p in self.numerators]
+        if self.denominator is not None:
+            self.denominator = _params_to(self.denominator, dev)
+            self.denominator_index = self.denominator_index.to(dev)
+        g = torch.Generator().manual_seed(self.seed)
+        return _sharded_loader(self._kept(), self.trainer, self.batch_size, generator=g, collate=list)
+
+    def configure_optimizers(self):
+        params = [p for p in self.shared.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+
+    def on_train_epoch_start(self) -> None:
+        self._totals.zero_()
+
+    def training_step(self, batch: list[int], batch_idx: int):
+        shared, targets, dev = self.shared, self.targets, self.device
+        zero = _zero_touching(shared)
+        obj, num_sum, den_sum, frame_sum, n_frames = zero, 0.0, 0.0, 0.0, 0.0
+        if batch:
+            idx = batch
+            Ls = torch.tensor([targets[k].x.shape[0] for k in idx])
+            X = torch.zeros(len(idx), int(Ls.max()), targets[idx[0]].x.shape[1], dtype=targets[idx[0]].x.dtype)
+            for b, k in enumerate(idx):
+                X[b, : Ls[b]] = targets[k].x
+            lo = shared.log_prob(X.to(dev), Ls)  # (B, T, N_total), with grad
+            num = torch.stack(
+                [
+                    inference.log_likelihood(
+                        self.numerators[k],
+                        lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index.to(dev)],
+                        Ls[b : b + 1],
+                    )[0]
+                    for b, k in enumerate(idx)
+                ]
+            )
+            obj = num.sum()
+            num_sum = float(num.detach().sum())
+            ref = None
+            if self.boost > 0 or self.frame_weight > 0:
+                ref = torch.full((len(idx), X.shape[1]), -1, dtype=torch.long)
+                for b, k in enumerate(idx):
+                    ref[b, : Ls[b]] = targets[k].frame_labels
+                ref = ref.to(dev)
+            if self.objective == "mmi":
+                den_obs = lo[..., self.denominator_index]
+                if self.boost > 0:
+                    den_lab = self.state_labels.to(dev)[self.denominator_index]
+                    wrong = (den_lab[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
+                    den_obs = den_obs + self.boost * wrong.to(den_obs.dtype)
+                d = inference.log_likelihood(self.denominator, den_obs, Ls)
+                obj = obj - d.sum()
+                den_sum = float(d.detach().sum())
+            if self.frame_weight > 0:
+                prior = shared.log_prior.to(device=lo.device, dtype=lo.dtype)
+                lab_lp = label_log_posteriors(lo + shared.alpha * prior, self.state_labels, self.n_labels)
+                on = ref >= 0
+                picked = lab_lp.gather(-1, ref.clamp_min(0)[..., None])[..., 0]
+                frame_term = torch.where(on, picked, torch.zeros_like(picked)).sum()
+                obj = obj + self.frame_weight * frame_term
+                frame_sum = float(frame_term.detach())
+            n_frames = float(Ls.sum())
+        total = world_sum(self, torch.tensor([n_frames, num_sum, den_sum, frame_sum], dtype=torch.float64))
+        self._totals += total
+        return -obj / float(total[0]) * _world(self) + zero
+
+    def on_train_epoch_end(self) -> None:
+        frames, num, den, frame_term = self._totals.tolist()
+        ep = int(self.current_epoch)
+        rec = {
+            "epoch": ep,
+            "numerator_per_frame": num / frames,
+            "denominator_per_frame": den / frames if self.objective == "mmi" else float("nan"),
+        }
+        rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
+        if self.frame_weight > 0:
+            rec["frame_log_posterior"] = frame_term / frames
+        self.history.append(rec)
+        if self.writer is not None:
+            for k, v in rec.items():
+                if k != "epoch" and math.isfinite(v):
+                    self.writer.add_scalar(f"{self.objective}/{k}", v, ep)
+        log.info("sequence training (%s) epoch %d: %s", self.objective, ep, rec)
+
+
 def sequence_train(
     shared,
     targets: Sequence[SequenceTarget],
@@ -572,7 +822,12 @@ def sequence_train(
     ``frame_weight`` times the frames' label log-posterior (the per-frame cross-entropy on the
     reference labels, the network's log-posteriors ``log_prob + alpha * log_prior``) to the
     objective. Returns per epoch the mean numerator and denominator log-likelihood per frame
-    (and the frame term's mean log-posterior when used)."""
+    (and the frame term's mean log-posterior when used).
+
+    A Lightning fit of :class:`SequenceModule` (Adam), where the job places its Trainers: a step
+    is a global batch of ``batch_size`` chunks, each process computing its share, the objective
+    normalised by the global batch's frames, so the result does not depend on the number of
+    processes."""
     if objective not in ("mmi", "ml"):
         raise ValueError(f"objective: expected 'mmi' or 'ml', got {objective!r}")
     if objective == "mmi" and (denominator is None or denominator_index is None):
@@ -599,101 +854,48 @@ def sequence_train(
             raise ValueError(f"targets: chunk(s) {missing[:5]} lack frame_labels of their length")
         if frame_weight > 0 and not hasattr(shared, "log_prior"):
             raise ValueError("frame_weight: the emission has no state priors (log_prob + alpha * log_prior)")
-    n_labels = int(state_labels.max()) + 1 if state_labels is not None else 0
     dt = shared.dtype
-    den = _detached(denominator, dt) if denominator is not None else None
-    nums = [_detached(t.numerator, dt) for t in targets]
-    with torch.no_grad():  # drop chunks the numerator cannot generate
-        keep = []
-        for k, t in enumerate(targets):
-            lo = shared.log_prob(t.x[None])[..., t.numerator_index]
-            ll = inference.log_likelihood(nums[k], lo, torch.tensor([t.x.shape[0]]))
-            if bool(torch.isfinite(ll).all()):
-                keep.append(k)
-    if len(keep) < len(targets):
-        log.warning(
-            "sequence training: %d of %d chunks cannot be generated by their labelled network; left out",
-            len(targets) - len(keep),
-            len(targets),
-        )
+    if int(n_epochs) < 1:
+        return []
     writer = None
     if log_dir:
-        from torch.utils.tensorboard import SummaryWriter
         import os
 
+        from torch.utils.tensorboard import SummaryWriter
+
         writer = SummaryWriter(os.path.join(log_dir, name))
-    params = [p for p in shared.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    g = torch.Generator().manual_seed(int(seed))
-    history = []
-    for ep in range(int(n_epochs)):
-        order = [keep[i] for i in torch.randperm(len(keep), generator=g).tolist()]
-        tot_num = tot_den = tot_frames = tot_frame_term = 0.0
-        shared.train()
-        for s in range(0, len(order), batch_size):
-            idx = order[s : s + batch_size]
-            Ls = torch.tensor([targets[k].x.shape[0] for k in idx])
-            X = torch.zeros(len(idx), int(Ls.max()), targets[idx[0]].x.shape[1], dtype=targets[idx[0]].x.dtype)
-            for b, k in enumerate(idx):
-                X[b, : Ls[b]] = targets[k].x
-            lo = shared.log_prob(X, Ls)  # (B, T, N_total), with grad
-            num = torch.stack(
-                [
-                    inference.log_likelihood(
-                        nums[k], lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index], Ls[b : b + 1]
-                    )[0]
-                    for b, k in enumerate(idx)
-                ]
+    module = SequenceModule(
+        shared,
+        targets,
+        [_detached(t.numerator, dt) for t in targets],
+        _detached(denominator, dt) if denominator is not None else None,
+        denominator_index,
+        objective=objective,
+        lr=lr,
+        batch_size=batch_size,
+        weight_decay=weight_decay,
+        seed=seed,
+        boost=boost,
+        frame_weight=frame_weight,
+        state_labels=state_labels,
+        writer=writer,
+    )
+    try:
+        with quiet_lightning():
+            trainer = build_trainer(
+                max_epochs=int(n_epochs),
+                **_placement(shared),
+                logger=False,
+                enable_progress_bar=False,
+                enable_checkpointing=False,
             )
-            obj = num.sum()
-            ref = None
-            if boost > 0 or frame_weight > 0:
-                ref = torch.full((len(idx), X.shape[1]), -1, dtype=torch.long)
-                for b, k in enumerate(idx):
-                    ref[b, : Ls[b]] = targets[k].frame_labels
-                ref = ref.to(lo.device)
-            if objective == "mmi":
-                den_obs = lo[..., denominator_index]
-                if boost > 0:
-                    den_lab = state_labels.to(lo.device)[denominator_index.to(lo.device)]
-                    wrong = (den_lab[None, None, :] != ref[:, :, None]) & (ref[:, :, None] >= 0)
-                    den_obs = den_obs + boost * wrong.to(den_obs.dtype)
-                d = inference.log_likelihood(den, den_obs, Ls)
-                obj = obj - d.sum()
-                tot_den += float(d.detach().sum())
-            if frame_weight > 0:
-                prior = shared.log_prior.to(device=lo.device, dtype=lo.dtype)
-                lab_lp = label_log_posteriors(lo + shared.alpha * prior, state_labels, n_labels)
-                on = ref >= 0
-                picked = lab_lp.gather(-1, ref.clamp_min(0)[..., None])[..., 0]
-                frame_term = torch.where(on, picked, torch.zeros_like(picked)).sum()
-                obj = obj + frame_weight * frame_term
-                tot_frame_term += float(frame_term.detach())
-            n_frames = float(Ls.sum())
-            loss = -obj / n_frames
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            tot_num += float(num.detach().sum())
-            tot_frames += n_frames
+            shared.train()
+            trainer.fit(module)
+    finally:
         shared.eval()
-        rec = {
-            "epoch": ep,
-            "numerator_per_frame": tot_num / tot_frames,
-            "denominator_per_frame": tot_den / tot_frames if objective == "mmi" else float("nan"),
-        }
-        rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
-        if frame_weight > 0:
-            rec["frame_log_posterior"] = tot_frame_term / tot_frames
-        history.append(rec)
         if writer is not None:
-            for k2, v in rec.items():
-                if k2 != "epoch" and math.isfinite(v):
-                    writer.add_scalar(f"{objective}/{k2}", v, ep)
-        log.info("sequence training (%s) epoch %d: %s", objective, ep, rec)
-    if writer is not None:
-        writer.close()
-    return history
+            writer.close()
+    return module.history
 
 
 def chunk_runs(runs, chunk_frames: int = 200):
