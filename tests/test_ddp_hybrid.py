@@ -34,7 +34,7 @@ FRAME_RUNS = {  # name: (global batch size, epochs)
     "frames_full_batch": (16, 3),
     "frames_minibatch": (3, 2),
 }
-SEQUENCE_RUNS = ("sequence_full_batch", "sequence_minibatch")
+SEQUENCE_RUNS = ("sequence_full_batch", "sequence_minibatch", "sequence_validated")
 
 
 def _runs(lengths, seed: int, D: int = 2):
@@ -149,19 +149,23 @@ def _train_all(devices: int, current: dict) -> dict:
             targets, den = _sequence_targets(hm, train)
             n = len(targets)
             batch = n if name.endswith("full_batch") else (2 if n % 2 else n - 1)  # minibatches: the last holds 1
+            validated = name == "sequence_validated"  # validation chunks (shares of every batch), early stopping
+            val = _sequence_targets(hm, _runs((100,), seed=1))[0] if validated else None
             history = hybrid.sequence_train(
                 em,
                 targets,
                 den.model.log_params(),
                 hm.composite_index(den),
                 objective="mmi",
-                n_epochs=2,
-                lr=1e-2,
+                n_epochs=3 if validated else 2,
+                lr=0.5 if validated else 1e-2,
                 batch_size=batch,
                 seed=5,
                 boost=0.5,
                 frame_weight=0.5,
                 state_labels=torch.tensor([0, 0, 1, 1]),
+                val_targets=val,
+                patience=1 if validated else None,
             )
             results[name] = {
                 "params": {k: v.clone() for k, v in em.state_dict().items()},
@@ -225,11 +229,13 @@ def test_hybrid_trainings_under_ddp_equal_one_process(tmp_path, one_process):
         assert abs(a["best_val_loss"] - b["best_val_loss"]) <= 1e-6 * abs(a["best_val_loss"]), name
     assert _shares(one_seen, "frames_full_batch")[:2] == [7, 3]  # one train batch of 7, one val batch of 3
     for name in SEQUENCE_RUNS:
-        assert len(one[name]["history"]) == len(many[name]["history"]) == 2
+        assert len(one[name]["history"]) == len(many[name]["history"]) >= 2
         for h1, h2 in zip(one[name]["history"], many[name]["history"]):
             assert h1.keys() == h2.keys()
-            for key, v in h1.items():
-                assert abs(h2[key] - v) <= 1e-9 * max(1.0, abs(v)), (name, key, h1, h2)
+            for key, v in h1.items():  # the logged validation values pass through float32
+                tol = 1e-6 if key.startswith("val_") else 1e-9
+                assert abs(h2[key] - v) <= tol * max(1.0, abs(v)), (name, key, h1, h2)
+    assert "val_objective_per_frame" in one["sequence_validated"]["history"][0]
 
 
 # ---------------------------------------------------------------------------- the whole job

@@ -265,3 +265,31 @@ def test_boosted_sequence_training_with_a_frame_term_improves_and_checks_its_inp
     with pytest.raises(ValueError, match="frame_labels"):
         bare = [SequenceTarget(t.x, t.numerator, t.numerator_index) for t in targets]
         sequence_train(em, bare, den_p, den_idx, frame_weight=1.0, state_labels=labels)
+
+
+def test_sequence_training_validates_stops_early_and_keeps_its_best_epoch():
+    """With validation chunks: each epoch's validation objective is in the history, training
+    stops ``patience`` epochs after the best one (or at n_epochs), and the network left is the
+    best epoch's: its objective on the validation chunks, recomputed by an lr-0 pass, is the
+    history's best value."""
+    runs, val_runs = _runs(n=2, T=80), _runs(n=1, T=80, seed=7)
+    em = build_neural_emission(4, 2, hidden=8, layers=1, dropout=0.0, seed=1)
+    em.fit_normalization(torch.cat([x for x, _ in runs]))
+    hm = build_hybrid_models(em, ["a", "b"], 2)
+    targets, den = _labelled_targets(hm, runs)
+    val, _ = _labelled_targets(hm, val_runs)
+    den_p, den_idx = den.model.log_params(), hm.composite_index(den)
+    kw = dict(boost=0.5, frame_weight=0.5, state_labels=torch.tensor([0, 0, 1, 1]))
+    hist = sequence_train(
+        em, targets, den_p, den_idx, n_epochs=8, lr=1.0, batch_size=3, val_targets=val, patience=2, **kw
+    )
+    vals = [h["val_objective_per_frame"] for h in hist]
+    best = hist[0]["best_epoch"]
+    assert all(h["best_epoch"] == best for h in hist) and best == vals.index(max(vals))
+    assert len(hist) == best + 1 + 2 < 8, (best, vals)  # this large a step overshoots: stopped early
+    again = sequence_train(em, val, den_p, den_idx, n_epochs=1, lr=0.0, batch_size=len(val), **kw)[0]
+    objective = again["mmi_per_frame"] + 0.5 * again["frame_log_posterior"]
+    assert math.isclose(objective, vals[best], rel_tol=1e-5), (objective, vals)
+    assert math.isclose(again["mmi_per_frame"], hist[best]["val_mmi_per_frame"], rel_tol=1e-5)
+    with pytest.raises(ValueError, match="patience"):
+        sequence_train(em, targets, den_p, den_idx, patience=2, **kw)

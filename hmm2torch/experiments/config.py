@@ -201,6 +201,9 @@ class HybridSequenceConfig:
     chunk_frames: int = 200
     boost: float = 0.0  # boosted MMI: denominator frames of another label raised by this
     frame_weight: float = 0.0  # weight of the frames' label log-posterior (cross-entropy) term
+    # null: no validation; K: the validation split's objective after every epoch, stop after K
+    # epochs without a better one, that epoch's network kept (the refit runs as many epochs)
+    patience: Optional[int] = None
 
 
 @dataclass

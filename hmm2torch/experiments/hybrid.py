@@ -193,10 +193,21 @@ def _sequence_targets(hm: HybridModels, runs, chunk_frames: int) -> list[Sequenc
 
 
 def _sequence(
-    hm: HybridModels, runs, grammar: Grammar, sq: HybridSequenceConfig, log_dir: str, name: str
+    hm: HybridModels,
+    runs,
+    grammar: Grammar,
+    sq: HybridSequenceConfig,
+    log_dir: str,
+    name: str,
+    val_runs=None,
+    n_epochs: int | None = None,
 ) -> list[dict]:
-    """Sequence training of the shared network on chunks of ``runs`` (denominator: the free grammar)."""
+    """Sequence training of the shared network on chunks of ``runs`` (denominator: the free
+    grammar) for ``n_epochs`` (default ``sq.n_epochs``); with ``sq.patience`` and ``val_runs``
+    the validation objective on their chunks stops it early and chooses its epoch."""
     targets = _sequence_targets(hm, runs, sq.chunk_frames)
+    validated = sq.patience is not None and bool(val_runs)
+    val_targets = _sequence_targets(hm, val_runs, sq.chunk_frames) if validated else None
     den = compile_network(grammar, hm.models)
     return sequence_train(
         hm.shared,
@@ -204,7 +215,7 @@ def _sequence(
         den.model.log_params(),
         hm.composite_index(den),
         objective=sq.objective,
-        n_epochs=sq.n_epochs,
+        n_epochs=sq.n_epochs if n_epochs is None else n_epochs,
         lr=sq.lr,
         batch_size=sq.batch_size,
         weight_decay=sq.weight_decay,
@@ -213,6 +224,8 @@ def _sequence(
         boost=float(sq.boost),
         frame_weight=float(sq.frame_weight),
         state_labels=torch.tensor([hm.labels.index(lab) for lab in hm.state_labels()]),
+        val_targets=val_targets or None,
+        patience=sq.patience if val_targets else None,
     )
 
 
@@ -335,7 +348,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     )
     seq_history = []
     if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
-        seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence")
+        seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence", val_runs)
     point = choose_hybrid_point(cfg, hybrid_grammar, hm, val_runs, track)
     if hybrid_cfg.refit:
         epochs = max(1, max(h["best_epoch"] for h in rounds) + 1)
@@ -353,7 +366,9 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             **kw,
         )
         if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
-            _sequence(hm, train_all, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "refit_seq")
+            chosen = seq_history[-1].get("best_epoch") if seq_history else None  # validated: the chosen epochs
+            seq_epochs = None if chosen is None else chosen + 1
+            _sequence(hm, train_all, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "refit_seq", n_epochs=seq_epochs)
         fit_transitions(hm, train_all, hybrid_cfg.transition_iter, em.normalization)
     timings["hybrid_train_s"] += time.perf_counter() - t0
     shared.alpha = point.alpha

@@ -57,6 +57,7 @@ __all__ = [
     "FrameModule",
     "GlobalBatchShards",
     "SequenceModule",
+    "ValidatedSequenceModule",
     "train_frames",
     "frame_train",
     "sequence_train",
@@ -417,18 +418,24 @@ class FrameModule(_lightning().LightningModule):
 
 
 class _BestWeights(_lightning().Callback):
-    """Keeps the emission's weights of the epoch with the lowest val/loss."""
+    """Keeps ``emission``'s weights of the epoch with the best ``monitor`` (lowest with
+    ``mode="min"``, highest with ``"max"``; every process sees the same value)."""
 
-    def __init__(self) -> None:
+    def __init__(self, emission, monitor: str = "val/loss", mode: str = "min") -> None:
+        self.emission, self.monitor, self.sign = emission, monitor, 1.0 if mode == "min" else -1.0
         self.best, self.state, self.epoch = float("inf"), None, -1
 
     def on_validation_epoch_end(self, trainer, module) -> None:
         if trainer.sanity_checking:
             return
-        v = trainer.callback_metrics.get("val/loss")
-        if v is not None and float(v) < self.best:
-            self.best, self.epoch = float(v), int(trainer.current_epoch)
-            self.state = copy.deepcopy(module.emission.state_dict())
+        v = trainer.callback_metrics.get(self.monitor)
+        if v is not None and self.sign * float(v) < self.best:
+            self.best, self.epoch = self.sign * float(v), int(trainer.current_epoch)
+            self.state = copy.deepcopy(self.emission.state_dict())
+
+    @property
+    def best_value(self) -> float:
+        return self.sign * self.best
 
 
 def train_frames(
@@ -462,7 +469,7 @@ def train_frames(
     vds = FrameChunks(val_xs, val_targets, chunk, margin) if val_xs else None
     if vds is not None and not len(vds):
         vds = None
-    best = _BestWeights()
+    best = _BestWeights(emission)
     callbacks: list = [best]
     if vds is not None:
         callbacks.append(EarlyStopping(monitor="val/loss", patience=int(patience), mode="min"))
@@ -644,7 +651,10 @@ class SequenceModule(_lightning().LightningModule):
     it takes): every step this process's share of a global batch of chunks (kept chunks only,
     a new order every epoch from ``seed``), the objective over the global batch's frames times
     the number of processes (DDP averages the gradients); ``history`` per epoch from sums over
-    the processes."""
+    the processes. With ``val_targets`` (:class:`ValidatedSequenceModule`) every epoch ends
+    with the objective of the validation chunks, ``val/objective_per_frame`` (the trained
+    objective, boost and frame term included) and ``val/mmi_per_frame`` (numerator minus the
+    boosted denominator), those of all validation frames on every process."""
 
     def __init__(
         self,
@@ -663,10 +673,13 @@ class SequenceModule(_lightning().LightningModule):
         frame_weight: float,
         state_labels: Tensor | None,
         writer=None,
+        val_targets: Sequence[SequenceTarget] = (),
     ) -> None:
         super().__init__()
         self.shared = shared
         self.targets, self.numerators = list(targets), list(numerators)
+        self.val_targets = list(val_targets)
+        self.val_numerators = [_detached(t.numerator, shared.dtype) for t in self.val_targets]
         self.denominator, self.denominator_index = denominator, denominator_index
         self.objective, self.lr, self.weight_decay = objective, float(lr), float(weight_decay)
         self.batch_size, self.seed = int(batch_size), int(seed)
@@ -676,30 +689,31 @@ class SequenceModule(_lightning().LightningModule):
         self.history: list[dict] = []
         self._totals = torch.zeros(4, dtype=torch.float64)  # frames, numerator, denominator, frame term
 
-    def _kept(self) -> list[int]:
+    def _kept(self, targets: list[SequenceTarget], numerators: list[HMM2Params], what: str) -> list[int]:
         """The chunks their labelled network can generate (each process scores its share
         ``rank::world_size``; the verdicts summed over the processes)."""
         rank, world = (self.trainer.global_rank, self.trainer.world_size) if self._trainer is not None else (0, 1)
-        ok = torch.zeros(len(self.targets), dtype=torch.float64)
+        ok = torch.zeros(len(targets), dtype=torch.float64)
         was = self.shared.training
         self.shared.eval()
         with torch.no_grad():
-            for k in range(rank, len(self.targets), world):
-                t = self.targets[k]
+            for k in range(rank, len(targets), world):
+                t = targets[k]
                 lo = self.shared.log_prob(t.x[None].to(self.device))[..., t.numerator_index.to(self.device)]
-                ll = inference.log_likelihood(self.numerators[k], lo, torch.tensor([t.x.shape[0]]))
+                ll = inference.log_likelihood(numerators[k], lo, torch.tensor([t.x.shape[0]]))
                 ok[k] = float(bool(torch.isfinite(ll).all()))
         self.shared.train(was)
         ok = world_sum(self, ok)
-        keep = [k for k in range(len(self.targets)) if ok[k] > 0]
-        if len(keep) < len(self.targets):
+        keep = [k for k in range(len(targets)) if ok[k] > 0]
+        if len(keep) < len(targets):
             log.warning(
-                "sequence training: %d of %d chunks cannot be generated by their labelled network; left out",
-                len(self.targets) - len(keep),
-                len(self.targets),
+                "sequence training: %d of %d %s chunks cannot be generated by their labelled network; left out",
+                len(targets) - len(keep),
+                len(targets),
+                what,
             )
         if not keep:
-            raise ValueError("targets: no chunk can be generated by its labelled network")
+            raise ValueError(f"{what}: no chunk can be generated by its labelled network")
         return keep
 
     def train_dataloader(self) -> DataLoader:
@@ -709,7 +723,8 @@ class SequenceModule(_lightning().LightningModule):
             self.denominator = _params_to(self.denominator, dev)
             self.denominator_index = self.denominator_index.to(dev)
         g = torch.Generator().manual_seed(self.seed)
-        return _sharded_loader(self._kept(), self.trainer, self.batch_size, generator=g, collate=list)
+        keep = self._kept(self.targets, self.numerators, "targets")
+        return _sharded_loader(keep, self.trainer, self.batch_size, generator=g, collate=list)
 
     def configure_optimizers(self):
         params = [p for p in self.shared.parameters() if p.requires_grad]
@@ -718,10 +733,11 @@ class SequenceModule(_lightning().LightningModule):
     def on_train_epoch_start(self) -> None:
         self._totals.zero_()
 
-    def training_step(self, batch: list[int], batch_idx: int):
-        shared, targets, dev = self.shared, self.targets, self.device
-        zero = _zero_touching(shared)
-        obj, num_sum, den_sum, frame_sum, n_frames = zero, 0.0, 0.0, 0.0, 0.0
+    def _objective(self, batch: list[int], targets, numerators) -> tuple[Tensor, Tensor]:
+        """The objective of this process's chunks ``batch`` (indices into ``targets``) and the
+        sums of the global batch: frames, numerator, denominator, frame term (float64)."""
+        shared, dev = self.shared, self.device
+        obj, num_sum, den_sum, frame_sum, n_frames = _zero_touching(shared), 0.0, 0.0, 0.0, 0.0
         if batch:
             idx = batch
             Ls = torch.tensor([targets[k].x.shape[0] for k in idx])
@@ -732,9 +748,7 @@ class SequenceModule(_lightning().LightningModule):
             num = torch.stack(
                 [
                     inference.log_likelihood(
-                        self.numerators[k],
-                        lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index.to(dev)],
-                        Ls[b : b + 1],
+                        numerators[k], lo[b : b + 1, : Ls[b]][..., targets[k].numerator_index.to(dev)], Ls[b : b + 1]
                     )[0]
                     for b, k in enumerate(idx)
                 ]
@@ -766,6 +780,11 @@ class SequenceModule(_lightning().LightningModule):
                 frame_sum = float(frame_term.detach())
             n_frames = float(Ls.sum())
         total = world_sum(self, torch.tensor([n_frames, num_sum, den_sum, frame_sum], dtype=torch.float64))
+        return obj, total
+
+    def training_step(self, batch: list[int], batch_idx: int):
+        zero = _zero_touching(self.shared)
+        obj, total = self._objective(batch, self.targets, self.numerators)
         self._totals += total
         return -obj / float(total[0]) * _world(self) + zero
 
@@ -780,12 +799,33 @@ class SequenceModule(_lightning().LightningModule):
         rec["mmi_per_frame"] = rec["numerator_per_frame"] - rec["denominator_per_frame"]
         if self.frame_weight > 0:
             rec["frame_log_posterior"] = frame_term / frames
+        for key in ("val/objective_per_frame", "val/mmi_per_frame"):
+            if key in self.trainer.callback_metrics:
+                rec[key.replace("/", "_")] = float(self.trainer.callback_metrics[key])
         self.history.append(rec)
         if self.writer is not None:
             for k, v in rec.items():
                 if k != "epoch" and math.isfinite(v):
                     self.writer.add_scalar(f"{self.objective}/{k}", v, ep)
         log.info("sequence training (%s) epoch %d: %s", self.objective, ep, rec)
+
+
+class ValidatedSequenceModule(SequenceModule):
+    """:class:`SequenceModule` with a validation pass over ``val_targets`` after every epoch
+    (each process its share of every batch of ``batch_size`` chunks)."""
+
+    def val_dataloader(self) -> DataLoader:
+        self.val_numerators = [_params_to(p, self.device) for p in self.val_numerators]
+        keep = self._kept(self.val_targets, self.val_numerators, "val_targets")
+        return _sharded_loader(keep, self.trainer, self.batch_size, collate=list)
+
+    def validation_step(self, batch: list[int], batch_idx: int) -> None:
+        _, total = self._objective(batch, self.val_targets, self.val_numerators)
+        frames, num, den, frame_term = total.tolist()
+        mmi = num - den if self.objective == "mmi" else num
+        size = int(frames)
+        self.log("val/objective_per_frame", (mmi + self.frame_weight * frame_term) / frames, batch_size=size)
+        self.log("val/mmi_per_frame", mmi / frames, batch_size=size)
 
 
 def sequence_train(
@@ -805,6 +845,8 @@ def sequence_train(
     boost: float = 0.0,
     frame_weight: float = 0.0,
     state_labels: Tensor | None = None,
+    val_targets: Sequence[SequenceTarget] | None = None,
+    patience: int | None = None,
 ) -> list[dict]:
     """End-to-end training of the shared emission's network: the gradient of each
     log-likelihood with respect to the emission log-densities is its state posteriors
@@ -827,7 +869,13 @@ def sequence_train(
     A Lightning fit of :class:`SequenceModule` (Adam), where the job places its Trainers: a step
     is a global batch of ``batch_size`` chunks, each process computing its share, the objective
     normalised by the global batch's frames, so the result does not depend on the number of
-    processes."""
+    processes.
+
+    ``val_targets`` (chunks of held-out runs): after every epoch their objective per frame
+    (``val_objective_per_frame``, boost and frame term included; ``val_mmi_per_frame`` without
+    the frame term, for ``"ml"`` the numerator) goes into the history, and the network of the
+    epoch with the highest validation objective is restored at the end (every record's
+    ``best_epoch``); ``patience``: stop after that many epochs without a better one."""
     if objective not in ("mmi", "ml"):
         raise ValueError(f"objective: expected 'mmi' or 'ml', got {objective!r}")
     if objective == "mmi" and (denominator is None or denominator_index is None):
@@ -847,13 +895,16 @@ def sequence_train(
         state_labels = torch.as_tensor(state_labels, dtype=torch.long)
         if state_labels.shape != (shared.n_states,):
             raise ValueError(f"state_labels: expected ({shared.n_states},), got {tuple(state_labels.shape)}")
-        missing = [
-            k for k, t in enumerate(targets) if t.frame_labels is None or t.frame_labels.shape[0] != t.x.shape[0]
-        ]
-        if missing:
-            raise ValueError(f"targets: chunk(s) {missing[:5]} lack frame_labels of their length")
+        for what, chunks in (("targets", targets), ("val_targets", val_targets or ())):
+            missing = [
+                k for k, t in enumerate(chunks) if t.frame_labels is None or t.frame_labels.shape[0] != t.x.shape[0]
+            ]
+            if missing:
+                raise ValueError(f"{what}: chunk(s) {missing[:5]} lack frame_labels of their length")
         if frame_weight > 0 and not hasattr(shared, "log_prior"):
             raise ValueError("frame_weight: the emission has no state priors (log_prob + alpha * log_prior)")
+    if patience is not None and (val_targets is None or int(patience) < 1):
+        raise ValueError(f"patience: expected a positive integer with val_targets, got {patience!r}")
     dt = shared.dtype
     if int(n_epochs) < 1:
         return []
@@ -864,7 +915,8 @@ def sequence_train(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(os.path.join(log_dir, name))
-    module = SequenceModule(
+    validated = bool(val_targets)
+    module = (ValidatedSequenceModule if validated else SequenceModule)(
         shared,
         targets,
         [_detached(t.numerator, dt) for t in targets],
@@ -879,13 +931,23 @@ def sequence_train(
         frame_weight=frame_weight,
         state_labels=state_labels,
         writer=writer,
+        val_targets=list(val_targets or ()),
     )
+    from lightning.pytorch.callbacks import EarlyStopping
+
+    callbacks: list = []
+    best = _BestWeights(shared, "val/objective_per_frame", "max")
+    if validated:
+        callbacks.append(best)
+        if patience is not None:
+            callbacks.append(EarlyStopping(monitor="val/objective_per_frame", patience=int(patience), mode="max"))
     try:
         with quiet_lightning():
             trainer = build_trainer(
                 max_epochs=int(n_epochs),
                 **_placement(shared),
                 logger=False,
+                callbacks=callbacks,
                 enable_progress_bar=False,
                 enable_checkpointing=False,
             )
@@ -895,6 +957,10 @@ def sequence_train(
         shared.eval()
         if writer is not None:
             writer.close()
+    if validated and best.state is not None:
+        shared.load_state_dict(best.state)
+        for rec in module.history:
+            rec["best_epoch"] = best.epoch
     return module.history
 
 
