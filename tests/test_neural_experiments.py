@@ -44,7 +44,8 @@ def _write_wall_following(path, T=240, seed=0):
             "wall_following_hybrid",
             [
                 "hybrid.emission.n_bins=2",
-                "hybrid.sequence={objective: mmi, n_epochs: 1, lr: 1.0e-4, chunk_frames: 60, boost: 0.5, frame_weight: 1.0}",
+                "hybrid.sequence={objective: mmi, n_epochs: 2, lr: 1.0e-4, chunk_frames: 60, boost: 0.5, frame_weight: 1.0,"
+                " patience: 1}",
             ],
         ),
         ("indoor_hybrid", ["corpus.n_train=5", "corpus.n_test=2"]),
@@ -75,6 +76,10 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
         assert 0.0 <= r["frame_accuracy"] <= 100.0 and r["n_seen"] > 0
     summ = json.loads((tmp_path / "summary.json").read_text())
     assert summ["rows"][3]["system"] == "hybrid" and summ["checkpoints"]
+    if exp == "wall_following_hybrid":  # sequence training validated on the validation split
+        for hist in summ["training"].values():
+            seq = hist["sequence"]
+            assert seq and all("val_objective_per_frame" in h and h["best_epoch"] < len(seq) for h in seq)
     for p in summ["checkpoints"].values():
         assert os.path.exists(p)
     assert (tmp_path / "tb").exists()
