@@ -5,6 +5,18 @@ One epoch is one pass over the training runs in mini-batches of runs (one optimi
 mini-batch); after every epoch the objective is measured on the validation runs, the best
 epoch (the EM-trained models count as epoch 0) is kept, and the fit stops after ``patience``
 epochs without improvement. The members are restored to the best epoch at the end.
+
+The fit's Trainer runs where the job places its Trainers (``build_trainer``: under
+``trainer=ddp`` / ``slurm`` on every process of the job). On P processes every process holds
+the same runs and the same mini-batches of run indices (one seeded order); each takes its share
+of each mini-batch (``batch[rank::P]``, maybe none), so every process runs as many steps. The
+loss is the process's share of the objective of the whole mini-batch divided by the
+mini-batch's frames (known from the run lengths on every process), times P: DDP averages the
+gradients over the processes, which makes them the gradient of the mini-batch's objective per
+frame, as on one process. Every member parameter is in every process's loss (a zero term), so
+DDP never waits for a gradient. The variance floors, the logged training terms and the
+validation objective come from sums over the processes' shards (all-reduced), so every process
+logs, keeps the best epoch and stops early alike.
 """
 
 from __future__ import annotations
@@ -12,6 +24,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -21,6 +34,7 @@ from torch import Tensor
 
 from ..model import HMM2
 from ..training.gradient import make_optimizer
+from ..training.reduced import ProcessShare, reduced_mean_var, trainer_share
 from .discriminative import OBJECTIVES, DiscriminativeRun, NetworkObjective, ObjectiveTerms, frame_reference
 from .grammar import Grammar
 
@@ -159,7 +173,7 @@ class DiscriminativeModule(L.LightningModule):
         self.objective = NetworkObjective(models, grammar, self.train_runs + self.val_runs)
         self.boost = float(config.boost) if config.objective == "bmmi" else 0.0
         self.params_trained = _trainable(models, config.params)
-        self._floors = self._variance_floors() if config.variance_floor > 0 else {}
+        self._floors: dict[int, Tensor] | None = None  # at setup (or the first step), from every process's frames
         self.history: dict[str, list[float]] = {
             "train_mmi": [float("nan")],
             "train_numerator": [float("nan")],
@@ -174,9 +188,19 @@ class DiscriminativeModule(L.LightningModule):
     def models_by_name(self) -> dict[str, HMM2]:
         return dict(zip(self.names, self.members))
 
+    def share(self) -> ProcessShare:
+        """The processes of the fit (one process outside a Trainer)."""
+        return trainer_share(self._trainer)
+
     def _variance_floors(self) -> dict[int, Tensor]:
-        frames = torch.cat([r.x for r in self.train_runs]).double()
-        floor = (self.cfg.variance_floor * frames.var(0, unbiased=False)).clamp_min(1e-6)
+        share = self.share()
+        if share.world_size == 1:
+            frames = torch.cat([r.x for r in self.train_runs]).double()
+            var = frames.var(0, unbiased=False)
+        else:
+            dim = int(self.train_runs[0].x.shape[-1])
+            _, var = reduced_mean_var([r.x for r in share.take(self.train_runs)], dim, share.reduce_sum)
+        floor = (self.cfg.variance_floor * var).clamp_min(1e-6)
         out = {}
         for k, m in enumerate(self.members):
             lv = getattr(m.emission, "log_var", None)
@@ -189,15 +213,21 @@ class DiscriminativeModule(L.LightningModule):
         return terms.mmi.sum() + self.cfg.ml_weight * terms.numerator.sum()
 
     def evaluate(self, runs: Sequence[DiscriminativeRun]) -> float:
-        """The objective per frame on ``runs`` (no gradient)."""
+        """The objective per frame on ``runs`` (no gradient); inside a fit on several processes
+        (every one calling it with the same runs) each evaluates its shard and the sums are
+        reduced."""
         if not runs:
             return float("nan")
+        share = self.share()
+        mine = share.take(runs)
         tot, frames = 0.0, 0.0
         with torch.no_grad():
-            for start in range(0, len(runs), self.cfg.batch_runs):
-                t = self.objective.terms(self.models_by_name(), runs[start : start + self.cfg.batch_runs], self.boost)
+            for start in range(0, len(mine), self.cfg.batch_runs):
+                t = self.objective.terms(self.models_by_name(), mine[start : start + self.cfg.batch_runs], self.boost)
                 tot += float(self._objective(t))
                 frames += float(t.n_frames.sum())
+        if share.world_size > 1:
+            tot, frames = share.reduce_sum(torch.tensor([tot, frames], dtype=torch.float64)).tolist()
         return tot / max(frames, 1.0)
 
     def _keep_if_best(self, value: float, epoch: int) -> None:
@@ -225,7 +255,19 @@ class DiscriminativeModule(L.LightningModule):
     def val_dataloader(self):
         return torch.utils.data.DataLoader([0], batch_size=None)  # one step: the whole validation set
 
+    def setup(self, stage: str) -> None:
+        if stage == "fit":
+            self._floors = self._variance_floors() if self.cfg.variance_floor > 0 else {}
+
     def on_fit_start(self) -> None:
+        if self.trainer.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            if not isinstance(self.trainer.strategy.model, DistributedDataParallel):
+                raise ValueError(
+                    f"trainer.strategy: the discriminative step on {self.trainer.world_size} processes needs "
+                    f"DDP (strategy=ddp), which averages the gradients; got {type(self.trainer.strategy).__name__}"
+                )
         if not self.history["val_objective"]:  # epoch 0: the starting (EM-trained) models
             v = self.evaluate(self.val_runs if self.val_runs else self.train_runs)
             self.history["val_objective"].append(v)
@@ -236,24 +278,40 @@ class DiscriminativeModule(L.LightningModule):
         self._epoch_sums.zero_()
         self._t0 = time.perf_counter()
 
+    def _zero_term(self) -> Tensor:
+        """0, depending on every trainable member parameter (so each receives a gradient)."""
+        terms = [
+            torch.where(torch.isfinite(p), p, torch.zeros_like(p)).sum() for p in self.parameters() if p.requires_grad
+        ]
+        return torch.stack(terms).sum() * 0.0
+
     def training_step(self, batch, batch_idx):
         opt = self.optimizers()
-        runs = [self.train_runs[i] for i in batch]
-        terms = self.objective.terms(self.models_by_name(), runs, self.boost)
-        frames = terms.n_frames.sum()
-        objective = self._objective(terms)
-        loss = -objective / frames
+        share = self.share()
+        frames = float(sum(int(self.train_runs[i].x.shape[0]) for i in batch))  # of the whole mini-batch
+        runs = [self.train_runs[i] for i in share.take(list(batch))]
         opt.zero_grad()
+        if runs:
+            terms = self.objective.terms(self.models_by_name(), runs, self.boost)
+            objective = self._objective(terms)
+            sums = [objective, terms.mmi.sum(), terms.numerator.sum(), terms.denominator.sum(), terms.n_frames.sum()]
+        else:  # this process's share of a short mini-batch is empty
+            objective = self._zero_term()
+            sums = [objective] * 4 + [objective.new_zeros(())]
+        loss = -objective / frames
+        if share.world_size > 1:  # DDP averages the processes' gradients: their sum is the mini-batch's
+            loss = loss * share.world_size + self._zero_term()
         self.manual_backward(loss)
         opt.step()
         self._project()
         with torch.no_grad():
-            sums = [objective, terms.mmi.sum(), terms.numerator.sum(), terms.denominator.sum(), frames]
             self._epoch_sums += torch.stack([t.detach().double().cpu() for t in sums])
         return None
 
     @torch.no_grad()
     def _project(self) -> None:
+        if self._floors is None:  # stepped outside a Trainer: the floors of this process's runs
+            self._floors = self._variance_floors() if self.cfg.variance_floor > 0 else {}
         for k, floor in self._floors.items():
             lv = self.members[k].emission.log_var
             lv.copy_(torch.maximum(lv, floor))
@@ -263,7 +321,11 @@ class DiscriminativeModule(L.LightningModule):
         if len(self.history["train_mmi"]) > self.current_epoch + 1:
             return
         self.train_seconds.append(time.perf_counter() - self._t0)
-        obj, mmi, num, den, frames = self._epoch_sums.tolist()
+        sums = self._epoch_sums
+        share = self.share()
+        if share.world_size > 1:
+            sums = share.reduce_sum(sums)
+        obj, mmi, num, den, frames = sums.tolist()
         f = max(frames, 1.0)
         self.history["train_mmi"].append(mmi / f)
         self.history["train_numerator"].append(num / f)
@@ -341,6 +403,8 @@ def discriminative_fit(
     resumes one."""
     from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
+    from ..training.lightning import build_trainer, quiet_lightning
+
     module = DiscriminativeModule(models, grammar, train_runs, val_runs, config, scope=scope, step_offset=step_offset)
     callbacks: list = []
     if checkpoint_dir:
@@ -355,18 +419,15 @@ def discriminative_fit(
         )
     if config.patience > 0:
         callbacks.append(EarlyStopping(monitor="val/mmi/objective", mode="max", patience=config.patience))
-    from ..training.lightning import quiet_lightning
-
-    with quiet_lightning():
-        trainer = L.Trainer(
+    with quiet_lightning(), warnings.catch_warnings():
+        # the logged validation objective is reduced over the processes already
+        warnings.filterwarnings("ignore", message=".*sync_dist=True.*")
+        trainer = build_trainer(
             max_epochs=config.epochs,
-            accelerator="cpu",
-            logger=logger if logger is not None else False,
+            logger=logger,
             callbacks=callbacks,
             enable_checkpointing=bool(checkpoint_dir),
             enable_progress_bar=False,
-            enable_model_summary=False,
-            num_sanity_val_steps=0,
             log_every_n_steps=1,
         )
         trainer.fit(module, ckpt_path=ckpt_path)

@@ -9,12 +9,19 @@ whole run, and every expected count is routed back to the member parameter it ca
 entered model's ``trans1``, the leaving triples to the left model's ``exit2`` (``end2``
 counts) and the right model's ``start``, one-frame visits to ``exit1``. The member M-steps
 are the training package's (``hmm2torch.training.em.m_step``) on those statistics.
+
+On several processes (:class:`EmbeddedModule` under Lightning DDP, or ``share`` of
+:func:`embedded_fit`) each process accumulates the statistics of its own runs (the shard
+``runs[rank::world_size]``), the statistics and the total log-likelihood are summed over the
+processes (one all-reduce) before the one M-step, and the variance floor comes from frame sums
+reduced the same way: the members equal those of one process to float round-off.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+import warnings
 from typing import Mapping, NamedTuple, Sequence
 
 import lightning as L
@@ -24,6 +31,7 @@ from torch import Tensor
 
 from ..model import HMM2
 from ..training.em import EMConfig, compute_floor, m_step, new_stats
+from ..training.reduced import ONE_PROCESS, ProcessShare, ReduceSum, reduce_statistics, reduced_floor, trainer_share
 from .grammar import sequence_grammar
 from .network import END1, END2, START, TRANS1, TRANS2, Network, Routes, compile_network
 
@@ -166,16 +174,28 @@ def _check_runs(models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequenc
             raise ValueError(f"runs: run {k} uses labels {sorted(unknown)} without a model")
 
 
-def _variance_floor(runs: Sequence[tuple[Tensor, Sequence[str]]], cfg: EMConfig):
-    allx = torch.cat([x for x, _ in runs]).double()
-    return compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
+def _variance_floor(runs: Sequence[tuple[Tensor, Sequence[str]]], cfg: EMConfig, share: ProcessShare = ONE_PROCESS):
+    """The variance floor of the frames of ``runs`` (the whole list, held by every process);
+    on several processes from the frame sums of each one's shard, reduced."""
+    if share.world_size == 1:
+        allx = torch.cat([x for x, _ in runs]).double()
+        return compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
+    return reduced_floor([x for x, _ in share.take(runs)], int(runs[0][0].shape[-1]), cfg, share.reduce_sum)
 
 
 def embedded_iteration(
-    models: Mapping[str, HMM2], runs: Sequence[tuple[Tensor, Sequence[str]]], cfg: EMConfig, floor, iteration: int
+    models: Mapping[str, HMM2],
+    runs: Sequence[tuple[Tensor, Sequence[str]]],
+    cfg: EMConfig,
+    floor,
+    iteration: int,
+    reduce_sum: ReduceSum | None = None,
 ) -> tuple[float, int]:
     """One embedded re-estimation pass: statistics of every run routed to the members, then
-    each member's M-step. Returns (total log-likelihood before the M-step, runs used)."""
+    each member's M-step. Returns (total log-likelihood before the M-step, runs used).
+    ``reduce_sum`` (a sum over processes, see ``training.reduced.ProcessShare``): ``runs`` are
+    this process's shard, and the statistics, total and count are those of every process's
+    runs, summed before the M-step."""
     stats = {name: new_stats(m) for name, m in models.items()}
     total, used = 0.0, 0
     for x, labels in runs:
@@ -183,6 +203,9 @@ def embedded_iteration(
         if np.isfinite(ll):
             total += ll
             used += 1
+    if reduce_sum is not None:
+        total, n = reduce_statistics(list(stats.values()), reduce_sum, [total, used])
+        used = int(round(n))
     log.info("embedded iteration %d: log-likelihood %.3f over %d runs", iteration + 1, total, used)
     for name, m in models.items():
         if float(stats[name].n_seqs) > 0:
@@ -197,17 +220,23 @@ def embedded_fit(
     runs: Sequence[tuple[Tensor, Sequence[str]]],
     n_iter: int = 2,
     config: EMConfig | None = None,
+    share: ProcessShare | None = None,
     **kw,
 ) -> EmbeddedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on whole runs
     ``[(x (T, D), label sequence), ...]``. ``config`` / keyword arguments: EMConfig fields
-    (normalization, variance_floor, min_occupancy, ...)."""
+    (normalization, variance_floor, min_occupancy, ...). ``share``
+    (``training.reduced.distributed_share()``, called on every process with the same ``runs``):
+    each process computes the statistics of its shard of the runs, summed over the processes
+    (default: one process, every run here)."""
     _check_runs(models, runs, n_iter)
     cfg = config or EMConfig(**kw)
-    floor = _variance_floor(runs, cfg)
+    share = share or ONE_PROCESS
+    floor = _variance_floor(runs, cfg, share)
+    mine, reduce_sum = share.take(runs), (share.reduce_sum if share.world_size > 1 else None)
     lls, t0, used = [], time.perf_counter(), 0
     for it in range(n_iter):
-        total, used = embedded_iteration(models, runs, cfg, floor, it)
+        total, used = embedded_iteration(models, mine, cfg, floor, it, reduce_sum)
         lls.append(total)
     return EmbeddedResult(lls, (time.perf_counter() - t0) / n_iter, used)
 
@@ -217,7 +246,9 @@ class EmbeddedModule(L.LightningModule):
     the whole runs, so a ``ModelCheckpoint`` saves after every iteration and a fit resumes from
     any of them. The members live in ``self.members`` (in ``names`` order); the total
     log-likelihood goes to the loggers as ``train/embedded/loglik[/<scope>]`` at step
-    ``step_offset`` + iteration (after the members' own EM iterations)."""
+    ``step_offset`` + iteration (after the members' own EM iterations). Under DDP every process
+    holds the same ``runs``, accumulates the statistics of its shard ``runs[rank::world_size]``
+    and the sums are all-reduced before the M-step (the variance floor likewise, at setup)."""
 
     def __init__(
         self,
@@ -234,10 +265,13 @@ class EmbeddedModule(L.LightningModule):
         self.names = list(models)
         self.members = torch.nn.ModuleList([models[n] for n in self.names])
         self.runs, self.cfg, self.scope, self.step_offset = list(runs), config, scope, int(step_offset)
-        self.floor = _variance_floor(self.runs, config)
+        self.floor = None  # set at setup, from every process's frames
         self.log_likelihoods: list[float] = []
         self.n_runs = 0
         self.n_frames = sum(int(x.shape[0]) for x, _ in self.runs)
+
+    def setup(self, stage: str) -> None:
+        self.floor = _variance_floor(self.runs, self.cfg, trainer_share(self.trainer))
 
     def train_dataloader(self):
         return torch.utils.data.DataLoader([0], batch_size=1)  # one step per epoch: the pass itself
@@ -252,8 +286,14 @@ class EmbeddedModule(L.LightningModule):
         from ..training.lightning import advance_step_counter, log_to_loggers
 
         it = self.current_epoch
+        share = trainer_share(self.trainer)
         total, self.n_runs = embedded_iteration(
-            dict(zip(self.names, self.members)), self.runs, self.cfg, self.floor, it
+            dict(zip(self.names, self.members)),
+            share.take(self.runs),
+            self.cfg,
+            self.floor,
+            it,
+            share.reduce_sum if share.world_size > 1 else None,
         )
         self.log_likelihoods.append(total)
         self.log("train/embedded/loglik", total, logger=False)
@@ -293,15 +333,17 @@ def embedded_fit_lightning(
         raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
     module = EmbeddedModule(models, runs, config or EMConfig(**kw), scope=scope, step_offset=step_offset)
     t0 = time.perf_counter()
-    trainer = fit_module(
-        module,
-        max_epochs=n_iter,
-        scope=scope,
-        callbacks=callbacks,
-        logger=logger,
-        ckpt_path=ckpt_path,
-        progress_bar=progress_bar,
-        what="embedded",
-    )
+    with warnings.catch_warnings():  # the logged totals are reduced over the processes already
+        warnings.filterwarnings("ignore", message=".*sync_dist=True.*")
+        trainer = fit_module(
+            module,
+            max_epochs=n_iter,
+            scope=scope,
+            callbacks=callbacks,
+            logger=logger,
+            ckpt_path=ckpt_path,
+            progress_bar=progress_bar,
+            what="embedded",
+        )
     done = max(int(trainer.current_epoch), 1)
     return EmbeddedResult(list(module.log_likelihoods), (time.perf_counter() - t0) / done, module.n_runs)

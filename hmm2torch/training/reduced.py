@@ -13,12 +13,20 @@ equal one process reading everything up to float round-off of the sums.
   (``n_init > 1``) and k-means (``init="kmeans"``) need the frames in one place and are refused;
 * validation (:func:`shard_validation`): per class the log-likelihood and frames of the
   sequences the model can generate.
+
+The same split-accumulate-sum for computations over a list of items (runs) that every process
+holds: :class:`ProcessShare` (this process's rank, the world size and the sum over the
+processes; :func:`trainer_share` from a Lightning trainer, :func:`distributed_share` from the
+default ``torch.distributed`` group) takes the process's shard ``items[rank::world_size]``;
+:func:`reduce_statistics` sums ``HMM2Stats`` in one all-reduce, :func:`reduced_mean_var` and
+:func:`reduced_floor` give the two-pass global mean / variance and EM's variance floor of the
+frames of every process's shard.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence, TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -28,10 +36,124 @@ from .init import counts_from_paths, uniform_segmentation
 from .robust import variance_floor_vector
 
 ReduceSum = Callable[[Tensor], Tensor]
+Item = TypeVar("Item")
 
 
 def _identity(t: Tensor) -> Tensor:
     return t
+
+
+class ProcessShare(NamedTuple):
+    """This process's place among the ``world_size`` processes that share a computation:
+    ``rank`` (0 .. world_size - 1) and ``reduce_sum`` (a float64 tensor on the host summed over
+    the processes, returned as a new tensor on the host; the identity on one process). Every
+    process must call ``reduce_sum`` at the same points, in the same order."""
+
+    rank: int = 0
+    world_size: int = 1
+    reduce_sum: ReduceSum = _identity
+
+    def take(self, items: Sequence[Item]) -> list[Item]:
+        """This process's shard of ``items``: ``items[rank::world_size]`` (disjoint over the
+        processes, their union is ``items``; a process may get none)."""
+        return list(items[self.rank :: self.world_size])
+
+
+ONE_PROCESS = ProcessShare()
+
+
+def trainer_share(trainer: Any) -> ProcessShare:
+    """The processes of a Lightning trainer (its ``global_rank``, ``world_size`` and
+    ``strategy.reduce``, on its root device); :data:`ONE_PROCESS` for None or one process."""
+    if trainer is None or int(trainer.world_size) <= 1:
+        return ONE_PROCESS
+    strategy = trainer.strategy
+
+    def reduce_sum(t: Tensor) -> Tensor:
+        # strategy.reduce all-reduces in place: reduce a copy
+        out = strategy.reduce(t.detach().to(strategy.root_device, copy=True), reduce_op="sum")
+        return out.to("cpu", torch.float64)
+
+    return ProcessShare(int(trainer.global_rank), int(trainer.world_size), reduce_sum)
+
+
+def distributed_share() -> ProcessShare:
+    """The default ``torch.distributed`` process group when it is initialised (``all_reduce``:
+    gloo on host tensors, NCCL on the current GPU), else :data:`ONE_PROCESS`."""
+    dist = torch.distributed
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() <= 1:
+        return ONE_PROCESS
+    device = torch.device("cuda", torch.cuda.current_device()) if dist.get_backend() == "nccl" else torch.device("cpu")
+
+    def reduce_sum(t: Tensor) -> Tensor:
+        out = t.detach().to(device, copy=True)
+        dist.all_reduce(out, op=dist.ReduceOp.SUM)
+        return out.to("cpu", torch.float64)
+
+    return ProcessShare(dist.get_rank(), dist.get_world_size(), reduce_sum)
+
+
+def reduce_statistics(stats: Sequence, reduce_sum: ReduceSum, extra: Sequence[float] = ()) -> list[float]:
+    """Sum ``stats`` (``HMM2Stats``, in place) and the numbers ``extra`` over the processes in
+    one all-reduce; returns the summed ``extra``."""
+    parts = [s.flatten().double().cpu() for s in stats]
+    flat = reduce_sum(torch.cat(parts + [torch.tensor([float(v) for v in extra], dtype=torch.float64)]))
+    off = 0
+    for s, part in zip(stats, parts):
+        n = part.numel()
+        s.load_flat(flat[off : off + n])
+        off += n
+    return flat[off:].tolist()
+
+
+def reduced_mean_var(
+    frames: Sequence[Tensor], dim: int, reduce_sum: ReduceSum = _identity, skip_missing: bool = False
+) -> tuple[Tensor, Tensor]:
+    """Per-dimension mean and (population) variance, float64 (dim,), of the frames of every
+    process's shard (``frames``: this process's ``(T_k, dim)`` blocks, maybe none), in two
+    passes (the sums, then the squared deviations from the global mean: no cancellation), each
+    summed over the processes. ``skip_missing``: NaN readings are left out per dimension (as
+    ``observed_mean_var``). A ``ValueError`` when no process has a frame (or a dimension has
+    no reading)."""
+    blocks = [f.reshape(-1, dim).double().cpu() for f in frames]
+    observed = [~torch.isnan(b) if skip_missing else torch.ones_like(b, dtype=torch.bool) for b in blocks]
+    first = torch.zeros(2, dim, dtype=torch.float64)
+    for b, obs in zip(blocks, observed):
+        first[0] += obs.sum(0)
+        first[1] += torch.where(obs, b, torch.zeros_like(b)).sum(0)
+    first = reduce_sum(first)
+    count = first[0]
+    if dim == 0 or bool((count == 0).all()):
+        raise ValueError("lengths: no valid frame in the data")
+    if bool((count == 0).any()):
+        d = int((count == 0).nonzero()[0])
+        raise ValueError(f"x: feature {d} has no reading in any valid frame (every one is missing)")
+    mean = first[1] / count
+    second = torch.zeros(dim, dtype=torch.float64)
+    for b, obs in zip(blocks, observed):
+        dev = torch.where(obs, b - mean, torch.zeros_like(b))
+        second += (dev * dev).sum(0)
+    return mean, reduce_sum(second) / count
+
+
+def reduced_floor(
+    frames: Sequence[Tensor], dim: int, cfg: EMConfig, reduce_sum: ReduceSum = _identity
+) -> Tensor | None:
+    """EM's per-dimension variance floor (as ``em.compute_floor``) of the frames of every
+    process's shard (``frames``: this process's ``(T_k, dim)`` blocks), from
+    :func:`reduced_mean_var`: readings missing under ``cfg.missing="marginalise"`` left out."""
+    _, var = reduced_mean_var(frames, dim, reduce_sum, skip_missing=cfg.missing == "marginalise")
+    if cfg.variance_floor == 0 and cfg.min_variance == 0:
+        const = (var <= 0).nonzero().flatten().tolist()
+        if const:
+            raise ValueError(
+                f"x: feature(s) {const} are constant (zero variance) and "
+                "variance_floor=0, min_variance=0 switch the variance floor off, so "
+                "their covariances would be singular; set min_variance > 0 or drop "
+                "the feature(s)"
+            )
+        return None
+    return variance_floor_vector(var, cfg.variance_floor, cfg.min_variance)
 
 
 def _dtype(model: nn.Module) -> torch.dtype:
