@@ -18,6 +18,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -31,7 +32,8 @@ N_TRAIN, N_VAL = 5, 3  # two processes: training shards of 3 and 2 runs, validat
 # name: discriminative options (every run: bMMI with an ML term, a binding variance floor)
 DISCRIMINATIVE = {
     "full_batch_sgd": {"optimizer": "sgd", "lr": 0.3, "batch_runs": 8, "epochs": 3, "patience": 1},
-    "full_batch_adam": {"optimizer": "adam", "lr": 0.02, "batch_runs": 8, "epochs": 2, "patience": 0},
+    # a large step: the validation objective falls at epoch 3 and early stopping ends the fit there
+    "full_batch_adam": {"optimizer": "adam", "lr": 1.0, "batch_runs": 8, "epochs": 5, "patience": 1},
     # batches of 2, 2 and 1 runs: the second process's share of the last one is empty
     "minibatch_sgd": {"optimizer": "sgd", "lr": 0.3, "batch_runs": 2, "epochs": 2, "patience": 0},
 }
@@ -114,17 +116,25 @@ def run_all(out: str, devices: int) -> None:
     runs_xy = [(x, labels) for x, labels, _ in train]
     placement = {"devices": devices, "strategy": "ddp" if devices > 1 else "auto"}
     results: dict = {}
+    t0 = time.perf_counter()
+
+    def stage(name: str) -> None:  # progress on stderr, shown when the test fails
+        print(f"{name}: start at {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
     with trainer_defaults(**placement), quiet_lightning():
+        stage("embedded_lightning")
         models = copy.deepcopy(start)
         res = embedded_fit_lightning(models, runs_xy, 3, variance_floor=0.2, progress_bar=False)
         results["embedded_lightning"] = {"params": _state(models), "ll": res.log_likelihoods, "runs": res.n_runs}
         results["embedded_lightning_calls"] = calls["embedded_runs"]
+        stage("embedded_plain")
         models = copy.deepcopy(start)
         res = embedded_fit(models, runs_xy, n_iter=2, variance_floor=0.2, share=distributed_share())
         results["embedded_plain"] = {"params": _state(models), "ll": res.log_likelihoods, "runs": res.n_runs}
         names = list(start)
         train_runs, val_runs = make_runs(train, names), make_runs(val, names)
         for name, options in DISCRIMINATIVE.items():
+            stage(name)
             calls["discriminative_runs"] = 0
             models = copy.deepcopy(start)
             cfg = DiscriminativeConfig(
@@ -133,6 +143,7 @@ def run_all(out: str, devices: int) -> None:
             ck = os.path.join(os.path.dirname(out), f"ck_{name}") if name == "full_batch_sgd" else None
             res = discriminative_fit(models, parse_grammar(GRAMMAR), train_runs, val_runs, cfg, checkpoint_dir=ck)
             results[name] = {"params": _state(models), "result": res._asdict(), "runs": calls["discriminative_runs"]}
+    stage("done")
     dist = torch.distributed
     rank = dist.get_rank() if dist.is_initialized() else 0
     results["world_size"] = dist.get_world_size() if dist.is_initialized() else 1
@@ -208,10 +219,12 @@ def test_embedded_and_discriminative_training_on_two_processes_equal_one(tmp_pat
             _close(one[name]["params"], many[name]["params"], 1e-6, name)
             r1, r2 = one[name]["result"], many[name]["result"]
             assert r2["best_epoch"] == r1["best_epoch"], name
+            assert (r1["processes"], r2["processes"]) == (1, 2), name
             for key in ("train_mmi", "train_numerator", "train_denominator", "val_objective"):
                 torch.testing.assert_close(
                     torch.tensor(r2[key]), torch.tensor(r1[key]), rtol=1e-6, atol=0.0, equal_nan=True, msg=key
                 )
+    assert len(one["full_batch_adam"]["result"]["val_objective"]) == 4  # stopped after 3 of 5 epochs
     for name in DISCRIMINATIVE:  # runs seen: training and validation (and epoch 0's)
         epochs = len(one[name]["result"]["val_objective"]) - 1  # early stopping may end the fit sooner
         assert one[name]["runs"] == epochs * N_TRAIN + (epochs + 1) * N_VAL, name

@@ -114,7 +114,7 @@ class DiscriminativeConfig:
 class DiscriminativeResult(NamedTuple):
     """Per epoch (index 0: the starting models): training terms per frame (mmi, numerator,
     denominator; NaN at epoch 0), validation objective per frame; the chosen epoch; seconds per
-    epoch (training pass only)."""
+    epoch (training pass only); the processes the fit ran on."""
 
     train_mmi: list[float]
     train_numerator: list[float]
@@ -122,6 +122,7 @@ class DiscriminativeResult(NamedTuple):
     val_objective: list[float]
     best_epoch: int
     seconds_per_epoch: float
+    processes: int = 1
 
 
 def make_runs(items: Sequence[tuple[Tensor, Sequence[str], Sequence]], names: Sequence[str]) -> list[DiscriminativeRun]:
@@ -441,6 +442,7 @@ def discriminative_fit(
         h["val_objective"],
         module.best_epoch,
         sum(secs) / max(len(secs), 1),
+        int(trainer.world_size),
     )
 
 
