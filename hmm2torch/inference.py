@@ -590,10 +590,10 @@ def _lanes_fb(
     P, K = tb.pair_i.shape[0], tb.dst.shape[0]
     W = kernels.LANES
     order, lens_sorted = _length_order(lengths)
-    lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
-    C = lo_c.shape[0]
+    obs = _obs(log_obs)
+    C = lens_sorted.shape[0] // W
     o = order.numpy().astype(np.int64)
-    out_dt = _obs(log_obs[:1, :1]).dtype
+    out_dt = obs.dtype
     ll_s = np.full(C * W, -np.inf)
     lossy_s = np.zeros(C * W, dtype=np.bool_)
     gamma = np.zeros((B, T, N), dtype=out_dt)
@@ -603,9 +603,7 @@ def _lanes_fb(
     last_c = np.zeros((C, P, W))
     fb = kernels.launch(kernels.posteriors_lanes, 3.0 * float(lens_sorted.sum()) * K, C)
     fb(
-        lo_c,
-        prob_c,
-        shift_c,
+        obs,
         lens_sorted,
         o,
         *tb.lane_space(),
@@ -613,7 +611,7 @@ def _lanes_fb(
         tb.a_src,
         tb.src_ptr,
         tb.growth,
-        float(np.finfo(prob_c.dtype).tiny),
+        kernels.LAYOUT_TINY,
         per_sequence,
         ll_s,
         lossy_s,

@@ -32,6 +32,7 @@ import math
 
 import numpy as np
 
+from .density_kernels import EXP_FLUSH, _exp_nonpos
 from .density_kernels import gaussian_diag_logprob, gaussian_full_lanes, gaussian_quad  # noqa: F401
 
 from .numba_jit import HAVE_NUMBA, SERIAL_WORK, launch  # noqa: F401  (re-exported: callers use kernels.launch)
@@ -476,7 +477,7 @@ def forward_log_lanes(
     B = n_chunks * w
     log_lik = np.full(B, NEG_INF)
     no_chart = np.empty((1, 1, w))
-    no_linv = np.empty((1, w))
+    no_rescale = np.empty((1, w))
     no_back = np.empty((1, w), dtype=np.bool_)
     for c in _prange(n_chunks):
         _lanes_forward_chunk(
@@ -500,7 +501,7 @@ def forward_log_lanes(
             lossy,
             False,
             no_chart,
-            no_linv,
+            no_rescale,
             no_back,
         )
     return log_lik
@@ -634,6 +635,43 @@ def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
 _FB_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}  # lets LLVM vectorise the lane sums;
 # no nnan / ninf: -inf stays meaningful
 _LOSSY_BOUND = 1e-12
+# The smallest emission ratio ``_lanes_layout`` keeps (its exp returns 0 at and below
+# exp(EXP_FLUSH)): the lane forward-backward counts smaller ratios as lost with this bound.
+LAYOUT_TINY = math.exp(EXP_FLUSH) * (1.0 + 1e-9)
+
+
+@_jit_serial
+def _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c):
+    """One chunk of lanes laid out from log_obs (B, T, N) as the lane kernels read it, lane l
+    holding sequence ``order[b0 + l]``: lo_c (Tc, N, W) = log_obs (float64), sh_c (Tc, W) =
+    each frame's best emission (0 if none is finite) and pr_c (Tc, N, W) = exp(log_obs - sh)
+    (0 at and below exp(EXP_FLUSH)), for the first Tc frames. Padding lanes (beyond B) get
+    zeros (ratios 1)."""
+    B = log_obs.shape[0]
+    Tc, N, w = lo_c.shape
+    for l in range(w):
+        i = b0 + l
+        if i >= B:
+            for t in range(Tc):
+                sh_c[t, l] = 0.0
+                for k in range(N):
+                    lo_c[t, k, l] = 0.0
+            continue
+        b = order[i]
+        for t in range(Tc):
+            m = NEG_INF
+            for k in range(N):
+                v = log_obs[b, t, k]
+                lo_c[t, k, l] = v
+                if v > m:
+                    m = v
+            if not math.isfinite(m):
+                m = 0.0
+            sh_c[t, l] = m
+    for t in range(Tc):
+        for k in range(N):
+            for l in range(w):
+                pr_c[t, k, l] = _exp_nonpos(lo_c[t, k, l] - sh_c[t, l])
 
 
 @_jit_serial
@@ -658,12 +696,12 @@ def _lanes_forward_chunk(
     lossy,
     store,
     fwd,
-    linv,
+    rescale,
     back_at,
 ):
     """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there). With
     ``store``: fwd (T, P, W) the mantissa chart of every frame >= 1 (max 1, flushed entries 0),
-    linv (T, W) = log(fwd[t] / chart(t) computed from fwd[t-1]) for t >= 2 and back_at (T, W)
+    rescale (T, W) = fwd[t] / chart(t) computed from fwd[t-1] for t >= 2 (0 where back_at) and back_at (T, W)
     the frames redone in log arithmetic; lanes also get their last frame's chart, and a
     two-frame lane a bound check of its flushes."""
     T, N, w = lo_c.shape
@@ -768,7 +806,7 @@ def _lanes_forward_chunk(
                     prod[l] = 1.0
             if store:
                 for l in range(w):
-                    linv[t, l] = -math.log(top[l])
+                    rescale[t, l] = inv[l]
                     back_at[t, l] = False
                 fwd[t, :, :] = e
             continue
@@ -801,7 +839,7 @@ def _lanes_forward_chunk(
                     log_scale[l] += math.log(prod[l])
                     prod[l] = 1.0
                 if store:
-                    linv[t, l] = -math.log(top[l])
+                    rescale[t, l] = inv[l]
             else:
                 back[l] = True
         for q in range(P):
@@ -833,8 +871,8 @@ def _lanes_forward_chunk(
             flushed[l] += 1e-300 * _exp_shifted_column(lv, top_l, e, l)
             log_scale[l] += math.log(prod[l]) + top_l + sh_c[t, l]
             prod[l] = 1.0
-            if store:
-                linv[t, l] = -top_l
+            if store:  # the backward redoes this frame in logs too: no rescale read
+                rescale[t, l] = 0.0
         for l in range(w):  # a bound that reached the kept maximum
             if flushed[l] >= 1.0 and lengths[b0 + l] > 0:
                 lossy[b0 + l] = True
@@ -858,7 +896,7 @@ def _lanes_backward_chunk(
     src_ptr,
     tiny,
     fwd,
-    linv,
+    rescale,
     back_at,
     live,
     per_lane,
@@ -888,7 +926,7 @@ def _lanes_backward_chunk(
     bad = np.zeros(w, dtype=np.bool_)
     if l_max < 2:
         return bad
-    want_pairs = pair_out.shape[1] == T
+    want_pairs = pair_out.shape[1] == gamma_out.shape[1]
     bet = np.zeros((P, w))
     bn = np.empty((P, w))
     wq = np.empty((P, w))
@@ -975,7 +1013,7 @@ def _lanes_backward_chunk(
         if not any_back:
             # frame t - 1's total is frame t's times the forward's renormalisation
             for l in range(w):
-                cz[l] = inv_z[l] * math.exp(linv[t, l]) if act[l] > 0.0 else 0.0
+                cz[l] = inv_z[l] * rescale[t, l] if act[l] > 0.0 else 0.0
         for p in range(P):
             for l in range(w):
                 bnv[l] = 0.0
@@ -1052,9 +1090,7 @@ def _lanes_backward_chunk(
 
 @_jit
 def posteriors_lanes(
-    log_obs_t,
-    obs_prob_t,
-    shift_t,
+    log_obs,
     lengths,
     order,
     log_start,
@@ -1080,21 +1116,27 @@ def posteriors_lanes(
     first_c,
     last_c,
 ):
-    """Lane forward-backward: for each chunk of LANES sequences the lane forward (storing
-    every frame's mantissa chart, one chunk's worth per thread), then the scaled backward
-    accumulating the posteriors. Inputs as ``forward_log_lanes``, lane b holding sequence
-    ``order[b]`` (b < B); ``dst, a_src, src_ptr`` the triples in source order (exp'd
-    transitions). Writes log_lik, lossy (C*W,) per lane (caller zero-fills lossy; flagged
-    lanes get no statistics and are recomputed exactly), gamma_out (B, T, N) and, unless it
-    has one frame, pair_out (B, T, P) per sequence (zero-filled by the caller), tri_out
-    (B, K) per sequence with ``per_lane`` or (C, K) summed over each chunk's lanes, and
-    first_c / last_c (C, P, W) per lane. Sequences of non-finite log_lik get no
-    statistics; one-frame lanes only log_lik."""
-    n_chunks, T, N, w = log_obs_t.shape
+    """Lane forward-backward: for each chunk of LANES sequences (one chunk per thread) the
+    chunk's frames laid out lane-major (``_lanes_layout``, from log_obs (B, T, N) as it is,
+    up to the chunk's longest sequence), the lane forward storing every frame's mantissa
+    chart, then the scaled backward accumulating the posteriors. lengths (C * LANES,) sorted
+    lane lengths (0 for padding lanes), lane b holding sequence ``order[b]`` (b < B); tables
+    as ``forward_log_lanes``; ``dst, a_src, src_ptr`` the triples in source order (exp'd
+    transitions); ``tiny``: emission ratios below it count as lost (``LAYOUT_TINY``). Writes
+    log_lik, lossy (C*W,) per lane (caller zero-fills lossy; flagged lanes get no statistics
+    and are recomputed exactly), gamma_out (B, T, N) and, unless it has one frame, pair_out
+    (B, T, P) per sequence (zero-filled by the caller), tri_out (B, K) per sequence with
+    ``per_lane`` or (C, K) summed over each chunk's lanes, and first_c / last_c (C, P, W) per
+    lane. Sequences of non-finite log_lik get no statistics; one-frame lanes only log_lik."""
+    B, T, N = log_obs.shape
+    w = LANES
+    n_chunks = lengths.shape[0] // w
     P = pair_i.shape[0]
     K = dst.shape[0]
-    B = order.shape[0]
-    for c in _prange(n_chunks):
+    for j in _prange(n_chunks):
+        # chunks alternate from both ends of the length order, so that the threads' contiguous
+        # shares of the loop hold as many long chunks as short ones
+        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
         b0 = c * w
         l_max = 0
         for l in range(w):
@@ -1102,13 +1144,18 @@ def posteriors_lanes(
                 l_max = lengths[b0 + l]
         if l_max == 0:
             continue
+        n_t = min(T, max(l_max, 2))
+        lo_c = np.empty((n_t, N, w))
+        pr_c = np.empty((n_t, N, w))
+        sh_c = np.empty((n_t, w))
+        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
         fwd = np.empty((max(l_max, 2), P, w))
-        linv = np.zeros((max(l_max, 2), w))
+        rescale = np.zeros((max(l_max, 2), w))
         back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
         _lanes_forward_chunk(
-            log_obs_t[c],
-            obs_prob_t[c],
-            shift_t[c],
+            lo_c,
+            pr_c,
+            sh_c,
             lengths,
             b0,
             log_start,
@@ -1126,7 +1173,7 @@ def posteriors_lanes(
             lossy,
             True,
             fwd,
-            linv,
+            rescale,
             back_at,
         )
         live = np.zeros(w, dtype=np.bool_)
@@ -1136,9 +1183,9 @@ def posteriors_lanes(
         tri_c = np.zeros((K, w if per_lane else 1))
         for attempt in range(2):  # a lane flagged by the backward: drop it, redo
             bad = _lanes_backward_chunk(
-                log_obs_t[c],
-                obs_prob_t[c],
-                shift_t[c],
+                lo_c,
+                pr_c,
+                sh_c,
                 lengths,
                 b0,
                 order,
@@ -1150,7 +1197,7 @@ def posteriors_lanes(
                 src_ptr,
                 tiny,
                 fwd,
-                linv,
+                rescale,
                 back_at,
                 live,
                 per_lane,
