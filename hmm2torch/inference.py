@@ -801,10 +801,10 @@ def sequence_counts(
     with torch.no_grad():
         if kernel == "numba":
             fb = _numba_fb(params, log_obs, lengths, keep_pairs=False, per_sequence=True)
-            dt = log_obs.dtype
+            np_dt = torch.empty(0, dtype=log_obs.dtype).numpy().dtype
 
-            def cast(a: np.ndarray) -> torch.Tensor:
-                return torch.from_numpy(np.ascontiguousarray(a)).to(dt)
+            def cast(a: np.ndarray) -> torch.Tensor:  # numpy's cast: no torch dispatch
+                return torch.from_numpy(np.ascontiguousarray(a, dtype=np_dt))
 
             return SequenceCounts(
                 torch.from_numpy(fb.log_lik), cast(fb.gamma), cast(fb.first), cast(fb.tri), cast(fb.last)
@@ -874,16 +874,11 @@ class FusedLogLikelihood(torch.autograd.Function):
         s = ctx.structure
         need = ctx.needs_input_grad
         dev = gamma.device
+        if dev.type == "cpu":
+            return _fused_backward_cpu(ctx, grad_ll, log_lik, gamma, first, tri, last, lengths)
         finite = torch.isfinite(log_lik)
         if dev.type != "meta":  # a shape-only run has no values to check
-            bad = ~finite & (grad_ll != 0)
-            if bool(bad.any()):
-                idx = bad.nonzero()[:, 0].tolist()
-                raise NonFiniteError(
-                    "gradient training: objective became non-finite: log-likelihood -inf (the model "
-                    f"cannot generate the sequence) at sequence(s) {idx[:10]}{' ...' if len(idx) > 10 else ''} "
-                    "with a nonzero gradient weight; leave such sequences out"
-                )
+            _refuse_impossible(~finite & (grad_ll != 0))
         g = torch.where(finite, grad_ll, torch.zeros_like(grad_ll)).to(gamma.dtype)
         dt_obs, dt_start, dt_t1, dt_t2, dt_e1, dt_e2 = ctx.dtypes
         N = s.n_states
@@ -909,6 +904,64 @@ class FusedLogLikelihood(torch.autograd.Function):
             if need[5]:
                 grads[5] = on_pairs(g @ last.to(g.dtype), dt_e2)
         return tuple(grads)
+
+
+def _refuse_impossible(bad) -> None:
+    """``NonFiniteError`` naming the sequences of log-likelihood -inf that receive a nonzero
+    gradient weight (``bad (B,)`` bool, a tensor or numpy array)."""
+    if bool(bad.any()):
+        idx = [int(i) for i in np.flatnonzero(np.asarray(bad.tolist() if torch.is_tensor(bad) else bad))]
+        raise NonFiniteError(
+            "gradient training: objective became non-finite: log-likelihood -inf (the model "
+            f"cannot generate the sequence) at sequence(s) {idx[:10]}{' ...' if len(idx) > 10 else ''} "
+            "with a nonzero gradient weight; leave such sequences out"
+        )
+
+
+def _fused_backward_cpu(ctx, grad_ll, log_lik, gamma, first, tri, last, lengths) -> tuple:
+    """``FusedLogLikelihood.backward`` on the CPU in numpy: the same products as the torch
+    path, on one thread (each torch op here would be a dispatch, and a matrix product may enter
+    a parallel region, which a loaded machine makes cost milliseconds)."""
+    s = ctx.structure
+    need = ctx.needs_input_grad
+    dt_obs, dt_start, dt_t1, dt_t2, dt_e1, dt_e2 = ctx.dtypes
+    ll = log_lik.numpy()
+    gl = grad_ll.detach().numpy()
+    finite = np.isfinite(ll)
+    _refuse_impossible(~finite & (gl != 0))
+    gam = gamma.numpy()
+    g = np.where(finite, gl, 0).astype(gam.dtype)
+    weights = g[:, None]
+    N = s.n_states
+    grads: list[torch.Tensor | None] = [None] * 9
+
+    def out(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(dtype)
+
+    if need[0]:
+        grads[0] = _scaled_posteriors(gamma, torch.from_numpy(g)).to(dt_obs)
+    gamma0 = gam[:, 0]
+    if need[1]:
+        grads[1] = out((weights * gamma0).sum(0), dt_start)
+    if need[4]:
+        one = (lengths.numpy() == 1)[:, None]
+        grads[4] = out(np.where(one, weights * gamma0, 0).sum(0), dt_e1)
+    if need[3]:
+        grads[3] = out((weights * tri.numpy().astype(g.dtype)).sum(0), dt_t2)
+    if need[2] or need[5]:
+        pairs = s.pairs.cpu().numpy()
+        key = pairs[:, 0] * N + pairs[:, 1]  # distinct pairs: distinct keys
+
+        def on_pairs(per_pair: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+            dense = np.zeros(N * N, dtype=per_pair.dtype)
+            dense[key] = per_pair
+            return out(dense.reshape(N, N), dtype)
+
+        if need[2]:
+            grads[2] = on_pairs((weights * first.numpy().astype(g.dtype)).sum(0), dt_t1)
+        if need[5]:
+            grads[5] = on_pairs((weights * last.numpy().astype(g.dtype)).sum(0), dt_e2)
+    return tuple(grads)
 
 
 def _scaled_posteriors(gamma: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
