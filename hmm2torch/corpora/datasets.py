@@ -1,14 +1,17 @@
-"""Torch datasets over corpora: whole runs and labelled segments of one label, with padding collate."""
+"""Torch datasets over corpora: whole runs and labelled segments of one label, with padding
+collate; the labelled segments of several labels as lazily padded sequences
+(:func:`segment_shards`)."""
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from hmm2torch.corpora.core import Corpus, CorpusError, Run
+from hmm2torch.corpora.sharded import SequenceShards
 
 
 class PaddedBatch(NamedTuple):
@@ -103,3 +106,49 @@ def pad_collate(batch: Sequence[dict[str, Any]]) -> PaddedBatch:
         if labels is not None:
             labels[b, :n] = item["labels"]
     return PaddedBatch(x=x, lengths=lengths, labels=labels, ids=[item["id"] for item in batch])
+
+
+def segment_shards(
+    corpus: Corpus,
+    track: str,
+    labels: Sequence[str],
+    split: str | None = None,
+    pipeline=None,
+    min_length: int = 1,
+    features: Mapping[str, tuple[Tensor, Run]] | None = None,
+    allow_nan: bool = False,
+) -> SequenceShards:
+    """The segments of ``track`` labelled one of ``labels`` in the runs of ``split``, at least
+    ``min_length`` frames long, as sequences in memory: class ``k`` = ``labels[k]``, ordered class
+    by class (run order within a class), each segment a view ``(L, D)`` of its run's features
+    (nothing copied; a data module pads them batch by batch, e.g.
+    :class:`~hmm2torch.training.lightning.ShardedSequenceDataModule`). Features are computed once
+    per run (the whole run, so derivatives see the context) by ``pipeline``, or taken from
+    ``features[run_id] = (frames (T, D), prepared run)`` where given. ``allow_nan``: missing
+    readings (NaN) pass, for models that marginalise them."""
+    if track not in corpus.label_sets:
+        raise CorpusError(f"track: {track!r} not in the corpus label sets {sorted(corpus.label_sets)}")
+    unknown = [lab for lab in labels if lab not in corpus.label_sets[track]]
+    if unknown:
+        raise CorpusError(f"label: {unknown[0]!r} not in track {track!r} labels {corpus.label_sets[track]}")
+    index = {lab: k for k, lab in enumerate(labels)}
+    per_class: list[list[Tensor]] = [[] for _ in labels]
+    dim = len(pipeline.output_names) if pipeline is not None and getattr(pipeline, "output_names", None) else None
+    for run in corpus.split_runs(split):
+        x, prepared = (
+            features[run.run_id] if features is not None and run.run_id in features else _features(run, pipeline)
+        )
+        dim = int(x.shape[1])
+        for seg in prepared.tracks.get(track, []):
+            k = index.get(seg.label)
+            if k is not None and seg.length >= min_length:
+                per_class[k].append(x[seg.start : seg.end])
+    if dim is None:
+        raise CorpusError(f"split: {split!r} has no run (no feature dimension)")
+    return SequenceShards.from_arrays(
+        [seg for group in per_class for seg in group],
+        [k for k, group in enumerate(per_class) for _ in group],
+        dim=dim,
+        allow_nan=allow_nan,
+        origin=f"track {track!r} segments ({split or 'every run'})",
+    )

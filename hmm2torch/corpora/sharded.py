@@ -13,7 +13,9 @@ corpus manifest or the arrays' shapes) and reads a sequence's frames ``(T, D)`` 
   read whole (``numpy.savez_compressed``; a ``ValueError`` when ``mmap_required``);
 * a corpus directory (:func:`hmm2torch.corpora.io.write_corpus`): the runs of one split, their
   sensor columns the features, read through the corpus readers (CSV through the low-memory
-  body parser, Parquet through pyarrow), label 0.
+  body parser, Parquet through pyarrow), label 0;
+* sequences already in memory (:meth:`SequenceShards.from_arrays`, e.g. the labelled segments
+  of a recognition job as views of its runs' features): kept as given, never copied whole.
 
 :meth:`SequenceShards.shard` gives rank ``r`` of ``w`` the sequences ``r, r + w, r + 2w, ...``
 (the order of :class:`hmm2torch.training.lightning.ShardSampler`), so the union over ranks is
@@ -27,7 +29,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -45,8 +47,10 @@ class SequenceShards:
 
     lengths (S,) int64, labels (S,) int64, dim D; ``sources[i]`` is where sequence i lives: a
     file path (``.npy`` / ``.csv`` / ``.parquet``), or ``(array, row)`` for row ``row`` of a
-    padded ``(B, T, D)`` array (memory-mapped), or ``(path, columns)`` for a corpus run file.
-    ``dtype``: the frames' dtype as stored (float32 or float64)."""
+    padded ``(B, T, D)`` array (memory-mapped), or ``(path, columns)`` for a corpus run file, or
+    the frames ``(T_i, D)`` themselves (an array in memory). ``dtype``: the frames' dtype as
+    stored (float32 or float64). ``allow_nan``: NaN values (missing readings, for models that
+    marginalise them) pass the reading check; an infinite value never does."""
 
     lengths: np.ndarray
     labels: np.ndarray
@@ -54,6 +58,7 @@ class SequenceShards:
     sources: list
     dtype: np.dtype = np.dtype(np.float64)
     origin: str = ""
+    allow_nan: bool = False
 
     def __post_init__(self) -> None:
         self.lengths = np.asarray(self.lengths, dtype=np.int64).reshape(-1)
@@ -87,7 +92,13 @@ class SequenceShards:
         """The sequences ``indices`` (in that order), still unread."""
         idx = np.asarray(list(indices), dtype=np.int64)
         return SequenceShards(
-            self.lengths[idx], self.labels[idx], self.dim, [self.sources[i] for i in idx], self.dtype, self.origin
+            self.lengths[idx],
+            self.labels[idx],
+            self.dim,
+            [self.sources[i] for i in idx],
+            self.dtype,
+            self.origin,
+            self.allow_nan,
         )
 
     def read(self, i: int) -> np.ndarray:
@@ -97,7 +108,9 @@ class SequenceShards:
         finite."""
         src = self.sources[i]
         T = int(self.lengths[i])
-        if isinstance(src, tuple) and isinstance(src[0], np.ndarray):
+        if isinstance(src, np.ndarray):
+            frames, where = src, f"{self.origin or 'sequences'}: sequence {i}"
+        elif isinstance(src, tuple) and isinstance(src[0], np.ndarray):
             arr, row = src
             frames, where = arr[row, :T], f"{self.origin}: sequence {row}"
         elif isinstance(src, tuple):
@@ -122,8 +135,9 @@ class SequenceShards:
             where = str(path)
         if frames.ndim != 2 or frames.shape != (T, self.dim):
             raise ValueError(f"{where}: frames of shape {tuple(frames.shape)}, the index says ({T}, {self.dim})")
-        if not np.isfinite(frames).all():
-            t, d = np.argwhere(~np.isfinite(frames))[0]
+        bad = np.isinf(frames) if self.allow_nan else ~np.isfinite(frames)
+        if bad.any():
+            t, d = np.argwhere(bad)[0]
             raise ValueError(f"{where}: frame {int(t)}, feature {int(d)}: {frames[t, d]} is not a finite number")
         return frames
 
@@ -143,6 +157,40 @@ class SequenceShards:
             return cls.from_npz(p, mmap_required)
         raise ValueError(
             f"path: {p} is neither a sequence directory ({INDEX}), a corpus directory (manifest.json) nor an .npz file"
+        )
+
+    @classmethod
+    def from_arrays(
+        cls,
+        frames: Sequence[Any],
+        labels: Sequence[int] | np.ndarray,
+        dim: int | None = None,
+        allow_nan: bool = False,
+        origin: str = "sequences in memory",
+    ) -> "SequenceShards":
+        """Sequences in memory: ``frames[i]`` (T_i, D), numpy arrays or CPU tensors of one
+        floating dtype, kept as given (a view of a larger array stays a view: nothing is copied
+        until a batch is padded), ``labels[i]`` the class of sequence i. ``dim``: D (needed only
+        when ``frames`` is empty)."""
+        arrays = [f.detach().numpy() if hasattr(f, "detach") else np.asarray(f) for f in frames]
+        if len(arrays) != len(labels):
+            raise ValueError(f"labels: {len(labels)} labels for {len(arrays)} sequences")
+        if not arrays and dim is None:
+            raise ValueError("dim: needed when there is no sequence")
+        dims = {a.shape[1] if a.ndim == 2 else None for a in arrays}
+        if None in dims or len(dims) > 1 or (dim is not None and dims - {dim}):
+            raise ValueError(f"frames: expected (T_i, D) arrays of one dimension D, got {sorted(map(str, dims))}")
+        dtypes = {a.dtype for a in arrays}
+        if len(dtypes) > 1 or not dtypes <= {np.dtype(np.float32), np.dtype(np.float64)}:
+            raise ValueError(f"frames: expected float32 or float64 arrays of one dtype, got {sorted(map(str, dtypes))}")
+        return cls(
+            [a.shape[0] for a in arrays],
+            labels,
+            int(dim if dim is not None else dims.pop()),
+            arrays,
+            dtypes.pop() if dtypes else np.dtype(np.float64),
+            origin,
+            allow_nan,
         )
 
     @classmethod

@@ -8,9 +8,11 @@ equal one process reading everything up to float round-off of the sums.
   ``variance_floor_vector`` of the global variance (:func:`shard_floors`);
 * initialisation (:func:`initialise_from_shards`): segment means, every sequence cut into N
   equal segments (the uniform segmentation of a left-right model, for any topology); its hard
-  state and transition statistics go through the M-step with one pseudo-count on every allowed
-  transition, then ``init_iter`` Viterbi passes (segmental k-means) over the shards. Restarts
-  (``n_init > 1``) and k-means (``init="kmeans"``) need the frames in one place and are refused;
+  state statistics give the emissions through the M-step, its transition counts the
+  transitions (one pseudo-count on every allowed entry; an exit-ended model keeps its exit
+  probabilities), as the in-memory left-right initialisation does, then ``init_iter`` Viterbi
+  passes (segmental k-means) over the shards. Restarts (``n_init > 1``) and k-means
+  (``init="kmeans"``) need the frames in one place and are refused;
 * validation (:func:`shard_validation`): per class the log-likelihood and frames of the
   sequences the model can generate.
 """
@@ -23,6 +25,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from ..inference import TransitionProbs
 from .em import EMConfig, accumulate, m_step, new_stats
 from .init import counts_from_paths, uniform_segmentation
 from .robust import variance_floor_vector
@@ -111,6 +114,28 @@ def _segment_stats(model, stats, x: Tensor, lengths: Tensor) -> None:
     model.emission.accumulate(stats.emission, frames, gamma.reshape(B * T, N))
 
 
+@torch.no_grad()
+def _segment_transitions(model, old: TransitionProbs, stats) -> None:
+    """The transitions of the in-memory left-right initialisation from the uniform
+    segmentation's summed counts (``stats``): one pseudo-count on every entry allowed in
+    ``old``, structural zeros kept; a model with ``end="exit"`` keeps its exit probabilities
+    ``old.exit1`` / ``old.exit2`` and its transitions share the remaining mass."""
+    s = model.structure_on(model.device)
+    new = []
+    for old_p, c in zip(old[:3], (stats.start, stats.trans1, stats.trans2)):
+        allowed = (old_p > 0).double()
+        new.append(c.double() * allowed + allowed)
+    start = new[0] / new[0].sum().clamp_min(1e-300)
+    tot1 = new[1].sum(-1, keepdim=True)
+    trans1 = torch.where(tot1 > 0, new[1] / tot1.clamp_min(1e-300), old.trans1)
+    tot2 = torch.zeros(s.n_pairs, dtype=torch.float64, device=s.src.device).index_add(0, s.src, new[2])[s.src]
+    trans2 = torch.where(tot2 > 0, new[2] / tot2.clamp_min(1e-300), old.trans2)
+    if model.end == "exit":
+        trans1 = trans1 * (1 - old.exit1)[:, None]
+        trans2 = trans2 * (1 - old.exit2)[s.src]
+    model.write_transitions(TransitionProbs(start, trans1, trans2, old.exit1, old.exit2))
+
+
 def initialise_from_shards(
     models: Sequence[nn.Module],
     dm,
@@ -134,7 +159,9 @@ def initialise_from_shards(
         _segment_stats(models[c], stats[c], x.to(_dtype(models[c])), ln)
     _reduce_stats(stats, reduce_sum)
     for c, model in enumerate(models):
+        old = model.transition_probs()
         m_step(model, stats[c], seg_cfg, floors[c], 0, names[c])
+        _segment_transitions(model, old, stats[c])
     viterbi_cfg = dataclasses.replace(seg_cfg, algorithm="viterbi")
     for _ in range(cfg.init_iter):
         stats = [new_stats(m) for m in models]
@@ -148,15 +175,20 @@ def initialise_from_shards(
 
 @torch.no_grad()
 def shard_validation(
-    models: Sequence[nn.Module], dm, names: Sequence[str], reduce_sum: ReduceSum = _identity
+    models: Sequence[nn.Module],
+    dm,
+    names: Sequence[str],
+    reduce_sum: ReduceSum = _identity,
+    missing: str = "error",
 ) -> dict[tuple[str, str | None], float]:
     """``val/loglik_per_frame`` per class and in total over the validation sequences of every
-    rank's shard that the models can generate (the metric keys of ``EMModule``)."""
+    rank's shard that the models can generate (the metric keys of ``EMModule``); ``missing``:
+    the missing-reading policy of the log-likelihood."""
     if getattr(dm, "val", None) is None:
         return {}
     acc = torch.zeros(len(models), 2, dtype=torch.float64)
     for c, x, ln in _class_batches(dm, "val", len(models)):
-        ll = models[c].log_likelihood(x.to(_dtype(models[c])), ln).double().cpu()
+        ll = models[c].log_likelihood(x.to(_dtype(models[c])), ln, missing=missing).double().cpu()
         ok = torch.isfinite(ll)
         acc[c, 0] += ll[ok].sum()
         acc[c, 1] += ln[ok].sum().double()

@@ -15,14 +15,17 @@ import logging
 import os
 import re
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
+import numpy as np
 import torch
 
 from ...checkpoint import load_checkpoint, model_from_spec, model_spec
-from ...corpora import Corpus, SegmentDataset, pad_collate
+from ...corpora import Corpus
+from ...corpora.datasets import segment_shards
 from ...model import HMM2
 from ...recognition.checkpoint import grammar_from_spec, grammar_spec, plain_json
 from ...recognition.discriminative_lightning import fine_tune_place_models
@@ -93,6 +96,11 @@ class TrainContext:
     progress_bar: bool = True
 
 
+# segments per EM batch: each batch is padded to its longest segment and cast to the models'
+# dtype on its own, so no padded copy of a label's segments exists
+SEGMENT_BATCH_SIZE = 64
+
+
 def train_track_models(
     corpus: Corpus,
     track: str,
@@ -108,58 +116,103 @@ def train_track_models(
     val_split: str | None = None,
     progress_bar: bool = True,
     decode: DecodeWarmUp | None = None,
+    run_features: Mapping[str, tuple[torch.Tensor, Any]] | None = None,
+    batch_size: int = SEGMENT_BATCH_SIZE,
 ) -> tuple[dict[str, HMM2], dict]:
     """One left-right HMM2 (``end="exit"``) per label of ``track``, trained by Baum-Welch on its
     training segments (those of at least ``min_length`` frames) through Lightning
-    (``training.lightning.fit_em``: one epoch per EM iteration, ``em.n_iter`` of them).
+    (an :class:`~hmm2torch.training.lightning.EMModule` fitted by ``fit_module``: one epoch per
+    EM iteration, ``em.n_iter`` of them). The segments are views of their runs' features
+    (computed once per run by ``pipeline``, or ``run_features[run_id] = (frames, prepared
+    run)`` where the job holds them) read batch by batch: ``batch_size`` segments padded to
+    their longest, cast to the models' dtype per batch; under DDP each rank reads its own shard
+    of the segments, as many batches on every rank
+    (:class:`~hmm2torch.training.lightning.ShardedSequenceDataModule`). The variance floors and
+    the initialisation come from statistics summed over the ranks' shards where that equals
+    the in-memory initialisation (:func:`shard_setup_is_exact`), else from each label's segments
+    read whole (one label at a time); the validation and final log-likelihoods are summed over
+    the ranks' shards.
     ``callbacks`` and ``logger`` (tags ``train/loglik/<track>/<label>``, ...) go to its Trainer,
     which resumes from ``ckpt_path`` when given; ``val_split``: a split whose segments give the
     ``val/loglik_per_frame`` curves. Before the first progress bar the kernels of these
     models' EM, validation and (with ``decode``) embedded passes and decoding are prepared, as
     a step of its own (:func:`..warmup.prepare_kernels`). Returns (label -> model, label ->
     FitResult)."""
-    from ...training.lightning import fit_em
+    from ...training.em import EMConfig
+    from ...training.lightning import EMModule, ShardedSequenceDataModule, fit_module
 
     labels = labels or [
         lab
         for lab in corpus.label_sets[track]
         if any(s.label == lab for r in corpus.split_runs("train") for s in r.tracks.get(track, []))
     ]
-    xs, lens, models, val = [], [], [], []
-    n_features = len(pipeline.output_names) if pipeline.output_names else None
-    for i, lab in enumerate(labels):
-        ds = SegmentDataset(corpus, lab, track, "train", pipeline, min_length=min_length)
-        if len(ds) == 0:
+    options = em.options()
+    read = dict(
+        pipeline=pipeline, min_length=min_length, features=run_features, allow_nan=options["missing"] == "marginalise"
+    )
+    train = segment_shards(corpus, track, labels, "train", **read)
+    counts = np.bincount(train.labels, minlength=len(labels))
+    for lab, n in zip(labels, counts):
+        if n == 0:
             raise ValueError(f"label {lab!r} (track {track!r}) has no training segment of >= {min_length} frames")
-        batch = pad_collate([ds[k] for k in range(len(ds))])
-        n_features = batch.x.shape[-1]
-        xs.append(batch.x.double())
-        lens.append(batch.lengths)
-        if val_split:
-            vs = SegmentDataset(corpus, lab, track, val_split, pipeline, min_length=min_length)
-            vb = pad_collate([vs[k] for k in range(len(vs))]) if len(vs) else None
-            val.append((vb.x.double(), vb.lengths) if vb is not None else None)
-        emission = place_emission(hmm, n_features, seed=i)
+    val = segment_shards(corpus, track, labels, val_split, **read) if val_split else None
+    models = []
+    for i in range(len(labels)):
+        emission = place_emission(hmm, train.dim, seed=i)
         models.append(build_model(emission, hmm.n_states, topology=hmm.topology, skip=hmm.skip, end="exit"))
-    largest = max([int(ln.sum()) for ln in lens] + [int(v[1].sum()) for v in val if v is not None])
+    frames = [np.bincount(d.labels, weights=d.lengths, minlength=len(labels)) for d in (train, val) if d is not None]
+    largest = int(max(float(f.max()) for f in frames))  # the initialisation reads a label's segments at once
     prepare_kernels(
-        models, names=labels, em=em.options(), missing=model_policy(em.missing), decode=decode, largest_frames=largest
+        models, names=labels, em=options, missing=model_policy(em.missing), decode=decode, largest_frames=largest
     )
-    _, res = fit_em(
-        models,
-        xs,
-        lens,
-        names=labels,
-        max_epochs=em.n_iter,
-        em=em.options(),
-        val=val if val_split else None,
-        scope=track,
-        callbacks=callbacks,
-        logger=logger,
-        ckpt_path=ckpt_path,
-        progress_bar=progress_bar,
+    config = EMConfig(**options)
+    dm = ShardedSequenceDataModule(
+        train,
+        val if val is not None and len(val) else None,
+        batch_size=batch_size,
+        reduced_setup=shard_setup_is_exact(models, config, train),
     )
-    return dict(zip(labels, models)), dict(zip(labels, res))
+    module = EMModule(models, names=labels, config=config, scope=track)
+    with warnings.catch_warnings():
+        # EM validates in its epoch hook, not in a validation_step: Lightning's advice does not apply
+        warnings.filterwarnings("ignore", message=".*Skipping val loop.*")
+        fit_module(
+            module,
+            max_epochs=em.n_iter,
+            datamodule=dm,
+            scope=track,
+            callbacks=callbacks,
+            logger=logger,
+            ckpt_path=ckpt_path,
+            progress_bar=progress_bar,
+        )
+    return dict(zip(labels, models)), dict(zip(labels, module.fit_results()))
+
+
+def shard_setup_is_exact(models: Sequence[HMM2], config, train) -> bool:
+    """Whether the variance floors and the initialisation from statistics summed over the
+    ranks' shards (:func:`hmm2torch.training.reduced.initialise_from_shards`) equal the
+    in-memory ones to round-off for ``models`` on the segments ``train``: left-right models
+    with one diagonal Gaussian per state initialised by segment means (``config.init`` auto or
+    left_right, no restarts), complete readings, and every state of every model given at least
+    two frames by the uniform segmentation (the in-memory initialisation falls back on the
+    global variance for a state with fewer)."""
+    from ...emissions import GaussianMixture
+    from ...training.em import is_left_right
+
+    return (
+        config.init in ("auto", "left_right")
+        and config.n_init == 1
+        and config.missing == "error"
+        and all(int((train.lengths[train.labels == c] // int(m.n_states)).sum()) >= 2 for c, m in enumerate(models))
+        and all(
+            type(m.emission) is GaussianMixture
+            and m.emission.n_components == 1
+            and m.emission.covariance_type == "diag"
+            and is_left_right(m)
+            for m in models
+        )
+    )
 
 
 def place_emission(hmm: HMMConfig, n_features: int, seed: int):
@@ -198,11 +251,20 @@ def segment_em(
         val_split="validation" if data.val_runs else None,
         progress_bar=ctx.progress_bar,
         decode=decode_warm_up(cfg, track),
+        run_features=job_run_features(data.features[track]),
     )
     fits = {
         k: (v.log_likelihoods[-1] / max(v.n_frames, 1) if v.log_likelihoods else float("nan")) for k, v in res.items()
     }
     return models, fits, max((len(v.log_likelihoods) for v in res.values()), default=0)
+
+
+def job_run_features(feats: TrackFeatures) -> dict[str, tuple[torch.Tensor, Any]]:
+    """The features the job holds for each run with its segments as the pipeline prepared
+    them, for the segment EM to take views of (no second copy); a run whose ``prepared`` is
+    the full reference of fewer feature frames (``missing=drop_frames``' held-out runs) is left
+    out, so its segments come from the track's own corpus."""
+    return {rid: (x, feats.prepared[rid]) for rid, x in feats.frames.items() if rid not in feats.kept}
 
 
 def decode_warm_up(cfg: RecognizeConfig, track: str) -> DecodeWarmUp | None:

@@ -21,8 +21,10 @@
   :func:`build_early_stopping` - the callbacks of the ``callbacks`` config group.
 * :func:`trainer_defaults` - where every Trainer of a job runs (``trainer=ddp`` in the
   recognition job, which fits one Trainer per track and stage).
-* :func:`fit_em` - EM of several class models through a Trainer (the recognition job's place
-  models), returning the :class:`~hmm2torch.training.em.FitResult` list ``fit_many`` returns.
+* :func:`fit_em` - EM of several class models, each on its own padded tensor, through a
+  Trainer, returning the :class:`~hmm2torch.training.em.FitResult` list ``fit_many`` returns
+  (the recognition job's place models read their segments through a
+  :class:`ShardedSequenceDataModule` instead, batch by batch).
 
 Metric names (TensorBoard tags, step = EM iteration): ``train/loglik_per_frame``,
 ``train/loglik`` (totals), ``train/loglik_per_frame/<class>``, ``train/loglik/<class>``,

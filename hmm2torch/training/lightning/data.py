@@ -236,12 +236,13 @@ class ShardedSequenceDataModule(L.LightningDataModule):
     skips them, so its statistics stay those of the whole corpus); ``uneven="drop"`` cuts every
     shard to the shortest one's batch count (the sequences of the cut batches are not used).
 
-    ``reduced_setup``: :class:`EMModule` computes the variance floors, the initialisation and the
-    validation log-likelihood from statistics of each rank's shard summed over the ranks
-    (:mod:`hmm2torch.training.reduced`), never from the whole set on one rank. ``class_data``
-    (for the modules that need it) reads every sequence of a class into memory."""
-
-    reduced_setup = True
+    ``reduced_setup`` (default): :class:`EMModule` computes the variance floors and the
+    initialisation from statistics of each rank's shard summed over the ranks
+    (:mod:`hmm2torch.training.reduced`), never from the whole set on one rank; ``False``: from
+    each class read whole (``class_data``, one class at a time on every rank: the in-memory
+    initialisation, k-means, restarts and mixtures included). Either way the validation and
+    the final log-likelihoods are summed over the ranks' shards. ``class_data`` (for the modules
+    that need it) reads every sequence of a class into memory."""
 
     def __init__(
         self,
@@ -252,8 +253,12 @@ class ShardedSequenceDataModule(L.LightningDataModule):
         dtype: torch.dtype | str | None = None,
         uneven: str = "pad",
         num_workers: int = 0,
+        reduced_setup: bool = True,
     ):
         super().__init__()
+        if not isinstance(reduced_setup, bool):
+            raise ValueError(f"reduced_setup: expected true or false, got {reduced_setup!r}")
+        self.reduced_setup = reduced_setup
         if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
         if uneven not in UNEVEN:

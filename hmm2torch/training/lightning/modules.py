@@ -75,6 +75,12 @@ def world_sum(module: L.LightningModule, values: torch.Tensor) -> torch.Tensor:
     return trainer.strategy.reduce(values.to(module.device), reduce_op="sum").to("cpu", torch.float64)
 
 
+def _sharded(dm) -> bool:
+    """Whether a data module reads each rank's shard batch by batch (``iter_batches``), so that
+    whole-set quantities are summed over the ranks' shards."""
+    return dm is not None and callable(getattr(dm, "iter_batches", None))
+
+
 def _tag(metric: str, scope: str | None, name: str | None) -> str:
     """``metric[/scope][/name]``: a logged tag."""
     return "/".join(p for p in (metric, scope, name) if p)
@@ -167,6 +173,7 @@ class EMModule(L.LightningModule):
             self.n_frames[c] = int(ln.sum())
             gen = torch.Generator().manual_seed(self.config.seed + 7919 * c)
             _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.config, self.floors[c], gen)
+            del x, ln  # one class in memory at a time
 
     def configure_optimizers(self):
         return None
@@ -175,7 +182,8 @@ class EMModule(L.LightningModule):
         """``t`` summed over the ranks (the identity on one process)."""
         if self.trainer.world_size == 1:
             return t
-        return self.trainer.strategy.reduce(t.to(self.device), reduce_op="sum").cpu()
+        strategy = self.trainer.strategy  # its root device: also after fit, when the models are back on the host
+        return strategy.reduce(t.to(strategy.root_device), reduce_op="sum").cpu()
 
     def on_train_epoch_start(self) -> None:
         self._stats = [new_stats(m) for m in self.models]
@@ -270,8 +278,8 @@ class EMModule(L.LightningModule):
         dm = self.trainer.datamodule
         if getattr(dm, "val", None) is None:
             return {}
-        if getattr(dm, "reduced_setup", False):
-            return shard_validation(self.models, dm, self.names, self._sum)
+        if _sharded(dm):
+            return shard_validation(self.models, dm, self.names, self._sum, self.config.missing)
         out, tot, frames = {}, 0.0, 0
         for c, model in enumerate(self.models):
             x, ln = dm.class_data(c, "val")
@@ -299,15 +307,37 @@ class EMModule(L.LightningModule):
         check_state_dict(checkpoint.get("state_dict", {}), self.state_dict(), checkpoint_source(self))
         self.history = checkpoint.get("em_history", self.history)
 
+    @torch.no_grad()
+    def _shard_log_likelihoods(self) -> torch.Tensor:
+        """(C, 4) float64 per class: the log-likelihood of the training sequences the model can
+        generate, their frames, their number and the number of sequences, from every rank's
+        shard batch by batch, summed over the ranks."""
+        acc = torch.zeros(len(self.models), 4, dtype=torch.float64)
+        for x, lengths, labels in self.trainer.datamodule.iter_batches("train"):
+            for c, model in enumerate(self.models):
+                sel = labels == c
+                if bool(sel.any()):
+                    ln = lengths[sel]
+                    ll, nf, n_used = data_log_likelihood(model, x[sel][:, : int(ln.max())], ln, self.config.missing)
+                    acc[c] += torch.tensor([ll, nf, n_used, int(sel.sum())], dtype=torch.float64)
+        return self._sum(acc)
+
     def fit_results(self) -> list[FitResult]:
         """One :class:`~hmm2torch.training.em.FitResult` per class, as ``fit_many`` returns
         them: ``log_likelihoods[k]`` under the parameters after EM iteration k + 1 (an epoch
-        records the log-likelihood before its M-step, so the last one is computed here)."""
+        records the log-likelihood before its M-step, so the last one is computed here: from
+        each rank's shard, summed over the ranks, for sharded data (a collective under DDP:
+        every process calls it, as :func:`fit_em` and the recognition job do), else from each
+        class read whole)."""
         dm = self.trainer.datamodule
+        final = self._shard_log_likelihoods() if _sharded(dm) else None
         out = []
         for c, (model, hist) in enumerate(zip(self.models, self.history)):
-            x, ln = dm.class_data(c)
-            last, nf, n_used = data_log_likelihood(model, x, ln, self.config.missing)
+            if final is not None:
+                last, nf, n_used, n_seqs = float(final[c, 0]), int(final[c, 1]), int(final[c, 2]), int(final[c, 3])
+            else:
+                x, ln = dm.class_data(c)
+                (last, nf, n_used), n_seqs = data_log_likelihood(model, x, ln, self.config.missing), int(x.shape[0])
             lls = [h["log_likelihood"] for h in hist[1:]] + ([last] if hist else [])
             history = [{**h, "log_likelihood": ll, "per_frame": ll / max(nf, 1)} for h, ll in zip(hist, lls)]
             out.append(
@@ -320,7 +350,7 @@ class EMModule(L.LightningModule):
                     converged=len(hist) > 1 and abs(lls[-1] - lls[-2]) < self.config.tol,
                     normalization=self.config.normalization,
                     history=history,
-                    n_sequences=int(x.shape[0]),
+                    n_sequences=n_seqs,
                     n_sequences_used=n_used,
                 )
             )
