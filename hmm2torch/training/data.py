@@ -4,8 +4,9 @@
 land); ``NpzDataModule`` reads ``x (B, T, D)``, ``lengths (B,)``, ``labels (B,)`` from a file
 (memory-mapped). Data larger than memory: :class:`~hmm2torch.training.lightning.ShardedSequenceDataModule`.
 
-``pad_shards`` (both): under DDP every rank gets as many sequences, the shorter shards repeating
-a few (the equal batch counts gradient training needs; EM counts the repeats twice).
+Under DDP every rank reads its own shard; ``trainer.equal_batches`` (set by ``trainer=ddp`` and
+``trainer=slurm``) ends the shorter shards with empty batches. ``pad_shards`` (both), which
+repeated sequences instead, is refused when set.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """Lazy sharded sequences: the lazy reader equals the eager one shard by shard, the CSV reader's
-peak memory stays near the bytes it loads, and EM over lazy shards under two gloo processes
-(unequal shards) equals one process, within a timeout."""
+peak memory stays near the bytes it loads, EM over lazy shards under two gloo processes
+(unequal shards) equals one process, within a timeout, and gradient training over lazy shards
+equals the in-memory module. Unequal shards are evened out by empty batches only
+(``pad_shards`` is refused)."""
 
 from __future__ import annotations
 
@@ -19,7 +21,13 @@ from hmm2torch.corpora import io
 from hmm2torch.corpora.columnar import read_csv_body
 from hmm2torch.corpora.sharded import SequenceShards, npz_member, write_sequences
 from hmm2torch.training.data import NpzDataModule, SimulatedDataModule, known_hmm2
-from hmm2torch.training.lightning import EMModule, ShardedSequenceDataModule, ShardSampler, build_trainer
+from hmm2torch.training.lightning import (
+    EMModule,
+    GradientModule,
+    ShardedSequenceDataModule,
+    ShardSampler,
+    build_trainer,
+)
 from hmm2torch.training.lightning.data import collate_padded, read_batch
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
@@ -265,7 +273,7 @@ def test_corpus_runs_are_read_one_file_per_sequence_of_the_shard(tmp_path, fmt, 
         assert [n.split(".")[0] + "." for n in opened] == names
 
 
-def test_pad_shards_and_the_shards_module_are_reachable_from_the_config(tmp_path):
+def test_pad_shards_is_refused_naming_equal_batches_and_the_shards_module_is_reachable(tmp_path):
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
@@ -274,10 +282,57 @@ def test_pad_shards_and_the_shards_module_are_reachable_from_the_config(tmp_path
     register_configs()
     x, lengths, labels = _ragged(n=5)
     train = _write_dir(tmp_path / "tr", x, lengths, labels)
+    np.savez(tmp_path / "a.npz", x=x.numpy(), lengths=lengths.numpy())
     with initialize_config_dir(config_dir=os.path.join(ROOT, "conf"), version_base="1.3"):
-        sim = compose("train", overrides=["data.pad_shards=true", "data.n_train=3"])
+        on = compose("train", overrides=["data.pad_shards=true", "data.n_train=3"])
+        off = compose("train", overrides=["data.pad_shards=false", "data.n_train=3"])
         shards = compose("train", overrides=["data=shards", f"data.train={train}", "data.uneven=drop"])
-    dm = instantiate(sim.data)
-    assert dm.pad_shards is True and dm.train_dataloader().sampler.pad is True
+    with pytest.raises(Exception, match="pad_shards: .* trainer.equal_batches=true"):
+        instantiate(on.data)
+    dm = instantiate(off.data)  # false is accepted: every sequence once
+    assert sorted(dm.train_dataloader().sampler) == list(range(len(dm.lengths)))
+    with pytest.raises(ValueError, match="^pad_shards: .*empty batches"):
+        SimulatedDataModule(n_train=3, pad_shards=True)
+    with pytest.raises(ValueError, match="^pad_shards: .*empty batches"):
+        NpzDataModule(str(tmp_path / "a.npz"), pad_shards=True)
     dm = instantiate(shards.data)
     assert isinstance(dm, ShardedSequenceDataModule) and dm.uneven == "drop" and len(dm.train) == 5
+
+
+def test_unequal_shards_are_evened_out_by_empty_batches_never_by_repeats():
+    """The one mechanism: disjoint shards (each sequence once) and, for equal batch counts,
+    empty batches after the real ones."""
+    from hmm2torch.training.lightning import EqualBatchCounts
+
+    x, lengths, labels = _ragged(n=7)
+    shards = [list(ShardSampler(7, r, 2)) for r in range(2)]
+    assert shards == [[0, 2, 4, 6], [1, 3, 5]]
+    loader = DataLoader(
+        TensorDataset(x, lengths, labels), batch_size=2, sampler=ShardSampler(7, 1, 2), collate_fn=collate_padded
+    )
+    batches = list(EqualBatchCounts(loader, 3))
+    assert [b[1].tolist() for b in batches] == [lengths[[1, 3]].tolist(), lengths[[5]].tolist(), []]
+    assert batches[-1][0].shape[0] == 0 and batches[-1][2].shape == (0,)
+
+
+@pytest.mark.parametrize("objective", ["ml", "mmi"])
+def test_gradient_training_over_lazy_shards_equals_the_eager_module(tmp_path, objective):
+    """GradientModule over the lazy data module (batches read from disk) takes the steps it
+    takes over the in-memory module with the same batches: initialisation from class_data,
+    then the same losses and parameters."""
+    sim = SimulatedDataModule(n_classes=2, n_train=7, n_val=0, batch_size=4, min_length=8, max_length=16)
+    x, ln, lab = sim.train_tensors()
+    lazy = ShardedSequenceDataModule(str(_write_dir(tmp_path / "tr", x, ln, lab)), batch_size=4)
+    out = {}
+    for name, data in (("eager", sim), ("lazy", lazy)):
+        torch.manual_seed(0)
+        module = GradientModule([known_hmm2(seed=10 + c) for c in range(2)], objective=objective, lr=0.05)
+        trainer = build_trainer(max_epochs=2, enable_checkpointing=False, enable_progress_bar=False)
+        trainer.fit(module, datamodule=data)
+        out[name] = [copy.deepcopy(m.state_dict()) for m in module.models], module.history
+    assert int(trainer.global_step) == 2 * 4  # 14 sequences, batches of 4: 4 steps an epoch
+    for a, b in zip(out["eager"][0], out["lazy"][0]):
+        for k in a:
+            torch.testing.assert_close(b[k], a[k], rtol=1e-12, atol=1e-12, msg=k)
+    for ha, hb in zip(out["eager"][1], out["lazy"][1]):
+        assert hb["train/loss"] == pytest.approx(ha["train/loss"], rel=1e-12)

@@ -21,13 +21,12 @@ UNEVEN = ("pad", "drop")
 
 class ShardSampler(Sampler[int]):
     """Indices ``rank::world_size`` of ``range(n)`` (optionally shuffled per epoch with a fixed
-    seed). ``pad=True`` repeats a few indices so every shard has the same length (gradient
-    training under DDP needs equal batch counts; EM does not)."""
+    seed): disjoint shards whose union is ``range(n)``, each index once. Shards of unequal size
+    get as many batches under DDP through empty batches (``trainer.equal_batches``,
+    :func:`~hmm2torch.training.lightning.equalise_batches`), never through repeated indices."""
 
-    def __init__(
-        self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0, pad: bool = False
-    ):
-        self.n, self.rank, self.world, self.shuffle, self.seed, self.pad = n, rank, world_size, shuffle, seed, pad
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0):
+        self.n, self.rank, self.world, self.shuffle, self.seed = n, rank, world_size, shuffle, seed
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -39,8 +38,6 @@ class ShardSampler(Sampler[int]):
             idx = torch.randperm(self.n, generator=g).tolist()
         else:
             idx = list(range(self.n))
-        if self.pad and self.n % self.world:
-            idx += idx[: self.world - self.n % self.world]
         return idx[self.rank :: self.world]
 
     def __iter__(self):
@@ -48,6 +45,17 @@ class ShardSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return len(self._indices())
+
+
+def check_pad_shards(pad_shards: object) -> None:
+    """``pad_shards`` is gone: a true value is a ``ValueError`` that names what replaced it (the
+    shorter shards repeated sequences, which EM counted twice)."""
+    if pad_shards:
+        raise ValueError(
+            "pad_shards: repeating sequences to even out the shards is no longer supported (EM counted the "
+            "repeats twice); under DDP trainer.equal_batches=true (set by trainer=ddp and trainer=slurm) ends "
+            "the shorter shards with empty batches instead, which is exact; drop data.pad_shards"
+        )
 
 
 def collate_padded(items):
@@ -59,7 +67,9 @@ def collate_padded(items):
 
 
 class PaddedSequenceDataModule(L.LightningDataModule):
-    """Padded sequences ``x (B, T, D)`` with ``lengths (B,)`` and class ``labels (B,)``."""
+    """Padded sequences ``x (B, T, D)`` with ``lengths (B,)`` and class ``labels (B,)``; under
+    DDP each process reads its shard (:class:`ShardSampler`). ``pad_shards``: kept only to refuse
+    a true value (:func:`check_pad_shards`)."""
 
     def __init__(
         self,
@@ -74,6 +84,7 @@ class PaddedSequenceDataModule(L.LightningDataModule):
         pad_shards: bool = False,
     ):
         super().__init__()
+        check_pad_shards(pad_shards)
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
         lengths = torch.as_tensor(lengths).long()
@@ -85,7 +96,7 @@ class PaddedSequenceDataModule(L.LightningDataModule):
         self.x, self.lengths, self.labels = x, lengths, labels
         self.val = val
         self.n_classes = int(n_classes if n_classes is not None else int(labels.max()) + 1)
-        self.batch_size, self.shuffle, self.seed, self.pad_shards = batch_size, shuffle, seed, pad_shards
+        self.batch_size, self.shuffle, self.seed = batch_size, shuffle, seed
 
     @property
     def dim(self) -> int:
@@ -106,7 +117,7 @@ class PaddedSequenceDataModule(L.LightningDataModule):
         trainer = getattr(self, "trainer", None)
         rank = trainer.global_rank if trainer is not None else 0
         world = trainer.world_size if trainer is not None else 1
-        sampler = ShardSampler(len(lengths), rank, world, shuffle, self.seed, self.pad_shards)
+        sampler = ShardSampler(len(lengths), rank, world, shuffle, self.seed)
         return DataLoader(
             TensorDataset(x, lengths, labels), batch_size=self.batch_size, sampler=sampler, collate_fn=collate_padded
         )
