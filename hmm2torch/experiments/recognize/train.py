@@ -98,7 +98,7 @@ class TrainContext:
 
 # segments per EM batch: each batch is padded to its longest segment and cast to the models'
 # dtype on its own, so no padded copy of a label's segments exists
-SEGMENT_BATCH_SIZE = 64
+SEGMENT_BATCH_SIZE = 256
 
 
 def train_track_models(
