@@ -9,6 +9,12 @@ Each run is ``(x (T, D), frame_labels, label_sequence)``:
   segment EM on the run's segments;
 * without one, on the free grammar network of all place models, labelled frames clamped.
 
+A run with no label at all (unlabelled) can instead be self-trained: each pass decodes it on
+the free network (Viterbi, :func:`decode_with_confidence`) and aligns it on the linear network
+of the decoded label sequence (``pseudo_labels="sequence"``: the posteriors stay soft within
+that sequence); only the most confident share of the unlabelled runs may be used
+(``confidence_keep``), their counts weighted by a factor that may change from pass to pass.
+
 ``frame_labels (T,)`` long: the index into ``labels`` of each frame's model (-1: unlabelled),
 or None. The clamp is ``hmm2torch.training.semi_supervised``'s: at a labelled frame, the
 composite states of other models get emission log-density -inf, inside the ordinary
@@ -29,12 +35,23 @@ from torch import Tensor
 from .. import inference
 from ..model import HMM2
 from ..training.em import EMConfig, compute_floor, m_step, new_stats
-from ..training.semi_supervised import allowed_states, clamp_log_obs
-from .embedded import _route
+from ..training.semi_supervised import PSEUDO_LABELS, allowed_states, check_weight, clamp_log_obs, pass_weights
+from .decode import recognize
+from .embedded import _route, label_sequence
 from .grammar import Grammar, sequence_grammar
 from .network import Network, compile_network
 
-__all__ = ["LabelledRun", "SemiSupervisedResult", "frame_labels", "network_statistics", "semi_supervised_fit"]
+__all__ = [
+    "Decoded",
+    "LabelledRun",
+    "SemiSupervisedResult",
+    "decode_with_confidence",
+    "frame_labels",
+    "most_confident",
+    "network_statistics",
+    "semi_supervised_fit",
+    "semi_supervised_iteration",
+]
 
 log = logging.getLogger("hmm2torch.recognition")
 
@@ -78,12 +95,15 @@ def network_statistics(
     labels_of_frames: Tensor | None,
     stats: dict,
     weight: float = 1.0,
+    penalties: bool = False,
 ) -> float:
     """Accumulate one run's statistics on the compiled network ``net`` into ``stats`` (name ->
     HMM2Stats of each member), its frames clamped by ``labels_of_frames (T,)`` (indices into
     ``net.labels``, -1: unlabelled; None: no clamp). Returns the run's (clamped)
     log-likelihood; -inf: impossible under the clamp, nothing accumulated. ``weight``: the
-    factor on the run's expected counts (1: plain EM; below 1 an unlabelled run counts less)."""
+    factor on the run's expected counts (1: plain EM; below 1 an unlabelled run counts less).
+    ``penalties``: align on the network's decoding weights (its entry penalty and grammar
+    scale; the log-likelihood returned is then that of those weights)."""
     model = net.model
     T = x.shape[0]
     xb = x[None].to(dtype=model.dtype, device=model.device)
@@ -93,7 +113,8 @@ def network_statistics(
             raise ValueError(f"frame_labels: expected shape ({T},), got {tuple(labels_of_frames.shape)}")
         allowed = allowed_states(labels_of_frames.long()[None], net.model_of_state)
         log_obs = clamp_log_obs(log_obs, allowed.to(log_obs.device))
-    counts = inference.expected_counts(model.log_params(), log_obs, torch.tensor([T]))
+    params = net.decode_params if penalties else model.log_params()
+    counts = inference.expected_counts(params, log_obs, torch.tensor([T]))
     ll = float(counts.log_lik[0])
     if not np.isfinite(ll):
         return ll
@@ -134,6 +155,41 @@ def _remap(frame_idx: Tensor | None, from_labels: Sequence[str], to_labels: Sequ
     return out
 
 
+class Decoded(NamedTuple):
+    """An unlabelled run decoded on the free network: its label sequence (consecutive labels,
+    repeats merged) and its confidence, the per-frame log posterior of its best path,
+    ``(log p(x, best path) - log p(x)) / T`` on that network (<= 0; 0: one path explains it)."""
+
+    label_sequence: list[str]
+    confidence: float
+
+
+@torch.no_grad()
+def decode_with_confidence(net: Network, x: Tensor) -> Decoded:
+    """The best path of one run ``x (T, D)`` on ``net`` (its decoding weights, as
+    :func:`~hmm2torch.recognition.decode.recognize`) and the path's per-frame log posterior."""
+    model = net.model
+    T = x.shape[0]
+    xb = x[None].to(dtype=model.dtype, device=model.device)
+    lengths = torch.tensor([T])
+    rec = recognize(net, xb, lengths)
+    log_px = float(inference.log_likelihood(net.decode_params, model.emission.log_prob(xb), lengths)[0])
+    best = float(rec.log_prob[0])
+    confidence = (best - log_px) / T if np.isfinite(best) and np.isfinite(log_px) else float("-inf")
+    return Decoded(label_sequence(rec.segments[0]), min(confidence, 0.0))
+
+
+def most_confident(decoded: Mapping[int, Decoded], keep: float) -> list[int]:
+    """The ``max(1, round(keep * n))`` run indices of ``decoded`` with the highest confidence
+    (ties: the earlier run), in their original order; runs with no finite path are never kept."""
+    finite = [k for k, d in decoded.items() if np.isfinite(d.confidence)]
+    if not finite:
+        return []
+    n = min(len(finite), max(1, int(round(float(keep) * len(decoded)))))
+    ranked = sorted(finite, key=lambda k: (-decoded[k].confidence, k))
+    return sorted(ranked[:n])
+
+
 def semi_supervised_iteration(
     models: Mapping[str, HMM2],
     grammar: Grammar,
@@ -142,27 +198,56 @@ def semi_supervised_iteration(
     floor,
     iteration: int,
     unlabelled_weight: float = 1.0,
+    pseudo_labels: str = "none",
+    entry_penalty: float = 0.0,
+    confidence_keep: float = 1.0,
 ) -> tuple[float, int]:
     """One pass: every run's statistics (label-sequence network or the free grammar's, frames
-    clamped), then each member's M-step. Returns (total log-likelihood, runs used)."""
+    clamped), then each member's M-step. Unlabelled runs (no label at all): weighted by
+    ``unlabelled_weight`` (0: left out); with ``confidence_keep`` below 1 only that share of
+    them, the most confident on the free network; with ``pseudo_labels="sequence"`` each on
+    the network of its decoded label sequence. The free network carries ``entry_penalty``.
+    Returns (total log-likelihood, runs used)."""
+    if pseudo_labels not in PSEUDO_LABELS:
+        raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {pseudo_labels!r}")
     labels = list(models)
-    free = compile_network(grammar, models)
+    free = compile_network(grammar, models, entry_penalty=float(entry_penalty))
+    penalised = float(entry_penalty) != 0.0
+    unlabelled = {k for k, r in enumerate(runs) if r.label_sequence is None and r.frame_labels is None}
+    decoded: dict[int, Decoded] = {}
+    use = set(unlabelled) if unlabelled_weight > 0 else set()
+    if use and (pseudo_labels == "sequence" or confidence_keep < 1.0):
+        decoded = {k: decode_with_confidence(free, runs[k].x) for k in sorted(unlabelled)}
+        use = set(most_confident(decoded, confidence_keep))
     stats = {name: new_stats(m) for name, m in models.items()}
     total, used = 0.0, 0
-    for run in runs:
-        if run.label_sequence is not None:
-            net = compile_network(sequence_grammar(list(run.label_sequence)), models)
-        else:
-            net = free
+    for k, run in enumerate(runs):
+        weight, on_free = 1.0, run.label_sequence is None
+        if k in unlabelled:
+            if k not in use:
+                continue
+            weight = float(unlabelled_weight)
+            if pseudo_labels == "sequence":
+                run, on_free = run._replace(label_sequence=decoded[k].label_sequence), False
+        net = compile_network(sequence_grammar(list(run.label_sequence)), models) if not on_free else free
         idx = _remap(run.frame_labels, labels, net.labels)
         if idx is not None and bool((idx < -1).any()):
             continue  # a labelled frame of a model this network does not hold
-        weight = 1.0 if run.label_sequence is not None or run.frame_labels is not None else unlabelled_weight
-        ll = network_statistics(net, models, run.x, idx, stats, weight)
+        ll = network_statistics(net, models, run.x, idx, stats, weight, penalties=on_free and penalised)
         if np.isfinite(ll):
             total += ll
             used += 1
-    log.info("semi-supervised iteration %d: log-likelihood %.3f over %d runs", iteration + 1, total, used)
+    conf = [decoded[k].confidence for k in sorted(use) if k in decoded]
+    log.info(
+        "semi-supervised iteration %d: log-likelihood %.3f over %d runs (%d of %d unlabelled, weight %.3g%s)",
+        iteration + 1,
+        total,
+        used,
+        len(use),
+        len(unlabelled),
+        unlabelled_weight,
+        f", mean confidence {np.mean(conf):.4f}" if conf else "",
+    )
     for name, m in models.items():
         if float(stats[name].n_seqs) > 0:
             m_step(
@@ -178,18 +263,29 @@ def semi_supervised_fit(
     n_iter: int = 2,
     config: EMConfig | None = None,
     unlabelled_weight: float = 1.0,
+    unlabelled_weight_end: float | None = None,
+    pseudo_labels: str = "none",
+    entry_penalty: float = 0.0,
+    confidence_keep: float = 1.0,
     **kw,
 ) -> SemiSupervisedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on ``runs``; unlabelled
     runs and runs without a label sequence are decoded by ``grammar``'s network of all the
-    models. ``unlabelled_weight`` in (0, 1]: the factor on the expected counts of runs without
-    any label (1: plain EM). ``config`` / keyword arguments: EMConfig fields (normalization,
-    variance_floor, ...)."""
-    w = unlabelled_weight
-    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 < float(w) <= 1.0:
-        raise ValueError(f"unlabelled_weight: expected a number in (0, 1], got {w!r}")
+    models. ``unlabelled_weight`` in [0, 1]: the factor on the expected counts of runs without
+    any label (1: plain EM; 0: they are left out, and the variance floor comes from the other
+    runs); ``unlabelled_weight_end``: the last pass's factor (linear in between; None: constant).
+    ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``: see
+    :func:`semi_supervised_iteration`. ``config`` / keyword arguments: EMConfig fields
+    (normalization, variance_floor, ...)."""
+    w0 = check_weight("unlabelled_weight", unlabelled_weight)
+    w1 = None if unlabelled_weight_end is None else check_weight("unlabelled_weight_end", unlabelled_weight_end)
     if isinstance(n_iter, bool) or not isinstance(n_iter, int) or n_iter < 1:
         raise ValueError(f"n_iter: expected a positive integer, got {n_iter!r}")
+    if pseudo_labels not in PSEUDO_LABELS:
+        raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {pseudo_labels!r}")
+    keep = confidence_keep
+    if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 < float(keep) <= 1.0:
+        raise ValueError(f"confidence_keep: expected a number in (0, 1], got {keep!r}")
     if not runs:
         raise ValueError("runs: no training runs")
     for k, run in enumerate(runs):
@@ -201,11 +297,26 @@ def semi_supervised_fit(
             raise ValueError(
                 f"runs: run {k}: frame_labels of shape {tuple(run.frame_labels.shape)} for {run.x.shape[0]} frames"
             )
+    weights = pass_weights(w0, w1, n_iter)
     cfg = config or EMConfig(**kw)
-    allx = torch.cat([r.x for r in runs]).double()
+    training = [r for r in runs if max(weights) > 0 or r.label_sequence is not None or r.frame_labels is not None]
+    if not training:
+        raise ValueError("runs: no labelled run, and unlabelled_weight 0 leaves the unlabelled ones out")
+    allx = torch.cat([r.x for r in training]).double()
     floor = compute_floor(allx[None], torch.tensor([allx.shape[0]]), cfg)
     lls, t0, used = [], time.perf_counter(), 0
     for it in range(n_iter):
-        total, used = semi_supervised_iteration(models, grammar, runs, cfg, floor, it, float(w))
+        total, used = semi_supervised_iteration(
+            models,
+            grammar,
+            runs,
+            cfg,
+            floor,
+            it,
+            weights[it],
+            pseudo_labels=pseudo_labels,
+            entry_penalty=float(entry_penalty),
+            confidence_keep=float(confidence_keep),
+        )
         lls.append(total)
     return SemiSupervisedResult(lls, used, (time.perf_counter() - t0) / n_iter)

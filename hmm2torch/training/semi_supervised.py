@@ -15,8 +15,9 @@ maximum-likelihood estimate.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import torch
@@ -28,15 +29,21 @@ from .em import EMConfig, FitResult, compute_floor, m_step, new_stats
 from .stats import HMM2Stats
 
 __all__ = [
+    "PSEUDO_LABELS",
     "SemiSupervisedConfig",
     "allowed_states",
+    "check_weight",
     "clamp_log_obs",
     "clamped_accumulate",
     "fit_semi_supervised",
     "labelled_runs",
+    "pass_weights",
 ]
 
 log = logging.getLogger("hmm2torch.training")
+
+
+PSEUDO_LABELS = ("none", "sequence")
 
 
 @dataclass
@@ -47,27 +54,63 @@ class SemiSupervisedConfig:
     run; 1.0: every run, the ordinary supervised training, which then runs unchanged); the
     other runs are decoded by the network of all place models. ``n_iter``: semi-supervised EM
     passes over all training runs after the place models are trained on the labelled runs'
-    segments. ``unlabelled_weight``: the factor on the unlabelled runs' expected counts (1:
-    plain EM). ``seed``: which runs are labelled."""
+    segments. ``unlabelled_weight`` in [0, 1]: the factor on the unlabelled runs' expected
+    counts (1: plain EM; 0: the unlabelled runs are not used); ``unlabelled_weight_end``: the
+    factor of the last pass, the passes between going linearly (None: every pass
+    ``unlabelled_weight``). ``pseudo_labels``: ``"none"``, each unlabelled run aligned on the
+    free network of all place models (soft over every label sequence); ``"sequence"``, each
+    pass decodes it on that network (Viterbi) and aligns it on the linear network of its
+    decoded label sequence (soft boundaries, as a labelled run). ``entry_penalty``: the
+    log-weight per model entry of the free network that aligns or decodes the unlabelled runs
+    (0: the models' own probabilities). ``confidence_keep`` in (0, 1]: the share of the
+    unlabelled runs used in each pass, the most confident first (the per-frame log posterior
+    of the run's best path on that network). ``seed``: which runs are labelled."""
 
     labelled_fraction: float = 1.0
     n_iter: int = 2
     unlabelled_weight: float = 1.0
+    unlabelled_weight_end: Optional[float] = None
+    pseudo_labels: str = "none"
+    entry_penalty: float = 0.0
+    confidence_keep: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         f = self.labelled_fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 < float(f) <= 1.0:
             raise ValueError(f"labelled_fraction: expected a number in (0, 1], got {f!r}")
-        w = self.unlabelled_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 < float(w) <= 1.0:
-            raise ValueError(f"unlabelled_weight: expected a number in (0, 1], got {w!r}")
+        check_weight("unlabelled_weight", self.unlabelled_weight)
+        if self.unlabelled_weight_end is not None:
+            check_weight("unlabelled_weight_end", self.unlabelled_weight_end)
         if isinstance(self.n_iter, bool) or not isinstance(self.n_iter, int) or self.n_iter < 0:
             raise ValueError(f"n_iter: expected a non-negative integer, got {self.n_iter!r}")
+        if self.pseudo_labels not in PSEUDO_LABELS:
+            raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {self.pseudo_labels!r}")
+        p = self.entry_penalty
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (math.isfinite(p) and p <= 700.0):
+            raise ValueError(f"entry_penalty: expected a finite number <= 700 (a log-weight), got {p!r}")
+        k = self.confidence_keep
+        if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0.0 < float(k) <= 1.0:
+            raise ValueError(f"confidence_keep: expected a number in (0, 1], got {k!r}")
 
     @property
     def active(self) -> bool:
         return float(self.labelled_fraction) < 1.0
+
+
+def check_weight(name: str, w: Any) -> float:
+    """``w`` as a float in [0, 1], else ValueError naming ``name``."""
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= float(w) <= 1.0:
+        raise ValueError(f"{name}: expected a number in [0, 1], got {w!r}")
+    return float(w)
+
+
+def pass_weights(first: float, last: float | None, n_iter: int) -> list[float]:
+    """The unlabelled runs' weight in each of ``n_iter`` passes: linear from ``first`` to
+    ``last`` (None: ``first`` throughout; one pass: ``first``)."""
+    if last is None or n_iter <= 1:
+        return [float(first)] * n_iter
+    return [float(first) + (float(last) - float(first)) * k / (n_iter - 1) for k in range(n_iter)]
 
 
 def labelled_runs(

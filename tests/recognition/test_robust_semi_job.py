@@ -1,5 +1,6 @@
 """The recognition job with the Student-t emission (``+emission@hmm.emission=robust``) and with
-semi-supervised training (``recognition.semi_supervised.labelled_fraction``)."""
+semi-supervised training (``recognition.semi_supervised.labelled_fraction``; the slow job also
+with pseudo-labels and a confidence share)."""
 
 from __future__ import annotations
 
@@ -33,6 +34,9 @@ def test_robust_emission_and_few_labels_in_the_job(tmp_path):
             "+emission@hmm.emission=robust",
             "recognition.semi_supervised.labelled_fraction=0.3",
             "recognition.semi_supervised.n_iter=1",
+            "recognition.semi_supervised.pseudo_labels=sequence",
+            "recognition.semi_supervised.entry_penalty=-40",
+            "recognition.semi_supervised.confidence_keep=0.5",
         ],
     )
     res = run(cfg)
@@ -62,3 +66,17 @@ def test_labelled_runs_cover_every_place_and_change_the_cache_key(tmp_path):
     full = to_recognize_config(recognize_cfg(tmp_path, BASE))
     cache = Cache(None)
     assert model_key(typed, data, "left", cache) != model_key(full, data, "left", cache)
+    pseudo = to_recognize_config(
+        recognize_cfg(
+            tmp_path,
+            BASE
+            + [
+                "recognition.semi_supervised.labelled_fraction=0.1",
+                "recognition.semi_supervised.pseudo_labels=sequence",
+                "recognition.semi_supervised.unlabelled_weight_end=1.0",
+            ],
+        )
+    )
+    ss = pseudo.recognition.semi_supervised
+    assert ss.pseudo_labels == "sequence" and ss.unlabelled_weight_end == 1.0
+    assert model_key(pseudo, data, "left", cache) != model_key(typed, data, "left", cache)

@@ -1,6 +1,10 @@
 """Semi-supervised EM: clamped frames (knownStates). Clamping every frame equals supervised
 training exactly (one HMM2: the complete-data counts; a recognition network: segment EM on
-the run's segments); partial labels are respected (no posterior mass off the allowed states)."""
+the run's segments); partial labels are respected (no posterior mass off the allowed states).
+Self-training options: a weight of 0 for the unlabelled runs equals training on the labelled ones;
+pseudo-labels equal giving the run its independently decoded label sequence; the confidence is
+the best path's per-frame log posterior (torch recursions) and keeping a share equals training
+on the most confident runs only."""
 
 from __future__ import annotations
 
@@ -11,11 +15,16 @@ import torch
 from hmm2torch import inference
 from hmm2torch.corpora import Segment
 from hmm2torch.emissions import GaussianMixture
+from hmm2torch.recognition.decode import recognize
+from hmm2torch.recognition.embedded import label_sequence
 from hmm2torch.recognition.grammar import parse_grammar
 from hmm2torch.recognition.network import compile_network
 from hmm2torch.recognition.semi_supervised import (
+    Decoded,
     LabelledRun,
+    decode_with_confidence,
     frame_labels,
+    most_confident,
     network_statistics,
     semi_supervised_fit,
 )
@@ -29,6 +38,7 @@ from hmm2torch.training.semi_supervised import (
     clamped_accumulate,
     fit_semi_supervised,
     labelled_runs,
+    pass_weights,
 )
 
 
@@ -228,4 +238,125 @@ def test_unlabelled_weight_scales_the_counts_of_unlabelled_runs():
         for k in full[n].emission:
             torch.testing.assert_close(half[n].emission[k], 0.5 * full[n].emission[k], rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="unlabelled_weight"):
+        semi_supervised_fit(
+            models, parse_grammar("(a | b)+", models=["a", "b"]), [LabelledRun(x)], unlabelled_weight=1.5
+        )
+    with pytest.raises(ValueError, match="no labelled run"):
         semi_supervised_fit(models, parse_grammar("(a | b)+", models=["a", "b"]), [LabelledRun(x)], unlabelled_weight=0)
+
+
+def _two_models(seed: int) -> dict:
+    return {"a": _model(3, 2, seed=seed), "b": _model(2, 2, seed=seed + 1)}
+
+
+def _runs(models: dict, seed: int, n_unlabelled: int) -> list[LabelledRun]:
+    """One fully labelled run (its frames and label sequence), then unlabelled ones."""
+    x, segs = _three_segment_run(models, seed=seed)
+    runs = [LabelledRun(x, frame_labels(segs, x.shape[0], ["a", "b"]), ["a", "b", "a"])]
+    return runs + [LabelledRun(_three_segment_run(models, seed=seed + 1 + k)[0]) for k in range(n_unlabelled)]
+
+
+def _params_equal(got: dict, want: dict, rtol: float = 1e-12, atol: float = 1e-14) -> None:
+    for n in want:
+        for (k, a), b in zip(got[n].state_dict().items(), want[n].state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=rtol, atol=atol, msg=f"{n}.{k}")
+
+
+@pytest.mark.parametrize("pseudo", ["none", "sequence"])
+@pytest.mark.parametrize("end", [None, 0.0])
+def test_a_weight_of_zero_for_the_unlabelled_runs_equals_training_on_the_labelled_ones(pseudo, end):
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    runs = _runs(_two_models(30), seed=40, n_unlabelled=3)
+    both, only = _two_models(32), _two_models(32)
+    r1 = semi_supervised_fit(
+        both, grammar, runs, n_iter=2, unlabelled_weight=0.0, unlabelled_weight_end=end, pseudo_labels=pseudo
+    )
+    r2 = semi_supervised_fit(only, grammar, runs[:1], n_iter=2)
+    assert r1.n_runs == r2.n_runs == 1 and r1.log_likelihoods == r2.log_likelihoods
+    _params_equal(both, only)
+    # a weight above 0 does use them (the comparison can fail)
+    other = _two_models(32)
+    semi_supervised_fit(other, grammar, runs, n_iter=2, unlabelled_weight=0.1, pseudo_labels=pseudo)
+    with pytest.raises(AssertionError):
+        _params_equal(other, only)
+
+
+def test_pseudo_labels_align_an_unlabelled_run_on_its_decoded_label_sequence():
+    """``pseudo_labels="sequence"``: one pass equals the pass in which the unlabelled run is given
+    the label sequence decoded (independently, by ``recognize``) on the free network at the same
+    entry penalty; and differs from aligning it on the free network."""
+    grammar = parse_grammar("(a | b)+", models=["a", "b"])
+    runs = _runs(_two_models(50), seed=60, n_unlabelled=2)
+    pen = -1.0
+    start = _two_models(50)
+    seqs = []
+    for run in runs[1:]:
+        rec = recognize(compile_network(grammar, start, entry_penalty=pen), run.x[None])
+        seqs.append(label_sequence(rec.segments[0]))
+    assert any(len(s) > 1 for s in seqs)
+    pseudo, given, free = _two_models(50), _two_models(50), _two_models(50)
+    semi_supervised_fit(pseudo, grammar, runs, n_iter=1, pseudo_labels="sequence", entry_penalty=pen)
+    labelled = [runs[0]] + [r._replace(label_sequence=s) for r, s in zip(runs[1:], seqs)]
+    semi_supervised_fit(given, grammar, labelled, n_iter=1)
+    _params_equal(pseudo, given)
+    semi_supervised_fit(free, grammar, runs, n_iter=1)
+    with pytest.raises(AssertionError):
+        _params_equal(free, given)
+
+
+def test_confidence_is_the_best_paths_per_frame_log_posterior_and_the_most_confident_runs_train():
+    grammar = parse_grammar("(a | b)+", models=["a", "b"])
+    models = _two_models(70)
+    net = compile_network(grammar, models, entry_penalty=-3.0)
+    runs = _runs(models, seed=80, n_unlabelled=4)
+    for run in runs[1:]:
+        d = decode_with_confidence(net, run.x)
+        log_obs = net.model.emission.log_prob(run.x[None])
+        lengths = torch.tensor([run.x.shape[0]])
+        best = inference.viterbi(net.decode_params, log_obs, lengths, backend="torch").log_prob[0]
+        total = inference.log_likelihood(net.decode_params, log_obs, lengths, backend="torch")[0]
+        assert d.confidence <= 0.0
+        assert d.confidence == pytest.approx(float(best - total) / run.x.shape[0], rel=1e-9, abs=1e-12)
+    fake = {0: Decoded([], -0.5), 1: Decoded([], -0.1), 2: Decoded([], float("-inf")), 3: Decoded([], -0.3)}
+    assert most_confident(fake, 0.5) == [1, 3] and most_confident(fake, 1.0) == [0, 1, 3]
+    assert most_confident(fake, 0.01) == [1] and most_confident({0: Decoded([], float("-inf"))}, 1.0) == []
+    # confidence_keep 0.5: the pass equals one over the labelled run and the two most confident
+    start = _two_models(72)
+    free = compile_network(grammar, start, entry_penalty=-3.0)
+    conf = {k: decode_with_confidence(free, r.x) for k, r in enumerate(runs) if k > 0}
+    top = most_confident(conf, 0.5)
+    assert len(top) == 2
+    kept, oracle = _two_models(72), _two_models(72)
+    em = dict(variance_floor=0.0, min_variance=1e-6)  # a floor that does not depend on the runs
+    semi_supervised_fit(kept, grammar, runs, n_iter=1, entry_penalty=-3.0, confidence_keep=0.5, **em)
+    semi_supervised_fit(oracle, grammar, [runs[0]] + [runs[k] for k in top], n_iter=1, entry_penalty=-3.0, **em)
+    _params_equal(kept, oracle)
+
+
+def test_the_entry_penalty_of_the_free_network_discourages_entries_when_aligning():
+    models = _two_models(90)
+    x, _ = _three_segment_run(models, seed=91)
+    grammar = parse_grammar("(a | b)+", models=["a", "b"])
+    plain, zero, strict = ({n: new_stats(m) for n, m in models.items()} for _ in range(3))
+    network_statistics(compile_network(grammar, models), models, x, None, plain)
+    network_statistics(compile_network(grammar, models, entry_penalty=0.0), models, x, None, zero, penalties=True)
+    for n in models:
+        _stats_equal(zero[n], plain[n])
+    network_statistics(compile_network(grammar, models, entry_penalty=-200.0), models, x, None, strict, penalties=True)
+    visits = lambda st: sum(float(st[n].start.sum()) for n in models)  # noqa: E731
+    assert visits(strict) < visits(plain) - 0.5
+
+
+def test_pass_weights_and_the_new_options():
+    assert pass_weights(0.2, None, 3) == [0.2, 0.2, 0.2] and pass_weights(0.5, 1.0, 1) == [0.5]
+    assert pass_weights(0.0, 1.0, 5) == pytest.approx([0.0, 0.25, 0.5, 0.75, 1.0])
+    SemiSupervisedConfig(unlabelled_weight=0.0, unlabelled_weight_end=1.0, pseudo_labels="sequence")
+    for bad, match in (
+        (dict(unlabelled_weight=-0.1), "unlabelled_weight"),
+        (dict(unlabelled_weight_end=2.0), "unlabelled_weight_end"),
+        (dict(pseudo_labels="hard"), "pseudo_labels"),
+        (dict(confidence_keep=0.0), "confidence_keep"),
+        (dict(entry_penalty=float("nan")), "entry_penalty"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            SemiSupervisedConfig(**bad)

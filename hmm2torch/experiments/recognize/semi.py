@@ -5,7 +5,9 @@ The stage trains as usual (segment EM, the grammar's edges, the embedded passes)
 :func:`labelled_data` (the labelled training runs only), then :func:`semi_supervised_passes`
 runs ``semi_supervised.n_iter`` passes of semi-supervised EM over every training run: the
 labelled runs on their label sequence with every frame clamped to its place model, the
-unlabelled runs on the free grammar's network of all place models."""
+unlabelled runs on the free grammar's network of all place models (with ``pseudo_labels:
+sequence`` on the network of the label sequence that network decodes; with
+``confidence_keep`` below 1 only the most confident share of them)."""
 
 from __future__ import annotations
 
@@ -73,6 +75,10 @@ def semi_supervised_passes(
         normalization=cfg.em.normalization,
         variance_floor=float(cfg.em.variance_floor),
         unlabelled_weight=float(ss.unlabelled_weight),
+        unlabelled_weight_end=None if ss.unlabelled_weight_end is None else float(ss.unlabelled_weight_end),
+        pseudo_labels=str(ss.pseudo_labels),
+        entry_penalty=float(ss.entry_penalty),
+        confidence_keep=float(ss.confidence_keep),
     )
     log.info(
         "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
