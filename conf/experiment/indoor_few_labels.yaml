@@ -5,6 +5,9 @@
 # unlabelled ones decoded by the free grammar's network of all place models).
 #   python scripts/recognize.py experiment=indoor_few_labels
 #   python scripts/recognize.py experiment=indoor_few_labels recognition.semi_supervised.labelled_fraction=0.3
+# Self-training of the unlabelled runs on their decoded label sequences (pseudo-labels; the other
+# options: unlabelled_weight_end, confidence_keep, entry_penalty; docs/robust_and_semisupervised.md):
+#   python scripts/recognize.py experiment=indoor_few_labels recognition.semi_supervised.n_iter=5 recognition.semi_supervised.unlabelled_weight=1.0 recognition.semi_supervised.pseudo_labels=sequence recognition.semi_supervised.entry_penalty=-40
 defaults:
   - indoor
   - _self_
