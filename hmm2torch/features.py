@@ -7,9 +7,12 @@ indices, ``fit(xs)`` estimates normalisation on training sequences, ``forward(x)
 state), so it can be stored with a model. Resampling to constant travelled distance changes the
 frame clock and the labels, so it acts on whole runs (:meth:`FeaturePipeline.prepare_run`).
 
-Missing readings (NaN) propagate and do not spread: a derived value is missing exactly when an
-input it uses is missing (a derivative's frames with nonzero weight, a running minimum's
-window), and normalisation statistics are taken over the readings present. inf is never a
+Missing readings (NaN) propagate and do not spread: by default a derived value is missing exactly
+when an input it uses is missing (a derivative's frames with nonzero weight, a running minimum's
+window). With ``min_present`` set, a windowed feature (:class:`RollingMin`, :class:`Derivative`)
+is computed over the readings of its window that are present, and is missing only when fewer
+than ``min_present`` of them are; a window with every reading present gives the default's value
+bit for bit. Normalisation statistics are taken over the readings present. inf is never a
 missing reading: ``fit`` and ``transform_run`` refuse it naming the sequence, frame and column.
 """
 
@@ -34,6 +37,32 @@ __all__ = [
     "side_sensor_indices",
     "resample_run_by_distance",
 ]
+
+
+def _check_min_present(min_present: Any, low: int, window: int) -> int:
+    """``min_present`` of a windowed step: None (returned as 0, the default rule) or an integer in
+    [low, window]; a ``ValueError`` naming it otherwise."""
+    if min_present is None:
+        return 0
+    if not isinstance(min_present, (int, np.integer)) or isinstance(min_present, bool):
+        raise ValueError(f"min_present: expected None or an integer in [{low}, {window}], got {min_present!r}")
+    if not low <= int(min_present) <= window:
+        raise ValueError(
+            f"min_present: expected None or an integer in [{low}, {window}] (the window), got {min_present}"
+        )
+    return int(min_present)
+
+
+def _lagged(x: Tensor, lag: int) -> Tensor:
+    """``x`` delayed by ``lag`` frames along dim -2, the first frame standing in for the frames
+    before the start: out[t] = x[max(t - lag, 0)]. (.., T, D) -> (.., T, D)."""
+    n = x.shape[-2]
+    if lag == 0:
+        return x
+    first = x.narrow(-2, 0, 1)
+    if lag < n:
+        return torch.cat([first.expand_as(x.narrow(-2, 0, lag)), x.narrow(-2, 0, n - lag)], dim=-2)
+    return first.expand_as(x)
 
 
 class FeatureStep(nn.Module):
@@ -120,15 +149,24 @@ class Derivative(FeatureStep):
     the start). ``window=2`` is the first difference d[t] = x[t] - x[t-1], d[0] = 0; a longer
     window averages the frame noise out of the slope (HTK-style regression deltas, delayed to stay
     causal: the slope of frame t is centred ``(window - 1) / 2`` frames back). With ``keep=True``
-    the output is [x, d] (2 D columns). (.., T, D) -> (.., T, D or 2 D). A slope is missing (NaN)
-    when a frame it weighs is (the centre frame of an odd window has weight 0 and is not used)."""
+    the output is [x, d] (2 D columns). (.., T, D) -> (.., T, D or 2 D).
 
-    def __init__(self, keep: bool = False, window: int = 2) -> None:
+    Missing readings: with ``min_present=None`` (default) a slope is missing (NaN) when a frame
+    it weighs is (the centre frame of an odd window has weight 0 and is not used). With
+    ``min_present=k`` (2 <= k <= window) a window that misses a weighed frame gets the
+    least-squares slope of its present readings against their frame positions, and is missing
+    only when fewer than k of its ``window`` readings are present (the first frame's reading
+    counts once for each frame before the start it stands in for). A window with at least k
+    readings present and every weighed frame among them gives the default's value bit for bit
+    (so does a fully observed input)."""
+
+    def __init__(self, keep: bool = False, window: int = 2, min_present: int | None = None) -> None:
         super().__init__()
         if not isinstance(window, int) or isinstance(window, bool) or window < 2:
             raise ValueError(f"window: expected an integer >= 2, got {window!r}")
         self.keep = bool(keep)
         self.window = window
+        self.present_needed: int = _check_min_present(min_present, 2, window)
         centre = (window - 1) / 2
         spread = sum((k - centre) ** 2 for k in range(window))
         self.lag_weights = [(window - 1 - lag - centre) / spread for lag in range(window)]
@@ -152,10 +190,38 @@ class Derivative(FeatureStep):
                 else:
                     shifted = first.expand_as(x)
                 d = d + self.lag_weights[lag] * shifted
+            if self.present_needed > 0:
+                slope, enough = self._slope_of_present(x)
+                d = torch.where(enough, torch.where(torch.isnan(d), slope, d), torch.full_like(d, float("nan")))
         return torch.cat([x, d], dim=-1) if self.keep else d
 
+    def _slope_of_present(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Per cell (.., T, D): the least-squares slope of the window's present readings against
+        their positions, and whether at least ``present_needed`` readings are present (bool)."""
+        missing = torch.isnan(x)
+        present = (~missing).to(x.dtype)
+        filled = torch.where(missing, torch.zeros_like(x), x)
+        count = torch.zeros_like(x)
+        position_sum = torch.zeros_like(x)
+        for lag in range(self.window):
+            m = _lagged(present, lag)
+            count = count + m
+            position_sum = position_sum + float(self.window - 1 - lag) * m
+        mean_position = position_sum / count.clamp_min(1.0)
+        slope_sum = torch.zeros_like(x)
+        spread = torch.zeros_like(x)
+        for lag in range(self.window):
+            offset = (float(self.window - 1 - lag) - mean_position) * _lagged(present, lag)
+            slope_sum = slope_sum + offset * _lagged(filled, lag)
+            spread = spread + offset * offset
+        enough = (count >= float(self.present_needed)) & (spread > 0)
+        return slope_sum / torch.where(enough, spread, torch.ones_like(spread)), enough
+
     def config(self):
-        return {"type": "Derivative", "keep": self.keep, "window": self.window}
+        cfg: dict[str, Any] = {"type": "Derivative", "keep": self.keep, "window": self.window}
+        if self.present_needed > 0:  # left out by default: stored configs keep their bytes
+            cfg["min_present"] = self.present_needed
+        return cfg
 
 
 class RollingMin(FeatureStep):
@@ -163,15 +229,38 @@ class RollingMin(FeatureStep):
     first frames use the frames there are). For range sensors a missed echo reads the maximum
     range for single frames; the nearest echo of the last few frames removes those dropouts
     while a real opening, lasting many frames, stays (it starts ``window - 1`` frames later).
-    A minimum is missing (NaN) when a reading of its window is."""
 
-    def __init__(self, window: int = 3) -> None:
+    Missing readings: with ``min_present=None`` (default) a minimum is missing (NaN) when a
+    reading of its window is. With ``min_present=k`` (1 <= k <= window) it is the minimum of the
+    window's present readings, missing only when fewer than k of its ``window`` readings are
+    present (the first frame's reading counts once for each frame before the start it stands
+    in for); ``k=1``: missing only when every reading of the window is. A window with every
+    reading present gives the default's value bit for bit."""
+
+    def __init__(self, window: int = 3, min_present: int | None = None) -> None:
         super().__init__()
         if not isinstance(window, int) or isinstance(window, bool) or window < 1:
             raise ValueError(f"window: expected a positive integer, got {window!r}")
         self.window = window
+        self.present_needed: int = _check_min_present(min_present, 1, window)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.present_needed > 0:
+            return self._min_of_present(x)
+        return self._min(x)
+
+    def _min_of_present(self, x: Tensor) -> Tensor:
+        """The minimum over the window's present readings; NaN where fewer than
+        ``present_needed`` are present. (.., T, D) -> (.., T, D)."""
+        missing = torch.isnan(x)
+        y = self._min(torch.where(missing, torch.full_like(x, float("inf")), x))
+        present = (~missing).to(torch.int32)
+        count = present
+        for lag in range(1, self.window):
+            count = count + _lagged(present, lag)
+        return torch.where(count >= self.present_needed, y, torch.full_like(y, float("nan")))
+
+    def _min(self, x: Tensor) -> Tensor:
         y = x
         n = x.shape[-2]
         for k in range(1, min(self.window, n)):
@@ -180,7 +269,10 @@ class RollingMin(FeatureStep):
         return y
 
     def config(self):
-        return {"type": "RollingMin", "window": self.window}
+        cfg: dict[str, Any] = {"type": "RollingMin", "window": self.window}
+        if self.present_needed > 0:  # left out by default: stored configs keep their bytes
+            cfg["min_present"] = self.present_needed
+        return cfg
 
 
 def check_normalize_buffers(mean: Any, std: Any, prefix: str = "") -> None:
