@@ -172,3 +172,50 @@ def test_the_indoor_dropouts_experiment_takes_the_minimum_over_the_readings_pres
         expected = [{**s, "min_present": 1} if s["_target_"] == "hmm2torch.features.RollingMin" else s for s in steps]
         assert dropouts[track] == expected
         assert any(s["_target_"] == "hmm2torch.features.RollingMin" for s in steps)
+
+
+def test_online_detector_and_exported_steps_equal_offline_decoding_with_the_option(tmp_path):
+    """A pipeline taking both windows over the readings present, under ``marginalise``: the
+    online detector (any chunk), the scripted decoder and the exported ONNX step give the offline
+    decoder's segments, and the features behind it are the pipeline's own."""
+    import dataclasses
+
+    from deploy.deploy_helpers import RAW, make_recogniser, sample_frames
+
+    from hmm2torch.deploy import Detector
+    from hmm2torch.features import SelectSensors
+
+    rec = make_recogniser("diag", m=1, dtype=torch.float64, seed=11)
+    pipe = FeaturePipeline(
+        [
+            SelectSensors(["s0", "s2", "s3"]),
+            RollingMin(3, min_present=1),
+            Derivative(keep=True, window=3, min_present=2),
+            Normalize(),
+        ]
+    )
+    pipe.bind(RAW)
+    pipe.fit([torch.randn(200, 4, generator=torch.Generator().manual_seed(4)) * 2 + 1])
+    rec = dataclasses.replace(rec, pipeline=pipe, missing="marginalise")
+    x = sample_frames(rec, 300, seed=12)
+    gaps = torch.rand(x.shape, generator=torch.Generator().manual_seed(5)) < 0.2
+    x[gaps] = NAN
+    x[100:104, 2] = NAN  # a burst longer than the window: features missing there
+    dec = rec.decoder(max_lag=120)
+    feats = pipe(x)
+    assert bool(torch.isnan(feats).any()) and float(torch.isnan(feats).double().mean()) < 0.1
+    offline = [(rec.label_names[int(lab)], int(s), int(e)) for lab, s, e in dec(x)[3].tolist()]
+    assert len(offline) > 2
+    for chunk in (1, 7):
+        ev = Detector(dec, missing="marginalise").run(x, chunk=chunk)
+        assert [(e.label, e.start, e.end) for e in ev] == offline
+    scripted = Detector(torch.jit.script(dec), missing="marginalise").run(x, chunk=5)
+    assert [(e.label, e.start, e.end) for e in scripted] == offline
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from hmm2torch.deploy.export import export
+    from hmm2torch.deploy.host import load_detector
+
+    paths = export(rec, str(tmp_path / "m"), "det", max_lag=120, onnx_window=8)
+    ev = load_detector(paths["metadata"], runtime="onnx", missing="marginalise").run(x.numpy(), chunk=13)
+    assert [(e.label, e.start, e.end) for e in ev] == offline
