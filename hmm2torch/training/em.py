@@ -452,11 +452,18 @@ def compute_floor(x: Tensor, lengths: Tensor, cfg: EMConfig) -> Tensor | None:
         _, var = missing_readings.observed_mean_var(x, lengths)
     else:
         _, var = global_variance(x, lengths)
+    return floor_of_variance(var, cfg)
+
+
+def floor_of_variance(var: Tensor, cfg: EMConfig, of: str = "") -> Tensor | None:
+    """The per-dimension variance floor (D,) of data with per-dimension variance ``var`` (D,),
+    or None when both switches are off (then a constant feature is refused: its covariance
+    would be singular). ``of``: what the data are, for the message (e.g. " of class 2")."""
     if cfg.variance_floor == 0 and cfg.min_variance == 0:
         const = (var <= 0).nonzero().flatten().tolist()
         if const:
             raise ValueError(
-                f"x: feature(s) {const} are constant (zero variance) and "
+                f"x: feature(s) {const}{of} are constant (zero variance) and "
                 "variance_floor=0, min_variance=0 switch the variance floor off, so "
                 "their covariances would be singular; set min_variance > 0 or drop "
                 "the feature(s)"

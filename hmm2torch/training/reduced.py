@@ -34,9 +34,8 @@ import torch
 from torch import Tensor, nn
 
 from ..inference import TransitionProbs
-from .em import EMConfig, accumulate, m_step, new_stats
+from .em import EMConfig, accumulate, floor_of_variance, m_step, new_stats
 from .init import counts_from_paths, uniform_segmentation
-from .robust import variance_floor_vector
 
 ReduceSum = Callable[[Tensor], Tensor]
 Item = TypeVar("Item")
@@ -146,17 +145,7 @@ def reduced_floor(
     process's shard (``frames``: this process's ``(T_k, dim)`` blocks), from
     :func:`reduced_mean_var`: readings missing under ``cfg.missing="marginalise"`` left out."""
     _, var = reduced_mean_var(frames, dim, reduce_sum, skip_missing=cfg.missing == "marginalise")
-    if cfg.variance_floor == 0 and cfg.min_variance == 0:
-        const = (var <= 0).nonzero().flatten().tolist()
-        if const:
-            raise ValueError(
-                f"x: feature(s) {const} are constant (zero variance) and "
-                "variance_floor=0, min_variance=0 switch the variance floor off, so "
-                "their covariances would be singular; set min_variance > 0 or drop "
-                "the feature(s)"
-            )
-        return None
-    return variance_floor_vector(var, cfg.variance_floor, cfg.min_variance)
+    return floor_of_variance(var, cfg)
 
 
 def _dtype(model: nn.Module) -> torch.dtype:
@@ -204,16 +193,7 @@ def shard_floors(
         mean = acc[c, 1 : 1 + dim] / n
         var = (acc[c, 1 + dim :] / n - mean * mean).clamp_min(0.0) if n > 1 else torch.zeros(dim, dtype=torch.float64)
         n_frames.append(int(n))
-        if cfg.variance_floor == 0 and cfg.min_variance == 0:
-            const = (var <= 0).nonzero().flatten().tolist()
-            if const:
-                raise ValueError(
-                    f"x: feature(s) {const} of class {c} are constant (zero variance) and variance_floor=0, "
-                    "min_variance=0 switch the variance floor off; set min_variance > 0 or drop the feature(s)"
-                )
-            floors.append(None)
-        else:
-            floors.append(variance_floor_vector(var, cfg.variance_floor, cfg.min_variance))
+        floors.append(floor_of_variance(var, cfg, of=f" of class {c}"))
     return floors, n_frames
 
 
