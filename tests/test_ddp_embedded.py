@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import socket
 import subprocess
 import sys
 import time
 
 import pytest
 import torch
+from ddp_launch import ROOT, worker_env
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -157,12 +156,6 @@ def _close(a: dict, b: dict, tol: float, what: str) -> None:
                 torch.testing.assert_close(b[n][k], a[n][k], rtol=tol, atol=tol * 1e-2, msg=f"{what}: {n}.{k}")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.parametrize("missing", ["error", "marginalise"])
 def test_the_reduced_floor_of_blocks_equals_the_floor_of_all_frames(missing):
     """Two-pass sums over blocks of frames (one process's shards, a block empty) give EM's
@@ -197,8 +190,7 @@ def one_process(tmp_path_factory):
 
 def test_embedded_and_discriminative_training_on_two_processes_equal_one(tmp_path, one_process):
     out = tmp_path / "ddp.pt"
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK"))}
-    env.update(PYTHONPATH=ROOT, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
+    env = worker_env()
     r = subprocess.run(
         [sys.executable, __file__, str(out), "--devices", "2"], env=env, capture_output=True, text=True, timeout=600
     )

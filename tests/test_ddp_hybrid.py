@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
 import torch
+from ddp_launch import ROOT, worker_env
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -176,19 +175,6 @@ def _train_all(devices: int, current: dict) -> dict:
     return results
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK"))}
-    env.update(PYTHONPATH=ROOT, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
-    env.update(extra)
-    return env
-
-
 @pytest.fixture(scope="module")
 def one_process(tmp_path_factory):
     out = tmp_path_factory.mktemp("one") / "one.pt"
@@ -205,7 +191,7 @@ def test_hybrid_trainings_under_ddp_equal_one_process(tmp_path, one_process):
     out = tmp_path / "ddp.pt"
     r = subprocess.run(
         [sys.executable, __file__, str(out), "--devices", "2"],
-        env=_env(),
+        env=worker_env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -261,9 +247,7 @@ JOB = [
 
 def _job(tmp_path, name, extra=()):
     run_dir = tmp_path / name
-    env = _env(HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"))
-    for key in ("MASTER_ADDR", "MASTER_PORT"):
-        env.pop(key)
+    env = worker_env(master=False, HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"))
     r = subprocess.run(
         [sys.executable, os.path.join(ROOT, "scripts", "recognize.py"), *JOB, *extra, f"hydra.run.dir={run_dir}"],
         cwd=tmp_path,

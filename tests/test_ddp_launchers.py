@@ -12,8 +12,8 @@ from hydra import compose, initialize_config_dir
 from hmm2torch.experiments import CONFIG_DIR
 from hmm2torch.experiments.distributed import launcher_refusal, processes_per_job
 from hmm2torch.experiments.train import register_configs
+from ddp_launch import ROOT, free_port, worker_env
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 register_configs()
 
 
@@ -97,14 +97,10 @@ TINY = [
 def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_path):
     """scripts/train.py trainer=slurm cluster.tasks_per_node=2, started twice with the variables
     srun sets for 2 tasks on one node, writes the models of one process."""
-    import socket
-
     import torch
 
     def env(**extra):
-        out = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE"))}
-        out.update(HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT, OMP_NUM_THREADS="1", **extra)
-        return out
+        return worker_env(master=False, HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), **extra)
 
     script = os.path.join(ROOT, "scripts", "train.py")
     one = subprocess.run(
@@ -116,9 +112,7 @@ def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_
         timeout=300,
     )
     assert one.returncode == 0, one.stderr[-3000:]
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = str(s.getsockname()[1])
+    port = str(free_port())
     slurm = dict(
         SLURM_JOB_ID="4243",
         SLURM_JOB_NAME="hmm2-train",

@@ -10,8 +10,8 @@ import subprocess
 import sys
 
 import pytest
+from ddp_launch import ROOT, worker_env
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 TINY = [
     "experiment=indoor",
     "corpus.n_train=4",
@@ -33,8 +33,7 @@ TINY = [
 
 def _run(tmp_path, name, extra=()):
     run_dir = tmp_path / name
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK"))}
-    env.update(HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT, OMP_NUM_THREADS="1")
+    env = worker_env(master=False, HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"))
     r = subprocess.run(
         [sys.executable, os.path.join(ROOT, "scripts", "recognize.py"), *TINY, *extra, f"hydra.run.dir={run_dir}"],
         cwd=tmp_path,

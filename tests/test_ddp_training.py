@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
 import torch
+from ddp_launch import ROOT, worker_env
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -154,19 +153,6 @@ def _compare(one: dict, many: dict) -> None:
                     assert abs(h1["train/accuracy"] - h2["train/accuracy"]) < 1e-12
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _env(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "LOCAL_RANK", "WORLD_SIZE", "NODE_RANK"))}
-    env.update(PYTHONPATH=ROOT, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
-    env.update(extra)
-    return env
-
-
 @pytest.fixture(scope="module")
 def one_process(tmp_path_factory):
     out = tmp_path_factory.mktemp("one") / "one.pt"
@@ -178,7 +164,7 @@ def test_every_module_under_ddp_equals_one_process(tmp_path, one_process):
     out = tmp_path / "ddp.pt"
     r = subprocess.run(
         [sys.executable, __file__, str(out), "--devices", "2"],
-        env=_env(),
+        env=worker_env(),
         capture_output=True,
         text=True,
         timeout=300,
@@ -200,7 +186,7 @@ def test_srun_launch_equals_one_process(tmp_path, one_process):
         SLURM_NODELIST="localhost",
         SLURM_NODEID="0",
     )
-    env = _env(**common)
+    env = worker_env(**common)
     procs = [
         subprocess.Popen(
             [sys.executable, __file__, str(out), "--devices", "2", "--slurm"],
