@@ -36,7 +36,7 @@ hydra:
     dir: ${paths.output_root}/recognize/${name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: ${paths.output_root}/recognize/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+    subdir: ${hmm2_sweep_dirname:${hydra.job.num},${hydra.job.override_dirname}}
   job:
     name: recognize
     chdir: false

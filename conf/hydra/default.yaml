@@ -5,7 +5,7 @@ run:
   dir: ${paths.output_root}/${task_name}/runs/${now:%Y-%m-%d}_${now:%H-%M-%S}
 sweep:
   dir: ${paths.output_root}/${task_name}/multirun/${now:%Y-%m-%d}_${now:%H-%M-%S}
-  subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  subdir: ${hmm2_sweep_dirname:${hydra.job.num},${hydra.job.override_dirname}}
 job:
   chdir: false
   name: train

@@ -95,11 +95,37 @@ def _job_keys(job: str) -> str:
     return "\n".join(lines).replace("$", "$$")  # the help page is a string.Template
 
 
+SWEEP_NAME_BYTES = 200  # a sweep job's folder name at most (file systems allow 255 bytes)
+
+
+def sweep_job_dirname(job_num: object, override_dirname: str) -> str:
+    """``<job number>_<its overrides>``, the folder of one sweep job (``hydra.sweep.subdir``); a
+    name longer than ``SWEEP_NAME_BYTES`` bytes keeps its start and ends in ``~`` and 8 hex digits
+    of the SHA-1 of the whole name, so long override lists neither fail on the file system's name
+    limit nor collide."""
+    import hashlib
+
+    name = f"{job_num}_{override_dirname}"
+    raw = name.encode()
+    if len(raw) <= SWEEP_NAME_BYTES:
+        return name
+    digest = hashlib.sha1(raw).hexdigest()[:8]
+    head = raw[: SWEEP_NAME_BYTES - 9].decode(errors="ignore")
+    return f"{head}~{digest}"
+
+
 def register_help() -> None:
-    """The resolvers of the commands' --help pages (conf/hydra/help/<command>.yaml)."""
+    """The resolvers of the commands' configs: their --help pages (conf/hydra/help/<command>.yaml)
+    and the sweep jobs' folder names (``hmm2_sweep_dirname``; also registered when this module is
+    imported, as in a launcher's worker process that runs one job of a sweep)."""
     from omegaconf import OmegaConf
 
-    for name, fn in (("job_groups", _job_groups), ("job_keys", _job_keys), ("hmm2_config_dir", lambda: CONFIG_DIR)):
+    for name, fn in (
+        ("job_groups", _job_groups),
+        ("job_keys", _job_keys),
+        ("hmm2_config_dir", lambda: CONFIG_DIR),
+        ("hmm2_sweep_dirname", sweep_job_dirname),
+    ):
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)
 
@@ -293,3 +319,6 @@ def report() -> None:
     from .report import main
 
     sys.exit(main(sys.argv[1:]))
+
+
+register_help()

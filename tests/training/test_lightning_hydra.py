@@ -378,3 +378,44 @@ def test_multirun_sweep_with_joblib_launcher(tmp_path):
         sd = torch.load(p, weights_only=False)["state_dicts"][0]
         shapes.add(tuple(sd["emission.weight_logits"].shape))
     assert shapes == {(2, 1), (2, 2), (3, 1), (3, 2)}
+
+
+def test_sweep_job_folder_names_stay_below_the_file_system_limit():
+    from hmm2torch.experiments.cli import SWEEP_NAME_BYTES, sweep_job_dirname
+
+    assert sweep_job_dirname(3, "model.n_states=2") == "3_model.n_states=2"  # short names as Hydra's
+    assert sweep_job_dirname(0, "") == "0_"
+    long_a = ",".join(f"training.key_{i}=value_é{i}" for i in range(40))
+    long_b = long_a.replace("value_é39", "value_é38")
+    a, b = sweep_job_dirname(7, long_a), sweep_job_dirname(7, long_b)
+    assert len(a.encode()) <= SWEEP_NAME_BYTES and len(b.encode()) <= SWEEP_NAME_BYTES
+    assert a != b and a.startswith("7_training.key_0=value_é0,")  # same start, the hash tells them apart
+    assert a == sweep_job_dirname(7, long_a)
+
+
+def test_a_sweep_with_a_long_override_list_runs_every_job(tmp_path):
+    """Hydra's ``<job>_<overrides>`` folder of a long override list is longer than 255 bytes;
+    the jobs run and write into shortened, distinct folders."""
+    sweep = tmp_path / "sweep"
+    long_overrides = [
+        "data.n_train=8",
+        "data.n_val=2",
+        "data.min_length=10",
+        "data.max_length=12",
+        "data.separation=3.0",
+        "model.topology=left_right",
+        "emission.covariance_type=diag",
+        "training.variance_floor=0.01",
+        "training.min_variance=0.000001",
+        "training.min_occupancy=1.0",
+        "training.min_component_occupancy=0.5",
+        "trainer.log_every_n_steps=1",
+        "trainer.max_epochs=1",
+    ]
+    args = ["-m", *TINY, *long_overrides, "model.n_states=2,3", "hydra/launcher=local", f"hydra.sweep.dir={sweep}"]
+    assert len(",".join(a for a in args[1:-2])) > 255
+    r = _run_script(args, tmp_path, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    done = sorted(p.parent.name for p in sweep.glob("*/models.pt"))
+    assert len(done) == 2 and done[0].startswith("0_") and done[1].startswith("1_"), done
+    assert all(len(name.encode()) <= 200 and "~" in name for name in done), done
