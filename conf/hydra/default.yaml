@@ -1,6 +1,7 @@
 # Runs write below paths.output_root (outputs/ under the current directory; HMM2_OUTPUT_ROOT or
 # paths.output_root=DIR to move it). Sweeps go to <task>/multirun/<date>/<job number>_<its overrides>,
-# the same folder name as every other command's sweeps (the overrides name its TensorBoard session).
+# the same folder name as every other command's sweeps (the overrides name its TensorBoard session;
+# past 200 bytes the name is cut and ends in ~ and a hash of the whole: file systems allow 255).
 run:
   dir: ${paths.output_root}/${task_name}/runs/${now:%Y-%m-%d}_${now:%H-%M-%S}
 sweep:
