@@ -235,19 +235,48 @@ class RollingMin(FeatureStep):
     window's present readings, missing only when fewer than k of its ``window`` readings are
     present (the first frame's reading counts once for each frame before the start it stands
     in for); ``k=1``: missing only when every reading of the window is. A window with every
-    reading present gives the default's value bit for bit."""
+    reading present gives the default's value bit for bit.
 
-    def __init__(self, window: int = 3, min_present: int | None = None) -> None:
+    ``reach=r`` (``window <= r``, needs ``min_present``) lets a window with missing readings
+    reach further back: y[t] is the minimum of the last ``window`` readings present among the
+    ``r`` frames x[t - r + 1 .. t], missing when fewer than k of those ``r`` frames' readings are
+    present. A minimum over fewer readings removes fewer missed echoes; reaching back keeps it
+    over ``window`` readings where the last ``r`` frames hold them (its delay grows by the
+    missing frames it steps over). ``reach=None`` (default) is ``reach=window``, the rule above;
+    with every reading present any ``reach`` gives the default's value bit for bit."""
+
+    def __init__(self, window: int = 3, min_present: int | None = None, reach: int | None = None) -> None:
         super().__init__()
         if not isinstance(window, int) or isinstance(window, bool) or window < 1:
             raise ValueError(f"window: expected a positive integer, got {window!r}")
         self.window = window
         self.present_needed: int = _check_min_present(min_present, 1, window)
+        if reach is not None and (not isinstance(reach, (int, np.integer)) or isinstance(reach, bool)):
+            raise ValueError(f"reach: expected None or an integer >= window ({window}), got {reach!r}")
+        if reach is not None and int(reach) < window:
+            raise ValueError(f"reach: expected None or an integer >= window ({window}), got {reach}")
+        if reach is not None and self.present_needed == 0:
+            raise ValueError("reach: needs min_present (the minimum over the readings present)")
+        self.reach: int = window if reach is None else int(reach)
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.reach > self.window:
+            return self._min_reaching_back(x)
         if self.present_needed > 0:
             return self._min_of_present(x)
         return self._min(x)
+
+    def _min_reaching_back(self, x: Tensor) -> Tensor:
+        """The minimum of the last ``window`` present readings among the last ``reach`` frames;
+        NaN where fewer than ``present_needed`` are present. (.., T, D) -> (.., T, D)."""
+        y = torch.full_like(x, float("inf"))
+        taken = torch.zeros(x.shape, dtype=torch.int32, device=x.device)
+        for lag in range(self.reach):
+            lagged = _lagged(x, lag)
+            take = (~torch.isnan(lagged)) & (taken < self.window)
+            y = torch.where(take, torch.minimum(y, lagged), y)
+            taken = taken + take.to(torch.int32)
+        return torch.where(taken >= self.present_needed, y, torch.full_like(y, float("nan")))
 
     def _min_of_present(self, x: Tensor) -> Tensor:
         """The minimum over the window's present readings; NaN where fewer than
@@ -272,6 +301,8 @@ class RollingMin(FeatureStep):
         cfg: dict[str, Any] = {"type": "RollingMin", "window": self.window}
         if self.present_needed > 0:  # left out by default: stored configs keep their bytes
             cfg["min_present"] = self.present_needed
+        if self.reach > self.window:
+            cfg["reach"] = self.reach
         return cfg
 
 

@@ -45,6 +45,20 @@ def _brute_min(x: torch.Tensor, window: int, k: int) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def _brute_min_reaching_back(x: torch.Tensor, window: int, k: int, reach: int) -> torch.Tensor:
+    """The minimum of the last ``window`` present readings among the last ``reach`` frames
+    (newest first), NaN where fewer than ``k`` are present."""
+    xs = x.numpy()
+    out = np.full_like(xs, np.nan)
+    for t in range(xs.shape[0]):
+        for d in range(xs.shape[1]):
+            _, values = _window(xs[:, d], t, reach)
+            present = [v for v in values[::-1] if not np.isnan(v)][:window]
+            if len(present) >= k:
+                out[t, d] = min(present)
+    return torch.from_numpy(out)
+
+
 def _brute_slope(x: torch.Tensor, window: int, k: int) -> torch.Tensor:
     xs = x.numpy()
     out = np.full_like(xs, np.nan)
@@ -82,6 +96,37 @@ def test_rolling_min_of_present_readings_keeps_the_default_where_the_window_is_c
     assert float(torch.isnan(present).double().mean()) < 0.5 * float(torch.isnan(default).double().mean())
 
 
+@pytest.mark.parametrize(("window", "k", "reach"), [(1, 1, 3), (2, 1, 2), (3, 1, 4), (3, 1, 6), (3, 2, 6), (3, 3, 5)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rolling_min_reaching_back_equals_the_brute_force_last_readings_present(window, k, reach, seed):
+    x = _with_gaps(seed + 20, shape=(17, 3), rate=0.4)
+    x[0, 0] = NAN
+    x[5:11, 1] = NAN  # a gap longer than the window
+    got = RollingMin(window, min_present=k, reach=reach)(x)
+    assert _same(got, _brute_min_reaching_back(x, window, k, reach))
+    if reach == window:  # the rule without reaching back
+        assert _same(got, RollingMin(window, min_present=k)(x))
+
+
+def test_rolling_min_reaching_back_takes_more_readings_than_the_window_alone():
+    """Where a window misses readings, reaching back takes the minimum over more of them: it is
+    never above the window's minimum over its readings present, and missing less often."""
+    x = _with_gaps(4, shape=(60, 4), rate=0.3)
+    near = RollingMin(3, min_present=1)(x)
+    back = RollingMin(3, min_present=1, reach=6)(x)
+    both = ~torch.isnan(near)
+    assert bool((back[both] <= near[both]).all()) and bool((back[both] < near[both]).any())
+    assert int(torch.isnan(back).sum()) < int(torch.isnan(near).sum())
+
+
+@pytest.mark.parametrize("bad", [2, 0, 2.5, True, "4"])
+def test_reach_shorter_than_the_window_or_without_min_present_is_refused_naming_it(bad):
+    with pytest.raises(ValueError, match="reach"):
+        RollingMin(3, min_present=1, reach=bad)
+    with pytest.raises(ValueError, match="reach"):
+        RollingMin(3, reach=5)
+
+
 @pytest.mark.parametrize(("window", "k"), [(2, 2), (3, 2), (3, 3), (4, 2), (5, 3), (6, 2)])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_derivative_of_present_readings_equals_the_least_squares_slope_of_the_window(window, k, seed):
@@ -106,6 +151,7 @@ def test_fully_observed_input_is_bit_identical_to_the_default(shape, window):
         x = torch.randn(*shape, generator=torch.Generator().manual_seed(window), dtype=dtype)
         for k in range(1, window + 1):
             assert torch.equal(RollingMin(window, min_present=k)(x), RollingMin(window)(x))
+            assert torch.equal(RollingMin(window, min_present=k, reach=window + 3)(x), RollingMin(window)(x))
         for k in range(2, window + 1):
             for keep in (False, True):
                 assert torch.equal(Derivative(keep, window, min_present=k)(x), Derivative(keep, window)(x))
@@ -113,7 +159,11 @@ def test_fully_observed_input_is_bit_identical_to_the_default(shape, window):
 
 def test_a_batch_equals_its_sequences_one_by_one():
     x = _with_gaps(5, shape=(3, 11, 2))
-    for step in (RollingMin(3, min_present=2), Derivative(window=4, min_present=2)):
+    for step in (
+        RollingMin(3, min_present=2),
+        RollingMin(3, min_present=1, reach=5),
+        Derivative(window=4, min_present=2),
+    ):
         y = step(x)
         for b in range(x.shape[0]):
             assert _same(y[b], step(x[b]))
@@ -122,6 +172,13 @@ def test_a_batch_equals_its_sequences_one_by_one():
 def test_the_option_is_stored_only_when_set_and_a_pipeline_rebuilds_from_its_state():
     assert RollingMin(3).config() == {"type": "RollingMin", "window": 3}
     assert Derivative(window=3).config() == {"type": "Derivative", "keep": False, "window": 3}
+    assert RollingMin(3, min_present=1, reach=3).config() == {"type": "RollingMin", "window": 3, "min_present": 1}
+    assert RollingMin(3, min_present=1, reach=6).config() == {
+        "type": "RollingMin",
+        "window": 3,
+        "min_present": 1,
+        "reach": 6,
+    }
     pipe = FeaturePipeline(
         [
             {"type": "RollingMin", "window": 3, "min_present": 1},
@@ -151,7 +208,13 @@ def test_min_present_outside_the_window_is_refused_naming_it(bad):
 
 def test_the_steps_script_with_the_option():
     x = _with_gaps(8, shape=(12, 3)).float()
-    for step in (RollingMin(3, min_present=1), RollingMin(3), Derivative(True, 3, min_present=2), Derivative(True, 3)):
+    for step in (
+        RollingMin(3, min_present=1),
+        RollingMin(3, min_present=1, reach=5),
+        RollingMin(3),
+        Derivative(True, 3, min_present=2),
+        Derivative(True, 3),
+    ):
         scripted = torch.jit.script(step)
         assert _same(scripted(x), step(x))
 
@@ -174,10 +237,12 @@ def test_the_indoor_dropouts_experiment_takes_the_minimum_over_the_readings_pres
         assert any(s["_target_"] == "hmm2torch.features.RollingMin" for s in steps)
 
 
-def test_online_detector_and_exported_steps_equal_offline_decoding_with_the_option(tmp_path):
-    """A pipeline taking both windows over the readings present, under ``marginalise``: the
-    online detector (any chunk), the scripted decoder and the exported ONNX step give the offline
-    decoder's segments, and the features behind it are the pipeline's own."""
+@pytest.mark.parametrize("reach", [None, 6])
+def test_online_detector_and_exported_steps_equal_offline_decoding_with_the_option(tmp_path, reach):
+    """A pipeline taking both windows over the readings present (the minimum reaching back or
+    not), under ``marginalise``: the online detector (any chunk), the scripted decoder and the
+    exported ONNX step give the offline decoder's segments, and the features behind it are the
+    pipeline's own."""
     import dataclasses
 
     from deploy.deploy_helpers import RAW, make_recogniser, sample_frames
@@ -189,7 +254,7 @@ def test_online_detector_and_exported_steps_equal_offline_decoding_with_the_opti
     pipe = FeaturePipeline(
         [
             SelectSensors(["s0", "s2", "s3"]),
-            RollingMin(3, min_present=1),
+            RollingMin(3, min_present=1, reach=reach),
             Derivative(keep=True, window=3, min_present=2),
             Normalize(),
         ]

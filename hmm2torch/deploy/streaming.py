@@ -158,14 +158,14 @@ def network_tables(model, state_labels: Tensor, params=None, segment_pairs: Tens
 
 def context_frames(pipeline) -> int:
     """Raw frames of history the pipeline needs for one output frame (``window - 1`` per
-    Derivative and per RollingMin)."""
+    Derivative and per RollingMin, ``reach - 1`` for a RollingMin reaching back)."""
     steps = pipeline.config().get("steps", []) if hasattr(pipeline, "config") else []
     return max(
         1,
         sum(
             int(st.get("window", 2)) - 1
             if st.get("type") == "Derivative"
-            else int(st.get("window", 1)) - 1
+            else int(st.get("reach", st.get("window", 1))) - 1
             if st.get("type") == "RollingMin"
             else 0
             for st in steps
