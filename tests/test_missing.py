@@ -403,3 +403,57 @@ def test_gradient_training_with_missing_climbs_the_marginal_likelihood():
     after = float(model.log_likelihood(x, lengths, missing="marginalise").detach().sum())
     assert abs(history[0] - before / 21) < 1e-9  # the first step's objective: the marginal log-likelihood per frame
     assert after > before
+
+
+def test_full_covariance_marginals_and_statistics_for_every_count_of_missing_readings():
+    """Eight correlated dimensions (condition numbers near 1e4), frames with 0 to 8 readings
+    missing: the marginal densities equal the closed form, and the expected statistics the
+    conditional moments written with the covariance (x_m = mu_m + Sigma_mo Sigma_oo^-1 r_o, the
+    conditional covariance Sigma_mm - Sigma_mo Sigma_oo^-1 Sigma_om), frame by frame."""
+    rng = np.random.default_rng(7)
+    N, M, D = 2, 2, 8
+    base = random_mixture(rng, N, M, D, "full")
+    A = rng.normal(0, 1.0, (N, M, D, D))
+    cov = A @ np.swapaxes(A, -1, -2) + 1e-3 * np.eye(D)
+    mixture = type(base).from_params(
+        base.weights.detach().numpy(), base.means.detach().numpy(), cov, dtype=torch.float64
+    )
+    assert np.linalg.cond(cov.reshape(-1, D, D)).max() > 1e3
+    x = rng.normal(0, 1.5, (3 * (D + 1), D))
+    for f in range(x.shape[0]):
+        x[f, rng.permutation(D)[: f % (D + 1)]] = np.nan
+    xt = torch.from_numpy(x)
+    with torch.no_grad():
+        scores = mixture.score_missing(xt)
+    np.testing.assert_allclose(scores.log_prob.numpy(), _closed_form(mixture, x), rtol=1e-10, atol=1e-10)
+    weights = torch.from_numpy(rng.random((x.shape[0], N)))
+    stats = mixture.init_stats()
+    with torch.no_grad():
+        missing_readings.accumulate(mixture, stats, xt, ~torch.isnan(xt), weights)
+    w, mu = mixture.weights.detach().numpy(), mixture.means.detach().numpy()
+    occ, s1, s2 = np.zeros((N, M)), np.zeros((N, M, D)), np.zeros((N, M, D, D))
+    for f, xf in enumerate(x):
+        o, m = np.flatnonzero(~np.isnan(xf)), np.flatnonzero(np.isnan(xf))
+        for n in range(N):
+            mass = np.array([np.exp(_closed_form_component(w, mu, cov, n, k, xf, o)) for k in range(M)])
+            for k in range(M):
+                r = weights[f, n].item() * mass[k] / mass.sum()
+                c, filled, extra = cov[n, k], xf.copy(), np.zeros((D, D))
+                gain = c[np.ix_(m, o)] @ np.linalg.inv(c[np.ix_(o, o)]) if o.size else np.zeros((m.size, 0))
+                filled[m] = mu[n, k, m] + gain @ (xf[o] - mu[n, k, o])
+                extra[np.ix_(m, m)] = c[np.ix_(m, m)] - gain @ c[np.ix_(o, m)]
+                occ[n, k] += r
+                s1[n, k] += r * filled
+                s2[n, k] += r * (np.outer(filled, filled) + extra)
+    np.testing.assert_allclose(stats["occupancy"].numpy(), occ, rtol=1e-10)
+    np.testing.assert_allclose(stats["sum_x"].numpy(), s1, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(stats["sum_xx"].numpy(), s2, rtol=1e-8, atol=1e-8)
+
+
+def _closed_form_component(w, mu, cov, n, k, xf, o) -> float:
+    """log c_nk N(x_o; mu_o, Sigma_oo) of one frame, numpy float64."""
+    if o.size == 0:
+        return float(np.log(w[n, k]))
+    s, d = cov[n, k][np.ix_(o, o)], xf[o] - mu[n, k, o]
+    _, logdet = np.linalg.slogdet(s)
+    return float(np.log(w[n, k]) - 0.5 * (o.size * np.log(2 * np.pi) + logdet + d @ np.linalg.solve(s, d)))

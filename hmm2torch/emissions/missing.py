@@ -5,10 +5,14 @@ is). Policies (the ``missing`` keyword of the model's inference and training met
 ``"error"`` refuses a NaN (the default), ``"marginalise"`` integrates it out of the density:
 
 * diagonal and spherical covariances: the missing dimensions drop out of the sum;
-* full covariances: the Gaussian of the observed sub-vector, ``N(x_o; mu_o, Sigma_oo)``, with
-  frames grouped by missing pattern: the observed blocks of every pattern and component are
-  factorised in one batched Cholesky, the frames then whitened in chunks by their pattern's
-  factor (no loop over patterns);
+* full covariances: the Gaussian of the observed sub-vector, ``N(x_o; mu_o, Sigma_oo)``, through
+  the precision ``Lambda = Sigma^-1`` of each component and the small block ``Lambda_mm`` of the
+  missing readings (Schur complement): with ``r`` the residual ``x - mu`` set to 0 at the missing
+  entries and ``b = (Lambda r)_m``, ``r_o' Sigma_oo^-1 r_o = r' Lambda r - b' Lambda_mm^-1 b`` and
+  ``|Sigma_oo| = |Sigma| |Lambda_mm|``. Frames are grouped by their count m of missing
+  readings and by missing pattern: one batched Cholesky of the m x m blocks of every pattern
+  and component per count, the frames then taken in chunks (``Lambda r`` one batched product
+  per component; no loop over patterns);
 * mixtures: per component, then the log-sum over components;
 * a frame with nothing observed contributes log-density 0 (the integral of the whole density).
 
@@ -16,8 +20,9 @@ EM's statistics are the exact expected complete-data statistics given the observ
 component: the conditional mean ``x_m = mu_m + Sigma_mo Sigma_oo^-1 (x_o - mu_o)`` in the first
 moments, and in the second moments the outer product of that completed frame plus the
 conditional covariance ``Sigma_mm - Sigma_mo Sigma_oo^-1 Sigma_om`` of the missing block
-(diagonal / spherical: the missing entries take the mean and their variance). The M-step is the
-family's usual ``update`` on these statistics.
+(diagonal / spherical: the missing entries take the mean and their variance); with full
+covariances the same through the precision: ``x_m = mu_m - Lambda_mm^-1 b`` and the conditional
+covariance ``Lambda_mm^-1``. The M-step is the family's usual ``update`` on these statistics.
 
 Fully observed input never reaches this module (the callers take their usual path), so its
 results stay bit-identical to the path without a missing policy.
@@ -105,16 +110,66 @@ def _diag_variances(mixture: nn.Module, dt: torch.dtype) -> torch.Tensor:
     return var
 
 
-def _masked_cholesky(cov: torch.Tensor, patterns: torch.Tensor) -> torch.Tensor:
-    """Cholesky factors (P, K, D, D) of every component's covariance ``cov (K, D, D)`` restricted
-    to each pattern's observed block, the missing rows and columns replaced by the identity:
-    its determinant is that of Sigma_oo and, on residuals that are 0 at the missing entries,
-    its inverse acts as Sigma_oo^-1. One batched factorisation for all patterns."""
-    present = patterns.to(cov.dtype)  # (P, D)
-    keep = present[:, :, None] * present[:, None, :]  # (P, D, D)
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    masked = cov[None] * keep[:, None] + (eye * (1.0 - present)[:, None, :])[:, None]
-    return torch.linalg.cholesky(masked)
+class _MissingBlocks:
+    """The frames of one count m (1 <= m < D) of missing readings, grouped by pattern, and
+    every pattern's and component's block of the precision at its missing readings.
+
+    ``rows (F_m,)``: the frames' rows in the caller's frames; ``missing (P, m)``: each pattern's
+    missing dimensions (ascending); ``pattern_of (F_m,)``; ``whiten (P, K, m, m)``: the inverse of
+    the lower Cholesky factor C of ``Lambda_mm`` (so ``Lambda_mm^-1 = whiten' whiten``);
+    ``half_logdet (P, K)``: ``log |C| = 0.5 log |Lambda_mm|``."""
+
+    def __init__(self, rows: torch.Tensor, observed: torch.Tensor, precision: torch.Tensor) -> None:
+        patterns, self.pattern_of = group_patterns(observed)
+        P, D = patterns.shape
+        m = D - int(patterns[0].sum())
+        self.rows, self.m = rows, m
+        self.missing = (~patterns).nonzero()[:, 1].reshape(P, m)
+        block = precision[:, self.missing[:, :, None], self.missing[:, None, :]].transpose(0, 1)  # (P, K, m, m)
+        chol = torch.linalg.cholesky(block)
+        eye = torch.eye(m, dtype=block.dtype, device=block.device).expand_as(chol)
+        self.whiten = torch.linalg.solve_triangular(chol, eye, upper=False)
+        self.half_logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+
+    def missing_of(self, s: int, e: int, n_components: int) -> torch.Tensor:
+        """(f, K, m) long: the missing dimensions of frames ``s:e`` of the group."""
+        return self.missing.index_select(0, self.pattern_of[s:e])[:, None, :].expand(-1, n_components, -1)
+
+
+def _missing_groups(observed: torch.Tensor, precision: torch.Tensor):
+    """The frames of ``observed (F, D)`` with some but not all readings missing, one
+    :class:`_MissingBlocks` per count of missing readings."""
+    n_missing = (~observed).sum(-1)
+    for m in torch.unique(n_missing).tolist():
+        if m == 0 or m == observed.shape[-1]:
+            continue
+        rows = (n_missing == m).nonzero().squeeze(1)
+        yield _MissingBlocks(rows, observed.index_select(0, rows), precision)
+
+
+def _precision(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cov (K, D, D)`` -> (precision (K, D, D), half log-determinant of cov (K,))."""
+    chol = torch.linalg.cholesky(cov)
+    return torch.cholesky_inverse(chol), torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+
+
+def _residual_terms(
+    x0: torch.Tensor,
+    present: torch.Tensor,
+    means: torch.Tensor,
+    precision: torch.Tensor,
+    group: _MissingBlocks,
+    s: int,
+    e: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Frames ``s:e`` of a group: the residuals ``r (f, K, D)`` (0 at the missing readings),
+    ``r' Lambda r (f, K)`` and ``z = whiten b (f, K, m)`` with ``b = (Lambda r)_m``."""
+    rows = group.rows[s:e]
+    resid = (x0.index_select(0, rows)[:, None, :] - means) * present.index_select(0, rows)[:, None, :]
+    u = torch.einsum("fkd,kde->fke", resid, precision)  # the precision is symmetric
+    b = torch.gather(u, 2, group.missing_of(s, e, means.shape[0]))
+    z = (group.whiten.index_select(0, group.pattern_of[s:e]) @ b[..., None]).squeeze(-1)
+    return resid, (resid * u).sum(-1), z
 
 
 def component_log_prob(mixture: nn.Module, x: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
@@ -153,19 +208,17 @@ def component_log_prob(mixture: nn.Module, x: torch.Tensor, observed: torch.Tens
     if incomplete.numel() == 0:
         return out
     x0, present, const = x0.index_select(0, incomplete), present.index_select(0, incomplete), const[incomplete]
-    patterns, pattern_of = group_patterns(observed.index_select(0, incomplete))
-    cov = mixture.covariances.double().reshape(K, D, D)
+    precision, half_logdet = _precision(mixture.covariances.double().reshape(K, D, D))
     means = mixture.means.double().reshape(K, D)
-    chol = _masked_cholesky(cov, patterns)  # (P, K, D, D)
-    eye = torch.eye(D, dtype=torch.float64, device=x.device).expand_as(chol)
-    whiten = torch.linalg.solve_triangular(chol, eye, upper=False)  # (P, K, D, D)
-    logdet = torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (P, K)
-    outs = []
-    for s, e in _chunks(x0.shape[0], K * D * D):
-        resid = (x0[s:e, None, :] - means) * present[s:e, None, :]  # (f, K, D), 0 where missing
-        z = (whiten.index_select(0, pattern_of[s:e]) @ resid[..., None]).squeeze(-1)
-        outs.append(-0.5 * (z * z).sum(-1) - logdet.index_select(0, pattern_of[s:e]))
-    comp = torch.cat(outs, 0) + const[:, None]
+    comp = x0.new_zeros(x0.shape[0], K)  # nothing observed: 0
+    for group in _missing_groups(observed.index_select(0, incomplete), precision):
+        for s, e in _chunks(group.rows.numel(), K * (2 * D + group.m * (group.m + 1))):
+            _, quad, z = _residual_terms(x0, present, means, precision, group, s, e)
+            logdet = half_logdet + group.half_logdet.index_select(0, group.pattern_of[s:e])  # 0.5 log |Sigma_oo|
+            rows = group.rows[s:e]
+            comp = comp.index_put(
+                (rows,), -0.5 * (quad - (z * z).sum(-1)) - logdet + const.index_select(0, rows)[:, None]
+            )
     return out.index_put((incomplete,), comp.to(dt).reshape(-1, N, M) + log_w)
 
 
@@ -183,11 +236,12 @@ def accumulate(
     components' posteriors within each state given the readings present (computed from the
     marginal densities when None; unused with one component).
 
-    Full covariances: per pattern and component, with ``Q`` the inverse of the observed block
-    embedded in D x D (zeros elsewhere), the completed frame is ``mu + Sigma Q (x - mu)_o`` (the
-    readings present, and the conditional mean of the missing ones) and the second moments add
-    ``Sigma - Sigma Q Sigma``, whose only nonzero block is the conditional covariance of the
-    missing readings."""
+    Full covariances: per pattern and component, with ``Lambda`` the precision, ``r`` the
+    residual ``x - mu`` set to 0 at the missing readings and ``b = (Lambda r)_m``, the completed
+    frame is the readings present and the conditional mean ``mu_m - Lambda_mm^-1 b`` of the
+    missing ones, and the second moments add the conditional covariance ``Lambda_mm^-1`` of the
+    missing block at its rows and columns (a frame with nothing observed: the component's mean
+    and covariance)."""
     N, M, D = mixture.n_states, mixture.n_components, mixture.n_features
     K = N * M
     x0 = torch.where(observed, frames, torch.zeros_like(frames)).double()
@@ -221,22 +275,43 @@ def accumulate(
         return
     r, x0, present, observed = (t.index_select(0, rows) for t in (r, x0, present, observed))
     cov = mixture.covariances.detach().double().reshape(K, D, D)
-    patterns, pattern_of = group_patterns(observed)
-    pres = patterns.double()  # (P, D)
-    keep = pres[:, :, None] * pres[:, None, :]
-    inverse_oo = torch.cholesky_inverse(_masked_cholesky(cov, patterns)) * keep[:, None]  # (P, K, D, D)
-    gain = cov[None] @ inverse_oo  # (P, K, D, D): Sigma Q
-    absent = 1.0 - pres
-    correction = (cov[None] - gain @ cov[None]) * (absent[:, :, None] * absent[:, None, :])[:, None]
-    pattern_weight = torch.zeros(patterns.shape[0], K, dtype=torch.float64, device=r.device).index_add(0, pattern_of, r)
-    stats["sum_xx"] += torch.einsum("pk,pkij->kij", pattern_weight, correction).reshape(N, M, D, D)
-    for s, e in _chunks(x0.shape[0], K * D * D):
-        resid = (x0[s:e, None, :] - means) * present[s:e, None, :]  # (f, K, D)
-        filled = means + (gain.index_select(0, pattern_of[s:e]) @ resid[..., None]).squeeze(-1)
-        completed = torch.where(observed[s:e, None, :], x0[s:e, None, :], filled)  # (f, K, D)
-        weighted = r[s:e, :, None] * completed
-        stats["sum_x"] += weighted.sum(0).reshape(N, M, D)
-        stats["sum_xx"] += torch.matmul(weighted.permute(1, 2, 0), completed.permute(1, 0, 2)).reshape(N, M, D, D)
+    precision, _ = _precision(cov)
+    nothing = (~observed.any(-1)).nonzero().squeeze(1)
+    if nothing.numel():  # nothing observed: the component's mean and covariance
+        rn = r.index_select(0, nothing).sum(0)  # (K,)
+        stats["sum_x"] += (rn[:, None] * means).reshape(N, M, D)
+        stats["sum_xx"] += (rn[:, None, None] * (cov + means[:, :, None] * means[:, None, :])).reshape(N, M, D, D)
+    sum_x = torch.zeros(K, D, dtype=torch.float64, device=r.device)
+    sum_xx = torch.zeros(K, D, D, dtype=torch.float64, device=r.device)
+    for group in _missing_groups(observed, precision):
+        # the conditional covariance Lambda_mm^-1 of each pattern's missing block, weighted by
+        # the pattern's frames, added at its rows and columns
+        conditional = group.whiten.transpose(-1, -2) @ group.whiten  # (P, K, m, m)
+        rg = r.index_select(0, group.rows)
+        pattern_weight = torch.zeros(conditional.shape[0], K, dtype=torch.float64, device=r.device)
+        pattern_weight = pattern_weight.index_add(0, group.pattern_of, rg)
+        weighted = (pattern_weight[:, :, None, None] * conditional).transpose(0, 1)  # (K, P, m, m)
+        cells = (group.missing[:, :, None] * D + group.missing[:, None, :]).reshape(-1)  # (P m m,)
+        sum_xx += (
+            torch.zeros(K, D * D, dtype=torch.float64, device=r.device)
+            .index_add(1, cells, weighted.reshape(K, -1))
+            .reshape(K, D, D)
+        )
+        for s, e in _chunks(group.rows.numel(), K * (3 * D + group.m * (group.m + 1))):
+            _, _, z = _residual_terms(x0, present, means, precision, group, s, e)
+            shift = -(group.whiten.index_select(0, group.pattern_of[s:e]).transpose(-1, -2) @ z[..., None]).squeeze(-1)
+            completed = torch.where(
+                observed.index_select(0, group.rows[s:e])[:, None, :],
+                x0.index_select(0, group.rows[s:e])[:, None, :],
+                means,
+            )
+            completed = completed.scatter_add(2, group.missing_of(s, e, K), shift)  # (f, K, D)
+            w = rg[s:e]
+            weighted_frames = w[:, :, None] * completed
+            sum_x += weighted_frames.sum(0)
+            sum_xx += torch.matmul(weighted_frames.permute(1, 2, 0), completed.permute(1, 0, 2))
+    stats["sum_x"] += sum_x.reshape(N, M, D)
+    stats["sum_xx"] += sum_xx.reshape(N, M, D, D)
 
 
 def observed_mean_var(x: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
