@@ -284,3 +284,21 @@ def test_online_detector_and_exported_steps_equal_offline_decoding_with_the_opti
     paths = export(rec, str(tmp_path / "m"), "det", max_lag=120, onnx_window=8)
     ev = load_detector(paths["metadata"], runtime="onnx", missing="marginalise").run(x.numpy(), chunk=13)
     assert [(e.label, e.start, e.end) for e in ev] == offline
+
+
+def _features_steps(overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose("recognize", overrides=overrides)
+    return OmegaConf.to_container(cfg.features, resolve=True)["steps"], cfg
+
+
+def test_the_rover_dropouts_experiment_takes_the_slope_over_the_readings_present():
+    """rover_8's features with ``min_present: 6`` added to the derivative, nothing else; dropouts
+    in every run, the three ways compared."""
+    clean, clean_cfg = _features_steps(["experiment=rover_8_seeds"])
+    dropouts, cfg = _features_steps(["experiment=rover_8_dropouts"])
+    expected = [{**s, "min_present": 6} if s["_target_"] == "hmm2torch.features.Derivative" else s for s in clean]
+    assert dropouts == expected and any(s["_target_"] == "hmm2torch.features.Derivative" for s in clean)
+    assert cfg.corpus.faults.enabled and list(cfg.corpus.faults.kinds) == ["dropout"]
+    assert cfg.missing == "marginalise" and list(cfg.compare.missing) == ["marginalise", "drop_frames", "impute_mean"]
+    assert cfg.corpus.n_test == clean_cfg.corpus.n_test and cfg.seeds == clean_cfg.seeds
