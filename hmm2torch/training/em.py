@@ -29,7 +29,7 @@ from torch import Tensor
 
 from ..emissions import kmeans
 from ..emissions.gaussian import GaussianMixture, score_many, update_many
-from .. import inference
+from .. import inference, kernels_many
 from ..inference import TransitionProbs
 from ..io_utils import short_repr
 from ..validation import check_log_densities
@@ -227,6 +227,7 @@ def accumulate(
     validate: bool = True,
     scores=None,
     missing: str = "error",
+    counts: inference.ExpectedCounts | None = None,
 ) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
@@ -236,7 +237,9 @@ def accumulate(
     synchronisation on the torch backend (Baum-Welch). ``scores``: ``model.emission.score(x)``
     when the caller has it already (``_e_step_many``; fully observed frames only).
     ``missing="marginalise"``: NaN readings are integrated out of the densities and the emission
-    adds their expected statistics (``Emission.score_missing``)."""
+    adds their expected statistics (``Emission.score_missing``). ``counts``: the Baum-Welch
+    recursion's ``inference.expected_counts`` on ``scores`` when the caller has it already
+    (``_e_step_many``, several models in one kernel call)."""
     if validate:
         x, lengths, has_missing = missing_readings.check_sequences_missing(
             x, lengths, model.emission.n_features, model.dtype, model.device, missing
@@ -251,9 +254,9 @@ def accumulate(
     # the densities once: the recursion runs on them, the emission's statistics reuse them
     if scores is None:
         scores = model.emission.score_missing(x) if missing == "marginalise" else model.emission.score(x)
-    params = model.log_params()
     if algorithm == "baum_welch":
-        counts = inference.expected_counts(params, scores.log_prob, lengths)
+        if counts is None:
+            counts = inference.expected_counts(model.log_params(), scores.log_prob, lengths)
         log_lik = counts.log_lik.double()
         stats.start += counts.start_counts
         stats.trans1 += model.structure_on(model.device).dense_pairs(counts.trans1_counts)
@@ -263,7 +266,7 @@ def accumulate(
         gamma = counts.state_posteriors
     else:
         check_log_densities(scores.log_prob, x, lengths)
-        best_paths = inference.viterbi(params, scores.log_prob, lengths)
+        best_paths = inference.viterbi(model.log_params(), scores.log_prob, lengths)
         log_lik = best_paths.log_prob.double()
         path_counts = counts_from_paths(best_paths.states, lengths, model.structure_on(model.device))
         stats.start += path_counts.start
@@ -301,10 +304,12 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
     return stats
 
 
+@torch.no_grad()
 def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> list[HMM2Stats]:
     """``_e_step`` of several models, batch index by batch index: the densities of every
-    model's batch in one kernel call (``gaussian.score_many``), then each model's recursion
-    and statistics on them."""
+    model's batch in one kernel call (``gaussian.score_many``), the Baum-Welch recursion of the
+    models of one pair structure in one lane kernel call (``kernels_many.expected_counts_many``),
+    then each model's statistics on them."""
     stats = [new_stats(m) for m in models]
     for j in range(max(len(d.batches) for d in data)):
         members = [c for c, d in enumerate(data) if j < len(d.batches)]
@@ -314,11 +319,46 @@ def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> lis
             scores = score_many(emissions, [data[c].batches[j][0] for c in members])
         else:
             scores = [None] * len(members)
-        for c, sc in zip(members, scores):
+        counts = [None] * len(members)
+        if algorithm == "baum_welch" and len(members) > 1:
+            for i, c in enumerate(members):
+                if scores[i] is None:
+                    scores[i] = _score(models[c], data[c].batches[j][0], data[c].has_missing)
+            counts = _counts_many([models[c] for c in members], scores, [data[c].batches[j][1] for c in members])
+        for c, sc, cnt in zip(members, scores, counts):
             xb, lb = data[c].batches[j]
             missing = "marginalise" if data[c].has_missing else "error"
-            accumulate(models[c], stats[c], xb, lb, algorithm, validate=False, scores=sc, missing=missing)
+            accumulate(models[c], stats[c], xb, lb, algorithm, validate=False, scores=sc, missing=missing, counts=cnt)
     return stats
+
+
+def _score(model, x: Tensor, has_missing: bool):
+    """What ``accumulate`` scores a batch with: the marginal densities under missing readings."""
+    return model.emission.score_missing(x) if has_missing else model.emission.score(x)
+
+
+def _counts_many(models: Sequence, scores: Sequence, lengths: Sequence[Tensor]) -> list:
+    """The Baum-Welch recursion of several models, each on its own batch: the models of one
+    pair structure whose batches the lane kernel serves in one call
+    (``kernels_many.expected_counts_many``, equal to each model's own ``expected_counts``);
+    None for a model left alone (``accumulate`` runs its recursion)."""
+    counts: list = [None] * len(models)
+    groups: dict[tuple, list[int]] = {}
+    params = []
+    for i, (model, sc) in enumerate(zip(models, scores)):
+        p = model.log_params()
+        params.append(p)
+        if kernels_many.lanes_serve(sc.log_prob) and inference.resolve_backend("auto", p, sc.log_prob) == "numba":
+            groups.setdefault((kernels_many.structure_key(p), sc.log_prob.dtype), []).append(i)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        joint = kernels_many.expected_counts_many(
+            [params[i] for i in members], [scores[i].log_prob for i in members], [lengths[i] for i in members]
+        )
+        for i, cnt in zip(members, joint):
+            counts[i] = cnt
+    return counts
 
 
 # --------------------------------------------------------------------------------- M-step
