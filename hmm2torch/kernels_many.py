@@ -25,6 +25,7 @@ from . import inference, kernels
 from .inference import ExpectedCounts, HMM2Params
 from .kernels import LANES, _lanes_backward_chunk, _lanes_forward_chunk, _lanes_layout
 from .numba_jit import jit as _jit
+from .structure import PairStructure
 from .numba_jit import prange as _prange
 
 
@@ -174,9 +175,8 @@ def lanes_serve(log_obs: torch.Tensor) -> bool:
     )
 
 
-def structure_key(params: HMM2Params) -> tuple:
-    """Models with equal keys share every index table of the pair chart."""
-    s = params.structure
+def structure_key(s: PairStructure) -> tuple:
+    """Structures with equal keys share every index table of the pair chart."""
     return (s.n_states, s.pairs.cpu().numpy().tobytes(), s.triples.cpu().numpy().tobytes())
 
 
@@ -186,15 +186,15 @@ def expected_counts_many(
 ) -> list[ExpectedCounts]:
     """``inference.expected_counts`` of several models, each on its own batch ``log_obs[g]
     (B_g, T_g, N)`` with ``lengths[g] (B_g,)``, in one lane kernel call. Every model must have
-    the structure of the first (``structure_key``) and a batch the lane kernel serves
+    the pair structure of the first (``structure_key``) and a batch the lane kernel serves
     (``lanes_serve``), all batches of one dtype. Equal to calling ``expected_counts`` model by
     model."""
     G = len(params)
     if not (G == len(log_obs) == len(lengths)) or G == 0:
         raise ValueError("params: expected one or more models, as many as log_obs and lengths")
-    key = structure_key(params[0])
+    key = structure_key(params[0].structure)
     for g in range(G):
-        if structure_key(params[g]) != key:
+        if structure_key(params[g].structure) != key:
             raise ValueError(f"params[{g}]: expected the pair structure of params[0]")
         if not lanes_serve(log_obs[g]) or log_obs[g].dtype != log_obs[0].dtype:
             raise ValueError(

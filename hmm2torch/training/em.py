@@ -349,7 +349,7 @@ def _counts_many(models: Sequence, scores: Sequence, lengths: Sequence[Tensor]) 
         p = model.log_params()
         params.append(p)
         if kernels_many.lanes_serve(sc.log_prob) and inference.resolve_backend("auto", p, sc.log_prob) == "numba":
-            groups.setdefault((kernels_many.structure_key(p), sc.log_prob.dtype), []).append(i)
+            groups.setdefault((kernels_many.structure_key(p.structure), sc.log_prob.dtype), []).append(i)
     for members in groups.values():
         if len(members) < 2:
             continue
@@ -411,12 +411,14 @@ def m_update_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: "EMConfig",
         perturb=cfg.split_perturb,
     )
     by_model = dict(zip(mixtures, emission_reports))
+    transitions = _update_transitions_many([models[c] for c in mixtures], [stats[c] for c in mixtures], cfg)
+    by_model_t = dict(zip(mixtures, transitions))
     reports = []
     for c, (model, s, floor) in enumerate(zip(models, stats, floors)):
         if c not in batched:
             reports.append(m_update(model, s, cfg, floor))
             continue
-        skipped_rows, bad_t = _update_transitions(model, s, cfg)
+        skipped_rows, bad_t = by_model_t[c]
         rep = dict(by_model[c])
         rep["skipped_rows"] = skipped_rows
         rep["non_finite"] = rep["non_finite"] + bad_t
@@ -436,6 +438,114 @@ def _update_transitions(model, stats: HMM2Stats, cfg: "EMConfig") -> tuple[Tenso
     ok_t = bad_t == 0
     model.write_transitions(TransitionProbs(*[torch.where(ok_t, n, o) for n, o in zip(new, old)]))
     return skipped_rows, bad_t
+
+
+def _update_transitions_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: "EMConfig") -> list[tuple]:
+    """``_update_transitions`` of several models: those of one pair structure, end mode and
+    device re-estimated together (``_mstep_transitions_many``: every count of shape (G, ...)),
+    each model keeping its own all-or-nothing write; the others one by one. Returns (skipped
+    rows, non-finite values) per model."""
+    out: list = [None] * len(models)
+    groups: dict[tuple, list[int]] = {}
+    for c, model in enumerate(models):
+        key = (kernels_many.structure_key(model.structure), model.end, str(model.device))
+        groups.setdefault(key, []).append(c)
+    for members in groups.values():
+        if len(members) < 2:
+            for c in members:
+                out[c] = _update_transitions(models[c], stats[c], cfg)
+            continue
+        first = models[members[0]]
+        exits = first.end == "exit"
+        olds = [models[c].transition_probs() for c in members]
+        group_stats = [stats[c] for c in members]
+        if cfg.transition_pseudocount > 0:
+            group_stats = [
+                with_pseudocounts(st, old, cfg.transition_pseudocount, exits) for st, old in zip(group_stats, olds)
+            ]
+        old = TransitionProbs(*[torch.stack(t) for t in zip(*olds)])
+        counts = [torch.stack([getattr(st, k) for st in group_stats]) for k in ("start", "trans1", "trans2")]
+        ends = [torch.stack([getattr(st, k) for st in group_stats]) for k in ("end1", "end2")]
+        new, skipped_rows = _mstep_transitions_many(
+            *counts, *ends, old, first.structure_on(first.device), cfg.normalization, exits
+        )
+        G = len(members)
+        bad_t = sum((~torch.isfinite(t)).reshape(G, -1).sum(1) for t in new)
+        for g, c in enumerate(members):
+            ok_t = bad_t[g] == 0
+            models[c].write_transitions(TransitionProbs(*[torch.where(ok_t, n[g], o[g]) for n, o in zip(new, old)]))
+            out[c] = (skipped_rows[g], bad_t[g])
+    return out
+
+
+def _group_normalise_many(
+    counts: Tensor,
+    group: Tensor,
+    n_groups: int,
+    extra: Tensor | None,
+    old: Tensor,
+    old_extra: Tensor | None,
+    min_count: float,
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """``stats._group_normalise`` of G count vectors at once: counts, old (G, K) within groups
+    ``group (K,)``, extra, old_extra (G, n_groups) or None. Returns the new values (G, K), the
+    new extra and the groups kept per vector (G,)."""
+    G = counts.shape[0]
+    tot = counts.new_zeros(G, n_groups).index_add(1, group, counts)
+    if extra is not None:
+        tot = tot + extra
+    keep = (tot <= 0) | (tot < min_count)
+    safe = torch.where(keep, torch.ones_like(tot), tot)
+    new = torch.where(keep[:, group], old.to(counts), counts / safe[:, group])
+    new_extra = None
+    if extra is not None:
+        new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
+    live = counts.new_zeros(G, n_groups).index_add(1, group, old.to(counts)) > 0
+    return new, new_extra, (keep & live).sum(1)
+
+
+def _mstep_transitions_many(
+    start: Tensor,
+    trans1: Tensor,
+    trans2: Tensor,
+    end1: Tensor,
+    end2: Tensor,
+    old: TransitionProbs,
+    structure,
+    normalization: str,
+    exits: bool,
+) -> tuple[TransitionProbs, Tensor]:
+    """``stats.mstep_transitions`` (``min_count`` 0) of G models of one structure: counts
+    start (G, N), trans1 (G, N, N), trans2 (G, K), end1 (G, N), end2 (G, P) and old values
+    stacked the same way. Returns the new probabilities (stacked) and the rows kept per model
+    (G,)."""
+    if normalization not in NORMALIZATIONS:
+        raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    s = structure
+    dev = trans2.device
+    G = trans2.shape[0]
+    N, P = s.n_states, s.n_pairs
+    src, pj, tri = s.src.to(dev), s.pairs[:, 1].to(dev), s.triples.to(dev)
+    zero_group = torch.zeros(N, dtype=torch.long, device=dev)
+    new_start, _, skipped = _group_normalise_many(start, zero_group, 1, None, old.start, None, 0.0)
+    rows = torch.arange(N, device=dev)[:, None].expand(N, N).reshape(-1)
+    if normalization == "second_order":
+        t2, e2, k2 = _group_normalise_many(trans2, src, P, end2 if exits else None, old.trans2, old.exit2, 0.0)
+        t1, e1, k1 = _group_normalise_many(
+            trans1.reshape(G, -1), rows, N, end1 if exits else None, old.trans1.reshape(G, -1), old.exit1, 0.0
+        )
+        t1 = t1.reshape(G, N, N)
+        skipped = skipped + k1 + k2
+    else:
+        pooled = trans1.reshape(G, -1).index_add(1, tri[:, 1] * N + tri[:, 2], trans2)
+        pooled_end = end1.index_add(1, pj, end2) if exits else None
+        a, e1, k1 = _group_normalise_many(pooled, rows, N, pooled_end, old.trans1.reshape(G, -1), old.exit1, 0.0)
+        t1 = a.reshape(G, N, N)
+        t2 = t1[:, tri[:, 1], tri[:, 2]]
+        e2 = e1[:, pj] if exits else None
+        skipped = skipped + k1
+    new = TransitionProbs(new_start, t1, t2, e1 if exits else old.exit1, e2 if exits else old.exit2)
+    return new, skipped
 
 
 def _read_back(stats: HMM2Stats, report: dict[str, Tensor] | None) -> tuple[dict, StepReport | None]:

@@ -79,19 +79,24 @@ def _structures():
     return [random_model(N, 3, 2, ct, topo, end=end, seed=20 + c) for c, (N, ct, topo, end) in enumerate(specs)]
 
 
-def test_fit_many_of_several_structures_equals_each_fit():
+@pytest.mark.parametrize("normalization, algorithm", (("second_order", "baum_welch"), ("first_order", "viterbi")))
+def test_fit_many_of_several_structures_equals_each_fit(normalization, algorithm):
+    """Also the transitions' M-step batched over the models of one structure and end mode
+    (with the Viterbi default pseudo-counts and the first-order normalisation)."""
     torch.manual_seed(3)
     together = _structures()
     alone = copy.deepcopy(together)
     data = [sample(m, n=40 + 3 * c, min_len=4, max_len=25, seed=50 + c) for c, m in enumerate(together)]
     options = dict(init="none", n_iter=2, tol=0.0, batch_size=36, min_component_occupancy=1.0)
+    options.update(normalization=normalization, algorithm=algorithm)
     results = fit_many(together, [x for x, _ in data], [ln for _, ln in data], **options)
     for c, (model, (x, ln)) in enumerate(zip(alone, data)):
         ref = fit(model, x, ln, **options)
         np.testing.assert_allclose(results[c].log_likelihoods, ref.log_likelihoods, rtol=1e-10)
         for key, value in model.state_dict().items():
             torch.testing.assert_close(together[c].state_dict()[key], value, rtol=1e-10, atol=1e-10, msg=key)
-        got, want = e_step(together[c], x, ln), e_step(model, x, ln)
+        assert results[c].history == ref.history
+        got, want = e_step(together[c], x, ln, algorithm), e_step(model, x, ln, algorithm)
         for name in ("start", "trans1", "trans2", "end1", "end2", "log_lik", "n_frames", "n_seqs"):
             torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=1e-10, atol=1e-10, msg=name)
         for name, value in want.emission.items():
