@@ -3,8 +3,8 @@
 1. seconds per EM iteration: hmm2torch (10 class models x 5 states x 16-D full-covariance
    mixtures, second-order, trained as one job) vs hmmlearn's GMMHMM fitting the first-order
    equivalent of every model on the same data (50,000 frames in total); with ``--device cuda``
-   also the same fit on the GPU; below 40x, followed by the iteration split by kernel on both
-   sides (``--only hmmlearn-parts`` prints that split alone);
+   also the same fit on the GPU; followed by the iteration split by kernel on both sides
+   (``--only hmmlearn-parts`` prints that split alone);
 2. one EM iteration of hmm2torch vs dynamax's ``GaussianHMM.fit_em`` on the pair expansion (a
    first-order HMM over the chart's pairs) of one ergodic model, same data;
 3. ``fit`` of a sparse left-right model (B sequences, two sizes of N): seconds per iteration and
@@ -304,8 +304,8 @@ def em_vs_hmmlearn(args) -> list[str]:
             gpu = (time.perf_counter() - t0) / args.iters
             rows.append(f"| hmm2torch fit_many | second-order (HMM2) | cuda | {gpu:.3f} | {theirs / gpu:.1f}x |")
     rows.append(f"final per-frame log-likelihood (hmm2torch): {sum(r.log_likelihoods[-1] for r in res) / total:.4f}")
-    if theirs / ours < 40:  # short of 40x: where each side's time goes
-        rows += [""] + em_kernel_breakdown(args)
+    rows.append(f"one EM iteration: {theirs / ours:.1f}x hmmlearn (target >= 40x), 1-min load {os.getloadavg()[0]:.1f}")
+    rows += [""] + em_kernel_breakdown(args)  # where each side's time goes
     return rows
 
 
@@ -313,8 +313,9 @@ def em_kernel_breakdown(args) -> list[str]:
     """One EM iteration of the hmmlearn case split by kernel, ours and hmmlearn's, each part
     timed around its own calls (medians over ``--repeat`` iterations, ms for all models).
     Ours: densities and component responsibilities (one fused pass for every model,
-    ``score_many``), the forward-backward recursion (``expected_counts``, per model), the
-    weighted moments (``accumulate``, per model) and the batched M-step. hmmlearn GMMHMM
+    ``score_many``), the forward-backward recursion (every model in one lane kernel call,
+    ``kernels_many.expected_counts_many``), the weighted moments (``accumulate``, per model)
+    and the batched M-step. hmmlearn GMMHMM
     (log implementation): the state log-densities (``_compute_log_likelihood``), the
     forward-backward recursion and posteriors (the rest of ``_fit_log``), the responsibilities,
     moments and transition counts (``_accumulate_sufficient_statistics``) and the M-step."""
@@ -322,11 +323,10 @@ def em_kernel_breakdown(args) -> list[str]:
 
     from hmmlearn.hmm import GMMHMM
 
-    from hmm2torch import inference
     from hmm2torch.emissions.gaussian import score_many
     from hmm2torch.training import fit_many
     from hmm2torch.training.build import build_emission, build_model
-    from hmm2torch.training.em import EMConfig, _prepare_data, compute_floor, m_update_many, new_stats
+    from hmm2torch.training.em import EMConfig, _counts_many, _prepare_data, compute_floor, m_update_many, new_stats
 
     C, N, D, M = args.models, args.states, args.dim, args.mix
     data, n_seq = _class_data(C, N, D, M, args.frames, args.seq_len)
@@ -347,11 +347,11 @@ def em_kernel_breakdown(args) -> list[str]:
                 t0 = time.perf_counter()
                 scores = score_many([m.emission for m in models], [d.batches[j][0] for d in prepared])
                 part["densities + responsibilities"] += time.perf_counter() - t0
-                for m, d, sc, st_ in zip(models, prepared, scores, stats):
+                t0 = time.perf_counter()
+                joint = _counts_many(models, scores, [d.batches[j][1] for d in prepared])
+                part["recursion"] += time.perf_counter() - t0
+                for m, d, sc, st_, counts in zip(models, prepared, scores, stats, joint):
                     xb, lb = d.batches[j]
-                    t0 = time.perf_counter()
-                    counts = inference.expected_counts(m.log_params(), sc.log_prob, lb)
-                    part["recursion"] += time.perf_counter() - t0
                     B, T, _ = xb.shape
                     t0 = time.perf_counter()
                     gamma = counts.state_posteriors.reshape(B * T, N).to(torch.float64)
