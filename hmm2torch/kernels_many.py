@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from . import inference, kernels
+from . import density_kernels, inference, kernels
 from .inference import ExpectedCounts, HMM2Params
 from .kernels import LANES, _lanes_backward_chunk, _lanes_forward_chunk, _lanes_layout
 from .numba_jit import jit as _jit
@@ -324,3 +324,47 @@ def _counts_of_model(params, tb, log_obs, lengths, o, chunks: slice, ll_s, lossy
         torch.from_numpy(last[good].sum(0)).to(**f64),
         params.structure,
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Weighted moments of several mixtures: ``density_kernels.mixture_moments`` (its serial
+# twin, so each mixture's sums are those of its own serial call) with the mixtures shared out
+# over the threads.
+
+_moments_serial = density_kernels.mixture_moments.serial
+
+
+@_jit
+def mixture_moments_many(xs, center, state_weights, resps, n_parts, full, s0, s1, s2):
+    """``density_kernels.mixture_moments`` of G mixtures, one per thread at a time: xs[g]
+    (F_g, D), state_weights[g] (F_g, N), resps[g] (F_g, N, M) or no rows (typed lists),
+    n_parts (G,) each mixture's accumulators; adds s0[g] (K,), s1[g] (K, D), s2[g] (K, D, E)."""
+    for g in _prange(len(xs)):
+        _moments_serial(xs[g], center, state_weights[g], resps[g], n_parts[g], full, s0[g], s1[g], s2[g])
+
+
+def mixture_statistics_many(
+    xs: Sequence[np.ndarray], state_weights: Sequence[np.ndarray], resps: Sequence[np.ndarray | None], full: bool
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``density_kernels.mixture_statistics`` (raw moments, center 0) of several mixtures of
+    one shape (features D, states N, components M, frames' dtype), each on its own frames
+    ``xs[g] (F_g, D)`` with state weights (F_g, N) and responsibilities (F_g, N, M) or None,
+    in one call: the mixtures over the threads, each mixture's sums in its own serial pass."""
+    from numba.typed import List
+
+    G = len(xs)
+    D = xs[0].shape[1]
+    N = state_weights[0].shape[1]
+    M = 1 if resps[0] is None else resps[0].shape[2]
+    K = N * M
+    E = D if full else 1
+    s0, s1, s2 = np.zeros((G, K)), np.zeros((G, K, D)), np.zeros((G, K, D, E))
+    empty = np.zeros((0, N, 1), dtype=np.float64)
+    frames = List([np.ascontiguousarray(x) for x in xs])
+    weights = List([np.ascontiguousarray(w) for w in state_weights])
+    within = List([empty if r is None else np.ascontiguousarray(r, dtype=np.float64) for r in resps])
+    n_parts = np.array([max(1, min(16, x.shape[0] // 2048)) for x in xs], dtype=np.int64)
+    work = sum(float(x.shape[0]) for x in xs) * K * D * ((D + 1) / 2 if full else 1)
+    run = kernels.launch(mixture_moments_many, work, G)
+    run(frames, np.zeros(D), weights, within, n_parts, full, s0, s1, s2)
+    return [(s0[g], s1[g], s2[g]) for g in range(G)]

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .. import density_kernels, kernels
+from .. import density_kernels, kernels, kernels_many
 from . import gaussian_grad
 from ..validation import as_tensor, check_finite, check_probabilities
 from .base import Emission, EmissionScores
@@ -507,6 +507,67 @@ def score_many(mixtures: list[GaussianMixture], xs: list[torch.Tensor]) -> list[
         for g, (log_prob, responsibilities) in zip(members, results):
             scores[g] = EmissionScores(log_prob, responsibilities)
     return scores
+
+
+@torch.no_grad()
+def accumulate_many(
+    mixtures: list[GaussianMixture],
+    stats: list[dict[str, torch.Tensor]],
+    frames: list[torch.Tensor],
+    state_weights: list[torch.Tensor],
+    scores: list[EmissionScores | None],
+) -> None:
+    """``GaussianMixture.accumulate`` of several mixtures, each on its own frames
+    (``frames[g] (F_g, D)``, ``state_weights[g] (F_g, N)``, ``scores[g]`` as ``accumulate``
+    takes them): the fully observed ones of one shape (states, components, features,
+    covariance type, frames' dtype) that the moments kernel serves in one call
+    (``kernels_many.mixture_statistics_many``, the mixtures over the threads); the others one
+    by one. Equal to accumulating each mixture on its own."""
+    if not (len(mixtures) == len(stats) == len(frames) == len(state_weights) == len(scores)):
+        raise ValueError("mixtures: expected as many mixtures as statistics, frames, weights and scores")
+    groups: dict[tuple, list[int]] = {}
+    for g, (mixture, x, w, sc) in enumerate(zip(mixtures, frames, state_weights, scores)):
+        M = getattr(mixture, "n_components", 1)
+        served = (
+            type(mixture) is GaussianMixture
+            and mixture._use_kernel(x)
+            and x.dim() == 2
+            and x.shape[0] > 0
+            and tuple(x.shape) == (w.shape[0], mixture.n_features)
+            and tuple(w.shape) == (x.shape[0], mixture.n_states)
+            and (sc is None or sc.observed is None)
+            and (M == 1 or (sc is not None and sc.within_state is not None))
+        )
+        if not served:
+            mixture.accumulate(stats[g], x, w, sc)
+            continue
+        key = (mixture.n_states, M, mixture.n_features, mixture.covariance_type, x.dtype)
+        groups.setdefault(key, []).append(g)
+    for (N, M, _, covariance_type, _), members in groups.items():
+        if len(members) < 2:
+            g = members[0]
+            mixtures[g].accumulate(stats[g], frames[g], state_weights[g], scores[g])
+            continue
+        resps = []
+        for g in members:
+            within = scores[g].within_state if M > 1 else None
+            if within is not None and within.numel() != frames[g].shape[0] * N * M:
+                raise ValueError(
+                    f"scores[{g}]: expected the component responsibilities of {frames[g].shape[0]} frames "
+                    f"({N} states x {M} components), got shape {tuple(within.shape)}"
+                )
+            resps.append(None if within is None else within.detach().reshape(-1, N, M).numpy())
+        sums = kernels_many.mixture_statistics_many(
+            [frames[g].detach().numpy() for g in members],
+            [state_weights[g].detach().numpy() for g in members],
+            resps,
+            covariance_type == "full",
+        )
+        for g, (s0, s1, s2) in zip(members, sums):
+            st = stats[g]
+            st["occupancy"] += torch.from_numpy(s0).reshape(st["occupancy"].shape)
+            st["sum_x"] += torch.from_numpy(s1).reshape(st["sum_x"].shape)
+            st["sum_xx"] += torch.from_numpy(s2).reshape(st["sum_xx"].shape)
 
 
 # ---------------------------------------------------------------------- M-step over mixtures

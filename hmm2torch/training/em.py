@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
-from ..emissions.gaussian import GaussianMixture, score_many, update_many
+from ..emissions.gaussian import GaussianMixture, accumulate_many, score_many, update_many
 from .. import inference, kernels_many
 from ..inference import TransitionProbs
 from ..io_utils import short_repr
@@ -228,6 +228,7 @@ def accumulate(
     scores=None,
     missing: str = "error",
     counts: inference.ExpectedCounts | None = None,
+    emission_work: list | None = None,
 ) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
@@ -239,7 +240,10 @@ def accumulate(
     ``missing="marginalise"``: NaN readings are integrated out of the densities and the emission
     adds their expected statistics (``Emission.score_missing``). ``counts``: the Baum-Welch
     recursion's ``inference.expected_counts`` on ``scores`` when the caller has it already
-    (``_e_step_many``, several models in one kernel call)."""
+    (``_e_step_many``, several models in one kernel call). ``emission_work``: a list that
+    receives (frames, state weights, scores) for the caller to accumulate the emission's
+    statistics (``_e_step_many``: the mixtures of several models in one call) instead of
+    ``Emission.accumulate`` here."""
     if validate:
         x, lengths, has_missing = missing_readings.check_sequences_missing(
             x, lengths, model.emission.n_features, model.dtype, model.device, missing
@@ -280,7 +284,11 @@ def accumulate(
     stats.log_lik += torch.where(usable, log_lik, torch.zeros_like(log_lik)).sum()
     stats.n_frames += torch.where(usable, lengths, torch.zeros_like(lengths)).sum().double()
     stats.n_seqs += usable.sum().double()
-    model.emission.accumulate(stats.emission, x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64), scores)
+    work = (x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64), scores)
+    if emission_work is not None:
+        emission_work.append(work)
+    else:
+        model.emission.accumulate(stats.emission, *work)
     return stats
 
 
@@ -309,7 +317,8 @@ def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> lis
     """``_e_step`` of several models, batch index by batch index: the densities of every
     model's batch in one kernel call (``gaussian.score_many``), the Baum-Welch recursion of the
     models of one pair structure in one lane kernel call (``kernels_many.expected_counts_many``),
-    then each model's statistics on them."""
+    the transition counts per model and the mixtures' moments in one kernel call
+    (``gaussian.accumulate_many``)."""
     stats = [new_stats(m) for m in models]
     for j in range(max(len(d.batches) for d in data)):
         members = [c for c, d in enumerate(data) if j < len(d.batches)]
@@ -325,10 +334,24 @@ def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> lis
                 if scores[i] is None:
                     scores[i] = _score(models[c], data[c].batches[j][0], data[c].has_missing)
             counts = _counts_many([models[c] for c in members], scores, [data[c].batches[j][1] for c in members])
+        work: list = [] if len(members) > 1 and all(type(e) is GaussianMixture for e in emissions) else None
         for c, sc, cnt in zip(members, scores, counts):
             xb, lb = data[c].batches[j]
             missing = "marginalise" if data[c].has_missing else "error"
-            accumulate(models[c], stats[c], xb, lb, algorithm, validate=False, scores=sc, missing=missing, counts=cnt)
+            accumulate(
+                models[c],
+                stats[c],
+                xb,
+                lb,
+                algorithm,
+                validate=False,
+                scores=sc,
+                missing=missing,
+                counts=cnt,
+                emission_work=work,
+            )
+        if work is not None:  # the mixtures' moments of every model in one kernel call
+            accumulate_many(emissions, [stats[c].emission for c in members], *[list(t) for t in zip(*work)])
     return stats
 
 

@@ -27,6 +27,19 @@ OPTIONS = dict(
 )
 
 
+def assert_same_history(got: list[dict], want: list[dict]) -> None:
+    """Equal safeguard counts and events; log-likelihoods equal to rounding (the moments of
+    several mixtures in one kernel call may round differently from each mixture's own)."""
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert g.keys() == w.keys()
+        for key, value in w.items():
+            if isinstance(value, float):
+                np.testing.assert_allclose(g[key], value, rtol=1e-12, err_msg=key)
+            else:
+                assert g[key] == value, key
+
+
 def _models():
     """Three full-covariance models (two shapes of N), one diagonal and one spherical."""
     specs = [(3, "full", "ergodic"), (4, "full", "left_right"), (3, "full", "ergodic"), (3, "diag", "ergodic")]
@@ -45,7 +58,7 @@ def test_fit_many_equals_the_per_model_loop(dead):
     for c, (model, (x, ln)) in enumerate(zip(alone, data)):
         ref = fit(model, x, ln, **options)
         np.testing.assert_allclose(results[c].log_likelihoods, ref.log_likelihoods, rtol=1e-12)
-        assert [h for h in results[c].history] == [h for h in ref.history]
+        assert_same_history(results[c].history, ref.history)
         for key, value in model.state_dict().items():
             torch.testing.assert_close(together[c].state_dict()[key], value, rtol=1e-12, atol=1e-12, msg=key)
     events = sum(h["reseeded_components"] + h["floored_variances"] for r in results for h in r.history)

@@ -14,6 +14,7 @@ from hmm2torch import inference, kernels_many
 from hmm2torch.training import e_step, fit, fit_many
 
 from conftest import random_model, sample
+from test_fit_many_batched import assert_same_history
 
 pytestmark = pytest.mark.skipif(not kernels_many.kernels.HAVE_NUMBA, reason="numba kernels")
 
@@ -95,7 +96,7 @@ def test_fit_many_of_several_structures_equals_each_fit(normalization, algorithm
         np.testing.assert_allclose(results[c].log_likelihoods, ref.log_likelihoods, rtol=1e-10)
         for key, value in model.state_dict().items():
             torch.testing.assert_close(together[c].state_dict()[key], value, rtol=1e-10, atol=1e-10, msg=key)
-        assert results[c].history == ref.history
+        assert_same_history(results[c].history, ref.history)
         got, want = e_step(together[c], x, ln, algorithm), e_step(model, x, ln, algorithm)
         for name in ("start", "trans1", "trans2", "end1", "end2", "log_lik", "n_frames", "n_seqs"):
             torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=1e-10, atol=1e-10, msg=name)
@@ -119,3 +120,30 @@ def test_fit_many_runs_each_structure_in_one_recursion_call(monkeypatch):
     # per E-step (the first + 2 iterations): the ergodic 3-state group (3 models) and the
     # left-right 4-state group (2 models)
     assert sorted(calls) == sorted([3, 2] * 3)
+
+
+def test_accumulate_many_equals_each_mixture_alone():
+    """The moments of several mixtures in one kernel call (the shapes grouped: full and
+    diagonal, one and two components; a lone shape and scores without responsibilities take
+    the mixture's own ``accumulate``) equal each mixture's own statistics."""
+    from hmm2torch.emissions.gaussian import accumulate_many
+
+    torch.manual_seed(5)
+    specs = [(3, 2, "full"), (3, 2, "full"), (3, 1, "diag"), (3, 1, "diag"), (3, 2, "full"), (2, 2, "spherical")]
+    models = [random_model(N, 3, M, ct, seed=30 + c) for c, (N, M, ct) in enumerate(specs)]
+    gen = torch.Generator().manual_seed(6)
+    frames = [torch.randn(4100 + 500 * c, 3, generator=gen, dtype=torch.float64) for c in range(len(models))]
+    weights = [torch.rand(x.shape[0], m.n_states, generator=gen, dtype=torch.float64) for x, m in zip(frames, models)]
+    with torch.no_grad():
+        scores = [m.emission.score(x) for m, x in zip(models, frames)]
+    scores[4] = None  # the mixture scores its frames itself
+    together = [m.emission.init_stats() for m in models]
+    accumulate_many([m.emission for m in models], together, frames, weights, scores)
+    for c, (m, x, w, sc) in enumerate(zip(models, frames, weights, scores)):
+        alone = m.emission.init_stats()
+        m.emission.accumulate(alone, x, w, sc)
+        for key, value in alone.items():
+            torch.testing.assert_close(together[c][key], value, rtol=1e-12, atol=1e-12, msg=f"mixture {c} {key}")
+            assert bool(value.abs().sum() > 0)
+    with pytest.raises(ValueError, match="mixtures: expected as many"):
+        accumulate_many([models[0].emission], together, frames, weights, scores)
