@@ -314,8 +314,8 @@ def em_kernel_breakdown(args) -> list[str]:
     timed around its own calls (medians over ``--repeat`` iterations, ms for all models).
     Ours: densities and component responsibilities (one fused pass for every model,
     ``score_many``), the forward-backward recursion (every model in one lane kernel call,
-    ``kernels_many.expected_counts_many``), the weighted moments (``accumulate``, per model)
-    and the batched M-step. hmmlearn GMMHMM
+    ``kernels_many.expected_counts_many``), the weighted moments (every model in one kernel
+    call, ``gaussian.accumulate_many``) and the batched M-step. hmmlearn GMMHMM
     (log implementation): the state log-densities (``_compute_log_likelihood``), the
     forward-backward recursion and posteriors (the rest of ``_fit_log``), the responsibilities,
     moments and transition counts (``_accumulate_sufficient_statistics``) and the M-step."""
@@ -323,7 +323,7 @@ def em_kernel_breakdown(args) -> list[str]:
 
     from hmmlearn.hmm import GMMHMM
 
-    from hmm2torch.emissions.gaussian import score_many
+    from hmm2torch.emissions.gaussian import accumulate_many, score_many
     from hmm2torch.training import fit_many
     from hmm2torch.training.build import build_emission, build_model
     from hmm2torch.training.em import EMConfig, _counts_many, _prepare_data, compute_floor, m_update_many, new_stats
@@ -350,13 +350,15 @@ def em_kernel_breakdown(args) -> list[str]:
                 t0 = time.perf_counter()
                 joint = _counts_many(models, scores, [d.batches[j][1] for d in prepared])
                 part["recursion"] += time.perf_counter() - t0
-                for m, d, sc, st_, counts in zip(models, prepared, scores, stats, joint):
-                    xb, lb = d.batches[j]
+                t0 = time.perf_counter()
+                frames, gammas = [], []
+                for d, counts in zip(prepared, joint):
+                    xb, _ = d.batches[j]
                     B, T, _ = xb.shape
-                    t0 = time.perf_counter()
-                    gamma = counts.state_posteriors.reshape(B * T, N).to(torch.float64)
-                    m.emission.accumulate(st_.emission, xb.reshape(B * T, D), gamma, sc)
-                    part["moments"] += time.perf_counter() - t0
+                    frames.append(xb.reshape(B * T, D))
+                    gammas.append(counts.state_posteriors.reshape(B * T, N).to(torch.float64))
+                accumulate_many([m.emission for m in models], [st_.emission for st_ in stats], frames, gammas, scores)
+                part["moments"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             m_update_many(models, stats, cfg, floors)
             part["M-step"] += time.perf_counter() - t0
