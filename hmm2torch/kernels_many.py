@@ -235,7 +235,8 @@ def expected_counts_many(
     def rows(name: str) -> np.ndarray:
         return np.ascontiguousarray(np.stack([getattr(t, name) for t in tables]))
 
-    run = kernels.launch(posteriors_lanes_many, 3.0 * float(lens_all.sum()) * K, C)
+    # parallel only when a core is free (a parallel region on busy cores waits for its slowest thread)
+    run = density_kernels.launch_robust(posteriors_lanes_many, 3.0 * float(lens_all.sum()) * K, C)
     run(
         obs,
         lens_all,
@@ -339,7 +340,8 @@ def mixture_moments_many(xs, center, state_weights, resps, n_parts, full, s0, s1
     """``density_kernels.mixture_moments`` of G mixtures, one per thread at a time: xs[g]
     (F_g, D), state_weights[g] (F_g, N), resps[g] (F_g, N, M) or no rows (typed lists),
     n_parts (G,) each mixture's accumulators; adds s0[g] (K,), s1[g] (K, D), s2[g] (K, D, E)."""
-    for g in _prange(len(xs)):
+    n = len(xs)
+    for g in _prange(n):
         _moments_serial(xs[g], center, state_weights[g], resps[g], n_parts[g], full, s0[g], s1[g], s2[g])
 
 
@@ -365,6 +367,6 @@ def mixture_statistics_many(
     within = List([empty if r is None else np.ascontiguousarray(r, dtype=np.float64) for r in resps])
     n_parts = np.array([max(1, min(16, x.shape[0] // 2048)) for x in xs], dtype=np.int64)
     work = sum(float(x.shape[0]) for x in xs) * K * D * ((D + 1) / 2 if full else 1)
-    run = kernels.launch(mixture_moments_many, work, G)
+    run = density_kernels.launch_robust(mixture_moments_many, work, G, density_kernels.MOMENTS_PARALLEL_WORK)
     run(frames, np.zeros(D), weights, within, n_parts, full, s0, s1, s2)
     return [(s0[g], s1[g], s2[g]) for g in range(G)]

@@ -28,7 +28,8 @@ import torch
 from torch import Tensor
 
 from ..emissions import kmeans
-from ..emissions.gaussian import GaussianMixture, accumulate_many, score_many, update_many
+from ..emissions.gaussian import GaussianMixture, score_many, update_many
+from ..emissions.gaussian import accumulate_many as accumulate_mixtures
 from .. import inference, kernels_many
 from ..inference import TransitionProbs
 from ..io_utils import short_repr
@@ -314,45 +315,70 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
 
 @torch.no_grad()
 def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> list[HMM2Stats]:
-    """``_e_step`` of several models, batch index by batch index: the densities of every
-    model's batch in one kernel call (``gaussian.score_many``), the Baum-Welch recursion of the
-    models of one pair structure in one lane kernel call (``kernels_many.expected_counts_many``),
-    the transition counts per model and the mixtures' moments in one kernel call
-    (``gaussian.accumulate_many``)."""
+    """``_e_step`` of several models, batch index by batch index (``_accumulate_batches``)."""
     stats = [new_stats(m) for m in models]
     for j in range(max(len(d.batches) for d in data)):
         members = [c for c, d in enumerate(data) if j < len(d.batches)]
-        emissions = [models[c].emission for c in members]
-        observed = not any(data[c].has_missing for c in members)  # missing readings: each model's own scoring
-        if len(members) > 1 and observed and all(type(e) is GaussianMixture for e in emissions):
-            scores = score_many(emissions, [data[c].batches[j][0] for c in members])
-        else:
-            scores = [None] * len(members)
-        counts = [None] * len(members)
-        if algorithm == "baum_welch" and len(members) > 1:
-            for i, c in enumerate(members):
-                if scores[i] is None:
-                    scores[i] = _score(models[c], data[c].batches[j][0], data[c].has_missing)
-            counts = _counts_many([models[c] for c in members], scores, [data[c].batches[j][1] for c in members])
-        work: list = [] if len(members) > 1 and all(type(e) is GaussianMixture for e in emissions) else None
-        for c, sc, cnt in zip(members, scores, counts):
-            xb, lb = data[c].batches[j]
-            missing = "marginalise" if data[c].has_missing else "error"
-            accumulate(
-                models[c],
-                stats[c],
-                xb,
-                lb,
-                algorithm,
-                validate=False,
-                scores=sc,
-                missing=missing,
-                counts=cnt,
-                emission_work=work,
-            )
-        if work is not None:  # the mixtures' moments of every model in one kernel call
-            accumulate_many(emissions, [stats[c].emission for c in members], *[list(t) for t in zip(*work)])
+        _accumulate_batches(
+            [models[c] for c in members],
+            [stats[c] for c in members],
+            [(*data[c].batches[j], data[c].has_missing) for c in members],
+            algorithm,
+        )
     return stats
+
+
+@torch.no_grad()
+def accumulate_many(
+    models: Sequence,
+    stats: Sequence[HMM2Stats],
+    xs: Sequence[Tensor],
+    lengths: Sequence[Tensor],
+    algorithm: str = "baum_welch",
+    missing: str = "error",
+) -> None:
+    """``accumulate`` of several models, each on its own padded batch ``xs[c] (B_c, T_c, D)``
+    with ``lengths[c]``: each batch validated as ``accumulate`` validates it, then the models'
+    densities, recursions and moments batched as in ``fit_many`` (``_accumulate_batches``).
+    Equal to calling ``accumulate`` model by model."""
+    if not (len(models) == len(stats) == len(xs) == len(lengths)):
+        raise ValueError("models: expected as many models as statistics, batches (xs) and lengths")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
+    batches = []
+    for model, x, ln in zip(models, xs, lengths):
+        x, ln, has_missing = missing_readings.check_sequences_missing(
+            x, ln, model.emission.n_features, model.dtype, model.device, missing
+        )
+        valid = torch.arange(x.shape[1], device=x.device)[None, :] < ln[:, None]
+        batches.append((torch.where(valid[..., None], x, torch.zeros_like(x)), ln, has_missing))
+    _accumulate_batches(models, stats, batches, algorithm)
+
+
+def _accumulate_batches(models: Sequence, stats: Sequence[HMM2Stats], batches: Sequence[tuple], algorithm: str) -> None:
+    """Add each model's batch ``batches[c] = (x, lengths, has_missing)`` (validated, padding
+    zeroed) to ``stats[c]``: the densities of every batch in one kernel call
+    (``gaussian.score_many``), the Baum-Welch recursion of the models of one pair structure in
+    one lane kernel call (``kernels_many.expected_counts_many``), the transition counts per
+    model and the mixtures' moments in one kernel call (``gaussian.accumulate_many``)."""
+    emissions = [m.emission for m in models]
+    observed = not any(b[2] for b in batches)  # missing readings: each model's own scoring
+    several = len(models) > 1 and all(type(e) is GaussianMixture for e in emissions)
+    scores = score_many(emissions, [b[0] for b in batches]) if several and observed else [None] * len(models)
+    counts = [None] * len(models)
+    if algorithm == "baum_welch" and len(models) > 1:
+        for i, (model, (xb, _, has_missing)) in enumerate(zip(models, batches)):
+            if scores[i] is None:
+                scores[i] = _score(model, xb, has_missing)
+        counts = _counts_many(models, scores, [b[1] for b in batches])
+    work: list | None = [] if several else None
+    for model, st, (xb, lb, has_missing), sc, cnt in zip(models, stats, batches, scores, counts):
+        missing = "marginalise" if has_missing else "error"
+        accumulate(
+            model, st, xb, lb, algorithm, validate=False, scores=sc, missing=missing, counts=cnt, emission_work=work
+        )
+    if work is not None:  # the mixtures' moments of every model in one kernel call
+        accumulate_mixtures(emissions, [st.emission for st in stats], *[list(t) for t in zip(*work)])
 
 
 def _score(model, x: Tensor, has_missing: bool):
@@ -604,6 +630,29 @@ def m_step(
     _raise_non_finite(report, iteration, name)
     report.log(iteration, name)
     return report
+
+
+def m_step_many(
+    models: Sequence,
+    stats: Sequence[HMM2Stats],
+    cfg: "EMConfig",
+    floors: Sequence,
+    iteration: int = 0,
+    names: Sequence[str] | None = None,
+) -> list[StepReport]:
+    """``m_step`` of several models at once (``m_update_many``: the M-step batched over
+    models). Raises ``NonFiniteError`` if a model's statistics are not finite (then no model is
+    changed) or a re-estimated parameter is not (that model left unchanged)."""
+    names = list(names) if names is not None else [f"model{c}" for c in range(len(models))]
+    for st in stats:
+        check_finite("total log-likelihood", st.log_lik, iteration)
+    reports = []
+    for st, rep, name in zip(stats, m_update_many(models, stats, cfg, floors), names):
+        _, report = _read_back(st, rep)
+        _raise_non_finite(report, iteration, name)
+        report.log(iteration, name)
+        reports.append(report)
+    return reports
 
 
 def _raise_non_finite(report: StepReport, iteration: int, name: str) -> None:

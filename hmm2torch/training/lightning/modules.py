@@ -14,7 +14,16 @@ import torch
 from torch import nn
 
 from ...checkpoint import check_state_dict, checkpoint_source
-from ..em import EMConfig, FitResult, _initialise_with_restarts, accumulate, compute_floor, m_step, new_stats
+from ..em import (
+    EMConfig,
+    FitResult,
+    _initialise_with_restarts,
+    accumulate,
+    accumulate_many,
+    compute_floor,
+    m_step_many,
+    new_stats,
+)
 from ..reduced import initialise_from_shards, shard_validation
 from ..robust import NonFiniteError, log_safeguard_summary
 
@@ -204,18 +213,23 @@ class EMModule(L.LightningModule):
                 missing=self.config.missing,
             )
             return None
+        members, xs, lns = [], [], []
         for c, model in enumerate(self.models):
             sel = labels == c
             if bool(sel.any()):
                 ln = lengths[sel]
-                accumulate(
-                    model,
-                    self._stats[c],
-                    x[sel][:, : int(ln.max())].to(_model_dtype(model)),
-                    ln.cpu(),
-                    self.config.algorithm,
-                    missing=self.config.missing,
-                )
+                members.append(c)
+                xs.append(x[sel][:, : int(ln.max())].to(_model_dtype(model)))
+                lns.append(ln.cpu())
+        # the classes of the batch together: densities, recursions and moments batched over models
+        accumulate_many(
+            [self.models[c] for c in members],
+            [self._stats[c] for c in members],
+            xs,
+            lns,
+            self.config.algorithm,
+            missing=self.config.missing,
+        )
         return None
 
     def on_train_epoch_end(self) -> None:
@@ -231,13 +245,16 @@ class EMModule(L.LightningModule):
         it = self.current_epoch + 1
         converged = True
         metrics = {}
-        for c, model in enumerate(self.models):
+        for c in range(len(self.models)):
             ll = float(stats[c].log_lik)
             if not math.isfinite(ll):
                 raise NonFiniteError(
                     f"{self.names[c]}: total log-likelihood is non-finite ({ll}) at EM iteration {it}; stopping"
                 )
-            rep = m_step(model, stats[c], self.config, self.floors[c], it, self.names[c])
+        # the M-step of every model at once (batched over models)
+        reports = m_step_many(self.models, stats, self.config, self.floors, it, self.names)
+        for c, rep in enumerate(reports):
+            ll = float(stats[c].log_lik)
             nf = max(float(stats[c].n_frames), 1.0)
             prev = self.history[c][-1]["log_likelihood"] if self.history[c] else -math.inf
             rec = {"iteration": it, "log_likelihood": ll, "per_frame": ll / nf, **rep.as_dict()}
