@@ -29,7 +29,8 @@ from torch import Tensor
 
 from ..emissions import kmeans
 from ..emissions.gaussian import GaussianMixture, score_many, update_many
-from .. import inference
+from ..emissions.gaussian import accumulate_many as accumulate_mixtures
+from .. import inference, kernels_many
 from ..inference import TransitionProbs
 from ..io_utils import short_repr
 from ..validation import check_log_densities
@@ -227,6 +228,8 @@ def accumulate(
     validate: bool = True,
     scores=None,
     missing: str = "error",
+    counts: inference.ExpectedCounts | None = None,
+    emission_work: list | None = None,
 ) -> HMM2Stats:
     """Add the sufficient statistics of one padded batch ``x (B, T, D)`` to ``stats`` (in place).
 
@@ -236,7 +239,12 @@ def accumulate(
     synchronisation on the torch backend (Baum-Welch). ``scores``: ``model.emission.score(x)``
     when the caller has it already (``_e_step_many``; fully observed frames only).
     ``missing="marginalise"``: NaN readings are integrated out of the densities and the emission
-    adds their expected statistics (``Emission.score_missing``)."""
+    adds their expected statistics (``Emission.score_missing``). ``counts``: the Baum-Welch
+    recursion's ``inference.expected_counts`` on ``scores`` when the caller has it already
+    (``_e_step_many``, several models in one kernel call). ``emission_work``: a list that
+    receives (frames, state weights, scores) for the caller to accumulate the emission's
+    statistics (``_e_step_many``: the mixtures of several models in one call) instead of
+    ``Emission.accumulate`` here."""
     if validate:
         x, lengths, has_missing = missing_readings.check_sequences_missing(
             x, lengths, model.emission.n_features, model.dtype, model.device, missing
@@ -251,9 +259,9 @@ def accumulate(
     # the densities once: the recursion runs on them, the emission's statistics reuse them
     if scores is None:
         scores = model.emission.score_missing(x) if missing == "marginalise" else model.emission.score(x)
-    params = model.log_params()
     if algorithm == "baum_welch":
-        counts = inference.expected_counts(params, scores.log_prob, lengths)
+        if counts is None:
+            counts = inference.expected_counts(model.log_params(), scores.log_prob, lengths)
         log_lik = counts.log_lik.double()
         stats.start += counts.start_counts
         stats.trans1 += model.structure_on(model.device).dense_pairs(counts.trans1_counts)
@@ -263,7 +271,7 @@ def accumulate(
         gamma = counts.state_posteriors
     else:
         check_log_densities(scores.log_prob, x, lengths)
-        best_paths = inference.viterbi(params, scores.log_prob, lengths)
+        best_paths = inference.viterbi(model.log_params(), scores.log_prob, lengths)
         log_lik = best_paths.log_prob.double()
         path_counts = counts_from_paths(best_paths.states, lengths, model.structure_on(model.device))
         stats.start += path_counts.start
@@ -277,7 +285,11 @@ def accumulate(
     stats.log_lik += torch.where(usable, log_lik, torch.zeros_like(log_lik)).sum()
     stats.n_frames += torch.where(usable, lengths, torch.zeros_like(lengths)).sum().double()
     stats.n_seqs += usable.sum().double()
-    model.emission.accumulate(stats.emission, x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64), scores)
+    work = (x.reshape(B * T, D), gamma.reshape(B * T, N).to(torch.float64), scores)
+    if emission_work is not None:
+        emission_work.append(work)
+    else:
+        model.emission.accumulate(stats.emission, *work)
     return stats
 
 
@@ -301,24 +313,101 @@ def _e_step(model, data: _Data, algorithm: str) -> HMM2Stats:
     return stats
 
 
+@torch.no_grad()
 def _e_step_many(models: Sequence, data: Sequence[_Data], algorithm: str) -> list[HMM2Stats]:
-    """``_e_step`` of several models, batch index by batch index: the densities of every
-    model's batch in one kernel call (``gaussian.score_many``), then each model's recursion
-    and statistics on them."""
+    """``_e_step`` of several models, batch index by batch index (``_accumulate_batches``)."""
     stats = [new_stats(m) for m in models]
     for j in range(max(len(d.batches) for d in data)):
         members = [c for c, d in enumerate(data) if j < len(d.batches)]
-        emissions = [models[c].emission for c in members]
-        observed = not any(data[c].has_missing for c in members)  # missing readings: each model's own scoring
-        if len(members) > 1 and observed and all(type(e) is GaussianMixture for e in emissions):
-            scores = score_many(emissions, [data[c].batches[j][0] for c in members])
-        else:
-            scores = [None] * len(members)
-        for c, sc in zip(members, scores):
-            xb, lb = data[c].batches[j]
-            missing = "marginalise" if data[c].has_missing else "error"
-            accumulate(models[c], stats[c], xb, lb, algorithm, validate=False, scores=sc, missing=missing)
+        _accumulate_batches(
+            [models[c] for c in members],
+            [stats[c] for c in members],
+            [(*data[c].batches[j], data[c].has_missing) for c in members],
+            algorithm,
+        )
     return stats
+
+
+@torch.no_grad()
+def accumulate_many(
+    models: Sequence,
+    stats: Sequence[HMM2Stats],
+    xs: Sequence[Tensor],
+    lengths: Sequence[Tensor],
+    algorithm: str = "baum_welch",
+    missing: str = "error",
+) -> None:
+    """``accumulate`` of several models, each on its own padded batch ``xs[c] (B_c, T_c, D)``
+    with ``lengths[c]``: each batch validated as ``accumulate`` validates it, then the models'
+    densities, recursions and moments batched as in ``fit_many`` (``_accumulate_batches``).
+    Equal to calling ``accumulate`` model by model."""
+    if not (len(models) == len(stats) == len(xs) == len(lengths)):
+        raise ValueError("models: expected as many models as statistics, batches (xs) and lengths")
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
+    batches = []
+    for model, x, ln in zip(models, xs, lengths):
+        x, ln, has_missing = missing_readings.check_sequences_missing(
+            x, ln, model.emission.n_features, model.dtype, model.device, missing
+        )
+        valid = torch.arange(x.shape[1], device=x.device)[None, :] < ln[:, None]
+        batches.append((torch.where(valid[..., None], x, torch.zeros_like(x)), ln, has_missing))
+    _accumulate_batches(models, stats, batches, algorithm)
+
+
+def _accumulate_batches(models: Sequence, stats: Sequence[HMM2Stats], batches: Sequence[tuple], algorithm: str) -> None:
+    """Add each model's batch ``batches[c] = (x, lengths, has_missing)`` (validated, padding
+    zeroed) to ``stats[c]``: the densities of every batch in one kernel call
+    (``gaussian.score_many``), the Baum-Welch recursion of the models of one pair structure in
+    one lane kernel call (``kernels_many.expected_counts_many``), the transition counts per
+    model and the mixtures' moments in one kernel call (``gaussian.accumulate_many``)."""
+    emissions = [m.emission for m in models]
+    observed = not any(b[2] for b in batches)  # missing readings: each model's own scoring
+    several = len(models) > 1 and all(type(e) is GaussianMixture for e in emissions)
+    scores = score_many(emissions, [b[0] for b in batches]) if several and observed else [None] * len(models)
+    counts = [None] * len(models)
+    if algorithm == "baum_welch" and len(models) > 1:
+        for i, (model, (xb, _, has_missing)) in enumerate(zip(models, batches)):
+            if scores[i] is None:
+                scores[i] = _score(model, xb, has_missing)
+        counts = _counts_many(models, scores, [b[1] for b in batches])
+    work: list | None = [] if several else None
+    for model, st, (xb, lb, has_missing), sc, cnt in zip(models, stats, batches, scores, counts):
+        missing = "marginalise" if has_missing else "error"
+        accumulate(
+            model, st, xb, lb, algorithm, validate=False, scores=sc, missing=missing, counts=cnt, emission_work=work
+        )
+    if work is not None:  # the mixtures' moments of every model in one kernel call
+        accumulate_mixtures(emissions, [st.emission for st in stats], *[list(t) for t in zip(*work)])
+
+
+def _score(model, x: Tensor, has_missing: bool):
+    """What ``accumulate`` scores a batch with: the marginal densities under missing readings."""
+    return model.emission.score_missing(x) if has_missing else model.emission.score(x)
+
+
+def _counts_many(models: Sequence, scores: Sequence, lengths: Sequence[Tensor]) -> list:
+    """The Baum-Welch recursion of several models, each on its own batch: the models of one
+    pair structure whose batches the lane kernel serves in one call
+    (``kernels_many.expected_counts_many``, equal to each model's own ``expected_counts``);
+    None for a model left alone (``accumulate`` runs its recursion)."""
+    counts: list = [None] * len(models)
+    groups: dict[tuple, list[int]] = {}
+    params = []
+    for i, (model, sc) in enumerate(zip(models, scores)):
+        p = model.log_params()
+        params.append(p)
+        if kernels_many.lanes_serve(sc.log_prob) and inference.resolve_backend("auto", p, sc.log_prob) == "numba":
+            groups.setdefault((kernels_many.structure_key(p.structure), sc.log_prob.dtype), []).append(i)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        joint = kernels_many.expected_counts_many(
+            [params[i] for i in members], [scores[i].log_prob for i in members], [lengths[i] for i in members]
+        )
+        for i, cnt in zip(members, joint):
+            counts[i] = cnt
+    return counts
 
 
 # --------------------------------------------------------------------------------- M-step
@@ -371,12 +460,14 @@ def m_update_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: "EMConfig",
         perturb=cfg.split_perturb,
     )
     by_model = dict(zip(mixtures, emission_reports))
+    transitions = _update_transitions_many([models[c] for c in mixtures], [stats[c] for c in mixtures], cfg)
+    by_model_t = dict(zip(mixtures, transitions))
     reports = []
     for c, (model, s, floor) in enumerate(zip(models, stats, floors)):
         if c not in batched:
             reports.append(m_update(model, s, cfg, floor))
             continue
-        skipped_rows, bad_t = _update_transitions(model, s, cfg)
+        skipped_rows, bad_t = by_model_t[c]
         rep = dict(by_model[c])
         rep["skipped_rows"] = skipped_rows
         rep["non_finite"] = rep["non_finite"] + bad_t
@@ -396,6 +487,114 @@ def _update_transitions(model, stats: HMM2Stats, cfg: "EMConfig") -> tuple[Tenso
     ok_t = bad_t == 0
     model.write_transitions(TransitionProbs(*[torch.where(ok_t, n, o) for n, o in zip(new, old)]))
     return skipped_rows, bad_t
+
+
+def _update_transitions_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: "EMConfig") -> list[tuple]:
+    """``_update_transitions`` of several models: those of one pair structure, end mode and
+    device re-estimated together (``_mstep_transitions_many``: every count of shape (G, ...)),
+    each model keeping its own all-or-nothing write; the others one by one. Returns (skipped
+    rows, non-finite values) per model."""
+    out: list = [None] * len(models)
+    groups: dict[tuple, list[int]] = {}
+    for c, model in enumerate(models):
+        key = (kernels_many.structure_key(model.structure), model.end, str(model.device))
+        groups.setdefault(key, []).append(c)
+    for members in groups.values():
+        if len(members) < 2:
+            for c in members:
+                out[c] = _update_transitions(models[c], stats[c], cfg)
+            continue
+        first = models[members[0]]
+        exits = first.end == "exit"
+        olds = [models[c].transition_probs() for c in members]
+        group_stats = [stats[c] for c in members]
+        if cfg.transition_pseudocount > 0:
+            group_stats = [
+                with_pseudocounts(st, old, cfg.transition_pseudocount, exits) for st, old in zip(group_stats, olds)
+            ]
+        old = TransitionProbs(*[torch.stack(t) for t in zip(*olds)])
+        counts = [torch.stack([getattr(st, k) for st in group_stats]) for k in ("start", "trans1", "trans2")]
+        ends = [torch.stack([getattr(st, k) for st in group_stats]) for k in ("end1", "end2")]
+        new, skipped_rows = _mstep_transitions_many(
+            *counts, *ends, old, first.structure_on(first.device), cfg.normalization, exits
+        )
+        G = len(members)
+        bad_t = sum((~torch.isfinite(t)).reshape(G, -1).sum(1) for t in new)
+        for g, c in enumerate(members):
+            ok_t = bad_t[g] == 0
+            models[c].write_transitions(TransitionProbs(*[torch.where(ok_t, n[g], o[g]) for n, o in zip(new, old)]))
+            out[c] = (skipped_rows[g], bad_t[g])
+    return out
+
+
+def _group_normalise_many(
+    counts: Tensor,
+    group: Tensor,
+    n_groups: int,
+    extra: Tensor | None,
+    old: Tensor,
+    old_extra: Tensor | None,
+    min_count: float,
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """``stats._group_normalise`` of G count vectors at once: counts, old (G, K) within groups
+    ``group (K,)``, extra, old_extra (G, n_groups) or None. Returns the new values (G, K), the
+    new extra and the groups kept per vector (G,)."""
+    G = counts.shape[0]
+    tot = counts.new_zeros(G, n_groups).index_add(1, group, counts)
+    if extra is not None:
+        tot = tot + extra
+    keep = (tot <= 0) | (tot < min_count)
+    safe = torch.where(keep, torch.ones_like(tot), tot)
+    new = torch.where(keep[:, group], old.to(counts), counts / safe[:, group])
+    new_extra = None
+    if extra is not None:
+        new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
+    live = counts.new_zeros(G, n_groups).index_add(1, group, old.to(counts)) > 0
+    return new, new_extra, (keep & live).sum(1)
+
+
+def _mstep_transitions_many(
+    start: Tensor,
+    trans1: Tensor,
+    trans2: Tensor,
+    end1: Tensor,
+    end2: Tensor,
+    old: TransitionProbs,
+    structure,
+    normalization: str,
+    exits: bool,
+) -> tuple[TransitionProbs, Tensor]:
+    """``stats.mstep_transitions`` (``min_count`` 0) of G models of one structure: counts
+    start (G, N), trans1 (G, N, N), trans2 (G, K), end1 (G, N), end2 (G, P) and old values
+    stacked the same way. Returns the new probabilities (stacked) and the rows kept per model
+    (G,)."""
+    if normalization not in NORMALIZATIONS:
+        raise ValueError(f"normalization: expected one of {NORMALIZATIONS}, got {normalization!r}")
+    s = structure
+    dev = trans2.device
+    G = trans2.shape[0]
+    N, P = s.n_states, s.n_pairs
+    src, pj, tri = s.src.to(dev), s.pairs[:, 1].to(dev), s.triples.to(dev)
+    zero_group = torch.zeros(N, dtype=torch.long, device=dev)
+    new_start, _, skipped = _group_normalise_many(start, zero_group, 1, None, old.start, None, 0.0)
+    rows = torch.arange(N, device=dev)[:, None].expand(N, N).reshape(-1)
+    if normalization == "second_order":
+        t2, e2, k2 = _group_normalise_many(trans2, src, P, end2 if exits else None, old.trans2, old.exit2, 0.0)
+        t1, e1, k1 = _group_normalise_many(
+            trans1.reshape(G, -1), rows, N, end1 if exits else None, old.trans1.reshape(G, -1), old.exit1, 0.0
+        )
+        t1 = t1.reshape(G, N, N)
+        skipped = skipped + k1 + k2
+    else:
+        pooled = trans1.reshape(G, -1).index_add(1, tri[:, 1] * N + tri[:, 2], trans2)
+        pooled_end = end1.index_add(1, pj, end2) if exits else None
+        a, e1, k1 = _group_normalise_many(pooled, rows, N, pooled_end, old.trans1.reshape(G, -1), old.exit1, 0.0)
+        t1 = a.reshape(G, N, N)
+        t2 = t1[:, tri[:, 1], tri[:, 2]]
+        e2 = e1[:, pj] if exits else None
+        skipped = skipped + k1
+    new = TransitionProbs(new_start, t1, t2, e1 if exits else old.exit1, e2 if exits else old.exit2)
+    return new, skipped
 
 
 def _read_back(stats: HMM2Stats, report: dict[str, Tensor] | None) -> tuple[dict, StepReport | None]:
@@ -431,6 +630,29 @@ def m_step(
     _raise_non_finite(report, iteration, name)
     report.log(iteration, name)
     return report
+
+
+def m_step_many(
+    models: Sequence,
+    stats: Sequence[HMM2Stats],
+    cfg: "EMConfig",
+    floors: Sequence,
+    iteration: int = 0,
+    names: Sequence[str] | None = None,
+) -> list[StepReport]:
+    """``m_step`` of several models at once (``m_update_many``: the M-step batched over
+    models). Raises ``NonFiniteError`` if a model's statistics are not finite (then no model is
+    changed) or a re-estimated parameter is not (that model left unchanged)."""
+    names = list(names) if names is not None else [f"model{c}" for c in range(len(models))]
+    for st in stats:
+        check_finite("total log-likelihood", st.log_lik, iteration)
+    reports = []
+    for st, rep, name in zip(stats, m_update_many(models, stats, cfg, floors), names):
+        _, report = _read_back(st, rep)
+        _raise_non_finite(report, iteration, name)
+        report.log(iteration, name)
+        reports.append(report)
+    return reports
 
 
 def _raise_non_finite(report: StepReport, iteration: int, name: str) -> None:
