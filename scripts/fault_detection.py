@@ -1,9 +1,20 @@
 """Rover fault detection with fault-aware places (``hmm2torch.recognition.faults``): simulate a
-rover corpus with stuck sensors in some runs, train one model per (situation, sensor state) seen in
-training (the recognition job's EM on the relabelled segments), decode every test run online and
-raise the streaming fault alarm; print detection, false alarms and situation frame accuracy.
+rover corpus with one sensor or wheel fault in some runs, build a model per (situation, sensor
+state), decode every run online and raise the streaming fault alarm; print per seed the faults
+injected, those detected with the right sensor within ``--within-s`` of onset, false alarms per
+10 clean test runs and situation frame accuracy on faulty and clean test runs.
 
-    python scripts/fault_detection.py --n-train 20 --n-test 10 --seeds 0
+Models (``--models``): ``factor`` (default) trains the situation models on the clean frames and
+builds each (situation, fault) model from them with a sensor-state factor fitted on the faulty
+training frames of that fault, pooled over situations (``fault_factor_models``; the training runs
+and ``--factor-runs`` more simulated faulty training runs with two faults each, a seed of their
+own, used for the factors only); ``pair`` trains
+one model per (situation, fault) pair on its own segments. The fault entry penalty and the
+alarm's ``min_frames`` are chosen on validation runs (simulated beside the training runs, never
+the test runs): the most detections among the points with at most ``--max-false`` false alarms
+per 10 clean validation runs; the test runs are decoded once, at that point.
+
+    python scripts/fault_detection.py --seeds 0 1 2 3 4
 """
 
 from __future__ import annotations
@@ -15,18 +26,87 @@ from pathlib import Path
 import numpy as np
 
 
+def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds) -> dict:
+    """Online decoding of ``runs``: per alarm ``min_frames``, the alarm counts; the frame accuracy."""
+    from hmm2torch.deploy import Detector, FaultAlarm
+    from hmm2torch.recognition.faults import split_fault_label
+
+    counts = {
+        m: {"faults": 0, "detected": 0, "right_kind": 0, "late": 0, "wrong": 0, "clean_runs": 0, "clean_alarms": 0}
+        for m in min_frames_grid
+    }
+    acc = {"faulty": [], "clean": []}
+    lines = []
+    for run in runs:
+        truth = [f for f in run.meta.get("faults", []) if f["kind"] in kinds]
+        det = Detector(rec.decoder(max_lag=max_lag))
+        alarms = {m: FaultAlarm(min_frames=m, frame_period=fp) for m in min_frames_grid}
+        raised = {m: [] for m in min_frames_grid}
+        labels = []
+        for t in range(run.n_frames):
+            ev = det.push(run.frames[t])
+            for m, a in alarms.items():
+                raised[m] += a.watch(det, ev)
+            labels += ev
+        ev = det.flush()
+        for m, a in alarms.items():
+            raised[m] += a.watch(det, ev)
+        labels += ev
+        for m in min_frames_grid:
+            c, hit = counts[m], {}
+            for a in raised[m]:
+                same = [i for i, f in enumerate(truth) if a.sensor == f["sensor"]]
+                onset = [i for i in same if f_start(truth[i]) <= a.raised_at <= f_start(truth[i]) + window]
+                if onset and onset[0] not in hit:
+                    hit[onset[0]] = a
+                elif not any(truth[i]["start"] <= a.raised_at < truth[i]["end"] for i in same):
+                    c["wrong"] += 1
+            c["late"] += sum(
+                1
+                for i, f in enumerate(truth)
+                if i not in hit
+                and any(a.sensor == f["sensor"] and f["start"] <= a.raised_at < f["end"] for a in raised[m])
+            )
+            c["faults"] += len(truth)
+            c["detected"] += len(hit)
+            c["right_kind"] += sum(1 for i, a in hit.items() if a.kind == truth[i]["kind"])
+            if not truth:
+                c["clean_runs"] += 1
+                c["clean_alarms"] += len(raised[m])
+        m0 = min_frames_grid[0]
+        lines.append(
+            f"{run.run_id}: truth {[(f['kind'], f['sensor'], f['start'], f['end']) for f in truth]} "
+            f"alarms(min_frames {m0}) {[(a.kind, a.sensor, a.onset, a.raised_at) for a in raised[m0]]}"
+        )
+        decoded = np.empty(run.n_frames, dtype=object)
+        for e in labels:
+            decoded[e.start : e.end] = split_fault_label(e.label)[0]
+        acc["faulty" if truth else "clean"].append(float(np.mean(decoded == run.frame_labels("global"))))
+    return {"counts": counts, "acc": acc, "lines": lines}
+
+
+def f_start(fault: dict) -> int:
+    return int(fault["start"])
+
+
+def false_per_10(c: dict) -> float:
+    return 10.0 * c["clean_alarms"] / max(c["clean_runs"], 1)
+
+
 def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    from hmm2torch.deploy import Detector, FaultAlarm
+    from hmm2torch.corpora.core import Corpus
     from hmm2torch.deploy.bridge import from_network
     from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
     from hmm2torch.experiments.recognize.train import train_track_models
     from hmm2torch.recognition.faults import (
         fault_classes,
+        fault_factor_models,
         fault_grammar,
-        split_fault_label,
+        fault_label,
+        fit_fault_factors,
         with_fault_places,
     )
     from hmm2torch.recognition.grammar import parse_grammar
@@ -34,134 +114,179 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hmm2torch.sim import rover
 
     conf = Path(__file__).resolve().parents[1] / "conf"
-    n_train_faulty = int(round(args.train_fraction * args.n_train))
-    n_test_faulty = int(round(args.fraction * args.n_test))
-    faulty_runs = [f"train_{i:03d}" for i in range(n_train_faulty)] + [f"test_{i:03d}" for i in range(n_test_faulty)]
+    n_fit = args.n_train
+    n_train = n_fit + args.n_val  # the last n_val simulated training runs are the validation runs
+    ids = {
+        "fit": [f"train_{i:03d}" for i in range(n_fit)],
+        "val": [f"train_{i:03d}" for i in range(n_fit, n_train)],
+    }
+    faulty = ids["fit"][: int(round(args.train_fraction * n_fit))]
+    faulty += ids["val"][: int(round(args.fraction * args.n_val))]
+    faulty += [f"test_{i:03d}" for i in range(int(round(args.fraction * args.n_test)))]
     faults = dict(
         enabled=True,
-        runs=faulty_runs,
+        runs=faulty,
         kinds=list(args.kinds),
         sensors=list(args.sensors),
+        wheels=list(args.wheels),
         events_per_run=[1, 1],
         stuck_duration_s=[args.duration, args.duration * 2],
     )
-    corpus = rover.simulate_corpus(args.n_train, args.n_test, seed=seed, faults=faults)
+    sim = rover.simulate_corpus(n_train, args.n_test, seed=seed, faults=faults)
+    splits = {"train": ids["fit"], "val": ids["val"], "test": list(sim.splits["test"])}
+    corpus = Corpus(
+        sim.name,
+        sim.sensors,
+        sim.label_sets,
+        sim.runs,
+        splits=splits,
+        generator=sim.generator,
+        seed=sim.seed,
+        frame_period=sim.frame_period,
+        aux_units=sim.aux_units,
+    )
     pipe = instantiate(OmegaConf.load(conf / "features" / "rover_all.yaml"), _convert_="all")
     pipe.fit(corpus.split_runs("train"))
     track = "global"
     pairs = with_fault_places(corpus, track, kinds=args.kinds, min_frames=args.min_length)
-    trainable = [
-        lab
-        for lab in pairs.label_sets[track]
-        if any(
-            s.label == lab and s.length >= args.min_length for r in pairs.split_runs("train") for s in r.tracks[track]
-        )
-    ]
-    classes = {
-        place: [st for st in states if f"{place}.fault.{st[0]}.{st[1]}" in trainable]
-        for place, states in fault_classes(pairs, track).items()
-    }
+    places = list(corpus.label_sets[track])
+    hmm = HMMConfig(n_states=args.n_states)
+    em = PlaceEMConfig(n_iter=args.n_iter, embedded_iter=0)
     t0 = time.perf_counter()
-    models, _ = train_track_models(
-        pairs,
-        track,
-        pipe,
-        HMMConfig(n_states=args.n_states),
-        PlaceEMConfig(n_iter=args.n_iter, embedded_iter=0),
-        labels=trainable,
-        min_length=args.min_length,
-        progress_bar=False,
-    )
+    if args.models == "pair":
+        trainable = [
+            lab
+            for lab in pairs.label_sets[track]
+            if any(
+                s.label == lab and s.length >= args.min_length
+                for r in pairs.split_runs("train")
+                for s in r.tracks[track]
+            )
+        ]
+        models, _ = train_track_models(
+            pairs, track, pipe, hmm, em, labels=trainable, min_length=args.min_length, progress_bar=False
+        )
+        classes = {
+            place: [st for st in states if fault_label(place, *st) in models]
+            for place, states in fault_classes(pairs, track).items()
+        }
+        n_factors = sum(len(v) for v in classes.values())
+    else:  # situation models on the clean frames only (faulty parts carry pair labels)
+        models, _ = train_track_models(
+            pairs, track, pipe, hmm, em, labels=places, min_length=args.min_length, progress_bar=False
+        )
+        factor_runs = list(corpus.split_runs("train"))
+        if args.factor_runs:  # more faulty training runs for the factors (no EM on them)
+            extra = rover.simulate_corpus(
+                args.factor_runs,
+                0,
+                seed=seed + 1000,
+                faults={
+                    **faults,
+                    "runs": [f"train_{i:03d}" for i in range(args.factor_runs)],
+                    "events_per_run": [2, 2],
+                },
+            )
+            factor_runs += extra.runs
+        factors = fit_fault_factors(factor_runs, pipe, kinds=args.kinds, var_floor=args.factor_var_floor)
+        models = {**models, **fault_factor_models(models, factors)}
+        classes = {place: sorted(factors) for place in places}
+        n_factors = len(factors)
     train_s = time.perf_counter() - t0
     rec_cfg = OmegaConf.load(conf / "recognition" / "rover.yaml")
     grammar = parse_grammar(fault_grammar(str(rec_cfg.grammar[track]), classes), models=list(models))
-    net = compile_network(grammar, models, entry_penalty=args.entry_penalty)
+    fault_models = [m for m in grammar.models if m not in places]
     sensors = [{"name": s.name, "unit": s.unit} for s in corpus.sensors]
-    rec = from_network(net, pipe, track, sensors, frame_period=corpus.frame_period)
     fp = float(corpus.frame_period)
     window = int(round(args.within_s / fp))
-    n_faults = detected = false_alarms = clean_runs = clean_alarms = 0
-    acc = {"faulty": [], "clean": []}
-    for run in corpus.split_runs("test"):
-        truth = [f for f in run.meta.get("faults", []) if f["kind"] in args.kinds]
-        det = Detector(rec.decoder(max_lag=args.max_lag))
-        alarm = FaultAlarm(min_frames=args.min_frames, frame_period=fp)
-        raised = []
-        labels = []
-        for t in range(run.n_frames):
-            ev = det.push(run.frames[t])
-            raised += alarm.watch(det, ev)
-            labels += ev
-        ev = det.flush()
-        raised += alarm.watch(det, ev)
-        labels += ev
-        hit = set()
-        for a in raised:
-            match = [
-                i
-                for i, f in enumerate(truth)
-                if (a.kind, a.sensor) == (f["kind"], f["sensor"]) and f["start"] <= a.raised_at <= f["start"] + window
-            ]
-            if match:
-                hit.add(match[0])
-            else:
-                false_alarms += 1
-        if args.verbose:
+
+    def recogniser(penalty: float):
+        pen = {"default": 0.0, **{m: float(penalty) for m in fault_models}}
+        net = compile_network(grammar, models, entry_penalty=pen)
+        return from_network(net, pipe, track, sensors, frame_period=fp)
+
+    grid = sorted(set(args.min_frames))
+    best = None
+    val_rows = []
+    for penalty in args.penalties:
+        out = decode_runs(recogniser(penalty), corpus.split_runs("val"), grid, fp, window, args.max_lag, args.kinds)
+        for m in grid:
+            c = out["counts"][m]
+            val_rows.append((penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
+            ok = false_per_10(c) <= args.max_false
+            key = (ok, c["detected"] if ok else -false_per_10(c), -c["wrong"], -m, penalty)
+            if best is None or key > best[0]:
+                best = (key, penalty, m)
+    _, penalty, min_frames = best
+    if args.verbose:
+        for r in val_rows:
             print(
-                f"{run.run_id}: truth "
-                + str([(f["kind"], f["sensor"], f["start"], f["end"]) for f in truth])
-                + " alarms "
-                + str([(a.kind, a.sensor, a.onset, a.raised_at) for a in raised])
+                f"seed {seed} val: penalty {r[0]} min_frames {r[1]}: {r[2]}/{r[3]} detected, {r[4]:.1f} false/10 clean, {r[5]} wrong"
             )
-        n_faults += len(truth)
-        detected += len(hit)
-        if not truth:
-            clean_runs += 1
-            clean_alarms += len(raised)
-        decoded = np.empty(run.n_frames, dtype=object)
-        for e in labels:
-            decoded[e.start : e.end] = split_fault_label(e.label)[0]
-        acc["faulty" if truth else "clean"].append(float(np.mean(decoded == run.frame_labels(track))))
+    out = decode_runs(
+        recogniser(penalty), corpus.split_runs("test"), [min_frames], fp, window, args.max_lag, args.kinds
+    )
+    if args.verbose:
+        print("\n".join(out["lines"]))
+    c = out["counts"][min_frames]
+    acc = out["acc"]
     return {
         "seed": seed,
-        "models": len(models),
-        "fault_classes": sum(len(v) for v in classes.values()),
-        "faults": n_faults,
-        "detected": detected,
-        "false_alarms": false_alarms,
-        "clean_runs": clean_runs,
-        "clean_alarms": clean_alarms,
-        "frame_acc_faulty": float(np.mean(acc["faulty"])) if acc["faulty"] else float("nan"),
-        "frame_acc_clean": float(np.mean(acc["clean"])) if acc["clean"] else float("nan"),
+        "factors": n_factors,
+        "penalty": penalty,
+        "min_frames": min_frames,
+        "faults": c["faults"],
+        "detected": c["detected"],
+        "right_kind": c["right_kind"],
+        "late": c["late"],
+        "wrong_in_faulty": c["wrong"],
+        "clean_runs": c["clean_runs"],
+        "false_per_10_clean": false_per_10(c),
+        "acc_faulty": 100.0 * float(np.mean(acc["faulty"])) if acc["faulty"] else float("nan"),
+        "acc_clean": 100.0 * float(np.mean(acc["clean"])) if acc["clean"] else float("nan"),
         "train_s": train_s,
     }
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--n-train", type=int, default=20)
-    p.add_argument("--n-test", type=int, default=10)
+    p.add_argument("--n-train", type=int, default=40)
+    p.add_argument("--n-val", type=int, default=20)
+    p.add_argument("--n-test", type=int, default=20)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
-    p.add_argument("--fraction", type=float, default=0.5, help="share of the test runs with a fault")
+    p.add_argument("--fraction", type=float, default=0.5, help="share of the validation and test runs with a fault")
     p.add_argument("--train-fraction", type=float, default=1.0, help="share of the training runs with a fault")
-    p.add_argument("--kinds", nargs="+", default=["stuck"])
-    p.add_argument("--sensors", nargs="+", default=["roll", "current_lf"])
-    p.add_argument("--duration", type=float, default=20.0, help="shortest stuck fault, s (longest: twice)")
+    p.add_argument("--kinds", nargs="+", default=["stuck", "dead", "wheel_stuck", "wheel_broken"])
+    p.add_argument("--sensors", nargs="+", default=["roll", "pitch", "current_lf", "current_rm"])
+    p.add_argument("--wheels", nargs="+", default=["lf", "rm"])
+    p.add_argument("--duration", type=float, default=10.0, help="shortest stuck fault, s (longest: twice)")
+    p.add_argument("--models", choices=["factor", "pair"], default="factor")
+    p.add_argument(
+        "--factor-runs", type=int, default=20, help="extra faulty training runs (two faults each) for the factors"
+    )
+    p.add_argument("--factor-var-floor", type=float, default=1e-3, help="smallest factor variance (features)")
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-iter", type=int, default=8)
     p.add_argument("--min-length", type=int, default=5, help="frames: shorter fault parts keep the place label")
-    p.add_argument("--min-frames", type=int, default=5, help="frames a fault state lasts before the alarm")
+    p.add_argument("--min-frames", type=int, nargs="+", default=[2, 3, 5, 8], help="alarm min_frames candidates")
+    p.add_argument("--penalties", type=float, nargs="+", default=[0.0, -5.0, -10.0, -20.0, -40.0])
+    p.add_argument("--max-false", type=float, default=1.0, help="false alarms per 10 clean validation runs")
     p.add_argument("--max-lag", type=int, default=5)
-    p.add_argument("--entry-penalty", type=float, default=0.0)
     p.add_argument("--within-s", type=float, default=2.0, help="an alarm counts when raised this soon after onset")
-    p.add_argument("--verbose", action="store_true", help="print each test run's faults and alarms")
+    p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
     rows = [run_seed(args, s) for s in args.seeds]
     keys = list(rows[0])
     print("| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for r in rows:
-        print("| " + " | ".join(f"{v:.3f}" if isinstance(v, float) else str(v) for v in r.values()) + " |")
+        print("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r.values()) + " |")
+    if len(rows) > 1:
+        for k in ("detected", "false_per_10_clean", "acc_faulty", "acc_clean"):
+            v = np.array([r[k] for r in rows], dtype=float)
+            print(f"{k}: {v.mean():.2f} +- {v.std(ddof=1):.2f}")
+        rate = np.array([r["detected"] / max(r["faults"], 1) for r in rows])
+        print(f"detected share: {100 * rate.mean():.1f} +- {100 * rate.std(ddof=1):.1f} %")
 
 
 if __name__ == "__main__":

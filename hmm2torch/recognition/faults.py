@@ -10,21 +10,39 @@ lets the grammar take every place in any sensor state seen in training. Event fa
 (``stuck``, ``drift``, ``dead``, the wheel faults): dropouts are missing readings (marginalised)
 and spikes single outliers (robust emissions), not sensor states.
 
+When a (place, fault) pair has few training frames, :func:`fault_factor_models` builds the pair
+models from the clean place models instead (a sensor-state factor shared across places): the
+pair's density is the place's density over the features that do not depend on the faulty
+sensor times a Gaussian over the features that do, fitted by :func:`fit_fault_factors` on every
+faulty training frame of that (kind, sensor), whatever the place.
+
 The streaming fault alarm over these labels is ``hmm2torch.deploy.host.FaultAlarm``: it lives in
 the online host, so that the exported detector's ``detector_host.py`` raises it too.
 """
 
 from __future__ import annotations
 
+import copy
+import math
 import re
+from dataclasses import dataclass
+from typing import Mapping, Sequence
 
-from typing import Sequence
+import numpy as np
+import torch
 
 from ..corpora.core import Corpus, Run, Segment
+from ..emissions.gaussian import GaussianMixture
+from ..model import HMM2
 
 __all__ = [
     "EVENT_FAULTS",
     "FAULT_SEP",
+    "LEVEL_FREE_FAULTS",
+    "FaultFactor",
+    "fault_factor_models",
+    "fit_fault_factors",
+    "sensor_columns",
     "fault_classes",
     "fault_grammar",
     "fault_label",
@@ -35,6 +53,9 @@ __all__ = [
 
 EVENT_FAULTS = ("stuck", "drift", "dead", "wheel_stuck", "wheel_broken")
 FAULT_SEP = ".fault."
+# faults whose reading keeps an arbitrary level (the reading at onset): their factor models only
+# the features a constant offset of the sensor leaves unchanged (its motion), the place the rest
+LEVEL_FREE_FAULTS = ("stuck",)
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -173,3 +194,114 @@ def fault_grammar(text: str, classes: dict[str, Sequence[tuple[str, str]]]) -> s
         alts = " | ".join([place, *(alt for f in faulty for alt in (f, f"{place} {f}", f"{f} {place}"))])
         text = re.sub(rf"(?<![A-Za-z0-9_.+\-]){re.escape(place)}(?![A-Za-z0-9_.+\-])", f"({alts})", text)
     return text
+
+
+# ----------------------------------------------------------------------------- sensor-state factors
+def sensor_columns(pipeline, n_inputs: int, sensor: int, n_frames: int = 32) -> tuple[list[int], list[int]]:
+    """Feature columns of ``pipeline`` (a fitted ``FeaturePipeline`` without resampling, on
+    ``n_inputs`` sensor columns) that depend on input column ``sensor``, and those of them a
+    constant offset of that sensor changes (its level; the others see only its motion). Found by
+    perturbing a random (n_frames, n_inputs) input."""
+    if not 0 <= sensor < n_inputs:
+        raise ValueError(f"sensor: column {sensor} out of range for {n_inputs} inputs")
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(n_frames, n_inputs, generator=gen, dtype=torch.float32)
+    with torch.no_grad():
+        base = pipeline(x)
+        moved = x.clone()
+        moved[:, sensor] += torch.randn(n_frames, generator=gen)
+        offset = x.clone()
+        offset[:, sensor] += 1.0
+        dep = (pipeline(moved) - base).abs().amax(dim=0) > 1e-4
+        level = (pipeline(offset) - base).abs().amax(dim=0) > 1e-4
+    cols = torch.nonzero(dep).flatten().tolist()
+    return cols, [c for c in cols if bool(level[c])]
+
+
+@dataclass
+class FaultFactor:
+    """The density of feature ``columns`` while ``sensor`` is in fault ``kind``: independent
+    Gaussians, ``mean`` and ``var`` (C,), fitted on ``n_frames`` faulty training frames."""
+
+    kind: str
+    sensor: str
+    columns: list[int]
+    mean: np.ndarray
+    var: np.ndarray
+    n_frames: int
+
+
+def fit_fault_factors(
+    runs: Sequence[Run],
+    pipeline,
+    kinds: Sequence[str] = EVENT_FAULTS,
+    var_floor: float = 1e-3,
+    skip_frames: int = 2,
+    min_frames: int = 10,
+) -> dict[tuple[str, str], FaultFactor]:
+    """(kind, sensor) -> its :class:`FaultFactor`, fitted on the frames of every fault of
+    ``kinds`` in ``runs`` (their ``meta["faults"]`` truth), pooled over places; the first
+    ``skip_frames`` frames of each fault (features still reaching back before the onset) are
+    left out; a class with fewer than ``min_frames`` frames gets no factor. The columns: those
+    that depend on the sensor (:func:`sensor_columns`), for :data:`LEVEL_FREE_FAULTS` only those
+    that do not depend on its level. ``var_floor``: the smallest variance (feature units)."""
+    if not (isinstance(var_floor, (int, float)) and var_floor > 0 and math.isfinite(var_floor)):
+        raise ValueError(f"var_floor: expected a positive number, got {var_floor!r}")
+    for name, v in (("skip_frames", skip_frames), ("min_frames", min_frames)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+    if getattr(pipeline, "resample_step", None):
+        raise ValueError("pipeline: a resampling pipeline has no frame-by-frame fault truth")
+    frames: dict[tuple[str, str], list[np.ndarray]] = {}
+    names: list[str] = []
+    for run in runs:
+        feats = None
+        for f in run.meta.get("faults", []):
+            if f.get("kind") not in kinds:
+                continue
+            if feats is None:
+                x, _ = pipeline.transform_run(run)
+                feats, names = x.numpy().astype(np.float64), list(run.sensor_names)
+            a, b = int(f["start"]) + skip_frames, min(int(f["end"]), feats.shape[0])
+            if b > a:
+                frames.setdefault((str(f["kind"]), str(f["sensor"])), []).append(feats[a:b])
+    out: dict[tuple[str, str], FaultFactor] = {}
+    for (kind, sensor), parts in frames.items():
+        x = np.concatenate(parts)
+        x = x[np.isfinite(x).all(axis=1)]
+        if x.shape[0] < max(min_frames, 1):
+            continue
+        cols, level = sensor_columns(pipeline, len(names), names.index(sensor))
+        if kind in LEVEL_FREE_FAULTS:
+            cols = [c for c in cols if c not in level]
+        if not cols:
+            continue
+        sub = x[:, cols]
+        out[(kind, sensor)] = FaultFactor(
+            kind, sensor, cols, sub.mean(axis=0), np.maximum(sub.var(axis=0), var_floor), int(x.shape[0])
+        )
+    return out
+
+
+def fault_factor_models(
+    place_models: Mapping[str, HMM2], factors: Mapping[tuple[str, str], FaultFactor]
+) -> dict[str, HMM2]:
+    """Pair label -> the pair's model for every place of ``place_models`` and every factor: a
+    copy of the place model whose emission, in every state and component, has the factor's
+    mean and variance on the factor's columns (diagonal Gaussian mixtures: the density is then
+    exactly the place's marginal over the other columns times the factor's density)."""
+    out: dict[str, HMM2] = {}
+    for place, model in place_models.items():
+        em = model.emission
+        if not isinstance(em, GaussianMixture) or em.covariance_type != "diag":
+            raise ValueError(f"place_models: {place!r} needs a diagonal GaussianMixture emission for fault factors")
+        for (kind, sensor), fac in factors.items():
+            if max(fac.columns) >= em.n_features:
+                raise ValueError(f"factors: ({kind}, {sensor}) columns {fac.columns} beyond {em.n_features} features")
+            pair = copy.deepcopy(model)
+            cols = torch.as_tensor(fac.columns)
+            with torch.no_grad():
+                pair.emission.means[:, :, cols] = torch.as_tensor(fac.mean, dtype=em.means.dtype)
+                pair.emission.log_var[:, :, cols] = torch.as_tensor(np.log(fac.var), dtype=em.log_var.dtype)
+            out[fault_label(place, kind, sensor)] = pair
+    return out

@@ -1,0 +1,125 @@
+"""Sensor-state factors: the pair model of (place, fault) built from the clean place model and a
+Gaussian over the faulty sensor's features, against brute-force densities and statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hmm2torch.corpora.core import Run, Segment, SensorSpec
+from hmm2torch.emissions.gaussian import GaussianMixture
+from hmm2torch.features import Derivative, FeaturePipeline, Normalize, SelectSensors
+from hmm2torch.model import HMM2
+from hmm2torch.recognition.faults import (
+    FaultFactor,
+    fault_factor_models,
+    fault_label,
+    fit_fault_factors,
+    sensor_columns,
+)
+
+SENSORS = [SensorSpec("s0", "m"), SensorSpec("s1", "m"), SensorSpec("s2", "m")]
+
+
+def _pipe(runs):
+    pipe = FeaturePipeline([SelectSensors(["s0", "s1", "s2"]), Derivative(keep=True), Normalize()])
+    return pipe.fit(runs)
+
+
+def _runs(seed=0, n=3, T=80):
+    rng = np.random.default_rng(seed)
+    runs = []
+    for i in range(n):
+        x = rng.normal(size=(T, 3)).cumsum(axis=0)
+        faults = [
+            {"kind": "stuck", "sensor": "s1", "start": 10 + i, "end": 40 + i},
+            {"kind": "dead", "sensor": "s2", "start": 60, "end": T},
+        ]
+        x[10 + i : 40 + i, 1] = x[10 + i, 1]
+        x[60:, 2] = -5.0
+        runs.append(
+            Run(f"r{i}", x, np.arange(T) * 0.2, SENSORS, tracks={"p": [Segment(0, T, "a")]}, meta={"faults": faults})
+        )
+    return runs
+
+
+def test_sensor_columns_split_level_from_motion():
+    pipe = _pipe(_runs())
+    assert pipe.output_names == ["s0", "s1", "s2", "d_s0", "d_s1", "d_s2"]
+    for j in range(3):
+        cols, level = sensor_columns(pipe, 3, j)
+        assert cols == [j, 3 + j] and level == [j]
+    with pytest.raises(ValueError, match="^sensor"):
+        sensor_columns(pipe, 3, 3)
+
+
+def test_factors_are_the_moments_of_the_faulty_frames():
+    runs = _runs()
+    pipe = _pipe(runs)
+    facs = fit_fault_factors(runs, pipe, kinds=("stuck", "dead"), var_floor=1e-6, skip_frames=2, min_frames=5)
+    assert set(facs) == {("stuck", "s1"), ("dead", "s2")}
+    feats = [pipe.transform_run(r)[0].numpy().astype(np.float64) for r in runs]
+    stuck = np.concatenate([f[12 + i : 40 + i] for i, f in enumerate(feats)])
+    dead = np.concatenate([f[62:] for f in feats])
+    s, d = facs[("stuck", "s1")], facs[("dead", "s2")]
+    assert s.columns == [4]  # a stuck sensor's level is arbitrary: only its motion column
+    assert d.columns == [2, 5]
+    np.testing.assert_allclose(s.mean, stuck[:, [4]].mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(s.var, np.maximum(stuck[:, [4]].var(axis=0), 1e-6), rtol=1e-12)
+    np.testing.assert_allclose(d.mean, dead[:, [2, 5]].mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(d.var, np.maximum(dead[:, [2, 5]].var(axis=0), 1e-6), rtol=1e-12)
+    assert s.var[0] == 1e-6  # the stuck sensor's motion is exactly constant: the floor
+    assert s.n_frames == stuck.shape[0] and d.n_frames == dead.shape[0]
+    assert fit_fault_factors(runs, pipe, kinds=("stuck",), min_frames=10_000) == {}
+    with pytest.raises(ValueError, match="^var_floor"):
+        fit_fault_factors(runs, pipe, var_floor=0.0)
+
+
+def _place_model(n_states=3, n_components=2, dim=4, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    em = GaussianMixture(n_states, n_components, dim, covariance_type="diag", dtype=torch.float64, generator=gen)
+    with torch.no_grad():
+        em.log_var.copy_(0.3 * torch.randn(em.log_var.shape, generator=gen, dtype=torch.float64))
+        em.weight_logits.copy_(torch.randn(em.weight_logits.shape, generator=gen, dtype=torch.float64))
+    return HMM2(n_states, em, topology="left_right", end="exit")
+
+
+def _log_normal(x, mean, var):
+    return -0.5 * (np.log(2 * np.pi * var) + (x - mean) ** 2 / var)
+
+
+def test_pair_density_is_the_place_marginal_times_the_factor():
+    place = _place_model()
+    fac = FaultFactor("stuck", "s1", [1, 3], np.array([0.5, -2.0]), np.array([0.01, 0.2]), 10)
+    pairs = fault_factor_models({"a": place}, {("stuck", "s1"): fac})
+    label = fault_label("a", "stuck", "s1")
+    assert list(pairs) == [label]
+    x = torch.randn(7, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    got = pairs[label].emission.log_prob(x).detach().numpy()
+    em = place.emission
+    w = torch.log_softmax(em.weight_logits, -1).detach().numpy()  # (N, M)
+    mu, var = em.means.detach().numpy(), em.log_var.exp().detach().numpy()  # (N, M, D)
+    xn = x.numpy()
+    keep = [0, 2]
+    want = np.empty((7, 3))
+    for t in range(7):
+        for n in range(3):  # brute force: each component's marginal over the kept columns
+            comp = [w[n, m] + sum(_log_normal(xn[t, d], mu[n, m, d], var[n, m, d]) for d in keep) for m in range(2)]
+            fac_term = sum(_log_normal(xn[t, c], fac.mean[i], fac.var[i]) for i, c in enumerate(fac.columns))
+            want[t, n] = np.logaddexp.reduce(comp) + fac_term
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    # the place model is untouched; the pair keeps its transitions
+    np.testing.assert_array_equal(place.emission.means.detach().numpy(), mu)
+    for name, p in place.named_parameters():
+        if not name.startswith("emission."):
+            torch.testing.assert_close(dict(pairs[label].named_parameters())[name], p, rtol=0, atol=0)
+
+
+def test_factor_models_refuse_other_covariances():
+    gen = torch.Generator().manual_seed(0)
+    em = GaussianMixture(2, 1, 3, covariance_type="full", dtype=torch.float64, generator=gen)
+    full = HMM2(2, em, topology="left_right", end="exit")
+    fac = FaultFactor("dead", "s0", [0], np.zeros(1), np.ones(1), 5)
+    with pytest.raises(ValueError, match="^place_models: 'a' needs a diagonal"):
+        fault_factor_models({"a": full}, {("dead", "s0"): fac})
