@@ -20,6 +20,7 @@ per 10 clean validation runs; the test runs are decoded once, at that point.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 
@@ -172,6 +173,15 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         }
         n_factors = sum(len(v) for v in classes.values())
     else:  # situation models on the clean frames only (faulty parts carry pair labels)
+        places = [  # a situation no training run crossed has no model (and leaves the grammar)
+            lab
+            for lab in places
+            if any(
+                s.label == lab and s.length >= args.min_length
+                for r in pairs.split_runs("train")
+                for s in r.tracks[track]
+            )
+        ]
         models, _ = train_track_models(
             pairs, track, pipe, hmm, em, labels=places, min_length=args.min_length, progress_bar=False
         )
@@ -194,7 +204,11 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         n_factors = len(factors)
     train_s = time.perf_counter() - t0
     rec_cfg = OmegaConf.load(conf / "recognition" / "rover.yaml")
-    grammar = parse_grammar(fault_grammar(str(rec_cfg.grammar[track]), classes), models=list(models))
+    text = str(rec_cfg.grammar[track])
+    for lab in corpus.label_sets[track]:
+        if lab not in places:
+            text = re.sub(rf"\s*\|\s*{lab}\b|\b{lab}\s*\|\s*", "", text)
+    grammar = parse_grammar(fault_grammar(text, classes), models=list(models))
     fault_models = [m for m in grammar.models if m not in places]
     sensors = [{"name": s.name, "unit": s.unit} for s in corpus.sensors]
     fp = float(corpus.frame_period)
