@@ -57,7 +57,7 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds) -> dict:
             c, hit = counts[m], {}
             for a in raised[m]:
                 same = [i for i, f in enumerate(truth) if a.sensor == f["sensor"]]
-                onset = [i for i in same if f_start(truth[i]) <= a.raised_at <= f_start(truth[i]) + window]
+                onset = [i for i in same if truth[i]["start"] <= a.raised_at <= truth[i]["start"] + window]
                 if onset and onset[0] not in hit:
                     hit[onset[0]] = a
                 elif not any(truth[i]["start"] <= a.raised_at < truth[i]["end"] for i in same):
@@ -84,10 +84,6 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds) -> dict:
             decoded[e.start : e.end] = split_fault_label(e.label)[0]
         acc["faulty" if truth else "clean"].append(float(np.mean(decoded == run.frame_labels("global"))))
     return {"counts": counts, "acc": acc, "lines": lines}
-
-
-def f_start(fault: dict) -> int:
-    return int(fault["start"])
 
 
 def false_per_10(c: dict) -> float:
