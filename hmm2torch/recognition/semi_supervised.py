@@ -13,7 +13,15 @@ A run with no label at all (unlabelled) can instead be self-trained: each pass d
 the free network (Viterbi, :func:`decode_with_confidence`) and aligns it on the linear network
 of the decoded label sequence (``pseudo_labels="sequence"``: the posteriors stay soft within
 that sequence); only the most confident share of the unlabelled runs may be used
-(``confidence_keep``), their counts weighted by a factor that may change from pass to pass.
+(``confidence_keep``, a share that may grow from pass to pass), their counts weighted by a
+factor that may change from pass to pass.
+
+With few labelled runs a state's variances rest on a few segments (many at the variance
+floor); ``variance_prior`` adds, before each M-step, that many pseudo-frames to every state
+(and mixture component) of every model, at the state's own mean and with the place models'
+pooled within-state variance: the means stay the maximum-likelihood ones, each variance
+becomes ``(n var + w pooled) / (n + w)`` for a state of occupancy ``n`` (a conjugate prior of
+weight ``w``; mixture weights get ``w`` pseudo-counts per component).
 
 ``frame_labels (T,)`` long: the index into ``labels`` of each frame's model (-1: unlabelled),
 or None. The clamp is ``hmm2torch.training.semi_supervised``'s: at a labelled frame, the
@@ -35,7 +43,16 @@ from torch import Tensor
 from .. import inference
 from ..model import HMM2
 from ..training.em import EMConfig, compute_floor, m_step, new_stats
-from ..training.semi_supervised import PSEUDO_LABELS, allowed_states, check_weight, clamp_log_obs, pass_weights
+from ..training.semi_supervised import (
+    PSEUDO_LABELS,
+    allowed_states,
+    check_prior_weight,
+    check_share,
+    check_weight,
+    clamp_log_obs,
+    pass_weights,
+)
+from ..training.stats import HMM2Stats
 from .decode import recognize
 from .embedded import _route, label_sequence
 from .grammar import Grammar, sequence_grammar
@@ -51,6 +68,7 @@ __all__ = [
     "network_statistics",
     "semi_supervised_fit",
     "semi_supervised_iteration",
+    "variance_prior_statistics",
 ]
 
 log = logging.getLogger("hmm2torch.recognition")
@@ -190,6 +208,59 @@ def most_confident(decoded: Mapping[int, Decoded], keep: float) -> list[int]:
     return sorted(ranked[:n])
 
 
+@torch.no_grad()
+def variance_prior_statistics(stats: Mapping[str, HMM2Stats], weight: float) -> Tensor | None:
+    """Add the variance prior's pseudo-statistics to the Gaussian emission statistics of every
+    model in ``stats`` (name -> HMM2Stats; in place): to each state and component of occupancy
+    ``n > 0``, ``weight`` frames at its mean ``sum_x / n`` with the pooled within-state
+    (co)variance of all of them, ``sum over states of (sum_xx - n mean mean') / sum of n``
+    (D,) diagonal / spherical or (D, D) full. Returns that pooled variance (None: weight 0 or
+    nothing accumulated, the statistics unchanged)."""
+    weight = check_prior_weight("variance_prior", weight)
+    if weight == 0.0:
+        return None
+    ems = {}
+    for name, st in stats.items():
+        em = st.emission
+        if not {"occupancy", "sum_x", "sum_xx"} <= set(em):
+            raise ValueError(
+                f"variance_prior: model {name!r} has no Gaussian emission statistics "
+                f"(occupancy, sum_x, sum_xx; got {sorted(em)}); set variance_prior to 0"
+            )
+        ems[name] = em
+    scatter, total = None, 0.0
+    for em in ems.values():
+        n = em["occupancy"]  # (N, M)
+        live = n > 0
+        if not bool(live.any()):
+            continue
+        nl = n[live]
+        mean = em["sum_x"][live] / nl[:, None]  # (L, D)
+        if em["sum_xx"].dim() == 4:  # full: (N, M, D, D)
+            sc = (em["sum_xx"][live] - nl[:, None, None] * mean[:, :, None] * mean[:, None, :]).sum(0)
+        else:
+            sc = (em["sum_xx"][live] - nl[:, None] * mean * mean).clamp_min(0.0).sum(0)
+        scatter = sc if scatter is None else scatter + sc
+        total += float(nl.sum())
+    if scatter is None or total <= 0.0:
+        return None
+    pooled = scatter / total
+    for em in ems.values():
+        n = em["occupancy"]
+        live = n > 0
+        if not bool(live.any()):
+            continue
+        mean = em["sum_x"][live] / n[live][:, None]
+        if em["sum_xx"].dim() == 4:
+            second = pooled[None] + mean[:, :, None] * mean[:, None, :]
+        else:
+            second = pooled[None] + mean * mean
+        em["sum_xx"][live] += weight * second
+        em["sum_x"][live] += weight * mean
+        em["occupancy"][live] += weight
+    return pooled
+
+
 def semi_supervised_iteration(
     models: Mapping[str, HMM2],
     grammar: Grammar,
@@ -201,12 +272,15 @@ def semi_supervised_iteration(
     pseudo_labels: str = "none",
     entry_penalty: float = 0.0,
     confidence_keep: float = 1.0,
+    variance_prior: float = 0.0,
 ) -> tuple[float, int]:
     """One pass: every run's statistics (label-sequence network or the free grammar's, frames
     clamped), then each member's M-step. Unlabelled runs (no label at all): weighted by
     ``unlabelled_weight`` (0: left out); with ``confidence_keep`` below 1 only that share of
     them, the most confident on the free network; with ``pseudo_labels="sequence"`` each on
     the network of its decoded label sequence. The free network carries ``entry_penalty``.
+    ``variance_prior``: the weight in frames of the prior toward the pooled within-state
+    variance (:func:`variance_prior_statistics`; 0: maximum likelihood).
     Returns (total log-likelihood, runs used)."""
     if pseudo_labels not in PSEUDO_LABELS:
         raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {pseudo_labels!r}")
@@ -248,6 +322,7 @@ def semi_supervised_iteration(
         unlabelled_weight,
         f", mean confidence {np.mean(conf):.4f}" if conf else "",
     )
+    variance_prior_statistics({n: st for n, st in stats.items() if float(st.n_seqs) > 0}, variance_prior)
     for name, m in models.items():
         if float(stats[name].n_seqs) > 0:
             m_step(
@@ -267,6 +342,8 @@ def semi_supervised_fit(
     pseudo_labels: str = "none",
     entry_penalty: float = 0.0,
     confidence_keep: float = 1.0,
+    confidence_keep_end: float | None = None,
+    variance_prior: float = 0.0,
     **kw,
 ) -> SemiSupervisedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on ``runs``; unlabelled
@@ -274,8 +351,9 @@ def semi_supervised_fit(
     models. ``unlabelled_weight`` in [0, 1]: the factor on the expected counts of runs without
     any label (1: plain EM; 0: they are left out, and the variance floor comes from the other
     runs); ``unlabelled_weight_end``: the last pass's factor (linear in between; None: constant).
-    ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``: see
-    :func:`semi_supervised_iteration`. ``config`` / keyword arguments: EMConfig fields
+    ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``, ``variance_prior``: see
+    :func:`semi_supervised_iteration`; ``confidence_keep_end``: the last pass's share (linear
+    in between; None: constant). ``config`` / keyword arguments: EMConfig fields
     (normalization, variance_floor, ...)."""
     w0 = check_weight("unlabelled_weight", unlabelled_weight)
     w1 = None if unlabelled_weight_end is None else check_weight("unlabelled_weight_end", unlabelled_weight_end)
@@ -286,6 +364,8 @@ def semi_supervised_fit(
     keep = confidence_keep
     if isinstance(keep, bool) or not isinstance(keep, (int, float)) or not 0.0 < float(keep) <= 1.0:
         raise ValueError(f"confidence_keep: expected a number in (0, 1], got {keep!r}")
+    keep_end = None if confidence_keep_end is None else check_share("confidence_keep_end", confidence_keep_end)
+    check_prior_weight("variance_prior", variance_prior)
     if not runs:
         raise ValueError("runs: no training runs")
     for k, run in enumerate(runs):
@@ -298,6 +378,7 @@ def semi_supervised_fit(
                 f"runs: run {k}: frame_labels of shape {tuple(run.frame_labels.shape)} for {run.x.shape[0]} frames"
             )
     weights = pass_weights(w0, w1, n_iter)
+    keeps = pass_weights(float(keep), keep_end, n_iter)
     cfg = config or EMConfig(**kw)
     training = [r for r in runs if max(weights) > 0 or r.label_sequence is not None or r.frame_labels is not None]
     if not training:
@@ -316,7 +397,8 @@ def semi_supervised_fit(
             weights[it],
             pseudo_labels=pseudo_labels,
             entry_penalty=float(entry_penalty),
-            confidence_keep=float(confidence_keep),
+            confidence_keep=keeps[it],
+            variance_prior=float(variance_prior),
         )
         lls.append(total)
     return SemiSupervisedResult(lls, used, (time.perf_counter() - t0) / n_iter)

@@ -32,6 +32,8 @@ __all__ = [
     "PSEUDO_LABELS",
     "SemiSupervisedConfig",
     "allowed_states",
+    "check_prior_weight",
+    "check_share",
     "check_weight",
     "clamp_log_obs",
     "clamped_accumulate",
@@ -64,7 +66,12 @@ class SemiSupervisedConfig:
     log-weight per model entry of the free network that aligns or decodes the unlabelled runs
     (0: the models' own probabilities). ``confidence_keep`` in (0, 1]: the share of the
     unlabelled runs used in each pass, the most confident first (the per-frame log posterior
-    of the run's best path on that network). ``seed``: which runs are labelled."""
+    of the run's best path on that network); ``confidence_keep_end``: the share of the last
+    pass, the passes between going linearly (None: every pass ``confidence_keep``; a growing
+    share takes the most confident runs first). ``variance_prior`` >= 0: the weight, in frames,
+    of a prior on each state's variance toward the place models' pooled within-state variance
+    (0: maximum likelihood; very large: one variance tied over all states). ``seed``: which
+    runs are labelled."""
 
     labelled_fraction: float = 1.0
     n_iter: int = 2
@@ -73,6 +80,8 @@ class SemiSupervisedConfig:
     pseudo_labels: str = "none"
     entry_penalty: float = 0.0
     confidence_keep: float = 1.0
+    confidence_keep_end: Optional[float] = None
+    variance_prior: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -92,6 +101,9 @@ class SemiSupervisedConfig:
         k = self.confidence_keep
         if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0.0 < float(k) <= 1.0:
             raise ValueError(f"confidence_keep: expected a number in (0, 1], got {k!r}")
+        if self.confidence_keep_end is not None:
+            check_share("confidence_keep_end", self.confidence_keep_end)
+        check_prior_weight("variance_prior", self.variance_prior)
 
     @property
     def active(self) -> bool:
@@ -102,6 +114,20 @@ def check_weight(name: str, w: Any) -> float:
     """``w`` as a float in [0, 1], else ValueError naming ``name``."""
     if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= float(w) <= 1.0:
         raise ValueError(f"{name}: expected a number in [0, 1], got {w!r}")
+    return float(w)
+
+
+def check_share(name: str, k: Any) -> float:
+    """``k`` as a float in (0, 1], else ValueError naming ``name``."""
+    if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0.0 < float(k) <= 1.0:
+        raise ValueError(f"{name}: expected a number in (0, 1], got {k!r}")
+    return float(k)
+
+
+def check_prior_weight(name: str, w: Any) -> float:
+    """``w`` as a finite float >= 0, else ValueError naming ``name``."""
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w >= 0.0):
+        raise ValueError(f"{name}: expected a finite number >= 0 (a weight in frames), got {w!r}")
     return float(w)
 
 

@@ -360,3 +360,110 @@ def test_pass_weights_and_the_new_options():
     ):
         with pytest.raises(ValueError, match=match):
             SemiSupervisedConfig(**bad)
+
+
+def _weighted_stats(frames: np.ndarray, weights: np.ndarray, full: bool) -> dict:
+    """Gaussian statistics (occupancy (N, 1), sum_x (N, 1, D), sum_xx (N, 1, D[, D])) of frames
+    (F, D) with state weights (F, N)."""
+    s2 = np.einsum("fn,fd,fe->nde", weights, frames, frames) if full else np.einsum("fn,fd->nd", weights, frames**2)
+    return {
+        "occupancy": torch.from_numpy(weights.sum(0)[:, None].copy()),
+        "sum_x": torch.from_numpy((weights.T @ frames)[:, None].copy()),
+        "sum_xx": torch.from_numpy(s2[:, None].copy()),
+    }
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_the_variance_prior_shrinks_each_state_toward_the_pooled_within_state_variance(full):
+    """Brute force (numpy weighted moments): after the prior's pseudo-statistics each state's
+    mean is its weighted mean, its (co)variance ``(n S + w P) / (n + w)`` with ``P`` the pooled
+    within-state (co)variance of every state of both models; a state with no frames and the
+    weight 0 leave the statistics unchanged."""
+    from types import SimpleNamespace
+
+    from hmm2torch.recognition.semi_supervised import variance_prior_statistics
+
+    rng = np.random.default_rng(5)
+    frames = {n: rng.normal(size=(30, 3)) * rng.uniform(0.2, 2.0, 3) for n in ("a", "b")}
+    weights = {"a": rng.uniform(size=(30, 3)), "b": rng.uniform(size=(30, 2))}
+    weights["b"][:, 1] = 0.0  # a state with no frames
+    stats = {n: SimpleNamespace(emission=_weighted_stats(frames[n], weights[n], full)) for n in frames}
+    before = {n: {k: v.clone() for k, v in st.emission.items()} for n, st in stats.items()}
+    assert variance_prior_statistics(stats, 0.0) is None
+    for n in stats:
+        for k in before[n]:
+            assert torch.equal(stats[n].emission[k], before[n][k])
+    moments = []  # (name, state, n, mean, covariance) by numpy
+    for n in frames:
+        for s in range(weights[n].shape[1]):
+            w = weights[n][:, s]
+            if w.sum() > 0:
+                cov = np.cov(frames[n].T, aweights=w, bias=True)
+                moments.append((n, s, w.sum(), np.average(frames[n], axis=0, weights=w), cov))
+    pooled = sum(m[2] * m[4] for m in moments) / sum(m[2] for m in moments)
+    prior = 7.0
+    got = variance_prior_statistics(stats, prior)
+    torch.testing.assert_close(
+        got, torch.from_numpy(pooled if full else np.diag(pooled).copy()), rtol=1e-10, atol=1e-12
+    )
+    for n, s, occ, mean, cov in moments:
+        em = stats[n].emission
+        occ_new = float(em["occupancy"][s, 0])
+        assert occ_new == pytest.approx(occ + prior, rel=1e-12)
+        mean_new = em["sum_x"][s, 0].numpy() / occ_new
+        np.testing.assert_allclose(mean_new, mean, rtol=1e-10, atol=1e-12)
+        want = (occ * cov + prior * pooled) / (occ + prior)
+        second = em["sum_xx"][s, 0].numpy() / occ_new
+        if full:
+            np.testing.assert_allclose(second - np.outer(mean_new, mean_new), want, rtol=1e-9, atol=1e-12)
+        else:
+            np.testing.assert_allclose(second - mean_new**2, np.diag(want), rtol=1e-9, atol=1e-12)
+    for k in before["b"]:  # the state of b with no frames
+        assert torch.equal(stats["b"].emission[k][1], before["b"][k][1])
+    with pytest.raises(ValueError, match="variance_prior"):
+        variance_prior_statistics(stats, -1.0)
+    with pytest.raises(ValueError, match="Gaussian emission statistics"):
+        variance_prior_statistics({"c": SimpleNamespace(emission={"occupancy": torch.ones(1, 1)})}, 1.0)
+
+
+def test_a_variance_prior_of_weight_zero_is_maximum_likelihood_and_a_huge_one_ties_the_variances():
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    runs = _runs(_two_models(100), seed=110, n_unlabelled=2)
+    em = dict(variance_floor=0.0, min_variance=1e-6)
+    plain, zero, tied = _two_models(102), _two_models(102), _two_models(102)
+    semi_supervised_fit(plain, grammar, runs, n_iter=2, unlabelled_weight=0.5, **em)
+    semi_supervised_fit(zero, grammar, runs, n_iter=2, unlabelled_weight=0.5, variance_prior=0.0, **em)
+    _params_equal(zero, plain, rtol=0, atol=0)
+    semi_supervised_fit(tied, grammar, runs, n_iter=1, unlabelled_weight=0.5, variance_prior=1e12, **em)
+    ml = _two_models(102)
+    semi_supervised_fit(ml, grammar, runs, n_iter=1, unlabelled_weight=0.5, **em)
+    variances = torch.cat([tied[n].emission.covariances.reshape(-1, 2) for n in tied])
+    torch.testing.assert_close(variances, variances[:1].expand_as(variances), rtol=1e-9, atol=1e-12)
+    for n in tied:  # the means are the maximum-likelihood ones
+        torch.testing.assert_close(tied[n].emission.means, ml[n].emission.means, rtol=1e-9, atol=1e-12)
+    assert not torch.allclose(ml["a"].emission.covariances, tied["a"].emission.covariances)
+
+
+def test_a_growing_confidence_share_is_one_pass_at_each_share():
+    """``confidence_keep`` 0.5 -> ``confidence_keep_end`` 1 over two passes equals a pass keeping
+    the most confident half, then a pass over every run."""
+    grammar = parse_grammar("(a | b)+", models=["a", "b"])
+    runs = _runs(_two_models(120), seed=130, n_unlabelled=4)
+    em = dict(variance_floor=0.0, min_variance=1e-6, entry_penalty=-3.0)
+    grown, steps = _two_models(122), _two_models(122)
+    semi_supervised_fit(grown, grammar, runs, n_iter=2, confidence_keep=0.5, confidence_keep_end=1.0, **em)
+    semi_supervised_fit(steps, grammar, runs, n_iter=1, confidence_keep=0.5, **em)
+    semi_supervised_fit(steps, grammar, runs, n_iter=1, confidence_keep=1.0, **em)
+    _params_equal(grown, steps)
+    half = _two_models(122)
+    semi_supervised_fit(half, grammar, runs, n_iter=2, confidence_keep=0.5, **em)
+    with pytest.raises(AssertionError):
+        _params_equal(half, steps)
+    for bad, match in (
+        (dict(confidence_keep_end=0.0), "confidence_keep_end"),
+        (dict(variance_prior=-1.0), "variance_prior"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            SemiSupervisedConfig(**bad)
+        with pytest.raises(ValueError, match=match):
+            semi_supervised_fit(_two_models(122), grammar, runs, n_iter=1, **bad)

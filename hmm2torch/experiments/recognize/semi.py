@@ -7,7 +7,9 @@ runs ``semi_supervised.n_iter`` passes of semi-supervised EM over every training
 labelled runs on their label sequence with every frame clamped to its place model, the
 unlabelled runs on the free grammar's network of all place models (with ``pseudo_labels:
 sequence`` on the network of the label sequence that network decodes; with
-``confidence_keep`` below 1 only the most confident share of them)."""
+``confidence_keep`` below 1 only the most confident share of them, growing to
+``confidence_keep_end``); ``variance_prior`` shrinks each state's variance toward the place
+models' pooled within-state variance in every pass's M-step."""
 
 from __future__ import annotations
 
@@ -79,6 +81,8 @@ def semi_supervised_passes(
         pseudo_labels=str(ss.pseudo_labels),
         entry_penalty=float(ss.entry_penalty),
         confidence_keep=float(ss.confidence_keep),
+        confidence_keep_end=None if ss.confidence_keep_end is None else float(ss.confidence_keep_end),
+        variance_prior=float(ss.variance_prior),
     )
     log.info(
         "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
