@@ -62,13 +62,17 @@ def semi_supervised_passes(
     keep = set(labelled_run_ids(cfg, data))
     labels = list(models)
     runs = []
+    examples = {name: 0 for name in labels}  # labelled segments per place model
     for r in data.train_runs:
         x = feats.frames[r.run_id]
         if r.run_id in keep:
             segs = feats.prepared[r.run_id].tracks[track]
             runs.append(LabelledRun(x, frame_labels(segs, x.shape[0], labels), label_sequence(segs)))
+            for s in segs:
+                examples[s.label] = examples.get(s.label, 0) + 1
         else:
             runs.append(LabelledRun(x))
+    log.info("semi-supervised %s: labelled segments per place model %s", track, examples)
     res = semi_supervised_fit(
         models,
         grammar,
