@@ -8,6 +8,9 @@
 # Self-training of the unlabelled runs on their decoded label sequences (pseudo-labels; the other
 # options: unlabelled_weight_end, confidence_keep, entry_penalty; docs/robust_and_semisupervised.md):
 #   python scripts/recognize.py experiment=indoor_few_labels recognition.semi_supervised.n_iter=5 recognition.semi_supervised.unlabelled_weight=1.0 recognition.semi_supervised.pseudo_labels=sequence recognition.semi_supervised.entry_penalty=-40
+# With the variance prior toward the pooled within-state variance (chosen on the five seeds'
+# validation runs among the self-training options, docs/robust_and_semisupervised.md):
+#   python scripts/recognize.py experiment=indoor_few_labels 'seeds=[0,1,2,3,4]' recognition.semi_supervised.n_iter=5 recognition.semi_supervised.unlabelled_weight=0.2 recognition.semi_supervised.variance_prior=20
 defaults:
   - indoor
   - _self_
