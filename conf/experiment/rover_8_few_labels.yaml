@@ -8,6 +8,8 @@
 # operating point is chosen on 10 held-out validation runs of the 50 training runs (rover_8
 # cross-validates over 5 folds instead: six trainings per seed and variant instead of one).
 #   python scripts/recognize.py experiment=rover_8_few_labels
+# With the variance prior chosen on the validation runs (docs/robust_and_semisupervised.md):
+#   python scripts/recognize.py experiment=rover_8_few_labels compare=null recognition.semi_supervised.variance_prior=20
 defaults:
   - rover_8_seeds
   - _self_
