@@ -309,28 +309,6 @@ def _length_order(lengths: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
     return order, padded
 
 
-def _chunk_major(log_obs: torch.Tensor, order: torch.Tensor, with_exp: bool = True):
-    """log_obs (B, T, N) -> numpy (C, T, N, LANES) copies for the lane kernels, sequences in
-    ``order`` and the batch padded to C * LANES: log_obs itself and, with ``with_exp``,
-    exp(log_obs - shift) in float64 and shift (C, T, LANES), shift being each frame's best
-    emission. One numba pass lays everything out; the exp is torch's vectorised one, in place.
-    (float64 ratios whatever log_obs's dtype: an underflow, below 2e-308, is then rare and the
-    kernel's bound on what it can drop stays negligible; with float32 ratios that bound trips
-    on ordinary data.)"""
-    lo = np.ascontiguousarray(log_obs.detach().cpu().numpy())
-    B, T, N = lo.shape
-    W = kernels.LANES
-    C = -(-B // W)
-    lo_c = np.empty((C, T, N, W), dtype=lo.dtype)
-    diff = np.empty((C, T, N, W))
-    shift = np.empty((C, T, W))
-    kernels.launch(kernels.chunk_major, 4 * lo.size, C)(lo, order.numpy().astype(np.int64), lo_c, diff, shift)
-    if not with_exp:
-        return lo_c
-    np.exp(diff, out=diff)  # numpy's vectorised exp, on this thread
-    return lo_c, diff, shift
-
-
 def _numba_forward(
     tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, store: bool, todo: np.ndarray | None = None
 ):
@@ -391,17 +369,17 @@ def forward(
     if backend == "numba" and not store and log_obs.shape[0] >= kernels.LANES // 4:
         tb = _tables(params)
         order, lens = _length_order(lengths)
-        lo_c, prob_c, shift_c = _chunk_major(log_obs, order)
         lossy_sorted = np.zeros(lens.shape[0], dtype=np.bool_)
-        fwd_lanes = kernels.launch(kernels.forward_log_lanes, float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
+        fwd_lanes = kernels.launch(
+            kernels.forward_log_lanes, float(lens.sum()) * tb.dst.shape[0], lens.shape[0] // kernels.LANES
+        )
         ll_sorted = fwd_lanes(
-            lo_c,
-            prob_c,
-            shift_c,
+            _obs(log_obs),
             lens,
+            order.numpy().astype(np.int64),
             *tb.lane_space(),
             tb.growth,
-            float(np.finfo(prob_c.dtype).tiny),
+            kernels.LAYOUT_TINY,
             lossy_sorted,
         )
         B = order.shape[0]
@@ -1074,19 +1052,16 @@ def viterbi(params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, ba
             st[~torch.isfinite(sc)] = -1
             return ViterbiResult(st, sc)
         order, lens = _length_order(lengths)
-        states_sorted = np.full((lens.shape[0], T), -1, dtype=np.int64)
-        lo_c = _chunk_major(log_obs, order, with_exp=False)
-        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0], lo_c.shape[0])
-        score_sorted = vit(
-            lo_c,
+        states = np.full((B, T), -1, dtype=np.int64)
+        vit = kernels.launch(kernels.viterbi_lanes, float(lens.sum()) * tb.dst.shape[0], lens.shape[0] // kernels.LANES)
+        score = vit(
+            _obs(log_obs),
             lens,
+            order.numpy().astype(np.int64),
             *tb.log_space(),
-            states_sorted,
+            states,
         )
-        st = torch.empty((B, T), dtype=torch.long)
-        st[order] = torch.from_numpy(states_sorted[:B])
-        sc = torch.empty(B, dtype=log_obs.dtype)
-        sc[order] = torch.from_numpy(score_sorted[:B]).to(log_obs.dtype)
+        st, sc = torch.from_numpy(states), torch.from_numpy(score).to(log_obs.dtype)
         st[~torch.isfinite(sc)] = -1
         return ViterbiResult(st, sc)
     with torch.no_grad():

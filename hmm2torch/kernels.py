@@ -440,10 +440,9 @@ def _exp_shifted_column(lv, m, e, l):
 
 @_jit
 def forward_log_lanes(
-    log_obs_t,
-    obs_prob_t,
-    shift_t,
+    log_obs,
     lengths,
+    order,
     log_start,
     log_end1,
     t1_pairs,
@@ -457,14 +456,17 @@ def forward_log_lanes(
     tiny,
     lossy,
 ):
-    """Log-semiring forward likelihood, lane-vectorised. log_obs_t, obs_prob_t (C, T, N,
-    LANES); shift_t (C, T, LANES); lengths (C * LANES,) with 0 for padding lanes. Returns
-    (C * LANES,) and sets ``lossy[b]`` (caller zero-fills) where the result may differ from the
-    exact one by more than 1e-12 relative; the caller recomputes those with ``forward_exact``.
+    """Log-semiring forward likelihood, lane-vectorised: for each chunk of LANES sequences
+    (one chunk per thread) the chunk's frames laid out lane-major (``_lanes_layout``, from
+    log_obs (B, T, N) as it is, up to the chunk's longest sequence), then the lane forward.
+    lengths (C * LANES,) sorted lane lengths (0 for padding lanes), lane b holding sequence
+    ``order[b]`` (b < B); ``tiny``: emission ratios below it count as lost (``LAYOUT_TINY``).
+    Returns log_lik (C * LANES,) per lane and sets ``lossy[b]`` (per lane; caller zero-fills)
+    where the result may differ from the exact one by more than 1e-12 relative; the caller
+    recomputes those with ``forward_exact``.
 
     The chart is a float64 mantissa (max 1) times exp(log_scale); each frame multiplies in the
-    pre-exponentiated emissions (``obs_prob`` = exp(log_obs - best emission of the frame), in
-    log_obs's dtype; ratios below its smallest normal number count as lost), so a
+    pre-exponentiated emissions (exp(log_obs - best emission of the frame), float64), so a
     frame costs K multiply-adds per lane and no exp or log. A frame whose largest entry falls
     below 1e-10 is redone in per-pair log arithmetic; the last frame and the end weights are
     combined in log space. Entries below 1e-300 of the frame's largest are flushed to zero, and
@@ -473,19 +475,34 @@ def forward_log_lanes(
     ``growth`` a frame while the kept chart is renormalised by its own largest entry, so
     ``flushed`` (relative to the kept maximum) is updated as flushed * growth / top; at the end
     it bounds the error of the returned likelihood."""
-    n_chunks, T, N, w = log_obs_t.shape
-    B = n_chunks * w
-    log_lik = np.full(B, NEG_INF)
+    B, T, N = log_obs.shape
+    w = LANES
+    n_chunks = lengths.shape[0] // w
+    log_lik = np.full(n_chunks * w, NEG_INF)
     no_chart = np.empty((1, 1, w))
     no_rescale = np.empty((1, w))
     no_back = np.empty((1, w), dtype=np.bool_)
-    for c in _prange(n_chunks):
+    for j in _prange(n_chunks):
+        # chunks alternate from both ends of the length order (long and short ones per thread)
+        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
+        b0 = c * w
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        n_t = min(T, max(l_max, 2))
+        lo_c = np.empty((n_t, N, w))
+        pr_c = np.empty((n_t, N, w))
+        sh_c = np.empty((n_t, w))
+        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
         _lanes_forward_chunk(
-            log_obs_t[c],
-            obs_prob_t[c],
-            shift_t[c],
+            lo_c,
+            pr_c,
+            sh_c,
             lengths,
-            c * w,
+            b0,
             log_start,
             log_end1,
             t1_pairs,
@@ -507,10 +524,30 @@ def forward_log_lanes(
     return log_lik
 
 
+@_jit_serial
+def _lanes_log_obs(log_obs, order, b0, lo_c):
+    """lo_c (Tc, N, W) float64 = the first Tc frames of log_obs (B, T, N), lane l holding
+    sequence ``order[b0 + l]``; padding lanes (beyond B) get zeros."""
+    B = log_obs.shape[0]
+    Tc, N, w = lo_c.shape
+    for l in range(w):
+        i = b0 + l
+        if i >= B:
+            for t in range(Tc):
+                for k in range(N):
+                    lo_c[t, k, l] = 0.0
+            continue
+        b = order[i]
+        for t in range(Tc):
+            for k in range(N):
+                lo_c[t, k, l] = log_obs[b, t, k]
+
+
 @_jit
 def viterbi_lanes(
-    log_obs_t,
+    log_obs,
     lengths,
+    order,
     log_start,
     log_end1,
     t1_pairs,
@@ -522,27 +559,39 @@ def viterbi_lanes(
     dst_ptr,
     states,
 ):
-    """Max-product recursion, lane-vectorised, with back-pointers and traceback.
-    log_obs_t (C, T, N, LANES); lengths (C * LANES,) with 0 for padding lanes; writes states
-    (C * LANES, T) (caller fills -1); returns scores (C * LANES,)."""
-    n_chunks, T, N, w = log_obs_t.shape
-    B = n_chunks * w
+    """Max-product recursion, lane-vectorised, with back-pointers and traceback: for each
+    chunk of LANES sequences (one chunk per thread) the chunk's log-densities laid out
+    lane-major from log_obs (B, T, N) (``_lanes_log_obs``), then the recursion.
+    lengths (C * LANES,) sorted lane lengths (0 for padding lanes), lane b holding sequence
+    ``order[b]`` (b < B). Writes states (B, T) of each sequence (caller fills -1); returns
+    scores (B,). Ties go to the first source in destination order."""
+    B, T, N = log_obs.shape
+    w = LANES
+    n_chunks = lengths.shape[0] // w
     P = pair_i.shape[0]
     score = np.full(B, NEG_INF)
-    for c in _prange(n_chunks):
+    for j in _prange(n_chunks):
+        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
         b0 = c * w
-        lo_c = log_obs_t[c]
         l_max = 0
         for l in range(w):
             if lengths[b0 + l] > l_max:
                 l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        lo_c = np.empty((min(T, max(l_max, 2)), N, w))
+        _lanes_log_obs(log_obs, order, b0, lo_c)
         chart = np.full((P, w), NEG_INF)
         new = np.empty((P, w))
         bp = np.empty((max(l_max, 2), P, w), dtype=np.int32)
+        best_v = np.empty(w)
+        best_s = np.empty(w, dtype=np.int32)
         a0 = np.empty(N)
         for l in range(w):
-            b = b0 + l
-            L = lengths[b]
+            if b0 + l >= B:
+                continue
+            b = order[b0 + l]
+            L = lengths[b0 + l]
             if L == 0:
                 continue
             for i in range(N):
@@ -556,25 +605,29 @@ def viterbi_lanes(
             if t >= 2:
                 for q in range(P):
                     for l in range(w):
-                        new[q, l] = NEG_INF
-                        bp[t, q, l] = -1
+                        best_v[l] = NEG_INF
+                        best_s[l] = -1
                     for r in range(dst_ptr[q], dst_ptr[q + 1]):
                         s = src_by_dst[r]
+                        s32 = np.int32(s)
                         la = log_a_by_dst[r]
-                        for l in range(w):
+                        for l in range(w):  # branch-free, so that the lanes vectorise
                             v = chart[s, l] + la
-                            if v > new[q, l]:
-                                new[q, l] = v
-                                bp[t, q, l] = s
+                            better = v > best_v[l]
+                            best_v[l] = v if better else best_v[l]
+                            best_s[l] = s32 if better else best_s[l]
                     k = pair_j[q]
                     for l in range(w):
-                        new[q, l] += lo_c[t, k, l]
+                        new[q, l] = best_v[l] + lo_c[t, k, l]
+                        bp[t, q, l] = best_s[l]
                 chart, new = new, chart
             for l in range(w):  # lanes ending at this frame: traceback
-                b = b0 + l
-                L = lengths[b]
+                if b0 + l >= B:
+                    continue
+                L = lengths[b0 + l]
                 if t != L - 1:
                     continue
+                b = order[b0 + l]
                 best = NEG_INF
                 cur = -1
                 for p in range(P):
@@ -591,38 +644,6 @@ def viterbi_lanes(
                     cur = bp[tt, cur, l]
                     states[b, tt - 2] = pair_i[cur]
     return score
-
-
-@_jit
-def chunk_major(log_obs, order, lo_c, diff_c, shift_c):
-    """Lay log_obs (B, T, N) out chunk-major for the lane kernels, sequences in ``order``:
-    lo_c (C, T, N, W) = log_obs, shift_c (C, T, W) = each frame's best emission (0 if none is
-    finite), diff_c (C, T, N, W) float64 = log_obs - shift (exponentiated by the caller, in
-    place, with a vectorised exp). Padding lanes (beyond B) get zeros."""
-    B, T, N = log_obs.shape
-    C, _, _, W = lo_c.shape
-    for c in _prange(C):
-        for t in range(T):
-            for l in range(W):
-                i = c * W + l
-                if i >= B:
-                    shift_c[c, t, l] = 0.0
-                    for k in range(N):
-                        lo_c[c, t, k, l] = 0.0
-                        diff_c[c, t, k, l] = 0.0
-                    continue
-                b = order[i]
-                m = NEG_INF
-                for k in range(N):
-                    v = log_obs[b, t, k]
-                    lo_c[c, t, k, l] = v
-                    if v > m:
-                        m = v
-                if not math.isfinite(m):
-                    m = 0.0
-                shift_c[c, t, l] = m
-                for k in range(N):
-                    diff_c[c, t, k, l] = log_obs[b, t, k] - m
 
 
 # ---------------------------------------------------------------------------------------

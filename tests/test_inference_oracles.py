@@ -182,8 +182,9 @@ def test_fast_forward_flags_only_what_can_matter():
     order, lens = inf._length_order(lengths)
     lossy = np.zeros(lens.shape[0], dtype=bool)
     fast = kernels.forward_log_lanes(
-        *inf._chunk_major(lo, order),
+        lo.numpy(),
         lens,
+        order.numpy().astype(np.int64),
         tb.log_start,
         tb.log_end1,
         tb.t1_pairs,
@@ -194,7 +195,7 @@ def test_fast_forward_flags_only_what_can_matter():
         tb.a_by_dst,
         tb.dst_ptr,
         tb.growth,
-        float(np.finfo(np.float64).tiny),
+        kernels.LAYOUT_TINY,
         lossy,
     )
     exact, _, _, _ = inf._numba_forward(tb, lo, lengths.numpy(), False)
