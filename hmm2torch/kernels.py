@@ -1281,28 +1281,7 @@ def _log_add(x, y):
     return max(x, y) + math.log1p(math.exp(-abs(x - y)))
 
 
-_EMIT_BLOCK = 64  # frames per block of emission ratios in ``forward_single``
-
-
-@_jit_serial
-def _emission_block(log_obs, b, t0, n, pr_b, o_b):
-    """For frames t0 .. t0 + n - 1 of sequence b: o_b[u] = the frame's best log-density (0 if
-    none is finite), pr_b[u, k] = exp(log_obs - o_b[u]) (0 at and below exp(EXP_FLUSH))."""
-    N = log_obs.shape[2]
-    for u in range(n):
-        m = NEG_INF
-        for k in range(N):
-            v = log_obs[b, t0 + u, k]
-            m = v if v > m else m
-        o_b[u] = m if math.isfinite(m) else 0.0
-    for u in range(n):
-        for k in range(N):
-            pr_b[u, k] = _exp_nonpos(log_obs[b, t0 + u, k] - o_b[u])
-
-
-# no fastmath: numba compiles the functions a kernel calls with the kernel's flags, and the
-# exp of ``_emission_block`` (``_exp_nonpos``) needs exact rounding (reassociation breaks it)
-@_jit
+@_jit(fastmath=_FB_FASTMATH)
 def forward_single(
     log_obs,
     lengths,
@@ -1321,7 +1300,7 @@ def forward_single(
     """Exact forward likelihood, one sequence per thread, for few sequences. log_obs (B, T, N)
     in its dtype; the triples' weights both as logs and as probabilities, every finite log
     weight >= ``MIN_LOG_A`` (the caller checks). Emissions enter relative to each frame's best
-    one, exponentiated for a block of frames at a time (``_emission_block``). Returns
+    one, exponentiated only for the states that some live pair reaches. Returns
     log_lik (B,) and sets ``lossy[b]`` (caller zero-fills) where a deep pair's bound may
     matter; the caller recomputes those with ``forward_exact``.
 
@@ -1389,17 +1368,12 @@ def forward_single(
         for i in range(N + 1):
             log_count[i] = math.log(i) if i > 0 else NEG_INF
         bad = False
-        # emission ratios exp(log_obs - the frame's best) and shifts, a block of frames at a
-        # time in vectorisable loops
-        pr_b = np.empty((_EMIT_BLOCK, N))
-        o_b = np.empty(_EMIT_BLOCK)
+        pr = np.empty(N)  # the frame's emission ratios, computed on first use
+        pr_at = np.full(N, -1)
         for t in range(2, L):
-            u_t = (t - 2) % _EMIT_BLOCK
-            if u_t == 0:
-                _emission_block(log_obs, b, t, min(_EMIT_BLOCK, L - t), pr_b, o_b)
             for k in range(N):
                 lo[k] = log_obs[b, t, k]
-            o = o_b[u_t]
+            o = _frame_max(lo)
             top = 0.0
             any_deep_src = n_deep > 0
             n_deep = 0
@@ -1419,7 +1393,12 @@ def forward_single(
                         acc += e[src_by_dst[r]] * a_by_dst[r]
                 k = pair_j[q]
                 lo_q = lo[k]
-                v = acc * pr_b[u_t, k] if acc > 0.0 else 0.0
+                v = 0.0
+                if acc > 0.0:
+                    if pr_at[k] != t:
+                        pr[k] = math.exp(lo_q - o)
+                        pr_at[k] = t
+                    v = acc * pr[k]
                 ub_new[q] = NEG_INF
                 exact_new[q] = False
                 if nd > 0:
