@@ -414,9 +414,9 @@ def viterbi(
 # ---------------------------------------------------------------------------------------
 # Lane kernels: the same recursions with the batch as the innermost (SIMD) axis. Sequences
 # are processed LANES at a time (one chunk per thread); every per-triple update is a
-# contiguous loop over the lanes, which LLVM vectorises. Inputs are laid out chunk-major,
-# (n_chunks, T, N, LANES), so each thread streams through contiguous memory; the batch is
-# padded to a multiple of LANES (padding lanes have length 0 and are never read back).
+# contiguous loop over the lanes, which LLVM vectorises. Each thread lays its chunk out
+# lane-major, (T, N, LANES), from log_obs (B, T, N) as it is, up to the chunk's longest sequence;
+# the batch is padded to a multiple of LANES (padding lanes have length 0, never read back).
 # Lanes past their own length keep running on padding and are simply ignored.
 
 LANES = 32
