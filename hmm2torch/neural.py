@@ -53,10 +53,13 @@ __all__ = [
     "emission_from_config",
     "context_windows",
     "ENCODINGS",
+    "BINS",
     "NETWORKS",
+    "tree_bin_edges",
 ]
 
 ENCODINGS = ("standard", "ple")
+BINS = ("quantile", "tree")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
@@ -82,6 +85,52 @@ def ring_min_pool(x: Tensor, sizes: List[int]) -> Tensor:
         shape: List[int] = list(x.shape[:-1]) + [D, k]
         outs.append(x.index_select(-1, idx.reshape(-1)).reshape(shape).amin(-1))
     return torch.cat(outs, -1)
+
+
+def tree_bin_edges(values: np.ndarray, classes: np.ndarray, n_bins: int, min_leaf: int = 1) -> np.ndarray:
+    """Target-aware bin edges of one feature: values (F,) with integer classes (F,) ->
+    (n_bins + 1,) ascending edges, the minimum, the thresholds of a best-first Gini tree on this
+    feature alone (at most ``n_bins`` leaves of at least ``min_leaf`` values, thresholds halfway
+    between neighbouring distinct values), the maximum; a tree with fewer leaves repeats the
+    maximum (empty top bins)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    c = np.asarray(classes).reshape(-1).astype(np.int64)
+    if v.shape != c.shape or v.size < 1:
+        raise ValueError(f"values: expected as many values as classes (at least one), got {v.shape} and {c.shape}")
+    if bool((c < 0).any()):
+        raise ValueError("classes: expected non-negative class numbers")
+    order = np.argsort(v, kind="stable")
+    v, c = v[order], c[order]
+    F, K = v.size, int(c.max()) + 1
+    cum = np.zeros((F + 1, K))
+    np.add.at(cum[1:], (np.arange(F), c), 1.0)
+    cum = np.cumsum(cum, 0)
+    m = max(1, int(min_leaf))
+
+    def impurity(counts: np.ndarray, n: np.ndarray) -> np.ndarray:  # n times the Gini impurity
+        return n - (counts * counts).sum(-1) / np.maximum(n, 1)
+
+    def best_split(a: int, b: int):
+        i = np.arange(a + m, b - m + 1)
+        i = i[v[i - 1] < v[i]] if i.size else i
+        if not i.size:
+            return None
+        left, right = cum[i] - cum[a], cum[b] - cum[i]
+        gain = impurity(cum[b] - cum[a], np.array(b - a)) - impurity(left, i - a) - impurity(right, b - i)
+        k = int(np.argmax(gain))
+        return (float(gain[k]), int(i[k])) if gain[k] > 1e-12 else None
+
+    leaves, cuts = [(0, F, best_split(0, F))], []
+    while len(leaves) < int(n_bins):
+        splittable = [k for k, leaf in enumerate(leaves) if leaf[2] is not None]
+        if not splittable:
+            break
+        k = max(splittable, key=lambda j: leaves[j][2][0])
+        a, b, (_, i) = leaves.pop(k)
+        cuts.append(0.5 * (v[i - 1] + v[i]))
+        leaves += [(a, i, best_split(a, i)), (i, b, best_split(i, b))]
+    edges = np.concatenate([[v[0]], np.sort(np.asarray(cuts, dtype=np.float64)), [v[-1]]])
+    return np.concatenate([edges, np.full(int(n_bins) + 1 - edges.size, v[-1])])
 
 
 def context_windows(z: Tensor, left: int, right: int, lengths: Optional[Tensor] = None) -> Tensor:
@@ -229,7 +278,9 @@ class NeuralEmission(FixedEmission):
     network (``{"type": "mlp"|"conv", **kwargs}`` for the built-ins, or ``{"_target_":
     "module.Class", **kwargs}``), needed by :meth:`to_config`. encoding: ``"standard"``
     ((x - mean) / std) or ``"ple"`` (standardised frames plus a piecewise-linear encoding on
-    ``n_bins`` training quantiles of each feature). dtype: the dtype of the scores (the
+    ``n_bins`` bins of each feature: training quantiles with ``bins="quantile"``, or with
+    ``bins="tree"`` the thresholds of a per-feature classification tree on the training frames'
+    state targets, :func:`tree_bin_edges`). dtype: the dtype of the scores (the
     network computes in its own parameters' dtype). ``missing_indicators``: missing readings
     (NaN) are given to the network as its input: a missing standardised value reads 0 (the
     training mean) and one indicator channel per (pooled) feature, 1 where it is missing, is
@@ -251,8 +302,12 @@ class NeuralEmission(FixedEmission):
         network_config: dict | None = None,
         ring_pool: Sequence[int] = (),
         missing_indicators: bool = False,
+        bins: str = "quantile",
     ) -> None:
         super().__init__()
+        if bins not in BINS:
+            raise ValueError(f"bins: unknown {bins!r} (use one of {BINS})")
+        self.bins = bins
         if not isinstance(missing_indicators, bool):
             raise ValueError(f"missing_indicators: expected True or False, got {missing_indicators!r}")
         self.missing_indicators = missing_indicators
@@ -331,11 +386,23 @@ class NeuralEmission(FixedEmission):
 
     # ------------------------------------------------------------------ normalisation and priors
     @torch.no_grad()
-    def fit_normalization(self, frames: Tensor) -> None:
-        """Mean / std (and the quantile bin edges of the ``ple`` encoding) from frames (F, D)."""
+    def fit_normalization(self, frames: Tensor, targets: Tensor | None = None) -> None:
+        """Mean / std (and the bin edges of the ``ple`` encoding) from frames (F, D); the tree
+        bins (``bins="tree"``) need the frames' state targets (F,) (-1: no target, left out of
+        the bins)."""
         f = self._check_frames(frames, "frames").double().to(self.input_mean.device)
         if f.shape[0] < 2:
             raise ValueError(f"frames: need at least 2 frames to normalise, got {f.shape[0]}")
+        tree = self.encoding == "ple" and self.bins == "tree"
+        if tree:
+            if targets is None:
+                raise ValueError("targets: bins='tree' fits its bin edges on the frames' state targets; none given")
+            targets = torch.as_tensor(targets).long().reshape(-1).cpu()
+            if targets.shape[0] != f.shape[0] or bool((targets >= self.n_states).any()):
+                raise ValueError(
+                    f"targets: expected {f.shape[0]} state targets in [-1, {self.n_states}), got shape "
+                    f"{tuple(targets.shape)}"
+                )
         f = ring_min_pool(f, self.ring_pool) if self.ring_pool else f
         present = ~torch.isnan(f)
         if self.missing_indicators and not bool(present.all()):  # statistics of the readings present
@@ -350,12 +417,28 @@ class NeuralEmission(FixedEmission):
             z = (f - self.input_mean) / self.input_std
             q = torch.linspace(0, 1, self.n_bins + 1, dtype=torch.float64, device=z.device)
             self.bin_edges.copy_(torch.nanquantile(z, q, dim=0).T.contiguous())
+            if tree:
+                self._fit_tree_bins(z, targets)
             return
         self.input_mean.copy_(f.mean(0))
         self.input_std.copy_(f.std(0).clamp_min(1e-6))
         z = (f - self.input_mean) / self.input_std
         q = torch.linspace(0, 1, self.n_bins + 1, dtype=torch.float64, device=z.device)
         self.bin_edges.copy_(torch.quantile(z, q, dim=0).T.contiguous())
+        if tree:
+            self._fit_tree_bins(z, targets)
+
+    def _fit_tree_bins(self, z: Tensor, targets: Tensor) -> None:
+        """Tree bin edges of every standardised feature z (F, D) from the targets (F,) (frames
+        with a target and a reading; leaves of at least F / (4 n_bins) frames)."""
+        zn, t = z.cpu().numpy(), targets.numpy()
+        for d in range(zn.shape[1]):
+            keep = (t >= 0) & ~np.isnan(zn[:, d])
+            if keep.sum() < 2:
+                continue  # too few targets: the quantile edges stay
+            min_leaf = max(1, int(keep.sum()) // (4 * self.n_bins))
+            edges = tree_bin_edges(zn[keep, d], t[keep], self.n_bins, min_leaf)
+            self.bin_edges[d].copy_(torch.from_numpy(edges))
 
     @torch.no_grad()
     def set_priors(self, counts: Tensor, smoothing: float = 1.0) -> None:
@@ -486,7 +569,7 @@ class NeuralEmission(FixedEmission):
             raise ValueError(f"states: expected {f.shape[0]} states (one per frame), got {s.shape[0]}")
         if bool(((s < 0) | (s >= self.n_states)).any()):
             raise ValueError(f"states: expected values in [0, {self.n_states})")
-        self.fit_normalization(f.reshape(-1, self.n_features))
+        self.fit_normalization(f.reshape(-1, self.n_features), s)
         self.set_priors(torch.bincount(s.cpu(), minlength=self.n_states).double())
 
     def split(self, n_components: int, perturb: float = 0.2) -> "Emission":
@@ -512,6 +595,7 @@ class NeuralEmission(FixedEmission):
             "alpha": self.alpha,
             "encoding": self.encoding,
             "n_bins": self.n_bins,
+            "bins": self.bins,
             "dtype": _dtype_name(self._dtype),
             "ring_pool": list(self.ring_pool),
             "missing_indicators": self.missing_indicators,
@@ -599,13 +683,16 @@ def build_neural_emission(
     ring_pool: Sequence[int] = (),
     members: int = 1,
     missing_indicators: bool = False,
+    bins: str = "quantile",
     **network_kwargs: Any,
 ) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
     ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
     ``missing_indicators``: missing readings given to the network as indicator channels (see
-    :class:`NeuralEmission`). The Hydra factory of ``conf/emission/mlp.yaml`` and ``conv.yaml``."""
+    :class:`NeuralEmission`); ``bins``: the ``ple`` bin edges, ``"quantile"`` or ``"tree"``
+    (target-aware, fitted with the state targets). The Hydra factory of ``conf/emission/mlp.yaml``
+    and ``conv.yaml``."""
     members = _pos_int("members", members)
     if network == "ensemble":  # named directly: members (and member) are its arguments
         network_kwargs = {**network_kwargs, "members": members}
@@ -642,6 +729,7 @@ def build_neural_emission(
         network_config={**cfg, "_net_dtype": net_dtype},
         ring_pool=ring_pool,
         missing_indicators=missing_indicators,
+        bins=bins,
     )
 
 
@@ -666,6 +754,7 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
         net_dtype=net_dtype,
         ring_pool=list(config.get("ring_pool", [])),
         missing_indicators=bool(config.get("missing_indicators", False)),
+        bins=str(config.get("bins", "quantile")),
     )
     if state_dict is not None:
         em.load_state_dict(state_dict)

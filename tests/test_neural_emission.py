@@ -240,3 +240,55 @@ def test_ensemble_is_the_members_mean_posterior_and_exports():
         _em(network="ensemble", members=2, member="ensemble")
     with pytest.raises(ValueError, match="members"):
         _em(network="ensemble", members=0)
+
+
+def _gini_split_brute_force(v, c, min_leaf):
+    """The best single split of (v, c) by weighted Gini impurity, by trying every threshold."""
+    best, best_t = None, None
+    for t in np.unique(v)[:-1]:
+        t_next = np.unique(v)[np.unique(v) > t][0]
+        left, right = c[v <= t], c[v > t]
+        if left.size < min_leaf or right.size < min_leaf:
+            continue
+        cost = sum(s.size - (np.bincount(s) ** 2).sum() / s.size for s in (left, right))
+        if best is None or cost < best - 1e-12:
+            best, best_t = cost, 0.5 * (t + t_next)
+    return best_t
+
+
+def test_tree_bin_edges_split_where_brute_force_gini_does():
+    from hmm2torch.neural import tree_bin_edges
+
+    rng = np.random.default_rng(0)
+    for trial in range(5):
+        v = np.round(rng.normal(size=40), 1)
+        c = (v + rng.normal(scale=0.7, size=40) > 0).astype(int) + (v > 1.0)
+        edges = tree_bin_edges(v, c, n_bins=2, min_leaf=3)
+        assert edges.shape == (3,) and edges[0] == v.min() and edges[-1] == v.max()
+        assert edges[1] == pytest.approx(_gini_split_brute_force(v, c, 3))
+    # a clean threshold is an edge; a pure feature has no split (the top bins repeat the maximum)
+    v = np.linspace(0, 1, 30)
+    edges = tree_bin_edges(v, (v > 0.62).astype(int), n_bins=4)
+    assert np.any(np.isclose(edges, 0.5 * (v[v <= 0.62].max() + v[v > 0.62].min())))
+    assert np.all(np.diff(edges) >= 0)
+    flat = tree_bin_edges(v, np.zeros(30, dtype=int), n_bins=4)
+    assert np.array_equal(flat, np.array([0.0, 1.0, 1.0, 1.0, 1.0]))
+
+
+def test_tree_bins_need_targets_and_round_trip():
+    em = _em(encoding="ple", n_bins=4, bins="tree", context=(0, 0))
+    x = torch.randn(60, 2, dtype=torch.float64)
+    y = (x[:, 0] > 0.3).long() + (x[:, 1] > 0).long()
+    with pytest.raises(ValueError, match="targets"):
+        em.fit_normalization(x)
+    em.fit_normalization(x, y)
+    z = ((x - em.input_mean) / em.input_std)[:, 0]
+    cut = 0.5 * (z[x[:, 0] <= 0.3].max() + z[x[:, 0] > 0.3].min())
+    assert bool(torch.isclose(em.bin_edges[0], cut.double()).any())
+    st = {"config": em.to_config(), "state": em.state_dict()}
+    assert st["config"]["bins"] == "tree"
+    em2 = emission_from_config(st["config"], st["state"]).eval()
+    assert torch.equal(em.log_prob(x), em2.log_prob(x))
+    assert torch.allclose(torch.jit.script(em.scorer())(x.unsqueeze(0))[0], em.log_prob(x), atol=1e-12)
+    with pytest.raises(ValueError, match="bins"):
+        _em(encoding="ple", bins="kmeans")

@@ -6,6 +6,7 @@ network: conv
 context: [2, 2]        # frames of past / future context (the convolution's window)
 encoding: standard
 n_bins: 16
+bins: quantile
 alpha: 1.0
 channels: 64
 kernel: 3

@@ -8,6 +8,7 @@ context: [0, 0]        # frames of past / future context
 ring_pool: []           # odd sizes: minima over neighbouring sensors of a circular array
 encoding: standard     # or ple: piecewise-linear encoding on training quantiles (n_bins per feature)
 n_bins: 16
+bins: quantile         # ple bin edges: training quantiles, or tree (thresholds of a per-feature tree on the state targets)
 alpha: 1.0             # prior scale (0: posteriors, 1: scaled likelihoods)
 hidden: 256
 layers: 2

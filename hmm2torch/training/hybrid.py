@@ -544,8 +544,8 @@ def frame_train(
         targets = align(hm, runs, models=initial)
         val_targets = align(hm, val_runs, models=initial) if val_runs else None
     frames = torch.cat([x for x, _ in runs])
-    if hasattr(shared, "fit_normalization"):
-        shared.fit_normalization(frames)
+    if hasattr(shared, "fit_normalization"):  # the tree bins of a ple encoding read the first targets
+        shared.fit_normalization(frames, torch.cat(targets))
     history = []
     for r in range(int(n_rounds)):
         shared.set_priors(state_counts(hm, targets))
