@@ -160,3 +160,20 @@ def test_selection_table_ranks_jobs_by_frame_accuracy_then_rec_minus_ins(tmp_pat
     assert out.index("hybrid.tag=2_c") < out.index("hybrid.tag=0_a") and "gaussian 60.00" in out
     with pytest.raises(ValueError, match="no 'forest' row"):
         mod.job_rows(tmp_path, "forest")
+
+
+def test_wall_following_bins_and_seed_round_trip_through_composition():
+    from hmm2torch.experiments.config import to_recognize_config
+    from hmm2torch.experiments.hybrid import _build_network_emission
+
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=["experiment=wall_following_hybrid", "seed=3", "output_dir=."])
+        plain = compose("recognize", overrides=["experiment=indoor_hybrid", "output_dir=."])
+        other = compose(
+            "recognize", overrides=["experiment=wall_following_hybrid", "hybrid.emission.bins=quantile", "output_dir=."]
+        )
+    em = _build_network_emission(to_recognize_config(cfg).hybrid, 4, 24)
+    assert em.bins == "tree" and em.to_config()["bins"] == "tree"
+    assert cfg.hybrid.emission.seed == 3  # the network's draw follows the run's seed
+    assert _build_network_emission(to_recognize_config(other).hybrid, 4, 24).bins == "quantile"
+    assert plain.hybrid.emission.bins == "quantile"  # the emission group's default
