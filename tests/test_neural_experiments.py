@@ -170,10 +170,10 @@ def test_wall_following_bins_and_seed_round_trip_through_composition():
         cfg = compose("recognize", overrides=["experiment=wall_following_hybrid", "seed=3", "output_dir=."])
         plain = compose("recognize", overrides=["experiment=indoor_hybrid", "output_dir=."])
         other = compose(
-            "recognize", overrides=["experiment=wall_following_hybrid", "hybrid.emission.bins=quantile", "output_dir=."]
+            "recognize", overrides=["experiment=wall_following_hybrid", "hybrid.emission.bins=tree", "output_dir=."]
         )
-    em = _build_network_emission(to_recognize_config(cfg).hybrid, 4, 24)
+    em = _build_network_emission(to_recognize_config(other).hybrid, 4, 24)
     assert em.bins == "tree" and em.to_config()["bins"] == "tree"
     assert cfg.hybrid.emission.seed == 3  # the network's draw follows the run's seed
-    assert _build_network_emission(to_recognize_config(other).hybrid, 4, 24).bins == "quantile"
+    assert _build_network_emission(to_recognize_config(cfg).hybrid, 4, 24).bins == "quantile"
     assert plain.hybrid.emission.bins == "quantile"  # the emission group's default

@@ -48,7 +48,6 @@ hybrid:
     encoding: ple
     ring_pool: [3, 5, 7]   # minima over 3, 5, 7 neighbouring sonars of the ring (nearest obstacle per sector)
     n_bins: 16
-    bins: tree             # bin edges at the thresholds of a per-feature tree on the training targets
     seed: ${seed}          # the network's draw follows the run's seed (as the forests do)
     hidden: 256
     layers: 2
