@@ -277,8 +277,8 @@ def test_tree_bin_edges_split_where_brute_force_gini_does():
 
 def test_tree_bins_need_targets_and_round_trip():
     em = _em(encoding="ple", n_bins=4, bins="tree", context=(0, 0))
-    x = torch.randn(60, 2, dtype=torch.float64)
-    y = (x[:, 0] > 0.3).long() + (x[:, 1] > 0).long()
+    x = torch.randn(60, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    y = (x[:, 0] > 0.3).long() * 2  # a pure split of feature 0 (state 1 never seen)
     with pytest.raises(ValueError, match="targets"):
         em.fit_normalization(x)
     em.fit_normalization(x, y)
