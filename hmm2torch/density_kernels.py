@@ -103,7 +103,9 @@ _ONE_BITS = 0x3FF0000000000000
 @jit_serial(fastmath={"contract"}, inline="always")
 def _exp_nonpos(d):
     """exp(d) for d <= 0 (float64, a few ulp), 0 below EXP_FLUSH and for -inf; branch-free,
-    so that loops over it vectorise."""
+    so that loops over it vectorise. Inlined, it takes its caller's fastmath flags: call it (and
+    ``_log_sum``) only from kernels compiled with ``{"contract"}`` at most, since reassociation
+    removes the rounding trick (``_MAGIC``) and the result is wrong by far more than an ulp."""
     dc = d if d > EXP_FLUSH else EXP_FLUSH
     y = dc * _LOG2E + _MAGIC
     kf = y - _MAGIC
