@@ -473,3 +473,21 @@ def test_selection_pools_the_folds_of_several_seeds(tmp_path):
         run(_tiny_rover_cfg(tmp_path, "validation.seeds=[0,1]"))
     with pytest.raises(ValueError, match="distinct integer"):
         run(_tiny_rover_cfg(tmp_path, "validation.only=true", "validation.seeds=[0,0]"))
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["experiment=indoor_dropouts", "seeds=null"], r"^compare: its variants .* run on every seed of `seeds`"),
+        (["experiment=rover_8_seeds", "validation.only=true"], r"^seeds: a validation.only selection job runs one"),
+        (["experiment=indoor_hybrid", "seeds=[0,1]"], r"^seeds: the hybrid job is one run of one seed"),
+        (["experiment=indoor_hybrid", "compare={seed:[0,1]}"], r"^compare: the hybrid job is one run"),
+    ],
+)
+def test_study_keys_the_job_would_not_use_are_refused_before_any_work(tmp_path, overrides, message):
+    from hmm2torch.experiments.recognize import run
+
+    cfg = recognize_cfg(tmp_path / "out", overrides)
+    with pytest.raises(ValueError, match=message):
+        run(cfg)
+    assert not (tmp_path / "out").exists()

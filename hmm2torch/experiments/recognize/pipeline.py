@@ -94,6 +94,7 @@ def run(cfg: Any) -> JobResult:
     from ..distributed import check_launcher, process_rank, trainer_placement
 
     cfg = to_recognize_config(cfg)
+    check_study(cfg)
     check_launcher(cfg)
     rank = process_rank()
     if rank > 0:  # the other processes of trainer=ddp / slurm: the same job, its outputs apart
@@ -106,6 +107,26 @@ def run(cfg: Any) -> JobResult:
         if cfg.seeds:
             return run_seeds(cfg)
         return run_experiment(cfg)
+
+
+def check_study(cfg: RecognizeConfig) -> None:
+    """``ValueError`` before any work for study keys the job would not use: ``seeds`` or
+    ``compare`` with ``hybrid`` (one run of one seed), ``compare`` without ``seeds`` (its variants
+    run on every seed of the list), ``seeds`` with ``validation.only`` (a selection job pools
+    seeds by ``validation.seeds``)."""
+    if cfg.hybrid is not None and (cfg.seeds or cfg.compare):
+        key = "seeds" if cfg.seeds else "compare"
+        raise ValueError(f"{key}: the hybrid job is one run of one seed (seed=S); drop it ({key}=null)")
+    if cfg.compare and not cfg.seeds:
+        raise ValueError(
+            f"compare: its variants {cfg.compare!r} run on every seed of `seeds`, which is empty; "
+            "give seeds=[S] to compare on one seed, or compare=null for one run"
+        )
+    if cfg.seeds and cfg.validation.only:
+        raise ValueError(
+            "seeds: a validation.only selection job runs one seed (seeds=null seed=S) or pools the seeds "
+            "of validation.seeds"
+        )
 
 
 def run_experiment(cfg: RecognizeConfig) -> RunResult | SelectionResult:
@@ -400,8 +421,6 @@ def run_seeds(cfg: RecognizeConfig) -> SeedsResult:
             one = override(one, updates) if updates else one
             print(f"\n===== {cfg.name}: seed {s}" + (f", {vname}" if vname else "") + " =====")
             res = run_experiment(one)
-            if not isinstance(res, RunResult):
-                raise ValueError("seeds: validation.only selection jobs pool seeds by validation.seeds instead")
             rows.append(seed_row(res.summary, s, vname))
             if s == seeds[0] and cfg.study.duration_labels:
                 durations[vname] = duration_curves(cfg.study, res.corpus, res.models, empirical)
