@@ -276,14 +276,14 @@ def run_worker(out: str, devices: int) -> None:
 
 def test_two_gloo_processes_with_unequal_shards_equal_one(tmp_path):
     sys.path.insert(0, os.path.join(ROOT, "tests"))
-    from test_ddp_training import _env
+    from ddp_launch import worker_env
 
     outs = {}
     for name, devices in (("one", 1), ("two", 2)):
         out = tmp_path / f"{name}.pt"
         r = subprocess.run(
             [sys.executable, __file__, str(out), "--devices", str(devices)],
-            env=_env(),
+            env=worker_env(),
             capture_output=True,
             text=True,
             timeout=300,  # a hang fails the test instead of waiting

@@ -115,11 +115,15 @@ def _em_options(em, missing: str) -> dict:
 def _em_iteration(model: HMM2, x: torch.Tensor, lengths: torch.Tensor, options: dict) -> None:
     """The job's initialisation and one EM iteration of ``model`` (``fit``: the configured
     initialisation, e.g. a left-right model's Viterbi passes, then one iteration), and the E-step
-    as the Lightning EM module runs it (``accumulate``)."""
-    from ..training.em import accumulate, fit, new_stats
+    as the Lightning EM module runs it: ``accumulate`` for a batch of one class and
+    ``accumulate_many`` (two models here) for a batch holding several."""
+    from ..training.em import accumulate, accumulate_many, fit, new_stats
 
+    algorithm, missing = options.get("algorithm", "baum_welch"), options["missing"]
     fit(model, x, lengths, log_summary=False, **options)
-    accumulate(model, new_stats(model), x, lengths, options.get("algorithm", "baum_welch"), missing=options["missing"])
+    accumulate(model, new_stats(model), x, lengths, algorithm, missing=missing)
+    twin = copy.deepcopy(model)
+    accumulate_many([model, twin], [new_stats(model), new_stats(twin)], [x, x], [lengths, lengths], algorithm, missing)
 
 
 def _run_once(
