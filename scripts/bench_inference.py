@@ -475,6 +475,8 @@ def run_case(size, structure, args, log):
             try:
                 runner = Hmm2torchRunner(model, x, lengths, dev)
                 keepalive.append(runner)
+                if dev == "cpu":
+                    info["runner"] = runner
             except Exception as e:
                 row = Row("hmm2torch" + ("" if dev == "cpu" else f" [{dev}]"), "hmm2torch", n_tri)
                 for op in OPS:
@@ -546,6 +548,9 @@ def run_case(size, structure, args, log):
     short = [f"{t.row.label} {t.op} {len(t.times)}" for t in tasks if t.ok and len(t.times) < repeats]
     if short:
         log("  fewer rounds (task budget): " + ", ".join(short))
+    if args.breakdown:
+        info["breakdown"] = case_breakdown(info, tasks, model, exp, x, lengths, repeats, log)
+    info.pop("runner", None)
     info["load"] = (load0, _loadavg())
     info["short"] = short
     log(f"  case done in {time.perf_counter() - t_case:.0f} s; load average {load0:.1f} -> {info['load'][1]:.1f}")
@@ -651,6 +656,8 @@ def case_table(info, peak_cpu, peak_gpu=None):
             grouped.setdefault((label, note), []).append(op)
         lines.append("n/a*: " + "; ".join(f"{label} {'/'.join(ops)}: {note}" for (label, note), ops in grouped.items()))
         lines.append("")
+    if info.get("breakdown"):
+        lines.append(info["breakdown"])
     return "\n".join(lines)
 
 
@@ -678,6 +685,7 @@ def ratio_section(args, log) -> str:
         "posteriors rec. | E-step rec. | posteriors / forward | E-step / forward |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    stage_rows, needs = [], []
     for n in RATIO_STATES:
         model = random_hmm2(n, dim, "ergodic", seed=args.seed)
         x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1)
@@ -708,7 +716,29 @@ def ratio_section(args, log) -> str:
         cells += [f"{med['posteriors'] / med['forward']:.2f}x", f"{med['E-step'] / med['forward']:.2f}x"]
         lines.append("| " + " | ".join(cells) + " |")
         log(f"  ratios N{n}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items()))
+        if args.breakdown and med["E-step"] > 1.5 * med["forward"]:
+            row, need = estep_breakdown(hm, xt, lt, repeats)
+            stage_rows.append(row.replace("| E-step |", f"| {n} |", 1))
+            needs.append(f"- N{n}: {need}.")
+    if stage_rows:
+        lines += [
+            "",
+            f"Breakdown of the E-step where it exceeds 1.5x the forward, median ms of {max(1, repeats)} "
+            f"interleaved rounds (1-min load average {_loadavg():.1f}); stages as in the case "
+            "breakdowns (the E-step's lane kernel is the forward-backward; rest = total - the other stages).",
+            "",
+            "| N | E-step / forward | E-step total | "
+            + " | ".join(STAGE_HEADER)
+            + " | forward total | forward recursion | E-step recursion / forward recursion |",
+            "|---:|---|" + "---:|" * (len(STAGE_HEADER) + 4),
+            *stage_rows,
+            "",
+            *needs,
+        ]
     return "\n".join(lines) + "\n"
+
+
+DENSITY_EXTRA = [(10, 32, 500, 64), (10, 64, 250, 64)]  # (N, D, T, B) of the density table only
 
 
 def density_section(args, peak_cpu: float, log) -> str:
@@ -719,12 +749,14 @@ def density_section(args, peak_cpu: float, log) -> str:
         "### Full-covariance densities",
         "",
         "`emission.log_prob` on the case's frames (float32, one component per state), "
-        "median of the timed calls; useful flops 2 D^2 N per frame.",
+        "median of the timed calls; useful flops 2 D^2 N per frame; % of the 2048 x 2048 float32 "
+        "matmul timed interleaved with each case's densities (the run's start peak in the header).",
         "",
-        "| N | D | frames | ms | GFLOP/s | % of matmul peak |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| N | D | frames | ms | GFLOP/s | matmul GFLOP/s | % of matmul peak |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for n, d, t_len, batch in SIZES:
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    for n, d, t_len, batch in [*SIZES, *DENSITY_EXTRA]:
         if d < 8:
             continue
         if args.quick:
@@ -733,12 +765,15 @@ def density_section(args, peak_cpu: float, log) -> str:
         x, lengths, _ = sample(model, batch, t_len, seed=args.seed + 1)
         runner = Hmm2torchRunner(model, x, lengths, "cpu")
         em, xt = runner.model.emission, runner.x
-        with torch.no_grad():
-            t, _ = measure(lambda: em.log_prob(xt), 1 if args.quick else args.repeats)
+        med = time_interleaved(
+            {"densities": lambda: em.log_prob(xt), "matmul": lambda: torch.mm(a, b)}, 1 if args.quick else args.repeats
+        )
+        t = med["densities"] / 1e3
         frames = batch * t_len
         g = 2.0 * d * d * n * frames / t / 1e9
-        lines.append(f"| {n} | {d} | {frames} | {1e3 * t:.2f} | {g:.1f} | {100 * g / peak_cpu:.1f}% |")
-        log(f"  densities N{n} D{d}: {1e3 * t:.2f} ms, {g:.1f} GFLOP/s")
+        peak = 2.0 * 2048**3 / (med["matmul"] / 1e3) / 1e9
+        lines.append(f"| {n} | {d} | {frames} | {1e3 * t:.2f} | {g:.1f} | {peak:.1f} | {100 * g / peak:.1f}% |")
+        log(f"  densities N{n} D{d}: {1e3 * t:.2f} ms, {g:.1f} GFLOP/s ({100 * g / peak:.1f}% of {peak:.1f})")
     return "\n".join(lines) + "\n"
 
 
@@ -906,6 +941,156 @@ def targets_section(infos: list) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ----------------------------------------------------------------------------- breakdown
+
+STAGE_LABELS = {
+    "checks": "checks",
+    "log_params": "log-params",
+    "densities": "densities",
+    "tables": "tables + order",
+    "kernel": "lane kernel",
+    "layout": "of it: layout",
+    "exact": "exact recompute",
+    "outputs": "outputs",
+}
+DYNAMAX_SCAN = {"forward": "forward scan", "posteriors": "posteriors scan", "viterbi": "viterbi scan"}
+
+
+def time_interleaved(fns: dict, repeats: int) -> dict:
+    """Median ms of each callable over ``repeats`` rounds (one warm-up call each; every round
+    calls them all in turn)."""
+    times = {k: [] for k in fns}
+    with torch.no_grad():
+        for f in fns.values():
+            f()
+        for _ in range(max(1, repeats)):
+            for k, f in fns.items():
+                t0 = time.perf_counter()
+                f()
+                times[k].append(time.perf_counter() - t0)
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
+
+
+def stage_row(op: str, med: dict, stages, extra: list[str]) -> tuple[list[str], dict]:
+    """Cells of one breakdown row (hmm2torch's stages, ms) and the derived sums: ``rest`` =
+    total minus the stages outside the kernel and the kernel (Python dispatch, small torch
+    ops), ``recursion`` = kernel minus its layout, ``glue`` = outputs + rest."""
+    names = [k for k in STAGE_LABELS if k in stages.stages]
+    outside = sum(med[k] for k in names if k != "layout")
+    rest = med["total"] - outside
+    d = dict(
+        total=med["total"],
+        recursion=med["kernel"] - med["layout"],
+        glue=med.get("outputs", 0.0) + rest,
+        densities=med["densities"],
+    )
+    cells = [op, *extra, f"{med['total']:.2f}"]
+    for k in STAGE_LABELS:
+        if k == "exact":
+            n = stages.meta["flagged"]
+            cells.append(f"{med[k]:.2f} ({n})" if k in med else "0 (0)")
+        else:
+            cells.append(f"{med[k]:.2f}" if k in med else "n/a")
+    cells += [f"{rest:.2f}", f"{d['recursion']:.2f}"]
+    return cells, d
+
+
+STAGE_HEADER = [STAGE_LABELS[k] for k in STAGE_LABELS] + ["rest", "recursion (kernel - layout)"]
+
+
+def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, log) -> str:
+    """For each operation where hmm2torch (default) misses its target against the best peer:
+    hmm2torch's stages (``hmm2torch.bench.breakdown``), the best peer's whole call and, where
+    dynamax is installed, dynamax's densities and scan alone, all timed interleaved; then what
+    the target asks (best peer time / target) against the recursion alone and the rest."""
+    from hmm2torch.bench import breakdown
+
+    runner = info.get("runner")
+    rates = {}
+    for op in OPS:
+        ours = [r.rate.get(op) for r in info["rows"] if r.label == "hmm2torch (default)"]
+        peers = [r for r in info["rows"] if r.kind == "peer" and r.rate.get(op) is not None]
+        if ours and ours[0] is not None and peers:
+            best = max(peers, key=lambda r: r.rate[op])
+            rates[op] = (ours[0] / best.rate[op], best)
+    missed = [op for op in OPS if op in rates and rates[op][0] < TARGETS[op]]
+    if runner is None or not missed:
+        return ""
+    dyn = None
+    if peer_available("dynamax") is None and np.all(lengths == x.shape[1]):
+        try:
+            dyn = breakdown.dynamax_stages(model, exp, x)
+        except Exception as e:  # dynamax's parts are extra: report, keep going
+            log(f"  dynamax stages failed: {e!r}")
+    lines = [
+        f"Breakdown of the missed targets, median ms of {max(1, repeats)} interleaved rounds "
+        f"(1-min load average {_loadavg():.1f}); hmm2torch stages as `hmm2torch.bench.breakdown` "
+        "runs them (the layout runs inside the lane kernel; rest = total - the other stages; "
+        "exact recompute: time (sequences flagged)); best peer = its whole call, re-timed here.",
+        "",
+        "| op | ratio (target) | hmm2torch total | "
+        + " | ".join(STAGE_HEADER)
+        + " | best peer total | target time | dynamax densities | dynamax scan |",
+        "|---|---|" + "---:|" * (len(STAGE_HEADER) + 5),
+    ]
+    needs = []
+    for op in missed:
+        ratio, best = rates[op]
+        st = breakdown.hmm2torch_stages(runner.model, runner.x, runner.lengths, op)
+        peer_fn = next(t.fn for t in tasks if t.row is best and t.op == op)
+        fns = {"total": st.total, **st.stages, "peer": peer_fn}
+        if dyn is not None:
+            fns["dyn densities"] = dyn["densities"]
+            fns["dyn scan"] = dyn[DYNAMAX_SCAN[op]]
+        med = time_interleaved(fns, repeats)
+        # the peer's whole call covers its subset of sequences (hmmlearn): scale to the batch
+        frames_peer = next(t.frames for t in tasks if t.row is best and t.op == op)
+        peer_ms = med["peer"] * int(lengths.sum()) / frames_peer
+        target_ms = peer_ms / TARGETS[op]
+        cells, d = stage_row(op, med, st, [f"{ratio:.2f}x (>= {TARGETS[op]}x)"])
+        cells += [f"{peer_ms:.2f} ({best.label})", f"{target_ms:.2f}"]
+        cells += [f"{med['dyn densities']:.2f}", f"{med['dyn scan']:.2f}"] if dyn is not None else ["n/a", "n/a"]
+        lines.append("| " + " | ".join(cells) + " |")
+        other = d["total"] - d["recursion"]
+        verdict = (
+            "the recursion alone is over the target"
+            if d["recursion"] >= target_ms
+            else f"the recursion fits; the other stages take {other:.2f} ms against "
+            f"{target_ms - d['recursion']:.2f} ms left"
+        )
+        needs.append(
+            f"- {op}: {TARGETS[op]}x {best.label} ({peer_ms:.2f} ms) = {target_ms:.2f} ms; hmm2torch "
+            f"{d['total']:.2f} ms, of which the recursion alone {d['recursion']:.2f} ms, densities "
+            f"{d['densities']:.2f} ms, glue (outputs + rest) {d['glue']:.2f} ms: {verdict}."
+        )
+        log(f"  breakdown {op}: " + ", ".join(f"{k} {v:.2f}" for k, v in med.items()))
+    lines += ["", *needs, ""]
+    return "\n".join(lines)
+
+
+def estep_breakdown(hm, xt, lt, repeats: int) -> tuple[str, str]:
+    """One row of the E-step against the forward: both calls' stages timed interleaved, and
+    the line saying what the E-step <= 1.5x forward target asks."""
+    from hmm2torch.bench import breakdown
+
+    st_e = breakdown.hmm2torch_stages(hm, xt, lt, "E-step")
+    st_f = breakdown.hmm2torch_stages(hm, xt, lt, "forward")
+    fns = {"total": st_e.total, **st_e.stages, "fwd total": st_f.total, "fwd kernel": st_f.stages["kernel"]}
+    fns["fwd layout"] = st_f.stages["layout"]
+    med = time_interleaved(fns, repeats)
+    ratio = med["total"] / med["fwd total"]
+    cells, d = stage_row("E-step", med, st_e, [f"{ratio:.2f}x (<= 1.5x)"])
+    fwd_rec = med["fwd kernel"] - med["fwd layout"]
+    cells += [f"{med['fwd total']:.2f}", f"{fwd_rec:.2f}", f"{d['recursion'] / fwd_rec:.2f}x"]
+    target = 1.5 * med["fwd total"]
+    line = (
+        f"E-step 1.5x forward ({med['fwd total']:.2f} ms) = {target:.2f} ms; E-step {d['total']:.2f} ms, of which "
+        f"the forward-backward recursion alone {d['recursion']:.2f} ms ({d['recursion'] / fwd_rec:.2f}x the "
+        f"forward recursion's {fwd_rec:.2f} ms), densities {d['densities']:.2f} ms, glue {d['glue']:.2f} ms"
+    )
+    return "| " + " | ".join(cells) + " |", line
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -938,6 +1123,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "outputs" / "bench_inference.md"))
     p.add_argument("--verbose", action="store_true")
+    p.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="per-stage times (densities, layout, recursion, exact recompute, glue; dynamax's densities and "
+        "scan) for every case and operation that misses its target, and for the E-step / forward ratios",
+    )
     p.add_argument(
         "--skip-ratios",
         action="store_true",
