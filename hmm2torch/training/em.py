@@ -45,7 +45,7 @@ from .robust import (
     valid_frames,
     variance_floor_vector,
 )
-from .stats import NORMALIZATIONS, HMM2Stats, mstep_transitions, with_pseudocounts
+from .stats import NORMALIZATIONS, HMM2Stats, _group_normalise_many, mstep_transitions, with_pseudocounts
 from ..emissions import missing as missing_readings
 
 log = logging.getLogger("hmm2torch.training")
@@ -525,32 +525,6 @@ def _update_transitions_many(models: Sequence, stats: Sequence[HMM2Stats], cfg: 
             models[c].write_transitions(TransitionProbs(*[torch.where(ok_t, n[g], o[g]) for n, o in zip(new, old)]))
             out[c] = (skipped_rows[g], bad_t[g])
     return out
-
-
-def _group_normalise_many(
-    counts: Tensor,
-    group: Tensor,
-    n_groups: int,
-    extra: Tensor | None,
-    old: Tensor,
-    old_extra: Tensor | None,
-    min_count: float,
-) -> tuple[Tensor, Tensor | None, Tensor]:
-    """``stats._group_normalise`` of G count vectors at once: counts, old (G, K) within groups
-    ``group (K,)``, extra, old_extra (G, n_groups) or None. Returns the new values (G, K), the
-    new extra and the groups kept per vector (G,)."""
-    G = counts.shape[0]
-    tot = counts.new_zeros(G, n_groups).index_add(1, group, counts)
-    if extra is not None:
-        tot = tot + extra
-    keep = (tot <= 0) | (tot < min_count)
-    safe = torch.where(keep, torch.ones_like(tot), tot)
-    new = torch.where(keep[:, group], old.to(counts), counts / safe[:, group])
-    new_extra = None
-    if extra is not None:
-        new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
-    live = counts.new_zeros(G, n_groups).index_add(1, group, old.to(counts)) > 0
-    return new, new_extra, (keep & live).sum(1)
 
 
 def _mstep_transitions_many(

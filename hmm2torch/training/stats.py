@@ -103,6 +103,34 @@ def with_pseudocounts(stats: HMM2Stats, old: TransitionProbs, pseudocount: float
     return stats
 
 
+def _group_normalise_many(
+    counts: Tensor,
+    group: Tensor,
+    n_groups: int,
+    extra: Tensor | None,
+    old: Tensor,
+    old_extra: Tensor | None,
+    min_count: float,
+) -> tuple[Tensor, Tensor | None, Tensor]:
+    """Normalise G count vectors ``counts (G, K)`` within groups ``group (K,)`` (plus an
+    optional per-group extra count ``(G, n_groups)``, e.g. an exit). Groups whose total is below
+    ``min_count`` (or zero) keep their old values ``old (G, K)`` / ``old_extra (G, n_groups)``.
+    Returns the new values (G, K), the new extra and the number of groups kept per vector (G,)."""
+    G = counts.shape[0]
+    tot = counts.new_zeros(G, n_groups).index_add(1, group, counts)
+    if extra is not None:
+        tot = tot + extra
+    keep = (tot <= 0) | (tot < min_count)
+    safe = torch.where(keep, torch.ones_like(tot), tot)
+    new = torch.where(keep[:, group], old.to(counts), counts / safe[:, group])
+    new_extra = None
+    if extra is not None:
+        new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
+    # groups that hold no allowed entry at all (pairs that cannot occur) are not counted
+    live = counts.new_zeros(G, n_groups).index_add(1, group, old.to(counts)) > 0
+    return new, new_extra, (keep & live).sum(1)
+
+
 def _group_normalise(
     counts: Tensor,
     group: Tensor,
@@ -112,21 +140,19 @@ def _group_normalise(
     old_extra: Tensor | None,
     min_count: float,
 ) -> tuple[Tensor, Tensor | None, Tensor]:
-    """Normalise ``counts (K,)`` within groups ``group (K,)`` (plus an optional per-group extra
-    count ``(G,)``, e.g. an exit). Groups whose total is below ``min_count`` (or zero) keep their
-    old values. Returns the new values, the new extra and the number of groups kept (0-d)."""
-    tot = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(0, group, counts)
-    if extra is not None:
-        tot = tot + extra
-    keep = (tot <= 0) | (tot < min_count)
-    safe = torch.where(keep, torch.ones_like(tot), tot)
-    new = torch.where(keep[group], old.to(counts), counts / safe[group])
-    new_extra = None
-    if extra is not None:
-        new_extra = torch.where(keep, old_extra.to(counts), extra / safe)
-    # groups that hold no allowed entry at all (pairs that cannot occur) are not counted
-    live = torch.zeros(n_groups, dtype=counts.dtype, device=counts.device).index_add(0, group, old.to(counts)) > 0
-    return new, new_extra, (keep & live).sum()
+    """``_group_normalise_many`` of one count vector ``counts (K,)`` (extra, old_extra
+    ``(n_groups,)`` or None). Returns the new values (K,), the new extra and the number of
+    groups kept (0-d)."""
+    new, new_extra, kept = _group_normalise_many(
+        counts[None],
+        group,
+        n_groups,
+        None if extra is None else extra[None],
+        old[None],
+        None if old_extra is None else old_extra[None],
+        min_count,
+    )
+    return new[0], None if new_extra is None else new_extra[0], kept[0]
 
 
 def mstep_transitions(
