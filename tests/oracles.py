@@ -77,6 +77,41 @@ def random_model(
     )
 
 
+# every topology (left-right with skips too) x ending x dense / sparse structure: the small
+# models the kernel oracle tests enumerate
+STRUCTURE_CASES = [
+    (topo, end, sparse)
+    for topo in ("ergodic", "left_right", "left_right_skip")
+    for end in ("free", "final", "exit")
+    for sparse in (False, True)
+]
+
+
+def case_model(rng: np.random.Generator, topo: str, end: str, sparse: bool, N: int = 3, dtype=torch.float64) -> HMM2:
+    """``random_model`` of one ``STRUCTURE_CASES`` entry (``"left_right_skip"``: left-right
+    with skips), two features."""
+    skip = topo == "left_right_skip"
+    return random_model(
+        rng, N, n_features=2, topology="left_right" if skip else topo, skip=skip, end=end, sparse=sparse, dtype=dtype
+    )
+
+
+def ragged_batch(rng: np.random.Generator, B: int, T: int, n_features: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+    """x (B, T, n_features) normal(0, 1.5) and lengths (B,) uniform in [1, T], the first three
+    1, 2 and T (a one-frame, a two-frame and a full sequence in every batch)."""
+    x = torch.tensor(rng.normal(0, 1.5, (B, T, n_features)))
+    lengths = torch.tensor(rng.integers(1, T + 1, B))
+    lengths[:3] = torch.tensor([1, 2, T])
+    return x, lengths
+
+
+def one_frame_chunk_lengths(rng: np.random.Generator, B: int, T: int, n_ones: int) -> torch.Tensor:
+    """lengths (B,) in random order: ``n_ones`` one-frame sequences (sorted by length they fill
+    a lane chunk of their own), the others uniform in [2, T]."""
+    lengths = torch.tensor(np.r_[np.ones(n_ones, np.int64), rng.integers(2, T + 1, B - n_ones)])
+    return lengths[torch.from_numpy(rng.permutation(B))]
+
+
 @torch.no_grad()
 def brute_force(model: HMM2, x: torch.Tensor) -> dict:
     """Enumerate every state path of one sequence x (T, D) in float64."""

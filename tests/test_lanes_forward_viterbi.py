@@ -13,21 +13,7 @@ import torch
 from hmm2torch import inference as inf
 from hmm2torch import kernels
 
-from oracles import brute_force, random_model
-
-CASES = [
-    (topo, end, sparse)
-    for topo in ("ergodic", "left_right", "left_right_skip")
-    for end in ("free", "final", "exit")
-    for sparse in (False, True)
-]
-
-
-def _model(rng, topo, end, sparse, N=3, dtype=torch.float64):
-    skip = topo == "left_right_skip"
-    return random_model(
-        rng, N, n_features=2, topology="left_right" if skip else topo, skip=skip, end=end, sparse=sparse, dtype=dtype
-    )
+from oracles import STRUCTURE_CASES, brute_force, case_model, one_frame_chunk_lengths, ragged_batch, random_model
 
 
 def _lanes_forward(p, lo, lengths, serial=False):
@@ -80,14 +66,12 @@ def _path_score(model, lo, states, length):
     return v + float(p.log_end2[s[length - 2], s[length - 1]])
 
 
-@pytest.mark.parametrize("topo,end,sparse", CASES)
+@pytest.mark.parametrize("topo,end,sparse", STRUCTURE_CASES)
 def test_lanes_forward_and_viterbi_brute_force(topo, end, sparse):
     rng = np.random.default_rng(zlib.crc32(repr(("lanes-fv", topo, end, sparse)).encode()))
-    model = _model(rng, topo, end, sparse)
+    model = case_model(rng, topo, end, sparse)
     B, T = 12, 6
-    x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))
-    lengths = torch.tensor(rng.integers(1, T + 1, B))
-    lengths[:3] = torch.tensor([1, 2, T])
+    x, lengths = ragged_batch(rng, B, T)
     with torch.no_grad():
         p, lo = model.log_params(), model.emission.log_prob(x)
     ll, lossy = _lanes_forward(p, lo, lengths)
@@ -114,8 +98,7 @@ def test_lanes_ragged_batch_with_impossible_frames_equals_torch(topology, end):
     model = random_model(rng, 4, n_features=2, topology=topology, end=end)
     B, T = 75, 50
     x, _ = model.sample(B, T, generator=torch.Generator().manual_seed(5))
-    lengths = torch.tensor(np.r_[np.ones(kernels.LANES, np.int64), rng.integers(2, T + 1, B - kernels.LANES)])
-    lengths = lengths[torch.from_numpy(rng.permutation(B))]
+    lengths = one_frame_chunk_lengths(rng, B, T, kernels.LANES)
     with torch.no_grad():
         p, lo = model.log_params(), model.emission.log_prob(x).clone()
     longest = int(torch.argmax(lengths))

@@ -10,7 +10,7 @@ import torch
 from hmm2torch import inference as inf
 from hmm2torch import kernels
 
-from oracles import random_model
+from oracles import one_frame_chunk_lengths, random_model
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -50,8 +50,7 @@ def test_chunks_shorter_than_the_batch_equal_torch(end):
     model = random_model(rng, 4, n_features=2, topology="left_right", end=end)
     B, T = 50, 60
     x, _ = model.sample(B, T, generator=torch.Generator().manual_seed(4))
-    lengths = torch.tensor(np.r_[np.ones(kernels.LANES, np.int64), rng.integers(2, T + 1, B - kernels.LANES)])
-    lengths = lengths[torch.from_numpy(rng.permutation(B))]
+    lengths = one_frame_chunk_lengths(rng, B, T, kernels.LANES)
     with torch.no_grad():
         p, lo = model.log_params(), model.emission.log_prob(x).clone()
     long_ = int(torch.argmax(lengths))

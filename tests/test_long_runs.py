@@ -13,21 +13,7 @@ import torch
 from hmm2torch import inference as inf
 from hmm2torch import kernels
 
-from oracles import brute_force, random_model
-
-CASES = [
-    (topo, end, sparse)
-    for topo in ("ergodic", "left_right", "left_right_skip")
-    for end in ("free", "final", "exit")
-    for sparse in (False, True)
-]
-
-
-def _model(rng, topo, end, sparse, N=3, dtype=torch.float64):
-    skip = topo == "left_right_skip"
-    return random_model(
-        rng, N, n_features=2, topology="left_right" if skip else topo, skip=skip, end=end, sparse=sparse, dtype=dtype
-    )
+from oracles import STRUCTURE_CASES, brute_force, case_model, random_model
 
 
 def _single(p, lo, lengths):
@@ -40,11 +26,11 @@ def _single(p, lo, lengths):
     return ll, lossy
 
 
-@pytest.mark.parametrize("topo,end,sparse", CASES)
+@pytest.mark.parametrize("topo,end,sparse", STRUCTURE_CASES)
 @pytest.mark.parametrize("B", [1, 2, 3, 7])
 def test_single_forward_brute_force(topo, end, sparse, B):
     rng = np.random.default_rng(zlib.crc32(repr(("single", topo, end, sparse, B)).encode()))
-    model = _model(rng, topo, end, sparse)
+    model = case_model(rng, topo, end, sparse)
     T = 6
     x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))
     lengths = torch.tensor(rng.integers(1, T + 1, B))
@@ -181,13 +167,13 @@ def test_single_forward_serial_twin_and_small_transitions():
 FB_FIELDS = ("log_lik", "gamma", "pairs", "tri", "first", "last")
 
 
-@pytest.mark.parametrize("topo,end,sparse", CASES)
+@pytest.mark.parametrize("topo,end,sparse", STRUCTURE_CASES)
 def test_split_forward_backward_brute_force(topo, end, sparse):
     """The two-task forward-backward (forward and backward concurrently, posteriors in time
     blocks) of ragged batches of 1, 2, 3 and 7 sequences equals brute-force enumeration and
     the fused exact kernels, impossible sequences included."""
     rng = np.random.default_rng(zlib.crc32(repr(("split", topo, end, sparse)).encode()))
-    model = _model(rng, topo, end, sparse)
+    model = case_model(rng, topo, end, sparse)
     T = 6
     for B in (1, 2, 3, 7):
         x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))

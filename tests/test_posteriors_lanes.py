@@ -10,31 +10,15 @@ import torch
 
 from hmm2torch import inference as inf
 
-from oracles import brute_force, random_model
-
-CASES = [
-    (topo, end, sparse)
-    for topo in ("ergodic", "left_right", "left_right_skip")
-    for end in ("free", "final", "exit")
-    for sparse in (False, True)
-]
+from oracles import STRUCTURE_CASES, brute_force, case_model, ragged_batch, random_model
 
 
-def _model(rng, topo, end, sparse, N=3, dtype=torch.float64):
-    skip = topo == "left_right_skip"
-    return random_model(
-        rng, N, n_features=2, topology="left_right" if skip else topo, skip=skip, end=end, sparse=sparse, dtype=dtype
-    )
-
-
-@pytest.mark.parametrize("topo,end,sparse", CASES)
+@pytest.mark.parametrize("topo,end,sparse", STRUCTURE_CASES)
 def test_lanes_brute_force(topo, end, sparse):
     rng = np.random.default_rng(zlib.crc32(repr(("lanes", topo, end, sparse)).encode()))
-    model = _model(rng, topo, end, sparse)
+    model = case_model(rng, topo, end, sparse)
     B, T = 12, 6
-    x = torch.tensor(rng.normal(0, 1.5, (B, T, 2)))
-    lengths = torch.tensor(rng.integers(1, T + 1, B))
-    lengths[:3] = torch.tensor([1, 2, T])
+    x, lengths = ragged_batch(rng, B, T)
     with torch.no_grad():
         p, lo = model.log_params(), model.emission.log_prob(x)
     fb = inf._lanes_fb(inf._tables(p), lo, lengths, keep_pairs=True)
