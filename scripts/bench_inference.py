@@ -549,7 +549,7 @@ def run_case(size, structure, args, log):
     if short:
         log("  fewer rounds (task budget): " + ", ".join(short))
     if args.breakdown:
-        info["breakdown"] = case_breakdown(info, tasks, model, exp, x, lengths, repeats, log)
+        info["breakdown"] = case_breakdown(info, tasks, model, exp, x, lengths, repeats, args.stat, log)
     info.pop("runner", None)
     info["load"] = (load0, _loadavg())
     info["short"] = short
@@ -717,13 +717,13 @@ def ratio_section(args, log) -> str:
         lines.append("| " + " | ".join(cells) + " |")
         log(f"  ratios N{n}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items()))
         if args.breakdown and med["E-step"] > 1.5 * med["forward"]:
-            row, need = estep_breakdown(hm, xt, lt, repeats)
+            row, need = estep_breakdown(hm, xt, lt, repeats, args.stat)
             stage_rows.append(row.replace("| E-step |", f"| {n} |", 1))
             needs.append(f"- N{n}: {need}.")
     if stage_rows:
         lines += [
             "",
-            f"Breakdown of the E-step where it exceeds 1.5x the forward, median ms of {max(1, repeats)} "
+            f"Breakdown of the E-step where it exceeds 1.5x the forward, {args.stat} ms of {max(1, repeats)} "
             f"interleaved rounds (1-min load average {_loadavg():.1f}); stages as in the case "
             "breakdowns (the E-step's lane kernel is the forward-backward; rest = total - the other stages).",
             "",
@@ -950,15 +950,16 @@ STAGE_LABELS = {
     "tables": "tables + order",
     "kernel": "lane kernel",
     "layout": "of it: layout",
+    "forward half": "of it: layout + forward (stored charts)",
     "exact": "exact recompute",
     "outputs": "outputs",
 }
 DYNAMAX_SCAN = {"forward": "forward scan", "posteriors": "posteriors scan", "viterbi": "viterbi scan"}
 
 
-def time_interleaved(fns: dict, repeats: int) -> dict:
-    """Median ms of each callable over ``repeats`` rounds (one warm-up call each; every round
-    calls them all in turn)."""
+def time_interleaved(fns: dict, repeats: int, stat: str = "median") -> dict:
+    """Median (or ``stat="min"``: least) ms of each callable over ``repeats`` rounds (one
+    warm-up call each; every round calls them all in turn)."""
     times = {k: [] for k in fns}
     with torch.no_grad():
         for f in fns.values():
@@ -968,7 +969,8 @@ def time_interleaved(fns: dict, repeats: int) -> dict:
                 t0 = time.perf_counter()
                 f()
                 times[k].append(time.perf_counter() - t0)
-    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
+    pick = min if stat == "min" else statistics.median
+    return {k: 1e3 * pick(v) for k, v in times.items()}
 
 
 def stage_row(op: str, med: dict, stages, extra: list[str]) -> tuple[list[str], dict]:
@@ -976,7 +978,7 @@ def stage_row(op: str, med: dict, stages, extra: list[str]) -> tuple[list[str], 
     total minus the stages outside the kernel and the kernel (Python dispatch, small torch
     ops), ``recursion`` = kernel minus its layout, ``glue`` = outputs + rest."""
     names = [k for k in STAGE_LABELS if k in stages.stages]
-    outside = sum(med[k] for k in names if k != "layout")
+    outside = sum(med[k] for k in names if k not in ("layout", "forward half"))
     rest = med["total"] - outside
     d = dict(
         total=med["total"],
@@ -984,6 +986,7 @@ def stage_row(op: str, med: dict, stages, extra: list[str]) -> tuple[list[str], 
         glue=med.get("outputs", 0.0) + rest,
         densities=med["densities"],
     )
+    backward = f"{med['kernel'] - med['forward half']:.2f}" if "forward half" in med else "n/a"
     cells = [op, *extra, f"{med['total']:.2f}"]
     for k in STAGE_LABELS:
         if k == "exact":
@@ -991,14 +994,18 @@ def stage_row(op: str, med: dict, stages, extra: list[str]) -> tuple[list[str], 
             cells.append(f"{med[k]:.2f} ({n})" if k in med else "0 (0)")
         else:
             cells.append(f"{med[k]:.2f}" if k in med else "n/a")
-    cells += [f"{rest:.2f}", f"{d['recursion']:.2f}"]
+    cells += [f"{rest:.2f}", f"{d['recursion']:.2f}", backward]
     return cells, d
 
 
-STAGE_HEADER = [STAGE_LABELS[k] for k in STAGE_LABELS] + ["rest", "recursion (kernel - layout)"]
+STAGE_HEADER = [STAGE_LABELS[k] for k in STAGE_LABELS] + [
+    "rest",
+    "recursion (kernel - layout)",
+    "backward + counts (kernel - forward)",
+]
 
 
-def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, log) -> str:
+def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str, log) -> str:
     """For each operation where hmm2torch (default) misses its target against the best peer:
     hmm2torch's stages (``hmm2torch.bench.breakdown``), the best peer's whole call and, where
     dynamax is installed, dynamax's densities and scan alone, all timed interleaved; then what
@@ -1023,7 +1030,7 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, log) -> st
         except Exception as e:  # dynamax's parts are extra: report, keep going
             log(f"  dynamax stages failed: {e!r}")
     lines = [
-        f"Breakdown of the missed targets, median ms of {max(1, repeats)} interleaved rounds "
+        f"Breakdown of the missed targets, {stat} ms of {max(1, repeats)} interleaved rounds "
         f"(1-min load average {_loadavg():.1f}); hmm2torch stages as `hmm2torch.bench.breakdown` "
         "runs them (the layout runs inside the lane kernel; rest = total - the other stages; "
         "exact recompute: time (sequences flagged)); best peer = its whole call, re-timed here.",
@@ -1042,7 +1049,7 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, log) -> st
         if dyn is not None:
             fns["dyn densities"] = dyn["densities"]
             fns["dyn scan"] = dyn[DYNAMAX_SCAN[op]]
-        med = time_interleaved(fns, repeats)
+        med = time_interleaved(fns, repeats, stat)
         # the peer's whole call covers its subset of sequences (hmmlearn): scale to the batch
         frames_peer = next(t.frames for t in tasks if t.row is best and t.op == op)
         peer_ms = med["peer"] * int(lengths.sum()) / frames_peer
@@ -1053,22 +1060,24 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, log) -> st
         lines.append("| " + " | ".join(cells) + " |")
         other = d["total"] - d["recursion"]
         verdict = (
-            "the recursion alone is over the target"
+            f"the recursion alone is {d['recursion'] / target_ms:.2f}x the target time"
             if d["recursion"] >= target_ms
-            else f"the recursion fits; the other stages take {other:.2f} ms against "
+            else f"the recursion fits; everything else takes {other:.2f} ms against the "
             f"{target_ms - d['recursion']:.2f} ms left"
         )
+        setup = sum(med.get(k, 0.0) for k in ("checks", "log_params", "tables"))
         needs.append(
             f"- {op}: {TARGETS[op]}x {best.label} ({peer_ms:.2f} ms) = {target_ms:.2f} ms; hmm2torch "
-            f"{d['total']:.2f} ms, of which the recursion alone {d['recursion']:.2f} ms, densities "
-            f"{d['densities']:.2f} ms, glue (outputs + rest) {d['glue']:.2f} ms: {verdict}."
+            f"{d['total']:.2f} ms = densities {d['densities']:.2f} + lane layout {med['layout']:.2f} + "
+            f"recursion {d['recursion']:.2f} + exact recompute {med.get('exact', 0.0):.2f} + checks, "
+            f"log-params and tables {setup:.2f} + glue (outputs + rest) {d['glue']:.2f} ms: {verdict}."
         )
         log(f"  breakdown {op}: " + ", ".join(f"{k} {v:.2f}" for k, v in med.items()))
     lines += ["", *needs, ""]
     return "\n".join(lines)
 
 
-def estep_breakdown(hm, xt, lt, repeats: int) -> tuple[str, str]:
+def estep_breakdown(hm, xt, lt, repeats: int, stat: str) -> tuple[str, str]:
     """One row of the E-step against the forward: both calls' stages timed interleaved, and
     the line saying what the E-step <= 1.5x forward target asks."""
     from hmm2torch.bench import breakdown
@@ -1077,7 +1086,7 @@ def estep_breakdown(hm, xt, lt, repeats: int) -> tuple[str, str]:
     st_f = breakdown.hmm2torch_stages(hm, xt, lt, "forward")
     fns = {"total": st_e.total, **st_e.stages, "fwd total": st_f.total, "fwd kernel": st_f.stages["kernel"]}
     fns["fwd layout"] = st_f.stages["layout"]
-    med = time_interleaved(fns, repeats)
+    med = time_interleaved(fns, repeats, stat)
     ratio = med["total"] / med["fwd total"]
     cells, d = stage_row("E-step", med, st_e, [f"{ratio:.2f}x (<= 1.5x)"])
     fwd_rec = med["fwd kernel"] - med["fwd layout"]

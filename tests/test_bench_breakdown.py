@@ -51,6 +51,10 @@ def test_the_stages_reassemble_the_public_calls(structure):
             for name in ("log_lik", "state_posteriors", "pair_posteriors", "triple_counts", "trans1_counts"):
                 torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=0, atol=0)
         else:
+            half = st.stages["forward half"]()  # per lane, in the length order
+            order = torch.argsort(lengths, stable=True).numpy()
+            ll = want.log_lik.numpy()
+            np.testing.assert_array_equal(half[: len(order)].astype(ll.dtype), ll[order])
             fields = ("log_lik", "state_posteriors", "start_counts", "trans1_counts", "triple_counts")
             fields += ("end1_counts", "end2_counts")
             for g, name in zip(got, fields, strict=True):

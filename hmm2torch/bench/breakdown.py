@@ -13,7 +13,9 @@ inputs prepared beforehand, so that a benchmark can time them interleaved:
 - ``kernel``: the lane kernel (``forward_log_lanes``, ``posteriors_lanes`` or
   ``viterbi_lanes``) with its outputs allocated beforehand; ``layout`` (inside it): the
   lane-major copy of the densities (and their exps) alone, run chunk by chunk as the kernel
-  runs it (same threads); the recursion is kernel minus layout;
+  runs it (same threads); the recursion is kernel minus layout; ``forward half`` (inside
+  the forward-backward kernel): its layout and lane forward with stored charts alone, so that
+  the backward with the posteriors and counts is kernel minus forward half;
 - ``exact``: the exact recomputation of the sequences the lane kernel flags (absent when it
   flags none, ``meta["flagged"]`` counts them);
 - ``outputs``: the output allocation and assembly (numpy to torch, reorder, derived counts).
@@ -35,11 +37,11 @@ import torch
 
 from .. import inference, kernels
 from ..emissions.missing import check_sequences_missing
-from ..kernels import LANES, _lanes_layout, _lanes_log_obs
+from ..kernels import LANES, _lanes_forward_chunk, _lanes_layout, _lanes_log_obs
 from ..numba_jit import jit, prange
 
 OPS = ("forward", "posteriors", "viterbi", "E-step")
-STAGES = ("checks", "log_params", "densities", "tables", "kernel", "layout", "exact", "outputs")
+STAGES = ("checks", "log_params", "densities", "tables", "kernel", "layout", "forward half", "exact", "outputs")
 
 
 @jit
@@ -72,6 +74,76 @@ def lanes_layout_all(log_obs, lengths, order, with_exp):
             _lanes_log_obs(log_obs, order, b0, lo_c)
             keep += lo_c[0, 0, 0]
     return keep
+
+
+@jit
+def lanes_forward_stored_all(
+    log_obs,
+    lengths,
+    order,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+):
+    """The first half of ``posteriors_lanes`` alone: per chunk (one per thread, in its order)
+    the layout and the lane forward storing every frame's mantissa chart, as the
+    forward-backward runs them before its backward. Returns log_lik per lane."""
+    B, T, N = log_obs.shape
+    w = LANES
+    n_chunks = lengths.shape[0] // w
+    P = pair_i.shape[0]
+    log_lik = np.full(n_chunks * w, -np.inf)
+    lossy = np.zeros(n_chunks * w, dtype=np.bool_)
+    for j in prange(n_chunks):
+        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
+        b0 = c * w
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        n_t = min(T, max(l_max, 2))
+        lo_c = np.empty((n_t, N, w))
+        pr_c = np.empty((n_t, N, w))
+        sh_c = np.empty((n_t, w))
+        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
+        fwd = np.empty((max(l_max, 2), P, w))
+        rescale = np.zeros((max(l_max, 2), w))
+        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        _lanes_forward_chunk(
+            lo_c,
+            pr_c,
+            sh_c,
+            lengths,
+            b0,
+            log_start,
+            log_end1,
+            t1_pairs,
+            end2_pairs,
+            pair_i,
+            pair_j,
+            src_by_dst,
+            a_by_dst,
+            dst_ptr,
+            growth,
+            tiny,
+            log_lik,
+            lossy,
+            True,
+            fwd,
+            rescale,
+            back_at,
+        )
+    return log_lik
 
 
 class Stages:
@@ -270,6 +342,8 @@ def hmm2torch_stages(model, x: torch.Tensor, lengths: torch.Tensor, op: str) -> 
         )
 
     stages.update(kernel=kernel, layout=layout_stage(kernels.posteriors_lanes, work, True))
+    drv = lanes_forward_stored_all if fb is kernels.posteriors_lanes else lanes_forward_stored_all.serial
+    stages["forward half"] = lambda: drv(obs, lens_sorted, o, *tb.lane_space(), tb.growth, kernels.LAYOUT_TINY)
     if lossy.any():
         idx = np.flatnonzero(lossy)
         sub = lo[torch.from_numpy(idx)]
