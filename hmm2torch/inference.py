@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from . import kernels
+from . import kernels, kernels_long
 from .semiring import LogSemiring, MaxSemiring, finite_or_zero, logsumexp
 from .structure import PairStructure
 from .validation import NonFiniteError
@@ -352,6 +352,51 @@ def _single_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -
     return ll
 
 
+LONG_RUN = 1024  # fewer than LANES // 4 sequences, the longest at least this long: time-chunked lanes
+
+
+def _long_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, cuts: list | None = None) -> np.ndarray:
+    """log_lik (B,) float64 of few long sequences through ``kernels_long.chunked_forward``
+    (time chunks of each sequence in the lanes, boundaries made exact by re-runs); sequences of
+    fewer than two frames, and those whose bound may matter, go to ``_single_forward`` (or the
+    exact kernel)."""
+    obs = _obs(log_obs)
+    long = lens >= 2
+    ll = np.full(lens.shape[0], NEG_INF)
+    if long.any():
+        idx = np.flatnonzero(long)
+        sub_cuts = kernels_long.default_cuts(lens[idx]) if cuts is None else [cuts[i] for i in idx]
+        ll_c, ok, _ = kernels_long.chunked_forward(
+            obs[idx], lens[idx], sub_cuts, *_long_tables(tb), kernels.LAYOUT_TINY, kernels.launch
+        )
+        ll[idx] = ll_c
+        long[idx] = ok
+    redo = ~long
+    if redo.any():
+        idx = np.flatnonzero(redo)
+        sub = log_obs[torch.from_numpy(idx)]
+        if _single_ok(tb):
+            ll[idx] = _single_forward(tb, sub, lens[idx])
+        else:
+            ll[idx] = _numba_forward(tb, sub, lens[idx], False)[0]
+    return ll
+
+
+def _long_tables(tb: _NumbaTables) -> tuple:
+    """The tables ``kernels_long.chunked_forward`` takes after the chunks, up to ``tiny``."""
+    return (
+        tb.log_start,
+        tb.t1_pairs,
+        tb.end2_pairs,
+        tb.pair_i,
+        tb.pair_j,
+        tb.src_by_dst,
+        tb.a_by_dst,
+        tb.dst_ptr,
+        tb.growth,
+    )
+
+
 def forward(
     params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, store: bool = False, backend: str = "auto"
 ) -> ForwardResult:
@@ -394,8 +439,13 @@ def forward(
         return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba" and not store:
         tb = _tables(params)
+        lens = _np(lengths, np.int64)
+        if lens.size and int(lens.max()) >= LONG_RUN and log_obs.shape[1] >= 2:
+            ll = _long_forward(tb, log_obs, lens)  # few long sequences: time chunks in the lanes
+            a0 = params.log_start.detach() + log_obs[:, 0].detach()
+            return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
         if _single_ok(tb):  # few sequences: a mantissa chart over the live pairs, one per thread
-            ll = _single_forward(tb, log_obs, _np(lengths, np.int64))
+            ll = _single_forward(tb, log_obs, lens)
             a0 = params.log_start.detach() + log_obs[:, 0].detach()
             return ForwardResult(torch.from_numpy(ll).to(log_obs.dtype), a0, None)
     if backend == "numba":

@@ -742,15 +742,17 @@ def density_section(args, peak_cpu: float, log) -> str:
     return "\n".join(lines) + "\n"
 
 
-LONG_RUNS = (10_000, 100_000)  # T of the single-sequence runs (B = 1), N10 left-right
+LONG_RUNS = (10_000, 100_000)  # T of the single-sequence runs (B = 1), N10
 LONG_BATCH = (512, 1_000)  # (B, T) of the batched reference
 
 
 def long_run_section(args, log) -> str:
     """B = 1 long runs against a batch: ns per frame of the forward and posteriors
     recursions (``inference.forward`` / ``inference.posteriors`` on precomputed float32
-    log-densities, N = 10 left-right, D = 4) at B = 1 and T in LONG_RUNS against B = 512,
-    T = 1,000, interleaved round-robin."""
+    log-densities, N = 10, D = 4) at B = 1 and T in LONG_RUNS against B = 512, T = 1,000,
+    interleaved round-robin; left-right, and ergodic for the forward (its posteriors at
+    B = 1 are not in the table: the exact path takes seconds a call). Then the forward's
+    parts (``kernels_long.chunked_forward``) and the posteriors' kernels at B = 1."""
     from hmm2torch import inference
 
     n, dim = 10, 4
@@ -758,17 +760,61 @@ def long_run_section(args, log) -> str:
     if args.quick:
         runs = [(1, 2_000), (32, 500)]
     repeats = 1 if args.quick else args.repeats
-    model = random_hmm2(n, dim, "left_right", seed=args.seed)
-    inputs = {}
-    for b, t_len in runs:
-        x, lengths, _ = sample(model, b, t_len, seed=args.seed + 1)
-        runner = Hmm2torchRunner(model, x, lengths, "cpu")
-        with torch.no_grad():
-            inputs[(b, t_len)] = (runner.model.log_params(), runner.model.emission.log_prob(runner.x), runner.lengths)
+    structures = ("left_right", "ergodic")
+    models, inputs = {}, {}
+    for structure in structures:
+        models[structure] = random_hmm2(n, dim, structure, seed=args.seed)
+        for b, t_len in runs:
+            x, lengths, _ = sample(models[structure], b, t_len, seed=args.seed + 1)
+            runner = Hmm2torchRunner(models[structure], x, lengths, "cpu")
+            with torch.no_grad():
+                inputs[(structure, b, t_len)] = (
+                    runner.model.log_params(),
+                    runner.model.emission.log_prob(runner.x),
+                    runner.lengths,
+                )
     fns = {}
     for key, (params, lo, lt) in inputs.items():
         fns[(key, "forward")] = lambda p=params, o=lo, ln=lt: inference.forward(p, o, ln)
-        fns[(key, "posteriors")] = lambda p=params, o=lo, ln=lt: inference.posteriors(p, o, ln)
+        if key[0] == "left_right" or key[1] > 1:
+            fns[(key, "posteriors")] = lambda p=params, o=lo, ln=lt: inference.posteriors(p, o, ln)
+    times = _interleaved(fns, repeats)
+    per_frame = {k: 1e9 * statistics.median(v) / (k[0][1] * k[0][2]) for k, v in times.items()}
+    ref = runs[-1]
+    lines = [
+        f"### Long single runs: N={n}, D={dim}, ns per frame of the recursions",
+        "",
+        "Median of the timed calls on precomputed log-densities (float32), interleaved "
+        f"round-robin; ratio = ns per frame / ns per frame at B={ref[0]} T={ref[1]} of the same "
+        f"structure (target <= 2x). 1-min load average {_loadavg():.1f}.",
+        "",
+        "| structure | B | T | forward ns/frame | posteriors ns/frame | forward / batched | posteriors / batched |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for structure in structures:
+        for b, t_len in runs:
+            key = (structure, b, t_len)
+            fw, rf = (
+                per_frame[(key, "forward")],
+                per_frame[(key, "forward")] / per_frame[((structure, *ref), "forward")],
+            )
+            po = per_frame.get((key, "posteriors"))
+            po_ref = per_frame.get(((structure, *ref), "posteriors"))
+            po_s, rp_s = ("-", "-") if po is None else (f"{po:.0f}", f"{po / po_ref:.2f}x")
+            lines.append(f"| {structure} | {b} | {t_len} | {fw:.0f} | {po_s} | {rf:.2f}x | {rp_s} |")
+            log(
+                f"  long run {structure} B{b} T{t_len}: forward {fw:.0f} ns/frame ({rf:.2f}x), posteriors {po_s} ns/frame"
+            )
+    singles = [k for k in inputs if k[1] == 1]
+    lines += ["", *_chunked_forward_breakdown(inputs, singles, repeats, log)]
+    if not args.quick:
+        lr = {k[1:]: v for k, v in inputs.items() if k[0] == "left_right"}
+        lines += ["", *_long_run_breakdown(models["left_right"], lr, [k for k in runs if k[0] == 1], repeats, log)]
+    return "\n".join(lines) + "\n"
+
+
+def _interleaved(fns: dict, repeats: int) -> dict:
+    """Seconds of each call, one warm-up call each, then ``repeats`` rounds round-robin."""
     times = {k: [] for k in fns}
     with torch.no_grad():
         for f in fns.values():
@@ -778,26 +824,46 @@ def long_run_section(args, log) -> str:
                 t0 = time.perf_counter()
                 f()
                 times[k].append(time.perf_counter() - t0)
-    per_frame = {k: 1e9 * statistics.median(v) / (k[0][0] * k[0][1]) for k, v in times.items()}
-    ref = runs[-1]
+    return times
+
+
+def _chunked_forward_breakdown(inputs: dict, keys: list, repeats: int, log) -> list[str]:
+    """The B = 1 forward's parts (``kernels_long.chunked_forward``, medians over ``repeats``
+    calls): the first pass over every chunk from a guessed boundary, the re-runs from the
+    true boundaries (rounds, frames each re-run took), the per-sequence assembly."""
+    from hmm2torch import inference, kernels, kernels_long
+
     lines = [
-        f"### Long single runs: N={n} left-right, D={dim}, ns per frame of the recursions",
+        "Forward at B=1 by part (`kernels_long.chunked_forward`; ns per frame of the sequence, median): "
+        "first pass over every chunk, re-runs of each chunk from its true boundary until it agrees, assembly.",
         "",
-        "Median of the timed calls on precomputed log-densities (float32), interleaved "
-        f"round-robin; ratio = ns per frame / ns per frame at B={ref[0]} T={ref[1]} (target <= 2x). "
-        f"1-min load average {_loadavg():.1f}.",
-        "",
-        "| B | T | forward ns/frame | posteriors ns/frame | forward / batched | posteriors / batched |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| structure | T | chunks x frames | first pass | re-runs | assembly | rounds | re-run frames median / max | re-run share of frames | certified |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
-    for key in runs:
-        fw, po = per_frame[(key, "forward")], per_frame[(key, "posteriors")]
-        rf, rp = fw / per_frame[(ref, "forward")], po / per_frame[(ref, "posteriors")]
-        lines.append(f"| {key[0]} | {key[1]} | {fw:.0f} | {po:.0f} | {rf:.2f}x | {rp:.2f}x |")
-        log(f"  long run B{key[0]} T{key[1]}: forward {fw:.0f} ns/frame, posteriors {po:.0f} ns/frame")
-    if not args.quick:
-        lines += ["", *_long_run_breakdown(model, inputs, [k for k in runs if k[0] == 1], repeats, log)]
-    return "\n".join(lines) + "\n"
+    for key in keys:
+        params, lo, lt = inputs[key]
+        tb = inference._tables(params)
+        obs = inference._obs(lo)
+        lens = lt.numpy().astype(np.int64)
+        cuts = kernels_long.default_cuts(lens)
+        parts = {"first pass": [], "re-runs": [], "assembly": []}
+        for _ in range(max(1, repeats) + 1):
+            _, ok, info = kernels_long.chunked_forward(
+                obs, lens, cuts, *inference._long_tables(tb), kernels.LAYOUT_TINY, kernels.launch
+            )
+            for name, sec in info["seconds"].items():
+                parts[name].append(sec)
+        T = int(lens.sum())
+        ns = {name: 1e9 * statistics.median(v[1:]) / T for name, v in parts.items()}
+        rf = info["rerun_frames"]
+        cf = info["chunk_frames"]
+        lines.append(
+            f"| {key[0]} | {key[2]} | {cf.size} x {int(np.median(cf))} | {ns['first pass']:.0f} | {ns['re-runs']:.0f} | "
+            f"{ns['assembly']:.0f} | {info['rounds']} | {int(np.median(rf)) if rf.size else 0} / {int(rf.max()) if rf.size else 0} | "
+            f"{rf.sum() / T:.2f} | {'yes' if ok.all() else 'no (exact fallback)'} |"
+        )
+        log(f"  chunked forward {key[0]} T{key[2]}: " + ", ".join(f"{k} {v:.0f}" for k, v in ns.items()) + " ns/frame")
+    return lines
 
 
 def _long_run_breakdown(model, inputs, keys, repeats, log) -> list[str]:

@@ -1,0 +1,526 @@
+"""Time-chunked lane forward for few long sequences (numba).
+
+A long sequence is cut into time chunks and the chunks fill the SIMD lanes (``LANES`` chunks
+per group, one group per thread), so one sequence uses the lanes and the cores as a batch
+does. The first pass runs every chunk after a sequence's first from a guessed boundary
+message, the all-ones pair vector (full support); a second pass re-runs each chunk from the
+end message of the chunk before it only until its normalised chart agrees with the first
+pass's. Both passes are the lane forward's mantissa arithmetic: a float64 chart renormalised
+by its largest entry every frame, entries below 1e-300 flushed to zero and their mass carried
+as a bound.
+
+Why the agreement makes the boundaries exact: the recursion is linear and positive, so a
+message within relative ``delta`` of the first pass's entrywise stays within it at every later
+frame, and the log-likelihood from there on is the first pass's up to log(1 + delta). What the
+chart of the history flushed (additive, bounded by mass) is compared with the guess, whose
+support is full: under the positive recursion it becomes a relative error at the agreement
+frame. ``hmm2torch.inference`` assembles the chunks' log normalisers and these bounds per
+sequence and sends a sequence whose bound may reach 1e-11 to the exact kernels.
+
+Layout of the chunk tables (C lanes, a multiple of ``LANES``): ``seq`` the sequence, frames
+``t_lo <= t < t_hi``; ``head`` lanes start the sequence (frames 0 and 1 from the start and
+first-step weights, ``t_hi >= 2``), the others start from ``start[c]`` as the chart of frame
+``t_lo - 1`` (``t_lo >= 2``); padding lanes have ``t_hi == t_lo``. Checkpoints are every
+``stride``-th frame of a chunk (local frame i with (i + 1) % stride == 0), stored at row
+``ck_base[c] + (i + 1) // stride - 1``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .density_kernels import _exp_nonpos
+from .kernels import LANES, NEG_INF
+from .numba_jit import jit as _jit
+from .numba_jit import prange as _prange
+
+TINY_TOP = 1e-200  # a lane whose frame maximum falls below this is flagged (exact fallback)
+SUBNORMAL = 5e-324  # absolute rounding of a product in the subnormal range
+
+# columns of ``stats`` / ``ref_cum``
+S_LOG = 0  # log normaliser so far (log of the chart's scale, emission shifts included)
+S_TOP = 1  # sum of log frame maxima so far (the bound's propagation factor)
+S_FLUSH = 2  # bound on flushed mass, relative to the chart's maximum
+S_REST = 3  # mass outside the delta band at the agreement frame (re-runs)
+S_BAD = 4  # 1.0: the lane's frame maximum collapsed (zero or below TINY_TOP)
+N_STATS = 5
+
+
+@_jit
+def chunk_forward_lanes(
+    log_obs,
+    seq,
+    t_lo,
+    t_hi,
+    head,
+    start,
+    ck_base,
+    stride,
+    compare,
+    delta,
+    rho,
+    ref_vec,
+    ref_cum,
+    ref_end_top,
+    log_start,
+    t1_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+    out_vec,
+    stats,
+    stop_at,
+):
+    """One pass over the chunk lanes (see the module docstring for the tables).
+
+    log_obs (B, T, N) as it is; start (C, P) mantissas of the non-head lanes' boundary charts.
+    Without ``compare`` (first pass) every lane runs to its end and writes its checkpoints
+    into ref_vec (n_ck, P) (the chart, max 1) and ref_cum (n_ck, N_STATS). With ``compare``
+    (re-run) a lane stops at the first checkpoint where its chart agrees with ref_vec: every
+    entry within relative ``delta`` except a mass ``rest`` for which rest times the first
+    pass's propagation bound up to the chunk's end (from ref_cum and ref_end_top (C,), the
+    first pass's S_TOP at its end) stays below ``rho``; stop_at[c] is that local frame, -1
+    when it ran to the end. Writes out_vec (C, P) the chart where the lane stopped (max 1) and
+    stats (C, N_STATS) there. Tables as ``kernels.forward_log_lanes``."""
+    B, T, N = log_obs.shape
+    w = LANES
+    C = seq.shape[0]
+    P = pair_i.shape[0]
+    n_groups = C // w
+    log_growth = math.log(growth)
+    for g in _prange(n_groups):
+        c0 = g * w
+        n_max = 0
+        for l in range(w):
+            n = t_hi[c0 + l] - t_lo[c0 + l]
+            if n > n_max:
+                n_max = n
+        if n_max == 0:
+            continue
+        e = np.zeros((P, w))
+        acc = np.empty((P, w))
+        nv = np.empty((P, w))
+        pr = np.empty((N, w))
+        sh = np.zeros(w)
+        top = np.empty(w)
+        inv = np.empty(w)
+        prod = np.ones(w)
+        s_log = np.zeros(w)  # emission shifts and folded log maxima
+        s_top = np.zeros(w)
+        flushed = np.zeros(w)
+        dropped = np.empty(w)
+        active = np.zeros(w, dtype=np.bool_)
+        lv = np.empty(P)
+        a0 = np.empty(N)
+        live = np.zeros(w, dtype=np.bool_)
+        for l in range(w):
+            c = c0 + l
+            n = t_hi[c] - t_lo[c]
+            stop_at[c] = -1
+            for k in range(N_STATS):
+                stats[c, k] = 0.0
+            if n <= 0:
+                continue
+            active[l] = True
+            if head[c]:  # frames 0 and 1 in log space, relative to each frame's best emission
+                b = seq[c]
+                m0 = NEG_INF
+                m1 = NEG_INF
+                for k in range(N):
+                    if log_obs[b, 0, k] > m0:
+                        m0 = log_obs[b, 0, k]
+                    if log_obs[b, 1, k] > m1:
+                        m1 = log_obs[b, 1, k]
+                m0 = m0 if math.isfinite(m0) else 0.0
+                m1 = m1 if math.isfinite(m1) else 0.0
+                for i in range(N):
+                    a0[i] = log_start[i] + (log_obs[b, 0, i] - m0)
+                m = NEG_INF
+                for p in range(P):
+                    lv[p] = a0[pair_i[p]] + t1_pairs[p] + (log_obs[b, 1, pair_j[p]] - m1)
+                    if lv[p] > m:
+                        m = lv[p]
+                if m == NEG_INF:
+                    stats[c, S_BAD] = 1.0
+                    active[l] = False
+                    continue
+                s_log[l] = m + m0 + m1
+                nf = 0
+                for p in range(P):
+                    d = lv[p] - m
+                    if d > -690.0:
+                        e[p, l] = math.exp(d)
+                    else:
+                        e[p, l] = 0.0
+                        if lv[p] > NEG_INF:
+                            nf += 1
+                flushed[l] = 1e-300 * nf
+            else:
+                for p in range(P):
+                    e[p, l] = start[c, p]
+        for i in range(n_max):
+            # emissions of each lane's frame, relative to its best one
+            for l in range(w):
+                c = c0 + l
+                t = t_lo[c] + i
+                live[l] = active[l] and t < t_hi[c] and not (head[c] and i < 2)
+                if not live[l]:
+                    sh[l] = 0.0
+                    for k in range(N):
+                        pr[k, l] = 1.0
+                    continue
+                b = seq[c]
+                m = NEG_INF
+                for k in range(N):
+                    if log_obs[b, t, k] > m:
+                        m = log_obs[b, t, k]
+                m = m if math.isfinite(m) else 0.0
+                sh[l] = m
+                for k in range(N):
+                    pr[k, l] = _exp_nonpos(log_obs[b, t, k] - m)
+            for q in range(P):
+                for l in range(w):
+                    acc[q, l] = 0.0
+                for r in range(dst_ptr[q], dst_ptr[q + 1]):
+                    s = src_by_dst[r]
+                    a = a_by_dst[r]
+                    for l in range(w):
+                        acc[q, l] += e[s, l] * a
+            for l in range(w):
+                top[l] = 0.0
+                dropped[l] = 0.0
+            for q in range(P):
+                k = pair_j[q]
+                for l in range(w):
+                    x = pr[k, l]
+                    v = acc[q, l] * x
+                    nv[q, l] = v
+                    top[l] = v if v > top[l] else top[l]
+                    # an emission ratio that underflowed: at most acc * tiny is lost
+                    dropped[l] += acc[q, l] * tiny if x < tiny else 0.0
+            for l in range(w):
+                c = c0 + l
+                inv[l] = 0.0
+                if not live[l]:
+                    continue
+                if not top[l] >= TINY_TOP:
+                    stats[c, S_BAD] = 1.0
+                    active[l] = False
+                    live[l] = False
+                    continue
+                inv[l] = 1.0 / top[l]
+                prod[l] *= top[l]
+                s_log[l] += sh[l]
+                # flushed descendants grow at most by growth a frame (emission ratios <= 1);
+                # products in the subnormal range are off by at most SUBNORMAL each
+                flushed[l] = (flushed[l] * growth + dropped[l] + SUBNORMAL * (P + 1)) * inv[l]
+            for q in range(P):
+                for l in range(w):
+                    v = nv[q, l] * inv[l]
+                    small = v <= 1e-300
+                    flushed[l] += v if small else 0.0
+                    v = 0.0 if small else v
+                    e[q, l] = v if live[l] else e[q, l]
+            for l in range(w):
+                if prod[l] < 1e-150:
+                    s_top[l] += math.log(prod[l])
+                    prod[l] = 1.0
+            for l in range(w):
+                c = c0 + l
+                if not active[l]:
+                    continue
+                n = t_hi[c] - t_lo[c]
+                if i >= n:
+                    continue
+                at_ck = (i + 1) % stride == 0
+                last = i == n - 1
+                if not (at_ck or last):
+                    continue
+                s_top[l] += math.log(prod[l])
+                prod[l] = 1.0
+                if at_ck and not head[c]:
+                    row = ck_base[c] + (i + 1) // stride - 1
+                    if not compare:
+                        for p in range(P):
+                            ref_vec[row, p] = e[p, l]
+                        ref_cum[row, S_LOG] = s_log[l] + s_top[l]
+                        ref_cum[row, S_TOP] = s_top[l]
+                        ref_cum[row, S_FLUSH] = flushed[l]
+                    else:
+                        rest = 0.0
+                        for p in range(P):
+                            ref = ref_vec[row, p]
+                            d = abs(e[p, l] - ref) - delta * ref
+                            rest += d if d > 0.0 else 0.0
+                        ok = rest == 0.0
+                        if not ok:
+                            log_g = (n - 1 - i) * log_growth + ref_cum[row, S_TOP] - ref_end_top[c]
+                            ok = math.log(rest) + log_g < math.log(rho)
+                        if ok:
+                            stop_at[c] = i
+                            stats[c, S_REST] = rest
+                            last = True
+                if last:
+                    for p in range(P):
+                        out_vec[c, p] = e[p, l]
+                    stats[c, S_LOG] = s_log[l] + s_top[l]
+                    stats[c, S_TOP] = s_top[l]
+                    stats[c, S_FLUSH] = flushed[l]
+                    active[l] = False
+            any_active = False
+            for l in range(w):
+                any_active = any_active or active[l]
+            if not any_active:
+                break
+
+
+# ---------------------------------------------------------------------------------------
+# The driver: chunk tables, the passes, and the per-sequence assembly of the log-likelihood
+# with its bound (numpy; the kernels above do the frames).
+
+DELTA = 1e-14  # entrywise agreement of a re-run with the first pass (relative)
+RHO = 1e-16  # mass outside the band allowed at agreement, after its propagation bound
+STRIDE = 4  # frames between checkpoints
+MAX_ERROR = 1e-11  # a sequence whose relative bound may exceed this is recomputed exactly
+
+
+def default_cuts(lengths: np.ndarray, max_chunk: int = 512, min_chunk: int = 32) -> list[np.ndarray]:
+    """Chunk starts per sequence (each a sorted int64 array starting at 0): the batch's
+    frames shared out in about a multiple of two lane groups of chunks, each chunk at most
+    ``max_chunk`` and (but for a short last one) at least ``min_chunk`` frames."""
+    total = int(np.sum(lengths))
+    groups = 2 * max(1, -(-total // (2 * LANES * max_chunk)))
+    chunk = int(min(max_chunk, max(min_chunk, -(-total // (groups * LANES)))))
+    cuts = []
+    for L in lengths:
+        L = int(L)
+        n = max(1, L // chunk) if L >= 2 else 1
+        starts = (np.arange(n, dtype=np.int64) * L) // n
+        if n > 1 and starts[1] < 2:
+            starts = starts[:1]
+        cuts.append(starts)
+    return cuts
+
+
+class _Plan:
+    """Chunk tables in lane order (padded to a multiple of LANES) and each sequence's chunks."""
+
+    def __init__(self, lengths: np.ndarray, cuts: list[np.ndarray], stride: int):
+        seq, lo, hi = [], [], []
+        self.chunks = []
+        for b, (L, starts) in enumerate(zip(lengths, cuts)):
+            starts = np.asarray(starts, dtype=np.int64)
+            L = int(L)
+            if (
+                L < 2
+                or starts.size == 0
+                or starts[0] != 0
+                or (starts.size > 1 and (starts[1] < 2 or np.any(np.diff(starts) < 1) or starts[-1] >= L))
+            ):
+                raise ValueError(f"cuts: chunk starts {starts.tolist()} do not fit a sequence of length {L}")
+            ends = np.append(starts[1:], L)
+            self.chunks.append(np.arange(len(seq), len(seq) + starts.size))
+            seq += [b] * starts.size
+            lo += starts.tolist()
+            hi += ends.tolist()
+        n = len(seq)
+        C = -(-n // LANES) * LANES
+        self.n = n
+        self.seq = np.zeros(C, dtype=np.int64)
+        self.t_lo = np.zeros(C, dtype=np.int64)
+        self.t_hi = np.zeros(C, dtype=np.int64)
+        self.seq[:n], self.t_lo[:n], self.t_hi[:n] = seq, lo, hi
+        self.head = np.zeros(C, dtype=np.bool_)
+        self.head[[ch[0] for ch in self.chunks]] = True
+        n_ck = (self.t_hi - self.t_lo) // stride
+        self.ck_base = np.concatenate([[0], np.cumsum(n_ck)[:-1]]).astype(np.int64)
+        self.n_ck = int(n_ck.sum())
+
+    def subset(self, idx: np.ndarray):
+        """Tables of the chunks idx only (padded), for a re-run round."""
+        C = -(-idx.size // LANES) * LANES
+        out = {}
+        for name in ("seq", "t_lo", "t_hi", "ck_base"):
+            a = np.zeros(C, dtype=np.int64)
+            a[: idx.size] = getattr(self, name)[idx]
+            out[name] = a
+        out["t_hi"][idx.size :] = out["t_lo"][idx.size :]
+        return out
+
+
+def chunked_forward(
+    obs,
+    lengths,
+    cuts,
+    log_start,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+    launch,
+    delta=DELTA,
+    rho=RHO,
+    stride=STRIDE,
+):
+    """log_lik (B,) of the sequences of obs (B, T, N) cut at ``cuts`` (``default_cuts``), and
+    ok (B,): False where a lane collapsed or the bound may exceed MAX_ERROR relative (the
+    caller recomputes those exactly). Also returns a dict of diagnostics: seconds of the first
+    pass, the re-runs and the assembly, each chunk's frames, each sequence's relative bound,
+    the re-run rounds and the frames each re-run took (round after round)."""
+    plan = _Plan(lengths, cuts, stride)
+    P = pair_i.shape[0]
+    C = plan.seq.shape[0]
+    tables = (log_start, t1_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, growth, tiny)
+    ref_vec = np.zeros((max(plan.n_ck, 1), P))
+    ref_cum = np.zeros((max(plan.n_ck, 1), N_STATS))
+    first_vec = np.zeros((C, P))
+    first_stats = np.zeros((C, N_STATS))
+    first_stop = np.zeros(C, dtype=np.int64)
+    K = dst_ptr[-1]
+    work = float((plan.t_hi - plan.t_lo).sum()) * K
+    kern = launch(chunk_forward_lanes, work, C // LANES)
+    clock = [time.perf_counter()]
+    kern(
+        obs,
+        plan.seq,
+        plan.t_lo,
+        plan.t_hi,
+        plan.head,
+        np.ones((C, P)),
+        plan.ck_base,
+        stride,
+        False,
+        delta,
+        rho,
+        ref_vec,
+        ref_cum,
+        np.zeros(C),
+        *tables,
+        first_vec,
+        first_stats,
+        first_stop,
+    )
+    clock.append(time.perf_counter())
+    end_top = first_stats[:, S_TOP].copy()
+    # re-runs: round 1 every non-head chunk from the first pass's end of the chunk before it
+    run_vec = np.zeros((C, P))
+    run_stats = np.zeros((C, N_STATS))
+    run_stop = np.full(C, -1, dtype=np.int64)
+    pred = np.full(C, -1, dtype=np.int64)
+    for ch in plan.chunks:
+        pred[ch[1:]] = ch[:-1]
+    todo = np.flatnonzero(pred >= 0)
+    starts = first_vec[np.maximum(pred, 0)]
+    rounds, lengths_run = 0, []
+    while todo.size:
+        rounds += 1
+        sub = plan.subset(todo)
+        Cs = sub["seq"].shape[0]
+        st = np.ones((Cs, P))
+        st[: todo.size] = starts[todo]
+        vec, stats, stop = np.zeros((Cs, P)), np.zeros((Cs, N_STATS)), np.zeros(Cs, dtype=np.int64)
+        etop = np.zeros(Cs)
+        etop[: todo.size] = end_top[todo]
+        n_frames = sub["t_hi"] - sub["t_lo"]
+        kern = launch(chunk_forward_lanes, float(n_frames.sum()) * K, Cs // LANES)
+        kern(
+            obs,
+            sub["seq"],
+            sub["t_lo"],
+            sub["t_hi"],
+            np.zeros(Cs, dtype=np.bool_),
+            st,
+            sub["ck_base"],
+            stride,
+            True,
+            delta,
+            rho,
+            ref_vec,
+            ref_cum,
+            etop,
+            *tables,
+            vec,
+            stats,
+            stop,
+        )
+        run_vec[todo], run_stats[todo], run_stop[todo] = vec[: todo.size], stats[: todo.size], stop[: todo.size]
+        ran = np.where(stop[: todo.size] >= 0, stop[: todo.size] + 1, n_frames[: todo.size])
+        lengths_run.append(ran)
+        # a chunk that ran to its end: the chunk after it starts from its exact end, next round
+        nxt = []
+        for c in todo:
+            if run_stop[c] < 0 and run_stats[c, S_BAD] == 0.0:
+                succ = np.flatnonzero(pred == c)
+                if succ.size:
+                    nxt.append(succ[0])
+                    starts[succ[0]] = run_vec[c]
+        todo = np.asarray(nxt, dtype=np.int64)
+    clock.append(time.perf_counter())
+    # per-sequence assembly
+    B = len(plan.chunks)
+    ll = np.full(B, NEG_INF)
+    ok = np.zeros(B, dtype=np.bool_)
+    bound = np.full(B, np.inf)
+    log_growth = math.log(growth)
+    for b, ch in enumerate(plan.chunks):
+        h = ch[0]
+        if first_stats[h, S_BAD]:
+            continue
+        s = first_stats[h, S_LOG]
+        eps, alpha = 0.0, first_stats[h, S_FLUSH]
+        vec = first_vec[h]
+        bad = False
+        for c in ch[1:]:
+            if first_stats[c, S_BAD] or run_stats[c, S_BAD]:
+                bad = True
+                break
+            n = plan.t_hi[c] - plan.t_lo[c]
+            su, fu = run_stats[c, S_LOG], run_stats[c, S_FLUSH]
+            if run_stop[c] >= 0:
+                i = run_stop[c]
+                row = plan.ck_base[c] + (i + 1) // stride - 1
+                corr = su - ref_cum[row, S_LOG]
+                carried = alpha * math.exp(min(-corr, 700.0))
+                eps = eps + delta + carried * (1.0 + delta)
+                a_t = (1.0 + eps) * fu + carried * ref_cum[row, S_FLUSH] + run_stats[c, S_REST]
+                log_g = (n - 1 - i) * log_growth + ref_cum[row, S_TOP] - first_stats[c, S_TOP]
+                alpha = first_stats[c, S_FLUSH] + a_t * math.exp(min(log_g, 700.0))
+                s += first_stats[c, S_LOG] + corr
+                vec = first_vec[c]
+            else:
+                # the history's flushed mass through the guess's chart, or propagated directly
+                carried = alpha * math.exp(min(first_stats[c, S_LOG] - su, 700.0)) * (P + first_stats[c, S_FLUSH])
+                direct = alpha * math.exp(min(n * log_growth - run_stats[c, S_TOP], 700.0))
+                alpha = (1.0 + eps) * fu + min(carried, direct)
+                s += su
+                vec = run_vec[c]
+        if bad:
+            continue
+        with np.errstate(divide="ignore"):
+            lz = np.log(vec) + end2_pairs
+        m = lz.max()
+        if not np.isfinite(m):
+            continue
+        z = m + math.log(np.exp(lz - m).sum())
+        ll[b] = s + z
+        err = eps + alpha * math.exp(min(max(end2_pairs.max(), -700.0) - z, 700.0))
+        bound[b] = err
+        ok[b] = np.isfinite(ll[b]) and err < MAX_ERROR
+    info = {
+        "bound": bound,
+        "rounds": rounds,
+        "rerun_frames": np.concatenate(lengths_run) if lengths_run else np.zeros(0, np.int64),
+    }
+    return ll, ok, info
