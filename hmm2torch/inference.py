@@ -352,7 +352,7 @@ def _single_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray) -
     return ll
 
 
-LONG_RUN = 1024  # fewer than LANES // 4 sequences, the longest at least this long: time-chunked lanes
+LONG_RUN = 4096  # fewer than LANES // 4 sequences, the longest at least this long: time-chunked lanes
 
 
 def _long_forward(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, cuts: list | None = None) -> np.ndarray:

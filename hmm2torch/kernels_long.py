@@ -289,9 +289,10 @@ DELTA = 1e-14  # entrywise agreement of a re-run with the first pass (relative)
 RHO = 1e-16  # mass outside the band allowed at agreement, after its propagation bound
 STRIDE = 4  # frames between checkpoints
 MAX_ERROR = 1e-11  # a sequence whose relative bound may exceed this is recomputed exactly
+MAX_ROUNDS = 3  # re-run rounds before a sequence whose re-runs keep running to the end goes exact
 
 
-def default_cuts(lengths: np.ndarray, max_chunk: int = 512, min_chunk: int = 32) -> list[np.ndarray]:
+def default_cuts(lengths: np.ndarray, max_chunk: int = 512, min_chunk: int = 128) -> list[np.ndarray]:
     """Chunk starts per sequence (each a sorted int64 array starting at 0): the batch's
     frames shared out in about a multiple of two lane groups of chunks, each chunk at most
     ``max_chunk`` and (but for a short last one) at least ``min_chunk`` frames."""
@@ -373,12 +374,15 @@ def chunked_forward(
     delta=DELTA,
     rho=RHO,
     stride=STRIDE,
+    max_rounds=MAX_ROUNDS,
 ):
     """log_lik (B,) of the sequences of obs (B, T, N) cut at ``cuts`` (``default_cuts``), and
     ok (B,): False where a lane collapsed or the bound may exceed MAX_ERROR relative (the
     caller recomputes those exactly). Also returns a dict of diagnostics: seconds of the first
     pass, the re-runs and the assembly, each chunk's frames, each sequence's relative bound,
-    the re-run rounds and the frames each re-run took (round after round)."""
+    the re-run rounds and the frames each re-run took (round after round). A chunk whose
+    re-run ran to its end sends the next chunk to another round; after ``max_rounds`` the
+    sequences still waiting are left to the caller's exact kernels (ok False)."""
     plan = _Plan(lengths, cuts, stride)
     P = pair_i.shape[0]
     C = plan.seq.shape[0]
@@ -467,6 +471,9 @@ def chunked_forward(
                     nxt.append(succ[0])
                     starts[succ[0]] = run_vec[c]
         todo = np.asarray(nxt, dtype=np.int64)
+        if rounds >= max_rounds and todo.size:  # one chunk a round is the sequential cost:
+            run_stats[todo, S_BAD] = 1.0  # leave those sequences to the exact kernels
+            break
     clock.append(time.perf_counter())
     # per-sequence assembly
     B = len(plan.chunks)
@@ -518,7 +525,10 @@ def chunked_forward(
         err = eps + alpha * math.exp(min(max(end2_pairs.max(), -700.0) - z, 700.0))
         bound[b] = err
         ok[b] = np.isfinite(ll[b]) and err < MAX_ERROR
+    clock.append(time.perf_counter())
     info = {
+        "seconds": {"first pass": clock[1] - clock[0], "re-runs": clock[2] - clock[1], "assembly": clock[3] - clock[2]},
+        "chunk_frames": plan.t_hi[: plan.n] - plan.t_lo[: plan.n],
         "bound": bound,
         "rounds": rounds,
         "rerun_frames": np.concatenate(lengths_run) if lengths_run else np.zeros(0, np.int64),

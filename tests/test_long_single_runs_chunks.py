@@ -36,12 +36,12 @@ def _model(rng, topo, end, sparse, N=4, dtype=torch.float64):
     )
 
 
-def _chunked(p, lo, lengths, cuts, kernel_launch=kernels.launch):
+def _chunked(p, lo, lengths, cuts, kernel_launch=kernels.launch, max_rounds=10_000):
     """The chunked kernel itself (no fallback): log_lik, ok flags and diagnostics."""
     tb = inf._tables(p)
     lens = np.asarray(lengths, dtype=np.int64)
     return kernels_long.chunked_forward(
-        inf._obs(lo), lens, cuts, *inf._long_tables(tb), kernels.LAYOUT_TINY, kernel_launch
+        inf._obs(lo), lens, cuts, *inf._long_tables(tb), kernels.LAYOUT_TINY, kernel_launch, max_rounds=max_rounds
     )
 
 
@@ -106,7 +106,7 @@ def test_dispatch_long_runs_equal_exact(topology, N, sparse):
     kernel and the torch recursion."""
     rng = _rng("dispatch", topology, N)
     model = random_model(rng, N, n_features=2, topology=topology, sparse=sparse)
-    T = max(inf.LONG_RUN, 3000)
+    T = inf.LONG_RUN
     calls = []
     real = kernels_long.chunked_forward
 
@@ -182,6 +182,8 @@ def test_a_chain_that_never_forgets_its_start():
     n = len(cuts[0]) - 1  # round 1 re-runs every chunk, each later round the next one only
     assert info["rerun_frames"][0] == 50
     np.testing.assert_array_equal(info["rerun_frames"][n:], 50)
+    _, ok3, info3 = _chunked(p, lo, [T], cuts, max_rounds=3)  # the default: give up after 3 rounds
+    assert info3["rounds"] == 3 and not ok3.any()
     exact = _exact(p, lo, [T])
     if ok.all():
         np.testing.assert_allclose(ll, exact, rtol=1e-12)
