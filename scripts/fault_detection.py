@@ -20,6 +20,7 @@ per 10 clean validation runs; the test runs are decoded once, at that point.
 from __future__ import annotations
 
 import argparse
+import copy
 import re
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 
-def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds) -> dict:
+def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_frame=0) -> dict:
     """Online decoding of ``runs``: per alarm ``min_frames``, the alarm counts; the frame accuracy."""
     from hmm2torch.deploy import Detector, FaultAlarm
     from hmm2torch.recognition.faults import split_fault_label
@@ -41,7 +42,7 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds) -> dict:
     for run in runs:
         truth = [f for f in run.meta.get("faults", []) if f["kind"] in kinds]
         det = Detector(rec.decoder(max_lag=max_lag))
-        alarms = {m: FaultAlarm(min_frames=m, frame_period=fp) for m in min_frames_grid}
+        alarms = {m: FaultAlarm(min_frames=m, frame_period=fp, first_frame=first_frame) for m in min_frames_grid}
         raised = {m: [] for m in min_frames_grid}
         labels = []
         for t in range(run.n_frames):
@@ -104,6 +105,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         fault_grammar,
         fault_label,
         fit_fault_factors,
+        side_exits,
         with_fault_places,
     )
     from hmm2torch.recognition.grammar import parse_grammar
@@ -147,7 +149,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     track = "global"
     pairs = with_fault_places(corpus, track, kinds=args.kinds, min_frames=args.min_length)
     places = list(corpus.label_sets[track])
-    hmm = HMMConfig(n_states=args.n_states)
+    hmm = HMMConfig(n_states=args.n_states, n_components=args.n_components)
     em = PlaceEMConfig(n_iter=args.n_iter, embedded_iter=0)
     t0 = time.perf_counter()
     if args.models == "pair":
@@ -163,6 +165,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         models, _ = train_track_models(
             pairs, track, pipe, hmm, em, labels=trainable, min_length=args.min_length, progress_bar=False
         )
+        by_floor = {None: models}
         classes = {
             place: [st for st in states if fault_label(place, *st) in models]
             for place, states in fault_classes(pairs, track).items()
@@ -194,8 +197,14 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 },
             )
             factor_runs += extra.runs
-        factors = fit_fault_factors(factor_runs, pipe, kinds=args.kinds, var_floor=args.factor_var_floor)
-        models = {**models, **fault_factor_models(models, factors)}
+        by_floor = {}
+        for side in args.side_exit:  # a place may be left from any state: a fault starting inside
+            places_here = {k: side_exits(copy.deepcopy(m), side) if side > 0 else m for k, m in models.items()}
+            for floor in args.factor_var_floor:  # the same factor set (their means) for every floor
+                factors = fit_fault_factors(factor_runs, pipe, kinds=args.kinds, var_floor=floor)
+                pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
+                by_floor[(side, floor)] = {**places_here, **pair_models}
+        models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
     train_s = time.perf_counter() - t0
@@ -210,32 +219,43 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     fp = float(corpus.frame_period)
     window = int(round(args.within_s / fp))
 
-    def recogniser(penalty: float):
+    def recogniser(penalty: float, floor):
         pen = {"default": 0.0, **{m: float(penalty) for m in fault_models}}
-        net = compile_network(grammar, models, entry_penalty=pen)
+        net = compile_network(grammar, by_floor[floor], entry_penalty=pen)
         return from_network(net, pipe, track, sensors, frame_period=fp)
 
     grid = sorted(set(args.min_frames))
     best = None
     val_rows = []
-    for penalty in args.penalties:
-        out = decode_runs(recogniser(penalty), corpus.split_runs("val"), grid, fp, window, args.max_lag, args.kinds)
-        for m in grid:
-            c = out["counts"][m]
-            val_rows.append((penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
-            ok = false_per_10(c) <= args.max_false
-            key = (ok, c["detected"] if ok else -false_per_10(c), -c["wrong"], -m, penalty)
-            if best is None or key > best[0]:
-                best = (key, penalty, m)
-    _, penalty, min_frames = best
+    val_runs = corpus.split_runs("val")
+    for floor in by_floor:
+        for penalty in args.penalties:
+            rec = recogniser(penalty, floor)
+            out = decode_runs(rec, val_runs, grid, fp, window, args.max_lag, args.kinds, args.first_frame)
+            for m in grid:
+                c = out["counts"][m]
+                val_rows.append((floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
+                ok = false_per_10(c) <= args.max_false
+                key = (ok, c["detected"] if ok else -false_per_10(c), -c["wrong"], -m, penalty)
+                if best is None or key > best[0]:
+                    best = (key, penalty, m, floor)
+            if args.verbose:
+                acc = out["acc"]
+                print(
+                    f"seed {seed} val: floor {floor} penalty {penalty}: frame acc. faulty "
+                    f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
+                    flush=True,
+                )
+    _, penalty, min_frames, floor = best
     if args.verbose:
         for r in val_rows:
             print(
-                f"seed {seed} val: penalty {r[0]} min_frames {r[1]}: {r[2]}/{r[3]} detected, {r[4]:.1f} false/10 clean, {r[5]} wrong"
+                f"seed {seed} val: floor {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
+                f"{r[5]:.1f} false/10 clean, {r[6]} wrong"
             )
-    out = decode_runs(
-        recogniser(penalty), corpus.split_runs("test"), [min_frames], fp, window, args.max_lag, args.kinds
-    )
+    test_runs = corpus.split_runs("test")
+    rec = recogniser(penalty, floor)
+    out = decode_runs(rec, test_runs, [min_frames], fp, window, args.max_lag, args.kinds, args.first_frame)
     if args.verbose:
         print("\n".join(out["lines"]))
     c = out["counts"][min_frames]
@@ -244,6 +264,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "seed": seed,
         "factors": n_factors,
         "penalty": penalty,
+        "side_exit, var_floor": floor,
         "min_frames": min_frames,
         "faults": c["faults"],
         "detected": c["detected"],
@@ -274,8 +295,29 @@ def main() -> None:
     p.add_argument(
         "--factor-runs", type=int, default=20, help="extra faulty training runs (two faults each) for the factors"
     )
-    p.add_argument("--factor-var-floor", type=float, default=1e-3, help="smallest factor variance (features)")
+    p.add_argument(
+        "--factor-var-floor",
+        type=float,
+        nargs="+",
+        default=[1e-3],
+        help="smallest factor variance (features); several: chosen on validation",
+    )
+    p.add_argument(
+        "--side-exit",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="probability of leaving a situation model from a state without an exit (0: off); several: chosen on validation",
+    )
     p.add_argument("--n-states", type=int, default=5)
+    p.add_argument("--n-components", type=int, default=1)
+    p.add_argument(
+        "--entry",
+        choices=["first", "any"],
+        default="any",
+        help="factor pair models entered at their first state or in any state (the place's, when a fault starts inside it)",
+    )
+    p.add_argument("--first-frame", type=int, default=1, help="alarm: frames before it do not count")
     p.add_argument("--n-iter", type=int, default=8)
     p.add_argument("--min-length", type=int, default=5, help="frames: shorter fault parts keep the place label")
     p.add_argument("--min-frames", type=int, nargs="+", default=[2, 3, 5, 8], help="alarm min_frames candidates")

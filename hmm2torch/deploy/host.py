@@ -933,11 +933,16 @@ class FaultAlarm:
     alarmed never alarms again. ``frame_period`` (s) gives the onset times. Feed it with
     :meth:`watch` (an online detector, after each push: its current best hypothesis, so the
     alarm waits neither for the faulty segment to end nor for the paths to merge) or
-    :meth:`segments` (decoded segments ``(label, start, end)``, offline)."""
+    :meth:`segments` (decoded segments ``(label, start, end)``, offline). ``first_frame``: frames
+    before it never count towards an alarm (e.g. 1: a first difference is 0 at a run's first
+    frame by construction, which a stuck-sensor model takes for a stuck reading)."""
 
-    def __init__(self, min_frames: int = 5, frame_period: float | None = None) -> None:
+    def __init__(self, min_frames: int = 5, frame_period: float | None = None, first_frame: int = 0) -> None:
         if isinstance(min_frames, bool) or not isinstance(min_frames, int) or min_frames < 1:
             raise ValueError(f"min_frames: expected a positive integer, got {min_frames!r}")
+        if isinstance(first_frame, bool) or not isinstance(first_frame, int) or first_frame < 0:
+            raise ValueError(f"first_frame: expected an integer >= 0, got {first_frame!r}")
+        self.first_frame = first_frame
         if frame_period is not None and not (
             isinstance(frame_period, (int, float)) and not isinstance(frame_period, bool) and frame_period > 0
         ):
@@ -963,6 +968,10 @@ class FaultAlarm:
                 self.active.clear()
             return raised
         end = start + length - 1
+        if start < self.first_frame:  # frames before first_frame do not count
+            start, length = self.first_frame, end - self.first_frame + 1
+            if length <= 0:
+                return raised
         if state in self.active or start <= self.covered.get(state, -2) + 1:
             # the fault already alarmed (seen again as decided segments, or after a passing
             # hypothesis of a working sensor): no second alarm
@@ -979,10 +988,12 @@ class FaultAlarm:
 
     def segments(self, segments: Iterable[tuple[str, int, int]]) -> list[Alarm]:
         """Alarms of decoded segments (label, start, end) in order (raised at frame
-        ``start + min_frames - 1``, when the state has lasted ``min_frames`` frames)."""
+        ``max(start, first_frame) + min_frames - 1``, when the state has lasted ``min_frames``
+        counted frames)."""
         out: list[Alarm] = []
         for label, start, end in segments:
-            out += self._run(str(label), int(start), int(end), int(start) + self.min_frames - 1)
+            first = max(int(start), self.first_frame)
+            out += self._run(str(label), int(start), int(end), first + self.min_frames - 1)
         return out
 
     def watch(self, detector: Any, events: Sequence[Any] = ()) -> list[Alarm]:

@@ -40,6 +40,8 @@ __all__ = [
     "FAULT_SEP",
     "LEVEL_FREE_FAULTS",
     "FaultFactor",
+    "enter_anywhere",
+    "side_exits",
     "fault_factor_models",
     "fit_fault_factors",
     "sensor_columns",
@@ -283,13 +285,73 @@ def fit_fault_factors(
     return out
 
 
+@torch.no_grad()
+def enter_anywhere(model: HMM2) -> HMM2:
+    """``model`` (in place) made enterable in every state, uniformly, so that a fault starting
+    inside a place enters the pair model where the place is rather than at its first state:
+    ``start`` uniform over the states, and the first step out of a state j that was not a start
+    state takes the model's own second-order step out of the pair (j, j) (its exit included)."""
+    probs = model.transition_probs()
+    s = model.structure_on(model.device)
+    was_start = model.start_mask.clone()
+    pairs, triples = s.pairs.long(), s.triples.long()
+    n = model.n_states
+    trans1, exit1 = probs.trans1.clone(), probs.exit1.clone()
+    for j in range(n):
+        if bool(was_start[j]):
+            continue
+        same = torch.nonzero((pairs[:, 0] == j) & (pairs[:, 1] == j)).flatten()
+        if same.numel() == 0:
+            raise ValueError(f"model: state {j} has no self-loop pair to take a first step from")
+        pair = int(same[0])
+        row = torch.zeros(n, dtype=trans1.dtype, device=trans1.device)
+        from_pair = s.src.long() == pair
+        row.index_add_(0, triples[from_pair, 2], probs.trans2[from_pair])
+        trans1[j] = row
+        if model.end == "exit":
+            exit1[j] = probs.exit2[pair]
+    model.start_mask.fill_(True)
+    start = torch.full((n,), 1.0 / n, dtype=probs.start.dtype, device=probs.start.device)
+    model.write_transitions(type(probs)(start, trans1, probs.trans2, exit1, probs.exit2))
+    return model
+
+
+@torch.no_grad()
+def side_exits(model: HMM2, prob: float) -> HMM2:
+    """``model`` (``end="exit"``, in place) made leavable from every state: each state and pair
+    that had no exit gets one of probability ``prob``, its moves scaled by ``1 - prob``; the
+    learned exits stay. With :func:`enter_anywhere` pair models, a fault starting inside a place
+    then switches to the pair model near the place's state instead of first running the place
+    to its last state."""
+    if model.end != "exit":
+        raise ValueError(f"model: side exits need end='exit', got {model.end!r}")
+    if not (isinstance(prob, (int, float)) and not isinstance(prob, bool) and 0.0 < prob < 1.0):
+        raise ValueError(f"prob: expected a probability in (0, 1), got {prob!r}")
+    probs = model.transition_probs()
+    s = model.structure_on(model.device)
+    new1 = ~model.exit1_mask.clone()
+    new2 = ~model.exit2_mask.clone()
+    trans1 = torch.where(new1[:, None], probs.trans1 * (1.0 - prob), probs.trans1)
+    exit1 = torch.where(new1, torch.full_like(probs.exit1, prob), probs.exit1)
+    src = s.src.long()
+    trans2 = torch.where(new2[src], probs.trans2 * (1.0 - prob), probs.trans2)
+    exit2 = torch.where(new2, torch.full_like(probs.exit2, prob), probs.exit2)
+    model.exit1_mask.fill_(True)
+    model.exit2_mask.fill_(True)
+    model.write_transitions(type(probs)(probs.start, trans1, trans2, exit1, exit2))
+    return model
+
+
 def fault_factor_models(
-    place_models: Mapping[str, HMM2], factors: Mapping[tuple[str, str], FaultFactor]
+    place_models: Mapping[str, HMM2],
+    factors: Mapping[tuple[str, str], FaultFactor],
+    anywhere: bool = False,
 ) -> dict[str, HMM2]:
     """Pair label -> the pair's model for every place of ``place_models`` and every factor: a
     copy of the place model whose emission, in every state and component, has the factor's
     mean and variance on the factor's columns (diagonal Gaussian mixtures: the density is then
-    exactly the place's marginal over the other columns times the factor's density)."""
+    exactly the place's marginal over the other columns times the factor's density).
+    ``anywhere``: the pair models are enterable in every state (:func:`enter_anywhere`)."""
     out: dict[str, HMM2] = {}
     for place, model in place_models.items():
         em = model.emission
@@ -303,5 +365,7 @@ def fault_factor_models(
             with torch.no_grad():
                 pair.emission.means[:, :, cols] = torch.as_tensor(fac.mean, dtype=em.means.dtype)
                 pair.emission.log_var[:, :, cols] = torch.as_tensor(np.log(fac.var), dtype=em.log_var.dtype)
+            if anywhere:
+                enter_anywhere(pair)
             out[fault_label(place, kind, sensor)] = pair
     return out

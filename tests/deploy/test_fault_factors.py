@@ -3,6 +3,9 @@ Gaussian over the faulty sensor's features, against brute-force densities and st
 
 from __future__ import annotations
 
+import copy
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -123,3 +126,84 @@ def test_factor_models_refuse_other_covariances():
     fac = FaultFactor("dead", "s0", [0], np.zeros(1), np.ones(1), 5)
     with pytest.raises(ValueError, match="^place_models: 'a' needs a diagonal"):
         fault_factor_models({"a": full}, {("dead", "s0"): fac})
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_model_entered_anywhere_against_path_enumeration(seed):
+    from oracles import brute_force, random_model
+
+    from hmm2torch.recognition.faults import enter_anywhere
+
+    rng = np.random.default_rng(seed)
+    model = random_model(rng, 3, 2, covariance_type="diag", topology="left_right", end="exit")
+    with torch.no_grad():
+        before = model.log_params()
+    l1, e1, e2 = before.log_trans1.double(), before.log_end1.double(), before.log_end2.double()
+    l2 = model.structure.dense_triples(before.log_trans2.double())
+    on = model.structure.dense_triples(torch.ones_like(before.log_trans2.double())) > 0
+    l2 = torch.where(on, l2, torch.tensor(float("-inf"), dtype=torch.float64))
+    x = torch.as_tensor(rng.normal(size=(4, 2)))
+    obs = model.emission.log_prob(x[None]).detach().double()[0]
+    entered = enter_anywhere(copy.deepcopy(model))
+    for T in (1, 2, 4):
+        scores = []  # every path from every state: start 1/N, then a first step out of state j as
+        for path in itertools.product(range(3), repeat=T):  # the original's (0: its own trans1; j: pair (j, j))
+            j = path[0]
+            s = -np.log(3) + obs[0, j]
+            if T == 1:
+                s = s + (e1[j] if j == 0 else e2[j, j])
+            else:
+                s = s + (l1[j, path[1]] if j == 0 else l2[j, j, path[1]]) + obs[1, path[1]]
+                for t in range(2, T):
+                    s = s + l2[path[t - 2], path[t - 1], path[t]] + obs[t, path[t]]
+                s = s + e2[path[-2], path[-1]]
+            scores.append(float(s))
+        want = np.logaddexp.reduce(scores)
+        np.testing.assert_allclose(brute_force(entered, x[:T])["log_lik"], want, rtol=1e-10)
+        got = entered.log_likelihood(x[None, :T]).detach().item()  # the kernels agree with the enumeration
+        np.testing.assert_allclose(got, want, rtol=1e-10)
+    # the second-order steps and the emission are the original's
+    torch.testing.assert_close(entered.log_params().log_trans2.detach(), before.log_trans2, rtol=0, atol=1e-12)
+    torch.testing.assert_close(entered.emission.means, model.emission.means, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_side_exits_against_path_enumeration(seed):
+    from oracles import brute_force, random_model
+
+    from hmm2torch.recognition.faults import side_exits
+
+    rng = np.random.default_rng(seed)
+    model = random_model(rng, 3, 2, covariance_type="diag", topology="left_right", end="exit")
+    with torch.no_grad():
+        before = model.log_params()
+    ls, l1, e1, e2 = (t.double() for t in (before.log_start, before.log_trans1, before.log_end1, before.log_end2))
+    l2 = model.structure.dense_triples(before.log_trans2.double())
+    on = model.structure.dense_triples(torch.ones_like(before.log_trans2.double())) > 0
+    l2 = torch.where(on, l2, torch.tensor(float("-inf"), dtype=torch.float64))
+    had1, had2 = torch.isfinite(e1), torch.isfinite(e2)  # the learned exits (final states)
+    assert not bool(had1.all())
+    x = torch.as_tensor(rng.normal(size=(4, 2)))
+    obs = model.emission.log_prob(x[None]).detach().double()[0]
+    p = 0.05
+    left = side_exits(copy.deepcopy(model), p)
+    stay = np.log1p(-p)
+    for T in (1, 2, 4):
+        scores = []  # the original path, each move out of a state (pair) without an exit scaled by 1 - p,
+        for path in itertools.product(range(3), repeat=T):  # and the end there of probability p
+            s = ls[path[0]] + obs[0, path[0]]
+            if T >= 2:
+                s = s + l1[path[0], path[1]] + obs[1, path[1]] + (0.0 if had1[path[0]] else stay)
+            for t in range(2, T):
+                s = s + l2[path[t - 2], path[t - 1], path[t]] + obs[t, path[t]]
+                s = s + (0.0 if had2[path[t - 2], path[t - 1]] else stay)
+            if T == 1:
+                s = s + (e1[path[0]] if had1[path[0]] else np.log(p))
+            else:
+                s = s + (e2[path[-2], path[-1]] if had2[path[-2], path[-1]] else np.log(p))
+            scores.append(float(s))
+        want = np.logaddexp.reduce(scores)
+        np.testing.assert_allclose(brute_force(left, x[:T])["log_lik"], want, rtol=1e-10)
+        np.testing.assert_allclose(left.log_likelihood(x[None, :T]).detach().item(), want, rtol=1e-10)
+    with pytest.raises(ValueError, match="^prob"):
+        side_exits(copy.deepcopy(model), 1.0)

@@ -111,10 +111,21 @@ def test_alarm_from_segments_latches_and_rearms():
         ("dead", "s1", 50, 25.0, 52),
     ]
     assert FaultAlarm(min_frames=3).segments([("a", 0, 100)]) == []
+    # frames before first_frame do not count: a fault decided from frame 0 alarms from frame 1 on
+    stuck = [("a.fault.stuck.s0", 0, 3), ("a", 3, 10), ("a.fault.stuck.s0", 10, 14)]
+    got = [(a.onset, a.raised_at) for a in FaultAlarm(min_frames=3).segments(stuck)]
+    assert got == [(0, 2), (10, 12)]  # re-armed by the 7 working frames between
+    got = [(a.onset, a.raised_at) for a in FaultAlarm(min_frames=3, first_frame=1).segments(stuck)]
+    assert got == [(10, 12)]  # frames 1-2 alone are a blip
+    longer = [("a.fault.stuck.s0", 0, 5)]
+    got = [(a.onset, a.raised_at) for a in FaultAlarm(min_frames=3, first_frame=1).segments(longer)]
+    assert got == [(1, 3)]
     with pytest.raises(ValueError, match="^min_frames"):
         FaultAlarm(min_frames=0)
     with pytest.raises(ValueError, match="^frame_period"):
         FaultAlarm(frame_period=0.0)
+    with pytest.raises(ValueError, match="^first_frame"):
+        FaultAlarm(first_frame=-1)
 
 
 def test_the_hosts_label_parsing_is_the_recognition_jobs():
