@@ -34,7 +34,17 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_fr
     from hmm2torch.recognition.faults import split_fault_label
 
     counts = {
-        m: {"faults": 0, "detected": 0, "right_kind": 0, "late": 0, "wrong": 0, "clean_runs": 0, "clean_alarms": 0}
+        m: {
+            "faults": 0,
+            "detected": 0,
+            "right_kind": 0,
+            "late": 0,
+            "wrong": 0,
+            "clean_runs": 0,
+            "clean_alarms": 0,
+            "short": 0,
+            "short_detected": 0,
+        }
         for m in min_frames_grid
     }
     acc = {"faulty": [], "clean": []}
@@ -71,6 +81,10 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_fr
             )
             c["faults"] += len(truth)
             c["detected"] += len(hit)
+            # faults the run ends within the window of their onset (at most that long to alarm)
+            short = [i for i, f in enumerate(truth) if min(int(f["end"]), run.n_frames) - int(f["start"]) < window]
+            c["short"] += len(short)
+            c["short_detected"] += sum(1 for i in short if i in hit)
             c["right_kind"] += sum(1 for i, a in hit.items() if a.kind == truth[i]["kind"])
             if not truth:
                 c["clean_runs"] += 1
@@ -240,19 +254,24 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:
+                print("\n".join(f"  val {line}" for line in out["lines"]))
                 acc = out["acc"]
                 print(
-                    f"seed {seed} val: floor {floor} penalty {penalty}: frame acc. faulty "
+                    f"seed {seed} val: side_exit, floor {floor} penalty {penalty}: frame acc. faulty "
                     f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
                     flush=True,
                 )
     _, penalty, min_frames, floor = best
-    if args.verbose:
+    if args.verbose or args.validation_only:
         for r in val_rows:
             print(
-                f"seed {seed} val: floor {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
-                f"{r[5]:.1f} false/10 clean, {r[6]} wrong"
+                f"seed {seed} val: side_exit, floor {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
+                f"{r[5]:.1f} false/10 clean, {r[6]} wrong",
+                flush=True,
             )
+    if args.validation_only:
+        print(f"seed {seed} chosen on validation: side_exit, floor {floor} penalty {penalty} min_frames {min_frames}")
+        return {"seed": seed, "penalty": penalty, "min_frames": min_frames, "side_exit, var_floor": floor}
     test_runs = corpus.split_runs("test")
     rec = recogniser(penalty, floor)
     out = decode_runs(rec, test_runs, [min_frames], fp, window, args.max_lag, args.kinds, args.first_frame)
@@ -268,6 +287,8 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "min_frames": min_frames,
         "faults": c["faults"],
         "detected": c["detected"],
+        "short": c["short"],
+        "short_detected": c["short_detected"],
         "right_kind": c["right_kind"],
         "late": c["late"],
         "wrong_in_faulty": c["wrong"],
@@ -323,8 +344,9 @@ def main() -> None:
     p.add_argument("--min-frames", type=int, nargs="+", default=[2, 3, 5, 8], help="alarm min_frames candidates")
     p.add_argument("--penalties", type=float, nargs="+", default=[0.0, -5.0, -10.0, -20.0, -40.0])
     p.add_argument("--max-false", type=float, default=1.0, help="false alarms per 10 clean validation runs")
-    p.add_argument("--max-lag", type=int, default=5)
+    p.add_argument("--max-lag", type=int, default=100, help="online decoding: frames before a forced decision")
     p.add_argument("--within-s", type=float, default=2.0, help="an alarm counts when raised this soon after onset")
+    p.add_argument("--validation-only", action="store_true", help="stop after the validation choice (no test run)")
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
     rows = [run_seed(args, s) for s in args.seeds]
@@ -339,6 +361,18 @@ def main() -> None:
             print(f"{k}: {v.mean():.2f} +- {v.std(ddof=1):.2f}")
         rate = np.array([r["detected"] / max(r["faults"], 1) for r in rows])
         print(f"detected share: {100 * rate.mean():.1f} +- {100 * rate.std(ddof=1):.1f} %")
+        long = np.array([(r["detected"] - r["short_detected"]) / max(r["faults"] - r["short"], 1) for r in rows])
+        print(
+            f"detected share, faults with >= --within-s of run left: {100 * long.mean():.1f} +- {100 * long.std(ddof=1):.1f} %"
+        )
+        for k in ("detected", "faults", "short", "short_detected", "clean_runs"):
+            print(f"pooled {k}: {sum(r[k] for r in rows)}")
+        pooled_false = (
+            10.0
+            * sum(r["false_per_10_clean"] * r["clean_runs"] / 10.0 for r in rows)
+            / sum(r["clean_runs"] for r in rows)
+        )
+        print(f"pooled false alarms per 10 clean runs: {pooled_false:.2f}")
 
 
 if __name__ == "__main__":
