@@ -216,6 +216,12 @@ class HybridConfig:
     refit: bool = True  # then retrain on the whole training part for the chosen epochs
     penalty_grid: List[float] = field(default_factory=lambda: [0.0])
     alpha_grid: List[float] = field(default_factory=lambda: [1.0])
+    # frame labelling of the HMM2 systems, chosen with the point: viterbi and / or posterior
+    # (per frame the label of largest posterior marginal)
+    decoder_grid: List[str] = field(default_factory=lambda: ["viterbi"])
+    # the point rule: segments (recognised - inserted, then frame accuracy) or frames (frame
+    # accuracy, then recognised - inserted)
+    point_criterion: str = "segments"
     forest_trees: int = 300
     forest_jobs: int = 1
     train: HybridTrainConfig = field(default_factory=HybridTrainConfig)

@@ -17,7 +17,9 @@ For every track, measured in one run on the same split and features:
 Decode-time settings of the HMM2 systems (entry penalty, prior scale alpha) are chosen on a
 validation split of the training part (the last ``hybrid.val_fraction`` of the training runs,
 or of the training run in time), never on the test part, by the protocol's operating-point rule
-(``protocol.best_row``: recognised - inserted, ties by frame accuracy); with ``hybrid.refit`` the
+(``hybrid.point_criterion``: by default ``protocol.best_row``, recognised - inserted, ties by frame
+accuracy; or frame accuracy first), and so is the frame decoder (``hybrid.decoder_grid``: the
+Viterbi path and / or the maximum-posterior-marginal labelling); with ``hybrid.refit`` the
 network and the forest are then retrained on the whole training part (the network for the chosen
 number of epochs). Frame accuracy and segment scores of every system go to a table, summary.json,
 the job's TensorBoard logger and one safe checkpoint per track (``recognition.hybrid.save_hybrid``).
@@ -43,7 +45,7 @@ from ..corpora import Corpus
 from ..neural import FrozenClassifierEmission, NeuralEmission
 from ..recognition.embedded import label_sequence
 from ..recognition.grammar import Grammar, sequence_grammar
-from ..recognition.hybrid import decode_runs, drop_self_edges, frame_segments, save_hybrid
+from ..recognition.hybrid import DECODERS, decode_runs, drop_self_edges, frame_segments, save_hybrid
 from ..recognition.network import compile_network
 from ..recognition.places import PAIR_IGNORE
 from ..recognition.protocol import best_row
@@ -145,20 +147,44 @@ def score_track(cfg: RecognizeConfig, refs_by_run: list, hyps_by_run: list, trac
 
 @dataclass
 class HybridPoint:
-    """An HMM2 system's chosen entry penalty and prior scale, and its validation rows."""
+    """An HMM2 system's chosen entry penalty, prior scale and frame decoder, and its validation
+    rows."""
 
     entry_penalty: float
     alpha: float
     rows: list[dict]
+    decoder: str = "viterbi"
+
+
+POINT_CRITERIA = ("segments", "frames")
+
+
+def best_point_row(rows: list[dict], criterion: str) -> dict:
+    """The best validation row under ``hybrid.point_criterion``: ``segments`` is
+    ``protocol.best_row`` (recognised - inserted, then frame accuracy, exact), ``frames`` frame
+    accuracy, then recognised - inserted; then the first row of the grid order."""
+    if criterion == "segments":
+        return dict(best_row(rows, "accuracy", ties=HYBRID_POINT_TIES, digits=None))
+    if criterion == "frames":
+        return max(rows, key=lambda r: (r["frame_accuracy"], r["recognized"] - r["inserted"]))
+    raise ValueError(f"hybrid.point_criterion: expected one of {list(POINT_CRITERIA)}, got {criterion!r}")
 
 
 def choose_hybrid_point(
     cfg: RecognizeConfig, grammar: Grammar, hm: HybridModels, val_runs: list, track: str
 ) -> HybridPoint:
-    """Every (alpha, entry penalty) of the grid decoded on the validation runs; the best row by
-    ``protocol.best_row`` (recognised - inserted, then frame accuracy). ``hm.shared.alpha`` is
-    left as it was."""
+    """Every (decoder, alpha, entry penalty) of the grids decoded on the validation runs; the
+    best row by ``hybrid.point_criterion`` (``segments``: recognised - inserted, then frame
+    accuracy; ``frames``: frame accuracy, then recognised - inserted; then the first row of
+    the grid order). ``hm.shared.alpha`` is left as it was."""
     hybrid_cfg = cfg.hybrid
+    criterion = str(hybrid_cfg.point_criterion)
+    if criterion not in POINT_CRITERIA:
+        raise ValueError(f"hybrid.point_criterion: expected one of {list(POINT_CRITERIA)}, got {criterion!r}")
+    decoders = [str(d) for d in hybrid_cfg.decoder_grid]
+    bad = [d for d in decoders if d not in DECODERS]
+    if bad or not decoders:
+        raise ValueError(f"hybrid.decoder_grid: expected values of {list(DECODERS)}, got {decoders!r}")
     scale = float(cfg.recognition.grammar_scale)
     rows = []
     old_alpha = hm.shared.alpha
@@ -167,14 +193,21 @@ def choose_hybrid_point(
         hm.shared.alpha = float(a)
         for pen in hybrid_cfg.penalty_grid:
             net = hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
-            hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared)
-            rates = score_track(cfg, refs, hyps, track).rates()
-            rows.append(
-                {"alpha": float(a), "entry_penalty": float(pen), "frame_accuracy": frame_accuracy(refs, hyps), **rates}
-            )
+            for dec in decoders:
+                hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared, decoder=dec)
+                rates = score_track(cfg, refs, hyps, track).rates()
+                rows.append(
+                    {
+                        "decoder": dec,
+                        "alpha": float(a),
+                        "entry_penalty": float(pen),
+                        "frame_accuracy": frame_accuracy(refs, hyps),
+                        **rates,
+                    }
+                )
     hm.shared.alpha = old_alpha
-    best = best_row(rows, "accuracy", ties=HYBRID_POINT_TIES, digits=None)
-    return HybridPoint(best["entry_penalty"], best["alpha"], rows)
+    best = best_point_row(rows, criterion)
+    return HybridPoint(best["entry_penalty"], best["alpha"], rows, best["decoder"])
 
 
 def _sequence_targets(hm: HybridModels, runs, chunk_frames: int) -> list[SequenceTarget]:
@@ -323,7 +356,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             hybrid_grammar, forest_models.models, entry_penalty=forest_point.entry_penalty, grammar_scale=scale
         )
     )
-    hyps["forest_hmm2"] = decode_runs(net, xs_test, frozen)
+    hyps["forest_hmm2"] = decode_runs(net, xs_test, frozen, decoder=forest_point.decoder)
     timings["forest_s"] += time.perf_counter() - t0
     # ---- the network hybrid
     t0 = time.perf_counter()
@@ -374,14 +407,18 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     shared.alpha = point.alpha
     net = hm.attach(compile_network(hybrid_grammar, hm.models, entry_penalty=point.entry_penalty, grammar_scale=scale))
     t0 = time.perf_counter()
-    hyps["hybrid"] = decode_runs(net, xs_test, shared)
+    hyps["hybrid"] = decode_runs(net, xs_test, shared, decoder=point.decoder)
     timings["hybrid_decode_s"] += time.perf_counter() - t0
     sweeps = {
         "hybrid": point.rows,
         "forest_hmm2": forest_point.rows,
         "chosen": {
-            "hybrid": {"entry_penalty": point.entry_penalty, "alpha": point.alpha},
-            "forest_hmm2": {"entry_penalty": forest_point.entry_penalty, "alpha": forest_point.alpha},
+            "hybrid": {"entry_penalty": point.entry_penalty, "alpha": point.alpha, "decoder": point.decoder},
+            "forest_hmm2": {
+                "entry_penalty": forest_point.entry_penalty,
+                "alpha": forest_point.alpha,
+                "decoder": forest_point.decoder,
+            },
         },
     }
     ckpt = save_hybrid(
@@ -391,6 +428,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         extra={
             "entry_penalty": point.entry_penalty,
             "alpha": point.alpha,
+            "decoder": point.decoder,
             "pipeline": feats.pipeline.state_dict() if hasattr(feats.pipeline, "state_dict") else None,
         },
     )

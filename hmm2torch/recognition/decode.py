@@ -1,4 +1,5 @@
-"""Connected recognition: Viterbi through a compiled network, states -> labelled segments."""
+"""Connected recognition: Viterbi through a compiled network, states -> labelled segments; or
+the maximum-posterior-marginal labelling (per frame, the label of largest posterior)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ __all__ = [
     "Recognition",
     "recognize",
     "recognize_run",
+    "recognize_marginal",
+    "label_posteriors",
     "beam_viterbi",
     "path_increments",
     "states_to_segments",
@@ -161,24 +164,11 @@ def states_to_segments(network: Network, path: Tensor, increments: Tensor | None
     return out
 
 
-@torch.no_grad()
-def recognize(
-    network: Network,
-    x: Tensor,
-    lengths: Tensor | Sequence[int] | None = None,
-    beam: float | None = None,
-    backend: str = "auto",
-    penalties: bool = True,
-    missing: str = "error",
-) -> Recognition:
-    """Recognise whole runs: x (B, T, D) in the network's dtype/device (a (T, D) run is one
-    batch of 1), lengths (B,). backend 'auto' uses the core's Viterbi (numba on CPU) when no beam
-    is given, else :func:`beam_viterbi` (torch, any device); 'torch' forces the latter.
-    penalties=False decodes with the plain probabilities (no insertion control).
-    ``missing="marginalise"``: NaN readings in the valid frames are integrated out of the
-    densities (``score_missing``); ``"error"``: a NaN reading is refused."""
-    if backend not in ("auto", "torch", "numba"):
-        raise ValueError(f"backend: unknown {backend!r} (use 'auto', 'torch' or 'numba')")
+def _decode_inputs(
+    network: Network, x: Tensor, lengths: Tensor | Sequence[int] | None, penalties: bool, missing: str
+) -> tuple[Tensor, Tensor, HMM2Params, Tensor]:
+    """The checked runs x (B, T, D) on the model's dtype / device, lengths (B,), the detached
+    decoding parameters and the log-densities (B, T, N) of :func:`recognize`."""
     if missing not in ("error", "marginalise"):
         raise ValueError(f"missing: expected one of ['error', 'marginalise'], got {missing!r}")
     model = network.model
@@ -208,6 +198,29 @@ def recognize(
         log_obs = model.emission.score_missing(x).log_prob
     else:
         log_obs = model.emission.log_prob(x)
+    return x, lengths, params, log_obs
+
+
+@torch.no_grad()
+def recognize(
+    network: Network,
+    x: Tensor,
+    lengths: Tensor | Sequence[int] | None = None,
+    beam: float | None = None,
+    backend: str = "auto",
+    penalties: bool = True,
+    missing: str = "error",
+) -> Recognition:
+    """Recognise whole runs: x (B, T, D) in the network's dtype/device (a (T, D) run is one
+    batch of 1), lengths (B,). backend 'auto' uses the core's Viterbi (numba on CPU) when no beam
+    is given, else :func:`beam_viterbi` (torch, any device); 'torch' forces the latter.
+    penalties=False decodes with the plain probabilities (no insertion control).
+    ``missing="marginalise"``: NaN readings in the valid frames are integrated out of the
+    densities (``score_missing``); ``"error"``: a NaN reading is refused."""
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"backend: unknown {backend!r} (use 'auto', 'torch' or 'numba')")
+    x, lengths, params, log_obs = _decode_inputs(network, x, lengths, penalties, missing)
+    B = x.shape[0]
     if backend == "torch" or beam is not None or x.device.type != "cpu":
         vit = beam_viterbi(params, log_obs, lengths, beam)
     else:
@@ -231,3 +244,70 @@ def recognize(
 def recognize_run(network: Network, x: Tensor, beam: float | None = None) -> list[RecognizedSegment]:
     """One run x (T, D) -> its recognised segments."""
     return recognize(network, x, beam=beam).segments[0]
+
+
+def label_posteriors(network: Network, state_posteriors: Tensor) -> Tensor:
+    """State posteriors (B, T, N) of the composite model -> label posteriors (B, T, L), L =
+    ``len(network.labels)``: per frame, the sum over the states of each member model."""
+    B, T, N = state_posteriors.shape
+    if N != network.n_states:
+        raise ValueError(f"state_posteriors: expected (B, T, {network.n_states}), got {tuple(state_posteriors.shape)}")
+    out = state_posteriors.new_zeros(B, T, len(network.labels))
+    return out.index_add_(2, network.model_of_state.to(state_posteriors.device), state_posteriors)
+
+
+@torch.no_grad()
+def recognize_marginal(
+    network: Network,
+    x: Tensor,
+    lengths: Tensor | Sequence[int] | None = None,
+    backend: str = "auto",
+    penalties: bool = True,
+    missing: str = "error",
+) -> Recognition:
+    """Maximum-posterior-marginal labelling: per frame, the label whose states hold the largest
+    posterior sum under the network's forward-backward (``inference.posteriors``, exact; with
+    the decoding weights when ``penalties``), which maximises the expected number of correctly
+    labelled frames (Viterbi maximises the probability of the whole path). Runs of equal
+    labels are the segments (no grammar constraint between them: the labelling need not be a
+    path of the network); a segment's ``node`` is that of its first frame's most probable
+    state of the label, its ``score`` the sum of the frames' log label posteriors.
+    x (B, T, D), lengths (B,) as :func:`recognize`; ``states`` (B, T) holds each frame's most
+    probable state of the chosen label (-1 at padding and for runs of probability zero, whose
+    segments are empty); ``log_prob`` (B,) the log-likelihood under the decoding weights."""
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"backend: unknown {backend!r} (use 'auto', 'torch' or 'numba')")
+    x, lengths, params, log_obs = _decode_inputs(network, x, lengths, penalties, missing)
+    B, T, _ = x.shape
+    post = inference.posteriors(params, log_obs, lengths.to(x.device), backend=backend)
+    gamma = post.state_posteriors
+    if bool(torch.isnan(gamma).any()):
+        raise ValueError("x: the forward-backward gave NaN state posteriors (NaN log-densities?)")
+    lab_post = label_posteriors(network, gamma)  # (B, T, L)
+    labels = lab_post.argmax(2)  # (B, T)
+    of_state = network.model_of_state.to(gamma.device)
+    own = of_state[None, None, :] == labels[..., None]  # (B, T, N): states of the chosen label
+    states = torch.where(own, gamma, torch.full_like(gamma, -1.0)).argmax(2)
+    valid = torch.arange(T, device=x.device)[None, :] < lengths.to(x.device)[:, None]
+    possible = torch.isfinite(post.log_lik)
+    states = torch.where(valid & possible[:, None], states, torch.full_like(states, -1))
+    chosen = lab_post.gather(2, labels[..., None])[..., 0].double().cpu()
+    labels, states_cpu = labels.cpu(), states.cpu()
+    node_of_state = network.node_of_state.cpu()
+    segs: list[list[RecognizedSegment]] = []
+    for b in range(B):
+        L = int(lengths[b])
+        if not bool(possible[b]):
+            segs.append([])
+            continue
+        lab, q, logp = labels[b, :L], states_cpu[b, :L], chosen[b, :L].log()
+        cuts = [0] + ((lab[1:] != lab[:-1]).nonzero().flatten() + 1).tolist() + [L]
+        segs.append(
+            [
+                RecognizedSegment(
+                    network.labels[int(lab[a])], a, e, float(logp[a:e].sum()), int(node_of_state[int(q[a])])
+                )
+                for a, e in zip(cuts[:-1], cuts[1:])
+            ]
+        )
+    return Recognition(segs, states, post.log_lik)

@@ -15,9 +15,9 @@ import torch
 from ..checkpoint import CheckpointError, check_state_dict, check_triples, load_checkpoint, save_checkpoint, spec_count
 from ..neural import NeuralEmission
 from ..training.hybrid import HybridModels, Seg
-from .decode import recognize
+from .decode import recognize, recognize_marginal
 
-__all__ = ["decode_runs", "drop_self_edges", "frame_segments", "save_hybrid", "load_hybrid"]
+__all__ = ["DECODERS", "decode_runs", "drop_self_edges", "frame_segments", "save_hybrid", "load_hybrid"]
 
 
 def frame_segments(labels) -> list[Seg]:
@@ -31,9 +31,18 @@ def frame_segments(labels) -> list[Seg]:
     return out
 
 
-def decode_runs(net, xs: list, shared=None, batch_size: int = 16) -> list:
+# frame labelling of a run: the Viterbi path, or per frame the label of largest posterior
+DECODERS = ("viterbi", "posterior")
+
+
+def decode_runs(net, xs: list, shared=None, batch_size: int = 16, decoder: str = "viterbi") -> list:
     """Recognise runs (list of (T, D)) through a compiled network in length-sorted batches; a
-    network emission sees each run's true length (its context windows never read padding)."""
+    network emission sees each run's true length (its context windows never read padding).
+    ``decoder``: ``"viterbi"`` (the best path, ``decode.recognize``) or ``"posterior"`` (the
+    maximum-posterior-marginal labelling, ``decode.recognize_marginal``)."""
+    if decoder not in DECODERS:
+        raise ValueError(f"decoder: expected one of {list(DECODERS)}, got {decoder!r}")
+    run = recognize if decoder == "viterbi" else recognize_marginal
     order = np.argsort([x.shape[0] for x in xs])
     res: list = [None] * len(xs)
     dt = net.model.dtype
@@ -45,9 +54,9 @@ def decode_runs(net, xs: list, shared=None, batch_size: int = 16) -> list:
             X[b, : L[b]] = xs[i]
         if isinstance(shared, NeuralEmission):
             with shared.sequence_lengths(L):
-                r = recognize(net, X, L)
+                r = run(net, X, L)
         else:
-            r = recognize(net, X, L)
+            r = run(net, X, L)
         for b, i in enumerate(idx):
             res[i] = r.segments[b]
     return res
