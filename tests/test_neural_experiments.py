@@ -44,6 +44,8 @@ def _write_wall_following(path, T=240, seed=0):
             "wall_following_hybrid",
             [
                 "hybrid.emission.n_bins=2",
+                "hybrid.decoder_grid=[viterbi,posterior]",
+                "hybrid.point_criterion=frames",
                 "hybrid.sequence={objective: mmi, n_epochs: 2, lr: 1.0e-4, chunk_frames: 60, boost: 0.5, frame_weight: 1.0,"
                 " patience: 1}",
             ],
@@ -80,6 +82,17 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
         for hist in summ["training"].values():
             seq = hist["sequence"]
             assert seq and all("val_objective_per_frame" in h and h["best_epoch"] < len(seq) for h in seq)
+        for sweep in summ["validation_sweeps"].values():  # both decoders swept, the best frame row chosen
+            for system in ("hybrid", "forest_hmm2"):
+                rows = sweep[system]
+                assert {r["decoder"] for r in rows} == {"viterbi", "posterior"}
+                best = max(r["frame_accuracy"] for r in rows)
+                chosen = sweep["chosen"][system]
+                assert any(
+                    r["frame_accuracy"] == best and r["decoder"] == chosen["decoder"]
+                    for r in rows
+                    if r["entry_penalty"] == chosen["entry_penalty"] and r["alpha"] == chosen["alpha"]
+                )
     for p in summ["checkpoints"].values():
         assert os.path.exists(p)
     assert (tmp_path / "tb").exists()
@@ -177,3 +190,18 @@ def test_wall_following_bins_and_seed_round_trip_through_composition():
     assert cfg.hybrid.emission.seed == 3  # the network's draw follows the run's seed
     assert _build_network_emission(to_recognize_config(cfg).hybrid, 4, 24).bins == "quantile"
     assert plain.hybrid.emission.bins == "quantile"  # the emission group's default
+
+
+def test_best_point_row_criteria_and_bad_grids():
+    from hmm2torch.experiments.hybrid import best_point_row
+
+    rows = [
+        {"decoder": "viterbi", "frame_accuracy": 0.90, "recognized": 80.0, "inserted": 2.0},
+        {"decoder": "posterior", "frame_accuracy": 0.95, "recognized": 82.0, "inserted": 10.0},
+        {"decoder": "posterior", "frame_accuracy": 0.95, "recognized": 85.0, "inserted": 10.0},
+        {"decoder": "viterbi", "frame_accuracy": 0.92, "recognized": 78.0, "inserted": 0.0},
+    ]
+    assert best_point_row(rows, "segments") == rows[3]  # recognised - inserted, then frame accuracy
+    assert best_point_row(rows, "frames") == rows[2]  # frame accuracy, then recognised - inserted
+    with pytest.raises(ValueError, match="point_criterion"):
+        best_point_row(rows, "words")

@@ -33,18 +33,32 @@ def network():
 
 @torch.no_grad()
 def _brute_label_marginals(net, x, penalties=True):
-    """Label marginals (T, L) and the best path's labels, enumerating all N^T state paths."""
+    """Label marginals (T, L) and the best path's labels, enumerating all N^T state paths
+    (the path scores in one vectorised sum; one path checked against ``path_increments``)."""
     params = net.decode_params if penalties else net.model.log_params()
-    log_obs = net.model.emission.log_prob(x[None])[0]
+    st = net.model.structure
+    log_obs = net.model.emission.log_prob(x[None])[0].double()
     T, N = log_obs.shape
     paths = torch.tensor(list(itertools.product(range(N), repeat=T)))
-    scores = torch.stack([path_increments(params, log_obs, p).sum() for p in paths]).double()
+    scores = params.log_start.double()[paths[:, 0]] + log_obs[torch.arange(T), paths].sum(1)
+    if T == 1:
+        scores = scores + params.log_end1.double()[paths[:, 0]]
+    else:
+        scores = scores + params.log_trans1.double()[paths[:, 0], paths[:, 1]]
+        tri = st.dense_triples(params.log_trans2.double())
+        allowed = st.dense_triples(torch.ones_like(params.log_trans2.double())) > 0
+        tri = torch.where(allowed, tri, torch.tensor(float("-inf"), dtype=torch.float64))
+        for t in range(2, T):
+            scores = scores + tri[paths[:, t - 2], paths[:, t - 1], paths[:, t]]
+        scores = scores + params.log_end2.double()[paths[:, -2], paths[:, -1]]
+    k = int(scores.argmax())
+    assert float(path_increments(params, log_obs, paths[k]).sum()) == pytest.approx(float(scores[k]), abs=1e-9)
     w = torch.softmax(scores, 0)
     lab = net.model_of_state[paths]  # (n_paths, T)
     marg = torch.zeros(T, len(net.labels), dtype=torch.float64)
     for t in range(T):
         marg[t].index_add_(0, lab[:, t], w)
-    return marg, lab[int(scores.argmax())]
+    return marg, lab[k]
 
 
 def _expected_frame_accuracy(marg, labels):
