@@ -58,9 +58,17 @@ __all__ = [
     "tree_bin_edges",
 ]
 
-ENCODINGS = ("standard", "ple")
+ENCODINGS = ("standard", "ple", "steps")
 BINS = ("quantile", "tree")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def _encoded_width(D: int, encoding: str, n_bins: int, missing_indicators: bool) -> int:
+    """The network's input width E for D (pooled) features: the standardised frame, then
+    ``n_bins`` ramps per feature (``ple``) or ``n_bins - 1`` steps at the interior edges
+    (``steps``), then one missing-reading indicator per feature."""
+    extra = {"standard": 0, "ple": int(n_bins), "steps": int(n_bins) - 1}[encoding]
+    return D * (1 + extra) + (D if missing_indicators else 0)
 
 
 def _dtype_name(dt: torch.dtype) -> str:
@@ -277,10 +285,12 @@ class NeuralEmission(FixedEmission):
     encoded width (:attr:`encoded_features`); network_config: plain data rebuilding the
     network (``{"type": "mlp"|"conv", **kwargs}`` for the built-ins, or ``{"_target_":
     "module.Class", **kwargs}``), needed by :meth:`to_config`. encoding: ``"standard"``
-    ((x - mean) / std) or ``"ple"`` (standardised frames plus a piecewise-linear encoding on
+    ((x - mean) / std), ``"ple"`` (standardised frames plus a piecewise-linear encoding on
     ``n_bins`` bins of each feature: training quantiles with ``bins="quantile"``, or with
     ``bins="tree"`` the thresholds of a per-feature classification tree on the training frames'
-    state targets, :func:`tree_bin_edges`). dtype: the dtype of the scores (the
+    state targets, :func:`tree_bin_edges`) or ``"steps"`` (standardised frames plus hard
+    threshold indicators ``1[z > edge]`` at the ``n_bins - 1`` interior bin edges of each
+    feature, the same edges). dtype: the dtype of the scores (the
     network computes in its own parameters' dtype). ``missing_indicators``: missing readings
     (NaN) are given to the network as its input: a missing standardised value reads 0 (the
     training mean) and one indicator channel per (pooled) feature, 1 where it is missing, is
@@ -355,7 +365,7 @@ class NeuralEmission(FixedEmission):
     @property
     def encoded_features(self) -> int:
         D = self.n_features * (1 + len(self.ring_pool))
-        return (D * (1 + self.n_bins) if self.encoding == "ple" else D) + (D if self.missing_indicators else 0)
+        return _encoded_width(D, self.encoding, self.n_bins, self.missing_indicators)
 
     def _net_dtype(self) -> torch.dtype:
         p = next(iter(self.network.parameters()), None)
@@ -393,7 +403,7 @@ class NeuralEmission(FixedEmission):
         f = self._check_frames(frames, "frames").double().to(self.input_mean.device)
         if f.shape[0] < 2:
             raise ValueError(f"frames: need at least 2 frames to normalise, got {f.shape[0]}")
-        tree = self.encoding == "ple" and self.bins == "tree"
+        tree = self.encoding in ("ple", "steps") and self.bins == "tree"
         if tree:
             if targets is None:
                 raise ValueError("targets: bins='tree' fits its bin edges on the frames' state targets; none given")
@@ -467,6 +477,9 @@ class NeuralEmission(FixedEmission):
             width = (hi - lo).clamp_min(1e-6)
             e = ((z.unsqueeze(-1) - lo) / width).clamp(0.0, 1.0)  # (..., D, n_bins)
             z = torch.cat([z, e.flatten(-2)], -1)
+        elif self.encoding == "steps":
+            inner = self.bin_edges[:, 1:-1].to(x.dtype)
+            z = torch.cat([z, (z.unsqueeze(-1) > inner).to(z.dtype).flatten(-2)], -1)
         if self.missing_indicators:
             z = torch.cat([z, absent.to(z.dtype)], -1)
         return z.to(self._net_dtype())
@@ -619,6 +632,7 @@ class NeuralScorer(nn.Module):
         self.left: int = emission.left
         self.right: int = emission.right
         self.ple: bool = emission.encoding == "ple"
+        self.steps: bool = emission.encoding == "steps"
         self.register_buffer("ring_sizes", torch.tensor(list(emission.ring_pool), dtype=torch.long))
         self.alpha: float = emission.alpha
         self.n_features: int = emission.n_features
@@ -629,6 +643,7 @@ class NeuralScorer(nn.Module):
         self.register_buffer(
             "bin_width", (emission.bin_edges[:, 1:] - emission.bin_edges[:, :-1]).clamp_min(1e-6).detach().clone()
         )
+        self.register_buffer("step_edges", emission.bin_edges[:, 1:-1].detach().clone())
         self.register_buffer("log_prior", emission.log_prior.detach().clone())
         p = next(iter(emission.network.parameters()), None)
         self.net_float64: bool = p is not None and p.dtype == torch.float64
@@ -645,6 +660,8 @@ class NeuralScorer(nn.Module):
         if self.ple:
             e = ((z.unsqueeze(-1) - self.bin_lo) / self.bin_width).clamp(0.0, 1.0)
             z = torch.cat([z, e.flatten(-2)], -1)
+        if self.steps:
+            z = torch.cat([z, (z.unsqueeze(-1) > self.step_edges).to(z.dtype).flatten(-2)], -1)
         if self.indicators:
             z = torch.cat([z, absent.to(z.dtype)], -1)
         z = z.to(torch.float64) if self.net_float64 else z.to(torch.float32)
@@ -690,7 +707,7 @@ def build_neural_emission(
     keyword arguments in ``network_kwargs``) or one given as ``{"_target_": ..., ...}``;
     ``members`` > 1: an :class:`Ensemble` of that many built-in networks of the kind.
     ``missing_indicators``: missing readings given to the network as indicator channels (see
-    :class:`NeuralEmission`); ``bins``: the ``ple`` bin edges, ``"quantile"`` or ``"tree"``
+    :class:`NeuralEmission`); ``bins``: the ``ple`` / ``steps`` bin edges, ``"quantile"`` or ``"tree"``
     (target-aware, fitted with the state targets). The Hydra factory of ``conf/emission/mlp.yaml``
     and ``conv.yaml``."""
     members = _pos_int("members", members)
@@ -708,7 +725,7 @@ def build_neural_emission(
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding: unknown {encoding!r} (use one of {ENCODINGS})")
     D = int(n_features) * (1 + len(list(ring_pool)))
-    E = (D * (1 + int(n_bins)) if encoding == "ple" else D) + (D if missing_indicators else 0)
+    E = _encoded_width(D, encoding, int(n_bins), bool(missing_indicators))
     cfg = {"type": network, **network_kwargs} if isinstance(network, str) else dict(network)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype: expected one of {sorted(_DTYPES)}, got {dtype!r}")

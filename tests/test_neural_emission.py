@@ -292,3 +292,31 @@ def test_tree_bins_need_targets_and_round_trip():
     assert torch.allclose(torch.jit.script(em.scorer())(x.unsqueeze(0))[0], em.log_prob(x), atol=1e-12)
     with pytest.raises(ValueError, match="bins"):
         _em(encoding="ple", bins="kmeans")
+
+
+def test_steps_encoding_is_hard_indicators_at_the_interior_edges_and_exports(tmp_path):
+    em = _em(encoding="steps", n_bins=4, bins="tree", context=(1, 0))
+    assert em.encoded_features == 2 * 4  # the frame and 3 interior edges per feature
+    x = torch.randn(80, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    y = (x[:, 0] > 0.3).long() * 2  # a pure split of feature 0
+    em.fit_normalization(x, y)
+    z = (x - em.input_mean) / em.input_std
+    enc = em.encode(x).double()
+    inner = em.bin_edges[:, 1:-1]
+    for d in range(2):
+        for k in range(3):
+            assert torch.equal(enc[:, 2 + 3 * d + k], (z[:, d] > inner[d, k]).double())
+    cut = 0.5 * (z[x[:, 0] <= 0.3, 0].max() + z[x[:, 0] > 0.3, 0].min())
+    assert bool(torch.isclose(inner[0], cut).any())  # a step at the tree's threshold
+    em2 = emission_from_config(em.to_config(), em.state_dict()).eval()
+    assert em2.encoding == "steps" and torch.equal(em.log_prob(x), em2.log_prob(x))
+    xb = x[:12].unsqueeze(0)
+    assert torch.allclose(torch.jit.script(em.scorer())(xb), em.log_prob(xb), atol=1e-12)
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    path = str(tmp_path / "steps.onnx")
+    torch.onnx.export(
+        em.scorer(), (xb,), path, input_names=["x"], output_names=["y"], dynamic_axes={"x": {1: "T"}}, dynamo=False
+    )
+    y2 = ort.InferenceSession(path).run(None, {"x": x[None, :7].numpy()})[0]
+    np.testing.assert_allclose(y2, em.log_prob(x[None, :7]).detach().numpy(), atol=1e-6)
