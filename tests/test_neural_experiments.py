@@ -175,7 +175,7 @@ def test_selection_table_ranks_jobs_by_frame_accuracy_then_rec_minus_ins(tmp_pat
         mod.job_rows(tmp_path, "forest")
 
 
-def test_wall_following_bins_and_seed_round_trip_through_composition():
+def test_wall_following_encoding_decoder_and_seed_round_trip_through_composition():
     from hmm2torch.experiments.config import to_recognize_config
     from hmm2torch.experiments.hybrid import _build_network_emission
 
@@ -183,12 +183,26 @@ def test_wall_following_bins_and_seed_round_trip_through_composition():
         cfg = compose("recognize", overrides=["experiment=wall_following_hybrid", "seed=3", "output_dir=."])
         plain = compose("recognize", overrides=["experiment=indoor_hybrid", "output_dir=."])
         other = compose(
-            "recognize", overrides=["experiment=wall_following_hybrid", "hybrid.emission.bins=tree", "output_dir=."]
+            "recognize",
+            overrides=[
+                "experiment=wall_following_hybrid",
+                "hybrid.emission.bins=quantile",
+                "hybrid.emission.encoding=ple",
+                "hybrid.decoder_grid=[posterior]",
+                "output_dir=.",
+            ],
         )
     em = _build_network_emission(to_recognize_config(other).hybrid, 4, 24)
-    assert em.bins == "tree" and em.to_config()["bins"] == "tree"
+    assert em.bins == "quantile" and em.to_config()["encoding"] == "ple"
     assert cfg.hybrid.emission.seed == 3  # the network's draw follows the run's seed
-    assert _build_network_emission(to_recognize_config(cfg).hybrid, 4, 24).bins == "quantile"
+    typed = to_recognize_config(cfg).hybrid
+    em = _build_network_emission(typed, 4, 24)
+    assert (em.bins, em.encoding) == ("tree", "steps") and em.to_config()["encoding"] == "steps"
+    assert list(typed.decoder_grid) == ["viterbi", "posterior"] and typed.point_criterion == "frames"
+    assert typed.sequence.objective == "mmi" and typed.sequence.boost == 0.5
+    assert list(to_recognize_config(other).hybrid.decoder_grid) == ["posterior"]
+    typed_plain = to_recognize_config(plain).hybrid  # the dataclass defaults: today's decoding
+    assert list(typed_plain.decoder_grid) == ["viterbi"] and typed_plain.point_criterion == "segments"
     assert plain.hybrid.emission.bins == "quantile"  # the emission group's default
 
 

@@ -6,9 +6,9 @@ _partial_: true
 network: mlp
 context: [0, 0]        # frames of past / future context
 ring_pool: []           # odd sizes: minima over neighbouring sensors of a circular array
-encoding: standard     # or ple: piecewise-linear encoding on training quantiles (n_bins per feature)
+encoding: standard     # or ple: piecewise-linear encoding on the bins (n_bins per feature); steps: 0/1 indicators at the inner bin edges
 n_bins: 16
-bins: quantile         # ple bin edges: training quantiles, or tree (thresholds of a per-feature tree on the state targets)
+bins: quantile         # ple / steps bin edges: training quantiles, or tree (thresholds of a per-feature tree on the state targets)
 alpha: 1.0             # prior scale (0: posteriors, 1: scaled likelihoods)
 hidden: 256
 layers: 2

@@ -34,6 +34,8 @@ hybrid:
   refit: true              # then retrain on the whole training part for the chosen epochs
   penalty_grid: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
   alpha_grid: [0.0, 0.5, 1.0]
+  decoder_grid: [viterbi, posterior]  # the frame decoder is chosen with the point, on validation
+  point_criterion: frames  # the point rule: frame accuracy, then recognised - inserted
   forest_trees: 300
   forest_jobs: 1
   train:
@@ -43,9 +45,16 @@ hybrid:
     chunk: 16
     lr: 0.003
     weight_decay: 0.0001
-  sequence: null           # e.g. {objective: mmi, n_epochs: 3, lr: 1.0e-4, chunk_frames: 200, boost: 0.5, frame_weight: 1.0}
+  sequence:                # boosted MMI plus the frame term after the frame training
+    objective: mmi
+    n_epochs: 10
+    lr: 1.0e-4
+    chunk_frames: 200
+    boost: 0.5
+    frame_weight: 1.0
   emission:
-    encoding: ple
+    encoding: steps        # 0/1 indicators at the bin edges (the commands follow thresholds on distances)
+    bins: tree             # edges at the thresholds of a per-feature tree on the state targets
     ring_pool: [3, 5, 7]   # minima over 3, 5, 7 neighbouring sonars of the ring (nearest obstacle per sector)
     n_bins: 16
     seed: ${seed}          # the network's draw follows the run's seed (as the forests do)
