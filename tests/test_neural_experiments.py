@@ -83,6 +83,7 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
             seq = hist["sequence"]
             assert seq and all("val_objective_per_frame" in h and h["best_epoch"] < len(seq) for h in seq)
         for sweep in summ["validation_sweeps"].values():  # both decoders swept, the best frame row chosen
+            assert 0.0 <= sweep["random_forest_features"]["frame_accuracy"] <= 1.0
             for system in ("hybrid", "forest_hmm2"):
                 rows = sweep[system]
                 assert {r["decoder"] for r in rows} == {"viterbi", "posterior"}

@@ -343,7 +343,15 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         return _forest(hybrid_cfg, seed).fit(x[k], y[k].astype(str))
 
     state_classes = [lab for lab in labels for _ in range(sizes[lab])]
-    frozen = FrozenClassifierEmission(forest_on(fit_runs), n_features, state_classes, unknown_classes="floor")
+    fit_forest = forest_on(fit_runs)
+    # the same forest frame by frame on the validation runs (no HMM): the per-frame reference there
+    val_refs = [segs for _, segs in val_runs]
+    val_forest = [frame_segments(fit_forest.predict(x.numpy())) for x, _ in val_runs]
+    forest_validation = {
+        "frame_accuracy": frame_accuracy(val_refs, val_forest),
+        **score_track(cfg, val_refs, val_forest, track).rates(),
+    }
+    frozen = FrozenClassifierEmission(fit_forest, n_features, state_classes, unknown_classes="floor")
     forest_models = build_hybrid_models(frozen, labels, sizes, topology=hmm.topology, skip=hmm.skip)
     frozen.set_priors(state_counts(forest_models, uniform_alignment(forest_models, fit_runs)))
     fit_transitions(forest_models, fit_runs, hybrid_cfg.transition_iter, em.normalization)
@@ -412,6 +420,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     sweeps = {
         "hybrid": point.rows,
         "forest_hmm2": forest_point.rows,
+        "random_forest_features": forest_validation,  # the fit part's forest per frame, validation runs
         "chosen": {
             "hybrid": {"entry_penalty": point.entry_penalty, "alpha": point.alpha, "decoder": point.decoder},
             "forest_hmm2": {
