@@ -97,17 +97,26 @@ def chunk_forward_lanes(
     log_growth = math.log(growth)
     for g in _prange(n_groups):
         c0 = g * w
+        # lane l runs the second-order recursion over frames first_t[l] + i, i < n_rec[l]
+        # (a head lane's frames 0 and 1 are its start)
+        first_t = np.empty(w, dtype=np.int64)
+        n_rec = np.empty(w, dtype=np.int64)
         n_max = 0
+        any_lane = False
         for l in range(w):
-            n = t_hi[c0 + l] - t_lo[c0 + l]
-            if n > n_max:
-                n_max = n
-        if n_max == 0:
+            c = c0 + l
+            first_t[l] = t_lo[c] + (2 if head[c] else 0)
+            n_rec[l] = max(t_hi[c] - first_t[l], 0)
+            if n_rec[l] > n_max:
+                n_max = n_rec[l]
+            any_lane = any_lane or t_hi[c] > t_lo[c]
+        if not any_lane:
             continue
         e = np.zeros((P, w))
         acc = np.empty((P, w))
         nv = np.empty((P, w))
         pr = np.empty((N, w))
+        lo_f = np.empty((N, w))
         sh = np.zeros(w)
         top = np.empty(w)
         inv = np.empty(w)
@@ -162,29 +171,36 @@ def chunk_forward_lanes(
                         if lv[p] > NEG_INF:
                             nf += 1
                 flushed[l] = 1e-300 * nf
+                if n_rec[l] == 0:  # a two-frame head: done
+                    for p in range(P):
+                        out_vec[c, p] = e[p, l]
+                    stats[c, S_LOG] = s_log[l]
+                    stats[c, S_FLUSH] = flushed[l]
+                    active[l] = False
             else:
                 for p in range(P):
                     e[p, l] = start[c, p]
         for i in range(n_max):
-            # emissions of each lane's frame, relative to its best one
+            # emissions of each lane's frame, relative to its best one (the exps across lanes)
             for l in range(w):
                 c = c0 + l
-                t = t_lo[c] + i
-                live[l] = active[l] and t < t_hi[c] and not (head[c] and i < 2)
+                t = first_t[l] + i
+                live[l] = active[l] and i < n_rec[l]
                 if not live[l]:
                     sh[l] = 0.0
                     for k in range(N):
-                        pr[k, l] = 1.0
+                        lo_f[k, l] = 0.0
                     continue
                 b = seq[c]
                 m = NEG_INF
                 for k in range(N):
-                    if log_obs[b, t, k] > m:
-                        m = log_obs[b, t, k]
-                m = m if math.isfinite(m) else 0.0
-                sh[l] = m
-                for k in range(N):
-                    pr[k, l] = _exp_nonpos(log_obs[b, t, k] - m)
+                    v = log_obs[b, t, k]
+                    lo_f[k, l] = v
+                    m = v if v > m else m
+                sh[l] = m if math.isfinite(m) else 0.0
+            for k in range(N):
+                for l in range(w):
+                    pr[k, l] = _exp_nonpos(lo_f[k, l] - sh[l])
             for q in range(P):
                 for l in range(w):
                     acc[q, l] = 0.0
@@ -227,7 +243,7 @@ def chunk_forward_lanes(
                     small = v <= 1e-300
                     flushed[l] += v if small else 0.0
                     v = 0.0 if small else v
-                    e[q, l] = v if live[l] else e[q, l]
+                    e[q, l] = v
             for l in range(w):
                 if prod[l] < 1e-150:
                     s_top[l] += math.log(prod[l])
@@ -236,7 +252,7 @@ def chunk_forward_lanes(
                 c = c0 + l
                 if not active[l]:
                     continue
-                n = t_hi[c] - t_lo[c]
+                n = n_rec[l]
                 if i >= n:
                     continue
                 at_ck = (i + 1) % stride == 0
@@ -423,8 +439,10 @@ def chunked_forward(
     run_stats = np.zeros((C, N_STATS))
     run_stop = np.full(C, -1, dtype=np.int64)
     pred = np.full(C, -1, dtype=np.int64)
+    succ = np.full(C, -1, dtype=np.int64)
     for ch in plan.chunks:
         pred[ch[1:]] = ch[:-1]
+        succ[ch[:-1]] = ch[1:]
     todo = np.flatnonzero(pred >= 0)
     starts = first_vec[np.maximum(pred, 0)]
     rounds, lengths_run = 0, []
@@ -463,14 +481,9 @@ def chunked_forward(
         ran = np.where(stop[: todo.size] >= 0, stop[: todo.size] + 1, n_frames[: todo.size])
         lengths_run.append(ran)
         # a chunk that ran to its end: the chunk after it starts from its exact end, next round
-        nxt = []
-        for c in todo:
-            if run_stop[c] < 0 and run_stats[c, S_BAD] == 0.0:
-                succ = np.flatnonzero(pred == c)
-                if succ.size:
-                    nxt.append(succ[0])
-                    starts[succ[0]] = run_vec[c]
-        todo = np.asarray(nxt, dtype=np.int64)
+        ran_out = todo[(run_stop[todo] < 0) & (run_stats[todo, S_BAD] == 0.0) & (succ[todo] >= 0)]
+        todo = succ[ran_out]
+        starts[todo] = run_vec[ran_out]
         if rounds >= max_rounds and todo.size:  # one chunk a round is the sequential cost:
             run_stats[todo, S_BAD] = 1.0  # leave those sequences to the exact kernels
             break
