@@ -95,6 +95,7 @@ def chunk_forward_lanes(
     P = pair_i.shape[0]
     n_groups = C // w
     log_growth = math.log(growth)
+    n_products = SUBNORMAL * (src_by_dst.shape[0] + P)  # a frame's products, each off by <= SUBNORMAL
     for g in _prange(n_groups):
         c0 = g * w
         # lane l runs the second-order recursion over frames first_t[l] + i, i < n_rec[l]
@@ -236,7 +237,7 @@ def chunk_forward_lanes(
                 s_log[l] += sh[l]
                 # flushed descendants grow at most by growth a frame (emission ratios <= 1);
                 # products in the subnormal range are off by at most SUBNORMAL each
-                flushed[l] = (flushed[l] * growth + dropped[l] + SUBNORMAL * (P + 1)) * inv[l]
+                flushed[l] = (flushed[l] * growth + dropped[l] + n_products) * inv[l]
             for q in range(P):
                 for l in range(w):
                     v = nv[q, l] * inv[l]
