@@ -17,10 +17,16 @@ it measures (sequences x frames) per second of the forward (log-likelihood), pos
 Every measurement is the median of ``--repeats`` timed calls after one warm-up call
 (which also absorbs numba / jax compilation). Achieved GFLOP/s count useful work only
 (see ``flops_per_frame``) and are set against a 2048 x 2048 float32 ``torch.mm`` measured
-in the same run. The tables are printed and written as markdown to ``--out``.
+in the same run. The tables are printed and written as markdown to ``--out``. With
+``--breakdown``, every case and operation that misses its target (and every E-step above 1.5x
+the forward) gets the times of hmm2torch's stages (``hmm2torch.bench.breakdown``: checks,
+log-parameters, densities, tables, the lane kernel with its layout and, for the
+forward-backward, its forward half, the exact recompute, the outputs), the best peer's call and
+dynamax's densities and scan alone, timed interleaved, and a line saying what the target asks.
 
     python scripts/bench_inference.py                 # full run (~10 min on 2 cores)
     python scripts/bench_inference.py --quick         # smoke check
+    python scripts/bench_inference.py --breakdown     # + per-stage times of each missed target
     python scripts/bench_inference.py --cases N3 --skip-peers --device cuda
 """
 
@@ -549,7 +555,9 @@ def run_case(size, structure, args, log):
     if short:
         log("  fewer rounds (task budget): " + ", ".join(short))
     if args.breakdown:
-        info["breakdown"] = case_breakdown(info, tasks, model, exp, x, lengths, repeats, args.stat, log)
+        info["breakdown"] = case_breakdown(
+            info, tasks, model, exp, x, lengths, repeats, args.stat, args.breakdown_clock, log
+        )
     info.pop("runner", None)
     info["load"] = (load0, _loadavg())
     info["short"] = short
@@ -717,13 +725,14 @@ def ratio_section(args, log) -> str:
         lines.append("| " + " | ".join(cells) + " |")
         log(f"  ratios N{n}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in med.items()))
         if args.breakdown and med["E-step"] > 1.5 * med["forward"]:
-            row, need = estep_breakdown(hm, xt, lt, repeats, args.stat)
+            row, need = estep_breakdown(hm, xt, lt, repeats, args.stat, args.breakdown_clock)
             stage_rows.append(row.replace("| E-step |", f"| {n} |", 1))
             needs.append(f"- N{n}: {need}.")
     if stage_rows:
         lines += [
             "",
-            f"Breakdown of the E-step where it exceeds 1.5x the forward, {args.stat} ms of {max(1, repeats)} "
+            f"Breakdown of the E-step where it exceeds 1.5x the forward, {args.stat} {args.breakdown_clock}-clock ms "
+            f"of {max(1, repeats)} "
             f"interleaved rounds (1-min load average {_loadavg():.1f}); stages as in the case "
             "breakdowns (the E-step's lane kernel is the forward-backward; rest = total - the other stages).",
             "",
@@ -954,21 +963,23 @@ STAGE_LABELS = {
     "exact": "exact recompute",
     "outputs": "outputs",
 }
+BREAKDOWN_CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 DYNAMAX_SCAN = {"forward": "forward scan", "posteriors": "posteriors scan", "viterbi": "viterbi scan"}
 
 
-def time_interleaved(fns: dict, repeats: int, stat: str = "median") -> dict:
+def time_interleaved(fns: dict, repeats: int, stat: str = "median", clock=time.perf_counter) -> dict:
     """Median (or ``stat="min"``: least) ms of each callable over ``repeats`` rounds (one
-    warm-up call each; every round calls them all in turn)."""
+    warm-up call each; every round calls them all in turn), on ``clock`` (wall by default;
+    ``time.process_time``: the CPU seconds of all the process's threads)."""
     times = {k: [] for k in fns}
     with torch.no_grad():
         for f in fns.values():
             f()
         for _ in range(max(1, repeats)):
             for k, f in fns.items():
-                t0 = time.perf_counter()
+                t0 = clock()
                 f()
-                times[k].append(time.perf_counter() - t0)
+                times[k].append(clock() - t0)
     pick = min if stat == "min" else statistics.median
     return {k: 1e3 * pick(v) for k, v in times.items()}
 
@@ -1005,7 +1016,7 @@ STAGE_HEADER = [STAGE_LABELS[k] for k in STAGE_LABELS] + [
 ]
 
 
-def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str, log) -> str:
+def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str, clock: str, log) -> str:
     """For each operation where hmm2torch (default) misses its target against the best peer:
     hmm2torch's stages (``hmm2torch.bench.breakdown``), the best peer's whole call and, where
     dynamax is installed, dynamax's densities and scan alone, all timed interleaved; then what
@@ -1030,7 +1041,7 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str,
         except Exception as e:  # dynamax's parts are extra: report, keep going
             log(f"  dynamax stages failed: {e!r}")
     lines = [
-        f"Breakdown of the missed targets, {stat} ms of {max(1, repeats)} interleaved rounds "
+        f"Breakdown of the missed targets, {stat} {clock}-clock ms of {max(1, repeats)} interleaved rounds "
         f"(1-min load average {_loadavg():.1f}); hmm2torch stages as `hmm2torch.bench.breakdown` "
         "runs them (the layout runs inside the lane kernel; rest = total - the other stages; "
         "exact recompute: time (sequences flagged)); best peer = its whole call, re-timed here.",
@@ -1049,7 +1060,7 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str,
         if dyn is not None:
             fns["dyn densities"] = dyn["densities"]
             fns["dyn scan"] = dyn[DYNAMAX_SCAN[op]]
-        med = time_interleaved(fns, repeats, stat)
+        med = time_interleaved(fns, repeats, stat, BREAKDOWN_CLOCKS[clock])
         # the peer's whole call covers its subset of sequences (hmmlearn): scale to the batch
         frames_peer = next(t.frames for t in tasks if t.row is best and t.op == op)
         peer_ms = med["peer"] * int(lengths.sum()) / frames_peer
@@ -1077,7 +1088,7 @@ def case_breakdown(info, tasks, model, exp, x, lengths, repeats: int, stat: str,
     return "\n".join(lines)
 
 
-def estep_breakdown(hm, xt, lt, repeats: int, stat: str) -> tuple[str, str]:
+def estep_breakdown(hm, xt, lt, repeats: int, stat: str, clock: str) -> tuple[str, str]:
     """One row of the E-step against the forward: both calls' stages timed interleaved, and
     the line saying what the E-step <= 1.5x forward target asks."""
     from hmm2torch.bench import breakdown
@@ -1086,7 +1097,7 @@ def estep_breakdown(hm, xt, lt, repeats: int, stat: str) -> tuple[str, str]:
     st_f = breakdown.hmm2torch_stages(hm, xt, lt, "forward")
     fns = {"total": st_e.total, **st_e.stages, "fwd total": st_f.total, "fwd kernel": st_f.stages["kernel"]}
     fns["fwd layout"] = st_f.stages["layout"]
-    med = time_interleaved(fns, repeats, stat)
+    med = time_interleaved(fns, repeats, stat, BREAKDOWN_CLOCKS[clock])
     ratio = med["total"] / med["fwd total"]
     cells, d = stage_row("E-step", med, st_e, [f"{ratio:.2f}x (<= 1.5x)"])
     fwd_rec = med["fwd kernel"] - med["fwd layout"]
@@ -1137,6 +1148,13 @@ def main(argv=None):
         action="store_true",
         help="per-stage times (densities, layout, recursion, exact recompute, glue; dynamax's densities and "
         "scan) for every case and operation that misses its target, and for the E-step / forward ratios",
+    )
+    p.add_argument(
+        "--breakdown-clock",
+        choices=tuple(BREAKDOWN_CLOCKS),
+        default="wall",
+        help="cpu: the breakdown times the process's CPU seconds (all threads): on a shared machine, "
+        "with --threads 1 and NUMBA_NUM_THREADS=1, it measures the work rather than the scheduler",
     )
     p.add_argument(
         "--skip-ratios",
