@@ -9,8 +9,9 @@ builds each (situation, fault) model from them with a sensor-state factor fitted
 training frames of that fault, pooled over situations (``fault_factor_models``; the training runs
 and ``--factor-runs`` more simulated faulty training runs with two faults each, a seed of their
 own, used for the factors only); ``pair`` trains
-one model per (situation, fault) pair on its own segments. The fault entry penalty and the
-alarm's ``min_frames`` are chosen on validation runs (simulated beside the training runs, never
+one model per (situation, fault) pair on its own segments. The fault entry penalty, the
+alarm's ``min_frames`` and, where several are given, the factor variance floor and the side-exit
+probability (``side_exits``) are chosen on validation runs (simulated beside the training runs, never
 the test runs): the most detections among the points with at most ``--max-false`` false alarms
 per 10 clean validation runs; the test runs are decoded once, at that point.
 
