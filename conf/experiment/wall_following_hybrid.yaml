@@ -54,7 +54,7 @@ hybrid:
     frame_weight: 1.0
     batch_size: 8
     weight_decay: 0.0
-    patience: null         # K: validation objective after every epoch, stop after K without a better one
+    patience: 3            # the epochs chosen on the validation objective (stop after 3 without a better one)
   emission:
     encoding: steps        # 0/1 indicators at the bin edges (the commands follow thresholds on distances)
     bins: tree             # edges at the thresholds of a per-feature tree on the state targets
