@@ -1,6 +1,7 @@
 """A hybrid recogniser (network emission in a compiled network) through the deployment path:
 TorchScript and ONNX artefacts equal the eager decoder, online pushes equal offline decoding."""
 
+import pytest
 import torch
 
 from hmm2torch.deploy import Recogniser, export, load_detector
@@ -13,7 +14,7 @@ from hmm2torch.training.hybrid import Seg, build_hybrid_models, frame_train
 RAW = ["s0", "s1", "s2"]
 
 
-def _hybrid(seed=0):
+def _hybrid(seed=0, encoding="ple", bins="quantile"):
     g = torch.Generator().manual_seed(seed)
     segs, xs, t, k = [], [], 0, 0
     while t < 300:
@@ -26,7 +27,9 @@ def _hybrid(seed=0):
     pipe.bind(RAW)
     pipe.fit([raw])
     feats = pipe(raw).double()
-    em = build_neural_emission(6, 3, hidden=16, layers=1, encoding="ple", n_bins=4, ring_pool=[3], seed=seed)
+    em = build_neural_emission(
+        6, 3, hidden=16, layers=1, encoding=encoding, bins=bins, n_bins=4, ring_pool=[3], seed=seed
+    )
     hm = build_hybrid_models(em, ["a", "b", "c"], 2)
     frame_train(hm, [(feats, segs)], None, n_rounds=1, max_epochs=3, lr=1e-2)
     gr = parse_grammar("(a | b | c)+", models=["a", "b", "c"])
@@ -44,8 +47,9 @@ def _hybrid(seed=0):
     return rec, raw
 
 
-def test_torchscript_and_onnx_artefacts_equal_eager(tmp_path):
-    rec, raw = _hybrid()
+@pytest.mark.parametrize("encoding, bins", [("ple", "quantile"), ("steps", "tree")])
+def test_torchscript_and_onnx_artefacts_equal_eager(tmp_path, encoding, bins):
+    rec, raw = _hybrid(encoding=encoding, bins=bins)
     x = raw[:230]
     labels, states, score = rec.decode(x)
     ref = [tuple(s) for s in rec.segments(x)]
