@@ -220,3 +220,22 @@ def test_best_point_row_criteria_and_bad_grids():
     assert best_point_row(rows, "frames") == rows[2]  # frame accuracy, then recognised - inserted
     with pytest.raises(ValueError, match="point_criterion"):
         best_point_row(rows, "words")
+
+
+def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
+    from types import SimpleNamespace
+
+    from hmm2torch.experiments.hybrid import choose_hybrid_point
+
+    def cfg(**hybrid):
+        base = {"point_criterion": "segments", "decoder_grid": ["viterbi"], "alpha_grid": [1.0], "penalty_grid": [0.0]}
+        return SimpleNamespace(
+            hybrid=SimpleNamespace(**{**base, **hybrid}), recognition=SimpleNamespace(grammar_scale=1.0)
+        )
+
+    with pytest.raises(ValueError, match="decoder_grid"):
+        choose_hybrid_point(cfg(decoder_grid=["viterbi", "mpm"]), None, None, [], "t")
+    with pytest.raises(ValueError, match="decoder_grid"):
+        choose_hybrid_point(cfg(decoder_grid=[]), None, None, [], "t")
+    with pytest.raises(ValueError, match="point_criterion"):
+        choose_hybrid_point(cfg(point_criterion="words"), None, None, [], "t")
