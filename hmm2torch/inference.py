@@ -681,20 +681,82 @@ def _lanes_fb(
     return _NumbaFB(ll, gamma, pairs, tri, first, last, lossy)
 
 
+def _long_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, keep_pairs: bool, cuts: list | None = None):
+    """Forward-backward of few long sequences through ``kernels_long.chunked_posteriors``
+    (time chunks in the lanes between exact boundary messages from both sides); sequences of
+    fewer than two frames and those it does not certify go to the exact kernels. Triples per
+    sequence (B, K); pairs (B, T, P) with ``keep_pairs``."""
+    obs = _obs(log_obs)
+    B, T, N = obs.shape
+    P, K = tb.pair_i.shape[0], tb.dst.shape[0]
+    ll = np.full(B, NEG_INF)
+    gamma = np.zeros((B, T, N))
+    pairs = np.zeros((B, T, P)) if keep_pairs else None
+    tri = np.zeros((B, K))
+    first, last = np.zeros((B, P)), np.zeros((B, P))
+    done = np.zeros(B, dtype=np.bool_)
+    idx = np.flatnonzero(lens >= 2)
+    if idx.size:
+        sub_cuts = kernels_long.default_cuts(lens[idx]) if cuts is None else [cuts[i] for i in idx]
+        r = kernels_long.chunked_posteriors(
+            obs[idx],
+            lens[idx],
+            sub_cuts,
+            tb.log_start,
+            tb.log_end1,
+            tb.t1_pairs,
+            tb.end2_pairs,
+            tb.pair_i,
+            tb.pair_j,
+            tb.src_by_dst,
+            tb.a_by_dst,
+            tb.dst_ptr,
+            tb.dst,
+            tb.a_src,
+            tb.src_ptr,
+            tb.growth,
+            kernels.LAYOUT_TINY,
+            kernels.launch,
+            keep_pairs=keep_pairs,
+        )
+        ok = r["ok"]
+        good = idx[ok]
+        ll[good], gamma[good], tri[good] = r["log_lik"][ok], r["gamma"][ok], r["tri"][ok]
+        first[good], last[good] = r["first"][ok], r["last"][ok]
+        if keep_pairs:
+            pairs[good] = r["pairs"][ok]
+        done[good] = True
+    redo = np.flatnonzero(~done)
+    if redo.size:
+        sub, sub_lens = log_obs[torch.from_numpy(redo)], lens[redo]
+        work = 2.0 * float(sub_lens.sum()) * K
+        if kernels.launch(kernels.forward_backward_tasks, work, 2) is kernels.forward_backward_tasks:
+            ex = _split_fb(tb, sub, sub_lens)
+        else:
+            ex = _exact_fb(tb, sub, sub_lens)
+        ll[redo], gamma[redo], tri[redo], first[redo], last[redo] = ex.log_lik, ex.gamma, ex.tri, ex.first, ex.last
+        if keep_pairs:
+            pairs[redo] = ex.pairs
+    return _NumbaFB(ll, gamma, pairs, tri, first, last, ~done)
+
+
 def _numba_fb(
     params: HMM2Params, log_obs: torch.Tensor, lengths: torch.Tensor, keep_pairs: bool, per_sequence: bool = False
 ) -> _NumbaFB:
     """Numba forward-backward: lanes for batches of at least ``LANES // 4`` sequences, the
-    exact per-sequence kernels for fewer (mostly empty lanes would cost more): the forward and
-    the backward as two concurrent tasks when the work is large enough for the threads, else
-    the fused one-thread kernels. Triple counts per sequence (B, K) with ``keep_pairs`` or
+    exact per-sequence kernels for fewer (mostly empty lanes would cost more): time chunks of
+    each sequence in the lanes when the longest has at least ``LONG_RUN`` frames (``_long_fb``),
+    else the forward and the backward as two concurrent tasks when the work is large enough for
+    the threads, else the fused one-thread kernels. Triple counts per sequence (B, K) with ``keep_pairs`` or
     ``per_sequence``, else summed (K,)."""
     tb = _tables(params)
     if log_obs.shape[0] >= kernels.LANES // 4 and log_obs.shape[1] >= 2:
         return _lanes_fb(tb, log_obs, lengths, keep_pairs, per_sequence)
     lens = _np(lengths, np.int64)
     work = 2.0 * float(lens.sum()) * tb.dst.shape[0]
-    if kernels.launch(kernels.forward_backward_tasks, work, 2) is kernels.forward_backward_tasks:
+    if lens.size and int(lens.max()) >= LONG_RUN and log_obs.shape[1] >= 2:
+        ex = _long_fb(tb, log_obs, lens, keep_pairs)  # few long sequences: time chunks in the lanes
+    elif kernels.launch(kernels.forward_backward_tasks, work, 2) is kernels.forward_backward_tasks:
         ex = _split_fb(tb, log_obs, lens)  # the forward and the backward on two cores
     else:
         ex = _exact_fb(tb, log_obs, lens)

@@ -696,7 +696,7 @@ def _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c):
 
 
 @_jit_serial
-def _lanes_forward_chunk(
+def _lanes_forward_chunk_at(
     lo_c,
     pr_c,
     sh_c,
@@ -719,8 +719,15 @@ def _lanes_forward_chunk(
     fwd,
     rescale,
     back_at,
+    start_vec,
+    has_start,
+    end_log,
+    has_end,
 ):
-    """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there). With
+    """One chunk of ``forward_log_lanes`` (same arithmetic and bounds; see there), with
+    optional per-lane boundary messages (lane b = b0 + l): a lane with ``has_start[b]`` takes
+    start_vec[b] (P,) as its chart of frame 1 (a mantissa, max 1; frame 0 unused), and one with
+    ``has_end[b]`` ends on the log weights end_log[b] (P,) instead of ``end2_pairs``. With
     ``store``: fwd (T, P, W) the mantissa chart of every frame >= 1 (max 1, flushed entries 0),
     rescale (T, W) = fwd[t] / chart(t) computed from fwd[t-1] for t >= 2 (0 where back_at) and back_at (T, W)
     the frames redone in log arithmetic; lanes also get their last frame's chart, and a
@@ -744,12 +751,17 @@ def _lanes_forward_chunk(
     back = np.zeros(w, dtype=np.bool_)
     lv = np.empty(P)
     a0 = np.empty(N)
+    ends = np.empty(P)
     for l in range(w):  # frames 0 and 1, per lane, in log space
         b = b0 + l
         L = lengths[b]
         if L == 0:  # padding lane: keep it alive and finite
             for p in range(P):
                 e[p, l] = 1.0
+            continue
+        if has_start[b]:  # a boundary chart at frame 1
+            for p in range(P):
+                e[p, l] = start_vec[b, p]
             continue
         # emissions relative to each frame's best one (relative precision kept for the
         # posteriors whatever the magnitude of the log-densities)
@@ -765,7 +777,9 @@ def _lanes_forward_chunk(
                 m = lv[p]
         base = sh_c[0, l] + sh_c[1, l]
         if L == 2:
-            log_lik[b] = _lse(lv + end2_pairs) + base
+            for p in range(P):
+                ends[p] = lv[p] + (end_log[b, p] if has_end[b] else end2_pairs[p])
+            log_lik[b] = _lse(ends) + base
             if not store:
                 continue
         if m == NEG_INF:
@@ -845,7 +859,8 @@ def _lanes_forward_chunk(
                 ls = log_scale[l] + math.log(prod[l])
                 for q in range(P):
                     lv[q] = math.log(acc[q, l]) + lo_c[t, pair_j[q], l] + ls if acc[q, l] > 0.0 else NEG_INF
-                log_lik[b] = _lse(lv + end2_pairs)
+                    lv[q] += end_log[b, q] if has_end[b] else end2_pairs[q]
+                log_lik[b] = _lse(lv)
                 bound = flushed[l] * growth + dropped[l]
                 if bound > 0.0 and (log_lik[b] == NEG_INF or math.log(bound) + ls + sh_c[t, l] - log_lik[b] > -27.6):
                     lossy[b] = True  # the dropped mass may exceed 1e-12 of the result
@@ -901,8 +916,67 @@ def _lanes_forward_chunk(
             fwd[t, :, :] = e
 
 
+@_jit_serial
+def _lanes_forward_chunk(
+    lo_c,
+    pr_c,
+    sh_c,
+    lengths,
+    b0,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    growth,
+    tiny,
+    log_lik,
+    lossy,
+    store,
+    fwd,
+    rescale,
+    back_at,
+):
+    """``_lanes_forward_chunk_at`` without boundary messages (every lane starts and ends the
+    sequence)."""
+    none = np.zeros(lengths.shape[0], dtype=np.bool_)
+    dummy = np.empty((1, 1))
+    _lanes_forward_chunk_at(
+        lo_c,
+        pr_c,
+        sh_c,
+        lengths,
+        b0,
+        log_start,
+        log_end1,
+        t1_pairs,
+        end2_pairs,
+        pair_i,
+        pair_j,
+        src_by_dst,
+        a_by_dst,
+        dst_ptr,
+        growth,
+        tiny,
+        log_lik,
+        lossy,
+        store,
+        fwd,
+        rescale,
+        back_at,
+        dummy,
+        none,
+        dummy,
+        none,
+    )
+
+
 @_jit_serial(fastmath=_FB_FASTMATH)
-def _lanes_backward_chunk(
+def _lanes_backward_chunk_at(
     lo_c,
     pr_c,
     sh_c,
@@ -926,18 +1000,11 @@ def _lanes_backward_chunk(
     tri_c,
     first_c,
     last_c,
+    end_vec,
+    has_end,
 ):
-    """Scaled backward over one chunk from the stored forward mantissas ``fwd`` of
-    ``_lanes_forward_chunk``, for the lanes with ``live[l]`` (lane l holds sequence
-    ``order[b0 + l]``). Adds every frame's normalised posteriors: gamma_out (B, T, N) state
-    posteriors (frame 0 included), first_c / last_c (P, W) pair posteriors of frame 1 / of
-    each lane's last frame, and the triple posteriors into tri_c: (K, W) per lane with
-    ``per_lane``, else (K, 1) summed over the live lanes (no per-lane array, for large K);
-    pair_out (B, T, P) unless it is a one-frame dummy. The backward chart is a
-    mantissa renormalised by its maximum every frame; what it flushes (entries below 1e-300,
-    emission ratios below ``tiny``) is bounded relative to the frame's total. Returns a mask
-    of the live lanes whose bound may exceed 1e-12 of the posteriors, or whose frame total
-    left the normal range (the caller recomputes those exactly)."""
+    """``_lanes_backward_chunk`` where a lane with ``has_end[b0 + l]`` starts its backward from
+    end_vec[b0 + l] (P,) (a mantissa, max 1) instead of the end weights."""
     T, N, w = lo_c.shape
     P = pair_i.shape[0]
     l_max = 0
@@ -968,7 +1035,7 @@ def _lanes_backward_chunk(
             if live[l] and not bad[l] and t == lengths[b0 + l] - 1:
                 act[l] = 1.0
                 for p in range(P):
-                    bet[p, l] = e2[p]
+                    bet[p, l] = end_vec[b0 + l, p] if has_end[b0 + l] else e2[p]
         for l in range(w):
             inv_z[l] = 0.0
         for p in range(P):
@@ -1107,6 +1174,72 @@ def _lanes_backward_chunk(
         if live[l] and lost[l] > _LOSSY_BOUND:
             bad[l] = True
     return bad
+
+
+@_jit_serial(fastmath=_FB_FASTMATH)
+def _lanes_backward_chunk(
+    lo_c,
+    pr_c,
+    sh_c,
+    lengths,
+    b0,
+    order,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    dst,
+    a_src,
+    src_ptr,
+    tiny,
+    fwd,
+    rescale,
+    back_at,
+    live,
+    per_lane,
+    gamma_out,
+    pair_out,
+    tri_c,
+    first_c,
+    last_c,
+):
+    """Scaled backward over one chunk from the stored forward mantissas ``fwd`` of
+    ``_lanes_forward_chunk``, for the lanes with ``live[l]`` (lane l holds sequence
+    ``order[b0 + l]``). Adds every frame's normalised posteriors: gamma_out (B, T, N) state
+    posteriors (frame 0 included), first_c / last_c (P, W) pair posteriors of frame 1 / of
+    each lane's last frame, and the triple posteriors into tri_c: (K, W) per lane with
+    ``per_lane``, else (K, 1) summed over the live lanes (no per-lane array, for large K);
+    pair_out (B, T, P) unless it is a one-frame dummy. The backward chart is a
+    mantissa renormalised by its maximum every frame; what it flushes (entries below 1e-300,
+    emission ratios below ``tiny``) is bounded relative to the frame's total. Returns a mask
+    of the live lanes whose bound may exceed 1e-12 of the posteriors, or whose frame total
+    left the normal range (the caller recomputes those exactly)."""
+    return _lanes_backward_chunk_at(
+        lo_c,
+        pr_c,
+        sh_c,
+        lengths,
+        b0,
+        order,
+        end2_pairs,
+        pair_i,
+        pair_j,
+        dst,
+        a_src,
+        src_ptr,
+        tiny,
+        fwd,
+        rescale,
+        back_at,
+        live,
+        per_lane,
+        gamma_out,
+        pair_out,
+        tri_c,
+        first_c,
+        last_c,
+        np.empty((1, 1)),
+        np.zeros(lengths.shape[0], dtype=np.bool_),
+    )
 
 
 @_jit

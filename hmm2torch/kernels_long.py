@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from .density_kernels import _exp_nonpos
-from .kernels import LANES, NEG_INF
+from .kernels import LANES, NEG_INF, _lanes_backward_chunk_at, _lanes_forward_chunk_at, _lanes_layout
 from .numba_jit import jit as _jit
 from .numba_jit import prange as _prange
 
@@ -397,7 +397,9 @@ def chunked_forward(
     ok (B,): False where a lane collapsed or the bound may exceed MAX_ERROR relative (the
     caller recomputes those exactly). Also returns a dict of diagnostics: seconds of the first
     pass, the re-runs and the assembly, each chunk's frames, each sequence's relative bound,
-    the re-run rounds and the frames each re-run took (round after round). A chunk whose
+    the re-run rounds and the frames each re-run took (round after round), and ``starts``
+    (n_chunks, P): each non-head chunk's exact chart of frame t_lo - 1 (max 1; chunks in the
+    order of ``cuts``, a sequence's valid where ok). A chunk whose
     re-run ran to its end sends the next chunk to another round; after ``max_rounds`` the
     sequences still waiting are left to the caller's exact kernels (ok False)."""
     plan = _Plan(lengths, cuts, stride)
@@ -494,6 +496,7 @@ def chunked_forward(
     ll = np.full(B, NEG_INF)
     ok = np.zeros(B, dtype=np.bool_)
     bound = np.full(B, np.inf)
+    exact_start = np.zeros((plan.n, P))  # each non-head chunk's exact chart at t_lo - 1
     log_growth = math.log(growth)
     for b, ch in enumerate(plan.chunks):
         h = ch[0]
@@ -507,6 +510,7 @@ def chunked_forward(
             if first_stats[c, S_BAD] or run_stats[c, S_BAD]:
                 bad = True
                 break
+            exact_start[c] = vec
             n = plan.t_hi[c] - plan.t_lo[c]
             su, fu = run_stats[c, S_LOG], run_stats[c, S_FLUSH]
             if run_stop[c] >= 0:
@@ -546,5 +550,494 @@ def chunked_forward(
         "bound": bound,
         "rounds": rounds,
         "rerun_frames": np.concatenate(lengths_run) if lengths_run else np.zeros(0, np.int64),
+        "starts": exact_start,
     }
     return ll, ok, info
+
+
+# ---------------------------------------------------------------------------------------
+# Long posteriors: exact boundary messages from both sides, then the lane forward-backward
+# over the chunks, each lane started from its chunk's exact start chart and ended on its
+# exact end backward message.
+
+ABS_AGREE = 1e-100  # backward re-runs: entries this far below the chart's maximum may differ
+CONSISTENT = 1e-12  # l1 distance allowed between the two sides' pair posteriors at a boundary
+
+
+@_jit
+def chunk_backward_lanes(
+    log_obs,
+    seq,
+    t_lo,
+    t_hi,
+    tail,
+    start,
+    ck_base,
+    stride,
+    compare,
+    delta,
+    ref_vec,
+    end2_pairs,
+    pair_j,
+    dst,
+    a_src,
+    src_ptr,
+    out_vec,
+    bad,
+    stop_at,
+):
+    """One backward pass over chunk lanes (tables as ``chunk_forward_lanes``; no head lanes).
+    Lane c runs frames t = t_hi - 1 down to t_lo: beta_{t-1}(i, j) = sum_k a(i, j, k)
+    b_k(x_t) beta_t(j, k), from the end weights where ``tail[c]`` (the sequence's last chunk)
+    and else from start[c] (P,) as beta of frame t_hi - 1. The chart is a mantissa
+    renormalised by its maximum every frame, entries below 1e-300 flushed. Local step i
+    (giving beta of frame t_hi - 2 - i) is a checkpoint when (i + 1) % stride == 0. Without
+    ``compare`` every lane runs to its end and writes its checkpoints into ref_vec; with it a
+    non-tail lane stops at the first checkpoint where every entry is within relative
+    ``delta`` (or ``ABS_AGREE`` absolute) of ref_vec; stop_at[c] that step, -1 when it ran to
+    the end. Writes out_vec (C, P) the chart where the lane stopped (beta of frame t_lo - 1
+    at the end) and bad[c] True where the chart's maximum fell below TINY_TOP or to zero."""
+    w = LANES
+    C = seq.shape[0]
+    P = pair_j.shape[0]
+    n_groups = C // w
+    for g in _prange(n_groups):
+        c0 = g * w
+        n_max = 0
+        for l in range(w):
+            c = c0 + l
+            n_max = max(n_max, t_hi[c] - t_lo[c])
+        if n_max <= 0:
+            continue
+        bet = np.zeros((P, w))
+        wq = np.empty((P, w))
+        bn = np.empty((P, w))
+        pr = np.empty((log_obs.shape[2], w))
+        top = np.empty(w)
+        active = np.zeros(w, dtype=np.bool_)
+        e2 = np.empty(P)
+        m = NEG_INF
+        for p in range(P):
+            m = max(m, end2_pairs[p])
+        for p in range(P):
+            e2[p] = math.exp(end2_pairs[p] - m) if math.isfinite(m) else 0.0
+        for l in range(w):
+            c = c0 + l
+            stop_at[c] = -1
+            bad[c] = False
+            if t_hi[c] <= t_lo[c]:
+                continue
+            active[l] = True
+            for p in range(P):
+                bet[p, l] = e2[p] if tail[c] else start[c, p]
+        for i in range(n_max):
+            for l in range(w):
+                c = c0 + l
+                live = active[l] and i < t_hi[c] - t_lo[c]
+                if not live:
+                    for k in range(pr.shape[0]):
+                        pr[k, l] = 0.0
+                    continue
+                t = t_hi[c] - 1 - i
+                b = seq[c]
+                mx = NEG_INF
+                for k in range(pr.shape[0]):
+                    mx = max(mx, log_obs[b, t, k])
+                mx = mx if math.isfinite(mx) else 0.0
+                for k in range(pr.shape[0]):
+                    pr[k, l] = _exp_nonpos(log_obs[b, t, k] - mx)
+            for q in range(P):
+                k = pair_j[q]
+                for l in range(w):
+                    wq[q, l] = pr[k, l] * bet[q, l]
+            for l in range(w):
+                top[l] = 0.0
+            for p in range(P):
+                for l in range(w):
+                    bn[p, l] = 0.0
+                for r in range(src_ptr[p], src_ptr[p + 1]):
+                    q = dst[r]
+                    a = a_src[r]
+                    for l in range(w):
+                        bn[p, l] += a * wq[q, l]
+                for l in range(w):
+                    top[l] = bn[p, l] if bn[p, l] > top[l] else top[l]
+            for l in range(w):
+                c = c0 + l
+                if not (active[l] and i < t_hi[c] - t_lo[c]):
+                    top[l] = 0.0
+                    continue
+                if not top[l] >= TINY_TOP:
+                    bad[c] = True
+                    active[l] = False
+                    top[l] = 0.0
+                    continue
+                top[l] = 1.0 / top[l]
+            for p in range(P):
+                for l in range(w):
+                    v = bn[p, l] * top[l]
+                    bet[p, l] = 0.0 if v <= 1e-300 else v
+            for l in range(w):
+                c = c0 + l
+                if not active[l]:
+                    continue
+                n = t_hi[c] - t_lo[c]
+                if i >= n:
+                    continue
+                last = i == n - 1
+                if (i + 1) % stride == 0:
+                    row = ck_base[c] + (i + 1) // stride - 1
+                    if not compare:
+                        for p in range(P):
+                            ref_vec[row, p] = bet[p, l]
+                    elif not tail[c]:
+                        ok = True
+                        for p in range(P):
+                            ref = ref_vec[row, p]
+                            if abs(bet[p, l] - ref) > delta * ref + ABS_AGREE:
+                                ok = False
+                                break
+                        if ok:
+                            stop_at[c] = i
+                            last = True
+                if last:
+                    for p in range(P):
+                        out_vec[c, p] = bet[p, l]
+                    active[l] = False
+            any_active = False
+            for l in range(w):
+                any_active = any_active or active[l]
+            if not any_active:
+                break
+
+
+def chunked_backward(
+    obs, plan: _Plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=DELTA, stride=STRIDE, max_rounds=MAX_ROUNDS
+):
+    """Exact backward boundary messages of the chunks of ``plan``: ends (plan.n, P), each
+    chunk's beta of its last frame t_hi - 1 (max 1; the sequence's last chunk gets the end
+    weights), ok (B,) False for a sequence whose chart collapsed or whose re-runs kept
+    running to their chunks' ends for ``max_rounds`` rounds, and diagnostics (seconds of the
+    first pass and the re-runs, rounds, the frames each re-run took). The mirror image of the
+    forward's boundaries: a first pass runs every non-head chunk back from a guessed all-ones
+    message (a sequence's last chunk from its end weights, exact), then each chunk is re-run
+    from the exact message of the chunk after it until it agrees with the first pass."""
+    P = pair_j.shape[0]
+    K = dst.shape[0]
+    n = plan.n
+    head = plan.head[:n]
+    succ = np.full(n, -1, dtype=np.int64)
+    for ch in plan.chunks:
+        succ[ch[:-1]] = ch[1:]
+    tail = succ < 0
+    ends = np.zeros((n, P))
+    m = end2_pairs.max() if P else 0.0
+    ends[:] = np.exp(end2_pairs - m) if np.isfinite(m) else 0.0
+    seq_bad = np.zeros(len(plan.chunks), dtype=np.bool_)
+    body = np.flatnonzero(~head)  # chunks whose backward gives the end of the chunk before
+    clock = [time.perf_counter()]
+    info = {"rounds": 0, "rerun_frames": np.zeros(0, np.int64)}
+    if body.size == 0:
+        info["seconds"] = {"backward first pass": 0.0, "backward re-runs": 0.0}
+        return ends, ~seq_bad, info
+    ref_vec = np.zeros((max(plan.n_ck, 1), P))
+
+    def run(idx, starts, compare):
+        sub = plan.subset(idx)
+        Cs = sub["seq"].shape[0]
+        st = np.ones((Cs, P))
+        st[: idx.size] = starts
+        tl = np.zeros(Cs, dtype=np.bool_)
+        tl[: idx.size] = tail[idx]
+        vec, bad, stop = np.zeros((Cs, P)), np.zeros(Cs, dtype=np.bool_), np.zeros(Cs, dtype=np.int64)
+        frames = sub["t_hi"] - sub["t_lo"]
+        kern = launch(chunk_backward_lanes, float(frames.sum()) * K, Cs // LANES)
+        kern(
+            obs, sub["seq"], sub["t_lo"], sub["t_hi"], tl, st, sub["ck_base"], stride, compare, delta, ref_vec,
+            end2_pairs, pair_j, dst, a_src, src_ptr, vec, bad, stop,
+        )  # fmt: skip
+        k = idx.size
+        ran = np.where(stop[:k] >= 0, stop[:k] + 1, frames[:k])
+        return vec[:k], bad[:k], stop[:k], ran
+
+    first_vec, first_bad, _, _ = run(body, np.ones((body.size, P)), False)
+    clock.append(time.perf_counter())
+    out = np.zeros((n, P))
+    bad = np.zeros(n, dtype=np.bool_)
+    out[body], bad[body] = first_vec, first_bad
+    pred = np.full(n, -1, dtype=np.int64)
+    pred[succ[succ >= 0]] = np.flatnonzero(succ >= 0)
+    # a chunk's exact backward end: the next chunk's output, where that one is exact
+    exact = np.zeros(n, dtype=np.bool_)
+    exact[body] = tail[body]  # a last chunk ran from the true end weights
+    # round 1: every non-tail body chunk re-runs from the first pass's output of its successor
+    todo = body[~tail[body]]
+    starts = np.zeros((n, P))
+    starts[todo] = out[succ[todo]]
+    rounds, lengths_run = 0, []
+    while todo.size:
+        rounds += 1
+        vec, b_bad, stop, ran = run(todo, starts[todo], True)
+        lengths_run.append(ran)
+        bad[todo] |= b_bad
+        agreed = stop >= 0
+        exact[todo[agreed & ~b_bad]] = True  # the first pass's output stands
+        ran_out = todo[~agreed & ~b_bad]
+        out[ran_out] = vec[~agreed & ~b_bad]
+        exact[ran_out] = True
+        # the chunk before one that ran to its end starts from that exact output, next round
+        nxt = pred[ran_out]
+        nxt = nxt[(nxt >= 0) & ~head[np.maximum(nxt, 0)]]
+        starts[nxt] = out[succ[nxt]]
+        exact[nxt] = False
+        todo = nxt
+        if rounds >= max_rounds and todo.size:
+            break
+    clock.append(time.perf_counter())
+    for b, ch in enumerate(plan.chunks):
+        body_b = ch[1:]
+        if body_b.size and (bad[body_b].any() or not exact[body_b].all()):
+            seq_bad[b] = True
+    # chunk c's end message is the output of the chunk after it
+    has_next = succ >= 0
+    ends[has_next] = out[succ[has_next]]
+    info["seconds"] = {"backward first pass": clock[1] - clock[0], "backward re-runs": clock[2] - clock[1]}
+    info["rounds"] = rounds
+    info["rerun_frames"] = np.concatenate(lengths_run) if lengths_run else np.zeros(0, np.int64)
+    return ends, ~seq_bad, info
+
+
+@_jit
+def chunk_posteriors_lanes(
+    obs_c,
+    lengths,
+    order,
+    start_vec,
+    has_start,
+    end_vec,
+    end_log,
+    has_end,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    dst,
+    a_src,
+    src_ptr,
+    growth,
+    tiny,
+    log_lik,
+    lossy,
+    gamma_out,
+    pair_out,
+    tri_out,
+    first_c,
+    last_c,
+):
+    """``kernels.posteriors_lanes`` (per-lane triples) over chunk lanes with boundary
+    messages: lane b reads obs_c[b] (C, Tm, N) (a chunk's frames, two frames before it for a
+    chunk with a start chart), ``order`` the identity; a lane with ``has_start[b]`` starts from
+    start_vec[b] at its frame 1, one with ``has_end[b]`` ends on end_vec[b] (mantissa) /
+    end_log[b] (its log) instead of the end weights. Outputs per lane as there: log_lik (the
+    log of the lane's last chart against its end message), lossy, gamma_out and pair_out
+    (C, Tm, .), tri_out (C, K), first_c / last_c (C // LANES, P, LANES)."""
+    w = LANES
+    n_groups = lengths.shape[0] // w
+    Tm, N = obs_c.shape[1], obs_c.shape[2]
+    P = pair_i.shape[0]
+    K = dst.shape[0]
+    for j in _prange(n_groups):
+        c = j // 2 if j % 2 == 0 else n_groups - 1 - j // 2
+        b0 = c * w
+        l_max = 0
+        for l in range(w):
+            if lengths[b0 + l] > l_max:
+                l_max = lengths[b0 + l]
+        if l_max == 0:
+            continue
+        n_t = min(Tm, max(l_max, 2))
+        lo_c = np.empty((n_t, N, w))
+        pr_c = np.empty((n_t, N, w))
+        sh_c = np.empty((n_t, w))
+        _lanes_layout(obs_c, order, b0, lo_c, pr_c, sh_c)
+        fwd = np.empty((max(l_max, 2), P, w))
+        rescale = np.zeros((max(l_max, 2), w))
+        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        _lanes_forward_chunk_at(
+            lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
+            src_by_dst, a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, True, fwd, rescale, back_at,
+            start_vec, has_start, end_log, has_end,
+        )  # fmt: skip
+        live = np.zeros(w, dtype=np.bool_)
+        for l in range(w):
+            b = b0 + l
+            live[l] = lengths[b] >= 2 and math.isfinite(log_lik[b]) and not lossy[b]
+        tri_c = np.zeros((K, w))
+        for attempt in range(2):  # a lane flagged by the backward: drop it, redo
+            bad = _lanes_backward_chunk_at(
+                lo_c, pr_c, sh_c, lengths, b0, order, end2_pairs, pair_i, pair_j, dst, a_src, src_ptr, tiny,
+                fwd, rescale, back_at, live, True, gamma_out, pair_out, tri_c, first_c[c], last_c[c],
+                end_vec, has_end,
+            )  # fmt: skip
+            if not bad.any():
+                break
+            for l in range(w):
+                if bad[l]:
+                    lossy[b0 + l] = True
+                    live[l] = False
+            tri_c[:, :] = 0.0
+            first_c[c, :, :] = 0.0
+            last_c[c, :, :] = 0.0
+            for l in range(w):
+                gamma_out[order[b0 + l], :, :] = 0.0
+                if pair_out.shape[1] == Tm:
+                    pair_out[order[b0 + l], :, :] = 0.0
+        for l in range(w):
+            if live[l]:
+                for r in range(K):
+                    tri_out[b0 + l, r] = tri_c[r, l]
+
+
+def chunked_posteriors(
+    obs,
+    lengths,
+    cuts,
+    log_start,
+    log_end1,
+    t1_pairs,
+    end2_pairs,
+    pair_i,
+    pair_j,
+    src_by_dst,
+    a_by_dst,
+    dst_ptr,
+    dst,
+    a_src,
+    src_ptr,
+    growth,
+    tiny,
+    launch,
+    keep_pairs=True,
+    delta=DELTA,
+    stride=STRIDE,
+    max_rounds=MAX_ROUNDS,
+):
+    """Posteriors of the sequences of obs (B, T, N) (each at least two frames) cut at ``cuts``:
+    the exact boundary charts of ``chunked_forward`` and backward messages of
+    ``chunked_backward``, then ``chunk_posteriors_lanes`` over the chunks. Returns a dict:
+    log_lik (B,), ok (B,) (False: recompute that sequence exactly), gamma (B, T, N), pairs
+    (B, T, P) (with ``keep_pairs``), tri (B, K), first / last (B, P) the pair posteriors of
+    frame 1 and of each sequence's last frame, and ``info`` (seconds per part, re-run frames,
+    rounds). A sequence is certified when its forward bound is below MAX_ERROR, its backward
+    boundaries were reached, no lane was flagged, and at every chunk boundary the pair
+    posteriors of the chunk before (at its last frame) and of the chunk after (at the frame
+    before its first, from its start chart) agree within ``CONSISTENT`` in l1: the boundary
+    frame's posteriors weigh a boundary message's error by the paths it can affect, and no
+    frame inside the chunk sees more of it than that."""
+    B, T, N = obs.shape
+    P, K = pair_i.shape[0], dst.shape[0]
+    clock = [time.perf_counter()]
+    ll, ok_f, finfo = chunked_forward(
+        obs, lengths, cuts, log_start, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr,
+        growth, tiny, launch, delta=delta, stride=stride, max_rounds=max_rounds,
+    )  # fmt: skip
+    clock.append(time.perf_counter())
+    plan = _Plan(lengths, cuts, stride)
+    ends, ok_b, binfo = chunked_backward(
+        obs, plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=delta, stride=stride, max_rounds=max_rounds
+    )
+    clock.append(time.perf_counter())
+    n = plan.n
+    head = plan.head[:n]
+    seq, t_lo, t_hi = plan.seq[:n], plan.t_lo[:n], plan.t_hi[:n]
+    tail = np.zeros(n, dtype=np.bool_)
+    tail[[ch[-1] for ch in plan.chunks]] = True
+    off = np.where(head, 0, 2)  # a chunk with a start chart reads two frames before it
+    lens_c = (t_hi - t_lo) + off
+    Tm = int(lens_c.max())
+    C = -(-n // LANES) * LANES
+    obs_c = np.zeros((C, Tm, N), dtype=obs.dtype)
+    for c in range(n):
+        obs_c[c, : lens_c[c]] = obs[seq[c], t_lo[c] - off[c] : t_hi[c]]
+    lengths_c = np.zeros(C, dtype=np.int64)
+    lengths_c[:n] = lens_c
+    start_vec = np.zeros((C, P))
+    start_vec[:n] = finfo["starts"]
+    has_start = np.zeros(C, dtype=np.bool_)
+    has_start[:n] = ~head
+    end_vec = np.zeros((C, P))
+    end_vec[:n] = ends
+    has_end = np.zeros(C, dtype=np.bool_)
+    has_end[:n] = ~tail
+    with np.errstate(divide="ignore"):
+        end_log = np.log(end_vec)
+    lossy_c = np.zeros(C, dtype=np.bool_)
+    ll_c = np.full(C, NEG_INF)
+    gamma_c = np.zeros((C, Tm, N))
+    pairs_c = np.zeros((C, Tm, P)) if keep_pairs else np.zeros((1, 1, 1))
+    tri_c = np.zeros((C, K))
+    first_c = np.zeros((C // LANES, P, LANES))
+    last_c = np.zeros((C // LANES, P, LANES))
+    fb = launch(chunk_posteriors_lanes, 3.0 * float(lengths_c.sum()) * K, C // LANES)
+    fb(
+        obs_c, lengths_c, np.arange(C, dtype=np.int64), start_vec, has_start, end_vec, end_log, has_end,
+        log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr, dst, a_src,
+        src_ptr, growth, tiny, ll_c, lossy_c, gamma_c, pairs_c, tri_c, first_c, last_c,
+    )  # fmt: skip
+    clock.append(time.perf_counter())
+    first_l = np.moveaxis(first_c, -1, 1).reshape(C, P)
+    last_l = np.moveaxis(last_c, -1, 1).reshape(C, P)
+    gamma = np.zeros((B, T, N))
+    pairs = np.zeros((B, T, P)) if keep_pairs else None
+    tri = np.zeros((B, K))
+    first = np.zeros((B, P))
+    last = np.zeros((B, P))
+    ok = ok_f & ok_b
+    gap = np.zeros(B)
+    for b, ch in enumerate(plan.chunks):
+        if not ok[b]:
+            continue
+        if lossy_c[ch].any() or not np.isfinite(ll_c[ch]).all():
+            ok[b] = False
+            continue
+        if ch.size > 1:
+            gap[b] = np.abs(last_l[ch[:-1]] - first_l[ch[1:]]).sum(1).max()
+            if not gap[b] <= CONSISTENT:
+                ok[b] = False
+                continue
+        for c in ch:
+            o, m = off[c], t_hi[c] - t_lo[c]
+            gamma[b, t_lo[c] : t_hi[c]] = gamma_c[c, o : o + m]
+            if keep_pairs:
+                pairs[b, t_lo[c] : t_hi[c]] = pairs_c[c, o : o + m]
+        tri[b] = tri_c[ch].sum(0)
+        first[b] = first_l[ch[0]]
+        last[b] = last_l[ch[-1]]
+    clock.append(time.perf_counter())
+    info = {
+        "seconds": {
+            "forward boundaries": clock[1] - clock[0],
+            "backward boundaries": clock[2] - clock[1],
+            "lane posteriors": clock[3] - clock[2],
+            "assembly": clock[4] - clock[3],
+        },
+        "forward": finfo,
+        "forward_ok": ok_f,
+        "backward": binfo,
+        "gap": gap,
+    }
+    return {
+        "log_lik": ll,
+        "ok": ok,
+        "gamma": gamma,
+        "pairs": pairs,
+        "tri": tri,
+        "first": first,
+        "last": last,
+        "info": info,
+    }
