@@ -720,6 +720,9 @@ def _long_fb(tb: _NumbaTables, log_obs: torch.Tensor, lens: np.ndarray, keep_pai
             keep_pairs=keep_pairs,
         )
         ok = r["ok"]
+        if idx.size == B and ok.all():  # every sequence certified: no copies
+            fields = ("log_lik", "gamma", "pairs", "tri", "first", "last")
+            return _NumbaFB(*(r[k] for k in fields), np.zeros(B, dtype=np.bool_))
         good = idx[ok]
         ll[good], gamma[good], tri[good] = r["log_lik"][ok], r["gamma"][ok], r["tri"][ok]
         first[good], last[good] = r["first"][ok], r["last"][ok]

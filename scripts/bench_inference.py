@@ -794,9 +794,9 @@ def long_run_section(args, log) -> str:
     """B = 1 long runs against a batch: ns per frame of the forward and posteriors
     recursions (``inference.forward`` / ``inference.posteriors`` on precomputed float32
     log-densities, N = 10, D = 4) at B = 1 and T in LONG_RUNS against B = 512, T = 1,000,
-    interleaved round-robin; left-right, and ergodic for the forward (its posteriors at
-    B = 1 are not in the table: the exact path takes seconds a call). Then the forward's
-    parts (``kernels_long.chunked_forward``) and the posteriors' kernels at B = 1."""
+    interleaved round-robin; left-right and ergodic. Then the B = 1 forward's parts
+    (``kernels_long.chunked_forward``) and the B = 1 posteriors' parts
+    (``kernels_long.chunked_posteriors``)."""
     from hmm2torch import inference
 
     n, dim = 10, 4
@@ -820,8 +820,7 @@ def long_run_section(args, log) -> str:
     fns = {}
     for key, (params, lo, lt) in inputs.items():
         fns[(key, "forward")] = lambda p=params, o=lo, ln=lt: inference.forward(p, o, ln)
-        if key[0] == "left_right" or key[1] > 1:
-            fns[(key, "posteriors")] = lambda p=params, o=lo, ln=lt: inference.posteriors(p, o, ln)
+        fns[(key, "posteriors")] = lambda p=params, o=lo, ln=lt: inference.posteriors(p, o, ln)
     times = _interleaved(fns, repeats)
     per_frame = {k: 1e9 * statistics.median(v) / (k[0][1] * k[0][2]) for k, v in times.items()}
     ref = runs[-1]
@@ -851,9 +850,7 @@ def long_run_section(args, log) -> str:
             )
     singles = [k for k in inputs if k[1] == 1]
     lines += ["", *_chunked_forward_breakdown(inputs, singles, repeats, log)]
-    if not args.quick:
-        lr = {k[1:]: v for k, v in inputs.items() if k[0] == "left_right"}
-        lines += ["", *_long_run_breakdown(models["left_right"], lr, [k for k in runs if k[0] == 1], repeats, log)]
+    lines += ["", *_chunked_posteriors_breakdown(inputs, singles, repeats, log)]
     return "\n".join(lines) + "\n"
 
 
@@ -910,84 +907,69 @@ def _chunked_forward_breakdown(inputs: dict, keys: list, repeats: int, log) -> l
     return lines
 
 
-def _long_run_breakdown(model, inputs, keys, repeats, log) -> list[str]:
-    """ns per frame of each kernel of the B = 1 runs, interleaved round-robin: the densities,
-    the forward (single-sequence kernel), and the posteriors' parts: exact forward storing its
-    chart, exact backward, the posteriors from both charts (serial and in parallel blocks),
-    the two passes as concurrent tasks, and the fused one-thread exact path."""
-    from hmm2torch import inference, kernels
+def _chunked_posteriors_breakdown(inputs: dict, keys: list, repeats: int, log) -> list[str]:
+    """The B = 1 posteriors' parts (``kernels_long.chunked_posteriors``, medians over
+    ``repeats`` calls): the forward boundaries (the chunked forward), the backward boundaries
+    (first pass and re-runs), the lane forward-backward over the chunks between their exact
+    messages, the assembly."""
+    from hmm2torch import inference, kernels, kernels_long
 
-    fns = {}
+    lines = [
+        "Posteriors at B=1 by part (`kernels_long.chunked_posteriors`; ns per frame of the sequence, median): "
+        "forward boundaries (the chunked forward), backward boundaries (first pass, re-runs), "
+        "lane forward-backward over the chunks, assembly.",
+        "",
+        "| structure | T | forward boundaries | backward first pass | backward re-runs | lane posteriors | assembly "
+        "| backward rounds | backward re-run frames median / max | re-run share of frames | certified |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    names = ("forward boundaries", "backward first pass", "backward re-runs", "lane posteriors", "assembly")
     for key in keys:
         params, lo, lt = inputs[key]
         tb = inference._tables(params)
         obs = inference._obs(lo)
         lens = lt.numpy().astype(np.int64)
-        B, T, N = obs.shape
-        P, K = tb.pair_i.shape[0], tb.dst.shape[0]
-        todo = np.ones(B, dtype=np.bool_)
-        alpha, beta = np.full((B, T, P), -np.inf), np.full((B, T, P), -np.inf)
-        offset, bshift, ll = np.zeros((B, T)), np.zeros((B, T)), np.zeros(B)
-        x = torch.as_tensor(sample(model, B, T, seed=1)[0])
-
-        def combine(kernel, obs=obs, lens=lens, ll=ll, alpha=alpha, beta=beta, bshift=bshift, tb=tb, T=T):
-            out = (np.zeros((1, T, N)), np.zeros((1, T, P)), np.zeros((4, K)))
-            kernel(
+        cuts = kernels_long.default_cuts(lens)
+        parts = {name: [] for name in names}
+        for _ in range(max(1, repeats) + 1):
+            r = kernels_long.chunked_posteriors(
                 obs,
                 lens,
-                ll,
-                alpha,
-                beta,
-                bshift,
+                cuts,
+                tb.log_start,
+                tb.log_end1,
+                tb.t1_pairs,
+                tb.end2_pairs,
                 tb.pair_i,
                 tb.pair_j,
+                tb.src_by_dst,
+                tb.a_by_dst,
+                tb.dst_ptr,
                 tb.dst,
-                tb.log_a,
+                tb.a_src,
                 tb.src_ptr,
-                -(-(T - 1) // 4),
-                *out,
+                tb.growth,
+                kernels.LAYOUT_TINY,
+                kernels.launch,
             )
-
-        runner = Hmm2torchRunner(model, x.numpy(), lens, "cpu")
-        parts = {
-            "densities": lambda r=runner: r.model.emission.log_prob(r.x),
-            "forward": lambda p=params, o=lo, ln=lt: inference.forward(p, o, ln),
-            "exact forward (store)": lambda tb=tb, o=obs, ln=lens, a=alpha, f=offset, td=todo: (
-                kernels.forward_exact.serial(o, ln, td, *tb.log_space(), a, f, True)
-            ),
-            "exact backward": lambda tb=tb, o=obs, ln=lens, b=beta, s=bshift, td=todo: kernels.backward_exact(
-                o, ln, td, tb.end2_pairs, tb.pair_j, tb.dst, tb.log_a, tb.src_ptr, b, s
-            ),
-            "combination (1 thread)": lambda c=combine: c(kernels.combine_blocks.serial),
-            "combination (blocks)": lambda c=combine: c(kernels.combine_blocks),
-            "two-task posteriors": lambda tb=tb, o=lo, ln=lens: inference._split_fb(tb, o, ln),
-            "fused exact posteriors (1 thread)": lambda tb=tb, o=lo, ln=lens: inference._exact_fb(tb, o, ln),
-        }
-        for name, f in parts.items():
-            fns[(key, name)] = f
-        kernels.forward_backward_tasks(
-            obs, lens, todo, *tb.log_space(), tb.dst, tb.log_a, tb.src_ptr, alpha, offset, beta, bshift, ll
+            sec = dict(r["info"]["seconds"], **r["info"]["backward"]["seconds"])
+            for name in names:
+                parts[name].append(sec[name])
+        T = int(lens.sum())
+        ns = {name: 1e9 * statistics.median(v[1:]) / T for name, v in parts.items()}
+        binfo = r["info"]["backward"]
+        rf = binfo["rerun_frames"]
+        lines.append(
+            f"| {key[0]} | {key[2]} | "
+            + " | ".join(f"{ns[n]:.0f}" for n in names)
+            + f" | {binfo['rounds']} | {int(np.median(rf)) if rf.size else 0} / {int(rf.max()) if rf.size else 0} | "
+            f"{rf.sum() / T:.2f} | {'yes' if r['ok'].all() else 'no (exact fallback)'} |"
         )
-    times = {k: [] for k in fns}
-    with torch.no_grad():
-        for f in fns.values():
-            f()
-        for _ in range(max(1, repeats)):
-            for k, f in fns.items():
-                t0 = time.perf_counter()
-                f()
-                times[k].append(time.perf_counter() - t0)
-    names = list(dict.fromkeys(k[1] for k in fns))
-    lines = [
-        f"Per kernel at B=1, ns per frame (median, interleaved; 1-min load average {_loadavg():.1f}):",
-        "",
-        "| T | " + " | ".join(names) + " |",
-        "|---:|" + "---:|" * len(names),
-    ]
-    for key in keys:
-        cells = [f"{1e9 * statistics.median(times[(key, n)]) / key[1]:.0f}" for n in names]
-        lines.append(f"| {key[1]} | " + " | ".join(cells) + " |")
-        log(f"  breakdown T{key[1]}: " + ", ".join(f"{n} {c}" for n, c in zip(names, cells)))
+        log(
+            f"  chunked posteriors {key[0]} T{key[2]}: "
+            + ", ".join(f"{k} {v:.0f}" for k, v in ns.items())
+            + " ns/frame"
+        )
     return lines
 
 

@@ -131,8 +131,9 @@ def test_boundary_at_every_position():
 
 @pytest.mark.parametrize("topo", ["left_right", "ergodic"])
 def test_public_posteriors_take_the_chunked_path(topo, monkeypatch):
-    """``inference.posteriors`` at B = 1 and ragged B = 3 above LONG_RUN goes through the
-    chunked kernels and equals the torch recursion (every field of ``Posteriors``)."""
+    """``inference.posteriors`` and ``inference.expected_counts`` at B = 1 and ragged B = 3
+    (a one-frame sequence among them) above LONG_RUN go through the chunked kernels and equal
+    the torch recursion (every field of ``Posteriors`` and ``ExpectedCounts``)."""
     rng = _rng("public", topo)
     model = _model(rng, topo, "final", False, N=3)
     monkeypatch.setattr(inf, "LONG_RUN", 200)
@@ -148,23 +149,34 @@ def test_public_posteriors_take_the_chunked_path(topo, monkeypatch):
             np.testing.assert_allclose(getattr(got, name).numpy(), getattr(ref, name).numpy(), **TOL, err_msg=name)
         for name in ("trans1_counts", "end1_counts", "end2_counts"):
             np.testing.assert_allclose(getattr(got, name).numpy(), getattr(ref, name).numpy(), **TOL, err_msg=name)
-    assert len(calls) == 2
+        got_e = inf.expected_counts(p, lo, lens, backend="numba")  # the E-step's statistics
+        ref_e = inf.expected_counts(p, lo, lens, backend="torch")
+        for a, b in zip(got_e[:-1], ref_e[:-1]):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-10, atol=1e-9)
+    assert len(calls) == 4
 
 
 def test_extreme_range_is_flagged_and_public_call_exact():
-    """Data scaled x40 (log-densities of thousands): the chunked kernels must not certify a
-    wrong answer, and the public call then equals the exact kernels."""
+    """Densities scaled far beyond the float range (frame maxima collapse in the mantissa
+    charts): the chunked kernels flag the sequences, and the public path's fallback equals the
+    exact kernels and the torch recursion."""
     rng = _rng("extreme")
-    model = _model(rng, "ergodic", "free", False, N=3)
-    p, lo = _inputs(model, 1, 300, seed=5, scale=40.0)
-    cuts = [np.array([0, 60, 120, 180, 240], dtype=np.int64)]
-    r = _chunked(p, lo, [300], cuts)
-    ex = _exact(p, lo, [300])
-    if r["ok"][0]:
-        _check(r, ex, [0], [300])
-    got = inf._long_fb(inf._tables(p), lo, np.array([300]), True, cuts=cuts)
-    np.testing.assert_allclose(got.gamma[0], ex.gamma[0], **TOL)
-    np.testing.assert_allclose(got.tri[0], ex.tri[0], rtol=1e-10, atol=1e-9)
+    model = random_model(rng, 6, n_features=2, topology="left_right")
+    p, lo = _inputs(model, 2, 2000, seed=3, scale=40.0)
+    lengths = np.array([2000, 1500])
+    cuts = kernels_long.default_cuts(lengths)
+    r = _chunked(p, lo, lengths, cuts)
+    assert not r["ok"].all()
+    ex = _exact(p, lo, lengths)
+    got = inf._long_fb(inf._tables(p), lo, lengths, True, cuts=cuts)
+    assert got.redone[~r["ok"]].all()
+    for b in range(2):
+        np.testing.assert_allclose(got.gamma[b], ex.gamma[b], **TOL)
+        np.testing.assert_allclose(got.pairs[b], ex.pairs[b], **TOL)
+        np.testing.assert_allclose(got.tri[b], ex.tri[b], rtol=1e-10, atol=1e-9)
+    ref = inf.posteriors(p, lo, torch.from_numpy(lengths), backend="torch")
+    np.testing.assert_allclose(got.log_lik, ref.log_lik.numpy(), rtol=1e-12)
+    np.testing.assert_allclose(got.gamma, ref.state_posteriors.numpy(), **TOL)
 
 
 def test_impossible_sequences():
