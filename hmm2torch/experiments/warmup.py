@@ -6,7 +6,9 @@ synthetic frames of their size and dtype, every operation the job's first EM ite
 validation, embedded passes and decoding call: the initialisation and one iteration
 (``fit``), the E-step as the Lightning EM module runs it (``accumulate``), the log-likelihood, the embedded statistics and the network's
 Viterbi. Each runs on one sequence and on ``2 * LANES`` sequences (the exact per-sequence
-kernels and the lane kernels), once with every kernel on its serial twin and, when numba runs
+kernels and the lane kernels), and the EM iteration and the log-likelihood once more on one
+sequence of a few time chunks with ``inference.LONG_RUN`` lowered to its length (the
+time-chunked kernels of long runs), once with every kernel on its serial twin and, when numba runs
 several threads and the job's largest call can reach the parallel kernels' threshold
 (``numba_jit.SERIAL_WORK``, estimated from the job's frame count), once with every kernel
 parallel (``SERIAL_WORK`` set to 0 and back), so that whichever the job's sizes pick is ready.
@@ -145,8 +147,32 @@ def _run_once(
             _em_iteration(model, x, lengths, options)
         with torch.no_grad():
             model.log_likelihood(x, lengths, missing=missing)
+    with _long_run(_LONG_WARM_UP):  # the time-chunked kernels of few long sequences
+        x = _frames(lead, 1, _LONG_WARM_UP, missing, gen)
+        lengths = torch.full((1,), _LONG_WARM_UP, dtype=torch.long)
+        model = copy.deepcopy(lead)
+        if options is not None:
+            _em_iteration(model, x, lengths, options)
+        with torch.no_grad():
+            model.log_likelihood(x, lengths, missing=missing)
     if decode is not None:
         _decode_once(models, names, em, missing, decode, length, gen)
+
+
+_LONG_WARM_UP = 2 * 32 * 128  # frames: two groups of LANES (32) 128-frame chunks, so the threads run too
+
+
+@contextlib.contextmanager
+def _long_run(frames: int) -> Iterator[None]:
+    """Sequences of ``frames`` frames take the long-run path (``inference.LONG_RUN`` lowered)."""
+    from .. import inference
+
+    old = inference.LONG_RUN
+    inference.LONG_RUN = frames
+    try:
+        yield
+    finally:
+        inference.LONG_RUN = old
 
 
 def _decode_once(
