@@ -12,8 +12,10 @@ own, used for the factors only); ``pair`` trains
 one model per (situation, fault) pair on its own segments. The fault entry penalty, the
 alarm's ``min_frames`` and, where several are given, the factor variance floor and the side-exit
 probability (``side_exits``) are chosen on validation runs (simulated beside the training runs, never
-the test runs): the most detections among the points with at most ``--max-false`` false alarms
-per 10 clean validation runs; the test runs are decoded once, at that point.
+the test runs): among the points with at most ``--max-false`` false alarms per 10 clean
+validation runs, the highest share of faults detected less the false alarms per clean run (``--val-fraction``: the share of validation runs with a fault), ties to fewer
+wrong alarms, the larger ``min_frames``, then the more negative penalty (the more conservative
+alarm); the test runs are decoded once, at that point.
 
     python scripts/fault_detection.py --seeds 0 1 2 3 4
 """
@@ -135,7 +137,8 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "val": [f"train_{i:03d}" for i in range(n_fit, n_train)],
     }
     faulty = ids["fit"][: int(round(args.train_fraction * n_fit))]
-    faulty += ids["val"][: int(round(args.fraction * args.n_val))]
+    val_fraction = args.fraction if args.val_fraction is None else args.val_fraction
+    faulty += ids["val"][: int(round(val_fraction * args.n_val))]
     faulty += [f"test_{i:03d}" for i in range(int(round(args.fraction * args.n_test)))]
     faults = dict(
         enabled=True,
@@ -216,7 +219,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         for side in args.side_exit:  # a place may be left from any state: a fault starting inside
             places_here = {k: side_exits(copy.deepcopy(m), side) if side > 0 else m for k, m in models.items()}
             for floor in args.factor_var_floor:  # the same factor set (their means) for every floor
-                factors = fit_fault_factors(factor_runs, pipe, kinds=args.kinds, var_floor=floor)
+                factors = fit_fault_factors(
+                    factor_runs, pipe, kinds=args.kinds, var_floor=floor, shift_kinds=args.shift_kinds
+                )
                 pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
                 by_floor[(side, floor)] = {**places_here, **pair_models}
         models = next(iter(by_floor.values()))
@@ -251,7 +256,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 c = out["counts"][m]
                 val_rows.append((floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
                 ok = false_per_10(c) <= args.max_false
-                key = (ok, c["detected"] if ok else -false_per_10(c), -c["wrong"], -m, penalty)
+                # detections share less false alarms per clean run; ties: the more conservative alarm
+                score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
+                key = (ok, score if ok else -false_per_10(c), -c["wrong"], m, -penalty)
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:
@@ -308,6 +315,12 @@ def main() -> None:
     p.add_argument("--n-test", type=int, default=20)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--fraction", type=float, default=0.5, help="share of the validation and test runs with a fault")
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=None,
+        help="share of the validation runs with a fault (default: --fraction)",
+    )
     p.add_argument("--train-fraction", type=float, default=1.0, help="share of the training runs with a fault")
     p.add_argument("--kinds", nargs="+", default=["stuck", "dead", "wheel_stuck", "wheel_broken"])
     p.add_argument("--sensors", nargs="+", default=["roll", "pitch", "current_lf", "current_rm"])
@@ -330,6 +343,12 @@ def main() -> None:
         nargs="+",
         default=[0.0],
         help="probability of leaving a situation model from a state without an exit (0: off); several: chosen on validation",
+    )
+    p.add_argument(
+        "--shift-kinds",
+        nargs="+",
+        default=[],
+        help="fault kinds whose factor also shifts every other feature column (e.g. the wheel faults)",
     )
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-components", type=int, default=1)

@@ -25,7 +25,7 @@ from __future__ import annotations
 import copy
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -223,7 +223,10 @@ def sensor_columns(pipeline, n_inputs: int, sensor: int, n_frames: int = 32) -> 
 @dataclass
 class FaultFactor:
     """The density of feature ``columns`` while ``sensor`` is in fault ``kind``: independent
-    Gaussians, ``mean`` and ``var`` (C,), fitted on ``n_frames`` faulty training frames."""
+    Gaussians, ``mean`` and ``var`` (C,), fitted on ``n_frames`` faulty training frames.
+    ``shift_columns`` (S,): other columns the fault moves (a stalled wheel loads the other
+    wheels): the place's means there move by ``shift`` (S,) and its variances scale by
+    ``var_scale`` (S,); empty: the place's density there is kept."""
 
     kind: str
     sensor: str
@@ -231,6 +234,9 @@ class FaultFactor:
     mean: np.ndarray
     var: np.ndarray
     n_frames: int
+    shift_columns: list[int] = field(default_factory=list)
+    shift: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    var_scale: np.ndarray = field(default_factory=lambda: np.ones(0))
 
 
 def fit_fault_factors(
@@ -240,13 +246,18 @@ def fit_fault_factors(
     var_floor: float = 1e-3,
     skip_frames: int = 2,
     min_frames: int = 10,
+    shift_kinds: Sequence[str] = (),
 ) -> dict[tuple[str, str], FaultFactor]:
     """(kind, sensor) -> its :class:`FaultFactor`, fitted on the frames of every fault of
     ``kinds`` in ``runs`` (their ``meta["faults"]`` truth), pooled over places; the first
     ``skip_frames`` frames of each fault (features still reaching back before the onset) are
     left out; a class with fewer than ``min_frames`` frames gets no factor. The columns: those
     that depend on the sensor (:func:`sensor_columns`), for :data:`LEVEL_FREE_FAULTS` only those
-    that do not depend on its level. ``var_floor``: the smallest variance (feature units)."""
+    that do not depend on its level. ``var_floor``: the smallest variance (feature units).
+    ``shift_kinds``: faults of these kinds also move every other column (``shift_columns``): by
+    the mean of their faulty frames minus the mean of the clean frames of ``runs`` (frames in no
+    fault of ``kinds``, from ``skip_frames`` on), their variances scaled by the ratio of the
+    faulty frames' variance to the clean frames' (at least 1)."""
     if not (isinstance(var_floor, (int, float)) and var_floor > 0 and math.isfinite(var_floor)):
         raise ValueError(f"var_floor: expected a positive number, got {var_floor!r}")
     for name, v in (("skip_frames", skip_frames), ("min_frames", min_frames)):
@@ -254,19 +265,32 @@ def fit_fault_factors(
             raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
     if getattr(pipeline, "resample_step", None):
         raise ValueError("pipeline: a resampling pipeline has no frame-by-frame fault truth")
+    unknown = sorted(set(shift_kinds) - set(EVENT_FAULTS))
+    if unknown:
+        raise ValueError(f"shift_kinds: {unknown} are not event faults {list(EVENT_FAULTS)}")
     frames: dict[tuple[str, str], list[np.ndarray]] = {}
+    clean: list[np.ndarray] = []
     names: list[str] = []
     for run in runs:
         feats = None
+        in_fault = np.zeros(run.n_frames, dtype=bool)
         for f in run.meta.get("faults", []):
             if f.get("kind") not in kinds:
                 continue
             if feats is None:
                 x, _ = pipeline.transform_run(run)
                 feats, names = x.numpy().astype(np.float64), list(run.sensor_names)
+            in_fault[max(0, int(f["start"])) : int(f["end"])] = True
             a, b = int(f["start"]) + skip_frames, min(int(f["end"]), feats.shape[0])
             if b > a:
                 frames.setdefault((str(f["kind"]), str(f["sensor"])), []).append(feats[a:b])
+        if shift_kinds:
+            if feats is None:
+                x, _ = pipeline.transform_run(run)
+                feats, names = x.numpy().astype(np.float64), list(run.sensor_names)
+            clean.append(feats[skip_frames:][~in_fault[skip_frames : feats.shape[0]]])
+    ref = np.concatenate(clean) if clean else np.zeros((0, 0))
+    ref = ref[np.isfinite(ref).all(axis=1)] if ref.size else ref
     out: dict[tuple[str, str], FaultFactor] = {}
     for (kind, sensor), parts in frames.items():
         x = np.concatenate(parts)
@@ -279,9 +303,16 @@ def fit_fault_factors(
         if not cols:
             continue
         sub = x[:, cols]
-        out[(kind, sensor)] = FaultFactor(
-            kind, sensor, cols, sub.mean(axis=0), np.maximum(sub.var(axis=0), var_floor), int(x.shape[0])
-        )
+        fac = FaultFactor(kind, sensor, cols, sub.mean(axis=0), np.maximum(sub.var(axis=0), var_floor), int(x.shape[0]))
+        if kind in shift_kinds:
+            if ref.shape[0] < 2:
+                raise ValueError(f"runs: shift_kinds need clean frames, found {ref.shape[0]}")
+            others = [c for c in range(x.shape[1]) if c not in cols]
+            clean_var = np.maximum(ref[:, others].var(axis=0), var_floor)
+            fac.shift_columns = others
+            fac.shift = x[:, others].mean(axis=0) - ref[:, others].mean(axis=0)
+            fac.var_scale = np.maximum(np.maximum(x[:, others].var(axis=0), var_floor) / clean_var, 1.0)
+        out[(kind, sensor)] = fac
     return out
 
 
@@ -350,21 +381,29 @@ def fault_factor_models(
     """Pair label -> the pair's model for every place of ``place_models`` and every factor: a
     copy of the place model whose emission, in every state and component, has the factor's
     mean and variance on the factor's columns (diagonal Gaussian mixtures: the density is then
-    exactly the place's marginal over the other columns times the factor's density).
-    ``anywhere``: the pair models are enterable in every state (:func:`enter_anywhere`)."""
+    exactly the place's marginal over the other columns times the factor's density); on the
+    factor's ``shift_columns`` the place's means move by its ``shift`` and its variances scale
+    by its ``var_scale``. ``anywhere``: the pair models are enterable in every state (:func:`enter_anywhere`)."""
     out: dict[str, HMM2] = {}
     for place, model in place_models.items():
         em = model.emission
         if not isinstance(em, GaussianMixture) or em.covariance_type != "diag":
             raise ValueError(f"place_models: {place!r} needs a diagonal GaussianMixture emission for fault factors")
         for (kind, sensor), fac in factors.items():
-            if max(fac.columns) >= em.n_features:
-                raise ValueError(f"factors: ({kind}, {sensor}) columns {fac.columns} beyond {em.n_features} features")
+            if max([*fac.columns, *fac.shift_columns]) >= em.n_features:
+                raise ValueError(
+                    f"factors: ({kind}, {sensor}) columns {fac.columns + list(fac.shift_columns)} "
+                    f"beyond {em.n_features} features"
+                )
             pair = copy.deepcopy(model)
             cols = torch.as_tensor(fac.columns)
             with torch.no_grad():
                 pair.emission.means[:, :, cols] = torch.as_tensor(fac.mean, dtype=em.means.dtype)
                 pair.emission.log_var[:, :, cols] = torch.as_tensor(np.log(fac.var), dtype=em.log_var.dtype)
+                if len(fac.shift_columns):
+                    sc = torch.as_tensor(fac.shift_columns)
+                    pair.emission.means[:, :, sc] += torch.as_tensor(fac.shift, dtype=em.means.dtype)
+                    pair.emission.log_var[:, :, sc] += torch.as_tensor(np.log(fac.var_scale), dtype=em.log_var.dtype)
             if anywhere:
                 enter_anywhere(pair)
             out[fault_label(place, kind, sensor)] = pair

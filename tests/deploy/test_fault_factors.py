@@ -207,3 +207,67 @@ def test_side_exits_against_path_enumeration(seed):
         np.testing.assert_allclose(left.log_likelihood(x[None, :T]).detach().item(), want, rtol=1e-10)
     with pytest.raises(ValueError, match="^prob"):
         side_exits(copy.deepcopy(model), 1.0)
+
+
+def test_shift_kinds_move_the_other_columns_by_the_faulty_less_clean_moments():
+    runs = _runs(n=4)
+    runs[3].meta["faults"] = []  # a clean run: its frames are clean frames too
+    pipe = _pipe(runs)
+    facs = fit_fault_factors(
+        runs, pipe, kinds=("stuck", "dead"), var_floor=1e-6, skip_frames=2, min_frames=5, shift_kinds=("dead",)
+    )
+    assert facs[("stuck", "s1")].shift_columns == []  # not a shift kind: the place's density kept
+    d = facs[("dead", "s2")]
+    feats = [pipe.transform_run(r)[0].numpy().astype(np.float64) for r in runs]
+    dead = np.concatenate([f[62:] for f in feats[:3]])
+    clean_rows = []
+    for i, f in enumerate(feats):  # frames in no fault, from skip_frames on
+        for t in range(2, f.shape[0]):
+            if i == 3 or not (10 + i <= t < 40 + i or t >= 60):
+                clean_rows.append(f[t])
+    clean = np.array(clean_rows)
+    others = [0, 1, 3, 4]
+    assert d.shift_columns == others
+    np.testing.assert_allclose(d.shift, dead[:, others].mean(0) - clean[:, others].mean(0), rtol=1e-10, atol=1e-12)
+    ratio = np.maximum(dead[:, others].var(0), 1e-6) / np.maximum(clean[:, others].var(0), 1e-6)
+    np.testing.assert_allclose(d.var_scale, np.maximum(ratio, 1.0), rtol=1e-10)
+    assert (d.var_scale >= 1.0).all()
+    with pytest.raises(ValueError, match="^shift_kinds"):
+        fit_fault_factors(runs, pipe, shift_kinds=("spike",))
+
+
+def test_shifted_pair_density_against_brute_force():
+    place = _place_model()
+    fac = FaultFactor(
+        "wheel_stuck",
+        "s1",
+        [1],
+        np.array([0.5]),
+        np.array([0.05]),
+        10,
+        [0, 3],
+        np.array([1.5, -0.7]),
+        np.array([2.0, 1.0]),
+    )
+    pair = fault_factor_models({"a": place}, {("wheel_stuck", "s1"): fac})[fault_label("a", "wheel_stuck", "s1")]
+    x = torch.randn(6, 4, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    got = pair.emission.log_prob(x).detach().numpy()
+    em = place.emission
+    w = torch.log_softmax(em.weight_logits, -1).detach().numpy()
+    mu, var = em.means.detach().numpy(), em.log_var.exp().detach().numpy()
+    xn = x.numpy()
+    want = np.empty((6, 3))
+    for t in range(6):
+        for n in range(3):
+            comp = []
+            for m in range(2):
+                lp = w[n, m] + _log_normal(xn[t, 2], mu[n, m, 2], var[n, m, 2])
+                for i, d in enumerate(fac.shift_columns):
+                    lp += _log_normal(xn[t, d], mu[n, m, d] + fac.shift[i], var[n, m, d] * fac.var_scale[i])
+                comp.append(lp)
+            want[t, n] = np.logaddexp.reduce(comp) + _log_normal(xn[t, 1], 0.5, 0.05)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(place.emission.means.detach().numpy(), mu)  # the place untouched
+    bad = FaultFactor("dead", "s0", [0], np.zeros(1), np.ones(1), 5, [4], np.zeros(1), np.ones(1))
+    with pytest.raises(ValueError, match="^factors"):
+        fault_factor_models({"a": place}, {("dead", "s0"): bad})
