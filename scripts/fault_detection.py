@@ -10,12 +10,14 @@ training frames of that fault, pooled over situations (``fault_factor_models``; 
 and ``--factor-runs`` more simulated faulty training runs with two faults each, a seed of their
 own, used for the factors only); ``pair`` trains
 one model per (situation, fault) pair on its own segments. The fault entry penalty, the
-alarm's ``min_frames`` and, where several are given, the factor variance floor and the side-exit
-probability (``side_exits``) are chosen on validation runs (simulated beside the training runs, never
-the test runs): among the points with at most ``--max-false`` false alarms per 10 clean
-validation runs, the highest share of faults detected less the false alarms per clean run (``--val-fraction``: the share of validation runs with a fault), ties to fewer
-wrong alarms, the larger ``min_frames``, then the more negative penalty (the more conservative
-alarm); the test runs are decoded once, at that point.
+alarm's ``min_frames`` and, where several are given, the factor variance floor, the side-exit
+probability (``side_exits``) and whether the ``--shift-kinds`` factors shift the other columns
+(``--shift``) are chosen on validation runs (simulated beside the training runs, never the test
+runs; ``--val-fraction`` of them with a fault): among the points with at most ``--max-false``
+false alarms per 10 clean validation runs, the highest share of faults detected less the false
+alarms per clean run; ties to fewer wrong alarms, the larger ``min_frames``, the more negative
+penalty (the more conservative alarm), then the first floor, side exit and ``--shift`` given;
+the test runs are decoded once, at that point.
 
     python scripts/fault_detection.py --seeds 0 1 2 3 4
 """
@@ -219,11 +221,16 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         for side in args.side_exit:  # a place may be left from any state: a fault starting inside
             places_here = {k: side_exits(copy.deepcopy(m), side) if side > 0 else m for k, m in models.items()}
             for floor in args.factor_var_floor:  # the same factor set (their means) for every floor
-                factors = fit_fault_factors(
-                    factor_runs, pipe, kinds=args.kinds, var_floor=floor, shift_kinds=args.shift_kinds
-                )
-                pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
-                by_floor[(side, floor)] = {**places_here, **pair_models}
+                for shift in args.shift:  # in the order given: ties on validation go to the first
+                    factors = fit_fault_factors(
+                        factor_runs,
+                        pipe,
+                        kinds=args.kinds,
+                        var_floor=floor,
+                        shift_kinds=args.shift_kinds if shift == "on" else (),
+                    )
+                    pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
+                    by_floor[(side, floor, shift)] = {**places_here, **pair_models}
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
@@ -265,7 +272,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 print("\n".join(f"  val {line}" for line in out["lines"]))
                 acc = out["acc"]
                 print(
-                    f"seed {seed} val: side_exit, floor {floor} penalty {penalty}: frame acc. faulty "
+                    f"seed {seed} val: side_exit, floor, shift {floor} penalty {penalty}: frame acc. faulty "
                     f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
                     flush=True,
                 )
@@ -273,13 +280,15 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.verbose or args.validation_only:
         for r in val_rows:
             print(
-                f"seed {seed} val: side_exit, floor {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
+                f"seed {seed} val: side_exit, floor, shift {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
                 f"{r[5]:.1f} false/10 clean, {r[6]} wrong",
                 flush=True,
             )
     if args.validation_only:
-        print(f"seed {seed} chosen on validation: side_exit, floor {floor} penalty {penalty} min_frames {min_frames}")
-        return {"seed": seed, "penalty": penalty, "min_frames": min_frames, "side_exit, var_floor": floor}
+        print(
+            f"seed {seed} chosen on validation: side_exit, floor, shift {floor} penalty {penalty} min_frames {min_frames}"
+        )
+        return {"seed": seed, "penalty": penalty, "min_frames": min_frames, "side_exit, var_floor, shift": floor}
     test_runs = corpus.split_runs("test")
     rec = recogniser(penalty, floor)
     out = decode_runs(rec, test_runs, [min_frames], fp, window, args.max_lag, args.kinds, args.first_frame)
@@ -291,7 +300,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "seed": seed,
         "factors": n_factors,
         "penalty": penalty,
-        "side_exit, var_floor": floor,
+        "side_exit, var_floor, shift": floor,
         "min_frames": min_frames,
         "faults": c["faults"],
         "detected": c["detected"],
@@ -349,6 +358,13 @@ def main() -> None:
         nargs="+",
         default=[],
         help="fault kinds whose factor also shifts every other feature column (e.g. the wheel faults)",
+    )
+    p.add_argument(
+        "--shift",
+        nargs="+",
+        choices=["off", "on"],
+        default=["off"],
+        help="--shift-kinds factors shift the other columns (on) or not (off); both: chosen on validation",
     )
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-components", type=int, default=1)
