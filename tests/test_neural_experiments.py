@@ -239,3 +239,53 @@ def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
         choose_hybrid_point(cfg(decoder_grid=[]), None, None, [], "t")
     with pytest.raises(ValueError, match="point_criterion"):
         choose_hybrid_point(cfg(point_criterion="words"), None, None, [], "t")
+
+
+@pytest.mark.parametrize("refit_from", ["trained", "scratch"])
+def test_wall_following_refit_from_scratch_normalises_on_the_whole_training_part(tmp_path, refit_from):
+    """A scratch refit builds a new network on the whole training part: its input statistics are
+    those of all training frames (the job's Normalize makes the raw features' mean 0 there), and it
+    trains the chosen number of epochs; the default refit keeps the fit part's statistics."""
+    import torch
+    from omegaconf import OmegaConf, open_dict
+    from hmm2torch.experiments.hybrid import run_hybrid as run
+
+    csv = tmp_path / "wf.csv"
+    _write_wall_following(csv)
+    over = ["experiment=wall_following_hybrid", *TINY, "hybrid.emission.n_bins=2", f"corpus.path={csv}"]
+    over += ["hybrid.sequence=null", f"hybrid.refit_from={refit_from}"]
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=over)
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path)
+    OmegaConf.resolve(cfg)
+    run(cfg)
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    hist, ckpt = next(iter(summ["training"].values())), next(iter(summ["checkpoints"].values()))
+    chosen = max(r["best_epoch"] for r in hist["frame_rounds"]) + 1
+    assert [r["epochs_run"] for r in hist["refit_rounds"]] == [chosen]
+    mean = torch.load(ckpt, weights_only=True)["emission"]["state_dict"]["input_mean"][:24]
+    whole_part = bool(mean.abs().max() < 1e-5)
+    assert whole_part == (refit_from == "scratch")
+
+
+def test_hybrid_refit_and_schedule_refuse_bad_values(tmp_path):
+    import torch
+    from omegaconf import OmegaConf, open_dict
+    from hmm2torch.experiments.hybrid import run_hybrid as run
+    from hmm2torch.neural import build_neural_emission
+    from hmm2torch.training.hybrid import train_frames
+
+    em = build_neural_emission(2, 3, hidden=4)
+    with pytest.raises(ValueError, match="schedule_epochs"):
+        train_frames(em, [torch.randn(20, 3)], [torch.zeros(20, dtype=torch.long)], max_epochs=3, schedule_epochs=2)
+    csv = tmp_path / "wf.csv"
+    _write_wall_following(csv)
+    over = ["experiment=wall_following_hybrid", *TINY, f"corpus.path={csv}", "hybrid.refit_from=fresh"]
+    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+        cfg = compose("recognize", overrides=over)
+    with open_dict(cfg):
+        cfg.output_dir = str(tmp_path)
+    OmegaConf.resolve(cfg)
+    with pytest.raises(ValueError, match="hybrid.refit_from"):
+        run(cfg)

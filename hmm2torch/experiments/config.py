@@ -214,6 +214,9 @@ class HybridConfig:
     transition_iter: int = 3  # EM iterations of the transitions with the network fixed
     val_fraction: float = 0.2  # the end of the training part: early stopping, entry penalty, alpha
     refit: bool = True  # then retrain on the whole training part for the chosen epochs
+    # the refit's network: "trained" (the fit part's network trained on) or "scratch" (a new one,
+    # its normalisation and bins on the whole training part, trained for the chosen epochs)
+    refit_from: str = "trained"
     penalty_grid: List[float] = field(default_factory=lambda: [0.0])
     alpha_grid: List[float] = field(default_factory=lambda: [1.0])
     # frame labelling of the HMM2 systems, chosen with the point: viterbi and / or posterior

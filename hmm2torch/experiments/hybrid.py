@@ -21,7 +21,9 @@ or of the training run in time), never on the test part, by the protocol's opera
 accuracy; or frame accuracy first), and so is the frame decoder (``hybrid.decoder_grid``: the
 Viterbi path and / or the maximum-posterior-marginal labelling); with ``hybrid.refit`` the
 network and the forest are then retrained on the whole training part (the network for the chosen
-number of epochs). Frame accuracy and segment scores of every system go to a table, summary.json,
+number of epochs: by default the fit part's network trained on, with ``hybrid.refit_from:
+scratch`` a new network trained as the fit part's was, its normalisation and bins from the whole
+training part). Frame accuracy and segment scores of every system go to a table, summary.json,
 the job's TensorBoard logger and one safe checkpoint per track (``recognition.hybrid.save_hybrid``).
 
 Under ``trainer=ddp`` / ``slurm`` the network's frame and sequence training are shared out over
@@ -77,6 +79,8 @@ __all__ = ["HybridResult", "run_hybrid", "validation_corpus", "format_comparison
 log = logging.getLogger("hmm2torch.recognition")
 
 SYSTEMS = ("gaussian", "random_forest", "forest_hmm2", "hybrid")
+# the refit's network: the fit part's network trained on, or a new one trained from scratch
+REFIT_FROM = ("trained", "scratch")
 # the operating point of the hybrid systems: recognised - inserted, then frame accuracy (exact)
 HYBRID_POINT_TIES = ("frame_accuracy",)
 
@@ -301,6 +305,8 @@ class HybridTrack:
 def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir: str) -> HybridTrack:
     """The four systems of one track, trained and decoded on the test runs."""
     hybrid_cfg, hmm, em, seed = cfg.hybrid, cfg.hmm, cfg.em, cfg.seed
+    if hybrid_cfg.refit_from not in REFIT_FROM:
+        raise ValueError(f"hybrid.refit_from: expected one of {REFIT_FROM}, got {hybrid_cfg.refit_from!r}")
     tb_dir = os.path.join(out_dir, "tb", track)
     feats = data.features[track]
     timings = {"gaussian_s": 0.0, "forest_s": 0.0, "hybrid_train_s": 0.0, "hybrid_decode_s": 0.0}
@@ -387,25 +393,55 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         seed=seed,
         **train_kw,
     )
-    seq_history = []
+    seq_history, refit_rounds = [], []
     if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
         seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence", val_runs)
     point = choose_hybrid_point(cfg, hybrid_grammar, hm, val_runs, track)
     if hybrid_cfg.refit:
         epochs = max(1, max(h["best_epoch"] for h in rounds) + 1)
-        targets_all = align(hm, train_all)
-        shared.set_priors(state_counts(hm, targets_all))
         kw = {k: v for k, v in train_kw.items() if k not in ("max_epochs", "patience")}
-        train_frames(
-            shared,
-            [x for x, _ in train_all],
-            targets_all,
-            max_epochs=epochs,
-            log_dir=tb_dir,
-            name="refit",
-            seed=seed,
-            **kw,
-        )
+        if hybrid_cfg.refit_from == "scratch":
+            # a new network (the same draw), normalisation, bins, priors and transitions from the
+            # whole training part, trained as the fit part's network was (the same rounds and
+            # learning-rate schedule, stopped at the chosen epochs)
+            shared = _build_network_emission(hybrid_cfg, sum(sizes.values()), n_features)
+            hm = build_hybrid_models(
+                shared,
+                labels,
+                sizes,
+                topology=hmm.topology,
+                skip=hmm.skip,
+                init_from=gaussian if from_gaussian else None,
+            )
+            refit_rounds = frame_train(
+                hm,
+                train_all,
+                None,
+                n_rounds=hybrid_cfg.n_rounds,
+                initial=initial,
+                transition_iter=hybrid_cfg.transition_iter,
+                normalization=em.normalization,
+                log_dir=tb_dir,
+                seed=seed,
+                max_epochs=epochs,
+                schedule_epochs=max(epochs, int(train_kw.get("max_epochs", epochs))),
+                **kw,
+            )
+        else:
+            targets_all = align(hm, train_all)
+            shared.set_priors(state_counts(hm, targets_all))
+            refit_rounds = [
+                train_frames(
+                    shared,
+                    [x for x, _ in train_all],
+                    targets_all,
+                    max_epochs=epochs,
+                    log_dir=tb_dir,
+                    name="refit",
+                    seed=seed,
+                    **kw,
+                )
+            ]
         if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
             chosen = seq_history[-1].get("best_epoch") if seq_history else None  # validated: the chosen epochs
             seq_epochs = None if chosen is None else chosen + 1
@@ -441,7 +477,8 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             "pipeline": feats.pipeline.state_dict() if hasattr(feats.pipeline, "state_dict") else None,
         },
     )
-    return HybridTrack(hyps, sweeps, {"frame_rounds": rounds, "sequence": seq_history}, ckpt, timings)
+    history = {"frame_rounds": rounds, "sequence": seq_history, "refit_rounds": refit_rounds}
+    return HybridTrack(hyps, sweeps, history, ckpt, timings)
 
 
 def _table_row(system: str, track: str, table: ScoreTable, accuracy: float) -> dict:

@@ -371,6 +371,7 @@ class FrameModule(_lightning().LightningModule):
     def __init__(self, emission, lr: float = 3e-3, weight_decay: float = 1e-4, max_epochs: int = 100) -> None:
         super().__init__()
         self.emission = emission
+        # max_epochs: the length of the cosine learning-rate schedule
         self.lr, self.weight_decay, self.max_epochs = float(lr), float(weight_decay), int(max_epochs)
 
     def _step(self, batch, stage: str):
@@ -454,12 +455,15 @@ def train_frames(
     log_dir: str | None = None,
     name: str = "frames",
     seed: int = 0,
+    schedule_epochs: int | None = None,
 ) -> dict[str, Any]:
     """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
     when a validation split is given; the best epoch's weights are restored), where the job
     places its Trainers: ``batch_size`` chunks per step over all processes, each process its
     share (:class:`GlobalBatchShards`), so the result does not depend on the number of
-    processes. Returns best_epoch, best_val_loss, epochs_run."""
+    processes. schedule_epochs: the length of the cosine learning-rate schedule (default
+    ``max_epochs``; longer: the first ``max_epochs`` epochs of that schedule, as a run stopped
+    early trains). Returns best_epoch, best_val_loss, epochs_run."""
     from lightning.pytorch.callbacks import EarlyStopping
 
     margin = max(emission.left, emission.right)
@@ -478,7 +482,10 @@ def train_frames(
         from lightning.pytorch.loggers import TensorBoardLogger
 
         logger = TensorBoardLogger(log_dir, name=name, default_hp_metric=False)
-    module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=max_epochs)
+    if schedule_epochs is not None and int(schedule_epochs) < int(max_epochs):
+        raise ValueError(f"schedule_epochs: expected at least max_epochs ({max_epochs}), got {schedule_epochs}")
+    schedule = int(max_epochs if schedule_epochs is None else schedule_epochs)
+    module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=schedule)
     torch.manual_seed(int(seed))
     with quiet_lightning():
         # the logged values are already those of every process's frames; no validation split: no val loop
