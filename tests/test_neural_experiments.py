@@ -241,19 +241,22 @@ def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
         choose_hybrid_point(cfg(point_criterion="words"), None, None, [], "t")
 
 
-@pytest.mark.parametrize("refit_from", ["trained", "scratch"])
-def test_wall_following_refit_from_scratch_normalises_on_the_whole_training_part(tmp_path, refit_from):
-    """A scratch refit builds a new network on the whole training part: its input statistics are
-    those of all training frames (the job's Normalize makes the raw features' mean 0 there), and it
-    trains the chosen number of epochs; the default refit keeps the fit part's statistics."""
+@pytest.mark.parametrize("refit, refit_from", [(True, "trained"), (True, "scratch"), (False, "trained")])
+def test_wall_following_refit_trains_every_system_on_the_same_part(tmp_path, refit, refit_from):
+    """With hybrid.refit every system's test model trains on the whole training part (the
+    per-frame forest too), without it on the fit part. A scratch refit builds a new network
+    there: its input statistics are those of all training frames (the job's Normalize makes the
+    raw features' mean 0 there) and it trains the chosen number of epochs; the default refit
+    keeps the fit part's statistics."""
     import torch
     from omegaconf import OmegaConf, open_dict
     from hmm2torch.experiments.hybrid import run_hybrid as run
+    from hmm2torch.experiments.recognize import wall_following_corpus
 
     csv = tmp_path / "wf.csv"
     _write_wall_following(csv)
     over = ["experiment=wall_following_hybrid", *TINY, "hybrid.emission.n_bins=2", f"corpus.path={csv}"]
-    over += ["hybrid.sequence=null", f"hybrid.refit_from={refit_from}"]
+    over += ["hybrid.sequence=null", f"hybrid.refit={refit}", f"hybrid.refit_from={refit_from}"]
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=over)
     with open_dict(cfg):
@@ -262,11 +265,14 @@ def test_wall_following_refit_from_scratch_normalises_on_the_whole_training_part
     run(cfg)
     summ = json.loads((tmp_path / "summary.json").read_text())
     hist, ckpt = next(iter(summ["training"].values())), next(iter(summ["checkpoints"].values()))
+    sweep = next(iter(summ["validation_sweeps"].values()))
+    whole = wall_following_corpus(str(csv), train_fraction=0.6).split_runs("train")[0].n_frames
+    assert sweep["random_forest_train_frames"] == (whole if refit else round(0.8 * whole))
     chosen = max(r["best_epoch"] for r in hist["frame_rounds"]) + 1
-    assert [r["epochs_run"] for r in hist["refit_rounds"]] == [chosen]
+    assert [r["epochs_run"] for r in hist["refit_rounds"]] == ([chosen] if refit else [])
     mean = torch.load(ckpt, weights_only=True)["emission"]["state_dict"]["input_mean"][:24]
     whole_part = bool(mean.abs().max() < 1e-5)
-    assert whole_part == (refit_from == "scratch")
+    assert whole_part == (refit and refit_from == "scratch")
 
 
 def test_hybrid_refit_and_schedule_refuse_bad_values(tmp_path):
@@ -279,6 +285,8 @@ def test_hybrid_refit_and_schedule_refuse_bad_values(tmp_path):
     em = build_neural_emission(2, 3, hidden=4)
     with pytest.raises(ValueError, match="schedule_epochs"):
         train_frames(em, [torch.randn(20, 3)], [torch.zeros(20, dtype=torch.long)], max_epochs=3, schedule_epochs=2)
+    with pytest.raises(ValueError, match="label_smoothing"):
+        train_frames(em, [torch.randn(20, 3)], [torch.zeros(20, dtype=torch.long)], max_epochs=1, label_smoothing=1.0)
     csv = tmp_path / "wf.csv"
     _write_wall_following(csv)
     over = ["experiment=wall_following_hybrid", *TINY, f"corpus.path={csv}", "hybrid.refit_from=fresh"]
@@ -289,3 +297,25 @@ def test_hybrid_refit_and_schedule_refuse_bad_values(tmp_path):
     OmegaConf.resolve(cfg)
     with pytest.raises(ValueError, match="hybrid.refit_from"):
         run(cfg)
+
+
+def test_label_smoothing_caps_the_frame_posteriors_at_its_optimum():
+    """Two separable classes: plain cross-entropy drives the posteriors towards 1, smoothing eps
+    towards its optimum 1 - eps / 2 (never far above it)."""
+    import torch
+    from hmm2torch.neural import build_neural_emission
+    from hmm2torch.training.hybrid import train_frames
+
+    g = torch.Generator().manual_seed(0)
+    y = torch.arange(64) % 2
+    x = torch.randn(64, 2, generator=g) * 0.1 + 3.0 * y[:, None].double()
+    top = {}
+    for eps in (0.0, 0.3):
+        em = build_neural_emission(2, 2, hidden=16, seed=0)
+        em.fit_normalization(x)
+        train_frames(em, [x], [y], max_epochs=60, batch_size=4, chunk=16, lr=0.02, label_smoothing=eps)
+        with torch.no_grad():
+            post = em.log_posteriors(x).exp()
+        assert bool((post.argmax(-1) == y).all())
+        top[eps] = float(post.max(-1).values.mean())
+    assert top[0.0] > 0.97 and abs(top[0.3] - 0.85) < 0.04

@@ -187,6 +187,7 @@ class HybridTrainConfig:
     chunk: int = 64
     lr: float = 3.0e-3
     weight_decay: float = 1.0e-4
+    label_smoothing: float = 0.0  # of the frames' cross-entropy (training and validation loss)
 
 
 @dataclass

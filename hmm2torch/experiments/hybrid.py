@@ -331,10 +331,20 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     fit_runs, val_runs = split_runs(train_all, float(hybrid_cfg.val_fraction))
     sizes = {lab: hybrid_cfg.n_states for lab in labels}
     n_features = xs_test[0].shape[1]
-    # ---- per-frame random forest on the raw frames (all of the training part)
+    # ---- per-frame random forest on the raw frames of the part the other systems' test models
+    # train on: all of the training part with hybrid.refit, else its fit part
     t0 = time.perf_counter()
-    raw_train = np.concatenate([np.asarray(r.frames, dtype=np.float64) for r in data.train_runs])
-    y_train = np.concatenate([_frame_labels(r.n_frames, r.tracks[track]) for r in data.train_runs])
+    raw_runs = [
+        (
+            torch.as_tensor(np.asarray(r.frames, dtype=np.float64)),
+            [Seg(s.start, s.end, s.label) for s in r.tracks[track]],
+        )
+        for r in data.train_runs
+    ]
+    if not hybrid_cfg.refit:
+        raw_runs = split_runs(raw_runs, float(hybrid_cfg.val_fraction))[0]
+    raw_train = np.concatenate([x.numpy() for x, _ in raw_runs])
+    y_train = np.concatenate([_frame_labels(x.shape[0], segs) for x, segs in raw_runs])
     keep = y_train != ""
     raw_forest = _forest(hybrid_cfg, seed).fit(raw_train[keep], y_train[keep].astype(str))
     hyps["random_forest"] = [
@@ -457,6 +467,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         "hybrid": point.rows,
         "forest_hmm2": forest_point.rows,
         "random_forest_features": forest_validation,  # the fit part's forest per frame, validation runs
+        "random_forest_train_frames": int(keep.sum()),  # the frames the per-frame forest trained on
         "chosen": {
             "hybrid": {"entry_penalty": point.entry_penalty, "alpha": point.alpha, "decoder": point.decoder},
             "forest_hmm2": {

@@ -368,11 +368,19 @@ class FrameModule(_lightning().LightningModule):
     ensemble network fits one cross-entropy per member (their mean is the loss), its frame
     accuracy is that of the members' mean posterior."""
 
-    def __init__(self, emission, lr: float = 3e-3, weight_decay: float = 1e-4, max_epochs: int = 100) -> None:
+    def __init__(
+        self,
+        emission,
+        lr: float = 3e-3,
+        weight_decay: float = 1e-4,
+        max_epochs: int = 100,
+        label_smoothing: float = 0.0,
+    ) -> None:
         super().__init__()
         self.emission = emission
         # max_epochs: the length of the cosine learning-rate schedule
         self.lr, self.weight_decay, self.max_epochs = float(lr), float(weight_decay), int(max_epochs)
+        self.label_smoothing = float(label_smoothing)
 
     def _step(self, batch, stage: str):
         """The loss of this process's share of a global batch: its frames' cross-entropy over
@@ -388,7 +396,12 @@ class FrameModule(_lightning().LightningModule):
             )
             keep = y >= 0
             target = y[keep]
-            ce = torch.stack([nn.functional.cross_entropy(m[keep], target, reduction="sum") for m in members]).mean()
+            ce = torch.stack(
+                [
+                    nn.functional.cross_entropy(m[keep], target, reduction="sum", label_smoothing=self.label_smoothing)
+                    for m in members
+                ]
+            ).mean()
             post = torch.logsumexp(torch.log_softmax(members[:, keep], -1), 0)  # the members' mean posterior
             correct, n = float((post.argmax(-1) == target).sum()), float(keep.sum())
         else:  # an empty share of the global batch
@@ -456,6 +469,7 @@ def train_frames(
     name: str = "frames",
     seed: int = 0,
     schedule_epochs: int | None = None,
+    label_smoothing: float = 0.0,
 ) -> dict[str, Any]:
     """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
     when a validation split is given; the best epoch's weights are restored), where the job
@@ -463,7 +477,7 @@ def train_frames(
     share (:class:`GlobalBatchShards`), so the result does not depend on the number of
     processes. schedule_epochs: the length of the cosine learning-rate schedule (default
     ``max_epochs``; longer: the first ``max_epochs`` epochs of that schedule, as a run stopped
-    early trains). Returns best_epoch, best_val_loss, epochs_run."""
+    early trains). label_smoothing: of the cross-entropy, in [0, 1). Returns best_epoch, best_val_loss, epochs_run."""
     from lightning.pytorch.callbacks import EarlyStopping
 
     margin = max(emission.left, emission.right)
@@ -484,8 +498,12 @@ def train_frames(
         logger = TensorBoardLogger(log_dir, name=name, default_hp_metric=False)
     if schedule_epochs is not None and int(schedule_epochs) < int(max_epochs):
         raise ValueError(f"schedule_epochs: expected at least max_epochs ({max_epochs}), got {schedule_epochs}")
+    if not 0.0 <= float(label_smoothing) < 1.0:
+        raise ValueError(f"label_smoothing: expected a value in [0, 1), got {label_smoothing}")
     schedule = int(max_epochs if schedule_epochs is None else schedule_epochs)
-    module = FrameModule(emission, lr=lr, weight_decay=weight_decay, max_epochs=schedule)
+    module = FrameModule(
+        emission, lr=lr, weight_decay=weight_decay, max_epochs=schedule, label_smoothing=label_smoothing
+    )
     torch.manual_seed(int(seed))
     with quiet_lightning():
         # the logged values are already those of every process's frames; no validation split: no val loop
