@@ -342,7 +342,9 @@ def mixture_moments_many(xs, center, state_weights, resps, n_parts, full, s0, s1
     n_parts (G,) each mixture's accumulators; adds s0[g] (K,), s1[g] (K, D), s2[g] (K, D, E)."""
     n = len(xs)
     for g in _prange(n):
-        _moments_serial(xs[g], center, state_weights[g], resps[g], n_parts[g], full, s0[g], s1[g], s2[g])
+        # the parallel loop's index is unsigned; a typed list takes a signed one (g < n: exact)
+        i = np.int64(g)
+        _moments_serial(xs[i], center, state_weights[i], resps[i], n_parts[i], full, s0[i], s1[i], s2[i])
 
 
 def mixture_statistics_many(
