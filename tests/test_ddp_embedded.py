@@ -188,7 +188,11 @@ def one_process(tmp_path_factory):
     return torch.load(out, weights_only=False)
 
 
+@pytest.mark.slow
 def test_embedded_and_discriminative_training_on_two_processes_equal_one(tmp_path, one_process):
+    """Slow: the default suite keeps DDP exactness in
+    ``test_ddp_training.py::test_every_module_under_ddp_equals_one_process`` and the reduced sums
+    of one process in ``test_the_reduced_floor_of_blocks_equals_the_floor_of_all_frames``."""
     out = tmp_path / "ddp.pt"
     env = worker_env()
     r = subprocess.run(

@@ -94,9 +94,12 @@ TINY = [
 ]
 
 
+@pytest.mark.slow
 def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_path):
     """scripts/train.py trainer=slurm cluster.tasks_per_node=2, started twice with the variables
-    srun sets for 2 tasks on one node, writes the models of one process."""
+    srun sets for 2 tasks on one node, writes the models of one process. Slow: the default suite
+    keeps DDP exactness in ``test_ddp_training.py::test_every_module_under_ddp_equals_one_process``
+    and the cluster settings in ``test_one_cluster_setting_drives_launcher_and_trainer``."""
     import torch
 
     def env(**extra):
@@ -158,10 +161,13 @@ def test_srun_launch_of_the_train_job_with_trainer_slurm_equals_one_process(tmp_
             torch.testing.assert_close(sb[k], sa[k], rtol=1e-10, atol=1e-10, msg=k)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("training", ["em", "gradient"])
 def test_train_job_with_unequal_shards_and_batch_counts_equals_one_process(tmp_path, training):
     """15 sequences on 2 processes: shards of 8 and 7, 2 and 1 batches of 7 (the second process
     ends with an empty batch); one process with batches of 14 sees the same global batches.
+    Slow: the default suite keeps unequal shards under DDP in
+    ``test_ddp_training.py::test_every_module_under_ddp_equals_one_process``.
     Gradient training by SGD: Adam's first steps from the EM-initialised (stationary) point
     divide gradients of round-off size by their own magnitude, which turns a 1e-16 difference in
     summation order into a 1e-3 one in the parameters."""

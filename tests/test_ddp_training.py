@@ -173,6 +173,7 @@ def test_every_module_under_ddp_equals_one_process(tmp_path, one_process):
     _compare(one_process, torch.load(out, weights_only=False))
 
 
+@pytest.mark.slow  # the same fits as test_every_module_under_ddp_equals_one_process, which stays in the default suite
 def test_srun_launch_equals_one_process(tmp_path, one_process):
     """Two processes started by hand with the variables srun sets for 2 tasks on one node:
     Lightning takes ranks and world size from them (SLURMEnvironment), launching nothing."""
