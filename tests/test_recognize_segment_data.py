@@ -274,7 +274,11 @@ def run_worker(out: str, devices: int) -> None:
         )
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_with_unequal_shards_equal_one(tmp_path):
+    """Slow: the default suite keeps DDP exactness in
+    ``test_ddp_training.py::test_every_module_under_ddp_equals_one_process`` and the segment
+    batches read from shard statistics in ``test_segment_batches_equal_the_padded_path``."""
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from ddp_launch import worker_env
 

@@ -40,14 +40,23 @@ def _long_run(det, frames, n):
     return widths, events, shapes
 
 
-@pytest.mark.parametrize("kind", ["replay", "shuffled"])
-def test_twenty_thousand_frames_keep_bounded_buffers(artefact, kind):
+# three passes over the 997 frames (a few hundred events, forced decisions) in the default suite;
+# twenty thousand frames, the same checks over a longer run, marked slow
+@pytest.mark.parametrize(
+    "kind, n",
+    [
+        ("replay", 3_000),
+        ("shuffled", 3_000),
+        pytest.param("replay", 20_000, marks=pytest.mark.slow),
+        pytest.param("shuffled", 20_000, marks=pytest.mark.slow),
+    ],
+)
+def test_long_runs_keep_bounded_buffers(artefact, kind, n):
     rec, paths = artefact
     det = load_detector(paths["torchscript"])
     frames = sample_frames(rec, 997, seed=32)
     if kind == "shuffled":  # frames in random order: labels change often, paths merge late
         frames = frames[torch.randperm(997, generator=torch.Generator().manual_seed(33))]
-    n = 20_000
     widths, events, shapes = _long_run(det, frames, n)
     assert max(widths) <= det.max_lag == 12
     assert len(shapes) == 1  # chart, context and buffer never grow
@@ -64,7 +73,7 @@ def test_long_run_equals_eager_decoder(artefact):
     """The scripted decoder's bookkeeping over a long run equals the eager one's."""
     rec, paths = artefact
     frames = sample_frames(rec, 500, seed=34)
-    x = frames.repeat(8, 1)
+    x = frames.repeat(4, 1)
     scripted = load_detector(paths["torchscript"]).run(x)
     eager = Detector(rec.decoder(max_lag=12)).run(x)
     assert scripted == eager

@@ -342,7 +342,10 @@ def test_script_logs_each_line_once(tmp_path):
     assert sorted(os.listdir(run_dir / "checkpoints")) == ["iter001.ckpt", "iter002.ckpt", "iter003.ckpt", "last.ckpt"]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_equal_one_process(tmp_path):
+    """Slow: the default suite keeps DDP exactness in
+    ``tests/test_ddp_training.py::test_every_module_under_ddp_equals_one_process``."""
     outs = {}
     for name, extra in (("one", []), ("ddp", ["trainer=ddp"])):
         run_dir = tmp_path / name

@@ -216,7 +216,11 @@ def _run_train(args, cwd, timeout=240):
     )
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_over_unequal_lazy_shards_equal_one(tmp_path):
+    """Slow: the default suite keeps DDP exactness in
+    ``tests/test_ddp_training.py::test_every_module_under_ddp_equals_one_process`` and the lazy
+    shards of each rank in ``test_lazy_shards_equal_the_eager_sampler_batch_by_batch``."""
     x, lengths, labels = _ragged(n=13, D=2, seed=3)
     x = x + 3.0 * labels[:, None, None]
     train = _write_dir(tmp_path / "tr", x, lengths, labels, dtype=np.float32)
