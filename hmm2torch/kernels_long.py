@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .density_kernels import _exp_nonpos
 from .kernels import LANES, NEG_INF, _lanes_backward_chunk_at, _lanes_forward_chunk_at, _lanes_layout
 from .numba_jit import jit as _jit
+from .numba_jit import num_threads
 from .numba_jit import prange as _prange
 
 TINY_TOP = 1e-200  # a lane whose frame maximum falls below this is flagged (exact fallback)
@@ -933,7 +935,8 @@ def chunked_posteriors(
     log_lik (B,), ok (B,) (False: recompute that sequence exactly), gamma (B, T, N), pairs
     (B, T, P) (with ``keep_pairs``), tri (B, K), first / last (B, P) the pair posteriors of
     frame 1 and of each sequence's last frame, and ``info`` (seconds per part, re-run frames,
-    rounds). A sequence is certified when its forward bound is below MAX_ERROR, its backward
+    rounds). When ``launch`` picks the serial twins (small work) the backward boundaries run on
+    a second thread beside the forward ones. A sequence is certified when its forward bound is below MAX_ERROR, its backward
     boundaries were reached, no lane was flagged, and at every chunk boundary the pair
     posteriors of the chunk before (at its last frame) and of the chunk after (at the frame
     before its first, from its start chart) agree within ``CONSISTENT`` in l1: the boundary
@@ -941,17 +944,35 @@ def chunked_posteriors(
     frame inside the chunk sees more of it than that."""
     B, T, N = obs.shape
     P, K = pair_i.shape[0], dst.shape[0]
+    plan = _Plan(lengths, cuts, stride)
     clock = [time.perf_counter()]
+
+    def backward():
+        out = chunked_backward(
+            obs, plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=delta, stride=stride,
+            max_rounds=max_rounds,
+        )  # fmt: skip
+        return out, time.perf_counter()
+
+    # serial boundary passes (small work): the backward on a second thread beside the forward
+    # (the kernels release the GIL; no parallel region runs, so no thread pool is shared)
+    work = float((plan.t_hi - plan.t_lo).sum()) * dst_ptr[-1]
+    side = None
+    if num_threads() >= 2 and launch(chunk_forward_lanes, work, plan.seq.shape[0] // LANES) is not chunk_forward_lanes:
+        side = ThreadPoolExecutor(max_workers=1)
+        pending = side.submit(backward)
     ll, ok_f, finfo = chunked_forward(
         obs, lengths, cuts, log_start, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr,
         growth, tiny, launch, delta=delta, stride=stride, max_rounds=max_rounds,
     )  # fmt: skip
     clock.append(time.perf_counter())
-    plan = _Plan(lengths, cuts, stride)
-    ends, ok_b, binfo = chunked_backward(
-        obs, plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=delta, stride=stride, max_rounds=max_rounds
-    )
-    clock.append(time.perf_counter())
+    if side is not None:
+        (ends, ok_b, binfo), t_b = pending.result()
+        side.shutdown()
+        clock.append(max(t_b, clock[-1]))
+    else:
+        (ends, ok_b, binfo), t_b = backward()
+        clock.append(t_b)
     n = plan.n
     head = plan.head[:n]
     seq, t_lo, t_hi = plan.seq[:n], plan.t_lo[:n], plan.t_hi[:n]
@@ -1022,12 +1043,13 @@ def chunked_posteriors(
     info = {
         "seconds": {
             "forward boundaries": clock[1] - clock[0],
-            "backward boundaries": clock[2] - clock[1],
+            "backward boundaries": clock[2] - clock[1],  # beyond the forward's when concurrent
             "lane posteriors": clock[3] - clock[2],
             "assembly": clock[4] - clock[3],
         },
         "forward": finfo,
         "forward_ok": ok_f,
+        "concurrent": side is not None,
         "backward": binfo,
         "gap": gap,
     }
