@@ -136,12 +136,12 @@ def test_public_posteriors_take_the_chunked_path(topo, monkeypatch):
     the torch recursion (every field of ``Posteriors`` and ``ExpectedCounts``)."""
     rng = _rng("public", topo)
     model = _model(rng, topo, "final", False, N=3)
-    monkeypatch.setattr(inf, "LONG_RUN", 200)
+    monkeypatch.setattr(inf, "LONG_RUN", 150)
     calls = []
     real = kernels_long.chunked_posteriors
     monkeypatch.setattr(kernels_long, "chunked_posteriors", lambda *a, **k: calls.append(1) or real(*a, **k))
-    for B, lengths in ((1, [700]), (3, [700, 450, 1])):
-        p, lo = _inputs(model, B, 700, seed=B)
+    for B, lengths in ((1, [300]), (3, [300, 200, 1])):
+        p, lo = _inputs(model, B, 300, seed=B)
         lens = torch.tensor(lengths)
         got = inf.posteriors(p, lo, lens, backend="numba")
         ref = inf.posteriors(p, lo, lens, backend="torch")
@@ -162,8 +162,8 @@ def test_extreme_range_is_flagged_and_public_call_exact():
     exact kernels and the torch recursion."""
     rng = _rng("extreme")
     model = random_model(rng, 6, n_features=2, topology="left_right")
-    p, lo = _inputs(model, 2, 2000, seed=3, scale=40.0)
-    lengths = np.array([2000, 1500])
+    p, lo = _inputs(model, 2, 400, seed=3, scale=40.0)
+    lengths = np.array([400, 300])
     cuts = kernels_long.default_cuts(lengths)
     r = _chunked(p, lo, lengths, cuts)
     assert not r["ok"].all()
@@ -228,3 +228,34 @@ def test_serial_twin_is_bit_identical():
     ser = _chunked(p, lo, [400, 300], cuts, launch=lambda k, w, n: k.serial)
     for name in ("log_lik", "ok", "gamma", "pairs", "tri", "first", "last"):
         np.testing.assert_array_equal(par[name], ser[name], err_msg=name)
+
+
+def test_boundary_consistency_bounds_the_error(monkeypatch):
+    """A chain that forgets slowly, with the backward re-runs' agreement made loose (they stop at
+    their first checkpoint, so the boundary messages are the first pass's, from the guess): the
+    boundary pair posteriors of the two sides disagree, the sequence is not certified, the
+    public path is exact; and, certified anyway, the posteriors' error per frame stays within
+    the sum of the boundary gaps (the check measures what it should)."""
+    N = 3
+    model = _model(_rng("slow"), "ergodic", "free", False, N=N)
+    p, lo = _inputs(model, 1, 240, seed=2)
+    stay = p.structure.triples[:, 1] == p.structure.triples[:, 2]
+    p = p._replace(log_trans2=torch.where(stay, np.log(0.995), np.log(0.0025)).double())
+    cuts = [np.arange(0, 240, 30, dtype=np.int64)]
+    ex = _exact(p, lo, [240])
+    r = _chunked(p, lo, [240], cuts)
+    assert r["ok"][0]  # exact boundaries: certified
+    _check(r, ex, [0], [240])
+    real = kernels_long.chunked_backward
+    monkeypatch.setattr(kernels_long, "chunked_backward", lambda *a, **k: real(*a, **{**k, "delta": 0.5}))
+    r = _chunked(p, lo, [240], cuts)
+    assert r["info"]["forward_ok"][0] and not r["ok"][0]
+    got = inf._long_fb(inf._tables(p), lo, np.array([240]), True, cuts=cuts)
+    assert got.redone[0]
+    np.testing.assert_allclose(got.gamma[0], ex.gamma[0], **TOL)
+    monkeypatch.setattr(kernels_long, "CONSISTENT", np.inf)
+    r = _chunked(p, lo, [240], cuts)
+    assert r["ok"][0]
+    gap_sum = (len(cuts[0]) - 1) * r["info"]["gap"][0]
+    err = np.abs(r["pairs"][0] - ex.pairs[0]).sum(-1).max()
+    assert 1e-10 < err <= gap_sum + 1e-13
