@@ -375,6 +375,34 @@ class _Plan:
         return out
 
 
+def _stale_starts(chains: list[np.ndarray], out: np.ndarray, used: np.ndarray, settled: np.ndarray) -> np.ndarray:
+    """Chunks to re-run because their last run did not start from the exact message.
+
+    chains: each sequence's chunks in running order (the forward: head first; the backward:
+    last chunk first), the first chunk's output ``out`` (n, P) exact by construction; ``used``
+    (n, P): the start message of each chunk's last run; ``settled`` (n,): False where a chunk
+    is already queued for the next round or failed. Walking each chain, a chunk whose last run
+    started exactly (``used`` equal bit for bit to the output of the chunk before it) has an
+    exact output too; the first one that did not is returned, its exact start written to
+    ``used``, and the walk of that chain stops there (what follows depends on it). An
+    agreement reached from an inexact start (a predecessor's run from a guessed boundary that
+    ran to its end) is thereby never taken as exact. Returns the chunk indices (int64)."""
+    stale = []
+    for ch in chains:
+        if len(ch) < 2:
+            continue
+        prev = ch[0]
+        for c in ch[1:]:
+            if not settled[c]:
+                break
+            if not np.array_equal(used[c], out[prev]):
+                used[c] = out[prev]
+                stale.append(c)
+                break
+            prev = c
+    return np.asarray(stale, dtype=np.int64)
+
+
 def chunked_forward(
     obs,
     lengths,
@@ -450,9 +478,11 @@ def chunked_forward(
         succ[ch[:-1]] = ch[1:]
     todo = np.flatnonzero(pred >= 0)
     starts = first_vec[np.maximum(pred, 0)]
+    used = np.zeros((C, P))  # the start message of each chunk's last run
     rounds, lengths_run = 0, []
     while todo.size:
         rounds += 1
+        used[todo] = starts[todo]
         sub = plan.subset(todo)
         Cs = sub["seq"].shape[0]
         st = np.ones((Cs, P))
@@ -487,8 +517,15 @@ def chunked_forward(
         lengths_run.append(ran)
         # a chunk that ran to its end: the chunk after it starts from its exact end, next round
         ran_out = todo[(run_stop[todo] < 0) & (run_stats[todo, S_BAD] == 0.0) & (succ[todo] >= 0)]
-        todo = succ[ran_out]
-        starts[todo] = run_vec[ran_out]
+        nxt = succ[ran_out]
+        starts[nxt] = run_vec[ran_out]
+        # each chunk's output now: the first pass's where its re-run agreed, else the re-run's
+        out = np.where((plan.head | (run_stop >= 0))[:, None], first_vec, run_vec)
+        settled = (run_stats[:, S_BAD] == 0.0) & (first_stats[:, S_BAD] == 0.0)
+        settled[nxt] = False
+        stale = _stale_starts(plan.chunks, out, used, settled)
+        starts[stale] = used[stale]
+        todo = np.union1d(nxt, stale)
         if rounds >= max_rounds and todo.size:  # one chunk a round is the sequential cost:
             run_stats[todo, S_BAD] = 1.0  # leave those sequences to the exact kernels
             break
@@ -509,7 +546,7 @@ def chunked_forward(
         vec = first_vec[h]
         bad = False
         for c in ch[1:]:
-            if first_stats[c, S_BAD] or run_stats[c, S_BAD]:
+            if first_stats[c, S_BAD] or run_stats[c, S_BAD] or not np.array_equal(used[c], vec):
                 bad = True
                 break
             exact_start[c] = vec
@@ -776,9 +813,12 @@ def chunked_backward(
     todo = body[~tail[body]]
     starts = np.zeros((n, P))
     starts[todo] = out[succ[todo]]
+    used = np.zeros((n, P))  # the start message of each chunk's last run
+    chains = [ch[1:][::-1] for ch in plan.chunks]  # body chunks, the last (exact) first
     rounds, lengths_run = 0, []
     while todo.size:
         rounds += 1
+        used[todo] = starts[todo]
         vec, b_bad, stop, ran = run(todo, starts[todo], True)
         lengths_run.append(ran)
         bad[todo] |= b_bad
@@ -792,8 +832,14 @@ def chunked_backward(
         nxt = nxt[(nxt >= 0) & ~head[np.maximum(nxt, 0)]]
         starts[nxt] = out[succ[nxt]]
         exact[nxt] = False
-        todo = nxt
+        settled = ~bad
+        settled[nxt] = False
+        stale = _stale_starts(chains, out, used, settled)
+        starts[stale] = used[stale]
+        exact[stale] = False
+        todo = np.union1d(nxt, stale)
         if rounds >= max_rounds and todo.size:
+            exact[todo] = False
             break
     clock.append(time.perf_counter())
     for b, ch in enumerate(plan.chunks):

@@ -220,3 +220,28 @@ def test_bad_cuts_are_refused():
     for cuts in ([np.array([0, 1])], [np.array([2, 5])], [np.array([0, 5, 5])], [np.array([0, 20])]):
         with pytest.raises(ValueError, match="cuts"):
             _chunked(p, lo, [20], cuts)
+
+
+def test_stale_starts_never_takes_an_agreement_from_an_inexact_start():
+    """The re-run bookkeeping: walking a chain from its exact first chunk, the first chunk
+    whose last run started from anything but its predecessor's output (here one ulp off, as
+    a run started from a guessed boundary that ran to its end) is queued again with the exact
+    start, and the chunks after it are not judged; queued or failed chunks stop the walk; a
+    chain of one chunk has nothing to check."""
+    rng = np.random.default_rng(0)
+    out = rng.uniform(0.1, 1.0, size=(7, 3))
+    used = np.zeros((7, 3))
+    used[1], used[3] = out[0], out[2]
+    used[2] = np.nextafter(out[1], 2.0)  # started one ulp away from chunk 1's output
+    used[5] = out[4]
+    settled = np.ones(7, dtype=bool)
+    chains = [np.array([0, 1, 2, 3]), np.array([4, 5]), np.array([6])]
+    stale = kernels_long._stale_starts(chains, out, used, settled)
+    assert stale.tolist() == [2]
+    np.testing.assert_array_equal(used[2], out[1])
+    assert kernels_long._stale_starts(chains, out, used, settled).tolist() == []  # now exact
+    used[3] = out[1]  # chunk 3 started from the wrong message, but chunk 2 is queued: not judged
+    settled[2] = False
+    assert kernels_long._stale_starts(chains, out, used, settled).tolist() == []
+    settled[2] = True
+    assert kernels_long._stale_starts(chains, out, used, settled).tolist() == [3]
