@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .density_kernels import _exp_nonpos
 from .kernels import LANES, NEG_INF, _lanes_backward_chunk_at, _lanes_forward_chunk_at, _lanes_layout
 from .numba_jit import jit as _jit
+from .numba_jit import num_threads
 from .numba_jit import prange as _prange
 
 TINY_TOP = 1e-200  # a lane whose frame maximum falls below this is flagged (exact fallback)
@@ -373,6 +375,34 @@ class _Plan:
         return out
 
 
+def _stale_starts(chains: list[np.ndarray], out: np.ndarray, used: np.ndarray, settled: np.ndarray) -> np.ndarray:
+    """Chunks to re-run because their last run did not start from the exact message.
+
+    chains: each sequence's chunks in running order (the forward: head first; the backward:
+    last chunk first), the first chunk's output ``out`` (n, P) exact by construction; ``used``
+    (n, P): the start message of each chunk's last run; ``settled`` (n,): False where a chunk
+    is already queued for the next round or failed. Walking each chain, a chunk whose last run
+    started exactly (``used`` equal bit for bit to the output of the chunk before it) has an
+    exact output too; the first one that did not is returned, its exact start written to
+    ``used``, and the walk of that chain stops there (what follows depends on it). An
+    agreement reached from an inexact start (a predecessor's run from a guessed boundary that
+    ran to its end) is thereby never taken as exact. Returns the chunk indices (int64)."""
+    stale = []
+    for ch in chains:
+        if len(ch) < 2:
+            continue
+        prev = ch[0]
+        for c in ch[1:]:
+            if not settled[c]:
+                break
+            if not np.array_equal(used[c], out[prev]):
+                used[c] = out[prev]
+                stale.append(c)
+                break
+            prev = c
+    return np.asarray(stale, dtype=np.int64)
+
+
 def chunked_forward(
     obs,
     lengths,
@@ -448,9 +478,11 @@ def chunked_forward(
         succ[ch[:-1]] = ch[1:]
     todo = np.flatnonzero(pred >= 0)
     starts = first_vec[np.maximum(pred, 0)]
+    used = np.zeros((C, P))  # the start message of each chunk's last run
     rounds, lengths_run = 0, []
     while todo.size:
         rounds += 1
+        used[todo] = starts[todo]
         sub = plan.subset(todo)
         Cs = sub["seq"].shape[0]
         st = np.ones((Cs, P))
@@ -485,8 +517,15 @@ def chunked_forward(
         lengths_run.append(ran)
         # a chunk that ran to its end: the chunk after it starts from its exact end, next round
         ran_out = todo[(run_stop[todo] < 0) & (run_stats[todo, S_BAD] == 0.0) & (succ[todo] >= 0)]
-        todo = succ[ran_out]
-        starts[todo] = run_vec[ran_out]
+        nxt = succ[ran_out]
+        starts[nxt] = run_vec[ran_out]
+        # each chunk's output now: the first pass's where its re-run agreed, else the re-run's
+        out = np.where((plan.head | (run_stop >= 0))[:, None], first_vec, run_vec)
+        settled = (run_stats[:, S_BAD] == 0.0) & (first_stats[:, S_BAD] == 0.0)
+        settled[nxt] = False
+        stale = _stale_starts(plan.chunks, out, used, settled)
+        starts[stale] = used[stale]
+        todo = np.union1d(nxt, stale)
         if rounds >= max_rounds and todo.size:  # one chunk a round is the sequential cost:
             run_stats[todo, S_BAD] = 1.0  # leave those sequences to the exact kernels
             break
@@ -507,7 +546,7 @@ def chunked_forward(
         vec = first_vec[h]
         bad = False
         for c in ch[1:]:
-            if first_stats[c, S_BAD] or run_stats[c, S_BAD]:
+            if first_stats[c, S_BAD] or run_stats[c, S_BAD] or not np.array_equal(used[c], vec):
                 bad = True
                 break
             exact_start[c] = vec
@@ -774,9 +813,12 @@ def chunked_backward(
     todo = body[~tail[body]]
     starts = np.zeros((n, P))
     starts[todo] = out[succ[todo]]
+    used = np.zeros((n, P))  # the start message of each chunk's last run
+    chains = [ch[1:][::-1] for ch in plan.chunks]  # body chunks, the last (exact) first
     rounds, lengths_run = 0, []
     while todo.size:
         rounds += 1
+        used[todo] = starts[todo]
         vec, b_bad, stop, ran = run(todo, starts[todo], True)
         lengths_run.append(ran)
         bad[todo] |= b_bad
@@ -790,8 +832,14 @@ def chunked_backward(
         nxt = nxt[(nxt >= 0) & ~head[np.maximum(nxt, 0)]]
         starts[nxt] = out[succ[nxt]]
         exact[nxt] = False
-        todo = nxt
+        settled = ~bad
+        settled[nxt] = False
+        stale = _stale_starts(chains, out, used, settled)
+        starts[stale] = used[stale]
+        exact[stale] = False
+        todo = np.union1d(nxt, stale)
         if rounds >= max_rounds and todo.size:
+            exact[todo] = False
             break
     clock.append(time.perf_counter())
     for b, ch in enumerate(plan.chunks):
@@ -933,7 +981,8 @@ def chunked_posteriors(
     log_lik (B,), ok (B,) (False: recompute that sequence exactly), gamma (B, T, N), pairs
     (B, T, P) (with ``keep_pairs``), tri (B, K), first / last (B, P) the pair posteriors of
     frame 1 and of each sequence's last frame, and ``info`` (seconds per part, re-run frames,
-    rounds). A sequence is certified when its forward bound is below MAX_ERROR, its backward
+    rounds). When ``launch`` picks the serial twins (small work) the backward boundaries run on
+    a second thread beside the forward ones. A sequence is certified when its forward bound is below MAX_ERROR, its backward
     boundaries were reached, no lane was flagged, and at every chunk boundary the pair
     posteriors of the chunk before (at its last frame) and of the chunk after (at the frame
     before its first, from its start chart) agree within ``CONSISTENT`` in l1: the boundary
@@ -941,17 +990,35 @@ def chunked_posteriors(
     frame inside the chunk sees more of it than that."""
     B, T, N = obs.shape
     P, K = pair_i.shape[0], dst.shape[0]
+    plan = _Plan(lengths, cuts, stride)
     clock = [time.perf_counter()]
+
+    def backward():
+        out = chunked_backward(
+            obs, plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=delta, stride=stride,
+            max_rounds=max_rounds,
+        )  # fmt: skip
+        return out, time.perf_counter()
+
+    # serial boundary passes (small work): the backward on a second thread beside the forward
+    # (the kernels release the GIL; no parallel region runs, so no thread pool is shared)
+    work = float((plan.t_hi - plan.t_lo).sum()) * dst_ptr[-1]
+    side = None
+    if num_threads() >= 2 and launch(chunk_forward_lanes, work, plan.seq.shape[0] // LANES) is not chunk_forward_lanes:
+        side = ThreadPoolExecutor(max_workers=1)
+        pending = side.submit(backward)
     ll, ok_f, finfo = chunked_forward(
         obs, lengths, cuts, log_start, t1_pairs, end2_pairs, pair_i, pair_j, src_by_dst, a_by_dst, dst_ptr,
         growth, tiny, launch, delta=delta, stride=stride, max_rounds=max_rounds,
     )  # fmt: skip
     clock.append(time.perf_counter())
-    plan = _Plan(lengths, cuts, stride)
-    ends, ok_b, binfo = chunked_backward(
-        obs, plan, end2_pairs, pair_j, dst, a_src, src_ptr, launch, delta=delta, stride=stride, max_rounds=max_rounds
-    )
-    clock.append(time.perf_counter())
+    if side is not None:
+        (ends, ok_b, binfo), t_b = pending.result()
+        side.shutdown()
+        clock.append(max(t_b, clock[-1]))
+    else:
+        (ends, ok_b, binfo), t_b = backward()
+        clock.append(t_b)
     n = plan.n
     head = plan.head[:n]
     seq, t_lo, t_hi = plan.seq[:n], plan.t_lo[:n], plan.t_hi[:n]
@@ -1022,12 +1089,13 @@ def chunked_posteriors(
     info = {
         "seconds": {
             "forward boundaries": clock[1] - clock[0],
-            "backward boundaries": clock[2] - clock[1],
+            "backward boundaries": clock[2] - clock[1],  # beyond the forward's when concurrent
             "lane posteriors": clock[3] - clock[2],
             "assembly": clock[4] - clock[3],
         },
         "forward": finfo,
         "forward_ok": ok_f,
+        "concurrent": side is not None,
         "backward": binfo,
         "gap": gap,
     }
