@@ -162,7 +162,17 @@ def test_a_job_from_a_read_only_install_writes_only_its_run_folder(wheel, tmp_pa
         subprocess.run(["chmod", "-R", "u+w", str(site)], check=True)
 
 
-@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_console_script_is_installed():
+    missing = [c for c in sorted(COMMANDS) if not (Path(sys.executable).parent / c).exists()]
+    assert not missing, f"{missing} missing: reinstall the project (make venv) after changing [project.scripts]"
+
+
+# One command's executable answers --help in the default suite; the other four run the same
+# generated wrapper (slow), and every command's help text is checked in-process by
+# tests/test_job_help.py.
+@pytest.mark.parametrize(
+    "command", [c if c == "hmm2-simulate" else pytest.param(c, marks=pytest.mark.slow) for c in sorted(COMMANDS)]
+)
 def test_console_scripts_are_installed_and_answer_help(command, tmp_path):
     exe = Path(sys.executable).parent / command
     if not exe.exists():

@@ -5,6 +5,7 @@ them, and a checkpoint carrying a malicious pickle is refused without running it
 from __future__ import annotations
 
 import os
+import runpy
 import subprocess
 import sys
 
@@ -237,7 +238,8 @@ class _Marker:
         return (open, (self.path, "w"))
 
 
-def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
+def _malicious_checkpoint(tmp_path):
+    """A recogniser-looking file whose payload creates ``tmp_path / "pwned"`` when unpickled."""
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
     torch.save(
@@ -251,6 +253,11 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
         },
         evil,
     )
+    return evil, marker
+
+
+def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
+    evil, marker = _malicious_checkpoint(tmp_path)
     loaders = [
         Recogniser.load,
         load_any_checkpoint,
@@ -267,7 +274,11 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
         ):
             load(str(evil))
         assert not marker.exists()
-    # the same through a script entry point
+
+
+@pytest.mark.slow  # test_malicious_pickle_is_refused_and_never_runs checks every loader in-process
+def test_malicious_pickle_is_refused_in_a_fresh_interpreter(tmp_path):
+    evil, marker = _malicious_checkpoint(tmp_path)
     env = dict(os.environ, PYTHONPATH=ROOT)
     r = subprocess.run(
         [
@@ -286,7 +297,7 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
     assert "refused" in r.stdout and not marker.exists(), r.stderr[-2000:]
 
 
-def test_old_pickled_checkpoint_is_refused_then_converted(parts, tmp_path):
+def test_old_pickled_checkpoint_is_refused_then_converted(parts, tmp_path, monkeypatch, capsys):
     old = _old_pickled_checkpoint(parts, tmp_path / "checkpoint.pt")
     with pytest.raises(
         LegacyCheckpointError,
@@ -294,18 +305,16 @@ def test_old_pickled_checkpoint_is_refused_then_converted(parts, tmp_path):
         r"scripts/convert_checkpoint\.py .*checkpoint\.pt",
     ):
         load_tracks(old)
-    env = dict(os.environ, PYTHONPATH=ROOT)
-    r = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "scripts", "convert_checkpoint.py"), old],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
+    # the script as its command line runs it (in this interpreter: no second torch import)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["convert_checkpoint.py", old])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(os.path.join(ROOT, "scripts", "convert_checkpoint.py"), run_name="__main__")
+    out, err = capsys.readouterr()
+    assert exit_.value.code == 0, err[-2000:]
     new = str(tmp_path / "checkpoint.safe.pt")
-    assert r.stdout.strip() == f"wrote {new}"
+    assert out.strip() == f"wrote {new}"
     check_plain(strict_load(new))
     ck = load_recognition_checkpoint(new)
     p, _ = parts

@@ -313,6 +313,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow  # the same cli.train: its --help groups are checked in-process by tests/test_job_help.py
 def test_script_help_lists_only_training_groups(tmp_path):
     r = _run_script(["--help"], tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -357,6 +358,7 @@ def test_ddp_two_processes_equal_one_process(tmp_path):
             torch.testing.assert_close(a[k], b[k], rtol=1e-9, atol=1e-9, msg=k)
 
 
+@pytest.mark.slow  # test_a_sweep_with_a_long_override_list_runs_every_job runs a two-job sweep through this launcher
 def test_multirun_sweep_with_joblib_launcher(tmp_path):
     sweep = tmp_path / "sweep"
     r = _run_script(
