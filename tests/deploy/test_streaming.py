@@ -39,11 +39,12 @@ def test_scripted_streaming_equals_eager(rec):
 def test_forced_decisions_do_not_depend_on_the_block_size(rec, max_lag):
     """A forced (lag-exhausted) decision prunes the chart at once: the rest of a pushed block is
     stepped again from the pruned chart, so every chunk size gives the frame-by-frame events."""
-    x = sample_frames(rec, 300, seed=16)
+    # 60 frames: a block of them all re-steps its rest after every forced decision (quadratic)
+    x = sample_frames(rec, 60, seed=16)
     det = Detector(rec.decoder(max_lag=max_lag))
     ref = det.run(x)
     assert det.n_forced > 0
-    for chunk in (2, 7, 300):
+    for chunk in (2, 7, 60):
         assert det.run(x, chunk=chunk) == ref
 
 

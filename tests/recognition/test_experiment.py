@@ -15,7 +15,8 @@ CONF = CONFIG_DIR
     [
         ("indoor", ["corpus.n_train=6", "corpus.n_test=2"]),
         ("indoor", ["corpus.n_train=6", "corpus.n_test=2", "recognition=indoor_per_side"]),
-        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4", "validation.folds=null"]),
+        # four of its eight states (its two components kept): the same job on a quarter of the state pairs
+        ("rover_8", ["corpus.n_train=10", "corpus.n_test=4", "validation.folds=null", "hmm.n_states=4"]),
     ],
 )
 def test_experiment_end_to_end(tmp_path, capsys, exp, extra):

@@ -433,13 +433,23 @@ def test_folds_validate_every_training_run_once_then_train_on_all(tmp_path, caps
     assert on_disk["validation"]["folds"] == 5 and on_disk["rates_percent"] == summary["rates_percent"]
 
 
-def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
+@pytest.fixture(scope="module")
+def selection_job(tmp_path_factory):
+    """The five-fold selection job of one seed (``validation.only``) and its run folder's parent,
+    shared by the tests that read it."""
+    from hmm2torch.experiments.recognize import run
+
+    root = tmp_path_factory.mktemp("selection")
+    return run(_tiny_rover_cfg(root, "validation.only=true")), root
+
+
+def test_folds_selection_job_stops_before_the_test_runs(selection_job, tmp_path):
     import json
 
     from hmm2torch.experiments.recognize import run
 
-    res = run(_tiny_rover_cfg(tmp_path, "validation.only=true"))
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    res, root = selection_job
+    summary = json.loads((root / "out" / "summary.json").read_text())
     assert "rates_percent" not in summary and len(summary["validation_runs"]) == 30
     assert res.validation_rows == summary["validation_rows"]
     with pytest.raises(ValueError, match="validation.folds"):
@@ -451,7 +461,7 @@ def test_folds_selection_job_stops_before_the_test_runs(tmp_path):
         run(_tiny_rover_cfg(tmp_path, "validation.folds=3"))
 
 
-def test_selection_pools_the_folds_of_several_seeds(tmp_path):
+def test_selection_pools_the_folds_of_several_seeds(selection_job, tmp_path):
     import json
 
     from hmm2torch.experiments.recognize import run
@@ -467,7 +477,7 @@ def test_selection_pools_the_folds_of_several_seeds(tmp_path):
     ]
     for k, row in enumerate(res.validation_rows):  # ten fold jobs, summed
         assert row["n_seen"] == sum(s["validation_rows"][k]["n_seen"] for s in folds)
-    one = run(_tiny_rover_cfg(tmp_path / "one", "validation.only=true"))
+    one, _ = selection_job  # the same selection job on seed 0 alone
     assert all(a["n_seen"] < b["n_seen"] for a, b in zip(one.validation_rows, res.validation_rows))
     with pytest.raises(ValueError, match="selection jobs only"):
         run(_tiny_rover_cfg(tmp_path, "validation.seeds=[0,1]"))
