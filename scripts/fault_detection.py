@@ -255,6 +255,12 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     best = None
     val_rows = []
     val_runs = corpus.split_runs("val")
+    if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
+        if len(by_floor) * len(args.penalties) * len(grid) != 1:
+            raise ValueError(
+                "--skip-validation: needs exactly one point (one penalty, min_frames, floor, side exit, shift)"
+            )
+        val_runs = []
     for floor in by_floor:
         for penalty in args.penalties:
             rec = recogniser(penalty, floor)
@@ -382,6 +388,11 @@ def main() -> None:
     p.add_argument("--max-false", type=float, default=1.0, help="false alarms per 10 clean validation runs")
     p.add_argument("--max-lag", type=int, default=100, help="online decoding: frames before a forced decision")
     p.add_argument("--within-s", type=float, default=2.0, help="an alarm counts when raised this soon after onset")
+    p.add_argument(
+        "--skip-validation",
+        action="store_true",
+        help="one point given (chosen beforehand): decode only the test runs (the validation runs are still simulated)",
+    )
     p.add_argument("--validation-only", action="store_true", help="stop after the validation choice (no test run)")
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
