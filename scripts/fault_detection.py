@@ -110,6 +110,16 @@ def false_per_10(c: dict) -> float:
     return 10.0 * c["clean_alarms"] / max(c["clean_runs"], 1)
 
 
+def validation_key(c: dict, min_frames: int, penalty: float, max_false: float) -> tuple:
+    """The order of validation points (the largest wins): first those with at most ``max_false``
+    false alarms per 10 clean runs; among them the share of faults detected less the false alarms
+    per clean run (the others: the fewer false alarms); then fewer wrong alarms, the larger
+    ``min_frames``, the more negative ``penalty`` (ties: the more conservative alarm)."""
+    ok = false_per_10(c) <= max_false
+    score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
+    return (ok, score if ok else -false_per_10(c), -c["wrong"], min_frames, -penalty)
+
+
 def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
@@ -268,10 +278,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             for m in grid:
                 c = out["counts"][m]
                 val_rows.append((floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
-                ok = false_per_10(c) <= args.max_false
-                # detections share less false alarms per clean run; ties: the more conservative alarm
-                score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
-                key = (ok, score if ok else -false_per_10(c), -c["wrong"], m, -penalty)
+                key = validation_key(c, m, penalty, args.max_false)
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:

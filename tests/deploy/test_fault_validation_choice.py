@@ -1,0 +1,49 @@
+"""The validation choice of ``scripts/fault_detection.py``: false alarms bound first, then
+detections less false alarms per clean run, ties to the more conservative alarm."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "fault_detection.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("fault_detection", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _counts(detected, faults, clean_alarms, clean_runs, wrong=0):
+    return {
+        "detected": detected,
+        "faults": faults,
+        "clean_alarms": clean_alarms,
+        "clean_runs": clean_runs,
+        "wrong": wrong,
+    }
+
+
+def test_validation_points_in_order():
+    mod = _script()
+    points = {  # name -> (counts, min_frames, penalty)
+        "loud": (_counts(4, 4, 2, 12, 2), 2, 0.0),  # 1.7 false / 10: over the bound
+        "one_false": (_counts(4, 4, 1, 12, 1), 3, 0.0),  # 4/4 - 1/12
+        "quiet_small": (_counts(3, 4, 0, 12), 3, 0.0),  # 3/4: less than 1 - 1/12
+        "quiet_large": (_counts(3, 4, 0, 12), 8, 0.0),  # a tie: the larger min_frames
+        "quiet_large_neg": (_counts(3, 4, 0, 12), 8, -10.0),  # and the more negative penalty
+    }
+    keys = {k: mod.validation_key(c, m, p, 1.0) for k, (c, m, p) in points.items()}
+    order = sorted(keys, key=keys.get, reverse=True)
+    assert order == ["one_false", "quiet_large_neg", "quiet_large", "quiet_small", "loud"]
+    # every point over the bound: the fewest false alarms wins
+    over = {k: mod.validation_key(c, m, p, 0.5) for k, (c, m, p) in points.items() if k in ("loud", "one_false")}
+    assert max(over, key=over.get) == "one_false"
+    # a false alarm per clean run weighs as a missed fault per faulty run
+    a = mod.validation_key(_counts(4, 4, 1, 10), 2, 0.0, 1.0)
+    b = mod.validation_key(_counts(3, 4, 0, 10), 2, 0.0, 1.0)
+    assert a > b  # 1 - 0.1 > 0.75
+    c = mod.validation_key(_counts(4, 4, 3, 10), 2, 0.0, 10.0)  # 1 - 0.3 < 0.75
+    assert c < b
