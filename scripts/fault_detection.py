@@ -110,6 +110,16 @@ def false_per_10(c: dict) -> float:
     return 10.0 * c["clean_alarms"] / max(c["clean_runs"], 1)
 
 
+def validation_key(c: dict, min_frames: int, penalty: float, max_false: float) -> tuple:
+    """The order of validation points (the largest wins): first those with at most ``max_false``
+    false alarms per 10 clean runs; among them the share of faults detected less the false alarms
+    per clean run (the others: the fewer false alarms); then fewer wrong alarms, the larger
+    ``min_frames``, the more negative ``penalty`` (ties: the more conservative alarm)."""
+    ok = false_per_10(c) <= max_false
+    score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
+    return (ok, score if ok else -false_per_10(c), -c["wrong"], min_frames, -penalty)
+
+
 def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
@@ -255,6 +265,12 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     best = None
     val_rows = []
     val_runs = corpus.split_runs("val")
+    if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
+        if len(by_floor) * len(args.penalties) * len(grid) != 1:
+            raise ValueError(
+                "--skip-validation: needs exactly one point (one penalty, min_frames, floor, side exit, shift)"
+            )
+        val_runs = []
     for floor in by_floor:
         for penalty in args.penalties:
             rec = recogniser(penalty, floor)
@@ -262,10 +278,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             for m in grid:
                 c = out["counts"][m]
                 val_rows.append((floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
-                ok = false_per_10(c) <= args.max_false
-                # detections share less false alarms per clean run; ties: the more conservative alarm
-                score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
-                key = (ok, score if ok else -false_per_10(c), -c["wrong"], m, -penalty)
+                key = validation_key(c, m, penalty, args.max_false)
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:
@@ -382,6 +395,11 @@ def main() -> None:
     p.add_argument("--max-false", type=float, default=1.0, help="false alarms per 10 clean validation runs")
     p.add_argument("--max-lag", type=int, default=100, help="online decoding: frames before a forced decision")
     p.add_argument("--within-s", type=float, default=2.0, help="an alarm counts when raised this soon after onset")
+    p.add_argument(
+        "--skip-validation",
+        action="store_true",
+        help="one point given (chosen beforehand): decode only the test runs (the validation runs are still simulated)",
+    )
     p.add_argument("--validation-only", action="store_true", help="stop after the validation choice (no test run)")
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
