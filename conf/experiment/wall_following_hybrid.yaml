@@ -32,6 +32,7 @@ hybrid:
   transition_iter: 3       # EM iterations of the transitions with the network fixed
   val_fraction: 0.2        # last 20 % of the training part: early stopping, entry penalty, alpha
   refit: true              # then retrain on the whole training part for the chosen epochs
+  refit_from: trained      # the fit part's network trained on (chosen over a new one on the selection part)
   penalty_grid: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
   alpha_grid: [0.0, 0.5, 1.0]
   decoder_grid: [viterbi, posterior]  # the frame decoder is chosen with the point, on validation
