@@ -241,13 +241,15 @@ def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
         choose_hybrid_point(cfg(point_criterion="words"), None, None, [], "t")
 
 
-@pytest.mark.parametrize("refit, refit_from", [(True, "trained"), (True, "scratch"), (False, "trained")])
-def test_wall_following_refit_trains_every_system_on_the_same_part(tmp_path, refit, refit_from):
+@pytest.mark.parametrize(
+    "refit, refit_from, scale", [(True, "trained", 1.0), (True, "scratch", 2.0), (False, "trained", 1.0)]
+)
+def test_wall_following_refit_trains_every_system_on_the_same_part(tmp_path, refit, refit_from, scale):
     """With hybrid.refit every system's test model trains on the whole training part (the
     per-frame forest too), without it on the fit part. A scratch refit builds a new network
     there: its input statistics are those of all training frames (the job's Normalize makes the
-    raw features' mean 0 there) and it trains the chosen number of epochs; the default refit
-    keeps the fit part's statistics."""
+    raw features' mean 0 there) and it trains the chosen number of epochs (times
+    hybrid.refit_epochs_scale); the default refit keeps the fit part's statistics."""
     import torch
     from omegaconf import OmegaConf, open_dict
     from hmm2torch.experiments.hybrid import run_hybrid as run
@@ -257,6 +259,7 @@ def test_wall_following_refit_trains_every_system_on_the_same_part(tmp_path, ref
     _write_wall_following(csv)
     over = ["experiment=wall_following_hybrid", *TINY, "hybrid.emission.n_bins=2", f"corpus.path={csv}"]
     over += ["hybrid.sequence=null", f"hybrid.refit={refit}", f"hybrid.refit_from={refit_from}"]
+    over.append(f"hybrid.refit_epochs_scale={scale}")
     with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
         cfg = compose("recognize", overrides=over)
     with open_dict(cfg):
@@ -269,7 +272,7 @@ def test_wall_following_refit_trains_every_system_on_the_same_part(tmp_path, ref
     whole = wall_following_corpus(str(csv), train_fraction=0.6).split_runs("train")[0].n_frames
     assert sweep["random_forest_train_frames"] == (whole if refit else round(0.8 * whole))
     chosen = max(r["best_epoch"] for r in hist["frame_rounds"]) + 1
-    assert [r["epochs_run"] for r in hist["refit_rounds"]] == ([chosen] if refit else [])
+    assert [r["epochs_run"] for r in hist["refit_rounds"]] == ([round(scale * chosen)] if refit else [])
     mean = torch.load(ckpt, weights_only=True)["emission"]["state_dict"]["input_mean"][:24]
     whole_part = bool(mean.abs().max() < 1e-5)
     assert whole_part == (refit and refit_from == "scratch")
@@ -289,14 +292,15 @@ def test_hybrid_refit_and_schedule_refuse_bad_values(tmp_path):
         train_frames(em, [torch.randn(20, 3)], [torch.zeros(20, dtype=torch.long)], max_epochs=1, label_smoothing=1.0)
     csv = tmp_path / "wf.csv"
     _write_wall_following(csv)
-    over = ["experiment=wall_following_hybrid", *TINY, f"corpus.path={csv}", "hybrid.refit_from=fresh"]
-    with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
-        cfg = compose("recognize", overrides=over)
-    with open_dict(cfg):
-        cfg.output_dir = str(tmp_path)
-    OmegaConf.resolve(cfg)
-    with pytest.raises(ValueError, match="hybrid.refit_from"):
-        run(cfg)
+    for bad, key in (("hybrid.refit_from=fresh", "hybrid.refit_from"), ("hybrid.refit_epochs_scale=0", "scale")):
+        over = ["experiment=wall_following_hybrid", *TINY, f"corpus.path={csv}", bad]
+        with initialize_config_dir(config_dir=os.path.abspath(CONF), version_base="1.3"):
+            cfg = compose("recognize", overrides=over)
+        with open_dict(cfg):
+            cfg.output_dir = str(tmp_path)
+        OmegaConf.resolve(cfg)
+        with pytest.raises(ValueError, match=key):
+            run(cfg)
 
 
 def test_label_smoothing_caps_the_frame_posteriors_at_its_optimum():

@@ -218,6 +218,7 @@ class HybridConfig:
     # the refit's network: "trained" (the fit part's network trained on) or "scratch" (a new one,
     # its normalisation and bins on the whole training part, trained for the chosen epochs)
     refit_from: str = "trained"
+    refit_epochs_scale: float = 1.0  # the refit's frame epochs: this times the chosen epochs
     penalty_grid: List[float] = field(default_factory=lambda: [0.0])
     alpha_grid: List[float] = field(default_factory=lambda: [1.0])
     # frame labelling of the HMM2 systems, chosen with the point: viterbi and / or posterior

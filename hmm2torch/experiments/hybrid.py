@@ -307,6 +307,8 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     hybrid_cfg, hmm, em, seed = cfg.hybrid, cfg.hmm, cfg.em, cfg.seed
     if hybrid_cfg.refit_from not in REFIT_FROM:
         raise ValueError(f"hybrid.refit_from: expected one of {REFIT_FROM}, got {hybrid_cfg.refit_from!r}")
+    if not float(hybrid_cfg.refit_epochs_scale) > 0:
+        raise ValueError(f"hybrid.refit_epochs_scale: expected a positive value, got {hybrid_cfg.refit_epochs_scale}")
     tb_dir = os.path.join(out_dir, "tb", track)
     feats = data.features[track]
     timings = {"gaussian_s": 0.0, "forest_s": 0.0, "hybrid_train_s": 0.0, "hybrid_decode_s": 0.0}
@@ -408,7 +410,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence", val_runs)
     point = choose_hybrid_point(cfg, hybrid_grammar, hm, val_runs, track)
     if hybrid_cfg.refit:
-        epochs = max(1, max(h["best_epoch"] for h in rounds) + 1)
+        epochs = max(1, round(float(hybrid_cfg.refit_epochs_scale) * (max(h["best_epoch"] for h in rounds) + 1)))
         kw = {k: v for k, v in train_kw.items() if k not in ("max_epochs", "patience")}
         if hybrid_cfg.refit_from == "scratch":
             # a new network (the same draw), normalisation, bins, priors and transitions from the
