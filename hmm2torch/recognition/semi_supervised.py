@@ -19,9 +19,10 @@ factor that may change from pass to pass.
 With few labelled runs a state's variances rest on a few segments (many at the variance
 floor); ``variance_prior`` adds, before each M-step, that many pseudo-frames to every state
 (and mixture component) of every model, at the state's own mean and with the place models'
-pooled within-state variance: the means stay the maximum-likelihood ones, each variance
-becomes ``(n var + w pooled) / (n + w)`` for a state of occupancy ``n`` (a conjugate prior of
-weight ``w``; mixture weights get ``w`` pseudo-counts per component).
+pooled within-state variance (of all models' states, or with ``variance_pool="model"`` of the
+model's own states): the means stay the maximum-likelihood ones, each variance becomes
+``(n var + w pooled) / (n + w)`` for a state of occupancy ``n`` (a conjugate prior of weight
+``w``; mixture weights get ``w`` pseudo-counts per component).
 
 ``frame_labels (T,)`` long: the index into ``labels`` of each frame's model (-1: unlabelled),
 or None. The clamp is ``hmm2torch.training.semi_supervised``'s: at a labelled frame, the
@@ -45,6 +46,7 @@ from ..model import HMM2
 from ..training.em import EMConfig, compute_floor, m_step, new_stats
 from ..training.semi_supervised import (
     PSEUDO_LABELS,
+    VARIANCE_POOLS,
     allowed_states,
     check_prior_weight,
     check_share,
@@ -209,14 +211,19 @@ def most_confident(decoded: Mapping[int, Decoded], keep: float) -> list[int]:
 
 
 @torch.no_grad()
-def variance_prior_statistics(stats: Mapping[str, HMM2Stats], weight: float) -> Tensor | None:
+def variance_prior_statistics(
+    stats: Mapping[str, HMM2Stats], weight: float, pool: str = "all"
+) -> dict[str, Tensor] | None:
     """Add the variance prior's pseudo-statistics to the Gaussian emission statistics of every
     model in ``stats`` (name -> HMM2Stats; in place): to each state and component of occupancy
-    ``n > 0``, ``weight`` frames at its mean ``sum_x / n`` with the pooled within-state
-    (co)variance of all of them, ``sum over states of (sum_xx - n mean mean') / sum of n``
-    (D,) diagonal / spherical or (D, D) full. Returns that pooled variance (None: weight 0 or
-    nothing accumulated, the statistics unchanged)."""
+    ``n > 0``, ``weight`` frames at its mean ``sum_x / n`` with a pooled within-state
+    (co)variance, ``sum over states of (sum_xx - n mean mean') / sum of n``, (D,) diagonal /
+    spherical or (D, D) full, pooled over the states of every model (``pool="all"``) or of the
+    state's own model only (``pool="model"``). Returns name -> the pooled variance that model's
+    states were shrunk toward (None: weight 0 or nothing accumulated, the statistics unchanged)."""
     weight = check_prior_weight("variance_prior", weight)
+    if pool not in VARIANCE_POOLS:
+        raise ValueError(f"variance_pool: expected one of {list(VARIANCE_POOLS)}, got {pool!r}")
     if weight == 0.0:
         return None
     ems = {}
@@ -228,8 +235,8 @@ def variance_prior_statistics(stats: Mapping[str, HMM2Stats], weight: float) -> 
                 f"(occupancy, sum_x, sum_xx; got {sorted(em)}); set variance_prior to 0"
             )
         ems[name] = em
-    scatter, total = None, 0.0
-    for em in ems.values():
+    scatters: dict[str, tuple[Tensor, float]] = {}  # name -> (within-state scatter, occupancy)
+    for name, em in ems.items():
         n = em["occupancy"]  # (N, M)
         live = n > 0
         if not bool(live.any()):
@@ -240,21 +247,24 @@ def variance_prior_statistics(stats: Mapping[str, HMM2Stats], weight: float) -> 
             sc = (em["sum_xx"][live] - nl[:, None, None] * mean[:, :, None] * mean[:, None, :]).sum(0)
         else:
             sc = (em["sum_xx"][live] - nl[:, None] * mean * mean).clamp_min(0.0).sum(0)
-        scatter = sc if scatter is None else scatter + sc
-        total += float(nl.sum())
-    if scatter is None or total <= 0.0:
+        scatters[name] = (sc, float(nl.sum()))
+    total = sum(t for _, t in scatters.values())
+    if not scatters or total <= 0.0:
         return None
-    pooled = scatter / total
-    for em in ems.values():
+    if pool == "all":
+        every = sum(sc for sc, _ in scatters.values()) / total
+        pooled = {name: every for name in scatters}
+    else:
+        pooled = {name: sc / t for name, (sc, t) in scatters.items() if t > 0.0}
+    for name, target in pooled.items():
+        em = ems[name]
         n = em["occupancy"]
         live = n > 0
-        if not bool(live.any()):
-            continue
         mean = em["sum_x"][live] / n[live][:, None]
         if em["sum_xx"].dim() == 4:
-            second = pooled[None] + mean[:, :, None] * mean[:, None, :]
+            second = target[None] + mean[:, :, None] * mean[:, None, :]
         else:
-            second = pooled[None] + mean * mean
+            second = target[None] + mean * mean
         em["sum_xx"][live] += weight * second
         em["sum_x"][live] += weight * mean
         em["occupancy"][live] += weight
@@ -273,6 +283,7 @@ def semi_supervised_iteration(
     entry_penalty: float = 0.0,
     confidence_keep: float = 1.0,
     variance_prior: float = 0.0,
+    variance_pool: str = "all",
 ) -> tuple[float, int]:
     """One pass: every run's statistics (label-sequence network or the free grammar's, frames
     clamped), then each member's M-step. Unlabelled runs (no label at all): weighted by
@@ -280,7 +291,8 @@ def semi_supervised_iteration(
     them, the most confident on the free network; with ``pseudo_labels="sequence"`` each on
     the network of its decoded label sequence. The free network carries ``entry_penalty``.
     ``variance_prior``: the weight in frames of the prior toward the pooled within-state
-    variance (:func:`variance_prior_statistics`; 0: maximum likelihood).
+    variance (:func:`variance_prior_statistics`; 0: maximum likelihood), pooled over every
+    model's states (``variance_pool="all"``) or each model's own (``"model"``).
     Returns (total log-likelihood, runs used)."""
     if pseudo_labels not in PSEUDO_LABELS:
         raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {pseudo_labels!r}")
@@ -322,7 +334,9 @@ def semi_supervised_iteration(
         unlabelled_weight,
         f", mean confidence {np.mean(conf):.4f}" if conf else "",
     )
-    variance_prior_statistics({n: st for n, st in stats.items() if float(st.n_seqs) > 0}, variance_prior)
+    variance_prior_statistics(
+        {n: st for n, st in stats.items() if float(st.n_seqs) > 0}, variance_prior, pool=variance_pool
+    )
     for name, m in models.items():
         if float(stats[name].n_seqs) > 0:
             m_step(
@@ -344,6 +358,7 @@ def semi_supervised_fit(
     confidence_keep: float = 1.0,
     confidence_keep_end: float | None = None,
     variance_prior: float = 0.0,
+    variance_pool: str = "all",
     **kw,
 ) -> SemiSupervisedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on ``runs``; unlabelled
@@ -351,7 +366,8 @@ def semi_supervised_fit(
     models. ``unlabelled_weight`` in [0, 1]: the factor on the expected counts of runs without
     any label (1: plain EM; 0: they are left out, and the variance floor comes from the other
     runs); ``unlabelled_weight_end``: the last pass's factor (linear in between; None: constant).
-    ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``, ``variance_prior``: see
+    ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``, ``variance_prior``,
+    ``variance_pool``: see
     :func:`semi_supervised_iteration`; ``confidence_keep_end``: the last pass's share (linear
     in between; None: constant). ``config`` / keyword arguments: EMConfig fields
     (normalization, variance_floor, ...)."""
@@ -366,6 +382,8 @@ def semi_supervised_fit(
         raise ValueError(f"confidence_keep: expected a number in (0, 1], got {keep!r}")
     keep_end = None if confidence_keep_end is None else check_share("confidence_keep_end", confidence_keep_end)
     check_prior_weight("variance_prior", variance_prior)
+    if variance_pool not in VARIANCE_POOLS:
+        raise ValueError(f"variance_pool: expected one of {list(VARIANCE_POOLS)}, got {variance_pool!r}")
     if not runs:
         raise ValueError("runs: no training runs")
     for k, run in enumerate(runs):
@@ -399,6 +417,7 @@ def semi_supervised_fit(
             entry_penalty=float(entry_penalty),
             confidence_keep=keeps[it],
             variance_prior=float(variance_prior),
+            variance_pool=variance_pool,
         )
         lls.append(total)
     return SemiSupervisedResult(lls, used, (time.perf_counter() - t0) / n_iter)

@@ -30,6 +30,7 @@ from .stats import HMM2Stats
 
 __all__ = [
     "PSEUDO_LABELS",
+    "VARIANCE_POOLS",
     "SemiSupervisedConfig",
     "allowed_states",
     "check_prior_weight",
@@ -46,6 +47,7 @@ log = logging.getLogger("hmm2torch.training")
 
 
 PSEUDO_LABELS = ("none", "sequence")
+VARIANCE_POOLS = ("all", "model")
 
 
 @dataclass
@@ -70,7 +72,9 @@ class SemiSupervisedConfig:
     pass, the passes between going linearly (None: every pass ``confidence_keep``; a growing
     share takes the most confident runs first). ``variance_prior`` >= 0: the weight, in frames,
     of a prior on each state's variance toward the place models' pooled within-state variance
-    (0: maximum likelihood; very large: one variance tied over all states). ``seed``: which
+    (0: maximum likelihood; very large: one variance tied over all states); ``variance_pool``:
+    that pooled variance over the states of every place model (``"all"``) or of each model
+    alone (``"model"``: very large ties one variance over each model's states). ``seed``: which
     runs are labelled."""
 
     labelled_fraction: float = 1.0
@@ -82,6 +86,7 @@ class SemiSupervisedConfig:
     confidence_keep: float = 1.0
     confidence_keep_end: Optional[float] = None
     variance_prior: float = 0.0
+    variance_pool: str = "all"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -104,6 +109,8 @@ class SemiSupervisedConfig:
         if self.confidence_keep_end is not None:
             check_share("confidence_keep_end", self.confidence_keep_end)
         check_prior_weight("variance_prior", self.variance_prior)
+        if self.variance_pool not in VARIANCE_POOLS:
+            raise ValueError(f"variance_pool: expected one of {list(VARIANCE_POOLS)}, got {self.variance_pool!r}")
 
     @property
     def active(self) -> bool:

@@ -74,9 +74,10 @@ def test_labelled_runs_cover_every_place_and_change_the_cache_key(tmp_path):
                 "recognition.semi_supervised.labelled_fraction=0.1",
                 "recognition.semi_supervised.pseudo_labels=sequence",
                 "recognition.semi_supervised.unlabelled_weight_end=1.0",
+                "recognition.semi_supervised.variance_pool=model",
             ],
         )
     )
     ss = pseudo.recognition.semi_supervised
-    assert ss.pseudo_labels == "sequence" and ss.unlabelled_weight_end == 1.0
+    assert ss.pseudo_labels == "sequence" and ss.unlabelled_weight_end == 1.0 and ss.variance_pool == "model"
     assert model_key(pseudo, data, "left", cache) != model_key(typed, data, "left", cache)

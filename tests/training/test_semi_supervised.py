@@ -403,9 +403,11 @@ def test_the_variance_prior_shrinks_each_state_toward_the_pooled_within_state_va
     pooled = sum(m[2] * m[4] for m in moments) / sum(m[2] for m in moments)
     prior = 7.0
     got = variance_prior_statistics(stats, prior)
-    torch.testing.assert_close(
-        got, torch.from_numpy(pooled if full else np.diag(pooled).copy()), rtol=1e-10, atol=1e-12
-    )
+    assert set(got) == {"a", "b"}
+    for n in got:
+        torch.testing.assert_close(
+            got[n], torch.from_numpy(pooled if full else np.diag(pooled).copy()), rtol=1e-10, atol=1e-12
+        )
     for n, s, occ, mean, cov in moments:
         em = stats[n].emission
         occ_new = float(em["occupancy"][s, 0])
@@ -424,6 +426,74 @@ def test_the_variance_prior_shrinks_each_state_toward_the_pooled_within_state_va
         variance_prior_statistics(stats, -1.0)
     with pytest.raises(ValueError, match="Gaussian emission statistics"):
         variance_prior_statistics({"c": SimpleNamespace(emission={"occupancy": torch.ones(1, 1)})}, 1.0)
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_the_variance_prior_pooled_per_model_shrinks_each_state_toward_its_own_model(full):
+    """``pool="model"``, brute force (numpy weighted moments): each state's variance becomes
+    ``(n S + w P_m) / (n + w)`` with ``P_m`` the pooled within-state (co)variance of its own
+    model's states only, its mean unchanged; a model whose states have no frames is untouched."""
+    from types import SimpleNamespace
+
+    from hmm2torch.recognition.semi_supervised import variance_prior_statistics
+
+    rng = np.random.default_rng(6)
+    frames = {n: rng.normal(size=(40, 3)) * rng.uniform(0.2, 3.0, 3) for n in ("a", "b", "c")}
+    weights = {"a": rng.uniform(size=(40, 3)), "b": rng.uniform(size=(40, 2)), "c": np.zeros((40, 2))}
+    stats = {n: SimpleNamespace(emission=_weighted_stats(frames[n], weights[n], full)) for n in frames}
+    before_c = {k: v.clone() for k, v in stats["c"].emission.items()}
+    prior = 5.0
+    got = variance_prior_statistics(stats, prior, pool="model")
+    assert set(got) == {"a", "b"}
+    for n in ("a", "b"):
+        moments = []
+        for s in range(weights[n].shape[1]):
+            w = weights[n][:, s]
+            cov = np.cov(frames[n].T, aweights=w, bias=True)
+            moments.append((s, w.sum(), np.average(frames[n], axis=0, weights=w), cov))
+        pooled = sum(m[1] * m[3] for m in moments) / sum(m[1] for m in moments)
+        torch.testing.assert_close(
+            got[n], torch.from_numpy(pooled if full else np.diag(pooled).copy()), rtol=1e-10, atol=1e-12
+        )
+        em = stats[n].emission
+        for s, occ, mean, cov in moments:
+            occ_new = float(em["occupancy"][s, 0])
+            assert occ_new == pytest.approx(occ + prior, rel=1e-12)
+            mean_new = em["sum_x"][s, 0].numpy() / occ_new
+            np.testing.assert_allclose(mean_new, mean, rtol=1e-10, atol=1e-12)
+            want = (occ * cov + prior * pooled) / (occ + prior)
+            second = em["sum_xx"][s, 0].numpy() / occ_new
+            if full:
+                np.testing.assert_allclose(second - np.outer(mean_new, mean_new), want, rtol=1e-9, atol=1e-12)
+            else:
+                np.testing.assert_allclose(second - mean_new**2, np.diag(want), rtol=1e-9, atol=1e-12)
+    assert not torch.allclose(got["a"], got["b"])
+    for k in before_c:
+        assert torch.equal(stats["c"].emission[k], before_c[k])
+    with pytest.raises(ValueError, match="variance_pool"):
+        variance_prior_statistics(stats, prior, pool="state")
+
+
+def test_a_huge_variance_prior_pooled_per_model_ties_one_variance_per_model():
+    """``variance_pool="model"`` with a huge weight: one variance over each model's states,
+    different between the models, the means the maximum-likelihood ones."""
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    runs = _runs(_two_models(100), seed=110, n_unlabelled=2)
+    em = dict(variance_floor=0.0, min_variance=1e-6, unlabelled_weight=0.5)
+    per_model, ml = _two_models(102), _two_models(102)
+    semi_supervised_fit(per_model, grammar, runs, n_iter=1, variance_prior=1e12, variance_pool="model", **em)
+    semi_supervised_fit(ml, grammar, runs, n_iter=1, **em)
+    for n in per_model:
+        v = per_model[n].emission.covariances.reshape(-1, 2)
+        torch.testing.assert_close(v, v[:1].expand_as(v), rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(per_model[n].emission.means, ml[n].emission.means, rtol=1e-9, atol=1e-12)
+    va, vb = (per_model[n].emission.covariances.reshape(-1, 2)[0] for n in ("a", "b"))
+    assert not torch.allclose(va, vb)
+    for bad in (dict(variance_pool="state"),):
+        with pytest.raises(ValueError, match="variance_pool"):
+            SemiSupervisedConfig(**bad)
+        with pytest.raises(ValueError, match="variance_pool"):
+            semi_supervised_fit(_two_models(102), grammar, runs, n_iter=1, **bad)
 
 
 def test_a_variance_prior_of_weight_zero_is_maximum_likelihood_and_a_huge_one_ties_the_variances():

@@ -87,6 +87,7 @@ def semi_supervised_passes(
         confidence_keep=float(ss.confidence_keep),
         confidence_keep_end=None if ss.confidence_keep_end is None else float(ss.confidence_keep_end),
         variance_prior=float(ss.variance_prior),
+        variance_pool=str(ss.variance_pool),
     )
     log.info(
         "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
