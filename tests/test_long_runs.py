@@ -202,10 +202,12 @@ def test_split_forward_backward_brute_force(topo, end, sparse):
                 )
 
 
-def test_posteriors_of_a_long_run_take_the_two_task_path():
-    """A run long enough for the threads: ``posteriors`` (numba) takes the two-task path when
-    numba runs two threads, and equals the fused exact kernels and, on a shorter run, the
-    torch recursion."""
+def test_posteriors_of_a_long_run_take_the_two_task_path(monkeypatch):
+    """A run long enough for the threads: with the time-chunked lanes out of the way (the
+    exact path they hand uncertified sequences to), ``posteriors`` (numba) takes the two-task
+    path when numba runs two threads, and equals the fused exact kernels and, on a shorter
+    run, the torch recursion."""
+    monkeypatch.setattr(inf, "LONG_RUN", 10**9)
     rng = np.random.default_rng(6)
     model = random_model(rng, 10, topology="left_right", sparse=True)
     x, _ = model.sample(1, 30_000, generator=torch.Generator().manual_seed(0))
