@@ -3,6 +3,7 @@ its processes is refused before any job runs, naming the launcher to use; one cl
 drives both hydra/launcher=slurm and trainer=slurm."""
 
 import os
+import runpy
 import subprocess
 import sys
 
@@ -59,29 +60,44 @@ def test_slurm_launcher_with_a_trainer_that_disagrees_is_refused():
     assert "use trainer=slurm" in launcher_refusal(cfg.trainer, cfg.hydra.launcher)
 
 
-def test_script_refuses_a_ddp_sweep_before_any_job(tmp_path):
-    env = dict(os.environ, HMM2_OUTPUT_ROOT=str(tmp_path / "outputs"), PYTHONPATH=ROOT)
-    r = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "scripts", "train.py"),
-            "-m",
-            "train_experiment=quick",
-            "trainer=ddp",
-            "model.n_states=2,3",
-            "hydra/launcher=local",
-            f"hydra.sweep.dir={tmp_path / 'sweep'}",
-        ],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
+def test_script_refuses_a_ddp_sweep_before_any_job(tmp_path, monkeypatch):
+    """scripts/train.py (in-process) refuses a trainer=ddp sweep under the local launcher from its
+    command-line check, before Hydra starts (its main is never called) and before any job."""
+    from hmm2torch.experiments import cli
+
+    def hydra_main():
+        raise AssertionError("Hydra started: the sweep was not refused from the command line")
+
+    monkeypatch.setattr(cli, "_train", hydra_main)
+    monkeypatch.setenv("HMM2_OUTPUT_ROOT", str(tmp_path / "outputs"))
+    monkeypatch.chdir(tmp_path)
+    sweep = ["-m", "train_experiment=quick", "model.n_states=2,3", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    for launcher in (["hydra/launcher=local"], []):  # the local launcher, Hydra's basic one
+        monkeypatch.setattr(sys, "argv", ["train.py", *sweep, "trainer=ddp", *launcher])
+        with pytest.raises(SystemExit) as refused:
+            runpy.run_path(os.path.join(ROOT, "scripts", "train.py"), run_name="__main__")
+        assert str(refused.value.code).startswith("train: "), refused.value.code
+        assert "hydra/launcher=slurm trainer=slurm" in str(refused.value.code), refused.value.code
+    assert not (tmp_path / "sweep").exists() and not (tmp_path / "outputs").exists()  # no job was started
+    # where the group choices alone do not decide (a trainer key overridden), the sweep's own check does
+    monkeypatch.setattr(sys, "argv", ["train.py", *sweep, "trainer=ddp", "trainer.devices=1"])
+    with pytest.raises(AssertionError, match="Hydra started"):
+        runpy.run_path(os.path.join(ROOT, "scripts", "train.py"), run_name="__main__")
+
+
+def test_the_sweep_callback_refuses_what_the_command_line_check_leaves():
+    """The Hydra callback every sweep of the train root runs before its first job
+    (``hydra.callbacks.launcher_check``) exits with the refusal for a DDP trainer set key by key."""
+    from hydra.utils import instantiate
+
+    cfg = _compose(["trainer.strategy=ddp", "trainer.devices=2", "hydra/launcher=local"])
+    callback = instantiate(cfg.hydra.callbacks.launcher_check)
+    with pytest.raises(SystemExit) as refused:
+        callback.on_multirun_start(cfg)
+    assert str(refused.value.code).startswith("train: ") and "hydra/launcher=slurm trainer=slurm" in str(
+        refused.value.code
     )
-    assert r.returncode != 0
-    assert "hydra/launcher=slurm trainer=slurm" in r.stderr, r.stderr[-3000:]
-    assert not list((tmp_path / "sweep").glob("*/models.pt"))
-    assert not list((tmp_path / "sweep").glob("0"))  # no job was started
+    callback.on_multirun_start(_compose(["hydra/launcher=local"]))  # one process per job: it runs
 
 
 TINY = [

@@ -136,7 +136,8 @@ def _groups() -> set[str]:
 
 def check_command_line(config_name: str, argv: list[str], command: str) -> None:
     """``SystemExit`` for an override whose key the composed config does not have, naming the
-    nearest valid key (composed with the command line's group choices, the first of a sweep)."""
+    nearest valid key (composed with the command line's group choices, the first of a sweep), and
+    for a sweep its launcher cannot run (:func:`_refuse_sweep_early`)."""
     if any(a in _INFO_FLAGS or a.startswith("--config") for a in argv):
         return
     from hydra import compose, initialize_config_dir
@@ -146,20 +147,59 @@ def check_command_line(config_name: str, argv: list[str], command: str) -> None:
     from .preflight import check_override_keys, config_keys
 
     groups = _groups()
-    choices = []
+    choices, launcher = [], []
     for arg in argv:
         key, sep, value = arg.partition("=")
         if sep and not arg.startswith("-") and key.lstrip("+~") in groups | {g for g in groups if "/" in g}:
             choices.append(f"{key}={value.split(',')[0]}")
-    try:
-        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-            cfg = compose(config_name, overrides=choices)
-    except (HydraException, OmegaConfBaseException):
+        elif sep and not arg.startswith("-") and key == "hydra/launcher" and "," not in value:
+            launcher.append(arg)
+    cfg, with_launcher = None, True
+    for overrides in [choices + launcher] + ([choices] if launcher else []):
+        try:
+            with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+                cfg = compose(config_name, overrides=overrides, return_hydra_config=True)
+            break
+        except (HydraException, OmegaConfBaseException):
+            with_launcher = False  # the launcher choice cannot compose here: Hydra's run reports it
+    if cfg is None:
         return  # a bad group choice: Hydra's own run reports it with the options
     try:
-        check_override_keys(argv, config_keys(cfg), groups, command)
+        keys = [k for k in config_keys(cfg) if k != "hydra" and not k.startswith("hydra.")]
+        check_override_keys(argv, keys, groups, command)
     except ValueError as exc:
         sys.exit(str(exc))
+    if with_launcher:
+        _refuse_sweep_early(cfg, argv, groups)
+
+
+# the keys the launcher check reads: overrides below them leave the check to the sweep itself
+_LAUNCHER_KEYS = ("trainer.", "cluster.", "hydra.launcher.", "hydra.job.")
+
+
+def _refuse_sweep_early(cfg: DictConfig, argv: list[str], groups: set[str]) -> None:
+    """``SystemExit`` for a sweep (``-m``) whose jobs its launcher cannot start, with the message
+    of :class:`~hmm2torch.experiments.distributed.LauncherCheck`, before the heavy part of Hydra's
+    start (that callback still checks every sweep; this one only where the group choices alone
+    decide: no group swept, no key of the trainer, cluster, launcher or job name overridden).
+    ``cfg``: the command's config composed with the command line's group choices and Hydra's node."""
+    if not any(a in ("-m", "--multirun") for a in argv):
+        return
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        key = key.lstrip("+~")
+        if not sep or arg.startswith("-"):
+            continue
+        if key.startswith(_LAUNCHER_KEYS) or ((key in groups or "/" in key) and any(c in value for c in ",()")):
+            return
+    checks = cfg.hydra.get("callbacks") or {}
+    if not any(str(c.get("_target_", "")).endswith(".LauncherCheck") for c in checks.values()):
+        return
+    from .distributed import launcher_refusal
+
+    msg = launcher_refusal(cfg.get("trainer"), cfg.hydra.launcher, cfg.get("cluster"), multirun=True)
+    if msg:
+        sys.exit(f"{cfg.hydra.job.name}: {msg}")
 
 
 def _key(arg: str) -> str:
