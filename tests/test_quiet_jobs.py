@@ -1,5 +1,7 @@
 """A default run prints no third-party noise: the quick jobs run as a user runs them and any
-warning line (Lightning's tips, "Skipping val loop", deprecations, accelerator lines) fails."""
+warning line (Lightning's tips, "Skipping val loop", deprecations, accelerator lines) fails.
+Simulating a corpus and the demo are checked quiet where the README's first session runs them
+(tests/test_readme.py::test_readme_first_session_runs)."""
 
 from __future__ import annotations
 
@@ -34,11 +36,6 @@ def _run(tmp_path, script, *args):
 
 def test_the_quick_training_run_is_quiet(tmp_path):
     assert _run(tmp_path, "train.py", "train_experiment=quick", "trainer.max_epochs=2") == []
-
-
-def test_simulate_and_the_demo_are_quiet(tmp_path):
-    assert _run(tmp_path, "simulate.py", "corpus.n_train=2", "corpus.n_test=1") == []
-    assert _run(tmp_path, "demo.py") == []
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_quiet_jobs import NOISE
 
 tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
 
@@ -52,12 +53,15 @@ def _lines(block: str) -> list[str]:
     return [line.split("  #")[0].strip() for line in block.splitlines() if line.strip() and not line.startswith("#")]
 
 
-def _run_block(block: str, tmp_path: Path) -> None:
+def _run_block(block: str, tmp_path: Path) -> dict[str, list[str]]:
+    """Run the block's lines; each line's output lines that look like third-party noise
+    (:data:`test_quiet_jobs.NOISE`: warnings, Lightning's tips), by line."""
     _commands(tmp_path / "bin")
     work = tmp_path / "work"
     work.mkdir()
     env = dict(os.environ, PYTHONPATH=str(ROOT), PATH=f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}")
     env.pop("HMM2_OUTPUT_ROOT", None)
+    noise = {}
     for line in _lines(block):
         argv = shlex.split(line)
         if argv[0] == "make":
@@ -66,6 +70,8 @@ def _run_block(block: str, tmp_path: Path) -> None:
             assert argv[0].startswith("hmm2-"), line  # the README's shell lines use the installed commands
         r = subprocess.run(argv, cwd=work, capture_output=True, text=True, timeout=900, env=env)
         assert r.returncode == 0, (line, r.stdout[-2000:], r.stderr[-3000:])
+        noise[line] = [out for out in (r.stdout + r.stderr).splitlines() if NOISE.search(out)]
+    return noise
 
 
 def _block(marker: str) -> str:
@@ -78,7 +84,11 @@ def test_readme_make_lines_name_real_targets(tmp_path):
 
 
 def test_readme_first_session_runs(tmp_path):
-    _run_block(_block("hmm2-simulate"), tmp_path)
+    """The first session's commands, and they are quiet: simulating a corpus and the demo print no
+    warning line (the quietness of the training run: tests/test_quiet_jobs.py)."""
+    noise = _run_block(_block("hmm2-simulate"), tmp_path)
+    quiet = [line for line in noise if line.startswith(("hmm2-simulate", "hmm2-demo"))]
+    assert len(quiet) >= 2 and {line: noise[line] for line in quiet} == {line: [] for line in quiet}
     assert (tmp_path / "work" / "corpus" / "manifest.json").exists() or any((tmp_path / "work" / "corpus").iterdir())
     assert (tmp_path / "work" / "run.png").stat().st_size > 0
 
