@@ -8,13 +8,13 @@ training history (sums over the processes), and what each process computed (its 
 The whole hybrid job (``scripts/recognize.py experiment=indoor_hybrid trainer=ddp``, slow)
 writes the summary rates of one process.
 
-Run as a script (``python tests/test_ddp_hybrid.py OUT --devices N``), this file is the worker
-the tests start: it trains every case and saves the results from rank 0, and what each process
-saw to ``OUT.rank<k>``."""
+:func:`run_all` trains every case and saves the results from rank 0, and what each process saw
+to ``OUT.rank<k>``; the two-process run is the second part of the DDP worker that
+``test_ddp_training.py`` runs (``--hybrid OUT``, the ``ddp_worker_run`` fixture of conftest.py),
+one launch for both."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -186,17 +186,10 @@ def _shares(seen, name):
     return [n for case, n in seen if case == name]
 
 
-def test_hybrid_trainings_under_ddp_equal_one_process(tmp_path, one_process):
+def test_hybrid_trainings_under_ddp_equal_one_process(ddp_worker_run, one_process):
     one, one_seen = one_process
-    out = tmp_path / "ddp.pt"
-    r = subprocess.run(
-        [sys.executable, __file__, str(out), "--devices", "2"],
-        env=worker_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0, r.stderr[-4000:]
+    _modules, out, returncode, stderr = ddp_worker_run  # the worker's second part: run_all(out, 2)
+    assert returncode == 0 and out.exists(), f"exit status {returncode}: {stderr}"
     many = torch.load(out, weights_only=False)
     seen = [torch.load(f"{out}.rank{k}", weights_only=False) for k in range(2)]
     assert one["world_size"] == 1 and many["world_size"] == 2
@@ -278,11 +271,3 @@ def test_hybrid_job_under_ddp_gives_the_rates_of_one_process(tmp_path):
         assert len(hist["sequence"]) == len(other["sequence"]) == 2
         for a, b in zip(hist["sequence"], other["sequence"]):
             assert abs(a["mmi_per_frame"] - b["mmi_per_frame"]) <= 1e-6 * max(1.0, abs(a["mmi_per_frame"]))
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser()
-    parser.add_argument("out")
-    parser.add_argument("--devices", type=int, default=1)
-    args = parser.parse_args()
-    run_all(args.out, args.devices)

@@ -6,8 +6,10 @@ to equal batch counts (Lightning broadcasts once per batch, so unequal counts wo
 rank whose batch holds one class or none. Also launched as srun would (SLURM_* variables, two
 processes started by hand): the same parameters.
 
-Run as a script (``python tests/test_ddp_training.py OUT --devices N``), this file is the worker
-the tests start: it trains every module and saves their parameters from rank 0."""
+Run as a script (``python tests/test_ddp_training.py OUT --devices N [--hybrid OUT_HYBRID]``),
+this file is the worker the tests start: it trains every module and saves their parameters from
+rank 0, then with ``--hybrid`` the hybrid trainings of ``test_ddp_hybrid.py`` (one launch for
+both default DDP tests: the ``ddp_worker_run`` fixture of conftest.py)."""
 
 from __future__ import annotations
 
@@ -160,16 +162,9 @@ def one_process(tmp_path_factory):
     return torch.load(out, weights_only=False)
 
 
-def test_every_module_under_ddp_equals_one_process(tmp_path, one_process):
-    out = tmp_path / "ddp.pt"
-    r = subprocess.run(
-        [sys.executable, __file__, str(out), "--devices", "2"],
-        env=worker_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0, r.stderr[-4000:]
+def test_every_module_under_ddp_equals_one_process(ddp_worker_run, one_process):
+    out, _hybrid, returncode, stderr = ddp_worker_run  # the worker trains these modules first
+    assert out.exists(), f"exit status {returncode}: {stderr}"
     _compare(one_process, torch.load(out, weights_only=False))
 
 
@@ -216,5 +211,10 @@ if __name__ == "__main__":
     parser.add_argument("--devices", type=int, default=1)
     parser.add_argument("--slurm", action="store_true")
     parser.add_argument("--only", default=None)
+    parser.add_argument("--hybrid", default=None, help="then the hybrid trainings of test_ddp_hybrid.py, saved here")
     args = parser.parse_args()
     run_all(args.out, args.devices, args.slurm, args.only)
+    if args.hybrid:
+        from test_ddp_hybrid import run_all as run_hybrid
+
+        run_hybrid(args.hybrid, args.devices)
