@@ -4,8 +4,9 @@ optional packages; a failed run leaves ``FAILED`` with its error in its run fold
 
 from __future__ import annotations
 
+import logging
 import os
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -112,17 +113,23 @@ def test_optional_packages_of_the_corpus_are_checked(monkeypatch):
         check_packages({"pyarrow": "corpus.path"})
 
 
-def test_a_failed_run_leaves_failed_with_its_error(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), HMM2_OUTPUT_ROOT=str(tmp_path / "out"))
-    r = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "train.py"), "data=arrays", "data.path=missing.npz"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-    )
-    assert r.returncode != 0
+def test_a_failed_run_leaves_failed_with_its_error(tmp_path, monkeypatch):
+    """scripts/train.py run in-process (the environment and Hydra's job logging restored after it)."""
+    monkeypatch.setenv("HMM2_OUTPUT_ROOT", str(tmp_path / "out"))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["train.py", "data=arrays", "data.path=missing.npz"])
+    root, env = logging.getLogger(), dict(os.environ)
+    handlers, level = list(root.handlers), root.level
+    try:
+        with pytest.raises(SystemExit) as failed_run:
+            runpy.run_path(str(ROOT / "scripts" / "train.py"), run_name="__main__")
+    finally:
+        for handler in set(root.handlers) - set(handlers):
+            handler.close()
+        root.handlers[:], root.level = handlers, level
+        os.environ.clear()
+        os.environ.update(env)
+    assert failed_run.value.code not in (None, 0)
     (failed,) = (tmp_path / "out").rglob("FAILED")
     text = failed.read_text()
     assert text.startswith("ValueError: data.path=missing.npz: no such file")

@@ -5,8 +5,9 @@ one folder keep each other's columns (no experiment summary hides them)."""
 
 from __future__ import annotations
 
+import logging
 import os
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -25,25 +26,31 @@ def _run_names(sessions):
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
-    """A two-job training sweep over data.seed (a key outside the main hparams) through the command."""
+    """A two-job training sweep over data.seed (a key outside the main hparams) through the command
+    (scripts/train.py in-process, Hydra's basic launcher; the environment and Hydra's job logging
+    restored after it)."""
     out = tmp_path_factory.mktemp("sweep")
-    r = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "scripts" / "train.py"),
-            "-m",
-            "train_experiment=quick",
-            "trainer.max_epochs=2",
-            "trainer.enable_progress_bar=false",
-            "data.seed=1,2",
-        ],
-        cwd=out,
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env=dict(os.environ, PYTHONPATH=str(ROOT), HMM2_OUTPUT_ROOT=str(out / "outputs")),
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
+    root, env = logging.getLogger(), dict(os.environ)
+    handlers, level = list(root.handlers), root.level
+    argv = [
+        "-m",
+        "train_experiment=quick",
+        "trainer.max_epochs=2",
+        "trainer.enable_progress_bar=false",
+        "data.seed=1,2",
+    ]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HMM2_OUTPUT_ROOT", str(out / "outputs"))
+        mp.chdir(out)
+        mp.setattr(sys, "argv", ["train.py", *argv])
+        try:
+            runpy.run_path(str(ROOT / "scripts" / "train.py"), run_name="__main__")
+        finally:
+            for handler in set(root.handlers) - set(handlers):
+                handler.close()
+            root.handlers[:], root.level = handlers, level
+            os.environ.clear()
+            os.environ.update(env)
     return out / "outputs"
 
 

@@ -3,6 +3,7 @@ TensorBoard read back, checkpoints per EM iteration, killed and resumed runs, ca
 EM equality with fit, DDP, sweeps, --help and the refusal of other entry points' groups."""
 
 import os
+import runpy
 import subprocess
 import sys
 
@@ -323,10 +324,15 @@ def test_script_help_lists_only_training_groups(tmp_path):
     assert "corpus" not in r.stdout and "recognition" not in r.stdout
 
 
-def test_script_refuses_a_recognition_experiment(tmp_path):
-    r = _run_script(["experiment=indoor"], tmp_path)
-    assert r.returncode == 1
-    assert "'experiment=indoor' selects a recognition experiment" in r.stderr
+def test_script_refuses_a_recognition_experiment(tmp_path, monkeypatch):
+    """scripts/train.py in-process: the refusal is its exit message (status 1)."""
+    monkeypatch.setenv("HMM2_OUTPUT_ROOT", str(tmp_path / "outputs"))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["train.py", "experiment=indoor"])
+    with pytest.raises(SystemExit) as refused:
+        runpy.run_path(os.path.join(ROOT, "scripts", "train.py"), run_name="__main__")
+    assert isinstance(refused.value.code, str)  # printed to stderr with exit status 1
+    assert "'experiment=indoor' selects a recognition experiment" in refused.value.code
     assert not (tmp_path / "outputs").exists()
 
 
