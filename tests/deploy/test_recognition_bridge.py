@@ -20,6 +20,7 @@ from hmm2torch.recognition import compile_network, parse_grammar, recognize
 from hmm2torch.recognition.checkpoint import load_recognition_checkpoint
 
 CONF = CONFIG_DIR
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 def close(a: float, b: float) -> bool:
@@ -151,33 +152,45 @@ def test_artefact_in_fresh_process(indoor, tmp_path):
     assert first == "True" and eval(second) == ref
 
 
-def test_export_and_detect_commands_end_to_end(indoor, tmp_path):
-    """scripts/export.py then scripts/detect.py (the hmm2-export / hmm2-detect jobs) on the tiny
-    experiment's checkpoint: one artefact set per track, and the ONNX replay of a test run prints
-    the features that the offline decode of the same frames finds."""
+def _run_script(script: str, args: list[str], capsys) -> str:
+    """``scripts/<script> ARGS`` in-process (runpy; the environment and Hydra's job logging
+    restored after it): what it printed to stdout; a failed job fails the test."""
+    import logging
+    import runpy
+
+    root_logger, env, argv = logging.getLogger(), dict(os.environ), list(sys.argv)
+    handlers, level = list(root_logger.handlers), root_logger.level
+    capsys.readouterr()
+    sys.argv = [script, *args]
+    try:
+        runpy.run_path(os.path.join(ROOT, "scripts", script), run_name="__main__")
+    except SystemExit as exc:
+        assert exc.code in (None, 0), (exc.code, capsys.readouterr().err[-3000:])
+    finally:
+        for handler in set(root_logger.handlers) - set(handlers):
+            handler.close()
+        root_logger.handlers[:], root_logger.level = handlers, level
+        os.environ.clear()
+        os.environ.update(env)
+        sys.argv = argv
+    return capsys.readouterr().out
+
+
+def test_export_and_detect_commands_end_to_end(indoor, tmp_path, capsys, monkeypatch):
+    """scripts/export.py then scripts/detect.py (the hmm2-export / hmm2-detect jobs, in-process) on
+    the tiny experiment's checkpoint: one artefact set per track, and the ONNX replay of a test run
+    prints the features that the offline decode of the same frames finds."""
     import csv
 
     ckpt, corpus, _ = indoor
-    root = os.path.join(os.path.dirname(__file__), "..", "..")
     out = tmp_path / "export"
-    env = dict(os.environ, PYTHONPATH=os.path.abspath(root))
-    r = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(root, "scripts", "export.py"),
-            f"checkpoint={ckpt}",
-            f"out_dir={out}",
-            "check.frames=50",
-            f"paths.output_root={tmp_path / 'outputs'}",
-        ],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
+    monkeypatch.chdir(tmp_path)
+    stdout = _run_script(
+        "export.py",
+        [f"checkpoint={ckpt}", f"out_dir={out}", "check.frames=50", f"paths.output_root={tmp_path / 'outputs'}"],
+        capsys,
     )
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert '"onnx_segments_identical": true' in r.stdout
+    assert '"onnx_segments_identical": true' in stdout
     for track in ("left", "right"):
         assert all((out / f"detector_{track}.{ext}").exists() for ext in ("pt", "onnx", "json"))
     run = corpus.split_runs("test")[0]
@@ -186,28 +199,22 @@ def test_export_and_detect_commands_end_to_end(indoor, tmp_path):
         w = csv.writer(f)
         w.writerow(corpus.sensor_names)
         w.writerows(frames.tolist())
-    r = subprocess.run(
+    stdout = _run_script(
+        "detect.py",
         [
-            sys.executable,
-            os.path.join(root, "scripts", "detect.py"),
             f"artefact={out / 'detector_left.json'}",
             "runtime=onnx",
             f"csv={tmp_path / 'run.csv'}",
             "max_lag=1000",
             f"paths.output_root={tmp_path / 'outputs'}",
         ],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
+        capsys,
     )
-    assert r.returncode == 0, r.stderr[-3000:]
     printed = [
         line.split(":")[1].split()[0]
-        for line in r.stdout.splitlines()
+        for line in stdout.splitlines()
         if line.startswith("frame") or line.startswith("t=")
     ]
     rec = load_any_checkpoint(ckpt, track="left")
     offline = [label for label, _, _ in rec.segments(torch.as_tensor(frames, dtype=torch.float32))]
-    assert offline and printed == offline, (r.stdout[-2000:], offline)
+    assert offline and printed == offline, (stdout[-2000:], offline)
