@@ -24,6 +24,11 @@ model's own states): the means stay the maximum-likelihood ones, each variance b
 ``(n var + w pooled) / (n + w)`` for a state of occupancy ``n`` (a conjugate prior of weight
 ``w``; mixture weights get ``w`` pseudo-counts per component).
 
+``tied_means`` (groups of models and feature columns) ties, before each M-step, the means of
+state k of every model of a group in those features to the group's occupancy-weighted mean of
+state k (over the models and their mixture components); each (co)variance becomes its own
+frames' scatter about the tied mean, the other features keep their own estimates.
+
 ``frame_labels (T,)`` long: the index into ``labels`` of each frame's model (-1: unlabelled),
 or None. The clamp is ``hmm2torch.training.semi_supervised``'s: at a labelled frame, the
 composite states of other models get emission log-density -inf, inside the ordinary
@@ -70,6 +75,7 @@ __all__ = [
     "network_statistics",
     "semi_supervised_fit",
     "semi_supervised_iteration",
+    "tie_mean_statistics",
     "variance_prior_statistics",
 ]
 
@@ -271,6 +277,62 @@ def variance_prior_statistics(
     return pooled
 
 
+@torch.no_grad()
+def tie_mean_statistics(
+    stats: Mapping[str, HMM2Stats], groups: Sequence[tuple[Sequence[str], Sequence[int]]]
+) -> dict[str, Tensor]:
+    """Tie the means of the Gaussian emission statistics in ``stats`` (name -> HMM2Stats; in
+    place) for each group ``(model names, feature columns)``: in the group's columns, every
+    component of state k of every model gets the mean ``sum over the group's models and
+    components of sum_x / the same sum of occupancy`` (the maximum-likelihood mean shared
+    under equal variances), and ``sum_xx`` becomes its scatter about that mean plus the mean's
+    square, so the M-step's (co)variance is the component's own scatter about the tied mean.
+    Models of a group absent from ``stats`` are skipped; the models present must have the same
+    number of states. Returns ``"<first model>"`` -> the (N, F) tied means of each group tied
+    (states without occupancy keep their own statistics)."""
+    tied: dict[str, Tensor] = {}
+    for models, cols in groups:
+        present = [m for m in models if m in stats]
+        if len(present) < 2 or not len(cols):
+            continue
+        ems = []
+        for name in present:
+            em = stats[name].emission
+            if not {"occupancy", "sum_x", "sum_xx"} <= set(em):
+                raise ValueError(
+                    f"tie_means: model {name!r} has no Gaussian emission statistics "
+                    f"(occupancy, sum_x, sum_xx; got {sorted(em)})"
+                )
+            ems.append(em)
+        shapes = {tuple(em["sum_x"].shape[:1]) for em in ems}
+        if len(shapes) != 1:
+            raise ValueError(f"tie_means: models {present} differ in their number of states ({sorted(shapes)})")
+        D = ems[0]["sum_x"].shape[-1]
+        idx = torch.as_tensor(list(cols), dtype=torch.long)
+        if bool(((idx < 0) | (idx >= D)).any()):
+            raise ValueError(f"tie_means: feature columns {list(cols)} out of range for {D} features")
+        occ = sum(em["occupancy"].sum(1) for em in ems)  # (N,)
+        sx = sum(em["sum_x"][..., idx].sum(1) for em in ems)  # (N, F)
+        live = occ > 0
+        mean = torch.where(live[:, None], sx / torch.where(live, occ, torch.ones_like(occ))[:, None], sx)
+        for em in ems:
+            n = em["occupancy"]  # (N, M)
+            own = em["sum_x"]  # (N, M, D)
+            new = own.clone()
+            use = (live[:, None] & (n > 0))[..., None]  # (N, M, 1)
+            new[..., idx] = torch.where(use, n[..., None] * mean[:, None, :], own[..., idx])
+            mu = new / torch.where(n > 0, n, torch.ones_like(n))[..., None]
+            shift = new - own  # nonzero in the tied columns only
+            # sum_xx' = sum_xx - s mu' - mu s' + 2 n mu mu' = sum_xx + (new - s) mu' + mu (new - s)'
+            if em["sum_xx"].dim() == 4:
+                em["sum_xx"] += shift[..., :, None] * mu[..., None, :] + mu[..., :, None] * shift[..., None, :]
+            else:
+                em["sum_xx"] += 2.0 * shift * mu
+            em["sum_x"].copy_(new)
+        tied[present[0]] = mean
+    return tied
+
+
 def semi_supervised_iteration(
     models: Mapping[str, HMM2],
     grammar: Grammar,
@@ -284,6 +346,7 @@ def semi_supervised_iteration(
     confidence_keep: float = 1.0,
     variance_prior: float = 0.0,
     variance_pool: str = "all",
+    tied_means: Sequence[tuple[Sequence[str], Sequence[int]]] = (),
 ) -> tuple[float, int]:
     """One pass: every run's statistics (label-sequence network or the free grammar's, frames
     clamped), then each member's M-step. Unlabelled runs (no label at all): weighted by
@@ -293,7 +356,9 @@ def semi_supervised_iteration(
     ``variance_prior``: the weight in frames of the prior toward the pooled within-state
     variance (:func:`variance_prior_statistics`; 0: maximum likelihood), pooled over every
     model's states (``variance_pool="all"``) or each model's own (``"model"``).
-    Returns (total log-likelihood, runs used)."""
+    ``tied_means``: (model names, feature columns) groups whose state means are tied before
+    the prior (:func:`tie_mean_statistics`; empty: none). Returns (total log-likelihood, runs
+    used)."""
     if pseudo_labels not in PSEUDO_LABELS:
         raise ValueError(f"pseudo_labels: expected one of {list(PSEUDO_LABELS)}, got {pseudo_labels!r}")
     labels = list(models)
@@ -334,9 +399,10 @@ def semi_supervised_iteration(
         unlabelled_weight,
         f", mean confidence {np.mean(conf):.4f}" if conf else "",
     )
-    variance_prior_statistics(
-        {n: st for n, st in stats.items() if float(st.n_seqs) > 0}, variance_prior, pool=variance_pool
-    )
+    trained = {n: st for n, st in stats.items() if float(st.n_seqs) > 0}
+    if tied_means:
+        tie_mean_statistics(trained, tied_means)
+    variance_prior_statistics(trained, variance_prior, pool=variance_pool)
     for name, m in models.items():
         if float(stats[name].n_seqs) > 0:
             m_step(
@@ -359,6 +425,7 @@ def semi_supervised_fit(
     confidence_keep_end: float | None = None,
     variance_prior: float = 0.0,
     variance_pool: str = "all",
+    tied_means: Sequence[tuple[Sequence[str], Sequence[int]]] = (),
     **kw,
 ) -> SemiSupervisedResult:
     """Re-estimate ``models`` (name -> HMM2, ``end="exit"``) in place on ``runs``; unlabelled
@@ -367,7 +434,7 @@ def semi_supervised_fit(
     any label (1: plain EM; 0: they are left out, and the variance floor comes from the other
     runs); ``unlabelled_weight_end``: the last pass's factor (linear in between; None: constant).
     ``pseudo_labels``, ``entry_penalty``, ``confidence_keep``, ``variance_prior``,
-    ``variance_pool``: see
+    ``variance_pool``, ``tied_means`` (model names, feature columns): see
     :func:`semi_supervised_iteration`; ``confidence_keep_end``: the last pass's share (linear
     in between; None: constant). ``config`` / keyword arguments: EMConfig fields
     (normalization, variance_floor, ...)."""
@@ -384,6 +451,9 @@ def semi_supervised_fit(
     check_prior_weight("variance_prior", variance_prior)
     if variance_pool not in VARIANCE_POOLS:
         raise ValueError(f"variance_pool: expected one of {list(VARIANCE_POOLS)}, got {variance_pool!r}")
+    for models_of_group, _ in tied_means:
+        if set(models_of_group) - set(models):
+            raise ValueError(f"tied_means: models {sorted(set(models_of_group) - set(models))} are not place models")
     if not runs:
         raise ValueError("runs: no training runs")
     for k, run in enumerate(runs):
@@ -418,6 +488,7 @@ def semi_supervised_fit(
             confidence_keep=keeps[it],
             variance_prior=float(variance_prior),
             variance_pool=variance_pool,
+            tied_means=tied_means,
         )
         lls.append(total)
     return SemiSupervisedResult(lls, used, (time.perf_counter() - t0) / n_iter)

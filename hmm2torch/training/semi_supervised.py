@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Any, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -32,9 +32,11 @@ __all__ = [
     "PSEUDO_LABELS",
     "VARIANCE_POOLS",
     "SemiSupervisedConfig",
+    "TiedMeans",
     "allowed_states",
     "check_prior_weight",
     "check_share",
+    "check_tied_means",
     "check_weight",
     "clamp_log_obs",
     "clamped_accumulate",
@@ -48,6 +50,37 @@ log = logging.getLogger("hmm2torch.training")
 
 PSEUDO_LABELS = ("none", "sequence")
 VARIANCE_POOLS = ("all", "model")
+
+
+@dataclass
+class TiedMeans:
+    """Place models whose states share their means in some features: ``models`` (two or more
+    place labels, each of the same number of states), ``features`` (feature names of the track's
+    pipeline output, e.g. ``roll`` and ``d_roll``)."""
+
+    models: List[str] = field(default_factory=list)
+    features: List[str] = field(default_factory=list)
+
+
+def check_tied_means(groups: Any) -> list[tuple[list[str], list[str]]]:
+    """``tie_means`` (TiedMeans or mappings with ``models`` and ``features``) as (models,
+    features) lists; ValueError naming ``tie_means`` unless each group names two or more distinct
+    models and one or more distinct features, and no model is in two groups."""
+    out, seen = [], set()
+    for k, g in enumerate(groups or []):
+        models = g.get("models") if isinstance(g, dict) else getattr(g, "models", None)
+        feats = g.get("features") if isinstance(g, dict) else getattr(g, "features", None)
+        models = [str(m) for m in (models or [])]
+        feats = [str(f) for f in (feats or [])]
+        if len(set(models)) < 2 or len(set(models)) != len(models):
+            raise ValueError(f"tie_means[{k}].models: expected two or more distinct place models, got {models}")
+        if not feats or len(set(feats)) != len(feats):
+            raise ValueError(f"tie_means[{k}].features: expected one or more distinct feature names, got {feats}")
+        if seen & set(models):
+            raise ValueError(f"tie_means[{k}].models: {sorted(seen & set(models))} already in an earlier group")
+        seen |= set(models)
+        out.append((models, feats))
+    return out
 
 
 @dataclass
@@ -74,8 +107,10 @@ class SemiSupervisedConfig:
     of a prior on each state's variance toward the place models' pooled within-state variance
     (0: maximum likelihood; very large: one variance tied over all states); ``variance_pool``:
     that pooled variance over the states of every place model (``"all"``) or of each model
-    alone (``"model"``: very large ties one variance over each model's states). ``seed``: which
-    runs are labelled."""
+    alone (``"model"``: very large ties one variance over each model's states). ``tie_means``:
+    groups of place models (:class:`TiedMeans`) whose states share their means in the named
+    features in every pass's M-step (state k of each model of a group: the occupancy-weighted
+    mean of the group's state k; empty: none tied). ``seed``: which runs are labelled."""
 
     labelled_fraction: float = 1.0
     n_iter: int = 2
@@ -87,6 +122,7 @@ class SemiSupervisedConfig:
     confidence_keep_end: Optional[float] = None
     variance_prior: float = 0.0
     variance_pool: str = "all"
+    tie_means: List[TiedMeans] = field(default_factory=list)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -111,6 +147,7 @@ class SemiSupervisedConfig:
         check_prior_weight("variance_prior", self.variance_prior)
         if self.variance_pool not in VARIANCE_POOLS:
             raise ValueError(f"variance_pool: expected one of {list(VARIANCE_POOLS)}, got {self.variance_pool!r}")
+        check_tied_means(self.tie_means)
 
     @property
     def active(self) -> bool:

@@ -537,3 +537,101 @@ def test_a_growing_confidence_share_is_one_pass_at_each_share():
             SemiSupervisedConfig(**bad)
         with pytest.raises(ValueError, match=match):
             semi_supervised_fit(_two_models(122), grammar, runs, n_iter=1, **bad)
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_tied_means_are_the_pooled_state_means_and_each_variance_its_scatter_about_them(full):
+    """Brute force (numpy weighted moments, two components per state): in the tied columns
+    every component of state k of both models gets the occupancy-weighted mean of state k over
+    the models and components, and the M-step's (co)variance (``sum_xx / n - mean mean'``) is
+    the component's own weighted scatter about that mean; the other columns, a model outside
+    the group and a state without frames keep their own statistics."""
+    from types import SimpleNamespace
+
+    from hmm2torch.recognition.semi_supervised import tie_mean_statistics
+
+    rng = np.random.default_rng(8)
+    F, N, M, D = 50, 3, 2, 3
+    frames = {n: rng.normal(size=(F, D)) * rng.uniform(0.3, 2.0, D) + rng.normal(size=D) for n in "abc"}
+    weights = {n: rng.uniform(size=(F, N, M)) for n in "abc"}
+    weights["b"][:, 2] = 0.0  # state 2 of b has no frames: a's state 2 alone sets the tied mean
+
+    def stats_of(x, w):
+        s2 = np.einsum("fnm,fd,fe->nmde", w, x, x) if full else np.einsum("fnm,fd->nmd", w, x * x)
+        return {
+            "occupancy": torch.from_numpy(w.sum(0)),
+            "sum_x": torch.from_numpy(np.einsum("fnm,fd->nmd", w, x)),
+            "sum_xx": torch.from_numpy(s2),
+        }
+
+    stats = {n: SimpleNamespace(emission=stats_of(frames[n], weights[n])) for n in "abc"}
+    before = {n: {k: v.clone() for k, v in st.emission.items()} for n, st in stats.items()}
+    cols = [0, 2]
+    got = tie_mean_statistics(stats, [(["a", "b"], cols)])
+    want_mean = np.stack(
+        [
+            sum(np.einsum("fm,fd->d", weights[n][:, k], frames[n])[cols] for n in "ab")
+            / sum(weights[n][:, k].sum() for n in "ab")
+            for k in range(N)
+        ]
+    )
+    np.testing.assert_allclose(got["a"].numpy(), want_mean, rtol=1e-12, atol=1e-12)
+    for n in "ab":
+        em = stats[n].emission
+        for k in range(N):
+            for m in range(M):
+                w = weights[n][:, k, m]
+                if w.sum() == 0:
+                    for key in em:
+                        assert torch.equal(em[key][k, m], before[n][key][k, m])
+                    continue
+                own = np.average(frames[n], axis=0, weights=w)
+                mean = own.copy()
+                mean[cols] = want_mean[k]
+                occ = float(em["occupancy"][k, m])
+                np.testing.assert_allclose(em["sum_x"][k, m].numpy() / occ, mean, rtol=1e-10, atol=1e-12)
+                scatter = np.einsum("f,fd,fe->de", w, frames[n] - mean, frames[n] - mean) / w.sum()
+                second = em["sum_xx"][k, m].numpy() / occ
+                if full:
+                    np.testing.assert_allclose(second - np.outer(mean, mean), scatter, rtol=1e-9, atol=1e-11)
+                else:
+                    np.testing.assert_allclose(second - mean * mean, np.diag(scatter), rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(em["sum_x"][..., 1], before[n]["sum_x"][..., 1], rtol=0, atol=0)
+    for key in before["c"]:
+        assert torch.equal(stats["c"].emission[key], before["c"][key])
+    with pytest.raises(ValueError, match="number of states"):
+        stats["d"] = SimpleNamespace(emission=stats_of(frames["a"], weights["a"][:, :2]))
+        tie_mean_statistics(stats, [(["a", "d"], [0])])
+    with pytest.raises(ValueError, match="out of range"):
+        tie_mean_statistics(stats, [(["a", "b"], [D])])
+
+
+def test_tied_means_in_the_passes_and_their_checks():
+    """``tied_means`` in ``semi_supervised_fit``: the two models' state means are equal in the
+    tied column after the passes and differ in the other; none tied is bit for bit the default;
+    bad groups are refused (config and fit)."""
+    grammar = parse_grammar("a (b a)*", models=["a", "b"])
+    pair = lambda seed: {"a": _model(3, 2, seed=seed), "b": _model(3, 2, seed=seed + 1)}  # noqa: E731
+    runs = _runs(pair(120), seed=130, n_unlabelled=2)
+    em = dict(variance_floor=0.0, min_variance=1e-6, unlabelled_weight=0.5)
+    tied, plain, default = pair(122), pair(122), pair(122)
+    semi_supervised_fit(tied, grammar, runs, n_iter=2, tied_means=[(["a", "b"], [1])], **em)
+    semi_supervised_fit(plain, grammar, runs, n_iter=2, tied_means=[], **em)
+    semi_supervised_fit(default, grammar, runs, n_iter=2, **em)
+    _params_equal(plain, default, rtol=0, atol=0)
+    ma, mb = tied["a"].emission.means, tied["b"].emission.means  # (N, 1, 2)
+    torch.testing.assert_close(ma[..., 1], mb[..., 1], rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(ma[..., 0], mb[..., 0])
+    assert not torch.allclose(tied["a"].emission.means, plain["a"].emission.means)
+    with pytest.raises(ValueError, match="not place models"):
+        semi_supervised_fit(pair(122), grammar, runs, n_iter=1, tied_means=[(["a", "z"], [0])], **em)
+    with pytest.raises(ValueError, match="number of states"):
+        semi_supervised_fit(_two_models(122), grammar, runs, n_iter=1, tied_means=[(["a", "b"], [0])], **em)
+    for bad, match in (
+        ([{"models": ["a"], "features": ["x"]}], r"tie_means\[0\].models"),
+        ([{"models": ["a", "b"], "features": []}], r"tie_means\[0\].features"),
+        ([{"models": ["a", "b"], "features": ["x"]}, {"models": ["b", "c"], "features": ["x"]}], "earlier group"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            SemiSupervisedConfig(tie_means=bad)
+    assert SemiSupervisedConfig(tie_means=[{"models": ["a", "b"], "features": ["x"]}]).tie_means

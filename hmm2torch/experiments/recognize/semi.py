@@ -9,7 +9,8 @@ unlabelled runs on the free grammar's network of all place models (with ``pseudo
 sequence`` on the network of the label sequence that network decodes; with
 ``confidence_keep`` below 1 only the most confident share of them, growing to
 ``confidence_keep_end``); ``variance_prior`` shrinks each state's variance toward the place
-models' pooled within-state variance in every pass's M-step."""
+models' pooled within-state variance in every pass's M-step; ``tie_means`` ties the state
+means of groups of place models in the named features."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from ...model import HMM2
 from ...recognition.embedded import label_sequence
 from ...recognition.grammar import Grammar
 from ...recognition.semi_supervised import LabelledRun, frame_labels, semi_supervised_fit
-from ...training.semi_supervised import labelled_runs
+from ...training.semi_supervised import check_tied_means, labelled_runs
 from ..config import RecognizeConfig
 from .data import JobData, TrackFeatures
 
@@ -73,6 +74,22 @@ def semi_supervised_passes(
         else:
             runs.append(LabelledRun(x))
     log.info("semi-supervised %s: labelled segments per place model %s", track, examples)
+    names = list(getattr(feats.pipeline, "output_names", []) or [])
+    tied = []
+    for k, (group, features) in enumerate(check_tied_means(ss.tie_means)):
+        if not set(group) & set(labels):
+            continue  # a group of another track's models
+        if set(group) - set(labels):
+            raise ValueError(
+                f"recognition.semi_supervised.tie_means[{k}].models: {sorted(set(group) - set(labels))} "
+                f"are not place models of track {track!r} (models {labels})"
+            )
+        if set(features) - set(names):
+            raise ValueError(
+                f"recognition.semi_supervised.tie_means[{k}].features: {sorted(set(features) - set(names))} "
+                f"are not features of track {track!r} (features {names})"
+            )
+        tied.append((group, [names.index(f) for f in features]))
     res = semi_supervised_fit(
         models,
         grammar,
@@ -88,6 +105,7 @@ def semi_supervised_passes(
         confidence_keep_end=None if ss.confidence_keep_end is None else float(ss.confidence_keep_end),
         variance_prior=float(ss.variance_prior),
         variance_pool=str(ss.variance_pool),
+        tied_means=tied,
     )
     log.info(
         "semi-supervised %s: %d of %d training runs labelled; passes' log-likelihoods %s",
