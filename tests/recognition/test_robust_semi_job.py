@@ -81,3 +81,29 @@ def test_labelled_runs_cover_every_place_and_change_the_cache_key(tmp_path):
     ss = pseudo.recognition.semi_supervised
     assert ss.pseudo_labels == "sequence" and ss.unlabelled_weight_end == 1.0 and ss.variance_pool == "model"
     assert model_key(pseudo, data, "left", cache) != model_key(typed, data, "left", cache)
+
+
+def test_tied_means_in_the_job_config_change_the_cache_key_and_bad_names_are_refused(tmp_path):
+    from hmm2torch.experiments.recognize.semi import semi_supervised_passes
+    from hmm2torch.training.semi_supervised import TiedMeans
+
+    few = BASE + ["recognition.semi_supervised.labelled_fraction=0.1"]
+    plain = to_recognize_config(recognize_cfg(tmp_path, few))
+    data = prepare_data(plain, Cache(None))
+    labels = sorted({s.label for r in data.train_runs for s in data.features["left"].prepared[r.run_id].tracks["left"]})
+    names = data.features["left"].pipeline.output_names
+
+    def with_tie(models, features):
+        tie = f"recognition.semi_supervised.tie_means=[{{models:[{','.join(models)}],features:[{','.join(features)}]}}]"
+        return to_recognize_config(recognize_cfg(tmp_path, few + [tie]))
+
+    tied = with_tie(labels[:2], names[:1])
+    (group,) = tied.recognition.semi_supervised.tie_means
+    assert isinstance(group, TiedMeans) and group.models == labels[:2] and group.features == names[:1]
+    cache = Cache(None)
+    assert model_key(tied, data, "left", cache) != model_key(plain, data, "left", cache)
+    models = {name: None for name in labels}  # the names are checked before any pass
+    with pytest.raises(ValueError, match=r"tie_means\[0\].features"):
+        semi_supervised_passes(with_tie(labels[:2], ["no_such_feature"]), data, "left", models, None)
+    with pytest.raises(ValueError, match=r"tie_means\[0\].models"):
+        semi_supervised_passes(with_tie([labels[0], "no_such_place"], names[:1]), data, "left", models, None)
