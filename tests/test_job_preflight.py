@@ -21,6 +21,7 @@ from hmm2torch.experiments.preflight import (
     check_packages,
     check_recognize_config,
     check_writable,
+    config_keys,
     corpus_packages,
     resolve_accelerator,
     resolve_device,
@@ -85,6 +86,72 @@ def test_a_typo_under_a_chosen_group_and_in_a_sweep(tmp_path):
 def test_the_typed_config_names_the_nearest_key_too():
     with pytest.raises(ValueError, match=r"did you mean em.n_iter"):
         to_recognize_config({"em": {"n_itr": 3}})
+
+
+def test_config_keys_descend_list_items_by_index():
+    """A list item's key is its index, as an override writes it; strings are leaves."""
+    node = {"a": [{"b": 1}, "xy"], "c": {"d": [3]}, "e": "text"}
+    assert config_keys(node) == ["a", "a.0", "a.0.b", "a.1", "c", "c.d", "c.d.0", "e"]
+
+
+_LEFT = "recognition.track_features.left.steps.1"  # indoor_dropouts: the left track's RollingMin
+
+
+def _refusal(*overrides):
+    with pytest.raises(SystemExit) as exc:
+        check_command_line("recognize", ["experiment=indoor_dropouts", *overrides], "hmm2-recognize")
+    return str(exc.value.code)
+
+
+def test_a_key_of_a_list_item_is_overridden_like_a_key_of_a_mapping(tmp_path):
+    """A plain override of a key a list item has passes the check, and Hydra puts the value there
+    (the typed tree too): in a track's pipeline and in the top-level features."""
+    register_configs()
+    overrides = ["experiment=indoor_dropouts", f"{_LEFT}.window=4", "features.steps.0.window=5"]
+    check_command_line("recognize", overrides, "hmm2-recognize")
+    cfg = _compose("recognize", f"output_dir={tmp_path}", *overrides)
+    assert cfg.recognition.track_features.left.steps[1].window == 4
+    assert cfg.recognition.track_features.right.steps[1].window == 3  # the other track untouched
+    assert cfg.features.steps[0].window == 5
+    typed = to_recognize_config(cfg)
+    assert typed.recognition.track_features["left"]["steps"][1] == {
+        "_target_": "hmm2torch.features.RollingMin",
+        "window": 4,
+        "min_present": 1,
+    }
+
+
+def test_a_new_key_in_a_list_item_needs_plus_as_in_a_mapping(tmp_path):
+    """A key a list item lacks is refused by name, with the ``+`` form that adds it, as a key a
+    plain mapping lacks (Hydra refuses both without ``+``); with ``+`` it lands, and a later plain
+    override of the added key passes."""
+    from hydra.errors import ConfigCompositionException
+
+    register_configs()
+    for key in (f"{_LEFT}.reach", "corpus.n_runs"):
+        msg = _refusal(f"{key}=4")
+        assert f"'{key}' is not a key of this config" in msg
+        assert f"(+{key}=VALUE adds a new key to {key.rpartition('.')[0]})" in msg
+        with pytest.raises(ConfigCompositionException, match=rf"Could not override '{key}'"):
+            _compose("recognize", "experiment=indoor_dropouts", f"{key}=4")
+    overrides = ["experiment=indoor_dropouts", f"+{_LEFT}.reach=4"]
+    check_command_line("recognize", overrides, "hmm2-recognize")
+    assert _compose("recognize", *overrides).recognition.track_features.left.steps[1].reach == 4
+    overrides.append(f"{_LEFT}.reach=6")
+    check_command_line("recognize", overrides, "hmm2-recognize")
+    assert _compose("recognize", *overrides).recognition.track_features.left.steps[1].reach == 6
+
+
+def test_the_other_refusals_of_list_items_and_typed_nodes_stay(tmp_path):
+    """An index past the end of a list and a key of a typed node are refused by name; the typed
+    node gets no ``+`` hint (the job refuses its unknown keys even with ``+``)."""
+    register_configs()
+    msg = _refusal("recognition.track_features.left.steps.7.window=4")
+    assert "'recognition.track_features.left.steps.7.window' is not a key of this config" in msg
+    msg = _refusal("em.n_iters=4")
+    assert "'em.n_iters' is not a key of this config; did you mean em.n_iter?" in msg and "+" not in msg
+    with pytest.raises(ValueError, match=r"em.n_iters: not a key of PlaceEMConfig"):
+        to_recognize_config(_compose("recognize", f"output_dir={tmp_path}", "+em.n_iters=4"))
 
 
 def test_a_bad_grammar_is_refused_before_training(tmp_path):

@@ -144,7 +144,7 @@ def check_command_line(config_name: str, argv: list[str], command: str) -> None:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from .preflight import check_override_keys, config_keys
+    from .preflight import check_override_keys, config_keys, open_mapping_keys
 
     groups = _groups()
     choices, launcher = [], []
@@ -166,7 +166,8 @@ def check_command_line(config_name: str, argv: list[str], command: str) -> None:
         return  # a bad group choice: Hydra's own run reports it with the options
     try:
         keys = [k for k in config_keys(cfg) if k != "hydra" and not k.startswith("hydra.")]
-        check_override_keys(argv, keys, groups, command)
+        parents = {a.partition("=")[0].lstrip("+~").rpartition(".")[0] for a in argv if not a.startswith("-")}
+        check_override_keys(argv, keys, groups, command, open_mapping_keys(cfg, sorted(parents)))
     except ValueError as exc:
         sys.exit(str(exc))
     if with_launcher:

@@ -6,7 +6,8 @@
   (created and writable), the grammars (parsed) and the optional packages the config needs, each a
   ``ValueError`` naming the key, raised before the corpus is built or a model trained.
 * :func:`check_override_keys`: every ``key=value`` of a command line names a key of the composed
-  config, or the ``ValueError`` names the nearest valid key (difflib over the config's keys).
+  config (list items by index), or the ``ValueError`` names the nearest valid key (difflib over the
+  config's keys) and, inside a mapping that takes new keys, the ``+key=value`` that adds one.
 * :func:`mark_failed`: a ``FAILED`` file in the run folder with the exception and its traceback.
 """
 
@@ -166,17 +167,37 @@ def check_recognize_config(cfg: Any) -> None:
 
 
 def config_keys(node: Any, prefix: str = "") -> list[str]:
-    """Every dotted key of a config (mappings descended; list items not)."""
+    """Every dotted key of a config, mappings and lists descended: a list item's key is its index,
+    as an override writes it (``features.steps.0``, ``features.steps.0.window``)."""
+    from omegaconf import OmegaConf
+
+    if OmegaConf.is_config(node):
+        node = OmegaConf.to_container(node, resolve=False)
+    if isinstance(node, Mapping):
+        items = list(node.items())
+    elif isinstance(node, Sequence) and not isinstance(node, str):
+        items = list(enumerate(node))
+    else:
+        return []
+    out = []
+    for k, v in items:
+        key = f"{prefix}{k}"
+        out.append(key)
+        out.extend(config_keys(v, key + "."))
+    return out
+
+
+def open_mapping_keys(cfg: Any, keys: Iterable[str]) -> list[str]:
+    """The keys of ``keys`` (dotted keys of the composed ``cfg``; ``""``: the root) whose node is a
+    mapping that ``+key=value`` extends: a plain mapping (a node Hydra instantiates, a list item of
+    one), not a node of a typed schema, whose unknown keys the job refuses."""
     from omegaconf import DictConfig, OmegaConf
 
-    if isinstance(node, DictConfig):
-        node = OmegaConf.to_container(node, resolve=False)
     out = []
-    if isinstance(node, Mapping):
-        for k, v in node.items():
-            key = f"{prefix}{k}"
+    for key in keys:
+        node = OmegaConf.select(cfg, key, throw_on_resolution_failure=False) if key else cfg
+        if isinstance(node, DictConfig) and OmegaConf.get_type(node) is dict:
             out.append(key)
-            out.extend(config_keys(v, key + "."))
     return out
 
 
@@ -194,27 +215,43 @@ def nearest_key(key: str, keys: Sequence[str]) -> str | None:
     return None
 
 
-def unknown_key_message(key: str, keys: Sequence[str], command: str) -> str:
+def unknown_key_message(key: str, keys: Sequence[str], command: str, extensible: Iterable[str] = ()) -> str:
+    """The refusal of an override of ``key`` that the config does not have: the nearest of ``keys``,
+    and where ``key``'s parent is one of the ``extensible`` mappings, how ``+`` adds it."""
     near = nearest_key(key, keys)
     hint = f"did you mean {near}?" if near else f"{command} --help lists the keys"
+    parent = key.rpartition(".")[0]
+    if parent in set(extensible):
+        hint += f" (+{key}=VALUE adds a new key to {parent})"
     return f"{command}: '{key}' is not a key of this config; {hint}"
 
 
-def check_override_keys(overrides: Sequence[str], keys: Sequence[str], groups: Iterable[str], command: str) -> None:
-    """Each ``key=value`` override names a key of ``keys`` (a config group of ``groups``, an added
-    ``+key``, a deleted ``~key`` and ``hydra.*`` are left to Hydra); else a ``ValueError`` with the
-    nearest valid key."""
+def check_override_keys(
+    overrides: Sequence[str],
+    keys: Sequence[str],
+    groups: Iterable[str],
+    command: str,
+    extensible: Iterable[str] = (),
+) -> None:
+    """Each ``key=value`` override names a key of ``keys`` (list items by index:
+    ``features.steps.0.window``) or one an earlier ``+key=value`` of the same command line added
+    (a config group of ``groups``, an added ``+key``, a deleted ``~key`` and ``hydra.*`` are left to
+    Hydra); else a ``ValueError`` with the nearest valid key, and the ``+`` form where the key's
+    parent is one of the ``extensible`` mappings (:func:`open_mapping_keys`)."""
     groups = set(groups)
     known = set(keys)
     for arg in overrides:
         if arg.startswith("-") or "=" not in arg:
             continue
         key = arg.split("=", 1)[0]
-        if key.startswith(("+", "~")) or key.startswith("hydra") or "@" in key or "/" in key:
+        if key.startswith("+"):
+            known.add(key.lstrip("+"))
+            continue
+        if key.startswith("~") or key.startswith("hydra") or "@" in key or "/" in key:
             continue
         if key in groups or key in known:
             continue
-        raise ValueError(unknown_key_message(key, sorted(known | groups), command))
+        raise ValueError(unknown_key_message(key, sorted(known | groups), command, extensible))
 
 
 # ------------------------------------------------------------------------------ failures
