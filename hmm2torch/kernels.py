@@ -438,6 +438,58 @@ def _exp_shifted_column(lv, m, e, l):
     return n
 
 
+@_jit_serial(inline="always")
+def _alternate(j, n_groups):
+    """The lane group (chunk of LANES lanes) the j-th step of a lane kernel's loop over n_groups
+    takes: j // 2 from the front of the length order for even j, from its back for odd j, so
+    that each thread's contiguous share of the loop holds as many long groups as short ones."""
+    return j // 2 if j % 2 == 0 else n_groups - 1 - j // 2
+
+
+@_jit_serial(inline="always")
+def _group_span(c, lengths):
+    """Lane group c of lengths (C * LANES,): its first lane c * LANES and its longest lane's
+    length (0: padding lanes only)."""
+    b0 = c * LANES
+    l_max = 0
+    for l in range(LANES):
+        if lengths[b0 + l] > l_max:
+            l_max = lengths[b0 + l]
+    return b0, l_max
+
+
+@_jit_serial(inline="always")
+def _group_log_obs(log_obs, order, b0, l_max):
+    """The lane group starting at lane b0 laid out by ``_lanes_log_obs``: lo_c (Tc, N, LANES)
+    for Tc = min(T, max(l_max, 2)) frames of log_obs (B, T, N)."""
+    lo_c = np.empty((min(log_obs.shape[1], max(l_max, 2)), log_obs.shape[2], LANES))
+    _lanes_log_obs(log_obs, order, b0, lo_c)
+    return lo_c
+
+
+@_jit_serial(inline="always")
+def _group_layout(log_obs, order, b0, l_max):
+    """The lane group starting at lane b0 laid out by ``_lanes_layout``: (lo_c, pr_c, sh_c),
+    (Tc, N, LANES), (Tc, N, LANES) and (Tc, LANES) for Tc = min(T, max(l_max, 2)) frames of
+    log_obs (B, T, N)."""
+    n_t = min(log_obs.shape[1], max(l_max, 2))
+    N = log_obs.shape[2]
+    lo_c = np.empty((n_t, N, LANES))
+    pr_c = np.empty((n_t, N, LANES))
+    sh_c = np.empty((n_t, LANES))
+    _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
+    return lo_c, pr_c, sh_c
+
+
+@_jit_serial(inline="always")
+def _group_charts(l_max, P):
+    """The lane forward's stored charts of a group whose longest lane has l_max frames, for its
+    backward: fwd (L, P, LANES) mantissas, rescale (L, LANES) zeros and back_at (L, LANES)
+    False, L = max(l_max, 2)."""
+    n = max(l_max, 2)
+    return np.empty((n, P, LANES)), np.zeros((n, LANES)), np.zeros((n, LANES), dtype=np.bool_)
+
+
 @_jit
 def forward_log_lanes(
     log_obs,
@@ -483,20 +535,10 @@ def forward_log_lanes(
     no_rescale = np.empty((1, w))
     no_back = np.empty((1, w), dtype=np.bool_)
     for j in _prange(n_chunks):
-        # chunks alternate from both ends of the length order (long and short ones per thread)
-        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        b0, l_max = _group_span(_alternate(j, n_chunks), lengths)
         if l_max == 0:
             continue
-        n_t = min(T, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
-        pr_c = np.empty((n_t, N, w))
-        sh_c = np.empty((n_t, w))
-        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
+        lo_c, pr_c, sh_c = _group_layout(log_obs, order, b0, l_max)
         _lanes_forward_chunk(
             lo_c,
             pr_c,
@@ -571,16 +613,10 @@ def viterbi_lanes(
     P = pair_i.shape[0]
     score = np.full(B, NEG_INF)
     for j in _prange(n_chunks):
-        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        b0, l_max = _group_span(_alternate(j, n_chunks), lengths)
         if l_max == 0:
             continue
-        lo_c = np.empty((min(T, max(l_max, 2)), N, w))
-        _lanes_log_obs(log_obs, order, b0, lo_c)
+        lo_c = _group_log_obs(log_obs, order, b0, l_max)
         chart = np.full((P, w), NEG_INF)
         new = np.empty((P, w))
         bp = np.empty((max(l_max, 2), P, w), dtype=np.int32)
@@ -1288,24 +1324,12 @@ def posteriors_lanes(
     P = pair_i.shape[0]
     K = dst.shape[0]
     for j in _prange(n_chunks):
-        # chunks alternate from both ends of the length order, so that the threads' contiguous
-        # shares of the loop hold as many long chunks as short ones
-        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        c = _alternate(j, n_chunks)
+        b0, l_max = _group_span(c, lengths)
         if l_max == 0:
             continue
-        n_t = min(T, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
-        pr_c = np.empty((n_t, N, w))
-        sh_c = np.empty((n_t, w))
-        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
-        fwd = np.empty((max(l_max, 2), P, w))
-        rescale = np.zeros((max(l_max, 2), w))
-        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        lo_c, pr_c, sh_c = _group_layout(log_obs, order, b0, l_max)
+        fwd, rescale, back_at = _group_charts(l_max, P)
         _lanes_forward_chunk(
             lo_c,
             pr_c,

@@ -34,7 +34,16 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from .density_kernels import _exp_nonpos
-from .kernels import LANES, NEG_INF, _lanes_backward_chunk_at, _lanes_forward_chunk_at, _lanes_layout
+from .kernels import (
+    LANES,
+    NEG_INF,
+    _alternate,
+    _group_charts,
+    _group_layout,
+    _group_span,
+    _lanes_backward_chunk_at,
+    _lanes_forward_chunk_at,
+)
 from .numba_jit import jit as _jit
 from .numba_jit import num_threads
 from .numba_jit import prange as _prange
@@ -896,26 +905,16 @@ def chunk_posteriors_lanes(
     (C, Tm, .), tri_out (C, K), first_c / last_c (C // LANES, P, LANES)."""
     w = LANES
     n_groups = lengths.shape[0] // w
-    Tm, N = obs_c.shape[1], obs_c.shape[2]
+    Tm = obs_c.shape[1]
     P = pair_i.shape[0]
     K = dst.shape[0]
     for j in _prange(n_groups):
-        c = j // 2 if j % 2 == 0 else n_groups - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        c = _alternate(j, n_groups)
+        b0, l_max = _group_span(c, lengths)
         if l_max == 0:
             continue
-        n_t = min(Tm, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
-        pr_c = np.empty((n_t, N, w))
-        sh_c = np.empty((n_t, w))
-        _lanes_layout(obs_c, order, b0, lo_c, pr_c, sh_c)
-        fwd = np.empty((max(l_max, 2), P, w))
-        rescale = np.zeros((max(l_max, 2), w))
-        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        lo_c, pr_c, sh_c = _group_layout(obs_c, order, b0, l_max)
+        fwd, rescale, back_at = _group_charts(l_max, P)
         _lanes_forward_chunk_at(
             lo_c, pr_c, sh_c, lengths, b0, log_start, log_end1, t1_pairs, end2_pairs, pair_i, pair_j,
             src_by_dst, a_by_dst, dst_ptr, growth, tiny, log_lik, lossy, True, fwd, rescale, back_at,

@@ -23,7 +23,15 @@ import torch
 
 from . import density_kernels, inference, kernels
 from .inference import ExpectedCounts, HMM2Params
-from .kernels import LANES, _lanes_backward_chunk, _lanes_forward_chunk, _lanes_layout
+from .kernels import (
+    LANES,
+    _alternate,
+    _group_charts,
+    _group_layout,
+    _group_span,
+    _lanes_backward_chunk,
+    _lanes_forward_chunk,
+)
 from .numba_jit import jit as _jit
 from .structure import PairStructure
 from .numba_jit import prange as _prange
@@ -65,8 +73,6 @@ def posteriors_lanes_many(
     them alternately from both ends). Structure tables as ``posteriors_lanes``. Writes
     log_lik, lossy (C * LANES,), gamma_out (C * LANES, T, N) per lane, tri_out (C, K) per
     chunk and first_c, last_c (C, P, LANES), as ``posteriors_lanes`` with the identity order."""
-    T = log_obs.shape[1]
-    N = log_obs.shape[2]
     w = LANES
     n_chunks = by_length.shape[0]
     P = pair_i.shape[0]
@@ -74,23 +80,13 @@ def posteriors_lanes_many(
     order = np.arange(lengths.shape[0])
     pair_out = np.zeros((1, 1, 1), dtype=gamma_out.dtype)
     for j in _prange(n_chunks):
-        c = by_length[j // 2] if j % 2 == 0 else by_length[n_chunks - 1 - j // 2]
+        c = by_length[_alternate(j, n_chunks)]
         g = chunk_model[c]
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        b0, l_max = _group_span(c, lengths)
         if l_max == 0:
             continue
-        n_t = min(T, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
-        pr_c = np.empty((n_t, N, w))
-        sh_c = np.empty((n_t, w))
-        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
-        fwd = np.empty((max(l_max, 2), P, w))
-        rescale = np.zeros((max(l_max, 2), w))
-        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        lo_c, pr_c, sh_c = _group_layout(log_obs, order, b0, l_max)
+        fwd, rescale, back_at = _group_charts(l_max, P)
         _lanes_forward_chunk(
             lo_c,
             pr_c,

@@ -37,7 +37,7 @@ import torch
 
 from .. import inference, kernels
 from ..emissions.missing import check_sequences_missing
-from ..kernels import LANES, _lanes_forward_chunk, _lanes_layout, _lanes_log_obs
+from ..kernels import LANES, _alternate, _group_charts, _group_layout, _group_log_obs, _group_span, _lanes_forward_chunk
 from ..numba_jit import jit, prange
 
 OPS = ("forward", "posteriors", "viterbi", "E-step")
@@ -55,23 +55,14 @@ def lanes_layout_all(log_obs, lengths, order, with_exp):
     n_chunks = lengths.shape[0] // w
     keep = 0.0
     for j in prange(n_chunks):
-        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        b0, l_max = _group_span(_alternate(j, n_chunks), lengths)
         if l_max == 0:
             continue
-        n_t = min(T, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
         if with_exp:
-            pr_c = np.empty((n_t, N, w))
-            sh_c = np.empty((n_t, w))
-            _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
+            lo_c, pr_c, sh_c = _group_layout(log_obs, order, b0, l_max)
             keep += pr_c[0, 0, 0]
         else:
-            _lanes_log_obs(log_obs, order, b0, lo_c)
+            lo_c = _group_log_obs(log_obs, order, b0, l_max)
             keep += lo_c[0, 0, 0]
     return keep
 
@@ -103,22 +94,11 @@ def lanes_forward_stored_all(
     log_lik = np.full(n_chunks * w, -np.inf)
     lossy = np.zeros(n_chunks * w, dtype=np.bool_)
     for j in prange(n_chunks):
-        c = j // 2 if j % 2 == 0 else n_chunks - 1 - j // 2
-        b0 = c * w
-        l_max = 0
-        for l in range(w):
-            if lengths[b0 + l] > l_max:
-                l_max = lengths[b0 + l]
+        b0, l_max = _group_span(_alternate(j, n_chunks), lengths)
         if l_max == 0:
             continue
-        n_t = min(T, max(l_max, 2))
-        lo_c = np.empty((n_t, N, w))
-        pr_c = np.empty((n_t, N, w))
-        sh_c = np.empty((n_t, w))
-        _lanes_layout(log_obs, order, b0, lo_c, pr_c, sh_c)
-        fwd = np.empty((max(l_max, 2), P, w))
-        rescale = np.zeros((max(l_max, 2), w))
-        back_at = np.zeros((max(l_max, 2), w), dtype=np.bool_)
+        lo_c, pr_c, sh_c = _group_layout(log_obs, order, b0, l_max)
+        fwd, rescale, back_at = _group_charts(l_max, P)
         _lanes_forward_chunk(
             lo_c,
             pr_c,
