@@ -9,12 +9,20 @@ unlabelled runs on the free grammar's network of all place models (with ``pseudo
 sequence`` on the network of the label sequence that network decodes; with
 ``confidence_keep`` below 1 only the most confident share of them, growing to
 ``confidence_keep_end``); ``variance_prior`` shrinks each state's variance toward the place
-models' pooled within-state variance in every pass's M-step."""
+models' pooled within-state variance in every pass's M-step.
+
+Of the ``em`` keys the passes take ``normalization`` and ``variance_floor`` (their M-step and
+the floor over every training run); ``n_iter``, ``tol`` and ``embedded_iter`` apply to the
+supervised training before them (``semi_supervised.n_iter`` counts the passes). The passes do
+not integrate missing readings out: under ``missing: marginalise`` a job whose training runs'
+features hold a missing value is refused before any training (:func:`refuse_missing_readings`)."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+
+import torch
 
 from ...model import HMM2
 from ...recognition.embedded import label_sequence
@@ -24,7 +32,7 @@ from ...training.semi_supervised import labelled_runs
 from ..config import RecognizeConfig
 from .data import JobData, TrackFeatures
 
-__all__ = ["labelled_run_ids", "labelled_data", "semi_supervised_passes"]
+__all__ = ["labelled_run_ids", "labelled_data", "refuse_missing_readings", "semi_supervised_passes"]
 
 log = logging.getLogger("hmm2torch.recognition")
 
@@ -48,6 +56,27 @@ def labelled_data(cfg: RecognizeConfig, data: JobData) -> JobData:
     runs = [r for r in data.train_runs if r.run_id in keep]
     corpus = dataclasses.replace(data.corpus, splits={**data.corpus.splits, "train": [r.run_id for r in runs]})
     return dataclasses.replace(data, corpus=corpus, train_runs=runs)
+
+
+def refuse_missing_readings(cfg: RecognizeConfig, data: JobData) -> None:
+    """A ``ValueError`` naming ``missing`` and ``recognition.semi_supervised`` when the passes
+    would meet a missing value (NaN) in the features of a track's training runs (possible only
+    under ``missing: marginalise``): they score frames by their complete densities and would
+    leave such a run out of every pass. Every track is checked, so the first call refuses
+    before any track trains."""
+    if cfg.missing != "marginalise" or cfg.recognition.semi_supervised.n_iter <= 0:
+        return
+    for track in data.tracks:
+        frames = data.features[track].frames
+        n = {r.run_id: int(torch.isnan(frames[r.run_id]).sum()) for r in data.train_runs}
+        held = sorted(run for run, k in n.items() if k)
+        if held:
+            raise ValueError(
+                f"missing: 'marginalise': the semi-supervised passes (recognition.semi_supervised, track "
+                f"{track!r}) do not marginalise missing readings, and {len(held)} training run(s) hold "
+                f"{sum(n.values())} missing feature value(s) (first {held[0]!r}); set "
+                "recognition.semi_supervised.labelled_fraction=1, or use complete data"
+            )
 
 
 def semi_supervised_passes(

@@ -333,8 +333,9 @@ def train_track(cfg: RecognizeConfig, data: JobData, track: str, ctx: TrainConte
     only, then semi-supervised EM passes over all of them (:mod:`.semi`)."""
     if not cfg.recognition.semi_supervised.active:
         return _supervised_track(cfg, data, track, ctx, timings)
-    from .semi import labelled_data, semi_supervised_passes
+    from .semi import labelled_data, refuse_missing_readings, semi_supervised_passes
 
+    refuse_missing_readings(cfg, data)
     tm = _supervised_track(cfg, labelled_data(cfg, data), track, ctx, timings)
     t0 = time.perf_counter()
     passes = semi_supervised_passes(cfg, data, track, tm.models, tm.grammar)
