@@ -144,12 +144,15 @@ def test_a_new_key_in_a_list_item_needs_plus_as_in_a_mapping(tmp_path):
 
 def test_the_other_refusals_of_list_items_and_typed_nodes_stay(tmp_path):
     """An index past the end of a list and a key of a typed node are refused by name; the typed
-    node gets no ``+`` hint (the job refuses its unknown keys even with ``+``)."""
+    node gets no ``+`` hint (the job refuses its unknown keys even with ``+``), nor a root key."""
     register_configs()
     msg = _refusal("recognition.track_features.left.steps.7.window=4")
     assert "'recognition.track_features.left.steps.7.window' is not a key of this config" in msg
     msg = _refusal("em.n_iters=4")
     assert "'em.n_iters' is not a key of this config; did you mean em.n_iter?" in msg and "+" not in msg
+    with pytest.raises(SystemExit) as exc:  # a plain root: its top-level keys are the command's own
+        check_command_line("simulate", ["out_dirr=x"], "hmm2-simulate")
+    assert str(exc.value.code) == "hmm2-simulate: 'out_dirr' is not a key of this config; did you mean out_dir?"
     with pytest.raises(ValueError, match=r"em.n_iters: not a key of PlaceEMConfig"):
         to_recognize_config(_compose("recognize", f"output_dir={tmp_path}", "+em.n_iters=4"))
 

@@ -217,11 +217,12 @@ def nearest_key(key: str, keys: Sequence[str]) -> str | None:
 
 def unknown_key_message(key: str, keys: Sequence[str], command: str, extensible: Iterable[str] = ()) -> str:
     """The refusal of an override of ``key`` that the config does not have: the nearest of ``keys``,
-    and where ``key``'s parent is one of the ``extensible`` mappings, how ``+`` adds it."""
+    and where ``key``'s parent is one of the ``extensible`` mappings (not the root: its keys are
+    the command's own), how ``+`` adds it."""
     near = nearest_key(key, keys)
     hint = f"did you mean {near}?" if near else f"{command} --help lists the keys"
     parent = key.rpartition(".")[0]
-    if parent in set(extensible):
+    if parent and parent in set(extensible):
         hint += f" (+{key}=VALUE adds a new key to {parent})"
     return f"{command}: '{key}' is not a key of this config; {hint}"
 
