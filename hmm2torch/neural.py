@@ -4,7 +4,10 @@ A hybrid HMM/ANN system replaces the densities ``b_n(x)`` by *scaled likelihoods
 ``log p(q = n | x) - alpha * log p(q = n)``: the network's state posterior divided by the
 state prior (estimated from alignments), ``alpha`` in [0, 1] interpolating between posteriors
 (0) and scaled likelihoods (1). By Bayes, ``p(x | n) / p(x) = p(n | x) / p(n)``, so decoding
-with them is decoding with the likelihoods up to a per-frame constant.
+with them is decoding with the likelihoods up to a per-frame constant. ``scale`` (default 1)
+multiplies the scores, the weight of the emissions against the transitions and the grammar
+(the acoustic scale of hybrid speech recognisers): a large scale makes the Viterbi path follow
+the per-frame argmax of the scores wherever the grammar allows it.
 
 * :class:`NeuralEmission` - any ``nn.Module`` mapping a context window of frames
   ``(B, T, W, E)`` (W = left + 1 + right frames of E encoded features) to per-state scores
@@ -46,6 +49,7 @@ __all__ = [
     "TemporalConv",
     "Ensemble",
     "FrozenClassifierEmission",
+    "ExpertProductEmission",
     "EmissionView",
     "IndexedEmission",
     "build_neural_emission",
@@ -79,6 +83,13 @@ def _pos_int(name: str, v: Any) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 1:
         raise ValueError(f"{name}: expected a positive integer, got {v!r}")
     return int(v)
+
+
+def _pos_scale(v: Any) -> float:
+    s = float(v)
+    if not (math.isfinite(s) and s > 0):
+        raise ValueError(f"scale: expected a finite positive number, got {v!r}")
+    return s
 
 
 def ring_min_pool(x: Tensor, sizes: List[int]) -> Tensor:
@@ -279,7 +290,7 @@ NETWORKS = {"mlp": MLP, "conv": TemporalConv, "ensemble": Ensemble}
 
 # ----------------------------------------------------------------------------- neural emission
 class NeuralEmission(FixedEmission):
-    """Hybrid emission: ``log_prob(x) = log_softmax(network(window(encode(x)))) - alpha * log_prior``.
+    """Hybrid emission: ``log_prob(x) = scale * (log_softmax(network(window(encode(x)))) - alpha * log_prior)``.
 
     network: maps (B, T, W, E) -> (B, T, n_states), W = context[0] + 1 + context[1], E the
     encoded width (:attr:`encoded_features`); network_config: plain data rebuilding the
@@ -313,6 +324,7 @@ class NeuralEmission(FixedEmission):
         ring_pool: Sequence[int] = (),
         missing_indicators: bool = False,
         bins: str = "quantile",
+        scale: float = 1.0,
     ) -> None:
         super().__init__()
         if bins not in BINS:
@@ -342,6 +354,7 @@ class NeuralEmission(FixedEmission):
         self.alpha = float(alpha)
         if not math.isfinite(self.alpha):
             raise ValueError(f"alpha: expected a finite number, got {alpha!r}")
+        self.scale = _pos_scale(scale)
         self.network = network
         self.network_config = dict(network_config) if network_config is not None else None
         self._dtype = dtype
@@ -558,10 +571,11 @@ class NeuralEmission(FixedEmission):
         return lp.reshape(*lead, self.n_states)
 
     def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
-        """Scaled log-likelihoods log p(q | x) - alpha log p(q): x (B, T, D) (or (T, D) one
-        sequence, or (D,) one frame) -> (..., N)."""
+        """Scaled log-likelihoods scale * (log p(q | x) - alpha log p(q)): x (B, T, D) (or (T, D)
+        one sequence, or (D,) one frame) -> (..., N)."""
         lp = self.log_posteriors(x, lengths)
-        return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+        return out if self.scale == 1.0 else self.scale * out
 
     def score_missing(self, x: Tensor) -> EmissionScores:
         """With ``missing_indicators``: the scores of frames with NaN readings, the mask given to
@@ -606,6 +620,7 @@ class NeuralEmission(FixedEmission):
             "n_features": self.n_features,
             "context": [self.left, self.right],
             "alpha": self.alpha,
+            "scale": self.scale,
             "encoding": self.encoding,
             "n_bins": self.n_bins,
             "bins": self.bins,
@@ -635,6 +650,7 @@ class NeuralScorer(nn.Module):
         self.steps: bool = emission.encoding == "steps"
         self.register_buffer("ring_sizes", torch.tensor(list(emission.ring_pool), dtype=torch.long))
         self.alpha: float = emission.alpha
+        self.scale: float = emission.scale
         self.n_features: int = emission.n_features
         self.indicators: bool = emission.missing_indicators
         self.register_buffer("input_mean", emission.input_mean.detach().clone())
@@ -667,7 +683,7 @@ class NeuralScorer(nn.Module):
         z = z.to(torch.float64) if self.net_float64 else z.to(torch.float32)
         w = context_windows(z, self.left, self.right, None)
         out = self.network(w).to(torch.float64)
-        return torch.log_softmax(out, -1) - self.alpha * self.log_prior
+        return self.scale * (torch.log_softmax(out, -1) - self.alpha * self.log_prior)
 
 
 def _network_from_config(cfg: dict, in_features: int, n_outputs: int, window: int) -> nn.Module:
@@ -701,6 +717,7 @@ def build_neural_emission(
     members: int = 1,
     missing_indicators: bool = False,
     bins: str = "quantile",
+    scale: float = 1.0,
     **network_kwargs: Any,
 ) -> NeuralEmission:
     """A NeuralEmission with a built-in network (``network="mlp"`` or ``"conv"``, its
@@ -747,6 +764,7 @@ def build_neural_emission(
         ring_pool=ring_pool,
         missing_indicators=missing_indicators,
         bins=bins,
+        scale=scale,
     )
 
 
@@ -772,6 +790,7 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
         ring_pool=list(config.get("ring_pool", [])),
         missing_indicators=bool(config.get("missing_indicators", False)),
         bins=str(config.get("bins", "quantile")),
+        scale=float(config.get("scale", 1.0)),
     )
     if state_dict is not None:
         em.load_state_dict(state_dict)
@@ -781,7 +800,7 @@ def emission_from_config(config: dict, state_dict: dict | None = None) -> Neural
 # ----------------------------------------------------------------------------- frozen classifiers
 class FrozenClassifierEmission(FixedEmission):
     """A fitted classifier with ``predict_proba`` (scikit-learn style) as scaled likelihoods
-    ``log max(p(c_n | x), floor) - alpha log p(c_n)``.
+    ``scale * (log max(p(c_n | x), floor) - alpha log p(c_n))``.
 
     state_classes: the class (an entry of ``classifier.classes_``) scored by each state, (N,)
     (several states may share a class; ``unknown_classes="floor"`` scores a class the classifier
@@ -798,6 +817,7 @@ class FrozenClassifierEmission(FixedEmission):
         floor: float = 1e-4,
         dtype: torch.dtype = torch.float64,
         unknown_classes: str = "error",
+        scale: float = 1.0,
     ) -> None:
         super().__init__()
         if unknown_classes not in ("error", "floor"):
@@ -809,6 +829,7 @@ class FrozenClassifierEmission(FixedEmission):
         self.n_states = len(self.state_classes)
         self.n_features = _pos_int("n_features", n_features)
         self.alpha, self.floor, self._dtype = float(alpha), float(floor), dtype
+        self.scale = _pos_scale(scale)
         self.register_buffer("columns", torch.zeros(self.n_states, dtype=torch.long))
         self.register_buffer("log_prior", torch.full((self.n_states,), 0.0, dtype=torch.float64))
         self.set_classifier(classifier)
@@ -866,7 +887,8 @@ class FrozenClassifierEmission(FixedEmission):
 
     def log_prob(self, x: Tensor) -> Tensor:
         lp = self.log_posteriors(x)
-        return lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+        return out if self.scale == 1.0 else self.scale * out
 
     def to_config(self) -> dict:
         return {
@@ -874,6 +896,83 @@ class FrozenClassifierEmission(FixedEmission):
             "n_features": self.n_features,
             "state_classes": self.state_classes,
             "alpha": self.alpha,
+            "scale": self.scale,
             "floor": self.floor,
             "classifier": type(self.classifier).__name__,
         }
+
+
+# ----------------------------------------------------------------------------- products of experts
+class ExpertProductEmission(FixedEmission):
+    """A network emission and a frozen classifier's posteriors combined as a product of experts:
+    ``log_prob(x) = scale * (log_softmax(log p_net(q | x) + weight * log p_expert(q | x)) - alpha
+    * log p(q))``, the prior that of the network (``weight = 0`` is the network's own scores).
+
+    network: a :class:`NeuralEmission`; expert: a :class:`FrozenClassifierEmission` over the same
+    states (its floored class posteriors; its own ``alpha`` and ``scale`` are not used). The
+    network is trained on its own (nothing here is trained). Eager only: the classifier has no
+    TorchScript / ONNX form, so :meth:`scorer` (what the online detector and the exports use) and
+    :meth:`to_config` refuse."""
+
+    def __init__(
+        self,
+        network: NeuralEmission,
+        expert: FrozenClassifierEmission,
+        weight: float,
+        alpha: float | None = None,
+        scale: float | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(network, NeuralEmission):
+            raise ValueError(f"network: expected a NeuralEmission, got {type(network).__name__}")
+        if not isinstance(expert, FrozenClassifierEmission):
+            raise ValueError(f"expert: expected a FrozenClassifierEmission, got {type(expert).__name__}")
+        if expert.n_states != network.n_states or expert.n_features != network.n_features:
+            raise ValueError(
+                f"expert: scores {expert.n_states} states of {expert.n_features} features, the network "
+                f"{network.n_states} of {network.n_features}"
+            )
+        w = float(weight)
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"weight: expected a finite non-negative number, got {weight!r}")
+        self.network, self.expert, self.weight = network, expert, w
+        self.n_states, self.n_features = network.n_states, network.n_features
+        self.alpha = float(network.alpha if alpha is None else alpha)
+        self.scale = _pos_scale(network.scale if scale is None else scale)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.network.dtype
+
+    @property
+    def log_prior(self) -> Tensor:
+        return self.network.log_prior
+
+    def sequence_lengths(self, lengths) -> contextlib.AbstractContextManager:
+        """The network's :meth:`NeuralEmission.sequence_lengths` (padded batches)."""
+        return self.network.sequence_lengths(lengths)
+
+    def log_posteriors(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """The product's normalised log posteriors: x (..., D) -> (..., N)."""
+        lp = self.network.log_posteriors(x, lengths)
+        if self.weight == 0.0:
+            return lp
+        ex = self.expert.log_posteriors(x).to(device=lp.device, dtype=lp.dtype)
+        return torch.log_softmax(lp + self.weight * ex, -1)
+
+    def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        lp = self.log_posteriors(x, lengths)
+        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
+        return out if self.scale == 1.0 else self.scale * out
+
+    def scorer(self) -> nn.Module:
+        raise ValueError(
+            "scorer: a product with a frozen classifier has no exportable form (the classifier runs in "
+            "numpy); export or deploy the network alone (ExpertProductEmission.network)"
+        )
+
+    def to_config(self) -> dict:
+        raise ValueError(
+            "to_config: a product with a frozen classifier cannot be saved (the classifier is not plain "
+            "data); save the network alone (ExpertProductEmission.network) and record the weight"
+        )

@@ -320,3 +320,121 @@ def test_steps_encoding_is_hard_indicators_at_the_interior_edges_and_exports(tmp
     )
     y2 = ort.InferenceSession(path).run(None, {"x": x[None, :7].numpy()})[0]
     np.testing.assert_allclose(y2, em.log_prob(x[None, :7]).detach().numpy(), atol=1e-6)
+
+
+def test_emission_scale_multiplies_the_scores_exports_and_round_trips():
+    """``scale`` multiplies the scaled likelihoods (network and frozen classifier alike), the
+    exported scorer and a rebuilt emission carry it, and a non-positive scale is refused."""
+    from sklearn.linear_model import LogisticRegression
+
+    em = _em(alpha=0.5)
+    em.set_priors(torch.tensor([1.0, 2.0, 3.0]))
+    x = torch.randn(1, 9, 2, dtype=torch.float64)
+    base = em.log_prob(x).detach()
+    em.scale = 2.5
+    assert torch.allclose(em.log_prob(x), 2.5 * base, atol=1e-12)
+    assert torch.allclose(torch.jit.script(em.scorer())(x), 2.5 * base, atol=1e-12)
+    again = emission_from_config(em.to_config(), em.state_dict())
+    assert again.scale == 2.5 and torch.allclose(again.log_prob(x), 2.5 * base, atol=1e-12)
+    for bad in (0.0, -1.0, float("inf")):
+        with pytest.raises(ValueError, match="scale"):
+            _em(scale=bad)
+        with pytest.raises(ValueError, match="scale"):
+            emission_from_config({**em.to_config(), "scale": bad})
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal(-1, 1, (30, 2)), rng.normal(1, 1, (30, 2))])
+    clf = LogisticRegression().fit(X, np.array(["a"] * 30 + ["b"] * 30))
+    frozen = FrozenClassifierEmission(clf, 2, ["a", "b"], alpha=0.0)
+    xf = torch.from_numpy(X[:4])[None]
+    want = 3.0 * frozen.log_prob(xf)
+    frozen.scale = 3.0
+    assert torch.allclose(frozen.log_prob(xf), want) and frozen.to_config()["scale"] == 3.0
+    with pytest.raises(ValueError, match="scale"):
+        FrozenClassifierEmission(clf, 2, ["a", "b"], scale=0.0)
+
+
+@pytest.mark.parametrize("decoder", ["viterbi", "posterior"])
+def test_a_large_emission_scale_decodes_the_per_frame_argmax(decoder):
+    """One-state label models under a grammar of any label sequence: as the emission scale grows
+    the decoded labelling becomes the per-frame argmax of the scores (the oracle), which the
+    unit-scale decode is not on these runs (the transitions smooth single frames away)."""
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.recognition.hybrid import decode_runs, drop_self_edges
+    from hmm2torch.recognition.network import compile_network
+    from hmm2torch.training.hybrid import build_hybrid_models
+
+    labels = ["a", "b", "c"]
+    em = build_neural_emission(3, 2, hidden=8, layers=1, seed=3)
+    em.eval()
+    hm = build_hybrid_models(em, labels, 1)
+    for m in hm.models.values():  # long stays: leaving after a frame costs about 4.6 nats
+        m.set_params(**_stay_params(m, 0.99))
+    g = drop_self_edges(parse_grammar("(a | b | c)+", models=labels))
+    net = hm.attach(compile_network(g, hm.models))
+    xs = [torch.randn(40, 2, dtype=torch.float64) * 3.0, torch.randn(17, 2, dtype=torch.float64) * 3.0]
+
+    def frames(segs, T):
+        out = [""] * T
+        for s in segs:
+            out[s.start : s.end] = [s.label] * (s.end - s.start)
+        return out
+
+    argmax = [[labels[k] for k in em.log_prob(x[None])[0].argmax(-1).tolist()] for x in xs]
+    assert any(len(set(a)) > 1 for a in argmax)
+    em.scale = 1.0
+    unit = [frames(s, x.shape[0]) for s, x in zip(decode_runs(net, xs, em, decoder=decoder), xs)]
+    assert unit != argmax
+    em.scale = 1e5
+    large = [frames(s, x.shape[0]) for s, x in zip(decode_runs(net, xs, em, decoder=decoder), xs)]
+    assert large == argmax
+
+
+def _stay_params(model, stay: float) -> dict:
+    """Transition probabilities of a one-state exit model that stays with probability ``stay``
+    after one frame and after longer stays alike."""
+    from hmm2torch.training.hybrid import transition_probs
+
+    p = transition_probs(model)
+    return {
+        "start_probs": p["start_probs"],
+        "trans1": torch.full_like(p["trans1"], stay),
+        "trans2": torch.full_like(p["trans2"], stay),
+        "exit1": torch.full_like(p["exit1"], 1.0 - stay),
+        "exit2": torch.full_like(p["exit2"], 1.0 - stay),
+    }
+
+
+def test_expert_product_is_the_normalised_product_and_refuses_export():
+    """ExpertProductEmission: log_softmax(log p_net + w log p_forest) - alpha log p(q), times the
+    scale; weight 0 is the network's own scores; it has no exportable or savable form (the
+    online detector's scorer refuses it by name)."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    from hmm2torch.emissions.views import IndexedEmission
+    from hmm2torch.neural import ExpertProductEmission
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(0, 1, (90, 2))
+    y = np.array(["a", "b", "c"])[(X[:, 0] > 0).astype(int) + (X[:, 1] > 1).astype(int)]
+    forest = FrozenClassifierEmission(RandomForestClassifier(5, random_state=0).fit(X, y), 2, ["a", "b", "c"])
+    em = _em(alpha=0.5)
+    em.set_priors(torch.tensor([1.0, 2.0, 3.0]))
+    x = torch.from_numpy(X[:7])[None]
+    net_lp, forest_lp = em.log_posteriors(x).detach(), forest.log_posteriors(x)
+    prod = ExpertProductEmission(em, forest, 0.7, scale=2.0)
+    want = 2.0 * (torch.log_softmax(net_lp + 0.7 * forest_lp, -1) - 0.5 * em.log_prior)
+    assert torch.allclose(prod.log_prob(x), want, atol=1e-12)
+    assert torch.allclose(prod.log_posteriors(x).exp().sum(-1), torch.ones(1, 7, dtype=torch.float64))
+    assert torch.allclose(ExpertProductEmission(em, forest, 0.0).log_prob(x), em.log_prob(x), atol=1e-12)
+    view = IndexedEmission(prod, torch.tensor([2, 0]))
+    assert torch.allclose(view.log_prob(x), want[..., [2, 0]], atol=1e-12)
+    with pytest.raises(ValueError, match="scorer"):
+        prod.scorer()
+    with pytest.raises(ValueError, match="to_config"):
+        prod.to_config()
+    with pytest.raises(ValueError, match="weight"):
+        ExpertProductEmission(em, forest, -1.0)
+    with pytest.raises(ValueError, match="expert"):
+        ExpertProductEmission(em, FrozenClassifierEmission(forest.classifier, 2, ["a", "b"]), 1.0)
+    with pytest.raises(ValueError, match="network"):
+        ExpertProductEmission(forest, forest, 1.0)

@@ -46,6 +46,8 @@ def _write_wall_following(path, T=240, seed=0):
                 "hybrid.emission.n_bins=2",
                 "hybrid.decoder_grid=[viterbi,posterior]",
                 "hybrid.point_criterion=frames",
+                "hybrid.scale_grid=[1.0,4.0]",
+                "hybrid.expert_weight_grid=[0.0,1.0]",
                 "hybrid.sequence={objective: mmi, n_epochs: 2, lr: 1.0e-4, chunk_frames: 60, boost: 0.5, frame_weight: 1.0,"
                 " patience: 1}",
             ],
@@ -89,11 +91,24 @@ def test_hybrid_experiment_smoke(tmp_path, capsys, exp, extra):
                 assert {r["decoder"] for r in rows} == {"viterbi", "posterior"}
                 best = max(r["frame_accuracy"] for r in rows)
                 chosen = sweep["chosen"][system]
+                assert {r["scale"] for r in rows} == {1.0, 4.0}
                 assert any(
-                    r["frame_accuracy"] == best and r["decoder"] == chosen["decoder"]
+                    r["frame_accuracy"] == best and r["decoder"] == chosen["decoder"] and r["scale"] == chosen["scale"]
                     for r in rows
-                    if r["entry_penalty"] == chosen["entry_penalty"] and r["alpha"] == chosen["alpha"]
+                    if r["entry_penalty"] == chosen["entry_penalty"]
+                    and r["alpha"] == chosen["alpha"]
+                    and r.get("expert_weight", 0.0) == chosen.get("expert_weight", 0.0)
                 )
+            assert {r["expert_weight"] for r in sweep["hybrid"]} == {0.0, 1.0}
+            weight = sweep["chosen"]["hybrid"]["expert_weight"]
+            from hmm2torch.recognition.hybrid import load_hybrid
+
+            for p in summ["checkpoints"].values():  # the network alone: refused when the forest was in the product
+                if weight > 0:
+                    with pytest.raises(ValueError, match="expert_weight"):
+                        load_hybrid(p)
+                hm, _ = load_hybrid(p, network_only=True)
+                assert hm.shared.scale == sweep["chosen"]["hybrid"]["scale"]
     for p in summ["checkpoints"].values():
         assert os.path.exists(p)
     assert (tmp_path / "tb").exists()
@@ -225,10 +240,16 @@ def test_best_point_row_criteria_and_bad_grids():
 def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
     from types import SimpleNamespace
 
-    from hmm2torch.experiments.hybrid import choose_hybrid_point
+    from hmm2torch.experiments.hybrid import choose_expert_point, choose_hybrid_point
 
     def cfg(**hybrid):
-        base = {"point_criterion": "segments", "decoder_grid": ["viterbi"], "alpha_grid": [1.0], "penalty_grid": [0.0]}
+        base = {
+            "point_criterion": "segments",
+            "decoder_grid": ["viterbi"],
+            "alpha_grid": [1.0],
+            "penalty_grid": [0.0],
+            "scale_grid": [1.0],
+        }
         return SimpleNamespace(
             hybrid=SimpleNamespace(**{**base, **hybrid}), recognition=SimpleNamespace(grammar_scale=1.0)
         )
@@ -239,6 +260,12 @@ def test_choose_hybrid_point_refuses_unknown_decoders_and_rules():
         choose_hybrid_point(cfg(decoder_grid=[]), None, None, [], "t")
     with pytest.raises(ValueError, match="point_criterion"):
         choose_hybrid_point(cfg(point_criterion="words"), None, None, [], "t")
+    for bad in ([], [0.0], [float("inf")]):
+        with pytest.raises(ValueError, match="scale_grid"):
+            choose_hybrid_point(cfg(scale_grid=bad), None, None, [], "t")
+    bad_weights = cfg(expert_weight_grid=[-1.0])
+    with pytest.raises(ValueError, match="expert_weight_grid"):
+        choose_expert_point(bad_weights, None, None, [], "t", None)
 
 
 @pytest.mark.parametrize(

@@ -221,6 +221,11 @@ class HybridConfig:
     refit_epochs_scale: float = 1.0  # the refit's frame epochs: this times the chosen epochs
     penalty_grid: List[float] = field(default_factory=lambda: [0.0])
     alpha_grid: List[float] = field(default_factory=lambda: [1.0])
+    # emission scales (the scores' weight against the transitions and the grammar), chosen with the point
+    scale_grid: List[float] = field(default_factory=lambda: [1.0])
+    # weights of the per-frame forest's posteriors multiplied into the network's (a product of
+    # experts; 0: the network alone), chosen with the point
+    expert_weight_grid: List[float] = field(default_factory=lambda: [0.0])
     # frame labelling of the HMM2 systems, chosen with the point: viterbi and / or posterior
     # (per frame the label of largest posterior marginal)
     decoder_grid: List[str] = field(default_factory=lambda: ["viterbi"])

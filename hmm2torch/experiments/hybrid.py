@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ import numpy as np
 import torch
 
 from ..corpora import Corpus
-from ..neural import FrozenClassifierEmission, NeuralEmission
+from ..neural import ExpertProductEmission, FrozenClassifierEmission, NeuralEmission
 from ..recognition.embedded import label_sequence
 from ..recognition.grammar import Grammar, sequence_grammar
 from ..recognition.hybrid import DECODERS, decode_runs, drop_self_edges, frame_segments, save_hybrid
@@ -151,13 +152,14 @@ def score_track(cfg: RecognizeConfig, refs_by_run: list, hyps_by_run: list, trac
 
 @dataclass
 class HybridPoint:
-    """An HMM2 system's chosen entry penalty, prior scale and frame decoder, and its validation
-    rows."""
+    """An HMM2 system's chosen entry penalty, prior scale, frame decoder and emission scale, and
+    its validation rows."""
 
     entry_penalty: float
     alpha: float
     rows: list[dict]
     decoder: str = "viterbi"
+    scale: float = 1.0
 
 
 POINT_CRITERIA = ("segments", "frames")
@@ -177,10 +179,10 @@ def best_point_row(rows: list[dict], criterion: str) -> dict:
 def choose_hybrid_point(
     cfg: RecognizeConfig, grammar: Grammar, hm: HybridModels, val_runs: list, track: str
 ) -> HybridPoint:
-    """Every (decoder, alpha, entry penalty) of the grids decoded on the validation runs; the
-    best row by ``hybrid.point_criterion`` (``segments``: recognised - inserted, then frame
-    accuracy; ``frames``: frame accuracy, then recognised - inserted; then the first row of
-    the grid order). ``hm.shared.alpha`` is left as it was."""
+    """Every (alpha, emission scale, entry penalty, decoder) of the grids decoded on the
+    validation runs; the best row by ``hybrid.point_criterion`` (``segments``: recognised -
+    inserted, then frame accuracy; ``frames``: frame accuracy, then recognised - inserted; then
+    the first row of the grid order). ``hm.shared.alpha`` and ``scale`` are left as they were."""
     hybrid_cfg = cfg.hybrid
     criterion = str(hybrid_cfg.point_criterion)
     if criterion not in POINT_CRITERIA:
@@ -189,29 +191,68 @@ def choose_hybrid_point(
     bad = [d for d in decoders if d not in DECODERS]
     if bad or not decoders:
         raise ValueError(f"hybrid.decoder_grid: expected values of {list(DECODERS)}, got {decoders!r}")
+    scales = [float(v) for v in hybrid_cfg.scale_grid]
+    if not scales or not all(math.isfinite(v) and v > 0 for v in scales):
+        raise ValueError(f"hybrid.scale_grid: expected finite positive values, got {scales!r}")
     scale = float(cfg.recognition.grammar_scale)
     rows = []
-    old_alpha = hm.shared.alpha
+    old_alpha, old_scale = hm.shared.alpha, hm.shared.scale
     refs = [segs for _, segs in val_runs]
-    for a in hybrid_cfg.alpha_grid:
-        hm.shared.alpha = float(a)
-        for pen in hybrid_cfg.penalty_grid:
-            net = hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
-            for dec in decoders:
-                hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared, decoder=dec)
-                rates = score_track(cfg, refs, hyps, track).rates()
-                rows.append(
-                    {
-                        "decoder": dec,
-                        "alpha": float(a),
-                        "entry_penalty": float(pen),
-                        "frame_accuracy": frame_accuracy(refs, hyps),
-                        **rates,
-                    }
-                )
-    hm.shared.alpha = old_alpha
+    try:
+        for a in hybrid_cfg.alpha_grid:
+            hm.shared.alpha = float(a)
+            for s in scales:
+                hm.shared.scale = s
+                for pen in hybrid_cfg.penalty_grid:
+                    net = hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
+                    for dec in decoders:
+                        hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared, decoder=dec)
+                        rates = score_track(cfg, refs, hyps, track).rates()
+                        rows.append(
+                            {
+                                "decoder": dec,
+                                "alpha": float(a),
+                                "scale": s,
+                                "entry_penalty": float(pen),
+                                "frame_accuracy": frame_accuracy(refs, hyps),
+                                **rates,
+                            }
+                        )
+    finally:
+        hm.shared.alpha, hm.shared.scale = old_alpha, old_scale
     best = best_point_row(rows, criterion)
-    return HybridPoint(best["entry_penalty"], best["alpha"], rows, best["decoder"])
+    return HybridPoint(best["entry_penalty"], best["alpha"], rows, best["decoder"], best["scale"])
+
+
+def with_emission(hm: HybridModels, emission) -> HybridModels:
+    """The same label models scoring their states with another shared emission (``attach``)."""
+    return HybridModels(hm.labels, hm.offsets, emission, hm.models, hm.sizes)
+
+
+def choose_expert_point(
+    cfg: RecognizeConfig,
+    grammar: Grammar,
+    hm: HybridModels,
+    val_runs: list,
+    track: str,
+    expert: FrozenClassifierEmission,
+) -> tuple[HybridPoint, float]:
+    """The network hybrid's point with the weight of a frozen classifier's posteriors as a
+    second expert (``hybrid.expert_weight_grid``; weight 0: the network alone, without the
+    classifier): every weight's grid decoded on the validation runs, the best row of all of them
+    by the point rule (the grid order weight-major). Returns the point (its rows carry
+    ``expert_weight``) and the chosen weight."""
+    weights = [float(w) for w in cfg.hybrid.expert_weight_grid]
+    if not weights or not all(math.isfinite(w) and w >= 0 for w in weights):
+        raise ValueError(f"hybrid.expert_weight_grid: expected finite non-negative values, got {weights!r}")
+    rows = []
+    for w in weights:
+        em = hm.shared if w == 0 else ExpertProductEmission(hm.shared, expert, w)
+        p = choose_hybrid_point(cfg, grammar, hm if w == 0 else with_emission(hm, em), val_runs, track)
+        rows += [{"expert_weight": w, **r} for r in p.rows]
+    best = best_point_row(rows, str(cfg.hybrid.point_criterion))
+    point = HybridPoint(best["entry_penalty"], best["alpha"], rows, best["decoder"], best["scale"])
+    return point, float(best["expert_weight"])
 
 
 def _sequence_targets(hm: HybridModels, runs, chunk_frames: int) -> list[SequenceTarget]:
@@ -376,7 +417,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     forest_point = choose_hybrid_point(cfg, hybrid_grammar, forest_models, val_runs, track)
     if hybrid_cfg.refit:
         frozen.set_classifier(forest_on(train_all))
-    frozen.alpha = forest_point.alpha
+    frozen.alpha, frozen.scale = forest_point.alpha, forest_point.scale
     net = forest_models.attach(
         compile_network(
             hybrid_grammar, forest_models.models, entry_penalty=forest_point.entry_penalty, grammar_scale=scale
@@ -408,7 +449,16 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     seq_history, refit_rounds = [], []
     if hybrid_cfg.sequence is not None and hybrid_cfg.sequence.objective:
         seq_history = _sequence(hm, fit_runs, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "sequence", val_runs)
-    point = choose_hybrid_point(cfg, hybrid_grammar, hm, val_runs, track)
+    # the point, and with hybrid.expert_weight_grid the weight of the forest expert (the fit
+    # part's forest on the validation runs, the test model's forest on the test runs)
+    point, expert_weight = choose_expert_point(
+        cfg,
+        hybrid_grammar,
+        hm,
+        val_runs,
+        track,
+        FrozenClassifierEmission(fit_forest, n_features, state_classes, unknown_classes="floor"),
+    )
     if hybrid_cfg.refit:
         epochs = max(1, round(float(hybrid_cfg.refit_epochs_scale) * (max(h["best_epoch"] for h in rounds) + 1)))
         kw = {k: v for k, v in train_kw.items() if k not in ("max_epochs", "patience")}
@@ -460,10 +510,16 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             _sequence(hm, train_all, hybrid_grammar, hybrid_cfg.sequence, tb_dir, "refit_seq", n_epochs=seq_epochs)
         fit_transitions(hm, train_all, hybrid_cfg.transition_iter, em.normalization)
     timings["hybrid_train_s"] += time.perf_counter() - t0
-    shared.alpha = point.alpha
-    net = hm.attach(compile_network(hybrid_grammar, hm.models, entry_penalty=point.entry_penalty, grammar_scale=scale))
+    shared.alpha, shared.scale = point.alpha, point.scale
+    decode_hm = hm
+    if expert_weight > 0:
+        expert = FrozenClassifierEmission(frozen.classifier, n_features, state_classes, unknown_classes="floor")
+        decode_hm = with_emission(hm, ExpertProductEmission(shared, expert, expert_weight))
+    net = decode_hm.attach(
+        compile_network(hybrid_grammar, hm.models, entry_penalty=point.entry_penalty, grammar_scale=scale)
+    )
     t0 = time.perf_counter()
-    hyps["hybrid"] = decode_runs(net, xs_test, shared, decoder=point.decoder)
+    hyps["hybrid"] = decode_runs(net, xs_test, decode_hm.shared, decoder=point.decoder)
     timings["hybrid_decode_s"] += time.perf_counter() - t0
     sweeps = {
         "hybrid": point.rows,
@@ -471,11 +527,18 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         "random_forest_features": forest_validation,  # the fit part's forest per frame, validation runs
         "random_forest_train_frames": int(keep.sum()),  # the frames the per-frame forest trained on
         "chosen": {
-            "hybrid": {"entry_penalty": point.entry_penalty, "alpha": point.alpha, "decoder": point.decoder},
+            "hybrid": {
+                "entry_penalty": point.entry_penalty,
+                "alpha": point.alpha,
+                "decoder": point.decoder,
+                "scale": point.scale,
+                "expert_weight": expert_weight,
+            },
             "forest_hmm2": {
                 "entry_penalty": forest_point.entry_penalty,
                 "alpha": forest_point.alpha,
                 "decoder": forest_point.decoder,
+                "scale": forest_point.scale,
             },
         },
     }
@@ -487,6 +550,10 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
             "entry_penalty": point.entry_penalty,
             "alpha": point.alpha,
             "decoder": point.decoder,
+            "scale": point.scale,
+            # > 0: the job decoded with the network times the forest expert, which this
+            # checkpoint cannot hold (recognition.hybrid.load_hybrid refuses it unless network_only)
+            "expert_weight": expert_weight,
             "pipeline": feats.pipeline.state_dict() if hasattr(feats.pipeline, "state_dict") else None,
         },
     )

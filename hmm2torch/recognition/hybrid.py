@@ -52,7 +52,7 @@ def decode_runs(net, xs: list, shared=None, batch_size: int = 16, decoder: str =
         X = torch.zeros(len(idx), int(L.max()), xs[0].shape[1], dtype=dt)
         for b, i in enumerate(idx):
             X[b, : L[b]] = xs[i]
-        if isinstance(shared, NeuralEmission):
+        if isinstance(shared, NeuralEmission) or hasattr(shared, "sequence_lengths"):
             with shared.sequence_lengths(L):
                 r = run(net, X, L)
         else:
@@ -103,9 +103,12 @@ def save_hybrid(path: str | os.PathLike, hm: HybridModels, grammar, extra: dict 
     return save_checkpoint(st, path)  # plain data checked, stamped with its checksum, atomic
 
 
-def load_hybrid(path: str | os.PathLike):
+def load_hybrid(path: str | os.PathLike, network_only: bool = False):
     """(HybridModels, Grammar) from :func:`save_hybrid` (no pickled objects: weights_only; the
-    checksum verified; every entry checked, a ``ValueError`` naming the file otherwise)."""
+    checksum verified; every entry checked, a ``ValueError`` naming the file otherwise). A
+    checkpoint whose ``extra`` records an ``expert_weight`` > 0 (the job decoded with the network
+    times a frozen forest, which the checkpoint cannot hold) is refused unless ``network_only``:
+    then the network alone is loaded, which does not decode as the job's table was measured."""
     from ..model import HMM2
     from ..neural import EmissionView, emission_from_config
     from ..topology import Topology
@@ -115,6 +118,13 @@ def load_hybrid(path: str | os.PathLike):
     st = load_checkpoint(path, "hybrid recogniser checkpoint")
     if not isinstance(st, dict) or st.get("format") != "hmm2torch.hybrid/1":
         raise CheckpointError(f"path: {path} is not a hybrid recogniser checkpoint")
+    weight = (st.get("extra") or {}).get("expert_weight") if isinstance(st.get("extra"), dict) else None
+    if weight and not network_only:
+        raise CheckpointError(
+            f"{path}: the recogniser was chosen as the network times a frozen forest's posteriors "
+            f"(expert_weight {weight}), which the checkpoint does not hold; load_hybrid(path, "
+            "network_only=True) loads the network alone, which does not decode as the job measured it"
+        )
     try:
         shared = emission_from_config(st["emission"]["config"], st["emission"]["state_dict"])
         check_state_dict(st["emission"]["state_dict"], shared.state_dict(), f"{path}: emission", strict=False)
