@@ -35,6 +35,10 @@ hybrid:
   refit_from: trained      # the fit part's network trained on (chosen over a new one on the selection part)
   penalty_grid: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
   alpha_grid: [0.0, 0.5, 1.0]
+  scale_grid: [1.0, 2.0, 4.0, 8.0]   # emission scales: a large one decodes the per-frame argmax
+  # the per-frame forest's posteriors as a second expert of the network, their weight chosen with
+  # the point (0: the network alone); the grid chosen on the selection experiment's held-out part
+  expert_weight_grid: [0.0, 0.5, 1.0, 2.0, 4.0, 8.0]
   decoder_grid: [viterbi, posterior]  # the frame decoder is chosen with the point, on validation
   point_criterion: frames  # the point rule: frame accuracy, then recognised - inserted
   forest_trees: 300
