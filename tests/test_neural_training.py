@@ -164,6 +164,15 @@ def test_composite_network_batched_decoding_and_checkpoint(tmp_path):
     net2 = hm2.attach(compile_network(g2, hm2.models, entry_penalty=-1.0))
     again = decode_runs(net2, xs, hm2.shared, batch_size=3)
     assert [[tuple(s[:3]) for s in r] for r in again] == [[tuple(s[:3]) for s in r] for r in batched]
+    # a recogniser chosen as the network times a forest: the checkpoint holds the network alone
+    em.scale = 2.0
+    product = save_hybrid(tmp_path / "p.pt", hm, g, extra={"expert_weight": 4.0})
+    with pytest.raises(ValueError, match=r"p\.pt: .*expert_weight 4\.0"):
+        load_hybrid(product)
+    alone, _ = load_hybrid(product, network_only=True)
+    assert alone.shared.scale == 2.0
+    assert torch.allclose(alone.shared.log_prob(x), em.log_prob(x).detach(), atol=1e-12)
+    em.scale = 1.0
     with pytest.raises(ValueError, match="path"):
         torch.save({"format": "other"}, tmp_path / "bad.pt")
         load_hybrid(tmp_path / "bad.pt")

@@ -12,9 +12,12 @@ For every track, measured in one run on the same split and features:
   hybrid HMM2s (:class:`~hmm2torch.neural.FrozenClassifierEmission`), transitions by EM;
 * ``hybrid`` - the network emission (:class:`~hmm2torch.neural.NeuralEmission`) trained at frame
   level on forced alignments, optionally then by sequence training (MMI or ML), transitions by
-  EM with the network fixed.
+  EM with the network fixed; with ``hybrid.expert_weight_grid`` decoded as a product of experts
+  with the frozen forest's posteriors (:class:`~hmm2torch.neural.ExpertProductEmission`, the
+  weight chosen with the point; the checkpoint holds the network alone and records the weight).
 
-Decode-time settings of the HMM2 systems (entry penalty, prior scale alpha) are chosen on a
+Decode-time settings of the HMM2 systems (entry penalty, prior scale alpha, emission scale
+``hybrid.scale_grid``) are chosen on a
 validation split of the training part (the last ``hybrid.val_fraction`` of the training runs,
 or of the training run in time), never on the test part, by the protocol's operating-point rule
 (``hybrid.point_criterion``: by default ``protocol.best_row``, recognised - inserted, ties by frame
