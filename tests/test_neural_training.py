@@ -302,3 +302,52 @@ def test_sequence_training_validates_stops_early_and_keeps_its_best_epoch():
     assert math.isclose(again["mmi_per_frame"], hist[best]["val_mmi_per_frame"], rel_tol=1e-5)
     with pytest.raises(ValueError, match="patience"):
         sequence_train(em, targets, den_p, den_idx, patience=2, **kw)
+
+
+def test_frame_training_resumes_from_its_last_checkpoint(tmp_path, monkeypatch):
+    """An interrupted frame training rerun with the same checkpoint folder resumes from its last
+    epoch and ends with the network (and result) of an uninterrupted run; a finished one is not
+    trained again, and a folder of a training with other settings is refused by name."""
+    from hmm2torch.training import hybrid as H
+
+    runs = _runs(n=3, T=60)
+    tr, va = split_runs(runs, 0.34)
+
+    def setup():
+        em = build_neural_emission(2, 2, hidden=8, layers=1, seed=0)
+        hm = build_hybrid_models(em, ["a", "b"], 1)
+        t, v = uniform_alignment(hm, tr), uniform_alignment(hm, va)
+        em.fit_normalization(torch.cat([x for x, _ in tr]), torch.cat(t))
+        return em, ([x for x, _ in tr], t, [x for x, _ in va], v)
+
+    kw = dict(max_epochs=6, patience=10, batch_size=2, chunk=8, lr=1e-2, seed=3)
+    whole, data = setup()
+    want = H.train_frames(whole, *data, checkpoint_dir=str(tmp_path / "whole"), **kw)
+
+    class Interrupt(RuntimeError):
+        pass
+
+    real = H.FrameModule.on_train_epoch_end
+
+    def stop_at_3(self):
+        real(self)
+        if self.current_epoch == 3:
+            raise Interrupt
+
+    monkeypatch.setattr(H.FrameModule, "on_train_epoch_end", stop_at_3)
+    cut, data = setup()
+    with pytest.raises(Interrupt):
+        H.train_frames(cut, *data, checkpoint_dir=str(tmp_path / "cut"), **kw)
+    monkeypatch.setattr(H.FrameModule, "on_train_epoch_end", real)
+    assert (tmp_path / "cut" / "last.ckpt").exists() and not (tmp_path / "cut" / "done.pt").exists()
+    resumed, data = setup()
+    got = H.train_frames(resumed, *data, checkpoint_dir=str(tmp_path / "cut"), **kw)
+    assert got == want
+    for k, v in whole.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
+    again, data = setup()
+    monkeypatch.setattr(H.FrameModule, "training_step", lambda *a: pytest.fail("trained again"))
+    assert H.train_frames(again, *data, checkpoint_dir=str(tmp_path / "cut"), **kw) == want
+    assert all(torch.equal(v, again.state_dict()[k]) for k, v in whole.state_dict().items())
+    with pytest.raises(ValueError, match="checkpoint_dir: .*other settings \\(lr\\)"):
+        H.train_frames(again, *data, checkpoint_dir=str(tmp_path / "cut"), **{**kw, "lr": 2e-2})

@@ -354,6 +354,8 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
     if not float(hybrid_cfg.refit_epochs_scale) > 0:
         raise ValueError(f"hybrid.refit_epochs_scale: expected a positive value, got {hybrid_cfg.refit_epochs_scale}")
     tb_dir = os.path.join(out_dir, "tb", track)
+    # the network's frame trainings checkpoint every epoch here: a rerun in the run folder resumes
+    ckpt_dir = os.path.join(out_dir, "checkpoints", track)
     feats = data.features[track]
     timings = {"gaussian_s": 0.0, "forest_s": 0.0, "hybrid_train_s": 0.0, "hybrid_decode_s": 0.0}
     xs_test = [feats.frames[r.run_id] for r in data.test_runs]
@@ -446,6 +448,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
         transition_iter=hybrid_cfg.transition_iter,
         normalization=em.normalization,
         log_dir=tb_dir,
+        checkpoint_dir=os.path.join(ckpt_dir, "frames"),
         seed=seed,
         **train_kw,
     )
@@ -487,6 +490,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
                 transition_iter=hybrid_cfg.transition_iter,
                 normalization=em.normalization,
                 log_dir=tb_dir,
+                checkpoint_dir=os.path.join(ckpt_dir, "refit_scratch"),
                 seed=seed,
                 max_epochs=epochs,
                 schedule_epochs=max(epochs, int(train_kw.get("max_epochs", epochs))),
@@ -503,6 +507,7 @@ def train_hybrid_track(cfg: RecognizeConfig, data: JobData, track: str, out_dir:
                     max_epochs=epochs,
                     log_dir=tb_dir,
                     name="refit",
+                    checkpoint_dir=os.path.join(ckpt_dir, "refit"),
                     seed=seed,
                     **kw,
                 )

@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple, Sequence
@@ -451,6 +452,27 @@ class _BestWeights(_lightning().Callback):
     def best_value(self) -> float:
         return self.sign * self.best
 
+    def state_dict(self) -> dict:
+        return {"best": self.best, "epoch": self.epoch, "state": self.state}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.best, self.epoch, self.state = state_dict["best"], state_dict["epoch"], state_dict["state"]
+
+
+class _RandomState(_lightning().Callback):
+    """The loader's shuffle generator and torch's random state in every checkpoint (restored on
+    resume, so the resumed epochs draw what an uninterrupted run draws)."""
+
+    def __init__(self, generator: torch.Generator) -> None:
+        self.generator = generator
+
+    def state_dict(self) -> dict:
+        return {"generator": self.generator.get_state(), "torch": torch.get_rng_state()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.generator.set_state(state_dict["generator"])
+        torch.set_rng_state(state_dict["torch"])
+
 
 def train_frames(
     emission,
@@ -470,6 +492,7 @@ def train_frames(
     seed: int = 0,
     schedule_epochs: int | None = None,
     label_smoothing: float = 0.0,
+    checkpoint_dir: str | None = None,
 ) -> dict[str, Any]:
     """Train ``emission.network`` on frame targets with Lightning (early stopping on val/loss
     when a validation split is given; the best epoch's weights are restored), where the job
@@ -477,7 +500,11 @@ def train_frames(
     share (:class:`GlobalBatchShards`), so the result does not depend on the number of
     processes. schedule_epochs: the length of the cosine learning-rate schedule (default
     ``max_epochs``; longer: the first ``max_epochs`` epochs of that schedule, as a run stopped
-    early trains). label_smoothing: of the cross-entropy, in [0, 1). Returns best_epoch, best_val_loss, epochs_run."""
+    early trains). label_smoothing: of the cross-entropy, in [0, 1). checkpoint_dir: a checkpoint
+    after every epoch there (``last.ckpt``: weights, optimiser, schedule, early stopping, the best
+    epoch so far, the shuffle generator's and torch's random state) and ``done.pt`` at the end; a
+    call with the same arguments and folder resumes from ``last.ckpt`` or, after ``done.pt``,
+    returns its result without training. Returns best_epoch, best_val_loss, epochs_run."""
     from lightning.pytorch.callbacks import EarlyStopping
 
     margin = max(emission.left, emission.right)
@@ -505,6 +532,38 @@ def train_frames(
         emission, lr=lr, weight_decay=weight_decay, max_epochs=schedule, label_smoothing=label_smoothing
     )
     torch.manual_seed(int(seed))
+    done = os.path.join(checkpoint_dir, "done.pt") if checkpoint_dir else None
+    # what a resumed training must share with the one that wrote the folder
+    settings = {
+        "max_epochs": int(max_epochs),
+        "schedule_epochs": schedule,
+        "patience": int(patience),
+        "batch_size": int(batch_size),
+        "chunk": int(chunk),
+        "lr": float(lr),
+        "weight_decay": float(weight_decay),
+        "seed": int(seed),
+        "label_smoothing": float(label_smoothing),
+        "train_chunks": len(ds),
+        "val_chunks": len(vds) if vds is not None else 0,
+    }
+    if checkpoint_dir:
+        _check_settings(checkpoint_dir, settings)
+    if done and os.path.exists(done):
+        from ..checkpoint import load_checkpoint
+
+        st = load_checkpoint(done, "frame training result")
+        emission.load_state_dict(st["state"])
+        emission.eval()
+        return dict(st["result"])
+    g = torch.Generator().manual_seed(int(seed))
+    resume = None
+    if checkpoint_dir:
+        from lightning.pytorch.callbacks import ModelCheckpoint
+
+        callbacks += [_RandomState(g), ModelCheckpoint(dirpath=checkpoint_dir, save_last=True, save_top_k=1)]
+        last = os.path.join(checkpoint_dir, "last.ckpt")
+        resume = last if os.path.exists(last) else None
     with quiet_lightning():
         # the logged values are already those of every process's frames; no validation split: no val loop
         warnings.filterwarnings("ignore", message=".*sync_dist=True.*")
@@ -515,18 +574,43 @@ def train_frames(
             logger=logger,
             callbacks=callbacks,
             enable_progress_bar=False,
-            enable_checkpointing=False,
+            enable_checkpointing=bool(checkpoint_dir),
             log_every_n_steps=1,
         )
-        g = torch.Generator().manual_seed(int(seed))
         train_dl = _sharded_loader(ds, trainer, batch_size, generator=g)
         val_dl = _sharded_loader(vds, trainer, batch_size) if vds is not None else None
         emission.train()
-        trainer.fit(module, train_dl, val_dl)
+        trainer.fit(module, train_dl, val_dl, ckpt_path=resume)
     emission.eval()
     if best.state is not None:
         emission.load_state_dict(best.state)
-    return {"best_epoch": best.epoch, "best_val_loss": best.best, "epochs_run": int(trainer.current_epoch)}
+    result = {"best_epoch": best.epoch, "best_val_loss": best.best, "epochs_run": int(trainer.current_epoch)}
+    if done and not trainer.interrupted and trainer.global_rank == 0:
+        from ..checkpoint import save_checkpoint
+
+        save_checkpoint({"state": emission.state_dict(), "result": result}, done)
+    return result
+
+
+def _check_settings(checkpoint_dir: str, settings: dict) -> None:
+    """Write ``settings.json`` into a new checkpoint folder, or refuse a folder written by a
+    training with other settings (``ValueError`` naming it)."""
+    import json
+
+    path = os.path.join(checkpoint_dir, "settings.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if old != settings:
+            diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+            raise ValueError(
+                f"checkpoint_dir: {checkpoint_dir} holds a frame training with other settings ({', '.join(diff)}); "
+                "use another folder to train anew"
+            )
+        return
+    os.makedirs(checkpoint_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(settings, f, indent=1)
 
 
 def _placement(emission) -> dict[str, str]:
@@ -550,6 +634,7 @@ def frame_train(
     transition_iter: int = 3,
     normalization: str = "second_order",
     log_dir: str | None = None,
+    checkpoint_dir: str | None = None,
     **train_kw: Any,
 ) -> list[dict]:
     """Alternate forced alignment and frame training (hybrid speech-recognition style).
@@ -558,7 +643,9 @@ def frame_train(
     HMM2s (e.g. Gaussian ones) whose Viterbi alignment gives the first targets. Every round:
     priors from the targets, input normalisation (first round), network training (early
     stopping on ``val_runs``), re-alignment with the hybrid models, then ``transition_iter``
-    EM iterations of the transitions with the network fixed. Returns one record per round."""
+    EM iterations of the transitions with the network fixed. checkpoint_dir: each round's
+    network training checkpointed (and resumed) in ``checkpoint_dir/round<r>`` (``train_frames``).
+    Returns one record per round."""
     shared = hm.shared
     if isinstance(initial, str):
         if initial != "uniform":
@@ -582,6 +669,7 @@ def frame_train(
             val_targets,
             log_dir=log_dir,
             name=f"round{r}",
+            checkpoint_dir=os.path.join(checkpoint_dir, f"round{r}") if checkpoint_dir else None,
             **train_kw,
         )
         new = align(hm, runs)
