@@ -33,9 +33,36 @@ from pathlib import Path
 import numpy as np
 
 
-def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_frame=0) -> dict:
-    """Online decoding of ``runs``: per alarm ``min_frames``, the alarm counts; the frame accuracy."""
-    from hmm2torch.deploy import Detector, FaultAlarm
+def alarm_points(args) -> list[tuple]:
+    """The alarm rules to score: ``("consecutive", min_frames)`` (``FaultAlarm``) and
+    ``("odds", threshold, min_frames)`` (``OddsAlarm``)."""
+    points: list[tuple] = []
+    if "consecutive" in args.alarm:
+        points += [("consecutive", m) for m in sorted(set(args.min_frames))]
+    if "odds" in args.alarm:
+        points += [("odds", float(h), m) for h in sorted(set(args.thresholds)) for m in sorted(set(args.odds_frames))]
+    return points
+
+
+def alarm_name(point: tuple) -> str:
+    if point[0] == "consecutive":
+        return f"consecutive min_frames {point[1]}"
+    return f"odds > {point[1]:g} for {point[2]} frames"
+
+
+def conservative(point: tuple) -> tuple:
+    """Ties on validation go to the larger value (the more conservative alarm)."""
+    return (point[1],) if point[0] == "consecutive" else (point[1], point[2])
+
+
+EVIDENCE_FRAMES = (-1, 15)  # frames around a fault's onset whose log odds are recorded
+
+
+def decode_runs(rec, runs, points, fp, window, max_lag, kinds, first_frame=0, rearm_frames=10) -> dict:
+    """Online decoding of ``runs``: per alarm point (:func:`alarm_points`), the alarm counts;
+    the frame accuracy; per fault, the log odds of its (kind, sensor) against working sensors
+    around its onset (:data:`EVIDENCE_FRAMES`)."""
+    from hmm2torch.deploy import Detector, FaultAlarm, OddsAlarm
     from hmm2torch.recognition.faults import split_fault_label
 
     counts = {
@@ -49,27 +76,62 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_fr
             "clean_alarms": 0,
             "short": 0,
             "short_detected": 0,
+            "delays": [],
         }
-        for m in min_frames_grid
+        for m in points
     }
     acc = {"faulty": [], "clean": []}
     lines = []
+    evidence = []
     for run in runs:
         truth = [f for f in run.meta.get("faults", []) if f["kind"] in kinds]
         det = Detector(rec.decoder(max_lag=max_lag))
-        alarms = {m: FaultAlarm(min_frames=m, frame_period=fp, first_frame=first_frame) for m in min_frames_grid}
-        raised = {m: [] for m in min_frames_grid}
+        alarms = {}
+        for m in points:
+            if m[0] == "consecutive":
+                alarms[m] = FaultAlarm(min_frames=m[1], frame_period=fp, first_frame=first_frame)
+            else:
+                alarms[m] = OddsAlarm(
+                    threshold=m[1], min_frames=m[2], rearm_frames=rearm_frames, frame_period=fp, first_frame=first_frame
+                )
+        probe = OddsAlarm()
+        raised = {m: [] for m in points}
         labels = []
+        trace = []
+        states = None
         for t in range(run.n_frames):
             ev = det.push(run.frames[t])
+            now, odds, onsets = probe.frame_stats(det)
+            states = probe.fault_states
+            trace.append(odds.copy())
             for m, a in alarms.items():
-                raised[m] += a.watch(det, ev)
+                if m[0] == "consecutive":
+                    raised[m] += a.watch(det, ev)
+                else:
+                    raised[m] += a.observe(now, odds, onsets, states)
             labels += ev
         ev = det.flush()
         for m, a in alarms.items():
-            raised[m] += a.watch(det, ev)
+            if m[0] == "consecutive":
+                raised[m] += a.watch(det, ev)
         labels += ev
-        for m in min_frames_grid:
+        trace = np.array(trace)
+        for f in truth:
+            st = (f["kind"], f["sensor"])
+            if states is not None and st in states:
+                a, b = int(f["start"]) + EVIDENCE_FRAMES[0], int(f["start"]) + EVIDENCE_FRAMES[1]
+                col = trace[max(a, 0) : min(b, run.n_frames), states.index(st)]
+                evidence.append(
+                    {
+                        "run": run.run_id,
+                        "kind": f["kind"],
+                        "sensor": f["sensor"],
+                        "start": int(f["start"]),
+                        "odds": [float(v) for v in col],
+                        "first": max(a, 0) - int(f["start"]),
+                    }
+                )
+        for m in points:
             c, hit = counts[m], {}
             for a in raised[m]:
                 same = [i for i, f in enumerate(truth) if a.sensor == f["sensor"]]
@@ -84,6 +146,17 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_fr
                 if i not in hit
                 and any(a.sensor == f["sensor"] and f["start"] <= a.raised_at < f["end"] for a in raised[m])
             )
+            c["delays"] += [
+                min(
+                    (
+                        a.raised_at - f["start"]
+                        for a in raised[m]
+                        if a.sensor == f["sensor"] and f["start"] <= a.raised_at < f["end"]
+                    ),
+                    default=-1,
+                )
+                for f in truth
+            ]
             c["faults"] += len(truth)
             c["detected"] += len(hit)
             # faults the run ends within the window of their onset (at most that long to alarm)
@@ -94,27 +167,49 @@ def decode_runs(rec, runs, min_frames_grid, fp, window, max_lag, kinds, first_fr
             if not truth:
                 c["clean_runs"] += 1
                 c["clean_alarms"] += len(raised[m])
-        m0 = min_frames_grid[0]
-        lines.append(
-            f"{run.run_id}: truth {[(f['kind'], f['sensor'], f['start'], f['end']) for f in truth]} "
-            f"alarms(min_frames {m0}) {[(a.kind, a.sensor, a.onset, a.raised_at) for a in raised[m0]]}"
-        )
+        for m in points:
+            lines.append(
+                f"{run.run_id}: truth {[(f['kind'], f['sensor'], f['start'], f['end']) for f in truth]} "
+                f"alarms({alarm_name(m)}) {[(a.kind, a.sensor, a.onset, a.raised_at) for a in raised[m]]}"
+            )
         decoded = np.empty(run.n_frames, dtype=object)
         for e in labels:
             decoded[e.start : e.end] = split_fault_label(e.label)[0]
         acc["faulty" if truth else "clean"].append(float(np.mean(decoded == run.frame_labels("global"))))
-    return {"counts": counts, "acc": acc, "lines": lines}
+    return {"counts": counts, "acc": acc, "lines": lines, "evidence": evidence}
+
+
+def print_evidence(evidence: list, label: str) -> None:
+    """Per fault, the log odds of its (kind, sensor) against working sensors from the frame
+    before its onset on (the statistic the odds alarm thresholds)."""
+    for e in evidence:
+        vals = " ".join(f"{v:.1f}" for v in e["odds"])
+        print(
+            f"  {label} evidence {e['run']} {e['kind']} {e['sensor']} onset {e['start']} (from {e['first']:+d}): {vals}"
+        )
+    by_kind: dict = {}
+    for e in evidence:
+        by_kind.setdefault((e["kind"], e["sensor"]), []).append(e)
+    for (kind, sensor), es in sorted(by_kind.items()):
+        at = {}
+        for k in (0, 4, 9):
+            v = [e["odds"][k - e["first"]] for e in es if 0 <= k - e["first"] < len(e["odds"])]
+            at[k] = f"{np.median(v):.1f}" if v else "-"
+        print(
+            f"  {label} evidence {kind} {sensor} ({len(es)} faults): median log odds at onset {at[0]}, +4 {at[4]}, +9 {at[9]}"
+        )
 
 
 def false_per_10(c: dict) -> float:
     return 10.0 * c["clean_alarms"] / max(c["clean_runs"], 1)
 
 
-def validation_key(c: dict, min_frames: int, penalty: float, max_false: float) -> tuple:
+def validation_key(c: dict, min_frames, penalty: float, max_false: float) -> tuple:
     """The order of validation points (the largest wins): first those with at most ``max_false``
     false alarms per 10 clean runs; among them the share of faults detected less the false alarms
     per clean run (the others: the fewer false alarms); then fewer wrong alarms, the larger
-    ``min_frames``, the more negative ``penalty`` (ties: the more conservative alarm)."""
+    ``min_frames`` (a number, or the tuple :func:`conservative`), the more negative ``penalty``
+    (ties: the more conservative alarm)."""
     ok = false_per_10(c) <= max_false
     score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
     return (ok, score if ok else -false_per_10(c), -c["wrong"], min_frames, -penalty)
@@ -261,60 +356,70 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         net = compile_network(grammar, by_floor[floor], entry_penalty=pen)
         return from_network(net, pipe, track, sensors, frame_period=fp)
 
-    grid = sorted(set(args.min_frames))
+    grid = alarm_points(args)
     best = None
     val_rows = []
     val_runs = corpus.split_runs("val")
     if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
         if len(by_floor) * len(args.penalties) * len(grid) != 1:
             raise ValueError(
-                "--skip-validation: needs exactly one point (one penalty, min_frames, floor, side exit, shift)"
+                "--skip-validation: needs exactly one point (one penalty, alarm rule, floor, side exit, shift)"
             )
         val_runs = []
     for floor in by_floor:
         for penalty in args.penalties:
             rec = recogniser(penalty, floor)
-            out = decode_runs(rec, val_runs, grid, fp, window, args.max_lag, args.kinds, args.first_frame)
+            out = decode_runs(
+                rec, val_runs, grid, fp, window, args.max_lag, args.kinds, args.first_frame, args.rearm_frames
+            )
             for m in grid:
                 c = out["counts"][m]
-                val_rows.append((floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"]))
-                key = validation_key(c, m, penalty, args.max_false)
+                val_rows.append(
+                    (floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"], c["delays"])
+                )
+                key = validation_key(c, conservative(m), penalty, args.max_false)
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:
                 print("\n".join(f"  val {line}" for line in out["lines"]))
+                print_evidence(out["evidence"], f"seed {seed} val penalty {penalty}")
                 acc = out["acc"]
                 print(
                     f"seed {seed} val: side_exit, floor, shift {floor} penalty {penalty}: frame acc. faulty "
                     f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
                     flush=True,
                 )
-    _, penalty, min_frames, floor = best
+    _, penalty, point, floor = best
     if args.verbose or args.validation_only:
         for r in val_rows:
             print(
-                f"seed {seed} val: side_exit, floor, shift {r[0]} penalty {r[1]} min_frames {r[2]}: {r[3]}/{r[4]} detected, "
-                f"{r[5]:.1f} false/10 clean, {r[6]} wrong",
+                f"seed {seed} val: side_exit, floor, shift {r[0]} penalty {r[1]} {alarm_name(r[2])}: {r[3]}/{r[4]} detected, "
+                f"{r[5]:.1f} false/10 clean, {r[6]} wrong, delays {r[7]}",
                 flush=True,
             )
+    print(
+        f"seed {seed} chosen on validation: side_exit, floor, shift {floor} penalty {penalty} alarm {alarm_name(point)}",
+        flush=True,
+    )
     if args.validation_only:
-        print(
-            f"seed {seed} chosen on validation: side_exit, floor, shift {floor} penalty {penalty} min_frames {min_frames}"
-        )
-        return {"seed": seed, "penalty": penalty, "min_frames": min_frames, "side_exit, var_floor, shift": floor}
+        return {"seed": seed, "penalty": penalty, "alarm": alarm_name(point), "side_exit, var_floor, shift": floor}
     test_runs = corpus.split_runs("test")
     rec = recogniser(penalty, floor)
-    out = decode_runs(rec, test_runs, [min_frames], fp, window, args.max_lag, args.kinds, args.first_frame)
+    out = decode_runs(
+        rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame, args.rearm_frames
+    )
     if args.verbose:
         print("\n".join(out["lines"]))
-    c = out["counts"][min_frames]
+        print_evidence(out["evidence"], f"seed {seed} test")
+    c = out["counts"][point]
     acc = out["acc"]
+    print(f"seed {seed} test delays (frames, -1: never alarmed in the fault): {c['delays']}", flush=True)
     return {
         "seed": seed,
         "factors": n_factors,
         "penalty": penalty,
         "side_exit, var_floor, shift": floor,
-        "min_frames": min_frames,
+        "alarm": alarm_name(point),
         "faults": c["faults"],
         "detected": c["detected"],
         "short": c["short"],
@@ -390,7 +495,22 @@ def main() -> None:
     p.add_argument("--first-frame", type=int, default=1, help="alarm: frames before it do not count")
     p.add_argument("--n-iter", type=int, default=8)
     p.add_argument("--min-length", type=int, default=5, help="frames: shorter fault parts keep the place label")
-    p.add_argument("--min-frames", type=int, nargs="+", default=[2, 3, 5, 8], help="alarm min_frames candidates")
+    p.add_argument(
+        "--alarm",
+        nargs="+",
+        choices=["consecutive", "odds"],
+        default=["consecutive"],
+        help="alarm rule: FaultAlarm (a fault decided for --min-frames frames) or OddsAlarm (log odds over a "
+        "--thresholds value for --odds-frames frames); both: chosen on validation",
+    )
+    p.add_argument("--min-frames", type=int, nargs="+", default=[2, 3, 5, 8], help="FaultAlarm min_frames candidates")
+    p.add_argument(
+        "--thresholds", type=float, nargs="+", default=[0.0, 2.0, 5.0], help="OddsAlarm log-odds threshold candidates"
+    )
+    p.add_argument("--odds-frames", type=int, nargs="+", default=[1, 2, 3], help="OddsAlarm min_frames candidates")
+    p.add_argument(
+        "--rearm-frames", type=int, default=10, help="OddsAlarm: frames the working sensors lead before a re-alarm"
+    )
     p.add_argument("--penalties", type=float, nargs="+", default=[0.0, -5.0, -10.0, -20.0, -40.0])
     p.add_argument("--max-false", type=float, default=1.0, help="false alarms per 10 clean validation runs")
     p.add_argument("--max-lag", type=int, default=100, help="online decoding: frames before a forced decision")

@@ -47,6 +47,7 @@ __all__ = [
     "Feature",
     "HostTables",
     "ModuleDetector",
+    "OddsAlarm",
     "OnlineDetector",
     "OnlineTraceback",
     "OnnxDetector",
@@ -565,6 +566,7 @@ class OnlineDetector:
             raise ValueError("tables: pair_label, end_w and start_chart differ in size")
         self.traceback = OnlineTraceback(tables.pair_label, tables.pair_start, self.label_names, max_lag)
         self.last_score = NEG_INF
+        self.frame_hooks: list[Any] = []  # objects with .frame(detector), called after every frame
         self.reset()
 
     @property
@@ -612,6 +614,8 @@ class OnlineDetector:
         used = n
         for w in range(n):
             self.chart, forced = self.traceback.advance(charts[w], bps[w], events)
+            for hook in self.frame_hooks:
+                hook.frame(self)
             if forced and w < n - 1:  # the rest of the block again, from the pruned chart
                 used = w + 1
                 break
@@ -1022,3 +1026,206 @@ class FaultAlarm:
         while n < len(states) and states[-1 - n] == last:
             n += 1
         return out + self._state(last, int(tb.t) - n, n, now)
+
+
+def fault_groups(pair_label: np.ndarray, label_names: Sequence[str]) -> tuple[np.ndarray, list[tuple[str, str]]]:
+    """The sensor state of every augmented pair: groups (P',) int64 (-1: the pre-start pair, 0:
+    sensors working, g >= 1: ``states[g - 1]``), and the (kind, sensor) states in order of their
+    first label."""
+    states: list[tuple[str, str]] = []
+    of_label = np.zeros(len(label_names), dtype=np.int64)
+    for i, name in enumerate(label_names):
+        st = fault_state(name)
+        if st is not None:
+            if st not in states:
+                states.append(st)
+            of_label[i] = states.index(st) + 1
+    lab = np.asarray(pair_label, dtype=np.int64).reshape(-1)
+    groups = np.where(lab >= 0, of_label[np.maximum(lab, 0)], -1)
+    return groups, states
+
+
+class OddsAlarm:
+    """A streaming fault alarm on the log odds of the online charts (a CUSUM / GLR rule).
+
+    After each frame, for every (kind, sensor) state F of the network's labels, the odds
+    ``o(F) = max chart[pairs in F] - max chart[pairs with the sensors working]``: the log
+    probability of the best path now in F less that of the best path now with every sensor
+    working (max-plus, the charts the decoder steps anyway). With the fault enterable at any
+    frame at the entry log-penalty ``pi``, ``o_t = max(o_{t-1}, pi + ...) + llr_t``: the CUSUM
+    recursion of the per-frame log-likelihood ratio fault against working, which accumulates
+    weak evidence and resets on clean evidence. An alarm on F is raised when ``o(F) >
+    threshold`` has held for ``min_frames`` consecutive counted frames (frames before
+    ``first_frame`` never count); its onset is where the best path in F entered F. F is then
+    latched until ``o(F) <= 0`` (the working sensors' path leads) for ``rearm_frames``
+    consecutive frames. ``threshold`` 0 and ``min_frames`` 1: the first frame the best
+    hypothesis is in F.
+
+    Feed it with :meth:`watch` after each push of an online detector (``attach`` it first to
+    see every frame of a multi-frame push or window), or offline with :meth:`charts` (the
+    charts and back-pointers of a whole run, e.g. ``StreamingDecoder.window``: the same alarms
+    when no decision was forced by the lag)."""
+
+    def __init__(
+        self,
+        threshold: float = 0.0,
+        min_frames: int = 1,
+        rearm_frames: int = 10,
+        frame_period: float | None = None,
+        first_frame: int = 0,
+    ) -> None:
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not np.isfinite(threshold):
+            raise ValueError(f"threshold: expected a finite number (log odds), got {threshold!r}")
+        for key, v, low in (
+            ("min_frames", min_frames, 1),
+            ("rearm_frames", rearm_frames, 1),
+            ("first_frame", first_frame, 0),
+        ):
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{key}: expected an integer >= {low}, got {v!r}")
+        if frame_period is not None and not (
+            isinstance(frame_period, (int, float)) and not isinstance(frame_period, bool) and frame_period > 0
+        ):
+            raise ValueError(f"frame_period: expected a positive number of seconds or None, got {frame_period!r}")
+        self.threshold, self.min_frames, self.rearm_frames = float(threshold), min_frames, rearm_frames
+        self.frame_period, self.first_frame = frame_period, first_frame
+        self._tables: tuple[int, np.ndarray, list[tuple[str, str]]] | None = None
+        self._attached: Any = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the run: no alarm active, no frame counted."""
+        self.lead: dict[tuple[str, str], int] = {}  # consecutive counted frames with o > threshold
+        self.trail: dict[tuple[str, str], int] = {}  # consecutive frames with o <= 0
+        self.latched: set[tuple[str, str]] = set()
+        self.alarms: list[Alarm] = []
+        self.pending: list[Alarm] = []
+
+    @property
+    def fault_states(self) -> list[tuple[str, str]]:
+        """The (kind, sensor) states of the network last watched, in the order of the odds."""
+        return [] if self._tables is None else list(self._tables[2])
+
+    def _groups(self, pair_label: np.ndarray, label_names: Sequence[str]) -> tuple[np.ndarray, list]:
+        key = id(pair_label)
+        if self._tables is None or self._tables[0] != key:
+            self._tables = (key, *fault_groups(pair_label, label_names))
+        return self._tables[1], self._tables[2]
+
+    @staticmethod
+    def group_odds(chart: np.ndarray, groups: np.ndarray, n_states: int) -> np.ndarray:
+        """(n_states,) ``o(F)`` of every fault state F from a chart (P',) and the pair groups
+        (-inf where F has no live pair, +inf where F has one and no working pair lives)."""
+        best = np.full(n_states + 1, NEG_INF)
+        live = groups >= 0
+        np.maximum.at(best, groups[live], np.asarray(chart, dtype=np.float64)[live])
+        work, fault = best[0], best[1:]
+        with np.errstate(invalid="ignore"):
+            out = fault - work
+        out[~np.isfinite(fault)] = NEG_INF
+        out[np.isfinite(fault) & ~np.isfinite(work)] = np.inf
+        return out
+
+    def frame_stats(self, detector: Any) -> tuple[int, np.ndarray, np.ndarray]:
+        """(frame, odds (n_states,), onsets (n_states,)) of an online detector after its
+        newest frame: ``o(F)`` and where the best path in F entered F (-1: no live pair)."""
+        tb = detector.traceback
+        groups, states = self._groups(tb.pair_label, tb.label_names)
+        chart = np.asarray(detector.chart, dtype=np.float64)
+        odds = self.group_odds(chart, groups, len(states))
+        onsets = np.full(len(states), -1, dtype=np.int64)
+        W = int(tb.anc.shape[1])
+        for g in range(1, len(states) + 1):
+            if not np.isfinite(odds[g - 1]) and odds[g - 1] < 0:
+                continue
+            members = np.flatnonzero(groups == g)
+            p = int(members[np.argmax(chart[members])])
+            path = groups[tb.anc[p]]
+            n = 0
+            while n < W and path[W - 1 - n] == g:
+                n += 1
+            start = int(tb.t) - n
+            if n == W and tb.cur_label >= 0 and self._label_group(tb, int(tb.cur_label)) == g:
+                start = int(tb.seg_start)
+            onsets[g - 1] = start
+        return int(tb.t) - 1, odds, onsets
+
+    def _label_group(self, tb: Any, label: int) -> int:
+        st = fault_state(tb.label_names[label])
+        _, states = self._groups(tb.pair_label, tb.label_names)
+        return 0 if st is None else states.index(st) + 1
+
+    def observe(self, now: int, odds: np.ndarray, onsets: np.ndarray, states: Sequence[tuple[str, str]]) -> list[Alarm]:
+        """One frame ``now``: ``odds`` and ``onsets`` (one per state of ``states``, as
+        :meth:`frame_stats` returns them); returns the alarms raised at it."""
+        raised: list[Alarm] = []
+        for g, st in enumerate(states):
+            o = float(odds[g])
+            self.trail[st] = self.trail.get(st, 0) + 1 if o <= 0 else 0
+            if st in self.latched:
+                if self.trail[st] >= self.rearm_frames:
+                    self.latched.discard(st)
+                self.lead[st] = 0
+                continue
+            counted = now >= self.first_frame and o > self.threshold
+            self.lead[st] = self.lead.get(st, 0) + 1 if counted else 0
+            if self.lead[st] >= self.min_frames:
+                onset = max(int(onsets[g]), self.first_frame) if onsets[g] >= 0 else now - self.min_frames + 1
+                t = None if self.frame_period is None else onset * float(self.frame_period)
+                raised.append(Alarm(st[0], st[1], onset, t, now))
+                self.latched.add(st)
+                self.lead[st] = 0
+        self.alarms += raised
+        return raised
+
+    def frame(self, detector: Any) -> None:
+        """The detector's per-frame hook (see :meth:`attach`): observe its newest frame."""
+        now, odds, onsets = self.frame_stats(detector)
+        self.pending += self.observe(now, odds, onsets, self.fault_states)
+
+    def attach(self, detector: Any) -> "OddsAlarm":
+        """Observe every frame ``detector`` (an ``OnlineDetector``) steps from now on, whatever
+        its push or window size; :meth:`watch` then returns what was raised since its last call."""
+        hooks = detector.frame_hooks
+        if self not in hooks:
+            hooks.append(self)
+        self._attached = detector
+        return self
+
+    def watch(self, detector: Any, events: Sequence[Any] = ()) -> list[Alarm]:
+        """Alarms after a push of ``detector``: attached, those raised at every frame since the
+        last call; otherwise those of its newest frame (one frame per push: every frame)."""
+        if self._attached is detector:
+            out, self.pending = self.pending, []
+            return out
+        if detector.traceback.t == 0:
+            return []
+        now, odds, onsets = self.frame_stats(detector)
+        return self.observe(now, odds, onsets, self.fault_states)
+
+    def charts(
+        self, charts: np.ndarray, backptr: np.ndarray, pair_label: np.ndarray, label_names: Sequence[str]
+    ) -> list[Alarm]:
+        """Alarms of a whole run offline: ``charts`` and ``backptr`` (T, P') of every frame (from
+        the start chart), the network's ``pair_label`` (P',) and ``label_names``."""
+        charts = np.asarray(charts, dtype=np.float64)
+        backptr = np.asarray(backptr, dtype=np.int64)
+        if charts.ndim != 2 or charts.shape != backptr.shape:
+            raise ValueError(
+                f"charts: expected (T, P') charts and back-pointers of one shape, got {charts.shape}, {backptr.shape}"
+            )
+        groups, states = fault_groups(pair_label, label_names)
+        out: list[Alarm] = []
+        for t in range(charts.shape[0]):
+            odds = self.group_odds(charts[t], groups, len(states))
+            onsets = np.full(len(states), -1, dtype=np.int64)
+            for g in range(1, len(states) + 1):
+                members = np.flatnonzero(groups == g)
+                if not members.size or not np.isfinite(charts[t, members]).any():
+                    continue
+                p, s = int(members[np.argmax(charts[t, members])]), t
+                while s > 0 and groups[backptr[s, p]] == g:
+                    p, s = int(backptr[s, p]), s - 1
+                onsets[g - 1] = s
+            out += self.observe(t, odds, onsets, states)
+        return out

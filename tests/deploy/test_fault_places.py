@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
-from hmm2torch.deploy import Detector, FaultAlarm
+from hmm2torch.deploy import Detector, FaultAlarm, OddsAlarm
 from hmm2torch.deploy.bridge import from_network
 from hmm2torch.features import FeaturePipeline, SelectSensors
 from hmm2torch.recognition.faults import (
@@ -198,11 +198,16 @@ for path in sys.argv[2:]:
     x = np.load(path)
     det.reset()
     alarm = host.FaultAlarm(min_frames=5, frame_period=det.meta["frame_period_s"])
-    raised = []
+    odds = host.OddsAlarm(threshold=2.0, min_frames=2, frame_period=det.meta["frame_period_s"]).attach(det)
+    raised, by_odds = [], []
     for t in range(x.shape[0]):
-        raised += alarm.watch(det, det.push(x[t]))
-    raised += alarm.watch(det, det.flush())
-    out.append([list(a) for a in raised])
+        events = det.push(x[t])
+        raised += alarm.watch(det, events)
+        by_odds += odds.watch(det, events)
+    events = det.flush()
+    raised += alarm.watch(det, events)
+    by_odds += odds.watch(det, events)
+    out.append([[list(a) for a in raised], [list(a) for a in by_odds]])
 assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
 print(json.dumps(out))
 """
@@ -225,10 +230,13 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
         truth = [f for f in run.meta["faults"] if f["kind"] == "stuck"]
         det = Detector(rec.decoder(max_lag=30))
         alarm = FaultAlarm(min_frames=5, frame_period=0.1)
+        odds = OddsAlarm(threshold=2.0, min_frames=2, frame_period=0.1)
         x = torch.as_tensor(run.frames, dtype=torch.float32)
-        raised = []
+        raised, by_odds = [], []
         for t in range(x.shape[0]):
-            raised += alarm.watch(det, det.push(x[t]))
+            events = det.push(x[t])
+            raised += alarm.watch(det, events)
+            by_odds += odds.watch(det, events)  # one frame per push: every frame, unattached
         raised += alarm.watch(det, det.flush())
         places = [split_fault_label(lab)[0] for lab, _, _ in rec.segments(x)]
         assert set(places) <= {"a", "b"}
@@ -237,7 +245,10 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
             assert (a.kind, a.sensor) == ("stuck", "s0")
             assert abs(a.onset - f["start"]) <= 2
             assert a.raised_at - f["start"] <= 20  # within 2 s at 10 Hz
-        seen.append([list(a) for a in raised])
+        assert [(a.kind, a.sensor) for a in by_odds] == [("stuck", "s0")] * len(truth)
+        for a, f in zip(by_odds, truth):
+            assert abs(a.onset - f["start"]) <= 2 and a.raised_at - f["start"] <= 20
+        seen.append([[list(a) for a in raised], [list(a) for a in by_odds]])
         np.save(tmp_path / f"{run.run_id}.npy", x.numpy())
     # the exported detector's own host raises the same alarms with numpy and onnxruntime alone
     pytest.importorskip("onnx")
@@ -257,4 +268,4 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
     )
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout.strip().splitlines()[-1]) == seen
-    assert any(seen)  # the comparison covers raised alarms
+    assert all(any(run[k] for run in seen) for k in (0, 1))  # the comparison covers raised alarms of both
