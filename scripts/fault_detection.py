@@ -413,6 +413,14 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         print_evidence(out["evidence"], f"seed {seed} test")
     c = out["counts"][point]
     acc = out["acc"]
+    # the faulty test runs once more without their faults (the simulator keeps every clean draw):
+    # situation accuracy on the same runs with and without the fault, paired
+    twins = {r.run_id: r for r in rover.simulate_corpus(n_train, args.n_test, seed=seed).split_runs("test")}
+    faulty_ids = [r.run_id for r in test_runs if any(f["kind"] in args.kinds for f in r.meta.get("faults", []))]
+    twin_out = decode_runs(
+        rec, [twins[i] for i in faulty_ids], [point], fp, window, args.max_lag, args.kinds, args.first_frame
+    )
+    twin_acc = twin_out["acc"]["clean"]
     print(f"seed {seed} test delays (frames, -1: never alarmed in the fault): {c['delays']}", flush=True)
     return {
         "seed": seed,
@@ -431,6 +439,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "false_per_10_clean": false_per_10(c),
         "acc_faulty": 100.0 * float(np.mean(acc["faulty"])) if acc["faulty"] else float("nan"),
         "acc_clean": 100.0 * float(np.mean(acc["clean"])) if acc["clean"] else float("nan"),
+        "acc_faulty_runs_without_fault": 100.0 * float(np.mean(twin_acc)) if twin_acc else float("nan"),
         "train_s": train_s,
     }
 
@@ -530,11 +539,13 @@ def main() -> None:
     for r in rows:
         print("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r.values()) + " |")
     if len(rows) > 1:
-        for k in ("detected", "false_per_10_clean", "acc_faulty", "acc_clean"):
+        for k in ("detected", "false_per_10_clean", "acc_faulty", "acc_clean", "acc_faulty_runs_without_fault"):
             v = np.array([r[k] for r in rows], dtype=float)
             print(f"{k}: {v.mean():.2f} +- {v.std(ddof=1):.2f}")
         rate = np.array([r["detected"] / max(r["faults"], 1) for r in rows])
         print(f"detected share: {100 * rate.mean():.1f} +- {100 * rate.std(ddof=1):.1f} %")
+        gap = np.array([r["acc_faulty_runs_without_fault"] - r["acc_faulty"] for r in rows])
+        print(f"faulty runs, accuracy without the fault less with it: {gap.mean():.2f} +- {gap.std(ddof=1):.2f} points")
         long = np.array([(r["detected"] - r["short_detected"]) / max(r["faults"] - r["short"], 1) for r in rows])
         print(
             f"detected share, faults with >= --within-s of run left: {100 * long.mean():.1f} +- {100 * long.std(ddof=1):.1f} %"
