@@ -16,8 +16,10 @@ pair's density is the place's density over the features that do not depend on th
 sensor times a Gaussian over the features that do, fitted by :func:`fit_fault_factors` on every
 faulty training frame of that (kind, sensor), whatever the place.
 
-The streaming fault alarm over these labels is ``hmm2torch.deploy.host.FaultAlarm``: it lives in
-the online host, so that the exported detector's ``detector_host.py`` raises it too.
+The streaming fault alarms over these labels are ``hmm2torch.deploy.host.FaultAlarm`` (a fault
+state decided for some consecutive frames) and ``hmm2torch.deploy.host.OddsAlarm`` (the log odds
+of the online charts, a fault state against working sensors, over a threshold: a CUSUM rule):
+they live in the online host, so that the exported detector's ``detector_host.py`` raises them too.
 """
 
 from __future__ import annotations

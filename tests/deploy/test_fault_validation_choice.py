@@ -47,3 +47,29 @@ def test_validation_points_in_order():
     assert a > b  # 1 - 0.1 > 0.75
     c = mod.validation_key(_counts(4, 4, 3, 10), 2, 0.0, 10.0)  # 1 - 0.3 < 0.75
     assert c < b
+
+
+def test_alarm_rules_on_validation_ties_go_to_the_more_conservative():
+    mod = _script()
+
+    class Args:
+        alarm = ["consecutive", "odds"]
+        min_frames = [5, 2]
+        thresholds = [0.0, -4.0]
+        odds_frames = [2, 1]
+
+    points = mod.alarm_points(Args())
+    assert points == [
+        ("consecutive", 2),
+        ("consecutive", 5),
+        ("odds", -4.0, 1),
+        ("odds", -4.0, 2),
+        ("odds", 0.0, 1),
+        ("odds", 0.0, 2),
+    ]
+    same = _counts(3, 4, 0, 10)
+    keys = {p: mod.validation_key(same, mod.conservative(p), -10.0, 1.0) for p in points if p[0] == "odds"}
+    assert max(keys, key=keys.get) == ("odds", 0.0, 2)  # a tie: the larger threshold, then min_frames
+    better = mod.validation_key(_counts(4, 4, 0, 10), mod.conservative(("odds", -4.0, 1)), -10.0, 1.0)
+    assert better > max(keys.values())  # a detection more wins over conservatism
+    assert mod.alarm_name(("odds", -4.0, 2)) == "odds > -4 for 2 frames"
