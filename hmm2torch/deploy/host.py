@@ -1192,6 +1192,13 @@ class OddsAlarm:
         self._attached = detector
         return self
 
+    def detach(self, detector: Any) -> None:
+        """Stop observing ``detector``'s frames."""
+        if self in detector.frame_hooks:
+            detector.frame_hooks.remove(self)
+        if self._attached is detector:
+            self._attached = None
+
     def watch(self, detector: Any, events: Sequence[Any] = ()) -> list[Alarm]:
         """Alarms after a push of ``detector``: attached, those raised at every frame since the
         last call; otherwise those of its newest frame (one frame per push: every frame)."""

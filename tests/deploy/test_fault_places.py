@@ -207,6 +207,8 @@ for path in sys.argv[2:]:
     events = det.flush()
     raised += alarm.watch(det, events)
     by_odds += odds.watch(det, events)
+    odds.detach(det)
+    assert not det.frame_hooks
     out.append([[list(a) for a in raised], [list(a) for a in by_odds]])
 assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
 print(json.dumps(out))
