@@ -1051,10 +1051,12 @@ class OddsAlarm:
     After each frame, for every (kind, sensor) state F of the network's labels, the odds
     ``o(F) = max chart[pairs in F] - max chart[pairs with the sensors working]``: the log
     probability of the best path now in F less that of the best path now with every sensor
-    working (max-plus, the charts the decoder steps anyway). With the fault enterable at any
-    frame at the entry log-penalty ``pi``, ``o_t = max(o_{t-1}, pi + ...) + llr_t``: the CUSUM
-    recursion of the per-frame log-likelihood ratio fault against working, which accumulates
-    weak evidence and resets on clean evidence. An alarm on F is raised when ``o(F) >
+    working (max-plus, the charts the decoder steps anyway). For one working state and one fault
+    state entered from it at log-penalty ``pi`` (self-loops of probability 1, no way back),
+    ``o_t = max(o_{t-1}, pi) + llr_t`` with ``llr_t`` the frame's log-likelihood ratio fault
+    against working: Page's CUSUM recursion (``o_t - pi``), which accumulates weak evidence and
+    falls back to a fresh entry on clean evidence; in a recognition network the places and
+    their exits add their own costs to ``pi``. An alarm on F is raised when ``o(F) >
     threshold`` has held for ``min_frames`` consecutive counted frames (frames before
     ``first_frame`` never count); its onset is where the best path in F entered F. F is then
     latched until ``o(F) <= 0`` (the working sensors' path leads) for ``rearm_frames``
