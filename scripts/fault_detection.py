@@ -360,6 +360,11 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     best = None
     val_rows = []
     val_runs = corpus.split_runs("val")
+    if args.val_runs:  # a diagnosis on some validation runs (their choice is not a protocol's)
+        unknown = sorted(set(args.val_runs) - {r.run_id for r in val_runs})
+        if unknown:
+            raise ValueError(f"--val-runs: {unknown} are not validation runs ({ids['val'][0]} .. {ids['val'][-1]})")
+        val_runs = [r for r in val_runs if r.run_id in set(args.val_runs)]
     if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
         if len(by_floor) * len(args.penalties) * len(grid) != 1:
             raise ValueError(
@@ -530,6 +535,12 @@ def main() -> None:
         help="one point given (chosen beforehand): decode only the test runs (the validation runs are still simulated)",
     )
     p.add_argument("--validation-only", action="store_true", help="stop after the validation choice (no test run)")
+    p.add_argument(
+        "--val-runs",
+        nargs="+",
+        default=[],
+        help="decode only these validation runs (a diagnosis, with --validation-only)",
+    )
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
     rows = [run_seed(args, s) for s in args.seeds]
