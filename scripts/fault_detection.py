@@ -11,12 +11,13 @@ and ``--factor-runs`` more simulated faulty training runs with two faults each, 
 own, used for the factors only); ``pair`` trains
 one model per (situation, fault) pair on its own segments. The fault entry penalty, the
 alarm's ``min_frames`` and, where several are given, the factor variance floor, the side-exit
-probability (``side_exits``) and whether the ``--shift-kinds`` factors shift the other columns
-(``--shift``) are chosen on validation runs (simulated beside the training runs, never the test
+probability (``side_exits``), whether the ``--shift-kinds`` factors shift the other columns
+(``--shift``) and the in-place switch probability (``--switch``: a fault starting or ending inside
+a situation changes only the sensor state; ``fault_switches``) are chosen on validation runs (simulated beside the training runs, never the test
 runs; ``--val-fraction`` of them with a fault): among the points with at most ``--max-false``
 false alarms per 10 clean validation runs, the highest share of faults detected less the false
 alarms per clean run; ties to fewer wrong alarms, the larger ``min_frames``, the more negative
-penalty (the more conservative alarm), then the first floor, side exit and ``--shift`` given;
+penalty (the more conservative alarm), then the first floor, side exit, ``--shift`` and ``--switch`` given;
 the test runs are decoded once, at that point.
 
     python scripts/fault_detection.py --seeds 0 1 2 3 4
@@ -81,6 +82,7 @@ def decode_runs(rec, runs, points, fp, window, max_lag, kinds, first_frame=0, re
         for m in points
     }
     acc = {"faulty": [], "clean": []}
+    per_run: dict = {}  # run id -> (frame right (T,), frame in a fault (T,))
     lines = []
     evidence = []
     for run in runs:
@@ -175,8 +177,14 @@ def decode_runs(rec, runs, points, fp, window, max_lag, kinds, first_frame=0, re
         decoded = np.empty(run.n_frames, dtype=object)
         for e in labels:
             decoded[e.start : e.end] = split_fault_label(e.label)[0]
-        acc["faulty" if truth else "clean"].append(float(np.mean(decoded == run.frame_labels("global"))))
-    return {"counts": counts, "acc": acc, "lines": lines, "evidence": evidence}
+        right = decoded == run.frame_labels("global")
+        acc["faulty" if truth else "clean"].append(float(np.mean(right)))
+        in_fault = np.zeros(run.n_frames, dtype=bool)
+        for f in run.meta.get("faults", []):
+            if f["kind"] in kinds:
+                in_fault[max(0, int(f["start"])) : int(f["end"])] = True
+        per_run[run.run_id] = (right, in_fault)
+    return {"counts": counts, "acc": acc, "lines": lines, "evidence": evidence, "per_run": per_run}
 
 
 def print_evidence(evidence: list, label: str) -> None:
@@ -228,6 +236,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         fault_factor_models,
         fault_grammar,
         fault_label,
+        fault_switches,
         fit_fault_factors,
         side_exits,
         with_fault_places,
@@ -339,6 +348,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
+    # each model set once per in-place switch probability (0: none; several: chosen on validation)
+    switch_sets = {sw: fault_switches(classes, sw) if sw > 0 else None for sw in args.switch}
+    by_floor = {(*(k if isinstance(k, tuple) else (k,)), sw): ms for k, ms in by_floor.items() for sw in args.switch}
     train_s = time.perf_counter() - t0
     rec_cfg = OmegaConf.load(conf / "recognition" / "rover.yaml")
     text = str(rec_cfg.grammar[track])
@@ -353,7 +365,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
 
     def recogniser(penalty: float, floor):
         pen = {"default": 0.0, **{m: float(penalty) for m in fault_models}}
-        net = compile_network(grammar, by_floor[floor], entry_penalty=pen)
+        net = compile_network(grammar, by_floor[floor], entry_penalty=pen, switches=switch_sets[floor[-1]])
         return from_network(net, pipe, track, sensors, frame_period=fp)
 
     grid = alarm_points(args)
@@ -368,7 +380,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
         if len(by_floor) * len(args.penalties) * len(grid) != 1:
             raise ValueError(
-                "--skip-validation: needs exactly one point (one penalty, alarm rule, floor, side exit, shift)"
+                "--skip-validation: needs exactly one point (one penalty, alarm rule, floor, side exit, shift, switch)"
             )
         val_runs = []
     for floor in by_floor:
@@ -390,7 +402,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 print_evidence(out["evidence"], f"seed {seed} val penalty {penalty}")
                 acc = out["acc"]
                 print(
-                    f"seed {seed} val: side_exit, floor, shift {floor} penalty {penalty}: frame acc. faulty "
+                    f"seed {seed} val: side_exit, floor, shift, switch {floor} penalty {penalty}: frame acc. faulty "
                     f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
                     flush=True,
                 )
@@ -398,16 +410,21 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.verbose or args.validation_only:
         for r in val_rows:
             print(
-                f"seed {seed} val: side_exit, floor, shift {r[0]} penalty {r[1]} {alarm_name(r[2])}: {r[3]}/{r[4]} detected, "
+                f"seed {seed} val: side_exit, floor, shift, switch {r[0]} penalty {r[1]} {alarm_name(r[2])}: {r[3]}/{r[4]} detected, "
                 f"{r[5]:.1f} false/10 clean, {r[6]} wrong, delays {r[7]}",
                 flush=True,
             )
     print(
-        f"seed {seed} chosen on validation: side_exit, floor, shift {floor} penalty {penalty} alarm {alarm_name(point)}",
+        f"seed {seed} chosen on validation: side_exit, floor, shift, switch {floor} penalty {penalty} alarm {alarm_name(point)}",
         flush=True,
     )
     if args.validation_only:
-        return {"seed": seed, "penalty": penalty, "alarm": alarm_name(point), "side_exit, var_floor, shift": floor}
+        return {
+            "seed": seed,
+            "penalty": penalty,
+            "alarm": alarm_name(point),
+            "side_exit, var_floor, shift, switch": floor,
+        }
     test_runs = corpus.split_runs("test")
     rec = recogniser(penalty, floor)
     out = decode_runs(
@@ -426,12 +443,26 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         rec, [twins[i] for i in faulty_ids], [point], fp, window, args.max_lag, args.kinds, args.first_frame
     )
     twin_acc = twin_out["acc"]["clean"]
+    if args.verbose:  # where the faulty runs lose: frames inside their faults and outside, paired
+        for i in faulty_ids:
+            right, in_fault = out["per_run"][i]
+            twin_right, _ = twin_out["per_run"][i]
+            kinds = [
+                (f["kind"], f["sensor"], f["start"], f["end"])
+                for f in test_runs[[r.run_id for r in test_runs].index(i)].meta["faults"]
+            ]
+            print(
+                f"seed {seed} test {i} {kinds}: frame acc. in the fault {100 * right[in_fault].mean():.1f} "
+                f"(without it {100 * twin_right[in_fault].mean():.1f}), outside {100 * right[~in_fault].mean():.1f} "
+                f"(without it {100 * twin_right[~in_fault].mean():.1f}), {int(in_fault.sum())} of {in_fault.size} frames in the fault",
+                flush=True,
+            )
     print(f"seed {seed} test delays (frames, -1: never alarmed in the fault): {c['delays']}", flush=True)
     return {
         "seed": seed,
         "factors": n_factors,
         "penalty": penalty,
-        "side_exit, var_floor, shift": floor,
+        "side_exit, var_floor, shift, switch": floor,
         "alarm": alarm_name(point),
         "faults": c["faults"],
         "detected": c["detected"],
@@ -498,6 +529,14 @@ def main() -> None:
         default=["off"],
         help="--shift-kinds factors shift the other columns (on) or not (off); both: chosen on validation",
     )
+    p.add_argument(
+        "--switch",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="per-frame probability of switching in place from a situation's state to the same state under a "
+        "fault and back (fault_switches; 0: off; needs --entry first); several: chosen on validation",
+    )
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-components", type=int, default=1)
     p.add_argument(
@@ -543,6 +582,12 @@ def main() -> None:
     )
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
     args = p.parse_args()
+    if any(sw > 0 for sw in args.switch) and args.entry == "any":
+        p.error(
+            "--switch: in-place switches need --entry first (pair models entered in any state already take every state as an entry)"
+        )
+    if any(not 0.0 <= sw < 1.0 for sw in args.switch):
+        p.error(f"--switch: expected probabilities in [0, 1), got {args.switch}")
     rows = [run_seed(args, s) for s in args.seeds]
     keys = list(rows[0])
     print("| " + " | ".join(keys) + " |")

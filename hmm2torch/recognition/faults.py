@@ -16,6 +16,9 @@ pair's density is the place's density over the features that do not depend on th
 sensor times a Gaussian over the features that do, fitted by :func:`fit_fault_factors` on every
 faulty training frame of that (kind, sensor), whatever the place.
 
+A fault rarely starts where a place ends: :func:`fault_switches` lets the decoder switch from a
+place's state to the same state of its pair model (and back) in the middle of the place.
+
 The streaming fault alarms over these labels are ``hmm2torch.deploy.host.FaultAlarm`` (a fault
 state decided for some consecutive frames) and ``hmm2torch.deploy.host.OddsAlarm`` (the log odds
 of the online charts, a fault state against working sensors, over a threshold: a CUSUM rule):
@@ -50,6 +53,7 @@ __all__ = [
     "fault_classes",
     "fault_grammar",
     "fault_label",
+    "fault_switches",
     "fault_states",
     "split_fault_label",
     "with_fault_places",
@@ -184,6 +188,28 @@ def fault_classes(corpus: Corpus, track: str, split: str | None = "train") -> di
             states = out.setdefault(place, [])
             if kind is not None and (kind, sensor) not in states:
                 states.append((kind, sensor))
+    return out
+
+
+def fault_switches(
+    classes: Mapping[str, Sequence[tuple[str, str]]], prob: float, recover: bool = True
+) -> dict[tuple[str, str], float]:
+    """The in-place switches of ``compile_network(..., switches=...)`` for the pair models of
+    ``classes`` (place -> its (kind, sensor) states): a fault starting inside a place switches
+    from the place's state to the same state of the pair model with probability ``prob`` per
+    frame (the sensor state changes, the situation goes on), and with ``recover`` a fault ending
+    inside a place switches back likewise. The pair models must have the place's states
+    (:func:`fault_factor_models` copies them); use them with :func:`fault_grammar`, whose
+    ``place F`` and ``F place`` alternatives carry the switches."""
+    if not (isinstance(prob, (int, float)) and not isinstance(prob, bool) and 0.0 <= prob < 1.0):
+        raise ValueError(f"prob: expected a probability in [0, 1), got {prob!r}")
+    out: dict[tuple[str, str], float] = {}
+    for place, states in classes.items():
+        for kind, sensor in states:
+            pair = fault_label(place, kind, sensor)
+            out[(place, pair)] = float(prob)
+            if recover:
+                out[(pair, place)] = float(prob)
     return out
 
 

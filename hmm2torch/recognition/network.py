@@ -267,17 +267,58 @@ def _penalty_vector(labels: Sequence[str], entry_penalty: float | Mapping[str, f
     return np.array([out.get(lab, base) for lab in labels])
 
 
+def _switch_table(
+    labels: Sequence[str], models: Mapping[str, HMM2], switches: Mapping[tuple[str, str], float] | None
+) -> dict[tuple[int, int], float]:
+    """``switches`` as (member index, member index) -> probability, checked."""
+    if switches is None:
+        return {}
+    if not isinstance(switches, Mapping):
+        raise ValueError(
+            f"switches: expected a mapping (from model, to model) -> probability, got {short_repr(switches)}"
+        )
+    index = {n: i for i, n in enumerate(labels)}
+    out: dict[tuple[int, int], float] = {}
+    for key, prob in switches.items():
+        if not (isinstance(key, tuple) and len(key) == 2):
+            raise ValueError(f"switches: keys are (from model, to model) pairs, got {short_repr(key)}")
+        a, b = key
+        if a not in index or b not in index:
+            continue  # a pair the grammar does not use
+        ok = isinstance(prob, (int, float, np.floating)) and not isinstance(prob, (bool, np.bool_))
+        if not (ok and 0.0 <= float(prob) < 1.0):
+            raise ValueError(f"switches[{key!r}]: expected a probability in [0, 1), got {short_repr(prob)}")
+        if models[a].n_states != models[b].n_states:
+            raise ValueError(
+                f"switches[{key!r}]: the models have {models[a].n_states} and {models[b].n_states} states; "
+                "a switch keeps the state, so both need the same states"
+            )
+        if float(prob) > 0:
+            out[(index[a], index[b])] = float(prob)
+    return out
+
+
 def compile_network(
     grammar: Grammar,
     models: Mapping[str, HMM2],
     entry_penalty: float | Mapping[str, float] | None = 0.0,
     grammar_scale: float = 1.0,
+    switches: Mapping[tuple[str, str], float] | None = None,
 ) -> Network:
     """Compile ``grammar`` over trained ``models`` (name -> HMM2 with ``end="exit"``).
 
     entry_penalty: log-weight added at every entry into a model (a number, or name -> number
     with an optional 'default'); negative values discourage insertions. grammar_scale scales
     the log edge probabilities in decoding. See the module docstring for the boundary rule.
+
+    switches: ``(A, B) -> s``, in-place switches between two models with the same states (B a
+    copy of A with another emission, e.g. a place and the same place with a sensor broken): at
+    every grammar edge from an occurrence of A to one of B, each move of A, ``(i, j) -> k``,
+    goes on inside A with probability ``1 - s`` (summed over its switch edges) and lands in B's
+    state k with probability ``s`` (an entry into B: its entry penalty applies); the frame
+    after, B goes on from the pair ``(j, k)`` with its own second-order step (or exit). The
+    ordinary edge (A's exit into B's first states) stays. A move of A from a last state into
+    a first state of B would be both; such a pair is refused.
     """
     missing = [n for n in grammar.models if n not in models]
     if missing:
@@ -328,6 +369,18 @@ def compile_network(
                     "staying; give that model more states or avoid the self-loop in the grammar"
                 )
     pred = [np.flatnonzero(grammar.follow[:, q] > 0) for q in range(P)]
+    sw = _switch_table(labels, models, switches)
+    sw_succ = [
+        [(int(q), sw[(node_model[p], node_model[q])]) for q in succ[p] if (node_model[p], node_model[q]) in sw]
+        for p in range(P)
+    ]
+    stay = np.array([1.0 - sum(v for _, v in sw_succ[p]) for p in range(P)])
+    for p in range(P):
+        if stay[p] <= 0.0:
+            raise ValueError(
+                f"switches: the switch probabilities out of node {p} ({grammar.names[p]!r}) sum to {1 - stay[p]:g} (>= 1)"
+            )
+    cross: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # (p, q, j, k): the pairs (o_p + j, o_q + k)
 
     tri, pair2, st1, t1, start = _Acc(), _Acc(), _Acc(), _Acc(), _Acc()  # trans2, exit2, exit1, trans1, start
     key3 = lambda a, b, c: (np.asarray(a) * N + np.asarray(b)) * N + np.asarray(c)  # noqa: E731
@@ -345,12 +398,23 @@ def compile_network(
         tr = tr[kept]
         tri.add(
             key3(o + tr[:, 0], o + tr[:, 1], o + tr[:, 2]),
-            A["trans2"][kept],
+            A["trans2"][kept] * stay[p],
             0.0,
             (TRANS2, m, (tr[:, 0] * n + tr[:, 1]) * n + tr[:, 2]),
         )
         jj, kk = np.nonzero(A["trans1"] > 0)
-        t1.add(key2(o + jj, o + kk), A["trans1"][jj, kk], 0.0, (TRANS1, m, jj * n + kk))
+        t1.add(key2(o + jj, o + kk), A["trans1"][jj, kk] * stay[p], 0.0, (TRANS1, m, jj * n + kk))
+        for q, sq in sw_succ[p]:  # in-place switches: A's moves landing in B's same state
+            oq, pq = off[q], pen[node_model[q]]
+            tri.add(
+                key3(o + tr[:, 0], o + tr[:, 1], oq + tr[:, 2]),
+                A["trans2"][kept] * sq,
+                pq,
+                (TRANS2, m, (tr[:, 0] * n + tr[:, 1]) * n + tr[:, 2]),
+            )
+            t1.add(key2(o + jj, oq + kk), A["trans1"][jj, kk] * sq, pq, (TRANS1, m, jj * n + kk))
+            jk = np.unique(np.concatenate([tr[:, 1:], np.stack([jj, kk], 1)]), axis=0)
+            cross.append((p, q, jk[:, 0], jk[:, 1]))
         s = S[m]
         start.add(o + s, grammar.initial[p] * A["start"][s], pen[m], (START, m, s))
         ex = EX[m]
@@ -393,7 +457,14 @@ def compile_network(
                 ks = np.flatnonzero(A["trans1"][si] > 0)
                 xi = xs
                 Xk, Kk = np.repeat(xi, len(ks)), np.tile(ks, len(xi))
-                tri.add(key3(Xk, o + si, o + Kk), A["trans1"][si, Kk], 0.0, (TRANS1, m, si * n + Kk))
+                tri.add(key3(Xk, o + si, o + Kk), A["trans1"][si, Kk] * stay[p], 0.0, (TRANS1, m, si * n + Kk))
+                for q, sq in sw_succ[p]:
+                    tri.add(
+                        key3(Xk, o + si, off[q] + Kk),
+                        A["trans1"][si, Kk] * sq,
+                        pen[node_model[q]],
+                        (TRANS1, m, si * n + Kk),
+                    )
             # one-frame visits of p
             for q in succ[p]:
                 w = grammar.follow[p, q]
@@ -412,6 +483,47 @@ def compile_network(
                 )
             if fin > 0:
                 pair2.add(key2(X, o + Sx), A["exit1"][Sx] * fin, 0.0, (END1, m, Sx))
+
+    # the pairs entered by a switch, (o_p + j, o_q + k): B's own step out of (j, k), or its exit
+    for p, q, jc, kc in cross:
+        m, mb = node_model[p], node_model[q]
+        o, oq, B, nb = off[p], off[q], mp[node_model[q]], sizes[node_model[q]]
+        clash = np.isin(jc, J[m]) & np.isin(kc, S[mb])
+        if clash.any():
+            raise ValueError(
+                f"switches: ({labels[m]!r}, {labels[mb]!r}): the move {int(jc[clash][0])} -> {int(kc[clash][0])} "
+                f"goes from a last state of {labels[m]!r} into a first state of {labels[mb]!r}, which is also "
+                "the ordinary entry; such a switch cannot be told from it"
+            )
+        trb = B["triples"]
+        for j, k in zip(jc.tolist(), kc.tolist()):
+            rows = np.flatnonzero((trb[:, 0] == j) & (trb[:, 1] == k))
+            e2 = B["exit2"][j, k]
+            if rows.size == 0 and e2 <= 0:
+                raise ValueError(
+                    f"switches: ({labels[m]!r}, {labels[mb]!r}): {labels[mb]!r} has no step out of the pair "
+                    f"({j}, {k}) that {labels[m]!r} moves through"
+                )
+            ls = trb[rows, 2]
+            idx = (j * nb + k) * nb + ls
+            tri.add(key3(o + j, oq + k, oq + ls), B["trans2"][rows] * stay[q], 0.0, (TRANS2, mb, idx))
+            for r, sr in sw_succ[q]:
+                tri.add(key3(o + j, oq + k, off[r] + ls), B["trans2"][rows] * sr, pen[node_model[r]], (TRANS2, mb, idx))
+            if e2 <= 0:
+                continue
+            for r in succ[q]:
+                w = grammar.follow[q, r]
+                C = mp[node_model[r]]
+                sc = S[node_model[r]]
+                tri.add(
+                    key3(o + j, oq + k, off[r] + sc),
+                    e2 * w * C["start"][sc],
+                    bonus(r, w),
+                    (END2, mb, j * nb + k),
+                    (START, node_model[r], sc),
+                )
+            if grammar.final[q] > 0:
+                pair2.add(key2(o + j, oq + k), e2 * grammar.final[q], 0.0, (END2, mb, j * nb + k))
 
     k3, v3, d3, r3 = tri.finish()
     k2, v2, _, r2 = pair2.finish()
