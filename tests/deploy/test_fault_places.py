@@ -20,6 +20,7 @@ from hmm2torch.features import FeaturePipeline, SelectSensors
 from hmm2torch.recognition.faults import (
     fault_classes,
     fault_grammar,
+    fault_switches,
     fault_label,
     fault_states,
     split_fault_label,
@@ -215,7 +216,8 @@ print(json.dumps(out))
 """
 
 
-def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm(tmp_path):
+@pytest.mark.parametrize("switch", [0.0, 0.05])
+def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm(tmp_path, switch):
     corpus = with_fault_places(_simulate(9, stuck_runs={1, 3, 4, 6, 8}, seed=5), "place", min_frames=5)
     classes = fault_classes(corpus, "place")
     assert classes == {"a": [("stuck", "s0")], "b": [("stuck", "s0")]}
@@ -225,7 +227,8 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
     models = _fit_models(corpus, "place", pipe)
     assert set(models) == {"a", "b", "a.fault.stuck.s0", "b.fault.stuck.s0"}
     grammar = parse_grammar(fault_grammar("(a | b)+", classes))
-    net = compile_network(grammar, models)
+    # switch > 0: a fault starting or ending inside a place may also switch there in place
+    net = compile_network(grammar, models, switches=fault_switches(classes, switch))
     rec = from_network(net, pipe, "place", [{"name": "s0"}, {"name": "s1"}], frame_period=0.1)
     seen = []
     for run in corpus.split_runs("test"):
