@@ -183,7 +183,7 @@ def decode_runs(rec, runs, points, fp, window, max_lag, kinds, first_frame=0, re
         for f in run.meta.get("faults", []):
             if f["kind"] in kinds:
                 in_fault[max(0, int(f["start"])) : int(f["end"])] = True
-        per_run[run.run_id] = (right, in_fault)
+        per_run[run.run_id] = (right, in_fault, decoded, run.frame_labels("global"))
     return {"counts": counts, "acc": acc, "lines": lines, "evidence": evidence, "per_run": per_run}
 
 
@@ -445,8 +445,25 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     twin_acc = twin_out["acc"]["clean"]
     if args.verbose:  # where the faulty runs lose: frames inside their faults and outside, paired
         for i in faulty_ids:
-            right, in_fault = out["per_run"][i]
-            twin_right, _ = twin_out["per_run"][i]
+            right, in_fault, decoded, truth_labels = out["per_run"][i]
+            twin_right, _, twin_decoded, _ = twin_out["per_run"][i]
+            wrong: dict = {}
+            for t in np.flatnonzero(in_fault & ~right):
+                key = (truth_labels[t], decoded[t], twin_decoded[t])
+                wrong[key] = wrong.get(key, 0) + 1
+
+            def runs_of(lab):
+                cut = [0, *(t for t in range(1, len(lab)) if lab[t] != lab[t - 1]), len(lab)]
+                return " ".join(f"{lab[a]}[{a}:{b}]" for a, b in zip(cut, cut[1:]))
+
+            print(f"seed {seed} test {i} truth: {runs_of(truth_labels)}", flush=True)
+            print(f"seed {seed} test {i} decoded: {runs_of(decoded)}", flush=True)
+            print(f"seed {seed} test {i} decoded without the fault: {runs_of(twin_decoded)}", flush=True)
+            print(
+                f"seed {seed} test {i}: frames wrong in the fault (truth, decoded, decoded without the fault): "
+                + ", ".join(f"{k} {v}" for k, v in sorted(wrong.items(), key=lambda kv: -kv[1])),
+                flush=True,
+            )
             kinds = [
                 (f["kind"], f["sensor"], f["start"], f["end"])
                 for f in test_runs[[r.run_id for r in test_runs].index(i)].meta["faults"]
