@@ -12,12 +12,14 @@ own, used for the factors only); ``pair`` trains
 one model per (situation, fault) pair on its own segments. The fault entry penalty, the
 alarm's ``min_frames`` and, where several are given, the factor variance floor, the side-exit
 probability (``side_exits``), whether the ``--shift-kinds`` factors shift the other columns
-(``--shift``) and the in-place switch probability (``--switch``: a fault starting or ending inside
+(``--shift``), the prior weight of the ``--adapt-kinds`` pair models' adaptation (``--adapt-tau``;
+``adapt_fault_models``) and the in-place switch probability (``--switch``: a fault starting or ending inside
 a situation changes only the sensor state; ``fault_switches``) are chosen on validation runs (simulated beside the training runs, never the test
 runs; ``--val-fraction`` of them with a fault): among the points with at most ``--max-false``
 false alarms per 10 clean validation runs, the highest share of faults detected less the false
-alarms per clean run; ties to fewer wrong alarms, the larger ``min_frames``, the more negative
-penalty (the more conservative alarm), then the first floor, side exit, ``--shift`` and ``--switch`` given;
+alarms per clean run; ties to fewer wrong alarms, the higher situation frame accuracy of the
+validation runs, the larger ``min_frames``, the more negative penalty (the more conservative
+alarm), then the first floor, side exit, ``--shift``, ``--adapt-tau`` and ``--switch`` given;
 the test runs are decoded once, at that point.
 
     python scripts/fault_detection.py --seeds 0 1 2 3 4
@@ -212,15 +214,16 @@ def false_per_10(c: dict) -> float:
     return 10.0 * c["clean_alarms"] / max(c["clean_runs"], 1)
 
 
-def validation_key(c: dict, min_frames, penalty: float, max_false: float) -> tuple:
+def validation_key(c: dict, min_frames, penalty: float, max_false: float, accuracy: float = 0.0) -> tuple:
     """The order of validation points (the largest wins): first those with at most ``max_false``
     false alarms per 10 clean runs; among them the share of faults detected less the false alarms
-    per clean run (the others: the fewer false alarms); then fewer wrong alarms, the larger
-    ``min_frames`` (a number, or the tuple :func:`conservative`), the more negative ``penalty``
-    (ties: the more conservative alarm)."""
+    per clean run (the others: the fewer false alarms); then fewer wrong alarms, the higher
+    situation frame ``accuracy`` of the validation runs (the same for every alarm rule of one
+    model set and penalty), the larger ``min_frames`` (a number, or the tuple
+    :func:`conservative`), the more negative ``penalty`` (ties: the more conservative alarm)."""
     ok = false_per_10(c) <= max_false
     score = c["detected"] / max(c["faults"], 1) - c["clean_alarms"] / max(c["clean_runs"], 1)
-    return (ok, score if ok else -false_per_10(c), -c["wrong"], min_frames, -penalty)
+    return (ok, score if ok else -false_per_10(c), -c["wrong"], accuracy, min_frames, -penalty)
 
 
 def run_seed(args: argparse.Namespace, seed: int) -> dict:
@@ -232,6 +235,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
     from hmm2torch.experiments.recognize.train import train_track_models
     from hmm2torch.recognition.faults import (
+        adapt_fault_models,
         fault_classes,
         fault_factor_models,
         fault_grammar,
@@ -343,8 +347,18 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                         var_floor=floor,
                         shift_kinds=args.shift_kinds if shift == "on" else (),
                     )
-                    pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
-                    by_floor[(side, floor, shift)] = {**places_here, **pair_models}
+                    for tau in args.adapt_tau:  # 0: the factor models as built
+                        pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
+                        if tau > 0 and args.adapt_kinds:  # the other columns adapted to the faulty frames
+                            used = adapt_fault_models(
+                                pair_models, places_here, factors, factor_runs, pipe, track, args.adapt_kinds, tau
+                            )
+                            print(
+                                f"seed {seed}: adapt_tau {tau:g}: adapted {len(used)} pair models on "
+                                f"{sum(used.values())} frames",
+                                flush=True,
+                            )
+                        by_floor[(side, floor, shift, tau)] = {**places_here, **pair_models}
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
@@ -380,7 +394,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
         if len(by_floor) * len(args.penalties) * len(grid) != 1:
             raise ValueError(
-                "--skip-validation: needs exactly one point (one penalty, alarm rule, floor, side exit, shift, switch)"
+                "--skip-validation: needs exactly one point (one penalty, alarm rule, floor, side exit, shift, adapt tau, switch)"
             )
         val_runs = []
     for floor in by_floor:
@@ -394,7 +408,8 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 val_rows.append(
                     (floor, penalty, m, c["detected"], c["faults"], false_per_10(c), c["wrong"], c["delays"])
                 )
-                key = validation_key(c, conservative(m), penalty, args.max_false)
+                accuracy = float(np.mean(out["acc"]["faulty"] + out["acc"]["clean"] or [0.0]))
+                key = validation_key(c, conservative(m), penalty, args.max_false, accuracy)
                 if best is None or key > best[0]:
                     best = (key, penalty, m, floor)
             if args.verbose:
@@ -402,7 +417,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 print_evidence(out["evidence"], f"seed {seed} val penalty {penalty}")
                 acc = out["acc"]
                 print(
-                    f"seed {seed} val: side_exit, floor, shift, switch {floor} penalty {penalty}: frame acc. faulty "
+                    f"seed {seed} val: side_exit, floor, shift, adapt_tau, switch {floor} penalty {penalty}: frame acc. faulty "
                     f"{100 * np.mean(acc['faulty'] or [np.nan]):.1f} clean {100 * np.mean(acc['clean'] or [np.nan]):.1f}",
                     flush=True,
                 )
@@ -410,12 +425,12 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.verbose or args.validation_only:
         for r in val_rows:
             print(
-                f"seed {seed} val: side_exit, floor, shift, switch {r[0]} penalty {r[1]} {alarm_name(r[2])}: {r[3]}/{r[4]} detected, "
+                f"seed {seed} val: side_exit, floor, shift, adapt_tau, switch {r[0]} penalty {r[1]} {alarm_name(r[2])}: {r[3]}/{r[4]} detected, "
                 f"{r[5]:.1f} false/10 clean, {r[6]} wrong, delays {r[7]}",
                 flush=True,
             )
     print(
-        f"seed {seed} chosen on validation: side_exit, floor, shift, switch {floor} penalty {penalty} alarm {alarm_name(point)}",
+        f"seed {seed} chosen on validation: side_exit, floor, shift, adapt_tau, switch {floor} penalty {penalty} alarm {alarm_name(point)}",
         flush=True,
     )
     if args.validation_only:
@@ -423,7 +438,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             "seed": seed,
             "penalty": penalty,
             "alarm": alarm_name(point),
-            "side_exit, var_floor, shift, switch": floor,
+            "side_exit, var_floor, shift, adapt_tau, switch": floor,
         }
     test_runs = corpus.split_runs("test")
     rec = recogniser(penalty, floor)
@@ -479,7 +494,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "seed": seed,
         "factors": n_factors,
         "penalty": penalty,
-        "side_exit, var_floor, shift, switch": floor,
+        "side_exit, var_floor, shift, adapt_tau, switch": floor,
         "alarm": alarm_name(point),
         "faults": c["faults"],
         "detected": c["detected"],
@@ -553,6 +568,20 @@ def main() -> None:
         default=[0.0],
         help="per-frame probability of switching in place from a situation's state to the same state under a "
         "fault and back (fault_switches; 0: off; needs --entry first); several: chosen on validation",
+    )
+    p.add_argument(
+        "--adapt-kinds",
+        nargs="+",
+        default=[],
+        help="fault kinds whose pair models' other columns are MAP-adapted to the faulty training frames "
+        "(adapt_fault_models; e.g. the wheel faults)",
+    )
+    p.add_argument(
+        "--adapt-tau",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="--adapt-kinds: the prior's weight, frames (0: no adaptation); several: chosen on validation",
     )
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-components", type=int, default=1)

@@ -42,6 +42,7 @@ from ..model import HMM2
 
 __all__ = [
     "EVENT_FAULTS",
+    "adapt_fault_models",
     "FAULT_SEP",
     "LEVEL_FREE_FAULTS",
     "FaultFactor",
@@ -342,6 +343,79 @@ def fit_fault_factors(
             fac.var_scale = np.maximum(np.maximum(x[:, others].var(axis=0), var_floor) / clean_var, 1.0)
         out[(kind, sensor)] = fac
     return out
+
+
+@torch.no_grad()
+def adapt_fault_models(
+    pair_models: Mapping[str, HMM2],
+    place_models: Mapping[str, HMM2],
+    factors: Mapping[tuple[str, str], FaultFactor],
+    runs: Sequence[Run],
+    pipeline,
+    track: str,
+    kinds: Sequence[str],
+    tau: float,
+    skip_frames: int = 2,
+) -> dict[str, int]:
+    """MAP adaptation (in place) of the means of the pair models of fault ``kinds`` to the
+    faulty frames of ``runs`` (their ``meta["faults"]`` truth and ``track`` situations), on the
+    columns outside each factor's own (a broken wheel also changes how the rover moves, and so
+    what the other sensors read in each situation). Every situation segment of a run that
+    overlaps a fault of ``kinds`` is aligned with its clean situation model, the factor's columns
+    marginalised (state posteriors gamma); over the faulty frames of the segment (from the
+    fault's ``skip_frames``-th on), each state's mean becomes ``(sum gamma x + tau mu) /
+    (sum gamma + tau)``: the prior ``mu`` (the pair model's mean) weighs as ``tau`` frames, and
+    every component of a state moves by its state's shift. Returns pair label -> faulty frames
+    used (labels absent: none found)."""
+    if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau > 0 and math.isfinite(tau)):
+        raise ValueError(f"tau: expected a positive number of frames, got {tau!r}")
+    if isinstance(skip_frames, bool) or not isinstance(skip_frames, int) or skip_frames < 0:
+        raise ValueError(f"skip_frames: expected an integer >= 0, got {skip_frames!r}")
+    unknown = sorted(set(kinds) - set(EVENT_FAULTS))
+    if unknown:
+        raise ValueError(f"kinds: {unknown} are not event faults {list(EVENT_FAULTS)}")
+    s0: dict[str, torch.Tensor] = {}
+    s1: dict[str, torch.Tensor] = {}
+    used: dict[str, int] = {}
+    for run in runs:
+        faults = [f for f in run.meta.get("faults", []) if f.get("kind") in kinds]
+        if not faults:
+            continue
+        if track not in run.tracks:
+            raise ValueError(f"runs: run {run.run_id!r} has no label track {track!r}")
+        x, _ = pipeline.transform_run(run)
+        x = x.to(torch.float64)
+        for seg in run.tracks[track]:
+            place = split_fault_label(seg.label)[0]
+            for f in faults:
+                label = fault_label(place, str(f["kind"]), str(f["sensor"]))
+                fac = factors.get((str(f["kind"]), str(f["sensor"])))
+                a, b = max(seg.start, int(f["start"]) + skip_frames), min(seg.end, int(f["end"]), x.shape[0])
+                if label not in pair_models or place not in place_models or fac is None or b <= a:
+                    continue
+                model = place_models[place]
+                part = x[seg.start : seg.end].to(model.dtype).clone()
+                part[:, fac.columns] = float("nan")
+                try:
+                    gamma = model.posteriors(part[None], missing="marginalise").state_posteriors[0]
+                except ValueError:  # a segment the model cannot explain (shorter than its path)
+                    continue
+                g = gamma[a - seg.start : b - seg.start].to(torch.float64)
+                s0[label] = s0.get(label, 0) + g.sum(0)
+                s1[label] = s1.get(label, 0) + g.T @ x[a:b]
+                used[label] = used.get(label, 0) + (b - a)
+    for label, n in s0.items():
+        pair = pair_models[label]
+        em = pair.emission
+        kind, sensor = split_fault_label(label)[1:]
+        fac = factors[(kind, sensor)]
+        other = [c for c in range(em.n_features) if c not in fac.columns]
+        w = em.weights.detach().to(torch.float64)  # (N, M)
+        mu = (w[..., None] * em.means.detach().to(torch.float64)).sum(1)  # (N, D) state means
+        new = (s1[label] + tau * mu) / (n[:, None] + tau)
+        delta = (new - mu)[:, other]
+        em.means[:, :, other] += delta[:, None, :].to(em.means.dtype)
+    return used
 
 
 @torch.no_grad()

@@ -16,6 +16,7 @@ from hmm2torch.features import Derivative, FeaturePipeline, Normalize, SelectSen
 from hmm2torch.model import HMM2
 from hmm2torch.recognition.faults import (
     FaultFactor,
+    adapt_fault_models,
     fault_factor_models,
     fault_label,
     fit_fault_factors,
@@ -271,3 +272,34 @@ def test_shifted_pair_density_against_brute_force():
     bad = FaultFactor("dead", "s0", [0], np.zeros(1), np.ones(1), 5, [4], np.zeros(1), np.ones(1))
     with pytest.raises(ValueError, match="^factors"):
         fault_factor_models({"a": place}, {("dead", "s0"): bad})
+
+
+def test_adapted_pair_means_are_the_map_means_of_the_faulty_frames():
+    runs = _runs(n=3)
+    pipe = _pipe(runs)
+    facs = fit_fault_factors(runs, pipe, kinds=("stuck", "dead"), var_floor=1e-6, skip_frames=2, min_frames=5)
+    place = _place_model(n_states=1, n_components=2, dim=6, seed=3)  # one state: every frame's posterior is 1
+    pairs = fault_factor_models({"a": place}, facs)
+    before = {k: m.emission.means.detach().clone() for k, m in pairs.items()}
+    tau = 7.0
+    used = adapt_fault_models(pairs, {"a": place}, facs, runs, pipe, "p", kinds=("dead",), tau=tau, skip_frames=2)
+    dead, stuck = fault_label("a", "dead", "s2"), fault_label("a", "stuck", "s1")
+    assert used == {dead: 3 * 18}  # frames 62..79 of each run
+    feats = np.concatenate([pipe.transform_run(r)[0].numpy().astype(np.float64)[62:] for r in runs])
+    em = pairs[dead].emission
+    w = em.weights.detach()[0]
+    prior = (w[:, None] * before[dead][0]).sum(0).numpy()
+    want = (feats.sum(0) + tau * prior) / (feats.shape[0] + tau)
+    other = [c for c in range(6) if c not in facs[("dead", "s2")].columns]
+    got = (w[:, None] * em.means.detach()[0]).sum(0).numpy()
+    np.testing.assert_allclose(got[other], want[other], rtol=1e-9, atol=1e-12)
+    # each component moved by its state's shift; the factor's columns and other kinds untouched
+    moved = (em.means.detach() - before[dead])[0]
+    np.testing.assert_allclose(moved[0].numpy(), moved[1].numpy(), atol=1e-12)
+    cols = facs[("dead", "s2")].columns
+    assert torch.equal(em.means.detach()[..., cols], before[dead][..., cols])
+    assert torch.equal(pairs[stuck].emission.means.detach(), before[stuck])
+    with pytest.raises(ValueError, match="^tau"):
+        adapt_fault_models(pairs, {"a": place}, facs, runs, pipe, "p", kinds=("dead",), tau=0)
+    with pytest.raises(ValueError, match="^kinds"):
+        adapt_fault_models(pairs, {"a": place}, facs, runs, pipe, "p", kinds=("spike",), tau=1.0)

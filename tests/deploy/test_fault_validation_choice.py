@@ -73,3 +73,14 @@ def test_alarm_rules_on_validation_ties_go_to_the_more_conservative():
     better = mod.validation_key(_counts(4, 4, 0, 10), mod.conservative(("odds", -4.0, 1)), -10.0, 1.0)
     assert better > max(keys.values())  # a detection more wins over conservatism
     assert mod.alarm_name(("odds", -4.0, 2)) == "odds > -4 for 2 frames"
+
+
+def test_ties_on_alarms_go_to_the_more_accurate_model_set():
+    mod = _script()
+    same = _counts(3, 4, 0, 10)
+    plain = mod.validation_key(same, 8, -10.0, 1.0, accuracy=0.80)
+    adapted = mod.validation_key(same, 5, -10.0, 1.0, accuracy=0.85)
+    assert adapted > plain  # before the alarm's conservatism
+    assert mod.validation_key(_counts(4, 4, 0, 10), 2, 0.0, 1.0, accuracy=0.5) > adapted  # detections first
+    noisy = mod.validation_key(_counts(3, 4, 0, 10, wrong=1), 8, -10.0, 1.0, accuracy=0.99)
+    assert noisy < plain  # fewer wrong alarms before accuracy
