@@ -18,6 +18,11 @@ composite state of node p:
 * start: ``start[o_p+s] = initial[p] * start_A[s]``; end: ``exit2[o_p+i, o_p+j] = exit2_A[i, j] *
   final[p]``, ``exit2[x, o_p+s] = exit1_A[s] * final[p]``, ``exit1[o_p+j] = exit1_A[j] * final[p]``.
 
+* an in-place switch (``switches[(A, B)] = s``, B with A's states): at an edge p -> q, A's moves
+  ``(i, j) -> k`` go on inside p with ``1 - s`` and land in q's state k with ``s``:
+  ``trans2[o_p+i, o_p+j, o_q+k] = s * trans2_A[i, j, k]``, after which B goes on from the pair
+  ``(j, k)``: ``trans2[o_p+j, o_q+k, o_q+l] = trans2_B[j, k, l]`` (its exits likewise).
+
 Every row then sums to 1 (with the exits), so the composite is a proper HMM2 (``end="exit"``),
 stored sparse: cost grows with the allowed triples, never N^3. Insertion control for decoding
 (HTK's word insertion penalty and grammar scale): every entry into node q is multiplied by
