@@ -138,3 +138,19 @@ def test_overflowing_densities_raise_instead_of_a_silent_minus_inf(method):
     x = torch.full((1, 20, 2), 1e30, dtype=torch.float32)
     with pytest.raises(ValueError, match="x: the emission log-densities overflow at sequence 0"):
         getattr(m, method)(x)
+
+
+def test_no_usable_sequence_names_the_model_being_trained():
+    from hmm2torch.training.em import fit, fit_many
+
+    x = torch.randn(3, 4, 2, dtype=torch.float64)
+    m = build_model(build_emission(5, 2, 1, "diag"), 5, topology="left_right", end="final")
+    with pytest.raises(ValueError, match=r"^x: no usable sequence for 'door': all 3 are shorter"):
+        fit(m, x, torch.tensor([4, 3, 2]), name="door", n_iter=2)
+    ok = build_model(build_emission(2, 2, 1, "diag"), 2, topology="left_right", end="final")
+    with pytest.raises(ValueError, match=r"^xs\[1\]: no usable sequence for 'corridor'"):
+        fit_many(
+            [ok, m], [x, x], [torch.tensor([4, 4, 4]), torch.tensor([4, 3, 2])], names=["wall", "corridor"], n_iter=2
+        )
+    with pytest.raises(ValueError, match=r"^x: no usable sequence: all 3"):  # no name given: none invented
+        fit(m, x, torch.tensor([4, 3, 2]), n_iter=2)

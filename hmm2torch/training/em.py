@@ -175,7 +175,15 @@ class _Data:
     has_missing: bool = False  # a NaN reading in a valid frame (only under missing="marginalise")
 
 
-def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str = "x", missing: str = "error") -> _Data:
+def _prepare_data(
+    model,
+    x: Tensor,
+    lengths,
+    batch_size: int | None,
+    name: str = "x",
+    missing: str = "error",
+    model_name: str | None = None,
+) -> _Data:
     x, lengths, has_missing = missing_readings.check_sequences_missing(
         x, lengths, model.emission.n_features, model.dtype, model.device, missing
     )
@@ -191,7 +199,8 @@ def _prepare_data(model, x: Tensor, lengths, batch_size: int | None, name: str =
     usable = int((lens >= min_len).sum())
     if usable == 0:
         raise ValueError(
-            f"{name}: no usable sequence: all {B} are shorter than the model's "
+            f"{name}: no usable sequence{'' if model_name is None else f' for {model_name!r}'}: "
+            f"all {B} are shorter than the model's "
             f"shortest path of {min_len} frames (its topology and end="
             f"{model.end!r}; lengths {lens.tolist()[:10]})"
         )
@@ -793,11 +802,18 @@ def fit_many(
     cfg = kw.pop("config", None) or EMConfig(**kw)
     if not (len(models) == len(xs) == len(lengths)):
         raise ValueError("models: expected as many models as data sets (xs, lengths)")
+    given_names = names is not None and list(names) != ["model"]  # fit()'s default says nothing
     names = list(names) if names is not None else [f"model{c}" for c in range(len(models))]
     data, floors = [], []
     for c, (model, x, ln) in enumerate(zip(models, xs, lengths)):
         d = _prepare_data(
-            model, x, ln, cfg.batch_size, name=f"xs[{c}]" if len(models) > 1 else "x", missing=cfg.missing
+            model,
+            x,
+            ln,
+            cfg.batch_size,
+            name=f"xs[{c}]" if len(models) > 1 else "x",
+            missing=cfg.missing,
+            model_name=names[c] if given_names else None,
         )
         data.append(d)
         floors.append(compute_floor(d.x, d.lengths, cfg))
@@ -824,7 +840,7 @@ def _fit_loop(models, data: list[_Data], floors, cfg: EMConfig, names, callback)
         gen = torch.Generator().manual_seed(cfg.seed + 7919 * c)
         if cfg.mixture_schedule is not None:
             _resize_mixture(model, cfg.mixture_schedule[0], cfg)
-        _initialise_with_restarts(model, d.x, d.lengths, cfg, floors[c], gen, data=d)
+        _initialise_with_restarts(model, d.x, d.lengths, cfg, floors[c], gen, data=d, name=names[c])
         results.append(
             FitResult(
                 algorithm=cfg.algorithm, normalization=cfg.normalization, n_frames=d.n_frames, n_sequences=d.x.shape[0]
@@ -923,7 +939,9 @@ def _check_usable(head: dict, data: _Data, name: str) -> None:
         )
 
 
-def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen, data: _Data | None = None) -> None:
+def _initialise_with_restarts(
+    model, x, lengths, cfg: EMConfig, floor, gen, data: _Data | None = None, name: str = "model"
+) -> None:
     if cfg.init == "none":
         return
     method = cfg.init
@@ -949,6 +967,7 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen, data
                         "transition_pseudocount": 1.0,
                     }
                 ),
+                name=name,
                 log_summary=False,
             )
         return
@@ -960,11 +979,17 @@ def _initialise_with_restarts(model, x, lengths, cfg: EMConfig, floor, gen, data
     short = EMConfig(
         **{**cfg.__dict__, "init": "none", "n_iter": max(cfg.init_iter, 1), "n_init": 1, "mixture_schedule": None}
     )
-    d = data if data is not None else _prepare_data(model, x, lengths, cfg.batch_size, missing=cfg.missing)
+    d = (
+        data
+        if data is not None
+        else _prepare_data(
+            model, x, lengths, cfg.batch_size, missing=cfg.missing, model_name=None if name == "model" else name
+        )
+    )
     for r in range(cfg.n_init):
         initialize(model, x, lengths, method, floor, gen)
         if cfg.init_iter > 0:
-            res = fit(model, x, lengths, config=short, log_summary=False)
+            res = fit(model, x, lengths, config=short, name=name, log_summary=False)
             ll = res.log_likelihoods[-1]
         else:
             ll = _read_back(_e_step(model, d, cfg.algorithm), None)[0]["log_lik"]

@@ -181,7 +181,9 @@ class EMModule(L.LightningModule):
             self.floors[c] = compute_floor(x, ln, self.config)
             self.n_frames[c] = int(ln.sum())
             gen = torch.Generator().manual_seed(self.config.seed + 7919 * c)
-            _initialise_with_restarts(model, x.to(_model_dtype(model)), ln, self.config, self.floors[c], gen)
+            _initialise_with_restarts(
+                model, x.to(_model_dtype(model)), ln, self.config, self.floors[c], gen, name=self.names[c]
+            )
             del x, ln  # one class in memory at a time
 
     def configure_optimizers(self):
