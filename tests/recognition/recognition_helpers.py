@@ -20,3 +20,21 @@ def recognize_cfg(output_dir: str | os.PathLike, overrides: Sequence[str]) -> Di
         cfg.output_dir = str(output_dir)
     OmegaConf.resolve(cfg)
     return cfg
+
+
+def random_member(n: int, mean: float, seed: int, skip: bool = False, spread: float = 0.5):
+    """An ``n``-state left-right HMM2 (``end="exit"``, one Gaussian per state, float64) with
+    means around ``mean`` and transitions, exits and first steps perturbed by ``spread`` random
+    noise, so that an oracle comparison is not trivial."""
+    import torch
+
+    from hmm2torch.training.build import build_emission, build_model
+
+    em = build_emission(n, 1, seed=seed)
+    m = build_model(em, n, end="exit", skip=skip)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        em.means.copy_(mean + spread * torch.randn(em.means.shape, generator=g, dtype=torch.float64))
+        for logits in (m.trans2_logits, m.exit2_logits, m.trans1_logits):
+            logits.add_(torch.randn(logits.shape, generator=g, dtype=torch.float64) * spread)
+    return m

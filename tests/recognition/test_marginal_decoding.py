@@ -10,19 +10,11 @@ import torch
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
 from hmm2torch.recognition.decode import label_posteriors, path_increments, recognize_marginal
 from hmm2torch.recognition.hybrid import decode_runs
-from hmm2torch.training.build import build_emission, build_model
+from recognition_helpers import random_member
 
 
 def _model(n, mean, seed, skip=False):
-    em = build_emission(n, 1, seed=seed)
-    m = build_model(em, n, end="exit", skip=skip)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        em.means.copy_(mean + 0.7 * torch.randn(em.means.shape, generator=g, dtype=torch.float64))
-        m.trans2_logits.add_(torch.randn(m.trans2_logits.shape, generator=g, dtype=torch.float64) * 0.7)
-        m.exit2_logits.add_(torch.randn(m.exit2_logits.shape, generator=g, dtype=torch.float64) * 0.7)
-        m.trans1_logits.add_(torch.randn(m.trans1_logits.shape, generator=g, dtype=torch.float64) * 0.7)
-    return m
+    return random_member(n, mean, seed, skip=skip, spread=0.7)
 
 
 @pytest.fixture(scope="module")

@@ -10,21 +10,10 @@ import torch
 from hmm2torch.recognition import compile_network, embedded_fit, parse_grammar, recognize, sequence_grammar
 from hmm2torch.recognition.decode import beam_viterbi
 from hmm2torch.training.build import build_emission, build_model
+from recognition_helpers import random_member
 
 
-def _model(n, mean, seed, skip=False):
-    em = build_emission(n, 1, seed=seed)
-    m = build_model(em, n, end="exit", skip=skip)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        em.means.copy_(mean + 0.5 * torch.randn(em.means.shape, generator=g, dtype=torch.float64))
-        # random (valid) transitions so that the oracle is not trivial
-        p = m.log_params()
-        m.trans2_logits.add_(torch.randn(m.trans2_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-        m.exit2_logits.add_(torch.randn(m.exit2_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-        m.trans1_logits.add_(torch.randn(m.trans1_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-        del p
-    return m
+_model = random_member
 
 
 def _ll(model, x):

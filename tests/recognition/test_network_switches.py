@@ -13,19 +13,10 @@ import torch
 from hmm2torch.recognition import compile_network, parse_grammar, recognize
 from hmm2torch.recognition.faults import fault_grammar, fault_label, fault_switches
 from hmm2torch.recognition.network import member_params
-from hmm2torch.training.build import build_emission, build_model
+from recognition_helpers import random_member
 
 
-def _model(n, mean, seed, skip=False):
-    em = build_emission(n, 1, seed=seed)
-    m = build_model(em, n, end="exit", skip=skip)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        em.means.copy_(mean + 0.5 * torch.randn(em.means.shape, generator=g, dtype=torch.float64))
-        m.trans2_logits.add_(torch.randn(m.trans2_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-        m.exit2_logits.add_(torch.randn(m.exit2_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-        m.trans1_logits.add_(torch.randn(m.trans1_logits.shape, generator=g, dtype=torch.float64) * 0.5)
-    return m
+_model = random_member
 
 
 def _copy(model, shift):
