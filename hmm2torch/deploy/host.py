@@ -1045,6 +1045,11 @@ def fault_groups(pair_label: np.ndarray, label_names: Sequence[str]) -> tuple[np
     return groups, states
 
 
+def _group_members(groups: np.ndarray, n_states: int) -> list[np.ndarray]:
+    """The pairs of every fault state g = 1..n_states (:func:`fault_groups`), one array each."""
+    return [np.flatnonzero(groups == g) for g in range(1, n_states + 1)]
+
+
 class OddsAlarm:
     """A streaming fault alarm on the log odds of the online charts (a CUSUM / GLR rule).
 
@@ -1091,7 +1096,7 @@ class OddsAlarm:
             raise ValueError(f"frame_period: expected a positive number of seconds or None, got {frame_period!r}")
         self.threshold, self.min_frames, self.rearm_frames = float(threshold), min_frames, rearm_frames
         self.frame_period, self.first_frame = frame_period, first_frame
-        self._tables: tuple[int, np.ndarray, list[tuple[str, str]]] | None = None
+        self._tables: tuple[int, np.ndarray, list[tuple[str, str]], list[np.ndarray]] | None = None
         self._attached: Any = None
         self.reset()
 
@@ -1108,11 +1113,13 @@ class OddsAlarm:
         """The (kind, sensor) states of the network last watched, in the order of the odds."""
         return [] if self._tables is None else list(self._tables[2])
 
-    def _groups(self, pair_label: np.ndarray, label_names: Sequence[str]) -> tuple[np.ndarray, list]:
+    def _groups(self, pair_label: np.ndarray, label_names: Sequence[str]) -> tuple[np.ndarray, list, list]:
+        """The network's pair groups, fault states and each state's pairs (computed once per network)."""
         key = id(pair_label)
         if self._tables is None or self._tables[0] != key:
-            self._tables = (key, *fault_groups(pair_label, label_names))
-        return self._tables[1], self._tables[2]
+            groups, states = fault_groups(pair_label, label_names)
+            self._tables = (key, groups, states, _group_members(groups, len(states)))
+        return self._tables[1], self._tables[2], self._tables[3]
 
     @staticmethod
     def group_odds(chart: np.ndarray, groups: np.ndarray, n_states: int) -> np.ndarray:
@@ -1132,7 +1139,7 @@ class OddsAlarm:
         """(frame, odds (n_states,), onsets (n_states,)) of an online detector after its
         newest frame: ``o(F)`` and where the best path in F entered F (-1: no live pair)."""
         tb = detector.traceback
-        groups, states = self._groups(tb.pair_label, tb.label_names)
+        groups, states, members_of = self._groups(tb.pair_label, tb.label_names)
         chart = np.asarray(detector.chart, dtype=np.float64)
         odds = self.group_odds(chart, groups, len(states))
         onsets = np.full(len(states), -1, dtype=np.int64)
@@ -1140,7 +1147,7 @@ class OddsAlarm:
         for g in range(1, len(states) + 1):
             if not np.isfinite(odds[g - 1]) and odds[g - 1] < 0:
                 continue
-            members = np.flatnonzero(groups == g)
+            members = members_of[g - 1]
             p = int(members[np.argmax(chart[members])])
             path = groups[tb.anc[p]]
             n = 0
@@ -1154,7 +1161,7 @@ class OddsAlarm:
 
     def _label_group(self, tb: Any, label: int) -> int:
         st = fault_state(tb.label_names[label])
-        _, states = self._groups(tb.pair_label, tb.label_names)
+        states = self._groups(tb.pair_label, tb.label_names)[1]
         return 0 if st is None else states.index(st) + 1
 
     def observe(self, now: int, odds: np.ndarray, onsets: np.ndarray, states: Sequence[tuple[str, str]]) -> list[Alarm]:
@@ -1224,12 +1231,13 @@ class OddsAlarm:
                 f"charts: expected (T, P') charts and back-pointers of one shape, got {charts.shape}, {backptr.shape}"
             )
         groups, states = fault_groups(pair_label, label_names)
+        members_of = _group_members(groups, len(states))
         out: list[Alarm] = []
         for t in range(charts.shape[0]):
             odds = self.group_odds(charts[t], groups, len(states))
             onsets = np.full(len(states), -1, dtype=np.int64)
             for g in range(1, len(states) + 1):
-                members = np.flatnonzero(groups == g)
+                members = members_of[g - 1]
                 if not members.size or not np.isfinite(charts[t, members]).any():
                     continue
                 p, s = int(members[np.argmax(charts[t, members])]), t
