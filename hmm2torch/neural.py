@@ -92,6 +92,12 @@ def _pos_scale(v: Any) -> float:
     return s
 
 
+def _scaled_likelihoods(log_post: Tensor, log_prior: Tensor, alpha: float, scale: float) -> Tensor:
+    """``scale * (log p(q | x) - alpha * log p(q))``: log_post (..., N), log_prior (N,)."""
+    out = log_post - alpha * log_prior.to(device=log_post.device, dtype=log_post.dtype)
+    return out if scale == 1.0 else scale * out
+
+
 def ring_min_pool(x: Tensor, sizes: List[int]) -> Tensor:
     """Frames of a circular range-sensor array (..., D) -> (..., D * (1 + len(sizes))): the frame,
     then for every odd size k the minimum over the k neighbouring sensors around each sensor
@@ -573,9 +579,7 @@ class NeuralEmission(FixedEmission):
     def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
         """Scaled log-likelihoods scale * (log p(q | x) - alpha log p(q)): x (B, T, D) (or (T, D)
         one sequence, or (D,) one frame) -> (..., N)."""
-        lp = self.log_posteriors(x, lengths)
-        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
-        return out if self.scale == 1.0 else self.scale * out
+        return _scaled_likelihoods(self.log_posteriors(x, lengths), self.log_prior, self.alpha, self.scale)
 
     def score_missing(self, x: Tensor) -> EmissionScores:
         """With ``missing_indicators``: the scores of frames with NaN readings, the mask given to
@@ -886,9 +890,7 @@ class FrozenClassifierEmission(FixedEmission):
         return torch.from_numpy(lp).to(device=x.device, dtype=self._dtype).reshape(*lead, self.n_states)
 
     def log_prob(self, x: Tensor) -> Tensor:
-        lp = self.log_posteriors(x)
-        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
-        return out if self.scale == 1.0 else self.scale * out
+        return _scaled_likelihoods(self.log_posteriors(x), self.log_prior, self.alpha, self.scale)
 
     def to_config(self) -> dict:
         return {
@@ -961,9 +963,7 @@ class ExpertProductEmission(FixedEmission):
         return torch.log_softmax(lp + self.weight * ex, -1)
 
     def log_prob(self, x: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
-        lp = self.log_posteriors(x, lengths)
-        out = lp - self.alpha * self.log_prior.to(device=lp.device, dtype=lp.dtype)
-        return out if self.scale == 1.0 else self.scale * out
+        return _scaled_likelihoods(self.log_posteriors(x, lengths), self.log_prior, self.alpha, self.scale)
 
     def scorer(self) -> nn.Module:
         raise ValueError(

@@ -13,7 +13,6 @@ import numpy as np
 import torch
 
 from ..checkpoint import CheckpointError, check_state_dict, check_triples, load_checkpoint, save_checkpoint, spec_count
-from ..neural import NeuralEmission
 from ..training.hybrid import HybridModels, Seg
 from .decode import recognize, recognize_marginal
 
@@ -52,7 +51,7 @@ def decode_runs(net, xs: list, shared=None, batch_size: int = 16, decoder: str =
         X = torch.zeros(len(idx), int(L.max()), xs[0].shape[1], dtype=dt)
         for b, i in enumerate(idx):
             X[b, : L[b]] = xs[i]
-        if isinstance(shared, NeuralEmission) or hasattr(shared, "sequence_lengths"):
+        if hasattr(shared, "sequence_lengths"):  # a network emission: its windows stop at each run's end
             with shared.sequence_lengths(L):
                 r = run(net, X, L)
         else:
