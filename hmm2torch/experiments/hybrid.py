@@ -201,13 +201,18 @@ def choose_hybrid_point(
     rows = []
     old_alpha, old_scale = hm.shared.alpha, hm.shared.scale
     refs = [segs for _, segs in val_runs]
+    # one network per entry penalty: alpha and the emission scale live in the shared emission
+    nets = {
+        float(pen): hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
+        for pen in hybrid_cfg.penalty_grid
+    }
     try:
         for a in hybrid_cfg.alpha_grid:
             hm.shared.alpha = float(a)
             for s in scales:
                 hm.shared.scale = s
                 for pen in hybrid_cfg.penalty_grid:
-                    net = hm.attach(compile_network(grammar, hm.models, entry_penalty=float(pen), grammar_scale=scale))
+                    net = nets[float(pen)]
                     for dec in decoders:
                         hyps = decode_runs(net, [x for x, _ in val_runs], hm.shared, decoder=dec)
                         rates = score_track(cfg, refs, hyps, track).rates()
