@@ -597,10 +597,11 @@ def _check_settings(checkpoint_dir: str, settings: dict) -> None:
     training with other settings (``ValueError`` naming it)."""
     import json
 
+    from ..io_utils import atomic_write_text, read_json
+
     path = os.path.join(checkpoint_dir, "settings.json")
     if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
+        old = read_json(path, "frame training settings")
         if old != settings:
             diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
             raise ValueError(
@@ -609,8 +610,7 @@ def _check_settings(checkpoint_dir: str, settings: dict) -> None:
             )
         return
     os.makedirs(checkpoint_dir, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(settings, f, indent=1)
+    atomic_write_text(path, json.dumps(settings, indent=1))
 
 
 def _placement(emission) -> dict[str, str]:
