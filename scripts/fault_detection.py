@@ -189,6 +189,12 @@ def decode_runs(rec, runs, points, fp, window, max_lag, kinds, first_frame=0, re
     return {"counts": counts, "acc": acc, "lines": lines, "evidence": evidence, "per_run": per_run}
 
 
+def label_runs(labels) -> str:
+    """Per-frame labels as ``label[start:end]`` runs."""
+    cut = [0, *(t for t in range(1, len(labels)) if labels[t] != labels[t - 1]), len(labels)]
+    return " ".join(f"{labels[a]}[{a}:{b}]" for a, b in zip(cut, cut[1:]))
+
+
 def print_evidence(evidence: list, label: str) -> None:
     """Per fault, the log odds of its (kind, sensor) against working sensors from the frame
     before its onset on (the statistic the odds alarm thresholds)."""
@@ -458,6 +464,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         rec, [twins[i] for i in faulty_ids], [point], fp, window, args.max_lag, args.kinds, args.first_frame
     )
     twin_acc = twin_out["acc"]["clean"]
+    by_id = {r.run_id: r for r in test_runs}
     if args.verbose:  # where the faulty runs lose: frames inside their faults and outside, paired
         for i in faulty_ids:
             right, in_fault, decoded, truth_labels = out["per_run"][i]
@@ -467,22 +474,15 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 key = (truth_labels[t], decoded[t], twin_decoded[t])
                 wrong[key] = wrong.get(key, 0) + 1
 
-            def runs_of(lab):
-                cut = [0, *(t for t in range(1, len(lab)) if lab[t] != lab[t - 1]), len(lab)]
-                return " ".join(f"{lab[a]}[{a}:{b}]" for a, b in zip(cut, cut[1:]))
-
-            print(f"seed {seed} test {i} truth: {runs_of(truth_labels)}", flush=True)
-            print(f"seed {seed} test {i} decoded: {runs_of(decoded)}", flush=True)
-            print(f"seed {seed} test {i} decoded without the fault: {runs_of(twin_decoded)}", flush=True)
+            print(f"seed {seed} test {i} truth: {label_runs(truth_labels)}", flush=True)
+            print(f"seed {seed} test {i} decoded: {label_runs(decoded)}", flush=True)
+            print(f"seed {seed} test {i} decoded without the fault: {label_runs(twin_decoded)}", flush=True)
             print(
                 f"seed {seed} test {i}: frames wrong in the fault (truth, decoded, decoded without the fault): "
                 + ", ".join(f"{k} {v}" for k, v in sorted(wrong.items(), key=lambda kv: -kv[1])),
                 flush=True,
             )
-            kinds = [
-                (f["kind"], f["sensor"], f["start"], f["end"])
-                for f in test_runs[[r.run_id for r in test_runs].index(i)].meta["faults"]
-            ]
+            kinds = [(f["kind"], f["sensor"], f["start"], f["end"]) for f in by_id[i].meta["faults"]]
             print(
                 f"seed {seed} test {i} {kinds}: frame acc. in the fault {100 * right[in_fault].mean():.1f} "
                 f"(without it {100 * twin_right[in_fault].mean():.1f}), outside {100 * right[~in_fault].mean():.1f} "
