@@ -248,8 +248,10 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         fault_label,
         fault_switches,
         fit_fault_factors,
+        fit_fault_transforms,
         side_exits,
         with_fault_places,
+        with_onset_components,
     )
     from hmm2torch.recognition.grammar import parse_grammar
     from hmm2torch.recognition.network import compile_network
@@ -353,6 +355,22 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                         var_floor=floor,
                         shift_kinds=args.shift_kinds if shift == "on" else (),
                     )
+                    if shift in ("affine", "gain"):  # per-column maps of the other columns, aligned
+                        factors = fit_fault_transforms(
+                            factors, models, factor_runs, pipe, track, args.shift_kinds, tau=args.transform_tau, form=shift
+                        )
+                        if args.verbose:
+                            names = list(pipe.output_names)
+                            for (kind, sensor), fac in sorted(factors.items()):
+                                if len(fac.scale):
+                                    print(
+                                        f"seed {seed} transform {kind} {sensor} (column: a, b, v): "
+                                        + ", ".join(
+                                            f"{names[c]}: {a:.2f}, {b:+.2f}, {v:.2f}"
+                                            for c, a, b, v in zip(fac.shift_columns, fac.scale, fac.shift, fac.var_scale)
+                                        ),
+                                        flush=True,
+                                    )
                     for tau in args.adapt_tau:  # 0: the factor models as built
                         pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
                         if tau > 0 and args.adapt_kinds:  # the other columns adapted to the faulty frames
@@ -364,7 +382,12 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                                 f"{sum(used.values())} frames",
                                 flush=True,
                             )
-                        by_floor[(side, floor, shift, tau)] = {**places_here, **pair_models}
+                        members = {**places_here, **pair_models}
+                        if args.onset_kinds:  # the pair models of these kinds take their fault's first frame
+                            members = with_onset_components(
+                                members, factors, args.onset_kinds, args.onset_weight, args.onset_var
+                            )
+                        by_floor[(side, floor, shift, tau)] = members
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
@@ -557,9 +580,17 @@ def main() -> None:
     p.add_argument(
         "--shift",
         nargs="+",
-        choices=["off", "on"],
+        choices=["off", "on", "affine", "gain"],
         default=["off"],
-        help="--shift-kinds factors shift the other columns (on) or not (off); both: chosen on validation",
+        help="--shift-kinds factors shift the other columns (on: by the pooled mean difference; affine: a "
+        "per-column affine map of every state's mean, fitted on the aligned faulty frames, fit_fault_transforms; "
+        "gain: the same with one gain per column, about the zero reading) or not (off); several: chosen on validation",
+    )
+    p.add_argument(
+        "--transform-tau",
+        type=float,
+        default=10.0,
+        help="--shift affine, gain: frames of the prior at the identity map",
     )
     p.add_argument(
         "--switch",
@@ -583,6 +614,15 @@ def main() -> None:
         default=[0.0],
         help="--adapt-kinds: the prior's weight, frames (0: no adaptation); several: chosen on validation",
     )
+    p.add_argument(
+        "--onset-kinds",
+        nargs="+",
+        default=[],
+        help="fault kinds whose pair models get a broad onset component on the factor's columns "
+        "(with_onset_components; e.g. dead: the jump to the dead reading)",
+    )
+    p.add_argument("--onset-weight", type=float, default=0.01, help="--onset-kinds: the onset components' weight")
+    p.add_argument("--onset-var", type=float, default=1e4, help="--onset-kinds: their variance (feature units)")
     p.add_argument("--n-states", type=int, default=5)
     p.add_argument("--n-components", type=int, default=1)
     p.add_argument(

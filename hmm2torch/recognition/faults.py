@@ -50,6 +50,8 @@ __all__ = [
     "side_exits",
     "fault_factor_models",
     "fit_fault_factors",
+    "fit_fault_transforms",
+    "with_onset_components",
     "sensor_columns",
     "fault_classes",
     "fault_grammar",
@@ -254,8 +256,9 @@ class FaultFactor:
     """The density of feature ``columns`` while ``sensor`` is in fault ``kind``: independent
     Gaussians, ``mean`` and ``var`` (C,), fitted on ``n_frames`` faulty training frames.
     ``shift_columns`` (S,): other columns the fault moves (a stalled wheel loads the other
-    wheels): the place's means there move by ``shift`` (S,) and its variances scale by
-    ``var_scale`` (S,); empty: the place's density there is kept."""
+    wheels): the place's means ``mu`` there become ``scale * mu + shift`` (``scale`` (S,), empty:
+    ones; ``shift`` (S,)) and its variances scale by ``var_scale`` (S,); empty: the place's density
+    there is kept."""
 
     kind: str
     sensor: str
@@ -266,6 +269,7 @@ class FaultFactor:
     shift_columns: list[int] = field(default_factory=list)
     shift: np.ndarray = field(default_factory=lambda: np.zeros(0))
     var_scale: np.ndarray = field(default_factory=lambda: np.ones(0))
+    scale: np.ndarray = field(default_factory=lambda: np.ones(0))
 
 
 def fit_fault_factors(
@@ -342,6 +346,153 @@ def fit_fault_factors(
             fac.shift = x[:, others].mean(axis=0) - ref[:, others].mean(axis=0)
             fac.var_scale = np.maximum(np.maximum(x[:, others].var(axis=0), var_floor) / clean_var, 1.0)
         out[(kind, sensor)] = fac
+    return out
+
+@torch.no_grad()
+def fit_fault_transforms(
+    factors: Mapping[tuple[str, str], FaultFactor],
+    place_models: Mapping[str, HMM2],
+    runs: Sequence[Run],
+    pipeline,
+    track: str,
+    kinds: Sequence[str],
+    tau: float = 10.0,
+    n_iter: int = 2,
+    skip_frames: int = 2,
+    form: str = "affine",
+) -> dict[tuple[str, str], FaultFactor]:
+    """Copies of the ``factors`` of fault ``kinds`` whose other columns (outside the factor's own:
+    a broken wheel loads the other wheels and changes how the rover moves, and so what every
+    sensor reads) get one affine map per column, shared by every place and state of the class
+    (a diagonal MLLR transform): a state's mean ``mu`` becomes ``a * mu + b`` and its variance
+    ``v * var``. Fitted on the faulty frames of ``runs`` (their ``meta["faults"]`` truth, from the
+    fault's ``skip_frames``-th frame on) inside their ``track`` situation segments: each segment is
+    aligned with its clean place model (state posteriors gamma; the factor's columns marginalised,
+    the faulty frames mapped back by the current transform), then ``(a, b)`` per column minimise
+    ``sum_t sum_s gamma_ts (x_t - a mu_s - b)^2 / var_s`` plus ``tau`` frames of a prior at the
+    identity (``x = mu``), and ``v`` is the weighted mean squared residual (at least 1); ``n_iter``
+    alignments. ``form="gain"``: one parameter per column, a gain of the sensor's reading
+    (a loaded wheel's current, a slower rover's derivatives): ``b = (1 - a) z`` with ``z`` the
+    column's feature of a zero reading, so that the map is the reading scaled by ``a`` through an
+    affine feature pipeline; robust where the state means barely differ (the affine fit's slope
+    then shrinks towards 0). Diagonal Gaussian mixtures, the state moments of their components. Factors of
+    other kinds, or of a class without faulty frames, are returned as they are (``shift_columns``
+    and ``shift`` replaced where fitted)."""
+    if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau >= 0 and math.isfinite(tau)):
+        raise ValueError(f"tau: expected a number of frames >= 0, got {tau!r}")
+    for name, v, low in (("n_iter", n_iter, 1), ("skip_frames", skip_frames, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+    unknown = sorted(set(kinds) - set(EVENT_FAULTS))
+    if unknown:
+        raise ValueError(f"kinds: {unknown} are not event faults {list(EVENT_FAULTS)}")
+    if form not in ("affine", "gain"):
+        raise ValueError(f"form: expected 'affine' or 'gain', got {form!r}")
+    moments: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    for place, model in place_models.items():
+        em = model.emission
+        if not isinstance(em, GaussianMixture) or em.covariance_type != "diag":
+            raise ValueError(f"place_models: {place!r} needs a diagonal GaussianMixture emission for fault transforms")
+        w = em.weights.detach().to(torch.float64)[..., None]  # (N, M, 1)
+        mu_c = em.means.detach().to(torch.float64)
+        var_c = em.log_var.detach().to(torch.float64).exp()
+        mu = (w * mu_c).sum(1)
+        moments[place] = (mu, (w * (var_c + mu_c**2)).sum(1) - mu**2)  # (N, D) state mean, variance
+    # the faulty parts of every situation segment: (class, place, x of the segment, fault frames a:b in it)
+    parts: list[tuple[tuple[str, str], str, torch.Tensor, int, int, int, int]] = []
+    for run in runs:
+        faults = [f for f in run.meta.get("faults", []) if f.get("kind") in kinds]
+        if not faults:
+            continue
+        if track not in run.tracks:
+            raise ValueError(f"runs: run {run.run_id!r} has no label track {track!r}")
+        x, _ = pipeline.transform_run(run)
+        x = x.to(torch.float64)
+        for seg in run.tracks[track]:
+            place = split_fault_label(seg.label)[0]
+            for f in faults:
+                key = (str(f["kind"]), str(f["sensor"]))
+                a, b = max(seg.start, int(f["start"]) + skip_frames), min(seg.end, int(f["end"]), x.shape[0])
+                f0, f1 = max(seg.start, int(f["start"])), min(seg.end, int(f["end"]), x.shape[0])
+                if key in factors and place in place_models and b > a:
+                    parts.append((key, place, x[seg.start : seg.end], a - seg.start, b - seg.start, f0 - seg.start, f1 - seg.start))
+    zero = None
+    if form == "gain" and parts:
+        n_inputs = len(next(r for r in runs if any(f.get("kind") in kinds for f in r.meta.get("faults", []))).sensor_names)
+        with torch.no_grad():
+            zero = pipeline(torch.zeros(8, n_inputs))[-1].to(torch.float64)  # (D,) the features of zero readings
+    out = dict(factors)
+    for key in sorted({p[0] for p in parts}):
+        fac = factors[key]
+        n_features = next(iter(moments.values()))[0].shape[1]
+        other = [c for c in range(n_features) if c not in fac.columns]
+        scale = torch.ones(len(other), dtype=torch.float64)
+        shift = torch.zeros(len(other), dtype=torch.float64)
+        var_scale = torch.ones(len(other), dtype=torch.float64)
+        for _ in range(n_iter):
+            stats = torch.zeros(7, len(other), dtype=torch.float64)  # n, w, w mu, w mu^2, w x, w mu x, w x^2
+            for k, place, xs, a, b, f0, f1 in parts:
+                if k != key:
+                    continue
+                model = place_models[place]
+                seen = xs.clone()
+                seen[f0:f1, fac.columns] = float("nan")
+                seen[f0:f1, other] = (seen[f0:f1, other] - shift) / scale
+                try:
+                    gamma = model.posteriors(seen.to(model.dtype)[None], missing="marginalise").state_posteriors[0]
+                except ValueError:  # a segment the place model cannot explain (shorter than its path)
+                    continue
+                g = gamma[a:b].to(torch.float64)  # (T, N)
+                mu, var = (m[:, other] for m in moments[place])
+                xo = xs[a:b][:, other]
+                gw, gmu = g @ (1.0 / var), g @ (mu / var)  # (T, S)
+                stats += torch.stack(
+                    [
+                        g.sum(1, keepdim=True).expand_as(gw),
+                        gw,
+                        gmu,
+                        g @ (mu**2 / var),
+                        gw * xo,
+                        gmu * xo,
+                        gw * xo**2,
+                    ]
+                ).sum(1)
+            n, sw, swm, swmm, swx, swmx, swxx = stats
+            if float(n.max()) <= 0:
+                break
+            prior = tau / n.clamp_min(1.0)  # tau frames of x = mu
+            if zero is not None:  # a gain about the zero reading: b = (1 - a) z
+                z = zero[other]
+                # sum w (x - z)(mu - z) and sum w (mu - z)^2 from the same sums
+                sxm = swmx - z * swx - z * swm + z**2 * sw
+                smm = swmm - 2 * z * swm + z**2 * sw
+                ok = smm > 1e-12
+                scale = torch.where(ok, (sxm + prior * smm) / ((1 + prior) * torch.where(ok, smm, 1.0)), 1.0)
+                scale = scale.clamp(0.05, 20.0)
+                shift = (1 - scale) * z
+                resid = swxx - 2 * scale * swmx - 2 * shift * swx + scale**2 * swmm + 2 * scale * shift * swm + shift**2 * sw
+                var_scale = (resid / n).clamp_min(1.0)
+                continue
+            sx, smx = swx + prior * swm, swmx + prior * swmm
+            pw, pwm, pwmm = sw * (1 + prior), swm * (1 + prior), swmm * (1 + prior)
+            det = pwmm * pw - pwm**2
+            ok = det > 1e-9 * pwmm * pw
+            scale = torch.where(ok, (smx * pw - sx * pwm) / torch.where(ok, det, 1.0), 1.0).clamp(0.05, 20.0)
+            shift = (sx - scale * pwm) / pw
+            resid = swxx - 2 * scale * swmx - 2 * shift * swx + scale**2 * swmm + 2 * scale * shift * swm + shift**2 * sw
+            var_scale = (resid / n).clamp_min(1.0)
+        out[key] = FaultFactor(
+            fac.kind,
+            fac.sensor,
+            list(fac.columns),
+            fac.mean,
+            fac.var,
+            fac.n_frames,
+            other,
+            shift.numpy(),
+            var_scale.numpy(),
+            scale.numpy(),
+        )
     return out
 
 
@@ -484,8 +635,8 @@ def fault_factor_models(
     copy of the place model whose emission, in every state and component, has the factor's
     mean and variance on the factor's columns (diagonal Gaussian mixtures: the density is then
     exactly the place's marginal over the other columns times the factor's density); on the
-    factor's ``shift_columns`` the place's means move by its ``shift`` and its variances scale
-    by its ``var_scale``. ``anywhere``: the pair models are enterable in every state (:func:`enter_anywhere`)."""
+    factor's ``shift_columns`` the place's means ``mu`` become ``scale * mu + shift`` and its
+    variances scale by its ``var_scale``. ``anywhere``: the pair models are enterable in every state (:func:`enter_anywhere`)."""
     out: dict[str, HMM2] = {}
     for place, model in place_models.items():
         em = model.emission
@@ -504,9 +655,60 @@ def fault_factor_models(
                 pair.emission.log_var[:, :, cols] = torch.as_tensor(np.log(fac.var), dtype=em.log_var.dtype)
                 if len(fac.shift_columns):
                     sc = torch.as_tensor(fac.shift_columns)
+                    if len(fac.scale):
+                        pair.emission.means[:, :, sc] *= torch.as_tensor(fac.scale, dtype=em.means.dtype)
                     pair.emission.means[:, :, sc] += torch.as_tensor(fac.shift, dtype=em.means.dtype)
                     pair.emission.log_var[:, :, sc] += torch.as_tensor(np.log(fac.var_scale), dtype=em.log_var.dtype)
             if anywhere:
                 enter_anywhere(pair)
             out[fault_label(place, kind, sensor)] = pair
+    return out
+
+
+@torch.no_grad()
+def with_onset_components(
+    models: Mapping[str, HMM2],
+    factors: Mapping[tuple[str, str], FaultFactor],
+    kinds: Sequence[str],
+    weight: float = 0.01,
+    var: float = 1e4,
+) -> dict[str, HMM2]:
+    """Copies of ``models`` (place and pair labels, diagonal Gaussian mixtures of M components)
+    with 2M components each, so that a pair model can take the frame where its fault starts: a
+    sensor that dies jumps to its dead reading, and the jump (a derivative far out of every
+    density, the factor's narrowest of all) would otherwise be taken by whichever clean place
+    pays least for it, and the decoder leave the true place to reach it. In the pair models of
+    fault ``kinds``, each component ``c`` (weight ``w``) becomes ``c`` with weight ``(1 - weight)
+    w`` and an onset twin with weight ``weight * w`` whose variance on the factor's columns is
+    ``var`` (feature units); every other model's components are doubled with half their weights,
+    its densities unchanged, so that every member has the same number of components."""
+    unknown = sorted(set(kinds) - set(EVENT_FAULTS))
+    if unknown:
+        raise ValueError(f"kinds: {unknown} are not event faults {list(EVENT_FAULTS)}")
+    if not (isinstance(weight, (int, float)) and not isinstance(weight, bool) and 0.0 < weight < 1.0):
+        raise ValueError(f"weight: expected a probability in (0, 1), got {weight!r}")
+    if not (isinstance(var, (int, float)) and not isinstance(var, bool) and var > 0 and math.isfinite(var)):
+        raise ValueError(f"var: expected a positive variance, got {var!r}")
+    out: dict[str, HMM2] = {}
+    for label, model in models.items():
+        em = model.emission
+        if not isinstance(em, GaussianMixture) or em.covariance_type != "diag":
+            raise ValueError(f"models: {label!r} needs a diagonal GaussianMixture emission for onset components")
+        _, kind, sensor = split_fault_label(label)
+        fac = factors.get((kind, sensor)) if kind in kinds else None
+        n, m, d = em.means.shape
+        log_w = em.log_weights.detach()
+        new = GaussianMixture(n, 2 * m, d, covariance_type="diag", dtype=em.dtype, device=em.means.device)
+        log_var = torch.cat([em.log_var.detach(), em.log_var.detach()], 1)
+        if fac is None:
+            logits = torch.cat([log_w, log_w], 1)
+        else:
+            logits = torch.cat([log_w + math.log1p(-weight), log_w + math.log(weight)], 1)
+            log_var[:, m:, torch.as_tensor(fac.columns)] = math.log(var)
+        new.weight_logits.copy_(logits)
+        new.means.copy_(torch.cat([em.means.detach(), em.means.detach()], 1))
+        new.log_var.copy_(log_var)
+        doubled = copy.deepcopy(model)
+        doubled.emission = new
+        out[label] = doubled
     return out

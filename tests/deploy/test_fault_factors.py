@@ -20,7 +20,9 @@ from hmm2torch.recognition.faults import (
     fault_factor_models,
     fault_label,
     fit_fault_factors,
+    fit_fault_transforms,
     sensor_columns,
+    with_onset_components,
 )
 
 SENSORS = [SensorSpec("s0", "m"), SensorSpec("s1", "m"), SensorSpec("s2", "m")]
@@ -303,3 +305,165 @@ def test_adapted_pair_means_are_the_map_means_of_the_faulty_frames():
         adapt_fault_models(pairs, {"a": place}, facs, runs, pipe, "p", kinds=("dead",), tau=0)
     with pytest.raises(ValueError, match="^kinds"):
         adapt_fault_models(pairs, {"a": place}, facs, runs, pipe, "p", kinds=("spike",), tau=1.0)
+
+
+def _state_moments(model):
+    em = model.emission
+    w = em.weights.detach().numpy()[..., None]
+    mu_c, var_c = em.means.detach().numpy(), em.log_var.exp().detach().numpy()
+    mu = (w * mu_c).sum(1)
+    return mu, (w * (var_c + mu_c**2)).sum(1) - mu**2
+
+
+def test_fault_transforms_are_the_weighted_least_squares_maps():
+    """One alignment: (a, b) per column equal an explicit weighted least-squares fit over every
+    (frame, state) row with the posteriors of the clean place model (the factor's columns
+    marginalised), plus the prior's rows; v the weighted mean squared residual, at least 1."""
+    runs = _runs(n=3)
+    pipe = _pipe(runs)
+    facs = fit_fault_factors(runs, pipe, kinds=("stuck", "dead"), var_floor=1e-6, skip_frames=2, min_frames=5)
+    place = _place_model(n_states=3, n_components=2, dim=6, seed=5)
+    tau = 4.0
+    got = fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), tau=tau, n_iter=1)
+    assert got[("stuck", "s1")] is facs[("stuck", "s1")]  # another kind: as it was
+    fac = got[("dead", "s2")]
+    other = [0, 1, 3, 4]
+    assert fac.shift_columns == other and fac.columns == [2, 5]
+    mu, var = _state_moments(place)
+    rows, targets, weights, resid_w = [], [], [], []
+    xs, gs = [], []
+    for r in runs:
+        x = pipe.transform_run(r)[0].to(torch.float64)
+        seen = x.clone()
+        seen[60:, [2, 5]] = float("nan")
+        g = place.posteriors(seen[None], missing="marginalise").state_posteriors[0].numpy()[62:80]
+        xs.append(x.numpy()[62:80])
+        gs.append(g)
+    x, g = np.concatenate(xs), np.concatenate(gs)
+    n = x.shape[0]
+    for i, c in enumerate(other):
+        A, y, w = [], [], []
+        for t in range(n):
+            for s_ in range(3):
+                for target, weight in ((x[t, c], g[t, s_]), (mu[s_, c], tau / n * g[t, s_])):
+                    A.append([mu[s_, c], 1.0])
+                    y.append(target)
+                    w.append(weight / var[s_, c])
+        sw = np.sqrt(np.array(w))
+        (a, b), *_ = np.linalg.lstsq(np.array(A) * sw[:, None], np.array(y) * sw, rcond=None)
+        np.testing.assert_allclose([fac.scale[i], fac.shift[i]], [a, b], rtol=1e-8, atol=1e-10)
+        resid = (g * (x[:, c : c + 1] - a * mu[None, :, c] - b) ** 2 / var[None, :, c]).sum() / n
+        np.testing.assert_allclose(fac.var_scale[i], max(resid, 1.0), rtol=1e-8)
+    # a gain about the features of a zero reading: b = (1 - a) z, a the slope through (z, z)
+    gain = fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), tau=tau, n_iter=1, form="gain")
+    fac = gain[("dead", "s2")]
+    z = pipe(torch.zeros(8, 3))[-1].to(torch.float64).numpy()
+    for i, c in enumerate(other):
+        A, y, w = [], [], []
+        for t in range(n):
+            for s_ in range(3):
+                for target, weight in ((x[t, c], g[t, s_]), (mu[s_, c], tau / n * g[t, s_])):
+                    A.append([mu[s_, c] - z[c]])
+                    y.append(target - z[c])
+                    w.append(weight / var[s_, c])
+        sw = np.sqrt(np.array(w))
+        (a,), *_ = np.linalg.lstsq(np.array(A) * sw[:, None], np.array(y) * sw, rcond=None)
+        np.testing.assert_allclose([fac.scale[i], fac.shift[i]], [a, (1 - a) * z[c]], rtol=1e-8, atol=1e-10)
+        resid = (g * (x[:, c : c + 1] - a * mu[None, :, c] - (1 - a) * z[c]) ** 2 / var[None, :, c]).sum() / n
+        np.testing.assert_allclose(fac.var_scale[i], max(resid, 1.0), rtol=1e-8)
+    with pytest.raises(ValueError, match="^form"):
+        fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), form="mllr")
+    with pytest.raises(ValueError, match="^tau"):
+        fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), tau=-1.0)
+    with pytest.raises(ValueError, match="^n_iter"):
+        fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), n_iter=0)
+    with pytest.raises(ValueError, match="^kinds"):
+        fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("spike",))
+
+
+def test_fault_transforms_recover_a_known_map():
+    """Frames drawn from a three-state place with every other column mapped by a known
+    ``a * mu + b`` (variance ``v * var``) while a wheel is stuck: two alignments recover the map,
+    and the pair model built from it scores the faulty frames higher than the unmapped one."""
+    gen = torch.Generator().manual_seed(0)
+    em = GaussianMixture(3, 1, 3, covariance_type="diag", dtype=torch.float64, generator=gen)
+    with torch.no_grad():
+        em.means.copy_(torch.tensor([[[-3.0, 0.0, 2.0]], [[0.0, 3.0, -1.0]], [[3.0, -2.0, 0.5]]], dtype=torch.float64))
+        em.log_var.fill_(np.log(0.2))
+    place = HMM2(3, em, topology="left_right", end="exit")
+    true_a, true_b, true_v = np.array([1.5, 0.6]), np.array([0.8, -0.5]), np.array([1.0, 2.0])
+    rng = np.random.default_rng(1)
+    runs = []
+    mu = em.means.detach().numpy()[:, 0]
+    for i in range(6):
+        states = np.repeat([0, 1, 2], [40, 40, 40])
+        x = mu[states] + np.sqrt(0.2) * rng.standard_normal((120, 3))
+        start = 20 + 3 * i
+        f = states[start:]
+        x[start:, 1:] = true_a * mu[f][:, 1:] + true_b + np.sqrt(0.2 * true_v) * rng.standard_normal((120 - start, 2))
+        x[start:, 0] = 7.0 + 0.1 * rng.standard_normal(120 - start)
+        fault = {"kind": "wheel_stuck", "sensor": "s0", "start": start, "end": 120}
+        runs.append(
+            Run(f"r{i}", x, np.arange(120) * 0.2, SENSORS, tracks={"p": [Segment(0, 120, "a")]}, meta={"faults": [fault]})
+        )
+    pipe = FeaturePipeline([SelectSensors(["s0", "s1", "s2"])]).fit(runs)
+    fac = FaultFactor("wheel_stuck", "s0", [0], np.array([7.0]), np.array([0.01]), 100)
+    got = fit_fault_transforms({("wheel_stuck", "s0"): fac}, {"a": place}, runs, pipe, "p", ["wheel_stuck"], tau=0.0)
+    out = got[("wheel_stuck", "s0")]
+    assert out.shift_columns == [1, 2]
+    np.testing.assert_allclose(out.scale, true_a, atol=0.05)
+    np.testing.assert_allclose(out.shift, true_b, atol=0.1)
+    np.testing.assert_allclose(out.var_scale, true_v, rtol=0.2)
+    label = fault_label("a", "wheel_stuck", "s0")
+    mapped = fault_factor_models({"a": place}, got)[label]
+    plain = fault_factor_models({"a": place}, {("wheel_stuck", "s0"): fac})[label]
+    faulty = torch.as_tensor(np.stack([r.frames[30:] for r in runs]))  # (6, 90, 3), all in the fault
+    gain = mapped.log_likelihood(faulty) - plain.log_likelihood(faulty)
+    assert bool(torch.isfinite(gain).all()) and bool((gain > 20).all()), gain
+    np.testing.assert_allclose(
+        mapped.emission.means.detach().numpy()[:, 0, 1:], true_a * mu[:, 1:] + true_b, atol=0.15
+    )
+
+
+def test_onset_components_against_brute_force():
+    """A place keeps its densities with its components doubled; a pair model of an onset kind is
+    the mixture of its components (weights times 1 - e) and their twins with the broad variance
+    on the factor's columns (weights times e)."""
+    place = _place_model()
+    fac = FaultFactor("dead", "s1", [1, 3], np.array([0.5, -2.0]), np.array([0.01, 0.2]), 10)
+    other = FaultFactor("stuck", "s0", [0], np.array([0.0]), np.array([0.01]), 10)
+    facs = {("dead", "s1"): fac, ("stuck", "s0"): other}
+    models = {"a": place, **fault_factor_models({"a": place}, facs)}
+    dead, stuck = fault_label("a", "dead", "s1"), fault_label("a", "stuck", "s0")
+    e, v = 0.02, 50.0
+    got = with_onset_components(models, facs, kinds=["dead"], weight=e, var=v)
+    x = 3 * torch.randn(7, 4, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    for label in ("a", stuck):  # not an onset kind: the same densities
+        assert got[label].emission.n_components == 4
+        np.testing.assert_allclose(
+            got[label].emission.log_prob(x).detach().numpy(), models[label].emission.log_prob(x).detach().numpy(), rtol=1e-12
+        )
+    em = models[dead].emission
+    w = em.weights.detach().numpy()
+    mu, var = em.means.detach().numpy(), em.log_var.exp().detach().numpy()
+    xn = x.numpy()
+    want = np.empty((7, 3))
+    for t in range(7):
+        for n in range(3):
+            comp = []
+            for m in range(2):
+                for wm, broad in ((1 - e, False), (e, True)):
+                    lp = np.log(wm * w[n, m])
+                    for d in range(4):
+                        vd = v if broad and d in fac.columns else var[n, m, d]
+                        lp += _log_normal(xn[t, d], mu[n, m, d], vd)
+                    comp.append(lp)
+            want[t, n] = np.logaddexp.reduce(comp)
+    np.testing.assert_allclose(got[dead].emission.log_prob(x).detach().numpy(), want, rtol=1e-10)
+    assert models[dead].emission.n_components == 2  # the inputs untouched
+    with pytest.raises(ValueError, match="^weight"):
+        with_onset_components(models, facs, kinds=["dead"], weight=1.0)
+    with pytest.raises(ValueError, match="^var"):
+        with_onset_components(models, facs, kinds=["dead"], var=0.0)
+    with pytest.raises(ValueError, match="^kinds"):
+        with_onset_components(models, facs, kinds=["spike"])
