@@ -357,7 +357,14 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                     )
                     if shift in ("affine", "gain"):  # per-column maps of the other columns, aligned
                         factors = fit_fault_transforms(
-                            factors, models, factor_runs, pipe, track, args.shift_kinds, tau=args.transform_tau, form=shift
+                            factors,
+                            models,
+                            factor_runs,
+                            pipe,
+                            track,
+                            args.shift_kinds,
+                            tau=args.transform_tau,
+                            form=shift,
                         )
                         if args.verbose:
                             names = list(pipe.output_names)
@@ -367,7 +374,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                                         f"seed {seed} transform {kind} {sensor} (column: a, b, v): "
                                         + ", ".join(
                                             f"{names[c]}: {a:.2f}, {b:+.2f}, {v:.2f}"
-                                            for c, a, b, v in zip(fac.shift_columns, fac.scale, fac.shift, fac.var_scale)
+                                            for c, a, b, v in zip(
+                                                fac.shift_columns, fac.scale, fac.shift, fac.var_scale
+                                            )
                                         ),
                                         flush=True,
                                     )

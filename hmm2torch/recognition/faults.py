@@ -348,6 +348,7 @@ def fit_fault_factors(
         out[(kind, sensor)] = fac
     return out
 
+
 @torch.no_grad()
 def fit_fault_transforms(
     factors: Mapping[tuple[str, str], FaultFactor],
@@ -415,10 +416,22 @@ def fit_fault_transforms(
                 a, b = max(seg.start, int(f["start"]) + skip_frames), min(seg.end, int(f["end"]), x.shape[0])
                 f0, f1 = max(seg.start, int(f["start"])), min(seg.end, int(f["end"]), x.shape[0])
                 if key in factors and place in place_models and b > a:
-                    parts.append((key, place, x[seg.start : seg.end], a - seg.start, b - seg.start, f0 - seg.start, f1 - seg.start))
+                    parts.append(
+                        (
+                            key,
+                            place,
+                            x[seg.start : seg.end],
+                            a - seg.start,
+                            b - seg.start,
+                            f0 - seg.start,
+                            f1 - seg.start,
+                        )
+                    )
     zero = None
     if form == "gain" and parts:
-        n_inputs = len(next(r for r in runs if any(f.get("kind") in kinds for f in r.meta.get("faults", []))).sensor_names)
+        n_inputs = len(
+            next(r for r in runs if any(f.get("kind") in kinds for f in r.meta.get("faults", []))).sensor_names
+        )
         with torch.no_grad():
             zero = pipeline(torch.zeros(8, n_inputs))[-1].to(torch.float64)  # (D,) the features of zero readings
     out = dict(factors)
@@ -470,7 +483,14 @@ def fit_fault_transforms(
                 scale = torch.where(ok, (sxm + prior * smm) / ((1 + prior) * torch.where(ok, smm, 1.0)), 1.0)
                 scale = scale.clamp(0.05, 20.0)
                 shift = (1 - scale) * z
-                resid = swxx - 2 * scale * swmx - 2 * shift * swx + scale**2 * swmm + 2 * scale * shift * swm + shift**2 * sw
+                resid = (
+                    swxx
+                    - 2 * scale * swmx
+                    - 2 * shift * swx
+                    + scale**2 * swmm
+                    + 2 * scale * shift * swm
+                    + shift**2 * sw
+                )
                 var_scale = (resid / n).clamp_min(1.0)
                 continue
             sx, smx = swx + prior * swm, swmx + prior * swmm
@@ -479,7 +499,9 @@ def fit_fault_transforms(
             ok = det > 1e-9 * pwmm * pw
             scale = torch.where(ok, (smx * pw - sx * pwm) / torch.where(ok, det, 1.0), 1.0).clamp(0.05, 20.0)
             shift = (sx - scale * pwm) / pw
-            resid = swxx - 2 * scale * swmx - 2 * shift * swx + scale**2 * swmm + 2 * scale * shift * swm + shift**2 * sw
+            resid = (
+                swxx - 2 * scale * swmx - 2 * shift * swx + scale**2 * swmm + 2 * scale * shift * swm + shift**2 * sw
+            )
             var_scale = (resid / n).clamp_min(1.0)
         out[key] = FaultFactor(
             fac.kind,

@@ -330,7 +330,6 @@ def test_fault_transforms_are_the_weighted_least_squares_maps():
     other = [0, 1, 3, 4]
     assert fac.shift_columns == other and fac.columns == [2, 5]
     mu, var = _state_moments(place)
-    rows, targets, weights, resid_w = [], [], [], []
     xs, gs = [], []
     for r in runs:
         x = pipe.transform_run(r)[0].to(torch.float64)
@@ -404,7 +403,14 @@ def test_fault_transforms_recover_a_known_map():
         x[start:, 0] = 7.0 + 0.1 * rng.standard_normal(120 - start)
         fault = {"kind": "wheel_stuck", "sensor": "s0", "start": start, "end": 120}
         runs.append(
-            Run(f"r{i}", x, np.arange(120) * 0.2, SENSORS, tracks={"p": [Segment(0, 120, "a")]}, meta={"faults": [fault]})
+            Run(
+                f"r{i}",
+                x,
+                np.arange(120) * 0.2,
+                SENSORS,
+                tracks={"p": [Segment(0, 120, "a")]},
+                meta={"faults": [fault]},
+            )
         )
     pipe = FeaturePipeline([SelectSensors(["s0", "s1", "s2"])]).fit(runs)
     fac = FaultFactor("wheel_stuck", "s0", [0], np.array([7.0]), np.array([0.01]), 100)
@@ -420,9 +426,7 @@ def test_fault_transforms_recover_a_known_map():
     faulty = torch.as_tensor(np.stack([r.frames[30:] for r in runs]))  # (6, 90, 3), all in the fault
     gain = mapped.log_likelihood(faulty) - plain.log_likelihood(faulty)
     assert bool(torch.isfinite(gain).all()) and bool((gain > 20).all()), gain
-    np.testing.assert_allclose(
-        mapped.emission.means.detach().numpy()[:, 0, 1:], true_a * mu[:, 1:] + true_b, atol=0.15
-    )
+    np.testing.assert_allclose(mapped.emission.means.detach().numpy()[:, 0, 1:], true_a * mu[:, 1:] + true_b, atol=0.15)
 
 
 def test_onset_components_against_brute_force():
@@ -441,7 +445,9 @@ def test_onset_components_against_brute_force():
     for label in ("a", stuck):  # not an onset kind: the same densities
         assert got[label].emission.n_components == 4
         np.testing.assert_allclose(
-            got[label].emission.log_prob(x).detach().numpy(), models[label].emission.log_prob(x).detach().numpy(), rtol=1e-12
+            got[label].emission.log_prob(x).detach().numpy(),
+            models[label].emission.log_prob(x).detach().numpy(),
+            rtol=1e-12,
         )
     em = models[dead].emission
     w = em.weights.detach().numpy()

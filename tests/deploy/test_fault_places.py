@@ -16,15 +16,18 @@ import torch
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
 from hmm2torch.deploy import Detector, FaultAlarm, OddsAlarm
 from hmm2torch.deploy.bridge import from_network
-from hmm2torch.features import FeaturePipeline, SelectSensors
+from hmm2torch.features import Derivative, FeaturePipeline, SelectSensors
 from hmm2torch.recognition.faults import (
     fault_classes,
+    fault_factor_models,
     fault_grammar,
     fault_switches,
     fault_label,
     fault_states,
+    fit_fault_factors,
     split_fault_label,
     with_fault_places,
+    with_onset_components,
 )
 from hmm2torch.recognition.grammar import parse_grammar
 from hmm2torch.recognition.network import compile_network
@@ -274,3 +277,94 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout.strip().splitlines()[-1]) == seen
     assert all(any(run[k] for run in seen) for k in (0, 1))  # the comparison covers raised alarms of both
+
+
+def _torch_alarms(rec, x):
+    det = Detector(rec.decoder(max_lag=30))
+    alarm = FaultAlarm(min_frames=5, frame_period=0.1)
+    odds = OddsAlarm(threshold=2.0, min_frames=2, frame_period=0.1)
+    raised, by_odds = [], []
+    for t in range(x.shape[0]):
+        events = det.push(x[t])
+        raised += alarm.watch(det, events)
+        by_odds += odds.watch(det, events)
+    raised += alarm.watch(det, det.flush())
+    return raised, by_odds
+
+
+def test_onset_components_take_the_jump_to_a_dead_reading(tmp_path):
+    """A sensor that dies jumps to its dead reading: its derivative at the onset frame is far
+    out of the factor's density (exactly constant afterwards, the narrowest of all), so that a
+    clean place takes that frame; with onset components the pair model takes it, the decoder
+    stays in the true place through the onset, and the exported host (numpy and onnxruntime,
+    two components per state) raises the alarms the torch detector raises."""
+    from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
+    from hmm2torch.experiments.recognize.train import train_track_models
+
+    clean = _simulate(9, stuck_runs=set(), seed=7)
+    rng = np.random.default_rng(3)
+    for i in (1, 3, 4, 6, 8):  # s0 dies (reads -6 exactly) from a random frame to the end
+        run = clean.runs[i]
+        start = int(rng.integers(60, 140))
+        run.frames[start:, 0] = -6.0
+        run.meta["faults"] = [{"kind": "dead", "sensor": "s0", "start": start, "end": 200}]
+    corpus = with_fault_places(clean, "place", min_frames=5)
+    pipe = FeaturePipeline([SelectSensors(["s0", "s1"]), Derivative(keep=True)])
+    pipe.fit(corpus.split_runs("train"))
+    places, _ = train_track_models(
+        corpus,
+        "place",
+        pipe,
+        HMMConfig(n_states=2),
+        PlaceEMConfig(n_iter=4, embedded_iter=0),
+        labels=["a", "b"],
+        min_length=3,
+        progress_bar=False,
+    )
+    factors = fit_fault_factors(corpus.split_runs("train"), pipe, kinds=("dead",), var_floor=1e-5)
+    assert set(factors) == {("dead", "s0")}
+    members = {**places, **fault_factor_models(places, factors)}
+    classes = {"a": [("dead", "s0")], "b": [("dead", "s0")]}
+    grammar = parse_grammar(fault_grammar("(a | b)+", classes))
+    run = corpus.split_runs("test")[-1]  # r8: dead from its onset on
+    onset = run.meta["faults"][0]["start"]
+    truth = [None] * run.n_frames
+    for seg in run.tracks["place"]:
+        truth[seg.start : seg.end] = [split_fault_label(seg.label)[0]] * seg.length
+    x = torch.as_tensor(run.frames, dtype=torch.float32)
+    decoded = {}
+    for with_onset in (False, True):
+        models = with_onset_components(members, factors, ["dead"]) if with_onset else members
+        net = compile_network(grammar, models, switches=fault_switches(classes, 0.05))
+        rec = from_network(net, pipe, "place", [{"name": "s0"}, {"name": "s1"}], frame_period=0.1)
+        labels = [None] * run.n_frames
+        for lab, a, b in rec.segments(x):
+            labels[a:b] = [lab] * (b - a)
+        decoded[with_onset] = labels
+    place = truth[onset]
+    assert decoded[False][onset] in ("a", "b")  # without: a clean place takes the jump
+    assert decoded[True][onset] == fault_label(place, "dead", "s0")
+    after = decoded[True][onset:]
+    assert all(split_fault_label(lab)[1:] == ("dead", "s0") for lab in after)
+    right = [split_fault_label(lab)[0] == t for lab, t in zip(decoded[True], truth)]
+    assert np.mean(right) >= 0.95
+    # the exported detector (two components per state) raises the torch detector's alarms
+    raised, by_odds = _torch_alarms(rec, x)
+    assert [(a.kind, a.sensor) for a in raised] == [("dead", "s0")] and abs(raised[0].onset - onset) <= 1
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from hmm2torch.deploy import export
+
+    np.save(tmp_path / "r8.npy", x.numpy())
+    export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(
+        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), str(tmp_path / "r8.npy")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == [[[list(a) for a in raised], [list(a) for a in by_odds]]]
