@@ -365,6 +365,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                             args.shift_kinds,
                             tau=args.transform_tau,
                             form=shift,
+                            sensors=args.transform_sensors,
                         )
                         if args.verbose:
                             names = list(pipe.output_names)
@@ -600,6 +601,12 @@ def main() -> None:
         type=float,
         default=10.0,
         help="--shift affine, gain: frames of the prior at the identity map",
+    )
+    p.add_argument(
+        "--transform-sensors",
+        nargs="+",
+        default=None,
+        help="--shift affine, gain: map only the columns of these sensors (default: every column outside the factor's)",
     )
     p.add_argument(
         "--switch",

@@ -361,6 +361,7 @@ def fit_fault_transforms(
     n_iter: int = 2,
     skip_frames: int = 2,
     form: str = "affine",
+    sensors: Sequence[str] | None = None,
 ) -> dict[tuple[str, str], FaultFactor]:
     """Copies of the ``factors`` of fault ``kinds`` whose other columns (outside the factor's own:
     a broken wheel loads the other wheels and changes how the rover moves, and so what every
@@ -372,11 +373,13 @@ def fit_fault_transforms(
     the faulty frames mapped back by the current transform), then ``(a, b)`` per column minimise
     ``sum_t sum_s gamma_ts (x_t - a mu_s - b)^2 / var_s`` plus ``tau`` frames of a prior at the
     identity (``x = mu``), and ``v`` is the weighted mean squared residual (at least 1); ``n_iter``
-    alignments. ``form="gain"``: one parameter per column, a gain of the sensor's reading
-    (a loaded wheel's current, a slower rover's derivatives): ``b = (1 - a) z`` with ``z`` the
-    column's feature of a zero reading, so that the map is the reading scaled by ``a`` through an
-    affine feature pipeline; robust where the state means barely differ (the affine fit's slope
-    then shrinks towards 0). Diagonal Gaussian mixtures, the state moments of their components. Factors of
+    alignments. ``form="gain"``: one gain per sensor reading (a loaded wheel's current), shared
+    by every column that depends on that sensor alone (its value and derivative): ``b = (1 - a)
+    z`` with ``z`` the column's feature of a zero reading, so that the map is the reading scaled
+    by ``a`` through an affine feature pipeline; the value columns, far from the zero reading,
+    identify it where the state means barely differ (the affine fit's slope then shrinks towards
+    0). ``sensors``: only the columns that depend on these sensors are mapped (None: every column
+    outside the factor's). Diagonal Gaussian mixtures, the state moments of their components. Factors of
     other kinds, or of a class without faulty frames, are returned as they are (``shift_columns``
     and ``shift`` replaced where fitted)."""
     if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau >= 0 and math.isfinite(tau)):
@@ -428,17 +431,36 @@ def fit_fault_transforms(
                         )
                     )
     zero = None
-    if form == "gain" and parts:
-        n_inputs = len(
+    n_features = next(iter(moments.values()))[0].shape[1] if moments else 0
+    depends: dict[int, tuple[str, ...]] = {}  # feature column -> the sensors it depends on
+    if parts:
+        names = list(
             next(r for r in runs if any(f.get("kind") in kinds for f in r.meta.get("faults", []))).sensor_names
         )
-        with torch.no_grad():
-            zero = pipeline(torch.zeros(8, n_inputs))[-1].to(torch.float64)  # (D,) the features of zero readings
+        unknown = sorted(set(sensors or ()) - set(names))
+        if unknown:
+            raise ValueError(f"sensors: {unknown} are not sensors of the runs {names}")
+        for j, name in enumerate(names):
+            for c in sensor_columns(pipeline, len(names), j)[0]:
+                depends[c] = (*depends.get(c, ()), name)
+        if form == "gain":
+            with torch.no_grad():
+                zero = pipeline(torch.zeros(8, len(names)))[-1].to(torch.float64)  # (D,) the features of zero readings
     out = dict(factors)
     for key in sorted({p[0] for p in parts}):
         fac = factors[key]
-        n_features = next(iter(moments.values()))[0].shape[1]
-        other = [c for c in range(n_features) if c not in fac.columns]
+        other = [
+            c
+            for c in range(n_features)
+            if c not in fac.columns and (sensors is None or set(depends.get(c, ())) & set(sensors))
+        ]
+        if not other:
+            continue
+        groups: dict[
+            tuple[str, ...], list[int]
+        ] = {}  # gain form: the columns of one sensor (or set of sensors) share a gain
+        for i, c in enumerate(other):
+            groups.setdefault(depends.get(c, (f"column {c}",)), []).append(i)
         scale = torch.ones(len(other), dtype=torch.float64)
         shift = torch.zeros(len(other), dtype=torch.float64)
         var_scale = torch.ones(len(other), dtype=torch.float64)
@@ -479,9 +501,11 @@ def fit_fault_transforms(
                 # sum w (x - z)(mu - z) and sum w (mu - z)^2 from the same sums
                 sxm = swmx - z * swx - z * swm + z**2 * sw
                 smm = swmm - 2 * z * swm + z**2 * sw
-                ok = smm > 1e-12
-                scale = torch.where(ok, (sxm + prior * smm) / ((1 + prior) * torch.where(ok, smm, 1.0)), 1.0)
-                scale = scale.clamp(0.05, 20.0)
+                scale = torch.ones(len(other), dtype=torch.float64)
+                for idx in groups.values():
+                    num, den = (sxm + prior * smm)[idx].sum(), ((1 + prior) * smm)[idx].sum()
+                    if float(den) > 1e-12:
+                        scale[idx] = float((num / den).clamp(0.05, 20.0))
                 shift = (1 - scale) * z
                 resid = (
                     swxx

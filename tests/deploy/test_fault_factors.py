@@ -353,23 +353,32 @@ def test_fault_transforms_are_the_weighted_least_squares_maps():
         np.testing.assert_allclose([fac.scale[i], fac.shift[i]], [a, b], rtol=1e-8, atol=1e-10)
         resid = (g * (x[:, c : c + 1] - a * mu[None, :, c] - b) ** 2 / var[None, :, c]).sum() / n
         np.testing.assert_allclose(fac.var_scale[i], max(resid, 1.0), rtol=1e-8)
-    # a gain about the features of a zero reading: b = (1 - a) z, a the slope through (z, z)
+    # a gain of each sensor's reading about the features of a zero reading, b = (1 - a) z: one
+    # slope through (z, z) for the value and derivative columns of a sensor together
     gain = fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), tau=tau, n_iter=1, form="gain")
     fac = gain[("dead", "s2")]
     z = pipe(torch.zeros(8, 3))[-1].to(torch.float64).numpy()
-    for i, c in enumerate(other):
+    for sensor_cols in ([0, 3], [1, 4]):
         A, y, w = [], [], []
-        for t in range(n):
-            for s_ in range(3):
-                for target, weight in ((x[t, c], g[t, s_]), (mu[s_, c], tau / n * g[t, s_])):
-                    A.append([mu[s_, c] - z[c]])
-                    y.append(target - z[c])
-                    w.append(weight / var[s_, c])
+        for c in sensor_cols:
+            for t in range(n):
+                for s_ in range(3):
+                    for target, weight in ((x[t, c], g[t, s_]), (mu[s_, c], tau / n * g[t, s_])):
+                        A.append([mu[s_, c] - z[c]])
+                        y.append(target - z[c])
+                        w.append(weight / var[s_, c])
         sw = np.sqrt(np.array(w))
         (a,), *_ = np.linalg.lstsq(np.array(A) * sw[:, None], np.array(y) * sw, rcond=None)
-        np.testing.assert_allclose([fac.scale[i], fac.shift[i]], [a, (1 - a) * z[c]], rtol=1e-8, atol=1e-10)
-        resid = (g * (x[:, c : c + 1] - a * mu[None, :, c] - (1 - a) * z[c]) ** 2 / var[None, :, c]).sum() / n
-        np.testing.assert_allclose(fac.var_scale[i], max(resid, 1.0), rtol=1e-8)
+        for c in sensor_cols:
+            i = other.index(c)
+            np.testing.assert_allclose([fac.scale[i], fac.shift[i]], [a, (1 - a) * z[c]], rtol=1e-8, atol=1e-10)
+            resid = (g * (x[:, c : c + 1] - a * mu[None, :, c] - (1 - a) * z[c]) ** 2 / var[None, :, c]).sum() / n
+            np.testing.assert_allclose(fac.var_scale[i], max(resid, 1.0), rtol=1e-8)
+    # only the columns of the sensors named are mapped
+    only = fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), tau=tau, n_iter=1, sensors=["s0"])
+    assert only[("dead", "s2")].shift_columns == [0, 3]
+    with pytest.raises(ValueError, match="^sensors"):
+        fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), sensors=["s9"])
     with pytest.raises(ValueError, match="^form"):
         fit_fault_transforms(facs, {"a": place}, runs, pipe, "p", kinds=("dead",), form="mllr")
     with pytest.raises(ValueError, match="^tau"):
