@@ -381,7 +381,8 @@ def fit_fault_transforms(
     0). ``sensors``: only the columns that depend on these sensors are mapped (None: every column
     outside the factor's). Diagonal Gaussian mixtures, the state moments of their components. Factors of
     other kinds, or of a class without faulty frames, are returned as they are (``shift_columns``
-    and ``shift`` replaced where fitted)."""
+    and ``shift`` replaced where fitted); a segment shorter than its place model's shortest path
+    is left out."""
     if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau >= 0 and math.isfinite(tau)):
         raise ValueError(f"tau: expected a number of frames >= 0, got {tau!r}")
     for name, v, low in (("n_iter", n_iter, 1), ("skip_frames", skip_frames, 0)):
@@ -446,6 +447,7 @@ def fit_fault_transforms(
         if form == "gain":
             with torch.no_grad():
                 zero = pipeline(torch.zeros(8, len(names)))[-1].to(torch.float64)  # (D,) the features of zero readings
+    shortest = {place: model.min_length() or math.inf for place, model in place_models.items()}
     out = dict(factors)
     for key in sorted({p[0] for p in parts}):
         fac = factors[key]
@@ -473,10 +475,9 @@ def fit_fault_transforms(
                 seen = xs.clone()
                 seen[f0:f1, fac.columns] = float("nan")
                 seen[f0:f1, other] = (seen[f0:f1, other] - shift) / scale
-                try:
-                    gamma = model.posteriors(seen.to(model.dtype)[None], missing="marginalise").state_posteriors[0]
-                except ValueError:  # a segment the place model cannot explain (shorter than its path)
+                if xs.shape[0] < shortest[place]:  # a segment the place model cannot explain
                     continue
+                gamma = model.posteriors(seen.to(model.dtype)[None], missing="marginalise").state_posteriors[0]
                 g = gamma[a:b].to(torch.float64)  # (T, N)
                 mu, var = (m[:, other] for m in moments[place])
                 xo = xs[a:b][:, other]
@@ -562,7 +563,8 @@ def adapt_fault_models(
     marginalised (state posteriors gamma); over the faulty frames of the segment (from the
     fault's ``skip_frames``-th on), each state's mean becomes ``(sum gamma x + tau mu) /
     (sum gamma + tau)``: the prior ``mu`` (the pair model's mean) weighs as ``tau`` frames, and
-    every component of a state moves by its state's shift. Returns pair label -> faulty frames
+    every component of a state moves by its state's shift (a segment shorter than its place
+    model's shortest path is left out). Returns pair label -> faulty frames
     used (labels absent: none found)."""
     if not (isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau > 0 and math.isfinite(tau)):
         raise ValueError(f"tau: expected a positive number of frames, got {tau!r}")
@@ -593,10 +595,9 @@ def adapt_fault_models(
                 model = place_models[place]
                 part = x[seg.start : seg.end].to(model.dtype).clone()
                 part[:, fac.columns] = float("nan")
-                try:
-                    gamma = model.posteriors(part[None], missing="marginalise").state_posteriors[0]
-                except ValueError:  # a segment the model cannot explain (shorter than its path)
+                if part.shape[0] < (model.min_length() or math.inf):  # a segment the model cannot explain
                     continue
+                gamma = model.posteriors(part[None], missing="marginalise").state_posteriors[0]
                 g = gamma[a - seg.start : b - seg.start].to(torch.float64)
                 s0[label] = s0.get(label, 0) + g.sum(0)
                 s1[label] = s1.get(label, 0) + g.T @ x[a:b]
