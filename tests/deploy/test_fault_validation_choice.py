@@ -4,7 +4,10 @@ detections less false alarms per clean run, ties to the more conservative alarm.
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
+
+import pytest
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "fault_detection.py"
 
@@ -84,3 +87,23 @@ def test_ties_on_alarms_go_to_the_more_accurate_model_set():
     assert mod.validation_key(_counts(4, 4, 0, 10), 2, 0.0, 1.0, accuracy=0.5) > adapted  # detections first
     noisy = mod.validation_key(_counts(3, 4, 0, 10, wrong=1), 8, -10.0, 1.0, accuracy=0.99)
     assert noisy < plain  # fewer wrong alarms before accuracy
+
+
+@pytest.mark.slow
+def test_the_script_runs_with_gains_and_onset_components(monkeypatch, capsys):
+    """A tiny end-to-end run of the script with the current-gain maps and onset components chosen
+    on validation against none: it prints the transforms and one table row with its choice."""
+    mod = _script()
+    argv = (
+        "x --seeds 0 --n-train 6 --n-val 4 --val-fraction 0.5 --n-test 2 --factor-runs 4 --sensors roll current_lf "
+        "--wheels lf --n-iter 1 --penalties -10 --alarm consecutive --min-frames 8 --factor-var-floor 1e-5 "
+        "--shift off gain --shift-kinds wheel_stuck wheel_broken --transform-sensors current_lm current_rm "
+        "--onset-kinds dead --entry first --switch 0.01 --verbose"
+    ).split()
+    monkeypatch.setattr(sys, "argv", argv)
+    mod.main()
+    out = capsys.readouterr().out
+    transforms = [line for line in out.splitlines() if " transform " in line]
+    assert transforms and all("current_lm" in line and "roll" not in line.split(":", 1)[1] for line in transforms)
+    rows = [line for line in out.splitlines() if line.startswith("| 0 |")]
+    assert len(rows) == 1 and ("'gain'" in rows[0] or "'off'" in rows[0])
