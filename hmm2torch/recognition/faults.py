@@ -458,9 +458,8 @@ def fit_fault_transforms(
         ]
         if not other:
             continue
-        groups: dict[
-            tuple[str, ...], list[int]
-        ] = {}  # gain form: the columns of one sensor (or set of sensors) share a gain
+        # gain form: the columns that depend on one sensor (or one set of sensors) share a gain
+        groups: dict[tuple[str, ...], list[int]] = {}
         for i, c in enumerate(other):
             groups.setdefault(depends.get(c, (f"column {c}",)), []).append(i)
         scale = torch.ones(len(other), dtype=torch.float64)
@@ -471,12 +470,12 @@ def fit_fault_transforms(
             for k, place, xs, a, b, f0, f1 in parts:
                 if k != key:
                     continue
+                if xs.shape[0] < shortest[place]:  # a segment the place model cannot explain
+                    continue
                 model = place_models[place]
                 seen = xs.clone()
                 seen[f0:f1, fac.columns] = float("nan")
                 seen[f0:f1, other] = (seen[f0:f1, other] - shift) / scale
-                if xs.shape[0] < shortest[place]:  # a segment the place model cannot explain
-                    continue
                 gamma = model.posteriors(seen.to(model.dtype)[None], missing="marginalise").state_posteriors[0]
                 g = gamma[a:b].to(torch.float64)  # (T, N)
                 mu, var = (m[:, other] for m in moments[place])
