@@ -349,6 +349,27 @@ def fit_fault_factors(
     return out
 
 
+def _faulty_segments(runs: Sequence[Run], pipeline, track: str, kinds: Sequence[str], skip_frames: int):
+    """Every (situation segment, fault of ``kinds``) overlap of ``runs``: yields ``(x, seg, place,
+    fault, (a, b), (f0, f1))`` with ``x`` (T, D) float64 the run's features, ``f0:f1`` the
+    fault's frames inside the segment and ``a:b`` those from the fault's ``skip_frames``-th on
+    (possibly empty)."""
+    for run in runs:
+        faults = [f for f in run.meta.get("faults", []) if f.get("kind") in kinds]
+        if not faults:
+            continue
+        if track not in run.tracks:
+            raise ValueError(f"runs: run {run.run_id!r} has no label track {track!r}")
+        x, _ = pipeline.transform_run(run)
+        x = x.to(torch.float64)
+        for seg in run.tracks[track]:
+            place = split_fault_label(seg.label)[0]
+            for f in faults:
+                end = min(seg.end, int(f["end"]), x.shape[0])
+                a, f0 = max(seg.start, int(f["start"]) + skip_frames), max(seg.start, int(f["start"]))
+                yield x, seg, place, f, (a, end), (f0, end)
+
+
 @torch.no_grad()
 def fit_fault_transforms(
     factors: Mapping[tuple[str, str], FaultFactor],
@@ -405,32 +426,11 @@ def fit_fault_transforms(
         moments[place] = (mu, (w * (var_c + mu_c**2)).sum(1) - mu**2)  # (N, D) state mean, variance
     # the faulty parts of every situation segment: (class, place, x of the segment, fault frames a:b in it)
     parts: list[tuple[tuple[str, str], str, torch.Tensor, int, int, int, int]] = []
-    for run in runs:
-        faults = [f for f in run.meta.get("faults", []) if f.get("kind") in kinds]
-        if not faults:
-            continue
-        if track not in run.tracks:
-            raise ValueError(f"runs: run {run.run_id!r} has no label track {track!r}")
-        x, _ = pipeline.transform_run(run)
-        x = x.to(torch.float64)
-        for seg in run.tracks[track]:
-            place = split_fault_label(seg.label)[0]
-            for f in faults:
-                key = (str(f["kind"]), str(f["sensor"]))
-                a, b = max(seg.start, int(f["start"]) + skip_frames), min(seg.end, int(f["end"]), x.shape[0])
-                f0, f1 = max(seg.start, int(f["start"])), min(seg.end, int(f["end"]), x.shape[0])
-                if key in factors and place in place_models and b > a:
-                    parts.append(
-                        (
-                            key,
-                            place,
-                            x[seg.start : seg.end],
-                            a - seg.start,
-                            b - seg.start,
-                            f0 - seg.start,
-                            f1 - seg.start,
-                        )
-                    )
+    for x, seg, place, f, (a, b), (f0, f1) in _faulty_segments(runs, pipeline, track, kinds, skip_frames):
+        key = (str(f["kind"]), str(f["sensor"]))
+        if key in factors and place in place_models and b > a:
+            s0 = seg.start
+            parts.append((key, place, x[seg.start : seg.end], a - s0, b - s0, f0 - s0, f1 - s0))
     zero = None
     n_features = next(iter(moments.values()))[0].shape[1] if moments else 0
     depends: dict[int, tuple[str, ...]] = {}  # feature column -> the sensors it depends on
@@ -575,32 +575,22 @@ def adapt_fault_models(
     s0: dict[str, torch.Tensor] = {}
     s1: dict[str, torch.Tensor] = {}
     used: dict[str, int] = {}
-    for run in runs:
-        faults = [f for f in run.meta.get("faults", []) if f.get("kind") in kinds]
-        if not faults:
+    shortest = {place: model.min_length() or math.inf for place, model in place_models.items()}
+    for x, seg, place, f, (a, b), _ in _faulty_segments(runs, pipeline, track, kinds, skip_frames):
+        label = fault_label(place, str(f["kind"]), str(f["sensor"]))
+        fac = factors.get((str(f["kind"]), str(f["sensor"])))
+        if label not in pair_models or place not in place_models or fac is None or b <= a:
             continue
-        if track not in run.tracks:
-            raise ValueError(f"runs: run {run.run_id!r} has no label track {track!r}")
-        x, _ = pipeline.transform_run(run)
-        x = x.to(torch.float64)
-        for seg in run.tracks[track]:
-            place = split_fault_label(seg.label)[0]
-            for f in faults:
-                label = fault_label(place, str(f["kind"]), str(f["sensor"]))
-                fac = factors.get((str(f["kind"]), str(f["sensor"])))
-                a, b = max(seg.start, int(f["start"]) + skip_frames), min(seg.end, int(f["end"]), x.shape[0])
-                if label not in pair_models or place not in place_models or fac is None or b <= a:
-                    continue
-                model = place_models[place]
-                part = x[seg.start : seg.end].to(model.dtype).clone()
-                part[:, fac.columns] = float("nan")
-                if part.shape[0] < (model.min_length() or math.inf):  # a segment the model cannot explain
-                    continue
-                gamma = model.posteriors(part[None], missing="marginalise").state_posteriors[0]
-                g = gamma[a - seg.start : b - seg.start].to(torch.float64)
-                s0[label] = s0.get(label, 0) + g.sum(0)
-                s1[label] = s1.get(label, 0) + g.T @ x[a:b]
-                used[label] = used.get(label, 0) + (b - a)
+        if min(seg.end, x.shape[0]) - seg.start < shortest[place]:  # a segment the place model cannot explain
+            continue
+        model = place_models[place]
+        part = x[seg.start : seg.end].to(model.dtype).clone()
+        part[:, fac.columns] = float("nan")
+        gamma = model.posteriors(part[None], missing="marginalise").state_posteriors[0]
+        g = gamma[a - seg.start : b - seg.start].to(torch.float64)
+        s0[label] = s0.get(label, 0) + g.sum(0)
+        s1[label] = s1.get(label, 0) + g.T @ x[a:b]
+        used[label] = used.get(label, 0) + (b - a)
     for label, n in s0.items():
         pair = pair_models[label]
         em = pair.emission
