@@ -219,6 +219,27 @@ print(json.dumps(out))
 """
 
 
+def _host_alarms(rec, tmp_path, runs: list[str]) -> list:
+    """The alarms of the exported detector's own host (numpy and onnxruntime, torch and hmm2torch
+    blocked) on the saved runs ``runs`` (.npy paths): per run [FaultAlarm alarms, OddsAlarm alarms]."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from hmm2torch.deploy import export
+
+    export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(
+        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), *runs],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 @pytest.mark.parametrize("switch", [0.0, 0.05])
 def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_alarm(tmp_path, switch):
     corpus = with_fault_places(_simulate(9, stuck_runs={1, 3, 4, 6, 8}, seed=5), "place", min_frames=5)
@@ -259,23 +280,8 @@ def test_fault_models_trained_from_faulty_runs_decode_the_pair_and_raise_the_ala
         seen.append([[list(a) for a in raised], [list(a) for a in by_odds]])
         np.save(tmp_path / f"{run.run_id}.npy", x.numpy())
     # the exported detector's own host raises the same alarms with numpy and onnxruntime alone
-    pytest.importorskip("onnx")
-    pytest.importorskip("onnxruntime")
-    from hmm2torch.deploy import export
-
-    export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
     runs = [str(tmp_path / f"{r.run_id}.npy") for r in corpus.split_runs("test")]
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), *runs],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout.strip().splitlines()[-1]) == seen
+    assert _host_alarms(rec, tmp_path, runs) == seen
     assert all(any(run[k] for run in seen) for k in (0, 1))  # the comparison covers raised alarms of both
 
 
@@ -351,20 +357,7 @@ def test_onset_components_take_the_jump_to_a_dead_reading(tmp_path):
     # the exported detector (two components per state) raises the torch detector's alarms
     raised, by_odds = _torch_alarms(rec, x)
     assert [(a.kind, a.sensor) for a in raised] == [("dead", "s0")] and abs(raised[0].onset - onset) <= 1
-    pytest.importorskip("onnx")
-    pytest.importorskip("onnxruntime")
-    from hmm2torch.deploy import export
-
     np.save(tmp_path / "r8.npy", x.numpy())
-    export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), str(tmp_path / "r8.npy")],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout.strip().splitlines()[-1]) == [[[list(a) for a in raised], [list(a) for a in by_odds]]]
+    assert _host_alarms(rec, tmp_path, [str(tmp_path / "r8.npy")]) == [
+        [[list(a) for a in raised], [list(a) for a in by_odds]]
+    ]
