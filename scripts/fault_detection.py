@@ -22,6 +22,12 @@ validation runs, the larger ``min_frames``, the more negative penalty (the more 
 alarm), then the first floor, side exit, ``--shift``, ``--adapt-tau`` and ``--switch`` given;
 the test runs are decoded once, at that point.
 
+With ``--situation-shift`` (and ``--situation-onset-kinds``) the situations are decoded by a
+second network: the same place models and factors, that ``--shift`` and those onset components,
+at the chosen point's penalty, side exit, floor, adaptation and switch. The alarms and the
+validation choice stay on the first network; on a robot the two run side by side, one for
+the fault alarm and one for the situation labels.
+
     python scripts/fault_detection.py --seeds 0 1 2 3 4
 """
 
@@ -343,61 +349,81 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                 },
             )
             factor_runs += extra.runs
+
+        def model_set(places_here: dict, floor: float, shift: str, tau: float, onset_kinds) -> tuple[dict, dict]:
+            """The place models and their (situation, fault) pair models for one point: the
+            factors (``shift``: their other columns' maps), ``tau``'s adaptation, onset components."""
+            factors = fit_fault_factors(
+                factor_runs,
+                pipe,
+                kinds=args.kinds,
+                var_floor=floor,
+                shift_kinds=args.shift_kinds if shift == "on" else (),
+            )
+            if shift in ("affine", "gain"):  # per-column maps of the other columns, aligned
+                factors = fit_fault_transforms(
+                    factors,
+                    models,
+                    factor_runs,
+                    pipe,
+                    track,
+                    args.shift_kinds,
+                    tau=args.transform_tau,
+                    form=shift,
+                    sensors=args.transform_sensors,
+                )
+                if args.verbose:
+                    names = list(pipe.output_names)
+                    for (kind, sensor), fac in sorted(factors.items()):
+                        if len(fac.scale):
+                            print(
+                                f"seed {seed} transform {kind} {sensor} (column: a, b, v): "
+                                + ", ".join(
+                                    f"{names[c]}: {a:.2f}, {b:+.2f}, {v:.2f}"
+                                    for c, a, b, v in zip(fac.shift_columns, fac.scale, fac.shift, fac.var_scale)
+                                ),
+                                flush=True,
+                            )
+            pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
+            if tau > 0 and args.adapt_kinds:  # the other columns adapted to the faulty frames
+                used = adapt_fault_models(
+                    pair_models, places_here, factors, factor_runs, pipe, track, args.adapt_kinds, tau
+                )
+                print(
+                    f"seed {seed}: adapt_tau {tau:g}: adapted {len(used)} pair models on {sum(used.values())} frames",
+                    flush=True,
+                )
+            members = {**places_here, **pair_models}
+            if onset_kinds:  # the pair models of these kinds take their fault's first frame
+                members = with_onset_components(members, factors, onset_kinds, args.onset_weight, args.onset_var)
+            return members, factors
+
         by_floor = {}
+        situation_sets = {}  # (side, floor, tau) -> the situation network's members (--situation-shift)
         for side in args.side_exit:  # a place may be left from any state: a fault starting inside
             places_here = {k: side_exits(copy.deepcopy(m), side) if side > 0 else m for k, m in models.items()}
             for floor in args.factor_var_floor:  # the same factor set (their means) for every floor
-                for shift in args.shift:  # in the order given: ties on validation go to the first
-                    factors = fit_fault_factors(
-                        factor_runs,
-                        pipe,
-                        kinds=args.kinds,
-                        var_floor=floor,
-                        shift_kinds=args.shift_kinds if shift == "on" else (),
-                    )
-                    if shift in ("affine", "gain"):  # per-column maps of the other columns, aligned
-                        factors = fit_fault_transforms(
-                            factors,
-                            models,
-                            factor_runs,
-                            pipe,
-                            track,
-                            args.shift_kinds,
-                            tau=args.transform_tau,
-                            form=shift,
-                            sensors=args.transform_sensors,
+                for tau in args.adapt_tau:  # 0: the factor models as built
+                    for shift in args.shift:  # in the order given: ties on validation go to the first
+                        by_floor[(side, floor, shift, tau)], factors = model_set(
+                            places_here, floor, shift, tau, args.onset_kinds
                         )
-                        if args.verbose:
-                            names = list(pipe.output_names)
-                            for (kind, sensor), fac in sorted(factors.items()):
-                                if len(fac.scale):
-                                    print(
-                                        f"seed {seed} transform {kind} {sensor} (column: a, b, v): "
-                                        + ", ".join(
-                                            f"{names[c]}: {a:.2f}, {b:+.2f}, {v:.2f}"
-                                            for c, a, b, v in zip(
-                                                fac.shift_columns, fac.scale, fac.shift, fac.var_scale
-                                            )
-                                        ),
-                                        flush=True,
-                                    )
-                    for tau in args.adapt_tau:  # 0: the factor models as built
-                        pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
-                        if tau > 0 and args.adapt_kinds:  # the other columns adapted to the faulty frames
-                            used = adapt_fault_models(
-                                pair_models, places_here, factors, factor_runs, pipe, track, args.adapt_kinds, tau
-                            )
-                            print(
-                                f"seed {seed}: adapt_tau {tau:g}: adapted {len(used)} pair models on "
-                                f"{sum(used.values())} frames",
-                                flush=True,
-                            )
-                        members = {**places_here, **pair_models}
-                        if args.onset_kinds:  # the pair models of these kinds take their fault's first frame
-                            members = with_onset_components(
-                                members, factors, args.onset_kinds, args.onset_weight, args.onset_var
-                            )
-                        by_floor[(side, floor, shift, tau)] = members
+                    if args.situation_shift is not None:
+                        situation_sets[(side, floor, tau)], _ = model_set(
+                            places_here, floor, args.situation_shift, tau, args.situation_onset_kinds
+                        )
+        by_floor = {  # the validation order: shift before adapt tau, as given
+            k: by_floor[k]
+            for k in sorted(
+                by_floor,
+                key=lambda k: (
+                    args.side_exit.index(k[0]),
+                    args.factor_var_floor.index(k[1]),
+                    args.shift.index(k[2]),
+                    args.adapt_tau.index(k[3]),
+                ),
+            )
+        }
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
@@ -416,9 +442,11 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     fp = float(corpus.frame_period)
     window = int(round(args.within_s / fp))
 
-    def recogniser(penalty: float, floor):
+    def recogniser(penalty: float, floor, members: dict | None = None):
+        """The online recogniser of one validation point (``members``: another model set for it)."""
         pen = {"default": 0.0, **{m: float(penalty) for m in fault_models}}
-        net = compile_network(grammar, by_floor[floor], entry_penalty=pen, switches=switch_sets[floor[-1]])
+        members = by_floor[floor] if members is None else members
+        net = compile_network(grammar, members, entry_penalty=pen, switches=switch_sets[floor[-1]])
         return from_network(net, pipe, track, sensors, frame_period=fp)
 
     grid = alarm_points(args)
@@ -488,6 +516,10 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         print("\n".join(out["lines"]))
         print_evidence(out["evidence"], f"seed {seed} test")
     c = out["counts"][point]
+    if args.situation_shift is not None:  # the situations from the second network, at the same point
+        side, var_floor, _, tau, _ = floor
+        rec = recogniser(penalty, floor, situation_sets[(side, var_floor, tau)])
+        out = decode_runs(rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame)
     acc = out["acc"]
     # the faulty test runs once more without their faults (the simulator keeps every clean draw):
     # situation accuracy on the same runs with and without the fault, paired
@@ -529,6 +561,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         "penalty": penalty,
         "side_exit, var_floor, shift, adapt_tau, switch": floor,
         "alarm": alarm_name(point),
+        "situations": "alarm network"
+        if args.situation_shift is None
+        else f"shift {args.situation_shift}, onset {' '.join(args.situation_onset_kinds) or '-'}",
         "faults": c["faults"],
         "detected": c["detected"],
         "short": c["short"],
@@ -637,6 +672,20 @@ def main() -> None:
         help="fault kinds whose pair models get a broad onset component on the factor's columns "
         "(with_onset_components; e.g. dead: the jump to the dead reading)",
     )
+    p.add_argument(
+        "--situation-shift",
+        choices=["off", "on", "affine", "gain"],
+        default=None,
+        help="decode the situations with a second network of the same place models and factors, this --shift "
+        "and --situation-onset-kinds, at the validation-chosen point (the alarms stay on the chosen network; "
+        "default: the situations from that network too)",
+    )
+    p.add_argument(
+        "--situation-onset-kinds",
+        nargs="+",
+        default=[],
+        help="--situation-shift: the fault kinds whose pair models get onset components in the situation network",
+    )
     p.add_argument("--onset-weight", type=float, default=0.01, help="--onset-kinds: the onset components' weight")
     p.add_argument("--onset-var", type=float, default=1e4, help="--onset-kinds: their variance (feature units)")
     p.add_argument("--n-states", type=int, default=5)
@@ -688,6 +737,10 @@ def main() -> None:
         p.error(
             "--switch: in-place switches need --entry first (pair models entered in any state already take every state as an entry)"
         )
+    if args.situation_shift is not None and args.models != "factor":
+        p.error("--situation-shift: needs --models factor (the second network is built from the factors)")
+    if args.situation_onset_kinds and args.situation_shift is None:
+        p.error("--situation-onset-kinds: needs --situation-shift (the situation network it builds)")
     if any(not 0.0 <= sw < 1.0 for sw in args.switch):
         p.error(f"--switch: expected probabilities in [0, 1), got {args.switch}")
     rows = [run_seed(args, s) for s in args.seeds]

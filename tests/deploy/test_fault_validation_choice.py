@@ -107,3 +107,40 @@ def test_the_script_runs_with_gains_and_onset_components(monkeypatch, capsys):
     assert transforms and all("current_lm" in line and "roll" not in line.split(":", 1)[1] for line in transforms)
     rows = [line for line in out.splitlines() if line.startswith("| 0 |")]
     assert len(rows) == 1 and ("'gain'" in rows[0] or "'off'" in rows[0])
+
+
+@pytest.mark.slow
+def test_a_situation_network_leaves_the_alarms_as_they_are(monkeypatch, capsys):
+    """``--situation-shift``: the situations come from a second network (current gains, onset
+    components), while the alarms and the validation choice are those of the run without it."""
+    import hmm2torch.experiments.recognize.train as train
+
+    trained: dict = {}  # both runs fit the same place models: the second takes the first's
+    fit = train.train_track_models
+
+    def train_once(*args, **kwargs):
+        key = tuple(kwargs.get("labels") or ())
+        if key not in trained:
+            trained[key] = fit(*args, **kwargs)
+        return trained[key]
+
+    monkeypatch.setattr(train, "train_track_models", train_once)
+    mod = _script()
+    base = (
+        "x --seeds 0 --n-train 6 --n-val 4 --val-fraction 0.5 --n-test 2 --factor-runs 4 --sensors roll current_lf "
+        "--wheels lf --n-iter 1 --penalties -10 --alarm consecutive --min-frames 5 8 --factor-var-floor 1e-5 "
+        "--shift off --shift-kinds wheel_stuck wheel_broken --transform-sensors current_lm current_rm "
+        "--entry first --switch 0.01 --verbose"
+    )
+    outputs = []
+    for extra in ("", " --situation-shift gain --situation-onset-kinds dead"):
+        monkeypatch.setattr(sys, "argv", (base + extra).split())
+        mod.main()
+        outputs.append(capsys.readouterr().out.splitlines())
+    alarms = [[line for line in out if line.startswith(("test_", "seed 0 chosen"))] for out in outputs]
+    assert alarms[0] and alarms[0] == alarms[1]
+    assert not any(" transform " in line for line in outputs[0])
+    assert any(" transform " in line for line in outputs[1])
+    rows = [[line for line in out if line.startswith("| 0 |")] for out in outputs]
+    assert len(rows[0]) == len(rows[1]) == 1
+    assert "| alarm network |" in rows[0][0] and "| shift gain, onset dead |" in rows[1][0]
