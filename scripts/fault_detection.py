@@ -350,9 +350,8 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             )
             factor_runs += extra.runs
 
-        def model_set(places_here: dict, floor: float, shift: str, tau: float, onset_kinds) -> tuple[dict, dict]:
-            """The place models and their (situation, fault) pair models for one point: the
-            factors (``shift``: their other columns' maps), ``tau``'s adaptation, onset components."""
+        def fit_factors(floor: float, shift: str) -> dict:
+            """The fault factors at variance floor ``floor``, with ``shift``'s maps of the other columns."""
             factors = fit_fault_factors(
                 factor_runs,
                 pipe,
@@ -384,6 +383,17 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
                                 ),
                                 flush=True,
                             )
+            return factors
+
+        fitted: dict = {}  # (floor, shift) -> the fault factors
+
+        def model_set(places_here: dict, floor: float, shift: str, tau: float, onset_kinds) -> tuple[dict, dict]:
+            """The place models and their (situation, fault) pair models for one point: the
+            factors (``shift``: their other columns' maps; fitted once per floor and shift),
+            ``tau``'s adaptation, onset components."""
+            if (floor, shift) not in fitted:
+                fitted[(floor, shift)] = fit_factors(floor, shift)
+            factors = fitted[(floor, shift)]
             pair_models = fault_factor_models(places_here, factors, anywhere=args.entry == "any")
             if tau > 0 and args.adapt_kinds:  # the other columns adapted to the faulty frames
                 used = adapt_fault_models(
