@@ -413,27 +413,16 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         for side in args.side_exit:  # a place may be left from any state: a fault starting inside
             places_here = {k: side_exits(copy.deepcopy(m), side) if side > 0 else m for k, m in models.items()}
             for floor in args.factor_var_floor:  # the same factor set (their means) for every floor
-                for tau in args.adapt_tau:  # 0: the factor models as built
-                    for shift in args.shift:  # in the order given: ties on validation go to the first
+                for shift in args.shift:  # in the order given: ties on validation go to the first
+                    for tau in args.adapt_tau:  # 0: the factor models as built
                         by_floor[(side, floor, shift, tau)], factors = model_set(
                             places_here, floor, shift, tau, args.onset_kinds
                         )
-                    if args.situation_shift is not None:
+                if args.situation_shift is not None:
+                    for tau in args.adapt_tau:
                         situation_sets[(side, floor, tau)], _ = model_set(
                             places_here, floor, args.situation_shift, tau, args.situation_onset_kinds
                         )
-        by_floor = {  # the validation order: shift before adapt tau, as given
-            k: by_floor[k]
-            for k in sorted(
-                by_floor,
-                key=lambda k: (
-                    args.side_exit.index(k[0]),
-                    args.factor_var_floor.index(k[1]),
-                    args.shift.index(k[2]),
-                    args.adapt_tau.index(k[3]),
-                ),
-            )
-        }
         models = next(iter(by_floor.values()))
         classes = {place: sorted(factors) for place in places}
         n_factors = len(factors)
