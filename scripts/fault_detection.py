@@ -238,32 +238,13 @@ def validation_key(c: dict, min_frames, penalty: float, max_false: float, accura
     return (ok, score if ok else -false_per_10(c), -c["wrong"], accuracy, min_frames, -penalty)
 
 
-def run_seed(args: argparse.Namespace, seed: int) -> dict:
-    from hydra.utils import instantiate
-    from omegaconf import OmegaConf
-
+def simulate_runs(args: argparse.Namespace, seed: int):
+    """The seed's rover corpus, its splits ``train`` (EM), ``val`` and ``test``, with a fault in
+    the runs ``--train-fraction``, ``--val-fraction`` and ``--fraction`` say; and that fault
+    configuration (the simulator's ``faults``)."""
     from hmm2torch.corpora.core import Corpus
-    from hmm2torch.deploy.bridge import from_network
-    from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
-    from hmm2torch.experiments.recognize.train import train_track_models
-    from hmm2torch.recognition.faults import (
-        adapt_fault_models,
-        fault_classes,
-        fault_factor_models,
-        fault_grammar,
-        fault_label,
-        fault_switches,
-        fit_fault_factors,
-        fit_fault_transforms,
-        side_exits,
-        with_fault_places,
-        with_onset_components,
-    )
-    from hmm2torch.recognition.grammar import parse_grammar
-    from hmm2torch.recognition.network import compile_network
     from hmm2torch.sim import rover
 
-    conf = Path(__file__).resolve().parents[1] / "conf"
     n_fit = args.n_train
     n_train = n_fit + args.n_val  # the last n_val simulated training runs are the validation runs
     ids = {
@@ -296,6 +277,72 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         frame_period=sim.frame_period,
         aux_units=sim.aux_units,
     )
+    return corpus, faults
+
+
+def alarm_rule(point: tuple, frame_period: float, args: argparse.Namespace) -> dict:
+    """The arguments of the host's alarm for validation point ``point`` (:func:`alarm_points`)."""
+    if point[0] == "consecutive":
+        return {
+            "rule": "FaultAlarm",
+            "min_frames": int(point[1]),
+            "frame_period": frame_period,
+            "first_frame": args.first_frame,
+        }
+    return {
+        "rule": "OddsAlarm",
+        "threshold": float(point[1]),
+        "min_frames": int(point[2]),
+        "rearm_frames": args.rearm_frames,
+        "frame_period": frame_period,
+        "first_frame": args.first_frame,
+    }
+
+
+def export_detectors(out: Path, alarm_rec, situation_rec, point: tuple, frame_period: float, args) -> None:
+    """``out/alarm``: the alarm network's detector and ``alarm_rule.json`` (the chosen rule's
+    arguments: ``FaultAlarm(**rule)`` or ``OddsAlarm(**rule)`` less ``rule``); ``out/situations``:
+    the situation network's detector, when there is one. ONNX window 1: the host decides after
+    every frame, as the validation runs were decoded."""
+    import json
+
+    from hmm2torch.deploy import export
+    from hmm2torch.io_utils import atomic_write_text
+
+    export(alarm_rec, str(out / "alarm"), "detector", max_lag=args.max_lag, onnx_window=1)
+    atomic_write_text(out / "alarm" / "alarm_rule.json", json.dumps(alarm_rule(point, frame_period, args), indent=1))
+    if situation_rec is not None:
+        export(situation_rec, str(out / "situations"), "detector", max_lag=args.max_lag, onnx_window=1)
+    print(f"exported the detectors into {out}", flush=True)
+
+
+def run_seed(args: argparse.Namespace, seed: int) -> dict:
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from hmm2torch.deploy.bridge import from_network
+    from hmm2torch.experiments.config import HMMConfig, PlaceEMConfig
+    from hmm2torch.experiments.recognize.train import train_track_models
+    from hmm2torch.recognition.faults import (
+        adapt_fault_models,
+        fault_classes,
+        fault_factor_models,
+        fault_grammar,
+        fault_label,
+        fault_switches,
+        fit_fault_factors,
+        fit_fault_transforms,
+        side_exits,
+        with_fault_places,
+        with_onset_components,
+    )
+    from hmm2torch.recognition.grammar import parse_grammar
+    from hmm2torch.recognition.network import compile_network
+    from hmm2torch.sim import rover
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    corpus, faults = simulate_runs(args, seed)
+    n_train = args.n_train + args.n_val
     pipe = instantiate(OmegaConf.load(conf / "features" / "rover_all.yaml"), _convert_="all")
     pipe.fit(corpus.split_runs("train"))
     track = "global"
@@ -455,7 +502,9 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     if args.val_runs:  # a diagnosis on some validation runs (their choice is not a protocol's)
         unknown = sorted(set(args.val_runs) - {r.run_id for r in val_runs})
         if unknown:
-            raise ValueError(f"--val-runs: {unknown} are not validation runs ({ids['val'][0]} .. {ids['val'][-1]})")
+            raise ValueError(
+                f"--val-runs: {unknown} are not validation runs ({corpus.splits['val'][0]} .. {corpus.splits['val'][-1]})"
+            )
         val_runs = [r for r in val_runs if r.run_id in set(args.val_runs)]
     if args.skip_validation:  # one point fixed beforehand: its validation runs are not decoded
         if len(by_floor) * len(args.penalties) * len(grid) != 1:
@@ -507,7 +556,7 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             "side_exit, var_floor, shift, adapt_tau, switch": floor,
         }
     test_runs = corpus.split_runs("test")
-    rec = recogniser(penalty, floor)
+    alarm_rec = rec = recogniser(penalty, floor)
     out = decode_runs(
         rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame, args.rearm_frames
     )
@@ -519,6 +568,15 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
         side, var_floor, _, tau, _ = floor
         rec = recogniser(penalty, floor, situation_sets[(side, var_floor, tau)])
         out = decode_runs(rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame)
+    if args.export_dir is not None:
+        export_detectors(
+            Path(args.export_dir) / f"seed{seed}",
+            alarm_rec,
+            rec if rec is not alarm_rec else None,
+            point,
+            fp,
+            args,
+        )
     acc = out["acc"]
     # the faulty test runs once more without their faults (the simulator keeps every clean draw):
     # situation accuracy on the same runs with and without the fault, paired
@@ -579,7 +637,8 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
     }
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The script's arguments (``argv``: without the program name; None: ``sys.argv``)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n-train", type=int, default=40)
     p.add_argument("--n-val", type=int, default=20)
@@ -730,8 +789,14 @@ def main() -> None:
         default=[],
         help="decode only these validation runs (a diagnosis, with --validation-only)",
     )
+    p.add_argument(
+        "--export-dir",
+        default=None,
+        help="write each seed's detectors into DIR/seed<S>: alarm/ (the chosen network, its alarm rule in "
+        "alarm_rule.json) and, with --situation-shift, situations/ (hmm2torch.deploy.export, ONNX window 1)",
+    )
     p.add_argument("--verbose", action="store_true", help="print the validation grid and each test run's alarms")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if any(sw > 0 for sw in args.switch) and args.entry == "any":
         p.error(
             "--switch: in-place switches need --entry first (pair models entered in any state already take every state as an entry)"
@@ -742,6 +807,11 @@ def main() -> None:
         p.error("--situation-onset-kinds: needs --situation-shift (the situation network it builds)")
     if any(not 0.0 <= sw < 1.0 for sw in args.switch):
         p.error(f"--switch: expected probabilities in [0, 1), got {args.switch}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     rows = [run_seed(args, s) for s in args.seeds]
     keys = list(rows[0])
     print("| " + " | ".join(keys) + " |")

@@ -144,3 +144,97 @@ def test_a_situation_network_leaves_the_alarms_as_they_are(monkeypatch, capsys):
     rows = [[line for line in out if line.startswith("| 0 |")] for out in outputs]
     assert len(rows[0]) == len(rows[1]) == 1
     assert "| alarm network |" in rows[0][0] and "| shift gain, onset dead |" in rows[1][0]
+
+
+HOST_PAIR = """
+import importlib.abc, importlib.util, json, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "hmm2torch"):
+            raise ImportError(f"{name} is blocked in this process")
+        return None
+sys.meta_path.insert(0, Block())
+import numpy as np
+root = sys.argv[1]
+spec = importlib.util.spec_from_file_location("detector_host", root + "/alarm/detector_host.py")
+host = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(host)
+alarm_det = host.load_detector(root + "/alarm/detector.json", runtime="onnx")
+situation_det = host.load_detector(root + "/situations/detector.json", runtime="onnx")
+rule = json.load(open(root + "/alarm/alarm_rule.json"))
+rule_class = getattr(host, rule.pop("rule"))
+out = []
+for path in sys.argv[2:]:
+    x = np.load(path)
+    alarm_det.reset()
+    situation_det.reset()
+    alarm = rule_class(**rule)
+    raised, labels = [], np.empty(x.shape[0], dtype=object)
+    for t in range(x.shape[0]):
+        raised += alarm.watch(alarm_det, alarm_det.push(x[t]))
+        for e in situation_det.push(x[t]):
+            labels[e.start : e.end] = e.label.split(".fault.")[0]
+    raised += alarm.watch(alarm_det, alarm_det.flush())
+    for e in situation_det.flush():
+        labels[e.start : e.end] = e.label.split(".fault.")[0]
+    out.append([[[a.kind, a.sensor, a.onset, a.raised_at] for a in raised], [str(v) for v in labels]])
+assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_the_exported_alarm_and_situation_detectors_give_the_scripts_test_decoding(tmp_path, capsys):
+    """``--export-dir``: the alarm network's detector with its chosen rule and the situation
+    network's detector, run by their own host (numpy and onnxruntime, torch and hmm2torch
+    blocked), raise the script's test alarms and decode its faulty test runs' situations."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    import json
+    import os
+    import subprocess
+
+    import numpy as np
+
+    mod = _script()
+    argv = (
+        "--seeds 0 --n-train 6 --n-val 4 --val-fraction 0.5 --n-test 4 --factor-runs 4 --sensors roll current_lf "
+        "--wheels lf --n-iter 1 --penalties -10 --alarm consecutive --min-frames 5 8 --factor-var-floor 1e-5 "
+        "--shift off --shift-kinds wheel_stuck wheel_broken --transform-sensors current_lm current_rm "
+        "--situation-shift gain --situation-onset-kinds dead --entry first --switch 0.01 --verbose "
+        f"--export-dir {tmp_path / 'art'}"
+    ).split()
+    mod.main(argv)
+    lines = capsys.readouterr().out.splitlines()
+    root = tmp_path / "art" / "seed0"
+    rule = json.loads((root / "alarm" / "alarm_rule.json").read_text())
+    chosen = [line for line in lines if line.startswith("seed 0 chosen on validation")][0]
+    assert rule["rule"] == "FaultAlarm" and chosen.endswith(f"min_frames {rule['min_frames']}")
+    corpus, _ = mod.simulate_runs(mod.parse_args(argv), 0)
+    runs = corpus.split_runs("test")
+    paths = []
+    for run in runs:
+        paths.append(str(tmp_path / f"{run.run_id}.npy"))
+        np.save(paths[-1], np.asarray(run.frames, dtype=np.float32))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(
+        [sys.executable, "-c", HOST_PAIR, str(root), *paths],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(tmp_path),
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    host = json.loads(res.stdout.strip().splitlines()[-1])
+    decoded_lines = 0
+    for run, (alarms, labels) in zip(runs, host):
+        line = [x for x in lines if x.startswith(f"{run.run_id}: truth ")]
+        assert len(line) == 1
+        assert line[0].split(" alarms(", 1)[1].split(") ", 1)[1] == repr([tuple(a) for a in alarms])
+        decoded = [x for x in lines if x.startswith(f"seed 0 test {run.run_id} decoded: ")]
+        if decoded:  # the faulty runs' situations, frame for frame
+            decoded_lines += 1
+            assert decoded[0].split(" decoded: ", 1)[1] == mod.label_runs(labels)
+    assert decoded_lines == 2
+    assert any(alarms for alarms, _ in host)  # the faulty runs raise alarms to compare
