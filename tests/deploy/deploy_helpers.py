@@ -1,7 +1,14 @@
 """A hand-built recogniser: three small left-right models compiled into one sparse network by a
-hand-made grammar (``hmm2torch.recognition.compile_network``)."""
+hand-made grammar (``hmm2torch.recognition.compile_network``); a fresh Python process to run an
+exported detector's own host in, torch and hmm2torch blocked."""
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -95,3 +102,42 @@ def sample_frames(rec: Recogniser, T: int, seed: int = 1) -> torch.Tensor:
     raw = torch.randn(T, 4, generator=gen)
     raw[:, [0, 2, 3]] = vals[:, :k]
     return raw
+
+
+WITHOUT_TORCH = """
+import importlib.abc, importlib.util, json, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "hmm2torch"):
+            raise ImportError(f"{name} is blocked in this process")
+        return None
+sys.meta_path.insert(0, Block())
+import numpy as np
+def load_host(folder):
+    spec = importlib.util.spec_from_file_location("detector_host", folder + "/detector_host.py")
+    host = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(host)
+    return host
+def print_json(out):
+    assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
+    print(json.dumps(out))
+"""
+"""The preamble of a host script: torch and hmm2torch blocked, numpy imported; ``load_host(folder)``
+imports an export folder's ``detector_host.py``, ``print_json(out)`` checks that neither blocked
+package was imported and prints ``out``."""
+
+
+def run_python(script: str, args: Sequence[str] = (), cwd=None, timeout: float = 120) -> Any:
+    """Run ``script`` with ``args`` in a fresh Python (``PYTHONPATH`` unset); its last printed
+    line, as JSON."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(
+        [sys.executable, "-c", script, *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=None if cwd is None else str(cwd),
+        timeout=timeout,
+    )
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout.strip().splitlines()[-1])

@@ -6,13 +6,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
 
-from deploy_helpers import RAW, make_recogniser, sample_frames
+from deploy_helpers import RAW, WITHOUT_TORCH, make_recogniser, run_python, sample_frames
 from hmm2torch.deploy import Detector, Recogniser, export, load_detector, load_torchscript, read_metadata
 
 CASES = [
@@ -71,21 +69,12 @@ def test_metadata(exported):
         assert os.stat(path).st_mode & 0o777 == 0o644, path
 
 
-def _run_python(script: str, cwd) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=str(cwd), timeout=120
-    )
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def test_fresh_process_without_hmm2torch(exported, tmp_path):
     rec, paths = exported
     x = sample_frames(rec, 200, seed=9)
     torch.save(x, tmp_path / "x.pt")
     art = os.path.dirname(paths["torchscript"])
-    out = _run_python(
+    out = run_python(
         "import sys, json, torch\n"
         f"sys.path.insert(0, {art!r})\n"
         "from detector_host import load_detector\n"
@@ -99,7 +88,7 @@ def test_fresh_process_without_hmm2torch(exported, tmp_path):
         "assert not [m for m in sys.modules if m.startswith('hmm2torch')], 'hmm2torch was imported'\n"
         "print(json.dumps({'labels': labels.tolist(), 'score': float(score), 'names': det.label_names,"
         " 'events': [list(e) for e in ev]}))\n",
-        tmp_path,
+        cwd=tmp_path,
     )
     ref_l, _, ref_score, ref_seg = eager(rec, x)
     assert out["labels"] == ref_l.tolist()
@@ -108,18 +97,10 @@ def test_fresh_process_without_hmm2torch(exported, tmp_path):
     assert out["names"] == rec.label_names
 
 
-NO_TORCH = """
-import importlib.abc, importlib.util, json, sys
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "hmm2torch"):
-            raise ImportError(f"{name} is blocked in this process")
-        return None
-sys.meta_path.insert(0, Block())
-import numpy as np
-spec = importlib.util.spec_from_file_location("detector_host", sys.argv[1] + "/detector_host.py")
-host = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(host)
+NO_TORCH = (
+    WITHOUT_TORCH
+    + """
+host = load_host(sys.argv[1])
 try:
     import torch  # noqa: F401
     raise SystemExit("torch could be imported")
@@ -134,9 +115,9 @@ for w in ("w1", "w8"):
         ev += det.push(x[t])
     ev += det.flush()
     out[w] = {"events": [list(e) for e in ev], "forced": det.n_forced, "score": det.score()}
-assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
-print(json.dumps(out))
+print_json(out)
 """
+)
 
 
 @pytest.mark.parametrize("max_lag", [5, 400])
@@ -153,17 +134,7 @@ def test_onnx_host_without_torch(max_lag, tmp_path):
     for w in (1, 8):
         export(rec, str(tmp_path), f"w{w}", max_lag=max_lag, onnx_window=w)
     np.save(tmp_path / "x.npy", x.numpy())
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", NO_TORCH, str(tmp_path), str(tmp_path / "x.npy")],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = run_python(NO_TORCH, [tmp_path, tmp_path / "x.npy"], cwd=tmp_path)
     det = Detector(rec.decoder(max_lag=max_lag))
     ref = det.run(x)
     assert (det.n_forced > 0) == (max_lag == 5)

@@ -4,15 +4,11 @@ streaming fault alarm (class, sensor, onset)."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
 
+from deploy_helpers import WITHOUT_TORCH, run_python
 from hmm2torch.corpora.core import Corpus, Run, Segment, SensorSpec
 from hmm2torch.deploy import Detector, FaultAlarm, OddsAlarm
 from hmm2torch.deploy.bridge import from_network
@@ -184,18 +180,10 @@ def _simulate(n_runs, stuck_runs, seed):
     return Corpus("sim", sensors, {"place": ["a", "b"]}, runs, splits={"train": ids[:-2], "test": ids[-2:]})
 
 
-HOST_ALARM = """
-import importlib.abc, importlib.util, json, sys
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "hmm2torch"):
-            raise ImportError(f"{name} is blocked in this process")
-        return None
-sys.meta_path.insert(0, Block())
-import numpy as np
-spec = importlib.util.spec_from_file_location("detector_host", sys.argv[1] + "/detector_host.py")
-host = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(host)
+HOST_ALARM = (
+    WITHOUT_TORCH
+    + """
+host = load_host(sys.argv[1])
 det = host.load_detector(sys.argv[1] + "/det.json", runtime="onnx")
 out = []
 for path in sys.argv[2:]:
@@ -214,9 +202,9 @@ for path in sys.argv[2:]:
     odds.detach(det)
     assert not det.frame_hooks
     out.append([[list(a) for a in raised], [list(a) for a in by_odds]])
-assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
-print(json.dumps(out))
+print_json(out)
 """
+)
 
 
 def _host_alarms(rec, tmp_path, runs: list[str]) -> list:
@@ -227,17 +215,7 @@ def _host_alarms(rec, tmp_path, runs: list[str]) -> list:
     from hmm2torch.deploy import export
 
     export(rec, str(tmp_path / "art"), "det", max_lag=30, onnx_window=1)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", HOST_ALARM, str(tmp_path / "art"), *runs],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return run_python(HOST_ALARM, [tmp_path / "art", *runs], cwd=tmp_path)
 
 
 @pytest.mark.parametrize("switch", [0.0, 0.05])

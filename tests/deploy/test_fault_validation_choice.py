@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from deploy_helpers import WITHOUT_TORCH, run_python
+
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "fault_detection.py"
 
 
@@ -146,19 +148,11 @@ def test_a_situation_network_leaves_the_alarms_as_they_are(monkeypatch, capsys):
     assert "| alarm network |" in rows[0][0] and "| shift gain, onset dead |" in rows[1][0]
 
 
-HOST_PAIR = """
-import importlib.abc, importlib.util, json, sys
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "hmm2torch"):
-            raise ImportError(f"{name} is blocked in this process")
-        return None
-sys.meta_path.insert(0, Block())
-import numpy as np
+HOST_PAIR = (
+    WITHOUT_TORCH
+    + """
 root = sys.argv[1]
-spec = importlib.util.spec_from_file_location("detector_host", root + "/alarm/detector_host.py")
-host = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(host)
+host = load_host(root + "/alarm")
 alarm_det = host.load_detector(root + "/alarm/detector.json", runtime="onnx")
 situation_det = host.load_detector(root + "/situations/detector.json", runtime="onnx")
 rule = json.load(open(root + "/alarm/alarm_rule.json"))
@@ -178,9 +172,9 @@ for path in sys.argv[2:]:
     for e in situation_det.flush():
         labels[e.start : e.end] = e.label.split(".fault.")[0]
     out.append([[[a.kind, a.sensor, a.onset, a.raised_at] for a in raised], [str(v) for v in labels]])
-assert not [m for m in sys.modules if m.split(".")[0] in ("torch", "hmm2torch")]
-print(json.dumps(out))
+print_json(out)
 """
+)
 
 
 @pytest.mark.slow
@@ -191,8 +185,6 @@ def test_the_exported_alarm_and_situation_detectors_give_the_scripts_test_decodi
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     import json
-    import os
-    import subprocess
 
     import numpy as np
 
@@ -216,17 +208,7 @@ def test_the_exported_alarm_and_situation_detectors_give_the_scripts_test_decodi
     for run in runs:
         paths.append(str(tmp_path / f"{run.run_id}.npy"))
         np.save(paths[-1], np.asarray(run.frames, dtype=np.float32))
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    res = subprocess.run(
-        [sys.executable, "-c", HOST_PAIR, str(root), *paths],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=str(tmp_path),
-        timeout=300,
-    )
-    assert res.returncode == 0, res.stderr
-    host = json.loads(res.stdout.strip().splitlines()[-1])
+    host = run_python(HOST_PAIR, [root, *paths], cwd=tmp_path, timeout=300)
     decoded_lines = 0
     for run, (alarms, labels) in zip(runs, host):
         line = [x for x in lines if x.startswith(f"{run.run_id}: truth ")]
