@@ -556,27 +556,22 @@ def run_seed(args: argparse.Namespace, seed: int) -> dict:
             "side_exit, var_floor, shift, adapt_tau, switch": floor,
         }
     test_runs = corpus.split_runs("test")
-    alarm_rec = rec = recogniser(penalty, floor)
+    alarm_rec = recogniser(penalty, floor)
     out = decode_runs(
-        rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame, args.rearm_frames
+        alarm_rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame, args.rearm_frames
     )
     if args.verbose:
         print("\n".join(out["lines"]))
         print_evidence(out["evidence"], f"seed {seed} test")
     c = out["counts"][point]
+    situation_rec = None
     if args.situation_shift is not None:  # the situations from the second network, at the same point
         side, var_floor, _, tau, _ = floor
-        rec = recogniser(penalty, floor, situation_sets[(side, var_floor, tau)])
-        out = decode_runs(rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame)
+        situation_rec = recogniser(penalty, floor, situation_sets[(side, var_floor, tau)])
+        out = decode_runs(situation_rec, test_runs, [point], fp, window, args.max_lag, args.kinds, args.first_frame)
     if args.export_dir is not None:
-        export_detectors(
-            Path(args.export_dir) / f"seed{seed}",
-            alarm_rec,
-            rec if rec is not alarm_rec else None,
-            point,
-            fp,
-            args,
-        )
+        export_detectors(Path(args.export_dir) / f"seed{seed}", alarm_rec, situation_rec, point, fp, args)
+    rec = alarm_rec if situation_rec is None else situation_rec  # the network the situations come from
     acc = out["acc"]
     # the faulty test runs once more without their faults (the simulator keeps every clean draw):
     # situation accuracy on the same runs with and without the fault, paired
